@@ -1,0 +1,281 @@
+"""The ``tensor-coord`` command."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """A user-facing problem: printed as one line, exit code 2."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return EXIT_BAD_INPUT
+    try:
+        return args.handler(args) or 0
+    except CliError as exc:
+        print(f"tensor-coord: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("tensor-coord: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # domain errors and friends: one line, never a traceback
+        from .core.domain import DomainError
+
+        if isinstance(exc, (DomainError, ValueError, OSError)):
+            print(f"tensor-coord: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tensor-coord", description=__doc__)
+    sub = parser.add_subparsers(dest="command")
+
+    p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
+    p.add_argument("file", help="joint-plan JSON {\"plans\": ..., \"instance\": {...}?} ('-' for stdin)")
+    p.add_argument("--instance", help="instance JSON file, when the plan file has none")
+    _analysis_options(p)
+    p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
+    p.set_defaults(handler=cmd_analyze)
+
+    p = sub.add_parser("preset", help="print one of the paper's configurations as instance JSON")
+    p.add_argument("name", help="easy, medium, hard, very-hard or complex")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(handler=cmd_preset)
+
+    p = sub.add_parser("import-movingai", help="turn a MovingAI .map + .scen pair into instance JSON")
+    p.add_argument("map")
+    p.add_argument("scen")
+    p.add_argument("--agents", type=int, required=True, help="take the first K agents of the scenario")
+    p.add_argument("--horizon", type=int, help="horizon T (default: derived, see docs)")
+    p.set_defaults(handler=cmd_import_movingai)
+
+    p = sub.add_parser("solve", help="plan, analyse and refine until the joint plan is conflict-free")
+    p.add_argument("file", nargs="?", help="instance JSON ('-' for stdin)")
+    p.add_argument("--preset", help="a preset name instead of a file")
+    p.add_argument("--seed", type=int, default=0, help="preset seed and the solve's seed")
+    p.add_argument("--planner", choices=["builtin", "openai", "azure"], default="builtin")
+    p.add_argument("--method", choices=["tensor_coord", "independent", "round_robin", "joint"], default="tensor_coord")
+    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--detector", choices=["exact", "residual", "union"], default="exact")
+    p.add_argument("--repair", choices=["cbs", "none"], default="cbs")
+    p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
+    p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument("--json", action="store_true", help="print the full result as JSON")
+    p.set_defaults(handler=cmd_solve)
+
+    p = sub.add_parser("serve", help="run the web service and dashboard")
+    p.add_argument("--host", default=None, help="default 127.0.0.1 (TENSORCOORD_HOST)")
+    p.add_argument("--port", type=int, default=None, help="default 8000 (TENSORCOORD_PORT)")
+    p.set_defaults(handler=cmd_serve)
+
+    p = sub.add_parser("db", help="database maintenance")
+    db_sub = p.add_subparsers(dest="db_command")
+    up = db_sub.add_parser("upgrade", help="apply the Alembic migrations")
+    up.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
+    up.set_defaults(handler=cmd_db_upgrade)
+
+    p = sub.add_parser("bench", help="reproduce the paper's experiments")
+    bench_sub = p.add_subparsers(dest="bench_command")
+    paper = bench_sub.add_parser("paper", help="Table 1, Figure 4 and the detector study, written under docs/results")
+    paper.add_argument("--planner", choices=["builtin", "openai", "azure"], default="builtin")
+    paper.add_argument("--seeds", type=int, default=5)
+    paper.add_argument("--noise", type=float, default=None, help="built-in planner noise (default: documented)")
+    paper.add_argument("--out", default="docs/results", help="output folder")
+    paper.set_defaults(handler=cmd_bench_paper)
+    return parser
+
+
+def _analysis_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--gamma", type=float, default=0.8, help="soft tensor confidence, in (1/7, 1)")
+    p.add_argument("--epsilon", type=float, default=0.1, help="CP relative error target")
+    p.add_argument("--tau", type=float, default=0.15, help="residual conflict threshold")
+    p.add_argument("--seed", type=int, default=0)
+
+
+# ---------------------------------------------------------------- input
+
+
+def read_json(path: str) -> Any:
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CliError(f"{path}: no such file")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CliError(f"{path}: cannot read ({exc})")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})")
+
+
+def _print_json(data: Any, indent: int | None = None) -> None:
+    json.dump(data, sys.stdout, indent=indent)
+    sys.stdout.write("\n")
+
+
+# ---------------------------------------------------------------- commands
+
+
+def cmd_analyze(args) -> int:
+    from .core.analysis import analyze
+    from .core.domain import parse_instance
+
+    document = read_json(args.file)
+    if isinstance(document, dict) and "plans" in document:
+        plans, instance = document["plans"], document.get("instance")
+    else:
+        plans, instance = document, None
+    if args.instance:
+        instance = read_json(args.instance)
+    instance = parse_instance(instance, "instance") if instance is not None else None
+    result = analyze(plans, instance, gamma=args.gamma, epsilon=args.epsilon, tau=args.tau, seed=args.seed)
+    data = result.model_dump(mode="json")
+    if args.json:
+        _print_json(data)
+    else:
+        print(format_analysis(data))
+    return 0
+
+
+def format_analysis(data: dict) -> str:
+    lines = [
+        f"CC {data['cc']:.3f}   CP rank R* {data['cp_rank']} for N={data['n_agents']} agents, "
+        f"T={data['horizon']} (relative error {data['relative_error']:.4f} <= epsilon {data['params']['epsilon']})",
+        f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts'])}",
+    ]
+    if data.get("padded"):
+        lines.append("padded with wait: " + ", ".join(f"{k} +{v}" for k, v in data["padded"].items()))
+    if data.get("conflicts") is None:
+        lines.append("no instance given: exact conflicts and task success need one (ground truth is the simulator)")
+        return "\n".join(lines)
+    conflicts = data["conflicts"]
+    lines.append(f"exact conflicts: {len(conflicts)} ({data['vertex_conflicts']} vertex, {data['swap_conflicts']} swap)")
+    for c in conflicts[:20]:
+        lines.append(f"  {c['kind']:<6} {c['agents'][0]} x {c['agents'][1]} at t={c['t']} cell {c['cell']}")
+    if len(conflicts) > 20:
+        lines.append(f"  ... {len(conflicts) - 20} more")
+    success = data["success"]
+    failing = [a for a, ok in success["agents"].items() if not ok]
+    lines.append(f"joint success: {success['joint']}" + (f" (tasks not done: {', '.join(failing)})" if failing else ""))
+    if data.get("invalid_actions"):
+        lines.append(f"invalid actions: {len(data['invalid_actions'])}")
+    det = data.get("detector") or {}
+    if det:
+        lines.append("residual detector vs exact conflicts: " + ", ".join(
+            f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in det.items()
+            if not isinstance(v, (list, dict))))
+    return "\n".join(lines)
+
+
+def cmd_preset(args) -> int:
+    from .core.instances import preset
+
+    _print_json(preset(args.name, args.seed).to_json(), indent=2)
+    return 0
+
+
+def cmd_import_movingai(args) -> int:
+    from .core.instances import load_movingai
+
+    for path in (args.map, args.scen):
+        if not Path(path).is_file():
+            raise CliError(f"{path}: no such file")
+    _print_json(load_movingai(args.map, args.scen, args.agents, horizon=args.horizon).to_json(), indent=2)
+    return 0
+
+
+def _solve_config(args):
+    from pydantic import ValidationError
+
+    from .core.refine import SolveConfig
+
+    fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
+                  detector=args.detector, repair=args.repair, seed=args.seed, noise=args.noise)
+    if args.model:
+        fields["llm"] = {"model": args.model}
+    try:
+        return SolveConfig(**fields)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise CliError(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}")
+
+
+def cmd_solve(args) -> int:
+    from .core.domain import parse_instance
+    from .core.instances import preset
+    from .core.refine import solve
+
+    if bool(args.file) == bool(args.preset):
+        raise CliError("give either an instance FILE or --preset NAME")
+    instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file))
+    config = _solve_config(args)
+
+    def progress(record) -> None:
+        print(f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
+              f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
+              f"CC {record.analysis.get('cc', float('nan')):.2f}", file=sys.stderr, flush=True)
+
+    print(f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
+          f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)
+    result = asyncio.run(solve(instance, config, progress=progress))
+    if args.json:
+        _print_json(result.model_dump(mode="json"))
+    else:
+        print(format_solve(result))
+    return 0
+
+
+def format_solve(result) -> str:
+    state = "CONVERGED" if result.converged else ("REPAIRED" if result.repaired else "NOT CONVERGED")
+    lines = [
+        f"{state}: {len(result.final_conflicts)} exact conflicts in the final plan, "
+        f"success {result.success}, sum of costs {result.sum_of_costs}, makespan {result.makespan}",
+        f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
+        f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
+    ]
+    if result.repair is not None and result.repair.method != "none":
+        r = result.repair
+        lines.append(f"repair {r.method}: solved {r.solved}, changed {', '.join(r.changed_agents) or 'nothing'}, "
+                     f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}")
+    for agent_id, actions in result.final_plans.items():
+        lines.append(f"  {agent_id}: {' '.join(actions)}")
+    return "\n".join(lines)
+
+
+def cmd_serve(args) -> int:
+    from .service import run_server
+
+    run_server(host=args.host, port=args.port)
+    return 0
+
+
+def cmd_db_upgrade(args) -> int:
+    from .service import upgrade_database
+
+    upgrade_database(args.url)
+    print("database is up to date")
+    return 0
+
+
+def cmd_bench_paper(args) -> int:
+    from .experiments import run_paper_experiments
+
+    run_paper_experiments(planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
