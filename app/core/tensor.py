@@ -1,0 +1,733 @@
+"""Joint-plan tensors and their algebra (DESIGN section 5, paper sections 3.4 and 4).
+
+Conventions
+-----------
+* A joint plan is an int array ``actions`` of shape (N, T) of indices into ``ACTIONS`` (K = 7).
+* Tensors are (N, T, K): agents x timesteps x actions. Tensor index ``t`` (0-based) holds the action
+  that takes an agent from position ``pos(t)`` to ``pos(t + 1)``; it is the paper's timestep ``t + 1``.
+* Every function returns one typed result; everything random takes a seed, and the same input with the
+  same seed gives bit-identical output.
+
+Pure numerics: numpy, scipy and (for checks) tensorly; no web, database or HTTP code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+from scipy.linalg.lapack import dposv as _posv
+
+from .domain import ACTIONS
+
+K_ACTIONS = len(ACTIONS)
+
+__all__ = [
+    "CPResult",
+    "CPRankResult",
+    "TuckerResult",
+    "PhaseSegment",
+    "hard_tensor",
+    "soft_tensor",
+    "cp_als",
+    "cp_to_tensor",
+    "cp_rank_search",
+    "separable_rank_bound",
+    "residual",
+    "residual_norms",
+    "conflict_scores",
+    "residual_detections",
+    "coordination_complexity",
+    "tucker_hosvd",
+    "cell_indices",
+    "occupancy_matrix",
+    "occupancy_vertex_conflicts",
+]
+
+
+# ---------------------------------------------------------------- encodings
+
+
+def _check_actions(actions: np.ndarray, n_actions: int) -> np.ndarray:
+    a = np.asarray(actions)
+    if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+        raise ValueError(f"actions must be a non-empty (N, T) array, got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"actions must be integers, got dtype {a.dtype}")
+    if a.min() < 0 or a.max() >= n_actions:
+        raise ValueError(f"actions must lie in [0, {n_actions}), got values in [{a.min()}, {a.max()}]")
+    return a.astype(np.int64, copy=False)
+
+
+def hard_tensor(actions: np.ndarray, n_actions: int = K_ACTIONS) -> np.ndarray:
+    """One-hot plan tensor ``T^H(i, t, k) = 1[a_i^t = a_k]`` of shape (N, T, K)."""
+    a = _check_actions(actions, n_actions)
+    n, horizon = a.shape
+    out = np.zeros((n, horizon, n_actions))
+    out[np.arange(n)[:, None], np.arange(horizon)[None, :], a] = 1.0
+    return out
+
+
+def soft_tensor(actions: np.ndarray, gamma: float = 0.8, n_actions: int = K_ACTIONS) -> np.ndarray:
+    r"""Soft plan tensor (paper Def. 6).
+
+    .. math:: \mathcal{T}(i,t,k) = \gamma \, 1[a_i^t = a_k] + \frac{1-\gamma}{K-1} \, 1[a_i^t \ne a_k]
+
+    Every fibre ``T(i, t, :)`` sums to 1.
+
+    Raises
+    ------
+    ValueError
+        If ``gamma`` is not in the open interval ``(1/K, 1)``.
+    """
+    gamma = float(gamma)
+    if not (1.0 / n_actions < gamma < 1.0):
+        raise ValueError(f"gamma must be in (1/K, 1) = ({1.0 / n_actions:.4f}, 1), got gamma={gamma}")
+    low = (1.0 - gamma) / (n_actions - 1)
+    return low + (gamma - low) * hard_tensor(actions, n_actions)
+
+
+# ---------------------------------------------------------------- MTTKRP operators
+
+
+class _Dense:
+    """MTTKRPs of a general dense 3-way tensor through its unfoldings."""
+
+    def __init__(self, x: np.ndarray):
+        n, horizon, k = x.shape
+        self.x1 = x.reshape(n, horizon * k)
+        self.x2 = x.transpose(1, 0, 2).reshape(horizon, n * k)
+        self.x3 = x.transpose(2, 0, 1).reshape(k, n * horizon)
+
+    @staticmethod
+    def _kr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return (a[:, None, :] * b[None, :, :]).reshape(-1, a.shape[1])
+
+    def m1(self, v, w):
+        return self.x1 @ self._kr(v, w)
+
+    def m2(self, u, w):
+        return self.x2 @ self._kr(u, w)
+
+    def m3(self, u, v):
+        return self.x3 @ self._kr(u, v)
+
+
+class _OneHot:
+    r"""MTTKRPs of ``T = c + (h - c) H`` with ``H`` one-hot along the action mode.
+
+    The constant part is rank 1, so its MTTKRP is the outer product of column sums; the one-hot part is a
+    sparse gather: ``sum_{t,k} H(i,t,k) V(t,r) W(k,r) = sum_k W(k,r) (H_k V)(i,r)`` with ``H_k`` the N x T
+    indicator of action k. Cost O(N T R) per mode instead of O(N T K R).
+    """
+
+    def __init__(self, actions: np.ndarray, low: float, high: float, k: int):
+        n, horizon = actions.shape
+        self.n, self.t, self.k = n, horizon, k
+        self.low, self.scale = low, high - low
+        ones = np.ones(n * horizon)
+        rows_i = (actions * n + np.arange(n)[:, None]).ravel()
+        rows_t = (actions * horizon + np.arange(horizon)[None, :]).ravel()
+        cols_t = np.tile(np.arange(horizon), n)
+        cols_i = np.repeat(np.arange(n), horizon)
+        self.hs = scipy.sparse.csr_matrix((ones, (rows_i, cols_t)), shape=(k * n, horizon))
+        self.ht = scipy.sparse.csr_matrix((ones, (rows_t, cols_i)), shape=(k * horizon, n))
+
+    def m1(self, v, w):
+        y = (self.hs @ v).reshape(self.k, self.n, -1)
+        return self.low * (v.sum(0) * w.sum(0)) + self.scale * np.einsum("kir,kr->ir", y, w)
+
+    def m2(self, u, w):
+        y = (self.ht @ u).reshape(self.k, self.t, -1)
+        return self.low * (u.sum(0) * w.sum(0)) + self.scale * np.einsum("ktr,kr->tr", y, w)
+
+    def m3(self, u, v):
+        y = (self.hs @ v).reshape(self.k, self.n, -1)
+        return self.low * (u.sum(0) * v.sum(0)) + self.scale * np.einsum("kir,ir->kr", y, u)
+
+
+_ONEHOT_MIN_FIBRES = 2000  # below this many (i, t) fibres the dense BLAS path is faster
+
+
+def _operator(x: np.ndarray) -> _Dense | _OneHot:
+    """The one-hot operator when ``x = low + (high - low) * onehot(argmax)`` exactly, else the dense one."""
+    k = x.shape[2]
+    if k >= 2:
+        a = x.argmax(axis=2)
+        high = float(x[0, 0, a[0, 0]])
+        low = float(x[0, 0, (int(a[0, 0]) + 1) % k])
+        if high > low and x.shape[0] * x.shape[1] >= _ONEHOT_MIN_FIBRES:
+            rebuilt = low + (high - low) * hard_tensor(a, k)
+            if np.array_equal(rebuilt, x):
+                return _OneHot(a, low, high, k)
+    return _Dense(x)
+
+
+# ---------------------------------------------------------------- CP-ALS
+
+
+@dataclass(frozen=True)
+class CPResult:
+    """A CP decomposition ``T ~ sum_r weights[r] U[:, r] o V[:, r] o W[:, r]`` with unit-norm columns."""
+
+    weights: np.ndarray  # (R,)
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray]  # U (N, R), V (T, R), W (K, R)
+    relative_error: float
+    n_iter: int
+
+    @property
+    def rank(self) -> int:
+        return int(self.weights.shape[0])
+
+
+def cp_to_tensor(cp: CPResult) -> np.ndarray:
+    """The full tensor ``sum_r lambda_r u_r o v_r o w_r``."""
+    u, v, w = cp.factors
+    return np.einsum("r,ir,tr,kr->itk", cp.weights, u, v, w)
+
+
+def _normalize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    norms = np.sqrt(np.einsum("ir,ir->r", a, a))
+    return a / np.where(norms > 0, norms, 1.0), norms
+
+
+def _solve(gram: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``m @ inv(gram)`` for a symmetric PSD gram, with a tiny ridge (the paper's eps_reg) for stability."""
+    r = gram.shape[0]
+    g = gram + (1e-12 * max(float(np.trace(gram)) / r, 1e-300)) * np.eye(r)
+    _, sol, info = _posv(g, m.T)
+    if info == 0:
+        return sol.T
+    return np.linalg.lstsq(gram, m.T, rcond=None)[0].T
+
+
+def _hopeless(history: list[float], target: float, remaining: int, window: int = 10) -> bool:
+    """True when even the recent per-sweep decrease, kept up for all remaining sweeps, misses ``target``.
+
+    ALS decreases slow down over time, so linear extrapolation is optimistic and this only gives up on runs
+    that would not reach the target within ``max_iter`` at their current pace.
+    """
+    if len(history) <= window:
+        return False
+    pace = (history[-window - 1] - history[-1]) / window
+    return history[-1] - target > pace * remaining
+
+
+def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: float | None):
+    """ALS from (u, v, w). Returns (weights, (U, V, W), relative error, sweeps).
+
+    Stops after ``max_iter`` sweeps, when the relative error falls by less than ``tol`` in a sweep, or, with a
+    ``target``, once the error reaches it or cannot reach it at its current pace (:func:`_hopeless`).
+    """
+    norm_x = np.sqrt(norm_x2)
+    u, _ = _normalize(u)
+    v, _ = _normalize(v)
+    gu, gv, gw = u.T @ u, v.T @ v, w.T @ w
+    history = [np.inf]
+    it = 0
+    for it in range(1, max_iter + 1):
+        u, _ = _normalize(_solve(gv * gw, op.m1(v, w)))
+        gu = u.T @ u
+        v, _ = _normalize(_solve(gu * gw, op.m2(u, w)))
+        gv = v.T @ v
+        m3 = op.m3(u, v)
+        g = gu * gv
+        w = _solve(g, m3)
+        gw = w.T @ w
+        sq = norm_x2 - 2.0 * float(np.vdot(w, m3)) + float(np.vdot(g, gw))
+        history.append(np.sqrt(max(sq, 0.0)) / norm_x)
+        if history[-2] - history[-1] < tol:
+            break
+        if target is not None and (history[-1] <= target or _hopeless(history, target, max_iter - it)):
+            break
+    w, weights = _normalize(w)
+    return weights, (u, v, w), float(history[-1]), it
+
+
+def _exact_error(x: np.ndarray, weights, factors) -> float:
+    u, v, w = factors
+    approx = np.einsum("r,ir,tr,kr->itk", weights, u, v, w)
+    return float(np.linalg.norm(x - approx) / np.linalg.norm(x))
+
+
+def _slice_svds(x: np.ndarray) -> list[tuple[int, float, np.ndarray, np.ndarray]]:
+    """All (agent, sigma, left, right) singular triples of the agent slices ``T(i, :, :)``, largest first."""
+    triples = []
+    for i in range(x.shape[0]):
+        left, sig, right = np.linalg.svd(x[i], full_matrices=False)
+        triples.extend((i, float(s), left[:, j], right[j]) for j, s in enumerate(sig))
+    triples.sort(key=lambda tr: (-tr[1], tr[0]))
+    return triples
+
+
+def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator):
+    """Agent-separable start: the best rank-``rank`` approximation among sums of per-agent SVD terms.
+
+    Component r is ``e_i o sigma u o v`` for the r-th largest singular triple over all agent slices; ranks
+    beyond the number of triples get small random columns.
+    """
+    n, horizon, k = x.shape
+    u = np.zeros((n, rank))
+    v = np.zeros((horizon, rank))
+    w = np.zeros((k, rank))
+    for r, (i, s, left, right) in enumerate(triples[:rank]):
+        u[i, r] = 1.0
+        v[:, r] = s * left
+        w[:, r] = right
+    extra = rank - min(rank, len(triples))
+    if extra:
+        scale = 1e-3 * np.linalg.norm(x) / np.sqrt(x.size)
+        u[:, -extra:] = rng.random((n, extra))
+        v[:, -extra:] = scale * rng.random((horizon, extra))
+        w[:, -extra:] = rng.random((k, extra))
+    return u, v, w
+
+
+def _random_init(shape, rank: int, rng: np.random.Generator):
+    n, horizon, k = shape
+    return rng.random((n, rank)), rng.random((horizon, rank)), rng.random((k, rank))
+
+
+def _rng(random_state: int, *key: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(random_state), *map(int, key)]))
+
+
+def cp_als(
+    tensor: np.ndarray,
+    rank: int,
+    *,
+    init: str = "structured",
+    random_state: int = 0,
+    max_iter: int = 200,
+    tol: float = 1e-7,
+) -> CPResult:
+    r"""Rank-``rank`` CP decomposition by alternating least squares.
+
+    Each sweep solves, for the agent factor (and likewise for V and W),
+
+    .. math:: U \leftarrow \mathcal{T}_{(1)} (W \odot V) \left( W^\top W * V^\top V + \epsilon_{reg} I \right)^{-1}
+
+    with a tiny ridge ``eps_reg``. When the tensor is a soft or hard plan tensor (``c + (h - c) H`` with ``H``
+    one-hot) the MTTKRP ``T_(1) (W . V)`` is computed as a sparse gather plus a rank-1 term, O(N T R) per mode.
+
+    Parameters
+    ----------
+    tensor : ndarray, shape (N, T, K)
+    rank : int
+        Number of components R >= 1.
+    init : {"structured", "random"}
+        ``structured``: the agent-separable truncated-SVD start (see :func:`separable_rank_bound`);
+        ``random``: uniform [0, 1) factors drawn from ``random_state``.
+    random_state : int
+        Seed for every random draw.
+    max_iter : int
+        Maximum number of ALS sweeps.
+    tol : float
+        Stop when the relative error decreases by less than ``tol`` in one sweep.
+
+    Returns
+    -------
+    CPResult
+        Unit-norm factor columns, weights and the exact relative error ``||T - T_R||_F / ||T||_F``.
+    """
+    x = np.asarray(tensor, dtype=float)
+    if x.ndim != 3:
+        raise ValueError(f"tensor must be 3-way, got shape {x.shape}")
+    if rank < 1:
+        raise ValueError(f"rank must be >= 1, got rank={rank}")
+    rng = _rng(random_state, rank, 0)
+    if init == "structured":
+        start = _structured_init(x, rank, _slice_svds(x), rng)
+    elif init == "random":
+        start = _random_init(x.shape, rank, rng)
+    else:
+        raise ValueError(f"init must be 'structured' or 'random', got init={init!r}")
+    weights, factors, _, n_iter = _als(
+        _operator(x), float(np.sum(x * x)), *start, max_iter=max_iter, tol=tol, target=None
+    )
+    return CPResult(weights, factors, _exact_error(x, weights, factors), n_iter)
+
+
+# ---------------------------------------------------------------- rank search
+
+
+@dataclass(frozen=True)
+class CPRankResult:
+    """Outcome of :func:`cp_rank_search`.
+
+    ``rank_curve`` lists every ``(R, error)`` actually evaluated, sorted by R; the error of an R is the best
+    over its ALS runs. ``separable_bound`` is the rank at which the agent-separable SVD start alone already
+    reaches ``epsilon`` (an upper bound on ``rank`` when it is >= the lower bound N).
+    """
+
+    rank: int
+    relative_error: float
+    rank_curve: list[tuple[int, float]]
+    weights: np.ndarray
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray]
+    n_als_runs: int
+    epsilon: float
+    lower_bound: int
+    separable_bound: int
+    cp: CPResult = field(repr=False)
+
+
+def separable_rank_bound(tensor: np.ndarray, epsilon: float = 0.1) -> tuple[int, list[float]]:
+    r"""Smallest R reached by agent-separable decompositions, and their error curve.
+
+    Restricting every component to one agent (``u_r = e_i``), the best rank-R approximation keeps the R
+    largest singular values over all agent slices ``T(i, :, :)`` (Eckart-Young per slice), so
+
+    .. math:: \mathrm{err}_{sep}(R)^2 = \frac{\sum_{\text{dropped}} \sigma^2}{\|\mathcal{T}\|_F^2}.
+
+    A one-hot or soft plan slice has rank equal to the agent's number of distinct actions, so the exact
+    bound is ``sum_i #distinct actions of agent i``. Returns ``(R_sep, errors)`` with ``errors[R]`` for
+    R = 0..(number of triples).
+    """
+    x = np.asarray(tensor, dtype=float)
+    sig2 = np.array(sorted((s * s for _, s, _, _ in _slice_svds(x)), reverse=True))
+    total = float(np.sum(x * x))
+    tail = np.concatenate(([total], np.maximum(total - np.cumsum(sig2), 0.0)))
+    errors = np.sqrt(tail / total)
+    hits = np.flatnonzero(errors <= epsilon)
+    return int(hits[0]) if hits.size else len(sig2), errors.tolist()
+
+
+class _RankProbe:
+    """Runs ALS at given ranks and keeps, per rank, the best run and its error (the rank curve)."""
+
+    def __init__(self, x, *, epsilon, random_state, n_restarts, max_iter, tol):
+        self.x = x
+        self.op = _operator(x)
+        self.norm_x2 = float(np.sum(x * x))
+        self.triples = _slice_svds(x)
+        self.eps, self.seed = epsilon, random_state
+        self.n_restarts, self.max_iter, self.tol = n_restarts, max_iter, tol
+        self.curve: dict[int, float] = {}
+        self.best: dict[int, tuple] = {}
+        self.runs = 0
+
+    def run(self, rank: int, start) -> bool:
+        """One ALS run at ``rank`` from ``start``; True when it reaches epsilon."""
+        self.runs += 1
+        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps)
+        if rank not in self.curve or result[2] < self.curve[rank]:
+            self.curve[rank] = result[2]
+            self.best[rank] = result
+        return result[2] <= self.eps
+
+    def structured(self, rank: int) -> bool:
+        return self.run(rank, _structured_init(self.x, rank, self.triples, _rng(self.seed, rank, 0)))
+
+    def deflated(self, source: int, rank: int) -> bool:
+        """Warm start at ``rank`` from the best run at ``source`` minus its smallest-weight components."""
+        weights, (u, v, w), _, _ = self.best[source]
+        keep = np.sort(np.argsort(-weights, kind="stable")[:rank])
+        return self.run(rank, (u[:, keep], v[:, keep], w[:, keep] * weights[keep]))
+
+    def restarts(self, rank: int) -> bool:
+        """Seeded random starts at ``rank`` until one reaches epsilon."""
+        for restart in range(1, self.n_restarts + 1):
+            if self.run(rank, _random_init(self.x.shape, rank, _rng(self.seed, rank, restart))):
+                return True
+        return False
+
+
+_POLISH_TOL = 1e-5  # the decomposition kept at R* is refined until its error falls < 1e-5 per sweep
+
+
+def cp_rank_search(
+    tensor: np.ndarray,
+    *,
+    epsilon: float = 0.1,
+    random_state: int = 0,
+    n_restarts: int = 2,
+    max_iter: int = 200,
+    tol: float = 1e-7,
+    lower_bound: int | None = None,
+) -> CPRankResult:
+    r"""Minimal CP rank within relative error ``epsilon`` (paper section 4.1).
+
+    .. math:: R^* = \min\{R \ge N : \|\mathcal{T} - [\![\Lambda; U, V, W]\!]\|_F / \|\mathcal{T}\|_F \le \varepsilon\}
+
+    The paper increments R from N (the number of agents) upward, so R* is never below N: the search keeps
+    that lower bound (``lower_bound`` defaults to N; pass 1 for the plain minimal rank). Instead of the linear
+    scan it uses the agent-separable upper bound ``R_sep`` (:func:`separable_rank_bound`, reached exactly by
+    the structured start), gallops down from it by steps 1, 2, 4, ... until a rank fails, then bisects. The
+    answer is verified, not assumed monotone: ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound,
+    ``err(R* - 1) > epsilon`` are both evaluated and appear in ``rank_curve``.
+
+    err(R) is the best error of ALS from the structured start and ``n_restarts`` seeded random starts
+    (random starts are skipped once a run reaches ``epsilon``). Each run stops at ``max_iter`` sweeps, when
+    the error decreases by less than ``tol`` per sweep, or once it reaches ``epsilon``; the decomposition
+    returned at R* is then refined from its best run until the error falls by < 1e-5 per sweep.
+
+    Parameters
+    ----------
+    tensor : ndarray, shape (N, T, K)
+    epsilon : float
+        Relative Frobenius error threshold, in (0, 1).
+    random_state : int
+        Seed; the same tensor and seed give bit-identical results.
+    n_restarts : int
+        Random restarts per rank, in addition to the structured start.
+    max_iter, tol : ALS stopping rules.
+    lower_bound : int, optional
+        Smallest rank considered; defaults to N as in the paper.
+
+    Returns
+    -------
+    CPRankResult
+    """
+    x = np.asarray(tensor, dtype=float)
+    if x.ndim != 3:
+        raise ValueError(f"tensor must be 3-way, got shape {x.shape}")
+    if not (0.0 < epsilon < 1.0):
+        raise ValueError(f"epsilon must be in (0, 1), got epsilon={epsilon}")
+    if not np.any(x):
+        raise ValueError("tensor is all zeros")
+    lo = max(1, x.shape[0] if lower_bound is None else int(lower_bound))
+    r_sep, _ = separable_rank_bound(x, epsilon)
+    probe = _RankProbe(x, epsilon=epsilon, random_state=random_state, n_restarts=n_restarts,
+                       max_iter=max_iter, tol=tol)
+    rank = _search(probe, lo, max(lo, r_sep))
+    weights, factors, _, _ = probe.best[rank]
+    u, v, w = factors
+    polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=max_iter, tol=_POLISH_TOL, target=None)
+    if polished[2] <= probe.curve[rank]:
+        weights, factors = polished[0], polished[1]
+    err = _exact_error(x, weights, factors)
+    cp = CPResult(weights, factors, err, 0)
+    curve = sorted(probe.curve.items())
+    curve = [(r, err if r == rank else e) for r, e in curve]
+    return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp)
+
+
+def _search(probe: _RankProbe, lo: int, hi: int) -> int:
+    """Deflate from a rank ``hi`` that reaches epsilon down to the smallest one that does (>= ``lo``).
+
+    Galloping: drop 1, 2, 4, ... of the smallest-weight components of the current solution and re-run ALS
+    warm; after a failure halve the step. When dropping a single component fails, the rank below is also
+    tried from seeded random starts before it is declared failed; a success there continues the descent.
+    """
+    while not probe.structured(hi):  # the structured start reaches epsilon at R_sep up to rounding
+        hi += 1
+    step = 1
+    while hi > lo:
+        cand = max(lo, hi - step)
+        if probe.deflated(hi, cand) or (step == 1 and probe.restarts(cand)):
+            hi, step = cand, 2 * step
+        elif step == 1:
+            break
+        else:
+            step //= 2
+    return hi
+
+
+# ---------------------------------------------------------------- residual and conflict scores
+
+
+def residual(tensor: np.ndarray, cp: CPResult | CPRankResult) -> np.ndarray:
+    """Residual ``E = T - T_R`` (N, T, K) of a CP decomposition."""
+    cp = cp.cp if isinstance(cp, CPRankResult) else cp
+    return np.asarray(tensor, dtype=float) - cp_to_tensor(cp)
+
+
+def residual_norms(res: np.ndarray) -> np.ndarray:
+    """``rho(i, t) = ||E(i, t, :)||_2``, shape (N, T)."""
+    return np.linalg.norm(res, axis=2)
+
+
+def conflict_scores(rho: np.ndarray) -> np.ndarray:
+    """``CS(i, j, t) = rho(i, t) rho(j, t)``, shape (N, N, T); only ``i < j`` is meaningful."""
+    return rho[:, None, :] * rho[None, :, :]
+
+
+def residual_detections(cs: np.ndarray, tau: float = 0.15) -> list[tuple[int, int, int]]:
+    """Residual conflicts ``(i, j, t)`` with ``i < j`` and ``CS(i, j, t) > tau``, sorted by (t, i, j).
+
+    ``t`` is the tensor index (0-based); the paper's timestep is ``t + 1``.
+    """
+    n = cs.shape[0]
+    upper = np.triu(np.ones((n, n), dtype=bool), k=1)[:, :, None]
+    i, j, t = np.nonzero((cs > tau) & upper)
+    order = np.lexsort((j, i, t))
+    return [(int(i[o]), int(j[o]), int(t[o])) for o in order]
+
+
+def coordination_complexity(rank: int, n_agents: int) -> float:
+    """``CC = (R* - N) / N`` (paper section 4.1)."""
+    return (rank - n_agents) / n_agents
+
+
+# ---------------------------------------------------------------- Tucker / HOSVD
+
+
+@dataclass(frozen=True)
+class PhaseSegment:
+    """A maximal run of timesteps (tensor indices ``start..end`` inclusive) with the same dominant phase."""
+
+    phase: int
+    start: int
+    end: int
+
+
+@dataclass(frozen=True)
+class TuckerResult:
+    """Tucker decomposition ``T ~ G x_1 U x_2 V x_3 W`` by HOSVD, with derived structure.
+
+    ``error_bound`` is ``sum_n sum_{j > r_n} sigma_j^(n)^2``, an upper bound on ``||T - T_hat||_F^2``
+    (absolute, squared). ``roles[p]`` lists the agents whose row of U has its largest |entry| in column p;
+    ``phases`` are the contiguous runs of ``argmax_q |V(t, q)|``; ``phase_boundaries`` are the start indices
+    of every phase segment but the first; ``action_types[s]`` lists the action names whose row of W peaks in
+    column s. Empty groups are kept as empty lists, so group index = factor column.
+    """
+
+    core: np.ndarray
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ranks: tuple[int, int, int]
+    relative_error: float
+    squared_error: float
+    error_bound: float
+    singular_values: tuple[np.ndarray, np.ndarray, np.ndarray]
+    roles: list[list[int]]
+    phases: list[PhaseSegment]
+    phase_boundaries: list[int]
+    action_types: list[list[str]]
+
+
+def _unfold(x: np.ndarray, mode: int) -> np.ndarray:
+    return np.moveaxis(x, mode, 0).reshape(x.shape[mode], -1)
+
+
+def _fix_signs(u: np.ndarray) -> np.ndarray:
+    """Flip each column so that its largest-|.| entry (first one on ties) is positive."""
+    idx = np.argmax(np.abs(u), axis=0)
+    signs = np.sign(u[idx, np.arange(u.shape[1])])
+    return u * np.where(signs == 0, 1.0, signs)
+
+
+def _groups_by_argmax(factor: np.ndarray) -> list[list[int]]:
+    best = np.argmax(np.abs(factor), axis=1)
+    return [[int(i) for i in np.flatnonzero(best == c)] for c in range(factor.shape[1])]
+
+
+def _segments(labels: np.ndarray) -> list[PhaseSegment]:
+    cuts = np.flatnonzero(labels[1:] != labels[:-1]) + 1
+    starts = np.concatenate(([0], cuts))
+    ends = np.concatenate((cuts - 1, [len(labels) - 1]))
+    return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends)]
+
+
+def tucker_hosvd(
+    tensor: np.ndarray,
+    ranks: tuple[int, int, int] | None = None,
+    *,
+    action_names: tuple[str, ...] = ACTIONS,
+) -> TuckerResult:
+    r"""Truncated higher-order SVD (paper section 4.3).
+
+    For each mode n the factor is the leading ``r_n`` left singular vectors of the unfolding
+    ``T_(n)``; the core is ``G = T x_1 U^T x_2 V^T x_3 W^T``. The reconstruction satisfies
+
+    .. math:: \|\mathcal{T} - \hat{\mathcal{T}}\|_F^2 \le \sum_n \sum_{j > r_n} (\sigma_j^{(n)})^2.
+
+    Signs are fixed (largest-|.| entry of every factor column positive), so the output is deterministic.
+
+    Parameters
+    ----------
+    tensor : ndarray, shape (N, T, K)
+    ranks : (P, Q, S), optional
+        Defaults to ``(min(N, 3), min(T, 4), min(K, 3))``. Each must be in ``[1, rank of T_(n)]``.
+    action_names : names of the action mode for ``action_types`` (indices as text when K differs).
+    """
+    x = np.asarray(tensor, dtype=float)
+    if x.ndim != 3:
+        raise ValueError(f"tensor must be 3-way, got shape {x.shape}")
+    n, horizon, k = x.shape
+    ranks = (min(n, 3), min(horizon, 4), min(k, 3)) if ranks is None else tuple(int(r) for r in ranks)
+    factors, sigmas, bound = [], [], 0.0
+    for mode, r in enumerate(ranks):
+        left, sig, _ = np.linalg.svd(_unfold(x, mode), full_matrices=False)
+        if not (1 <= r <= len(sig)):
+            raise ValueError(f"ranks[{mode}] must be in [1, {len(sig)}] for shape {x.shape}, got ranks={ranks}")
+        factors.append(_fix_signs(left[:, :r]))
+        sigmas.append(sig)
+        bound += float(np.sum(sig[r:] ** 2))
+    u, v, w = factors
+    core = np.einsum("itk,ip,tq,ks->pqs", x, u, v, w)
+    approx = np.einsum("pqs,ip,tq,ks->itk", core, u, v, w)
+    sq = float(np.sum((x - approx) ** 2))
+    names = action_names if len(action_names) == k else tuple(str(i) for i in range(k))
+    phases = _segments(np.argmax(np.abs(v), axis=1))
+    return TuckerResult(
+        core=core,
+        factors=(u, v, w),
+        ranks=ranks,
+        relative_error=float(np.sqrt(sq) / np.linalg.norm(x)),
+        squared_error=sq,
+        error_bound=bound,
+        singular_values=tuple(sigmas),
+        roles=_groups_by_argmax(u),
+        phases=phases,
+        phase_boundaries=[p.start for p in phases[1:]],
+        action_types=[[names[i] for i in g] for g in _groups_by_argmax(w)],
+    )
+
+
+# ---------------------------------------------------------------- occupancy encoding
+
+
+def cell_indices(positions: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Cell index ``c = y * width + x`` of every agent at every time, shape (N, T+1)."""
+    p = np.asarray(positions)
+    if p.ndim != 3 or p.shape[2] != 2:
+        raise ValueError(f"positions must have shape (N, T+1, 2), got {p.shape}")
+    x, y = p[..., 0].astype(np.int64), p[..., 1].astype(np.int64)
+    if x.min() < 0 or y.min() < 0 or x.max() >= width or y.max() >= height:
+        raise ValueError(f"positions must lie inside the {width}x{height} grid")
+    return y * width + x
+
+
+def occupancy_matrix(positions: np.ndarray, width: int, height: int) -> scipy.sparse.csr_matrix:
+    """Occupancy tensor ``O(i, t, c) = 1[pos_i(t) = c]`` as a sparse ((T+1) * N) x cells matrix.
+
+    Row ``t * N + i``; the dense N x (T+1) x cells array is never built.
+    """
+    cells = cell_indices(positions, width, height)
+    n, steps = cells.shape
+    rows = np.arange(steps * n)
+    return scipy.sparse.csr_matrix(
+        (np.ones(steps * n), (rows, cells.T.ravel())), shape=(steps * n, width * height)
+    )
+
+
+def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -> list[tuple[int, int, int]]:
+    r"""Vertex conflicts as the nonzeros of the occupancy contraction (DESIGN section 5).
+
+    .. math:: C(i, j, t) = \sum_c O(i, t, c) \, O(j, t, c), \qquad i < j,
+
+    computed without materialising O: agents are sorted by the key ``(t, cell)`` and every run of equal keys
+    of length m contributes its m(m-1)/2 pairs. Time ``t`` runs over positions ``0..T``. O(N T log(N T))
+    time and O(N T) memory. Returns ``(i, j, t)`` sorted by (t, i, j).
+    """
+    cells = cell_indices(positions, width, height)
+    n, steps = cells.shape
+    keys = (np.arange(steps, dtype=np.int64)[:, None] * (width * height) + cells.T).ravel()  # t-major
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    same = sorted_keys[1:] == sorted_keys[:-1]
+    if not same.any():
+        return []
+    starts = np.flatnonzero(np.concatenate(([True], ~same)))
+    bounds = np.append(starts, keys.size)
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a > 1:
+            members = np.sort(order[a:b] % n)
+            t = int(order[a] // n)
+            out.extend((int(members[p]), int(members[q]), t) for p in range(b - a) for q in range(p + 1, b - a))
+    out.sort(key=lambda c: (c[2], c[0], c[1]))
+    return out
