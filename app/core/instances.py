@@ -1,0 +1,248 @@
+"""Instances: the paper's five configurations as seeded presets, and the MovingAI benchmark import.
+
+Presets (paper section 5): random delivery problems on a small grid. Every start, goal and package cell is
+a distinct free cell; packages are dealt to the agents round-robin (package j to agent j mod N) and each
+agent collects its packages in order, then puts them down at its goal. A few random obstacles are placed
+(1 on 5x5 grids, 2 on 6x6 grids) and the free cells always stay connected. Each instance is resampled with
+the same seeded generator until every agent alone can do its whole task (moves, pick-ups and the put-down)
+within the horizon T. The same (name, seed) gives the same instance on every run and platform.
+
+MovingAI import: ``.map`` and ``.scen`` files of the standard MAPF benchmark (Stern et al., SoCS 2019).
+MovingAI's y grows downward (row 0 is the top line of the map). We flip it: ``x = column`` and
+``y = height - 1 - row``, so the top line of the map file is our top row (y = height - 1) and ``move-N``
+(y + 1) goes up one line in the file, as a picture of the map drawn with north up shows it. Scenario
+coordinates are flipped the same way. The scenario's last column is an 8-connected (octile) length and is
+ignored; distances here are 4-connected BFS. Without a given horizon,
+``T = min(MAX_HORIZON, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+from pathlib import Path
+
+from .domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
+from .search import UNREACHABLE, Task, grid_index, shortest_length
+
+MOVINGAI_DIR = Path(__file__).resolve().parent.parent / "data" / "movingai"
+MOVINGAI_MAPS = ("empty-8-8", "random-32-32-20", "room-32-32-4", "maze-32-32-2", "warehouse-10-20-10-2-1")
+
+
+@dataclass(frozen=True)
+class PresetSpec:
+    agents: int
+    size: int
+    packages: int
+    horizon: int
+    obstacles: int
+
+    def describe(self) -> str:
+        return (f"{self.agents} agents, {self.size}x{self.size} grid, {self.packages} packages, "
+                f"T={self.horizon}, {self.obstacles} random obstacle{'s' if self.obstacles != 1 else ''}")
+
+
+PRESET_SPECS: dict[str, PresetSpec] = {
+    "easy": PresetSpec(agents=2, size=5, packages=2, horizon=10, obstacles=1),
+    "medium": PresetSpec(agents=3, size=5, packages=3, horizon=15, obstacles=1),
+    "hard": PresetSpec(agents=4, size=5, packages=4, horizon=20, obstacles=1),
+    "very-hard": PresetSpec(agents=5, size=6, packages=5, horizon=30, obstacles=2),
+    "complex": PresetSpec(agents=3, size=6, packages=6, horizon=35, obstacles=2),
+}
+PRESETS: dict[str, str] = {name: spec.describe() for name, spec in PRESET_SPECS.items()}
+
+_MAX_ATTEMPTS = 10_000
+
+
+def preset(name: str, seed: int = 0) -> Instance:
+    """The paper's configuration ``name`` (see ``PRESETS``) sampled with ``seed``; named ``"<name>-seed<seed>"``."""
+    spec = PRESET_SPECS.get(name)
+    if spec is None:
+        raise DomainError("preset", f"'{name}' is not a preset (known: {', '.join(PRESET_SPECS)})")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DomainError("seed", f"{seed!r} is not a non-negative integer")
+    rng = random.Random(f"{name}:{seed}")
+    for _ in range(_MAX_ATTEMPTS):
+        instance = _sample(spec, rng, f"{name}-seed{seed}")
+        if instance is not None:
+            return instance
+    raise DomainError("preset", f"no solvable '{name}' instance found for seed {seed}")  # not seen in practice
+
+
+def _sample(spec: PresetSpec, rng: random.Random, name: str) -> Instance | None:
+    cells = [(x, y) for y in range(spec.size) for x in range(spec.size)]
+    obstacles = rng.sample(cells, spec.obstacles)
+    free = [c for c in cells if c not in obstacles]
+    grid = Grid(width=spec.size, height=spec.size, obstacles=tuple(sorted(obstacles)))
+    if not _connected(grid, free):
+        return None
+    chosen = rng.sample(free, 2 * spec.agents + spec.packages)
+    starts, goals = chosen[: spec.agents], chosen[spec.agents: 2 * spec.agents]
+    packages = chosen[2 * spec.agents:]
+    agents = [
+        {"id": f"r{i}", "start": list(starts[i]), "goal": list(goals[i]),
+         "pickups": [list(p) for j, p in enumerate(packages) if j % spec.agents == i]}
+        for i in range(spec.agents)
+    ]
+    instance = parse_instance({
+        "name": name,
+        "grid": {"width": spec.size, "height": spec.size, "obstacles": [list(c) for c in grid.obstacles]},
+        "horizon": spec.horizon,
+        "agents": agents,
+    })
+    index = grid_index(instance.grid)
+    if all(shortest_length(index, Task.of(index, a)) <= spec.horizon for a in instance.agents):
+        return instance
+    return None
+
+
+def _connected(grid: Grid, free: list[Cell]) -> bool:
+    index = grid_index(grid)
+    distances = index.distances(index.cell_id(free[0]))
+    return all(distances[index.cell_id(c)] < UNREACHABLE for c in free)
+
+
+# ---------------------------------------------------------------- MovingAI
+
+_BLOCKED = frozenset("@OTW")
+_FREE = frozenset(".GS")
+
+
+def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, horizon: int | None = None) -> Instance:
+    """The first ``agents`` rows of a MovingAI scenario on its map, read from files (see the module docstring)."""
+    map_path, scen_path = Path(map_path), Path(scen_path)
+    texts = []
+    for field, path in (("map", map_path), ("scen", scen_path)):
+        try:
+            texts.append(path.read_text(encoding="utf-8", errors="replace"))
+        except OSError as exc:
+            raise DomainError(field, f"cannot read {path}: {exc.strerror or exc}") from exc
+    name = f"{scen_path.stem}-k{agents}"
+    return parse_movingai(texts[0], texts[1], agents, horizon, name=name)
+
+
+def load_shipped_movingai(map_name: str, agents: int, horizon: int | None = None) -> Instance:
+    """A benchmark shipped in ``app/data/movingai`` (its ``random-1`` scenario), e.g. ``"random-32-32-20"``."""
+    if map_name not in MOVINGAI_MAPS:
+        raise DomainError("map", f"'{map_name}' is not a shipped MovingAI map (known: {', '.join(MOVINGAI_MAPS)})")
+    return load_movingai(MOVINGAI_DIR / f"{map_name}.map", MOVINGAI_DIR / f"{map_name}-random-1.scen", agents, horizon)
+
+
+def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | None = None, *,
+                   name: str | None = None) -> Instance:
+    """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
+
+    The map name in the scenario is not checked against anything (copies are often renamed); its width and
+    height must match the map.
+    """
+    if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
+        raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to {MAX_AGENTS}")
+    width, height, blocked = parse_movingai_map(map_text)
+    rows = _parse_scen(scen_text, width, height)
+    if agents > len(rows):
+        raise DomainError("agents", f"{agents} agents asked but the scenario has only {len(rows)} rows")
+    flip = lambda x, y: (x, height - 1 - y)  # noqa: E731
+    chosen = []
+    for line_no, (sx, sy, gx, gy) in rows[:agents]:
+        for what, (x, y) in (("start", (sx, sy)), ("goal", (gx, gy))):
+            if (x, y) in blocked:
+                raise DomainError("scen", f"line {line_no}: the {what} (column {x}, row {y}) is an obstacle on the map")
+        chosen.append((flip(sx, sy), flip(gx, gy)))
+    obstacles = sorted(flip(x, y) for x, y in blocked)
+    grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
+    if horizon is None:
+        horizon = _derived_horizon(grid, chosen)
+    data = {
+        "name": name or f"movingai-k{agents}",
+        "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
+        "horizon": horizon,
+        "agents": [{"id": f"a{i}", "start": list(s), "goal": list(g)} for i, (s, g) in enumerate(chosen)],
+    }
+    return parse_instance(data)
+
+
+def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
+    """Width, height and the blocked cells as (column, row) in the file's own coordinates (row 0 on top)."""
+    lines = text.splitlines()
+    header: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and lines[i].strip().lower() != "map":
+        parts = lines[i].split()
+        if len(parts) == 2 and parts[0].lower() in ("type", "height", "width"):
+            header[parts[0].lower()] = parts[1]
+        elif parts:
+            raise DomainError("map", f"line {i + 1}: {lines[i].strip()[:40]!r} is not a header line "
+                                     "(expected 'type octile', 'height H', 'width W' and 'map')")
+        i += 1
+    if i == len(lines):
+        raise DomainError("map", "no 'map' line: a MovingAI map starts with type, height, width and 'map'")
+    if header.get("type", "").lower() != "octile":
+        raise DomainError("map", f"type {header.get('type', '(missing)')!r} is not supported (expected 'type octile')")
+    width = _header_int(header, "width")
+    height = _header_int(header, "height")
+    grid_lines = [line.rstrip("\r\n \t") for line in lines[i + 1:]]
+    while grid_lines and not grid_lines[-1]:
+        grid_lines.pop()
+    if len(grid_lines) != height:
+        raise DomainError("map", f"the header says height {height} but {len(grid_lines)} map lines follow")
+    blocked = set()
+    for row, line in enumerate(grid_lines):
+        if len(line) != width:
+            raise DomainError("map", f"line {i + 2 + row}: {len(line)} characters, the header says width {width}")
+        for col, ch in enumerate(line):
+            if ch in _BLOCKED:
+                blocked.add((col, row))
+            elif ch not in _FREE:
+                raise DomainError("map", f"line {i + 2 + row}, column {col}: unknown character {ch!r} "
+                                         "(free: . G S; blocked: @ O T W)")
+    return width, height, blocked
+
+
+def _header_int(header: dict[str, str], key: str) -> int:
+    value = header.get(key)
+    if value is None or not value.isdigit():
+        raise DomainError("map", f"header '{key}' is {'missing' if value is None else repr(value)}: expected a positive integer")
+    number = int(value)
+    if not 1 <= number <= MAX_GRID_SIDE:
+        raise DomainError("map", f"{key} {number} is outside 1..{MAX_GRID_SIDE}")
+    return number
+
+
+def _parse_scen(text: str, width: int, height: int) -> list[tuple[int, tuple[int, int, int, int]]]:
+    """(line number, (start col, start row, goal col, goal row)) for every scenario row."""
+    lines = text.splitlines()
+    if not lines or lines[0].split()[:1] != ["version"] or lines[0].split()[1:] not in (["1"], ["1.0"]):
+        first = lines[0].strip()[:40] if lines else ""
+        raise DomainError("scen", f"line 1: {first!r} is not 'version 1'")
+    rows = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        cols = line.rstrip("\r\n").split("\t")
+        if len(cols) != 9:
+            cols = line.split()
+        if len(cols) != 9:
+            raise DomainError("scen", f"line {n}: {len(cols)} columns, expected 9 (bucket, map, width, height, "
+                                      "start x, start y, goal x, goal y, optimal length)")
+        try:
+            w, h, sx, sy, gx, gy = (int(v) for v in cols[2:8])
+        except ValueError:
+            raise DomainError("scen", f"line {n}: width, height and coordinates must be integers") from None
+        if (w, h) != (width, height):
+            raise DomainError("scen", f"line {n}: the scenario is for a {w}x{h} map, the map is {width}x{height}")
+        for what, x, y in (("start", sx, sy), ("goal", gx, gy)):
+            if not (0 <= x < width and 0 <= y < height):
+                raise DomainError("scen", f"line {n}: the {what} (column {x}, row {y}) is outside the {width}x{height} map")
+        rows.append((n, (sx, sy, gx, gy)))
+    return rows
+
+
+def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]]) -> int:
+    index = grid_index(grid)
+    longest = 0
+    for i, (start, goal) in enumerate(chosen):
+        d = index.distances(index.cell_id(goal))[index.cell_id(start)]
+        if d >= UNREACHABLE:
+            raise DomainError("scen", f"agent a{i}: the goal {list(goal)} cannot be reached from the start {list(start)}")
+        longest = max(longest, d)
+    return min(MAX_HORIZON, 2 * longest + 10)
