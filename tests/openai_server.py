@@ -1,0 +1,191 @@
+"""A small OpenAI-protocol chat-completions server on 127.0.0.1, for tests and benchmarks.
+
+It answers ``POST /v1/chat/completions`` (and ``/chat/completions``) from a scripted queue of
+:class:`Reply` (or plain strings: the content), or from a callable that picks the reply from the request
+JSON. A reply can be a completion, an HTTP error (500, 429 ... with a short ``retry-after-ms`` so the
+SDK's retries are fast) or a delay. Every request body is kept in ``requests``.
+
+In a test::
+
+    with OpenAIServer(["{\\"actions\\": [...]}", Reply(status=500)]) as server:
+        monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)
+
+As a process (``python -m tests.openai_server --book answers.json --delay 0.2``) it prints its base URL on
+the first line of stdout and answers each request with the content of the first entry of the book (a JSON
+object ``{substring: content}``) whose substring occurs in the last user message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, Callable, Iterable
+
+
+@dataclass
+class Reply:
+    content: str | None = ""
+    status: int = 200
+    delay: float = 0.0
+    prompt_tokens: int = 10
+    completion_tokens: int = 5
+
+
+Script = Iterable["Reply | str"] | Callable[[dict[str, Any]], "Reply | str"]
+
+
+def last_user_message(request: dict[str, Any]) -> str:
+    users = [m.get("content") or "" for m in request.get("messages", []) if m.get("role") == "user"]
+    return users[-1] if users else ""
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    request_queue_size = 1024  # bursts of hundreds of connections in the benchmarks
+
+
+class OpenAIServer:
+    """Start with ``start()`` (or ``with``); ``base_url`` ends in ``/v1``. An empty queue answers HTTP 500."""
+
+    def __init__(self, script: Script = (), *, delay: float = 0.0, port: int = 0):
+        self._pick = script if callable(script) else None
+        self._queue: deque = deque(() if callable(script) else script)
+        self.delay = delay
+        self.requests: list[dict[str, Any]] = []
+        self.headers: list[dict[str, str]] = []
+        self._lock = threading.Lock()
+        self._httpd = _Server(("127.0.0.1", port), self._handler_class())
+        self._thread: threading.Thread | None = None
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self._httpd.server_address[1]}/v1"
+
+    def push(self, *replies: "Reply | str") -> None:
+        with self._lock:
+            self._queue.extend(replies)
+
+    def start(self) -> "OpenAIServer":
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def __enter__(self) -> "OpenAIServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def _next_reply(self, request: dict[str, Any], headers: dict[str, str]) -> Reply:
+        with self._lock:
+            self.requests.append(request)
+            self.headers.append(headers)
+            if self._pick is not None:
+                reply = self._pick(request)
+            elif self._queue:
+                reply = self._queue.popleft()
+            else:
+                reply = Reply(content=None, status=500)
+        return Reply(content=reply) if isinstance(reply, str) else reply
+
+    def _handler_class(self):
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args) -> None:  # quiet
+                pass
+
+            def do_POST(self) -> None:
+                length = int(self.headers.get("content-length") or 0)
+                try:
+                    request = json.loads(self.rfile.read(length) or b"{}")
+                except ValueError:
+                    request = {}
+                if not self.path.rstrip("/").endswith("/chat/completions"):
+                    self._send(404, {"error": {"message": f"no route {self.path}"}})
+                    return
+                reply = server._next_reply(request, dict(self.headers))
+                pause = server.delay + reply.delay
+                if pause:
+                    time.sleep(pause)
+                if reply.status != 200:
+                    self._send(reply.status, {"error": {"message": f"scripted HTTP {reply.status}",
+                                                        "type": "server_error"}},
+                               {"retry-after-ms": "5"})
+                    return
+                self._send(200, completion(request.get("model", "test-model"), reply))
+
+            def _send(self, status: int, body: dict, headers: dict[str, str] | None = None) -> None:
+                data = json.dumps(body).encode()
+                try:
+                    self.send_response(status)
+                    self.send_header("content-type", "application/json")
+                    self.send_header("content-length", str(len(data)))
+                    for key, value in (headers or {}).items():
+                        self.send_header(key, value)
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):  # the client gave up (a timeout test)
+                    pass
+
+        return Handler
+
+
+def completion(model: str, reply: Reply) -> dict[str, Any]:
+    return {
+        "id": "chatcmpl-test",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": model,
+        "choices": [{"index": 0, "finish_reason": "stop",
+                     "message": {"role": "assistant", "content": reply.content}}],
+        "usage": {"prompt_tokens": reply.prompt_tokens, "completion_tokens": reply.completion_tokens,
+                  "total_tokens": reply.prompt_tokens + reply.completion_tokens},
+    }
+
+
+def book_script(book: dict[str, str]) -> Callable[[dict[str, Any]], Reply]:
+    """Answer with the content of the first book entry whose key occurs in the last user message."""
+
+    def pick(request: dict[str, Any]) -> Reply:
+        text = last_user_message(request)
+        for key, content in book.items():
+            if key in text:
+                return Reply(content=content)
+        return Reply(content=None, status=500)
+
+    return pick
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--book", required=True, help="JSON file {substring: content}")
+    parser.add_argument("--delay", type=float, default=0.0, help="seconds before every answer")
+    parser.add_argument("--port", type=int, default=0)
+    args = parser.parse_args()
+    with open(args.book) as f:
+        book = json.load(f)
+    server = OpenAIServer(book_script(book), delay=args.delay, port=args.port)
+    print(server.base_url, flush=True)
+    try:
+        server._httpd.serve_forever(poll_interval=0.05)
+    except KeyboardInterrupt:
+        pass
+
+
+if __name__ == "__main__":
+    main()
