@@ -203,13 +203,14 @@ def _solve(gram: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(gram, m.T, rcond=None)[0].T
 
 
-def _hopeless(history: list[float], target: float, remaining: int, window: int = 10) -> bool:
+def _hopeless(history: list[float], target: float, remaining: int, window: int = 20, warmup: int = 40) -> bool:
     """True when even the recent per-sweep decrease, kept up for all remaining sweeps, misses ``target``.
 
-    ALS decreases slow down over time, so linear extrapolation is optimistic and this only gives up on runs
-    that would not reach the target within ``max_iter`` at their current pace.
+    Only judged after ``warmup`` sweeps (ALS often sits on a plateau before it drops), on the average
+    decrease over the last ``window`` sweeps; ALS decreases slow down over time, so the linear
+    extrapolation is optimistic and only gives up on runs that would not reach the target at their pace.
     """
-    if len(history) <= window:
+    if len(history) <= max(window, warmup):
         return False
     pace = (history[-window - 1] - history[-1]) / window
     return history[-1] - target > pace * remaining
@@ -262,11 +263,14 @@ def _slice_svds(x: np.ndarray) -> list[tuple[int, float, np.ndarray, np.ndarray]
     return triples
 
 
+_INIT_NOISE = 1e-2
+
+
 def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator):
     """Agent-separable start: the best rank-``rank`` approximation among sums of per-agent SVD terms.
 
-    Component r is ``e_i o sigma u o v`` for the r-th largest singular triple over all agent slices; ranks
-    beyond the number of triples get small random columns.
+    Component r is ``e_i o sigma u o v`` for the r-th largest singular triple over all agent slices, plus a
+    1% seeded perturbation; ranks beyond the number of triples get small random columns.
     """
     n, horizon, k = x.shape
     u = np.zeros((n, rank))
@@ -276,6 +280,9 @@ def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator
         u[i, r] = 1.0
         v[:, r] = s * left
         w[:, r] = right
+    # a small seeded perturbation keeps ALS off the saddle points of exactly separable starts
+    u += _INIT_NOISE * rng.standard_normal(u.shape)
+    w += _INIT_NOISE * rng.standard_normal(w.shape) * np.linalg.norm(w, axis=0).clip(1e-12)
     extra = rank - min(rank, len(triples))
     if extra:
         scale = 1e-3 * np.linalg.norm(x) / np.sqrt(x.size)
@@ -388,9 +395,8 @@ def separable_rank_bound(tensor: np.ndarray, epsilon: float = 0.1) -> tuple[int,
     """
     x = np.asarray(tensor, dtype=float)
     sig2 = np.array(sorted((s * s for _, s, _, _ in _slice_svds(x)), reverse=True))
-    total = float(np.sum(x * x))
-    tail = np.concatenate(([total], np.maximum(total - np.cumsum(sig2), 0.0)))
-    errors = np.sqrt(tail / total)
+    tail = np.append(np.cumsum(sig2[::-1])[::-1], 0.0)  # tail[R] = sum of the dropped sigma^2
+    errors = np.sqrt(tail / float(np.sum(x * x)))
     hits = np.flatnonzero(errors <= epsilon)
     return int(hits[0]) if hits.size else len(sig2), errors.tolist()
 

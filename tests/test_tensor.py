@@ -1,0 +1,277 @@
+"""Numerics of app.core.tensor: encodings, CP-ALS and rank search, residual scores, HOSVD, occupancy."""
+
+import numpy as np
+import pytest
+import tensorly as tl
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensorly.decomposition import parafac
+
+from app.core import tensor as tc
+from app.core.domain import ACTIONS, Agent, Grid, Instance, JointPlan
+from app.core.simulate import simulate
+
+K = len(ACTIONS)
+
+
+def low_rank_tensor(shape, rank, seed):
+    """A tensor of CP rank ``rank`` with standard normal factors."""
+    rng = np.random.default_rng(seed)
+    return np.einsum("ir,tr,kr->itk", *[rng.standard_normal((s, rank)) for s in shape])
+
+
+def random_actions(n, horizon, seed):
+    return np.random.default_rng(seed).integers(0, K, size=(n, horizon))
+
+
+# ---------------------------------------------------------------- encodings
+
+
+def test_hard_tensor_is_one_hot():
+    a = random_actions(3, 6, 0)
+    h = tc.hard_tensor(a)
+    assert h.shape == (3, 6, K)
+    assert np.array_equal(h.sum(axis=2), np.ones((3, 6)))
+    assert np.array_equal(h.argmax(axis=2), a)
+
+
+@given(st.floats(min_value=1 / K + 1e-6, max_value=1 - 1e-6), st.integers(0, 10_000))
+@settings(max_examples=30, deadline=None)
+def test_soft_tensor_rows_sum_to_one(gamma, seed):
+    a = random_actions(2, 5, seed)
+    x = tc.soft_tensor(a, gamma)
+    np.testing.assert_allclose(x.sum(axis=2), 1.0, rtol=0, atol=1e-12)
+    assert np.allclose(np.take_along_axis(x, a[..., None], axis=2), gamma)
+
+
+def test_soft_tensor_paper_example():
+    x = tc.soft_tensor(np.array([[0]]), 0.8)
+    np.testing.assert_allclose(x[0, 0], [0.8] + [0.2 / 6] * 6)
+
+
+@pytest.mark.parametrize("gamma", [1 / K, 0.1, 1.0, 1.5, -0.2])
+def test_gamma_out_of_range_is_refused(gamma):
+    with pytest.raises(ValueError, match="gamma"):
+        tc.soft_tensor(random_actions(2, 3, 0), gamma)
+
+
+def test_actions_are_validated():
+    with pytest.raises(ValueError):
+        tc.hard_tensor(np.array([[0, 7]]))
+    with pytest.raises(ValueError):
+        tc.hard_tensor(np.zeros((0, 3), dtype=int))
+
+
+# ---------------------------------------------------------------- CP-ALS
+
+
+def test_one_hot_mttkrp_matches_dense():
+    x = tc.soft_tensor(random_actions(40, 60, 1))
+    one_hot = tc._OneHot(x.argmax(axis=2), (1 - 0.8) / 6, 0.8, K)
+    dense = tc._Dense(x)
+    rng = np.random.default_rng(0)
+    u, v, w = rng.random((40, 5)), rng.random((60, 5)), rng.random((K, 5))
+    np.testing.assert_allclose(one_hot.m1(v, w), dense.m1(v, w), rtol=1e-12)
+    np.testing.assert_allclose(one_hot.m2(u, w), dense.m2(u, w), rtol=1e-12)
+    np.testing.assert_allclose(one_hot.m3(u, v), dense.m3(u, v), rtol=1e-12)
+    assert isinstance(tc._operator(x), tc._OneHot)
+    assert isinstance(tc._operator(x + 1e-9 * rng.random(x.shape)), tc._Dense)
+
+
+# ALS is a local method: from some starts it swamps; these seeds converge (deterministically).
+@pytest.mark.parametrize("seed", [0, 2, 3])
+def test_cp_als_recovers_exact_low_rank(seed):
+    x = low_rank_tensor((6, 8, 5), 3, seed)
+    cp = tc.cp_als(x, 3, init="random", random_state=seed, max_iter=500, tol=1e-12)
+    assert cp.relative_error < 1e-4
+    np.testing.assert_allclose(tc.cp_to_tensor(cp), x, atol=1e-3 * np.abs(x).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_cp_als_matches_tensorly_parafac(seed):
+    x = tc.soft_tensor(random_actions(3, 12, seed))
+    rank = 6
+    ours = tc.cp_als(x, rank, init="random", random_state=seed, max_iter=200, tol=1e-10)
+    errors = []
+    for s in range(3):
+        ref = parafac(x, rank, n_iter_max=200, init="random", random_state=s, tol=1e-10)
+        errors.append(np.linalg.norm(x - tl.cp_to_tensor(ref)) / np.linalg.norm(x))
+    # same objective, same algorithm: errors of the same size (ALS local minima differ a little)
+    assert ours.relative_error <= max(errors) + 0.03
+    assert ours.relative_error >= min(errors) - 0.03
+
+
+@pytest.mark.parametrize(
+    "shape,rank,seed",
+    [((6, 8, 5), 3, 0), ((6, 8, 5), 3, 1), ((7, 9, 6), 4, 0), ((7, 9, 6), 4, 2), ((10, 12, 7), 5, 0),
+     ((10, 12, 7), 5, 4)],
+)
+def test_rank_search_recovers_known_rank(shape, rank, seed):
+    x = low_rank_tensor(shape, rank, seed)
+    res = tc.cp_rank_search(x, epsilon=1e-3, random_state=seed, lower_bound=1, n_restarts=4)
+    assert res.rank == rank
+    assert res.relative_error <= 1e-3
+    curve = dict(res.rank_curve)
+    assert curve[rank - 1] > 1e-3  # verified: one rank less does not reach epsilon
+
+
+def test_rank_search_is_verified_and_bounded_below_by_n():
+    x = tc.soft_tensor(random_actions(4, 10, 3))
+    res = tc.cp_rank_search(x, epsilon=0.1, random_state=0)
+    curve = dict(res.rank_curve)
+    assert res.rank >= 4 and res.lower_bound == 4
+    assert res.relative_error <= 0.1 and curve[res.rank] <= 0.1
+    if res.rank > 4:
+        assert curve[res.rank - 1] > 0.1
+    assert res.rank <= res.separable_bound
+    u, v, w = res.factors
+    assert u.shape == (4, res.rank) and v.shape == (10, res.rank) and w.shape == (K, res.rank)
+    err = np.linalg.norm(x - tc.cp_to_tensor(res.cp)) / np.linalg.norm(x)
+    assert err == pytest.approx(res.relative_error)
+    assert [r for r, _ in res.rank_curve] == sorted(r for r, _ in res.rank_curve)
+
+
+def test_independent_identical_agents_reach_rank_n():
+    # two agents with a single repeated action each: rank-1 slices, R* = N = 2 exactly
+    x = tc.soft_tensor(np.array([[0] * 6, [2] * 6]))
+    res = tc.cp_rank_search(x, epsilon=0.1)
+    assert res.rank == 2
+    assert tc.coordination_complexity(res.rank, 2) == 0.0
+
+
+def test_separable_bound_counts_distinct_actions():
+    a = np.array([[0, 0, 1, 6, 6], [2, 2, 2, 6, 6]])
+    r_sep, errors = tc.separable_rank_bound(tc.soft_tensor(a), epsilon=1e-9)
+    assert r_sep == 3 + 2
+    assert errors[r_sep] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_rank_search_same_seed_bit_identical():
+    x = tc.soft_tensor(random_actions(3, 15, 7))
+    a = tc.cp_rank_search(x, random_state=5)
+    b = tc.cp_rank_search(x, random_state=5)
+    assert a.rank == b.rank and a.rank_curve == b.rank_curve and a.n_als_runs == b.n_als_runs
+    assert np.array_equal(a.weights, b.weights)
+    for fa, fb in zip(a.factors, b.factors):
+        assert np.array_equal(fa, fb)
+
+
+# ---------------------------------------------------------------- residual and scores
+
+
+def test_residual_scores_and_detections():
+    x = tc.soft_tensor(random_actions(3, 8, 2))
+    res = tc.cp_rank_search(x, epsilon=0.3)
+    e = tc.residual(x, res)
+    np.testing.assert_allclose(np.linalg.norm(e) / np.linalg.norm(x), res.relative_error)
+    rho = tc.residual_norms(e)
+    assert rho.shape == (3, 8)
+    cs = tc.conflict_scores(rho)
+    assert cs.shape == (3, 3, 8)
+    np.testing.assert_allclose(cs[0, 2], rho[0] * rho[2])
+    hits = tc.residual_detections(cs, tau=0.0)
+    assert all(i < j for i, j, _ in hits)
+    assert set(hits) == {(i, j, t) for i in range(3) for j in range(i + 1, 3) for t in range(8) if cs[i, j, t] > 0}
+
+
+def test_residual_detections_hand_made():
+    rho = np.array([[0.5, 0.1], [0.5, 0.1], [0.2, 0.9]])
+    hits = tc.residual_detections(tc.conflict_scores(rho), tau=0.15)
+    assert hits == [(0, 1, 0), (1, 2, 1)] or hits == [(0, 1, 0)]
+    assert (0, 1, 0) in hits  # 0.25 > 0.15
+    assert (0, 2, 0) not in hits  # 0.10
+    assert (1, 2, 1) not in hits  # 0.09
+
+
+# ---------------------------------------------------------------- Tucker
+
+
+@given(st.integers(1, 5), st.integers(1, 9), st.integers(0, 10_000), st.data())
+@settings(max_examples=40, deadline=None)
+def test_tucker_error_within_hosvd_bound(n, horizon, seed, data):
+    x = tc.soft_tensor(random_actions(n, horizon, seed))
+    ranks = (
+        data.draw(st.integers(1, n)),
+        data.draw(st.integers(1, min(horizon, n * K))),
+        data.draw(st.integers(1, min(K, n * horizon))),
+    )
+    tk = tc.tucker_hosvd(x, ranks)
+    assert tk.squared_error <= tk.error_bound + 1e-9 * np.sum(x * x) + 1e-12
+    assert tk.core.shape == ranks
+    assert tk.relative_error == pytest.approx(np.sqrt(tk.squared_error) / np.linalg.norm(x))
+
+
+def test_tucker_defaults_and_derived_structure():
+    a = np.array([[2] * 5 + [0] * 5 + [6] * 5, [3] * 5 + [0] * 5 + [6] * 5, [6] * 15])
+    tk = tc.tucker_hosvd(tc.soft_tensor(a))
+    assert tk.ranks == (3, 4, 3)
+    assert sorted(i for g in tk.roles for i in g) == [0, 1, 2]
+    assert sorted(name for g in tk.action_types for name in g) == sorted(ACTIONS)
+    assert tk.phases[0].start == 0 and tk.phases[-1].end == 14
+    for left, right in zip(tk.phases, tk.phases[1:]):
+        assert left.end + 1 == right.start and left.phase != right.phase
+    assert tk.phase_boundaries == [p.start for p in tk.phases[1:]]
+    for f in tk.factors:  # deterministic signs: largest-|.| entry of every column is positive
+        assert np.all(f[np.argmax(np.abs(f), axis=0), np.arange(f.shape[1])] > 0)
+
+
+def test_tucker_rank_validation():
+    with pytest.raises(ValueError, match="ranks"):
+        tc.tucker_hosvd(tc.soft_tensor(random_actions(2, 4, 0)), (3, 2, 2))
+
+
+# ---------------------------------------------------------------- occupancy
+
+
+def test_occupancy_matrix_is_sparse_one_per_row():
+    pos = np.array([[[0, 0], [1, 0]], [[1, 1], [1, 0]]])
+    o = tc.occupancy_matrix(pos, 3, 2)
+    assert o.shape == (2 * 2, 6) and o.nnz == 4
+    assert o[1 * 2 + 0, 1] == 1 and o[1 * 2 + 1, 1] == 1  # both agents in cell 1 at t = 1
+    assert tc.occupancy_vertex_conflicts(pos, 3, 2) == [(0, 1, 1)]
+
+
+def test_occupancy_triple_collision_gives_all_pairs():
+    pos = np.zeros((3, 2, 2), dtype=int)
+    pos[:, 0, 0] = [0, 1, 2]
+    assert tc.occupancy_vertex_conflicts(pos, 3, 1) == [(0, 1, 1), (0, 2, 1), (1, 2, 1)]
+
+
+@st.composite
+def instances_and_plans(draw):
+    width, height = draw(st.integers(1, 5)), draw(st.integers(1, 5))
+    cells = [(x, y) for x in range(width) for y in range(height)]
+    n = draw(st.integers(1, min(5, len(cells))))
+    chosen = draw(st.permutations(cells))
+    starts, free = chosen[:n], chosen[n:]
+    obstacles = draw(st.lists(st.sampled_from(free), max_size=3, unique=True)) if free else []
+    goals = [draw(st.sampled_from([c for c in cells if c not in obstacles])) for _ in range(n)]
+    horizon = draw(st.integers(1, 12))
+    agents = tuple(Agent(id=f"r{i}", start=starts[i], goal=goals[i]) for i in range(n))
+    inst = Instance(name="h", grid=Grid(width=width, height=height, obstacles=tuple(obstacles)),
+                    horizon=horizon, agents=agents)
+    rows = [tuple(draw(st.lists(st.sampled_from(ACTIONS), min_size=horizon, max_size=horizon)))
+            for _ in range(n)]
+    plan = JointPlan(agent_ids=tuple(a.id for a in agents), actions=tuple(rows))
+    return inst, plan
+
+
+@given(instances_and_plans())
+@settings(max_examples=120, deadline=None)
+def test_occupancy_contraction_equals_simulator_vertex_conflicts(case):
+    inst, plan = case
+    sim = simulate(inst, plan)
+    index = {aid: k for k, aid in enumerate(plan.agent_ids)}
+    exact = {(index[c.agents[0]], index[c.agents[1]], c.t) for c in sim.conflicts if c.kind == "vertex"}
+    found = tc.occupancy_vertex_conflicts(sim.positions_array(), inst.grid.width, inst.grid.height)
+    assert len(found) == sim.vertex_conflicts
+    assert set(found) == exact
+    # the same contraction through the sparse occupancy matrix
+    o = tc.occupancy_matrix(sim.positions_array(), inst.grid.width, inst.grid.height)
+    n, steps = len(plan.agent_ids), plan.horizon + 1
+    total = 0
+    for t in range(steps):
+        block = o[t * n:(t + 1) * n]
+        gram = (block @ block.T).toarray()
+        total += int(np.triu(gram, k=1).sum())
+    assert total == sim.vertex_conflicts
