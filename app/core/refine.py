@@ -1,18 +1,43 @@
 """The refinement loop (paper Algorithm 1), the baselines, and the models of a solve.
 
 The models below are the contract shared by the CLI, the service, the storage and the dashboard.
+
+How a solve runs (``config.method``):
+
+- ``tensor_coord``: Algorithm 1 with K = ``max_iterations``. Each iteration asks the planner for every
+  agent at once, simulates and analyses the joint plan, and stops when the configured detector sees
+  nothing; otherwise it turns the detections into constraints for the next iteration
+  (:func:`app.core.constraints.generate_constraints`, accumulated and capped by
+  :func:`~app.core.constraints.merge_constraints`). With ``detector="residual"`` the loop stops when the
+  residual detector sees no conflict, as the paper's does, even if exact conflicts remain: ``converged``
+  in the result still means zero *exact* conflicts, so it can be False for a loop that stopped early.
+- ``independent`` (B1): one iteration, no constraints. ``round_robin`` (B2): one iteration, the agents
+  asked one after another, each given the earlier agents' positions (``AgentProblem.reserved``).
+  ``joint`` (B3): one ``planner.plan_joint`` request for all agents.
+
+The best joint plan seen is the one with the fewest exact conflicts, ties broken by more agents
+succeeding, then the lower sum of costs, then the earlier iteration. Repair (``repair="cbs"``) runs on it
+only when it still has exact conflicts; a conflict-free plan in which some agent misses its task is left
+as the planner made it (``success`` says so). Baselines get the same repair setting. The iteration
+records always hold the pre-repair numbers; ``repaired`` says whether repair changed the final plans.
 """
 
 from __future__ import annotations
 
+import asyncio
+import functools
+import inspect
+import time
+from concurrent.futures import Executor
+from dataclasses import replace
 from typing import Any, Awaitable, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .constraints import Constraint
+from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
-from .planners.base import Planner, PlannerCall
-from .simulate import Conflict
+from .planners.base import AgentProblem, Planner, PlannerCall, PlanResult
+from .simulate import Conflict, SimulationResult, simulate, single_agent_instance
 
 
 class LLMSettings(BaseModel):
@@ -108,11 +133,181 @@ async def solve(
     planner: Planner | None = None,
     progress: ProgressCallback | None = None,
     resume_from: list[IterationRecord] | None = None,
+    executor: Executor | None = None,
 ) -> SolveResult:
     """Run ``config.method`` on ``instance`` and return the result.
 
-    ``planner`` defaults to the one ``config.planner`` names. ``progress`` is called (and awaited when it
-    returns an awaitable) after every iteration. ``resume_from`` continues after already recorded
-    iterations. Cancelling the task cancels outstanding planner calls.
+    ``planner`` defaults to the one ``config.planner`` names (and is then closed at the end). ``progress``
+    is called (and awaited when it returns an awaitable) after every iteration. ``resume_from`` continues
+    after already recorded iterations, from their last ``next_constraints`` and their best plan.
+    ``executor`` runs the CPU work (simulation, analysis, repair); default: a worker thread.
+    Cancelling the task cancels outstanding planner calls.
     """
-    raise NotImplementedError
+    from .planners import make_planner
+
+    config = config or SolveConfig()
+    own_planner = planner is None
+    planner = make_planner(config) if own_planner else planner
+    run = _Run(instance, config, planner, progress, executor)
+    try:
+        records = await run.iterations(list(resume_from or []))
+        return await run.result(records)
+    finally:
+        if own_planner and hasattr(planner, "aclose"):
+            await planner.aclose()
+
+
+def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):
+    """Simulation and analysis of one joint plan (CPU work, run off the event loop)."""
+    from .analysis import analyze
+
+    analysis = analyze(plans, instance, gamma=config.gamma, epsilon=config.epsilon, tau=config.tau,
+                       seed=config.seed, tucker_ranks=config.tucker_ranks)
+    return simulate(instance, plans), analysis.model_dump(mode="json")
+
+
+def _rank(sim: SimulationResult) -> tuple[int, int, int]:
+    """Smaller is better: exact conflicts, then agents failing, then sum of costs."""
+    return (sim.total_conflicts, -sum(sim.agent_success.values()), sim.sum_of_costs)
+
+
+class _Run:
+    def __init__(self, instance: Instance, config: SolveConfig, planner: Planner,
+                 progress: ProgressCallback | None, executor: Executor | None):
+        self.instance = instance
+        self.config = config
+        self.planner = planner
+        self.progress = progress
+        self.executor = executor
+
+    async def _off_loop(self, fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.executor, functools.partial(fn, *args))
+
+    async def iterations(self, records: list[IterationRecord]) -> list[IterationRecord]:
+        method = self.config.method
+        if method != "tensor_coord":
+            if not records:
+                records.append(await self._iteration(1, [], method))
+            return records
+        constraints = records[-1].next_constraints if records else []
+        while len(records) < self.config.max_iterations and not (records and records[-1].detected == 0):
+            record = await self._iteration(len(records) + 1, constraints, method)
+            records.append(record)
+            constraints = record.next_constraints
+        return records
+
+    async def _iteration(self, index: int, constraints: list[Constraint], method: str) -> IterationRecord:
+        started = time.perf_counter()
+        problems = [
+            AgentProblem(self.instance, aid, self.instance.horizon,
+                         constraints=tuple(c for c in constraints if c.agent == aid),
+                         iteration=index, seed=self.config.seed)
+            for aid in self.instance.agent_ids
+        ]
+        if method == "round_robin":
+            results = await self._plan_in_turn(problems)
+        elif method == "joint":
+            results = await self.planner.plan_joint(problems)
+        else:
+            results = await _gather_all([self.planner.plan(p) for p in problems])
+        plans = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
+        planned = time.perf_counter()
+        sim, analysis = await self._off_loop(_evaluate, self.instance, plans, self.config)
+        analysed = time.perf_counter()
+        conflicts = list(sim.conflicts)
+        detected = len(detections(conflicts, analysis, self.config.detector))
+        next_constraints = constraints
+        if method == "tensor_coord" and detected:
+            new = generate_constraints(self.instance, plans, analysis, conflicts, detector=self.config.detector,
+                                       iteration=index)
+            next_constraints = merge_constraints(constraints, new, self.config.max_constraints_per_agent)
+        finished = time.perf_counter()
+        record = IterationRecord(
+            index=index,
+            plans=plans,
+            positions=sim.positions.tolist(),
+            conflicts=conflicts,
+            residual_conflicts=analysis["residual_conflicts"],
+            n_conflicts=sim.total_conflicts,
+            n_vertex=sim.vertex_conflicts,
+            n_swap=sim.swap_conflicts,
+            n_residual=len(analysis["residual_conflicts"]),
+            detected=detected,
+            success=dict(sim.agent_success),
+            invalid_actions=[e.model_dump() for e in sim.invalid_actions],
+            analysis=analysis,
+            constraints=list(constraints),
+            next_constraints=list(next_constraints),
+            planner_calls=[r.call for r in results],
+            timings={"plan": planned - started, "analyze": analysed - planned,
+                     "constraints": finished - analysed, "total": finished - started},
+        )
+        await self._report(record)
+        return record
+
+    async def _plan_in_turn(self, problems: list[AgentProblem]) -> list[PlanResult]:
+        """Round-robin: each agent sees the positions of the agents planned before it."""
+        results: list[PlanResult] = []
+        reserved: dict[str, tuple[tuple[int, int], ...]] = {}
+        for problem in problems:
+            result = await self.planner.plan(replace(problem, reserved=dict(reserved)))
+            results.append(result)
+            alone = single_agent_instance(self.instance, problem.agent_id)
+            cells = simulate(alone, {problem.agent_id: result.actions}).positions[0]
+            reserved[problem.agent_id] = tuple((int(x), int(y)) for x, y in cells)
+        return results
+
+    async def _report(self, record: IterationRecord) -> None:
+        if self.progress is not None:
+            outcome = self.progress(record)
+            if inspect.isawaitable(outcome):
+                await outcome
+
+    async def result(self, records: list[IterationRecord]) -> SolveResult:
+        sims = [simulate(self.instance, r.plans) for r in records]
+        best = min(range(len(records)), key=lambda k: (_rank(sims[k]), k))
+        best_record, best_sim = records[best], sims[best]
+        final_plans, report, analysis = best_record.plans, None, best_record.analysis
+        if self.config.repair == "cbs" and not best_sim.conflict_free:
+            outcome = await self._off_loop(_repair, self.instance, best_record.plans, self.config.seed)
+            final_plans, report = outcome.plans, outcome.report
+        repaired = report is not None and bool(report.changed_agents)
+        if repaired:
+            final_sim, analysis = await self._off_loop(_evaluate, self.instance, final_plans, self.config)
+        else:
+            final_sim = best_sim
+        return SolveResult(
+            instance=self.instance.to_json(),
+            config=self.config,
+            final_plans=final_plans,
+            converged=best_sim.conflict_free,
+            repaired=repaired,
+            conflict_free=final_sim.conflict_free,
+            success=final_sim.success,
+            best_iteration=best_record.index,
+            final_conflicts=list(final_sim.conflicts),
+            final_cc=analysis.get("cc"),
+            final_cp_rank=analysis.get("cp_rank"),
+            sum_of_costs=final_sim.sum_of_costs,
+            makespan=final_sim.makespan,
+            repair=report,
+            iterations=records,
+        )
+
+
+def _repair(instance: Instance, plans: dict[str, list[str]], seed: int):
+    from .cbs import repair  # cbs imports this module's RepairReport
+
+    return repair(instance, plans, seed=seed)
+
+
+async def _gather_all(awaitables: list[Awaitable]) -> list:
+    """``asyncio.gather`` that leaves no task running when one fails or the caller is cancelled."""
+    tasks = [asyncio.ensure_future(a) for a in awaitables]
+    try:
+        return await asyncio.gather(*tasks)
+    except BaseException:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        raise
