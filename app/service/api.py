@@ -1,0 +1,124 @@
+"""The FastAPI application factory: settings, lifespan (database, migrations, job runner), middleware,
+error handlers and the routers."""
+
+from __future__ import annotations
+
+import asyncio
+import importlib.util
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+
+from .compute import AnalysisPool
+from .db import make_engine, upgrade_database
+from .deps import Services
+from .errors import ErrorResponse, install_error_handlers
+from .events import JobEvents
+from .middleware import ApiKeyMiddleware, ContentLengthLimitMiddleware, is_public_path
+from .repository import Repository
+from .routes import analyze, health, instances, jobs, presets, solve
+from .routes.health import package_version
+from .runner import JobRunner
+from .settings import Settings
+
+log = logging.getLogger("tensor_coord.api")
+
+DESCRIPTION = """\
+Coordinate the plans of many agents. `POST /solve` plans, analyses and refines a multi-agent problem in
+the background until the joint plan is conflict-free (ground truth: the exact simulator), and
+`POST /analyze` scores a joint plan you already have (CC, the CP rank R*, conflicts, Tucker factors).
+
+Every error body is `{"detail": [{"loc": [...], "msg": "...", "type": "..."}]}`, `loc` naming the field.
+"""
+
+COMMON_RESPONSES = {
+    401: {"model": ErrorResponse, "description": "an API key is configured and the request lacks it"},
+    413: {"model": ErrorResponse, "description": "the request body is over the limit"},
+    422: {"model": ErrorResponse, "description": "a parameter or body field is invalid (named in loc)"},
+}
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings: Settings = app.state.settings
+    await asyncio.to_thread(upgrade_database, settings.database_url)
+    engine = make_engine(settings.database_url)
+    repository = Repository(engine)
+    events = JobEvents()
+    runner = JobRunner(
+        repository, events, max_concurrent_jobs=settings.max_concurrent_jobs, max_attempts=settings.max_job_attempts
+    )
+    analysis = AnalysisPool(settings.analysis_workers)
+    analysis.warm_up()
+    app.state.services = Services(settings, repository, events, runner, analysis)
+    await runner.start()
+    try:
+        yield
+    finally:
+        await runner.stop()
+        analysis.close()
+        engine.dispose()
+
+
+def _include_routers(app: FastAPI) -> None:
+    for module in (solve, jobs, analyze, presets, instances):
+        app.include_router(module.router, responses=COMMON_RESPONSES)
+    app.include_router(health.router)
+    if importlib.util.find_spec(f"{__package__}.routes.dashboard") is not None:
+        from .routes import dashboard
+
+        app.include_router(dashboard.router)
+
+
+def _add_middleware(app: FastAPI, settings: Settings) -> None:
+    # Added innermost first: CORS runs before the key check, so preflight requests are answered.
+    app.add_middleware(ContentLengthLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.api_key is not None:
+        app.add_middleware(ApiKeyMiddleware, api_key=settings.api_key.get_secret_value())
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
+            expose_headers=["Location"],
+        )
+
+
+def _openapi_with_bearer(app: FastAPI):
+    """The schema, plus a bearer security scheme on every protected operation when a key is set."""
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            schema.setdefault("components", {})["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+            for path, operations in schema["paths"].items():
+                if not is_public_path(path):
+                    for operation in operations.values():
+                        operation["security"] = [{"bearer": []}]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    return openapi
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new application; nothing is opened until its lifespan starts."""
+    settings = settings or Settings()
+    app = FastAPI(
+        title="Tensor-Coord",
+        version=package_version(),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        max_body_size=settings.max_body_bytes,
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+    _add_middleware(app, settings)
+    _include_routers(app)
+    if settings.api_key is not None:
+        app.openapi = _openapi_with_bearer(app)
+    return app

@@ -1,0 +1,58 @@
+"""CPU-heavy analyses off the event loop: a pool of worker processes (or one thread when configured so)."""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from app.core.domain import DomainError, parse_instance
+
+
+def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
+    """The core analysis as JSON; a DomainError comes back as ``{"__domain_error__": [field, message]}``
+    because it does not survive pickling between processes."""
+    from app.core.analysis import analyze
+
+    try:
+        parsed = parse_instance(instance, "instance") if instance is not None else None
+        return analyze(plans, parsed, **params).model_dump(mode="json")
+    except DomainError as exc:
+        return {"__domain_error__": [exc.field, exc.message]}
+
+
+def _warm_up() -> None:
+    import app.core.analysis  # noqa: F401
+
+
+class AnalysisPool:
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._executor = self._make_executor()
+
+    def _make_executor(self) -> Executor:
+        if self.workers == 0:
+            return ThreadPoolExecutor(max_workers=1, thread_name_prefix="analysis")
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def warm_up(self) -> None:
+        """Start the worker processes now rather than on the first request."""
+        for _ in range(max(self.workers, 1)):
+            self._executor.submit(_warm_up)
+
+    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        try:
+            result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
+        except BrokenProcessPool:  # a worker died (e.g. killed); start a fresh pool once
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = self._make_executor()
+            result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
+        if "__domain_error__" in result:
+            raise DomainError(*result["__domain_error__"])
+        return result
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,51 @@
+"""What a route can ask for: the service's parts, built once per app by the lifespan."""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+from typing import Annotated, Any, Callable, TypeVar
+
+from fastapi import Depends, Path, Request
+
+from .compute import AnalysisPool
+from .errors import not_found
+from .events import JobEvents
+from .models import Job
+from .repository import Repository
+from .runner import JobRunner
+from .settings import Settings
+
+T = TypeVar("T")
+
+
+@dataclass
+class Services:
+    settings: Settings
+    repository: Repository
+    events: JobEvents
+    runner: JobRunner
+    analysis: AnalysisPool
+
+    async def db(self, method: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """Run a repository method in a worker thread."""
+        return await asyncio.to_thread(method, *args, **kwargs)
+
+
+def get_services(request: Request) -> Services:
+    return request.app.state.services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+
+JobId = Annotated[str, Path(description="the job id returned by POST /solve", max_length=64)]
+
+
+async def existing_job(job_id: JobId, services: ServicesDep) -> Job:
+    job = await services.db(services.repository.get_job, job_id)
+    if job is None:
+        raise not_found(["path", "job_id"], f"no job with id '{job_id}'")
+    return job
+
+
+JobDep = Annotated[Job, Depends(existing_job)]

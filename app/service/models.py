@@ -1,0 +1,297 @@
+"""Database tables and the public shapes the API returns (SQLModel families per entity).
+
+JSON columns hold the nested records of the core (plans, conflicts, analysis, constraints); scalar columns
+hold what is filtered or summarised. An iteration's ``analysis`` is the core Analysis JSON of that joint
+plan: CC, R*, rank curve, residual rho, conflict scores, Tucker factors.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from enum import Enum
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+from sqlalchemy import JSON, Text, UniqueConstraint
+from sqlmodel import Field, SQLModel
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class JobStatus(str, Enum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+
+    @property
+    def finished(self) -> bool:
+        return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
+
+
+# ---------------------------------------------------------------- tables
+
+
+class JobBase(SQLModel):
+    status: str = Field(default=JobStatus.queued.value, index=True, max_length=16)
+    source: str = Field(max_length=16)  # "preset" or "instance"
+    preset: str | None = Field(default=None, max_length=64)
+    preset_seed: int | None = None
+    instance_name: str = Field(max_length=200)
+    n_agents: int
+    max_iterations: int
+
+
+class Job(JobBase, table=True):
+    __tablename__ = "jobs"
+
+    id: str = Field(primary_key=True, max_length=32)
+    created_at: datetime = Field(default_factory=utcnow, index=True)
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    instance: dict[str, Any] = Field(sa_type=JSON)
+    config: dict[str, Any] = Field(sa_type=JSON)
+    idempotency_key: str | None = Field(default=None, max_length=200, unique=True)
+    request_hash: str | None = Field(default=None, max_length=64)
+    attempts: int = 0
+    iterations_done: int = 0
+    converged: bool | None = None
+    repaired: bool | None = None
+    conflict_free: bool | None = None
+    success: bool | None = None
+    conflicts: int | None = None
+    cc: float | None = None
+    cp_rank: int | None = None
+    best_iteration: int | None = None
+    sum_of_costs: int | None = None
+    makespan: int | None = None
+    final_plans: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
+    repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    error: str | None = Field(default=None, sa_type=Text)
+
+
+class Iteration(SQLModel, table=True):
+    __tablename__ = "iterations"
+    __table_args__ = (UniqueConstraint("job_id", "number", name="uq_iterations_job_number"),)
+
+    id: int | None = Field(default=None, primary_key=True)
+    job_id: str = Field(foreign_key="jobs.id", ondelete="CASCADE", index=True, max_length=32)
+    number: int  # IterationRecord.index, from 1
+    created_at: datetime = Field(default_factory=utcnow)
+    n_conflicts: int
+    n_vertex: int
+    n_swap: int
+    n_residual: int
+    detected: int
+    cc: float | None = None
+    cp_rank: int | None = None
+    plans: dict[str, Any] = Field(sa_type=JSON)
+    positions: list[Any] = Field(sa_type=JSON)
+    conflicts: list[Any] = Field(sa_type=JSON)
+    residual_conflicts: list[Any] = Field(sa_type=JSON)
+    success: dict[str, Any] = Field(sa_type=JSON)
+    invalid_actions: list[Any] = Field(sa_type=JSON)
+    analysis: dict[str, Any] = Field(sa_type=JSON)
+    constraints: list[Any] = Field(sa_type=JSON)
+    next_constraints: list[Any] = Field(sa_type=JSON)
+    timings: dict[str, Any] = Field(sa_type=JSON)
+
+
+class PlannerCallRow(SQLModel, table=True):
+    """One planner call: the prompt, the answer and what it cost. Never an API key."""
+
+    __tablename__ = "planner_calls"
+
+    id: int | None = Field(default=None, primary_key=True)
+    job_id: str = Field(foreign_key="jobs.id", ondelete="CASCADE", index=True, max_length=32)
+    iteration_id: int = Field(foreign_key="iterations.id", ondelete="CASCADE", index=True)
+    iteration: int
+    agent_id: str = Field(max_length=64)
+    planner: str = Field(max_length=64)
+    prompt: str | None = Field(default=None, sa_type=Text)
+    response: str | None = Field(default=None, sa_type=Text)
+    latency_ms: float = 0.0
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    retries: int = 0
+    error: str | None = Field(default=None, sa_type=Text)
+    fallback: str | None = Field(default=None, max_length=16)
+    valid: bool = True
+
+
+# ---------------------------------------------------------------- public shapes
+
+
+class Progress(BaseModel):
+    iteration: int
+    max_iterations: int
+
+
+class JobResultSummary(BaseModel):
+    converged: bool
+    iterations: int
+    conflicts: int
+    cc: float | None
+    cp_rank: int | None
+    repaired: bool
+    conflict_free: bool
+    success: bool
+    best_iteration: int
+    sum_of_costs: int
+    makespan: int
+
+
+class JobLinks(BaseModel):
+    self: str
+    iterations: str
+    events: str
+    cancel: str
+
+
+class JobSource(BaseModel):
+    kind: str  # "preset" or "instance"
+    preset: str | None = None
+    seed: int | None = None
+
+
+class JobPublicBase(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    status: JobStatus
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    source: JobSource
+    instance_name: str
+    n_agents: int
+    config: dict[str, Any]
+    progress: Progress
+    summary: JobResultSummary | None
+    error: str | None
+    links: JobLinks
+
+
+class JobSummaryPublic(JobPublicBase):
+    """A job in a list: everything but the instance and the plans."""
+
+
+class JobPublic(JobPublicBase):
+    """One job in full."""
+
+    instance: dict[str, Any]
+    final_plans: dict[str, list[str]] | None
+    final_conflicts: list[dict[str, Any]] | None
+    repair: dict[str, Any] | None
+    attempts: int
+
+
+class JobsPublic(BaseModel):
+    data: list[JobSummaryPublic]
+    count: int  # jobs matching the filter, over all pages
+
+
+class IterationSummary(BaseModel):
+    index: int
+    created_at: datetime
+    n_conflicts: int
+    n_vertex: int
+    n_swap: int
+    n_residual: int
+    detected: int
+    cc: float | None
+    cp_rank: int | None
+    n_constraints: int
+    timings: dict[str, Any]
+    link: str
+
+
+class IterationsPublic(BaseModel):
+    data: list[IterationSummary]
+    count: int
+
+
+class SolveAccepted(BaseModel):
+    job_id: str
+    status: JobStatus
+    links: JobLinks
+
+
+# ---------------------------------------------------------------- rows to public shapes
+
+
+def job_links(job_id: str) -> JobLinks:
+    base = f"/jobs/{job_id}"
+    return JobLinks(self=base, iterations=f"{base}/iterations", events=f"{base}/events", cancel=f"{base}/cancel")
+
+
+def _result_summary(job: Job) -> JobResultSummary | None:
+    if job.status != JobStatus.succeeded.value or job.converged is None:
+        return None
+    return JobResultSummary(
+        converged=job.converged,
+        iterations=job.iterations_done,
+        conflicts=job.conflicts or 0,
+        cc=job.cc,
+        cp_rank=job.cp_rank,
+        repaired=bool(job.repaired),
+        conflict_free=bool(job.conflict_free),
+        success=bool(job.success),
+        best_iteration=job.best_iteration or 0,
+        sum_of_costs=job.sum_of_costs or 0,
+        makespan=job.makespan or 0,
+    )
+
+
+def _public_fields(job: Job) -> dict[str, Any]:
+    return {
+        "id": job.id,
+        "status": JobStatus(job.status),
+        "created_at": job.created_at,
+        "started_at": job.started_at,
+        "finished_at": job.finished_at,
+        "source": JobSource(kind=job.source, preset=job.preset, seed=job.preset_seed),
+        "instance_name": job.instance_name,
+        "n_agents": job.n_agents,
+        "config": job.config,
+        "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
+        "summary": _result_summary(job),
+        "error": job.error,
+        "links": job_links(job.id),
+    }
+
+
+def job_summary_public(job: Job) -> JobSummaryPublic:
+    return JobSummaryPublic(**_public_fields(job))
+
+
+def job_public(job: Job) -> JobPublic:
+    return JobPublic(
+        **_public_fields(job),
+        instance=job.instance,
+        final_plans=job.final_plans,
+        final_conflicts=job.final_conflicts,
+        repair=job.repair,
+        attempts=job.attempts,
+    )
+
+
+def iteration_summary(row: Iteration) -> IterationSummary:
+    return IterationSummary(
+        index=row.number,
+        created_at=row.created_at,
+        n_conflicts=row.n_conflicts,
+        n_vertex=row.n_vertex,
+        n_swap=row.n_swap,
+        n_residual=row.n_residual,
+        detected=row.detected,
+        cc=row.cc,
+        cp_rank=row.cp_rank,
+        n_constraints=len(row.constraints),
+        timings=row.timings,
+        link=f"/jobs/{row.job_id}/iterations/{row.number}",
+    )

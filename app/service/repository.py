@@ -1,0 +1,233 @@
+"""Every database query of the service. Methods are synchronous: call them through ``asyncio.to_thread``
+(or from a worker thread), never on the event loop."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import Engine, delete, func, update
+from sqlmodel import Session, col, select
+
+from app.core.planners.base import PlannerCall
+from app.core.refine import IterationRecord, SolveResult
+
+from .models import Iteration, Job, JobStatus, PlannerCallRow, utcnow
+
+UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
+
+
+def _scalar(value: Any, kind: type) -> Any:
+    return value if isinstance(value, kind) and not isinstance(value, bool) else None
+
+
+class Repository:
+    def __init__(self, engine: Engine):
+        self.engine = engine
+
+    def _session(self) -> Session:
+        return Session(self.engine, expire_on_commit=False)
+
+    # ------------------------------------------------------------ jobs
+
+    def add_job(self, job: Job) -> Job:
+        """Insert ``job``; raises IntegrityError when its idempotency key is taken."""
+        with self._session() as session:
+            session.add(job)
+            session.commit()
+            return job
+
+    def get_job(self, job_id: str) -> Job | None:
+        with self._session() as session:
+            return session.get(Job, job_id)
+
+    def job_by_idempotency_key(self, key: str) -> Job | None:
+        with self._session() as session:
+            return session.exec(select(Job).where(Job.idempotency_key == key)).first()
+
+    def list_jobs(self, *, status: str | None, limit: int, offset: int) -> tuple[list[Job], int]:
+        with self._session() as session:
+            query = select(Job)
+            counting = select(func.count()).select_from(Job)
+            if status is not None:
+                query = query.where(Job.status == status)
+                counting = counting.where(Job.status == status)
+            query = query.order_by(col(Job.created_at).desc(), col(Job.id)).offset(offset).limit(limit)
+            return list(session.exec(query).all()), session.exec(counting).one()
+
+    def count_queued(self) -> int:
+        with self._session() as session:
+            return session.exec(select(func.count()).select_from(Job).where(Job.status == JobStatus.queued.value)).one()
+
+    def claim(self, job_id: str) -> Job | None:
+        """Move a queued job to running (one more attempt); None when it is not queued any more."""
+        with self._session() as session:
+            claimed = session.exec(
+                update(Job)
+                .where(Job.id == job_id, Job.status == JobStatus.queued.value)
+                .values(status=JobStatus.running.value, started_at=utcnow(), attempts=Job.attempts + 1)
+            ).rowcount
+            session.commit()
+            return session.get(Job, job_id) if claimed else None
+
+    def cancel_if_queued(self, job_id: str) -> bool:
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(Job.id == job_id, Job.status == JobStatus.queued.value)
+                .values(status=JobStatus.cancelled.value, finished_at=utcnow())
+            ).rowcount
+            session.commit()
+            return bool(changed)
+
+    def finish(self, job_id: str, status: JobStatus, error: str | None = None) -> None:
+        with self._session() as session:
+            session.exec(
+                update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
+            )
+            session.commit()
+
+    def record_result(self, job_id: str, result: SolveResult) -> None:
+        """Store the iterations the progress callback did not see, then the result, in one transaction."""
+        with self._session() as session:
+            stored = set(session.exec(select(Iteration.number).where(Iteration.job_id == job_id)).all())
+            for record in result.iterations:
+                if record.index not in stored:
+                    _insert_iteration(session, job_id, record)
+            job = session.get(Job, job_id)
+            job.status = JobStatus.succeeded.value
+            job.finished_at = utcnow()
+            job.error = None
+            job.iterations_done = max([job.iterations_done, *(r.index for r in result.iterations)])
+            job.converged = result.converged
+            job.repaired = result.repaired
+            job.conflict_free = result.conflict_free
+            job.success = result.success
+            job.conflicts = len(result.final_conflicts)
+            job.cc = result.final_cc
+            job.cp_rank = result.final_cp_rank
+            job.best_iteration = result.best_iteration
+            job.sum_of_costs = result.sum_of_costs
+            job.makespan = result.makespan
+            job.final_plans = result.final_plans
+            job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
+            job.repair = result.repair.model_dump(mode="json") if result.repair else None
+            session.add(job)
+            session.commit()
+
+    def delete_job(self, job_id: str) -> bool:
+        with self._session() as session:
+            deleted = session.exec(delete(Job).where(Job.id == job_id)).rowcount
+            session.commit()
+            return bool(deleted)
+
+    def requeue_interrupted(self, max_attempts: int) -> list[str]:
+        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts.
+
+        Returns the ids of every queued job, oldest first.
+        """
+        with self._session() as session:
+            session.exec(
+                update(Job)
+                .where(Job.status == JobStatus.running.value, Job.attempts >= max_attempts)
+                .values(
+                    status=JobStatus.failed.value,
+                    finished_at=utcnow(),
+                    error=f"stopped by a restart of the service {max_attempts} times; not started again",
+                )
+            )
+            session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
+            session.commit()
+            query = select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
+            return list(session.exec(query).all())
+
+    # ------------------------------------------------------------ iterations
+
+    def add_iteration(self, job_id: str, record: IterationRecord) -> None:
+        """Commit one iteration with its planner calls (replacing a stored one with the same index)."""
+        with self._session() as session:
+            session.exec(delete(Iteration).where(Iteration.job_id == job_id, Iteration.number == record.index))
+            _insert_iteration(session, job_id, record)
+            job = session.get(Job, job_id)
+            job.iterations_done = max(job.iterations_done, record.index)
+            session.add(job)
+            session.commit()
+
+    def list_iterations(self, job_id: str, after: int = 0) -> list[Iteration]:
+        with self._session() as session:
+            query = (
+                select(Iteration)
+                .where(Iteration.job_id == job_id, Iteration.number > after)
+                .order_by(col(Iteration.number))
+            )
+            return list(session.exec(query).all())
+
+    def iteration_record(self, job_id: str, number: int) -> IterationRecord | None:
+        with self._session() as session:
+            row = session.exec(
+                select(Iteration).where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first()
+            return _to_record(session, row) if row else None
+
+    def iteration_records(self, job_id: str) -> list[IterationRecord]:
+        with self._session() as session:
+            rows = session.exec(
+                select(Iteration).where(Iteration.job_id == job_id).order_by(col(Iteration.number))
+            ).all()
+            return [_to_record(session, row) for row in rows]
+
+
+def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
+    data = record.model_dump(mode="json")
+    analysis = data["analysis"]
+    row = Iteration(
+        job_id=job_id,
+        number=record.index,
+        n_conflicts=record.n_conflicts,
+        n_vertex=record.n_vertex,
+        n_swap=record.n_swap,
+        n_residual=record.n_residual,
+        detected=record.detected,
+        cc=_scalar(analysis.get("cc"), (int, float)),
+        cp_rank=_scalar(analysis.get("cp_rank"), int),
+        plans=data["plans"],
+        positions=data["positions"],
+        conflicts=data["conflicts"],
+        residual_conflicts=data["residual_conflicts"],
+        success=data["success"],
+        invalid_actions=data["invalid_actions"],
+        analysis=analysis,
+        constraints=data["constraints"],
+        next_constraints=data["next_constraints"],
+        timings=data["timings"],
+    )
+    session.add(row)
+    session.flush()
+    columns = set(PlannerCallRow.model_fields) - {"id", "job_id", "iteration_id"}
+    for call in record.planner_calls:
+        session.add(PlannerCallRow(job_id=job_id, iteration_id=row.id, **call.model_dump(mode="json", include=columns)))
+
+
+def _to_record(session: Session, row: Iteration) -> IterationRecord:
+    calls = session.exec(
+        select(PlannerCallRow).where(PlannerCallRow.iteration_id == row.id).order_by(col(PlannerCallRow.id))
+    ).all()
+    fields = set(PlannerCall.model_fields)
+    return IterationRecord(
+        index=row.number,
+        plans=row.plans,
+        positions=row.positions,
+        conflicts=row.conflicts,
+        residual_conflicts=row.residual_conflicts,
+        n_conflicts=row.n_conflicts,
+        n_vertex=row.n_vertex,
+        n_swap=row.n_swap,
+        n_residual=row.n_residual,
+        detected=row.detected,
+        success=row.success,
+        invalid_actions=row.invalid_actions,
+        analysis=row.analysis,
+        constraints=row.constraints,
+        next_constraints=row.next_constraints,
+        planner_calls=[PlannerCall(**call.model_dump(include=fields)) for call in calls],
+        timings=row.timings,
+    )

@@ -1,0 +1,1 @@
+"""One router per module; ``app.service.api`` includes them."""

@@ -1,0 +1,120 @@
+"""Jobs: list, read, iterations, cancel, delete, and progress as server-sent events."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterable
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from app.core.refine import IterationRecord
+
+from ..deps import JobDep, ServicesDep
+from ..errors import ErrorResponse, conflict, not_found
+from ..models import (
+    IterationsPublic,
+    JobPublic,
+    JobsPublic,
+    JobStatus,
+    iteration_summary,
+    job_public,
+    job_summary_public,
+)
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such job"}}
+
+
+@router.get("", response_model=JobsPublic, summary="List jobs, newest first")
+async def list_jobs(
+    services: ServicesDep,
+    status: Annotated[JobStatus | None, Query(description="only jobs with this status")] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=10**9)] = 0,
+) -> JobsPublic:
+    jobs, count = await services.db(
+        services.repository.list_jobs, status=status.value if status else None, limit=limit, offset=offset
+    )
+    return JobsPublic(data=[job_summary_public(job) for job in jobs], count=count)
+
+
+@router.get("/{job_id}", response_model=JobPublic, responses=NOT_FOUND, summary="One job in full")
+async def get_job(job: JobDep) -> JobPublic:
+    """Status (queued, running, succeeded, failed, cancelled), progress, the summary of the result
+    (converged, iterations, conflicts, CC, repaired, ...), the final plans and any error."""
+    return job_public(job)
+
+
+@router.get("/{job_id}/iterations", response_model=IterationsPublic, responses=NOT_FOUND)
+async def list_iterations(job: JobDep, services: ServicesDep) -> IterationsPublic:
+    """A summary line per committed iteration; each links to the full record."""
+    rows = await services.db(services.repository.list_iterations, job.id)
+    return IterationsPublic(data=[iteration_summary(row) for row in rows], count=len(rows))
+
+
+@router.get(
+    "/{job_id}/iterations/{k}",
+    response_model=IterationRecord,
+    responses={404: {"model": ErrorResponse, "description": "no such job or iteration"}},
+)
+async def get_iteration(
+    job: JobDep, services: ServicesDep, k: Annotated[int, Path(ge=1, le=10_000, description="iteration, from 1")]
+) -> IterationRecord:
+    """Everything iteration k recorded: plans, positions, exact and residual conflicts, the analysis (CC,
+    rank curve, rho, conflict scores, Tucker factors), constraints and every planner call."""
+    record = await services.db(services.repository.iteration_record, job.id, k)
+    if record is None:
+        raise not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
+    return record
+
+
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobPublic,
+    responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "the job has already finished"}},
+)
+async def cancel_job(job: JobDep, services: ServicesDep) -> JobPublic:
+    """Cancel a queued or running job (outstanding planner calls are cancelled); returns once it stopped."""
+    if JobStatus(job.status).finished:
+        raise conflict(["path", "job_id"], f"job '{job.id}' has already finished ({job.status})")
+    await services.runner.cancel(job.id)
+    return job_public(await services.db(services.repository.get_job, job.id))
+
+
+@router.delete("/{job_id}", status_code=204, responses=NOT_FOUND)
+async def delete_job(job: JobDep, services: ServicesDep) -> Response:
+    """Delete a job with its iterations and planner calls, cancelling it first when unfinished."""
+    if not JobStatus(job.status).finished:
+        await services.runner.cancel(job.id)
+    await services.db(services.repository.delete_job, job.id)
+    services.events.notify(job.id)
+    return Response(status_code=204)
+
+
+@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=NOT_FOUND)
+async def job_events(
+    job: JobDep,
+    services: ServicesDep,
+    last_event_id: Annotated[str | None, Header(alias="Last-Event-ID", max_length=32)] = None,
+) -> AsyncIterable[ServerSentEvent]:
+    """Server-sent events: `iteration` (an iteration summary, id = its index) for every committed
+    iteration, then one `end` (the job's summary, id `end`). Connecting late replays the past iterations
+    first; `Last-Event-ID` skips those already seen."""
+    repo = services.repository
+    last = int(last_event_id) if last_event_id and last_event_id.isdigit() else 0
+    with services.events.listen(job.id) as changed:
+        while True:
+            changed.clear()
+            for row in await services.db(repo.list_iterations, job.id, last):
+                last = row.number
+                yield ServerSentEvent(event="iteration", id=str(row.number), data=iteration_summary(row))
+            current = await services.db(repo.get_job, job.id)
+            if current is None:
+                yield ServerSentEvent(event="end", id="end", data={"id": job.id, "status": "deleted"})
+                return
+            if JobStatus(current.status).finished:
+                yield ServerSentEvent(event="end", id="end", data=job_summary_public(current))
+                return
+            await changed.wait()

@@ -1,0 +1,115 @@
+"""POST /solve: validate the problem, store a queued job, hand it to the runner, answer at once."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import uuid
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Header, Response
+from sqlalchemy.exc import IntegrityError
+
+from app.core.domain import parse_instance
+from app.core.instances import preset
+
+from ..deps import ServicesDep
+from ..errors import ApiError, ErrorResponse, conflict
+from ..models import Job, JobStatus, SolveAccepted, job_links
+from ..schemas import SOLVE_EXAMPLES, SolveRequest
+
+router = APIRouter(tags=["solve"])
+
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=200,
+        description="retry-safe submission: the same key and body give the same job (200); "
+        "the same key with another body is refused (409)",
+    ),
+]
+
+
+def request_hash(body: SolveRequest) -> str:
+    canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def accepted(job: Job, response: Response) -> SolveAccepted:
+    response.headers["Location"] = f"/jobs/{job.id}"
+    return SolveAccepted(job_id=job.id, status=JobStatus(job.status), links=job_links(job.id))
+
+
+def replay(job: Job, digest: str, response: Response) -> SolveAccepted:
+    if job.request_hash != digest:
+        raise conflict(["header", "Idempotency-Key"], "this key was used with another request body")
+    response.status_code = 200
+    return accepted(job, response)
+
+
+def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
+    """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
+    if body.preset is not None:
+        instance = preset(body.preset, body.seed)
+    else:
+        instance = parse_instance(body.instance, "instance")
+    return Job(
+        id=uuid.uuid4().hex,
+        source="preset" if body.preset is not None else "instance",
+        preset=body.preset,
+        preset_seed=body.seed,
+        instance_name=instance.name,
+        n_agents=len(instance.agents),
+        max_iterations=body.config.max_iterations,
+        instance=instance.to_json(),
+        config=body.config.model_dump(mode="json"),
+        idempotency_key=key,
+        request_hash=digest,
+    )
+
+
+@router.post(
+    "/solve",
+    status_code=202,
+    response_model=SolveAccepted,
+    summary="Start a solve in the background",
+    responses={
+        200: {"model": SolveAccepted, "description": "a replay: this Idempotency-Key and body made this job before"},
+        409: {"model": ErrorResponse, "description": "the Idempotency-Key was used with another body"},
+        429: {"model": ErrorResponse, "description": "too many jobs are waiting"},
+    },
+)
+async def create_solve(
+    services: ServicesDep,
+    response: Response,
+    body: Annotated[SolveRequest, Body(openapi_examples=SOLVE_EXAMPLES)],
+    idempotency_key: IdempotencyKey = None,
+) -> SolveAccepted:
+    """Queue a solve of an instance (or a preset) and return its job id at once (202, with `Location`).
+
+    Follow it with `GET /jobs/{id}`, `GET /jobs/{id}/events` (server-sent events) or
+    `GET /jobs/{id}/iterations`.
+    """
+    if body.preset is not None and body.seed is None:
+        body.seed = 0
+    repo = services.repository
+    digest = request_hash(body)
+    if idempotency_key is not None:
+        existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
+        if existing is not None:
+            return replay(existing, digest, response)
+    job = await asyncio.to_thread(build_job, body, idempotency_key, digest)
+    if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
+        raise ApiError(429, [], f"{services.settings.max_queued_jobs} jobs are already waiting; retry later", "rate_limited")
+    try:
+        await services.db(repo.add_job, job)
+    except IntegrityError:  # the same key arrived twice at once: the other request made the job
+        existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
+        if existing is None:
+            raise
+        return replay(existing, digest, response)
+    services.runner.submit(job.id)
+    return accepted(job, response)

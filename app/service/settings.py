@@ -1,0 +1,48 @@
+"""Service settings: one pydantic-settings class, read from ``TENSORCOORD_*`` environment variables.
+
+The table of every setting with its default is ``docs/configuration.md``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TENSORCOORD_", extra="ignore")
+
+    database_url: str = Field(
+        default="sqlite:///tensor-coord.db",
+        description="SQLAlchemy URL; the default is the file tensor-coord.db in the working directory",
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    max_concurrent_jobs: int = Field(default=2, ge=1, le=256, description="solves running at once")
+    max_queued_jobs: int = Field(default=10_000, ge=1, description="solves waiting; POST /solve gets 429 beyond")
+    max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="request body limit (413 beyond)")
+    analysis_workers: int = Field(
+        default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
+    )
+    api_key: SecretStr | None = Field(default=None, description="when set, requests need 'Authorization: Bearer <key>'")
+    cors_origins: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="origins allowed by CORS, comma-separated; empty turns CORS off"
+    )
+    max_job_attempts: int = Field(
+        default=3, ge=1, le=100, description="starts of one job (first run plus restarts after a crash) before it fails"
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value):
+        if isinstance(value, str):
+            return [origin.strip() for origin in value.split(",") if origin.strip()]
+        return value
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value):
+        return None if value == "" else value
