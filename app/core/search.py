@@ -197,13 +197,15 @@ def plan_path(
     rules: SpaceTimeRules | None = None,
     *,
     avoidance: dict[int, int] | None = None,
+    cost_bound: int | None = None,
     rng: random.Random | None = None,
 ) -> PathResult | None:
     """The cheapest plan of exactly ``horizon`` actions obeying ``rules``, or None if there is none.
 
     ``avoidance`` counts other agents per vertex key ``t * ncells + cell``: among plans of equal cost the
-    one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``rng`` breaks the remaining
-    ties at random; without it ties go to the deeper state, then the lower state number.
+    one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``cost_bound`` skips every
+    state that cannot finish within that cost (pass the known optimum to search only its layer). ``rng``
+    breaks the remaining ties at random; without it ties go to the deeper state, then the lower state number.
     """
     h = _Heuristic(index, task)
     if h.total(task.start, 0) > horizon:
@@ -214,6 +216,7 @@ def plan_path(
     vertex, edges, entries, blocked_from = rules.vertex, rules.edges, rules.entries, rules.blocked_from
     goal_last = rules.last_vertex_time(goal)
     static_from = None if avoidance else rules.static_after()
+    bound = UNREACHABLE if cost_bound is None else cost_bound
     neighbors = index.neighbors
 
     start_key = task.start  # t = 0, stage = 0
@@ -250,7 +253,7 @@ def plan_path(
                     continue
                 if entries and any(nt < limit and n in region and c not in region for region, limit in entries):
                     continue
-            if nt + h.total(n, ns) > horizon:
+            if nt + h.total(n, ns) > horizon or nt + h.cost(n, ns) > bound:
                 continue
             nkey = (nt * nstages + ns) * ncells + n
             if nkey in closed:

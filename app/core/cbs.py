@@ -1,0 +1,285 @@
+"""Conflict-Based Search repair: a guaranteed fix for what the refinement loop leaves unresolved.
+
+Standard CBS (Sharon et al., 2015) with vertex and swap constraints, the shared space-time A*
+(:mod:`app.core.search`) as its low level, a conflict-avoidance table to break ties between equally cheap
+paths, and the bypass of ICBS (adopt a child's path when it costs the same and conflicts less).
+
+Cost: exactly :func:`app.core.simulate.simulate`'s sum of costs (each agent's last arrival at its final
+cell; pick-up steps on the way count, the pick-up and put-down done at the goal after arriving are free).
+Like every MAPF solver, CBS keeps each agent at its goal from its final arrival on; the low level only
+ends at the goal when no later vertex constraint falls on it. CBS is optimal in sum of costs among joint
+plans of that form, within the horizon T (a hard bound: no plan is longer than T).
+
+When the node or time limit is hit, prioritized planning takes over (agents in instance order, then a few
+seeded random orders); the report then says ``method="prioritized"`` and ``solved`` says whether that
+result is conflict-free with every task done.
+"""
+
+from __future__ import annotations
+
+import heapq
+import random
+import time
+from dataclasses import dataclass
+
+from .domain import Instance, JointPlan, parse_joint_plan
+from .refine import RepairReport
+from .search import UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, plan_path, shortest_length
+from .simulate import simulate, single_agent_instance
+
+DEFAULT_NODE_LIMIT = 20_000
+_PRIORITIZED_ORDERS = 5
+
+# A constraint of the tree: (agent, t, a, b). a == b: not at cell a at time t; else no move a -> b at t.
+_Rule = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class RepairOutcome:
+    plans: dict[str, list[str]]
+    report: RepairReport
+
+
+@dataclass
+class _Node:
+    rules: tuple[_Rule, ...]
+    paths: list[PathResult]
+    cost: int
+    conflicts: int
+    first: tuple[int, int, int, int, int] | None  # (i, j, t, a, b): vertex when a == b, else i moves a -> b
+
+
+def repair(
+    instance: Instance,
+    plans: dict[str, list[str]] | JointPlan,
+    *,
+    node_limit: int = DEFAULT_NODE_LIMIT,
+    time_limit: float = 10.0,
+    seed: int = 0,
+) -> RepairOutcome:
+    """Make the joint plan conflict-free with CBS; unchanged (method "none") if it already is.
+
+    ``seed`` orders the prioritized fallback's retries. The report lists the agents whose plans changed and
+    the sums of costs before and after (as simulate() counts them).
+    """
+    started = time.perf_counter()
+    given = parse_joint_plan(plans, instance).as_dict()
+    before = simulate(instance, given)
+    if before.conflict_free:
+        return _outcome(instance, given, given, before.sum_of_costs, "none", started, 0,
+                        "the joint plan is already conflict-free")
+    problem = unsolvable_reason(instance)
+    if problem:
+        return _outcome(instance, given, given, before.sum_of_costs, "cbs", started, 0, problem, solved=False)
+    search = _ConflictBasedSearch(instance, given)
+    paths = search.run(node_limit, started + time_limit)
+    if paths is not None:
+        final = _plans_of(instance, paths)
+        return _outcome(instance, given, final, before.sum_of_costs, "cbs", started, search.expanded,
+                        f"CBS found an optimal conflict-free joint plan after {search.expanded} nodes")
+    limit = "node limit" if search.expanded >= node_limit else "time limit"
+    final = _plans_of(instance, prioritized(instance, seed=seed))
+    return _outcome(instance, given, final, before.sum_of_costs, "prioritized", started, search.expanded,
+                    f"CBS hit its {limit} after {search.expanded} nodes; prioritized planning took over")
+
+
+def unsolvable_reason(instance: Instance) -> str | None:
+    """Why no joint plan can work at all, judged agent by agent (None when each agent can do its task)."""
+    index = grid_index(instance.grid)
+    for agent in instance.agents:
+        needed = shortest_length(index, Task.of(index, agent))
+        if needed >= UNREACHABLE:
+            return f"agent {agent.id} cannot reach its pickups and goal at all"
+        if needed > instance.horizon:
+            return f"agent {agent.id} needs {needed} steps alone, more than the horizon {instance.horizon}"
+    seen: dict[tuple[int, int], str] = {}
+    for agent in instance.agents:
+        if agent.goal in seen:
+            x, y = agent.goal
+            return f"agents {seen[agent.goal]} and {agent.id} share the goal [{x}, {y}]; both cannot stay there"
+        seen[agent.goal] = agent.id
+    return None
+
+
+class _ConflictBasedSearch:
+    def __init__(self, instance: Instance, given: dict[str, list[str]]):
+        self.instance = instance
+        self.horizon = instance.horizon
+        self.index: GridIndex = grid_index(instance.grid)
+        self.tasks = [Task.of(self.index, a) for a in instance.agents]
+        self.given = given
+        self.expanded = 0
+
+    def run(self, node_limit: int, deadline: float) -> list[PathResult] | None:
+        root = self._root()
+        if root is None:
+            return None
+        heap = [(root.cost, root.conflicts, 0, root)]
+        counter = 1
+        while heap:
+            if self.expanded >= node_limit or time.perf_counter() > deadline:
+                return None
+            _, _, _, node = heapq.heappop(heap)
+            if node.first is None:
+                return node.paths
+            self.expanded += 1
+            children = []
+            for agent, rule in self._branches(node.first):
+                child = self._child(node, agent, rule)
+                if child is None:
+                    continue
+                if child.cost == node.cost and child.conflicts < node.conflicts:
+                    children = [child]  # bypass: same cost, fewer conflicts, the split is not needed
+                    break
+                children.append(child)
+            for child in children:
+                heapq.heappush(heap, (child.cost, child.conflicts, counter, child))
+                counter += 1
+        return None
+
+    def _root(self) -> _Node | None:
+        paths: list[PathResult | None] = [self._given_if_optimal(i) for i in range(len(self.tasks))]
+        for i, path in enumerate(paths):
+            if path is None:
+                others = [p for p in paths if p is not None]
+                paths[i] = self._low_level(i, (), others)
+                if paths[i] is None:
+                    return None
+        return self._node((), paths)
+
+    def _given_if_optimal(self, i: int) -> PathResult | None:
+        """The given plan of agent i when it alone is an optimal plan ending at the goal (kept unchanged)."""
+        agent = self.instance.agents[i]
+        alone = simulate(single_agent_instance(self.instance, agent.id), {agent.id: self.given[agent.id]})
+        cells = [self.index.cell_id((int(x), int(y))) for x, y in alone.positions[0]]
+        if alone.invalid_actions or not alone.success or cells[-1] != self.tasks[i].goal:
+            return None
+        best = plan_path(self.index, self.tasks[i], self.horizon)
+        cost = alone.costs[agent.id]
+        if best is None or cost != best.cost:
+            return None
+        return PathResult(cells=cells, actions=list(self.given[agent.id]), cost=cost, expanded=0)
+
+    def _branches(self, conflict: tuple[int, int, int, int, int]) -> list[tuple[int, _Rule]]:
+        i, j, t, a, b = conflict
+        if a == b:
+            return [(i, (i, t, a, a)), (j, (j, t, a, a))]
+        return [(i, (i, t, a, b)), (j, (j, t, b, a))]
+
+    def _child(self, node: _Node, agent: int, rule: _Rule) -> _Node | None:
+        rules = node.rules + (rule,)
+        others = [p for k, p in enumerate(node.paths) if k != agent]
+        path = self._low_level(agent, rules, others)
+        if path is None:
+            return None
+        paths = list(node.paths)
+        paths[agent] = path
+        return self._node(rules, paths)
+
+    def _low_level(self, agent: int, rules: tuple[_Rule, ...], others: list[PathResult]) -> PathResult | None:
+        space_time = SpaceTimeRules(self.index.ncells)
+        for k, t, a, b in rules:
+            if k == agent:
+                if a == b:
+                    space_time.forbid_vertex(a, t)
+                else:
+                    space_time.forbid_edge(t, a, b)
+        task = self.tasks[agent]
+        fastest = plan_path(self.index, task, self.horizon, space_time)
+        if fastest is None or not others:
+            return fastest
+        ncells = self.index.ncells
+        avoidance: dict[int, int] = {}
+        for other in others:
+            for t, c in enumerate(other.cells):
+                key = t * ncells + c
+                avoidance[key] = avoidance.get(key, 0) + 1
+        if not any((t * ncells + c) in avoidance for t, c in enumerate(fastest.cells)):
+            return fastest
+        gentler = plan_path(self.index, task, self.horizon, space_time, avoidance=avoidance,
+                            cost_bound=fastest.cost)
+        return gentler or fastest
+
+    def _node(self, rules: tuple[_Rule, ...], paths: list[PathResult]) -> _Node:
+        count, first = count_conflicts([p.cells for p in paths])
+        return _Node(rules=rules, paths=paths, cost=sum(p.cost for p in paths), conflicts=count, first=first)
+
+
+def count_conflicts(cells: list[list[int]]) -> tuple[int, tuple[int, int, int, int, int] | None]:
+    """The number of vertex and swap conflicts among paths of equal length, and the earliest one.
+
+    The earliest is ``(i, j, t, a, b)``: a vertex conflict at cell a when a == b, else agent i moving a -> b
+    while j moves b -> a between t and t+1. The count is exact when it is zero (all CBS relies on).
+    """
+    count = 0
+    first = None
+    for t in range(len(cells[0]) if cells else 0):
+        here: dict[int, int] = {}
+        found = []
+        for i, path in enumerate(cells):
+            c = path[t]
+            if c in here:
+                found.append((here[c], i, t, c, c))
+            else:
+                here[c] = i
+        if t > 0:
+            for i, path in enumerate(cells):
+                a, b = path[t - 1], path[t]
+                j = here.get(a) if a != b else None
+                if j is not None and j > i and cells[j][t - 1] == b:
+                    found.insert(0, (i, j, t - 1, a, b))
+        count += len(found)
+        if first is None and found:
+            first = found[0]
+    return count, first
+
+
+def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:
+    """Prioritized planning: agents one by one, each avoiding the paths planned before it.
+
+    Tries the instance order, then seeded random orders; returns the best attempt (fewest agents left
+    without a path). An agent left without a path gets its shortest plan ignoring the others.
+    """
+    index = grid_index(instance.grid)
+    tasks = [Task.of(index, a) for a in instance.agents]
+    rng = random.Random(seed)
+    order = list(range(len(tasks)))
+    best: tuple[int, list[PathResult]] | None = None
+    for attempt in range(_PRIORITIZED_ORDERS):
+        if attempt:
+            rng.shuffle(order)
+        rules = SpaceTimeRules(index.ncells)
+        paths: list[PathResult | None] = [None] * len(tasks)
+        for i in order:
+            paths[i] = plan_path(index, tasks[i], instance.horizon, rules)
+            if paths[i] is not None:
+                rules.reserve_path(paths[i].cells)
+        failed = sum(p is None for p in paths)
+        if best is None or failed < best[0]:
+            filled = [p or plan_path(index, tasks[i], instance.horizon) for i, p in enumerate(paths)]
+            best = (failed, filled)
+        if failed == 0:
+            break
+    return best[1]
+
+
+def _plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]]:
+    return {agent.id: list(path.actions) for agent, path in zip(instance.agents, paths)}
+
+
+def _outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
+             method: str, started: float, expanded: int, message: str, solved: bool | None = None) -> RepairOutcome:
+    after = simulate(instance, final)
+    if solved is None:
+        solved = after.conflict_free if method == "none" else after.success
+    report = RepairReport(
+        method=method,
+        solved=solved,
+        changed_agents=[aid for aid in instance.agent_ids if final[aid] != given[aid]],
+        sum_of_costs_before=cost_before,
+        sum_of_costs_after=after.sum_of_costs,
+        nodes_expanded=expanded,
+        seconds=time.perf_counter() - started,
+        message=message,
+    )
+    return RepairOutcome(plans=final, report=report)
