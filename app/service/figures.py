@@ -29,7 +29,7 @@ _ACTION_COLORS = ("#4c78a8", "#72b7b2", "#54a24b", "#b5d99c", "#f58518", "#e4575
 _ACTION_SHORT = {"move-N": "N", "move-S": "S", "move-E": "E", "move-W": "W", "pick-up": "P",
                  "put-down": "D", "wait": "·"}
 _COLLISION = "#d00000"
-_HEAT = "Viridis"
+_HEAT = "YlGnBu"
 _FONT = {"family": "system-ui, -apple-system, Segoe UI, Roboto, sans-serif", "size": 12}
 
 
@@ -101,8 +101,8 @@ def grid_figure(record: dict[str, Any], instance: dict[str, Any] | None,
     timestep are animation frames named ``"0" .. "T"``. Trace order: obstacles, then per agent its path,
     start, pickups and goal, then all collisions (faint), then the animated positions and collisions at t.
     """
-    if instance is None:
-        raise FigureError("the grid needs the instance")
+    if instance is None or not record.get("positions"):
+        raise FigureError("the grid needs the instance: paste the plan with its instance to see paths and collisions")
     ids = _agent_ids(record)
     colors = agent_colors(ids)
     agents = {a["id"]: a for a in instance["agents"]}
@@ -236,7 +236,7 @@ def _badge(record: dict[str, Any], repair: dict[str, Any] | None) -> dict[str, A
 def _time_slider(steps: int) -> dict[str, Any]:
     every = max(1, steps // 30)  # label at most ~30 ticks
     return {
-        "active": 0, "x": 0.08, "len": 0.92, "y": -0.06, "yanchor": "top", "pad": {"t": 30},
+        "active": 0, "x": 0.2, "len": 0.8, "y": -0.06, "yanchor": "top", "pad": {"t": 30},
         "currentvalue": {"prefix": "t = ", "font": {"size": 13}},
         "steps": [{"method": "animate", "label": str(t) if t % every == 0 else "",
                    "args": [[str(t)], {"mode": "immediate", "frame": {"duration": 0, "redraw": False},
@@ -362,7 +362,7 @@ def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
         "yaxis": {"title": "action", "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
         "zaxis": {"title": "agent", "tickvals": list(range(n)), "ticktext": ids},
         "aspectmode": "manual", "aspectratio": {"x": 2, "y": 1, "z": 0.8},
-        "camera": {"eye": {"x": 1.6, "y": -1.6, "z": 1.0}}})
+        "camera": {"eye": {"x": 1.9, "y": -2.0, "z": 1.2}}})
     return fig
 
 
@@ -457,7 +457,7 @@ def rank_curve_figure(record: dict[str, Any]) -> go.Figure:
                                line={"color": "#1f4e79", "width": 2}, marker={"size": 8}))
     if rank is not None and rank in ranks:
         fig.add_trace(go.Scatter(x=[rank], y=[errors[ranks.index(rank)]], mode="markers+text", name=f"R* = {rank}",
-                                 text=[f"R* = {rank}"], textposition="top right",
+                                 text=[f"R* = {rank}"], textposition="bottom right",
                                  marker={"symbol": "star", "size": 18, "color": "#ff9f1c",
                                          "line": {"color": "#333", "width": 1}}))
     fig.add_hline(y=eps, line={"color": _COLLISION, "dash": "dash"}, annotation_text=f"ε = {eps:g}",
@@ -505,8 +505,8 @@ def tucker_core_figure(record: dict[str, Any]) -> go.Figure:
     """The Tucker core G (roles x phases x types), one slice G[:, :, s] per action type."""
     tucker = _tucker(record)
     core = np.asarray(tucker["core"], dtype=float)
-    types = tucker.get("action_types") or [[] for _ in range(core.shape[2])]
-    titles = [f"type {s + 1}: {', '.join(types[s]) or '—'}" for s in range(core.shape[2])]
+    types = {t["type"]: t["actions"] for t in tucker.get("action_types", [])}
+    titles = [f"type {s + 1}: {', '.join(types.get(s, [])) or '—'}" for s in range(core.shape[2])]
     fig = make_subplots(rows=1, cols=core.shape[2], subplot_titles=titles, horizontal_spacing=0.08)
     bound = float(max(np.abs(core).max(), 1e-9))
     for s in range(core.shape[2]):
@@ -561,6 +561,24 @@ def build_figure(name: str, record: dict[str, Any], instance: dict[str, Any] | N
 def figure_json(fig: go.Figure) -> dict[str, Any]:
     """Plain JSON (``data``, ``layout``, ``frames``) for Plotly.js."""
     return json.loads(fig.to_json())
+
+
+def record_from_analysis(analysis: dict[str, Any], index: int = 1) -> dict[str, Any]:
+    """An iteration-record-shaped dict for a joint plan analysed on its own (the analyze page, final plans)."""
+    conflicts = analysis.get("conflicts") or []
+    return {
+        "index": index,
+        "plans": dict(zip(analysis["agent_ids"], analysis["actions"])),
+        "positions": analysis.get("positions"),
+        "conflicts": conflicts,
+        "n_conflicts": len(conflicts),
+        "n_vertex": analysis.get("vertex_conflicts") or 0,
+        "n_swap": analysis.get("swap_conflicts") or 0,
+        "n_residual": len(analysis.get("residual_conflicts", [])),
+        "analysis": analysis,
+        "constraints": [],
+        "planner_calls": [],
+    }
 
 
 def all_figures(record: dict[str, Any], instance: dict[str, Any] | None = None,

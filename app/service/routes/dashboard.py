@@ -1,0 +1,165 @@
+"""The dashboard: its pages and static files (public), and the figures API (behind the API key when one is set).
+
+Plotly.js is served from the installed ``plotly`` package, so the dashboard works offline.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Annotated, Any
+
+import plotly
+from fastapi import APIRouter, Body, Query
+from fastapi import Path as PathParam
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
+
+from .. import figures
+from ..deps import JobDep, ServicesDep
+from ..errors import ApiError, ErrorResponse, not_found
+from ..schemas import ANALYZE_EXAMPLES, AnalyzeRequest
+
+STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
+PLOTLY_JS = Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
+_CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
+_NO_CACHE = {"Cache-Control": "no-cache"}
+
+router = APIRouter(tags=["dashboard"])
+
+
+# ---------------------------------------------------------------- pages and static files
+
+
+def _page(name: str) -> FileResponse:
+    return FileResponse(STATIC_DIR / name, media_type="text/html", headers=_NO_CACHE)
+
+
+@router.get("/", include_in_schema=False)
+async def jobs_page() -> FileResponse:
+    return _page("index.html")
+
+
+@router.get("/dashboard/jobs/{job_id}", include_in_schema=False)
+async def run_page(job_id: str) -> FileResponse:
+    return _page("run.html")
+
+
+@router.get("/dashboard/analyze", include_in_schema=False)
+async def analyze_page() -> FileResponse:
+    return _page("analyze.html")
+
+
+@router.get("/static/vendor/plotly.min.js", include_in_schema=False)
+async def plotly_js() -> FileResponse:
+    return FileResponse(PLOTLY_JS, media_type="text/javascript", headers=_CACHE_VENDOR)
+
+
+@router.get("/static/{path:path}", include_in_schema=False)
+async def static_file(path: str) -> FileResponse:
+    target = (STATIC_DIR / path).resolve()
+    if not target.is_relative_to(STATIC_DIR) or not target.is_file():
+        raise not_found(["path", "path"], f"no static file '{path}'")
+    return FileResponse(target, headers=_NO_CACHE)
+
+
+# ---------------------------------------------------------------- figures of a job
+
+NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such job, figure or iteration (named in loc)"}}
+
+
+class FigureIndex(BaseModel):
+    names: list[str]
+    agent_colors: dict[str, str]
+    iterations: list[int]
+    final: bool = Field(description="whether iteration=final (the final plans, after repair) is available")
+
+
+@router.get("/jobs/{job_id}/figures", response_model=FigureIndex, responses=NOT_FOUND, tags=["figures"],
+            summary="The figure names of a job, its iterations and its agents' colours")
+async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
+    rows = await services.db(services.repository.list_iterations, job.id)
+    ids = [a["id"] for a in job.instance["agents"]]
+    return FigureIndex(names=list(figures.FIGURE_NAMES), agent_colors=figures.agent_colors(ids),
+                       iterations=[row.number for row in rows], final=job.final_plans is not None)
+
+
+@router.get("/jobs/{job_id}/figures/{name}", responses=NOT_FOUND, tags=["figures"],
+            summary="One Plotly figure (data, layout, frames) of one iteration of a job")
+async def job_figure(
+    services: ServicesDep,
+    job: JobDep,
+    name: Annotated[str, PathParam(description="one of the names GET /jobs/{job_id}/figures lists")],
+    iteration: Annotated[str | None, Query(description="iteration number from 1, or 'final'; default the last",
+                                           max_length=12, examples=["1", "final"])] = None,
+) -> dict[str, Any]:
+    """Plotly figure JSON built from the stored iteration; draw it with `Plotly.newPlot(div, figure)`.
+    The grid figure carries animation frames named "0".."T" (one per timestep)."""
+    if name not in figures.FIGURES:
+        raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
+    records = [r.model_dump(mode="json") for r in await services.db(services.repository.iteration_records, job.id)]
+    repair = None
+    if iteration == "final":
+        if job.final_plans is None:
+            raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
+        analysis = await services.analysis.analyze(job.final_plans, job.instance, _params(job.config))
+        record = figures.record_from_analysis(analysis, index=len(records) + 1)
+        repair = job.repair
+    else:
+        record = _pick_iteration(records, iteration, job.id)
+    return await asyncio.to_thread(_build, name, record, job.instance, records, repair)
+
+
+def _pick_iteration(records: list[dict[str, Any]], iteration: str | None, job_id: str) -> dict[str, Any]:
+    if not records:
+        raise not_found(["query", "iteration"], f"job {job_id} has no iterations yet")
+    if iteration is None:
+        return records[-1]
+    if not iteration.isdigit():
+        raise ApiError(422, ["query", "iteration"], f"'{iteration}' is not an iteration number (1, 2, ...) or 'final'",
+                       "value_error")
+    by_index = {r["index"]: r for r in records}
+    if int(iteration) not in by_index:
+        raise not_found(["query", "iteration"], f"iteration {iteration} is out of range: job {job_id} has "
+                                                f"iterations {min(by_index)} to {max(by_index)}")
+    return by_index[int(iteration)]
+
+
+def _params(config: dict[str, Any]) -> dict[str, Any]:
+    """The analysis parameters a solve used."""
+    params = {key: config[key] for key in ("gamma", "epsilon", "tau", "seed") if key in config}
+    if config.get("tucker_ranks"):
+        params["tucker_ranks"] = tuple(config["tucker_ranks"])
+    return params
+
+
+def _build(name: str, record: dict[str, Any], instance: dict[str, Any] | None, iterations: list[dict[str, Any]],
+           repair: dict[str, Any] | None) -> dict[str, Any]:
+    try:
+        return figures.figure_json(figures.build_figure(name, record, instance, iterations, repair))
+    except figures.FigureError as exc:
+        raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
+
+
+# ---------------------------------------------------------------- figures of a pasted plan
+
+
+class AnalyzeFiguresResponse(BaseModel):
+    analysis: dict[str, Any] = Field(description="the Analysis JSON, as POST /analyze returns it")
+    conflicts: list[dict[str, Any]] | None = Field(description="exact conflicts; null without the instance")
+    agent_colors: dict[str, str]
+    figures: dict[str, dict[str, Any]] = Field(description="Plotly figure JSON by name, or {'error': why}")
+
+
+@router.post("/figures/analyze", response_model=AnalyzeFiguresResponse, tags=["figures"],
+             summary="Analyse a joint plan and return its scores with every figure")
+async def analyze_figures(
+    services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)]
+) -> AnalyzeFiguresResponse:
+    """The body of POST /analyze; the answer adds the figures the analyze page draws."""
+    analysis = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
+    record = figures.record_from_analysis(analysis)
+    built = await asyncio.to_thread(figures.all_figures, record, body.instance)
+    built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
+    return AnalyzeFiguresResponse(analysis=analysis, conflicts=analysis.get("conflicts"),
+                                  agent_colors=figures.agent_colors(analysis["agent_ids"]), figures=built)

@@ -1,0 +1,113 @@
+// The figure panels shared by the run page and the analyze page.
+"use strict";
+
+const PANELS = [
+  { name: "grid", title: "Grid", wide: true,
+    caption: "Paths in each agent's colour; circles are starts, diamonds pickups, crosses goals, dark cells obstacles. " +
+             "Red squares are exact collisions (the simulator's ground truth): faint for all timesteps, bold at the " +
+             "selected t. Move the slider or press Play." },
+  { name: "convergence", title: "Convergence", wide: true,
+    caption: "Exact conflicts (what convergence means), the residual detector's count and CC per iteration." },
+  { name: "plan_matrix", title: "Joint plan matrix Π", wide: true,
+    caption: "One row per agent, one column per timestep: the action taken (N S E W move, P pick-up, D put-down, · wait)." },
+  { name: "tensor_slices", title: "Soft tensor slices T[i, :, :]", wide: true,
+    caption: "γ on the chosen action, (1 − γ)/(K − 1) on the others, per agent." },
+  { name: "tensor_3d", title: "Joint plan tensor (3D)",
+    caption: "The whole tensor as stacked agent slabs; drag to rotate." },
+  { name: "rank_curve", title: "CP rank curve",
+    caption: "Relative error of the rank-R CP fit at the ranks the search evaluated; R* is the smallest rank within ε." },
+  { name: "residual", title: "Residual ρ(i, t)",
+    caption: "Norm of the CP residual per agent and timestep." },
+  { name: "conflict_scores", title: "Conflict score map CS",
+    caption: "The paper's residual detector: crosses mark CS > τ, red circles the exact conflicts. The action tensor " +
+             "holds no positions, so CS is not a collision test." },
+  { name: "tucker_factors", title: "Tucker factors U, V, W", wide: true,
+    caption: "Agent roles, time phases and action types of the HOSVD." },
+  { name: "tucker_core", title: "Tucker core", wide: true,
+    caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
+];
+
+const PLOT_CONFIG = { responsive: true, displaylogo: false, modeBarButtonsToRemove: ["lasso2d", "select2d"] };
+
+function buildPanels(container) {
+  container.replaceChildren();
+  for (const panel of PANELS) {
+    const plot = el("div", { class: "plot", id: `fig-${panel.name}`, "data-figure": panel.name });
+    plot.append(el("div", { class: "state", text: "Loading…" }));
+    container.append(el("section", { class: `card panel${panel.wide ? " wide" : ""}`, id: `panel-${panel.name}`,
+                                     "aria-label": panel.title },
+      el("h2", { text: panel.title }), plot, el("p", { class: "caption", text: panel.caption })));
+  }
+}
+
+function showPanelState(name, text, isError = false) {
+  const plot = document.getElementById(`fig-${name}`);
+  if (!plot) return;
+  if (window.Plotly) Plotly.purge(plot);
+  plot.replaceChildren(el("div", { class: `state${isError ? " error" : ""}`, text }));
+  plot.dataset.drawn = "false";
+}
+
+async function drawFigure(name, figure) {
+  const plot = document.getElementById(`fig-${name}`);
+  if (!plot) return;
+  if (!figure || figure.error) {
+    showPanelState(name, figure ? figure.error : "No data.");
+    return;
+  }
+  plot.replaceChildren();
+  // The panel's heading names the figure: drop the figure's own title and the room kept for it.
+  const layout = { ...figure.layout, title: { text: "" } };
+  layout.margin = { ...(layout.margin || {}), t: Math.max(24, ((layout.margin || {}).t || 60) - 40) };
+  await Plotly.react(plot, { data: figure.data, layout, config: PLOT_CONFIG });
+  if (figure.frames && figure.frames.length) await Plotly.addFrames(plot, figure.frames);
+  plot.dataset.drawn = "true";
+}
+
+// Constraints each agent got this iteration, grouped by agent in the instance's colours.
+function renderConstraints(container, record, colors) {
+  container.replaceChildren();
+  const constraints = (record && record.constraints) || [];
+  if (!constraints.length) {
+    container.append(el("p", { class: "state", text: "No constraints were given in this iteration." }));
+    return;
+  }
+  const table = el("table", {}, el("thead", {}, el("tr", {},
+    el("th", { text: "Agent" }), el("th", { text: "Kind" }), el("th", { class: "num", text: "t" }),
+    el("th", { text: "Text given to the planner" }))));
+  const body = el("tbody");
+  for (const c of constraints) {
+    body.append(el("tr", {},
+      el("td", {}, el("span", { class: "swatch", style: `background:${colors[c.agent] || "#888"}` }), c.agent),
+      el("td", { text: c.kind }), el("td", { class: "num", text: c.t }), el("td", { text: c.text || "" })));
+  }
+  table.append(body);
+  container.append(table);
+}
+
+// Each planner call: prompt and answer, latency, fallback.
+function renderPlannerCalls(container, record, colors) {
+  container.replaceChildren();
+  const calls = (record && record.planner_calls) || [];
+  if (!calls.length) {
+    container.append(el("p", { class: "state", text: "No planner calls were recorded for this iteration." }));
+    return;
+  }
+  for (const call of calls) {
+    const flags = [call.planner, `${fmt(call.latency_ms, 1)} ms`];
+    if (call.retries) flags.push(`${call.retries} retries`);
+    if (call.fallback) flags.push(`fallback: ${call.fallback}`);
+    if (call.error) flags.push(`error: ${call.error}`);
+    if (call.valid === false) flags.push("invalid answer");
+    const details = el("details", {},
+      el("summary", {}, el("span", { class: "swatch", style: `background:${colors[call.agent_id] || "#888"}` }),
+         el("b", { text: call.agent_id }), ` — ${flags.join(" · ")}`),
+      el("h3", { text: "Prompt" }), el("pre", { text: call.prompt || "(the built-in planner takes no prompt)" }),
+      el("h3", { text: "Answer" }), el("pre", { text: call.response || "(none)" }));
+    container.append(details);
+  }
+}
+
+function statCard(label, value, id) {
+  return el("div", { class: "stat", id }, el("div", { class: "v", text: value }), el("div", { class: "k", text: label }));
+}

@@ -1,0 +1,159 @@
+// The run page: one job, its iterations and every panel of the selected one, live while the job runs.
+"use strict";
+
+const jobId = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop());
+const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
+const POLL_MS = 2000;
+
+const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, drawnKey: null };
+
+function renderJob(job) {
+  document.title = `Run ${job.id} · Tensor-Coord`;
+  document.getElementById("job-id").textContent = job.id;
+  const pill = document.getElementById("job-status");
+  pill.textContent = job.status;
+  pill.className = `pill ${job.status}`;
+  const c = job.config || {};
+  const source = job.source && job.source.kind === "preset" ? `preset ${job.source.preset}, seed ${job.source.seed}`
+                                                            : `instance ${job.instance_name}`;
+  document.getElementById("job-config").textContent =
+    `${source} · ${job.n_agents} agents · planner ${c.planner} · method ${c.method} · up to ${c.max_iterations} ` +
+    `iterations · detector ${c.detector} · repair ${c.repair} · γ ${c.gamma} · ε ${c.epsilon} · τ ${c.tau}`;
+  const box = document.getElementById("job-summary");
+  const s = job.summary;
+  if (!s) {
+    const p = job.progress || {};
+    box.replaceChildren(statCard("status", job.status), statCard("iteration", `${p.iteration || 0} / ${p.max_iterations || "?"}`));
+  } else {
+    box.replaceChildren(
+      el("div", { class: "stat", id: "badge" }, el("div", { class: "v" },
+        el("span", { class: `pill ${s.converged ? "converged" : "not-converged"}`,
+                     text: s.converged ? "CONVERGED" : "NOT CONVERGED" })),
+        el("div", { class: "k", text: s.converged ? "zero exact conflicts by the loop" : "the loop left conflicts" })),
+      statCard("final conflicts", s.conflicts), statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank)),
+      statCard("iterations", s.iterations), statCard("best iteration", s.best_iteration),
+      statCard("repaired", s.repaired ? "yes" : "no"), statCard("task success", s.success ? "yes" : "no"),
+      statCard("sum of costs", s.sum_of_costs), statCard("makespan", s.makespan));
+  }
+  const errorBox = document.getElementById("job-error");
+  errorBox.textContent = job.error ? `This run failed: ${job.error}` : "";
+  renderRepair(job.repair);
+}
+
+function renderRepair(repair) {
+  const box = document.getElementById("job-repair");
+  if (!repair || repair.method === "none") { box.replaceChildren(); return; }
+  const changed = (repair.changed_agents || []).length ? repair.changed_agents.join(", ") : "no agent";
+  box.replaceChildren(el("p", { class: "hint", id: "repair-text" },
+    `Repair (${repair.method}): ${repair.solved ? "solved" : "not solved"}; changed ${changed}; sum of costs ` +
+    `${repair.sum_of_costs_before} → ${repair.sum_of_costs_after}. ${repair.message || ""}`));
+}
+
+function renderSelector() {
+  const select = document.getElementById("iteration");
+  const options = state.iterations.map((it) => el("option", { value: String(it.index),
+    text: `${it.index}: ${it.n_conflicts} conflict${it.n_conflicts === 1 ? "" : "s"}, CC ${fixed(it.cc)}` }));
+  if (state.job && state.job.repaired && state.job.final_plans) {
+    options.push(el("option", { value: "final", text: "final plans (after repair)" }));
+  }
+  select.replaceChildren(...options);
+  select.disabled = !options.length;
+  if (state.selected !== null) select.value = String(state.selected);
+}
+
+function showEmpty(text) {
+  const empty = document.getElementById("empty");
+  empty.hidden = !text;
+  empty.textContent = text || "";
+  document.getElementById("panels").hidden = Boolean(text);
+}
+
+async function selectIteration(value) {
+  state.selected = value;
+  const ticket = ++state.drawing;
+  document.getElementById("iteration").value = String(value);
+  showEmpty("");
+  PANELS.forEach((p) => showPanelState(p.name, "Loading…"));
+  const query = `iteration=${encodeURIComponent(value)}`;
+  const recordPromise = value === "final" ? Promise.resolve(null) : api(`/jobs/${jobId}/iterations/${value}`);
+  const draws = PANELS.map(async (p) => {
+    try {
+      const figure = await api(`/jobs/${jobId}/figures/${p.name}?${query}`);
+      if (ticket === state.drawing) await drawFigure(p.name, figure);
+    } catch (err) {
+      if (ticket !== state.drawing) return;
+      if (err.status === 422) showPanelState(p.name, err.message);  // this figure does not apply to this run
+      else showPanelState(p.name, `Could not load this figure: ${err.message}`, true);
+    }
+  });
+  try {
+    const record = await recordPromise;
+    if (ticket !== state.drawing) return;
+    renderConstraints(document.getElementById("constraints"), record, state.colors);
+    renderPlannerCalls(document.getElementById("planner-calls"), record, state.colors);
+    document.getElementById("iteration-info").textContent = record
+      ? `${record.n_conflicts} exact (${record.n_vertex} vertex, ${record.n_swap} swap), ${record.n_residual} residual detections`
+      : "the final joint plan, as repaired";
+  } catch (err) {
+    document.getElementById("constraints").replaceChildren(el("div", { class: "state error", text: err.message }));
+    document.getElementById("planner-calls").replaceChildren();
+  }
+  await Promise.all(draws);
+}
+
+async function refresh() {
+  const [job, iterations, index] = await Promise.all([
+    api(`/jobs/${jobId}`), api(`/jobs/${jobId}/iterations`), api(`/jobs/${jobId}/figures`)]);
+  state.job = job;
+  state.iterations = iterations.data || [];
+  state.colors = index.agent_colors || {};
+  renderJob(job);
+  const latest = state.iterations.length ? state.iterations[state.iterations.length - 1].index : null;
+  if (!state.pinned || state.selected === null) state.selected = latest;
+  renderSelector();
+  if (latest === null) {
+    showEmpty(FINISHED.has(job.status) ? "This run recorded no iterations." : "Waiting for the first iteration…");
+    return;
+  }
+  const key = `${state.selected}:${state.iterations.length}:${job.status}`;
+  if (key !== state.drawnKey) {
+    state.drawnKey = key;
+    await selectIteration(state.selected);
+  }
+}
+
+function setLive(text) { document.getElementById("live").textContent = text; }
+
+// While the job runs: follow its server-sent events; fall back to polling if the stream breaks.
+async function follow() {
+  while (state.job && !FINISHED.has(state.job.status)) {
+    setLive("● live");
+    try {
+      await streamEvents(`/jobs/${jobId}/events`, () => refresh().catch(() => {})).done;
+    } catch (err) {
+      setLive("● live (polling)");
+      await new Promise((resolve) => setTimeout(resolve, POLL_MS));
+    }
+    await refresh();
+  }
+  setLive("");
+}
+
+document.addEventListener("DOMContentLoaded", async () => {
+  buildPanels(document.getElementById("panels"));
+  document.getElementById("iteration").addEventListener("change", (event) => {
+    state.pinned = true;
+    state.drawnKey = `${event.target.value}:${state.iterations.length}:${state.job.status}`;
+    selectIteration(event.target.value);
+  });
+  try {
+    await refresh();
+  } catch (err) {
+    document.getElementById("job-error").textContent =
+      err.status === 404 ? `There is no run ${jobId}.` : `Could not load this run: ${err.message}`;
+    document.getElementById("job-summary").replaceChildren();
+    document.getElementById("panels").hidden = true;
+    return;
+  }
+  follow();
+});
