@@ -50,10 +50,13 @@ class _Server(ThreadingHTTPServer):
 
 
 class OpenAIServer:
-    """Start with ``start()`` (or ``with``); ``base_url`` ends in ``/v1``. An empty queue answers HTTP 500."""
+    """Start with ``start()`` (or ``with``); ``base_url`` ends in ``/v1``. An empty queue answers HTTP 500.
+
+    ``responder``, when set (a callable from the request JSON to a reply), is used instead of the queue.
+    """
 
     def __init__(self, script: Script = (), *, delay: float = 0.0, port: int = 0):
-        self._pick = script if callable(script) else None
+        self.responder = script if callable(script) else None
         self._queue: deque = deque(() if callable(script) else script)
         self.delay = delay
         self.requests: list[dict[str, Any]] = []
@@ -92,8 +95,8 @@ class OpenAIServer:
         with self._lock:
             self.requests.append(request)
             self.headers.append(headers)
-            if self._pick is not None:
-                reply = self._pick(request)
+            if self.responder is not None:
+                reply = self.responder(request)
             elif self._queue:
                 reply = self._queue.popleft()
             else:
