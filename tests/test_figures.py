@@ -1,0 +1,286 @@
+"""The dashboard's figures (structure and data, from real analyses and runs) and the figures API."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from app.core.analysis import analyze
+from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.instances import preset
+from app.core.simulate import simulate
+from app.service import figures
+from app.service.figures import FIGURE_NAMES, FigureError, agent_color, agent_colors, build_figure, figure_json
+
+from conftest import wait_for_job
+
+# r0 and r2 meet head-on in row y=2 (a swap), r1 crosses that row (a vertex conflict).
+INSTANCE = {
+    "name": "crossing",
+    "grid": {"width": 5, "height": 5, "obstacles": [[1, 1], [3, 3]]},
+    "horizon": 6,
+    "agents": [
+        {"id": "r0", "start": [0, 2], "goal": [4, 2]},
+        {"id": "r1", "start": [2, 0], "goal": [2, 4]},
+        {"id": "r2", "start": [3, 2], "pickups": [[4, 0]], "goal": [0, 2]},
+    ],
+}
+PLANS = {
+    "r0": ["move-E", "move-E", "move-E", "move-E", "wait", "wait"],
+    "r1": ["move-N", "move-N", "move-N", "move-N", "wait", "wait"],
+    "r2": ["move-W", "move-W", "move-W", "move-W", "wait", "wait"],
+}
+
+
+@pytest.fixture(scope="module")
+def analysis() -> dict:
+    return analyze(PLANS, INSTANCE).model_dump(mode="json")
+
+
+@pytest.fixture(scope="module")
+def record(analysis) -> dict:
+    return figures.record_from_analysis(analysis)
+
+
+def trace(fig: dict, name: str) -> dict:
+    return next(t for t in fig["data"] if t.get("name") == name)
+
+
+def test_the_example_has_conflicts(record):
+    kinds = {c["kind"] for c in record["conflicts"]}
+    assert kinds == {"vertex", "swap"}
+
+
+def test_every_figure_builds_with_data(record):
+    for name in FIGURE_NAMES:
+        fig = figure_json(build_figure(name, record, INSTANCE, [record]))
+        assert fig["data"], name
+        assert "bdata" not in json.dumps(fig), f"{name} must hold plain lists"
+
+
+def test_palette_is_stable_and_distinct():
+    colors = [agent_color(i) for i in range(60)]
+    assert colors == [agent_color(i) for i in range(60)]
+    assert len(set(colors)) == 60
+    assert agent_colors(["a", "b"]) == {"a": colors[0], "b": colors[1]}
+
+
+def test_grid_frames_follow_the_simulator(record):
+    fig = figure_json(build_figure("grid", record, INSTANCE))
+    sim = simulate(preset_free_instance(), PLANS)
+    positions = sim.positions  # (N, T+1, 2)
+    assert [f["name"] for f in fig["frames"]] == [str(t) for t in range(INSTANCE["horizon"] + 1)]
+    assert len(fig["layout"]["sliders"][0]["steps"]) == INSTANCE["horizon"] + 1
+    assert fig["layout"]["updatemenus"][0]["buttons"][0]["label"].endswith("Play")
+    for frame in fig["frames"]:
+        t = int(frame["name"])
+        agents, collisions = frame["data"]
+        assert agents["x"] == positions[:, t, 0].tolist() and agents["y"] == positions[:, t, 1].tolist()
+        expected = [c for c in record["conflicts"] if c["t"] == t or (c["kind"] == "swap" and c["t"] + 1 == t)]
+        assert len(collisions["x"]) == len(expected)
+    assert fig["frames"][0]["traces"] == [len(fig["data"]) - 2, len(fig["data"]) - 1]
+
+
+def preset_free_instance():
+    from app.core.domain import parse_instance
+
+    return parse_instance(INSTANCE)
+
+
+def test_grid_draws_obstacles_paths_and_marks(record):
+    fig = figure_json(build_figure("grid", record, INSTANCE))
+    obstacles = trace(fig, "obstacles")["z"]
+    assert [(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v] == [(1, 1), (3, 3)]
+    for i, aid in enumerate(["r0", "r1", "r2"]):
+        assert trace(fig, aid)["line"]["color"] == agent_color(i)
+    assert trace(fig, "r2 pickups")["x"] == [4]
+    assert len(trace(fig, "collisions (all t)")["x"]) == len(record["conflicts"])
+    badge = fig["layout"]["annotations"][0]["text"]
+    assert "NOT CONVERGED" in badge and f"{record['n_conflicts']} conflict" in badge
+
+
+def test_grid_badge_says_converged_and_what_repair_changed(record):
+    clean = dict(record, n_conflicts=0, n_vertex=0, n_swap=0, conflicts=[])
+    repair = {"method": "cbs", "changed_agents": ["r1"], "sum_of_costs_before": 12, "sum_of_costs_after": 13}
+    badge = figure_json(build_figure("grid", clean, INSTANCE, repair=repair))["layout"]["annotations"][0]["text"]
+    assert "CONVERGED · 0 conflicts" in badge and "r1" in badge and "12 → 13" in badge
+
+
+def test_grid_needs_the_instance(record):
+    with pytest.raises(FigureError, match="instance"):
+        build_figure("grid", record, None)
+
+
+def test_unknown_figure_is_a_key_error(record):
+    with pytest.raises(KeyError):
+        build_figure("pie", record, INSTANCE)
+
+
+def test_plan_matrix_holds_the_actions(record):
+    heat = figure_json(build_figure("plan_matrix", record))["data"][0]
+    assert heat["z"] == [[ACTION_INDEX[a] for a in PLANS[aid]] for aid in PLANS]
+    assert heat["customdata"][0][0] == "move-E"
+    assert heat["colorbar"]["ticktext"] == list(ACTIONS)
+
+
+def test_tensor_slices_are_the_soft_tensor(record, analysis):
+    fig = figure_json(build_figure("tensor_slices", record))
+    gamma = analysis["params"]["gamma"]
+    other = round((1 - gamma) / (len(ACTIONS) - 1), 4)
+    assert len(fig["data"]) == 3
+    z = np.array(fig["data"][0]["z"])  # actions x timesteps for r0
+    assert z.shape == (len(ACTIONS), INSTANCE["horizon"])
+    assert z[ACTION_INDEX["move-E"], 0] == pytest.approx(gamma) and z[ACTION_INDEX["wait"], 0] == pytest.approx(other)
+
+
+def test_tensor_3d_has_one_slab_per_agent(record):
+    fig = figure_json(build_figure("tensor_3d", record))
+    surfaces = [t for t in fig["data"] if t["type"] == "surface"]
+    assert [s["z"][0][0] for s in surfaces] == [0, 1, 2]
+    outlines = [t for t in fig["data"] if t["type"] == "scatter3d"]
+    assert [o["line"]["color"] for o in outlines] == [agent_color(i) for i in range(3)]
+
+
+def test_residual_is_rho(record, analysis):
+    z = figure_json(build_figure("residual", record))["data"][0]["z"]
+    assert np.allclose(z, analysis["rho"], atol=1e-5)
+
+
+def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
+    fig = figure_json(build_figure("conflict_scores", record))
+    heat = fig["data"][0]
+    assert heat["y"] == ["r0–r1", "r0–r2", "r1–r2"]
+    for row, pair in zip(heat["z"], analysis["conflict_scores"]):
+        assert np.allclose(row, pair["scores"], atol=1e-5)
+    tau = analysis["params"]["tau"]
+    over = fig["data"][1]
+    assert len(over["x"]) == int((np.array(heat["z"]) > tau).sum()) == len(analysis["residual_conflicts"])
+    assert f"τ = {tau:g}" in heat["colorbar"]["ticktext"]
+    assert len(fig["data"][2]["x"]) == len(record["conflicts"])
+
+
+def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
+    fig = figure_json(build_figure("rank_curve", record))
+    curve = fig["data"][0]
+    assert curve["x"] == [p["rank"] for p in analysis["rank_curve"]]
+    star = fig["data"][1]
+    assert star["x"] == [analysis["cp_rank"]] and star["marker"]["symbol"] == "star"
+    lines = fig["layout"]["shapes"]
+    assert any(s["y0"] == analysis["params"]["epsilon"] == s["y1"] for s in lines)
+
+
+def test_tucker_figures_hold_the_factors_and_core(record, analysis):
+    factors = figure_json(build_figure("tucker_factors", record))["data"]
+    for heat, key in zip(factors, ("U", "V", "W")):
+        assert np.allclose(heat["z"], analysis["tucker"][key], atol=1e-4)
+    core = figure_json(build_figure("tucker_core", record))["data"]
+    assert len(core) == analysis["tucker"]["ranks"][2]
+    assert np.allclose(core[0]["z"], np.array(analysis["tucker"]["core"])[:, :, 0], atol=1e-4)
+
+
+def test_convergence_plots_every_iteration(record):
+    iterations = [dict(record, index=1, n_conflicts=4, n_residual=1), dict(record, index=2, n_conflicts=0)]
+    fig = figure_json(build_figure("convergence", iterations[1], INSTANCE, iterations))
+    assert trace(fig, "exact conflicts")["y"] == [4, 0]
+    assert trace(fig, "CC")["x"] == [1, 2]
+
+
+def test_a_preset_of_many_agents_keeps_figures_bounded():
+    instance = preset("very-hard", 1)
+    rng = np.random.default_rng(0)
+    plans = {a.id: [ACTIONS[k] for k in rng.integers(0, 7, instance.horizon)] for a in instance.agents}
+    record = figures.record_from_analysis(analyze(plans, instance).model_dump(mode="json"))
+    out = figures.all_figures(record, instance.to_json())
+    assert all("error" not in fig for fig in out.values())
+
+
+def test_plans_without_an_instance_have_every_figure_but_the_grid():
+    record = figures.record_from_analysis(analyze([["move-E", "wait"], ["move-W", "move-N"]]).model_dump(mode="json"))
+    out = figures.all_figures(record, None)
+    assert "instance" in out["grid"]["error"]
+    assert all("data" in fig for name, fig in out.items() if name != "grid")
+
+
+# ---------------------------------------------------------------- the figures API and the pages
+
+
+async def solved_job(client, **config) -> dict:
+    response = await client.post("/solve", json={"preset": "medium", "seed": 2, "config": {"max_iterations": 3, **config}})
+    assert response.status_code == 202, response.text
+    return await wait_for_job(client, response.json()["job_id"])
+
+
+async def test_job_figures_are_the_builders_output(client):
+    job = await solved_job(client, noise=0.5)
+    index = (await client.get(f"/jobs/{job['id']}/figures")).json()
+    assert index["names"] == list(FIGURE_NAMES)
+    assert index["agent_colors"] == agent_colors([a["id"] for a in job["instance"]["agents"]])
+    assert index["iterations"] == list(range(1, job["summary"]["iterations"] + 1))
+    record = (await client.get(f"/jobs/{job['id']}/iterations/1")).json()
+    for name in FIGURE_NAMES:
+        response = await client.get(f"/jobs/{job['id']}/figures/{name}", params={"iteration": 1})
+        assert response.status_code == 200, (name, response.text)
+        assert response.json()["data"], name
+    grid = (await client.get(f"/jobs/{job['id']}/figures/grid", params={"iteration": 1})).json()
+    assert grid["frames"][-1]["data"][0]["x"] == [p[-1][0] for p in record["positions"]]
+
+
+async def test_final_plans_figures(client):
+    job = await solved_job(client)
+    response = await client.get(f"/jobs/{job['id']}/figures/grid", params={"iteration": "final"})
+    assert response.status_code == 200
+    last = response.json()["frames"][-1]["data"][0]
+    final = simulate(preset("medium", 2), job["final_plans"]).positions[:, -1]
+    assert last["x"] == final[:, 0].tolist()
+
+
+async def test_figure_errors_name_what_is_wrong(client):
+    job = await solved_job(client)
+    unknown = await client.get(f"/jobs/{job['id']}/figures/pie")
+    assert unknown.status_code == 404
+    detail = unknown.json()["detail"][0]
+    assert detail["loc"] == ["path", "name"] and all(name in detail["msg"] for name in FIGURE_NAMES)
+    beyond = await client.get(f"/jobs/{job['id']}/figures/grid", params={"iteration": 99})
+    assert beyond.status_code == 404 and beyond.json()["detail"][0]["loc"] == ["query", "iteration"]
+    assert "99" in beyond.json()["detail"][0]["msg"]
+    bad = await client.get(f"/jobs/{job['id']}/figures/grid", params={"iteration": "first"})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "iteration"]
+    missing = await client.get("/jobs/nope/figures/grid")
+    assert missing.status_code == 404 and missing.json()["detail"][0]["loc"] == ["path", "job_id"]
+
+
+async def test_analyze_figures(client):
+    response = await client.post("/figures/analyze", json={"plans": PLANS, "instance": INSTANCE})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["analysis"]["cc"] == analyze(PLANS, INSTANCE).cc
+    assert len(body["conflicts"]) == len(simulate(preset_free_instance(), PLANS).conflicts)
+    assert set(body["figures"]) == set(FIGURE_NAMES)
+    assert body["figures"]["grid"]["frames"]
+    bad = await client.post("/figures/analyze", json={"plans": {"r0": ["fly"]}})
+    assert bad.status_code == 422
+    assert any("r0" in [str(p) for p in item["loc"]] for item in bad.json()["detail"])
+
+
+async def test_pages_and_static_files(client):
+    for path in ("/", "/dashboard/jobs/anything", "/dashboard/analyze"):
+        response = await client.get(path)
+        assert response.status_code == 200 and response.headers["content-type"].startswith("text/html")
+    plotly_js = await client.get("/static/vendor/plotly.min.js")
+    assert plotly_js.status_code == 200 and len(plotly_js.content) > 1_000_000
+    assert (await client.get("/static/js/api.js")).status_code == 200
+    assert (await client.get("/static/nope.js")).status_code == 404
+    assert (await client.get("/static/..%2F..%2Fpyproject.toml")).status_code == 404
+
+
+async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client):
+    async with make_client(api_key="s3cret") as client:
+        assert (await client.get("/")).status_code == 200
+        assert (await client.get("/static/vendor/plotly.min.js")).status_code == 200
+        assert (await client.post("/figures/analyze", json={"plans": PLANS})).status_code == 401
+        assert (await client.get("/jobs/x/figures/grid")).status_code == 401
+        authorized = await client.post("/figures/analyze", json={"plans": PLANS},
+                                       headers={"Authorization": "Bearer s3cret"})
+        assert authorized.status_code == 200
