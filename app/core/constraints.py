@@ -61,9 +61,10 @@ def render(c: Constraint) -> str:
 # - Phase SYNCHRONIZE, to the yielding agent: for every phase boundary of Tucker V within
 #   ``SYNC_WINDOW`` steps of the detection's t.
 # - Role STAGGER, to the yielding agent, when both agents are in one role group of Tucker U: do not enter
-#   the shared region before t_enter + ``STAGGER_DELAY``. The region is the conflict cell plus both agents'
-#   cells one step before and after; t_enter is when the yielding agent entered that region on its way to
-#   the conflict. One STAGGER per pair and iteration, from the pair's earliest detection.
+#   the shared region before t_enter + ``STAGGER_DELAY``. The region is the conflict cell, the other
+#   agent's cells one step before and after, and the yielding agent's next cell (never the cell it comes
+#   from); t_enter is when the yielding agent entered that region on its way to the conflict. One STAGGER
+#   per pair and iteration, from the pair's earliest detection.
 # - Accumulation (:func:`merge_constraints`): constraints are kept across iterations, duplicates (same
 #   kind, agent, t, cell, other, region) keep the newest iteration, and each agent keeps at most ``cap``:
 #   those of the latest iterations first and, within one iteration, the earliest timesteps (the paper saw
@@ -150,7 +151,8 @@ def _around(t: int, steps: int) -> range:
 
 
 def _stagger(me: str, other: str, t: int, cell, at, iteration: int) -> Constraint:
-    region = {cell, at(me, t - 1), at(me, t + 1), at(other, t - 1), at(other, t + 1)}
+    # The yielding agent's own cell before the meeting stays out: it must be outside to be held back.
+    region = {cell, at(other, t - 1), at(other, t + 1), at(me, t + 1)} - ({at(me, t - 1)} - {cell})
     enter = t
     while enter > 0 and at(me, enter - 1) in region:
         enter -= 1
