@@ -17,7 +17,7 @@ from .db import make_engine, upgrade_database
 from .deps import Services
 from .errors import ErrorResponse, install_error_handlers
 from .events import JobEvents
-from .middleware import ApiKeyMiddleware, ContentLengthLimitMiddleware, is_public_path
+from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, is_public_path
 from .repository import Repository
 from .routes import analyze, health, instances, jobs, presets, solve
 from .routes.health import package_version
@@ -75,7 +75,7 @@ def _include_routers(app: FastAPI) -> None:
 
 def _add_middleware(app: FastAPI, settings: Settings) -> None:
     # Added innermost first: CORS runs before the key check, so preflight requests are answered.
-    app.add_middleware(ContentLengthLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     if settings.api_key is not None:
         app.add_middleware(ApiKeyMiddleware, api_key=settings.api_key.get_secret_value())
     if settings.cors_origins:
@@ -113,7 +113,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=package_version(),
         description=DESCRIPTION,
         lifespan=lifespan,
-        max_body_size=settings.max_body_bytes,
     )
     app.state.settings = settings
     install_error_handlers(app)

@@ -12,8 +12,9 @@ from app.core.domain import DomainError, parse_instance
 
 
 def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
-    """The core analysis as JSON; a DomainError comes back as ``{"__domain_error__": [field, message]}``
-    because it does not survive pickling between processes."""
+    """The core analysis as JSON. Bad input comes back as ``{"__domain_error__": [field, message]}``
+    (a DomainError does not survive pickling between processes); a ValueError of the numerics (such as
+    Tucker ranks larger than the tensor) is bad input in ``params``."""
     from app.core.analysis import analyze
 
     try:
@@ -21,6 +22,8 @@ def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -
         return analyze(plans, parsed, **params).model_dump(mode="json")
     except DomainError as exc:
         return {"__domain_error__": [exc.field, exc.message]}
+    except ValueError as exc:
+        return {"__domain_error__": ["params", str(exc)]}
 
 
 def _warm_up() -> None:

@@ -1,15 +1,11 @@
-"""ASGI middleware: the API key check and the early request-size check.
-
-The size check answers 413 from the Content-Length header before any body is read; bodies sent without
-one (chunked) are counted while they stream, by FastAPI's ``max_body_size`` limit.
-"""
+"""ASGI middleware: the API key check and the request body size limit."""
 
 from __future__ import annotations
 
 import hmac
 
 from starlette.datastructures import Headers
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .errors import error_response
 
@@ -35,20 +31,51 @@ class ApiKeyMiddleware:
         await response(scope, receive, send)
 
 
-class ContentLengthLimitMiddleware:
+class BodySizeLimitMiddleware:
+    """413 for a request body over ``max_body_bytes``: at once from the Content-Length header, or as soon
+    as a body sent without one (chunked) grows past the limit while it streams in."""
+
     def __init__(self, app: ASGIApp, max_body_bytes: int):
         self.app = app
         self.max_body_bytes = max_body_bytes
 
+    def _too_large(self):
+        msg = f"the request body is larger than the limit of {self.max_body_bytes} bytes"
+        return error_response(413, ["body"], msg, "too_large")
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http":
-            declared = Headers(scope=scope).get("content-length")
-            if declared is not None and (not declared.isdigit() or int(declared) > self.max_body_bytes):
-                msg = f"the request body is larger than the limit of {self.max_body_bytes} bytes"
-                if not declared.isdigit():
-                    msg = f"{declared!r} is not a valid Content-Length"
-                    response = error_response(400, ["header", "Content-Length"], msg, "value_error")
-                else:
-                    response = error_response(413, ["body"], msg, "too_large")
-                return await response(scope, receive, send)
-        await self.app(scope, receive, send)
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = Headers(scope=scope).get("content-length")
+        if declared is not None and not declared.isdigit():
+            msg = f"{declared!r} is not a valid Content-Length"
+            return await error_response(400, ["header", "Content-Length"], msg, "value_error")(scope, receive, send)
+        if declared is not None and int(declared) > self.max_body_bytes:
+            return await self._too_large()(scope, receive, send)
+
+        received = 0
+        rejected = False
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal received, rejected
+            if rejected:
+                return {"type": "http.disconnect"}
+            message = await receive()
+            if message["type"] == "http.request" and not started:
+                received += len(message.get("body", b""))
+                if received > self.max_body_bytes:
+                    rejected = True  # answer now; the app sees a disconnected client and its reply is dropped
+                    await self._too_large()(scope, receive, send)
+                    return {"type": "http.disconnect"}
+            return message
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal started
+            if rejected:
+                return
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        await self.app(scope, limited_receive, guarded_send)

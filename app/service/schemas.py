@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
 from app.core.refine import SolveConfig
 
@@ -79,10 +79,19 @@ class AnalyzeParams(BaseModel):
         return self
 
 
+# Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
+PLANS_SCHEMA = {
+    "anyOf": [
+        {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "string"}}},
+        {"type": "array", "items": {"type": "array", "items": {"type": "string"}}},
+    ]
+}
+
+
 class AnalyzeRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    plans: dict[str, list[str]] | list[list[str]] = Field(
+    plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
         description="one action list per agent: an object by agent id, or a list in agent order"
     )
     instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")

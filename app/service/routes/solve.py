@@ -11,7 +11,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Response
 from sqlalchemy.exc import IntegrityError
 
-from app.core.domain import parse_instance
+from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
 
 from ..deps import ServicesDep
@@ -50,12 +50,22 @@ def replay(job: Job, digest: str, response: Response) -> SolveAccepted:
     return accepted(job, response)
 
 
+def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -> None:
+    if ranks is None:
+        return
+    dims = (len(instance.agents), instance.horizon, len(ACTIONS))
+    for rank, dim, mode in zip(ranks, dims, ("agents", "timesteps", "actions")):
+        if rank > dim:
+            raise DomainError("config.tucker_ranks", f"{ranks} exceeds the tensor's {mode} size {dim}")
+
+
 def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
         instance = preset(body.preset, body.seed)
     else:
         instance = parse_instance(body.instance, "instance")
+    check_tucker_ranks(body.config.tucker_ranks, instance)
     return Job(
         id=uuid.uuid4().hex,
         source="preset" if body.preset is not None else "instance",

@@ -1,0 +1,312 @@
+"""The API in process (httpx over ASGI with the lifespan run): solves, jobs, analyses, presets, imports,
+validation errors and the error shape."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+
+from app.core.instances import MOVINGAI_DIR
+
+from conftest import wait_for_job
+
+INSTANCE = {
+    "name": "two",
+    "grid": {"width": 5, "height": 5, "obstacles": [[2, 2]]},
+    "horizon": 12,
+    "agents": [
+        {"id": "r0", "start": [0, 0], "goal": [4, 0]},
+        {"id": "r1", "start": [4, 0], "goal": [0, 0]},
+    ],
+}
+
+
+def error_locs(response) -> list[list]:
+    return [item["loc"] for item in response.json()["detail"]]
+
+
+async def test_health_and_version(client):
+    assert (await client.get("/health")).json()["status"] == "ok"
+    version = (await client.get("/version")).json()
+    assert version["name"] == "tensor-coord" and version["version"]
+
+
+async def test_solve_a_preset_to_the_end(client):
+    response = await client.post("/solve", json={"preset": "hard", "seed": 3, "config": {"max_iterations": 4}})
+    assert response.status_code == 202
+    body = response.json()
+    assert body["status"] == "queued" and response.headers["location"] == f"/jobs/{body['job_id']}"
+    assert body["links"]["events"] == f"/jobs/{body['job_id']}/events"
+
+    job = await wait_for_job(client, body["job_id"])
+    assert job["status"] == "succeeded", job["error"]
+    summary = job["summary"]
+    assert summary["iterations"] == job["progress"]["iteration"] >= 1
+    assert job["progress"]["max_iterations"] == 4
+    assert summary["conflict_free"] is True and summary["conflicts"] == 0
+    assert set(summary) >= {"converged", "iterations", "conflicts", "cc", "repaired"}
+    assert set(job["final_plans"]) == {a["id"] for a in job["instance"]["agents"]}
+    assert job["source"] == {"kind": "preset", "preset": "hard", "seed": 3}
+
+    iterations = (await client.get(f"/jobs/{job['id']}/iterations")).json()
+    assert iterations["count"] == summary["iterations"]
+    assert [it["index"] for it in iterations["data"]] == list(range(1, iterations["count"] + 1))
+    first = (await client.get(iterations["data"][0]["link"])).json()
+    assert first["index"] == 1
+    assert len(first["planner_calls"]) == 4 and first["planner_calls"][0]["planner"] == "builtin"
+    assert {"cc", "cp_rank", "rho", "tucker"} <= set(first["analysis"])
+    assert len(first["positions"]) == 4
+
+
+async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
+    response = await client.post("/solve", json={"instance": INSTANCE, "config": {"max_iterations": 3}})
+    job = await wait_for_job(client, response.json()["job_id"])
+    assert job["status"] == "succeeded"
+    assert job["source"]["kind"] == "instance" and job["instance_name"] == "two"
+    with sqlite3.connect(database_path) as db:
+        (status,) = db.execute("select status from jobs where id = ?", (job["id"],)).fetchone()
+        iterations = db.execute("select count(*) from iterations where job_id = ?", (job["id"],)).fetchone()[0]
+        calls = db.execute("select count(*) from planner_calls where job_id = ?", (job["id"],)).fetchone()[0]
+    assert status == "succeeded"
+    assert iterations == job["summary"]["iterations"] and calls == 2 * iterations
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({}, ["body"]),
+        ({"preset": "hard", "instance": INSTANCE}, ["body"]),
+        ({"preset": "nope"}, ["body", "preset"]),
+        ({"preset": "hard", "seed": -1}, ["body", "seed"]),
+        ({"instance": INSTANCE, "seed": 2}, ["body"]),
+        ({"instance": {**INSTANCE, "horizon": 0}}, ["body", "instance", "horizon"]),
+        ({"instance": {**INSTANCE, "agents": [INSTANCE["agents"][0], {**INSTANCE["agents"][1], "start": [9, 9]}]}},
+         ["body", "instance", "agents", 1, "start"]),
+        ({"preset": "easy", "config": {"max_iterations": 0}}, ["body", "config", "max_iterations"]),
+        ({"preset": "easy", "config": {"planner": "magic"}}, ["body", "config", "planner"]),
+        ({"preset": "easy", "config": {"colour": "red"}}, ["body", "config", "colour"]),
+        ({"preset": "easy", "config": {"tucker_ranks": [0, 1, 1]}}, ["body"]),
+        ({"preset": "easy", "config": {"tucker_ranks": [9, 1, 1]}}, ["body", "config", "tucker_ranks"]),
+        ({"preset": "easy", "extra": 1}, ["body", "extra"]),
+    ],
+)
+async def test_bad_solve_bodies_are_422_naming_the_field(client, body, loc):
+    response = await client.post("/solve", json=body)
+    assert response.status_code == 422
+    assert loc in error_locs(response)
+    assert all(item["msg"] and item["type"] for item in response.json()["detail"])
+
+
+async def test_malformed_json_is_422(client):
+    response = await client.post("/solve", content=b"{not json", headers={"content-type": "application/json"})
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["type"] == "json_invalid"
+
+
+async def test_unknown_jobs_are_404_everywhere(client):
+    for method, path in [
+        ("GET", "/jobs/missing"),
+        ("GET", "/jobs/missing/iterations"),
+        ("GET", "/jobs/missing/iterations/1"),
+        ("GET", "/jobs/missing/events"),
+        ("POST", "/jobs/missing/cancel"),
+        ("DELETE", "/jobs/missing"),
+    ]:
+        response = await client.request(method, path)
+        assert response.status_code == 404, path
+        assert error_locs(response) == [["path", "job_id"]]
+
+
+async def test_iteration_beyond_the_last_is_404_and_bad_k_is_422(client):
+    job = await wait_for_job(client, (await client.post("/solve", json={"preset": "easy"})).json()["job_id"])
+    missing = await client.get(f"/jobs/{job['id']}/iterations/99")
+    assert missing.status_code == 404 and error_locs(missing) == [["path", "k"]]
+    assert (await client.get(f"/jobs/{job['id']}/iterations/0")).status_code == 422
+    assert (await client.get(f"/jobs/{job['id']}/iterations/x")).status_code == 422
+
+
+async def test_list_jobs_pages_and_filters(client):
+    ids = [(await client.post("/solve", json={"preset": "easy", "seed": s})).json()["job_id"] for s in range(3)]
+    for job_id in ids:
+        await wait_for_job(client, job_id)
+    page = (await client.get("/jobs", params={"limit": 2})).json()
+    assert page["count"] == 3 and len(page["data"]) == 2
+    rest = (await client.get("/jobs", params={"limit": 2, "offset": 2})).json()
+    assert {j["id"] for j in page["data"] + rest["data"]} == set(ids)
+    assert "instance" not in page["data"][0]
+    assert (await client.get("/jobs", params={"status": "succeeded"})).json()["count"] == 3
+    assert (await client.get("/jobs", params={"status": "queued"})).json()["count"] == 0
+    for params, loc in [({"status": "done"}, ["query", "status"]), ({"limit": 0}, ["query", "limit"]),
+                        ({"offset": -1}, ["query", "offset"])]:
+        response = await client.get("/jobs", params=params)
+        assert response.status_code == 422 and error_locs(response) == [loc]
+
+
+async def test_cancel_a_finished_job_is_409(client):
+    job = await wait_for_job(client, (await client.post("/solve", json={"preset": "easy"})).json()["job_id"])
+    response = await client.post(f"/jobs/{job['id']}/cancel")
+    assert response.status_code == 409
+    assert response.json()["detail"][0]["type"] == "conflict"
+
+
+async def test_cancel_a_running_job(client):
+    slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
+    job_id = (await client.post("/solve", json=slow)).json()["job_id"]
+    while (await client.get(f"/jobs/{job_id}")).json()["progress"]["iteration"] < 1:
+        pass
+    response = await client.post(f"/jobs/{job_id}/cancel")
+    assert response.status_code == 200
+    job = response.json()
+    assert job["status"] == "cancelled" and job["progress"]["iteration"] < 50
+    assert (await client.post(f"/jobs/{job_id}/cancel")).status_code == 409
+
+
+async def test_cancel_a_queued_job(make_client):
+    slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
+    async with make_client(max_concurrent_jobs=1) as client:
+        first = (await client.post("/solve", json=slow)).json()["job_id"]
+        second = (await client.post("/solve", json={"preset": "easy"})).json()["job_id"]
+        response = await client.post(f"/jobs/{second}/cancel")
+        assert response.json()["status"] == "cancelled" and response.json()["started_at"] is None
+        await client.post(f"/jobs/{first}/cancel")
+
+
+async def test_delete_removes_the_job_and_its_rows(client, database_path):
+    job = await wait_for_job(client, (await client.post("/solve", json={"preset": "medium"})).json()["job_id"])
+    assert (await client.delete(f"/jobs/{job['id']}")).status_code == 204
+    assert (await client.get(f"/jobs/{job['id']}")).status_code == 404
+    with sqlite3.connect(database_path) as db:
+        for table in ("jobs", "iterations", "planner_calls"):
+            column = "id" if table == "jobs" else "job_id"
+            assert db.execute(f"select count(*) from {table} where {column} = ?", (job["id"],)).fetchone()[0] == 0
+
+
+async def test_delete_a_running_job(client):
+    slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
+    job_id = (await client.post("/solve", json=slow)).json()["job_id"]
+    assert (await client.delete(f"/jobs/{job_id}")).status_code == 204
+    assert (await client.get(f"/jobs/{job_id}")).status_code == 404
+
+
+async def test_events_replay_the_past_and_the_end(client):
+    job = await wait_for_job(client, (await client.post("/solve", json={"preset": "hard", "seed": 1})).json()["job_id"])
+    async with client.stream("GET", f"/jobs/{job['id']}/events") as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        text = (await stream.aread()).decode()
+    events = [line.split(": ", 1)[1] for line in text.splitlines() if line.startswith("event: ")]
+    assert events == ["iteration"] * job["summary"]["iterations"] + ["end"]
+    async with client.stream("GET", f"/jobs/{job['id']}/events", headers={"Last-Event-ID": "1"}) as stream:
+        text = (await stream.aread()).decode()
+    assert text.count("event: iteration") == job["summary"]["iterations"] - 1
+
+
+async def test_events_follow_a_running_job(client):
+    body = {"preset": "very-hard", "config": {"max_iterations": 6, "noise": 1.0, "repair": "none"}}
+    job_id = (await client.post("/solve", json=body)).json()["job_id"]
+    seen = []
+    async with client.stream("GET", f"/jobs/{job_id}/events") as stream:
+        async for line in stream.aiter_lines():
+            if line.startswith("id: "):
+                seen.append(line[4:])
+    assert seen == [str(k) for k in range(1, 7)] + ["end"]
+
+
+async def test_analyze_with_an_instance(client):
+    plans = {"r0": ["move-E"] * 4, "r1": ["move-W"] * 4}
+    response = await client.post("/analyze", json={"plans": plans, "instance": INSTANCE, "params": {"seed": 1}})
+    assert response.status_code == 200
+    result = response.json()
+    assert list(result)[:2] == ["cc", "cp_rank"]
+    assert result["params"]["seed"] == 1
+    assert result["conflicts"] and result["padded"] == {"r0": 8, "r1": 8}
+    assert result["detector"] is not None
+
+
+async def test_analyze_plans_alone_matches_the_core(client):
+    from app.core.analysis import analyze
+
+    plans = [["move-E", "move-E", "wait"], ["move-W", "wait", "move-N"]]
+    result = (await client.post("/analyze", json={"plans": plans})).json()
+    assert result == analyze(plans).model_dump(mode="json")
+    assert result["conflicts"] is None
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"plans": {"r0": ["jump"]}}, ["body", "plans", "r0", 0]),
+        ({"plans": {"r0": ["wait"], "zz": ["wait"]}, "instance": INSTANCE}, ["body", "plans", "zz"]),
+        ({"plans": {"r0": ["wait"] * 13, "r1": []}, "instance": INSTANCE}, ["body", "plans", "r0"]),
+        ({"plans": [["wait"]], "instance": {"grid": {}}}, ["body", "instance", "grid", "width"]),
+        ({"plans": {}}, ["body", "plans"]),
+        ({"plans": [["wait"]], "params": {"gamma": 2}}, ["body", "params", "gamma"]),
+        ({"plans": [["wait"]], "params": {"seed": -3}}, ["body", "params", "seed"]),
+        ({"plans": "nope"}, ["body", "plans"]),
+        ({"plans": {"r0": [1]}}, ["body", "plans", "r0", 0]),
+        ({"plans": [["wait"]], "params": {"tucker_ranks": [9, 9, 9]}}, ["body", "params"]),
+    ],
+)
+async def test_bad_analyze_bodies_are_422(client, body, loc):
+    response = await client.post("/analyze", json=body)
+    assert response.status_code == 422
+    assert error_locs(response) == [loc]
+
+
+async def test_presets(client):
+    presets = (await client.get("/presets")).json()
+    assert [p["name"] for p in presets] == ["easy", "medium", "hard", "very-hard", "complex"]
+    instance = (await client.get("/presets/very-hard", params={"seed": 2})).json()
+    assert instance["name"] == "very-hard-seed2" and len(instance["agents"]) == 5
+    assert instance == (await client.get("/presets/very-hard?seed=2")).json()
+    missing = await client.get("/presets/impossible")
+    assert missing.status_code == 404 and error_locs(missing) == [["path", "name"]]
+    assert error_locs(await client.get("/presets/easy?seed=-1")) == [["query", "seed"]]
+
+
+def movingai_files(name: str = "empty-8-8") -> dict:
+    return {
+        "map": ("m.map", (MOVINGAI_DIR / f"{name}.map").read_bytes()),
+        "scen": ("m.scen", (MOVINGAI_DIR / f"{name}-random-1.scen").read_bytes()),
+    }
+
+
+async def test_movingai_import(client):
+    response = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "3"})
+    assert response.status_code == 200, response.text
+    instance = response.json()
+    assert instance["grid"]["width"] == 8 and len(instance["agents"]) == 3
+    solve = await client.post("/solve", json={"instance": instance, "config": {"max_iterations": 2}})
+    assert solve.status_code == 202
+    await wait_for_job(client, solve.json()["job_id"])
+
+
+async def test_bad_movingai_imports_are_422(client):
+    files = movingai_files()
+    cases = [
+        ({"map": files["map"]}, {"agents": "3"}, ["body", "scen"]),
+        (files, {}, ["body", "agents"]),
+        (files, {"agents": "0"}, ["body", "agents"]),
+        (files, {"agents": "100000"}, ["body", "agents"]),
+        (files, {"agents": "3", "horizon": "x"}, ["body", "horizon"]),
+        ({**files, "map": ("m.map", b"\xff\xfe garbage")}, {"agents": "3"}, ["body", "map"]),
+        ({**files, "map": ("m.map", b"type octile\nheight 2\n")}, {"agents": "3"}, ["body", "map"]),
+    ]
+    for upload, data, loc in cases:
+        response = await client.post("/instances/movingai", files=upload, data=data)
+        assert response.status_code == 422, (loc, response.text)
+        assert error_locs(response)[0][:2] == loc, response.json()
+
+
+async def test_every_error_has_the_one_shape(client):
+    responses = [
+        await client.get("/nowhere"),
+        await client.put("/solve", json={}),
+        await client.get("/jobs/x"),
+        await client.post("/solve", json={}),
+    ]
+    assert [r.status_code for r in responses] == [404, 405, 404, 422]
+    for response in responses:
+        assert set(response.json()) == {"detail"}
+        for item in response.json()["detail"]:
+            assert set(item) == {"loc", "msg", "type"}
