@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -121,9 +122,15 @@ def read_json(path: str) -> Any:
         raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})")
 
 
+_CELL_LINES = re.compile(r"\[\s+(-?\d+),\s+(-?\d+)\s+\]")
+
+
 def _print_json(data: Any, indent: int | None = None) -> None:
-    json.dump(data, sys.stdout, indent=indent)
-    sys.stdout.write("\n")
+    """Compact JSON, or indented with each [x, y] cell kept on one line."""
+    text = json.dumps(data, indent=indent)
+    if indent:
+        text = _CELL_LINES.sub(r"[\1, \2]", text)
+    sys.stdout.write(text + "\n")
 
 
 # ---------------------------------------------------------------- commands

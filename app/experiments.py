@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from .core.analysis import roc_auc
 from .core.instances import preset
 from .core.refine import SolveConfig, SolveResult, solve
 
@@ -162,26 +163,6 @@ def _table(runs: list[dict]) -> list[dict[str, Any]]:
                 "conflict_reduction_rate": (1 - left / base) if base else None,
             })
     return rows
-
-
-def roc_auc(scores: list[float], labels: list[int]) -> float | None:
-    """Area under the ROC curve (Mann-Whitney, ties counted half); None when one class is empty."""
-    s = np.asarray(scores, dtype=float)
-    y = np.asarray(labels, dtype=bool)
-    pos, neg = int(y.sum()), int((~y).sum())
-    if pos == 0 or neg == 0:
-        return None
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s))
-    sorted_s = s[order]
-    i = 0
-    while i < len(s):
-        j = i
-        while j + 1 < len(s) and sorted_s[j + 1] == sorted_s[i]:
-            j += 1
-        ranks[order[i:j + 1]] = (i + j) / 2 + 1
-        i = j + 1
-    return float((ranks[y].sum() - pos * (pos + 1) / 2) / (pos * neg))
 
 
 def _detector_study(runs: list[dict], tau: float = 0.15) -> dict[str, Any]:
