@@ -1,0 +1,246 @@
+"""CBS repair: optimal in sum of costs against a joint-state search, conflict-free on MovingAI, honest reports."""
+
+import heapq
+import itertools
+import random
+
+import pytest
+
+from app.core.cbs import count_conflicts, prioritized, repair, unsolvable_reason
+from app.core.domain import parse_instance
+from app.core.instances import load_shipped_movingai, preset
+from app.core.search import Task, grid_index, plan_path
+from app.core.simulate import simulate
+
+MOVES = [(0, 1), (0, -1), (1, 0), (-1, 0)]
+
+
+def independent_plans(instance):
+    index = grid_index(instance.grid)
+    return {a.id: plan_path(index, Task.of(index, a), instance.horizon).actions for a in instance.agents}
+
+
+def joint_optimum(instance):
+    """The least sum of costs over joint plans in which each agent, once finished, stays at its goal.
+
+    Dijkstra over (t, positions, pickups collected, finished) for all agents at once; an agent may finish at
+    time t (its cost) when it stands on its goal and what is left to pick up lies there, with time left for
+    those pick-ups and the put-down. Every unfinished agent pays 1 per step. None when nothing works.
+    """
+    grid, horizon = instance.grid, instance.horizon
+    agents = instance.agents
+    n = len(agents)
+
+    def can_finish(i, cell, stage):
+        agent = agents[i]
+        rest = agent.pickups[stage:]
+        return cell == agent.goal and all(p == agent.goal for p in rest)
+
+    def finish_steps(i, stage):
+        p = len(agents[i].pickups)
+        return (p - stage) + (1 if p else 0)
+
+    def options(i, cell, stage, t):
+        out = []
+        if can_finish(i, cell, stage) and t + finish_steps(i, stage) <= horizon:
+            out.append(("done", cell, stage))
+        if t == horizon:
+            return out
+        out.append(("go", cell, stage))
+        agent = agents[i]
+        if stage < len(agent.pickups) and agent.pickups[stage] == cell:
+            out.append(("go", cell, stage + 1))
+        for dx, dy in MOVES:
+            nxt = (cell[0] + dx, cell[1] + dy)
+            if grid.free(nxt):
+                out.append(("go", nxt, stage))
+        return out
+
+    start = (0, tuple(a.start for a in agents), (0,) * n, (False,) * n)
+    best = {start: 0}
+    heap = [(0, 0, start)]
+    counter = itertools.count()
+    while heap:
+        cost, _, state = heapq.heappop(heap)
+        if best.get(state, None) != cost:
+            continue
+        t, cells, stages, done = state
+        if all(done):
+            return cost
+        choices = []
+        for i in range(n):
+            if done[i]:
+                choices.append([("stay", cells[i], stages[i])])
+            else:
+                choices.append(options(i, cells[i], stages[i], t))
+        for combo in itertools.product(*choices):
+            finished = tuple(d or kind == "done" for d, (kind, _, _) in zip(done, combo))
+            if all(finished):
+                new_state, step = (t, cells, stages, finished), 0
+            else:
+                if t == horizon:
+                    continue
+                nxt = tuple(c for _, c, _ in combo)
+                if len(set(nxt)) < n:
+                    continue
+                if any(nxt[i] == cells[j] and nxt[j] == cells[i] and cells[i] != cells[j]
+                       for i in range(n) for j in range(i + 1, n)):
+                    continue
+                new_state = (t + 1, nxt, tuple(s for _, _, s in combo), finished)
+                step = sum(not f for f in finished)
+            if cost + step < best.get(new_state, 1 << 30):
+                best[new_state] = cost + step
+                heapq.heappush(heap, (cost + step, next(counter), new_state))
+    return None
+
+
+def random_tiny_instance(seed):
+    rng = random.Random(seed)
+    side = rng.choice([3, 3, 4])
+    n = rng.choice([2, 2, 3]) if side == 3 else rng.choice([2, 3])
+    cells = [(x, y) for x in range(side) for y in range(side)]
+    obstacles = rng.sample(cells, rng.randint(0, 1))
+    free = [c for c in cells if c not in obstacles]
+    picked = rng.sample(free, 2 * n + (1 if rng.random() < 0.4 else 0))
+    agents = [{"id": f"r{i}", "start": picked[i], "goal": picked[n + i]} for i in range(n)]
+    if len(picked) > 2 * n:
+        agents[0]["pickups"] = [picked[-1]]
+        if rng.random() < 0.3:  # a package lying on the goal: picked up and put down after arriving, for free
+            agents[0]["pickups"].append(agents[0]["goal"])
+    horizon = rng.randint(5, 8)
+    return parse_instance({"name": f"tiny{seed}", "grid": {"width": side, "height": side, "obstacles": obstacles},
+                           "horizon": horizon, "agents": agents})
+
+
+def conflicting_seeds(count):
+    """Seeds of tiny instances whose independent shortest plans collide (the cases CBS has to work on)."""
+    out = []
+    for seed in itertools.count():
+        instance = random_tiny_instance(seed)
+        if unsolvable_reason(instance) is None and not simulate(instance, independent_plans(instance)).conflict_free:
+            out.append(seed)
+            if len(out) == count:
+                return out
+
+
+@pytest.mark.parametrize("seed", sorted(set(range(10)) | set(conflicting_seeds(30))))
+def test_cbs_is_optimal_in_sum_of_costs_against_a_joint_search(seed):
+    instance = random_tiny_instance(seed)
+    optimum = joint_optimum(instance)
+    if unsolvable_reason(instance) is not None:
+        assert optimum is None
+        return
+    plans = independent_plans(instance)
+    outcome = repair(instance, plans, node_limit=5_000, time_limit=60.0)  # infeasible ones stop at the limit
+    sim = simulate(instance, outcome.plans)
+    report = outcome.report
+    assert report.sum_of_costs_after == sim.sum_of_costs
+    if optimum is None:
+        assert not report.solved and not sim.success
+        return
+    assert report.method in ("none", "cbs"), report.message
+    assert report.solved and sim.success
+    assert sim.sum_of_costs == optimum
+    assert all(len(p) == instance.horizon for p in outcome.plans.values())
+
+
+def test_an_agent_parked_on_its_goal_gives_way_to_a_later_pass():
+    # r1's goal lies on r0's only way; r1 must wait until r0 has passed, then sit down
+    instance = parse_instance({"grid": {"width": 5, "height": 2, "obstacles": [[0, 1], [2, 1], [3, 1], [4, 1]]},
+                               "horizon": 10,
+                               "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]},
+                                          {"id": "r1", "start": [1, 1], "goal": [2, 0]}]})
+    outcome = repair(instance, independent_plans(instance))
+    sim = simulate(instance, outcome.plans)
+    assert sim.success and outcome.report.method == "cbs"
+    assert sim.sum_of_costs == joint_optimum(instance)
+
+
+def test_conflict_free_on_empty_8_8_with_16_agents():
+    instance = load_shipped_movingai("empty-8-8", 16)
+    plans = independent_plans(instance)
+    assert not simulate(instance, plans).conflict_free
+    outcome = repair(instance, plans, seed=0)
+    sim = simulate(instance, outcome.plans)
+    assert outcome.report.method == "cbs" and outcome.report.solved
+    assert sim.conflict_free and sim.success
+    assert outcome.report.sum_of_costs_after == sim.sum_of_costs >= outcome.report.sum_of_costs_before
+    unchanged = [aid for aid in instance.agent_ids if aid not in outcome.report.changed_agents]
+    assert unchanged and all(outcome.plans[aid] == plans[aid] for aid in unchanged)
+
+
+def test_repair_is_deterministic():
+    instance = load_shipped_movingai("random-32-32-20", 10)
+    plans = independent_plans(instance)
+    first, second = repair(instance, plans, seed=3), repair(instance, plans, seed=3)
+    assert first.plans == second.plans
+    assert first.report.model_dump(exclude={"seconds"}) == second.report.model_dump(exclude={"seconds"})
+
+
+def test_a_conflict_free_plan_is_returned_unchanged():
+    instance = preset("easy", 0)
+    plans = {aid: ["wait"] * instance.horizon for aid in instance.agent_ids}
+    outcome = repair(instance, plans)
+    assert outcome.plans == plans
+    assert outcome.report.method == "none" and outcome.report.changed_agents == []
+
+
+def test_pickups_are_kept_by_the_repair():
+    for seed in range(5):
+        instance = preset("hard", seed)
+        outcome = repair(instance, independent_plans(instance))
+        sim = simulate(instance, outcome.plans)
+        if outcome.report.solved:
+            assert sim.success and all(sim.delivered[a.id] == len(a.pickups) for a in instance.agents)
+
+
+def test_an_agent_that_cannot_make_it_in_time_is_reported_not_searched():
+    instance = parse_instance({"grid": {"width": 8, "height": 2}, "horizon": 5,
+                               "agents": [{"id": "r0", "start": [0, 0], "goal": [7, 0]},
+                                          {"id": "r1", "start": [1, 0], "goal": [0, 0]}]})
+    plans = {"r0": ["move-E"] * 5, "r1": ["move-W"] * 5}
+    outcome = repair(instance, plans)
+    assert not outcome.report.solved
+    assert "r0 needs 7 steps" in outcome.report.message
+    assert outcome.plans == plans
+
+
+def test_shared_goals_are_reported():
+    instance = parse_instance({"grid": {"width": 3, "height": 3}, "horizon": 6,
+                               "agents": [{"id": "r0", "start": [0, 0], "goal": [1, 1]},
+                                          {"id": "r1", "start": [2, 2], "goal": [1, 1]}]})
+    outcome = repair(instance, independent_plans(instance))
+    assert not outcome.report.solved and "share the goal" in outcome.report.message
+
+
+def test_a_node_limit_hands_over_to_prioritized_planning():
+    instance = load_shipped_movingai("empty-8-8", 16)
+    outcome = repair(instance, independent_plans(instance), node_limit=1)
+    sim = simulate(instance, outcome.plans)
+    assert outcome.report.method == "prioritized" and "node limit" in outcome.report.message
+    assert outcome.report.solved == sim.success
+
+
+def test_prioritized_paths_avoid_each_other():
+    instance = load_shipped_movingai("room-32-32-4", 10)
+    paths = prioritized(instance)
+    assert count_conflicts([p.cells for p in paths]) == (0, None)
+    sim = simulate(instance, {a.id: p.actions for a, p in zip(instance.agents, paths)})
+    assert sim.success
+
+
+def test_count_conflicts_agrees_with_the_simulator():
+    rng = random.Random(5)
+    instance = parse_instance({"grid": {"width": 3, "height": 3}, "horizon": 6,
+                               "agents": [{"id": f"r{i}", "start": [i, 0], "goal": [i, 2]} for i in range(3)]})
+    index = grid_index(instance.grid)
+    names = ["move-N", "move-S", "move-E", "move-W", "wait"]
+    for _ in range(300):
+        plans = {aid: [rng.choice(names) for _ in range(6)] for aid in instance.agent_ids}
+        sim = simulate(instance, plans)
+        cells = [[index.cell_id((int(x), int(y))) for x, y in row] for row in sim.positions]
+        count, first = count_conflicts(cells)
+        assert (count == 0) == sim.conflict_free
+        if sim.conflicts and count == sim.total_conflicts:
+            c = sim.conflicts[0]
+            assert first[2] == c.t
