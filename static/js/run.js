@@ -122,6 +122,13 @@ async function refresh() {
   }
 }
 
+// Events come in bursts (a replay of the past on connect): refresh once per burst.
+let refreshPending = null;
+function scheduleRefresh() {
+  if (refreshPending) return;
+  refreshPending = setTimeout(() => { refreshPending = null; refresh().catch(() => {}); }, 200);
+}
+
 function setLive(text) { document.getElementById("live").textContent = text; }
 
 // While the job runs: follow its server-sent events; fall back to polling if the stream breaks.
@@ -129,7 +136,7 @@ async function follow() {
   while (state.job && !FINISHED.has(state.job.status)) {
     setLive("● live");
     try {
-      await streamEvents(`/jobs/${jobId}/events`, () => refresh().catch(() => {})).done;
+      await streamEvents(`/jobs/${jobId}/events`, scheduleRefresh).done;
     } catch (err) {
       setLive("● live (polling)");
       await new Promise((resolve) => setTimeout(resolve, POLL_MS));

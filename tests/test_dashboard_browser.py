@@ -1,0 +1,243 @@
+"""The dashboard in headless Chromium against a real server: start a solve from the form, watch it finish,
+see every panel drawn with data, move the grid's timestep slider, analyze a pasted plan; no console errors.
+
+Screenshots of every page go to ``artifacts/screenshots/`` (not committed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO_ROOT, LiveServer
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-dev-shm-usage",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+SCREENSHOTS = REPO_ROOT / "artifacts" / "screenshots"
+PANELS = ["grid", "convergence", "plan_matrix", "tensor_slices", "tensor_3d", "residual", "conflict_scores",
+          "rank_curve", "tucker_factors", "tucker_core"]
+# WebGL (the 3D panel) warns about software rendering; only errors fail a test.
+FAILED_REQUEST = re.compile(r"Failed to load resource: the server responded with a status of 4\d\d")
+
+if not CHROMIUM.exists():
+    if os.environ.get("CI") == "true":
+        raise RuntimeError(f"{CHROMIUM} is missing: CI must install Debian's chromium for the browser tests")
+    pytest.skip(f"{CHROMIUM} is not installed (apt-get install chromium); browser tests skipped",
+                allow_module_level=True)
+
+from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    server = LiveServer(tmp_path_factory.mktemp("dashboard") / "service.db").start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+class ConsoleErrors(list):
+    """Console errors and uncaught exceptions of a page; ``allow(pattern)`` accepts an expected one."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.allowed: list[re.Pattern] = []
+
+    def allow(self, pattern: re.Pattern) -> None:
+        self.allowed.append(pattern)
+
+    def unexpected(self) -> list[str]:
+        return [m for m in self if not any(p.search(m) for p in self.allowed)]
+
+
+@pytest.fixture
+def page(browser, request):
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = context.new_page()
+    errors = ConsoleErrors()
+    page.on("console", lambda message: errors.append(message.text) if message.type == "error" else None)
+    page.on("pageerror", lambda exc: errors.append(f"uncaught: {exc}"))
+    page.console_errors = errors
+    yield page
+    context.close()
+    assert not errors.unexpected(), f"console errors on {request.node.name}: {errors.unexpected()}"
+
+
+def screenshot(page: Page, name: str) -> None:
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / f"{name}.png"), full_page=True)
+
+
+def wait_for_panels(page: Page, names: list[str], timeout: float = 60_000) -> None:
+    for name in names:
+        expect(page.locator(f"#fig-{name}")).to_have_attribute("data-drawn", "true", timeout=timeout)
+
+
+def trace_sizes(page: Page, name: str) -> list[int]:
+    """For each trace of a drawn panel, the number of points it holds (x, z or the values of a 3D surface)."""
+    return page.evaluate(
+        """(id) => document.getElementById(id).data.map((t) => {
+             const data = t.z || t.x || t.values || [];
+             return Array.isArray(data) ? data.length : 0; })""",
+        f"fig-{name}",
+    )
+
+
+def assert_panels_have_data(page: Page, names: list[str]) -> None:
+    for name in names:
+        assert page.locator(f"#fig-{name} .main-svg").count() > 0, f"{name}: nothing drawn"
+        sizes = trace_sizes(page, name)
+        assert sizes and max(sizes) > 0, f"{name}: empty traces {sizes}"
+
+
+def agents_at_t(page: Page) -> dict:
+    return page.evaluate(
+        """() => { const t = document.getElementById("fig-grid").data.find((d) => d.name === "agents at t");
+                   return { x: Array.from(t.x), y: Array.from(t.y) }; }"""
+    )
+
+
+def test_the_form_is_labelled_and_reachable_by_keyboard(server, page):
+    page.goto(server.base_url + "/")
+    unlabelled = page.evaluate(
+        """() => Array.from(document.querySelectorAll("input, select, textarea"))
+                 .filter((e) => !e.labels || e.labels.length === 0).map((e) => e.id || e.name)"""
+    )
+    assert unlabelled == []
+    page.locator("body").focus()
+    reached = []
+    for _ in range(40):
+        page.keyboard.press("Tab")
+        focused = page.evaluate("() => document.activeElement.id")
+        reached.append(focused)
+        if focused == "submit-solve":
+            break
+    assert reached[-1] == "submit-solve", f"tab order never reached the submit button: {reached}"
+    for field in ("preset", "seed", "planner", "method", "max-iterations"):
+        assert field in reached, f"{field} is not reachable by Tab: {reached}"
+
+
+def test_bad_input_shows_the_field_and_the_problem(server, page):
+    page.console_errors.allow(FAILED_REQUEST)  # the browser logs the 422 answer itself
+    page.goto(server.base_url + "/")
+    page.check("#source-instance")
+    page.fill("#instance-json", "{not json")
+    page.click("#submit-solve")
+    expect(page.locator("#solve-error")).to_contain_text("instance: not valid JSON")
+    bad = {"grid": {"width": 4, "height": 4}, "horizon": 8, "agents": [{"id": "r0", "start": [9, 0], "goal": [1, 1]}]}
+    page.fill("#instance-json", json.dumps(bad))
+    page.click("#submit-solve")
+    expect(page.locator("#solve-error")).to_contain_text("instance.agents.0.start")
+    expect(page.locator("#solve-error")).to_contain_text("outside")
+    screenshot(page, "runs-bad-input")
+    page.check("#source-preset")
+    page.fill("#max-iterations", "0")
+    page.click("#submit-solve")
+    expect(page.locator("#solve-error")).to_contain_text("max_iterations")
+
+
+def test_solve_from_the_form_and_see_every_panel(server, page):
+    page.goto(server.base_url + "/")
+    expect(page.locator("#runs")).to_contain_text("No runs yet")
+    page.select_option("#preset", "hard")
+    page.fill("#seed", "3")
+    page.fill("#max-iterations", "4")
+    page.fill("#noise", "0.5")
+    page.click("#submit-solve")
+    link = page.locator("#solve-status a")
+    expect(link).to_be_visible()
+    run_url = link.get_attribute("href")
+    job_id = run_url.rsplit("/", 1)[-1]
+    expect(page.locator(f'tr[data-job="{job_id}"]')).to_be_visible()
+
+    # Open the run at once: the page follows the job's events until it has finished.
+    link.click()
+    expect(page.locator("#job-status")).to_have_text("succeeded", timeout=60_000)
+    wait_for_panels(page, PANELS)
+    assert_panels_have_data(page, PANELS)
+    expect(page.locator("#badge")).to_contain_text("CONVERGED")
+    assert page.locator("#iteration option").count() >= 1
+    expect(page.locator("#planner-calls details").first).to_be_visible()
+    screenshot(page, "run")
+
+    # Move the grid's timestep slider to its end: the agents' markers move.
+    before = agents_at_t(page)
+    rail = page.locator("#fig-grid .slider-rail-touch-rect")
+    box = rail.bounding_box()
+    rail.click(position={"x": box["width"] - 2, "y": box["height"] / 2})
+    expect(page.locator("#fig-grid .slider-group text.slider-label").first).not_to_have_text("t = 0")
+    page.wait_for_function(
+        """(before) => { const t = document.getElementById("fig-grid").data.find((d) => d.name === "agents at t");
+                         return JSON.stringify(Array.from(t.x)) !== JSON.stringify(before.x)
+                             || JSON.stringify(Array.from(t.y)) !== JSON.stringify(before.y); }""",
+        arg=before,
+    )
+    assert agents_at_t(page) != before
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-end.png"))
+
+    page.goto(server.base_url + "/")
+    expect(page.locator(f'tr[data-job="{job_id}"] .pill').first).to_have_text("succeeded")
+    screenshot(page, "runs")
+    page.go_back()
+    wait_for_panels(page, PANELS)
+
+    # Another iteration, when there is one, draws again.
+    options = page.locator("#iteration option")
+    if options.count() > 1:
+        first = options.first.get_attribute("value")
+        page.select_option("#iteration", first)
+        wait_for_panels(page, PANELS)
+        assert_panels_have_data(page, PANELS)
+
+
+def test_analyze_a_pasted_plan(server, page):
+    page.goto(server.base_url + "/dashboard/analyze")
+    expect(page.locator("#empty")).to_be_visible()
+    page.click("#load-example")
+    page.click("#submit-analyze")
+    expect(page.locator("#stat-cc")).to_be_visible(timeout=30_000)
+    drawn = [name for name in PANELS if name != "convergence"]
+    wait_for_panels(page, drawn)
+    assert_panels_have_data(page, drawn)
+    expect(page.locator("#stat-conflicts .v")).not_to_have_text("0")
+    expect(page.locator("#fig-convergence")).to_contain_text("no iterations")
+    screenshot(page, "analyze")
+
+    # Plans alone: the scores and every panel but the grid, which says it needs the instance.
+    page.fill("#plan-json", json.dumps({"plans": [["move-E", "move-E", "wait"], ["move-W", "wait", "move-N"]]}))
+    page.click("#submit-analyze")
+    expect(page.locator("#stat-conflicts")).to_contain_text("needs the instance")
+    expect(page.locator("#fig-grid")).to_contain_text("needs the instance")
+    wait_for_panels(page, ["plan_matrix", "rank_curve", "residual"])
+    screenshot(page, "analyze-plans-only")
+
+
+def test_an_unknown_run_says_so(server, page):
+    page.console_errors.allow(FAILED_REQUEST)
+    page.goto(server.base_url + "/dashboard/jobs/does-not-exist")
+    expect(page.locator("#job-error")).to_contain_text("There is no run does-not-exist")
