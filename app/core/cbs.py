@@ -20,7 +20,10 @@ from __future__ import annotations
 import heapq
 import random
 import time
+from collections import Counter
 from dataclasses import dataclass
+
+import numpy as np
 
 from .domain import Instance, JointPlan, parse_joint_plan
 from .refine import RepairReport
@@ -44,6 +47,7 @@ class RepairOutcome:
 class _Node:
     rules: tuple[_Rule, ...]
     paths: list[PathResult]
+    cells: np.ndarray  # (N, T+1) cell ids of the paths
     cost: int
     conflicts: int
     first: tuple[int, int, int, int, int] | None  # (i, j, t, a, b): vertex when a == b, else i moves a -> b
@@ -141,7 +145,7 @@ class _ConflictBasedSearch:
         paths: list[PathResult | None] = [self._given_if_optimal(i) for i in range(len(self.tasks))]
         for i, path in enumerate(paths):
             if path is None:
-                others = [p for p in paths if p is not None]
+                others = np.array([p.cells for p in paths if p is not None], dtype=np.int64)
                 paths[i] = self._low_level(i, (), others)
                 if paths[i] is None:
                     return None
@@ -168,15 +172,14 @@ class _ConflictBasedSearch:
 
     def _child(self, node: _Node, agent: int, rule: _Rule) -> _Node | None:
         rules = node.rules + (rule,)
-        others = [p for k, p in enumerate(node.paths) if k != agent]
-        path = self._low_level(agent, rules, others)
+        path = self._low_level(agent, rules, np.delete(node.cells, agent, axis=0))
         if path is None:
             return None
         paths = list(node.paths)
         paths[agent] = path
         return self._node(rules, paths)
 
-    def _low_level(self, agent: int, rules: tuple[_Rule, ...], others: list[PathResult]) -> PathResult | None:
+    def _low_level(self, agent: int, rules: tuple[_Rule, ...], others: np.ndarray) -> PathResult | None:
         space_time = SpaceTimeRules(self.index.ncells)
         for k, t, a, b in rules:
             if k == agent:
@@ -186,14 +189,11 @@ class _ConflictBasedSearch:
                     space_time.forbid_edge(t, a, b)
         task = self.tasks[agent]
         fastest = plan_path(self.index, task, self.horizon, space_time)
-        if fastest is None or not others:
+        if fastest is None or len(others) == 0:
             return fastest
         ncells = self.index.ncells
-        avoidance: dict[int, int] = {}
-        for other in others:
-            for t, c in enumerate(other.cells):
-                key = t * ncells + c
-                avoidance[key] = avoidance.get(key, 0) + 1
+        steps = np.arange(others.shape[1]) * ncells
+        avoidance = Counter((others + steps).ravel().tolist())
         if not any((t * ncells + c) in avoidance for t, c in enumerate(fastest.cells)):
             return fastest
         gentler = plan_path(self.index, task, self.horizon, space_time, avoidance=avoidance,
@@ -201,37 +201,49 @@ class _ConflictBasedSearch:
         return gentler or fastest
 
     def _node(self, rules: tuple[_Rule, ...], paths: list[PathResult]) -> _Node:
-        count, first = count_conflicts([p.cells for p in paths])
-        return _Node(rules=rules, paths=paths, cost=sum(p.cost for p in paths), conflicts=count, first=first)
+        cells = np.array([p.cells for p in paths], dtype=np.int64)
+        count, first = count_conflicts(cells)
+        return _Node(rules=rules, paths=paths, cells=cells, cost=sum(p.cost for p in paths), conflicts=count,
+                     first=first)
 
 
-def count_conflicts(cells: list[list[int]]) -> tuple[int, tuple[int, int, int, int, int] | None]:
-    """The number of vertex and swap conflicts among paths of equal length, and the earliest one.
+def count_conflicts(cells: np.ndarray | list[list[int]]) -> tuple[int, tuple[int, int, int, int, int] | None]:
+    """Vertex and swap conflicts among paths of equal length (cell ids, shape (N, T+1)): a count and the
+    earliest one.
 
     The earliest is ``(i, j, t, a, b)``: a vertex conflict at cell a when a == b, else agent i moving a -> b
-    while j moves b -> a between t and t+1. The count is exact when it is zero (all CBS relies on).
+    while j moves b -> a between t and t+1 (a vertex conflict at t goes before a swap from t). The count
+    is exact when it is zero (all CBS relies on); with three agents on one cell it counts two.
     """
-    count = 0
-    first = None
-    for t in range(len(cells[0]) if cells else 0):
-        here: dict[int, int] = {}
-        found = []
-        for i, path in enumerate(cells):
-            c = path[t]
-            if c in here:
-                found.append((here[c], i, t, c, c))
-            else:
-                here[c] = i
-        if t > 0:
-            for i, path in enumerate(cells):
-                a, b = path[t - 1], path[t]
-                j = here.get(a) if a != b else None
-                if j is not None and j > i and cells[j][t - 1] == b:
-                    found.insert(0, (i, j, t - 1, a, b))
-        count += len(found)
-        if first is None and found:
-            first = found[0]
-    return count, first
+    cells = np.asarray(cells, dtype=np.int64)
+    if cells.shape[0] < 2:
+        return 0, None
+    ncells = int(cells.max()) + 1
+    ordered = np.sort(cells, axis=0)
+    vertex_per_t = (ordered[1:] == ordered[:-1]).sum(axis=0)
+    agents, ts = np.nonzero(cells[:, 1:] != cells[:, :-1])
+    here, there = cells[agents, ts], cells[agents, ts + 1]
+    forward = (ts * ncells + here) * ncells + there
+    backward = (ts * ncells + there) * ncells + here
+    swaps = np.intersect1d(forward, backward)  # each swap shows up twice
+    count = int(vertex_per_t.sum()) + len(swaps) // 2
+    if count == 0:
+        return 0, None
+    t_vertex = int(np.argmax(vertex_per_t > 0)) if vertex_per_t.any() else None
+    t_swap = int(swaps[0] // (ncells * ncells)) if len(swaps) else None
+    if t_swap is None or (t_vertex is not None and t_vertex <= t_swap):
+        column = cells[:, t_vertex].tolist()
+        seen: dict[int, int] = {}
+        for j, c in enumerate(column):
+            if c in seen:
+                return count, (seen[c], j, t_vertex, c, c)
+            seen[c] = j
+    key = int(swaps[0])
+    a, b = (key // ncells) % ncells, key % ncells
+    movers = [int(k) for k in np.flatnonzero((cells[:, t_swap] == a) & (cells[:, t_swap + 1] == b))]
+    others = [int(k) for k in np.flatnonzero((cells[:, t_swap] == b) & (cells[:, t_swap + 1] == a))]
+    i, j = movers[0], others[0]
+    return count, ((i, j, t_swap, a, b) if i < j else (j, i, t_swap, b, a))
 
 
 def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:

@@ -22,6 +22,7 @@ from functools import lru_cache
 from .domain import Agent, Cell, Grid
 
 UNREACHABLE = 1 << 30
+_CACHE_ENTRIES = 1024  # per grid: distance maps and heuristics kept before the cache is emptied
 _MOVE_NAMES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
 
 
@@ -36,6 +37,7 @@ class GridIndex:
         self.free = [(c % self.width, c // self.width) not in blocked for c in range(self.ncells)]
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self._distances: dict[int, list[int]] = {}
+        self._heuristics: dict[Task, _Heuristic] = {}
 
     def _neighbors(self, c: int) -> tuple[int, ...]:
         if not self.free[c]:
@@ -57,9 +59,18 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
+    def heuristic(self, task: "Task") -> "_Heuristic":
+        if task not in self._heuristics:
+            if len(self._heuristics) >= _CACHE_ENTRIES:
+                self._heuristics.clear()
+            self._heuristics[task] = _Heuristic(self, task)
+        return self._heuristics[task]
+
     def distances(self, target: int) -> list[int]:
         """4-connected BFS distance of every cell to ``target`` (``UNREACHABLE`` when cut off)."""
         if target not in self._distances:
+            if len(self._distances) >= _CACHE_ENTRIES:
+                self._distances.clear()
             dist = [UNREACHABLE] * self.ncells
             dist[target] = 0
             queue = deque([target])
@@ -171,23 +182,24 @@ class _Heuristic:
             step = 1 if s < trail else 0
             tail[s] = step + self.maps[s + 1][targets[s]] + tail[s + 1]
         self.tail = tail
+        # per stage and cell: the bound on the cost, and on the steps to the put-down
+        self.costs = [[min(d + tail[s], UNREACHABLE) for d in self.maps[s]] for s in range(p + 1)]
+        self.totals = [[min(c + self.finish(s), UNREACHABLE) for c in self.costs[s]] for s in range(p + 1)]
 
     def cost(self, cell: int, stage: int) -> int:
-        return self.maps[stage][cell] + self.tail[stage]
+        return self.costs[stage][cell]
 
     def finish(self, stage: int) -> int:
         """Steps at the goal after the final arrival: the pickups lying there and the put-down."""
         return self.npickups - max(stage, self.trail) + (1 if self.npickups else 0)
 
     def total(self, cell: int, stage: int) -> int:
-        return self.cost(cell, stage) + self.finish(stage)
+        return self.totals[stage][cell]
 
 
 def shortest_length(index: GridIndex, task: Task) -> int:
     """Steps needed alone on the static grid to do the whole task, put-down included (``UNREACHABLE`` if cut off)."""
-    h = _Heuristic(index, task)
-    total = h.total(task.start, 0)
-    return total if total < UNREACHABLE else UNREACHABLE
+    return index.heuristic(task).total(task.start, 0)
 
 
 def plan_path(
@@ -207,7 +219,7 @@ def plan_path(
     state that cannot finish within that cost (pass the known optimum to search only its layer). ``rng``
     breaks the remaining ties at random; without it ties go to the deeper state, then the lower state number.
     """
-    h = _Heuristic(index, task)
+    h = index.heuristic(task)
     if h.total(task.start, 0) > horizon:
         return None
     rules = rules or SpaceTimeRules(index.ncells)
@@ -218,6 +230,7 @@ def plan_path(
     static_from = None if avoidance else rules.static_after()
     bound = UNREACHABLE if cost_bound is None else cost_bound
     neighbors = index.neighbors
+    costs, totals = h.costs, h.totals
 
     start_key = task.start  # t = 0, stage = 0
     parent: dict[int, int] = {start_key: -1}
@@ -253,7 +266,7 @@ def plan_path(
                     continue
                 if entries and any(nt < limit and n in region and c not in region for region, limit in entries):
                     continue
-            if nt + h.total(n, ns) > horizon or nt + h.cost(n, ns) > bound:
+            if nt + totals[ns][n] > horizon or nt + costs[ns][n] > bound:
                 continue
             nkey = (nt * nstages + ns) * ncells + n
             if nkey in closed:
@@ -264,7 +277,7 @@ def plan_path(
             conflicts_at[nkey] = nconf
             parent[nkey] = key
             tie = rng.random() if rng is not None else 0.0
-            heapq.heappush(heap, (nt + h.cost(n, ns), nconf, tie, -nt, nkey))
+            heapq.heappush(heap, (nt + costs[ns][n], nconf, tie, -nt, nkey))
     return None
 
 
