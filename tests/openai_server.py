@@ -34,6 +34,7 @@ class Reply:
     delay: float = 0.0
     prompt_tokens: int = 10
     completion_tokens: int = 5
+    body: str | None = None  # sent as is instead of a chat completion (a broken endpoint)
 
 
 Script = Iterable["Reply | str"] | Callable[[dict[str, Any]], "Reply | str"]
@@ -108,6 +109,7 @@ class OpenAIServer:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            disable_nagle_algorithm = True  # headers and body go out in two writes: no 40 ms delayed-ACK stall
 
             def log_message(self, *args) -> None:  # quiet
                 pass
@@ -130,10 +132,13 @@ class OpenAIServer:
                                                         "type": "server_error"}},
                                {"retry-after-ms": "5"})
                     return
+                if reply.body is not None:
+                    self._send(200, reply.body)
+                    return
                 self._send(200, completion(request.get("model", "test-model"), reply))
 
-            def _send(self, status: int, body: dict, headers: dict[str, str] | None = None) -> None:
-                data = json.dumps(body).encode()
+            def _send(self, status: int, body: dict | str, headers: dict[str, str] | None = None) -> None:
+                data = (body if isinstance(body, str) else json.dumps(body)).encode()
                 try:
                     self.send_response(status)
                     self.send_header("content-type", "application/json")

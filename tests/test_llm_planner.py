@@ -204,6 +204,9 @@ async def test_wrong_answer_gets_one_follow_up_with_the_error(server):
     ([Reply(content=None)], "empty content"),
     ([Reply(status=500)] * 3, "HTTP 500"),
     ([Reply(status=429)] * 3, "HTTP 429"),
+    ([Reply(body="<html>gateway error</html>")], "not a chat completion"),
+    ([Reply(body='{"choices": []}')], "empty content"),
+    ([Reply(body='{"object": "list"}')], "empty content"),
 ])
 async def test_failures_fall_back_to_waiting(server, replies, error):
     result, _ = await plan_once(server, *replies, retries=2)

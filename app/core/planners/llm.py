@@ -405,10 +405,17 @@ class LLMPlanner:
             spent = _retries_spent(exc, s.retries)
             return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=spent), \
                 self._scrub(_describe_error(exc))
-        usage = completion.usage
-        text = completion.choices[0].message.content if completion.choices else None
-        exchange = _Exchange(text=text, prompt_tokens=usage.prompt_tokens if usage else None,
-                             completion_tokens=usage.completion_tokens if usage else None,
+        except ValueError as exc:  # the body is not JSON
+            return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=0), \
+                self._scrub(f"the endpoint's answer is not a chat completion: {exc}")
+        usage = getattr(completion, "usage", None)
+        try:
+            text = completion.choices[0].message.content
+        except (AttributeError, IndexError, TypeError):  # a body that is not a chat completion
+            text = None
+        exchange = _Exchange(text=text if isinstance(text, str) else None,
+                             prompt_tokens=getattr(usage, "prompt_tokens", None),
+                             completion_tokens=getattr(usage, "completion_tokens", None),
                              retries=raw.retries_taken)
         if not text or not text.strip():
             return exchange, "the endpoint returned empty content"

@@ -1,0 +1,139 @@
+"""Benchmark of the refinement loop against an OpenAI-protocol server that answers after a fixed delay.
+
+Two ratios, each against a baseline measured in the same run:
+
+1. One 5-agent, 5-iteration solve with the agents of an iteration asked at once (concurrency 8) against
+   the same solve asking them one after another (concurrency 1). Goal: at least 4x faster.
+2. Many solves at once on one event loop against one solve alone. Goal: at most 1.5x the wall time.
+
+The server (``tests/openai_server.py``, run as a separate process) answers every agent with its shortest
+plan alone, so the plans keep their conflicts and every solve runs all its iterations. Repair is off: this
+measures the loop. Besides the wall times it prints the planning phase alone (the time spent waiting for
+the planner, ``timings["plan"]``): the analysis of every iteration (CP rank search, Tucker) is CPU work
+that the 2-core machine cannot overlap, so it bounds both wall-time ratios. Writes
+``docs/results/bench_loop.json``.
+
+    python bench/loop.py [--delay 0.2] [--solves 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from app.core.instances import preset  # noqa: E402
+from app.core.planners.base import AgentProblem  # noqa: E402
+from app.core.planners.builtin import BuiltinPlanner  # noqa: E402
+from app.core.refine import LLMSettings, SolveConfig, solve  # noqa: E402
+
+
+def answer_book(instance) -> dict[str, str]:
+    """Each agent's shortest plan alone, keyed by the line of its prompt that names it."""
+    planner = BuiltinPlanner()
+    book = {}
+    for agent in instance.agents:
+        plan = planner.plan_now(AgentProblem(instance, agent.id, instance.horizon)).actions
+        book[f"You are Robot {agent.id}."] = json.dumps({"actions": plan})
+    return book
+
+
+def start_server(book: dict[str, str], delay: float) -> tuple[subprocess.Popen, str]:
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(book, f)
+    process = subprocess.Popen([sys.executable, "-m", "tests.openai_server", "--book", f.name, "--delay", str(delay)],
+                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    return process, process.stdout.readline().strip()
+
+
+def config(concurrency: int, iterations: int) -> SolveConfig:
+    return SolveConfig(planner="openai", max_iterations=iterations, repair="none",
+                       llm=LLMSettings(concurrency=concurrency, retries=0, timeout=120))
+
+
+async def timed(coro) -> tuple[float, object]:
+    started = time.perf_counter()
+    result = await coro
+    return time.perf_counter() - started, result
+
+
+def phase_seconds(result, phase: str) -> float:
+    return sum(it.timings[phase] for it in result.iterations)
+
+
+async def measure(instance, delay: float, solves: int, iterations: int, executor) -> dict:
+    await solve(instance, config(8, 1), executor=executor)  # warm-up: imports, first connections
+    concurrent_s, one = await timed(solve(instance, config(8, iterations), executor=executor))
+    sequential_s, sequential = await timed(solve(instance, config(1, iterations), executor=executor))
+    many_s, results = await timed(asyncio.gather(*[solve(instance, config(8, iterations), executor=executor)
+                                                   for _ in range(solves)]))
+    fallbacks = sum(c.fallback is not None for r in results for it in r.iterations for c in it.planner_calls)
+    many_plan_s = sum(phase_seconds(r, "plan") for r in results) / len(results)
+    return {
+        "instance": instance.name,
+        "agents": len(instance.agents),
+        "iterations": len(one.iterations),
+        "delay_s": delay,
+        "concurrent_solve_s": round(concurrent_s, 3),
+        "sequential_solve_s": round(sequential_s, 3),
+        "speedup_concurrent_vs_sequential": round(sequential_s / concurrent_s, 2),
+        "goal_speedup_at_least": 4.0,
+        "solves_at_once": solves,
+        "many_solves_s": round(many_s, 3),
+        "many_vs_one_wall_ratio": round(many_s / concurrent_s, 2),
+        "goal_many_vs_one_at_most": 1.5,
+        "executor": "process" if executor else "thread",
+        "analysis_s_in_one_solve": round(phase_seconds(one, "analyze"), 3),
+        "plan_phase_s_concurrent": round(phase_seconds(one, "plan"), 3),
+        "plan_phase_s_sequential": round(phase_seconds(sequential, "plan"), 3),
+        "plan_phase_speedup": round(phase_seconds(sequential, "plan") / phase_seconds(one, "plan"), 2),
+        "plan_phase_s_mean_in_many": round(many_plan_s, 3),
+        "plan_phase_many_vs_one_ratio": round(many_plan_s / phase_seconds(one, "plan"), 2),
+        "fallbacks_in_many": fallbacks,
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpus": os.cpu_count(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="refinement-loop concurrency benchmark")
+    parser.add_argument("--delay", type=float, default=0.2, help="seconds the server waits before each answer")
+    parser.add_argument("--solves", type=int, default=50)
+    parser.add_argument("--iterations", type=int, default=5)
+    parser.add_argument("--preset", default="very-hard", help="a 5-agent preset by default")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--executor", choices=["thread", "process"], default="thread",
+                        help="where the analysis runs: worker threads (default) or a process pool")
+    args = parser.parse_args()
+
+    instance = preset(args.preset, args.seed)
+    process, base_url = start_server(answer_book(instance), args.delay)
+    os.environ.update({"OPENAI_BASE_URL": base_url, "OPENAI_API_KEY": "bench", "TENSORCOORD_LLM_MODEL": "bench"})
+    executor = ProcessPoolExecutor() if args.executor == "process" else None
+    try:
+        numbers = asyncio.run(measure(instance, args.delay, args.solves, args.iterations, executor))
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+        if executor:
+            executor.shutdown()
+    for key, value in numbers.items():
+        print(f"{key:36s} {value}")
+    out = ROOT / "docs" / "results" / "bench_loop.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(numbers, indent=2) + "\n")
+    print(f"wrote {out.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
