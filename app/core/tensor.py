@@ -433,6 +433,15 @@ class _RankProbe:
         keep = np.sort(np.argsort(-weights, kind="stable")[:rank])
         return self.run(rank, (u[:, keep], v[:, keep], w[:, keep] * weights[keep]))
 
+    def grown(self, source: int, rank: int) -> bool:
+        """Warm start at ``rank`` from the best run at ``source`` plus the leading agent-slice singular
+        triples of its residual (the structured start of what it leaves unexplained)."""
+        weights, (u, v, w), _, _ = self.best[source]
+        w = w * weights
+        res = self.x - np.einsum("ir,tr,kr->itk", u, v, w)
+        extra = _structured_init(res, rank - source, _slice_svds(res), _rng(self.seed, rank, source))
+        return self.run(rank, tuple(np.hstack((a, b)) for a, b in zip((u, v, w), extra)))
+
     def restarts(self, rank: int) -> bool:
         """Seeded random starts at ``rank`` until one reaches epsilon."""
         for restart in range(1, self.n_restarts + 1):
@@ -460,9 +469,10 @@ def cp_rank_search(
 
     The paper increments R from N (the number of agents) upward, so R* is never below N: the search keeps
     that lower bound (``lower_bound`` defaults to N; pass 1 for the plain minimal rank). Instead of the linear
-    scan it uses the agent-separable upper bound ``R_sep`` (:func:`separable_rank_bound`, reached exactly by
-    the structured start), gallops down from it by steps 1, 2, 4, ... until a rank fails, then bisects. The
-    answer is verified, not assumed monotone: ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound,
+    scan it gallops: up from N by 1, 2, 4, ... components (warm starts that add the residual's leading
+    agent-slice singular triples) until a rank reaches epsilon, capped by the agent-separable bound ``R_sep``
+    (:func:`separable_rank_bound`, reached by the structured start), then down again by deflation (drop the
+    smallest-weight components and re-run warm). The answer is verified, not assumed monotone: ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound,
     ``err(R* - 1) > epsilon`` are both evaluated and appear in ``rank_curve``.
 
     err(R) is the best error of ALS from the structured start and ``n_restarts`` seeded random starts
@@ -511,24 +521,44 @@ def cp_rank_search(
     return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp)
 
 
-def _search(probe: _RankProbe, lo: int, hi: int) -> int:
-    """Deflate from a rank ``hi`` that reaches epsilon down to the smallest one that does (>= ``lo``).
+def _bracket(probe: _RankProbe, lo: int, hi: int) -> tuple[int, int]:
+    """(fail, ok): a rank that failed (``lo - 1`` if ``lo`` succeeds) and one that reaches epsilon.
 
-    Galloping: drop 1, 2, 4, ... of the smallest-weight components of the current solution and re-run ALS
-    warm; after a failure halve the step. When dropping a single component fails, the rank below is also
-    tried from seeded random starts before it is declared failed; a success there continues the descent.
+    Grows from ``lo`` by 1, 2, 4, ... components, each time warm from the last failure plus the leading
+    triples of its residual; the separable bound ``hi`` always succeeds from the structured start.
     """
-    while not probe.structured(hi):  # the structured start reaches epsilon at R_sep up to rounding
-        hi += 1
+    if probe.structured(lo):
+        return lo - 1, lo
+    fail, step = lo, 1
+    while True:
+        cand = min(fail + step, hi)
+        if probe.grown(fail, cand) or (cand == hi and probe.structured(cand)):
+            return fail, cand
+        if cand == hi:  # the structured start reaches epsilon at R_sep up to rounding
+            hi += 1
+        fail, step = cand, 2 * step
+
+
+def _search(probe: _RankProbe, lo: int, hi: int) -> int:
+    """Smallest rank >= ``lo`` that reaches epsilon, given the separable bound ``hi``.
+
+    After :func:`_bracket`, descend from the successful rank: drop 1, 2, 4, ... of the smallest-weight
+    components of the current solution and re-run ALS warm, halving the step after a failure. A rank just
+    below a success is also tried from seeded random starts before it is declared failed (so R* - 1 always
+    gets the full set of starts); a success there continues the descent.
+    """
+    fail, hi = _bracket(probe, lo, hi)
     step = 1
     while hi > lo:
-        cand = max(lo, hi - step)
+        if step > 1 and hi - step <= fail:
+            step = 1
+        cand = hi - step
         if probe.deflated(hi, cand) or (step == 1 and probe.restarts(cand)):
             hi, step = cand, 2 * step
         elif step == 1:
             break
         else:
-            step //= 2
+            fail, step = max(fail, cand), step // 2
     return hi
 
 
