@@ -35,6 +35,7 @@ Every error body is `{"detail": [{"loc": [...], "msg": "...", "type": "..."}]}`,
 """
 
 COMMON_RESPONSES = {
+    400: {"model": ErrorResponse, "description": "the request cannot be read (a bad Content-Length header)"},
     401: {"model": ErrorResponse, "description": "an API key is configured and the request lacks it"},
     413: {"model": ErrorResponse, "description": "the request body is over the limit"},
     422: {"model": ErrorResponse, "description": "a parameter or body field is invalid (named in loc)"},
@@ -88,19 +89,26 @@ def _add_middleware(app: FastAPI, settings: Settings) -> None:
         )
 
 
-def _openapi_with_bearer(app: FastAPI):
-    """The schema, plus a bearer security scheme on every protected operation when a key is set."""
+def _openapi(app: FastAPI, bearer: bool):
+    """The generated schema with two fixes: error responses are JSON on every operation (also on the
+    event stream), and with an API key a bearer security scheme on every protected operation."""
 
     def openapi() -> dict:
-        if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        for path, operations in schema["paths"].items():
+            for operation in operations.values():
+                for status, response in operation.get("responses", {}).items():
+                    content = response.get("content", {})
+                    if status[0] in "45" and "application/json" not in content and content:
+                        response["content"] = {"application/json": next(iter(content.values()))}
+                if bearer and not is_public_path(path):
+                    operation["security"] = [{"bearer": []}]
+        if bearer:
             schema.setdefault("components", {})["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
-            for path, operations in schema["paths"].items():
-                if not is_public_path(path):
-                    for operation in operations.values():
-                        operation["security"] = [{"bearer": []}]
-            app.openapi_schema = schema
-        return app.openapi_schema
+        app.openapi_schema = schema
+        return schema
 
     return openapi
 
@@ -118,6 +126,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     _add_middleware(app, settings)
     _include_routers(app)
-    if settings.api_key is not None:
-        app.openapi = _openapi_with_bearer(app)
+    app.openapi = _openapi(app, bearer=settings.api_key is not None)
     return app

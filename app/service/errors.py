@@ -63,6 +63,7 @@ def error_response(status_code: int, loc: list[str | int], msg: str, type: str, 
     return JSONResponse(error_body(ErrorItem(loc=loc, msg=msg, type=type)), status_code=status_code, headers=headers)
 
 
+UNREADABLE_BODY = "There was an error parsing the body"  # FastAPI's message
 HTTP_ERROR_TYPES = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 413: "too_large"}
 
 
@@ -85,6 +86,8 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == UNREADABLE_BODY:  # e.g. bytes that are not UTF-8
+            return error_response(422, ["body"], "the body is not readable JSON or form data", "body_invalid")
         kind = HTTP_ERROR_TYPES.get(exc.status_code, "http_error")
         msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         return error_response(exc.status_code, [], msg, kind, headers=getattr(exc, "headers", None))
