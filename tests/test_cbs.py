@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from app.core.cbs import count_conflicts, prioritized, repair, unsolvable_reason
+from app.core.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
 from app.core.search import Task, grid_index, plan_path
@@ -144,6 +144,22 @@ def test_cbs_is_optimal_in_sum_of_costs_against_a_joint_search(seed):
     assert all(len(p) == instance.horizon for p in outcome.plans.values())
 
 
+@pytest.mark.parametrize("name, seed", [("hard", s) for s in range(6)] + [("very-hard", s) for s in range(6)]
+                         + [("empty-8-8", k) for k in (12, 16)])
+def test_bypass_and_cardinal_conflicts_keep_the_textbook_optimum(name, seed):
+    instance = load_shipped_movingai(name, seed) if name == "empty-8-8" else preset(name, seed)
+    if unsolvable_reason(instance) is not None:
+        return
+    plans = independent_plans(instance)
+    results = []
+    for enhanced in (True, False):
+        search = _ConflictBasedSearch(instance, plans, enhanced=enhanced)
+        paths = search.run(node_limit=5_000, deadline=float("inf"))
+        results.append(None if paths is None else sum(p.cost for p in paths))
+    if None not in results:
+        assert results[0] == results[1]
+
+
 def test_an_agent_parked_on_its_goal_gives_way_to_a_later_pass():
     # r1's goal lies on r0's only way; r1 must wait until r0 has passed, then sit down
     instance = parse_instance({"grid": {"width": 5, "height": 2, "obstacles": [[0, 1], [2, 1], [3, 1], [4, 1]]},
@@ -224,7 +240,7 @@ def test_a_node_limit_hands_over_to_prioritized_planning():
 def test_prioritized_paths_avoid_each_other():
     instance = load_shipped_movingai("room-32-32-4", 10)
     paths = prioritized(instance)
-    assert count_conflicts([p.cells for p in paths]) == (0, None)
+    assert path_conflicts([p.cells for p in paths]) == (0, [])
     sim = simulate(instance, {a.id: p.actions for a, p in zip(instance.agents, paths)})
     assert sim.success
 
@@ -239,8 +255,9 @@ def test_count_conflicts_agrees_with_the_simulator():
         plans = {aid: [rng.choice(names) for _ in range(6)] for aid in instance.agent_ids}
         sim = simulate(instance, plans)
         cells = [[index.cell_id((int(x), int(y))) for x, y in row] for row in sim.positions]
-        count, first = count_conflicts(cells)
+        count, found = path_conflicts(cells)
         assert (count == 0) == sim.conflict_free
-        if sim.conflicts and count == sim.total_conflicts:
-            c = sim.conflicts[0]
-            assert first[2] == c.t
+        if count == sim.total_conflicts:  # no three agents on one cell
+            expected = [(c.kind, instance.agent_ids.index(c.agents[0]), instance.agent_ids.index(c.agents[1]), c.t)
+                        for c in sim.conflicts]
+            assert [("vertex" if a == b else "swap", i, j, t) for i, j, t, a, b in found] == expected

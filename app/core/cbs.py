@@ -27,7 +27,8 @@ import numpy as np
 
 from .domain import Instance, JointPlan, parse_joint_plan
 from .refine import RepairReport
-from .search import UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, plan_path, shortest_length
+from .search import (UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, mdd_levels, plan_path,
+                     shortest_length)
 from .simulate import simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
@@ -35,6 +36,9 @@ _PRIORITIZED_ORDERS = 5
 
 # A constraint of the tree: (agent, t, a, b). a == b: not at cell a at time t; else no move a -> b at t.
 _Rule = tuple[int, int, int, int]
+# A conflict: (i, j, t, a, b). a == b: both at cell a at time t; else i moves a -> b while j moves b -> a.
+_Conflict = tuple[int, int, int, int, int]
+_MDD_CACHE_ENTRIES = 50_000
 
 
 @dataclass(frozen=True)
@@ -50,7 +54,7 @@ class _Node:
     cells: np.ndarray  # (N, T+1) cell ids of the paths
     cost: int
     conflicts: int
-    first: tuple[int, int, int, int, int] | None  # (i, j, t, a, b): vertex when a == b, else i moves a -> b
+    found: list[_Conflict]  # the earliest conflicts, see path_conflicts
 
 
 def repair(
@@ -106,13 +110,15 @@ def unsolvable_reason(instance: Instance) -> str | None:
 
 
 class _ConflictBasedSearch:
-    def __init__(self, instance: Instance, given: dict[str, list[str]]):
+    def __init__(self, instance: Instance, given: dict[str, list[str]], *, enhanced: bool = True):
+        self.enhanced = enhanced  # bypass and cardinal conflicts first; off: textbook CBS (for cross-checks)
         self.instance = instance
         self.horizon = instance.horizon
         self.index: GridIndex = grid_index(instance.grid)
         self.tasks = [Task.of(self.index, a) for a in instance.agents]
         self.given = given
         self.expanded = 0
+        self._mdds: dict[tuple[int, tuple[_Rule, ...]], list[set[int]]] = {}
 
     def run(self, node_limit: int, deadline: float) -> list[PathResult] | None:
         root = self._root()
@@ -124,16 +130,19 @@ class _ConflictBasedSearch:
             if self.expanded >= node_limit or time.perf_counter() > deadline:
                 return None
             _, _, _, node = heapq.heappop(heap)
-            if node.first is None:
+            if not node.found:
                 return node.paths
             self.expanded += 1
             children = []
-            for agent, rule in self._branches(node.first):
+            conflict = self._choose(node) if self.enhanced else node.found[0]
+            for agent, rule in self._branches(conflict):
                 child = self._child(node, agent, rule)
                 if child is None:
                     continue
-                if child.cost == node.cost and child.conflicts < node.conflicts:
-                    children = [child]  # bypass: same cost, fewer conflicts, the split is not needed
+                if self.enhanced and child.cost == node.cost and child.conflicts < node.conflicts:
+                    # bypass: the new path costs the same and meets the node's own rules too: keep the
+                    # node's rules (no split, so no solution is lost) with the better paths
+                    children = [self._node(node.rules, child.paths)]
                     break
                 children.append(child)
             for child in children:
@@ -164,7 +173,38 @@ class _ConflictBasedSearch:
             return None
         return PathResult(cells=cells, actions=list(self.given[agent.id]), cost=cost, expanded=0)
 
-    def _branches(self, conflict: tuple[int, int, int, int, int]) -> list[tuple[int, _Rule]]:
+    def _choose(self, node: _Node) -> _Conflict:
+        """A cardinal conflict (splitting it raises the cost of both children) if there is one, else a
+        semi-cardinal one, else the earliest (ICBS's conflict prioritisation, with MDDs)."""
+        semi = None
+        for conflict in node.found:
+            i, j, t, a, b = conflict
+            cardinal_i = self._cardinal(node, i, t, a, b)
+            cardinal_j = self._cardinal(node, j, t, b, a)
+            if cardinal_i and cardinal_j:
+                return conflict
+            if semi is None and (cardinal_i or cardinal_j):
+                semi = conflict
+        return semi or node.found[0]
+
+    def _cardinal(self, node: _Node, agent: int, t: int, a: int, b: int) -> bool:
+        """Whether every cheapest path of the agent under the node's rules is at a at t (and at b at t+1)."""
+        cost = node.paths[agent].cost
+        if a == b and t > cost:
+            return True  # it is parked on its goal then: staying away costs more
+        if t + (a != b) > cost:
+            return False
+        mine = tuple(rule for rule in node.rules if rule[0] == agent)
+        key = (agent, mine)
+        levels = self._mdds.get(key)
+        if levels is None:
+            if len(self._mdds) >= _MDD_CACHE_ENTRIES:
+                self._mdds.clear()
+            levels = mdd_levels(self.index, self.tasks[agent], self.horizon, self._rules(agent, mine), cost)
+            self._mdds[key] = levels
+        return levels[t] == {a} and (a == b or levels[t + 1] == {b})
+
+    def _branches(self, conflict: _Conflict) -> list[tuple[int, _Rule]]:
         i, j, t, a, b = conflict
         if a == b:
             return [(i, (i, t, a, a)), (j, (j, t, a, a))]
@@ -179,7 +219,7 @@ class _ConflictBasedSearch:
         paths[agent] = path
         return self._node(rules, paths)
 
-    def _low_level(self, agent: int, rules: tuple[_Rule, ...], others: np.ndarray) -> PathResult | None:
+    def _rules(self, agent: int, rules: tuple[_Rule, ...]) -> SpaceTimeRules:
         space_time = SpaceTimeRules(self.index.ncells)
         for k, t, a, b in rules:
             if k == agent:
@@ -187,6 +227,10 @@ class _ConflictBasedSearch:
                     space_time.forbid_vertex(a, t)
                 else:
                     space_time.forbid_edge(t, a, b)
+        return space_time
+
+    def _low_level(self, agent: int, rules: tuple[_Rule, ...], others: np.ndarray) -> PathResult | None:
+        space_time = self._rules(agent, rules)
         task = self.tasks[agent]
         fastest = plan_path(self.index, task, self.horizon, space_time)
         if fastest is None or len(others) == 0:
@@ -202,22 +246,23 @@ class _ConflictBasedSearch:
 
     def _node(self, rules: tuple[_Rule, ...], paths: list[PathResult]) -> _Node:
         cells = np.array([p.cells for p in paths], dtype=np.int64)
-        count, first = count_conflicts(cells)
+        count, found = path_conflicts(cells)
         return _Node(rules=rules, paths=paths, cells=cells, cost=sum(p.cost for p in paths), conflicts=count,
-                     first=first)
+                     found=found)
 
 
-def count_conflicts(cells: np.ndarray | list[list[int]]) -> tuple[int, tuple[int, int, int, int, int] | None]:
-    """Vertex and swap conflicts among paths of equal length (cell ids, shape (N, T+1)): a count and the
-    earliest one.
+def path_conflicts(cells: np.ndarray | list[list[int]], limit: int = 64) -> tuple[int, list[_Conflict]]:
+    """Vertex and swap conflicts among paths of equal length (cell ids, shape (N, T+1)): their number and
+    the earliest ``limit`` of them.
 
-    The earliest is ``(i, j, t, a, b)``: a vertex conflict at cell a when a == b, else agent i moving a -> b
-    while j moves b -> a between t and t+1 (a vertex conflict at t goes before a swap from t). The count
-    is exact when it is zero (all CBS relies on); with three agents on one cell it counts two.
+    A conflict is ``(i, j, t, a, b)`` with i < j: a vertex conflict at cell a when a == b, else agent i moving
+    a -> b while j moves b -> a between t and t+1.
+    Sorted by (t, vertex before swap, i, j), as the simulator sorts its conflicts. The count is exact when
+    it is zero (all CBS relies on); three agents on one cell count as two.
     """
     cells = np.asarray(cells, dtype=np.int64)
     if cells.shape[0] < 2:
-        return 0, None
+        return 0, []
     ncells = int(cells.max()) + 1
     ordered = np.sort(cells, axis=0)
     vertex_per_t = (ordered[1:] == ordered[:-1]).sum(axis=0)
@@ -225,25 +270,24 @@ def count_conflicts(cells: np.ndarray | list[list[int]]) -> tuple[int, tuple[int
     here, there = cells[agents, ts], cells[agents, ts + 1]
     forward = (ts * ncells + here) * ncells + there
     backward = (ts * ncells + there) * ncells + here
-    swaps = np.intersect1d(forward, backward)  # each swap shows up twice
+    swaps = np.intersect1d(forward, backward)  # each swap shows up twice, once per direction
     count = int(vertex_per_t.sum()) + len(swaps) // 2
-    if count == 0:
-        return 0, None
-    t_vertex = int(np.argmax(vertex_per_t > 0)) if vertex_per_t.any() else None
-    t_swap = int(swaps[0] // (ncells * ncells)) if len(swaps) else None
-    if t_swap is None or (t_vertex is not None and t_vertex <= t_swap):
-        column = cells[:, t_vertex].tolist()
-        seen: dict[int, int] = {}
-        for j, c in enumerate(column):
-            if c in seen:
-                return count, (seen[c], j, t_vertex, c, c)
-            seen[c] = j
-    key = int(swaps[0])
-    a, b = (key // ncells) % ncells, key % ncells
-    movers = [int(k) for k in np.flatnonzero((cells[:, t_swap] == a) & (cells[:, t_swap + 1] == b))]
-    others = [int(k) for k in np.flatnonzero((cells[:, t_swap] == b) & (cells[:, t_swap + 1] == a))]
-    i, j = movers[0], others[0]
-    return count, ((i, j, t_swap, a, b) if i < j else (j, i, t_swap, b, a))
+    found: list[tuple[int, int, _Conflict]] = []
+    for t in np.flatnonzero(vertex_per_t)[:limit].tolist():
+        first_at: dict[int, int] = {}
+        for j, c in enumerate(cells[:, t].tolist()):
+            if c in first_at:
+                found.append((t, 0, (first_at[c], j, t, c, c)))
+            else:
+                first_at[c] = j
+    mover = {int(k): int(i) for k, i in zip(forward.tolist(), agents.tolist())}
+    for key in swaps[:2 * limit].tolist():
+        t, a, b = key // (ncells * ncells), (key // ncells) % ncells, key % ncells
+        if a < b:
+            i, j = mover[key], mover[(t * ncells + b) * ncells + a]
+            found.append((t, 1, (i, j, t, a, b) if i < j else (j, i, t, b, a)))
+    found.sort(key=lambda item: (item[0], item[1], item[2][0], item[2][1]))
+    return count, [conflict for _, _, conflict in found[:limit]]
 
 
 def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:

@@ -224,13 +224,10 @@ def plan_path(
         return None
     rules = rules or SpaceTimeRules(index.ncells)
     ncells, nstages = index.ncells, h.npickups + 1
-    goal, pickups = task.goal, task.pickups
-    vertex, edges, entries, blocked_from = rules.vertex, rules.edges, rules.entries, rules.blocked_from
-    goal_last = rules.last_vertex_time(goal)
+    goal_last = rules.last_vertex_time(task.goal)
     static_from = None if avoidance else rules.static_after()
-    bound = UNREACHABLE if cost_bound is None else cost_bound
-    neighbors = index.neighbors
-    costs, totals = h.costs, h.totals
+    step = _Stepper(index, task, h, rules, horizon, cost_bound)
+    costs = h.costs
 
     start_key = task.start  # t = 0, stage = 0
     parent: dict[int, int] = {start_key: -1}
@@ -247,31 +244,16 @@ def plan_path(
         t = -neg_t
         c = key % ncells
         s = (key // ncells) % nstages
-        if c == goal and s >= h.trail and t > goal_last:
+        if c == task.goal and s >= h.trail and t > goal_last:
             return _result(index, task, h, horizon, parent, key, [], expanded)
         if static_from is not None and t >= static_from:
             return _result(index, task, h, horizon, parent, key, _static_tail(index, task, h, c, s, rng), expanded)
         nt = t + 1
-        if s < h.npickups and c == pickups[s]:
-            successors = [(c, s + 1)]  # pick-up instead of wait
-        else:
-            successors = [(c, s)]
-        successors += [(n, s) for n in neighbors[c]]
-        for n, ns in successors:
-            vkey = nt * ncells + n
-            if vkey in vertex or blocked_from.get(n, UNREACHABLE) <= nt:
-                continue
-            if n != c:
-                if (t, c, n) in edges:
-                    continue
-                if entries and any(nt < limit and n in region and c not in region for region, limit in entries):
-                    continue
-            if nt + totals[ns][n] > horizon or nt + costs[ns][n] > bound:
-                continue
+        for n, ns in step(c, s, t):
             nkey = (nt * nstages + ns) * ncells + n
             if nkey in closed:
                 continue
-            nconf = conf + (avoidance.get(vkey, 0) if avoidance else 0)
+            nconf = conf + (avoidance.get(nt * ncells + n, 0) if avoidance else 0)
             if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
                 continue
             conflicts_at[nkey] = nconf
@@ -279,6 +261,64 @@ def plan_path(
             tie = rng.random() if rng is not None else 0.0
             heapq.heappush(heap, (nt + costs[ns][n], nconf, tie, -nt, nkey))
     return None
+
+
+class _Stepper:
+    """The allowed (cell, stage) successors of (c, s) at time t: a pick-up when the next pickup is under the
+    agent (else a wait), and the moves, minus what the rules forbid or what cannot finish in time."""
+
+    def __init__(self, index: GridIndex, task: Task, h: _Heuristic, rules: SpaceTimeRules, horizon: int,
+                 cost_bound: int | None):
+        self.index, self.task, self.h, self.rules = index, task, h, rules
+        self.horizon = horizon
+        self.bound = UNREACHABLE if cost_bound is None else cost_bound
+
+    def __call__(self, c: int, s: int, t: int) -> list[tuple[int, int]]:
+        h, rules, ncells = self.h, self.rules, self.index.ncells
+        nt = t + 1
+        if s < h.npickups and c == self.task.pickups[s]:
+            candidates = [(c, s + 1)]  # pick-up instead of wait
+        else:
+            candidates = [(c, s)]
+        candidates += [(n, s) for n in self.index.neighbors[c]]
+        out = []
+        for n, ns in candidates:
+            if nt * ncells + n in rules.vertex or rules.blocked_from.get(n, UNREACHABLE) <= nt:
+                continue
+            if n != c:
+                if (t, c, n) in rules.edges:
+                    continue
+                if rules.entries and any(nt < limit and n in region and c not in region
+                                         for region, limit in rules.entries):
+                    continue
+            if nt + h.totals[ns][n] > self.horizon or nt + h.costs[ns][n] > self.bound:
+                continue
+            out.append((n, ns))
+        return out
+
+
+def mdd_levels(index: GridIndex, task: Task, horizon: int, rules: SpaceTimeRules, cost: int) -> list[set[int]]:
+    """The cells some plan of this cost (the optimum under ``rules``) visits at each t = 0..cost.
+
+    A level with one cell is a cell every optimal plan goes through then (a cardinal point for CBS).
+    """
+    h = index.heuristic(task)
+    step = _Stepper(index, task, h, rules, horizon, cost)
+    goal_last = rules.last_vertex_time(task.goal)
+    layers: list[dict[tuple[int, int], list[tuple[int, int]]]] = [{(task.start, 0): []}]
+    for t in range(cost):
+        nxt: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for c, s in layers[-1]:
+            for state in step(c, s, t):
+                nxt.setdefault(state, []).append((c, s))
+        layers.append(nxt)
+    alive = {(c, s) for c, s in layers[cost] if c == task.goal and s >= h.trail and cost > goal_last}
+    levels = [set() for _ in range(cost + 1)]
+    for t in range(cost, -1, -1):
+        levels[t] = {c for c, _ in alive}
+        if t:
+            alive = {p for state in alive for p in layers[t][state]}
+    return levels
 
 
 def _static_tail(index: GridIndex, task: Task, h: _Heuristic, c: int, s: int,
