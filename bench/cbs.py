@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -85,14 +86,16 @@ def main() -> int:
             break
     solved = [r["agents"] for r in rows if r["solved_by_cbs"]]
     most = max(solved, default=0)
-    print(f"CBS solved up to {most} agents within {args.time_limit:g} s")
+    print(f"CBS solved up to {most} agents within {args.time_limit:g} s "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs: the limit is wall time)")
     result = {
         "map": args.map,
         "scenario": f"{args.map}-random-1.scen",
         "time_limit_seconds": args.time_limit,
         "most_agents_solved": most,
         "runs": rows,
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
+                    "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2)},
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
