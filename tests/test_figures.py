@@ -284,3 +284,16 @@ async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client)
         authorized = await client.post("/figures/analyze", json={"plans": PLANS},
                                        headers={"Authorization": "Bearer s3cret"})
         assert authorized.status_code == 200
+
+
+def test_many_agents_are_capped_and_say_so():
+    rng = np.random.default_rng(1)
+    plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
+    record = figures.record_from_analysis(analyze(plans).model_dump(mode="json"))
+    slabs = figure_json(build_figure("tensor_3d", record))
+    assert len([t for t in slabs["data"] if t["type"] == "surface"]) == figures.MAX_SLABS
+    assert "of 30 agents" in slabs["layout"]["title"]["text"]
+    slices = figure_json(build_figure("tensor_slices", record))
+    assert len(slices["data"]) == figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
+    scores = figure_json(build_figure("conflict_scores", record))
+    assert len(scores["data"][0]["y"]) == figures.MAX_PAIRS

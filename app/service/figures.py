@@ -338,12 +338,18 @@ def tensor_slices_figure(record: dict[str, Any]) -> go.Figure:
     return fig
 
 
+MAX_SLABS = 24
+
+
 def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
-    """The whole tensor as stacked slabs: one surface per agent at height i, coloured by T(i, t, k)."""
-    ids = _agent_ids(record)
-    colors = agent_colors(ids)
+    """The whole tensor as stacked slabs: one surface per agent at height i, coloured by T(i, t, k).
+
+    With many agents only the first ``MAX_SLABS`` are stacked."""
+    all_ids = _agent_ids(record)
+    ids = all_ids[:MAX_SLABS]
+    colors = agent_colors(all_ids)
     gamma = _params(record)["gamma"]
-    tensor = soft_tensor(_actions(record), gamma)
+    tensor = soft_tensor(_actions(record), gamma)[: len(ids)]
     n, horizon, k = tensor.shape
     ts = _timesteps(horizon)
     fig = go.Figure()
@@ -356,7 +362,10 @@ def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
         corners_y = [0, 0, k - 1, k - 1, 0]
         fig.add_trace(go.Scatter3d(x=corners_x, y=corners_y, z=[i] * 5, mode="lines", name=aid,
                                    line={"color": colors[aid], "width": 6}, hoverinfo="skip"))
-    _base_layout(fig, "Joint plan tensor T (agents × timesteps × actions)", 520)
+    title = "Joint plan tensor T (agents × timesteps × actions)"
+    if len(all_ids) > len(ids):
+        title += f": first {len(ids)} of {len(all_ids)} agents"
+    _base_layout(fig, title, 520)
     fig.update_layout(showlegend=False, scene={
         "xaxis": {"title": "timestep"},
         "yaxis": {"title": "action", "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
