@@ -676,14 +676,17 @@ def tucker_hosvd(
     ----------
     tensor : ndarray, shape (N, T, K)
     ranks : (P, Q, S), optional
-        Defaults to ``(min(N, 3), min(T, 4), min(K, 3))``. Each must be in ``[1, rank of T_(n)]``.
+        Defaults to ``(min(N, 3), min(T, 4), min(K, 3))``, each also capped by the number of columns of its
+        unfolding (e.g. S <= N T for a one-step plan). Each must be in ``[1, min(I_n, prod_{m != n} I_m)]``.
     action_names : names of the action mode for ``action_types`` (indices as text when K differs).
     """
     x = np.asarray(tensor, dtype=float)
     if x.ndim != 3:
         raise ValueError(f"tensor must be 3-way, got shape {x.shape}")
     n, horizon, k = x.shape
-    ranks = (min(n, 3), min(horizon, 4), min(k, 3)) if ranks is None else tuple(int(r) for r in ranks)
+    if ranks is None:
+        ranks = (min(n, 3, horizon * k), min(horizon, 4, n * k), min(k, 3, n * horizon))
+    ranks = tuple(int(r) for r in ranks)
     factors, sigmas, bound = [], [], 0.0
     for mode, r in enumerate(ranks):
         left, sig, _ = np.linalg.svd(_unfold(x, mode), full_matrices=False)
