@@ -177,10 +177,8 @@ def test_residual_scores_and_detections():
 def test_residual_detections_hand_made():
     rho = np.array([[0.5, 0.1], [0.5, 0.1], [0.2, 0.9]])
     hits = tc.residual_detections(tc.conflict_scores(rho), tau=0.15)
-    assert hits == [(0, 1, 0), (1, 2, 1)] or hits == [(0, 1, 0)]
-    assert (0, 1, 0) in hits  # 0.25 > 0.15
-    assert (0, 2, 0) not in hits  # 0.10
-    assert (1, 2, 1) not in hits  # 0.09
+    # CS: (0,1,0) = 0.25 > 0.15; (0,2,0) = (1,2,0) = 0.10, (0,2,1) = (1,2,1) = 0.09, (0,1,1) = 0.01
+    assert hits == [(0, 1, 0)]
 
 
 # ---------------------------------------------------------------- Tucker

@@ -472,13 +472,18 @@ def cp_rank_search(
     scan it gallops: up from N by 1, 2, 4, ... components (warm starts that add the residual's leading
     agent-slice singular triples) until a rank reaches epsilon, capped by the agent-separable bound ``R_sep``
     (:func:`separable_rank_bound`, reached by the structured start), then down again by deflation (drop the
-    smallest-weight components and re-run warm). The answer is verified, not assumed monotone: ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound,
-    ``err(R* - 1) > epsilon`` are both evaluated and appear in ``rank_curve``.
+    smallest-weight components and re-run warm). The answer is verified, not assumed monotone:
+    ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound, ``err(R* - 1) > epsilon`` are both evaluated
+    and appear in ``rank_curve``.
 
-    err(R) is the best error of ALS from the structured start and ``n_restarts`` seeded random starts
-    (random starts are skipped once a run reaches ``epsilon``). Each run stops at ``max_iter`` sweeps, when
-    the error decreases by less than ``tol`` per sweep, or once it reaches ``epsilon``; the decomposition
-    returned at R* is then refined from its best run until the error falls by < 1e-5 per sweep.
+    ``err(R)`` in ``rank_curve`` is the best error of the ALS runs made at R: warm starts (grown or
+    deflated), the structured start (at N and at ``R_sep``) and, for the rank just below a success,
+    ``n_restarts`` seeded random starts (stopped once one reaches epsilon). Each run stops after ``max_iter``
+    sweeps, when its error falls by less than ``tol`` in a sweep, once it reaches epsilon, or when at its
+    recent pace it cannot reach epsilon within ``max_iter``. ALS is a local method, so R* is the smallest rank
+    at which some run reached epsilon: an upper bound on the mathematical minimum, checked by an exact
+    reconstruction. The decomposition kept at R* is refined from its best run until its error falls by less
+    than 1e-5 per sweep.
 
     Parameters
     ----------
@@ -512,10 +517,11 @@ def cp_rank_search(
     weights, factors, _, _ = probe.best[rank]
     u, v, w = factors
     polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=max_iter, tol=_POLISH_TOL, target=None)
+    sweeps = 0
     if polished[2] <= probe.curve[rank]:
-        weights, factors = polished[0], polished[1]
+        weights, factors, sweeps = polished[0], polished[1], polished[3]
     err = _exact_error(x, weights, factors)
-    cp = CPResult(weights, factors, err, 0)
+    cp = CPResult(weights, factors, err, sweeps)
     curve = sorted(probe.curve.items())
     curve = [(r, err if r == rank else e) for r, e in curve]
     return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp)
