@@ -170,10 +170,12 @@ def format_analysis(data: dict) -> str:
         return "\n".join(lines)
     conflicts = data["conflicts"]
     lines.append(f"exact conflicts: {len(conflicts)} ({data['vertex_conflicts']} vertex, {data['swap_conflicts']} swap)")
-    for c in conflicts[:20]:
-        lines.append(f"  {c['kind']:<6} {c['agents'][0]} x {c['agents'][1]} at t={c['t']} cell {c['cell']}")
-    if len(conflicts) > 20:
-        lines.append(f"  ... {len(conflicts) - 20} more")
+    runs = _conflict_runs(conflicts)
+    for kind, a, b, first, last, cell in runs[:20]:
+        when = f"t={first}" if first == last else f"t={first}..{last}"
+        lines.append(f"  {kind:<6} {a} x {b} at {when} cell {cell}")
+    if len(runs) > 20:
+        lines.append(f"  ... {len(runs) - 20} more")
     success = data["success"]
     failing = [a for a, ok in success["agents"].items() if not ok]
     lines.append(f"joint success: {success['joint']}" + (f" (tasks not done: {', '.join(failing)})" if failing else ""))
@@ -185,6 +187,22 @@ def format_analysis(data: dict) -> str:
             f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in det.items()
             if not isinstance(v, (list, dict))))
     return "\n".join(lines)
+
+
+def _conflict_runs(conflicts: list[dict]) -> list[tuple]:
+    """Conflicts of one pair in one cell at consecutive timesteps, folded into one line each."""
+    runs: list[list] = []
+    open_runs: dict[tuple, list] = {}
+    for c in conflicts:
+        key = (c["kind"], *c["agents"], tuple(c["cell"]))
+        run = open_runs.get(key)
+        if run is not None and run[4] == c["t"] - 1:
+            run[4] = c["t"]
+        else:
+            run = [c["kind"], *c["agents"], c["t"], c["t"], list(c["cell"])]
+            open_runs[key] = run
+            runs.append(run)
+    return [tuple(r) for r in runs]
 
 
 def cmd_preset(args) -> int:

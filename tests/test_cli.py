@@ -1,0 +1,111 @@
+"""The tensor-coord command as a user runs it: real processes, real files."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app.core.instances import MOVINGAI_DIR
+from app.core.simulate import simulate
+from app.core.domain import parse_instance
+
+
+def run(*args, stdin=None):
+    proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+                          input=stdin, timeout=300)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def hard_instance():
+    code, out, err = run("preset", "hard", "--seed", "3")
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_preset_prints_a_valid_instance(hard_instance):
+    inst = parse_instance(hard_instance)
+    assert inst.name == "hard-seed3" and len(inst.agents) == 4 and inst.horizon == 20
+
+
+def test_analyze_json_with_instance(tmp_path, hard_instance):
+    plans = {a["id"]: ["wait"] * 3 for a in hard_instance["agents"]}
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"plans": plans, "instance": hard_instance}))
+    code, out, err = run("analyze", str(path), "--json", "--seed", "1")
+    assert code == 0, err
+    data = json.loads(out)
+    for key in ("cp_rank", "cc", "relative_error", "rank_curve", "residual_conflicts", "tucker",
+                "conflicts", "success", "invalid_actions", "detector"):
+        assert key in data
+    assert data["conflicts"] == [] and data["success"]["joint"] is False
+    assert data["padded"] == {a["id"]: 17 for a in hard_instance["agents"]}
+    assert data["cc"] == (data["cp_rank"] - 4) / 4
+
+
+def test_analyze_conflicts_match_the_simulator(tmp_path, hard_instance):
+    inst = parse_instance(hard_instance)
+    plans = {a.id: ["move-E", "move-N", "move-W", "move-S"] * 5 for a in inst.agents}
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps({"plans": plans, "instance": hard_instance}))
+    code, out, err = run("analyze", str(path), "--json")
+    assert code == 0, err
+    expected = simulate(inst, plans).model_dump(mode="json")["conflicts"]
+    assert json.loads(out)["conflicts"] == expected
+
+
+def test_analyze_without_instance_reads_stdin_and_prints_a_summary():
+    code, out, err = run("analyze", "-", stdin=json.dumps({"plans": [["move-E", "wait"], ["move-N"]]}))
+    assert code == 0, err
+    assert "CC" in out and "no instance given" in out
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("{", "not valid JSON"),
+        ('{"plans": {"r0": ["jump"]}}', "plans.r0[0]: 'jump' is not an action"),
+        ('{"plans": [["wait"]], "instance": {"grid": {"width": 2}}}', "instance.grid.height: is required"),
+    ],
+)
+def test_bad_files_give_one_line_and_exit_2(tmp_path, content, message):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    code, out, err = run("analyze", str(path))
+    assert code == 2 and out == ""
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_missing_file_and_bad_parameters():
+    code, _, err = run("analyze", "/nonexistent/plan.json")
+    assert code == 2 and "no such file" in err
+    code, _, err = run("analyze", "-", "--gamma", "0.05", stdin='{"plans": [["wait"]]}')
+    assert code == 2 and "gamma" in err and "Traceback" not in err
+    code, _, err = run("preset", "impossible")
+    assert code == 2 and "impossible" in err and "Traceback" not in err
+
+
+def test_import_movingai():
+    code, out, err = run("import-movingai", str(Path(MOVINGAI_DIR) / "empty-8-8.map"),
+                         str(Path(MOVINGAI_DIR) / "empty-8-8-random-1.scen"), "--agents", "5")
+    assert code == 0, err
+    inst = parse_instance(json.loads(out))
+    assert len(inst.agents) == 5 and inst.grid.width == 8
+
+
+def test_solve_preset_json():
+    code, out, err = run("solve", "--preset", "easy", "--seed", "1", "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert {"final_plans", "converged", "repaired", "iterations"} <= set(data)
+    inst = parse_instance(data["instance"])
+    final = simulate(inst, data["final_plans"])
+    assert final.conflict_free
+    assert "iteration 1/5" in err
+
+
+def test_solve_needs_a_file_or_a_preset():
+    code, _, err = run("solve")
+    assert code == 2 and "--preset" in err
