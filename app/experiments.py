@@ -274,3 +274,16 @@ def _write_figure4(report: dict, path: Path) -> None:
     fig.update_layout(barmode="group", title="Tensor-Coord against the baselines (Figure 4 analogue)",
                       template="plotly_white")
     fig.write_html(path, include_plotlyjs="directory", full_html=True)
+    _write_png(fig, path.with_suffix(".png"))
+
+
+def _write_png(fig, path: Path) -> None:
+    """A PNG beside the HTML when kaleido (the ``docs`` extra) and a Chromium are available."""
+    import os
+
+    if "BROWSER_PATH" not in os.environ and Path("/usr/bin/chromium").exists():
+        os.environ["BROWSER_PATH"] = "/usr/bin/chromium"
+    try:
+        fig.write_image(path, width=1100, height=450, scale=1)
+    except Exception as exc:  # kaleido missing or no browser: the HTML is enough
+        print(f"no PNG written ({type(exc).__name__}: {exc})".splitlines()[0])
