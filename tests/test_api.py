@@ -310,3 +310,12 @@ async def test_every_error_has_the_one_shape(client):
         assert set(response.json()) == {"detail"}
         for item in response.json()["detail"]:
             assert set(item) == {"loc", "msg", "type"}
+
+
+async def test_analyze_in_a_worker_process(make_client):
+    async with make_client(analysis_workers=1) as client:
+        plans = {"r0": ["move-E"] * 4, "r1": ["move-W"] * 4}
+        response = await client.post("/analyze", json={"plans": plans, "instance": INSTANCE})
+        assert response.status_code == 200 and response.json()["conflicts"]
+        bad = await client.post("/analyze", json={"plans": {"r0": ["jump"]}})
+        assert bad.status_code == 422 and error_locs(bad) == [["body", "plans", "r0", 0]]

@@ -38,8 +38,11 @@ def test_a_killed_server_resumes_its_jobs(database_path):
 
     status = dict(rows(database_path, "select id, status from jobs"))
     assert status == {running_id: "running", queued_id: "queued"}, "the kill came too late to test anything"
+    time.sleep(0.5)  # the solve process ends with the server, at most finishing the commit it was making
     before = dict(rows(database_path, "select number, created_at from iterations where job_id = ?", running_id))
     assert 2 <= len(before) < ITERATIONS
+    time.sleep(1.0)  # a solve process left behind would go on committing
+    assert len(rows(database_path, "select id from iterations where job_id = ?", running_id)) == len(before)
 
     restarted = LiveServer(database_path).start()
     try:

@@ -50,7 +50,11 @@ async def lifespan(app: FastAPI):
     repository = Repository(engine)
     events = JobEvents()
     runner = JobRunner(
-        repository, events, max_concurrent_jobs=settings.max_concurrent_jobs, max_attempts=settings.max_job_attempts
+        repository,
+        events,
+        database_url=settings.database_url,
+        max_concurrent_jobs=settings.max_concurrent_jobs,
+        max_attempts=settings.max_job_attempts,
     )
     analysis = AnalysisPool(settings.analysis_workers)
     analysis.warm_up()

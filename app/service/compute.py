@@ -1,14 +1,17 @@
-"""CPU-heavy analyses off the event loop: a pool of worker processes (or one thread when configured so)."""
+"""CPU-heavy analyses off the event loop: a pool of worker processes (or one thread when configured so).
+
+The workers are children as ``processes`` describes: lower priority, ended with the server."""
 
 from __future__ import annotations
 
 import asyncio
-import multiprocessing
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from app.core.domain import DomainError, parse_instance
+
+from .processes import Lifeline, prepare_child, process_context
 
 
 def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
@@ -30,15 +33,22 @@ def _warm_up() -> None:
     import app.core.analysis  # noqa: F401
 
 
+
+
 class AnalysisPool:
     def __init__(self, workers: int):
         self.workers = workers
+        self._lifeline: Lifeline | None = None
         self._executor = self._make_executor()
 
     def _make_executor(self) -> Executor:
         if self.workers == 0:
             return ThreadPoolExecutor(max_workers=1, thread_name_prefix="analysis")
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+        context = process_context()
+        self._lifeline = Lifeline(context)
+        return ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=context, initializer=prepare_child, initargs=(self._lifeline.child_end,)
+        )
 
     def warm_up(self) -> None:
         """Start the worker processes now rather than on the first request."""
@@ -50,7 +60,7 @@ class AnalysisPool:
         try:
             result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
         except BrokenProcessPool:  # a worker died (e.g. killed); start a fresh pool once
-            self._executor.shutdown(wait=False, cancel_futures=True)
+            self.close()
             self._executor = self._make_executor()
             result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
         if "__domain_error__" in result:
@@ -59,3 +69,5 @@ class AnalysisPool:
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
+        if self._lifeline is not None:
+            self._lifeline.close()

@@ -86,6 +86,17 @@ class Repository:
             )
             session.commit()
 
+    def finish_if_running(self, job_id: str, status: JobStatus, error: str | None = None) -> bool:
+        """Finish a job that is still marked running (its process may have recorded an end already)."""
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(Job.id == job_id, Job.status == JobStatus.running.value)
+                .values(status=status.value, error=error, finished_at=utcnow())
+            ).rowcount
+            session.commit()
+            return bool(changed)
+
     def record_result(self, job_id: str, result: SolveResult) -> None:
         """Store the iterations the progress callback did not see, then the result, in one transaction."""
         with self._session() as session:

@@ -1,98 +1,62 @@
 """The job runner: solves in the background, a bounded number at once, the rest waiting in a queue.
 
-Each solve runs on its own event loop in a worker thread, so the loop's CPU work (decompositions, search)
-never stalls the service's event loop; cancelling a job cancels that loop's task, which cancels its
-outstanding planner calls. Every iteration is committed when it ends. Jobs left queued or running by a
-process that died are queued again at the next start and resume after their last committed iteration.
+Each solve runs in a child process (``solve_process.run_job``), which commits every iteration when it
+ends and reports each commit through a pipe; the runner turns those reports into notifications for the
+event streams. Cancelling a job kills its process, which stops its outstanding planner calls at once.
+Jobs left queued or running by a process that died are queued again at the next start and resume after
+their last committed iteration.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import threading
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from typing import Awaitable, Callable
-
-from app.core import refine
-from app.core.domain import parse_instance
-from app.core.refine import IterationRecord, SolveConfig, SolveResult
+import os
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
 
 from .events import JobEvents
 from .models import JobStatus
+from .processes import Lifeline, process_context
 from .repository import Repository
+from .solve_process import run_job
 
 log = logging.getLogger("tensor_coord.runner")
 
 STOP_TIMEOUT_SECONDS = 10.0
 
 
-class ThreadedSolve:
-    """One solve on a private event loop in the calling (worker) thread; ``cancel`` is thread-safe."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._cancelled = False
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._task: asyncio.Task | None = None
-
-    def run(self, make_solve: Callable[[], Awaitable[SolveResult]]) -> SolveResult | None:
-        """Run the solve to its end; None when it was cancelled."""
-        return asyncio.run(self._main(make_solve))
-
-    async def _main(self, make_solve: Callable[[], Awaitable[SolveResult]]) -> SolveResult | None:
-        with self._lock:
-            if self._cancelled:
-                return None
-            self._loop = asyncio.get_running_loop()
-            self._task = asyncio.ensure_future(make_solve())
-        try:
-            return await self._task
-        except asyncio.CancelledError:
-            return None
-        finally:
-            with self._lock:
-                self._loop = None
-
-    def cancel(self) -> None:
-        with self._lock:
-            self._cancelled = True
-            if self._loop is not None and self._task is not None:
-                self._loop.call_soon_threadsafe(self._task.cancel)
-
-
 @dataclass
 class _Running:
-    solve: ThreadedSolve = field(default_factory=ThreadedSolve)
     task: asyncio.Task | None = None
+    process: BaseProcess | None = None
     cancel_requested: bool = False
 
-
-def describe_failure(exc: BaseException) -> str:
-    name = type(exc).__name__
-    if isinstance(exc, NotImplementedError):
-        return f"{name}: this solve method is not available in this version of the service ({exc or 'not implemented'})"
-    return f"{name}: {exc}" if str(exc) else name
+    def kill(self) -> None:
+        if self.process is not None and self.process.is_alive():
+            self.process.kill()
 
 
 class JobRunner:
-    def __init__(self, repository: Repository, events: JobEvents, *, max_concurrent_jobs: int, max_attempts: int):
+    def __init__(self, repository: Repository, events: JobEvents, *, database_url: str,
+                 max_concurrent_jobs: int, max_attempts: int):
         self.repository = repository
         self.events = events
+        self.database_url = database_url
         self.max_concurrent_jobs = max_concurrent_jobs
         self.max_attempts = max_attempts
+        self._context = process_context()
+        self._lifeline = Lifeline(self._context)
         self._queue: asyncio.Queue[str] = asyncio.Queue()
         self._running: dict[str, _Running] = {}
         self._workers: list[asyncio.Task] = []
-        self._executor = ThreadPoolExecutor(max_workers=max_concurrent_jobs, thread_name_prefix="solve")
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping = False
 
     # ------------------------------------------------------------ life cycle
 
     async def start(self) -> list[str]:
         """Queue the jobs a previous process left unfinished, start the workers; return the queued ids."""
-        self._loop = asyncio.get_running_loop()
         pending = await asyncio.to_thread(self.repository.requeue_interrupted, self.max_attempts)
         for job_id in pending:
             self._queue.put_nowait(job_id)
@@ -102,16 +66,17 @@ class JobRunner:
         return pending
 
     async def stop(self) -> None:
-        """Interrupt running solves (they stay unfinished in the database and resume at the next start)."""
+        """Stop the running solves; they stay unfinished in the database and resume at the next start."""
+        self._stopping = True
         for running in list(self._running.values()):
-            running.solve.cancel()
+            running.kill()
         tasks = [r.task for r in self._running.values() if r.task is not None]
         if tasks:
             await asyncio.wait(tasks, timeout=STOP_TIMEOUT_SECONDS)
         for worker in self._workers:
             worker.cancel()
         await asyncio.gather(*self._workers, return_exceptions=True)
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        self._lifeline.close()
 
     # ------------------------------------------------------------ commands
 
@@ -132,7 +97,7 @@ class JobRunner:
             running = self._running.get(job_id)
             if running is not None:
                 running.cancel_requested = True
-                running.solve.cancel()
+                running.kill()
                 if running.task is not None:
                     await asyncio.wait([running.task], timeout=STOP_TIMEOUT_SECONDS)
                 return
@@ -154,37 +119,55 @@ class JobRunner:
                 self._running.pop(job_id, None)
 
     async def _run(self, job_id: str, running: _Running) -> None:
-        job = await asyncio.to_thread(self.repository.claim, job_id)
-        if job is None:  # cancelled or deleted while it waited
-            return
+        if self._stopping or await asyncio.to_thread(self.repository.claim, job_id) is None:
+            return  # shutting down, or cancelled or deleted while it waited
         self.events.notify(job_id)
         try:
-            instance = parse_instance(job.instance)
-            config = SolveConfig.model_validate(job.config)
-            done = await asyncio.to_thread(self.repository.iteration_records, job_id)
-            if done:
-                log.info("job %s resumes after iteration %d", job_id, done[-1].index)
-            result = await self._loop.run_in_executor(
-                self._executor, running.solve.run, self._solve_factory(job_id, instance, config, done)
+            receiver, sender = self._context.Pipe(duplex=False)
+            running.process = self._context.Process(
+                target=run_job, args=(job_id, self.database_url, sender, self._lifeline.child_end, dict(os.environ)), name=f"solve-{job_id[:8]}", daemon=True
             )
-            if result is not None:
-                await asyncio.to_thread(self.repository.record_result, job_id, result)
-            elif running.cancel_requested:
-                await asyncio.to_thread(self.repository.finish, job_id, JobStatus.cancelled)
-            else:
-                log.info("job %s interrupted by shutdown; it resumes at the next start", job_id)
-        except Exception as exc:
-            log.exception("job %s failed", job_id)
-            await asyncio.to_thread(self.repository.finish, job_id, JobStatus.failed, describe_failure(exc))
+            await asyncio.to_thread(running.process.start)
+            sender.close()
+            if running.cancel_requested or self._stopping:
+                running.kill()
+            await self._follow(job_id, receiver)
+            await asyncio.to_thread(running.process.join)
+            await self._settle(job_id, running)
+        except Exception as exc:  # the process could not be started
+            log.exception("job %s could not run", job_id)
+            await asyncio.to_thread(self.repository.finish, job_id, JobStatus.failed, f"{type(exc).__name__}: {exc}")
         finally:
             self.events.notify(job_id)
 
-    def _solve_factory(self, job_id: str, instance, config: SolveConfig, done: list[IterationRecord]):
-        def commit(record: IterationRecord) -> None:  # runs in the solve's thread
-            self.repository.add_iteration(job_id, record)
-            self._loop.call_soon_threadsafe(self.events.notify, job_id)
+    async def _follow(self, job_id: str, receiver: Connection) -> None:
+        """Notify listeners after every iteration the process commits, until it closes the pipe."""
+        loop = asyncio.get_running_loop()
+        try:
+            while True:
+                readable = asyncio.Event()
+                loop.add_reader(receiver.fileno(), readable.set)
+                try:
+                    await readable.wait()
+                finally:
+                    loop.remove_reader(receiver.fileno())
+                try:
+                    receiver.recv()
+                except (EOFError, OSError):
+                    return
+                self.events.notify(job_id)
+        finally:
+            receiver.close()
 
-        def make_solve():
-            return refine.solve(instance, config, progress=commit, resume_from=done or None)
-
-        return make_solve
+    async def _settle(self, job_id: str, running: _Running) -> None:
+        """After the process ended: a job it did not finish is cancelled, left for the next start, or failed."""
+        repo = self.repository
+        if running.cancel_requested:
+            await asyncio.to_thread(repo.finish_if_running, job_id, JobStatus.cancelled)
+        elif self._stopping:
+            log.info("job %s interrupted by shutdown; it resumes at the next start", job_id)
+        else:
+            code = running.process.exitcode
+            error = f"the solve process ended without a result (exit code {code})"
+            if await asyncio.to_thread(repo.finish_if_running, job_id, JobStatus.failed, error):
+                log.error("job %s: %s", job_id, error)

@@ -1,0 +1,63 @@
+"""One job's solve, run in its own child process: it reads the job, resumes after the committed
+iterations, commits each iteration when it ends and the result at the end, and tells the server through
+a pipe after every commit. Killing the process cancels the solve and its outstanding planner calls; what
+was committed stays."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from multiprocessing.connection import Connection
+
+from app.core import refine
+from app.core.domain import parse_instance
+from app.core.refine import IterationRecord, SolveConfig
+
+from .db import make_engine
+from .models import JobStatus
+from .processes import prepare_child
+from .repository import Repository
+
+log = logging.getLogger("tensor_coord.solve")
+
+
+def describe_failure(exc: BaseException) -> str:
+    name = type(exc).__name__
+    if isinstance(exc, NotImplementedError):
+        return f"{name}: this solve method is not available in this version of the service ({exc or 'not implemented'})"
+    return f"{name}: {exc}" if str(exc) else name
+
+
+def run_job(
+    job_id: str, database_url: str, changes: Connection, lifeline: Connection, environment: dict[str, str]
+) -> None:
+    """``environment`` is the server's at the job's start (the fork server's own may be older): the LLM
+    planner reads its endpoint and key from it."""
+    prepare_child(lifeline)
+    os.environ.clear()
+    os.environ.update(environment)
+    engine = make_engine(database_url)
+    repository = Repository(engine)
+    try:
+        job = repository.get_job(job_id)
+        done = repository.iteration_records(job_id)
+
+        def commit(record: IterationRecord) -> None:
+            repository.add_iteration(job_id, record)
+            try:
+                changes.send(record.index)
+            except OSError:  # the server is gone: stop here, untouched; the next server resumes the job
+                os._exit(0)
+
+        try:
+            instance = parse_instance(job.instance)
+            config = SolveConfig.model_validate(job.config)
+            result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None))
+            repository.record_result(job_id, result)
+        except Exception as exc:
+            log.exception("job %s failed", job_id)
+            repository.finish(job_id, JobStatus.failed, describe_failure(exc))
+    finally:
+        engine.dispose()
+        changes.close()
