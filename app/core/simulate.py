@@ -75,7 +75,7 @@ def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationRe
     """Run the joint plan on the instance and report everything DESIGN section 4 defines."""
     plan = parse_joint_plan(plans, instance)
     actions = plan.action_indices()
-    positions, invalid, delivered = _transition(instance, actions)
+    positions, invalid, delivered, pickup_state = _transition(instance, actions)
     conflicts = find_conflicts(positions, instance.agent_ids)
     ids = instance.agent_ids
     success = _task_success(instance, positions, delivered)
@@ -85,7 +85,7 @@ def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationRe
         agent_ids=tuple(ids),
         horizon=actions.shape[1],
         positions=positions,
-        invalid_actions=tuple(_describe_invalid(instance, actions, positions, invalid)),
+        invalid_actions=tuple(_describe_invalid(instance, actions, positions, invalid, pickup_state)),
         conflicts=tuple(conflicts),
         vertex_conflicts=n_vertex,
         swap_conflicts=len(conflicts) - n_vertex,
@@ -102,82 +102,92 @@ def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationRe
 # ---------------------------------------------------------------- transition
 
 
-def _pickup_table(instance: Instance) -> tuple[np.ndarray, np.ndarray]:
-    """Pickup cells padded to (N, P_max+1, 2) with -1, and each agent's pickup count."""
-    counts = np.array([len(a.pickups) for a in instance.agents], dtype=np.int64)
-    table = -np.ones((len(instance.agents), int(counts.max(initial=0)) + 1, 2), dtype=np.int64)
-    for i, a in enumerate(instance.agents):
-        if a.pickups:
-            table[i, : len(a.pickups)] = a.pickups
-    return table, counts
+def _move_table(grid) -> np.ndarray:
+    """Cell index ``y * width + x`` after each action from each cell, shape (cells, K).
+
+    An invalid move (off the grid, into an obstacle) and every non-move action leave the agent in its cell.
+    """
+    width, height = grid.width, grid.height
+    cells = np.arange(width * height, dtype=np.int64)
+    x, y = cells % width, cells // width
+    blocked = np.zeros(width * height, dtype=bool)
+    for ox, oy in grid.obstacles:
+        blocked[oy * width + ox] = True
+    table = np.repeat(cells[:, None], len(ACTIONS), axis=1)
+    for k in range(4):
+        tx, ty = x + _DX[k], y + _DY[k]
+        target = ty * width + tx
+        ok = (tx >= 0) & (tx < width) & (ty >= 0) & (ty < height)
+        ok[ok] = ~blocked[target[ok]]
+        table[ok, k] = target[ok]
+    return table
 
 
-def _transition(instance: Instance, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Positions (N, T+1, 2), an invalid mask (N, T) and the number of packages each agent delivered."""
+def _transition(instance: Instance, actions: np.ndarray):
+    """Positions (N, T+1, 2), an invalid mask (N, T), the number of packages each agent delivered, and the
+    pickup state (next pickup, carrying) at every invalid pick-up or put-down, keyed by (agent, t).
+
+    Moves never depend on the pickup state, so the cells follow from one table lookup per step for all
+    agents at once; the (few) pick-up and put-down steps are then replayed in time order per agent.
+    """
     n, horizon = actions.shape
-    grid = instance.grid
-    blocked = np.zeros((grid.width, grid.height), dtype=bool)
-    for x, y in grid.obstacles:
-        blocked[x, y] = True
-    goals = np.array([a.goal for a in instance.agents], dtype=np.int64).reshape(n, 2)
-    pickups, pickup_counts = _pickup_table(instance)
-    rows = np.arange(n)
-
-    positions = np.empty((n, horizon + 1, 2), dtype=np.int64)
-    positions[:, 0] = np.array([a.start for a in instance.agents], dtype=np.int64).reshape(n, 2)
-    invalid = np.zeros((n, horizon), dtype=bool)
-    next_pickup = np.zeros(n, dtype=np.int64)
-    carrying = np.zeros(n, dtype=np.int64)
-    delivered = np.zeros(n, dtype=np.int64)
-
+    width = instance.grid.width
+    flat_table = _move_table(instance.grid).ravel()
+    k = len(ACTIONS)
+    cells = np.empty((n, horizon + 1), dtype=np.int64)
+    cells[:, 0] = [a.start[1] * width + a.start[0] for a in instance.agents]
     for t in range(horizon):
-        here = positions[:, t]
-        a = actions[:, t]
-        target = here + np.stack([_DX[a], _DY[a]], axis=1)
-        inside = (target[:, 0] >= 0) & (target[:, 0] < grid.width) & (target[:, 1] >= 0) & (target[:, 1] < grid.height)
-        clipped = np.clip(target, 0, [grid.width - 1, grid.height - 1])
-        move_ok = inside & ~blocked[clipped[:, 0], clipped[:, 1]]
+        cells[:, t + 1] = flat_table[cells[:, t] * k + actions[:, t]]
+    invalid = (actions < 4) & (cells[:, 1:] == cells[:, :-1])  # a valid move always changes the cell
+    delivered, pickup_state = _replay_deliveries(instance, actions, cells, invalid)
+    positions = np.stack((cells % width, cells // width), axis=2)
+    return positions, invalid, delivered, pickup_state
 
-        pending = next_pickup < pickup_counts
-        at_pickup = pending & np.all(here == pickups[rows, next_pickup], axis=1)
-        at_goal = np.all(here == goals, axis=1)
-        is_pick = a == _PICK
-        is_put = a == _PUT
-        pick_ok = is_pick & at_pickup
-        put_ok = is_put & at_goal & (carrying > 0)
 
-        is_move = a < 4
-        bad = (is_move & ~move_ok) | (is_pick & ~pick_ok) | (is_put & ~put_ok)
-        invalid[:, t] = bad
-        positions[:, t + 1] = np.where((is_move & move_ok)[:, None], target, here)
-        next_pickup += pick_ok
-        carrying += pick_ok
-        delivered += np.where(put_ok, carrying, 0)
-        carrying = np.where(put_ok, 0, carrying)
-    return positions, invalid, delivered
+def _replay_deliveries(instance: Instance, actions: np.ndarray, cells: np.ndarray, invalid: np.ndarray):
+    """Pick-up and put-down steps in time order per agent: marks the invalid ones in ``invalid``; returns the
+    packages delivered per agent and the pickup state at each invalid one (see :func:`_transition`)."""
+    width = instance.grid.width
+    n = len(instance.agents)
+    event_i, event_t = np.nonzero((actions == _PICK) | (actions == _PUT))  # sorted by agent, then t
+    pickups = [[y * width + x for x, y in a.pickups] for a in instance.agents]
+    goals = [a.goal[1] * width + a.goal[0] for a in instance.agents]
+    next_pickup, carrying, delivered = [0] * n, [0] * n, [0] * n
+    state_at_invalid = {}
+    events = zip(event_i.tolist(), event_t.tolist(), cells[event_i, event_t].tolist(),
+                 actions[event_i, event_t].tolist())
+    for i, t, here, action in events:
+        if action == _PICK:
+            if next_pickup[i] < len(pickups[i]) and here == pickups[i][next_pickup[i]]:
+                next_pickup[i] += 1
+                carrying[i] += 1
+                continue
+        elif here == goals[i] and carrying[i] > 0:
+            delivered[i] += carrying[i]
+            carrying[i] = 0
+            continue
+        state_at_invalid[(i, t)] = (next_pickup[i], carrying[i])
+    if state_at_invalid:
+        bad_i, bad_t = zip(*state_at_invalid)
+        invalid[list(bad_i), list(bad_t)] = True
+    return np.array(delivered, dtype=np.int64), state_at_invalid
 
 
 def _describe_invalid(
-    instance: Instance, actions: np.ndarray, positions: np.ndarray, invalid: np.ndarray
+    instance: Instance, actions: np.ndarray, positions: np.ndarray, invalid: np.ndarray,
+    pickup_state: dict[tuple[int, int], tuple[int, int]],
 ) -> list[InvalidAction]:
-    """Reasons for the (few) invalid steps, replaying each offending agent's pickup state."""
+    """Reasons for the invalid steps, sorted by (t, agent); ``pickup_state`` is (next pickup, carrying)
+    at each invalid pick-up or put-down."""
     grid = instance.grid
-    out: list[InvalidAction] = []
-    for i in np.flatnonzero(invalid.any(axis=1)):
-        agent = instance.agents[i]
-        next_pickup = carrying = 0
-        for t in range(actions.shape[1]):
-            name = ACTIONS[actions[i, t]]
-            x, y = (int(v) for v in positions[i, t])
-            if invalid[i, t]:
-                out.append(InvalidAction(agent=agent.id, t=t, action=name,
-                                         reason=_reason(name, (x, y), agent, next_pickup, carrying, grid)))
-            elif name == "pick-up":
-                next_pickup += 1
-                carrying += 1
-            elif name == "put-down":
-                carrying = 0
-    out.sort(key=lambda e: (e.t, instance.agent_ids.index(e.agent)))
+    steps, agents = np.nonzero(invalid.T)
+    out = []
+    for t, i in zip(steps.tolist(), agents.tolist()):
+        agent, name = instance.agents[i], ACTIONS[actions[i, t]]
+        x, y = positions[i, t].tolist()
+        next_pickup, carrying = pickup_state.get((i, t), (0, 0))
+        out.append(InvalidAction(agent=agent.id, t=t, action=name,
+                                 reason=_reason(name, (x, y), agent, next_pickup, carrying, grid)))
     return out
 
 
@@ -214,65 +224,64 @@ def find_conflicts(positions: np.ndarray, agent_ids: list[str] | tuple[str, ...]
     width = int(positions[..., 0].max()) + 1
     cells = positions[..., 1] * width + positions[..., 0]  # (N, T+1)
     ncells = int(cells.max()) + 1
-    conflicts = [
-        Conflict(kind="vertex", agents=(agent_ids[i], agent_ids[j]), t=t,
-                 cell=(int(positions[i, t, 0]), int(positions[i, t, 1])))
-        for i, j, t in _vertex_pairs(cells, ncells)
+    vertex, swap = _vertex_pairs(cells, ncells), _swap_pairs(cells, ncells)
+    i, j, t = (np.concatenate((v, s)) for v, s in zip(vertex, swap))
+    is_swap = np.repeat([False, True], [len(vertex[0]), len(swap[0])])
+    order = np.lexsort((j, i, is_swap, t))
+    kinds = ("vertex", "swap")
+    x, y = positions[i, t, 0], positions[i, t, 1]
+    return [
+        Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
+        for k, a, b, tt, cx, cy in zip(*(v[order].tolist() for v in (is_swap, i, j, t, x, y)))
     ]
-    conflicts += [
-        Conflict(kind="swap", agents=(agent_ids[i], agent_ids[j]), t=t,
-                 cell=(int(positions[i, t, 0]), int(positions[i, t, 1])))
-        for i, j, t in _swap_pairs(cells, ncells)
-    ]
-    order = {aid: k for k, aid in enumerate(agent_ids)}
-    conflicts.sort(key=lambda c: (c.t, c.kind != "vertex", order[c.agents[0]], order[c.agents[1]]))
-    return conflicts
 
 
-def _groups(keys: np.ndarray) -> list[np.ndarray]:
-    """Indices of entries sharing a key, for every key that occurs more than once."""
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    dup = sorted_keys[1:] == sorted_keys[:-1]
-    if not dup.any():
-        return []
-    starts = np.flatnonzero(np.concatenate(([True], ~dup)))
-    bounds = np.append(starts, len(keys))
-    return [order[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b - a > 1]
+def _pairs_within_runs(sorted_keys: np.ndarray, partner_start: np.ndarray | None = None):
+    """Positions (p, q), p < q, of every pair of entries with equal keys in a sorted key array.
+
+    With ``partner_start`` (for each entry, where its partners begin in its run), an entry pairs only with
+    the entries from there to the end of its run.
+    """
+    size = sorted_keys.size
+    if size == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty
+    new_run = np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1]))
+    run_id = np.cumsum(new_run) - 1
+    run_end = np.append(np.flatnonzero(new_run)[1:], size)[run_id]  # one past each entry's run
+    first_partner = np.arange(1, size + 1) if partner_start is None else partner_start
+    count = np.maximum(run_end - first_partner, 0)
+    p = np.repeat(np.arange(size), count)
+    offset = np.arange(p.size) - np.repeat(np.cumsum(count) - count, count)
+    return p, np.repeat(first_partner, count) + offset
 
 
-def _pairs(members: np.ndarray) -> list[tuple[int, int]]:
-    m = sorted(int(v) for v in members)
-    return [(m[a], m[b]) for a in range(len(m)) for b in range(a + 1, len(m))]
-
-
-def _vertex_pairs(cells: np.ndarray, ncells: int) -> list[tuple[int, int, int]]:
+def _vertex_pairs(cells: np.ndarray, ncells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, t) arrays, i < j, of every pair of agents in the same cell at the same time."""
     n, steps = cells.shape
-    keys = (np.arange(steps)[None, :] * ncells + cells).ravel()
-    out = []
-    for group in _groups(keys):
-        t = int(group[0] % steps)
-        out.extend((i, j, t) for i, j in _pairs(group // steps))
-    return out
+    keys = (np.arange(steps)[None, :] * ncells + cells).ravel()  # entry f is agent f // steps at t = f % steps
+    order = np.argsort(keys, kind="stable")  # equal keys keep increasing agent order
+    p, q = _pairs_within_runs(keys[order])
+    return order[p] // steps, order[q] // steps, order[p] % steps
 
 
-def _swap_pairs(cells: np.ndarray, ncells: int) -> list[tuple[int, int, int]]:
+def _swap_pairs(cells: np.ndarray, ncells: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i, j, t) arrays, i < j, of every pair of agents crossing the same edge in opposite directions."""
     a, b = cells[:, :-1], cells[:, 1:]
     moving = a != b
     agent_idx, t_idx = np.nonzero(moving)
-    if agent_idx.size < 2:
-        return []
     lo = np.minimum(a, b)[moving]
     hi = np.maximum(a, b)[moving]
     forward = (a < b)[moving]
-    keys = (t_idx * ncells + lo) * ncells + hi
-    out = []
-    for group in _groups(keys):
-        t = int(t_idx[group[0]])
-        ups = sorted(int(agent_idx[g]) for g in group if forward[g])
-        downs = sorted(int(agent_idx[g]) for g in group if not forward[g])
-        out.extend((min(i, j), max(i, j), t) for i in ups for j in downs)
-    return sorted(out, key=lambda p: (p[2], p[0], p[1]))
+    edge = (t_idx * ncells + lo) * ncells + hi
+    key = edge * 2 + forward
+    order = np.argsort(key, kind="stable")  # per edge: backward movers, then forward movers
+    edge, key, forward = edge[order], key[order], forward[order]
+    # a backward mover pairs with the forward movers of its edge, which start at the first forward entry
+    partner_start = np.where(forward, edge.size, np.searchsorted(key, edge * 2 + 1))
+    p, q = _pairs_within_runs(edge, partner_start)
+    i, j = agent_idx[order[p]], agent_idx[order[q]]
+    return np.minimum(i, j), np.maximum(i, j), t_idx[order[p]]
 
 
 # ---------------------------------------------------------------- success and costs

@@ -194,16 +194,26 @@ def _normalize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _solve(gram: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """``m @ inv(gram)`` for a symmetric PSD gram, with a tiny ridge (the paper's eps_reg) for stability."""
+    """``m @ inv(gram)`` for a symmetric PSD gram, with a tiny ridge (the paper's eps_reg) for stability.
+
+    ``gram`` is a scratch array: the ridge is added to its diagonal in place.
+    """
     r = gram.shape[0]
-    g = gram + (1e-12 * max(float(np.trace(gram)) / r, 1e-300)) * np.eye(r)
-    _, sol, info = _posv(g, m.T)
+    diagonal = gram.reshape(-1)[:: r + 1]
+    diagonal += 1e-12 * max(float(diagonal.sum()) / r, 1e-300)
+    _, sol, info = _posv(gram, m.T)
     if info == 0:
         return sol.T
     return np.linalg.lstsq(gram, m.T, rcond=None)[0].T
 
 
-def _hopeless(history: list[float], target: float, remaining: int, window: int = 20, warmup: int = 40) -> bool:
+def _unit_columns(a: np.ndarray) -> np.ndarray:
+    norms = np.sqrt((a * a).sum(axis=0))
+    norms[norms == 0] = 1.0
+    return a / norms
+
+
+def _hopeless(history: list[float], target: float, remaining: int, window: int, warmup: int) -> bool:
     """True when even the recent per-sweep decrease, kept up for all remaining sweeps, misses ``target``.
 
     Only judged after ``warmup`` sweeps (ALS often sits on a plateau before it drops), on the average
@@ -216,35 +226,41 @@ def _hopeless(history: list[float], target: float, remaining: int, window: int =
     return history[-1] - target > pace * remaining
 
 
-def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: float | None):
+_PATIENCE = (10, 30)  # (window, warmup) of :func:`_hopeless` for runs that decide R*
+_SCREENING_PATIENCE = (5, 10)  # for runs that only look for a bracket; a rank they fail is checked again
+
+
+def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: float | None,
+         patience: tuple[int, int] = _PATIENCE):
     """ALS from (u, v, w). Returns (weights, (U, V, W), relative error, sweeps).
 
     Stops after ``max_iter`` sweeps, when the relative error falls by less than ``tol`` in a sweep, or, with a
-    ``target``, once the error reaches it or cannot reach it at its current pace (:func:`_hopeless`).
+    ``target``, once the error reaches it or cannot reach it at its current pace (:func:`_hopeless` with
+    ``patience`` = (window, warmup)).
     """
+    # No per-sweep normalisation: each factor is the least-squares solution given the other two, so the
+    # column scales cannot drift (u scales as 1 / (|v| |w|), and v and w come back to their own scale).
     norm_x = np.sqrt(norm_x2)
-    u, _ = _normalize(u)
-    v, _ = _normalize(v)
-    gu, gv, gw = u.T @ u, v.T @ v, w.T @ w
+    v = _unit_columns(v)
+    gv, gw = v.T @ v, w.T @ w
     history = [np.inf]
     it = 0
     for it in range(1, max_iter + 1):
-        u, _ = _normalize(_solve(gv * gw, op.m1(v, w)))
+        u = _solve(gv * gw, op.m1(v, w))
         gu = u.T @ u
-        v, _ = _normalize(_solve(gu * gw, op.m2(u, w)))
+        v = _solve(gu * gw, op.m2(u, w))
         gv = v.T @ v
         m3 = op.m3(u, v)
-        g = gu * gv
-        w = _solve(g, m3)
+        w = _solve(gu * gv, m3)
         gw = w.T @ w
-        sq = norm_x2 - 2.0 * float(np.vdot(w, m3)) + float(np.vdot(g, gw))
+        sq = norm_x2 - 2.0 * float(np.vdot(w, m3)) + float(np.vdot(gu * gv, gw))
         history.append(np.sqrt(max(sq, 0.0)) / norm_x)
         if history[-2] - history[-1] < tol:
             break
-        if target is not None and (history[-1] <= target or _hopeless(history, target, max_iter - it)):
+        if target is not None and (history[-1] <= target or _hopeless(history, target, max_iter - it, *patience)):
             break
-    w, weights = _normalize(w)
-    return weights, (u, v, w), float(history[-1]), it
+    (u, nu), (v, nv), (w, nw) = _normalize(u), _normalize(v), _normalize(w)
+    return nu * nv * nw, (u, v, w), float(history[-1]), it
 
 
 def _exact_error(x: np.ndarray, weights, factors) -> float:
@@ -415,23 +431,27 @@ class _RankProbe:
         self.best: dict[int, tuple] = {}
         self.runs = 0
 
-    def run(self, rank: int, start) -> bool:
-        """One ALS run at ``rank`` from ``start``; True when it reaches epsilon."""
+    def run(self, rank: int, start, screening: bool = False) -> bool:
+        """One ALS run at ``rank`` from ``start``; True when it reaches epsilon. A ``screening`` run gives up
+        sooner (:data:`_SCREENING_PATIENCE`)."""
         self.runs += 1
-        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps)
+        patience = _SCREENING_PATIENCE if screening else _PATIENCE
+        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps,
+                      patience=patience)
         if rank not in self.curve or result[2] < self.curve[rank]:
             self.curve[rank] = result[2]
             self.best[rank] = result
         return result[2] <= self.eps
 
-    def structured(self, rank: int) -> bool:
-        return self.run(rank, _structured_init(self.x, rank, self.triples, _rng(self.seed, rank, 0)))
+    def structured(self, rank: int, screening: bool = False) -> bool:
+        start = _structured_init(self.x, rank, self.triples, _rng(self.seed, rank, 0))
+        return self.run(rank, start, screening)
 
-    def deflated(self, source: int, rank: int) -> bool:
+    def deflated(self, source: int, rank: int, screening: bool = False) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` minus its smallest-weight components."""
         weights, (u, v, w), _, _ = self.best[source]
         keep = np.sort(np.argsort(-weights, kind="stable")[:rank])
-        return self.run(rank, (u[:, keep], v[:, keep], w[:, keep] * weights[keep]))
+        return self.run(rank, (u[:, keep], v[:, keep], w[:, keep] * weights[keep]), screening)
 
     def grown(self, source: int, rank: int) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` plus the leading agent-slice singular
@@ -440,7 +460,7 @@ class _RankProbe:
         w = w * weights
         res = self.x - np.einsum("ir,tr,kr->itk", u, v, w)
         extra = _structured_init(res, rank - source, _slice_svds(res), _rng(self.seed, rank, source))
-        return self.run(rank, tuple(np.hstack((a, b)) for a, b in zip((u, v, w), extra)))
+        return self.run(rank, tuple(np.hstack((a, b)) for a, b in zip((u, v, w), extra)), screening=True)
 
     def restarts(self, rank: int) -> bool:
         """Seeded random starts at ``rank`` until one reaches epsilon."""
@@ -450,7 +470,7 @@ class _RankProbe:
         return False
 
 
-_POLISH_TOL = 1e-5  # the decomposition kept at R* is refined until its error falls < 1e-5 per sweep
+_POLISH_SWEEPS = 20  # the decomposition kept at R* is refined by up to this many more sweeps
 
 
 def cp_rank_search(
@@ -516,7 +536,7 @@ def cp_rank_search(
     rank = _search(probe, lo, max(lo, r_sep))
     weights, factors, _, _ = probe.best[rank]
     u, v, w = factors
-    polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=max_iter, tol=_POLISH_TOL, target=None)
+    polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=_POLISH_SWEEPS, tol=tol, target=None)
     sweeps = 0
     if polished[2] <= probe.curve[rank]:
         weights, factors, sweeps = polished[0], polished[1], polished[3]
@@ -533,7 +553,7 @@ def _bracket(probe: _RankProbe, lo: int, hi: int) -> tuple[int, int]:
     Grows from ``lo`` by 1, 2, 4, ... components, each time warm from the last failure plus the leading
     triples of its residual; the separable bound ``hi`` always succeeds from the structured start.
     """
-    if probe.structured(lo):
+    if probe.structured(lo, screening=True):
         return lo - 1, lo
     fail, step = lo, 1
     while True:
@@ -559,7 +579,7 @@ def _search(probe: _RankProbe, lo: int, hi: int) -> int:
         if step > 1 and hi - step <= fail:
             step = 1
         cand = hi - step
-        if probe.deflated(hi, cand) or (step == 1 and probe.restarts(cand)):
+        if probe.deflated(hi, cand, screening=step > 1) or (step == 1 and probe.restarts(cand)):
             hi, step = cand, 2 * step
         elif step == 1:
             break
