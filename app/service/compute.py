@@ -14,19 +14,20 @@ from app.core.domain import DomainError, parse_instance
 from .processes import Lifeline, prepare_child, process_context
 
 
-def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
-    """The core analysis as JSON. Bad input comes back as ``{"__domain_error__": [field, message]}``
-    (a DomainError does not survive pickling between processes); a ValueError of the numerics (such as
-    Tucker ranks larger than the tensor) is bad input in ``params``."""
+def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes | tuple[str, str]:
+    """The core analysis encoded as JSON here, in the worker (big analyses are megabytes of JSON, which
+    would stall the server's event loop). Bad input comes back as ``(field, message)``: a DomainError does
+    not survive pickling between processes, and a ValueError of the numerics (such as Tucker ranks larger
+    than the tensor) is bad input in ``params``."""
     from app.core.analysis import analyze
 
     try:
         parsed = parse_instance(instance, "instance") if instance is not None else None
-        return analyze(plans, parsed, **params).model_dump(mode="json")
+        return analyze(plans, parsed, **params).model_dump_json().encode()
     except DomainError as exc:
-        return {"__domain_error__": [exc.field, exc.message]}
+        return (exc.field, exc.message)
     except ValueError as exc:
-        return {"__domain_error__": ["params", str(exc)]}
+        return ("params", str(exc))
 
 
 def _warm_up() -> None:
@@ -55,7 +56,8 @@ class AnalysisPool:
         for _ in range(max(self.workers, 1)):
             self._executor.submit(_warm_up)
 
-    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
+    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
+        """The Analysis JSON document; raises DomainError for bad input."""
         loop = asyncio.get_running_loop()
         try:
             result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
@@ -63,8 +65,8 @@ class AnalysisPool:
             self.close()
             self._executor = self._make_executor()
             result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
-        if "__domain_error__" in result:
-            raise DomainError(*result["__domain_error__"])
+        if isinstance(result, tuple):
+            raise DomainError(*result)
         return result
 
     def close(self) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Body
-from fastapi.responses import JSONResponse
+from fastapi.responses import Response
 
 from app.core.analysis import Analysis
 
@@ -18,11 +18,11 @@ router = APIRouter(tags=["analyze"])
 @router.post("/analyze", response_model=Analysis, summary="Analyse a joint plan: CC, CP rank, conflicts, Tucker")
 async def analyze_plan(
     services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)]
-) -> JSONResponse:
+) -> Response:
     """CC = (R* - N) / N and R*, the rank curve, residual rho and conflict scores, the residual detections,
     Tucker factors; with the instance also the exact conflicts (the ground truth), task success, costs and
     the residual detector's precision and recall against the exact conflicts.
 
     The computation runs in a worker process; the answer is the core `Analysis` JSON."""
-    result = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
-    return JSONResponse(result)
+    document = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
+    return Response(document, media_type="application/json")
