@@ -5,6 +5,7 @@ The workers are children as ``processes`` describes: lower priority, ended with 
 from __future__ import annotations
 
 import asyncio
+import json
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -56,8 +57,12 @@ class AnalysisPool:
         for _ in range(max(self.workers, 1)):
             self._executor.submit(_warm_up)
 
-    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
-        """The Analysis JSON document; raises DomainError for bad input."""
+    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
+        """The Analysis as JSON data; raises DomainError for bad input."""
+        return json.loads(await self.analyze_json(plans, instance, params))
+
+    async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
+        """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
         loop = asyncio.get_running_loop()
         try:
             result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)

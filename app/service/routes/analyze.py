@@ -24,5 +24,5 @@ async def analyze_plan(
     the residual detector's precision and recall against the exact conflicts.
 
     The computation runs in a worker process; the answer is the core `Analysis` JSON."""
-    document = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
+    document = await services.analysis.analyze_json(body.plans, body.instance, body.params.model_dump())
     return Response(document, media_type="application/json")
