@@ -8,12 +8,13 @@ Two ratios, each against a baseline measured in the same run:
 
 The server (``tests/openai_server.py``, run as a separate process) answers every agent with its shortest
 plan alone, so the plans keep their conflicts and every solve runs all its iterations. Repair is off: this
-measures the loop. Besides the wall times it prints the planning phase alone (the time spent waiting for
-the planner, ``timings["plan"]``): the analysis of every iteration (CP rank search, Tucker) is CPU work
-that the 2-core machine cannot overlap, so it bounds both wall-time ratios. Writes
-``docs/results/bench_loop.json``.
+measures the loop. The analysis of every iteration (simulation, CP rank search, Tucker) runs in a process
+pool (``--executor process``, the default, as the service does) or in worker threads. Besides the wall
+times it prints the planning phase alone (the time spent waiting for the planner, ``timings["plan"]``):
+its ratio in the many-solve run is what the planner and HTTP client cost on the one event loop, a bound
+on the many-vs-one ratio that no speed-up of the analysis can move. Writes ``docs/results/bench_loop.json``.
 
-    python bench/loop.py [--delay 0.2] [--solves 50]
+    python bench/loop.py [--delay 0.2] [--solves 50] [--executor process|thread]
 """
 
 from __future__ import annotations
@@ -112,16 +113,20 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--preset", default="very-hard", help="a 5-agent preset by default")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--executor", choices=["thread", "process"], default="thread",
-                        help="where the analysis runs: worker threads (default) or a process pool")
+    parser.add_argument("--executor", choices=["thread", "process"], default="process",
+                        help="where the analysis runs: a process pool with one worker per cpu (default) or threads")
     args = parser.parse_args()
 
     instance = preset(args.preset, args.seed)
     process, base_url = start_server(answer_book(instance), args.delay)
     os.environ.update({"OPENAI_BASE_URL": base_url, "OPENAI_API_KEY": "bench", "TENSORCOORD_LLM_MODEL": "bench"})
-    executor = ProcessPoolExecutor() if args.executor == "process" else None
+    executor = ProcessPoolExecutor(os.cpu_count()) if args.executor == "process" else None
+    if executor:
+        list(executor.map(abs, range(4 * os.cpu_count())))  # start the workers before anything is timed
+    load_before = os.getloadavg()[0]
     try:
         numbers = asyncio.run(measure(instance, args.delay, args.solves, args.iterations, executor))
+        numbers["load_average_1min_before"] = round(load_before, 2)
     finally:
         process.terminate()
         process.wait(timeout=10)
@@ -129,6 +134,11 @@ def main() -> None:
             executor.shutdown()
     for key, value in numbers.items():
         print(f"{key:36s} {value}")
+    print(f"goal: concurrent solve >= {numbers['goal_speedup_at_least']}x faster than sequential: "
+          f"{numbers['speedup_concurrent_vs_sequential']}x")
+    print(f"goal: {numbers['solves_at_once']} solves at once <= {numbers['goal_many_vs_one_at_most']}x one solve: "
+          f"{numbers['many_vs_one_wall_ratio']}x; the planning phase alone (no analysis in it) takes "
+          f"{numbers['plan_phase_many_vs_one_ratio']}x its time in one solve")
     out = ROOT / "docs" / "results" / "bench_loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(numbers, indent=2) + "\n")

@@ -308,6 +308,20 @@ def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator
     return u, v, w
 
 
+def _svd_init(x: np.ndarray, rank: int, rng: np.random.Generator):
+    """The HOSVD start (tensorly's ``init="svd"``): the leading left singular vectors of every unfolding, the
+    first scaled by its singular values; columns beyond a mode's size are uniform [0, 1) from ``rng``."""
+    factors = []
+    for mode in range(3):
+        left, sig, _ = np.linalg.svd(_unfold(x, mode), full_matrices=False)
+        k = min(rank, left.shape[1])
+        factor = left[:, :k] * sig[:k] if mode == 0 else left[:, :k]
+        if k < rank:
+            factor = np.hstack((factor, rng.random((x.shape[mode], rank - k))))
+        factors.append(factor)
+    return tuple(factors)
+
+
 def _random_init(shape, rank: int, rng: np.random.Generator):
     n, horizon, k = shape
     return rng.random((n, rank)), rng.random((horizon, rank)), rng.random((k, rank))
@@ -463,9 +477,12 @@ class _RankProbe:
         return self.run(rank, tuple(np.hstack((a, b)) for a, b in zip((u, v, w), extra)), screening=True)
 
     def restarts(self, rank: int) -> bool:
-        """Seeded random starts at ``rank`` until one reaches epsilon."""
+        """Up to ``n_restarts`` more starts at ``rank`` until one reaches epsilon: the HOSVD start, then seeded
+        random ones."""
         for restart in range(1, self.n_restarts + 1):
-            if self.run(rank, _random_init(self.x.shape, rank, _rng(self.seed, rank, restart))):
+            rng = _rng(self.seed, rank, restart)
+            start = _svd_init(self.x, rank, rng) if restart == 1 else _random_init(self.x.shape, rank, rng)
+            if self.run(rank, start):
                 return True
         return False
 
@@ -498,12 +515,14 @@ def cp_rank_search(
 
     ``err(R)`` in ``rank_curve`` is the best error of the ALS runs made at R: warm starts (grown or
     deflated), the structured start (at N and at ``R_sep``) and, for the rank just below a success,
-    ``n_restarts`` seeded random starts (stopped once one reaches epsilon). Each run stops after ``max_iter``
-    sweeps, when its error falls by less than ``tol`` in a sweep, once it reaches epsilon, or when at its
-    recent pace it cannot reach epsilon within ``max_iter``. ALS is a local method, so R* is the smallest rank
-    at which some run reached epsilon: an upper bound on the mathematical minimum, checked by an exact
-    reconstruction. The decomposition kept at R* is refined from its best run until its error falls by less
-    than 1e-5 per sweep.
+    ``n_restarts`` more starts (the HOSVD start of tensorly's ``init="svd"``, then seeded random ones; stopped
+    once one reaches epsilon). Each run stops after ``max_iter`` sweeps, when its error falls by less than
+    ``tol`` in a sweep, once it reaches epsilon, or when at its recent pace it cannot reach epsilon within
+    ``max_iter``. Runs that only look for the bracket (growing from N, and descent steps of more than one
+    rank) judge that pace sooner; every rank the answer rests on (R* - 1) is judged with full patience
+    and all its starts. ALS is a local method, so R* is the smallest rank at which some run reached epsilon:
+    an upper bound on the mathematical minimum, checked by an exact reconstruction. The decomposition kept
+    at R* is refined from its best run by up to 20 more sweeps.
 
     Parameters
     ----------
@@ -513,7 +532,7 @@ def cp_rank_search(
     random_state : int
         Seed; the same tensor and seed give bit-identical results.
     n_restarts : int
-        Random restarts per rank, in addition to the structured start.
+        Further starts at the rank just below a success (the HOSVD start, then seeded random ones).
     max_iter, tol : ALS stopping rules.
     lower_bound : int, optional
         Smallest rank considered; defaults to N as in the paper.
