@@ -131,6 +131,30 @@ def test_rank_search_is_verified_and_bounded_below_by_n():
     assert [r for r, _ in res.rank_curve] == sorted(r for r, _ in res.rank_curve)
 
 
+def test_svd_start_matches_tensorly_init_svd():
+    from tensorly.decomposition._cp import initialize_cp
+
+    x = tc.soft_tensor(random_actions(4, 9, 5))
+    ours = tc._svd_init(x, 3, np.random.default_rng(0))
+    _, ref = initialize_cp(x, 3, init="svd")
+    for a, b in zip(ours, ref):  # singular vectors are defined up to sign
+        np.testing.assert_allclose(np.abs(a), np.abs(b), atol=1e-10)
+    wide = tc._svd_init(x, 6, np.random.default_rng(0))  # more columns than agents: padded, as tensorly does
+    assert [f.shape for f in wide] == [(4, 6), (9, 6), (K, 6)]
+
+
+def test_rank_search_just_below_r_star_gets_every_start():
+    x = tc.soft_tensor(random_actions(3, 12, 4))
+    res = tc.cp_rank_search(x, epsilon=0.1, random_state=1, n_restarts=2)
+    below = res.rank - 1
+    if below >= res.lower_bound:
+        # R* - 1 failed from a warm start, the HOSVD start and a random start
+        probe = tc._RankProbe(x, epsilon=0.1, random_state=1, n_restarts=2, max_iter=200, tol=1e-7)
+        assert not probe.restarts(below)
+        assert probe.runs == 2
+        assert dict(res.rank_curve)[below] > 0.1
+
+
 def test_independent_identical_agents_reach_rank_n():
     # two agents with a single repeated action each: rank-1 slices, R* = N = 2 exactly
     x = tc.soft_tensor(np.array([[0] * 6, [2] * 6]))
