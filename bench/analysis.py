@@ -151,7 +151,7 @@ def best_time(fn, repeats: int):
     return out, best
 
 
-def bench_presets(seeds: int, epsilon: float, repeats: int) -> dict:
+def bench_presets(seeds: int, epsilon: float, repeats: int, reference_all: bool) -> dict:
     rows = []
     cp_rank_search(soft_tensor(np.array([[0, 1, 2]])), epsilon=epsilon)  # warm-up: first-call costs
     for name in PRESET_SPECS:
@@ -163,7 +163,7 @@ def bench_presets(seeds: int, epsilon: float, repeats: int) -> dict:
             (r_svd, *_), t_svd = best_time(lambda: baseline_rank(x, n, epsilon, seed, "svd"), repeats)
             (r_rand, *_), t_rand = best_time(lambda: baseline_rank(x, n, epsilon, seed, "random"), repeats)
             r_ref = None
-            if res.rank != r_svd:
+            if reference_all or res.rank != r_svd:
                 r_ref = reference_rank(x, n, epsilon, seed, below=min(res.rank, r_svd) - 1)
             rows.append(dict(preset=name, seed=seed, n=n, ours=res.rank, ours_error=res.relative_error,
                              baseline=r_svd, baseline_random_init=r_rand, reference=r_ref,
@@ -180,7 +180,7 @@ def summarize_presets(rows: list[dict]) -> dict:
     ours = np.array([r["ours"] for r in rows])
     base = np.array([r["baseline"] for r in rows])
     rand = np.array([r["baseline_random_init"] for r in rows])
-    differ = [r for r in rows if r["reference"] is not None]
+    differ = [r for r in rows if r["reference"] is not None and r["ours"] != r["baseline"]]
     # where ours and the baseline differ, the converged reference says which one is the smaller true R*
     best_known = np.array([r["reference"] if r["reference"] is not None else r["ours"] for r in rows])
     per_preset = {
@@ -319,6 +319,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=3, help="timings are the best (rank search) or median "
                     "(conflicts) of this many runs")
     ap.add_argument("--budget", type=float, default=120.0, help="seconds the baseline gets per scaling size")
+    ap.add_argument("--reference-all", action="store_true",
+                    help="run the converged reference on every preset case, not only where ours and the baseline differ")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     eps = 0.1
@@ -326,7 +328,7 @@ def main(argv: list[str] | None = None) -> dict:
     load_before = os.getloadavg()
     print(f"load average {load_before[0]:.2f} on {os.cpu_count()} cpus", flush=True)
     print("Rank search on the presets (ours vs the paper's linear search with tensorly):", flush=True)
-    presets = bench_presets(2 if args.quick else 5, eps, 1 if args.quick else args.repeats)
+    presets = bench_presets(2 if args.quick else 5, eps, 1 if args.quick else args.repeats, args.reference_all)
     print("Scaling, 32x32, T=100:", flush=True)
     scaling = bench_scaling([10, 25] if args.quick else [10, 25, 50, 100], eps, 15.0 if args.quick else args.budget)
     print("Exact conflicts:", flush=True)
@@ -334,47 +336,60 @@ def main(argv: list[str] | None = None) -> dict:
                                 args.repeats)
     print("Occupancy memory:", flush=True)
     occupancy = bench_occupancy(256, 1024, 256)
-    result = dict(quick=args.quick, epsilon=eps, load_average_1min_before=round(load_before[0], 2),
+    result = dict(quick=args.quick, epsilon=eps, reference_all=args.reference_all, load_average_1min_before=round(load_before[0], 2),
                   load_average_1min_after=round(os.getloadavg()[0], 2), cpus=os.cpu_count(),
                   baseline="tensorly parafac, init='svd' (its default), n_iter_max=200, R = N, N+1, ...",
                   reference=f"tensorly parafac, best of the SVD start and {REFERENCE_STARTS - 1} seeded random "
                             f"starts, {REFERENCE_ITERATIONS} iterations each, run where ours and the baseline differ",
                   presets=presets, scaling=scaling, conflicts=conflicts, occupancy=occupancy,
                   total_s=time.perf_counter() - started)
-    print_summary(result)
+    lines = summary_lines(result)
+    print("\nsummary\n" + "\n".join(f"  {line}" for line in lines))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")
+    text = "# Analysis benchmark (written by `python bench/analysis.py`)\n\n" + "".join(f"- {line}\n" for line in lines)
+    args.out.with_suffix(".md").write_text(text)
+    print(f"wrote {args.out} and its .md summary")
     return result
 
 
-def print_summary(result: dict) -> None:
+def summary_lines(result: dict) -> list[str]:
     p, c = result["presets"], result["conflicts"]
-    print()
-    print("summary")
-    print(f"  presets: median speed ratio x{p['median_speed_ratio']:.1f} against the baseline (tensorly init='svd', "
-          f"200 iterations, linear search; {p['median_ours_ms']:.1f} ms vs {p['median_baseline_ms']:.0f} ms), "
-          f"x{p['median_speed_ratio_random_init']:.1f} against the init='random' variant")
-    print(f"  same R* as the baseline {p['same_rank']:.0%}, within 1 {p['within_one']:.0%} (ours lower "
-          f"{p['ours_lower']:.0%}, higher {p['ours_higher']:.0%}); as the init='random' variant "
-          f"{p['same_rank_random_init']:.0%}, within 1 {p['within_one_random_init']:.0%}")
-    if p["disagreements"]:
-        print(f"  the {p['disagreements']} disagreements, decided by the converged reference: it reaches ours in "
-              f"{p['reference_confirms_ours']}, the baseline's in {p['reference_confirms_baseline']}, lower than "
-              f"both in {p['reference_below_both']}. R* equal to the lowest rank known to reach epsilon: ours "
-              f"{p['ours_equals_best_known']:.0%}, baseline {p['baseline_equals_best_known']:.0%}")
-    print("  mean R* per preset (paper / ours / baseline / init='random'): " + ", ".join(
+    scope = "every case" if result["reference_all"] else "the cases where ours and the baseline differ"
+    lines = [
+        f"Presets x seeds ({len(p['cases'])} cases): median speed ratio x{p['median_speed_ratio']:.1f} against the "
+        f"baseline (tensorly init='svd', 200 iterations, linear search from N; {p['median_ours_ms']:.1f} ms vs "
+        f"{p['median_baseline_ms']:.0f} ms), x{p['median_speed_ratio_random_init']:.1f} against the init='random' "
+        f"variant.",
+        f"Same R* as the baseline in {p['same_rank']:.0%}, within 1 in {p['within_one']:.0%} (ours lower "
+        f"{p['ours_lower']:.0%}, higher {p['ours_higher']:.0%}); same as the init='random' variant in "
+        f"{p['same_rank_random_init']:.0%}, within 1 in {p['within_one_random_init']:.0%}.",
+        f"Every R* here is an upper bound (ALS is a local method). The converged reference (tensorly, the SVD start "
+        f"and {REFERENCE_STARTS - 1} random starts, {REFERENCE_ITERATIONS} iterations each) ran on {scope}: "
+        f"{p['disagreements']} disagreements; the reference reaches epsilon at ours in "
+        f"{p['reference_confirms_ours']}, at the baseline's in {p['reference_confirms_baseline']}, below both in "
+        f"{p['reference_below_both']}.",
+    ]
+    if result["reference_all"]:
+        lines.append(f"R* equal to the converged reference's: ours {p['ours_equals_best_known']:.0%}, baseline "
+                     f"{p['baseline_equals_best_known']:.0%}.")
+    lines.append("Mean R* per preset (paper / ours / baseline / init='random'): " + ", ".join(
         f"{k} {v['paper']} / {v['ours']:.1f} / {v['baseline']:.1f} / {v['baseline_random_init']:.1f}"
-        for k, v in p["per_preset_mean_rank"].items()))
+        for k, v in p["per_preset_mean_rank"].items()) + ".")
     for row in result["scaling"]:
-        ratio = (f"x{row['ratio']:.0f}" if row["ratio"] is not None
-                 else f"baseline unfinished after {row['baseline_s']:.0f} s (x{row['ratio_at_least']:.0f} or more)")
-        print(f"  scaling N={row['n']}: R* {row['rank']} in {row['ours_s']:.2f} s, {ratio}")
-    print(f"  conflicts: find_conflicts x{c['ratio']:.0f}, whole simulate x{c['ratio_whole_simulate']:.0f} vs the "
-          f"naive pairwise loop; identical {c['same']}")
-    print(f"  occupancy peak {result['occupancy']['peak_mb']:.1f} MB")
-    print(f"  load average {result['load_average_1min_before']} before, {result['load_average_1min_after']} after; "
-          f"total {result['total_s']:.0f} s")
+        ratio = (f"baseline R* {row['baseline_rank']} in {row['baseline_s']:.1f} s, x{row['ratio']:.0f}"
+                 if row["ratio"] is not None else
+                 f"baseline did not finish within {row['baseline_budget_s']:.0f} s (ranks {row['n']}.."
+                 f"{row['baseline_last_rank_tried']} tried; x{row['ratio_at_least']:.0f} or more)")
+        lines.append(f"Scaling 32x32, T=100, N={row['n']}: R* {row['rank']} in {row['ours_s']:.2f} s; {ratio}.")
+    lines.append(f"Exact conflicts N={c['n']}, T={c['horizon']}: find_conflicts {c['find_conflicts_s']:.3f} s, "
+                 f"x{c['ratio']:.0f} against the naive pairwise loop ({c['naive_loop']}, {c['naive_pairwise_s']:.1f} s) "
+                 f"on the same positions; the whole simulate {c['simulate_s']:.3f} s, x{c['ratio_whole_simulate']:.0f}; "
+                 f"identical conflicts: {c['same']}.")
+    lines.append(f"Occupancy N=256, T=1024, 256x256: peak {result['occupancy']['peak_mb']:.1f} MB.")
+    lines.append(f"Load average {result['load_average_1min_before']} before, {result['load_average_1min_after']} "
+                 f"after, {result['cpus']} cpus; total {result['total_s']:.0f} s.")
+    return lines
 
 
 if __name__ == "__main__":
