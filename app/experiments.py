@@ -29,6 +29,7 @@ METHOD_LABELS = {
     "round_robin": "B2 round-robin",
     "joint": "B3 joint",
 }
+METHOD_COLORS = {"tensor_coord": "#d62728", "independent": "#7f7f7f", "round_robin": "#1f77b4", "joint": "#2ca02c"}
 CONFIGURATIONS = ("easy", "medium", "hard", "very-hard", "complex")
 # The built-in planner obeys every constraint; this much noise (a seeded chance per call to ignore the
 # constraints and break ties at random) stands in for an imperfect LLM.
@@ -266,10 +267,10 @@ def _write_figure4(report: dict, path: Path) -> None:
     for method in METHODS:
         rows = [r for r in report["table"] if r["method"] == method]
         names = [r["configuration"] for r in rows]
-        fig.add_trace(go.Bar(name=METHOD_LABELS[method], x=names, y=[r["conflicts"] for r in rows],
-                             legendgroup=method), row=1, col=1)
-        fig.add_trace(go.Bar(name=METHOD_LABELS[method], x=names, y=[r["conflict_free_rate"] for r in rows],
-                             legendgroup=method, showlegend=False), row=1, col=2)
+        style = dict(name=METHOD_LABELS[method], legendgroup=method, marker_color=METHOD_COLORS[method])
+        fig.add_trace(go.Bar(x=names, y=[r["conflicts"] for r in rows], **style), row=1, col=1)
+        fig.add_trace(go.Bar(x=names, y=[r["conflict_free_rate"] for r in rows], showlegend=False, **style),
+                      row=1, col=2)
     fig.update_yaxes(tickformat=".0%", row=1, col=2)
     fig.update_layout(barmode="group", title="Tensor-Coord against the baselines (Figure 4 analogue)",
                       template="plotly_white")
