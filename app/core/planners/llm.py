@@ -32,6 +32,7 @@ import json
 import os
 import re
 import time
+import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -313,12 +314,12 @@ class LLMPlanner:
                              "or config.llm.model")
         self.name = kind
         self.fallback = fallback
-        self._client = _make_client(kind, self.settings)
+        self._client = _acquire_client(kind, self.settings)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
         self._builtin = None
 
     async def aclose(self) -> None:
-        await self._client.close()
+        await _release_client(self._client)
 
     async def plan(self, problem: AgentProblem) -> PlanResult:
         async with self._slots:
@@ -441,6 +442,51 @@ class LLMPlanner:
     def _scrub(self, text: str) -> str:
         key = self._client.api_key
         return text.replace(key, "***") if key and len(key) >= 4 else text
+
+
+@dataclass
+class _SharedClient:
+    client: Any
+    users: int = 0
+
+
+# Per event loop, one SDK client (and its connection pool) per client settings, shared by the planners that
+# use it at the same time: a client costs tens of milliseconds to build (its SSL context) and solves running
+# side by side then reuse each other's keep-alive connections. The last planner to close it closes it.
+_shared_clients: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, dict[tuple, _SharedClient]]" = \
+    weakref.WeakKeyDictionary()
+
+
+def _client_key(kind: str, settings: "LLMSettings") -> tuple:
+    """Everything the client is built from: its kind, timeout and retries, and the SDK's environment."""
+    environment = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("OPENAI_", "AZURE_OPENAI_"))))
+    return kind, settings.timeout, settings.retries, environment
+
+
+def _acquire_client(kind: str, settings: "LLMSettings"):
+    """The running loop's shared client for these settings (built when missing); a private one without a loop."""
+    try:
+        loop = asyncio.get_running_loop()
+    except RuntimeError:
+        return _make_client(kind, settings)
+    clients = _shared_clients.setdefault(loop, {})
+    key = _client_key(kind, settings)
+    if key not in clients:
+        clients[key] = _SharedClient(_make_client(kind, settings))
+    shared = clients[key]
+    shared.users += 1
+    return shared.client
+
+
+async def _release_client(client) -> None:
+    for clients in list(_shared_clients.values()):
+        for key, shared in list(clients.items()):
+            if shared.client is client:
+                shared.users -= 1
+                if shared.users > 0:
+                    return
+                del clients[key]
+    await client.close()
 
 
 def _make_client(kind: str, settings: "LLMSettings"):
