@@ -89,9 +89,11 @@ async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
         ({"preset": "easy", "config": {"tucker_ranks": [0, 1, 1]}}, ["body"]),
         ({"preset": "easy", "config": {"tucker_ranks": [9, 1, 1]}}, ["body", "config", "tucker_ranks"]),
         ({"preset": "easy", "extra": 1}, ["body", "extra"]),
+        ({"preset": "easy", "config": {"planner": "openai"}}, ["body", "config", "llm", "model"]),
     ],
 )
-async def test_bad_solve_bodies_are_422_naming_the_field(client, body, loc):
+async def test_bad_solve_bodies_are_422_naming_the_field(client, body, loc, monkeypatch):
+    monkeypatch.delenv("TENSORCOORD_LLM_MODEL", raising=False)
     response = await client.post("/solve", json=body)
     assert response.status_code == 422
     assert loc in error_locs(response)

@@ -13,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
+from app.core.planners.llm import llm_settings_from_env
 
 from ..deps import ServicesDep
 from ..errors import ApiError, ErrorResponse, conflict
@@ -59,6 +60,19 @@ def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -
             raise DomainError("config.tucker_ranks", f"{ranks} exceeds the tensor's {mode} size {dim}")
 
 
+def check_planner_settings(config) -> None:
+    """An LLM planner needs a model, from the request or the server's environment: refuse early, not later."""
+    if config.planner == "builtin":
+        return
+    try:
+        resolved = llm_settings_from_env(config.llm)
+    except ValueError as exc:
+        raise DomainError("config.llm", str(exc))
+    if not resolved.model:
+        raise DomainError("config.llm.model", f"the {config.planner} planner needs a model: set config.llm.model "
+                                              "or TENSORCOORD_LLM_MODEL in the service's environment")
+
+
 def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
@@ -66,6 +80,7 @@ def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
     else:
         instance = parse_instance(body.instance, "instance")
     check_tucker_ranks(body.config.tucker_ranks, instance)
+    check_planner_settings(body.config)
     return Job(
         id=uuid.uuid4().hex,
         source="preset" if body.preset is not None else "instance",
