@@ -12,7 +12,10 @@ measures the loop. The analysis of every iteration (simulation, CP rank search, 
 pool (``--executor process``, the default, as the service does) or in worker threads. Besides the wall
 times it prints the planning phase alone (the time spent waiting for the planner, ``timings["plan"]``):
 its ratio in the many-solve run is what the planner and HTTP client cost on the one event loop, a bound
-on the many-vs-one ratio that no speed-up of the analysis can move. Writes ``docs/results/bench_loop.json``.
+on the many-vs-one ratio that no speed-up of the analysis can move. It also prints the CPU seconds the many
+solves cost in each process (the event loop's process with its threads, the analysis workers, the test
+server; from ``/proc``, so on Linux) and the wall-time floor they set on this machine: all that CPU shared by
+its cores, and the analysis alone shared by the workers. Writes ``docs/results/bench_loop.json``.
 
     python bench/loop.py [--delay 0.2] [--solves 50] [--executor process|thread]
 """
@@ -68,16 +71,40 @@ async def timed(coro) -> tuple[float, object]:
     return time.perf_counter() - started, result
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process and its threads so far (Linux ``/proc``), else None."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_used(pids: dict[str, list[int]], before: dict[str, list[float | None]]) -> dict[str, float | None]:
+    used = {}
+    for role, role_pids in pids.items():
+        now = [cpu_seconds(pid) for pid in role_pids]
+        if None in now or None in before[role]:
+            used[role] = None
+        else:
+            used[role] = round(sum(now) - sum(before[role]), 2)
+    return used
+
+
 def phase_seconds(result, phase: str) -> float:
     return sum(it.timings[phase] for it in result.iterations)
 
 
-async def measure(instance, delay: float, solves: int, iterations: int, executor) -> dict:
+async def measure(instance, delay: float, solves: int, iterations: int, executor, server_pid: int) -> dict:
     await solve(instance, config(8, 1), executor=executor)  # warm-up: imports, first connections
     concurrent_s, one = await timed(solve(instance, config(8, iterations), executor=executor))
     sequential_s, sequential = await timed(solve(instance, config(1, iterations), executor=executor))
+    pids = {"event_loop_process": [os.getpid()], "server": [server_pid],
+            "analysis_workers": list(executor._processes) if executor else []}
+    before = {role: [cpu_seconds(pid) for pid in role_pids] for role, role_pids in pids.items()}
     many_s, results = await timed(asyncio.gather(*[solve(instance, config(8, iterations), executor=executor)
                                                    for _ in range(solves)]))
+    cpu = cpu_used(pids, before)
     fallbacks = sum(c.fallback is not None for r in results for it in r.iterations for c in it.planner_calls)
     many_plan_s = sum(phase_seconds(r, "plan") for r in results) / len(results)
     return {
@@ -101,9 +128,23 @@ async def measure(instance, delay: float, solves: int, iterations: int, executor
         "plan_phase_s_mean_in_many": round(many_plan_s, 3),
         "plan_phase_many_vs_one_ratio": round(many_plan_s / phase_seconds(one, "plan"), 2),
         "fallbacks_in_many": fallbacks,
+        **{f"cpu_s_in_many_{role}": seconds for role, seconds in cpu.items()},
+        **floors(cpu, executor, concurrent_s),
         "load_average_1min": round(os.getloadavg()[0], 2),
         "cpus": os.cpu_count(),
     }
+
+
+def floors(cpu: dict[str, float | None], executor, one_solve_s: float) -> dict:
+    """The wall time the many solves cannot beat on this machine, from the CPU they used, and its ratio."""
+    if None in cpu.values():
+        return {}
+    cores = os.cpu_count() or 1
+    floor = sum(cpu.values()) / cores
+    if executor:
+        floor = max(floor, cpu["analysis_workers"] / min(cores, len(executor._processes)))
+    floor = max(floor, cpu["event_loop_process"])
+    return {"cpu_floor_many_s": round(floor, 3), "cpu_floor_many_vs_one_ratio": round(floor / one_solve_s, 2)}
 
 
 def main() -> None:
@@ -125,7 +166,7 @@ def main() -> None:
         list(executor.map(abs, range(4 * os.cpu_count())))  # start the workers before anything is timed
     load_before = os.getloadavg()[0]
     try:
-        numbers = asyncio.run(measure(instance, args.delay, args.solves, args.iterations, executor))
+        numbers = asyncio.run(measure(instance, args.delay, args.solves, args.iterations, executor, process.pid))
         numbers["load_average_1min_before"] = round(load_before, 2)
     finally:
         process.terminate()
@@ -139,6 +180,10 @@ def main() -> None:
     print(f"goal: {numbers['solves_at_once']} solves at once <= {numbers['goal_many_vs_one_at_most']}x one solve: "
           f"{numbers['many_vs_one_wall_ratio']}x; the planning phase alone (no analysis in it) takes "
           f"{numbers['plan_phase_many_vs_one_ratio']}x its time in one solve")
+    if "cpu_floor_many_s" in numbers:
+        print(f"bound: the many solves used {sum(numbers[k] for k in numbers if k.startswith('cpu_s_in_many_')):.2f} "
+              f"CPU seconds on {numbers['cpus']} cores, so they cannot take less than {numbers['cpu_floor_many_s']} s "
+              f"here: {numbers['cpu_floor_many_vs_one_ratio']}x one solve")
     out = ROOT / "docs" / "results" / "bench_loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(numbers, indent=2) + "\n")

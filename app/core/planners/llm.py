@@ -28,11 +28,12 @@ planner's). ``plan`` never raises for a bad answer or a failed request; cancella
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import re
+import ssl
 import time
-import weakref
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -314,12 +315,12 @@ class LLMPlanner:
                              "or config.llm.model")
         self.name = kind
         self.fallback = fallback
-        self._client = _acquire_client(kind, self.settings)
+        self._client = _make_client(kind, self.settings)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
         self._builtin = None
 
     async def aclose(self) -> None:
-        await _release_client(self._client)
+        await self._client.close()
 
     async def plan(self, problem: AgentProblem) -> PlanResult:
         async with self._slots:
@@ -444,49 +445,15 @@ class LLMPlanner:
         return text.replace(key, "***") if key and len(key) >= 4 else text
 
 
-@dataclass
-class _SharedClient:
-    client: Any
-    users: int = 0
+@functools.cache
+def _tls_context() -> ssl.SSLContext:
+    """One TLS context (the system's CA store; ``SSL_CERT_FILE``/``SSL_CERT_DIR`` honoured) for every client.
 
-
-# Per event loop, one SDK client (and its connection pool) per client settings, shared by the planners that
-# use it at the same time: a client costs tens of milliseconds to build (its SSL context) and solves running
-# side by side then reuse each other's keep-alive connections. The last planner to close it closes it.
-_shared_clients: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, dict[tuple, _SharedClient]]" = \
-    weakref.WeakKeyDictionary()
-
-
-def _client_key(kind: str, settings: "LLMSettings") -> tuple:
-    """Everything the client is built from: its kind, timeout and retries, and the SDK's environment."""
-    environment = tuple(sorted((k, v) for k, v in os.environ.items() if k.startswith(("OPENAI_", "AZURE_OPENAI_"))))
-    return kind, settings.timeout, settings.retries, environment
-
-
-def _acquire_client(kind: str, settings: "LLMSettings"):
-    """The running loop's shared client for these settings (built when missing); a private one without a loop."""
-    try:
-        loop = asyncio.get_running_loop()
-    except RuntimeError:
-        return _make_client(kind, settings)
-    clients = _shared_clients.setdefault(loop, {})
-    key = _client_key(kind, settings)
-    if key not in clients:
-        clients[key] = _SharedClient(_make_client(kind, settings))
-    shared = clients[key]
-    shared.users += 1
-    return shared.client
-
-
-async def _release_client(client) -> None:
-    for clients in list(_shared_clients.values()):
-        for key, shared in list(clients.items()):
-            if shared.client is client:
-                shared.users -= 1
-                if shared.users > 0:
-                    return
-                del clients[key]
-    await client.close()
+    Building one loads the CA bundle, about 25 ms of CPU, nearly all of what a new client costs: with many
+    solves side by side that added up. Each planner keeps its own small connection pool (one pool shared by
+    hundreds of connections measured slower per request).
+    """
+    return ssl.create_default_context()
 
 
 def _make_client(kind: str, settings: "LLMSettings"):
@@ -496,14 +463,19 @@ def _make_client(kind: str, settings: "LLMSettings"):
             if not os.environ.get(variable):
                 raise ValueError(f"the azure planner needs {variable} in the environment")
         try:
-            return openai.AsyncAzureOpenAI(**common)
+            return openai.AsyncAzureOpenAI(**common, http_client=_http_client())
         except openai.OpenAIError as exc:
             raise ValueError(f"azure planner: {exc}") from None
     # Local servers (vLLM, Ollama, llama.cpp) ignore the key, but the SDK insists on one.
     api_key = os.environ.get("OPENAI_API_KEY") or ("unused" if os.environ.get("OPENAI_BASE_URL") else None)
     if api_key is None:
         raise ValueError("the openai planner needs OPENAI_API_KEY (or OPENAI_BASE_URL for a local server)")
-    return openai.AsyncOpenAI(api_key=api_key, **common)
+    return openai.AsyncOpenAI(api_key=api_key, **common, http_client=_http_client())
+
+
+def _http_client():
+    """The SDK's own HTTP client with its defaults, and the shared TLS context."""
+    return openai.DefaultAsyncHttpxClient(verify=_tls_context())
 
 
 def _message(role: str, content: str) -> dict:
