@@ -24,8 +24,6 @@ log = logging.getLogger("tensor_coord.solve")
 
 def describe_failure(exc: BaseException) -> str:
     name = type(exc).__name__
-    if isinstance(exc, NotImplementedError):
-        return f"{name}: this solve method is not available in this version of the service ({exc or 'not implemented'})"
     return f"{name}: {exc}" if str(exc) else name
 
 
@@ -43,8 +41,8 @@ def run_job(
         job = repository.get_job(job_id)
         done = repository.iteration_records(job_id)
 
-        def commit(record: IterationRecord) -> None:
-            repository.add_iteration(job_id, record)
+        async def commit(record: IterationRecord) -> None:
+            await asyncio.to_thread(repository.add_iteration, job_id, record)
             try:
                 changes.send(record.index)
             except OSError:  # the server is gone: stop here, untouched; the next server resumes the job
