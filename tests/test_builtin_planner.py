@@ -115,6 +115,17 @@ def test_stagger_keeps_the_agent_out_of_the_region_until_t():
     assert result.call.error is None
 
 
+def test_ties_keep_off_an_avoided_cell_one_step_early_or_late():
+    instance = parse_instance({"grid": {"width": 3, "height": 2}, "horizon": 6,
+                               "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 1]}]})
+    plain = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 6))
+    assert plain.actions[0] == "move-N"  # through (0,1) at t=1
+    # r1 is at (0,1) at t=2, so likely there at t=1 or t=3 as well: another shortest plan is taken
+    result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 6, (avoid("r0", (0, 1), 2),)))
+    positions = cells_of(alone(instance, "r0", result.actions))
+    assert (0, 1) not in positions[1:4] and positions[3] == (2, 1) and result.call.error is None
+
+
 def test_synchronize_is_advice_only():
     instance = preset("easy", 0)
     sync = Constraint(kind="synchronize", agent="r0", t=3)

@@ -95,8 +95,8 @@ def test_every_preset_ends_conflict_free_and_successful(preset_results, name):
 
 def test_most_presets_converge_by_themselves(preset_results):
     by_itself = [key for key, result in preset_results.items() if result.converged]
-    # 21 of 25 when this was written (every easy, medium and hard one but none lost to repair)
-    assert len(by_itself) >= 20, sorted(set(preset_results) - set(by_itself))
+    # 21 of 25 before the built-in planner kept off the cells next to its AVOIDs in time; all 25 since
+    assert len(by_itself) == len(preset_results), sorted(set(preset_results) - set(by_itself))
     assert all(preset_results[("easy", seed)].converged for seed in SEEDS)
 
 
@@ -130,7 +130,7 @@ async def test_same_seed_same_result():
 
 
 async def test_resume_continues_where_the_records_stop():
-    instance, config = preset("hard", 2), SolveConfig(seed=2)
+    instance, config = preset("hard", 0), SolveConfig(seed=0)
     full = await solve(instance, config)
     assert len(full.iterations) >= 3
     head = await solve(instance, config.model_copy(update={"max_iterations": 2}))

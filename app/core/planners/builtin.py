@@ -3,7 +3,9 @@
 How each constraint kind is read:
 
 - ``avoid``: a forbidden (cell, t): the agent is not at ``cell`` at time ``t`` (t = 0 is the start and is
-  ignored: nothing can change it).
+  ignored: nothing can change it). Among equally short plans, the one that also keeps off ``cell`` at
+  ``t - 1`` and ``t + 1`` is preferred: the named agent is usually there a step before or after, and
+  dodging into its way only moves the conflict by one step.
 - ``stagger``: no move from outside ``region`` into a region cell arriving before time ``t``; an agent
   already inside may stay or move within it.
 - ``synchronize``: advice only, no hard effect. The boundary names no cell and no action; any plan of the
@@ -25,8 +27,10 @@ ignored, and ties between equally good plans are broken at random. The draws are
 from __future__ import annotations
 
 import asyncio
+import functools
 import random
 import time
+from collections import Counter
 from dataclasses import replace
 
 from ..constraints import Constraint
@@ -99,7 +103,7 @@ def _plan_with_relaxation(index: GridIndex, task: Task, problem: AgentProblem, r
         return plan_path(index, task, problem.horizon, rng=rng), notes
     if mine:
         rules = constraint_rules(index, mine, problem.reserved)
-        path = plan_path(index, task, problem.horizon, rules, rng=rng)
+        path = plan_path(index, task, problem.horizon, rules, avoidance=near_others(index, mine) or None, rng=rng)
         if path is not None:
             return path, notes
         notes.append(f"dropped {len(mine)} constraints: no plan meets them within the horizon")
@@ -115,7 +119,7 @@ def constraint_rules(index: GridIndex, constraints: list[Constraint],
                      reserved: dict[str, tuple[tuple[int, int], ...]]) -> SpaceTimeRules:
     """Space-time rules from structured constraints and reserved paths (``synchronize`` adds nothing)."""
     rules = SpaceTimeRules(index.ncells)
-    inside = lambda cell: 0 <= cell[0] < index.width and 0 <= cell[1] < index.height  # noqa: E731
+    inside = functools.partial(_inside, index)
     for c in constraints:
         if c.kind == "avoid" and c.cell is not None and c.t > 0 and inside(c.cell):
             rules.forbid_vertex(index.cell_id(c.cell), c.t)
@@ -127,6 +131,20 @@ def constraint_rules(index: GridIndex, constraints: list[Constraint],
         if path:
             rules.reserve_path([index.cell_id(cell) for cell in path])
     return rules
+
+
+def near_others(index: GridIndex, constraints: list[Constraint]) -> dict[int, int]:
+    """Soft costs for ties between equally short plans (``plan_path``'s ``avoidance``): each AVOID's cell one
+    step before and after its timestep, where the agent it names is likely to be as well."""
+    near: Counter[int] = Counter()
+    for c in constraints:
+        if c.kind == "avoid" and c.cell is not None and _inside(index, c.cell):
+            near.update(s * index.ncells + index.cell_id(c.cell) for s in (c.t - 1, c.t + 1) if s > 0)
+    return dict(near)
+
+
+def _inside(index: GridIndex, cell: tuple[int, int]) -> bool:
+    return 0 <= cell[0] < index.width and 0 <= cell[1] < index.height
 
 
 def _best_effort(index: GridIndex, task: Task, horizon: int, rng: random.Random | None) -> tuple[list[str], bool]:
