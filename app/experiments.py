@@ -274,7 +274,7 @@ def _write_figure4(report: dict, path: Path) -> None:
     fig.update_yaxes(tickformat=".0%", row=1, col=2)
     fig.update_layout(barmode="group", title="Tensor-Coord against the baselines (Figure 4 analogue)",
                       template="plotly_white")
-    fig.write_html(path, include_plotlyjs="directory", full_html=True)
+    fig.write_html(path, include_plotlyjs="cdn", full_html=True)  # docs only; the PNG beside it works offline
     _write_png(fig, path.with_suffix(".png"))
 
 
