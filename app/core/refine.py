@@ -218,8 +218,8 @@ class _Run:
         detected = len(detections(conflicts, analysis, self.config.detector))
         next_constraints = constraints
         if method == "tensor_coord" and detected:
-            new = generate_constraints(self.instance, plans, analysis, conflicts, detector=self.config.detector,
-                                       iteration=index)
+            generate = functools.partial(generate_constraints, detector=self.config.detector, iteration=index)
+            new = await self._off_loop(generate, self.instance, plans, analysis, conflicts)
             next_constraints = merge_constraints(constraints, new, self.config.max_constraints_per_agent)
         finished = time.perf_counter()
         record = IterationRecord(
