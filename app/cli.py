@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repair", choices=["cbs", "none"], default="cbs")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument("--fallback", choices=["wait", "builtin"], default="wait",
+                   help="what replaces an LLM plan that stays invalid after one retry")
     p.add_argument("--json", action="store_true", help="print the full result as JSON")
     p.set_defaults(handler=cmd_solve)
 
@@ -228,7 +230,8 @@ def _solve_config(args):
     from .core.refine import SolveConfig
 
     fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
-                  detector=args.detector, repair=args.repair, seed=args.seed, noise=args.noise)
+                  detector=args.detector, repair=args.repair, seed=args.seed, noise=args.noise,
+                  fallback=args.fallback)
     if args.model:
         fields["llm"] = {"model": args.model}
     try:
@@ -271,6 +274,14 @@ def format_solve(result) -> str:
         f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
         f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
     ]
+    failing = [a for a, ok in result.iterations[result.best_iteration - 1].success.items() if not ok]
+    if failing and not result.repaired:
+        lines.append(f"tasks not done: {', '.join(failing)}")
+    calls = [c for record in result.iterations for c in record.planner_calls]
+    fallbacks = [c for c in calls if c.fallback]
+    if fallbacks:
+        lines.append(f"planner fallbacks: {len(fallbacks)} of {len(calls)} calls "
+                     f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json")
     if result.repair is not None and result.repair.method != "none":
         r = result.repair
         lines.append(f"repair {r.method}: solved {r.solved}, changed {', '.join(r.changed_agents) or 'nothing'}, "
