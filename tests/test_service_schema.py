@@ -20,7 +20,9 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 
 @pytest.fixture(scope="module")
 def api_schema(tmp_path_factory):
-    server = LiveServer(tmp_path_factory.mktemp("schema") / "service.db").start()
+    # Generated plans can be slow to analyse (a large CP rank): the time limit turns them into quick 422s.
+    server = LiveServer(tmp_path_factory.mktemp("schema") / "service.db",
+                        env={"TENSORCOORD_ANALYSIS_TIMEOUT": "5"}).start()
     try:
         yield schemathesis.openapi.from_url(f"{server.base_url}/openapi.json")
     finally:
@@ -31,6 +33,6 @@ schema = schemathesis.pytest.from_fixture("api_schema")
 
 
 @schema.parametrize()
-@settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_the_api_keeps_its_contract(case):
     case.call_and_validate(checks=CHECKS, timeout=30)

@@ -56,7 +56,7 @@ async def lifespan(app: FastAPI):
         max_concurrent_jobs=settings.max_concurrent_jobs,
         max_attempts=settings.max_job_attempts,
     )
-    analysis = AnalysisPool(settings.analysis_workers)
+    analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
     analysis.warm_up()
     app.state.services = Services(settings, repository, events, runner, analysis)
     await runner.start()

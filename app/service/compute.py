@@ -37,9 +37,14 @@ def _warm_up() -> None:
 
 
 
+class AnalysisTimeout(DomainError):
+    """An analysis ran past its time limit: its worker was stopped."""
+
+
 class AnalysisPool:
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, timeout: float | None = None):
         self.workers = workers
+        self.timeout = timeout
         self._lifeline: Lifeline | None = None
         self._executor = self._make_executor()
 
@@ -63,16 +68,29 @@ class AnalysisPool:
 
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
-        loop = asyncio.get_running_loop()
         try:
-            result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
-        except BrokenProcessPool:  # a worker died (e.g. killed); start a fresh pool once
-            self.close()
-            self._executor = self._make_executor()
-            result = await loop.run_in_executor(self._executor, analyze_to_json, plans, instance, params)
+            result = await self._run(plans, instance, params)
+        except BrokenProcessPool:  # a worker died (e.g. killed, or stopped for another's time limit): once more
+            self._restart()
+            result = await self._run(plans, instance, params)
         if isinstance(result, tuple):
             raise DomainError(*result)
         return result
+
+    async def _run(self, plans: Any, instance: dict | None, params: dict[str, Any]):
+        future = asyncio.get_running_loop().run_in_executor(self._executor, analyze_to_json, plans, instance, params)
+        try:
+            return await asyncio.wait_for(future, self.timeout)
+        except TimeoutError:
+            if self.workers:  # a thread cannot be stopped; worker processes can
+                self._restart()
+            raise AnalysisTimeout(
+                "plans", f"the analysis took longer than {self.timeout:g} s (TENSORCOORD_ANALYSIS_TIMEOUT); plans "
+                "whose agents use many distinct actions have a large CP rank, which is slow to search") from None
+
+    def _restart(self) -> None:
+        self.close()
+        self._executor = self._make_executor()
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)

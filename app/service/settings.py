@@ -26,6 +26,9 @@ class Settings(BaseSettings):
     analysis_workers: int = Field(
         default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
     )
+    analysis_timeout: float = Field(
+        default=120.0, gt=0, le=3600, description="seconds one POST /analyze may compute before it is refused (422)"
+    )
     api_key: SecretStr | None = Field(default=None, description="when set, requests need 'Authorization: Bearer <key>'")
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="origins allowed by CORS, comma-separated; empty turns CORS off"
