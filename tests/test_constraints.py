@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.core.analysis import analyze
-from app.core.constraints import (STAGGER_DELAY, Constraint, agent_slack, detections, generate_constraints,
+from app.core.constraints import (STAGGER_DELAY, Constraint, render, agent_slack, detections, generate_constraints,
                                   merge_constraints, yielding_agent)
 from app.core.domain import parse_instance
 from app.core.simulate import simulate
@@ -170,3 +170,10 @@ def test_merge_properties(old, new, cap):
     for agent in "abc":
         assert sum(c.agent == agent for c in merged) <= cap
     assert merge_constraints(merged, [], cap) == merged
+
+
+def test_the_text_travels_with_the_constraint_in_json():
+    c = Constraint(kind="avoid", agent="r0", t=3, cell=(1, 2), other="r1")
+    data = c.model_dump(mode="json")
+    assert data["text"] == render(c) and data["text"].startswith("AVOID position (1,2) at timestep 3.")
+    assert Constraint.model_validate(data) == c

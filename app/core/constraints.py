@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, computed_field
 
 
 class Constraint(BaseModel):
@@ -27,8 +27,10 @@ class Constraint(BaseModel):
     delay: int = 0
     iteration: int = 1
 
+    @computed_field
     @property
     def text(self) -> str:
+        """The paper's text template, filled in: what an LLM planner reads."""
         return render(self)
 
 
