@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, computed_field
 
 
@@ -109,7 +110,10 @@ def generate_constraints(instance, plans, analysis, conflicts, *, detector: str 
     if detector not in ("exact", "residual", "union"):
         raise ValueError(f"detector: {detector!r} is not one of exact, residual, union")
     analysis = _as_json(analysis)
-    positions = simulate(instance, plans).positions
+    if analysis.get("positions") is not None:  # an analysis with its instance has simulated the plan already
+        positions = np.asarray(analysis["positions"], dtype=np.int64)
+    else:
+        positions = simulate(instance, plans).positions
     row = {aid: k for k, aid in enumerate(instance.agent_ids)}
     slack = agent_slack(instance)
     roles = _role_of(instance, analysis)
