@@ -102,10 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _analysis_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--gamma", type=float, default=0.8, help="soft tensor confidence, in (1/7, 1)")
-    p.add_argument("--epsilon", type=float, default=0.1, help="CP relative error target")
-    p.add_argument("--tau", type=float, default=0.15, help="residual conflict threshold")
-    p.add_argument("--seed", type=int, default=0)
+    from .core.models import AnalysisParams
+
+    for name in ("gamma", "epsilon", "tau", "seed"):
+        field = AnalysisParams.model_fields[name]
+        p.add_argument(f"--{name}", type=field.annotation, default=field.default, help=field.description)
 
 
 # ---------------------------------------------------------------- input
@@ -139,6 +140,8 @@ def _print_json(data: Any, indent: int | None = None) -> None:
 
 
 def cmd_analyze(args) -> int:
+    from pydantic import ValidationError
+
     from .core.analysis import analyze
     from .core.domain import parse_instance
 
@@ -150,7 +153,11 @@ def cmd_analyze(args) -> int:
     if args.instance:
         instance = read_json(args.instance)
     instance = parse_instance(instance, "instance") if instance is not None else None
-    result = analyze(plans, instance, gamma=args.gamma, epsilon=args.epsilon, tau=args.tau, seed=args.seed)
+    params = {name: getattr(args, name) for name in ("gamma", "epsilon", "tau", "seed")}
+    try:
+        result = analyze(plans, instance, **params)
+    except ValidationError as exc:
+        raise CliError(_first_error(exc))
     data = result.model_dump(mode="json")
     if args.json:
         _print_json(data)
@@ -227,7 +234,7 @@ def cmd_import_movingai(args) -> int:
 def _solve_config(args):
     from pydantic import ValidationError
 
-    from .core.refine import SolveConfig
+    from .core.models import SolveConfig
 
     fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
                   detector=args.detector, repair=args.repair, seed=args.seed, noise=args.noise,
@@ -237,8 +244,13 @@ def _solve_config(args):
     try:
         return SolveConfig(**fields)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise CliError(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}")
+        raise CliError(_first_error(exc))
+
+
+def _first_error(exc) -> str:
+    """A pydantic ValidationError as one line: the field and what is wrong with it."""
+    err = exc.errors()[0]
+    return f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}"
 
 
 def cmd_solve(args) -> int:

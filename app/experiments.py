@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from .core.analysis import roc_auc
+from .core.analysis import precision_recall, roc_auc
 from .core.instances import preset
-from .core.refine import SolveConfig, SolveResult, solve
+from .core.models import SolveConfig, SolveResult
+from .core.refine import solve
 
 METHODS = ("tensor_coord", "independent", "round_robin", "joint")
 METHOD_LABELS = {
@@ -108,8 +109,7 @@ def _run_summary(name: str, seed: int, method: str, result: SolveResult) -> dict
 def _pair_scores(record) -> tuple[list[float], list[int], list[int]]:
     """CS(i,j,t) for every pair and step, with labels: exact vertex conflict, and any exact conflict.
 
-    Step t of the tensor is action t (0-based), which moves the agents to pos(t+1): a vertex conflict at
-    position time t+1, or a swap during step t, is the label of tensor step t.
+    Column t - 1 of ``rho`` is the tensor's timestep t; a conflict labels its ``action_timestep``.
     """
     ids = list(record.plans)
     index = {a: k for k, a in enumerate(ids)}
@@ -119,7 +119,7 @@ def _pair_scores(record) -> tuple[list[float], list[int], list[int]]:
     anything = np.zeros((n, n, steps), dtype=bool)
     for c in record.conflicts:
         i, j = sorted((index[c.agents[0]], index[c.agents[1]]))
-        t = c.t - 1 if c.kind == "vertex" else c.t
+        t = c.action_timestep - 1
         if 0 <= t < steps:
             anything[i, j, t] = True
             if c.kind == "vertex":
@@ -190,14 +190,8 @@ def _detector_study(runs: list[dict], tau: float = 0.15) -> dict[str, Any]:
 
 def _precision_recall(flagged: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
     tp = int((flagged & truth).sum())
-    fp = int((flagged & ~truth).sum())
-    fn = int((~flagged & truth).sum())
-    return {
-        "flagged": int(flagged.sum()),
-        "true_positives": tp,
-        "precision": tp / (tp + fp) if tp + fp else None,
-        "recall": tp / (tp + fn) if tp + fn else None,
-    }
+    precision, recall = precision_recall(tp, int(flagged.sum()), int(truth.sum()))
+    return {"flagged": int(flagged.sum()), "true_positives": tp, "precision": precision, "recall": recall}
 
 
 # ---------------------------------------------------------------- writing

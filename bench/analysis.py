@@ -271,7 +271,7 @@ def bench_conflicts(n: int, horizon: int, side: int, repeats: int) -> dict:
     inst, rows = random_walk_instance(n, side, horizon, 0)
     plan = parse_joint_plan({a.id: r for a, r in zip(inst.agents, rows)}, inst)
     sims, sim_times = zip(*(timed(simulate, inst, plan) for _ in range(repeats)))
-    positions = sims[0].positions_array()
+    positions = sims[0].positions
     found, find_times = zip(*(timed(find_conflicts, positions, inst.agent_ids) for _ in range(repeats)))
     naive, t_naive = timed(naive_conflicts, positions)  # the same positions: conflict finding against itself
     t_sim, t_find = statistics.median(sim_times), statistics.median(find_times)
@@ -297,7 +297,7 @@ def timed(fn, *args):
 def bench_occupancy(n: int, horizon: int, side: int) -> dict:
     inst, rows = random_walk_instance(n, side, horizon, 1)
     sim = simulate(inst, parse_joint_plan({a.id: r for a, r in zip(inst.agents, rows)}, inst))
-    positions = sim.positions_array()
+    positions = sim.positions
     tracemalloc.start()
     start = time.perf_counter()
     found = occupancy_vertex_conflicts(positions, side, side)

@@ -39,7 +39,8 @@ sys.path.insert(0, str(ROOT))
 from app.core.instances import preset  # noqa: E402
 from app.core.planners.base import AgentProblem  # noqa: E402
 from app.core.planners.builtin import BuiltinPlanner  # noqa: E402
-from app.core.refine import LLMSettings, SolveConfig, solve  # noqa: E402
+from app.core.models import LLMSettings, SolveConfig  # noqa: E402
+from app.core.refine import solve  # noqa: E402
 
 
 def answer_book(instance) -> dict[str, str]:

@@ -37,7 +37,8 @@ sys.path.insert(0, str(ROOT))
 from app.core.analysis import analyze  # noqa: E402
 from app.core.domain import parse_instance  # noqa: E402
 from app.core.instances import preset  # noqa: E402
-from app.core.refine import SolveConfig, solve  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
+from app.core.refine import solve  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "bench_service.json"
 

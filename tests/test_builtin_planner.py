@@ -11,7 +11,7 @@ from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
 from app.core.planners import BuiltinPlanner, make_planner
 from app.core.planners.base import AgentProblem, Planner
-from app.core.refine import SolveConfig
+from app.core.models import SolveConfig
 from app.core.simulate import simulate, single_agent_instance
 
 MOVES = {"move-N": (0, 1), "move-S": (0, -1), "move-E": (1, 0), "move-W": (-1, 0)}

@@ -16,7 +16,7 @@ from app.core.domain import ACTIONS, parse_instance
 from app.core.planners.base import AgentProblem
 from app.core.planners.llm import (AnswerError, LLMPlanner, check_plan, llm_settings_from_env, normalize_action,
                                    parse_actions, parse_joint_actions)
-from app.core.refine import LLMSettings
+from app.core.models import LLMSettings
 from openai_server import OpenAIServer, Reply, last_user_message
 
 SECRET = "sk-test-secret-never-recorded"

@@ -11,7 +11,8 @@ import pytest
 from app.core.domain import parse_instance
 from app.core.instances import PRESET_SPECS, preset
 from app.core.planners.base import AgentProblem, PlannerCall, PlanResult
-from app.core.refine import IterationRecord, LLMSettings, SolveConfig, solve
+from app.core.models import IterationRecord, LLMSettings, SolveConfig
+from app.core.refine import solve
 from app.core.simulate import simulate
 from openai_server import OpenAIServer, Reply, last_user_message
 

@@ -285,11 +285,11 @@ def test_occupancy_contraction_equals_simulator_vertex_conflicts(case):
     sim = simulate(inst, plan)
     index = {aid: k for k, aid in enumerate(plan.agent_ids)}
     exact = {(index[c.agents[0]], index[c.agents[1]], c.t) for c in sim.conflicts if c.kind == "vertex"}
-    found = tc.occupancy_vertex_conflicts(sim.positions_array(), inst.grid.width, inst.grid.height)
+    found = tc.occupancy_vertex_conflicts(sim.positions, inst.grid.width, inst.grid.height)
     assert len(found) == sim.vertex_conflicts
     assert set(found) == exact
     # the same contraction through the sparse occupancy matrix
-    o = tc.occupancy_matrix(sim.positions_array(), inst.grid.width, inst.grid.height)
+    o = tc.occupancy_matrix(sim.positions, inst.grid.width, inst.grid.height)
     n, steps = len(plan.agent_ids), plan.horizon + 1
     total = 0
     for t in range(steps):

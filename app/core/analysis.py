@@ -11,10 +11,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import scipy.stats
 from pydantic import BaseModel, ConfigDict
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
-from .simulate import SimulationResult, simulate
+from .models import AnalysisParams, TensorParams
+from .simulate import Conflict, SimulationResult, simulate
 from .tensor import (
     coordination_complexity,
     conflict_scores,
@@ -27,19 +29,12 @@ from .tensor import (
     tucker_hosvd,
 )
 
-__all__ = ["Analysis", "DetectorMetrics", "analyze", "detector_metrics", "roc_auc"]
+__all__ = ["Analysis", "DetectorMetrics", "analyze", "detector_metrics", "precision_recall", "roc_auc"]
 
 
 class RankPoint(BaseModel):
     rank: int
     error: float
-
-
-class Params(BaseModel):
-    gamma: float
-    epsilon: float
-    tau: float
-    seed: int
 
 
 class CPFactors(BaseModel):
@@ -98,13 +93,6 @@ class TuckerSummary(BaseModel):
     action_types: list[ActionType]
 
 
-class ExactConflict(BaseModel):
-    kind: str
-    agents: tuple[str, str]
-    t: int
-    cell: tuple[int, int]
-
-
 class Success(BaseModel):
     joint: bool
     agents: dict[str, bool]
@@ -140,7 +128,7 @@ class Analysis(BaseModel):
     rank_curve: list[RankPoint]
     n_agents: int
     horizon: int
-    params: Params
+    params: TensorParams
     cp: CPFactors
     rho: list[list[float]]
     conflict_scores: list[PairScores]
@@ -149,7 +137,7 @@ class Analysis(BaseModel):
     padded: dict[str, int]
     agent_ids: list[str]
     actions: list[list[str]]
-    conflicts: list[ExactConflict] | None = None
+    conflicts: list[Conflict] | None = None
     vertex_conflicts: int | None = None
     swap_conflicts: int | None = None
     success: Success | None = None
@@ -166,20 +154,20 @@ class Analysis(BaseModel):
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
-    """Area under the ROC curve (Mann-Whitney, ties count one half); None without both classes."""
+    """Area under the ROC curve (the Mann-Whitney U statistic over n_pos n_neg, ties count one half);
+    None without both classes."""
     s = np.asarray(scores, dtype=float).ravel()
     y = np.asarray(labels, dtype=bool).ravel()
-    n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
+    if y.all() or not y.any():
         return None
-    order = np.argsort(s, kind="stable")
-    ranks = np.empty(len(s))
-    sorted_s = s[order]
-    starts = np.flatnonzero(np.concatenate(([True], sorted_s[1:] != sorted_s[:-1])))
-    ends = np.append(starts[1:], len(s))
-    for a, b in zip(starts, ends):
-        ranks[order[a:b]] = (a + b + 1) / 2.0  # average 1-based rank of the tie block
-    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    u = scipy.stats.mannwhitneyu(s[y], s[~y], alternative="two-sided", method="asymptotic").statistic
+    return float(u / (y.sum() * (~y).sum()))
+
+
+def precision_recall(true_positives: int, detected: int, actual: int) -> tuple[float | None, float | None]:
+    """Precision ``tp / detected`` (None when nothing was detected) and recall ``tp / actual`` (None when
+    nothing is actual)."""
+    return (true_positives / detected if detected else None, true_positives / actual if actual else None)
 
 
 def detector_metrics(
@@ -201,8 +189,7 @@ def detector_metrics(
     is None (0 when both are 0).
     """
     tp = len(detected & actual)
-    precision = tp / len(detected) if detected else None
-    recall = tp / len(actual) if actual else None
+    precision, recall = precision_recall(tp, len(detected), len(actual))
     if precision is None or recall is None:
         f1 = None
     else:
@@ -247,14 +234,14 @@ def _exact_part(instance: Instance, plan: JointPlan, cs: np.ndarray, detected: s
 
     def key(c) -> tuple[int, int, int]:
         i, j = sorted((index[c.agents[0]], index[c.agents[1]]))
-        return (i, j, c.t if c.kind == "vertex" else c.t + 1)
+        return (i, j, c.action_timestep)
 
     vertex = {key(c) for c in sim.conflicts if c.kind == "vertex"}
     actual = {key(c) for c in sim.conflicts}
     grid = instance.grid
-    occupancy = occupancy_vertex_conflicts(sim.positions_array(), grid.width, grid.height)
+    occupancy = occupancy_vertex_conflicts(sim.positions, grid.width, grid.height)
     return dict(
-        conflicts=[ExactConflict(kind=c.kind, agents=c.agents, t=c.t, cell=c.cell) for c in sim.conflicts],
+        conflicts=list(sim.conflicts),
         vertex_conflicts=sim.vertex_conflicts,
         swap_conflicts=sim.swap_conflicts,
         success=Success(joint=sim.success, agents=dict(sim.agent_success)),
@@ -262,7 +249,7 @@ def _exact_part(instance: Instance, plan: JointPlan, cs: np.ndarray, detected: s
         invalid_actions=[InvalidStep(**e.model_dump()) for e in sim.invalid_actions],
         sum_of_costs=sim.sum_of_costs,
         makespan=sim.makespan,
-        positions=sim.positions_array().tolist(),
+        positions=sim.positions.tolist(),
         occupancy_vertex_conflicts=len(occupancy),
         detector=detector_metrics(detected, actual, cs, vertex),
     )
@@ -272,11 +259,8 @@ def analyze(
     plans: JointPlan | dict | list,
     instance: Instance | dict | None = None,
     *,
-    gamma: float = 0.8,
-    epsilon: float = 0.1,
-    tau: float = 0.15,
-    seed: int = 0,
-    tucker_ranks: tuple[int, int, int] | None = None,
+    params: AnalysisParams | None = None,
+    **overrides: Any,
 ) -> Analysis:
     """Analyse a joint plan: CC, CP rank curve and factors, residual scores, Tucker structure, and with an
     instance the exact conflicts, success, costs, occupancy check and the residual detector's scores.
@@ -286,11 +270,10 @@ def analyze(
     plans : a :class:`JointPlan`, or JSON-like plans (a mapping by agent id or a list of action lists),
         parsed with ``parse_joint_plan(plans, instance)`` (with an instance, short plans are padded).
     instance : an :class:`Instance` or its JSON; optional.
-    gamma : soft-tensor confidence, in (1/K, 1).
-    epsilon : CP relative-error threshold for R*.
-    tau : residual conflict threshold on ``CS``.
-    seed : seed of the rank search; equal inputs and seed give identical output.
-    tucker_ranks : (P, Q, S), default ``(min(N, 3), min(T, 4), min(K, 3))``.
+    params : the :class:`~app.core.models.AnalysisParams` (gamma, epsilon, tau, seed, tucker_ranks; their
+        meaning and bounds are documented there); default: their defaults.
+    overrides : single parameters by name (``gamma=0.7``), applied over ``params`` and validated with them;
+        equal inputs and seed give identical output.
 
     Returns
     -------
@@ -307,6 +290,7 @@ def analyze(
 
         Without an instance, ``conflicts`` through ``detector`` are all None.
     """
+    params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     if isinstance(instance, dict):
         instance = parse_instance(instance)
     plan = parse_joint_plan(plans, instance)
@@ -314,12 +298,12 @@ def analyze(
     n, horizon = actions.shape
     ids = list(plan.agent_ids)
 
-    x = soft_tensor(actions, gamma)
-    search = cp_rank_search(x, epsilon=epsilon, random_state=seed)
+    x = soft_tensor(actions, params.gamma)
+    search = cp_rank_search(x, epsilon=params.epsilon, random_state=params.seed)
     rho = residual_norms(residual(x, search.cp))
     cs = conflict_scores(rho)
-    detected = {(i, j, t + 1) for i, j, t in residual_detections(cs, tau)}
-    tucker = tucker_hosvd(x, tucker_ranks)
+    detected = {(i, j, t + 1) for i, j, t in residual_detections(cs, params.tau)}
+    tucker = tucker_hosvd(x, params.tucker_ranks)
     u, v, w = search.factors
 
     exact = _exact_part(instance, plan, cs, detected) if instance is not None else {}
@@ -330,7 +314,7 @@ def analyze(
         rank_curve=[RankPoint(rank=r, error=e) for r, e in search.rank_curve],
         n_agents=n,
         horizon=horizon,
-        params=Params(gamma=gamma, epsilon=epsilon, tau=tau, seed=seed),
+        params=TensorParams(**params.model_dump(exclude={"tucker_ranks"})),
         cp=CPFactors(weights=search.weights.tolist(), U=u.tolist(), V=v.tolist(), W=w.tolist()),
         rho=rho.tolist(),
         conflict_scores=[PairScores(agents=(ids[i], ids[j]), scores=cs[i, j].tolist())

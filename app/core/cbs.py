@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .domain import Instance, JointPlan, parse_joint_plan
-from .refine import RepairReport
+from .models import RepairReport
 from .search import (UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, mdd_levels, plan_path,
                      shortest_length)
-from .simulate import simulate, single_agent_instance
+from .simulate import conflict_pairs, simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
 _PRIORITIZED_ORDERS = 5
@@ -253,41 +253,19 @@ class _ConflictBasedSearch:
 
 def path_conflicts(cells: np.ndarray | list[list[int]], limit: int = 64) -> tuple[int, list[_Conflict]]:
     """Vertex and swap conflicts among paths of equal length (cell ids, shape (N, T+1)): their number and
-    the earliest ``limit`` of them.
+    the earliest ``limit`` of them, found by the simulator's :func:`~app.core.simulate.conflict_pairs`.
 
     A conflict is ``(i, j, t, a, b)`` with i < j: a vertex conflict at cell a when a == b, else agent i moving
-    a -> b while j moves b -> a between t and t+1.
-    Sorted by (t, vertex before swap, i, j), as the simulator sorts its conflicts. The count is exact when
-    it is zero (all CBS relies on); three agents on one cell count as two.
+    a -> b while j moves b -> a between t and t+1. Sorted by (t, vertex before swap, i, j), as the simulator
+    sorts its conflicts; the count is the simulator's (each pair, time and kind once).
     """
     cells = np.asarray(cells, dtype=np.int64)
-    if cells.shape[0] < 2:
-        return 0, []
-    ncells = int(cells.max()) + 1
-    ordered = np.sort(cells, axis=0)
-    vertex_per_t = (ordered[1:] == ordered[:-1]).sum(axis=0)
-    agents, ts = np.nonzero(cells[:, 1:] != cells[:, :-1])
-    here, there = cells[agents, ts], cells[agents, ts + 1]
-    forward = (ts * ncells + here) * ncells + there
-    backward = (ts * ncells + there) * ncells + here
-    swaps = np.intersect1d(forward, backward)  # each swap shows up twice, once per direction
-    count = int(vertex_per_t.sum()) + len(swaps) // 2
-    found: list[tuple[int, int, _Conflict]] = []
-    for t in np.flatnonzero(vertex_per_t)[:limit].tolist():
-        first_at: dict[int, int] = {}
-        for j, c in enumerate(cells[:, t].tolist()):
-            if c in first_at:
-                found.append((t, 0, (first_at[c], j, t, c, c)))
-            else:
-                first_at[c] = j
-    mover = {int(k): int(i) for k, i in zip(forward.tolist(), agents.tolist())}
-    for key in swaps[:2 * limit].tolist():
-        t, a, b = key // (ncells * ncells), (key // ncells) % ncells, key % ncells
-        if a < b:
-            i, j = mover[key], mover[(t * ncells + b) * ncells + a]
-            found.append((t, 1, (i, j, t, a, b) if i < j else (j, i, t, b, a)))
-    found.sort(key=lambda item: (item[0], item[1], item[2][0], item[2][1]))
-    return count, [conflict for _, _, conflict in found[:limit]]
+    found = conflict_pairs(cells)
+    count = len(found[0])
+    i, j, t, is_swap = (v[:limit] for v in found)
+    a = cells[i, t]
+    b = np.where(is_swap, cells[i, np.minimum(t + 1, cells.shape[1] - 1)], a)
+    return count, list(zip(*(v.tolist() for v in (i, j, t, a, b))))
 
 
 def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:

@@ -199,8 +199,7 @@ def detections(conflicts, analysis, detector: str) -> list[tuple[str, tuple[str,
     if detector in ("exact", "union"):
         found += [(c.kind, tuple(c.agents), c.t, tuple(c.cell)) for c in conflicts]
     if detector in ("residual", "union"):
-        # the analysis counts a swap between t and t+1 at timestep t+1
-        exact = {(frozenset(c.agents), c.t + (c.kind == "swap")) for c in conflicts} if detector == "union" else set()
+        exact = {(frozenset(c.agents), c.action_timestep) for c in conflicts} if detector == "union" else set()
         for r in analysis.get("residual_conflicts") or []:
             pair = tuple(r["agents"])
             if (frozenset(pair), int(r["t"])) not in exact:

@@ -1,6 +1,4 @@
-"""The refinement loop (paper Algorithm 1), the baselines, and the models of a solve.
-
-The models below are the contract shared by the CLI, the service, the storage and the dashboard.
+"""The refinement loop (paper Algorithm 1) and the baselines; their models are in :mod:`app.core.models`.
 
 How a solve runs (``config.method``):
 
@@ -30,97 +28,16 @@ import inspect
 import time
 from concurrent.futures import Executor
 from dataclasses import replace
-from typing import Any, Awaitable, Callable, Literal
+from typing import Awaitable, Callable
 
-from pydantic import BaseModel, ConfigDict, Field
-
+from .analysis import analyze
+from .cbs import repair
 from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
-from .planners.base import AgentProblem, Planner, PlannerCall, PlanResult
-from .simulate import Conflict, SimulationResult, simulate, single_agent_instance
-
-
-class LLMSettings(BaseModel):
-    """Per-solve LLM settings; unset fields fall back to the environment (TENSORCOORD_LLM_*)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    model: str | None = None
-    temperature: float | None = Field(default=None, ge=0.0, le=2.0)
-    max_tokens: int | None = Field(default=None, ge=16, le=32768)
-    timeout: float | None = Field(default=None, gt=0, le=600)
-    retries: int | None = Field(default=None, ge=0, le=10)
-    concurrency: int | None = Field(default=None, ge=1, le=256)
-
-
-class SolveConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    planner: Literal["builtin", "openai", "azure"] = "builtin"
-    method: Literal["tensor_coord", "independent", "round_robin", "joint"] = "tensor_coord"
-    max_iterations: int = Field(default=5, ge=1, le=50)
-    detector: Literal["exact", "residual", "union"] = "exact"
-    repair: Literal["cbs", "none"] = "cbs"
-    gamma: float = Field(default=0.8, gt=1 / 7, lt=1.0)
-    epsilon: float = Field(default=0.1, gt=0.0, lt=1.0)
-    tau: float = Field(default=0.15, ge=0.0)
-    tucker_ranks: tuple[int, int, int] | None = None
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
-    fallback: Literal["wait", "builtin"] = "wait"
-    max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
-    llm: LLMSettings = Field(default_factory=LLMSettings)
-
-
-class IterationRecord(BaseModel):
-    """Everything one iteration did. ``index`` counts from 1."""
-
-    index: int
-    plans: dict[str, list[str]]
-    positions: list[list[tuple[int, int]]]
-    conflicts: list[Conflict]
-    residual_conflicts: list[dict[str, Any]]
-    n_conflicts: int
-    n_vertex: int
-    n_swap: int
-    n_residual: int
-    detected: int  # what the configured detector counted: the loop's stopping signal
-    success: dict[str, bool]
-    invalid_actions: list[dict[str, Any]]
-    analysis: dict[str, Any]  # the Analysis JSON of this joint plan (cc, cp_rank, rank_curve, rho, tucker, ...)
-    constraints: list[Constraint]  # what the agents were given this iteration
-    next_constraints: list[Constraint]  # all constraints in force for the next iteration
-    planner_calls: list[PlannerCall]
-    timings: dict[str, float]
-
-
-class RepairReport(BaseModel):
-    method: Literal["cbs", "prioritized", "none"]
-    solved: bool
-    changed_agents: list[str]
-    sum_of_costs_before: int
-    sum_of_costs_after: int
-    nodes_expanded: int = 0
-    seconds: float = 0.0
-    message: str = ""
-
-
-class SolveResult(BaseModel):
-    instance: dict[str, Any]
-    config: SolveConfig
-    final_plans: dict[str, list[str]]
-    converged: bool  # the loop reached zero exact conflicts by itself
-    repaired: bool  # repair changed the final plans
-    conflict_free: bool
-    success: bool
-    best_iteration: int
-    final_conflicts: list[Conflict]
-    final_cc: float | None
-    final_cp_rank: int | None
-    sum_of_costs: int
-    makespan: int
-    repair: RepairReport | None
-    iterations: list[IterationRecord]
+from .models import IterationRecord, SolveConfig, SolveResult
+from .planners import make_planner
+from .planners.base import AgentProblem, Planner, PlanResult
+from .simulate import SimulationResult, simulate, single_agent_instance
 
 
 ProgressCallback = Callable[[IterationRecord], Awaitable[None] | None]
@@ -143,8 +60,6 @@ async def solve(
     ``executor`` runs the CPU work (simulation, analysis, repair); default: a worker thread.
     Cancelling the task cancels outstanding planner calls.
     """
-    from .planners import make_planner
-
     config = config or SolveConfig()
     own_planner = planner is None
     planner = make_planner(config) if own_planner else planner
@@ -159,10 +74,7 @@ async def solve(
 
 def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):
     """Simulation and analysis of one joint plan (CPU work, run off the event loop)."""
-    from .analysis import analyze
-
-    analysis = analyze(plans, instance, gamma=config.gamma, epsilon=config.epsilon, tau=config.tau,
-                       seed=config.seed, tucker_ranks=config.tucker_ranks)
+    analysis = analyze(plans, instance, params=config.analysis_params())
     return simulate(instance, plans), analysis.model_dump(mode="json")
 
 
@@ -296,8 +208,6 @@ class _Run:
 
 
 def _repair(instance: Instance, plans: dict[str, list[str]], seed: int):
-    from .cbs import repair  # cbs imports this module's RepairReport
-
     return repair(instance, plans, seed=seed)
 
 

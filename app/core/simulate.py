@@ -29,6 +29,13 @@ class Conflict(BaseModel):
     t: int
     cell: tuple[int, int]
 
+    @property
+    def action_timestep(self) -> int:
+        """The timestep (1..T) of the action that makes the conflict, the tensor analysis' ``t``: action t
+        brings the agents to ``pos(t)`` (a vertex conflict at t), action t+1 takes them across each other
+        (a swap between t and t+1)."""
+        return self.t + 1 if self.kind == "swap" else self.t
+
 
 class InvalidAction(BaseModel):
     """An action that could not be carried out at step t (the agent stayed where it was)."""
@@ -62,9 +69,6 @@ class SimulationResult(BaseModel):
     @field_serializer("positions")
     def _positions_json(self, positions: np.ndarray) -> list:
         return positions.tolist()
-
-    def positions_array(self) -> np.ndarray:
-        return self.positions
 
     @property
     def total_conflicts(self) -> int:
@@ -218,22 +222,34 @@ def find_conflicts(positions: np.ndarray, agent_ids: list[str] | tuple[str, ...]
 
     Each (pair, t, kind) counts once; following into a cell being vacated is allowed.
     """
-    n, steps, _ = positions.shape
-    if n < 2:
+    if positions.shape[0] < 2:
         return []
     width = int(positions[..., 0].max()) + 1
-    cells = positions[..., 1] * width + positions[..., 0]  # (N, T+1)
+    i, j, t, is_swap = conflict_pairs(positions[..., 1] * width + positions[..., 0])
+    kinds = ("vertex", "swap")
+    x, y = positions[i, t, 0], positions[i, t, 1]
+    return [
+        Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
+        for k, a, b, tt, cx, cy in zip(*(v.tolist() for v in (is_swap, i, j, t, x, y)))
+    ]
+
+
+def conflict_pairs(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The conflict finder: every vertex and swap conflict among paths of cell ids (N, T+1), any numbering.
+
+    Returns arrays ``(i, j, t, is_swap)`` with i < j, sorted by (t, vertex before swap, i, j): a vertex
+    conflict has both agents in one cell at t, a swap has them cross one edge between t and t+1.
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    if cells.shape[0] < 2:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, empty.astype(bool)
     ncells = int(cells.max()) + 1
     vertex, swap = _vertex_pairs(cells, ncells), _swap_pairs(cells, ncells)
     i, j, t = (np.concatenate((v, s)) for v, s in zip(vertex, swap))
     is_swap = np.repeat([False, True], [len(vertex[0]), len(swap[0])])
     order = np.lexsort((j, i, is_swap, t))
-    kinds = ("vertex", "swap")
-    x, y = positions[i, t, 0], positions[i, t, 1]
-    return [
-        Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
-        for k, a, b, tt, cx, cy in zip(*(v[order].tolist() for v in (is_swap, i, j, t, x, y)))
-    ]
+    return i[order], j[order], t[order], is_swap[order]
 
 
 def _pairs_within_runs(sorted_keys: np.ndarray, partner_start: np.ndarray | None = None):

@@ -702,6 +702,33 @@ def _segments(labels: np.ndarray) -> list[PhaseSegment]:
     return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends)]
 
 
+def default_tucker_ranks(shape: tuple[int, int, int]) -> tuple[int, int, int]:
+    """``(min(N, 3), min(T, 4), min(K, 3))``, each also capped by the number of columns of its unfolding."""
+    n, horizon, k = shape
+    return (min(n, 3, horizon * k), min(horizon, 4, n * k), min(k, 3, n * horizon))
+
+
+def tucker_rank_problem(ranks, shape: tuple[int, int, int] | None = None) -> str | None:
+    """What is wrong with Tucker ranks (P, Q, S) for a tensor of ``shape`` (N, T, K), or None when they fit.
+
+    Each rank is a positive integer; with a shape, ``r_n <= min(I_n, prod_{m != n} I_m)`` (the rank of the
+    mode-n unfolding). Without a shape only positivity is checked.
+    """
+    if ranks is None:
+        return None
+    if len(ranks) != 3 or any(int(r) != r or r < 1 for r in ranks):
+        return f"tucker_ranks must be three positive integers, got {tuple(ranks)}"
+    if shape is None:
+        return None
+    total = int(np.prod(shape))
+    for rank, dim, mode in zip(ranks, shape, ("agents", "timesteps", "actions")):
+        limit = min(dim, total // dim) if dim else 0
+        if rank > limit:
+            return (f"tucker_ranks {tuple(ranks)}: the {mode} rank {rank} exceeds {limit}, the most a tensor of "
+                    f"shape {tuple(shape)} allows")
+    return None
+
+
 def tucker_hosvd(
     tensor: np.ndarray,
     ranks: tuple[int, int, int] | None = None,
@@ -728,15 +755,15 @@ def tucker_hosvd(
     x = np.asarray(tensor, dtype=float)
     if x.ndim != 3:
         raise ValueError(f"tensor must be 3-way, got shape {x.shape}")
-    n, horizon, k = x.shape
     if ranks is None:
-        ranks = (min(n, 3, horizon * k), min(horizon, 4, n * k), min(k, 3, n * horizon))
+        ranks = default_tucker_ranks(x.shape)
+    problem = tucker_rank_problem(ranks, x.shape)
+    if problem:
+        raise ValueError(problem)
     ranks = tuple(int(r) for r in ranks)
     factors, sigmas, bound = [], [], 0.0
     for mode, r in enumerate(ranks):
         left, sig, _ = np.linalg.svd(_unfold(x, mode), full_matrices=False)
-        if not (1 <= r <= len(sig)):
-            raise ValueError(f"ranks[{mode}] must be in [1, {len(sig)}] for shape {x.shape}, got ranks={ranks}")
         factors.append(_fix_signs(left[:, :r]))
         sigmas.append(sig)
         bound += float(np.sum(sig[r:] ** 2))
@@ -744,6 +771,7 @@ def tucker_hosvd(
     core = np.einsum("itk,ip,tq,ks->pqs", x, u, v, w)
     approx = np.einsum("pqs,ip,tq,ks->itk", core, u, v, w)
     sq = float(np.sum((x - approx) ** 2))
+    k = x.shape[2]
     names = action_names if len(action_names) == k else tuple(str(i) for i in range(k))
     phases = _segments(np.argmax(np.abs(v), axis=1))
     return TuckerResult(
@@ -793,25 +821,22 @@ def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -
 
     .. math:: C(i, j, t) = \sum_c O(i, t, c) \, O(j, t, c), \qquad i < j,
 
-    computed without materialising O: agents are sorted by the key ``(t, cell)`` and every run of equal keys
-    of length m contributes its m(m-1)/2 pairs. Time ``t`` runs over positions ``0..T``. O(N T log(N T))
-    time and O(N T) memory. Returns ``(i, j, t)`` sorted by (t, i, j).
+    computed as one sparse product: :func:`occupancy_matrix` with each row's cell moved to the column block
+    of its time (``t * cells + c``) is block diagonal in t, so its Gram matrix holds exactly ``C(i, j, t)``
+    at (``t N + i``, ``t N + j``). Time ``t`` runs over positions ``0..T``. Only nonzeros are stored: O(N T)
+    for O and O(N T + conflicts) for the product. Returns ``(i, j, t)`` sorted by (t, i, j), one per pair and
+    time (two agents in one cell meet once).
     """
-    cells = cell_indices(positions, width, height)
-    n, steps = cells.shape
-    keys = (np.arange(steps, dtype=np.int64)[:, None] * (width * height) + cells.T).ravel()  # t-major
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    same = sorted_keys[1:] == sorted_keys[:-1]
-    if not same.any():
-        return []
-    starts = np.flatnonzero(np.concatenate(([True], ~same)))
-    bounds = np.append(starts, keys.size)
-    out = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if b - a > 1:
-            members = np.sort(order[a:b] % n)
-            t = int(order[a] // n)
-            out.extend((int(members[p]), int(members[q]), t) for p in range(b - a) for q in range(p + 1, b - a))
-    out.sort(key=lambda c: (c[2], c[0], c[1]))
-    return out
+    occupancy = occupancy_matrix(positions, width, height)
+    n = np.asarray(positions).shape[0]
+    rows = occupancy.shape[0]
+    row_of_entry = np.repeat(np.arange(rows), np.diff(occupancy.indptr))
+    cells = width * height
+    by_time = scipy.sparse.csr_matrix(
+        (occupancy.data, (row_of_entry, occupancy.indices + (row_of_entry // n) * cells)),
+        shape=(rows, (rows // n) * cells),
+    )
+    contraction = scipy.sparse.triu(by_time @ by_time.T, k=1).tocoo()
+    t, i, j = contraction.row // n, contraction.row % n, contraction.col % n
+    order = np.lexsort((j, i, t))
+    return [(int(a), int(b), int(c)) for a, b, c in zip(i[order], j[order], t[order])]

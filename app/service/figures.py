@@ -20,6 +20,8 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.models import TensorParams
+from app.core.simulate import Conflict
 from app.core.tensor import soft_tensor
 
 # The paper's robot colours first (red, blue, green, ...), then evenly spread hues.
@@ -68,8 +70,8 @@ def _actions(record: dict[str, Any]) -> np.ndarray:
     return np.array([[ACTION_INDEX[a] for a in row] for row in record["plans"].values()], dtype=np.int64)
 
 
-def _params(record: dict[str, Any]) -> dict[str, float]:
-    return {"gamma": 0.8, "epsilon": 0.1, "tau": 0.15, **record.get("analysis", {}).get("params", {})}
+def _params(record: dict[str, Any]) -> TensorParams:
+    return TensorParams.model_validate(record.get("analysis", {}).get("params", {}))
 
 
 def _rho(record: dict[str, Any]) -> np.ndarray:
@@ -316,7 +318,7 @@ def tensor_slices_figure(record: dict[str, Any]) -> go.Figure:
     """Soft-tensor heatmaps T[i, :, :] per agent (actions x timesteps), the first ``MAX_SLICES`` agents."""
     ids = _agent_ids(record)
     colors = agent_colors(ids)
-    gamma = _params(record)["gamma"]
+    gamma = _params(record).gamma
     tensor = soft_tensor(_actions(record), gamma)
     shown = ids[:MAX_SLICES]
     cols = min(len(shown), 3)
@@ -348,7 +350,7 @@ def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
     all_ids = _agent_ids(record)
     ids = all_ids[:MAX_SLABS]
     colors = agent_colors(all_ids)
-    gamma = _params(record)["gamma"]
+    gamma = _params(record).gamma
     tensor = soft_tensor(_actions(record), gamma)[: len(ids)]
     n, horizon, k = tensor.shape
     ts = _timesteps(horizon)
@@ -402,7 +404,7 @@ def conflict_scores_figure(record: dict[str, Any]) -> go.Figure:
     With many agents only the ``MAX_PAIRS`` pairs with the highest peak score are shown.
     """
     ids = _agent_ids(record)
-    tau = _params(record)["tau"]
+    tau = _params(record).tau
     rho = _rho(record)
     n, horizon = rho.shape
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
@@ -442,7 +444,7 @@ def _exact_marks(record: dict[str, Any], ids: list[str], labels: list[str]) -> l
     for c in record.get("conflicts", []):
         a, b = sorted(c["agents"], key=order.get)
         label = f"{a}–{b}"
-        t = int(c["t"]) + (1 if c["kind"] == "swap" else 0)
+        t = Conflict.model_validate(c).action_timestep
         if label in shown and t >= 1:
             marks.append((t, label))
     return marks
@@ -457,7 +459,7 @@ def rank_curve_figure(record: dict[str, Any]) -> go.Figure:
     curve = analysis.get("rank_curve") or []
     if not curve:
         raise FigureError("this iteration has no CP rank curve")
-    eps = _params(record)["epsilon"]
+    eps = _params(record).epsilon
     rank = analysis.get("cp_rank")
     n = len(record["plans"])
     ranks = [int(p["rank"]) for p in curve]

@@ -9,7 +9,7 @@ from sqlalchemy import Engine, delete, func, update
 from sqlmodel import Session, col, select
 
 from app.core.planners.base import PlannerCall
-from app.core.refine import IterationRecord, SolveResult
+from app.core.models import IterationRecord, SolveResult
 
 from .models import Iteration, Job, JobStatus, PlannerCallRow, utcnow
 

@@ -6,9 +6,9 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
-from app.core.refine import SolveConfig
+from app.core.models import AnalysisParams, SolveConfig
+from app.core.tensor import tucker_rank_problem
 
-SEED = Field(default=0, ge=0, le=2**31 - 1)
 
 EXAMPLE_INSTANCE = {
     "name": "two-robots",
@@ -37,9 +37,9 @@ class SolveRequest(BaseModel):
             raise ValueError("give exactly one of 'instance' and 'preset'")
         if self.instance is not None and self.seed is not None:
             raise ValueError("'seed' chooses a preset's instance; leave it out with 'instance'")
-        ranks = self.config.tucker_ranks
-        if ranks is not None and min(ranks) < 1:
-            raise ValueError("config.tucker_ranks must be positive integers")
+        problem = tucker_rank_problem(self.config.tucker_ranks)
+        if problem:
+            raise ValueError(f"config.{problem}")
         return self
 
 
@@ -63,22 +63,6 @@ SOLVE_EXAMPLES = {
 }
 
 
-class AnalyzeParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    gamma: float = Field(default=0.8, gt=1 / 7, lt=1.0, description="soft-tensor confidence")
-    epsilon: float = Field(default=0.1, gt=0.0, lt=1.0, description="CP relative-error threshold for R*")
-    tau: float = Field(default=0.15, ge=0.0, description="residual conflict threshold on CS")
-    seed: int = SEED
-    tucker_ranks: tuple[int, int, int] | None = Field(default=None, description="(P, Q, S); default documented")
-
-    @model_validator(mode="after")
-    def _positive_ranks(self) -> "AnalyzeParams":
-        if self.tucker_ranks is not None and min(self.tucker_ranks) < 1:
-            raise ValueError("tucker_ranks must be positive integers")
-        return self
-
-
 # Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
 PLANS_SCHEMA = {
     "anyOf": [
@@ -95,7 +79,7 @@ class AnalyzeRequest(BaseModel):
         description="one action list per agent: an object by agent id, or a list in agent order"
     )
     instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
-    params: AnalyzeParams = Field(default_factory=AnalyzeParams)
+    params: AnalysisParams = Field(default_factory=AnalysisParams)
 
 
 ANALYZE_EXAMPLES = {

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 from pydantic import BaseModel
 
 from ..constraints import Constraint
 from ..domain import Instance
+from ..models import PlannerCall
 
 
 @dataclass(frozen=True)
@@ -30,23 +31,6 @@ class AgentProblem:
     @property
     def agent(self):
         return self.instance.agent(self.agent_id)
-
-
-class PlannerCall(BaseModel):
-    """The record of one planner call. The API key is never part of it."""
-
-    agent_id: str
-    planner: str
-    iteration: int = 1
-    prompt: str | None = None
-    response: str | None = None
-    latency_ms: float = 0.0
-    prompt_tokens: int | None = None
-    completion_tokens: int | None = None
-    retries: int = 0
-    error: str | None = None
-    fallback: Literal["wait", "builtin"] | None = None
-    valid: bool = True
 
 
 class PlanResult(BaseModel):

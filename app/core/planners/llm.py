@@ -35,16 +35,14 @@ import re
 import ssl
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import openai
 
 from ..domain import ACTIONS, Instance
 from ..simulate import simulate, single_agent_instance
+from ..models import LLMSettings
 from .base import AgentProblem, PlannerCall, PlanResult
-
-if TYPE_CHECKING:  # refine imports the planner package: a runtime import here would be circular
-    from ..refine import LLMSettings
 
 ENV_PREFIX = "TENSORCOORD_LLM_"
 DEFAULTS: dict[str, Any] = {
@@ -62,14 +60,12 @@ SYSTEM_PROMPT = ("You plan the actions of robots on a grid for a multi-robot del
                  "Answer with JSON only, no explanations.")
 
 
-def llm_settings_from_env(overrides: "LLMSettings | None" = None) -> "LLMSettings":
+def llm_settings_from_env(overrides: LLMSettings | None = None) -> LLMSettings:
     """Resolve every LLM setting: a field set in ``overrides`` wins, else ``TENSORCOORD_LLM_<FIELD>``, else the default.
 
-    Returns a fully filled :class:`~app.core.refine.LLMSettings` (``model`` may stay ``None``).
+    Returns a fully filled :class:`~app.core.models.LLMSettings` (``model`` may stay ``None``).
     A malformed variable raises ``ValueError`` naming it.
     """
-    from ..refine import LLMSettings
-
     overrides = overrides or LLMSettings()
     resolved: dict[str, Any] = {}
     for name, default in DEFAULTS.items():
@@ -303,7 +299,7 @@ class LLMPlanner:
     construction when no model is configured or the endpoint settings are missing.
     """
 
-    def __init__(self, settings: "LLMSettings | None" = None, *, kind: Literal["openai", "azure"] = "openai",
+    def __init__(self, settings: LLMSettings | None = None, *, kind: Literal["openai", "azure"] = "openai",
                  fallback: Literal["wait", "builtin"] = "wait"):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")

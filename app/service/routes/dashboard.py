@@ -15,6 +15,8 @@ from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
+from app.core.models import SolveConfig
+
 from .. import figures
 from ..deps import JobDep, ServicesDep
 from ..errors import ApiError, ErrorResponse, not_found
@@ -102,7 +104,7 @@ async def job_figure(
     if iteration == "final":
         if job.final_plans is None:
             raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
-        analysis = await services.analysis.analyze(job.final_plans, job.instance, _params(job.config))
+        analysis = await services.analysis.analyze(job.final_plans, job.instance, SolveConfig.model_validate(job.config).analysis_params().model_dump())
         record = figures.record_from_analysis(analysis, index=len(records) + 1)
         repair = job.repair
     else:
@@ -123,14 +125,6 @@ def _pick_iteration(records: list[dict[str, Any]], iteration: str | None, job_id
         raise not_found(["query", "iteration"], f"iteration {iteration} is out of range: job {job_id} has "
                                                 f"iterations {min(by_index)} to {max(by_index)}")
     return by_index[int(iteration)]
-
-
-def _params(config: dict[str, Any]) -> dict[str, Any]:
-    """The analysis parameters a solve used."""
-    params = {key: config[key] for key in ("gamma", "epsilon", "tau", "seed") if key in config}
-    if config.get("tucker_ranks"):
-        params["tucker_ranks"] = tuple(config["tucker_ranks"])
-    return params
 
 
 def _build(name: str, record: dict[str, Any], instance: dict[str, Any] | None, iterations: list[dict[str, Any]],

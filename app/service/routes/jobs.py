@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from app.core.refine import IterationRecord
+from app.core.models import IterationRecord
 
 from ..deps import JobDep, ServicesDep
 from ..errors import ErrorResponse, conflict, not_found

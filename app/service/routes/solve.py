@@ -14,6 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
 from app.core.planners.llm import llm_settings_from_env
+from app.core.tensor import tucker_rank_problem
 
 from ..deps import ServicesDep
 from ..errors import ApiError, ErrorResponse, conflict
@@ -52,12 +53,9 @@ def replay(job: Job, digest: str, response: Response) -> SolveAccepted:
 
 
 def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -> None:
-    if ranks is None:
-        return
-    dims = (len(instance.agents), instance.horizon, len(ACTIONS))
-    for rank, dim, mode in zip(ranks, dims, ("agents", "timesteps", "actions")):
-        if rank > dim:
-            raise DomainError("config.tucker_ranks", f"{ranks} exceeds the tensor's {mode} size {dim}")
+    problem = tucker_rank_problem(ranks, (len(instance.agents), instance.horizon, len(ACTIONS)))
+    if problem:
+        raise DomainError("config.tucker_ranks", problem)
 
 
 def check_planner_settings(config) -> None:
