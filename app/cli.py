@@ -266,7 +266,7 @@ def cmd_solve(args) -> int:
     def progress(record) -> None:
         print(f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
               f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
-              f"CC {record.analysis.get('cc', float('nan')):.2f}", file=sys.stderr, flush=True)
+              f"CC {record.analysis.cc:.2f}", file=sys.stderr, flush=True)
 
     print(f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
           f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)

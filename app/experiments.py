@@ -99,8 +99,8 @@ def _run_summary(name: str, seed: int, method: str, result: SolveResult) -> dict
         "conflict_free": best.n_conflicts == 0,
         "task_success": all(best.success.values()),
         "joint_success": best.n_conflicts == 0 and all(best.success.values()),
-        "cp_rank": best.analysis["cp_rank"],
-        "cc": best.analysis["cc"],
+        "cp_rank": best.analysis.cp_rank,
+        "cc": best.analysis.cc,
         "conflicts_per_iteration": [r.n_conflicts for r in result.iterations],
         "scores": [_pair_scores(r) for r in result.iterations],
     }
@@ -113,7 +113,7 @@ def _pair_scores(record) -> tuple[list[float], list[int], list[int]]:
     """
     ids = list(record.plans)
     index = {a: k for k, a in enumerate(ids)}
-    rho = np.asarray(record.analysis["rho"], dtype=float)
+    rho = np.asarray(record.analysis.rho, dtype=float)
     n, steps = rho.shape
     vertex = np.zeros((n, n, steps), dtype=bool)
     anything = np.zeros((n, n, steps), dtype=bool)

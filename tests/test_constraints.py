@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.core.analysis import analyze
+from app.core.models import Analysis, ResidualConflict, Role
 from app.core.constraints import (STAGGER_DELAY, Constraint, render, agent_slack, detections, generate_constraints,
                                   merge_constraints, yielding_agent)
 from app.core.domain import parse_instance
@@ -31,10 +32,14 @@ def exact(instance, plans):
     return list(simulate(instance, plans).conflicts)
 
 
-def tucker(roles=(), boundaries=()):
-    return {"residual_conflicts": [],
-            "tucker": {"roles": [{"role": p, "agents": list(g)} for p, g in enumerate(roles)],
-                       "phase_boundaries": list(boundaries)}}
+_BLANK = analyze([["wait"]])  # an analysis without an instance, whose detections and structure each test sets
+
+
+def tucker(roles=(), boundaries=(), residual=()):
+    structure = _BLANK.tucker.model_copy(update={"roles": [Role(role=p, agents=list(g)) for p, g in enumerate(roles)],
+                                                 "phase_boundaries": list(boundaries)})
+    return _BLANK.model_copy(update={"tucker": structure,
+                                     "residual_conflicts": [ResidualConflict(**r) for r in residual]})
 
 
 def test_the_agent_with_more_slack_yields():
@@ -80,8 +85,7 @@ def test_swap_avoids_the_cell_the_other_leaves():
 
 
 def test_residual_detections_avoid_the_yielding_agents_own_cell():
-    analysis = tucker()
-    analysis["residual_conflicts"] = [{"agents": ["a", "b"], "t": 3, "score": 0.4}]
+    analysis = tucker(residual=[{"agents": ["a", "b"], "t": 3, "score": 0.4}])
     out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS),
                                detector="residual")
     assert [(c.kind, c.agent, c.t, c.cell) for c in out] == [("avoid", "b", 3, (2, 2))]  # b's cell at t=3
@@ -89,9 +93,8 @@ def test_residual_detections_avoid_the_yielding_agents_own_cell():
 
 def test_union_counts_a_pair_and_step_once():
     conflicts = exact(CROSSING, CROSSING_PLANS)
-    analysis = tucker()
-    analysis["residual_conflicts"] = [{"agents": ["b", "a"], "t": 2, "score": 0.4},
-                                      {"agents": ["a", "b"], "t": 5, "score": 0.3}]
+    analysis = tucker(residual=[{"agents": ["b", "a"], "t": 2, "score": 0.4},
+                                {"agents": ["a", "b"], "t": 5, "score": 0.3}])
     assert len(detections(conflicts, analysis, "exact")) == 1
     assert len(detections(conflicts, analysis, "residual")) == 2
     assert [(d[0], d[2]) for d in detections(conflicts, analysis, "union")] == [("vertex", 2), ("residual", 5)]
@@ -122,7 +125,7 @@ def test_stagger_only_within_one_role_group():
 def test_generation_reads_a_real_analysis():
     analysis = analyze(CROSSING_PLANS, CROSSING, seed=0)
     out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS))
-    assert out == generate_constraints(CROSSING, CROSSING_PLANS, analysis.model_dump(mode="json"),
+    assert out == generate_constraints(CROSSING, CROSSING_PLANS, Analysis.model_validate_json(analysis.model_dump_json()),
                                        exact(CROSSING, CROSSING_PLANS))
     assert any(c.kind == "avoid" and c.t == 2 for c in out)
 

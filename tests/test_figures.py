@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from datetime import datetime, timezone
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from app.core.domain import ACTION_INDEX, ACTIONS
 from app.core.instances import preset
 from app.core.simulate import simulate
 from app.service import figures
+from app.core.models import RepairReport
+from app.service.models import IterationSummary
 from app.service.figures import FIGURE_NAMES, FigureError, agent_color, agent_colors, build_figure, figure_json
 
 from conftest import wait_for_job
@@ -40,8 +43,17 @@ def analysis() -> dict:
 
 
 @pytest.fixture(scope="module")
-def record(analysis) -> dict:
-    return figures.record_from_analysis(analysis)
+def record():
+    return analyze(PLANS, INSTANCE)
+
+
+def summary(index: int, analysis, **counts) -> IterationSummary:
+    """The summary line of an iteration with this analysis (counts overridden)."""
+    fields = dict(n_conflicts=len(analysis.conflicts or []), n_vertex=analysis.vertex_conflicts or 0,
+                  n_swap=analysis.swap_conflicts or 0, n_residual=len(analysis.residual_conflicts))
+    return IterationSummary(index=index, created_at=datetime.now(timezone.utc), detected=0, cc=analysis.cc,
+                            cp_rank=analysis.cp_rank, n_constraints=0, timings={}, link="",
+                            **{**fields, **counts})
 
 
 def trace(fig: dict, name: str) -> dict:
@@ -49,13 +61,13 @@ def trace(fig: dict, name: str) -> dict:
 
 
 def test_the_example_has_conflicts(record):
-    kinds = {c["kind"] for c in record["conflicts"]}
+    kinds = {c.kind for c in record.conflicts}
     assert kinds == {"vertex", "swap"}
 
 
 def test_every_figure_builds_with_data(record):
     for name in FIGURE_NAMES:
-        fig = figure_json(build_figure(name, record, INSTANCE, [record]))
+        fig = figure_json(build_figure(name, record, preset_free_instance(), [summary(1, record)]))
         assert fig["data"], name
         assert "bdata" not in json.dumps(fig), f"{name} must hold plain lists"
 
@@ -68,7 +80,7 @@ def test_palette_is_stable_and_distinct():
 
 
 def test_grid_frames_follow_the_simulator(record):
-    fig = figure_json(build_figure("grid", record, INSTANCE))
+    fig = figure_json(build_figure("grid", record, preset_free_instance()))
     sim = simulate(preset_free_instance(), PLANS)
     positions = sim.positions  # (N, T+1, 2)
     assert [f["name"] for f in fig["frames"]] == [str(t) for t in range(INSTANCE["horizon"] + 1)]
@@ -78,7 +90,7 @@ def test_grid_frames_follow_the_simulator(record):
         t = int(frame["name"])
         agents, collisions = frame["data"]
         assert agents["x"] == positions[:, t, 0].tolist() and agents["y"] == positions[:, t, 1].tolist()
-        expected = [c for c in record["conflicts"] if c["t"] == t or (c["kind"] == "swap" and c["t"] + 1 == t)]
+        expected = [c for c in record.conflicts if c.t == t or (c.kind == "swap" and c.t + 1 == t)]
         assert len(collisions["x"]) == len(expected)
     assert fig["frames"][0]["traces"] == [len(fig["data"]) - 2, len(fig["data"]) - 1]
 
@@ -90,21 +102,22 @@ def preset_free_instance():
 
 
 def test_grid_draws_obstacles_paths_and_marks(record):
-    fig = figure_json(build_figure("grid", record, INSTANCE))
+    fig = figure_json(build_figure("grid", record, preset_free_instance()))
     obstacles = trace(fig, "obstacles")["z"]
     assert [(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v] == [(1, 1), (3, 3)]
     for i, aid in enumerate(["r0", "r1", "r2"]):
         assert trace(fig, aid)["line"]["color"] == agent_color(i)
     assert trace(fig, "r2 pickups")["x"] == [4]
-    assert len(trace(fig, "collisions (all t)")["x"]) == len(record["conflicts"])
+    assert len(trace(fig, "collisions (all t)")["x"]) == len(record.conflicts)
     badge = fig["layout"]["annotations"][0]["text"]
-    assert "NOT CONVERGED" in badge and f"{record['n_conflicts']} conflict" in badge
+    assert "NOT CONVERGED" in badge and f"{len(record.conflicts)} conflict" in badge
 
 
 def test_grid_badge_says_converged_and_what_repair_changed(record):
-    clean = dict(record, n_conflicts=0, n_vertex=0, n_swap=0, conflicts=[])
-    repair = {"method": "cbs", "changed_agents": ["r1"], "sum_of_costs_before": 12, "sum_of_costs_after": 13}
-    badge = figure_json(build_figure("grid", clean, INSTANCE, repair=repair))["layout"]["annotations"][0]["text"]
+    clean = record.model_copy(update={"vertex_conflicts": 0, "swap_conflicts": 0, "conflicts": []})
+    repair = RepairReport(method="cbs", solved=True, changed_agents=["r1"], sum_of_costs_before=12,
+                          sum_of_costs_after=13)
+    badge = figure_json(build_figure("grid", clean, preset_free_instance(), repair=repair))["layout"]["annotations"][0]["text"]
     assert "CONVERGED · 0 conflicts" in badge and "r1" in badge and "12 → 13" in badge
 
 
@@ -115,7 +128,7 @@ def test_grid_needs_the_instance(record):
 
 def test_unknown_figure_is_a_key_error(record):
     with pytest.raises(KeyError):
-        build_figure("pie", record, INSTANCE)
+        build_figure("pie", record, preset_free_instance())
 
 
 def test_plan_matrix_holds_the_actions(record):
@@ -158,7 +171,7 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
     over = fig["data"][1]
     assert len(over["x"]) == int((np.array(heat["z"]) > tau).sum()) == len(analysis["residual_conflicts"])
     assert f"τ = {tau:g}" in heat["colorbar"]["ticktext"]
-    assert len(fig["data"][2]["x"]) == len(record["conflicts"])
+    assert len(fig["data"][2]["x"]) == len(record.conflicts)
 
 
 def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
@@ -181,8 +194,8 @@ def test_tucker_figures_hold_the_factors_and_core(record, analysis):
 
 
 def test_convergence_plots_every_iteration(record):
-    iterations = [dict(record, index=1, n_conflicts=4, n_residual=1), dict(record, index=2, n_conflicts=0)]
-    fig = figure_json(build_figure("convergence", iterations[1], INSTANCE, iterations))
+    iterations = [summary(1, record, n_conflicts=4, n_residual=1), summary(2, record, n_conflicts=0)]
+    fig = figure_json(build_figure("convergence", record, preset_free_instance(), iterations, selected=2))
     assert trace(fig, "exact conflicts")["y"] == [4, 0]
     assert trace(fig, "CC")["x"] == [1, 2]
 
@@ -191,14 +204,12 @@ def test_a_preset_of_many_agents_keeps_figures_bounded():
     instance = preset("very-hard", 1)
     rng = np.random.default_rng(0)
     plans = {a.id: [ACTIONS[k] for k in rng.integers(0, 7, instance.horizon)] for a in instance.agents}
-    record = figures.record_from_analysis(analyze(plans, instance).model_dump(mode="json"))
-    out = figures.all_figures(record, instance.to_json())
+    out = figures.all_figures(analyze(plans, instance), instance)
     assert all("error" not in fig for fig in out.values())
 
 
 def test_plans_without_an_instance_have_every_figure_but_the_grid():
-    record = figures.record_from_analysis(analyze([["move-E", "wait"], ["move-W", "move-N"]]).model_dump(mode="json"))
-    out = figures.all_figures(record, None)
+    out = figures.all_figures(analyze([["move-E", "wait"], ["move-W", "move-N"]]), None)
     assert "instance" in out["grid"]["error"]
     assert all("data" in fig for name, fig in out.items() if name != "grid")
 
@@ -289,7 +300,7 @@ async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client)
 def test_many_agents_are_capped_and_say_so():
     rng = np.random.default_rng(1)
     plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
-    record = figures.record_from_analysis(analyze(plans).model_dump(mode="json"))
+    record = analyze(plans)
     slabs = figure_json(build_figure("tensor_3d", record))
     assert len([t for t in slabs["data"] if t["type"] == "surface"]) == figures.MAX_SLABS
     assert "of 30 agents" in slabs["layout"]["title"]["text"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
@@ -43,3 +45,62 @@ def test_the_database_directory_is_created(tmp_path):
     url = sqlite_url(tmp_path / "new" / "dir" / "db.sqlite")
     upgrade_database(url)
     assert (tmp_path / "new" / "dir" / "db.sqlite").is_file()
+
+
+def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_path):
+    """A database written before 0002 (an iteration's positions, conflicts, ... next to its analysis) reads
+    the same after the upgrade, and the downgrade restores those columns from the analysis."""
+    from alembic import command
+
+    from app.core.analysis import analyze
+    from app.core.instances import preset
+    from app.service.db import alembic_config
+    from app.service.repository import Repository
+
+    url = sqlite_url(database_path)
+    command.upgrade(alembic_config(url), "0001")
+    instance = preset("medium", 1)
+    plans = {a.id: ["wait"] * instance.horizon for a in instance.agents}
+    plans[instance.agents[0].id] = ["move-N"] * instance.horizon
+    analysis = analyze(plans, instance).model_dump(mode="json")
+    old = {"plans": plans, "positions": analysis["positions"], "conflicts": analysis["conflicts"],
+           "residual_conflicts": analysis["residual_conflicts"], "success": analysis["success"]["agents"],
+           "invalid_actions": analysis["invalid_actions"]}
+    engine = make_engine(url)
+    with engine.begin() as connection:
+        connection.execute(text(
+            "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
+            "config, attempts, iterations_done) values ('j1', 'succeeded', 'preset', 'm', :n, 1, '2026-01-01', "
+            ":instance, '{}', 1, 1)"), {"n": len(plans), "instance": json.dumps(instance.to_json())})
+        connection.execute(text(
+            "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, detected, "
+            "plans, positions, conflicts, residual_conflicts, success, invalid_actions, analysis, constraints, "
+            "next_constraints, timings) values ('j1', 1, '2026-01-01', :n, 0, 0, 0, 0, :plans, :positions, "
+            ":conflicts, :residual, :success, :invalid, :analysis, '[{\"kind\": \"synchronize\", \"agent\": \"r0\", "
+            "\"t\": 2}]', '[]', '{}')"),
+            {"n": len(analysis["conflicts"]), "analysis": json.dumps(analysis),
+             **{key: json.dumps(old[name]) for key, name in (("plans", "plans"), ("positions", "positions"),
+                                                            ("conflicts", "conflicts"), ("residual", "residual_conflicts"),
+                                                            ("success", "success"), ("invalid", "invalid_actions"))}})
+        connection.execute(text(
+            "insert into planner_calls (job_id, iteration_id, iteration, agent_id, planner, latency_ms, retries, "
+            "valid) values ('j1', 1, 1, 'r0', 'builtin', 1.5, 0, 1)"))
+    engine.dispose()
+
+    upgrade_database(url)
+    engine = make_engine(url)
+    record = Repository(engine).iteration_record("j1", 1)
+    [summary] = Repository(engine).list_iterations("j1")
+    engine.dispose()
+    assert summary.n_constraints == 1
+    assert [call.agent_id for call in record.planner_calls] == ["r0"]
+    stored = record.model_dump(mode="json")
+    assert {name: stored[name] for name in old} == old
+
+    command.downgrade(alembic_config(url), "0001")
+    engine = make_engine(url)
+    with engine.connect() as connection:
+        row = connection.execute(text(f"select {', '.join(old)} from iterations")).one()
+        assert connection.execute(text("select count(*) from planner_calls")).scalar() == 1
+    engine.dispose()
+    assert {name: json.loads(value) for name, value in zip(old, row)} == old

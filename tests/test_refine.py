@@ -116,7 +116,7 @@ def test_iteration_records_chain(preset_results):
         assert record.detected == record.n_conflicts  # exact detector
         assert record.n_residual == len(record.residual_conflicts)
         assert len(record.planner_calls) == len(instance.agents)
-        assert record.analysis["cp_rank"] >= 1 and "tucker" in record.analysis
+        assert record.analysis.cp_rank >= 1 and record.analysis.tucker.ranks
         assert set(record.timings) == {"plan", "analyze", "constraints", "total"}
         per_agent = {}
         for c in record.next_constraints:

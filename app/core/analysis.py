@@ -12,11 +12,11 @@ from typing import Any
 
 import numpy as np
 import scipy.stats
-from pydantic import BaseModel, ConfigDict
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
-from .models import AnalysisParams, TensorParams
-from .simulate import Conflict, SimulationResult, simulate
+from .models import (ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores, Phase, RankPoint,
+                     ResidualConflict, Role, Success, TensorParams, TuckerSummary)
+from .simulate import SimulationResult, simulate
 from .tensor import (
     coordination_complexity,
     conflict_scores,
@@ -30,124 +30,6 @@ from .tensor import (
 )
 
 __all__ = ["Analysis", "DetectorMetrics", "analyze", "detector_metrics", "precision_recall", "roc_auc"]
-
-
-class RankPoint(BaseModel):
-    rank: int
-    error: float
-
-
-class CPFactors(BaseModel):
-    """CP factors with unit-norm columns: U agents x R, V timesteps x R, W actions x R."""
-
-    weights: list[float]
-    U: list[list[float]]
-    V: list[list[float]]
-    W: list[list[float]]
-
-
-class PairScores(BaseModel):
-    """``CS(i, j, t) = rho(i, t) rho(j, t)`` for one pair i < j, for t = 1..T."""
-
-    agents: tuple[str, str]
-    scores: list[float]
-
-
-class ResidualConflict(BaseModel):
-    agents: tuple[str, str]
-    t: int
-    score: float
-
-
-class Role(BaseModel):
-    role: int
-    agents: list[str]
-
-
-class Phase(BaseModel):
-    """Timesteps ``start..end`` (inclusive, 1-based) whose dominant Tucker phase is ``phase``."""
-
-    phase: int
-    start: int
-    end: int
-
-
-class ActionType(BaseModel):
-    type: int
-    actions: list[str]
-
-
-class TuckerSummary(BaseModel):
-    core: list[list[list[float]]]
-    U: list[list[float]]
-    V: list[list[float]]
-    W: list[list[float]]
-    ranks: tuple[int, int, int]
-    relative_error: float
-    squared_error: float
-    error_bound: float
-    singular_values: list[list[float]]
-    roles: list[Role]
-    phases: list[Phase]
-    phase_boundaries: list[int]
-    action_types: list[ActionType]
-
-
-class Success(BaseModel):
-    joint: bool
-    agents: dict[str, bool]
-
-
-class DetectorMetrics(BaseModel):
-    """The residual detector scored against the exact conflicts (see :func:`detector_metrics`)."""
-
-    true_positives: int
-    detected: int
-    actual: int
-    precision: float | None
-    recall: float | None
-    f1: float | None
-    roc_auc: float | None
-
-
-class InvalidStep(BaseModel):
-    agent: str
-    t: int
-    action: str
-    reason: str
-
-
-class Analysis(BaseModel):
-    """Everything :func:`analyze` computes. Keys that need the instance are ``None`` without one."""
-
-    model_config = ConfigDict(frozen=True)
-
-    cc: float
-    cp_rank: int
-    relative_error: float
-    rank_curve: list[RankPoint]
-    n_agents: int
-    horizon: int
-    params: TensorParams
-    cp: CPFactors
-    rho: list[list[float]]
-    conflict_scores: list[PairScores]
-    residual_conflicts: list[ResidualConflict]
-    tucker: TuckerSummary
-    padded: dict[str, int]
-    agent_ids: list[str]
-    actions: list[list[str]]
-    conflicts: list[Conflict] | None = None
-    vertex_conflicts: int | None = None
-    swap_conflicts: int | None = None
-    success: Success | None = None
-    conflict_free: bool | None = None
-    invalid_actions: list[InvalidStep] | None = None
-    sum_of_costs: int | None = None
-    makespan: int | None = None
-    positions: list[list[list[int]]] | None = None
-    occupancy_vertex_conflicts: int | None = None
-    detector: DetectorMetrics | None = None
 
 
 # ---------------------------------------------------------------- detector scoring
@@ -246,7 +128,7 @@ def _exact_part(instance: Instance, plan: JointPlan, cs: np.ndarray, detected: s
         swap_conflicts=sim.swap_conflicts,
         success=Success(joint=sim.success, agents=dict(sim.agent_success)),
         conflict_free=sim.conflict_free,
-        invalid_actions=[InvalidStep(**e.model_dump()) for e in sim.invalid_actions],
+        invalid_actions=list(sim.invalid_actions),
         sum_of_costs=sim.sum_of_costs,
         makespan=sim.makespan,
         positions=sim.positions.tolist(),

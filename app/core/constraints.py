@@ -10,43 +10,12 @@ The built-in planner reads the structured fields; an LLM reads ``text``. Kinds:
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
-from pydantic import BaseModel, ConfigDict, computed_field
 
+from .models import Analysis, Constraint, render
+from .simulate import Conflict
 
-class Constraint(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
-    kind: Literal["avoid", "synchronize", "stagger"]
-    agent: str
-    t: int
-    cell: tuple[int, int] | None = None
-    other: str | None = None
-    region: tuple[tuple[int, int], ...] = ()
-    delay: int = 0
-    iteration: int = 1
-
-    @computed_field
-    @property
-    def text(self) -> str:
-        """The paper's text template, filled in: what an LLM planner reads."""
-        return render(self)
-
-
-def render(c: Constraint) -> str:
-    """The paper's text templates, filled in."""
-    if c.kind == "avoid":
-        x, y = c.cell
-        return (f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
-                "Take an alternate route or wait one step.")
-    if c.kind == "synchronize":
-        return (f"SYNCHRONIZE at phase boundary t={c.t}. Complete your current phase actions before "
-                f"timestep {c.t} to avoid the critical coordination window.")
-    cells = ", ".join(f"({x},{y})" for x, y in c.region)
-    return (f"You share a coordination role with Robot {c.other}. Stagger your movements through the shared "
-            f"region, one of you should delay by 1-2 timesteps: do not enter {cells} before timestep {c.t}.")
+__all__ = ["Constraint", "detections", "generate_constraints", "merge_constraints", "render"]
 
 
 # ---------------------------------------------------------------- generation from detected conflicts
@@ -96,28 +65,27 @@ def yielding_agent(instance, pair: tuple[str, str], slack: dict[str, int] | None
     return (yields, b if yields == a else a)
 
 
-def generate_constraints(instance, plans, analysis, conflicts, *, detector: str = "exact",
+def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], *, detector: str = "exact",
                          iteration: int = 1) -> list[Constraint]:
     """The constraints for the next iteration from one iteration's detections (rules above).
 
-    ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` the Analysis of it (the
-    object or its JSON: its ``residual_conflicts`` and ``tucker`` roles and phases are read); ``conflicts``
-    the exact conflicts. ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual
+    ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` its
+    :class:`~app.core.models.Analysis` (its ``residual_conflicts``, Tucker roles and phase boundaries, and
+    the positions when it was made with the instance, are read); ``conflicts`` the exact conflicts. ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual
     detections of a pair and step that an exact conflict already covers are not counted twice).
     """
     from .simulate import simulate
 
     if detector not in ("exact", "residual", "union"):
         raise ValueError(f"detector: {detector!r} is not one of exact, residual, union")
-    analysis = _as_json(analysis)
-    if analysis.get("positions") is not None:  # an analysis with its instance has simulated the plan already
-        positions = np.asarray(analysis["positions"], dtype=np.int64)
+    if analysis.positions is not None:  # an analysis with its instance has simulated the plan already
+        positions = np.asarray(analysis.positions, dtype=np.int64)
     else:
         positions = simulate(instance, plans).positions
     row = {aid: k for k, aid in enumerate(instance.agent_ids)}
     slack = agent_slack(instance)
-    roles = _role_of(instance, analysis)
-    boundaries = _phase_boundaries(analysis)
+    roles = {aid: role.role for role in analysis.tucker.roles for aid in role.agents}
+    boundaries = analysis.tucker.phase_boundaries
 
     def at(aid: str, t: int) -> tuple[int, int]:
         t = min(max(t, 0), positions.shape[1] - 1)
@@ -183,50 +151,16 @@ def merge_constraints(old: list[Constraint], new: list[Constraint], cap: int) ->
     return [c for key, c in merged.items() if key in kept]
 
 
-def _as_json(analysis) -> dict:
-    if analysis is None:
-        return {}
-    if hasattr(analysis, "model_dump"):
-        return analysis.model_dump(mode="json")
-    return analysis
-
-
-def detections(conflicts, analysis, detector: str) -> list[tuple[str, tuple[str, str], int, tuple | None]]:
+def detections(conflicts: list[Conflict], analysis: Analysis, detector: str) -> list[tuple[str, tuple[str, str], int, tuple | None]]:
     """What ``detector`` sees, as (kind, pair, t, cell) sorted by t: the exact conflicts (kind vertex or swap),
     the analysis' residual detections (kind residual, no cell), or both without counting a pair and step twice."""
-    analysis = _as_json(analysis)
     found = []
     if detector in ("exact", "union"):
         found += [(c.kind, tuple(c.agents), c.t, tuple(c.cell)) for c in conflicts]
     if detector in ("residual", "union"):
         exact = {(frozenset(c.agents), c.action_timestep) for c in conflicts} if detector == "union" else set()
-        for r in analysis.get("residual_conflicts") or []:
-            pair = tuple(r["agents"])
-            if (frozenset(pair), int(r["t"])) not in exact:
-                found.append(("residual", pair, int(r["t"]), None))
+        for r in analysis.residual_conflicts:
+            if (frozenset(r.agents), r.t) not in exact:
+                found.append(("residual", tuple(r.agents), r.t, None))
     found.sort(key=lambda d: d[2])
     return found
-
-
-def _tucker(analysis: dict) -> dict:
-    return analysis.get("tucker") or {}
-
-
-def _role_of(instance, analysis: dict) -> dict[str, int]:
-    """Agent id -> role group index from Tucker U's groups ({"role", "agents"}, or lists of indices or ids)."""
-    out: dict[str, int] = {}
-    ids = instance.agent_ids
-    for p, group in enumerate(_tucker(analysis).get("roles") or []):
-        if isinstance(group, dict):
-            p, group = group.get("role", p), group.get("agents", [])
-        for member in group:
-            out[ids[member] if isinstance(member, int) else member] = p
-    return out
-
-
-def _phase_boundaries(analysis: dict) -> list[int]:
-    tucker = _tucker(analysis)
-    if tucker.get("phase_boundaries") is not None:
-        return [int(b) for b in tucker["phase_boundaries"]]
-    segments = tucker.get("phases") or []
-    return [int(s["start"]) for s in segments[1:]]

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, computed_field
 
 from .domain import ACTIONS
-from .constraints import Constraint
-from .simulate import Conflict
+from .simulate import Conflict, InvalidAction
 
 
 class TensorParams(BaseModel):
@@ -33,6 +32,160 @@ class AnalysisParams(TensorParams):
     tucker_ranks: tuple[int, int, int] | None = Field(
         default=None, description="Tucker ranks (P, Q, S), each at least 1 and at most its mode allows "
         "(app.core.tensor.tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))")
+
+
+# ---------------------------------------------------------------- constraints (rules in app.core.constraints)
+
+
+class Constraint(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    kind: Literal["avoid", "synchronize", "stagger"]
+    agent: str
+    t: int
+    cell: tuple[int, int] | None = None
+    other: str | None = None
+    region: tuple[tuple[int, int], ...] = ()
+    delay: int = 0
+    iteration: int = 1
+
+    @computed_field
+    @property
+    def text(self) -> str:
+        """The paper's text template, filled in: what an LLM planner reads."""
+        return render(self)
+
+
+def render(c: Constraint) -> str:
+    """The paper's text templates, filled in."""
+    if c.kind == "avoid":
+        x, y = c.cell
+        return (f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
+                "Take an alternate route or wait one step.")
+    if c.kind == "synchronize":
+        return (f"SYNCHRONIZE at phase boundary t={c.t}. Complete your current phase actions before "
+                f"timestep {c.t} to avoid the critical coordination window.")
+    cells = ", ".join(f"({x},{y})" for x, y in c.region)
+    return (f"You share a coordination role with Robot {c.other}. Stagger your movements through the shared "
+            f"region, one of you should delay by 1-2 timesteps: do not enter {cells} before timestep {c.t}.")
+
+
+# ---------------------------------------------------------------- the analysis of a joint plan
+
+
+class RankPoint(BaseModel):
+    rank: int
+    error: float
+
+
+class CPFactors(BaseModel):
+    """CP factors with unit-norm columns: U agents x R, V timesteps x R, W actions x R."""
+
+    weights: list[float]
+    U: list[list[float]]
+    V: list[list[float]]
+    W: list[list[float]]
+
+
+class PairScores(BaseModel):
+    """``CS(i, j, t) = rho(i, t) rho(j, t)`` for one pair i < j, for t = 1..T."""
+
+    agents: tuple[str, str]
+    scores: list[float]
+
+
+class ResidualConflict(BaseModel):
+    agents: tuple[str, str]
+    t: int
+    score: float
+
+
+class Role(BaseModel):
+    role: int
+    agents: list[str]
+
+
+class Phase(BaseModel):
+    """Timesteps ``start..end`` (inclusive, 1-based) whose dominant Tucker phase is ``phase``."""
+
+    phase: int
+    start: int
+    end: int
+
+
+class ActionType(BaseModel):
+    type: int
+    actions: list[str]
+
+
+class TuckerSummary(BaseModel):
+    core: list[list[list[float]]]
+    U: list[list[float]]
+    V: list[list[float]]
+    W: list[list[float]]
+    ranks: tuple[int, int, int]
+    relative_error: float
+    squared_error: float
+    error_bound: float
+    singular_values: list[list[float]]
+    roles: list[Role]
+    phases: list[Phase]
+    phase_boundaries: list[int]
+    action_types: list[ActionType]
+
+
+class Success(BaseModel):
+    joint: bool
+    agents: dict[str, bool]
+
+
+class DetectorMetrics(BaseModel):
+    """The residual detector scored against the exact conflicts (see :func:`detector_metrics`)."""
+
+    true_positives: int
+    detected: int
+    actual: int
+    precision: float | None
+    recall: float | None
+    f1: float | None
+    roc_auc: float | None
+
+
+class Analysis(BaseModel):
+    """Everything :func:`app.core.analysis.analyze` computes. Keys that need the instance are ``None``
+    without one. Timestep ``t`` (1..T) is the t-th action; positions run over 0..T."""
+
+    model_config = ConfigDict(frozen=True)
+
+    cc: float
+    cp_rank: int
+    relative_error: float
+    rank_curve: list[RankPoint]
+    n_agents: int
+    horizon: int
+    params: TensorParams
+    cp: CPFactors
+    rho: list[list[float]]
+    conflict_scores: list[PairScores]
+    residual_conflicts: list[ResidualConflict]
+    tucker: TuckerSummary
+    padded: dict[str, int]
+    agent_ids: list[str]
+    actions: list[list[str]]
+    conflicts: list[Conflict] | None = None
+    vertex_conflicts: int | None = None
+    swap_conflicts: int | None = None
+    success: Success | None = None
+    conflict_free: bool | None = None
+    invalid_actions: list[InvalidAction] | None = None
+    sum_of_costs: int | None = None
+    makespan: int | None = None
+    positions: list[list[list[int]]] | None = None
+    occupancy_vertex_conflicts: int | None = None
+    detector: DetectorMetrics | None = None
+
+
+# ---------------------------------------------------------------- a solve
 
 
 class LLMSettings(BaseModel):
@@ -83,25 +236,69 @@ class PlannerCall(BaseModel):
 
 
 class IterationRecord(BaseModel):
-    """Everything one iteration did. ``index`` counts from 1."""
+    """Everything one iteration did. ``index`` counts from 1.
+
+    The joint plan's :class:`Analysis` (made with the instance) holds the plans, positions, exact conflicts,
+    success and invalid actions; the fields of the same names are read from it, so each is stored once.
+    """
 
     index: int
-    plans: dict[str, list[str]]
-    positions: list[list[tuple[int, int]]]
-    conflicts: list[Conflict]
-    residual_conflicts: list[dict[str, Any]]
-    n_conflicts: int
-    n_vertex: int
-    n_swap: int
-    n_residual: int
+    analysis: Analysis
     detected: int  # what the configured detector counted: the loop's stopping signal
-    success: dict[str, bool]
-    invalid_actions: list[dict[str, Any]]
-    analysis: dict[str, Any]  # the Analysis JSON of this joint plan (cc, cp_rank, rank_curve, rho, tucker, ...)
     constraints: list[Constraint]  # what the agents were given this iteration
     next_constraints: list[Constraint]  # all constraints in force for the next iteration
     planner_calls: list[PlannerCall]
     timings: dict[str, float]
+
+    @computed_field
+    @property
+    def plans(self) -> dict[str, list[str]]:
+        return dict(zip(self.analysis.agent_ids, self.analysis.actions))
+
+    @computed_field
+    @property
+    def positions(self) -> list[list[list[int]]]:
+        return self.analysis.positions or []
+
+    @computed_field
+    @property
+    def conflicts(self) -> list[Conflict]:
+        return self.analysis.conflicts or []
+
+    @computed_field
+    @property
+    def residual_conflicts(self) -> list[ResidualConflict]:
+        return self.analysis.residual_conflicts
+
+    @computed_field
+    @property
+    def n_conflicts(self) -> int:
+        return len(self.conflicts)
+
+    @computed_field
+    @property
+    def n_vertex(self) -> int:
+        return self.analysis.vertex_conflicts or 0
+
+    @computed_field
+    @property
+    def n_swap(self) -> int:
+        return self.analysis.swap_conflicts or 0
+
+    @computed_field
+    @property
+    def n_residual(self) -> int:
+        return len(self.analysis.residual_conflicts)
+
+    @computed_field
+    @property
+    def success(self) -> dict[str, bool]:
+        return dict(self.analysis.success.agents) if self.analysis.success else {}
+
+    @computed_field
+    @property
+    def invalid_actions(self) -> list[InvalidAction]:
+        return self.analysis.invalid_actions or []
 
 
 class RepairReport(BaseModel):
@@ -121,13 +318,42 @@ class SolveResult(BaseModel):
     final_plans: dict[str, list[str]]
     converged: bool  # the loop reached zero exact conflicts by itself
     repaired: bool  # repair changed the final plans
-    conflict_free: bool
-    success: bool
     best_iteration: int
-    final_conflicts: list[Conflict]
-    final_cc: float | None
-    final_cp_rank: int | None
-    sum_of_costs: int
-    makespan: int
+    final_analysis: Analysis  # of the final plans: the best iteration's, or the repaired plans'
     repair: RepairReport | None
     iterations: list[IterationRecord]
+
+    @computed_field
+    @property
+    def conflict_free(self) -> bool:
+        return bool(self.final_analysis.conflict_free)
+
+    @computed_field
+    @property
+    def success(self) -> bool:
+        return bool(self.final_analysis.success and self.final_analysis.success.joint)
+
+    @computed_field
+    @property
+    def final_conflicts(self) -> list[Conflict]:
+        return self.final_analysis.conflicts or []
+
+    @computed_field
+    @property
+    def final_cc(self) -> float:
+        return self.final_analysis.cc
+
+    @computed_field
+    @property
+    def final_cp_rank(self) -> int:
+        return self.final_analysis.cp_rank
+
+    @computed_field
+    @property
+    def sum_of_costs(self) -> int:
+        return self.final_analysis.sum_of_costs or 0
+
+    @computed_field
+    @property
+    def makespan(self) -> int:
+        return self.final_analysis.makespan or 0

@@ -34,10 +34,10 @@ from .analysis import analyze
 from .cbs import repair
 from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
-from .models import IterationRecord, SolveConfig, SolveResult
+from .models import Analysis, IterationRecord, SolveConfig, SolveResult
 from .planners import make_planner
 from .planners.base import AgentProblem, Planner, PlanResult
-from .simulate import SimulationResult, simulate, single_agent_instance
+from .simulate import simulate, single_agent_instance
 
 
 ProgressCallback = Callable[[IterationRecord], Awaitable[None] | None]
@@ -72,15 +72,14 @@ async def solve(
             await planner.aclose()
 
 
-def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):
-    """Simulation and analysis of one joint plan (CPU work, run off the event loop)."""
-    analysis = analyze(plans, instance, params=config.analysis_params())
-    return simulate(instance, plans), analysis.model_dump(mode="json")
+def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig) -> Analysis:
+    """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop)."""
+    return analyze(plans, instance, params=config.analysis_params())
 
 
-def _rank(sim: SimulationResult) -> tuple[int, int, int]:
+def _rank(record: IterationRecord) -> tuple[int, int, int]:
     """Smaller is better: exact conflicts, then agents failing, then sum of costs."""
-    return (sim.total_conflicts, -sum(sim.agent_success.values()), sim.sum_of_costs)
+    return (record.n_conflicts, -sum(record.success.values()), record.analysis.sum_of_costs)
 
 
 class _Run:
@@ -124,9 +123,9 @@ class _Run:
             results = await _gather_all([self.planner.plan(p) for p in problems])
         plans = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
         planned = time.perf_counter()
-        sim, analysis = await self._off_loop(_evaluate, self.instance, plans, self.config)
+        analysis = await self._off_loop(_evaluate, self.instance, plans, self.config)
         analysed = time.perf_counter()
-        conflicts = list(sim.conflicts)
+        conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
         next_constraints = constraints
         if method == "tensor_coord" and detected:
@@ -136,17 +135,7 @@ class _Run:
         finished = time.perf_counter()
         record = IterationRecord(
             index=index,
-            plans=plans,
-            positions=sim.positions.tolist(),
-            conflicts=conflicts,
-            residual_conflicts=analysis["residual_conflicts"],
-            n_conflicts=sim.total_conflicts,
-            n_vertex=sim.vertex_conflicts,
-            n_swap=sim.swap_conflicts,
-            n_residual=len(analysis["residual_conflicts"]),
             detected=detected,
-            success=dict(sim.agent_success),
-            invalid_actions=[e.model_dump() for e in sim.invalid_actions],
             analysis=analysis,
             constraints=list(constraints),
             next_constraints=list(next_constraints),
@@ -176,32 +165,22 @@ class _Run:
                 await outcome
 
     async def result(self, records: list[IterationRecord]) -> SolveResult:
-        sims = [simulate(self.instance, r.plans) for r in records]
-        best = min(range(len(records)), key=lambda k: (_rank(sims[k]), k))
-        best_record, best_sim = records[best], sims[best]
-        final_plans, report, analysis = best_record.plans, None, best_record.analysis
-        if self.config.repair == "cbs" and not best_sim.conflict_free:
-            outcome = await self._off_loop(_repair, self.instance, best_record.plans, self.config.seed)
+        best = min(records, key=lambda r: (_rank(r), r.index))
+        final_plans, report, analysis = best.plans, None, best.analysis
+        if self.config.repair == "cbs" and not best.analysis.conflict_free:
+            outcome = await self._off_loop(_repair, self.instance, best.plans, self.config.seed)
             final_plans, report = outcome.plans, outcome.report
         repaired = report is not None and bool(report.changed_agents)
         if repaired:
-            final_sim, analysis = await self._off_loop(_evaluate, self.instance, final_plans, self.config)
-        else:
-            final_sim = best_sim
+            analysis = await self._off_loop(_evaluate, self.instance, final_plans, self.config)
         return SolveResult(
             instance=self.instance.to_json(),
             config=self.config,
             final_plans=final_plans,
-            converged=best_sim.conflict_free,
+            converged=bool(best.analysis.conflict_free),
             repaired=repaired,
-            conflict_free=final_sim.conflict_free,
-            success=final_sim.success,
-            best_iteration=best_record.index,
-            final_conflicts=list(final_sim.conflicts),
-            final_cc=analysis.get("cc"),
-            final_cp_rank=analysis.get("cp_rank"),
-            sum_of_costs=final_sim.sum_of_costs,
-            makespan=final_sim.makespan,
+            best_iteration=best.index,
+            final_analysis=analysis,
             repair=report,
             iterations=records,
         )

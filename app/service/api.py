@@ -4,7 +4,6 @@ error handlers and the routers."""
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import logging
 from contextlib import asynccontextmanager
 
@@ -19,7 +18,7 @@ from .errors import ErrorResponse, install_error_handlers
 from .events import JobEvents
 from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, is_public_path
 from .repository import Repository
-from .routes import analyze, health, instances, jobs, presets, solve
+from .routes import analyze, dashboard, health, instances, jobs, presets, solve
 from .routes.health import package_version
 from .runner import JobRunner
 from .settings import Settings
@@ -72,10 +71,8 @@ def _include_routers(app: FastAPI) -> None:
     for module in (solve, jobs, analyze, presets, instances):
         app.include_router(module.router, responses=COMMON_RESPONSES)
     app.include_router(health.router)
-    if importlib.util.find_spec(f"{__package__}.routes.dashboard") is not None:
-        from .routes import dashboard
-
-        app.include_router(dashboard.router)
+    app.include_router(dashboard.router)
+    app.mount("/static", dashboard.StaticDirectory(directory=dashboard.STATIC_DIR), name="static")
 
 
 def _add_middleware(app: FastAPI, settings: Settings) -> None:

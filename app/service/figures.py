@@ -1,7 +1,8 @@
 """Plotly figures of a run, built from stored data only (the paper's Figures 1 to 3, for any run).
 
-Every builder is a pure function of an iteration record (the ``IterationRecord`` JSON of app/core/refine.py),
-the instance JSON and, for the convergence figure, the list of all iteration records. Builders return a
+Every builder is a pure function of one :class:`~app.core.models.Analysis` (an iteration's, the final plans',
+or a pasted plan's), the :class:`~app.core.domain.Instance` for the grid, the repair report for the grid's
+badge and, for the convergence figure, the iteration summaries. Builders return a
 ``plotly.graph_objects.Figure`` whose data are plain lists (no binary arrays), so ``figure_json`` gives JSON
 that any Plotly.js can draw and any test can read.
 
@@ -19,10 +20,11 @@ import numpy as np
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
-from app.core.domain import ACTION_INDEX, ACTIONS
-from app.core.models import TensorParams
-from app.core.simulate import Conflict
+from app.core.domain import ACTION_INDEX, ACTIONS, Agent, Instance
+from app.core.models import Analysis, RepairReport, TuckerSummary
 from app.core.tensor import soft_tensor
+
+from .models import IterationSummary
 
 # The paper's robot colours first (red, blue, green, ...), then evenly spread hues.
 _PALETTE = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2",
@@ -62,30 +64,8 @@ def _base_layout(fig: go.Figure, title: str, height: int) -> go.Figure:
     return fig
 
 
-def _agent_ids(record: dict[str, Any]) -> list[str]:
-    return list(record["plans"])
-
-
-def _actions(record: dict[str, Any]) -> np.ndarray:
-    return np.array([[ACTION_INDEX[a] for a in row] for row in record["plans"].values()], dtype=np.int64)
-
-
-def _params(record: dict[str, Any]) -> TensorParams:
-    return TensorParams.model_validate(record.get("analysis", {}).get("params", {}))
-
-
-def _rho(record: dict[str, Any]) -> np.ndarray:
-    rho = record.get("analysis", {}).get("rho")
-    if not rho:
-        raise FigureError("this iteration has no residual rho (no analysis was stored)")
-    return np.asarray(rho, dtype=float)
-
-
-def _tucker(record: dict[str, Any]) -> dict[str, Any]:
-    tucker = record.get("analysis", {}).get("tucker")
-    if not tucker:
-        raise FigureError("this iteration has no Tucker decomposition")
-    return tucker
+def _actions(analysis: Analysis) -> np.ndarray:
+    return np.array([[ACTION_INDEX[a] for a in row] for row in analysis.actions], dtype=np.int64)
 
 
 def _timesteps(horizon: int) -> list[int]:
@@ -95,29 +75,28 @@ def _timesteps(horizon: int) -> list[int]:
 # ---------------------------------------------------------------- grid (paper Figure 3)
 
 
-def grid_figure(record: dict[str, Any], instance: dict[str, Any] | None,
-                repair: dict[str, Any] | None = None) -> go.Figure:
+def grid_figure(analysis: Analysis, instance: Instance | None, repair: RepairReport | None = None) -> go.Figure:
     """Obstacles, pickups, goals, every path in its agent's colour, collisions where and when they happen.
 
     A slider and a play button move through t = 0..T: the agents' markers and the collisions at that
     timestep are animation frames named ``"0" .. "T"``. Trace order: obstacles, then per agent its path,
     start, pickups and goal, then all collisions (faint), then the animated positions and collisions at t.
     """
-    if instance is None or not record.get("positions"):
+    if instance is None or not analysis.positions:
         raise FigureError("the grid needs the instance: paste the plan with its instance to see paths and collisions")
-    ids = _agent_ids(record)
+    ids = analysis.agent_ids
     colors = agent_colors(ids)
-    agents = {a["id"]: a for a in instance["agents"]}
-    width, height = instance["grid"]["width"], instance["grid"]["height"]
-    positions = np.asarray(record["positions"], dtype=float)  # (N, T+1, 2)
+    agents = {a.id: a for a in instance.agents}
+    width, height = instance.grid.width, instance.grid.height
+    positions = np.asarray(analysis.positions, dtype=float)  # (N, T+1, 2)
     steps = positions.shape[1]
     offsets = _path_offsets(len(ids))
 
     fig = go.Figure()
-    fig.add_trace(_obstacles_trace(instance["grid"].get("obstacles", []), width, height))
+    fig.add_trace(_obstacles_trace(instance.grid.obstacles, width, height))
     for i, aid in enumerate(ids):
-        fig.add_traces(_agent_traces(aid, colors[aid], positions[i], agents.get(aid, {}), offsets[i]))
-    collisions = _collisions(record, positions, ids)
+        fig.add_traces(_agent_traces(aid, colors[aid], positions[i], agents[aid], offsets[i]))
+    collisions = _collisions(analysis, positions, ids)
     fig.add_trace(go.Scatter(
         x=[c["x"] for c in collisions], y=[c["y"] for c in collisions], mode="markers", name="collisions (all t)",
         marker={"symbol": "square-open", "size": 20, "color": _COLLISION, "line": {"width": 1.5}},
@@ -138,7 +117,7 @@ def grid_figure(record: dict[str, Any], instance: dict[str, Any] | None,
                "minor": {"tick0": 0.5, "dtick": 1, "showgrid": height <= 64, "gridcolor": "#d0d0d0"}},
         legend={"orientation": "v", "x": 1.02, "y": 1, "font": {"size": 11}},
         margin={"l": 50, "r": 20, "t": 90, "b": 110},
-        annotations=[_badge(record, repair)],
+        annotations=[_badge(analysis, repair)],
         sliders=[_time_slider(steps)],
         updatemenus=[_play_buttons()],
     )
@@ -160,25 +139,24 @@ def _obstacles_trace(obstacles: list, width: int, height: int) -> go.Heatmap:
                       showscale=False, hoverinfo="skip", name="obstacles", xgap=1, ygap=1)
 
 
-def _agent_traces(aid: str, color: str, path: np.ndarray, agent: dict[str, Any], offset: float) -> list:
+def _agent_traces(aid: str, color: str, path: np.ndarray, agent: Agent, offset: float) -> list:
     group = {"legendgroup": aid, "showlegend": False}
     traces = [go.Scatter(x=(path[:, 0] + offset).round(3).tolist(), y=(path[:, 1] + offset).round(3).tolist(), mode="lines",
                          name=aid, legendgroup=aid, line={"color": color, "width": 2.5}, opacity=0.75,
                          hovertemplate=f"{aid}<br>t=%{{customdata}}<extra></extra>",
                          customdata=list(range(len(path))))]
-    start = agent.get("start", path[0].tolist())
+    start = agent.start
     traces.append(go.Scatter(x=[start[0]], y=[start[1]], mode="markers", name=f"{aid} start",
                              marker={"symbol": "circle-open", "size": 14, "color": color, "line": {"width": 2.5}},
                              hovertemplate=f"{aid} start<extra></extra>", **group))
-    pickups = agent.get("pickups") or ([agent["pickup"]] if agent.get("pickup") else [])
+    pickups = agent.pickups
     if pickups:
         traces.append(go.Scatter(x=[p[0] for p in pickups], y=[p[1] for p in pickups], mode="markers",
                                  name=f"{aid} pickups", hovertemplate=f"{aid} pickup<extra></extra>",
                                  marker={"symbol": "diamond", "size": 13, "color": color,
                                          "line": {"color": "white", "width": 1}}, **group))
-    if "goal" in agent:
-        gx, gy = agent["goal"]
-        traces.append(go.Scatter(x=[gx], y=[gy], mode="markers+text", name=f"{aid} goal", text=[f"G{aid}"],
+    gx, gy = agent.goal
+    traces.append(go.Scatter(x=[gx], y=[gy], mode="markers+text", name=f"{aid} goal", text=[f"G{aid}"],
                                  textposition="top center", textfont={"color": color, "size": 10},
                                  hovertemplate=f"{aid} goal<extra></extra>",
                                  marker={"symbol": "x-thin", "size": 16, "color": color, "line": {"width": 3,
@@ -187,22 +165,22 @@ def _agent_traces(aid: str, color: str, path: np.ndarray, agent: dict[str, Any],
     return traces
 
 
-def _collisions(record: dict[str, Any], positions: np.ndarray, ids: list[str]) -> list[dict[str, Any]]:
+def _collisions(analysis: Analysis, positions: np.ndarray, ids: list[str]) -> list[dict[str, Any]]:
     """Where each exact conflict is drawn: a vertex at its cell at t; a swap between the cells, at t and t+1."""
     index = {aid: i for i, aid in enumerate(ids)}
     out = []
-    for c in record.get("conflicts", []):
-        a, b = c["agents"]
-        t = int(c["t"])
-        if c["kind"] == "swap":
+    for c in analysis.conflicts or []:
+        a, b = c.agents
+        t = c.t
+        if c.kind == "swap":
             i = index[a]
             x, y = ((positions[i, t] + positions[i, min(t + 1, positions.shape[1] - 1)]) / 2).tolist()
             times = (t, t + 1)
         else:
-            x, y = c["cell"]
+            x, y = c.cell
             times = (t,)
-        out.append({"x": x, "y": y, "times": times, "kind": c["kind"],
-                    "label": f"{c['kind']} {a}–{b} at ({c['cell'][0]},{c['cell'][1]}) t={t}"})
+        out.append({"x": x, "y": y, "times": times, "kind": c.kind,
+                    "label": f"{c.kind} {a}–{b} at ({c.cell[0]},{c.cell[1]}) t={t}"})
     return out
 
 
@@ -220,16 +198,16 @@ def _frame_traces(ids, colors, positions, collisions, t) -> list[go.Scatter]:
     return [agents_now, collisions_now]
 
 
-def _badge(record: dict[str, Any], repair: dict[str, Any] | None) -> dict[str, Any]:
-    n = int(record.get("n_conflicts", len(record.get("conflicts", []))))
-    vertex, swap = int(record.get("n_vertex", 0)), int(record.get("n_swap", 0))
+def _badge(analysis: Analysis, repair: RepairReport | None) -> dict[str, Any]:
+    n = len(analysis.conflicts or [])
+    vertex, swap = analysis.vertex_conflicts or 0, analysis.swap_conflicts or 0
     if n == 0:
         text, color = "CONVERGED · 0 conflicts", "#1a7f37"
     else:
         text, color = f"NOT CONVERGED · {n} conflict(s): {vertex} vertex, {swap} swap", "#c62828"
-    if repair and repair.get("changed_agents"):
-        text += (f"  |  repair ({repair.get('method', 'cbs')}) changed {', '.join(repair['changed_agents'])}: "
-                 f"cost {repair.get('sum_of_costs_before')} → {repair.get('sum_of_costs_after')}")
+    if repair and repair.changed_agents:
+        text += (f"  |  repair ({repair.method}) changed {', '.join(repair.changed_agents)}: "
+                 f"cost {repair.sum_of_costs_before} → {repair.sum_of_costs_after}")
     return {"text": f"<b>{text}</b>", "xref": "paper", "yref": "paper", "x": 0, "y": 1.02, "xanchor": "left",
             "yanchor": "bottom", "showarrow": False, "bgcolor": color, "font": {"color": "white", "size": 13},
             "borderpad": 5}
@@ -259,18 +237,18 @@ def _play_buttons() -> dict[str, Any]:
 # ---------------------------------------------------------------- convergence
 
 
-def convergence_figure(iterations: list[dict[str, Any]], selected: int | None = None) -> go.Figure:
+def convergence_figure(iterations: list[IterationSummary], selected: int | None = None) -> go.Figure:
     """Exact conflicts, residual detections and CC per iteration."""
     if not iterations:
-        raise FigureError("no iterations recorded yet")
-    xs = [int(r["index"]) for r in iterations]
+        raise FigureError("no iterations recorded yet: a single joint plan has no convergence")
+    xs = [r.index for r in iterations]
     fig = make_subplots(specs=[[{"secondary_y": True}]])
-    fig.add_trace(go.Scatter(x=xs, y=[int(r["n_conflicts"]) for r in iterations], name="exact conflicts",
+    fig.add_trace(go.Scatter(x=xs, y=[r.n_conflicts for r in iterations], name="exact conflicts",
                              mode="lines+markers", line={"color": _COLLISION, "width": 3}))
-    fig.add_trace(go.Scatter(x=xs, y=[int(r.get("n_residual", 0)) for r in iterations],
+    fig.add_trace(go.Scatter(x=xs, y=[r.n_residual for r in iterations],
                              name="residual detections (CS > τ)", mode="lines+markers",
                              line={"color": "#ff9f1c", "dash": "dot", "width": 2}))
-    fig.add_trace(go.Scatter(x=xs, y=[r.get("analysis", {}).get("cc") for r in iterations], name="CC",
+    fig.add_trace(go.Scatter(x=xs, y=[r.cc for r in iterations], name="CC",
                              mode="lines+markers", line={"color": "#1f4e79", "width": 2}), secondary_y=True)
     if selected is not None:
         fig.add_vline(x=selected, line={"color": "#999", "dash": "dash"})
@@ -285,11 +263,11 @@ def convergence_figure(iterations: list[dict[str, Any]], selected: int | None = 
 # ---------------------------------------------------------------- joint plan matrix (Figure 1b)
 
 
-def plan_matrix_figure(record: dict[str, Any]) -> go.Figure:
+def plan_matrix_figure(analysis: Analysis) -> go.Figure:
     """The joint plan Π as an agents x timesteps grid of action names."""
-    ids = _agent_ids(record)
+    ids = analysis.agent_ids
     colors = agent_colors(ids)
-    actions = _actions(record)
+    actions = _actions(analysis)
     k = len(ACTIONS)
     scale = []
     for idx, color in enumerate(_ACTION_COLORS):
@@ -314,12 +292,12 @@ def plan_matrix_figure(record: dict[str, Any]) -> go.Figure:
 MAX_SLICES = 12
 
 
-def tensor_slices_figure(record: dict[str, Any]) -> go.Figure:
+def tensor_slices_figure(analysis: Analysis) -> go.Figure:
     """Soft-tensor heatmaps T[i, :, :] per agent (actions x timesteps), the first ``MAX_SLICES`` agents."""
-    ids = _agent_ids(record)
+    ids = analysis.agent_ids
     colors = agent_colors(ids)
-    gamma = _params(record).gamma
-    tensor = soft_tensor(_actions(record), gamma)
+    gamma = analysis.params.gamma
+    tensor = soft_tensor(_actions(analysis), gamma)
     shown = ids[:MAX_SLICES]
     cols = min(len(shown), 3)
     rows = -(-len(shown) // cols)
@@ -343,15 +321,15 @@ def tensor_slices_figure(record: dict[str, Any]) -> go.Figure:
 MAX_SLABS = 24
 
 
-def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
+def tensor_3d_figure(analysis: Analysis) -> go.Figure:
     """The whole tensor as stacked slabs: one surface per agent at height i, coloured by T(i, t, k).
 
     With many agents only the first ``MAX_SLABS`` are stacked."""
-    all_ids = _agent_ids(record)
+    all_ids = analysis.agent_ids
     ids = all_ids[:MAX_SLABS]
     colors = agent_colors(all_ids)
-    gamma = _params(record).gamma
-    tensor = soft_tensor(_actions(record), gamma)[: len(ids)]
+    gamma = analysis.params.gamma
+    tensor = soft_tensor(_actions(analysis), gamma)[: len(ids)]
     n, horizon, k = tensor.shape
     ts = _timesteps(horizon)
     fig = go.Figure()
@@ -380,11 +358,11 @@ def tensor_3d_figure(record: dict[str, Any]) -> go.Figure:
 # ---------------------------------------------------------------- residual and conflict scores (Figure 1f)
 
 
-def residual_figure(record: dict[str, Any]) -> go.Figure:
+def residual_figure(analysis: Analysis) -> go.Figure:
     """rho(i, t) = ||E(i, t, :)||, agents x timesteps."""
-    ids = _agent_ids(record)
+    ids = analysis.agent_ids
     colors = agent_colors(ids)
-    rho = _rho(record)
+    rho = np.asarray(analysis.rho, dtype=float)
     fig = go.Figure(go.Heatmap(z=rho.round(5).tolist(), x=_timesteps(rho.shape[1]), y=list(range(len(ids))),
                                colorscale=_HEAT, colorbar={"title": "ρ(i,t)"}, xgap=1, ygap=1,
                                hovertemplate="agent %{y} · t=%{x}<br>ρ = %{z:.4f}<extra></extra>"))
@@ -398,14 +376,14 @@ def residual_figure(record: dict[str, Any]) -> go.Figure:
 MAX_PAIRS = 60
 
 
-def conflict_scores_figure(record: dict[str, Any]) -> go.Figure:
+def conflict_scores_figure(analysis: Analysis) -> go.Figure:
     """CS(i, j, t) = rho(i,t) rho(j,t) per agent pair over time; cells over tau marked, exact conflicts circled.
 
     With many agents only the ``MAX_PAIRS`` pairs with the highest peak score are shown.
     """
-    ids = _agent_ids(record)
-    tau = _params(record).tau
-    rho = _rho(record)
+    ids = analysis.agent_ids
+    tau = analysis.params.tau
+    rho = np.asarray(analysis.rho, dtype=float)
     n, horizon = rho.shape
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     if not pairs:
@@ -425,7 +403,7 @@ def conflict_scores_figure(record: dict[str, Any]) -> go.Figure:
     fig.add_trace(go.Scatter(x=[ts[t] for _, t in over], y=[labels[p] for p, _ in over], mode="markers",
                              name=f"CS > τ ({len(over)})",
                              marker={"symbol": "x", "size": 9, "color": "#ff9f1c", "line": {"width": 1}}))
-    exact = _exact_marks(record, ids, labels)
+    exact = _exact_marks(analysis, ids, labels)
     fig.add_trace(go.Scatter(x=[e[0] for e in exact], y=[e[1] for e in exact], mode="markers",
                              name=f"exact conflicts ({len(exact)})",
                              marker={"symbol": "circle-open", "size": 13, "color": _COLLISION, "line": {"width": 2}}))
@@ -436,15 +414,15 @@ def conflict_scores_figure(record: dict[str, Any]) -> go.Figure:
     return fig
 
 
-def _exact_marks(record: dict[str, Any], ids: list[str], labels: list[str]) -> list[tuple[int, str]]:
-    """Exact conflicts on the CS axes: a conflict at position time t is the action timestep t."""
+def _exact_marks(analysis: Analysis, ids: list[str], labels: list[str]) -> list[tuple[int, str]]:
+    """Exact conflicts on the CS axes, at the timestep of the action that makes them."""
     shown = set(labels)
     order = {aid: i for i, aid in enumerate(ids)}
     marks = []
-    for c in record.get("conflicts", []):
-        a, b = sorted(c["agents"], key=order.get)
+    for c in analysis.conflicts or []:
+        a, b = sorted(c.agents, key=order.get)
         label = f"{a}–{b}"
-        t = Conflict.model_validate(c).action_timestep
+        t = c.action_timestep
         if label in shown and t >= 1:
             marks.append((t, label))
     return marks
@@ -453,20 +431,19 @@ def _exact_marks(record: dict[str, Any], ids: list[str], labels: list[str]) -> l
 # ---------------------------------------------------------------- CP rank curve
 
 
-def rank_curve_figure(record: dict[str, Any]) -> go.Figure:
+def rank_curve_figure(analysis: Analysis) -> go.Figure:
     """Relative CP error against the rank R, epsilon marked, R* highlighted."""
-    analysis = record.get("analysis", {})
-    curve = analysis.get("rank_curve") or []
+    curve = analysis.rank_curve
     if not curve:
         raise FigureError("this iteration has no CP rank curve")
-    eps = _params(record).epsilon
-    rank = analysis.get("cp_rank")
-    n = len(record["plans"])
-    ranks = [int(p["rank"]) for p in curve]
-    errors = [float(p["error"]) for p in curve]
+    eps = analysis.params.epsilon
+    rank = analysis.cp_rank
+    n = analysis.n_agents
+    ranks = [p.rank for p in curve]
+    errors = [p.error for p in curve]
     fig = go.Figure(go.Scatter(x=ranks, y=errors, mode="lines+markers", name="relative error",
                                line={"color": "#1f4e79", "width": 2}, marker={"size": 8}))
-    if rank is not None and rank in ranks:
+    if rank in ranks:
         fig.add_trace(go.Scatter(x=[rank], y=[errors[ranks.index(rank)]], mode="markers+text", name=f"R* = {rank}",
                                  text=[f"R* = {rank}"], textposition="bottom right",
                                  marker={"symbol": "star", "size": 18, "color": "#ff9f1c",
@@ -475,8 +452,7 @@ def rank_curve_figure(record: dict[str, Any]) -> go.Figure:
                   annotation_position="top right")
     fig.add_vline(x=n, line={"color": "#999", "dash": "dot"}, annotation_text=f"N = {n}",
                   annotation_position="top left")
-    cc = analysis.get("cc")
-    title = "CP rank curve" + (f": R* = {rank}, CC = {cc:.3g}" if rank is not None and cc is not None else "")
+    title = f"CP rank curve: R* = {rank}, CC = {analysis.cc:.3g}"
     _base_layout(fig, title, 340)
     fig.update_xaxes(title="CP rank R", dtick=1 if max(ranks) - min(ranks) <= 30 else None)
     fig.update_yaxes(title="‖T − T_R‖ / ‖T‖", rangemode="tozero")
@@ -487,12 +463,12 @@ def rank_curve_figure(record: dict[str, Any]) -> go.Figure:
 # ---------------------------------------------------------------- Tucker
 
 
-def tucker_factors_figure(record: dict[str, Any]) -> go.Figure:
+def tucker_factors_figure(analysis: Analysis) -> go.Figure:
     """U (agents x roles), V (timesteps x phases), W (actions x types)."""
-    tucker = _tucker(record)
-    ids = _agent_ids(record)
+    tucker: TuckerSummary = analysis.tucker
+    ids = analysis.agent_ids
     colors = agent_colors(ids)
-    u, v, w = (np.asarray(tucker[key], dtype=float) for key in ("U", "V", "W"))
+    u, v, w = (np.asarray(factor, dtype=float) for factor in (tucker.U, tucker.V, tucker.W))
     fig = make_subplots(rows=1, cols=3, column_widths=[0.28, 0.44, 0.28], horizontal_spacing=0.1,
                         subplot_titles=["U: agents × roles", "V: timesteps × phases", "W: actions × types"])
     bound = float(max(np.abs(u).max(), np.abs(v).max(), np.abs(w).max(), 1e-9))
@@ -512,11 +488,10 @@ def tucker_factors_figure(record: dict[str, Any]) -> go.Figure:
     return fig
 
 
-def tucker_core_figure(record: dict[str, Any]) -> go.Figure:
+def tucker_core_figure(analysis: Analysis) -> go.Figure:
     """The Tucker core G (roles x phases x types), one slice G[:, :, s] per action type."""
-    tucker = _tucker(record)
-    core = np.asarray(tucker["core"], dtype=float)
-    types = {t["type"]: t["actions"] for t in tucker.get("action_types", [])}
+    core = np.asarray(analysis.tucker.core, dtype=float)
+    types = {t.type: t.actions for t in analysis.tucker.action_types}
     titles = [f"type {s + 1}: {', '.join(types.get(s, [])) or '—'}" for s in range(core.shape[2])]
     fig = make_subplots(rows=1, cols=core.shape[2], subplot_titles=titles, horizontal_spacing=0.08)
     bound = float(max(np.abs(core).max(), 1e-9))
@@ -538,35 +513,37 @@ def tucker_core_figure(record: dict[str, Any]) -> go.Figure:
 Builder = Callable[..., go.Figure]
 
 
-def _of_record(builder: Callable[[dict[str, Any]], go.Figure]) -> Builder:
-    return lambda record, instance, iterations, repair: builder(record)
+def _of_analysis(builder: Callable[[Analysis], go.Figure]) -> Builder:
+    return lambda analysis, instance, iterations, selected, repair: builder(analysis)
 
 
 FIGURES: dict[str, Builder] = {
-    "grid": lambda record, instance, iterations, repair: grid_figure(record, instance, repair),
-    "convergence": lambda record, instance, iterations, repair: convergence_figure(
-        iterations or [record], record.get("index")),
-    "plan_matrix": _of_record(plan_matrix_figure),
-    "tensor_slices": _of_record(tensor_slices_figure),
-    "tensor_3d": _of_record(tensor_3d_figure),
-    "residual": _of_record(residual_figure),
-    "conflict_scores": _of_record(conflict_scores_figure),
-    "rank_curve": _of_record(rank_curve_figure),
-    "tucker_factors": _of_record(tucker_factors_figure),
-    "tucker_core": _of_record(tucker_core_figure),
+    "grid": lambda analysis, instance, iterations, selected, repair: grid_figure(analysis, instance, repair),
+    "convergence": lambda analysis, instance, iterations, selected, repair: convergence_figure(iterations, selected),
+    "plan_matrix": _of_analysis(plan_matrix_figure),
+    "tensor_slices": _of_analysis(tensor_slices_figure),
+    "tensor_3d": _of_analysis(tensor_3d_figure),
+    "residual": _of_analysis(residual_figure),
+    "conflict_scores": _of_analysis(conflict_scores_figure),
+    "rank_curve": _of_analysis(rank_curve_figure),
+    "tucker_factors": _of_analysis(tucker_factors_figure),
+    "tucker_core": _of_analysis(tucker_core_figure),
 }
 FIGURE_NAMES: tuple[str, ...] = tuple(FIGURES)
 
 
-def build_figure(name: str, record: dict[str, Any], instance: dict[str, Any] | None = None,
-                 iterations: list[dict[str, Any]] | None = None, repair: dict[str, Any] | None = None) -> go.Figure:
-    """The figure ``name`` (one of ``FIGURE_NAMES``) of one iteration record.
+def build_figure(name: str, analysis: Analysis, instance: Instance | None = None,
+                 iterations: list[IterationSummary] | None = None, repair: RepairReport | None = None,
+                 selected: int | None = None) -> go.Figure:
+    """The figure ``name`` (one of ``FIGURE_NAMES``) of one analysed joint plan.
 
-    Raises ``KeyError`` for an unknown name and ``FigureError`` when the data cannot make that figure.
+    ``iterations`` (the run's summaries) and ``selected`` (the iteration shown) are for the convergence
+    figure; ``repair`` labels the grid of final plans that repair changed. Raises ``KeyError`` for an
+    unknown name and ``FigureError`` when the data cannot make that figure.
     """
     if name not in FIGURES:
         raise KeyError(name)
-    return FIGURES[name](record, instance, iterations, repair)
+    return FIGURES[name](analysis, instance, iterations or [], selected, repair)
 
 
 def figure_json(fig: go.Figure) -> dict[str, Any]:
@@ -574,32 +551,15 @@ def figure_json(fig: go.Figure) -> dict[str, Any]:
     return json.loads(fig.to_json())
 
 
-def record_from_analysis(analysis: dict[str, Any], index: int = 1) -> dict[str, Any]:
-    """An iteration-record-shaped dict for a joint plan analysed on its own (the analyze page, final plans)."""
-    conflicts = analysis.get("conflicts") or []
-    return {
-        "index": index,
-        "plans": dict(zip(analysis["agent_ids"], analysis["actions"])),
-        "positions": analysis.get("positions"),
-        "conflicts": conflicts,
-        "n_conflicts": len(conflicts),
-        "n_vertex": analysis.get("vertex_conflicts") or 0,
-        "n_swap": analysis.get("swap_conflicts") or 0,
-        "n_residual": len(analysis.get("residual_conflicts", [])),
-        "analysis": analysis,
-        "constraints": [],
-        "planner_calls": [],
-    }
-
-
-def all_figures(record: dict[str, Any], instance: dict[str, Any] | None = None,
-                iterations: list[dict[str, Any]] | None = None,
-                repair: dict[str, Any] | None = None) -> dict[str, dict[str, Any]]:
-    """Every figure the data allow, by name, as JSON; a figure that cannot be built maps to ``{"error": why}``."""
+def all_figures(analysis: Analysis, instance: Instance | None = None) -> dict[str, dict[str, Any]]:
+    """Every figure of a joint plan analysed on its own (all but ``convergence``, which needs a run), by
+    name, as JSON; a figure that cannot be built maps to ``{"error": why}``."""
     out: dict[str, dict[str, Any]] = {}
     for name in FIGURE_NAMES:
+        if name == "convergence":
+            continue
         try:
-            out[name] = figure_json(build_figure(name, record, instance, iterations, repair))
+            out[name] = figure_json(build_figure(name, analysis, instance))
         except FigureError as exc:
             out[name] = {"error": str(exc)}
     return out

@@ -1,8 +1,10 @@
 """Database tables and the public shapes the API returns (SQLModel families per entity).
 
-JSON columns hold the nested records of the core (plans, conflicts, analysis, constraints); scalar columns
-hold what is filtered or summarised. An iteration's ``analysis`` is the core Analysis JSON of that joint
-plan: CC, R*, rank curve, residual rho, conflict scores, Tucker factors.
+JSON columns hold the nested records of the core (analysis, constraints); scalar columns hold what is
+filtered or summarised. An iteration's ``analysis`` is the core Analysis JSON of that joint plan, made with
+the instance: its plans, positions, exact conflicts, success and invalid actions as well as CC, R*, rank
+curve, residual rho, conflict scores and Tucker factors; nothing of it is stored a second time. A finished
+job's ``final_analysis`` is the Analysis of its final plans (the figures of ``iteration=final`` read it).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ class Job(JobBase, table=True):
     final_plans: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
     repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     error: str | None = Field(default=None, sa_type=Text)
 
 
@@ -89,12 +92,7 @@ class Iteration(SQLModel, table=True):
     detected: int
     cc: float | None = None
     cp_rank: int | None = None
-    plans: dict[str, Any] = Field(sa_type=JSON)
-    positions: list[Any] = Field(sa_type=JSON)
-    conflicts: list[Any] = Field(sa_type=JSON)
-    residual_conflicts: list[Any] = Field(sa_type=JSON)
-    success: dict[str, Any] = Field(sa_type=JSON)
-    invalid_actions: list[Any] = Field(sa_type=JSON)
+    n_constraints: int = 0
     analysis: dict[str, Any] = Field(sa_type=JSON)
     constraints: list[Any] = Field(sa_type=JSON)
     next_constraints: list[Any] = Field(sa_type=JSON)
@@ -280,7 +278,8 @@ def job_public(job: Job) -> JobPublic:
     )
 
 
-def iteration_summary(row: Iteration) -> IterationSummary:
+def iteration_summary(row) -> IterationSummary:
+    """From an Iteration row, or a row of just the columns :data:`SUMMARY_COLUMNS` names."""
     return IterationSummary(
         index=row.number,
         created_at=row.created_at,
@@ -291,7 +290,11 @@ def iteration_summary(row: Iteration) -> IterationSummary:
         detected=row.detected,
         cc=row.cc,
         cp_rank=row.cp_rank,
-        n_constraints=len(row.constraints),
+        n_constraints=row.n_constraints,
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
     )
+
+
+SUMMARY_COLUMNS = ("job_id", "number", "created_at", "n_conflicts", "n_vertex", "n_swap", "n_residual", "detected", "cc",
+                   "cp_rank", "n_constraints", "timings")

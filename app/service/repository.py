@@ -3,21 +3,16 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from sqlalchemy import Engine, delete, func, update
+from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.core.planners.base import PlannerCall
-from app.core.models import IterationRecord, SolveResult
+from app.core.models import Analysis, IterationRecord, PlannerCall, SolveResult
 
-from .models import Iteration, Job, JobStatus, PlannerCallRow, utcnow
+from .models import SUMMARY_COLUMNS, Iteration, IterationSummary, Job, JobStatus, PlannerCallRow, iteration_summary, utcnow
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
-
-
-def _scalar(value: Any, kind: type) -> Any:
-    return value if isinstance(value, kind) and not isinstance(value, bool) else None
+_LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
 
 
 class Repository:
@@ -38,15 +33,15 @@ class Repository:
 
     def get_job(self, job_id: str) -> Job | None:
         with self._session() as session:
-            return session.get(Job, job_id)
+            return session.get(Job, job_id, options=[_LIGHT])
 
     def job_by_idempotency_key(self, key: str) -> Job | None:
         with self._session() as session:
-            return session.exec(select(Job).where(Job.idempotency_key == key)).first()
+            return session.exec(select(Job).options(_LIGHT).where(Job.idempotency_key == key)).first()
 
     def list_jobs(self, *, status: str | None, limit: int, offset: int) -> tuple[list[Job], int]:
         with self._session() as session:
-            query = select(Job)
+            query = select(Job).options(_LIGHT)
             counting = select(func.count()).select_from(Job)
             if status is not None:
                 query = query.where(Job.status == status)
@@ -67,7 +62,7 @@ class Repository:
                 .values(status=JobStatus.running.value, started_at=utcnow(), attempts=Job.attempts + 1)
             ).rowcount
             session.commit()
-            return session.get(Job, job_id) if claimed else None
+            return session.get(Job, job_id, options=[_LIGHT]) if claimed else None
 
     def cancel_if_queued(self, job_id: str) -> bool:
         with self._session() as session:
@@ -122,6 +117,7 @@ class Repository:
             job.final_plans = result.final_plans
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
+            job.final_analysis = result.final_analysis.model_dump(mode="json")
             session.add(job)
             session.commit()
 
@@ -163,33 +159,58 @@ class Repository:
             session.add(job)
             session.commit()
 
-    def list_iterations(self, job_id: str, after: int = 0) -> list[Iteration]:
+    def list_iterations(self, job_id: str, after: int = 0) -> list[IterationSummary]:
+        """The summaries of the iterations after ``after``: only the summary columns are read."""
+        columns = [getattr(Iteration, name) for name in SUMMARY_COLUMNS]
         with self._session() as session:
             query = (
-                select(Iteration)
+                select(*columns)
                 .where(Iteration.job_id == job_id, Iteration.number > after)
                 .order_by(col(Iteration.number))
             )
-            return list(session.exec(query).all())
+            return [iteration_summary(row) for row in session.exec(query).all()]
+
+    def last_iteration_number(self, job_id: str) -> int | None:
+        with self._session() as session:
+            return session.exec(select(func.max(Iteration.number)).where(Iteration.job_id == job_id)).one()
 
     def iteration_record(self, job_id: str, number: int) -> IterationRecord | None:
         with self._session() as session:
             row = session.exec(
                 select(Iteration).where(Iteration.job_id == job_id, Iteration.number == number)
             ).first()
-            return _to_record(session, row) if row else None
+            return _to_records(session, [row])[0] if row else None
 
     def iteration_records(self, job_id: str) -> list[IterationRecord]:
         with self._session() as session:
             rows = session.exec(
                 select(Iteration).where(Iteration.job_id == job_id).order_by(col(Iteration.number))
             ).all()
-            return [_to_record(session, row) for row in rows]
+            return _to_records(session, rows)
+
+    def iteration_analysis(self, job_id: str, number: int) -> Analysis | None:
+        """One iteration's Analysis, read alone (the figures need nothing else)."""
+        with self._session() as session:
+            stored = session.exec(
+                select(Iteration.analysis).where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first()
+            return Analysis.model_validate(stored) if stored else None
+
+    def final_analysis(self, job_id: str) -> Analysis | None:
+        """The stored Analysis of a finished job's final plans (None when it has none stored)."""
+        with self._session() as session:
+            stored = session.exec(select(Job.final_analysis).where(Job.id == job_id)).first()
+            return Analysis.model_validate(stored) if stored else None
+
+    def store_final_analysis(self, job_id: str, analysis: Analysis) -> None:
+        """For a job finished before final analyses were stored: computed once, kept from then on."""
+        with self._session() as session:
+            session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis.model_dump(mode="json")))
+            session.commit()
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
-    data = record.model_dump(mode="json")
-    analysis = data["analysis"]
+    data = record.model_dump(mode="json", include={"analysis", "constraints", "next_constraints", "timings"})
     row = Iteration(
         job_id=job_id,
         number=record.index,
@@ -198,18 +219,10 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         n_swap=record.n_swap,
         n_residual=record.n_residual,
         detected=record.detected,
-        cc=_scalar(analysis.get("cc"), (int, float)),
-        cp_rank=_scalar(analysis.get("cp_rank"), int),
-        plans=data["plans"],
-        positions=data["positions"],
-        conflicts=data["conflicts"],
-        residual_conflicts=data["residual_conflicts"],
-        success=data["success"],
-        invalid_actions=data["invalid_actions"],
-        analysis=analysis,
-        constraints=data["constraints"],
-        next_constraints=data["next_constraints"],
-        timings=data["timings"],
+        cc=record.analysis.cc,
+        cp_rank=record.analysis.cp_rank,
+        n_constraints=len(record.constraints),
+        **data,
     )
     session.add(row)
     session.flush()
@@ -218,27 +231,22 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         session.add(PlannerCallRow(job_id=job_id, iteration_id=row.id, **call.model_dump(mode="json", include=columns)))
 
 
-def _to_record(session: Session, row: Iteration) -> IterationRecord:
-    calls = session.exec(
-        select(PlannerCallRow).where(PlannerCallRow.iteration_id == row.id).order_by(col(PlannerCallRow.id))
-    ).all()
+def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord]:
+    """Iteration rows as records, with their planner calls read in one query."""
+    calls: dict[int, list[PlannerCall]] = {row.id: [] for row in rows}
     fields = set(PlannerCall.model_fields)
-    return IterationRecord(
-        index=row.number,
-        plans=row.plans,
-        positions=row.positions,
-        conflicts=row.conflicts,
-        residual_conflicts=row.residual_conflicts,
-        n_conflicts=row.n_conflicts,
-        n_vertex=row.n_vertex,
-        n_swap=row.n_swap,
-        n_residual=row.n_residual,
-        detected=row.detected,
-        success=row.success,
-        invalid_actions=row.invalid_actions,
-        analysis=row.analysis,
-        constraints=row.constraints,
-        next_constraints=row.next_constraints,
-        planner_calls=[PlannerCall(**call.model_dump(include=fields)) for call in calls],
-        timings=row.timings,
-    )
+    query = select(PlannerCallRow).where(col(PlannerCallRow.iteration_id).in_(list(calls))).order_by(col(PlannerCallRow.id))
+    for call in session.exec(query).all():
+        calls[call.iteration_id].append(PlannerCall(**call.model_dump(include=fields)))
+    return [
+        IterationRecord(
+            index=row.number,
+            analysis=row.analysis,
+            detected=row.detected,
+            constraints=row.constraints,
+            next_constraints=row.next_constraints,
+            planner_calls=calls[row.id],
+            timings=row.timings,
+        )
+        for row in rows
+    ]

@@ -12,14 +12,17 @@ from typing import Annotated, Any
 import plotly
 from fastapi import APIRouter, Body, Query
 from fastapi import Path as PathParam
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
-from app.core.models import SolveConfig
+from app.core.domain import parse_instance
+from app.core.models import Analysis, RepairReport, SolveConfig
 
 from .. import figures
 from ..deps import JobDep, ServicesDep
 from ..errors import ApiError, ErrorResponse, not_found
+from ..models import Job
 from ..schemas import ANALYZE_EXAMPLES, AnalyzeRequest
 
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
@@ -57,12 +60,13 @@ async def plotly_js() -> FileResponse:
     return FileResponse(PLOTLY_JS, media_type="text/javascript", headers=_CACHE_VENDOR)
 
 
-@router.get("/static/{path:path}", include_in_schema=False)
-async def static_file(path: str) -> FileResponse:
-    target = (STATIC_DIR / path).resolve()
-    if not target.is_relative_to(STATIC_DIR) or not target.is_file():
-        raise not_found(["path", "path"], f"no static file '{path}'")
-    return FileResponse(target, headers=_NO_CACHE)
+class StaticDirectory(StaticFiles):
+    """The dashboard's own files (mounted at /static after the routes above): revalidated on every load."""
+
+    def file_response(self, *args, **kwargs) -> Response:
+        response = super().file_response(*args, **kwargs)
+        response.headers.update(_NO_CACHE)
+        return response
 
 
 # ---------------------------------------------------------------- figures of a job
@@ -80,10 +84,10 @@ class FigureIndex(BaseModel):
 @router.get("/jobs/{job_id}/figures", response_model=FigureIndex, responses=NOT_FOUND, tags=["figures"],
             summary="The figure names of a job, its iterations and its agents' colours")
 async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
-    rows = await services.db(services.repository.list_iterations, job.id)
+    summaries = await services.db(services.repository.list_iterations, job.id)
     ids = [a["id"] for a in job.instance["agents"]]
     return FigureIndex(names=list(figures.FIGURE_NAMES), agent_colors=figures.agent_colors(ids),
-                       iterations=[row.number for row in rows], final=job.final_plans is not None)
+                       iterations=[summary.index for summary in summaries], final=job.final_plans is not None)
 
 
 @router.get("/jobs/{job_id}/figures/{name}", responses=NOT_FOUND, tags=["figures"],
@@ -99,38 +103,51 @@ async def job_figure(
     The grid figure carries animation frames named "0".."T" (one per timestep)."""
     if name not in figures.FIGURES:
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
-    records = [r.model_dump(mode="json") for r in await services.db(services.repository.iteration_records, job.id)]
+    repo = services.repository
     repair = None
     if iteration == "final":
-        if job.final_plans is None:
-            raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
-        analysis = await services.analysis.analyze(job.final_plans, job.instance, SolveConfig.model_validate(job.config).analysis_params().model_dump())
-        record = figures.record_from_analysis(analysis, index=len(records) + 1)
-        repair = job.repair
+        analysis = await _final_analysis(services, job)
+        selected = job.iterations_done + 1
+        repair = RepairReport.model_validate(job.repair) if job.repair else None
     else:
-        record = _pick_iteration(records, iteration, job.id)
-    return await asyncio.to_thread(_build, name, record, job.instance, records, repair)
+        selected = await _iteration_number(services, job, iteration)
+        analysis = await services.db(repo.iteration_analysis, job.id, selected)
+    summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
+    return await asyncio.to_thread(_build, name, analysis, job.instance, summaries, repair, selected)
 
 
-def _pick_iteration(records: list[dict[str, Any]], iteration: str | None, job_id: str) -> dict[str, Any]:
-    if not records:
-        raise not_found(["query", "iteration"], f"job {job_id} has no iterations yet")
+async def _iteration_number(services, job: Job, iteration: str | None) -> int:
+    last = await services.db(services.repository.last_iteration_number, job.id)
+    if last is None:
+        raise not_found(["query", "iteration"], f"job {job.id} has no iterations yet")
     if iteration is None:
-        return records[-1]
+        return last
     if not iteration.isdigit():
         raise ApiError(422, ["query", "iteration"], f"'{iteration}' is not an iteration number (1, 2, ...) or 'final'",
                        "value_error")
-    by_index = {r["index"]: r for r in records}
-    if int(iteration) not in by_index:
-        raise not_found(["query", "iteration"], f"iteration {iteration} is out of range: job {job_id} has "
-                                                f"iterations {min(by_index)} to {max(by_index)}")
-    return by_index[int(iteration)]
+    if not 1 <= int(iteration) <= last:
+        raise not_found(["query", "iteration"], f"iteration {iteration} is out of range: job {job.id} has "
+                                                f"iterations 1 to {last}")
+    return int(iteration)
 
 
-def _build(name: str, record: dict[str, Any], instance: dict[str, Any] | None, iterations: list[dict[str, Any]],
-           repair: dict[str, Any] | None) -> dict[str, Any]:
+async def _final_analysis(services, job: Job) -> Analysis:
+    """The stored analysis of the final plans; a job finished before it was stored gets it computed once."""
+    if job.final_plans is None:
+        raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
+    analysis = await services.db(services.repository.final_analysis, job.id)
+    if analysis is None:
+        params = SolveConfig.model_validate(job.config).analysis_params().model_dump()
+        analysis = Analysis.model_validate(await services.analysis.analyze(job.final_plans, job.instance, params))
+        await services.db(services.repository.store_final_analysis, job.id, analysis)
+    return analysis
+
+
+def _build(name: str, analysis: Analysis, instance: dict[str, Any], summaries: list, repair: RepairReport | None,
+           selected: int) -> dict[str, Any]:
     try:
-        return figures.figure_json(figures.build_figure(name, record, instance, iterations, repair))
+        figure = figures.build_figure(name, analysis, parse_instance(instance), summaries, repair, selected)
+        return figures.figure_json(figure)
     except figures.FigureError as exc:
         raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
 
@@ -151,9 +168,13 @@ async def analyze_figures(
     services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)]
 ) -> AnalyzeFiguresResponse:
     """The body of POST /analyze; the answer adds the figures the analyze page draws."""
-    analysis = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
-    record = figures.record_from_analysis(analysis)
-    built = await asyncio.to_thread(figures.all_figures, record, body.instance)
+    document = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
+    built = await asyncio.to_thread(_all_figures, document, body.instance)
+    return AnalyzeFiguresResponse(analysis=document, conflicts=document.get("conflicts"),
+                                  agent_colors=figures.agent_colors(document["agent_ids"]), figures=built)
+
+
+def _all_figures(document: dict[str, Any], instance: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    built = figures.all_figures(Analysis.model_validate(document), parse_instance(instance) if instance else None)
     built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
-    return AnalyzeFiguresResponse(analysis=analysis, conflicts=analysis.get("conflicts"),
-                                  agent_colors=figures.agent_colors(analysis["agent_ids"]), figures=built)
+    return built

@@ -17,7 +17,6 @@ from ..models import (
     JobPublic,
     JobsPublic,
     JobStatus,
-    iteration_summary,
     job_public,
     job_summary_public,
 )
@@ -50,8 +49,8 @@ async def get_job(job: JobDep) -> JobPublic:
 @router.get("/{job_id}/iterations", response_model=IterationsPublic, responses=NOT_FOUND)
 async def list_iterations(job: JobDep, services: ServicesDep) -> IterationsPublic:
     """A summary line per committed iteration; each links to the full record."""
-    rows = await services.db(services.repository.list_iterations, job.id)
-    return IterationsPublic(data=[iteration_summary(row) for row in rows], count=len(rows))
+    summaries = await services.db(services.repository.list_iterations, job.id)
+    return IterationsPublic(data=summaries, count=len(summaries))
 
 
 @router.get(
@@ -107,9 +106,9 @@ async def job_events(
     with services.events.listen(job.id) as changed:
         while True:
             changed.clear()
-            for row in await services.db(repo.list_iterations, job.id, last):
-                last = row.number
-                yield ServerSentEvent(event="iteration", id=str(row.number), data=iteration_summary(row))
+            for summary in await services.db(repo.list_iterations, job.id, last):
+                last = summary.index
+                yield ServerSentEvent(event="iteration", id=str(summary.index), data=summary)
             current = await services.db(repo.get_job, job.id)
             if current is None:
                 yield ServerSentEvent(event="end", id="end", data={"id": job.id, "status": "deleted"})
