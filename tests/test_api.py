@@ -27,7 +27,8 @@ def error_locs(response) -> list[list]:
 
 
 async def test_health_and_version(client):
-    assert (await client.get("/health")).json()["status"] == "ok"
+    health = (await client.get("/health")).json()
+    assert health["status"] == "ok" and health["database"] == "ok"
     version = (await client.get("/version")).json()
     assert version["name"] == "tensor-coord" and version["version"]
 
@@ -321,3 +322,12 @@ async def test_analyze_in_a_worker_process(make_client):
         assert response.status_code == 200 and response.json()["conflicts"]
         bad = await client.post("/analyze", json={"plans": {"r0": ["jump"]}})
         assert bad.status_code == 422 and error_locs(bad) == [["body", "plans", "r0", 0]]
+
+
+async def test_health_is_503_when_the_database_does_not_answer(client, database_path):
+    client.app.state.services.repository.engine.dispose()
+    database_path.unlink()
+    database_path.mkdir()  # a directory where the database file was: no connection can open it
+    response = await client.get("/health")
+    assert response.status_code == 503
+    assert response.json()["status"] == "unavailable" and response.json()["database"] != "ok"

@@ -110,3 +110,26 @@ async def test_llm_keys_are_never_stored_or_returned(make_client, monkeypatch, d
         dump = "\n".join(db.iterdump())
     assert "test-model" in dump or "openai" in dump
     assert secret not in dump
+
+
+async def test_llm_settings_are_read_by_the_server_when_a_job_starts(make_client, monkeypatch):
+    """The solve process gets the server's LLM settings with the job: variables set after the server (and its
+    fork server) started still reach the planner, with nothing copied into the child's environment."""
+    from openai_server import OpenAIServer
+
+    for name in ("OPENAI_BASE_URL", "OPENAI_API_KEY", "TENSORCOORD_LLM_MODEL"):
+        monkeypatch.delenv(name, raising=False)
+    with OpenAIServer(lambda request: '{"actions": ["wait"]}') as server:
+        async with make_client() as client:
+            first = await client.post("/solve", json={"preset": "easy", "config": {"max_iterations": 1}})
+            assert (await wait_for_job(client, first.json()["job_id"]))["status"] == "succeeded"
+            monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)
+            monkeypatch.setenv("OPENAI_API_KEY", "sk-late-0123456789")
+            monkeypatch.setenv("TENSORCOORD_LLM_MODEL", "late-model")
+            body = {"preset": "easy", "config": {"planner": "openai", "max_iterations": 1, "llm": {"retries": 0}}}
+            job = await wait_for_job(client, (await client.post("/solve", json=body)).json()["job_id"])
+            assert job["status"] == "succeeded", job["error"]
+            record = (await client.get(f"/jobs/{job['id']}/iterations/1")).json()
+        assert [call["planner"] for call in record["planner_calls"]] == ["openai"] * len(record["plans"])
+        assert server.requests, [call["error"] for call in record["planner_calls"]]
+        assert {request["model"] for request in server.requests} == {"late-model"}

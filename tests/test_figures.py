@@ -111,6 +111,9 @@ def test_grid_draws_obstacles_paths_and_marks(record):
     assert len(trace(fig, "collisions (all t)")["x"]) == len(record.conflicts)
     badge = fig["layout"]["annotations"][0]["text"]
     assert "NOT CONVERGED" in badge and f"{len(record.conflicts)} conflict" in badge
+    vertex = record.vertex_conflicts
+    assert vertex == record.occupancy_vertex_conflicts == 1
+    assert f"vertex conflicts: {vertex} by the simulator, {vertex} by the occupancy contraction" in fig["layout"]["title"]["text"]
 
 
 def test_grid_badge_says_converged_and_what_repair_changed(record):

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from app.core.constraints import Constraint
 from app.core.domain import ACTIONS, parse_instance
 from app.core.planners.base import AgentProblem
-from app.core.planners.llm import (AnswerError, LLMPlanner, check_plan, llm_settings_from_env, normalize_action,
+from app.core.planners.llm import (AnswerError, LLMEnvironment, LLMPlanner, check_plan, normalize_action,
                                    parse_actions, parse_joint_actions)
 from app.core.models import LLMSettings
 from openai_server import OpenAIServer, Reply, last_user_message
@@ -135,12 +135,12 @@ def test_check_plan_simulates_the_agent_alone(actions, message):
 def test_settings_resolve_from_env_then_overrides(monkeypatch):
     for name in ("MODEL", "TEMPERATURE", "MAX_TOKENS", "TIMEOUT", "RETRIES", "CONCURRENCY"):
         monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
-    assert llm_settings_from_env(LLMSettings()).model_dump() == {
+    assert LLMEnvironment.read().settings(LLMSettings()).model_dump() == {
         "model": None, "temperature": 0.2, "max_tokens": 500, "timeout": 60.0, "retries": 2, "concurrency": 8}
     monkeypatch.setenv("TENSORCOORD_LLM_MODEL", "env-model")
     monkeypatch.setenv("TENSORCOORD_LLM_TEMPERATURE", "0.7")
     monkeypatch.setenv("TENSORCOORD_LLM_CONCURRENCY", "3")
-    resolved = llm_settings_from_env(LLMSettings(temperature=0.0))
+    resolved = LLMEnvironment.read().settings(LLMSettings(temperature=0.0))
     assert (resolved.model, resolved.temperature, resolved.concurrency) == ("env-model", 0.0, 3)
 
 
@@ -149,7 +149,7 @@ def test_settings_resolve_from_env_then_overrides(monkeypatch):
 def test_bad_env_values_name_the_variable(monkeypatch, variable, value):
     monkeypatch.setenv(variable, value)
     with pytest.raises(ValueError, match="TENSORCOORD_LLM_"):
-        llm_settings_from_env(LLMSettings())
+        LLMEnvironment.read().settings(LLMSettings())
 
 
 def test_missing_model_is_a_configuration_error(monkeypatch):

@@ -38,6 +38,9 @@ class DomainError(ValueError):
         self.message = message
         super().__init__(f"{field}: {message}" if field else message)
 
+    def __reduce__(self):  # picklable, so it crosses from a worker process as it is
+        return (type(self), (self.field, self.message))
+
 
 class Grid(BaseModel):
     model_config = ConfigDict(frozen=True)
@@ -85,10 +88,6 @@ class Instance(BaseModel):
             if a.id == agent_id:
                 return a
         raise KeyError(agent_id)
-
-    @classmethod
-    def from_json(cls, data: Any) -> "Instance":
-        return parse_instance(data)
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -35,7 +35,7 @@ from .cbs import repair
 from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
 from .models import Analysis, IterationRecord, SolveConfig, SolveResult
-from .planners import make_planner
+from .planners import LLMEnvironment, make_planner
 from .planners.base import AgentProblem, Planner, PlanResult
 from .simulate import simulate, single_agent_instance
 
@@ -51,6 +51,7 @@ async def solve(
     progress: ProgressCallback | None = None,
     resume_from: list[IterationRecord] | None = None,
     executor: Executor | None = None,
+    llm_environment: LLMEnvironment | None = None,
 ) -> SolveResult:
     """Run ``config.method`` on ``instance`` and return the result.
 
@@ -58,11 +59,12 @@ async def solve(
     is called (and awaited when it returns an awaitable) after every iteration. ``resume_from`` continues
     after already recorded iterations, from their last ``next_constraints`` and their best plan.
     ``executor`` runs the CPU work (simulation, analysis, repair); default: a worker thread.
+    ``llm_environment`` gives an LLM planner its defaults and endpoint (default: this process' environment).
     Cancelling the task cancels outstanding planner calls.
     """
     config = config or SolveConfig()
     own_planner = planner is None
-    planner = make_planner(config) if own_planner else planner
+    planner = make_planner(config, llm_environment) if own_planner else planner
     run = _Run(instance, config, planner, progress, executor)
     try:
         records = await run.iterations(list(resume_from or []))

@@ -10,29 +10,27 @@ from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from app.core.analysis import analyze
 from app.core.domain import DomainError, parse_instance
 
 from .processes import Lifeline, prepare_child, process_context
 
 
-def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes | tuple[str, str]:
+def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
     """The core analysis encoded as JSON here, in the worker (big analyses are megabytes of JSON, which
-    would stall the server's event loop). Bad input comes back as ``(field, message)``: a DomainError does
-    not survive pickling between processes, and a ValueError of the numerics (such as Tucker ranks larger
-    than the tensor) is bad input in ``params``."""
-    from app.core.analysis import analyze
-
+    would stall the server's event loop). Raises DomainError for bad input; a ValueError of the numerics
+    (such as Tucker ranks larger than the tensor) is bad input in ``params``."""
     try:
         parsed = parse_instance(instance, "instance") if instance is not None else None
         return analyze(plans, parsed, **params).model_dump_json().encode()
-    except DomainError as exc:
-        return (exc.field, exc.message)
+    except DomainError:
+        raise
     except ValueError as exc:
-        return ("params", str(exc))
+        raise DomainError("params", str(exc)) from None
 
 
 def _warm_up() -> None:
-    import app.core.analysis  # noqa: F401
+    """Nothing: submitting it starts a worker process (which imports this module and the core)."""
 
 
 
@@ -69,13 +67,10 @@ class AnalysisPool:
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
         try:
-            result = await self._run(plans, instance, params)
+            return await self._run(plans, instance, params)
         except BrokenProcessPool:  # a worker died (e.g. killed, or stopped for another's time limit): once more
             self._restart()
-            result = await self._run(plans, instance, params)
-        if isinstance(result, tuple):
-            raise DomainError(*result)
-        return result
+            return await self._run(plans, instance, params)
 
     async def _run(self, plans: Any, instance: dict | None, params: dict[str, Any]):
         future = asyncio.get_running_loop().run_in_executor(self._executor, analyze_to_json, plans, instance, params)

@@ -107,7 +107,7 @@ def grid_figure(analysis: Analysis, instance: Instance | None, repair: RepairRep
 
     fig.frames = [go.Frame(name=str(t), data=_frame_traces(ids, colors, positions, collisions, t),
                            traces=animated) for t in range(steps)]
-    _base_layout(fig, "Grid: paths and collisions", 560)
+    _base_layout(fig, f"Grid: paths and collisions<br><sup>{_vertex_check(analysis)}</sup>", 560)
     fig.update_layout(
         xaxis={"range": [-0.5, width - 0.5], "dtick": 1 if width <= 20 else None, "showgrid": False,
                "zeroline": False, "constrain": "domain", "title": "x",
@@ -122,6 +122,12 @@ def grid_figure(analysis: Analysis, instance: Instance | None, repair: RepairRep
         updatemenus=[_play_buttons()],
     )
     return fig
+
+
+def _vertex_check(analysis: Analysis) -> str:
+    """The vertex conflicts counted twice: by the simulator and by the occupancy contraction."""
+    return (f"vertex conflicts: {analysis.vertex_conflicts} by the simulator, {analysis.occupancy_vertex_conflicts} "
+            "by the occupancy contraction Σ<sub>c</sub> O(i,t,c)·O(j,t,c)")
 
 
 def _path_offsets(n: int) -> list[float]:

@@ -22,6 +22,11 @@ class Repository:
     def _session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
 
+    def ping(self) -> None:
+        """One round trip to the database; raises when it does not answer."""
+        with self._session() as session:
+            session.exec(select(1)).one()
+
     # ------------------------------------------------------------ jobs
 
     def add_job(self, job: Job) -> Job:

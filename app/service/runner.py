@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
+
+from app.core.planners import LLMEnvironment
 
 from .events import JobEvents
 from .models import JobStatus
@@ -125,7 +126,8 @@ class JobRunner:
         try:
             receiver, sender = self._context.Pipe(duplex=False)
             running.process = self._context.Process(
-                target=run_job, args=(job_id, self.database_url, sender, self._lifeline.child_end, dict(os.environ)), name=f"solve-{job_id[:8]}", daemon=True
+                target=run_job, args=(job_id, self.database_url, sender, self._lifeline.child_end, LLMEnvironment.read()),
+                name=f"solve-{job_id[:8]}", daemon=True,
             )
             await asyncio.to_thread(running.process.start)
             sender.close()

@@ -12,7 +12,8 @@ from multiprocessing.connection import Connection
 
 from app.core import refine
 from app.core.domain import parse_instance
-from app.core.refine import IterationRecord, SolveConfig
+from app.core.models import IterationRecord, SolveConfig
+from app.core.planners import LLMEnvironment
 
 from .db import make_engine
 from .models import JobStatus
@@ -28,13 +29,11 @@ def describe_failure(exc: BaseException) -> str:
 
 
 def run_job(
-    job_id: str, database_url: str, changes: Connection, lifeline: Connection, environment: dict[str, str]
+    job_id: str, database_url: str, changes: Connection, lifeline: Connection, llm_environment: LLMEnvironment
 ) -> None:
-    """``environment`` is the server's at the job's start (the fork server's own may be older): the LLM
-    planner reads its endpoint and key from it."""
+    """``llm_environment`` is the server's LLM settings, read when the job started (the fork server's own
+    environment may be older): the LLM planner takes its defaults, endpoint and key from it."""
     prepare_child(lifeline)
-    os.environ.clear()
-    os.environ.update(environment)
     engine = make_engine(database_url)
     repository = Repository(engine)
     try:
@@ -51,7 +50,8 @@ def run_job(
         try:
             instance = parse_instance(job.instance)
             config = SolveConfig.model_validate(job.config)
-            result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None))
+            result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None,
+                                              llm_environment=llm_environment))
             repository.record_result(job_id, result)
         except Exception as exc:
             log.exception("job %s failed", job_id)

@@ -42,6 +42,8 @@ function renderScores(result) {
   box.replaceChildren(
     statCard("CC = (R* − N) / N", fixed(a.cc), "stat-cc"), statCard("R*", fmt(a.cp_rank), "stat-rank"),
     statCard("exact conflicts", exact ? exact.length : "needs the instance", "stat-conflicts"),
+    statCard("vertex: simulator / occupancy Σc O·O",
+             exact ? `${a.vertex_conflicts} / ${a.occupancy_vertex_conflicts}` : "needs the instance", "stat-occupancy"),
     statCard("residual detections", (a.residual_conflicts || []).length),
     statCard("CP error at R*", fmt(a.relative_error)));
   const notes = [];

@@ -4,7 +4,8 @@ Kinds: ``openai`` uses ``AsyncOpenAI`` (OpenAI, vLLM, Ollama, llama.cpp server: 
 ``azure`` uses ``AsyncAzureOpenAI`` (``AZURE_OPENAI_ENDPOINT``, ``AZURE_OPENAI_API_KEY``, ``OPENAI_API_VERSION``;
 the model is the deployment name).
 
-Settings come from the environment and are overridden field by field by a solve's ``config.llm``:
+Settings come from the environment, read once into an :class:`LLMEnvironment` (the service reads it when a job
+starts and hands it to the solve), and are overridden field by field by a solve's ``config.llm``:
 
 =============================== ======== ==========================================
 variable                        default  meaning
@@ -34,6 +35,7 @@ import os
 import re
 import ssl
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -60,34 +62,53 @@ SYSTEM_PROMPT = ("You plan the actions of robots on a grid for a multi-robot del
                  "Answer with JSON only, no explanations.")
 
 
-def llm_settings_from_env(overrides: LLMSettings | None = None) -> LLMSettings:
-    """Resolve every LLM setting: a field set in ``overrides`` wins, else ``TENSORCOORD_LLM_<FIELD>``, else the default.
-
-    Returns a fully filled :class:`~app.core.models.LLMSettings` (``model`` may stay ``None``).
-    A malformed variable raises ``ValueError`` naming it.
-    """
-    overrides = overrides or LLMSettings()
-    resolved: dict[str, Any] = {}
-    for name, default in DEFAULTS.items():
-        value = getattr(overrides, name)
-        if value is None:
-            value = _env_value(name, default)
-        resolved[name] = value
-    try:
-        return LLMSettings(**resolved)
-    except ValueError as exc:  # a value from the environment outside the allowed range
-        raise ValueError(f"LLM settings from the environment ({ENV_PREFIX}*): {exc}") from None
+# The SDK's own variables: the endpoint and its credentials.
+ENDPOINT_VARIABLES = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_ORG_ID", "OPENAI_PROJECT_ID",
+                      "AZURE_OPENAI_ENDPOINT", "AZURE_OPENAI_API_KEY", "OPENAI_API_VERSION")
 
 
-def _env_value(name: str, default: Any) -> Any:
-    variable = ENV_PREFIX + name.upper()
-    raw = os.environ.get(variable, "").strip()
-    if not raw:
-        return default
-    try:
-        return _ENV_TYPES[name](raw)
-    except ValueError:
-        raise ValueError(f"{variable}={raw!r} is not a valid {_ENV_TYPES[name].__name__}") from None
+@dataclass(frozen=True)
+class LLMEnvironment:
+    """The LLM settings a process environment gives: ``TENSORCOORD_LLM_*`` and the endpoint variables, read
+    once (:meth:`read`) and then passed explicitly, so a solve in another process needs no environment of its
+    own. Holds credentials: never store it."""
+
+    variables: Mapping[str, str]
+
+    @classmethod
+    def read(cls) -> "LLMEnvironment":
+        """The LLM variables of this process' environment, now."""
+        return cls({name: value for name, value in os.environ.items()
+                    if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES})
+
+    def get(self, variable: str) -> str | None:
+        return self.variables.get(variable, "").strip() or None
+
+    def settings(self, overrides: LLMSettings | None = None) -> LLMSettings:
+        """Every LLM setting: a field set in ``overrides`` wins, else ``TENSORCOORD_LLM_<FIELD>``, else the default.
+
+        Returns a fully filled :class:`~app.core.models.LLMSettings` (``model`` may stay ``None``).
+        A malformed variable raises ``ValueError`` naming it.
+        """
+        overrides = overrides or LLMSettings()
+        resolved: dict[str, Any] = {}
+        for name, default in DEFAULTS.items():
+            value = getattr(overrides, name)
+            resolved[name] = self._value(name, default) if value is None else value
+        try:
+            return LLMSettings(**resolved)
+        except ValueError as exc:  # a value from the environment outside the allowed range
+            raise ValueError(f"LLM settings from the environment ({ENV_PREFIX}*): {exc}") from None
+
+    def _value(self, name: str, default: Any) -> Any:
+        variable = ENV_PREFIX + name.upper()
+        raw = self.get(variable)
+        if raw is None:
+            return default
+        try:
+            return _ENV_TYPES[name](raw)
+        except ValueError:
+            raise ValueError(f"{variable}={raw!r} is not a valid {_ENV_TYPES[name].__name__}") from None
 
 
 # ---------------------------------------------------------------- parsing answers
@@ -295,23 +316,25 @@ class _Exchange:
 class LLMPlanner:
     """Plans each agent with one chat request (plus one follow-up for a wrong answer).
 
-    ``kind`` is ``openai`` or ``azure``; ``fallback`` is ``wait`` or ``builtin``. Raises ``ValueError`` at
+    ``kind`` is ``openai`` or ``azure``; ``fallback`` is ``wait`` or ``builtin``; ``environment`` gives the
+    defaults and the endpoint (default: this process' environment, read now). Raises ``ValueError`` at
     construction when no model is configured or the endpoint settings are missing.
     """
 
     def __init__(self, settings: LLMSettings | None = None, *, kind: Literal["openai", "azure"] = "openai",
-                 fallback: Literal["wait", "builtin"] = "wait"):
+                 fallback: Literal["wait", "builtin"] = "wait", environment: LLMEnvironment | None = None):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
         if fallback not in ("wait", "builtin"):
             raise ValueError(f"fallback {fallback!r} is not one of 'wait', 'builtin'")
-        self.settings = llm_settings_from_env(settings)
+        environment = environment or LLMEnvironment.read()
+        self.settings = environment.settings(settings)
         if not self.settings.model:
             raise ValueError(f"no LLM model configured for the {kind} planner: set {ENV_PREFIX}MODEL "
                              "or config.llm.model")
         self.name = kind
         self.fallback = fallback
-        self._client = _make_client(kind, self.settings)
+        self._client = _make_client(kind, self.settings, environment)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
         self._builtin = None
 
@@ -452,21 +475,26 @@ def _tls_context() -> ssl.SSLContext:
     return ssl.create_default_context()
 
 
-def _make_client(kind: str, settings: "LLMSettings"):
-    common = {"timeout": settings.timeout, "max_retries": settings.retries}
+def _make_client(kind: str, settings: LLMSettings, environment: LLMEnvironment):
+    """The SDK client, every endpoint setting given explicitly from ``environment``."""
+    common = {"timeout": settings.timeout, "max_retries": settings.retries, "http_client": _http_client(),
+              "organization": environment.get("OPENAI_ORG_ID"), "project": environment.get("OPENAI_PROJECT_ID")}
     if kind == "azure":
         for variable in ("AZURE_OPENAI_ENDPOINT", "OPENAI_API_VERSION"):
-            if not os.environ.get(variable):
+            if not environment.get(variable):
                 raise ValueError(f"the azure planner needs {variable} in the environment")
         try:
-            return openai.AsyncAzureOpenAI(**common, http_client=_http_client())
+            return openai.AsyncAzureOpenAI(azure_endpoint=environment.get("AZURE_OPENAI_ENDPOINT"),
+                                           api_key=environment.get("AZURE_OPENAI_API_KEY"),
+                                           api_version=environment.get("OPENAI_API_VERSION"), **common)
         except openai.OpenAIError as exc:
             raise ValueError(f"azure planner: {exc}") from None
+    base_url = environment.get("OPENAI_BASE_URL")
     # Local servers (vLLM, Ollama, llama.cpp) ignore the key, but the SDK insists on one.
-    api_key = os.environ.get("OPENAI_API_KEY") or ("unused" if os.environ.get("OPENAI_BASE_URL") else None)
+    api_key = environment.get("OPENAI_API_KEY") or ("unused" if base_url else None)
     if api_key is None:
         raise ValueError("the openai planner needs OPENAI_API_KEY (or OPENAI_BASE_URL for a local server)")
-    return openai.AsyncOpenAI(api_key=api_key, **common, http_client=_http_client())
+    return openai.AsyncOpenAI(api_key=api_key, base_url=base_url, **common)
 
 
 def _http_client():

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
-from fastapi import APIRouter, Request
-from pydantic import BaseModel
+import asyncio
+
+from fastapi import APIRouter, Request, Response
+from pydantic import BaseModel, Field
 
 router = APIRouter(tags=["health"])
 
 
+DATABASE_TIMEOUT_SECONDS = 5.0
+
+
 class Health(BaseModel):
-    status: str
+    status: str = Field(description="ok, or unavailable when the database does not answer (HTTP 503)")
+    database: str = Field(description="ok, or why the database check failed")
     jobs_running: int
     jobs_waiting: int
 
@@ -28,10 +34,22 @@ def package_version() -> str:
         return "0.0.0+unknown"
 
 
-@router.get("/health", response_model=Health, summary="Liveness (no API key needed)")
-async def health(request: Request) -> Health:
-    runner = request.app.state.services.runner
-    return Health(status="ok", jobs_running=runner.running, jobs_waiting=runner.waiting)
+@router.get("/health", response_model=Health, summary="Liveness and the database (no API key needed)",
+            responses={503: {"model": Health, "description": "the database does not answer"}})
+async def health(request: Request, response: Response) -> Health:
+    services = request.app.state.services
+    try:
+        await asyncio.wait_for(services.db(services.repository.ping), DATABASE_TIMEOUT_SECONDS)
+        database = "ok"
+    except TimeoutError:
+        database = f"no answer within {DATABASE_TIMEOUT_SECONDS:g} s"
+    except Exception as exc:  # whatever the driver raises: the service cannot work without its database
+        database = f"{type(exc).__name__}: {exc}"
+    if database != "ok":
+        response.status_code = 503
+    runner = services.runner
+    return Health(status="ok" if database == "ok" else "unavailable", database=database,
+                  jobs_running=runner.running, jobs_waiting=runner.waiting)
 
 
 @router.get("/version", response_model=Version)

@@ -13,7 +13,7 @@ from sqlalchemy.exc import IntegrityError
 
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
-from app.core.planners.llm import llm_settings_from_env
+from app.core.planners import LLMEnvironment
 from app.core.tensor import tucker_rank_problem
 
 from ..deps import ServicesDep
@@ -63,7 +63,7 @@ def check_planner_settings(config) -> None:
     if config.planner == "builtin":
         return
     try:
-        resolved = llm_settings_from_env(config.llm)
+        resolved = LLMEnvironment.read().settings(config.llm)
     except ValueError as exc:
         raise DomainError("config.llm", str(exc))
     if not resolved.model:
