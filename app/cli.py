@@ -71,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["tensor_coord", "independent", "round_robin", "joint"], default="tensor_coord")
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--detector", choices=["exact", "residual", "union"], default="exact")
-    p.add_argument("--repair", choices=["cbs", "none"], default="cbs")
+    p.add_argument("--repair", choices=["auto", "cbs", "lacam", "none"], default="auto",
+                   help="how to fix what the loop leaves in conflict (see docs/configuration.md)")
+    p.add_argument("--repair-time-limit", type=float, default=10.0, help="seconds repair may take")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
     p.add_argument("--fallback", choices=["wait", "builtin"], default="wait",
@@ -237,7 +239,8 @@ def _solve_config(args):
     from .core.models import SolveConfig
 
     fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
-                  detector=args.detector, repair=args.repair, seed=args.seed, noise=args.noise,
+                  detector=args.detector, repair=args.repair, repair_time_limit=args.repair_time_limit,
+                  seed=args.seed, noise=args.noise,
                   fallback=args.fallback)
     if args.model:
         fields["llm"] = {"model": args.model}

@@ -74,21 +74,28 @@ def repair(
     given = parse_joint_plan(plans, instance).as_dict()
     before = simulate(instance, given)
     if before.conflict_free:
-        return _outcome(instance, given, given, before.sum_of_costs, "none", started, 0,
+        return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0,
                         "the joint plan is already conflict-free")
     problem = unsolvable_reason(instance)
     if problem:
-        return _outcome(instance, given, given, before.sum_of_costs, "cbs", started, 0, problem, solved=False)
-    search = _ConflictBasedSearch(instance, given)
-    paths = search.run(node_limit, started + time_limit)
+        return repair_outcome(instance, given, given, before.sum_of_costs, "cbs", started, 0, problem, solved=False)
+    paths, expanded = solve_cbs(instance, given, node_limit=node_limit, deadline=started + time_limit)
     if paths is not None:
-        final = _plans_of(instance, paths)
-        return _outcome(instance, given, final, before.sum_of_costs, "cbs", started, search.expanded,
-                        f"CBS found an optimal conflict-free joint plan after {search.expanded} nodes")
-    limit = "node limit" if search.expanded >= node_limit else "time limit"
-    final = _plans_of(instance, prioritized(instance, seed=seed))
-    return _outcome(instance, given, final, before.sum_of_costs, "prioritized", started, search.expanded,
-                    f"CBS hit its {limit} after {search.expanded} nodes; prioritized planning took over")
+        final = plans_of(instance, paths)
+        return repair_outcome(instance, given, final, before.sum_of_costs, "cbs", started, expanded,
+                        f"CBS found an optimal conflict-free joint plan after {expanded} nodes")
+    limit = "node limit" if expanded >= node_limit else "time limit"
+    final = plans_of(instance, prioritized(instance, seed=seed))
+    return repair_outcome(instance, given, final, before.sum_of_costs, "prioritized", started, expanded,
+                    f"CBS hit its {limit} after {expanded} nodes; prioritized planning took over")
+
+
+def solve_cbs(instance: Instance, given: dict[str, list[str]], *, node_limit: int = DEFAULT_NODE_LIMIT,
+              deadline: float) -> tuple[list[PathResult] | None, int]:
+    """CBS alone: the optimal conflict-free paths (None when the node limit or the deadline came first) and
+    the number of nodes expanded. Agents whose given plan is already optimal start from it."""
+    search = _ConflictBasedSearch(instance, given)
+    return search.run(node_limit, deadline), search.expanded
 
 
 def unsolvable_reason(instance: Instance) -> str | None:
@@ -297,11 +304,11 @@ def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:
     return best[1]
 
 
-def _plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]]:
+def plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]]:
     return {agent.id: list(path.actions) for agent, path in zip(instance.agents, paths)}
 
 
-def _outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
+def repair_outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
              method: str, started: float, expanded: int, message: str, solved: bool | None = None) -> RepairOutcome:
     after = simulate(instance, final)
     if solved is None:

@@ -208,7 +208,8 @@ class SolveConfig(AnalysisParams):
     method: Literal["tensor_coord", "independent", "round_robin", "joint"] = "tensor_coord"
     max_iterations: int = Field(default=5, ge=1, le=50)
     detector: Literal["exact", "residual", "union"] = "exact"
-    repair: Literal["cbs", "none"] = "cbs"
+    repair: Literal["auto", "cbs", "lacam", "none"] = "auto"
+    repair_time_limit: float = Field(default=10.0, gt=0.0, le=600.0, description="seconds repair may take")
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
     max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
@@ -302,7 +303,9 @@ class IterationRecord(BaseModel):
 
 
 class RepairReport(BaseModel):
-    method: Literal["cbs", "prioritized", "none"]
+    """What repair did (:mod:`app.core.repair`): ``method`` is the step that produced the final plans."""
+
+    method: Literal["none", "cbs", "local", "neighborhood", "lacam", "prioritized"]
     solved: bool
     changed_agents: list[str]
     sum_of_costs_before: int

@@ -14,7 +14,7 @@ How a solve runs (``config.method``):
   ``joint`` (B3): one ``planner.plan_joint`` request for all agents.
 
 The best joint plan seen is the one with the fewest exact conflicts, ties broken by more agents
-succeeding, then the lower sum of costs, then the earlier iteration. Repair (``repair="cbs"``) runs on it
+succeeding, then the lower sum of costs, then the earlier iteration. Repair (``config.repair``, :mod:`app.core.repair`) runs on it
 only when it still has exact conflicts; a conflict-free plan in which some agent misses its task is left
 as the planner made it (``success`` says so). Baselines get the same repair setting. The iteration
 records always hold the pre-repair numbers; ``repaired`` says whether repair changed the final plans.
@@ -31,12 +31,12 @@ from dataclasses import replace
 from typing import Awaitable, Callable
 
 from .analysis import analyze
-from .cbs import repair
 from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
 from .models import Analysis, IterationRecord, SolveConfig, SolveResult
 from .planners import LLMEnvironment, make_planner
 from .planners.base import AgentProblem, Planner, PlanResult
+from .repair import repair
 from .simulate import simulate, single_agent_instance
 
 
@@ -169,8 +169,8 @@ class _Run:
     async def result(self, records: list[IterationRecord]) -> SolveResult:
         best = min(records, key=lambda r: (_rank(r), r.index))
         final_plans, report, analysis = best.plans, None, best.analysis
-        if self.config.repair == "cbs" and not best.analysis.conflict_free:
-            outcome = await self._off_loop(_repair, self.instance, best.plans, self.config.seed)
+        if self.config.repair != "none" and not best.analysis.conflict_free:
+            outcome = await self._off_loop(_repair, self.instance, best.plans, self.config)
             final_plans, report = outcome.plans, outcome.report
         repaired = report is not None and bool(report.changed_agents)
         if repaired:
@@ -188,8 +188,8 @@ class _Run:
         )
 
 
-def _repair(instance: Instance, plans: dict[str, list[str]], seed: int):
-    return repair(instance, plans, seed=seed)
+def _repair(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):
+    return repair(instance, plans, strategy=config.repair, time_limit=config.repair_time_limit, seed=config.seed)
 
 
 async def _gather_all(awaitables: list[Awaitable]) -> list:

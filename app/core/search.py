@@ -19,6 +19,10 @@ from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
+
 from .domain import Agent, Cell, Grid
 
 UNREACHABLE = 1 << 30
@@ -38,6 +42,7 @@ class GridIndex:
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self._distances: dict[int, list[int]] = {}
         self._heuristics: dict[Task, _Heuristic] = {}
+        self._csr: csr_matrix | None = None
 
     def _neighbors(self, c: int) -> tuple[int, ...]:
         if not self.free[c]:
@@ -83,6 +88,24 @@ class GridIndex:
             self._distances[target] = dist
         return self._distances[target]
 
+    def distance_rows(self, targets: list[int]) -> np.ndarray:
+        """BFS distances of every cell to each target at once, shape (len(targets), ncells), int32
+        (``UNREACHABLE`` when cut off): one C-level pass for hundreds of targets."""
+        rows = np.full((len(targets), self.ncells), UNREACHABLE, dtype=np.int32)
+        if not targets:
+            return rows
+        found = shortest_path(self._adjacency(), unweighted=True, indices=np.asarray(targets, dtype=np.int64))
+        reachable = np.isfinite(found)
+        rows[reachable] = found[reachable].astype(np.int32)
+        return rows
+
+    def _adjacency(self) -> csr_matrix:
+        if self._csr is None:
+            sources = [c for c in range(self.ncells) for _ in self.neighbors[c]]
+            targets = [n for c in range(self.ncells) for n in self.neighbors[c]]
+            self._csr = csr_matrix((np.ones(len(sources)), (sources, targets)), shape=(self.ncells, self.ncells))
+        return self._csr
+
 
 @lru_cache(maxsize=32)
 def grid_index(grid: Grid) -> GridIndex:
@@ -105,8 +128,13 @@ class SpaceTimeRules:
     entries: list[tuple[frozenset[int], int]] = field(default_factory=list)
     blocked_from: dict[int, int] = field(default_factory=dict)
 
+    _times: dict[int, list[int]] = field(default_factory=dict)  # cell -> the times of its vertex rules
+
     def forbid_vertex(self, cell: int, t: int) -> None:
-        self.vertex.add(t * self.ncells + cell)
+        key = t * self.ncells + cell
+        if key not in self.vertex:
+            self.vertex.add(key)
+            self._times.setdefault(cell, []).append(t)
 
     def forbid_edge(self, t: int, a: int, b: int) -> None:
         self.edges.add((t, a, b))
@@ -127,12 +155,26 @@ class SpaceTimeRules:
         final = cells[-1]
         self.blocked_from[final] = min(arrival, self.blocked_from.get(final, arrival))
 
+    def release_path(self, cells: list[int] | tuple[int, ...]) -> None:
+        """Undo :meth:`reserve_path` of the same cells (the paths of a conflict-free joint plan share no
+        rule, so this removes exactly that path's rules)."""
+        arrival = len(cells) - 1
+        while arrival > 0 and cells[arrival - 1] == cells[-1]:
+            arrival -= 1
+        for t in range(arrival):
+            key = t * self.ncells + cells[t]
+            if key in self.vertex:
+                self.vertex.discard(key)
+                self._times[cells[t]].remove(t)
+            self.edges.discard((t, cells[t + 1], cells[t]))
+        if self.blocked_from.get(cells[-1]) == arrival:
+            del self.blocked_from[cells[-1]]
+
     def last_vertex_time(self, cell: int) -> int:
         """The latest t at which the cell is forbidden (``UNREACHABLE`` if it is taken for good, -1 if never)."""
         if cell in self.blocked_from:
             return UNREACHABLE
-        times = [key // self.ncells for key in self.vertex if key % self.ncells == cell]
-        return max(times, default=-1)
+        return max(self._times.get(cell, ()), default=-1)
 
     def static_after(self) -> int | None:
         """A time from which nothing is forbidden any more, or None when some cell is taken for good."""
@@ -211,6 +253,7 @@ def plan_path(
     avoidance: dict[int, int] | None = None,
     cost_bound: int | None = None,
     rng: random.Random | None = None,
+    max_expansions: int | None = None,
 ) -> PathResult | None:
     """The cheapest plan of exactly ``horizon`` actions obeying ``rules``, or None if there is none.
 
@@ -218,6 +261,7 @@ def plan_path(
     one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``cost_bound`` skips every
     state that cannot finish within that cost (pass the known optimum to search only its layer). ``rng``
     breaks the remaining ties at random; without it ties go to the deeper state, then the lower state number.
+    ``max_expansions`` gives up (None) after that many states: for callers that have a cheaper way out.
     """
     h = index.heuristic(task)
     if h.total(task.start, 0) > horizon:
@@ -241,6 +285,8 @@ def plan_path(
             continue
         closed.add(key)
         expanded += 1
+        if max_expansions is not None and expanded > max_expansions:
+            return None
         t = -neg_t
         c = key % ncells
         s = (key // ncells) % nstages

@@ -1,0 +1,238 @@
+"""LaCAM* and the scalable repair: every output checked by the exact simulator."""
+
+import random
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.core.domain import parse_instance
+from app.core.instances import load_shipped_movingai
+from app.core.lacam import LacamProblem, solve_lacam
+from app.core.models import SolveConfig
+from app.core.refine import solve
+from app.core.repair import CBS_MAX_AGENTS, repair
+from app.core.search import SpaceTimeRules, Task, grid_index, plan_path
+from app.core.simulate import simulate
+from test_cbs import conflicting_seeds, independent_plans, joint_optimum, random_tiny_instance
+
+
+def plans_of(instance, actions):
+    return {a.id: row for a, row in zip(instance.agents, actions)}
+
+
+def with_pickups(instance, per_agent, seed):
+    """The instance with ``per_agent`` random pickups (free cells) added to every agent."""
+    rng = random.Random(seed)
+    blocked = instance.grid.blocked
+    free = [(x, y) for x in range(instance.grid.width) for y in range(instance.grid.height) if (x, y) not in blocked]
+    data = instance.to_json()
+    for agent in data["agents"]:
+        agent["pickups"] = [list(rng.choice(free)) for _ in range(per_agent)]
+    longest = max(p for p in (LacamProblem(parse_instance(data)).needed(i) for i in range(len(data["agents"]))))
+    data["horizon"] = max(data["horizon"], 2 * longest + 10)
+    return parse_instance(data)
+
+
+@st.composite
+def small_instances(draw, obstacles=True):
+    width, height = draw(st.integers(2, 6)), draw(st.integers(2, 6))
+    cells = [(x, y) for x in range(width) for y in range(height)]
+    blocked = draw(st.lists(st.sampled_from(cells), max_size=len(cells) // 5, unique=True)) if obstacles else []
+    free = [c for c in cells if c not in blocked]
+    n = draw(st.integers(1, max(1, min(6, len(free) - 2))))
+    starts = draw(st.permutations(free))[:n]
+    goals = draw(st.permutations(free))[:n]
+    agents = []
+    for i in range(n):
+        pickups = draw(st.lists(st.sampled_from(free), max_size=2))
+        agents.append({"id": f"r{i}", "start": list(starts[i]), "goal": list(goals[i]),
+                       "pickups": [list(p) for p in pickups]})
+    return parse_instance({"name": "small", "grid": {"width": width, "height": height, "obstacles": blocked},
+                           "horizon": draw(st.integers(1, 40)), "agents": agents})
+
+
+def check(instance, plans):
+    sim = simulate(instance, plans)
+    assert not sim.invalid_actions
+    assert all(len(row) == instance.horizon for row in plans.values())
+    return sim
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances())
+def test_lacam_output_is_conflict_free_and_complete_when_solved(instance):
+    result = solve_lacam(instance, time_limit=0.5, seed=0)
+    sim = check(instance, plans_of(instance, result.actions))
+    assert sim.conflict_free
+    assert result.sum_of_costs == sim.sum_of_costs
+    assert result.solved == sim.success  # solved: every task done within the horizon
+    if result.steps > instance.horizon:
+        assert not result.fits_horizon and "horizon" in result.message
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances(obstacles=False))
+def test_lacam_solves_open_grids_given_the_steps(instance):
+    """On a grid without obstacles and with room to spare, a solution always exists: LaCAM finds one."""
+    instance = instance.model_copy(update={"horizon": 200})
+    if LacamProblem(instance).unsolvable_reason():
+        return  # shared goals
+    result = solve_lacam(instance, time_limit=10.0, seed=1, anytime=False)
+    assert result.solved, result.message
+    assert check(instance, plans_of(instance, result.actions)).success
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances(), st.sampled_from(["auto", "lacam", "cbs"]))
+def test_repair_of_independent_plans_is_checked_by_the_simulator(instance, strategy):
+    plans = independent_or_waiting_plans(instance)
+    outcome = repair(instance, plans, strategy=strategy, time_limit=0.5)
+    sim = check(instance, outcome.plans)
+    report = outcome.report
+    assert report.solved == (sim.conflict_free if simulate(instance, plans).conflict_free else sim.success)
+    assert report.sum_of_costs_after == sim.sum_of_costs
+    assert report.changed_agents == [aid for aid in instance.agent_ids if outcome.plans[aid] != plans[aid]]
+    if report.solved:
+        assert sim.conflict_free
+
+
+def independent_or_waiting_plans(instance):
+    index = grid_index(instance.grid)
+    out = {}
+    for agent in instance.agents:
+        path = plan_path(index, Task.of(index, agent), instance.horizon)
+        out[agent.id] = path.actions if path else ["wait"] * instance.horizon
+    return out
+
+
+@pytest.mark.parametrize("seed", conflicting_seeds(12))
+@pytest.mark.parametrize("strategy", ["auto", "lacam"])
+def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
+    """auto proves the optimum with CBS on tiny instances; LaCAM* plus polishing reaches it too, given time."""
+    instance = random_tiny_instance(seed)
+    optimum = joint_optimum(instance)
+    outcome = repair(instance, independent_plans(instance), strategy=strategy, time_limit=5.0)
+    sim = simulate(instance, outcome.plans)
+    if optimum is None:
+        assert not sim.success
+        return
+    assert sim.success, outcome.report.message
+    if strategy == "auto":
+        assert outcome.report.method == "cbs" and len(instance.agents) <= CBS_MAX_AGENTS
+        assert sim.sum_of_costs == optimum
+    else:
+        assert outcome.report.method == "lacam"
+        assert sim.sum_of_costs >= optimum
+
+
+def test_lacam_anytime_refinement_never_worsens_the_first_solution():
+    instance = load_shipped_movingai("room-32-32-4", 40)
+    first = solve_lacam(instance, time_limit=5.0, anytime=False)
+    refined = solve_lacam(instance, time_limit=1.0, anytime=True)
+    assert first.solved and refined.solved
+    assert refined.first_solution_seconds is not None
+    problem = LacamProblem(instance)
+    assert _sum_of_loss(problem, refined.cells) <= _sum_of_loss(problem, first.cells)
+
+
+def _sum_of_loss(problem, cells):
+    """LaCAM*'s own cost: every step of an agent not resting on its goal."""
+    goals = np.asarray(problem.goals)[:, None]
+    resting = (cells[:, :-1] == goals) & (cells[:, 1:] == goals)
+    return int((~resting).sum())
+
+
+def test_lacam_is_deterministic_per_seed():
+    instance = load_shipped_movingai("maze-32-32-2", 30)
+    a = solve_lacam(instance, time_limit=5.0, seed=3, anytime=False)
+    b = solve_lacam(instance, time_limit=5.0, seed=3, anytime=False)
+    assert a.actions == b.actions
+
+
+@pytest.mark.parametrize("map_name, agents", [("random-32-32-20", 100), ("warehouse-10-20-10-2-1", 60),
+                                              ("maze-32-32-2", 40), ("room-32-32-4", 80)])
+@pytest.mark.parametrize("pickups", [0, 2])
+def test_repair_on_movingai_with_and_without_pickups(map_name, agents, pickups):
+    instance = load_shipped_movingai(map_name, agents)
+    if pickups:
+        instance = with_pickups(instance, pickups, seed=agents)
+    plans = independent_plans(instance)
+    outcome = repair(instance, plans, time_limit=20.0)
+    sim = check(instance, outcome.plans)
+    assert sim.conflict_free and sim.success, outcome.report.message
+    assert outcome.report.solved
+    assert outcome.report.method in ("local", "neighborhood", "lacam")
+    assert sim.sum_of_costs >= LacamProblem(instance).lower_bound()
+
+
+def test_local_repair_changes_only_the_agents_in_conflict():
+    instance = load_shipped_movingai("random-32-32-20", 40)
+    plans = independent_plans(instance)
+    before = simulate(instance, plans)
+    in_conflict = {a for c in before.conflicts for a in c.agents}
+    outcome = repair(instance, plans, time_limit=20.0)
+    assert outcome.report.method == "local", outcome.report.message
+    assert set(outcome.report.changed_agents) <= in_conflict
+    assert simulate(instance, outcome.plans).success
+
+
+def test_the_neighbourhood_step_frees_an_agent_the_local_step_left_stuck():
+    """On random-32-32-20 with 60 agents one agent finds no path around the others in the local step (its
+    goal is a dead end behind another agent's goal); replanning the agents in its way after it frees it."""
+    instance = load_shipped_movingai("random-32-32-20", 60)
+    outcome = repair(instance, independent_plans(instance), time_limit=20.0)
+    report = outcome.report
+    assert report.method == "neighborhood", report.message
+    assert "local: 51 of 52 agents replanned, 1 found no path" in report.message
+    assert len(report.changed_agents) <= 52
+    assert simulate(instance, outcome.plans).success
+
+
+def test_a_solution_longer_than_the_horizon_is_cut_conflict_free_and_said():
+    corridor = parse_instance({
+        "name": "corridor", "horizon": 6,
+        "grid": {"width": 7, "height": 2, "obstacles": [[x, 1] for x in (0, 1, 2, 4, 5, 6)]},
+        "agents": [{"id": "a", "start": [0, 0], "goal": [6, 0]}, {"id": "b", "start": [6, 0], "goal": [0, 0]}],
+    })
+    result = solve_lacam(corridor, time_limit=5.0)
+    assert result.steps > corridor.horizon and not result.fits_horizon and not result.solved
+    assert "more than the horizon" in result.message
+    sim = check(corridor, plans_of(corridor, result.actions))
+    assert sim.conflict_free and not sim.success
+    outcome = repair(corridor, independent_plans(corridor), time_limit=5.0)
+    assert not outcome.report.solved and "horizon" in outcome.report.message
+    assert simulate(corridor, outcome.plans).conflict_free
+
+
+def test_repair_none_and_unsolvable_instances_are_reported():
+    instance = load_shipped_movingai("empty-8-8", 6)
+    plans = {aid: ["wait"] * instance.horizon for aid in instance.agent_ids}
+    assert repair(instance, plans, strategy="none").report.method == "none"
+    shared = parse_instance({"name": "shared", "horizon": 6, "grid": {"width": 3, "height": 1},
+                             "agents": [{"id": "a", "start": [0, 0], "goal": [1, 0]},
+                                        {"id": "b", "start": [2, 0], "goal": [1, 0]}]})
+    report = repair(shared, independent_plans(shared)).report
+    assert not report.solved and "share the goal" in report.message
+    with pytest.raises(ValueError, match="strategy"):
+        repair(instance, plans, strategy="magic")
+
+
+def test_released_paths_leave_the_rules_as_before():
+    index = grid_index(load_shipped_movingai("empty-8-8", 2).grid)
+    rules = SpaceTimeRules(index.ncells)
+    rules.reserve_path([0, 1, 2, 2])
+    snapshot = (set(rules.vertex), set(rules.edges), dict(rules.blocked_from), rules.last_vertex_time(1))
+    rules.reserve_path([9, 10, 11, 12, 12])
+    rules.release_path([9, 10, 11, 12, 12])
+    assert (set(rules.vertex), set(rules.edges), dict(rules.blocked_from), rules.last_vertex_time(1)) == snapshot
+
+
+async def test_a_200_agent_solve_is_conflict_free_and_complete():
+    instance = load_shipped_movingai("random-32-32-20", 200)
+    result = await solve(instance, SolveConfig(max_iterations=1, repair_time_limit=20.0))
+    sim = simulate(instance, result.final_plans)
+    assert sim.conflict_free and sim.success
+    assert result.conflict_free and result.success and result.repaired
+    assert result.repair.method in ("local", "neighborhood", "lacam")
