@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
     up.set_defaults(handler=cmd_db_upgrade)
 
-    p = sub.add_parser("bench", help="reproduce the paper's experiments")
+    p = sub.add_parser("bench", help="reproduce the paper's experiments, or measure at MovingAI scale")
     bench_sub = p.add_subparsers(dest="bench_command")
     paper = bench_sub.add_parser("paper", help="Table 1, Figure 4 and the detector study, written under docs/results")
     paper.add_argument("--planner", choices=["builtin", "openai", "azure"], default="builtin")
@@ -100,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--noise", type=float, default=None, help="built-in planner noise (default: documented)")
     paper.add_argument("--out", default="docs/results", help="output folder")
     paper.set_defaults(handler=cmd_bench_paper)
+    movingai = bench_sub.add_parser(
+        "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM")
+    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
+    movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
+    movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 20)")
+    movingai.add_argument("--out", default="docs/results", help="output folder")
+    movingai.set_defaults(handler=cmd_bench_movingai)
     return parser
 
 
@@ -318,6 +325,30 @@ def cmd_db_upgrade(args) -> int:
 
     upgrade_database(args.url)
     print("database is up to date")
+    return 0
+
+
+def cmd_bench_movingai(args) -> int:
+    from .core.domain import DomainError
+    from .core.instances import MOVINGAI_MAPS
+    from .experiments import MOVINGAI_TIME_LIMIT, PYMAPF_INSTALL, run_movingai_bench
+
+    try:
+        import pymapf  # noqa: F401
+    except ImportError:
+        print(f"error: the baseline needs pymapf: {PYMAPF_INSTALL}", file=sys.stderr)
+        return 2
+    unknown = [m for m in args.maps or () if m not in MOVINGAI_MAPS]
+    if unknown:
+        print(f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr)
+        return 2
+    try:
+        run_movingai_bench(maps=tuple(args.maps) if args.maps else None,
+                           counts=tuple(args.agents) if args.agents else None,
+                           time_limit=args.time_limit or MOVINGAI_TIME_LIMIT, out_dir=Path(args.out))
+    except DomainError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

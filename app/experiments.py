@@ -282,3 +282,267 @@ def _write_png(fig, path: Path) -> None:
         fig.write_image(path, width=1100, height=450, scale=1)
     except Exception as exc:  # kaleido missing or no browser: the HTML is enough
         print(f"no PNG written ({type(exc).__name__}: {exc})".splitlines()[0])
+
+
+# ---------------------------------------------------------------- MovingAI at scale
+
+MOVINGAI_MODES = ("loop", "loop_repair", "repair", "pymapf_lacam")
+MOVINGAI_MODE_LABELS = {"loop": "loop only", "loop_repair": "loop + repair", "repair": "repair alone",
+                        "pymapf_lacam": "pymapf LaCAM (baseline)"}
+MOVINGAI_MODE_COLORS = {"loop": "#1f77b4", "loop_repair": "#d62728", "repair": "#ff7f0e", "pymapf_lacam": "#7f7f7f"}
+# Agent counts per map: empty-8-8 has 64 cells and 32 scenario rows.
+MOVINGAI_COUNTS = {"empty-8-8": (8, 16, 32)}
+MOVINGAI_DEFAULT_COUNTS = (10, 50, 100, 200, 400)
+MOVINGAI_TIME_LIMIT = 20.0
+PYMAPF_INSTALL = "pip install 'tensor-coord[bench]'  (or: pip install pymapf)"
+
+
+def independent_plans(instance) -> dict[str, list[str]]:
+    """Each agent's shortest plan alone (what the loop's first iteration gives without constraints); an agent
+    that cannot finish alone waits."""
+    from .core.search import Task, grid_index, plan_path
+
+    index = grid_index(instance.grid)
+    out = {}
+    for agent in instance.agents:
+        path = plan_path(index, Task.of(index, agent), instance.horizon)
+        out[agent.id] = path.actions if path else ["wait"] * instance.horizon
+    return out
+
+
+def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
+    """``pymapf``'s LaCAM on the same instance (no pickups: pymapf has none), its paths checked by our
+    simulator. ``solved``: a conflict-free joint plan that brings every agent to its goal within the horizon."""
+    try:
+        import pymapf
+    except ImportError as exc:
+        raise RuntimeError(f"the baseline needs pymapf: {PYMAPF_INSTALL}") from exc
+    from .core.simulate import simulate
+
+    if any(a.pickups for a in instance.agents):
+        raise ValueError("pymapf has no pickups: the baseline runs on instances without them")
+    grid = instance.grid
+    blocked = grid.blocked
+    rows = [[1 if (x, y) in blocked else 0 for x in range(grid.width)] for y in range(grid.height)]
+    problem = pymapf.MAPFProblem(pymapf.GridMap(rows), [
+        pymapf.Agent(a.id, (a.start[1], a.start[0]), (a.goal[1], a.goal[0])) for a in instance.agents])
+    started = time.perf_counter()
+    solution = pymapf.LaCAM(time_limit=time_limit).solve(problem)
+    seconds = time.perf_counter() - started
+    if solution is None:
+        return {"seconds": seconds, "solved": False, "sum_of_costs": None, "steps": None}
+    steps = max(len(p) - 1 for p in solution.paths.values())
+    plans = {aid: _moves((r0, c0), path) for aid, path in solution.paths.items() for r0, c0 in [path[0]]}
+    fits = steps <= instance.horizon
+    if fits:
+        sim = simulate(instance, plans)
+        solved, cost = sim.success, sim.sum_of_costs
+    else:
+        solved, cost = False, None
+    return {"seconds": seconds, "solved": solved and seconds <= time_limit, "sum_of_costs": cost,
+            "steps": steps, "fits_horizon": fits}
+
+
+def _moves(start, path) -> list[str]:
+    names = {(1, 0): "move-N", (-1, 0): "move-S", (0, 1): "move-E", (0, -1): "move-W", (0, 0): "wait"}
+    return [names[(b[0] - a[0], b[1] - a[1])] for a, b in zip(path, path[1:])]
+
+
+def _loop_in_child(instance_json: dict, time_limit: float) -> dict[str, Any]:
+    """The loop alone (``repair: none``, built-in planner, noise 0) in a child process stopped at the time limit."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    receiver, sender = context.Pipe(duplex=False)
+    child = context.Process(target=_loop_child_main, args=(instance_json, sender), daemon=True)
+    started = time.perf_counter()
+    child.start()
+    sender.close()
+    answer = None
+    if receiver.poll(time_limit):
+        try:
+            answer = receiver.recv()
+        except EOFError:
+            answer = None
+    seconds = time.perf_counter() - started
+    if child.is_alive():
+        child.terminate()
+    child.join()
+    if answer is None:
+        return {"seconds": seconds, "finished": False}
+    return {"seconds": seconds, "finished": True, **answer}
+
+
+def _loop_child_main(instance_json: dict, sender) -> None:
+    from .core.domain import parse_instance
+
+    instance = parse_instance(instance_json)
+    result = asyncio.run(solve(instance, SolveConfig(repair="none")))
+    sender.send({"plans": result.final_plans, "iterations": len(result.iterations), "converged": result.converged})
+    sender.close()
+
+
+def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int, ...] | None = None,
+                       time_limit: float = MOVINGAI_TIME_LIMIT, out_dir: Path = Path("docs/results"),
+                       log=print) -> dict[str, Any]:
+    """The shipped MovingAI maps x agent counts x {loop only, loop + repair, repair alone} and pymapf's LaCAM on
+    the same instances, each with ``time_limit`` seconds; writes ``movingai.md``, ``movingai.html`` (and a PNG)
+    and ``movingai.json`` under ``out_dir``.
+
+    Loop + repair repairs the loop-only run's final plans (exactly what a solve with repair does after its
+    loop) with the time the loop left. Once a mode fails at some count on a map, the larger counts of that
+    map are recorded as failures for it without running them (they only get harder).
+    """
+    from .core.instances import MOVINGAI_MAPS, load_shipped_movingai
+    from .core.lacam import LacamProblem
+    from .core.repair import repair
+    from .core.simulate import simulate
+
+    maps = maps or MOVINGAI_MAPS
+    runs: list[dict[str, Any]] = []
+    started = time.perf_counter()
+    for map_name in maps:
+        failed: set[str] = set()
+        for k in counts or MOVINGAI_COUNTS.get(map_name, MOVINGAI_DEFAULT_COUNTS):
+            instance = load_shipped_movingai(map_name, k)
+            lower = LacamProblem(instance).lower_bound()
+            row = {"map": map_name, "agents": k, "horizon": instance.horizon, "lower_bound": lower}
+
+            def record(mode: str, solved: bool, seconds: float | None, cost: int | None, **extra) -> None:
+                runs.append({**row, "mode": mode, "solved": bool(solved), "seconds": seconds,
+                             "sum_of_costs": cost, "soc_over_lb": round(cost / lower, 4) if solved and cost else None,
+                             **extra})
+                if not solved:
+                    failed.add(mode)
+
+            def skipped(mode: str) -> bool:
+                if mode in failed:
+                    record(mode, False, None, None, note="not run: failed at a smaller count")
+                    return True
+                return False
+
+            if {"loop", "loop_repair"} <= failed:
+                skipped("loop")
+                skipped("loop_repair")
+            else:  # the loop runs while one of its two modes still succeeds
+                loop = _loop_in_child(instance.to_json(), time_limit)
+                if not loop["finished"]:
+                    record("loop", False, loop["seconds"], None, note="time limit")
+                    record("loop_repair", False, loop["seconds"], None, note="time limit in the loop")
+                else:
+                    sim = simulate(instance, loop["plans"])
+                    record("loop", sim.success, loop["seconds"], sim.sum_of_costs, iterations=loop["iterations"])
+                    left = time_limit - loop["seconds"]
+                    if sim.success:
+                        record("loop_repair", True, loop["seconds"], sim.sum_of_costs, repair="none")
+                    elif left <= 0:
+                        record("loop_repair", False, loop["seconds"], None, note="time limit in the loop")
+                    else:
+                        t0 = time.perf_counter()
+                        outcome = repair(instance, loop["plans"], time_limit=left)
+                        seconds = loop["seconds"] + time.perf_counter() - t0
+                        fixed = simulate(instance, outcome.plans)
+                        record("loop_repair", fixed.success and seconds <= time_limit, round(seconds, 3),
+                               fixed.sum_of_costs, repair=outcome.report.method,
+                               changed=len(outcome.report.changed_agents))
+            if not skipped("repair"):
+                t0 = time.perf_counter()
+                plans = independent_plans(instance)
+                outcome = repair(instance, plans, time_limit=time_limit)
+                seconds = time.perf_counter() - t0
+                fixed = simulate(instance, outcome.plans)
+                record("repair", fixed.success and seconds <= time_limit, round(seconds, 3), fixed.sum_of_costs,
+                       repair=outcome.report.method, changed=len(outcome.report.changed_agents))
+            if not skipped("pymapf_lacam"):
+                base = pymapf_lacam(instance, time_limit)
+                record("pymapf_lacam", base["solved"], round(base["seconds"], 3), base["sum_of_costs"],
+                       steps=base["steps"])
+            log(f"{map_name} k={k}: " + ", ".join(
+                f"{r['mode']} {'ok' if r['solved'] else 'FAIL'}"
+                + (f" {r['seconds']:.1f}s" if r['seconds'] is not None else "")
+                for r in runs if r["map"] == map_name and r["agents"] == k))
+    report = {"time_limit": time_limit, "maps": list(maps), "runs": runs,
+              "seconds": round(time.perf_counter() - started, 1), "platform": _platform()}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "movingai.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out_dir / "movingai.md").write_text(_movingai_markdown(report))
+    _write_movingai_figure(report, out_dir / "movingai.html")
+    return report
+
+
+def _platform() -> dict[str, Any]:
+    import os
+    import platform
+
+    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count()}
+
+
+def _summary_by_count(report: dict, mode: str) -> list[dict[str, Any]]:
+    counts = sorted({r["agents"] for r in report["runs"]})
+    out = []
+    for k in counts:
+        rows = [r for r in report["runs"] if r["mode"] == mode and r["agents"] == k]
+        if not rows:
+            continue
+        solved = [r for r in rows if r["solved"]]
+        out.append({"agents": k, "instances": len(rows), "success_rate": len(solved) / len(rows),
+                    "seconds": _mean([r["seconds"] for r in solved]) if solved else None,
+                    "soc_over_lb": _mean([r["soc_over_lb"] for r in solved]) if solved else None})
+    return out
+
+
+def _movingai_markdown(report: dict) -> str:
+    limit = report["time_limit"]
+    lines = [
+        "# MovingAI at scale: the loop, the repair and pymapf's LaCAM",
+        "",
+        f"Written by `tensor-coord bench movingai` ({report['seconds']} s on {report['platform']['cpus']} CPUs). "
+        f"Maps: {', '.join(report['maps'])}; scenario `random-1`, the first k agents, derived horizon; "
+        f"{limit:g} s per instance and mode. Built-in planner at noise 0, default settings otherwise. "
+        "Solved: conflict-free with every agent at its goal within the horizon (checked by the simulator) and "
+        "within the time limit. Loop + repair repairs the loop's plans with the time the loop left; repair "
+        "alone starts from the agents' independent shortest plans (the time includes planning those). "
+        "Once a mode fails on a map, its larger counts there are counted as failures without running. "
+        "SOC / LB: sum of costs over the sum of the agents' shortest path lengths, on solved instances.",
+        "",
+        "## Over the maps",
+        "",
+        "| mode | agents | instances | solved | mean time (s) | mean SOC / LB |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for mode in MOVINGAI_MODES:
+        for row in _summary_by_count(report, mode):
+            lines.append(f"| {MOVINGAI_MODE_LABELS[mode]} | {row['agents']} | {row['instances']} | "
+                         f"{_fmt(row['success_rate'], percent=True)} | {_fmt(row['seconds'])} | "
+                         f"{_fmt(row['soc_over_lb'], 3)} |")
+    lines += ["", "## Every instance", "",
+              "| map | agents | mode | solved | time (s) | SOC / LB | repair step | note |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in report["runs"]:
+        lines.append(f"| {r['map']} | {r['agents']} | {MOVINGAI_MODE_LABELS[r['mode']]} | "
+                     f"{'yes' if r['solved'] else 'no'} | {_fmt(r['seconds'])} | {_fmt(r['soc_over_lb'], 3)} | "
+                     f"{r.get('repair', '')} | {r.get('note', '')} |")
+    lines += ["", "![success rate, time and SOC over LB against the number of agents](movingai.png)", ""]
+    return "\n".join(lines)
+
+
+def _write_movingai_figure(report: dict, path: Path) -> None:
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    fig = make_subplots(rows=1, cols=3, subplot_titles=("Solved (share of the maps)", "Mean time of the solved (s)",
+                                                        "Mean sum of costs / lower bound"))
+    for mode in MOVINGAI_MODES:
+        rows = _summary_by_count(report, mode)
+        x = [r["agents"] for r in rows]
+        style = dict(name=MOVINGAI_MODE_LABELS[mode], legendgroup=mode, mode="lines+markers",
+                     line=dict(color=MOVINGAI_MODE_COLORS[mode]))
+        fig.add_trace(go.Scatter(x=x, y=[r["success_rate"] for r in rows], **style), row=1, col=1)
+        fig.add_trace(go.Scatter(x=x, y=[r["seconds"] for r in rows], showlegend=False, **style), row=1, col=2)
+        fig.add_trace(go.Scatter(x=x, y=[r["soc_over_lb"] for r in rows], showlegend=False, **style), row=1, col=3)
+    fig.update_yaxes(tickformat=".0%", range=[0, 1.05], row=1, col=1)
+    fig.update_yaxes(type="log", row=1, col=2)
+    fig.update_xaxes(title_text="agents")
+    fig.update_layout(title=f"MovingAI maps, {report['time_limit']:g} s per instance", template="plotly_white")
+    fig.write_html(path, include_plotlyjs="cdn", full_html=True)
+    _write_png(fig, path.with_suffix(".png"))

@@ -1,0 +1,215 @@
+"""Hundreds of agents: the repair (and the whole solve) against pymapf's LaCAM on the same instances.
+
+Goals (issue 9), all measured in this one run:
+
+- random-32-32-20, 200 agents: the whole solve (loop + analysis + repair, defaults) in at most 10 s and
+  conflict-free; the repair alone at least as fast as pymapf's LaCAM, with a sum of costs at most 1.3x the
+  lower bound (the sum of the agents' shortest path lengths);
+- random-32-32-20, 400 agents: the repair at least 8x faster than pymapf's LaCAM, sum of costs at most 1.5x;
+- warehouse-10-20-10-2-1, 400 agents: solved within 30 s;
+- peak memory of a 400-agent solve at most 1 GB (measured in a child process: its peak resident set).
+
+"Repair alone" is :func:`app.core.repair.repair` (default ``auto``) given each agent's independent shortest
+plan, the loop's first plans without constraints; their planning time is printed beside it. pymapf's LaCAM
+(pure Python, non-anytime) gets the same instance and the same time limit. Writes
+``docs/results/bench_scale.json`` and ``docs/results/bench_scale.md``.
+
+pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip install pymapf)
+
+    python bench/scale.py [--time-limit 60] [--skip-solve]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from app.core.instances import load_shipped_movingai  # noqa: E402
+from app.core.lacam import LacamProblem  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
+from app.core.refine import solve  # noqa: E402
+from app.core.repair import repair  # noqa: E402
+from app.core.simulate import simulate  # noqa: E402
+from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # noqa: E402
+
+
+def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:
+    instance = load_shipped_movingai(map_name, agents)
+    lower = LacamProblem(instance).lower_bound()
+    started = time.perf_counter()
+    plans = independent_plans(instance)
+    planned = time.perf_counter()
+    outcome = repair(instance, plans, time_limit=time_limit)
+    repaired = time.perf_counter()
+    sim = simulate(instance, outcome.plans)
+    return {"map": map_name, "agents": agents, "horizon": instance.horizon, "lower_bound": lower,
+            "independent_plans_seconds": round(planned - started, 3), "repair_seconds": round(repaired - planned, 3),
+            "method": outcome.report.method, "changed_agents": len(outcome.report.changed_agents),
+            "conflict_free": sim.conflict_free, "success": sim.success, "sum_of_costs": sim.sum_of_costs,
+            "soc_over_lb": round(sim.sum_of_costs / lower, 4), "message": outcome.report.message}
+
+
+def baseline(map_name: str, agents: int, time_limit: float) -> dict:
+    instance = load_shipped_movingai(map_name, agents)
+    lower = LacamProblem(instance).lower_bound()
+    run = pymapf_lacam(instance, time_limit)
+    cost = run["sum_of_costs"]
+    return {**run, "seconds": round(run["seconds"], 3),
+            "soc_over_lb": round(cost / lower, 4) if cost is not None else None}
+
+
+def whole_solve(map_name: str, agents: int) -> dict:
+    """A default solve (built-in planner, loop, analysis, repair auto) in this process."""
+    instance = load_shipped_movingai(map_name, agents)
+    started = time.perf_counter()
+    result = asyncio.run(solve(instance, SolveConfig()))
+    seconds = time.perf_counter() - started
+    sim = simulate(instance, result.final_plans)
+    timings = [r.timings for r in result.iterations]
+    return {"map": map_name, "agents": agents, "seconds": round(seconds, 3), "conflict_free": sim.conflict_free,
+            "success": sim.success, "iterations": len(result.iterations), "converged": result.converged,
+            "repair": result.repair.method if result.repair else None,
+            "repair_seconds": round(result.repair.seconds, 3) if result.repair else 0.0,
+            "plan_seconds": round(sum(t.get("plan", 0.0) for t in timings), 3),
+            "analyze_seconds": round(sum(t.get("analyze", 0.0) for t in timings), 3),
+            "soc_over_lb": round(sim.sum_of_costs / LacamProblem(instance).lower_bound(), 4)}
+
+
+def solve_in_child(map_name: str, agents: int, timeout: float) -> dict:
+    """The whole solve in a child process: its wall time and peak resident memory (ru_maxrss)."""
+    code = ("import json, resource, sys; sys.path.insert(0, sys.argv[1]); from bench.scale import whole_solve; "
+            "out = whole_solve(sys.argv[2], int(sys.argv[3])); "
+            "out['peak_rss_mb'] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1); "
+            "print(json.dumps(out))")
+    try:
+        done = subprocess.run([sys.executable, "-c", code, str(ROOT), map_name, str(agents)], capture_output=True,
+                              text=True, timeout=timeout, cwd=ROOT)
+    except subprocess.TimeoutExpired:
+        return {"map": map_name, "agents": agents, "finished": False, "seconds": timeout,
+                "note": f"no answer within {timeout:g} s"}
+    if done.returncode != 0:
+        return {"map": map_name, "agents": agents, "finished": False, "note": done.stderr.strip()[-300:]}
+    return {"finished": True, **json.loads(done.stdout.strip().splitlines()[-1])}
+
+
+def goal(name: str, met: bool, measured: str) -> dict:
+    print(f"[{'met' if met else 'MISSED'}] {name}: {measured}")
+    return {"goal": name, "met": met, "measured": measured}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--time-limit", type=float, default=60.0, help="seconds per run, ours and pymapf's")
+    parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
+    parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
+    args = parser.parse_args()
+    try:
+        import pymapf  # noqa: F401
+    except ImportError:
+        print(f"pymapf is needed for the baseline: {PYMAPF_INSTALL}", file=sys.stderr)
+        return 2
+    limit = args.time_limit
+    cases = [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]
+    ours, theirs = {}, {}
+    for map_name, k in cases:
+        ours[(map_name, k)] = repair_alone(map_name, k, limit)
+        theirs[(map_name, k)] = baseline(map_name, k, limit)
+        o, b = ours[(map_name, k)], theirs[(map_name, k)]
+        print(f"{map_name} k={k}: repair {o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s "
+              f"independent plans) SOC/LB {o['soc_over_lb']} success {o['success']} | pymapf LaCAM {b['seconds']} s "
+              f"solved {b['solved']} SOC/LB {b['soc_over_lb']} | speed ratio x{b['seconds'] / o['repair_seconds']:.2f}")
+    solves = {}
+    if not args.skip_solve:
+        for map_name, k in [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]:
+            solves[(map_name, k)] = solve_in_child(map_name, k, args.solve_timeout)
+            print(f"whole solve {map_name} k={k}: {solves[(map_name, k)]}")
+
+    goals = []
+    r200, b200 = ours[("random-32-32-20", 200)], theirs[("random-32-32-20", 200)]
+    ratio200 = b200["seconds"] / r200["repair_seconds"]
+    goals.append(goal("random-32-32-20 200: repair at least as fast as pymapf LaCAM", ratio200 >= 1.0,
+                      f"x{ratio200:.2f} ({r200['repair_seconds']} s vs {b200['seconds']} s)"))
+    goals.append(goal("random-32-32-20 200: repair SOC <= 1.3 x LB", r200["success"] and r200["soc_over_lb"] <= 1.3,
+                      f"{r200['soc_over_lb']}x (pymapf {b200['soc_over_lb']}x), success {r200['success']}"))
+    r400, b400 = ours[("random-32-32-20", 400)], theirs[("random-32-32-20", 400)]
+    ratio400 = b400["seconds"] / r400["repair_seconds"]
+    goals.append(goal("random-32-32-20 400: repair >= 8x faster than pymapf LaCAM", ratio400 >= 8.0,
+                      f"x{ratio400:.2f} ({r400['repair_seconds']} s vs {b400['seconds']} s, pymapf solved "
+                      f"{b400['solved']})"))
+    goals.append(goal("random-32-32-20 400: repair SOC <= 1.5 x LB", r400["success"] and r400["soc_over_lb"] <= 1.5,
+                      f"{r400['soc_over_lb']}x (pymapf {b400['soc_over_lb']}x), success {r400['success']}"))
+    w400, bw = ours[("warehouse-10-20-10-2-1", 400)], theirs[("warehouse-10-20-10-2-1", 400)]
+    wall = w400["repair_seconds"] + w400["independent_plans_seconds"]
+    goals.append(goal("warehouse-10-20-10-2-1 400: solved within 30 s", w400["success"] and wall <= 30,
+                      f"repair alone {wall:.2f} s incl. independent plans, success {w400['success']}, "
+                      f"SOC/LB {w400['soc_over_lb']} (pymapf: {bw['seconds']} s, solved {bw['solved']})"))
+    if solves:
+        s200 = solves[("random-32-32-20", 200)]
+        goals.append(goal("random-32-32-20 200: whole solve <= 10 s, conflict-free",
+                          s200.get("finished", False) and s200["seconds"] <= 10 and s200["conflict_free"],
+                          f"{s200.get('seconds')} s, conflict-free {s200.get('conflict_free')}, analysis "
+                          f"{s200.get('analyze_seconds')} s, repair {s200.get('repair_seconds')} s"))
+        peak = max((s.get("peak_rss_mb") or 0) for (m, k), s in solves.items() if k == 400)
+        finished = all(s.get("finished") for (m, k), s in solves.items() if k == 400)
+        goals.append(goal("400-agent solve peak memory <= 1 GB", finished and peak <= 1024,
+                          f"{peak} MB peak resident (finished: {finished})"))
+        sw = solves[("warehouse-10-20-10-2-1", 400)]
+        goals.append(goal("warehouse-10-20-10-2-1 400: whole solve within 30 s",
+                          sw.get("finished", False) and sw["seconds"] <= 30 and sw["success"],
+                          f"{sw.get('seconds')} s, success {sw.get('success')}"))
+
+    result = {
+        "time_limit": limit,
+        "repair": list(ours.values()),
+        "pymapf_lacam": [{"map": m, "agents": k, **v} for (m, k), v in theirs.items()],
+        "whole_solve": list(solves.values()),
+        "goals": goals,
+        "peak_rss_mb_this_process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    out.with_suffix(".md").write_text(markdown(result))
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+def markdown(result: dict) -> str:
+    lines = ["# Hundreds of agents: repair against pymapf's LaCAM", "",
+             "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
+             "starts from the agents' independent shortest plans (their planning time is listed apart); pymapf's "
+             f"LaCAM gets the same instances and the same {result['time_limit']:g} s limit. SOC / LB: sum of costs "
+             "over the sum of the agents' shortest path lengths.", "",
+             "| goal | met | measured |", "| --- | --- | --- |"]
+    lines += [f"| {g['goal']} | {'yes' if g['met'] else 'no'} | {g['measured']} |" for g in result["goals"]]
+    lines += ["", "| map | agents | repair (s) | step | independent plans (s) | SOC / LB | solved | pymapf (s) | "
+              "pymapf solved | pymapf SOC / LB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for o, b in zip(result["repair"], result["pymapf_lacam"]):
+        lines.append(f"| {o['map']} | {o['agents']} | {o['repair_seconds']} | {o['method']} | "
+                     f"{o['independent_plans_seconds']} | {o['soc_over_lb']} | {o['success']} | {b['seconds']} | "
+                     f"{b['solved']} | {b['soc_over_lb']} |")
+    if result["whole_solve"]:
+        lines += ["", "Whole solves (default settings, a child process each):", "",
+                  "| map | agents | finished | wall (s) | planning (s) | analysis (s) | repair (s) | step | "
+                  "conflict-free | success | peak memory (MB) |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for s in result["whole_solve"]:
+            lines.append(f"| {s['map']} | {s['agents']} | {s['finished']} | {s.get('seconds')} | "
+                         f"{s.get('plan_seconds')} | {s.get('analyze_seconds')} | {s.get('repair_seconds')} | "
+                         f"{s.get('repair')} | {s.get('conflict_free')} | {s.get('success')} | "
+                         f"{s.get('peak_rss_mb')} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
