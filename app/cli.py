@@ -181,6 +181,8 @@ def format_analysis(data: dict) -> str:
         f"T={data['horizon']} (relative error {data['relative_error']:.4f} <= epsilon {data['params']['epsilon']})",
         f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts'])}",
     ]
+    if not data.get("cp_rank_exact", True):
+        lines.insert(1, f"R* {data['cp_rank']} is an upper bound: {data['cp_rank_message']}")
     if data.get("padded"):
         lines.append("padded with wait: " + ", ".join(f"{k} +{v}" for k, v in data["padded"].items()))
     if data.get("conflicts") is None:
@@ -276,7 +278,9 @@ def cmd_solve(args) -> int:
     def progress(record) -> None:
         print(f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
               f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
-              f"CC {record.analysis.cc:.2f}", file=sys.stderr, flush=True)
+              f"CC {record.analysis.cc:.2f}"
+              f"{'' if record.analysis.cp_rank_exact else ' (R* an upper bound: budget used up)'}",
+              file=sys.stderr, flush=True)
 
     print(f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
           f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)

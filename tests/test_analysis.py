@@ -2,9 +2,13 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from app.core.analysis import Analysis, analyze, detector_metrics, roc_auc
-from app.core.domain import parse_instance, parse_joint_plan
+from app.cli import format_analysis
+from app.core.analysis import (Analysis, SearchBudget, analyze, detector_metrics, pooled_pair_auc, roc_auc,
+                               warm_start_from)
+from app.core.domain import MAX_AGENTS, parse_instance, parse_joint_plan
 
 INSTANCE = {
     "name": "crossing",
@@ -23,7 +27,7 @@ PLANS = {
 }
 
 FIRST_KEYS = ["cc", "cp_rank", "relative_error", "rank_curve"]
-ALWAYS = FIRST_KEYS + ["n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "residual_conflicts",
+ALWAYS = FIRST_KEYS + ["cp_rank_exact", "budget_exhausted", "cp_rank_message", "warm_started", "n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "residual_conflicts",
                        "tucker", "padded", "agent_ids", "actions"]
 WITH_INSTANCE = ["conflicts", "vertex_conflicts", "swap_conflicts", "success", "conflict_free",
                  "invalid_actions", "sum_of_costs", "makespan", "positions", "occupancy_vertex_conflicts",
@@ -42,7 +46,16 @@ def test_analyze_with_instance_has_documented_keys():
     assert out["params"] == {"gamma": 0.8, "epsilon": 0.1, "tau": 0.15, "seed": 0}
     assert {p["rank"] for p in out["rank_curve"]} >= {out["cp_rank"]}
     assert len(out["rho"]) == 3 and len(out["rho"][0]) == 8
-    assert [p["agents"] for p in out["conflict_scores"]] == [["r0", "r1"], ["r0", "r2"], ["r1", "r2"]]
+    assert out["cp_rank_exact"] is True and out["budget_exhausted"] is False and out["cp_rank_message"] is None
+    rho = np.array(out["rho"])
+    # conflict_scores: the series of the pairs with a residual detection, in agent order
+    detected_pairs = sorted({tuple(r["agents"]) for r in out["residual_conflicts"]})
+    assert [tuple(p["agents"]) for p in out["conflict_scores"]] == detected_pairs
+    index = {"r0": 0, "r1": 1, "r2": 2}
+    for pair in out["conflict_scores"]:
+        i, j = (index[a] for a in pair["agents"])
+        assert np.allclose(pair["scores"], rho[i] * rho[j])
+        assert max(pair["scores"]) > 0.15
     assert len(out["cp"]["U"]) == 3 and len(out["cp"]["W"]) == 7 and len(out["cp"]["weights"]) == out["cp_rank"]
     # r0 and r1 meet at [2, 0] at t = 2; r2 does its task alone
     assert out["conflicts"] == [{"kind": "vertex", "agents": ["r0", "r1"], "t": 2, "cell": [2, 0]}]
@@ -91,14 +104,12 @@ def test_swap_counts_at_the_next_timestep():
 
 
 def test_detector_metrics_hand_made():
-    cs = np.zeros((3, 3, 4))
-    cs[0, 1] = [0.9, 0.1, 0.0, 0.0]
-    cs[0, 2] = [0.0, 0.8, 0.2, 0.0]
-    cs[1, 2] = [0.0, 0.0, 0.0, 0.7]
+    # CS = rho_i rho_j: (0,1) = [0.9, 0.1, 0, 0], (0,2) = [0, 0.8, 0.2, 0], (1,2) = [0, 0, 0, 0.7]
+    rho = np.array([[0.9, 0.8, 0.2, 0.0], [1.0, 0.125, 0.0, 0.7], [0.0, 1.0, 1.0, 1.0]])
     detected = {(0, 1, 1), (0, 2, 2), (1, 2, 4)}
     actual = {(0, 1, 1), (0, 2, 3)}
     vertex = {(0, 1, 1), (0, 2, 3)}
-    m = detector_metrics(detected, actual, cs, vertex)
+    m = detector_metrics(detected, actual, rho, vertex)
     assert (m.true_positives, m.detected, m.actual) == (1, 3, 2)
     assert m.precision == pytest.approx(1 / 3) and m.recall == pytest.approx(1 / 2)
     assert m.f1 == pytest.approx(2 * (1 / 3) * (1 / 2) / (1 / 3 + 1 / 2))
@@ -108,10 +119,10 @@ def test_detector_metrics_hand_made():
 
 
 def test_detector_metrics_undefined_cases():
-    cs = np.zeros((2, 2, 3))
-    m = detector_metrics(set(), set(), cs, set())
+    rho = np.zeros((2, 3))
+    m = detector_metrics(set(), set(), rho, set())
     assert m.precision is None and m.recall is None and m.f1 is None and m.roc_auc is None
-    m = detector_metrics({(0, 1, 1)}, {(0, 1, 2)}, cs, {(0, 1, 2)})
+    m = detector_metrics({(0, 1, 1)}, {(0, 1, 2)}, rho, {(0, 1, 2)})
     assert m.precision == 0.0 and m.recall == 0.0 and m.f1 == 0.0
     assert m.roc_auc == 0.5  # all scores tie
 
@@ -123,3 +134,84 @@ def test_roc_auc_matches_pairwise_definition():
     pos, neg = scores[labels], scores[~labels]
     expected = np.mean([(p > q) + 0.5 * (p == q) for p in pos for q in neg])
     assert roc_auc(scores, labels) == pytest.approx(expected)
+
+
+@given(st.integers(2, 9), st.integers(1, 5), st.integers(0, 10_000), st.integers(1, 6), st.booleans())
+@settings(max_examples=60, deadline=None)
+def test_pooled_pair_auc_equals_the_dense_auc(n, horizon, seed, n_positives, coarse):
+    rng = np.random.default_rng(seed)
+    rho = rng.random((n, horizon))
+    if coarse:  # few distinct values: many ties, among positives and negatives
+        rho = np.round(rho * 3) / 3
+    cells = [(i, j, t) for i in range(n) for j in range(i + 1, n) for t in range(horizon)]
+    positives = {cells[k] for k in rng.choice(len(cells), size=min(n_positives, len(cells)), replace=False)}
+    scores = np.array([rho[i, t] * rho[j, t] for i, j, t in cells])
+    labels = np.array([c in positives for c in cells])
+    expected = roc_auc(scores, labels)
+    got, exact = pooled_pair_auc(rho, positives)
+    assert exact and (got is None) == (expected is None)
+    if expected is not None:
+        assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_pooled_pair_auc_of_many_pairs_is_a_seeded_estimate():
+    rng = np.random.default_rng(4)
+    n, horizon = 120, 30
+    rho = rng.random((n, horizon))
+    pairs = [(i, j, t) for i in range(0, n, 7) for j in range(i + 1, n, 11) for t in range(0, horizon, 9)]
+    # positives with higher scores than most: the detector works
+    positives = {p for k, p in enumerate(pairs) if k % 3 == 0}
+    for i, j, t in positives:
+        rho[i, t] = rho[j, t] = 0.6 + 0.4 * rho[i, t]
+    exact, is_exact = pooled_pair_auc(rho, positives)
+    estimate, estimate_exact = pooled_pair_auc(rho, positives, exact_limit=0, sample=100_000, seed=1)
+    assert is_exact and not estimate_exact
+    assert estimate == pytest.approx(exact, abs=0.01)
+    assert pooled_pair_auc(rho, positives, exact_limit=0, sample=100_000, seed=1)[0] == estimate
+
+
+def test_warm_start_from_the_previous_analysis():
+    first = analyze(PLANS, INSTANCE)
+    warm = warm_start_from(first)
+    rank = first.cp_rank
+    assert warm.rank == rank and [f.shape for f in warm.factors] == [(3, rank), (8, rank), (7, rank)]
+    again = analyze(PLANS, INSTANCE, warm_start=warm)
+    assert not again.warm_started and again == first  # R* > N: the search is the cold one
+    # a plan that needs only N components: the next iteration starts from it
+    straight = {"r0": ["move-E"] * 4 + ["wait"] * 4, "r1": ["wait"] * 8, "r2": ["wait"] * 8}
+    first = analyze(straight, INSTANCE)
+    assert first.cp_rank == 3
+    delayed = dict(straight, r0=["wait"] + ["move-E"] * 4 + ["wait"] * 3)
+    warm = analyze(delayed, INSTANCE, warm_start=warm_start_from(first))
+    assert warm.warm_started and warm.cp_rank == analyze(delayed, INSTANCE).cp_rank == 3 and warm.cp_rank_exact
+
+
+def test_a_spent_budget_gives_a_flagged_bound_and_the_analysis_completes():
+    out = analyze(PLANS, INSTANCE, budget=SearchBudget(max_sweeps=0))
+    assert out.budget_exhausted and not out.cp_rank_exact
+    assert f"R* <= {out.cp_rank}" in out.cp_rank_message
+    assert out.relative_error <= 0.1 and out.detector is not None and out.conflicts
+    data = out.model_dump(mode="json")
+    assert data["cp_rank_exact"] is False and data["budget_exhausted"] is True
+    assert f"R* {out.cp_rank} is an upper bound" in format_analysis(data)
+    assert "upper bound" not in format_analysis(analyze(PLANS, INSTANCE).model_dump(mode="json"))
+
+
+def test_a_thousand_agents_are_analysed_end_to_end():
+    assert MAX_AGENTS == 1000
+    side = 40
+    agents = [{"id": f"a{k}", "start": [k % side, k // side], "goal": [k % side, k // side + (1 if k < 500 else 0)]}
+              for k in range(1000)]
+    instance = {"name": "thousand", "grid": {"width": side, "height": side}, "horizon": 3, "agents": agents}
+    # the first 500 agents each step north into the cell the agent above them leaves: a dense moving crowd
+    plans = {a["id"]: (["move-N", "wait", "wait"] if k < 500 else ["wait"] * 3) for k, a in enumerate(agents)}
+    out = analyze(plans, instance)
+    assert out.n_agents == 1000 and out.horizon == 3 and len(out.rho) == 1000
+    assert out.cp_rank >= 1000 and out.relative_error <= 0.1
+    # agent k (k < 500) moves onto the start of agent k + 40 at t = 1: a vertex conflict when that one waits,
+    # and both stay for t = 2 and 3
+    expected = 3 * sum(1 for k in range(500) if k + side >= 500)
+    assert out.vertex_conflicts == out.occupancy_vertex_conflicts == expected
+    assert out.detector is not None and out.detector.actual == expected
+    assert [tuple(p.agents) for p in out.conflict_scores] == sorted({tuple(r.agents) for r in out.residual_conflicts},
+                                                                    key=lambda p: (int(p[0][1:]), int(p[1][1:])))

@@ -168,8 +168,11 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
     fig = figure_json(build_figure("conflict_scores", record))
     heat = fig["data"][0]
     assert heat["y"] == ["r0–r1", "r0–r2", "r1–r2"]
-    for row, pair in zip(heat["z"], analysis["conflict_scores"]):
-        assert np.allclose(row, pair["scores"], atol=1e-5)
+    rho = np.array(analysis["rho"])
+    for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)]):
+        assert np.allclose(row, rho[i] * rho[j], atol=1e-5)
+    for pair in analysis["conflict_scores"]:  # the pairs the analysis keeps are the same series
+        assert np.allclose(heat["z"][heat["y"].index("–".join(pair["agents"]))], pair["scores"], atol=1e-5)
     tau = analysis["params"]["tau"]
     over = fig["data"][1]
     assert len(over["x"]) == int((np.array(heat["z"]) > tau).sum()) == len(analysis["residual_conflicts"])

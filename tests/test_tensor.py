@@ -180,7 +180,145 @@ def test_rank_search_same_seed_bit_identical():
         assert np.array_equal(fa, fb)
 
 
+# ---------------------------------------------------------------- warm starts and budgets
+
+
+KNOWN_RANK_CASES = [((6, 8, 5), 3, 0), ((6, 8, 5), 3, 1), ((7, 9, 6), 4, 0), ((10, 12, 7), 5, 0)]
+
+
+@pytest.mark.parametrize("shape,rank,seed", KNOWN_RANK_CASES)
+def test_warm_start_finds_the_same_rank_as_a_cold_search(shape, rank, seed):
+    x = low_rank_tensor(shape, rank, seed)
+    search = dict(epsilon=1e-3, random_state=seed, lower_bound=rank, n_restarts=4)
+    cold = tc.cp_rank_search(x, **search)
+    # the previous iteration: one agent's factor row differs (the same rank)
+    rng = np.random.default_rng(seed)
+    u, v, w = [rng.standard_normal((s, rank)) for s in shape]  # the factors of low_rank_tensor
+    u[0] += 0.3 * np.random.default_rng(seed + 100).standard_normal(rank)
+    previous = tc.cp_rank_search(np.einsum("ir,tr,kr->itk", u, v, w), **search)
+    assert previous.rank == rank
+    warm = tc.cp_rank_search(x, warm_start=previous.warm_start(), **search)
+    assert warm.warm_started and warm.rank == cold.rank == rank and warm.exact and warm.relative_error <= 1e-3
+    # above the lower bound the search is the cold one, run for run, even when the warm run fails
+    below = dict(search, lower_bound=rank - 1)
+    cold_below = tc.cp_rank_search(x, **below)
+    failing = tc.WarmStart(rank - 1, *_deflated(previous, rank - 1))
+    for start in (previous.warm_start(), failing):
+        warm = tc.cp_rank_search(x, warm_start=start, **below)
+        assert warm.rank == cold_below.rank == rank and warm.rank_curve == cold_below.rank_curve
+        assert np.array_equal(warm.weights, cold_below.weights)
+        assert dict(warm.rank_curve)[rank - 1] > 1e-3
+
+
+def _deflated(result, rank):
+    keep = np.argsort(-result.weights)[:rank]
+    return result.weights[keep], tuple(f[:, keep] for f in result.factors)
+
+
+def test_warm_start_from_the_same_plan_is_cheaper_and_bit_identical():
+    x = tc.soft_tensor(random_actions(4, 12, 3))
+    cold = tc.cp_rank_search(x, random_state=2)
+    a = tc.cp_rank_search(x, random_state=2, warm_start=cold.warm_start())
+    b = tc.cp_rank_search(x, random_state=2, warm_start=cold.warm_start())
+    assert a.rank == b.rank and a.rank_curve == b.rank_curve and np.array_equal(a.weights, b.weights)
+    if cold.rank == 4:
+        assert a.warm_started and a.sweeps < cold.sweeps
+
+
+@st.composite
+def neighbouring_plans(draw):
+    """A joint plan and the previous iteration's: a few actions of one agent differ."""
+    n, horizon = draw(st.integers(1, 4)), draw(st.integers(2, 10))
+    style = draw(st.sampled_from(["straight", "random"]))
+    if style == "straight":  # shortest-path-like: one or two move directions, then wait
+        rows = []
+        for _ in range(n):
+            first, second = draw(st.integers(0, 3)), draw(st.integers(0, 3))
+            cut, stop = sorted(draw(st.lists(st.integers(0, horizon), min_size=2, max_size=2)))
+            rows.append([first] * cut + [second] * (stop - cut) + [6] * (horizon - stop))
+        actions = np.array(rows)
+    else:
+        actions = np.array(draw(st.lists(st.lists(st.integers(0, K - 1), min_size=horizon, max_size=horizon),
+                                         min_size=n, max_size=n)))
+    previous = actions.copy()
+    agent = draw(st.integers(0, n - 1))
+    for t in draw(st.lists(st.integers(0, horizon - 1), max_size=3)):
+        previous[agent, t] = draw(st.integers(0, K - 1))
+    return actions, previous, draw(st.integers(0, 3))
+
+
+@given(neighbouring_plans())
+@settings(max_examples=40, deadline=None)
+def test_warm_search_agrees_with_the_cold_one(case):
+    actions, previous, seed = case
+    x = tc.soft_tensor(actions)
+    cold = tc.cp_rank_search(x, random_state=seed)
+    warm = tc.cp_rank_search(x, random_state=seed,
+                             warm_start=tc.cp_rank_search(tc.soft_tensor(previous), random_state=seed).warm_start())
+    curve = dict(warm.rank_curve)
+    assert warm.exact and not warm.budget_exhausted and warm.message == ""
+    assert warm.rank >= warm.lower_bound == actions.shape[0]
+    assert warm.relative_error <= 0.1 and curve[warm.rank] <= 0.1
+    if warm.rank > warm.lower_bound:
+        assert curve[warm.rank - 1] > 0.1
+    # a warm search only adds a start at N: it never ends above the cold R*, and finds N whenever cold does
+    assert warm.rank <= cold.rank
+    if warm.rank > warm.lower_bound:
+        assert warm.rank == cold.rank and warm.rank_curve == cold.rank_curve
+
+
+def test_budget_of_no_sweep_returns_the_separable_bound():
+    x = tc.soft_tensor(random_actions(4, 12, 5))
+    res = tc.cp_rank_search(x, budget=tc.SearchBudget(max_sweeps=0))
+    r_sep, _ = tc.separable_rank_bound(x)
+    assert res.rank == max(4, r_sep) and res.sweeps == 0 and res.n_als_runs >= 1
+    assert not res.exact and res.budget_exhausted
+    assert f"R* <= {res.rank}" in res.message and "0 ALS sweeps" in res.message
+    assert res.relative_error <= 0.1
+    err = np.linalg.norm(x - tc.cp_to_tensor(res.cp)) / np.linalg.norm(x)
+    assert err == pytest.approx(res.relative_error)
+
+
+def test_budget_of_sweeps_returns_a_flagged_upper_bound_deterministically():
+    x = tc.soft_tensor(random_actions(4, 14, 6))
+    full = tc.cp_rank_search(x, random_state=1)
+    assert full.exact and full.sweeps > 40
+    budget = tc.SearchBudget(max_sweeps=40)
+    a = tc.cp_rank_search(x, random_state=1, budget=budget)
+    b = tc.cp_rank_search(x, random_state=1, budget=budget)
+    assert a.budget_exhausted and not a.exact and a.sweeps == 40
+    assert a.rank >= full.rank and a.relative_error <= 0.1
+    assert dict(a.rank_curve)[a.rank] == a.relative_error
+    assert a.rank == b.rank and a.rank_curve == b.rank_curve and np.array_equal(a.weights, b.weights)
+    # a budget the search does not reach changes nothing
+    roomy = tc.cp_rank_search(x, random_state=1, budget=tc.SearchBudget(max_sweeps=full.sweeps))
+    assert roomy.exact and roomy.rank == full.rank and np.array_equal(roomy.weights, full.weights)
+
+
+def test_time_budget_reads_the_injected_clock():
+    x = tc.soft_tensor(random_actions(4, 14, 6))
+    ticks = iter(range(10_000))
+    res = tc.cp_rank_search(x, random_state=1, budget=tc.SearchBudget(seconds=25, clock=lambda: next(ticks)))
+    # the clock is read once at the start and once before every sweep: one tick per sweep
+    assert res.budget_exhausted and res.sweeps == 24 and "25 s" in res.message
+    assert res.relative_error <= 0.1
+
+
+def test_budget_validation():
+    with pytest.raises(ValueError, match="max_sweeps"):
+        tc.SearchBudget(max_sweeps=-1)
+    with pytest.raises(ValueError, match="seconds"):
+        tc.SearchBudget(seconds=0)
+    with pytest.raises(ValueError, match="rank 2 needs"):
+        tc.WarmStart(2, np.ones(3), (np.ones((4, 3)), np.ones((5, 3)), np.ones((K, 3))))
+
+
 # ---------------------------------------------------------------- residual and scores
+
+
+def dense_scores(rho):
+    """CS(i, j, t) for every pair and step, the N x N x T way."""
+    return rho[:, None, :] * rho[None, :, :]
 
 
 def test_residual_scores_and_detections():
@@ -190,19 +328,34 @@ def test_residual_scores_and_detections():
     np.testing.assert_allclose(np.linalg.norm(e) / np.linalg.norm(x), res.relative_error)
     rho = tc.residual_norms(e)
     assert rho.shape == (3, 8)
-    cs = tc.conflict_scores(rho)
-    assert cs.shape == (3, 3, 8)
-    np.testing.assert_allclose(cs[0, 2], rho[0] * rho[2])
-    hits = tc.residual_detections(cs, tau=0.0)
+    cs = dense_scores(rho)
+    hits = tc.residual_detections(rho, tau=0.0)
     assert all(i < j for i, j, _ in hits)
     assert set(hits) == {(i, j, t) for i in range(3) for j in range(i + 1, 3) for t in range(8) if cs[i, j, t] > 0}
 
 
 def test_residual_detections_hand_made():
     rho = np.array([[0.5, 0.1], [0.5, 0.1], [0.2, 0.9]])
-    hits = tc.residual_detections(tc.conflict_scores(rho), tau=0.15)
+    hits = tc.residual_detections(rho, tau=0.15)
     # CS: (0,1,0) = 0.25 > 0.15; (0,2,0) = (1,2,0) = 0.10, (0,2,1) = (1,2,1) = 0.09, (0,1,1) = 0.01
     assert hits == [(0, 1, 0)]
+
+
+@given(st.integers(2, 12), st.integers(1, 6), st.integers(0, 10_000), st.sampled_from([0.0, 0.05, 0.15, 0.3]),
+       st.booleans())
+@settings(max_examples=60, deadline=None)
+def test_sparse_pair_scores_equal_the_dense_ones(n, horizon, seed, threshold, strict):
+    rng = np.random.default_rng(seed)
+    rho = rng.random((n, horizon)) * rng.random((n, 1))
+    rho[rng.random((n, horizon)) < 0.2] = 0.0  # ties at zero
+    if threshold > 0 and n >= 2:  # an entry exactly at the threshold
+        rho[0, 0], rho[1, 0] = threshold, 1.0
+    cs = dense_scores(rho)
+    passes = cs > threshold if strict else cs >= threshold
+    expected = sorted((t, i, j) for i in range(n) for j in range(i + 1, n) for t in range(horizon) if passes[i, j, t])
+    i, j, t, scores = tc.pair_scores_above(rho, threshold, strict=strict)
+    assert list(zip(t.tolist(), i.tolist(), j.tolist())) == expected
+    assert np.array_equal(scores, cs[i, j, t])
 
 
 # ---------------------------------------------------------------- Tucker

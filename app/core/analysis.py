@@ -18,18 +18,31 @@ from .models import (ActionType, Analysis, AnalysisParams, CPFactors, DetectorMe
                      ResidualConflict, Role, Success, TensorParams, TuckerSummary)
 from .simulate import SimulationResult, simulate
 from .tensor import (
+    SearchBudget,
+    WarmStart,
     coordination_complexity,
-    conflict_scores,
     cp_rank_search,
     occupancy_vertex_conflicts,
+    pair_scores_above,
+    pair_scores_by_step,
     residual,
-    residual_detections,
     residual_norms,
     soft_tensor,
     tucker_hosvd,
 )
 
-__all__ = ["Analysis", "DetectorMetrics", "analyze", "detector_metrics", "precision_recall", "roc_auc"]
+__all__ = ["Analysis", "DEFAULT_RANK_BUDGET", "DetectorMetrics", "SearchBudget", "WarmStart", "analyze",
+           "detector_metrics", "pooled_pair_auc", "precision_recall", "roc_auc", "warm_start_from"]
+
+DEFAULT_RANK_BUDGET = SearchBudget(seconds=10.0)
+
+
+def warm_start_from(analysis: Analysis) -> WarmStart:
+    """An analysis's CP decomposition as the warm start of the next analysis of the same agents."""
+    rank = analysis.cp_rank
+    cp = analysis.cp
+    return WarmStart(rank, np.asarray(cp.weights, dtype=float),
+                     tuple(np.asarray(f, dtype=float).reshape(-1, rank) for f in (cp.U, cp.V, cp.W)))
 
 
 # ---------------------------------------------------------------- detector scoring
@@ -52,20 +65,80 @@ def precision_recall(true_positives: int, detected: int, actual: int) -> tuple[f
     return (true_positives / detected if detected else None, true_positives / actual if actual else None)
 
 
+AUC_EXACT_ENTRIES = 4_000_000  # pooled (pair, step) entries up to which the ROC AUC is exact
+AUC_SAMPLE = 1_000_000  # beyond: the negatives it is estimated against (standard error about 0.001)
+
+
+def pooled_pair_auc(rho: np.ndarray, positives: set[tuple[int, int, int]], *, seed: int = 0,
+                    exact_limit: int = AUC_EXACT_ENTRIES, sample: int = AUC_SAMPLE) -> tuple[float | None, bool]:
+    """ROC AUC of ``CS(i, j, t) = rho(i, t) rho(j, t)`` over every pair i < j and tensor step t, with the
+    ``positives`` (i, j, t) as one class and every other (pair, t) as the other; None without both.
+    Returns ``(auc, exact)``.
+
+    Up to ``exact_limit`` entries (N(N-1)/2 x T) it equals :func:`roc_auc` on the dense scores, without
+    building them: every entry below the lowest positive score ranks below all positives, so only the
+    entries at or above it are enumerated, step by step (:func:`~app.core.tensor.pair_scores_by_step`); each
+    step's are sorted and every positive is located among them. Beyond, the positives are ranked against
+    ``sample`` (pair, step) entries drawn uniformly with ``seed`` (positives among them left out), and
+    ``exact`` is False.
+    """
+    rho = np.asarray(rho, dtype=float)
+    n, steps = rho.shape
+    total = n * (n - 1) // 2 * steps
+    n_pos = len(positives)
+    n_neg = total - n_pos
+    if n_pos == 0 or n_neg <= 0:
+        return None, True
+    i, j, t = (np.array(c) for c in zip(*sorted(positives)))
+    pos = rho[i, t] * rho[j, t]
+    if total > exact_limit:
+        return _sampled_auc(rho, (i, j, t), pos, seed, sample), False
+    # for each positive: the entries below it and equal to it; entries below the lowest positive are below all
+    below, equal, counted = np.zeros(n_pos), np.zeros(n_pos), 0
+    for _, _, _, scores in pair_scores_by_step(rho, float(pos.min()), strict=False):
+        scores.sort()
+        left = np.searchsorted(scores, pos, side="left")
+        below += left
+        equal += np.searchsorted(scores, pos, side="right") - left
+        counted += scores.size
+    pooled = float(np.sum(below + 0.5 * equal)) + n_pos * (total - counted)
+    # the positives are among the entries: compared with each other they account for n_pos^2 / 2
+    return float((pooled - n_pos * n_pos / 2.0) / (n_pos * n_neg)), True
+
+
+def _sampled_auc(rho: np.ndarray, positives, pos_scores: np.ndarray, seed: int, sample: int) -> float | None:
+    n, steps = rho.shape
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), n, steps]))
+    a = rng.integers(0, n, sample)
+    b = rng.integers(0, n - 1, sample)
+    b += b >= a  # a uniform pair a != b
+    t = rng.integers(0, steps, sample)
+    first, second = np.minimum(a, b), np.maximum(a, b)
+    i, j, tp = positives
+    negative = ~np.isin((first * n + second) * steps + t, (i * n + j) * steps + tp)
+    neg_scores = rho[a[negative], t[negative]] * rho[b[negative], t[negative]]
+    labels = np.concatenate((np.ones(pos_scores.size, dtype=bool), np.zeros(neg_scores.size, dtype=bool)))
+    return roc_auc(np.concatenate((pos_scores, neg_scores)), labels)
+
+
 def detector_metrics(
     detected: set[tuple[int, int, int]],
     actual: set[tuple[int, int, int]],
-    cs: np.ndarray,
+    rho: np.ndarray,
     vertex: set[tuple[int, int, int]],
+    *,
+    seed: int = 0,
 ) -> DetectorMetrics:
     """Precision, recall and F1 of ``detected`` against ``actual``, and the ROC AUC of CS.
 
     Parameters
     ----------
     detected, actual : sets of (i, j, t) with i < j and t a 1-based timestep. Matching is on (pair, t).
-    cs : ndarray (N, N, T), ``cs[i, j, t - 1]`` is the score of pair (i, j) at timestep t.
+    rho : ndarray (N, T), ``rho[i, t - 1]`` is the residual norm of agent i at timestep t; the score of pair
+        (i, j) at t is ``CS = rho[i, t - 1] * rho[j, t - 1]``.
     vertex : the exact vertex conflicts (i, j, t); the AUC ranks CS over every pair i < j and t = 1..T
-        against these labels.
+        against these labels (:func:`pooled_pair_auc`; with many agents estimated on a sample drawn with
+        ``seed``, and ``roc_auc_exact`` is then False).
 
     ``precision`` is None when nothing was detected, ``recall`` when nothing is actual, ``f1`` when either
     is None (0 when both are 0).
@@ -76,16 +149,11 @@ def detector_metrics(
         f1 = None
     else:
         f1 = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
-    n, _, horizon = cs.shape
-    i_idx, j_idx = np.triu_indices(n, k=1)
-    labels = np.zeros((len(i_idx), horizon), dtype=bool)
-    pair_row = {(int(i), int(j)): r for r, (i, j) in enumerate(zip(i_idx, j_idx))}
-    for i, j, t in vertex:
-        if 1 <= t <= horizon:
-            labels[pair_row[(i, j)], t - 1] = True
-    auc = roc_auc(cs[i_idx, j_idx, :], labels) if len(i_idx) else None
+    horizon = rho.shape[1]
+    labels = {(i, j, t - 1) for i, j, t in vertex if 1 <= t <= horizon}
+    auc, exact = pooled_pair_auc(rho, labels, seed=seed)
     return DetectorMetrics(true_positives=tp, detected=len(detected), actual=len(actual),
-                           precision=precision, recall=recall, f1=f1, roc_auc=auc)
+                           precision=precision, recall=recall, f1=f1, roc_auc=auc, roc_auc_exact=exact)
 
 
 # ---------------------------------------------------------------- analyze
@@ -110,7 +178,7 @@ def _tucker_summary(tucker, agent_ids: list[str]) -> TuckerSummary:
     )
 
 
-def _exact_part(instance: Instance, plan: JointPlan, cs: np.ndarray, detected: set) -> dict[str, Any]:
+def _exact_part(instance: Instance, plan: JointPlan, rho: np.ndarray, detected: set, seed: int) -> dict[str, Any]:
     sim: SimulationResult = simulate(instance, plan)
     index = {aid: k for k, aid in enumerate(plan.agent_ids)}
 
@@ -133,8 +201,15 @@ def _exact_part(instance: Instance, plan: JointPlan, cs: np.ndarray, detected: s
         makespan=sim.makespan,
         positions=sim.positions.tolist(),
         occupancy_vertex_conflicts=len(occupancy),
-        detector=detector_metrics(detected, actual, cs, vertex),
+        detector=detector_metrics(detected, actual, rho, vertex, seed=seed),
     )
+
+
+def _scored_pairs(rho: np.ndarray, detections, ids: list[str]) -> list[PairScores]:
+    """The CS series of every pair with a detection, in agent order."""
+    i, j, _, _ = detections
+    pairs = sorted(set(zip(i.tolist(), j.tolist())))
+    return [PairScores(agents=(ids[a], ids[b]), scores=(rho[a] * rho[b]).tolist()) for a, b in pairs]
 
 
 def analyze(
@@ -142,6 +217,8 @@ def analyze(
     instance: Instance | dict | None = None,
     *,
     params: AnalysisParams | None = None,
+    warm_start: WarmStart | None = None,
+    budget: SearchBudget | None = DEFAULT_RANK_BUDGET,
     **overrides: Any,
 ) -> Analysis:
     """Analyse a joint plan: CC, CP rank curve and factors, residual scores, Tucker structure, and with an
@@ -155,14 +232,21 @@ def analyze(
     params : the :class:`~app.core.models.AnalysisParams` (gamma, epsilon, tau, seed, tucker_ranks; their
         meaning and bounds are documented there); default: their defaults.
     overrides : single parameters by name (``gamma=0.7``), applied over ``params`` and validated with them;
-        equal inputs and seed give identical output.
+        equal inputs, seed and warm start give identical output (unless the time budget stops the rank
+        search, which ``budget_exhausted`` says).
+    warm_start : where the rank search of a similar plan of the same agents ended (the previous loop
+        iteration's, :func:`warm_start_from`); the search starts there (see
+        :func:`~app.core.tensor.cp_rank_search`).
+    budget : limit of the rank search (default :data:`DEFAULT_RANK_BUDGET`, 10 s; None for unlimited). When it
+        runs out, ``cp_rank`` is the best upper bound found, ``cp_rank_exact`` is False, ``budget_exhausted``
+        True and ``cp_rank_message`` says what is known; the analysis still completes.
 
     Returns
     -------
     Analysis
-        ``conflict_scores`` lists every pair i < j (agent order) with its CS series over t = 1..T
-        (``CS = rho_i rho_j``, so it is also derivable from ``rho``). ``residual_conflicts`` are the
-        (pair, t) with ``CS > tau``.
+        ``conflict_scores`` lists, in agent order, the pairs i < j with ``CS > tau`` at some timestep, each
+        with its CS series over t = 1..T; every other pair's ``CS = rho_i rho_j`` stays at or below tau and
+        is derivable from ``rho``. ``residual_conflicts`` are the (pair, t) with ``CS > tau``.
 
         ``detector`` matches residual conflicts to exact ones on (unordered pair, timestep). Truth is every
         exact conflict: a vertex conflict at time t counts at timestep t; a swap between t and t+1 counts at
@@ -181,28 +265,33 @@ def analyze(
     ids = list(plan.agent_ids)
 
     x = soft_tensor(actions, params.gamma)
-    search = cp_rank_search(x, epsilon=params.epsilon, random_state=params.seed)
+    search = cp_rank_search(x, epsilon=params.epsilon, random_state=params.seed, warm_start=warm_start,
+                            budget=budget)
     rho = residual_norms(residual(x, search.cp))
-    cs = conflict_scores(rho)
-    detected = {(i, j, t + 1) for i, j, t in residual_detections(cs, params.tau)}
+    above = pair_scores_above(rho, params.tau)
+    i_det, j_det, t_det, s_det = above
+    detected = {(i, j, t + 1) for i, j, t in zip(i_det.tolist(), j_det.tolist(), t_det.tolist())}
     tucker = tucker_hosvd(x, params.tucker_ranks)
     u, v, w = search.factors
 
-    exact = _exact_part(instance, plan, cs, detected) if instance is not None else {}
+    exact = _exact_part(instance, plan, rho, detected, params.seed) if instance is not None else {}
     return Analysis(
         cc=coordination_complexity(search.rank, n),
         cp_rank=search.rank,
         relative_error=search.relative_error,
         rank_curve=[RankPoint(rank=r, error=e) for r, e in search.rank_curve],
+        cp_rank_exact=search.exact,
+        budget_exhausted=search.budget_exhausted,
+        cp_rank_message=search.message or None,
+        warm_started=search.warm_started,
         n_agents=n,
         horizon=horizon,
         params=TensorParams(**params.model_dump(exclude={"tucker_ranks"})),
         cp=CPFactors(weights=search.weights.tolist(), U=u.tolist(), V=v.tolist(), W=w.tolist()),
         rho=rho.tolist(),
-        conflict_scores=[PairScores(agents=(ids[i], ids[j]), scores=cs[i, j].tolist())
-                         for i in range(n) for j in range(i + 1, n)],
-        residual_conflicts=[ResidualConflict(agents=(ids[i], ids[j]), t=t, score=float(cs[i, j, t - 1]))
-                            for i, j, t in sorted(detected, key=lambda d: (d[2], d[0], d[1]))],
+        conflict_scores=_scored_pairs(rho, above, ids),
+        residual_conflicts=[ResidualConflict(agents=(ids[i], ids[j]), t=t + 1, score=s)
+                            for i, j, t, s in zip(i_det.tolist(), j_det.tolist(), t_det.tolist(), s_det.tolist())],
         tucker=_tucker_summary(tucker, ids),
         padded=dict(plan.padded),
         agent_ids=ids,

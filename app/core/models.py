@@ -88,7 +88,7 @@ class CPFactors(BaseModel):
 
 
 class PairScores(BaseModel):
-    """``CS(i, j, t) = rho(i, t) rho(j, t)`` for one pair i < j, for t = 1..T."""
+    """``CS(i, j, t) = rho(i, t) rho(j, t)`` for one pair i < j, for t = 1..T (a pair with some CS > tau)."""
 
     agents: tuple[str, str]
     scores: list[float]
@@ -149,6 +149,7 @@ class DetectorMetrics(BaseModel):
     recall: float | None
     f1: float | None
     roc_auc: float | None
+    roc_auc_exact: bool = True  # False: estimated against a seeded sample of the negatives (many agents)
 
 
 class Analysis(BaseModel):
@@ -161,6 +162,10 @@ class Analysis(BaseModel):
     cp_rank: int
     relative_error: float
     rank_curve: list[RankPoint]
+    cp_rank_exact: bool = True  # False: the rank search hit its budget and cp_rank is an upper bound on R*
+    budget_exhausted: bool = False
+    cp_rank_message: str | None = None  # what is known about R* when it is not exact
+    warm_started: bool = False  # the rank search started from the previous analysis's decomposition
     n_agents: int
     horizon: int
     params: TensorParams

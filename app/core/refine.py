@@ -30,7 +30,7 @@ from concurrent.futures import Executor
 from dataclasses import replace
 from typing import Awaitable, Callable
 
-from .analysis import analyze
+from .analysis import analyze, warm_start_from
 from .constraints import Constraint, detections, generate_constraints, merge_constraints
 from .domain import Instance
 from .models import Analysis, IterationRecord, SolveConfig, SolveResult
@@ -38,6 +38,7 @@ from .planners import LLMEnvironment, make_planner
 from .planners.base import AgentProblem, Planner, PlanResult
 from .repair import repair
 from .simulate import simulate, single_agent_instance
+from .tensor import WarmStart
 
 
 ProgressCallback = Callable[[IterationRecord], Awaitable[None] | None]
@@ -74,9 +75,15 @@ async def solve(
             await planner.aclose()
 
 
-def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig) -> Analysis:
-    """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop)."""
-    return analyze(plans, instance, params=config.analysis_params())
+def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig,
+              warm_start: WarmStart | None = None) -> tuple[Analysis, WarmStart]:
+    """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop).
+
+    ``warm_start`` is the previous evaluation's: the rank search starts there (plans change little between
+    iterations). Returns the analysis and the warm start for the next evaluation.
+    """
+    analysis = analyze(plans, instance, params=config.analysis_params(), warm_start=warm_start)
+    return analysis, warm_start_from(analysis)
 
 
 def _rank(record: IterationRecord) -> tuple[int, int, int]:
@@ -92,6 +99,7 @@ class _Run:
         self.planner = planner
         self.progress = progress
         self.executor = executor
+        self.warm_start: WarmStart | None = None  # the last CP decomposition: where the next rank search starts
 
     async def _off_loop(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self.executor, functools.partial(fn, *args))
@@ -125,7 +133,8 @@ class _Run:
             results = await _gather_all([self.planner.plan(p) for p in problems])
         plans = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
         planned = time.perf_counter()
-        analysis = await self._off_loop(_evaluate, self.instance, plans, self.config)
+        analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config,
+                                                         self.warm_start)
         analysed = time.perf_counter()
         conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
@@ -174,7 +183,7 @@ class _Run:
             final_plans, report = outcome.plans, outcome.report
         repaired = report is not None and bool(report.changed_agents)
         if repaired:
-            analysis = await self._off_loop(_evaluate, self.instance, final_plans, self.config)
+            analysis, _ = await self._off_loop(_evaluate, self.instance, final_plans, self.config, self.warm_start)
         return SolveResult(
             instance=self.instance.to_json(),
             config=self.config,

@@ -13,7 +13,9 @@ Pure numerics: numpy, scipy and (for checks) tensorly; no web, database or HTTP 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -27,6 +29,8 @@ K_ACTIONS = len(ACTIONS)
 __all__ = [
     "CPResult",
     "CPRankResult",
+    "SearchBudget",
+    "WarmStart",
     "TuckerResult",
     "PhaseSegment",
     "hard_tensor",
@@ -37,7 +41,8 @@ __all__ = [
     "separable_rank_bound",
     "residual",
     "residual_norms",
-    "conflict_scores",
+    "pair_scores_above",
+    "pair_scores_by_step",
     "residual_detections",
     "coordination_complexity",
     "tucker_hosvd",
@@ -120,31 +125,39 @@ class _OneHot:
 
     The constant part is rank 1, so its MTTKRP is the outer product of column sums; the one-hot part is a
     sparse gather: ``sum_{t,k} H(i,t,k) V(t,r) W(k,r) = sum_k W(k,r) (H_k V)(i,r)`` with ``H_k`` the N x T
-    indicator of action k. Cost O(N T R) per mode instead of O(N T K R).
+    indicator of action k. Cost O(N T R) per mode instead of O(N T K R). The most frequent action (waiting
+    at the goal, in long plans) is left out of the sparse matrices: every (i, t) has exactly one action, so
+    its block is the column sum minus the others' (``H_c V = 1 1^T V - sum_{k != c} H_k V``).
     """
 
     def __init__(self, actions: np.ndarray, low: float, high: float, k: int):
         n, horizon = actions.shape
         self.n, self.t, self.k = n, horizon, k
         self.low, self.scale = low, high - low
-        ones = np.ones(n * horizon)
-        rows_i = (actions * n + np.arange(n)[:, None]).ravel()
-        rows_t = (actions * horizon + np.arange(horizon)[None, :]).ravel()
-        cols_t = np.tile(np.arange(horizon), n)
-        cols_i = np.repeat(np.arange(n), horizon)
-        self.hs = scipy.sparse.csr_matrix((ones, (rows_i, cols_t)), shape=(k * n, horizon))
-        self.ht = scipy.sparse.csr_matrix((ones, (rows_t, cols_i)), shape=(k * horizon, n))
+        self.common = int(np.bincount(actions.ravel(), minlength=k).argmax())
+        rest = actions != self.common
+        i_idx, t_idx = np.nonzero(rest)
+        a = actions[rest]
+        ones = np.ones(a.size)
+        self.hs = scipy.sparse.csr_matrix((ones, (a * n + i_idx, t_idx)), shape=(k * n, horizon))
+        self.ht = scipy.sparse.csr_matrix((ones, (a * horizon + t_idx, i_idx)), shape=(k * horizon, n))
+
+    def _blocks(self, sparse, factor, rows: int) -> np.ndarray:
+        """``(H_k F)`` for every action k, shape (K, rows, R); the common action's block from the column sum."""
+        y = (sparse @ factor).reshape(self.k, rows, -1)
+        y[self.common] = factor.sum(0) - y.sum(axis=0)
+        return y
 
     def m1(self, v, w):
-        y = (self.hs @ v).reshape(self.k, self.n, -1)
+        y = self._blocks(self.hs, v, self.n)
         return self.low * (v.sum(0) * w.sum(0)) + self.scale * np.einsum("kir,kr->ir", y, w)
 
     def m2(self, u, w):
-        y = (self.ht @ u).reshape(self.k, self.t, -1)
+        y = self._blocks(self.ht, u, self.t)
         return self.low * (u.sum(0) * w.sum(0)) + self.scale * np.einsum("ktr,kr->tr", y, w)
 
     def m3(self, u, v):
-        y = (self.hs @ v).reshape(self.k, self.n, -1)
+        y = self._blocks(self.hs, v, self.n)
         return self.low * (u.sum(0) * v.sum(0)) + self.scale * np.einsum("kir,ir->kr", y, u)
 
 
@@ -184,8 +197,15 @@ class CPResult:
 
 def cp_to_tensor(cp: CPResult) -> np.ndarray:
     """The full tensor ``sum_r lambda_r u_r o v_r o w_r``."""
-    u, v, w = cp.factors
-    return np.einsum("r,ir,tr,kr->itk", cp.weights, u, v, w)
+    return _reconstruct(cp.weights, cp.factors)
+
+
+def _reconstruct(weights: np.ndarray, factors) -> np.ndarray:
+    """``sum_r weights[r] U[:, r] o V[:, r] o W[:, r]`` as one matrix product: ``(U diag(w)) (V . W)^T``."""
+    u, v, w = factors
+    n, horizon, k = u.shape[0], v.shape[0], w.shape[0]
+    khatri_rao = (v[:, None, :] * w[None, :, :]).reshape(horizon * k, -1)
+    return ((u * weights) @ khatri_rao.T).reshape(n, horizon, k)
 
 
 def _normalize(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -231,12 +251,13 @@ _SCREENING_PATIENCE = (5, 10)  # for runs that only look for a bracket; a rank t
 
 
 def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: float | None,
-         patience: tuple[int, int] = _PATIENCE):
+         patience: tuple[int, int] = _PATIENCE, meter: _Meter | None = None):
     """ALS from (u, v, w). Returns (weights, (U, V, W), relative error, sweeps).
 
-    Stops after ``max_iter`` sweeps, when the relative error falls by less than ``tol`` in a sweep, or, with a
-    ``target``, once the error reaches it or cannot reach it at its current pace (:func:`_hopeless` with
-    ``patience`` = (window, warmup)).
+    Stops after ``max_iter`` sweeps, when the relative error falls by less than ``tol`` in a sweep, with a
+    ``target`` once the error reaches it or cannot reach it at its current pace (:func:`_hopeless` with
+    ``patience`` = (window, warmup)), and when ``meter`` refuses another sweep (before any sweep the error is
+    reported as infinite).
     """
     # No per-sweep normalisation: each factor is the least-squares solution given the other two, so the
     # column scales cannot drift (u scales as 1 / (|v| |w|), and v and w come back to their own scale).
@@ -245,7 +266,10 @@ def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: floa
     gv, gw = v.T @ v, w.T @ w
     history = [np.inf]
     it = 0
-    for it in range(1, max_iter + 1):
+    for sweep in range(1, max_iter + 1):
+        if meter is not None and not meter.take():
+            break
+        it = sweep
         u = _solve(gv * gw, op.m1(v, w))
         gu = u.T @ u
         v = _solve(gu * gw, op.m2(u, w))
@@ -264,19 +288,34 @@ def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: floa
 
 
 def _exact_error(x: np.ndarray, weights, factors) -> float:
-    u, v, w = factors
-    approx = np.einsum("r,ir,tr,kr->itk", weights, u, v, w)
-    return float(np.linalg.norm(x - approx) / np.linalg.norm(x))
+    return float(np.linalg.norm(x - _reconstruct(weights, factors)) / np.linalg.norm(x))
 
 
-def _slice_svds(x: np.ndarray) -> list[tuple[int, float, np.ndarray, np.ndarray]]:
-    """All (agent, sigma, left, right) singular triples of the agent slices ``T(i, :, :)``, largest first."""
-    triples = []
-    for i in range(x.shape[0]):
-        left, sig, right = np.linalg.svd(x[i], full_matrices=False)
-        triples.extend((i, float(s), left[:, j], right[j]) for j, s in enumerate(sig))
-    triples.sort(key=lambda tr: (-tr[1], tr[0]))
-    return triples
+@dataclass(frozen=True)
+class _Triples:
+    """The singular triples of all agent slices ``T(i, :, :)``, largest sigma first (ties: lower agent first).
+
+    Triple m is ``sigma[m] * left[m] o right[m]`` in the slice of agent ``agent[m]``.
+    """
+
+    agent: np.ndarray  # (M,)
+    sigma: np.ndarray  # (M,)
+    left: np.ndarray  # (M, T)
+    right: np.ndarray  # (M, K)
+
+    def __len__(self) -> int:
+        return int(self.sigma.shape[0])
+
+
+def _slice_svds(x: np.ndarray) -> _Triples:
+    """All singular triples of the agent slices, by one batched SVD."""
+    left, sig, right = np.linalg.svd(x, full_matrices=False)  # (N, T, m), (N, m), (N, m, K)
+    n, m = sig.shape
+    agent = np.repeat(np.arange(n), m)
+    flat = sig.ravel()
+    order = np.lexsort((agent, -flat))  # stable: equal (sigma, agent) keep their singular-value order
+    return _Triples(agent[order], flat[order], left.transpose(0, 2, 1).reshape(n * m, -1)[order],
+                    right.reshape(n * m, -1)[order])
 
 
 _INIT_NOISE = 1e-2
@@ -288,14 +327,7 @@ def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator
     Component r is ``e_i o sigma u o v`` for the r-th largest singular triple over all agent slices, plus a
     1% seeded perturbation; ranks beyond the number of triples get small random columns.
     """
-    n, horizon, k = x.shape
-    u = np.zeros((n, rank))
-    v = np.zeros((horizon, rank))
-    w = np.zeros((k, rank))
-    for r, (i, s, left, right) in enumerate(triples[:rank]):
-        u[i, r] = 1.0
-        v[:, r] = s * left
-        w[:, r] = right
+    u, v, w = _separable_factors(x.shape, rank, triples)
     # a small seeded perturbation keeps ALS off the saddle points of exactly separable starts
     u += _INIT_NOISE * rng.standard_normal(u.shape)
     w += _INIT_NOISE * rng.standard_normal(w.shape) * np.linalg.norm(w, axis=0).clip(1e-12)
@@ -305,6 +337,20 @@ def _structured_init(x: np.ndarray, rank: int, triples, rng: np.random.Generator
         u[:, -extra:] = rng.random((n, extra))
         v[:, -extra:] = scale * rng.random((horizon, extra))
         w[:, -extra:] = rng.random((k, extra))
+    return u, v, w
+
+
+def _separable_factors(shape, rank: int, triples: _Triples):
+    """Component r = ``e_i o sigma left o right`` of the r-th largest triple; zero columns beyond them."""
+    n, horizon, k = shape
+    u = np.zeros((n, rank))
+    v = np.zeros((horizon, rank))
+    w = np.zeros((k, rank))
+    used = min(rank, len(triples))
+    columns = np.arange(used)
+    u[triples.agent[:used], columns] = 1.0
+    v[:, :used] = (triples.sigma[:used, None] * triples.left[:used]).T
+    w[:, :used] = triples.right[:used].T
     return u, v, w
 
 
@@ -391,12 +437,83 @@ def cp_als(
 
 
 @dataclass(frozen=True)
+class SearchBudget:
+    """How much work one rank search may do; ``None`` means unlimited.
+
+    ``max_sweeps`` counts ALS sweeps over all runs of the search (deterministic); ``seconds`` is wall time read
+    from ``clock`` (a function returning seconds, injectable for tests). Both are checked before every sweep.
+    """
+
+    max_sweeps: int | None = None
+    seconds: float | None = None
+    clock: Callable[[], float] = time.monotonic
+
+    def __post_init__(self):
+        if self.max_sweeps is not None and self.max_sweeps < 0:
+            raise ValueError(f"max_sweeps must be >= 0, got max_sweeps={self.max_sweeps}")
+        if self.seconds is not None and not self.seconds > 0:
+            raise ValueError(f"seconds must be > 0, got seconds={self.seconds}")
+
+    def describe(self) -> str:
+        parts = ([f"{self.max_sweeps} ALS sweeps"] if self.max_sweeps is not None else []) + (
+            [f"{self.seconds:g} s"] if self.seconds is not None else [])
+        return " or ".join(parts) or "unlimited"
+
+
+class _Meter:
+    """Hands out ALS sweeps until the budget is spent."""
+
+    def __init__(self, budget: SearchBudget | None):
+        self.budget = budget
+        self.sweeps = 0
+        self.exhausted = False
+        seconds = None if budget is None else budget.seconds
+        self.deadline = None if seconds is None else budget.clock() + seconds
+
+    def take(self) -> bool:
+        if self.exhausted:
+            return False
+        b = self.budget
+        if b is not None and ((b.max_sweeps is not None and self.sweeps >= b.max_sweeps)
+                              or (self.deadline is not None and b.clock() >= self.deadline)):
+            self.exhausted = True
+            return False
+        self.sweeps += 1
+        return True
+
+
+class _BudgetExhausted(Exception):
+    """Raised inside the search once its budget is spent; the search then returns its best bound."""
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Where a rank search on a similar tensor ended (the previous iteration's plan of the same agents):
+    its rank, weights and unit-norm factors, as in :class:`CPRankResult` (see :func:`cp_rank_search`)."""
+
+    rank: int
+    weights: np.ndarray
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+    def __post_init__(self):
+        columns = {len(self.weights)} | {f.shape[1] for f in self.factors}
+        if self.rank < 1 or columns != {self.rank}:
+            raise ValueError(f"a warm start of rank {self.rank} needs that many weights and factor columns, got "
+                             f"{sorted(columns)}")
+
+
+@dataclass(frozen=True)
 class CPRankResult:
     """Outcome of :func:`cp_rank_search`.
 
     ``rank_curve`` lists every ``(R, error)`` actually evaluated, sorted by R; the error of an R is the best
-    over its ALS runs. ``separable_bound`` is the rank at which the agent-separable SVD start alone already
+    over its runs. ``separable_bound`` is the rank at which the agent-separable SVD start alone already
     reaches ``epsilon`` (an upper bound on ``rank`` when it is >= the lower bound N).
+
+    ``exact`` is True when the search finished: ``err(rank) <= epsilon`` and, unless ``rank`` is the lower
+    bound, ``rank - 1`` failed from every start. When the budget stopped the search first, ``exact`` is
+    False, ``budget_exhausted`` True, and ``rank`` is the smallest rank found within epsilon: an upper bound
+    on R*; ``message`` says so. ``sweeps`` counts the ALS sweeps of the whole search (polish included).
     """
 
     rank: int
@@ -409,6 +526,22 @@ class CPRankResult:
     lower_bound: int
     separable_bound: int
     cp: CPResult = field(repr=False)
+    exact: bool = True
+    budget_exhausted: bool = False
+    message: str = ""
+    sweeps: int = 0
+    warm_started: bool = False
+
+    def warm_start(self) -> WarmStart:
+        """This result as the start of the next search."""
+        return WarmStart(self.rank, self.weights, self.factors)
+
+
+def _separable_errors(triples: _Triples, norm_x2: float) -> np.ndarray:
+    """``errors[R]`` of the best agent-separable rank-R approximation, R = 0..len(triples)."""
+    sig2 = triples.sigma ** 2
+    tail = np.append(np.cumsum(sig2[::-1])[::-1], 0.0)  # tail[R] = sum of the dropped sigma^2
+    return np.sqrt(tail / norm_x2)
 
 
 def separable_rank_bound(tensor: np.ndarray, epsilon: float = 0.1) -> tuple[int, list[float]]:
@@ -424,38 +557,79 @@ def separable_rank_bound(tensor: np.ndarray, epsilon: float = 0.1) -> tuple[int,
     R = 0..(number of triples).
     """
     x = np.asarray(tensor, dtype=float)
-    sig2 = np.array(sorted((s * s for _, s, _, _ in _slice_svds(x)), reverse=True))
-    tail = np.append(np.cumsum(sig2[::-1])[::-1], 0.0)  # tail[R] = sum of the dropped sigma^2
-    errors = np.sqrt(tail / float(np.sum(x * x)))
+    errors = _separable_errors(_slice_svds(x), float(np.sum(x * x)))
+    return _first_within(errors, epsilon), errors.tolist()
+
+
+def _first_within(errors: np.ndarray, epsilon: float) -> int:
     hits = np.flatnonzero(errors <= epsilon)
-    return int(hits[0]) if hits.size else len(sig2), errors.tolist()
+    return int(hits[0]) if hits.size else len(errors) - 1
 
 
 class _RankProbe:
     """Runs ALS at given ranks and keeps, per rank, the best run and its error (the rank curve)."""
 
-    def __init__(self, x, *, epsilon, random_state, n_restarts, max_iter, tol):
+    def __init__(self, x, *, epsilon, random_state, n_restarts, max_iter, tol, budget=None):
         self.x = x
         self.op = _operator(x)
         self.norm_x2 = float(np.sum(x * x))
         self.triples = _slice_svds(x)
+        self.separable_errors = _separable_errors(self.triples, self.norm_x2)
         self.eps, self.seed = epsilon, random_state
         self.n_restarts, self.max_iter, self.tol = n_restarts, max_iter, tol
+        self.meter = _Meter(budget)
         self.curve: dict[int, float] = {}
         self.best: dict[int, tuple] = {}
         self.runs = 0
+        self.warm_started = False
 
-    def run(self, rank: int, start, screening: bool = False) -> bool:
-        """One ALS run at ``rank`` from ``start``; True when it reaches epsilon. A ``screening`` run gives up
-        sooner (:data:`_SCREENING_PATIENCE`)."""
-        self.runs += 1
-        patience = _SCREENING_PATIENCE if screening else _PATIENCE
-        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps,
-                      patience=patience)
+    def _record(self, rank: int, result) -> bool:
         if rank not in self.curve or result[2] < self.curve[rank]:
             self.curve[rank] = result[2]
             self.best[rank] = result
         return result[2] <= self.eps
+
+    def run(self, rank: int, start, screening: bool = False) -> bool:
+        """One ALS run at ``rank`` from ``start``; True when it reaches epsilon. A ``screening`` run gives up
+        sooner (:data:`_SCREENING_PATIENCE`). Raises :class:`_BudgetExhausted` once the budget is spent."""
+        self.runs += 1
+        patience = _SCREENING_PATIENCE if screening else _PATIENCE
+        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps,
+                      patience=patience, meter=self.meter)
+        reached = self._record(rank, result)
+        if self.meter.exhausted:
+            raise _BudgetExhausted
+        return reached
+
+    def separable(self, rank: int) -> bool:
+        """The best agent-separable rank-``rank`` decomposition itself (no ALS); its error is exact by
+        Eckart-Young, so when it is within epsilon (with a margin for rounding) the rank is reached."""
+        u, _, _ = _separable_factors(self.x.shape, rank, self.triples)
+        used = min(rank, len(self.triples))
+        weights = np.zeros(rank)
+        weights[:used] = self.triples.sigma[:used]
+        v = np.zeros((self.x.shape[1], rank))
+        w = np.zeros((self.x.shape[2], rank))
+        v[:, :used], w[:, :used] = self.triples.left[:used].T, self.triples.right[:used].T
+        error = float(self.separable_errors[used])
+        self._record(rank, (weights, (u, v, w), error, 0))
+        return error <= self.eps * (1.0 - 1e-9)
+
+    def slabs(self, rank: int) -> bool:
+        """When ``T K <= rank``: the exact decomposition ``sum_{t,k} T(:, t, k) o e_t o e_k``, padded with
+        zero-weight components (no ALS). Error 0 up to rounding."""
+        n, horizon, k = self.x.shape
+        if horizon * k > rank:
+            return False
+        fibres = self.x.reshape(n, horizon * k)
+        weights = np.zeros(rank)
+        weights[: horizon * k] = np.linalg.norm(fibres, axis=0)
+        u, v, w = np.zeros((n, rank)), np.zeros((horizon, rank)), np.zeros((k, rank))
+        u[0], v[0], w[0] = 1.0, 1.0, 1.0  # unit columns for the zero-weight padding
+        u[:, : horizon * k] = fibres / np.where(weights[: horizon * k] > 0, weights[: horizon * k], 1.0)
+        v[:, : horizon * k] = np.repeat(np.eye(horizon), k, axis=1)
+        w[:, : horizon * k] = np.tile(np.eye(k), horizon)
+        return self._record(rank, (weights, (u, v, w), _exact_error(self.x, weights, (u, v, w)), 0))
 
     def structured(self, rank: int, screening: bool = False) -> bool:
         start = _structured_init(self.x, rank, self.triples, _rng(self.seed, rank, 0))
@@ -463,18 +637,30 @@ class _RankProbe:
 
     def deflated(self, source: int, rank: int, screening: bool = False) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` minus its smallest-weight components."""
-        weights, (u, v, w), _, _ = self.best[source]
-        keep = np.sort(np.argsort(-weights, kind="stable")[:rank])
-        return self.run(rank, (u[:, keep], v[:, keep], w[:, keep] * weights[keep]), screening)
+        return self.run(rank, _deflate(*self.best[source][:2], rank), screening)
 
     def grown(self, source: int, rank: int) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` plus the leading agent-slice singular
         triples of its residual (the structured start of what it leaves unexplained)."""
-        weights, (u, v, w), _, _ = self.best[source]
+        weights, (u, v, w) = self.best[source][:2]
         w = w * weights
-        res = self.x - np.einsum("ir,tr,kr->itk", u, v, w)
+        res = self.x - _reconstruct(np.ones(source), (u, v, w))
         extra = _structured_init(res, rank - source, _slice_svds(res), _rng(self.seed, rank, source))
         return self.run(rank, tuple(np.hstack((a, b)) for a, b in zip((u, v, w), extra)), screening=True)
+
+    def warm(self, rank: int, warm: WarmStart) -> bool:
+        """ALS at the warm start's rank from its factors. Kept only when it reaches epsilon, so that after a
+        failure the search goes on exactly as a cold one."""
+        self.runs += 1
+        self.warm_started = True
+        u, v, w = warm.factors
+        result = _als(self.op, self.norm_x2, u, v, w * warm.weights, max_iter=self.max_iter, tol=self.tol,
+                      target=self.eps, meter=self.meter)
+        if result[2] <= self.eps:
+            self._record(rank, result)
+        if self.meter.exhausted:
+            raise _BudgetExhausted
+        return result[2] <= self.eps
 
     def restarts(self, rank: int) -> bool:
         """Up to ``n_restarts`` more starts at ``rank`` until one reaches epsilon: the HOSVD start, then seeded
@@ -486,8 +672,27 @@ class _RankProbe:
                 return True
         return False
 
+    def smallest_reached(self) -> int | None:
+        reached = [r for r, e in self.curve.items() if e <= self.eps]
+        return min(reached) if reached else None
 
-_POLISH_SWEEPS = 20  # the decomposition kept at R* is refined by up to this many more sweeps
+
+def _deflate(weights: np.ndarray, factors, rank: int):
+    """The ``rank`` largest-weight components (in their original order), weights folded into W."""
+    u, v, w = factors
+    keep = np.sort(np.argsort(-weights, kind="stable")[:rank])
+    return u[:, keep], v[:, keep], w[:, keep] * weights[keep]
+
+
+def _usable(warm: WarmStart | None, shape) -> bool:
+    if warm is None:
+        return False
+    u, v, w = warm.factors
+    return (u.shape[0], v.shape[0], w.shape[0]) == tuple(shape)
+
+
+_POLISH_SWEEPS = 20  # the decomposition kept at R* is refined by up to this many more sweeps,
+_POLISH_TOL = 1e-4  # while each lowers the relative error by at least this much (warm starts arrive polished)
 
 
 def cp_rank_search(
@@ -499,6 +704,8 @@ def cp_rank_search(
     max_iter: int = 200,
     tol: float = 1e-7,
     lower_bound: int | None = None,
+    warm_start: WarmStart | None = None,
+    budget: SearchBudget | None = None,
 ) -> CPRankResult:
     r"""Minimal CP rank within relative error ``epsilon`` (paper section 4.1).
 
@@ -509,11 +716,21 @@ def cp_rank_search(
     scan it gallops: up from N by 1, 2, 4, ... components (warm starts that add the residual's leading
     agent-slice singular triples) until a rank reaches epsilon, capped by the agent-separable bound ``R_sep``
     (:func:`separable_rank_bound`, reached by the structured start), then down again by deflation (drop the
-    smallest-weight components and re-run warm). The answer is verified, not assumed monotone:
-    ``err(R*) <= epsilon`` and, unless ``R*`` is the lower bound, ``err(R* - 1) > epsilon`` are both evaluated
-    and appear in ``rank_curve``.
+    smallest-weight components and re-run warm). At N two decompositions without ALS are tried first: when
+    ``T K <= N`` the exact one by (t, k) fibres, and the best agent-separable one (exact error by Eckart-Young;
+    plans of agents that mostly repeat one action reach epsilon there).
+    The answer is verified, not assumed monotone: ``err(R*) <= epsilon`` and, unless ``R*`` is the lower
+    bound, ``err(R* - 1) > epsilon`` are both evaluated and appear in ``rank_curve``.
 
-    ``err(R)`` in ``rank_curve`` is the best error of the ALS runs made at R: warm starts (grown or
+    With a ``warm_start`` (the previous iteration's :meth:`CPRankResult.warm_start`) whose rank is the lower
+    bound N and whose factors fit the tensor, ALS first runs from those factors at N; when that reaches
+    epsilon, R* = N (usually after one sweep, and the polish below starts from a polished decomposition).
+    Otherwise the search is the cold one, run for run, so a warm search never ends above the cold search's
+    R* and gives the same R* whenever the cold one finds N. (Warm starts above N were tried and left out:
+    on the loop iterations of the paper's presets they ended above the cold R* as often as a change of
+    seed, and the converged reference sided with the cold search every time.)
+
+    ``err(R)`` in ``rank_curve`` is the best error of the runs made at R: warm starts (grown or
     deflated), the structured start (at N and at ``R_sep``) and, for the rank just below a success,
     ``n_restarts`` more starts (the HOSVD start of tensorly's ``init="svd"``, then seeded random ones; stopped
     once one reaches epsilon). Each run stops after ``max_iter`` sweeps, when its error falls by less than
@@ -522,7 +739,13 @@ def cp_rank_search(
     rank) judge that pace sooner; every rank the answer rests on (R* - 1) is judged with full patience
     and all its starts. ALS is a local method, so R* is the smallest rank at which some run reached epsilon:
     an upper bound on the mathematical minimum, checked by an exact reconstruction. The decomposition kept
-    at R* is refined from its best run by up to 20 more sweeps.
+    at R* is refined from its best run by up to 20 more sweeps, while a sweep lowers the error by 1e-4 or more
+    (not when its error is already below ``tol``).
+
+    A ``budget`` (:class:`SearchBudget`) bounds the ALS sweeps or the wall time. When it runs out the search
+    stops and returns the smallest rank found within epsilon (or, before any, the separable bound with its
+    exact separable decomposition): ``exact`` is then False and ``message`` says what is known. The search
+    never fails for lack of budget.
 
     Parameters
     ----------
@@ -530,12 +753,16 @@ def cp_rank_search(
     epsilon : float
         Relative Frobenius error threshold, in (0, 1).
     random_state : int
-        Seed; the same tensor and seed give bit-identical results.
+        Seed; the same tensor, seed and warm start give bit-identical results (unless a time budget stops it).
     n_restarts : int
         Further starts at the rank just below a success (the HOSVD start, then seeded random ones).
     max_iter, tol : ALS stopping rules.
     lower_bound : int, optional
         Smallest rank considered; defaults to N as in the paper.
+    warm_start : WarmStart, optional
+        Where a search on a similar tensor ended.
+    budget : SearchBudget, optional
+        Limit on the work; unlimited by default.
 
     Returns
     -------
@@ -549,32 +776,43 @@ def cp_rank_search(
     if not np.any(x):
         raise ValueError("tensor is all zeros")
     lo = max(1, x.shape[0] if lower_bound is None else int(lower_bound))
-    r_sep, _ = separable_rank_bound(x, epsilon)
     probe = _RankProbe(x, epsilon=epsilon, random_state=random_state, n_restarts=n_restarts,
-                       max_iter=max_iter, tol=tol)
-    rank = _search(probe, lo, max(lo, r_sep))
+                       max_iter=max_iter, tol=tol, budget=budget)
+    r_sep = _first_within(probe.separable_errors, epsilon)
+    hi = max(lo, r_sep)
+    message = ""
+    try:
+        rank = _search(probe, lo, hi, warm_start)
+    except _BudgetExhausted:
+        rank = probe.smallest_reached()
+        if rank is None:
+            probe.separable(hi)
+            rank = hi
+        message = (f"the rank search used up its budget ({budget.describe()}): rank {rank} reaches epsilon, "
+                   f"so R* <= {rank}; smaller ranks were not all tried")
+    exact = not message
     weights, factors, _, _ = probe.best[rank]
     u, v, w = factors
-    polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=_POLISH_SWEEPS, tol=tol, target=None)
     sweeps = 0
-    if polished[2] <= probe.curve[rank]:
-        weights, factors, sweeps = polished[0], polished[1], polished[3]
+    if exact and probe.curve[rank] > tol:
+        polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=_POLISH_SWEEPS,
+                        tol=max(tol, _POLISH_TOL), target=None, meter=probe.meter)
+        if polished[2] <= probe.curve[rank]:
+            weights, factors, sweeps = polished[0], polished[1], polished[3]
     err = _exact_error(x, weights, factors)
     cp = CPResult(weights, factors, err, sweeps)
     curve = sorted(probe.curve.items())
     curve = [(r, err if r == rank else e) for r, e in curve]
-    return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp)
+    return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp,
+                        exact=exact, budget_exhausted=not exact, message=message, sweeps=probe.meter.sweeps,
+                        warm_started=probe.warm_started)
 
 
-def _bracket(probe: _RankProbe, lo: int, hi: int) -> tuple[int, int]:
-    """(fail, ok): a rank that failed (``lo - 1`` if ``lo`` succeeds) and one that reaches epsilon.
-
-    Grows from ``lo`` by 1, 2, 4, ... components, each time warm from the last failure plus the leading
-    triples of its residual; the separable bound ``hi`` always succeeds from the structured start.
-    """
-    if probe.structured(lo, screening=True):
-        return lo - 1, lo
-    fail, step = lo, 1
+def _gallop_up(probe: _RankProbe, fail: int, hi: int) -> tuple[int, int]:
+    """(fail, ok) from a failed rank ``fail``: grow by 1, 2, 4, ... components, each time warm from the last
+    failure plus the leading triples of its residual; the separable bound ``hi`` always succeeds from the
+    structured start."""
+    step = 1
     while True:
         cand = min(fail + step, hi)
         if probe.grown(fail, cand) or (cand == hi and probe.structured(cand)):
@@ -584,7 +822,25 @@ def _bracket(probe: _RankProbe, lo: int, hi: int) -> tuple[int, int]:
         fail, step = cand, 2 * step
 
 
-def _search(probe: _RankProbe, lo: int, hi: int) -> int:
+def _at_lower_bound(probe: _RankProbe, lo: int) -> bool:
+    """The cold starts at the lower bound: the exact slab decomposition when T K <= N (short plans of many
+    agents), the separable decomposition, then ALS from the structured start."""
+    return probe.slabs(lo) or probe.separable(lo) or probe.structured(lo, screening=True)
+
+
+def _bracket(probe: _RankProbe, lo: int, hi: int, warm: WarmStart | None) -> tuple[int, int]:
+    """(fail, ok): a rank that failed (``lo - 1`` if none is known) and one that reaches epsilon.
+
+    A warm start at the lower bound is tried first; everything after is the cold search's.
+    """
+    if warm is not None and warm.rank == lo and _usable(warm, probe.x.shape) and probe.warm(lo, warm):
+        return lo - 1, lo
+    if _at_lower_bound(probe, lo):
+        return lo - 1, lo
+    return _gallop_up(probe, lo, hi)
+
+
+def _search(probe: _RankProbe, lo: int, hi: int, warm: WarmStart | None = None) -> int:
     """Smallest rank >= ``lo`` that reaches epsilon, given the separable bound ``hi``.
 
     After :func:`_bracket`, descend from the successful rank: drop 1, 2, 4, ... of the smallest-weight
@@ -592,7 +848,7 @@ def _search(probe: _RankProbe, lo: int, hi: int) -> int:
     below a success is also tried from seeded random starts before it is declared failed (so R* - 1 always
     gets the full set of starts); a success there continues the descent.
     """
-    fail, hi = _bracket(probe, lo, hi)
+    fail, hi = _bracket(probe, lo, hi, warm)
     step = 1
     while hi > lo:
         if step > 1 and hi - step <= fail:
@@ -621,21 +877,47 @@ def residual_norms(res: np.ndarray) -> np.ndarray:
     return np.linalg.norm(res, axis=2)
 
 
-def conflict_scores(rho: np.ndarray) -> np.ndarray:
-    """``CS(i, j, t) = rho(i, t) rho(j, t)``, shape (N, N, T); only ``i < j`` is meaningful."""
-    return rho[:, None, :] * rho[None, :, :]
+def pair_scores_by_step(rho: np.ndarray, threshold: float, strict: bool = True):
+    """Per step t, the pairs i < j whose ``CS = rho(i, t) rho(j, t)`` is above ``threshold`` (at least it when
+    not ``strict``): yields ``(t, i, j, scores)`` with (i, j) in row-major order.
+
+    Never builds the N x N x T array: at step t only agents with ``rho(i, t) * max_j rho(j, t)`` past the
+    threshold can be in such a pair (the product is monotone), so the work is the square of their number.
+    """
+    passes = np.greater if strict else np.greater_equal
+    for t in range(rho.shape[1]):
+        column = rho[:, t]
+        candidates = np.flatnonzero(passes(column * column.max(), threshold))
+        if candidates.size < 2:
+            continue
+        sub = column[candidates]
+        scores = sub[:, None] * sub[None, :]
+        a, b = np.nonzero(np.triu(passes(scores, threshold), k=1))
+        if a.size:
+            yield t, candidates[a], candidates[b], scores[a, b]
 
 
-def residual_detections(cs: np.ndarray, tau: float = 0.15) -> list[tuple[int, int, int]]:
-    """Residual conflicts ``(i, j, t)`` with ``i < j`` and ``CS(i, j, t) > tau``, sorted by (t, i, j).
+def pair_scores_above(rho: np.ndarray, threshold: float, *, strict: bool = True):
+    """Sparse conflict scores: arrays ``(i, j, t, score)`` of every pair i < j and step t with
+    ``CS(i, j, t) = rho(i, t) rho(j, t)`` above ``threshold`` (or equal to it when not ``strict``), sorted by
+    (t, i, j). Memory grows with the number of such entries, not with N^2 T."""
+    parts = [(np.full(i.size, t), i, j, s) for t, i, j, s in pair_scores_by_step(np.asarray(rho, dtype=float), threshold,
+                                                                          strict)]
+    if not parts:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, np.zeros(0)
+    t, i, j, s = (np.concatenate(p) for p in zip(*parts))
+    return i, j, t, s
+
+
+def residual_detections(rho: np.ndarray, tau: float = 0.15) -> list[tuple[int, int, int]]:
+    """Residual conflicts ``(i, j, t)`` with ``i < j`` and ``CS(i, j, t) = rho(i, t) rho(j, t) > tau``, sorted
+    by (t, i, j).
 
     ``t`` is the tensor index (0-based); the paper's timestep is ``t + 1``.
     """
-    n = cs.shape[0]
-    upper = np.triu(np.ones((n, n), dtype=bool), k=1)[:, :, None]
-    i, j, t = np.nonzero((cs > tau) & upper)
-    order = np.lexsort((j, i, t))
-    return [(int(i[o]), int(j[o]), int(t[o])) for o in order]
+    i, j, t, _ = pair_scores_above(rho, tau)
+    return list(zip(i.tolist(), j.tolist(), t.tolist()))
 
 
 def coordination_complexity(rank: int, n_agents: int) -> float:
@@ -681,6 +963,13 @@ class TuckerResult:
 
 def _unfold(x: np.ndarray, mode: int) -> np.ndarray:
     return np.moveaxis(x, mode, 0).reshape(x.shape[mode], -1)
+
+
+def _mode_products(x: np.ndarray, matrices) -> np.ndarray:
+    """``x x_1 A x_2 B x_3 C`` (each mode-n product multiplies mode n by a matrix), by matrix products."""
+    for mode, m in enumerate(matrices):
+        x = np.moveaxis(np.tensordot(m, x, axes=(1, mode)), 0, mode)
+    return x
 
 
 def _fix_signs(u: np.ndarray) -> np.ndarray:
@@ -768,8 +1057,8 @@ def tucker_hosvd(
         sigmas.append(sig)
         bound += float(np.sum(sig[r:] ** 2))
     u, v, w = factors
-    core = np.einsum("itk,ip,tq,ks->pqs", x, u, v, w)
-    approx = np.einsum("pqs,ip,tq,ks->itk", core, u, v, w)
+    core = _mode_products(x, (u.T, v.T, w.T))
+    approx = _mode_products(core, (u, v, w))
     sq = float(np.sum((x - approx) ** 2))
     k = x.shape[2]
     names = action_names if len(action_names) == k else tuple(str(i) for i in range(k))
