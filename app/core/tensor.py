@@ -604,13 +604,11 @@ class _RankProbe:
     def separable(self, rank: int) -> bool:
         """The best agent-separable rank-``rank`` decomposition itself (no ALS); its error is exact by
         Eckart-Young, so when it is within epsilon (with a margin for rounding) the rank is reached."""
-        u, _, _ = _separable_factors(self.x.shape, rank, self.triples)
+        u, v, w = _separable_factors(self.x.shape, rank, self.triples)
         used = min(rank, len(self.triples))
         weights = np.zeros(rank)
         weights[:used] = self.triples.sigma[:used]
-        v = np.zeros((self.x.shape[1], rank))
-        w = np.zeros((self.x.shape[2], rank))
-        v[:, :used], w[:, :used] = self.triples.left[:used].T, self.triples.right[:used].T
+        v[:, :used] = self.triples.left[:used].T  # unit columns: the scale is in the weights
         error = float(self.separable_errors[used])
         self._record(rank, (weights, (u, v, w), error, 0))
         return error <= self.eps * (1.0 - 1e-9)
