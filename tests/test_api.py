@@ -70,7 +70,8 @@ async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
         iterations = db.execute("select count(*) from iterations where job_id = ?", (job["id"],)).fetchone()[0]
         calls = db.execute("select count(*) from planner_calls where job_id = ?", (job["id"],)).fetchone()[0]
     assert status == "succeeded"
-    assert iterations == job["summary"]["iterations"] and calls == 2 * iterations
+    # both agents in the first iteration, then only the agent that yields
+    assert iterations == job["summary"]["iterations"] and calls == 2 + (iterations - 1)
 
 
 @pytest.mark.parametrize(

@@ -10,6 +10,8 @@ from app.core.constraints import Constraint
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
 from app.core.planners import BuiltinPlanner, make_planner
+from app.core.planners.builtin import constraint_rules
+from app.core.search import Task, grid_index, plan_path
 from app.core.planners.base import AgentProblem, Planner
 from app.core.models import SolveConfig
 from app.core.simulate import simulate, single_agent_instance
@@ -124,6 +126,47 @@ def test_ties_keep_off_an_avoided_cell_one_step_early_or_late():
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 6, (avoid("r0", (0, 1), 2),)))
     positions = cells_of(alone(instance, "r0", result.actions))
     assert (0, 1) not in positions[1:4] and positions[3] == (2, 1) and result.call.error is None
+
+
+# r0 goes east along a 5x2 strip's bottom row; r1 comes west along it; they would trade places at x=2..3
+STRIP = parse_instance({"grid": {"width": 5, "height": 2}, "horizon": 10,
+                        "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]},
+                                   {"id": "r1", "start": [4, 0], "goal": [0, 0]}]})
+
+
+def test_a_reservation_keeps_off_the_others_cells_and_never_trades_places_with_it():
+    r0 = cells_of(alone(STRIP, "r0", BuiltinPlanner().plan_now(AgentProblem(STRIP, "r0", 10)).actions))
+    reserve = Constraint(kind="reserve", agent="r1", other="r0", t=0, path=tuple(r0[:9]))
+    result = BuiltinPlanner().plan_now(AgentProblem(STRIP, "r1", 10, (reserve,)))
+    assert result.call.error is None
+    r1 = cells_of(alone(STRIP, "r1", result.actions))
+    assert all(r1[t] != r0[t] for t in range(1, 9))
+    assert not any(r1[t] == r0[t + 1] and r1[t + 1] == r0[t] for t in range(8))
+    assert simulate(STRIP, {"r0": BuiltinPlanner().plan_now(AgentProblem(STRIP, "r0", 10)).actions,
+                            "r1": result.actions}).success
+
+
+def test_when_all_cannot_be_met_the_reservations_are_kept_and_the_rest_dropped():
+    r0 = cells_of(alone(STRIP, "r0", BuiltinPlanner().plan_now(AgentProblem(STRIP, "r0", 10)).actions))
+    reserve = Constraint(kind="reserve", agent="r1", other="r0", t=0, path=tuple(r0[:9]))
+    impossible = avoid("r1", (0, 0), 10)  # its goal at T
+    result = BuiltinPlanner().plan_now(AgentProblem(STRIP, "r1", 10, (reserve, impossible)))
+    assert "dropped 1 constraints, kept the 1 reservations" in result.call.error
+    r1 = cells_of(alone(STRIP, "r1", result.actions))
+    assert all(r1[t] != r0[t] for t in range(1, 9)) and r1[-1] == (0, 0)
+
+
+def test_a_goal_taken_until_late_searches_the_late_layer_only():
+    instance = load_shipped_movingai("warehouse-10-20-10-2-1", 1, horizon=300)
+    aid = instance.agent_ids[0]
+    goal = instance.agent(aid).goal
+    late = Constraint(kind="reserve", agent=aid, other="x", t=250, path=(goal,))
+    result = BuiltinPlanner().plan_now(AgentProblem(instance, aid, 300, (late,)))
+    positions = cells_of(alone(instance, aid, result.actions))
+    assert result.call.error is None and positions[250] != goal and positions[-1] == goal
+    index = grid_index(instance.grid)
+    path = plan_path(index, Task.of(index, instance.agent(aid)), 300, constraint_rules(index, [late], {}))
+    assert path.cost == 251 and path.expanded < 4 * 251  # not every (cell, t) below t = 251
 
 
 def test_synchronize_is_advice_only():

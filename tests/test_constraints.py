@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 from app.core.analysis import analyze
 from app.core.models import Analysis, ResidualConflict, Role
 from app.core.constraints import (STAGGER_DELAY, Constraint, render, agent_slack, detections, generate_constraints,
-                                  merge_constraints, yielding_agent)
+                                  merge_constraints, next_constraints, refresh_reservations, replan_rounds,
+                                  yielding_agent)
 from app.core.domain import parse_instance
 from app.core.simulate import simulate
 
@@ -53,35 +54,64 @@ def test_ties_go_to_the_later_agent():
     assert yielding_agent(SWAP, ("a", "b")) == ("b", "a")
 
 
-def test_vertex_conflict_gives_avoid_along_the_others_path():
+def test_vertex_conflict_gives_a_reservation_of_the_others_route():
     conflicts = exact(CROSSING, CROSSING_PLANS)
     assert [(c.kind, c.t, c.cell) for c in conflicts] == [("vertex", 2, (2, 1))]
     out = generate_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, iteration=3)
-    assert all(c.agent == "b" and c.other == "a" and c.iteration == 3 for c in out)
-    avoids = {(c.t, c.cell) for c in out if c.kind == "avoid"}
-    assert (2, (2, 1)) in avoids  # the conflict itself
-    assert avoids == {(1, (1, 1)), (2, (2, 1)), (3, (3, 1))}  # and a's cells one step either side
-    text = next(c for c in out if c.t == 2).text
-    assert text == ("AVOID position (2,1) at timestep 2. Robot a will be there. "
-                    "Take an alternate route or wait one step.")
+    [reserve] = out
+    assert (reserve.kind, reserve.agent, reserve.other, reserve.iteration) == ("reserve", "b", "a", 3)
+    assert (reserve.t, reserve.until) == (0, 6)  # t-3 .. t+1+6, clipped to 0..T
+    assert reserve.path == ((0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (4, 1), (4, 1))  # a's cells
+    assert reserve.text == ("RESERVED: Robot a keeps its route and will be at (0,1) at t=0, (1,1) at t=1, "
+                            "(2,1) at t=2, (3,1) at t=3, (4,1) at t=4-6. Do not be in those cells at those "
+                            "timesteps and do not trade places with Robot a: wait or take another way.")
 
 
-def test_avoid_covers_an_agent_parked_on_the_conflict_cell():
-    plans = {"a": ["move-E", "move-E", "wait", "wait", "wait", "wait"],
-             "b": ["wait", "move-N", "wait", "wait", "wait", "wait"]}
-    instance = CROSSING.model_copy(update={"agents": (CROSSING.agents[0].model_copy(update={"goal": (2, 1)}),
-                                                      CROSSING.agents[1].model_copy(update={"goal": (2, 1)}))})
-    out = generate_constraints(instance, plans, tucker(), exact(instance, plans))
-    parked = sorted(c.t for c in out if c.kind == "avoid" and c.cell == (2, 1))
-    assert parked[0] == 2 and len(parked) >= 3
+# a runs east along y=1 (11 steps, T=20); b goes north across it at x=6 and meets a there at t=6
+LONG = parse_instance({
+    "grid": {"width": 12, "height": 3}, "horizon": 20,
+    "agents": [{"id": "a", "start": [0, 1], "goal": [11, 1]}, {"id": "b", "start": [6, 0], "goal": [6, 2]},
+               {"id": "c", "start": [7, 0], "goal": [6, 0]}, {"id": "d", "start": [0, 0], "goal": [1, 0]}],
+})
+LONG_PLANS = {"a": ["move-E"] * 11 + ["wait"] * 9, "b": ["wait"] * 5 + ["move-N"] * 2 + ["wait"] * 13,
+              "c": ["wait"] * 20, "d": ["move-E"] + ["wait"] * 19}
 
 
-def test_swap_avoids_the_cell_the_other_leaves():
+def test_the_window_runs_from_three_before_to_seven_after_and_on_while_the_other_stays():
+    conflicts = exact(LONG, LONG_PLANS)
+    assert [(c.kind, c.agents, c.t) for c in conflicts] == [("vertex", ("a", "b"), 6)]
+    reserves = {c.other: c for c in generate_constraints(LONG, LONG_PLANS, tucker(), conflicts)}
+    on_a = reserves["a"]
+    assert on_a.agent == "b" and on_a.t == 3
+    assert on_a.until == 20  # to t+7 = 13, then on: a stays at its goal from t=11 to the horizon
+    assert on_a.path[:9] == tuple((x, 1) for x in range(3, 12)) and set(on_a.path[8:]) == {(11, 1)}
+
+
+def test_agents_passing_by_the_conflict_are_reserved_too():
+    reserves = generate_constraints(LONG, LONG_PLANS, tucker(), exact(LONG, LONG_PLANS))
+    # c waits at (7,0), at distance 2 > NEAR_RADIUS from the conflict cell (6,1): not near
+    assert {c.other for c in reserves} == {"a"}
+    near = {**LONG_PLANS, "c": ["wait"] * 8 + ["move-W"] + ["wait"] * 11}  # at (6,0), next to (6,1), from t=9
+    reserves = generate_constraints(LONG, near, tucker(), exact(LONG, near))
+    assert {(c.agent, c.other) for c in reserves} == {("b", "a"), ("b", "c")}
+    assert all(c.t == 3 for c in reserves)
+
+
+def test_a_new_conflict_of_the_pair_widens_its_reservation():
+    conflicts = exact(LONG, LONG_PLANS)
+    [old] = generate_constraints(LONG, LONG_PLANS, tucker(), conflicts)
+    earlier = old.model_copy(update={"t": 0, "path": old.path[:1] * 2, "iteration": 1})  # covered t=0..1
+    [wider] = generate_constraints(LONG, LONG_PLANS, tucker(), conflicts, in_force=[earlier], iteration=2)
+    assert (wider.t, wider.until, wider.iteration) == (0, 20, 2)
+    assert wider.path[0] == (0, 1)  # a's cells, read again from the plans
+
+
+def test_swap_reserves_both_steps():
     conflicts = exact(SWAP, SWAP_PLANS)
     assert [(c.kind, c.t) for c in conflicts] == [("swap", 0)]
-    out = generate_constraints(SWAP, SWAP_PLANS, tucker(), conflicts)
-    assert Constraint(kind="avoid", agent="b", t=1, cell=(1, 0), other="a") in out
-    assert all(c.agent == "b" for c in out)
+    [reserve] = generate_constraints(SWAP, SWAP_PLANS, tucker(), conflicts)
+    assert (reserve.agent, reserve.other, reserve.t) == ("b", "a", 0)
+    assert reserve.path == ((1, 0), (2, 0), (2, 0), (2, 0), (2, 0))
 
 
 def test_residual_detections_avoid_the_yielding_agents_own_cell():
@@ -110,15 +140,21 @@ def test_synchronize_at_the_nearest_phase_boundary_within_two_steps(boundaries, 
     assert all(c.agent == "b" for c in out)
 
 
-def test_stagger_only_within_one_role_group():
+def test_stagger_for_residual_detections_within_one_role_group():
     conflicts = exact(CROSSING, CROSSING_PLANS)
-    apart = generate_constraints(CROSSING, CROSSING_PLANS, tucker(roles=[["a"], ["b"]]), conflicts)
-    assert not [c for c in apart if c.kind == "stagger"]
-    shared = generate_constraints(CROSSING, CROSSING_PLANS, tucker(roles=[["a", "b"]]), conflicts)
-    [stagger] = [c for c in shared if c.kind == "stagger"]
+    residual = [{"agents": ["a", "b"], "t": 2, "score": 0.4}]
+
+    def staggers(roles, detector="residual"):
+        out = generate_constraints(CROSSING, CROSSING_PLANS, tucker(roles=roles, residual=residual), conflicts,
+                                   detector=detector)
+        return [c for c in out if c.kind == "stagger"]
+
+    assert not staggers([["a"], ["b"]])
+    assert not staggers([["a", "b"]], detector="exact")  # an exact conflict has its reservation instead
+    [stagger] = staggers([["a", "b"]])
     assert stagger.agent == "b" and stagger.other == "a" and stagger.delay == STAGGER_DELAY
-    assert (2, 1) in stagger.region and len(stagger.region) <= 5
-    assert stagger.t == 2 + STAGGER_DELAY  # b entered the region at t=2
+    assert (2, 2) in stagger.region and len(stagger.region) <= 5  # around b's own cell at t=2
+    assert stagger.t == 2 + STAGGER_DELAY
     assert "share a coordination role with Robot a" in stagger.text
 
 
@@ -127,12 +163,56 @@ def test_generation_reads_a_real_analysis():
     out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS))
     assert out == generate_constraints(CROSSING, CROSSING_PLANS, Analysis.model_validate_json(analysis.model_dump_json()),
                                        exact(CROSSING, CROSSING_PLANS))
-    assert any(c.kind == "avoid" and c.t == 2 for c in out)
+    assert any(c.kind == "reserve" and c.t <= 2 <= c.until for c in out)
 
 
 def test_no_conflicts_no_constraints():
     plans = {"a": ["move-E"] * 4 + ["wait"] * 2, "b": ["wait"] * 3 + ["move-N", "move-N", "wait"]}
     assert generate_constraints(CROSSING, plans, tucker(), exact(CROSSING, plans)) == []
+
+
+# ---------------------------------------------------------------- priorities, refresh, who replans
+
+
+def test_a_broken_reservation_raises_the_agent_above_the_other_once():
+    conflicts = exact(CROSSING, CROSSING_PLANS)
+    first = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, [], iteration=1)
+    assert first.replan == ["b"] and first.levels == {} and first.raised == []
+    # b was replanned under the reservation and still meets a where it shows a: it could not honour it
+    second = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, first.constraints, iteration=2,
+                              levels=first.levels, raised=first.raised)
+    assert second.levels == {"b": 1} and second.raised == [("b", "a")]
+    assert yielding_agent(CROSSING, ("a", "b"), levels=second.levels) == ("a", "b")
+    assert [(c.agent, c.other, c.iteration) for c in second.constraints if c.kind == "reserve"] == [("a", "b", 2)]
+    assert second.replan == ["a"]
+    # a cannot honour it either: the pair has changed order once, so it keeps this order
+    third = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, second.constraints, iteration=3,
+                             levels=second.levels, raised=second.raised)
+    assert third.levels == {"b": 1} and third.raised == [("b", "a")]
+    assert third.replan == ["a"]
+
+
+def test_a_reservation_of_an_old_route_is_not_broken_and_is_refreshed():
+    conflicts = exact(CROSSING, CROSSING_PLANS)
+    [reserve] = generate_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts)
+    moved = {**CROSSING_PLANS, "a": ["wait"] + ["move-E"] * 4 + ["wait"]}  # a replanned: (2,1) at t=3
+    step = next_constraints(CROSSING, moved, tucker(), exact(CROSSING, moved), [reserve], iteration=2)
+    assert step.raised == [] and step.levels == {}
+    [refreshed] = refresh_reservations(CROSSING, [reserve], simulate(CROSSING, moved).positions)
+    assert refreshed.path == ((0, 1), (0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (4, 1))
+    assert refreshed.iteration == reserve.iteration
+
+
+def test_replan_rounds_put_an_agent_after_the_agents_it_holds_reservations_on():
+    def reserve(agent, other):
+        return Constraint(kind="reserve", agent=agent, other=other, t=0, path=((0, 0),))
+
+    agents = ["a", "b", "c", "d"]
+    held = [reserve("c", "a"), reserve("d", "c"), reserve("b", "x")]
+    # a has less slack than c; c and d tie and c comes first: a outranks c, c outranks d
+    assert agent_slack(LONG)["a"] < agent_slack(LONG)["c"] == agent_slack(LONG)["d"]
+    assert replan_rounds(LONG, agents, held) == [["a", "b"], ["c"], ["d"]]  # b waits for nobody replanning
+    assert replan_rounds(LONG, ["d", "b"], held) == [["b", "d"]]  # c keeps its plan: d need not wait
 
 
 # ---------------------------------------------------------------- merge, dedupe, cap
@@ -157,6 +237,14 @@ def test_cap_keeps_the_newest_per_agent():
     assert sorted(c.t for c in mine if c.iteration == 1) == [1, 2, 3, 4]  # then the earliest old ones
     assert [c for c in merged if c.agent == "b"] == [avoid(agent="b", t=1)]
     assert merge_constraints(old, new, cap=0) == []
+
+
+def test_reservations_are_one_per_pair_and_not_capped():
+    reserves = [Constraint(kind="reserve", agent="a", other=f"o{k}", t=1, path=((k, 0),)) for k in range(20)]
+    newer = reserves[0].model_copy(update={"t": 0, "path": ((5, 5), (0, 0)), "iteration": 2})
+    merged = merge_constraints(reserves + [avoid(t=t) for t in range(1, 6)], [newer], cap=3)
+    assert sum(c.kind == "reserve" for c in merged) == 20 and sum(c.kind == "avoid" for c in merged) == 3
+    assert newer in merged and reserves[0] not in merged
 
 
 constraints = st.builds(avoid, agent=st.sampled_from("abc"), t=st.integers(1, 6),

@@ -101,13 +101,23 @@ def test_most_presets_converge_by_themselves(preset_results):
     assert all(preset_results[("easy", seed)].converged for seed in SEEDS)
 
 
+def instance_ids(result) -> list[str]:
+    return [a["id"] for a in result.instance["agents"]]
+
+
 def test_iteration_records_chain(preset_results):
     result = preset_results[("very-hard", 0)]
     records = result.iterations
     assert [r.index for r in records] == list(range(1, len(records) + 1))
     assert records[0].constraints == []
+    assert records[0].replanned == instance_ids(result)
     for before, after in zip(records, records[1:]):
-        assert after.constraints == before.next_constraints
+        # what the agents were given: the constraints in force, reservations showing the plans made before
+        assert [c.model_copy(update={"path": ()}) for c in after.constraints] == \
+            [c.model_copy(update={"path": ()}) for c in before.next_constraints]
+        told = {c.agent for c in before.next_constraints if c.iteration == before.index}
+        assert set(after.replanned) == told and told
+        assert all(after.plans[aid] == before.plans[aid] for aid in before.plans if aid not in told)
     instance = preset("very-hard", 0)
     for record in records:
         sim = simulate(instance, record.plans)
@@ -115,7 +125,8 @@ def test_iteration_records_chain(preset_results):
         assert (record.n_vertex, record.n_swap) == (sim.vertex_conflicts, sim.swap_conflicts)
         assert record.detected == record.n_conflicts  # exact detector
         assert record.n_residual == len(record.residual_conflicts)
-        assert len(record.planner_calls) == len(instance.agents)
+        assert [c.agent_id for c in record.planner_calls] == record.replanned
+        assert record.prompt_tokens == record.completion_tokens == 0  # the built-in planner
         assert record.analysis.cp_rank >= 1 and record.analysis.tucker.ranks
         assert set(record.timings) == {"plan", "analyze", "constraints", "total"}
         per_agent = {}
@@ -303,11 +314,15 @@ async def test_llm_loop_replans_with_the_constraints_in_the_prompt(llm_env):
         text = last_user_message(request)
         if "You are Robot a" in text:
             return GOOD_A
-        return GOOD_B if "AVOID position (2,1) at timestep 2" in text else json.dumps({"actions": B_MEETS})
+        return GOOD_B if "Robot a keeps its route and will be at" in text and "(2,1) at t=2" in text \
+            else json.dumps({"actions": B_MEETS})
 
     with OpenAIServer(answer) as server:
         llm_env(server)
         result = await solve(CROSSING, SolveConfig(planner="openai"))
     assert [r.n_conflicts for r in result.iterations] == [1, 0]
     assert result.converged and result.success and not result.repaired
-    assert result.iterations[1].planner_calls[1].prompt.count("AVOID") >= 1
+    [call] = result.iterations[1].planner_calls  # only b, the agent that yields, is asked again
+    assert call.agent_id == "b" and call.prompt.count("RESERVED: Robot a") == 1
+    assert result.iterations[1].replanned == ["b"] and result.iterations[1].plans["a"] == result.iterations[0].plans["a"]
+    assert [(r.prompt_tokens, r.completion_tokens) for r in result.iterations] == [(20, 10), (10, 5)]

@@ -6,30 +6,45 @@ The built-in planner reads the structured fields; an LLM reads ``text``. Kinds:
 - ``synchronize``: finish the current phase before the boundary timestep ``t``.
 - ``stagger``: the agent shares a coordination role with ``other``; it must not enter any cell of
   ``region`` before timestep ``t`` (a delay of ``delay`` steps against its previous plan).
+- ``reserve``: ``other`` keeps its route through ``path`` (its cell at timesteps ``t``, ``t + 1``, ...,
+  ``until``): the agent must not be on that cell at that timestep, nor trade cells with ``other`` between two
+  of them. The reservation window of a conflict, so the agent that yields plans around the other one.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from pydantic import BaseModel
 
 from .models import Analysis, Constraint, render
 from .simulate import Conflict
 
-__all__ = ["Constraint", "detections", "generate_constraints", "merge_constraints", "render"]
+__all__ = ["Constraint", "ConstraintStep", "detections", "generate_constraints", "merge_constraints", "next_constraints",
+           "refresh_reservations", "render", "replan_rounds"]
 
 
 # ---------------------------------------------------------------- generation from detected conflicts
 #
-# Rules (pure functions; the loop calls them after every iteration):
+# Rules (pure functions; the loop calls :func:`next_constraints` after every iteration):
 #
-# - Who yields: of the two agents of a detection, the one with more slack (horizon minus its shortest task
-#   length alone on the grid) yields: it can afford a detour or a wait. Ties go to the later agent in the
-#   instance's order. A pair always gets the same yielding agent, so the other keeps its plan.
-# - Spatial AVOID, to the yielding agent: a vertex conflict at (cell, t) gives AVOID (cell, t), and one
-#   more AVOID for each of the next ``AVOID_HOLD`` steps the other agent stays on that cell (it is often
-#   parked there). A swap between t and t+1 gives AVOID (the other's cell at t, t+1): the cell the yielding
-#   agent would step into. A residual detection (pair, t) names no cell: the yielding agent gets AVOID of
-#   its own cell at timestep t in the current plan (the analysis' t is the t-th action, which ends at pos(t)).
+# - Who yields: of the two agents of a detection, the one of lower priority. Priority is the agent's level
+#   (0 to start with, raised as below), then less slack (horizon minus its shortest task length alone on the
+#   grid: more slack can afford a detour or a wait), then the earlier agent in the instance's order. It is a
+#   total order, so a pair always has one yielding agent and the other keeps its plan.
+# - RESERVE, to the yielding agent, for an exact conflict at t (vertex at pos(t); swap between t and t+1):
+#   the other agent's cells from ``t - RESERVE_BEFORE`` to ``t + 1 + RESERVE_AFTER``, extended for as long
+#   as the other agent then stays on one cell (it is often parked at its goal); and the same window of every
+#   agent that comes within ``NEAR_RADIUS`` of the conflict cell in it (the yielding agent's detour passes
+#   them). One reservation per (agent, other): a new conflict of the pair widens it to cover both windows.
+# - Refresh: before each iteration every reservation in force is rewritten with the reserved agent's
+#   current cells over its window (the reserved agent may have replanned), and one that no longer goes
+#   from a lower to a higher priority agent is dropped.
+# - Priorities change: when an agent still conflicts with an agent it holds a reservation on, inside the
+#   window and where the reservation shows that agent's current cells, its planner could not (or did not)
+#   honour it; the agent is then raised just above the other (its level becomes the other's plus one), so
+#   the other yields from then on. A pair changes order at most once, so no pair ping-pongs.
+# - Spatial AVOID, to the yielding agent, for a residual detection (pair, t), which names no cell: its own
+#   cell at timestep t in the current plan (the analysis' t is the t-th action, which ends at pos(t)).
 # - Phase SYNCHRONIZE, to the yielding agent: for every phase boundary of Tucker V within
 #   ``SYNC_WINDOW`` steps of the detection's t.
 # - Role STAGGER, to the yielding agent, when both agents are in one role group of Tucker U: do not enter
@@ -38,12 +53,16 @@ __all__ = ["Constraint", "detections", "generate_constraints", "merge_constraint
 #   from); t_enter is when the yielding agent entered that region on its way to the conflict. One STAGGER
 #   per pair and iteration, from the pair's earliest detection.
 # - Accumulation (:func:`merge_constraints`): constraints are kept across iterations, duplicates (same
-#   kind, agent, t, cell, other, region) keep the newest iteration, and each agent keeps at most ``cap``:
-#   those of the latest iterations first and, within one iteration, the earliest timesteps (the paper saw
-#   LLMs fail past about 15 constraints).
+#   kind, agent, t, cell, other, region; a reservation: same agent and other) keep the newest iteration,
+#   and each agent keeps at most ``cap`` besides its reservations: those of the latest iterations first
+#   and, within one iteration, the earliest timesteps (the paper saw LLMs fail past about 15 constraints).
+#   Reservations are not capped: an agent holds at most one per other agent, and one dropped lets the
+#   agent run into that agent again (the loop then did not converge on 50-agent MovingAI maps).
+# - Who replans: the agents given a constraint of this iteration; every other agent keeps its plan.
 
-AVOID_WINDOW = 1
-AVOID_HOLD = 2
+RESERVE_BEFORE = 3
+RESERVE_AFTER = 6
+NEAR_RADIUS = 1
 SYNC_WINDOW = 2
 STAGGER_DELAY = 2
 
@@ -56,57 +75,176 @@ def agent_slack(instance) -> dict[str, int]:
     return {a.id: instance.horizon - shortest_length(index, Task.of(index, a)) for a in instance.agents}
 
 
-def yielding_agent(instance, pair: tuple[str, str], slack: dict[str, int] | None = None) -> tuple[str, str]:
-    """(the agent that yields, the other one) for a detected pair: more slack yields, ties the later agent."""
-    slack = agent_slack(instance) if slack is None else slack
-    order = {aid: k for k, aid in enumerate(instance.agent_ids)}
-    a, b = pair
-    yields = max(pair, key=lambda aid: (slack[aid], order[aid]))
-    return (yields, b if yields == a else a)
+class _Priority:
+    """The total order of the rules above: ``key(aid)`` is larger for the agent that does not yield."""
+
+    def __init__(self, instance, levels: dict[str, int] | None = None, slack: dict[str, int] | None = None):
+        self.slack = agent_slack(instance) if slack is None else slack
+        self.order = {aid: k for k, aid in enumerate(instance.agent_ids)}
+        self.levels = dict(levels or {})
+
+    def key(self, aid: str) -> tuple[int, int, int]:
+        return (self.levels.get(aid, 0), -self.slack[aid], -self.order[aid])
+
+    def split(self, pair) -> tuple[str, str]:
+        a, b = pair
+        yields = min(pair, key=self.key)
+        return (yields, b if yields == a else a)
 
 
-def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], *, detector: str = "exact",
-                         iteration: int = 1) -> list[Constraint]:
-    """The constraints for the next iteration from one iteration's detections (rules above).
+def yielding_agent(instance, pair: tuple[str, str], slack: dict[str, int] | None = None,
+                   levels: dict[str, int] | None = None) -> tuple[str, str]:
+    """(the agent that yields, the other one) for a detected pair: the lower priority (rules above)."""
+    return _Priority(instance, levels, slack).split(pair)
 
-    ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` its
-    :class:`~app.core.models.Analysis` (its ``residual_conflicts``, Tucker roles and phase boundaries, and
-    the positions when it was made with the instance, are read); ``conflicts`` the exact conflicts. ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual
-    detections of a pair and step that an exact conflict already covers are not counted twice).
-    """
+
+class ConstraintStep(BaseModel):
+    """What :func:`next_constraints` decides: the constraints in force for the next iteration, the agents
+    that replan (those given a constraint of this iteration), and the priority levels and order changes."""
+
+    constraints: list[Constraint]
+    replan: list[str]
+    levels: dict[str, int]
+    raised: list[tuple[str, str]]  # every (raised agent, agent it now outranks) so far
+
+
+def next_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], in_force: list[Constraint], *, detector: str = "exact",
+                     iteration: int = 1, cap: int = 15, levels: dict[str, int] | None = None,
+                     raised: list[tuple[str, str]] = (), positions=None) -> ConstraintStep:
+    """One step of the rules above: priorities updated from broken reservations, reservations refreshed,
+    the detections' new constraints merged in. ``positions`` (N, T+1, 2) saves a simulation when known."""
+    positions = _positions(instance, plans, analysis, positions)
+    at = _cell_reader(instance, positions)
+    priority = _Priority(instance, levels)
+    raised = [tuple(p) for p in raised]
+    for me, other in _broken_reservations(conflicts, in_force, at):
+        if (other, me) not in raised and (me, other) not in raised and priority.key(me) < priority.key(other):
+            priority.levels[me] = priority.levels.get(other, 0) + 1
+            raised.append((me, other))
+    kept = [_refreshed(c, at) if c.kind == "reserve" else c for c in in_force
+            if c.kind != "reserve" or priority.key(c.agent) < priority.key(c.other)]
+    new = generate_constraints(instance, plans, analysis, conflicts, detector=detector, iteration=iteration,
+                               in_force=kept, levels=priority.levels, positions=positions)
+    merged = merge_constraints(kept, new, cap)
+    replan = sorted({c.agent for c in merged if c.iteration == iteration}, key=priority.order.get)
+    return ConstraintStep(constraints=merged, replan=replan, levels={a: v for a, v in priority.levels.items() if v},
+                          raised=raised)
+
+
+def refresh_reservations(instance, constraints: list[Constraint], positions) -> list[Constraint]:
+    """The constraints with every reservation showing the reserved agent's cells in ``positions`` (N, T+1, 2)."""
+    at = _cell_reader(instance, np.asarray(positions, dtype=np.int64))
+    return [_refreshed(c, at) if c.kind == "reserve" else c for c in constraints]
+
+
+def replan_rounds(instance, agents: list[str], constraints: list[Constraint],
+                  levels: dict[str, int] | None = None) -> list[list[str]]:
+    """``agents`` in rounds: an agent comes after every agent of higher priority it holds a reservation on
+    that replans too, so its reservation can show that agent's new plan. Within a round, instance order."""
+    priority = _Priority(instance, levels)
+    replanning = set(agents)
+    after = {aid: {c.other for c in constraints if c.agent == aid and c.kind == "reserve" and c.other in replanning
+                   and priority.key(c.other) > priority.key(aid)} for aid in agents}
+    depth: dict[str, int] = {}
+    for aid in sorted(agents, key=priority.key, reverse=True):  # the agents it waits for come first
+        depth[aid] = 1 + max((depth[o] for o in after[aid]), default=-1)
+    rounds = [[] for _ in range(max(depth.values(), default=-1) + 1)]
+    for aid in sorted(agents, key=priority.order.get):
+        rounds[depth[aid]].append(aid)
+    return rounds
+
+
+def _broken_reservations(conflicts, in_force: list[Constraint], at) -> list[tuple[str, str]]:
+    """(agent, other) for each exact conflict that breaks a reservation of agent on other showing other's
+    current cells at the conflict."""
+    reservations = {(c.agent, c.other): c for c in in_force if c.kind == "reserve"}
+    out = []
+    for conflict in conflicts:
+        a, b = conflict.agents
+        steps = (conflict.t, conflict.t + 1) if conflict.kind == "swap" else (conflict.t,)
+        for me, other in ((a, b), (b, a)):
+            r = reservations.get((me, other))
+            if r is not None and all(r.t <= s <= r.until and r.path[s - r.t] == at(other, s) for s in steps):
+                out.append((me, other))
+    return list(dict.fromkeys(out))
+
+
+def _passing_by(positions: np.ndarray, ids: list[str], me: str, other: str, t: int, cell) -> list[str]:
+    """The agents but ``me`` and ``other`` that come within ``NEAR_RADIUS`` of the conflict cell in its window."""
+    first, last = max(0, t - RESERVE_BEFORE), min(positions.shape[1] - 1, t + 1 + RESERVE_AFTER)
+    window = positions[:, first:last + 1, :]
+    distance = np.abs(window[..., 0] - cell[0]) + np.abs(window[..., 1] - cell[1])
+    close = np.flatnonzero((distance <= NEAR_RADIUS).any(axis=1))
+    return [ids[i] for i in close.tolist() if ids[i] not in (me, other)]
+
+
+def _refreshed(c: Constraint, at) -> Constraint:
+    return c.model_copy(update={"path": tuple(at(c.other, s) for s in range(c.t, c.until + 1))})
+
+
+def _reservation(me: str, other: str, t: int, at, steps: int, iteration: int, wider: Constraint | None) -> Constraint:
+    first, last = max(0, t - RESERVE_BEFORE), min(steps - 1, t + 1 + RESERVE_AFTER)
+    while last < steps - 1 and at(other, last + 1) == at(other, last):
+        last += 1
+    if wider is not None:
+        first, last = min(first, wider.t), max(last, wider.until)
+    return Constraint(kind="reserve", agent=me, other=other, t=first,
+                      path=tuple(at(other, s) for s in range(first, last + 1)), iteration=iteration)
+
+
+def _positions(instance, plans, analysis, positions):
+    if positions is not None:
+        return np.asarray(positions, dtype=np.int64)
+    if analysis.positions is not None:  # an analysis with its instance has simulated the plan already
+        return np.asarray(analysis.positions, dtype=np.int64)
     from .simulate import simulate
 
-    if detector not in ("exact", "residual", "union"):
-        raise ValueError(f"detector: {detector!r} is not one of exact, residual, union")
-    if analysis.positions is not None:  # an analysis with its instance has simulated the plan already
-        positions = np.asarray(analysis.positions, dtype=np.int64)
-    else:
-        positions = simulate(instance, plans).positions
+    return simulate(instance, plans).positions
+
+
+def _cell_reader(instance, positions):
     row = {aid: k for k, aid in enumerate(instance.agent_ids)}
-    slack = agent_slack(instance)
-    roles = {aid: role.role for role in analysis.tucker.roles for aid in role.agents}
-    boundaries = analysis.tucker.phase_boundaries
 
     def at(aid: str, t: int) -> tuple[int, int]:
         t = min(max(t, 0), positions.shape[1] - 1)
         return (int(positions[row[aid], t, 0]), int(positions[row[aid], t, 1]))
 
+    return at
+
+
+def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], *, detector: str = "exact", iteration: int = 1,
+                         in_force: list[Constraint] = (), levels: dict[str, int] | None = None,
+                         positions=None) -> list[Constraint]:
+    """The new constraints of one iteration's detections (rules above).
+
+    ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` its
+    :class:`~app.core.models.Analysis` (its ``residual_conflicts``, Tucker roles and phase boundaries, and
+    the positions when it was made with the instance, are read); ``conflicts`` the exact conflicts. ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual
+    detections of a pair and step that an exact conflict already covers are not counted twice).
+    ``in_force`` are the constraints already given (a pair's reservation widens), ``levels`` the priority
+    levels.
+    """
+    if detector not in ("exact", "residual", "union"):
+        raise ValueError(f"detector: {detector!r} is not one of exact, residual, union")
+    positions = _positions(instance, plans, analysis, positions)
+    steps = positions.shape[1]
+    at = _cell_reader(instance, positions)
+    priority = _Priority(instance, levels)
+    roles = {aid: role.role for role in analysis.tucker.roles for aid in role.agents}
+    boundaries = analysis.tucker.phase_boundaries
+    reservations = {(c.agent, c.other): c for c in in_force if c.kind == "reserve"}
+    ids = instance.agent_ids
+
     out: list[Constraint] = []
     staggered: set[frozenset[str]] = set()
     for kind, pair, t, cell in detections(conflicts, analysis, detector):
-        me, other = yielding_agent(instance, pair, slack)
+        me, other = priority.split(pair)
         made = dict(agent=me, other=other, iteration=iteration)
-        if kind == "vertex":
-            out += [Constraint(kind="avoid", t=s, cell=at(other, s), **made) for s in _around(t, positions.shape[1])]
-            hold = t + AVOID_WINDOW + 1
-            while hold <= t + AVOID_WINDOW + AVOID_HOLD and hold < positions.shape[1] and at(other, hold) == cell:
-                out.append(Constraint(kind="avoid", t=hold, cell=cell, **made))
-                hold += 1
-        elif kind == "swap":
-            cell = at(other, t)
-            out.append(Constraint(kind="avoid", t=t + 1, cell=cell, **made))
-            out += [Constraint(kind="avoid", t=s, cell=at(other, s), **made)
-                    for s in _around(t, positions.shape[1]) if at(other, s) != cell]
+        if kind in ("vertex", "swap"):
+            for near in [other] + _passing_by(positions, ids, me, other, t, cell):
+                reserve = _reservation(me, near, t, at, steps, iteration, reservations.get((me, near)))
+                reservations[(me, near)] = reserve
+                out.append(reserve)
         else:  # residual: no cell
             cell = at(me, t)
             out.append(Constraint(kind="avoid", t=t, cell=cell, **made))
@@ -114,14 +252,10 @@ def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Co
         if near:
             out.append(Constraint(kind="synchronize", t=min(near, key=lambda b: (abs(b - t), b)), **made))
         key = frozenset(pair)
-        if key not in staggered and roles.get(me) is not None and roles.get(me) == roles.get(other):
+        if kind == "residual" and key not in staggered and roles.get(me) is not None and roles.get(me) == roles.get(other):
             staggered.add(key)
             out.append(_stagger(me, other, t, cell, at, iteration))
     return merge_constraints([], out, cap=len(out) or 1)
-
-
-def _around(t: int, steps: int) -> range:
-    return range(max(1, t - AVOID_WINDOW), min(steps - 1, t + AVOID_WINDOW) + 1)
 
 
 def _stagger(me: str, other: str, t: int, cell, at, iteration: int) -> Constraint:
@@ -134,17 +268,27 @@ def _stagger(me: str, other: str, t: int, cell, at, iteration: int) -> Constrain
                       region=tuple(sorted(region)), delay=STAGGER_DELAY, iteration=iteration)
 
 
+def _merge_key(c: Constraint) -> tuple:
+    if c.kind == "reserve":
+        return (c.kind, c.agent, c.other)
+    return (c.kind, c.agent, c.t, c.cell, c.other, c.region)
+
+
 def merge_constraints(old: list[Constraint], new: list[Constraint], cap: int) -> list[Constraint]:
-    """Old and new constraints together, deduplicated, at most ``cap`` per agent (rules above)."""
+    """Old and new constraints together, deduplicated, at most ``cap`` per agent besides its reservations
+    (rules above)."""
     merged: dict[tuple, Constraint] = {}
     for c in [*old, *new]:
-        key = (c.kind, c.agent, c.t, c.cell, c.other, c.region)
+        key = _merge_key(c)
         if key not in merged or c.iteration >= merged[key].iteration:
             merged[key] = c
     kept: set[tuple] = set()
     by_agent: dict[str, list[tuple]] = {}
     for key, c in merged.items():
-        by_agent.setdefault(c.agent, []).append(key)
+        if c.kind == "reserve":
+            kept.add(key)
+        else:
+            by_agent.setdefault(c.agent, []).append(key)
     for keys in by_agent.values():
         keys.sort(key=lambda k: (-merged[k].iteration, merged[k].t))
         kept.update(keys[:max(cap, 0)])

@@ -40,14 +40,20 @@ class AnalysisParams(TensorParams):
 class Constraint(BaseModel):
     model_config = ConfigDict(frozen=True)
 
-    kind: Literal["avoid", "synchronize", "stagger"]
+    kind: Literal["avoid", "synchronize", "stagger", "reserve"]
     agent: str
     t: int
     cell: tuple[int, int] | None = None
     other: str | None = None
     region: tuple[tuple[int, int], ...] = ()
     delay: int = 0
+    path: tuple[tuple[int, int], ...] = ()  # reserve: other's cells at t, t+1, ..., until
     iteration: int = 1
+
+    @property
+    def until(self) -> int:
+        """The last timestep a ``reserve`` covers."""
+        return self.t + len(self.path) - 1
 
     @computed_field
     @property
@@ -62,12 +68,26 @@ def render(c: Constraint) -> str:
         x, y = c.cell
         return (f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
                 "Take an alternate route or wait one step.")
+    if c.kind == "reserve":
+        return (f"RESERVED: Robot {c.other} keeps its route and will be at {_timed_cells(c)}. Do not be in those "
+                f"cells at those timesteps and do not trade places with Robot {c.other}: wait or take another way.")
     if c.kind == "synchronize":
         return (f"SYNCHRONIZE at phase boundary t={c.t}. Complete your current phase actions before "
                 f"timestep {c.t} to avoid the critical coordination window.")
     cells = ", ".join(f"({x},{y})" for x, y in c.region)
     return (f"You share a coordination role with Robot {c.other}. Stagger your movements through the shared "
             f"region, one of you should delay by 1-2 timesteps: do not enter {cells} before timestep {c.t}.")
+
+
+def _timed_cells(c: Constraint) -> str:
+    """``(x,y) at t=5, (x,y) at t=6-9, ...``: a reservation's path, a stay on one cell said once."""
+    parts, start = [], 0
+    for k in range(1, len(c.path) + 1):
+        if k == len(c.path) or c.path[k] != c.path[start]:
+            (x, y), first, last = c.path[start], c.t + start, c.t + k - 1
+            parts.append(f"({x},{y}) at t={first}" if first == last else f"({x},{y}) at t={first}-{last}")
+            start = k
+    return ", ".join(parts)
 
 
 # ---------------------------------------------------------------- the analysis of a joint plan
@@ -253,8 +273,13 @@ class IterationRecord(BaseModel):
     detected: int  # what the configured detector counted: the loop's stopping signal
     constraints: list[Constraint]  # what the agents were given this iteration
     next_constraints: list[Constraint]  # all constraints in force for the next iteration
-    planner_calls: list[PlannerCall]
+    planner_calls: list[PlannerCall]  # one per agent replanned
     timings: dict[str, float]
+    replanned: list[str] = Field(default_factory=list)  # the agents asked this iteration; the others kept their plans
+    prompt_tokens: int = 0  # summed over this iteration's planner calls (0 for the built-in planner)
+    completion_tokens: int = 0
+    priorities: dict[str, int] = Field(default_factory=dict)  # raised priority levels in force next (0 if absent)
+    raised: list[tuple[str, str]] = Field(default_factory=list)  # (agent, agent it outranks) order changes so far
 
     @computed_field
     @property

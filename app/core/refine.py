@@ -2,11 +2,15 @@
 
 How a solve runs (``config.method``):
 
-- ``tensor_coord``: Algorithm 1 with K = ``max_iterations``. Each iteration asks the planner for every
-  agent at once, simulates and analyses the joint plan, and stops when the configured detector sees
+- ``tensor_coord``: Algorithm 1 with K = ``max_iterations``. The first iteration asks the planner for every
+  agent at once; each later one asks only the agents given a new constraint by the one before (the yielding
+  agent of each detection), the others keep their plans. The agents asked go in rounds
+  (:func:`app.core.constraints.replan_rounds`): one that holds a reservation on another agent being replanned
+  waits for that agent's new plan, so its reservation shows it; within a round all are asked at once.
+  Every iteration simulates and analyses the joint plan and stops when the configured detector sees
   nothing; otherwise it turns the detections into constraints for the next iteration
-  (:func:`app.core.constraints.generate_constraints`, accumulated and capped by
-  :func:`~app.core.constraints.merge_constraints`). With ``detector="residual"`` the loop stops when the
+  (:func:`app.core.constraints.next_constraints`: reservations around the agents that keep their plans,
+  priorities that change once per pair, accumulated and capped). With ``detector="residual"`` the loop stops when the
   residual detector sees no conflict, as the paper's does, even if exact conflicts remain: ``converged``
   in the result still means zero *exact* conflicts, so it can be False for a loop that stopped early.
 - ``independent`` (B1): one iteration, no constraints. ``round_robin`` (B2): one iteration, the agents
@@ -31,7 +35,7 @@ from dataclasses import replace
 from typing import Awaitable, Callable
 
 from .analysis import analyze, warm_start_from
-from .constraints import Constraint, detections, generate_constraints, merge_constraints
+from .constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from .domain import Instance
 from .models import Analysis, IterationRecord, SolveConfig, SolveResult
 from .planners import LLMEnvironment, make_planner
@@ -108,54 +112,66 @@ class _Run:
         method = self.config.method
         if method != "tensor_coord":
             if not records:
-                records.append(await self._iteration(1, [], method))
+                records.append(await self._iteration(1, method, None))
             return records
-        constraints = records[-1].next_constraints if records else []
         while len(records) < self.config.max_iterations and not (records and records[-1].detected == 0):
-            record = await self._iteration(len(records) + 1, constraints, method)
-            records.append(record)
-            constraints = record.next_constraints
+            records.append(await self._iteration(len(records) + 1, method, records[-1] if records else None))
         return records
 
-    async def _iteration(self, index: int, constraints: list[Constraint], method: str) -> IterationRecord:
+    async def _iteration(self, index: int, method: str, previous: IterationRecord | None) -> IterationRecord:
         started = time.perf_counter()
-        problems = [
-            AgentProblem(self.instance, aid, self.instance.horizon,
-                         constraints=tuple(c for c in constraints if c.agent == aid),
-                         iteration=index, seed=self.config.seed)
-            for aid in self.instance.agent_ids
-        ]
-        if method == "round_robin":
-            results = await self._plan_in_turn(problems)
-        elif method == "joint":
-            results = await self.planner.plan_joint(problems)
-        else:
-            results = await _gather_all([self.planner.plan(p) for p in problems])
-        plans = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
+        constraints = previous.next_constraints if previous else []
+        plans = previous.plans if previous else {}
+        replan = _to_replan(self.instance, previous)
+        rounds = replan_rounds(self.instance, replan, constraints, previous.priorities) if previous else [replan]
+        calls = []
+        for k, agents in enumerate(rounds):
+            if k:  # reservations show the plans made in the rounds before
+                constraints = refresh_reservations(self.instance, constraints, simulate(self.instance, plans).positions)
+            problems = [AgentProblem(self.instance, aid, self.instance.horizon,
+                                     constraints=tuple(c for c in constraints if c.agent == aid),
+                                     iteration=index, seed=self.config.seed) for aid in agents]
+            results = await self._plan(problems, method)
+            plans.update({p.agent_id: list(r.actions) for p, r in zip(problems, results)})
+            calls += [r.call for r in results]
+        plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()
         analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config,
                                                          self.warm_start)
         analysed = time.perf_counter()
         conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
-        next_constraints = constraints
+        step = None
         if method == "tensor_coord" and detected:
-            generate = functools.partial(generate_constraints, detector=self.config.detector, iteration=index)
-            new = await self._off_loop(generate, self.instance, plans, analysis, conflicts)
-            next_constraints = merge_constraints(constraints, new, self.config.max_constraints_per_agent)
+            step = await self._off_loop(functools.partial(
+                next_constraints, detector=self.config.detector, iteration=index,
+                cap=self.config.max_constraints_per_agent, levels=previous.priorities if previous else {},
+                raised=previous.raised if previous else []), self.instance, plans, analysis, conflicts, constraints)
         finished = time.perf_counter()
         record = IterationRecord(
             index=index,
             detected=detected,
             analysis=analysis,
             constraints=list(constraints),
-            next_constraints=list(next_constraints),
-            planner_calls=[r.call for r in results],
+            next_constraints=step.constraints if step else list(constraints),
+            planner_calls=calls,
             timings={"plan": planned - started, "analyze": analysed - planned,
                      "constraints": finished - analysed, "total": finished - started},
+            replanned=[c.agent_id for c in calls],
+            prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
+            completion_tokens=sum(c.completion_tokens or 0 for c in calls),
+            priorities=step.levels if step else (previous.priorities if previous else {}),
+            raised=step.raised if step else (previous.raised if previous else []),
         )
         await self._report(record)
         return record
+
+    async def _plan(self, problems: list[AgentProblem], method: str) -> list[PlanResult]:
+        if method == "round_robin":
+            return await self._plan_in_turn(problems)
+        if method == "joint":
+            return await self.planner.plan_joint(problems)
+        return await _gather_all([self.planner.plan(p) for p in problems])
 
     async def _plan_in_turn(self, problems: list[AgentProblem]) -> list[PlanResult]:
         """Round-robin: each agent sees the positions of the agents planned before it."""
@@ -195,6 +211,14 @@ class _Run:
             repair=report,
             iterations=records,
         )
+
+
+def _to_replan(instance: Instance, previous: IterationRecord | None) -> list[str]:
+    """Every agent in the first iteration; then the agents given a constraint by the previous one."""
+    if previous is None:
+        return instance.agent_ids
+    told = {c.agent for c in previous.next_constraints if c.iteration == previous.index}
+    return [aid for aid in instance.agent_ids if aid in told]
 
 
 def _repair(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):

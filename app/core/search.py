@@ -260,7 +260,9 @@ def plan_path(
     ``avoidance`` counts other agents per vertex key ``t * ncells + cell``: among plans of equal cost the
     one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``cost_bound`` skips every
     state that cannot finish within that cost (pass the known optimum to search only its layer). ``rng``
-    breaks the remaining ties at random; without it ties go to the deeper state, then the lower state number.
+    breaks the remaining ties at random; without it ties go to the deeper state, then the one closer to the
+    end of its task, then the lower state number. No f is below the time after the goal's last forbidden
+    timestep (no plan can end sooner), so a plan that must arrive late searches that late layer only.
     ``max_expansions`` gives up (None) after that many states: for callers that have a cheaper way out.
     """
     h = index.heuristic(task)
@@ -269,6 +271,8 @@ def plan_path(
     rules = rules or SpaceTimeRules(index.ncells)
     ncells, nstages = index.ncells, h.npickups + 1
     goal_last = rules.last_vertex_time(task.goal)
+    if goal_last >= UNREACHABLE:  # another agent stays on the goal for good
+        return None
     static_from = None if avoidance else rules.static_after()
     step = _Stepper(index, task, h, rules, horizon, cost_bound)
     costs = h.costs
@@ -277,10 +281,11 @@ def plan_path(
     parent: dict[int, int] = {start_key: -1}
     conflicts_at: dict[int, int] = {start_key: 0}
     closed: set[int] = set()
-    heap = [(h.cost(task.start, 0), 0, 0.0, 0, start_key)]
+    floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
+    heap = [(max(h.cost(task.start, 0), floor), 0, 0.0, 0, h.cost(task.start, 0), start_key)]
     expanded = 0
     while heap:
-        f, conf, _, neg_t, key = heapq.heappop(heap)
+        f, conf, _, neg_t, _, key = heapq.heappop(heap)
         if key in closed:
             continue
         closed.add(key)
@@ -305,7 +310,8 @@ def plan_path(
             conflicts_at[nkey] = nconf
             parent[nkey] = key
             tie = rng.random() if rng is not None else 0.0
-            heapq.heappush(heap, (nt + costs[ns][n], nconf, tie, -nt, nkey))
+            left = costs[ns][n]
+            heapq.heappush(heap, (max(nt + left, floor), nconf, tie, -nt, left, nkey))
     return None
 
 

@@ -8,6 +8,8 @@ How each constraint kind is read:
   dodging into its way only moves the conflict by one step.
 - ``stagger``: no move from outside ``region`` into a region cell arriving before time ``t``; an agent
   already inside may stay or move within it.
+- ``reserve``: the other agent's cells over the window are taken at their timesteps (vertex rules), and
+  stepping into the cell it is leaving while it steps into ours is forbidden (swap rules).
 - ``synchronize``: advice only, no hard effect. The boundary names no cell and no action; any plan of the
   right length "completes its phase" somewhere, so there is nothing exact to enforce.
 
@@ -15,7 +17,8 @@ How each constraint kind is read:
 reserved agent's final cell from its arrival on (prioritized planning).
 
 When no plan meets everything within the horizon the planner relaxes, in this order, and says so in the
-call's ``error``: drop the constraints (keep reserved paths), then drop the reserved paths too, then the best
+call's ``error``: keep only the ``reserve`` constraints, then drop the constraints (keep reserved paths),
+then drop the reserved paths too, then the best
 effort: the shortest plan ignoring the horizon, cut to the horizon (or wait-only when the task cannot be
 reached at all). ``valid`` is True when the returned plan completes the agent's task within the horizon.
 
@@ -101,11 +104,17 @@ def _plan_with_relaxation(index: GridIndex, task: Task, problem: AgentProblem, r
         if mine or problem.reserved:
             notes.append("noise: ignored the constraints and reserved paths")
         return plan_path(index, task, problem.horizon, rng=rng), notes
-    if mine:
-        rules = constraint_rules(index, mine, problem.reserved)
-        path = plan_path(index, task, problem.horizon, rules, avoidance=near_others(index, mine) or None, rng=rng)
+    reservations = [c for c in mine if c.kind == "reserve"]
+    attempts = [mine] + ([reservations] if reservations and len(reservations) < len(mine) else [])
+    for given in attempts if mine else []:
+        rules = constraint_rules(index, given, problem.reserved)
+        path = plan_path(index, task, problem.horizon, rules, avoidance=near_others(index, given) or None, rng=rng)
         if path is not None:
+            if given is not mine:
+                notes.append(f"dropped {len(mine) - len(given)} constraints, kept the {len(given)} reservations: "
+                             "no plan meets them all within the horizon")
             return path, notes
+    if mine:
         notes.append(f"dropped {len(mine)} constraints: no plan meets them within the horizon")
     if problem.reserved:
         path = plan_path(index, task, problem.horizon, constraint_rules(index, [], problem.reserved), rng=rng)
@@ -123,6 +132,8 @@ def constraint_rules(index: GridIndex, constraints: list[Constraint],
     for c in constraints:
         if c.kind == "avoid" and c.cell is not None and c.t > 0 and inside(c.cell):
             rules.forbid_vertex(index.cell_id(c.cell), c.t)
+        elif c.kind == "reserve":
+            _reserve(rules, index, c)
         elif c.kind == "stagger" and c.t > 1:
             region = frozenset(index.cell_id(cell) for cell in c.region if inside(cell))
             if region:
@@ -131,6 +142,18 @@ def constraint_rules(index: GridIndex, constraints: list[Constraint],
         if path:
             rules.reserve_path([index.cell_id(cell) for cell in path])
     return rules
+
+
+def _reserve(rules: SpaceTimeRules, index: GridIndex, c: Constraint) -> None:
+    cells = [index.cell_id(cell) if _inside(index, cell) else None for cell in c.path]
+    for k, cell in enumerate(cells):
+        if cell is None:
+            continue
+        if c.t + k > 0:
+            rules.forbid_vertex(cell, c.t + k)
+        following = cells[k + 1] if k + 1 < len(cells) else None
+        if following is not None and following != cell:
+            rules.forbid_edge(c.t + k, following, cell)
 
 
 def near_others(index: GridIndex, constraints: list[Constraint]) -> dict[int, int]:
