@@ -72,6 +72,11 @@ async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
     assert status == "succeeded"
     # both agents in the first iteration, then only the agent that yields
     assert iterations == job["summary"]["iterations"] and calls == 2 + (iterations - 1)
+    summaries = (await client.get(f"/jobs/{job['id']}/iterations")).json()["data"]
+    assert [s["n_replanned"] for s in summaries] == [2] + [1] * (iterations - 1)
+    last = (await client.get(summaries[-1]["link"])).json()
+    assert last["replanned"] == [c["agent_id"] for c in last["planner_calls"]] and len(last["replanned"]) == 1
+    assert "priorities" in last and "raised" in last
 
 
 @pytest.mark.parametrize(

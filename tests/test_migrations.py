@@ -84,7 +84,7 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
                                                             ("success", "success"), ("invalid", "invalid_actions"))}})
         connection.execute(text(
             "insert into planner_calls (job_id, iteration_id, iteration, agent_id, planner, latency_ms, retries, "
-            "valid) values ('j1', 1, 1, 'r0', 'builtin', 1.5, 0, 1)"))
+            "valid, prompt_tokens, completion_tokens) values ('j1', 1, 1, 'r0', 'openai', 1.5, 0, 1, 40, 7)"))
     engine.dispose()
 
     upgrade_database(url)
@@ -94,6 +94,9 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     engine.dispose()
     assert summary.n_constraints == 1
     assert [call.agent_id for call in record.planner_calls] == ["r0"]
+    # 0003 summarises the planner calls: agents replanned and tokens; no priority changes were stored then
+    assert (summary.n_replanned, summary.prompt_tokens, summary.completion_tokens) == (1, 40, 7)
+    assert record.replanned == ["r0"] and record.priorities == {} and record.raised == []
     stored = record.model_dump(mode="json")
     assert {name: stored[name] for name in old} == old
 

@@ -93,10 +93,15 @@ class Iteration(SQLModel, table=True):
     cc: float | None = None
     cp_rank: int | None = None
     n_constraints: int = 0
+    n_replanned: int = 0  # the agents asked (one planner call each)
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
     analysis: dict[str, Any] = Field(sa_type=JSON)
     constraints: list[Any] = Field(sa_type=JSON)
     next_constraints: list[Any] = Field(sa_type=JSON)
     timings: dict[str, Any] = Field(sa_type=JSON)
+    priorities: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the loop's raised priority levels
+    raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far
 
 
 class PlannerCallRow(SQLModel, table=True):
@@ -204,6 +209,9 @@ class IterationSummary(BaseModel):
     cc: float | None
     cp_rank: int | None
     n_constraints: int
+    n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
     timings: dict[str, Any]
     link: str
 
@@ -291,10 +299,13 @@ def iteration_summary(row) -> IterationSummary:
         cc=row.cc,
         cp_rank=row.cp_rank,
         n_constraints=row.n_constraints,
+        n_replanned=row.n_replanned,
+        prompt_tokens=row.prompt_tokens,
+        completion_tokens=row.completion_tokens,
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
     )
 
 
 SUMMARY_COLUMNS = ("job_id", "number", "created_at", "n_conflicts", "n_vertex", "n_swap", "n_residual", "detected", "cc",
-                   "cp_rank", "n_constraints", "timings")
+                   "cp_rank", "n_constraints", "n_replanned", "prompt_tokens", "completion_tokens", "timings")

@@ -215,7 +215,8 @@ class Repository:
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
-    data = record.model_dump(mode="json", include={"analysis", "constraints", "next_constraints", "timings"})
+    data = record.model_dump(mode="json", include={"analysis", "constraints", "next_constraints", "timings",
+                                                   "priorities", "raised", "prompt_tokens", "completion_tokens"})
     row = Iteration(
         job_id=job_id,
         number=record.index,
@@ -227,6 +228,7 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         cc=record.analysis.cc,
         cp_rank=record.analysis.cp_rank,
         n_constraints=len(record.constraints),
+        n_replanned=len(record.replanned),
         **data,
     )
     session.add(row)
@@ -252,6 +254,11 @@ def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord
             next_constraints=row.next_constraints,
             planner_calls=calls[row.id],
             timings=row.timings,
+            replanned=[call.agent_id for call in calls[row.id]],
+            prompt_tokens=row.prompt_tokens,
+            completion_tokens=row.completion_tokens,
+            priorities=row.priorities or {},
+            raised=row.raised or [],
         )
         for row in rows
     ]
