@@ -9,7 +9,8 @@ Strategies (``SolveConfig.repair``):
      :mod:`app.core.search`, around the fixed paths of all the others (and of those already replanned);
   2. ``neighborhood``: when some of them find no path, the neighbourhood grows by the agents whose paths
      block them (near their way within 1, 4, 16 steps of when they would pass, then at any time, or resting
-     on it), and that larger set is replanned, the blocked ones first, one round per window;
+     on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
+     is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM* (:mod:`app.core.lacam`), whose result is then polished agent by agent
      (each replanned around the others, kept when it is cheaper) while time is left.
 
@@ -46,6 +47,7 @@ _CBS_SHARE = 0.5  # of the time limit, when the ladder may still follow
 _LOCAL_SHARE = 0.5  # of what is left, for the local and neighbourhood steps before LaCAM*
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
+_NEIGHBORHOOD_MAX_SHARE = 0.5  # a "neighbourhood" of more than half the agents goes to LaCAM* instead
 # An agent whose space-time A* around the others passes this many states (a few times what a path takes
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
@@ -131,6 +133,9 @@ class _Ladder:
                 return False
             stuck = list(self.failed)
             group = set(stuck) | self._blockers(stuck, window)
+            if len(group) > len(self.tasks) * _NEIGHBORHOOD_MAX_SHARE:
+                self.notes.append(f"neighborhood: {len(group)} agents in the way, no longer a neighbourhood")
+                return False
             rest = sorted(group - set(stuck))
             self.rng.shuffle(rest)
             if self._replan(stuck + rest, "neighborhood", deadline, patience=window):
