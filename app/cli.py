@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
         "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM")
     movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
     movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
-    movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 20)")
+    movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 30)")
     movingai.add_argument("--out", default="docs/results", help="output folder")
     movingai.set_defaults(handler=cmd_bench_movingai)
     return parser

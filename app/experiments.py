@@ -293,7 +293,7 @@ MOVINGAI_MODE_COLORS = {"loop": "#1f77b4", "loop_repair": "#d62728", "repair": "
 # Agent counts per map: empty-8-8 has 64 cells and 32 scenario rows.
 MOVINGAI_COUNTS = {"empty-8-8": (8, 16, 32)}
 MOVINGAI_DEFAULT_COUNTS = (10, 50, 100, 200, 400)
-MOVINGAI_TIME_LIMIT = 20.0
+MOVINGAI_TIME_LIMIT = 30.0
 PYMAPF_INSTALL = "pip install 'tensor-coord[bench]'  (or: pip install pymapf)"
 
 
@@ -403,7 +403,11 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
     started = time.perf_counter()
     for map_name in maps:
         failed: set[str] = set()
+        rows_in_scen = _scenario_rows(map_name)
         for k in counts or MOVINGAI_COUNTS.get(map_name, MOVINGAI_DEFAULT_COUNTS):
+            if k > rows_in_scen:
+                log(f"{map_name}: {k} agents skipped, its scenario has {rows_in_scen} rows")
+                continue
             instance = load_shipped_movingai(map_name, k)
             lower = LacamProblem(instance).lower_bound()
             row = {"map": map_name, "agents": k, "horizon": instance.horizon, "lower_bound": lower}
@@ -455,8 +459,10 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
                        repair=outcome.report.method, changed=len(outcome.report.changed_agents))
             if not skipped("pymapf_lacam"):
                 base = pymapf_lacam(instance, time_limit)
+                note = ("no solution in time" if base["steps"] is None else
+                        "" if base.get("fits_horizon") else f"needs {base['steps']} steps, horizon {instance.horizon}")
                 record("pymapf_lacam", base["solved"], round(base["seconds"], 3), base["sum_of_costs"],
-                       steps=base["steps"])
+                       steps=base["steps"], note=note)
             log(f"{map_name} k={k}: " + ", ".join(
                 f"{r['mode']} {'ok' if r['solved'] else 'FAIL'}"
                 + (f" {r['seconds']:.1f}s" if r['seconds'] is not None else "")
@@ -465,9 +471,17 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
               "seconds": round(time.perf_counter() - started, 1), "platform": _platform()}
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "movingai.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out_dir / "movingai.md").write_text(_movingai_markdown(report))
     _write_movingai_figure(report, out_dir / "movingai.html")
+    report["png"] = (out_dir / "movingai.png").exists()
+    (out_dir / "movingai.md").write_text(_movingai_markdown(report))
     return report
+
+
+def _scenario_rows(map_name: str) -> int:
+    from .core.instances import MOVINGAI_DIR
+
+    lines = (MOVINGAI_DIR / f"{map_name}-random-1.scen").read_text().splitlines()
+    return sum(1 for line in lines[1:] if line.strip())
 
 
 def _platform() -> dict[str, Any]:
@@ -500,7 +514,8 @@ def _movingai_markdown(report: dict) -> str:
         f"Maps: {', '.join(report['maps'])}; scenario `random-1`, the first k agents, derived horizon; "
         f"{limit:g} s per instance and mode. Built-in planner at noise 0, default settings otherwise. "
         "Solved: conflict-free with every agent at its goal within the horizon (checked by the simulator) and "
-        "within the time limit. Loop + repair repairs the loop's plans with the time the loop left; repair "
+        "within the time limit (pymapf's solutions too: a solution longer than the horizon does not count). "
+        "Loop + repair repairs the loop's plans with the time the loop left; repair "
         "alone starts from the agents' independent shortest plans (the time includes planning those). "
         "Once a mode fails on a map, its larger counts there are counted as failures without running. "
         "SOC / LB: sum of costs over the sum of the agents' shortest path lengths, on solved instances.",
@@ -522,7 +537,10 @@ def _movingai_markdown(report: dict) -> str:
         lines.append(f"| {r['map']} | {r['agents']} | {MOVINGAI_MODE_LABELS[r['mode']]} | "
                      f"{'yes' if r['solved'] else 'no'} | {_fmt(r['seconds'])} | {_fmt(r['soc_over_lb'], 3)} | "
                      f"{r.get('repair', '')} | {r.get('note', '')} |")
-    lines += ["", "![success rate, time and SOC over LB against the number of agents](movingai.png)", ""]
+    lines += ["", "The plot: [movingai.html](movingai.html) (success rate and time against the number of agents, sum of "
+              "costs over the lower bound)" + (", and as an image:" if report.get("png") else "."), ""]
+    if report.get("png"):
+        lines += ["![success rate, time and SOC over LB against the number of agents](movingai.png)", ""]
     return "\n".join(lines)
 
 

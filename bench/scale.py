@@ -11,12 +11,12 @@ Goals (issue 9), all measured in this one run:
 
 "Repair alone" is :func:`app.core.repair.repair` (default ``auto``) given each agent's independent shortest
 plan, the loop's first plans without constraints; their planning time is printed beside it. pymapf's LaCAM
-(pure Python, non-anytime) gets the same instance and the same time limit. Writes
+(pure Python, non-anytime) gets the same instance and 60 s; the repair gets the product's default 10 s. Writes
 ``docs/results/bench_scale.json`` and ``docs/results/bench_scale.md``.
 
 pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip install pymapf)
 
-    python bench/scale.py [--time-limit 60] [--skip-solve]
+    python bench/scale.py [--time-limit 10] [--baseline-time-limit 60] [--skip-solve]
 """
 
 from __future__ import annotations
@@ -93,9 +93,10 @@ def solve_in_child(map_name: str, agents: int, timeout: float) -> dict:
     try:
         done = subprocess.run([sys.executable, "-c", code, str(ROOT), map_name, str(agents)], capture_output=True,
                               text=True, timeout=timeout, cwd=ROOT)
-    except subprocess.TimeoutExpired:
+    except subprocess.TimeoutExpired:  # killed and waited for: its peak counts in RUSAGE_CHILDREN
+        children_peak = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)
         return {"map": map_name, "agents": agents, "finished": False, "seconds": timeout,
-                "note": f"no answer within {timeout:g} s"}
+                "peak_rss_mb": children_peak, "note": f"no answer within {timeout:g} s (peak: the largest child so far)"}
     if done.returncode != 0:
         return {"map": map_name, "agents": agents, "finished": False, "note": done.stderr.strip()[-300:]}
     return {"finished": True, **json.loads(done.stdout.strip().splitlines()[-1])}
@@ -108,7 +109,9 @@ def goal(name: str, met: bool, measured: str) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--time-limit", type=float, default=60.0, help="seconds per run, ours and pymapf's")
+    parser.add_argument("--time-limit", type=float, default=10.0,
+                        help="seconds the repair may take (the product's default repair_time_limit)")
+    parser.add_argument("--baseline-time-limit", type=float, default=60.0, help="seconds pymapf's LaCAM may take")
     parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
     parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
@@ -123,7 +126,7 @@ def main() -> int:
     ours, theirs = {}, {}
     for map_name, k in cases:
         ours[(map_name, k)] = repair_alone(map_name, k, limit)
-        theirs[(map_name, k)] = baseline(map_name, k, limit)
+        theirs[(map_name, k)] = baseline(map_name, k, args.baseline_time_limit)
         o, b = ours[(map_name, k)], theirs[(map_name, k)]
         print(f"{map_name} k={k}: repair {o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s "
               f"independent plans) SOC/LB {o['soc_over_lb']} success {o['success']} | pymapf LaCAM {b['seconds']} s "
@@ -170,6 +173,7 @@ def main() -> int:
 
     result = {
         "time_limit": limit,
+        "baseline_time_limit": args.baseline_time_limit,
         "repair": list(ours.values()),
         "pymapf_lacam": [{"map": m, "agents": k, **v} for (m, k), v in theirs.items()],
         "whole_solve": list(solves.values()),
@@ -187,8 +191,9 @@ def main() -> int:
 def markdown(result: dict) -> str:
     lines = ["# Hundreds of agents: repair against pymapf's LaCAM", "",
              "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
-             "starts from the agents' independent shortest plans (their planning time is listed apart); pymapf's "
-             f"LaCAM gets the same instances and the same {result['time_limit']:g} s limit. SOC / LB: sum of costs "
+             "starts from the agents' independent shortest plans (their planning time is listed apart), with "
+             f"{result['time_limit']:g} s; pymapf's LaCAM gets the same instances and "
+             f"{result['baseline_time_limit']:g} s (a solution longer than the horizon does not count). SOC / LB: sum of costs "
              "over the sum of the agents' shortest path lengths.", "",
              "| goal | met | measured |", "| --- | --- | --- |"]
     lines += [f"| {g['goal']} | {'yes' if g['met'] else 'no'} | {g['measured']} |" for g in result["goals"]]

@@ -236,3 +236,18 @@ async def test_a_200_agent_solve_is_conflict_free_and_complete():
     assert sim.conflict_free and sim.success
     assert result.conflict_free and result.success and result.repaired
     assert result.repair.method in ("local", "neighborhood", "lacam")
+
+
+def test_bench_movingai_writes_its_tables_with_the_baseline(tmp_path):
+    pytest.importorskip("pymapf")
+    from app.experiments import MOVINGAI_MODES, run_movingai_bench
+
+    report = run_movingai_bench(maps=("empty-8-8",), counts=(4, 8), time_limit=20.0, out_dir=tmp_path,
+                                log=lambda line: None)
+    assert {(r["agents"], r["mode"]) for r in report["runs"]} == {(k, m) for k in (4, 8) for m in MOVINGAI_MODES}
+    for run in report["runs"]:
+        assert run["solved"], run
+        assert run["soc_over_lb"] >= 1.0
+    text = (tmp_path / "movingai.md").read_text()
+    assert "pymapf LaCAM (baseline)" in text and "| empty-8-8 | 8 | repair alone | yes |" in text
+    assert (tmp_path / "movingai.json").exists() and (tmp_path / "movingai.html").exists()
