@@ -70,7 +70,11 @@ def previous_analyze():
                               check=True, capture_output=True, text=True).stdout
         (package / f"{name}.py").write_text(text)
     (package / "domain.py").write_text("from app.core.domain import *  # noqa\n")
-    (package / "simulate.py").write_text("from app.core.simulate import *  # noqa\n")
+    (package / "simulate.py").write_text(
+        "from app.core.simulate import *  # noqa\n"
+        "from app.core.simulate import SimulationResult\n"
+        "if not hasattr(SimulationResult, 'positions_array'):  # renamed since: the positions array itself\n"
+        "    SimulationResult.positions_array = lambda self: self.positions\n")
     (package / "__init__.py").write_text("")
     spec = importlib.util.spec_from_file_location("previous_core", package / "__init__.py",
                                                   submodule_search_locations=[str(package)])
