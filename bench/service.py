@@ -6,8 +6,8 @@
 2. Responsiveness: the p99 latency of ``GET /health`` while 20 ``/analyze`` calls of 50-agent plans
    (shortest paths on a 20x20 grid, T = 40, with the instance) and 20 solves (``hard`` preset, default
    config) run at once, against its p99 when the service is idle. Goal: ratio under 5.
-3. A burst, as a new user would try it: 590 requests sent at once (40 solves, 150 analyses of 50-agent
-   plans, 400 reads of stored runs: job lists, jobs, iteration lists and records, figures of iterations and
+3. A burst, as a new user would try it: 590 requests sent at once (40 solves, 150 analyses of
+   ``very-hard`` joint plans, 400 reads of stored runs: job lists, jobs, iteration lists and records, figures of iterations and
    of final plans) against the one server, while a separate client probes ``GET /health`` every 20 ms
    until the last of the 40 jobs has finished. Reported: errors, jobs succeeded, and the probe's p50, p99
    and maximum latency. Goal: no error, every job succeeded, probe p99 at most 250 ms.
@@ -175,13 +175,16 @@ def percentile(samples: list[float], q: float) -> float:
 
 
 async def _probe(base_url: str, stop: asyncio.Event, samples: list[float], failures: list[str]) -> None:
-    async with httpx.AsyncClient(base_url=base_url, timeout=60) as probe:
+    async with httpx.AsyncClient(base_url=base_url, timeout=60, limits=httpx.Limits(keepalive_expiry=2.0)) as probe:
         while not stop.is_set():
             start = time.perf_counter()
-            response = await probe.get("/health")
+            try:
+                status = (await probe.get("/health")).status_code
+            except httpx.HTTPError as exc:
+                status = type(exc).__name__
             samples.append(time.perf_counter() - start)
-            if response.status_code != 200:
-                failures.append(f"/health {response.status_code}")
+            if status != 200:
+                failures.append(f"GET /health: {status}")
             await asyncio.sleep(0.02)
 
 
@@ -211,9 +214,9 @@ def _read_paths(runs: list[dict]) -> list[str]:
     return paths
 
 
-async def _burst(base_url: str) -> dict:
-    plan = fifty_agent_plan()
-    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
+async def _burst(base_url: str, plan: dict) -> dict:
+    # idle connections are dropped before the server's own keep-alive timeout (5 s) can close them under a request
+    limits = httpx.Limits(max_connections=None, max_keepalive_connections=None, keepalive_expiry=2.0)
     async with httpx.AsyncClient(base_url=base_url, timeout=900, limits=limits) as client:
         runs = await _stored_runs(client)
         errors: list[str] = []
@@ -264,7 +267,7 @@ async def _burst(base_url: str) -> dict:
 
 
 def bench_burst(base_url: str) -> dict:
-    return asyncio.run(_burst(base_url))
+    return asyncio.run(_burst(base_url, very_hard_plan()))
 
 
 def write_burst_report(burst: dict) -> None:

@@ -253,6 +253,20 @@ async def test_final_plans_figures(client):
     assert last["x"] == final[:, 0].tolist()
 
 
+async def test_final_figures_read_the_stored_final_analysis(client):
+    job = await solved_job(client, noise=0.5)
+
+    async def no_new_analysis(*args, **kwargs):
+        raise AssertionError("the final plans were analysed again")
+
+    client.app.state.services.analysis.analyze_json = no_new_analysis
+    for name in ("grid", "rank_curve", "convergence"):
+        response = await client.get(f"/jobs/{job['id']}/figures/{name}", params={"iteration": "final"})
+        assert response.status_code == 200, (name, response.text)
+    star = (await client.get(f"/jobs/{job['id']}/figures/rank_curve", params={"iteration": "final"})).json()["data"][1]
+    assert star["x"] == [job["summary"]["cp_rank"]]
+
+
 async def test_figure_errors_name_what_is_wrong(client):
     job = await solved_job(client)
     unknown = await client.get(f"/jobs/{job['id']}/figures/pie")

@@ -56,14 +56,16 @@ async def lifespan(app: FastAPI):
         max_attempts=settings.max_job_attempts,
     )
     analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
+    figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
     analysis.warm_up()
-    app.state.services = Services(settings, repository, events, runner, analysis)
+    figure_pool.warm_up()
+    services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool)
     await runner.start()
     try:
         yield
     finally:
         await runner.stop()
-        analysis.close()
+        services.close()
         engine.dispose()
 
 

@@ -1,17 +1,24 @@
-"""CPU-heavy analyses off the event loop: a pool of worker processes (or one thread when configured so).
+"""CPU-heavy work off the server process: pools of worker processes (or one thread when configured so) for
+analyses and for figures.
 
-The workers are children as ``processes`` describes: lower priority, ended with the server."""
+The workers are children as ``processes`` describes: lower priority, ended with the server. The functions
+they run take and return plain data and give back encoded JSON: decoding, validating, computing and encoding
+all happen in the worker, so the server's event loop only passes bytes on (pure-Python work in a thread of
+the server would still hold its interpreter lock and stall the loop)."""
 
 from __future__ import annotations
 
 import asyncio
-import json
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
+from typing import Any, Callable
 
 from app.core.analysis import analyze
 from app.core.domain import DomainError, parse_instance
+from app.core.models import Analysis, RepairReport
+
+from . import figures
+from .models import IterationSummary
 
 from .processes import Lifeline, prepare_child, process_context
 
@@ -20,13 +27,37 @@ def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -
     """The core analysis encoded as JSON here, in the worker (big analyses are megabytes of JSON, which
     would stall the server's event loop). Raises DomainError for bad input; a ValueError of the numerics
     (such as Tucker ranks larger than the tensor) is bad input in ``params``."""
+    return _analysis(plans, instance, params).model_dump_json().encode()
+
+
+def _analysis(plans: Any, instance: dict | None, params: dict[str, Any]) -> Analysis:
     try:
         parsed = parse_instance(instance, "instance") if instance is not None else None
-        return analyze(plans, parsed, **params).model_dump_json().encode()
+        return analyze(plans, parsed, **params)
     except DomainError:
         raise
     except ValueError as exc:
         raise DomainError("params", str(exc)) from None
+
+
+def analysis_figures_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
+    """The body of POST /figures/analyze, encoded: the analysis, its exact conflicts, the agents' colours and
+    every figure of the joint plan."""
+    analysis = _analysis(plans, instance, params)
+    built = figures.all_figures(analysis, parse_instance(instance, "instance") if instance is not None else None)
+    built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
+    document = analysis.model_dump(mode="json")
+    return figures.encode_json({"analysis": document, "conflicts": document["conflicts"],
+                                "agent_colors": figures.agent_colors(analysis.agent_ids), "figures": built})
+
+
+def figure_to_json(name: str, analysis: dict, instance: dict, summaries: list[dict], repair: dict | None,
+                   selected: int) -> bytes:
+    """One figure of a stored run, encoded; raises FigureError when the data cannot make it."""
+    figure = figures.build_figure(name, Analysis.model_validate(analysis), parse_instance(instance),
+                                  [IterationSummary.model_validate(s) for s in summaries],
+                                  RepairReport.model_validate(repair) if repair else None, selected)
+    return figure.to_json().encode()
 
 
 def _warm_up() -> None:
@@ -40,11 +71,15 @@ class AnalysisTimeout(DomainError):
 
 
 class AnalysisPool:
+    """Worker processes for one kind of work; ``timeout`` bounds the computing time of one call (time spent
+    waiting for a free worker does not count)."""
+
     def __init__(self, workers: int, timeout: float | None = None):
         self.workers = workers
         self.timeout = timeout
         self._lifeline: Lifeline | None = None
         self._executor = self._make_executor()
+        self._free = asyncio.Semaphore(max(workers, 1))
 
     def _make_executor(self) -> Executor:
         if self.workers == 0:
@@ -60,20 +95,21 @@ class AnalysisPool:
         for _ in range(max(self.workers, 1)):
             self._executor.submit(_warm_up)
 
-    async def analyze(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> dict[str, Any]:
-        """The Analysis as JSON data; raises DomainError for bad input."""
-        return json.loads(await self.analyze_json(plans, instance, params))
-
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
-        try:
-            return await self._run(plans, instance, params)
-        except BrokenProcessPool:  # a worker died (e.g. killed, or stopped for another's time limit): once more
-            self._restart()
-            return await self._run(plans, instance, params)
+        return await self.run(analyze_to_json, plans, instance, params)
 
-    async def _run(self, plans: Any, instance: dict | None, params: dict[str, Any]):
-        future = asyncio.get_running_loop().run_in_executor(self._executor, analyze_to_json, plans, instance, params)
+    async def run(self, function: Callable[..., bytes], *args: Any) -> bytes:
+        """``function(*args)`` in a worker, once a worker is free; what it raises is raised here."""
+        async with self._free:
+            try:
+                return await self._run(function, args)
+            except BrokenProcessPool:  # a worker died (e.g. killed, or stopped for another's time limit): once more
+                self._restart()
+                return await self._run(function, args)
+
+    async def _run(self, function: Callable[..., bytes], args: tuple):
+        future = asyncio.get_running_loop().run_in_executor(self._executor, function, *args)
         try:
             return await asyncio.wait_for(future, self.timeout)
         except TimeoutError:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import asyncio
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from typing import Annotated, Any, Callable, TypeVar
 
 from fastapi import Depends, Path, Request
@@ -26,10 +27,22 @@ class Services:
     events: JobEvents
     runner: JobRunner
     analysis: AnalysisPool
+    figures: AnalysisPool
+    # the health check's own thread: it must not wait behind the requests' database work
+    _health_thread: ThreadPoolExecutor = field(
+        default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="health"))
 
     async def db(self, method: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run a repository method in a worker thread."""
         return await asyncio.to_thread(method, *args, **kwargs)
+
+    async def ping_database(self) -> None:
+        await asyncio.get_running_loop().run_in_executor(self._health_thread, self.repository.ping)
+
+    def close(self) -> None:
+        self.analysis.close()
+        self.figures.close()
+        self._health_thread.shutdown(wait=False)
 
 
 def get_services(request: Request) -> Services:

@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 import plotly.graph_objects as go
+import plotly.io.json
 from plotly.subplots import make_subplots
 
 from app.core.domain import ACTION_INDEX, ACTIONS, Agent, Instance
@@ -555,6 +556,11 @@ def build_figure(name: str, analysis: Analysis, instance: Instance | None = None
 def figure_json(fig: go.Figure) -> dict[str, Any]:
     """Plain JSON (``data``, ``layout``, ``frames``) for Plotly.js."""
     return json.loads(fig.to_json())
+
+
+def encode_json(document: Any) -> bytes:
+    """JSON of figures and the data around them, encoded as Plotly encodes its figures."""
+    return plotly.io.json.to_json_plotly(document).encode()
 
 
 def all_figures(analysis: Analysis, instance: Instance | None = None) -> dict[str, dict[str, Any]]:

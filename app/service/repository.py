@@ -3,11 +3,13 @@
 
 from __future__ import annotations
 
+import json
+
 from sqlalchemy import Engine, delete, func, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.core.models import Analysis, IterationRecord, PlannerCall, SolveResult
+from app.core.models import IterationRecord, PlannerCall, SolveResult
 
 from .models import SUMMARY_COLUMNS, Iteration, IterationSummary, Job, JobStatus, PlannerCallRow, iteration_summary, utcnow
 
@@ -186,6 +188,11 @@ class Repository:
             ).first()
             return _to_records(session, [row])[0] if row else None
 
+    def iteration_record_json(self, job_id: str, number: int) -> bytes | None:
+        """:meth:`iteration_record`, encoded (here, in the caller's worker thread)."""
+        record = self.iteration_record(job_id, number)
+        return record.model_dump_json().encode() if record else None
+
     def iteration_records(self, job_id: str) -> list[IterationRecord]:
         with self._session() as session:
             rows = session.exec(
@@ -193,25 +200,26 @@ class Repository:
             ).all()
             return _to_records(session, rows)
 
-    def iteration_analysis(self, job_id: str, number: int) -> Analysis | None:
-        """One iteration's Analysis, read alone (the figures need nothing else)."""
+    def iteration_analysis(self, job_id: str, number: int) -> dict | None:
+        """One iteration's Analysis JSON as stored, read alone (the figures need nothing else; they validate it
+        where they are built)."""
         with self._session() as session:
-            stored = session.exec(
+            return session.exec(
                 select(Iteration.analysis).where(Iteration.job_id == job_id, Iteration.number == number)
             ).first()
-            return Analysis.model_validate(stored) if stored else None
 
-    def final_analysis(self, job_id: str) -> Analysis | None:
-        """The stored Analysis of a finished job's final plans (None when it has none stored)."""
+    def final_analysis(self, job_id: str) -> dict | None:
+        """The stored Analysis JSON of a finished job's final plans (None when it has none stored)."""
         with self._session() as session:
-            stored = session.exec(select(Job.final_analysis).where(Job.id == job_id)).first()
-            return Analysis.model_validate(stored) if stored else None
+            return session.exec(select(Job.final_analysis).where(Job.id == job_id)).first()
 
-    def store_final_analysis(self, job_id: str, analysis: Analysis) -> None:
+    def store_final_analysis(self, job_id: str, document: bytes) -> dict:
         """For a job finished before final analyses were stored: computed once, kept from then on."""
+        analysis = json.loads(document)
         with self._session() as session:
-            session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis.model_dump(mode="json")))
+            session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis))
             session.commit()
+        return analysis
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:

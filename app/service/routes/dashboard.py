@@ -5,7 +5,6 @@ Plotly.js is served from the installed ``plotly`` package, so the dashboard work
 
 from __future__ import annotations
 
-import asyncio
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -16,10 +15,9 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
-from app.core.domain import parse_instance
-from app.core.models import Analysis, RepairReport, SolveConfig
+from app.core.models import SolveConfig
 
-from .. import figures
+from .. import compute, figures
 from ..deps import JobDep, ServicesDep
 from ..errors import ApiError, ErrorResponse, not_found
 from ..models import Job
@@ -98,22 +96,27 @@ async def job_figure(
     name: Annotated[str, PathParam(description="one of the names GET /jobs/{job_id}/figures lists")],
     iteration: Annotated[str | None, Query(description="iteration number from 1, or 'final'; default the last",
                                            max_length=12, examples=["1", "final"])] = None,
-) -> dict[str, Any]:
+) -> Response:
     """Plotly figure JSON built from the stored iteration; draw it with `Plotly.newPlot(div, figure)`.
-    The grid figure carries animation frames named "0".."T" (one per timestep)."""
+    The grid figure carries animation frames named "0".."T" (one per timestep). Built in a worker process
+    from the stored analysis alone."""
     if name not in figures.FIGURES:
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
     repo = services.repository
-    repair = None
     if iteration == "final":
         analysis = await _final_analysis(services, job)
         selected = job.iterations_done + 1
-        repair = RepairReport.model_validate(job.repair) if job.repair else None
     else:
         selected = await _iteration_number(services, job, iteration)
         analysis = await services.db(repo.iteration_analysis, job.id, selected)
     summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
-    return await asyncio.to_thread(_build, name, analysis, job.instance, summaries, repair, selected)
+    repair = job.repair if iteration == "final" else None
+    try:
+        document = await services.figures.run(compute.figure_to_json, name, analysis, job.instance,
+                                              [s.model_dump(mode="json") for s in summaries], repair, selected)
+    except figures.FigureError as exc:
+        raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
+    return Response(document, media_type="application/json")
 
 
 async def _iteration_number(services, job: Job, iteration: str | None) -> int:
@@ -131,25 +134,16 @@ async def _iteration_number(services, job: Job, iteration: str | None) -> int:
     return int(iteration)
 
 
-async def _final_analysis(services, job: Job) -> Analysis:
+async def _final_analysis(services, job: Job) -> dict[str, Any]:
     """The stored analysis of the final plans; a job finished before it was stored gets it computed once."""
     if job.final_plans is None:
         raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
     analysis = await services.db(services.repository.final_analysis, job.id)
     if analysis is None:
         params = SolveConfig.model_validate(job.config).analysis_params().model_dump()
-        analysis = Analysis.model_validate(await services.analysis.analyze(job.final_plans, job.instance, params))
-        await services.db(services.repository.store_final_analysis, job.id, analysis)
+        document = await services.analysis.analyze_json(job.final_plans, job.instance, params)
+        analysis = await services.db(services.repository.store_final_analysis, job.id, document)
     return analysis
-
-
-def _build(name: str, analysis: Analysis, instance: dict[str, Any], summaries: list, repair: RepairReport | None,
-           selected: int) -> dict[str, Any]:
-    try:
-        figure = figures.build_figure(name, analysis, parse_instance(instance), summaries, repair, selected)
-        return figures.figure_json(figure)
-    except figures.FigureError as exc:
-        raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
 
 
 # ---------------------------------------------------------------- figures of a pasted plan
@@ -166,15 +160,8 @@ class AnalyzeFiguresResponse(BaseModel):
              summary="Analyse a joint plan and return its scores with every figure")
 async def analyze_figures(
     services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)]
-) -> AnalyzeFiguresResponse:
+) -> Response:
     """The body of POST /analyze; the answer adds the figures the analyze page draws."""
-    document = await services.analysis.analyze(body.plans, body.instance, body.params.model_dump())
-    built = await asyncio.to_thread(_all_figures, document, body.instance)
-    return AnalyzeFiguresResponse(analysis=document, conflicts=document.get("conflicts"),
-                                  agent_colors=figures.agent_colors(document["agent_ids"]), figures=built)
-
-
-def _all_figures(document: dict[str, Any], instance: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
-    built = figures.all_figures(Analysis.model_validate(document), parse_instance(instance) if instance else None)
-    built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
-    return built
+    document = await services.analysis.run(compute.analysis_figures_to_json, body.plans, body.instance,
+                                           body.params.model_dump())
+    return Response(document, media_type="application/json")

@@ -39,7 +39,7 @@ def package_version() -> str:
 async def health(request: Request, response: Response) -> Health:
     services = request.app.state.services
     try:
-        await asyncio.wait_for(services.db(services.repository.ping), DATABASE_TIMEOUT_SECONDS)
+        await asyncio.wait_for(services.ping_database(), DATABASE_TIMEOUT_SECONDS)
         database = "ok"
     except TimeoutError:
         database = f"no answer within {DATABASE_TIMEOUT_SECONDS:g} s"

@@ -60,13 +60,13 @@ async def list_iterations(job: JobDep, services: ServicesDep) -> IterationsPubli
 )
 async def get_iteration(
     job: JobDep, services: ServicesDep, k: Annotated[int, Path(ge=1, le=10_000, description="iteration, from 1")]
-) -> IterationRecord:
+) -> Response:
     """Everything iteration k recorded: plans, positions, exact and residual conflicts, the analysis (CC,
     rank curve, rho, conflict scores, Tucker factors), constraints and every planner call."""
-    record = await services.db(services.repository.iteration_record, job.id, k)
-    if record is None:
+    document = await services.db(services.repository.iteration_record_json, job.id, k)
+    if document is None:
         raise not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
-    return record
+    return Response(document, media_type="application/json")
 
 
 @router.post(
