@@ -64,7 +64,7 @@ def start_server(database: Path) -> tuple[subprocess.Popen, str]:
            "TENSORCOORD_MAX_CONCURRENT_JOBS": "4"}
     process = subprocess.Popen([sys.executable, "-m", "app.service", "--port", str(port)], cwd=ROOT, env=env)
     base_url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180  # a loaded machine starts it slowly
     while time.monotonic() < deadline:
         try:
             if httpx.get(f"{base_url}/health", timeout=1).status_code == 200:
