@@ -180,8 +180,12 @@ def test_solve_from_the_form_and_see_every_panel(server, page):
     expect(page.locator("#job-status")).to_have_text("succeeded", timeout=60_000)
     wait_for_panels(page, PANELS)
     assert_panels_have_data(page, PANELS)
-    expect(page.locator("#badge")).to_contain_text("CONVERGED")
-    assert page.locator("#iteration option").count() >= 1
+    # a finished run opens on its final plan, and the banner says how it got conflict-free
+    expect(page.locator("#iteration")).to_have_value("final")
+    expect(page.locator("#iteration option[value=final]")).to_contain_text("final plan")
+    expect(page.locator("#badge")).to_contain_text(re.compile(r"^(CONVERGED|REPAIRED)"))
+    expect(page.locator("#iteration-info")).to_contain_text("the final joint plan: iteration")
+    assert page.locator("#iteration option").count() >= 2
     expect(page.locator("#planner-calls details").first).to_be_visible()
     screenshot(page, "run")
 

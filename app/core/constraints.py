@@ -179,17 +179,16 @@ def _passing_by(positions: np.ndarray, ids: list[str], me: str, other: str, t: i
 
 
 def _refreshed(c: Constraint, at) -> Constraint:
-    return c.model_copy(update={"path": tuple(at(c.other, s) for s in range(c.t, c.until + 1))})
+    return c.model_copy(update={"path": at.route(c.other, c.t, c.until)})
 
 
 def _reservation(me: str, other: str, t: int, at, steps: int, iteration: int, wider: Constraint | None) -> Constraint:
     first, last = max(0, t - RESERVE_BEFORE), min(steps - 1, t + 1 + RESERVE_AFTER)
-    while last < steps - 1 and at(other, last + 1) == at(other, last):
-        last += 1
+    last = at.stay_end(other, last)
     if wider is not None:
         first, last = min(first, wider.t), max(last, wider.until)
     return Constraint(kind="reserve", agent=me, other=other, t=first,
-                      path=tuple(at(other, s) for s in range(first, last + 1)), iteration=iteration)
+                      path=at.route(other, first, last), iteration=iteration)
 
 
 def _positions(instance, plans, analysis, positions):
@@ -203,12 +202,35 @@ def _positions(instance, plans, analysis, positions):
 
 
 def _cell_reader(instance, positions):
-    row = {aid: k for k, aid in enumerate(instance.agent_ids)}
+    """``at(aid, t)``: the agent's cell at t (clamped to 0..T); ``at.route(aid, first, last)`` its cells over
+    first..last. An agent's positions are read into tuples once, when first asked for: the rules read them
+    a great many times."""
+    positions = np.asarray(positions)
+    rows = {aid: k for k, aid in enumerate(instance.agent_ids)}
+    read: dict[str, list[tuple[int, int]]] = {}
+    end = positions.shape[1] - 1
+
+    def route_of(aid: str) -> list[tuple[int, int]]:
+        if aid not in read:
+            read[aid] = list(map(tuple, positions[rows[aid]].tolist()))
+        return read[aid]
 
     def at(aid: str, t: int) -> tuple[int, int]:
-        t = min(max(t, 0), positions.shape[1] - 1)
-        return (int(positions[row[aid], t, 0]), int(positions[row[aid], t, 1]))
+        return route_of(aid)[min(max(t, 0), end)]
 
+    stays: dict[str, list[int]] = {}
+
+    def stay_end(aid: str, t: int) -> int:
+        """The last timestep of the agent's stay on its cell at t."""
+        if aid not in stays:
+            route, ends = route_of(aid), [end] * (end + 1)
+            for s in range(end - 1, -1, -1):
+                ends[s] = ends[s + 1] if route[s] == route[s + 1] else s
+            stays[aid] = ends
+        return stays[aid][t]
+
+    at.route = lambda aid, first, last: tuple(route_of(aid)[first:last + 1])
+    at.stay_end = stay_end
     return at
 
 

@@ -25,11 +25,11 @@ function renderJob(job) {
     const p = job.progress || {};
     box.replaceChildren(statCard("status", job.status), statCard("iteration", `${p.iteration || 0} / ${p.max_iterations || "?"}`));
   } else {
+    const verdict = outcome(s);
     box.replaceChildren(
       el("div", { class: "stat", id: "badge" }, el("div", { class: "v" },
-        el("span", { class: `pill ${s.converged ? "converged" : "not-converged"}`,
-                     text: s.converged ? "CONVERGED" : "NOT CONVERGED" })),
-        el("div", { class: "k", text: s.converged ? "zero exact conflicts by the loop" : "the loop left conflicts" })),
+        el("span", { class: `pill ${verdict.pill}`, text: verdict.label })),
+        el("div", { class: "k", text: verdict.detail })),
       statCard("final conflicts", s.conflicts), statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank)),
       statCard("iterations", s.iterations), statCard("best iteration", s.best_iteration),
       statCard("repaired", s.repaired ? "yes" : "no"), statCard("task success", s.success ? "yes" : "no"),
@@ -38,6 +38,17 @@ function renderJob(job) {
   const errorBox = document.getElementById("job-error");
   errorBox.textContent = job.error ? `This run failed: ${job.error}` : "";
   renderRepair(job.repair);
+}
+
+// What the final plan is: conflict-free by the loop alone, conflict-free after repair, or neither.
+function outcome(s) {
+  if (s.converged) return { pill: "converged", label: "CONVERGED", detail: "zero exact conflicts by the loop" };
+  if (s.conflicts === 0) {
+    return { pill: "repaired", label: "REPAIRED",
+             detail: s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free" };
+  }
+  return { pill: "not-converged", label: "NOT CONFLICT-FREE",
+           detail: `${s.conflicts} exact conflict${s.conflicts === 1 ? "" : "s"} in the final plan` };
 }
 
 function renderRepair(repair) {
@@ -53,12 +64,18 @@ function renderSelector() {
   const select = document.getElementById("iteration");
   const options = state.iterations.map((it) => el("option", { value: String(it.index),
     text: `${it.index}: ${it.n_conflicts} conflict${it.n_conflicts === 1 ? "" : "s"}, CC ${fixed(it.cc)}` }));
-  if (state.job && state.job.repaired && state.job.final_plans) {
-    options.push(el("option", { value: "final", text: "final plans (after repair)" }));
+  if (hasFinal()) {
+    const job = state.job;
+    const what = job.repaired ? "after repair" : `iteration ${job.summary ? job.summary.best_iteration : "?"}`;
+    options.push(el("option", { value: "final", text: `final plan (${what})` }));
   }
   select.replaceChildren(...options);
   select.disabled = !options.length;
   if (state.selected !== null) select.value = String(state.selected);
+}
+
+function hasFinal() {
+  return Boolean(state.job && FINISHED.has(state.job.status) && state.job.final_plans);
 }
 
 function showEmpty(text) {
@@ -75,7 +92,10 @@ async function selectIteration(value) {
   showEmpty("");
   PANELS.forEach((p) => showPanelState(p.name, "Loading…"));
   const query = `iteration=${encodeURIComponent(value)}`;
-  const recordPromise = value === "final" ? Promise.resolve(null) : api(`/jobs/${jobId}/iterations/${value}`);
+  // the final plan comes from the best iteration (repaired or not): its constraints and calls led to it
+  const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
+  const recordNumber = value === "final" ? best : value;
+  const recordPromise = recordNumber ? api(`/jobs/${jobId}/iterations/${recordNumber}`) : Promise.resolve(null);
   const draws = PANELS.map(async (p) => {
     try {
       const figure = await api(`/jobs/${jobId}/figures/${p.name}?${query}`);
@@ -91,9 +111,10 @@ async function selectIteration(value) {
     if (ticket !== state.drawing) return;
     renderConstraints(document.getElementById("constraints"), record, state.colors);
     renderPlannerCalls(document.getElementById("planner-calls"), record, state.colors);
-    document.getElementById("iteration-info").textContent = record
-      ? `${record.n_conflicts} exact (${record.n_vertex} vertex, ${record.n_swap} swap), ${record.n_residual} residual detections`
-      : "the final joint plan, as repaired";
+    document.getElementById("iteration-info").textContent = value === "final"
+      ? (state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`)
+      : `${record.n_conflicts} exact (${record.n_vertex} vertex, ${record.n_swap} swap), ${record.n_residual} residual ` +
+        `detections; ${record.replanned.length} agent${record.replanned.length === 1 ? "" : "s"} replanned`;
   } catch (err) {
     document.getElementById("constraints").replaceChildren(el("div", { class: "state error", text: err.message }));
     document.getElementById("planner-calls").replaceChildren();
@@ -109,7 +130,8 @@ async function refresh() {
   state.colors = index.agent_colors || {};
   renderJob(job);
   const latest = state.iterations.length ? state.iterations[state.iterations.length - 1].index : null;
-  if (!state.pinned || state.selected === null) state.selected = latest;
+  // a finished run opens on its final plan (repaired if it was); a running one follows its latest iteration
+  if (!state.pinned || state.selected === null) state.selected = hasFinal() ? "final" : latest;
   renderSelector();
   if (latest === null) {
     showEmpty(FINISHED.has(job.status) ? "This run recorded no iterations." : "Waiting for the first iteration…");
