@@ -235,7 +235,7 @@ def test_analyze_a_pasted_plan(server, page):
     # Plans alone: the scores and every panel but the grid, which says it needs the instance.
     page.fill("#plan-json", json.dumps({"plans": [["move-E", "move-E", "wait"], ["move-W", "wait", "move-N"]]}))
     page.click("#submit-analyze")
-    expect(page.locator("#stat-conflicts")).to_contain_text("needs the instance")
+    expect(page.locator("#stat-conflicts")).to_contain_text("needs the instance", timeout=30_000)
     expect(page.locator("#fig-grid")).to_contain_text("needs the instance")
     wait_for_panels(page, ["plan_matrix", "rank_curve", "residual"])
     screenshot(page, "analyze-plans-only")

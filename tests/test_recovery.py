@@ -61,4 +61,5 @@ def test_a_killed_server_resumes_its_jobs(database_path):
     after = dict(rows(database_path, "select number, created_at from iterations where job_id = ?", running_id))
     assert all(after[k] == created for k, created in before.items()), "committed iterations were redone"
     calls = rows(database_path, "select count(*) from planner_calls where job_id = ?", running_id)[0][0]
-    assert calls == ITERATIONS * 5
+    replanned = rows(database_path, "select sum(n_replanned) from iterations where job_id = ?", running_id)[0][0]
+    assert calls == replanned and calls >= ITERATIONS, "one planner call per agent replanned, none lost or redone"

@@ -23,4 +23,5 @@ async def test_a_burst_of_50_jobs_completes_with_every_iteration_stored(make_cli
             iterations = db.execute("select number from iterations where job_id = ? order by number", (job["id"],))
             assert [n for (n,) in iterations] == list(range(1, job["summary"]["iterations"] + 1))
             calls = db.execute("select count(*) from planner_calls where job_id = ?", (job["id"],)).fetchone()[0]
-            assert calls == job["summary"]["iterations"] * job["n_agents"]
+            replanned = db.execute("select sum(n_replanned) from iterations where job_id = ?", (job["id"],)).fetchone()[0]
+            assert calls == replanned >= job["n_agents"]  # every agent plans in iteration 1, then the yielding ones
