@@ -14,24 +14,14 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.api_models import ErrorItem, ErrorResponse
 from app.core.domain import DomainError
 
 log = logging.getLogger("tensor_coord.api")
 
 _PATH_PART = re.compile(r"\[(\d+)\]|([^.\[\]]+)")
-
-
-class ErrorItem(BaseModel):
-    loc: list[str | int]
-    msg: str
-    type: str
-
-
-class ErrorResponse(BaseModel):
-    detail: list[ErrorItem]
 
 
 class ApiError(Exception):

@@ -10,28 +10,25 @@ job's ``final_analysis`` is the Analysis of its final plans (the figures of ``it
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from enum import Enum
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict
 from sqlalchemy import JSON, Text, UniqueConstraint
 from sqlmodel import Field, SQLModel
+
+from app.api_models import (  # the public shapes, defined once for the service and the client
+    IterationSummary,
+    JobLinks,
+    JobPublic,
+    JobResultSummary,
+    JobSource,
+    JobStatus,
+    JobSummaryPublic,
+    Progress,
+)
 
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc)
-
-
-class JobStatus(str, Enum):
-    queued = "queued"
-    running = "running"
-    succeeded = "succeeded"
-    failed = "failed"
-    cancelled = "cancelled"
-
-    @property
-    def finished(self) -> bool:
-        return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 
 
 # ---------------------------------------------------------------- tables
@@ -124,107 +121,6 @@ class PlannerCallRow(SQLModel, table=True):
     error: str | None = Field(default=None, sa_type=Text)
     fallback: str | None = Field(default=None, max_length=16)
     valid: bool = True
-
-
-# ---------------------------------------------------------------- public shapes
-
-
-class Progress(BaseModel):
-    iteration: int
-    max_iterations: int
-
-
-class JobResultSummary(BaseModel):
-    converged: bool
-    iterations: int
-    conflicts: int
-    cc: float | None
-    cp_rank: int | None
-    repaired: bool
-    conflict_free: bool
-    success: bool
-    best_iteration: int
-    sum_of_costs: int
-    makespan: int
-
-
-class JobLinks(BaseModel):
-    self: str
-    iterations: str
-    events: str
-    cancel: str
-
-
-class JobSource(BaseModel):
-    kind: str  # "preset" or "instance"
-    preset: str | None = None
-    seed: int | None = None
-
-
-class JobPublicBase(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-
-    id: str
-    status: JobStatus
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-    source: JobSource
-    instance_name: str
-    n_agents: int
-    config: dict[str, Any]
-    progress: Progress
-    summary: JobResultSummary | None
-    error: str | None
-    links: JobLinks
-
-
-class JobSummaryPublic(JobPublicBase):
-    """A job in a list: everything but the instance and the plans."""
-
-
-class JobPublic(JobPublicBase):
-    """One job in full."""
-
-    instance: dict[str, Any]
-    final_plans: dict[str, list[str]] | None
-    final_conflicts: list[dict[str, Any]] | None
-    repair: dict[str, Any] | None
-    attempts: int
-
-
-class JobsPublic(BaseModel):
-    data: list[JobSummaryPublic]
-    count: int  # jobs matching the filter, over all pages
-
-
-class IterationSummary(BaseModel):
-    index: int
-    created_at: datetime
-    n_conflicts: int
-    n_vertex: int
-    n_swap: int
-    n_residual: int
-    detected: int
-    cc: float | None
-    cp_rank: int | None
-    n_constraints: int
-    n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
-    prompt_tokens: int = 0
-    completion_tokens: int = 0
-    timings: dict[str, Any]
-    link: str
-
-
-class IterationsPublic(BaseModel):
-    data: list[IterationSummary]
-    count: int
-
-
-class SolveAccepted(BaseModel):
-    job_id: str
-    status: JobStatus
-    links: JobLinks
 
 
 # ---------------------------------------------------------------- rows to public shapes

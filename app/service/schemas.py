@@ -1,14 +1,6 @@
-"""Request bodies and their OpenAPI examples."""
+"""OpenAPI examples of the request bodies (the bodies themselves are in ``app.api_models``)."""
 
 from __future__ import annotations
-
-from typing import Annotated, Any
-
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
-
-from app.core.models import AnalysisParams, SolveConfig
-from app.core.tensor import tucker_rank_problem
-
 
 EXAMPLE_INSTANCE = {
     "name": "two-robots",
@@ -19,28 +11,6 @@ EXAMPLE_INSTANCE = {
         {"id": "r1", "start": [4, 0], "goal": [0, 4]},
     ],
 }
-
-
-class SolveRequest(BaseModel):
-    """Either an ``instance`` or a ``preset`` (with its ``seed``), and the solve's ``config``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (DESIGN section 4)")
-    preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
-    seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
-    config: SolveConfig = Field(default_factory=SolveConfig)
-
-    @model_validator(mode="after")
-    def _one_source(self) -> "SolveRequest":
-        if (self.instance is None) == (self.preset is None):
-            raise ValueError("give exactly one of 'instance' and 'preset'")
-        if self.instance is not None and self.seed is not None:
-            raise ValueError("'seed' chooses a preset's instance; leave it out with 'instance'")
-        problem = tucker_rank_problem(self.config.tucker_ranks)
-        if problem:
-            raise ValueError(f"config.{problem}")
-        return self
 
 
 SOLVE_EXAMPLES = {
@@ -61,25 +31,6 @@ SOLVE_EXAMPLES = {
         },
     },
 }
-
-
-# Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
-PLANS_SCHEMA = {
-    "anyOf": [
-        {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "string"}}},
-        {"type": "array", "items": {"type": "array", "items": {"type": "string"}}},
-    ]
-}
-
-
-class AnalyzeRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
-        description="one action list per agent: an object by agent id, or a list in agent order"
-    )
-    instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
-    params: AnalysisParams = Field(default_factory=AnalysisParams)
 
 
 ANALYZE_EXAMPLES = {

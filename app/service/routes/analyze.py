@@ -7,10 +7,11 @@ from typing import Annotated
 from fastapi import APIRouter, Body
 from fastapi.responses import Response
 
+from app.api_models import AnalyzeRequest
 from app.core.analysis import Analysis
 
 from ..deps import ServicesDep
-from ..schemas import ANALYZE_EXAMPLES, AnalyzeRequest
+from ..schemas import ANALYZE_EXAMPLES
 
 router = APIRouter(tags=["analyze"])
 

@@ -15,13 +15,14 @@ from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
+from app.api_models import AnalyzeRequest
 from app.core.models import SolveConfig
 
 from .. import compute, figures
 from ..deps import JobDep, ServicesDep
 from ..errors import ApiError, ErrorResponse, not_found
 from ..models import Job
-from ..schemas import ANALYZE_EXAMPLES, AnalyzeRequest
+from ..schemas import ANALYZE_EXAMPLES
 
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 PLOTLY_JS = Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"

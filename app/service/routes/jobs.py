@@ -8,18 +8,12 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
+from app.api_models import IterationsPublic, JobPublic, JobsPublic, JobStatus
 from app.core.models import IterationRecord
 
 from ..deps import JobDep, ServicesDep
 from ..errors import ErrorResponse, conflict, not_found
-from ..models import (
-    IterationsPublic,
-    JobPublic,
-    JobsPublic,
-    JobStatus,
-    job_public,
-    job_summary_public,
-)
+from ..models import job_public, job_summary_public
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 

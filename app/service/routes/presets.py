@@ -6,25 +6,14 @@ import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query
-from pydantic import BaseModel
 
+from app.api_models import PresetInfo
 from app.core.domain import DomainError
 from app.core.instances import PRESET_SPECS, preset
 
 from ..errors import ErrorResponse, not_found
 
 router = APIRouter(prefix="/presets", tags=["presets"])
-
-
-class PresetInfo(BaseModel):
-    name: str
-    description: str
-    agents: int
-    grid_size: int
-    packages: int
-    horizon: int
-    obstacles: int
-    link: str
 
 
 @router.get("", response_model=list[PresetInfo], summary="The presets")

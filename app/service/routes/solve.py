@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Header, Response
 from sqlalchemy.exc import IntegrityError
 
+from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
 from app.core.planners import LLMEnvironment
@@ -18,10 +19,12 @@ from app.core.tensor import tucker_rank_problem
 
 from ..deps import ServicesDep
 from ..errors import ApiError, ErrorResponse, conflict
-from ..models import Job, JobStatus, SolveAccepted, job_links
-from ..schemas import SOLVE_EXAMPLES, SolveRequest
+from ..models import Job, job_links
+from ..schemas import SOLVE_EXAMPLES
 
 router = APIRouter(tags=["solve"])
+
+QUEUE_FULL_RETRY_AFTER_SECONDS = 2
 
 IdempotencyKey = Annotated[
     str | None,
@@ -102,7 +105,7 @@ def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
     responses={
         200: {"model": SolveAccepted, "description": "a replay: this Idempotency-Key and body made this job before"},
         409: {"model": ErrorResponse, "description": "the Idempotency-Key was used with another body"},
-        429: {"model": ErrorResponse, "description": "too many jobs are waiting"},
+        429: {"model": ErrorResponse, "description": "too many jobs are waiting (see the Retry-After header)"},
     },
 )
 async def create_solve(
@@ -126,7 +129,8 @@ async def create_solve(
             return replay(existing, digest, response)
     job = await asyncio.to_thread(build_job, body, idempotency_key, digest)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
-        raise ApiError(429, [], f"{services.settings.max_queued_jobs} jobs are already waiting; retry later", "rate_limited")
+        msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
+        raise ApiError(429, [], msg, "rate_limited", headers={"Retry-After": str(QUEUE_FULL_RETRY_AFTER_SECONDS)})
     try:
         await services.db(repo.add_job, job)
     except IntegrityError:  # the same key arrived twice at once: the other request made the job

@@ -1,0 +1,192 @@
+"""The shapes of the HTTP API, shared by the service and its Python client (``app.client``): request
+bodies, responses and the error body. Plain pydantic: importing it pulls in neither FastAPI nor the database."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import Enum
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+
+from app.core.models import AnalysisParams, SolveConfig
+from app.core.tensor import tucker_rank_problem
+
+
+class JobStatus(str, Enum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    cancelled = "cancelled"
+
+    @property
+    def finished(self) -> bool:
+        return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
+
+
+# ---------------------------------------------------------------- requests
+
+
+class SolveRequest(BaseModel):
+    """Either an ``instance`` or a ``preset`` (with its ``seed``), and the solve's ``config``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (DESIGN section 4)")
+    preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
+    seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
+    config: SolveConfig = Field(default_factory=SolveConfig)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> "SolveRequest":
+        if (self.instance is None) == (self.preset is None):
+            raise ValueError("give exactly one of 'instance' and 'preset'")
+        if self.instance is not None and self.seed is not None:
+            raise ValueError("'seed' chooses a preset's instance; leave it out with 'instance'")
+        problem = tucker_rank_problem(self.config.tucker_ranks)
+        if problem:
+            raise ValueError(f"config.{problem}")
+        return self
+
+
+# Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
+PLANS_SCHEMA = {
+    "anyOf": [
+        {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "string"}}},
+        {"type": "array", "items": {"type": "array", "items": {"type": "string"}}},
+    ]
+}
+
+
+class AnalyzeRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
+        description="one action list per agent: an object by agent id, or a list in agent order"
+    )
+    instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
+    params: AnalysisParams = Field(default_factory=AnalysisParams)
+
+
+# ---------------------------------------------------------------- responses
+
+
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorResponse(BaseModel):
+    detail: list[ErrorItem]
+
+
+class Progress(BaseModel):
+    iteration: int
+    max_iterations: int
+
+
+class JobResultSummary(BaseModel):
+    converged: bool
+    iterations: int
+    conflicts: int
+    cc: float | None
+    cp_rank: int | None
+    repaired: bool
+    conflict_free: bool
+    success: bool
+    best_iteration: int
+    sum_of_costs: int
+    makespan: int
+
+
+class JobLinks(BaseModel):
+    self: str
+    iterations: str
+    events: str
+    cancel: str
+
+
+class JobSource(BaseModel):
+    kind: str  # "preset" or "instance"
+    preset: str | None = None
+    seed: int | None = None
+
+
+class JobPublicBase(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    status: JobStatus
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    source: JobSource
+    instance_name: str
+    n_agents: int
+    config: dict[str, Any]
+    progress: Progress
+    summary: JobResultSummary | None
+    error: str | None
+    links: JobLinks
+
+
+class JobSummaryPublic(JobPublicBase):
+    """A job in a list: everything but the instance and the plans."""
+
+
+class JobPublic(JobPublicBase):
+    """One job in full."""
+
+    instance: dict[str, Any]
+    final_plans: dict[str, list[str]] | None
+    final_conflicts: list[dict[str, Any]] | None
+    repair: dict[str, Any] | None
+    attempts: int
+
+
+class JobsPublic(BaseModel):
+    data: list[JobSummaryPublic]
+    count: int  # jobs matching the filter, over all pages
+
+
+class IterationSummary(BaseModel):
+    index: int
+    created_at: datetime
+    n_conflicts: int
+    n_vertex: int
+    n_swap: int
+    n_residual: int
+    detected: int
+    cc: float | None
+    cp_rank: int | None
+    n_constraints: int
+    n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    timings: dict[str, Any]
+    link: str
+
+
+class IterationsPublic(BaseModel):
+    data: list[IterationSummary]
+    count: int
+
+
+class SolveAccepted(BaseModel):
+    job_id: str
+    status: JobStatus
+    links: JobLinks
+
+
+
+class PresetInfo(BaseModel):
+    name: str
+    description: str
+    agents: int
+    grid_size: int
+    packages: int
+    horizon: int
+    obstacles: int
+    link: str

@@ -1,0 +1,542 @@
+"""A Python client for the Tensor-Coord service, on httpx: ``Client`` (blocking) and ``AsyncClient`` (asyncio).
+
+::
+
+    from app.client import Client
+
+    with Client("http://127.0.0.1:8000") as client:
+        job = client.solve(preset="hard", seed=3)
+        print(job.wait(timeout=300).summary)
+
+Results are the service's own response models (``app.api_models``), the analysis is the core ``Analysis``.
+``solve`` sends an ``Idempotency-Key`` (a new one per call unless given), so a retried submission never makes
+a second job. Every request is retried with exponential backoff on connection errors, 429 and 503, waiting
+at least as long as the server's ``Retry-After`` says; other errors raise :class:`ApiError`. The API key comes
+from ``api_key`` or, when that is not given, the ``TENSORCOORD_API_KEY`` environment variable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import random
+import time
+import uuid
+from collections.abc import AsyncIterator, Iterator
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from email.utils import parsedate_to_datetime
+from typing import Any
+
+import httpx
+
+from app.api_models import (
+    AnalyzeRequest,
+    ErrorItem,
+    IterationsPublic,
+    IterationSummary,
+    JobPublic,
+    JobsPublic,
+    JobStatus,
+    JobSummaryPublic,
+    PresetInfo,
+    SolveAccepted,
+    SolveRequest,
+)
+from app.core.analysis import Analysis
+from app.core.models import AnalysisParams, IterationRecord, SolveConfig
+
+__all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
+
+log = logging.getLogger("tensor_coord.client")
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+API_KEY_VARIABLE = "TENSORCOORD_API_KEY"
+RETRY_STATUSES = frozenset({429, 503})
+
+
+class ApiError(Exception):
+    """The service answered with an error (after any retries): its status and the error items (``loc``, ``msg``)."""
+
+    def __init__(self, status_code: int, detail: list[ErrorItem], method: str, path: str):
+        self.status_code = status_code
+        self.detail = detail
+        text = "; ".join(f"{'.'.join(map(str, item.loc)) or '(request)'}: {item.msg}" for item in detail)
+        super().__init__(f"{method} {path}: HTTP {status_code}: {text or 'no detail'}")
+
+
+@dataclass
+class JobEvent:
+    """One server-sent event of a job: ``iteration`` (``data`` an :class:`IterationSummary`, ``id`` its index)
+    or the final ``end`` (``data`` the job's :class:`JobSummaryPublic`, or ``{"id", "status": "deleted"}``)."""
+
+    event: str
+    id: str
+    data: IterationSummary | JobSummaryPublic | dict[str, Any]
+
+
+# ---------------------------------------------------------------- what both clients share
+
+
+@dataclass
+class _Call:
+    method: str
+    path: str
+    json: Any = None
+    params: dict[str, Any] | None = None
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Retry:
+    """How long to wait before the next attempt, or None to stop: doubling from ``backoff`` with jitter, up to
+    ``max_backoff``, never shorter than a ``Retry-After``."""
+
+    max_retries: int
+    backoff: float
+    max_backoff: float
+
+    def delay(self, attempt: int, response: httpx.Response | None) -> float | None:
+        if attempt >= self.max_retries:
+            return None
+        wait = min(self.max_backoff, self.backoff * 2**attempt) * random.uniform(0.5, 1.0)
+        if response is not None:
+            wait = max(wait, retry_after_seconds(response) or 0.0)
+        return wait
+
+
+def retry_after_seconds(response: httpx.Response) -> float | None:
+    """The ``Retry-After`` header in seconds (a number of seconds or an HTTP date), None when absent or unreadable."""
+    value = response.headers.get("retry-after")
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return max(0.0, (when - datetime.now(timezone.utc)).total_seconds())
+
+
+def _should_retry(response: httpx.Response) -> bool:
+    return response.status_code in RETRY_STATUSES
+
+
+def _checked(call: _Call, response: httpx.Response) -> httpx.Response:
+    if response.is_success:
+        return response
+    try:
+        detail = [ErrorItem.model_validate(item) for item in response.json()["detail"]]
+    except (ValueError, KeyError, TypeError):
+        detail = [ErrorItem(loc=[], msg=response.text[:500] or response.reason_phrase, type="http_error")]
+    raise ApiError(response.status_code, detail, call.method, call.path)
+
+
+def _log_retry(call: _Call, reason: str, delay: float, attempt: int, max_retries: int) -> None:
+    log.warning("%s %s: %s; retrying in %.2f s (retry %d of %d)", call.method, call.path, reason, delay, attempt + 1,
+                max_retries)
+
+
+def _headers(api_key: str | None) -> dict[str, str]:
+    key = api_key if api_key is not None else os.environ.get(API_KEY_VARIABLE) or None
+    return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+def _solve_call(instance: Any, preset: str | None, seed: int | None, config: SolveConfig | dict[str, Any] | None,
+                idempotency_key: str | None) -> _Call:
+    body = SolveRequest(
+        instance=_instance_json(instance),
+        preset=preset,
+        seed=seed,
+        config=SolveConfig.model_validate(config or {}),
+    )
+    return _Call("POST", "/solve", json=body.model_dump(mode="json", exclude_none=True),
+                 headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
+
+
+def _analyze_call(plans: Any, instance: Any, params: dict[str, Any]) -> _Call:
+    body = AnalyzeRequest(plans=plans, instance=_instance_json(instance), params=AnalysisParams(**params))
+    return _Call("POST", "/analyze", json=body.model_dump(mode="json", exclude_none=True))
+
+
+def _jobs_call(status: JobStatus | str | None, limit: int, offset: int) -> _Call:
+    params: dict[str, Any] = {"limit": limit, "offset": offset}
+    if status is not None:
+        params["status"] = JobStatus(status).value
+    return _Call("GET", "/jobs", params=params)
+
+
+def _instance_json(instance: Any) -> dict[str, Any] | None:
+    return instance.to_json() if hasattr(instance, "to_json") else instance
+
+
+def _events_call(job_id: str, last_event_id: str | None) -> _Call:
+    return _Call("GET", f"/jobs/{job_id}/events", headers={"Last-Event-ID": last_event_id} if last_event_id else {})
+
+
+class _EventParser:
+    """Server-sent events, line by line: returns a :class:`JobEvent` at each blank line that ends one."""
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        self.event, self.id, self.data = "message", "", []
+
+    def feed(self, line: str) -> JobEvent | None:
+        if line == "":
+            if not self.data:
+                self._reset()
+                return None
+            event = JobEvent(self.event, self.id, _event_data(self.event, "\n".join(self.data)))
+            self._reset()
+            return event
+        if line.startswith(":"):  # a comment (keep-alive)
+            return None
+        name, _, value = line.partition(":")
+        value = value[1:] if value.startswith(" ") else value
+        if name == "event":
+            self.event = value
+        elif name == "id":
+            self.id = value
+        elif name == "data":
+            self.data.append(value)
+        return None
+
+
+def _event_data(event: str, text: str) -> IterationSummary | JobSummaryPublic | dict[str, Any]:
+    data = json.loads(text)
+    if event == "iteration":
+        return IterationSummary.model_validate(data)
+    if event == "end" and data.get("status") != "deleted":
+        return JobSummaryPublic.model_validate(data)
+    return data
+
+
+def _finished(job: JobPublic) -> bool:
+    return JobStatus(job.status).finished
+
+
+def _poll_interval(attempt: int) -> float:
+    return min(2.0, 0.05 * 1.5**attempt)
+
+
+def _timed_out(job_id: str, timeout: float, job: JobPublic) -> TimeoutError:
+    return TimeoutError(f"job {job_id} is still {job.status.value} after {timeout} s")
+
+
+# ---------------------------------------------------------------- blocking
+
+
+class Client:
+    """The service at ``base_url``. Use as a context manager, or call :meth:`close`.
+
+    ``timeout`` is per request (seconds); ``max_retries`` retries per request (connection errors, 429, 503),
+    waiting ``backoff`` seconds, doubling, at most ``max_backoff`` (a ``Retry-After`` wins when longer).
+    ``transport`` is an httpx transport to use instead of the network (tests, proxies).
+    """
+
+    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, api_key: str | None = None, timeout: float = 30.0,
+                 max_retries: int = 5, backoff: float = 0.5, max_backoff: float = 30.0,
+                 transport: httpx.BaseTransport | None = None):
+        self._retry = _Retry(max_retries, backoff, max_backoff)
+        self._http = httpx.Client(base_url=base_url, headers=_headers(api_key), timeout=timeout, transport=transport)
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, call: _Call) -> httpx.Response:
+        for attempt in range(self._retry.max_retries + 1):
+            try:
+                response = self._http.request(call.method, call.path, json=call.json, params=call.params,
+                                              headers=call.headers)
+            except httpx.TransportError as exc:
+                delay = self._retry.delay(attempt, None)
+                if delay is None:
+                    raise
+                reason = f"{type(exc).__name__}: {exc}"
+            else:
+                delay = self._retry.delay(attempt, response) if _should_retry(response) else None
+                if delay is None:
+                    return _checked(call, response)
+                reason = f"HTTP {response.status_code}"
+            _log_retry(call, reason, delay, attempt, self._retry.max_retries)
+            time.sleep(delay)
+        raise AssertionError("unreachable")
+
+    def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
+              config: SolveConfig | dict[str, Any] | None = None,
+              idempotency_key: str | None = None) -> "JobHandle":
+        """Queue a solve of ``instance`` (its JSON or an ``Instance``) or of a ``preset``; returns its handle."""
+        call = _solve_call(instance, preset, seed, config, idempotency_key)
+        return JobHandle(self, SolveAccepted.model_validate(self._request(call).json()))
+
+    def job(self, job_id: str) -> JobPublic:
+        return JobPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}")).json())
+
+    def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
+        return JobsPublic.model_validate(self._request(_jobs_call(status, limit, offset)).json())
+
+    def iterations(self, job_id: str) -> IterationsPublic:
+        return IterationsPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations")).json())
+
+    def iteration(self, job_id: str, k: int) -> IterationRecord:
+        return IterationRecord.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}")).json())
+
+
+    def cancel(self, job_id: str) -> JobPublic:
+        return JobPublic.model_validate(self._request(_Call("POST", f"/jobs/{job_id}/cancel")).json())
+
+    def wait(self, job_id: str, timeout: float | None = None) -> JobPublic:
+        """The job once it has finished (succeeded, failed or cancelled); ``TimeoutError`` after ``timeout`` s."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for attempt in range(10**9):
+            job = self.job(job_id)
+            if _finished(job):
+                return job
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _timed_out(job_id, timeout, job)
+            pause = _poll_interval(attempt)
+            time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable")
+
+    def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
+        """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
+        iteration comes twice), retrying like any request. ``last_event_id`` skips iterations up to it."""
+        failures = 0
+        while True:
+            call = _events_call(job_id, last_event_id)
+            try:
+                with self._http.stream("GET", call.path, headers=call.headers,
+                                       timeout=httpx.Timeout(self._http.timeout.connect, read=None)) as response:
+                    if not response.is_success:
+                        response.read()
+                        if _should_retry(response):
+                            raise _Retryable(response)
+                        _checked(call, response)
+                    parser = _EventParser()
+                    for line in response.iter_lines():
+                        event = parser.feed(line)
+                        if event is None:
+                            continue
+                        failures = 0
+                        yield event
+                        if event.event == "end":
+                            return
+                        last_event_id = event.id
+                reason, retried = "the stream ended before the job did", None
+            except httpx.TransportError as exc:
+                reason, retried = f"{type(exc).__name__}: {exc}", None
+            except _Retryable as exc:
+                reason, retried = f"HTTP {exc.response.status_code}", exc.response
+            delay = self._retry.delay(failures, retried)
+            if delay is None:
+                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
+            _log_retry(call, reason, delay, failures, self._retry.max_retries)
+            failures += 1
+            time.sleep(delay)
+
+    def analyze(self, plans: Any, instance: Any = None, **params: Any) -> Analysis:
+        """The analysis of a joint plan (``params``: gamma, epsilon, tau, seed, tucker_ranks)."""
+        return Analysis.model_validate(self._request(_analyze_call(plans, instance, params)).json())
+
+    def presets(self) -> list[PresetInfo]:
+        return [PresetInfo.model_validate(p) for p in self._request(_Call("GET", "/presets")).json()]
+
+    def preset(self, name: str, seed: int = 0) -> dict[str, Any]:
+        return self._request(_Call("GET", f"/presets/{name}", params={"seed": seed})).json()
+
+
+class _Retryable(Exception):
+    def __init__(self, response: httpx.Response):
+        self.response = response
+
+
+class JobHandle:
+    """A submitted job: ``id``, and the client's job methods bound to it."""
+
+    def __init__(self, client: Client, accepted: SolveAccepted):
+        self.client = client
+        self.accepted = accepted
+        self.id = accepted.job_id
+
+    def __repr__(self) -> str:
+        return f"JobHandle({self.id!r})"
+
+    def get(self) -> JobPublic:
+        return self.client.job(self.id)
+
+    def wait(self, timeout: float | None = None) -> JobPublic:
+        return self.client.wait(self.id, timeout)
+
+    def events(self, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
+        return self.client.events(self.id, last_event_id=last_event_id)
+
+    def cancel(self) -> JobPublic:
+        return self.client.cancel(self.id)
+
+    def iterations(self) -> IterationsPublic:
+        return self.client.iterations(self.id)
+
+
+
+# ---------------------------------------------------------------- asyncio
+
+
+class AsyncClient:
+    """:class:`Client` for asyncio: the same methods, awaited (``events`` is an async iterator)."""
+
+    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, api_key: str | None = None, timeout: float = 30.0,
+                 max_retries: int = 5, backoff: float = 0.5, max_backoff: float = 30.0,
+                 transport: httpx.AsyncBaseTransport | None = None):
+        self._retry = _Retry(max_retries, backoff, max_backoff)
+        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(api_key), timeout=timeout,
+                                       transport=transport)
+
+    async def __aenter__(self) -> "AsyncClient":
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _request(self, call: _Call) -> httpx.Response:
+        for attempt in range(self._retry.max_retries + 1):
+            try:
+                response = await self._http.request(call.method, call.path, json=call.json, params=call.params,
+                                                    headers=call.headers)
+            except httpx.TransportError as exc:
+                delay = self._retry.delay(attempt, None)
+                if delay is None:
+                    raise
+                reason = f"{type(exc).__name__}: {exc}"
+            else:
+                delay = self._retry.delay(attempt, response) if _should_retry(response) else None
+                if delay is None:
+                    return _checked(call, response)
+                reason = f"HTTP {response.status_code}"
+            _log_retry(call, reason, delay, attempt, self._retry.max_retries)
+            await asyncio.sleep(delay)
+        raise AssertionError("unreachable")
+
+    async def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
+                    config: SolveConfig | dict[str, Any] | None = None,
+                    idempotency_key: str | None = None) -> "AsyncJobHandle":
+        call = _solve_call(instance, preset, seed, config, idempotency_key)
+        return AsyncJobHandle(self, SolveAccepted.model_validate((await self._request(call)).json()))
+
+    async def job(self, job_id: str) -> JobPublic:
+        return JobPublic.model_validate((await self._request(_Call("GET", f"/jobs/{job_id}"))).json())
+
+    async def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
+        return JobsPublic.model_validate((await self._request(_jobs_call(status, limit, offset))).json())
+
+    async def iterations(self, job_id: str) -> IterationsPublic:
+        response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations"))
+        return IterationsPublic.model_validate(response.json())
+
+    async def iteration(self, job_id: str, k: int) -> IterationRecord:
+        response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}"))
+        return IterationRecord.model_validate(response.json())
+
+
+    async def cancel(self, job_id: str) -> JobPublic:
+        return JobPublic.model_validate((await self._request(_Call("POST", f"/jobs/{job_id}/cancel"))).json())
+
+    async def wait(self, job_id: str, timeout: float | None = None) -> JobPublic:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for attempt in range(10**9):
+            job = await self.job(job_id)
+            if _finished(job):
+                return job
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _timed_out(job_id, timeout, job)
+            pause = _poll_interval(attempt)
+            await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable")
+
+    async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
+        failures = 0
+        while True:
+            call = _events_call(job_id, last_event_id)
+            try:
+                async with self._http.stream("GET", call.path, headers=call.headers,
+                                             timeout=httpx.Timeout(self._http.timeout.connect, read=None)) as response:
+                    if not response.is_success:
+                        await response.aread()
+                        if _should_retry(response):
+                            raise _Retryable(response)
+                        _checked(call, response)
+                    parser = _EventParser()
+                    async for line in response.aiter_lines():
+                        event = parser.feed(line)
+                        if event is None:
+                            continue
+                        failures = 0
+                        yield event
+                        if event.event == "end":
+                            return
+                        last_event_id = event.id
+                reason, retried = "the stream ended before the job did", None
+            except httpx.TransportError as exc:
+                reason, retried = f"{type(exc).__name__}: {exc}", None
+            except _Retryable as exc:
+                reason, retried = f"HTTP {exc.response.status_code}", exc.response
+            delay = self._retry.delay(failures, retried)
+            if delay is None:
+                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
+            _log_retry(call, reason, delay, failures, self._retry.max_retries)
+            failures += 1
+            await asyncio.sleep(delay)
+
+    async def analyze(self, plans: Any, instance: Any = None, **params: Any) -> Analysis:
+        return Analysis.model_validate((await self._request(_analyze_call(plans, instance, params))).json())
+
+    async def presets(self) -> list[PresetInfo]:
+        return [PresetInfo.model_validate(p) for p in (await self._request(_Call("GET", "/presets"))).json()]
+
+    async def preset(self, name: str, seed: int = 0) -> dict[str, Any]:
+        return (await self._request(_Call("GET", f"/presets/{name}", params={"seed": seed}))).json()
+
+
+class AsyncJobHandle:
+    """:class:`JobHandle` for the :class:`AsyncClient`."""
+
+    def __init__(self, client: AsyncClient, accepted: SolveAccepted):
+        self.client = client
+        self.accepted = accepted
+        self.id = accepted.job_id
+
+    def __repr__(self) -> str:
+        return f"AsyncJobHandle({self.id!r})"
+
+    async def get(self) -> JobPublic:
+        return await self.client.job(self.id)
+
+    async def wait(self, timeout: float | None = None) -> JobPublic:
+        return await self.client.wait(self.id, timeout)
+
+    def events(self, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
+        return self.client.events(self.id, last_event_id=last_event_id)
+
+    async def cancel(self) -> JobPublic:
+        return await self.client.cancel(self.id)
+
+    async def iterations(self) -> IterationsPublic:
+        return await self.client.iterations(self.id)
+
