@@ -7,7 +7,7 @@ from datetime import datetime
 from enum import Enum
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
 from app.core.models import AnalysisParams, SolveConfig
 from app.core.tensor import tucker_rank_problem
@@ -37,6 +37,14 @@ class SolveRequest(BaseModel):
     preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
     config: SolveConfig = Field(default_factory=SolveConfig)
+    callback_url: AnyHttpUrl | None = Field(
+        default=None, max_length=2000,
+        description="when the job ends (succeeded, failed or cancelled) its summary is POSTed here (a webhook)",
+    )
+    callback_secret: str | None = Field(
+        default=None, min_length=8, max_length=200,
+        description="signs each webhook: X-TensorCoord-Signature: t=<unix time>,v1=<hex HMAC-SHA256 of '<t>.<body>'>",
+    )
 
     @model_validator(mode="after")
     def _one_source(self) -> "SolveRequest":
@@ -44,6 +52,8 @@ class SolveRequest(BaseModel):
             raise ValueError("give exactly one of 'instance' and 'preset'")
         if self.instance is not None and self.seed is not None:
             raise ValueError("'seed' chooses a preset's instance; leave it out with 'instance'")
+        if self.callback_secret is not None and self.callback_url is None:
+            raise ValueError("'callback_secret' signs the webhooks of a 'callback_url': give both")
         problem = tucker_rank_problem(self.config.tucker_ranks)
         if problem:
             raise ValueError(f"config.{problem}")
@@ -144,6 +154,35 @@ class JobPublic(JobPublicBase):
     final_conflicts: list[dict[str, Any]] | None
     repair: dict[str, Any] | None
     attempts: int
+    callback_url: str | None = None
+
+
+class DeliveryStatus(str, Enum):
+    pending = "pending"  # waiting for its time, or being sent
+    delivered = "delivered"  # the receiver answered 2xx
+    failed = "failed"  # another answer, a timeout, a refused connection or a refused address
+
+
+class DeliveryPublic(BaseModel):
+    """One attempt to deliver a job's webhook."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    event: str  # job.succeeded, job.failed or job.cancelled
+    url: str
+    attempt: int  # from 1
+    status: DeliveryStatus
+    scheduled_at: datetime
+    attempted_at: datetime | None
+    response_status: int | None
+    duration_ms: float | None
+    error: str | None
+
+
+class DeliveriesPublic(BaseModel):
+    data: list[DeliveryPublic]
+    count: int
 
 
 class JobsPublic(BaseModel):

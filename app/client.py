@@ -34,6 +34,7 @@ import httpx
 
 from app.api_models import (
     AnalyzeRequest,
+    DeliveriesPublic,
     ErrorItem,
     IterationsPublic,
     IterationSummary,
@@ -150,12 +151,14 @@ def _headers(api_key: str | None) -> dict[str, str]:
 
 
 def _solve_call(instance: Any, preset: str | None, seed: int | None, config: SolveConfig | dict[str, Any] | None,
-                idempotency_key: str | None) -> _Call:
+                callback_url: str | None, callback_secret: str | None, idempotency_key: str | None) -> _Call:
     body = SolveRequest(
         instance=_instance_json(instance),
         preset=preset,
         seed=seed,
         config=SolveConfig.model_validate(config or {}),
+        callback_url=callback_url,
+        callback_secret=callback_secret,
     )
     return _Call("POST", "/solve", json=body.model_dump(mode="json", exclude_none=True),
                  headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
@@ -279,9 +282,11 @@ class Client:
 
     def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
               config: SolveConfig | dict[str, Any] | None = None,
+              callback_url: str | None = None, callback_secret: str | None = None,
               idempotency_key: str | None = None) -> "JobHandle":
-        """Queue a solve of ``instance`` (its JSON or an ``Instance``) or of a ``preset``; returns its handle."""
-        call = _solve_call(instance, preset, seed, config, idempotency_key)
+        """Queue a solve of ``instance`` (its JSON or an ``Instance``) or of a ``preset``; returns its handle.
+        With ``callback_url`` the job's end is POSTed there (signed with ``callback_secret``)."""
+        call = _solve_call(instance, preset, seed, config, callback_url, callback_secret, idempotency_key)
         return JobHandle(self, SolveAccepted.model_validate(self._request(call).json()))
 
     def job(self, job_id: str) -> JobPublic:
@@ -296,6 +301,10 @@ class Client:
     def iteration(self, job_id: str, k: int) -> IterationRecord:
         return IterationRecord.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}")).json())
 
+
+    def deliveries(self, job_id: str) -> DeliveriesPublic:
+        """Every attempt to deliver the job's webhook."""
+        return DeliveriesPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/deliveries")).json())
 
     def cancel(self, job_id: str) -> JobPublic:
         return JobPublic.model_validate(self._request(_Call("POST", f"/jobs/{job_id}/cancel")).json())
@@ -391,6 +400,9 @@ class JobHandle:
     def iterations(self) -> IterationsPublic:
         return self.client.iterations(self.id)
 
+    def deliveries(self) -> DeliveriesPublic:
+        return self.client.deliveries(self.id)
+
 
 
 # ---------------------------------------------------------------- asyncio
@@ -436,8 +448,9 @@ class AsyncClient:
 
     async def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
                     config: SolveConfig | dict[str, Any] | None = None,
+                    callback_url: str | None = None, callback_secret: str | None = None,
                     idempotency_key: str | None = None) -> "AsyncJobHandle":
-        call = _solve_call(instance, preset, seed, config, idempotency_key)
+        call = _solve_call(instance, preset, seed, config, callback_url, callback_secret, idempotency_key)
         return AsyncJobHandle(self, SolveAccepted.model_validate((await self._request(call)).json()))
 
     async def job(self, job_id: str) -> JobPublic:
@@ -454,6 +467,10 @@ class AsyncClient:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}"))
         return IterationRecord.model_validate(response.json())
 
+
+    async def deliveries(self, job_id: str) -> DeliveriesPublic:
+        response = await self._request(_Call("GET", f"/jobs/{job_id}/deliveries"))
+        return DeliveriesPublic.model_validate(response.json())
 
     async def cancel(self, job_id: str) -> JobPublic:
         return JobPublic.model_validate((await self._request(_Call("POST", f"/jobs/{job_id}/cancel"))).json())
@@ -539,4 +556,7 @@ class AsyncJobHandle:
 
     async def iterations(self) -> IterationsPublic:
         return await self.client.iterations(self.id)
+
+    async def deliveries(self) -> DeliveriesPublic:
+        return await self.client.deliveries(self.id)
 

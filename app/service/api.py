@@ -22,6 +22,7 @@ from .routes import analyze, dashboard, health, instances, jobs, presets, solve
 from .routes.health import package_version
 from .runner import JobRunner
 from .settings import Settings
+from .webhooks import WebhookDispatcher
 
 log = logging.getLogger("tensor_coord.api")
 
@@ -60,10 +61,13 @@ async def lifespan(app: FastAPI):
     analysis.warm_up()
     figure_pool.warm_up()
     services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool)
+    webhooks = WebhookDispatcher(repository, settings)
     await runner.start()
+    webhooks.start()
     try:
         yield
     finally:
+        await webhooks.stop()
         await runner.stop()
         services.close()
         engine.dispose()

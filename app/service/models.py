@@ -16,6 +16,8 @@ from sqlalchemy import JSON, Text, UniqueConstraint
 from sqlmodel import Field, SQLModel
 
 from app.api_models import (  # the public shapes, defined once for the service and the client
+    DeliveryPublic,
+    DeliveryStatus,
     IterationSummary,
     JobLinks,
     JobPublic,
@@ -72,6 +74,8 @@ class Job(JobBase, table=True):
     repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     error: str | None = Field(default=None, sa_type=Text)
+    callback_url: str | None = Field(default=None, max_length=2000)
+    callback_secret: str | None = Field(default=None, max_length=200)  # signs the webhooks; never returned
 
 
 class Iteration(SQLModel, table=True):
@@ -121,6 +125,31 @@ class PlannerCallRow(SQLModel, table=True):
     error: str | None = Field(default=None, sa_type=Text)
     fallback: str | None = Field(default=None, max_length=16)
     valid: bool = True
+
+
+class WebhookDelivery(SQLModel, table=True):
+    """One attempt to POST a job's end to its ``callback_url``; a failed attempt schedules the next row.
+
+    A dispatcher claims a due row by setting ``claimed_by`` and ``claimed_until`` in one conditional update,
+    so several processes never send the same attempt; a claim left by a process that died expires.
+    """
+
+    __tablename__ = "webhook_deliveries"
+
+    id: int | None = Field(default=None, primary_key=True)
+    job_id: str = Field(foreign_key="jobs.id", ondelete="CASCADE", index=True, max_length=32)
+    event: str = Field(max_length=32)
+    url: str = Field(max_length=2000)
+    attempt: int
+    status: str = Field(default=DeliveryStatus.pending.value, max_length=16)
+    payload: str = Field(sa_type=Text)  # the same bytes on every attempt
+    scheduled_at: datetime = Field(default_factory=utcnow, index=True)
+    attempted_at: datetime | None = None
+    response_status: int | None = None
+    duration_ms: float | None = None
+    error: str | None = Field(default=None, sa_type=Text)
+    claimed_by: str | None = Field(default=None, max_length=100)
+    claimed_until: datetime | None = None
 
 
 # ---------------------------------------------------------------- rows to public shapes
@@ -179,7 +208,12 @@ def job_public(job: Job) -> JobPublic:
         final_conflicts=job.final_conflicts,
         repair=job.repair,
         attempts=job.attempts,
+        callback_url=job.callback_url,
     )
+
+
+def delivery_public(row: WebhookDelivery) -> DeliveryPublic:
+    return DeliveryPublic.model_validate(row)
 
 
 def iteration_summary(row) -> IterationSummary:

@@ -4,14 +4,27 @@
 from __future__ import annotations
 
 import json
+from datetime import datetime
 
-from sqlalchemy import Engine, delete, func, update
+from sqlalchemy import Engine, delete, func, or_, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
 from app.core.models import IterationRecord, PlannerCall, SolveResult
 
-from .models import SUMMARY_COLUMNS, Iteration, IterationSummary, Job, JobStatus, PlannerCallRow, iteration_summary, utcnow
+from .models import (
+    SUMMARY_COLUMNS,
+    DeliveryStatus,
+    Iteration,
+    IterationSummary,
+    Job,
+    JobStatus,
+    PlannerCallRow,
+    WebhookDelivery,
+    iteration_summary,
+    job_summary_public,
+    utcnow,
+)
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
@@ -78,6 +91,8 @@ class Repository:
                 .where(Job.id == job_id, Job.status == JobStatus.queued.value)
                 .values(status=JobStatus.cancelled.value, finished_at=utcnow())
             ).rowcount
+            if changed:
+                _schedule_webhook(session, job_id)
             session.commit()
             return bool(changed)
 
@@ -86,6 +101,7 @@ class Repository:
             session.exec(
                 update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
             )
+            _schedule_webhook(session, job_id)
             session.commit()
 
     def finish_if_running(self, job_id: str, status: JobStatus, error: str | None = None) -> bool:
@@ -96,6 +112,8 @@ class Repository:
                 .where(Job.id == job_id, Job.status == JobStatus.running.value)
                 .values(status=status.value, error=error, finished_at=utcnow())
             ).rowcount
+            if changed:
+                _schedule_webhook(session, job_id)
             session.commit()
             return bool(changed)
 
@@ -126,6 +144,8 @@ class Repository:
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
             job.final_analysis = result.final_analysis.model_dump(mode="json")
             session.add(job)
+            session.flush()
+            _schedule_webhook(session, job_id)
             session.commit()
 
     def delete_job(self, job_id: str) -> bool:
@@ -140,19 +160,78 @@ class Repository:
         Returns the ids of every queued job, oldest first.
         """
         with self._session() as session:
+            exhausted = session.exec(
+                select(Job.id).where(Job.status == JobStatus.running.value, Job.attempts >= max_attempts)
+            ).all()
             session.exec(
                 update(Job)
-                .where(Job.status == JobStatus.running.value, Job.attempts >= max_attempts)
+                .where(col(Job.id).in_(exhausted))
                 .values(
                     status=JobStatus.failed.value,
                     finished_at=utcnow(),
                     error=f"stopped by a restart of the service {max_attempts} times; not started again",
                 )
             )
+            for job_id in exhausted:
+                _schedule_webhook(session, job_id)
             session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
             session.commit()
             query = select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
             return list(session.exec(query).all())
+
+    # ------------------------------------------------------------ webhook deliveries
+
+    def list_deliveries(self, job_id: str) -> list[WebhookDelivery]:
+        with self._session() as session:
+            query = select(WebhookDelivery).where(WebhookDelivery.job_id == job_id).order_by(col(WebhookDelivery.id))
+            return list(session.exec(query).all())
+
+    def due_deliveries(self, now: datetime, limit: int) -> list[int]:
+        """Ids of pending deliveries whose time has come and that no live claim holds, oldest first."""
+        with self._session() as session:
+            query = (
+                select(WebhookDelivery.id)
+                .where(*_claimable(now))
+                .order_by(col(WebhookDelivery.scheduled_at), col(WebhookDelivery.id))
+                .limit(limit)
+            )
+            return list(session.exec(query).all())
+
+    def claim_delivery(self, delivery_id: int, claimer: str, now: datetime, until: datetime) -> WebhookDelivery | None:
+        """Take a due delivery for ``claimer`` until ``until``; None when another process holds it or it is done."""
+        with self._session() as session:
+            claimed = session.exec(
+                update(WebhookDelivery)
+                .where(WebhookDelivery.id == delivery_id, *_claimable(now))
+                .values(claimed_by=claimer, claimed_until=until)
+            ).rowcount
+            session.commit()
+            return session.get(WebhookDelivery, delivery_id) if claimed else None
+
+    def job_secret(self, job_id: str) -> str | None:
+        with self._session() as session:
+            return session.exec(select(Job.callback_secret).where(Job.id == job_id)).first()
+
+    def record_delivery(self, delivery_id: int, claimer: str, *, delivered: bool, response_status: int | None,
+                        error: str | None, attempted_at: datetime, duration_ms: float,
+                        retry_at: datetime | None) -> bool:
+        """The outcome of a claimed attempt and, when it failed and ``retry_at`` is given, the next attempt, in
+        one transaction. False when the claim was lost meanwhile (the outcome is then not recorded)."""
+        status = DeliveryStatus.delivered if delivered else DeliveryStatus.failed
+        with self._session() as session:
+            changed = session.exec(
+                update(WebhookDelivery)
+                .where(WebhookDelivery.id == delivery_id, WebhookDelivery.claimed_by == claimer,
+                       WebhookDelivery.status == DeliveryStatus.pending.value)
+                .values(status=status.value, response_status=response_status, error=error,
+                        attempted_at=attempted_at, duration_ms=duration_ms, claimed_until=None)
+            ).rowcount
+            if changed and not delivered and retry_at is not None:
+                done = session.get(WebhookDelivery, delivery_id)
+                session.add(WebhookDelivery(job_id=done.job_id, event=done.event, url=done.url,
+                                            attempt=done.attempt + 1, payload=done.payload, scheduled_at=retry_at))
+            session.commit()
+            return bool(changed)
 
     # ------------------------------------------------------------ iterations
 
@@ -220,6 +299,24 @@ class Repository:
             session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis))
             session.commit()
         return analysis
+
+
+def _claimable(now: datetime) -> tuple:
+    return (
+        WebhookDelivery.status == DeliveryStatus.pending.value,
+        WebhookDelivery.scheduled_at <= now,
+        or_(col(WebhookDelivery.claimed_until).is_(None), col(WebhookDelivery.claimed_until) < now),
+    )
+
+
+def _schedule_webhook(session: Session, job_id: str) -> None:
+    """In the transaction that finishes a job: its first webhook delivery, when it has a callback URL."""
+    job = session.get(Job, job_id, populate_existing=True)
+    if job is None or job.callback_url is None:
+        return
+    payload = job_summary_public(job).model_dump_json()
+    session.add(WebhookDelivery(job_id=job_id, event=f"job.{job.status}", url=job.callback_url, attempt=1,
+                                payload=payload))
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:

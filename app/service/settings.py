@@ -37,6 +37,20 @@ class Settings(BaseSettings):
         default=3, ge=1, le=100, description="starts of one job (first run plus restarts after a crash) before it fails"
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    webhook_allow_private: bool = Field(
+        default=False, description="allow callback URLs on loopback, private and link-local addresses"
+    )
+    webhook_max_attempts: int = Field(default=6, ge=1, le=50, description="attempts per webhook, the first included")
+    webhook_retry_delay: float = Field(
+        default=10.0, gt=0, le=86400, description="seconds from a failed first attempt to the second"
+    )
+    webhook_backoff_factor: float = Field(
+        default=3.0, ge=1.0, le=10.0, description="each later wait is this many times the one before"
+    )
+    webhook_timeout: float = Field(default=10.0, gt=0, le=300, description="seconds one webhook request may take")
+    webhook_poll_interval: float = Field(
+        default=1.0, gt=0, le=60, description="seconds between two looks for due webhooks"
+    )
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -8,12 +8,12 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from app.api_models import IterationsPublic, JobPublic, JobsPublic, JobStatus
+from app.api_models import DeliveriesPublic, IterationsPublic, JobPublic, JobsPublic, JobStatus
 from app.core.models import IterationRecord
 
 from ..deps import JobDep, ServicesDep
 from ..errors import ErrorResponse, conflict, not_found
-from ..models import job_public, job_summary_public
+from ..models import delivery_public, job_public, job_summary_public
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -61,6 +61,14 @@ async def get_iteration(
     if document is None:
         raise not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
     return Response(document, media_type="application/json")
+
+
+@router.get("/{job_id}/deliveries", response_model=DeliveriesPublic, responses=NOT_FOUND)
+async def list_deliveries(job: JobDep, services: ServicesDep) -> DeliveriesPublic:
+    """Every attempt to deliver the job's webhook (its `callback_url`), oldest first: a failed attempt is
+    followed by the next one, `pending` until its `scheduled_at`."""
+    rows = await services.db(services.repository.list_deliveries, job.id)
+    return DeliveriesPublic(data=[delivery_public(row) for row in rows], count=len(rows))
 
 
 @router.post(

@@ -21,6 +21,7 @@ from ..deps import ServicesDep
 from ..errors import ApiError, ErrorResponse, conflict
 from ..models import Job, job_links
 from ..schemas import SOLVE_EXAMPLES
+from ..webhooks import check_callback_url
 
 router = APIRouter(tags=["solve"])
 
@@ -94,6 +95,8 @@ def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
         config=body.config.model_dump(mode="json"),
         idempotency_key=key,
         request_hash=digest,
+        callback_url=None if body.callback_url is None else str(body.callback_url),
+        callback_secret=body.callback_secret,
     )
 
 
@@ -128,6 +131,7 @@ async def create_solve(
         if existing is not None:
             return replay(existing, digest, response)
     job = await asyncio.to_thread(build_job, body, idempotency_key, digest)
+    await check_callback_url(job.callback_url, services.settings)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
         msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
         raise ApiError(429, [], msg, "rate_limited", headers={"Retry-After": str(QUEUE_FULL_RETRY_AFTER_SECONDS)})
