@@ -111,6 +111,14 @@ class JobResultSummary(BaseModel):
     makespan: int
 
 
+class JobUsage(BaseModel):
+    """What the job's planner calls cost so far (over its stored iterations)."""
+
+    planner_calls: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+
+
 class JobLinks(BaseModel):
     self: str
     iterations: str
@@ -138,6 +146,7 @@ class JobPublicBase(BaseModel):
     config: dict[str, Any]
     progress: Progress
     summary: JobResultSummary | None
+    usage: JobUsage = Field(default_factory=JobUsage)
     error: str | None
     links: JobLinks
 

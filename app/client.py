@@ -18,6 +18,7 @@ from ``api_key`` or, when that is not given, the ``TENSORCOORD_API_KEY`` environ
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import logging
 import os
@@ -26,8 +27,6 @@ import time
 import uuid
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from email.utils import parsedate_to_datetime
 from typing import Any
 
 import httpx
@@ -48,6 +47,7 @@ from app.api_models import (
 )
 from app.core.analysis import Analysis
 from app.core.models import AnalysisParams, IterationRecord, SolveConfig
+from app.core.planners.budget import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
 
@@ -104,26 +104,8 @@ class _Retry:
             return None
         wait = min(self.max_backoff, self.backoff * 2**attempt) * random.uniform(0.5, 1.0)
         if response is not None:
-            wait = max(wait, retry_after_seconds(response) or 0.0)
+            wait = max(wait, retry_after_seconds(response.headers) or 0.0)
         return wait
-
-
-def retry_after_seconds(response: httpx.Response) -> float | None:
-    """The ``Retry-After`` header in seconds (a number of seconds or an HTTP date), None when absent or unreadable."""
-    value = response.headers.get("retry-after")
-    if not value:
-        return None
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        pass
-    try:
-        when = parsedate_to_datetime(value)
-    except (TypeError, ValueError):
-        return None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=timezone.utc)
-    return max(0.0, (when - datetime.now(timezone.utc)).total_seconds())
 
 
 def _should_retry(response: httpx.Response) -> bool:
@@ -262,7 +244,7 @@ class Client:
         self._http.close()
 
     def _request(self, call: _Call) -> httpx.Response:
-        for attempt in range(self._retry.max_retries + 1):
+        for attempt in itertools.count():  # until a response is final or delay() says stop
             try:
                 response = self._http.request(call.method, call.path, json=call.json, params=call.params,
                                               headers=call.headers)
@@ -278,7 +260,6 @@ class Client:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             time.sleep(delay)
-        raise AssertionError("unreachable")
 
     def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
               config: SolveConfig | dict[str, Any] | None = None,
@@ -312,7 +293,7 @@ class Client:
     def wait(self, job_id: str, timeout: float | None = None) -> JobPublic:
         """The job once it has finished (succeeded, failed or cancelled); ``TimeoutError`` after ``timeout`` s."""
         deadline = None if timeout is None else time.monotonic() + timeout
-        for attempt in range(10**9):
+        for attempt in itertools.count():
             job = self.job(job_id)
             if _finished(job):
                 return job
@@ -320,7 +301,6 @@ class Client:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
-        raise AssertionError("unreachable")
 
     def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
         """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
@@ -428,7 +408,7 @@ class AsyncClient:
         await self._http.aclose()
 
     async def _request(self, call: _Call) -> httpx.Response:
-        for attempt in range(self._retry.max_retries + 1):
+        for attempt in itertools.count():  # until a response is final or delay() says stop
             try:
                 response = await self._http.request(call.method, call.path, json=call.json, params=call.params,
                                                     headers=call.headers)
@@ -444,7 +424,6 @@ class AsyncClient:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             await asyncio.sleep(delay)
-        raise AssertionError("unreachable")
 
     async def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
                     config: SolveConfig | dict[str, Any] | None = None,
@@ -477,7 +456,7 @@ class AsyncClient:
 
     async def wait(self, job_id: str, timeout: float | None = None) -> JobPublic:
         deadline = None if timeout is None else time.monotonic() + timeout
-        for attempt in range(10**9):
+        for attempt in itertools.count():
             job = await self.job(job_id)
             if _finished(job):
                 return job
@@ -485,7 +464,6 @@ class AsyncClient:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
-        raise AssertionError("unreachable")
 
     async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
         failures = 0

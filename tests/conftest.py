@@ -99,7 +99,7 @@ class LiveServer:
         self.log_path = log_path or database_path.with_suffix(".log")
         self.process: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 30.0) -> "LiveServer":
+    def start(self, timeout: float = 90.0) -> "LiveServer":  # the import alone takes seconds on a busy machine
         env = {
             **os.environ,
             "TENSORCOORD_DATABASE_URL": sqlite_url(self.database_path),
@@ -141,6 +141,18 @@ class LiveServer:
                 self.process.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 self.kill()
+
+
+@pytest.fixture
+def llm_server(monkeypatch):
+    """The test OpenAI-protocol server in this process's environment (solve processes inherit it); it answers
+    every request, 0.1 s later, with text that is no plan (the planner asks again, then falls back)."""
+    from openai_server import OpenAIServer, Reply
+
+    with OpenAIServer(lambda request: Reply(content="no plan here", delay=0.1)) as server:
+        monkeypatch.setenv("OPENAI_BASE_URL", server.base_url)
+        monkeypatch.setenv("OPENAI_API_KEY", "test-key")
+        yield server
 
 
 @pytest.fixture

@@ -35,6 +35,7 @@ class Reply:
     prompt_tokens: int = 10
     completion_tokens: int = 5
     body: str | None = None  # sent as is instead of a chat completion (a broken endpoint)
+    headers: dict[str, str] | None = None  # for an error: instead of a 5 ms retry-after-ms
 
 
 Script = Iterable["Reply | str"] | Callable[[dict[str, Any]], "Reply | str"]
@@ -62,6 +63,9 @@ class OpenAIServer:
         self.delay = delay
         self.requests: list[dict[str, Any]] = []
         self.headers: list[dict[str, str]] = []
+        self.arrivals: list[float] = []  # time.time() of each request
+        self.in_flight = 0  # requests being answered now
+        self.max_in_flight = 0  # the most ever answered at once
         self._lock = threading.Lock()
         self._httpd = _Server(("127.0.0.1", port), self._handler_class())
         self._thread: threading.Thread | None = None
@@ -96,6 +100,7 @@ class OpenAIServer:
         with self._lock:
             self.requests.append(request)
             self.headers.append(headers)
+            self.arrivals.append(time.time())
             if self.responder is not None:
                 reply = self.responder(request)
             elif self._queue:
@@ -115,6 +120,16 @@ class OpenAIServer:
                 pass
 
             def do_POST(self) -> None:
+                with server._lock:
+                    server.in_flight += 1
+                    server.max_in_flight = max(server.max_in_flight, server.in_flight)
+                try:
+                    self._answer()
+                finally:
+                    with server._lock:
+                        server.in_flight -= 1
+
+            def _answer(self) -> None:
                 length = int(self.headers.get("content-length") or 0)
                 try:
                     request = json.loads(self.rfile.read(length) or b"{}")
@@ -130,7 +145,7 @@ class OpenAIServer:
                 if reply.status != 200:
                     self._send(reply.status, {"error": {"message": f"scripted HTTP {reply.status}",
                                                         "type": "server_error"}},
-                               {"retry-after-ms": "5"})
+                               reply.headers if reply.headers is not None else {"retry-after-ms": "5"})
                     return
                 if reply.body is not None:
                     self._send(200, reply.body)

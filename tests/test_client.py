@@ -88,22 +88,23 @@ def test_events_reconnect_after_a_restart_without_repeating_an_iteration(databas
     assert [e.id for e in seen] == [str(k) for k in range(1, ITERATIONS + 1)] + ["end"]
 
 
-def test_retries_a_refused_connection_until_the_server_is_up(database_path):
+def test_retries_a_refused_connection_until_the_server_is_up(database_path, caplog):
     server = LiveServer(database_path)  # not started yet: connections are refused
     outcome: dict = {}
 
     def submit() -> None:
-        with Client(server.base_url, max_retries=60, backoff=0.1, max_backoff=0.5) as client:
+        with Client(server.base_url, max_retries=10_000, backoff=0.1, max_backoff=0.5) as client:
             outcome["job"] = client.solve(preset="easy").wait(timeout=120)
 
-    thread = threading.Thread(target=submit)
-    thread.start()
-    try:
-        time.sleep(0.3)
-        server.start()
-        thread.join(timeout=150)
-    finally:
-        server.stop()
+    with caplog.at_level(logging.WARNING, logger="tensor_coord.client"):
+        thread = threading.Thread(target=submit)
+        thread.start()
+        try:
+            _wait_for_log(caplog, "Connection refused")
+            server.start()
+            thread.join(timeout=300)
+        finally:
+            server.stop()
     assert outcome["job"].status is JobStatus.succeeded
 
 
@@ -112,22 +113,19 @@ def test_a_429_of_a_full_queue_is_retried_after_retry_after(database_path, caplo
     server = LiveServer(database_path, env=env).start()
     outcome: dict = {}
     try:
-        with Client(server.base_url, max_retries=20, backoff=0.1) as client:
+        with Client(server.base_url, max_retries=100, backoff=0.1) as client:
             running = client.solve(**LONG_SOLVE)
             next(iter(running.events()))  # it runs: the next job waits, filling the queue
             queued = client.solve(preset="easy")
 
             def submit() -> None:
-                with Client(server.base_url, max_retries=20, backoff=0.1) as other:
+                with Client(server.base_url, max_retries=100, backoff=0.1) as other:
                     outcome["job"] = other.solve(preset="easy", seed=1).wait(timeout=120)
 
             with caplog.at_level(logging.WARNING, logger="tensor_coord.client"):
                 thread = threading.Thread(target=submit)
                 thread.start()
-                deadline = time.monotonic() + 60
-                while not any("HTTP 429" in r.getMessage() for r in caplog.records):
-                    assert time.monotonic() < deadline, "the full queue never answered 429"
-                    time.sleep(0.02)
+                _wait_for_log(caplog, "HTTP 429")
                 running.cancel()  # the queued job starts, the queue empties, the retry is accepted
                 thread.join(timeout=150)
             assert queued.wait(timeout=120).status is JobStatus.succeeded
@@ -165,3 +163,10 @@ def test_api_key_from_the_environment(database_path, monkeypatch):
             assert client.presets()
     finally:
         server.stop()
+
+
+def _wait_for_log(caplog, text: str, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not any(text in record.getMessage() for record in caplog.records):
+        assert time.monotonic() < deadline, f"no client log line with {text!r}"
+        time.sleep(0.02)

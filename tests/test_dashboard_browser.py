@@ -186,6 +186,8 @@ def test_solve_from_the_form_and_see_every_panel(server, page):
     expect(page.locator("#badge")).to_contain_text(re.compile(r"^(CONVERGED|REPAIRED)"))
     expect(page.locator("#iteration-info")).to_contain_text("the final joint plan: iteration")
     assert page.locator("#iteration option").count() >= 2
+    expect(page.locator("#stat-planner-calls .v")).not_to_have_text("0")  # the built-in planner's calls, no tokens
+    expect(page.locator("#stat-tokens .v")).to_have_text("0 / 0")
     expect(page.locator("#planner-calls details").first).to_be_visible()
     screenshot(page, "run")
 

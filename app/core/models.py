@@ -249,6 +249,7 @@ class PlannerCall(BaseModel):
 
     agent_id: str
     planner: str
+    model: str | None = None  # the LLM's model or deployment name
     iteration: int = 1
     prompt: str | None = None
     response: str | None = None

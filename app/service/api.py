@@ -5,20 +5,25 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import shutil
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 
+from app.core.planners import LLMEnvironment
+from app.core.planners.budget import make_budget_directory
+
 from .compute import AnalysisPool
 from .db import make_engine, upgrade_database
 from .deps import Services
 from .errors import ErrorResponse, install_error_handlers
 from .events import JobEvents
-from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, is_public_path
+from .metrics import Metrics
+from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
 from .repository import Repository
-from .routes import analyze, dashboard, health, instances, jobs, presets, solve
+from .routes import analyze, dashboard, health, instances, jobs, metrics as metrics_route, presets, solve
 from .routes.health import package_version
 from .runner import JobRunner
 from .settings import Settings
@@ -48,6 +53,8 @@ async def lifespan(app: FastAPI):
     await asyncio.to_thread(upgrade_database, settings.database_url)
     engine = make_engine(settings.database_url)
     repository = Repository(engine)
+    budget_directory = make_budget_directory()
+    LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
     events = JobEvents()
     runner = JobRunner(
         repository,
@@ -55,12 +62,15 @@ async def lifespan(app: FastAPI):
         database_url=settings.database_url,
         max_concurrent_jobs=settings.max_concurrent_jobs,
         max_attempts=settings.max_job_attempts,
+        llm_budget_directory=budget_directory,
     )
-    analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
+    metrics = Metrics(repository)
+    analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout,
+                            observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds))
     figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
     analysis.warm_up()
     figure_pool.warm_up()
-    services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool)
+    services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool, metrics)
     webhooks = WebhookDispatcher(repository, settings)
     await runner.start()
     webhooks.start()
@@ -71,12 +81,14 @@ async def lifespan(app: FastAPI):
         await runner.stop()
         services.close()
         engine.dispose()
+        shutil.rmtree(budget_directory, ignore_errors=True)
 
 
 def _include_routers(app: FastAPI) -> None:
     for module in (solve, jobs, analyze, presets, instances):
         app.include_router(module.router, responses=COMMON_RESPONSES)
     app.include_router(health.router)
+    app.include_router(metrics_route.router)
     app.include_router(dashboard.router)
     app.mount("/static", dashboard.StaticDirectory(directory=dashboard.STATIC_DIR), name="static")
 
@@ -92,8 +104,9 @@ def _add_middleware(app: FastAPI, settings: Settings) -> None:
             allow_origins=settings.cors_origins,
             allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Authorization", "Content-Type", "Idempotency-Key", "Last-Event-ID"],
-            expose_headers=["Location"],
+            expose_headers=["Location", "X-Request-ID"],
         )
+    app.add_middleware(RequestContextMiddleware)  # outermost: every answer, a 401 or 413 too, gets its request id
 
 
 def _openapi(app: FastAPI, bearer: bool):

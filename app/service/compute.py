@@ -9,6 +9,8 @@ the server would still hold its interpreter lock and stall the loop)."""
 from __future__ import annotations
 
 import asyncio
+import time
+from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable
@@ -72,11 +74,15 @@ class AnalysisTimeout(DomainError):
 
 class AnalysisPool:
     """Worker processes for one kind of work; ``timeout`` bounds the computing time of one call (time spent
-    waiting for a free worker does not count)."""
+    waiting for a free worker does not count).
 
-    def __init__(self, workers: int, timeout: float | None = None):
+    ``observe(seconds, outcome)``, when given, hears of every analysis: ``ok``, ``invalid`` or ``timeout``."""
+
+    def __init__(self, workers: int, timeout: float | None = None,
+                 observe: Callable[[float, str], None] | None = None):
         self.workers = workers
         self.timeout = timeout
+        self.observe = observe
         self._lifeline: Lifeline | None = None
         self._executor = self._make_executor()
         self._free = asyncio.Semaphore(max(workers, 1))
@@ -97,7 +103,18 @@ class AnalysisPool:
 
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
-        return await self.run(analyze_to_json, plans, instance, params)
+        started = time.perf_counter()
+        outcome = "invalid"
+        try:
+            document = await self.run(analyze_to_json, plans, instance, params)
+            outcome = "ok"
+            return document
+        except AnalysisTimeout:
+            outcome = "timeout"
+            raise
+        finally:
+            if self.observe is not None:
+                self.observe(time.perf_counter() - started, outcome)
 
     async def run(self, function: Callable[..., bytes], *args: Any) -> bytes:
         """``function(*args)`` in a worker, once a worker is free; what it raises is raised here."""

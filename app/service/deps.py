@@ -12,6 +12,7 @@ from fastapi import Depends, Path, Request
 from .compute import AnalysisPool
 from .errors import not_found
 from .events import JobEvents
+from .metrics import Metrics
 from .models import Job
 from .repository import Repository
 from .runner import JobRunner
@@ -28,6 +29,7 @@ class Services:
     runner: JobRunner
     analysis: AnalysisPool
     figures: AnalysisPool
+    metrics: Metrics
     # the health check's own thread: it must not wait behind the requests' database work
     _health_thread: ThreadPoolExecutor = field(
         default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="health"))

@@ -1,13 +1,23 @@
-"""ASGI middleware: the API key check and the request body size limit."""
+"""ASGI middleware: request ids, logs and metrics; the API key check; the request body size limit."""
 
 from __future__ import annotations
 
 import hmac
+import logging
+import re
+import time
+import uuid
 
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .errors import error_response
+from .logs import job_id_var, request_id_var
+
+access_log = logging.getLogger("tensor_coord.access")
+
+_JOB_PATH = re.compile(r"/jobs/([A-Za-z0-9_-]{1,64})(?:/|$)")
+_REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,100}")
 
 
 def is_public_path(path: str) -> bool:
@@ -79,3 +89,44 @@ class BodySizeLimitMiddleware:
             await send(message)
 
         await self.app(scope, limited_receive, guarded_send)
+
+
+class RequestContextMiddleware:
+    """Gives every request an id (the caller's ``X-Request-ID`` when it is a plain token, else a new one),
+    echoed in the response; sets the request and job ids for the logs; logs one access line and counts the
+    request in the server's metrics."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        given = Headers(scope=scope).get("x-request-id", "")
+        request_id = given if _REQUEST_ID.fullmatch(given) else uuid.uuid4().hex
+        job = _JOB_PATH.search(scope["path"])
+        request_token = request_id_var.set(request_id)
+        job_token = job_id_var.set(job.group(1) if job else None)
+        started = time.perf_counter()
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = [*message["headers"], (b"x-request-id", request_id.encode())]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            seconds = time.perf_counter() - started
+            route = getattr(scope.get("route"), "path", None) or "(unmatched)"
+            access_log.info("%s %s %d %.1f ms", scope["method"], scope["path"], status, seconds * 1000)
+            services = getattr(scope["app"].state, "services", None) if "app" in scope else None
+            if services is not None:
+                services.metrics.http_requests.labels(scope["method"], route, str(status)).inc()
+                services.metrics.http_duration.labels(scope["method"], route).observe(seconds)
+            request_id_var.reset(request_token)
+            job_id_var.reset(job_token)

@@ -25,6 +25,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
     JobSource,
     JobStatus,
     JobSummaryPublic,
+    JobUsage,
     Progress,
 )
 
@@ -76,6 +77,9 @@ class Job(JobBase, table=True):
     error: str | None = Field(default=None, sa_type=Text)
     callback_url: str | None = Field(default=None, max_length=2000)
     callback_secret: str | None = Field(default=None, max_length=200)  # signs the webhooks; never returned
+    planner_calls: int = 0  # totals over the stored iterations
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
 
 
 class Iteration(SQLModel, table=True):
@@ -116,6 +120,7 @@ class PlannerCallRow(SQLModel, table=True):
     iteration: int
     agent_id: str = Field(max_length=64)
     planner: str = Field(max_length=64)
+    model: str | None = Field(default=None, max_length=200)
     prompt: str | None = Field(default=None, sa_type=Text)
     response: str | None = Field(default=None, sa_type=Text)
     latency_ms: float = 0.0
@@ -191,6 +196,8 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "config": job.config,
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
+        "usage": JobUsage(planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens,
+                          completion_tokens=job.completion_tokens),
         "error": job.error,
         "links": job_links(job.id),
     }

@@ -4,9 +4,11 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, field
 from datetime import datetime
+from typing import Any
 
-from sqlalchemy import Engine, delete, func, or_, update
+from sqlalchemy import Engine, case, delete, func, or_, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
@@ -28,6 +30,24 @@ from .models import (
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
+
+
+@dataclass
+class HistogramCounts:
+    bounds: tuple[float, ...]
+    cumulative: list[int]  # observations <= each bound
+    count: int
+    total: float
+
+
+@dataclass
+class MetricsSnapshot:
+    jobs_by_status: dict[str, int]
+    solve_durations: dict[tuple[str, ...], HistogramCounts]  # by (status,)
+    iteration_durations: dict[tuple[str, ...], HistogramCounts]  # one series, no labels
+    planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors, fallbacks
+    planner_latency: dict[tuple[str, ...], HistogramCounts]  # by (planner, model)
+    deliveries_by_status: dict[str, int] = field(default_factory=dict)
 
 
 class Repository:
@@ -143,6 +163,7 @@ class Repository:
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
             job.final_analysis = result.final_analysis.model_dump(mode="json")
+            _count_usage(session, job)
             session.add(job)
             session.flush()
             _schedule_webhook(session, job_id)
@@ -233,6 +254,41 @@ class Repository:
             session.commit()
             return bool(changed)
 
+    # ------------------------------------------------------------ metrics
+
+    def metrics_snapshot(self, *, solve_buckets: tuple[float, ...], iteration_buckets: tuple[float, ...],
+                         latency_buckets: tuple[float, ...]) -> MetricsSnapshot:
+        """Everything ``GET /metrics`` reads from the stored records, in a few aggregate queries."""
+        with self._session() as session:
+            jobs = dict(session.exec(select(Job.status, func.count()).group_by(Job.status)).all())
+            duration = _seconds_between(session, col(Job.started_at), col(Job.finished_at))
+            finished = (col(Job.finished_at).is_not(None), col(Job.started_at).is_not(None))
+            solves = _histograms(session, duration, solve_buckets, [col(Job.status)], finished)
+            total = col(Iteration.timings)["total"].as_float()
+            iterations = _histograms(session, total, iteration_buckets, [], (total.is_not(None),))
+            model = func.coalesce(col(PlannerCallRow.model), "")
+            keys = [col(PlannerCallRow.planner), model]
+            latency = _histograms(session, col(PlannerCallRow.latency_ms) / 1000.0, latency_buckets, keys, ())
+            planner_rows = session.exec(
+                select(
+                    *keys,
+                    func.count(),
+                    func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
+                    func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+                    func.count(col(PlannerCallRow.error)),
+                    func.count(col(PlannerCallRow.fallback)),
+                ).group_by(*keys)
+            ).all()
+            deliveries = dict(
+                session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
+            )
+        planner = {
+            (name, model_name): {"calls": calls, "prompt_tokens": prompt, "completion_tokens": completion,
+                                 "errors": errors, "fallbacks": fallbacks}
+            for name, model_name, calls, prompt, completion, errors, fallbacks in planner_rows
+        }
+        return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries)
+
     # ------------------------------------------------------------ iterations
 
     def add_iteration(self, job_id: str, record: IterationRecord) -> None:
@@ -242,6 +298,7 @@ class Repository:
             _insert_iteration(session, job_id, record)
             job = session.get(Job, job_id)
             job.iterations_done = max(job.iterations_done, record.index)
+            _count_usage(session, job)
             session.add(job)
             session.commit()
 
@@ -299,6 +356,40 @@ class Repository:
             session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis))
             session.commit()
         return analysis
+
+
+def _count_usage(session: Session, job: Job) -> None:
+    """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
+    session.flush()
+    calls, prompt, completion = session.exec(
+        select(func.count(), func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
+               func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0))
+        .where(PlannerCallRow.job_id == job.id)
+    ).one()
+    job.planner_calls, job.prompt_tokens, job.completion_tokens = calls, prompt, completion
+
+
+def _seconds_between(session: Session, start, end):
+    if session.get_bind().dialect.name == "sqlite":
+        return (func.julianday(end) - func.julianday(start)) * 86400.0
+    return func.extract("epoch", end - start)
+
+
+def _histograms(session: Session, value, bounds: tuple[float, ...], keys: list, where: tuple
+                ) -> dict[tuple[str, ...], HistogramCounts]:
+    """Cumulative bucket counts, count and sum of ``value`` per distinct ``keys``, in one query."""
+    columns = [func.sum(case((value <= bound, 1), else_=0)) for bound in bounds]
+    query = select(*keys, *columns, func.count(), func.coalesce(func.sum(value), 0.0)).where(*where)
+    if keys:
+        query = query.group_by(*keys)
+    out = {}
+    for row in session.exec(query).all():
+        label_values = tuple(str(v) for v in row[: len(keys)])
+        counts = [int(n or 0) for n in row[len(keys): len(keys) + len(bounds)]]
+        count, total = row[-2], row[-1]
+        if count:
+            out[label_values] = HistogramCounts(bounds, counts, int(count), float(total))
+    return out
 
 
 def _claimable(now: datetime) -> tuple:

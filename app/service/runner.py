@@ -18,6 +18,7 @@ from multiprocessing.process import BaseProcess
 from app.core.planners import LLMEnvironment
 
 from .events import JobEvents
+from .logs import job_id_var
 from .models import JobStatus
 from .processes import Lifeline, process_context
 from .repository import Repository
@@ -41,8 +42,9 @@ class _Running:
 
 class JobRunner:
     def __init__(self, repository: Repository, events: JobEvents, *, database_url: str,
-                 max_concurrent_jobs: int, max_attempts: int):
+                 max_concurrent_jobs: int, max_attempts: int, llm_budget_directory: str | None = None):
         self.repository = repository
+        self.llm_budget_directory = llm_budget_directory  # the LLM request budget of every solve it starts
         self.events = events
         self.database_url = database_url
         self.max_concurrent_jobs = max_concurrent_jobs
@@ -120,13 +122,16 @@ class JobRunner:
                 self._running.pop(job_id, None)
 
     async def _run(self, job_id: str, running: _Running) -> None:
+        job_id_var.set(job_id)  # this task's log lines name the job
         if self._stopping or await asyncio.to_thread(self.repository.claim, job_id) is None:
             return  # shutting down, or cancelled or deleted while it waited
         self.events.notify(job_id)
         try:
             receiver, sender = self._context.Pipe(duplex=False)
             running.process = self._context.Process(
-                target=run_job, args=(job_id, self.database_url, sender, self._lifeline.child_end, LLMEnvironment.read()),
+                target=run_job,
+                args=(job_id, self.database_url, sender, self._lifeline.child_end,
+                      LLMEnvironment.read(budget_directory=self.llm_budget_directory)),
                 name=f"solve-{job_id[:8]}", daemon=True,
             )
             await asyncio.to_thread(running.process.start)

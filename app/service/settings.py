@@ -37,6 +37,9 @@ class Settings(BaseSettings):
         default=3, ge=1, le=100, description="starts of one job (first run plus restarts after a crash) before it fails"
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    log_format: Literal["text", "json"] = Field(
+        default="text", description="json: one JSON object per line, with the request id and the job id"
+    )
     webhook_allow_private: bool = Field(
         default=False, description="allow callback URLs on loopback, private and link-local addresses"
     )

@@ -16,9 +16,11 @@ from app.core.models import IterationRecord, SolveConfig
 from app.core.planners import LLMEnvironment
 
 from .db import make_engine
+from .logs import configure_logging, job_id_var
 from .models import JobStatus
 from .processes import prepare_child
 from .repository import Repository
+from .settings import Settings
 
 log = logging.getLogger("tensor_coord.solve")
 
@@ -34,6 +36,9 @@ def run_job(
     """``llm_environment`` is the server's LLM settings, read when the job started (the fork server's own
     environment may be older): the LLM planner takes its defaults, endpoint and key from it."""
     prepare_child(lifeline)
+    settings = Settings()
+    configure_logging(settings.log_level, settings.log_format)
+    job_id_var.set(job_id)
     engine = make_engine(database_url)
     repository = Repository(engine)
     try:
@@ -50,9 +55,11 @@ def run_job(
         try:
             instance = parse_instance(job.instance)
             config = SolveConfig.model_validate(job.config)
+            log.info("solve started, after %d committed iteration(s)", len(done))
             result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None,
                                               llm_environment=llm_environment))
             repository.record_result(job_id, result)
+            log.info("solve succeeded after %d iteration(s)", len(result.iterations))
         except Exception as exc:
             log.exception("job %s failed", job_id)
             repository.finish(job_id, JobStatus.failed, describe_failure(exc))

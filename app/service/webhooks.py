@@ -161,8 +161,8 @@ class WebhookDispatcher:
             retry_at=retry_at,
         )
         outcome = "delivered" if delivered else f"failed ({error or response_status})"
-        log.info("webhook %s of job %s attempt %d: %s%s", delivery.event, delivery.job_id, delivery.attempt, outcome,
-                 "" if recorded else "; its claim had expired, outcome not recorded")
+        log.info("webhook %s attempt %d: %s%s", delivery.event, delivery.attempt, outcome,
+                 "" if recorded else "; its claim had expired, outcome not recorded", extra={"job_id": delivery.job_id})
 
     async def _post(self, delivery: WebhookDelivery) -> tuple[int | None, str | None]:
         """POST the delivery: the receiver's status (None when none came) and what went wrong, if anything."""

@@ -89,6 +89,11 @@ function configText(job) {
   return `${source} · ${job.n_agents} agents · ${c.planner || "builtin"} · ${c.method || "tensor_coord"}`;
 }
 
+function usageText(usage) {
+  const u = usage || {};
+  return `${u.planner_calls || 0} · ${(u.prompt_tokens || 0) + (u.completion_tokens || 0)}`;
+}
+
 function runRow(job) {
   const s = job.summary;
   const progress = job.progress ? `${job.progress.iteration}/${job.progress.max_iterations}` : "—";
@@ -99,6 +104,7 @@ function runRow(job) {
     el("td", { class: "num", text: progress }),
     el("td", { class: "num", text: s ? s.conflicts : "—" }),
     el("td", { class: "num", text: s ? fixed(s.cc) : "—" }),
+    el("td", { class: "num", text: usageText(job.usage) }),
     el("td", {}, outcome(job)),
     el("td", { class: "muted", text: new Date(job.created_at).toLocaleString() }));
 }
@@ -116,7 +122,7 @@ async function refreshRuns() {
       box.replaceChildren(el("div", { class: "state", text: "No runs yet: start a solve above." }));
     } else {
       const head = el("thead", {}, el("tr", {}, ...["Run", "Status", "Configuration", "Iteration", "Conflicts", "CC",
-        "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 5 ? "num" : null, text: h }))));
+        "Planner calls · tokens", "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 6 ? "num" : null, text: h }))));
       box.replaceChildren(el("table", { id: "runs-table" }, head, el("tbody", {}, ...jobs.map(runRow))));
     }
   } catch (err) {

@@ -23,7 +23,8 @@ function renderJob(job) {
   const s = job.summary;
   if (!s) {
     const p = job.progress || {};
-    box.replaceChildren(statCard("status", job.status), statCard("iteration", `${p.iteration || 0} / ${p.max_iterations || "?"}`));
+    box.replaceChildren(statCard("status", job.status), statCard("iteration", `${p.iteration || 0} / ${p.max_iterations || "?"}`),
+      ...usageCards(job.usage));
   } else {
     const verdict = outcome(s);
     box.replaceChildren(
@@ -33,7 +34,7 @@ function renderJob(job) {
       statCard("final conflicts", s.conflicts), statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank)),
       statCard("iterations", s.iterations), statCard("best iteration", s.best_iteration),
       statCard("repaired", s.repaired ? "yes" : "no"), statCard("task success", s.success ? "yes" : "no"),
-      statCard("sum of costs", s.sum_of_costs), statCard("makespan", s.makespan));
+      statCard("sum of costs", s.sum_of_costs), statCard("makespan", s.makespan), ...usageCards(job.usage));
   }
   const errorBox = document.getElementById("job-error");
   errorBox.textContent = job.error ? `This run failed: ${job.error}` : "";
@@ -49,6 +50,13 @@ function outcome(s) {
   }
   return { pill: "not-converged", label: "NOT CONFLICT-FREE",
            detail: `${s.conflicts} exact conflict${s.conflicts === 1 ? "" : "s"} in the final plan` };
+}
+
+function usageCards(usage) {
+  const u = usage || {};
+  return [statCard("planner calls", u.planner_calls || 0, "stat-planner-calls"),
+          statCard("LLM tokens (prompt / completion)", `${u.prompt_tokens || 0} / ${u.completion_tokens || 0}`,
+                   "stat-tokens")];
 }
 
 function renderRepair(repair) {

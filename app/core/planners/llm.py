@@ -14,9 +14,12 @@ variable                        default  meaning
 ``TENSORCOORD_LLM_TEMPERATURE`` 0.2      sampling temperature (the paper's)
 ``TENSORCOORD_LLM_MAX_TOKENS``  500      completion token limit (the paper's)
 ``TENSORCOORD_LLM_TIMEOUT``     60       seconds per HTTP request
-``TENSORCOORD_LLM_RETRIES``     2        SDK retries on 408/409/429/5xx, timeouts, refused connections
+``TENSORCOORD_LLM_RETRIES``     2        retries on 408/409/429/5xx, timeouts, refused connections
 ``TENSORCOORD_LLM_CONCURRENCY`` 8        chat requests in flight at once per planner
 =============================== ======== ==========================================
+
+Planners given the same budget directory (a server's solves) share ``TENSORCOORD_LLM_MAX_IN_FLIGHT`` (16)
+requests at once and ``TENSORCOORD_LLM_REQUESTS_PER_MINUTE`` (no limit) per minute; a 429 pauses them all.
 
 One ``plan`` call: the prompt states the grid, obstacles, the agent's start, pickups, goal, the horizon, the
 actions and the coordinate convention, then the constraints as the paper's text templates. The answer is
@@ -29,9 +32,11 @@ planner's). ``plan`` never raises for a bad answer or a failed request; cancella
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import json
 import os
+import random
 import re
 import ssl
 import time
@@ -45,6 +50,7 @@ from ..domain import ACTIONS, Instance
 from ..simulate import simulate, single_agent_instance
 from ..models import LLMSettings
 from .base import AgentProblem, PlannerCall, PlanResult
+from .budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings, retry_after_seconds
 
 ENV_PREFIX = "TENSORCOORD_LLM_"
 DEFAULTS: dict[str, Any] = {
@@ -57,6 +63,8 @@ DEFAULTS: dict[str, Any] = {
 }
 _ENV_TYPES = {"model": str, "temperature": float, "max_tokens": int, "timeout": float, "retries": int,
               "concurrency": int}
+
+BUDGET_DEFAULTS: dict[str, int | None] = {"max_in_flight": 16, "requests_per_minute": None}
 
 SYSTEM_PROMPT = ("You plan the actions of robots on a grid for a multi-robot delivery task. "
                  "Answer with JSON only, no explanations.")
@@ -71,18 +79,40 @@ ENDPOINT_VARIABLES = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_ORG_ID", "OPE
 class LLMEnvironment:
     """The LLM settings a process environment gives: ``TENSORCOORD_LLM_*`` and the endpoint variables, read
     once (:meth:`read`) and then passed explicitly, so a solve in another process needs no environment of its
-    own. Holds credentials: never store it."""
+    own. Holds credentials: never store it.
+
+    ``budget_directory``, when set, is the request budget shared by every planner given it, in whatever
+    process (see :mod:`.budget`), limited by ``TENSORCOORD_LLM_MAX_IN_FLIGHT`` and
+    ``TENSORCOORD_LLM_REQUESTS_PER_MINUTE``."""
 
     variables: Mapping[str, str]
+    budget_directory: str | None = None
 
     @classmethod
-    def read(cls) -> "LLMEnvironment":
+    def read(cls, budget_directory: str | None = None) -> "LLMEnvironment":
         """The LLM variables of this process' environment, now."""
         return cls({name: value for name, value in os.environ.items()
-                    if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES})
+                    if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES}, budget_directory)
 
     def get(self, variable: str) -> str | None:
         return self.variables.get(variable, "").strip() or None
+
+    def budget(self) -> LLMBudget | None:
+        """The shared request budget, or None without a directory. ``0`` for a limit means no limit; a value
+        that is not a whole number >= 0 raises ``ValueError`` naming the variable."""
+        if self.budget_directory is None:
+            return None
+        limits = {name: self._limit(name, default) for name, default in BUDGET_DEFAULTS.items()}
+        return LLMBudget(LLMBudgetSettings(directory=self.budget_directory, **limits))
+
+    def _limit(self, name: str, default: int | None) -> int | None:
+        variable = ENV_PREFIX + name.upper()
+        raw = self.get(variable)
+        if raw is None:
+            return default
+        if not raw.isdigit():
+            raise ValueError(f"{variable}={raw!r} is not a whole number >= 0 (0: no limit)")
+        return int(raw) or None
 
     def settings(self, overrides: LLMSettings | None = None) -> LLMSettings:
         """Every LLM setting: a field set in ``overrides`` wins, else ``TENSORCOORD_LLM_<FIELD>``, else the default.
@@ -336,6 +366,7 @@ class LLMPlanner:
         self.fallback = fallback
         self._client = _make_client(kind, self.settings, environment)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
+        self._budget = environment.budget()
         self._builtin = None
 
     async def aclose(self) -> None:
@@ -366,7 +397,8 @@ class LLMPlanner:
                 error = str(exc)
         results = []
         for k, problem in enumerate(problems):
-            call = PlannerCall(agent_id=problem.agent_id, planner=self.name, iteration=problem.iteration,
+            call = PlannerCall(agent_id=problem.agent_id, planner=self.name, model=self.settings.model,
+                               iteration=problem.iteration,
                                latency_ms=latency)
             if k == 0:  # the one request is recorded once, on the first agent
                 call.prompt = _transcript([_message("user", prompt)])
@@ -389,7 +421,8 @@ class LLMPlanner:
 
     async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
         messages = [_message("user", agent_prompt(problem))]
-        call = PlannerCall(agent_id=problem.agent_id, planner=self.name, iteration=problem.iteration)
+        call = PlannerCall(agent_id=problem.agent_id, planner=self.name, model=self.settings.model,
+                           iteration=problem.iteration)
         answers: list[str] = []
         for attempt in range(2):
             exchange, error = await self._exchange(messages)
@@ -414,21 +447,29 @@ class LLMPlanner:
         return await self._fall_back(problem, call, call.error or "no valid plan")
 
     async def _exchange(self, messages: list[dict]) -> tuple[_Exchange, str | None]:
-        """One chat completion and, when it failed, the error text (the exchange then holds what is known)."""
+        """One chat completion and, when it failed, the error text (the exchange then holds what is known).
+
+        Each attempt (the first and up to ``retries`` retries) goes through the budget; a 429 pauses the whole
+        budget, so every solve sharing it slows down, not only this one."""
         s = self.settings
-        try:
-            raw = await self._client.chat.completions.with_raw_response.create(
-                model=s.model, messages=[_message("system", SYSTEM_PROMPT)] + messages,
-                temperature=s.temperature, max_tokens=s.max_tokens,
-            )
-            completion = raw.parse()
-        except openai.APIError as exc:
-            spent = _retries_spent(exc, s.retries)
-            return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=spent), \
-                self._scrub(_describe_error(exc))
-        except ValueError as exc:  # the body is not JSON
-            return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=0), \
-                self._scrub(f"the endpoint's answer is not a chat completion: {exc}")
+        for attempt in range(s.retries + 1):
+            try:
+                async with self._budget_request():
+                    raw = await self._client.chat.completions.with_raw_response.create(
+                        model=s.model, messages=[_message("system", SYSTEM_PROMPT)] + messages,
+                        temperature=s.temperature, max_tokens=s.max_tokens,
+                    )
+                    completion = raw.parse()
+                break
+            except openai.APIError as exc:
+                wait = self._retry_wait(exc, attempt)
+                if wait is None:
+                    return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), \
+                        self._scrub(_describe_error(exc))
+                await asyncio.sleep(wait)
+            except ValueError as exc:  # the body is not JSON
+                return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), \
+                    self._scrub(f"the endpoint's answer is not a chat completion: {exc}")
         usage = getattr(completion, "usage", None)
         try:
             text = completion.choices[0].message.content
@@ -437,10 +478,26 @@ class LLMPlanner:
         exchange = _Exchange(text=text if isinstance(text, str) else None,
                              prompt_tokens=getattr(usage, "prompt_tokens", None),
                              completion_tokens=getattr(usage, "completion_tokens", None),
-                             retries=raw.retries_taken)
+                             retries=attempt)
         if not text or not text.strip():
             return exchange, "the endpoint returned empty content"
         return exchange, None
+
+    def _budget_request(self):
+        return self._budget.request() if self._budget is not None else contextlib.nullcontext()
+
+    def _retry_wait(self, exc: openai.APIError, attempt: int) -> float | None:
+        """Seconds before retrying a failed attempt, or None to give up: the server's Retry-After when it gives
+        one (a 429 also pauses the budget for it), else 0.5 s doubling up to 8 s, as the SDK does."""
+        response = getattr(exc, "response", None)
+        asked = retry_after_seconds(response.headers) if response is not None else None
+        if isinstance(exc, openai.RateLimitError) and self._budget is not None:
+            self._budget.slow_down(DEFAULT_PAUSE_SECONDS if asked is None else asked)
+        if attempt >= self.settings.retries or not _retryable(exc):
+            return None
+        if asked is not None and 0 <= asked <= 60:
+            return asked
+        return min(0.5 * 2**attempt, 8.0) * (1 - 0.25 * random.random())
 
     async def _fall_back(self, problem: AgentProblem, call: PlannerCall, error: str) -> PlanResult:
         call.error = error
@@ -477,7 +534,8 @@ def _tls_context() -> ssl.SSLContext:
 
 def _make_client(kind: str, settings: LLMSettings, environment: LLMEnvironment):
     """The SDK client, every endpoint setting given explicitly from ``environment``."""
-    common = {"timeout": settings.timeout, "max_retries": settings.retries, "http_client": _http_client(),
+    common = {"timeout": settings.timeout, "max_retries": 0,  # the planner retries, each attempt within the budget
+              "http_client": _http_client(),
               "organization": environment.get("OPENAI_ORG_ID"), "project": environment.get("OPENAI_PROJECT_ID")}
     if kind == "azure":
         for variable in ("AZURE_OPENAI_ENDPOINT", "OPENAI_API_VERSION"):
@@ -518,13 +576,11 @@ def _add_usage(call: PlannerCall, exchange: _Exchange) -> None:
         call.completion_tokens = (call.completion_tokens or 0) + exchange.completion_tokens
 
 
-def _retries_spent(exc: openai.APIError, retries: int) -> int:
-    """How many retries the SDK made before giving up: all of them for the errors it retries."""
+def _retryable(exc: openai.APIError) -> bool:
+    """The errors worth another attempt (those the SDK itself retries)."""
     if isinstance(exc, (openai.APITimeoutError, openai.APIConnectionError)):
-        return retries
-    if isinstance(exc, openai.APIStatusError) and (exc.status_code in (408, 409, 429) or exc.status_code >= 500):
-        return retries
-    return 0
+        return True
+    return isinstance(exc, openai.APIStatusError) and (exc.status_code in (408, 409, 429) or exc.status_code >= 500)
 
 
 def _describe_error(exc: openai.APIError) -> str:

@@ -1,0 +1,137 @@
+"""LLM calls within budget: one cap on requests at once and per minute for every solve a server runs, in
+whatever process, and a provider's 429 pausing all of them."""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+
+import pytest
+
+from app.core.instances import preset
+from app.core.models import LLMSettings
+from app.core.planners import budget as budget_module
+from app.core.planners.base import AgentProblem
+from app.core.planners.budget import LLMBudget, LLMBudgetSettings, retry_after_seconds
+from app.core.planners.llm import LLMEnvironment, LLMPlanner
+from conftest import wait_for_job
+from openai_server import Reply
+
+LLM_SOLVE = {"preset": "hard", "config": {"planner": "openai", "max_iterations": 1, "repair": "none",
+                                          "llm": {"model": "test-model", "retries": 0}}}
+
+
+async def test_ten_solves_never_send_more_than_max_in_flight(make_client, llm_server, monkeypatch):
+    monkeypatch.setenv("TENSORCOORD_LLM_MAX_IN_FLIGHT", "4")
+    async with make_client(max_concurrent_jobs=10) as client:
+        ids = [(await client.post("/solve", json={**LLM_SOLVE, "seed": k})).json()["job_id"] for k in range(10)]
+        jobs = [await wait_for_job(client, job_id, timeout=300) for job_id in ids]
+    assert {job["status"] for job in jobs} == {"succeeded"}
+    assert sum(job["usage"]["planner_calls"] for job in jobs) == 10 * 4  # one call per agent, each asked twice
+    assert len(llm_server.requests) == 10 * 4 * 2
+    assert llm_server.max_in_flight == 4  # four solves' planners alone would ask for 32 at once
+
+
+async def test_a_429_pauses_every_planner_of_the_budget(tmp_path, llm_server):
+    shared = LLMBudgetSettings(directory=str(tmp_path), max_in_flight=16)
+    environment = LLMEnvironment.read(budget_directory=str(tmp_path))
+    instance = preset("easy", 0)
+    first, second = (LLMPlanner(LLMSettings(model="m", retries=1), environment=environment) for _ in range(2))
+    llm_server.responder = None
+    llm_server.push(Reply(status=429, headers={"retry-after": "1"}), "junk", "junk", "junk", "junk")
+    try:
+        problem = AgentProblem(instance, instance.agents[0].id, instance.horizon)
+        limited = asyncio.create_task(first.plan(problem))
+        while not llm_server.arrivals:
+            await asyncio.sleep(0.01)
+        while LLMBudget(shared).paused_for() == 0:
+            await asyncio.sleep(0.01)
+        other = await second.plan(AgentProblem(instance, instance.agents[1].id, instance.horizon))
+        await limited
+    finally:
+        await first.aclose()
+        await second.aclose()
+    answered_429 = llm_server.arrivals[0]
+    assert other.call.fallback == "wait"
+    assert all(t >= answered_429 + 1.0 for t in llm_server.arrivals[1:]), "a request went out during the pause"
+
+
+def _start_requests(directory: str, count: int, starts) -> None:
+    async def run() -> None:
+        limited = LLMBudget(LLMBudgetSettings(directory=directory, requests_per_minute=2))
+
+        async def one() -> None:
+            async with limited.request() as started:
+                starts.append(started)
+
+        await asyncio.gather(*(one() for _ in range(count)))
+
+    budget_module.WINDOW_SECONDS = 0.5
+    asyncio.run(run())
+
+
+def test_requests_per_minute_holds_across_processes(tmp_path):
+    context = multiprocessing.get_context("fork")
+    with context.Manager() as manager:
+        starts = manager.list()
+        processes = [context.Process(target=_start_requests, args=(str(tmp_path), 3, starts)) for _ in range(2)]
+        for process in processes:
+            process.start()
+        for process in processes:
+            process.join(timeout=60)
+        times = sorted(starts)
+    assert len(times) == 6
+    for k in range(len(times) - 2):  # any three starts span at least the (shortened) window
+        assert times[k + 2] - times[k] >= 0.5
+
+
+def test_in_flight_slots_are_shared_and_released_by_a_killed_process(tmp_path):
+    shared = LLMBudgetSettings(directory=str(tmp_path), max_in_flight=1)
+    context = multiprocessing.get_context("fork")
+    holding = context.Event()
+    holder = context.Process(target=_hold_a_slot, args=(shared, holding))
+    holder.start()
+    assert holding.wait(timeout=30)
+
+    async def take() -> bool:
+        try:
+            async with asyncio.timeout(0.3):
+                async with LLMBudget(shared).request():
+                    return True
+        except TimeoutError:
+            return False
+
+    assert asyncio.run(take()) is False, "the other process holds the only slot"
+    holder.kill()
+    holder.join(timeout=10)
+    assert asyncio.run(take()) is True
+
+
+def _hold_a_slot(shared: LLMBudgetSettings, holding) -> None:
+    async def run() -> None:
+        async with LLMBudget(shared).request():
+            holding.set()
+            await asyncio.sleep(3600)
+
+    asyncio.run(run())
+
+
+def test_retry_after_forms():
+    assert retry_after_seconds({"retry-after-ms": "250"}) == 0.25
+    assert retry_after_seconds({"retry-after": "3"}) == 3.0
+    assert retry_after_seconds({}) is None
+    assert 0 < retry_after_seconds({"retry-after": "Wed, 21 Oct 2099 07:28:00 GMT"})
+
+
+def test_the_limits_come_from_the_llm_environment(tmp_path):
+    def limits(**variables):
+        environment = LLMEnvironment({f"TENSORCOORD_LLM_{k.upper()}": v for k, v in variables.items()}, str(tmp_path))
+        settings = environment.budget().settings
+        return settings.max_in_flight, settings.requests_per_minute
+
+    assert limits() == (16, None)
+    assert limits(max_in_flight="4", requests_per_minute="600") == (4, 600)
+    assert limits(max_in_flight="0") == (None, None)
+    assert LLMEnvironment({}).budget() is None
+    with pytest.raises(ValueError, match="TENSORCOORD_LLM_MAX_IN_FLIGHT"):
+        limits(max_in_flight="-1")
