@@ -1,4 +1,6 @@
 # Tensor-Coord service: docker build -t tensor-coord . && docker run -p 8000:8000 -v tensor-coord-data:/data tensor-coord
+# (SQLite on the volume). With TENSORCOORD_DATABASE_URL=postgresql+psycopg://... the same image runs the
+# distributed shape: `tensor-coord serve` (the API), `tensor-coord worker`, `tensor-coord db upgrade`; see docker-compose.yml.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -15,7 +17,7 @@ COPY app ./app
 COPY migrations ./migrations
 COPY static ./static
 # Installed in place: the service finds migrations/ and static/ next to the app package.
-RUN pip install -e . \
+RUN pip install -e '.[postgres]' \
     && useradd --create-home --uid 10001 tensorcoord \
     && mkdir -p /data \
     && chown tensorcoord:tensorcoord /data

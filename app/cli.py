@@ -86,9 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=None, help="default 8000 (TENSORCOORD_PORT)")
     p.set_defaults(handler=cmd_serve)
 
+    p = sub.add_parser("worker", help="distributed shape: run solves from the PostgreSQL job queue")
+    p.add_argument("--concurrency", type=int, default=None,
+                   help="solves at once in this worker (default TENSORCOORD_MAX_CONCURRENT_JOBS, 2)")
+    p.set_defaults(handler=cmd_worker)
+
     p = sub.add_parser("db", help="database maintenance")
     db_sub = p.add_subparsers(dest="db_command")
-    up = db_sub.add_parser("upgrade", help="apply the Alembic migrations")
+    up = db_sub.add_parser("upgrade", help="apply the Alembic migrations (and on PostgreSQL procrastinate's schema)")
     up.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
     up.set_defaults(handler=cmd_db_upgrade)
 
@@ -318,16 +323,51 @@ def format_solve(result) -> str:
 
 
 def cmd_serve(args) -> int:
-    from .service import run_server
+    from .service.db import DatabaseNotReady
+    from .service.lock import DatabaseInUse, DatabaseLock
+    from .service.settings import Settings
 
-    run_server(host=args.host, port=args.port)
+    settings = Settings()
+    try:
+        lock = None if settings.distributed else DatabaseLock.for_url(settings.database_url)
+        if lock is not None:  # before the application is loaded: a second server answers at once
+            lock.acquire()
+        from .service.server import run_server
+
+        run_server(host=args.host, port=args.port, settings=settings, database_lock=lock)
+    except (DatabaseInUse, DatabaseNotReady) as exc:
+        raise CliError(str(exc))
+    return 0
+
+
+def cmd_worker(args) -> int:
+    from .service.settings import Settings
+
+    settings = Settings()
+    if not settings.distributed:
+        raise CliError("the worker needs a PostgreSQL database: set TENSORCOORD_DATABASE_URL=postgresql+psycopg://"
+                       "user:password@host/dbname (with SQLite, `tensor-coord serve` runs the jobs itself)")
+    if args.concurrency is not None and not 1 <= args.concurrency <= 256:
+        raise CliError("--concurrency: give a number from 1 to 256")
+    from .service.db import DatabaseNotReady, check_schema
+    from .service.queue import run_worker
+
+    try:
+        check_schema(settings.database_url)
+    except DatabaseNotReady as exc:
+        raise CliError(str(exc))
+    from .service.logs import configure_logging
+
+    configure_logging(settings.log_level, settings.log_format)
+    asyncio.run(run_worker(settings, args.concurrency or settings.max_concurrent_jobs))
     return 0
 
 
 def cmd_db_upgrade(args) -> int:
-    from .service import upgrade_database
+    from .service.db import upgrade_database
+    from .service.settings import Settings
 
-    upgrade_database(args.url)
+    upgrade_database(args.url or Settings().database_url)
     print("database is up to date")
     return 0
 

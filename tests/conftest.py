@@ -1,5 +1,11 @@
 """Shared fixtures for the service: the app in process (httpx over ASGI, lifespan run) and a real
-uvicorn server process on a free loopback port, both on a temporary SQLite file."""
+uvicorn server process on a free loopback port, on a temporary SQLite file.
+
+The ``client`` and ``make_client`` fixtures run every test twice: on SQLite (the embedded shape) and on
+PostgreSQL (the distributed shape, with a procrastinate worker in the test's event loop). The PostgreSQL
+cluster is started once per session from the installed server binaries (``tests/postgres.py``); without
+them the PostgreSQL cases are skipped, unless TENSORCOORD_TEST_REQUIRE_POSTGRES=1 (as in ``.ci/run``)
+makes that an error."""
 
 from __future__ import annotations
 
@@ -10,16 +16,23 @@ import socket
 import subprocess
 import sys
 import time
-from contextlib import asynccontextmanager
+import uuid
+from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
-from typing import Any, AsyncIterator
+from typing import Any, AsyncIterator, Iterator
 
 import httpx
 import pytest
+from sqlalchemy import text
 
-from app.service import Settings, create_app
+from app.service import Settings, create_app, upgrade_database
+from app.service.db import make_engine
+
+from postgres import PostgresCluster, find_bin_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+TEMPLATE_DATABASE = "tensor_coord_template"
+BACKENDS = ["sqlite", "postgresql"]
 
 
 def free_port() -> int:
@@ -37,12 +50,70 @@ def database_path(tmp_path: Path) -> Path:
     return tmp_path / "service.db"
 
 
+@pytest.fixture(scope="session")
+def postgres() -> Iterator[PostgresCluster | None]:
+    """A throwaway PostgreSQL cluster with a migrated template database, or None without the binaries."""
+    bin_dir = find_bin_dir()
+    if bin_dir is None:
+        if os.environ.get("TENSORCOORD_TEST_REQUIRE_POSTGRES") == "1":
+            raise RuntimeError("no PostgreSQL server binaries (initdb) found; install Debian's postgresql package")
+        yield None
+        return
+    cluster = PostgresCluster(bin_dir).start()
+    try:
+        upgrade_database(cluster.create_database(TEMPLATE_DATABASE))
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+@contextmanager
+def migrated_database(postgres: PostgresCluster | None) -> Iterator[str]:
+    """A fresh PostgreSQL database, migrated (a copy of the template), dropped at the end."""
+    if postgres is None:
+        pytest.skip("no PostgreSQL server binaries installed")
+    name = f"test_{uuid.uuid4().hex[:12]}"
+    url = postgres.create_database(name, template=TEMPLATE_DATABASE)
+    try:
+        yield url
+    finally:
+        postgres.drop_database(name)
+
+
 @pytest.fixture
-def make_settings(database_path: Path):
+def postgres_url(postgres) -> Iterator[str]:
+    """A fresh migrated PostgreSQL database for one test."""
+    with migrated_database(postgres) as url:
+        yield url
+
+
+@pytest.fixture(params=BACKENDS)
+def database_url(request, database_path: Path) -> str:
+    """The test's database: a SQLite file, or a PostgreSQL database (the distributed shape)."""
+    if request.param == "sqlite":
+        return sqlite_url(database_path)
+    return request.getfixturevalue("postgres_url")
+
+
+@pytest.fixture
+def db_rows(database_url: str):
+    """``db_rows("select ... where id = :id", id=...)``: rows of a query on the test's database."""
+    engine = make_engine(database_url)
+
+    def query(sql: str, **params: Any) -> list[tuple]:
+        with engine.connect() as connection:
+            return [tuple(row) for row in connection.execute(text(sql), params)]
+
+    yield query
+    engine.dispose()
+
+
+@pytest.fixture
+def make_settings(database_url: str):
     """``make_settings(**overrides)``: settings on the test database; analyses in a thread by default."""
 
     def make(**overrides: Any) -> Settings:
-        values: dict[str, Any] = {"database_url": sqlite_url(database_path), "analysis_workers": 0}
+        values: dict[str, Any] = {"database_url": database_url, "analysis_workers": 0, "job_retry_after": 5}
         values.update(overrides)
         return Settings(**values)
 
@@ -51,13 +122,52 @@ def make_settings(database_path: Path):
 
 @asynccontextmanager
 async def app_client(settings: Settings, **client_options: Any) -> AsyncIterator[httpx.AsyncClient]:
-    """An httpx client on a new app, its lifespan running (database migrated, job runner started)."""
+    """An httpx client on a new app, its lifespan running (database migrated, job runner started); in the
+    distributed shape a worker runs in the same event loop (its solves in child processes, as always)."""
     app = create_app(settings)
-    async with app.router.lifespan_context(app):
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://testserver", **client_options) as client:
-            client.app = app  # type: ignore[attr-defined]
-            yield client
+    async with _stopped_in_time(app.router.lifespan_context(app)):
+        worker = None
+        if settings.distributed:
+            from app.service.queue import run_worker
+
+            stop_worker = asyncio.Event()
+            worker = asyncio.create_task(
+                run_worker(settings, settings.max_concurrent_jobs, install_signal_handlers=False, stop=stop_worker)
+            )
+        try:
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://testserver", **client_options) as client:
+                client.app = app  # type: ignore[attr-defined]
+                yield client
+        finally:
+            if worker is not None:
+                stop_worker.set()
+                await _in_time(worker, "the worker")
+
+
+STOP_TIMEOUT_SECONDS = 60.0
+
+
+async def _in_time(awaitable, what: str, *, errors: bool = False) -> None:
+    """Await ``awaitable`` (its errors raised when ``errors``); a hang fails the test with the stacks of
+    every task instead of blocking the run."""
+    task = asyncio.ensure_future(awaitable)
+    done, _ = await asyncio.wait([task], timeout=STOP_TIMEOUT_SECONDS)
+    if not done:
+        for other in asyncio.all_tasks():
+            other.print_stack(limit=12)
+        raise AssertionError(f"{what} did not stop within {STOP_TIMEOUT_SECONDS} s")
+    if errors and not task.cancelled():
+        task.result()
+
+
+@asynccontextmanager
+async def _stopped_in_time(lifespan):
+    await lifespan.__aenter__()
+    try:
+        yield
+    finally:
+        await _in_time(lifespan.__aexit__(None, None, None), "the application's lifespan", errors=True)
 
 
 @pytest.fixture

@@ -194,6 +194,20 @@ def book_script(book: dict[str, str]) -> Callable[[dict[str, Any]], Reply]:
     return pick
 
 
+# Two robots in a corridor and the answers of an LLM that ignores every constraint: the plans always
+# collide in the middle cell, so a solve runs all its iterations (tests and benchmarks of long LLM jobs).
+CORRIDOR = {
+    "name": "corridor",
+    "grid": {"width": 3, "height": 2, "obstacles": []},
+    "horizon": 4,
+    "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]}, {"id": "r1", "start": [2, 0], "goal": [0, 0]}],
+}
+CORRIDOR_BOOK = {
+    "You are Robot r0.": json.dumps({"actions": ["move-E", "move-E", "wait", "wait"]}),
+    "You are Robot r1.": json.dumps({"actions": ["move-W", "move-W", "wait", "wait"]}),
+}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--book", required=True, help="JSON file {substring: content}")

@@ -3,7 +3,7 @@ validation errors and the error shape."""
 
 from __future__ import annotations
 
-import sqlite3
+import asyncio
 
 import pytest
 
@@ -29,6 +29,11 @@ def error_locs(response) -> list[list]:
 async def test_health_and_version(client):
     health = (await client.get("/health")).json()
     assert health["status"] == "ok" and health["database"] == "ok"
+    assert health["jobs_running"] == health["jobs_waiting"] == 0
+    if client.app.state.settings.distributed:  # the test's worker runs in the same event loop
+        assert health["shape"] == "distributed" and health["queue"]["workers"] == 1
+    else:
+        assert health["shape"] == "embedded" and health["queue"] is None
     version = (await client.get("/version")).json()
     assert version["name"] == "tensor-coord" and version["version"]
 
@@ -60,15 +65,14 @@ async def test_solve_a_preset_to_the_end(client):
     assert len(first["positions"]) == 4
 
 
-async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
+async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
     response = await client.post("/solve", json={"instance": INSTANCE, "config": {"max_iterations": 3}})
     job = await wait_for_job(client, response.json()["job_id"])
     assert job["status"] == "succeeded"
     assert job["source"]["kind"] == "instance" and job["instance_name"] == "two"
-    with sqlite3.connect(database_path) as db:
-        (status,) = db.execute("select status from jobs where id = ?", (job["id"],)).fetchone()
-        iterations = db.execute("select count(*) from iterations where job_id = ?", (job["id"],)).fetchone()[0]
-        calls = db.execute("select count(*) from planner_calls where job_id = ?", (job["id"],)).fetchone()[0]
+    [(status,)] = db_rows("select status from jobs where id = :id", id=job["id"])
+    [(iterations,)] = db_rows("select count(*) from iterations where job_id = :id", id=job["id"])
+    [(calls,)] = db_rows("select count(*) from planner_calls where job_id = :id", id=job["id"])
     assert status == "succeeded"
     # both agents in the first iteration, then only the agent that yields
     assert iterations == job["summary"]["iterations"] and calls == 2 + (iterations - 1)
@@ -102,6 +106,11 @@ async def test_solve_an_instance_and_read_the_rows_back(client, database_path):
 async def test_bad_solve_bodies_are_422_naming_the_field(client, body, loc, monkeypatch):
     monkeypatch.delenv("TENSORCOORD_LLM_MODEL", raising=False)
     response = await client.post("/solve", json=body)
+    if loc[-1] == "model" and client.app.state.settings.distributed:
+        # the model may be in the workers' environment, which the API cannot see: the worker decides
+        assert response.status_code == 202
+        await client.post(f"/jobs/{response.json()['job_id']}/cancel")
+        return
     assert response.status_code == 422
     assert loc in error_locs(response)
     assert all(item["msg"] and item["type"] for item in response.json()["detail"])
@@ -181,14 +190,13 @@ async def test_cancel_a_queued_job(make_client):
         await client.post(f"/jobs/{first}/cancel")
 
 
-async def test_delete_removes_the_job_and_its_rows(client, database_path):
+async def test_delete_removes_the_job_and_its_rows(client, db_rows):
     job = await wait_for_job(client, (await client.post("/solve", json={"preset": "medium"})).json()["job_id"])
     assert (await client.delete(f"/jobs/{job['id']}")).status_code == 204
     assert (await client.get(f"/jobs/{job['id']}")).status_code == 404
-    with sqlite3.connect(database_path) as db:
-        for table in ("jobs", "iterations", "planner_calls"):
-            column = "id" if table == "jobs" else "job_id"
-            assert db.execute(f"select count(*) from {table} where {column} = ?", (job["id"],)).fetchone()[0] == 0
+    for table in ("jobs", "iterations", "planner_calls"):
+        column = "id" if table == "jobs" else "job_id"
+        assert db_rows(f"select count(*) from {table} where {column} = :id", id=job["id"]) == [(0,)]
 
 
 async def test_delete_a_running_job(client):
@@ -208,6 +216,28 @@ async def test_events_replay_the_past_and_the_end(client):
     async with client.stream("GET", f"/jobs/{job['id']}/events", headers={"Last-Event-ID": "1"}) as stream:
         text = (await stream.aread()).decode()
     assert text.count("event: iteration") == job["summary"]["iterations"] - 1
+
+
+async def test_an_idle_stream_gets_keep_alive_comments(make_client, monkeypatch):
+    monkeypatch.setattr("fastapi.routing._PING_INTERVAL", 0.2)
+    slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
+    async with make_client(max_concurrent_jobs=1) as client:
+        first = (await client.post("/solve", json=slow)).json()["job_id"]
+        while (await client.get(f"/jobs/{first}")).json()["status"] != "running":
+            await asyncio.sleep(0.05)
+        waiting = (await client.post("/solve", json={"preset": "easy"})).json()["job_id"]
+
+        async def read_stream() -> str:
+            async with client.stream("GET", f"/jobs/{waiting}/events") as stream:
+                return (await stream.aread()).decode()
+
+        reader = asyncio.create_task(read_stream())
+        await asyncio.sleep(1.0)  # the waiting job's stream has nothing to say meanwhile
+        await client.post(f"/jobs/{waiting}/cancel")
+        text = await reader
+        await client.post(f"/jobs/{first}/cancel")
+    assert ": ping" in text and text.rstrip().endswith("id: end") or "event: end" in text
+    assert "event: iteration" not in text
 
 
 async def test_events_follow_a_running_job(client):
@@ -330,6 +360,7 @@ async def test_analyze_in_a_worker_process(make_client):
         assert bad.status_code == 422 and error_locs(bad) == [["body", "plans", "r0", 0]]
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 async def test_health_is_503_when_the_database_does_not_answer(client, database_path):
     client.app.state.services.repository.engine.dispose()
     database_path.unlink()
@@ -337,3 +368,18 @@ async def test_health_is_503_when_the_database_does_not_answer(client, database_
     response = await client.get("/health")
     assert response.status_code == 503
     assert response.json()["status"] == "unavailable" and response.json()["database"] != "ok"
+
+
+async def test_health_is_503_when_the_database_is_gone(postgres, postgres_url):
+    from app.service import Settings
+
+    from conftest import app_client
+
+    async with app_client(Settings(database_url=postgres_url, analysis_workers=0)) as client:
+        assert (await client.get("/health")).status_code == 200
+        postgres.drop_database(postgres_url.rsplit("/", 1)[1])
+        response = await client.get("/health")
+        assert response.status_code == 503
+        assert response.json()["database"] != "ok" and response.json()["status"] == "unavailable"
+        jobs = await client.get("/jobs")
+        assert jobs.status_code == 503 and jobs.json()["detail"][0]["type"] == "unavailable"

@@ -3,7 +3,11 @@ the next analysis runs on a fresh worker."""
 
 import random
 
+import pytest
+
 from app.core.domain import ACTIONS
+
+pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # analyses store nothing
 
 SLOW_PLANS = [[random.Random(i * 97 + t).choice(ACTIONS) for t in range(40)] for i in range(50)]
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sqlite3
 
 import httpx
 
@@ -85,7 +84,7 @@ async def test_a_bad_content_length_is_400(client):
     assert response.status_code == 400
 
 
-async def test_llm_keys_are_never_stored_or_returned(make_client, monkeypatch, database_path):
+async def test_llm_keys_are_never_stored_or_returned(make_client, monkeypatch, db_rows, database_url):
     from openai_server import OpenAIServer
 
     secret = "sk-secret-never-show-0123456789"
@@ -106,8 +105,10 @@ async def test_llm_keys_are_never_stored_or_returned(make_client, monkeypatch, d
         sent = {name.lower(): value for name, value in server.headers[0].items()}
         assert secret in sent["authorization"]  # the key did reach the LLM endpoint
     assert all(secret not in text for text in texts)
-    with sqlite3.connect(database_path) as db:
-        dump = "\n".join(db.iterdump())
+    tables = ["jobs", "iterations", "planner_calls"]
+    if database_url.startswith("postgresql"):  # the queue's tables too: a job there holds our job id only
+        tables += ["procrastinate_jobs", "procrastinate_events"]
+    dump = "\n".join(str(row) for table in tables for row in db_rows(f"select * from {table}"))
     assert "test-model" in dump or "openai" in dump
     assert secret not in dump
 

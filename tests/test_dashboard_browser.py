@@ -247,3 +247,33 @@ def test_an_unknown_run_says_so(server, page):
     page.console_errors.allow(FAILED_REQUEST)
     page.goto(server.base_url + "/dashboard/jobs/does-not-exist")
     expect(page.locator("#job-error")).to_contain_text("There is no run does-not-exist")
+
+
+def test_the_run_page_resumes_its_event_stream_with_last_event_id(server, page):
+    import httpx
+
+    slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
+    with httpx.Client(base_url=server.base_url, timeout=30) as client:
+        busy = [client.post("/solve", json=slow).json()["job_id"] for _ in range(2)]  # every slot taken
+        job_id = client.post("/solve", json={"preset": "easy"}).json()["job_id"]  # so this one waits
+        sent: list[str | None] = []
+
+        def first_stream_breaks_after_one_event(route):
+            sent.append(route.request.headers.get("last-event-id"))
+            if len(sent) == 1:  # a stream that ends early, as a dropped connection does
+                route.fulfill(status=200, headers={"content-type": "text/event-stream"},
+                              body='event: iteration\nid: 1\ndata: {"index": 1}\n\n')
+            else:
+                route.continue_()
+
+        page.route("**/jobs/*/events", first_stream_breaks_after_one_event)
+        try:
+            page.goto(f"{server.base_url}/dashboard/jobs/{job_id}")
+            for _ in range(600):
+                if len(sent) >= 2:
+                    break
+                page.wait_for_timeout(100)
+        finally:
+            for other in (job_id, *busy):
+                client.post(f"/jobs/{other}/cancel")
+    assert sent[:2] == [None, "1"]

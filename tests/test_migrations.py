@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
@@ -107,3 +108,24 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
         assert connection.execute(text("select count(*) from planner_calls")).scalar() == 1
     engine.dispose()
     assert {name: json.loads(value) for name, value in zip(old, row)} == old
+def test_migrated_postgresql_schema_matches_the_models(postgres_url):
+    engine = make_engine(postgres_url)
+    ours = {"include_name": lambda name, kind, _: kind != "table" or name in SQLModel.metadata.tables}
+    with engine.connect() as connection:
+        diffs = compare_metadata(MigrationContext.configure(connection, opts=ours), SQLModel.metadata)
+        queue_tables = connection.execute(text("SELECT to_regclass('procrastinate_jobs') IS NOT NULL")).scalar()
+    engine.dispose()
+    assert diffs == [] and queue_tables
+
+
+def test_a_database_without_the_schema_is_refused_with_the_command_to_run(postgres):
+    from app.service.db import DatabaseNotReady, check_schema
+
+    url = postgres.create_database("empty_for_check")
+    try:
+        with pytest.raises(DatabaseNotReady, match="run `tensor-coord db upgrade` first"):
+            check_schema(url)
+        upgrade_database(url)
+        check_schema(url)
+    finally:
+        postgres.drop_database("empty_for_check")

@@ -1,11 +1,7 @@
 """``python -m app.service [--host H] [--port P]``: the same as ``tensor-coord serve``."""
 
-import argparse
+import sys
 
-from .server import run_server
+from app.cli import main
 
-parser = argparse.ArgumentParser(prog="python -m app.service")
-parser.add_argument("--host")
-parser.add_argument("--port", type=int)
-args = parser.parse_args()
-run_server(host=args.host, port=args.port)
+sys.exit(main(["serve", *sys.argv[1:]]))

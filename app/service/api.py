@@ -6,7 +6,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import shutil
-from contextlib import asynccontextmanager
+from contextlib import AsyncExitStack, asynccontextmanager
+from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -16,10 +17,11 @@ from app.core.planners import LLMEnvironment
 from app.core.planners.budget import make_budget_directory
 
 from .compute import AnalysisPool
-from .db import make_engine, upgrade_database
+from .db import check_schema, libpq_url, make_engine, upgrade_database
 from .deps import Services
 from .errors import ErrorResponse, install_error_handlers
-from .events import JobEvents
+from .events import JobEvents, PostgresJobEvents
+from .lock import DatabaseLock
 from .metrics import Metrics
 from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
 from .repository import Repository
@@ -28,6 +30,9 @@ from .routes.health import package_version
 from .runner import JobRunner
 from .settings import Settings
 from .webhooks import WebhookDispatcher
+
+if TYPE_CHECKING:
+    from .queue import QueueClient
 
 log = logging.getLogger("tensor_coord.api")
 
@@ -49,12 +54,51 @@ COMMON_RESPONSES = {
 
 @asynccontextmanager
 async def lifespan(app: FastAPI):
+    """Embedded: hold the database's lock, migrate, run jobs in child processes. Distributed: check the
+    schema (`tensor-coord db upgrade` migrates), queue jobs for the workers, listen for their changes."""
     settings: Settings = app.state.settings
-    await asyncio.to_thread(upgrade_database, settings.database_url)
-    engine = make_engine(settings.database_url)
-    repository = Repository(engine)
-    budget_directory = make_budget_directory()
-    LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
+    async with AsyncExitStack() as stack:
+        if settings.distributed:
+            await asyncio.to_thread(check_schema, settings.database_url)
+        else:
+            held = app.state.database_lock
+            lock = held or DatabaseLock.for_url(settings.database_url)
+            if lock is not None:
+                if held is None:
+                    lock.acquire()
+                stack.callback(lock.release)
+            await asyncio.to_thread(upgrade_database, settings.database_url)
+        engine = make_engine(settings.database_url)
+        stack.callback(engine.dispose)
+        repository = Repository(engine)
+        budget_directory = make_budget_directory()
+        stack.callback(shutil.rmtree, budget_directory, ignore_errors=True)
+        LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
+        events, runner = _jobs_machinery(settings, repository, budget_directory)
+        metrics = Metrics(repository)
+        analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout,
+                                observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds))
+        figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
+        analysis.warm_up()
+        figure_pool.warm_up()
+        services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool, metrics)
+        stack.callback(services.close)
+        await events.start()
+        stack.push_async_callback(events.stop)
+        webhooks = WebhookDispatcher(repository, settings)
+        await runner.start()
+        stack.push_async_callback(runner.stop)
+        webhooks.start()
+        stack.push_async_callback(webhooks.stop)
+        yield
+
+
+def _jobs_machinery(settings: Settings, repository: Repository,
+                    budget_directory: str) -> tuple[JobEvents, "JobRunner | QueueClient"]:
+    if settings.distributed:
+        from .queue import QueueClient
+
+        return PostgresJobEvents(libpq_url(settings.database_url)), QueueClient(settings, repository)
     events = JobEvents()
     runner = JobRunner(
         repository,
@@ -64,24 +108,7 @@ async def lifespan(app: FastAPI):
         max_attempts=settings.max_job_attempts,
         llm_budget_directory=budget_directory,
     )
-    metrics = Metrics(repository)
-    analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout,
-                            observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds))
-    figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
-    analysis.warm_up()
-    figure_pool.warm_up()
-    services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool, metrics)
-    webhooks = WebhookDispatcher(repository, settings)
-    await runner.start()
-    webhooks.start()
-    try:
-        yield
-    finally:
-        await webhooks.stop()
-        await runner.stop()
-        services.close()
-        engine.dispose()
-        shutil.rmtree(budget_directory, ignore_errors=True)
+    return events, runner
 
 
 def _include_routers(app: FastAPI) -> None:
@@ -143,6 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.database_lock = None  # run_server takes it before starting, to refuse with one clear line
     install_error_handlers(app)
     _add_middleware(app, settings)
     _include_routers(app)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Callable, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, Callable, TypeVar
 
 from fastapi import Depends, Path, Request
 
@@ -16,6 +16,9 @@ from .metrics import Metrics
 from .models import Job
 from .repository import Repository
 from .runner import JobRunner
+
+if TYPE_CHECKING:
+    from .queue import QueueClient
 from .settings import Settings
 
 T = TypeVar("T")
@@ -26,7 +29,7 @@ class Services:
     settings: Settings
     repository: Repository
     events: JobEvents
-    runner: JobRunner
+    runner: "JobRunner | QueueClient"  # the embedded runner, or the distributed queue: the same methods
     analysis: AnalysisPool
     figures: AnalysisPool
     metrics: Metrics

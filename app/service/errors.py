@@ -14,6 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api_models import ErrorItem, ErrorResponse
@@ -81,6 +82,11 @@ def install_error_handlers(app: FastAPI) -> None:
         kind = HTTP_ERROR_TYPES.get(exc.status_code, "http_error")
         msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         return error_response(exc.status_code, [], msg, kind, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(OperationalError)
+    async def _database_unreachable(request: Request, exc: OperationalError) -> JSONResponse:
+        log.warning("database error on %s %s: %s", request.method, request.url.path, exc.orig)
+        return error_response(503, [], "the database cannot be reached; retry later", "unavailable")
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Engine, case, delete, func, or_, update
+from sqlalchemy import Engine, case, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
@@ -30,6 +30,11 @@ from .models import (
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
+JOB_CHANGES = "tensor_coord_job_changes"  # the PostgreSQL NOTIFY channel; the payload is a job id
+
+
+def _running_attempt(job_id: str, attempt: int) -> tuple:
+    return Job.id == job_id, Job.status == JobStatus.running.value, Job.attempts == attempt
 
 
 @dataclass
@@ -53,9 +58,15 @@ class MetricsSnapshot:
 class Repository:
     def __init__(self, engine: Engine):
         self.engine = engine
+        self._sqlite = engine.dialect.name == "sqlite"
 
     def _session(self) -> Session:
         return Session(self.engine, expire_on_commit=False)
+
+    def _notify(self, session: Session, job_id: str) -> None:
+        """On PostgreSQL, tell every listening process that the job changed, when this transaction commits."""
+        if not self._sqlite:
+            session.exec(text("SELECT pg_notify(:channel, :job_id)").bindparams(channel=JOB_CHANGES, job_id=job_id))
 
     def ping(self) -> None:
         """One round trip to the database; raises when it does not answer."""
@@ -93,58 +104,87 @@ class Repository:
         with self._session() as session:
             return session.exec(select(func.count()).select_from(Job).where(Job.status == JobStatus.queued.value)).one()
 
-    def claim(self, job_id: str) -> Job | None:
-        """Move a queued job to running (one more attempt); None when it is not queued any more."""
+    def claim(self, job_id: str, *, take_over: bool = False) -> Job | None:
+        """Start an attempt of a queued job (``take_over``: or of one left running by a dead worker).
+
+        The job's ``attempts``, one more, is the attempt's fencing token: the writes below that take an
+        ``attempt`` only succeed while the job is running that very attempt, so a cancelled job, or an
+        attempt another has taken over, commits nothing more. None when there is nothing to start.
+        """
+        statuses = UNFINISHED if take_over else (JobStatus.queued.value,)
         with self._session() as session:
             claimed = session.exec(
                 update(Job)
-                .where(Job.id == job_id, Job.status == JobStatus.queued.value)
+                .where(Job.id == job_id, col(Job.status).in_(statuses))
                 .values(status=JobStatus.running.value, started_at=utcnow(), attempts=Job.attempts + 1)
             ).rowcount
+            self._notify(session, job_id)
             session.commit()
             return session.get(Job, job_id, options=[_LIGHT]) if claimed else None
 
-    def cancel_if_queued(self, job_id: str) -> bool:
+    def fail_if_exhausted(self, job_id: str, max_attempts: int, error: str) -> bool:
+        """Fail an unfinished job that has been started ``max_attempts`` times already."""
         with self._session() as session:
             changed = session.exec(
                 update(Job)
-                .where(Job.id == job_id, Job.status == JobStatus.queued.value)
+                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED), Job.attempts >= max_attempts)
+                .values(status=JobStatus.failed.value, error=error, finished_at=utcnow())
+            ).rowcount
+            if changed:
+                _schedule_webhook(session, job_id)
+            self._notify(session, job_id)
+            session.commit()
+            return bool(changed)
+
+    def cancel(self, job_id: str) -> bool:
+        """Mark a queued or running job cancelled; from then on its attempt can commit nothing."""
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED))
                 .values(status=JobStatus.cancelled.value, finished_at=utcnow())
             ).rowcount
             if changed:
                 _schedule_webhook(session, job_id)
+            self._notify(session, job_id)
             session.commit()
             return bool(changed)
 
-    def finish(self, job_id: str, status: JobStatus, error: str | None = None) -> None:
-        with self._session() as session:
-            session.exec(
-                update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
-            )
-            _schedule_webhook(session, job_id)
-            session.commit()
-
-    def finish_if_running(self, job_id: str, status: JobStatus, error: str | None = None) -> bool:
-        """Finish a job that is still marked running (its process may have recorded an end already)."""
+    def finish_attempt(self, job_id: str, attempt: int, status: JobStatus, error: str | None = None) -> bool:
+        """Finish a job that is still running ``attempt`` (nothing happens when it was cancelled or taken over)."""
         with self._session() as session:
             changed = session.exec(
                 update(Job)
-                .where(Job.id == job_id, Job.status == JobStatus.running.value)
+                .where(*_running_attempt(job_id, attempt))
                 .values(status=status.value, error=error, finished_at=utcnow())
             ).rowcount
             if changed:
                 _schedule_webhook(session, job_id)
+            self._notify(session, job_id)
             session.commit()
             return bool(changed)
 
-    def record_result(self, job_id: str, result: SolveResult) -> None:
-        """Store the iterations the progress callback did not see, then the result, in one transaction."""
+    def requeue_attempt(self, job_id: str, attempt: int) -> bool:
+        """Put a job whose ``attempt`` was stopped by a shutdown back in the queue."""
         with self._session() as session:
+            changed = session.exec(
+                update(Job).where(*_running_attempt(job_id, attempt)).values(status=JobStatus.queued.value)
+            ).rowcount
+            self._notify(session, job_id)
+            session.commit()
+            return bool(changed)
+
+    def record_result(self, job_id: str, result: SolveResult, attempt: int) -> bool:
+        """Store the iterations the progress callback did not see, then the result, in one transaction;
+        False (nothing stored) when the job is not running ``attempt`` any more."""
+        with self._session() as session:
+            job = session.exec(select(Job).where(*_running_attempt(job_id, attempt)).with_for_update()).first()
+            if job is None:
+                return False
             stored = set(session.exec(select(Iteration.number).where(Iteration.job_id == job_id)).all())
             for record in result.iterations:
                 if record.index not in stored:
                     _insert_iteration(session, job_id, record)
-            job = session.get(Job, job_id)
             job.status = JobStatus.succeeded.value
             job.finished_at = utcnow()
             job.error = None
@@ -167,11 +207,14 @@ class Repository:
             session.add(job)
             session.flush()
             _schedule_webhook(session, job_id)
+            self._notify(session, job_id)
             session.commit()
+            return True
 
     def delete_job(self, job_id: str) -> bool:
         with self._session() as session:
             deleted = session.exec(delete(Job).where(Job.id == job_id)).rowcount
+            self._notify(session, job_id)
             session.commit()
             return bool(deleted)
 
@@ -291,16 +334,29 @@ class Repository:
 
     # ------------------------------------------------------------ iterations
 
-    def add_iteration(self, job_id: str, record: IterationRecord) -> None:
-        """Commit one iteration with its planner calls (replacing a stored one with the same index)."""
+    def add_iteration(self, job_id: str, record: IterationRecord, attempt: int) -> bool:
+        """Commit one iteration with its planner calls (replacing a stored one with the same index);
+        False (nothing stored) when the job is not running ``attempt`` any more."""
         with self._session() as session:
+            # The job's row first: it is locked until the commit, so a cancel waits for this
+            # iteration or this iteration sees the cancel, never both.
+            running = session.exec(
+                update(Job)
+                .where(*_running_attempt(job_id, attempt))
+                .values(iterations_done=case((Job.iterations_done < record.index, record.index),
+                                             else_=Job.iterations_done))
+            ).rowcount
+            if not running:
+                session.rollback()
+                return False
             session.exec(delete(Iteration).where(Iteration.job_id == job_id, Iteration.number == record.index))
             _insert_iteration(session, job_id, record)
             job = session.get(Job, job_id)
-            job.iterations_done = max(job.iterations_done, record.index)
             _count_usage(session, job)
             session.add(job)
+            self._notify(session, job_id)
             session.commit()
+            return True
 
     def list_iterations(self, job_id: str, after: int = 0) -> list[IterationSummary]:
         """The summaries of the iterations after ``after``: only the summary columns are read."""

@@ -1,4 +1,5 @@
-"""Running the service with uvicorn (one process: the job runner lives in it)."""
+"""Running the service with uvicorn. Embedded, the job runner lives in this process and the database's
+lock is taken before anything starts; distributed, this process serves the API only."""
 
 from __future__ import annotations
 
@@ -6,15 +7,31 @@ import uvicorn
 
 from .api import create_app
 from .logs import configure_logging
+from .db import check_schema
+from .lock import DatabaseLock
 from .settings import Settings
 
 
-def run_server(host: str | None = None, port: int | None = None, settings: Settings | None = None) -> None:
-    """Serve on ``host:port`` (default: the settings', 127.0.0.1:8000) until interrupted."""
+def run_server(
+    host: str | None = None,
+    port: int | None = None,
+    settings: Settings | None = None,
+    database_lock: DatabaseLock | None = None,
+) -> None:
+    """Serve on ``host:port`` (default: the settings', 127.0.0.1:8000) until interrupted. Embedded, the
+    database's lock is taken first (``database_lock``: already taken by the caller)."""
     settings = settings or Settings()
     configure_logging(settings.log_level, settings.log_format)
+    if settings.distributed:
+        check_schema(settings.database_url)
+    elif database_lock is None:
+        database_lock = DatabaseLock.for_url(settings.database_url)
+        if database_lock is not None:
+            database_lock.acquire()
+    app = create_app(settings)
+    app.state.database_lock = database_lock
     uvicorn.run(
-        create_app(settings),
+        app,
         host=host or settings.host,
         port=port or settings.port,
         log_level=settings.log_level,

@@ -10,17 +10,27 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError
+
+from .db import is_postgresql, normalize_url
+
+DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TENSORCOORD_", extra="ignore")
 
     database_url: str = Field(
-        default="sqlite:///tensor-coord.db",
-        description="SQLAlchemy URL; the default is the file tensor-coord.db in the working directory",
+        default=DEFAULT_DATABASE_URL,
+        description="SQLAlchemy URL; the default is the file tensor-coord.db in the working directory; "
+        "a PostgreSQL URL selects the distributed shape (procrastinate workers)",
     )
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
-    max_concurrent_jobs: int = Field(default=2, ge=1, le=256, description="solves running at once")
+    max_concurrent_jobs: int = Field(
+        default=2, ge=1, le=256, description="solves running at once (per server; per worker when distributed)"
+    )
     max_queued_jobs: int = Field(default=10_000, ge=1, description="solves waiting; POST /solve gets 429 beyond")
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="request body limit (413 beyond)")
     analysis_workers: int = Field(
@@ -35,6 +45,10 @@ class Settings(BaseSettings):
     )
     max_job_attempts: int = Field(
         default=3, ge=1, le=100, description="starts of one job (first run plus restarts after a crash) before it fails"
+    )
+    job_retry_after: float = Field(
+        default=30.0, ge=1.0, le=3600.0,
+        description="distributed: seconds without a heartbeat from a job's worker before another worker retries it",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     log_format: Literal["text", "json"] = Field(
@@ -54,6 +68,22 @@ class Settings(BaseSettings):
     webhook_poll_interval: float = Field(
         default=1.0, gt=0, le=60, description="seconds between two looks for due webhooks"
     )
+
+    @property
+    def distributed(self) -> bool:
+        """A PostgreSQL database: jobs go through procrastinate to `tensor-coord worker` processes."""
+        return is_postgresql(self.database_url)
+
+    @field_validator("database_url")
+    @classmethod
+    def _psycopg_driver(cls, value: str) -> str:
+        if not value.strip():
+            return DEFAULT_DATABASE_URL
+        try:
+            make_url(value)
+        except ArgumentError:
+            raise ValueError("not a database URL (e.g. sqlite:///tensor-coord.db or postgresql+psycopg://user:password@host/db)")
+        return normalize_url(value)
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -1,7 +1,9 @@
-"""One job's solve, run in its own child process: it reads the job, resumes after the committed
-iterations, commits each iteration when it ends and the result at the end, and tells the server through
-a pipe after every commit. Killing the process cancels the solve and its outstanding planner calls; what
-was committed stays."""
+"""One job's solve, run in its own child process, by the embedded server and by a distributed worker
+alike: it reads the job, resumes after the committed iterations, commits each iteration when it ends and
+the result at the end, and tells its parent through a pipe after every commit. Killing the process
+cancels the solve and its outstanding planner calls; what was committed stays. Every write is fenced by
+the attempt number: once the job is cancelled, deleted or taken over by another attempt, the process
+commits nothing more and ends."""
 
 from __future__ import annotations
 
@@ -31,10 +33,16 @@ def describe_failure(exc: BaseException) -> str:
 
 
 def run_job(
-    job_id: str, database_url: str, changes: Connection, lifeline: Connection, llm_environment: LLMEnvironment
+    job_id: str,
+    attempt: int,
+    database_url: str,
+    changes: Connection,
+    lifeline: Connection,
+    llm_environment: LLMEnvironment,
 ) -> None:
-    """``llm_environment`` is the server's LLM settings, read when the job started (the fork server's own
-    environment may be older): the LLM planner takes its defaults, endpoint and key from it."""
+    """``llm_environment`` holds the parent's LLM settings, read when the job started (the fork server's own
+    environment may be older): the LLM planner takes its defaults, endpoint and key from it. The parent is
+    the embedded server or a distributed worker: either way its own environment, never the database."""
     prepare_child(lifeline)
     settings = Settings()
     configure_logging(settings.log_level, settings.log_format)
@@ -46,10 +54,11 @@ def run_job(
         done = repository.iteration_records(job_id)
 
         async def commit(record: IterationRecord) -> None:
-            await asyncio.to_thread(repository.add_iteration, job_id, record)
+            if not await asyncio.to_thread(repository.add_iteration, job_id, record, attempt):
+                os._exit(0)  # cancelled, deleted or taken over: this attempt is over
             try:
                 changes.send(record.index)
-            except OSError:  # the server is gone: stop here, untouched; the next server resumes the job
+            except OSError:  # the parent is gone: stop here, untouched; the job resumes elsewhere
                 os._exit(0)
 
         try:
@@ -58,11 +67,11 @@ def run_job(
             log.info("solve started, after %d committed iteration(s)", len(done))
             result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None,
                                               llm_environment=llm_environment))
-            repository.record_result(job_id, result)
+            repository.record_result(job_id, result, attempt)
             log.info("solve succeeded after %d iteration(s)", len(result.iterations))
         except Exception as exc:
             log.exception("job %s failed", job_id)
-            repository.finish(job_id, JobStatus.failed, describe_failure(exc))
+            repository.finish_attempt(job_id, attempt, JobStatus.failed, describe_failure(exc))
     finally:
         engine.dispose()
         changes.close()

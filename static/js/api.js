@@ -57,12 +57,16 @@ async function api(path, { method = "GET", body, headers = {} } = {}) {
 }
 
 // Server-sent events over fetch (EventSource cannot send the Authorization header).
-// Calls onEvent({event, data}) per event; resolves when the stream ends; abort with the returned controller.
-function streamEvents(path, onEvent) {
+// Calls onEvent({event, data, id}) per event; resolves when the stream ends; abort with the returned controller.
+// `options.lastEventId` resumes after that event (sent as Last-Event-ID, as EventSource does on a reconnect);
+// the returned `lastEventId()` is the id of the last event received, to pass to the next connection.
+function streamEvents(path, onEvent, options = {}) {
   const controller = new AbortController();
+  let lastEventId = options.lastEventId || null;
+  const headers = { Accept: "text/event-stream", ...authHeaders() };
+  if (lastEventId) headers["Last-Event-ID"] = lastEventId;
   const done = (async () => {
-    const response = await fetch(path, { headers: { Accept: "text/event-stream", ...authHeaders() },
-                                         signal: controller.signal });
+    const response = await fetch(path, { headers, signal: controller.signal });
     if (!response.ok || !response.body) throw new ApiError(response.status, `events: HTTP ${response.status}`);
     const reader = response.body.getReader();
     const decoder = new TextDecoder();
@@ -75,11 +79,13 @@ function streamEvents(path, onEvent) {
       while ((cut = buffer.indexOf("\n\n")) >= 0) {
         const block = buffer.slice(0, cut);
         buffer = buffer.slice(cut + 2);
-        const message = { event: "message", data: "" };
+        const message = { event: "message", data: "", id: null };
         for (const line of block.split("\n")) {
           if (line.startsWith("event:")) message.event = line.slice(6).trim();
           else if (line.startsWith("data:")) message.data += line.slice(5).trim();
+          else if (line.startsWith("id:")) message.id = line.slice(3).trim();
         }
+        if (message.id) lastEventId = message.id;
         if (message.data || message.event !== "message") {
           try { message.data = message.data ? JSON.parse(message.data) : null; } catch (err) { /* keep text */ }
           onEvent(message);
@@ -87,7 +93,7 @@ function streamEvents(path, onEvent) {
       }
     }
   })();
-  return { controller, done };
+  return { controller, done, lastEventId: () => lastEventId };
 }
 
 function setupKeyField() {

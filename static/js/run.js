@@ -161,16 +161,20 @@ function scheduleRefresh() {
 
 function setLive(text) { document.getElementById("live").textContent = text; }
 
-// While the job runs: follow its server-sent events; fall back to polling if the stream breaks.
+// While the job runs: follow its server-sent events; fall back to polling if the stream breaks, and
+// reconnect with Last-Event-ID so the server sends only the iterations not seen yet.
 async function follow() {
+  let lastEventId = null;
   while (state.job && !FINISHED.has(state.job.status)) {
     setLive("● live");
+    const stream = streamEvents(`/jobs/${jobId}/events`, scheduleRefresh, { lastEventId });
     try {
-      await streamEvents(`/jobs/${jobId}/events`, scheduleRefresh).done;
+      await stream.done;
     } catch (err) {
       setLive("● live (polling)");
       await new Promise((resolve) => setTimeout(resolve, POLL_MS));
     }
+    lastEventId = stream.lastEventId() || lastEventId;
     await refresh();
   }
   setLive("");

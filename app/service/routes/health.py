@@ -1,25 +1,32 @@
-"""Liveness and version."""
+"""Liveness, the database and the job queue; and the version."""
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
 import asyncio
+from importlib.metadata import PackageNotFoundError, version
+from typing import Literal
 
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, Field
 
 router = APIRouter(tags=["health"])
 
+CHECK_TIMEOUT_SECONDS = 5.0
 
-DATABASE_TIMEOUT_SECONDS = 5.0
+
+class QueueHealth(BaseModel):
+    workers: int = Field(description="workers that sent a heartbeat within TENSORCOORD_JOB_RETRY_AFTER seconds")
+    jobs_waiting: int
+    jobs_running: int
 
 
 class Health(BaseModel):
     status: str = Field(description="ok, or unavailable when the database does not answer (HTTP 503)")
+    shape: Literal["embedded", "distributed"]
     database: str = Field(description="ok, or why the database check failed")
-    jobs_running: int
-    jobs_waiting: int
+    jobs_running: int | None = Field(description="solves running (over every worker when distributed)")
+    jobs_waiting: int | None
+    queue: QueueHealth | None = Field(default=None, description="distributed only: procrastinate's queue")
 
 
 class Version(BaseModel):
@@ -34,22 +41,27 @@ def package_version() -> str:
         return "0.0.0+unknown"
 
 
-@router.get("/health", response_model=Health, summary="Liveness and the database (no API key needed)",
+async def _checked(awaitable):
+    """(result, None), or (None, why it failed) when it raised or took over CHECK_TIMEOUT_SECONDS."""
+    try:
+        return await asyncio.wait_for(awaitable, CHECK_TIMEOUT_SECONDS), None
+    except TimeoutError:
+        return None, f"no answer within {CHECK_TIMEOUT_SECONDS:g} s"
+    except Exception as exc:  # whatever the driver raises: the service cannot work without its database
+        return None, f"{type(exc).__name__}: {exc}"
+
+
+@router.get("/health", response_model=Health, summary="Liveness, the database and the job queue (no API key needed)",
             responses={503: {"model": Health, "description": "the database does not answer"}})
 async def health(request: Request, response: Response) -> Health:
     services = request.app.state.services
-    try:
-        await asyncio.wait_for(services.ping_database(), DATABASE_TIMEOUT_SECONDS)
-        database = "ok"
-    except TimeoutError:
-        database = f"no answer within {DATABASE_TIMEOUT_SECONDS:g} s"
-    except Exception as exc:  # whatever the driver raises: the service cannot work without its database
-        database = f"{type(exc).__name__}: {exc}"
-    if database != "ok":
+    shape = "distributed" if services.settings.distributed else "embedded"
+    _, problem = await _checked(services.ping_database())  # on its own thread: never behind the requests
+    counts, problem = (None, problem) if problem else await _checked(services.runner.status())
+    if problem:
         response.status_code = 503
-    runner = services.runner
-    return Health(status="ok" if database == "ok" else "unavailable", database=database,
-                  jobs_running=runner.running, jobs_waiting=runner.waiting)
+        return Health(status="unavailable", shape=shape, database=problem, jobs_running=None, jobs_waiting=None)
+    return Health(status="ok", shape=shape, database="ok", **counts)
 
 
 @router.get("/version", response_model=Version)

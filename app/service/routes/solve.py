@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 import uuid
 from typing import Annotated
 
@@ -24,6 +25,7 @@ from ..schemas import SOLVE_EXAMPLES
 from ..webhooks import check_callback_url
 
 router = APIRouter(tags=["solve"])
+log = logging.getLogger("tensor_coord.api")
 
 QUEUE_FULL_RETRY_AFTER_SECONDS = 2
 
@@ -62,9 +64,12 @@ def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -
         raise DomainError("config.tucker_ranks", problem)
 
 
-def check_planner_settings(config) -> None:
-    """An LLM planner needs a model, from the request or the server's environment: refuse early, not later."""
-    if config.planner == "builtin":
+def check_planner_settings(config, *, distributed: bool) -> None:
+    """An LLM planner needs a model, from the request or the server's environment: refuse early, not later.
+
+    Distributed, the workers' environment holds the LLM settings, which the API cannot see: a worker
+    without a model fails the job with that message instead."""
+    if config.planner == "builtin" or distributed:
         return
     try:
         resolved = LLMEnvironment.read().settings(config.llm)
@@ -75,14 +80,14 @@ def check_planner_settings(config) -> None:
                                               "or TENSORCOORD_LLM_MODEL in the service's environment")
 
 
-def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
+def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: bool) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
         instance = preset(body.preset, body.seed)
     else:
         instance = parse_instance(body.instance, "instance")
     check_tucker_ranks(body.config.tucker_ranks, instance)
-    check_planner_settings(body.config)
+    check_planner_settings(body.config, distributed=distributed)
     return Job(
         id=uuid.uuid4().hex,
         source="preset" if body.preset is not None else "instance",
@@ -109,6 +114,7 @@ def build_job(body: SolveRequest, key: str | None, digest: str) -> Job:
         200: {"model": SolveAccepted, "description": "a replay: this Idempotency-Key and body made this job before"},
         409: {"model": ErrorResponse, "description": "the Idempotency-Key was used with another body"},
         429: {"model": ErrorResponse, "description": "too many jobs are waiting (see the Retry-After header)"},
+        503: {"model": ErrorResponse, "description": "the database or the job queue cannot be reached"},
     },
 )
 async def create_solve(
@@ -130,7 +136,8 @@ async def create_solve(
         existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
         if existing is not None:
             return replay(existing, digest, response)
-    job = await asyncio.to_thread(build_job, body, idempotency_key, digest)
+    job = await asyncio.to_thread(build_job, body, idempotency_key, digest,
+                                  distributed=services.settings.distributed)
     await check_callback_url(job.callback_url, services.settings)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
         msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
@@ -142,5 +149,10 @@ async def create_solve(
         if existing is None:
             raise
         return replay(existing, digest, response)
-    services.runner.submit(job.id)
+    try:
+        await services.runner.submit(job.id)
+    except Exception:  # the queue is out of reach: leave no job behind that nothing will run
+        log.exception("job %s could not be queued", job.id)
+        await services.db(repo.delete_job, job.id)
+        raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable")
     return accepted(job, response)
