@@ -150,6 +150,16 @@ class Repository:
             session.commit()
             return bool(changed)
 
+    def finish(self, job_id: str, status: JobStatus, error: str | None = None) -> None:
+        """Finish a job whatever its state (no attempt fence: for maintenance and tests)."""
+        with self._session() as session:
+            session.exec(
+                update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
+            )
+            _schedule_webhook(session, job_id)
+            self._notify(session, job_id)
+            session.commit()
+
     def finish_attempt(self, job_id: str, attempt: int, status: JobStatus, error: str | None = None) -> bool:
         """Finish a job that is still running ``attempt`` (nothing happens when it was cancelled or taken over)."""
         with self._session() as session:
