@@ -138,6 +138,8 @@ async def app_client(settings: Settings, **client_options: Any) -> AsyncIterator
             transport = httpx.ASGITransport(app=app)
             async with httpx.AsyncClient(transport=transport, base_url="http://testserver", **client_options) as client:
                 client.app = app  # type: ignore[attr-defined]
+                if worker is not None:
+                    await _worker_registered(client, worker)
                 yield client
         finally:
             if worker is not None:
@@ -146,6 +148,17 @@ async def app_client(settings: Settings, **client_options: Any) -> AsyncIterator
 
 
 STOP_TIMEOUT_SECONDS = 60.0
+
+
+async def _worker_registered(client: httpx.AsyncClient, worker: asyncio.Task) -> None:
+    """Wait until the test's worker has sent its first heartbeat, so the test starts with a worker seen."""
+    deadline = asyncio.get_running_loop().time() + STOP_TIMEOUT_SECONDS
+    while not worker.done() and asyncio.get_running_loop().time() < deadline:
+        queue = (await client.get("/health")).json().get("queue") or {}
+        if queue.get("workers", 0) >= 1:
+            return
+        await asyncio.sleep(0.05)
+    raise AssertionError(f"the test's worker did not register ({worker!r})")
 
 
 async def _in_time(awaitable, what: str, *, errors: bool = False) -> None:
