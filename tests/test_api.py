@@ -362,9 +362,16 @@ async def test_analyze_in_a_worker_process(make_client):
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 async def test_health_is_503_when_the_database_does_not_answer(client, database_path):
-    client.app.state.services.repository.engine.dispose()
+    engine = client.app.state.services.repository.engine
+    engine.dispose()
     database_path.unlink()
-    database_path.mkdir()  # a directory where the database file was: no connection can open it
+    while True:  # a directory where the database file was: no connection can open it
+        try:
+            database_path.mkdir()
+            break
+        except FileExistsError:  # a background task reconnected in between and made a new file
+            database_path.unlink()
+    engine.dispose()
     response = await client.get("/health")
     assert response.status_code == 503
     assert response.json()["status"] == "unavailable" and response.json()["database"] != "ok"
