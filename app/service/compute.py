@@ -11,9 +11,9 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any, Callable
+from typing import Any
 
 from app.core.analysis import analyze
 from app.core.domain import DomainError, parse_instance
@@ -66,8 +66,6 @@ def _warm_up() -> None:
     """Nothing: submitting it starts a worker process (which imports this module and the core)."""
 
 
-
-
 class AnalysisTimeout(DomainError):
     """An analysis ran past its time limit: its worker was stopped."""
 
@@ -84,6 +82,7 @@ class AnalysisPool:
         self.timeout = timeout
         self.observe = observe
         self._lifeline: Lifeline | None = None
+        self._starting: list[Future] = []
         self._executor = self._make_executor()
         self._free = asyncio.Semaphore(max(workers, 1))
 
@@ -98,8 +97,7 @@ class AnalysisPool:
 
     def warm_up(self) -> None:
         """Start the worker processes now rather than on the first request."""
-        for _ in range(max(self.workers, 1)):
-            self._executor.submit(_warm_up)
+        self._starting = [self._executor.submit(_warm_up) for _ in range(max(self.workers, 1))]
 
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
@@ -126,6 +124,7 @@ class AnalysisPool:
                 return await self._run(function, args)
 
     async def _run(self, function: Callable[..., bytes], args: tuple):
+        await self._started()
         future = asyncio.get_running_loop().run_in_executor(self._executor, function, *args)
         try:
             return await asyncio.wait_for(future, self.timeout)
@@ -136,9 +135,15 @@ class AnalysisPool:
                 "plans", f"the analysis took longer than {self.timeout:g} s (TENSORCOORD_ANALYSIS_TIMEOUT); plans "
                 "whose agents use many distinct actions have a large CP rank, which is slow to search") from None
 
+    async def _started(self) -> None:
+        """Wait until the worker processes have started: their start-up is not part of a call's time limit."""
+        if not all(future.done() for future in self._starting):
+            await asyncio.wait([asyncio.wrap_future(future) for future in self._starting])
+
     def _restart(self) -> None:
         self.close()
         self._executor = self._make_executor()
+        self.warm_up()
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
