@@ -28,7 +28,7 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 SCREENSHOTS = REPO_ROOT / "artifacts" / "screenshots"
-PANELS = ["grid", "convergence", "plan_matrix", "tensor_slices", "tensor_3d", "residual", "conflict_scores",
+PANELS = ["grid", "conflict_heatmap", "convergence", "plan_matrix", "tensor_slices", "tensor_3d", "residual", "conflict_scores",
           "rank_curve", "tucker_factors", "tucker_core"]
 # WebGL (the 3D panel) warns about software rendering; only errors fail a test.
 FAILED_REQUEST = re.compile(r"Failed to load resource: the server responded with a status of 4\d\d")
@@ -94,7 +94,9 @@ def screenshot(page: Page, name: str) -> None:
 
 
 def wait_for_panels(page: Page, names: list[str], timeout: float = 60_000) -> None:
+    """Scrolls to each panel (a panel draws when it comes near the screen) and waits until it is drawn."""
     for name in names:
+        page.locator(f"#panel-{name}").scroll_into_view_if_needed()
         expect(page.locator(f"#fig-{name}")).to_have_attribute("data-drawn", "true", timeout=timeout)
 
 
@@ -277,3 +279,74 @@ def test_the_run_page_resumes_its_event_stream_with_last_event_id(server, page):
             for other in (job_id, *busy):
                 client.post(f"/jobs/{other}/cancel")
     assert sent[:2] == [None, "1"]
+
+
+def grid_trace_names(page: Page) -> list[str]:
+    return page.evaluate("() => document.getElementById('fig-grid').data.map((t) => t.name)")
+
+
+def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(server, page):
+    import httpx
+
+    body = {"preset": "hard", "seed": 3, "config": {"max_iterations": 2, "noise": 1.0}}
+    with httpx.Client(base_url=server.base_url, timeout=30) as client:
+        job_id = client.post("/solve", json=body).json()["job_id"]
+        for _ in range(600):
+            job = client.get(f"/jobs/{job_id}").json()
+            if job["status"] in ("succeeded", "failed"):
+                break
+            page.wait_for_timeout(100)
+    assert job["status"] == "succeeded", job.get("error")
+    agents = [a["id"] for a in job["instance"]["agents"]]
+    aid = agents[1]
+
+    page.goto(f"{server.base_url}/dashboard/jobs/{job_id}")
+    wait_for_panels(page, ["grid"])
+    assert f"{aid} path" not in grid_trace_names(page)
+    assert page.locator("#agent-ids option").count() == len(agents)
+
+    # an id that is not in the run is refused on the page, naming it
+    page.fill("#agent", "nobody")
+    page.press("#agent", "Enter")
+    expect(page.locator("#agent-info")).to_contain_text('No agent "nobody"')
+    expect(page.locator("#agent")).to_have_attribute("aria-invalid", "true")
+
+    page.fill("#agent", aid)
+    page.press("#agent", "Enter")
+    expect(page.locator("#agent-info")).to_contain_text(f"{aid} highlighted")
+    page.wait_for_function("(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
+                           arg=aid)
+    dimmed = page.evaluate("""() => document.getElementById('fig-grid').data
+                                 .filter((t) => t.mode === 'lines' && t.legendgroup !== 'highlight')
+                                 .map((t) => t.opacity)""")
+    assert dimmed and max(dimmed) < 0.2, dimmed
+    assert page.locator("#fig-grid .scatterlayer .trace").count() >= len(dimmed)
+    assert f"agent={aid}" in page.url
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-highlighted.png"))
+
+    # the heat map of where conflicts happened, the highlighted agent's only
+    wait_for_panels(page, ["conflict_heatmap"])
+    cells = page.evaluate("""() => { const t = document.getElementById('fig-conflict_heatmap').data
+                                       .find((d) => d.name === 'conflicts per cell');
+                                     return t.z.flat().filter((v) => v).reduce((a, b) => a + b, 0); }""")
+    assert cells > 0
+    assert page.locator("#fig-conflict_heatmap .hm image, #fig-conflict_heatmap .heatmaplayer image").count() >= 1
+    page.locator("#panel-conflict_heatmap").screenshot(path=str(SCREENSHOTS / "run-conflict-heatmap.png"))
+
+    # the plan matrix names every action in its legend and outlines the agent's row
+    wait_for_panels(page, ["plan_matrix"])
+    legend = page.locator("#fig-plan_matrix .legend")
+    for action in ("move-N", "move-S", "move-E", "move-W", "pick-up", "put-down", "wait"):
+        expect(legend).to_contain_text(action)
+    page.wait_for_function("() => (document.getElementById('fig-plan_matrix').layout.shapes || []).length > 0")
+    page.locator("#panel-plan_matrix").screenshot(path=str(SCREENSHOTS / "run-plan-matrix-legend.png"))
+
+    # a shared link opens with the agent highlighted; Clear removes the highlight everywhere
+    page.goto(f"{server.base_url}/dashboard/jobs/{job_id}?agent={aid}")
+    wait_for_panels(page, ["grid"])
+    expect(page.locator("#agent")).to_have_value(aid)
+    assert f"{aid} path" in grid_trace_names(page)
+    page.click("#agent-clear")
+    page.wait_for_function("(aid) => !document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
+                           arg=aid)
+    assert "agent=" not in page.url

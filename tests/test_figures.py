@@ -10,12 +10,13 @@ import pytest
 
 from app.core.analysis import analyze
 from app.core.domain import ACTION_INDEX, ACTIONS
-from app.core.instances import preset
+from app.core.instances import load_shipped_movingai, preset
 from app.core.simulate import simulate
 from app.service import figures
 from app.core.models import RepairReport
 from app.service.models import IterationSummary
-from app.service.figures import FIGURE_NAMES, FigureError, agent_color, agent_colors, build_figure, figure_json
+from app.service.figures import (FIGURE_NAMES, FigureError, FigureInputs, agent_color, agent_colors, build_figure,
+                                 figure_json)
 
 from conftest import wait_for_job
 
@@ -56,6 +57,11 @@ def summary(index: int, analysis, **counts) -> IterationSummary:
                             **{**fields, **counts})
 
 
+def build(name: str, analysis, instance=None, **inputs) -> dict:
+    """The figure as Plotly.js receives it."""
+    return figure_json(build_figure(name, FigureInputs(analysis=analysis, instance=instance, **inputs)))
+
+
 def trace(fig: dict, name: str) -> dict:
     return next(t for t in fig["data"] if t.get("name") == name)
 
@@ -67,20 +73,22 @@ def test_the_example_has_conflicts(record):
 
 def test_every_figure_builds_with_data(record):
     for name in FIGURE_NAMES:
-        fig = figure_json(build_figure(name, record, preset_free_instance(), [summary(1, record)]))
+        fig = build(name, record, preset_free_instance(), iterations=[summary(1, record)])
         assert fig["data"], name
         assert "bdata" not in json.dumps(fig), f"{name} must hold plain lists"
 
 
-def test_palette_is_stable_and_distinct():
-    colors = [agent_color(i) for i in range(60)]
-    assert colors == [agent_color(i) for i in range(60)]
-    assert len(set(colors)) == 60
+def test_palette_is_stable_distinct_then_cycles():
+    size = figures.PALETTE_SIZE
+    colors = [agent_color(i) for i in range(2 * size)]
+    assert colors == [agent_color(i) for i in range(2 * size)]
+    assert len(set(colors[:size])) == size  # agents beyond the palette share its colours (and a path trace)
+    assert colors[size:] == colors[:size]
     assert agent_colors(["a", "b"]) == {"a": colors[0], "b": colors[1]}
 
 
 def test_grid_frames_follow_the_simulator(record):
-    fig = figure_json(build_figure("grid", record, preset_free_instance()))
+    fig = build("grid", record, preset_free_instance())
     sim = simulate(preset_free_instance(), PLANS)
     positions = sim.positions  # (N, T+1, 2)
     assert [f["name"] for f in fig["frames"]] == [str(t) for t in range(INSTANCE["horizon"] + 1)]
@@ -102,47 +110,56 @@ def preset_free_instance():
 
 
 def test_grid_draws_obstacles_paths_and_marks(record):
-    fig = figure_json(build_figure("grid", record, preset_free_instance()))
+    fig = build("grid", record, preset_free_instance())
     obstacles = trace(fig, "obstacles")["z"]
     assert [(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v] == [(1, 1), (3, 3)]
     for i, aid in enumerate(["r0", "r1", "r2"]):
         assert trace(fig, aid)["line"]["color"] == agent_color(i)
-    assert trace(fig, "r2 pickups")["x"] == [4]
-    assert len(trace(fig, "collisions (all t)")["x"]) == len(record.conflicts)
+    pickups = trace(fig, "pickups")
+    assert pickups["x"] == [4] and pickups["customdata"] == ["r2"] and pickups["marker"]["color"] == [agent_color(2)]
+    assert len(trace(fig, f"collisions, all t ({len(record.conflicts)})")["x"]) == len(record.conflicts)
     badge = fig["layout"]["annotations"][0]["text"]
-    assert "NOT CONVERGED" in badge and f"{len(record.conflicts)} conflict" in badge
+    assert "NOT CONFLICT-FREE" in badge and f"{len(record.conflicts)} conflict" in badge
     vertex = record.vertex_conflicts
     assert vertex == record.occupancy_vertex_conflicts == 1
     assert f"vertex conflicts: {vertex} by the simulator, {vertex} by the occupancy contraction" in fig["layout"]["title"]["text"]
 
 
-def test_grid_badge_says_converged_and_what_repair_changed(record):
+def test_grid_badge_says_repaired_and_what_repair_changed(record):
     clean = record.model_copy(update={"vertex_conflicts": 0, "swap_conflicts": 0, "conflicts": []})
     repair = RepairReport(method="cbs", solved=True, changed_agents=["r1"], sum_of_costs_before=12,
                           sum_of_costs_after=13)
-    badge = figure_json(build_figure("grid", clean, preset_free_instance(), repair=repair))["layout"]["annotations"][0]["text"]
-    assert "CONVERGED · 0 conflicts" in badge and "r1" in badge and "12 → 13" in badge
+    badge = build("grid", clean, preset_free_instance(), repair=repair)["layout"]["annotations"][0]["text"]
+    assert "REPAIRED · 0 conflicts" in badge and "r1" in badge and "12 → 13" in badge
+    unrepaired = build("grid", clean, preset_free_instance())["layout"]["annotations"][0]["text"]
+    assert "CONVERGED · 0 conflicts" in unrepaired and "repair" not in unrepaired
 
 
 def test_grid_needs_the_instance(record):
     with pytest.raises(FigureError, match="instance"):
-        build_figure("grid", record, None)
+        build("grid", record, None)
 
 
 def test_unknown_figure_is_a_key_error(record):
     with pytest.raises(KeyError):
-        build_figure("pie", record, preset_free_instance())
+        build("pie", record, preset_free_instance())
 
 
 def test_plan_matrix_holds_the_actions(record):
-    heat = figure_json(build_figure("plan_matrix", record))["data"][0]
+    fig = build("plan_matrix", record)
+    heat = fig["data"][0]
     assert heat["z"] == [[ACTION_INDEX[a] for a in PLANS[aid]] for aid in PLANS]
     assert heat["customdata"][0][0] == "move-E"
-    assert heat["colorbar"]["ticktext"] == list(ACTIONS)
+    assert heat["showscale"] is False  # a categorical legend instead of a colour bar
+    legend = [t for t in fig["data"][1:] if t.get("showlegend")]
+    assert [t["name"].split(" ", 1)[1] for t in legend] == list(ACTIONS)
+    scale = heat["colorscale"]
+    for k, entry in enumerate(legend):  # each legend swatch is the colour the heatmap gives that action
+        assert entry["marker"]["color"] == next(c for v, c in scale if v >= (k + 0.5) / len(ACTIONS))
 
 
 def test_tensor_slices_are_the_soft_tensor(record, analysis):
-    fig = figure_json(build_figure("tensor_slices", record))
+    fig = build("tensor_slices", record)
     gamma = analysis["params"]["gamma"]
     other = round((1 - gamma) / (len(ACTIONS) - 1), 4)
     assert len(fig["data"]) == 3
@@ -152,7 +169,7 @@ def test_tensor_slices_are_the_soft_tensor(record, analysis):
 
 
 def test_tensor_3d_has_one_slab_per_agent(record):
-    fig = figure_json(build_figure("tensor_3d", record))
+    fig = build("tensor_3d", record)
     surfaces = [t for t in fig["data"] if t["type"] == "surface"]
     assert [s["z"][0][0] for s in surfaces] == [0, 1, 2]
     outlines = [t for t in fig["data"] if t["type"] == "scatter3d"]
@@ -160,12 +177,12 @@ def test_tensor_3d_has_one_slab_per_agent(record):
 
 
 def test_residual_is_rho(record, analysis):
-    z = figure_json(build_figure("residual", record))["data"][0]["z"]
+    z = build("residual", record)["data"][0]["z"]
     assert np.allclose(z, analysis["rho"], atol=1e-5)
 
 
 def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
-    fig = figure_json(build_figure("conflict_scores", record))
+    fig = build("conflict_scores", record)
     heat = fig["data"][0]
     assert heat["y"] == ["r0–r1", "r0–r2", "r1–r2"]
     rho = np.array(analysis["rho"])
@@ -181,7 +198,7 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
 
 
 def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
-    fig = figure_json(build_figure("rank_curve", record))
+    fig = build("rank_curve", record)
     curve = fig["data"][0]
     assert curve["x"] == [p["rank"] for p in analysis["rank_curve"]]
     star = fig["data"][1]
@@ -191,17 +208,17 @@ def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
 
 
 def test_tucker_figures_hold_the_factors_and_core(record, analysis):
-    factors = figure_json(build_figure("tucker_factors", record))["data"]
+    factors = build("tucker_factors", record)["data"]
     for heat, key in zip(factors, ("U", "V", "W")):
         assert np.allclose(heat["z"], analysis["tucker"][key], atol=1e-4)
-    core = figure_json(build_figure("tucker_core", record))["data"]
+    core = build("tucker_core", record)["data"]
     assert len(core) == analysis["tucker"]["ranks"][2]
     assert np.allclose(core[0]["z"], np.array(analysis["tucker"]["core"])[:, :, 0], atol=1e-4)
 
 
 def test_convergence_plots_every_iteration(record):
     iterations = [summary(1, record, n_conflicts=4, n_residual=1), summary(2, record, n_conflicts=0)]
-    fig = figure_json(build_figure("convergence", record, preset_free_instance(), iterations, selected=2))
+    fig = build("convergence", record, preset_free_instance(), iterations=iterations, selected=2)
     assert trace(fig, "exact conflicts")["y"] == [4, 0]
     assert trace(fig, "CC")["x"] == [1, 2]
 
@@ -216,15 +233,138 @@ def test_a_preset_of_many_agents_keeps_figures_bounded():
 
 def test_plans_without_an_instance_have_every_figure_but_the_grid():
     out = figures.all_figures(analyze([["move-E", "wait"], ["move-W", "move-N"]]), None)
-    assert "instance" in out["grid"]["error"]
-    assert all("data" in fig for name, fig in out.items() if name != "grid")
+    assert "instance" in out["grid"]["error"] and "instance" in out["conflict_heatmap"]["error"]
+    assert all("data" in fig for name, fig in out.items() if name not in ("grid", "conflict_heatmap"))
+
+
+# ---------------------------------------------------------------- many agents: sizes, highlighting, the heat map
+
+
+@pytest.fixture(scope="module")
+def crowd():
+    """50 agents (more than the palette's colours) walking at random on random-32-32-20: many conflicts."""
+    instance = load_shipped_movingai("random-32-32-20", 50, horizon=24)
+    rng = np.random.default_rng(0)
+    plans = {a.id: [ACTIONS[k] for k in rng.integers(0, 4, instance.horizon)] for a in instance.agents}
+    return instance, analyze(plans, instance)
+
+
+def drawn_paths(fig: dict) -> dict[str, list[tuple[float, float]]]:
+    """Each agent's drawn path points, read back from the colour-group traces through their customdata."""
+    out: dict[str, list] = {}
+    for t in fig["data"]:
+        if t.get("mode") == "lines" and "customdata" in t and t.get("legendgroup") != "highlight":
+            for x, y, aid in zip(t["x"], t["y"], t["customdata"]):
+                if aid is not None:
+                    out.setdefault(aid, []).append((x, y))
+    return out
+
+
+def test_a_crowd_on_a_map_is_a_few_traces_sized_to_the_map(crowd):
+    instance, analysis = crowd
+    fig = build("grid", analysis, instance)
+    n = len(instance.agents)
+    assert n > figures.PALETTE_SIZE
+    assert len(fig["data"]) <= figures.PALETTE_SIZE + 8  # not one trace (or four) per agent
+    assert sum(t["type"] == "heatmap" for t in fig["data"]) == 1  # every obstacle in one layer
+    obstacles = trace(fig, "obstacles")["z"]
+    assert {(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v} == set(instance.grid.obstacles)
+    # every agent's path is there, one point per stay on a cell, at the simulator's positions (plus its offset)
+    positions = np.asarray(analysis.positions)
+    offsets = figures._path_offsets(n)
+    paths = drawn_paths(fig)
+    assert set(paths) == set(analysis.agent_ids)
+    for i, aid in enumerate(analysis.agent_ids):
+        cells = [tuple(p) for k, p in enumerate(positions[i].tolist()) if k == 0 or p != positions[i][k - 1].tolist()]
+        assert [(round(x - offsets[i], 3), round(y - offsets[i], 3)) for x, y in paths[aid]] == cells
+    # the map decides the size: square cells of the same number of pixels across and up
+    layout, margin = fig["layout"], fig["layout"]["margin"]
+    across = (layout["width"] - margin["l"] - margin["r"]) / instance.grid.width
+    up = (layout["height"] - margin["t"] - margin["b"]) / instance.grid.height
+    assert across == up >= 12
+    frames = fig["frames"]
+    assert len(frames) == instance.horizon + 1 and set(frames[0]["data"][0]) == {"x", "y"}  # positions only
+
+
+def test_an_agent_highlighted_on_the_grid(crowd):
+    instance, analysis = crowd
+    aid = analysis.agent_ids[7]
+    fig = build("grid", analysis, instance, agent=aid)
+    groups = [t for t in fig["data"] if t["name"].startswith("paths in colour")]
+    assert groups and all(t["opacity"] < 0.2 for t in groups)  # the others dimmed
+    path = trace(fig, f"{aid} path")
+    assert path["line"]["width"] > groups[0]["line"]["width"] and set(path["customdata"]) == {aid}
+    cells = np.asarray(analysis.positions[7])
+    assert (path["x"][0], path["y"][0]) == tuple(cells[0]) and (path["x"][-1], path["y"][-1]) == tuple(cells[-1])
+    marks = trace(fig, f"{aid} start, pickups, goal")
+    agent = instance.agents[7]
+    assert (marks["x"][0], marks["y"][0]) == tuple(agent.start) and (marks["x"][-1], marks["y"][-1]) == tuple(agent.goal)
+    mine = [c for c in analysis.conflicts if aid in c.agents]
+    assert len(trace(fig, f"{aid} collisions ({len(mine)})")["x"]) == len(mine)
+    now = trace(fig, "agents at t")["marker"]
+    assert now["opacity"][7] == 1 and max(now["opacity"][:7] + now["opacity"][8:]) < 1
+    assert fig["frames"][0]["traces"] == [len(fig["data"]) - 2, len(fig["data"]) - 1]
+    assert f"highlighted {aid}: {len(mine)} conflict" in fig["layout"]["title"]["text"]
+    with pytest.raises(FigureError, match="no agent 'nobody'"):
+        build("grid", analysis, instance, agent="nobody")
+
+
+def test_an_agent_highlighted_in_the_agent_rows(crowd):
+    instance, analysis = crowd
+    aid = analysis.agent_ids[30]
+    for name in ("plan_matrix", "residual", "tucker_factors"):
+        fig = build(name, analysis, instance, agent=aid)
+        shapes = fig["layout"]["shapes"]
+        veils = [s for s in shapes if s.get("fillcolor") == "white"]
+        assert [(s["y0"], s["y1"]) for s in veils] == [(-0.5, 29.5), (30.5, 49.5)], name  # every row but its own
+        assert aid in fig["layout"]["yaxis"]["tickvals"], name
+        assert "shapes" not in build(name, analysis, instance)["layout"], name
+    slices = build("tensor_slices", analysis, instance, agent=aid)
+    assert aid in [t["name"] for t in slices["data"]] and len(slices["data"]) == figures.MAX_SLICES
+    scores = build("conflict_scores", analysis, instance, agent=aid)
+    assert all(aid in label.split("–") for label in scores["data"][0]["y"])
+
+
+def test_the_conflict_heat_map_counts_every_iteration(crowd):
+    instance, analysis = crowd
+    conflicts = list(analysis.conflicts)
+    history = [(1, conflicts), (2, conflicts[:5])]
+    fig = build("conflict_heatmap", analysis, instance, history=history, selected=2)
+    z = np.array([[v or 0 for v in row] for row in trace(fig, "conflicts per cell")["z"]])
+    expected = np.zeros_like(z)
+    for _, found in history:
+        for c in found:
+            expected[c.cell[1], c.cell[0]] += 1
+    assert (z == expected).all() and z.sum() == len(conflicts) + 5
+    assert f"{len(conflicts) + 5} exact conflicts over iterations 1–2" in fig["layout"]["title"]["text"]
+    assert len(trace(fig, f"conflicts of the plan shown ({len(conflicts)})")["x"]) == len(conflicts)
+    x, y = conflicts[0].cell
+    assert f"({x}, {y}): {expected[y, x]} conflict" in trace(fig, "conflicts per cell")["text"][y][x]
+    aid = conflicts[0].agents[0]
+    theirs = build("conflict_heatmap", analysis, instance, history=history, agent=aid)
+    mine = sum(aid in c.agents for _, found in history for c in found)
+    assert np.nansum(np.array(trace(theirs, "conflicts per cell")["z"], dtype=float)) == mine
+    assert f"involving {aid}" in theirs["layout"]["title"]["text"]
+    alone = build("conflict_heatmap", analysis, instance)  # a single plan: its own conflicts
+    assert f"{len(conflicts)} exact conflicts over iteration 1" in alone["layout"]["title"]["text"]
+
+
+def test_top_pairs_are_the_highest_peak_scores():
+    rng = np.random.default_rng(3)
+    rho = rng.random((30, 9))
+    peaks = {(i, j): float((rho[i] * rho[j]).max()) for i in range(30) for j in range(i + 1, 30)}
+    best = sorted(sorted(peaks, key=lambda pair: (-peaks[pair], pair))[:20])
+    assert figures._top_pairs(rho, 20, None) == best
+    of_4 = sorted(sorted((p for p in peaks if 4 in p), key=lambda pair: (-peaks[pair], pair))[:6])
+    assert figures._top_pairs(rho, 6, 4) == of_4
 
 
 # ---------------------------------------------------------------- the figures API and the pages
 
 
-async def solved_job(client, **config) -> dict:
-    response = await client.post("/solve", json={"preset": "medium", "seed": 2, "config": {"max_iterations": 3, **config}})
+async def solved_job(client, preset_name: str = "medium", seed: int = 2, **config) -> dict:
+    body = {"preset": preset_name, "seed": seed, "config": {"max_iterations": 3, **config}}
+    response = await client.post("/solve", json=body)
     assert response.status_code == 202, response.text
     return await wait_for_job(client, response.json()["job_id"])
 
@@ -265,6 +405,38 @@ async def test_final_figures_read_the_stored_final_analysis(client):
         assert response.status_code == 200, (name, response.text)
     star = (await client.get(f"/jobs/{job['id']}/figures/rank_curve", params={"iteration": "final"})).json()["data"][1]
     assert star["x"] == [job["summary"]["cp_rank"]]
+
+
+async def test_an_agent_is_highlighted_through_the_query(client):
+    job = await solved_job(client, noise=0.5)
+    aid = job["instance"]["agents"][1]["id"]
+    url = f"/jobs/{job['id']}/figures"
+    grid = (await client.get(f"{url}/grid", params={"iteration": 1, "agent": aid})).json()
+    assert trace(grid, f"{aid} path")["customdata"][0] == aid
+    matrix = (await client.get(f"{url}/plan_matrix", params={"iteration": "final", "agent": aid})).json()
+    assert matrix["layout"]["shapes"]
+    curve = await client.get(f"{url}/rank_curve", params={"agent": aid})  # not an agent figure: drawn as always
+    assert curve.status_code == 200
+    unknown = await client.get(f"{url}/grid", params={"agent": "nobody"})
+    assert unknown.status_code == 422
+    detail = unknown.json()["detail"][0]
+    assert detail["loc"] == ["query", "agent"] and "nobody" in detail["msg"] and aid in detail["msg"]
+
+
+async def test_the_conflict_heat_map_sums_the_stored_iterations(client):
+    job = await solved_job(client, "hard", 3, noise=1.0, repair="none")
+    iterations = job["summary"]["iterations"]
+    counts: dict[tuple[int, int], int] = {}
+    for k in range(1, iterations + 1):
+        for c in (await client.get(f"/jobs/{job['id']}/iterations/{k}")).json()["conflicts"]:
+            counts[tuple(c["cell"])] = counts.get(tuple(c["cell"]), 0) + 1
+    assert counts, "the noisy run should have collided at least once"
+    fig = (await client.get(f"/jobs/{job['id']}/figures/conflict_heatmap", params={"iteration": "final"})).json()
+    z = trace(fig, "conflicts per cell")["z"]
+    drawn = {(x, y): v for y, row in enumerate(z) for x, v in enumerate(row) if v}
+    assert drawn == counts
+    span = "iteration 1" if iterations == 1 else f"iterations 1–{iterations}"
+    assert span in fig["layout"]["title"]["text"]
 
 
 async def test_figure_errors_name_what_is_wrong(client):
@@ -321,10 +493,10 @@ def test_many_agents_are_capped_and_say_so():
     rng = np.random.default_rng(1)
     plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
     record = analyze(plans)
-    slabs = figure_json(build_figure("tensor_3d", record))
+    slabs = build("tensor_3d", record)
     assert len([t for t in slabs["data"] if t["type"] == "surface"]) == figures.MAX_SLABS
     assert "of 30 agents" in slabs["layout"]["title"]["text"]
-    slices = figure_json(build_figure("tensor_slices", record))
+    slices = build("tensor_slices", record)
     assert len(slices["data"]) == figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
-    scores = figure_json(build_figure("conflict_scores", record))
+    scores = build("conflict_scores", record)
     assert len(scores["data"][0]["y"]) == figures.MAX_PAIRS

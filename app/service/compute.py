@@ -9,6 +9,7 @@ the server would still hold its interpreter lock and stall the loop)."""
 from __future__ import annotations
 
 import asyncio
+import functools
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -18,6 +19,7 @@ from typing import Any
 from app.core.analysis import analyze
 from app.core.domain import DomainError, parse_instance
 from app.core.models import Analysis, RepairReport
+from app.core.simulate import Conflict
 
 from . import figures
 from .models import IterationSummary
@@ -53,13 +55,25 @@ def analysis_figures_to_json(plans: Any, instance: dict | None, params: dict[str
                                 "agent_colors": figures.agent_colors(analysis.agent_ids), "figures": built})
 
 
-def figure_to_json(name: str, analysis: dict, instance: dict, summaries: list[dict], repair: dict | None,
-                   selected: int) -> bytes:
-    """One figure of a stored run, encoded; raises FigureError when the data cannot make it."""
-    figure = figures.build_figure(name, Analysis.model_validate(analysis), parse_instance(instance),
-                                  [IterationSummary.model_validate(s) for s in summaries],
-                                  RepairReport.model_validate(repair) if repair else None, selected)
-    return figure.to_json().encode()
+@functools.lru_cache(maxsize=2)
+def _stored_analysis(document: bytes) -> Analysis:
+    """A stored Analysis, validated once per worker: the panels of one iteration come in a burst and a 200-agent
+    analysis takes longer to validate than to draw (stored analyses never change, so their bytes are the key)."""
+    return Analysis.model_validate_json(document)
+
+
+def figure_to_json(name: str, analysis: bytes | None, instance: dict, summaries: list[dict], repair: dict | None,
+                   selected: int | None, agent: str | None = None,
+                   history: list[tuple[int, list[dict]]] | None = None) -> bytes:
+    """One figure of a stored run, encoded. ``analysis`` is the stored Analysis JSON as read from the database
+    (validated here, in the worker); ``history`` the stored iterations' exact conflicts. Raises FigureError when
+    the data cannot make the figure."""
+    inputs = figures.FigureInputs(
+        analysis=_stored_analysis(analysis) if analysis is not None else None,
+        instance=parse_instance(instance), iterations=[IterationSummary.model_validate(s) for s in summaries],
+        selected=selected, repair=RepairReport.model_validate(repair) if repair else None, agent=agent,
+        history=[(number, [Conflict.model_validate(c) for c in conflicts or []]) for number, conflicts in history or []])
+    return figures.encode_json(figures.build_figure(name, inputs))
 
 
 def _warm_up() -> None:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Engine, case, delete, func, or_, text, update
+from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
@@ -402,26 +402,40 @@ class Repository:
             ).all()
             return _to_records(session, rows)
 
-    def iteration_analysis(self, job_id: str, number: int) -> dict | None:
-        """One iteration's Analysis JSON as stored, read alone (the figures need nothing else; they validate it
-        where they are built)."""
+    def iteration_analysis(self, job_id: str, number: int) -> bytes | None:
+        """One iteration's Analysis JSON as stored, read alone and not decoded (the figures validate it where
+        they are built, in a worker process)."""
         with self._session() as session:
-            return session.exec(
-                select(Iteration.analysis).where(Iteration.job_id == job_id, Iteration.number == number)
-            ).first()
+            return _encoded(session.exec(
+                select(cast(Iteration.analysis, Text)).where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first())
 
-    def final_analysis(self, job_id: str) -> dict | None:
-        """The stored Analysis JSON of a finished job's final plans (None when it has none stored)."""
+    def iteration_conflicts(self, job_id: str) -> list[tuple[int, list[dict]]]:
+        """``(number, exact conflicts)`` of every stored iteration of a job, in order: the conflicts alone are
+        read out of each stored analysis."""
         with self._session() as session:
-            return session.exec(select(Job.final_analysis).where(Job.id == job_id)).first()
+            rows = session.exec(
+                select(Iteration.number, Iteration.analysis["conflicts"])
+                .where(Iteration.job_id == job_id).order_by(col(Iteration.number))
+            ).all()
+            return [(number, conflicts or []) for number, conflicts in rows]
 
-    def store_final_analysis(self, job_id: str, document: bytes) -> dict:
+    def final_analysis(self, job_id: str) -> bytes | None:
+        """The stored Analysis JSON of a finished job's final plans, not decoded (None when it has none stored)."""
+        with self._session() as session:
+            return _encoded(session.exec(select(cast(Job.final_analysis, Text)).where(Job.id == job_id)).first())
+
+    def store_final_analysis(self, job_id: str, document: bytes) -> bytes:
         """For a job finished before final analyses were stored: computed once, kept from then on."""
-        analysis = json.loads(document)
         with self._session() as session:
-            session.exec(update(Job).where(Job.id == job_id).values(final_analysis=analysis))
+            session.exec(update(Job).where(Job.id == job_id).values(final_analysis=json.loads(document)))
             session.commit()
-        return analysis
+        return document
+
+
+def _encoded(text: str | None) -> bytes | None:
+    """Stored JSON text as bytes; SQL NULL and a JSON null are both None."""
+    return None if text is None or text == "null" else text.encode()
 
 
 def _count_usage(session: Session, job: Job) -> None:

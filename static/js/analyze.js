@@ -77,7 +77,8 @@ async function submitAnalyze(event) {
     const panels = document.getElementById("panels");
     panels.hidden = false;
     buildPanels(panels);
-    await Promise.all(PANELS.map((p) => drawFigure(p.name, result.figures[p.name])));
+    // each panel draws when it is scrolled near
+    PANELS.forEach((p) => drawFigure(p.name, result.figures[p.name]).catch((err) => showPanelState(p.name, err.message, true)));
     status.textContent = "Done.";
   } catch (err) {
     status.textContent = "";

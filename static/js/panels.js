@@ -1,27 +1,32 @@
 // The figure panels shared by the run page and the analyze page.
 "use strict";
 
+// `agent: true`: the figure highlights a picked agent (the figures API's `agent` query).
 const PANELS = [
-  { name: "grid", title: "Grid", wide: true,
+  { name: "grid", title: "Grid", wide: true, agent: true,
     caption: "Paths in each agent's colour; circles are starts, diamonds pickups, crosses goals, dark cells obstacles. " +
              "Red squares are exact collisions (the simulator's ground truth): faint for all timesteps, bold at the " +
-             "selected t. Move the slider or press Play." },
+             "selected t. Move the slider or press Play; drag to pan, scroll or box-zoom from the toolbar. " +
+             "Click a path or a marker to highlight that agent." },
+  { name: "conflict_heatmap", title: "Where conflicts happened", wide: true, agent: true,
+    caption: "Exact conflicts per cell, summed over every iteration of the run (a swap counts on the first agent's " +
+             "cell). Outlined: the conflicts of the plan shown. With an agent highlighted, only its conflicts count." },
   { name: "convergence", title: "Convergence", wide: true,
     caption: "Exact conflicts (what convergence means), the residual detector's count and CC per iteration." },
-  { name: "plan_matrix", title: "Joint plan matrix Π", wide: true,
-    caption: "One row per agent, one column per timestep: the action taken (N S E W move, P pick-up, D put-down, · wait)." },
-  { name: "tensor_slices", title: "Soft tensor slices T[i, :, :]", wide: true,
+  { name: "plan_matrix", title: "Joint plan matrix Π", wide: true, agent: true,
+    caption: "One row per agent, one column per timestep: the action taken, one colour per action (legend above)." },
+  { name: "tensor_slices", title: "Soft tensor slices T[i, :, :]", wide: true, agent: true,
     caption: "γ on the chosen action, (1 − γ)/(K − 1) on the others, per agent." },
-  { name: "tensor_3d", title: "Joint plan tensor (3D)",
+  { name: "tensor_3d", title: "Joint plan tensor (3D)", agent: true,
     caption: "The whole tensor as stacked agent slabs; drag to rotate." },
   { name: "rank_curve", title: "CP rank curve",
     caption: "Relative error of the rank-R CP fit at the ranks the search evaluated; R* is the smallest rank within ε." },
-  { name: "residual", title: "Residual ρ(i, t)",
+  { name: "residual", title: "Residual ρ(i, t)", agent: true,
     caption: "Norm of the CP residual per agent and timestep." },
-  { name: "conflict_scores", title: "Conflict score map CS",
+  { name: "conflict_scores", title: "Conflict score map CS", agent: true,
     caption: "The paper's residual detector: crosses mark CS > τ, red circles the exact conflicts. The action tensor " +
              "holds no positions, so CS is not a collision test." },
-  { name: "tucker_factors", title: "Tucker factors U, V, W", wide: true,
+  { name: "tucker_factors", title: "Tucker factors U, V, W", wide: true, agent: true,
     caption: "Agent roles, time phases and action types of the HOSVD." },
   { name: "tucker_core", title: "Tucker core", wide: true,
     caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
@@ -48,19 +53,63 @@ function showPanelState(name, text, isError = false) {
   plot.dataset.drawn = "false";
 }
 
-async function drawFigure(name, figure) {
+// Called with an agent id when a point of an agent is clicked (its path, markers or row); set by the page.
+let agentPicked = null;
+function onAgentPicked(callback) { agentPicked = callback; }
+
+// Which agent a clicked point belongs to: the grid's points carry the agent id, the matrices' rows are agents.
+function pickedAgent(event, known) {
+  for (const point of event.points || []) {
+    for (const value of [point.customdata, point.y]) {
+      if (typeof value === "string" && known(value)) return value;
+    }
+  }
+  return null;
+}
+
+// Resolves once the element is on screen or close to it: panels further down draw when scrolled to, so the
+// first panels of a big run are usable at once (a 3D scene in software WebGL alone can take seconds).
+function nearViewport(element) {
+  return new Promise((resolve) => {
+    const observer = new IntersectionObserver((entries) => {
+      if (entries.some((entry) => entry.isIntersecting)) { observer.disconnect(); resolve(); }
+    }, { rootMargin: "300px 0px" });
+    observer.observe(element);
+  });
+}
+
+// `current()` says whether this figure is still wanted when its turn to draw comes (no newer draw started).
+async function drawFigure(name, figure, { knownAgent = () => false, current = () => true } = {}) {
   const plot = document.getElementById(`fig-${name}`);
   if (!plot) return;
   if (!figure || figure.error) {
     showPanelState(name, figure ? figure.error : "No data.");
     return;
   }
-  plot.replaceChildren();
+  await nearViewport(plot);
+  if (!current()) return;
+  // A redraw (another agent highlighted) keeps the timestep the slider was at.
+  const slider = plot.layout && plot.layout.sliders && plot.layout.sliders[0];
+  const atFrame = plot.dataset.drawn === "true" && slider ? slider.active || 0 : 0;
+  if (plot.dataset.drawn !== "true") plot.replaceChildren();
   // The panel's heading names the figure: drop the figure's own title and the room kept for it.
   const layout = { ...figure.layout, title: { text: "" } };
-  layout.margin = { ...(layout.margin || {}), t: Math.max(24, ((layout.margin || {}).t || 60) - 40) };
-  await Plotly.react(plot, { data: figure.data, layout, config: PLOT_CONFIG });
-  if (figure.frames && figure.frames.length) await Plotly.addFrames(plot, figure.frames);
+  const top = (layout.margin || {}).t || 60;
+  layout.margin = { ...(layout.margin || {}), t: Math.max(24, top - 40) };
+  if (layout.height) layout.height -= top - layout.margin.t;
+  await Plotly.react(plot, { data: figure.data, layout, frames: figure.frames || [], config: PLOT_CONFIG });
+  if (figure.frames && figure.frames.length) {
+    if (atFrame) {
+      await Plotly.animate(plot, [String(atFrame)], { mode: "immediate", frame: { duration: 0, redraw: false },
+                                                      transition: { duration: 0 } });
+      Plotly.relayout(plot, { "sliders[0].active": atFrame });
+    }
+  }
+  if (plot.removeAllListeners) plot.removeAllListeners("plotly_click");
+  plot.on("plotly_click", (event) => {
+    const agent = pickedAgent(event, knownAgent);
+    if (agent && agentPicked) agentPicked(agent);
+  });
   plot.dataset.drawn = "true";
 }
 

@@ -5,7 +5,8 @@ const jobId = decodeURIComponent(location.pathname.split("/").filter(Boolean).po
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 const POLL_MS = 2000;
 
-const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, drawnKey: null };
+const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, drawnKey: null,
+                agent: new URLSearchParams(location.search).get("agent") || null };
 
 function renderJob(job) {
   document.title = `Run ${job.id} · Tensor-Coord`;
@@ -93,27 +94,38 @@ function showEmpty(text) {
   document.getElementById("panels").hidden = Boolean(text);
 }
 
+function figureQuery(panel) {
+  const query = new URLSearchParams({ iteration: String(state.selected) });
+  if (panel.agent && state.agent) query.set("agent", state.agent);
+  return query.toString();
+}
+
+// Draws the given panels of the selected iteration; a newer call (another iteration or agent) wins.
+function drawPanels(panels, ticket) {
+  return Promise.all(panels.map(async (p) => {
+    try {
+      const figure = await api(`/jobs/${jobId}/figures/${p.name}?${figureQuery(p)}`);
+      const current = () => ticket === state.drawing;
+      if (current()) await drawFigure(p.name, figure, { knownAgent: (id) => id in state.colors, current });
+    } catch (err) {
+      if (ticket !== state.drawing) return;
+      if (err.status === 422) showPanelState(p.name, err.message);  // this figure does not apply to this run
+      else showPanelState(p.name, `Could not load this figure: ${err.message}`, true);
+    }
+  }));
+}
+
 async function selectIteration(value) {
   state.selected = value;
   const ticket = ++state.drawing;
   document.getElementById("iteration").value = String(value);
   showEmpty("");
   PANELS.forEach((p) => showPanelState(p.name, "Loading…"));
-  const query = `iteration=${encodeURIComponent(value)}`;
   // the final plan comes from the best iteration (repaired or not): its constraints and calls led to it
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   const recordNumber = value === "final" ? best : value;
   const recordPromise = recordNumber ? api(`/jobs/${jobId}/iterations/${recordNumber}`) : Promise.resolve(null);
-  const draws = PANELS.map(async (p) => {
-    try {
-      const figure = await api(`/jobs/${jobId}/figures/${p.name}?${query}`);
-      if (ticket === state.drawing) await drawFigure(p.name, figure);
-    } catch (err) {
-      if (ticket !== state.drawing) return;
-      if (err.status === 422) showPanelState(p.name, err.message);  // this figure does not apply to this run
-      else showPanelState(p.name, `Could not load this figure: ${err.message}`, true);
-    }
-  });
+  const draws = drawPanels(PANELS, ticket);
   try {
     const record = await recordPromise;
     if (ticket !== state.drawing) return;
@@ -127,7 +139,46 @@ async function selectIteration(value) {
     document.getElementById("constraints").replaceChildren(el("div", { class: "state error", text: err.message }));
     document.getElementById("planner-calls").replaceChildren();
   }
-  await Promise.all(draws);
+  await draws;
+}
+
+// ---------------------------------------------------------------- highlighting one agent
+
+function renderAgentChoices() {
+  const ids = Object.keys(state.colors);
+  const list = document.getElementById("agent-ids");
+  if (list.children.length !== ids.length) list.replaceChildren(...ids.map((id) => el("option", { value: id })));
+}
+
+function renderAgentInfo(problem) {
+  const info = document.getElementById("agent-info");
+  const input = document.getElementById("agent");
+  input.setAttribute("aria-invalid", problem ? "true" : "false");
+  info.classList.toggle("error", Boolean(problem));
+  if (problem) { info.textContent = problem; return; }
+  if (!state.agent) { info.textContent = "Type or pick an agent id, or click an agent in a figure."; return; }
+  info.replaceChildren(el("span", { class: "swatch", style: `background:${state.colors[state.agent]}` }),
+    el("b", { text: state.agent }), " highlighted: its path on the grid, its conflicts, its rows; the others dimmed.");
+}
+
+// Highlights `id` (null: none) in every panel that shows agents, keeping the iteration shown.
+async function pickAgent(id) {
+  const wanted = id ? id.trim() : "";
+  if (wanted && !(wanted in state.colors)) {
+    const ids = Object.keys(state.colors);
+    renderAgentInfo(`No agent "${wanted}" in this run (its agents: ${ids.slice(0, 6).join(", ")}` +
+                    `${ids.length > 6 ? ", …" : ""}).`);
+    return;
+  }
+  if ((wanted || null) === state.agent) { renderAgentInfo(null); return; }
+  state.agent = wanted || null;
+  document.getElementById("agent").value = state.agent || "";
+  const url = new URL(location.href);
+  if (state.agent) url.searchParams.set("agent", state.agent); else url.searchParams.delete("agent");
+  history.replaceState(null, "", url);
+  renderAgentInfo(null);
+  if (state.selected === null) return;
+  await drawPanels(PANELS.filter((p) => p.agent), ++state.drawing);
 }
 
 async function refresh() {
@@ -137,6 +188,13 @@ async function refresh() {
   state.iterations = iterations.data || [];
   state.colors = index.agent_colors || {};
   renderJob(job);
+  renderAgentChoices();
+  if (state.agent && !(state.agent in state.colors)) {
+    renderAgentInfo(`No agent "${state.agent}" in this run.`);
+    state.agent = null;
+  } else if (state.agent) {
+    renderAgentInfo(null);
+  }
   const latest = state.iterations.length ? state.iterations[state.iterations.length - 1].index : null;
   // a finished run opens on its final plan (repaired if it was); a running one follows its latest iteration
   if (!state.pinned || state.selected === null) state.selected = hasFinal() ? "final" : latest;
@@ -187,6 +245,14 @@ document.addEventListener("DOMContentLoaded", async () => {
     state.drawnKey = `${event.target.value}:${state.iterations.length}:${state.job.status}`;
     selectIteration(event.target.value);
   });
+  document.getElementById("agent").value = state.agent || "";
+  document.getElementById("agent-form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    pickAgent(document.getElementById("agent").value);
+  });
+  document.getElementById("agent").addEventListener("change", (event) => pickAgent(event.target.value));
+  document.getElementById("agent-clear").addEventListener("click", () => pickAgent(null));
+  onAgentPicked(pickAgent);
   try {
     await refresh();
   } catch (err) {

@@ -97,24 +97,33 @@ async def job_figure(
     name: Annotated[str, PathParam(description="one of the names GET /jobs/{job_id}/figures lists")],
     iteration: Annotated[str | None, Query(description="iteration number from 1, or 'final'; default the last",
                                            max_length=12, examples=["1", "final"])] = None,
+    agent: Annotated[str | None, Query(description="the id of an agent to highlight (its path emphasised, the "
+                                                   "others dimmed) in the figures that show agents",
+                                       max_length=64, examples=["r0"])] = None,
 ) -> Response:
-    """Plotly figure JSON built from the stored iteration; draw it with `Plotly.newPlot(div, figure)`.
-    The grid figure carries animation frames named "0".."T" (one per timestep). Built in a worker process
-    from the stored analysis alone."""
+    """Plotly figure JSON built from what was stored (no analysis is recomputed); draw it with
+    `Plotly.newPlot(div, figure)`. The grid figure carries animation frames named "0".."T" (one per timestep).
+    The conflict heat map counts the exact conflicts of every stored iteration per cell. Built in a worker
+    process."""
     if name not in figures.FIGURES:
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
+    ids = [a["id"] for a in job.instance["agents"]]
+    if agent is not None and agent not in ids:
+        raise ApiError(422, ["query", "agent"], f"no agent '{agent}' in job {job.id}; its agents are "
+                                                f"{', '.join(ids[:8])}{', ...' if len(ids) > 8 else ''}", "value_error")
     repo = services.repository
-    if iteration == "final":
-        analysis = await _final_analysis(services, job)
-        selected = job.iterations_done + 1
-    else:
-        selected = await _iteration_number(services, job, iteration)
-        analysis = await services.db(repo.iteration_analysis, job.id, selected)
+    final = iteration == "final"
+    selected = job.iterations_done + 1 if final else await _iteration_number(services, job, iteration)
+    analysis = None
+    if name not in figures.WITHOUT_ANALYSIS:
+        analysis = await (_final_analysis(services, job) if final else services.db(repo.iteration_analysis, job.id, selected))
     summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
-    repair = job.repair if iteration == "final" else None
+    history = await services.db(repo.iteration_conflicts, job.id) if name in figures.NEEDS_HISTORY else []
     try:
         document = await services.figures.run(compute.figure_to_json, name, analysis, job.instance,
-                                              [s.model_dump(mode="json") for s in summaries], repair, selected)
+                                              [s.model_dump(mode="json") for s in summaries],
+                                              job.repair if final else None, selected,
+                                              agent if name in figures.AGENT_FIGURES else None, history)
     except figures.FigureError as exc:
         raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
     return Response(document, media_type="application/json")
@@ -135,7 +144,7 @@ async def _iteration_number(services, job: Job, iteration: str | None) -> int:
     return int(iteration)
 
 
-async def _final_analysis(services, job: Job) -> dict[str, Any]:
+async def _final_analysis(services, job: Job) -> bytes:
     """The stored analysis of the final plans; a job finished before it was stored gets it computed once."""
     if job.final_plans is None:
         raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
