@@ -16,8 +16,10 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPool
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+import orjson
+
 from app.core.analysis import analyze
-from app.core.domain import DomainError, parse_instance
+from app.core.domain import DomainError, Instance, parse_instance
 from app.core.models import Analysis, RepairReport
 from app.core.simulate import Conflict
 
@@ -62,6 +64,12 @@ def _stored_analysis(document: bytes) -> Analysis:
     return Analysis.model_validate_json(document)
 
 
+@functools.lru_cache(maxsize=4)
+def _stored_instance(document: bytes) -> Instance:
+    """A job's instance, parsed once per worker (hundreds of agents take tens of milliseconds to check)."""
+    return parse_instance(orjson.loads(document))
+
+
 def figure_to_json(name: str, analysis: bytes | None, instance: dict, summaries: list[dict], repair: dict | None,
                    selected: int | None, agent: str | None = None,
                    history: list[tuple[int, list[dict]]] | None = None) -> bytes:
@@ -70,7 +78,7 @@ def figure_to_json(name: str, analysis: bytes | None, instance: dict, summaries:
     the data cannot make the figure."""
     inputs = figures.FigureInputs(
         analysis=_stored_analysis(analysis) if analysis is not None else None,
-        instance=parse_instance(instance), iterations=[IterationSummary.model_validate(s) for s in summaries],
+        instance=_stored_instance(figures.encode_json(instance)), iterations=[IterationSummary.model_validate(s) for s in summaries],
         selected=selected, repair=RepairReport.model_validate(repair) if repair else None, agent=agent,
         history=[(number, [Conflict.model_validate(c) for c in conflicts or []]) for number, conflicts in history or []])
     return figures.encode_json(figures.build_figure(name, inputs))

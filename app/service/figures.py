@@ -20,6 +20,7 @@ action taking an agent from ``pos(t-1)`` to ``pos(t)`` (tensor index ``t-1``).
 from __future__ import annotations
 
 import colorsys
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -231,13 +232,13 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     selected = inputs.agent_index()
     width, height = instance.grid.width, instance.grid.height
     cell = _cell_px(width, height)
-    positions = np.asarray(analysis.positions, dtype=np.int64)  # (N, T+1, 2)
+    positions = _positions(analysis)  # (N, T+1, 2)
     dim = selected is not None
 
     data = [_obstacles_trace(instance.grid.obstacles, width, height)]
     data += _path_traces(ids, positions, cell, dim)
     data += _endpoint_traces(instance, ids, cell, dim)
-    collisions = _collisions(analysis, positions, ids)
+    collisions = _collisions(analysis, ids)
     data.append({"type": "scatter", "x": [c["x"] for c in collisions], "y": [c["y"] for c in collisions],
                  "mode": "markers", "name": f"collisions, all t ({len(collisions)})", "opacity": 0.45,
                  "marker": {"symbol": "square-open", "size": min(cell * 0.8, 24), "color": _COLLISION,
@@ -248,7 +249,8 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     first = len(data)
     data += _now_traces(ids, positions, collisions, cell, selected)
     by_time = _by_time(collisions, positions.shape[1])
-    frames = [{"name": str(t), "traces": [first, first + 1], "data": _frame_data(positions, by_time[t], t)}
+    xs, ys = positions[:, :, 0].T.tolist(), positions[:, :, 1].T.tolist()  # by timestep
+    frames = [{"name": str(t), "traces": [first, first + 1], "data": _frame_data(xs[t], ys[t], by_time[t])}
               for t in range(positions.shape[1])]
 
     legend_room = 190
@@ -397,16 +399,19 @@ def _highlight_traces(instance: Instance, aid: str, path: np.ndarray, cell: int,
     ]
 
 
-def _collisions(analysis: Analysis, positions: np.ndarray, ids: list[str]) -> list[dict[str, Any]]:
+def _collisions(analysis: Analysis, ids: list[str]) -> list[dict[str, Any]]:
     """Where each exact conflict is drawn: a vertex at its cell at t; a swap between the cells, at t and t+1."""
     index = {aid: i for i, aid in enumerate(ids)}
+    positions = analysis.positions
+    last = len(positions[0]) - 1
     out = []
     for c in analysis.conflicts or []:
         a, b = c.agents
         t = c.t
         if c.kind == "swap":
-            i = index[a]
-            x, y = ((positions[i, t] + positions[i, min(t + 1, positions.shape[1] - 1)]) / 2).tolist()
+            path = positions[index[a]]
+            (x0, y0), (x1, y1) = path[t], path[min(t + 1, last)]
+            x, y = (x0 + x1) / 2, (y0 + y1) / 2
             times = (t, t + 1)
         else:
             x, y = c.cell
@@ -414,6 +419,13 @@ def _collisions(analysis: Analysis, positions: np.ndarray, ids: list[str]) -> li
         out.append({"x": x, "y": y, "times": times, "kind": c.kind, "agents": (a, b),
                     "label": f"{c.kind} {a}–{b} at ({c.cell[0]},{c.cell[1]}) t={t}"})
     return out
+
+
+def _positions(analysis: Analysis) -> np.ndarray:
+    """The positions as an (N, T+1, 2) array (read flat: far faster than from nested lists)."""
+    n, steps = len(analysis.positions), len(analysis.positions[0])
+    flat = itertools.chain.from_iterable(itertools.chain.from_iterable(analysis.positions))
+    return np.fromiter(flat, dtype=np.int64, count=n * steps * 2).reshape(n, steps, 2)
 
 
 def _now_traces(ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int,
@@ -429,7 +441,8 @@ def _now_traces(ids: list[str], positions: np.ndarray, collisions: list[dict[str
         marker["line"] = {"color": ["black" if i == selected else "white" for i in range(n)],
                           "width": [3 if i == selected else 0.5 for i in range(n)]}
     labelled = n <= PALETTE_SIZE and cell >= 24
-    frame = _frame_data(positions, [c for c in collisions if 0 in c["times"]], 0)
+    frame = _frame_data(positions[:, 0, 0].tolist(), positions[:, 0, 1].tolist(),
+                        [c for c in collisions if 0 in c["times"]])
     agents_now = {"type": "scatter", **frame[0], "mode": "markers+text" if labelled else "markers",
                   "name": "agents at t", "customdata": ids, "text": ids if labelled else None,
                   "textposition": "middle center", "textfont": {"color": "white", "size": 9}, "marker": marker,
@@ -450,9 +463,9 @@ def _by_time(collisions: list[dict[str, Any]], steps: int) -> list[list[dict[str
     return out
 
 
-def _frame_data(positions: np.ndarray, now: list[dict[str, Any]], t: int) -> list[dict[str, Any]]:
-    """What frame t changes: the agents' positions at t and the collisions ``now`` (those at t)."""
-    return [{"x": positions[:, t, 0].tolist(), "y": positions[:, t, 1].tolist()},
+def _frame_data(xs: list[int], ys: list[int], now: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """What a frame changes: the agents' positions at its t and the collisions ``now`` (those at t)."""
+    return [{"x": xs, "y": ys},
             {"x": [c["x"] for c in now], "y": [c["y"] for c in now], "text": [c["label"] for c in now]}]
 
 

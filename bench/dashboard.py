@@ -1,0 +1,284 @@
+"""Benchmark of the dashboard of a 200-agent run, as a new user would open it.
+
+1. A stored run: ``random-32-32-20`` with the first 200 agents of its ``random-1`` scenario, solved through the
+   service (a real server process on loopback; the built-in planner, a few loop iterations, then repair).
+2. Every figure endpoint of that run (``iteration=1`` and ``iteration=final``, with and without an agent
+   highlighted), one request at a time: the first request of each and the median of ``--repeats`` more.
+   Goal: each figure at most 300 ms. The baseline measured in the same run is what a figure request cost when
+   figures recomputed the analysis: the core ``analyze`` of the same final plans in this process.
+3. The run page in headless Chromium (Playwright, ``/usr/bin/chromium``), ``--loads`` times: the time until
+   the grid is drawn and the agent search works (usable; goal at most 3 s), until every panel on the first
+   screen is drawn, until each further panel is drawn once scrolled to, and until a searched agent is
+   highlighted on the grid. Screenshots go to ``artifacts/bench-dashboard/`` (not committed).
+
+Writes ``docs/results/bench_dashboard.json`` and ``docs/results/bench_dashboard.md`` (with the machine's load
+average: the numbers are wall times on a shared machine).
+
+    python bench/dashboard.py [--map random-32-32-20] [--agents 200] [--iterations 2] [--repeats 5] [--loads 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from app.core.analysis import analyze  # noqa: E402
+from app.core.instances import load_shipped_movingai  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
+from service import start_server  # noqa: E402
+
+RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
+REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
+SCREENSHOTS = ROOT / "artifacts" / "bench-dashboard"
+CHROMIUM = "/usr/bin/chromium"
+FIGURE_GOAL_S = 0.300
+PAGE_GOAL_S = 3.0
+
+
+def stored_run(client: httpx.Client, map_name: str, agents: int, iterations: int) -> tuple[dict, float | None]:
+    """A succeeded run of this map and agent count already in the database (``--database``), else a new one."""
+    instance = load_shipped_movingai(map_name, agents)
+    for job in client.get("/jobs", params={"limit": 100}).raise_for_status().json()["data"]:
+        if job["status"] == "succeeded" and job["n_agents"] == agents and job.get("instance_name") == instance.name:
+            return client.get(f"/jobs/{job['id']}").raise_for_status().json(), None
+    return solved_run(client, instance, iterations)
+
+
+def solved_run(client: httpx.Client, instance, iterations: int) -> tuple[dict, float]:
+    agents = len(instance.agents)
+    body = {"instance": instance.to_json(), "config": {"max_iterations": iterations}}
+    start = time.perf_counter()
+    response = client.post("/solve", json=body)
+    response.raise_for_status()
+    job_id = response.json()["job_id"]
+    while True:
+        job = client.get(f"/jobs/{job_id}").raise_for_status().json()
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            break
+        time.sleep(1)
+    if job["status"] != "succeeded":
+        raise SystemExit(f"the {agents}-agent solve did not succeed: {job['status']} {job.get('error')}")
+    return job, time.perf_counter() - start
+
+
+def time_figures(client: httpx.Client, job: dict, names: list[str], agent: str, repeats: int) -> list[dict]:
+    rows = []
+    for iteration in ("1", "final"):
+        for name in names:
+            for highlighted in (None, agent):
+                params = {"iteration": iteration, **({"agent": highlighted} if highlighted else {})}
+                samples, size = [], 0
+                for _ in range(repeats + 1):
+                    start = time.perf_counter()
+                    response = client.get(f"/jobs/{job['id']}/figures/{name}", params=params)
+                    samples.append(time.perf_counter() - start)
+                    response.raise_for_status()
+                    size = len(response.content)
+                rows.append({"figure": name, "iteration": iteration, "agent": highlighted, "first_s": samples[0],
+                             "median_s": statistics.median(samples[1:]), "max_s": max(samples), "bytes": size})
+    return rows
+
+
+def core_analysis_seconds(job: dict) -> float:
+    params = SolveConfig.model_validate(job["config"]).analysis_params().model_dump()
+    start = time.perf_counter()
+    analyze(job["final_plans"], job["instance"], **params)
+    return time.perf_counter() - start
+
+
+PANELS_DRAWN = """(names) => names.filter((n) => document.getElementById(`fig-${n}`)?.dataset.drawn === "true")"""
+
+
+def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
+    from playwright.sync_api import sync_playwright
+
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    url = f"{base_url}/dashboard/jobs/{job['id']}"
+    runs = []
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, headless=True,
+                                             args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
+        try:
+            for load in range(loads):
+                runs.append(_one_load(browser, url, agent, screenshots=load == loads - 1))
+        finally:
+            browser.close()
+    keys = [k for k, v in runs[0].items() if isinstance(v, float)]
+    median = {k: statistics.median(r[k] for r in runs) for k in keys}
+    panels = {name: statistics.median(r["panels_s"][name] for r in runs) for name in runs[0]["panels_s"]}
+    return {"loads": runs, "median": median, "panels_median_s": panels, "first_screen": runs[0]["first_screen"]}
+
+
+def screenshot(page, name: str, path: Path) -> None:
+    """A screenshot of one panel for the reader; a panel still settling after 20 s is left out, not fatal."""
+    from playwright.sync_api import Error
+
+    try:
+        page.locator(f"#panel-{name}").screenshot(path=str(path), timeout=20_000)
+    except Error as exc:
+        print(f"  no screenshot of {name}: {str(exc).splitlines()[0]}")
+
+
+def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        start = time.perf_counter()
+        page.goto(url)
+        page.wait_for_function("() => document.getElementById('fig-grid')?.dataset.drawn === 'true'"
+                               " && document.querySelectorAll('#agent-ids option').length > 0", timeout=120_000)
+        usable = time.perf_counter() - start
+        names = page.evaluate("() => PANELS.map((p) => p.name)")
+        first_screen = page.evaluate("""(names) => names.filter((n) => {
+            const box = document.getElementById(`panel-${n}`).getBoundingClientRect();
+            return box.top < window.innerHeight; })""", names)
+        page.wait_for_function(f"(names) => ({PANELS_DRAWN})(names).length === names.length", arg=first_screen,
+                               timeout=120_000)
+        first_screen_s = time.perf_counter() - start
+        if screenshots:
+            screenshot(page, "grid", SCREENSHOTS / "grid.png")
+        panels = {}
+        for name in names:
+            scrolled = time.perf_counter()
+            page.locator(f"#panel-{name}").scroll_into_view_if_needed()
+            page.wait_for_function(f"(n) => document.getElementById(`fig-${{n}}`).dataset.drawn === 'true'"
+                                   " || document.querySelector(`#fig-${n} .state`)", arg=name, timeout=120_000)
+            panels[name] = time.perf_counter() - scrolled
+            if screenshots:
+                screenshot(page, name, SCREENSHOTS / f"{name}.png")
+        all_panels_s = time.perf_counter() - start
+        page.locator("#agent").scroll_into_view_if_needed()
+        picked = time.perf_counter()
+        page.fill("#agent", agent)
+        page.press("#agent", "Enter")
+        page.wait_for_function("(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
+                               arg=agent, timeout=120_000)
+        highlight_s = time.perf_counter() - picked
+        if screenshots:
+            screenshot(page, "grid", SCREENSHOTS / "grid-highlighted.png")
+        if errors:
+            raise SystemExit(f"the page raised: {errors}")
+        return {"usable_s": usable, "first_screen_s": first_screen_s, "all_panels_scrolled_s": all_panels_s,
+                "highlight_s": highlight_s, "panels_s": panels, "first_screen": first_screen}
+    finally:
+        context.close()
+
+
+def write_report(results: dict) -> None:
+    figures = results["figures"]
+    page = results["page"]["median"]
+    solved = "" if results["solve_s"] is None else f" in {results['solve_s']:.1f} s"
+    lines = [
+        "# Dashboard of a 200-agent run",
+        "",
+        f"Written by `python bench/dashboard.py` on {results['cpus']} CPUs (load average {results['load_before']} "
+        f"before the run, {results['load_after']} after: the machine is shared, times are wall times).",
+        "",
+        f"Run: `{results['map']}`, {results['agents']} agents, built-in planner, {results['iterations']} loop "
+        f"iteration(s) then repair ({results['repair_method']}), solved through the service{solved}; "
+        f"{results['final_conflicts']} conflicts in the final plans.",
+        "",
+        "## Figures (one request at a time, loopback HTTP, built from what was stored)",
+        "",
+        f"Goal: each figure at most {FIGURE_GOAL_S * 1e3:.0f} ms. Baseline in the same run: recomputing the "
+        f"analysis of the final plans (what a figure request cost before) took {results['core_analysis_s']:.2f} s.",
+        "",
+        "| figure | iteration | agent highlighted | first request (ms) | median (ms) | max (ms) | size (kB) | "
+        "median / goal | median / recomputation |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in figures:
+        lines.append(f"| {r['figure']} | {r['iteration']} | {r['agent'] or '-'} | {r['first_s'] * 1e3:.0f} | "
+                     f"{r['median_s'] * 1e3:.0f} | {r['max_s'] * 1e3:.0f} | {r['bytes'] / 1e3:.0f} | "
+                     f"{r['median_s'] / FIGURE_GOAL_S:.2f} | {r['median_s'] / results['core_analysis_s']:.4f} |")
+    worst = max(figures, key=lambda r: r["median_s"])
+    over = [r for r in figures if r["median_s"] > FIGURE_GOAL_S]
+    lines += [
+        "",
+        f"Slowest median: {worst['figure']} (iteration {worst['iteration']}) {worst['median_s'] * 1e3:.0f} ms; "
+        f"{len(over)} of {len(figures)} medians over the goal.",
+        "",
+        f"## The run page in headless Chromium (median of {len(results['page']['loads'])} loads, 1280 x 900)",
+        "",
+        f"Goal: usable (grid drawn, agent search ready) within {PAGE_GOAL_S:.0f} s.",
+        "",
+        "| measure | seconds | / goal |",
+        "|---|---|---|",
+        f"| usable: grid drawn, agent search ready | {page['usable_s']:.2f} | {page['usable_s'] / PAGE_GOAL_S:.2f} |",
+        f"| every panel of the first screen drawn ({', '.join(results['page']['first_screen'])}) | "
+        f"{page['first_screen_s']:.2f} | |",
+        f"| every panel drawn, scrolling through the page | {page['all_panels_scrolled_s']:.2f} | |",
+        f"| an agent searched until highlighted on the grid | {page['highlight_s']:.2f} | |",
+        "",
+        "Time from scrolling to a panel until it is drawn (panels further down draw when scrolled to):",
+        "",
+        "| panel | seconds |",
+        "|---|---|",
+        *[f"| {name} | {s:.2f} |" for name, s in results["page"]["panels_median_s"].items()],
+        "",
+    ]
+    REPORT.write_text("\n".join(lines))
+
+
+def load_average() -> str:
+    return " / ".join(f"{v:.1f}" for v in os.getloadavg())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--map", default="random-32-32-20")
+    parser.add_argument("--agents", type=int, default=200)
+    parser.add_argument("--iterations", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--loads", type=int, default=3)
+    parser.add_argument("--database", type=Path, help="SQLite file to keep the run in (and reuse it from)")
+    args = parser.parse_args()
+    results = {"map": args.map, "agents": args.agents, "iterations": args.iterations, "cpus": os.cpu_count(),
+               "load_before": load_average()}
+    with tempfile.TemporaryDirectory() as tmp:
+        process, base_url = start_server(args.database or Path(tmp) / "dashboard.db")
+        try:
+            with httpx.Client(base_url=base_url, timeout=600) as client:
+                job, results["solve_s"] = stored_run(client, args.map, args.agents, args.iterations)
+                results["iterations"] = job["summary"]["iterations"]
+                print(f"{args.agents} agents on {args.map}: solved in {results['solve_s'] or 0:.1f} s "
+                      f"({'stored before' if results['solve_s'] is None else 'this run'})")
+                results["repair_method"] = (job.get("repair") or {}).get("method", "none")
+                results["final_conflicts"] = job["summary"]["conflicts"]
+                agent = job["instance"]["agents"][len(job["instance"]["agents"]) // 2]["id"]
+                names = client.get(f"/jobs/{job['id']}/figures").raise_for_status().json()["names"]
+                results["figures"] = time_figures(client, job, names, agent, args.repeats)
+                for r in results["figures"]:
+                    print(f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "
+                          f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB")
+                results["page"] = time_page(base_url, job, agent, args.loads)
+                print("page:", {k: round(v, 2) for k, v in results["page"]["median"].items()})
+            results["core_analysis_s"] = core_analysis_seconds(job)
+            print(f"recomputing the final analysis: {results['core_analysis_s']:.2f} s")
+        finally:
+            process.send_signal(signal.SIGTERM)
+            process.wait(timeout=30)
+    results["load_after"] = load_average()
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    write_report(results)
+    print(f"wrote {RESULTS.relative_to(ROOT)} and {REPORT.relative_to(ROOT)}")
+
+
+if __name__ == "__main__":
+    main()
