@@ -100,10 +100,13 @@ function figureQuery(panel) {
   return query.toString();
 }
 
-// Draws the given panels of the selected iteration; a newer call (another iteration or agent) wins.
+// Draws the given panels of the selected iteration; a newer call (another iteration or agent) wins. A panel
+// asks for its figure when it comes near the screen.
 function drawPanels(panels, ticket) {
   return Promise.all(panels.map(async (p) => {
     try {
+      await nearViewport(document.getElementById(`fig-${p.name}`));
+      if (ticket !== state.drawing) return;
       const figure = await api(`/jobs/${jobId}/figures/${p.name}?${figureQuery(p)}`);
       const current = () => ticket === state.drawing;
       if (current()) await drawFigure(p.name, figure, { knownAgent: (id) => id in state.colors, current });
@@ -125,7 +128,7 @@ async function selectIteration(value) {
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   const recordNumber = value === "final" ? best : value;
   const recordPromise = recordNumber ? api(`/jobs/${jobId}/iterations/${recordNumber}`) : Promise.resolve(null);
-  const draws = drawPanels(PANELS, ticket);
+  drawPanels(PANELS, ticket);  // not awaited: a panel draws when scrolled to, and the page goes on following the run
   try {
     const record = await recordPromise;
     if (ticket !== state.drawing) return;
@@ -139,7 +142,6 @@ async function selectIteration(value) {
     document.getElementById("constraints").replaceChildren(el("div", { class: "state error", text: err.message }));
     document.getElementById("planner-calls").replaceChildren();
   }
-  await draws;
 }
 
 // ---------------------------------------------------------------- highlighting one agent
