@@ -12,7 +12,7 @@ from app.core.domain import parse_instance
 from app.core.instances import PRESET_SPECS, preset
 from app.core.planners.base import AgentProblem, PlannerCall, PlanResult
 from app.core.models import IterationRecord, LLMSettings, SolveConfig
-from app.core.refine import solve
+from app.core.refine import loop_stop, solve
 from app.core.simulate import simulate
 from openai_server import OpenAIServer, Reply, last_user_message
 
@@ -145,8 +145,16 @@ async def test_resume_continues_where_the_records_stop():
     instance, config = preset("hard", 0), SolveConfig(seed=0)
     full = await solve(instance, config)
     assert len(full.iterations) >= 3
-    head = await solve(instance, config.model_copy(update={"max_iterations": 2}))
-    resumed = await solve(instance, config, resume_from=head.iterations)
+    head: list[IterationRecord] = []
+
+    def stop_after_two(record: IterationRecord):  # as if the process died after committing iteration 2
+        head.append(record)
+        if record.index == 2:
+            raise RuntimeError("stopped")
+
+    with pytest.raises(RuntimeError):
+        await solve(instance, config, progress=stop_after_two)
+    resumed = await solve(instance, config, resume_from=head)
     assert [r.plans for r in resumed.iterations] == [r.plans for r in full.iterations]
     assert resumed.final_plans == full.final_plans and resumed.converged == full.converged
     again = await solve(instance, config, resume_from=full.iterations)  # nothing left to do
@@ -186,6 +194,35 @@ async def test_repair_fixes_what_the_loop_leaves():
     assert not result.converged and result.repaired and result.conflict_free and result.success
     assert result.repair.changed_agents and result.final_conflicts == []
     assert all(r.n_conflicts == 1 for r in result.iterations)  # the records keep the pre-repair numbers
+
+
+async def test_the_loop_hands_over_to_the_repair_once_it_stalls():
+    planner = ScriptedPlanner([{"a": A_PLAN, "b": B_MEETS}])  # the conflict never goes away
+    result = await solve(CROSSING, SolveConfig(max_iterations=5), planner=planner)
+    assert [r.n_conflicts for r in result.iterations] == [1, 1, 1]  # did not fall twice: the repair takes over
+    assert "did not fall in two iterations" in result.loop_stopped and result.repaired and result.conflict_free
+    assert result.iterations[-1].next_constraints == result.iterations[-1].constraints  # none made for nothing
+    alone = await solve(CROSSING, SolveConfig(max_iterations=5, repair="none"), planner=ScriptedPlanner(
+        [{"a": A_PLAN, "b": B_MEETS}]))
+    assert len(alone.iterations) == 5 and alone.loop_stopped == "max_iterations (5) reached"
+
+
+@pytest.mark.parametrize("counts, left, hands_over", [
+    ([1082, 762], 3, True),  # at that pace it needs about 19 more iterations
+    ([84, 24], 3, False),  # 24 * (24/84)^3 < 1
+    ([24, 9], 2, True),
+    ([3, 3], 3, False),  # one iteration without progress is not yet a stall
+    ([3, 3, 3], 2, True),
+    ([5, 3, 3], 2, False),
+    ([3, 1], 1, False),
+    ([2, 0], 3, False),
+    ([500], 4, False),  # no pace from one iteration
+])
+def test_the_pace_rule(counts, left, hands_over):
+    config = SolveConfig(max_iterations=len(counts) + left)
+    records = [type("R", (), {"index": k + 1, "detected": c, "n_conflicts": c}) for k, c in enumerate(counts)]
+    assert (loop_stop(config, records) is not None) == (hands_over or counts[-1] == 0)
+    assert loop_stop(config.model_copy(update={"repair": "none"}), records) is None or counts[-1] == 0
 
 
 async def test_residual_detector_stops_on_its_own_signal_but_converged_is_exact():

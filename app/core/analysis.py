@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import scipy.stats
+from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
 from .models import (ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores, Phase, RankPoint,
@@ -257,6 +258,14 @@ def analyze(
         Without an instance, ``conflicts`` through ``detector`` are all None.
     """
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
+    # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
+    # add synchronisation; on a busy machine OpenBLAS's spinning threads made the analysis 5-40x slower.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _analyze(plans, instance, params, warm_start, budget)
+
+
+def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | None,
+             budget: SearchBudget | None) -> Analysis:
     if isinstance(instance, dict):
         instance = parse_instance(instance)
     plan = parse_joint_plan(plans, instance)

@@ -356,6 +356,13 @@ class SolveResult(BaseModel):
     final_analysis: Analysis  # of the final plans: the best iteration's, or the repaired plans'
     repair: RepairReport | None
     iterations: list[IterationRecord]
+    loop_stopped: str | None = None  # why the tensor_coord loop stopped (app.core.refine.loop_stop)
+
+    def __repr__(self) -> str:
+        # Short: asyncio.run (Python 3.11) formats its main task, result included, when it closes; the full
+        # repr of a 200-agent result took seconds.
+        return (f"SolveResult(converged={self.converged}, repaired={self.repaired}, conflict_free={self.conflict_free}, "
+                f"best_iteration={self.best_iteration}, iterations={len(self.iterations)})")
 
     @computed_field
     @property

@@ -7,8 +7,13 @@ How a solve runs (``config.method``):
   agent of each detection), the others keep their plans. The agents asked go in rounds
   (:func:`app.core.constraints.replan_rounds`): one that holds a reservation on another agent being replanned
   waits for that agent's new plan, so its reservation shows it; within a round all are asked at once.
-  Every iteration simulates and analyses the joint plan and stops when the configured detector sees
-  nothing; otherwise it turns the detections into constraints for the next iteration
+  Every iteration simulates and analyses the joint plan; the loop stops (:func:`loop_stop`, the reason is
+  ``SolveResult.loop_stopped``) when the configured detector sees nothing, after ``max_iterations``, or, when
+  a repair is configured, as soon as the loop cannot converge in the iterations it has left: its exact
+  conflicts stopped falling, or at the pace of the last iteration (``c_k / c_{k-1}`` per iteration) more
+  than the iterations left would be needed to bring them to zero. The repair then takes over at once rather
+  than after iterations (planner calls, tokens) that would not converge. Otherwise the iteration turns the
+  detections into constraints for the next iteration
   (:func:`app.core.constraints.next_constraints`: reservations around the agents that keep their plans,
   priorities that change once per pair, accumulated and capped). With ``detector="residual"`` the loop stops when the
   residual detector sees no conflict, as the paper's does, even if exact conflicts remain: ``converged``
@@ -29,15 +34,18 @@ from __future__ import annotations
 import asyncio
 import functools
 import inspect
+import math
 import time
 from concurrent.futures import Executor
 from dataclasses import replace
 from typing import Awaitable, Callable
 
+import numpy as np
+
 from .analysis import analyze, warm_start_from
 from .constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from .domain import Instance
-from .models import Analysis, IterationRecord, SolveConfig, SolveResult
+from .models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
 from .planners import LLMEnvironment, make_planner
 from .planners.base import AgentProblem, Planner, PlanResult
 from .repair import repair
@@ -112,27 +120,32 @@ class _Run:
         method = self.config.method
         if method != "tensor_coord":
             if not records:
-                records.append(await self._iteration(1, method, None))
+                records.append(await self._iteration(1, method, []))
             return records
-        while len(records) < self.config.max_iterations and not (records and records[-1].detected == 0):
-            records.append(await self._iteration(len(records) + 1, method, records[-1] if records else None))
+        while loop_stop(self.config, records) is None:
+            records.append(await self._iteration(len(records) + 1, method, records))
         return records
 
-    async def _iteration(self, index: int, method: str, previous: IterationRecord | None) -> IterationRecord:
+    async def _iteration(self, index: int, method: str, records: list[IterationRecord]) -> IterationRecord:
         started = time.perf_counter()
+        previous = records[-1] if records else None
         constraints = previous.next_constraints if previous else []
         plans = previous.plans if previous else {}
         replan = _to_replan(self.instance, previous)
         rounds = replan_rounds(self.instance, replan, constraints, previous.priorities) if previous else [replan]
         calls = []
+        positions = _Positions(self.instance, previous) if len(rounds) > 1 else None
         for k, agents in enumerate(rounds):
-            if k:  # reservations show the plans made in the rounds before
-                constraints = refresh_reservations(self.instance, constraints, simulate(self.instance, plans).positions)
+            if k:  # reservations show the plans made in the round before
+                constraints = positions.refreshed(constraints, set(rounds[k - 1]))
             problems = [AgentProblem(self.instance, aid, self.instance.horizon,
                                      constraints=tuple(c for c in constraints if c.agent == aid),
                                      iteration=index, seed=self.config.seed) for aid in agents]
             results = await self._plan(problems, method)
-            plans.update({p.agent_id: list(r.actions) for p, r in zip(problems, results)})
+            made = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
+            plans.update(made)
+            if positions is not None:
+                positions.update(made)
             calls += [r.call for r in results]
         plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()
@@ -142,7 +155,8 @@ class _Run:
         conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
         step = None
-        if method == "tensor_coord" and detected:
+        counts = [r.n_conflicts for r in records] + [len(conflicts)]
+        if method == "tensor_coord" and _stop_reason(self.config, index, detected, counts) is None:
             step = await self._off_loop(functools.partial(
                 next_constraints, detector=self.config.detector, iteration=index,
                 cap=self.config.max_constraints_per_agent, levels=previous.priorities if previous else {},
@@ -210,7 +224,66 @@ class _Run:
             final_analysis=analysis,
             repair=report,
             iterations=records,
+            loop_stopped=loop_stop(self.config, records) if self.config.method == "tensor_coord" else None,
         )
+
+
+class _Positions:
+    """Every agent's cells (N, T+1, 2) while an iteration replans in rounds: the previous joint plan's, with the
+    rows of the agents replanned so far updated (an agent's cells depend on its own plan only)."""
+
+    def __init__(self, instance: Instance, previous: IterationRecord):
+        self.instance = instance
+        self.rows = {aid: k for k, aid in enumerate(instance.agent_ids)}
+        self.cells = np.array(previous.analysis.positions, dtype=np.int64)
+
+    def update(self, plans: dict[str, list[str]]) -> None:
+        agents = tuple(self.instance.agent(aid) for aid in plans)
+        alone = simulate(self.instance.model_copy(update={"agents": agents}), plans).positions
+        self.cells[[self.rows[aid] for aid in plans]] = alone
+
+    def refreshed(self, constraints: list[Constraint], replanned: set[str]) -> list[Constraint]:
+        """``constraints`` with the reservations on the ``replanned`` agents showing their current cells (the
+        others show them already)."""
+        stale = [c for c in constraints if c.kind == "reserve" and c.other in replanned]
+        fresh = iter(refresh_reservations(self.instance, stale, self.cells))
+        return [next(fresh) if c.kind == "reserve" and c.other in replanned else c for c in constraints]
+
+
+def loop_stop(config: SolveConfig, records: list[IterationRecord]) -> str | None:
+    """Why the loop of ``tensor_coord`` stops after ``records`` (None: it goes on; rules in the module docstring)."""
+    if not records:
+        return None
+    last = records[-1]
+    return _stop_reason(config, last.index, last.detected, [r.n_conflicts for r in records])
+
+
+def _stop_reason(config: SolveConfig, index: int, detected: int, counts: list[int]) -> str | None:
+    if detected == 0:
+        return f"the {config.detector} detector sees no conflict"
+    if index >= config.max_iterations:
+        return f"max_iterations ({config.max_iterations}) reached"
+    if config.repair != "none":
+        return _slow_pace(counts, config.max_iterations - index)
+    return None
+
+
+def _slow_pace(counts: list[int], left: int) -> str | None:
+    """Why the loop hands over to the repair now, given the exact conflicts ``counts`` (one per iteration so
+    far) and the iterations ``left``: they did not fall in the last two iterations, or at the pace of the last
+    one they would not reach zero in time. None while they still could."""
+    if len(counts) < 2 or counts[-1] == 0:
+        return None
+    before, now = counts[-2], counts[-1]
+    if now >= before:
+        if len(counts) >= 3 and before >= counts[-3]:
+            return f"exact conflicts did not fall in two iterations ({counts[-3]} -> {before} -> {now})"
+        return None
+    needed = max(1, math.ceil(math.log(now) / math.log(before / now)))  # now * (now / before)^m <= 1
+    if needed > left:
+        return (f"at the pace of the last iteration ({before} -> {now} exact conflicts) the loop would need "
+                f"{needed} more iterations, {left} left")
+    return None
 
 
 def _to_replan(instance: Instance, previous: IterationRecord | None) -> list[str]:
