@@ -209,6 +209,7 @@ class IterationSummary(BaseModel):
     detected: int
     cc: float | None
     cp_rank: int | None
+    cp_rank_exact: bool | None = None  # False: cp_rank is an upper bound (the rank search ran out of budget)
     n_constraints: int
     n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
     prompt_tokens: int = 0

@@ -59,6 +59,7 @@ async def test_solve_a_preset_to_the_end(client):
     assert iterations["count"] == summary["iterations"]
     assert [it["index"] for it in iterations["data"]] == list(range(1, iterations["count"] + 1))
     first = (await client.get(iterations["data"][0]["link"])).json()
+    assert iterations["data"][0]["cp_rank_exact"] is first["analysis"]["cp_rank_exact"] is True
     assert first["index"] == 1
     assert len(first["planner_calls"]) == 4 and first["planner_calls"][0]["planner"] == "builtin"
     assert {"cc", "cp_rank", "rho", "tucker"} <= set(first["analysis"])

@@ -64,6 +64,7 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     plans = {a.id: ["wait"] * instance.horizon for a in instance.agents}
     plans[instance.agents[0].id] = ["move-N"] * instance.horizon
     analysis = analyze(plans, instance).model_dump(mode="json")
+    analysis["cp_rank_exact"] = False  # as if its rank search had run out of budget
     old = {"plans": plans, "positions": analysis["positions"], "conflicts": analysis["conflicts"],
            "residual_conflicts": analysis["residual_conflicts"], "success": analysis["success"]["agents"],
            "invalid_actions": analysis["invalid_actions"]}
@@ -98,6 +99,7 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     # 0003 summarises the planner calls: agents replanned and tokens; no priority changes were stored then
     assert (summary.n_replanned, summary.prompt_tokens, summary.completion_tokens) == (1, 40, 7)
     assert record.replanned == ["r0"] and record.priorities == {} and record.raised == []
+    assert summary.cp_rank_exact is False  # 0006 reads it from the stored analysis
     stored = record.model_dump(mode="json")
     assert {name: stored[name] for name in old} == old
 

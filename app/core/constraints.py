@@ -143,8 +143,11 @@ def replan_rounds(instance, agents: list[str], constraints: list[Constraint],
     that replans too, so its reservation can show that agent's new plan. Within a round, instance order."""
     priority = _Priority(instance, levels)
     replanning = set(agents)
-    after = {aid: {c.other for c in constraints if c.agent == aid and c.kind == "reserve" and c.other in replanning
-                   and priority.key(c.other) > priority.key(aid)} for aid in agents}
+    after: dict[str, set[str]] = {aid: set() for aid in agents}
+    for c in constraints:
+        if c.kind == "reserve" and c.agent in after and c.other in replanning \
+                and priority.key(c.other) > priority.key(c.agent):
+            after[c.agent].add(c.other)
     depth: dict[str, int] = {}
     for aid in sorted(agents, key=priority.key, reverse=True):  # the agents it waits for come first
         depth[aid] = 1 + max((depth[o] for o in after[aid]), default=-1)

@@ -134,19 +134,17 @@ class _Run:
         replan = _to_replan(self.instance, previous)
         rounds = replan_rounds(self.instance, replan, constraints, previous.priorities) if previous else [replan]
         calls = []
-        positions = _Positions(self.instance, previous) if len(rounds) > 1 else None
+        given = _Given(self.instance, constraints, previous)
         for k, agents in enumerate(rounds):
-            if k:  # reservations show the plans made in the round before
-                constraints = positions.refreshed(constraints, set(rounds[k - 1]))
-            problems = [AgentProblem(self.instance, aid, self.instance.horizon,
-                                     constraints=tuple(c for c in constraints if c.agent == aid),
+            problems = [AgentProblem(self.instance, aid, self.instance.horizon, constraints=given.of(aid),
                                      iteration=index, seed=self.config.seed) for aid in agents]
             results = await self._plan(problems, method)
             made = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
             plans.update(made)
-            if positions is not None:
-                positions.update(made)
+            if k + 1 < len(rounds):  # the next rounds' reservations show these plans
+                given.replanned(made)
             calls += [r.call for r in results]
+        constraints = given.items
         plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()
         analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config,
@@ -228,26 +226,35 @@ class _Run:
         )
 
 
-class _Positions:
-    """Every agent's cells (N, T+1, 2) while an iteration replans in rounds: the previous joint plan's, with the
-    rows of the agents replanned so far updated (an agent's cells depend on its own plan only)."""
+class _Given:
+    """The constraints in force while one iteration replans in rounds, by agent, with the reservations on the
+    agents replanned in a round refreshed before the next round (an agent's cells depend on its plan only)."""
 
-    def __init__(self, instance: Instance, previous: IterationRecord):
+    def __init__(self, instance: Instance, constraints: list[Constraint], previous: IterationRecord | None):
         self.instance = instance
-        self.rows = {aid: k for k, aid in enumerate(instance.agent_ids)}
-        self.cells = np.array(previous.analysis.positions, dtype=np.int64)
+        self.items = list(constraints)
+        self.by_agent: dict[str, list[int]] = {}
+        self.on_agent: dict[str, list[int]] = {}  # the reservations held on each agent
+        for k, c in enumerate(self.items):
+            self.by_agent.setdefault(c.agent, []).append(k)
+            if c.kind == "reserve":
+                self.on_agent.setdefault(c.other, []).append(k)
+        self.previous = previous
+        self.cells: np.ndarray | None = None  # (N, T+1, 2), read from the previous analysis when first needed
 
-    def update(self, plans: dict[str, list[str]]) -> None:
+    def of(self, aid: str) -> tuple[Constraint, ...]:
+        return tuple(self.items[k] for k in self.by_agent.get(aid, ()))
+
+    def replanned(self, plans: dict[str, list[str]]) -> None:
+        if self.cells is None:
+            self.cells = np.array(self.previous.analysis.positions, dtype=np.int64)
+        rows = {aid: k for k, aid in enumerate(self.instance.agent_ids)}
         agents = tuple(self.instance.agent(aid) for aid in plans)
         alone = simulate(self.instance.model_copy(update={"agents": agents}), plans).positions
-        self.cells[[self.rows[aid] for aid in plans]] = alone
-
-    def refreshed(self, constraints: list[Constraint], replanned: set[str]) -> list[Constraint]:
-        """``constraints`` with the reservations on the ``replanned`` agents showing their current cells (the
-        others show them already)."""
-        stale = [c for c in constraints if c.kind == "reserve" and c.other in replanned]
-        fresh = iter(refresh_reservations(self.instance, stale, self.cells))
-        return [next(fresh) if c.kind == "reserve" and c.other in replanned else c for c in constraints]
+        self.cells[[rows[aid] for aid in plans]] = alone
+        stale = [k for aid in plans for k in self.on_agent.get(aid, ())]
+        for k, c in zip(stale, refresh_reservations(self.instance, [self.items[k] for k in stale], self.cells)):
+            self.items[k] = c
 
 
 def loop_stop(config: SolveConfig, records: list[IterationRecord]) -> str | None:

@@ -97,6 +97,7 @@ class Iteration(SQLModel, table=True):
     detected: int
     cc: float | None = None
     cp_rank: int | None = None
+    cp_rank_exact: bool | None = None  # False: cp_rank is the best bound found within the analysis budget
     n_constraints: int = 0
     n_replanned: int = 0  # the agents asked (one planner call each)
     prompt_tokens: int = 0
@@ -235,6 +236,7 @@ def iteration_summary(row) -> IterationSummary:
         detected=row.detected,
         cc=row.cc,
         cp_rank=row.cp_rank,
+        cp_rank_exact=row.cp_rank_exact,
         n_constraints=row.n_constraints,
         n_replanned=row.n_replanned,
         prompt_tokens=row.prompt_tokens,
@@ -245,4 +247,4 @@ def iteration_summary(row) -> IterationSummary:
 
 
 SUMMARY_COLUMNS = ("job_id", "number", "created_at", "n_conflicts", "n_vertex", "n_swap", "n_residual", "detected", "cc",
-                   "cp_rank", "n_constraints", "n_replanned", "prompt_tokens", "completion_tokens", "timings")
+                   "cp_rank", "cp_rank_exact", "n_constraints", "n_replanned", "prompt_tokens", "completion_tokens", "timings")

@@ -503,6 +503,7 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         detected=record.detected,
         cc=record.analysis.cc,
         cp_rank=record.analysis.cp_rank,
+        cp_rank_exact=record.analysis.cp_rank_exact,
         n_constraints=len(record.constraints),
         n_replanned=len(record.replanned),
         **data,
