@@ -18,9 +18,8 @@ pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip
 
     python bench/scale.py [--time-limit 10] [--baseline-time-limit 60] [--skip-solve | --only-solve]
 
-``--skip-solve`` runs only the repair rows against the baseline, ``--only-solve`` only the whole solves; either
-keeps the other part's rows (and its goals) from the JSON already written, and the tables say when each part
-was measured.
+``--only-solve`` runs only the whole solves and keeps the repair and baseline rows of the previous JSON (the
+tables say so).
 """
 
 from __future__ import annotations
@@ -32,7 +31,6 @@ import resource
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -115,37 +113,41 @@ def goal(name: str, met: bool, measured: str) -> dict:
     return {"goal": name, "met": met, "measured": measured}
 
 
-CASES = [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]
-
-
-def now() -> str:
-    return datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-
-
-def run_repairs(limit: float, baseline_limit: float) -> dict:
-    ours, theirs = [], []
-    for map_name, k in CASES:
-        o, b = repair_alone(map_name, k, limit), baseline(map_name, k, baseline_limit)
-        ours.append(o)
-        theirs.append({"map": map_name, "agents": k, **b})
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--time-limit", type=float, default=10.0,
+                        help="seconds the repair may take (the product's default repair_time_limit)")
+    parser.add_argument("--baseline-time-limit", type=float, default=60.0, help="seconds pymapf's LaCAM may take")
+    parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
+    parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
+    parser.add_argument("--only-solve", action="store_true",
+                        help="only the whole solves; the repair and baseline rows are the previous JSON's")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
+    args = parser.parse_args()
+    try:
+        import pymapf  # noqa: F401
+    except ImportError:
+        print(f"pymapf is needed for the baseline: {PYMAPF_INSTALL}", file=sys.stderr)
+        return 2
+    limit = args.time_limit
+    cases = [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]
+    ours, theirs = {}, {}
+    previous = json.loads(Path(args.out).read_text()) if args.only_solve and Path(args.out).exists() else {}
+    for o, b in zip(previous.get("repair", []), previous.get("pymapf_lacam", [])):
+        ours[(o["map"], o["agents"])], theirs[(b["map"], b["agents"])] = o, b
+    for map_name, k in [] if args.only_solve else cases:
+        ours[(map_name, k)] = repair_alone(map_name, k, limit)
+        theirs[(map_name, k)] = baseline(map_name, k, args.baseline_time_limit)
+        o, b = ours[(map_name, k)], theirs[(map_name, k)]
         print(f"{map_name} k={k}: repair {o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s "
               f"independent plans) SOC/LB {o['soc_over_lb']} success {o['success']} | pymapf LaCAM {b['seconds']} s "
               f"solved {b['solved']} SOC/LB {b['soc_over_lb']} | speed ratio x{b['seconds'] / o['repair_seconds']:.2f}")
-    return {"time_limit": limit, "baseline_time_limit": baseline_limit, "repair": ours, "pymapf_lacam": theirs,
-            "repair_measured": now()}
+    solves = {}
+    if not args.skip_solve:
+        for map_name, k in [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]:
+            solves[(map_name, k)] = solve_in_child(map_name, k, args.solve_timeout)
+            print(f"whole solve {map_name} k={k}: {solves[(map_name, k)]}")
 
-
-def run_solves(timeout: float) -> dict:
-    solves = []
-    for map_name, k in CASES:
-        solves.append(solve_in_child(map_name, k, timeout))
-        print(f"whole solve {map_name} k={k}: {solves[-1]}")
-    return {"whole_solve": solves, "whole_solve_measured": now()}
-
-
-def repair_goals(result: dict) -> list[dict]:
-    ours = {(o["map"], o["agents"]): o for o in result["repair"]}
-    theirs = {(b["map"], b["agents"]): b for b in result["pymapf_lacam"]}
     goals = []
     r200, b200 = ours[("random-32-32-20", 200)], theirs[("random-32-32-20", 200)]
     ratio200 = b200["seconds"] / r200["repair_seconds"]
@@ -165,57 +167,33 @@ def repair_goals(result: dict) -> list[dict]:
     goals.append(goal("warehouse-10-20-10-2-1 400: solved within 30 s", w400["success"] and wall <= 30,
                       f"repair alone {wall:.2f} s incl. independent plans, success {w400['success']}, "
                       f"SOC/LB {w400['soc_over_lb']} (pymapf: {bw['seconds']} s, solved {bw['solved']})"))
-    return goals
+    if solves:
+        s200 = solves[("random-32-32-20", 200)]
+        goals.append(goal("random-32-32-20 200: whole solve <= 10 s, conflict-free",
+                          s200.get("finished", False) and s200["seconds"] <= 10 and s200["conflict_free"],
+                          f"{s200.get('seconds')} s, conflict-free {s200.get('conflict_free')}, analysis "
+                          f"{s200.get('analyze_seconds')} s, repair {s200.get('repair_seconds')} s"))
+        peak = max((s.get("peak_rss_mb") or 0) for (m, k), s in solves.items() if k == 400)
+        finished = all(s.get("finished") for (m, k), s in solves.items() if k == 400)
+        goals.append(goal("400-agent solve peak memory <= 1 GB", finished and peak <= 1024,
+                          f"{peak} MB peak resident (finished: {finished})"))
+        for map_name in ("warehouse-10-20-10-2-1", "random-32-32-20"):
+            sw = solves[(map_name, 400)]
+            goals.append(goal(f"{map_name} 400: whole solve within 30 s",
+                              sw.get("finished", False) and sw["seconds"] <= 30 and sw["success"],
+                              f"{sw.get('seconds')} s, success {sw.get('success')}"))
 
-
-def solve_goals(result: dict) -> list[dict]:
-    solves = {(s["map"], s["agents"]): s for s in result["whole_solve"]}
-    goals = []
-    s200 = solves[("random-32-32-20", 200)]
-    goals.append(goal("random-32-32-20 200: whole solve <= 10 s, conflict-free",
-                      s200.get("finished", False) and s200["seconds"] <= 10 and s200["conflict_free"],
-                      f"{s200.get('seconds')} s, conflict-free {s200.get('conflict_free')}, analysis "
-                      f"{s200.get('analyze_seconds')} s, repair {s200.get('repair_seconds')} s"))
-    big = [s for (m, k), s in solves.items() if k == 400]
-    peak = max((s.get("peak_rss_mb") or 0) for s in big)
-    finished = all(s.get("finished") for s in big)
-    goals.append(goal("400-agent solve peak memory <= 1 GB", finished and peak <= 1024,
-                      f"{peak} MB peak resident (finished: {finished})"))
-    for map_name in ("warehouse-10-20-10-2-1", "random-32-32-20"):
-        s = solves[(map_name, 400)]
-        goals.append(goal(f"{map_name} 400: whole solve within 30 s",
-                          s.get("finished", False) and s["seconds"] <= 30 and s["success"],
-                          f"{s.get('seconds')} s, success {s.get('success')}"))
-    return goals
-
-
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--time-limit", type=float, default=10.0,
-                        help="seconds the repair may take (the product's default repair_time_limit)")
-    parser.add_argument("--baseline-time-limit", type=float, default=60.0, help="seconds pymapf's LaCAM may take")
-    parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
-    only = parser.add_mutually_exclusive_group()
-    only.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
-    only.add_argument("--only-solve", action="store_true", help="only the whole solves")
-    parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
-    args = parser.parse_args()
+    result = {
+        "time_limit": limit,
+        "baseline_time_limit": args.baseline_time_limit,
+        "repair": list(ours.values()),
+        "pymapf_lacam": [{"map": m, "agents": k, **v} for (m, k), v in theirs.items()],
+        "whole_solve": list(solves.values()),
+        "repair_rows_from_previous_run": args.only_solve,
+        "goals": goals,
+        "peak_rss_mb_this_process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    }
     out = Path(args.out)
-    kept = json.loads(out.read_text()) if out.exists() else {}
-    if not args.only_solve:
-        try:
-            import pymapf  # noqa: F401
-        except ImportError:
-            print(f"pymapf is needed for the baseline: {PYMAPF_INSTALL}", file=sys.stderr)
-            return 2
-    repairs = _kept(kept, REPAIR_KEYS) if args.only_solve else run_repairs(args.time_limit, args.baseline_time_limit)
-    solves = _kept(kept, SOLVE_KEYS) if args.skip_solve else run_solves(args.solve_timeout)
-    if repairs is None or solves is None:
-        print(f"{out} has no rows of the part not run: run without --skip-solve / --only-solve first", file=sys.stderr)
-        return 2
-    result = {**kept, **repairs, **solves}
-    result["goals"] = repair_goals(result) + solve_goals(result)
-    result["peak_rss_mb_this_process"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     out.with_suffix(".md").write_text(markdown(result))
@@ -223,23 +201,9 @@ def main() -> int:
     return 0
 
 
-REPAIR_KEYS = ("repair", "pymapf_lacam", "time_limit", "baseline_time_limit", "repair_measured")
-SOLVE_KEYS = ("whole_solve", "whole_solve_measured")
-
-
-def _kept(previous: dict, keys: tuple[str, ...]) -> dict | None:
-    """The rows of the part not run this time, from the JSON written before (None when it has none)."""
-    if not previous.get(keys[0]):
-        return None
-    return {key: previous[key] for key in keys if key in previous}
-
-
 def markdown(result: dict) -> str:
     lines = ["# Hundreds of agents: repair against pymapf's LaCAM", "",
-             "Written by `python bench/scale.py`. Repair rows measured "
-             f"{result.get('repair_measured', 'in an earlier run')}, whole-solve rows "
-             f"{result.get('whole_solve_measured', 'in an earlier run')}; the ratios compare numbers of one run. "
-             "Repair alone "
+             "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
              "starts from the agents' independent shortest plans (their planning time is listed apart), with "
              f"{result['time_limit']:g} s; pymapf's LaCAM gets the same instances and "
              f"{result['baseline_time_limit']:g} s (a solution longer than the horizon does not count). SOC / LB: sum of costs "
@@ -253,8 +217,9 @@ def markdown(result: dict) -> str:
                      f"{o['independent_plans_seconds']} | {o['soc_over_lb']} | {o['success']} | {b['seconds']} | "
                      f"{b['solved']} | {b['soc_over_lb']} |")
     if result["whole_solve"]:
-        lines += ["", "Whole solves (default settings, a child process each; wall time includes the analysis of the "
-                  "final plans):", "",
+        lines += ["", "Whole solves (default settings, a child process each; the wall time includes the analysis "
+                  "of the final plans)" + (", measured in a later run than the rows above (`--only-solve`)"
+                                           if result.get("repair_rows_from_previous_run") else "") + ":", "",
                   "| map | agents | finished | wall (s) | planning (s) | analysis (s) | constraints (s) | repair (s) | "
                   "step | conflict-free | success | peak memory (MB) | loop: exact conflicts | R* exact | loop stopped |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

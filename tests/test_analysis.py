@@ -215,3 +215,21 @@ def test_a_thousand_agents_are_analysed_end_to_end():
     assert out.detector is not None and out.detector.actual == expected
     assert [tuple(p.agents) for p in out.conflict_scores] == sorted({tuple(r.agents) for r in out.residual_conflicts},
                                                                     key=lambda p: (int(p[0][1:]), int(p[1][1:])))
+
+
+def test_the_analysis_runs_blas_on_one_thread(monkeypatch):
+    """Small matrices: more BLAS threads only wait on each other (and on busy cores, for seconds)."""
+    from threadpoolctl import threadpool_info
+
+    from app.core import analysis
+
+    seen = []
+    search = analysis.cp_rank_search
+
+    def recording(*args, **kwargs):
+        seen.append({pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"})
+        return search(*args, **kwargs)
+
+    monkeypatch.setattr(analysis, "cp_rank_search", recording)
+    analyze(PLANS, INSTANCE)
+    assert seen == [{1}]

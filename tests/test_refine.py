@@ -216,7 +216,8 @@ async def test_the_loop_hands_over_to_the_repair_once_it_stalls():
     ([5, 3, 3], 2, False),
     ([3, 1], 1, False),
     ([2, 0], 3, False),
-    ([500], 4, False),  # no pace from one iteration
+    ([500], 4, True),  # 500 / 4^4 > 1: faster than any loop measured would still not do
+    ([200], 4, False),
 ])
 def test_the_pace_rule(counts, left, hands_over):
     config = SolveConfig(max_iterations=len(counts) + left)

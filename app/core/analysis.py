@@ -67,7 +67,9 @@ def precision_recall(true_positives: int, detected: int, actual: int) -> tuple[f
 
 
 AUC_EXACT_ENTRIES = 4_000_000  # pooled (pair, step) entries up to which the ROC AUC is exact
-AUC_SAMPLE = 1_000_000  # beyond: the negatives it is estimated against (standard error about 0.001)
+# beyond: the negatives it is estimated against; the sampling error is at most 1 / sqrt(4 AUC_SAMPLE), about 0.001
+# (the variance of a mean of values in [0, 1]), for a fifth of the time and memory of a million
+AUC_SAMPLE = 200_000
 
 
 def pooled_pair_auc(rho: np.ndarray, positives: set[tuple[int, int, int]], *, seed: int = 0,

@@ -10,8 +10,9 @@ How a solve runs (``config.method``):
   Every iteration simulates and analyses the joint plan; the loop stops (:func:`loop_stop`, the reason is
   ``SolveResult.loop_stopped``) when the configured detector sees nothing, after ``max_iterations``, or, when
   a repair is configured, as soon as the loop cannot converge in the iterations it has left: its exact
-  conflicts stopped falling, or at the pace of the last iteration (``c_k / c_{k-1}`` per iteration) more
-  than the iterations left would be needed to bring them to zero. The repair then takes over at once rather
+  conflicts did not fall in two iterations, or at the pace of the last iteration (``c_k / c_{k-1}`` per
+  iteration; after the first, :data:`FASTEST_PACE`) more than the iterations left would be needed to bring
+  them down to one. The repair then takes over at once rather
   than after iterations (planner calls, tokens) that would not converge. Otherwise the iteration turns the
   detections into constraints for the next iteration
   (:func:`app.core.constraints.next_constraints`: reservations around the agents that keep their plans,
@@ -275,22 +276,40 @@ def _stop_reason(config: SolveConfig, index: int, detected: int, counts: list[in
     return None
 
 
+# The pace assumed after the first iteration, before any is known: the second iteration (the first with
+# constraints) never divided the first one's exact conflicts by more than 3.7 on the shipped MovingAI maps (50
+# agents on each, 200 and 400 on random-32-32-20, 400 on warehouse-10-20-10-2-1; built-in planner).
+FASTEST_PACE = 4.0
+
+
 def _slow_pace(counts: list[int], left: int) -> str | None:
     """Why the loop hands over to the repair now, given the exact conflicts ``counts`` (one per iteration so
     far) and the iterations ``left``: they did not fall in the last two iterations, or at the pace of the last
-    one they would not reach zero in time. None while they still could."""
-    if len(counts) < 2 or counts[-1] == 0:
+    one (after the first: :data:`FASTEST_PACE`) they would not come down to one in time. None while they
+    still could."""
+    now = counts[-1]
+    if now == 0:
         return None
-    before, now = counts[-2], counts[-1]
+    if len(counts) == 1:
+        if _iterations_needed(now, FASTEST_PACE) > left:
+            return (f"{now} exact conflicts: even dividing them by {FASTEST_PACE:g} per iteration (faster than any "
+                    f"loop measured) would take more than the {left} iterations left")
+        return None
+    before = counts[-2]
     if now >= before:
         if len(counts) >= 3 and before >= counts[-3]:
             return f"exact conflicts did not fall in two iterations ({counts[-3]} -> {before} -> {now})"
         return None
-    needed = max(1, math.ceil(math.log(now) / math.log(before / now)))  # now * (now / before)^m <= 1
+    needed = _iterations_needed(now, before / now)
     if needed > left:
         return (f"at the pace of the last iteration ({before} -> {now} exact conflicts) the loop would need "
                 f"{needed} more iterations, {left} left")
     return None
+
+
+def _iterations_needed(conflicts: int, pace: float) -> int:
+    """Iterations m that dividing by ``pace`` each takes to bring ``conflicts`` down to at most one."""
+    return max(1, math.ceil(math.log(conflicts) / math.log(pace) - 1e-9))
 
 
 def _to_replan(instance: Instance, previous: IterationRecord | None) -> list[str]:
