@@ -390,6 +390,19 @@ def test_tucker_defaults_and_derived_structure():
         assert np.all(f[np.argmax(np.abs(f), axis=0), np.arange(f.shape[1])] > 0)
 
 
+@pytest.mark.parametrize("shape", [(30, 12, 7), (2, 40, 7), (60, 2, 7)])
+def test_tucker_factors_are_the_leading_singular_vectors_of_the_unfoldings(shape):
+    rng = np.random.default_rng(3)
+    x = rng.random(shape)
+    tk = tc.tucker_hosvd(x)
+    for mode, (factor, sigma) in enumerate(zip(tk.factors, tk.singular_values)):
+        unfolding = np.moveaxis(x, mode, 0).reshape(x.shape[mode], -1)
+        left, expected, _ = np.linalg.svd(unfolding, full_matrices=False)
+        np.testing.assert_allclose(sigma, expected, rtol=1e-7, atol=1e-9 * expected[0])
+        r = factor.shape[1]
+        np.testing.assert_allclose(np.abs(factor.T @ left[:, :r]), np.eye(r), atol=1e-6)  # same vectors up to sign
+
+
 def test_tucker_rank_validation():
     with pytest.raises(ValueError, match="ranks"):
         tc.tucker_hosvd(tc.soft_tensor(random_actions(2, 4, 0)), (3, 2, 2))
