@@ -32,6 +32,14 @@ const PANELS = [
     caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
 ];
 
+// Plotly.js (3.5 MB) loads on its own while the page asks the service for its data; drawing waits for it.
+const plotlyReady = new Promise((resolve, reject) => {
+  if (window.Plotly) { resolve(); return; }
+  const script = document.getElementById("plotly-js");
+  script.addEventListener("load", () => resolve());
+  script.addEventListener("error", () => reject(new Error("Plotly.js did not load")));
+});
+
 const PLOT_CONFIG = { responsive: true, displaylogo: false, modeBarButtonsToRemove: ["lasso2d", "select2d"] };
 
 function buildPanels(container) {
@@ -86,7 +94,7 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
     showPanelState(name, figure ? figure.error : "No data.");
     return;
   }
-  await nearViewport(plot);
+  await Promise.all([nearViewport(plot), plotlyReady]);
   if (!current()) return;
   // A redraw (another agent highlighted) keeps the timestep the slider was at.
   const slider = plot.layout && plot.layout.sliders && plot.layout.sliders[0];
