@@ -311,8 +311,12 @@ def independent_plans(instance) -> dict[str, list[str]]:
 
 
 def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
-    """``pymapf``'s LaCAM on the same instance (no pickups: pymapf has none), its paths checked by our
-    simulator. ``solved``: a conflict-free joint plan that brings every agent to its goal within the horizon."""
+    """``pymapf``'s LaCAM (its default, non-anytime: the first solution) on the same instance (no pickups:
+    pymapf has none), its paths checked by our simulator over their whole length.
+
+    ``found``: a conflict-free joint plan that brings every agent to its goal, whatever its length;
+    ``solved``: found and within the instance's horizon, the rule our repair is held to. ``sum_of_costs`` is
+    measured whenever something was found, so its quality shows even when it is too long."""
     try:
         import pymapf
     except ImportError as exc:
@@ -330,17 +334,15 @@ def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
     solution = pymapf.LaCAM(time_limit=time_limit).solve(problem)
     seconds = time.perf_counter() - started
     if solution is None:
-        return {"seconds": seconds, "solved": False, "sum_of_costs": None, "steps": None}
+        return {"seconds": seconds, "found": False, "solved": False, "sum_of_costs": None, "steps": None,
+                "fits_horizon": False}
     steps = max(len(p) - 1 for p in solution.paths.values())
     plans = {aid: _moves((r0, c0), path) for aid, path in solution.paths.items() for r0, c0 in [path[0]]}
+    sim = simulate(instance.model_copy(update={"horizon": max(steps, instance.horizon)}), plans)
+    found = sim.success and seconds <= time_limit
     fits = steps <= instance.horizon
-    if fits:
-        sim = simulate(instance, plans)
-        solved, cost = sim.success, sim.sum_of_costs
-    else:
-        solved, cost = False, None
-    return {"seconds": seconds, "solved": solved and seconds <= time_limit, "sum_of_costs": cost,
-            "steps": steps, "fits_horizon": fits}
+    return {"seconds": seconds, "found": found, "solved": found and fits,
+            "sum_of_costs": sim.sum_of_costs if sim.success else None, "steps": steps, "fits_horizon": fits}
 
 
 def _moves(start, path) -> list[str]:

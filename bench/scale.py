@@ -10,8 +10,11 @@ Goals (issue 9), all measured in this one run:
 - peak memory of a 400-agent solve at most 1 GB (measured in a child process: its peak resident set).
 
 "Repair alone" is :func:`app.core.repair.repair` (default ``auto``) given each agent's independent shortest
-plan, the loop's first plans without constraints; their planning time is printed beside it. pymapf's LaCAM
-(pure Python, non-anytime) gets the same instance and 60 s; the repair gets the product's default 10 s. Writes
+plan, the loop's first plans without constraints; their planning time is printed beside it. Its speed is the
+time to its first conflict-free joint plan doing every task within the horizon (pymapf's LaCAM, pure Python and
+non-anytime, returns its first solution too); its quality is the sum of costs of the plan it returns after its
+refinement, whose time is printed as well. pymapf's LaCAM gets the same instance and 60 s; the repair gets the
+product's default 10 s. ``--skip-solve`` keeps the whole-solve rows of the previous JSON. Writes
 ``docs/results/bench_scale.json`` and ``docs/results/bench_scale.md``.
 
 pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip install pymapf)
@@ -46,6 +49,8 @@ from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # n
 
 
 def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:
+    """The repair of the agents' independent plans: when its first conflict-free joint plan doing every task
+    within the horizon was found, and when (and how good) the returned one is, after the refinement."""
     instance = load_shipped_movingai(map_name, agents)
     lower = LacamProblem(instance).lower_bound()
     started = time.perf_counter()
@@ -54,8 +59,11 @@ def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:
     outcome = repair(instance, plans, time_limit=time_limit)
     repaired = time.perf_counter()
     sim = simulate(instance, outcome.plans)
+    first = outcome.first_solution_seconds
     return {"map": map_name, "agents": agents, "horizon": instance.horizon, "lower_bound": lower,
-            "independent_plans_seconds": round(planned - started, 3), "repair_seconds": round(repaired - planned, 3),
+            "independent_plans_seconds": round(planned - started, 3),
+            "first_solution_seconds": round(first, 3) if first is not None else None,
+            "repair_seconds": round(repaired - planned, 3),
             "method": outcome.report.method, "changed_agents": len(outcome.report.changed_agents),
             "conflict_free": sim.conflict_free, "success": sim.success, "sum_of_costs": sim.sum_of_costs,
             "soc_over_lb": round(sim.sum_of_costs / lower, 4), "message": outcome.report.message}
@@ -68,6 +76,19 @@ def baseline(map_name: str, agents: int, time_limit: float) -> dict:
     cost = run["sum_of_costs"]
     return {**run, "seconds": round(run["seconds"], 3),
             "soc_over_lb": round(cost / lower, 4) if cost is not None else None}
+
+
+def ratio(theirs: float, ours: float | None) -> str:
+    return f"x{theirs / ours:.2f}" if ours else "n/a"
+
+
+def shown(value, suffix: str = "") -> str:
+    return "n/a" if value is None else f"{value}{suffix}"
+
+
+def baseline_text(b: dict) -> str:
+    return (f"pymapf {b['seconds']} s, found {b['found']}, {shown(b['steps'])} steps (fits the horizon "
+            f"{b['fits_horizon']}), SOC/LB {shown(b['soc_over_lb'], 'x')}")
 
 
 def whole_solve(map_name: str, agents: int) -> dict:
@@ -139,34 +160,37 @@ def main() -> int:
         ours[(map_name, k)] = repair_alone(map_name, k, limit)
         theirs[(map_name, k)] = baseline(map_name, k, args.baseline_time_limit)
         o, b = ours[(map_name, k)], theirs[(map_name, k)]
-        print(f"{map_name} k={k}: repair {o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s "
-              f"independent plans) SOC/LB {o['soc_over_lb']} success {o['success']} | pymapf LaCAM {b['seconds']} s "
-              f"solved {b['solved']} SOC/LB {b['soc_over_lb']} | speed ratio x{b['seconds'] / o['repair_seconds']:.2f}")
+        print(f"{map_name} k={k}: repair first solution {shown(o['first_solution_seconds'], ' s')}, returned after "
+              f"{o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s independent plans) SOC/LB "
+              f"{o['soc_over_lb']} success {o['success']} | {baseline_text(b)}")
     solves = {}
+    if args.skip_solve and Path(args.out).exists():  # keep the whole-solve rows of the last run that made them
+        for row in json.loads(Path(args.out).read_text()).get("whole_solve", []):
+            solves[(row["map"], row["agents"])] = row
     if not args.skip_solve:
         for map_name, k in [("random-32-32-20", 200), ("random-32-32-20", 400), ("warehouse-10-20-10-2-1", 400)]:
             solves[(map_name, k)] = solve_in_child(map_name, k, args.solve_timeout)
             print(f"whole solve {map_name} k={k}: {solves[(map_name, k)]}")
 
     goals = []
-    r200, b200 = ours[("random-32-32-20", 200)], theirs[("random-32-32-20", 200)]
-    ratio200 = b200["seconds"] / r200["repair_seconds"]
-    goals.append(goal("random-32-32-20 200: repair at least as fast as pymapf LaCAM", ratio200 >= 1.0,
-                      f"x{ratio200:.2f} ({r200['repair_seconds']} s vs {b200['seconds']} s)"))
-    goals.append(goal("random-32-32-20 200: repair SOC <= 1.3 x LB", r200["success"] and r200["soc_over_lb"] <= 1.3,
-                      f"{r200['soc_over_lb']}x (pymapf {b200['soc_over_lb']}x), success {r200['success']}"))
-    r400, b400 = ours[("random-32-32-20", 400)], theirs[("random-32-32-20", 400)]
-    ratio400 = b400["seconds"] / r400["repair_seconds"]
-    goals.append(goal("random-32-32-20 400: repair >= 8x faster than pymapf LaCAM", ratio400 >= 8.0,
-                      f"x{ratio400:.2f} ({r400['repair_seconds']} s vs {b400['seconds']} s, pymapf solved "
-                      f"{b400['solved']})"))
-    goals.append(goal("random-32-32-20 400: repair SOC <= 1.5 x LB", r400["success"] and r400["soc_over_lb"] <= 1.5,
-                      f"{r400['soc_over_lb']}x (pymapf {b400['soc_over_lb']}x), success {r400['success']}"))
+    for k, factor, quality in ((200, 1.0, 1.3), (400, 8.0, 1.5)):
+        r, b = ours[("random-32-32-20", k)], theirs[("random-32-32-20", k)]
+        first = r["first_solution_seconds"]
+        speed = b["seconds"] / first if first else 0.0
+        goals.append(goal(f"random-32-32-20 {k}: repair's first solution >= {factor:g}x as fast as pymapf LaCAM",
+                          b["found"] and speed >= factor or not b["found"] and first is not None,
+                          f"{ratio(b['seconds'], first)} (first solution {shown(first, ' s')} vs "
+                          f"{baseline_text(b)}); returned after {r['repair_seconds']} s: "
+                          f"{ratio(b['seconds'], r['repair_seconds'])}"))
+        goals.append(goal(f"random-32-32-20 {k}: repair SOC <= {quality:g} x LB", r["success"] and r["soc_over_lb"] <= quality,
+                          f"{r['soc_over_lb']}x after {r['repair_seconds']} s, success {r['success']} "
+                          f"(pymapf {shown(b['soc_over_lb'], 'x')})"))
     w400, bw = ours[("warehouse-10-20-10-2-1", 400)], theirs[("warehouse-10-20-10-2-1", 400)]
     wall = w400["repair_seconds"] + w400["independent_plans_seconds"]
     goals.append(goal("warehouse-10-20-10-2-1 400: solved within 30 s", w400["success"] and wall <= 30,
-                      f"repair alone {wall:.2f} s incl. independent plans, success {w400['success']}, "
-                      f"SOC/LB {w400['soc_over_lb']} (pymapf: {bw['seconds']} s, solved {bw['solved']})"))
+                      f"repair alone {wall:.2f} s incl. independent plans (first solution "
+                      f"{shown(w400['first_solution_seconds'], ' s')}), success {w400['success']}, "
+                      f"SOC/LB {w400['soc_over_lb']} ({baseline_text(bw)})"))
     if solves:
         s200 = solves[("random-32-32-20", 200)]
         goals.append(goal("random-32-32-20 200: whole solve <= 10 s, conflict-free",
@@ -190,6 +214,7 @@ def main() -> int:
         "pymapf_lacam": [{"map": m, "agents": k, **v} for (m, k), v in theirs.items()],
         "whole_solve": list(solves.values()),
         "repair_rows_from_previous_run": args.only_solve,
+        "whole_solve_from_previous_run": bool(args.skip_solve and solves),
         "goals": goals,
         "peak_rss_mb_this_process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
@@ -206,20 +231,27 @@ def markdown(result: dict) -> str:
              "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
              "starts from the agents' independent shortest plans (their planning time is listed apart), with "
              f"{result['time_limit']:g} s; pymapf's LaCAM gets the same instances and "
-             f"{result['baseline_time_limit']:g} s (a solution longer than the horizon does not count). SOC / LB: sum of costs "
-             "over the sum of the agents' shortest path lengths.", "",
+             f"{result['baseline_time_limit']:g} s. The repair's first solution is the first conflict-free joint plan "
+             "doing every task within the horizon; the refinement (LNS) then goes on until it stagnates or the "
+             "time limit, and the returned plan's time and SOC are listed too. pymapf's LaCAM returns its first "
+             "solution; *found* counts it whatever its length, *fits* says whether it is within the horizon "
+             "(our repair must be). SOC / LB: sum of costs over the sum of the agents' shortest path lengths.", "",
              "| goal | met | measured |", "| --- | --- | --- |"]
     lines += [f"| {g['goal']} | {'yes' if g['met'] else 'no'} | {g['measured']} |" for g in result["goals"]]
-    lines += ["", "| map | agents | repair (s) | step | independent plans (s) | SOC / LB | solved | pymapf (s) | "
-              "pymapf solved | pymapf SOC / LB |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| map | agents | first solution (s) | returned (s) | step | independent plans (s) | SOC / LB | "
+              "solved | pymapf (s) | pymapf found | pymapf steps (horizon) | pymapf SOC / LB |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for o, b in zip(result["repair"], result["pymapf_lacam"]):
-        lines.append(f"| {o['map']} | {o['agents']} | {o['repair_seconds']} | {o['method']} | "
-                     f"{o['independent_plans_seconds']} | {o['soc_over_lb']} | {o['success']} | {b['seconds']} | "
-                     f"{b['solved']} | {b['soc_over_lb']} |")
+        lines.append(f"| {o['map']} | {o['agents']} | {shown(o['first_solution_seconds'])} | {o['repair_seconds']} | "
+                     f"{o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | {o['success']} | "
+                     f"{b['seconds']} | {b['found']} | {shown(b['steps'])} ({o['horizon']}) | "
+                     f"{shown(b['soc_over_lb'])} |")
     if result["whole_solve"]:
         lines += ["", "Whole solves (default settings, a child process each; the wall time includes the analysis "
                   "of the final plans)" + (", measured in a later run than the rows above (`--only-solve`)"
-                                           if result.get("repair_rows_from_previous_run") else "") + ":", "",
+                                           if result.get("repair_rows_from_previous_run") else "")
+                  + (", kept from the previous run (this one ran with `--skip-solve`)"
+                     if result.get("whole_solve_from_previous_run") else "") + ":", "",
                   "| map | agents | finished | wall (s) | planning (s) | analysis (s) | constraints (s) | repair (s) | "
                   "step | conflict-free | success | peak memory (MB) | loop: exact conflicts | R* exact | loop stopped |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -9,15 +9,11 @@ import pytest
 from app.core.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
-from app.core.search import Task, grid_index, plan_path
+from app.core.search import grid_index
+from app.experiments import independent_plans
 from app.core.simulate import simulate
 
 MOVES = [(0, 1), (0, -1), (1, 0), (-1, 0)]
-
-
-def independent_plans(instance):
-    index = grid_index(instance.grid)
-    return {a.id: plan_path(index, Task.of(index, a), instance.horizon).actions for a in instance.agents}
 
 
 def joint_optimum(instance):

@@ -1,6 +1,7 @@
 """LaCAM* and the scalable repair: every output checked by the exact simulator."""
 
 import random
+import time
 
 import numpy as np
 import pytest
@@ -9,13 +10,15 @@ from hypothesis import strategies as st
 
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
-from app.core.lacam import LacamProblem, solve_lacam
+from app.core.lacam import LacamProblem, first_solution, path_costs, solve_lacam
+from app.core.lns import Refiner, paths_from
 from app.core.models import SolveConfig
 from app.core.refine import solve
 from app.core.repair import CBS_MAX_AGENTS, repair
-from app.core.search import SpaceTimeRules, Task, grid_index, plan_path
+from app.core.search import SpaceTimeRules, Task, grid_index
 from app.core.simulate import simulate
-from test_cbs import conflicting_seeds, independent_plans, joint_optimum, random_tiny_instance
+from app.experiments import independent_plans
+from test_cbs import conflicting_seeds, joint_optimum, random_tiny_instance
 
 
 def plans_of(instance, actions):
@@ -87,7 +90,7 @@ def test_lacam_solves_open_grids_given_the_steps(instance):
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instances(), st.sampled_from(["auto", "lacam", "cbs"]))
 def test_repair_of_independent_plans_is_checked_by_the_simulator(instance, strategy):
-    plans = independent_or_waiting_plans(instance)
+    plans = independent_plans(instance)
     outcome = repair(instance, plans, strategy=strategy, time_limit=0.5)
     sim = check(instance, outcome.plans)
     report = outcome.report
@@ -98,19 +101,10 @@ def test_repair_of_independent_plans_is_checked_by_the_simulator(instance, strat
         assert sim.conflict_free
 
 
-def independent_or_waiting_plans(instance):
-    index = grid_index(instance.grid)
-    out = {}
-    for agent in instance.agents:
-        path = plan_path(index, Task.of(index, agent), instance.horizon)
-        out[agent.id] = path.actions if path else ["wait"] * instance.horizon
-    return out
-
-
 @pytest.mark.parametrize("seed", conflicting_seeds(12))
 @pytest.mark.parametrize("strategy", ["auto", "lacam"])
 def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
-    """auto proves the optimum with CBS on tiny instances; LaCAM* plus polishing reaches it too, given time."""
+    """auto proves the optimum with CBS on tiny instances; LaCAM plus LNS is never below it."""
     instance = random_tiny_instance(seed)
     optimum = joint_optimum(instance)
     outcome = repair(instance, independent_plans(instance), strategy=strategy, time_limit=5.0)
@@ -125,6 +119,49 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
     else:
         assert outcome.report.method == "lacam"
         assert sim.sum_of_costs >= optimum
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances(), st.integers(0, 3))
+def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, seed):
+    """From LaCAM's first solution (perhaps longer than the horizon), LNS changes only the movable agents, and
+    what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs)."""
+    problem = LacamProblem(instance)
+    found = None if problem.unsolvable_reason() else first_solution(problem, time.perf_counter() + 2.0, seed=seed)
+    if found is None:
+        return
+    cells, actions = found
+    length = max(instance.horizon, cells.shape[1] - 1)
+    cells = np.concatenate([cells, np.repeat(cells[:, -1:], length + 1 - cells.shape[1], axis=1)], axis=1)
+    actions = [row + ["wait"] * (length - len(row)) for row in actions]
+    paths = paths_from(cells, actions)
+    index = grid_index(instance.grid)
+    tasks = [Task.of(index, a) for a in instance.agents]
+    rng = random.Random(seed)
+    movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
+    refiner = Refiner(index, tasks, length, instance.horizon, paths,
+                      [index.heuristic(t).cost(t.start, 0) for t in tasks], rng, movable=movable, size=3)
+    before = [list(row) for row in paths.actions]
+    report = refiner.run(time.perf_counter() + 0.3)
+    longer = instance.model_copy(update={"horizon": length})
+    sim = check(longer, plans_of(instance, paths.actions))
+    assert sim.conflict_free and sim.success
+    assert sum(paths.costs) == sim.sum_of_costs == report.cost_after
+    assert (report.late_after, report.cost_after) <= (report.late_before, report.cost_before)
+    assert all(paths.actions[i] == before[i] for i in range(len(tasks)) if i not in movable)
+
+
+def test_the_repair_refines_what_lacam_found_first():
+    """On 100 agents LaCAM's first solution is far from the bound; the LNS after it lowers the sum of costs."""
+    instance = load_shipped_movingai("random-32-32-20", 100)
+    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=20.0)
+    report = outcome.report
+    assert report.method == "lacam" and report.solved, report.message
+    assert "LNS:" in report.message and outcome.first_solution_seconds is not None
+    problem = LacamProblem(instance)
+    first = first_solution(problem, time.perf_counter() + 20.0)
+    assert first is not None and report.sum_of_costs_after < path_costs(first[0])
+    assert simulate(instance, outcome.plans).success
 
 
 def test_lacam_anytime_refinement_never_worsens_the_first_solution():

@@ -45,6 +45,9 @@ _MDD_CACHE_ENTRIES = 50_000
 class RepairOutcome:
     plans: dict[str, list[str]]
     report: RepairReport
+    # seconds from the start of the repair to its first conflict-free joint plan doing every task within the
+    # horizon (the returned one may be a later, refined one: ``report.seconds`` is when the repair ended)
+    first_solution_seconds: float | None = None
 
 
 @dataclass
@@ -309,7 +312,9 @@ def plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]
 
 
 def repair_outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
-             method: str, started: float, expanded: int, message: str, solved: bool | None = None) -> RepairOutcome:
+             method: str, started: float, expanded: int, message: str, solved: bool | None = None,
+             first_solution_seconds: float | None = None) -> RepairOutcome:
+    """The outcome with its report; the first solution's time defaults to the end when the result is solved."""
     after = simulate(instance, final)
     if solved is None:
         solved = after.conflict_free if method == "none" else after.success
@@ -323,4 +328,6 @@ def repair_outcome(instance: Instance, given: dict[str, list[str]], final: dict[
         seconds=time.perf_counter() - started,
         message=message,
     )
-    return RepairOutcome(plans=final, report=report)
+    if first_solution_seconds is None and solved and method != "none":
+        first_solution_seconds = report.seconds
+    return RepairOutcome(plans=final, report=report, first_solution_seconds=first_solution_seconds)

@@ -19,8 +19,8 @@ counts the pick-ups and put-down done. Plans are exactly ``horizon`` actions: a 
 steps is cut at the horizon (a prefix of a conflict-free sequence is conflict-free) and ``fits_horizon``
 says it does not finish; it is never stretched or squeezed into conflicts.
 
-Speed: cells are integer ids, distance tables come from one C-level BFS per target cell
-(:meth:`app.core.search.GridIndex.distance_rows`), a node stores its configuration as one ``bytes`` key
+Speed: cells are integer ids, distance tables are the grid index's cached BFS maps (shared with the
+space-time A*, so plans already made have paid for them), a node stores its configuration as one ``bytes`` key
 (hashable, compact) and its priorities as a small numpy array; PIBT works on plain lists.
 """
 
@@ -106,11 +106,11 @@ class LacamProblem:
         self.npickups = [len(a.pickups) for a in instance.agents]
         self.final = [len(w) - 1 for w in self.waypoints]
         targets = sorted({c for w in self.waypoints for c in w})
-        rows = index.distance_rows(targets)
+        lists = {c: index.distances(c) for c in targets}  # shared with the space-time A*'s heuristics
+        rows = np.array([lists[c] for c in targets], dtype=np.int64)
         row_of = {c: k for k, c in enumerate(targets)}
-        self._dist_lists = {c: rows[row_of[c]].tolist() for c in targets}
         # per agent and stage: the distance list to the stage's target, and the steps left after reaching it
-        self.dist: list[list[list[int]]] = [[self._dist_lists[c] for c in w] for w in self.waypoints]
+        self.dist: list[list[list[int]]] = [[lists[c] for c in w] for w in self.waypoints]
         self.rest: list[list[int]] = []
         for w in self.waypoints:
             rest = [0] * len(w)
@@ -122,7 +122,7 @@ class LacamProblem:
         self.bound = np.full((self.n, nstages, self.ncells), UNREACHABLE, dtype=np.int64)
         for i, w in enumerate(self.waypoints):
             for s, c in enumerate(w):
-                self.bound[i, s] = np.minimum(rows[row_of[c]].astype(np.int64) + self.rest[i][s], UNREACHABLE)
+                self.bound[i, s] = np.minimum(rows[row_of[c]] + self.rest[i][s], UNREACHABLE)
         self.starts = [index.cell_id(a.start) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
         self.has_stages = any(self.npickups)
@@ -484,6 +484,20 @@ def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, 
     return _result(p, keys, True, nodes, first, seconds, message)
 
 
+def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
+                   memory: int = DEFAULT_MEMORY) -> tuple[np.ndarray, list[list[str]]] | None:
+    """LaCAM's first solution whatever its length L (it may be longer than the horizon): the cell ids
+    (N, L+1) and the actions (N x L), or None when none is found before the deadline."""
+    search = LacamSearch(problem, seed=seed, memory=memory)
+    keys = search.run(deadline, anytime=False)
+    if keys is None:
+        return None
+    decoded = [problem.decode(k) for k in keys]
+    cells = np.array([c for c, _ in decoded], dtype=np.int64).T
+    stages = np.array([s for _, s in decoded], dtype=np.int64).T
+    return cells, configurations_to_actions(problem, cells, stages, len(keys) - 1)
+
+
 def _cost(p: LacamProblem, keys: list[bytes]) -> int:
     return sum(p.transition_cost(a, b) for a, b in zip(keys, keys[1:]))
 
@@ -502,8 +516,11 @@ def _result(p: LacamProblem, keys: list[bytes], solved: bool, nodes: int, first:
                        message=message)
 
 
-def configurations_to_actions(p: LacamProblem, cells: np.ndarray, stages: np.ndarray) -> list[list[str]]:
-    """Action lists of exactly ``horizon`` steps from per-agent cells and stages at t = 0..L (L <= horizon)."""
+def configurations_to_actions(p: LacamProblem, cells: np.ndarray, stages: np.ndarray,
+                              length: int | None = None) -> list[list[str]]:
+    """Action lists of exactly ``length`` steps (default: the horizon) from per-agent cells and stages at
+    t = 0..L (L <= length)."""
+    length = p.horizon if length is None else length
     width = p.width
     move = {width: "move-N", -width: "move-S", 1: "move-E", -1: "move-W"}
     out = []
@@ -517,7 +534,7 @@ def configurations_to_actions(p: LacamProblem, cells: np.ndarray, stages: np.nda
                 row.append("pick-up" if stages[i, t] < p.npickups[i] else "put-down")
             else:
                 row.append("wait")
-        row += ["wait"] * (p.horizon - len(row))
+        row += ["wait"] * (length - len(row))
         out.append(row)
     return out
 

@@ -5,14 +5,18 @@ Strategies (``SolveConfig.repair``):
 - ``auto`` (default): on small instances (at most ``CBS_MAX_AGENTS`` agents) CBS first, which proves its
   joint plan optimal in sum of costs; otherwise, or when CBS runs out of its share of the time, the ladder:
 
-  1. ``local``: only the agents in a conflict are replanned, one after another with the space-time A* of
-     :mod:`app.core.search`, around the fixed paths of all the others (and of those already replanned);
+  1. ``local``: only the agents in a conflict are replanned, one after another (the longest tasks first) with
+     the space-time A* of :mod:`app.core.search`, around the fixed paths of all the others (and of those
+     already replanned); when more than a few of them find no path (``_LOCAL_GIVE_UP``) the plan is too
+     crowded for this and the ladder goes straight to step 3;
   2. ``neighborhood``: when some of them find no path, the neighbourhood grows by the agents whose paths
      block them (near their way within 1, 4, 16 steps of when they would pass, then at any time, or resting
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
-  3. ``lacam``: everyone, with LaCAM* (:mod:`app.core.lacam`), whose result is then polished agent by agent
-     (each replanned around the others, kept when it is cheaper) while time is left.
+  3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it is longer than the
+     horizon, a few other seeds are tried in 30% of the time left and the shortest kept), then
+     the anytime large neighbourhood search of :mod:`app.core.lns` while time is left: it brings agents that
+     finish after the horizon back within it and lowers the sum of costs, and stops early when it stagnates.
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
@@ -37,7 +41,8 @@ import numpy as np
 
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
-from .lacam import LacamProblem, solve_lacam
+from .lacam import LacamProblem, first_solution
+from .lns import Refiner, paths_from
 from .search import GridIndex, SpaceTimeRules, Task, grid_index, plan_path
 from .simulate import SimulationResult, simulate
 
@@ -45,12 +50,15 @@ STRATEGIES = ("auto", "cbs", "lacam", "none")
 CBS_MAX_AGENTS = 8  # auto: CBS first up to this many agents
 _CBS_SHARE = 0.5  # of the time limit, when the ladder may still follow
 _LOCAL_SHARE = 0.5  # of what is left, for the local and neighbourhood steps before LaCAM*
+_LACAM_RESTARTS = 8  # seeds tried for a LaCAM solution within the horizon
+_RESTART_SHARE = 0.3  # of the time left, for those restarts (the rest is the refinement's)
+_LOCAL_GIVE_UP = 0.02  # share of the agents (at least 4) left without a path that ends the local step
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
 _NEIGHBORHOOD_MAX_SHARE = 0.5  # a "neighbourhood" of more than half the agents goes to LaCAM* instead
 # An agent whose space-time A* around the others passes this many states (a few times what a path takes
 # when there is one) is handed to the next step instead of searching the whole space-time.
-_EXPANSIONS_PER_CELL = 4
+_EXPANSIONS_PER_CELL = 2
 _MAX_PATIENCE = 16
 
 
@@ -92,6 +100,7 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
     if strategy != "lacam":
         local_deadline = time.perf_counter() + (deadline - time.perf_counter()) * _LOCAL_SHARE
         if ladder.local(local_deadline) or ladder.neighborhood(local_deadline):
+            ladder.refine_changed(deadline)
             return ladder.outcome(started)
     ladder.everyone(deadline)
     return ladder.outcome(started)
@@ -115,19 +124,24 @@ class _Ladder:
         self.plans = dict(given)
         self.failed: list[int] = []
         self.notes: list[str] = []
+        self.crowded = False  # the local step found too many agents without a path
+        self.first_solution: float | None = None  # when the first candidate doing every task was found
         self.best = _Candidate("none", given, before, "")
 
     # ---------------------------------------------------------------- steps
 
     def local(self, deadline: float) -> bool:
-        """Step 1: replan the agents in conflict around everyone else."""
+        """Step 1: replan the agents in conflict around everyone else, the longest tasks first."""
         ids = {aid: i for i, aid in enumerate(self.instance.agent_ids)}
         conflicted = sorted({ids[a] for c in self.before.conflicts for a in c.agents})
-        order = sorted(conflicted, key=lambda i: (self.problem.needed(i), i))
-        return self._replan(order, "local", deadline)
+        order = sorted(conflicted, key=lambda i: (-self.problem.needed(i), i))
+        give_up = max(4, int(len(self.tasks) * _LOCAL_GIVE_UP))
+        return self._replan(order, "local", deadline, give_up=give_up)
 
     def neighborhood(self, deadline: float) -> bool:
         """Step 2: grow the set by the agents in the way of those that found no path, and replan it."""
+        if self.crowded:
+            return False
         for window in _NEIGHBORHOOD_WINDOWS:
             if not self.failed or time.perf_counter() >= deadline:
                 return False
@@ -143,23 +157,65 @@ class _Ladder:
         return False
 
     def everyone(self, deadline: float) -> None:
-        """Step 3: LaCAM* for all agents, then single-agent polishing while time is left."""
-        budget = max(deadline - time.perf_counter(), 0.05)
-        result = solve_lacam(self.instance, time_limit=budget, seed=self.seed, problem=self.problem,
-                             anytime=False)
-        self.notes.append(f"LaCAM*: {result.message}")
-        if result.steps == 0 and not result.solved:
+        """Step 3: LaCAM's first solution for all agents, then LNS while time is left."""
+        horizon = self.instance.horizon
+        restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
+        found, tries = None, 0
+        while tries < _LACAM_RESTARTS and (tries == 0 or time.perf_counter() < restarts_until):
+            # PIBT's choices are seeded: another seed often gives a solution short enough for the horizon
+            attempt = first_solution(self.problem, deadline, seed=self.seed + tries)
+            tries += 1
+            if attempt is not None and (found is None or attempt[0].shape[1] < found[0].shape[1]):
+                found = attempt
+            if found is not None and found[0].shape[1] - 1 <= horizon:
+                break
+        if found is None:
+            self.notes.append("LaCAM: no solution before the deadline")
             return
-        self.cells = result.cells.copy()
-        self.plans = {aid: row for aid, row in zip(self.instance.agent_ids, result.actions)}
-        self._polish(deadline)
-        self._consider("lacam", self.plans)
+        cells, actions = found
+        steps = cells.shape[1] - 1
+        self.notes.append(f"LaCAM: a first solution of {steps} steps" +
+                          (f", more than the horizon {horizon}" if steps > horizon else "") +
+                          (f" (the shortest of {tries} seeds)" if tries > 1 else ""))
+        length = max(horizon, steps)  # the refinement plans within the longer of the two
+        cells = np.concatenate([cells, np.repeat(cells[:, -1:], length - steps, axis=1)], axis=1)
+        actions = [row + ["wait"] * (length - steps) for row in actions]
+        self.refine("lacam", cells, actions, range(len(self.tasks)), deadline)
+
+    def refine(self, method: str, cells: np.ndarray, actions: list[list[str]], movable, deadline: float) -> None:
+        """LNS on a conflict-free joint plan (cells (N, H+1), H >= the horizon), changing only ``movable``
+        agents; the result, cut at the horizon, is the step's candidate."""
+        horizon = self.instance.horizon
+        paths = paths_from(cells, actions)
+        lower = [self.index.heuristic(task).cost(task.start, 0) for task in self.tasks]  # each agent alone
+        refiner = Refiner(self.index, self.tasks, cells.shape[1] - 1, horizon, paths, lower, self.rng,
+                          movable=list(movable))
+        if refiner.late() == 0:
+            self._on_time()
+        report = refiner.run(deadline, on_time=self._on_time)
+        self.notes.append(report.message())
+        self.plans = {aid: paths.actions[i][:horizon] for i, aid in enumerate(self.instance.agent_ids)}
+        self.cells = np.asarray(paths.cells, dtype=np.int64)[:, : horizon + 1]
+        self._consider(method, self.plans)
+
+    def refine_changed(self, deadline: float) -> None:
+        """LNS on the conflict-free plan of the local or neighbourhood step, among the agents it changed."""
+        ids = self.instance.agent_ids
+        changed = [i for i, aid in enumerate(ids) if self.plans[aid] != self.given[aid]]
+        plans = [self.plans[aid] for aid in ids]
+        self.refine(self.best.method, self.cells, plans, changed, deadline)
+
+    def _on_time(self) -> None:
+        if self.first_solution is None:
+            self.first_solution = time.perf_counter()
 
     # ---------------------------------------------------------------- helpers
 
-    def _replan(self, order: list[int], method: str, deadline: float, patience: int = 1) -> bool:
+    def _replan(self, order: list[int], method: str, deadline: float, patience: int = 1,
+                give_up: int | None = None) -> bool:
         """Prioritized planning of ``order`` (in that order) around the fixed paths of all other agents;
-        each search may pass ``patience`` times the usual number of states (waiting long takes more)."""
+        each search may pass ``patience`` times the usual number of states (waiting long takes more).
+        More than ``give_up`` agents without a path ends it (the plan is too crowded for this step)."""
         moving = set(order)
         rules = SpaceTimeRules(self.index.ncells)
         for j in range(len(self.tasks)):
@@ -170,7 +226,7 @@ class _Ladder:
         plans = dict(self.plans)
         failed = []
         for i in order:
-            if time.perf_counter() >= deadline:
+            if time.perf_counter() >= deadline or (give_up is not None and len(failed) > give_up):
                 failed.append(i)
                 continue
             path = plan_path(self.index, self.tasks[i], horizon, rules,
@@ -183,6 +239,11 @@ class _Ladder:
             plans[self.instance.agent_ids[i]] = list(path.actions)
         self.failed = failed
         self.cells, self.plans = cells, plans  # the failed agents keep their paths (and conflicts) for now
+        if give_up is not None and len(failed) > give_up:
+            self.crowded = True
+            self.notes.append(f"{method}: more than {give_up} agents found no path around the others, too "
+                              "crowded to replan a few")
+            return False
         if failed:
             self.notes.append(f"{method}: {len(order) - len(failed)} of {len(order)} agents replanned, "
                               f"{len(failed)} found no path around the others")
@@ -208,40 +269,14 @@ class _Ladder:
             near.update(np.flatnonzero(np.isin(self.cells[:, -1], route)).tolist())
         return near - set(stuck)
 
-    def _polish(self, deadline: float) -> None:
-        """Replan agents one at a time around all the others, most delayed (or unfinished) first; a new path
-        is kept when it is cheaper. The joint plan stays conflict-free throughout."""
-        rules = SpaceTimeRules(self.index.ncells)
-        paths = [row.tolist() for row in self.cells]
-        for path in paths:
-            rules.reserve_path(path)
-        sim = simulate(self.instance, self.plans)
-        costs = sim.costs
-        ids = self.instance.agent_ids
-        excess = {i: (not sim.agent_success[aid], costs[aid] - self.problem.needed(i)) for i, aid in enumerate(ids)}
-        order = sorted((i for i in excess if excess[i] > (False, 0)), key=lambda i: excess[i], reverse=True)
-        improved = 0
-        for i in order:
-            if time.perf_counter() >= deadline:
-                break
-            aid = ids[i]
-            rules.release_path(paths[i])
-            path = plan_path(self.index, self.tasks[i], self.instance.horizon, rules,
-                             max_expansions=self.max_expansions)
-            if path is not None and (not sim.agent_success[aid] or path.cost < costs[aid]):
-                paths[i] = path.cells
-                self.plans[aid] = list(path.actions)
-                improved += 1
-            rules.reserve_path(paths[i])
-        self.cells = np.asarray(paths, dtype=np.int64)
-        self.notes.append(f"polish: {improved} of {len(order)} delayed agents improved")
-
     def _consider(self, method: str, plans: dict[str, list[str]]) -> bool:
         """Keep the candidate if it is the best so far; True when it is conflict-free with every task done."""
         sim = simulate(self.instance, plans)
         candidate = _Candidate(method, plans, sim, "")
         if candidate.rank() < self.best.rank():
             self.best = candidate
+        if sim.success and self.first_solution is None:
+            self.first_solution = time.perf_counter()
         return sim.success
 
     def outcome(self, started: float) -> RepairOutcome:
@@ -251,8 +286,9 @@ class _Ladder:
         if not solved:
             message += ("; no candidate finishes every task conflict-free within the horizon "
                         f"{self.instance.horizon}: the best one is returned")
+        first = None if self.first_solution is None else self.first_solution - started
         return repair_outcome(self.instance, self.given, best.plans, self.before.sum_of_costs, best.method,
-                              started, 0, message, solved=solved)
+                              started, 0, message, solved=solved, first_solution_seconds=first)
 
 
 def _cell_ids(positions: np.ndarray, width: int) -> np.ndarray:

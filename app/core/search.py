@@ -20,8 +20,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
 
 from .domain import Agent, Cell, Grid
 
@@ -40,9 +38,9 @@ class GridIndex:
         blocked = grid.blocked
         self.free = [(c % self.width, c // self.width) not in blocked for c in range(self.ncells)]
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
+        self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
         self._distances: dict[int, list[int]] = {}
         self._heuristics: dict[Task, _Heuristic] = {}
-        self._csr: csr_matrix | None = None
 
     def _neighbors(self, c: int) -> tuple[int, ...]:
         if not self.free[c]:
@@ -87,24 +85,6 @@ class GridIndex:
                         queue.append(n)
             self._distances[target] = dist
         return self._distances[target]
-
-    def distance_rows(self, targets: list[int]) -> np.ndarray:
-        """BFS distances of every cell to each target at once, shape (len(targets), ncells), int32
-        (``UNREACHABLE`` when cut off): one C-level pass for hundreds of targets."""
-        rows = np.full((len(targets), self.ncells), UNREACHABLE, dtype=np.int32)
-        if not targets:
-            return rows
-        found = shortest_path(self._adjacency(), unweighted=True, indices=np.asarray(targets, dtype=np.int64))
-        reachable = np.isfinite(found)
-        rows[reachable] = found[reachable].astype(np.int32)
-        return rows
-
-    def _adjacency(self) -> csr_matrix:
-        if self._csr is None:
-            sources = [c for c in range(self.ncells) for _ in self.neighbors[c]]
-            targets = [n for c in range(self.ncells) for n in self.neighbors[c]]
-            self._csr = csr_matrix((np.ones(len(sources)), (sources, targets)), shape=(self.ncells, self.ncells))
-        return self._csr
 
 
 @lru_cache(maxsize=32)
@@ -224,9 +204,11 @@ class _Heuristic:
             step = 1 if s < trail else 0
             tail[s] = step + self.maps[s + 1][targets[s]] + tail[s + 1]
         self.tail = tail
-        # per stage and cell: the bound on the cost, and on the steps to the put-down
-        self.costs = [[min(d + tail[s], UNREACHABLE) for d in self.maps[s]] for s in range(p + 1)]
-        self.totals = [[min(c + self.finish(s), UNREACHABLE) for c in self.costs[s]] for s in range(p + 1)]
+        # per stage and cell: the bound on the cost, and on the steps to the put-down (numpy, then plain lists
+        # for the search's scalar lookups)
+        costs = [np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE) for s in range(p + 1)]
+        self.costs = [row.tolist() for row in costs]
+        self.totals = [np.minimum(row + self.finish(s), UNREACHABLE).tolist() for s, row in enumerate(costs)]
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]
@@ -274,44 +256,61 @@ def plan_path(
     if goal_last >= UNREACHABLE:  # another agent stays on the goal for good
         return None
     static_from = None if avoidance else rules.static_after()
-    step = _Stepper(index, task, h, rules, horizon, cost_bound)
-    costs = h.costs
+    bound = UNREACHABLE if cost_bound is None else cost_bound
+    limit = UNREACHABLE if max_expansions is None else max_expansions
+    # the hot loop reads everything from locals: one expansion is a few dict and set lookups per successor
+    costs, totals, around = h.costs, h.totals, index.around
+    vertex, edges, entries, blocked = rules.vertex, rules.edges, rules.entries, rules.blocked_from
+    goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
+    push, pop, random_tie = heapq.heappush, heapq.heappop, (rng.random if rng is not None else None)
 
     start_key = task.start  # t = 0, stage = 0
     parent: dict[int, int] = {start_key: -1}
     conflicts_at: dict[int, int] = {start_key: 0}
     closed: set[int] = set()
     floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
-    heap = [(max(h.cost(task.start, 0), floor), 0, 0.0, 0, h.cost(task.start, 0), start_key)]
+    heap = [(max(costs[0][task.start], floor), 0, 0.0, 0, costs[0][task.start], start_key)]
     expanded = 0
     while heap:
-        f, conf, _, neg_t, _, key = heapq.heappop(heap)
+        f, conf, _, neg_t, _, key = pop(heap)
         if key in closed:
             continue
         closed.add(key)
         expanded += 1
-        if max_expansions is not None and expanded > max_expansions:
+        if expanded > limit:
             return None
         t = -neg_t
         c = key % ncells
         s = (key // ncells) % nstages
-        if c == task.goal and s >= h.trail and t > goal_last:
+        if c == goal and s >= trail and t > goal_last:
             return _result(index, task, h, horizon, parent, key, [], expanded)
         if static_from is not None and t >= static_from:
             return _result(index, task, h, horizon, parent, key, _static_tail(index, task, h, c, s, rng), expanded)
         nt = t + 1
-        for n, ns in step(c, s, t):
+        base = nt * ncells
+        picks = s < npickups and c == pickups[s]  # a pick-up replaces the wait
+        for n in around[c]:
+            ns = s + 1 if picks and n == c else s
+            left = costs[ns][n]
+            if nt + totals[ns][n] > horizon or nt + left > bound:
+                continue
+            vkey = base + n
+            if vkey in vertex or (blocked and blocked.get(n, UNREACHABLE) <= nt):
+                continue
+            if n != c:
+                if edges and (t, c, n) in edges:
+                    continue
+                if entries and any(nt < until and n in region and c not in region for region, until in entries):
+                    continue
             nkey = (nt * nstages + ns) * ncells + n
             if nkey in closed:
                 continue
-            nconf = conf + (avoidance.get(nt * ncells + n, 0) if avoidance else 0)
+            nconf = conf + avoidance.get(vkey, 0) if avoidance else conf
             if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
                 continue
             conflicts_at[nkey] = nconf
             parent[nkey] = key
-            tie = rng.random() if rng is not None else 0.0
-            left = costs[ns][n]
-            heapq.heappush(heap, (max(nt + left, floor), nconf, tie, -nt, left, nkey))
+            push(heap, (max(nt + left, floor), nconf, random_tie() if random_tie else 0.0, -nt, left, nkey))
     return None
 
 

@@ -1,0 +1,265 @@
+"""Anytime refinement of a conflict-free joint plan by large neighbourhood search (MAPF-LNS, Li et al. 2021).
+
+Each iteration removes a few agents' paths (the neighbourhood), replans them one after another (in a random
+order, or the agents whose goal the others pass over first) with the space-time A* of :mod:`app.core.search` around everyone else's fixed paths, and keeps the new
+paths when they are better, else puts the old ones back. The joint plan is therefore conflict-free at every
+moment, and its cost only goes down. Better means, in this order: fewer agents that finish their task after
+the instance's horizon (a first solution may be longer than the horizon), then a lower sum of costs.
+
+Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-LNS):
+
+- ``agent``: a delayed agent (or one that finishes too late) and the agents in its way: first those that
+  pass over its goal after it could have arrived (it must wait for them; replanned after it, they go round),
+  then those at cells of its lone shortest route around the times it would pass there;
+- ``random``: agents drawn at random, weighted towards the delayed ones.
+
+The search stops at the deadline, at the lower bound, or when it stagnates: the last ``patience`` iterations
+lowered the sum of costs by less than 0.2% and left the number of late agents as it was (the reported time
+is then when it stopped, not the whole budget).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .search import GridIndex, SpaceTimeRules, Task, plan_path
+
+NEIGHBOURHOOD_SIZE = 8
+# it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
+# brought no late agent back within the horizon)
+PATIENCE = 60
+_STALL_SHARE = 0.002
+_KINDS = ("agent", "random")
+_WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration
+_WINDOW = 2  # steps around the time an agent would pass a cell, for the agents in its way
+_EXPANSIONS_PER_CELL = 4  # an agent's search gives up after this many states per free cell (it keeps its path)
+
+
+@dataclass
+class Paths:
+    """A conflict-free joint plan being refined: per agent its cells at t = 0..H and its H actions."""
+
+    cells: list[list[int]]
+    actions: list[list[str]]
+    finish: list[int]  # per agent: the step after which its task is done (its put-down included)
+    costs: list[int]  # per agent: its last arrival at its final cell, as simulate() counts it
+
+
+@dataclass
+class LnsReport:
+    iterations: int = 0
+    improved: int = 0
+    late_before: int = 0
+    late_after: int = 0
+    cost_before: int = 0
+    cost_after: int = 0
+    stopped: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    def message(self) -> str:
+        late = (f", agents finishing after the horizon {self.late_before} -> {self.late_after}"
+                if self.late_before else "")
+        return (f"LNS: {self.iterations} neighbourhoods, {self.improved} improved, sum of costs "
+                f"{self.cost_before} -> {self.cost_after}{late}; stopped: {self.stopped}")
+
+
+def path_cost(cells: list[int]) -> int:
+    """The last arrival at the final cell (the time from which the agent stays)."""
+    arrival = len(cells) - 1
+    while arrival > 0 and cells[arrival - 1] == cells[-1]:
+        arrival -= 1
+    return arrival
+
+
+def finish_time(actions: list[str], cells: list[int]) -> int:
+    """The step after which nothing but waiting is left."""
+    last = len(actions)
+    while last > 0 and actions[last - 1] == "wait":
+        last -= 1
+    return max(last, path_cost(cells))
+
+
+class Refiner:
+    """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline."""
+
+    def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, limit: int, paths: Paths,
+                 lower_bounds: list[int], rng: random.Random, *, movable: list[int] | None = None,
+                 size: int = NEIGHBOURHOOD_SIZE, patience: int = PATIENCE):
+        self.index, self.tasks, self.rng = index, tasks, rng
+        self.horizon = horizon  # of the search: at least the longest path
+        self.limit = limit  # the instance's horizon: finishing after it is late
+        self.paths = paths
+        self.lower = lower_bounds
+        # only these agents' paths may change (the others' stay as given)
+        self.movable = np.asarray(sorted(movable) if movable is not None else range(len(tasks)), dtype=np.int64)
+        self.is_movable = np.zeros(len(tasks), dtype=bool)
+        self.is_movable[self.movable] = True
+        self.size = min(size, len(self.movable))
+        self.patience = patience
+        self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
+        self.rules = SpaceTimeRules(index.ncells)
+        for cells in paths.cells:
+            self.rules.reserve_path(cells)
+        self.array = np.asarray(paths.cells, dtype=np.int64)  # (N, H+1), for finding who is in the way
+        self.weights = {kind: 1.0 for kind in _KINDS}
+        self.routes: dict[int, list[int]] = {}  # agent -> its lone shortest route
+        self.report = LnsReport()
+
+    def late(self) -> int:
+        return sum(f > self.limit for f in self.paths.finish)
+
+    def run(self, deadline: float, on_time: Callable[[], None] | None = None) -> LnsReport:
+        """Refine until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
+        called after each improvement that leaves no agent finishing after the horizon."""
+        report = self.report
+        report.late_before = self.late()
+        report.cost_before = sum(self.paths.costs)
+        history = [(self.late(), sum(self.paths.costs))]  # after each iteration
+        report.stopped = "the deadline"
+        while time.perf_counter() < deadline:
+            if history[-1][0] == 0 and history[-1][1] <= sum(self.lower):
+                report.stopped = "the lower bound is reached"
+                break
+            if len(history) > self.patience:
+                (late_then, cost_then), (late_now, cost_now) = history[-self.patience - 1], history[-1]
+                if late_now == late_then and cost_then - cost_now < _STALL_SHARE * cost_now:
+                    report.stopped = f"stagnation (the last {self.patience} neighbourhoods gained under 0.2%)"
+                    break
+            kind = self._pick_kind()
+            group = self._neighbourhood(kind)
+            gain = self._replan(group, deadline) if group else 0
+            report.iterations += 1
+            self.weights[kind] = (1 - _WEIGHT_DECAY) * self.weights[kind] + _WEIGHT_DECAY * max(gain, 0)
+            self.weights[kind] = max(self.weights[kind], 0.01)
+            if gain > 0:
+                report.improved += 1
+                if on_time is not None and self.late() == 0:
+                    on_time()
+            history.append((self.late(), sum(self.paths.costs)))
+            if not group:
+                report.stopped = "no agent is delayed"
+                break
+        report.late_after = self.late()
+        report.cost_after = sum(self.paths.costs)
+        return report
+
+    # ---------------------------------------------------------------- neighbourhoods
+
+    def _pick_kind(self) -> str:
+        total = sum(self.weights.values())
+        r = self.rng.random() * total
+        for kind in _KINDS:
+            r -= self.weights[kind]
+            if r <= 0:
+                return kind
+        return _KINDS[-1]
+
+    def _delays(self) -> np.ndarray:
+        """Per movable agent: how far it is from its lone optimum (late agents count far more)."""
+        costs = np.asarray(self.paths.costs)[self.movable]
+        late = np.asarray(self.paths.finish)[self.movable] > self.limit
+        return (costs - np.asarray(self.lower)[self.movable]) + late * (self.limit + 1)
+
+    def _neighbourhood(self, kind: str) -> list[int]:
+        delays = self._delays()
+        delayed = np.flatnonzero(delays > 0)
+        if delayed.size == 0 or self.size < 1:
+            return []
+        if kind == "random":
+            weights = np.maximum(delays, 0) + 1.0
+            picked = np.random.default_rng(self.rng.getrandbits(32)).choice(
+                self.movable.size, size=self.size, replace=False, p=weights / weights.sum())
+            return self.movable[picked].tolist()
+        late = delayed[delays[delayed] > self.limit]
+        pool = late if late.size else delayed
+        weights = delays[pool].astype(np.float64)
+        pick = np.random.default_rng(self.rng.getrandbits(32)).choice(pool.size, p=weights / weights.sum())
+        seed = int(self.movable[pool[pick]])  # the more delayed, the likelier
+        group = [seed] + self._in_the_way(seed)
+        if len(group) < self.size:
+            taken = set(group)
+            others = [i for i in self.movable.tolist() if i not in taken]
+            group += self.rng.sample(others, min(self.size - len(group), len(others)))
+        return group[: self.size]
+
+    def _in_the_way(self, agent: int) -> list[int]:
+        """Movable agents on the agent's goal after it could have arrived there (it has to wait for them), then
+        those at cells of its lone route when it would pass there (within a few steps), each part shuffled."""
+        route = self.routes.get(agent)
+        if route is None:
+            alone = plan_path(self.index, self.tasks[agent], self.horizon)
+            route = alone.cells[: alone.cost + 1] if alone is not None else []
+            self.routes[agent] = route
+        if not route:
+            return []
+        goal, arrival = route[-1], len(route) - 1
+        on_goal = (self.array[:, arrival:] == goal).any(axis=1)
+        steps = np.arange(len(route))
+        wanted = np.asarray(route)
+        on_route = np.zeros(len(self.tasks), dtype=bool)
+        for shift in range(-_WINDOW, _WINDOW + 1):
+            on_route |= (self.array[:, np.clip(steps + shift, 0, self.horizon)] == wanted).any(axis=1)
+        out = []
+        for hit in (on_goal, on_route & ~on_goal):
+            hit &= self.is_movable
+            hit[agent] = False
+            part = np.flatnonzero(hit).tolist()
+            self.rng.shuffle(part)
+            out += part
+        return out
+
+    def _order(self, group: list[int]) -> list[int]:
+        """Half of the time a random order; else the agents whose goal others of the group pass over first
+        (they settle there and the others go round, instead of waiting at the goal for them to pass)."""
+        order = list(group)
+        self.rng.shuffle(order)
+        if self.rng.random() < 0.5:
+            return order
+        rows = self.array[order]
+        passed = {i: int((rows == self.tasks[i].goal).any(axis=1).sum()) for i in order}
+        return sorted(order, key=lambda i: -passed[i])  # stable: ties stay in the shuffled order
+
+    def _replan(self, group: list[int], deadline: float) -> int:
+        """Replan the group around the others; keep the new paths when better. The gain (0 when rejected)."""
+        paths, rules = self.paths, self.rules
+        old = {i: (paths.cells[i], paths.actions[i], paths.finish[i], paths.costs[i]) for i in group}
+        before = (sum(f > self.limit for f in (paths.finish[i] for i in group)), sum(paths.costs[i] for i in group))
+        for i in group:
+            rules.release_path(paths.cells[i])
+        order = self._order(group)
+        new = {}
+        for i in order:
+            if time.perf_counter() >= deadline:
+                break
+            path = plan_path(self.index, self.tasks[i], self.horizon, rules, max_expansions=self.max_expansions)
+            if path is None:
+                break
+            new[i] = path
+            rules.reserve_path(path.cells)
+        after = None
+        if len(new) == len(group):
+            finish = {i: finish_time(p.actions, p.cells) for i, p in new.items()}
+            after = (sum(f > self.limit for f in finish.values()), sum(p.cost for p in new.values()))
+        if after is None or after >= before:
+            for path in new.values():
+                rules.release_path(path.cells)
+            for i in group:
+                rules.reserve_path(old[i][0])
+            return 0
+        for i, path in new.items():
+            paths.cells[i], paths.actions[i] = path.cells, list(path.actions)
+            paths.finish[i], paths.costs[i] = finish[i], path.cost
+            self.array[i] = path.cells
+        return (before[0] - after[0]) * (self.limit + 1) + before[1] - after[1]
+
+
+def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:
+    """The refiner's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
+    rows = [row.tolist() for row in cells]
+    return Paths(cells=rows, actions=[list(a) for a in actions],
+                 finish=[finish_time(a, c) for a, c in zip(actions, rows)], costs=[path_cost(c) for c in rows])
