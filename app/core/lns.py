@@ -29,7 +29,7 @@ import numpy as np
 
 from .search import GridIndex, SpaceTimeRules, Task, plan_path
 
-NEIGHBOURHOOD_SIZE = 8
+NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
 PATIENCE = 60
