@@ -232,15 +232,22 @@ class Refiner:
         for i in group:
             rules.release_path(paths.cells[i])
         order = self._order(group)
+        # without late agents in the group, only a lower sum of costs is kept: each agent's search is bounded by
+        # what the group's old cost leaves after the paths found and the lower bounds of those still to plan
+        budget = before[1] - 1 - sum(self.lower[i] for i in order) if before[0] == 0 else None
         new = {}
         for i in order:
             if time.perf_counter() >= deadline:
                 break
-            path = plan_path(self.index, self.tasks[i], self.horizon, rules, max_expansions=self.max_expansions)
+            bound = None if budget is None else budget + self.lower[i]
+            path = plan_path(self.index, self.tasks[i], self.horizon, rules, cost_bound=bound,
+                             max_expansions=self.max_expansions)
             if path is None:
                 break
             new[i] = path
             rules.reserve_path(path.cells)
+            if budget is not None:
+                budget -= path.cost - self.lower[i]
         after = None
         if len(new) == len(group):
             finish = {i: finish_time(p.actions, p.cells) for i, p in new.items()}

@@ -58,7 +58,7 @@ _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
 _NEIGHBORHOOD_MAX_SHARE = 0.5  # a "neighbourhood" of more than half the agents goes to LaCAM* instead
 # An agent whose space-time A* around the others passes this many states (a few times what a path takes
 # when there is one) is handed to the next step instead of searching the whole space-time.
-_EXPANSIONS_PER_CELL = 2
+_EXPANSIONS_PER_CELL = 4
 _MAX_PATIENCE = 16
 
 

@@ -253,8 +253,8 @@ def plan_path(
     rules = rules or SpaceTimeRules(index.ncells)
     ncells, nstages = index.ncells, h.npickups + 1
     goal_last = rules.last_vertex_time(task.goal)
-    if goal_last >= UNREACHABLE:  # another agent stays on the goal for good
-        return None
+    if goal_last >= UNREACHABLE or (cost_bound is not None and goal_last >= cost_bound):
+        return None  # another agent stays on the goal for good, or is there too late for the bound
     static_from = None if avoidance else rules.static_after()
     bound = UNREACHABLE if cost_bound is None else cost_bound
     limit = UNREACHABLE if max_expansions is None else max_expansions
@@ -271,11 +271,15 @@ def plan_path(
     floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
     heap = [(max(costs[0][task.start], floor), 0, 0.0, 0, costs[0][task.start], start_key)]
     expanded = 0
+    # Without avoidance a state's priority depends on the state alone (its t is its g), so the first push of a
+    # state is final: ``parent`` is the set of states seen and nothing is pushed twice. With avoidance the
+    # conflicts counted so far differ by path: a state is pushed again when reached with fewer.
     while heap:
         f, conf, _, neg_t, _, key = pop(heap)
-        if key in closed:
-            continue
-        closed.add(key)
+        if avoidance:
+            if key in closed:
+                continue
+            closed.add(key)
         expanded += 1
         if expanded > limit:
             return None
@@ -303,12 +307,17 @@ def plan_path(
                 if entries and any(nt < until and n in region and c not in region for region, until in entries):
                     continue
             nkey = (nt * nstages + ns) * ncells + n
-            if nkey in closed:
+            if avoidance:
+                if nkey in closed:
+                    continue
+                nconf = conf + avoidance.get(vkey, 0)
+                if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
+                    continue
+                conflicts_at[nkey] = nconf
+            elif nkey in parent:
                 continue
-            nconf = conf + avoidance.get(vkey, 0) if avoidance else conf
-            if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
-                continue
-            conflicts_at[nkey] = nconf
+            else:
+                nconf = 0
             parent[nkey] = key
             push(heap, (max(nt + left, floor), nconf, random_tie() if random_tie else 0.0, -nt, left, nkey))
     return None
