@@ -14,7 +14,7 @@ Strategies (``SolveConfig.repair``):
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it is longer than the
-     horizon, a few other seeds are tried in 30% of the time left and the shortest kept), then
+     horizon, other seeds are tried in half of the time left and the shortest kept), then
      the anytime large neighbourhood search of :mod:`app.core.lns` while time is left: it brings agents that
      finish after the horizon back within it and lowers the sum of costs, and stops early when it stagnates.
 
@@ -49,9 +49,9 @@ from .simulate import SimulationResult, simulate
 STRATEGIES = ("auto", "cbs", "lacam", "none")
 CBS_MAX_AGENTS = 8  # auto: CBS first up to this many agents
 _CBS_SHARE = 0.5  # of the time limit, when the ladder may still follow
-_LOCAL_SHARE = 0.5  # of what is left, for the local and neighbourhood steps before LaCAM*
+_LOCAL_SHARE = 0.3  # of what is left, for the local and neighbourhood steps before LaCAM
 _LACAM_RESTARTS = 8  # seeds tried for a LaCAM solution within the horizon
-_RESTART_SHARE = 0.3  # of the time left, for those restarts (the rest is the refinement's)
+_RESTART_SHARE = 0.5  # of the time left after the first, for those restarts (the rest is the refinement's)
 _LOCAL_GIVE_UP = 0.02  # share of the agents (at least 4) left without a path that ends the local step
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
@@ -159,16 +159,16 @@ class _Ladder:
     def everyone(self, deadline: float) -> None:
         """Step 3: LaCAM's first solution for all agents, then LNS while time is left."""
         horizon = self.instance.horizon
+        found = first_solution(self.problem, deadline, seed=self.seed)
+        tries = 1
         restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
-        found, tries = None, 0
-        while tries < _LACAM_RESTARTS and (tries == 0 or time.perf_counter() < restarts_until):
+        while (found is not None and found[0].shape[1] - 1 > horizon and tries < _LACAM_RESTARTS
+               and time.perf_counter() < restarts_until):
             # PIBT's choices are seeded: another seed often gives a solution short enough for the horizon
             attempt = first_solution(self.problem, deadline, seed=self.seed + tries)
             tries += 1
-            if attempt is not None and (found is None or attempt[0].shape[1] < found[0].shape[1]):
+            if attempt is not None and attempt[0].shape[1] < found[0].shape[1]:
                 found = attempt
-            if found is not None and found[0].shape[1] - 1 <= horizon:
-                break
         if found is None:
             self.notes.append("LaCAM: no solution before the deadline")
             return
