@@ -87,8 +87,8 @@ def shown(value, suffix: str = "") -> str:
 
 
 def baseline_text(b: dict) -> str:
-    return (f"pymapf {b['seconds']} s, found {b['found']}, {shown(b['steps'])} steps (fits the horizon "
-            f"{b['fits_horizon']}), SOC/LB {shown(b['soc_over_lb'], 'x')}")
+    return (f"pymapf {b['seconds']} s, found {b.get('found')}, {shown(b.get('steps'))} steps (fits the horizon "
+            f"{b.get('fits_horizon')}), SOC/LB {shown(b.get('soc_over_lb'), 'x')}")
 
 
 def whole_solve(map_name: str, agents: int) -> dict:
@@ -175,10 +175,11 @@ def main() -> int:
     goals = []
     for k, factor, quality in ((200, 1.0, 1.3), (400, 8.0, 1.5)):
         r, b = ours[("random-32-32-20", k)], theirs[("random-32-32-20", k)]
-        first = r["first_solution_seconds"]
+        first = r.get("first_solution_seconds")  # absent in rows of runs before it was measured
         speed = b["seconds"] / first if first else 0.0
+        found = b.get("found", b["solved"])
         goals.append(goal(f"random-32-32-20 {k}: repair's first solution >= {factor:g}x as fast as pymapf LaCAM",
-                          b["found"] and speed >= factor or not b["found"] and first is not None,
+                          found and speed >= factor or not found and first is not None,
                           f"{ratio(b['seconds'], first)} (first solution {shown(first, ' s')} vs "
                           f"{baseline_text(b)}); returned after {r['repair_seconds']} s: "
                           f"{ratio(b['seconds'], r['repair_seconds'])}"))
@@ -189,7 +190,7 @@ def main() -> int:
     wall = w400["repair_seconds"] + w400["independent_plans_seconds"]
     goals.append(goal("warehouse-10-20-10-2-1 400: solved within 30 s", w400["success"] and wall <= 30,
                       f"repair alone {wall:.2f} s incl. independent plans (first solution "
-                      f"{shown(w400['first_solution_seconds'], ' s')}), success {w400['success']}, "
+                      f"{shown(w400.get('first_solution_seconds'), ' s')}), success {w400['success']}, "
                       f"SOC/LB {w400['soc_over_lb']} ({baseline_text(bw)})"))
     if solves:
         s200 = solves[("random-32-32-20", 200)]
@@ -242,10 +243,10 @@ def markdown(result: dict) -> str:
               "solved | pymapf (s) | pymapf found | pymapf steps (horizon) | pymapf SOC / LB |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for o, b in zip(result["repair"], result["pymapf_lacam"]):
-        lines.append(f"| {o['map']} | {o['agents']} | {shown(o['first_solution_seconds'])} | {o['repair_seconds']} | "
-                     f"{o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | {o['success']} | "
-                     f"{b['seconds']} | {b['found']} | {shown(b['steps'])} ({o['horizon']}) | "
-                     f"{shown(b['soc_over_lb'])} |")
+        lines.append(f"| {o['map']} | {o['agents']} | {shown(o.get('first_solution_seconds'))} | "
+                     f"{o['repair_seconds']} | {o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | "
+                     f"{o['success']} | {b['seconds']} | {b.get('found')} | {shown(b.get('steps'))} ({o['horizon']}) | "
+                     f"{shown(b.get('soc_over_lb'))} |")
     if result["whole_solve"]:
         lines += ["", "Whole solves (default settings, a child process each; the wall time includes the analysis "
                   "of the final plans)" + (", measured in a later run than the rows above (`--only-solve`)"
