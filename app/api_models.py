@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from datetime import datetime
 from enum import Enum
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
-from app.core.models import AnalysisParams, SolveConfig
+from app.core.models import AnalysisParams, Constraint, SolveConfig
 from app.core.tensor import tucker_rank_problem
 
 
@@ -220,6 +220,16 @@ class IterationSummary(BaseModel):
 
 class IterationsPublic(BaseModel):
     data: list[IterationSummary]
+    count: int
+
+
+ConstraintList = Literal["given", "next", "new"]
+
+
+class ConstraintsPublic(BaseModel):
+    """Constraints of one iteration in full (``GET /jobs/{id}/iterations/{k}/constraints``)."""
+
+    data: list[Constraint]
     count: int
 
 

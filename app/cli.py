@@ -78,7 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
     p.add_argument("--fallback", choices=["wait", "builtin"], default="wait",
                    help="what replaces an LLM plan that stays invalid after one retry")
-    p.add_argument("--json", action="store_true", help="print the full result as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it")
+    p.add_argument("--detail", choices=["default", "full"], default="default",
+                   help="with --json: 'full' adds each iteration's constraint lists (paths, texts) and the CP "
+                        "factors, which grow with agents squared")
     p.set_defaults(handler=cmd_solve)
 
     p = sub.add_parser("serve", help="run the web service and dashboard")
@@ -144,7 +148,7 @@ _CELL_LINES = re.compile(r"\[\s+(-?\d+),\s+(-?\d+)\s+\]")
 
 def _print_json(data: Any, indent: int | None = None) -> None:
     """Compact JSON, or indented with each [x, y] cell kept on one line."""
-    text = json.dumps(data, indent=indent)
+    text = json.dumps(data, indent=indent, separators=None if indent else (",", ":"))
     if indent:
         text = _CELL_LINES.sub(r"[\1, \2]", text)
     sys.stdout.write(text + "\n")
@@ -291,7 +295,7 @@ def cmd_solve(args) -> int:
           f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)
     result = asyncio.run(solve(instance, config, progress=progress))
     if args.json:
-        _print_json(result.model_dump(mode="json"))
+        _print_json(result.document(args.detail))
     else:
         print(format_solve(result))
     return 0

@@ -33,6 +33,8 @@ import httpx
 
 from app.api_models import (
     AnalyzeRequest,
+    ConstraintList,
+    ConstraintsPublic,
     DeliveriesPublic,
     ErrorItem,
     IterationsPublic,
@@ -46,7 +48,7 @@ from app.api_models import (
     SolveRequest,
 )
 from app.core.analysis import Analysis
-from app.core.models import AnalysisParams, IterationRecord, SolveConfig
+from app.core.models import AnalysisParams, Detail, IterationPublic, IterationRecord, SolveConfig
 from app.core.planners.budget import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
@@ -156,6 +158,15 @@ def _jobs_call(status: JobStatus | str | None, limit: int, offset: int) -> _Call
     if status is not None:
         params["status"] = JobStatus(status).value
     return _Call("GET", "/jobs", params=params)
+
+
+def _iteration_call(job_id: str, k: int, detail: Detail) -> _Call:
+    return _Call("GET", f"/jobs/{job_id}/iterations/{k}", params={"detail": detail})
+
+
+def _constraints_call(job_id: str, k: int, which: ConstraintList, agent: str | None) -> _Call:
+    params = {"which": which} | ({"agent": agent} if agent is not None else {})
+    return _Call("GET", f"/jobs/{job_id}/iterations/{k}/constraints", params=params)
 
 
 def _instance_json(instance: Any) -> dict[str, Any] | None:
@@ -279,8 +290,18 @@ class Client:
     def iterations(self, job_id: str) -> IterationsPublic:
         return IterationsPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations")).json())
 
-    def iteration(self, job_id: str, k: int) -> IterationRecord:
-        return IterationRecord.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}")).json())
+    def iteration(self, job_id: str, k: int) -> IterationPublic:
+        """Iteration k's default document (constraints counted, no CP factors)."""
+        return IterationPublic.model_validate(self._request(_iteration_call(job_id, k, "default")).json())
+
+    def iteration_record(self, job_id: str, k: int) -> IterationRecord:
+        """Iteration k in full: its constraint lists with paths and texts, and the CP factors."""
+        return IterationRecord.model_validate(self._request(_iteration_call(job_id, k, "full")).json())
+
+    def constraints(self, job_id: str, k: int, *, which: ConstraintList = "given",
+                    agent: str | None = None) -> ConstraintsPublic:
+        """Iteration k's constraints in full: ``given`` in it, ``next`` in force after it, or the ``new`` ones."""
+        return ConstraintsPublic.model_validate(self._request(_constraints_call(job_id, k, which, agent)).json())
 
 
     def deliveries(self, job_id: str) -> DeliveriesPublic:
@@ -442,9 +463,16 @@ class AsyncClient:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations"))
         return IterationsPublic.model_validate(response.json())
 
-    async def iteration(self, job_id: str, k: int) -> IterationRecord:
-        response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations/{k}"))
-        return IterationRecord.model_validate(response.json())
+    async def iteration(self, job_id: str, k: int) -> IterationPublic:
+        return IterationPublic.model_validate((await self._request(_iteration_call(job_id, k, "default"))).json())
+
+    async def iteration_record(self, job_id: str, k: int) -> IterationRecord:
+        return IterationRecord.model_validate((await self._request(_iteration_call(job_id, k, "full"))).json())
+
+    async def constraints(self, job_id: str, k: int, *, which: ConstraintList = "given",
+                          agent: str | None = None) -> ConstraintsPublic:
+        response = await self._request(_constraints_call(job_id, k, which, agent))
+        return ConstraintsPublic.model_validate(response.json())
 
 
     async def deliveries(self, job_id: str) -> DeliveriesPublic:

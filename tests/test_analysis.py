@@ -9,6 +9,7 @@ from app.cli import format_analysis
 from app.core.analysis import (Analysis, SearchBudget, analyze, detector_metrics, pooled_pair_auc, roc_auc,
                                warm_start_from)
 from app.core.domain import MAX_AGENTS, parse_instance, parse_joint_plan
+from app.core.models import MAX_SCORED_PAIRS
 
 INSTANCE = {
     "name": "crossing",
@@ -27,7 +28,7 @@ PLANS = {
 }
 
 FIRST_KEYS = ["cc", "cp_rank", "relative_error", "rank_curve"]
-ALWAYS = FIRST_KEYS + ["cp_rank_exact", "budget_exhausted", "cp_rank_message", "warm_started", "n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "residual_conflicts",
+ALWAYS = FIRST_KEYS + ["cp_rank_exact", "budget_exhausted", "cp_rank_message", "warm_started", "n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "conflict_scores_omitted", "residual_conflicts",
                        "tucker", "padded", "agent_ids", "actions"]
 WITH_INSTANCE = ["conflicts", "vertex_conflicts", "swap_conflicts", "success", "conflict_free",
                  "invalid_actions", "sum_of_costs", "makespan", "positions", "occupancy_vertex_conflicts",
@@ -48,14 +49,18 @@ def test_analyze_with_instance_has_documented_keys():
     assert len(out["rho"]) == 3 and len(out["rho"][0]) == 8
     assert out["cp_rank_exact"] is True and out["budget_exhausted"] is False and out["cp_rank_message"] is None
     rho = np.array(out["rho"])
-    # conflict_scores: the series of the pairs with a residual detection, in agent order
+    # conflict_scores: the pairs with a residual detection, highest peak first, each with its peak and its
+    # timestep, and the number of timesteps above tau; the series itself is rho_i * rho_j
     detected_pairs = sorted({tuple(r["agents"]) for r in out["residual_conflicts"]})
-    assert [tuple(p["agents"]) for p in out["conflict_scores"]] == detected_pairs
+    assert sorted(tuple(p["agents"]) for p in out["conflict_scores"]) == detected_pairs
+    assert out["conflict_scores_omitted"] == 0
+    peaks = [p["peak"] for p in out["conflict_scores"]]
+    assert peaks == sorted(peaks, reverse=True)
     index = {"r0": 0, "r1": 1, "r2": 2}
     for pair in out["conflict_scores"]:
-        i, j = (index[a] for a in pair["agents"])
-        assert np.allclose(pair["scores"], rho[i] * rho[j])
-        assert max(pair["scores"]) > 0.15
+        series = rho[index[pair["agents"][0]]] * rho[index[pair["agents"][1]]]
+        assert pair["peak"] == series.max() > 0.15 and pair["t"] == int(series.argmax()) + 1
+        assert pair["above"] == int((series > 0.15).sum())
     assert len(out["cp"]["U"]) == 3 and len(out["cp"]["W"]) == 7 and len(out["cp"]["weights"]) == out["cp_rank"]
     # r0 and r1 meet at [2, 0] at t = 2; r2 does its task alone
     assert out["conflicts"] == [{"kind": "vertex", "agents": ["r0", "r1"], "t": 2, "cell": [2, 0]}]
@@ -213,8 +218,10 @@ def test_a_thousand_agents_are_analysed_end_to_end():
     expected = 3 * sum(1 for k in range(500) if k + side >= 500)
     assert out.vertex_conflicts == out.occupancy_vertex_conflicts == expected
     assert out.detector is not None and out.detector.actual == expected
-    assert [tuple(p.agents) for p in out.conflict_scores] == sorted({tuple(r.agents) for r in out.residual_conflicts},
-                                                                    key=lambda p: (int(p[0][1:]), int(p[1][1:])))
+    pairs = {tuple(r.agents) for r in out.residual_conflicts}
+    assert len(out.conflict_scores) == min(len(pairs), MAX_SCORED_PAIRS)
+    assert out.conflict_scores_omitted == len(pairs) - len(out.conflict_scores)
+    assert {tuple(p.agents) for p in out.conflict_scores} <= pairs
 
 
 def test_the_analysis_runs_blas_on_one_thread(monkeypatch):

@@ -63,7 +63,7 @@ async def test_solve_a_preset_to_the_end(client):
     assert first["index"] == 1
     assert len(first["planner_calls"]) == 4 and first["planner_calls"][0]["planner"] == "builtin"
     assert {"cc", "cp_rank", "rho", "tucker"} <= set(first["analysis"])
-    assert len(first["positions"]) == 4
+    assert len(first["analysis"]["positions"]) == 4
 
 
 async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):

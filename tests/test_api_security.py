@@ -131,6 +131,6 @@ async def test_llm_settings_are_read_by_the_server_when_a_job_starts(make_client
             job = await wait_for_job(client, (await client.post("/solve", json=body)).json()["job_id"])
             assert job["status"] == "succeeded", job["error"]
             record = (await client.get(f"/jobs/{job['id']}/iterations/1")).json()
-        assert [call["planner"] for call in record["planner_calls"]] == ["openai"] * len(record["plans"])
+        assert [call["planner"] for call in record["planner_calls"]] == ["openai"] * len(record["analysis"]["agent_ids"])
         assert server.requests, [call["error"] for call in record["planner_calls"]]
         assert {request["model"] for request in server.requests} == {"late-model"}

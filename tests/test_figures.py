@@ -188,8 +188,8 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
     rho = np.array(analysis["rho"])
     for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)]):
         assert np.allclose(row, rho[i] * rho[j], atol=1e-5)
-    for pair in analysis["conflict_scores"]:  # the pairs the analysis keeps are the same series
-        assert np.allclose(heat["z"][heat["y"].index("–".join(pair["agents"]))], pair["scores"], atol=1e-5)
+    for pair in analysis["conflict_scores"]:  # the peaks the analysis keeps are those of the same series
+        assert max(heat["z"][heat["y"].index("–".join(pair["agents"]))]) == pytest.approx(pair["peak"], abs=1e-5)
     tau = analysis["params"]["tau"]
     over = fig["data"][1]
     assert len(over["x"]) == int((np.array(heat["z"]) > tau).sum()) == len(analysis["residual_conflicts"])
@@ -381,7 +381,7 @@ async def test_job_figures_are_the_builders_output(client):
         assert response.status_code == 200, (name, response.text)
         assert response.json()["data"], name
     grid = (await client.get(f"/jobs/{job['id']}/figures/grid", params={"iteration": 1})).json()
-    assert grid["frames"][-1]["data"][0]["x"] == [p[-1][0] for p in record["positions"]]
+    assert grid["frames"][-1]["data"][0]["x"] == [p[-1][0] for p in record["analysis"]["positions"]]
 
 
 async def test_final_plans_figures(client):
@@ -428,7 +428,7 @@ async def test_the_conflict_heat_map_sums_the_stored_iterations(client):
     iterations = job["summary"]["iterations"]
     counts: dict[tuple[int, int], int] = {}
     for k in range(1, iterations + 1):
-        for c in (await client.get(f"/jobs/{job['id']}/iterations/{k}")).json()["conflicts"]:
+        for c in (await client.get(f"/jobs/{job['id']}/iterations/{k}")).json()["analysis"]["conflicts"]:
             counts[tuple(c["cell"])] = counts.get(tuple(c["cell"]), 0) + 1
     assert counts, "the noisy run should have collided at least once"
     fig = (await client.get(f"/jobs/{job['id']}/figures/conflict_heatmap", params={"iteration": "final"})).json()

@@ -131,3 +131,82 @@ def test_a_database_without_the_schema_is_refused_with_the_command_to_run(postgr
         check_schema(url)
     finally:
         postgres.drop_database("empty_for_check")
+
+
+def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_path):
+    """Rows written before 0007 (CP factors inside the analysis, whole CS series per pair, whole constraints
+    with paths and texts) read back as the records the loop made after the upgrade, stored compactly; the
+    downgrade gives the rows back as they were."""
+    import asyncio
+
+    import numpy as np
+    from alembic import command
+
+    from app.core.instances import preset
+    from app.core.models import SolveConfig
+    from app.core.refine import solve
+    from app.service.db import alembic_config
+    from app.service.repository import Repository
+
+    result = asyncio.run(solve(preset("hard", 3), SolveConfig(max_iterations=3, repair="none", tau=0.01)))
+    records = result.iterations
+    assert any(c.kind == "reserve" for r in records for c in r.next_constraints)
+
+    def old_analysis(analysis) -> dict:
+        out = analysis.model_dump(mode="json")
+        rho, tau, ids = np.array(out["rho"]), out["params"]["tau"], out["agent_ids"]
+        pairs = [(a, b) for a in range(len(ids)) for b in range(a + 1, len(ids)) if (rho[a] * rho[b] > tau).any()]
+        out["conflict_scores"] = [{"agents": [ids[a], ids[b]], "scores": (rho[a] * rho[b]).tolist()} for a, b in pairs]
+        del out["conflict_scores_omitted"]
+        return out
+
+    old = {r.index: {"analysis": old_analysis(r.analysis),
+                     "constraints": [c.model_dump(mode="json") for c in r.constraints],
+                     "next_constraints": [c.model_dump(mode="json") for c in r.next_constraints]} for r in records}
+    old_final = old_analysis(result.final_analysis)
+    assert any(row["analysis"]["conflict_scores"] for row in old.values()) or old_final["conflict_scores"]
+
+    url = sqlite_url(database_path)
+    command.upgrade(alembic_config(url), "0006")
+    engine = make_engine(url)
+    with engine.begin() as connection:
+        connection.execute(text(
+            "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
+            "config, attempts, iterations_done, final_analysis) values ('j1', 'succeeded', 'preset', 'h', 4, 3, "
+            "'2026-01-01', :instance, '{}', 1, :n, :final)"),
+            {"instance": json.dumps(result.instance), "n": len(records), "final": json.dumps(old_final)})
+        for r in records:
+            connection.execute(text(
+                "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, "
+                "detected, n_constraints, analysis, constraints, next_constraints, timings) values ('j1', :k, "
+                "'2026-01-01', 0, 0, 0, 0, :detected, :given, :analysis, :constraints, :next, :timings)"),
+                {"k": r.index, "detected": r.detected, "given": len(r.constraints), "timings": json.dumps(r.timings),
+                 **{key: json.dumps(old[r.index][key]) for key in ("analysis", "constraints")},
+                 "next": json.dumps(old[r.index]["next_constraints"])})
+    engine.dispose()
+
+    upgrade_database(url)
+    engine = make_engine(url)
+    repository = Repository(engine)
+    for r in records:
+        stored = repository.iteration_record("j1", r.index)
+        assert stored.analysis == r.analysis
+        assert stored.constraints == r.constraints and stored.next_constraints == r.next_constraints
+    assert json.loads(repository.final_analysis("j1"))["conflict_scores"] == result.final_analysis.model_dump(mode="json")[
+        "conflict_scores"]
+    with engine.connect() as connection:
+        compact = connection.execute(text("select constraints, next_constraints from iterations")).all()
+    engine.dispose()
+    assert all('"text"' not in given + in_force for given, in_force in compact)
+
+    command.downgrade(alembic_config(url), "0006")
+    engine = make_engine(url)
+    with engine.connect() as connection:
+        rows = connection.execute(text("select number, analysis, constraints, next_constraints from iterations")).all()
+        final = connection.execute(text("select final_analysis from jobs")).scalar()
+    engine.dispose()
+    for number, analysis, given, in_force in rows:
+        assert json.loads(analysis) == old[number]["analysis"]
+        assert json.loads(given) == old[number]["constraints"]
+        assert json.loads(in_force) == old[number]["next_constraints"]
+    assert json.loads(final) == old_final

@@ -15,8 +15,8 @@ import scipy.stats
 from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
-from .models import (ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores, Phase, RankPoint,
-                     ResidualConflict, Role, Success, TensorParams, TuckerSummary)
+from .models import (MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores,
+                     Phase, RankPoint, ResidualConflict, Role, Success, TensorParams, TuckerSummary)
 from .simulate import SimulationResult, simulate
 from .tensor import (
     SearchBudget,
@@ -208,11 +208,21 @@ def _exact_part(instance: Instance, plan: JointPlan, rho: np.ndarray, detected: 
     )
 
 
-def _scored_pairs(rho: np.ndarray, detections, ids: list[str]) -> list[PairScores]:
-    """The CS series of every pair with a detection, in agent order."""
-    i, j, _, _ = detections
-    pairs = sorted(set(zip(i.tolist(), j.tolist())))
-    return [PairScores(agents=(ids[a], ids[b]), scores=(rho[a] * rho[b]).tolist()) for a, b in pairs]
+def _scored_pairs(detections, ids: list[str]) -> tuple[list[PairScores], int]:
+    """The pairs with a detection, highest peak CS first (then in agent order), at most ``MAX_SCORED_PAIRS``,
+    and how many more there are."""
+    i, j, t, s = detections
+    if not i.size:
+        return [], 0
+    pair = i * len(ids) + j
+    order = np.lexsort((t, -s, pair))  # by pair, its highest score first, the earliest timestep first
+    first = np.r_[True, pair[order][1:] != pair[order][:-1]]
+    peaks = order[first]
+    above = np.diff(np.r_[np.flatnonzero(first), order.size])
+    kept = np.lexsort((pair[peaks], -s[peaks]))[:MAX_SCORED_PAIRS]
+    scored = [PairScores(agents=(ids[i[peaks[k]]], ids[j[peaks[k]]]), peak=float(s[peaks[k]]),
+                         t=int(t[peaks[k]]) + 1, above=int(above[k])) for k in kept.tolist()]
+    return scored, len(peaks) - len(scored)
 
 
 def analyze(
@@ -247,9 +257,10 @@ def analyze(
     Returns
     -------
     Analysis
-        ``conflict_scores`` lists, in agent order, the pairs i < j with ``CS > tau`` at some timestep, each
-        with its CS series over t = 1..T; every other pair's ``CS = rho_i rho_j`` stays at or below tau and
-        is derivable from ``rho``. ``residual_conflicts`` are the (pair, t) with ``CS > tau``.
+        ``conflict_scores`` lists the pairs i < j with ``CS > tau`` at some timestep, highest peak first (then
+        in agent order), at most ``MAX_SCORED_PAIRS`` of them (``conflict_scores_omitted`` counts the rest):
+        each with its peak, the timestep of the peak and the number of timesteps above tau. Any pair's whole
+        series is ``CS = rho_i rho_j``, from ``rho``. ``residual_conflicts`` are the (pair, t) with ``CS > tau``.
 
         ``detector`` matches residual conflicts to exact ones on (unordered pair, timestep). Truth is every
         exact conflict: a vertex conflict at time t counts at timestep t; a swap between t and t+1 counts at
@@ -286,6 +297,7 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
     u, v, w = search.factors
 
     exact = _exact_part(instance, plan, rho, detected, params.seed) if instance is not None else {}
+    scored, omitted = _scored_pairs(above, ids)
     return Analysis(
         cc=coordination_complexity(search.rank, n),
         cp_rank=search.rank,
@@ -300,7 +312,8 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
         params=TensorParams(**params.model_dump(exclude={"tucker_ranks"})),
         cp=CPFactors(weights=search.weights.tolist(), U=u.tolist(), V=v.tolist(), W=w.tolist()),
         rho=rho.tolist(),
-        conflict_scores=_scored_pairs(rho, above, ids),
+        conflict_scores=scored,
+        conflict_scores_omitted=omitted,
         residual_conflicts=[ResidualConflict(agents=(ids[i], ids[j]), t=t + 1, score=s)
                             for i, j, t, s in zip(i_det.tolist(), j_det.tolist(), t_det.tolist(), s_det.tolist())],
         tucker=_tucker_summary(tucker, ids),

@@ -107,11 +107,18 @@ class CPFactors(BaseModel):
     W: list[list[float]]
 
 
+MAX_SCORED_PAIRS = 100  # the pairs an analysis lists in ``conflict_scores``
+
+
 class PairScores(BaseModel):
-    """``CS(i, j, t) = rho(i, t) rho(j, t)`` for one pair i < j, for t = 1..T (a pair with some CS > tau)."""
+    """One pair i < j with ``CS(i, j, t) = rho(i, t) rho(j, t) > tau`` at some timestep: its highest score,
+    the timestep of it (1-based, the first if several) and how many timesteps are above tau. The whole
+    series is ``rho_i * rho_j``, from the analysis' ``rho``."""
 
     agents: tuple[str, str]
-    scores: list[float]
+    peak: float
+    t: int
+    above: int
 
 
 class ResidualConflict(BaseModel):
@@ -189,9 +196,10 @@ class Analysis(BaseModel):
     n_agents: int
     horizon: int
     params: TensorParams
-    cp: CPFactors
+    cp: CPFactors | None  # None in a default document: N x R* (R* >= N) numbers, given with detail=full
     rho: list[list[float]]
-    conflict_scores: list[PairScores]
+    conflict_scores: list[PairScores]  # the pairs with CS > tau, highest peak first, at most MAX_SCORED_PAIRS
+    conflict_scores_omitted: int = 0  # pairs with CS > tau beyond those listed
     residual_conflicts: list[ResidualConflict]
     tucker: TuckerSummary
     padded: dict[str, int]
@@ -262,8 +270,11 @@ class PlannerCall(BaseModel):
     valid: bool = True
 
 
-class IterationRecord(BaseModel):
-    """Everything one iteration did. ``index`` counts from 1.
+Detail = Literal["default", "full"]
+
+
+class IterationBase(BaseModel):
+    """What an iteration document always holds. ``index`` counts from 1.
 
     The joint plan's :class:`Analysis` (made with the instance) holds the plans, positions, exact conflicts,
     success and invalid actions; the fields of the same names are read from it, so each is stored once.
@@ -272,8 +283,6 @@ class IterationRecord(BaseModel):
     index: int
     analysis: Analysis
     detected: int  # what the configured detector counted: the loop's stopping signal
-    constraints: list[Constraint]  # what the agents were given this iteration
-    next_constraints: list[Constraint]  # all constraints in force for the next iteration
     planner_calls: list[PlannerCall]  # one per agent replanned
     timings: dict[str, float]
     replanned: list[str] = Field(default_factory=list)  # the agents asked this iteration; the others kept their plans
@@ -282,22 +291,19 @@ class IterationRecord(BaseModel):
     priorities: dict[str, int] = Field(default_factory=dict)  # raised priority levels in force next (0 if absent)
     raised: list[tuple[str, str]] = Field(default_factory=list)  # (agent, agent it outranks) order changes so far
 
-    @computed_field
+    # Read from the analysis; the full document repeats them at its top level, the default one does not.
     @property
     def plans(self) -> dict[str, list[str]]:
         return dict(zip(self.analysis.agent_ids, self.analysis.actions))
 
-    @computed_field
     @property
     def positions(self) -> list[list[list[int]]]:
         return self.analysis.positions or []
 
-    @computed_field
     @property
     def conflicts(self) -> list[Conflict]:
         return self.analysis.conflicts or []
 
-    @computed_field
     @property
     def residual_conflicts(self) -> list[ResidualConflict]:
         return self.analysis.residual_conflicts
@@ -331,6 +337,60 @@ class IterationRecord(BaseModel):
     @property
     def invalid_actions(self) -> list[InvalidAction]:
         return self.analysis.invalid_actions or []
+
+
+class IterationRecord(IterationBase):
+    """Everything one iteration did (the full document, ``detail=full``): its constraints with their
+    reserved paths and texts, and the analysis with its CP factors."""
+
+    constraints: list[Constraint]  # what the agents were given this iteration
+    next_constraints: list[Constraint]  # all constraints in force for the next iteration
+
+    @computed_field
+    @property
+    def plans(self) -> dict[str, list[str]]:
+        return IterationBase.plans.fget(self)
+
+    @computed_field
+    @property
+    def positions(self) -> list[list[list[int]]]:
+        return IterationBase.positions.fget(self)
+
+    @computed_field
+    @property
+    def conflicts(self) -> list[Conflict]:
+        return IterationBase.conflicts.fget(self)
+
+    @computed_field
+    @property
+    def residual_conflicts(self) -> list[ResidualConflict]:
+        return IterationBase.residual_conflicts.fget(self)
+
+    def public(self) -> "IterationPublic":
+        """The default document of this iteration."""
+        return IterationPublic(
+            **{name: getattr(self, name) for name in IterationBase.model_fields if name != "analysis"},
+            analysis=self.analysis.model_copy(update={"cp": None}),
+            n_constraints=len(self.constraints),
+            n_next_constraints=len(self.next_constraints),
+            n_new_constraints=sum(1 for c in self.next_constraints if c.iteration == self.index),
+        )
+
+    def document(self, detail: Detail) -> dict[str, Any]:
+        """This iteration as JSON, in its default or its full form."""
+        return (self if detail == "full" else self.public()).model_dump(mode="json")
+
+
+class IterationPublic(IterationBase):
+    """An iteration's default document, which grows with agents x timesteps: everything but its constraint
+    lists (counted here; with their paths and texts from ``GET /jobs/{id}/iterations/{k}/constraints`` or
+    ``detail=full``) and the analysis' CP factors (``analysis.cp`` is None; given with ``detail=full``). The
+    plans, positions, exact and residual conflicts are those of ``analysis`` (``plans`` and the others are
+    properties here), not repeated at the top level."""
+
+    n_constraints: int  # given this iteration
+    n_next_constraints: int  # in force for the next iteration
+    n_new_constraints: int  # of those, made by this iteration from its detections
 
 
 class RepairReport(BaseModel):
@@ -398,3 +458,12 @@ class SolveResult(BaseModel):
     @property
     def makespan(self) -> int:
         return self.final_analysis.makespan or 0
+
+    def document(self, detail: Detail) -> dict[str, Any]:
+        """The result as JSON. ``default``: each iteration's default document and the final analysis without
+        its CP factors, a size that grows with agents x timesteps; ``full``: everything."""
+        if detail == "full":
+            return self.model_dump(mode="json")
+        light = self.model_copy(update={"final_analysis": self.final_analysis.model_copy(update={"cp": None}),
+                                        "iterations": []})
+        return {**light.model_dump(mode="json"), "iterations": [r.document(detail) for r in self.iterations]}

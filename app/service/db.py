@@ -7,6 +7,8 @@ migrations in ``migrations/``; Alembic is configured here in code, so no ``alemb
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 from alembic import command
@@ -63,12 +65,18 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cursor.close()
 
 
+def _compact_json(value) -> str:
+    return json.dumps(value, separators=(",", ":"))
+
+
 def make_engine(url: str) -> Engine:
-    """An engine for ``url``; for SQLite, usable from worker threads and with the PRAGMAs above."""
+    """An engine for ``url`` that writes JSON columns without spaces; for SQLite, usable from worker threads and
+    with the PRAGMAs above."""
     if not is_sqlite(url):
-        return create_engine(url, pool_pre_ping=True)
+        return create_engine(url, pool_pre_ping=True, json_serializer=_compact_json)
     _ensure_sqlite_directory(url)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30},
+                           json_serializer=_compact_json)
     event.listen(engine, "connect", _sqlite_pragmas)
     return engine
 

@@ -12,7 +12,8 @@ from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.core.models import IterationRecord, PlannerCall, SolveResult
+from app.core.compact import new_constraint_count, stored_constraints, stored_iteration
+from app.core.models import Detail, IterationPublic, IterationRecord, PlannerCall, SolveResult
 
 from .models import (
     SUMMARY_COLUMNS,
@@ -390,10 +391,33 @@ class Repository:
             ).first()
             return _to_records(session, [row])[0] if row else None
 
-    def iteration_record_json(self, job_id: str, number: int) -> bytes | None:
-        """:meth:`iteration_record`, encoded (here, in the caller's worker thread)."""
-        record = self.iteration_record(job_id, number)
-        return record.model_dump_json().encode() if record else None
+    def iteration_public(self, job_id: str, number: int) -> IterationPublic | None:
+        """An iteration's default document: its CP factors are not read, its constraints only counted."""
+        with self._session() as session:
+            row = session.exec(
+                select(Iteration).options(defer(Iteration.cp))
+                .where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first()
+            if row is None:
+                return None
+            return IterationPublic(
+                **_record_fields(row, _planner_calls(session, [row])[row.id]), analysis=row.analysis,
+                n_constraints=row.n_constraints, n_next_constraints=len(row.next_constraints),
+                n_new_constraints=new_constraint_count(row.next_constraints, row.number))
+
+    def iteration_json(self, job_id: str, number: int, detail: Detail) -> bytes | None:
+        """An iteration's document (default or full), encoded (here, in the caller's worker thread)."""
+        found = self.iteration_record(job_id, number) if detail == "full" else self.iteration_public(job_id, number)
+        return found.model_dump_json().encode() if found else None
+
+    def iteration_constraints(self, job_id: str, number: int) -> tuple[list, list] | None:
+        """An iteration's constraints, (given, in force next), with their reserved paths and texts."""
+        with self._session() as session:
+            row = session.exec(
+                select(Iteration.analysis, Iteration.constraints, Iteration.next_constraints)
+                .where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first()
+            return stored_constraints(*row) if row else None
 
     def iteration_records(self, job_id: str) -> list[IterationRecord]:
         with self._session() as session:
@@ -491,8 +515,8 @@ def _schedule_webhook(session: Session, job_id: str) -> None:
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
-    data = record.model_dump(mode="json", include={"analysis", "constraints", "next_constraints", "timings",
-                                                   "priorities", "raised", "prompt_tokens", "completion_tokens"})
+    data = record.model_dump(mode="json", include={"timings", "priorities", "raised", "prompt_tokens",
+                                                   "completion_tokens"})
     row = Iteration(
         job_id=job_id,
         number=record.index,
@@ -507,6 +531,7 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         n_constraints=len(record.constraints),
         n_replanned=len(record.replanned),
         **data,
+        **stored_iteration(record),
     )
     session.add(row)
     session.flush()
@@ -515,27 +540,30 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         session.add(PlannerCallRow(job_id=job_id, iteration_id=row.id, **call.model_dump(mode="json", include=columns)))
 
 
-def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord]:
-    """Iteration rows as records, with their planner calls read in one query."""
+def _planner_calls(session: Session, rows: list[Iteration]) -> dict[int, list[PlannerCall]]:
+    """The planner calls of each row (by row id), read in one query."""
     calls: dict[int, list[PlannerCall]] = {row.id: [] for row in rows}
     fields = set(PlannerCall.model_fields)
     query = select(PlannerCallRow).where(col(PlannerCallRow.iteration_id).in_(list(calls))).order_by(col(PlannerCallRow.id))
     for call in session.exec(query).all():
         calls[call.iteration_id].append(PlannerCall(**call.model_dump(include=fields)))
-    return [
-        IterationRecord(
-            index=row.number,
-            analysis=row.analysis,
-            detected=row.detected,
-            constraints=row.constraints,
-            next_constraints=row.next_constraints,
-            planner_calls=calls[row.id],
-            timings=row.timings,
-            replanned=[call.agent_id for call in calls[row.id]],
-            prompt_tokens=row.prompt_tokens,
-            completion_tokens=row.completion_tokens,
-            priorities=row.priorities or {},
-            raised=row.raised or [],
-        )
-        for row in rows
-    ]
+    return calls
+
+
+def _record_fields(row: Iteration, calls: list[PlannerCall]) -> dict[str, Any]:
+    """What every iteration document takes from a row, but its analysis."""
+    return dict(index=row.number, detected=row.detected, planner_calls=calls, timings=row.timings,
+                replanned=[call.agent_id for call in calls], prompt_tokens=row.prompt_tokens,
+                completion_tokens=row.completion_tokens, priorities=row.priorities or {}, raised=row.raised or [])
+
+
+def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord]:
+    """Iteration rows as whole records (CP factors and constraints decoded), with their planner calls."""
+    calls = _planner_calls(session, rows)
+    records = []
+    for row in rows:
+        given, in_force = stored_constraints(row.analysis, row.constraints, row.next_constraints)
+        analysis = row.analysis if row.cp is None else {**row.analysis, "cp": row.cp}
+        records.append(IterationRecord(**_record_fields(row, calls[row.id]), analysis=analysis, constraints=given,
+                                       next_constraints=in_force))
+    return records

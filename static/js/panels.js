@@ -121,10 +121,9 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   plot.dataset.drawn = "true";
 }
 
-// Constraints each agent got this iteration, grouped by agent in the instance's colours.
-function renderConstraints(container, record, colors) {
+// Constraints each agent got this iteration (GET /jobs/{id}/iterations/{k}/constraints), in the instance's colours.
+function renderConstraints(container, constraints, colors) {
   container.replaceChildren();
-  const constraints = (record && record.constraints) || [];
   if (!constraints.length) {
     container.append(el("p", { class: "state", text: "No constraints were given in this iteration." }));
     return;

@@ -128,11 +128,13 @@ async function selectIteration(value) {
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   const recordNumber = value === "final" ? best : value;
   const recordPromise = recordNumber ? api(`/jobs/${jobId}/iterations/${recordNumber}`) : Promise.resolve(null);
+  const constraintsPromise = recordNumber
+    ? api(`/jobs/${jobId}/iterations/${recordNumber}/constraints`) : Promise.resolve(null);
   drawPanels(PANELS, ticket);  // not awaited: a panel draws when scrolled to, and the page goes on following the run
   try {
-    const record = await recordPromise;
+    const [record, constraints] = await Promise.all([recordPromise, constraintsPromise]);
     if (ticket !== state.drawing) return;
-    renderConstraints(document.getElementById("constraints"), record, state.colors);
+    renderConstraints(document.getElementById("constraints"), constraints ? constraints.data : [], state.colors);
     renderPlannerCalls(document.getElementById("planner-calls"), record, state.colors);
     document.getElementById("iteration-info").textContent = value === "final"
       ? (state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`)

@@ -8,8 +8,9 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from app.api_models import DeliveriesPublic, IterationsPublic, JobPublic, JobsPublic, JobStatus
-from app.core.models import IterationRecord
+from app.api_models import (ConstraintList, ConstraintsPublic, DeliveriesPublic, IterationsPublic, JobPublic,
+                            JobsPublic, JobStatus)
+from app.core.models import Detail, IterationPublic, IterationRecord
 
 from ..deps import JobDep, ServicesDep
 from ..errors import ErrorResponse, conflict, not_found
@@ -47,20 +48,48 @@ async def list_iterations(job: JobDep, services: ServicesDep) -> IterationsPubli
     return IterationsPublic(data=summaries, count=len(summaries))
 
 
-@router.get(
-    "/{job_id}/iterations/{k}",
-    response_model=IterationRecord,
-    responses={404: {"model": ErrorResponse, "description": "no such job or iteration"}},
-)
+IterationNumber = Annotated[int, Path(ge=1, le=10_000, description="iteration, from 1")]
+NO_ITERATION = {404: {"model": ErrorResponse, "description": "no such job or iteration"}}
+
+
+def _no_iteration(job, k: int):
+    return not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
+
+
+@router.get("/{job_id}/iterations/{k}", response_model=IterationPublic | IterationRecord, responses=NO_ITERATION)
 async def get_iteration(
-    job: JobDep, services: ServicesDep, k: Annotated[int, Path(ge=1, le=10_000, description="iteration, from 1")]
+    job: JobDep, services: ServicesDep, k: IterationNumber,
+    detail: Annotated[Detail, Query(description="`full` adds the constraint lists (reserved paths and texts) "
+                                                "and the CP factors")] = "default",
 ) -> Response:
     """Everything iteration k recorded: plans, positions, exact and residual conflicts, the analysis (CC,
-    rank curve, rho, conflict scores, Tucker factors), constraints and every planner call."""
-    document = await services.db(services.repository.iteration_record_json, job.id, k)
+    rank curve, rho, the top conflict-score pairs, Tucker factors), the number of constraints given, in force
+    next and new, and every planner call: a size that grows with agents x timesteps. `detail=full` adds the
+    constraint lists (`constraints`, `next_constraints`), the CP factors (`analysis.cp`: agents x R*, R* >= N)
+    and repeats `plans`, `positions`, `conflicts` and `residual_conflicts` at the top level, as stored before."""
+    document = await services.db(services.repository.iteration_json, job.id, k, detail)
     if document is None:
-        raise not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
+        raise _no_iteration(job, k)
     return Response(document, media_type="application/json")
+
+
+@router.get("/{job_id}/iterations/{k}/constraints", response_model=ConstraintsPublic, responses=NO_ITERATION)
+async def get_iteration_constraints(
+    job: JobDep, services: ServicesDep, k: IterationNumber,
+    which: Annotated[ConstraintList, Query(description="`given`: to the agents in iteration k; `next`: in force "
+                                                       "for iteration k + 1; `new`: those of `next` made by k")] = "given",
+    agent: Annotated[str | None, Query(max_length=64, description="only the constraints of this agent")] = None,
+) -> Response:
+    """Iteration k's constraints in full: kind, agent, timestep, cells, the reserved path and the text a planner
+    reads. A reservation's path shows the reserved agent's cells in iteration k's plan."""
+    found = await services.db(services.repository.iteration_constraints, job.id, k)
+    if found is None:
+        raise _no_iteration(job, k)
+    given, in_force = found
+    chosen = {"given": given, "next": in_force, "new": [c for c in in_force if c.iteration == k]}[which]
+    if agent is not None:
+        chosen = [c for c in chosen if c.agent == agent]
+    return Response(ConstraintsPublic(data=chosen, count=len(chosen)).model_dump_json(), media_type="application/json")
 
 
 @router.get("/{job_id}/deliveries", response_model=DeliveriesPublic, responses=NOT_FOUND)
