@@ -125,25 +125,20 @@ class Repository:
 
     def fail_if_exhausted(self, job_id: str, max_attempts: int, error: str) -> bool:
         """Fail an unfinished job that has been started ``max_attempts`` times already."""
-        with self._session() as session:
-            changed = session.exec(
-                update(Job)
-                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED), Job.attempts >= max_attempts)
-                .values(status=JobStatus.failed.value, error=error, finished_at=utcnow())
-            ).rowcount
-            if changed:
-                _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
-            return bool(changed)
+        return self._end_unfinished(job_id, JobStatus.failed, Job.attempts >= max_attempts, error=error)
 
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; from then on its attempt can commit nothing."""
+        return self._end_unfinished(job_id, JobStatus.cancelled)
+
+    def _end_unfinished(self, job_id: str, status: JobStatus, *conditions, **values) -> bool:
+        """End the job with ``status`` if it is unfinished (and meets ``conditions``); its webhook is scheduled
+        in the same transaction. False when it was not unfinished."""
         with self._session() as session:
             changed = session.exec(
                 update(Job)
-                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED))
-                .values(status=JobStatus.cancelled.value, finished_at=utcnow())
+                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED), *conditions)
+                .values(status=status.value, finished_at=utcnow(), **values)
             ).rowcount
             if changed:
                 _schedule_webhook(session, job_id)
