@@ -293,6 +293,7 @@ MOVINGAI_MODE_COLORS = {"loop": "#1f77b4", "loop_repair": "#d62728", "repair": "
 # Agent counts per map: empty-8-8 has 64 cells and 32 scenario rows.
 MOVINGAI_COUNTS = {"empty-8-8": (8, 16, 32)}
 MOVINGAI_DEFAULT_COUNTS = (10, 50, 100, 200, 400)
+MOVINGAI_LOOP_ITERATIONS = 10  # the loop's budget in the bench: issue 9 asks for convergence within 10
 MOVINGAI_TIME_LIMIT = 30.0
 PYMAPF_INSTALL = "pip install 'tensor-coord[bench]'  (or: pip install pymapf)"
 
@@ -379,8 +380,9 @@ def _loop_child_main(instance_json: dict, sender) -> None:
     from .core.domain import parse_instance
 
     instance = parse_instance(instance_json)
-    result = asyncio.run(solve(instance, SolveConfig(repair="none")))
-    sender.send({"plans": result.final_plans, "iterations": len(result.iterations), "converged": result.converged})
+    result = asyncio.run(solve(instance, SolveConfig(repair="none", max_iterations=MOVINGAI_LOOP_ITERATIONS)))
+    sender.send({"plans": result.final_plans, "iterations": len(result.iterations), "converged": result.converged,
+                 "conflicts": [record.n_conflicts for record in result.iterations]})
     sender.close()
 
 
@@ -437,7 +439,9 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
                     record("loop_repair", False, loop["seconds"], None, note="time limit in the loop")
                 else:
                     sim = simulate(instance, loop["plans"])
-                    record("loop", sim.success, loop["seconds"], sim.sum_of_costs, iterations=loop["iterations"])
+                    record("loop", sim.success, loop["seconds"], sim.sum_of_costs, iterations=loop["iterations"],
+                           note="" if sim.success else "exact conflicts per iteration: "
+                           + " -> ".join(map(str, loop["conflicts"])))
                     left = time_limit - loop["seconds"]
                     if sim.success:
                         record("loop_repair", True, loop["seconds"], sim.sum_of_costs, repair="none")
@@ -514,7 +518,8 @@ def _movingai_markdown(report: dict) -> str:
         "",
         f"Written by `tensor-coord bench movingai` ({report['seconds']} s on {report['platform']['cpus']} CPUs). "
         f"Maps: {', '.join(report['maps'])}; scenario `random-1`, the first k agents, derived horizon; "
-        f"{limit:g} s per instance and mode. Built-in planner at noise 0, default settings otherwise. "
+        f"{limit:g} s per instance and mode. Built-in planner at noise 0, the loop given "
+        f"{MOVINGAI_LOOP_ITERATIONS} iterations, default settings otherwise. "
         "Solved: conflict-free with every agent at its goal within the horizon (checked by the simulator) and "
         "within the time limit (pymapf's solutions too: a solution longer than the horizon does not count). "
         "Loop + repair repairs the loop's plans with the time the loop left; repair "
