@@ -319,11 +319,36 @@ def format_solve(result) -> str:
                      f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json")
     if result.repair is not None and result.repair.method != "none":
         r = result.repair
-        lines.append(f"repair {r.method}: solved {r.solved}, changed {', '.join(r.changed_agents) or 'nothing'}, "
+        lines.append(f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
                      f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}")
+    lines.append("final plans (a run of the same action as 'action xN'):")
     for agent_id, actions in result.final_plans.items():
-        lines.append(f"  {agent_id}: {' '.join(actions)}")
+        lines.append(f"  {agent_id}: {' '.join(_runs(actions))}")
     return "\n".join(lines)
+
+
+_LISTED_AGENTS = 20  # a longer list of changed agents is cut: --json has all of them
+
+
+def _agent_list(ids: list[str]) -> str:
+    if not ids:
+        return "nothing"
+    if len(ids) <= _LISTED_AGENTS:
+        return ", ".join(ids)
+    return f"{len(ids)} agents ({', '.join(ids[:_LISTED_AGENTS])}, ...)"
+
+
+def _runs(actions: list[str]) -> list[str]:
+    """The actions with each run of one action (three or more) written once with its length."""
+    out: list[str] = []
+    k = 0
+    while k < len(actions):
+        end = k
+        while end < len(actions) and actions[end] == actions[k]:
+            end += 1
+        out += [f"{actions[k]} x{end - k}"] if end - k >= 3 else actions[k:end]
+        k = end
+    return out
 
 
 def cmd_serve(args) -> int:

@@ -106,6 +106,27 @@ def test_solve_preset_json():
     assert "iteration 1/5" in err
 
 
+def _expanded(line: str) -> list[str]:
+    words = line.split()
+    out = []
+    for k, word in enumerate(words):
+        if word.startswith("x") and word[1:].isdigit():
+            out += [words[k - 1]] * (int(word[1:]) - 1)
+        else:
+            out.append(word)
+    return out
+
+
+def test_solve_text_output_writes_runs_of_one_action_once():
+    _, out, err = run("solve", "--preset", "medium", "--seed", "2")
+    _, out_json, _ = run("solve", "--preset", "medium", "--seed", "2", "--json")
+    expected = json.loads(out_json)["final_plans"]
+    printed = out.split("final plans (a run of the same action as 'action xN'):\n", 1)[1].splitlines()
+    plans = dict(line.strip().split(": ", 1) for line in printed)
+    assert {aid: _expanded(text) for aid, text in plans.items()} == expected
+    assert any(" x" in text for text in plans.values())  # the trailing waits at least
+
+
 def test_solve_needs_a_file_or_a_preset():
     code, _, err = run("solve")
     assert code == 2 and "--preset" in err
