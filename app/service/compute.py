@@ -84,6 +84,9 @@ def figure_to_json(name: str, analysis: bytes | None, instance: dict, summaries:
     return figures.encode_json(figures.build_figure(name, inputs))
 
 
+_STARTER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="worker-start")
+
+
 def _warm_up() -> None:
     """Nothing: submitting it starts a worker process (which imports this module and the core)."""
 
@@ -118,8 +121,16 @@ class AnalysisPool:
         )
 
     def warm_up(self) -> None:
-        """Start the worker processes now rather than on the first request."""
-        self._starting = [self._executor.submit(_warm_up) for _ in range(max(self.workers, 1))]
+        """Start the worker processes now rather than on the first request, from a thread: the first worker
+        of the server also starts the fork server, which imports the core first (seconds), and the server
+        answers meanwhile (a call waits for the workers, see :meth:`_started`)."""
+        executor, count = self._executor, max(self.workers, 1)
+
+        def start_workers() -> None:
+            for started in [executor.submit(_warm_up) for _ in range(count)]:
+                started.result()
+
+        self._starting = [_STARTER.submit(start_workers)]
 
     async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
         """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
