@@ -121,13 +121,15 @@ def make_settings(database_url: str):
 
 
 @asynccontextmanager
-async def app_client(settings: Settings, **client_options: Any) -> AsyncIterator[httpx.AsyncClient]:
+async def app_client(settings: Settings, *, with_worker: bool = True,
+                     **client_options: Any) -> AsyncIterator[httpx.AsyncClient]:
     """An httpx client on a new app, its lifespan running (database migrated, job runner started); in the
-    distributed shape a worker runs in the same event loop (its solves in child processes, as always)."""
+    distributed shape a worker runs in the same event loop (its solves in child processes, as always)
+    unless ``with_worker`` is False."""
     app = create_app(settings)
     async with _stopped_in_time(app.router.lifespan_context(app)):
         worker = None
-        if settings.distributed:
+        if settings.distributed and with_worker:
             from app.service.queue import run_worker
 
             stop_worker = asyncio.Event()

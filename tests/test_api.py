@@ -383,7 +383,8 @@ async def test_health_is_503_when_the_database_is_gone(postgres, postgres_url):
 
     from conftest import app_client
 
-    async with app_client(Settings(database_url=postgres_url, analysis_workers=0)) as client:
+    # no worker: a procrastinate worker whose database is gone waits out its pool's 30 s timeout to stop
+    async with app_client(Settings(database_url=postgres_url, analysis_workers=0), with_worker=False) as client:
         assert (await client.get("/health")).status_code == 200
         postgres.drop_database(postgres_url.rsplit("/", 1)[1])
         response = await client.get("/health")
