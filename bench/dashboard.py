@@ -10,6 +10,12 @@
    the grid is drawn and the agent search works (usable; goal at most 3 s), until every panel on the first
    screen is drawn, until each further panel is drawn once scrolled to, and until a searched agent is
    highlighted on the grid. Screenshots go to ``artifacts/bench-dashboard/`` (not committed).
+4. Where the time to usable goes, per load (median over the loads): the HTML, the page's own scripts, the
+   Plotly.js bundles (download, then evaluation: parse, compile and run of the bundle's top level), the
+   API requests (job, iterations, figure index; the grid figure; what else was in flight meanwhile),
+   ``Plotly.react`` of the grid, and the main thread's long tasks (over 50 ms). Measured from the page's
+   navigation, resource and long-task timings and by wrapping each Plotly.js bundle as it is defined: nothing
+   in the page itself is changed for it.
 
 Writes ``docs/results/bench_dashboard.json`` and ``docs/results/bench_dashboard.md`` (with the machine's load
 average: the numbers are wall times on a shared machine).
@@ -22,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import statistics
 import sys
@@ -99,6 +106,47 @@ def core_analysis_seconds(job: dict) -> float:
     return time.perf_counter() - start
 
 
+# Installed before any of the page's scripts: records when each Plotly.js bundle finishes evaluating (the
+# moment it defines window.Plotly), each Plotly.react call per plot (start, end), when the grid's plot is
+# marked drawn, and the main thread's long tasks.
+TIMING_PROBE = """
+(() => {
+  const probe = window.__probe = { bundles: [], reacts: [], longTasks: [], gridDrawn: null };
+  let current;
+  Object.defineProperty(window, "Plotly", { configurable: true, get: () => current, set: (plotly) => {
+    probe.bundles.push({ at: performance.now(), version: plotly && plotly.version,
+                         src: document.currentScript ? document.currentScript.src : null });
+    const react = plotly.react;
+    plotly.react = function (gd, ...rest) {
+      const entry = { id: gd && gd.id, start: performance.now(), end: null };
+      probe.reacts.push(entry);
+      return Promise.resolve(react.call(this, gd, ...rest)).finally(() => { entry.end = performance.now(); });
+    };
+    current = plotly;
+  } });
+  new PerformanceObserver((list) => {
+    for (const task of list.getEntries()) probe.longTasks.push({ start: task.startTime, duration: task.duration });
+  }).observe({ type: "longtask", buffered: true });
+  new MutationObserver(() => {
+    const grid = document.getElementById("fig-grid");
+    if (probe.gridDrawn === null && grid && grid.dataset.drawn === "true") probe.gridDrawn = performance.now();
+  }).observe(document, { subtree: true, attributes: true, attributeFilter: ["data-drawn"] });
+})();
+"""
+
+TIMINGS = """() => {
+  const nav = performance.getEntriesByType("navigation")[0];
+  const resources = performance.getEntriesByType("resource").map((r) => ({
+    path: r.name.replace(location.origin, ""), start: r.startTime, end: r.responseEnd,
+    transfer: r.transferSize, body: r.decodedBodySize }));
+  return { html: nav.responseEnd, domContentLoaded: nav.domContentLoadedEventEnd, now: performance.now(),
+           resources, ...window.__probe };
+}"""
+
+# A panel is settled when drawn, or when it says why it cannot be (any state but "Loading…").
+PANEL_SETTLED = """(n) => document.getElementById(`fig-${n}`).dataset.drawn === "true"
+    || [...document.querySelectorAll(`#fig-${n} .state`)].some((s) => s.textContent !== "Loading…")"""
+
 PANELS_DRAWN = """(names) => names.filter((n) => document.getElementById(`fig-${n}`)?.dataset.drawn === "true")"""
 
 
@@ -119,7 +167,8 @@ def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
     keys = [k for k, v in runs[0].items() if isinstance(v, float)]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
     panels = {name: statistics.median(r["panels_s"][name] for r in runs) for name in runs[0]["panels_s"]}
-    return {"loads": runs, "median": median, "panels_median_s": panels, "first_screen": runs[0]["first_screen"]}
+    return {"loads": runs, "median": median, "panels_median_s": panels, "first_screen": runs[0]["first_screen"],
+            "breakdown_median": median_breakdown(runs)}
 
 
 def screenshot(page, name: str, path: Path) -> None:
@@ -137,12 +186,15 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
     page = context.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.add_init_script(TIMING_PROBE)
     try:
+        load_average_1min = os.getloadavg()[0]
         start = time.perf_counter()
         page.goto(url)
         page.wait_for_function("() => document.getElementById('fig-grid')?.dataset.drawn === 'true'"
                                " && document.querySelectorAll('#agent-ids option').length > 0", timeout=120_000)
         usable = time.perf_counter() - start
+        breakdown = usable_breakdown(page.evaluate(TIMINGS))
         names = page.evaluate("() => PANELS.map((p) => p.name)")
         first_screen = page.evaluate("""(names) => names.filter((n) => {
             const box = document.getElementById(`panel-${n}`).getBoundingClientRect();
@@ -156,8 +208,7 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         for name in names:
             scrolled = time.perf_counter()
             page.locator(f"#panel-{name}").scroll_into_view_if_needed()
-            page.wait_for_function(f"(n) => document.getElementById(`fig-${{n}}`).dataset.drawn === 'true'"
-                                   " || document.querySelector(`#fig-${n} .state`)", arg=name, timeout=120_000)
+            page.wait_for_function(PANEL_SETTLED, arg=name, timeout=120_000)
             panels[name] = time.perf_counter() - scrolled
             if screenshots:
                 screenshot(page, name, SCREENSHOTS / f"{name}.png")
@@ -174,9 +225,84 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         if errors:
             raise SystemExit(f"the page raised: {errors}")
         return {"usable_s": usable, "first_screen_s": first_screen_s, "all_panels_scrolled_s": all_panels_s,
-                "highlight_s": highlight_s, "panels_s": panels, "first_screen": first_screen}
+                "highlight_s": highlight_s, "panels_s": panels, "first_screen": first_screen, "breakdown": breakdown,
+                "load_average_1min": load_average_1min}
     finally:
         context.close()
+
+
+def usable_breakdown(timings: dict) -> list[dict]:
+    """The steps between navigation and a usable page, in page-clock milliseconds: where each starts and ends,
+    and the bytes it moved (transferred, decoded)."""
+    resources = timings["resources"]
+
+    def step(name: str, start: float | None, end: float | None, entries: list[dict] = (), note: str = "") -> dict:
+        return {"step": name, "start_ms": start, "end_ms": end,
+                "ms": None if start is None or end is None else end - start,
+                "transfer_bytes": sum(r["transfer"] for r in entries), "body_bytes": sum(r["body"] for r in entries),
+                "note": note}
+
+    def span(name: str, entries: list[dict], note: str = "") -> dict:
+        if not entries:
+            return step(name, None, None)
+        return step(name, min(r["start"] for r in entries), max(r["end"] for r in entries), entries, note)
+
+    path_of = lambda r: r["path"].split("?")[0]  # noqa: E731
+    own = [r for r in resources if r["path"].startswith(("/static/js/", "/static/css/"))]
+    rows = [step("HTML page", 0.0, timings["html"]), span(f"the page's scripts and style ({len(own)} files)", own)]
+    for bundle in (r for r in resources if r["path"].startswith("/static/vendor/")):
+        name = bundle["path"].rsplit("/", 1)[-1]
+        rows.append(span(f"download {name}", [bundle]))
+        evaluated = next((b["at"] for b in timings["bundles"] if (b["src"] or "").endswith(bundle["path"])), None)
+        rows.append(step(f"evaluate {name} (download end to defined)", bundle["end"], evaluated))
+    rows.append(step("DOMContentLoaded", None, timings["domContentLoaded"]))
+    first = [r for r in resources if re.fullmatch(r"/jobs/[^/]+(/iterations|/figures)?", path_of(r))]
+    rows.append(span(f"job, iterations, figure index ({len(first)} requests)", first))
+    grid = [r for r in resources if path_of(r).endswith("/figures/grid")][:1]
+    meanwhile = [r for r in resources if grid and r is not grid[0] and r["start"] < grid[0]["end"] and r["end"] > grid[0]["start"]
+                 and r["path"].startswith("/jobs/")]
+    rows.append(span("grid figure request", grid))
+    rows.append(span(f"other API requests in flight meanwhile ({len(meanwhile)})", meanwhile,
+                     ", ".join(sorted(re.sub(r"/jobs/[^/]+", "", r["path"]) or "/jobs/{id}" for r in meanwhile))))
+    react = next((r for r in timings["reacts"] if r["id"] == "fig-grid"), None)
+    rows.append(step("Plotly.react of the grid", react and react["start"], react and react["end"]))
+    rows.append(step("grid marked drawn", None, timings["gridDrawn"]))
+    long_tasks = [t for t in timings["longTasks"] if t["start"] < timings["now"]]
+    rows.append({**step(f"main thread in long tasks over 50 ms ({len(long_tasks)})", None, None),
+                 "ms": sum(t["duration"] for t in long_tasks)})
+    rows.append(step("usable (page clock)", None, timings["now"]))
+    return rows
+
+
+def median_breakdown(loads: list[dict]) -> list[dict]:
+    """Per step (in the first load's order), the median of each number over the loads that have the step."""
+    by_name: dict[str, list[dict]] = {}
+    for load in loads:
+        for row in load["breakdown"]:
+            by_name.setdefault(row["step"].split(" (")[0], []).append(row)
+    out = []
+    for row in loads[0]["breakdown"]:
+        rows = by_name[row["step"].split(" (")[0]]
+        median = {key: _median([r[key] for r in rows]) for key in ("start_ms", "end_ms", "ms", "transfer_bytes", "body_bytes")}
+        out.append({**row, **median})
+    return out
+
+
+def _median(values: list) -> float | None:
+    present = [v for v in values if v is not None]
+    return statistics.median(present) if present else None
+
+
+def _ms(value: float | None) -> str:
+    return "" if value is None else f"{value:.0f}"
+
+
+def breakdown_table(rows: list[dict]) -> list[str]:
+    lines = ["| step | from (ms) | to (ms) | duration (ms) | kB transferred / decoded | |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        size = f"{r['transfer_bytes'] / 1e3:.0f} / {r['body_bytes'] / 1e3:.0f}" if r["body_bytes"] else ""
+        lines.append(f"| {r['step']} | {_ms(r['start_ms'])} | {_ms(r['end_ms'])} | {_ms(r['ms'])} | {size} | {r['note']} |")
+    return lines
 
 
 def write_report(results: dict) -> None:
@@ -225,6 +351,11 @@ def write_report(results: dict) -> None:
         f"| every panel drawn, scrolling through the page | {page['all_panels_scrolled_s']:.2f} | |",
         f"| an agent searched until highlighted on the grid | {page['highlight_s']:.2f} | |",
         "",
+        f"Where the time to usable goes (page clock from navigation start, median of each number over the "
+        f"{len(results['page']['loads'])} loads; steps overlap where they run in parallel):",
+        "",
+        *breakdown_table(results["page"]["breakdown_median"]),
+        "",
         "Time from scrolling to a panel until it is drawn (panels further down draw when scrolled to):",
         "",
         "| panel | seconds |",
@@ -250,6 +381,7 @@ def main() -> None:
     args = parser.parse_args()
     results = {"map": args.map, "agents": args.agents, "iterations": args.iterations, "cpus": os.cpu_count(),
                "load_before": load_average()}
+    print(f"load average (1 / 5 / 15 min) before the run: {results['load_before']}")
     with tempfile.TemporaryDirectory() as tmp:
         process, base_url = start_server(args.database or Path(tmp) / "dashboard.db")
         try:
@@ -268,6 +400,8 @@ def main() -> None:
                           f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB")
                 results["page"] = time_page(base_url, job, agent, args.loads)
                 print("page:", {k: round(v, 2) for k, v in results["page"]["median"].items()})
+                for line in breakdown_table(results["page"]["breakdown_median"]):
+                    print("  ", line)
             results["core_analysis_s"] = core_analysis_seconds(job)
             print(f"recomputing the final analysis: {results['core_analysis_s']:.2f} s")
         finally:
