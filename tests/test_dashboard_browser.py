@@ -285,10 +285,9 @@ def grid_trace_names(page: Page) -> list[str]:
     return page.evaluate("() => document.getElementById('fig-grid').data.map((t) => t.name)")
 
 
-def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(server, page):
+def solved_job(server, page: Page, body: dict) -> dict:
     import httpx
 
-    body = {"preset": "hard", "seed": 3, "config": {"max_iterations": 2, "noise": 1.0}}
     with httpx.Client(base_url=server.base_url, timeout=30) as client:
         job_id = client.post("/solve", json=body).json()["job_id"]
         for _ in range(600):
@@ -297,6 +296,40 @@ def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(s
                 break
             page.wait_for_timeout(100)
     assert job["status"] == "succeeded", job.get("error")
+    return job
+
+
+def loaded_scripts(page: Page) -> list[str]:
+    return page.evaluate("() => performance.getEntriesByType('resource').map((r) => new URL(r.name).pathname)"
+                         ".filter((p) => p.startsWith('/static/vendor/'))")
+
+
+def test_the_3d_panel_loads_its_bundle_when_scrolled_to_and_draws(server, page):
+    job = solved_job(server, page, {"preset": "hard", "seed": 5, "config": {"max_iterations": 2}})
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    wait_for_panels(page, ["grid"])
+    assert loaded_scripts(page) == ["/static/vendor/plotly-cartesian.min.js"]  # the 2D bundle only, at first
+    expect(page.locator("#fig-tensor_3d")).not_to_have_attribute("data-drawn", "true")
+    wait_for_panels(page, ["tensor_3d"])
+    assert "/static/vendor/plotly-gl3d.min.js" in loaded_scripts(page)
+    assert page.locator("#fig-tensor_3d canvas").count() > 0  # a WebGL scene
+    slabs = page.evaluate("""() => document.getElementById('fig-tensor_3d').data.filter((t) => t.type === 'surface')
+                               .map((t) => [...new Set(t.text.flat().filter(Boolean))])""")
+    assert slabs == [[a["id"] for a in job["instance"]["agents"]]]  # every agent's slab, in one surface
+    # the 2D panels next to it are still drawn by the other bundle, and picking an agent redraws both kinds
+    aid = job["instance"]["agents"][1]["id"]
+    page.locator("#agent").scroll_into_view_if_needed()
+    page.fill("#agent", aid)
+    page.press("#agent", "Enter")
+    wait_for_panels(page, ["tensor_3d", "residual"])
+    page.wait_for_function("""(aid) => document.getElementById('fig-tensor_3d').data
+                                .some((t) => t.type === 'surface' && t.name === aid)""", arg=aid)
+    page.locator("#panel-tensor_3d").screenshot(path=str(SCREENSHOTS / "run-tensor-3d-highlighted.png"))
+
+
+def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(server, page):
+    job = solved_job(server, page, {"preset": "hard", "seed": 3, "config": {"max_iterations": 2, "noise": 1.0}})
+    job_id = job["id"]
     agents = [a["id"] for a in job["instance"]["agents"]]
     aid = agents[1]
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from datetime import datetime, timezone
 
 import numpy as np
@@ -76,6 +77,19 @@ def test_every_figure_builds_with_data(record):
         fig = build(name, record, preset_free_instance(), iterations=[summary(1, record)])
         assert fig["data"], name
         assert "bdata" not in json.dumps(fig), f"{name} must hold plain lists"
+        assert not list(string_titles(fig["layout"])), f"{name}: Plotly.js 3+ ignores a title given as a string"
+
+
+def string_titles(node, path="layout"):
+    """Where a layout gives a title as a bare string rather than {"text": ...}."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key == "title" and isinstance(value, str):
+                yield f"{path}.{key}"
+            yield from string_titles(value, f"{path}.{key}")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            yield from string_titles(value, f"{path}[{i}]")
 
 
 def test_palette_is_stable_distinct_then_cycles():
@@ -168,12 +182,34 @@ def test_tensor_slices_are_the_soft_tensor(record, analysis):
     assert z[ACTION_INDEX["move-E"], 0] == pytest.approx(gamma) and z[ACTION_INDEX["wait"], 0] == pytest.approx(other)
 
 
-def test_tensor_3d_has_one_slab_per_agent(record):
+def slab_levels(fig: dict) -> list[list[int]]:
+    """Per surface of a tensor_3d figure, the heights of the slabs it holds (each row of vertices is at one height)."""
+    return [sorted({row[0] for row in t["z"] if row[0] is not None}) for t in fig["data"] if t["type"] == "surface"]
+
+
+def outline_colors(fig: dict) -> dict[int, str]:
+    """The outline colour of each slab height."""
+    return {z: color for t in fig["data"] if t["type"] == "scatter3d"
+            for z, color in zip(t["z"], t["line"]["color"]) if z is not None}
+
+
+def test_tensor_3d_has_one_slab_per_agent(record, analysis):
     fig = build("tensor_3d", record)
-    surfaces = [t for t in fig["data"] if t["type"] == "surface"]
-    assert [s["z"][0][0] for s in surfaces] == [0, 1, 2]
-    outlines = [t for t in fig["data"] if t["type"] == "scatter3d"]
-    assert [o["line"]["color"] for o in outlines] == [agent_color(i) for i in range(3)]
+    assert slab_levels(fig) == [[0, 1, 2]]  # one surface for every slab: one WebGL trace to draw
+    surface = fig["data"][0]
+    gamma = analysis["params"]["gamma"]
+    first_slab = np.array(surface["surfacecolor"][: len(ACTIONS)])  # r0: actions x timesteps
+    assert first_slab[ACTION_INDEX["move-E"], 0] == pytest.approx(gamma)
+    assert surface["text"][0][0] == "r0" and surface["text"][len(ACTIONS) + 1][0] == "r1"
+    assert surface["z"][len(ACTIONS)] == [None] * INSTANCE["horizon"]  # slabs do not join
+    assert outline_colors(fig) == {i: agent_color(i) for i in range(3)}
+
+
+def test_tensor_3d_sets_the_highlighted_agent_apart(record):
+    fig = build("tensor_3d", record, agent="r1")
+    assert slab_levels(fig) == [[0, 2], [1]]
+    assert [t["opacity"] for t in fig["data"] if t["type"] == "surface"] == [0.35, 0.9]
+    assert [t["line"]["width"] for t in fig["data"] if t["type"] == "scatter3d"] == [6, 12]
 
 
 def test_residual_is_rho(record, analysis):
@@ -471,17 +507,46 @@ async def test_pages_and_static_files(client):
     for path in ("/", "/dashboard/jobs/anything", "/dashboard/analyze"):
         response = await client.get(path)
         assert response.status_code == 200 and response.headers["content-type"].startswith("text/html")
-    plotly_js = await client.get("/static/vendor/plotly.min.js")
+    plotly_js = await client.get("/static/vendor/plotly-cartesian.min.js")
     assert plotly_js.status_code == 200 and len(plotly_js.content) > 1_000_000
+    missing = await client.get("/static/vendor/nope.min.js")
+    assert missing.status_code == 404 and missing.json()["detail"][0]["loc"] == ["path", "name"]
     assert (await client.get("/static/js/api.js")).status_code == 200
     assert (await client.get("/static/nope.js")).status_code == 404
     assert (await client.get("/static/..%2F..%2Fpyproject.toml")).status_code == 404
 
 
+def plotly_version(script: bytes) -> str:
+    return re.search(rb"plotly\.js(?: \([a-z0-9 -]+\))? v(\d+\.\d+\.\d+)", script[:400]).group(1).decode()
+
+
+async def test_plotly_bundles_are_cached_compressed_and_of_one_version(client):
+    versions = []
+    for name in ("plotly-cartesian", "plotly-gl3d"):
+        plain = await client.get(f"/static/vendor/{name}.min.js", headers={"Accept-Encoding": "identity"})
+        packed = await client.get(f"/static/vendor/{name}.min.js", headers={"Accept-Encoding": "gzip, br"})
+        assert plain.status_code == packed.status_code == 200
+        assert plain.headers["content-type"].startswith("text/javascript") and "content-encoding" not in plain.headers
+        assert packed.headers["content-encoding"] == "gzip" and "max-age=86400" in packed.headers["cache-control"]
+        assert int(packed.headers["content-length"]) < len(plain.content) / 2
+        assert packed.content == plain.content  # decoded by the client
+        versions.append(plotly_version(plain.content))
+    assert versions[0] == versions[1]
+    own = await client.get("/static/js/panels.js")
+    assert own.headers["cache-control"] == "no-cache"  # the dashboard's own files are revalidated on every load
+
+
+async def test_figures_are_sent_compressed(client):
+    response = await client.post("/figures/analyze", json={"plans": PLANS, "instance": INSTANCE},
+                                 headers={"Accept-Encoding": "gzip"})
+    assert response.status_code == 200 and response.headers["content-encoding"] == "gzip"
+    assert int(response.headers.get("content-length", 0)) < len(response.content) / 3
+
+
 async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client):
     async with make_client(api_key="s3cret") as client:
         assert (await client.get("/")).status_code == 200
-        assert (await client.get("/static/vendor/plotly.min.js")).status_code == 200
+        assert (await client.get("/static/vendor/plotly-cartesian.min.js")).status_code == 200
         assert (await client.post("/figures/analyze", json={"plans": PLANS})).status_code == 401
         assert (await client.get("/jobs/x/figures/grid")).status_code == 401
         authorized = await client.post("/figures/analyze", json={"plans": PLANS},
@@ -494,7 +559,7 @@ def test_many_agents_are_capped_and_say_so():
     plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
     record = analyze(plans)
     slabs = build("tensor_3d", record)
-    assert len([t for t in slabs["data"] if t["type"] == "surface"]) == figures.MAX_SLABS
+    assert len(slab_levels(slabs)[0]) == figures.MAX_SLABS
     assert "of 30 agents" in slabs["layout"]["title"]["text"]
     slices = build("tensor_slices", record)
     assert len(slices["data"]) == figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.middleware.gzip import GZipMiddleware
 from fastapi.openapi.utils import get_openapi
 
 from app.core.planners import LLMEnvironment
@@ -123,6 +124,9 @@ def _include_routers(app: FastAPI) -> None:
 def _add_middleware(app: FastAPI, settings: Settings) -> None:
     # Added innermost first: CORS runs before the key check, so preflight requests are answered.
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    # Figures, jobs and the Plotly.js bundles shrink 4-10x; the event stream is left alone (its content type
+    # is excluded), level 6 costs a few milliseconds for a 300 kB figure where 9 costs several times that.
+    app.add_middleware(GZipMiddleware, minimum_size=1000, compresslevel=6)
     if settings.api_key is not None:
         app.add_middleware(ApiKeyMiddleware, api_key=settings.api_key.get_secret_value())
     if settings.cors_origins:

@@ -202,7 +202,7 @@ def _cell_px(width: int, height: int) -> int:
 def _map_axes(width: int, height: int) -> dict[str, Any]:
     def axis(size: int, title: str, **extra: Any) -> dict[str, Any]:
         return {"range": [-0.5, size - 0.5], "dtick": 1 if size <= 20 else None, "showgrid": False,
-                "zeroline": False, "constrain": "domain", "title": title, **extra}
+                "zeroline": False, "constrain": "domain", "title": {"text": title}, **extra}
 
     return {"xaxis": axis(width, "x"), "yaxis": axis(height, "y", scaleanchor="x", scaleratio=1)}
 
@@ -595,9 +595,9 @@ def convergence_figure(inputs: FigureInputs) -> Figure:
         shapes.append({"type": "line", "xref": "x", "yref": "paper", "x0": inputs.selected, "x1": inputs.selected,
                        "y0": 0, "y1": 1, "line": {"color": "#999", "dash": "dash"}})
     layout = _layout("Convergence per iteration", 340, shapes=shapes, legend={"orientation": "h", "y": -0.25},
-                     xaxis={"title": "iteration", "dtick": 1},
-                     yaxis={"title": "count", "rangemode": "tozero"},
-                     yaxis2={"title": "CC = (R* − N) / N", "overlaying": "y", "side": "right", "showgrid": False})
+                     xaxis={"title": {"text": "iteration"}, "dtick": 1},
+                     yaxis={"title": {"text": "count"}, "rangemode": "tozero"},
+                     yaxis2={"title": {"text": "CC = (R* − N) / N"}, "overlaying": "y", "side": "right", "showgrid": False})
     return _figure(data, layout)
 
 
@@ -631,7 +631,7 @@ def plan_matrix_figure(inputs: FigureInputs) -> Figure:
                      margin={"l": 70, "r": 30, "t": 100, "b": 50},
                      legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "title": {"text": "action"},
                              "itemclick": False, "itemdoubleclick": False},
-                     xaxis={"title": "timestep t", "dtick": 1 if actions.shape[1] <= 40 else None, "showgrid": False},
+                     xaxis={"title": {"text": "timestep t"}, "dtick": 1 if actions.shape[1] <= 40 else None, "showgrid": False},
                      yaxis=_agent_axis(ids, colors, selected))
     if selected is not None:
         layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
@@ -664,7 +664,7 @@ def tensor_slices_figure(inputs: FigureInputs) -> Figure:
         row, col = divmod(k, cols)
         suffix = "" if k == 0 else str(k + 1)
         layout[f"xaxis{suffix}"] = {"domain": xdoms[col], "anchor": f"y{suffix}",
-                                    **({"title": "timestep"} if row == rows - 1 else {})}
+                                    **({"title": {"text": "timestep"}} if row == rows - 1 else {})}
         layout[f"yaxis{suffix}"] = {"domain": ydoms[row], "anchor": f"x{suffix}", "autorange": "reversed",
                                     "tickfont": {"size": 10}}
         data.append({"type": "heatmap", "z": _rounded(tensor[k].T, 4), "x": _timesteps(tensor.shape[1]),
@@ -684,9 +684,12 @@ MAX_SLABS = 12
 
 
 def tensor_3d_figure(inputs: FigureInputs) -> Figure:
-    """The whole tensor as stacked slabs: one surface per agent at height i, coloured by T(i, t, k).
+    """The whole tensor as stacked slabs: agent i's slab at height i, coloured by T(i, t, k), outlined in the
+    agent's colour.
 
-    With many agents only ``MAX_SLABS`` are stacked (the first ones, the highlighted one among them)."""
+    With many agents only ``MAX_SLABS`` are stacked (the first ones, the highlighted one among them). The slabs
+    share one surface and the outlines one line trace (the highlighted agent's slab and outline get their own):
+    in software WebGL each 3D trace costs about half a second to draw, so one trace per agent took seconds."""
     analysis = inputs.analysis
     all_ids = analysis.agent_ids
     selected = inputs.agent_index()
@@ -694,28 +697,61 @@ def tensor_3d_figure(inputs: FigureInputs) -> Figure:
     gamma = analysis.params.gamma
     tensor = soft_tensor(_actions(analysis)[shown], gamma)
     _, horizon, k = tensor.shape
-    ts = _timesteps(horizon)
+    others = [level for level, i in enumerate(shown) if i != selected]
+    mine = [level for level, i in enumerate(shown) if i == selected]
     data = []
-    for level, i in enumerate(shown):
-        aid = all_ids[i]
-        data.append({"type": "surface", "x": ts, "y": list(range(k)), "z": [[level] * horizon for _ in range(k)],
-                     "surfacecolor": _rounded(tensor[level].T, 4), "cmin": 0, "cmax": 1, "colorscale": "Blues",
-                     "showscale": level == 0, "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6}, "name": aid,
-                     "opacity": 0.9 if selected in (None, i) else 0.35,
-                     "hovertemplate": f"{aid} · t=%{{x}} · k=%{{y}}<extra></extra>"})
-        data.append({"type": "scatter3d", "x": [1, horizon, horizon, 1, 1], "y": [0, 0, k - 1, k - 1, 0],
-                     "z": [level] * 5, "mode": "lines", "name": aid, "hoverinfo": "skip",
-                     "line": {"color": agent_color(i), "width": 12 if i == selected else 6}})
+    for levels, opacity in ((others, 0.35 if mine else 0.9), (mine, 0.9)):
+        if levels:
+            data.append(_slabs_surface(tensor, levels, [all_ids[shown[level]] for level in levels], opacity,
+                                       showscale=not data))
+    for levels, width in ((others, 6), (mine, 12)):
+        if levels:
+            data.append(_slab_outlines(levels, [agent_color(shown[level]) for level in levels], horizon, k, width))
     title = "Joint plan tensor T (agents × timesteps × actions)"
     if len(all_ids) > len(shown):
         title += f": {len(shown)} of {len(all_ids)} agents"
     layout = _layout(title, 520, showlegend=False, scene={
-        "xaxis": {"title": "timestep"},
-        "yaxis": {"title": "action", "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
-        "zaxis": {"title": "agent", "tickvals": list(range(len(shown))), "ticktext": [all_ids[i] for i in shown]},
+        "xaxis": {"title": {"text": "timestep"}},
+        "yaxis": {"title": {"text": "action"}, "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
+        "zaxis": {"title": {"text": "agent"}, "tickvals": list(range(len(shown))), "ticktext": [all_ids[i] for i in shown]},
         "aspectmode": "manual", "aspectratio": {"x": 2, "y": 1, "z": 0.8},
         "camera": {"eye": {"x": 1.9, "y": -2.0, "z": 1.2}}})
     return _figure(data, layout)
+
+
+def _slabs_surface(tensor: np.ndarray, levels: list[int], ids: list[str], opacity: float,
+                   showscale: bool) -> dict[str, Any]:
+    """One parametric surface holding the slabs at ``levels`` (tensor index = height): per slab, one row of
+    vertices per action (x = t, y = action, z = the level), a row of nulls between slabs so they do not join."""
+    _, horizon, k = tensor.shape
+    ts = _timesteps(horizon)
+    gap = [None] * horizon
+    x, y, z, color, text = [], [], [], [], []
+    for n, (level, aid) in enumerate(zip(levels, ids)):
+        if n:
+            for rows in (x, y, z, color, text):
+                rows.append(gap)
+        x += [ts] * k
+        y += [[a] * horizon for a in range(k)]
+        z += [[level] * horizon] * k
+        color += _rounded(tensor[level].T, 4)
+        text += [[aid] * horizon] * k
+    return {"type": "surface", "x": x, "y": y, "z": z, "surfacecolor": color, "text": text, "cmin": 0, "cmax": 1,
+            "colorscale": "Blues", "showscale": showscale, "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6},
+            "opacity": opacity, "name": ids[0] if len(ids) == 1 else "agents",
+            "hovertemplate": "%{text} · t=%{x} · k=%{y}<extra></extra>"}
+
+
+def _slab_outlines(levels: list[int], colors: list[str], horizon: int, k: int, width: float) -> dict[str, Any]:
+    """The rectangles around the slabs at ``levels``, in one line trace (nulls between them), each in its colour."""
+    x, y, z, color = [], [], [], []
+    for level, c in zip(levels, colors):
+        x += [1, horizon, horizon, 1, 1, None]
+        y += [0, 0, k - 1, k - 1, 0, None]
+        z += [level] * 5 + [None]
+        color += [c] * 6
+    return {"type": "scatter3d", "mode": "lines", "x": x[:-1], "y": y[:-1], "z": z[:-1], "hoverinfo": "skip",
+            "name": "outlines", "line": {"color": color[:-1], "width": width}, "connectgaps": False}
 
 
 # ---------------------------------------------------------------- residual and conflict scores (Figure 1f)
@@ -733,7 +769,7 @@ def residual_figure(inputs: FigureInputs) -> Figure:
             "hovertemplate": "<b>%{y}</b> · t=%{x}<br>ρ = %{z:.4f}<extra></extra>"}
     layout = _layout("Residual ρ(i,t) = ‖E(i,t,:)‖ (agents × timesteps)", 120 + _row_px(len(ids)) * len(ids),
                      margin={"l": 70, "r": 30, "t": 60, "b": 50},
-                     xaxis={"title": "timestep t"}, yaxis=_agent_axis(ids, colors, selected))
+                     xaxis={"title": {"text": "timestep t"}}, yaxis=_agent_axis(ids, colors, selected))
     if selected is not None:
         layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
     return _figure([heat], layout)
@@ -796,7 +832,7 @@ def conflict_scores_figure(inputs: FigureInputs) -> Figure:
     which = f": pairs of {ids[selected]}" if selected is not None else ""
     layout = _layout(f"Conflict scores CS(i,j,t) = ρ(i,t)·ρ(j,t), τ = {tau:g}{which}",
                      max(240, 80 + 24 * len(labels)) + 60, legend={"orientation": "h", "y": -0.2},
-                     xaxis={"title": "timestep t", "range": [0.5, horizon + 0.5]},
+                     xaxis={"title": {"text": "timestep t"}, "range": [0.5, horizon + 0.5]},
                      yaxis={"autorange": "reversed", "type": "category"})
     return _figure(data, layout)
 
@@ -845,8 +881,8 @@ def rank_curve_figure(inputs: FigureInputs) -> Figure:
                     "yanchor": "top", "showarrow": False}]
     layout = _layout(f"CP rank curve: R* = {rank}, CC = {analysis.cc:.3g}", 340, shapes=shapes,
                      annotations=annotations, showlegend=False,
-                     xaxis={"title": "CP rank R", "dtick": 1 if max(ranks) - min(ranks) <= 30 else None},
-                     yaxis={"title": "‖T − T_R‖ / ‖T‖", "rangemode": "tozero"})
+                     xaxis={"title": {"text": "CP rank R"}, "dtick": 1 if max(ranks) - min(ranks) <= 30 else None},
+                     yaxis={"title": {"text": "‖T − T_R‖ / ‖T‖"}, "rangemode": "tozero"})
     return _figure(data, layout)
 
 

@@ -32,13 +32,33 @@ const PANELS = [
     caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
 ];
 
-// Plotly.js (3.5 MB) loads on its own while the page asks the service for its data; drawing waits for it.
-const plotlyReady = new Promise((resolve, reject) => {
-  if (window.Plotly) { resolve(); return; }
-  const script = document.getElementById("plotly-js");
-  script.addEventListener("load", () => resolve());
-  script.addEventListener("error", () => reject(new Error("Plotly.js did not load")));
-});
+// Plotly.js in two partial bundles, each loaded once on first use: the cartesian one (1.5 MB: every 2D trace)
+// for all panels but the 3D one, the gl3d one (1.75 MB: WebGL scenes) only for a figure with a 3D trace. Each
+// bundle defines window.Plotly as it runs; the instance is kept here, so the two never replace each other, and
+// a plot is always redrawn, animated and purged by the instance that drew it.
+const PLOTLY_BUNDLES = { cartesian: "/static/vendor/plotly-cartesian.min.js", gl3d: "/static/vendor/plotly-gl3d.min.js" };
+const CARTESIAN_TRACES = new Set(["scatter", "heatmap", "bar", "box", "contour", "histogram", "histogram2d",
+                                  "histogram2dcontour", "image", "pie", "scatterternary", "violin"]);
+const plotlyLoads = {};
+const plotInstance = new WeakMap();
+
+function loadPlotly(bundle) {
+  plotlyLoads[bundle] ||= new Promise((resolve, reject) => {
+    const script = el("script", { src: PLOTLY_BUNDLES[bundle] });
+    // the load event fires right after the script has run, before any other script can redefine window.Plotly
+    script.addEventListener("load", () => resolve(window.Plotly));
+    script.addEventListener("error", () => {
+      delete plotlyLoads[bundle];
+      reject(new Error(`Plotly.js (${bundle} bundle) did not load`));
+    });
+    document.head.append(script);
+  });
+  return plotlyLoads[bundle];
+}
+
+function bundleFor(figure) {
+  return figure.data.every((trace) => CARTESIAN_TRACES.has(trace.type || "scatter")) ? "cartesian" : "gl3d";
+}
 
 const PLOT_CONFIG = { responsive: true, displaylogo: false, modeBarButtonsToRemove: ["lasso2d", "select2d"] };
 
@@ -56,7 +76,8 @@ function buildPanels(container) {
 function showPanelState(name, text, isError = false) {
   const plot = document.getElementById(`fig-${name}`);
   if (!plot) return;
-  if (window.Plotly) Plotly.purge(plot);
+  if (plotInstance.has(plot)) plotInstance.get(plot).purge(plot);
+  plotInstance.delete(plot);
   plot.replaceChildren(el("div", { class: `state${isError ? " error" : ""}`, text }));
   plot.dataset.drawn = "false";
 }
@@ -75,13 +96,17 @@ function pickedAgent(event, known) {
   return null;
 }
 
-// Resolves once the element is on screen or close to it: panels further down draw when scrolled to, so the
+const NEAR_PX = 300;
+
+// Resolves once the element is on screen or close to it (at once if it already is): panels further down draw when scrolled to, so the
 // first panels of a big run are usable at once (a 3D scene in software WebGL alone can take seconds).
 function nearViewport(element) {
+  const box = element.getBoundingClientRect();
+  if (box.width && box.top < window.innerHeight + NEAR_PX && box.bottom > -NEAR_PX) return Promise.resolve();
   return new Promise((resolve) => {
     const observer = new IntersectionObserver((entries) => {
       if (entries.some((entry) => entry.isIntersecting)) { observer.disconnect(); resolve(); }
-    }, { rootMargin: "300px 0px" });
+    }, { rootMargin: `${NEAR_PX}px 0px` });
     observer.observe(element);
   });
 }
@@ -94,8 +119,10 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
     showPanelState(name, figure ? figure.error : "No data.");
     return;
   }
-  await Promise.all([nearViewport(plot), plotlyReady]);
+  await nearViewport(plot);
+  const Plotly = await loadPlotly(bundleFor(figure));
   if (!current()) return;
+  if (plotInstance.has(plot) && plotInstance.get(plot) !== Plotly) showPanelState(name, "Loading…");
   // A redraw (another agent highlighted) keeps the timestep the slider was at.
   const slider = plot.layout && plot.layout.sliders && plot.layout.sliders[0];
   const atFrame = plot.dataset.drawn === "true" && slider ? slider.active || 0 : 0;
@@ -105,6 +132,7 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   const top = (layout.margin || {}).t || 60;
   layout.margin = { ...(layout.margin || {}), t: Math.max(24, top - 40) };
   if (layout.height) layout.height -= top - layout.margin.t;
+  plotInstance.set(plot, Plotly);
   await Plotly.react(plot, { data: figure.data, layout, frames: figure.frames || [], config: PLOT_CONFIG });
   if (figure.frames && figure.frames.length) {
     if (atFrame) {

@@ -5,7 +5,8 @@ const jobId = decodeURIComponent(location.pathname.split("/").filter(Boolean).po
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 const POLL_MS = 2000;
 
-const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, drawnKey: null,
+// `drawing` counts the draws of the panels (a new iteration or agent), `showing` the iterations selected.
+const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, showing: 0, drawnKey: null,
                 agent: new URLSearchParams(location.search).get("agent") || null };
 
 function renderJob(job) {
@@ -100,49 +101,72 @@ function figureQuery(panel) {
   return query.toString();
 }
 
-// Draws the given panels of the selected iteration; a newer call (another iteration or agent) wins. A panel
-// asks for its figure when it comes near the screen.
-function drawPanels(panels, ticket) {
-  return Promise.all(panels.map(async (p) => {
-    try {
-      await nearViewport(document.getElementById(`fig-${p.name}`));
-      if (ticket !== state.drawing) return;
-      const figure = await api(`/jobs/${jobId}/figures/${p.name}?${figureQuery(p)}`);
-      const current = () => ticket === state.drawing;
-      if (current()) await drawFigure(p.name, figure, { knownAgent: (id) => id in state.colors, current });
-    } catch (err) {
-      if (ticket !== state.drawing) return;
-      if (err.status === 422) showPanelState(p.name, err.message);  // this figure does not apply to this run
-      else showPanelState(p.name, `Could not load this figure: ${err.message}`, true);
-    }
-  }));
+// Draws the given panels of the selected iteration; a newer call (another iteration or agent) wins. The first
+// (the grid) comes before the others: until it is drawn the page is short and every panel would look near the
+// screen, so their figures would be built and drawn at the same time as the one the reader waits for.
+async function drawPanels(panels, ticket) {
+  const [first, ...rest] = panels;
+  if (first) await drawPanel(first, ticket);
+  await Promise.all(rest.map((p) => drawPanel(p, ticket)));
+}
+
+// A panel asks for its figure when it comes near the screen.
+async function drawPanel(panel, ticket) {
+  try {
+    await nearViewport(document.getElementById(`fig-${panel.name}`));
+    if (ticket !== state.drawing) return;
+    const request = api(`/jobs/${jobId}/figures/${panel.name}?${figureQuery(panel)}`);
+    loadPlotly("cartesian");  // its evaluation blocks the page for a second: once the figure is being built
+    const figure = await request;
+    const current = () => ticket === state.drawing;
+    if (current()) await drawFigure(panel.name, figure, { knownAgent: (id) => id in state.colors, current });
+  } catch (err) {
+    if (ticket !== state.drawing) return;
+    if (err.status === 422) showPanelState(panel.name, err.message);  // this figure does not apply to this run
+    else showPanelState(panel.name, `Could not load this figure: ${err.message}`, true);
+  }
+}
+
+function iterationInfo(value) {
+  const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
+  if (value === "final") {
+    return state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`;
+  }
+  const it = state.iterations.find((summary) => String(summary.index) === String(value));
+  if (!it) return "";
+  return `${it.n_conflicts} exact (${it.n_vertex} vertex, ${it.n_swap} swap), ${it.n_residual} residual ` +
+         `detections; ${it.n_replanned} agent${it.n_replanned === 1 ? "" : "s"} replanned`;
 }
 
 async function selectIteration(value) {
   state.selected = value;
   const ticket = ++state.drawing;
+  const shown = ++state.showing;
   document.getElementById("iteration").value = String(value);
   showEmpty("");
   PANELS.forEach((p) => showPanelState(p.name, "Loading…"));
-  // the final plan comes from the best iteration (repaired or not): its constraints and calls led to it
+  document.getElementById("iteration-info").textContent = iterationInfo(value);
+  drawPanels(PANELS, ticket);  // not awaited: a panel draws when scrolled to, and the page goes on following the run
+  // The constraints and planner calls (a 200-agent iteration's record is about a megabyte) load when scrolled to.
+  // The final plan comes from the best iteration (repaired or not): its constraints and calls led to it.
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   const recordNumber = value === "final" ? best : value;
-  const recordPromise = recordNumber ? api(`/jobs/${jobId}/iterations/${recordNumber}`) : Promise.resolve(null);
-  const constraintsPromise = recordNumber
-    ? api(`/jobs/${jobId}/iterations/${recordNumber}/constraints`) : Promise.resolve(null);
-  drawPanels(PANELS, ticket);  // not awaited: a panel draws when scrolled to, and the page goes on following the run
+  const constraintsBox = document.getElementById("constraints");
+  const callsBox = document.getElementById("planner-calls");
+  [constraintsBox, callsBox].forEach((box) => box.replaceChildren(el("div", { class: "state", text: "Loading…" })));
+  await nearViewport(constraintsBox);
+  if (shown !== state.showing) return;
   try {
-    const [record, constraints] = await Promise.all([recordPromise, constraintsPromise]);
-    if (ticket !== state.drawing) return;
-    renderConstraints(document.getElementById("constraints"), constraints ? constraints.data : [], state.colors);
-    renderPlannerCalls(document.getElementById("planner-calls"), record, state.colors);
-    document.getElementById("iteration-info").textContent = value === "final"
-      ? (state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`)
-      : `${record.n_conflicts} exact (${record.n_vertex} vertex, ${record.n_swap} swap), ${record.n_residual} residual ` +
-        `detections; ${record.replanned.length} agent${record.replanned.length === 1 ? "" : "s"} replanned`;
+    const [record, constraints] = recordNumber ? await Promise.all([
+      api(`/jobs/${jobId}/iterations/${recordNumber}`), api(`/jobs/${jobId}/iterations/${recordNumber}/constraints`)])
+      : [null, null];
+    if (shown !== state.showing) return;
+    renderConstraints(constraintsBox, constraints ? constraints.data : [], state.colors);
+    renderPlannerCalls(callsBox, record, state.colors);
   } catch (err) {
-    document.getElementById("constraints").replaceChildren(el("div", { class: "state error", text: err.message }));
-    document.getElementById("planner-calls").replaceChildren();
+    if (shown !== state.showing) return;
+    constraintsBox.replaceChildren(el("div", { class: "state error", text: err.message }));
+    callsBox.replaceChildren();
   }
 }
 
@@ -191,8 +215,6 @@ async function refresh() {
   state.job = job;
   state.iterations = iterations.data || [];
   state.colors = index.agent_colors || {};
-  renderJob(job);
-  renderAgentChoices();
   if (state.agent && !(state.agent in state.colors)) {
     renderAgentInfo(`No agent "${state.agent}" in this run.`);
     state.agent = null;
@@ -203,15 +225,16 @@ async function refresh() {
   // a finished run opens on its final plan (repaired if it was); a running one follows its latest iteration
   if (!state.pinned || state.selected === null) state.selected = hasFinal() ? "final" : latest;
   renderSelector();
+  const key = `${state.selected}:${state.iterations.length}:${job.status}`;
+  // the grid's figure is asked for first, then the summary and the agent list are rendered while it is built
+  const selecting = latest !== null && key !== state.drawnKey ? selectIteration(state.selected) : null;
+  if (selecting) state.drawnKey = key;
+  renderJob(job);
+  renderAgentChoices();
   if (latest === null) {
     showEmpty(FINISHED.has(job.status) ? "This run recorded no iterations." : "Waiting for the first iteration…");
-    return;
   }
-  const key = `${state.selected}:${state.iterations.length}:${job.status}`;
-  if (key !== state.drawnKey) {
-    state.drawnKey = key;
-    await selectIteration(state.selected);
-  }
+  await selecting;
 }
 
 // Events come in bursts (a replay of the past on connect): refresh once per burst.

@@ -1,15 +1,20 @@
 """The dashboard: its pages and static files (public), and the figures API (behind the API key when one is set).
 
-Plotly.js is served from the installed ``plotly`` package, so the dashboard works offline.
+Plotly.js comes in two partial bundles vendored in ``static/vendor/`` and served from this service, so the
+dashboard works offline: the cartesian one (every 2D panel) and the gl3d one (loaded by the pages only for a
+3D figure). They are compressed once and cached by browsers for a day; the pages' own files are revalidated
+on every load.
 """
 
 from __future__ import annotations
 
+import asyncio
+import functools
+import gzip
 from pathlib import Path
 from typing import Annotated, Any
 
-import plotly
-from fastapi import APIRouter, Body, Query
+from fastapi import APIRouter, Body, Header, Query
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -25,7 +30,7 @@ from ..models import Job
 from ..schemas import ANALYZE_EXAMPLES
 
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
-PLOTLY_JS = Path(plotly.__file__).resolve().parent / "package_data" / "plotly.min.js"
+VENDOR_SCRIPTS = ("plotly-cartesian", "plotly-gl3d")  # static/vendor/<name>.min.js
 _CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
 _NO_CACHE = {"Cache-Control": "no-cache"}
 
@@ -54,9 +59,23 @@ async def analyze_page() -> FileResponse:
     return _page("analyze.html")
 
 
-@router.get("/static/vendor/plotly.min.js", include_in_schema=False)
-async def plotly_js() -> FileResponse:
-    return FileResponse(PLOTLY_JS, media_type="text/javascript", headers=_CACHE_VENDOR)
+@router.get("/static/vendor/{name}.min.js", include_in_schema=False)
+async def vendor_script(name: str, accept_encoding: Annotated[str, Header()] = "") -> Response:
+    """A vendored Plotly.js bundle, gzip-compressed when the client takes it (compressed once, then kept)."""
+    if name not in VENDOR_SCRIPTS:
+        raise not_found(["path", "name"], f"no script '{name}.min.js'; the vendored scripts are "
+                                          f"{', '.join(n + '.min.js' for n in VENDOR_SCRIPTS)}")
+    plain, compressed = await asyncio.to_thread(_vendor_script, name)
+    headers = {**_CACHE_VENDOR, "Vary": "Accept-Encoding"}
+    if "gzip" in accept_encoding.lower():
+        return Response(compressed, media_type="text/javascript", headers={**headers, "Content-Encoding": "gzip"})
+    return Response(plain, media_type="text/javascript", headers=headers)
+
+
+@functools.cache
+def _vendor_script(name: str) -> tuple[bytes, bytes]:
+    plain = (STATIC_DIR / "vendor" / f"{name}.min.js").read_bytes()
+    return plain, gzip.compress(plain, compresslevel=9, mtime=0)
 
 
 class StaticDirectory(StaticFiles):
