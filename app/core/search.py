@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import heapq
 import random
+from bisect import insort
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -39,6 +40,9 @@ class GridIndex:
         self.free = [(c % self.width, c // self.width) not in blocked for c in range(self.ncells)]
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
+        self.move_names: list[dict[int, str]] = [{n: self.move_name(c, n) for n in self.neighbors[c]}
+                                                 for c in range(self.ncells)]
+        self.no_rules = SpaceTimeRules(self.ncells)  # read-only: what a search without rules reads
         self._distances: dict[int, list[int]] = {}
         self._heuristics: dict[Task, _Heuristic] = {}
 
@@ -97,27 +101,35 @@ def grid_index(grid: Grid) -> GridIndex:
 class SpaceTimeRules:
     """What the agent must not do, in space-time.
 
-    ``vertex`` holds keys ``t * ncells + cell`` (not at cell at time t); ``edges`` holds ``(t, a, b)`` (no
-    move a -> b between t and t+1); ``entries`` holds ``(region, t)`` (no move from outside the region into it
-    arriving before time t); ``blocked_from`` maps a cell to the time from which it is taken for good.
+    ``vertex`` holds keys ``t * ncells + cell`` (not at cell at time t); ``edges`` holds keys
+    ``(t * ncells + a) * ncells + b`` (no move a -> b between t and t+1); ``entries`` holds ``(region, t)`` (no
+    move from outside the region into it arriving before time t); ``blocked_from`` maps a cell to the time from
+    which it is taken for good. Change them through the methods only: the search also reads a per-cell copy of
+    ``blocked_from`` and the times of each cell's vertex rules, kept up to date by them.
     """
 
     ncells: int
     vertex: set[int] = field(default_factory=set)
-    edges: set[tuple[int, int, int]] = field(default_factory=set)
+    edges: set[int] = field(default_factory=set)
     entries: list[tuple[frozenset[int], int]] = field(default_factory=list)
     blocked_from: dict[int, int] = field(default_factory=dict)
 
-    _times: dict[int, list[int]] = field(default_factory=dict)  # cell -> the times of its vertex rules
+    _times: dict[int, list[int]] = field(default_factory=dict)  # cell -> the times of its vertex rules, sorted
+    _blocked_at: list[int] = field(default_factory=list)  # per cell: blocked_from, or UNREACHABLE
+
+    def __post_init__(self) -> None:
+        self._blocked_at = [UNREACHABLE] * self.ncells
+        for cell, t in self.blocked_from.items():
+            self._blocked_at[cell] = t
 
     def forbid_vertex(self, cell: int, t: int) -> None:
         key = t * self.ncells + cell
         if key not in self.vertex:
             self.vertex.add(key)
-            self._times.setdefault(cell, []).append(t)
+            insort(self._times.setdefault(cell, []), t)
 
     def forbid_edge(self, t: int, a: int, b: int) -> None:
-        self.edges.add((t, a, b))
+        self.edges.add((t * self.ncells + a) * self.ncells + b)
 
     def forbid_entry(self, region: frozenset[int], t: int) -> None:
         self.entries.append((region, t))
@@ -125,43 +137,54 @@ class SpaceTimeRules:
     def reserve_path(self, cells: list[int] | tuple[int, ...]) -> None:
         """Another agent's path (its cells at t = 0, 1, ...): vertex and swap rules, and its final cell
         taken from its last arrival on (it stays there after its plan)."""
+        ncells, vertex, edges, times = self.ncells, self.vertex, self.edges, self._times
         arrival = len(cells) - 1
         while arrival > 0 and cells[arrival - 1] == cells[-1]:
             arrival -= 1
         for t in range(arrival):
-            self.forbid_vertex(cells[t], t)
-            if cells[t] != cells[t + 1]:
-                self.forbid_edge(t, cells[t + 1], cells[t])
+            here, there = cells[t], cells[t + 1]
+            key = t * ncells + here
+            if key not in vertex:
+                vertex.add(key)
+                insort(times.setdefault(here, []), t)
+            if here != there:
+                edges.add((t * ncells + there) * ncells + here)
         final = cells[-1]
-        self.blocked_from[final] = min(arrival, self.blocked_from.get(final, arrival))
+        self.blocked_from[final] = self._blocked_at[final] = min(arrival, self._blocked_at[final])
 
     def release_path(self, cells: list[int] | tuple[int, ...]) -> None:
         """Undo :meth:`reserve_path` of the same cells (the paths of a conflict-free joint plan share no
         rule, so this removes exactly that path's rules)."""
+        ncells, vertex, edges, times = self.ncells, self.vertex, self.edges, self._times
         arrival = len(cells) - 1
         while arrival > 0 and cells[arrival - 1] == cells[-1]:
             arrival -= 1
         for t in range(arrival):
-            key = t * self.ncells + cells[t]
-            if key in self.vertex:
-                self.vertex.discard(key)
-                self._times[cells[t]].remove(t)
-            self.edges.discard((t, cells[t + 1], cells[t]))
-        if self.blocked_from.get(cells[-1]) == arrival:
-            del self.blocked_from[cells[-1]]
+            here = cells[t]
+            key = t * ncells + here
+            if key in vertex:
+                vertex.discard(key)
+                times[here].remove(t)
+            edges.discard((t * ncells + cells[t + 1]) * ncells + here)
+        final = cells[-1]
+        if self.blocked_from.get(final) == arrival:
+            del self.blocked_from[final]
+            self._blocked_at[final] = UNREACHABLE
 
     def last_vertex_time(self, cell: int) -> int:
         """The latest t at which the cell is forbidden (``UNREACHABLE`` if it is taken for good, -1 if never)."""
         if cell in self.blocked_from:
             return UNREACHABLE
-        return max(self._times.get(cell, ()), default=-1)
+        times = self._times.get(cell)
+        return times[-1] if times else -1
 
     def static_after(self) -> int | None:
         """A time from which nothing is forbidden any more, or None when some cell is taken for good."""
         if self.blocked_from:
             return None
         last = max((key // self.ncells for key in self.vertex), default=0)
-        last = max([last] + [t + 1 for t, _, _ in self.edges] + [t for _, t in self.entries])
+        per_step = self.ncells * self.ncells
+        last = max([last] + [key // per_step + 1 for key in self.edges] + [t for _, t in self.entries])
         return last
 
 
@@ -239,88 +262,240 @@ def plan_path(
 ) -> PathResult | None:
     """The cheapest plan of exactly ``horizon`` actions obeying ``rules``, or None if there is none.
 
-    ``avoidance`` counts other agents per vertex key ``t * ncells + cell``: among plans of equal cost the
-    one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``cost_bound`` skips every
-    state that cannot finish within that cost (pass the known optimum to search only its layer). ``rng``
-    breaks the remaining ties at random; without it ties go to the deeper state, then the one closer to the
-    end of its task, then the lower state number. No f is below the time after the goal's last forbidden
+    ``avoidance`` counts other agents per vertex key ``t * ncells + cell`` (non-negative counts): among plans
+    of equal cost the one meeting fewer of them is preferred (CBS's conflict-avoidance table). ``cost_bound``
+    skips every state that cannot finish within that cost (pass the known optimum to search only its layer).
+    ``rng`` breaks the remaining ties at random. No f is below the time after the goal's last forbidden
     timestep (no plan can end sooner), so a plan that must arrive late searches that late layer only.
     ``max_expansions`` gives up (None) after that many states: for callers that have a cheaper way out.
+
+    Without ``rng`` ties go to the deeper state, then the one closer to the end of its task, then the lower
+    state number.
     """
     h = index.heuristic(task)
-    if h.total(task.start, 0) > horizon:
+    if h.total(task.start, 0) > horizon or (cost_bound is not None and h.cost(task.start, 0) > cost_bound):
         return None
-    rules = rules or SpaceTimeRules(index.ncells)
-    ncells, nstages = index.ncells, h.npickups + 1
+    rules = rules or index.no_rules
     goal_last = rules.last_vertex_time(task.goal)
     if goal_last >= UNREACHABLE or (cost_bound is not None and goal_last >= cost_bound):
         return None  # another agent stays on the goal for good, or is there too late for the bound
-    static_from = None if avoidance else rules.static_after()
-    bound = UNREACHABLE if cost_bound is None else cost_bound
-    limit = UNREACHABLE if max_expansions is None else max_expansions
-    # the hot loop reads everything from locals: one expansion is a few dict and set lookups per successor
-    costs, totals, around = h.costs, h.totals, index.around
-    vertex, edges, entries, blocked = rules.vertex, rules.edges, rules.entries, rules.blocked_from
-    goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
-    push, pop, random_tie = heapq.heappush, heapq.heappop, (rng.random if rng is not None else None)
+    search = _Search(index, task, h, horizon, rules, goal_last, cost_bound, max_expansions)
+    if avoidance or rng is not None:
+        return search.with_ties(avoidance, rng)
+    return search.plain()
 
-    start_key = task.start  # t = 0, stage = 0
-    parent: dict[int, int] = {start_key: -1}
-    conflicts_at: dict[int, int] = {start_key: 0}
-    closed: set[int] = set()
-    floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
-    heap = [(max(costs[0][task.start], floor), 0, 0.0, 0, costs[0][task.start], start_key)]
-    expanded = 0
-    # Without avoidance a state's priority depends on the state alone (its t is its g), so the first push of a
-    # state is final: ``parent`` is the set of states seen and nothing is pushed twice. With avoidance the
-    # conflicts counted so far differ by path: a state is pushed again when reached with fewer.
-    while heap:
-        f, conf, _, neg_t, _, key = pop(heap)
-        if avoidance:
-            if key in closed:
-                continue
-            closed.add(key)
-        expanded += 1
-        if expanded > limit:
-            return None
-        t = -neg_t
-        c = key % ncells
-        s = (key // ncells) % nstages
-        if c == goal and s >= trail and t > goal_last:
-            return _result(index, task, h, horizon, parent, key, [], expanded)
-        if static_from is not None and t >= static_from:
-            return _result(index, task, h, horizon, parent, key, _static_tail(index, task, h, c, s, rng), expanded)
-        nt = t + 1
-        base = nt * ncells
-        picks = s < npickups and c == pickups[s]  # a pick-up replaces the wait
-        for n in around[c]:
-            ns = s + 1 if picks and n == c else s
-            left = costs[ns][n]
-            if nt + totals[ns][n] > horizon or nt + left > bound:
-                continue
-            vkey = base + n
-            if vkey in vertex or (blocked and blocked.get(n, UNREACHABLE) <= nt):
-                continue
-            if n != c:
-                if edges and (t, c, n) in edges:
+
+class _Search:
+    """One call of :func:`plan_path`: what both of its searches share."""
+
+    def __init__(self, index: GridIndex, task: Task, h: _Heuristic, horizon: int, rules: SpaceTimeRules,
+                 goal_last: int, cost_bound: int | None, max_expansions: int | None):
+        self.index, self.task, self.h, self.horizon, self.rules = index, task, h, horizon, rules
+        self.goal_last = goal_last
+        self.floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
+        self.limit = UNREACHABLE if max_expansions is None else max_expansions
+        bound = UNREACHABLE if cost_bound is None else cost_bound
+        # A successor at time t with bound ``left`` on the rest is kept when t + left is within its stage's cap:
+        # the cost bound, and the horizon less the steps at the goal after the arrival (the pick-ups there and
+        # the put-down).
+        self.caps = [min(bound, horizon - h.finish(stage)) for stage in range(h.npickups + 1)]
+
+    def plain(self) -> PathResult | None:
+        """The search without avoidance or random ties: the hot path of the repair and the refinement. It is
+        :meth:`with_ties` without their bookkeeping: the same states in the same order, the same plans."""
+        index, task, h, rules, horizon = self.index, self.task, self.h, self.rules, self.horizon
+        ncells, nstages = index.ncells, h.npickups + 1
+        static_from = rules.static_after()
+        static_from = UNREACHABLE if static_from is None else static_from
+        per_step = nstages * ncells  # a state's key is t * per_step + stage * ncells + cell
+        per_edge_step = ncells * ncells  # an edge rule's key is t * per_edge_step + a * ncells + b
+        # The heap holds plain ints, the priority (f, -t, left, key) packed in one: each field below a power
+        # of the next field's range, so int order is the tuple's order.
+        span = horizon + 2
+        unit_left = (horizon + 1) * per_step
+        unit_depth = unit_left * span
+        unit_f = unit_depth * span
+        costs, neighbors, caps, floor, limit, goal_last = (h.costs, index.neighbors, self.caps, self.floor,
+                                                           self.limit, self.goal_last)
+        vertex, edges, entries, blocked_at = rules.vertex, rules.edges, rules.entries, rules._blocked_at
+        goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
+        push, pop = heapq.heappush, heapq.heappop
+
+        start_key = task.start  # t = 0, stage = 0
+        parent: dict[int, int] = {start_key: -1}  # also the set of states seen: nothing is pushed twice
+        left = costs[0][task.start]
+        heap = [max(left, floor) * unit_f + (span - 1) * unit_depth + left * unit_left + start_key]
+        expanded = 0
+        while heap:
+            key = pop(heap) % unit_left
+            expanded += 1
+            if expanded > limit:
+                return None
+            t, c = divmod(key, per_step)
+            s, c = divmod(c, ncells)
+            if c == goal and s >= trail and t > goal_last:
+                return self._result(self._steps(parent, key), [], expanded)
+            if t >= static_from:
+                return self._result(self._steps(parent, key), _static_tail(index, task, h, c, s, None), expanded)
+            nt = t + 1
+            vertex_base = nt * ncells
+            depth = (span - 1 - nt) * unit_depth
+            # the wait, or the pick-up that replaces it when the next pickup is under the agent
+            ns = s + 1 if s < npickups and c == pickups[s] else s
+            left = costs[ns][c]
+            if nt + left <= caps[ns] and vertex_base + c not in vertex and blocked_at[c] > nt:
+                nkey = (nt * nstages + ns) * ncells + c
+                if nkey not in parent:
+                    parent[nkey] = key
+                    f = nt + left
+                    push(heap, (f if f > floor else floor) * unit_f + depth + left * unit_left + nkey)
+            # the moves
+            room = caps[s] - nt
+            row = costs[s]
+            key_base = (nt * nstages + s) * ncells
+            edge_base = t * per_edge_step + c * ncells
+            rest = depth + key_base
+            for n in neighbors[c]:
+                left = row[n]
+                if left > room or vertex_base + n in vertex or blocked_at[n] <= nt:
+                    continue
+                if edges and edge_base + n in edges:
                     continue
                 if entries and any(nt < until and n in region and c not in region for region, until in entries):
                     continue
-            nkey = (nt * nstages + ns) * ncells + n
+                nkey = key_base + n
+                if nkey in parent:
+                    continue
+                parent[nkey] = key
+                f = nt + left
+                push(heap, (f if f > floor else floor) * unit_f + left * unit_left + rest + n)
+        return None
+
+    def with_ties(self, avoidance: dict[int, int] | None, rng: random.Random | None) -> PathResult | None:
+        index, task, h, rules, horizon = self.index, self.task, self.h, self.rules, self.horizon
+        ncells, nstages = index.ncells, h.npickups + 1
+        static_from = None if avoidance else rules.static_after()
+        per_step = nstages * ncells  # a state's key is t * per_step + stage * ncells + cell
+        # The heap holds plain ints, the priority (f, conflicts met, random tie, -t, left, key) packed in one:
+        # each field below a power of the next field's range, so int order is the tuple's order.
+        span = horizon + 2
+        unit_left = (horizon + 1) * per_step
+        unit_depth = unit_left * span
+        unit_tie = unit_depth * span
+        tie_range = 1 << 53 if rng is not None else 1  # random() is k / 2**53: k orders exactly as random() does
+        unit_conf = unit_tie * tie_range
+        conf_range = max(avoidance.values(), default=0) * (horizon + 1) + 1 if avoidance else 1
+        unit_f = unit_conf * conf_range
+        costs, around, caps, floor, limit, goal_last = (h.costs, index.around, self.caps, self.floor, self.limit,
+                                                         self.goal_last)
+        vertex, edges, entries, blocked_at = rules.vertex, rules.edges, rules.entries, rules._blocked_at
+        check_moves = bool(edges or entries)
+        goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
+        push, pop, random_tie = heapq.heappush, heapq.heappop, (rng.random if rng is not None else None)
+
+        start_key = task.start  # t = 0, stage = 0
+        parent: dict[int, int] = {start_key: -1}
+        conflicts_at: dict[int, int] = {start_key: 0}
+        closed: set[int] = set()
+        left = costs[0][task.start]
+        heap = [max(left, floor) * unit_f + (span - 1) * unit_depth + left * unit_left + start_key]
+        expanded = 0
+        conf = 0
+        # Without avoidance a state's priority depends on the state alone (its t is its g), so the first push of a
+        # state is final: ``parent`` is the set of states seen and nothing is pushed twice. With avoidance the
+        # conflicts counted so far differ by path: a state is pushed again when reached with fewer.
+        while heap:
+            key = pop(heap) % unit_left
             if avoidance:
-                if nkey in closed:
+                if key in closed:
                     continue
-                nconf = conf + avoidance.get(vkey, 0)
-                if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
+                closed.add(key)
+                conf = conflicts_at[key]
+            expanded += 1
+            if expanded > limit:
+                return None
+            t, c = divmod(key, per_step)
+            s, c = divmod(c, ncells)
+            if c == goal and s >= trail and t > goal_last:
+                return self._result(self._steps(parent, key), [], expanded)
+            if static_from is not None and t >= static_from:
+                return self._result(self._steps(parent, key), _static_tail(index, task, h, c, s, rng),
+                                    expanded)
+            nt = t + 1
+            vertex_base = nt * ncells
+            move_base = (nt * nstages + s) * ncells
+            depth = (span - 1 - nt) * unit_depth
+            wait_stage = s + 1 if s < npickups and c == pickups[s] else s  # a pick-up replaces the wait
+            row, cap = costs[s], caps[s]
+            for n in around[c]:
+                if n == c:
+                    ns = wait_stage
+                    left = costs[ns][n]
+                    if nt + left > caps[ns]:
+                        continue
+                    nkey = (nt * nstages + ns) * ncells + n
+                else:
+                    left = row[n]
+                    if nt + left > cap:
+                        continue
+                    if check_moves:
+                        if (t * ncells + c) * ncells + n in edges:
+                            continue
+                        if entries and any(nt < until and n in region and c not in region
+                                           for region, until in entries):
+                            continue
+                    nkey = move_base + n
+                vkey = vertex_base + n
+                if vkey in vertex or blocked_at[n] <= nt:
                     continue
-                conflicts_at[nkey] = nconf
-            elif nkey in parent:
-                continue
-            else:
-                nconf = 0
-            parent[nkey] = key
-            push(heap, (max(nt + left, floor), nconf, random_tie() if random_tie else 0.0, -nt, left, nkey))
-    return None
+                f = nt + left
+                if f < floor:
+                    f = floor
+                if avoidance:
+                    if nkey in closed:
+                        continue
+                    nconf = conf + avoidance.get(vkey, 0)
+                    if conflicts_at.get(nkey, UNREACHABLE) <= nconf:
+                        continue
+                    conflicts_at[nkey] = nconf
+                    f = f * unit_f + nconf * unit_conf
+                elif nkey in parent:
+                    continue
+                else:
+                    f *= unit_f
+                parent[nkey] = key
+                if random_tie is not None:
+                    f += int(random_tie() * tie_range) * unit_tie
+                push(heap, f + depth + left * unit_left + nkey)
+        return None
+
+    def _steps(self, parent: dict[int, int], key: int) -> list[tuple[int, int]]:
+        ncells, nstages = self.index.ncells, self.h.npickups + 1
+        steps = []
+        while key != -1:
+            steps.append((key % ncells, (key // ncells) % nstages))
+            key = parent[key]
+        steps.reverse()
+        return steps
+
+    def _result(self, steps: list[tuple[int, int]], tail: list[tuple[int, int]], expanded: int) -> PathResult:
+        """The plan of (cell, stage) steps from t = 0, then the static ``tail``, the finish at the goal and
+        waits up to the horizon."""
+        index, h, horizon = self.index, self.h, self.horizon
+        steps = steps + tail
+        cells = [c for c, _ in steps]
+        names = index.move_names
+        actions = [names[c0][c1] if c1 != c0 else ("pick-up" if s1 > s0 else "wait")
+                   for (c0, s0), (c1, s1) in zip(steps, steps[1:])]
+        cost = len(actions)
+        while cost > 0 and cells[cost - 1] == cells[-1]:
+            cost -= 1
+        stage = steps[-1][1]
+        finish = ["pick-up"] * (h.npickups - stage) + (["put-down"] if h.npickups else [])
+        actions += finish
+        actions += ["wait"] * (horizon - len(actions))
+        cells += [cells[-1]] * (horizon + 1 - len(cells))
+        return PathResult(cells=cells, actions=actions, cost=cost, expanded=expanded)
 
 
 class _Stepper:
@@ -343,10 +518,10 @@ class _Stepper:
         candidates += [(n, s) for n in self.index.neighbors[c]]
         out = []
         for n, ns in candidates:
-            if nt * ncells + n in rules.vertex or rules.blocked_from.get(n, UNREACHABLE) <= nt:
+            if nt * ncells + n in rules.vertex or rules._blocked_at[n] <= nt:
                 continue
             if n != c:
-                if (t, c, n) in rules.edges:
+                if (t * ncells + c) * ncells + n in rules.edges:
                     continue
                 if rules.entries and any(nt < limit and n in region and c not in region
                                          for region, limit in rules.entries):
@@ -394,27 +569,3 @@ def _static_tail(index: GridIndex, task: Task, h: _Heuristic, c: int, s: int,
             c = rng.choice(options) if rng is not None else options[0]
         out.append((c, s))
     return out
-
-
-def _result(index: GridIndex, task: Task, h: _Heuristic, horizon: int, parent: dict[int, int], key: int,
-            tail: list[tuple[int, int]], expanded: int) -> PathResult:
-    ncells, nstages = index.ncells, h.npickups + 1
-    steps = []
-    while key != -1:
-        steps.append((key % ncells, (key // ncells) % nstages))
-        key = parent[key]
-    steps.reverse()
-    steps += tail
-    cells = [c for c, _ in steps]
-    actions = []
-    for (c0, s0), (c1, s1) in zip(steps, steps[1:]):
-        actions.append(index.move_name(c0, c1) if c1 != c0 else ("pick-up" if s1 > s0 else "wait"))
-    cost = len(actions)
-    while cost > 0 and cells[cost - 1] == cells[-1]:
-        cost -= 1
-    stage = steps[-1][1]
-    finish = ["pick-up"] * (h.npickups - stage) + (["put-down"] if h.npickups else [])
-    actions += finish
-    actions += ["wait"] * (horizon - len(actions))
-    cells += [cells[-1]] * (horizon + 1 - len(cells))
-    return PathResult(cells=cells, actions=actions, cost=cost, expanded=expanded)
