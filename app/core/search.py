@@ -16,7 +16,6 @@ from __future__ import annotations
 import heapq
 import random
 from bisect import insort
-from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -80,13 +79,16 @@ class GridIndex:
                 self._distances.clear()
             dist = [UNREACHABLE] * self.ncells
             dist[target] = 0
-            queue = deque([target])
-            while queue:
-                c = queue.popleft()
-                for n in self.neighbors[c]:
-                    if dist[n] == UNREACHABLE:
-                        dist[n] = dist[c] + 1
-                        queue.append(n)
+            neighbors, frontier, steps = self.neighbors, [target], 0
+            while frontier:  # one BFS layer at a time
+                steps += 1
+                reached = []
+                for c in frontier:
+                    for n in neighbors[c]:
+                        if dist[n] == UNREACHABLE:
+                            dist[n] = steps
+                            reached.append(n)
+                frontier = reached
             self._distances[target] = dist
         return self._distances[target]
 
@@ -227,11 +229,11 @@ class _Heuristic:
             step = 1 if s < trail else 0
             tail[s] = step + self.maps[s + 1][targets[s]] + tail[s + 1]
         self.tail = tail
-        # per stage and cell: the bound on the cost, and on the steps to the put-down (numpy, then plain lists
-        # for the search's scalar lookups)
-        costs = [np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE) for s in range(p + 1)]
-        self.costs = [row.tolist() for row in costs]
-        self.totals = [np.minimum(row + self.finish(s), UNREACHABLE).tolist() for s, row in enumerate(costs)]
+        # per stage and cell: the bound on the cost, as plain lists for the search's scalar lookups (the last
+        # stage's is the goal's distance map itself)
+        self.costs = [self.maps[s] if tail[s] == 0 else
+                      np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
+                      for s in range(p + 1)]
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]
@@ -241,7 +243,8 @@ class _Heuristic:
         return self.npickups - max(stage, self.trail) + (1 if self.npickups else 0)
 
     def total(self, cell: int, stage: int) -> int:
-        return self.totals[stage][cell]
+        """The bound on the steps to the put-down."""
+        return min(self.costs[stage][cell] + self.finish(stage), UNREACHABLE)
 
 
 def shortest_length(index: GridIndex, task: Task) -> int:
@@ -526,7 +529,7 @@ class _Stepper:
                 if rules.entries and any(nt < limit and n in region and c not in region
                                          for region, limit in rules.entries):
                     continue
-            if nt + h.totals[ns][n] > self.horizon or nt + h.costs[ns][n] > self.bound:
+            if nt + h.total(n, ns) > self.horizon or nt + h.costs[ns][n] > self.bound:
                 continue
             out.append((n, ns))
         return out
