@@ -308,10 +308,10 @@ def test_the_3d_panel_loads_its_bundle_when_scrolled_to_and_draws(server, page):
     job = solved_job(server, page, {"preset": "hard", "seed": 5, "config": {"max_iterations": 2}})
     page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
     wait_for_panels(page, ["grid"])
-    assert loaded_scripts(page) == ["/static/vendor/plotly-cartesian.min.js"]  # the 2D bundle only, at first
+    assert loaded_scripts(page) == ["/static/vendor/plotly-2d.min.js"]  # the 2D bundle only, at first
     expect(page.locator("#fig-tensor_3d")).not_to_have_attribute("data-drawn", "true")
     wait_for_panels(page, ["tensor_3d"])
-    assert "/static/vendor/plotly-gl3d.min.js" in loaded_scripts(page)
+    assert "/static/vendor/plotly-3d.min.js" in loaded_scripts(page)
     assert page.locator("#fig-tensor_3d canvas").count() > 0  # a WebGL scene
     slabs = page.evaluate("""() => document.getElementById('fig-tensor_3d').data.filter((t) => t.type === 'surface')
                                .map((t) => [...new Set(t.text.flat().filter(Boolean))])""")

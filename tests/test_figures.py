@@ -16,6 +16,7 @@ from app.core.simulate import simulate
 from app.service import figures
 from app.core.models import RepairReport
 from app.service.models import IterationSummary
+from app.service.routes.dashboard import STATIC_DIR
 from app.service.figures import (FIGURE_NAMES, FigureError, FigureInputs, agent_color, agent_colors, build_figure,
                                  figure_json)
 
@@ -78,6 +79,21 @@ def test_every_figure_builds_with_data(record):
         assert fig["data"], name
         assert "bdata" not in json.dumps(fig), f"{name} must hold plain lists"
         assert not list(string_titles(fig["layout"])), f"{name}: Plotly.js 3+ ignores a title given as a string"
+
+
+def test_every_trace_type_is_in_a_served_plotly_bundle(record):
+    """The dashboard serves Plotly.js bundles built with the trace types the figures use (named in each bundle's
+    banner): a figure with another type would not draw."""
+    served = set()
+    for bundle in (STATIC_DIR / "vendor").glob("plotly-*.min.js"):
+        banner = re.search(rb"plotly\.js \((\w+): ([a-z0-9, ]+) - minified\)", bundle.read_bytes()[:400])
+        served |= {t.strip() for t in banner.group(2).decode().split(",")}
+    used = set()
+    for name in FIGURE_NAMES:
+        for agent in (None, "r1"):
+            fig = build(name, record, preset_free_instance(), iterations=[summary(1, record)], agent=agent)
+            used |= {t.get("type", "scatter") for t in fig["data"]}
+    assert used and used <= served, f"not in a bundle: {used - served}"
 
 
 def string_titles(node, path="layout"):
@@ -507,7 +523,7 @@ async def test_pages_and_static_files(client):
     for path in ("/", "/dashboard/jobs/anything", "/dashboard/analyze"):
         response = await client.get(path)
         assert response.status_code == 200 and response.headers["content-type"].startswith("text/html")
-    plotly_js = await client.get("/static/vendor/plotly-cartesian.min.js")
+    plotly_js = await client.get("/static/vendor/plotly-2d.min.js")
     assert plotly_js.status_code == 200 and len(plotly_js.content) > 1_000_000
     missing = await client.get("/static/vendor/nope.min.js")
     assert missing.status_code == 404 and missing.json()["detail"][0]["loc"] == ["path", "name"]
@@ -517,12 +533,12 @@ async def test_pages_and_static_files(client):
 
 
 def plotly_version(script: bytes) -> str:
-    return re.search(rb"plotly\.js(?: \([a-z0-9 -]+\))? v(\d+\.\d+\.\d+)", script[:400]).group(1).decode()
+    return re.search(rb"plotly\.js(?: \([^)]*\))? v(\d+\.\d+\.\d+)", script[:400]).group(1).decode()
 
 
 async def test_plotly_bundles_are_cached_compressed_and_of_one_version(client):
     versions = []
-    for name in ("plotly-cartesian", "plotly-gl3d"):
+    for name in ("plotly-2d", "plotly-3d"):
         plain = await client.get(f"/static/vendor/{name}.min.js", headers={"Accept-Encoding": "identity"})
         packed = await client.get(f"/static/vendor/{name}.min.js", headers={"Accept-Encoding": "gzip, br"})
         assert plain.status_code == packed.status_code == 200
@@ -546,7 +562,7 @@ async def test_figures_are_sent_compressed(client):
 async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client):
     async with make_client(api_key="s3cret") as client:
         assert (await client.get("/")).status_code == 200
-        assert (await client.get("/static/vendor/plotly-cartesian.min.js")).status_code == 200
+        assert (await client.get("/static/vendor/plotly-2d.min.js")).status_code == 200
         assert (await client.post("/figures/analyze", json={"plans": PLANS})).status_code == 401
         assert (await client.get("/jobs/x/figures/grid")).status_code == 401
         authorized = await client.post("/figures/analyze", json={"plans": PLANS},

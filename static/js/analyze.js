@@ -98,7 +98,7 @@ function loadFile(event) {
 }
 
 document.addEventListener("DOMContentLoaded", () => {
-  loadPlotly("cartesian");  // ready by the time a plan is pasted and analysed
+  loadPlotly("2d");  // ready by the time a plan is pasted and analysed
   document.getElementById("analyze-form").addEventListener("submit", submitAnalyze);
   document.getElementById("plan-file").addEventListener("change", loadFile);
   document.getElementById("load-example").addEventListener("click", () => {

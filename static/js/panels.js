@@ -32,13 +32,13 @@ const PANELS = [
     caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
 ];
 
-// Plotly.js in two partial bundles, each loaded once on first use: the cartesian one (1.5 MB: every 2D trace)
-// for all panels but the 3D one, the gl3d one (1.75 MB: WebGL scenes) only for a figure with a 3D trace. Each
-// bundle defines window.Plotly as it runs; the instance is kept here, so the two never replace each other, and
-// a plot is always redrawn, animated and purged by the instance that drew it.
-const PLOTLY_BUNDLES = { cartesian: "/static/vendor/plotly-cartesian.min.js", gl3d: "/static/vendor/plotly-gl3d.min.js" };
-const CARTESIAN_TRACES = new Set(["scatter", "heatmap", "bar", "box", "contour", "histogram", "histogram2d",
-                                  "histogram2dcontour", "image", "pie", "scatterternary", "violin"]);
+// Plotly.js in two bundles holding only the trace types the figures use (tools/plotly/build.mjs), each loaded
+// once on first use: the 2D one (1.1 MB: scatter, heatmap) for all panels but the 3D one, the 3D one (1.7 MB:
+// scatter3d, surface, WebGL) only for a figure with a 3D trace. Each bundle defines window.Plotly as it runs;
+// the instance is kept here, so the two never replace each other, and a plot is always redrawn, animated and
+// purged by the instance that drew it.
+const PLOTLY_BUNDLES = { "2d": "/static/vendor/plotly-2d.min.js", "3d": "/static/vendor/plotly-3d.min.js" };
+const TRACES_2D = new Set(["scatter", "heatmap"]);
 const plotlyLoads = {};
 const plotInstance = new WeakMap();
 
@@ -57,7 +57,7 @@ function loadPlotly(bundle) {
 }
 
 function bundleFor(figure) {
-  return figure.data.every((trace) => CARTESIAN_TRACES.has(trace.type || "scatter")) ? "cartesian" : "gl3d";
+  return figure.data.every((trace) => TRACES_2D.has(trace.type || "scatter")) ? "2d" : "3d";
 }
 
 const PLOT_CONFIG = { responsive: true, displaylogo: false, modeBarButtonsToRemove: ["lasso2d", "select2d"] };

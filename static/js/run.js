@@ -116,7 +116,7 @@ async function drawPanel(panel, ticket) {
     await nearViewport(document.getElementById(`fig-${panel.name}`));
     if (ticket !== state.drawing) return;
     const request = api(`/jobs/${jobId}/figures/${panel.name}?${figureQuery(panel)}`);
-    loadPlotly("cartesian");  // its evaluation blocks the page for a second: once the figure is being built
+    loadPlotly("2d");  // its evaluation blocks the page (a few hundred ms): once the figure is being built
     const figure = await request;
     const current = () => ticket === state.drawing;
     if (current()) await drawFigure(panel.name, figure, { knownAgent: (id) => id in state.colors, current });

@@ -1,9 +1,9 @@
 """The dashboard: its pages and static files (public), and the figures API (behind the API key when one is set).
 
-Plotly.js comes in two partial bundles vendored in ``static/vendor/`` and served from this service, so the
-dashboard works offline: the cartesian one (every 2D panel) and the gl3d one (loaded by the pages only for a
-3D figure). They are compressed once and cached by browsers for a day; the pages' own files are revalidated
-on every load.
+Plotly.js comes in two bundles built for the dashboard (``tools/plotly/``), vendored in ``static/vendor/`` and
+served from this service, so the dashboard works offline: the 2D one (every panel but one) and the 3D one
+(loaded by the pages only for a 3D figure). They are compressed once and cached by browsers for a day; the
+pages' own files are revalidated on every load.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from ..models import Job
 from ..schemas import ANALYZE_EXAMPLES
 
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
-VENDOR_SCRIPTS = ("plotly-cartesian", "plotly-gl3d")  # static/vendor/<name>.min.js
+VENDOR_SCRIPTS = ("plotly-2d", "plotly-3d")  # static/vendor/<name>.min.js
 _CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
 _NO_CACHE = {"Cache-Control": "no-cache"}
 
