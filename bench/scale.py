@@ -13,8 +13,9 @@ Goals (issue 9), all measured in this one run:
 plan, the loop's first plans without constraints; their planning time is printed beside it. Its speed is the
 time to its first conflict-free joint plan doing every task within the horizon (pymapf's LaCAM, pure Python and
 non-anytime, returns its first solution too); its quality is the sum of costs of the plan it returns after its
-refinement, whose time is printed as well. pymapf's LaCAM gets the same instance and 60 s; the repair gets the
-product's default 10 s. ``--skip-solve`` keeps the whole-solve rows of the previous JSON. Writes
+refinement, whose time is printed as well. pymapf's LaCAM gets the same instance and 60 s; the repair gets
+10 s (the issue's comparison with lacam3 after 10 s; the product's default ``repair_time_limit`` is 8 s, which
+the whole solves use). ``--skip-solve`` keeps the whole-solve rows of the previous JSON. Writes
 ``docs/results/bench_scale.json`` and ``docs/results/bench_scale.md``.
 
 pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip install pymapf)
@@ -137,7 +138,7 @@ def goal(name: str, met: bool, measured: str) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--time-limit", type=float, default=10.0,
-                        help="seconds the repair may take (the product's default repair_time_limit)")
+                        help="seconds the repair alone may take (the whole solves use the product's defaults)")
     parser.add_argument("--baseline-time-limit", type=float, default=60.0, help="seconds pymapf's LaCAM may take")
     parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
     parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")

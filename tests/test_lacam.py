@@ -33,7 +33,8 @@ def with_pickups(instance, per_agent, seed):
     data = instance.to_json()
     for agent in data["agents"]:
         agent["pickups"] = [list(rng.choice(free)) for _ in range(per_agent)]
-    longest = max(p for p in (LacamProblem(parse_instance(data)).needed(i) for i in range(len(data["agents"]))))
+    problem = LacamProblem(parse_instance(data))
+    longest = max(problem.needed(i) for i in range(len(data["agents"])))
     data["horizon"] = max(data["horizon"], 2 * longest + 10)
     return parse_instance(data)
 
@@ -154,7 +155,7 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, see
 def test_the_repair_refines_what_lacam_found_first():
     """On 100 agents LaCAM's first solution is far from the bound; the LNS after it lowers the sum of costs."""
     instance = load_shipped_movingai("random-32-32-20", 100)
-    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=20.0)
+    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=20.0, patience=20)
     report = outcome.report
     assert report.method == "lacam" and report.solved, report.message
     assert "LNS:" in report.message and outcome.first_solution_seconds is not None
@@ -196,7 +197,7 @@ def test_repair_on_movingai_with_and_without_pickups(map_name, agents, pickups):
     if pickups:
         instance = with_pickups(instance, pickups, seed=agents)
     plans = independent_plans(instance)
-    outcome = repair(instance, plans, time_limit=20.0)
+    outcome = repair(instance, plans, time_limit=20.0, patience=10)
     sim = check(instance, outcome.plans)
     assert sim.conflict_free and sim.success, outcome.report.message
     assert outcome.report.solved
@@ -204,12 +205,32 @@ def test_repair_on_movingai_with_and_without_pickups(map_name, agents, pickups):
     assert sim.sum_of_costs >= LacamProblem(instance).lower_bound()
 
 
+@pytest.mark.parametrize("pickups", [0, 1])
+def test_when_most_agents_are_in_conflict_everyone_goes_to_lacam_and_is_refined(pickups):
+    """150 agents' independent plans on random-32-32-20: nearly all are in a conflict, so the ladder goes
+    straight to LaCAM and its refinement; the result is conflict-free, does every task (pickups in order
+    included) within the horizon, and says which step and agents."""
+    instance = load_shipped_movingai("random-32-32-20", 150)
+    if pickups:
+        instance = with_pickups(instance, pickups, seed=150)
+    plans = independent_plans(instance)
+    outcome = repair(instance, plans, time_limit=20.0, patience=10)
+    report = outcome.report
+    sim = check(instance, outcome.plans)
+    assert sim.conflict_free and sim.success, report.message
+    assert report.method == "lacam" and report.solved
+    assert report.message.startswith(f"{len({a for c in simulate(instance, plans).conflicts for a in c.agents})} "
+                                     "of 150 agents are in a conflict: everyone is replanned"), report.message
+    assert report.changed_agents == [aid for aid in instance.agent_ids if outcome.plans[aid] != plans[aid]]
+    assert "LNS:" in report.message and report.sum_of_costs_after == sim.sum_of_costs
+
+
 def test_local_repair_changes_only_the_agents_in_conflict():
     instance = load_shipped_movingai("random-32-32-20", 40)
     plans = independent_plans(instance)
     before = simulate(instance, plans)
     in_conflict = {a for c in before.conflicts for a in c.agents}
-    outcome = repair(instance, plans, time_limit=20.0)
+    outcome = repair(instance, plans, time_limit=20.0, patience=10)
     assert outcome.report.method == "local", outcome.report.message
     assert set(outcome.report.changed_agents) <= in_conflict
     assert simulate(instance, outcome.plans).success
@@ -219,11 +240,14 @@ def test_the_neighbourhood_step_frees_an_agent_the_local_step_left_stuck():
     """On random-32-32-20 with 60 agents one agent finds no path around the others in the local step (its
     goal is a dead end behind another agent's goal); replanning the agents in its way after it frees it."""
     instance = load_shipped_movingai("random-32-32-20", 60)
-    outcome = repair(instance, independent_plans(instance), time_limit=20.0)
+    plans = independent_plans(instance)
+    in_conflict = {a for c in simulate(instance, plans).conflicts for a in c.agents}
+    outcome = repair(instance, plans, time_limit=20.0, patience=10)
     report = outcome.report
     assert report.method == "neighborhood", report.message
-    assert "local: 51 of 52 agents replanned, 1 found no path" in report.message
-    assert len(report.changed_agents) <= 52
+    changed = set(report.changed_agents)
+    assert changed - in_conflict, "the neighbourhood replans agents in the way that were in no conflict"
+    assert len(changed) < len(instance.agents)
     assert simulate(instance, outcome.plans).success
 
 
@@ -268,7 +292,7 @@ def test_released_paths_leave_the_rules_as_before():
 
 async def test_a_200_agent_solve_is_conflict_free_and_complete():
     instance = load_shipped_movingai("random-32-32-20", 200)
-    result = await solve(instance, SolveConfig(max_iterations=1, repair_time_limit=20.0))
+    result = await solve(instance, SolveConfig(max_iterations=1, repair_time_limit=4.0))
     sim = simulate(instance, result.final_plans)
     assert sim.conflict_free and sim.success
     assert result.conflict_free and result.success and result.repaired

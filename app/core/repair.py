@@ -3,7 +3,10 @@
 Strategies (``SolveConfig.repair``):
 
 - ``auto`` (default): on small instances (at most ``CBS_MAX_AGENTS`` agents) CBS first, which proves its
-  joint plan optimal in sum of costs; otherwise, or when CBS runs out of its share of the time, the ladder:
+  joint plan optimal in sum of costs; otherwise, or when CBS runs out of its share of the time, the ladder
+  (straight to step 3 when more than half of the agents, and more than ``_LOCAL_MAX_AGENTS``, are in a
+  conflict, as in the agents' independent plans at scale: "the few agents in conflict" would be nearly all of
+  them, planned one after another, slower and costlier than LaCAM's first solution with its refinement):
 
   1. ``local``: only the agents in a conflict are replanned, one after another (the longest tasks first) with
      the space-time A* of :mod:`app.core.search`, around the fixed paths of all the others (and of those
@@ -16,7 +19,8 @@ Strategies (``SolveConfig.repair``):
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it is longer than the
      horizon, other seeds are tried in half of the time left and the shortest kept), then
      the anytime large neighbourhood search of :mod:`app.core.lns` while time is left: it brings agents that
-     finish after the horizon back within it and lowers the sum of costs, and stops early when it stagnates.
+     finish after the horizon back within it and lowers the sum of costs, and stops early when it
+     stagnates (``patience`` neighbourhoods gaining under 0.2%).
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
@@ -42,7 +46,7 @@ import numpy as np
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
 from .lacam import LacamProblem, first_solution
-from .lns import Refiner, paths_from
+from .lns import PATIENCE, Refiner, paths_from
 from .search import GridIndex, SpaceTimeRules, Task, grid_index, plan_path
 from .simulate import SimulationResult, simulate
 
@@ -56,6 +60,7 @@ _LOCAL_GIVE_UP = 0.02  # share of the agents (at least 4) left without a path th
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
 _NEIGHBORHOOD_MAX_SHARE = 0.5  # a "neighbourhood" of more than half the agents goes to LaCAM* instead
+_LOCAL_MAX_AGENTS = 100  # more agents in conflict than this (and than half of all) go to LaCAM* straight away
 # An agent whose space-time A* around the others passes this many states (a few times what a path takes
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
@@ -74,8 +79,9 @@ class _Candidate:
 
 
 def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strategy: str = "auto",
-           time_limit: float = 10.0, seed: int = 0) -> RepairOutcome:
-    """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds."""
+           time_limit: float = 10.0, seed: int = 0, patience: int = PATIENCE) -> RepairOutcome:
+    """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds; the
+    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%."""
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}")
     started = time.perf_counter()
@@ -89,7 +95,7 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
     reason = problem.unsolvable_reason()
     if reason:
         return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0, reason, solved=False)
-    ladder = _Ladder(instance, problem, given, before, seed)
+    ladder = _Ladder(instance, problem, given, before, seed, patience)
     if strategy == "cbs" or (strategy == "auto" and len(instance.agents) <= CBS_MAX_AGENTS):
         share = time_limit if strategy == "cbs" and len(instance.agents) <= CBS_MAX_AGENTS else time_limit * _CBS_SHARE
         paths, expanded = solve_cbs(instance, given, deadline=started + share)
@@ -97,7 +103,7 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
             return repair_outcome(instance, given, plans_of(instance, paths), before.sum_of_costs, "cbs", started,
                                   expanded, f"CBS found an optimal conflict-free joint plan after {expanded} nodes")
         ladder.notes.append(f"CBS stopped after {expanded} nodes")
-    if strategy != "lacam":
+    if strategy != "lacam" and not ladder.most_in_conflict():
         local_deadline = time.perf_counter() + (deadline - time.perf_counter()) * _LOCAL_SHARE
         if ladder.local(local_deadline) or ladder.neighborhood(local_deadline):
             ladder.refine_changed(deadline)
@@ -110,12 +116,13 @@ class _Ladder:
     """The steps of the scalable repair on one joint plan, keeping the best candidate seen."""
 
     def __init__(self, instance: Instance, problem: LacamProblem, given: dict[str, list[str]],
-                 before: SimulationResult, seed: int):
+                 before: SimulationResult, seed: int, patience: int):
         self.instance = instance
         self.problem = problem
         self.given = given
         self.before = before
         self.seed = seed
+        self.patience = patience
         self.rng = random.Random(seed)
         self.index: GridIndex = grid_index(instance.grid)
         self.tasks = [Task.of(self.index, a) for a in instance.agents]
@@ -127,6 +134,17 @@ class _Ladder:
         self.crowded = False  # the local step found too many agents without a path
         self.first_solution: float | None = None  # when the first candidate doing every task was found
         self.best = _Candidate("none", given, before, "")
+
+    def most_in_conflict(self) -> bool:
+        """More than half of the agents, and more than ``_LOCAL_MAX_AGENTS``, are in a conflict: the local step
+        would be a prioritized plan of nearly everyone, one agent after another (at 200 agents on
+        random-32-32-20, 1.3 to 1.9 s to a plan 1.6x the lower bound, against 0.1 to 0.4 s for LaCAM's, whose
+        refinement then goes further), so the ladder goes straight to step 3."""
+        in_conflict = len({a for c in self.before.conflicts for a in c.agents})
+        if in_conflict > max(_LOCAL_MAX_AGENTS, len(self.tasks) * _NEIGHBORHOOD_MAX_SHARE):
+            self.notes.append(f"{in_conflict} of {len(self.tasks)} agents are in a conflict: everyone is replanned")
+            return True
+        return False
 
     # ---------------------------------------------------------------- steps
 
@@ -189,7 +207,7 @@ class _Ladder:
         paths = paths_from(cells, actions)
         lower = [self.index.heuristic(task).cost(task.start, 0) for task in self.tasks]  # each agent alone
         refiner = Refiner(self.index, self.tasks, cells.shape[1] - 1, horizon, paths, lower, self.rng,
-                          movable=list(movable))
+                          movable=list(movable), patience=self.patience)
         if refiner.late() == 0:
             self._on_time()
         report = refiner.run(deadline, on_time=self._on_time)
