@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detector", choices=["exact", "residual", "union"], default="exact")
     p.add_argument("--repair", choices=["auto", "cbs", "lacam", "none"], default="auto",
                    help="how to fix what the loop leaves in conflict (see docs/configuration.md)")
-    p.add_argument("--repair-time-limit", type=float, default=8.0, help="seconds repair may take")
+    p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
     p.add_argument("--fallback", choices=["wait", "builtin"], default="wait",

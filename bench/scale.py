@@ -14,7 +14,7 @@ plan, the loop's first plans without constraints; their planning time is printed
 time to its first conflict-free joint plan doing every task within the horizon (pymapf's LaCAM, pure Python and
 non-anytime, returns its first solution too); its quality is the sum of costs of the plan it returns after its
 refinement, whose time is printed as well. pymapf's LaCAM gets the same instance and 60 s; the repair gets
-10 s (the issue's comparison with lacam3 after 10 s; the product's default ``repair_time_limit`` is 8 s, which
+10 s (the issue's comparison with lacam3 after 10 s; the product's default ``repair_time_limit`` is 7 s, which
 the whole solves use). ``--skip-solve`` keeps the whole-solve rows of the previous JSON. Writes
 ``docs/results/bench_scale.json`` and ``docs/results/bench_scale.md``.
 

@@ -242,7 +242,7 @@ class SolveConfig(AnalysisParams):
     max_iterations: int = Field(default=5, ge=1, le=50)
     detector: Literal["exact", "residual", "union"] = "exact"
     repair: Literal["auto", "cbs", "lacam", "none"] = "auto"
-    repair_time_limit: float = Field(default=8.0, gt=0.0, le=600.0, description="seconds repair may take")
+    repair_time_limit: float = Field(default=7.0, gt=0.0, le=600.0, description="seconds repair may take")
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
     max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
