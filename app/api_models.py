@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
-from app.core.models import AnalysisParams, Constraint, SolveConfig
+from app.core.models import AnalysisParams, Constraint, PlannerCall, SolveConfig
 from app.core.tensor import tucker_rank_problem
 
 
@@ -230,6 +230,14 @@ class ConstraintsPublic(BaseModel):
     """Constraints of one iteration in full (``GET /jobs/{id}/iterations/{k}/constraints``)."""
 
     data: list[Constraint]
+    count: int
+
+
+class PlannerCallsPublic(BaseModel):
+    """Planner calls of one iteration in full, prompts and answers included
+    (``GET /jobs/{id}/iterations/{k}/planner-calls``)."""
+
+    data: list[PlannerCall]
     count: int
 
 

@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--instance", help="instance JSON file, when the plan file has none")
     _analysis_options(p)
     p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
+    p.add_argument("--detail", choices=["default", "full"], default="default",
+                   help="with --json: 'full' adds the CP factors (agents x R*, R* >= N), as POST /analyze?detail=full")
     p.set_defaults(handler=cmd_analyze)
 
     p = sub.add_parser("preset", help="print one of the paper's configurations as instance JSON")
@@ -80,9 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what replaces an LLM plan that stays invalid after one retry")
     p.add_argument("--json", action="store_true",
                    help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it")
+    p.add_argument("--rank-time-limit", type=float, default=10.0,
+                   help="seconds each iteration's CP rank search may take (past them R* is an upper bound)")
+    p.add_argument("--keep-cp-factors", action="store_true",
+                   help="keep every analysis' CP factors (agents x R*: they grow with agents squared)")
     p.add_argument("--detail", choices=["default", "full"], default="default",
-                   help="with --json: 'full' adds each iteration's constraint lists (paths, texts) and the CP "
-                        "factors, which grow with agents squared")
+                   help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
+                        "calls' prompts and answers and, with --keep-cp-factors, the CP factors")
     p.set_defaults(handler=cmd_solve)
 
     p = sub.add_parser("serve", help="run the web service and dashboard")
@@ -122,9 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _analysis_options(p: argparse.ArgumentParser) -> None:
     from .core.models import AnalysisParams
 
-    for name in ("gamma", "epsilon", "tau", "seed"):
+    for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit"):
         field = AnalysisParams.model_fields[name]
-        p.add_argument(f"--{name}", type=field.annotation, default=field.default, help=field.description)
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=field.annotation, default=field.default,
+                       help=field.description)
 
 
 # ---------------------------------------------------------------- input
@@ -171,9 +178,9 @@ def cmd_analyze(args) -> int:
     if args.instance:
         instance = read_json(args.instance)
     instance = parse_instance(instance, "instance") if instance is not None else None
-    params = {name: getattr(args, name) for name in ("gamma", "epsilon", "tau", "seed")}
+    params = {name: getattr(args, name) for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit")}
     try:
-        result = analyze(plans, instance, **params)
+        result = analyze(plans, instance, cp_factors=args.json and args.detail == "full", **params)
     except ValidationError as exc:
         raise CliError(_first_error(exc))
     data = result.model_dump(mode="json")
@@ -258,8 +265,8 @@ def _solve_config(args):
 
     fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
                   detector=args.detector, repair=args.repair, repair_time_limit=args.repair_time_limit,
-                  seed=args.seed, noise=args.noise,
-                  fallback=args.fallback)
+                  seed=args.seed, noise=args.noise, fallback=args.fallback,
+                  rank_time_limit=args.rank_time_limit, keep_cp_factors=args.keep_cp_factors)
     if args.model:
         fields["llm"] = {"model": args.model}
     try:

@@ -43,6 +43,7 @@ from app.api_models import (
     JobsPublic,
     JobStatus,
     JobSummaryPublic,
+    PlannerCallsPublic,
     PresetInfo,
     SolveAccepted,
     SolveRequest,
@@ -148,9 +149,9 @@ def _solve_call(instance: Any, preset: str | None, seed: int | None, config: Sol
                  headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
 
 
-def _analyze_call(plans: Any, instance: Any, params: dict[str, Any]) -> _Call:
+def _analyze_call(plans: Any, instance: Any, detail: Detail, params: dict[str, Any]) -> _Call:
     body = AnalyzeRequest(plans=plans, instance=_instance_json(instance), params=AnalysisParams(**params))
-    return _Call("POST", "/analyze", json=body.model_dump(mode="json", exclude_none=True))
+    return _Call("POST", "/analyze", json=body.model_dump(mode="json", exclude_none=True), params={"detail": detail})
 
 
 def _jobs_call(status: JobStatus | str | None, limit: int, offset: int) -> _Call:
@@ -167,6 +168,11 @@ def _iteration_call(job_id: str, k: int, detail: Detail) -> _Call:
 def _constraints_call(job_id: str, k: int, which: ConstraintList, agent: str | None) -> _Call:
     params = {"which": which} | ({"agent": agent} if agent is not None else {})
     return _Call("GET", f"/jobs/{job_id}/iterations/{k}/constraints", params=params)
+
+
+def _planner_calls_call(job_id: str, k: int, agent: str | None) -> _Call:
+    return _Call("GET", f"/jobs/{job_id}/iterations/{k}/planner-calls",
+                 params={"agent": agent} if agent is not None else {})
 
 
 def _instance_json(instance: Any) -> dict[str, Any] | None:
@@ -291,17 +297,22 @@ class Client:
         return IterationsPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations")).json())
 
     def iteration(self, job_id: str, k: int) -> IterationPublic:
-        """Iteration k's default document (constraints counted, no CP factors)."""
+        """Iteration k's default document (constraints counted, planner calls without their texts, no CP factors)."""
         return IterationPublic.model_validate(self._request(_iteration_call(job_id, k, "default")).json())
 
     def iteration_record(self, job_id: str, k: int) -> IterationRecord:
-        """Iteration k in full: its constraint lists with paths and texts, and the CP factors."""
+        """Iteration k in full: its constraint lists with paths and texts, the planner calls' prompts and answers
+        and the CP factors (when the solve kept them)."""
         return IterationRecord.model_validate(self._request(_iteration_call(job_id, k, "full")).json())
 
     def constraints(self, job_id: str, k: int, *, which: ConstraintList = "given",
                     agent: str | None = None) -> ConstraintsPublic:
         """Iteration k's constraints in full: ``given`` in it, ``next`` in force after it, or the ``new`` ones."""
         return ConstraintsPublic.model_validate(self._request(_constraints_call(job_id, k, which, agent)).json())
+
+    def planner_calls(self, job_id: str, k: int, *, agent: str | None = None) -> PlannerCallsPublic:
+        """Iteration k's planner calls with their prompts and answers."""
+        return PlannerCallsPublic.model_validate(self._request(_planner_calls_call(job_id, k, agent)).json())
 
 
     def deliveries(self, job_id: str) -> DeliveriesPublic:
@@ -359,9 +370,10 @@ class Client:
             failures += 1
             time.sleep(delay)
 
-    def analyze(self, plans: Any, instance: Any = None, **params: Any) -> Analysis:
-        """The analysis of a joint plan (``params``: gamma, epsilon, tau, seed, tucker_ranks)."""
-        return Analysis.model_validate(self._request(_analyze_call(plans, instance, params)).json())
+    def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
+        """The analysis of a joint plan (``params``: gamma, epsilon, tau, seed, tucker_ranks, rank_time_limit);
+        its CP factors (``cp``) with ``detail="full"`` only."""
+        return Analysis.model_validate(self._request(_analyze_call(plans, instance, detail, params)).json())
 
     def presets(self) -> list[PresetInfo]:
         return [PresetInfo.model_validate(p) for p in self._request(_Call("GET", "/presets")).json()]
@@ -474,6 +486,10 @@ class AsyncClient:
         response = await self._request(_constraints_call(job_id, k, which, agent))
         return ConstraintsPublic.model_validate(response.json())
 
+    async def planner_calls(self, job_id: str, k: int, *, agent: str | None = None) -> PlannerCallsPublic:
+        response = await self._request(_planner_calls_call(job_id, k, agent))
+        return PlannerCallsPublic.model_validate(response.json())
+
 
     async def deliveries(self, job_id: str) -> DeliveriesPublic:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/deliveries"))
@@ -527,8 +543,8 @@ class AsyncClient:
             failures += 1
             await asyncio.sleep(delay)
 
-    async def analyze(self, plans: Any, instance: Any = None, **params: Any) -> Analysis:
-        return Analysis.model_validate((await self._request(_analyze_call(plans, instance, params))).json())
+    async def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
+        return Analysis.model_validate((await self._request(_analyze_call(plans, instance, detail, params))).json())
 
     async def presets(self) -> list[PresetInfo]:
         return [PresetInfo.model_validate(p) for p in (await self._request(_Call("GET", "/presets"))).json()]

@@ -45,6 +45,19 @@ def sqlite_url(path: Path) -> str:
     return f"sqlite:///{path}"
 
 
+def thousand_agent_crowd(horizon: int = 148) -> tuple[dict, dict[str, list[str]]]:
+    """1000 agents on a 64 x 64 grid, each in its own 2 x 2 square, going round it (N, E, S, W) or waiting
+    four steps, block by block: conflict-free and successful (each ends on its start, its goal). Above
+    ``T K = N`` (T >= 143) the rank search needs ALS: no exact decomposition at R = N is known without it."""
+    agents, plans = [], {}
+    square = ["move-N", "move-E", "move-S", "move-W"]
+    for k in range(1000):
+        cell = [2 * (k % 32), 2 * (k // 32)]
+        agents.append({"id": f"a{k}", "start": cell, "goal": cell})
+        plans[f"a{k}"] = [a for block in range(horizon // 4) for a in (square if (block + k) % 3 else ["wait"] * 4)]
+    return {"name": "crowd", "grid": {"width": 64, "height": 64}, "horizon": horizon, "agents": agents}, plans
+
+
 @pytest.fixture
 def database_path(tmp_path: Path) -> Path:
     return tmp_path / "service.db"

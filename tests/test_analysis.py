@@ -1,5 +1,7 @@
 """analyze(): one typed result from the plan tensor and the exact simulator."""
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,6 +12,7 @@ from app.core.analysis import (Analysis, SearchBudget, analyze, detector_metrics
                                warm_start_from)
 from app.core.domain import MAX_AGENTS, parse_instance, parse_joint_plan
 from app.core.models import MAX_SCORED_PAIRS
+from conftest import thousand_agent_crowd
 
 INSTANCE = {
     "name": "crossing",
@@ -222,6 +225,18 @@ def test_a_thousand_agents_are_analysed_end_to_end():
     assert len(out.conflict_scores) == min(len(pairs), MAX_SCORED_PAIRS)
     assert out.conflict_scores_omitted == len(pairs) - len(out.conflict_scores)
     assert {tuple(p.agents) for p in out.conflict_scores} <= pairs
+
+
+def test_a_thousand_agents_past_the_time_budget_get_a_flagged_bound():
+    """Where the rank search would pass its time limit (a clock that jumps a second per reading: already past
+    it at the first ALS sweep), the analysis returns the best bound found and says so, and completes."""
+    instance, plans = thousand_agent_crowd()
+    clock = itertools.count(step=1.0).__next__
+    out = analyze(plans, instance, budget=SearchBudget(seconds=1.0, clock=clock), cp_factors=False, tau=0.5)
+    assert out.n_agents == 1000 and out.budget_exhausted and not out.cp_rank_exact
+    assert out.cp_rank > 1000 and out.relative_error <= 0.1 and out.cp is None
+    assert f"R* <= {out.cp_rank}" in out.cp_rank_message and "1 s" in out.cp_rank_message
+    assert out.conflict_free and out.success.joint and out.detector is not None
 
 
 def test_the_analysis_runs_blas_on_one_thread(monkeypatch):

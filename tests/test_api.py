@@ -66,6 +66,49 @@ async def test_solve_a_preset_to_the_end(client):
     assert len(first["analysis"]["positions"]) == 4
 
 
+async def test_cp_factors_are_kept_only_when_asked(client, db_rows):
+    """Each analysis' CP factors (agents x R*, R* >= N) are in a result and stored only with keep_cp_factors;
+    the default documents never carry them."""
+    for keep in (False, True):
+        config = {"max_iterations": 2, "repair": "none", "keep_cp_factors": keep}
+        job = await wait_for_job(client, (await client.post("/solve", json={"instance": INSTANCE, "config": config}))
+                                 .json()["job_id"])
+        assert job["status"] == "succeeded", job["error"]
+        base = f"/jobs/{job['id']}/iterations/1"
+        full = (await client.get(base, params={"detail": "full"})).json()
+        assert (await client.get(base)).json()["analysis"]["cp"] is None
+        stored = db_rows("select cp from iterations where job_id = :id", id=job["id"])
+        assert stored and all((cp is not None) is keep for (cp,) in stored)
+        if keep:
+            cp = full["analysis"]["cp"]
+            assert len(cp["U"]) == 2 and len(cp["weights"]) == full["analysis"]["cp_rank"]
+        else:
+            assert full["analysis"]["cp"] is None
+
+
+async def test_planner_prompts_and_answers_are_given_on_request(client, llm_server):
+    """An LLM iteration's default document lists its planner calls without their texts; detail=full and
+    GET /jobs/{id}/iterations/{k}/planner-calls give them, as they were stored."""
+    config = {"planner": "openai", "max_iterations": 1, "repair": "none", "llm": {"model": "test-model", "retries": 0}}
+    job = await wait_for_job(client, (await client.post("/solve", json={"instance": INSTANCE, "config": config}))
+                             .json()["job_id"])
+    assert job["status"] == "succeeded", job["error"]
+    base = f"/jobs/{job['id']}/iterations/1"
+    default = (await client.get(base)).json()["planner_calls"]
+    assert [c["agent_id"] for c in default] == ["r0", "r1"]
+    assert all("prompt" not in c and "response" not in c and c["model"] == "test-model" for c in default)
+    listed = (await client.get(f"{base}/planner-calls")).json()
+    assert listed["count"] == 2 and [c["agent_id"] for c in listed["data"]] == ["r0", "r1"]
+    assert all("r0" in c["prompt"] or "r1" in c["prompt"] for c in listed["data"])
+    assert all("no plan here" in c["response"] for c in listed["data"])
+    assert {k: v for k, v in listed["data"][0].items() if k not in ("prompt", "response")} == default[0]
+    assert (await client.get(base, params={"detail": "full"})).json()["planner_calls"] == listed["data"]
+    mine = (await client.get(f"{base}/planner-calls", params={"agent": "r1"})).json()
+    assert mine["count"] == 1 and mine["data"] == listed["data"][1:]
+    missing = await client.get(f"/jobs/{job['id']}/iterations/9/planner-calls")
+    assert missing.status_code == 404 and error_locs(missing) == [["path", "k"]]
+
+
 async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
     response = await client.post("/solve", json={"instance": INSTANCE, "config": {"max_iterations": 3}})
     job = await wait_for_job(client, response.json()["job_id"])
@@ -97,6 +140,8 @@ async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
          ["body", "instance", "agents", 1, "start"]),
         ({"preset": "easy", "config": {"max_iterations": 0}}, ["body", "config", "max_iterations"]),
         ({"preset": "easy", "config": {"planner": "magic"}}, ["body", "config", "planner"]),
+        ({"preset": "easy", "config": {"rank_time_limit": -1}}, ["body", "config", "rank_time_limit"]),
+        ({"preset": "easy", "config": {"keep_cp_factors": "sometimes"}}, ["body", "config", "keep_cp_factors"]),
         ({"preset": "easy", "config": {"colour": "red"}}, ["body", "config", "colour"]),
         ({"preset": "easy", "config": {"tucker_ranks": [0, 1, 1]}}, ["body"]),
         ({"preset": "easy", "config": {"tucker_ranks": [9, 1, 1]}}, ["body", "config", "tucker_ranks"]),
@@ -268,8 +313,14 @@ async def test_analyze_plans_alone_matches_the_core(client):
 
     plans = [["move-E", "move-E", "wait"], ["move-W", "wait", "move-N"]]
     result = (await client.post("/analyze", json={"plans": plans})).json()
-    assert result == analyze(plans).model_dump(mode="json")
-    assert result["conflicts"] is None
+    assert result == analyze(plans, cp_factors=False).model_dump(mode="json")
+    assert result["conflicts"] is None and result["cp"] is None
+    # the CP factors (agents x R*) on request, as the jobs API gives its full detail
+    full = (await client.post("/analyze", params={"detail": "full"}, json={"plans": plans})).json()
+    assert full == analyze(plans).model_dump(mode="json")
+    assert len(full["cp"]["U"]) == 2 and len(full["cp"]["weights"]) == full["cp_rank"]
+    bad = await client.post("/analyze", params={"detail": "all"}, json={"plans": plans})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "detail"]
 
 
 @pytest.mark.parametrize(
@@ -282,6 +333,8 @@ async def test_analyze_plans_alone_matches_the_core(client):
         ({"plans": {}}, ["body", "plans"]),
         ({"plans": [["wait"]], "params": {"gamma": 2}}, ["body", "params", "gamma"]),
         ({"plans": [["wait"]], "params": {"seed": -3}}, ["body", "params", "seed"]),
+        ({"plans": [["wait"]], "params": {"rank_time_limit": 0}}, ["body", "params", "rank_time_limit"]),
+        ({"plans": [["wait"]], "params": {"rank_time_limit": 601}}, ["body", "params", "rank_time_limit"]),
         ({"plans": "nope"}, ["body", "plans"]),
         ({"plans": {"r0": [1]}}, ["body", "plans", "r0", 0]),
         ({"plans": [["wait"]], "params": {"tucker_ranks": [9, 9, 9]}}, ["body", "params"]),

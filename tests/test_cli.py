@@ -43,6 +43,11 @@ def test_analyze_json_with_instance(tmp_path, hard_instance):
     assert data["conflicts"] == [] and data["success"]["joint"] is False
     assert data["padded"] == {a["id"]: 17 for a in hard_instance["agents"]}
     assert data["cc"] == (data["cp_rank"] - 4) / 4
+    assert data["cp"] is None  # the CP factors with --detail full, as POST /analyze?detail=full
+    code, out, err = run("analyze", str(path), "--json", "--seed", "1", "--detail", "full")
+    assert code == 0, err
+    full = json.loads(out)
+    assert len(full["cp"]["U"]) == 4 and {**full, "cp": None} == data
 
 
 def test_analyze_conflicts_match_the_simulator(tmp_path, hard_instance):

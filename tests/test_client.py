@@ -45,7 +45,11 @@ def test_solve_wait_events_analyze_presets(server):
 
         analysis = client.analyze(done.final_plans, done.instance, seed=0)
         assert isinstance(analysis, Analysis)
-        assert analysis.conflict_free is True and analysis.cc == done.summary.cc
+        assert analysis.conflict_free is True and analysis.cc == done.summary.cc and analysis.cp is None
+        full = client.analyze(done.final_plans, done.instance, detail="full", seed=0)
+        assert len(full.cp.U) == len(done.instance["agents"]) and full.without_cp() == analysis
+        calls = client.planner_calls(job.id, 1)
+        assert calls.count == len(client.iteration(job.id, 1).planner_calls) and calls.data[0].prompt is None
 
         presets = client.presets()
         assert all(isinstance(p, PresetInfo) for p in presets) and "hard" in {p.name for p in presets}

@@ -13,7 +13,7 @@ from __future__ import annotations
 import pytest
 
 from app.core import refine
-from app.core.analysis import analyze
+from app.core.analysis import analyze_with_warm_start
 from app.core.instances import MOVINGAI_MAPS, load_shipped_movingai
 from app.core.models import SolveConfig, Success
 from app.core.refine import solve
@@ -23,22 +23,23 @@ AGENTS = {"empty-8-8": 32}  # its scenario has 32 rows; 50 on the other maps
 
 
 def simulated_analysis(plans, instance, **options):
-    """The analysis of the first two agents, with the simulation of the whole joint plan."""
+    """The analysis of the first two agents, with the simulation of the whole joint plan (and the two agents'
+    warm start)."""
     ids = instance.agent_ids
     pair = instance.model_copy(update={"agents": instance.agents[:2]})
-    tensor_part = analyze({aid: plans[aid] for aid in ids[:2]}, pair, **options)
+    tensor_part, warm_start = analyze_with_warm_start({aid: plans[aid] for aid in ids[:2]}, pair, **options)
     sim = simulate(instance, plans)
     return tensor_part.model_copy(update=dict(
         n_agents=len(ids), agent_ids=ids, actions=[list(plans[aid]) for aid in ids],
         positions=sim.positions.tolist(), conflicts=list(sim.conflicts), vertex_conflicts=sim.vertex_conflicts,
         swap_conflicts=sim.swap_conflicts, conflict_free=sim.conflict_free,
         success=Success(joint=sim.success, agents=dict(sim.agent_success)),
-        invalid_actions=list(sim.invalid_actions), sum_of_costs=sim.sum_of_costs, makespan=sim.makespan))
+        invalid_actions=list(sim.invalid_actions), sum_of_costs=sim.sum_of_costs, makespan=sim.makespan)), warm_start
 
 
 @pytest.fixture
 def fast_analysis(monkeypatch):
-    monkeypatch.setattr(refine, "analyze", simulated_analysis)
+    monkeypatch.setattr(refine, "analyze_with_warm_start", simulated_analysis)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """Output and storage grow with agents x timesteps (N x T), not N^2 x T: a 200-agent result's `solve --json`
 document, its stored rows and the API's responses stay within bounds proportional to N x T, and the full
-detail (constraint lists with paths and texts, CP factors) stays retrievable, equal to what the loop made.
+detail (constraint lists with paths and texts, planner calls) stays retrievable, equal to what the loop made.
+The CP factors (N x R*, R* >= N) are not kept unless the solve asks (`keep_cp_factors`, tested in test_api).
 
 The result is a real loop on `random-32-32-20` with 200 agents. Its CP rank search is given no ALS sweeps
 (`SearchBudget(max_sweeps=0)`): the analysis then ends at the agent-separable bound (R about 2.7 N here, more
@@ -20,7 +21,7 @@ import pytest
 from conftest import app_client, sqlite_url
 
 from app.core import refine
-from app.core.analysis import SearchBudget, analyze
+from app.core.analysis import SearchBudget, analyze_with_warm_start
 from app.core.instances import load_shipped_movingai
 from app.core.models import MAX_SCORED_PAIRS, IterationPublic, IterationRecord, SolveConfig, SolveResult
 from app.service.db import make_engine
@@ -46,7 +47,8 @@ def result(instance) -> SolveResult:
     import asyncio
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(refine, "analyze", functools.partial(analyze, budget=SearchBudget(max_sweeps=0)))
+        patch.setattr(refine, "analyze_with_warm_start",
+                      functools.partial(analyze_with_warm_start, budget=SearchBudget(max_sweeps=0)))
         return asyncio.run(refine.solve(instance, SolveConfig(max_iterations=2, repair="none")))
 
 
@@ -59,11 +61,12 @@ def size(document) -> int:
 
 
 def test_the_result_has_what_makes_outputs_large(result, instance):
-    """The bounds below mean something: thousands of constraints, CP factors of N x R > N^2 numbers and more
-    pairs above tau than an analysis lists."""
+    """The bounds below mean something: thousands of constraints, a CP rank above N (whose factors, N x R >
+    N^2 numbers, the result does not keep) and more pairs above tau than an analysis lists."""
     assert len(result.iterations) == 2
     assert all(len(r.next_constraints) > 10 * N_AGENTS for r in result.iterations)
-    assert result.final_analysis.cp_rank > N_AGENTS and len(result.final_analysis.cp.U) == N_AGENTS
+    assert result.final_analysis.cp_rank > N_AGENTS and result.final_analysis.cp is None
+    assert all(r.analysis.cp is None for r in result.iterations)
     assert result.final_analysis.conflict_scores_omitted > 0
     assert len(result.final_analysis.conflict_scores) == MAX_SCORED_PAIRS
 
@@ -109,10 +112,9 @@ def test_stored_rows_grow_with_agents_times_timesteps_and_read_back_equal(result
     assert len(rows) == len(result.iterations)
     for light, cp in rows:
         assert light <= ROW_BYTES_PER_CELL * cells(instance)
-        rank = result.final_analysis.cp_rank
-        assert cp <= 25 * (N_AGENTS + instance.horizon + 7) * rank  # the N x R* part, read for detail=full only
+        assert cp is None  # the N x R* factors: not kept unless asked
     assert calls == 0  # the built-in planner has no prompts
-    assert final <= ROW_BYTES_PER_CELL * cells(instance) + 25 * (N_AGENTS + instance.horizon + 7) * rank
+    assert final <= ROW_BYTES_PER_CELL * cells(instance)
     for record in result.iterations:
         assert repository.iteration_record(job_id, record.index) == record
         assert repository.iteration_public(job_id, record.index) == record.public()
@@ -151,6 +153,9 @@ async def weigh_responses(client, job_id: str, result: SolveResult, instance) ->
         assert IterationPublic.model_validate_json(default.content) == record.public()
         full = await client.get(base, params={"detail": "full"})
         assert IterationRecord.model_validate_json(full.content) == record
+        calls = (await client.get(f"{base}/planner-calls")).json()
+        assert calls["count"] == len(record.planner_calls) == len(record.replanned)
+        assert calls["data"] == [c.model_dump(mode="json") for c in record.planner_calls]
         for which, expected in (("given", record.constraints), ("next", record.next_constraints),
                                 ("new", [c for c in record.next_constraints if c.iteration == record.index])):
             listed = (await client.get(f"{base}/constraints", params={"which": which})).json()

@@ -8,8 +8,9 @@ import json
 
 import pytest
 
+from app.core.analysis import analyze
 from app.core.domain import parse_instance
-from app.core.instances import PRESET_SPECS, preset
+from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset
 from app.core.planners.base import AgentProblem, PlannerCall, PlanResult
 from app.core.models import IterationRecord, LLMSettings, SolveConfig
 from app.core.refine import loop_stop, solve
@@ -159,6 +160,32 @@ async def test_resume_continues_where_the_records_stop():
     assert resumed.final_plans == full.final_plans and resumed.converged == full.converged
     again = await solve(instance, config, resume_from=full.iterations)  # nothing left to do
     assert len(again.iterations) == len(full.iterations)
+
+
+async def test_each_rank_search_starts_from_the_previous_iteration_and_agrees_with_a_cold_one():
+    """Shortest-path plans of 40 agents: R* = N in iteration 1, so iteration 2's search starts from its
+    decomposition; every R* the loop reports is the one a cold search without a time limit finds."""
+    instance = load_shipped_movingai("random-32-32-20", 40)
+    result = await solve(instance, SolveConfig(max_iterations=3, repair="none"))
+    records = result.iterations
+    assert len(records) >= 2 and records[0].analysis.cp_rank == 40
+    assert records[1].analysis.warm_started
+    for record in records:
+        assert record.analysis.cp is None  # not kept (keep_cp_factors), yet the next search started from them
+        cold = analyze(record.plans, instance, rank_time_limit=600)
+        assert not cold.warm_started and cold.cp_rank_exact and record.analysis.cp_rank_exact
+        assert record.analysis.cp_rank == cold.cp_rank
+
+
+async def test_a_spent_analysis_budget_gives_bounds_and_the_solve_goes_on():
+    """A rank search stopped by its time limit reports an upper bound on R* (flagged); the loop and the repair
+    carry on and the result is conflict-free."""
+    instance = load_shipped_movingai("random-32-32-20", 40)
+    result = await solve(instance, SolveConfig(max_iterations=2, rank_time_limit=1e-6))
+    bounded = [r.analysis for r in result.iterations if not r.analysis.cp_rank_exact]
+    assert bounded and all(a.budget_exhausted and "R* <=" in a.cp_rank_message for a in bounded)
+    assert all(a.cp_rank >= 40 and a.relative_error <= 0.1 for a in bounded)
+    assert result.conflict_free and result.success
 
 
 async def test_progress_after_every_iteration_sync_or_async():

@@ -16,7 +16,7 @@ from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
 from .models import (MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores,
-                     Phase, RankPoint, ResidualConflict, Role, Success, TensorParams, TuckerSummary)
+                     Phase, RankPoint, ResidualConflict, Role, Success, TuckerSummary)
 from .simulate import SimulationResult, simulate
 from .tensor import (
     SearchBudget,
@@ -32,10 +32,10 @@ from .tensor import (
     tucker_hosvd,
 )
 
-__all__ = ["Analysis", "DEFAULT_RANK_BUDGET", "DetectorMetrics", "SearchBudget", "WarmStart", "analyze",
+__all__ = ["Analysis", "DetectorMetrics", "SearchBudget", "WarmStart", "analyze", "analyze_with_warm_start",
            "detector_metrics", "pooled_pair_auc", "precision_recall", "roc_auc", "warm_start_from"]
 
-DEFAULT_RANK_BUDGET = SearchBudget(seconds=10.0)
+RHO_DECIMALS = 6  # rho is given to 6 decimals (absolute error <= 5e-7; its entries are at most about 1)
 
 
 def warm_start_from(analysis: Analysis) -> WarmStart:
@@ -231,7 +231,8 @@ def analyze(
     *,
     params: AnalysisParams | None = None,
     warm_start: WarmStart | None = None,
-    budget: SearchBudget | None = DEFAULT_RANK_BUDGET,
+    budget: SearchBudget | None = None,
+    cp_factors: bool = True,
     **overrides: Any,
 ) -> Analysis:
     """Analyse a joint plan: CC, CP rank curve and factors, residual scores, Tucker structure, and with an
@@ -242,17 +243,18 @@ def analyze(
     plans : a :class:`JointPlan`, or JSON-like plans (a mapping by agent id or a list of action lists),
         parsed with ``parse_joint_plan(plans, instance)`` (with an instance, short plans are padded).
     instance : an :class:`Instance` or its JSON; optional.
-    params : the :class:`~app.core.models.AnalysisParams` (gamma, epsilon, tau, seed, tucker_ranks; their
-        meaning and bounds are documented there); default: their defaults.
+    params : the :class:`~app.core.models.AnalysisParams` (gamma, epsilon, tau, seed, tucker_ranks,
+        rank_time_limit; their meaning and bounds are documented there); default: their defaults.
     overrides : single parameters by name (``gamma=0.7``), applied over ``params`` and validated with them;
         equal inputs, seed and warm start give identical output (unless the time budget stops the rank
         search, which ``budget_exhausted`` says).
     warm_start : where the rank search of a similar plan of the same agents ended (the previous loop
         iteration's, :func:`warm_start_from`); the search starts there (see
         :func:`~app.core.tensor.cp_rank_search`).
-    budget : limit of the rank search (default :data:`DEFAULT_RANK_BUDGET`, 10 s; None for unlimited). When it
-        runs out, ``cp_rank`` is the best upper bound found, ``cp_rank_exact`` is False, ``budget_exhausted``
+    budget : limit of the rank search; default ``SearchBudget(seconds=params.rank_time_limit)`` (10 s). When
+        it runs out, ``cp_rank`` is the best upper bound found, ``cp_rank_exact`` is False, ``budget_exhausted``
         True and ``cp_rank_message`` says what is known; the analysis still completes.
+    cp_factors : False leaves ``cp`` None: the factors (N x R* numbers, R* >= N) are not even written out.
 
     Returns
     -------
@@ -260,7 +262,9 @@ def analyze(
         ``conflict_scores`` lists the pairs i < j with ``CS > tau`` at some timestep, highest peak first (then
         in agent order), at most ``MAX_SCORED_PAIRS`` of them (``conflict_scores_omitted`` counts the rest):
         each with its peak, the timestep of the peak and the number of timesteps above tau. Any pair's whole
-        series is ``CS = rho_i rho_j``, from ``rho``. ``residual_conflicts`` are the (pair, t) with ``CS > tau``.
+        series is ``CS = rho_i rho_j``, from ``rho`` (rounded to ``RHO_DECIMALS`` decimals; the scores, the
+        detections and the detector's metrics are computed from the rounded values). ``residual_conflicts``
+        are the (pair, t) with ``CS > tau``.
 
         ``detector`` matches residual conflicts to exact ones on (unordered pair, timestep). Truth is every
         exact conflict: a vertex conflict at time t counts at timestep t; a swap between t and t+1 counts at
@@ -270,15 +274,30 @@ def analyze(
 
         Without an instance, ``conflicts`` through ``detector`` are all None.
     """
+    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)[0]
+
+
+def analyze_with_warm_start(plans: JointPlan | dict | list, instance: Instance | dict | None = None, *,
+                            params: AnalysisParams | None = None, warm_start: WarmStart | None = None,
+                            budget: SearchBudget | None = None, cp_factors: bool = True,
+                            **overrides: Any) -> tuple[Analysis, WarmStart]:
+    """:func:`analyze` (the same arguments), and where its rank search ended: the warm start of the next
+    analysis of a similar plan of the same agents (the next loop iteration's), whether or not ``cp`` is
+    written out."""
+    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)
+
+
+def _analysis_and_end(plans, instance, params: AnalysisParams | None, warm_start: WarmStart | None,
+                      budget: SearchBudget | None, cp_factors: bool, overrides: dict) -> tuple[Analysis, WarmStart]:
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
     # add synchronisation; on a busy machine OpenBLAS's spinning threads made the analysis 5-40x slower.
     with threadpool_limits(limits=1, user_api="blas"):
-        return _analyze(plans, instance, params, warm_start, budget)
+        return _analyze(plans, instance, params, warm_start, budget, cp_factors)
 
 
 def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | None,
-             budget: SearchBudget | None) -> Analysis:
+             budget: SearchBudget | None, cp_factors: bool) -> tuple[Analysis, WarmStart]:
     if isinstance(instance, dict):
         instance = parse_instance(instance)
     plan = parse_joint_plan(plans, instance)
@@ -288,8 +307,9 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
 
     x = soft_tensor(actions, params.gamma)
     search = cp_rank_search(x, epsilon=params.epsilon, random_state=params.seed, warm_start=warm_start,
-                            budget=budget)
-    rho = residual_norms(residual(x, search.cp))
+                            budget=budget or SearchBudget(seconds=params.rank_time_limit))
+    # to 6 decimals, and every score from those: any pair's series is exactly rho_i * rho_j of the document
+    rho = np.round(residual_norms(residual(x, search.cp)), RHO_DECIMALS)
     above = pair_scores_above(rho, params.tau)
     i_det, j_det, t_det, s_det = above
     detected = {(i, j, t + 1) for i, j, t in zip(i_det.tolist(), j_det.tolist(), t_det.tolist())}
@@ -298,7 +318,8 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
 
     exact = _exact_part(instance, plan, rho, detected, params.seed) if instance is not None else {}
     scored, omitted = _scored_pairs(above, ids)
-    return Analysis(
+    cp = CPFactors(weights=search.weights.tolist(), U=u.tolist(), V=v.tolist(), W=w.tolist()) if cp_factors else None
+    analysis = Analysis(
         cc=coordination_complexity(search.rank, n),
         cp_rank=search.rank,
         relative_error=search.relative_error,
@@ -309,8 +330,8 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
         warm_started=search.warm_started,
         n_agents=n,
         horizon=horizon,
-        params=TensorParams(**params.model_dump(exclude={"tucker_ranks"})),
-        cp=CPFactors(weights=search.weights.tolist(), U=u.tolist(), V=v.tolist(), W=w.tolist()),
+        params=params.tensor_params(),
+        cp=cp,
         rho=rho.tolist(),
         conflict_scores=scored,
         conflict_scores_omitted=omitted,
@@ -322,3 +343,4 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
         actions=[list(row) for row in plan.actions],
         **exact,
     )
+    return analysis, search.warm_start()

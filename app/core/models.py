@@ -32,6 +32,13 @@ class AnalysisParams(TensorParams):
     tucker_ranks: tuple[int, int, int] | None = Field(
         default=None, description="Tucker ranks (P, Q, S), each at least 1 and at most its mode allows "
         "(app.core.tensor.tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))")
+    rank_time_limit: float = Field(
+        default=10.0, gt=0.0, le=600.0, description="seconds the CP rank search may take; past them R* is the "
+        "best upper bound found (cp_rank_exact false) and the analysis still completes")
+
+    def tensor_params(self) -> TensorParams:
+        """The parameters an Analysis reports."""
+        return TensorParams(**{name: getattr(self, name) for name in TensorParams.model_fields})
 
 
 # ---------------------------------------------------------------- constraints (rules in app.core.constraints)
@@ -91,6 +98,9 @@ def _timed_cells(c: Constraint) -> str:
 
 
 # ---------------------------------------------------------------- the analysis of a joint plan
+
+
+Detail = Literal["default", "full"]  # the two forms of a document: default (grows with N x T) and full
 
 
 class RankPoint(BaseModel):
@@ -217,6 +227,10 @@ class Analysis(BaseModel):
     occupancy_vertex_conflicts: int | None = None
     detector: DetectorMetrics | None = None
 
+    def without_cp(self) -> "Analysis":
+        """This analysis without its CP factors (``cp`` None): what every default document gives."""
+        return self if self.cp is None else self.model_copy(update={"cp": None})
+
 
 # ---------------------------------------------------------------- a solve
 
@@ -246,21 +260,21 @@ class SolveConfig(AnalysisParams):
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
     max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
+    keep_cp_factors: bool = Field(default=False, description="keep the CP factors of every analysis in the "
+                                  "result (agents x R*, R* >= N: N^2 numbers each); else `analysis.cp` is null")
     llm: LLMSettings = Field(default_factory=LLMSettings)
 
     def analysis_params(self) -> AnalysisParams:
         return AnalysisParams(**{name: getattr(self, name) for name in AnalysisParams.model_fields})
 
 
-class PlannerCall(BaseModel):
-    """The record of one planner call. The API key is never part of it."""
+class PlannerCallSummary(BaseModel):
+    """One planner call without its texts: what an iteration's default document lists."""
 
     agent_id: str
     planner: str
     model: str | None = None  # the LLM's model or deployment name
     iteration: int = 1
-    prompt: str | None = None
-    response: str | None = None
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
@@ -270,7 +284,15 @@ class PlannerCall(BaseModel):
     valid: bool = True
 
 
-Detail = Literal["default", "full"]
+class PlannerCall(PlannerCallSummary):
+    """The record of one planner call with the prompt sent and the answer read (None for the built-in planner,
+    which takes no prompt). The API key is never part of it."""
+
+    prompt: str | None = None
+    response: str | None = None
+
+    def summary(self) -> PlannerCallSummary:
+        return PlannerCallSummary(**{name: getattr(self, name) for name in PlannerCallSummary.model_fields})
 
 
 class IterationBase(BaseModel):
@@ -283,7 +305,7 @@ class IterationBase(BaseModel):
     index: int
     analysis: Analysis
     detected: int  # what the configured detector counted: the loop's stopping signal
-    planner_calls: list[PlannerCall]  # one per agent replanned
+    planner_calls: list[PlannerCallSummary]  # one per agent replanned
     timings: dict[str, float]
     replanned: list[str] = Field(default_factory=list)  # the agents asked this iteration; the others kept their plans
     prompt_tokens: int = 0  # summed over this iteration's planner calls (0 for the built-in planner)
@@ -341,8 +363,10 @@ class IterationBase(BaseModel):
 
 class IterationRecord(IterationBase):
     """Everything one iteration did (the full document, ``detail=full``): its constraints with their
-    reserved paths and texts, and the analysis with its CP factors."""
+    reserved paths and texts, its planner calls with their prompts and answers, and the analysis with its CP
+    factors (when the solve kept them: ``keep_cp_factors``)."""
 
+    planner_calls: list[PlannerCall]
     constraints: list[Constraint]  # what the agents were given this iteration
     next_constraints: list[Constraint]  # all constraints in force for the next iteration
 
@@ -369,8 +393,10 @@ class IterationRecord(IterationBase):
     def public(self) -> "IterationPublic":
         """The default document of this iteration."""
         return IterationPublic(
-            **{name: getattr(self, name) for name in IterationBase.model_fields if name != "analysis"},
-            analysis=self.analysis.model_copy(update={"cp": None}),
+            **{name: getattr(self, name) for name in IterationBase.model_fields
+               if name not in ("analysis", "planner_calls")},
+            analysis=self.analysis.without_cp(),
+            planner_calls=[call.summary() for call in self.planner_calls],
             n_constraints=len(self.constraints),
             n_next_constraints=len(self.next_constraints),
             n_new_constraints=sum(1 for c in self.next_constraints if c.iteration == self.index),
@@ -384,7 +410,8 @@ class IterationRecord(IterationBase):
 class IterationPublic(IterationBase):
     """An iteration's default document, which grows with agents x timesteps: everything but its constraint
     lists (counted here; with their paths and texts from ``GET /jobs/{id}/iterations/{k}/constraints`` or
-    ``detail=full``) and the analysis' CP factors (``analysis.cp`` is None; given with ``detail=full``). The
+    ``detail=full``), the planner calls' prompts and answers (``GET /jobs/{id}/iterations/{k}/planner-calls``
+    or ``detail=full``) and the analysis' CP factors (``analysis.cp`` is None; given with ``detail=full``). The
     plans, positions, exact and residual conflicts are those of ``analysis`` (``plans`` and the others are
     properties here), not repeated at the top level."""
 
@@ -464,6 +491,5 @@ class SolveResult(BaseModel):
         its CP factors, a size that grows with agents x timesteps; ``full``: everything."""
         if detail == "full":
             return self.model_dump(mode="json")
-        light = self.model_copy(update={"final_analysis": self.final_analysis.model_copy(update={"cp": None}),
-                                        "iterations": []})
+        light = self.model_copy(update={"final_analysis": self.final_analysis.without_cp(), "iterations": []})
         return {**light.model_dump(mode="json"), "iterations": [r.document(detail) for r in self.iterations]}

@@ -43,7 +43,7 @@ from typing import Awaitable, Callable
 
 import numpy as np
 
-from .analysis import analyze, warm_start_from
+from .analysis import analyze_with_warm_start
 from .constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from .domain import Instance
 from .models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
@@ -93,10 +93,11 @@ def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConf
     """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop).
 
     ``warm_start`` is the previous evaluation's: the rank search starts there (plans change little between
-    iterations). Returns the analysis and the warm start for the next evaluation.
+    iterations). Returns the analysis (without its CP factors unless ``config.keep_cp_factors``) and the warm
+    start for the next evaluation.
     """
-    analysis = analyze(plans, instance, params=config.analysis_params(), warm_start=warm_start)
-    return analysis, warm_start_from(analysis)
+    return analyze_with_warm_start(plans, instance, params=config.analysis_params(), warm_start=warm_start,
+                                   cp_factors=config.keep_cp_factors)
 
 
 def _rank(record: IterationRecord) -> tuple[int, int, int]:

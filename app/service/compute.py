@@ -20,7 +20,7 @@ import orjson
 
 from app.core.analysis import analyze
 from app.core.domain import DomainError, Instance, parse_instance
-from app.core.models import Analysis, RepairReport
+from app.core.models import Analysis, Detail, RepairReport
 from app.core.simulate import Conflict
 
 from . import figures
@@ -29,17 +29,18 @@ from .models import IterationSummary
 from .processes import Lifeline, prepare_child, process_context
 
 
-def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
+def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any], detail: Detail = "default") -> bytes:
     """The core analysis encoded as JSON here, in the worker (big analyses are megabytes of JSON, which
-    would stall the server's event loop). Raises DomainError for bad input; a ValueError of the numerics
-    (such as Tucker ranks larger than the tensor) is bad input in ``params``."""
-    return _analysis(plans, instance, params).model_dump_json().encode()
+    would stall the server's event loop), with its CP factors for ``detail="full"`` only. Raises DomainError
+    for bad input; a ValueError of the numerics (such as Tucker ranks larger than the tensor) is bad input in
+    ``params``."""
+    return _analysis(plans, instance, params, cp_factors=detail == "full").model_dump_json().encode()
 
 
-def _analysis(plans: Any, instance: dict | None, params: dict[str, Any]) -> Analysis:
+def _analysis(plans: Any, instance: dict | None, params: dict[str, Any], cp_factors: bool) -> Analysis:
     try:
         parsed = parse_instance(instance, "instance") if instance is not None else None
-        return analyze(plans, parsed, **params)
+        return analyze(plans, parsed, cp_factors=cp_factors, **params)
     except DomainError:
         raise
     except ValueError as exc:
@@ -49,7 +50,7 @@ def _analysis(plans: Any, instance: dict | None, params: dict[str, Any]) -> Anal
 def analysis_figures_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
     """The body of POST /figures/analyze, encoded: the analysis, its exact conflicts, the agents' colours and
     every figure of the joint plan."""
-    analysis = _analysis(plans, instance, params)
+    analysis = _analysis(plans, instance, params, cp_factors=False)  # no figure draws the CP factors
     built = figures.all_figures(analysis, parse_instance(instance, "instance") if instance is not None else None)
     built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
     document = analysis.model_dump(mode="json")
@@ -132,12 +133,14 @@ class AnalysisPool:
 
         self._starting = [_STARTER.submit(start_workers)]
 
-    async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
-        """The Analysis JSON document, encoded (the cheapest way to send it on); raises DomainError for bad input."""
+    async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any],
+                           detail: Detail = "default") -> bytes:
+        """The Analysis JSON document (CP factors with ``detail="full"``), encoded (the cheapest way to send it
+        on); raises DomainError for bad input."""
         started = time.perf_counter()
         outcome = "invalid"
         try:
-            document = await self.run(analyze_to_json, plans, instance, params)
+            document = await self.run(analyze_to_json, plans, instance, params, detail)
             outcome = "ok"
             return document
         except AnalysisTimeout:

@@ -4,7 +4,8 @@ JSON columns hold the nested records of the core (analysis, constraints); scalar
 filtered or summarised. An iteration's ``analysis`` is the core Analysis JSON of that joint plan, made with
 the instance: its plans, positions, exact conflicts, success and invalid actions as well as CC, R*, rank
 curve, residual rho, conflict scores and Tucker factors; nothing of it is stored a second time. Its CP
-factors (N x R*, R* >= N: the one part that grows with N^2) are in ``cp``, read only for ``detail=full``.
+factors (N x R*, R* >= N: the one part that grows with N^2) are in ``cp``, only when the solve kept them
+(``keep_cp_factors``), read only for ``detail=full``.
 ``constraints`` and ``next_constraints`` are in the compact form of :mod:`app.core.compact`. A finished
 job's ``final_analysis`` is the Analysis of its final plans (the figures of ``iteration=final`` read it).
 """
@@ -105,7 +106,8 @@ class Iteration(SQLModel, table=True):
     prompt_tokens: int = 0
     completion_tokens: int = 0
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
-    cp: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the analysis' CP factors
+    # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
+    cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
     constraints: list[Any] = Field(sa_type=JSON)  # app.core.compact entries: the constraints given
     next_constraints: list[Any] = Field(sa_type=JSON)  # app.core.compact entries against ``constraints``
     timings: dict[str, Any] = Field(sa_type=JSON)

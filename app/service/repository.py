@@ -13,7 +13,7 @@ from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
 from app.core.compact import new_constraint_count, stored_constraints, stored_iteration
-from app.core.models import Detail, IterationPublic, IterationRecord, PlannerCall, SolveResult
+from app.core.models import Detail, IterationPublic, IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
 
 from .models import (
     SUMMARY_COLUMNS,
@@ -387,7 +387,8 @@ class Repository:
             return _to_records(session, [row])[0] if row else None
 
     def iteration_public(self, job_id: str, number: int) -> IterationPublic | None:
-        """An iteration's default document: its CP factors are not read, its constraints only counted."""
+        """An iteration's default document: its CP factors and the planner calls' texts are not read, its
+        constraints only counted."""
         with self._session() as session:
             row = session.exec(
                 select(Iteration).options(defer(Iteration.cp))
@@ -396,7 +397,7 @@ class Repository:
             if row is None:
                 return None
             return IterationPublic(
-                **_record_fields(row, _planner_calls(session, [row])[row.id]), analysis=row.analysis,
+                **_record_fields(row, _planner_calls(session, [row], texts=False)[row.id]), analysis=row.analysis,
                 n_constraints=row.n_constraints, n_next_constraints=len(row.next_constraints),
                 n_new_constraints=new_constraint_count(row.next_constraints, row.number))
 
@@ -404,6 +405,15 @@ class Repository:
         """An iteration's document (default or full), encoded (here, in the caller's worker thread)."""
         found = self.iteration_record(job_id, number) if detail == "full" else self.iteration_public(job_id, number)
         return found.model_dump_json().encode() if found else None
+
+    def iteration_planner_calls(self, job_id: str, number: int) -> list[PlannerCall] | None:
+        """An iteration's planner calls with their prompts and answers; None when there is no such iteration."""
+        with self._session() as session:
+            row = session.exec(
+                select(Iteration).options(defer(Iteration.analysis), defer(Iteration.cp))
+                .where(Iteration.job_id == job_id, Iteration.number == number)
+            ).first()
+            return _planner_calls(session, [row])[row.id] if row else None
 
     def iteration_constraints(self, job_id: str, number: int) -> tuple[list, list] | None:
         """An iteration's constraints, (given, in force next), with their reserved paths and texts."""
@@ -535,17 +545,21 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         session.add(PlannerCallRow(job_id=job_id, iteration_id=row.id, **call.model_dump(mode="json", include=columns)))
 
 
-def _planner_calls(session: Session, rows: list[Iteration]) -> dict[int, list[PlannerCall]]:
-    """The planner calls of each row (by row id), read in one query."""
-    calls: dict[int, list[PlannerCall]] = {row.id: [] for row in rows}
-    fields = set(PlannerCall.model_fields)
+def _planner_calls(session: Session, rows: list[Iteration], *, texts: bool = True) -> dict[int, list]:
+    """The planner calls of each row (by row id), read in one query: :class:`PlannerCall` records, or without
+    their prompts and answers (``texts`` False, those columns not read) :class:`PlannerCallSummary` ones."""
+    calls: dict[int, list] = {row.id: [] for row in rows}
+    shape = PlannerCall if texts else PlannerCallSummary
+    fields = set(shape.model_fields)
     query = select(PlannerCallRow).where(col(PlannerCallRow.iteration_id).in_(list(calls))).order_by(col(PlannerCallRow.id))
+    if not texts:
+        query = query.options(defer(PlannerCallRow.prompt), defer(PlannerCallRow.response))
     for call in session.exec(query).all():
-        calls[call.iteration_id].append(PlannerCall(**call.model_dump(include=fields)))
+        calls[call.iteration_id].append(shape(**{name: getattr(call, name) for name in fields}))
     return calls
 
 
-def _record_fields(row: Iteration, calls: list[PlannerCall]) -> dict[str, Any]:
+def _record_fields(row: Iteration, calls: list) -> dict[str, Any]:
     """What every iteration document takes from a row, but its analysis."""
     return dict(index=row.number, detected=row.detected, planner_calls=calls, timings=row.timings,
                 replanned=[call.agent_id for call in calls], prompt_tokens=row.prompt_tokens,

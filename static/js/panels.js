@@ -169,10 +169,9 @@ function renderConstraints(container, constraints, colors) {
   container.append(table);
 }
 
-// Each planner call: prompt and answer, latency, fallback.
-function renderPlannerCalls(container, record, colors) {
+// Each planner call (GET /jobs/{id}/iterations/{k}/planner-calls): prompt and answer, latency, fallback.
+function renderPlannerCalls(container, calls, colors) {
   container.replaceChildren();
-  const calls = (record && record.planner_calls) || [];
   if (!calls.length) {
     container.append(el("p", { class: "state", text: "No planner calls were recorded for this iteration." }));
     return;

@@ -157,12 +157,13 @@ async function selectIteration(value) {
   await nearViewport(constraintsBox);
   if (shown !== state.showing) return;
   try {
-    const [record, constraints] = recordNumber ? await Promise.all([
-      api(`/jobs/${jobId}/iterations/${recordNumber}`), api(`/jobs/${jobId}/iterations/${recordNumber}/constraints`)])
-      : [null, null];
+    // the planner calls with their prompts and answers, which the iteration's document leaves out
+    const [constraints, calls] = recordNumber ? await Promise.all([
+      api(`/jobs/${jobId}/iterations/${recordNumber}/constraints`),
+      api(`/jobs/${jobId}/iterations/${recordNumber}/planner-calls`)]) : [null, null];
     if (shown !== state.showing) return;
     renderConstraints(constraintsBox, constraints ? constraints.data : [], state.colors);
-    renderPlannerCalls(callsBox, record, state.colors);
+    renderPlannerCalls(callsBox, calls ? calls.data : [], state.colors);
   } catch (err) {
     if (shown !== state.showing) return;
     constraintsBox.replaceChildren(el("div", { class: "state error", text: err.message }));

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from app.api_models import (ConstraintList, ConstraintsPublic, DeliveriesPublic, IterationsPublic, JobPublic,
-                            JobsPublic, JobStatus)
+                            JobsPublic, JobStatus, PlannerCallsPublic)
 from app.core.models import Detail, IterationPublic, IterationRecord
 
 from ..deps import JobDep, ServicesDep
@@ -59,14 +59,18 @@ def _no_iteration(job, k: int):
 @router.get("/{job_id}/iterations/{k}", response_model=IterationPublic | IterationRecord, responses=NO_ITERATION)
 async def get_iteration(
     job: JobDep, services: ServicesDep, k: IterationNumber,
-    detail: Annotated[Detail, Query(description="`full` adds the constraint lists (reserved paths and texts) "
-                                                "and the CP factors")] = "default",
+    detail: Annotated[Detail, Query(description="`full` adds the constraint lists (reserved paths and texts), "
+                                                "the planner calls' prompts and answers and the CP factors")] = "default",
 ) -> Response:
     """Everything iteration k recorded: plans, positions, exact and residual conflicts, the analysis (CC,
     rank curve, rho, the top conflict-score pairs, Tucker factors), the number of constraints given, in force
-    next and new, and every planner call: a size that grows with agents x timesteps. `detail=full` adds the
-    constraint lists (`constraints`, `next_constraints`), the CP factors (`analysis.cp`: agents x R*, R* >= N)
-    and repeats `plans`, `positions`, `conflicts` and `residual_conflicts` at the top level, as stored before."""
+    next and new, and every planner call (agent, planner, model, latency, tokens, retries, error, fallback): a
+    size that grows with agents x timesteps. `detail=full` adds the constraint lists (`constraints`,
+    `next_constraints`), each planner call's `prompt` and `response`, the CP factors (`analysis.cp`: agents x
+    R*, R* >= N; null unless the solve had `keep_cp_factors`) and repeats `plans`, `positions`, `conflicts` and
+    `residual_conflicts` at the top level, as stored before. The constraints alone:
+    `GET /jobs/{id}/iterations/{k}/constraints`; the planner calls with their texts alone:
+    `GET /jobs/{id}/iterations/{k}/planner-calls`."""
     document = await services.db(services.repository.iteration_json, job.id, k, detail)
     if document is None:
         raise _no_iteration(job, k)
@@ -90,6 +94,26 @@ async def get_iteration_constraints(
     if agent is not None:
         chosen = [c for c in chosen if c.agent == agent]
     return Response(ConstraintsPublic(data=chosen, count=len(chosen)).model_dump_json(), media_type="application/json")
+
+
+@router.get("/{job_id}/iterations/{k}/planner-calls", response_model=PlannerCallsPublic, responses=NO_ITERATION)
+async def get_iteration_planner_calls(
+    job: JobDep, services: ServicesDep, k: IterationNumber,
+    agent: Annotated[str | None, Query(max_length=64, description="only the call of this agent")] = None,
+) -> Response:
+    """Iteration k's planner calls in full: each prompt sent and answer read (null for the built-in planner,
+    which takes no prompt) with its latency, tokens, retries, error and fallback."""
+    def encoded() -> bytes | None:  # in a worker thread: an LLM iteration's texts are about a MB
+        calls = services.repository.iteration_planner_calls(job.id, k)
+        if calls is None:
+            return None
+        chosen = [c for c in calls if agent is None or c.agent_id == agent]
+        return PlannerCallsPublic(data=chosen, count=len(chosen)).model_dump_json().encode()
+
+    document = await services.db(encoded)
+    if document is None:
+        raise _no_iteration(job, k)
+    return Response(document, media_type="application/json")
 
 
 @router.get("/{job_id}/deliveries", response_model=DeliveriesPublic, responses=NOT_FOUND)
