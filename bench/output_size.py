@@ -1,11 +1,14 @@
 """What a large result weighs: the `tensor-coord solve --json` document in its default and full forms, part by
 part, and the rows the service stores for it, against agents x timesteps (N x T).
 
-Runs the loop (built-in planner, the whole analysis of every iteration) on a shipped MovingAI map, stores the
-result in a fresh SQLite database through the service's repository, and writes
-``docs/results/output_size.md`` and ``docs/results/output_size.json``.
+Runs the loop (built-in planner, the whole analysis of every iteration, the CP factors kept so that what they
+would weigh is measured too) on a shipped MovingAI map for each agent count, stores each result in a fresh
+SQLite database through the service's repository, as solved by default (``keep_cp_factors`` false: the same
+result without the factors) and with ``keep_cp_factors``, and writes ``docs/results/output_size.md`` and
+``docs/results/output_size.json``.
 
-    python bench/output_size.py [--map random-32-32-20] [--agents 200] [--iterations 3]
+    python bench/output_size.py [--map random-32-32-20] [--agents 50 100 200 400] [--detail-agents 200]
+                                [--iterations 2]
     python bench/output_size.py --report   # the tables again from docs/results/output_size.json
 """
 
@@ -23,13 +26,14 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
+from app.core.models import SolveConfig, SolveResult  # noqa: E402
 from app.core.refine import solve  # noqa: E402
 from app.service.db import make_engine, upgrade_database  # noqa: E402
 from app.service.models import Job, JobStatus  # noqa: E402
 from app.service.repository import Repository  # noqa: E402
 
 MB = 1e6
+COLUMNS = ("analysis", "cp", "constraints", "next_constraints")
 
 
 def weight(value) -> int:
@@ -46,7 +50,22 @@ def parts(document: dict, prefix: str = "") -> dict[str, int]:
     return out
 
 
-def stored_rows(result, instance) -> dict[str, int]:
+def without_cp(result: SolveResult) -> SolveResult:
+    """The result as a solve without ``keep_cp_factors`` gives it (its warm starts do not read the factors)."""
+    return result.model_copy(update={
+        "config": result.config.model_copy(update={"keep_cp_factors": False}),
+        "final_analysis": result.final_analysis.without_cp(),
+        "iterations": [r.model_copy(update={"analysis": r.analysis.without_cp()}) for r in result.iterations]})
+
+
+def row_bytes(connection, table: str, where: str) -> list[int]:
+    """The bytes of each row's values as stored (text lengths; numbers as written)."""
+    rows = connection.exec_driver_sql(f"select * from {table} where {where} order by id").all()
+    return [sum(len(str(value)) for value in row if value is not None) for row in rows]
+
+
+def stored_rows(result: SolveResult, instance) -> dict:
+    """Column sums, the bytes of each stored iteration (its row and its planner-call rows) and of the job row."""
     with tempfile.TemporaryDirectory() as folder:
         engine = make_engine(upgrade_database(f"sqlite:///{folder}/bench.db"))
         repository = Repository(engine)
@@ -57,75 +76,136 @@ def stored_rows(result, instance) -> dict[str, int]:
         for record in result.iterations:
             repository.add_iteration(job.id, record, attempt=1)
         repository.record_result(job.id, result, attempt=1)
-        columns = ("analysis", "cp", "constraints", "next_constraints")
         with engine.connect() as connection:
             sums = connection.exec_driver_sql(
-                "select " + ", ".join(f"sum(length(coalesce({c}, '')))" for c in columns) + " from iterations").one()
+                "select " + ", ".join(f"sum(length(coalesce({c}, '')))" for c in COLUMNS) + " from iterations").one()
             final = connection.exec_driver_sql("select length(final_analysis) from jobs").scalar()
-            calls = connection.exec_driver_sql("select count(*) from planner_calls").scalar()
+            ids = [i for (i,) in connection.exec_driver_sql("select id from iterations order by number").all()]
+            per_iteration = [row_bytes(connection, "iterations", f"id = {i}")[0]
+                             + sum(row_bytes(connection, "planner_calls", f"iteration_id = {i}")) for i in ids]
+            job_row = row_bytes(connection, "jobs", "true")[0]
         engine.dispose()
-    return {**{f"iterations.{c}": int(v) for c, v in zip(columns, sums)}, "jobs.final_analysis": int(final),
-            "planner_calls (rows)": int(calls)}
+    return {"columns": {**{f"iterations.{c}": int(v) for c, v in zip(COLUMNS, sums)},
+                        "jobs.final_analysis": int(final)},
+            "per_iteration": per_iteration, "job": job_row}
+
+
+def measure(map_name: str, agents: int, iterations: int) -> tuple[dict, SolveResult, object]:
+    instance = load_shipped_movingai(map_name, agents)
+    started = time.perf_counter()
+    kept = asyncio.run(solve(instance, SolveConfig(max_iterations=iterations, repair="none", keep_cp_factors=True)))
+    seconds = time.perf_counter() - started
+    stored = {"default": stored_rows(without_cp(kept), instance), "keep_cp_factors": stored_rows(kept, instance)}
+    cells = agents * instance.horizon
+    row = {"agents": agents, "horizon": instance.horizon, "cells": cells, "iterations": len(kept.iterations),
+           "cp_rank": [r.analysis.cp_rank for r in kept.iterations], "solve_seconds": round(seconds, 1),
+           "exact_conflicts": [r.n_conflicts for r in kept.iterations],
+           "constraints_in_force": [len(r.next_constraints) for r in kept.iterations], "stored": stored}
+    print(f"{agents} agents, T = {instance.horizon}: {len(kept.iterations)} iterations in {seconds:.0f} s; "
+          + ", ".join(f"{key} {sum(s['per_iteration']) / len(s['per_iteration']) / MB:.2f} MB per iteration"
+                      for key, s in stored.items()), file=sys.stderr, flush=True)
+    return row, kept, instance
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description="output and storage size of a large result")
+    parser = argparse.ArgumentParser(description="output and storage size of large results")
     parser.add_argument("--map", default="random-32-32-20")
-    parser.add_argument("--agents", type=int, default=200)
-    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--agents", type=int, nargs="+", default=[50, 100, 200, 400])
+    parser.add_argument("--detail-agents", type=int, default=200, help="the count whose documents are weighed")
+    parser.add_argument("--iterations", type=int, default=2)
     args = parser.parse_args()
 
-    instance = load_shipped_movingai(args.map, args.agents)
-    started = time.perf_counter()
-    result = asyncio.run(solve(instance, SolveConfig(max_iterations=args.iterations, repair="none")))
-    seconds = time.perf_counter() - started
-    documents = {detail: result.document(detail) for detail in ("default", "full")}
-    cells = len(instance.agents) * instance.horizon
-    numbers = {
-        "map": args.map, "agents": len(instance.agents), "horizon": instance.horizon, "cells": cells,
-        "iterations": len(result.iterations), "cp_rank": result.final_analysis.cp_rank,
-        "solve_seconds": round(seconds, 1),
-        "document": {detail: weight(doc) for detail, doc in documents.items()},
-        "top_level": {detail: parts({k: v for k, v in doc.items() if k != "iterations"})
-                      for detail, doc in documents.items()},
-        "iteration": {detail: [parts(it) for it in doc["iterations"]] for detail, doc in documents.items()},
-        "constraints": [{"given": len(r.constraints), "next": len(r.next_constraints)} for r in result.iterations],
-        "residual_conflicts": [len(r.analysis.residual_conflicts) for r in result.iterations],
-        "stored": stored_rows(result, instance),
-    }
+    numbers = {"map": args.map, "iterations": args.iterations, "scale": []}
+    for agents in sorted(set(args.agents) | {args.detail_agents}):
+        row, kept, instance = measure(args.map, agents, args.iterations)
+        numbers["scale"].append(row)
+        if agents == args.detail_agents:
+            numbers["detail"] = detail_numbers(kept, instance, row)
     out = ROOT / "docs" / "results"
     (out / "output_size.json").write_text(json.dumps(numbers, indent=2) + "\n")
     (out / "output_size.md").write_text(report(numbers))
     print(report(numbers))
 
 
+def detail_numbers(kept: SolveResult, instance, row: dict) -> dict:
+    result = without_cp(kept)
+    documents = {"default": result.document("default"), "full": result.document("full"),
+                 "full, keep_cp_factors": kept.document("full")}
+    return {
+        "agents": len(instance.agents), "horizon": instance.horizon, "cells": row["cells"],
+        "iterations": len(result.iterations), "cp_rank": result.final_analysis.cp_rank,
+        "document": {detail: weight(doc) for detail, doc in documents.items()},
+        "iteration": {detail: [parts(it) for it in doc["iterations"]] for detail, doc in documents.items()},
+        "constraints": [{"given": len(r.constraints), "next": len(r.next_constraints)} for r in result.iterations],
+        "residual_conflicts": [len(r.analysis.residual_conflicts) for r in result.iterations],
+    }
+
+
 def report(n: dict) -> str:
+    d = n["detail"]
+    detail_row = next(row for row in n["scale"] if row["agents"] == d["agents"])
     lines = [
-        f"# Output size: {n['map']}, {n['agents']} agents, T = {n['horizon']}, {n['iterations']} iterations",
+        f"# Output size: {n['map']}, {', '.join(str(r['agents']) for r in n['scale'])} agents, "
+        f"{n['iterations']} iterations",
         "",
-        f"Written by `python bench/output_size.py --map {n['map']} --agents {n['agents']} "
-        f"--iterations {n['iterations']}` (loop alone, built-in planner, whole analysis; R* of the final plan "
-        f"{n['cp_rank']}). N x T = {n['cells']:,} agent-timesteps.",
+        f"Written by `python bench/output_size.py --map {n['map']} --agents "
+        f"{' '.join(str(r['agents']) for r in n['scale'])} --detail-agents {d['agents']} "
+        f"--iterations {n['iterations']}` (loop alone, built-in planner, whole analysis, derived horizon T).",
+        "",
+        "## Stored per iteration",
+        "",
+        "Bytes of one stored iteration: its `iterations` row and its `planner_calls` rows (the values as stored), "
+        "averaged over the iterations, per agent-timestep (B/NT); a solve by default, and one with "
+        "`keep_cp_factors` (its CP factors, agents x R*, stored in `iterations.cp`). The analysis column and the "
+        "two constraint columns are shown apart: the first grows with N x T, the constraints with the exact "
+        "conflicts (each gives reservations on the agent met and on those next to the meeting), whose number "
+        "per agent rises with the density of agents on the map.",
+        "",
+        "| agents N | T | N x T | exact conflicts per iteration | constraints in force after each | R* "
+        "| MB per iteration | B/NT | analysis B/NT | constraints B/NT | with `keep_cp_factors`: MB | B/NT |",
+        "|---:|---:|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in n["scale"]:
+        stored, kept = row["stored"]["default"], row["stored"]["keep_cp_factors"]
+        sizes = [sum(s["per_iteration"]) / len(s["per_iteration"]) for s in (stored, kept)]
+        per_cell = row["cells"] * row["iterations"]
+        columns = stored["columns"]
+        analysis = columns["iterations.analysis"] / per_cell
+        constraints = (columns["iterations.constraints"] + columns["iterations.next_constraints"]) / per_cell
+        listed = lambda values: ", ".join(f"{v:,}" for v in values)  # noqa: E731
+        lines.append(f"| {row['agents']} | {row['horizon']} | {row['cells']:,} | {listed(row['exact_conflicts'])} | "
+                     f"{listed(row['constraints_in_force'])} | {listed(row['cp_rank'])} | {sizes[0] / MB:.3f} | "
+                     f"{sizes[0] / row['cells']:.0f} | {analysis:.0f} | {constraints:.0f} | {sizes[1] / MB:.3f} | "
+                     f"{sizes[1] / row['cells']:.0f} |")
+    lines += [
+        "",
+        f"## Documents at {d['agents']} agents",
+        "",
+        f"T = {d['horizon']}, N x T = {d['cells']:,} agent-timesteps, R* of the final plan {d['cp_rank']}.",
         "",
         "| document | MB | bytes per agent-timestep and iteration |",
         "|---|---:|---:|",
     ]
-    for detail, size in n["document"].items():
-        per_cell = size / n["cells"] / (n["iterations"] + 1)  # each iteration and the final analysis
-        lines.append(f"| `solve --json --detail {detail}` | {size / MB:.2f} | {per_cell:.0f} |")
-    lines += ["", "Parts of one iteration (the last), MB:", "", "| part | default | full |", "|---|---:|---:|"]
-    default, full = n["iteration"]["default"][-1], n["iteration"]["full"][-1]
-    for key in sorted(set(default) | set(full), key=lambda k: -full.get(k, default.get(k, 0))):
-        size = max(default.get(key, 0), full.get(key, 0))
-        if size >= 5000:
-            cell = lambda part: f"{part[key] / MB:.3f}" if key in part else "-"  # noqa: E731
-            lines.append(f"| `{key}` | {cell(default)} | {cell(full)} |")
+    names = {"default": "`solve --json`", "full": "`solve --json --detail full`",
+             "full, keep_cp_factors": "`solve --keep-cp-factors --json --detail full`"}
+    for detail, size in d["document"].items():
+        per_cell = size / d["cells"] / (d["iterations"] + 1)  # each iteration and the final analysis
+        lines.append(f"| {names[detail]} | {size / MB:.2f} | {per_cell:.0f} |")
+    lines += ["", "Parts of one iteration (the last), MB:", "",
+              "| part | default | full | full, `keep_cp_factors` |", "|---|---:|---:|---:|"]
+    forms = [d["iteration"][key][-1] for key in ("default", "full", "full, keep_cp_factors")]
+    for key in sorted(set().union(*forms), key=lambda k: (-max(form.get(k, 0) for form in forms), k)):
+        if max(form.get(key, 0) for form in forms) >= 5000:
+            cells = " | ".join(f"{form[key] / MB:.3f}" if key in form else "-" for form in forms)
+            lines.append(f"| `{key}` | {cells} |")
     lines += ["", "Constraints (given, in force next) per iteration: "
-              + ", ".join(f"{c['given']:,} / {c['next']:,}" for c in n["constraints"])
-              + "; residual detections per iteration: " + ", ".join(f"{r:,}" for r in n["residual_conflicts"]) + ".",
-              "", "Stored rows (SQLite, all iterations), MB:", "", "| column | MB |", "|---|---:|"]
-    for key, size in n["stored"].items():
-        lines.append(f"| `{key}` | {size:,} |" if "rows" in key else f"| `{key}` | {size / MB:.3f} |")
+              + ", ".join(f"{c['given']:,} / {c['next']:,}" for c in d["constraints"])
+              + "; residual detections per iteration: " + ", ".join(f"{r:,}" for r in d["residual_conflicts"]) + ".",
+              "", "Stored columns (SQLite, all iterations), MB:", "", "| column | default | `keep_cp_factors` |",
+              "|---|---:|---:|"]
+    default, kept = (detail_row["stored"][key]["columns"] for key in ("default", "keep_cp_factors"))
+    for key in default:
+        lines.append(f"| `{key}` | {default[key] / MB:.3f} | {kept[key] / MB:.3f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -31,10 +31,10 @@ from app.service.repository import Repository
 pytestmark = pytest.mark.slow
 
 N_AGENTS = 200
-# Bytes per agent and timestep: of an iteration's default document, and of its stored row without the CP
-# factors (measured here: about 50 and 60; half of it is rho, 20 digits a float).
-DOCUMENT_BYTES_PER_CELL = 70
-ROW_BYTES_PER_CELL = 80
+# Bytes per agent and timestep: of an iteration's default document, and of its stored row (measured here:
+# about 33 and 43; before rho was rounded to 6 decimals, 50 and 60).
+DOCUMENT_BYTES_PER_CELL = 45
+ROW_BYTES_PER_CELL = 55
 
 
 @pytest.fixture(scope="module")
