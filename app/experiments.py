@@ -351,6 +351,27 @@ def _moves(start, path) -> list[str]:
     return [names[(b[0] - a[0], b[1] - a[1])] for a, b in zip(path, path[1:])]
 
 
+def _repaired(instance, plans: dict[str, list[str]], spent: float, time_limit: float) -> dict[str, Any]:
+    """The repair of ``plans`` (``spent`` seconds in already) with the rest of the time limit, as a bench row.
+
+    The repair is anytime: it refines its first solution until its time is up, so its row counts the time to
+    that first solution (solved: found within the limit), as for pymapf's LaCAM and in the MAPF papers, and
+    the sum of costs of the plan it returned."""
+    from .core.repair import repair
+    from .core.simulate import simulate
+
+    t0 = time.perf_counter()
+    outcome = repair(instance, plans, time_limit=time_limit - spent)
+    returned = spent + time.perf_counter() - t0
+    fixed = simulate(instance, outcome.plans)
+    first = outcome.first_solution_seconds  # None when the plans needed no repair
+    seconds = (spent + first if first is not None else returned) if fixed.success else None
+    return dict(solved=seconds is not None and seconds <= time_limit,
+                seconds=round(seconds if seconds is not None else returned, 3), cost=fixed.sum_of_costs,
+                returned_seconds=round(returned, 3), repair=outcome.report.method,
+                changed=len(outcome.report.changed_agents))
+
+
 def _loop_in_child(instance_json: dict, time_limit: float) -> dict[str, Any]:
     """The loop alone (``repair: none``, built-in planner, noise 0) in a child process stopped at the time limit."""
     import multiprocessing
@@ -399,7 +420,6 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
     """
     from .core.instances import MOVINGAI_MAPS, load_shipped_movingai
     from .core.lacam import LacamProblem
-    from .core.repair import repair
     from .core.simulate import simulate
 
     maps = maps or MOVINGAI_MAPS
@@ -448,21 +468,11 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
                     elif left <= 0:
                         record("loop_repair", False, loop["seconds"], None, note="time limit in the loop")
                     else:
-                        t0 = time.perf_counter()
-                        outcome = repair(instance, loop["plans"], time_limit=left)
-                        seconds = loop["seconds"] + time.perf_counter() - t0
-                        fixed = simulate(instance, outcome.plans)
-                        record("loop_repair", fixed.success and seconds <= time_limit, round(seconds, 3),
-                               fixed.sum_of_costs, repair=outcome.report.method,
-                               changed=len(outcome.report.changed_agents))
+                        record("loop_repair", **_repaired(instance, loop["plans"], loop["seconds"], time_limit))
             if not skipped("repair"):
                 t0 = time.perf_counter()
                 plans = independent_plans(instance)
-                outcome = repair(instance, plans, time_limit=time_limit)
-                seconds = time.perf_counter() - t0
-                fixed = simulate(instance, outcome.plans)
-                record("repair", fixed.success and seconds <= time_limit, round(seconds, 3), fixed.sum_of_costs,
-                       repair=outcome.report.method, changed=len(outcome.report.changed_agents))
+                record("repair", **_repaired(instance, plans, time.perf_counter() - t0, time_limit))
             if not skipped("pymapf_lacam"):
                 base = pymapf_lacam(instance, time_limit)
                 note = ("no solution in time" if base["steps"] is None else
@@ -523,7 +533,9 @@ def _movingai_markdown(report: dict) -> str:
         "Solved: conflict-free with every agent at its goal within the horizon (checked by the simulator) and "
         "within the time limit (pymapf's solutions too: a solution longer than the horizon does not count). "
         "Loop + repair repairs the loop's plans with the time the loop left; repair "
-        "alone starts from the agents' independent shortest plans (the time includes planning those). "
+        "alone starts from the agents' independent shortest plans (the time includes planning those). The repair "
+        "is anytime: its time is that of its first solution, as for pymapf's LaCAM, and its sum of costs that of "
+        "the plan it returns after refining it for the rest of the time limit. "
         "Once a mode fails on a map, its larger counts there are counted as failures without running. "
         "SOC / LB: sum of costs over the sum of the agents' shortest path lengths, on solved instances.",
         "",
