@@ -32,7 +32,7 @@ const PANELS = [
     caption: "Core slices G[:, :, s]: how roles and phases combine for each action type." },
 ];
 
-// Plotly.js in two bundles holding only the trace types the figures use (tools/plotly/build.mjs), each loaded
+// Plotly.js in two bundles holding only the trace types the figures use (static/vendor/build/build.mjs), each loaded
 // once on first use: the 2D one (1.1 MB: scatter, heatmap) for all panels but the 3D one, the 3D one (1.7 MB:
 // scatter3d, surface, WebGL) only for a figure with a 3D trace. Each bundle defines window.Plotly as it runs;
 // the instance is kept here, so the two never replace each other, and a plot is always redrawn, animated and

@@ -1,6 +1,6 @@
 """The dashboard: its pages and static files (public), and the figures API (behind the API key when one is set).
 
-Plotly.js comes in two bundles built for the dashboard (``tools/plotly/``), vendored in ``static/vendor/`` and
+Plotly.js comes in two bundles built for the dashboard (``static/vendor/build/``), vendored in ``static/vendor/`` and
 served from this service, so the dashboard works offline: the 2D one (every panel but one) and the 3D one
 (loaded by the pages only for a 3D figure). They are compressed once and cached by browsers for a day; the
 pages' own files are revalidated on every load.
