@@ -118,7 +118,7 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
         assert outcome.report.method == "cbs" and len(instance.agents) <= CBS_MAX_AGENTS
         assert sim.sum_of_costs == optimum
     else:
-        assert outcome.report.method == "lacam"
+        assert outcome.report.method in ("lacam", "lns2")
         assert sim.sum_of_costs >= optimum
 
 
@@ -157,7 +157,7 @@ def test_the_repair_refines_what_lacam_found_first():
     instance = load_shipped_movingai("random-32-32-20", 100)
     outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=20.0, patience=20)
     report = outcome.report
-    assert report.method == "lacam" and report.solved, report.message
+    assert report.method in ("lacam", "lns2") and report.solved, report.message
     assert "LNS:" in report.message and outcome.first_solution_seconds is not None
     problem = LacamProblem(instance)
     first = first_solution(problem, time.perf_counter() + 20.0)
@@ -201,7 +201,7 @@ def test_repair_on_movingai_with_and_without_pickups(map_name, agents, pickups):
     sim = check(instance, outcome.plans)
     assert sim.conflict_free and sim.success, outcome.report.message
     assert outcome.report.solved
-    assert outcome.report.method in ("local", "neighborhood", "lacam")
+    assert outcome.report.method in ("local", "neighborhood", "lacam", "lns2")
     assert sim.sum_of_costs >= LacamProblem(instance).lower_bound()
 
 
@@ -218,7 +218,7 @@ def test_when_most_agents_are_in_conflict_everyone_goes_to_lacam_and_is_refined(
     report = outcome.report
     sim = check(instance, outcome.plans)
     assert sim.conflict_free and sim.success, report.message
-    assert report.method == "lacam" and report.solved
+    assert report.method in ("lacam", "lns2") and report.solved
     assert report.message.startswith(f"{len({a for c in simulate(instance, plans).conflicts for a in c.agents})} "
                                      "of 150 agents are in a conflict: everyone is replanned"), report.message
     assert report.changed_agents == [aid for aid in instance.agent_ids if outcome.plans[aid] != plans[aid]]
@@ -296,7 +296,7 @@ async def test_a_200_agent_solve_is_conflict_free_and_complete():
     sim = simulate(instance, result.final_plans)
     assert sim.conflict_free and sim.success
     assert result.conflict_free and result.success and result.repaired
-    assert result.repair.method in ("local", "neighborhood", "lacam")
+    assert result.repair.method in ("local", "neighborhood", "lacam", "lns2")
 
 
 def test_bench_movingai_writes_its_tables_with_the_baseline(tmp_path):

@@ -423,7 +423,7 @@ class IterationPublic(IterationBase):
 class RepairReport(BaseModel):
     """What repair did (:mod:`app.core.repair`): ``method`` is the step that produced the final plans."""
 
-    method: Literal["none", "cbs", "local", "neighborhood", "lacam", "prioritized"]
+    method: Literal["none", "cbs", "local", "neighborhood", "lacam", "lns2", "prioritized"]
     solved: bool
     changed_agents: list[str]
     sum_of_costs_before: int

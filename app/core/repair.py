@@ -45,8 +45,9 @@ import numpy as np
 
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
-from .lacam import LacamProblem, first_solution
+from .lacam import LacamProblem, first_solution, path_costs
 from .lns import PATIENCE, Refiner, paths_from
+from .lns2 import CollisionRepair
 from .search import GridIndex, SpaceTimeRules, Task, grid_index, plan_path
 from .simulate import SimulationResult, simulate
 
@@ -65,6 +66,11 @@ _LOCAL_MAX_AGENTS = 100  # more agents in conflict than this (and than half of a
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
 _MAX_PATIENCE = 16
+_LNS2_SHARE = 0.3  # of the time left after LaCAM's first solution, for the collision repair
+# the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
+# in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
+_LNS2_MAX_FAILED = 0.025
+_LNS2_MIN_FAILED = 4
 
 
 @dataclass
@@ -195,10 +201,29 @@ class _Ladder:
         self.notes.append(f"LaCAM: a first solution of {steps} steps" +
                           (f", more than the horizon {horizon}" if steps > horizon else "") +
                           (f" (the shortest of {tries} seeds)" if tries > 1 else ""))
+        if steps <= horizon:
+            self._on_time()
+        method = "lacam"
+        collision_free = self._collision_repair(deadline)
+        if collision_free is not None and (steps > horizon or path_costs(collision_free[0]) < path_costs(cells)):
+            method, (cells, actions), steps = "lns2", collision_free, horizon
         length = max(horizon, steps)  # the refinement plans within the longer of the two
         cells = np.concatenate([cells, np.repeat(cells[:, -1:], length - steps, axis=1)], axis=1)
         actions = [row + ["wait"] * (length - steps) for row in actions]
-        self.refine("lacam", cells, actions, range(len(self.tasks)), deadline)
+        self.refine(method, cells, actions, range(len(self.tasks)), deadline)
+
+    def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
+        """MAPF-LNS2 (:mod:`app.core.lns2`) in a share of the time left, when few enough agents find no path
+        in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
+        until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
+        order = sorted(range(len(self.tasks)), key=lambda i: (-self.problem.needed(i), i))
+        result = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng).run(
+            order, until, max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED)))
+        if result is None:
+            self.notes.append("collision repair: given up")
+            return None
+        self.notes.append(result.message())
+        return (result.cells, result.actions) if result.collisions == 0 else None
 
     def refine(self, method: str, cells: np.ndarray, actions: list[list[str]], movable, deadline: float) -> None:
         """LNS on a conflict-free joint plan (cells (N, H+1), H >= the horizon), changing only ``movable``

@@ -130,8 +130,23 @@ class SpaceTimeRules:
             self.vertex.add(key)
             insort(self._times.setdefault(cell, []), t)
 
+    def allow_vertex(self, cell: int, t: int) -> None:
+        """Undo :meth:`forbid_vertex`."""
+        key = t * self.ncells + cell
+        if key in self.vertex:
+            self.vertex.discard(key)
+            self._times[cell].remove(t)
+
     def forbid_edge(self, t: int, a: int, b: int) -> None:
         self.edges.add((t * self.ncells + a) * self.ncells + b)
+
+    def block_from(self, cell: int, t: int | None) -> None:
+        """Take the cell for good from time t on (None: give it back)."""
+        if t is None:
+            self.blocked_from.pop(cell, None)
+            self._blocked_at[cell] = UNREACHABLE
+        else:
+            self.blocked_from[cell] = self._blocked_at[cell] = t
 
     def forbid_entry(self, region: frozenset[int], t: int) -> None:
         self.entries.append((region, t))
@@ -482,23 +497,26 @@ class _Search:
         return steps
 
     def _result(self, steps: list[tuple[int, int]], tail: list[tuple[int, int]], expanded: int) -> PathResult:
-        """The plan of (cell, stage) steps from t = 0, then the static ``tail``, the finish at the goal and
-        waits up to the horizon."""
-        index, h, horizon = self.index, self.h, self.horizon
-        steps = steps + tail
-        cells = [c for c, _ in steps]
-        names = index.move_names
-        actions = [names[c0][c1] if c1 != c0 else ("pick-up" if s1 > s0 else "wait")
-                   for (c0, s0), (c1, s1) in zip(steps, steps[1:])]
-        cost = len(actions)
-        while cost > 0 and cells[cost - 1] == cells[-1]:
-            cost -= 1
-        stage = steps[-1][1]
-        finish = ["pick-up"] * (h.npickups - stage) + (["put-down"] if h.npickups else [])
-        actions += finish
-        actions += ["wait"] * (horizon - len(actions))
-        cells += [cells[-1]] * (horizon + 1 - len(cells))
-        return PathResult(cells=cells, actions=actions, cost=cost, expanded=expanded)
+        return plan_from_steps(self.index, self.h, self.horizon, steps + tail, expanded)
+
+
+def plan_from_steps(index: GridIndex, h: _Heuristic, horizon: int, steps: list[tuple[int, int]],
+                    expanded: int = 0) -> PathResult:
+    """The plan of (cell, stage) steps from t = 0 (ending at the goal), then the finish at the goal (the pick-ups
+    left there and the put-down) and waits up to the horizon."""
+    cells = [c for c, _ in steps]
+    names = index.move_names
+    actions = [names[c0][c1] if c1 != c0 else ("pick-up" if s1 > s0 else "wait")
+               for (c0, s0), (c1, s1) in zip(steps, steps[1:])]
+    cost = len(actions)
+    while cost > 0 and cells[cost - 1] == cells[-1]:
+        cost -= 1
+    stage = steps[-1][1]
+    finish = ["pick-up"] * (h.npickups - stage) + (["put-down"] if h.npickups else [])
+    actions += finish
+    actions += ["wait"] * (horizon - len(actions))
+    cells += [cells[-1]] * (horizon + 1 - len(cells))
+    return PathResult(cells=cells, actions=actions, cost=cost, expanded=expanded)
 
 
 class _Stepper:

@@ -1,0 +1,350 @@
+"""A conflict-free joint plan for crowded instances by collision repair (MAPF-LNS2, Li et al., AAAI 2022).
+
+1. Prioritized planning, the longest tasks first, each agent with the space-time A* of :mod:`app.core.search`
+   around the paths already planned. In a crowd some agents find no path: the agents resting on their goals
+   wall them in (at 400 agents on random-32-32-20, about 75 of them).
+2. Those agents get the path that meets the others least (each collision weighs ``COLLISION_WEIGHT`` steps):
+   a soft-constraint search.
+3. Collision repair, until no collision is left or the deadline: an agent in a collision and a few others (its
+   component in the collision graph, then the agents resting on its lone shortest route, then agents near
+   it) are replanned one after another in a random order around all the other paths: a path without
+   collision where the A* finds one, else the soft search; the new paths are kept when they collide less
+   (then, when they cost less), else the old ones are put back.
+
+A collision is two agents at one cell at one time (an agent resting at its goal is there up to the horizon)
+or two agents swapping cells; the count is over pairs and timesteps.
+"""
+
+from __future__ import annotations
+
+import heapq
+import random
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lns import path_cost
+from .search import GridIndex, PathResult, SpaceTimeRules, Task, plan_from_steps, plan_path
+
+NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
+COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
+_EXPANSIONS_PER_CELL = 4  # a search gives up after this many states per free cell
+_SOFT_PATIENCE = 5  # times as many for the soft search
+
+
+@dataclass
+class CollisionFreeResult:
+    """``cells`` (N, H+1) and ``actions`` (N x H) of the joint plan; conflict-free when ``collisions`` is 0."""
+
+    cells: np.ndarray
+    actions: list[list[str]]
+    collisions: int
+    failed_first: int  # agents without a path in the prioritized pass
+    iterations: int
+    accepted: int
+    seconds: float
+
+    def message(self) -> str:
+        state = "conflict-free" if self.collisions == 0 else f"{self.collisions} collisions left"
+        return (f"collision repair: {self.failed_first} agents without a path in the prioritized pass, "
+                f"{self.iterations} neighbourhoods ({self.accepted} kept), {state} after {self.seconds:.2f} s")
+
+
+class _Occupancy:
+    """The paths held: how many agents are at each (t, cell), resting at their final cell up to the horizon,
+    and make each move (t, a -> b), for counting collisions; and the same as hard rules for the space-time A*
+    (a (t, cell) or a swap is forbidden while some path held takes it)."""
+
+    def __init__(self, ncells: int, horizon: int):
+        self.ncells, self.horizon = ncells, horizon
+        self.at = [0] * ((horizon + 1) * ncells)  # key t * ncells + cell
+        self.moves: dict[int, int] = {}  # key (t * ncells + a) * ncells + b
+        self.passing: dict[int, int] = {}  # like ``at`` before each agent's last arrival: the A*'s vertex rules
+        self.rules = SpaceTimeRules(ncells)
+
+    def collisions(self, cells: list[int]) -> int:
+        """Collisions of a path (not held) with the paths held."""
+        nc, at, moves = self.ncells, self.at, self.moves
+        total = sum(at[t * nc + c] for t, c in enumerate(cells))
+        for t in range(len(cells) - 1):
+            a, b = cells[t], cells[t + 1]
+            if a != b:
+                total += moves.get((t * nc + b) * nc + a, 0)
+        return total
+
+    def add(self, cells: list[int]) -> None:
+        nc, at, moves, rules, passing = self.ncells, self.at, self.moves, self.rules, self.passing
+        arrival = path_cost(cells)
+        for t, c in enumerate(cells):
+            key = t * nc + c
+            at[key] += 1
+            if t < arrival:
+                passing[key] = passing.get(key, 0) + 1
+                if passing[key] == 1:
+                    rules.forbid_vertex(c, t)
+        rules.block_from(cells[-1], arrival)  # each agent's own goal: one path rests there
+        for t in range(len(cells) - 1):
+            a, b = cells[t], cells[t + 1]
+            if a != b:
+                key = (t * nc + a) * nc + b
+                moves[key] = moves.get(key, 0) + 1
+                if moves[key] == 1:
+                    rules.edges.add((t * nc + b) * nc + a)  # the A* may not take b -> a then
+
+    def remove(self, cells: list[int]) -> None:
+        nc, at, moves, rules, passing = self.ncells, self.at, self.moves, self.rules, self.passing
+        arrival = path_cost(cells)
+        for t, c in enumerate(cells):
+            key = t * nc + c
+            at[key] -= 1
+            if t < arrival:
+                passing[key] -= 1
+                if passing[key] == 0:
+                    del passing[key]
+                    rules.allow_vertex(c, t)
+        rules.block_from(cells[-1], None)
+        for t in range(len(cells) - 1):
+            a, b = cells[t], cells[t + 1]
+            if a != b:
+                key = (t * nc + a) * nc + b
+                moves[key] -= 1
+                if moves[key] == 0:
+                    del moves[key]
+                    rules.edges.discard((t * nc + b) * nc + a)
+
+
+def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: _Occupancy, *,
+                           weight: int = COLLISION_WEIGHT, max_expansions: int | None = None) -> PathResult | None:
+    """The plan of ``horizon`` actions minimising its length plus ``weight`` per collision with the paths
+    ``held`` (A*; None when no plan fits the horizon or after ``max_expansions`` states)."""
+    h = index.heuristic(task)
+    nc, nstages = index.ncells, h.npickups + 1
+    if h.total(task.start, 0) > horizon:
+        return None
+    at, moves = held.at, held.moves
+    costs, around = h.costs, index.around
+    caps = [horizon - h.finish(s) for s in range(nstages)]  # the arrival must leave room for the finish
+    goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
+    resting = [0] * (horizon + 2)  # collisions of resting at the goal from t to the horizon
+    for t in range(horizon, -1, -1):
+        resting[t] = resting[t + 1] + at[t * nc + goal]
+    per_step = nstages * nc  # a state's key is t * per_step + stage * nc + cell
+    limit = max_expansions if max_expansions is not None else 1 << 62
+    best = {task.start: 0}  # the least weighted collisions met on the way to each state
+    parent = {task.start: -1}
+    heap = [(costs[0][task.start], 0, task.start, False)]  # (f, -t, key, final)
+    closed: set[int] = set()
+    expanded = 0
+    while heap:
+        f, _, key, final = heapq.heappop(heap)
+        if final:
+            return _path(index, h, horizon, parent, key, nc, nstages)
+        if key in closed:
+            continue
+        closed.add(key)
+        expanded += 1
+        if expanded > limit:
+            return None
+        t, rest = divmod(key, per_step)
+        s, c = divmod(rest, nc)
+        g = t + best[key]
+        if c == goal and s >= trail:  # resting here from now on is one way to end
+            heapq.heappush(heap, (g + weight * resting[t + 1], -t, key, True))
+        if t >= horizon:
+            continue
+        nt = t + 1
+        base = nt * nc
+        for n in around[c]:
+            ns = s + 1 if n == c and s < npickups and c == pickups[s] else s  # a pick-up replaces the wait
+            left = costs[ns][n]
+            if nt + left > caps[ns]:
+                continue
+            met = at[base + n]
+            if n != c:
+                met += moves.get((t * nc + n) * nc + c, 0)
+            nkey = (nt * nstages + ns) * nc + n
+            cost = best[key] + weight * met
+            if nkey in closed or best.get(nkey, 1 << 62) <= cost:
+                continue
+            best[nkey] = cost
+            parent[nkey] = key
+            heapq.heappush(heap, (nt + cost + left, -nt, nkey, False))
+    return None
+
+
+def _path(index: GridIndex, h, horizon: int, parent: dict[int, int], key: int, nc: int, nstages: int) -> PathResult:
+    steps = []
+    while key != -1:
+        steps.append((key % nc, (key // nc) % nstages))
+        key = parent[key]
+    steps.reverse()
+    return plan_from_steps(index, h, horizon, steps)
+
+
+class CollisionRepair:
+    """The three steps of the module docstring on one instance (tasks on a grid index, plans of ``horizon``
+    actions); :meth:`run` returns the joint plan, conflict-free when its collision count is 0."""
+
+    def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, rng: random.Random, *,
+                 size: int = NEIGHBOURHOOD_SIZE, weight: int = COLLISION_WEIGHT):
+        self.index, self.tasks, self.horizon, self.rng = index, tasks, horizon, rng
+        self.size = min(size, len(tasks))
+        self.weight = weight
+        self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
+        self.held = _Occupancy(index.ncells, horizon)
+        self.paths: list[PathResult | None] = [None] * len(tasks)
+        self.routes: dict[int, list[int]] = {}
+
+    def run(self, order: list[int], deadline: float, *, max_failed: int | None = None) -> CollisionFreeResult | None:
+        """Plan the agents in ``order`` (the prioritized pass), then repair collisions until the deadline.
+        None when more than ``max_failed`` agents find no path in the prioritized pass, when some agent has no
+        plan within the horizon at all, or when the deadline comes before every agent has a plan."""
+        started = time.perf_counter()
+        failed = []
+        for i in order:
+            if time.perf_counter() >= deadline:
+                return None
+            path = plan_path(self.index, self.tasks[i], self.horizon, self.held.rules,
+                             max_expansions=self.max_expansions)
+            if path is None:
+                failed.append(i)
+                if max_failed is not None and len(failed) > max_failed:
+                    return None
+                continue
+            self._hold(i, path)
+        for i in failed:
+            if time.perf_counter() >= deadline:
+                return None
+            path = self._soft(i) or plan_path(self.index, self.tasks[i], self.horizon)
+            if path is None:
+                return None
+            self._hold(i, path)
+        cells = np.array([p.cells for p in self.paths], dtype=np.int64)
+        iterations = accepted = 0
+        colliding = _colliding(cells, self.index.ncells)
+        while colliding.size and time.perf_counter() < deadline:
+            agent = int(colliding[self.rng.randrange(colliding.size)])
+            group = self._neighbourhood(agent, cells)
+            iterations += 1
+            if self._replan(group, cells, deadline):
+                accepted += 1
+                colliding = _colliding(cells, self.index.ncells)
+        actions = [list(p.actions) for p in self.paths]
+        return CollisionFreeResult(cells, actions, _collision_count(cells, self.index.ncells), len(failed),
+                                   iterations, accepted, time.perf_counter() - started)
+
+    def _hold(self, i: int, path: PathResult) -> None:
+        self.paths[i] = path
+        self.held.add(path.cells)
+
+    def _soft(self, i: int) -> PathResult | None:
+        return fewest_collisions_path(self.index, self.tasks[i], self.horizon, self.held, weight=self.weight,
+                                      max_expansions=self.max_expansions * _SOFT_PATIENCE)
+
+    def _neighbourhood(self, agent: int, cells: np.ndarray) -> list[int]:
+        """The agent, the agents it collides with (and theirs, breadth first), then those resting on its
+        lone shortest route, then agents passing near that route, up to the neighbourhood size."""
+        group, frontier = [agent], [agent]
+        seen = {agent}
+        while frontier and len(group) < self.size:
+            partners = np.flatnonzero(_partners(cells, frontier.pop(0))).tolist()
+            self.rng.shuffle(partners)
+            for j in partners:
+                if j not in seen and len(group) < self.size:
+                    seen.add(j)
+                    group.append(j)
+                    frontier.append(j)
+        if len(group) < self.size:
+            route = np.asarray(self._route(agent))
+            resting = np.flatnonzero(np.isin(cells[:, -1], route)).tolist()
+            passing = np.flatnonzero(np.isin(cells[:, : len(route)], route).any(axis=1)).tolist()
+            for part in (resting, passing):
+                self.rng.shuffle(part)
+                for j in part:
+                    if j not in seen and len(group) < self.size:
+                        seen.add(j)
+                        group.append(j)
+        return group
+
+    def _route(self, agent: int) -> list[int]:
+        if agent not in self.routes:
+            alone = plan_path(self.index, self.tasks[agent], self.horizon)
+            self.routes[agent] = alone.cells[: alone.cost + 1] if alone is not None else []
+        return self.routes[agent]
+
+    def _replan(self, group: list[int], cells: np.ndarray, deadline: float) -> bool:
+        """Replan the group in a random order around all the others; keep the new paths when they collide
+        less (or as much at a lower cost). True when kept."""
+        held = self.held
+        old = {i: self.paths[i] for i in group}
+        before = 0
+        for i in group:
+            held.remove(old[i].cells)
+            before += held.collisions(old[i].cells)  # with those still held: each pair once
+        order = list(group)
+        self.rng.shuffle(order)
+        new: dict[int, PathResult] = {}
+        after = 0
+        for i in order:
+            if time.perf_counter() >= deadline:
+                break
+            path = plan_path(self.index, self.tasks[i], self.horizon, held.rules, max_expansions=self.max_expansions)
+            if path is None:
+                path = self._soft(i)
+            if path is None:
+                break
+            after += held.collisions(path.cells)
+            new[i] = path
+            held.add(path.cells)
+        kept = len(new) == len(group) and (after, sum(p.cost for p in new.values())) < (
+            before, sum(p.cost for p in old.values()))
+        for path in new.values():
+            held.remove(path.cells)
+        for i in group:
+            path = new[i] if kept else old[i]
+            held.add(path.cells)
+            self.paths[i] = path
+            cells[i] = path.cells
+        return kept
+
+
+def _keys(cells: np.ndarray, ncells: int) -> np.ndarray:
+    return np.arange(cells.shape[1], dtype=np.int64) * ncells + cells
+
+
+def _swap_keys(cells: np.ndarray, ncells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per agent and step: the move a -> b and its reverse b -> a as (t * ncells + a) * ncells + b."""
+    t = np.arange(cells.shape[1] - 1, dtype=np.int64) * ncells
+    a, b = cells[:, :-1], cells[:, 1:]
+    return (t + a) * ncells + b, (t + b) * ncells + a
+
+
+def _collision_count(cells: np.ndarray, ncells: int) -> int:
+    """Pairs of agents at one cell at one time, summed over time, plus swaps."""
+    counts = np.bincount(_keys(cells, ncells).ravel())
+    vertex = int((counts * (counts - 1) // 2).sum())
+    forward, backward = _swap_keys(cells, ncells)
+    moving = cells[:, :-1] != cells[:, 1:]
+    swaps = int(np.isin(backward[moving], forward[moving]).sum()) // 2
+    return vertex + swaps
+
+
+def _colliding(cells: np.ndarray, ncells: int) -> np.ndarray:
+    """The agents in some collision."""
+    keys = _keys(cells, ncells)
+    counts = np.bincount(keys.ravel())
+    hit = (counts[keys] > 1).any(axis=1)
+    forward, backward = _swap_keys(cells, ncells)
+    moving = cells[:, :-1] != cells[:, 1:]
+    hit |= (np.isin(backward, forward[moving]) & moving).any(axis=1)
+    return np.flatnonzero(hit)
+
+
+def _partners(cells: np.ndarray, agent: int) -> np.ndarray:
+    """Per agent: whether it collides with ``agent``."""
+    row = cells[agent]
+    hit = (cells == row).any(axis=1)
+    hit |= ((cells[:, 1:] == row[:-1]) & (cells[:, :-1] == row[1:]) & (row[1:] != row[:-1])).any(axis=1)
+    hit[agent] = False
+    return hit
