@@ -9,10 +9,9 @@ from hypothesis import strategies as st
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
 from app.core.lacam import LacamProblem
-from app.core.lns2 import CollisionRepair, _Occupancy, fewest_collisions_path
+from app.core.lns2 import CollisionRepair, HeldPaths, fewest_collisions_path
 from app.core.repair import repair
 from app.core.search import Task, grid_index, plan_path
-from app.core.simulate import simulate
 from app.experiments import independent_plans
 from test_lacam import check, plans_of, small_instances, with_pickups
 
@@ -64,7 +63,7 @@ def test_the_soft_search_goes_through_a_blocked_corridor_and_counts_it():
                                                         {"id": "b", "start": [2, 0], "goal": [2, 0]}]})
     index = grid_index(instance.grid)
     tasks = [Task.of(index, a) for a in instance.agents]
-    held = _Occupancy(index.ncells, instance.horizon)
+    held = HeldPaths(index.ncells, instance.horizon)
     resting = plan_path(index, tasks[1], instance.horizon)
     held.add(resting.cells)
     assert plan_path(index, tasks[0], instance.horizon, held.rules) is None

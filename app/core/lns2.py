@@ -51,7 +51,7 @@ class CollisionFreeResult:
                 f"{self.iterations} neighbourhoods ({self.accepted} kept), {state} after {self.seconds:.2f} s")
 
 
-class _Occupancy:
+class HeldPaths:
     """The paths held: how many agents are at each (t, cell), resting at their final cell up to the horizon,
     and make each move (t, a -> b), for counting collisions; and the same as hard rules for the space-time A*
     (a (t, cell) or a swap is forbidden while some path held takes it)."""
@@ -114,7 +114,7 @@ class _Occupancy:
                     rules.edges.discard((t * nc + b) * nc + a)
 
 
-def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: _Occupancy, *,
+def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: HeldPaths, *,
                            weight: int = COLLISION_WEIGHT, max_expansions: int | None = None) -> PathResult | None:
     """The plan of ``horizon`` actions minimising its length plus ``weight`` per collision with the paths
     ``held`` (A*; None when no plan fits the horizon or after ``max_expansions`` states)."""
@@ -139,7 +139,7 @@ def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: _Oc
     while heap:
         f, _, key, final = heapq.heappop(heap)
         if final:
-            return _path(index, h, horizon, parent, key, nc, nstages)
+            return _path(index, task, horizon, parent, key)
         if key in closed:
             continue
         closed.add(key)
@@ -173,7 +173,9 @@ def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: _Oc
     return None
 
 
-def _path(index: GridIndex, h, horizon: int, parent: dict[int, int], key: int, nc: int, nstages: int) -> PathResult:
+def _path(index: GridIndex, task: Task, horizon: int, parent: dict[int, int], key: int) -> PathResult:
+    h = index.heuristic(task)
+    nc, nstages = index.ncells, h.npickups + 1
     steps = []
     while key != -1:
         steps.append((key % nc, (key // nc) % nstages))
@@ -192,7 +194,7 @@ class CollisionRepair:
         self.size = min(size, len(tasks))
         self.weight = weight
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.held = _Occupancy(index.ncells, horizon)
+        self.held = HeldPaths(index.ncells, horizon)
         self.paths: list[PathResult | None] = [None] * len(tasks)
         self.routes: dict[int, list[int]] = {}
 

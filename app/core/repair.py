@@ -17,10 +17,14 @@ Strategies (``SolveConfig.repair``):
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it is longer than the
-     horizon, other seeds are tried in half of the time left and the shortest kept), then
-     the anytime large neighbourhood search of :mod:`app.core.lns` while time is left: it brings agents that
-     finish after the horizon back within it and lowers the sum of costs, and stops early when it
-     stagnates (``patience`` neighbourhoods gaining under 0.2%).
+     horizon, other seeds are tried in half of the time left and the shortest kept). Then, in at most
+     ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.lns2` (prioritized
+     planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
+     as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
+     reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
+     method is then ``lns2``). Then the anytime large neighbourhood search of :mod:`app.core.lns` while
+     time is left: it brings agents that finish after the horizon back within it and lowers the sum of
+     costs, and stops early when it stagnates (``patience`` neighbourhoods gaining under 0.2%).
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
