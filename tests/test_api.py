@@ -337,6 +337,8 @@ async def test_analyze_plans_alone_matches_the_core(client):
         ({"plans": [["wait"]], "params": {"rank_time_limit": 601}}, ["body", "params", "rank_time_limit"]),
         ({"plans": "nope"}, ["body", "plans"]),
         ({"plans": {"r0": [1]}}, ["body", "plans", "r0", 0]),
+        ({"plans": {"r0": ["wait", ["move-N"]]}}, ["body", "plans", "r0", 1]),  # unhashable steps
+        ({"plans": [[{"action": "wait"}]]}, ["body", "plans", 0, 0]),
         ({"plans": [["wait"]], "params": {"tucker_ranks": [9, 9, 9]}}, ["body", "params"]),
     ],
 )

@@ -72,6 +72,7 @@ def test_analyze_without_instance_reads_stdin_and_prints_a_summary():
     [
         ("{", "not valid JSON"),
         ('{"plans": {"r0": ["jump"]}}', "plans.r0[0]: 'jump' is not an action"),
+        ('{"plans": {"r0": [["move-N"]]}}', "plans.r0[0]: ['move-N'] is not an action"),
         ('{"plans": [["wait"]], "instance": {"grid": {"width": 2}}}', "instance.grid.height: is required"),
     ],
 )

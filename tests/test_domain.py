@@ -144,6 +144,8 @@ def test_plans_without_instance_pad_to_longest():
     [
         ({"r0": ["move-E"] * 4 + ["jump"], "r1": []},
          "plans.r0[4]: 'jump' is not an action (expected one of move-N, move-S, move-E, move-W, pick-up, put-down, wait)"),
+        ({"r0": ["wait", ["move-N"]], "r1": []}, "plans.r0[1]: ['move-N'] is not an action"),
+        ({"r0": [], "r1": [{"action": "wait"}]}, "plans.r1[0]: {...} is not an action"),
         ({"r0": ["wait"] * 9, "r1": []}, "plans.r0: 9 actions is longer than the horizon 8"),
         ({"r0": [], "r1": [], "r9": []}, "plans.r9: 'r9' is not an agent of the instance"),
         ({"r0": []}, "plans: no plan for agent 'r1'"),

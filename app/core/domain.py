@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 ACTIONS: tuple[str, ...] = ("move-N", "move-S", "move-E", "move-W", "pick-up", "put-down", "wait")
 K = len(ACTIONS)
 ACTION_INDEX = {name: k for k, name in enumerate(ACTIONS)}
+_ACTION_NAMES = frozenset(ACTIONS)
 WAIT = ACTION_INDEX["wait"]
 MOVES: dict[str, tuple[int, int]] = {"move-N": (0, 1), "move-S": (0, -1), "move-E": (1, 0), "move-W": (-1, 0)}
 
@@ -280,10 +281,8 @@ def parse_instance(data: Any, field: str = "") -> Instance:
     return Instance(name=name, grid=grid, horizon=horizon, agents=tuple(agents))
 
 
-def _parse_action(value: Any, field: str) -> str:
-    if value not in ACTION_INDEX:
-        raise DomainError(field, f"{_show(value)} is not an action (expected one of {', '.join(ACTIONS)})")
-    return value
+def _is_action(value: Any) -> bool:
+    return isinstance(value, str) and value in ACTION_INDEX
 
 
 def _parse_row(value: Any, field: str) -> list[str]:
@@ -291,7 +290,16 @@ def _parse_row(value: Any, field: str) -> list[str]:
         raise DomainError(field, f"expected a list of actions, got {_show(value)}")
     if len(value) > MAX_HORIZON:
         raise DomainError(field, f"{len(value)} actions is above the limit {MAX_HORIZON}")
-    return [_parse_action(a, f"{field}[{t}]") for t, a in enumerate(value)]
+    row = list(value)
+    # checked as a whole first: rows are parsed at every simulation, and naming each step costs more than the check
+    try:
+        valid = _ACTION_NAMES.issuperset(row)
+    except TypeError:  # an unhashable step (a list, an object): found below
+        valid = False
+    if not valid:
+        t, bad = next((t, a) for t, a in enumerate(row) if not _is_action(a))
+        raise DomainError(f"{field}[{t}]", f"{_show(bad)} is not an action (expected one of {', '.join(ACTIONS)})")
+    return row
 
 
 def _rows_by_agent(plans: Any, instance: Instance | None, field: str) -> tuple[list[str], list[list[str]]]:
