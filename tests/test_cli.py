@@ -136,3 +136,10 @@ def test_solve_text_output_writes_runs_of_one_action_once():
 def test_solve_needs_a_file_or_a_preset():
     code, _, err = run("solve")
     assert code == 2 and "--preset" in err
+
+
+def test_the_command_starts_without_scipy_stats():
+    """``scipy.stats`` took two seconds to import at every command; the ROC AUC is computed with numpy."""
+    code = "import sys, app.cli; app.cli.build_parser(); print('scipy.stats' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "False"

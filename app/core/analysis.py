@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import scipy.stats
 from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
@@ -56,8 +55,11 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
     y = np.asarray(labels, dtype=bool).ravel()
     if y.all() or not y.any():
         return None
-    u = scipy.stats.mannwhitneyu(s[y], s[~y], alternative="two-sided", method="asymptotic").statistic
-    return float(u / (y.sum() * (~y).sum()))
+    negatives = np.sort(s[~y])
+    positives = s[y]
+    below = np.searchsorted(negatives, positives, side="left")
+    equal = np.searchsorted(negatives, positives, side="right") - below
+    return float(np.sum(below + 0.5 * equal) / (positives.size * negatives.size))
 
 
 def precision_recall(true_positives: int, detected: int, actual: int) -> tuple[float | None, float | None]:
