@@ -144,6 +144,18 @@ def test_the_form_is_labelled_and_reachable_by_keyboard(server, page):
         assert field in reached, f"{field} is not reachable by Tab: {reached}"
 
 
+def test_the_form_offers_every_repair_and_defaults_to_the_api_default(server, page):
+    """A run started from the dashboard is repaired as a POST /solve without a config would be (it was CBS)."""
+    from typing import get_args
+
+    from app.core.models import SolveConfig
+
+    page.goto(server.base_url + "/")
+    offered = page.locator("#repair option").evaluate_all("(options) => options.map((o) => o.value)")
+    assert offered == list(get_args(SolveConfig.model_fields["repair"].annotation))
+    expect(page.locator("#repair")).to_have_value(SolveConfig().repair)
+
+
 def test_bad_input_shows_the_field_and_the_problem(server, page):
     page.console_errors.allow(FAILED_REQUEST)  # the browser logs the 422 answer itself
     page.goto(server.base_url + "/")
