@@ -234,6 +234,29 @@ def test_unreachable_goal_is_a_domain_error_when_the_horizon_is_derived():
     assert parse_movingai(walled, scen, 1, horizon=5).horizon == 5
 
 
+def serpentine_map(width: int, free_rows: int) -> str:
+    """One corridor winding over ``free_rows`` full rows joined by gaps at alternate ends: from the top-left
+    cell, the far end of the last row is ``free_rows * (width - 1) + 2 * (free_rows - 1)`` steps away."""
+    rows = []
+    for r in range(free_rows):
+        rows.append("." * width)
+        if r < free_rows - 1:
+            rows.append("@" * (width - 1) + "." if r % 2 == 0 else "." + "@" * (width - 1))
+    return f"type octile\nheight {len(rows)}\nwidth {width}\nmap\n" + "\n".join(rows) + "\n"
+
+
+def test_an_agent_farther_than_any_horizon_is_refused_when_the_horizon_is_derived():
+    """A 256-wide serpentine of 4 rows: 4 x 255 + 6 = 1026 steps from the start (column 0, row 0) to the
+    goal (column 0, row 6), more than the longest horizon 1024 (was imported with T = 1024, so that the agent
+    could never finish)."""
+    text = serpentine_map(256, 4)
+    scen = "version 1\n0\ts.map\t256\t7\t10\t0\t12\t0\t2\n0\ts.map\t256\t7\t0\t0\t0\t6\t1026\n"
+    assert parse_movingai(text, scen, 1).horizon == 2 * 2 + 10
+    with pytest.raises(DomainError, match=r"line 3: agent a1 needs 1026 steps .* more than the longest horizon 1024"):
+        parse_movingai(text, scen, 2)
+    assert parse_movingai(text, scen, 2, horizon=MAX_HORIZON).horizon == MAX_HORIZON
+
+
 def test_missing_file_is_a_domain_error(tmp_path):
     with pytest.raises(DomainError, match="cannot read"):
         load_movingai(tmp_path / "nope.map", MOVINGAI_DIR / "empty-8-8-random-1.scen", 1)

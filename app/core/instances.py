@@ -13,7 +13,8 @@ MovingAI's y grows downward (row 0 is the top line of the map). We flip it: ``x 
 (y + 1) goes up one line in the file, as a picture of the map drawn with north up shows it. Scenario
 coordinates are flipped the same way. The scenario's last column is an 8-connected (octile) length and is
 ignored; distances here are 4-connected BFS. Without a given horizon,
-``T = min(MAX_HORIZON, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``.
+``T = min(MAX_HORIZON, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``, and a
+chosen agent whose distance alone is above ``MAX_HORIZON`` (long mazes) is refused, naming its line.
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
     if horizon is None:
-        horizon = _derived_horizon(grid, chosen)
+        horizon = _derived_horizon(grid, chosen, [line_no for line_no, _ in rows[:agents]])
     data = {
         "name": name or f"movingai-k{agents}",
         "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
@@ -237,12 +238,17 @@ def _parse_scen(text: str, width: int, height: int) -> list[tuple[int, tuple[int
     return rows
 
 
-def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]]) -> int:
+def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]], line_numbers: list[int]) -> int:
     index = grid_index(grid)
     longest = 0
-    for i, (start, goal) in enumerate(chosen):
+    for i, ((start, goal), line_no) in enumerate(zip(chosen, line_numbers)):
         d = index.distances(index.cell_id(goal))[index.cell_id(start)]
         if d >= UNREACHABLE:
-            raise DomainError("scen", f"agent a{i}: the goal {list(goal)} cannot be reached from the start {list(start)}")
+            raise DomainError("scen", f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the "
+                                      f"start {list(start)}")
+        if d > MAX_HORIZON:  # no horizon allowed would let this agent finish: say so rather than import it
+            raise DomainError("scen", f"line {line_no}: agent a{i} needs {d} steps from its start to its goal, more "
+                                      f"than the longest horizon {MAX_HORIZON}: take fewer agents, or give a horizon "
+                                      "to import them anyway (that agent cannot finish)")
         longest = max(longest, d)
     return min(MAX_HORIZON, 2 * longest + 10)
