@@ -31,6 +31,7 @@ NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
 _EXPANSIONS_PER_CELL = 4  # a search gives up after this many states per free cell
 _SOFT_PATIENCE = 5  # times as many for the soft search
+_PACE_EVERY = 16  # agents of the prioritized pass between checks of its pace
 
 
 @dataclass
@@ -197,30 +198,34 @@ class CollisionRepair:
         self.held = HeldPaths(index.ncells, horizon)
         self.paths: list[PathResult | None] = [None] * len(tasks)
         self.routes: dict[int, list[int]] = {}
+        self.reason = ""  # why :meth:`run` gave up
 
     def run(self, order: list[int], deadline: float, *, max_failed: int | None = None) -> CollisionFreeResult | None:
         """Plan the agents in ``order`` (the prioritized pass), then repair collisions until the deadline.
-        None when more than ``max_failed`` agents find no path in the prioritized pass, when some agent has no
-        plan within the horizon at all, or when the deadline comes before every agent has a plan."""
+        None (``reason`` says why) when more than ``max_failed`` agents find no path in the prioritized pass,
+        when some agent has no plan within the horizon at all, or when the deadline comes (or at its pace, the
+        prioritized pass would end after it) before every agent has a plan."""
         started = time.perf_counter()
         failed = []
-        for i in order:
-            if time.perf_counter() >= deadline:
-                return None
+        for done, i in enumerate(order):
+            now = time.perf_counter()
+            pace = done % _PACE_EVERY == _PACE_EVERY - 1 and started + (now - started) * len(order) / done
+            if now >= deadline or (pace and pace > deadline):
+                return self._give_up("its prioritized pass would not end in its time")
             path = plan_path(self.index, self.tasks[i], self.horizon, self.held.rules,
                              max_expansions=self.max_expansions)
             if path is None:
                 failed.append(i)
                 if max_failed is not None and len(failed) > max_failed:
-                    return None
+                    return self._give_up(f"more than {max_failed} agents find no path in its prioritized pass")
                 continue
             self._hold(i, path)
         for i in failed:
             if time.perf_counter() >= deadline:
-                return None
+                return self._give_up("the deadline came before every agent had a path")
             path = self._soft(i) or plan_path(self.index, self.tasks[i], self.horizon)
             if path is None:
-                return None
+                return self._give_up("an agent has no plan within the horizon even alone")
             self._hold(i, path)
         cells = np.array([p.cells for p in self.paths], dtype=np.int64)
         iterations = accepted = 0
@@ -235,6 +240,9 @@ class CollisionRepair:
         actions = [list(p.actions) for p in self.paths]
         return CollisionFreeResult(cells, actions, _collision_count(cells, self.index.ncells), len(failed),
                                    iterations, accepted, time.perf_counter() - started)
+
+    def _give_up(self, reason: str) -> None:
+        self.reason = reason
 
     def _hold(self, i: int, path: PathResult) -> None:
         self.paths[i] = path

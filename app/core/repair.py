@@ -70,7 +70,7 @@ _LOCAL_MAX_AGENTS = 100  # more agents in conflict than this (and than half of a
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
 _MAX_PATIENCE = 16
-_LNS2_SHARE = 0.3  # of the time left after LaCAM's first solution, for the collision repair
+_LNS2_SHARE = 0.4  # of the time left after LaCAM's first solution, for the collision repair
 # the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
 # in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
 _LNS2_MAX_FAILED = 0.025
@@ -221,10 +221,11 @@ class _Ladder:
         in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
         order = sorted(range(len(self.tasks)), key=lambda i: (-self.problem.needed(i), i))
-        result = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng).run(
-            order, until, max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED)))
+        collision_repair = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng)
+        result = collision_repair.run(order, until,
+                                      max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED)))
         if result is None:
-            self.notes.append("collision repair: given up")
+            self.notes.append(f"collision repair: given up, {collision_repair.reason}")
             return None
         self.notes.append(result.message())
         return (result.cells, result.actions) if result.collisions == 0 else None
