@@ -152,6 +152,31 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, see
     assert all(paths.actions[i] == before[i] for i in range(len(tasks)) if i not in movable)
 
 
+def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that_passed_its_goal_around():
+    """a waits beside its goal for b, whose roundabout path passes over the goal: a's neighbourhood is a and
+    b (on a's goal after a could have arrived), a is replanned first and settles at its goal, b goes round."""
+    instance = parse_instance({
+        "name": "crossing", "horizon": 10, "grid": {"width": 5, "height": 4, "obstacles": []},
+        "agents": [{"id": "a", "start": [2, 3], "goal": [2, 2]}, {"id": "b", "start": [0, 0], "goal": [4, 0]}],
+    })
+    index = grid_index(instance.grid)
+    route_b = [(0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (3, 2), (3, 1), (4, 1), (4, 0)]
+    route_a = [(2, 3)] * 5 + [(2, 2)]  # waits until b has passed its goal at t = 4
+    cells = np.array([[index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
+                      for route in (route_a, route_b)])
+    actions = [[index.move_name(a, b) if a != b else "wait" for a, b in zip(row, row[1:])] for row in cells.tolist()]
+    paths = paths_from(cells, actions)
+    assert paths.costs == [5, 8]
+    tasks = [Task.of(index, a) for a in instance.agents]
+    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths,
+                      [index.heuristic(t).cost(t.start, 0) for t in tasks], random.Random(0))
+    assert refiner._in_the_way(0) == [1]
+    assert refiner._order("agent", [0, 1]) == [0, 1]
+    assert refiner._replan([0, 1], time.perf_counter() + 5.0) == 13 - 5
+    assert paths.costs == [1, 4]
+    assert check(instance, plans_of(instance, paths.actions)).conflict_free
+
+
 def test_the_repair_refines_what_lacam_found_first():
     """On 100 agents LaCAM's first solution is far from the bound; the LNS after it lowers the sum of costs."""
     instance = load_shipped_movingai("random-32-32-20", 100)

@@ -1,17 +1,21 @@
 """Anytime refinement of a conflict-free joint plan by large neighbourhood search (MAPF-LNS, Li et al. 2021).
 
-Each iteration removes a few agents' paths (the neighbourhood), replans them one after another (in a random
-order, or the agents whose goal the others pass over first) with the space-time A* of :mod:`app.core.search` around everyone else's fixed paths, and keeps the new
-paths when they are better, else puts the old ones back. The joint plan is therefore conflict-free at every
-moment, and its cost only goes down. Better means, in this order: fewer agents that finish their task after
-the instance's horizon (a first solution may be longer than the horizon), then a lower sum of costs.
+Each iteration removes a few agents' paths (the neighbourhood), replans them one after another with the
+safe-interval search of :mod:`app.core.search` around everyone else's fixed paths, and keeps the new paths
+when they are better, else puts the old ones back. An agent whose search gives up keeps its old path when the
+paths planned before it left that one valid. The joint plan is therefore conflict-free at every moment, and
+its cost only goes down. Better means, in this order: fewer agents that finish their task after the
+instance's horizon (a first solution may be longer than the horizon), then a lower sum of costs.
 
 Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-LNS):
 
 - ``agent``: a delayed agent (or one that finishes too late) and the agents in its way: first those that
-  pass over its goal after it could have arrived (it must wait for them; replanned after it, they go round),
-  then those at cells of its lone shortest route around the times it would pass there;
-- ``random``: agents drawn at random, weighted towards the delayed ones.
+  pass over its goal after it could have arrived (its cost is its last arrival there, so it must wait for
+  them), the latest there first, then those at cells of its lone shortest route around the times it would
+  pass there. The delayed agent is replanned first: it takes its goal as early as it can and the others go
+  round;
+- ``random``: agents drawn at random, weighted towards the delayed ones, replanned in a random order or the
+  agents whose goal the others pass over first.
 
 The search stops at the deadline, at the lower bound, or when it stagnates: the last ``patience`` iterations
 lowered the sum of costs by less than 0.2% and left the number of late agents as it was (the reported time
@@ -27,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .search import GridIndex, SpaceTimeRules, Task, plan_path
+from .search import GridIndex, PathResult, SpaceTimeRules, Task, plan_path
 
 NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
@@ -132,7 +136,7 @@ class Refiner:
                     break
             kind = self._pick_kind()
             group = self._neighbourhood(kind)
-            gain = self._replan(group, deadline) if group else 0
+            gain = self._replan(self._order(kind, group), deadline) if group else 0
             report.iterations += 1
             self.weights[kind] = (1 - _WEIGHT_DECAY) * self.weights[kind] + _WEIGHT_DECAY * max(gain, 0)
             self.weights[kind] = max(self.weights[kind], 0.01)
@@ -188,8 +192,9 @@ class Refiner:
         return group[: self.size]
 
     def _in_the_way(self, agent: int) -> list[int]:
-        """Movable agents on the agent's goal after it could have arrived there (it has to wait for them), then
-        those at cells of its lone route when it would pass there (within a few steps), each part shuffled."""
+        """Movable agents on the agent's goal after it could have arrived there (it has to wait for them: its
+        cost is its last arrival), the latest there first, then those at cells of its lone route when it would
+        pass there (within a few steps), shuffled."""
         route = self.routes.get(agent)
         if route is None:
             alone = plan_path(self.index, self.tasks[agent], self.horizon)
@@ -198,24 +203,29 @@ class Refiner:
         if not route:
             return []
         goal, arrival = route[-1], len(route) - 1
-        on_goal = (self.array[:, arrival:] == goal).any(axis=1)
+        on_goal = self.array[:, arrival:] == goal
         steps = np.arange(len(route))
         wanted = np.asarray(route)
         on_route = np.zeros(len(self.tasks), dtype=bool)
         for shift in range(-_WINDOW, _WINDOW + 1):
             on_route |= (self.array[:, np.clip(steps + shift, 0, self.horizon)] == wanted).any(axis=1)
-        out = []
-        for hit in (on_goal, on_route & ~on_goal):
-            hit &= self.is_movable
-            hit[agent] = False
-            part = np.flatnonzero(hit).tolist()
-            self.rng.shuffle(part)
-            out += part
-        return out
+        keep = self.is_movable.copy()
+        keep[agent] = False
+        crossing = np.flatnonzero(on_goal.any(axis=1) & keep)
+        last_there = on_goal.shape[1] - np.argmax(on_goal[crossing, ::-1], axis=1)
+        passing = np.flatnonzero(on_route & ~on_goal.any(axis=1) & keep).tolist()
+        self.rng.shuffle(passing)
+        return crossing[np.argsort(-last_there, kind="stable")].tolist() + passing
 
-    def _order(self, group: list[int]) -> list[int]:
-        """Half of the time a random order; else the agents whose goal others of the group pass over first
-        (they settle there and the others go round, instead of waiting at the goal for them to pass)."""
+    def _order(self, kind: str, group: list[int]) -> list[int]:
+        """For an ``agent`` neighbourhood its delayed agent first (it takes its goal as early as it can, the
+        agents that passed over the goal then go round); else half of the time a random order, and otherwise
+        the agents whose goal others of the group pass over first (they settle there and the others go round,
+        instead of waiting at the goal for them to pass)."""
+        if kind == "agent":
+            rest = group[1:]
+            self.rng.shuffle(rest)
+            return group[:1] + rest
         order = list(group)
         self.rng.shuffle(order)
         if self.rng.random() < 0.5:
@@ -224,14 +234,14 @@ class Refiner:
         passed = {i: int((rows == self.tasks[i].goal).any(axis=1).sum()) for i in order}
         return sorted(order, key=lambda i: -passed[i])  # stable: ties stay in the shuffled order
 
-    def _replan(self, group: list[int], deadline: float) -> int:
-        """Replan the group around the others; keep the new paths when better. The gain (0 when rejected)."""
+    def _replan(self, order: list[int], deadline: float) -> int:
+        """Replan the group around the others, in this order; keep the new paths when better. The gain (0 when
+        rejected). An agent whose search gives up keeps its old path when the new paths left it valid."""
         paths, rules = self.paths, self.rules
-        old = {i: (paths.cells[i], paths.actions[i], paths.finish[i], paths.costs[i]) for i in group}
-        before = (sum(f > self.limit for f in (paths.finish[i] for i in group)), sum(paths.costs[i] for i in group))
-        for i in group:
+        old = {i: (paths.cells[i], paths.actions[i], paths.finish[i], paths.costs[i]) for i in order}
+        before = (sum(f > self.limit for f in (paths.finish[i] for i in order)), sum(paths.costs[i] for i in order))
+        for i in order:
             rules.release_path(paths.cells[i])
-        order = self._order(group)
         # without late agents in the group, only a lower sum of costs is kept: each agent's search is bounded by
         # what the group's old cost leaves after the paths found and the lower bounds of those still to plan
         budget = before[1] - 1 - sum(self.lower[i] for i in order) if before[0] == 0 else None
@@ -240,8 +250,15 @@ class Refiner:
             if time.perf_counter() >= deadline:
                 break
             bound = None if budget is None else budget + self.lower[i]
+            # while its old path is still valid, no better path costs more than it: a tighter bound, and the
+            # way back when the search gives up
+            kept = rules.allows(old[i][0])
+            if kept and (bound is None or old[i][3] < bound):
+                bound = old[i][3]
             path = plan_path(self.index, self.tasks[i], self.horizon, rules, cost_bound=bound,
-                             max_expansions=self.max_expansions)
+                             max_expansions=self.max_expansions, intervals=True)
+            if path is None and kept:
+                path = PathResult(old[i][0], old[i][1], old[i][3], 0)
             if path is None:
                 break
             new[i] = path
@@ -249,13 +266,13 @@ class Refiner:
             if budget is not None:
                 budget -= path.cost - self.lower[i]
         after = None
-        if len(new) == len(group):
+        if len(new) == len(order):
             finish = {i: finish_time(p.actions, p.cells) for i, p in new.items()}
             after = (sum(f > self.limit for f in finish.values()), sum(p.cost for p in new.values()))
         if after is None or after >= before:
             for path in new.values():
                 rules.release_path(path.cells)
-            for i in group:
+            for i in order:
                 rules.reserve_path(old[i][0])
             return 0
         for i, path in new.items():
