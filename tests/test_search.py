@@ -186,7 +186,8 @@ def test_rules_allow_exactly_the_paths_that_break_no_vertex_swap_or_resting_rule
 
 
 def test_the_interval_search_gives_up_after_its_limit_and_finds_the_plan_without_it():
-    case = next(c for c in map(Case, range(1000)) if c.blocked and not c.entries and c.reference_cost() not in (None, 0))
+    case = next(c for c in map(Case, range(1000))
+                if c.blocked and not c.entries and c.reference_cost() not in (None, 0))
     task = Task(case.index.cell_id(case.start), tuple(case.index.cell_id(p) for p in case.pickups),
                 case.index.cell_id(case.goal))
     assert plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, max_expansions=1,
