@@ -36,7 +36,7 @@ from .search import GridIndex, PathResult, SpaceTimeRules, Task, plan_path
 NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
-PATIENCE = 200  # 60 stopped 400-agent refinements while gains still came
+PATIENCE = 400  # 60, then 200, stopped refinements at 400 and 200 agents while gains still came
 _STALL_SHARE = 0.002
 _KINDS = ("agent", "random")
 _WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration
