@@ -195,7 +195,7 @@ def format_analysis(data: dict) -> str:
     lines = [
         f"CC {data['cc']:.3f}   CP rank R* {data['cp_rank']} for N={data['n_agents']} agents, "
         f"T={data['horizon']} (relative error {data['relative_error']:.4f} <= epsilon {data['params']['epsilon']})",
-        f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts'])}",
+        f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts']) + data.get('residual_conflicts_omitted', 0)}",
     ]
     if not data.get("cp_rank_exact", True):
         lines.insert(1, f"R* {data['cp_rank']} is an upper bound: {data['cp_rank_message']}")

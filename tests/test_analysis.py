@@ -1,6 +1,7 @@
 """analyze(): one typed result from the plan tensor and the exact simulator."""
 
 import itertools
+import random
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from hypothesis import strategies as st
 from app.cli import format_analysis
 from app.core.analysis import (Analysis, SearchBudget, analyze, detector_metrics, pooled_pair_auc, roc_auc,
                                warm_start_from)
-from app.core.domain import MAX_AGENTS, parse_instance, parse_joint_plan
+from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
 from app.core.models import MAX_SCORED_PAIRS
 from conftest import thousand_agent_crowd
 
@@ -32,6 +33,7 @@ PLANS = {
 
 FIRST_KEYS = ["cc", "cp_rank", "relative_error", "rank_curve"]
 ALWAYS = FIRST_KEYS + ["cp_rank_exact", "budget_exhausted", "cp_rank_message", "warm_started", "n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "conflict_scores_omitted", "residual_conflicts",
+                       "residual_conflicts_omitted",
                        "tucker", "padded", "agent_ids", "actions"]
 WITH_INSTANCE = ["conflicts", "vertex_conflicts", "swap_conflicts", "success", "conflict_free",
                  "invalid_actions", "sum_of_costs", "makespan", "positions", "occupancy_vertex_conflicts",
@@ -255,3 +257,26 @@ def test_the_analysis_runs_blas_on_one_thread(monkeypatch):
     monkeypatch.setattr(analysis, "cp_rank_search", recording)
     analyze(PLANS, INSTANCE)
     assert seen == [{1}]
+
+
+def test_residual_detections_are_listed_up_to_the_cap_highest_scores_first(monkeypatch):
+    """They grow with pairs of agents (over a hundred thousand, 6.5 MB, at 400 agents on a 64x64 maze with
+    T = 1024): at most MAX_RESIDUAL_DETECTIONS are listed, the rest counted; the metrics see them all."""
+    import app.core.analysis as analysis_module
+
+    instance = parse_instance({"grid": {"width": 6, "height": 6}, "horizon": 8, "agents": [
+        {"id": f"r{k}", "start": [k, 0], "goal": [5 - k, 5]} for k in range(6)]})
+    rng = random.Random(3)
+    plans = {a.id: [rng.choice(ACTIONS) for _ in range(8)] for a in instance.agents}  # R* > N: a residual
+    complete = analyze(plans, instance, tau=0.0, seed=0)
+    monkeypatch.setattr(analysis_module, "MAX_RESIDUAL_DETECTIONS", 7)
+    capped = analyze(plans, instance, tau=0.0, seed=0)
+
+    everything = [(r.score, (r.agents, r.t)) for r in complete.residual_conflicts]
+    assert len(everything) > 7 and complete.residual_conflicts_omitted == 0
+    highest = sorted(s for s, _ in everything)[-7:]
+    assert sorted(r.score for r in capped.residual_conflicts) == highest
+    assert capped.residual_conflicts_omitted == len(everything) - 7
+    order = [(r.t, r.agents) for r in capped.residual_conflicts]
+    assert order == sorted(order, key=lambda o: (o[0], int(o[1][0][1:]), int(o[1][1][1:])))
+    assert capped.detector == complete.detector

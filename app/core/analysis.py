@@ -14,7 +14,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
-from .models import (MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores,
+from .models import (MAX_RESIDUAL_DETECTIONS, MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores,
                      Phase, RankPoint, ResidualConflict, Role, Success, TuckerSummary)
 from .simulate import SimulationResult, simulate
 from .tensor import (
@@ -210,6 +210,17 @@ def _exact_part(instance: Instance, plan: JointPlan, rho: np.ndarray, detected: 
     )
 
 
+def _listed_detections(detections, ids: list[str]) -> list[ResidualConflict]:
+    """The ``MAX_RESIDUAL_DETECTIONS`` highest-scoring (pair, timestep) detections (the earlier first among
+    equal scores), in the order of all of them: by timestep, then pair."""
+    i, j, t, s = detections
+    kept = np.arange(i.size)
+    if i.size > MAX_RESIDUAL_DETECTIONS:
+        kept = np.sort(np.lexsort((kept, -s))[:MAX_RESIDUAL_DETECTIONS])
+    return [ResidualConflict(agents=(ids[a], ids[b]), t=step + 1, score=score)
+            for a, b, step, score in zip(i[kept].tolist(), j[kept].tolist(), t[kept].tolist(), s[kept].tolist())]
+
+
 def _scored_pairs(detections, ids: list[str]) -> tuple[list[PairScores], int]:
     """The pairs with a detection, highest peak CS first (then in agent order), at most ``MAX_SCORED_PAIRS``,
     and how many more there are."""
@@ -266,7 +277,8 @@ def analyze(
         each with its peak, the timestep of the peak and the number of timesteps above tau. Any pair's whole
         series is ``CS = rho_i rho_j``, from ``rho`` (rounded to ``RHO_DECIMALS`` decimals; the scores, the
         detections and the detector's metrics are computed from the rounded values). ``residual_conflicts``
-        are the (pair, t) with ``CS > tau``.
+        are the (pair, t) with ``CS > tau``, at most ``MAX_RESIDUAL_DETECTIONS`` of them (the highest scores;
+        ``residual_conflicts_omitted`` counts the rest; the detector's metrics count them all).
 
         ``detector`` matches residual conflicts to exact ones on (unordered pair, timestep). Truth is every
         exact conflict: a vertex conflict at time t counts at timestep t; a swap between t and t+1 counts at
@@ -337,8 +349,8 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
         rho=rho.tolist(),
         conflict_scores=scored,
         conflict_scores_omitted=omitted,
-        residual_conflicts=[ResidualConflict(agents=(ids[i], ids[j]), t=t + 1, score=s)
-                            for i, j, t, s in zip(i_det.tolist(), j_det.tolist(), t_det.tolist(), s_det.tolist())],
+        residual_conflicts=_listed_detections(above, ids),
+        residual_conflicts_omitted=max(0, i_det.size - MAX_RESIDUAL_DETECTIONS),
         tucker=_tucker_summary(tucker, ids),
         padded=dict(plan.padded),
         agent_ids=ids,

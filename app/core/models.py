@@ -118,6 +118,7 @@ class CPFactors(BaseModel):
 
 
 MAX_SCORED_PAIRS = 100  # the pairs an analysis lists in ``conflict_scores``
+MAX_RESIDUAL_DETECTIONS = 1000  # the (pair, timestep) detections an analysis lists in ``residual_conflicts``
 
 
 class PairScores(BaseModel):
@@ -210,7 +211,9 @@ class Analysis(BaseModel):
     rho: list[list[float]]
     conflict_scores: list[PairScores]  # the pairs with CS > tau, highest peak first, at most MAX_SCORED_PAIRS
     conflict_scores_omitted: int = 0  # pairs with CS > tau beyond those listed
+    # (pair, t) with CS > tau, at most MAX_RESIDUAL_DETECTIONS (the highest scores; they grow with pairs of agents)
     residual_conflicts: list[ResidualConflict]
+    residual_conflicts_omitted: int = 0  # detections beyond those listed
     tucker: TuckerSummary
     padded: dict[str, int]
     agent_ids: list[str]
@@ -348,7 +351,7 @@ class IterationBase(BaseModel):
     @computed_field
     @property
     def n_residual(self) -> int:
-        return len(self.analysis.residual_conflicts)
+        return len(self.analysis.residual_conflicts) + self.analysis.residual_conflicts_omitted
 
     @computed_field
     @property

@@ -44,7 +44,7 @@ function renderScores(result) {
     statCard("exact conflicts", exact ? exact.length : "needs the instance", "stat-conflicts"),
     statCard("vertex: simulator / occupancy Σc O·O",
              exact ? `${a.vertex_conflicts} / ${a.occupancy_vertex_conflicts}` : "needs the instance", "stat-occupancy"),
-    statCard("residual detections", (a.residual_conflicts || []).length),
+    statCard("residual detections", (a.residual_conflicts || []).length + (a.residual_conflicts_omitted || 0)),
     statCard("CP error at R*", fmt(a.relative_error)));
   const notes = [];
   if (!exact) notes.push("Without the instance there are no positions: exact conflicts and the grid need it.");
