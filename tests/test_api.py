@@ -371,6 +371,7 @@ async def test_movingai_import(client):
     assert response.status_code == 200, response.text
     instance = response.json()
     assert instance["grid"]["width"] == 8 and len(instance["agents"]) == 3
+    assert instance["name"] == "m-k3"  # named after the scenario file, as tensor-coord import-movingai names it
     solve = await client.post("/solve", json={"instance": instance, "config": {"max_iterations": 2}})
     assert solve.status_code == 202
     await wait_for_job(client, solve.json()["job_id"])

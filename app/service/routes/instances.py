@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from pathlib import PurePath
 from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, UploadFile
@@ -32,5 +33,6 @@ async def import_movingai(
     """The instance JSON of the first `agents` rows of the scenario on the map, ready for `POST /solve`."""
     map_text = await _text(map_file, "map")
     scen_text = await _text(scen_file, "scen")
-    instance = await asyncio.to_thread(parse_movingai, map_text, scen_text, agents, horizon)
+    name = f"{PurePath(scen_file.filename).stem[:180]}-k{agents}" if scen_file.filename else None  # as the command does
+    instance = await asyncio.to_thread(parse_movingai, map_text, scen_text, agents, horizon, name=name)
     return instance.to_json()
