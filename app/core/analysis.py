@@ -14,8 +14,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .domain import Instance, JointPlan, parse_instance, parse_joint_plan
-from .models import (MAX_RESIDUAL_DETECTIONS, MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors, DetectorMetrics, PairScores,
-                     Phase, RankPoint, ResidualConflict, Role, Success, TuckerSummary)
+from .models import (MAX_RESIDUAL_DETECTIONS, MAX_SCORED_PAIRS, ActionType, Analysis, AnalysisParams, CPFactors,
+                     DetectorMetrics, PairScores, Phase, RankPoint, ResidualConflict, Role, Success, TuckerSummary)
 from .simulate import SimulationResult, simulate
 from .tensor import (
     SearchBudget,
