@@ -11,11 +11,13 @@ from conftest import thousand_agent_crowd
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # analyses store nothing
 
-SLOW_PLANS = [[random.Random(i * 97 + t).choice(ACTIONS) for t in range(40)] for i in range(50)]
+# 100 agents of 60 random steps: seconds of rank search (its 10 s budget here), far past the 2 s limit below,
+# which leaves a fresh worker's first small analysis room on a loaded machine
+SLOW_PLANS = [[random.Random(i * 97 + t).choice(ACTIONS) for t in range(60)] for i in range(100)]
 
 
 async def test_a_slow_analysis_is_refused_and_the_pool_recovers(make_client):
-    async with make_client(analysis_workers=1, analysis_timeout=0.5) as client:
+    async with make_client(analysis_workers=1, analysis_timeout=2.0) as client:
         slow = await client.post("/analyze", json={"plans": SLOW_PLANS})
         assert slow.status_code == 422
         detail = slow.json()["detail"][0]
