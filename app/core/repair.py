@@ -70,7 +70,7 @@ _LOCAL_MAX_AGENTS = 100  # more agents in conflict than this (and than half of a
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
 _MAX_PATIENCE = 16
-_LNS2_SHARE = 0.4  # of the time left after LaCAM's first solution, for the collision repair
+_LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the collision repair
 # the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
 # in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
 _LNS2_MAX_FAILED = 0.025
