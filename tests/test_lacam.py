@@ -172,7 +172,8 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
                       [index.heuristic(t).cost(t.start, 0) for t in tasks], random.Random(0))
     assert refiner._in_the_way(0) == [1]
     assert refiner._order("agent", [0, 1]) == [0, 1]
-    assert refiner._replan([0, 1], time.perf_counter() + 5.0) == 13 - 5
+    deadline = time.perf_counter() + 5.0
+    assert refiner._replan([0, 1], deadline) == 13 - 5
     assert paths.costs == [1, 4]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 

@@ -34,9 +34,12 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
 
     assert values[("tensorcoord_jobs", (("status", "succeeded"),))] == 4
     assert values[("tensorcoord_queue_depth", ())] == 0
-    assert values[("tensorcoord_solve_duration_seconds_count", (("status", "succeeded"),))] == 4
-    assert values[("tensorcoord_solve_duration_seconds_bucket", (("le", "+Inf"), ("status", "succeeded")))] == 4
-    assert values[("tensorcoord_iteration_duration_seconds_count", ())] == iterations
+    solves_timed = values[("tensorcoord_solve_duration_seconds_count", (("status", "succeeded"),))]
+    last_bucket = (("le", "+Inf"), ("status", "succeeded"))
+    solves_in_last_bucket = values[("tensorcoord_solve_duration_seconds_bucket", last_bucket)]
+    assert solves_timed == solves_in_last_bucket == 4
+    iterations_timed = values[("tensorcoord_iteration_duration_seconds_count", ())]
+    assert iterations_timed == iterations
     assert values[("tensorcoord_planner_calls_total", (("model", ""), ("planner", "builtin")))] == builtin_calls
     llm = (("model", "test-model"), ("planner", "openai"))
     assert values[("tensorcoord_planner_calls_total", llm)] == 2  # easy: 2 agents
@@ -44,7 +47,8 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
     assert values[("tensorcoord_planner_errors_total", llm)] == 2
     assert values[("tensorcoord_planner_tokens_total", (("kind", "prompt"), *llm))] == 2 * 2 * 10  # 2 requests each
     assert values[("tensorcoord_planner_latency_seconds_count", llm)] == 2
-    assert values[("tensorcoord_analysis_duration_seconds_count", (("outcome", "ok"),))] == 1
+    analyses_timed = values[("tensorcoord_analysis_duration_seconds_count", (("outcome", "ok"),))]
+    assert analyses_timed == 1
     assert values[("tensorcoord_webhook_deliveries_total", (("outcome", "delivered"),))] == 0
     assert values[("tensorcoord_http_requests_total", (("method", "POST"), ("route", "/solve"),
                                                        ("status", "202")))] == 4
