@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .search import GridIndex, PathResult, SpaceTimeRules, Task, plan_path
+from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_path
 
 NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
@@ -197,9 +197,7 @@ class Refiner:
         pass there (within a few steps), shuffled."""
         route = self.routes.get(agent)
         if route is None:
-            alone = plan_path(self.index, self.tasks[agent], self.horizon)
-            route = alone.cells[: alone.cost + 1] if alone is not None else []
-            self.routes[agent] = route
+            route = self.routes[agent] = lone_route(self.index, self.tasks[agent], self.horizon)
         if not route:
             return []
         goal, arrival = route[-1], len(route) - 1

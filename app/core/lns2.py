@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .lns import path_cost
-from .search import GridIndex, PathResult, SpaceTimeRules, Task, plan_from_steps, plan_path
+from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_from_steps, plan_path
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
@@ -279,8 +279,7 @@ class CollisionRepair:
 
     def _route(self, agent: int) -> list[int]:
         if agent not in self.routes:
-            alone = plan_path(self.index, self.tasks[agent], self.horizon)
-            self.routes[agent] = alone.cells[: alone.cost + 1] if alone is not None else []
+            self.routes[agent] = lone_route(self.index, self.tasks[agent], self.horizon)
         return self.routes[agent]
 
     def _replan(self, group: list[int], cells: np.ndarray, deadline: float) -> bool:

@@ -52,7 +52,7 @@ from .domain import Instance, JointPlan, parse_joint_plan
 from .lacam import LacamProblem, first_solution, path_costs
 from .lns import PATIENCE, Refiner, paths_from
 from .lns2 import CollisionRepair
-from .search import GridIndex, SpaceTimeRules, Task, grid_index, plan_path
+from .search import GridIndex, SpaceTimeRules, Task, grid_index, lone_route, plan_path
 from .simulate import SimulationResult, simulate
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
@@ -162,7 +162,7 @@ class _Ladder:
         """Step 1: replan the agents in conflict around everyone else, the longest tasks first."""
         ids = {aid: i for i, aid in enumerate(self.instance.agent_ids)}
         conflicted = sorted({ids[a] for c in self.before.conflicts for a in c.agents})
-        order = sorted(conflicted, key=lambda i: (-self.problem.needed(i), i))
+        order = self._longest_first(conflicted)
         give_up = max(4, int(len(self.tasks) * _LOCAL_GIVE_UP))
         return self._replan(order, "local", deadline, give_up=give_up)
 
@@ -220,7 +220,7 @@ class _Ladder:
         """MAPF-LNS2 (:mod:`app.core.lns2`) in a share of the time left, when few enough agents find no path
         in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
-        order = sorted(range(len(self.tasks)), key=lambda i: (-self.problem.needed(i), i))
+        order = self._longest_first(range(len(self.tasks)))
         collision_repair = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng)
         result = collision_repair.run(order, until,
                                       max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED)))
@@ -300,16 +300,18 @@ class _Ladder:
         self.notes.append(f"{method}: replanned {len(order)} agents around the others")
         return self._consider(method, plans)
 
+    def _longest_first(self, agents) -> list[int]:
+        return sorted(agents, key=lambda i: (-self.problem.needed(i), i))
+
     def _blockers(self, stuck: list[int], window: int) -> set[int]:
         """Agents in the way of the stuck ones: at a cell of a stuck agent's lone shortest route within
         ``window`` steps of when it would pass there, or resting for good on that route."""
         near: set[int] = set()
         horizon = self.instance.horizon
         for i in stuck:
-            alone = plan_path(self.index, self.tasks[i], horizon)
-            if alone is None:
+            route = np.asarray(lone_route(self.index, self.tasks[i], horizon))
+            if route.size == 0:
                 continue
-            route = np.asarray(alone.cells[: alone.cost + 1])
             steps = self.cells.shape[1]
             for t, cell in enumerate(route.tolist()):
                 lo, hi = max(0, t - window), min(steps, t + window + 1)

@@ -282,6 +282,13 @@ def shortest_length(index: GridIndex, task: Task) -> int:
     return index.heuristic(task).total(task.start, 0)
 
 
+def lone_route(index: GridIndex, task: Task, horizon: int) -> list[int]:
+    """The agent's cells along its shortest plan alone, from the start to its last arrival at the goal (empty
+    when it cannot finish within the horizon)."""
+    alone = plan_path(index, task, horizon)
+    return alone.cells[: alone.cost + 1] if alone is not None else []
+
+
 def plan_path(
     index: GridIndex,
     task: Task,
