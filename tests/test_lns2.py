@@ -9,9 +9,10 @@ from hypothesis import strategies as st
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
 from app.core.lacam import LacamProblem
-from app.core.lns2 import CollisionRepair, HeldPaths, fewest_collisions_path
+from app.core.lns2 import CollisionRepair
 from app.core.repair import repair
 from app.core.search import Task, grid_index, plan_path
+from app.core.spacetime import HeldTable, plan_around
 from app.experiments import independent_plans
 from test_lacam import check, plans_of, small_instances, with_pickups
 
@@ -63,14 +64,14 @@ def test_the_soft_search_goes_through_a_blocked_corridor_and_counts_it():
                                                         {"id": "b", "start": [2, 0], "goal": [2, 0]}]})
     index = grid_index(instance.grid)
     tasks = [Task.of(index, a) for a in instance.agents]
-    held = HeldPaths(index.ncells, instance.horizon)
+    held = HeldTable(index, instance.horizon)
     resting = plan_path(index, tasks[1], instance.horizon)
     held.add(resting.cells)
-    assert plan_path(index, tasks[0], instance.horizon, held.rules) is None
-    path = fewest_collisions_path(index, tasks[0], instance.horizon, held)
+    assert plan_around(index, tasks[0], instance.horizon, held) is None
+    path = plan_around(index, tasks[0], instance.horizon, held, soft=True, weight=4)
     assert path.cost == 4 and held.collisions(path.cells) == 1
     held.remove(resting.cells)
-    assert not any(held.at) and not held.moves and not held.rules.vertex and not held.rules.blocked_from
+    assert held.empty()
 
 
 def test_repair_hands_the_collision_repairs_plan_to_the_refinement_when_cheaper():

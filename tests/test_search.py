@@ -153,7 +153,7 @@ def test_plan_path_finds_the_reference_optimum_and_obeys_every_rule(seed):
     r = random.Random(seed)
     avoidance = {t * case.index.ncells + case.index.cell_id(c): r.randint(1, 2)
                  for c in case.free for t in range(1, case.horizon) if r.random() < 0.3}
-    for options in ({}, {"rng": random.Random(seed)}, {"avoidance": avoidance}, {"intervals": True}):
+    for options in ({}, {"rng": random.Random(seed)}, {"avoidance": avoidance}):
         path = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, **options)
         assert (path is None) == (expected is None), options
         if path is not None:
@@ -169,29 +169,3 @@ def test_a_search_that_gives_up_returns_none_and_the_same_search_without_a_limit
     assert plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, max_expansions=1) is None
     found = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound)
     assert found is not None and found.cost == case.reference_cost()
-
-
-@given(st.integers(0, 10**9))
-@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-def test_rules_allow_exactly_the_paths_that_break_no_vertex_swap_or_resting_rule(seed):
-    case = Case(seed)
-    r = random.Random(seed)
-    path = [case.start]
-    for _ in range(r.randint(0, case.horizon)):  # a random walk, waits included
-        path.append(r.choice(case._neighbours(path[-1]) + [path[-1]] * 2))
-    stays = not any(c == path[-1] and t >= len(path) for c, t in case.vertex) and path[-1] not in case.blocked
-    expected = stays and all(case.allowed_at(path[t], t) for t in range(1, len(path))) and all(
-        (t, path[t], path[t + 1]) not in case.edges for t in range(len(path) - 1) if path[t] != path[t + 1])
-    assert case.rules.allows([case.index.cell_id(c) for c in path]) == expected
-
-
-def test_the_interval_search_gives_up_after_its_limit_and_finds_the_plan_without_it():
-    case = next(c for c in map(Case, range(1000))
-                if c.blocked and not c.entries and c.reference_cost() not in (None, 0))
-    task = Task(case.index.cell_id(case.start), tuple(case.index.cell_id(p) for p in case.pickups),
-                case.index.cell_id(case.goal))
-    assert plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, max_expansions=1,
-                     intervals=True) is None
-    found = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, intervals=True)
-    assert found is not None and found.cost == case.reference_cost()
-    case.check_plan(found.cells, found.actions, found.cost)

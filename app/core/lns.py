@@ -1,7 +1,7 @@
 """Anytime refinement of a conflict-free joint plan by large neighbourhood search (MAPF-LNS, Li et al. 2021).
 
 Each iteration removes a few agents' paths (the neighbourhood), replans them one after another with the
-safe-interval search of :mod:`app.core.search` around everyone else's fixed paths, and keeps the new paths
+compiled space-time A* of :mod:`app.core.spacetime` around everyone else's fixed paths, and keeps the new paths
 when they are better, else puts the old ones back. An agent whose search gives up keeps its old path when the
 paths planned before it left that one valid. The joint plan is therefore conflict-free at every moment, and
 its cost only goes down. Better means, in this order: fewer agents that finish their task after the
@@ -31,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_path
+from .search import GridIndex, PathResult, Task, lone_route
+from .spacetime import HeldTable, plan_around
 
 NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
@@ -106,9 +107,9 @@ class Refiner:
         self.size = min(size, len(self.movable))
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.rules = SpaceTimeRules(index.ncells)
+        self.held = HeldTable(index, horizon)
         for cells in paths.cells:
-            self.rules.reserve_path(cells)
+            self.held.add(cells)
         self.array = np.asarray(paths.cells, dtype=np.int64)  # (N, H+1), for finding who is in the way
         self.weights = {kind: 1.0 for kind in _KINDS}
         self.routes: dict[int, list[int]] = {}  # agent -> its lone shortest route
@@ -235,11 +236,11 @@ class Refiner:
     def _replan(self, order: list[int], deadline: float) -> int:
         """Replan the group around the others, in this order; keep the new paths when better. The gain (0 when
         rejected). An agent whose search gives up keeps its old path when the new paths left it valid."""
-        paths, rules = self.paths, self.rules
+        paths, held = self.paths, self.held
         old = {i: (paths.cells[i], paths.actions[i], paths.finish[i], paths.costs[i]) for i in order}
         before = (sum(f > self.limit for f in (paths.finish[i] for i in order)), sum(paths.costs[i] for i in order))
         for i in order:
-            rules.release_path(paths.cells[i])
+            held.remove(paths.cells[i])
         # without late agents in the group, only a lower sum of costs is kept: each agent's search is bounded by
         # what the group's old cost leaves after the paths found and the lower bounds of those still to plan
         budget = before[1] - 1 - sum(self.lower[i] for i in order) if before[0] == 0 else None
@@ -250,17 +251,17 @@ class Refiner:
             bound = None if budget is None else budget + self.lower[i]
             # while its old path is still valid, no better path costs more than it: a tighter bound, and the
             # way back when the search gives up
-            kept = rules.allows(old[i][0])
+            kept = held.allows(old[i][0])
             if kept and (bound is None or old[i][3] < bound):
                 bound = old[i][3]
-            path = plan_path(self.index, self.tasks[i], self.horizon, rules, cost_bound=bound,
-                             max_expansions=self.max_expansions, intervals=True)
+            path = plan_around(self.index, self.tasks[i], self.horizon, held, cost_bound=bound,
+                               max_expansions=self.max_expansions)
             if path is None and kept:
                 path = PathResult(old[i][0], old[i][1], old[i][3], 0)
             if path is None:
                 break
             new[i] = path
-            rules.reserve_path(path.cells)
+            held.add(path.cells)
             if budget is not None:
                 budget -= path.cost - self.lower[i]
         after = None
@@ -269,9 +270,9 @@ class Refiner:
             after = (sum(f > self.limit for f in finish.values()), sum(p.cost for p in new.values()))
         if after is None or after >= before:
             for path in new.values():
-                rules.release_path(path.cells)
+                held.remove(path.cells)
             for i in order:
-                rules.reserve_path(old[i][0])
+                held.add(old[i][0])
             return 0
         for i, path in new.items():
             paths.cells[i], paths.actions[i] = path.cells, list(path.actions)

@@ -17,15 +17,14 @@ or two agents swapping cells; the count is over pairs and timesteps.
 
 from __future__ import annotations
 
-import heapq
 import random
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from .lns import path_cost
-from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_from_steps, plan_path
+from .search import GridIndex, PathResult, Task, lone_route, plan_path
+from .spacetime import HeldTable, plan_around
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
@@ -52,139 +51,6 @@ class CollisionFreeResult:
                 f"{self.iterations} neighbourhoods ({self.accepted} kept), {state} after {self.seconds:.2f} s")
 
 
-class HeldPaths:
-    """The paths held: how many agents are at each (t, cell), resting at their final cell up to the horizon,
-    and make each move (t, a -> b), for counting collisions; and the same as hard rules for the space-time A*
-    (a (t, cell) or a swap is forbidden while some path held takes it)."""
-
-    def __init__(self, ncells: int, horizon: int):
-        self.ncells, self.horizon = ncells, horizon
-        self.at = [0] * ((horizon + 1) * ncells)  # key t * ncells + cell
-        self.moves: dict[int, int] = {}  # key (t * ncells + a) * ncells + b
-        self.passing: dict[int, int] = {}  # like ``at`` before each agent's last arrival: the A*'s vertex rules
-        self.rules = SpaceTimeRules(ncells)
-
-    def collisions(self, cells: list[int]) -> int:
-        """Collisions of a path (not held) with the paths held."""
-        nc, at, moves = self.ncells, self.at, self.moves
-        total = sum(at[t * nc + c] for t, c in enumerate(cells))
-        for t in range(len(cells) - 1):
-            a, b = cells[t], cells[t + 1]
-            if a != b:
-                total += moves.get((t * nc + b) * nc + a, 0)
-        return total
-
-    def add(self, cells: list[int]) -> None:
-        nc, at, moves, rules, passing = self.ncells, self.at, self.moves, self.rules, self.passing
-        arrival = path_cost(cells)
-        for t, c in enumerate(cells):
-            key = t * nc + c
-            at[key] += 1
-            if t < arrival:
-                passing[key] = passing.get(key, 0) + 1
-                if passing[key] == 1:
-                    rules.forbid_vertex(c, t)
-        rules.block_from(cells[-1], arrival)  # each agent's own goal: one path rests there
-        for t in range(len(cells) - 1):
-            a, b = cells[t], cells[t + 1]
-            if a != b:
-                key = (t * nc + a) * nc + b
-                moves[key] = moves.get(key, 0) + 1
-                if moves[key] == 1:
-                    rules.edges.add((t * nc + b) * nc + a)  # the A* may not take b -> a then
-
-    def remove(self, cells: list[int]) -> None:
-        nc, at, moves, rules, passing = self.ncells, self.at, self.moves, self.rules, self.passing
-        arrival = path_cost(cells)
-        for t, c in enumerate(cells):
-            key = t * nc + c
-            at[key] -= 1
-            if t < arrival:
-                passing[key] -= 1
-                if passing[key] == 0:
-                    del passing[key]
-                    rules.allow_vertex(c, t)
-        rules.block_from(cells[-1], None)
-        for t in range(len(cells) - 1):
-            a, b = cells[t], cells[t + 1]
-            if a != b:
-                key = (t * nc + a) * nc + b
-                moves[key] -= 1
-                if moves[key] == 0:
-                    del moves[key]
-                    rules.edges.discard((t * nc + b) * nc + a)
-
-
-def fewest_collisions_path(index: GridIndex, task: Task, horizon: int, held: HeldPaths, *,
-                           weight: int = COLLISION_WEIGHT, max_expansions: int | None = None) -> PathResult | None:
-    """The plan of ``horizon`` actions minimising its length plus ``weight`` per collision with the paths
-    ``held`` (A*; None when no plan fits the horizon or after ``max_expansions`` states)."""
-    h = index.heuristic(task)
-    nc, nstages = index.ncells, h.npickups + 1
-    if h.total(task.start, 0) > horizon:
-        return None
-    at, moves = held.at, held.moves
-    costs, around = h.costs, index.around
-    caps = [horizon - h.finish(s) for s in range(nstages)]  # the arrival must leave room for the finish
-    goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
-    resting = [0] * (horizon + 2)  # collisions of resting at the goal from t to the horizon
-    for t in range(horizon, -1, -1):
-        resting[t] = resting[t + 1] + at[t * nc + goal]
-    per_step = nstages * nc  # a state's key is t * per_step + stage * nc + cell
-    limit = max_expansions if max_expansions is not None else 1 << 62
-    best = {task.start: 0}  # the least weighted collisions met on the way to each state
-    parent = {task.start: -1}
-    heap = [(costs[0][task.start], 0, task.start, False)]  # (f, -t, key, final)
-    closed: set[int] = set()
-    expanded = 0
-    while heap:
-        f, _, key, final = heapq.heappop(heap)
-        if final:
-            return _path(index, task, horizon, parent, key)
-        if key in closed:
-            continue
-        closed.add(key)
-        expanded += 1
-        if expanded > limit:
-            return None
-        t, rest = divmod(key, per_step)
-        s, c = divmod(rest, nc)
-        g = t + best[key]
-        if c == goal and s >= trail:  # resting here from now on is one way to end
-            heapq.heappush(heap, (g + weight * resting[t + 1], -t, key, True))
-        if t >= horizon:
-            continue
-        nt = t + 1
-        base = nt * nc
-        for n in around[c]:
-            ns = s + 1 if n == c and s < npickups and c == pickups[s] else s  # a pick-up replaces the wait
-            left = costs[ns][n]
-            if nt + left > caps[ns]:
-                continue
-            met = at[base + n]
-            if n != c:
-                met += moves.get((t * nc + n) * nc + c, 0)
-            nkey = (nt * nstages + ns) * nc + n
-            cost = best[key] + weight * met
-            if nkey in closed or best.get(nkey, 1 << 62) <= cost:
-                continue
-            best[nkey] = cost
-            parent[nkey] = key
-            heapq.heappush(heap, (nt + cost + left, -nt, nkey, False))
-    return None
-
-
-def _path(index: GridIndex, task: Task, horizon: int, parent: dict[int, int], key: int) -> PathResult:
-    h = index.heuristic(task)
-    nc, nstages = index.ncells, h.npickups + 1
-    steps = []
-    while key != -1:
-        steps.append((key % nc, (key // nc) % nstages))
-        key = parent[key]
-    steps.reverse()
-    return plan_from_steps(index, h, horizon, steps)
-
-
 class CollisionRepair:
     """The three steps of the module docstring on one instance (tasks on a grid index, plans of ``horizon``
     actions); :meth:`run` returns the joint plan, conflict-free when its collision count is 0."""
@@ -195,7 +61,7 @@ class CollisionRepair:
         self.size = min(size, len(tasks))
         self.weight = weight
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.held = HeldPaths(index.ncells, horizon)
+        self.held = HeldTable(index, horizon)
         self.paths: list[PathResult | None] = [None] * len(tasks)
         self.routes: dict[int, list[int]] = {}
         self.reason = ""  # why :meth:`run` gave up
@@ -212,8 +78,7 @@ class CollisionRepair:
             pace = done % _PACE_EVERY == _PACE_EVERY - 1 and started + (now - started) * len(order) / done
             if now >= deadline or (pace and pace > deadline):
                 return self._give_up("its prioritized pass would not end in its time")
-            path = plan_path(self.index, self.tasks[i], self.horizon, self.held.rules,
-                             max_expansions=self.max_expansions)
+            path = self._hard(i)
             if path is None:
                 failed.append(i)
                 if max_failed is not None and len(failed) > max_failed:
@@ -248,9 +113,12 @@ class CollisionRepair:
         self.paths[i] = path
         self.held.add(path.cells)
 
+    def _hard(self, i: int) -> PathResult | None:
+        return plan_around(self.index, self.tasks[i], self.horizon, self.held, max_expansions=self.max_expansions)
+
     def _soft(self, i: int) -> PathResult | None:
-        return fewest_collisions_path(self.index, self.tasks[i], self.horizon, self.held, weight=self.weight,
-                                      max_expansions=self.max_expansions * _SOFT_PATIENCE)
+        return plan_around(self.index, self.tasks[i], self.horizon, self.held, soft=True, weight=self.weight,
+                           max_expansions=self.max_expansions * _SOFT_PATIENCE)
 
     def _neighbourhood(self, agent: int, cells: np.ndarray) -> list[int]:
         """The agent, the agents it collides with (and theirs, breadth first), then those resting on its
@@ -298,9 +166,7 @@ class CollisionRepair:
         for i in order:
             if time.perf_counter() >= deadline:
                 break
-            path = plan_path(self.index, self.tasks[i], self.horizon, held.rules, max_expansions=self.max_expansions)
-            if path is None:
-                path = self._soft(i)
+            path = self._hard(i) or self._soft(i)
             if path is None:
                 break
             after += held.collisions(path.cells)

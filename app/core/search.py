@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import heapq
 import random
-from bisect import bisect_left, insort
+from bisect import insort
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -130,23 +130,8 @@ class SpaceTimeRules:
             self.vertex.add(key)
             insort(self._times.setdefault(cell, []), t)
 
-    def allow_vertex(self, cell: int, t: int) -> None:
-        """Undo :meth:`forbid_vertex`."""
-        key = t * self.ncells + cell
-        if key in self.vertex:
-            self.vertex.discard(key)
-            self._times[cell].remove(t)
-
     def forbid_edge(self, t: int, a: int, b: int) -> None:
         self.edges.add((t * self.ncells + a) * self.ncells + b)
-
-    def block_from(self, cell: int, t: int | None) -> None:
-        """Take the cell for good from time t on (None: give it back)."""
-        if t is None:
-            self.blocked_from.pop(cell, None)
-            self._blocked_at[cell] = UNREACHABLE
-        else:
-            self.blocked_from[cell] = self._blocked_at[cell] = t
 
     def forbid_entry(self, region: frozenset[int], t: int) -> None:
         self.entries.append((region, t))
@@ -187,21 +172,6 @@ class SpaceTimeRules:
         if self.blocked_from.get(final) == arrival:
             del self.blocked_from[final]
             self._blocked_at[final] = UNREACHABLE
-
-    def allows(self, cells: list[int] | tuple[int, ...]) -> bool:
-        """Whether a path (cells at t = 0, 1, ..., staying at its final cell afterwards) breaks none of the
-        vertex, swap and resting rules (``entries`` are not checked)."""
-        ncells, vertex, edges, blocked_at = self.ncells, self.vertex, self.edges, self._blocked_at
-        for t in range(1, len(cells)):
-            here = cells[t]
-            if t * ncells + here in vertex or blocked_at[here] <= t:
-                return False
-            before = cells[t - 1]
-            if before != here and ((t - 1) * ncells + before) * ncells + here in edges:
-                return False
-        final = cells[-1]
-        times = self._times.get(final)
-        return blocked_at[final] == UNREACHABLE and not (times and times[-1] >= len(cells))
 
     def last_vertex_time(self, cell: int) -> int:
         """The latest t at which the cell is forbidden (``UNREACHABLE`` if it is taken for good, -1 if never)."""
@@ -264,6 +234,7 @@ class _Heuristic:
         self.costs = [self.maps[s] if tail[s] == 0 else
                       np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
                       for s in range(p + 1)]
+        self.table = np.asarray(self.costs, dtype=np.int64)  # (stages, cells): the same, for compiled searches
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]
@@ -299,7 +270,6 @@ def plan_path(
     cost_bound: int | None = None,
     rng: random.Random | None = None,
     max_expansions: int | None = None,
-    intervals: bool = False,
 ) -> PathResult | None:
     """The cheapest plan of exactly ``horizon`` actions obeying ``rules``, or None if there is none.
 
@@ -309,9 +279,6 @@ def plan_path(
     ``rng`` breaks the remaining ties at random. No f is below the time after the goal's last forbidden
     timestep (no plan can end sooner), so a plan that must arrive late searches that late layer only.
     ``max_expansions`` gives up (None) after that many states: for callers that have a cheaper way out.
-    ``intervals`` searches safe intervals instead of time steps (:meth:`_Search.intervals`: the same optimal
-    cost, other ties, and a state there covers many time steps, so ``max_expansions`` reaches further); it
-    applies without ``avoidance``, ``rng`` and ``entries`` rules.
 
     Without ``rng`` ties go to the deeper state, then the one closer to the end of its task, then the lower
     state number.
@@ -326,8 +293,6 @@ def plan_path(
     search = _Search(index, task, h, horizon, rules, goal_last, cost_bound, max_expansions)
     if avoidance or rng is not None:
         return search.with_ties(avoidance, rng)
-    if intervals and not rules.entries:
-        return search.intervals()
     return search.plain()
 
 
@@ -416,127 +381,6 @@ class _Search:
                 f = nt + left
                 push(heap, (f if f > floor else floor) * unit_f + left * unit_left + rest + n)
         return None
-
-    def intervals(self) -> PathResult | None:
-        """Safe-interval path planning (SIPP, Phillips and Likhachev 2011): :meth:`plain`'s optimum with one
-        state per (cell, stage, safe interval of the cell) reached at its earliest time, instead of one per
-        time step: an agent that must wait or go round many others' paths searches far fewer states. Without
-        ``entries`` rules only (the search's arrival times, not its cells, are what the rules cut)."""
-        index, task, h, rules, horizon = self.index, self.task, self.h, self.rules, self.horizon
-        ncells, nstages = index.ncells, h.npickups + 1
-        costs, neighbors, caps, floor, limit, goal_last = (h.costs, index.neighbors, self.caps, self.floor,
-                                                           self.limit, self.goal_last)
-        times_of, blocked_at, edges = rules._times, rules._blocked_at, rules.edges
-        goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
-        push, pop = heapq.heappush, heapq.heappop
-        never = horizon + 1  # an interval open to the horizon ends here
-        per_step = nstages * ncells  # a state's key is end * per_step + stage * ncells + cell
-        per_edge_step = ncells * ncells
-        # the heap holds (f, -g, left, key) packed in one int, each field below a power of the next's range
-        span = horizon + 2
-        unit_left = (never + 1) * per_step
-        unit_depth = unit_left * span
-        unit_f = unit_depth * span
-
-        def safe_until(cell: int, t: int) -> int:
-            """The end (exclusive) of the cell's safe interval holding time t (t itself is safe)."""
-            times = times_of.get(cell)
-            stop = min(blocked_at[cell], never)
-            if times:
-                i = bisect_left(times, t)
-                if i < len(times) and times[i] < stop:
-                    return times[i]
-            return stop
-
-        start_end = max(safe_until(task.start, 1), 1)  # it may stay at its start until then
-        start_key = start_end * per_step + task.start
-        best = {start_key: 0}
-        parent = {start_key: -1}
-        left = costs[0][task.start]
-        heap = [max(left, floor) * unit_f + (span - 1) * unit_depth + left * unit_left + start_key]
-        expanded = 0
-        while heap:
-            item = pop(heap)
-            key = item % unit_left
-            g = span - 1 - (item // unit_depth) % span
-            if best[key] < g:
-                continue  # reached sooner since it was pushed
-            expanded += 1
-            if expanded > limit:
-                return None
-            end, c = divmod(key, per_step)
-            s, c = divmod(c, ncells)
-            if c == goal and s >= trail and g > goal_last:
-                return self._result(self._interval_steps(parent, best, key), [], expanded)
-            if s < npickups and c == pickups[s] and g + 1 < end:  # the pick-up, on the same interval
-                nkey = key + ncells
-                left = costs[s + 1][c]
-                a = g + 1
-                if a + left <= caps[s + 1] and best.get(nkey, UNREACHABLE) > a:
-                    best[nkey] = a
-                    parent[nkey] = key
-                    f = a + left
-                    push(heap, (f if f > floor else floor) * unit_f + (span - 1 - a) * unit_depth
-                         + left * unit_left + nkey)
-            row, cap = costs[s], caps[s]
-            stage_base = s * ncells
-            edge_base = c * ncells
-            for n in neighbors[c]:
-                left = row[n]
-                a = g + 1
-                latest = cap - left  # the latest arrival that can still finish within the cap
-                if a > latest:
-                    continue
-                # arrivals g+1 .. end (it may wait at c until end - 1), within n's safe intervals
-                n_stop = blocked_at[n]
-                if n_stop > never:
-                    n_stop = never
-                stop = end + 1 if end < latest else latest + 1
-                if n_stop < stop:
-                    stop = n_stop
-                times = times_of.get(n)
-                if times:
-                    i = bisect_left(times, a)
-                    ntimes = len(times)
-                else:
-                    i = ntimes = 0
-                while a < stop:
-                    while i < ntimes and times[i] == a:
-                        a += 1
-                        i += 1
-                    if a >= stop:
-                        break
-                    n_end = times[i] if i < ntimes and times[i] < n_stop else n_stop
-                    arrive = a
-                    if edges:
-                        while arrive < n_end and arrive < stop and \
-                                (arrive - 1) * per_edge_step + edge_base + n in edges:
-                            arrive += 1  # the swap is forbidden then: leave one step later
-                    if arrive < n_end and arrive < stop:
-                        nkey = n_end * per_step + stage_base + n
-                        if best.get(nkey, UNREACHABLE) > arrive:
-                            best[nkey] = arrive
-                            parent[nkey] = key
-                            f = arrive + left
-                            push(heap, (f if f > floor else floor) * unit_f + (span - 1 - arrive) * unit_depth
-                                 + left * unit_left + nkey)
-                    a = n_end
-        return None
-
-    def _interval_steps(self, parent: dict[int, int], best: dict[int, int], key: int) -> list[tuple[int, int]]:
-        """The (cell, stage) at each time of the chain of interval states ending at ``key``: the agent waits
-        in each state's cell until it leaves for the next one."""
-        ncells, nstages = self.index.ncells, self.h.npickups + 1
-        chain = []
-        while key != -1:
-            chain.append(((key % ncells, (key // ncells) % nstages), best[key]))
-            key = parent[key]
-        chain.reverse()
-        steps = []
-        for (state, g), (_, g_next) in zip(chain, chain[1:]):
-            steps += [state] * (g_next - g)
-        steps.append(chain[-1][0])
-        return steps
 
     def with_ties(self, avoidance: dict[int, int] | None, rng: random.Random | None) -> PathResult | None:
         index, task, h, rules, horizon = self.index, self.task, self.h, self.rules, self.horizon

@@ -16,6 +16,7 @@ from fastapi.openapi.utils import get_openapi
 
 from app.core.planners import LLMEnvironment
 from app.core.planners.budget import make_budget_directory
+from app.core.spacetime import warm_up
 
 from .compute import AnalysisPool
 from .db import check_schema, libpq_url, make_engine, upgrade_database
@@ -82,6 +83,9 @@ async def lifespan(app: FastAPI):
         figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
         analysis.warm_up()
         figure_pool.warm_up()
+        # the compiled searches into their disk cache (seconds the first time), so the jobs' processes load them
+        warming = asyncio.create_task(asyncio.to_thread(warm_up))
+        stack.push_async_callback(lambda: warming)
         services = app.state.services = Services(settings, repository, events, runner, analysis, figure_pool, metrics)
         stack.callback(services.close)
         await events.start()

@@ -1,0 +1,343 @@
+"""The compiled low level of the collision repair and the refinement: a space-time A* against held paths.
+
+:class:`HeldTable` counts, in dense arrays, how many of the paths held are at each (t, cell) (an agent resting
+at its final cell counts there up to the horizon) and make each move (t, cell, direction). :func:`plan_around`
+plans one agent through its pickups to its goal around them, in one of two modes:
+
+- hard: no collision at all (no (t, cell) taken, no swap, the goal free from the arrival to the horizon): the
+  cheapest such plan, as :func:`app.core.search.plan_path` with the same rules finds it;
+- soft: the plan minimising ``weight`` per collision plus its cost; with ``weight`` above the horizon that is
+  the fewest collisions, then the lowest cost (MAPF-LNS2's order).
+
+States are (t, stage, cell) as in :mod:`app.core.search`, with its stages, per-stage costs and caps
+(``_Heuristic``); the search runs in machine code (numba, compiled on first use and cached on disk: see
+docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` reports.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+from numba import config as numba_config
+from numba import njit
+from numba.core import caching
+
+from .search import GridIndex, PathResult, Task, plan_from_steps
+
+
+def _writable_cache() -> None:
+    """Numba keeps compiled code next to this file, else in the user's cache directory; where neither is
+    writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
+    code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
+    if numba_config.CACHE_DIR:
+        return
+    for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
+        if locator.from_function(_writable_cache, __file__) is not None:
+            return
+    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")
+
+
+_writable_cache()
+
+_NO_LIMIT = -1
+_DIRECTIONS = 4  # N, S, E, W as GridIndex orders them: the reverse of direction d is d ^ 1
+
+
+def step_table(index: GridIndex) -> np.ndarray:
+    """Per cell: itself (the wait), then its neighbour to the N, S, E and W (-1 where blocked or off the grid)."""
+    table = np.full((index.ncells, 1 + _DIRECTIONS), -1, dtype=np.int32)
+    width = index.width
+    offsets = (width, -width, 1, -1)
+    for c in range(index.ncells):
+        if not index.free[c]:
+            continue
+        table[c, 0] = c
+        for n in index.neighbors[c]:
+            table[c, 1 + offsets.index(n - c)] = n
+    return table
+
+
+class HeldTable:
+    """The paths held (each a cell per t = 0..horizon), counted per (t, cell) and per move."""
+
+    def __init__(self, index: GridIndex, horizon: int):
+        self.index, self.horizon = index, horizon
+        self.ncells, self.width = index.ncells, index.width
+        self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int32)  # key t * ncells + cell
+        self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int32)  # (t, cell, dir)
+        self.steps = step_table(index)
+        self._workspace = _Workspace(0)
+        warm_up()
+
+    def add(self, cells) -> None:
+        _hold(self.at, self.moves, _row(cells), self.ncells, self.width, 1)
+
+    def remove(self, cells) -> None:
+        _hold(self.at, self.moves, _row(cells), self.ncells, self.width, -1)
+
+    def collisions(self, cells) -> int:
+        """Collisions of a path (not held) with the paths held: agents met at each (t, cell) and swaps."""
+        return int(_collisions(self.at, self.moves, _row(cells), self.ncells, self.width))
+
+    def allows(self, cells) -> bool:
+        return self.collisions(cells) == 0
+
+    def empty(self) -> bool:
+        return not self.at.any() and not self.moves.any()
+
+    def workspace(self, nstates: int) -> "_Workspace":
+        if self._workspace.size < nstates:
+            self._workspace = _Workspace(nstates)
+        return self._workspace
+
+
+class _Workspace:
+    """Per-state arrays the search reuses from call to call (a state is valid when its stamp is the call's)."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.seen = np.zeros(size, dtype=np.int32)
+        self.closed = np.zeros(size, dtype=np.int32)
+        self.best = np.zeros(size, dtype=np.int64)
+        self.parent = np.zeros(size, dtype=np.int32)
+        self.heap = np.zeros(max(size, 16), dtype=np.int64)
+        self.stamp = 0
+
+    def next_stamp(self) -> int:
+        self.stamp += 1
+        if self.stamp >= 1 << 30:
+            self.seen[:] = 0
+            self.closed[:] = 0
+            self.stamp = 1
+        return self.stamp
+
+
+def plan_around(index: GridIndex, task: Task, horizon: int, held: HeldTable, *, soft: bool = False,
+                weight: int = 1, cost_bound: int | None = None,
+                max_expansions: int | None = None) -> PathResult | None:
+    """The agent's plan of ``horizon`` actions around the paths ``held`` (see the module docstring for the
+    modes); ``cost_bound`` keeps only plans of at most that cost; None when there is no plan within the
+    horizon (and the bound), or after ``max_expansions`` states."""
+    h = index.heuristic(task)
+    if h.total(task.start, 0) > horizon or (cost_bound is not None and h.cost(task.start, 0) > cost_bound):
+        return None
+    nstages = h.npickups + 1
+    bound = horizon if cost_bound is None else min(cost_bound, horizon)
+    caps = np.array([min(bound, horizon - h.finish(s)) for s in range(nstages)], dtype=np.int64)
+    work = held.workspace((horizon + 1) * nstages * index.ncells)
+    out = np.empty(horizon + 1, dtype=np.int64)
+    out_stages = np.empty(horizon + 1, dtype=np.int64)
+    length, expanded, heap = _search(
+        held.at, held.moves, held.steps, h.table, caps, np.asarray(task.pickups, dtype=np.int64),
+        task.start, task.goal, h.trail, horizon, index.ncells, soft, weight,
+        _NO_LIMIT if max_expansions is None else max_expansions,
+        work.seen, work.closed, work.best, work.parent, work.heap, work.next_stamp(), out, out_stages)
+    work.heap = heap  # grown by the search when it needed more room
+    if length < 0:
+        return None
+    steps = list(zip(out[:length].tolist(), out_stages[:length].tolist()))
+    return plan_from_steps(index, h, horizon, steps, int(expanded))
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Load the compiled searches (or compile them, seconds, when no cache holds them yet): the first held
+    table of a process does it, so that no timed search pays it; the service calls it at its start."""
+    global _warm
+    if _warm:
+        return
+    _warm = True
+    from .domain import Grid
+    from .search import grid_index
+
+    index = grid_index(Grid(width=2, height=2, obstacles=()))
+    held = HeldTable(index, 3)
+    held.add([1, 1, 1, 1])
+    for soft in (False, True):
+        plan_around(index, Task(0, (2,), 3), 3, held, soft=soft, weight=2)
+    held.collisions([0, 1, 3, 3])
+    held.remove([1, 1, 1, 1])
+
+
+def _row(cells) -> np.ndarray:
+    return cells if isinstance(cells, np.ndarray) and cells.dtype == np.int64 else np.asarray(cells, dtype=np.int64)
+
+
+@njit(cache=True)
+def _direction(a, b, width):
+    delta = b - a
+    if delta == width:
+        return 0
+    if delta == -width:
+        return 1
+    if delta == 1:
+        return 2
+    return 3
+
+
+@njit(cache=True)
+def _hold(at, moves, cells, ncells, width, delta):
+    for t in range(cells.shape[0]):
+        at[t * ncells + cells[t]] += delta
+    for t in range(cells.shape[0] - 1):
+        a, b = cells[t], cells[t + 1]
+        if a != b:
+            moves[(t * ncells + a) * 4 + _direction(a, b, width)] += delta
+
+
+@njit(cache=True)
+def _collisions(at, moves, cells, ncells, width):
+    total = 0
+    for t in range(cells.shape[0]):
+        total += at[t * ncells + cells[t]]
+    for t in range(cells.shape[0] - 1):
+        a, b = cells[t], cells[t + 1]
+        if a != b:
+            total += moves[(t * ncells + b) * 4 + _direction(b, a, width)]
+    return total
+
+
+@njit(cache=True)
+def _push(heap, size, item):
+    if size == heap.shape[0]:
+        grown = np.empty(heap.shape[0] * 2, dtype=np.int64)
+        grown[:size] = heap[:size]
+        heap = grown
+    i = size
+    heap[i] = item
+    while i > 0:
+        up = (i - 1) >> 1
+        if heap[up] <= item:
+            break
+        heap[i] = heap[up]
+        i = up
+    heap[i] = item
+    return heap, size + 1
+
+
+@njit(cache=True)
+def _pop(heap, size):
+    top = heap[0]
+    size -= 1
+    last = heap[size]
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= size:
+            break
+        if child + 1 < size and heap[child + 1] < heap[child]:
+            child += 1
+        if heap[child] >= last:
+            break
+        heap[i] = heap[child]
+        i = child
+    if size > 0:
+        heap[i] = last
+    return top, size
+
+
+@njit(cache=True)
+def _search(at, moves, steps, costs, caps, pickups, start, goal, trail, horizon, ncells, soft, weight, limit,
+            seen, closed, best, parent, heap, stamp, out, out_stages):
+    """A* over states key = (t * nstages + stage) * ncells + cell. The heap holds one int per entry: the
+    priority (f, -t) then the key, plus ``nstates`` for an entry that ends the plan resting at the goal from
+    that state on (soft mode). Returns (steps of the plan up to its arrival or -1, states expanded, heap)."""
+    nstages = costs.shape[0]
+    npickups = nstages - 1
+    per_step = nstages * ncells
+    nstates = (horizon + 1) * per_step
+    span = horizon + 2
+    # resting[t]: collisions of staying at the goal from t to the horizon
+    resting = np.zeros(horizon + 2, dtype=np.int64)
+    for t in range(horizon, -1, -1):
+        resting[t] = resting[t + 1] + at[t * ncells + goal]
+    floor = 0
+    if not soft:  # no plan ends before the goal is free for good: every f is at least that
+        floor = horizon + 1
+        for t in range(horizon, -1, -1):
+            if resting[t] > 0:
+                break
+            floor = t
+        if floor > caps[nstages - 1]:
+            return -1, 0, heap
+    size = 0
+    left = costs[0, start]
+    f = left if left > floor else floor
+    seen[start] = stamp
+    best[start] = 0
+    parent[start] = -1
+    heap, size = _push(heap, size, ((f * span) + (span - 1)) * (2 * nstates) + start)
+    expanded = 0
+    while size > 0:
+        item, size = _pop(heap, size)
+        key = item % (2 * nstates)
+        if key >= nstates:  # a plan resting at the goal from this state on
+            return _trace(parent, key - nstates, ncells, nstages, out, out_stages), expanded, heap
+        if closed[key] == stamp:
+            continue
+        closed[key] = stamp
+        expanded += 1
+        if limit >= 0 and expanded > limit:
+            return -1, expanded, heap
+        t = key // per_step
+        s = (key // ncells) % nstages
+        c = key % ncells
+        met = best[key]
+        if c == goal and s >= trail:
+            rest = resting[t + 1]
+            if rest == 0:
+                return _trace(parent, key, ncells, nstages, out, out_stages), expanded, heap
+            if soft:
+                heap, size = _push(heap, size, ((t + weight * (met + rest)) * span + (span - 1 - t)) * (2 * nstates)
+                                   + nstates + key)
+        if t >= horizon:
+            continue
+        nt = t + 1
+        for k in range(5):
+            n = steps[c, k]
+            if n < 0:
+                continue
+            ns = s
+            if k == 0 and s < npickups and c == pickups[s]:
+                ns = s + 1  # the pick-up replaces the wait
+            left = costs[ns, n]
+            if nt + left > caps[ns]:
+                continue
+            hits = at[nt * ncells + n]
+            if k > 0:
+                hits += moves[(t * ncells + n) * 4 + ((k - 1) ^ 1)]
+            if hits > 0 and not soft:
+                continue
+            nkey = (nt * nstages + ns) * ncells + n
+            if closed[nkey] == stamp:
+                continue
+            nmet = met + hits
+            if seen[nkey] == stamp and best[nkey] <= nmet:
+                continue
+            seen[nkey] = stamp
+            best[nkey] = nmet
+            parent[nkey] = key
+            f = nt + left
+            if f < floor:
+                f = floor
+            heap, size = _push(heap, size, ((f + weight * nmet) * span + (span - 1 - nt)) * (2 * nstates) + nkey)
+    return -1, expanded, heap
+
+
+@njit(cache=True)
+def _trace(parent, key, ncells, nstages, out, out_stages):
+    length = 0
+    k = key
+    while k != -1:
+        length += 1
+        k = parent[k]
+    k = key
+    for i in range(length - 1, -1, -1):
+        out[i] = k % ncells
+        out_stages[i] = (k // ncells) % nstages
+        k = parent[k]
+    return length
