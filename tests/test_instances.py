@@ -201,6 +201,26 @@ def test_small_map_coordinates():
     assert instance.horizon == 2 * 4 + 10
 
 
+def test_a_byte_order_mark_and_crlf_line_ends_import_as_plain_text():
+    """Files saved by Windows editors: a UTF-8 byte order mark before 'type octile' and 'version 1', CRLF line ends
+    (was "'\\ufefftype octile' is not a header line")."""
+    bom = "\ufeff"
+    crlf = lambda text: text.replace("\n", "\r\n")  # noqa: E731
+    plain = parse_movingai(SMALL_MAP, SMALL_SCEN, 2)
+    assert parse_movingai(bom + crlf(SMALL_MAP), bom + crlf(SMALL_SCEN), 2) == plain
+
+
+def test_only_the_scenario_rows_taken_are_checked_against_the_map():
+    """A row for another map size after the first k rows does not refuse the first k; among them it does."""
+    other_size = "0\tother.map\t5\t3\t1\t0\t3\t2\t3.4\n"
+    scen = SMALL_SCEN + other_size
+    assert parse_movingai(SMALL_MAP, scen, 2) == parse_movingai(SMALL_MAP, SMALL_SCEN, 2)
+    with pytest.raises(DomainError, match="line 4: the scenario is for a 5x3 map, the map is 4x3"):
+        parse_movingai(SMALL_MAP, scen, 3)
+    with pytest.raises(DomainError, match="4 agents asked but the scenario has only 3 rows"):
+        parse_movingai(SMALL_MAP, scen, 4)
+
+
 @pytest.mark.parametrize("map_text, scen_text, agents, message", [
     ("type octile\nheight 3\nwidth 4\n@...\n", SMALL_SCEN, 1, "not a header line"),
     ("type octile\nheight 3\nwidth 4\n", SMALL_SCEN, 1, "no 'map' line"),

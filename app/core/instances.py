@@ -106,6 +106,7 @@ def _connected(grid: Grid, free: list[Cell]) -> bool:
 # ---------------------------------------------------------------- MovingAI
 
 _BLOCKED = frozenset("@OTW")
+BYTE_ORDER_MARK = "\ufeff"
 _FREE = frozenset(".GS")
 
 
@@ -133,15 +134,14 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
                    name: str | None = None) -> Instance:
     """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
 
-    The map name in the scenario is not checked against anything (copies are often renamed); its width and
-    height must match the map.
+    The map name in the scenario is not checked against anything (copies are often renamed); the width and
+    height of the rows taken must match the map (the rows after them are counted, not read). A UTF-8 byte
+    order mark at the start of either text (files saved by some Windows editors) is ignored.
     """
     if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
         raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to {MAX_AGENTS}")
-    width, height, blocked = parse_movingai_map(map_text)
-    rows = _parse_scen(scen_text, width, height)
-    if agents > len(rows):
-        raise DomainError("agents", f"{agents} agents asked but the scenario has only {len(rows)} rows")
+    width, height, blocked = parse_movingai_map(map_text.removeprefix(BYTE_ORDER_MARK))
+    rows = _parse_scen(scen_text.removeprefix(BYTE_ORDER_MARK), width, height, agents)
     flip = lambda x, y: (x, height - 1 - y)  # noqa: E731
     chosen = []
     for line_no, (sx, sy, gx, gy) in rows[:agents]:
@@ -209,16 +209,17 @@ def _header_int(header: dict[str, str], key: str) -> int:
     return number
 
 
-def _parse_scen(text: str, width: int, height: int) -> list[tuple[int, tuple[int, int, int, int]]]:
-    """(line number, (start col, start row, goal col, goal row)) for every scenario row."""
+def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[int, tuple[int, int, int, int]]]:
+    """(line number, (start col, start row, goal col, goal row)) for the first ``wanted`` scenario rows."""
     lines = text.splitlines()
     if not lines or lines[0].split()[:1] != ["version"] or lines[0].split()[1:] not in (["1"], ["1.0"]):
         first = lines[0].strip()[:40] if lines else ""
         raise DomainError("scen", f"line 1: {first!r} is not 'version 1'")
+    numbered = [(n, line) for n, line in enumerate(lines[1:], start=2) if line.strip()]
+    if wanted > len(numbered):
+        raise DomainError("agents", f"{wanted} agents asked but the scenario has only {len(numbered)} rows")
     rows = []
-    for n, line in enumerate(lines[1:], start=2):
-        if not line.strip():
-            continue
+    for n, line in numbered[:wanted]:
         cols = line.rstrip("\r\n").split("\t")
         if len(cols) != 9:
             cols = line.split()
