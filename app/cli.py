@@ -251,9 +251,6 @@ def cmd_preset(args) -> int:
 def cmd_import_movingai(args) -> int:
     from .core.instances import load_movingai
 
-    for path in (args.map, args.scen):
-        if not Path(path).is_file():
-            raise CliError(f"{path}: no such file")
     _print_json(load_movingai(args.map, args.scen, args.agents, horizon=args.horizon).to_json(), indent=2)
     return 0
 

@@ -93,6 +93,14 @@ def test_missing_file_and_bad_parameters():
     assert code == 2 and "impossible" in err and "Traceback" not in err
 
 
+def test_import_movingai_names_what_it_cannot_read(tmp_path):
+    scen = str(Path(MOVINGAI_DIR) / "empty-8-8-random-1.scen")
+    code, out, err = run("import-movingai", str(tmp_path), scen, "--agents", "5")  # a folder (said "no such file")
+    assert code == 2 and out == "" and f"map: cannot read {tmp_path}: Is a directory" in err
+    code, _, err = run("import-movingai", str(tmp_path / "nope.map"), scen, "--agents", "5")
+    assert code == 2 and "No such file" in err and "Traceback" not in err
+
+
 def test_import_movingai():
     code, out, err = run("import-movingai", str(Path(MOVINGAI_DIR) / "empty-8-8.map"),
                          str(Path(MOVINGAI_DIR) / "empty-8-8-random-1.scen"), "--agents", "5")
