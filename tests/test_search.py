@@ -14,8 +14,8 @@ import random
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.core.domain import parse_instance
-from app.core.search import SpaceTimeRules, Task, grid_index, plan_path
+from app.core.domain import Grid, parse_instance
+from app.core.search import UNREACHABLE, SpaceTimeRules, Task, grid_index, plan_path
 from app.core.simulate import simulate
 
 _MOVES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
@@ -169,3 +169,33 @@ def test_a_search_that_gives_up_returns_none_and_the_same_search_without_a_limit
     assert plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, max_expansions=1) is None
     found = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound)
     assert found is not None and found.cost == case.reference_cost()
+
+
+def reference_distances(width: int, height: int, blocked: set[tuple[int, int]], target: tuple[int, int]) -> dict:
+    """Plain BFS from the target over the free cells, 4-connected."""
+    dist = {target: 0}
+    frontier = [target]
+    while frontier:
+        reached = []
+        for x, y in frontier:
+            for n in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                if 0 <= n[0] < width and 0 <= n[1] < height and n not in blocked and n not in dist:
+                    dist[n] = dist[(x, y)] + 1
+                    reached.append(n)
+        frontier = reached
+    return dist
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(width=st.integers(1, 12), height=st.integers(1, 12), density=st.floats(0, 0.6), seed=st.integers(0, 10**6))
+def test_distance_maps_are_the_bfs_distances_with_walls_and_cut_off_parts(width, height, density, seed):
+    """The grid index's distance maps (scipy's BFS order, layers found from the parents' positions) against a
+    plain BFS, every cell: cut off and blocked cells are UNREACHABLE, a blocked target reaches only itself."""
+    r = random.Random(seed)
+    cells = [(x, y) for x in range(width) for y in range(height)]
+    blocked = {c for c in cells if r.random() < density}
+    index = grid_index(Grid(width=width, height=height, obstacles=tuple(sorted(blocked))))
+    target = r.choice(cells)
+    expected = reference_distances(width, height, blocked, target) if target not in blocked else {target: 0}
+    got = index.distances(index.cell_id(target))
+    assert got == [expected.get(c, UNREACHABLE) for c in (index.cell(i) for i in range(index.ncells))]

@@ -105,31 +105,26 @@ class LacamProblem:
             self.waypoints.append(points)
         self.npickups = [len(a.pickups) for a in instance.agents]
         self.final = [len(w) - 1 for w in self.waypoints]
-        targets = sorted({c for w in self.waypoints for c in w})
-        lists = {c: index.distances(c) for c in targets}  # shared with the space-time A*'s heuristics
-        rows = np.array([lists[c] for c in targets], dtype=np.int64)
-        row_of = {c: k for k, c in enumerate(targets)}
+        lists = {c: index.distances(c) for c in sorted({c for w in self.waypoints for c in w})}  # shared with A*
         # per agent and stage: the distance list to the stage's target, and the steps left after reaching it
         self.dist: list[list[list[int]]] = [[lists[c] for c in w] for w in self.waypoints]
         self.rest: list[list[int]] = []
         for w in self.waypoints:
             rest = [0] * len(w)
             for s in range(len(w) - 2, -1, -1):
-                rest[s] = 1 + int(rows[row_of[w[s + 1]], w[s]]) + rest[s + 1]
+                rest[s] = 1 + lists[w[s + 1]][w[s]] + rest[s + 1]
             self.rest.append(rest)
-        nstages = max(len(w) for w in self.waypoints)
-        # lower bound on the steps left, per (agent, stage, cell): for the LaCAM* pruning
-        self.bound = np.full((self.n, nstages, self.ncells), UNREACHABLE, dtype=np.int64)
-        for i, w in enumerate(self.waypoints):
-            for s, c in enumerate(w):
-                self.bound[i, s] = np.minimum(rows[row_of[c]] + self.rest[i][s], UNREACHABLE)
         self.starts = [index.cell_id(a.start) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
         self.has_stages = any(self.npickups)
 
+    def steps_left(self, i: int, stage: int, cell: int) -> int:
+        """A lower bound on the steps agent i needs from ``cell`` at ``stage`` (``UNREACHABLE`` when cut off)."""
+        return min(self.dist[i][stage][cell] + self.rest[i][stage], UNREACHABLE)
+
     def needed(self, i: int) -> int:
         """Steps agent i needs alone, its put-down included (``UNREACHABLE`` when cut off)."""
-        return int(self.bound[i, 0, self.starts[i]])
+        return self.steps_left(i, 0, self.starts[i])
 
     def lower_bound(self) -> int:
         """The sum over agents of the cost each would have alone (as simulate() counts costs: the last
@@ -179,9 +174,9 @@ class LacamProblem:
 
     def heuristic(self, key: bytes) -> tuple[int, int]:
         """Lower bounds on the steps left: summed over the agents, and of the slowest one."""
-        cells, stages = self.decode_arrays(key)
-        left = self.bound[np.arange(self.n), stages, cells]
-        return int(left.sum()), int(left.max())
+        cells, stages = self.decode(key)
+        left = [min(d[s][c] + r[s], UNREACHABLE) for d, r, s, c in zip(self.dist, self.rest, stages, cells)]
+        return sum(left), max(left)
 
     def done_mask(self, key: bytes) -> np.ndarray:
         cells, stages = self.decode_arrays(key)
@@ -347,7 +342,7 @@ class LacamSearch:
             anytime = False
         start_key = p.key(p.starts, [0] * p.n)
         goal_key = p.key(p.goals, p.final)
-        distances = np.array([p.bound[i, 0, c] for i, c in enumerate(p.starts)], dtype=np.float64)
+        distances = np.array([p.needed(i) for i in range(p.n)], dtype=np.float64)
         root = _Node(start_key, None, 0, p.heuristic(start_key),
                      (distances / (distances.max() + 1)).astype(np.float32))
         explored: dict[bytes, _Node] = {start_key: root}

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import breadth_first_order
 
 from .domain import Agent, Cell, Grid
 
@@ -42,6 +44,13 @@ class GridIndex:
         self.move_names: list[dict[int, str]] = [{n: self.move_name(c, n) for n in self.neighbors[c]}
                                                  for c in range(self.ncells)]
         self.no_rules = SpaceTimeRules(self.ncells)  # read-only: what a search without rules reads
+        degrees = np.array([len(n) for n in self.neighbors], dtype=np.int64)
+        adjacent = np.fromiter((n for ns in self.neighbors for n in ns), dtype=np.int32, count=int(degrees.sum()))
+        # float64 edge weights with sorted indices: the form scipy's graph routines check for, so they do not
+        # convert the graph on every call (that took a third of each distance map's time)
+        self.graph = csr_matrix((np.ones(adjacent.size), adjacent, np.concatenate([[0], np.cumsum(degrees)])),
+                                shape=(self.ncells, self.ncells))
+        self.graph.sort_indices()
         self._distances: dict[int, list[int]] = {}
         self._heuristics: dict[Task, _Heuristic] = {}
 
@@ -77,20 +86,31 @@ class GridIndex:
         if target not in self._distances:
             if len(self._distances) >= _CACHE_ENTRIES:
                 self._distances.clear()
-            dist = [UNREACHABLE] * self.ncells
-            dist[target] = 0
-            neighbors, frontier, steps = self.neighbors, [target], 0
-            while frontier:  # one BFS layer at a time
-                steps += 1
-                reached = []
-                for c in frontier:
-                    for n in neighbors[c]:
-                        if dist[n] == UNREACHABLE:
-                            dist[n] = steps
-                            reached.append(n)
-                frontier = reached
-            self._distances[target] = dist
+            self._distances[target] = bfs_distances(self.graph, target)
         return self._distances[target]
+
+
+def bfs_distances(graph: csr_matrix, target: int) -> list[int]:
+    """Steps from every node of ``graph`` to ``target`` (``UNREACHABLE`` when cut off).
+
+    scipy's BFS gives the nodes in the order reached and each one's parent. It takes the parents from its
+    queue in that order, so along the order the parents' positions never decrease, and each layer ends where
+    the parents of the next one start: one binary search per layer instead of a Python step per cell (4 to 9
+    times faster on a 256x256 map, as loaded as the machine was, where 400 agents' distance maps took 12 s,
+    more than the repair's whole time limit; about the same on 32x32 maps). The list holds one int object per distance (``tolist()`` would make one per cell above 256,
+    28 bytes each: 560 MB more for those 400 maps).
+    """
+    order, parent = breadth_first_order(graph, target, directed=True, return_predecessors=True)
+    position = np.empty(graph.shape[0], dtype=np.int64)
+    position[order] = np.arange(order.size)
+    parent_position = position[parent[order[1:]]]
+    layer_ends = [1]
+    while layer_ends[-1] < order.size:
+        layer_ends.append(1 + int(np.searchsorted(parent_position, layer_ends[-1])))
+    layer = np.full(graph.shape[0], len(layer_ends), dtype=np.int64)  # past the last layer: cut off
+    layer[order] = np.repeat(np.arange(len(layer_ends)), np.diff(layer_ends, prepend=0))
+    values = np.array([*range(len(layer_ends)), UNREACHABLE], dtype=object)
+    return values[layer].tolist()
 
 
 @lru_cache(maxsize=32)
