@@ -34,7 +34,7 @@ import numpy as np
 from .search import GridIndex, PathResult, Task, lone_route
 from .spacetime import HeldTable, plan_around
 
-NEIGHBOURHOOD_SIZE = 4  # agents replanned per iteration: 4 gained the most per second on random-32-32-20
+NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
 PATIENCE = 400  # 60, then 200, stopped refinements at 400 and 200 agents while gains still came

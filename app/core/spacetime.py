@@ -100,9 +100,9 @@ class _Workspace:
         self.size = size
         self.seen = np.zeros(size, dtype=np.int32)
         self.closed = np.zeros(size, dtype=np.int32)
-        self.best = np.zeros(size, dtype=np.int64)
+        self.best = np.zeros(size, dtype=np.int32)
         self.parent = np.zeros(size, dtype=np.int32)
-        self.heap = np.zeros(max(size, 16), dtype=np.int64)
+        self.keys = np.zeros(min(max(size, 16), 1 << 16), dtype=np.int64)  # the queue's entries: grown when needed
         self.stamp = 0
 
     def next_stamp(self) -> int:
@@ -129,12 +129,12 @@ def plan_around(index: GridIndex, task: Task, horizon: int, held: HeldTable, *, 
     work = held.workspace((horizon + 1) * nstages * index.ncells)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
-    length, expanded, heap = _search(
+    length, expanded, keys = _search(
         held.at, held.moves, held.steps, h.table, caps, np.asarray(task.pickups, dtype=np.int64),
         task.start, task.goal, h.trail, horizon, index.ncells, soft, weight,
         _NO_LIMIT if max_expansions is None else max_expansions,
-        work.seen, work.closed, work.best, work.parent, work.heap, work.next_stamp(), out, out_stages)
-    work.heap = heap  # grown by the search when it needed more room
+        work.seen, work.closed, work.best, work.parent, work.keys, work.next_stamp(), out, out_stages)
+    work.keys = keys  # grown by the search when it needed more room
     if length < 0:
         return None
     steps = list(zip(out[:length].tolist(), out_stages[:length].tolist()))
@@ -202,55 +202,24 @@ def _collisions(at, moves, cells, ncells, width):
 
 
 @njit(cache=True)
-def _push(heap, size, item):
-    if size == heap.shape[0]:
-        grown = np.empty(heap.shape[0] * 2, dtype=np.int64)
-        grown[:size] = heap[:size]
-        heap = grown
-    i = size
-    heap[i] = item
-    while i > 0:
-        up = (i - 1) >> 1
-        if heap[up] <= item:
-            break
-        heap[i] = heap[up]
-        i = up
-    heap[i] = item
-    return heap, size + 1
-
-
-@njit(cache=True)
-def _pop(heap, size):
-    top = heap[0]
-    size -= 1
-    last = heap[size]
-    i = 0
-    while True:
-        child = 2 * i + 1
-        if child >= size:
-            break
-        if child + 1 < size and heap[child + 1] < heap[child]:
-            child += 1
-        if heap[child] >= last:
-            break
-        heap[i] = heap[child]
-        i = child
-    if size > 0:
-        heap[i] = last
-    return top, size
+def _grown(array, size, fill):
+    bigger = np.full(max(2 * array.shape[0], size), fill, dtype=array.dtype)
+    bigger[: array.shape[0]] = array
+    return bigger
 
 
 @njit(cache=True)
 def _search(at, moves, steps, costs, caps, pickups, start, goal, trail, horizon, ncells, soft, weight, limit,
-            seen, closed, best, parent, heap, stamp, out, out_stages):
-    """A* over states key = (t * nstages + stage) * ncells + cell. The heap holds one int per entry: the
-    priority (f, -t) then the key, plus ``nstates`` for an entry that ends the plan resting at the goal from
-    that state on (soft mode). Returns (steps of the plan up to its arrival or -1, states expanded, heap)."""
+            seen, closed, best, parent, keys, stamp, out, out_stages):
+    """A* over states key = (t * nstages + stage) * ncells + cell, with a bucket queue: one bucket per priority
+    f (+ weight x collisions met), each a stack (the latest entry first: the deeper states of a bucket go
+    first). ``keys`` and ``links`` hold the entries; a key of ``nstates`` or more ends the plan resting at the
+    goal from state key - nstates on (soft mode). Returns (steps of the plan up to its arrival or -1, states
+    expanded, keys)."""
     nstages = costs.shape[0]
     npickups = nstages - 1
     per_step = nstages * ncells
     nstates = (horizon + 1) * per_step
-    span = horizon + 2
     # resting[t]: collisions of staying at the goal from t to the horizon
     resting = np.zeros(horizon + 2, dtype=np.int64)
     for t in range(horizon, -1, -1):
@@ -263,37 +232,57 @@ def _search(at, moves, steps, costs, caps, pickups, start, goal, trail, horizon,
                 break
             floor = t
         if floor > caps[nstages - 1]:
-            return -1, 0, heap
-    size = 0
+            return -1, 0, keys
+    heads = np.full(horizon + 2, -1, dtype=np.int64)  # per priority: its latest entry
+    links = np.empty(keys.shape[0], dtype=np.int64)  # per entry: the one pushed before it in its bucket
+    count = 0
     left = costs[0, start]
     f = left if left > floor else floor
     seen[start] = stamp
     best[start] = 0
     parent[start] = -1
-    heap, size = _push(heap, size, ((f * span) + (span - 1)) * (2 * nstates) + start)
+    keys[0] = start
+    links[0] = -1
+    heads[f] = 0
+    count = 1
+    cursor = f
     expanded = 0
-    while size > 0:
-        item, size = _pop(heap, size)
-        key = item % (2 * nstates)
+    while True:
+        while cursor < heads.shape[0] and heads[cursor] < 0:
+            cursor += 1
+        if cursor >= heads.shape[0]:
+            return -1, expanded, keys
+        entry = heads[cursor]
+        heads[cursor] = links[entry]
+        key = keys[entry]
         if key >= nstates:  # a plan resting at the goal from this state on
-            return _trace(parent, key - nstates, ncells, nstages, out, out_stages), expanded, heap
+            return _trace(parent, key - nstates, ncells, nstages, out, out_stages), expanded, keys
         if closed[key] == stamp:
             continue
         closed[key] = stamp
         expanded += 1
         if limit >= 0 and expanded > limit:
-            return -1, expanded, heap
+            return -1, expanded, keys
         t = key // per_step
         s = (key // ncells) % nstages
         c = key % ncells
         met = best[key]
+        pushes = 6  # room for this expansion: five successors and an end at the goal
+        if count + pushes > keys.shape[0]:
+            keys = _grown(keys, count + pushes, 0)
+            links = _grown(links, count + pushes, 0)
         if c == goal and s >= trail:
             rest = resting[t + 1]
             if rest == 0:
-                return _trace(parent, key, ncells, nstages, out, out_stages), expanded, heap
+                return _trace(parent, key, ncells, nstages, out, out_stages), expanded, keys
             if soft:
-                heap, size = _push(heap, size, ((t + weight * (met + rest)) * span + (span - 1 - t)) * (2 * nstates)
-                                   + nstates + key)
+                priority = t + weight * (met + rest)
+                if priority >= heads.shape[0]:
+                    heads = _grown(heads, priority + 1, -1)
+                keys[count] = nstates + key
+                links[count] = heads[priority]
+                heads[priority] = count
+                count += 1
         if t >= horizon:
             continue
         nt = t + 1
@@ -324,8 +313,15 @@ def _search(at, moves, steps, costs, caps, pickups, start, goal, trail, horizon,
             f = nt + left
             if f < floor:
                 f = floor
-            heap, size = _push(heap, size, ((f + weight * nmet) * span + (span - 1 - nt)) * (2 * nstates) + nkey)
-    return -1, expanded, heap
+            priority = f + weight * nmet
+            if priority >= heads.shape[0]:
+                heads = _grown(heads, priority + 1, -1)
+            if priority < cursor:
+                cursor = priority
+            keys[count] = nkey
+            links[count] = heads[priority]
+            heads[priority] = count
+            count += 1
 
 
 @njit(cache=True)
