@@ -129,9 +129,9 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, see
     what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs)."""
     problem = LacamProblem(instance)
     found = None if problem.unsolvable_reason() else first_solution(problem, time.perf_counter() + 2.0, seed=seed)
-    if found is None:
+    if found is None or not found.complete:
         return
-    cells, actions = found
+    cells, actions = found.cells, found.actions
     length = max(instance.horizon, cells.shape[1] - 1)
     cells = np.concatenate([cells, np.repeat(cells[:, -1:], length + 1 - cells.shape[1], axis=1)], axis=1)
     actions = [row + ["wait"] * (length - len(row)) for row in actions]
@@ -187,7 +187,7 @@ def test_the_repair_refines_what_lacam_found_first():
     assert "LNS:" in report.message and outcome.first_solution_seconds is not None
     problem = LacamProblem(instance)
     first = first_solution(problem, time.perf_counter() + 20.0)
-    assert first is not None and report.sum_of_costs_after < path_costs(first[0])
+    assert first.complete and report.sum_of_costs_after < path_costs(first.cells)
     assert simulate(instance, outcome.plans).success
 
 

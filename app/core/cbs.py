@@ -29,7 +29,7 @@ from .domain import Instance, JointPlan, parse_joint_plan
 from .models import RepairReport
 from .search import (UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, mdd_levels, plan_path,
                      shortest_length)
-from .simulate import conflict_pairs, simulate, single_agent_instance
+from .simulate import SimulationResult, conflict_pairs, simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
 _PRIORITIZED_ORDERS = 5
@@ -313,9 +313,10 @@ def plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]
 
 def repair_outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
              method: str, started: float, expanded: int, message: str, solved: bool | None = None,
-             first_solution_seconds: float | None = None) -> RepairOutcome:
-    """The outcome with its report; the first solution's time defaults to the end when the result is solved."""
-    after = simulate(instance, final)
+             first_solution_seconds: float | None = None, after: SimulationResult | None = None) -> RepairOutcome:
+    """The outcome with its report (``after``: the simulation of ``final`` when the caller has it); the first
+    solution's time defaults to the end when the result is solved."""
+    after = after or simulate(instance, final)
     if solved is None:
         solved = after.conflict_free if method == "none" else after.success
     report = RepairReport(

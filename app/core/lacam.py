@@ -126,6 +126,10 @@ class LacamProblem:
         """Steps agent i needs alone, its put-down included (``UNREACHABLE`` when cut off)."""
         return self.steps_left(i, 0, self.starts[i])
 
+    def too_long(self) -> list[int]:
+        """The agents whose task alone needs more steps than the horizon: no plan finishes it."""
+        return [i for i in range(self.n) if self.horizon < self.needed(i) < UNREACHABLE]
+
     def lower_bound(self) -> int:
         """The sum over agents of the cost each would have alone (as simulate() counts costs: the last
         arrival at the goal; the put-down done there afterwards is free)."""
@@ -330,6 +334,7 @@ class LacamSearch:
         self.pibt = _PIBT(problem, self.rng)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
         self.nodes = 0
+        self.closest: _Node | None = None  # the node with the fewest steps left (summed over agents) so far
 
     def run(self, deadline: float, *, anytime: bool = True, horizon: int | None = None) -> list[bytes] | None:
         """The configurations from the start to the goal (None if none found before the deadline).
@@ -349,6 +354,7 @@ class LacamSearch:
         stack = [root]
         goal: _Node | None = None
         self.nodes = 1
+        self.closest = root
         while stack and time.perf_counter() < deadline:
             node = stack[-1]
             if goal is None and node.key == goal_key:
@@ -385,6 +391,8 @@ class LacamSearch:
             explored[key] = child
             stack.append(child)
             self.nodes += 1
+            if child.h < self.closest.h:
+                self.closest = child
         return None if goal is None else _backtrack(goal)
 
     def _grow(self, node: _Node, constraint: tuple, cells: list[int]) -> None:
@@ -479,18 +487,43 @@ def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, 
     return _result(p, keys, True, nodes, first, seconds, message)
 
 
+@dataclass(frozen=True)
+class Configurations:
+    """A conflict-free sequence of configurations from the start: agent i's cell ids ``cells[i]`` (N, L+1), its
+    actions (N x L) and when its task counts as done (``done``, (N, L+1), as the simulator's success: delivered,
+    or at the goal for an agent without pickups). ``complete``: the sequence ends with every task done (a
+    solution, whatever its length L, perhaps more than the horizon); otherwise it is the prefix up to the
+    configuration with the fewest steps left that the search reached before its deadline."""
+
+    cells: np.ndarray
+    actions: list[list[str]]
+    done: np.ndarray
+    complete: bool
+
+    @property
+    def steps(self) -> int:
+        return self.cells.shape[1] - 1
+
+    def done_at(self, t: int) -> np.ndarray:
+        """Which agents have their task done at step t (they wait after the last configuration)."""
+        return self.done[:, min(t, self.steps)]
+
+
 def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
-                   memory: int = DEFAULT_MEMORY) -> tuple[np.ndarray, list[list[str]]] | None:
-    """LaCAM's first solution whatever its length L (it may be longer than the horizon): the cell ids
-    (N, L+1) and the actions (N x L), or None when none is found before the deadline."""
+                   memory: int = DEFAULT_MEMORY) -> Configurations:
+    """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
+    before the deadline, the conflict-free prefix to the configuration closest to the goal (``complete``
+    False: the agents not done there wait, which keeps it conflict-free)."""
     search = LacamSearch(problem, seed=seed, memory=memory)
-    keys = search.run(deadline, anytime=False)
-    if keys is None:
-        return None
+    keys = search.run(deadline, anytime=False) or _backtrack(search.closest)
     decoded = [problem.decode(k) for k in keys]
     cells = np.array([c for c, _ in decoded], dtype=np.int64).T
     stages = np.array([s for _, s in decoded], dtype=np.int64).T
-    return cells, configurations_to_actions(problem, cells, stages, len(keys) - 1)
+    # as the simulator counts success: delivered (the put-down done) for an agent with pickups, else at the goal
+    at_goal = (cells == np.asarray(problem.goals)[:, None]) | (np.asarray(problem.npickups) > 0)[:, None]
+    done = at_goal & (stages == np.asarray(problem.final)[:, None])
+    actions = configurations_to_actions(problem, cells, stages, len(keys) - 1)
+    return Configurations(cells, actions, done, complete=bool(done[:, -1].all()))
 
 
 def _cost(p: LacamProblem, keys: list[bytes]) -> int:

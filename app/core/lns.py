@@ -19,7 +19,9 @@ Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-L
 
 The search stops at the deadline, at the lower bound, or when it stagnates: the last ``patience`` iterations
 lowered the sum of costs by less than 0.2% and left the number of late agents as it was (the reported time
-is then when it stopped, not the whole budget).
+is then when it stopped, not the whole budget). It does not stagnate while an agent that can finish within
+the horizon is late: finishing a task is worth the time. An agent whose task alone needs more than the
+horizon is late whatever is done and never chosen to start a neighbourhood.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .search import GridIndex, PathResult, Task, lone_route
+from .search import GridIndex, PathResult, Task, lone_route, shortest_length
 from .spacetime import HeldTable, plan_around
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
@@ -104,6 +106,8 @@ class Refiner:
         self.movable = np.asarray(sorted(movable) if movable is not None else range(len(tasks)), dtype=np.int64)
         self.is_movable = np.zeros(len(tasks), dtype=bool)
         self.is_movable[self.movable] = True
+        # agents whose task alone needs more than the horizon: always late, no neighbourhood can help them
+        self.hopeless = np.array([shortest_length(index, task) > limit for task in tasks], dtype=bool)
         self.size = min(size, len(self.movable))
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
@@ -130,7 +134,8 @@ class Refiner:
             if history[-1][0] == 0 and history[-1][1] <= sum(self.lower):
                 report.stopped = "the lower bound is reached"
                 break
-            if len(history) > self.patience:
+            # no stagnation while an agent that can finish within the horizon does not: the time goes to it
+            if len(history) > self.patience and self.late() == int(self.hopeless.sum()):
                 (late_then, cost_then), (late_now, cost_now) = history[-self.patience - 1], history[-1]
                 if late_now == late_then and cost_then - cost_now < _STALL_SHARE * cost_now:
                     report.stopped = f"stagnation (the last {self.patience} neighbourhoods gained under 0.2%)"
@@ -168,7 +173,8 @@ class Refiner:
         """Per movable agent: how far it is from its lone optimum (late agents count far more)."""
         costs = np.asarray(self.paths.costs)[self.movable]
         late = np.asarray(self.paths.finish)[self.movable] > self.limit
-        return (costs - np.asarray(self.lower)[self.movable]) + late * (self.limit + 1)
+        delays = (costs - np.asarray(self.lower)[self.movable]) + late * (self.limit + 1)
+        return np.where(self.hopeless[self.movable], 0, delays)
 
     def _neighbourhood(self, kind: str) -> list[int]:
         delays = self._delays()
@@ -244,7 +250,7 @@ class Refiner:
         # without late agents in the group, only a lower sum of costs is kept: each agent's search is bounded by
         # what the group's old cost leaves after the paths found and the lower bounds of those still to plan
         budget = before[1] - 1 - sum(self.lower[i] for i in order) if before[0] == 0 else None
-        new = {}
+        new, reused = {}, set()
         for i in order:
             if time.perf_counter() >= deadline:
                 break
@@ -258,6 +264,7 @@ class Refiner:
                                max_expansions=self.max_expansions)
             if path is None and kept:
                 path = PathResult(old[i][0], old[i][1], old[i][3], 0)
+                reused.add(i)
             if path is None:
                 break
             new[i] = path
@@ -266,7 +273,7 @@ class Refiner:
                 budget -= path.cost - self.lower[i]
         after = None
         if len(new) == len(order):
-            finish = {i: finish_time(p.actions, p.cells) for i, p in new.items()}
+            finish = {i: old[i][2] if i in reused else finish_time(p.actions, p.cells) for i, p in new.items()}
             after = (sum(f > self.limit for f in finish.values()), sum(p.cost for p in new.values()))
         if after is None or after >= before:
             for path in new.values():

@@ -16,8 +16,10 @@ Strategies (``SolveConfig.repair``):
      block them (near their way within 1, 4, 16 steps of when they would pass, then at any time, or resting
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
-  3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it is longer than the
-     horizon, other seeds are tried in half of the time left and the shortest kept). Then, in at most
+  3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it leaves agents
+     unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
+     kept; without a solution before the deadline, its conflict-free prefix closest to the goal). It is cut at
+     the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
      ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.lns2` (prioritized
      planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
@@ -31,6 +33,10 @@ Strategies (``SolveConfig.repair``):
   plain prioritized planning after CBS.
 - ``lacam``: straight to step 3.
 - ``none``: no repair.
+
+An agent whose task alone needs more steps than the horizon cannot finish whatever the plan: the message
+names it, and the steps plan it to its goal without its pickups (so that it does not hold the others up)
+while every other agent's task is planned to finish.
 
 Every candidate is checked by the exact simulator; the result is the best one seen (fewest exact conflicts,
 then most agents done, then the lower sum of costs). The report names the step that produced it and the
@@ -49,10 +55,10 @@ import numpy as np
 
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
-from .lacam import LacamProblem, first_solution, path_costs
+from .lacam import Configurations, LacamProblem, first_solution, path_costs
 from .lns import PATIENCE, Refiner, paths_from
 from .lns2 import CollisionRepair
-from .search import GridIndex, SpaceTimeRules, Task, grid_index, lone_route, plan_path
+from .search import GridIndex, SpaceTimeRules, Task, grid_index, lone_route, plan_path, shortest_length
 from .simulate import SimulationResult, simulate
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
@@ -70,6 +76,7 @@ _LOCAL_MAX_AGENTS = 100  # more agents in conflict than this (and than half of a
 # when there is one) is handed to the next step instead of searching the whole space-time.
 _EXPANSIONS_PER_CELL = 4
 _MAX_PATIENCE = 16
+_CHECK_SHARE = 0.2  # of the time limit at most, kept for the simulation of the result
 _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the collision repair
 # the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
 # in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
@@ -98,6 +105,8 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
     deadline = started + time_limit
     given = parse_joint_plan(plans, instance).as_dict()
     before = simulate(instance, given)
+    # the repair ends by simulating its result: the steps stop in time for that (it takes about this long)
+    deadline -= min(time.perf_counter() - started, time_limit * _CHECK_SHARE)
     if strategy == "none" or before.conflict_free:
         note = "the joint plan is already conflict-free" if before.conflict_free else "repair is off"
         return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0, note)
@@ -105,7 +114,10 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
     reason = problem.unsolvable_reason()
     if reason:
         return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0, reason, solved=False)
-    ladder = _Ladder(instance, problem, given, before, seed, patience)
+    too_long = problem.too_long()
+    if too_long:  # they cannot finish: they go to their goals without their pickups, not to hold the others up
+        problem = LacamProblem(_without_pickups(instance, too_long))
+    ladder = _Ladder(instance, problem, given, before, seed, patience, too_long)
     if strategy == "cbs" or (strategy == "auto" and len(instance.agents) <= CBS_MAX_AGENTS):
         share = time_limit if strategy == "cbs" and len(instance.agents) <= CBS_MAX_AGENTS else time_limit * _CBS_SHARE
         paths, expanded = solve_cbs(instance, given, deadline=started + share)
@@ -126,7 +138,7 @@ class _Ladder:
     """The steps of the scalable repair on one joint plan, keeping the best candidate seen."""
 
     def __init__(self, instance: Instance, problem: LacamProblem, given: dict[str, list[str]],
-                 before: SimulationResult, seed: int, patience: int):
+                 before: SimulationResult, seed: int, patience: int, too_long: list[int]):
         self.instance = instance
         self.problem = problem
         self.given = given
@@ -135,13 +147,16 @@ class _Ladder:
         self.patience = patience
         self.rng = random.Random(seed)
         self.index: GridIndex = grid_index(instance.grid)
-        self.tasks = [Task.of(self.index, a) for a in instance.agents]
+        self.tasks = [Task.of(self.index, a) for a in problem.instance.agents]  # the tasks planned
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(self.index.free)
         self.cells = _cell_ids(before.positions, instance.grid.width)  # current paths, (N, T+1)
         self.plans = dict(given)
         self.failed: list[int] = []
         self.notes: list[str] = []
         self.crowded = False  # the local step found too many agents without a path
+        self.too_long = too_long  # agents that cannot finish within the horizon, even alone
+        if too_long:
+            self.notes.append(_too_long_note(instance, too_long))
         self.first_solution: float | None = None  # when the first candidate doing every task was found
         self.best = _Candidate("none", given, before, "")
 
@@ -185,36 +200,49 @@ class _Ladder:
         return False
 
     def everyone(self, deadline: float) -> None:
-        """Step 3: LaCAM's first solution for all agents, then LNS while time is left."""
+        """Step 3: LaCAM's first solution for all agents, then LNS while time is left. A solution longer than
+        the horizon is cut at it: the refinement then brings the agents it leaves unfinished back within it."""
         horizon = self.instance.horizon
         found = first_solution(self.problem, deadline, seed=self.seed)
         tries = 1
         restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
-        while (found is not None and found[0].shape[1] - 1 > horizon and tries < _LACAM_RESTARTS
+        cannot = len(self.problem.too_long())  # even in the problem planned (without the hopeless' pickups)
+        while (found.complete and self._unfinished(found) > cannot and tries < _LACAM_RESTARTS
                and time.perf_counter() < restarts_until):
-            # PIBT's choices are seeded: another seed often gives a solution short enough for the horizon
+            # PIBT's choices are seeded: another seed often leaves fewer agents unfinished at the horizon
             attempt = first_solution(self.problem, deadline, seed=self.seed + tries)
             tries += 1
-            if attempt is not None and attempt[0].shape[1] < found[0].shape[1]:
+            if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt
-        if found is None:
-            self.notes.append("LaCAM: no solution before the deadline")
-            return
-        cells, actions = found
-        steps = cells.shape[1] - 1
-        self.notes.append(f"LaCAM: a first solution of {steps} steps" +
-                          (f", more than the horizon {horizon}" if steps > horizon else "") +
-                          (f" (the shortest of {tries} seeds)" if tries > 1 else ""))
-        if steps <= horizon:
-            self._on_time()
+        self.notes.append(self._lacam_note(found, tries))
+        cells, actions = found.cells[:, : horizon + 1], [row[:horizon] for row in found.actions]
+        if found.steps < horizon:  # agents wait after the last configuration
+            cells = np.concatenate([cells, np.repeat(cells[:, -1:], horizon - found.steps, axis=1)], axis=1)
+            actions = [row + ["wait"] * (horizon - found.steps) for row in actions]
         method = "lacam"
-        collision_free = self._collision_repair(deadline)
-        if collision_free is not None and (steps > horizon or path_costs(collision_free[0]) < path_costs(cells)):
-            method, (cells, actions), steps = "lns2", collision_free, horizon
-        length = max(horizon, steps)  # the refinement plans within the longer of the two
-        cells = np.concatenate([cells, np.repeat(cells[:, -1:], length - steps, axis=1)], axis=1)
-        actions = [row + ["wait"] * (length - steps) for row in actions]
-        self.refine(method, cells, actions, range(len(self.tasks)), deadline)
+        if found.complete and found.steps <= horizon:
+            self._on_time()
+        collision_free = self._collision_repair(deadline) if found.complete else None
+        if collision_free is not None and (self._unfinished(found) or path_costs(collision_free[0]) < path_costs(cells)):
+            method, (cells, actions) = "lns2", collision_free
+            unfinished = np.zeros(len(self.tasks), dtype=bool)
+        else:
+            unfinished = ~found.done_at(horizon)
+        self.refine(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
+
+    def _unfinished(self, found: Configurations) -> int:
+        """Agents whose task is not done at the horizon in LaCAM's configurations."""
+        return int((~found.done_at(self.instance.horizon)).sum())
+
+    def _lacam_note(self, found: Configurations, tries: int) -> str:
+        horizon = self.instance.horizon
+        if not found.complete:
+            return (f"LaCAM: no solution before the deadline; its conflict-free prefix of {found.steps} steps "
+                    f"is kept ({self._unfinished(found)} agents unfinished)")
+        note = f"LaCAM: a first solution of {found.steps} steps"
+        if found.steps > horizon:
+            note += f", more than the horizon {horizon} ({self._unfinished(found)} agents unfinished there)"
+        return note + (f" (the best of {tries} seeds)" if tries > 1 else "")
 
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
         """MAPF-LNS2 (:mod:`app.core.lns2`) in a share of the time left, when few enough agents find no path
@@ -230,20 +258,29 @@ class _Ladder:
         self.notes.append(result.message())
         return (result.cells, result.actions) if result.collisions == 0 else None
 
-    def refine(self, method: str, cells: np.ndarray, actions: list[list[str]], movable, deadline: float) -> None:
-        """LNS on a conflict-free joint plan (cells (N, H+1), H >= the horizon), changing only ``movable``
-        agents; the result, cut at the horizon, is the step's candidate."""
-        horizon = self.instance.horizon
+    def refine(self, method: str, cells: np.ndarray, actions: list[list[str]], movable, deadline: float,
+               unfinished: np.ndarray | None = None) -> None:
+        """LNS on a conflict-free joint plan (cells (N, T+1), actions N x T), changing only ``movable`` agents;
+        ``unfinished`` agents have not done their task at the horizon (their plan was cut there). The result
+        is the step's candidate."""
+        if time.perf_counter() >= deadline:  # no time to refine: the plan as it is
+            self.plans = {aid: actions[i] for i, aid in enumerate(self.instance.agent_ids)}
+            self.cells = cells
+            self._consider(method, self.plans)
+            return
         paths = paths_from(cells, actions)
+        if unfinished is not None:
+            for i in np.flatnonzero(unfinished).tolist():
+                paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
         lower = [self.index.heuristic(task).cost(task.start, 0) for task in self.tasks]  # each agent alone
-        refiner = Refiner(self.index, self.tasks, cells.shape[1] - 1, horizon, paths, lower, self.rng,
-                          movable=list(movable), patience=self.patience)
+        refiner = Refiner(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, lower,
+                          self.rng, movable=list(movable), patience=self.patience)
         if refiner.late() == 0:
             self._on_time()
         report = refiner.run(deadline, on_time=self._on_time)
         self.notes.append(report.message())
-        self.plans = {aid: paths.actions[i][:horizon] for i, aid in enumerate(self.instance.agent_ids)}
-        self.cells = np.asarray(paths.cells, dtype=np.int64)[:, : horizon + 1]
+        self.plans = {aid: paths.actions[i] for i, aid in enumerate(self.instance.agent_ids)}
+        self.cells = np.asarray(paths.cells, dtype=np.int64)
         self._consider(method, self.plans)
 
     def refine_changed(self, deadline: float) -> None:
@@ -254,7 +291,7 @@ class _Ladder:
         self.refine(self.best.method, self.cells, plans, changed, deadline)
 
     def _on_time(self) -> None:
-        if self.first_solution is None:
+        if self.first_solution is None and not self.too_long:
             self.first_solution = time.perf_counter()
 
     # ---------------------------------------------------------------- helpers
@@ -320,14 +357,16 @@ class _Ladder:
         return near - set(stuck)
 
     def _consider(self, method: str, plans: dict[str, list[str]]) -> bool:
-        """Keep the candidate if it is the best so far; True when it is conflict-free with every task done."""
+        """Keep the candidate if it is the best so far; True when it is conflict-free with every task done
+        but those of the agents that cannot finish within the horizon at all."""
         sim = simulate(self.instance, plans)
         candidate = _Candidate(method, plans, sim, "")
         if candidate.rank() < self.best.rank():
             self.best = candidate
         if sim.success and self.first_solution is None:
             self.first_solution = time.perf_counter()
-        return sim.success
+        failed = {i for i, aid in enumerate(self.instance.agent_ids) if not sim.agent_success[aid]}
+        return sim.conflict_free and failed <= set(self.too_long)
 
     def outcome(self, started: float) -> RepairOutcome:
         best = self.best
@@ -338,7 +377,24 @@ class _Ladder:
                         f"{self.instance.horizon}: the best one is returned")
         first = None if self.first_solution is None else self.first_solution - started
         return repair_outcome(self.instance, self.given, best.plans, self.before.sum_of_costs, best.method,
-                              started, 0, message, solved=solved, first_solution_seconds=first)
+                              started, 0, message, solved=solved, first_solution_seconds=first, after=best.sim)
+
+
+def _too_long_note(instance: Instance, agents: list[int], shown: int = 5) -> str:
+    index = grid_index(instance.grid)
+    names = ", ".join(f"{instance.agent_ids[i]} ({shortest_length(index, Task.of(index, instance.agents[i]))} steps)"
+                      for i in agents[:shown])
+    more = f" and {len(agents) - shown} more" if len(agents) > shown else ""
+    return (f"{len(agents)} agents need more steps alone than the horizon {instance.horizon}: {names}{more}; "
+            "no plan can finish their tasks: they are planned to their goals without their pickups, out of the "
+            "way of the others, whose tasks are planned to finish")
+
+
+def _without_pickups(instance: Instance, agents: list[int]) -> Instance:
+    """The instance with the pickups of these agents dropped."""
+    dropped = set(agents)
+    return instance.model_copy(update={"agents": tuple(
+        a.model_copy(update={"pickups": ()}) if i in dropped else a for i, a in enumerate(instance.agents))})
 
 
 def _cell_ids(positions: np.ndarray, width: int) -> np.ndarray:

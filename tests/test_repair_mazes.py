@@ -1,0 +1,126 @@
+"""The repair on mazes with pickups, where the horizon is tight: every returned plan checked by the simulator."""
+
+import random
+import time
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.core.domain import parse_instance
+from app.core.lacam import LacamProblem, first_solution
+from app.core.repair import repair
+from app.core.search import Task, grid_index, plan_path, shortest_length
+from app.core.simulate import simulate
+from test_lacam import check, plans_of, small_instances
+
+
+def maze_rows(cells: int, corridor: int, seed: int) -> list[str]:
+    """A depth-first maze of ``cells`` x ``cells`` rooms, corridors ``corridor`` wide, walls one cell thick, as
+    the rows of a MovingAI map (``@`` wall, ``.`` free; the first row is the top)."""
+    rng = random.Random(seed)
+    unit = corridor + 1
+    grid = [["@"] * (cells * unit + 1) for _ in range(cells * unit + 1)]
+
+    def carve(x0: int, y0: int, width: int, height: int) -> None:
+        for y in range(y0, y0 + height):
+            for x in range(x0, x0 + width):
+                grid[y][x] = "."
+
+    carve(1, 1, corridor, corridor)
+    seen, stack = {(0, 0)}, [(0, 0)]
+    while stack:
+        cx, cy = stack[-1]
+        options = [(cx + dx, cy + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                   if 0 <= cx + dx < cells and 0 <= cy + dy < cells and (cx + dx, cy + dy) not in seen]
+        if not options:
+            stack.pop()
+            continue
+        nx, ny = rng.choice(options)
+        carve(1 + nx * unit, 1 + ny * unit, corridor, corridor)
+        if nx != cx:  # the wall between the two rooms
+            carve(1 + max(cx, nx) * unit - 1, 1 + cy * unit, 1, corridor)
+        else:
+            carve(1 + cx * unit, 1 + max(cy, ny) * unit - 1, corridor, 1)
+        seen.add((nx, ny))
+        stack.append((nx, ny))
+    return ["".join(row) for row in grid]
+
+
+def maze_with_pickups(seed: int, agents: int = 16):
+    """A 13 x 13 maze (corridors of 2), one pickup per agent, the horizon 2 steps above the second longest task
+    alone: the longest task (when it is longer) cannot be done within it."""
+    rng = random.Random(seed)
+    rows = maze_rows(4, 2, seed)
+    height, width = len(rows), len(rows[0])
+    obstacles = [[x, height - 1 - y] for y in range(height) for x in range(width) if rows[y][x] == "@"]
+    free = [(x, height - 1 - y) for y in range(height) for x in range(width) if rows[y][x] == "."]
+    starts, goals = rng.sample(free, agents), rng.sample(free, agents)
+    data = {"name": f"maze-{seed}", "horizon": 1000, "grid": {"width": width, "height": height, "obstacles": obstacles},
+            "agents": [{"id": f"a{i}", "start": list(s), "pickups": [list(rng.choice(free))], "goal": list(g)}
+                       for i, (s, g) in enumerate(zip(starts, goals))]}
+    index = grid_index(parse_instance(data).grid)
+    needs = sorted(shortest_length(index, Task.of(index, a)) for a in parse_instance(data).agents)
+    data["horizon"] = needs[-2] + 2
+    return parse_instance(data)
+
+
+def lone_plans(instance):
+    """Each agent's shortest plan alone, cut at the horizon (an agent whose task does not fit goes as far as it can)."""
+    index = grid_index(instance.grid)
+    out = {}
+    for agent in instance.agents:
+        task = Task.of(index, agent)
+        path = plan_path(index, task, instance.horizon) or plan_path(index, task, 4 * instance.horizon)
+        out[agent.id] = list(path.actions)[: instance.horizon]
+    return out
+
+
+def test_an_agent_whose_task_does_not_fit_the_horizon_is_named_and_all_the_others_finish():
+    """Agent a12's task alone (with its pickup) needs more steps than the horizon. LaCAM planned it with its
+    pickup, and where it was at the horizon held three other agents up (they were cut short: 4 agents failed).
+    Now it goes to its goal without its pickup, and every other agent does its task within the horizon."""
+    instance = maze_with_pickups(7)
+    index = grid_index(instance.grid)
+    hopeless = [a.id for a in instance.agents if shortest_length(index, Task.of(index, a)) > instance.horizon]
+    assert hopeless == ["a12"]
+    outcome = repair(instance, lone_plans(instance), strategy="lacam", time_limit=10.0, patience=20)
+    sim = check(instance, outcome.plans)
+    assert sim.conflict_free
+    assert [aid for aid, ok in sim.agent_success.items() if not ok] == hopeless
+    report = outcome.report
+    assert not report.solved and outcome.first_solution_seconds is None
+    assert f"a12 ({shortest_length(index, Task.of(index, instance.agents[12]))} steps)" in report.message
+    assert "without their pickups" in report.message
+
+
+def test_without_time_for_lacam_the_repair_returns_a_conflict_free_plan_and_says_it_is_unfinished():
+    """No time at all: LaCAM's prefix is its start (everyone waits), conflict-free where the given plans collide;
+    the report says the tasks are not done."""
+    instance = maze_with_pickups(7)
+    plans = lone_plans(instance)
+    assert not simulate(instance, plans).conflict_free
+    outcome = repair(instance, plans, strategy="lacam", time_limit=0.0)
+    sim = check(instance, outcome.plans)
+    assert sim.conflict_free and not sim.success and not outcome.report.solved
+    assert outcome.report.method == "lacam"
+    assert "prefix of 0 steps" in outcome.report.message
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances(), st.floats(0.0, 0.003), st.integers(0, 3))
+def test_lacam_first_solution_or_its_prefix_is_conflict_free(instance, seconds, seed):
+    """Whether or not the search finishes before its deadline, its configurations are a conflict-free joint plan
+    (the agents wait after the last one), and ``done`` says which tasks the simulator finds done."""
+    problem = LacamProblem(instance)
+    if problem.unsolvable_reason():
+        return
+    found = first_solution(problem, time.perf_counter() + seconds, seed=seed)
+    longer = instance.model_copy(update={"horizon": max(instance.horizon, found.steps, 1)})
+    actions = [row + ["wait"] * (longer.horizon - found.steps) for row in found.actions]
+    sim = check(longer, plans_of(instance, actions))
+    assert sim.conflict_free
+    cells = np.asarray(sim.positions[:, : found.steps + 1, 1] * instance.grid.width + sim.positions[:, : found.steps + 1, 0])
+    assert (cells == found.cells).all()
+    assert [bool(d) for d in found.done[:, -1]] == list(sim.agent_success.values())
+    assert found.complete == bool(found.done[:, -1].all())
