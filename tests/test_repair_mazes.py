@@ -8,43 +8,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.core.domain import parse_instance
+from app.core.instances import maze_rows
 from app.core.lacam import LacamProblem, first_solution
 from app.core.repair import repair
 from app.core.search import Task, grid_index, plan_path, shortest_length
 from app.core.simulate import simulate
 from test_lacam import check, plans_of, small_instances
-
-
-def maze_rows(cells: int, corridor: int, seed: int) -> list[str]:
-    """A depth-first maze of ``cells`` x ``cells`` rooms, corridors ``corridor`` wide, walls one cell thick, as
-    the rows of a MovingAI map (``@`` wall, ``.`` free; the first row is the top)."""
-    rng = random.Random(seed)
-    unit = corridor + 1
-    grid = [["@"] * (cells * unit + 1) for _ in range(cells * unit + 1)]
-
-    def carve(x0: int, y0: int, width: int, height: int) -> None:
-        for y in range(y0, y0 + height):
-            for x in range(x0, x0 + width):
-                grid[y][x] = "."
-
-    carve(1, 1, corridor, corridor)
-    seen, stack = {(0, 0)}, [(0, 0)]
-    while stack:
-        cx, cy = stack[-1]
-        options = [(cx + dx, cy + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                   if 0 <= cx + dx < cells and 0 <= cy + dy < cells and (cx + dx, cy + dy) not in seen]
-        if not options:
-            stack.pop()
-            continue
-        nx, ny = rng.choice(options)
-        carve(1 + nx * unit, 1 + ny * unit, corridor, corridor)
-        if nx != cx:  # the wall between the two rooms
-            carve(1 + max(cx, nx) * unit - 1, 1 + cy * unit, 1, corridor)
-        else:
-            carve(1 + cx * unit, 1 + max(cy, ny) * unit - 1, corridor, 1)
-        seen.add((nx, ny))
-        stack.append((nx, ny))
-    return ["".join(row) for row in grid]
 
 
 def maze_with_pickups(seed: int, agents: int = 16):
@@ -124,3 +93,18 @@ def test_lacam_first_solution_or_its_prefix_is_conflict_free(instance, seconds, 
     assert (cells == found.cells).all()
     assert [bool(d) for d in found.done[:, -1]] == list(sim.agent_success.values())
     assert found.complete == bool(found.done[:, -1].all())
+
+
+def test_maze_rows_are_a_connected_maze_of_the_given_corridors():
+    rows = maze_rows(5, 3, seed=2)
+    assert len(rows) == len(rows[0]) == 5 * 4 + 1 and rows == maze_rows(5, 3, seed=2)
+    free = {(x, y) for y, row in enumerate(rows) for x, ch in enumerate(row) if ch == "."}
+    assert len(free) == 25 * 9 + 24 * 3  # 25 rooms of 3 x 3 and the 24 openings of a spanning tree between them
+    reached, frontier = {min(free)}, [min(free)]
+    while frontier:
+        x, y = frontier.pop()
+        for cell in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+            if cell in free and cell not in reached:
+                reached.add(cell)
+                frontier.append(cell)
+    assert reached == free

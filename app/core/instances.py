@@ -253,3 +253,36 @@ def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]], line_numbers: 
                                       "to import them anyway (that agent cannot finish)")
         longest = max(longest, d)
     return min(MAX_HORIZON, 2 * longest + 10)
+
+
+def maze_rows(rooms: int, corridor: int, seed: int) -> list[str]:
+    """The lines of a MovingAI map (``@`` wall, ``.`` free, the first line on top) of a depth-first maze of
+    ``rooms`` x ``rooms`` rooms, corridors ``corridor`` cells wide and walls one cell thick: a square of side
+    ``rooms * (corridor + 1) + 1``, the same for the same seed. For trying mazes the repository does not ship."""
+    rng = random.Random(seed)
+    unit = corridor + 1
+    grid = [["@"] * (rooms * unit + 1) for _ in range(rooms * unit + 1)]
+
+    def carve(x0: int, y0: int, width: int, height: int) -> None:
+        for y in range(y0, y0 + height):
+            for x in range(x0, x0 + width):
+                grid[y][x] = "."
+
+    carve(1, 1, corridor, corridor)
+    seen, stack = {(0, 0)}, [(0, 0)]
+    while stack:
+        cx, cy = stack[-1]
+        options = [(cx + dx, cy + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                   if 0 <= cx + dx < rooms and 0 <= cy + dy < rooms and (cx + dx, cy + dy) not in seen]
+        if not options:
+            stack.pop()
+            continue
+        nx, ny = rng.choice(options)
+        carve(1 + nx * unit, 1 + ny * unit, corridor, corridor)
+        if nx != cx:  # the wall between the two rooms
+            carve(1 + max(cx, nx) * unit - 1, 1 + cy * unit, 1, corridor)
+        else:
+            carve(1 + cx * unit, 1 + max(cy, ny) * unit - 1, corridor, 1)
+        seen.add((nx, ny))
+        stack.append((nx, ny))
+    return ["".join(row) for row in grid]

@@ -237,8 +237,8 @@ class _Ladder:
     def _lacam_note(self, found: Configurations, tries: int) -> str:
         horizon = self.instance.horizon
         if not found.complete:
-            return (f"LaCAM: no solution before the deadline; its conflict-free prefix of {found.steps} steps "
-                    f"is kept ({self._unfinished(found)} agents unfinished)")
+            return (f"LaCAM: no solution before the deadline, its conflict-free prefix of {found.steps} steps "
+                    f"kept ({self._unfinished(found)} agents unfinished)")
         note = f"LaCAM: a first solution of {found.steps} steps"
         if found.steps > horizon:
             note += f", more than the horizon {horizon} ({self._unfinished(found)} agents unfinished there)"
