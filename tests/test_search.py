@@ -199,3 +199,17 @@ def test_distance_maps_are_the_bfs_distances_with_walls_and_cut_off_parts(width,
     expected = reference_distances(width, height, blocked, target) if target not in blocked else {target: 0}
     got = index.distances(index.cell_id(target))
     assert got == [expected.get(c, UNREACHABLE) for c in (index.cell(i) for i in range(index.ncells))]
+
+
+@given(st.integers(0, 10**9))
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+def test_rules_allow_exactly_the_paths_that_break_no_vertex_swap_or_resting_rule(seed):
+    case = Case(seed)
+    r = random.Random(seed)
+    path = [case.start]
+    for _ in range(r.randint(0, case.horizon)):  # a random walk, waits included
+        path.append(r.choice(case._neighbours(path[-1]) + [path[-1]] * 2))
+    stays = not any(c == path[-1] and t >= len(path) for c, t in case.vertex) and path[-1] not in case.blocked
+    expected = stays and all(case.allowed_at(path[t], t) for t in range(1, len(path))) and all(
+        (t, path[t], path[t + 1]) not in case.edges for t in range(len(path) - 1) if path[t] != path[t + 1])
+    assert case.rules.allows([case.index.cell_id(c) for c in path]) == expected

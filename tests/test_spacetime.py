@@ -14,10 +14,14 @@ import random
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from app.core import spacetime
 from app.core.domain import parse_instance
+from app.core.instances import load_shipped_movingai
+from app.core.repair import repair
 from app.core.search import SpaceTimeRules, Task, grid_index, plan_path
 from app.core.simulate import simulate
 from app.core.spacetime import HeldTable, plan_around
+from app.experiments import independent_plans
 from test_search import Case
 
 _DIRECTION = {(0, 1): 0, (0, -1): 1, (1, 0): 2, (-1, 0): 3}  # N, S, E, W: the table's move layout
@@ -189,3 +193,15 @@ def test_a_search_that_gives_up_returns_none_and_finds_the_plan_without_a_limit(
     found = plan_around(case.index, task_of(case), case.horizon, held, cost_bound=case.cost_bound)
     assert found is not None and found.cost == case.reference_cost()
     case.check_plan(found.cells, found.actions, found.cost)
+
+
+def test_beyond_the_dense_limit_the_repair_plans_with_the_python_search(monkeypatch):
+    """A space-time too large for the table: the collision repair is skipped (and says so) and the refinement
+    plans with the Python search's rules; the plan is still conflict-free and complete."""
+    monkeypatch.setattr(spacetime, "MAX_DENSE_STATES", 0)
+    instance = load_shipped_movingai("random-32-32-20", 60)
+    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=3.0, patience=20)
+    sim = simulate(instance, outcome.plans)
+    assert sim.conflict_free and sim.success, outcome.report.message
+    assert "collision repair: skipped" in outcome.report.message
+    assert "LNS:" in outcome.report.message

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .search import GridIndex, PathResult, Task, lone_route, shortest_length
-from .spacetime import HeldTable, plan_around
+from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
+from .spacetime import HeldTable, fits
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
@@ -111,7 +111,7 @@ class Refiner:
         self.size = min(size, len(self.movable))
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.held = HeldTable(index, horizon)
+        self.held = HeldTable(index, horizon) if fits(index, horizon, tasks) else _HeldRules(index, horizon)
         for cells in paths.cells:
             self.held.add(cells)
         self.array = np.asarray(paths.cells, dtype=np.int64)  # (N, H+1), for finding who is in the way
@@ -260,8 +260,7 @@ class Refiner:
             kept = held.allows(old[i][0])
             if kept and (bound is None or old[i][3] < bound):
                 bound = old[i][3]
-            path = plan_around(self.index, self.tasks[i], self.horizon, held, cost_bound=bound,
-                               max_expansions=self.max_expansions)
+            path = held.plan(self.tasks[i], cost_bound=bound, max_expansions=self.max_expansions)
             if path is None and kept:
                 path = PathResult(old[i][0], old[i][1], old[i][3], 0)
                 reused.add(i)
@@ -286,6 +285,28 @@ class Refiner:
             paths.finish[i], paths.costs[i] = finish[i], path.cost
             self.array[i] = path.cells
         return (before[0] - after[0]) * (self.limit + 1) + before[1] - after[1]
+
+
+class _HeldRules:
+    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the refiner uses: for
+    space-times too large for the table's dense arrays (:func:`app.core.spacetime.fits`)."""
+
+    def __init__(self, index: GridIndex, horizon: int):
+        self.index, self.horizon = index, horizon
+        self.rules = SpaceTimeRules(index.ncells)
+
+    def add(self, cells: list[int]) -> None:
+        self.rules.reserve_path(cells)
+
+    def remove(self, cells: list[int]) -> None:
+        self.rules.release_path(cells)
+
+    def allows(self, cells: list[int]) -> bool:
+        return self.rules.allows(cells)
+
+    def plan(self, task: Task, *, cost_bound: int | None = None, max_expansions: int | None = None) -> PathResult | None:
+        return plan_path(self.index, task, self.horizon, self.rules, cost_bound=cost_bound,
+                         max_expansions=max_expansions)
 
 
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:

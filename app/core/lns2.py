@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .search import GridIndex, PathResult, Task, lone_route, plan_path
-from .spacetime import HeldTable, plan_around
+from .spacetime import HeldTable
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
@@ -114,11 +114,11 @@ class CollisionRepair:
         self.held.add(path.cells)
 
     def _hard(self, i: int) -> PathResult | None:
-        return plan_around(self.index, self.tasks[i], self.horizon, self.held, max_expansions=self.max_expansions)
+        return self.held.plan(self.tasks[i], max_expansions=self.max_expansions)
 
     def _soft(self, i: int) -> PathResult | None:
-        return plan_around(self.index, self.tasks[i], self.horizon, self.held, soft=True, weight=self.weight,
-                           max_expansions=self.max_expansions * _SOFT_PATIENCE)
+        return self.held.plan(self.tasks[i], soft=True, weight=self.weight,
+                              max_expansions=self.max_expansions * _SOFT_PATIENCE)
 
     def _neighbourhood(self, agent: int, cells: np.ndarray) -> list[int]:
         """The agent, the agents it collides with (and theirs, breadth first), then those resting on its

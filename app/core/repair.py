@@ -60,6 +60,7 @@ from .lns import PATIENCE, Refiner, paths_from
 from .lns2 import CollisionRepair
 from .search import GridIndex, SpaceTimeRules, Task, grid_index, lone_route, plan_path, shortest_length
 from .simulate import SimulationResult, simulate
+from .spacetime import fits
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
 CBS_MAX_AGENTS = 8  # auto: CBS first up to this many agents
@@ -247,6 +248,10 @@ class _Ladder:
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
         """MAPF-LNS2 (:mod:`app.core.lns2`) in a share of the time left, when few enough agents find no path
         in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
+        if not fits(self.index, self.instance.horizon, self.tasks):
+            self.notes.append("collision repair: skipped, the grid's cells times the horizon are too many for "
+                              "its table")
+            return None
         until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
         order = self._longest_first(range(len(self.tasks)))
         collision_repair = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng)

@@ -17,7 +17,7 @@ import heapq
 import random
 from bisect import insort
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -193,6 +193,21 @@ class SpaceTimeRules:
             del self.blocked_from[final]
             self._blocked_at[final] = UNREACHABLE
 
+    def allows(self, cells: list[int] | tuple[int, ...]) -> bool:
+        """Whether a path (cells at t = 0, 1, ..., staying at its final cell afterwards) breaks none of the
+        vertex, swap and resting rules (``entries`` are not checked)."""
+        ncells, vertex, edges, blocked_at = self.ncells, self.vertex, self.edges, self._blocked_at
+        for t in range(1, len(cells)):
+            here = cells[t]
+            if t * ncells + here in vertex or blocked_at[here] <= t:
+                return False
+            before = cells[t - 1]
+            if before != here and ((t - 1) * ncells + before) * ncells + here in edges:
+                return False
+        final = cells[-1]
+        times = self._times.get(final)
+        return blocked_at[final] == UNREACHABLE and not (times and times[-1] >= len(cells))
+
     def last_vertex_time(self, cell: int) -> int:
         """The latest t at which the cell is forbidden (``UNREACHABLE`` if it is taken for good, -1 if never)."""
         if cell in self.blocked_from:
@@ -254,7 +269,11 @@ class _Heuristic:
         self.costs = [self.maps[s] if tail[s] == 0 else
                       np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
                       for s in range(p + 1)]
-        self.table = np.asarray(self.costs, dtype=np.int64)  # (stages, cells): the same, for compiled searches
+
+    @cached_property
+    def table(self) -> np.ndarray:
+        """``costs`` as one (stages, cells) array, for the compiled search."""
+        return np.asarray(self.costs, dtype=np.int64)
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]

@@ -43,6 +43,10 @@ _writable_cache()
 
 _NO_LIMIT = -1
 _DIRECTIONS = 4  # N, S, E, W as GridIndex orders them: the reverse of direction d is d ^ 1
+# The table and the search's arrays take about 30 bytes per (t, cell) (and stage): up to this many, a few
+# hundred MB (warehouse-10-20-10-2-1 with its horizon of 406 needs 4.1 million). Beyond it (a 256 x 256 map
+# with a horizon of 924 would need 61 million) the callers use the Python search (see ``fits``).
+MAX_DENSE_STATES = 12_000_000
 
 
 def step_table(index: GridIndex) -> np.ndarray:
@@ -59,14 +63,21 @@ def step_table(index: GridIndex) -> np.ndarray:
     return table
 
 
+def fits(index: GridIndex, horizon: int, tasks: list[Task]) -> bool:
+    """Whether a held table and the search's arrays for these tasks fit the memory they may take."""
+    stages = 1 + max((len(task.pickups) for task in tasks), default=0)
+    return (horizon + 1) * index.ncells * stages <= MAX_DENSE_STATES
+
+
 class HeldTable:
     """The paths held (each a cell per t = 0..horizon), counted per (t, cell) and per move."""
 
     def __init__(self, index: GridIndex, horizon: int):
         self.index, self.horizon = index, horizon
         self.ncells, self.width = index.ncells, index.width
-        self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int32)  # key t * ncells + cell
-        self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int32)  # (t, cell, dir)
+        # counts of agents (at most 32767 agents), per key t * ncells + cell and per (t, cell, direction)
+        self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int16)
+        self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int16)
         self.steps = step_table(index)
         self._workspace = _Workspace(0)
         warm_up()
@@ -83,6 +94,12 @@ class HeldTable:
 
     def allows(self, cells) -> bool:
         return self.collisions(cells) == 0
+
+    def plan(self, task: Task, *, cost_bound: int | None = None, max_expansions: int | None = None,
+             soft: bool = False, weight: int = 1) -> PathResult | None:
+        """:func:`plan_around` these paths."""
+        return plan_around(self.index, task, self.horizon, self, soft=soft, weight=weight, cost_bound=cost_bound,
+                           max_expansions=max_expansions)
 
     def empty(self) -> bool:
         return not self.at.any() and not self.moves.any()
