@@ -97,6 +97,7 @@ class LacamProblem:
         self.horizon = instance.horizon
         self.adjacent: list[tuple[int, ...]] = index.neighbors
         self.neighbors: list[tuple[int, ...]] = [(c,) + index.neighbors[c] for c in range(self.ncells)]
+        self.dead_end = [len(index.neighbors[c]) == 1 for c in range(self.ncells)]
         self.waypoints: list[list[int]] = []
         for agent in instance.agents:
             points = [index.cell_id(p) for p in agent.pickups] + [index.cell_id(agent.goal)]
@@ -271,9 +272,7 @@ class _Swap:
     def __init__(self, p: LacamProblem, cells: list[int], stages: list[int], now: list[int]):
         self.cells, self.stages, self.now = cells, stages, now
         self.adjacent, self.dist, self.goals = p.adjacent, p.dist, p.goals
-
-    def _d(self, agent: int, cell: int) -> int:
-        return self.dist[agent][self.stages[agent]][cell]
+        self.dead_end = p.dead_end
 
     def partner(self, i: int, best: int) -> int:
         cells, now = self.cells, self.now
@@ -292,26 +291,27 @@ class _Swap:
     def _pull_options(self, puller: int, pusher: int) -> tuple[int, int]:
         """How many cells around ``puller`` it could be pulled to (not back to the pusher, not onto a
         dead-end goal an agent rests on), and one of them."""
+        now, goals, dead_end = self.now, self.goals, self.dead_end
         count, last = 0, -1
         for u in self.adjacent[puller]:
-            k = self.now[u]
-            if u == pusher or (len(self.adjacent[u]) == 1 and k != _NO_AGENT and self.goals[k] == u):
+            if u == pusher or (dead_end[u] and now[u] != _NO_AGENT and goals[now[u]] == u):
                 continue
             count += 1
             last = u
         return count, last
 
     def _required(self, pusher: int, puller: int, v_pusher: int, v_puller: int) -> bool:
-        d = self._d
-        while d(pusher, v_puller) < d(pusher, v_pusher):
+        to_pusher = self.dist[pusher][self.stages[pusher]]  # the pusher's distances to its target
+        while to_pusher[v_puller] < to_pusher[v_pusher]:
             count, onward = self._pull_options(v_puller, v_pusher)
             if count >= 2:
                 return False  # there is room to pass
             if count == 0:
                 break
             v_pusher, v_puller = v_puller, onward
-        return d(puller, v_pusher) < d(puller, v_puller) and (
-            d(pusher, v_pusher) == 0 or d(pusher, v_puller) < d(pusher, v_pusher))
+        to_puller = self.dist[puller][self.stages[puller]]
+        return to_puller[v_pusher] < to_puller[v_puller] and (
+            to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher])
 
     def _possible(self, v_pusher: int, v_puller: int) -> bool:
         origin = v_pusher
@@ -334,7 +334,9 @@ class LacamSearch:
         self.pibt = _PIBT(problem, self.rng)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
         self.nodes = 0
-        self.closest: _Node | None = None  # the node with the fewest steps left (summed over agents) so far
+        # the node with the most agents done, then the fewest steps left (summed over agents), so far
+        self.closest: _Node | None = None
+        self._closest_progress = (0, 0)
 
     def run(self, deadline: float, *, anytime: bool = True, horizon: int | None = None) -> list[bytes] | None:
         """The configurations from the start to the goal (None if none found before the deadline).
@@ -354,7 +356,7 @@ class LacamSearch:
         stack = [root]
         goal: _Node | None = None
         self.nodes = 1
-        self.closest = root
+        self.closest, self._closest_progress = root, (int(p.done_mask(start_key).sum()), -root.h)
         while stack and time.perf_counter() < deadline:
             node = stack[-1]
             if goal is None and node.key == goal_key:
@@ -386,13 +388,15 @@ class LacamSearch:
             if self.nodes >= self.node_limit:
                 continue  # memory is full: keep searching among the nodes already held
             cost = p.transition_cost(node.key, key)
-            child = _Node(key, node, node.g + cost, p.heuristic(key), self._priorities(node, key))
+            done = p.done_mask(key)
+            child = _Node(key, node, node.g + cost, p.heuristic(key), self._priorities(node, done))
             node.neighbors[child] = cost
             explored[key] = child
             stack.append(child)
             self.nodes += 1
-            if child.h < self.closest.h:
-                self.closest = child
+            progress = (int(done.sum()), -child.h)
+            if progress > self._closest_progress:
+                self.closest, self._closest_progress = child, progress
         return None if goal is None else _backtrack(goal)
 
     def _grow(self, node: _Node, constraint: tuple, cells: list[int]) -> None:
@@ -406,9 +410,8 @@ class LacamSearch:
         for v in options:
             node.tree.append((constraint, agent, v, depth + 1))
 
-    def _priorities(self, parent: _Node, key: bytes) -> np.ndarray:
+    def _priorities(self, parent: _Node, done: np.ndarray) -> np.ndarray:
         """PIBT's dynamic priorities: +1 per step away from the task's end, reset (to the fraction) when done."""
-        done = self.p.done_mask(key)
         prio = parent.priorities
         return np.where(done, prio - np.floor(prio), prio + 1).astype(np.float32)
 
@@ -481,7 +484,7 @@ def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, 
     steps = len(keys) - 1
     if steps > p.horizon:
         message = (f"the solution needs {steps} steps, more than the horizon {p.horizon}: "
-                   f"cut at the horizon, some agents do not finish")
+                   f"cut at the horizon: the agents not done by then do not finish")
     else:
         message = f"solved in {steps} steps after {nodes} nodes"
     return _result(p, keys, True, nodes, first, seconds, message)
@@ -493,7 +496,8 @@ class Configurations:
     actions (N x L) and when its task counts as done (``done``, (N, L+1), as the simulator's success: delivered,
     or at the goal for an agent without pickups). ``complete``: the sequence ends with every task done (a
     solution, whatever its length L, perhaps more than the horizon); otherwise it is the prefix up to the
-    configuration with the fewest steps left that the search reached before its deadline."""
+    configuration with the most agents done (then the fewest steps left) that the search reached before its
+    deadline."""
 
     cells: np.ndarray
     actions: list[list[str]]
@@ -512,18 +516,24 @@ class Configurations:
 def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
                    memory: int = DEFAULT_MEMORY) -> Configurations:
     """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
-    before the deadline, the conflict-free prefix to the configuration closest to the goal (``complete``
-    False: the agents not done there wait, which keeps it conflict-free)."""
+    before the deadline, the conflict-free prefix to the configuration with the most agents done (then the
+    fewest steps left) that the search reached (``complete`` False: the agents not done there wait, which
+    keeps it conflict-free)."""
     search = LacamSearch(problem, seed=seed, memory=memory)
     keys = search.run(deadline, anytime=False) or _backtrack(search.closest)
     decoded = [problem.decode(k) for k in keys]
     cells = np.array([c for c, _ in decoded], dtype=np.int64).T
     stages = np.array([s for _, s in decoded], dtype=np.int64).T
-    # as the simulator counts success: delivered (the put-down done) for an agent with pickups, else at the goal
-    at_goal = (cells == np.asarray(problem.goals)[:, None]) | (np.asarray(problem.npickups) > 0)[:, None]
-    done = at_goal & (stages == np.asarray(problem.final)[:, None])
+    done = tasks_done(problem, cells, stages)
     actions = configurations_to_actions(problem, cells, stages, len(keys) - 1)
     return Configurations(cells, actions, done, complete=bool(done[:, -1].all()))
+
+
+def tasks_done(p: LacamProblem, cells: np.ndarray, stages: np.ndarray) -> np.ndarray:
+    """Per agent and step (cells and stages (N, L+1)): its task counts as done as the simulator counts success,
+    delivered (the put-down done) for an agent with pickups, else at its goal."""
+    at_goal = (cells == np.asarray(p.goals)[:, None]) | (np.asarray(p.npickups) > 0)[:, None]
+    return at_goal & (stages == np.asarray(p.final)[:, None])
 
 
 def _cost(p: LacamProblem, keys: list[bytes]) -> int:
@@ -538,7 +548,10 @@ def _result(p: LacamProblem, keys: list[bytes], solved: bool, nodes: int, first:
     stages = np.array([p.decode(k)[1] for k in kept], dtype=np.int64).T
     actions = configurations_to_actions(p, cells, stages)
     full = np.concatenate([cells, np.repeat(cells[:, -1:], p.horizon + 1 - cells.shape[1], axis=1)], axis=1)
-    return LacamResult(actions=actions, cells=full, solved=solved and steps <= p.horizon,
+    # solved: every task done at the horizon (also when the solution goes on after it: an agent with pickups
+    # that has delivered may still be pushed about)
+    done_at_horizon = bool(tasks_done(p, cells, stages)[:, -1].all())
+    return LacamResult(actions=actions, cells=full, solved=solved and done_at_horizon,
                        fits_horizon=steps <= p.horizon, steps=steps, sum_of_costs=path_costs(full),
                        lower_bound=p.lower_bound(), nodes=nodes, first_solution_seconds=first, seconds=seconds,
                        message=message)
