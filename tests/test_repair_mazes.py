@@ -47,7 +47,7 @@ def lone_plans(instance):
 
 def test_an_agent_whose_task_does_not_fit_the_horizon_is_named_and_all_the_others_finish():
     """Agent a12's task alone (with its pickup) needs more steps than the horizon. LaCAM planned it with its
-    pickup, and where it was at the horizon held three other agents up (they were cut short: 4 agents failed).
+    pickup, and it held other agents up (they were cut short: 4 agents failed in a 3 s repair, 5 in 10 s).
     Now it goes to its goal without its pickup, and every other agent does its task within the horizon."""
     instance = maze_with_pickups(7)
     index = grid_index(instance.grid)
