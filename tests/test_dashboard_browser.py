@@ -395,3 +395,26 @@ def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(s
     page.wait_for_function("(aid) => !document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
                            arg=aid)
     assert "agent=" not in page.url
+
+
+def test_a_highlighted_agent_off_screen_on_a_large_map_is_scrolled_into_view(server, page):
+    # 200 x 200 cells at 12 pixels each: the grid is far wider and taller than the window
+    far = [190, 190]
+    instance = {"name": "large", "grid": {"width": 200, "height": 200, "obstacles": []}, "horizon": 4,
+                "agents": [{"id": "near", "start": [0, 0], "goal": [2, 0]},
+                           {"id": "far", "start": far, "goal": [192, 190]}]}
+    job = solved_job(server, page, {"instance": instance, "config": {"max_iterations": 1}})
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    wait_for_panels(page, ["grid"])
+    on_screen = """() => { const plot = document.getElementById('fig-grid');
+        const trace = plot.data.find((t) => t.name === 'far path');
+        const l = plot._fullLayout;
+        const box = plot.getBoundingClientRect();
+        const x = box.left - plot.scrollLeft + l.xaxis._offset + l.xaxis.l2p(trace.x[0]);
+        const y = box.top + l.yaxis._offset + l.yaxis.l2p(trace.y[0]);
+        return x >= box.left && x <= box.left + plot.clientWidth && y >= 0 && y <= window.innerHeight; }"""
+    page.fill("#agent", "far")
+    page.press("#agent", "Enter")
+    page.wait_for_function("() => document.getElementById('fig-grid').data.some((t) => t.name === 'far path')")
+    page.wait_for_function(on_screen)
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-large-map-revealed.png"))

@@ -149,6 +149,19 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   plot.dataset.drawn = "true";
 }
 
+// Scrolls the first point of the trace named `name` into view when it is off screen: a large map's grid is wider
+// and taller than the window (12 pixels a cell at least), and a highlighted agent may start outside what is shown.
+function revealTrace(plot, name) {
+  const trace = (plot.data || []).find((t) => t.name === name && t.x && t.x.length);
+  const layout = plot._fullLayout;
+  if (!trace || !layout || !layout.xaxis || !layout.yaxis) return;
+  const x = layout.xaxis._offset + layout.xaxis.l2p(trace.x[0]);
+  const y = layout.yaxis._offset + layout.yaxis.l2p(trace.y[0]);
+  if (x < plot.scrollLeft || x > plot.scrollLeft + plot.clientWidth) plot.scrollLeft = x - plot.clientWidth / 2;
+  const top = plot.getBoundingClientRect().top + y;
+  if (top < 0 || top > window.innerHeight) window.scrollBy(0, top - window.innerHeight / 2);
+}
+
 // Constraints each agent got this iteration (GET /jobs/{id}/iterations/{k}/constraints), in the instance's colours.
 function renderConstraints(container, constraints, colors) {
   container.replaceChildren();

@@ -5,9 +5,11 @@ const jobId = decodeURIComponent(location.pathname.split("/").filter(Boolean).po
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 const POLL_MS = 2000;
 
-// `drawing` counts the draws of the panels (a new iteration or agent), `showing` the iterations selected.
+// `drawing` counts the draws of the panels (a new iteration or agent), `showing` the iterations selected;
+// `reveal`: the next grid drawn scrolls the highlighted agent's start into view (once per pick or shared link).
+const initialAgent = new URLSearchParams(location.search).get("agent") || null;
 const state = { job: null, iterations: [], colors: {}, selected: null, pinned: false, drawing: 0, showing: 0, drawnKey: null,
-                agent: new URLSearchParams(location.search).get("agent") || null };
+                agent: initialAgent, reveal: Boolean(initialAgent) };
 
 function renderJob(job) {
   document.title = `Run ${job.id} · Tensor-Coord`;
@@ -120,6 +122,10 @@ async function drawPanel(panel, ticket) {
     const figure = await request;
     const current = () => ticket === state.drawing;
     if (current()) await drawFigure(panel.name, figure, { knownAgent: (id) => id in state.colors, current });
+    if (current() && panel.name === "grid" && state.reveal && state.agent) {
+      state.reveal = false;
+      revealTrace(document.getElementById("fig-grid"), `${state.agent} path`);
+    }
   } catch (err) {
     if (ticket !== state.drawing) return;
     if (err.status === 422) showPanelState(panel.name, err.message);  // this figure does not apply to this run
@@ -201,6 +207,7 @@ async function pickAgent(id) {
   }
   if ((wanted || null) === state.agent) { renderAgentInfo(null); return; }
   state.agent = wanted || null;
+  state.reveal = Boolean(state.agent);
   document.getElementById("agent").value = state.agent || "";
   const url = new URL(location.href);
   if (state.agent) url.searchParams.set("agent", state.agent); else url.searchParams.delete("agent");
