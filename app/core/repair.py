@@ -268,11 +268,14 @@ class _Ladder:
         """LNS on a conflict-free joint plan (cells (N, T+1), actions N x T), changing only ``movable`` agents;
         ``unfinished`` agents have not done their task at the horizon (their plan was cut there). The result
         is the step's candidate."""
-        if time.perf_counter() >= deadline:  # no time to refine: the plan as it is
-            self.plans = {aid: actions[i] for i, aid in enumerate(self.instance.agent_ids)}
-            self.cells = cells
-            self._consider(method, self.plans)
-            return
+        if time.perf_counter() < deadline:  # else no time to refine: the plan as it is
+            cells, actions = self._refined(cells, actions, movable, deadline, unfinished)
+        self.plans = {aid: actions[i] for i, aid in enumerate(self.instance.agent_ids)}
+        self.cells = cells
+        self._consider(method, self.plans)
+
+    def _refined(self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float,
+                 unfinished: np.ndarray | None) -> tuple[np.ndarray, list[list[str]]]:
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
@@ -284,9 +287,7 @@ class _Ladder:
             self._on_time()
         report = refiner.run(deadline, on_time=self._on_time)
         self.notes.append(report.message())
-        self.plans = {aid: paths.actions[i] for i, aid in enumerate(self.instance.agent_ids)}
-        self.cells = np.asarray(paths.cells, dtype=np.int64)
-        self._consider(method, self.plans)
+        return np.asarray(paths.cells, dtype=np.int64), paths.actions
 
     def refine_changed(self, deadline: float) -> None:
         """LNS on the conflict-free plan of the local or neighbourhood step, among the agents it changed."""
