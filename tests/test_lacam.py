@@ -2,6 +2,7 @@
 
 import random
 import time
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -122,11 +123,13 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
         assert sim.sum_of_costs >= optimum
 
 
+@pytest.mark.parametrize("table", [True, False], ids=["compiled", "python-search"])
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instances(), st.integers(0, 3))
-def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, seed):
+def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, instance, seed):
     """From LaCAM's first solution (perhaps longer than the horizon), LNS changes only the movable agents, and
-    what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs)."""
+    what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs); with
+    the compiled replanning and with the Python search it uses where the space-time is too large for a table."""
     problem = LacamProblem(instance)
     found = None if problem.unsolvable_reason() else first_solution(problem, time.perf_counter() + 2.0, seed=seed)
     if found is None or not found.complete:
@@ -140,8 +143,8 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(instance, see
     tasks = [Task.of(index, a) for a in instance.agents]
     rng = random.Random(seed)
     movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
-    refiner = Refiner(index, tasks, length, instance.horizon, paths,
-                      [index.heuristic(t).cost(t.start, 0) for t in tasks], rng, movable=movable, size=3)
+    with mock.patch("app.core.lns.fits", return_value=table):
+        refiner = Refiner(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3)
     before = [list(row) for row in paths.actions]
     report = refiner.run(time.perf_counter() + 0.3)
     longer = instance.model_copy(update={"horizon": length})
@@ -168,12 +171,12 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 8]
     tasks = [Task.of(index, a) for a in instance.agents]
-    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths,
-                      [index.heuristic(t).cost(t.start, 0) for t in tasks], random.Random(0))
+    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
     assert refiner._in_the_way(0) == [1]
     assert refiner._order("agent", [0, 1]) == [0, 1]
     deadline = time.perf_counter() + 5.0
     assert refiner._replan([0, 1], deadline) == 13 - 5
+    refiner.publish()
     assert paths.costs == [1, 4]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 

@@ -1,11 +1,14 @@
 """Anytime refinement of a conflict-free joint plan by large neighbourhood search (MAPF-LNS, Li et al. 2021).
 
 Each iteration removes a few agents' paths (the neighbourhood), replans them one after another with the
-compiled space-time A* of :mod:`app.core.spacetime` around everyone else's fixed paths, and keeps the new paths
-when they are better, else puts the old ones back. An agent whose search gives up keeps its old path when the
-paths planned before it left that one valid. The joint plan is therefore conflict-free at every moment, and
-its cost only goes down. Better means, in this order: fewer agents that finish their task after the
-instance's horizon (a first solution may be longer than the horizon), then a lower sum of costs.
+space-time A* around everyone else's fixed paths, and keeps the new paths when they are better, else puts the
+old ones back. An agent whose search gives up keeps its old path when the paths planned before it left that one
+valid; a neighbourhood with an agent finishing after the horizon gets searches 8 times as long. The joint plan
+is therefore conflict-free at every moment, and its cost only goes down. Better means, in this order: fewer
+agents that finish their task after the instance's horizon (a first solution may be longer than the horizon),
+then a lower sum of costs. The replanning of a neighbourhood is one compiled call
+(:meth:`app.core.spacetime.HeldTable.replan_group`, on the plans as arrays); where the space-time is too large
+for its table, the same steps run with the Python search.
 
 Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-LNS):
 
@@ -34,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
-from .spacetime import HeldTable, fits
+from .spacetime import Fleet, FleetPlans, HeldTable, fits
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
@@ -45,6 +48,7 @@ _KINDS = ("agent", "random")
 _WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration
 _WINDOW = 2  # steps around the time an agent would pass a cell, for the agents in its way
 _EXPANSIONS_PER_CELL = 4  # an agent's search gives up after this many states per free cell (it keeps its path)
+_LATE_EXPANSIONS = 8  # times as many in a neighbourhood with an agent finishing after the horizon: worth the time
 
 
 @dataclass
@@ -92,16 +96,19 @@ def finish_time(actions: list[str], cells: list[int]) -> int:
 
 
 class Refiner:
-    """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline."""
+    """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline (it works on
+    arrays, :class:`app.core.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
 
     def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, limit: int, paths: Paths,
-                 lower_bounds: list[int], rng: random.Random, *, movable: list[int] | None = None,
-                 size: int = NEIGHBOURHOOD_SIZE, patience: int = PATIENCE):
+                 rng: random.Random, *, movable: list[int] | None = None, size: int = NEIGHBOURHOOD_SIZE,
+                 patience: int = PATIENCE):
         self.index, self.tasks, self.rng = index, tasks, rng
         self.horizon = horizon  # of the search: at least the longest path
         self.limit = limit  # the instance's horizon: finishing after it is late
         self.paths = paths
-        self.lower = lower_bounds
+        self.fleet = Fleet(index, tasks)
+        self.plans = FleetPlans(np.asarray(paths.cells, dtype=np.int64), stage_rows(paths.actions),
+                                np.asarray(paths.costs, dtype=np.int64), np.asarray(paths.finish, dtype=np.int64))
         # only these agents' paths may change (the others' stay as given)
         self.movable = np.asarray(sorted(movable) if movable is not None else range(len(tasks)), dtype=np.int64)
         self.is_movable = np.zeros(len(tasks), dtype=bool)
@@ -112,26 +119,31 @@ class Refiner:
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
         self.held = HeldTable(index, horizon) if fits(index, horizon, tasks) else _HeldRules(index, horizon)
-        for cells in paths.cells:
+        for cells in self.plans.cells:
             self.held.add(cells)
-        self.array = np.asarray(paths.cells, dtype=np.int64)  # (N, H+1), for finding who is in the way
         self.weights = {kind: 1.0 for kind in _KINDS}
+        self.draw = np.random.default_rng(rng.getrandbits(32))  # weighted draws, seeded by ``rng``
+        self.changed: set[int] = set()  # agents whose plans in ``plans`` are not yet in ``paths``
         self.routes: dict[int, list[int]] = {}  # agent -> its lone shortest route
         self.report = LnsReport()
 
     def late(self) -> int:
-        return sum(f > self.limit for f in self.paths.finish)
+        return int((self.plans.finish > self.limit).sum())
+
+    def cost(self) -> int:
+        return int(self.plans.costs.sum())
 
     def run(self, deadline: float, on_time: Callable[[], None] | None = None) -> LnsReport:
         """Refine until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
         called after each improvement that leaves no agent finishing after the horizon."""
         report = self.report
         report.late_before = self.late()
-        report.cost_before = sum(self.paths.costs)
-        history = [(self.late(), sum(self.paths.costs))]  # after each iteration
+        report.cost_before = self.cost()
+        lower = int(self.fleet.lowers.sum())
+        history = [(self.late(), self.cost())]  # after each iteration
         report.stopped = "the deadline"
         while time.perf_counter() < deadline:
-            if history[-1][0] == 0 and history[-1][1] <= sum(self.lower):
+            if history[-1][0] == 0 and history[-1][1] <= lower:
                 report.stopped = "the lower bound is reached"
                 break
             # no stagnation while an agent that can finish within the horizon does not: the time goes to it
@@ -150,12 +162,13 @@ class Refiner:
                 report.improved += 1
                 if on_time is not None and self.late() == 0:
                     on_time()
-            history.append((self.late(), sum(self.paths.costs)))
+            history.append((self.late(), self.cost()))
             if not group:
                 report.stopped = "no agent is delayed"
                 break
         report.late_after = self.late()
-        report.cost_after = sum(self.paths.costs)
+        report.cost_after = self.cost()
+        self.publish()
         return report
 
     # ---------------------------------------------------------------- neighbourhoods
@@ -171,10 +184,10 @@ class Refiner:
 
     def _delays(self) -> np.ndarray:
         """Per movable agent: how far it is from its lone optimum (late agents count far more)."""
-        costs = np.asarray(self.paths.costs)[self.movable]
-        late = np.asarray(self.paths.finish)[self.movable] > self.limit
-        delays = (costs - np.asarray(self.lower)[self.movable]) + late * (self.limit + 1)
-        return np.where(self.hopeless[self.movable], 0, delays)
+        plans, movable = self.plans, self.movable
+        late = plans.finish[movable] > self.limit
+        delays = (plans.costs[movable] - self.fleet.lowers[movable]) + late * (self.limit + 1)
+        return np.where(self.hopeless[movable], 0, delays)
 
     def _neighbourhood(self, kind: str) -> list[int]:
         delays = self._delays()
@@ -183,13 +196,12 @@ class Refiner:
             return []
         if kind == "random":
             weights = np.maximum(delays, 0) + 1.0
-            picked = np.random.default_rng(self.rng.getrandbits(32)).choice(
-                self.movable.size, size=self.size, replace=False, p=weights / weights.sum())
+            picked = self.draw.choice(self.movable.size, size=self.size, replace=False, p=weights / weights.sum())
             return self.movable[picked].tolist()
         late = delayed[delays[delayed] > self.limit]
         pool = late if late.size else delayed
         weights = delays[pool].astype(np.float64)
-        pick = np.random.default_rng(self.rng.getrandbits(32)).choice(pool.size, p=weights / weights.sum())
+        pick = self.draw.choice(pool.size, p=weights / weights.sum())
         seed = int(self.movable[pool[pick]])  # the more delayed, the likelier
         group = [seed] + self._in_the_way(seed)
         if len(group) < self.size:
@@ -207,13 +219,14 @@ class Refiner:
             route = self.routes[agent] = lone_route(self.index, self.tasks[agent], self.horizon)
         if not route:
             return []
+        cells = self.plans.cells
         goal, arrival = route[-1], len(route) - 1
-        on_goal = self.array[:, arrival:] == goal
+        on_goal = cells[:, arrival:] == goal
         steps = np.arange(len(route))
         wanted = np.asarray(route)
         on_route = np.zeros(len(self.tasks), dtype=bool)
         for shift in range(-_WINDOW, _WINDOW + 1):
-            on_route |= (self.array[:, np.clip(steps + shift, 0, self.horizon)] == wanted).any(axis=1)
+            on_route |= (cells[:, np.clip(steps + shift, 0, self.horizon)] == wanted).any(axis=1)
         keep = self.is_movable.copy()
         keep[agent] = False
         crossing = np.flatnonzero(on_goal.any(axis=1) & keep)
@@ -235,56 +248,83 @@ class Refiner:
         self.rng.shuffle(order)
         if self.rng.random() < 0.5:
             return order
-        rows = self.array[order]
+        rows = self.plans.cells[order]
         passed = {i: int((rows == self.tasks[i].goal).any(axis=1).sum()) for i in order}
         return sorted(order, key=lambda i: -passed[i])  # stable: ties stay in the shuffled order
+
+    # ---------------------------------------------------------------- replanning
 
     def _replan(self, order: list[int], deadline: float) -> int:
         """Replan the group around the others, in this order; keep the new paths when better. The gain (0 when
         rejected). An agent whose search gives up keeps its old path when the new paths left it valid."""
-        paths, held = self.paths, self.held
-        old = {i: (paths.cells[i], paths.actions[i], paths.finish[i], paths.costs[i]) for i in order}
-        before = (sum(f > self.limit for f in (paths.finish[i] for i in order)), sum(paths.costs[i] for i in order))
+        late = bool((self.plans.finish[order] > self.limit).any())
+        expansions = self.max_expansions * (_LATE_EXPANSIONS if late else 1)
+        if isinstance(self.held, HeldTable):
+            gain = self.held.replan_group(self.fleet, self.plans, np.asarray(order, dtype=np.int64), self.limit,
+                                          expansions)
+        else:
+            gain = self._replan_with_rules(order, deadline, expansions)
+        if gain > 0:
+            self.changed.update(order)
+        return gain
+
+    def _replan_with_rules(self, order: list[int], deadline: float, expansions: int) -> int:
+        """:meth:`HeldTable.replan_group` with the Python search (the space-time is too large for the table)."""
+        plans, held, lowers = self.plans, self.held, self.fleet.lowers
+        before = (int((plans.finish[order] > self.limit).sum()), int(plans.costs[order].sum()))
         for i in order:
-            held.remove(paths.cells[i])
-        # without late agents in the group, only a lower sum of costs is kept: each agent's search is bounded by
-        # what the group's old cost leaves after the paths found and the lower bounds of those still to plan
-        budget = before[1] - 1 - sum(self.lower[i] for i in order) if before[0] == 0 else None
-        new, reused = {}, set()
+            held.remove(plans.cells[i])
+        budget = before[1] - 1 - int(lowers[order].sum()) if before[0] == 0 else None
+        new: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
         for i in order:
             if time.perf_counter() >= deadline:
                 break
-            bound = None if budget is None else budget + self.lower[i]
-            # while its old path is still valid, no better path costs more than it: a tighter bound, and the
-            # way back when the search gives up
-            kept = held.allows(old[i][0])
-            if kept and (bound is None or old[i][3] < bound):
-                bound = old[i][3]
-            path = held.plan(self.tasks[i], cost_bound=bound, max_expansions=self.max_expansions)
-            if path is None and kept:
-                path = PathResult(old[i][0], old[i][1], old[i][3], 0)
-                reused.add(i)
-            if path is None:
+            bound = None if budget is None else budget + int(lowers[i])
+            kept = held.allows(plans.cells[i])
+            if kept and (bound is None or plans.costs[i] < bound):
+                bound = int(plans.costs[i])
+            path = held.plan(self.tasks[i], cost_bound=bound, max_expansions=expansions)
+            if path is not None:
+                new[i] = (np.asarray(path.cells, dtype=np.int64), stage_rows([path.actions])[0], path.cost,
+                          finish_time(path.actions, path.cells))
+            elif kept:
+                new[i] = (plans.cells[i], plans.stages[i], int(plans.costs[i]), int(plans.finish[i]))
+            else:
                 break
-            new[i] = path
-            held.add(path.cells)
+            held.add(new[i][0])
             if budget is not None:
-                budget -= path.cost - self.lower[i]
+                budget -= new[i][2] - int(lowers[i])
         after = None
         if len(new) == len(order):
-            finish = {i: old[i][2] if i in reused else finish_time(p.actions, p.cells) for i, p in new.items()}
-            after = (sum(f > self.limit for f in finish.values()), sum(p.cost for p in new.values()))
+            after = (sum(f > self.limit for _, _, _, f in new.values()), sum(c for _, _, c, _ in new.values()))
         if after is None or after >= before:
-            for path in new.values():
-                held.remove(path.cells)
+            for cells, _, _, _ in new.values():
+                held.remove(cells)
             for i in order:
-                held.add(old[i][0])
+                held.add(plans.cells[i])
             return 0
-        for i, path in new.items():
-            paths.cells[i], paths.actions[i] = path.cells, list(path.actions)
-            paths.finish[i], paths.costs[i] = finish[i], path.cost
-            self.array[i] = path.cells
+        for i, (cells, stages, cost, finish) in new.items():
+            plans.cells[i], plans.stages[i], plans.costs[i], plans.finish[i] = cells, stages, cost, finish
         return (before[0] - after[0]) * (self.limit + 1) + before[1] - after[1]
+
+    def publish(self) -> None:
+        """The plans changed since the last call, from the arrays into ``paths`` (:meth:`run` ends with it)."""
+        plans, names, paths = self.plans, self.index.move_names, self.paths
+        for i in sorted(self.changed):
+            cells, stages = plans.cells[i].tolist(), plans.stages[i].tolist()
+            npickups = int(self.fleet.npickups[i])
+            paths.cells[i] = cells
+            paths.actions[i] = [names[a][b] if a != b else
+                                "wait" if s == r else "pick-up" if r <= npickups else "put-down"
+                                for a, b, s, r in zip(cells, cells[1:], stages, stages[1:])]
+            paths.costs[i], paths.finish[i] = int(plans.costs[i]), int(plans.finish[i])
+        self.changed.clear()
+
+
+def stage_rows(actions: list[list[str]]) -> np.ndarray:
+    """Per plan, the pick-ups and put-down done by each t = 0..len(actions)."""
+    done = np.array([[a in ("pick-up", "put-down") for a in row] for row in actions], dtype=np.int64)
+    return np.concatenate([np.zeros((len(actions), 1), dtype=np.int64), np.cumsum(done, axis=1)], axis=1)
 
 
 class _HeldRules:
@@ -295,14 +335,14 @@ class _HeldRules:
         self.index, self.horizon = index, horizon
         self.rules = SpaceTimeRules(index.ncells)
 
-    def add(self, cells: list[int]) -> None:
-        self.rules.reserve_path(cells)
+    def add(self, cells: np.ndarray) -> None:
+        self.rules.reserve_path(cells.tolist())
 
-    def remove(self, cells: list[int]) -> None:
-        self.rules.release_path(cells)
+    def remove(self, cells: np.ndarray) -> None:
+        self.rules.release_path(cells.tolist())
 
-    def allows(self, cells: list[int]) -> bool:
-        return self.rules.allows(cells)
+    def allows(self, cells: np.ndarray) -> bool:
+        return self.rules.allows(cells.tolist())
 
     def plan(self, task: Task, *, cost_bound: int | None = None, max_expansions: int | None = None) -> PathResult | None:
         return plan_path(self.index, task, self.horizon, self.rules, cost_bound=cost_bound,

@@ -280,9 +280,8 @@ class _Ladder:
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
                 paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
-        lower = [self.index.heuristic(task).cost(task.start, 0) for task in self.tasks]  # each agent alone
-        refiner = Refiner(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, lower,
-                          self.rng, movable=list(movable), patience=self.patience)
+        refiner = Refiner(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, self.rng,
+                          movable=list(movable), patience=self.patience)
         if refiner.late() == 0:
             self._on_time()
         report = refiner.run(deadline, on_time=self._on_time)

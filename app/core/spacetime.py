@@ -23,8 +23,9 @@ import numpy as np
 from numba import config as numba_config
 from numba import njit
 from numba.core import caching
+from numba.typed import List as TypedList
 
-from .search import GridIndex, PathResult, Task, plan_from_steps
+from .search import UNREACHABLE, GridIndex, PathResult, Task, plan_from_steps
 
 
 def _writable_cache() -> None:
@@ -109,6 +110,53 @@ class HeldTable:
             self._workspace = _Workspace(nstates)
         return self._workspace
 
+    def replan_group(self, fleet: "Fleet", plans: "FleetPlans", order: np.ndarray, limit: int,
+                     max_expansions: int) -> int:
+        """Replan the agents of ``order`` (held, as ``plans`` has them), one after another, around all the
+        other paths held, and keep their new plans when they are better (fewer agents finishing after
+        ``limit``, then a lower sum of costs), else their old ones; the gain (0 when kept). An agent whose
+        search gives up (after ``max_expansions`` states) keeps its old plan when the plans found before it
+        left that one valid. Without a late agent in the group, each search is bounded by what the group's
+        old cost leaves (only a lower sum is kept), and by the agent's old cost while its old plan is valid."""
+        work = self.workspace((self.horizon + 1) * fleet.nstages * self.ncells)
+        rows = np.empty((order.shape[0], self.horizon + 1), dtype=np.int64)
+        gain, work.stamp, work.keys = _replan_group(
+            self.at, self.moves, self.steps, self.ncells, self.width, self.horizon, limit, max_expansions,
+            fleet.tables, fleet.finishes, fleet.pickups, fleet.npickups, fleet.starts, fleet.goals, fleet.trails,
+            fleet.lowers, plans.cells, plans.stages, plans.costs, plans.finish, order,
+            work.seen, work.closed, work.best, work.parent, work.keys, work.stamp, rows, rows.copy())
+        return int(gain)
+
+
+class Fleet:
+    """Per agent, what the compiled searches of :meth:`HeldTable.replan_group` read: its cost-bound tables
+    (stages x cells), the steps at the goal after the final arrival per stage, its pickups (padded with -1),
+    start, goal, trail (see ``_Heuristic``) and lower bound (its cost alone)."""
+
+    def __init__(self, index: GridIndex, tasks: list[Task]):
+        heuristics = [index.heuristic(task) for task in tasks]
+        self.nstages = 1 + max((h.npickups for h in heuristics), default=0)
+        self.tables = TypedList([h.table for h in heuristics])
+        self.finishes = np.array([[h.finish(s) for s in range(self.nstages)] for h in heuristics], dtype=np.int64)
+        self.pickups = np.full((len(tasks), self.nstages), -1, dtype=np.int64)
+        for i, task in enumerate(tasks):
+            self.pickups[i, : len(task.pickups)] = task.pickups
+        self.npickups = np.array([h.npickups for h in heuristics], dtype=np.int64)
+        self.starts = np.array([task.start for task in tasks], dtype=np.int64)
+        self.goals = np.array([task.goal for task in tasks], dtype=np.int64)
+        self.trails = np.array([h.trail for h in heuristics], dtype=np.int64)
+        self.lowers = np.array([h.cost(task.start, 0) for h, task in zip(heuristics, tasks)], dtype=np.int64)
+
+
+class FleetPlans:
+    """The agents' plans as arrays the compiled group replan changes in place: per agent its cell and stage
+    (pick-ups and put-down done) at t = 0..horizon, its cost (last arrival at its final cell) and finish (the
+    step after which nothing but waiting is left)."""
+
+    def __init__(self, cells: np.ndarray, stages: np.ndarray, costs: np.ndarray, finish: np.ndarray):
+        self.cells, self.stages = cells, stages
+        self.costs, self.finish = costs, finish
+
 
 class _Workspace:
     """Per-state arrays the search reuses from call to call (a state is valid when its stamp is the call's)."""
@@ -124,7 +172,7 @@ class _Workspace:
 
     def next_stamp(self) -> int:
         self.stamp += 1
-        if self.stamp >= 1 << 30:
+        if self.stamp >= _STAMP_LIMIT:
             self.seen[:] = 0
             self.closed[:] = 0
             self.stamp = 1
@@ -158,6 +206,8 @@ def plan_around(index: GridIndex, task: Task, horizon: int, held: HeldTable, *, 
     return plan_from_steps(index, h, horizon, steps, int(expanded))
 
 
+_STAMP_LIMIT = 1 << 30
+
 _warm = False
 
 
@@ -177,6 +227,10 @@ def warm_up() -> None:
     for soft in (False, True):
         plan_around(index, Task(0, (2,), 3), 3, held, soft=soft, weight=2)
     held.collisions([0, 1, 3, 3])
+    tasks = [Task(0, (), 3), Task(1, (), 1)]
+    plans = FleetPlans(np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64), np.zeros((2, 4), dtype=np.int64),
+                       np.array([2, 0], dtype=np.int64), np.array([2, 0], dtype=np.int64))
+    held.replan_group(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
     held.remove([1, 1, 1, 1])
 
 
@@ -354,3 +408,114 @@ def _trace(parent, key, ncells, nstages, out, out_stages):
         out_stages[i] = (k // ncells) % nstages
         k = parent[k]
     return length
+
+
+@njit(cache=True)
+def _replan_group(at, moves, steps, ncells, width, horizon, limit, max_expansions, tables, finishes, pickups,
+                  npickups, starts, goals, trails, lowers, cells, stages, costs, finish, order,
+                  seen, closed, best, parent, keys, stamp, new_cells, new_stages):
+    """:meth:`HeldTable.replan_group`: returns (gain, the workspace's stamp, keys)."""
+    size = order.shape[0]
+    late_before, cost_before, lower_sum = 0, 0, 0
+    for j in range(size):
+        i = order[j]
+        late_before += finish[i] > limit
+        cost_before += costs[i]
+        lower_sum += lowers[i]
+        _hold(at, moves, cells[i], ncells, width, -1)
+    bounded = late_before == 0
+    budget = cost_before - 1 - lower_sum
+    new_cost = np.empty(size, dtype=np.int64)
+    new_finish = np.empty(size, dtype=np.int64)
+    out = np.empty(horizon + 1, dtype=np.int64)
+    out_stages = np.empty(horizon + 1, dtype=np.int64)
+    planned = 0
+    for j in range(size):
+        i = order[j]
+        bound = budget + lowers[i] if bounded else horizon
+        kept = _collisions(at, moves, cells[i], ncells, width) == 0
+        if kept and costs[i] < bound:
+            bound = costs[i]
+        if bound > horizon:
+            bound = horizon
+        table = tables[i]
+        nstages = npickups[i] + 1
+        length = -1
+        if table[0, starts[i]] + finishes[i, 0] <= horizon and table[0, starts[i]] <= bound:
+            caps = np.empty(nstages, dtype=np.int64)
+            for s in range(nstages):
+                caps[s] = min(bound, horizon - finishes[i, s])
+            stamp += 1
+            if stamp >= _STAMP_LIMIT:
+                seen[:] = 0
+                closed[:] = 0
+                stamp = 1
+            length, _, keys = _search(at, moves, steps, table, caps, pickups[i, : npickups[i]], starts[i], goals[i],
+                                      trails[i], horizon, ncells, False, 1, max_expansions, seen, closed, best,
+                                      parent, keys, stamp, out, out_stages)
+        if length >= 0:
+            _fill_plan(out, out_stages, length, npickups[i], horizon, new_cells[j], new_stages[j])
+            new_cost[j] = _arrival(new_cells[j])
+            new_finish[j] = max(_last_action(new_cells[j], new_stages[j]), new_cost[j])
+        elif kept:
+            new_cells[j] = cells[i]
+            new_stages[j] = stages[i]
+            new_cost[j] = costs[i]
+            new_finish[j] = finish[i]
+        else:
+            break
+        _hold(at, moves, new_cells[j], ncells, width, 1)
+        planned += 1
+        budget -= new_cost[j] - lowers[i]
+    late_after, cost_after = 0, 0
+    for j in range(planned):
+        late_after += new_finish[j] > limit
+        cost_after += new_cost[j]
+    if planned < size or late_after > late_before or (late_after == late_before and cost_after >= cost_before):
+        for j in range(planned):
+            _hold(at, moves, new_cells[j], ncells, width, -1)
+        for j in range(size):
+            _hold(at, moves, cells[order[j]], ncells, width, 1)
+        return 0, stamp, keys
+    for j in range(size):
+        i = order[j]
+        cells[i] = new_cells[j]
+        stages[i] = new_stages[j]
+        costs[i] = new_cost[j]
+        finish[i] = new_finish[j]
+    return (late_before - late_after) * (limit + 1) + cost_before - cost_after, stamp, keys
+
+
+@njit(cache=True)
+def _fill_plan(out, out_stages, length, npickups, horizon, cells, stages):
+    """A plan's row from the search's steps up to its arrival: then the pick-ups left at the goal and the
+    put-down (each a step of the stage), then resting there, up to the horizon (as ``plan_from_steps``)."""
+    for t in range(length):
+        cells[t] = out[t]
+        stages[t] = out_stages[t]
+    t = length - 1
+    finishing = npickups - out_stages[t] + (1 if npickups > 0 else 0)
+    for _ in range(finishing):
+        t += 1
+        cells[t] = cells[t - 1]
+        stages[t] = stages[t - 1] + 1
+    for u in range(t + 1, horizon + 1):
+        cells[u] = cells[t]
+        stages[u] = stages[t]
+
+
+@njit(cache=True)
+def _arrival(cells):
+    arrival = cells.shape[0] - 1
+    while arrival > 0 and cells[arrival - 1] == cells[-1]:
+        arrival -= 1
+    return arrival
+
+
+@njit(cache=True)
+def _last_action(cells, stages):
+    """The steps up to the last that is not a wait (a move, a pick-up or the put-down)."""
+    for t in range(cells.shape[0] - 1, 0, -1):
+        if cells[t] != cells[t - 1] or stages[t] != stages[t - 1]:
+            return t
+    return 0
