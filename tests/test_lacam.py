@@ -2,6 +2,7 @@
 
 import random
 import time
+from concurrent.futures import ThreadPoolExecutor
 from unittest import mock
 
 import numpy as np
@@ -123,13 +124,15 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
         assert sim.sum_of_costs >= optimum
 
 
-@pytest.mark.parametrize("table", [True, False], ids=["compiled", "python-search"])
+@pytest.mark.parametrize("table, lanes", [(True, 1), (True, 2), (False, 1)],
+                         ids=["compiled", "compiled-2-lanes", "python-search"])
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instances(), st.integers(0, 3))
-def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, instance, seed):
+def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes, instance, seed):
     """From LaCAM's first solution (perhaps longer than the horizon), LNS changes only the movable agents, and
     what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs); with
-    the compiled replanning and with the Python search it uses where the space-time is too large for a table."""
+    the compiled replanning (one neighbourhood at a time, or two in threads) and with the Python search it uses
+    where the space-time is too large for a table."""
     problem = LacamProblem(instance)
     found = None if problem.unsolvable_reason() else first_solution(problem, time.perf_counter() + 2.0, seed=seed)
     if found is None or not found.complete:
@@ -144,7 +147,7 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, instan
     rng = random.Random(seed)
     movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
     with mock.patch("app.core.lns.fits", return_value=table):
-        refiner = Refiner(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3)
+        refiner = Refiner(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes)
     before = [list(row) for row in paths.actions]
     report = refiner.run(time.perf_counter() + 0.3)
     longer = instance.model_copy(update={"horizon": length})
@@ -175,9 +178,34 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
     assert refiner._in_the_way(0) == [1]
     assert refiner._order("agent", [0, 1]) == [0, 1]
     deadline = time.perf_counter() + 5.0
-    assert refiner._replan([0, 1], deadline) == 13 - 5
+    assert refiner._replan_all([[0, 1]], deadline) == [13 - 5]
     refiner.publish()
     assert paths.costs == [1, 4]
+    assert check(instance, plans_of(instance, paths.actions)).conflict_free
+
+
+def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_collide():
+    """a and b wait before crossing the centre of a 3 x 3 grid at different times; replanned at once in two
+    lanes (each around the other's old path) both would cross it at t = 1. a's proposal gains more and is
+    kept; b's collides with it and is not."""
+    instance = parse_instance({
+        "name": "centre", "horizon": 6, "grid": {"width": 3, "height": 3, "obstacles": []},
+        "agents": [{"id": "a", "start": [0, 1], "goal": [2, 1]}, {"id": "b", "start": [1, 0], "goal": [1, 2]}],
+    })
+    index = grid_index(instance.grid)
+    route_a = [(0, 1)] * 4 + [(1, 1), (2, 1)]  # through the centre at t = 4
+    route_b = [(1, 0)] * 2 + [(1, 1), (1, 2)]  # through the centre at t = 2
+    cells = np.array([[index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
+                      for route in (route_a, route_b)])
+    actions = [[index.move_name(a, b) if a != b else "wait" for a, b in zip(row, row[1:])] for row in cells.tolist()]
+    paths = paths_from(cells, actions)
+    assert paths.costs == [5, 3]
+    tasks = [Task.of(index, a) for a in instance.agents]
+    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
+    with ThreadPoolExecutor(2) as pool:
+        assert refiner._replan_all([[1], [0]], time.perf_counter() + 5.0, pool) == [0, 5 - 2]
+    refiner.publish()
+    assert paths.costs == [2, 3]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 
 

@@ -29,16 +29,21 @@ horizon is late whatever is done and never chosen to start a neighbourhood.
 
 from __future__ import annotations
 
+import os
 import random
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
-from .search import GridIndex, PathResult, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
-from .spacetime import Fleet, FleetPlans, HeldTable, fits
+from .search import GridIndex, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
+from .spacetime import Fleet, FleetPlans, HeldTable, Proposal, fits
 
+LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table (see docs/decisions.md)
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
@@ -101,8 +106,9 @@ class Refiner:
 
     def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, limit: int, paths: Paths,
                  rng: random.Random, *, movable: list[int] | None = None, size: int = NEIGHBOURHOOD_SIZE,
-                 patience: int = PATIENCE):
+                 patience: int = PATIENCE, lanes: int | None = None):
         self.index, self.tasks, self.rng = index, tasks, rng
+        lanes = lanes or available_lanes()
         self.horizon = horizon  # of the search: at least the longest path
         self.limit = limit  # the instance's horizon: finishing after it is late
         self.paths = paths
@@ -118,9 +124,12 @@ class Refiner:
         self.size = min(size, len(self.movable))
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.held = HeldTable(index, horizon) if fits(index, horizon, tasks) else _HeldRules(index, horizon)
-        for cells in self.plans.cells:
-            self.held.add(cells)
+        # one table per lane (each proposes in a thread), or the Python search's rules
+        self.tables = ([HeldTable(index, horizon) for _ in range(lanes)] if fits(index, horizon, tasks)
+                       else [_HeldRules(index, horizon, tasks)])
+        for table in self.tables:
+            for cells in self.plans.cells:
+                table.add(cells)
         self.weights = {kind: 1.0 for kind in _KINDS}
         self.draw = np.random.default_rng(rng.getrandbits(32))  # weighted draws, seeded by ``rng``
         self.changed: set[int] = set()  # agents whose plans in ``plans`` are not yet in ``paths``
@@ -139,9 +148,18 @@ class Refiner:
         report = self.report
         report.late_before = self.late()
         report.cost_before = self.cost()
-        lower = int(self.fleet.lowers.sum())
         history = [(self.late(), self.cost())]  # after each iteration
         report.stopped = "the deadline"
+        with ThreadPoolExecutor(len(self.tables)) if len(self.tables) > 1 else nullcontext() as pool:
+            self._refine(deadline, on_time, history, pool)
+        report.late_after = self.late()
+        report.cost_after = self.cost()
+        self.publish()
+        return report
+
+    def _refine(self, deadline: float, on_time: Callable[[], None] | None, history: list[tuple[int, int]],
+                pool: ThreadPoolExecutor | None) -> None:
+        report, lower = self.report, int(self.fleet.lowers.sum())
         while time.perf_counter() < deadline:
             if history[-1][0] == 0 and history[-1][1] <= lower:
                 report.stopped = "the lower bound is reached"
@@ -152,26 +170,34 @@ class Refiner:
                 if late_now == late_then and cost_then - cost_now < _STALL_SHARE * cost_now:
                     report.stopped = f"stagnation (the last {self.patience} neighbourhoods gained under 0.2%)"
                     break
-            kind = self._pick_kind()
-            group = self._neighbourhood(kind)
-            gain = self._replan(self._order(kind, group), deadline) if group else 0
-            report.iterations += 1
-            self.weights[kind] = (1 - _WEIGHT_DECAY) * self.weights[kind] + _WEIGHT_DECAY * max(gain, 0)
-            self.weights[kind] = max(self.weights[kind], 0.01)
-            if gain > 0:
-                report.improved += 1
-                if on_time is not None and self.late() == 0:
-                    on_time()
-            history.append((self.late(), self.cost()))
-            if not group:
+            groups = self._groups()
+            if not groups:
                 report.stopped = "no agent is delayed"
                 break
-        report.late_after = self.late()
-        report.cost_after = self.cost()
-        self.publish()
-        return report
+            for (kind, _), gain in zip(groups, self._replan_all([order for _, order in groups], deadline, pool)):
+                report.iterations += 1
+                self.weights[kind] = (1 - _WEIGHT_DECAY) * self.weights[kind] + _WEIGHT_DECAY * max(gain, 0)
+                self.weights[kind] = max(self.weights[kind], 0.01)
+                if gain > 0:
+                    report.improved += 1
+                    if on_time is not None and self.late() == 0:
+                        on_time()
+                history.append((self.late(), self.cost()))
 
     # ---------------------------------------------------------------- neighbourhoods
+
+    def _groups(self) -> list[tuple[str, list[int]]]:
+        """A neighbourhood per lane (kind, agents in replanning order), no agent in two."""
+        groups: list[tuple[str, list[int]]] = []
+        taken = np.zeros(len(self.tasks), dtype=bool)
+        for _ in self.tables:
+            kind = self._pick_kind()
+            group = self._neighbourhood(kind, taken)
+            if not group:
+                break
+            groups.append((kind, self._order(kind, group)))
+            taken[group] = True
+        return groups
 
     def _pick_kind(self) -> str:
         total = sum(self.weights.values())
@@ -189,13 +215,15 @@ class Refiner:
         delays = (plans.costs[movable] - self.fleet.lowers[movable]) + late * (self.limit + 1)
         return np.where(self.hopeless[movable], 0, delays)
 
-    def _neighbourhood(self, kind: str) -> list[int]:
-        delays = self._delays()
+    def _neighbourhood(self, kind: str, taken: np.ndarray) -> list[int]:
+        """Movable agents not ``taken`` (a mask over all agents) to replan together."""
+        free = ~taken[self.movable]
+        delays = np.where(free, self._delays(), 0)
         delayed = np.flatnonzero(delays > 0)
-        if delayed.size == 0 or self.size < 1:
+        if delayed.size == 0 or self.size < 1 or free.sum() < self.size:
             return []
         if kind == "random":
-            weights = np.maximum(delays, 0) + 1.0
+            weights = (np.maximum(delays, 0) + 1.0) * free
             picked = self.draw.choice(self.movable.size, size=self.size, replace=False, p=weights / weights.sum())
             return self.movable[picked].tolist()
         late = delayed[delays[delayed] > self.limit]
@@ -203,10 +231,11 @@ class Refiner:
         weights = delays[pool].astype(np.float64)
         pick = self.draw.choice(pool.size, p=weights / weights.sum())
         seed = int(self.movable[pool[pick]])  # the more delayed, the likelier
-        group = [seed] + self._in_the_way(seed)
+        group = [seed] + [i for i in self._in_the_way(seed) if not taken[i]]
         if len(group) < self.size:
-            taken = set(group)
-            others = [i for i in self.movable.tolist() if i not in taken]
+            unused = self.movable[free].tolist()
+            chosen = set(group)
+            others = [i for i in unused if i not in chosen]
             group += self.rng.sample(others, min(self.size - len(group), len(others)))
         return group[: self.size]
 
@@ -254,58 +283,40 @@ class Refiner:
 
     # ---------------------------------------------------------------- replanning
 
-    def _replan(self, order: list[int], deadline: float) -> int:
-        """Replan the group around the others, in this order; keep the new paths when better. The gain (0 when
-        rejected). An agent whose search gives up keeps its old path when the new paths left it valid."""
+    def _replan_all(self, orders: list[list[int]], deadline: float,
+                    pool: ThreadPoolExecutor | None = None) -> list[int]:
+        """Replan each group (at most one per lane, no agent in two) around the others, in its order, each on
+        its lane's table (in threads when there are several); then keep the better ones' new plans, the best
+        first, each unless it collides with new plans kept before it. The gains (0 where not kept)."""
+        jobs = [(table, np.asarray(order, dtype=np.int64)) for table, order in zip(self.tables, orders)]
+        propose = partial(self._propose, deadline=deadline)
+        proposals = list(pool.map(propose, *zip(*jobs)) if pool is not None and len(jobs) > 1
+                         else (propose(table, order) for table, order in jobs))
+        gains = [0] * len(proposals)
+        for k in sorted(range(len(proposals)), key=lambda k: -proposals[k].gain):
+            gains[k] = self._take(proposals[k])
+        return gains
+
+    def _propose(self, table: "HeldTable | _HeldRules", order: np.ndarray, deadline: float) -> Proposal:
         late = bool((self.plans.finish[order] > self.limit).any())
         expansions = self.max_expansions * (_LATE_EXPANSIONS if late else 1)
-        if isinstance(self.held, HeldTable):
-            gain = self.held.replan_group(self.fleet, self.plans, np.asarray(order, dtype=np.int64), self.limit,
-                                          expansions)
-        else:
-            gain = self._replan_with_rules(order, deadline, expansions)
-        if gain > 0:
-            self.changed.update(order)
-        return gain
+        return table.propose(self.fleet, self.plans, order, self.limit, expansions, deadline)
 
-    def _replan_with_rules(self, order: list[int], deadline: float, expansions: int) -> int:
-        """:meth:`HeldTable.replan_group` with the Python search (the space-time is too large for the table)."""
-        plans, held, lowers = self.plans, self.held, self.fleet.lowers
-        before = (int((plans.finish[order] > self.limit).sum()), int(plans.costs[order].sum()))
-        for i in order:
-            held.remove(plans.cells[i])
-        budget = before[1] - 1 - int(lowers[order].sum()) if before[0] == 0 else None
-        new: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = {}
-        for i in order:
-            if time.perf_counter() >= deadline:
-                break
-            bound = None if budget is None else budget + int(lowers[i])
-            kept = held.allows(plans.cells[i])
-            if kept and (bound is None or plans.costs[i] < bound):
-                bound = int(plans.costs[i])
-            path = held.plan(self.tasks[i], cost_bound=bound, max_expansions=expansions)
-            if path is not None:
-                new[i] = (np.asarray(path.cells, dtype=np.int64), stage_rows([path.actions])[0], path.cost,
-                          finish_time(path.actions, path.cells))
-            elif kept:
-                new[i] = (plans.cells[i], plans.stages[i], int(plans.costs[i]), int(plans.finish[i]))
-            else:
-                break
-            held.add(new[i][0])
-            if budget is not None:
-                budget -= new[i][2] - int(lowers[i])
-        after = None
-        if len(new) == len(order):
-            after = (sum(f > self.limit for _, _, _, f in new.values()), sum(c for _, _, c, _ in new.values()))
-        if after is None or after >= before:
-            for cells, _, _, _ in new.values():
-                held.remove(cells)
-            for i in order:
-                held.add(plans.cells[i])
+    def _take(self, proposal: Proposal) -> int:
+        """Its gain when the proposal is better and its plans collide with nothing held (they are then held
+        and in ``plans``), else 0."""
+        if proposal.gain <= 0:
             return 0
-        for i, (cells, stages, cost, finish) in new.items():
-            plans.cells[i], plans.stages[i], plans.costs[i], plans.finish[i] = cells, stages, cost, finish
-        return (before[0] - after[0]) * (self.limit + 1) + before[1] - after[1]
+        plans, order = self.plans, proposal.order
+        old = plans.cells[order]
+        if not self.tables[0].exchange(old, proposal.cells):
+            return 0
+        for table in self.tables[1:]:
+            table.exchange(old, proposal.cells)  # they all hold the same paths
+        plans.cells[order], plans.stages[order] = proposal.cells, proposal.stages
+        plans.costs[order], plans.finish[order] = proposal.costs, proposal.finish
+        self.changed.update(order.tolist())
+        return proposal.gain
 
     def publish(self) -> None:
         """The plans changed since the last call, from the arrays into ``paths`` (:meth:`run` ends with it)."""
@@ -331,8 +342,8 @@ class _HeldRules:
     """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the refiner uses: for
     space-times too large for the table's dense arrays (:func:`app.core.spacetime.fits`)."""
 
-    def __init__(self, index: GridIndex, horizon: int):
-        self.index, self.horizon = index, horizon
+    def __init__(self, index: GridIndex, horizon: int, tasks: list[Task]):
+        self.index, self.horizon, self.tasks = index, horizon, tasks
         self.rules = SpaceTimeRules(index.ncells)
 
     def add(self, cells: np.ndarray) -> None:
@@ -344,9 +355,61 @@ class _HeldRules:
     def allows(self, cells: np.ndarray) -> bool:
         return self.rules.allows(cells.tolist())
 
-    def plan(self, task: Task, *, cost_bound: int | None = None, max_expansions: int | None = None) -> PathResult | None:
-        return plan_path(self.index, task, self.horizon, self.rules, cost_bound=cost_bound,
-                         max_expansions=max_expansions)
+    def propose(self, fleet: Fleet, plans: FleetPlans, order: np.ndarray, limit: int, max_expansions: int,
+                deadline: float | None = None) -> Proposal:
+        """:meth:`HeldTable.propose` with the Python search; a group not replanned by the deadline gains 0."""
+        lowers = fleet.lowers
+        before = (int((plans.finish[order] > limit).sum()), int(plans.costs[order].sum()))
+        for i in order:
+            self.remove(plans.cells[i])
+        budget = before[1] - 1 - int(lowers[order].sum()) if before[0] == 0 else None
+        new = Proposal(order, plans.cells[order], plans.stages[order], plans.costs[order], plans.finish[order], 0)
+        planned = 0
+        for j, i in enumerate(order.tolist()):
+            if deadline is not None and time.perf_counter() >= deadline:
+                break
+            bound = None if budget is None else budget + int(lowers[i])
+            kept = self.allows(plans.cells[i])
+            if kept and (bound is None or plans.costs[i] < bound):
+                bound = int(plans.costs[i])
+            path = plan_path(self.index, self.tasks[i], self.horizon, self.rules, cost_bound=bound,
+                             max_expansions=max_expansions)
+            if path is None and not kept:
+                break
+            if path is not None:
+                new.cells[j], new.stages[j] = path.cells, stage_rows([path.actions])[0]
+                new.costs[j], new.finish[j] = path.cost, finish_time(path.actions, path.cells)
+            self.add(new.cells[j])
+            planned += 1
+            if budget is not None:
+                budget -= int(new.costs[j]) - int(lowers[i])
+        for j in range(planned):
+            self.remove(new.cells[j])
+        for i in order:
+            self.add(plans.cells[i])
+        after = (int((new.finish > limit).sum()), int(new.costs.sum()))
+        if planned == len(order) and after < before:
+            new.gain = (before[0] - after[0]) * (limit + 1) + before[1] - after[1]
+        return new
+
+    def exchange(self, old: np.ndarray, new: np.ndarray) -> bool:
+        for cells in old:
+            self.remove(cells)
+        for j, cells in enumerate(new):
+            if not self.allows(cells):
+                for added in new[:j]:
+                    self.remove(added)
+                for cells_back in old:
+                    self.add(cells_back)
+                return False
+            self.add(cells)
+        return True
+
+
+def available_lanes() -> int:
+    """Neighbourhoods the refinement replans at once: one per core this process may use, at most ``LANES``."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(LANES, cores))
 
 
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:

@@ -17,6 +17,7 @@ docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` repo
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 import tempfile
 
 import numpy as np
@@ -110,26 +111,51 @@ class HeldTable:
             self._workspace = _Workspace(nstates)
         return self._workspace
 
-    def replan_group(self, fleet: "Fleet", plans: "FleetPlans", order: np.ndarray, limit: int,
-                     max_expansions: int) -> int:
+    def propose(self, fleet: "Fleet", plans: "FleetPlans", order: np.ndarray, limit: int, max_expansions: int,
+                deadline: float | None = None) -> "Proposal":
         """Replan the agents of ``order`` (held, as ``plans`` has them), one after another, around all the
-        other paths held, and keep their new plans when they are better (fewer agents finishing after
-        ``limit``, then a lower sum of costs), else their old ones; the gain (0 when kept). An agent whose
-        search gives up (after ``max_expansions`` states) keeps its old plan when the plans found before it
-        left that one valid. Without a late agent in the group, each search is bounded by what the group's
-        old cost leaves (only a lower sum is kept), and by the agent's old cost while its old plan is valid."""
+        other paths held: their new plans and the gain over their old ones (fewer agents finishing after
+        ``limit``, then a lower sum of costs; 0 when not better). The table and ``plans`` stay as they were
+        (:meth:`exchange` takes a proposal). An agent whose search gives up (after ``max_expansions``
+        states) keeps its old plan when the plans found before it left that one valid. Without a late agent
+        in the group, each search is bounded by what the group's old cost leaves (only a lower sum is
+        better), and by the agent's old cost while its old plan is valid. The compiled call releases the
+        interpreter's lock (tables of their own can propose in threads) and does not look at the ``deadline``
+        (a neighbourhood takes milliseconds)."""
         work = self.workspace((self.horizon + 1) * fleet.nstages * self.ncells)
-        rows = np.empty((order.shape[0], self.horizon + 1), dtype=np.int64)
-        gain, work.stamp, work.keys = _replan_group(
+        size = order.shape[0]
+        new = Proposal(order, np.empty((size, self.horizon + 1), dtype=np.int64),
+                       np.empty((size, self.horizon + 1), dtype=np.int64), np.empty(size, dtype=np.int64),
+                       np.empty(size, dtype=np.int64), 0)
+        gain, work.stamp, work.keys = _propose(
             self.at, self.moves, self.steps, self.ncells, self.width, self.horizon, limit, max_expansions,
             fleet.tables, fleet.finishes, fleet.pickups, fleet.npickups, fleet.starts, fleet.goals, fleet.trails,
             fleet.lowers, plans.cells, plans.stages, plans.costs, plans.finish, order,
-            work.seen, work.closed, work.best, work.parent, work.keys, work.stamp, rows, rows.copy())
-        return int(gain)
+            work.seen, work.closed, work.best, work.parent, work.keys, work.stamp,
+            new.cells, new.stages, new.costs, new.finish)
+        new.gain = int(gain)
+        return new
+
+    def exchange(self, old: np.ndarray, new: np.ndarray) -> bool:
+        """Hold the paths ``new`` (rows) instead of ``old`` when they collide with nothing else held; whether
+        they did (else the table stays as it was)."""
+        return bool(_exchange(self.at, self.moves, old, new, self.ncells, self.width))
+
+
+@dataclass
+class Proposal:
+    """New plans for the agents of ``order`` (rows as in :class:`FleetPlans`) and their gain."""
+
+    order: np.ndarray
+    cells: np.ndarray
+    stages: np.ndarray
+    costs: np.ndarray
+    finish: np.ndarray
+    gain: int
 
 
 class Fleet:
-    """Per agent, what the compiled searches of :meth:`HeldTable.replan_group` read: its cost-bound tables
+    """Per agent, what the compiled searches of :meth:`HeldTable.propose` read: its cost-bound tables
     (stages x cells), the steps at the goal after the final arrival per stage, its pickups (padded with -1),
     start, goal, trail (see ``_Heuristic``) and lower bound (its cost alone)."""
 
@@ -149,7 +175,7 @@ class Fleet:
 
 
 class FleetPlans:
-    """The agents' plans as arrays the compiled group replan changes in place: per agent its cell and stage
+    """The agents' plans as arrays: per agent its cell and stage
     (pick-ups and put-down done) at t = 0..horizon, its cost (last arrival at its final cell) and finish (the
     step after which nothing but waiting is left)."""
 
@@ -230,8 +256,9 @@ def warm_up() -> None:
     tasks = [Task(0, (), 3), Task(1, (), 1)]
     plans = FleetPlans(np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64), np.zeros((2, 4), dtype=np.int64),
                        np.array([2, 0], dtype=np.int64), np.array([2, 0], dtype=np.int64))
-    held.replan_group(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
-    held.remove([1, 1, 1, 1])
+    held.add(plans.cells[0])
+    proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
+    held.exchange(plans.cells[:1], proposal.cells)
 
 
 def _row(cells) -> np.ndarray:
@@ -410,11 +437,11 @@ def _trace(parent, key, ncells, nstages, out, out_stages):
     return length
 
 
-@njit(cache=True)
-def _replan_group(at, moves, steps, ncells, width, horizon, limit, max_expansions, tables, finishes, pickups,
-                  npickups, starts, goals, trails, lowers, cells, stages, costs, finish, order,
-                  seen, closed, best, parent, keys, stamp, new_cells, new_stages):
-    """:meth:`HeldTable.replan_group`: returns (gain, the workspace's stamp, keys)."""
+@njit(cache=True, nogil=True)
+def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, tables, finishes, pickups, npickups,
+             starts, goals, trails, lowers, cells, stages, costs, finish, order, seen, closed, best, parent, keys,
+             stamp, new_cells, new_stages, new_cost, new_finish):
+    """:meth:`HeldTable.propose`: returns (gain, the workspace's stamp, keys)."""
     size = order.shape[0]
     late_before, cost_before, lower_sum = 0, 0, 0
     for j in range(size):
@@ -425,8 +452,6 @@ def _replan_group(at, moves, steps, ncells, width, horizon, limit, max_expansion
         _hold(at, moves, cells[i], ncells, width, -1)
     bounded = late_before == 0
     budget = cost_before - 1 - lower_sum
-    new_cost = np.empty(size, dtype=np.int64)
-    new_finish = np.empty(size, dtype=np.int64)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
     planned = 0
@@ -439,11 +464,10 @@ def _replan_group(at, moves, steps, ncells, width, horizon, limit, max_expansion
         if bound > horizon:
             bound = horizon
         table = tables[i]
-        nstages = npickups[i] + 1
         length = -1
         if table[0, starts[i]] + finishes[i, 0] <= horizon and table[0, starts[i]] <= bound:
-            caps = np.empty(nstages, dtype=np.int64)
-            for s in range(nstages):
+            caps = np.empty(npickups[i] + 1, dtype=np.int64)
+            for s in range(caps.shape[0]):
                 caps[s] = min(bound, horizon - finishes[i, s])
             stamp += 1
             if stamp >= _STAMP_LIMIT:
@@ -467,23 +491,35 @@ def _replan_group(at, moves, steps, ncells, width, horizon, limit, max_expansion
         _hold(at, moves, new_cells[j], ncells, width, 1)
         planned += 1
         budget -= new_cost[j] - lowers[i]
-    late_after, cost_after = 0, 0
     for j in range(planned):
+        _hold(at, moves, new_cells[j], ncells, width, -1)
+    for j in range(size):
+        _hold(at, moves, cells[order[j]], ncells, width, 1)
+    if planned < size:
+        return 0, stamp, keys
+    late_after, cost_after = 0, 0
+    for j in range(size):
         late_after += new_finish[j] > limit
         cost_after += new_cost[j]
-    if planned < size or late_after > late_before or (late_after == late_before and cost_after >= cost_before):
-        for j in range(planned):
-            _hold(at, moves, new_cells[j], ncells, width, -1)
-        for j in range(size):
-            _hold(at, moves, cells[order[j]], ncells, width, 1)
+    gain = (late_before - late_after) * (limit + 1) + cost_before - cost_after
+    if late_after > late_before or (late_after == late_before and cost_after >= cost_before):
         return 0, stamp, keys
-    for j in range(size):
-        i = order[j]
-        cells[i] = new_cells[j]
-        stages[i] = new_stages[j]
-        costs[i] = new_cost[j]
-        finish[i] = new_finish[j]
-    return (late_before - late_after) * (limit + 1) + cost_before - cost_after, stamp, keys
+    return gain, stamp, keys
+
+
+@njit(cache=True)
+def _exchange(at, moves, old, new, ncells, width):
+    for j in range(old.shape[0]):
+        _hold(at, moves, old[j], ncells, width, -1)
+    for j in range(new.shape[0]):
+        if _collisions(at, moves, new[j], ncells, width) > 0:
+            for k in range(j):
+                _hold(at, moves, new[k], ncells, width, -1)
+            for k in range(old.shape[0]):
+                _hold(at, moves, old[k], ncells, width, 1)
+            return False
+        _hold(at, moves, new[j], ncells, width, 1)
+    return True
 
 
 @njit(cache=True)
