@@ -1,14 +1,18 @@
 """Anytime refinement of a conflict-free joint plan by large neighbourhood search (MAPF-LNS, Li et al. 2021).
 
 Each iteration removes a few agents' paths (the neighbourhood), replans them one after another with the
-space-time A* around everyone else's fixed paths, and keeps the new paths when they are better, else puts the
-old ones back. An agent whose search gives up keeps its old path when the paths planned before it left that one
-valid; a neighbourhood with an agent finishing after the horizon gets searches 8 times as long. The joint plan
-is therefore conflict-free at every moment, and its cost only goes down. Better means, in this order: fewer
-agents that finish their task after the instance's horizon (a first solution may be longer than the horizon),
-then a lower sum of costs. The replanning of a neighbourhood is one compiled call
-(:meth:`app.core.spacetime.HeldTable.replan_group`, on the plans as arrays); where the space-time is too large
-for its table, the same steps run with the Python search.
+space-time A* around everyone else's fixed paths, and keeps the new paths when they are no worse (equal costs
+move the search along a plateau), else puts the old ones back. An agent whose search gives up keeps its old
+path when the paths planned before it left that one valid; a neighbourhood with an agent finishing after the
+horizon gets searches 8 times as long. The joint plan is therefore conflict-free at every moment, and its cost
+never goes up. Worse means, in this order: more agents that finish their task after the instance's horizon
+(a first solution may be longer than the horizon), then a higher sum of costs.
+
+The replanning of a neighbourhood is one compiled call (:meth:`app.core.spacetime.HeldTable.propose`, on the
+plans as arrays). With two cores, two neighbourhoods (no agent in both) are proposed at once in threads, each
+on its own copy of the table; the better is kept first, the other unless its new paths collide with it (as
+DROP-LNS, Chan et al. 2024, does with more). Where the space-time is too large for the table, the same steps
+run with the Python search, one neighbourhood at a time.
 
 Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-LNS):
 
@@ -41,7 +45,7 @@ from functools import partial
 import numpy as np
 
 from .search import GridIndex, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
-from .spacetime import Fleet, FleetPlans, HeldTable, Proposal, fits
+from .spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
 LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table (see docs/decisions.md)
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
@@ -222,10 +226,11 @@ class Refiner:
         delayed = np.flatnonzero(delays > 0)
         if delayed.size == 0 or self.size < 1 or free.sum() < self.size:
             return []
-        if kind == "random":
-            weights = (np.maximum(delays, 0) + 1.0) * free
-            picked = self.draw.choice(self.movable.size, size=self.size, replace=False, p=weights / weights.sum())
-            return self.movable[picked].tolist()
+        if kind == "random":  # weighted draws without replacement (Efraimidis and Spirakis): the largest keys
+            weights = np.maximum(delays, 0) + 1.0
+            keys = np.where(free, self.draw.random(self.movable.size) ** (1.0 / weights), -1.0)
+            picked = np.argpartition(-keys, self.size - 1)[: self.size]
+            return self.movable[np.sort(picked)].tolist()
         late = delayed[delays[delayed] > self.limit]
         pool = late if late.size else delayed
         weights = delays[pool].astype(np.float64)
@@ -248,21 +253,12 @@ class Refiner:
             route = self.routes[agent] = lone_route(self.index, self.tasks[agent], self.horizon)
         if not route:
             return []
-        cells = self.plans.cells
-        goal, arrival = route[-1], len(route) - 1
-        on_goal = cells[:, arrival:] == goal
-        steps = np.arange(len(route))
-        wanted = np.asarray(route)
-        on_route = np.zeros(len(self.tasks), dtype=bool)
-        for shift in range(-_WINDOW, _WINDOW + 1):
-            on_route |= (cells[:, np.clip(steps + shift, 0, self.horizon)] == wanted).any(axis=1)
         keep = self.is_movable.copy()
         keep[agent] = False
-        crossing = np.flatnonzero(on_goal.any(axis=1) & keep)
-        last_there = on_goal.shape[1] - np.argmax(on_goal[crossing, ::-1], axis=1)
-        passing = np.flatnonzero(on_route & ~on_goal.any(axis=1) & keep).tolist()
+        crossing, passing = agents_in_the_way(self.plans.cells, np.asarray(route, dtype=np.int64), keep, _WINDOW)
+        passing = passing.tolist()
         self.rng.shuffle(passing)
-        return crossing[np.argsort(-last_there, kind="stable")].tolist() + passing
+        return crossing.tolist() + passing
 
     def _order(self, kind: str, group: list[int]) -> list[int]:
         """For an ``agent`` neighbourhood its delayed agent first (it takes its goal as early as it can, the
@@ -303,9 +299,9 @@ class Refiner:
         return table.propose(self.fleet, self.plans, order, self.limit, expansions, deadline)
 
     def _take(self, proposal: Proposal) -> int:
-        """Its gain when the proposal is better and its plans collide with nothing held (they are then held
-        and in ``plans``), else 0."""
-        if proposal.gain <= 0:
+        """Its gain when the proposal is no worse and its plans collide with nothing held (they are then held
+        and in ``plans``; equal costs move along a plateau), else 0."""
+        if proposal.gain < 0:
             return 0
         plans, order = self.plans, proposal.order
         old = plans.cells[order]
@@ -362,8 +358,8 @@ class _HeldRules:
         before = (int((plans.finish[order] > limit).sum()), int(plans.costs[order].sum()))
         for i in order:
             self.remove(plans.cells[i])
-        budget = before[1] - 1 - int(lowers[order].sum()) if before[0] == 0 else None
-        new = Proposal(order, plans.cells[order], plans.stages[order], plans.costs[order], plans.finish[order], 0)
+        budget = before[1] - int(lowers[order].sum()) if before[0] == 0 else None
+        new = Proposal(order, plans.cells[order], plans.stages[order], plans.costs[order], plans.finish[order], -1)
         planned = 0
         for j, i in enumerate(order.tolist()):
             if deadline is not None and time.perf_counter() >= deadline:
@@ -388,7 +384,7 @@ class _HeldRules:
         for i in order:
             self.add(plans.cells[i])
         after = (int((new.finish > limit).sum()), int(new.costs.sum()))
-        if planned == len(order) and after < before:
+        if planned == len(order) and after <= before:
             new.gain = (before[0] - after[0]) * (limit + 1) + before[1] - after[1]
         return new
 

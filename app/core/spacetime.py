@@ -115,11 +115,12 @@ class HeldTable:
                 deadline: float | None = None) -> "Proposal":
         """Replan the agents of ``order`` (held, as ``plans`` has them), one after another, around all the
         other paths held: their new plans and the gain over their old ones (fewer agents finishing after
-        ``limit``, then a lower sum of costs; 0 when not better). The table and ``plans`` stay as they were
-        (:meth:`exchange` takes a proposal). An agent whose search gives up (after ``max_expansions``
-        states) keeps its old plan when the plans found before it left that one valid. Without a late agent
-        in the group, each search is bounded by what the group's old cost leaves (only a lower sum is
-        better), and by the agent's old cost while its old plan is valid. The compiled call releases the
+        ``limit``, then a lower sum of costs), -1 when they are worse or some agent found no plan. An equal
+        cost is a gain of 0: taking such plans moves the refinement along a plateau. The table and ``plans``
+        stay as they were (:meth:`exchange` takes a proposal). An agent whose search gives up (after
+        ``max_expansions`` states) keeps its old plan when the plans found before it left that one valid.
+        Without a late agent in the group, each search is bounded by what the group's old cost leaves (no
+        worse in sum), and by the agent's old cost while its old plan is valid. The compiled call releases the
         interpreter's lock (tables of their own can propose in threads) and does not look at the ``deadline``
         (a neighbourhood takes milliseconds)."""
         work = self.workspace((self.horizon + 1) * fleet.nstages * self.ncells)
@@ -144,7 +145,7 @@ class HeldTable:
 
 @dataclass
 class Proposal:
-    """New plans for the agents of ``order`` (rows as in :class:`FleetPlans`) and their gain."""
+    """New plans for the agents of ``order`` (rows as in :class:`FleetPlans`) and their gain (-1: worse)."""
 
     order: np.ndarray
     cells: np.ndarray
@@ -259,6 +260,7 @@ def warm_up() -> None:
     held.add(plans.cells[0])
     proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
     held.exchange(plans.cells[:1], proposal.cells)
+    agents_in_the_way(plans.cells, np.array([0, 1], dtype=np.int64), np.ones(2, dtype=np.bool_), 2)
 
 
 def _row(cells) -> np.ndarray:
@@ -441,7 +443,7 @@ def _trace(parent, key, ncells, nstages, out, out_stages):
 def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, tables, finishes, pickups, npickups,
              starts, goals, trails, lowers, cells, stages, costs, finish, order, seen, closed, best, parent, keys,
              stamp, new_cells, new_stages, new_cost, new_finish):
-    """:meth:`HeldTable.propose`: returns (gain, the workspace's stamp, keys)."""
+    """:meth:`HeldTable.propose`: returns (gain or -1 when worse or not replanned, the workspace's stamp, keys)."""
     size = order.shape[0]
     late_before, cost_before, lower_sum = 0, 0, 0
     for j in range(size):
@@ -451,7 +453,7 @@ def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, ta
         lower_sum += lowers[i]
         _hold(at, moves, cells[i], ncells, width, -1)
     bounded = late_before == 0
-    budget = cost_before - 1 - lower_sum
+    budget = cost_before - lower_sum
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
     planned = 0
@@ -496,15 +498,14 @@ def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, ta
     for j in range(size):
         _hold(at, moves, cells[order[j]], ncells, width, 1)
     if planned < size:
-        return 0, stamp, keys
+        return -1, stamp, keys
     late_after, cost_after = 0, 0
     for j in range(size):
         late_after += new_finish[j] > limit
         cost_after += new_cost[j]
-    gain = (late_before - late_after) * (limit + 1) + cost_before - cost_after
-    if late_after > late_before or (late_after == late_before and cost_after >= cost_before):
-        return 0, stamp, keys
-    return gain, stamp, keys
+    if late_after > late_before or (late_after == late_before and cost_after > cost_before):
+        return -1, stamp, keys
+    return (late_before - late_after) * (limit + 1) + cost_before - cost_after, stamp, keys
 
 
 @njit(cache=True)
@@ -555,3 +556,42 @@ def _last_action(cells, stages):
         if cells[t] != cells[t - 1] or stages[t] != stages[t - 1]:
             return t
     return 0
+
+
+@njit(cache=True)
+def agents_in_the_way(cells, route, keep, window):
+    """Of the agents ``keep`` marks, given their cells (N, T+1): those on the route's last cell (a goal) from
+    the route's arrival on, the latest there first, and those not there that are at a cell of the route within
+    ``window`` steps of when the route is there (ascending ids)."""
+    nagents, last = cells.shape[0], cells.shape[1] - 1
+    goal, arrival = route[-1], route.shape[0] - 1
+    crossing = np.empty(nagents, dtype=np.int64)
+    latest = np.empty(nagents, dtype=np.int64)
+    passing = np.empty(nagents, dtype=np.int64)
+    ncrossing, npassing = 0, 0
+    for a in range(nagents):
+        if not keep[a]:
+            continue
+        there = -1
+        for t in range(last, arrival - 1, -1):
+            if cells[a, t] == goal:
+                there = t
+                break
+        if there >= 0:
+            crossing[ncrossing] = a
+            latest[ncrossing] = there
+            ncrossing += 1
+            continue
+        met = False
+        for step in range(route.shape[0]):
+            for t in range(max(0, step - window), min(last, step + window) + 1):
+                if cells[a, t] == route[step]:
+                    met = True
+                    break
+            if met:
+                break
+        if met:
+            passing[npassing] = a
+            npassing += 1
+    order = np.argsort(-latest[:ncrossing], kind="mergesort")
+    return crossing[:ncrossing][order], passing[:npassing]
