@@ -20,7 +20,11 @@ the whole solves use). ``--skip-solve`` keeps the whole-solve rows of the previo
 
 pymapf is a bench-only dependency:  pip install 'tensor-coord[bench]'   (or: pip install pymapf)
 
-    python bench/scale.py [--time-limit 10] [--baseline-time-limit 60] [--skip-solve | --only-solve]
+    python bench/scale.py [--time-limit 10] [--baseline-time-limit 60] [--longer 30,60,120]
+                          [--skip-solve | --only-solve]
+
+``--longer`` also gives the 400-agent repair on random-32-32-20 those time limits, to show how far its sum of
+costs goes with time (the goal's 1.5x against the 10 s row).
 
 ``--only-solve`` runs only the whole solves and keeps the repair and baseline rows of the previous JSON (the
 tables say so).
@@ -63,6 +67,7 @@ def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:
     sim = simulate(instance, outcome.plans)
     first = outcome.first_solution_seconds
     return {"map": map_name, "agents": agents, "horizon": instance.horizon, "lower_bound": lower,
+            "time_limit": time_limit,
             "independent_plans_seconds": round(planned - started, 3),
             "first_solution_seconds": round(first, 3) if first is not None else None,
             "repair_seconds": round(repaired - planned, 3),
@@ -145,6 +150,9 @@ def main() -> int:
     parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
     parser.add_argument("--only-solve", action="store_true",
                         help="only the whole solves; the repair and baseline rows are the previous JSON's")
+    parser.add_argument("--longer", default="30,60,120",
+                        help="seconds (comma-separated) the 400-agent repair on random-32-32-20 is also given, to "
+                             "show how its sum of costs goes on with time ('' for none)")
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
     args = parser.parse_args()
     try:
@@ -166,6 +174,10 @@ def main() -> int:
         print(f"{map_name} k={k}: repair first solution {shown(o['first_solution_seconds'], ' s')}, returned after "
               f"{o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s independent plans) SOC/LB "
               f"{o['soc_over_lb']} success {o['success']} | {baseline_text(b)}")
+    longer = [] if args.only_solve else [repair_alone("random-32-32-20", 400, float(seconds))
+                                         for seconds in args.longer.split(",") if seconds.strip()]
+    for o in longer:
+        print(f"random-32-32-20 k=400 given {o['repair_seconds']} s: SOC/LB {o['soc_over_lb']} ({o['message']})")
     solves = {}
     if args.skip_solve and Path(args.out).exists():  # keep the whole-solve rows of the last run that made them
         for row in json.loads(Path(args.out).read_text()).get("whole_solve", []):
@@ -215,6 +227,7 @@ def main() -> int:
         "time_limit": limit,
         "baseline_time_limit": args.baseline_time_limit,
         "repair": list(ours.values()),
+        "repair_given_longer": longer if not args.only_solve else previous.get("repair_given_longer", []),
         "pymapf_lacam": [{"map": m, "agents": k, **v} for (m, k), v in theirs.items()],
         "whole_solve": list(solves.values()),
         "repair_rows_from_previous_run": args.only_solve,
@@ -250,6 +263,13 @@ def markdown(result: dict) -> str:
                      f"{o['repair_seconds']} | {o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | "
                      f"{o['success']} | {b['seconds']} | {b.get('found')} | {shown(b.get('steps'))} ({o['horizon']}) | "
                      f"{shown(b.get('soc_over_lb'))} |")
+    if result.get("repair_given_longer"):
+        lines += ["", "The 400-agent repair on random-32-32-20 given more time (`--longer`): its sum of costs "
+                  "over the lower bound as the refinement goes on.", "",
+                  "| time limit (s) | returned (s) | SOC / LB | success | refinement |", "| --- | --- | --- | --- | --- |"]
+        for o in result["repair_given_longer"]:
+            lns = next((part for part in o["message"].split("; ") if part.startswith("LNS:")), "")
+            lines.append(f"| {o['time_limit']} | {o['repair_seconds']} | {o['soc_over_lb']} | {o['success']} | {lns} |")
     if result["whole_solve"]:
         lines += ["", "Whole solves (default settings, a child process each; the wall time includes the analysis "
                   "of the final plans)" + (", measured in a later run than the rows above (`--only-solve`)"
