@@ -26,18 +26,20 @@ space-time A*, so plans already made have paid for them), a node stores its conf
 
 from __future__ import annotations
 
-import random
 import time
-from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
+from . import pibt
 from .domain import Instance
 from .search import UNREACHABLE, grid_index
 
-_NO_AGENT = -1
-_BYTES_PER_NODE = 12  # per agent: cell (int32) and stage (int16) in the key, priority (float32), order (int16)
+_BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
+_FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown by doubling)
+_FIRST_BUDGET = 16  # iterations of the first call of the compiled search
+_CALL_SECONDS = 0.01  # the compiled search runs about this long per call: the deadline is checked between calls
 _BOUNDED_SHARE = 0.5  # of the time limit, for the search of a solution within the horizon
 DEFAULT_MEMORY = 400_000_000  # bytes of high-level nodes a search may hold (the node limit follows from it)
 
@@ -63,21 +65,6 @@ class LacamResult:
     first_solution_seconds: float | None
     seconds: float
     message: str
-
-
-class _Node:
-    __slots__ = ("key", "parent", "g", "h", "depth", "last", "priorities", "order", "tree", "neighbors")
-
-    def __init__(self, key: bytes, parent: "_Node | None", g: int, h: tuple[int, int], priorities: np.ndarray):
-        self.key = key
-        self.parent = parent
-        self.g = g
-        self.h, self.last = h  # lower bounds: on the steps left summed over agents, and of the slowest agent
-        self.depth = 0 if parent is None else parent.depth + 1
-        self.priorities = priorities
-        self.order: np.ndarray = np.argsort(-priorities, kind="stable").astype(np.int16)
-        self.tree: deque = deque([(None, -1, -1, 0)])  # low-level constraints: (parent, agent, cell, depth)
-        self.neighbors: dict["_Node", int] = {}  # successor -> transition cost
 
 
 class LacamProblem:
@@ -149,197 +136,73 @@ class LacamProblem:
             seen[self.goals[i]] = agent.id
         return None
 
-    # ---------------------------------------------------------------- configurations
+    @cached_property
+    def arrays(self) -> "_Arrays":
+        ncells, n = self.ncells, self.n
+        neighbors = np.full((ncells, 5), -1, dtype=np.int32)
+        degree = np.zeros(ncells, dtype=np.int32)
+        for c in range(ncells):
+            if self.index.free[c]:
+                neighbors[c, : len(self.neighbors[c])] = self.neighbors[c]
+                degree[c] = len(self.neighbors[c])
+        # two bytes per distance where every distance fits (maps of fewer than 65,535 cells)
+        dtype, unreachable = (np.uint16, 0xFFFF) if ncells < 0xFFFF else (np.int32, UNREACHABLE)
+        targets = sorted({c for w in self.waypoints for c in w})
+        dist = np.empty((len(targets), ncells), dtype=dtype)
+        pibt.bfs_table(neighbors, degree, np.asarray(targets, dtype=np.int32), unreachable, dist)
+        row_of = {c: k for k, c in enumerate(targets)}
+        stages = max((len(w) for w in self.waypoints), default=1)
+        rows = np.zeros((n, stages), dtype=np.int32)
+        rest = np.zeros((n, stages), dtype=np.int64)
+        waypoints = np.full((n, stages), -1, dtype=np.int32)
+        for i, w in enumerate(self.waypoints):
+            rows[i, : len(w)] = [row_of[c] for c in w]
+            rest[i, : len(w)] = self.rest[i]
+            waypoints[i, : len(w)] = w
+        needed = np.array([self.needed(i) for i in range(n)], dtype=np.float64)
+        priorities = (needed / (needed.max(initial=0) + 1)).astype(np.float32)
+        return _Arrays(neighbors, degree, np.asarray(self.dead_end, dtype=np.bool_), dist, unreachable, rows, rest,
+                       waypoints, np.asarray(self.goals, dtype=np.int32), np.asarray(self.final, dtype=np.int32),
+                       priorities)
 
-    def key(self, cells: list[int], stages: list[int] | None) -> bytes:
-        key = np.asarray(cells, dtype=np.int32).tobytes()
-        if self.has_stages:
-            key += np.asarray(stages, dtype=np.int16).tobytes()
-        return key
+    def done(self, cells: np.ndarray, stages: np.ndarray) -> np.ndarray:
+        """Per agent and configuration (cells and stages (N, L+1)): resting on its finished goal."""
+        return (cells == np.asarray(self.goals)[:, None]) & (stages == np.asarray(self.final)[:, None])
 
-    def decode(self, key: bytes) -> tuple[list[int], list[int]]:
-        cells = np.frombuffer(key, dtype=np.int32, count=self.n)
-        if not self.has_stages:
-            return cells.tolist(), [0] * self.n
-        return cells.tolist(), np.frombuffer(key, dtype=np.int16, offset=4 * self.n).tolist()
-
-    def decode_arrays(self, key: bytes) -> tuple[np.ndarray, np.ndarray]:
-        cells = np.frombuffer(key, dtype=np.int32, count=self.n)
-        if not self.has_stages:
-            return cells, np.zeros(self.n, dtype=np.int16)
-        return cells, np.frombuffer(key, dtype=np.int16, offset=4 * self.n)
-
-    def advance(self, before: list[int], after: list[int], stages: list[int]) -> list[int]:
-        """Stages after a step: staying on the current waypoint does its pick-up or put-down."""
-        if not self.has_stages:
-            return stages
-        final, waypoints = self.final, self.waypoints
-        return [s + 1 if a == b and s < final[i] and a == waypoints[i][s] else s
-                for i, (a, b, s) in enumerate(zip(before, after, stages))]
-
-    def heuristic(self, key: bytes) -> tuple[int, int]:
-        """Lower bounds on the steps left: summed over the agents, and of the slowest one."""
-        cells, stages = self.decode(key)
-        left = [min(d[s][c] + r[s], UNREACHABLE) for d, r, s, c in zip(self.dist, self.rest, stages, cells)]
-        return sum(left), max(left)
-
-    def done_mask(self, key: bytes) -> np.ndarray:
-        cells, stages = self.decode_arrays(key)
-        return (cells == np.asarray(self.goals)) & (stages == np.asarray(self.final))
-
-    def transition_cost(self, a: bytes, b: bytes) -> int:
-        """Agents that are not resting on their finished goal in both configurations pay one step."""
-        return int(self.n - np.count_nonzero(self.done_mask(a) & self.done_mask(b)))
-
-
-class _PIBT:
-    """PIBT with LaCAM's constraints, on plain lists (reused buffers, reset after every call)."""
-
-    def __init__(self, problem: LacamProblem, rng: random.Random):
-        self.p = problem
-        self.rng = rng
-        self.occupied_now = [_NO_AGENT] * problem.ncells
-        self.occupied_next = [_NO_AGENT] * problem.ncells
-
-    def step(self, cells: list[int], stages: list[int], order: list[int],
-             pinned: list[tuple[int, int]]) -> list[int] | None:
-        """The next cells of all agents, with each (agent, cell) of ``pinned`` forced; None if impossible."""
-        n = self.p.n
-        now, nxt = self.occupied_now, self.occupied_next
-        to = [_NO_AGENT] * n
-        for i, c in enumerate(cells):
-            now[c] = i
-        try:
-            for i, v in pinned:
-                if nxt[v] != _NO_AGENT:
-                    return None
-                j = now[v]
-                if j != _NO_AGENT and j != i and to[j] == cells[i]:
-                    return None  # swap with another pinned agent
-                to[i] = v
-                nxt[v] = i
-            push = self._pusher(cells, stages, to)
-            for i in order:
-                if to[i] == _NO_AGENT and not push(i):
-                    return None
-            return to
-        finally:
-            for c in cells:
-                now[c] = _NO_AGENT
-            for c in to:
-                if c != _NO_AGENT:
-                    nxt[c] = _NO_AGENT
-
-    def _pusher(self, cells: list[int], stages: list[int], to: list[int]):
-        """PIBT's recursive step with lacam3's swap: when the agent ahead must come through this agent's cell
-        (a corridor), the two trade places instead of pushing each other back and forth."""
-        now, nxt = self.occupied_now, self.occupied_next
-        neighbors, dist = self.p.neighbors, self.p.dist
-        rnd = self.rng.random
-        swapper = _Swap(self.p, cells, stages, now)
-
-        def push(i: int) -> bool:
-            here = cells[i]
-            table = dist[i][stages[i]]
-            options = sorted(neighbors[here], key=lambda v: table[v] + rnd())
-            partner = swapper.partner(i, options[0])
-            if partner != _NO_AGENT:
-                options.reverse()
-            for k, v in enumerate(options):
-                if nxt[v] != _NO_AGENT:
-                    continue
-                j = now[v]
-                if j != _NO_AGENT and to[j] == here:
-                    continue  # j is coming here: that would be a swap
-                to[i] = v
-                nxt[v] = i
-                if j != _NO_AGENT and j != i and to[j] == _NO_AGENT and not push(j):
-                    continue  # j could not make room (it stays on v: v is now j's)
-                if k == 0 and partner != _NO_AGENT and to[partner] == _NO_AGENT and nxt[here] == _NO_AGENT:
-                    nxt[here] = partner  # pull the partner into the cell just left
-                    to[partner] = here
-                return True
-            to[i] = here  # nowhere to go: it stays (the caller, who wanted this cell, tries its next one)
-            nxt[here] = i
-            return False
-
-        return push
-
-
-class _Swap:
-    """lacam3's test of when two agents must swap through a dead end or corridor, and whether they can."""
-
-    def __init__(self, p: LacamProblem, cells: list[int], stages: list[int], now: list[int]):
-        self.cells, self.stages, self.now = cells, stages, now
-        self.adjacent, self.dist, self.goals = p.adjacent, p.dist, p.goals
-        self.dead_end = p.dead_end
-
-    def partner(self, i: int, best: int) -> int:
-        cells, now = self.cells, self.now
-        here = cells[i]
-        j = now[best]
-        if j != _NO_AGENT and j != i and self._required(i, j, here, cells[j]) and self._possible(cells[j], here):
-            return j
-        if best != here:  # clear the way: an agent behind pulls this one out of a dead end
-            for u in self.adjacent[here]:
-                k = now[u]
-                if (k != _NO_AGENT and best != cells[k] and self._required(k, i, here, best)
-                        and self._possible(best, here)):
-                    return k
-        return _NO_AGENT
-
-    def _pull_options(self, puller: int, pusher: int) -> tuple[int, int]:
-        """How many cells around ``puller`` it could be pulled to (not back to the pusher, not onto a
-        dead-end goal an agent rests on), and one of them."""
-        now, goals, dead_end = self.now, self.goals, self.dead_end
-        count, last = 0, -1
-        for u in self.adjacent[puller]:
-            if u == pusher or (dead_end[u] and now[u] != _NO_AGENT and goals[now[u]] == u):
-                continue
-            count += 1
-            last = u
-        return count, last
-
-    def _required(self, pusher: int, puller: int, v_pusher: int, v_puller: int) -> bool:
-        to_pusher = self.dist[pusher][self.stages[pusher]]  # the pusher's distances to its target
-        while to_pusher[v_puller] < to_pusher[v_pusher]:
-            count, onward = self._pull_options(v_puller, v_pusher)
-            if count >= 2:
-                return False  # there is room to pass
-            if count == 0:
-                break
-            v_pusher, v_puller = v_puller, onward
-        to_puller = self.dist[puller][self.stages[puller]]
-        return to_puller[v_pusher] < to_puller[v_puller] and (
-            to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher])
-
-    def _possible(self, v_pusher: int, v_puller: int) -> bool:
-        origin = v_pusher
-        while v_puller != origin:
-            count, onward = self._pull_options(v_puller, v_pusher)
-            if count >= 2:
-                return True
-            if count == 0:
-                return False
-            v_pusher, v_puller = v_puller, onward
-        return False
+    def cost(self, cells: np.ndarray, stages: np.ndarray) -> int:
+        """LaCAM*'s cost of a configuration sequence: every step of an agent not resting on its finished goal
+        in both configurations."""
+        done = self.done(cells, stages)
+        return int((~(done[:, :-1] & done[:, 1:])).sum())
 
 
 class LacamSearch:
-    """One LaCAM* search on a compiled problem; :meth:`run` returns the best configuration sequence."""
+    """One LaCAM* search on a compiled problem (:mod:`app.core.pibt` runs it); :meth:`run` returns the best
+    configuration sequence found."""
 
     def __init__(self, problem: LacamProblem, *, seed: int = 0, memory: int = DEFAULT_MEMORY):
+        warm_up()
         self.p = problem
-        self.rng = random.Random(seed)
-        self.pibt = _PIBT(problem, self.rng)
+        self.rng = pibt.seeded(seed)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
         self.nodes = 0
-        # the node with the most agents done, then the fewest steps left (summed over agents), so far
-        self.closest: _Node | None = None
-        self._closest_progress = (0, 0)
+        n = problem.n
+        rows = min(_FIRST_ROWS, self.node_limit)
+        self.node_cells = np.zeros((rows, n), dtype=np.int32)
+        self.node_stages = np.zeros((rows, n), dtype=np.int16)
+        self.node_priorities = np.zeros((rows, n), dtype=np.float32)
+        self.node_orders = np.zeros((rows, n), dtype=np.int16)
+        self.info = np.full((rows, pibt.INFO_COLUMNS), pibt.NO, dtype=np.int64)
+        self.constraints = np.full((4 * rows, 5), pibt.NO, dtype=np.int32)
+        self.edges = np.full((4 * rows, 3), pibt.NO, dtype=np.int64)
+        self.table = np.full(4 * rows, pibt.NO, dtype=np.int64)  # a power of two
+        self.stack = np.zeros(4 * rows, dtype=np.int64)
+        self.state = np.zeros(pibt.STATE_SIZE, dtype=np.int64)
 
-    def run(self, deadline: float, *, anytime: bool = True, horizon: int | None = None) -> list[bytes] | None:
-        """The configurations from the start to the goal (None if none found before the deadline).
+    def run(self, deadline: float, *, anytime: bool = True,
+            horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The configurations from the start to the goal, as cells and stages (N, L+1) (None if none found
+        before the deadline).
 
         With ``horizon``, only solutions of at most that many steps are searched for (nodes that cannot
         finish in time are not expanded), without LaCAM*'s refinement.
@@ -347,106 +210,89 @@ class LacamSearch:
         p = self.p
         if horizon is not None:
             anytime = False
-        start_key = p.key(p.starts, [0] * p.n)
-        goal_key = p.key(p.goals, p.final)
-        distances = np.array([p.needed(i) for i in range(p.n)], dtype=np.float64)
-        root = _Node(start_key, None, 0, p.heuristic(start_key),
-                     (distances / (distances.max() + 1)).astype(np.float32))
-        explored: dict[bytes, _Node] = {start_key: root}
-        stack = [root]
-        goal: _Node | None = None
-        self.nodes = 1
-        self.closest, self._closest_progress = root, (int(p.done_mask(start_key).sum()), -root.h)
-        while stack and time.perf_counter() < deadline:
-            node = stack[-1]
-            if goal is None and node.key == goal_key:
-                goal = node
-                if not anytime:
-                    break
-            if goal is not None and node.g + node.h >= goal.g:
-                stack.pop()  # LaCAM*: cannot lead to a cheaper solution
-                continue
-            if not node.tree or (horizon is not None and node.depth + node.last > horizon):
-                stack.pop()
-                continue
-            constraint = node.tree.popleft()
-            cells, stages = p.decode(node.key)
-            self._grow(node, constraint, cells)
-            following = self.pibt.step(cells, stages, node.order.tolist(), _pinned(constraint))
-            if following is None:
-                continue
-            key = p.key(following, p.advance(cells, following, stages))
-            known = explored.get(key)
-            if known is not None:
-                node.neighbors[known] = p.transition_cost(node.key, key)
-                if horizon is None:
-                    self._rewire(node, goal, stack)
-                elif node.depth + 1 < known.depth:
-                    known.depth, known.parent = node.depth + 1, node  # reached sooner: more time left
-                stack.append(known)
-                continue
-            if self.nodes >= self.node_limit:
-                continue  # memory is full: keep searching among the nodes already held
-            cost = p.transition_cost(node.key, key)
-            done = p.done_mask(key)
-            child = _Node(key, node, node.g + cost, p.heuristic(key), self._priorities(node, done))
-            node.neighbors[child] = cost
-            explored[key] = child
-            stack.append(child)
-            self.nodes += 1
-            progress = (int(done.sum()), -child.h)
-            if progress > self._closest_progress:
-                self.closest, self._closest_progress = child, progress
-        return None if goal is None else _backtrack(goal)
+        a = p.arrays
+        pibt.start(np.asarray(p.starts, dtype=np.int32), np.zeros(p.n, dtype=np.int16), a.priorities, a.goals,
+                   a.final, a.dist, a.rows, a.rest, a.unreachable, self.node_cells, self.node_stages,
+                   self.node_priorities, self.node_orders, self.info, self.constraints, self.table, self.state,
+                   self.stack)
+        budget = _FIRST_BUDGET
+        status = pibt.RUNNING
+        while status == pibt.RUNNING and time.perf_counter() < deadline:
+            began = time.perf_counter()
+            status, self.node_cells, self.node_stages, self.node_priorities, self.node_orders, self.info, \
+                self.constraints, self.edges, self.table, self.stack = pibt.search(
+                    budget, anytime, -1 if horizon is None else horizon, self.node_limit, a.neighbors, a.degree,
+                    a.dead_end, a.dist, a.rows, a.rest, a.unreachable, a.goals, a.final, a.waypoints,
+                    self.node_cells, self.node_stages, self.node_priorities, self.node_orders, self.info,
+                    self.constraints, self.edges, self.table, self.state, self.stack, self.rng)
+            took = time.perf_counter() - began
+            budget = max(1, min(4 * budget, int(budget * _CALL_SECONDS / max(took, 1e-6))))
+        self.nodes = int(self.state[pibt.S_NODES])
+        goal = int(self.state[pibt.S_GOAL])
+        return None if goal == pibt.NO else self._configurations(goal)
 
-    def _grow(self, node: _Node, constraint: tuple, cells: list[int]) -> None:
-        """Add the children of a low-level constraint: the next agent in order pinned to each of its moves."""
-        depth = constraint[3]
-        if depth >= self.p.n:
-            return
-        agent = int(node.order[depth])
-        options = list(self.p.neighbors[cells[agent]])
-        self.rng.shuffle(options)
-        for v in options:
-            node.tree.append((constraint, agent, v, depth + 1))
+    def closest(self) -> tuple[np.ndarray, np.ndarray]:
+        """The configurations from the start to the node with the most agents done, then the fewest steps left
+        (summed over agents), that the search reached."""
+        return self._configurations(int(self.state[pibt.S_CLOSEST]))
 
-    def _priorities(self, parent: _Node, done: np.ndarray) -> np.ndarray:
-        """PIBT's dynamic priorities: +1 per step away from the task's end, reset (to the fraction) when done."""
-        prio = parent.priorities
-        return np.where(done, prio - np.floor(prio), prio + 1).astype(np.float32)
-
-    def _rewire(self, start: _Node, goal: _Node | None, stack: list[_Node]) -> None:
-        """LaCAM*: propagate a cheaper cost found through a new link to everything reachable from it."""
-        queue = deque([start])
-        while queue:
-            here = queue.popleft()
-            for there, cost in here.neighbors.items():
-                g = here.g + cost
-                if g < there.g:
-                    there.g = g
-                    there.parent = here
-                    queue.append(there)
-                    if goal is not None and there.g + there.h < goal.g:
-                        stack.append(there)
+    def _configurations(self, node: int) -> tuple[np.ndarray, np.ndarray]:
+        path = pibt.backtrack(self.info, node, int(self.state[pibt.S_NODES]))
+        return self.node_cells[path].T.astype(np.int64), self.node_stages[path].T.astype(np.int64)
 
 
-def _pinned(constraint: tuple) -> list[tuple[int, int]]:
-    out = []
-    while constraint is not None and constraint[1] != -1:
-        out.append((constraint[1], constraint[2]))
-        constraint = constraint[0]
-    return out
+def successor(problem: LacamProblem, cells: list[int], stages: list[int], order: list[int],
+              pinned: list[tuple[int, int]], seed: int = 0) -> list[int] | None:
+    """PIBT's one-step successor (the search's own): the next cells of all agents, agents in ``order`` (highest
+    priority first), each (agent, cell) of ``pinned`` forced; None when that is impossible."""
+    warm_up()
+    a = problem.arrays
+    n, ncells = problem.n, problem.ncells
+    to = np.empty(n, dtype=np.int32)
+    pins = np.array(pinned, dtype=np.int32).reshape(-1, 2)
+    ok = pibt.step(np.asarray(cells, dtype=np.int32), np.asarray(stages, dtype=np.int16),
+                   np.asarray(order, dtype=np.int16), pins[:, 0].copy(), pins[:, 1].copy(), len(pins),
+                   a.neighbors, a.degree, a.dead_end, a.dist, a.rows, a.goals,
+                   np.full(ncells, pibt.NO, dtype=np.int32), np.full(ncells, pibt.NO, dtype=np.int32), to,
+                   np.empty((n, 5), dtype=np.int32), np.empty((n, 5), dtype=np.float64), np.empty(n, dtype=np.int32),
+                   np.empty(n, dtype=np.int32), np.empty(n, dtype=np.int32), pibt.seeded(seed))
+    return to.tolist() if ok else None
 
 
-def _backtrack(node: _Node) -> list[bytes]:
-    keys = []
-    seen = set()
-    while node is not None and id(node) not in seen:
-        seen.add(id(node))
-        keys.append(node.key)
-        node = node.parent
-    keys.reverse()
-    return keys
+@dataclass(frozen=True)
+class _Arrays:
+    """A problem as the compiled search reads it (see :mod:`app.core.pibt`)."""
+
+    neighbors: np.ndarray  # (cells, 5): the cell itself, then its neighbours (-1 after them)
+    degree: np.ndarray  # per cell: 1 + its neighbours (0 when blocked)
+    dead_end: np.ndarray
+    dist: np.ndarray  # (targets, cells): distances to each waypoint cell (``unreachable`` when cut off)
+    unreachable: int
+    rows: np.ndarray  # (N, stages): the row of ``dist`` of each agent's target at each stage
+    rest: np.ndarray  # (N, stages): the steps left after reaching that target
+    waypoints: np.ndarray  # (N, stages): the target cell
+    goals: np.ndarray
+    final: np.ndarray
+    priorities: np.ndarray  # PIBT's first priorities: the longer the task alone, the higher
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Load the compiled search (or compile it, seconds, when no cache holds it yet) once per process."""
+    global _warm
+    if _warm:
+        return
+    _warm = True
+    from .domain import parse_instance
+
+    tiny = parse_instance({"name": "warm-up", "horizon": 8, "grid": {"width": 3, "height": 2},
+                           "agents": [{"id": "a", "start": [0, 0], "goal": [2, 0], "pickups": [[1, 1]]},
+                                      {"id": "b", "start": [2, 0], "goal": [0, 0]}]})
+    problem = LacamProblem(tiny)
+    for horizon in (None, 8):
+        LacamSearch(problem).run(time.perf_counter() + 60.0, anytime=horizon is None, horizon=horizon)
 
 
 def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, anytime: bool = True,
@@ -456,38 +302,44 @@ def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, 
     ``anytime=False`` stops at the first solution. Without any solution in time (or when the instance
     cannot be solved at all) the result has ``solved=False`` and every agent waits.
     """
+    warm_up()  # not on the clock
     started = time.perf_counter()
     deadline = started + time_limit
     p = problem or LacamProblem(instance)
     problem_text = p.unsolvable_reason()
-    keys, first, nodes = None, None, 0
+    found, first, nodes = None, None, 0
     if not problem_text:
         # within the horizon first (half the time); else any solution, to be cut at the horizon
         search = LacamSearch(p, seed=seed, memory=memory)
-        keys = search.run(started + time_limit * _BOUNDED_SHARE, horizon=p.horizon)
+        found = search.run(started + time_limit * _BOUNDED_SHARE, horizon=p.horizon)
         nodes += search.nodes
-        if keys is None:
+        if found is None:
             search = LacamSearch(p, seed=seed, memory=memory)
-            keys = search.run(deadline, anytime=False)
+            found = search.run(deadline, anytime=False)
             nodes += search.nodes
-        first = None if keys is None else time.perf_counter() - started
-        if keys is not None and len(keys) <= p.horizon + 1 and anytime and time.perf_counter() < deadline:
+        first = None if found is None else time.perf_counter() - started
+        if found is not None and _steps(found) <= p.horizon and anytime and time.perf_counter() < deadline:
             search = LacamSearch(p, seed=seed, memory=memory)
             refined = search.run(deadline, anytime=True)  # LaCAM*, for the rest of the time
             nodes += search.nodes
-            if refined is not None and len(refined) <= p.horizon + 1 and _cost(p, refined) < _cost(p, keys):
-                keys = refined
+            if refined is not None and _steps(refined) <= p.horizon and p.cost(*refined) < p.cost(*found):
+                found = refined
     seconds = time.perf_counter() - started
-    if keys is None:
+    if found is None:
         message = problem_text or f"no solution within {time_limit:g} s ({nodes} nodes)"
-        return _result(p, [p.key(p.starts, [0] * p.n)], False, nodes, first, seconds, message)
-    steps = len(keys) - 1
+        start = np.asarray(p.starts, dtype=np.int64)[:, None]
+        return _result(p, (start, np.zeros_like(start)), False, nodes, first, seconds, message)
+    steps = _steps(found)
     if steps > p.horizon:
         message = (f"the solution needs {steps} steps, more than the horizon {p.horizon}: "
                    f"cut at the horizon: the agents not done by then do not finish")
     else:
         message = f"solved in {steps} steps after {nodes} nodes"
-    return _result(p, keys, True, nodes, first, seconds, message)
+    return _result(p, found, True, nodes, first, seconds, message)
+
+
+def _steps(configurations: tuple[np.ndarray, np.ndarray]) -> int:
+    return configurations[0].shape[1] - 1
 
 
 @dataclass(frozen=True)
@@ -520,12 +372,9 @@ def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
     fewest steps left) that the search reached (``complete`` False: the agents not done there wait, which
     keeps it conflict-free)."""
     search = LacamSearch(problem, seed=seed, memory=memory)
-    keys = search.run(deadline, anytime=False) or _backtrack(search.closest)
-    decoded = [problem.decode(k) for k in keys]
-    cells = np.array([c for c, _ in decoded], dtype=np.int64).T
-    stages = np.array([s for _, s in decoded], dtype=np.int64).T
+    cells, stages = search.run(deadline, anytime=False) or search.closest()
     done = tasks_done(problem, cells, stages)
-    actions = configurations_to_actions(problem, cells, stages, len(keys) - 1)
+    actions = configurations_to_actions(problem, cells, stages, cells.shape[1] - 1)
     return Configurations(cells, actions, done, complete=bool(done[:, -1].all()))
 
 
@@ -536,16 +385,10 @@ def tasks_done(p: LacamProblem, cells: np.ndarray, stages: np.ndarray) -> np.nda
     return at_goal & (stages == np.asarray(p.final)[:, None])
 
 
-def _cost(p: LacamProblem, keys: list[bytes]) -> int:
-    return sum(p.transition_cost(a, b) for a, b in zip(keys, keys[1:]))
-
-
-def _result(p: LacamProblem, keys: list[bytes], solved: bool, nodes: int, first: float | None, seconds: float,
-            message: str) -> LacamResult:
-    steps = len(keys) - 1
-    kept = keys[: p.horizon + 1]
-    cells = np.array([p.decode(k)[0] for k in kept], dtype=np.int64).T  # (N, len)
-    stages = np.array([p.decode(k)[1] for k in kept], dtype=np.int64).T
+def _result(p: LacamProblem, found: tuple[np.ndarray, np.ndarray], solved: bool, nodes: int, first: float | None,
+            seconds: float, message: str) -> LacamResult:
+    steps = _steps(found)
+    cells, stages = (a[:, : p.horizon + 1] for a in found)  # (N, len)
     actions = configurations_to_actions(p, cells, stages)
     full = np.concatenate([cells, np.repeat(cells[:, -1:], p.horizon + 1 - cells.shape[1], axis=1)], axis=1)
     # solved: every task done at the horizon (also when the solution goes on after it: an agent with pickups
@@ -557,27 +400,26 @@ def _result(p: LacamProblem, keys: list[bytes], solved: bool, nodes: int, first:
                        message=message)
 
 
+_ACTIONS = np.array(["wait", "move-N", "move-S", "move-E", "move-W", "pick-up", "put-down"], dtype=object)
+
+
 def configurations_to_actions(p: LacamProblem, cells: np.ndarray, stages: np.ndarray,
                               length: int | None = None) -> list[list[str]]:
     """Action lists of exactly ``length`` steps (default: the horizon) from per-agent cells and stages at
     t = 0..L (L <= length)."""
     length = p.horizon if length is None else length
-    width = p.width
-    move = {width: "move-N", -width: "move-S", 1: "move-E", -1: "move-W"}
-    out = []
-    for i in range(p.n):
-        row = []
-        for t in range(cells.shape[1] - 1):
-            delta = int(cells[i, t + 1] - cells[i, t])
-            if delta:
-                row.append(move[delta])
-            elif stages[i, t + 1] > stages[i, t]:
-                row.append("pick-up" if stages[i, t] < p.npickups[i] else "put-down")
-            else:
-                row.append("wait")
-        row += ["wait"] * (length - len(row))
-        out.append(row)
-    return out
+    delta = np.diff(cells, axis=1)
+    codes = np.zeros((p.n, length), dtype=np.int8)  # "wait"
+    steps = codes[:, : delta.shape[1]]
+    steps[delta == 1] = 3
+    steps[delta == -1] = 4
+    steps[delta == p.width] = 1  # after east and west: on a grid one cell wide, +-1 is north or south
+    steps[delta == -p.width] = 2
+    staged = (delta == 0) & (np.diff(stages, axis=1) > 0)
+    picking = stages[:, :-1] < np.asarray(p.npickups)[:, None]
+    steps[staged & picking] = 5
+    steps[staged & ~picking] = 6
+    return _ACTIONS[codes].tolist()
 
 
 def path_costs(cells: np.ndarray) -> int:

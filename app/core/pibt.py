@@ -1,0 +1,615 @@
+"""LaCAM's search in machine code: PIBT's one-step successor and the configuration search (see
+:mod:`app.core.lacam` for the algorithm and the domain).
+
+Everything lives in arrays. A high-level node is a row of ``cells`` (int32), ``stages`` (int16), ``priorities``
+(float32) and ``orders`` (int16, the agents by decreasing priority), with its numbers in ``info`` (parent, g,
+the lower bounds h and last, depth, its queue of low-level constraints, its list of successors, its hash).
+Configurations met are found again through an open-addressing hash table of node ids. A low-level constraint
+is a row of ``constraints`` (parent, agent, cell, depth, next in its node's queue); a successor link one of
+``edges`` (node, cost, next). The search runs ``budget`` iterations per call, so that the caller can watch
+its deadline between calls; arrays that fill up are grown inside and returned.
+
+Random choices (PIBT's ties, the order of the constraints' cells) come from a SplitMix64 generator whose
+state is one uint64: a search is deterministic for its seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .spacetime import _writable_cache
+
+_writable_cache()
+
+NO = -1
+UNREACHABLE = 1 << 30
+# columns of ``info``
+PARENT, G, H, LAST, DEPTH, TREE_HEAD, TREE_TAIL, EDGE_HEAD, EDGE_TAIL, HASH = range(10)
+INFO_COLUMNS = 10
+# columns of ``constraints``
+C_PARENT, C_AGENT, C_CELL, C_DEPTH, C_NEXT = range(5)
+# columns of ``edges``
+E_TO, E_COST, E_NEXT = range(3)
+# entries of ``state``
+S_NODES, S_STACK, S_CONSTRAINTS, S_EDGES, S_GOAL, S_CLOSEST, S_CLOSEST_DONE, S_CLOSEST_H = range(8)
+STATE_SIZE = 8
+# what a call of ``search`` ends with
+RUNNING, FOUND, EXHAUSTED = 0, 1, 2
+
+
+# ---------------------------------------------------------------- randomness
+
+
+@njit(cache=True)
+def _random(rng):
+    """A float in [0, 1) from SplitMix64 (its state ``rng[0]`` advanced)."""
+    x = rng[0] + np.uint64(0x9E3779B97F4A7C15)
+    rng[0] = x
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    return np.float64(x >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+def seeded(seed: int) -> np.ndarray:
+    return np.array([(seed * 0x2545F4914F6CDD1D + 0x1234567) % (1 << 64)], dtype=np.uint64)
+
+
+# ---------------------------------------------------------------- distances
+
+
+@njit(cache=True)
+def bfs_table(neighbors, degree, targets, unreachable, out):
+    """``out[k]``: the 4-connected distance of every cell to ``targets[k]`` (``unreachable`` when cut off)."""
+    ncells = neighbors.shape[0]
+    queue = np.empty(ncells, dtype=np.int32)
+    for k in range(targets.shape[0]):
+        row = out[k]
+        for c in range(ncells):
+            row[c] = unreachable
+        row[targets[k]] = 0
+        queue[0] = targets[k]
+        head, tail = 0, 1
+        while head < tail:
+            c = queue[head]
+            head += 1
+            for a in range(1, degree[c]):
+                n = neighbors[c, a]
+                if row[n] == unreachable:
+                    row[n] = row[c] + 1
+                    queue[tail] = n
+                    tail += 1
+
+
+# ---------------------------------------------------------------- PIBT with lacam3's swap
+
+
+@njit(cache=True)
+def _pull_options(puller, pusher, neighbors, degree, dead_end, goals, now):
+    """How many cells around ``puller`` it could be pulled to (not back to the pusher, not onto a dead-end
+    goal an agent rests on), and one of them."""
+    count, last = 0, NO
+    for a in range(1, degree[puller]):
+        u = neighbors[puller, a]
+        if u == pusher:
+            continue
+        if dead_end[u] and now[u] != NO and goals[now[u]] == u:
+            continue
+        count += 1
+        last = u
+    return count, last
+
+
+@njit(cache=True)
+def _required(pusher, puller, v_pusher, v_puller, stages, neighbors, degree, dead_end, dist, rows, goals, now):
+    """Whether ``pusher`` (at v_pusher) and ``puller`` (at v_puller) must swap through a corridor."""
+    to_pusher = dist[rows[pusher, stages[pusher]]]
+    while to_pusher[v_puller] < to_pusher[v_pusher]:
+        count, onward = _pull_options(v_puller, v_pusher, neighbors, degree, dead_end, goals, now)
+        if count >= 2:
+            return False  # there is room to pass
+        if count == 0:
+            break
+        v_pusher, v_puller = v_puller, onward
+    to_puller = dist[rows[puller, stages[puller]]]
+    return to_puller[v_pusher] < to_puller[v_puller] and (
+        to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher])
+
+
+@njit(cache=True)
+def _possible(v_pusher, v_puller, neighbors, degree, dead_end, goals, now):
+    origin = v_pusher
+    while v_puller != origin:
+        count, onward = _pull_options(v_puller, v_pusher, neighbors, degree, dead_end, goals, now)
+        if count >= 2:
+            return True
+        if count == 0:
+            return False
+        v_pusher, v_puller = v_puller, onward
+    return False
+
+
+@njit(cache=True)
+def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now):
+    """lacam3's swap partner of agent i, whose best cell is ``best`` (NO when none)."""
+    here = cells[i]
+    j = now[best]
+    if (j != NO and j != i
+            and _required(i, j, here, cells[j], stages, neighbors, degree, dead_end, dist, rows, goals, now)
+            and _possible(cells[j], here, neighbors, degree, dead_end, goals, now)):
+        return j
+    if best != here:  # clear the way: an agent behind pulls this one out of a dead end
+        for a in range(1, degree[here]):
+            k = now[neighbors[here, a]]
+            if (k != NO and best != cells[k]
+                    and _required(k, i, here, best, stages, neighbors, degree, dead_end, dist, rows, goals, now)
+                    and _possible(best, here, neighbors, degree, dead_end, goals, now)):
+                return k
+    return NO
+
+
+@njit(cache=True)
+def _prepare(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners,
+             cursors, rng):
+    """Agent i's options in PIBT's order: by distance to its target, ties broken at random (an insertion sort
+    of at most 5), reversed when it has a swap partner."""
+    here = cells[i]
+    table = dist[rows[i, stages[i]]]
+    count = degree[here]
+    mine, weights = options[i], keys[i]
+    for a in range(count):
+        v = neighbors[here, a]
+        w = table[v] + _random(rng)
+        b = a
+        while b > 0 and weights[b - 1] > w:
+            mine[b], weights[b] = mine[b - 1], weights[b - 1]
+            b -= 1
+        mine[b], weights[b] = v, w
+    partner = _partner(i, mine[0], cells, stages, neighbors, degree, dead_end, dist, rows, goals, now)
+    if partner != NO:
+        for a in range(count // 2):
+            mine[a], mine[count - 1 - a] = mine[count - 1 - a], mine[a]
+    partners[i] = partner
+    cursors[i] = 0
+
+
+@njit(cache=True)
+def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, nxt, to, options, keys,
+          partners, cursors, pushed, rng):
+    """PIBT's recursive step for agent ``root``, on an explicit stack (``pushed``): each agent takes its first
+    option whose cell is free, pushing the agent there (which tries its own options in turn; when that one
+    cannot make room, the next option); with lacam3's swap, the partner pulled into the cell left. An agent
+    enters at most once per step (its ``to`` is set as soon as it is on the stack), so the per-agent rows
+    ``options``, ``partners`` and ``cursors`` are its own."""
+    depth = 0
+    pushed[0] = root
+    _prepare(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners,
+             cursors, rng)
+    while True:
+        i = pushed[depth]
+        here = cells[i]
+        count = degree[here]
+        k = cursors[i]
+        j = NO
+        deeper = False
+        while k < count:
+            v = options[i, k]
+            if nxt[v] == NO:
+                j = now[v]
+                if j == NO or to[j] != here:  # else j is coming here: that would be a swap
+                    to[i] = v
+                    nxt[v] = i
+                    deeper = j != NO and j != i and to[j] == NO
+                    break
+            k += 1
+        cursors[i] = k
+        if deeper:  # j must make room
+            depth += 1
+            pushed[depth] = j
+            _prepare(j, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys,
+                     partners, cursors, rng)
+            continue
+        moved = k < count
+        while True:  # back up the stack: a success ends every push under way, a failure resumes the pusher
+            i = pushed[depth]
+            here = cells[i]
+            if moved:
+                partner = partners[i]
+                if cursors[i] == 0 and partner != NO and to[partner] == NO and nxt[here] == NO:
+                    nxt[here] = partner  # pull the partner into the cell just left
+                    to[partner] = here
+            else:
+                to[i] = here  # nowhere to go: it stays (its pusher, who wanted this cell, tries its next one)
+                nxt[here] = i
+            if depth == 0:
+                return moved
+            depth -= 1
+            if not moved:
+                cursors[pushed[depth]] += 1
+                break
+
+
+@njit(cache=True)
+def step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, dead_end, dist, rows, goals,
+         now, nxt, to, options, keys, partners, cursors, pushed, rng):
+    """PIBT's successor: ``to`` gets every agent's next cell, with agent ``pin_agents[k]`` forced to
+    ``pin_cells[k]`` (k < npins); False when that is impossible. ``now`` and ``nxt`` (per cell, NO) are left
+    as they came; the other arrays are work space."""
+    n = cells.shape[0]
+    for i in range(n):
+        to[i] = NO
+        now[cells[i]] = i
+    ok = True
+    for k in range(npins):
+        i, v = pin_agents[k], pin_cells[k]
+        if nxt[v] != NO:
+            ok = False
+            break
+        j = now[v]
+        if j != NO and j != i and to[j] == cells[i]:
+            ok = False  # a swap with another pinned agent
+            break
+        to[i] = v
+        nxt[v] = i
+    if ok:
+        for k in range(n):
+            i = order[k]
+            if to[i] == NO and not _push(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, nxt,
+                                         to, options, keys, partners, cursors, pushed, rng):
+                ok = False
+                break
+    for i in range(n):
+        now[cells[i]] = NO
+        if to[i] != NO:
+            nxt[to[i]] = NO
+    return ok
+
+
+# ---------------------------------------------------------------- configurations
+
+
+@njit(cache=True)
+def _left(i, stage, cell, dist, rows, rest, unreachable):
+    d = dist[rows[i, stage], cell]
+    if d == unreachable:
+        return UNREACHABLE
+    return min(np.int64(d) + rest[i, stage], UNREACHABLE)
+
+
+@njit(cache=True)
+def heuristic(cells, stages, dist, rows, rest, unreachable):
+    """Lower bounds on the steps left: summed over the agents, and of the slowest one."""
+    total, slowest = 0, 0
+    for i in range(cells.shape[0]):
+        left = _left(i, stages[i], cells[i], dist, rows, rest, unreachable)
+        total += left
+        slowest = max(slowest, left)
+    return total, slowest
+
+
+@njit(cache=True)
+def _done(i, cells, stages, goals, final):
+    return cells[i] == goals[i] and stages[i] == final[i]
+
+
+@njit(cache=True)
+def _transition_cost(cells_a, stages_a, cells_b, stages_b, goals, final):
+    """Agents that are not resting on their finished goal in both configurations pay one step."""
+    cost = 0
+    for i in range(cells_a.shape[0]):
+        if not (_done(i, cells_a, stages_a, goals, final) and _done(i, cells_b, stages_b, goals, final)):
+            cost += 1
+    return cost
+
+
+@njit(cache=True)
+def _hash(cells, stages):
+    h = np.int64(-3750763034362895579)
+    for i in range(cells.shape[0]):
+        h = (h ^ (np.int64(cells[i]) * 65599 + stages[i])) * np.int64(1099511628211)
+    return h ^ (h >> 29)
+
+
+@njit(cache=True)
+def _find(table, h, cells, stages, node_cells, node_stages):
+    """The node holding this configuration, or NO."""
+    mask = table.shape[0] - 1
+    slot = h & mask
+    while table[slot] != NO:
+        k = table[slot]
+        if (node_cells[k] == cells).all() and (node_stages[k] == stages).all():
+            return k
+        slot = (slot + 1) & mask
+    return NO
+
+
+@njit(cache=True)
+def _insert(table, h, node):
+    mask = table.shape[0] - 1
+    slot = h & mask
+    while table[slot] != NO:
+        slot = (slot + 1) & mask
+    table[slot] = node
+
+
+@njit(cache=True)
+def _rehashed(table, info, nodes):
+    bigger = np.full(2 * table.shape[0], NO, dtype=table.dtype)
+    for k in range(nodes):
+        _insert(bigger, info[k, HASH], k)
+    return bigger
+
+
+@njit(cache=True)
+def _resized(array, size, fill):
+    """The array with ``size`` rows (at least its own), the new rows ``fill``."""
+    shape = (max(array.shape[0], size),) + array.shape[1:]
+    bigger = np.full(shape, fill, dtype=array.dtype)
+    bigger[: array.shape[0]] = array
+    return bigger
+
+
+@njit(cache=True)
+def _grown(array, size, fill):
+    """The array with room for ``size`` rows, doubled at least."""
+    return _resized(array, max(2 * array.shape[0], size), fill)
+
+
+# ---------------------------------------------------------------- the search
+
+
+@njit(cache=True)
+def _new_constraint(constraints, state, parent, agent, cell, depth):
+    k = state[S_CONSTRAINTS]
+    state[S_CONSTRAINTS] = k + 1
+    constraints[k, C_PARENT] = parent
+    constraints[k, C_AGENT] = agent
+    constraints[k, C_CELL] = cell
+    constraints[k, C_DEPTH] = depth
+    constraints[k, C_NEXT] = NO
+    return k
+
+
+@njit(cache=True)
+def _enqueue(info, constraints, node, k):
+    tail = info[node, TREE_TAIL]
+    if tail == NO:
+        info[node, TREE_HEAD] = k
+    else:
+        constraints[tail, C_NEXT] = k
+    info[node, TREE_TAIL] = k
+
+
+@njit(cache=True)
+def _link(info, edges, state, node, other, cost):
+    """LaCAM*'s link node -> other (kept once, in the order first met)."""
+    e = info[node, EDGE_HEAD]
+    while e != NO:
+        if edges[e, E_TO] == other:
+            return
+        e = edges[e, E_NEXT]
+    k = state[S_EDGES]
+    state[S_EDGES] = k + 1
+    edges[k, E_TO] = other
+    edges[k, E_COST] = cost
+    edges[k, E_NEXT] = NO
+    tail = info[node, EDGE_TAIL]
+    if tail == NO:
+        info[node, EDGE_HEAD] = k
+    else:
+        edges[tail, E_NEXT] = k
+    info[node, EDGE_TAIL] = k
+
+
+@njit(cache=True)
+def _rewire(info, edges, state, stack, start):
+    """LaCAM*: propagate a cheaper cost found through a new link to everything reachable from it; nodes that
+    may now beat the solution found go back on the stack (the stack, perhaps grown, is returned)."""
+    goal = state[S_GOAL]
+    queue = np.empty(16, dtype=np.int64)
+    queue[0] = start
+    head, tail = 0, 1
+    while head < tail:
+        here = queue[head]
+        head += 1
+        e = info[here, EDGE_HEAD]
+        while e != NO:
+            there = edges[e, E_TO]
+            g = info[here, G] + edges[e, E_COST]
+            if g < info[there, G]:
+                info[there, G] = g
+                info[there, PARENT] = here
+                if tail == queue.shape[0]:
+                    queue = _grown(queue, tail + 1, 0)
+                queue[tail] = there
+                tail += 1
+                if goal != NO and g + info[there, H] < info[goal, G]:
+                    if state[S_STACK] == stack.shape[0]:
+                        stack = _grown(stack, state[S_STACK] + 1, 0)
+                    stack[state[S_STACK]] = there
+                    state[S_STACK] += 1
+            e = edges[e, E_NEXT]
+    return stack
+
+
+@njit(cache=True)
+def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_stages, node_priorities,
+              node_orders, info, constraints, table, state):
+    k = state[S_NODES]
+    state[S_NODES] = k + 1
+    node_cells[k] = cells
+    node_stages[k] = stages
+    node_priorities[k] = priorities
+    node_orders[k] = np.argsort(-priorities, kind="mergesort").astype(np.int16)
+    info[k, PARENT] = parent
+    info[k, G] = g
+    info[k, H] = h
+    info[k, LAST] = last
+    info[k, DEPTH] = 0 if parent == NO else info[parent, DEPTH] + 1
+    info[k, TREE_HEAD] = NO
+    info[k, TREE_TAIL] = NO
+    info[k, EDGE_HEAD] = NO
+    info[k, EDGE_TAIL] = NO
+    info[k, HASH] = _hash(cells, stages)
+    _enqueue(info, constraints, k, _new_constraint(constraints, state, NO, NO, NO, 0))
+    _insert(table, info[k, HASH], k)
+    return k
+
+
+@njit(cache=True)
+def start(cells, stages, priorities, goals, final, dist, rows, rest, unreachable, node_cells, node_stages,
+          node_priorities, node_orders, info, constraints, table, state, stack):
+    """The root node, on the stack."""
+    h, last = heuristic(cells, stages, dist, rows, rest, unreachable)
+    root = _add_node(NO, cells, stages, 0, h, last, priorities, node_cells, node_stages, node_priorities,
+                     node_orders, info, constraints, table, state)
+    stack[0] = root
+    state[S_STACK] = 1
+    state[S_GOAL] = NO
+    state[S_CLOSEST] = root
+    done = 0
+    for i in range(cells.shape[0]):
+        if _done(i, cells, stages, goals, final):
+            done += 1
+    state[S_CLOSEST_DONE] = done
+    state[S_CLOSEST_H] = h
+
+
+@njit(cache=True)
+def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, dist, rows, rest, unreachable,
+           goals, final, waypoints, node_cells, node_stages, node_priorities, node_orders, info, constraints,
+           edges, table, state, stack, rng):
+    """Up to ``budget`` iterations of LaCAM (LaCAM* with ``anytime``; with ``horizon`` >= 0 only solutions of
+    at most that many steps, without LaCAM*'s links). Returns (RUNNING, FOUND or EXHAUSTED, then the arrays,
+    grown where they filled up)."""
+    n = goals.shape[0]
+    now = np.full(neighbors.shape[0], NO, dtype=np.int32)
+    nxt = np.full(neighbors.shape[0], NO, dtype=np.int32)
+    to = np.empty(n, dtype=np.int32)
+    following = np.empty(n, dtype=np.int16)
+    options = np.empty((n, 5), dtype=np.int32)
+    keys = np.empty((n, 5), dtype=np.float64)
+    partners = np.empty(n, dtype=np.int32)
+    cursors = np.empty(n, dtype=np.int32)
+    pushed = np.empty(n, dtype=np.int32)
+    pin_agents = np.empty(n, dtype=np.int32)
+    pin_cells = np.empty(n, dtype=np.int32)
+    shuffled = np.empty(5, dtype=np.int32)
+    status = RUNNING
+    for _ in range(budget):
+        if state[S_STACK] == 0:
+            status = EXHAUSTED
+            break
+        node = stack[state[S_STACK] - 1]
+        goal = state[S_GOAL]
+        if goal == NO and (node_cells[node] == goals).all() and (node_stages[node] == final).all():
+            state[S_GOAL] = goal = node
+            if not anytime:
+                status = FOUND
+                break
+        if goal != NO and info[node, G] + info[node, H] >= info[goal, G]:
+            state[S_STACK] -= 1  # LaCAM*: cannot lead to a cheaper solution
+            continue
+        if info[node, TREE_HEAD] == NO or (horizon >= 0 and info[node, DEPTH] + info[node, LAST] > horizon):
+            state[S_STACK] -= 1
+            continue
+        # room for what this iteration may add
+        if state[S_CONSTRAINTS] + 6 > constraints.shape[0]:
+            constraints = _grown(constraints, state[S_CONSTRAINTS] + 6, NO)
+        if state[S_EDGES] + 1 > edges.shape[0]:
+            edges = _grown(edges, state[S_EDGES] + 1, NO)
+        if state[S_STACK] + 1 > stack.shape[0]:
+            stack = _grown(stack, state[S_STACK] + 1, 0)
+        constraint = info[node, TREE_HEAD]
+        info[node, TREE_HEAD] = constraints[constraint, C_NEXT]
+        if info[node, TREE_HEAD] == NO:
+            info[node, TREE_TAIL] = NO
+        cells, stages, order = node_cells[node], node_stages[node], node_orders[node]
+        depth = constraints[constraint, C_DEPTH]
+        if depth < n:  # the constraint's children: the next agent in order pinned to each of its moves
+            agent = order[depth]
+            here = cells[agent]
+            count = degree[here]
+            for a in range(count):
+                shuffled[a] = neighbors[here, a]
+            for a in range(count - 1, 0, -1):
+                b = int(_random(rng) * (a + 1))
+                shuffled[a], shuffled[b] = shuffled[b], shuffled[a]
+            for a in range(count):
+                _enqueue(info, constraints, node,
+                         _new_constraint(constraints, state, constraint, agent, shuffled[a], depth + 1))
+        npins = 0
+        k = constraint
+        while k != NO and constraints[k, C_AGENT] != NO:
+            pin_agents[npins] = constraints[k, C_AGENT]
+            pin_cells[npins] = constraints[k, C_CELL]
+            npins += 1
+            k = constraints[k, C_PARENT]
+        if not step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, dead_end, dist, rows,
+                    goals, now, nxt, to, options, keys, partners, cursors, pushed, rng):
+            continue
+        for i in range(n):  # staying on the current waypoint does its pick-up or put-down
+            s = stages[i]
+            following[i] = s + 1 if (to[i] == cells[i] and s < final[i] and to[i] == waypoints[i, s]) else s
+        h = _hash(to, following)
+        known = _find(table, h, to, following, node_cells, node_stages)
+        if known != NO:
+            _link(info, edges, state, node, known,
+                  _transition_cost(cells, stages, to, following, goals, final))
+            if horizon < 0:
+                stack = _rewire(info, edges, state, stack, node)
+                if state[S_STACK] + 1 > stack.shape[0]:
+                    stack = _grown(stack, state[S_STACK] + 1, 0)
+            elif info[node, DEPTH] + 1 < info[known, DEPTH]:
+                info[known, DEPTH] = info[node, DEPTH] + 1  # reached sooner: more time left
+                info[known, PARENT] = node
+            stack[state[S_STACK]] = known
+            state[S_STACK] += 1
+            continue
+        if state[S_NODES] >= node_limit:
+            continue  # memory is full: keep searching among the nodes already held
+        if state[S_NODES] == node_cells.shape[0]:
+            size = min(2 * node_cells.shape[0], node_limit)
+            node_cells = _resized(node_cells, size, 0)
+            node_stages = _resized(node_stages, size, 0)
+            node_priorities = _resized(node_priorities, size, 0)
+            node_orders = _resized(node_orders, size, 0)
+            info = _resized(info, size, NO)
+        if 2 * (state[S_NODES] + 1) > table.shape[0]:
+            table = _rehashed(table, info, state[S_NODES])
+        cost = _transition_cost(cells, stages, to, following, goals, final)
+        priorities = node_priorities[node].copy()
+        done = 0
+        for i in range(n):  # PIBT's priorities: +1 per step away from the task's end, the fraction when done
+            if _done(i, to, following, goals, final):
+                priorities[i] = priorities[i] - np.floor(priorities[i])
+                done += 1
+            else:
+                priorities[i] = priorities[i] + 1
+        left, last = heuristic(to, following, dist, rows, rest, unreachable)
+        child = _add_node(node, to, following, info[node, G] + cost, left, last, priorities, node_cells,
+                          node_stages, node_priorities, node_orders, info, constraints, table, state)
+        _link(info, edges, state, node, child, cost)
+        stack[state[S_STACK]] = child
+        state[S_STACK] += 1
+        if done > state[S_CLOSEST_DONE] or (done == state[S_CLOSEST_DONE] and left < state[S_CLOSEST_H]):
+            state[S_CLOSEST], state[S_CLOSEST_DONE], state[S_CLOSEST_H] = child, done, left
+    return (status, node_cells, node_stages, node_priorities, node_orders, info, constraints, edges, table,
+            stack)
+
+
+@njit(cache=True)
+def backtrack(info, node, nodes):
+    """The node ids from the root to ``node`` along the parents."""
+    length = 0
+    k = node
+    while k != NO and length <= nodes:
+        length += 1
+        k = info[k, PARENT]
+    out = np.empty(length, dtype=np.int64)
+    k = node
+    for a in range(length - 1, -1, -1):
+        out[a] = k
+        k = info[k, PARENT]
+    return out
