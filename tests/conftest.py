@@ -301,3 +301,12 @@ def live_server(database_path: Path):
         yield server
     finally:
         server.stop()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_lacam() -> None:
+    """LaCAM's compiled search loaded (compiled, tens of seconds, when no cache on disk holds it yet) before any
+    test: else the first repair to need it would spend its time limit compiling."""
+    from app.core.lacam import warm_up
+
+    warm_up()

@@ -19,9 +19,14 @@ counts the pick-ups and put-down done. Plans are exactly ``horizon`` actions: a 
 steps is cut at the horizon (a prefix of a conflict-free sequence is conflict-free) and ``fits_horizon``
 says it does not finish; it is never stretched or squeezed into conflicts.
 
-Speed: cells are integer ids, distance tables are the grid index's cached BFS maps (shared with the
-space-time A*, so plans already made have paid for them), a node stores its configuration as one ``bytes`` key
-(hashable, compact) and its priorities as a small numpy array; PIBT works on plain lists.
+Speed: the search runs in machine code (:mod:`app.core.pibt`, numba, compiled once and cached on disk like
+the space-time A*; :func:`warm_up` loads it, 0.07 to 0.1 s in a process that has loaded the A*). A node is
+a row of arrays (cells, stages, priorities, order), configurations are found again through a hash table, the
+low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
+about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
+cell (maps under 65,535 cells). First solution, 8 seeds, the Python search before it in the same run
+(docs/decisions.md): 0.043 s against 0.43 s at 400 agents on random-32-32-20, 0.11 s against 1.0 to 1.2 s
+on warehouse-10-20-10-2-1, the same sums of costs within the spread of the seeds.
 """
 
 from __future__ import annotations
@@ -104,7 +109,6 @@ class LacamProblem:
             self.rest.append(rest)
         self.starts = [index.cell_id(a.start) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
-        self.has_stages = any(self.npickups)
 
     def steps_left(self, i: int, stage: int, cell: int) -> int:
         """A lower bound on the steps agent i needs from ``cell`` at ``stage`` (``UNREACHABLE`` when cut off)."""
@@ -138,6 +142,7 @@ class LacamProblem:
 
     @cached_property
     def arrays(self) -> "_Arrays":
+        """The problem as the compiled search reads it (built once, on its first search)."""
         ncells, n = self.ncells, self.n
         neighbors = np.full((ncells, 5), -1, dtype=np.int32)
         degree = np.zeros(ncells, dtype=np.int32)

@@ -133,15 +133,15 @@ def _possible(v_pusher, v_puller, neighbors, degree, dead_end, goals, now):
 @njit(cache=True)
 def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now):
     """lacam3's swap partner of agent i, whose best cell is ``best`` (NO when none)."""
-    here = cells[i]
-    j = now[best]
+    here = np.int64(cells[i])
+    j = np.int64(now[best])
     if (j != NO and j != i
-            and _required(i, j, here, cells[j], stages, neighbors, degree, dead_end, dist, rows, goals, now)
-            and _possible(cells[j], here, neighbors, degree, dead_end, goals, now)):
+            and _required(i, j, here, np.int64(cells[j]), stages, neighbors, degree, dead_end, dist, rows, goals, now)
+            and _possible(np.int64(cells[j]), here, neighbors, degree, dead_end, goals, now)):
         return j
     if best != here:  # clear the way: an agent behind pulls this one out of a dead end
         for a in range(1, degree[here]):
-            k = now[neighbors[here, a]]
+            k = np.int64(now[neighbors[here, a]])
             if (k != NO and best != cells[k]
                     and _required(k, i, here, best, stages, neighbors, degree, dead_end, dist, rows, goals, now)
                     and _possible(best, here, neighbors, degree, dead_end, goals, now)):
@@ -166,7 +166,7 @@ def _prepare(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
             mine[b], weights[b] = mine[b - 1], weights[b - 1]
             b -= 1
         mine[b], weights[b] = v, w
-    partner = _partner(i, mine[0], cells, stages, neighbors, degree, dead_end, dist, rows, goals, now)
+    partner = _partner(i, np.int64(mine[0]), cells, stages, neighbors, degree, dead_end, dist, rows, goals, now)
     if partner != NO:
         for a in range(count // 2):
             mine[a], mine[count - 1 - a] = mine[count - 1 - a], mine[a]
@@ -196,7 +196,7 @@ def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
         while k < count:
             v = options[i, k]
             if nxt[v] == NO:
-                j = now[v]
+                j = np.int64(now[v])
                 if j == NO or to[j] != here:  # else j is coming here: that would be a swap
                     to[i] = v
                     nxt[v] = i
@@ -254,7 +254,7 @@ def step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, 
         nxt[v] = i
     if ok:
         for k in range(n):
-            i = order[k]
+            i = np.int64(order[k])
             if to[i] == NO and not _push(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, nxt,
                                          to, options, keys, partners, cursors, pushed, rng):
                 ok = False
@@ -335,7 +335,8 @@ def _insert(table, h, node):
 
 @njit(cache=True)
 def _rehashed(table, info, nodes):
-    bigger = np.full(2 * table.shape[0], NO, dtype=table.dtype)
+    bigger = np.empty(2 * table.shape[0], dtype=table.dtype)
+    bigger[:] = NO
     for k in range(nodes):
         _insert(bigger, info[k, HASH], k)
     return bigger
@@ -343,17 +344,62 @@ def _rehashed(table, info, nodes):
 
 @njit(cache=True)
 def _resized(array, size, fill):
-    """The array with ``size`` rows (at least its own), the new rows ``fill``."""
-    shape = (max(array.shape[0], size),) + array.shape[1:]
-    bigger = np.full(shape, fill, dtype=array.dtype)
-    bigger[: array.shape[0]] = array
+    """A 2-d array with ``size`` rows (at least its own), the new rows ``fill``."""
+    rows, columns = array.shape[0], array.shape[1]
+    bigger = np.empty((max(rows, size), columns), dtype=array.dtype)
+    for r in range(rows):
+        for c in range(columns):
+            bigger[r, c] = array[r, c]
+    for r in range(rows, bigger.shape[0]):
+        for c in range(columns):
+            bigger[r, c] = fill
     return bigger
 
 
 @njit(cache=True)
 def _grown(array, size, fill):
-    """The array with room for ``size`` rows, doubled at least."""
+    """A 2-d array with room for ``size`` rows, doubled at least."""
     return _resized(array, max(2 * array.shape[0], size), fill)
+
+
+@njit(cache=True)
+def _grown_1d(array, size, fill):
+    bigger = np.empty(max(2 * array.shape[0], size), dtype=array.dtype)
+    for r in range(array.shape[0]):
+        bigger[r] = array[r]
+    for r in range(array.shape[0], bigger.shape[0]):
+        bigger[r] = fill
+    return bigger
+
+
+@njit(cache=True)
+def _sort(keys):
+    """Sort int64 keys in place (a bottom-up merge sort between two rows: plain loops, quick to compile)."""
+    n = keys.shape[0]
+    rows = np.empty((2, n), dtype=np.int64)
+    for k in range(n):
+        rows[0, k] = keys[k]
+    source = 0
+    width = 1
+    while width < n:
+        target = 1 - source
+        for low in range(0, n, 2 * width):
+            middle, high = min(low + width, n), min(low + 2 * width, n)
+            a, b = low, middle
+            for k in range(low, high):
+                take_a = a < middle
+                if take_a and b < high:
+                    take_a = rows[source, a] <= rows[source, b]
+                if take_a:
+                    rows[target, k] = rows[source, a]
+                    a += 1
+                else:
+                    rows[target, k] = rows[source, b]
+                    b += 1
+        source = target
+        width *= 2
+    for k in range(n):
+        keys[k] = rows[source, k]
 
 
 # ---------------------------------------------------------------- the search
@@ -421,16 +467,30 @@ def _rewire(info, edges, state, stack, start):
                 info[there, G] = g
                 info[there, PARENT] = here
                 if tail == queue.shape[0]:
-                    queue = _grown(queue, tail + 1, 0)
+                    queue = _grown_1d(queue, tail + 1, 0)
                 queue[tail] = there
                 tail += 1
                 if goal != NO and g + info[there, H] < info[goal, G]:
                     if state[S_STACK] == stack.shape[0]:
-                        stack = _grown(stack, state[S_STACK] + 1, 0)
+                        stack = _grown_1d(stack, state[S_STACK] + 1, 0)
                     stack[state[S_STACK]] = there
                     state[S_STACK] += 1
             e = edges[e, E_NEXT]
     return stack
+
+
+@njit(cache=True)
+def _order(priorities, out):
+    """The agents by decreasing priority, ties by index (a stable sort): the bits of a non-negative float32
+    order as its value does, so one int64 key per agent (the bits reversed, then the index) sorts them."""
+    n = priorities.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    bits = priorities.view(np.int32)
+    for i in range(n):
+        keys[i] = (np.int64(0x7FFFFFFF - bits[i]) << 16) | i
+    _sort(keys)
+    for a in range(n):
+        out[a] = keys[a] & 0xFFFF
 
 
 @njit(cache=True)
@@ -441,7 +501,7 @@ def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_st
     node_cells[k] = cells
     node_stages[k] = stages
     node_priorities[k] = priorities
-    node_orders[k] = np.argsort(-priorities, kind="mergesort").astype(np.int16)
+    _order(priorities, node_orders[k])
     info[k, PARENT] = parent
     info[k, G] = g
     info[k, H] = h
@@ -484,8 +544,9 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
     at most that many steps, without LaCAM*'s links). Returns (RUNNING, FOUND or EXHAUSTED, then the arrays,
     grown where they filled up)."""
     n = goals.shape[0]
-    now = np.full(neighbors.shape[0], NO, dtype=np.int32)
-    nxt = np.full(neighbors.shape[0], NO, dtype=np.int32)
+    now = np.empty(neighbors.shape[0], dtype=np.int32)
+    now[:] = NO
+    nxt = now.copy()
     to = np.empty(n, dtype=np.int32)
     following = np.empty(n, dtype=np.int16)
     options = np.empty((n, 5), dtype=np.int32)
@@ -520,7 +581,7 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
         if state[S_EDGES] + 1 > edges.shape[0]:
             edges = _grown(edges, state[S_EDGES] + 1, NO)
         if state[S_STACK] + 1 > stack.shape[0]:
-            stack = _grown(stack, state[S_STACK] + 1, 0)
+            stack = _grown_1d(stack, state[S_STACK] + 1, 0)
         constraint = info[node, TREE_HEAD]
         info[node, TREE_HEAD] = constraints[constraint, C_NEXT]
         if info[node, TREE_HEAD] == NO:
@@ -528,7 +589,7 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
         cells, stages, order = node_cells[node], node_stages[node], node_orders[node]
         depth = constraints[constraint, C_DEPTH]
         if depth < n:  # the constraint's children: the next agent in order pinned to each of its moves
-            agent = order[depth]
+            agent = np.int64(order[depth])
             here = cells[agent]
             count = degree[here]
             for a in range(count):
@@ -538,7 +599,8 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
                 shuffled[a], shuffled[b] = shuffled[b], shuffled[a]
             for a in range(count):
                 _enqueue(info, constraints, node,
-                         _new_constraint(constraints, state, constraint, agent, shuffled[a], depth + 1))
+                         _new_constraint(constraints, state, constraint, agent, np.int64(shuffled[a]),
+                                         np.int64(depth + 1)))
         npins = 0
         k = constraint
         while k != NO and constraints[k, C_AGENT] != NO:
@@ -560,7 +622,7 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
             if horizon < 0:
                 stack = _rewire(info, edges, state, stack, node)
                 if state[S_STACK] + 1 > stack.shape[0]:
-                    stack = _grown(stack, state[S_STACK] + 1, 0)
+                    stack = _grown_1d(stack, state[S_STACK] + 1, 0)
             elif info[node, DEPTH] + 1 < info[known, DEPTH]:
                 info[known, DEPTH] = info[node, DEPTH] + 1  # reached sooner: more time left
                 info[known, PARENT] = node
