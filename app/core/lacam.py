@@ -24,9 +24,9 @@ the space-time A*; :func:`warm_up` loads it, 0.07 to 0.1 s in a process that has
 a row of arrays (cells, stages, priorities, order), configurations are found again through a hash table, the
 low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
 about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
-cell (maps under 65,535 cells). First solution, 8 seeds, the Python search before it in the same run
-(docs/decisions.md): 0.043 s against 0.43 s at 400 agents on random-32-32-20, 0.11 s against 1.0 to 1.2 s
-on warehouse-10-20-10-2-1, the same sums of costs within the spread of the seeds.
+cell (maps under 65,535 cells). The first solution at 400 agents (seeds 0-7, the Python search before it
+in the same runs, docs/decisions.md): 0.04 to 0.07 s against 0.43 to 0.45 s on random-32-32-20, 0.11 to
+0.16 s against 0.96 to 1.22 s on warehouse-10-20-10-2-1, the sums of costs within the spread of the seeds.
 """
 
 from __future__ import annotations
