@@ -20,9 +20,9 @@ Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-L
   pass over its goal after it could have arrived (its cost is its last arrival there, so it must wait for
   them), the latest there first, then those at cells of its lone shortest route around the times it would
   pass there. The delayed agent is replanned first: it takes its goal as early as it can and the others go
-  round;
-- ``random``: agents drawn at random, weighted towards the delayed ones, replanned in a random order or the
-  agents whose goal the others pass over first.
+  round, from the least delayed to the most;
+- ``random``: agents drawn at random, weighted towards the delayed ones, replanned from the least delayed to
+  the most or the agents whose goal the others pass over first.
 
 The search stops at the deadline, at the lower bound, or when it stagnates: the last ``patience`` iterations
 lowered the sum of costs by less than 0.2% and left the number of late agents as it was (the reported time
@@ -262,20 +262,25 @@ class Refiner:
 
     def _order(self, kind: str, group: list[int]) -> list[int]:
         """For an ``agent`` neighbourhood its delayed agent first (it takes its goal as early as it can, the
-        agents that passed over the goal then go round); else half of the time a random order, and otherwise
-        the agents whose goal others of the group pass over first (they settle there and the others go round,
-        instead of waiting at the goal for them to pass)."""
+        agents that passed over the goal then go round), then the others from the least delayed to the most
+        (those near their best keep it, the delayed go round them); else half of the time that order (least
+        delayed first), and otherwise the agents whose goal others of the group pass over first (they settle
+        there and the others go round, instead of waiting at the goal for them to pass). Ties in random order."""
         if kind == "agent":
-            rest = group[1:]
-            self.rng.shuffle(rest)
-            return group[:1] + rest
+            return group[:1] + self._least_delayed_first(group[1:])
+        if self.rng.random() < 0.5:
+            return self._least_delayed_first(group)
         order = list(group)
         self.rng.shuffle(order)
-        if self.rng.random() < 0.5:
-            return order
         rows = self.plans.cells[order]
         passed = {i: int((rows == self.tasks[i].goal).any(axis=1).sum()) for i in order}
         return sorted(order, key=lambda i: -passed[i])  # stable: ties stay in the shuffled order
+
+    def _least_delayed_first(self, agents: list[int]) -> list[int]:
+        order = list(agents)
+        self.rng.shuffle(order)
+        delays = self.plans.costs[order] - self.fleet.lowers[order]
+        return [order[k] for k in np.argsort(delays, kind="stable")]
 
     # ---------------------------------------------------------------- replanning
 
