@@ -313,9 +313,10 @@ def format_solve(result) -> str:
         f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
         f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
     ]
-    failing = [a for a, ok in result.iterations[result.best_iteration - 1].success.items() if not ok]
-    if failing and not result.repaired:
-        lines.append(f"tasks not done: {', '.join(failing)}")
+    success = result.final_analysis.success
+    failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []
+    if failing:  # of the final plans, repaired or not
+        lines.append(f"tasks not done: {_agent_list(failing)}")
     calls = [c for record in result.iterations for c in record.planner_calls]
     fallbacks = [c for c in calls if c.fallback]
     if fallbacks:
@@ -325,6 +326,8 @@ def format_solve(result) -> str:
         r = result.repair
         lines.append(f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
                      f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}")
+        if not r.solved and r.message:  # why: the horizon too short, the time limit, ...
+            lines.append(f"repair notes: {r.message}")
     lines.append("final plans (a run of the same action as 'action xN'):")
     for agent_id, actions in result.final_plans.items():
         lines.append(f"  {agent_id}: {' '.join(_runs(actions))}")

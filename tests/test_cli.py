@@ -151,3 +151,26 @@ def test_the_command_starts_without_scipy_stats():
     code = "import sys, app.cli; app.cli.build_parser(); print('scipy.stats' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "False"
+
+
+def test_solve_text_output_says_which_tasks_a_repair_left_undone(tmp_path):
+    """Head-on in a row with a horizon of exactly the distance: the repair avoids the collision, one agent
+    cannot finish in time, and the summary names it and says why (it was silent once repaired)."""
+    instance = {"name": "head-on-short", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 4,
+                "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+    path = tmp_path / "short.json"
+    path.write_text(json.dumps(instance))
+    code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "1")
+    assert code == 0, err
+    summary = out.split("final plans", 1)[0]
+    assert "REPAIRED: 0 exact conflicts" in summary and "success False" in summary
+    undone = next(line for line in summary.splitlines() if line.startswith("tasks not done: "))
+    assert undone.removeprefix("tasks not done: ") in ("r0", "r1")
+    assert "repair notes: " in summary and "horizon 4" in summary
+
+
+def test_a_long_list_of_undone_tasks_is_counted():
+    from app.cli import _agent_list
+
+    ids = [f"a{i}" for i in range(400)]
+    assert _agent_list(ids).startswith("400 agents (a0, a1,") and "a399" not in _agent_list(ids)
