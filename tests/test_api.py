@@ -387,6 +387,8 @@ async def test_bad_movingai_imports_are_422(client):
         (files, {"agents": "3", "horizon": "x"}, ["body", "horizon"]),
         ({**files, "map": ("m.map", b"\xff\xfe garbage")}, {"agents": "3"}, ["body", "map"]),
         ({**files, "map": ("m.map", b"type octile\nheight 2\n")}, {"agents": "3"}, ["body", "map"]),
+        ({**files, "scen": ("m.scen", b"version 1\n0\tm\t8\t8\t1\t1\t5\t5\t8\n0\tm\t8\t8\t1\t1\t6\t6\t9\n")},
+         {"agents": "2"}, ["body", "scen"]),  # one start twice: was ["body", "agents", 1, "start"]
     ]
     for upload, data, loc in cases:
         response = await client.post("/instances/movingai", files=upload, data=data)

@@ -246,6 +246,21 @@ def test_bad_movingai_input_is_a_clear_domain_error(map_text, scen_text, agents,
     assert message in str(err.value)
 
 
+def test_a_start_or_goal_taken_twice_names_both_scenario_lines():
+    """Was refused as 'agents[1].start: [1, 2] is also the start of agents[0]' (the instance's field, flipped
+    coordinates: nothing a user finds in the .scen file), and a shared goal was imported, then solved in vain."""
+    two_starts = "version 1\n0\tm.map\t4\t3\t1\t0\t3\t2\t3.4\n0\tm.map\t4\t3\t1\t0\t2\t2\t3.4\n"
+    with pytest.raises(DomainError, match=r"line 3: the start \(column 1, row 0\) is also the start of line 2") as err:
+        parse_movingai(SMALL_MAP, two_starts, 2)
+    assert err.value.field == "scen"
+    two_goals = "version 1\n0\tm.map\t4\t3\t1\t0\t3\t2\t3.4\n0\tm.map\t4\t3\t2\t0\t3\t2\t3.4\n"
+    with pytest.raises(DomainError, match=r"line 3: the goal \(column 3, row 2\) is also the goal of line 2"):
+        parse_movingai(SMALL_MAP, two_goals, 2)
+    assert len(parse_movingai(SMALL_MAP, two_goals, 1).agents) == 1  # rows not taken are not compared
+    one_agent_start_is_another_goal = "version 1\n0\tm.map\t4\t3\t1\t0\t3\t2\t3.4\n0\tm.map\t4\t3\t3\t2\t1\t0\t3.4\n"
+    assert len(parse_movingai(SMALL_MAP, one_agent_start_is_another_goal, 2).agents) == 2
+
+
 def test_unreachable_goal_is_a_domain_error_when_the_horizon_is_derived():
     walled = "type octile\nheight 3\nwidth 3\nmap\n.@.\n.@.\n.@.\n"
     scen = "version 1\n0\tm.map\t3\t3\t0\t0\t2\t0\t2\n"

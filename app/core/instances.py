@@ -135,7 +135,8 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
     """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
 
     The map name in the scenario is not checked against anything (copies are often renamed); the width and
-    height of the rows taken must match the map (the rows after them are counted, not read). A UTF-8 byte
+    height of the rows taken must match the map (the rows after them are counted, not read), and their starts,
+    like their goals, must be distinct (as in the benchmark's own scenarios), each error naming the lines. A UTF-8 byte
     order mark at the start of either text (files saved by some Windows editors) is ignored.
     """
     if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
@@ -144,10 +145,16 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
     rows = _parse_scen(scen_text.removeprefix(BYTE_ORDER_MARK), width, height, agents)
     flip = lambda x, y: (x, height - 1 - y)  # noqa: E731
     chosen = []
+    first_line: dict[tuple[str, int, int], int] = {}
     for line_no, (sx, sy, gx, gy) in rows[:agents]:
         for what, (x, y) in (("start", (sx, sy)), ("goal", (gx, gy))):
             if (x, y) in blocked:
                 raise DomainError("scen", f"line {line_no}: the {what} (column {x}, row {y}) is an obstacle on the map")
+            # two agents without pickups cannot both end on one goal: refused here rather than solved in vain
+            earlier = first_line.setdefault((what, x, y), line_no)
+            if earlier != line_no:
+                raise DomainError("scen", f"line {line_no}: the {what} (column {x}, row {y}) is also the {what} "
+                                          f"of line {earlier}")
         chosen.append((flip(sx, sy), flip(gx, gy)))
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
