@@ -418,3 +418,19 @@ def test_a_highlighted_agent_off_screen_on_a_large_map_is_scrolled_into_view(ser
     page.wait_for_function("() => document.getElementById('fig-grid').data.some((t) => t.name === 'far path')")
     page.wait_for_function(on_screen)
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-large-map-revealed.png"))
+
+
+HEAD_ON = {"name": "head-on", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 12,
+           "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+
+
+def test_a_repaired_run_offers_its_final_plan_as_the_repairs(server, page):
+    """One loop iteration leaves the head-on collision to the repair. The page read a `repaired` field the job
+    does not have (it is in its summary): the final plan was offered as 'iteration 1' and not called repaired."""
+    job = solved_job(server, page, {"instance": HEAD_ON, "config": {"max_iterations": 1}})
+    assert job["summary"]["repaired"] and "repaired" not in job
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    wait_for_panels(page, ["grid"])
+    expect(page.locator("#iteration")).to_have_value("final")
+    expect(page.locator("#iteration option[value=final]")).to_have_text("final plan (after repair)")
+    expect(page.locator("#iteration-info")).to_have_text("the final joint plan: iteration 1's, repaired")

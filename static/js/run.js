@@ -78,12 +78,17 @@ function renderSelector() {
     text: `${it.index}: ${it.n_conflicts} conflict${it.n_conflicts === 1 ? "" : "s"}, CC ${fixed(it.cc)}` }));
   if (hasFinal()) {
     const job = state.job;
-    const what = job.repaired ? "after repair" : `iteration ${job.summary ? job.summary.best_iteration : "?"}`;
+    const what = isRepaired(job) ? "after repair" : `iteration ${job.summary ? job.summary.best_iteration : "?"}`;
     options.push(el("option", { value: "final", text: `final plan (${what})` }));
   }
   select.replaceChildren(...options);
   select.disabled = !options.length;
   if (state.selected !== null) select.value = String(state.selected);
+}
+
+// Whether the final plan is the repair's: the job says so in its summary (it has no field of its own).
+function isRepaired(job) {
+  return Boolean(job && job.summary && job.summary.repaired);
 }
 
 function hasFinal() {
@@ -136,7 +141,7 @@ async function drawPanel(panel, ticket) {
 function iterationInfo(value) {
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   if (value === "final") {
-    return state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`;
+    return isRepaired(state.job) ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`;
   }
   const it = state.iterations.find((summary) => String(summary.index) === String(value));
   if (!it) return "";
