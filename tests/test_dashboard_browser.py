@@ -434,3 +434,14 @@ def test_a_repaired_run_offers_its_final_plan_as_the_repairs(server, page):
     expect(page.locator("#iteration")).to_have_value("final")
     expect(page.locator("#iteration option[value=final]")).to_have_text("final plan (after repair)")
     expect(page.locator("#iteration-info")).to_have_text("the final joint plan: iteration 1's, repaired")
+
+
+def test_the_agents_a_repair_changed_are_counted_past_twenty(server, page):
+    """A 200-agent repair that changes every agent listed all 200 ids above the panels."""
+    job = solved_job(server, page, {"instance": HEAD_ON, "config": {"max_iterations": 1}})
+    changed = job["repair"]["changed_agents"]
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    expect(page.locator("#repair-text")).to_contain_text(f"changed {', '.join(changed)};")
+    many = page.evaluate("() => agentList(Array.from({ length: 200 }, (_, i) => `a${i}`))")
+    assert many.startswith("200 agents (a0, a1,") and many.endswith("a19, …)") and "a20" not in many
+    assert page.evaluate("() => agentList([])") == "no agent"

@@ -66,10 +66,18 @@ function usageCards(usage) {
 function renderRepair(repair) {
   const box = document.getElementById("job-repair");
   if (!repair || repair.method === "none") { box.replaceChildren(); return; }
-  const changed = (repair.changed_agents || []).length ? repair.changed_agents.join(", ") : "no agent";
+  const changed = agentList(repair.changed_agents || []);
   box.replaceChildren(el("p", { class: "hint", id: "repair-text" },
     `Repair (${repair.method}): ${repair.solved ? "solved" : "not solved"}; changed ${changed}; sum of costs ` +
     `${repair.sum_of_costs_before} → ${repair.sum_of_costs_after}. ${repair.message || ""}`));
+}
+
+// Agent ids for a sentence: all of a few, the count and the first ones of many (a 200-agent repair changes 200).
+const LISTED_AGENTS = 20;
+function agentList(ids) {
+  if (!ids.length) return "no agent";
+  if (ids.length <= LISTED_AGENTS) return ids.join(", ");
+  return `${ids.length} agents (${ids.slice(0, LISTED_AGENTS).join(", ")}, …)`;
 }
 
 function renderSelector() {
