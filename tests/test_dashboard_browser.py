@@ -445,3 +445,16 @@ def test_the_agents_a_repair_changed_are_counted_past_twenty(server, page):
     many = page.evaluate("() => agentList(Array.from({ length: 200 }, (_, i) => `a${i}`))")
     assert many.startswith("200 agents (a0, a1,") and many.endswith("a19, …)") and "a20" not in many
     assert page.evaluate("() => agentList([])") == "no agent"
+
+
+def test_a_conflict_free_run_with_tasks_left_undone_says_so_in_its_banner(server, page):
+    """The head-on pair with a horizon of exactly their distance: the repair removes the collision, one agent
+    cannot arrive in time. The banner said 'the loop left conflicts; repair removed them' and nothing more."""
+    short = {**HEAD_ON, "horizon": 4}
+    job = solved_job(server, page, {"instance": short, "config": {"max_iterations": 1, "repair_time_limit": 1}})
+    assert job["summary"]["conflicts"] == 0 and not job["summary"]["success"]
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    expect(page.locator("#badge")).to_contain_text("repair removed them; not every task is done")
+    wait_for_panels(page, ["grid"])
+    badge = page.evaluate("() => document.getElementById('fig-grid').layout.annotations[0].text")
+    assert "0 conflicts · 1 of 2 tasks not done" in badge

@@ -165,6 +165,24 @@ def test_grid_badge_says_repaired_and_what_repair_changed(record):
     assert "CONVERGED · 0 conflicts" in unrepaired and "repair" not in unrepaired
 
 
+def test_grid_badge_of_a_conflict_free_plan_counts_the_tasks_left_undone(record):
+    """A repaired 200-agent plan with 27 agents unfinished at the horizon had the green 'REPAIRED · 0 conflicts'
+    of a solved one."""
+    from app.core.models import Success
+
+    repair = RepairReport(method="lacam", solved=False, changed_agents=["r1"], sum_of_costs_before=12,
+                          sum_of_costs_after=13)
+    clean = record.model_copy(update={"vertex_conflicts": 0, "swap_conflicts": 0, "conflicts": []})
+    done = clean.model_copy(update={"success": Success(joint=True, agents={"r0": True, "r1": True, "r2": True})})
+    undone = clean.model_copy(update={"success": Success(joint=False, agents={"r0": True, "r1": False, "r2": True})})
+    badge = build("grid", done, preset_free_instance(), repair=repair)["layout"]["annotations"][0]
+    assert "not done" not in badge["text"] and badge["bgcolor"] == "#1a7f37"
+    badge = build("grid", undone, preset_free_instance(), repair=repair)["layout"]["annotations"][0]
+    assert "REPAIRED · 0 conflicts · 1 of 3 tasks not done" in badge["text"] and badge["bgcolor"] == "#9a6700"
+    badge = build("grid", undone, preset_free_instance())["layout"]["annotations"][0]
+    assert "CONVERGED · 0 conflicts · 1 of 3 tasks not done" in badge["text"]
+
+
 def test_grid_needs_the_instance(record):
     with pytest.raises(FigureError, match="instance"):
         build("grid", record, None)

@@ -471,14 +471,18 @@ def _frame_data(xs: list[int], ys: list[int], now: list[dict[str, Any]]) -> list
 
 def _badge(analysis: Analysis, repair: RepairReport | None) -> dict[str, Any]:
     """What the plan shown is: conflict-free by the loop (CONVERGED), conflict-free after repair (REPAIRED), or
-    not conflict-free."""
+    not conflict-free; and, conflict-free, how many tasks it leaves undone (amber then, not green)."""
     n = len(analysis.conflicts or [])
     vertex, swap = analysis.vertex_conflicts or 0, analysis.swap_conflicts or 0
     repaired = bool(repair and repair.changed_agents)
+    agents_done = analysis.success.agents if analysis.success else {}
+    undone = sum(not done for done in agents_done.values())
     if n:
         text, color = f"NOT CONFLICT-FREE · {n} conflict(s): {vertex} vertex, {swap} swap", "#c62828"
     else:
         text, color = ("REPAIRED" if repaired else "CONVERGED") + " · 0 conflicts", "#1a7f37"
+        if undone:
+            text, color = text + f" · {undone} of {len(agents_done)} tasks not done", "#9a6700"
     if repaired:
         changed = repair.changed_agents
         who = ", ".join(changed) if len(changed) <= 6 else f"{len(changed)} agents"

@@ -47,10 +47,11 @@ function renderJob(job) {
 
 // What the final plan is: conflict-free by the loop alone, conflict-free after repair, or neither.
 function outcome(s) {
-  if (s.converged) return { pill: "converged", label: "CONVERGED", detail: "zero exact conflicts by the loop" };
+  const undone = s.success ? "" : "; not every task is done (see task success)";
+  if (s.converged) return { pill: "converged", label: "CONVERGED", detail: `zero exact conflicts by the loop${undone}` };
   if (s.conflicts === 0) {
     return { pill: "repaired", label: "REPAIRED",
-             detail: s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free" };
+             detail: (s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free") + undone };
   }
   return { pill: "not-converged", label: "NOT CONFLICT-FREE",
            detail: `${s.conflicts} exact conflict${s.conflicts === 1 ? "" : "s"} in the final plan` };
