@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scen")
     p.add_argument("--agents", type=int, required=True, help="take the first K agents of the scenario")
     p.add_argument("--horizon", type=int, help="horizon T (default: derived, see docs)")
+    p.add_argument("--pickups", type=int, default=0,
+                   help="add K random pickups per agent, from the cells its start reaches; the derived horizon "
+                        "then counts the whole task")
+    p.add_argument("--seed", type=int, default=0, help="the seed of the pickups drawn")
     p.set_defaults(handler=cmd_import_movingai)
 
     p = sub.add_parser("solve", help="plan, analyse and refine until the joint plan is conflict-free")
@@ -251,7 +255,9 @@ def cmd_preset(args) -> int:
 def cmd_import_movingai(args) -> int:
     from .core.instances import load_movingai
 
-    _print_json(load_movingai(args.map, args.scen, args.agents, horizon=args.horizon).to_json(), indent=2)
+    instance = load_movingai(args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups,
+                             seed=args.seed)
+    _print_json(instance.to_json(), indent=2)
     return 0
 
 

@@ -377,6 +377,17 @@ async def test_movingai_import(client):
     await wait_for_job(client, solve.json()["job_id"])
 
 
+async def test_movingai_import_adds_pickups(client):
+    data = {"agents": "4", "pickups": "2", "seed": "3"}
+    response = await client.post("/instances/movingai", files=movingai_files("random-32-32-20"), data=data)
+    assert response.status_code == 200, response.text
+    instance = response.json()
+    assert instance["name"] == "m-k4-p2s3" and all(len(a["pickups"]) == 2 for a in instance["agents"])
+    for bad in ({"pickups": "33"}, {"pickups": "-1"}, {"seed": "-1"}):
+        response = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "4", **bad})
+        assert response.status_code == 422 and error_locs(response)[0] == ["body", *bad], response.text
+
+
 async def test_bad_movingai_imports_are_422(client):
     files = movingai_files()
     cases = [

@@ -109,6 +109,19 @@ def test_import_movingai():
     assert len(inst.agents) == 5 and inst.grid.width == 8
 
 
+def test_import_movingai_adds_pickups_seeded():
+    files = (str(Path(MOVINGAI_DIR) / "random-32-32-20.map"), str(Path(MOVINGAI_DIR) / "random-32-32-20-random-1.scen"))
+    code, out, err = run("import-movingai", *files, "--agents", "20", "--pickups", "2", "--seed", "7")
+    assert code == 0, err
+    inst = parse_instance(json.loads(out))
+    assert inst.name == "random-32-32-20-random-1-k20-p2s7"
+    assert all(len(a.pickups) == 2 for a in inst.agents)
+    _, again, _ = run("import-movingai", *files, "--agents", "20", "--pickups", "2", "--seed", "7")
+    assert again == out
+    code, out, err = run("import-movingai", *files, "--agents", "20", "--pickups", "40")
+    assert code == 2 and out == "" and "pickups: 40 is not a number of pickups per agent from 0 to 32" in err
+
+
 def test_solve_preset_json():
     code, out, err = run("solve", "--preset", "easy", "--seed", "1", "--json")
     assert code == 0, err

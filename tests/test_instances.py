@@ -261,6 +261,41 @@ def test_a_start_or_goal_taken_twice_names_both_scenario_lines():
     assert len(parse_movingai(SMALL_MAP, one_agent_start_is_another_goal, 2).agents) == 2
 
 
+def test_pickups_added_at_import_are_seeded_reachable_and_counted_by_the_derived_horizon():
+    """A 400-agent import with one pickup added by hand kept the horizon of the start-goal distances (264 on
+    den312d): the repair's plan needed 388 steps and 98 agents could not finish."""
+    from app.core.search import Task, grid_index, shortest_length
+
+    walled = "type octile\nheight 3\nwidth 5\nmap\n..@..\n..@..\n..@..\n"  # two halves, not connected
+    scen = "version 1\n0\tm\t5\t3\t0\t0\t1\t2\t2\n0\tm\t5\t3\t4\t0\t3\t2\t2\n"
+    plain = parse_movingai(walled, scen, 2)
+    assert all(a.pickups == () for a in plain.agents) and plain.horizon == 2 * 3 + 10
+    first = parse_movingai(walled, scen, 2, pickups=3, seed=5)
+    assert first == parse_movingai(walled, scen, 2, pickups=3, seed=5)
+    assert first != parse_movingai(walled, scen, 2, pickups=3, seed=6)
+    left, right = first.agents
+    assert len(left.pickups) == len(right.pickups) == 3
+    assert all(x < 2 for x, _ in left.pickups) and all(x > 2 for x, _ in right.pickups)  # the start's side
+    index = grid_index(first.grid)
+    longest = max(shortest_length(index, Task.of(index, a)) for a in first.agents)
+    assert first.horizon == 2 * longest + 10 > plain.horizon
+    assert parse_movingai(walled, scen, 2, horizon=7, pickups=1).horizon == 7
+    for pickups, seed, field in ((-1, 0, "pickups"), (33, 0, "pickups"), (True, 0, "pickups"), (1, -2, "seed")):
+        with pytest.raises(DomainError) as err:
+            parse_movingai(walled, scen, 2, pickups=pickups, seed=seed)
+        assert err.value.field == field
+
+
+def test_pickups_that_no_horizon_fits_are_refused_naming_the_line():
+    """Along a 256-wide serpentine of 1026 steps, twelve pickups visited in the order drawn need far more than
+    1024 steps (each leg is a third of the corridor on average): no draw fits, and the agent's line is named."""
+    text = serpentine_map(256, 4)
+    scen = "version 1\n0\ts.map\t256\t7\t0\t6\t1\t6\t1\n"
+    with pytest.raises(DomainError, match=r"line 2: agent a0: no 12 pickups drawn in 100 tries") as err:
+        parse_movingai(text, scen, 1, pickups=12, seed=1)
+    assert err.value.field == "pickups"
+
+
 def test_unreachable_goal_is_a_domain_error_when_the_horizon_is_derived():
     walled = "type octile\nheight 3\nwidth 3\nmap\n.@.\n.@.\n.@.\n"
     scen = "version 1\n0\tm.map\t3\t3\t0\t0\t2\t0\t2\n"

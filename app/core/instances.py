@@ -15,6 +15,9 @@ coordinates are flipped the same way. The scenario's last column is an 8-connect
 ignored; distances here are 4-connected BFS. Without a given horizon,
 ``T = min(MAX_HORIZON, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``, and a
 chosen agent whose distance alone is above ``MAX_HORIZON`` (long mazes) is refused, naming its line.
+Scenarios have no pickups; ``pickups=K`` adds K per agent, drawn at random (seeded by ``seed``) from the free
+cells its start can reach, again until its whole task alone fits ``MAX_HORIZON``; the derived horizon then
+counts the whole task (moves, pick-ups and the put-down) instead of the start-goal distance.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
-from .search import UNREACHABLE, Task, grid_index, shortest_length
+from scipy.sparse.csgraph import connected_components
+
+from .search import UNREACHABLE, GridIndex, Task, grid_index, shortest_length
 
 MOVINGAI_DIR = Path(__file__).resolve().parent.parent / "data" / "movingai"
 MOVINGAI_MAPS = ("empty-8-8", "random-32-32-20", "room-32-32-4", "maze-32-32-2", "warehouse-10-20-10-2-1")
@@ -105,12 +110,15 @@ def _connected(grid: Grid, free: list[Cell]) -> bool:
 
 # ---------------------------------------------------------------- MovingAI
 
+MAX_IMPORT_PICKUPS = 32  # per agent, added at import
+_PICKUP_DRAWS = 100  # draws of one agent's pickups before its task is refused as longer than any horizon
 _BLOCKED = frozenset("@OTW")
 BYTE_ORDER_MARK = "\ufeff"
 _FREE = frozenset(".GS")
 
 
-def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, horizon: int | None = None) -> Instance:
+def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, horizon: int | None = None, *,
+                  pickups: int = 0, seed: int = 0) -> Instance:
     """The first ``agents`` rows of a MovingAI scenario on its map, read from files (see the module docstring)."""
     map_path, scen_path = Path(map_path), Path(scen_path)
     texts = []
@@ -119,8 +127,13 @@ def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, hori
             texts.append(path.read_text(encoding="utf-8", errors="replace"))
         except OSError as exc:
             raise DomainError(field, f"cannot read {path}: {exc.strerror or exc}") from exc
-    name = f"{scen_path.stem}-k{agents}"
-    return parse_movingai(texts[0], texts[1], agents, horizon, name=name)
+    return parse_movingai(texts[0], texts[1], agents, horizon, name=movingai_name(scen_path.stem, agents, pickups, seed),
+                          pickups=pickups, seed=seed)
+
+
+def movingai_name(scen_stem: str, agents: int, pickups: int = 0, seed: int = 0) -> str:
+    """``<scenario>-k<agents>``, with ``-p<pickups>s<seed>`` when pickups were added."""
+    return f"{scen_stem}-k{agents}" + (f"-p{pickups}s{seed}" if pickups else "")
 
 
 def load_shipped_movingai(map_name: str, agents: int, horizon: int | None = None) -> Instance:
@@ -131,7 +144,7 @@ def load_shipped_movingai(map_name: str, agents: int, horizon: int | None = None
 
 
 def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | None = None, *,
-                   name: str | None = None) -> Instance:
+                   name: str | None = None, pickups: int = 0, seed: int = 0) -> Instance:
     """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
 
     The map name in the scenario is not checked against anything (copies are often renamed); the width and
@@ -141,6 +154,10 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
     """
     if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
         raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to {MAX_AGENTS}")
+    if isinstance(pickups, bool) or not isinstance(pickups, int) or not 0 <= pickups <= MAX_IMPORT_PICKUPS:
+        raise DomainError("pickups", f"{pickups!r} is not a number of pickups per agent from 0 to {MAX_IMPORT_PICKUPS}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DomainError("seed", f"{seed!r} is not a non-negative integer")
     width, height, blocked = parse_movingai_map(map_text.removeprefix(BYTE_ORDER_MARK))
     rows = _parse_scen(scen_text.removeprefix(BYTE_ORDER_MARK), width, height, agents)
     flip = lambda x, y: (x, height - 1 - y)  # noqa: E731
@@ -158,15 +175,46 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
         chosen.append((flip(sx, sy), flip(gx, gy)))
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
+    line_numbers = [line_no for line_no, _ in rows[:agents]]
+    index = grid_index(grid)
+    drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers) if pickups else [[] for _ in chosen]
     if horizon is None:
-        horizon = _derived_horizon(grid, chosen, [line_no for line_no, _ in rows[:agents]])
+        horizon = _derived_horizon(index, chosen, line_numbers, drawn)
     data = {
-        "name": name or f"movingai-k{agents}",
+        "name": name or movingai_name("movingai", agents, pickups, seed),
         "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
         "horizon": horizon,
-        "agents": [{"id": f"a{i}", "start": list(s), "goal": list(g)} for i, (s, g) in enumerate(chosen)],
+        "agents": [{"id": f"a{i}", "start": list(s), "pickups": [list(p) for p in ps], "goal": list(g)}
+                   for i, ((s, g), ps) in enumerate(zip(chosen, drawn))],
     }
     return parse_instance(data)
+
+
+def _drawn_pickups(index: GridIndex, chosen: list[tuple[Cell, Cell]], per_agent: int, seed: int,
+                   line_numbers: list[int]) -> list[list[Cell]]:
+    """``per_agent`` pickups for each agent, from the free cells its start reaches, drawn again until its whole
+    task alone fits ``MAX_HORIZON``; the same for the same seed."""
+    rng = random.Random(f"movingai-pickups:{seed}")
+    _, labels = connected_components(index.graph, directed=False)
+    reachable: dict[int, list[int]] = {}
+    for c in range(index.ncells):
+        if index.free[c]:
+            reachable.setdefault(int(labels[c]), []).append(c)
+    drawn = []
+    for i, ((start, goal), line_no) in enumerate(zip(chosen, line_numbers)):
+        component = int(labels[index.cell_id(start)])
+        cells = reachable[component]
+        for _ in range(_PICKUP_DRAWS):
+            picks = [rng.choice(cells) for _ in range(per_agent)]
+            if int(labels[index.cell_id(goal)]) != component:  # no task fits: said where the horizon is derived
+                break
+            if shortest_length(index, Task(index.cell_id(start), tuple(picks), index.cell_id(goal))) <= MAX_HORIZON:
+                break
+        else:
+            raise DomainError("pickups", f"line {line_no}: agent a{i}: no {per_agent} pickups drawn in "
+                                         f"{_PICKUP_DRAWS} tries let its task fit the longest horizon {MAX_HORIZON}")
+        drawn.append([index.cell(c) for c in picks])
+    return drawn
 
 
 def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
@@ -246,10 +294,10 @@ def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[i
     return rows
 
 
-def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]], line_numbers: list[int]) -> int:
-    index = grid_index(grid)
+def _derived_horizon(index: GridIndex, chosen: list[tuple[Cell, Cell]], line_numbers: list[int],
+                     pickups: list[list[Cell]]) -> int:
     longest = 0
-    for i, ((start, goal), line_no) in enumerate(zip(chosen, line_numbers)):
+    for i, ((start, goal), line_no, picks) in enumerate(zip(chosen, line_numbers, pickups)):
         d = index.distances(index.cell_id(goal))[index.cell_id(start)]
         if d >= UNREACHABLE:
             raise DomainError("scen", f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the "
@@ -258,6 +306,9 @@ def _derived_horizon(grid: Grid, chosen: list[tuple[Cell, Cell]], line_numbers: 
             raise DomainError("scen", f"line {line_no}: agent a{i} needs {d} steps from its start to its goal, more "
                                       f"than the longest horizon {MAX_HORIZON}: take fewer agents, or give a horizon "
                                       "to import them anyway (that agent cannot finish)")
+        if picks:  # the whole task: to each pickup in order, a pick-up at each, then the goal and the put-down
+            d = shortest_length(index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks),
+                                            index.cell_id(goal)))
         longest = max(longest, d)
     return min(MAX_HORIZON, 2 * longest + 10)
 

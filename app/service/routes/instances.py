@@ -9,7 +9,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, UploadFile
 
 from app.core.domain import MAX_AGENTS, MAX_HORIZON
-from app.core.instances import parse_movingai
+from app.core.instances import MAX_IMPORT_PICKUPS, movingai_name, parse_movingai
 
 from ..errors import ApiError
 
@@ -29,10 +29,15 @@ async def import_movingai(
     scen_file: Annotated[UploadFile, File(alias="scen", description="the .scen file")],
     agents: Annotated[int, Form(ge=1, le=MAX_AGENTS, description="take the scenario's first K agents")],
     horizon: Annotated[int | None, Form(ge=1, le=MAX_HORIZON, description="T; default derived (see docs)")] = None,
+    pickups: Annotated[int, Form(ge=0, le=MAX_IMPORT_PICKUPS, description="random pickups added per agent, from "
+                                 "the cells its start reaches; the derived T then counts the whole task")] = 0,
+    seed: Annotated[int, Form(ge=0, le=2**31 - 1, description="the seed of the pickups drawn")] = 0,
 ) -> dict[str, Any]:
     """The instance JSON of the first `agents` rows of the scenario on the map, ready for `POST /solve`."""
     map_text = await _text(map_file, "map")
     scen_text = await _text(scen_file, "scen")
-    name = f"{PurePath(scen_file.filename).stem[:180]}-k{agents}" if scen_file.filename else None  # as the command does
-    instance = await asyncio.to_thread(parse_movingai, map_text, scen_text, agents, horizon, name=name)
+    # named as the command names it
+    name = movingai_name(PurePath(scen_file.filename).stem[:160], agents, pickups, seed) if scen_file.filename else None
+    instance = await asyncio.to_thread(parse_movingai, map_text, scen_text, agents, horizon, name=name,
+                                       pickups=pickups, seed=seed)
     return instance.to_json()
