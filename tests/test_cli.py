@@ -170,7 +170,8 @@ def test_solve_text_output_says_which_tasks_a_repair_left_undone(tmp_path):
     """Head-on in a row with a horizon of exactly the distance: the repair avoids the collision, one agent
     cannot finish in time, and the summary names it and says why (it was silent once repaired)."""
     instance = {"name": "head-on-short", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 4,
-                "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+                "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]},
+                           {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
     path = tmp_path / "short.json"
     path.write_text(json.dumps(instance))
     code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "1")

@@ -26,9 +26,9 @@ import random
 from dataclasses import dataclass
 from pathlib import Path
 
-from .domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
 from scipy.sparse.csgraph import connected_components
 
+from .domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
 from .search import UNREACHABLE, GridIndex, Task, grid_index, shortest_length
 
 MOVINGAI_DIR = Path(__file__).resolve().parent.parent / "data" / "movingai"
@@ -127,8 +127,8 @@ def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, hori
             texts.append(path.read_text(encoding="utf-8", errors="replace"))
         except OSError as exc:
             raise DomainError(field, f"cannot read {path}: {exc.strerror or exc}") from exc
-    return parse_movingai(texts[0], texts[1], agents, horizon, name=movingai_name(scen_path.stem, agents, pickups, seed),
-                          pickups=pickups, seed=seed)
+    name = movingai_name(scen_path.stem, agents, pickups, seed)
+    return parse_movingai(texts[0], texts[1], agents, horizon, name=name, pickups=pickups, seed=seed)
 
 
 def movingai_name(scen_stem: str, agents: int, pickups: int = 0, seed: int = 0) -> str:
@@ -149,8 +149,8 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
 
     The map name in the scenario is not checked against anything (copies are often renamed); the width and
     height of the rows taken must match the map (the rows after them are counted, not read), and their starts,
-    like their goals, must be distinct (as in the benchmark's own scenarios), each error naming the lines. A UTF-8 byte
-    order mark at the start of either text (files saved by some Windows editors) is ignored.
+    like their goals, must be distinct (as in the benchmark's own scenarios), each error naming the lines. A
+    UTF-8 byte order mark at the start of either text (files saved by some Windows editors) is ignored.
     """
     if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
         raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to {MAX_AGENTS}")
@@ -176,7 +176,7 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
     line_numbers = [line_no for line_no, _ in rows[:agents]]
-    index = grid_index(grid)
+    index = grid_index(grid) if pickups or horizon is None else None
     drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers) if pickups else [[] for _ in chosen]
     if horizon is None:
         horizon = _derived_horizon(index, chosen, line_numbers, drawn)

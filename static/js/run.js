@@ -48,7 +48,9 @@ function renderJob(job) {
 // What the final plan is: conflict-free by the loop alone, conflict-free after repair, or neither.
 function outcome(s) {
   const undone = s.success ? "" : "; not every task is done (see task success)";
-  if (s.converged) return { pill: "converged", label: "CONVERGED", detail: `zero exact conflicts by the loop${undone}` };
+  if (s.converged) {
+    return { pill: "converged", label: "CONVERGED", detail: `zero exact conflicts by the loop${undone}` };
+  }
   if (s.conflicts === 0) {
     return { pill: "repaired", label: "REPAIRED",
              detail: (s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free") + undone };
