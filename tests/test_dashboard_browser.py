@@ -418,3 +418,43 @@ def test_a_highlighted_agent_off_screen_on_a_large_map_is_scrolled_into_view(ser
     page.wait_for_function("() => document.getElementById('fig-grid').data.some((t) => t.name === 'far path')")
     page.wait_for_function(on_screen)
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-large-map-revealed.png"))
+
+
+HEAD_ON = {"name": "head-on", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 12,
+           "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+
+
+def test_a_repaired_run_offers_its_final_plan_as_the_repairs(server, page):
+    """One loop iteration leaves the head-on collision to the repair. The page read a `repaired` field the job
+    does not have (it is in its summary): the final plan was offered as 'iteration 1' and not called repaired."""
+    job = solved_job(server, page, {"instance": HEAD_ON, "config": {"max_iterations": 1}})
+    assert job["summary"]["repaired"] and "repaired" not in job
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    wait_for_panels(page, ["grid"])
+    expect(page.locator("#iteration")).to_have_value("final")
+    expect(page.locator("#iteration option[value=final]")).to_have_text("final plan (after repair)")
+    expect(page.locator("#iteration-info")).to_have_text("the final joint plan: iteration 1's, repaired")
+
+
+def test_the_agents_a_repair_changed_are_counted_past_twenty(server, page):
+    """A 200-agent repair that changes every agent listed all 200 ids above the panels."""
+    job = solved_job(server, page, {"instance": HEAD_ON, "config": {"max_iterations": 1}})
+    changed = job["repair"]["changed_agents"]
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    expect(page.locator("#repair-text")).to_contain_text(f"changed {', '.join(changed)};")
+    many = page.evaluate("() => agentList(Array.from({ length: 200 }, (_, i) => `a${i}`))")
+    assert many.startswith("200 agents (a0, a1,") and many.endswith("a19, …)") and "a20" not in many
+    assert page.evaluate("() => agentList([])") == "no agent"
+
+
+def test_a_conflict_free_run_with_tasks_left_undone_says_so_in_its_banner(server, page):
+    """The head-on pair with a horizon of exactly their distance: the repair removes the collision, one agent
+    cannot arrive in time. The banner said 'the loop left conflicts; repair removed them' and nothing more."""
+    short = {**HEAD_ON, "horizon": 4}
+    job = solved_job(server, page, {"instance": short, "config": {"max_iterations": 1, "repair_time_limit": 1}})
+    assert job["summary"]["conflicts"] == 0 and not job["summary"]["success"]
+    page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
+    expect(page.locator("#badge")).to_contain_text("repair removed them; not every task is done")
+    wait_for_panels(page, ["grid"])
+    badge = page.evaluate("() => document.getElementById('fig-grid').layout.annotations[0].text")
+    assert "0 conflicts · 1 of 2 tasks not done" in badge
