@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scen")
     p.add_argument("--agents", type=int, required=True, help="take the first K agents of the scenario")
     p.add_argument("--horizon", type=int, help="horizon T (default: derived, see docs)")
+    p.add_argument("--pickups", type=int, default=0,
+                   help="add K random pickups per agent, from the cells its start reaches; the derived horizon "
+                        "then counts the whole task")
+    p.add_argument("--seed", type=int, default=0, help="the seed of the pickups drawn")
     p.set_defaults(handler=cmd_import_movingai)
 
     p = sub.add_parser("solve", help="plan, analyse and refine until the joint plan is conflict-free")
@@ -251,7 +255,9 @@ def cmd_preset(args) -> int:
 def cmd_import_movingai(args) -> int:
     from .core.instances import load_movingai
 
-    _print_json(load_movingai(args.map, args.scen, args.agents, horizon=args.horizon).to_json(), indent=2)
+    instance = load_movingai(args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups,
+                             seed=args.seed)
+    _print_json(instance.to_json(), indent=2)
     return 0
 
 
@@ -313,9 +319,10 @@ def format_solve(result) -> str:
         f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
         f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
     ]
-    failing = [a for a, ok in result.iterations[result.best_iteration - 1].success.items() if not ok]
-    if failing and not result.repaired:
-        lines.append(f"tasks not done: {', '.join(failing)}")
+    success = result.final_analysis.success
+    failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []
+    if failing:  # of the final plans, repaired or not
+        lines.append(f"tasks not done: {_agent_list(failing)}")
     calls = [c for record in result.iterations for c in record.planner_calls]
     fallbacks = [c for c in calls if c.fallback]
     if fallbacks:
@@ -325,6 +332,8 @@ def format_solve(result) -> str:
         r = result.repair
         lines.append(f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
                      f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}")
+        if not r.solved and r.message:  # why: the horizon too short, the time limit, ...
+            lines.append(f"repair notes: {r.message}")
     lines.append("final plans (a run of the same action as 'action xN'):")
     for agent_id, actions in result.final_plans.items():
         lines.append(f"  {agent_id}: {' '.join(_runs(actions))}")

@@ -377,6 +377,17 @@ async def test_movingai_import(client):
     await wait_for_job(client, solve.json()["job_id"])
 
 
+async def test_movingai_import_adds_pickups(client):
+    data = {"agents": "4", "pickups": "2", "seed": "3"}
+    response = await client.post("/instances/movingai", files=movingai_files("random-32-32-20"), data=data)
+    assert response.status_code == 200, response.text
+    instance = response.json()
+    assert instance["name"] == "m-k4-p2s3" and all(len(a["pickups"]) == 2 for a in instance["agents"])
+    for bad in ({"pickups": "33"}, {"pickups": "-1"}, {"seed": "-1"}):
+        response = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "4", **bad})
+        assert response.status_code == 422 and error_locs(response)[0] == ["body", *bad], response.text
+
+
 async def test_bad_movingai_imports_are_422(client):
     files = movingai_files()
     cases = [
@@ -387,6 +398,8 @@ async def test_bad_movingai_imports_are_422(client):
         (files, {"agents": "3", "horizon": "x"}, ["body", "horizon"]),
         ({**files, "map": ("m.map", b"\xff\xfe garbage")}, {"agents": "3"}, ["body", "map"]),
         ({**files, "map": ("m.map", b"type octile\nheight 2\n")}, {"agents": "3"}, ["body", "map"]),
+        ({**files, "scen": ("m.scen", b"version 1\n0\tm\t8\t8\t1\t1\t5\t5\t8\n0\tm\t8\t8\t1\t1\t6\t6\t9\n")},
+         {"agents": "2"}, ["body", "scen"]),  # one start twice: was ["body", "agents", 1, "start"]
     ]
     for upload, data, loc in cases:
         response = await client.post("/instances/movingai", files=upload, data=data)

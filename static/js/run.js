@@ -47,10 +47,13 @@ function renderJob(job) {
 
 // What the final plan is: conflict-free by the loop alone, conflict-free after repair, or neither.
 function outcome(s) {
-  if (s.converged) return { pill: "converged", label: "CONVERGED", detail: "zero exact conflicts by the loop" };
+  const undone = s.success ? "" : "; not every task is done (see task success)";
+  if (s.converged) {
+    return { pill: "converged", label: "CONVERGED", detail: `zero exact conflicts by the loop${undone}` };
+  }
   if (s.conflicts === 0) {
     return { pill: "repaired", label: "REPAIRED",
-             detail: s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free" };
+             detail: (s.repaired ? "the loop left conflicts; repair removed them" : "conflict-free") + undone };
   }
   return { pill: "not-converged", label: "NOT CONFLICT-FREE",
            detail: `${s.conflicts} exact conflict${s.conflicts === 1 ? "" : "s"} in the final plan` };
@@ -66,10 +69,18 @@ function usageCards(usage) {
 function renderRepair(repair) {
   const box = document.getElementById("job-repair");
   if (!repair || repair.method === "none") { box.replaceChildren(); return; }
-  const changed = (repair.changed_agents || []).length ? repair.changed_agents.join(", ") : "no agent";
+  const changed = agentList(repair.changed_agents || []);
   box.replaceChildren(el("p", { class: "hint", id: "repair-text" },
     `Repair (${repair.method}): ${repair.solved ? "solved" : "not solved"}; changed ${changed}; sum of costs ` +
     `${repair.sum_of_costs_before} → ${repair.sum_of_costs_after}. ${repair.message || ""}`));
+}
+
+// Agent ids for a sentence: all of a few, the count and the first ones of many (a 200-agent repair changes 200).
+const LISTED_AGENTS = 20;
+function agentList(ids) {
+  if (!ids.length) return "no agent";
+  if (ids.length <= LISTED_AGENTS) return ids.join(", ");
+  return `${ids.length} agents (${ids.slice(0, LISTED_AGENTS).join(", ")}, …)`;
 }
 
 function renderSelector() {
@@ -78,12 +89,17 @@ function renderSelector() {
     text: `${it.index}: ${it.n_conflicts} conflict${it.n_conflicts === 1 ? "" : "s"}, CC ${fixed(it.cc)}` }));
   if (hasFinal()) {
     const job = state.job;
-    const what = job.repaired ? "after repair" : `iteration ${job.summary ? job.summary.best_iteration : "?"}`;
+    const what = isRepaired(job) ? "after repair" : `iteration ${job.summary ? job.summary.best_iteration : "?"}`;
     options.push(el("option", { value: "final", text: `final plan (${what})` }));
   }
   select.replaceChildren(...options);
   select.disabled = !options.length;
   if (state.selected !== null) select.value = String(state.selected);
+}
+
+// Whether the final plan is the repair's: the job says so in its summary (it has no field of its own).
+function isRepaired(job) {
+  return Boolean(job && job.summary && job.summary.repaired);
 }
 
 function hasFinal() {
@@ -136,7 +152,7 @@ async function drawPanel(panel, ticket) {
 function iterationInfo(value) {
   const best = state.job && state.job.summary ? state.job.summary.best_iteration : null;
   if (value === "final") {
-    return state.job.repaired ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`;
+    return isRepaired(state.job) ? `the final joint plan: iteration ${best}'s, repaired` : `the final joint plan: iteration ${best}'s`;
   }
   const it = state.iterations.find((summary) => String(summary.index) === String(value));
   if (!it) return "";
