@@ -305,8 +305,9 @@ def live_server(database_path: Path):
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_lacam() -> None:
-    """LaCAM's compiled search loaded (compiled, tens of seconds, when no cache on disk holds it yet) before any
-    test: else the first repair to need it would spend its time limit compiling."""
-    from app.core.lacam import warm_up
+    """The repair's compiled searches loaded (compiled, tens of seconds, when no cache on disk holds them yet)
+    before any test, as the service does at its start: else the first repair to need them would spend its time
+    limit compiling."""
+    from app.core.repair import warm_up
 
     warm_up()

@@ -20,9 +20,9 @@ steps is cut at the horizon (a prefix of a conflict-free sequence is conflict-fr
 says it does not finish; it is never stretched or squeezed into conflicts.
 
 Speed: the search runs in machine code (:mod:`app.core.pibt`, numba, compiled once and cached on disk like
-the space-time A*; :func:`warm_up` loads it, 0.07 to 0.1 s in a process that has loaded the A*). A node is
-a row of arrays (cells, stages, priorities, order), configurations are found again through a hash table, the
-low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
+the space-time A*; :func:`warm_up` loads it, 0.07 to 0.3 s in a process that has loaded the A*, and
+:func:`app.core.repair.warm_up` both). A node is a row of arrays (cells, stages, priorities, order),
+configurations are found again through a hash table, the low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
 about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
 cell (maps under 65,535 cells). The first solution at 400 agents (seeds 0-7, the Python search before it
 in the same runs, docs/decisions.md): 0.04 to 0.07 s against 0.43 to 0.45 s on random-32-32-20, 0.11 to

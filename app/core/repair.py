@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import lacam, spacetime
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
 from .lacam import Configurations, LacamProblem, first_solution, path_costs
@@ -384,6 +385,14 @@ class _Ladder:
         first = None if self.first_solution is None else self.first_solution - started
         return repair_outcome(self.instance, self.given, best.plans, self.before.sum_of_costs, best.method,
                               started, 0, message, solved=solved, first_solution_seconds=first, after=best.sim)
+
+
+def warm_up() -> None:
+    """Load the repair's compiled searches, the space-time A* and LaCAM's (or compile them into their disk cache,
+    seconds, when it holds none yet), so that no timed repair pays it: the service calls it in a thread at its
+    start, the Docker image at its build."""
+    spacetime.warm_up()
+    lacam.warm_up()
 
 
 def _too_long_note(instance: Instance, agents: list[int], shown: int = 5) -> str:

@@ -16,7 +16,7 @@ from fastapi.openapi.utils import get_openapi
 
 from app.core.planners import LLMEnvironment
 from app.core.planners.budget import make_budget_directory
-from app.core.spacetime import warm_up
+from app.core.repair import warm_up
 
 from .compute import AnalysisPool
 from .db import check_schema, libpq_url, make_engine, upgrade_database
