@@ -44,9 +44,8 @@ from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.lacam import LacamProblem  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
 from app.core.refine import solve  # noqa: E402
-from app.core.repair import repair  # noqa: E402
+from app.core.repair import repair, warm_up  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
-from app.core.spacetime import warm_up  # noqa: E402
 from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # noqa: E402
 
 
