@@ -7,9 +7,10 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from app.core import pibt
 from app.core.domain import parse_instance
 from app.core.instances import maze_rows
-from app.core.lacam import LacamProblem, first_solution
+from app.core.lacam import LacamProblem, LacamSearch, first_solution, tasks_done
 from app.core.repair import repair
 from app.core.search import Task, grid_index, plan_path, shortest_length
 from app.core.simulate import simulate
@@ -108,3 +109,90 @@ def test_maze_rows_are_a_connected_maze_of_the_given_corridors():
                 reached.add(cell)
                 frontier.append(cell)
     assert reached == free
+
+
+# Two rooms a wall apart. Above, a0 goes to the dead end (0, 3), which is a1's pickup, and a1 comes back from it
+# to (1, 3): alone each fits the horizon of 5, together they need 7 steps. Below, c0 and c1 would have to pass
+# each other in a corridor: no plan finishes every task, so LaCAM has no solution and keeps a prefix.
+#   y=3  . . . .
+#   y=2  @ . . .
+#   y=1  @ @ @ @
+#   y=0  . . . .
+DEAD_END = {"name": "dead-end", "horizon": 5,
+            "grid": {"width": 4, "height": 4, "obstacles": [[0, 1], [1, 1], [2, 1], [3, 1], [0, 2]]},
+            "agents": [{"id": "a0", "start": [3, 2], "goal": [0, 3]},
+                       {"id": "a1", "start": [2, 3], "goal": [1, 3], "pickups": [[0, 3]]},
+                       {"id": "c0", "start": [0, 0], "goal": [3, 0]},
+                       {"id": "c1", "start": [2, 0], "goal": [1, 0]}]}
+
+
+def nodes_of(search):
+    """The search's nodes as the reference reads them: per node its depth along the parents, its tasks done
+    (as the simulator counts them) and its steps left."""
+    nodes = int(search.state[pibt.S_NODES])
+    parents = search.info[:nodes, pibt.PARENT]
+    depth = []
+    for k in range(nodes):
+        d, j = 0, k
+        while parents[j] != pibt.NO:
+            d, j = d + 1, parents[j]
+        depth.append(d)
+    done = tasks_done(search.p, search.node_cells[:nodes].T, search.node_stages[:nodes].T).sum(axis=0)
+    return np.asarray(depth), done, search.info[:nodes, pibt.H]
+
+
+def cut_at(search, node, horizon):
+    """Tasks done at the horizon when the path to ``node`` is cut there (the agents wait after its end)."""
+    path = [node]
+    while search.info[path[-1], pibt.PARENT] != pibt.NO:
+        path.append(int(search.info[path[-1], pibt.PARENT]))
+    path = path[::-1][: horizon + 1]
+    return int(tasks_done(search.p, search.node_cells[path].T, search.node_stages[path].T)[:, -1].sum())
+
+
+def test_without_a_solution_the_prefix_kept_is_the_best_one_within_the_horizon():
+    """The search explores every configuration (no solution exists). The most tasks done anywhere (3, at step
+    7) lie past the horizon: that path cut at the horizon has 1 task done. The prefix kept ends within the
+    horizon with 2 done, and the repair starting from it does at least as well."""
+    instance = parse_instance(DEAD_END)
+    problem = LacamProblem(instance)
+    assert not problem.too_long() and not problem.unsolvable_reason()
+    search = LacamSearch(problem)
+    assert search.run(time.perf_counter() + 60.0, anytime=False) is None
+    assert search.state[pibt.S_STACK] == 0  # exhausted: the same nodes on any machine
+    depth, done, _ = nodes_of(search)
+    deepest = int(np.argmax(done))
+    assert done[deepest] == 3 and depth[deepest] == 7 and cut_at(search, deepest, instance.horizon) == 1
+    cells, stages = search.closest(instance.horizon)
+    assert cells.shape[1] - 1 <= instance.horizon and tasks_done(problem, cells, stages)[:, -1].sum() == 2
+
+    found = first_solution(problem, time.perf_counter() + 60.0)
+    assert not found.complete and found.steps <= instance.horizon and found.done_at(instance.horizon).sum() == 2
+    outcome = repair(instance, lone_plans(instance), strategy="lacam", time_limit=3.0)
+    sim = check(instance, outcome.plans)
+    assert sim.conflict_free and sum(sim.agent_success.values()) >= 2
+    kept = next(note for note in outcome.report.message.split("; ") if note.startswith("LaCAM"))
+    assert int(kept.split("prefix of ")[1].split(" steps")[0]) <= instance.horizon
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(small_instances(), st.floats(0.0, 0.003), st.integers(0, 3))
+def test_the_prefix_kept_is_the_reference_best_within_the_horizon(instance, seconds, seed):
+    """Wherever the search stopped: the configuration kept is within the horizon along the parents, with the
+    most tasks done among the nodes there, then the fewest steps left; so it is never worse than cutting the
+    path to any node the search holds at the horizon."""
+    problem = LacamProblem(instance)
+    if problem.unsolvable_reason():
+        return
+    search = LacamSearch(problem, seed=seed)
+    search.run(time.perf_counter() + seconds, anytime=False)
+    cells, stages = search.closest(instance.horizon)
+    depth, done, left = nodes_of(search)
+    within = depth <= instance.horizon
+    best_done = done[within].max()
+    kept_done = tasks_done(problem, cells, stages)[:, -1].sum()
+    assert cells.shape[1] - 1 <= instance.horizon and kept_done == best_done
+    kept = next(k for k in range(len(depth)) if (search.node_cells[k] == cells[:, -1]).all()
+                and (search.node_stages[k] == stages[:, -1]).all())
+    assert left[kept] == left[within & (done == best_done)].min()
+    assert all(kept_done >= cut_at(search, k, instance.horizon) for k in range(len(depth)))

@@ -216,8 +216,8 @@ class LacamSearch:
         if horizon is not None:
             anytime = False
         a = p.arrays
-        pibt.start(np.asarray(p.starts, dtype=np.int32), np.zeros(p.n, dtype=np.int16), a.priorities, a.goals,
-                   a.final, a.dist, a.rows, a.rest, a.unreachable, self.node_cells, self.node_stages,
+        pibt.start(np.asarray(p.starts, dtype=np.int32), np.zeros(p.n, dtype=np.int16), a.priorities,
+                   a.dist, a.rows, a.rest, a.unreachable, self.node_cells, self.node_stages,
                    self.node_priorities, self.node_orders, self.info, self.constraints, self.table, self.state,
                    self.stack)
         budget = _FIRST_BUDGET
@@ -236,10 +236,15 @@ class LacamSearch:
         goal = int(self.state[pibt.S_GOAL])
         return None if goal == pibt.NO else self._configurations(goal)
 
-    def closest(self) -> tuple[np.ndarray, np.ndarray]:
-        """The configurations from the start to the node with the most agents done, then the fewest steps left
-        (summed over agents), that the search reached."""
-        return self._configurations(int(self.state[pibt.S_CLOSEST]))
+    def closest(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """The configurations from the start to the node, at most ``horizon`` steps from it, with the most
+        tasks done (as the simulator counts them), then the fewest steps left (summed over agents), that the
+        search reached. Its deepest progress may lie past the horizon, where a plan cut there cannot use it:
+        the best configuration within it is at least as good as the cut of any path at the horizon."""
+        a = self.p.arrays
+        nodes = int(self.state[pibt.S_NODES])
+        return self._configurations(int(pibt.best_within(self.info, self.node_cells, self.node_stages, a.goals,
+                                                         a.final, nodes, horizon)))
 
     def _configurations(self, node: int) -> tuple[np.ndarray, np.ndarray]:
         path = pibt.backtrack(self.info, node, int(self.state[pibt.S_NODES]))
@@ -297,7 +302,9 @@ def warm_up() -> None:
                                       {"id": "b", "start": [2, 0], "goal": [0, 0]}]})
     problem = LacamProblem(tiny)
     for horizon in (None, 8):
-        LacamSearch(problem).run(time.perf_counter() + 60.0, anytime=horizon is None, horizon=horizon)
+        search = LacamSearch(problem)
+        search.run(time.perf_counter() + 60.0, anytime=horizon is None, horizon=horizon)
+    search.closest(problem.horizon)  # what a search without a solution keeps
 
 
 def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, anytime: bool = True,
@@ -353,8 +360,8 @@ class Configurations:
     actions (N x L) and when its task counts as done (``done``, (N, L+1), as the simulator's success: delivered,
     or at the goal for an agent without pickups). ``complete``: the sequence ends with every task done (a
     solution, whatever its length L, perhaps more than the horizon); otherwise it is the prefix up to the
-    configuration with the most agents done (then the fewest steps left) that the search reached before its
-    deadline."""
+    configuration within the horizon with the most agents done (then the fewest steps left) that the search
+    reached before its deadline (:meth:`LacamSearch.closest`)."""
 
     cells: np.ndarray
     actions: list[list[str]]
@@ -373,11 +380,11 @@ class Configurations:
 def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
                    memory: int = DEFAULT_MEMORY) -> Configurations:
     """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
-    before the deadline, the conflict-free prefix to the configuration with the most agents done (then the
-    fewest steps left) that the search reached (``complete`` False: the agents not done there wait, which
-    keeps it conflict-free)."""
+    before the deadline, the conflict-free prefix to the configuration within the horizon with the most
+    agents done (then the fewest steps left) that the search reached (``complete`` False: the agents not
+    done there wait, which keeps it conflict-free)."""
     search = LacamSearch(problem, seed=seed, memory=memory)
-    cells, stages = search.run(deadline, anytime=False) or search.closest()
+    cells, stages = search.run(deadline, anytime=False) or search.closest(problem.horizon)
     done = tasks_done(problem, cells, stages)
     actions = configurations_to_actions(problem, cells, stages, cells.shape[1] - 1)
     return Configurations(cells, actions, done, complete=bool(done[:, -1].all()))

@@ -32,8 +32,8 @@ C_PARENT, C_AGENT, C_CELL, C_DEPTH, C_NEXT = range(5)
 # columns of ``edges``
 E_TO, E_COST, E_NEXT = range(3)
 # entries of ``state``
-S_NODES, S_STACK, S_CONSTRAINTS, S_EDGES, S_GOAL, S_CLOSEST, S_CLOSEST_DONE, S_CLOSEST_H = range(8)
-STATE_SIZE = 8
+S_NODES, S_STACK, S_CONSTRAINTS, S_EDGES, S_GOAL = range(5)
+STATE_SIZE = 5
 # what a call of ``search`` ends with
 RUNNING, FOUND, EXHAUSTED = 0, 1, 2
 
@@ -518,7 +518,7 @@ def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_st
 
 
 @njit(cache=True)
-def start(cells, stages, priorities, goals, final, dist, rows, rest, unreachable, node_cells, node_stages,
+def start(cells, stages, priorities, dist, rows, rest, unreachable, node_cells, node_stages,
           node_priorities, node_orders, info, constraints, table, state, stack):
     """The root node, on the stack."""
     h, last = heuristic(cells, stages, dist, rows, rest, unreachable)
@@ -527,13 +527,6 @@ def start(cells, stages, priorities, goals, final, dist, rows, rest, unreachable
     stack[0] = root
     state[S_STACK] = 1
     state[S_GOAL] = NO
-    state[S_CLOSEST] = root
-    done = 0
-    for i in range(cells.shape[0]):
-        if _done(i, cells, stages, goals, final):
-            done += 1
-    state[S_CLOSEST_DONE] = done
-    state[S_CLOSEST_H] = h
 
 
 @njit(cache=True)
@@ -642,11 +635,9 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
             table = _rehashed(table, info, state[S_NODES])
         cost = _transition_cost(cells, stages, to, following, goals, final)
         priorities = node_priorities[node].copy()
-        done = 0
         for i in range(n):  # PIBT's priorities: +1 per step away from the task's end, the fraction when done
             if _done(i, to, following, goals, final):
                 priorities[i] = priorities[i] - np.floor(priorities[i])
-                done += 1
             else:
                 priorities[i] = priorities[i] + 1
         left, last = heuristic(to, following, dist, rows, rest, unreachable)
@@ -655,10 +646,51 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
         _link(info, edges, state, node, child, cost)
         stack[state[S_STACK]] = child
         state[S_STACK] += 1
-        if done > state[S_CLOSEST_DONE] or (done == state[S_CLOSEST_DONE] and left < state[S_CLOSEST_H]):
-            state[S_CLOSEST], state[S_CLOSEST_DONE], state[S_CLOSEST_H] = child, done, left
     return (status, node_cells, node_stages, node_priorities, node_orders, info, constraints, edges, table,
             stack)
+
+
+@njit(cache=True)
+def depths(info, nodes):
+    """Each node's steps from the root along the parents as they are now (LaCAM*'s links may have moved a
+    node's parent since it was added, so its ``DEPTH`` column may be another path's)."""
+    depth = np.full(nodes, NO, dtype=np.int64)
+    chain = np.empty(nodes, dtype=np.int64)
+    for k in range(nodes):
+        length = 0
+        j = k
+        while depth[j] == NO and info[j, PARENT] != NO and length < nodes:
+            chain[length] = j
+            length += 1
+            j = info[j, PARENT]
+        if depth[j] == NO:
+            depth[j] = 0  # the root
+        d = depth[j]
+        for a in range(length - 1, -1, -1):
+            d += 1
+            depth[chain[a]] = d
+    return depth
+
+
+@njit(cache=True)
+def best_within(info, node_cells, node_stages, goals, final, nodes, horizon):
+    """The node at most ``horizon`` steps from the root (along the parents) with the most tasks done as the
+    simulator counts them (delivered for an agent with pickups, at its goal for one without: ``final`` is 0
+    exactly for those), then the fewest steps left (``H``), then the shallowest, then the first added."""
+    depth = depths(info, nodes)
+    best, best_done, best_left, best_depth = NO, -1, 0, 0
+    for k in range(nodes):
+        if depth[k] > horizon:
+            continue
+        done = 0
+        for i in range(goals.shape[0]):
+            if node_stages[k, i] == final[i] and (final[i] > 0 or node_cells[k, i] == goals[i]):
+                done += 1
+        left = info[k, H]
+        if best == NO or done > best_done or (done == best_done and (left < best_left or (
+                left == best_left and depth[k] < best_depth))):
+            best, best_done, best_left, best_depth = k, done, left, depth[k]
+    return best
 
 
 @njit(cache=True)

@@ -18,8 +18,8 @@ Strategies (``SolveConfig.repair``):
      is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it leaves agents
      unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
-     kept; without a solution before the deadline, its conflict-free prefix closest to the goal). It is cut at
-     the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
+     kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
+     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
      ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.lns2` (prioritized
      planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
