@@ -18,8 +18,8 @@ Strategies (``SolveConfig.repair``):
      is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it leaves agents
      unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
-     kept; without a solution before the deadline, its conflict-free prefix closest to the goal). It is cut at
-     the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
+     kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
+     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
      ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.lns2` (prioritized
      planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import lacam, spacetime
 from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from .domain import Instance, JointPlan, parse_joint_plan
 from .lacam import Configurations, LacamProblem, first_solution, path_costs
@@ -383,6 +384,14 @@ class _Ladder:
         first = None if self.first_solution is None else self.first_solution - started
         return repair_outcome(self.instance, self.given, best.plans, self.before.sum_of_costs, best.method,
                               started, 0, message, solved=solved, first_solution_seconds=first, after=best.sim)
+
+
+def warm_up() -> None:
+    """Load the repair's compiled searches, the space-time A* and LaCAM's (or compile them into their disk cache,
+    seconds, when it holds none yet), so that no timed repair pays it: the service calls it in a thread at its
+    start, the Docker image at its build."""
+    spacetime.warm_up()
+    lacam.warm_up()
 
 
 def _too_long_note(instance: Instance, agents: list[int], shown: int = 5) -> str:
