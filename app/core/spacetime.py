@@ -26,7 +26,7 @@ from numba import njit
 from numba.core import caching
 from numba.typed import List as TypedList
 
-from .search import UNREACHABLE, GridIndex, PathResult, Task, plan_from_steps
+from .search import GridIndex, PathResult, Task, plan_from_steps
 
 
 def _writable_cache() -> None:
