@@ -202,8 +202,9 @@ def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_c
     assert paths.costs == [5, 3]
     tasks = [Task.of(index, a) for a in instance.agents]
     refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
+    deadline = time.perf_counter() + 5.0
     with ThreadPoolExecutor(2) as pool:
-        assert refiner._replan_all([[1], [0]], time.perf_counter() + 5.0, pool) == [0, 5 - 2]
+        assert refiner._replan_all([[1], [0]], deadline, pool) == [0, 5 - 2]
     refiner.publish()
     assert paths.costs == [2, 3]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free

@@ -158,7 +158,8 @@ def test_without_a_solution_the_prefix_kept_is_the_best_one_within_the_horizon()
     problem = LacamProblem(instance)
     assert not problem.too_long() and not problem.unsolvable_reason()
     search = LacamSearch(problem)
-    assert search.run(time.perf_counter() + 60.0, anytime=False) is None
+    deadline = time.perf_counter() + 60.0  # far more than the exhaustive search needs
+    assert search.run(deadline, anytime=False) is None
     assert search.state[pibt.S_STACK] == 0  # exhausted: the same nodes on any machine
     depth, done, _ = nodes_of(search)
     deepest = int(np.argmax(done))
