@@ -418,13 +418,14 @@ def _new_constraint(constraints, state, parent, agent, cell, depth):
 
 
 @njit(cache=True)
-def _enqueue(info, constraints, node, k):
-    tail = info[node, TREE_TAIL]
-    if tail == NO:
-        info[node, TREE_HEAD] = k
+def _append(info, node, head, tail, rows, next_column, k):
+    """Row k of ``rows`` at the end of the node's list whose ends are its ``head`` and ``tail`` columns."""
+    last = info[node, tail]
+    if last == NO:
+        info[node, head] = k
     else:
-        constraints[tail, C_NEXT] = k
-    info[node, TREE_TAIL] = k
+        rows[last, next_column] = k
+    info[node, tail] = k
 
 
 @njit(cache=True)
@@ -440,12 +441,7 @@ def _link(info, edges, state, node, other, cost):
     edges[k, E_TO] = other
     edges[k, E_COST] = cost
     edges[k, E_NEXT] = NO
-    tail = info[node, EDGE_TAIL]
-    if tail == NO:
-        info[node, EDGE_HEAD] = k
-    else:
-        edges[tail, E_NEXT] = k
-    info[node, EDGE_TAIL] = k
+    _append(info, node, EDGE_HEAD, EDGE_TAIL, edges, E_NEXT, k)
 
 
 @njit(cache=True)
@@ -512,7 +508,7 @@ def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_st
     info[k, EDGE_HEAD] = NO
     info[k, EDGE_TAIL] = NO
     info[k, HASH] = _hash(cells, stages)
-    _enqueue(info, constraints, k, _new_constraint(constraints, state, NO, NO, NO, 0))
+    _append(info, k, TREE_HEAD, TREE_TAIL, constraints, C_NEXT, _new_constraint(constraints, state, NO, NO, NO, 0))
     _insert(table, info[k, HASH], k)
     return k
 
@@ -591,9 +587,9 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
                 b = int(_random(rng) * (a + 1))
                 shuffled[a], shuffled[b] = shuffled[b], shuffled[a]
             for a in range(count):
-                _enqueue(info, constraints, node,
-                         _new_constraint(constraints, state, constraint, agent, np.int64(shuffled[a]),
-                                         np.int64(depth + 1)))
+                _append(info, node, TREE_HEAD, TREE_TAIL, constraints, C_NEXT,
+                        _new_constraint(constraints, state, constraint, agent, np.int64(shuffled[a]),
+                                        np.int64(depth + 1)))
         npins = 0
         k = constraint
         while k != NO and constraints[k, C_AGENT] != NO:
