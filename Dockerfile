@@ -19,7 +19,7 @@ COPY static ./static
 # Installed in place: the service finds migrations/ and static/ next to the app package.
 # The compiled searches are compiled once here, into the package's cache the service then reads.
 RUN pip install -e '.[postgres]' \
-    && python -c "from app.core.repair import warm_up; warm_up()" \
+    && python -c "from app.core.mapf.repair import warm_up; warm_up()" \
     && useradd --create-home --uid 10001 tensorcoord \
     && mkdir -p /data \
     && chown tensorcoord:tensorcoord /data

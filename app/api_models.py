@@ -9,8 +9,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
-from app.core.models import AnalysisParams, Constraint, PlannerCall, SolveConfig
-from app.core.tensor import tucker_rank_problem
+from app.core.models import (AnalysisParams, Constraint, IterationBase, IterationRecord, PlannerCall, SolveConfig,
+                             SolveResult)
+from app.core.models import tucker_rank_problem
 
 
 class JobStatus(str, Enum):
@@ -257,3 +258,45 @@ class PresetInfo(BaseModel):
     horizon: int
     obstacles: int
     link: str
+
+
+Detail = Literal["default", "full"]  # the two forms of a document: default (grows with N x T) and full
+
+
+class IterationPublic(IterationBase):
+    """An iteration's default document, which grows with agents x timesteps: everything but its constraint
+    lists (counted here; with their paths and texts from ``GET /jobs/{id}/iterations/{k}/constraints`` or
+    ``detail=full``), the planner calls' prompts and answers (``GET /jobs/{id}/iterations/{k}/planner-calls``
+    or ``detail=full``) and the analysis' CP factors (``analysis.cp`` is None; given with ``detail=full``). The
+    plans, positions, exact and residual conflicts are those of ``analysis`` (``plans`` and the others are
+    properties here), not repeated at the top level."""
+
+    n_constraints: int  # given this iteration
+    n_next_constraints: int  # in force for the next iteration
+    n_new_constraints: int  # of those, made by this iteration from its detections
+
+
+def iteration_public(record: IterationRecord) -> IterationPublic:
+    """The default document of an iteration."""
+    return IterationPublic(
+        **{name: getattr(record, name) for name in IterationBase.model_fields if name not in ("analysis", "planner_calls")},
+        analysis=record.analysis.without_cp(),
+        planner_calls=[call.summary() for call in record.planner_calls],
+        n_constraints=len(record.constraints),
+        n_next_constraints=len(record.next_constraints),
+        n_new_constraints=sum(1 for c in record.next_constraints if c.iteration == record.index),
+    )
+
+
+def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any]:
+    """An iteration as JSON, in its default or its full form."""
+    return (record if detail == "full" else iteration_public(record)).model_dump(mode="json")
+
+
+def result_document(result: SolveResult, detail: Detail) -> dict[str, Any]:
+    """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
+    CP factors, a size that grows with agents x timesteps; ``full``: everything."""
+    if detail == "full":
+        return result.model_dump(mode="json")
+    light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
+    return {**light.model_dump(mode="json"), "iterations": [iteration_document(r, detail) for r in result.iterations]}

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
         print("tensor-coord: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # domain errors and friends: one line, never a traceback
-        from .core.domain import DomainError
+        from app.core.domain import DomainError
 
         if isinstance(exc, (DomainError, ValueError, OSError)):
             print(f"tensor-coord: {exc}", file=sys.stderr)
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _analysis_options(p: argparse.ArgumentParser) -> None:
-    from .core.models import AnalysisParams
+    from app.core.models import AnalysisParams
 
     for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit"):
         field = AnalysisParams.model_fields[name]
@@ -171,8 +171,8 @@ def _print_json(data: Any, indent: int | None = None) -> None:
 def cmd_analyze(args) -> int:
     from pydantic import ValidationError
 
-    from .core.analysis import analyze
-    from .core.domain import parse_instance
+    from app.core.tensor.analysis import analyze
+    from app.core.domain import parse_instance
 
     document = read_json(args.file)
     if isinstance(document, dict) and "plans" in document:
@@ -246,14 +246,14 @@ def _conflict_runs(conflicts: list[dict]) -> list[tuple]:
 
 
 def cmd_preset(args) -> int:
-    from .core.instances import preset
+    from app.core.instances import preset
 
     _print_json(preset(args.name, args.seed).to_json(), indent=2)
     return 0
 
 
 def cmd_import_movingai(args) -> int:
-    from .core.instances import load_movingai
+    from app.core.instances import load_movingai
 
     instance = load_movingai(args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups,
                              seed=args.seed)
@@ -264,7 +264,7 @@ def cmd_import_movingai(args) -> int:
 def _solve_config(args):
     from pydantic import ValidationError
 
-    from .core.models import SolveConfig
+    from app.core.models import SolveConfig
 
     fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
                   detector=args.detector, repair=args.repair, repair_time_limit=args.repair_time_limit,
@@ -285,9 +285,10 @@ def _first_error(exc) -> str:
 
 
 def cmd_solve(args) -> int:
-    from .core.domain import parse_instance
-    from .core.instances import preset
-    from .core.refine import solve
+    from app.core.domain import parse_instance
+    from app.core.instances import preset
+    from app.api_models import result_document
+    from app.llm.planner import solve_with_planner
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
@@ -303,9 +304,9 @@ def cmd_solve(args) -> int:
 
     print(f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
           f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)
-    result = asyncio.run(solve(instance, config, progress=progress))
+    result = asyncio.run(solve_with_planner(instance, config, progress=progress))
     if args.json:
-        _print_json(result.document(args.detail))
+        _print_json(result_document(result, args.detail))
     else:
         print(format_solve(result))
     return 0
@@ -365,16 +366,16 @@ def _runs(actions: list[str]) -> list[str]:
 
 
 def cmd_serve(args) -> int:
-    from .service.db import DatabaseNotReady
-    from .service.lock import DatabaseInUse, DatabaseLock
-    from .service.settings import Settings
+    from app.service.db import DatabaseNotReady
+    from app.service.lock import DatabaseInUse, DatabaseLock
+    from app.service.settings import Settings
 
     settings = Settings()
     try:
         lock = None if settings.distributed else DatabaseLock.for_url(settings.database_url)
         if lock is not None:  # before the application is loaded: a second server answers at once
             lock.acquire()
-        from .service.server import run_server
+        from app.service.server import run_server
 
         run_server(host=args.host, port=args.port, settings=settings, database_lock=lock)
     except (DatabaseInUse, DatabaseNotReady) as exc:
@@ -383,7 +384,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_worker(args) -> int:
-    from .service.settings import Settings
+    from app.service.settings import Settings
 
     settings = Settings()
     if not settings.distributed:
@@ -391,14 +392,14 @@ def cmd_worker(args) -> int:
                        "user:password@host/dbname (with SQLite, `tensor-coord serve` runs the jobs itself)")
     if args.concurrency is not None and not 1 <= args.concurrency <= 256:
         raise CliError("--concurrency: give a number from 1 to 256")
-    from .service.db import DatabaseNotReady, check_schema
-    from .service.queue import run_worker
+    from app.service.db import DatabaseNotReady, check_schema
+    from app.service.queue import run_worker
 
     try:
         check_schema(settings.database_url)
     except DatabaseNotReady as exc:
         raise CliError(str(exc))
-    from .service.logs import configure_logging
+    from app.service.logs import configure_logging
 
     configure_logging(settings.log_level, settings.log_format)
     asyncio.run(run_worker(settings, args.concurrency or settings.max_concurrent_jobs))
@@ -406,8 +407,8 @@ def cmd_worker(args) -> int:
 
 
 def cmd_db_upgrade(args) -> int:
-    from .service.db import upgrade_database
-    from .service.settings import Settings
+    from app.service.db import upgrade_database
+    from app.service.settings import Settings
 
     upgrade_database(args.url or Settings().database_url)
     print("database is up to date")
@@ -415,9 +416,9 @@ def cmd_db_upgrade(args) -> int:
 
 
 def cmd_bench_movingai(args) -> int:
-    from .core.domain import DomainError
-    from .core.instances import MOVINGAI_MAPS
-    from .experiments import MOVINGAI_TIME_LIMIT, PYMAPF_INSTALL, run_movingai_bench
+    from app.core.domain import DomainError
+    from app.core.instances import MOVINGAI_MAPS
+    from app.experiments import MOVINGAI_TIME_LIMIT, PYMAPF_INSTALL, run_movingai_bench
 
     try:
         import pymapf  # noqa: F401
@@ -439,7 +440,7 @@ def cmd_bench_movingai(args) -> int:
 
 
 def cmd_bench_paper(args) -> int:
-    from .experiments import run_paper_experiments
+    from app.experiments import run_paper_experiments
 
     run_paper_experiments(planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out))
     return 0

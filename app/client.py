@@ -48,9 +48,10 @@ from app.api_models import (
     SolveAccepted,
     SolveRequest,
 )
-from app.core.analysis import Analysis
-from app.core.models import AnalysisParams, Detail, IterationPublic, IterationRecord, SolveConfig
-from app.core.planners.budget import retry_after_seconds
+from app.core.tensor.analysis import Analysis
+from app.core.models import AnalysisParams, IterationRecord, SolveConfig
+from app.api_models import Detail, IterationPublic
+from app.llm.retry import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
 

@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from .core.analysis import precision_recall, roc_auc
-from .core.instances import preset
-from .core.models import SolveConfig, SolveResult
-from .core.refine import solve
+from app.core.tensor.analysis import precision_recall, roc_auc
+from app.core.instances import preset
+from app.core.models import SolveConfig, SolveResult
+from app.core.loop.refine import solve
 
 METHODS = ("tensor_coord", "independent", "round_robin", "joint")
 METHOD_LABELS = {
@@ -301,7 +301,8 @@ PYMAPF_INSTALL = "pip install 'tensor-coord[bench]'  (or: pip install pymapf)"
 def independent_plans(instance) -> dict[str, list[str]]:
     """Each agent's shortest plan alone (what the loop's first iteration gives without constraints); an agent
     that cannot finish alone waits."""
-    from .core.search import Task, grid_index, plan_path
+    from app.core.grid import Task, grid_index
+    from app.core.mapf.astar import plan_path
 
     index = grid_index(instance.grid)
     out = {}
@@ -322,7 +323,7 @@ def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
         import pymapf
     except ImportError as exc:
         raise RuntimeError(f"the baseline needs pymapf: {PYMAPF_INSTALL}") from exc
-    from .core.simulate import simulate
+    from app.core.simulate import simulate
 
     if any(a.pickups for a in instance.agents):
         raise ValueError("pymapf has no pickups: the baseline runs on instances without them")
@@ -357,8 +358,8 @@ def _repaired(instance, plans: dict[str, list[str]], spent: float, time_limit: f
     The repair is anytime: it refines its first solution until its time is up, so its row counts the time to
     that first solution (solved: found within the limit), as for pymapf's LaCAM and in the MAPF papers, and
     the sum of costs of the plan it returned."""
-    from .core.repair import repair
-    from .core.simulate import simulate
+    from app.core.mapf.repair import repair
+    from app.core.simulate import simulate
 
     t0 = time.perf_counter()
     outcome = repair(instance, plans, time_limit=time_limit - spent)
@@ -398,7 +399,7 @@ def _loop_in_child(instance_json: dict, time_limit: float) -> dict[str, Any]:
 
 
 def _loop_child_main(instance_json: dict, sender) -> None:
-    from .core.domain import parse_instance
+    from app.core.domain import parse_instance
 
     instance = parse_instance(instance_json)
     result = asyncio.run(solve(instance, SolveConfig(repair="none", max_iterations=MOVINGAI_LOOP_ITERATIONS)))
@@ -418,9 +419,9 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
     loop) with the time the loop left. Once a mode fails at some count on a map, the larger counts of that
     map are recorded as failures for it without running them (they only get harder).
     """
-    from .core.instances import MOVINGAI_MAPS, load_shipped_movingai
-    from .core.lacam import LacamProblem
-    from .core.simulate import simulate
+    from app.core.instances import MOVINGAI_MAPS, load_shipped_movingai
+    from app.core.mapf.lacam import LacamProblem
+    from app.core.simulate import simulate
 
     maps = maps or MOVINGAI_MAPS
     runs: list[dict[str, Any]] = []
@@ -494,7 +495,7 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
 
 
 def _scenario_rows(map_name: str) -> int:
-    from .core.instances import MOVINGAI_DIR
+    from app.core.instances import MOVINGAI_DIR
 
     lines = (MOVINGAI_DIR / f"{map_name}-random-1.scen").read_text().splitlines()
     return sum(1 for line in lines[1:] if line.strip())

@@ -44,9 +44,12 @@ from tensorly.decomposition import parafac  # noqa: E402
 
 from app.core.domain import Agent, Grid, Instance, JointPlan, parse_joint_plan  # noqa: E402
 from app.core.instances import PRESET_SPECS, preset  # noqa: E402
-from app.core.search import Task, grid_index, plan_path, shortest_length  # noqa: E402
-from app.core.simulate import find_conflicts, simulate  # noqa: E402
-from app.core.tensor import cp_rank_search, occupancy_vertex_conflicts, soft_tensor  # noqa: E402
+from app.core.grid import Task, grid_index
+from app.core.mapf.astar import plan_path, shortest_length  # noqa: E402
+from app.core.simulate import action_indices, find_conflicts, simulate  # noqa: E402
+from app.core.tensor.rank_search import cp_rank_search
+from app.core.tensor.occupancy import occupancy_vertex_conflicts
+from app.core.tensor.encoding import soft_tensor  # noqa: E402
 
 warnings.filterwarnings("ignore", message="Trying to compute SVD with n_eigenvecs", category=UserWarning)
 
@@ -157,7 +160,7 @@ def bench_presets(seeds: int, epsilon: float, repeats: int, reference_all: bool)
     for name in PRESET_SPECS:
         for seed in range(seeds):
             inst = preset(name, seed)
-            x = soft_tensor(independent_plans(inst).action_indices())
+            x = soft_tensor(action_indices(independent_plans(inst)))
             n = len(inst.agents)
             res, t_ours = best_time(lambda: cp_rank_search(x, epsilon=epsilon, random_state=seed), repeats)
             (r_svd, *_), t_svd = best_time(lambda: baseline_rank(x, n, epsilon, seed, "svd"), repeats)
@@ -217,7 +220,7 @@ def bench_scaling(sizes: list[int], epsilon: float, budget: float) -> list[dict]
     rows = []
     for n in sizes:
         inst = open_grid_instance(n, 32, 100, 0)
-        x = soft_tensor(independent_plans(inst).action_indices())
+        x = soft_tensor(action_indices(independent_plans(inst)))
         start = time.perf_counter()
         res = cp_rank_search(x, epsilon=epsilon, random_state=0)
         t_ours = time.perf_counter() - start

@@ -45,12 +45,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from analysis import independent_plans, reference_rank  # noqa: E402  (bench/analysis.py)
 
-from app.core.analysis import analyze, warm_start_from  # noqa: E402
+from app.core.tensor.analysis import analyze, warm_start_from  # noqa: E402
 from app.core.domain import Instance, JointPlan, parse_joint_plan  # noqa: E402
 from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset  # noqa: E402
-from app.core.refine import SolveConfig, solve  # noqa: E402
-from app.core.simulate import simulate  # noqa: E402
-from app.core.tensor import cp_rank_search, soft_tensor  # noqa: E402
+from app.core.loop.refine import SolveConfig, solve  # noqa: E402
+from app.core.simulate import action_indices, simulate  # noqa: E402
+from app.core.tensor.rank_search import cp_rank_search
+from app.core.tensor.encoding import soft_tensor  # noqa: E402
 
 PREVIOUS = "bc3cb9a"  # the last commit before warm starts, budgets and sparse conflict scores
 OUT = ROOT / "docs" / "results" / "bench_analysis_scale.json"
@@ -177,7 +178,7 @@ def bench_presets(seeds: int) -> dict:
             result = asyncio.run(solve(instance, SolveConfig(max_iterations=6, repair="none", noise=0.3, seed=seed)))
             previous = None
             for record in result.iterations:
-                x = soft_tensor(parse_joint_plan(record.plans, instance).action_indices())
+                x = soft_tensor(action_indices(parse_joint_plan(record.plans, instance)))
                 cold = cp_rank_search(x, random_state=seed)
                 if previous is not None:
                     warm = cp_rank_search(x, random_state=seed, warm_start=previous.warm_start())

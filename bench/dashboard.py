@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from app.core.analysis import analyze  # noqa: E402
+from app.core.tensor.analysis import analyze  # noqa: E402
 from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
 from service import start_server  # noqa: E402

@@ -34,8 +34,9 @@ sys.path.insert(0, str(ROOT))
 from app.core.domain import parse_instance  # noqa: E402
 from app.core.instances import load_movingai, maze_rows  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
-from app.core.repair import repair, warm_up  # noqa: E402
-from app.core.search import Task, grid_index, shortest_length  # noqa: E402
+from app.core.mapf.repair import repair, warm_up  # noqa: E402
+from app.core.grid import Task, grid_index
+from app.core.mapf.astar import shortest_length  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 

@@ -27,7 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.models import SolveConfig, SolveResult  # noqa: E402
-from app.core.refine import solve  # noqa: E402
+from app.core.loop.refine import solve  # noqa: E402
+from app.api_models import result_document  # noqa: E402
 from app.service.db import make_engine, upgrade_database  # noqa: E402
 from app.service.models import Job, JobStatus  # noqa: E402
 from app.service.repository import Repository  # noqa: E402
@@ -129,8 +130,8 @@ def main() -> None:
 
 def detail_numbers(kept: SolveResult, instance, row: dict) -> dict:
     result = without_cp(kept)
-    documents = {"default": result.document("default"), "full": result.document("full"),
-                 "full, keep_cp_factors": kept.document("full")}
+    documents = {"default": result_document(result, "default"), "full": result_document(result, "full"),
+                 "full, keep_cp_factors": result_document(kept, "full")}
     return {
         "agents": len(instance.agents), "horizon": instance.horizon, "cells": row["cells"],
         "iterations": len(result.iterations), "cp_rank": result.final_analysis.cp_rank,

@@ -9,7 +9,7 @@ Goals (issue 9), all measured in this one run:
 - warehouse-10-20-10-2-1, 400 agents: solved within 30 s;
 - peak memory of a 400-agent solve at most 1 GB (measured in a child process: its peak resident set).
 
-"Repair alone" is :func:`app.core.repair.repair` (default ``auto``) given each agent's independent shortest
+"Repair alone" is :func:`app.core.mapf.repair.repair` (default ``auto``) given each agent's independent shortest
 plan, the loop's first plans without constraints; their planning time is printed beside it. Its speed is the
 time to its first conflict-free joint plan doing every task within the horizon (pymapf's LaCAM, pure Python and
 non-anytime, returns its first solution too); its quality is the sum of costs of the plan it returns after its
@@ -45,10 +45,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.lacam import LacamProblem  # noqa: E402
+from app.core.mapf.lacam import LacamProblem  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
-from app.core.refine import solve  # noqa: E402
-from app.core.repair import repair, warm_up  # noqa: E402
+from app.core.loop.refine import solve  # noqa: E402
+from app.core.mapf.repair import repair, warm_up  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # noqa: E402
 

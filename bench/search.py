@@ -3,7 +3,7 @@
 The workload is what the product really asks of the search: every call of ``plan_path`` (and every rule added
 or removed) made by
 
-- the repair (``app.core.repair.repair``, default ``auto``: the local and neighbourhood steps, LaCAM* and the
+- the repair (``app.core.mapf.repair.repair``, default ``auto``: the local and neighbourhood steps, LaCAM* and the
   MAPF-LNS refinement) of the agents' independent shortest plans on ``random-32-32-20`` with 200 and 400
   agents, on ``warehouse-10-20-10-2-1`` with 400 agents, and on ``random-32-32-20`` with 200 agents that each
   collect one package first;
@@ -11,7 +11,7 @@ or removed) made by
   tables, entry rules) and CBS repair (avoidance tables and cost bounds).
 
 It is recorded once, running the current implementation, then replayed call by call through both
-implementations in this one run: the current ``app.core.search`` and ``bench/search_baseline.py`` (the code
+implementations in this one run: the current ``app.core.mapf.astar`` and ``bench/search_baseline.py`` (the code
 before the speed-up). Each replay is repeated (``--repeats``, alternating) and the fastest kept. Every call's
 result must have the same cost (or be None in both): the optimum does not change. The table also counts the
 calls whose plan (cells and actions) is identical. Time spent adding and removing rules is measured apart from
@@ -36,14 +36,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import app.core.search as current  # noqa: E402
+import app.core.mapf.astar as current  # noqa: E402
 import bench.search_baseline as baseline  # noqa: E402
-from app.core import cbs, lns, repair as repair_module  # noqa: E402
+from app.core.mapf import cbs, neighbourhood_search as lns, repair as repair_module  # noqa: E402
 from app.core.domain import MAX_HORIZON, Instance, parse_instance  # noqa: E402
 from app.core.instances import load_shipped_movingai, preset  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
-from app.core.planners import builtin  # noqa: E402
-from app.core.refine import solve  # noqa: E402
+from app.core.loop import builtin_planner as builtin  # noqa: E402
+from app.core.loop.refine import solve  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 
 _USERS = (lns, repair_module, cbs, builtin)  # the modules whose plan_path and SpaceTimeRules are recorded

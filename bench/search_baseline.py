@@ -43,7 +43,7 @@ class GridIndex:
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
         self._distances: dict[int, list[int]] = {}
-        self._heuristics: dict[Task, _Heuristic] = {}
+        self._heuristics: dict[Task, TaskBounds] = {}
 
     def _neighbors(self, c: int) -> tuple[int, ...]:
         if not self.free[c]:
@@ -65,11 +65,11 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
-    def heuristic(self, task: "Task") -> "_Heuristic":
+    def heuristic(self, task: "Task") -> "TaskBounds":
         if task not in self._heuristics:
             if len(self._heuristics) >= _CACHE_ENTRIES:
                 self._heuristics.clear()
-            self._heuristics[task] = _Heuristic(self, task)
+            self._heuristics[task] = TaskBounds(self, task)
         return self._heuristics[task]
 
     def distances(self, target: int) -> list[int]:
@@ -190,7 +190,7 @@ class PathResult:
     expanded: int
 
 
-class _Heuristic:
+class TaskBounds:
     """Lower bounds through the remaining pickups: ``cost`` to the final arrival, ``total`` to the put-down."""
 
     def __init__(self, index: GridIndex, task: Task):
@@ -330,7 +330,7 @@ class _Stepper:
     """The allowed (cell, stage) successors of (c, s) at time t: a pick-up when the next pickup is under the
     agent (else a wait), and the moves, minus what the rules forbid or what cannot finish in time."""
 
-    def __init__(self, index: GridIndex, task: Task, h: _Heuristic, rules: SpaceTimeRules, horizon: int,
+    def __init__(self, index: GridIndex, task: Task, h: TaskBounds, rules: SpaceTimeRules, horizon: int,
                  cost_bound: int | None):
         self.index, self.task, self.h, self.rules = index, task, h, rules
         self.horizon = horizon
@@ -384,7 +384,7 @@ def mdd_levels(index: GridIndex, task: Task, horizon: int, rules: SpaceTimeRules
     return levels
 
 
-def _static_tail(index: GridIndex, task: Task, h: _Heuristic, c: int, s: int,
+def _static_tail(index: GridIndex, task: Task, h: TaskBounds, c: int, s: int,
                  rng: random.Random | None) -> list[tuple[int, int]]:
     """(cell, stage) steps of a shortest completion on the static grid from (c, s)."""
     out = []
@@ -399,7 +399,7 @@ def _static_tail(index: GridIndex, task: Task, h: _Heuristic, c: int, s: int,
     return out
 
 
-def _result(index: GridIndex, task: Task, h: _Heuristic, horizon: int, parent: dict[int, int], key: int,
+def _result(index: GridIndex, task: Task, h: TaskBounds, horizon: int, parent: dict[int, int], key: int,
             tail: list[tuple[int, int]], expanded: int) -> PathResult:
     ncells, nstages = index.ncells, h.npickups + 1
     steps = []

@@ -40,11 +40,11 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.analysis import analyze  # noqa: E402
+from app.core.tensor.analysis import analyze  # noqa: E402
 from app.core.domain import parse_instance  # noqa: E402
 from app.core.instances import preset  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
-from app.core.refine import solve  # noqa: E402
+from app.core.loop.refine import solve  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "bench_service.json"
 BURST_REPORT = ROOT / "docs" / "results" / "bench_service_burst.md"

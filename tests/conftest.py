@@ -308,6 +308,6 @@ def compiled_lacam() -> None:
     """The repair's compiled searches loaded (compiled, tens of seconds, when no cache on disk holds them yet)
     before any test, as the service does at its start: else the first repair to need them would spend its time
     limit compiling."""
-    from app.core.repair import warm_up
+    from app.core.mapf.repair import warm_up
 
     warm_up()

@@ -9,8 +9,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.cli import format_analysis
-from app.core.analysis import (Analysis, SearchBudget, analyze, detector_metrics, pooled_pair_auc, roc_auc,
-                               warm_start_from)
+from app.core.tensor.analysis import (
+    Analysis,
+    SearchBudget,
+    analyze,
+    detector_metrics,
+    pooled_pair_auc,
+    roc_auc,
+    warm_start_from,
+)
 from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
 from app.core.models import MAX_SCORED_PAIRS
 from conftest import thousand_agent_crowd
@@ -245,7 +252,7 @@ def test_the_analysis_runs_blas_on_one_thread(monkeypatch):
     """Small matrices: more BLAS threads only wait on each other (and on busy cores, for seconds)."""
     from threadpoolctl import threadpool_info
 
-    from app.core import analysis
+    from app.core.tensor import analysis
 
     seen = []
     search = analysis.cp_rank_search
@@ -262,7 +269,7 @@ def test_the_analysis_runs_blas_on_one_thread(monkeypatch):
 def test_residual_detections_are_listed_up_to_the_cap_highest_scores_first(monkeypatch):
     """They grow with pairs of agents (over a hundred thousand, 6.5 MB, at 400 agents on a 64x64 maze with
     T = 1024): at most MAX_RESIDUAL_DETECTIONS are listed, the rest counted; the metrics see them all."""
-    import app.core.analysis as analysis_module
+    import app.core.tensor.analysis as analysis_module
 
     instance = parse_instance({"grid": {"width": 6, "height": 6}, "horizon": 8, "agents": [
         {"id": f"r{k}", "start": [k, 0], "goal": [5 - k, 5]} for k in range(6)]})

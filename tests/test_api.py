@@ -309,7 +309,7 @@ async def test_analyze_with_an_instance(client):
 
 
 async def test_analyze_plans_alone_matches_the_core(client):
-    from app.core.analysis import analyze
+    from app.core.tensor.analysis import analyze
 
     plans = [["move-E", "move-E", "wait"], ["move-W", "wait", "move-N"]]
     result = (await client.post("/analyze", json={"plans": plans})).json()

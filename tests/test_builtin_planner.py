@@ -6,13 +6,15 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from app.core.constraints import Constraint
+from app.core.loop.constraints import Constraint
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
-from app.core.planners import BuiltinPlanner, make_planner
-from app.core.planners.builtin import constraint_rules
-from app.core.search import Task, grid_index, plan_path
-from app.core.planners.base import AgentProblem, Planner
+from app.core.loop.builtin_planner import BuiltinPlanner
+from app.llm.planner import make_planner
+from app.core.loop.builtin_planner import constraint_rules
+from app.core.grid import Task, grid_index
+from app.core.mapf.astar import plan_path
+from app.core.loop.planner import AgentProblem, Planner
 from app.core.models import SolveConfig
 from app.core.simulate import simulate, single_agent_instance
 

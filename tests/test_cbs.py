@@ -6,10 +6,10 @@ import random
 
 import pytest
 
-from app.core.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
+from app.core.mapf.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai, preset
-from app.core.search import grid_index
+from app.core.grid import grid_index
 from app.experiments import independent_plans
 from app.core.simulate import simulate
 

@@ -12,7 +12,7 @@ import pytest
 
 from app.api_models import IterationSummary, JobPublic, JobStatus, JobSummaryPublic, PresetInfo
 from app.client import ApiError, AsyncClient, Client
-from app.core.analysis import Analysis
+from app.core.tensor.analysis import Analysis
 from conftest import LiveServer
 
 ITERATIONS = 6

@@ -6,11 +6,21 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.analysis import analyze
+from app.core.tensor.analysis import analyze
 from app.core.models import Analysis, ResidualConflict, Role
-from app.core.constraints import (STAGGER_DELAY, Constraint, render, agent_slack, detections, generate_constraints,
-                                  merge_constraints, next_constraints, refresh_reservations, replan_rounds,
-                                  yielding_agent)
+from app.core.loop.constraints import (
+    STAGGER_DELAY,
+    Constraint,
+    render,
+    agent_slack,
+    detections,
+    generate_constraints,
+    merge_constraints,
+    next_constraints,
+    refresh_reservations,
+    replan_rounds,
+    yielding_agent,
+)
 from app.core.domain import parse_instance
 from app.core.simulate import simulate
 

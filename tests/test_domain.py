@@ -2,6 +2,7 @@
 
 import pytest
 
+from app.core.simulate import action_indices
 from app.core.domain import (
     ACTIONS,
     MAX_AGENTS,
@@ -124,7 +125,7 @@ def test_plans_by_id_are_padded_with_wait_and_reported():
     assert plan.agent_ids == ("r0", "r1")
     assert plan.actions[0] == ("move-E", "move-E") + ("wait",) * 6
     assert plan.padded == {"r0": 6, "r1": 7}
-    assert plan.action_indices().shape == (2, 8)
+    assert action_indices(plan).shape == (2, 8)
 
 
 def test_plans_as_list_in_agent_order():

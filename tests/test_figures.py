@@ -9,7 +9,7 @@ from datetime import datetime, timezone
 import numpy as np
 import pytest
 
-from app.core.analysis import analyze
+from app.core.tensor.analysis import analyze
 from app.core.domain import ACTION_INDEX, ACTIONS
 from app.core.instances import load_shipped_movingai, preset
 from app.core.simulate import simulate
@@ -17,8 +17,15 @@ from app.service import figures
 from app.core.models import RepairReport
 from app.service.models import IterationSummary
 from app.service.routes.dashboard import STATIC_DIR
-from app.service.figures import (FIGURE_NAMES, FigureError, FigureInputs, agent_color, agent_colors, build_figure,
-                                 figure_json)
+from app.service.figures import (
+    FIGURE_NAMES,
+    FigureError,
+    FigureInputs,
+    agent_color,
+    agent_colors,
+    build_figure,
+    figure_json,
+)
 
 from conftest import wait_for_job
 

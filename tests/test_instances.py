@@ -6,8 +6,16 @@ from pathlib import Path
 import pytest
 
 from app.core.domain import MAX_AGENTS, MAX_HORIZON, DomainError
-from app.core.instances import (MOVINGAI_DIR, MOVINGAI_MAPS, PRESET_SPECS, PRESETS, load_movingai,
-                                load_shipped_movingai, parse_movingai, preset)
+from app.core.instances import (
+    MOVINGAI_DIR,
+    MOVINGAI_MAPS,
+    PRESET_SPECS,
+    PRESETS,
+    load_movingai,
+    load_shipped_movingai,
+    parse_movingai,
+    preset,
+)
 
 PAPER = {  # name: (agents, grid side, packages, T)
     "easy": (2, 5, 2, 10),
@@ -264,7 +272,8 @@ def test_a_start_or_goal_taken_twice_names_both_scenario_lines():
 def test_pickups_added_at_import_are_seeded_reachable_and_counted_by_the_derived_horizon():
     """A 400-agent import with one pickup added by hand kept the horizon of the start-goal distances (264 on
     den312d): the repair's plan needed 388 steps and 98 agents could not finish."""
-    from app.core.search import Task, grid_index, shortest_length
+    from app.core.grid import Task, grid_index
+    from app.core.mapf.astar import shortest_length
 
     walled = "type octile\nheight 3\nwidth 5\nmap\n..@..\n..@..\n..@..\n"  # two halves, not connected
     scen = "version 1\n0\tm\t5\t3\t0\t0\t1\t2\t2\n0\tm\t5\t3\t4\t0\t3\t2\t2\n"

@@ -12,12 +12,13 @@ from hypothesis import strategies as st
 
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
-from app.core.lacam import LacamProblem, first_solution, path_costs, solve_lacam
-from app.core.lns import Refiner, paths_from
+from app.core.mapf.lacam import LacamProblem, first_solution, path_costs, solve_lacam
+from app.core.mapf.neighbourhood_search import NeighbourhoodSearch, paths_from
 from app.core.models import SolveConfig
-from app.core.refine import solve
-from app.core.repair import CBS_MAX_AGENTS, repair
-from app.core.search import SpaceTimeRules, Task, grid_index
+from app.core.loop.refine import solve
+from app.core.mapf.repair import CBS_MAX_AGENTS, repair
+from app.core.mapf.astar import SpaceTimeRules
+from app.core.grid import Task, grid_index
 from app.core.simulate import simulate
 from app.experiments import independent_plans
 from test_cbs import conflicting_seeds, joint_optimum, random_tiny_instance
@@ -146,8 +147,8 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes,
     tasks = [Task.of(index, a) for a in instance.agents]
     rng = random.Random(seed)
     movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
-    with mock.patch("app.core.lns.fits", return_value=table):
-        refiner = Refiner(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes)
+    with mock.patch("app.core.mapf.neighbourhood_search.fits", return_value=table):
+        refiner = NeighbourhoodSearch(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes)
     before = [list(row) for row in paths.actions]
     report = refiner.run(time.perf_counter() + 0.3)
     longer = instance.model_copy(update={"horizon": length})
@@ -174,7 +175,7 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 8]
     tasks = [Task.of(index, a) for a in instance.agents]
-    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
+    refiner = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
     assert refiner._in_the_way(0) == [1]
     assert refiner._order("agent", [0, 1]) == [0, 1]
     deadline = time.perf_counter() + 5.0
@@ -201,7 +202,7 @@ def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_c
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 3]
     tasks = [Task.of(index, a) for a in instance.agents]
-    refiner = Refiner(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
+    refiner = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
     deadline = time.perf_counter() + 5.0
     with ThreadPoolExecutor(2) as pool:
         assert refiner._replan_all([[1], [0]], deadline, pool) == [0, 5 - 2]

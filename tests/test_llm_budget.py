@@ -10,10 +10,11 @@ import pytest
 
 from app.core.instances import preset
 from app.core.models import LLMSettings
-from app.core.planners import budget as budget_module
-from app.core.planners.base import AgentProblem
-from app.core.planners.budget import LLMBudget, LLMBudgetSettings, retry_after_seconds
-from app.core.planners.llm import LLMEnvironment, LLMPlanner
+from app.llm import budget as budget_module
+from app.core.loop.planner import AgentProblem
+from app.llm.budget import LLMBudget, LLMBudgetSettings
+from app.llm.retry import retry_after_seconds
+from app.llm.planner import LLMEnvironment, LLMPlanner
 from conftest import wait_for_job
 from openai_server import Reply
 

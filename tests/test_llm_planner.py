@@ -11,11 +11,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.constraints import Constraint
+from app.core.loop.constraints import Constraint
 from app.core.domain import ACTIONS, parse_instance
-from app.core.planners.base import AgentProblem
-from app.core.planners.llm import (AnswerError, LLMEnvironment, LLMPlanner, check_plan, normalize_action,
-                                   parse_actions, parse_joint_actions)
+from app.core.loop.planner import AgentProblem
+from app.llm.planner import (
+    AnswerError,
+    LLMEnvironment,
+    LLMPlanner,
+    check_plan,
+    normalize_action,
+    parse_actions,
+    parse_joint_actions,
+)
 from app.core.models import LLMSettings
 from openai_server import OpenAIServer, Reply, last_user_message
 

@@ -9,11 +9,12 @@ from hypothesis import strategies as st
 
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
-from app.core.lacam import LacamProblem
-from app.core.lns2 import CollisionRepair
-from app.core.repair import repair
-from app.core.search import Task, grid_index, plan_path
-from app.core.spacetime import HeldTable, plan_around
+from app.core.mapf.lacam import LacamProblem
+from app.core.mapf.collision_repair import CollisionRepair
+from app.core.mapf.repair import repair
+from app.core.grid import Task, grid_index
+from app.core.mapf.astar import plan_path
+from app.core.mapf.spacetime import HeldTable, plan_around
 from app.experiments import independent_plans
 from test_lacam import check, plans_of, small_instances, with_pickups
 

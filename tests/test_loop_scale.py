@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import pytest
 
-from app.core import refine
-from app.core.analysis import analyze_with_warm_start
+from app.core.loop import refine
+from app.core.tensor.analysis import analyze_with_warm_start
 from app.core.instances import MOVINGAI_MAPS, load_shipped_movingai
 from app.core.models import SolveConfig, Success
-from app.core.refine import solve
+from app.core.loop.refine import solve
 from app.core.simulate import simulate
 
 AGENTS = {"empty-8-8": 32}  # its scenario has 32 rows; 50 on the other maps

@@ -53,7 +53,7 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     the same after the upgrade, and the downgrade restores those columns from the analysis."""
     from alembic import command
 
-    from app.core.analysis import analyze
+    from app.core.tensor.analysis import analyze
     from app.core.instances import preset
     from app.service.db import alembic_config
     from app.service.repository import Repository
@@ -144,7 +144,7 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
 
     from app.core.instances import preset
     from app.core.models import SolveConfig
-    from app.core.refine import solve
+    from app.core.loop.refine import solve
     from app.service.db import alembic_config
     from app.service.repository import Repository
 

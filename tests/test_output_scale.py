@@ -20,10 +20,11 @@ import pytest
 
 from conftest import app_client, sqlite_url
 
-from app.core import refine
-from app.core.analysis import SearchBudget, analyze_with_warm_start
+from app.core.loop import refine
+from app.core.tensor.analysis import SearchBudget, analyze_with_warm_start
 from app.core.instances import load_shipped_movingai
-from app.core.models import MAX_SCORED_PAIRS, IterationPublic, IterationRecord, SolveConfig, SolveResult
+from app.core.models import MAX_SCORED_PAIRS, IterationRecord, SolveConfig, SolveResult
+from app.api_models import IterationPublic, iteration_public
 from app.service.db import make_engine
 from app.service.models import Job, JobStatus
 from app.service.repository import Repository
@@ -92,7 +93,7 @@ def test_solve_json_grows_with_agents_times_timesteps(result, instance, tmp_path
     assert default["final_analysis"]["cp"] is None
     for stored, record in zip(default["iterations"], result.iterations):
         assert stored["analysis"]["cp"] is None and "constraints" not in stored and "plans" not in stored
-        assert IterationPublic.model_validate(stored) == record.public()
+        assert IterationPublic.model_validate(stored) == iteration_public(record)
     # the full document is the result as the core made it
     assert SolveResult.model_validate_json(documents["full"]) == result
 
@@ -117,7 +118,7 @@ def test_stored_rows_grow_with_agents_times_timesteps_and_read_back_equal(result
     assert final <= ROW_BYTES_PER_CELL * cells(instance)
     for record in result.iterations:
         assert repository.iteration_record(job_id, record.index) == record
-        assert repository.iteration_public(job_id, record.index) == record.public()
+        assert repository.iteration_public(job_id, record.index) == iteration_public(record)
     engine.dispose()
 
 
@@ -150,7 +151,7 @@ async def weigh_responses(client, job_id: str, result: SolveResult, instance) ->
         base = f"/jobs/{job_id}/iterations/{record.index}"
         default = await client.get(base)
         assert len(default.content) <= DOCUMENT_BYTES_PER_CELL * cells(instance)
-        assert IterationPublic.model_validate_json(default.content) == record.public()
+        assert IterationPublic.model_validate_json(default.content) == iteration_public(record)
         full = await client.get(base, params={"detail": "full"})
         assert IterationRecord.model_validate_json(full.content) == record
         calls = (await client.get(f"{base}/planner-calls")).json()

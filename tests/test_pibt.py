@@ -7,10 +7,10 @@ import time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.core import lacam, pibt
+from app.core.mapf import lacam, lacam_kernel as pibt
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
-from app.core.lacam import LacamProblem, LacamSearch, successor
+from app.core.mapf.lacam import LacamProblem, LacamSearch, successor
 from test_lacam import small_instances
 
 _MASK = (1 << 64) - 1

@@ -8,13 +8,14 @@ import json
 
 import pytest
 
-from app.core.analysis import analyze
+from app.core.tensor.analysis import analyze
 from app.core.domain import parse_instance
 from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset
-from app.core.planners.base import AgentProblem, PlannerCall, PlanResult
+from app.core.loop.planner import AgentProblem, PlannerCall, PlanResult
 from app.core.models import IterationRecord, LLMSettings, SolveConfig
-from app.core.refine import loop_stop, solve
+from app.core.loop.refine import loop_stop, solve
 from app.core.simulate import simulate
+from app.llm.planner import solve_with_planner
 from openai_server import OpenAIServer, Reply, last_user_message
 
 SEEDS = range(5)
@@ -362,7 +363,7 @@ async def test_llm_loop_never_crashes_and_records_each_fallback(llm_env, failure
         llm_env(server)
         config = SolveConfig(planner="openai", fallback=fallback, max_iterations=2, repair="none",
                              llm=LLMSettings(timeout=0.3, retries=1))
-        result = await solve(CROSSING, config)
+        result = await solve_with_planner(CROSSING, config)
     for record in result.iterations:
         calls = {c.agent_id: c for c in record.planner_calls}
         assert calls["a"].valid and calls["a"].fallback is None
@@ -384,7 +385,7 @@ async def test_llm_loop_replans_with_the_constraints_in_the_prompt(llm_env):
 
     with OpenAIServer(answer) as server:
         llm_env(server)
-        result = await solve(CROSSING, SolveConfig(planner="openai"))
+        result = await solve_with_planner(CROSSING, SolveConfig(planner="openai"))
     assert [r.n_conflicts for r in result.iterations] == [1, 0]
     assert result.converged and result.success and not result.repaired
     [call] = result.iterations[1].planner_calls  # only b, the agent that yields, is asked again

@@ -7,12 +7,13 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.core import pibt
+from app.core.mapf import lacam_kernel as pibt
 from app.core.domain import parse_instance
 from app.core.instances import maze_rows
-from app.core.lacam import LacamProblem, LacamSearch, first_solution, tasks_done
-from app.core.repair import repair
-from app.core.search import Task, grid_index, plan_path, shortest_length
+from app.core.mapf.lacam import LacamProblem, LacamSearch, first_solution, tasks_done
+from app.core.mapf.repair import repair
+from app.core.grid import Task, grid_index
+from app.core.mapf.astar import plan_path, shortest_length
 from app.core.simulate import simulate
 from test_lacam import check, plans_of, small_instances
 

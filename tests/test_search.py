@@ -1,7 +1,7 @@
 """The space-time A* against a plain reference search on small random grids with random rules.
 
 The reference is a breadth-first sweep over timesteps of every reachable (cell, packages collected) pair,
-written from the rules' meaning alone (it shares no code with app.core.search): its first time at which the
+written from the rules' meaning alone (it shares no code with app.core.mapf.astar): its first time at which the
 agent can be at the goal with only goal-lying pickups left, stay there for good and finish within the horizon
 and the cost bound is the optimal cost. Every plan returned is checked against each rule independently and run
 through the simulator.
@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.core.domain import Grid, parse_instance
-from app.core.search import UNREACHABLE, SpaceTimeRules, Task, grid_index, plan_path
+from app.core.grid import UNREACHABLE, Task, grid_index
+from app.core.mapf.astar import SpaceTimeRules, plan_path
 from app.core.simulate import simulate
 
 _MOVES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}

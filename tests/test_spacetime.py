@@ -1,4 +1,4 @@
-"""The compiled space-time A* (app.core.spacetime) against the reference search and the Python A*.
+"""The compiled space-time A* (app.core.mapf.spacetime) against the reference search and the Python A*.
 
 Hard mode: the random rules of tests/test_search.py's cases (without region entries, which only the Python
 search knows) are written into a held table by its documented layout; the plan found must cost the reference
@@ -14,13 +14,14 @@ import random
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.core import spacetime
+from app.core.mapf import spacetime
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
-from app.core.repair import repair
-from app.core.search import SpaceTimeRules, Task, grid_index, plan_path
+from app.core.mapf.repair import repair
+from app.core.mapf.astar import SpaceTimeRules, plan_path
+from app.core.grid import Task, grid_index
 from app.core.simulate import simulate
-from app.core.spacetime import HeldTable, plan_around
+from app.core.mapf.spacetime import HeldTable, plan_around
 from app.experiments import independent_plans
 from test_search import Case
 

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from tensorly.decomposition import parafac
 
 from app.core import tensor as tc
+from app.core.tensor import cp, rank_search
 from app.core.domain import ACTIONS, Agent, Grid, Instance, JointPlan
 from app.core.simulate import simulate
 
@@ -67,15 +68,15 @@ def test_actions_are_validated():
 
 def test_one_hot_mttkrp_matches_dense():
     x = tc.soft_tensor(random_actions(40, 60, 1))
-    one_hot = tc._OneHot(x.argmax(axis=2), (1 - 0.8) / 6, 0.8, K)
-    dense = tc._Dense(x)
+    one_hot = cp._OneHot(x.argmax(axis=2), (1 - 0.8) / 6, 0.8, K)
+    dense = cp._Dense(x)
     rng = np.random.default_rng(0)
     u, v, w = rng.random((40, 5)), rng.random((60, 5)), rng.random((K, 5))
     np.testing.assert_allclose(one_hot.m1(v, w), dense.m1(v, w), rtol=1e-12)
     np.testing.assert_allclose(one_hot.m2(u, w), dense.m2(u, w), rtol=1e-12)
     np.testing.assert_allclose(one_hot.m3(u, v), dense.m3(u, v), rtol=1e-12)
-    assert isinstance(tc._operator(x), tc._OneHot)
-    assert isinstance(tc._operator(x + 1e-9 * rng.random(x.shape)), tc._Dense)
+    assert isinstance(cp._operator(x), cp._OneHot)
+    assert isinstance(cp._operator(x + 1e-9 * rng.random(x.shape)), cp._Dense)
 
 
 # ALS is a local method: from some starts it swamps; these seeds converge (deterministically).
@@ -135,11 +136,11 @@ def test_svd_start_matches_tensorly_init_svd():
     from tensorly.decomposition._cp import initialize_cp
 
     x = tc.soft_tensor(random_actions(4, 9, 5))
-    ours = tc._svd_init(x, 3, np.random.default_rng(0))
+    ours = cp._svd_init(x, 3, np.random.default_rng(0))
     _, ref = initialize_cp(x, 3, init="svd")
     for a, b in zip(ours, ref):  # singular vectors are defined up to sign
         np.testing.assert_allclose(np.abs(a), np.abs(b), atol=1e-10)
-    wide = tc._svd_init(x, 6, np.random.default_rng(0))  # more columns than agents: padded, as tensorly does
+    wide = cp._svd_init(x, 6, np.random.default_rng(0))  # more columns than agents: padded, as tensorly does
     assert [f.shape for f in wide] == [(4, 6), (9, 6), (K, 6)]
 
 
@@ -149,7 +150,7 @@ def test_rank_search_just_below_r_star_gets_every_start():
     below = res.rank - 1
     if below >= res.lower_bound:
         # R* - 1 failed from a warm start, the HOSVD start and a random start
-        probe = tc._RankProbe(x, epsilon=0.1, random_state=1, n_restarts=2, max_iter=200, tol=1e-7)
+        probe = rank_search._RankProbe(x, epsilon=0.1, random_state=1, n_restarts=2, max_iter=200, tol=1e-7)
         assert not probe.restarts(below)
         assert probe.runs == 2
         assert dict(res.rank_curve)[below] > 0.1

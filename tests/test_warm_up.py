@@ -7,13 +7,13 @@ import sys
 
 from conftest import REPO_ROOT
 
-from app.core import repair
+from app.core.mapf import repair
 from app.service import api
 
 
 def test_the_repair_warm_up_loads_the_space_time_search_and_lacam():
     loaded = subprocess.run(
-        [sys.executable, "-c", "from app.core import lacam, repair, spacetime\n"
+        [sys.executable, "-c", "from app.core.mapf import lacam, repair, spacetime\n"
                                "assert not spacetime._warm and not lacam._warm\n"
                                "repair.warm_up()\n"
                                "print(spacetime._warm, lacam._warm)"],
@@ -25,4 +25,4 @@ def test_the_repair_warm_up_loads_the_space_time_search_and_lacam():
 def test_the_service_and_the_image_warm_up_the_same_way():
     assert api.warm_up is repair.warm_up
     dockerfile = (REPO_ROOT / "Dockerfile").read_text()
-    assert 'python -c "from app.core.repair import warm_up; warm_up()"' in dockerfile
+    assert 'python -c "from app.core.mapf.repair import warm_up; warm_up()"' in dockerfile

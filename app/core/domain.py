@@ -11,7 +11,6 @@ import re
 from functools import cached_property
 from typing import Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 ACTIONS: tuple[str, ...] = ("move-N", "move-S", "move-E", "move-W", "pick-up", "put-down", "wait")
@@ -121,12 +120,6 @@ class JointPlan(BaseModel):
     @property
     def horizon(self) -> int:
         return len(self.actions[0]) if self.actions else 0
-
-    def action_indices(self) -> np.ndarray:
-        """The plan as an int array of shape (N, T) of indices into ``ACTIONS``."""
-        return np.array([[ACTION_INDEX[a] for a in row] for row in self.actions], dtype=np.int64).reshape(
-            len(self.actions), self.horizon
-        )
 
     def as_dict(self) -> dict[str, list[str]]:
         return {aid: list(row) for aid, row in zip(self.agent_ids, self.actions)}

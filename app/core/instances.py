@@ -28,8 +28,9 @@ from pathlib import Path
 
 from scipy.sparse.csgraph import connected_components
 
-from .domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
-from .search import UNREACHABLE, GridIndex, Task, grid_index, shortest_length
+from app.core.domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
+from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
+from app.core.mapf.astar import shortest_length
 
 MOVINGAI_DIR = Path(__file__).resolve().parent.parent / "data" / "movingai"
 MOVINGAI_MAPS = ("empty-8-8", "random-32-32-20", "room-32-32-4", "maze-32-32-2", "warehouse-10-20-10-2-1")

@@ -7,12 +7,62 @@ import them without importing each other.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, computed_field
 
-from .domain import ACTIONS
-from .simulate import Conflict, InvalidAction
+from app.core.domain import ACTIONS
+
+
+class Conflict(BaseModel):
+    """An exact conflict. A swap's ``t`` is the step from t to t+1; its ``cell`` is the first agent's cell at t."""
+
+    model_config = ConfigDict(frozen=True)
+
+    kind: Literal["vertex", "swap"]
+    agents: tuple[str, str]
+    t: int
+    cell: tuple[int, int]
+
+    @property
+    def action_timestep(self) -> int:
+        """The timestep (1..T) of the action that makes the conflict, the tensor analysis' ``t``: action t
+        brings the agents to ``pos(t)`` (a vertex conflict at t), action t+1 takes them across each other
+        (a swap between t and t+1)."""
+        return self.t + 1 if self.kind == "swap" else self.t
+
+
+class InvalidAction(BaseModel):
+    """An action that could not be carried out at step t (the agent stayed where it was)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    agent: str
+    t: int
+    action: str
+    reason: str
+
+
+def tucker_rank_problem(ranks, shape: tuple[int, int, int] | None = None) -> str | None:
+    """What is wrong with Tucker ranks (P, Q, S) for a tensor of ``shape`` (N, T, K), or None when they fit.
+
+    Each rank is a positive integer; with a shape, ``r_n <= min(I_n, prod_{m != n} I_m)`` (the rank of the
+    mode-n unfolding). Without a shape only positivity is checked.
+    """
+    if ranks is None:
+        return None
+    if len(ranks) != 3 or any(int(r) != r or r < 1 for r in ranks):
+        return f"tucker_ranks must be three positive integers, got {tuple(ranks)}"
+    if shape is None:
+        return None
+    total = math.prod(shape)
+    for rank, dim, mode in zip(ranks, shape, ("agents", "timesteps", "actions")):
+        limit = min(dim, total // dim) if dim else 0
+        if rank > limit:
+            return (f"tucker_ranks {tuple(ranks)}: the {mode} rank {rank} exceeds {limit}, the most a tensor of "
+                    f"shape {tuple(shape)} allows")
+    return None
 
 
 class TensorParams(BaseModel):
@@ -31,7 +81,7 @@ class AnalysisParams(TensorParams):
 
     tucker_ranks: tuple[int, int, int] | None = Field(
         default=None, description="Tucker ranks (P, Q, S), each at least 1 and at most its mode allows "
-        "(app.core.tensor.tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))")
+        "(tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))")
     rank_time_limit: float = Field(
         default=10.0, gt=0.0, le=600.0, description="seconds the CP rank search may take; past them R* is the "
         "best upper bound found (cp_rank_exact false) and the analysis still completes")
@@ -41,7 +91,7 @@ class AnalysisParams(TensorParams):
         return TensorParams(**{name: getattr(self, name) for name in TensorParams.model_fields})
 
 
-# ---------------------------------------------------------------- constraints (rules in app.core.constraints)
+# ---------------------------------------------------------------- constraints (rules in app.core.loop.constraints)
 
 
 class Constraint(BaseModel):
@@ -100,7 +150,6 @@ def _timed_cells(c: Constraint) -> str:
 # ---------------------------------------------------------------- the analysis of a joint plan
 
 
-Detail = Literal["default", "full"]  # the two forms of a document: default (grows with N x T) and full
 
 
 class RankPoint(BaseModel):
@@ -191,7 +240,7 @@ class DetectorMetrics(BaseModel):
 
 
 class Analysis(BaseModel):
-    """Everything :func:`app.core.analysis.analyze` computes. Keys that need the instance are ``None``
+    """Everything :func:`app.core.tensor.analysis.analyze` computes. Keys that need the instance are ``None``
     without one. Timestep ``t`` (1..T) is the t-th action; positions run over 0..T."""
 
     model_config = ConfigDict(frozen=True)
@@ -252,7 +301,7 @@ class LLMSettings(BaseModel):
 
 
 class SolveConfig(AnalysisParams):
-    """How a solve runs (see :mod:`app.core.refine`); the analysis parameters apply to every iteration."""
+    """How a solve runs (see :mod:`app.core.loop.refine`); the analysis parameters apply to every iteration."""
 
     planner: Literal["builtin", "openai", "azure"] = "builtin"
     method: Literal["tensor_coord", "independent", "round_robin", "joint"] = "tensor_coord"
@@ -393,38 +442,9 @@ class IterationRecord(IterationBase):
     def residual_conflicts(self) -> list[ResidualConflict]:
         return IterationBase.residual_conflicts.fget(self)
 
-    def public(self) -> "IterationPublic":
-        """The default document of this iteration."""
-        return IterationPublic(
-            **{name: getattr(self, name) for name in IterationBase.model_fields
-               if name not in ("analysis", "planner_calls")},
-            analysis=self.analysis.without_cp(),
-            planner_calls=[call.summary() for call in self.planner_calls],
-            n_constraints=len(self.constraints),
-            n_next_constraints=len(self.next_constraints),
-            n_new_constraints=sum(1 for c in self.next_constraints if c.iteration == self.index),
-        )
-
-    def document(self, detail: Detail) -> dict[str, Any]:
-        """This iteration as JSON, in its default or its full form."""
-        return (self if detail == "full" else self.public()).model_dump(mode="json")
-
-
-class IterationPublic(IterationBase):
-    """An iteration's default document, which grows with agents x timesteps: everything but its constraint
-    lists (counted here; with their paths and texts from ``GET /jobs/{id}/iterations/{k}/constraints`` or
-    ``detail=full``), the planner calls' prompts and answers (``GET /jobs/{id}/iterations/{k}/planner-calls``
-    or ``detail=full``) and the analysis' CP factors (``analysis.cp`` is None; given with ``detail=full``). The
-    plans, positions, exact and residual conflicts are those of ``analysis`` (``plans`` and the others are
-    properties here), not repeated at the top level."""
-
-    n_constraints: int  # given this iteration
-    n_next_constraints: int  # in force for the next iteration
-    n_new_constraints: int  # of those, made by this iteration from its detections
-
 
 class RepairReport(BaseModel):
-    """What repair did (:mod:`app.core.repair`): ``method`` is the step that produced the final plans."""
+    """What repair did (:mod:`app.core.mapf.repair`): ``method`` is the step that produced the final plans."""
 
     method: Literal["none", "cbs", "local", "neighborhood", "lacam", "lns2", "prioritized"]
     solved: bool
@@ -446,7 +466,7 @@ class SolveResult(BaseModel):
     final_analysis: Analysis  # of the final plans: the best iteration's, or the repaired plans'
     repair: RepairReport | None
     iterations: list[IterationRecord]
-    loop_stopped: str | None = None  # why the tensor_coord loop stopped (app.core.refine.loop_stop)
+    loop_stopped: str | None = None  # why the tensor_coord loop stopped (app.core.loop.refine.loop_stop)
 
     def __repr__(self) -> str:
         # Short: asyncio.run (Python 3.11) formats its main task, result included, when it closes; the full
@@ -488,11 +508,3 @@ class SolveResult(BaseModel):
     @property
     def makespan(self) -> int:
         return self.final_analysis.makespan or 0
-
-    def document(self, detail: Detail) -> dict[str, Any]:
-        """The result as JSON. ``default``: each iteration's default document and the final analysis without
-        its CP factors, a size that grows with agents x timesteps; ``full``: everything."""
-        if detail == "full":
-            return self.model_dump(mode="json")
-        light = self.model_copy(update={"final_analysis": self.final_analysis.without_cp(), "iterations": []})
-        return {**light.model_dump(mode="json"), "iterations": [r.document(detail) for r in self.iterations]}

@@ -1,17 +1,17 @@
 """The exact simulator: ground truth for positions, invalid actions, conflicts and task success.
 
-Semantics are DESIGN section 4. The simulation is vectorised over agents; conflicts are found by
+Semantics are those of docs/domain.md. The simulation is vectorised over agents; conflicts are found by
 sorting hashed (t, cell) keys, O(N*T log(N*T)), never by comparing every pair of agents.
 """
 
 from __future__ import annotations
 
-from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_serializer
 
-from .domain import ACTION_INDEX, ACTIONS, Instance, JointPlan, parse_joint_plan
+from app.core.domain import ACTION_INDEX, ACTIONS, Instance, JointPlan, parse_joint_plan
+from app.core.models import Conflict, InvalidAction
 
 _DX = np.array([0, 0, 1, -1, 0, 0, 0], dtype=np.int64)
 _DY = np.array([1, -1, 0, 0, 0, 0, 0], dtype=np.int64)
@@ -19,33 +19,10 @@ _PICK = ACTION_INDEX["pick-up"]
 _PUT = ACTION_INDEX["put-down"]
 
 
-class Conflict(BaseModel):
-    """An exact conflict. A swap's ``t`` is the step from t to t+1; its ``cell`` is the first agent's cell at t."""
-
-    model_config = ConfigDict(frozen=True)
-
-    kind: Literal["vertex", "swap"]
-    agents: tuple[str, str]
-    t: int
-    cell: tuple[int, int]
-
-    @property
-    def action_timestep(self) -> int:
-        """The timestep (1..T) of the action that makes the conflict, the tensor analysis' ``t``: action t
-        brings the agents to ``pos(t)`` (a vertex conflict at t), action t+1 takes them across each other
-        (a swap between t and t+1)."""
-        return self.t + 1 if self.kind == "swap" else self.t
-
-
-class InvalidAction(BaseModel):
-    """An action that could not be carried out at step t (the agent stayed where it was)."""
-
-    model_config = ConfigDict(frozen=True)
-
-    agent: str
-    t: int
-    action: str
-    reason: str
+def action_indices(plan: JointPlan) -> np.ndarray:
+    """The plan as an int array of shape (N, T) of indices into ``ACTIONS``."""
+    return np.array([[ACTION_INDEX[a] for a in row] for row in plan.actions], dtype=np.int64).reshape(
+        len(plan.actions), plan.horizon)
 
 
 class SimulationResult(BaseModel):
@@ -78,7 +55,7 @@ class SimulationResult(BaseModel):
 def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationResult:
     """Run the joint plan on the instance and report everything DESIGN section 4 defines."""
     plan = parse_joint_plan(plans, instance)
-    actions = plan.action_indices()
+    actions = action_indices(plan)
     positions, invalid, delivered, pickup_state = _transition(instance, actions)
     conflicts = find_conflicts(positions, instance.agent_ids)
     ids = instance.agent_ids

@@ -10,10 +10,10 @@ from importlib import import_module
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .api import create_app
-    from .db import upgrade_database
-    from .server import run_server
-    from .settings import Settings
+    from app.service.api import create_app
+    from app.service.db import upgrade_database
+    from app.service.server import run_server
+    from app.service.settings import Settings
 
 _HOMES = {"Settings": ".settings", "create_app": ".api", "run_server": ".server", "upgrade_database": ".db"}
 

@@ -14,27 +14,27 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.middleware.gzip import GZipMiddleware
 from fastapi.openapi.utils import get_openapi
 
-from app.core.planners import LLMEnvironment
-from app.core.planners.budget import make_budget_directory
-from app.core.repair import warm_up
+from app.llm.planner import LLMEnvironment
+from app.llm.budget import make_budget_directory
+from app.core.mapf.repair import warm_up
 
-from .compute import AnalysisPool
-from .db import check_schema, libpq_url, make_engine, upgrade_database
-from .deps import Services
-from .errors import ErrorResponse, install_error_handlers
-from .events import JobEvents, PostgresJobEvents
-from .lock import DatabaseLock
-from .metrics import Metrics
-from .middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
-from .repository import Repository
-from .routes import analyze, dashboard, health, instances, jobs, metrics as metrics_route, presets, solve
-from .routes.health import package_version
-from .runner import JobRunner
-from .settings import Settings
-from .webhooks import WebhookDispatcher
+from app.service.compute import AnalysisPool
+from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
+from app.service.deps import Services
+from app.service.errors import ErrorResponse, install_error_handlers
+from app.service.events import JobEvents, PostgresJobEvents
+from app.service.lock import DatabaseLock
+from app.service.metrics import Metrics
+from app.service.middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
+from app.service.repository import Repository
+from app.service.routes import analyze, dashboard, health, instances, jobs, metrics as metrics_route, presets, solve
+from app.service.routes.health import package_version
+from app.service.runner import JobRunner
+from app.service.settings import Settings
+from app.service.webhooks import WebhookDispatcher
 
 if TYPE_CHECKING:
-    from .queue import QueueClient
+    from app.service.queue import QueueClient
 
 log = logging.getLogger("tensor_coord.api")
 
@@ -101,7 +101,7 @@ async def lifespan(app: FastAPI):
 def _jobs_machinery(settings: Settings, repository: Repository,
                     budget_directory: str) -> tuple[JobEvents, "JobRunner | QueueClient"]:
     if settings.distributed:
-        from .queue import QueueClient
+        from app.service.queue import QueueClient
 
         return PostgresJobEvents(libpq_url(settings.database_url)), QueueClient(settings, repository)
     events = JobEvents()

@@ -9,10 +9,10 @@ from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 from typing import Callable
 
-from app.core.planners import LLMEnvironment
+from app.llm.planner import LLMEnvironment
 
-from .processes import Lifeline
-from .solve_process import run_job
+from app.service.processes import Lifeline
+from app.service.solve_process import run_job
 
 
 class SolveAttempt:

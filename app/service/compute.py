@@ -18,15 +18,16 @@ from typing import Any
 
 import orjson
 
-from app.core.analysis import analyze
+from app.core.tensor.analysis import analyze
 from app.core.domain import DomainError, Instance, parse_instance
-from app.core.models import Analysis, Detail, RepairReport
-from app.core.simulate import Conflict
+from app.core.models import Analysis, RepairReport
+from app.api_models import Detail
+from app.core.models import Conflict
 
-from . import figures
-from .models import IterationSummary
+from app.service import figures
+from app.service.models import IterationSummary
 
-from .processes import Lifeline, prepare_child, process_context
+from app.service.processes import Lifeline, prepare_child, process_context
 
 
 def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any], detail: Detail = "default") -> bytes:

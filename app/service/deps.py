@@ -9,17 +9,17 @@ from typing import TYPE_CHECKING, Annotated, Any, Callable, TypeVar
 
 from fastapi import Depends, Path, Request
 
-from .compute import AnalysisPool
-from .errors import not_found
-from .events import JobEvents
-from .metrics import Metrics
-from .models import Job
-from .repository import Repository
-from .runner import JobRunner
+from app.service.compute import AnalysisPool
+from app.service.errors import not_found
+from app.service.events import JobEvents
+from app.service.metrics import Metrics
+from app.service.models import Job
+from app.service.repository import Repository
+from app.service.runner import JobRunner
 
 if TYPE_CHECKING:
-    from .queue import QueueClient
-from .settings import Settings
+    from app.service.queue import QueueClient
+from app.service.settings import Settings
 
 T = TypeVar("T")
 

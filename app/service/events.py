@@ -15,7 +15,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 from typing import Iterator
 
-from .repository import JOB_CHANGES
+from app.service.repository import JOB_CHANGES
 
 log = logging.getLogger("tensor_coord.events")
 

@@ -31,10 +31,10 @@ import orjson
 
 from app.core.domain import ACTION_INDEX, ACTIONS, Instance
 from app.core.models import Analysis, RepairReport
-from app.core.simulate import Conflict
-from app.core.tensor import soft_tensor
+from app.core.models import Conflict
+from app.core.tensor.encoding import soft_tensor
 
-from .models import IterationSummary
+from app.service.models import IterationSummary
 
 Figure = dict[str, Any]
 

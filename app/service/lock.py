@@ -14,7 +14,7 @@ import os
 import socket
 from pathlib import Path
 
-from .db import sqlite_file
+from app.service.db import sqlite_file
 
 
 class DatabaseInUse(RuntimeError):

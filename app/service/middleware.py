@@ -11,8 +11,8 @@ import uuid
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .errors import error_response
-from .logs import job_id_var, request_id_var
+from app.service.errors import error_response
+from app.service.logs import job_id_var, request_id_var
 
 access_log = logging.getLogger("tensor_coord.access")
 

@@ -6,7 +6,7 @@ the instance: its plans, positions, exact conflicts, success and invalid actions
 curve, residual rho, conflict scores and Tucker factors; nothing of it is stored a second time. Its CP
 factors (N x R*, R* >= N: the one part that grows with N^2) are in ``cp``, only when the solve kept them
 (``keep_cp_factors``), read only for ``detail=full``.
-``constraints`` and ``next_constraints`` are in the compact form of :mod:`app.core.compact`. A finished
+``constraints`` and ``next_constraints`` are in the compact form of :mod:`app.core.loop.compact`. A finished
 job's ``final_analysis`` is the Analysis of its final plans (the figures of ``iteration=final`` read it).
 """
 
@@ -108,8 +108,8 @@ class Iteration(SQLModel, table=True):
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
     cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
-    constraints: list[Any] = Field(sa_type=JSON)  # app.core.compact entries: the constraints given
-    next_constraints: list[Any] = Field(sa_type=JSON)  # app.core.compact entries against ``constraints``
+    constraints: list[Any] = Field(sa_type=JSON)  # app.core.loop.compact entries: the constraints given
+    next_constraints: list[Any] = Field(sa_type=JSON)  # app.core.loop.compact entries against ``constraints``
     timings: dict[str, Any] = Field(sa_type=JSON)
     priorities: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the loop's raised priority levels
     raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far

@@ -31,15 +31,15 @@ from procrastinate import App, BaseRetryStrategy, JobContext, PsycopgConnector, 
 from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
-from app.core.planners import LLMEnvironment
-from app.core.planners.budget import make_budget_directory
+from app.llm.planner import LLMEnvironment
+from app.llm.budget import make_budget_directory
 
-from .attempt import SolveAttempt
-from .db import libpq_url, make_engine
-from .models import JobStatus
-from .processes import Lifeline, process_context
-from .repository import Repository
-from .settings import Settings
+from app.service.attempt import SolveAttempt
+from app.service.db import libpq_url, make_engine
+from app.service.models import JobStatus
+from app.service.processes import Lifeline, process_context
+from app.service.repository import Repository
+from app.service.settings import Settings
 
 log = logging.getLogger("tensor_coord.worker")
 

@@ -12,10 +12,11 @@ from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.core.compact import new_constraint_count, stored_constraints, stored_iteration
-from app.core.models import Detail, IterationPublic, IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
+from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
+from app.api_models import Detail, IterationPublic
+from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
 
-from .models import (
+from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
     Iteration,

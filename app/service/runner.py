@@ -13,12 +13,12 @@ from __future__ import annotations
 import asyncio
 import logging
 
-from .attempt import SolveAttempt
-from .events import JobEvents
-from .logs import job_id_var
-from .models import JobStatus
-from .processes import Lifeline, process_context
-from .repository import Repository
+from app.service.attempt import SolveAttempt
+from app.service.events import JobEvents
+from app.service.logs import job_id_var
+from app.service.models import JobStatus
+from app.service.processes import Lifeline, process_context
+from app.service.repository import Repository
 
 log = logging.getLogger("tensor_coord.runner")
 

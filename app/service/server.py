@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import uvicorn
 
-from .api import create_app
-from .logs import configure_logging
-from .db import check_schema
-from .lock import DatabaseLock
-from .settings import Settings
+from app.service.api import create_app
+from app.service.logs import configure_logging
+from app.service.db import check_schema
+from app.service.lock import DatabaseLock
+from app.service.settings import Settings
 
 
 def run_server(

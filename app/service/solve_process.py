@@ -12,17 +12,17 @@ import logging
 import os
 from multiprocessing.connection import Connection
 
-from app.core import refine
+
 from app.core.domain import parse_instance
 from app.core.models import IterationRecord, SolveConfig
-from app.core.planners import LLMEnvironment
+from app.llm.planner import LLMEnvironment, solve_with_planner
 
-from .db import make_engine
-from .logs import configure_logging, job_id_var
-from .models import JobStatus
-from .processes import prepare_child
-from .repository import Repository
-from .settings import Settings
+from app.service.db import make_engine
+from app.service.logs import configure_logging, job_id_var
+from app.service.models import JobStatus
+from app.service.processes import prepare_child
+from app.service.repository import Repository
+from app.service.settings import Settings
 
 log = logging.getLogger("tensor_coord.solve")
 
@@ -65,8 +65,8 @@ def run_job(
             instance = parse_instance(job.instance)
             config = SolveConfig.model_validate(job.config)
             log.info("solve started, after %d committed iteration(s)", len(done))
-            result = asyncio.run(refine.solve(instance, config, progress=commit, resume_from=done or None,
-                                              llm_environment=llm_environment))
+            result = asyncio.run(solve_with_planner(instance, config, llm_environment=llm_environment, progress=commit,
+                                                    resume_from=done or None))
             repository.record_result(job_id, result, attempt)
             log.info("solve succeeded after %d iteration(s)", len(result.iterations))
         except Exception as exc:

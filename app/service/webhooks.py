@@ -29,9 +29,9 @@ import httpx
 
 from app.core.domain import DomainError
 
-from .models import WebhookDelivery, utcnow
-from .repository import Repository
-from .settings import Settings
+from app.service.models import WebhookDelivery, utcnow
+from app.service.repository import Repository
+from app.service.settings import Settings
 
 log = logging.getLogger("tensor_coord.webhooks")
 

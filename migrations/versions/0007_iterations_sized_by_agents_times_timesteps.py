@@ -6,7 +6,7 @@
   CS series to its peak, the timestep of the peak and the count of timesteps above tau, at most
   ``MAX_SCORED_PAIRS`` pairs (highest peak first) and ``conflict_scores_omitted``. The series are
   ``rho_i * rho_j`` and the downgrade computes them again from ``rho``.
-- ``constraints`` and ``next_constraints`` in the compact form of ``app.core.compact`` (no text, reserved
+- ``constraints`` and ``next_constraints`` in the compact form of ``app.core.loop.compact`` (no text, reserved
   paths read from the iteration's positions, the constraints in force next referring to those given); the
   downgrade writes them out whole again, with their texts.
 
@@ -20,7 +20,7 @@ import numpy as np
 import sqlalchemy as sa
 from alembic import op
 
-from app.core.compact import encode_constraints, stored_constraints
+from app.core.loop.compact import encode_constraints, stored_constraints
 from app.core.models import Constraint
 
 revision = '0007'

@@ -8,11 +8,11 @@ from fastapi import APIRouter, Body, Query
 from fastapi.responses import Response
 
 from app.api_models import AnalyzeRequest
-from app.core.analysis import Analysis
-from app.core.models import Detail
+from app.core.tensor.analysis import Analysis
+from app.api_models import Detail
 
-from ..deps import ServicesDep
-from ..schemas import ANALYZE_EXAMPLES
+from app.service.deps import ServicesDep
+from app.service.schemas import ANALYZE_EXAMPLES
 
 router = APIRouter(tags=["analyze"])
 

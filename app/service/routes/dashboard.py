@@ -23,11 +23,11 @@ from pydantic import BaseModel, Field
 from app.api_models import AnalyzeRequest
 from app.core.models import SolveConfig
 
-from .. import compute, figures
-from ..deps import JobDep, ServicesDep
-from ..errors import ApiError, ErrorResponse, not_found
-from ..models import Job
-from ..schemas import ANALYZE_EXAMPLES
+from app.service import compute, figures
+from app.service.deps import JobDep, ServicesDep
+from app.service.errors import ApiError, ErrorResponse, not_found
+from app.service.models import Job
+from app.service.schemas import ANALYZE_EXAMPLES
 
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 VENDOR_SCRIPTS = ("plotly-2d", "plotly-3d")  # static/vendor/<name>.min.js

@@ -11,7 +11,7 @@ from fastapi import APIRouter, File, Form, UploadFile
 from app.core.domain import MAX_AGENTS, MAX_HORIZON
 from app.core.instances import MAX_IMPORT_PICKUPS, movingai_name, parse_movingai
 
-from ..errors import ApiError
+from app.service.errors import ApiError
 
 router = APIRouter(prefix="/instances", tags=["instances"])
 

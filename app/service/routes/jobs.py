@@ -8,13 +8,22 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from app.api_models import (ConstraintList, ConstraintsPublic, DeliveriesPublic, IterationsPublic, JobPublic,
-                            JobsPublic, JobStatus, PlannerCallsPublic)
-from app.core.models import Detail, IterationPublic, IterationRecord
+from app.api_models import (
+    ConstraintList,
+    ConstraintsPublic,
+    DeliveriesPublic,
+    IterationsPublic,
+    JobPublic,
+    JobsPublic,
+    JobStatus,
+    PlannerCallsPublic,
+)
+from app.api_models import Detail, IterationPublic
+from app.core.models import IterationRecord
 
-from ..deps import JobDep, ServicesDep
-from ..errors import ErrorResponse, conflict, not_found
-from ..models import delivery_public, job_public, job_summary_public
+from app.service.deps import JobDep, ServicesDep
+from app.service.errors import ErrorResponse, conflict, not_found
+from app.service.models import delivery_public, job_public, job_summary_public
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 

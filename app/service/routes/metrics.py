@@ -6,8 +6,8 @@ import asyncio
 
 from fastapi import APIRouter, Response
 
-from ..deps import ServicesDep
-from ..metrics import CONTENT_TYPE
+from app.service.deps import ServicesDep
+from app.service.metrics import CONTENT_TYPE
 
 router = APIRouter(tags=["health"])
 

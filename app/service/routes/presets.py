@@ -11,7 +11,7 @@ from app.api_models import PresetInfo
 from app.core.domain import DomainError
 from app.core.instances import PRESET_SPECS, preset
 
-from ..errors import ErrorResponse, not_found
+from app.service.errors import ErrorResponse, not_found
 
 router = APIRouter(prefix="/presets", tags=["presets"])
 

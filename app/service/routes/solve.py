@@ -15,14 +15,14 @@ from sqlalchemy.exc import IntegrityError
 from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
-from app.core.planners import LLMEnvironment
-from app.core.tensor import tucker_rank_problem
+from app.llm.planner import LLMEnvironment
+from app.core.models import tucker_rank_problem
 
-from ..deps import ServicesDep
-from ..errors import ApiError, ErrorResponse, conflict
-from ..models import Job, job_links
-from ..schemas import SOLVE_EXAMPLES
-from ..webhooks import check_callback_url
+from app.service.deps import ServicesDep
+from app.service.errors import ApiError, ErrorResponse, conflict
+from app.service.models import Job, job_links
+from app.service.schemas import SOLVE_EXAMPLES
+from app.service.webhooks import check_callback_url
 
 router = APIRouter(tags=["solve"])
 log = logging.getLogger("tensor_coord.api")

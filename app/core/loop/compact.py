@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .models import Constraint, IterationRecord
+from app.core.models import Constraint, IterationRecord
 
 _DEFAULTS = {"cell": None, "region": [], "delay": 0}
 

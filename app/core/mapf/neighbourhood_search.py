@@ -8,7 +8,7 @@ horizon gets searches 8 times as long. The joint plan is therefore conflict-free
 never goes up. Worse means, in this order: more agents that finish their task after the instance's horizon
 (a first solution may be longer than the horizon), then a higher sum of costs.
 
-The replanning of a neighbourhood is one compiled call (:meth:`app.core.spacetime.HeldTable.propose`, on the
+The replanning of a neighbourhood is one compiled call (:meth:`app.core.mapf.spacetime.HeldTable.propose`, on the
 plans as arrays). With two cores, two neighbourhoods (no agent in both) are proposed at once in threads, each
 on its own copy of the table; the better is kept first, the other unless its new paths collide with it (as
 DROP-LNS, Chan et al. 2024, does with more). Where the space-time is too large for the table, the same steps
@@ -44,8 +44,9 @@ from functools import partial
 
 import numpy as np
 
-from .search import GridIndex, SpaceTimeRules, Task, lone_route, plan_path, shortest_length
-from .spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
+from app.core.grid import GridIndex, Task
+from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
+from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
 LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table (see docs/decisions.md)
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
@@ -104,9 +105,9 @@ def finish_time(actions: list[str], cells: list[int]) -> int:
     return max(last, path_cost(cells))
 
 
-class Refiner:
+class NeighbourhoodSearch:
     """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline (it works on
-    arrays, :class:`app.core.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
+    arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
 
     def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, limit: int, paths: Paths,
                  rng: random.Random, *, movable: list[int] | None = None, size: int = NEIGHBOURHOOD_SIZE,
@@ -341,7 +342,7 @@ def stage_rows(actions: list[list[str]]) -> np.ndarray:
 
 class _HeldRules:
     """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the refiner uses: for
-    space-times too large for the table's dense arrays (:func:`app.core.spacetime.fits`)."""
+    space-times too large for the table's dense arrays (:func:`app.core.mapf.spacetime.fits`)."""
 
     def __init__(self, index: GridIndex, horizon: int, tasks: list[Task]):
         self.index, self.horizon, self.tasks = index, horizon, tasks

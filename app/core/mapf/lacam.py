@@ -19,9 +19,9 @@ counts the pick-ups and put-down done. Plans are exactly ``horizon`` actions: a 
 steps is cut at the horizon (a prefix of a conflict-free sequence is conflict-free) and ``fits_horizon``
 says it does not finish; it is never stretched or squeezed into conflicts.
 
-Speed: the search runs in machine code (:mod:`app.core.pibt`, numba, compiled once and cached on disk like
+Speed: the search runs in machine code (:mod:`app.core.mapf.lacam_kernel`, numba, compiled once and cached on disk like
 the space-time A*; :func:`warm_up` loads it, 0.07 to 0.3 s in a process that has loaded the A*, and
-:func:`app.core.repair.warm_up` both). A node is a row of arrays (cells, stages, priorities, order),
+:func:`app.core.mapf.repair.warm_up` both). A node is a row of arrays (cells, stages, priorities, order),
 configurations are found again through a hash table, the low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
 about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
 cell (maps under 65,535 cells). The first solution at 400 agents (seeds 0-7, the Python search before it
@@ -37,9 +37,9 @@ from functools import cached_property
 
 import numpy as np
 
-from . import pibt
-from .domain import Instance
-from .search import UNREACHABLE, grid_index
+from app.core.mapf import lacam_kernel as pibt
+from app.core.domain import Instance
+from app.core.grid import UNREACHABLE, grid_index
 
 _BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
 _FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown by doubling)
@@ -182,7 +182,7 @@ class LacamProblem:
 
 
 class LacamSearch:
-    """One LaCAM* search on a compiled problem (:mod:`app.core.pibt` runs it); :meth:`run` returns the best
+    """One LaCAM* search on a compiled problem (:mod:`app.core.mapf.lacam_kernel` runs it); :meth:`run` returns the best
     configuration sequence found."""
 
     def __init__(self, problem: LacamProblem, *, seed: int = 0, memory: int = DEFAULT_MEMORY):
@@ -271,7 +271,7 @@ def successor(problem: LacamProblem, cells: list[int], stages: list[int], order:
 
 @dataclass(frozen=True)
 class _Arrays:
-    """A problem as the compiled search reads it (see :mod:`app.core.pibt`)."""
+    """A problem as the compiled search reads it (see :mod:`app.core.mapf.lacam_kernel`)."""
 
     neighbors: np.ndarray  # (cells, 5): the cell itself, then its neighbours (-1 after them)
     degree: np.ndarray  # per cell: 1 + its neighbours (0 when blocked)
@@ -295,7 +295,7 @@ def warm_up() -> None:
     if _warm:
         return
     _warm = True
-    from .domain import parse_instance
+    from app.core.domain import parse_instance
 
     tiny = parse_instance({"name": "warm-up", "horizon": 8, "grid": {"width": 3, "height": 2},
                            "agents": [{"id": "a", "start": [0, 0], "goal": [2, 0], "pickups": [[1, 1]]},

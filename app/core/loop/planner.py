@@ -7,9 +7,9 @@ from typing import Protocol, runtime_checkable
 
 from pydantic import BaseModel
 
-from ..constraints import Constraint
-from ..domain import Instance
-from ..models import PlannerCall
+from app.core.loop.constraints import Constraint
+from app.core.domain import Instance
+from app.core.models import PlannerCall
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Conflict-Based Search repair: a guaranteed fix for what the refinement loop leaves unresolved.
 
 Standard CBS (Sharon et al., 2015) with vertex and swap constraints, the shared space-time A*
-(:mod:`app.core.search`) as its low level, a conflict-avoidance table to break ties between equally cheap
+(:mod:`app.core.mapf.astar`) as its low level, a conflict-avoidance table to break ties between equally cheap
 paths, and the bypass of ICBS (adopt a child's path when it costs the same and conflicts less).
 
 Cost: exactly :func:`app.core.simulate.simulate`'s sum of costs (each agent's last arrival at its final
@@ -25,11 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .domain import Instance, JointPlan, parse_joint_plan
-from .models import RepairReport
-from .search import (UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, mdd_levels, plan_path,
-                     shortest_length)
-from .simulate import SimulationResult, conflict_pairs, simulate, single_agent_instance
+from app.core.domain import Instance, JointPlan, parse_joint_plan
+from app.core.models import RepairReport
+from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
+from app.core.mapf.astar import PathResult, SpaceTimeRules, mdd_levels, plan_path, shortest_length
+from app.core.simulate import SimulationResult, conflict_pairs, simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
 _PRIORITIZED_ORDERS = 5

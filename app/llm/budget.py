@@ -17,9 +17,8 @@ import os
 import tempfile
 import time
 from array import array
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from email.utils import parsedate_to_datetime
 from pathlib import Path
 
 from pydantic import BaseModel, Field
@@ -140,25 +139,3 @@ def _write_rate(fd: int, paused: float, starts: array) -> None:
     data = array("d", [paused]).tobytes() + starts.tobytes()
     os.pwrite(fd, data, 0)
     os.ftruncate(fd, len(data))
-
-
-def retry_after_seconds(headers: Mapping[str, str]) -> float | None:
-    """How long a response asks to wait: ``retry-after-ms`` (OpenAI), or ``Retry-After`` in seconds or as a
-    date; None when it does not say. ``headers`` must look names up regardless of case (httpx's do)."""
-    millis = headers.get("retry-after-ms")
-    if millis:
-        try:
-            return float(millis) / 1000
-        except ValueError:
-            pass
-    value = headers.get("retry-after")
-    if not value:
-        return None
-    try:
-        return float(value)
-    except ValueError:
-        pass
-    try:
-        return parsedate_to_datetime(value).timestamp() - time.time()
-    except (TypeError, ValueError):
-        return None

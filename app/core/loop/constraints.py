@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
-from .models import Analysis, Constraint, render
-from .simulate import Conflict
+from app.core.models import Analysis, Constraint, render
+from app.core.models import Conflict
 
 __all__ = ["Constraint", "ConstraintStep", "detections", "generate_constraints", "merge_constraints", "next_constraints",
            "refresh_reservations", "render", "replan_rounds"]
@@ -69,7 +69,8 @@ STAGGER_DELAY = 2
 
 def agent_slack(instance) -> dict[str, int]:
     """Horizon minus the shortest task length of each agent alone on the grid (negative when out of reach)."""
-    from .search import Task, grid_index, shortest_length
+    from app.core.grid import Task, grid_index
+    from app.core.mapf.astar import shortest_length
 
     index = grid_index(instance.grid)
     return {a.id: instance.horizon - shortest_length(index, Task.of(index, a)) for a in instance.agents}
@@ -199,7 +200,7 @@ def _positions(instance, plans, analysis, positions):
         return np.asarray(positions, dtype=np.int64)
     if analysis.positions is not None:  # an analysis with its instance has simulated the plan already
         return np.asarray(analysis.positions, dtype=np.int64)
-    from .simulate import simulate
+    from app.core.simulate import simulate
 
     return simulate(instance, plans).positions
 

@@ -1,5 +1,5 @@
 """LaCAM's search in machine code: PIBT's one-step successor and the configuration search (see
-:mod:`app.core.lacam` for the algorithm and the domain).
+:mod:`app.core.mapf.lacam` for the algorithm and the domain).
 
 Everything lives in arrays. A high-level node is a row of ``cells`` (int32), ``stages`` (int16), ``priorities``
 (float32) and ``orders`` (int16, the agents by decreasing priority), with its numbers in ``info`` (parent, g,
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .spacetime import _writable_cache
+from app.core.mapf.spacetime import _writable_cache
 
 _writable_cache()
 

@@ -1,6 +1,6 @@
 """A conflict-free joint plan for crowded instances by collision repair (MAPF-LNS2, Li et al., AAAI 2022).
 
-1. Prioritized planning, the longest tasks first, each agent with the space-time A* of :mod:`app.core.search`
+1. Prioritized planning, the longest tasks first, each agent with the space-time A* of :mod:`app.core.mapf.astar`
    around the paths already planned. In a crowd some agents find no path: the agents resting on their goals
    wall them in (at 400 agents on random-32-32-20, about 75 of them).
 2. Those agents get the path that meets the others least (each collision weighs ``COLLISION_WEIGHT`` steps):
@@ -23,8 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .search import GridIndex, PathResult, Task, lone_route, plan_path
-from .spacetime import HeldTable
+from app.core.grid import GridIndex, Task
+from app.core.mapf.astar import PathResult, lone_route, plan_path
+from app.core.mapf.spacetime import HeldTable
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search

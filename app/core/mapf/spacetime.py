@@ -5,12 +5,12 @@ at its final cell counts there up to the horizon) and make each move (t, cell, d
 plans one agent through its pickups to its goal around them, in one of two modes:
 
 - hard: no collision at all (no (t, cell) taken, no swap, the goal free from the arrival to the horizon): the
-  cheapest such plan, as :func:`app.core.search.plan_path` with the same rules finds it;
+  cheapest such plan, as :func:`app.core.mapf.astar.plan_path` with the same rules finds it;
 - soft: the plan minimising ``weight`` per collision plus its cost; with ``weight`` above the horizon that is
   the fewest collisions, then the lowest cost (MAPF-LNS2's order).
 
-States are (t, stage, cell) as in :mod:`app.core.search`, with its stages, per-stage costs and caps
-(``_Heuristic``); the search runs in machine code (numba, compiled on first use and cached on disk: see
+States are (t, stage, cell) as in :mod:`app.core.mapf.astar`, with its stages, per-stage costs and caps
+(``TaskBounds``); the search runs in machine code (numba, compiled on first use and cached on disk: see
 docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` reports.
 """
 
@@ -26,7 +26,8 @@ from numba import njit
 from numba.core import caching
 from numba.typed import List as TypedList
 
-from .search import GridIndex, PathResult, Task, plan_from_steps
+from app.core.grid import GridIndex, Task
+from app.core.mapf.astar import PathResult, plan_from_steps
 
 
 def _writable_cache() -> None:
@@ -158,7 +159,7 @@ class Proposal:
 class Fleet:
     """Per agent, what the compiled searches of :meth:`HeldTable.propose` read: its cost-bound tables
     (stages x cells), the steps at the goal after the final arrival per stage, its pickups (padded with -1),
-    start, goal, trail (see ``_Heuristic``) and lower bound (its cost alone)."""
+    start, goal, trail (see ``TaskBounds``) and lower bound (its cost alone)."""
 
     def __init__(self, index: GridIndex, tasks: list[Task]):
         heuristics = [index.heuristic(task) for task in tasks]
@@ -245,8 +246,8 @@ def warm_up() -> None:
     if _warm:
         return
     _warm = True
-    from .domain import Grid
-    from .search import grid_index
+    from app.core.domain import Grid
+    from app.core.grid import grid_index
 
     index = grid_index(Grid(width=2, height=2, obstacles=()))
     held = HeldTable(index, 3)

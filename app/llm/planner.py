@@ -46,11 +46,14 @@ from typing import Any, Literal
 
 import openai
 
-from ..domain import ACTIONS, Instance
-from ..simulate import simulate, single_agent_instance
-from ..models import LLMSettings
-from .base import AgentProblem, PlannerCall, PlanResult
-from .budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings, retry_after_seconds
+from app.core.domain import ACTIONS, Instance
+from app.core.simulate import simulate, single_agent_instance
+from app.core.loop import refine
+from app.core.loop.builtin_planner import BuiltinPlanner
+from app.core.loop.planner import AgentProblem, Planner, PlannerCall, PlanResult
+from app.core.models import LLMSettings, SolveConfig, SolveResult
+from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.retry import retry_after_seconds
 
 ENV_PREFIX = "TENSORCOORD_LLM_"
 DEFAULTS: dict[str, Any] = {
@@ -511,8 +514,6 @@ class LLMPlanner:
 
     def _builtin_planner(self):
         if self._builtin is None:
-            from .builtin import BuiltinPlanner
-
             self._builtin = BuiltinPlanner(noise=0.0)
         return self._builtin
 
@@ -591,3 +592,25 @@ def _describe_error(exc: openai.APIError) -> str:
     if isinstance(exc, openai.APIStatusError):
         return f"HTTP {exc.status_code} from the endpoint: {exc.message}"
     return f"{type(exc).__name__}: {exc}"
+
+
+def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = None) -> Planner:
+    """The planner ``config.planner`` names: ``builtin`` (with ``config.noise``), ``openai`` or ``azure``
+    (with ``config.llm`` over ``llm_environment``, by default this process' environment read now)."""
+    if config.planner == "builtin":
+        return BuiltinPlanner(noise=config.noise)
+    if config.planner in ("openai", "azure"):
+        return LLMPlanner(config.llm, kind=config.planner, fallback=config.fallback, environment=llm_environment)
+    raise ValueError(f"planner: '{config.planner}' is not a planner (expected builtin, openai or azure)")
+
+
+async def solve_with_planner(instance: Instance, config: SolveConfig, *,
+                             llm_environment: LLMEnvironment | None = None, **options: Any) -> SolveResult:
+    """:func:`app.core.loop.refine.solve` with the planner ``config.planner`` names, closed at the end;
+    ``options`` are the loop's (progress, resume_from, executor)."""
+    planner = make_planner(config, llm_environment)
+    try:
+        return await refine.solve(instance, config, planner=planner, **options)
+    finally:
+        if isinstance(planner, LLMPlanner):
+            await planner.aclose()

@@ -9,22 +9,22 @@ Strategies (``SolveConfig.repair``):
   them, planned one after another, slower and costlier than LaCAM's first solution with its refinement):
 
   1. ``local``: only the agents in a conflict are replanned, one after another (the longest tasks first) with
-     the space-time A* of :mod:`app.core.search`, around the fixed paths of all the others (and of those
+     the space-time A* of :mod:`app.core.mapf.astar`, around the fixed paths of all the others (and of those
      already replanned); when more than a few of them find no path (``_LOCAL_GIVE_UP``) the plan is too
      crowded for this and the ladder goes straight to step 3;
   2. ``neighborhood``: when some of them find no path, the neighbourhood grows by the agents whose paths
      block them (near their way within 1, 4, 16 steps of when they would pass, then at any time, or resting
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
-  3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.lacam`; when it leaves agents
+  3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.mapf.lacam`; when it leaves agents
      unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
      kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
      horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
-     ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.lns2` (prioritized
+     ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized
      planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
      reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
-     method is then ``lns2``). Then the anytime large neighbourhood search of :mod:`app.core.lns` while
+     method is then ``lns2``). Then the anytime large neighbourhood search of :mod:`app.core.mapf.neighbourhood_search` while
      time is left: it brings agents that finish after the horizon back within it and lowers the sum of
      costs, and stops early when it stagnates (``patience`` neighbourhoods gaining under 0.2%).
 
@@ -53,15 +53,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import lacam, spacetime
-from .cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
-from .domain import Instance, JointPlan, parse_joint_plan
-from .lacam import Configurations, LacamProblem, first_solution, path_costs
-from .lns import PATIENCE, Refiner, paths_from
-from .lns2 import CollisionRepair
-from .search import GridIndex, SpaceTimeRules, Task, grid_index, lone_route, plan_path, shortest_length
-from .simulate import SimulationResult, simulate
-from .spacetime import fits
+from app.core.mapf import lacam, spacetime
+from app.core.mapf.cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
+from app.core.domain import Instance, JointPlan, parse_joint_plan
+from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
+from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
+from app.core.mapf.collision_repair import CollisionRepair
+from app.core.grid import GridIndex, Task, grid_index
+from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
+from app.core.simulate import SimulationResult, simulate
+from app.core.mapf.spacetime import fits
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
 CBS_MAX_AGENTS = 8  # auto: CBS first up to this many agents
@@ -247,7 +248,7 @@ class _Ladder:
         return note + (f" (the best of {tries} seeds)" if tries > 1 else "")
 
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
-        """MAPF-LNS2 (:mod:`app.core.lns2`) in a share of the time left, when few enough agents find no path
+        """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents find no path
         in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         if not fits(self.index, self.instance.horizon, self.tasks):
             self.notes.append("collision repair: skipped, the grid's cells times the horizon are too many for "
@@ -281,7 +282,7 @@ class _Ladder:
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
                 paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
-        refiner = Refiner(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, self.rng,
+        refiner = NeighbourhoodSearch(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, self.rng,
                           movable=list(movable), patience=self.patience)
         if refiner.late() == 0:
             self._on_time()

@@ -5,7 +5,7 @@ How a solve runs (``config.method``):
 - ``tensor_coord``: Algorithm 1 with K = ``max_iterations``. The first iteration asks the planner for every
   agent at once; each later one asks only the agents given a new constraint by the one before (the yielding
   agent of each detection), the others keep their plans. The agents asked go in rounds
-  (:func:`app.core.constraints.replan_rounds`): one that holds a reservation on another agent being replanned
+  (:func:`app.core.loop.constraints.replan_rounds`): one that holds a reservation on another agent being replanned
   waits for that agent's new plan, so its reservation shows it; within a round all are asked at once.
   Every iteration simulates and analyses the joint plan; the loop stops (:func:`loop_stop`, the reason is
   ``SolveResult.loop_stopped``) when the configured detector sees nothing, after ``max_iterations``, or, when
@@ -15,7 +15,7 @@ How a solve runs (``config.method``):
   them down to one. The repair then takes over at once rather
   than after iterations (planner calls, tokens) that would not converge. Otherwise the iteration turns the
   detections into constraints for the next iteration
-  (:func:`app.core.constraints.next_constraints`: reservations around the agents that keep their plans,
+  (:func:`app.core.loop.constraints.next_constraints`: reservations around the agents that keep their plans,
   priorities that change once per pair, accumulated and capped). With ``detector="residual"`` the loop stops when the
   residual detector sees no conflict, as the paper's does, even if exact conflicts remain: ``converged``
   in the result still means zero *exact* conflicts, so it can be False for a loop that stopped early.
@@ -24,7 +24,7 @@ How a solve runs (``config.method``):
   ``joint`` (B3): one ``planner.plan_joint`` request for all agents.
 
 The best joint plan seen is the one with the fewest exact conflicts, ties broken by more agents
-succeeding, then the lower sum of costs, then the earlier iteration. Repair (``config.repair``, :mod:`app.core.repair`) runs on it
+succeeding, then the lower sum of costs, then the earlier iteration. Repair (``config.repair``, :mod:`app.core.mapf.repair`) runs on it
 only when it still has exact conflicts; a conflict-free plan in which some agent misses its task is left
 as the planner made it (``success`` says so). Baselines get the same repair setting. The iteration
 records always hold the pre-repair numbers; ``repaired`` says whether repair changed the final plans.
@@ -43,15 +43,15 @@ from typing import Awaitable, Callable
 
 import numpy as np
 
-from .analysis import analyze_with_warm_start
-from .constraints import detections, next_constraints, refresh_reservations, replan_rounds
-from .domain import Instance
-from .models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
-from .planners import LLMEnvironment, make_planner
-from .planners.base import AgentProblem, Planner, PlanResult
-from .repair import repair
-from .simulate import simulate, single_agent_instance
-from .tensor import WarmStart
+from app.core.tensor.analysis import analyze_with_warm_start
+from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
+from app.core.domain import Instance
+from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
+from app.core.loop.builtin_planner import BuiltinPlanner
+from app.core.loop.planner import AgentProblem, Planner, PlanResult
+from app.core.mapf.repair import repair
+from app.core.simulate import simulate, single_agent_instance
+from app.core.tensor.rank_search import WarmStart
 
 
 ProgressCallback = Callable[[IterationRecord], Awaitable[None] | None]
@@ -65,27 +65,25 @@ async def solve(
     progress: ProgressCallback | None = None,
     resume_from: list[IterationRecord] | None = None,
     executor: Executor | None = None,
-    llm_environment: LLMEnvironment | None = None,
 ) -> SolveResult:
     """Run ``config.method`` on ``instance`` and return the result.
 
-    ``planner`` defaults to the one ``config.planner`` names (and is then closed at the end). ``progress``
+    ``planner`` defaults to the built-in one (with ``config.noise``) when ``config.planner`` is ``builtin``; an
+    LLM planner is made outside the core and handed in (:func:`app.llm.planner.solve_with_planner`). ``progress``
     is called (and awaited when it returns an awaitable) after every iteration. ``resume_from`` continues
     after already recorded iterations, from their last ``next_constraints`` and their best plan.
     ``executor`` runs the CPU work (simulation, analysis, repair); default: a worker thread.
-    ``llm_environment`` gives an LLM planner its defaults and endpoint (default: this process' environment).
     Cancelling the task cancels outstanding planner calls.
     """
     config = config or SolveConfig()
-    own_planner = planner is None
-    planner = make_planner(config, llm_environment) if own_planner else planner
+    if planner is None:
+        if config.planner != "builtin":
+            raise ValueError(f"planner: the '{config.planner}' planner is made by app.llm.planner.make_planner and "
+                             "handed to solve()")
+        planner = BuiltinPlanner(noise=config.noise)
     run = _Run(instance, config, planner, progress, executor)
-    try:
-        records = await run.iterations(list(resume_from or []))
-        return await run.result(records)
-    finally:
-        if own_planner and hasattr(planner, "aclose"):
-            await planner.aclose()
+    records = await run.iterations(list(resume_from or []))
+    return await run.result(records)
 
 
 def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig,

@@ -36,11 +36,11 @@ import time
 from collections import Counter
 from dataclasses import replace
 
-from ..constraints import Constraint
-from ..search import (UNREACHABLE, GridIndex, PathResult, SpaceTimeRules, Task, grid_index, plan_path,
-                      shortest_length)
-from ..simulate import simulate, single_agent_instance
-from .base import AgentProblem, PlannerCall, PlanResult
+from app.core.loop.constraints import Constraint
+from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
+from app.core.mapf.astar import PathResult, SpaceTimeRules, plan_path, shortest_length
+from app.core.simulate import simulate, single_agent_instance
+from app.core.loop.planner import AgentProblem, PlannerCall, PlanResult
 
 
 class BuiltinPlanner:
