@@ -9,9 +9,16 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 
-from app.core.models import (AnalysisParams, Constraint, IterationBase, IterationRecord, PlannerCall, SolveConfig,
-                             SolveResult)
-from app.core.models import tucker_rank_problem
+from app.core.models import (
+    AnalysisParams,
+    Constraint,
+    IterationBase,
+    IterationRecord,
+    PlannerCall,
+    SolveConfig,
+    SolveResult,
+    tucker_rank_problem,
+)
 
 
 class JobStatus(str, Enum):
@@ -39,16 +46,19 @@ class SolveRequest(BaseModel):
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
     config: SolveConfig = Field(default_factory=SolveConfig)
     callback_url: AnyHttpUrl | None = Field(
-        default=None, max_length=2000,
+        default=None,
+        max_length=2000,
         description="when the job ends (succeeded, failed or cancelled) its summary is POSTed here (a webhook)",
     )
     callback_secret: str | None = Field(
-        default=None, min_length=8, max_length=200,
+        default=None,
+        min_length=8,
+        max_length=200,
         description="signs each webhook: X-TensorCoord-Signature: t=<unix time>,v1=<hex HMAC-SHA256 of '<t>.<body>'>",
     )
 
     @model_validator(mode="after")
-    def _one_source(self) -> "SolveRequest":
+    def _one_source(self) -> SolveRequest:
         if (self.instance is None) == (self.preset is None):
             raise ValueError("give exactly one of 'instance' and 'preset'")
         if self.instance is not None and self.seed is not None:
@@ -248,7 +258,6 @@ class SolveAccepted(BaseModel):
     links: JobLinks
 
 
-
 class PresetInfo(BaseModel):
     name: str
     description: str
@@ -279,7 +288,11 @@ class IterationPublic(IterationBase):
 def iteration_public(record: IterationRecord) -> IterationPublic:
     """The default document of an iteration."""
     return IterationPublic(
-        **{name: getattr(record, name) for name in IterationBase.model_fields if name not in ("analysis", "planner_calls")},
+        **{
+            name: getattr(record, name)
+            for name in IterationBase.model_fields
+            if name not in ("analysis", "planner_calls")
+        },
         analysis=record.analysis.without_cp(),
         planner_calls=[call.summary() for call in record.planner_calls],
         n_constraints=len(record.constraints),

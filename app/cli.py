@@ -45,12 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
 
     p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
-    p.add_argument("file", help="joint-plan JSON {\"plans\": ..., \"instance\": {...}?} ('-' for stdin)")
+    p.add_argument("file", help='joint-plan JSON {"plans": ..., "instance": {...}?} (\'-\' for stdin)')
     p.add_argument("--instance", help="instance JSON file, when the plan file has none")
     _analysis_options(p)
     p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
-    p.add_argument("--detail", choices=["default", "full"], default="default",
-                   help="with --json: 'full' adds the CP factors (agents x R*, R* >= N), as POST /analyze?detail=full")
+    p.add_argument(
+        "--detail",
+        choices=["default", "full"],
+        default="default",
+        help="with --json: 'full' adds the CP factors (agents x R*, R* >= N), as POST /analyze?detail=full",
+    )
     p.set_defaults(handler=cmd_analyze)
 
     p = sub.add_parser("preset", help="print one of the paper's configurations as instance JSON")
@@ -63,9 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scen")
     p.add_argument("--agents", type=int, required=True, help="take the first K agents of the scenario")
     p.add_argument("--horizon", type=int, help="horizon T (default: derived, see docs)")
-    p.add_argument("--pickups", type=int, default=0,
-                   help="add K random pickups per agent, from the cells its start reaches; the derived horizon "
-                        "then counts the whole task")
+    p.add_argument(
+        "--pickups",
+        type=int,
+        default=0,
+        help="add K random pickups per agent, from the cells its start reaches; the derived horizon "
+        "then counts the whole task",
+    )
     p.add_argument("--seed", type=int, default=0, help="the seed of the pickups drawn")
     p.set_defaults(handler=cmd_import_movingai)
 
@@ -77,22 +85,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["tensor_coord", "independent", "round_robin", "joint"], default="tensor_coord")
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--detector", choices=["exact", "residual", "union"], default="exact")
-    p.add_argument("--repair", choices=["auto", "cbs", "lacam", "none"], default="auto",
-                   help="how to fix what the loop leaves in conflict (see docs/configuration.md)")
+    p.add_argument(
+        "--repair",
+        choices=["auto", "cbs", "lacam", "none"],
+        default="auto",
+        help="how to fix what the loop leaves in conflict (see docs/configuration.md)",
+    )
     p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
-    p.add_argument("--fallback", choices=["wait", "builtin"], default="wait",
-                   help="what replaces an LLM plan that stays invalid after one retry")
-    p.add_argument("--json", action="store_true",
-                   help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it")
-    p.add_argument("--rank-time-limit", type=float, default=10.0,
-                   help="seconds each iteration's CP rank search may take (past them R* is an upper bound)")
-    p.add_argument("--keep-cp-factors", action="store_true",
-                   help="keep every analysis' CP factors (agents x R*: they grow with agents squared)")
-    p.add_argument("--detail", choices=["default", "full"], default="default",
-                   help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
-                        "calls' prompts and answers and, with --keep-cp-factors, the CP factors")
+    p.add_argument(
+        "--fallback",
+        choices=["wait", "builtin"],
+        default="wait",
+        help="what replaces an LLM plan that stays invalid after one retry",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it",
+    )
+    p.add_argument(
+        "--rank-time-limit",
+        type=float,
+        default=10.0,
+        help="seconds each iteration's CP rank search may take (past them R* is an upper bound)",
+    )
+    p.add_argument(
+        "--keep-cp-factors",
+        action="store_true",
+        help="keep every analysis' CP factors (agents x R*: they grow with agents squared)",
+    )
+    p.add_argument(
+        "--detail",
+        choices=["default", "full"],
+        default="default",
+        help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
+        "calls' prompts and answers and, with --keep-cp-factors, the CP factors",
+    )
     p.set_defaults(handler=cmd_solve)
 
     p = sub.add_parser("serve", help="run the web service and dashboard")
@@ -101,8 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(handler=cmd_serve)
 
     p = sub.add_parser("worker", help="distributed shape: run solves from the PostgreSQL job queue")
-    p.add_argument("--concurrency", type=int, default=None,
-                   help="solves at once in this worker (default TENSORCOORD_MAX_CONCURRENT_JOBS, 2)")
+    p.add_argument(
+        "--concurrency",
+        type=int,
+        default=None,
+        help="solves at once in this worker (default TENSORCOORD_MAX_CONCURRENT_JOBS, 2)",
+    )
     p.set_defaults(handler=cmd_worker)
 
     p = sub.add_parser("db", help="database maintenance")
@@ -120,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--out", default="docs/results", help="output folder")
     paper.set_defaults(handler=cmd_bench_paper)
     movingai = bench_sub.add_parser(
-        "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM")
+        "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM"
+    )
     movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
     movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
     movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 30)")
@@ -134,8 +169,13 @@ def _analysis_options(p: argparse.ArgumentParser) -> None:
 
     for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit"):
         field = AnalysisParams.model_fields[name]
-        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=field.annotation, default=field.default,
-                       help=field.description)
+        p.add_argument(
+            f"--{name.replace('_', '-')}",
+            dest=name,
+            type=field.annotation,
+            default=field.default,
+            help=field.description,
+        )
 
 
 # ---------------------------------------------------------------- input
@@ -171,8 +211,8 @@ def _print_json(data: Any, indent: int | None = None) -> None:
 def cmd_analyze(args) -> int:
     from pydantic import ValidationError
 
-    from app.core.tensor.analysis import analyze
     from app.core.domain import parse_instance
+    from app.core.tensor.analysis import analyze
 
     document = read_json(args.file)
     if isinstance(document, dict) and "plans" in document:
@@ -209,7 +249,9 @@ def format_analysis(data: dict) -> str:
         lines.append("no instance given: exact conflicts and task success need one (ground truth is the simulator)")
         return "\n".join(lines)
     conflicts = data["conflicts"]
-    lines.append(f"exact conflicts: {len(conflicts)} ({data['vertex_conflicts']} vertex, {data['swap_conflicts']} swap)")
+    lines.append(
+        f"exact conflicts: {len(conflicts)} ({data['vertex_conflicts']} vertex, {data['swap_conflicts']} swap)"
+    )
     runs = _conflict_runs(conflicts)
     for kind, a, b, first, last, cell in runs[:20]:
         when = f"t={first}" if first == last else f"t={first}..{last}"
@@ -223,9 +265,14 @@ def format_analysis(data: dict) -> str:
         lines.append(f"invalid actions: {len(data['invalid_actions'])}")
     det = data.get("detector") or {}
     if det:
-        lines.append("residual detector vs exact conflicts: " + ", ".join(
-            f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in det.items()
-            if not isinstance(v, (list, dict))))
+        lines.append(
+            "residual detector vs exact conflicts: "
+            + ", ".join(
+                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in det.items()
+                if not isinstance(v, (list, dict))
+            )
+        )
     return "\n".join(lines)
 
 
@@ -255,8 +302,9 @@ def cmd_preset(args) -> int:
 def cmd_import_movingai(args) -> int:
     from app.core.instances import load_movingai
 
-    instance = load_movingai(args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups,
-                             seed=args.seed)
+    instance = load_movingai(
+        args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups, seed=args.seed
+    )
     _print_json(instance.to_json(), indent=2)
     return 0
 
@@ -266,10 +314,19 @@ def _solve_config(args):
 
     from app.core.models import SolveConfig
 
-    fields = dict(planner=args.planner, method=args.method, max_iterations=args.iterations,
-                  detector=args.detector, repair=args.repair, repair_time_limit=args.repair_time_limit,
-                  seed=args.seed, noise=args.noise, fallback=args.fallback,
-                  rank_time_limit=args.rank_time_limit, keep_cp_factors=args.keep_cp_factors)
+    fields = dict(
+        planner=args.planner,
+        method=args.method,
+        max_iterations=args.iterations,
+        detector=args.detector,
+        repair=args.repair,
+        repair_time_limit=args.repair_time_limit,
+        seed=args.seed,
+        noise=args.noise,
+        fallback=args.fallback,
+        rank_time_limit=args.rank_time_limit,
+        keep_cp_factors=args.keep_cp_factors,
+    )
     if args.model:
         fields["llm"] = {"model": args.model}
     try:
@@ -285,9 +342,9 @@ def _first_error(exc) -> str:
 
 
 def cmd_solve(args) -> int:
+    from app.api_models import result_document
     from app.core.domain import parse_instance
     from app.core.instances import preset
-    from app.api_models import result_document
     from app.llm.planner import solve_with_planner
 
     if bool(args.file) == bool(args.preset):
@@ -296,14 +353,21 @@ def cmd_solve(args) -> int:
     config = _solve_config(args)
 
     def progress(record) -> None:
-        print(f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
-              f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
-              f"CC {record.analysis.cc:.2f}"
-              f"{'' if record.analysis.cp_rank_exact else ' (R* an upper bound: budget used up)'}",
-              file=sys.stderr, flush=True)
+        print(
+            f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
+            f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
+            f"CC {record.analysis.cc:.2f}"
+            f"{'' if record.analysis.cp_rank_exact else ' (R* an upper bound: budget used up)'}",
+            file=sys.stderr,
+            flush=True,
+        )
 
-    print(f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
-          f"T={instance.horizon}, planner {config.planner}, method {config.method}", file=sys.stderr, flush=True)
+    print(
+        f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
+        f"T={instance.horizon}, planner {config.planner}, method {config.method}",
+        file=sys.stderr,
+        flush=True,
+    )
     result = asyncio.run(solve_with_planner(instance, config, progress=progress))
     if args.json:
         _print_json(result_document(result, args.detail))
@@ -327,12 +391,16 @@ def format_solve(result) -> str:
     calls = [c for record in result.iterations for c in record.planner_calls]
     fallbacks = [c for c in calls if c.fallback]
     if fallbacks:
-        lines.append(f"planner fallbacks: {len(fallbacks)} of {len(calls)} calls "
-                     f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json")
+        lines.append(
+            f"planner fallbacks: {len(fallbacks)} of {len(calls)} calls "
+            f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json"
+        )
     if result.repair is not None and result.repair.method != "none":
         r = result.repair
-        lines.append(f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
-                     f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}")
+        lines.append(
+            f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
+            f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}"
+        )
         if not r.solved and r.message:  # why: the horizon too short, the time limit, ...
             lines.append(f"repair notes: {r.message}")
     lines.append("final plans (a run of the same action as 'action xN'):")
@@ -388,8 +456,10 @@ def cmd_worker(args) -> int:
 
     settings = Settings()
     if not settings.distributed:
-        raise CliError("the worker needs a PostgreSQL database: set TENSORCOORD_DATABASE_URL=postgresql+psycopg://"
-                       "user:password@host/dbname (with SQLite, `tensor-coord serve` runs the jobs itself)")
+        raise CliError(
+            "the worker needs a PostgreSQL database: set TENSORCOORD_DATABASE_URL=postgresql+psycopg://"
+            "user:password@host/dbname (with SQLite, `tensor-coord serve` runs the jobs itself)"
+        )
     if args.concurrency is not None and not 1 <= args.concurrency <= 256:
         raise CliError("--concurrency: give a number from 1 to 256")
     from app.service.db import DatabaseNotReady, check_schema
@@ -427,12 +497,17 @@ def cmd_bench_movingai(args) -> int:
         return 2
     unknown = [m for m in args.maps or () if m not in MOVINGAI_MAPS]
     if unknown:
-        print(f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr)
+        print(
+            f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr
+        )
         return 2
     try:
-        run_movingai_bench(maps=tuple(args.maps) if args.maps else None,
-                           counts=tuple(args.agents) if args.agents else None,
-                           time_limit=args.time_limit or MOVINGAI_TIME_LIMIT, out_dir=Path(args.out))
+        run_movingai_bench(
+            maps=tuple(args.maps) if args.maps else None,
+            counts=tuple(args.agents) if args.agents else None,
+            time_limit=args.time_limit or MOVINGAI_TIME_LIMIT,
+            out_dir=Path(args.out),
+        )
     except DomainError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

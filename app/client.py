@@ -36,7 +36,9 @@ from app.api_models import (
     ConstraintList,
     ConstraintsPublic,
     DeliveriesPublic,
+    Detail,
     ErrorItem,
+    IterationPublic,
     IterationsPublic,
     IterationSummary,
     JobPublic,
@@ -48,9 +50,8 @@ from app.api_models import (
     SolveAccepted,
     SolveRequest,
 )
-from app.core.tensor.analysis import Analysis
 from app.core.models import AnalysisParams, IterationRecord, SolveConfig
-from app.api_models import Detail, IterationPublic
+from app.core.tensor.analysis import Analysis
 from app.llm.retry import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
@@ -127,8 +128,15 @@ def _checked(call: _Call, response: httpx.Response) -> httpx.Response:
 
 
 def _log_retry(call: _Call, reason: str, delay: float, attempt: int, max_retries: int) -> None:
-    log.warning("%s %s: %s; retrying in %.2f s (retry %d of %d)", call.method, call.path, reason, delay, attempt + 1,
-                max_retries)
+    log.warning(
+        "%s %s: %s; retrying in %.2f s (retry %d of %d)",
+        call.method,
+        call.path,
+        reason,
+        delay,
+        attempt + 1,
+        max_retries,
+    )
 
 
 def _headers(api_key: str | None) -> dict[str, str]:
@@ -136,8 +144,15 @@ def _headers(api_key: str | None) -> dict[str, str]:
     return {"Authorization": f"Bearer {key}"} if key else {}
 
 
-def _solve_call(instance: Any, preset: str | None, seed: int | None, config: SolveConfig | dict[str, Any] | None,
-                callback_url: str | None, callback_secret: str | None, idempotency_key: str | None) -> _Call:
+def _solve_call(
+    instance: Any,
+    preset: str | None,
+    seed: int | None,
+    config: SolveConfig | dict[str, Any] | None,
+    callback_url: str | None,
+    callback_secret: str | None,
+    idempotency_key: str | None,
+) -> _Call:
     body = SolveRequest(
         instance=_instance_json(instance),
         preset=preset,
@@ -146,8 +161,12 @@ def _solve_call(instance: Any, preset: str | None, seed: int | None, config: Sol
         callback_url=callback_url,
         callback_secret=callback_secret,
     )
-    return _Call("POST", "/solve", json=body.model_dump(mode="json", exclude_none=True),
-                 headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex})
+    return _Call(
+        "POST",
+        "/solve",
+        json=body.model_dump(mode="json", exclude_none=True),
+        headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex},
+    )
 
 
 def _analyze_call(plans: Any, instance: Any, detail: Detail, params: dict[str, Any]) -> _Call:
@@ -172,8 +191,9 @@ def _constraints_call(job_id: str, k: int, which: ConstraintList, agent: str | N
 
 
 def _planner_calls_call(job_id: str, k: int, agent: str | None) -> _Call:
-    return _Call("GET", f"/jobs/{job_id}/iterations/{k}/planner-calls",
-                 params={"agent": agent} if agent is not None else {})
+    return _Call(
+        "GET", f"/jobs/{job_id}/iterations/{k}/planner-calls", params={"agent": agent} if agent is not None else {}
+    )
 
 
 def _instance_json(instance: Any) -> dict[str, Any] | None:
@@ -246,13 +266,21 @@ class Client:
     ``transport`` is an httpx transport to use instead of the network (tests, proxies).
     """
 
-    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, api_key: str | None = None, timeout: float = 30.0,
-                 max_retries: int = 5, backoff: float = 0.5, max_backoff: float = 30.0,
-                 transport: httpx.BaseTransport | None = None):
+    def __init__(
+        self,
+        base_url: str = DEFAULT_BASE_URL,
+        *,
+        api_key: str | None = None,
+        timeout: float = 30.0,
+        max_retries: int = 5,
+        backoff: float = 0.5,
+        max_backoff: float = 30.0,
+        transport: httpx.BaseTransport | None = None,
+    ):
         self._retry = _Retry(max_retries, backoff, max_backoff)
         self._http = httpx.Client(base_url=base_url, headers=_headers(api_key), timeout=timeout, transport=transport)
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -264,8 +292,9 @@ class Client:
     def _request(self, call: _Call) -> httpx.Response:
         for attempt in itertools.count():  # until a response is final or delay() says stop
             try:
-                response = self._http.request(call.method, call.path, json=call.json, params=call.params,
-                                              headers=call.headers)
+                response = self._http.request(
+                    call.method, call.path, json=call.json, params=call.params, headers=call.headers
+                )
             except httpx.TransportError as exc:
                 delay = self._retry.delay(attempt, None)
                 if delay is None:
@@ -279,10 +308,17 @@ class Client:
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             time.sleep(delay)
 
-    def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
-              config: SolveConfig | dict[str, Any] | None = None,
-              callback_url: str | None = None, callback_secret: str | None = None,
-              idempotency_key: str | None = None) -> "JobHandle":
+    def solve(
+        self,
+        *,
+        instance: Any = None,
+        preset: str | None = None,
+        seed: int | None = None,
+        config: SolveConfig | dict[str, Any] | None = None,
+        callback_url: str | None = None,
+        callback_secret: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> JobHandle:
         """Queue a solve of ``instance`` (its JSON or an ``Instance``) or of a ``preset``; returns its handle.
         With ``callback_url`` the job's end is POSTed there (signed with ``callback_secret``)."""
         call = _solve_call(instance, preset, seed, config, callback_url, callback_secret, idempotency_key)
@@ -306,15 +342,15 @@ class Client:
         and the CP factors (when the solve kept them)."""
         return IterationRecord.model_validate(self._request(_iteration_call(job_id, k, "full")).json())
 
-    def constraints(self, job_id: str, k: int, *, which: ConstraintList = "given",
-                    agent: str | None = None) -> ConstraintsPublic:
+    def constraints(
+        self, job_id: str, k: int, *, which: ConstraintList = "given", agent: str | None = None
+    ) -> ConstraintsPublic:
         """Iteration k's constraints in full: ``given`` in it, ``next`` in force after it, or the ``new`` ones."""
         return ConstraintsPublic.model_validate(self._request(_constraints_call(job_id, k, which, agent)).json())
 
     def planner_calls(self, job_id: str, k: int, *, agent: str | None = None) -> PlannerCallsPublic:
         """Iteration k's planner calls with their prompts and answers."""
         return PlannerCallsPublic.model_validate(self._request(_planner_calls_call(job_id, k, agent)).json())
-
 
     def deliveries(self, job_id: str) -> DeliveriesPublic:
         """Every attempt to deliver the job's webhook."""
@@ -342,8 +378,9 @@ class Client:
         while True:
             call = _events_call(job_id, last_event_id)
             try:
-                with self._http.stream("GET", call.path, headers=call.headers,
-                                       timeout=httpx.Timeout(self._http.timeout.connect, read=None)) as response:
+                with self._http.stream(
+                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                ) as response:
                     if not response.is_success:
                         response.read()
                         if _should_retry(response):
@@ -418,21 +455,29 @@ class JobHandle:
         return self.client.deliveries(self.id)
 
 
-
 # ---------------------------------------------------------------- asyncio
 
 
 class AsyncClient:
     """:class:`Client` for asyncio: the same methods, awaited (``events`` is an async iterator)."""
 
-    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, api_key: str | None = None, timeout: float = 30.0,
-                 max_retries: int = 5, backoff: float = 0.5, max_backoff: float = 30.0,
-                 transport: httpx.AsyncBaseTransport | None = None):
+    def __init__(
+        self,
+        base_url: str = DEFAULT_BASE_URL,
+        *,
+        api_key: str | None = None,
+        timeout: float = 30.0,
+        max_retries: int = 5,
+        backoff: float = 0.5,
+        max_backoff: float = 30.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ):
         self._retry = _Retry(max_retries, backoff, max_backoff)
-        self._http = httpx.AsyncClient(base_url=base_url, headers=_headers(api_key), timeout=timeout,
-                                       transport=transport)
+        self._http = httpx.AsyncClient(
+            base_url=base_url, headers=_headers(api_key), timeout=timeout, transport=transport
+        )
 
-    async def __aenter__(self) -> "AsyncClient":
+    async def __aenter__(self) -> AsyncClient:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -444,8 +489,9 @@ class AsyncClient:
     async def _request(self, call: _Call) -> httpx.Response:
         for attempt in itertools.count():  # until a response is final or delay() says stop
             try:
-                response = await self._http.request(call.method, call.path, json=call.json, params=call.params,
-                                                    headers=call.headers)
+                response = await self._http.request(
+                    call.method, call.path, json=call.json, params=call.params, headers=call.headers
+                )
             except httpx.TransportError as exc:
                 delay = self._retry.delay(attempt, None)
                 if delay is None:
@@ -459,10 +505,17 @@ class AsyncClient:
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             await asyncio.sleep(delay)
 
-    async def solve(self, *, instance: Any = None, preset: str | None = None, seed: int | None = None,
-                    config: SolveConfig | dict[str, Any] | None = None,
-                    callback_url: str | None = None, callback_secret: str | None = None,
-                    idempotency_key: str | None = None) -> "AsyncJobHandle":
+    async def solve(
+        self,
+        *,
+        instance: Any = None,
+        preset: str | None = None,
+        seed: int | None = None,
+        config: SolveConfig | dict[str, Any] | None = None,
+        callback_url: str | None = None,
+        callback_secret: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> AsyncJobHandle:
         call = _solve_call(instance, preset, seed, config, callback_url, callback_secret, idempotency_key)
         return AsyncJobHandle(self, SolveAccepted.model_validate((await self._request(call)).json()))
 
@@ -482,15 +535,15 @@ class AsyncClient:
     async def iteration_record(self, job_id: str, k: int) -> IterationRecord:
         return IterationRecord.model_validate((await self._request(_iteration_call(job_id, k, "full"))).json())
 
-    async def constraints(self, job_id: str, k: int, *, which: ConstraintList = "given",
-                          agent: str | None = None) -> ConstraintsPublic:
+    async def constraints(
+        self, job_id: str, k: int, *, which: ConstraintList = "given", agent: str | None = None
+    ) -> ConstraintsPublic:
         response = await self._request(_constraints_call(job_id, k, which, agent))
         return ConstraintsPublic.model_validate(response.json())
 
     async def planner_calls(self, job_id: str, k: int, *, agent: str | None = None) -> PlannerCallsPublic:
         response = await self._request(_planner_calls_call(job_id, k, agent))
         return PlannerCallsPublic.model_validate(response.json())
-
 
     async def deliveries(self, job_id: str) -> DeliveriesPublic:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/deliveries"))
@@ -515,8 +568,9 @@ class AsyncClient:
         while True:
             call = _events_call(job_id, last_event_id)
             try:
-                async with self._http.stream("GET", call.path, headers=call.headers,
-                                             timeout=httpx.Timeout(self._http.timeout.connect, read=None)) as response:
+                async with self._http.stream(
+                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                ) as response:
                     if not response.is_success:
                         await response.aread()
                         if _should_retry(response):
@@ -582,4 +636,3 @@ class AsyncJobHandle:
 
     async def deliveries(self) -> DeliveriesPublic:
         return await self.client.deliveries(self.id)
-

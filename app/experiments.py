@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from app.core.tensor.analysis import precision_recall, roc_auc
 from app.core.instances import preset
-from app.core.models import SolveConfig, SolveResult
 from app.core.loop.refine import solve
+from app.core.models import SolveConfig, SolveResult
+from app.core.tensor.analysis import precision_recall, roc_auc
 
 METHODS = ("tensor_coord", "independent", "round_robin", "joint")
 METHOD_LABELS = {
@@ -46,8 +46,14 @@ PAPER_TABLE1 = {
 }
 
 
-def run_paper_experiments(*, planner: str = "builtin", seeds: int = 5, noise: float | None = None,
-                          out_dir: Path = Path("docs/results"), log=print) -> dict[str, Any]:
+def run_paper_experiments(
+    *,
+    planner: str = "builtin",
+    seeds: int = 5,
+    noise: float | None = None,
+    out_dir: Path = Path("docs/results"),
+    log=print,
+) -> dict[str, Any]:
     noise = DEFAULT_NOISE if noise is None else noise
     runs = []
     started = time.perf_counter()
@@ -55,12 +61,19 @@ def run_paper_experiments(*, planner: str = "builtin", seeds: int = 5, noise: fl
         for seed in range(seeds):
             instance = preset(name, seed)
             for method in METHODS:
-                config = SolveConfig(planner=planner, method=method, repair="none", seed=seed,
-                                     noise=noise if planner == "builtin" else 0.0)
+                config = SolveConfig(
+                    planner=planner,
+                    method=method,
+                    repair="none",
+                    seed=seed,
+                    noise=noise if planner == "builtin" else 0.0,
+                )
                 result = asyncio.run(solve(instance, config))
                 runs.append(_run_summary(name, seed, method, result))
-                log(f"{name:<9} seed {seed} {method:<12} conflicts {runs[-1]['final_conflicts']:>3} "
-                    f"(first {runs[-1]['initial_conflicts']:>3}) iterations {runs[-1]['iterations']}")
+                log(
+                    f"{name:<9} seed {seed} {method:<12} conflicts {runs[-1]['final_conflicts']:>3} "
+                    f"(first {runs[-1]['initial_conflicts']:>3}) iterations {runs[-1]['iterations']}"
+                )
     table = _table(runs)
     detector = _detector_study(runs)
     report = {
@@ -147,22 +160,24 @@ def _table(runs: list[dict]) -> list[dict[str, Any]]:
                 continue
             base = sum(independent[r["seed"]]["final_conflicts"] for r in group)
             left = sum(r["final_conflicts"] for r in group)
-            rows.append({
-                "configuration": name,
-                "method": method,
-                "n_agents": group[0]["n_agents"],
-                "runs": len(group),
-                "cp_rank": _mean(r["cp_rank"] for r in group),
-                "conflicts": _mean(r["final_conflicts"] for r in group),
-                "vertex_conflicts": _mean(r["final_vertex_conflicts"] for r in group),
-                "cc": _mean(r["cc"] for r in group),
-                "conflict_free_rate": _mean(r["conflict_free"] for r in group),
-                "task_success_rate": _mean(r["task_success"] for r in group),
-                "joint_success_rate": _mean(r["joint_success"] for r in group),
-                "iterations": _mean(r["iterations"] for r in group),
-                # conflict reduction against B1's plans for the same instances
-                "conflict_reduction_rate": (1 - left / base) if base else None,
-            })
+            rows.append(
+                {
+                    "configuration": name,
+                    "method": method,
+                    "n_agents": group[0]["n_agents"],
+                    "runs": len(group),
+                    "cp_rank": _mean(r["cp_rank"] for r in group),
+                    "conflicts": _mean(r["final_conflicts"] for r in group),
+                    "vertex_conflicts": _mean(r["final_vertex_conflicts"] for r in group),
+                    "cc": _mean(r["cc"] for r in group),
+                    "conflict_free_rate": _mean(r["conflict_free"] for r in group),
+                    "task_success_rate": _mean(r["task_success"] for r in group),
+                    "joint_success_rate": _mean(r["joint_success"] for r in group),
+                    "iterations": _mean(r["iterations"] for r in group),
+                    # conflict reduction against B1's plans for the same instances
+                    "conflict_reduction_rate": (1 - left / base) if base else None,
+                }
+            )
     return rows
 
 
@@ -222,12 +237,20 @@ def _table_markdown(report: dict) -> str:
             f"{_fmt(row['conflicts'], 1)} | {_fmt(row['vertex_conflicts'], 1)} | {_fmt(row['cc'])} | "
             f"{_fmt(row['conflict_free_rate'], percent=True)} | {_fmt(row['task_success_rate'], percent=True)} | "
             f"{_fmt(row['joint_success_rate'], percent=True)} | {_fmt(row['iterations'], 1)} | "
-            f"{_fmt(row['conflict_reduction_rate'], percent=True)} |")
-    lines += ["", "The paper's Table 1 (Tensor-Coord with GPT-5, its own conflict count and success):", "",
-              "| Problem | N | CP rank | Conflicts | CC | Success |", "|---|---|---|---|---|---|"]
+            f"{_fmt(row['conflict_reduction_rate'], percent=True)} |"
+        )
+    lines += [
+        "",
+        "The paper's Table 1 (Tensor-Coord with GPT-5, its own conflict count and success):",
+        "",
+        "| Problem | N | CP rank | Conflicts | CC | Success |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, row in report["paper_table1"].items():
-        lines.append(f"| {name} | {row['n']} | {row['cp_rank']} | {row['conflicts']} | {row['cc']:.2f} | "
-                     f"{row['success'] * 100:.0f}% |")
+        lines.append(
+            f"| {name} | {row['n']} | {row['cp_rank']} | {row['conflicts']} | {row['cc']:.2f} | "
+            f"{row['success'] * 100:.0f}% |"
+        )
     lines.append("")
     return "\n".join(lines)
 
@@ -246,9 +269,11 @@ def _detector_markdown(report: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, row in det["by_configuration"].items():
-        lines.append(f"| {name} | {row['pairs_x_steps']} | {row['vertex_collisions']} | {row['all_conflicts']} | "
-                     f"{row['flagged']} | {_fmt(row['precision'])} | {_fmt(row['recall'])} | "
-                     f"{_fmt(row['roc_auc_vertex'])} | {_fmt(row['roc_auc_all'])} |")
+        lines.append(
+            f"| {name} | {row['pairs_x_steps']} | {row['vertex_collisions']} | {row['all_conflicts']} | "
+            f"{row['flagged']} | {_fmt(row['precision'])} | {_fmt(row['recall'])} | "
+            f"{_fmt(row['roc_auc_vertex'])} | {_fmt(row['roc_auc_all'])} |"
+        )
     lines.append("")
     return "\n".join(lines)
 
@@ -263,11 +288,13 @@ def _write_figure4(report: dict, path: Path) -> None:
         names = [r["configuration"] for r in rows]
         style = dict(name=METHOD_LABELS[method], legendgroup=method, marker_color=METHOD_COLORS[method])
         fig.add_trace(go.Bar(x=names, y=[r["conflicts"] for r in rows], **style), row=1, col=1)
-        fig.add_trace(go.Bar(x=names, y=[r["conflict_free_rate"] for r in rows], showlegend=False, **style),
-                      row=1, col=2)
+        fig.add_trace(
+            go.Bar(x=names, y=[r["conflict_free_rate"] for r in rows], showlegend=False, **style), row=1, col=2
+        )
     fig.update_yaxes(tickformat=".0%", row=1, col=2)
-    fig.update_layout(barmode="group", title="Tensor-Coord against the baselines (Figure 4 analogue)",
-                      template="plotly_white")
+    fig.update_layout(
+        barmode="group", title="Tensor-Coord against the baselines (Figure 4 analogue)", template="plotly_white"
+    )
     fig.write_html(path, include_plotlyjs="cdn", full_html=True)  # docs only; the PNG beside it works offline
     _write_png(fig, path.with_suffix(".png"))
 
@@ -287,8 +314,12 @@ def _write_png(fig, path: Path) -> None:
 # ---------------------------------------------------------------- MovingAI at scale
 
 MOVINGAI_MODES = ("loop", "loop_repair", "repair", "pymapf_lacam")
-MOVINGAI_MODE_LABELS = {"loop": "loop only", "loop_repair": "loop + repair", "repair": "repair alone",
-                        "pymapf_lacam": "pymapf LaCAM (baseline)"}
+MOVINGAI_MODE_LABELS = {
+    "loop": "loop only",
+    "loop_repair": "loop + repair",
+    "repair": "repair alone",
+    "pymapf_lacam": "pymapf LaCAM (baseline)",
+}
 MOVINGAI_MODE_COLORS = {"loop": "#1f77b4", "loop_repair": "#d62728", "repair": "#ff7f0e", "pymapf_lacam": "#7f7f7f"}
 # Agent counts per map: empty-8-8 has 64 cells and 32 scenario rows.
 MOVINGAI_COUNTS = {"empty-8-8": (8, 16, 32)}
@@ -330,21 +361,35 @@ def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
     grid = instance.grid
     blocked = grid.blocked
     rows = [[1 if (x, y) in blocked else 0 for x in range(grid.width)] for y in range(grid.height)]
-    problem = pymapf.MAPFProblem(pymapf.GridMap(rows), [
-        pymapf.Agent(a.id, (a.start[1], a.start[0]), (a.goal[1], a.goal[0])) for a in instance.agents])
+    problem = pymapf.MAPFProblem(
+        pymapf.GridMap(rows),
+        [pymapf.Agent(a.id, (a.start[1], a.start[0]), (a.goal[1], a.goal[0])) for a in instance.agents],
+    )
     started = time.perf_counter()
     solution = pymapf.LaCAM(time_limit=time_limit).solve(problem)
     seconds = time.perf_counter() - started
     if solution is None:
-        return {"seconds": seconds, "found": False, "solved": False, "sum_of_costs": None, "steps": None,
-                "fits_horizon": False}
+        return {
+            "seconds": seconds,
+            "found": False,
+            "solved": False,
+            "sum_of_costs": None,
+            "steps": None,
+            "fits_horizon": False,
+        }
     steps = max(len(p) - 1 for p in solution.paths.values())
     plans = {aid: _moves((r0, c0), path) for aid, path in solution.paths.items() for r0, c0 in [path[0]]}
     sim = simulate(instance.model_copy(update={"horizon": max(steps, instance.horizon)}), plans)
     found = sim.success and seconds <= time_limit
     fits = steps <= instance.horizon
-    return {"seconds": seconds, "found": found, "solved": found and fits,
-            "sum_of_costs": sim.sum_of_costs if sim.success else None, "steps": steps, "fits_horizon": fits}
+    return {
+        "seconds": seconds,
+        "found": found,
+        "solved": found and fits,
+        "sum_of_costs": sim.sum_of_costs if sim.success else None,
+        "steps": steps,
+        "fits_horizon": fits,
+    }
 
 
 def _moves(start, path) -> list[str]:
@@ -367,10 +412,14 @@ def _repaired(instance, plans: dict[str, list[str]], spent: float, time_limit: f
     fixed = simulate(instance, outcome.plans)
     first = outcome.first_solution_seconds  # None when the plans needed no repair
     seconds = (spent + first if first is not None else returned) if fixed.success else None
-    return dict(solved=seconds is not None and seconds <= time_limit,
-                seconds=round(seconds if seconds is not None else returned, 3), cost=fixed.sum_of_costs,
-                returned_seconds=round(returned, 3), repair=outcome.report.method,
-                changed=len(outcome.report.changed_agents))
+    return dict(
+        solved=seconds is not None and seconds <= time_limit,
+        seconds=round(seconds if seconds is not None else returned, 3),
+        cost=fixed.sum_of_costs,
+        returned_seconds=round(returned, 3),
+        repair=outcome.report.method,
+        changed=len(outcome.report.changed_agents),
+    )
 
 
 def _loop_in_child(instance_json: dict, time_limit: float) -> dict[str, Any]:
@@ -403,14 +452,25 @@ def _loop_child_main(instance_json: dict, sender) -> None:
 
     instance = parse_instance(instance_json)
     result = asyncio.run(solve(instance, SolveConfig(repair="none", max_iterations=MOVINGAI_LOOP_ITERATIONS)))
-    sender.send({"plans": result.final_plans, "iterations": len(result.iterations), "converged": result.converged,
-                 "conflicts": [record.n_conflicts for record in result.iterations]})
+    sender.send(
+        {
+            "plans": result.final_plans,
+            "iterations": len(result.iterations),
+            "converged": result.converged,
+            "conflicts": [record.n_conflicts for record in result.iterations],
+        }
+    )
     sender.close()
 
 
-def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int, ...] | None = None,
-                       time_limit: float = MOVINGAI_TIME_LIMIT, out_dir: Path = Path("docs/results"),
-                       log=print) -> dict[str, Any]:
+def run_movingai_bench(
+    *,
+    maps: tuple[str, ...] | None = None,
+    counts: tuple[int, ...] | None = None,
+    time_limit: float = MOVINGAI_TIME_LIMIT,
+    out_dir: Path = Path("docs/results"),
+    log=print,
+) -> dict[str, Any]:
     """The shipped MovingAI maps x agent counts x {loop only, loop + repair, repair alone} and pymapf's LaCAM on
     the same instances, each with ``time_limit`` seconds; writes ``movingai.md``, ``movingai.html`` (and a PNG)
     and ``movingai.json`` under ``out_dir``.
@@ -438,9 +498,17 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
             row = {"map": map_name, "agents": k, "horizon": instance.horizon, "lower_bound": lower}
 
             def record(mode: str, solved: bool, seconds: float | None, cost: int | None, **extra) -> None:
-                runs.append({**row, "mode": mode, "solved": bool(solved), "seconds": seconds,
-                             "sum_of_costs": cost, "soc_over_lb": round(cost / lower, 4) if solved and cost else None,
-                             **extra})
+                runs.append(
+                    {
+                        **row,
+                        "mode": mode,
+                        "solved": bool(solved),
+                        "seconds": seconds,
+                        "sum_of_costs": cost,
+                        "soc_over_lb": round(cost / lower, 4) if solved and cost else None,
+                        **extra,
+                    }
+                )
                 if not solved:
                     failed.add(mode)
 
@@ -460,9 +528,16 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
                     record("loop_repair", False, loop["seconds"], None, note="time limit in the loop")
                 else:
                     sim = simulate(instance, loop["plans"])
-                    record("loop", sim.success, loop["seconds"], sim.sum_of_costs, iterations=loop["iterations"],
-                           note="" if sim.success else "exact conflicts per iteration: "
-                           + " -> ".join(map(str, loop["conflicts"])))
+                    record(
+                        "loop",
+                        sim.success,
+                        loop["seconds"],
+                        sim.sum_of_costs,
+                        iterations=loop["iterations"],
+                        note=""
+                        if sim.success
+                        else "exact conflicts per iteration: " + " -> ".join(map(str, loop["conflicts"])),
+                    )
                     left = time_limit - loop["seconds"]
                     if sim.success:
                         record("loop_repair", True, loop["seconds"], sim.sum_of_costs, repair="none")
@@ -476,16 +551,37 @@ def run_movingai_bench(*, maps: tuple[str, ...] | None = None, counts: tuple[int
                 record("repair", **_repaired(instance, plans, time.perf_counter() - t0, time_limit))
             if not skipped("pymapf_lacam"):
                 base = pymapf_lacam(instance, time_limit)
-                note = ("no solution in time" if base["steps"] is None else
-                        "" if base.get("fits_horizon") else f"needs {base['steps']} steps, horizon {instance.horizon}")
-                record("pymapf_lacam", base["solved"], round(base["seconds"], 3), base["sum_of_costs"],
-                       steps=base["steps"], note=note)
-            log(f"{map_name} k={k}: " + ", ".join(
-                f"{r['mode']} {'ok' if r['solved'] else 'FAIL'}"
-                + (f" {r['seconds']:.1f}s" if r['seconds'] is not None else "")
-                for r in runs if r["map"] == map_name and r["agents"] == k))
-    report = {"time_limit": time_limit, "maps": list(maps), "runs": runs,
-              "seconds": round(time.perf_counter() - started, 1), "platform": _platform()}
+                note = (
+                    "no solution in time"
+                    if base["steps"] is None
+                    else ""
+                    if base.get("fits_horizon")
+                    else f"needs {base['steps']} steps, horizon {instance.horizon}"
+                )
+                record(
+                    "pymapf_lacam",
+                    base["solved"],
+                    round(base["seconds"], 3),
+                    base["sum_of_costs"],
+                    steps=base["steps"],
+                    note=note,
+                )
+            log(
+                f"{map_name} k={k}: "
+                + ", ".join(
+                    f"{r['mode']} {'ok' if r['solved'] else 'FAIL'}"
+                    + (f" {r['seconds']:.1f}s" if r["seconds"] is not None else "")
+                    for r in runs
+                    if r["map"] == map_name and r["agents"] == k
+                )
+            )
+    report = {
+        "time_limit": time_limit,
+        "maps": list(maps),
+        "runs": runs,
+        "seconds": round(time.perf_counter() - started, 1),
+        "platform": _platform(),
+    }
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "movingai.json").write_text(json.dumps(report, indent=2) + "\n")
     _write_movingai_figure(report, out_dir / "movingai.html")
@@ -516,9 +612,15 @@ def _summary_by_count(report: dict, mode: str) -> list[dict[str, Any]]:
         if not rows:
             continue
         solved = [r for r in rows if r["solved"]]
-        out.append({"agents": k, "instances": len(rows), "success_rate": len(solved) / len(rows),
-                    "seconds": _mean([r["seconds"] for r in solved]) if solved else None,
-                    "soc_over_lb": _mean([r["soc_over_lb"] for r in solved]) if solved else None})
+        out.append(
+            {
+                "agents": k,
+                "instances": len(rows),
+                "success_rate": len(solved) / len(rows),
+                "seconds": _mean([r["seconds"] for r in solved]) if solved else None,
+                "soc_over_lb": _mean([r["soc_over_lb"] for r in solved]) if solved else None,
+            }
+        )
     return out
 
 
@@ -547,18 +649,30 @@ def _movingai_markdown(report: dict) -> str:
     ]
     for mode in MOVINGAI_MODES:
         for row in _summary_by_count(report, mode):
-            lines.append(f"| {MOVINGAI_MODE_LABELS[mode]} | {row['agents']} | {row['instances']} | "
-                         f"{_fmt(row['success_rate'], percent=True)} | {_fmt(row['seconds'])} | "
-                         f"{_fmt(row['soc_over_lb'], 3)} |")
-    lines += ["", "## Every instance", "",
-              "| map | agents | mode | solved | time (s) | SOC / LB | repair step | note |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+            lines.append(
+                f"| {MOVINGAI_MODE_LABELS[mode]} | {row['agents']} | {row['instances']} | "
+                f"{_fmt(row['success_rate'], percent=True)} | {_fmt(row['seconds'])} | "
+                f"{_fmt(row['soc_over_lb'], 3)} |"
+            )
+    lines += [
+        "",
+        "## Every instance",
+        "",
+        "| map | agents | mode | solved | time (s) | SOC / LB | repair step | note |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in report["runs"]:
-        lines.append(f"| {r['map']} | {r['agents']} | {MOVINGAI_MODE_LABELS[r['mode']]} | "
-                     f"{'yes' if r['solved'] else 'no'} | {_fmt(r['seconds'])} | {_fmt(r['soc_over_lb'], 3)} | "
-                     f"{r.get('repair', '')} | {r.get('note', '')} |")
-    lines += ["", "The plot: [movingai.html](movingai.html) (success rate and time against the number of agents, sum of "
-              "costs over the lower bound)" + (", and as an image:" if report.get("png") else "."), ""]
+        lines.append(
+            f"| {r['map']} | {r['agents']} | {MOVINGAI_MODE_LABELS[r['mode']]} | "
+            f"{'yes' if r['solved'] else 'no'} | {_fmt(r['seconds'])} | {_fmt(r['soc_over_lb'], 3)} | "
+            f"{r.get('repair', '')} | {r.get('note', '')} |"
+        )
+    lines += [
+        "",
+        "The plot: [movingai.html](movingai.html) (success rate and time against the number of agents, sum of "
+        "costs over the lower bound)" + (", and as an image:" if report.get("png") else "."),
+        "",
+    ]
     if report.get("png"):
         lines += ["![success rate, time and SOC over LB against the number of agents](movingai.png)", ""]
     return "\n".join(lines)
@@ -568,13 +682,20 @@ def _write_movingai_figure(report: dict, path: Path) -> None:
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    fig = make_subplots(rows=1, cols=3, subplot_titles=("Solved (share of the maps)", "Mean time of the solved (s)",
-                                                        "Mean sum of costs / lower bound"))
+    fig = make_subplots(
+        rows=1,
+        cols=3,
+        subplot_titles=("Solved (share of the maps)", "Mean time of the solved (s)", "Mean sum of costs / lower bound"),
+    )
     for mode in MOVINGAI_MODES:
         rows = _summary_by_count(report, mode)
         x = [r["agents"] for r in rows]
-        style = dict(name=MOVINGAI_MODE_LABELS[mode], legendgroup=mode, mode="lines+markers",
-                     line=dict(color=MOVINGAI_MODE_COLORS[mode]))
+        style = dict(
+            name=MOVINGAI_MODE_LABELS[mode],
+            legendgroup=mode,
+            mode="lines+markers",
+            line=dict(color=MOVINGAI_MODE_COLORS[mode]),
+        )
         fig.add_trace(go.Scatter(x=x, y=[r["success_rate"] for r in rows], **style), row=1, col=1)
         fig.add_trace(go.Scatter(x=x, y=[r["seconds"] for r in rows], showlegend=False, **style), row=1, col=2)
         fig.add_trace(go.Scatter(x=x, y=[r["soc_over_lb"] for r in rows], showlegend=False, **style), row=1, col=3)

@@ -43,13 +43,13 @@ import tensorly as tl  # noqa: E402
 from tensorly.decomposition import parafac  # noqa: E402
 
 from app.core.domain import Agent, Grid, Instance, JointPlan, parse_joint_plan  # noqa: E402
-from app.core.instances import PRESET_SPECS, preset  # noqa: E402
 from app.core.grid import Task, grid_index
+from app.core.instances import PRESET_SPECS, preset  # noqa: E402
 from app.core.mapf.astar import plan_path, shortest_length  # noqa: E402
 from app.core.simulate import action_indices, find_conflicts, simulate  # noqa: E402
-from app.core.tensor.rank_search import cp_rank_search
-from app.core.tensor.occupancy import occupancy_vertex_conflicts
 from app.core.tensor.encoding import soft_tensor  # noqa: E402
+from app.core.tensor.occupancy import occupancy_vertex_conflicts
+from app.core.tensor.rank_search import cp_rank_search
 
 warnings.filterwarnings("ignore", message="Trying to compute SVD with n_eigenvecs", category=UserWarning)
 
@@ -168,14 +168,31 @@ def bench_presets(seeds: int, epsilon: float, repeats: int, reference_all: bool)
             r_ref = None
             if reference_all or res.rank != r_svd:
                 r_ref = reference_rank(x, n, epsilon, seed, below=min(res.rank, r_svd) - 1)
-            rows.append(dict(preset=name, seed=seed, n=n, ours=res.rank, ours_error=res.relative_error,
-                             baseline=r_svd, baseline_random_init=r_rand, reference=r_ref,
-                             ours_s=t_ours, baseline_s=t_svd, baseline_random_init_s=t_rand,
-                             ratio=t_svd / t_ours, ratio_random_init=t_rand / t_ours, als_runs=res.n_als_runs))
+            rows.append(
+                dict(
+                    preset=name,
+                    seed=seed,
+                    n=n,
+                    ours=res.rank,
+                    ours_error=res.relative_error,
+                    baseline=r_svd,
+                    baseline_random_init=r_rand,
+                    reference=r_ref,
+                    ours_s=t_ours,
+                    baseline_s=t_svd,
+                    baseline_random_init_s=t_rand,
+                    ratio=t_svd / t_ours,
+                    ratio_random_init=t_rand / t_ours,
+                    als_runs=res.n_als_runs,
+                )
+            )
             ref_txt = f", converged reference {r_ref}" if r_ref is not None else ""
-            print(f"  {name:9s} seed {seed}: R* ours {res.rank:3d} (err {res.relative_error:.3f}), tensorly svd "
-                  f"{r_svd:3d}, random init {r_rand:3d}{ref_txt}; {t_ours * 1e3:6.1f} ms vs {t_svd * 1e3:7.1f} ms "
-                  f"x{t_svd / t_ours:5.1f} (random init {t_rand * 1e3:7.1f} ms x{t_rand / t_ours:5.1f})", flush=True)
+            print(
+                f"  {name:9s} seed {seed}: R* ours {res.rank:3d} (err {res.relative_error:.3f}), tensorly svd "
+                f"{r_svd:3d}, random init {r_rand:3d}{ref_txt}; {t_ours * 1e3:6.1f} ms vs {t_svd * 1e3:7.1f} ms "
+                f"x{t_svd / t_ours:5.1f} (random init {t_rand * 1e3:7.1f} ms x{t_rand / t_ours:5.1f})",
+                flush=True,
+            )
     return summarize_presets(rows)
 
 
@@ -187,12 +204,14 @@ def summarize_presets(rows: list[dict]) -> dict:
     # where ours and the baseline differ, the converged reference says which one is the smaller true R*
     best_known = np.array([r["reference"] if r["reference"] is not None else r["ours"] for r in rows])
     per_preset = {
-        name: dict(paper=PAPER_RSTAR[name],
-                   ours=statistics.mean(r["ours"] for r in rows if r["preset"] == name),
-                   baseline=statistics.mean(r["baseline"] for r in rows if r["preset"] == name),
-                   baseline_random_init=statistics.mean(r["baseline_random_init"] for r in rows
-                                                        if r["preset"] == name))
-        for name in PRESET_SPECS if any(r["preset"] == name for r in rows)
+        name: dict(
+            paper=PAPER_RSTAR[name],
+            ours=statistics.mean(r["ours"] for r in rows if r["preset"] == name),
+            baseline=statistics.mean(r["baseline"] for r in rows if r["preset"] == name),
+            baseline_random_init=statistics.mean(r["baseline_random_init"] for r in rows if r["preset"] == name),
+        )
+        for name in PRESET_SPECS
+        if any(r["preset"] == name for r in rows)
     }
     return dict(
         cases=rows,
@@ -225,20 +244,35 @@ def bench_scaling(sizes: list[int], epsilon: float, budget: float) -> list[dict]
         res = cp_rank_search(x, epsilon=epsilon, random_state=0)
         t_ours = time.perf_counter() - start
         r_base, t_base, reached = baseline_rank(x, n, epsilon, 0, "svd", budget=budget)
-        row = dict(n=n, horizon=100, grid="32x32", rank=res.rank, rank_over_n=res.rank / n,
-                   separable_bound=res.separable_bound, ours_s=t_ours, als_runs=res.n_als_runs,
-                   baseline_rank=r_base, baseline_s=t_base, baseline_budget_s=budget,
-                   baseline_last_rank_tried=reached,
-                   ratio=(t_base / t_ours) if r_base is not None else None,
-                   ratio_at_least=None if r_base is not None else t_base / t_ours)
+        row = dict(
+            n=n,
+            horizon=100,
+            grid="32x32",
+            rank=res.rank,
+            rank_over_n=res.rank / n,
+            separable_bound=res.separable_bound,
+            ours_s=t_ours,
+            als_runs=res.n_als_runs,
+            baseline_rank=r_base,
+            baseline_s=t_base,
+            baseline_budget_s=budget,
+            baseline_last_rank_tried=reached,
+            ratio=(t_base / t_ours) if r_base is not None else None,
+            ratio_at_least=None if r_base is not None else t_base / t_ours,
+        )
         rows.append(row)
         if r_base is not None:
             base_txt = f"tensorly R* {r_base} in {t_base:.1f} s, x{t_base / t_ours:.1f}"
         else:
-            base_txt = (f"tensorly did not finish within the {budget:.0f} s budget: ranks {n}..{reached} tried, "
-                        f"none within epsilon ({t_base:.0f} s; ratio at least x{t_base / t_ours:.0f})")
-        print(f"  N={n:4d}: R* {res.rank} ({res.rank / n:.2f} N, separable bound {res.separable_bound}) in "
-              f"{t_ours:.2f} s; {base_txt}", flush=True)
+            base_txt = (
+                f"tensorly did not finish within the {budget:.0f} s budget: ranks {n}..{reached} tried, "
+                f"none within epsilon ({t_base:.0f} s; ratio at least x{t_base / t_ours:.0f})"
+            )
+        print(
+            f"  N={n:4d}: R* {res.rank} ({res.rank / n:.2f} N, separable bound {res.separable_bound}) in "
+            f"{t_ours:.2f} s; {base_txt}",
+            flush=True,
+        )
     return rows
 
 
@@ -263,9 +297,11 @@ def naive_conflicts(positions: np.ndarray) -> set[tuple[int, int, int, str]]:
         for j in range(i + 1, n):
             same = np.all(positions[i] == positions[j], axis=1)
             out.update((i, j, int(t), "vertex") for t in np.flatnonzero(same))
-            cross = (np.all(positions[i, :-1] == positions[j, 1:], axis=1)
-                     & np.all(positions[j, :-1] == positions[i, 1:], axis=1)
-                     & np.any(positions[i, :-1] != positions[i, 1:], axis=1))
+            cross = (
+                np.all(positions[i, :-1] == positions[j, 1:], axis=1)
+                & np.all(positions[j, :-1] == positions[i, 1:], axis=1)
+                & np.any(positions[i, :-1] != positions[i, 1:], axis=1)
+            )
             out.update((i, j, int(t), "swap") for t in np.flatnonzero(cross))
     return out
 
@@ -281,13 +317,26 @@ def bench_conflicts(n: int, horizon: int, side: int, repeats: int) -> dict:
     index = {aid: k for k, aid in enumerate(plan.agent_ids)}
     ours = {(index[c.agents[0]], index[c.agents[1]], c.t, c.kind) for c in found[0]}
     same = ours == naive and list(found[0]) == list(sims[0].conflicts)
-    row = dict(n=n, horizon=horizon, grid=f"{side}x{side}", naive_loop="Python loop over pairs i < j, numpy over t",
-               find_conflicts_s=t_find, simulate_s=t_sim, naive_pairwise_s=t_naive,
-               ratio=t_naive / t_find, ratio_whole_simulate=t_naive / t_sim, conflicts=len(ours), same=same)
-    print(f"  N={n}, T={horizon}, {side}x{side}: naive pairwise loop (Python over pairs, numpy over t) "
-          f"{t_naive:.2f} s; find_conflicts {t_find:.3f} s, x{t_naive / t_find:.0f}; whole simulate (parse, "
-          f"transition, conflicts, success, costs) {t_sim:.3f} s, x{t_naive / t_sim:.0f}; {len(ours)} conflicts, "
-          f"identical: {same}", flush=True)
+    row = dict(
+        n=n,
+        horizon=horizon,
+        grid=f"{side}x{side}",
+        naive_loop="Python loop over pairs i < j, numpy over t",
+        find_conflicts_s=t_find,
+        simulate_s=t_sim,
+        naive_pairwise_s=t_naive,
+        ratio=t_naive / t_find,
+        ratio_whole_simulate=t_naive / t_sim,
+        conflicts=len(ours),
+        same=same,
+    )
+    print(
+        f"  N={n}, T={horizon}, {side}x{side}: naive pairwise loop (Python over pairs, numpy over t) "
+        f"{t_naive:.2f} s; find_conflicts {t_find:.3f} s, x{t_naive / t_find:.0f}; whole simulate (parse, "
+        f"transition, conflicts, success, costs) {t_sim:.3f} s, x{t_naive / t_sim:.0f}; {len(ours)} conflicts, "
+        f"identical: {same}",
+        flush=True,
+    )
     return row
 
 
@@ -308,22 +357,39 @@ def bench_occupancy(n: int, horizon: int, side: int) -> dict:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     dense_mb = n * (horizon + 1) * side * side / 1e6  # what a dense boolean O would take
-    row = dict(n=n, horizon=horizon, grid=f"{side}x{side}", peak_mb=peak / 1e6, seconds=elapsed,
-               vertex_conflicts=len(found), simulator_vertex_conflicts=sim.vertex_conflicts,
-               dense_occupancy_mb=dense_mb)
-    print(f"  N={n}, T={horizon}, {side}x{side}: peak {peak / 1e6:.1f} MB (a dense boolean O: {dense_mb:,.0f} MB), "
-          f"{elapsed:.2f} s, {len(found)} vertex conflicts (simulator {sim.vertex_conflicts})", flush=True)
+    row = dict(
+        n=n,
+        horizon=horizon,
+        grid=f"{side}x{side}",
+        peak_mb=peak / 1e6,
+        seconds=elapsed,
+        vertex_conflicts=len(found),
+        simulator_vertex_conflicts=sim.vertex_conflicts,
+        dense_occupancy_mb=dense_mb,
+    )
+    print(
+        f"  N={n}, T={horizon}, {side}x{side}: peak {peak / 1e6:.1f} MB (a dense boolean O: {dense_mb:,.0f} MB), "
+        f"{elapsed:.2f} s, {len(found)} vertex conflicts (simulator {sim.vertex_conflicts})",
+        flush=True,
+    )
     return row
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer seeds and sizes")
-    ap.add_argument("--repeats", type=int, default=3, help="timings are the best (rank search) or median "
-                    "(conflicts) of this many runs")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="timings are the best (rank search) or median (conflicts) of this many runs",
+    )
     ap.add_argument("--budget", type=float, default=120.0, help="seconds the baseline gets per scaling size")
-    ap.add_argument("--reference-all", action="store_true",
-                    help="run the converged reference on every preset case, not only where ours and the baseline differ")
+    ap.add_argument(
+        "--reference-all",
+        action="store_true",
+        help="run the converged reference on every preset case, not only where ours and the baseline differ",
+    )
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     eps = 0.1
@@ -335,17 +401,27 @@ def main(argv: list[str] | None = None) -> dict:
     print("Scaling, 32x32, T=100:", flush=True)
     scaling = bench_scaling([10, 25] if args.quick else [10, 25, 50, 100], eps, 15.0 if args.quick else args.budget)
     print("Exact conflicts:", flush=True)
-    conflicts = bench_conflicts(300 if args.quick else 1000, 300 if args.quick else 1000, 64 if args.quick else 100,
-                                args.repeats)
+    conflicts = bench_conflicts(
+        300 if args.quick else 1000, 300 if args.quick else 1000, 64 if args.quick else 100, args.repeats
+    )
     print("Occupancy memory:", flush=True)
     occupancy = bench_occupancy(256, 1024, 256)
-    result = dict(quick=args.quick, epsilon=eps, reference_all=args.reference_all, load_average_1min_before=round(load_before[0], 2),
-                  load_average_1min_after=round(os.getloadavg()[0], 2), cpus=os.cpu_count(),
-                  baseline="tensorly parafac, init='svd' (its default), n_iter_max=200, R = N, N+1, ...",
-                  reference=f"tensorly parafac, best of the SVD start and {REFERENCE_STARTS - 1} seeded random "
-                            f"starts, {REFERENCE_ITERATIONS} iterations each, run where ours and the baseline differ",
-                  presets=presets, scaling=scaling, conflicts=conflicts, occupancy=occupancy,
-                  total_s=time.perf_counter() - started)
+    result = dict(
+        quick=args.quick,
+        epsilon=eps,
+        reference_all=args.reference_all,
+        load_average_1min_before=round(load_before[0], 2),
+        load_average_1min_after=round(os.getloadavg()[0], 2),
+        cpus=os.cpu_count(),
+        baseline="tensorly parafac, init='svd' (its default), n_iter_max=200, R = N, N+1, ...",
+        reference=f"tensorly parafac, best of the SVD start and {REFERENCE_STARTS - 1} seeded random "
+        f"starts, {REFERENCE_ITERATIONS} iterations each, run where ours and the baseline differ",
+        presets=presets,
+        scaling=scaling,
+        conflicts=conflicts,
+        occupancy=occupancy,
+        total_s=time.perf_counter() - started,
+    )
     lines = summary_lines(result)
     print("\nsummary\n" + "\n".join(f"  {line}" for line in lines))
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -374,24 +450,37 @@ def summary_lines(result: dict) -> list[str]:
         f"{p['reference_below_both']}.",
     ]
     if result["reference_all"]:
-        lines.append(f"R* equal to the converged reference's: ours {p['ours_equals_best_known']:.0%}, baseline "
-                     f"{p['baseline_equals_best_known']:.0%}.")
-    lines.append("Mean R* per preset (paper / ours / baseline / init='random'): " + ", ".join(
-        f"{k} {v['paper']} / {v['ours']:.1f} / {v['baseline']:.1f} / {v['baseline_random_init']:.1f}"
-        for k, v in p["per_preset_mean_rank"].items()) + ".")
+        lines.append(
+            f"R* equal to the converged reference's: ours {p['ours_equals_best_known']:.0%}, baseline "
+            f"{p['baseline_equals_best_known']:.0%}."
+        )
+    lines.append(
+        "Mean R* per preset (paper / ours / baseline / init='random'): "
+        + ", ".join(
+            f"{k} {v['paper']} / {v['ours']:.1f} / {v['baseline']:.1f} / {v['baseline_random_init']:.1f}"
+            for k, v in p["per_preset_mean_rank"].items()
+        )
+        + "."
+    )
     for row in result["scaling"]:
-        ratio = (f"baseline R* {row['baseline_rank']} in {row['baseline_s']:.1f} s, x{row['ratio']:.0f}"
-                 if row["ratio"] is not None else
-                 f"baseline did not finish within {row['baseline_budget_s']:.0f} s (ranks {row['n']}.."
-                 f"{row['baseline_last_rank_tried']} tried; x{row['ratio_at_least']:.0f} or more)")
+        ratio = (
+            f"baseline R* {row['baseline_rank']} in {row['baseline_s']:.1f} s, x{row['ratio']:.0f}"
+            if row["ratio"] is not None
+            else f"baseline did not finish within {row['baseline_budget_s']:.0f} s (ranks {row['n']}.."
+            f"{row['baseline_last_rank_tried']} tried; x{row['ratio_at_least']:.0f} or more)"
+        )
         lines.append(f"Scaling 32x32, T=100, N={row['n']}: R* {row['rank']} in {row['ours_s']:.2f} s; {ratio}.")
-    lines.append(f"Exact conflicts N={c['n']}, T={c['horizon']}: find_conflicts {c['find_conflicts_s']:.3f} s, "
-                 f"x{c['ratio']:.0f} against the naive pairwise loop ({c['naive_loop']}, {c['naive_pairwise_s']:.1f} s) "
-                 f"on the same positions; the whole simulate {c['simulate_s']:.3f} s, x{c['ratio_whole_simulate']:.0f}; "
-                 f"identical conflicts: {c['same']}.")
+    lines.append(
+        f"Exact conflicts N={c['n']}, T={c['horizon']}: find_conflicts {c['find_conflicts_s']:.3f} s, "
+        f"x{c['ratio']:.0f} against the naive pairwise loop ({c['naive_loop']}, {c['naive_pairwise_s']:.1f} s) "
+        f"on the same positions; the whole simulate {c['simulate_s']:.3f} s, x{c['ratio_whole_simulate']:.0f}; "
+        f"identical conflicts: {c['same']}."
+    )
     lines.append(f"Occupancy N=256, T=1024, 256x256: peak {result['occupancy']['peak_mb']:.1f} MB.")
-    lines.append(f"Load average {result['load_average_1min_before']} before, {result['load_average_1min_after']} "
-                 f"after, {result['cpus']} cpus; total {result['total_s']:.0f} s.")
+    lines.append(
+        f"Load average {result['load_average_1min_before']} before, {result['load_average_1min_after']} "
+        f"after, {result['cpus']} cpus; total {result['total_s']:.0f} s."
+    )
     return lines
 
 

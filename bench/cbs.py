@@ -21,10 +21,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.mapf.cbs import prioritized, repair  # noqa: E402
-from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.grid import Task, grid_index
+from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.mapf.astar import plan_path  # noqa: E402
+from app.core.mapf.cbs import prioritized, repair  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 
 
@@ -75,28 +75,39 @@ def main() -> int:
 
     rows = []
     print(f"CBS on {args.map}, first k agents, time limit {args.time_limit:g} s")
-    print(f"{'k':>4} {'T':>4} {'confl':>6} {'method':>12} {'nodes':>7} {'s':>7} {'SOC':>6} "
-          f"{'prio s':>7} {'prio SOC':>8} {'SOC/prio':>8}")
+    print(
+        f"{'k':>4} {'T':>4} {'confl':>6} {'method':>12} {'nodes':>7} {'s':>7} {'SOC':>6} "
+        f"{'prio s':>7} {'prio SOC':>8} {'SOC/prio':>8}"
+    )
     for k in range(args.step, args.max_agents + 1, args.step):
         row = run(args.map, k, args.time_limit)
         rows.append(row)
-        print(f"{k:>4} {row['horizon']:>4} {row['conflicts_before']:>6} {row['method']:>12} {row['nodes']:>7} "
-              f"{row['seconds']:>7.2f} {row['sum_of_costs']:>6} {row['prioritized_seconds']:>7.2f} "
-              f"{row['prioritized_sum_of_costs']:>8} {row['soc_ratio_cbs_to_prioritized']:>8.3f}", flush=True)
+        print(
+            f"{k:>4} {row['horizon']:>4} {row['conflicts_before']:>6} {row['method']:>12} {row['nodes']:>7} "
+            f"{row['seconds']:>7.2f} {row['sum_of_costs']:>6} {row['prioritized_seconds']:>7.2f} "
+            f"{row['prioritized_sum_of_costs']:>8} {row['soc_ratio_cbs_to_prioritized']:>8.3f}",
+            flush=True,
+        )
         if not row["solved_by_cbs"]:
             break
     solved = [r["agents"] for r in rows if r["solved_by_cbs"]]
     most = max(solved, default=0)
-    print(f"CBS solved up to {most} agents within {args.time_limit:g} s "
-          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs: the limit is wall time)")
+    print(
+        f"CBS solved up to {most} agents within {args.time_limit:g} s "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs: the limit is wall time)"
+    )
     result = {
         "map": args.map,
         "scenario": f"{args.map}-random-1.scen",
         "time_limit_seconds": args.time_limit,
         "most_agents_solved": most,
         "runs": rows,
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2)},
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+        },
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -42,10 +42,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from app.core.tensor.analysis import analyze  # noqa: E402
+from service import start_server  # noqa: E402
+
 from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
-from service import start_server  # noqa: E402
+from app.core.tensor.analysis import analyze  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
 REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
@@ -94,8 +95,17 @@ def time_figures(client: httpx.Client, job: dict, names: list[str], agent: str, 
                     samples.append(time.perf_counter() - start)
                     response.raise_for_status()
                     size = len(response.content)
-                rows.append({"figure": name, "iteration": iteration, "agent": highlighted, "first_s": samples[0],
-                             "median_s": statistics.median(samples[1:]), "max_s": max(samples), "bytes": size})
+                rows.append(
+                    {
+                        "figure": name,
+                        "iteration": iteration,
+                        "agent": highlighted,
+                        "first_s": samples[0],
+                        "median_s": statistics.median(samples[1:]),
+                        "max_s": max(samples),
+                        "bytes": size,
+                    }
+                )
     return rows
 
 
@@ -157,8 +167,9 @@ def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
     url = f"{base_url}/dashboard/jobs/{job['id']}"
     runs = []
     with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                             args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"])
+        browser = playwright.chromium.launch(
+            executable_path=CHROMIUM, headless=True, args=["--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"]
+        )
         try:
             for load in range(loads):
                 runs.append(_one_load(browser, url, agent, screenshots=load == loads - 1))
@@ -167,8 +178,13 @@ def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
     keys = [k for k, v in runs[0].items() if isinstance(v, float)]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
     panels = {name: statistics.median(r["panels_s"][name] for r in runs) for name in runs[0]["panels_s"]}
-    return {"loads": runs, "median": median, "panels_median_s": panels, "first_screen": runs[0]["first_screen"],
-            "breakdown_median": median_breakdown(runs)}
+    return {
+        "loads": runs,
+        "median": median,
+        "panels_median_s": panels,
+        "first_screen": runs[0]["first_screen"],
+        "breakdown_median": median_breakdown(runs),
+    }
 
 
 def screenshot(page, name: str, path: Path) -> None:
@@ -191,16 +207,23 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         load_average_1min = os.getloadavg()[0]
         start = time.perf_counter()
         page.goto(url)
-        page.wait_for_function("() => document.getElementById('fig-grid')?.dataset.drawn === 'true'"
-                               " && document.querySelectorAll('#agent-ids option').length > 0", timeout=120_000)
+        page.wait_for_function(
+            "() => document.getElementById('fig-grid')?.dataset.drawn === 'true'"
+            " && document.querySelectorAll('#agent-ids option').length > 0",
+            timeout=120_000,
+        )
         usable = time.perf_counter() - start
         breakdown = usable_breakdown(page.evaluate(TIMINGS))
         names = page.evaluate("() => PANELS.map((p) => p.name)")
-        first_screen = page.evaluate("""(names) => names.filter((n) => {
+        first_screen = page.evaluate(
+            """(names) => names.filter((n) => {
             const box = document.getElementById(`panel-${n}`).getBoundingClientRect();
-            return box.top < window.innerHeight; })""", names)
-        page.wait_for_function(f"(names) => ({PANELS_DRAWN})(names).length === names.length", arg=first_screen,
-                               timeout=120_000)
+            return box.top < window.innerHeight; })""",
+            names,
+        )
+        page.wait_for_function(
+            f"(names) => ({PANELS_DRAWN})(names).length === names.length", arg=first_screen, timeout=120_000
+        )
         first_screen_s = time.perf_counter() - start
         if screenshots:
             screenshot(page, "grid", SCREENSHOTS / "grid.png")
@@ -217,16 +240,26 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         picked = time.perf_counter()
         page.fill("#agent", agent)
         page.press("#agent", "Enter")
-        page.wait_for_function("(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
-                               arg=agent, timeout=120_000)
+        page.wait_for_function(
+            "(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
+            arg=agent,
+            timeout=120_000,
+        )
         highlight_s = time.perf_counter() - picked
         if screenshots:
             screenshot(page, "grid", SCREENSHOTS / "grid-highlighted.png")
         if errors:
             raise SystemExit(f"the page raised: {errors}")
-        return {"usable_s": usable, "first_screen_s": first_screen_s, "all_panels_scrolled_s": all_panels_s,
-                "highlight_s": highlight_s, "panels_s": panels, "first_screen": first_screen, "breakdown": breakdown,
-                "load_average_1min": load_average_1min}
+        return {
+            "usable_s": usable,
+            "first_screen_s": first_screen_s,
+            "all_panels_scrolled_s": all_panels_s,
+            "highlight_s": highlight_s,
+            "panels_s": panels,
+            "first_screen": first_screen,
+            "breakdown": breakdown,
+            "load_average_1min": load_average_1min,
+        }
     finally:
         context.close()
 
@@ -237,10 +270,15 @@ def usable_breakdown(timings: dict) -> list[dict]:
     resources = timings["resources"]
 
     def step(name: str, start: float | None, end: float | None, entries: list[dict] = (), note: str = "") -> dict:
-        return {"step": name, "start_ms": start, "end_ms": end,
-                "ms": None if start is None or end is None else end - start,
-                "transfer_bytes": sum(r["transfer"] for r in entries), "body_bytes": sum(r["body"] for r in entries),
-                "note": note}
+        return {
+            "step": name,
+            "start_ms": start,
+            "end_ms": end,
+            "ms": None if start is None or end is None else end - start,
+            "transfer_bytes": sum(r["transfer"] for r in entries),
+            "body_bytes": sum(r["body"] for r in entries),
+            "note": note,
+        }
 
     def span(name: str, entries: list[dict], note: str = "") -> dict:
         if not entries:
@@ -259,17 +297,33 @@ def usable_breakdown(timings: dict) -> list[dict]:
     first = [r for r in resources if re.fullmatch(r"/jobs/[^/]+(/iterations|/figures)?", path_of(r))]
     rows.append(span(f"job, iterations, figure index ({len(first)} requests)", first))
     grid = [r for r in resources if path_of(r).endswith("/figures/grid")][:1]
-    meanwhile = [r for r in resources if grid and r is not grid[0] and r["start"] < grid[0]["end"] and r["end"] > grid[0]["start"]
-                 and r["path"].startswith("/jobs/")]
+    meanwhile = [
+        r
+        for r in resources
+        if grid
+        and r is not grid[0]
+        and r["start"] < grid[0]["end"]
+        and r["end"] > grid[0]["start"]
+        and r["path"].startswith("/jobs/")
+    ]
     rows.append(span("grid figure request", grid))
-    rows.append(span(f"other API requests in flight meanwhile ({len(meanwhile)})", meanwhile,
-                     ", ".join(sorted(re.sub(r"/jobs/[^/]+", "", r["path"]) or "/jobs/{id}" for r in meanwhile))))
+    rows.append(
+        span(
+            f"other API requests in flight meanwhile ({len(meanwhile)})",
+            meanwhile,
+            ", ".join(sorted(re.sub(r"/jobs/[^/]+", "", r["path"]) or "/jobs/{id}" for r in meanwhile)),
+        )
+    )
     react = next((r for r in timings["reacts"] if r["id"] == "fig-grid"), None)
     rows.append(step("Plotly.react of the grid", react and react["start"], react and react["end"]))
     rows.append(step("grid marked drawn", None, timings["gridDrawn"]))
     long_tasks = [t for t in timings["longTasks"] if t["start"] < timings["now"]]
-    rows.append({**step(f"main thread in long tasks over 50 ms ({len(long_tasks)})", None, None),
-                 "ms": sum(t["duration"] for t in long_tasks)})
+    rows.append(
+        {
+            **step(f"main thread in long tasks over 50 ms ({len(long_tasks)})", None, None),
+            "ms": sum(t["duration"] for t in long_tasks),
+        }
+    )
     rows.append(step("usable (page clock)", None, timings["now"]))
     return rows
 
@@ -283,7 +337,9 @@ def median_breakdown(loads: list[dict]) -> list[dict]:
     out = []
     for row in loads[0]["breakdown"]:
         rows = by_name[row["step"].split(" (")[0]]
-        median = {key: _median([r[key] for r in rows]) for key in ("start_ms", "end_ms", "ms", "transfer_bytes", "body_bytes")}
+        median = {
+            key: _median([r[key] for r in rows]) for key in ("start_ms", "end_ms", "ms", "transfer_bytes", "body_bytes")
+        }
         out.append({**row, **median})
     return out
 
@@ -301,7 +357,9 @@ def breakdown_table(rows: list[dict]) -> list[str]:
     lines = ["| step | from (ms) | to (ms) | duration (ms) | kB transferred / decoded | |", "|---|---|---|---|---|---|"]
     for r in rows:
         size = f"{r['transfer_bytes'] / 1e3:.0f} / {r['body_bytes'] / 1e3:.0f}" if r["body_bytes"] else ""
-        lines.append(f"| {r['step']} | {_ms(r['start_ms'])} | {_ms(r['end_ms'])} | {_ms(r['ms'])} | {size} | {r['note']} |")
+        lines.append(
+            f"| {r['step']} | {_ms(r['start_ms'])} | {_ms(r['end_ms'])} | {_ms(r['ms'])} | {size} | {r['note']} |"
+        )
     return lines
 
 
@@ -329,9 +387,11 @@ def write_report(results: dict) -> None:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in figures:
-        lines.append(f"| {r['figure']} | {r['iteration']} | {r['agent'] or '-'} | {r['first_s'] * 1e3:.0f} | "
-                     f"{r['median_s'] * 1e3:.0f} | {r['max_s'] * 1e3:.0f} | {r['bytes'] / 1e3:.0f} | "
-                     f"{r['median_s'] / FIGURE_GOAL_S:.2f} | {r['median_s'] / results['core_analysis_s']:.4f} |")
+        lines.append(
+            f"| {r['figure']} | {r['iteration']} | {r['agent'] or '-'} | {r['first_s'] * 1e3:.0f} | "
+            f"{r['median_s'] * 1e3:.0f} | {r['max_s'] * 1e3:.0f} | {r['bytes'] / 1e3:.0f} | "
+            f"{r['median_s'] / FIGURE_GOAL_S:.2f} | {r['median_s'] / results['core_analysis_s']:.4f} |"
+        )
     worst = max(figures, key=lambda r: r["median_s"])
     over = [r for r in figures if r["median_s"] > FIGURE_GOAL_S]
     lines += [
@@ -379,8 +439,13 @@ def main() -> None:
     parser.add_argument("--loads", type=int, default=3)
     parser.add_argument("--database", type=Path, help="SQLite file to keep the run in (and reuse it from)")
     args = parser.parse_args()
-    results = {"map": args.map, "agents": args.agents, "iterations": args.iterations, "cpus": os.cpu_count(),
-               "load_before": load_average()}
+    results = {
+        "map": args.map,
+        "agents": args.agents,
+        "iterations": args.iterations,
+        "cpus": os.cpu_count(),
+        "load_before": load_average(),
+    }
     print(f"load average (1 / 5 / 15 min) before the run: {results['load_before']}")
     with tempfile.TemporaryDirectory() as tmp:
         process, base_url = start_server(args.database or Path(tmp) / "dashboard.db")
@@ -388,16 +453,20 @@ def main() -> None:
             with httpx.Client(base_url=base_url, timeout=600) as client:
                 job, results["solve_s"] = stored_run(client, args.map, args.agents, args.iterations)
                 results["iterations"] = job["summary"]["iterations"]
-                print(f"{args.agents} agents on {args.map}: solved in {results['solve_s'] or 0:.1f} s "
-                      f"({'stored before' if results['solve_s'] is None else 'this run'})")
+                print(
+                    f"{args.agents} agents on {args.map}: solved in {results['solve_s'] or 0:.1f} s "
+                    f"({'stored before' if results['solve_s'] is None else 'this run'})"
+                )
                 results["repair_method"] = (job.get("repair") or {}).get("method", "none")
                 results["final_conflicts"] = job["summary"]["conflicts"]
                 agent = job["instance"]["agents"][len(job["instance"]["agents"]) // 2]["id"]
                 names = client.get(f"/jobs/{job['id']}/figures").raise_for_status().json()["names"]
                 results["figures"] = time_figures(client, job, names, agent, args.repeats)
                 for r in results["figures"]:
-                    print(f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "
-                          f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB")
+                    print(
+                        f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "
+                        f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB"
+                    )
                 results["page"] = time_page(base_url, job, agent, args.loads)
                 print("page:", {k: round(v, 2) for k, v in results["page"]["median"].items()})
                 for line in breakdown_table(results["page"]["breakdown_median"]):

@@ -37,10 +37,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.instances import preset  # noqa: E402
-from app.core.loop.planner import AgentProblem  # noqa: E402
 from app.core.loop.builtin_planner import BuiltinPlanner  # noqa: E402
-from app.core.models import LLMSettings, SolveConfig  # noqa: E402
+from app.core.loop.planner import AgentProblem  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
+from app.core.models import LLMSettings, SolveConfig  # noqa: E402
 
 
 def answer_book(instance) -> dict[str, str]:
@@ -56,14 +56,22 @@ def answer_book(instance) -> dict[str, str]:
 def start_server(book: dict[str, str], delay: float) -> tuple[subprocess.Popen, str]:
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump(book, f)
-    process = subprocess.Popen([sys.executable, "-m", "tests.openai_server", "--book", f.name, "--delay", str(delay)],
-                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "tests.openai_server", "--book", f.name, "--delay", str(delay)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     return process, process.stdout.readline().strip()
 
 
 def config(concurrency: int, iterations: int) -> SolveConfig:
-    return SolveConfig(planner="openai", max_iterations=iterations, repair="none",
-                       llm=LLMSettings(concurrency=concurrency, retries=0, timeout=120))
+    return SolveConfig(
+        planner="openai",
+        max_iterations=iterations,
+        repair="none",
+        llm=LLMSettings(concurrency=concurrency, retries=0, timeout=120),
+    )
 
 
 async def timed(coro) -> tuple[float, object]:
@@ -100,11 +108,15 @@ async def measure(instance, delay: float, solves: int, iterations: int, executor
     await solve(instance, config(8, 1), executor=executor)  # warm-up: imports, first connections
     concurrent_s, one = await timed(solve(instance, config(8, iterations), executor=executor))
     sequential_s, sequential = await timed(solve(instance, config(1, iterations), executor=executor))
-    pids = {"event_loop_process": [os.getpid()], "server": [server_pid],
-            "analysis_workers": list(executor._processes) if executor else []}
+    pids = {
+        "event_loop_process": [os.getpid()],
+        "server": [server_pid],
+        "analysis_workers": list(executor._processes) if executor else [],
+    }
     before = {role: [cpu_seconds(pid) for pid in role_pids] for role, role_pids in pids.items()}
-    many_s, results = await timed(asyncio.gather(*[solve(instance, config(8, iterations), executor=executor)
-                                                   for _ in range(solves)]))
+    many_s, results = await timed(
+        asyncio.gather(*[solve(instance, config(8, iterations), executor=executor) for _ in range(solves)])
+    )
     cpu = cpu_used(pids, before)
     fallbacks = sum(c.fallback is not None for r in results for it in r.iterations for c in it.planner_calls)
     many_plan_s = sum(phase_seconds(r, "plan") for r in results) / len(results)
@@ -155,8 +167,12 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--preset", default="very-hard", help="a 5-agent preset by default")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--executor", choices=["thread", "process"], default="process",
-                        help="where the analysis runs: a process pool with one worker per cpu (default) or threads")
+    parser.add_argument(
+        "--executor",
+        choices=["thread", "process"],
+        default="process",
+        help="where the analysis runs: a process pool with one worker per cpu (default) or threads",
+    )
     args = parser.parse_args()
 
     instance = preset(args.preset, args.seed)
@@ -176,15 +192,21 @@ def main() -> None:
             executor.shutdown()
     for key, value in numbers.items():
         print(f"{key:36s} {value}")
-    print(f"goal: concurrent solve >= {numbers['goal_speedup_at_least']}x faster than sequential: "
-          f"{numbers['speedup_concurrent_vs_sequential']}x")
-    print(f"goal: {numbers['solves_at_once']} solves at once <= {numbers['goal_many_vs_one_at_most']}x one solve: "
-          f"{numbers['many_vs_one_wall_ratio']}x; the planning phase alone (no analysis in it) takes "
-          f"{numbers['plan_phase_many_vs_one_ratio']}x its time in one solve")
+    print(
+        f"goal: concurrent solve >= {numbers['goal_speedup_at_least']}x faster than sequential: "
+        f"{numbers['speedup_concurrent_vs_sequential']}x"
+    )
+    print(
+        f"goal: {numbers['solves_at_once']} solves at once <= {numbers['goal_many_vs_one_at_most']}x one solve: "
+        f"{numbers['many_vs_one_wall_ratio']}x; the planning phase alone (no analysis in it) takes "
+        f"{numbers['plan_phase_many_vs_one_ratio']}x its time in one solve"
+    )
     if "cpu_floor_many_s" in numbers:
-        print(f"bound: the many solves used {sum(numbers[k] for k in numbers if k.startswith('cpu_s_in_many_')):.2f} "
-              f"CPU seconds on {numbers['cpus']} cores, so they cannot take less than {numbers['cpu_floor_many_s']} s "
-              f"here: {numbers['cpu_floor_many_vs_one_ratio']}x one solve")
+        print(
+            f"bound: the many solves used {sum(numbers[k] for k in numbers if k.startswith('cpu_s_in_many_')):.2f} "
+            f"CPU seconds on {numbers['cpus']} cores, so they cannot take less than {numbers['cpu_floor_many_s']} s "
+            f"here: {numbers['cpu_floor_many_vs_one_ratio']}x one solve"
+        )
     out = ROOT / "docs" / "results" / "bench_loop.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(numbers, indent=2) + "\n")

@@ -32,11 +32,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.domain import parse_instance  # noqa: E402
-from app.core.instances import load_movingai, maze_rows  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
-from app.core.mapf.repair import repair, warm_up  # noqa: E402
 from app.core.grid import Task, grid_index
+from app.core.instances import load_movingai, maze_rows  # noqa: E402
 from app.core.mapf.astar import shortest_length  # noqa: E402
+from app.core.mapf.repair import repair, warm_up  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 
@@ -45,21 +45,29 @@ SHIPPED = ROOT / "app" / "data" / "movingai"
 MAX_HORIZON = 1024
 # (map, pickups per agent, pickups drawn: "random" or "fit", agent counts capped by the scenario)
 CASES = [
-    ("maze-64-64-2", 0, "random"), ("maze-64-64-2", 1, "random"), ("maze-64-64-2", 1, "fit"),
-    ("maze-64-64-2", 2, "fit"), ("maze-32-32-2", 1, "random"), ("maze-32-32-2", 2, "random"),
-    ("maze-32-32-4", 1, "random"), ("maze-32-32-4", 2, "random"),
+    ("maze-64-64-2", 0, "random"),
+    ("maze-64-64-2", 1, "random"),
+    ("maze-64-64-2", 1, "fit"),
+    ("maze-64-64-2", 2, "fit"),
+    ("maze-32-32-2", 1, "random"),
+    ("maze-32-32-2", 2, "random"),
+    ("maze-32-32-4", 1, "random"),
+    ("maze-32-32-4", 2, "random"),
 ]
 
 
 def write_movingai(directory: Path, name: str, rows: list[str], agents: int, seed: int) -> None:
     """``name.map`` and ``name-random-1.scen`` (random distinct starts and goals on free cells)."""
     height, width = len(rows), len(rows[0])
-    (directory / f"{name}.map").write_text("\n".join(["type octile", f"height {height}", f"width {width}", "map",
-                                                       *rows]) + "\n")
+    (directory / f"{name}.map").write_text(
+        "\n".join(["type octile", f"height {height}", f"width {width}", "map", *rows]) + "\n"
+    )
     rng = random.Random(seed)
     free = [(x, y) for y in range(height) for x in range(width) if rows[y][x] == "."]
-    lines = ["version 1"] + [f"0\t{name}.map\t{width}\t{height}\t{sx}\t{sy}\t{gx}\t{gy}\t0"
-                             for (sx, sy), (gx, gy) in zip(rng.sample(free, agents), rng.sample(free, agents))]
+    lines = ["version 1"] + [
+        f"0\t{name}.map\t{width}\t{height}\t{sx}\t{sy}\t{gx}\t{gy}\t0"
+        for (sx, sy), (gx, gy) in zip(rng.sample(free, agents), rng.sample(free, agents))
+    ]
     (directory / f"{name}-random-1.scen").write_text("\n".join(lines) + "\n")
 
 
@@ -68,8 +76,10 @@ def make_maps(directory: Path) -> dict[str, tuple[Path, Path]]:
     write_movingai(directory, "maze-64-64-2", [row[:63] for row in rows_64[:63]], 1000, 100)
     rows_32 = [row + "@" for row in maze_rows(6, 4, 11)] + ["@" * 32]  # 31 x 31, walled to 32 x 32
     write_movingai(directory, "maze-32-32-4", rows_32, 500, 100)
-    maps = {name: (directory / f"{name}.map", directory / f"{name}-random-1.scen")
-            for name in ("maze-64-64-2", "maze-32-32-4")}
+    maps = {
+        name: (directory / f"{name}.map", directory / f"{name}-random-1.scen")
+        for name in ("maze-64-64-2", "maze-32-32-4")
+    }
     maps["maze-32-32-2"] = (SHIPPED / "maze-32-32-2.map", SHIPPED / "maze-32-32-2-random-1.scen")
     return maps
 
@@ -119,12 +129,24 @@ def run_case(maps, name: str, agents: int, per_agent: int, drawn: str, time_limi
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     sim = simulate(instance, outcome.plans)
     lacam = next((note for note in outcome.report.message.split("; ") if note.startswith("LaCAM")), "")
-    return {"map": name, "agents": agents, "pickups": per_agent, "drawn": drawn, "horizon": instance.horizon,
-            "too_long": too_long, "conflict_free": sim.conflict_free, "success": sim.success,
-            "failed": sum(not ok for ok in sim.agent_success.values()), "method": outcome.report.method,
-            "seconds": round(wall, 2), "cpu_seconds": round(cpu, 2),
-            "first_solution_seconds": None if outcome.first_solution_seconds is None
-            else round(outcome.first_solution_seconds, 2), "lacam": lacam}
+    return {
+        "map": name,
+        "agents": agents,
+        "pickups": per_agent,
+        "drawn": drawn,
+        "horizon": instance.horizon,
+        "too_long": too_long,
+        "conflict_free": sim.conflict_free,
+        "success": sim.success,
+        "failed": sum(not ok for ok in sim.agent_success.values()),
+        "method": outcome.report.method,
+        "seconds": round(wall, 2),
+        "cpu_seconds": round(cpu, 2),
+        "first_solution_seconds": None
+        if outcome.first_solution_seconds is None
+        else round(outcome.first_solution_seconds, 2),
+        "lacam": lacam,
+    }
 
 
 def markdown(rows: list[dict], meta: dict) -> str:
@@ -145,9 +167,11 @@ def markdown(rows: list[dict], meta: dict) -> str:
     ]
     for r in rows:
         first = "" if r["first_solution_seconds"] is None else f"{r['first_solution_seconds']:.2f}"
-        lines.append(f"| {r['map']} | {r['pickups']} {r['drawn'] if r['pickups'] else ''} | {r['agents']} | "
-                     f"{r['horizon']} | {r['too_long']} | {'yes' if r['conflict_free'] else 'NO'} | {r['failed']} | "
-                     f"{r['method']} | {r['seconds']:.2f} | {r['cpu_seconds']:.2f} | {first} | {r['lacam']} |")
+        lines.append(
+            f"| {r['map']} | {r['pickups']} {r['drawn'] if r['pickups'] else ''} | {r['agents']} | "
+            f"{r['horizon']} | {r['too_long']} | {'yes' if r['conflict_free'] else 'NO'} | {r['failed']} | "
+            f"{r['method']} | {r['seconds']:.2f} | {r['cpu_seconds']:.2f} | {first} | {r['lacam']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -166,8 +190,12 @@ def main(argv: list[str] | None = None) -> int:
                 row = run_case(maps, name, agents, per_agent, drawn, args.time_limit)
                 print(json.dumps(row), flush=True)
                 rows.append(row)
-    meta = {"time_limit": args.time_limit, "load_before": load_before, "load_after": round(os.getloadavg()[0], 2),
-            "seconds": time.perf_counter() - started}
+    meta = {
+        "time_limit": args.time_limit,
+        "load_before": load_before,
+        "load_after": round(os.getloadavg()[0], 2),
+        "seconds": time.perf_counter() - started,
+    }
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "mazes.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
     (RESULTS / "mazes.md").write_text(markdown(rows, meta))

@@ -25,10 +25,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.models import SolveConfig, SolveResult  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
 from app.api_models import result_document  # noqa: E402
+from app.core.instances import load_shipped_movingai  # noqa: E402
+from app.core.loop.refine import solve  # noqa: E402
+from app.core.models import SolveConfig, SolveResult  # noqa: E402
 from app.service.db import make_engine, upgrade_database  # noqa: E402
 from app.service.models import Job, JobStatus  # noqa: E402
 from app.service.repository import Repository  # noqa: E402
@@ -53,10 +53,13 @@ def parts(document: dict, prefix: str = "") -> dict[str, int]:
 
 def without_cp(result: SolveResult) -> SolveResult:
     """The result as a solve without ``keep_cp_factors`` gives it (its warm starts do not read the factors)."""
-    return result.model_copy(update={
-        "config": result.config.model_copy(update={"keep_cp_factors": False}),
-        "final_analysis": result.final_analysis.without_cp(),
-        "iterations": [r.model_copy(update={"analysis": r.analysis.without_cp()}) for r in result.iterations]})
+    return result.model_copy(
+        update={
+            "config": result.config.model_copy(update={"keep_cp_factors": False}),
+            "final_analysis": result.final_analysis.without_cp(),
+            "iterations": [r.model_copy(update={"analysis": r.analysis.without_cp()}) for r in result.iterations],
+        }
+    )
 
 
 def row_bytes(connection, table: str, where: str) -> list[int]:
@@ -70,25 +73,40 @@ def stored_rows(result: SolveResult, instance) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         engine = make_engine(upgrade_database(f"sqlite:///{folder}/bench.db"))
         repository = Repository(engine)
-        job = repository.add_job(Job(id="bench", status=JobStatus.running.value, source="instance",
-                                     instance_name=instance.name, n_agents=len(instance.agents),
-                                     max_iterations=len(result.iterations), instance=instance.to_json(),
-                                     config=result.config.model_dump(mode="json"), attempts=1))
+        job = repository.add_job(
+            Job(
+                id="bench",
+                status=JobStatus.running.value,
+                source="instance",
+                instance_name=instance.name,
+                n_agents=len(instance.agents),
+                max_iterations=len(result.iterations),
+                instance=instance.to_json(),
+                config=result.config.model_dump(mode="json"),
+                attempts=1,
+            )
+        )
         for record in result.iterations:
             repository.add_iteration(job.id, record, attempt=1)
         repository.record_result(job.id, result, attempt=1)
         with engine.connect() as connection:
             sums = connection.exec_driver_sql(
-                "select " + ", ".join(f"sum(length(coalesce({c}, '')))" for c in COLUMNS) + " from iterations").one()
+                "select " + ", ".join(f"sum(length(coalesce({c}, '')))" for c in COLUMNS) + " from iterations"
+            ).one()
             final = connection.exec_driver_sql("select length(final_analysis) from jobs").scalar()
             ids = [i for (i,) in connection.exec_driver_sql("select id from iterations order by number").all()]
-            per_iteration = [row_bytes(connection, "iterations", f"id = {i}")[0]
-                             + sum(row_bytes(connection, "planner_calls", f"iteration_id = {i}")) for i in ids]
+            per_iteration = [
+                row_bytes(connection, "iterations", f"id = {i}")[0]
+                + sum(row_bytes(connection, "planner_calls", f"iteration_id = {i}"))
+                for i in ids
+            ]
             job_row = row_bytes(connection, "jobs", "true")[0]
         engine.dispose()
-    return {"columns": {**{f"iterations.{c}": int(v) for c, v in zip(COLUMNS, sums)},
-                        "jobs.final_analysis": int(final)},
-            "per_iteration": per_iteration, "job": job_row}
+    return {
+        "columns": {**{f"iterations.{c}": int(v) for c, v in zip(COLUMNS, sums)}, "jobs.final_analysis": int(final)},
+        "per_iteration": per_iteration,
+        "job": job_row,
+    }
 
 
 def measure(map_name: str, agents: int, iterations: int) -> tuple[dict, SolveResult, object]:
@@ -98,13 +116,26 @@ def measure(map_name: str, agents: int, iterations: int) -> tuple[dict, SolveRes
     seconds = time.perf_counter() - started
     stored = {"default": stored_rows(without_cp(kept), instance), "keep_cp_factors": stored_rows(kept, instance)}
     cells = agents * instance.horizon
-    row = {"agents": agents, "horizon": instance.horizon, "cells": cells, "iterations": len(kept.iterations),
-           "cp_rank": [r.analysis.cp_rank for r in kept.iterations], "solve_seconds": round(seconds, 1),
-           "exact_conflicts": [r.n_conflicts for r in kept.iterations],
-           "constraints_in_force": [len(r.next_constraints) for r in kept.iterations], "stored": stored}
-    print(f"{agents} agents, T = {instance.horizon}: {len(kept.iterations)} iterations in {seconds:.0f} s; "
-          + ", ".join(f"{key} {sum(s['per_iteration']) / len(s['per_iteration']) / MB:.2f} MB per iteration"
-                      for key, s in stored.items()), file=sys.stderr, flush=True)
+    row = {
+        "agents": agents,
+        "horizon": instance.horizon,
+        "cells": cells,
+        "iterations": len(kept.iterations),
+        "cp_rank": [r.analysis.cp_rank for r in kept.iterations],
+        "solve_seconds": round(seconds, 1),
+        "exact_conflicts": [r.n_conflicts for r in kept.iterations],
+        "constraints_in_force": [len(r.next_constraints) for r in kept.iterations],
+        "stored": stored,
+    }
+    print(
+        f"{agents} agents, T = {instance.horizon}: {len(kept.iterations)} iterations in {seconds:.0f} s; "
+        + ", ".join(
+            f"{key} {sum(s['per_iteration']) / len(s['per_iteration']) / MB:.2f} MB per iteration"
+            for key, s in stored.items()
+        ),
+        file=sys.stderr,
+        flush=True,
+    )
     return row, kept, instance
 
 
@@ -130,11 +161,17 @@ def main() -> None:
 
 def detail_numbers(kept: SolveResult, instance, row: dict) -> dict:
     result = without_cp(kept)
-    documents = {"default": result_document(result, "default"), "full": result_document(result, "full"),
-                 "full, keep_cp_factors": result_document(kept, "full")}
+    documents = {
+        "default": result_document(result, "default"),
+        "full": result_document(result, "full"),
+        "full, keep_cp_factors": result_document(kept, "full"),
+    }
     return {
-        "agents": len(instance.agents), "horizon": instance.horizon, "cells": row["cells"],
-        "iterations": len(result.iterations), "cp_rank": result.final_analysis.cp_rank,
+        "agents": len(instance.agents),
+        "horizon": instance.horizon,
+        "cells": row["cells"],
+        "iterations": len(result.iterations),
+        "cp_rank": result.final_analysis.cp_rank,
         "document": {detail: weight(doc) for detail, doc in documents.items()},
         "iteration": {detail: [parts(it) for it in doc["iterations"]] for detail, doc in documents.items()},
         "constraints": [{"given": len(r.constraints), "next": len(r.next_constraints)} for r in result.iterations],
@@ -174,10 +211,12 @@ def report(n: dict) -> str:
         analysis = columns["iterations.analysis"] / per_cell
         constraints = (columns["iterations.constraints"] + columns["iterations.next_constraints"]) / per_cell
         listed = lambda values: ", ".join(f"{v:,}" for v in values)  # noqa: E731
-        lines.append(f"| {row['agents']} | {row['horizon']} | {row['cells']:,} | {listed(row['exact_conflicts'])} | "
-                     f"{listed(row['constraints_in_force'])} | {listed(row['cp_rank'])} | {sizes[0] / MB:.3f} | "
-                     f"{sizes[0] / row['cells']:.0f} | {analysis:.0f} | {constraints:.0f} | {sizes[1] / MB:.3f} | "
-                     f"{sizes[1] / row['cells']:.0f} |")
+        lines.append(
+            f"| {row['agents']} | {row['horizon']} | {row['cells']:,} | {listed(row['exact_conflicts'])} | "
+            f"{listed(row['constraints_in_force'])} | {listed(row['cp_rank'])} | {sizes[0] / MB:.3f} | "
+            f"{sizes[0] / row['cells']:.0f} | {analysis:.0f} | {constraints:.0f} | {sizes[1] / MB:.3f} | "
+            f"{sizes[1] / row['cells']:.0f} |"
+        )
     lines += [
         "",
         f"## Documents at {d['agents']} agents",
@@ -187,23 +226,39 @@ def report(n: dict) -> str:
         "| document | MB | bytes per agent-timestep and iteration |",
         "|---|---:|---:|",
     ]
-    names = {"default": "`solve --json`", "full": "`solve --json --detail full`",
-             "full, keep_cp_factors": "`solve --keep-cp-factors --json --detail full`"}
+    names = {
+        "default": "`solve --json`",
+        "full": "`solve --json --detail full`",
+        "full, keep_cp_factors": "`solve --keep-cp-factors --json --detail full`",
+    }
     for detail, size in d["document"].items():
         per_cell = size / d["cells"] / (d["iterations"] + 1)  # each iteration and the final analysis
         lines.append(f"| {names[detail]} | {size / MB:.2f} | {per_cell:.0f} |")
-    lines += ["", "Parts of one iteration (the last), MB:", "",
-              "| part | default | full | full, `keep_cp_factors` |", "|---|---:|---:|---:|"]
+    lines += [
+        "",
+        "Parts of one iteration (the last), MB:",
+        "",
+        "| part | default | full | full, `keep_cp_factors` |",
+        "|---|---:|---:|---:|",
+    ]
     forms = [d["iteration"][key][-1] for key in ("default", "full", "full, keep_cp_factors")]
     for key in sorted(set().union(*forms), key=lambda k: (-max(form.get(k, 0) for form in forms), k)):
         if max(form.get(key, 0) for form in forms) >= 5000:
             cells = " | ".join(f"{form[key] / MB:.3f}" if key in form else "-" for form in forms)
             lines.append(f"| `{key}` | {cells} |")
-    lines += ["", "Constraints (given, in force next) per iteration: "
-              + ", ".join(f"{c['given']:,} / {c['next']:,}" for c in d["constraints"])
-              + "; residual detections per iteration: " + ", ".join(f"{r:,}" for r in d["residual_conflicts"]) + ".",
-              "", "Stored columns (SQLite, all iterations), MB:", "", "| column | default | `keep_cp_factors` |",
-              "|---|---:|---:|"]
+    lines += [
+        "",
+        "Constraints (given, in force next) per iteration: "
+        + ", ".join(f"{c['given']:,} / {c['next']:,}" for c in d["constraints"])
+        + "; residual detections per iteration: "
+        + ", ".join(f"{r:,}" for r in d["residual_conflicts"])
+        + ".",
+        "",
+        "Stored columns (SQLite, all iterations), MB:",
+        "",
+        "| column | default | `keep_cp_factors` |",
+        "|---|---:|---:|",
+    ]
     default, kept = (detail_row["stored"][key]["columns"] for key in ("default", "keep_cp_factors"))
     for key in default:
         lines.append(f"| `{key}` | {default[key] / MB:.3f} | {kept[key] / MB:.3f} |")

@@ -45,10 +45,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.mapf.lacam import LacamProblem  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
+from app.core.mapf.lacam import LacamProblem  # noqa: E402
 from app.core.mapf.repair import repair, warm_up  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # noqa: E402
 
@@ -65,14 +65,23 @@ def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:
     repaired = time.perf_counter()
     sim = simulate(instance, outcome.plans)
     first = outcome.first_solution_seconds
-    return {"map": map_name, "agents": agents, "horizon": instance.horizon, "lower_bound": lower,
-            "time_limit": time_limit,
-            "independent_plans_seconds": round(planned - started, 3),
-            "first_solution_seconds": round(first, 3) if first is not None else None,
-            "repair_seconds": round(repaired - planned, 3),
-            "method": outcome.report.method, "changed_agents": len(outcome.report.changed_agents),
-            "conflict_free": sim.conflict_free, "success": sim.success, "sum_of_costs": sim.sum_of_costs,
-            "soc_over_lb": round(sim.sum_of_costs / lower, 4), "message": outcome.report.message}
+    return {
+        "map": map_name,
+        "agents": agents,
+        "horizon": instance.horizon,
+        "lower_bound": lower,
+        "time_limit": time_limit,
+        "independent_plans_seconds": round(planned - started, 3),
+        "first_solution_seconds": round(first, 3) if first is not None else None,
+        "repair_seconds": round(repaired - planned, 3),
+        "method": outcome.report.method,
+        "changed_agents": len(outcome.report.changed_agents),
+        "conflict_free": sim.conflict_free,
+        "success": sim.success,
+        "sum_of_costs": sim.sum_of_costs,
+        "soc_over_lb": round(sim.sum_of_costs / lower, 4),
+        "message": outcome.report.message,
+    }
 
 
 def baseline(map_name: str, agents: int, time_limit: float) -> dict:
@@ -80,8 +89,11 @@ def baseline(map_name: str, agents: int, time_limit: float) -> dict:
     lower = LacamProblem(instance).lower_bound()
     run = pymapf_lacam(instance, time_limit)
     cost = run["sum_of_costs"]
-    return {**run, "seconds": round(run["seconds"], 3),
-            "soc_over_lb": round(cost / lower, 4) if cost is not None else None}
+    return {
+        **run,
+        "seconds": round(run["seconds"], 3),
+        "soc_over_lb": round(cost / lower, 4) if cost is not None else None,
+    }
 
 
 def ratio(theirs: float, ours: float | None) -> str:
@@ -93,8 +105,10 @@ def shown(value, suffix: str = "") -> str:
 
 
 def baseline_text(b: dict) -> str:
-    return (f"pymapf {b['seconds']} s, found {b.get('found')}, {shown(b.get('steps'))} steps (fits the horizon "
-            f"{b.get('fits_horizon')}), SOC/LB {shown(b.get('soc_over_lb'), 'x')}")
+    return (
+        f"pymapf {b['seconds']} s, found {b.get('found')}, {shown(b.get('steps'))} steps (fits the horizon "
+        f"{b.get('fits_horizon')}), SOC/LB {shown(b.get('soc_over_lb'), 'x')}"
+    )
 
 
 def whole_solve(map_name: str, agents: int) -> dict:
@@ -105,31 +119,52 @@ def whole_solve(map_name: str, agents: int) -> dict:
     seconds = time.perf_counter() - started
     sim = simulate(instance, result.final_plans)
     timings = [r.timings for r in result.iterations]
-    return {"map": map_name, "agents": agents, "seconds": round(seconds, 3), "conflict_free": sim.conflict_free,
-            "success": sim.success, "iterations": len(result.iterations), "converged": result.converged,
-            "loop_conflicts": [r.n_conflicts for r in result.iterations], "loop_stopped": result.loop_stopped,
-            "cp_rank_exact": [r.analysis.cp_rank_exact for r in result.iterations],
-            "repair": result.repair.method if result.repair else None,
-            "repair_seconds": round(result.repair.seconds, 3) if result.repair else 0.0,
-            "plan_seconds": round(sum(t.get("plan", 0.0) for t in timings), 3),
-            "analyze_seconds": round(sum(t.get("analyze", 0.0) for t in timings), 3),
-            "constraints_seconds": round(sum(t.get("constraints", 0.0) for t in timings), 3),
-            "soc_over_lb": round(sim.sum_of_costs / LacamProblem(instance).lower_bound(), 4)}
+    return {
+        "map": map_name,
+        "agents": agents,
+        "seconds": round(seconds, 3),
+        "conflict_free": sim.conflict_free,
+        "success": sim.success,
+        "iterations": len(result.iterations),
+        "converged": result.converged,
+        "loop_conflicts": [r.n_conflicts for r in result.iterations],
+        "loop_stopped": result.loop_stopped,
+        "cp_rank_exact": [r.analysis.cp_rank_exact for r in result.iterations],
+        "repair": result.repair.method if result.repair else None,
+        "repair_seconds": round(result.repair.seconds, 3) if result.repair else 0.0,
+        "plan_seconds": round(sum(t.get("plan", 0.0) for t in timings), 3),
+        "analyze_seconds": round(sum(t.get("analyze", 0.0) for t in timings), 3),
+        "constraints_seconds": round(sum(t.get("constraints", 0.0) for t in timings), 3),
+        "soc_over_lb": round(sim.sum_of_costs / LacamProblem(instance).lower_bound(), 4),
+    }
 
 
 def solve_in_child(map_name: str, agents: int, timeout: float) -> dict:
     """The whole solve in a child process: its wall time and peak resident memory (ru_maxrss)."""
-    code = ("import json, resource, sys; sys.path.insert(0, sys.argv[1]); from bench.scale import whole_solve; "
-            "out = whole_solve(sys.argv[2], int(sys.argv[3])); "
-            "out['peak_rss_mb'] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1); "
-            "print(json.dumps(out))")
+    code = (
+        "import json, resource, sys; sys.path.insert(0, sys.argv[1]); from bench.scale import whole_solve; "
+        "out = whole_solve(sys.argv[2], int(sys.argv[3])); "
+        "out['peak_rss_mb'] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1); "
+        "print(json.dumps(out))"
+    )
     try:
-        done = subprocess.run([sys.executable, "-c", code, str(ROOT), map_name, str(agents)], capture_output=True,
-                              text=True, timeout=timeout, cwd=ROOT)
+        done = subprocess.run(
+            [sys.executable, "-c", code, str(ROOT), map_name, str(agents)],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=ROOT,
+        )
     except subprocess.TimeoutExpired:  # killed and waited for: its peak counts in RUSAGE_CHILDREN
         children_peak = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)
-        return {"map": map_name, "agents": agents, "finished": False, "seconds": timeout,
-                "peak_rss_mb": children_peak, "note": f"no answer within {timeout:g} s (peak: the largest child so far)"}
+        return {
+            "map": map_name,
+            "agents": agents,
+            "finished": False,
+            "seconds": timeout,
+            "peak_rss_mb": children_peak,
+            "note": f"no answer within {timeout:g} s (peak: the largest child so far)",
+        }
     if done.returncode != 0:
         return {"map": map_name, "agents": agents, "finished": False, "note": done.stderr.strip()[-300:]}
     return {"finished": True, **json.loads(done.stdout.strip().splitlines()[-1])}
@@ -142,16 +177,26 @@ def goal(name: str, met: bool, measured: str) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--time-limit", type=float, default=10.0,
-                        help="seconds the repair alone may take (the whole solves use the product's defaults)")
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=10.0,
+        help="seconds the repair alone may take (the whole solves use the product's defaults)",
+    )
     parser.add_argument("--baseline-time-limit", type=float, default=60.0, help="seconds pymapf's LaCAM may take")
     parser.add_argument("--solve-timeout", type=float, default=300.0, help="seconds for a whole solve in a child")
     parser.add_argument("--skip-solve", action="store_true", help="only the repair against the baseline")
-    parser.add_argument("--only-solve", action="store_true",
-                        help="only the whole solves; the repair and baseline rows are the previous JSON's")
-    parser.add_argument("--longer", default="30,60,120",
-                        help="seconds (comma-separated) the 400-agent repair on random-32-32-20 is also given, to "
-                             "show how its sum of costs goes on with time ('' for none)")
+    parser.add_argument(
+        "--only-solve",
+        action="store_true",
+        help="only the whole solves; the repair and baseline rows are the previous JSON's",
+    )
+    parser.add_argument(
+        "--longer",
+        default="30,60,120",
+        help="seconds (comma-separated) the 400-agent repair on random-32-32-20 is also given, to "
+        "show how its sum of costs goes on with time ('' for none)",
+    )
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_scale.json"))
     args = parser.parse_args()
     try:
@@ -170,11 +215,20 @@ def main() -> int:
         ours[(map_name, k)] = repair_alone(map_name, k, limit)
         theirs[(map_name, k)] = baseline(map_name, k, args.baseline_time_limit)
         o, b = ours[(map_name, k)], theirs[(map_name, k)]
-        print(f"{map_name} k={k}: repair first solution {shown(o['first_solution_seconds'], ' s')}, returned after "
-              f"{o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s independent plans) SOC/LB "
-              f"{o['soc_over_lb']} success {o['success']} | {baseline_text(b)}")
-    longer = [] if args.only_solve else [repair_alone("random-32-32-20", 400, float(seconds))
-                                         for seconds in args.longer.split(",") if seconds.strip()]
+        print(
+            f"{map_name} k={k}: repair first solution {shown(o['first_solution_seconds'], ' s')}, returned after "
+            f"{o['repair_seconds']} s ({o['method']}, +{o['independent_plans_seconds']} s independent plans) SOC/LB "
+            f"{o['soc_over_lb']} success {o['success']} | {baseline_text(b)}"
+        )
+    longer = (
+        []
+        if args.only_solve
+        else [
+            repair_alone("random-32-32-20", 400, float(seconds))
+            for seconds in args.longer.split(",")
+            if seconds.strip()
+        ]
+    )
     for o in longer:
         print(f"random-32-32-20 k=400 given {o['repair_seconds']} s: SOC/LB {o['soc_over_lb']} ({o['message']})")
     solves = {}
@@ -192,35 +246,62 @@ def main() -> int:
         first = r.get("first_solution_seconds")  # absent in rows of runs before it was measured
         speed = b["seconds"] / first if first else 0.0
         found = b.get("found", b["solved"])
-        goals.append(goal(f"random-32-32-20 {k}: repair's first solution >= {factor:g}x as fast as pymapf LaCAM",
-                          found and speed >= factor or not found and first is not None,
-                          f"{ratio(b['seconds'], first)} (first solution {shown(first, ' s')} vs "
-                          f"{baseline_text(b)}); returned after {r['repair_seconds']} s: "
-                          f"{ratio(b['seconds'], r['repair_seconds'])}"))
-        goals.append(goal(f"random-32-32-20 {k}: repair SOC <= {quality:g} x LB", r["success"] and r["soc_over_lb"] <= quality,
-                          f"{r['soc_over_lb']}x after {r['repair_seconds']} s, success {r['success']} "
-                          f"(pymapf {shown(b['soc_over_lb'], 'x')})"))
+        goals.append(
+            goal(
+                f"random-32-32-20 {k}: repair's first solution >= {factor:g}x as fast as pymapf LaCAM",
+                found and speed >= factor or not found and first is not None,
+                f"{ratio(b['seconds'], first)} (first solution {shown(first, ' s')} vs "
+                f"{baseline_text(b)}); returned after {r['repair_seconds']} s: "
+                f"{ratio(b['seconds'], r['repair_seconds'])}",
+            )
+        )
+        goals.append(
+            goal(
+                f"random-32-32-20 {k}: repair SOC <= {quality:g} x LB",
+                r["success"] and r["soc_over_lb"] <= quality,
+                f"{r['soc_over_lb']}x after {r['repair_seconds']} s, success {r['success']} "
+                f"(pymapf {shown(b['soc_over_lb'], 'x')})",
+            )
+        )
     w400, bw = ours[("warehouse-10-20-10-2-1", 400)], theirs[("warehouse-10-20-10-2-1", 400)]
     wall = w400["repair_seconds"] + w400["independent_plans_seconds"]
-    goals.append(goal("warehouse-10-20-10-2-1 400: solved within 30 s", w400["success"] and wall <= 30,
-                      f"repair alone {wall:.2f} s incl. independent plans (first solution "
-                      f"{shown(w400.get('first_solution_seconds'), ' s')}), success {w400['success']}, "
-                      f"SOC/LB {w400['soc_over_lb']} ({baseline_text(bw)})"))
+    goals.append(
+        goal(
+            "warehouse-10-20-10-2-1 400: solved within 30 s",
+            w400["success"] and wall <= 30,
+            f"repair alone {wall:.2f} s incl. independent plans (first solution "
+            f"{shown(w400.get('first_solution_seconds'), ' s')}), success {w400['success']}, "
+            f"SOC/LB {w400['soc_over_lb']} ({baseline_text(bw)})",
+        )
+    )
     if solves:
         s200 = solves[("random-32-32-20", 200)]
-        goals.append(goal("random-32-32-20 200: whole solve <= 10 s, conflict-free",
-                          s200.get("finished", False) and s200["seconds"] <= 10 and s200["conflict_free"],
-                          f"{s200.get('seconds')} s, conflict-free {s200.get('conflict_free')}, analysis "
-                          f"{s200.get('analyze_seconds')} s, repair {s200.get('repair_seconds')} s"))
+        goals.append(
+            goal(
+                "random-32-32-20 200: whole solve <= 10 s, conflict-free",
+                s200.get("finished", False) and s200["seconds"] <= 10 and s200["conflict_free"],
+                f"{s200.get('seconds')} s, conflict-free {s200.get('conflict_free')}, analysis "
+                f"{s200.get('analyze_seconds')} s, repair {s200.get('repair_seconds')} s",
+            )
+        )
         peak = max((s.get("peak_rss_mb") or 0) for (m, k), s in solves.items() if k == 400)
         finished = all(s.get("finished") for (m, k), s in solves.items() if k == 400)
-        goals.append(goal("400-agent solve peak memory <= 1 GB", finished and peak <= 1024,
-                          f"{peak} MB peak resident (finished: {finished})"))
+        goals.append(
+            goal(
+                "400-agent solve peak memory <= 1 GB",
+                finished and peak <= 1024,
+                f"{peak} MB peak resident (finished: {finished})",
+            )
+        )
         for map_name in ("warehouse-10-20-10-2-1", "random-32-32-20"):
             sw = solves[(map_name, 400)]
-            goals.append(goal(f"{map_name} 400: whole solve within 30 s",
-                              sw.get("finished", False) and sw["seconds"] <= 30 and sw["success"],
-                              f"{sw.get('seconds')} s, success {sw.get('success')}"))
+            goals.append(
+                goal(
+                    f"{map_name} 400: whole solve within 30 s",
+                    sw.get("finished", False) and sw["seconds"] <= 30 and sw["success"],
+                    f"{sw.get('seconds')} s, success {sw.get('success')}",
+                )
+            )
 
     result = {
         "time_limit": limit,
@@ -243,47 +324,76 @@ def main() -> int:
 
 
 def markdown(result: dict) -> str:
-    lines = ["# Hundreds of agents: repair against pymapf's LaCAM", "",
-             "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
-             "starts from the agents' independent shortest plans (their planning time is listed apart), with "
-             f"{result['time_limit']:g} s; pymapf's LaCAM gets the same instances and "
-             f"{result['baseline_time_limit']:g} s. The repair's first solution is the first conflict-free joint plan "
-             "doing every task within the horizon; the refinement (LNS) then goes on until it stagnates or the "
-             "time limit, and the returned plan's time and SOC are listed too. pymapf's LaCAM returns its first "
-             "solution; *found* counts it whatever its length, *fits* says whether it is within the horizon "
-             "(our repair must be). SOC / LB: sum of costs over the sum of the agents' shortest path lengths.", "",
-             "| goal | met | measured |", "| --- | --- | --- |"]
+    lines = [
+        "# Hundreds of agents: repair against pymapf's LaCAM",
+        "",
+        "Written by `python bench/scale.py`; every number below was measured in that one run. Repair alone "
+        "starts from the agents' independent shortest plans (their planning time is listed apart), with "
+        f"{result['time_limit']:g} s; pymapf's LaCAM gets the same instances and "
+        f"{result['baseline_time_limit']:g} s. The repair's first solution is the first conflict-free joint plan "
+        "doing every task within the horizon; the refinement (LNS) then goes on until it stagnates or the "
+        "time limit, and the returned plan's time and SOC are listed too. pymapf's LaCAM returns its first "
+        "solution; *found* counts it whatever its length, *fits* says whether it is within the horizon "
+        "(our repair must be). SOC / LB: sum of costs over the sum of the agents' shortest path lengths.",
+        "",
+        "| goal | met | measured |",
+        "| --- | --- | --- |",
+    ]
     lines += [f"| {g['goal']} | {'yes' if g['met'] else 'no'} | {g['measured']} |" for g in result["goals"]]
-    lines += ["", "| map | agents | first solution (s) | returned (s) | step | independent plans (s) | SOC / LB | "
-              "solved | pymapf (s) | pymapf found | pymapf steps (horizon) | pymapf SOC / LB |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "| map | agents | first solution (s) | returned (s) | step | independent plans (s) | SOC / LB | "
+        "solved | pymapf (s) | pymapf found | pymapf steps (horizon) | pymapf SOC / LB |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for o, b in zip(result["repair"], result["pymapf_lacam"]):
-        lines.append(f"| {o['map']} | {o['agents']} | {shown(o.get('first_solution_seconds'))} | "
-                     f"{o['repair_seconds']} | {o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | "
-                     f"{o['success']} | {b['seconds']} | {b.get('found')} | {shown(b.get('steps'))} ({o['horizon']}) | "
-                     f"{shown(b.get('soc_over_lb'))} |")
+        lines.append(
+            f"| {o['map']} | {o['agents']} | {shown(o.get('first_solution_seconds'))} | "
+            f"{o['repair_seconds']} | {o['method']} | {o['independent_plans_seconds']} | {o['soc_over_lb']} | "
+            f"{o['success']} | {b['seconds']} | {b.get('found')} | {shown(b.get('steps'))} ({o['horizon']}) | "
+            f"{shown(b.get('soc_over_lb'))} |"
+        )
     if result.get("repair_given_longer"):
-        lines += ["", "The 400-agent repair on random-32-32-20 given more time (`--longer`): its sum of costs "
-                  "over the lower bound as the refinement goes on.", "",
-                  "| time limit (s) | returned (s) | SOC / LB | success | refinement |", "| --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            "The 400-agent repair on random-32-32-20 given more time (`--longer`): its sum of costs "
+            "over the lower bound as the refinement goes on.",
+            "",
+            "| time limit (s) | returned (s) | SOC / LB | success | refinement |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for o in result["repair_given_longer"]:
             lns = next((part for part in o["message"].split("; ") if part.startswith("LNS:")), "")
             lines.append(f"| {o['time_limit']} | {o['repair_seconds']} | {o['soc_over_lb']} | {o['success']} | {lns} |")
     if result["whole_solve"]:
-        lines += ["", "Whole solves (default settings, a child process each; the wall time includes the analysis "
-                  "of the final plans)" + (", measured in a later run than the rows above (`--only-solve`)"
-                                           if result.get("repair_rows_from_previous_run") else "")
-                  + (", kept from the previous run (this one ran with `--skip-solve`)"
-                     if result.get("whole_solve_from_previous_run") else "") + ":", "",
-                  "| map | agents | finished | wall (s) | planning (s) | analysis (s) | constraints (s) | repair (s) | "
-                  "step | conflict-free | success | peak memory (MB) | loop: exact conflicts | R* exact | loop stopped |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            "Whole solves (default settings, a child process each; the wall time includes the analysis "
+            "of the final plans)"
+            + (
+                ", measured in a later run than the rows above (`--only-solve`)"
+                if result.get("repair_rows_from_previous_run")
+                else ""
+            )
+            + (
+                ", kept from the previous run (this one ran with `--skip-solve`)"
+                if result.get("whole_solve_from_previous_run")
+                else ""
+            )
+            + ":",
+            "",
+            "| map | agents | finished | wall (s) | planning (s) | analysis (s) | constraints (s) | repair (s) | "
+            "step | conflict-free | success | peak memory (MB) | loop: exact conflicts | R* exact | loop stopped |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
         for s in result["whole_solve"]:
-            lines.append(f"| {s['map']} | {s['agents']} | {s['finished']} | {s.get('seconds')} | "
-                         f"{s.get('plan_seconds')} | {s.get('analyze_seconds')} | {s.get('constraints_seconds')} | "
-                         f"{s.get('repair_seconds')} | {s.get('repair')} | {s.get('conflict_free')} | "
-                         f"{s.get('success')} | {s.get('peak_rss_mb')} | {_arrows(s.get('loop_conflicts'))} | "
-                         f"{_arrows(s.get('cp_rank_exact'))} | {s.get('loop_stopped') or ''} |")
+            lines.append(
+                f"| {s['map']} | {s['agents']} | {s['finished']} | {s.get('seconds')} | "
+                f"{s.get('plan_seconds')} | {s.get('analyze_seconds')} | {s.get('constraints_seconds')} | "
+                f"{s.get('repair_seconds')} | {s.get('repair')} | {s.get('conflict_free')} | "
+                f"{s.get('success')} | {s.get('peak_rss_mb')} | {_arrows(s.get('loop_conflicts'))} | "
+                f"{_arrows(s.get('cp_rank_exact'))} | {s.get('loop_stopped') or ''} |"
+            )
     return "\n".join(lines) + "\n"
 
 

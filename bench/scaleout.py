@@ -37,17 +37,20 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from app.service.db import make_engine, upgrade_database  # noqa: E402
 from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script  # noqa: E402
 from postgres import PostgresCluster, _free_port, find_bin_dir  # noqa: E402
+
+from app.service.db import make_engine, upgrade_database  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results"
 FINISHED = ("succeeded", "failed", "cancelled")
 
 
 def job_body(iterations: int) -> dict:
-    return {"instance": CORRIDOR,
-            "config": {"planner": "openai", "max_iterations": iterations, "repair": "none", "llm": {"retries": 0}}}
+    return {
+        "instance": CORRIDOR,
+        "config": {"planner": "openai", "max_iterations": iterations, "repair": "none", "llm": {"retries": 0}},
+    }
 
 
 def percentile(samples: list[float], q: float) -> float:
@@ -73,20 +76,32 @@ class Deployment:
     """One API process and ``workers`` worker processes on ``database_url``."""
 
     def __init__(self, database_url: str, workers: int, llm_url: str, log_dir: Path):
-        env = {**os.environ, "TENSORCOORD_DATABASE_URL": database_url, "TENSORCOORD_ANALYSIS_WORKERS": "0",
-               "TENSORCOORD_LOG_LEVEL": "warning", "PYTHONPATH": str(ROOT)}
+        env = {
+            **os.environ,
+            "TENSORCOORD_DATABASE_URL": database_url,
+            "TENSORCOORD_ANALYSIS_WORKERS": "0",
+            "TENSORCOORD_LOG_LEVEL": "warning",
+            "PYTHONPATH": str(ROOT),
+        }
         worker_env = {**env, "OPENAI_BASE_URL": llm_url, "OPENAI_API_KEY": "sk-bench", "TENSORCOORD_LLM_MODEL": "m"}
         port = _free_port()
         self.base_url = f"http://127.0.0.1:{port}"
         self.processes = [self._start(["serve", "--host", "127.0.0.1", "--port", str(port)], env, log_dir / "api.log")]
-        self.processes += [self._start(["worker", "--concurrency", "1"], worker_env, log_dir / f"worker{i}.log")
-                           for i in range(workers)]
+        self.processes += [
+            self._start(["worker", "--concurrency", "1"], worker_env, log_dir / f"worker{i}.log")
+            for i in range(workers)
+        ]
         self.workers = workers
 
     @staticmethod
     def _start(args: list[str], env: dict, log: Path) -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, "-m", "app.cli", *args], cwd=ROOT, env=env,
-                                stdout=open(log, "ab"), stderr=subprocess.STDOUT)
+        return subprocess.Popen(
+            [sys.executable, "-m", "app.cli", *args],
+            cwd=ROOT,
+            env=env,
+            stdout=open(log, "ab"),
+            stderr=subprocess.STDOUT,
+        )
 
     def wait_ready(self) -> None:
         def ready():
@@ -94,6 +109,7 @@ class Deployment:
                 return httpx.get(f"{self.base_url}/health", timeout=2).json()["queue"]["workers"] == self.workers
             except (httpx.HTTPError, KeyError, TypeError):
                 return False
+
         wait_for(ready, f"the API and {self.workers} worker(s)")
 
     def stop(self) -> None:
@@ -111,8 +127,11 @@ def run_jobs(client: httpx.Client, bodies: list[dict]) -> tuple[float, list[dict
     ids = [client.post("/solve", json=body).json()["job_id"] for body in bodies]
     jobs = []
     for job_id in ids:
-        jobs.append(wait_for(lambda i=job_id: (j := client.get(f"/jobs/{i}").json())["status"] in FINISHED and j,
-                             f"job {job_id}"))
+        jobs.append(
+            wait_for(
+                lambda i=job_id: (j := client.get(f"/jobs/{i}").json())["status"] in FINISHED and j, f"job {job_id}"
+            )
+        )
     elapsed = time.monotonic() - started
     failed = [job["error"] for job in jobs if job["status"] != "succeeded"]
     if failed:
@@ -174,9 +193,11 @@ def write(results: dict) -> None:
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for run in results["runs"]:
-        lines.append(f"| {run['workers']} | {run['seconds']} | {run['jobs_per_second']} | "
-                     f"{run['submit_to_running_p50_s']} | {run['submit_to_running_p99_s']} | "
-                     f"{run['pickup_idle_p50_s']} | {run['pickup_idle_p99_s']} |")
+        lines.append(
+            f"| {run['workers']} | {run['seconds']} | {run['jobs_per_second']} | "
+            f"{run['submit_to_running_p50_s']} | {run['submit_to_running_p99_s']} | "
+            f"{run['pickup_idle_p50_s']} | {run['pickup_idle_p99_s']} |"
+        )
     lines += ["", f"Throughput ratio, 2 workers / 1 worker: **{results['throughput_ratio']}** (ideal 2)."]
     (RESULTS / "bench_scaleout.md").write_text("\n".join(lines) + "\n")
 
@@ -203,16 +224,29 @@ def main() -> None:
                 url = fresh_database(cluster, args.database_url, f"scaleout_{workers}")
                 runs.append(measure(url, workers, args, llm.base_url, Path(logs)))
                 print(json.dumps(runs[-1]), flush=True)
-        version = subprocess.run([str(cluster.bin_dir / "postgres"), "--version"], capture_output=True,
-                                 text=True).stdout.split()[2] if cluster else "external"
+        version = (
+            subprocess.run(
+                [str(cluster.bin_dir / "postgres"), "--version"], capture_output=True, text=True
+            ).stdout.split()[2]
+            if cluster
+            else "external"
+        )
     finally:
         if cluster is not None:
             cluster.stop()
-    results = {"jobs": args.jobs, "iterations": args.iterations, "llm_delay_s": args.delay, "pickups": args.pickups,
-               "postgres": version, "cpus": os.cpu_count(), "runs": runs,
-               "throughput_ratio": round(runs[1]["jobs_per_second"] / runs[0]["jobs_per_second"], 3),
-               "submit_to_running_p50_ratio": round(runs[1]["submit_to_running_p50_s"]
-                                                    / runs[0]["submit_to_running_p50_s"], 3)}
+    results = {
+        "jobs": args.jobs,
+        "iterations": args.iterations,
+        "llm_delay_s": args.delay,
+        "pickups": args.pickups,
+        "postgres": version,
+        "cpus": os.cpu_count(),
+        "runs": runs,
+        "throughput_ratio": round(runs[1]["jobs_per_second"] / runs[0]["jobs_per_second"], 3),
+        "submit_to_running_p50_ratio": round(
+            runs[1]["submit_to_running_p50_s"] / runs[0]["submit_to_running_p50_s"], 3
+        ),
+    }
     write(results)
     print(f"throughput ratio 2 workers / 1 worker: {results['throughput_ratio']}")
 

@@ -38,12 +38,14 @@ sys.path.insert(0, str(ROOT))
 
 import app.core.mapf.astar as current  # noqa: E402
 import bench.search_baseline as baseline  # noqa: E402
-from app.core.mapf import cbs, neighbourhood_search as lns, repair as repair_module  # noqa: E402
 from app.core.domain import MAX_HORIZON, Instance, parse_instance  # noqa: E402
 from app.core.instances import load_shipped_movingai, preset  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
 from app.core.loop import builtin_planner as builtin  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
+from app.core.mapf import cbs  # noqa: E402
+from app.core.mapf import neighbourhood_search as lns
+from app.core.mapf import repair as repair_module
+from app.core.models import SolveConfig  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 
 _USERS = (lns, repair_module, cbs, builtin)  # the modules whose plan_path and SpaceTimeRules are recorded
@@ -67,7 +69,7 @@ class _Recorder:
         self.saved: list[tuple[object, str, object]] = []
         self.calls = 0
 
-    def __enter__(self) -> "_Recorder":
+    def __enter__(self) -> _Recorder:
         events, max_calls, recorder = self.workload.events, self.max_calls, self
         real_plan = current.plan_path
         rules_ids: dict[int, int] = {}
@@ -112,16 +114,33 @@ class _Recorder:
                 finally:
                     RecordingRules._depth -= 1
 
-        def recording_plan(index, task, horizon, rules=None, *, avoidance=None, cost_bound=None, rng=None,
-                           max_expansions=None):
-            result = real_plan(index, task, horizon, rules, avoidance=avoidance, cost_bound=cost_bound, rng=rng,
-                               max_expansions=max_expansions)
+        def recording_plan(
+            index, task, horizon, rules=None, *, avoidance=None, cost_bound=None, rng=None, max_expansions=None
+        ):
+            result = real_plan(
+                index,
+                task,
+                horizon,
+                rules,
+                avoidance=avoidance,
+                cost_bound=cost_bound,
+                rng=rng,
+                max_expansions=max_expansions,
+            )
             if self.calls < max_calls:
                 self.calls += 1
-                events.append(("plan", rules_ids[id(rules)] if rules is not None else -1,
-                               (task.start, task.pickups, task.goal), horizon,
-                               dict(avoidance) if avoidance else None, cost_bound, rng is not None,
-                               max_expansions))
+                events.append(
+                    (
+                        "plan",
+                        rules_ids[id(rules)] if rules is not None else -1,
+                        (task.start, task.pickups, task.goal),
+                        horizon,
+                        dict(avoidance) if avoidance else None,
+                        cost_bound,
+                        rng is not None,
+                        max_expansions,
+                    )
+                )
             return result
 
         for module in _USERS:
@@ -142,12 +161,24 @@ def with_pickups(map_name: str, agents: int) -> Instance:
     more = load_shipped_movingai(map_name, 2 * agents)
     rows = more.agents
     index = current.grid_index(more.grid)
-    data = {"name": f"{map_name}-k{agents}-pickups",
-            "grid": {"width": more.grid.width, "height": more.grid.height,
-                     "obstacles": [list(c) for c in sorted(more.grid.blocked)]},
-            "horizon": MAX_HORIZON,
-            "agents": [{"id": rows[i].id, "start": list(rows[i].start), "goal": list(rows[i].goal),
-                        "pickups": [list(rows[agents + i].start)]} for i in range(agents)]}
+    data = {
+        "name": f"{map_name}-k{agents}-pickups",
+        "grid": {
+            "width": more.grid.width,
+            "height": more.grid.height,
+            "obstacles": [list(c) for c in sorted(more.grid.blocked)],
+        },
+        "horizon": MAX_HORIZON,
+        "agents": [
+            {
+                "id": rows[i].id,
+                "start": list(rows[i].start),
+                "goal": list(rows[i].goal),
+                "pickups": [list(rows[agents + i].start)],
+            }
+            for i in range(agents)
+        ],
+    }
     instance = parse_instance(data)
     longest = max(current.shortest_length(index, current.Task.of(index, a)) for a in instance.agents)
     data["horizon"] = min(MAX_HORIZON, 2 * longest + 10)
@@ -195,8 +226,16 @@ def replay(impl, workload: Workload) -> dict:
             heuristic_seconds += time.process_time() - began
             rng = random.Random(k) if seeded else None
             began = time.process_time()
-            path = impl.plan_path(index, task, horizon, rules.get(rid), avoidance=avoidance, cost_bound=cost_bound,
-                                  rng=rng, max_expansions=max_expansions)
+            path = impl.plan_path(
+                index,
+                task,
+                horizon,
+                rules.get(rid),
+                avoidance=avoidance,
+                cost_bound=cost_bound,
+                rng=rng,
+                max_expansions=max_expansions,
+            )
             spent = time.process_time() - began
             search_seconds += spent
             if path is None:
@@ -220,8 +259,14 @@ def replay(impl, workload: Workload) -> dict:
         elif kind == "release":
             rules[event[1]].release_path(list(event[2]))
         rules_seconds += time.process_time() - began
-    return {"search": search_seconds, "rules": rules_seconds, "heuristics": heuristic_seconds,
-            "found": found_seconds, "expanded": expanded, "results": results}
+    return {
+        "search": search_seconds,
+        "rules": rules_seconds,
+        "heuristics": heuristic_seconds,
+        "found": found_seconds,
+        "expanded": expanded,
+        "results": results,
+    }
 
 
 def compare(name: str, workloads: list[Workload], repeats: int) -> dict:
@@ -236,24 +281,32 @@ def compare(name: str, workloads: list[Workload], repeats: int) -> dict:
             if best[label] is None or total["search"] < best[label]["search"]:
                 best[label] = total
     old, new = best["baseline"], best["current"]
-    same_cost = all((a is None) == (b is None) and (a is None or a[0] == b[0])
-                    for a, b in zip(old["results"], new["results"]))
+    same_cost = all(
+        (a is None) == (b is None) and (a is None or a[0] == b[0]) for a, b in zip(old["results"], new["results"])
+    )
 
     def ratio(part: str) -> float | None:
         return round(old[part] / new[part], 2) if new[part] else None
 
     return {
-        "workload": name, "calls": len(old["results"]), "found": sum(a is not None for a in old["results"]),
-        "same_cost": same_cost, "identical_plans": sum(a == b for a, b in zip(old["results"], new["results"])),
-        "baseline_search_s": round(old["search"], 4), "current_search_s": round(new["search"], 4),
+        "workload": name,
+        "calls": len(old["results"]),
+        "found": sum(a is not None for a in old["results"]),
+        "same_cost": same_cost,
+        "identical_plans": sum(a == b for a, b in zip(old["results"], new["results"])),
+        "baseline_search_s": round(old["search"], 4),
+        "current_search_s": round(new["search"], 4),
         "search_speedup": ratio("search"),
-        "baseline_expanded": old["expanded"], "current_expanded": new["expanded"],
+        "baseline_expanded": old["expanded"],
+        "current_expanded": new["expanded"],
         # over the calls that found a plan (a call that gives up reports no count)
         "baseline_states_per_s": round(old["expanded"] / old["found"]) if old["found"] else None,
         "current_states_per_s": round(new["expanded"] / new["found"]) if new["found"] else None,
-        "baseline_rules_s": round(old["rules"], 4), "current_rules_s": round(new["rules"], 4),
+        "baseline_rules_s": round(old["rules"], 4),
+        "current_rules_s": round(new["rules"], 4),
         "rules_speedup": ratio("rules"),
-        "baseline_heuristics_s": round(old["heuristics"], 4), "current_heuristics_s": round(new["heuristics"], 4),
+        "baseline_heuristics_s": round(old["heuristics"], 4),
+        "current_heuristics_s": round(new["heuristics"], 4),
         "heuristics_speedup": ratio("heuristics"),
     }
 
@@ -282,17 +335,26 @@ def main() -> None:
     blocks = record_presets(args.max_calls)
     rows.append(compare("presets: built-in planner + CBS", blocks, args.repeats))
     print(json.dumps(rows[-1]), flush=True)
+
     def overall(*parts: str) -> float:
         old = sum(r[f"baseline_{part}_s"] for r in rows for part in parts)
         new = sum(r[f"current_{part}_s"] for r in rows for part in parts)
         return round(old / new, 2)
 
-    summary = {"search_speedup_overall": overall("search"),
-               "search_and_heuristics_speedup": overall("search", "heuristics"),
-               "all_same_cost": all(r["same_cost"] for r in rows)}
+    summary = {
+        "search_speedup_overall": overall("search"),
+        "search_and_heuristics_speedup": overall("search", "heuristics"),
+        "all_same_cost": all(r["same_cost"] for r in rows),
+    }
     load = os.getloadavg()
-    document = {"rows": rows, "summary": summary, "repair_time": args.repair_time, "repeats": args.repeats,
-                "python": platform.python_version(), "load_average": [round(x, 2) for x in load]}
+    document = {
+        "rows": rows,
+        "summary": summary,
+        "repair_time": args.repair_time,
+        "repeats": args.repeats,
+        "python": platform.python_version(),
+        "load_average": [round(x, 2) for x in load],
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "bench_search.json").write_text(json.dumps(document, indent=2) + "\n")
     (args.out / "bench_search.md").write_text(render(document))
@@ -324,10 +386,15 @@ def render(document: dict) -> str:
             f"{r['identical_plans']} | {r['baseline_search_s']} | {r['current_search_s']} | "
             f"{r['search_speedup']}x | {r['baseline_states_per_s']} | {r['current_states_per_s']} | "
             f"{r['rules_speedup']}x | {r['baseline_heuristics_s']} | {r['current_heuristics_s']} | "
-            f"{r['heuristics_speedup']}x |")
-    lines += ["", f"All workloads: search {s['search_speedup_overall']}x, search + heuristics "
-              f"{s['search_and_heuristics_speedup']}x; every call the same cost: "
-              f"{'yes' if s['all_same_cost'] else 'NO'}.", ""]
+            f"{r['heuristics_speedup']}x |"
+        )
+    lines += [
+        "",
+        f"All workloads: search {s['search_speedup_overall']}x, search + heuristics "
+        f"{s['search_and_heuristics_speedup']}x; every call the same cost: "
+        f"{'yes' if s['all_same_cost'] else 'NO'}.",
+        "",
+    ]
     return "\n".join(lines)
 
 

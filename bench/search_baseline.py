@@ -65,7 +65,7 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
-    def heuristic(self, task: "Task") -> "TaskBounds":
+    def heuristic(self, task: Task) -> TaskBounds:
         if task not in self._heuristics:
             if len(self._heuristics) >= _CACHE_ENTRIES:
                 self._heuristics.clear()
@@ -177,9 +177,10 @@ class Task:
     goal: int
 
     @classmethod
-    def of(cls, index: GridIndex, agent: Agent) -> "Task":
-        return cls(index.cell_id(agent.start), tuple(index.cell_id(p) for p in agent.pickups),
-                   index.cell_id(agent.goal))
+    def of(cls, index: GridIndex, agent: Agent) -> Task:
+        return cls(
+            index.cell_id(agent.start), tuple(index.cell_id(p) for p in agent.pickups), index.cell_id(agent.goal)
+        )
 
 
 @dataclass(frozen=True)
@@ -330,8 +331,9 @@ class _Stepper:
     """The allowed (cell, stage) successors of (c, s) at time t: a pick-up when the next pickup is under the
     agent (else a wait), and the moves, minus what the rules forbid or what cannot finish in time."""
 
-    def __init__(self, index: GridIndex, task: Task, h: TaskBounds, rules: SpaceTimeRules, horizon: int,
-                 cost_bound: int | None):
+    def __init__(
+        self, index: GridIndex, task: Task, h: TaskBounds, rules: SpaceTimeRules, horizon: int, cost_bound: int | None
+    ):
         self.index, self.task, self.h, self.rules = index, task, h, rules
         self.horizon = horizon
         self.bound = UNREACHABLE if cost_bound is None else cost_bound
@@ -351,8 +353,9 @@ class _Stepper:
             if n != c:
                 if (t, c, n) in rules.edges:
                     continue
-                if rules.entries and any(nt < limit and n in region and c not in region
-                                         for region, limit in rules.entries):
+                if rules.entries and any(
+                    nt < limit and n in region and c not in region for region, limit in rules.entries
+                ):
                     continue
             if nt + h.totals[ns][n] > self.horizon or nt + h.costs[ns][n] > self.bound:
                 continue
@@ -384,8 +387,9 @@ def mdd_levels(index: GridIndex, task: Task, horizon: int, rules: SpaceTimeRules
     return levels
 
 
-def _static_tail(index: GridIndex, task: Task, h: TaskBounds, c: int, s: int,
-                 rng: random.Random | None) -> list[tuple[int, int]]:
+def _static_tail(
+    index: GridIndex, task: Task, h: TaskBounds, c: int, s: int, rng: random.Random | None
+) -> list[tuple[int, int]]:
     """(cell, stage) steps of a shortest completion on the static grid from (c, s)."""
     out = []
     while not (c == task.goal and s >= h.trail):
@@ -399,8 +403,16 @@ def _static_tail(index: GridIndex, task: Task, h: TaskBounds, c: int, s: int,
     return out
 
 
-def _result(index: GridIndex, task: Task, h: TaskBounds, horizon: int, parent: dict[int, int], key: int,
-            tail: list[tuple[int, int]], expanded: int) -> PathResult:
+def _result(
+    index: GridIndex,
+    task: Task,
+    h: TaskBounds,
+    horizon: int,
+    parent: dict[int, int],
+    key: int,
+    tail: list[tuple[int, int]],
+    expanded: int,
+) -> PathResult:
     ncells, nstages = index.ncells, h.npickups + 1
     steps = []
     while key != -1:

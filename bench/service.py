@@ -40,11 +40,11 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.tensor.analysis import analyze  # noqa: E402
 from app.core.domain import parse_instance  # noqa: E402
 from app.core.instances import preset  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
+from app.core.models import SolveConfig  # noqa: E402
+from app.core.tensor.analysis import analyze  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "bench_service.json"
 BURST_REPORT = ROOT / "docs" / "results" / "bench_service_burst.md"
@@ -60,8 +60,12 @@ def free_port() -> int:
 
 def start_server(database: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    env = {**os.environ, "TENSORCOORD_DATABASE_URL": f"sqlite:///{database}", "TENSORCOORD_LOG_LEVEL": "warning",
-           "TENSORCOORD_MAX_CONCURRENT_JOBS": "4"}
+    env = {
+        **os.environ,
+        "TENSORCOORD_DATABASE_URL": f"sqlite:///{database}",
+        "TENSORCOORD_LOG_LEVEL": "warning",
+        "TENSORCOORD_MAX_CONCURRENT_JOBS": "4",
+    }
     process = subprocess.Popen([sys.executable, "-m", "app.service", "--port", str(port)], cwd=ROOT, env=env)
     base_url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180  # a loaded machine starts it slowly
@@ -104,10 +108,14 @@ def fifty_agent_plan() -> dict:
     rng = random.Random(0)
     cells = [[x, y] for x in range(20) for y in range(20)]
     rng.shuffle(cells)
-    instance = parse_instance({
-        "name": "fifty", "grid": {"width": 20, "height": 20}, "horizon": 40,
-        "agents": [{"id": f"a{i}", "start": cells[i], "goal": cells[50 + i]} for i in range(50)],
-    })
+    instance = parse_instance(
+        {
+            "name": "fifty",
+            "grid": {"width": 20, "height": 20},
+            "horizon": 40,
+            "agents": [{"id": f"a{i}", "start": cells[i], "goal": cells[50 + i]} for i in range(50)],
+        }
+    )
     result = asyncio.run(solve(instance, SolveConfig(method="independent", repair="none")))
     return {"plans": result.final_plans, "instance": instance.to_json()}
 
@@ -190,8 +198,12 @@ async def _probe(base_url: str, stop: asyncio.Event, samples: list[float], failu
 
 async def _stored_runs(client: httpx.AsyncClient) -> list[dict]:
     """A few finished runs for the reads of the burst to read (stored before it starts)."""
-    ids = [(await client.post("/solve", json={"preset": "very-hard", "seed": s, "config": {"noise": 0.3}})).json()["job_id"]
-           for s in range(4)]
+    ids = [
+        (await client.post("/solve", json={"preset": "very-hard", "seed": s, "config": {"noise": 0.3}})).json()[
+            "job_id"
+        ]
+        for s in range(4)
+    ]
     return [await _finished(client, job_id) for job_id in ids]
 
 
@@ -205,8 +217,16 @@ async def _finished(client: httpx.AsyncClient, job_id: str) -> dict:
 
 def _read_paths(runs: list[dict]) -> list[str]:
     paths = []
-    kinds = ("/jobs?limit=50", "{job}", "{job}/iterations", "{job}/iterations/{k}", "{job}/figures/grid?iteration={k}",
-             "{job}/figures/conflict_scores?iteration={k}", "{job}/figures/tensor_3d", "{job}/figures/grid?iteration=final")
+    kinds = (
+        "/jobs?limit=50",
+        "{job}",
+        "{job}/iterations",
+        "{job}/iterations/{k}",
+        "{job}/figures/grid?iteration={k}",
+        "{job}/figures/conflict_scores?iteration={k}",
+        "{job}/figures/tensor_3d",
+        "{job}/figures/grid?iteration=final",
+    )
     for n in range(BURST_READS):
         run = runs[n % len(runs)]
         k = 1 + (n // len(runs)) % run["progress"]["iteration"]
@@ -246,8 +266,11 @@ async def _burst(base_url: str, plan: dict) -> dict:
         probe = asyncio.create_task(_probe(base_url, stop, samples, errors))
         await asyncio.sleep(0.5)
         started = time.perf_counter()
-        work = ([one_solve(i) for i in range(BURST_SOLVES)] + [one_analysis(i) for i in range(BURST_ANALYSES)]
-                + [request("GET", path, 200) for path in _read_paths(runs)])
+        work = (
+            [one_solve(i) for i in range(BURST_SOLVES)]
+            + [one_analysis(i) for i in range(BURST_ANALYSES)]
+            + [request("GET", path, 200) for path in _read_paths(runs)]
+        )
         random.Random(0).shuffle(work)
         await asyncio.gather(*work)
         answered = time.perf_counter() - started
@@ -256,12 +279,21 @@ async def _burst(base_url: str, plan: dict) -> dict:
         stop.set()
         await probe
     return {
-        "requests": len(work), "solves": BURST_SOLVES, "analyses": BURST_ANALYSES, "reads": BURST_READS,
-        "errors": len(errors), "error_examples": sorted(set(errors))[:10],
+        "requests": len(work),
+        "solves": BURST_SOLVES,
+        "analyses": BURST_ANALYSES,
+        "reads": BURST_READS,
+        "errors": len(errors),
+        "error_examples": sorted(set(errors))[:10],
         "jobs_succeeded": sum(job["status"] == "succeeded" for job in jobs),
-        "all_answered_s": answered, "all_jobs_finished_s": finished,
-        "probe": {"samples": len(samples), "p50_s": percentile(samples, 0.5), "p99_s": percentile(samples, 0.99),
-                  "max_s": max(samples)},
+        "all_answered_s": answered,
+        "all_jobs_finished_s": finished,
+        "probe": {
+            "samples": len(samples),
+            "p50_s": percentile(samples, 0.5),
+            "p99_s": percentile(samples, 0.99),
+            "max_s": max(samples),
+        },
         "goal_p99_s": BURST_PROBE_GOAL_S,
     }
 
@@ -284,14 +316,16 @@ def write_burst_report(burst: dict) -> None:
         f"- `GET /health` probe ({probe['samples']} probes): p50 {probe['p50_s'] * 1e3:.0f} ms, "
         f"p99 {probe['p99_s'] * 1e3:.0f} ms, max {probe['max_s'] * 1e3:.0f} ms "
         f"(goal: p99 at most {burst['goal_p99_s'] * 1e3:.0f} ms: {verdict})\n"
-        f"- machine: {os.cpu_count()} CPUs\n")
+        f"- machine: {os.cpu_count()} CPUs\n"
+    )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--only", choices=["analyze", "health", "burst"], help="run one part (the others keep "
-                        "their stored results)")
+    parser.add_argument(
+        "--only", choices=["analyze", "health", "burst"], help="run one part (the others keep their stored results)"
+    )
     args = parser.parse_args()
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -300,20 +334,26 @@ def main() -> None:
             with httpx.Client(base_url=base_url, timeout=600) as client:
                 if args.only in (None, "analyze"):
                     results["analyze"] = r = bench_analyze(client, args.repeats)
-                    print(f"POST /analyze very-hard: core {r['core_median_s'] * 1e3:.1f} ms, "
-                          f"HTTP {r['http_median_s'] * 1e3:.1f} ms, ratio {r['ratio']:.2f} (goal <= 2)")
+                    print(
+                        f"POST /analyze very-hard: core {r['core_median_s'] * 1e3:.1f} ms, "
+                        f"HTTP {r['http_median_s'] * 1e3:.1f} ms, ratio {r['ratio']:.2f} (goal <= 2)"
+                    )
                 if args.only in (None, "health"):
                     results["health"] = r = bench_responsiveness(base_url, client)
-                    print(f"GET /health p99: idle {r['idle_p99_s'] * 1e3:.2f} ms, under load "
-                          f"{r['loaded_p99_s'] * 1e3:.2f} ms, ratio {r['ratio']:.2f} (goal < 5; "
-                          f"{r['loaded_samples']} probes over {r['load_seconds']:.1f} s)")
+                    print(
+                        f"GET /health p99: idle {r['idle_p99_s'] * 1e3:.2f} ms, under load "
+                        f"{r['loaded_p99_s'] * 1e3:.2f} ms, ratio {r['ratio']:.2f} (goal < 5; "
+                        f"{r['loaded_samples']} probes over {r['load_seconds']:.1f} s)"
+                    )
             if args.only in (None, "burst"):
                 results["burst"] = r = bench_burst(base_url)
                 write_burst_report(r)
                 p = r["probe"]
-                print(f"burst of {r['requests']}: {r['errors']} errors, {r['jobs_succeeded']}/{r['solves']} jobs "
-                      f"succeeded; /health probe p50 {p['p50_s'] * 1e3:.0f} ms, p99 {p['p99_s'] * 1e3:.0f} ms, "
-                      f"max {p['max_s'] * 1e3:.0f} ms (goal p99 <= {r['goal_p99_s'] * 1e3:.0f} ms)")
+                print(
+                    f"burst of {r['requests']}: {r['errors']} errors, {r['jobs_succeeded']}/{r['solves']} jobs "
+                    f"succeeded; /health probe p50 {p['p50_s'] * 1e3:.0f} ms, p99 {p['p99_s'] * 1e3:.0f} ms, "
+                    f"max {p['max_s'] * 1e3:.0f} ms (goal p99 <= {r['goal_p99_s'] * 1e3:.0f} ms)"
+                )
         finally:
             process.send_signal(signal.SIGTERM)
             process.wait(timeout=30)

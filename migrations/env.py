@@ -21,8 +21,9 @@ def database_url() -> str:
 
 
 def run_migrations_offline() -> None:
-    context.configure(url=database_url(), target_metadata=target_metadata, literal_binds=True, render_as_batch=True,
-                      include_name=ours)
+    context.configure(
+        url=database_url(), target_metadata=target_metadata, literal_binds=True, render_as_batch=True, include_name=ours
+    )
     with context.begin_transaction():
         context.run_migrations()
 
@@ -35,8 +36,9 @@ def run_migrations_online() -> None:
                 # batch migrations rebuild tables: dropping the old one must not cascade to its children
                 connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
                 connection.commit()
-            context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=True,
-                              include_name=ours)
+            context.configure(
+                connection=connection, target_metadata=target_metadata, render_as_batch=True, include_name=ours
+            )
             with context.begin_transaction():
                 context.run_migrations()
     finally:

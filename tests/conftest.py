@@ -17,18 +17,18 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager, contextmanager
 from pathlib import Path
-from typing import Any, AsyncIterator, Iterator
+from typing import Any
 
 import httpx
 import pytest
+from postgres import PostgresCluster, find_bin_dir
 from sqlalchemy import text
 
 from app.service import Settings, create_app, upgrade_database
 from app.service.db import make_engine
-
-from postgres import PostgresCluster, find_bin_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TEMPLATE_DATABASE = "tensor_coord_template"
@@ -134,8 +134,9 @@ def make_settings(database_url: str):
 
 
 @asynccontextmanager
-async def app_client(settings: Settings, *, with_worker: bool = True,
-                     **client_options: Any) -> AsyncIterator[httpx.AsyncClient]:
+async def app_client(
+    settings: Settings, *, with_worker: bool = True, **client_options: Any
+) -> AsyncIterator[httpx.AsyncClient]:
     """An httpx client on a new app, its lifespan running (database migrated, job runner started); in the
     distributed shape a worker runs in the same event loop (its solves in child processes, as always)
     unless ``with_worker`` is False."""
@@ -237,7 +238,7 @@ class LiveServer:
         self.log_path = log_path or database_path.with_suffix(".log")
         self.process: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 90.0) -> "LiveServer":  # the import alone takes seconds on a busy machine
+    def start(self, timeout: float = 90.0) -> LiveServer:  # the import alone takes seconds on a busy machine
         env = {
             **os.environ,
             "TENSORCOORD_DATABASE_URL": sqlite_url(self.database_path),

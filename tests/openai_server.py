@@ -22,9 +22,10 @@ import json
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any, Callable, Iterable
+from typing import Any
 
 
 @dataclass
@@ -74,13 +75,12 @@ class OpenAIServer:
     def base_url(self) -> str:
         return f"http://127.0.0.1:{self._httpd.server_address[1]}/v1"
 
-    def push(self, *replies: "Reply | str") -> None:
+    def push(self, *replies: Reply | str) -> None:
         with self._lock:
             self._queue.extend(replies)
 
-    def start(self) -> "OpenAIServer":
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                        daemon=True)
+    def start(self) -> OpenAIServer:
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
         self._thread.start()
         return self
 
@@ -90,7 +90,7 @@ class OpenAIServer:
         if self._thread is not None:
             self._thread.join(timeout=5)
 
-    def __enter__(self) -> "OpenAIServer":
+    def __enter__(self) -> OpenAIServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -143,9 +143,11 @@ class OpenAIServer:
                 if pause:
                     time.sleep(pause)
                 if reply.status != 200:
-                    self._send(reply.status, {"error": {"message": f"scripted HTTP {reply.status}",
-                                                        "type": "server_error"}},
-                               reply.headers if reply.headers is not None else {"retry-after-ms": "5"})
+                    self._send(
+                        reply.status,
+                        {"error": {"message": f"scripted HTTP {reply.status}", "type": "server_error"}},
+                        reply.headers if reply.headers is not None else {"retry-after-ms": "5"},
+                    )
                     return
                 if reply.body is not None:
                     self._send(200, reply.body)
@@ -174,10 +176,12 @@ def completion(model: str, reply: Reply) -> dict[str, Any]:
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model,
-        "choices": [{"index": 0, "finish_reason": "stop",
-                     "message": {"role": "assistant", "content": reply.content}}],
-        "usage": {"prompt_tokens": reply.prompt_tokens, "completion_tokens": reply.completion_tokens,
-                  "total_tokens": reply.prompt_tokens + reply.completion_tokens},
+        "choices": [{"index": 0, "finish_reason": "stop", "message": {"role": "assistant", "content": reply.content}}],
+        "usage": {
+            "prompt_tokens": reply.prompt_tokens,
+            "completion_tokens": reply.completion_tokens,
+            "total_tokens": reply.prompt_tokens + reply.completion_tokens,
+        },
     }
 
 

@@ -5,10 +5,13 @@ import random
 
 import numpy as np
 import pytest
+from conftest import thousand_agent_crowd
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.cli import format_analysis
+from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
+from app.core.models import MAX_SCORED_PAIRS
 from app.core.tensor.analysis import (
     Analysis,
     SearchBudget,
@@ -18,9 +21,6 @@ from app.core.tensor.analysis import (
     roc_auc,
     warm_start_from,
 )
-from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
-from app.core.models import MAX_SCORED_PAIRS
-from conftest import thousand_agent_crowd
 
 INSTANCE = {
     "name": "crossing",
@@ -39,12 +39,38 @@ PLANS = {
 }
 
 FIRST_KEYS = ["cc", "cp_rank", "relative_error", "rank_curve"]
-ALWAYS = FIRST_KEYS + ["cp_rank_exact", "budget_exhausted", "cp_rank_message", "warm_started", "n_agents", "horizon", "params", "cp", "rho", "conflict_scores", "conflict_scores_omitted", "residual_conflicts",
-                       "residual_conflicts_omitted",
-                       "tucker", "padded", "agent_ids", "actions"]
-WITH_INSTANCE = ["conflicts", "vertex_conflicts", "swap_conflicts", "success", "conflict_free",
-                 "invalid_actions", "sum_of_costs", "makespan", "positions", "occupancy_vertex_conflicts",
-                 "detector"]
+ALWAYS = FIRST_KEYS + [
+    "cp_rank_exact",
+    "budget_exhausted",
+    "cp_rank_message",
+    "warm_started",
+    "n_agents",
+    "horizon",
+    "params",
+    "cp",
+    "rho",
+    "conflict_scores",
+    "conflict_scores_omitted",
+    "residual_conflicts",
+    "residual_conflicts_omitted",
+    "tucker",
+    "padded",
+    "agent_ids",
+    "actions",
+]
+WITH_INSTANCE = [
+    "conflicts",
+    "vertex_conflicts",
+    "swap_conflicts",
+    "success",
+    "conflict_free",
+    "invalid_actions",
+    "sum_of_costs",
+    "makespan",
+    "positions",
+    "occupancy_vertex_conflicts",
+    "detector",
+]
 
 
 def test_analyze_with_instance_has_documented_keys():
@@ -110,8 +136,11 @@ def test_analyze_validates_gamma():
 
 
 def test_swap_counts_at_the_next_timestep():
-    inst = {"grid": {"width": 2, "height": 1}, "horizon": 1,
-            "agents": [{"id": "a", "start": [0, 0], "goal": [1, 0]}, {"id": "b", "start": [1, 0], "goal": [0, 0]}]}
+    inst = {
+        "grid": {"width": 2, "height": 1},
+        "horizon": 1,
+        "agents": [{"id": "a", "start": [0, 0], "goal": [1, 0]}, {"id": "b", "start": [1, 0], "goal": [0, 0]}],
+    }
     out = analyze({"a": ["move-E"], "b": ["move-W"]}, inst, tau=0.0).model_dump(mode="json")
     assert out["swap_conflicts"] == 1 and out["conflicts"][0]["t"] == 0
     # the swap (step 0 -> 1) is made by the first actions, timestep 1: a residual hit there is a true positive
@@ -217,8 +246,10 @@ def test_a_spent_budget_gives_a_flagged_bound_and_the_analysis_completes():
 def test_a_thousand_agents_are_analysed_end_to_end():
     assert MAX_AGENTS == 1000
     side = 40
-    agents = [{"id": f"a{k}", "start": [k % side, k // side], "goal": [k % side, k // side + (1 if k < 500 else 0)]}
-              for k in range(1000)]
+    agents = [
+        {"id": f"a{k}", "start": [k % side, k // side], "goal": [k % side, k // side + (1 if k < 500 else 0)]}
+        for k in range(1000)
+    ]
     instance = {"name": "thousand", "grid": {"width": side, "height": side}, "horizon": 3, "agents": agents}
     # the first 500 agents each step north into the cell the agent above them leaves: a dense moving crowd
     plans = {a["id"]: (["move-N", "wait", "wait"] if k < 500 else ["wait"] * 3) for k, a in enumerate(agents)}
@@ -271,8 +302,13 @@ def test_residual_detections_are_listed_up_to_the_cap_highest_scores_first(monke
     T = 1024): at most MAX_RESIDUAL_DETECTIONS are listed, the rest counted; the metrics see them all."""
     import app.core.tensor.analysis as analysis_module
 
-    instance = parse_instance({"grid": {"width": 6, "height": 6}, "horizon": 8, "agents": [
-        {"id": f"r{k}", "start": [k, 0], "goal": [5 - k, 5]} for k in range(6)]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 6, "height": 6},
+            "horizon": 8,
+            "agents": [{"id": f"r{k}", "start": [k, 0], "goal": [5 - k, 5]} for k in range(6)],
+        }
+    )
     rng = random.Random(3)
     plans = {a.id: [rng.choice(ACTIONS) for _ in range(8)] for a in instance.agents}  # R* > N: a residual
     complete = analyze(plans, instance, tau=0.0, seed=0)

@@ -6,10 +6,9 @@ from __future__ import annotations
 import asyncio
 
 import pytest
+from conftest import wait_for_job
 
 from app.core.instances import MOVINGAI_DIR
-
-from conftest import wait_for_job
 
 INSTANCE = {
     "name": "two",
@@ -71,8 +70,9 @@ async def test_cp_factors_are_kept_only_when_asked(client, db_rows):
     the default documents never carry them."""
     for keep in (False, True):
         config = {"max_iterations": 2, "repair": "none", "keep_cp_factors": keep}
-        job = await wait_for_job(client, (await client.post("/solve", json={"instance": INSTANCE, "config": config}))
-                                 .json()["job_id"])
+        job = await wait_for_job(
+            client, (await client.post("/solve", json={"instance": INSTANCE, "config": config})).json()["job_id"]
+        )
         assert job["status"] == "succeeded", job["error"]
         base = f"/jobs/{job['id']}/iterations/1"
         full = (await client.get(base, params={"detail": "full"})).json()
@@ -90,8 +90,9 @@ async def test_planner_prompts_and_answers_are_given_on_request(client, llm_serv
     """An LLM iteration's default document lists its planner calls without their texts; detail=full and
     GET /jobs/{id}/iterations/{k}/planner-calls give them, as they were stored."""
     config = {"planner": "openai", "max_iterations": 1, "repair": "none", "llm": {"model": "test-model", "retries": 0}}
-    job = await wait_for_job(client, (await client.post("/solve", json={"instance": INSTANCE, "config": config}))
-                             .json()["job_id"])
+    job = await wait_for_job(
+        client, (await client.post("/solve", json={"instance": INSTANCE, "config": config})).json()["job_id"]
+    )
     assert job["status"] == "succeeded", job["error"]
     base = f"/jobs/{job['id']}/iterations/1"
     default = (await client.get(base)).json()["planner_calls"]
@@ -136,8 +137,10 @@ async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
         ({"preset": "hard", "seed": -1}, ["body", "seed"]),
         ({"instance": INSTANCE, "seed": 2}, ["body"]),
         ({"instance": {**INSTANCE, "horizon": 0}}, ["body", "instance", "horizon"]),
-        ({"instance": {**INSTANCE, "agents": [INSTANCE["agents"][0], {**INSTANCE["agents"][1], "start": [9, 9]}]}},
-         ["body", "instance", "agents", 1, "start"]),
+        (
+            {"instance": {**INSTANCE, "agents": [INSTANCE["agents"][0], {**INSTANCE["agents"][1], "start": [9, 9]}]}},
+            ["body", "instance", "agents", 1, "start"],
+        ),
         ({"preset": "easy", "config": {"max_iterations": 0}}, ["body", "config", "max_iterations"]),
         ({"preset": "easy", "config": {"planner": "magic"}}, ["body", "config", "planner"]),
         ({"preset": "easy", "config": {"rank_time_limit": -1}}, ["body", "config", "rank_time_limit"]),
@@ -201,8 +204,11 @@ async def test_list_jobs_pages_and_filters(client):
     assert "instance" not in page["data"][0]
     assert (await client.get("/jobs", params={"status": "succeeded"})).json()["count"] == 3
     assert (await client.get("/jobs", params={"status": "queued"})).json()["count"] == 0
-    for params, loc in [({"status": "done"}, ["query", "status"]), ({"limit": 0}, ["query", "limit"]),
-                        ({"offset": -1}, ["query", "offset"])]:
+    for params, loc in [
+        ({"status": "done"}, ["query", "status"]),
+        ({"limit": 0}, ["query", "limit"]),
+        ({"offset": -1}, ["query", "offset"]),
+    ]:
         response = await client.get("/jobs", params=params)
         assert response.status_code == 422 and error_locs(response) == [loc]
 
@@ -398,8 +404,11 @@ async def test_bad_movingai_imports_are_422(client):
         (files, {"agents": "3", "horizon": "x"}, ["body", "horizon"]),
         ({**files, "map": ("m.map", b"\xff\xfe garbage")}, {"agents": "3"}, ["body", "map"]),
         ({**files, "map": ("m.map", b"type octile\nheight 2\n")}, {"agents": "3"}, ["body", "map"]),
-        ({**files, "scen": ("m.scen", b"version 1\n0\tm\t8\t8\t1\t1\t5\t5\t8\n0\tm\t8\t8\t1\t1\t6\t6\t9\n")},
-         {"agents": "2"}, ["body", "scen"]),  # one start twice: was ["body", "agents", 1, "start"]
+        (
+            {**files, "scen": ("m.scen", b"version 1\n0\tm\t8\t8\t1\t1\t5\t5\t8\n0\tm\t8\t8\t1\t1\t6\t6\t9\n")},
+            {"agents": "2"},
+            ["body", "scen"],
+        ),  # one start twice: was ["body", "agents", 1, "start"]
     ]
     for upload, data, loc in cases:
         response = await client.post("/instances/movingai", files=upload, data=data)
@@ -448,9 +457,9 @@ async def test_health_is_503_when_the_database_does_not_answer(client, database_
 
 
 async def test_health_is_503_when_the_database_is_gone(postgres, postgres_url):
-    from app.service import Settings
-
     from conftest import app_client
+
+    from app.service import Settings
 
     # no worker: a procrastinate worker whose database is gone waits out its pool's 30 s timeout to stop
     async with app_client(Settings(database_url=postgres_url, analysis_workers=0), with_worker=False) as client:

@@ -5,9 +5,9 @@ failure: the answer is the analysis with the best bound on R* found, flagged."""
 import random
 
 import pytest
+from conftest import thousand_agent_crowd
 
 from app.core.domain import ACTIONS
-from conftest import thousand_agent_crowd
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # analyses store nothing
 

@@ -25,8 +25,9 @@ async def test_the_same_key_and_body_give_the_same_job(client):
 async def test_defaults_written_out_are_the_same_body(client):
     headers = {"Idempotency-Key": "defaults"}
     first = await client.post("/solve", json={"preset": "easy"}, headers=headers)
-    spelled = await client.post("/solve", json={"preset": "easy", "seed": 0, "config": {"max_iterations": 5}},
-                                headers=headers)
+    spelled = await client.post(
+        "/solve", json={"preset": "easy", "seed": 0, "config": {"max_iterations": 5}}, headers=headers
+    )
     assert spelled.status_code == 200 and spelled.json()["job_id"] == first.json()["job_id"]
 
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-
 import httpx
-
 from conftest import wait_for_job
 
 KEY = "k-test-123"
@@ -19,8 +17,16 @@ async def test_without_a_key_setting_nothing_needs_one(client):
 async def test_with_a_key_every_endpoint_but_health_needs_it(make_client):
     async with make_client(api_key=KEY) as client:
         assert (await client.get("/health")).status_code == 200
-        for method, path in [("GET", "/jobs"), ("POST", "/solve"), ("GET", "/presets"), ("POST", "/analyze"),
-                             ("GET", "/jobs/x"), ("GET", "/version"), ("GET", "/openapi.json"), ("GET", "/docs")]:
+        for method, path in [
+            ("GET", "/jobs"),
+            ("POST", "/solve"),
+            ("GET", "/presets"),
+            ("POST", "/analyze"),
+            ("GET", "/jobs/x"),
+            ("GET", "/version"),
+            ("GET", "/openapi.json"),
+            ("GET", "/docs"),
+        ]:
             response = await client.request(method, path)
             assert response.status_code == 401, path
             assert response.headers["www-authenticate"] == "Bearer"
@@ -49,8 +55,11 @@ async def test_cors_allows_the_configured_origins(make_client):
     async with make_client(cors_origins="https://a.example, https://b.example", api_key=KEY) as client:
         preflight = await client.options(
             "/solve",
-            headers={"Origin": "https://a.example", "Access-Control-Request-Method": "POST",
-                     "Access-Control-Request-Headers": "authorization,content-type"},
+            headers={
+                "Origin": "https://a.example",
+                "Access-Control-Request-Method": "POST",
+                "Access-Control-Request-Headers": "authorization,content-type",
+            },
         )
         assert preflight.status_code == 200
         assert preflight.headers["access-control-allow-origin"] == "https://a.example"
@@ -131,6 +140,8 @@ async def test_llm_settings_are_read_by_the_server_when_a_job_starts(make_client
             job = await wait_for_job(client, (await client.post("/solve", json=body)).json()["job_id"])
             assert job["status"] == "succeeded", job["error"]
             record = (await client.get(f"/jobs/{job['id']}/iterations/1")).json()
-        assert [call["planner"] for call in record["planner_calls"]] == ["openai"] * len(record["analysis"]["agent_ids"])
+        assert [call["planner"] for call in record["planner_calls"]] == ["openai"] * len(
+            record["analysis"]["agent_ids"]
+        )
         assert server.requests, [call["error"] for call in record["planner_calls"]]
         assert {request["model"] for request in server.requests} == {"late-model"}

@@ -6,17 +6,16 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from app.core.loop.constraints import Constraint
 from app.core.domain import parse_instance
-from app.core.instances import load_shipped_movingai, preset
-from app.core.loop.builtin_planner import BuiltinPlanner
-from app.llm.planner import make_planner
-from app.core.loop.builtin_planner import constraint_rules
 from app.core.grid import Task, grid_index
-from app.core.mapf.astar import plan_path
+from app.core.instances import load_shipped_movingai, preset
+from app.core.loop.builtin_planner import BuiltinPlanner, constraint_rules
+from app.core.loop.constraints import Constraint
 from app.core.loop.planner import AgentProblem, Planner
+from app.core.mapf.astar import plan_path
 from app.core.models import SolveConfig
 from app.core.simulate import simulate, single_agent_instance
+from app.llm.planner import make_planner
 
 MOVES = {"move-N": (0, 1), "move-S": (0, -1), "move-E": (1, 0), "move-W": (-1, 0)}
 
@@ -43,8 +42,11 @@ def reference_plan(instance, agent_id, rng):
         while pos != stop:
             options = [(a, (pos[0] + d[0], pos[1] + d[1])) for a, d in MOVES.items()]
             options = [(a, c) for a, c in options if grid.free(c) and c not in blocked]
-            closer = [(a, c) for a, c in options if abs(c[0] - stop[0]) + abs(c[1] - stop[1])
-                      < abs(pos[0] - stop[0]) + abs(pos[1] - stop[1])]
+            closer = [
+                (a, c)
+                for a, c in options
+                if abs(c[0] - stop[0]) + abs(c[1] - stop[1]) < abs(pos[0] - stop[0]) + abs(pos[1] - stop[1])
+            ]
             choice = rng.random()
             if choice < 0.15:
                 actions.append("wait")
@@ -64,8 +66,13 @@ def avoid_cases(draw):
     rng = random.Random(draw(st.integers(0, 10_000)))
     cells = [(x, y) for x in range(6) for y in range(6)]
     start, goal, *pickups = rng.sample(cells, 2 + draw(st.integers(0, 2)))
-    instance = parse_instance({"grid": {"width": 6, "height": 6}, "horizon": 40,
-                               "agents": [{"id": "r0", "start": start, "goal": goal, "pickups": pickups}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 6, "height": 6},
+            "horizon": 40,
+            "agents": [{"id": "r0", "start": start, "goal": goal, "pickups": pickups}],
+        }
+    )
     actions = reference_plan(instance, "r0", rng)
     assume(len(actions) <= instance.horizon)
     path = cells_of(alone(instance, "r0", actions))
@@ -97,8 +104,13 @@ def test_every_avoid_is_obeyed_when_a_path_exists(case):
 
 
 def test_plain_plan_is_a_shortest_delivery():
-    instance = parse_instance({"grid": {"width": 5, "height": 5, "obstacles": [[2, 2]]}, "horizon": 20,
-                               "agents": [{"id": "r0", "start": [0, 0], "pickups": [[1, 3], [4, 4]], "goal": [4, 4]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 5, "height": 5, "obstacles": [[2, 2]]},
+            "horizon": 20,
+            "agents": [{"id": "r0", "start": [0, 0], "pickups": [[1, 3], [4, 4]], "goal": [4, 4]}],
+        }
+    )
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 20))
     sim = alone(instance, "r0", result.actions)
     assert sim.agent_success["r0"] and sim.delivered["r0"] == 2
@@ -108,8 +120,9 @@ def test_plain_plan_is_a_shortest_delivery():
 
 
 def test_stagger_keeps_the_agent_out_of_the_region_until_t():
-    instance = parse_instance({"grid": {"width": 5, "height": 5}, "horizon": 20,
-                               "agents": [{"id": "r1", "start": [4, 0], "goal": [0, 4]}]})
+    instance = parse_instance(
+        {"grid": {"width": 5, "height": 5}, "horizon": 20, "agents": [{"id": "r1", "start": [4, 0], "goal": [0, 4]}]}
+    )
     region = ((0, 3), (0, 4), (1, 4))
     stagger = Constraint(kind="stagger", agent="r1", t=12, region=region, other="r0", delay=2)
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r1", 20, (stagger,)))
@@ -120,8 +133,9 @@ def test_stagger_keeps_the_agent_out_of_the_region_until_t():
 
 
 def test_ties_keep_off_an_avoided_cell_one_step_early_or_late():
-    instance = parse_instance({"grid": {"width": 3, "height": 2}, "horizon": 6,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 1]}]})
+    instance = parse_instance(
+        {"grid": {"width": 3, "height": 2}, "horizon": 6, "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 1]}]}
+    )
     plain = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 6))
     assert plain.actions[0] == "move-N"  # through (0,1) at t=1
     # r1 is at (0,1) at t=2, so likely there at t=1 or t=3 as well: another shortest plan is taken
@@ -131,9 +145,13 @@ def test_ties_keep_off_an_avoided_cell_one_step_early_or_late():
 
 
 # r0 goes east along a 5x2 strip's bottom row; r1 comes west along it; they would trade places at x=2..3
-STRIP = parse_instance({"grid": {"width": 5, "height": 2}, "horizon": 10,
-                        "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]},
-                                   {"id": "r1", "start": [4, 0], "goal": [0, 0]}]})
+STRIP = parse_instance(
+    {
+        "grid": {"width": 5, "height": 2},
+        "horizon": 10,
+        "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]}, {"id": "r1", "start": [4, 0], "goal": [0, 0]}],
+    }
+)
 
 
 def test_a_reservation_keeps_off_the_others_cells_and_never_trades_places_with_it():
@@ -144,8 +162,9 @@ def test_a_reservation_keeps_off_the_others_cells_and_never_trades_places_with_i
     r1 = cells_of(alone(STRIP, "r1", result.actions))
     assert all(r1[t] != r0[t] for t in range(1, 9))
     assert not any(r1[t] == r0[t + 1] and r1[t + 1] == r0[t] for t in range(8))
-    assert simulate(STRIP, {"r0": BuiltinPlanner().plan_now(AgentProblem(STRIP, "r0", 10)).actions,
-                            "r1": result.actions}).success
+    assert simulate(
+        STRIP, {"r0": BuiltinPlanner().plan_now(AgentProblem(STRIP, "r0", 10)).actions, "r1": result.actions}
+    ).success
 
 
 def test_when_all_cannot_be_met_the_reservations_are_kept_and_the_rest_dropped():
@@ -187,8 +206,9 @@ def test_constraints_of_other_agents_are_ignored():
 
 
 def test_impossible_constraints_are_dropped_and_said_so():
-    instance = parse_instance({"grid": {"width": 4, "height": 4}, "horizon": 10,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [3, 0]}]})
+    instance = parse_instance(
+        {"grid": {"width": 4, "height": 4}, "horizon": 10, "agents": [{"id": "r0", "start": [0, 0], "goal": [3, 0]}]}
+    )
     stay_away = (avoid("r0", (3, 0), 10),)  # the goal at T: no plan can end there
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 10, stay_away))
     assert "dropped 1 constraints" in result.call.error
@@ -197,24 +217,34 @@ def test_impossible_constraints_are_dropped_and_said_so():
 
 
 def test_a_horizon_too_short_gives_the_best_effort_cut_to_the_horizon():
-    instance = parse_instance({"grid": {"width": 8, "height": 1}, "horizon": 4,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [7, 0]}]})
+    instance = parse_instance(
+        {"grid": {"width": 8, "height": 1}, "horizon": 4, "agents": [{"id": "r0", "start": [0, 0], "goal": [7, 0]}]}
+    )
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 4))
     assert result.actions == ["move-E"] * 4
     assert not result.call.valid and "best effort" in result.call.error
 
 
 def test_an_unreachable_goal_gives_waits():
-    instance = parse_instance({"grid": {"width": 3, "height": 1, "obstacles": [[1, 0]]}, "horizon": 5,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 3, "height": 1, "obstacles": [[1, 0]]},
+            "horizon": 5,
+            "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]}],
+        }
+    )
     result = BuiltinPlanner().plan_now(AgentProblem(instance, "r0", 5))
     assert result.actions == ["wait"] * 5 and not result.call.valid and "cannot be reached" in result.call.error
 
 
 def test_reserved_paths_are_obstacles_in_space_time():
-    instance = parse_instance({"grid": {"width": 5, "height": 1}, "horizon": 8,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]},
-                                          {"id": "r1", "start": [4, 0], "goal": [3, 0]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 5, "height": 1},
+            "horizon": 8,
+            "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]}, {"id": "r1", "start": [4, 0], "goal": [3, 0]}],
+        }
+    )
     planner = BuiltinPlanner()
     first = planner.plan_now(AgentProblem(instance, "r0", 8))
     reserved = {"r0": tuple(cells_of(alone(instance, "r0", first.actions)))}
@@ -257,10 +287,12 @@ def test_noise_is_reproducible_and_ignores_constraints_sometimes():
     path = cells_of(alone(instance, aid, plain.actions))
     blocks = tuple(avoid(aid, path[t], t) for t in range(1, len(path)) if path[t] != path[-1])
     noisy = BuiltinPlanner(noise=0.5)
-    runs = [noisy.plan_now(AgentProblem(instance, aid, instance.horizon, blocks, iteration=k, seed=7))
-            for k in range(1, 13)]
-    again = [noisy.plan_now(AgentProblem(instance, aid, instance.horizon, blocks, iteration=k, seed=7))
-             for k in range(1, 13)]
+    runs = [
+        noisy.plan_now(AgentProblem(instance, aid, instance.horizon, blocks, iteration=k, seed=7)) for k in range(1, 13)
+    ]
+    again = [
+        noisy.plan_now(AgentProblem(instance, aid, instance.horizon, blocks, iteration=k, seed=7)) for k in range(1, 13)
+    ]
     assert [r.actions for r in runs] == [r.actions for r in again]
     ignored = [r for r in runs if r.call.error and "noise" in r.call.error]
     assert 0 < len(ignored) < len(runs)

@@ -6,12 +6,12 @@ import random
 
 import pytest
 
-from app.core.mapf.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
 from app.core.domain import parse_instance
-from app.core.instances import load_shipped_movingai, preset
 from app.core.grid import grid_index
-from app.experiments import independent_plans
+from app.core.instances import load_shipped_movingai, preset
+from app.core.mapf.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
 from app.core.simulate import simulate
+from app.experiments import independent_plans
 
 MOVES = [(0, 1), (0, -1), (1, 0), (-1, 0)]
 
@@ -79,8 +79,11 @@ def joint_optimum(instance):
                 nxt = tuple(c for _, c, _ in combo)
                 if len(set(nxt)) < n:
                     continue
-                if any(nxt[i] == cells[j] and nxt[j] == cells[i] and cells[i] != cells[j]
-                       for i in range(n) for j in range(i + 1, n)):
+                if any(
+                    nxt[i] == cells[j] and nxt[j] == cells[i] and cells[i] != cells[j]
+                    for i in range(n)
+                    for j in range(i + 1, n)
+                ):
                     continue
                 new_state = (t + 1, nxt, tuple(s for _, _, s in combo), finished)
                 step = sum(not f for f in finished)
@@ -104,8 +107,14 @@ def random_tiny_instance(seed):
         if rng.random() < 0.3:  # a package lying on the goal: picked up and put down after arriving, for free
             agents[0]["pickups"].append(agents[0]["goal"])
     horizon = rng.randint(5, 8)
-    return parse_instance({"name": f"tiny{seed}", "grid": {"width": side, "height": side, "obstacles": obstacles},
-                           "horizon": horizon, "agents": agents})
+    return parse_instance(
+        {
+            "name": f"tiny{seed}",
+            "grid": {"width": side, "height": side, "obstacles": obstacles},
+            "horizon": horizon,
+            "agents": agents,
+        }
+    )
 
 
 def conflicting_seeds(count):
@@ -140,8 +149,10 @@ def test_cbs_is_optimal_in_sum_of_costs_against_a_joint_search(seed):
     assert all(len(p) == instance.horizon for p in outcome.plans.values())
 
 
-@pytest.mark.parametrize("name, seed", [("hard", s) for s in range(6)] + [("very-hard", s) for s in range(6)]
-                         + [("empty-8-8", k) for k in (12, 16)])
+@pytest.mark.parametrize(
+    "name, seed",
+    [("hard", s) for s in range(6)] + [("very-hard", s) for s in range(6)] + [("empty-8-8", k) for k in (12, 16)],
+)
 def test_bypass_and_cardinal_conflicts_keep_the_textbook_optimum(name, seed):
     instance = load_shipped_movingai(name, seed) if name == "empty-8-8" else preset(name, seed)
     if unsolvable_reason(instance) is not None:
@@ -158,10 +169,13 @@ def test_bypass_and_cardinal_conflicts_keep_the_textbook_optimum(name, seed):
 
 def test_an_agent_parked_on_its_goal_gives_way_to_a_later_pass():
     # r1's goal lies on r0's only way; r1 must wait until r0 has passed, then sit down
-    instance = parse_instance({"grid": {"width": 5, "height": 2, "obstacles": [[0, 1], [2, 1], [3, 1], [4, 1]]},
-                               "horizon": 10,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]},
-                                          {"id": "r1", "start": [1, 1], "goal": [2, 0]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 5, "height": 2, "obstacles": [[0, 1], [2, 1], [3, 1], [4, 1]]},
+            "horizon": 10,
+            "agents": [{"id": "r0", "start": [0, 0], "goal": [4, 0]}, {"id": "r1", "start": [1, 1], "goal": [2, 0]}],
+        }
+    )
     outcome = repair(instance, independent_plans(instance))
     sim = simulate(instance, outcome.plans)
     assert sim.success and outcome.report.method == "cbs"
@@ -207,9 +221,13 @@ def test_pickups_are_kept_by_the_repair():
 
 
 def test_an_agent_that_cannot_make_it_in_time_is_reported_not_searched():
-    instance = parse_instance({"grid": {"width": 8, "height": 2}, "horizon": 5,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [7, 0]},
-                                          {"id": "r1", "start": [1, 0], "goal": [0, 0]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 8, "height": 2},
+            "horizon": 5,
+            "agents": [{"id": "r0", "start": [0, 0], "goal": [7, 0]}, {"id": "r1", "start": [1, 0], "goal": [0, 0]}],
+        }
+    )
     plans = {"r0": ["move-E"] * 5, "r1": ["move-W"] * 5}
     outcome = repair(instance, plans)
     assert not outcome.report.solved
@@ -218,9 +236,13 @@ def test_an_agent_that_cannot_make_it_in_time_is_reported_not_searched():
 
 
 def test_shared_goals_are_reported():
-    instance = parse_instance({"grid": {"width": 3, "height": 3}, "horizon": 6,
-                               "agents": [{"id": "r0", "start": [0, 0], "goal": [1, 1]},
-                                          {"id": "r1", "start": [2, 2], "goal": [1, 1]}]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 3, "height": 3},
+            "horizon": 6,
+            "agents": [{"id": "r0", "start": [0, 0], "goal": [1, 1]}, {"id": "r1", "start": [2, 2], "goal": [1, 1]}],
+        }
+    )
     outcome = repair(instance, independent_plans(instance))
     assert not outcome.report.solved and "share the goal" in outcome.report.message
 
@@ -243,8 +265,13 @@ def test_prioritized_paths_avoid_each_other():
 
 def test_count_conflicts_agrees_with_the_simulator():
     rng = random.Random(5)
-    instance = parse_instance({"grid": {"width": 3, "height": 3}, "horizon": 6,
-                               "agents": [{"id": f"r{i}", "start": [i, 0], "goal": [i, 2]} for i in range(3)]})
+    instance = parse_instance(
+        {
+            "grid": {"width": 3, "height": 3},
+            "horizon": 6,
+            "agents": [{"id": f"r{i}", "start": [i, 0], "goal": [i, 2]} for i in range(3)],
+        }
+    )
     index = grid_index(instance.grid)
     names = ["move-N", "move-S", "move-E", "move-W", "wait"]
     for _ in range(300):
@@ -254,6 +281,8 @@ def test_count_conflicts_agrees_with_the_simulator():
         count, found = path_conflicts(cells)
         assert (count == 0) == sim.conflict_free
         if count == sim.total_conflicts:  # no three agents on one cell
-            expected = [(c.kind, instance.agent_ids.index(c.agents[0]), instance.agent_ids.index(c.agents[1]), c.t)
-                        for c in sim.conflicts]
+            expected = [
+                (c.kind, instance.agent_ids.index(c.agents[0]), instance.agent_ids.index(c.agents[1]), c.t)
+                for c in sim.conflicts
+            ]
             assert [("vertex" if a == b else "swap", i, j, t) for i, j, t, a, b in found] == expected

@@ -7,14 +7,15 @@ from pathlib import Path
 
 import pytest
 
+from app.core.domain import parse_instance
 from app.core.instances import MOVINGAI_DIR
 from app.core.simulate import simulate
-from app.core.domain import parse_instance
 
 
 def run(*args, stdin=None):
-    proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
-                          input=stdin, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, input=stdin, timeout=300
+    )
     return proc.returncode, proc.stdout, proc.stderr
 
 
@@ -37,8 +38,18 @@ def test_analyze_json_with_instance(tmp_path, hard_instance):
     code, out, err = run("analyze", str(path), "--json", "--seed", "1")
     assert code == 0, err
     data = json.loads(out)
-    for key in ("cp_rank", "cc", "relative_error", "rank_curve", "residual_conflicts", "tucker",
-                "conflicts", "success", "invalid_actions", "detector"):
+    for key in (
+        "cp_rank",
+        "cc",
+        "relative_error",
+        "rank_curve",
+        "residual_conflicts",
+        "tucker",
+        "conflicts",
+        "success",
+        "invalid_actions",
+        "detector",
+    ):
         assert key in data
     assert data["conflicts"] == [] and data["success"]["joint"] is False
     assert data["padded"] == {a["id"]: 17 for a in hard_instance["agents"]}
@@ -102,8 +113,13 @@ def test_import_movingai_names_what_it_cannot_read(tmp_path):
 
 
 def test_import_movingai():
-    code, out, err = run("import-movingai", str(Path(MOVINGAI_DIR) / "empty-8-8.map"),
-                         str(Path(MOVINGAI_DIR) / "empty-8-8-random-1.scen"), "--agents", "5")
+    code, out, err = run(
+        "import-movingai",
+        str(Path(MOVINGAI_DIR) / "empty-8-8.map"),
+        str(Path(MOVINGAI_DIR) / "empty-8-8-random-1.scen"),
+        "--agents",
+        "5",
+    )
     assert code == 0, err
     inst = parse_instance(json.loads(out))
     assert len(inst.agents) == 5 and inst.grid.width == 8
@@ -169,9 +185,12 @@ def test_the_command_starts_without_scipy_stats():
 def test_solve_text_output_says_which_tasks_a_repair_left_undone(tmp_path):
     """Head-on in a row with a horizon of exactly the distance: the repair avoids the collision, one agent
     cannot finish in time, and the summary names it and says why (it was silent once repaired)."""
-    instance = {"name": "head-on-short", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 4,
-                "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]},
-                           {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+    instance = {
+        "name": "head-on-short",
+        "grid": {"width": 5, "height": 5, "obstacles": []},
+        "horizon": 4,
+        "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}],
+    }
     path = tmp_path / "short.json"
     path.write_text(json.dumps(instance))
     code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "1")

@@ -9,11 +9,11 @@ import threading
 import time
 
 import pytest
+from conftest import LiveServer
 
 from app.api_models import IterationSummary, JobPublic, JobStatus, JobSummaryPublic, PresetInfo
 from app.client import ApiError, AsyncClient, Client
 from app.core.tensor.analysis import Analysis
-from conftest import LiveServer
 
 ITERATIONS = 6
 LONG_SOLVE = {  # the built-in planner ignoring every constraint never converges: every iteration runs

@@ -6,36 +6,42 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from app.core.tensor.analysis import analyze
-from app.core.models import Analysis, ResidualConflict, Role
+from app.core.domain import parse_instance
 from app.core.loop.constraints import (
     STAGGER_DELAY,
     Constraint,
-    render,
     agent_slack,
     detections,
     generate_constraints,
     merge_constraints,
     next_constraints,
     refresh_reservations,
+    render,
     replan_rounds,
     yielding_agent,
 )
-from app.core.domain import parse_instance
+from app.core.models import Analysis, ResidualConflict, Role
 from app.core.simulate import simulate
+from app.core.tensor.analysis import analyze
 
 # a crosses y=1 eastwards (length 4); b goes north along x=2 (length 2): they meet at (2,1) at t=2.
-CROSSING = parse_instance({
-    "grid": {"width": 5, "height": 3}, "horizon": 6,
-    "agents": [{"id": "a", "start": [0, 1], "goal": [4, 1]}, {"id": "b", "start": [2, 0], "goal": [2, 2]}],
-})
+CROSSING = parse_instance(
+    {
+        "grid": {"width": 5, "height": 3},
+        "horizon": 6,
+        "agents": [{"id": "a", "start": [0, 1], "goal": [4, 1]}, {"id": "b", "start": [2, 0], "goal": [2, 2]}],
+    }
+)
 CROSSING_PLANS = {"a": ["move-E"] * 4 + ["wait"] * 2, "b": ["wait", "move-N", "move-N"] + ["wait"] * 3}
 
 # Two agents trade places in a corridor: a swap between t=0 and t=1, equal slack.
-SWAP = parse_instance({
-    "grid": {"width": 4, "height": 1}, "horizon": 4,
-    "agents": [{"id": "a", "start": [1, 0], "goal": [2, 0]}, {"id": "b", "start": [2, 0], "goal": [1, 0]}],
-})
+SWAP = parse_instance(
+    {
+        "grid": {"width": 4, "height": 1},
+        "horizon": 4,
+        "agents": [{"id": "a", "start": [1, 0], "goal": [2, 0]}, {"id": "b", "start": [2, 0], "goal": [1, 0]}],
+    }
+)
 SWAP_PLANS = {"a": ["move-E", "wait", "wait", "wait"], "b": ["move-W", "wait", "wait", "wait"]}
 
 
@@ -47,10 +53,15 @@ _BLANK = analyze([["wait"]])  # an analysis without an instance, whose detection
 
 
 def tucker(roles=(), boundaries=(), residual=()):
-    structure = _BLANK.tucker.model_copy(update={"roles": [Role(role=p, agents=list(g)) for p, g in enumerate(roles)],
-                                                 "phase_boundaries": list(boundaries)})
-    return _BLANK.model_copy(update={"tucker": structure,
-                                     "residual_conflicts": [ResidualConflict(**r) for r in residual]})
+    structure = _BLANK.tucker.model_copy(
+        update={
+            "roles": [Role(role=p, agents=list(g)) for p, g in enumerate(roles)],
+            "phase_boundaries": list(boundaries),
+        }
+    )
+    return _BLANK.model_copy(
+        update={"tucker": structure, "residual_conflicts": [ResidualConflict(**r) for r in residual]}
+    )
 
 
 def test_the_agent_with_more_slack_yields():
@@ -72,19 +83,32 @@ def test_vertex_conflict_gives_a_reservation_of_the_others_route():
     assert (reserve.kind, reserve.agent, reserve.other, reserve.iteration) == ("reserve", "b", "a", 3)
     assert (reserve.t, reserve.until) == (0, 6)  # t-3 .. t+1+6, clipped to 0..T
     assert reserve.path == ((0, 1), (1, 1), (2, 1), (3, 1), (4, 1), (4, 1), (4, 1))  # a's cells
-    assert reserve.text == ("RESERVED: Robot a keeps its route and will be at (0,1) at t=0, (1,1) at t=1, "
-                            "(2,1) at t=2, (3,1) at t=3, (4,1) at t=4-6. Do not be in those cells at those "
-                            "timesteps and do not trade places with Robot a: wait or take another way.")
+    assert reserve.text == (
+        "RESERVED: Robot a keeps its route and will be at (0,1) at t=0, (1,1) at t=1, "
+        "(2,1) at t=2, (3,1) at t=3, (4,1) at t=4-6. Do not be in those cells at those "
+        "timesteps and do not trade places with Robot a: wait or take another way."
+    )
 
 
 # a runs east along y=1 (11 steps, T=20); b goes north across it at x=6 and meets a there at t=6
-LONG = parse_instance({
-    "grid": {"width": 12, "height": 3}, "horizon": 20,
-    "agents": [{"id": "a", "start": [0, 1], "goal": [11, 1]}, {"id": "b", "start": [6, 0], "goal": [6, 2]},
-               {"id": "c", "start": [7, 0], "goal": [6, 0]}, {"id": "d", "start": [0, 0], "goal": [1, 0]}],
-})
-LONG_PLANS = {"a": ["move-E"] * 11 + ["wait"] * 9, "b": ["wait"] * 5 + ["move-N"] * 2 + ["wait"] * 13,
-              "c": ["wait"] * 20, "d": ["move-E"] + ["wait"] * 19}
+LONG = parse_instance(
+    {
+        "grid": {"width": 12, "height": 3},
+        "horizon": 20,
+        "agents": [
+            {"id": "a", "start": [0, 1], "goal": [11, 1]},
+            {"id": "b", "start": [6, 0], "goal": [6, 2]},
+            {"id": "c", "start": [7, 0], "goal": [6, 0]},
+            {"id": "d", "start": [0, 0], "goal": [1, 0]},
+        ],
+    }
+)
+LONG_PLANS = {
+    "a": ["move-E"] * 11 + ["wait"] * 9,
+    "b": ["wait"] * 5 + ["move-N"] * 2 + ["wait"] * 13,
+    "c": ["wait"] * 20,
+    "d": ["move-E"] + ["wait"] * 19,
+}
 
 
 def test_the_window_runs_from_three_before_to_seven_after_and_on_while_the_other_stays():
@@ -126,15 +150,15 @@ def test_swap_reserves_both_steps():
 
 def test_residual_detections_avoid_the_yielding_agents_own_cell():
     analysis = tucker(residual=[{"agents": ["a", "b"], "t": 3, "score": 0.4}])
-    out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS),
-                               detector="residual")
+    out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS), detector="residual")
     assert [(c.kind, c.agent, c.t, c.cell) for c in out] == [("avoid", "b", 3, (2, 2))]  # b's cell at t=3
 
 
 def test_union_counts_a_pair_and_step_once():
     conflicts = exact(CROSSING, CROSSING_PLANS)
-    analysis = tucker(residual=[{"agents": ["b", "a"], "t": 2, "score": 0.4},
-                                {"agents": ["a", "b"], "t": 5, "score": 0.3}])
+    analysis = tucker(
+        residual=[{"agents": ["b", "a"], "t": 2, "score": 0.4}, {"agents": ["a", "b"], "t": 5, "score": 0.3}]
+    )
     assert len(detections(conflicts, analysis, "exact")) == 1
     assert len(detections(conflicts, analysis, "residual")) == 2
     assert [(d[0], d[2]) for d in detections(conflicts, analysis, "union")] == [("vertex", 2), ("residual", 5)]
@@ -144,8 +168,7 @@ def test_union_counts_a_pair_and_step_once():
 
 @pytest.mark.parametrize("boundaries, expected", [([4], [4]), ([5], []), ([1, 3], [1]), ([0, 2, 9], [2])])
 def test_synchronize_at_the_nearest_phase_boundary_within_two_steps(boundaries, expected):
-    out = generate_constraints(CROSSING, CROSSING_PLANS, tucker(boundaries=boundaries),
-                               exact(CROSSING, CROSSING_PLANS))
+    out = generate_constraints(CROSSING, CROSSING_PLANS, tucker(boundaries=boundaries), exact(CROSSING, CROSSING_PLANS))
     assert [c.t for c in out if c.kind == "synchronize"] == expected
     assert all(c.agent == "b" for c in out)
 
@@ -155,8 +178,9 @@ def test_stagger_for_residual_detections_within_one_role_group():
     residual = [{"agents": ["a", "b"], "t": 2, "score": 0.4}]
 
     def staggers(roles, detector="residual"):
-        out = generate_constraints(CROSSING, CROSSING_PLANS, tucker(roles=roles, residual=residual), conflicts,
-                                   detector=detector)
+        out = generate_constraints(
+            CROSSING, CROSSING_PLANS, tucker(roles=roles, residual=residual), conflicts, detector=detector
+        )
         return [c for c in out if c.kind == "stagger"]
 
     assert not staggers([["a"], ["b"]])
@@ -171,8 +195,12 @@ def test_stagger_for_residual_detections_within_one_role_group():
 def test_generation_reads_a_real_analysis():
     analysis = analyze(CROSSING_PLANS, CROSSING, seed=0)
     out = generate_constraints(CROSSING, CROSSING_PLANS, analysis, exact(CROSSING, CROSSING_PLANS))
-    assert out == generate_constraints(CROSSING, CROSSING_PLANS, Analysis.model_validate_json(analysis.model_dump_json()),
-                                       exact(CROSSING, CROSSING_PLANS))
+    assert out == generate_constraints(
+        CROSSING,
+        CROSSING_PLANS,
+        Analysis.model_validate_json(analysis.model_dump_json()),
+        exact(CROSSING, CROSSING_PLANS),
+    )
     assert any(c.kind == "reserve" and c.t <= 2 <= c.until for c in out)
 
 
@@ -189,15 +217,31 @@ def test_a_broken_reservation_raises_the_agent_above_the_other_once():
     first = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, [], iteration=1)
     assert first.replan == ["b"] and first.levels == {} and first.raised == []
     # b was replanned under the reservation and still meets a where it shows a: it could not honour it
-    second = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, first.constraints, iteration=2,
-                              levels=first.levels, raised=first.raised)
+    second = next_constraints(
+        CROSSING,
+        CROSSING_PLANS,
+        tucker(),
+        conflicts,
+        first.constraints,
+        iteration=2,
+        levels=first.levels,
+        raised=first.raised,
+    )
     assert second.levels == {"b": 1} and second.raised == [("b", "a")]
     assert yielding_agent(CROSSING, ("a", "b"), levels=second.levels) == ("a", "b")
     assert [(c.agent, c.other, c.iteration) for c in second.constraints if c.kind == "reserve"] == [("a", "b", 2)]
     assert second.replan == ["a"]
     # a cannot honour it either: the pair has changed order once, so it keeps this order
-    third = next_constraints(CROSSING, CROSSING_PLANS, tucker(), conflicts, second.constraints, iteration=3,
-                             levels=second.levels, raised=second.raised)
+    third = next_constraints(
+        CROSSING,
+        CROSSING_PLANS,
+        tucker(),
+        conflicts,
+        second.constraints,
+        iteration=3,
+        levels=second.levels,
+        raised=second.raised,
+    )
     assert third.levels == {"b": 1} and third.raised == [("b", "a")]
     assert third.replan == ["a"]
 
@@ -257,8 +301,13 @@ def test_reservations_are_one_per_pair_and_not_capped():
     assert newer in merged and reserves[0] not in merged
 
 
-constraints = st.builds(avoid, agent=st.sampled_from("abc"), t=st.integers(1, 6),
-                        cell=st.tuples(st.integers(0, 2), st.integers(0, 2)), iteration=st.integers(1, 4))
+constraints = st.builds(
+    avoid,
+    agent=st.sampled_from("abc"),
+    t=st.integers(1, 6),
+    cell=st.tuples(st.integers(0, 2), st.integers(0, 2)),
+    iteration=st.integers(1, 4),
+)
 
 
 @settings(max_examples=80, deadline=None)

@@ -12,7 +12,6 @@ import re
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO_ROOT, LiveServer
 
 pytestmark = pytest.mark.browser
@@ -28,16 +27,28 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 SCREENSHOTS = REPO_ROOT / "artifacts" / "screenshots"
-PANELS = ["grid", "conflict_heatmap", "convergence", "plan_matrix", "tensor_slices", "tensor_3d", "residual", "conflict_scores",
-          "rank_curve", "tucker_factors", "tucker_core"]
+PANELS = [
+    "grid",
+    "conflict_heatmap",
+    "convergence",
+    "plan_matrix",
+    "tensor_slices",
+    "tensor_3d",
+    "residual",
+    "conflict_scores",
+    "rank_curve",
+    "tucker_factors",
+    "tucker_core",
+]
 # WebGL (the 3D panel) warns about software rendering; only errors fail a test.
 FAILED_REQUEST = re.compile(r"Failed to load resource: the server responded with a status of 4\d\d")
 
 if not CHROMIUM.exists():
     if os.environ.get("CI") == "true":
         raise RuntimeError(f"{CHROMIUM} is missing: CI must install Debian's chromium for the browser tests")
-    pytest.skip(f"{CHROMIUM} is not installed (apt-get install chromium); browser tests skipped",
-                allow_module_level=True)
+    pytest.skip(
+        f"{CHROMIUM} is not installed (apt-get install chromium); browser tests skipped", allow_module_level=True
+    )
 
 from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
@@ -275,8 +286,11 @@ def test_the_run_page_resumes_its_event_stream_with_last_event_id(server, page):
         def first_stream_breaks_after_one_event(route):
             sent.append(route.request.headers.get("last-event-id"))
             if len(sent) == 1:  # a stream that ends early, as a dropped connection does
-                route.fulfill(status=200, headers={"content-type": "text/event-stream"},
-                              body='event: iteration\nid: 1\ndata: {"index": 1}\n\n')
+                route.fulfill(
+                    status=200,
+                    headers={"content-type": "text/event-stream"},
+                    body='event: iteration\nid: 1\ndata: {"index": 1}\n\n',
+                )
             else:
                 route.continue_()
 
@@ -312,8 +326,10 @@ def solved_job(server, page: Page, body: dict) -> dict:
 
 
 def loaded_scripts(page: Page) -> list[str]:
-    return page.evaluate("() => performance.getEntriesByType('resource').map((r) => new URL(r.name).pathname)"
-                         ".filter((p) => p.startsWith('/static/vendor/'))")
+    return page.evaluate(
+        "() => performance.getEntriesByType('resource').map((r) => new URL(r.name).pathname)"
+        ".filter((p) => p.startsWith('/static/vendor/'))"
+    )
 
 
 def test_the_3d_panel_loads_its_bundle_when_scrolled_to_and_draws(server, page):
@@ -334,8 +350,11 @@ def test_the_3d_panel_loads_its_bundle_when_scrolled_to_and_draws(server, page):
     page.fill("#agent", aid)
     page.press("#agent", "Enter")
     wait_for_panels(page, ["tensor_3d", "residual"])
-    page.wait_for_function("""(aid) => document.getElementById('fig-tensor_3d').data
-                                .some((t) => t.type === 'surface' && t.name === aid)""", arg=aid)
+    page.wait_for_function(
+        """(aid) => document.getElementById('fig-tensor_3d').data
+                                .some((t) => t.type === 'surface' && t.name === aid)""",
+        arg=aid,
+    )
     page.locator("#panel-tensor_3d").screenshot(path=str(SCREENSHOTS / "run-tensor-3d-highlighted.png"))
 
 
@@ -359,8 +378,9 @@ def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(s
     page.fill("#agent", aid)
     page.press("#agent", "Enter")
     expect(page.locator("#agent-info")).to_contain_text(f"{aid} highlighted")
-    page.wait_for_function("(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
-                           arg=aid)
+    page.wait_for_function(
+        "(aid) => document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)", arg=aid
+    )
     dimmed = page.evaluate("""() => document.getElementById('fig-grid').data
                                  .filter((t) => t.mode === 'lines' && t.legendgroup !== 'highlight')
                                  .map((t) => t.opacity)""")
@@ -392,17 +412,21 @@ def test_search_an_agent_see_it_highlighted_the_heat_map_and_the_action_legend(s
     expect(page.locator("#agent")).to_have_value(aid)
     assert f"{aid} path" in grid_trace_names(page)
     page.click("#agent-clear")
-    page.wait_for_function("(aid) => !document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)",
-                           arg=aid)
+    page.wait_for_function(
+        "(aid) => !document.getElementById('fig-grid').data.some((t) => t.name === `${aid} path`)", arg=aid
+    )
     assert "agent=" not in page.url
 
 
 def test_a_highlighted_agent_off_screen_on_a_large_map_is_scrolled_into_view(server, page):
     # 200 x 200 cells at 12 pixels each: the grid is far wider and taller than the window
     far = [190, 190]
-    instance = {"name": "large", "grid": {"width": 200, "height": 200, "obstacles": []}, "horizon": 4,
-                "agents": [{"id": "near", "start": [0, 0], "goal": [2, 0]},
-                           {"id": "far", "start": far, "goal": [192, 190]}]}
+    instance = {
+        "name": "large",
+        "grid": {"width": 200, "height": 200, "obstacles": []},
+        "horizon": 4,
+        "agents": [{"id": "near", "start": [0, 0], "goal": [2, 0]}, {"id": "far", "start": far, "goal": [192, 190]}],
+    }
     job = solved_job(server, page, {"instance": instance, "config": {"max_iterations": 1}})
     page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
     wait_for_panels(page, ["grid"])
@@ -420,8 +444,12 @@ def test_a_highlighted_agent_off_screen_on_a_large_map_is_scrolled_into_view(ser
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "run-grid-large-map-revealed.png"))
 
 
-HEAD_ON = {"name": "head-on", "grid": {"width": 5, "height": 5, "obstacles": []}, "horizon": 12,
-           "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}]}
+HEAD_ON = {
+    "name": "head-on",
+    "grid": {"width": 5, "height": 5, "obstacles": []},
+    "horizon": 12,
+    "agents": [{"id": "r0", "start": [0, 2], "goal": [4, 2]}, {"id": "r1", "start": [4, 2], "goal": [0, 2]}],
+}
 
 
 def test_a_repaired_run_offers_its_final_plan_as_the_repairs(server, page):

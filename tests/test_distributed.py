@@ -15,12 +15,11 @@ from pathlib import Path
 
 import httpx
 import pytest
+from conftest import REPO_ROOT, free_port, migrated_database
+from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script
 from sqlalchemy import text
 
 from app.service.db import make_engine
-
-from conftest import REPO_ROOT, free_port, migrated_database
-from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script
 
 ITERATIONS = 6
 LLM_DELAY_SECONDS = 0.3
@@ -28,8 +27,10 @@ JOBS = 4
 
 
 def llm_job(iterations: int = ITERATIONS) -> dict:
-    return {"instance": CORRIDOR,
-            "config": {"planner": "openai", "max_iterations": iterations, "repair": "none", "llm": {"retries": 0}}}
+    return {
+        "instance": CORRIDOR,
+        "config": {"planner": "openai", "max_iterations": iterations, "repair": "none", "llm": {"retries": 0}},
+    }
 
 
 class Process:
@@ -38,8 +39,13 @@ class Process:
     def __init__(self, name: str, args: list[str], env: dict[str, str], log_dir: Path):
         self.env = env
         self.log_path = log_dir / f"{name}.log"
-        self.popen = subprocess.Popen([sys.executable, "-m", "app.cli", *args], cwd=REPO_ROOT, env=env,
-                                      stdout=open(self.log_path, "ab"), stderr=subprocess.STDOUT)
+        self.popen = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", *args],
+            cwd=REPO_ROOT,
+            env=env,
+            stdout=open(self.log_path, "ab"),
+            stderr=subprocess.STDOUT,
+        )
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
@@ -89,21 +95,32 @@ def cluster(postgres_url, tmp_path_factory):
     """An API process and two workers (with their own LLM environment) on the migrated database."""
     tmp_path = tmp_path_factory.mktemp("cluster")
     with OpenAIServer(book_script(CORRIDOR_BOOK), delay=LLM_DELAY_SECONDS) as llm:
-        env = {**os.environ, "TENSORCOORD_DATABASE_URL": postgres_url, "TENSORCOORD_ANALYSIS_WORKERS": "0",
-               "TENSORCOORD_LOG_LEVEL": "info", "TENSORCOORD_JOB_RETRY_AFTER": "2"}
-        worker_env = {**env, "OPENAI_BASE_URL": llm.base_url, "OPENAI_API_KEY": "sk-worker-only",
-                      "TENSORCOORD_LLM_MODEL": "test-model"}
+        env = {
+            **os.environ,
+            "TENSORCOORD_DATABASE_URL": postgres_url,
+            "TENSORCOORD_ANALYSIS_WORKERS": "0",
+            "TENSORCOORD_LOG_LEVEL": "info",
+            "TENSORCOORD_JOB_RETRY_AFTER": "2",
+        }
+        worker_env = {
+            **env,
+            "OPENAI_BASE_URL": llm.base_url,
+            "OPENAI_API_KEY": "sk-worker-only",
+            "TENSORCOORD_LLM_MODEL": "test-model",
+        }
         port = free_port()
         api = Process("api", ["serve", "--host", "127.0.0.1", "--port", str(port)], env, tmp_path)
         workers = [Process(f"worker{i}", ["worker", "--concurrency", "2"], worker_env, tmp_path) for i in (1, 2)]
         base_url = f"http://127.0.0.1:{port}"
         try:
+
             def ready():
                 try:
                     health = httpx.get(f"{base_url}/health", timeout=2).json()
                 except httpx.HTTPError:
                     return False
                 return health["queue"]["workers"] == 2
+
             wait_until(ready, "the API and both workers up")
             yield base_url, api, workers, llm
         finally:
@@ -116,8 +133,10 @@ def test_two_workers_one_killed_every_job_succeeds_once(cluster, postgres_url):
     with httpx.Client(base_url=base_url, timeout=30) as client:
         ids = [client.post("/solve", json=llm_job()).json()["job_id"] for _ in range(JOBS)]
         streams = {job_id: [] for job_id in ids}
-        threads = [threading.Thread(target=follow_events, args=(base_url, job_id, streams[job_id]), daemon=True)
-                   for job_id in ids]
+        threads = [
+            threading.Thread(target=follow_events, args=(base_url, job_id, streams[job_id]), daemon=True)
+            for job_id in ids
+        ]
         for thread in threads:
             thread.start()
 
@@ -126,13 +145,20 @@ def test_two_workers_one_killed_every_job_succeeds_once(cluster, postgres_url):
                 if f"job {job_id}: attempt 1" in workers[0].log():
                     if 1 <= client.get(f"/jobs/{job_id}").json()["progress"]["iteration"] < ITERATIONS - 1:
                         return job_id
+
         victim = wait_until(a_job_mid_way_on_worker1, "a job running on worker 1")
         workers[0].kill()
         committed_before = client.get(f"/jobs/{victim}").json()["progress"]["iteration"]
 
-        jobs = [wait_until(lambda i=job_id: (j := client.get(f"/jobs/{i}").json())["status"] in
-                           ("succeeded", "failed", "cancelled") and j, f"job {job_id} finished")
-                for job_id in ids]
+        jobs = [
+            wait_until(
+                lambda i=job_id: (
+                    (j := client.get(f"/jobs/{i}").json())["status"] in ("succeeded", "failed", "cancelled") and j
+                ),
+                f"job {job_id} finished",
+            )
+            for job_id in ids
+        ]
         for thread in threads:
             thread.join(timeout=30)
         health = client.get("/health").json()
@@ -144,11 +170,20 @@ def test_two_workers_one_killed_every_job_succeeds_once(cluster, postgres_url):
     engine = make_engine(postgres_url)
     with engine.connect() as db:
         for job_id in ids:
-            numbers = [n for (n,) in db.execute(text("select number from iterations where job_id = :i order by number"),
-                                                {"i": job_id})]
+            numbers = [
+                n
+                for (n,) in db.execute(
+                    text("select number from iterations where job_id = :i order by number"), {"i": job_id}
+                )
+            ]
             assert numbers == list(range(1, ITERATIONS + 1))
-            twice = db.execute(text("select iteration, agent_id from planner_calls where job_id = :i "
-                                    "group by iteration, agent_id having count(*) > 1"), {"i": job_id}).all()
+            twice = db.execute(
+                text(
+                    "select iteration, agent_id from planner_calls where job_id = :i "
+                    "group by iteration, agent_id having count(*) > 1"
+                ),
+                {"i": job_id},
+            ).all()
             assert twice == [], "an agent was planned twice in one iteration"
             assert streams[job_id] == [str(k) for k in range(1, ITERATIONS + 1)] + ["end"]
     engine.dispose()
@@ -170,11 +205,14 @@ def test_cancel_reaches_the_worker_running_the_job(cluster, postgres_url):
 
         engine = make_engine(postgres_url)
         with engine.connect() as db:
+
             def queue_job_over():
-                status = db.execute(text("select status from procrastinate_jobs where args->>'job_id' = :i"),
-                                    {"i": job_id}).scalar()
+                status = db.execute(
+                    text("select status from procrastinate_jobs where args->>'job_id' = :i"), {"i": job_id}
+                ).scalar()
                 db.rollback()
                 return status in ("succeeded", "failed", "aborted")
+
             wait_until(queue_job_over, "the worker's task ended")
             requests_after = len(llm.requests)
             stored = db.execute(text("select count(*) from iterations where job_id = :i"), {"i": job_id}).scalar()
@@ -188,7 +226,8 @@ def test_cancel_reaches_the_worker_running_the_job(cluster, postgres_url):
 
 def test_a_worker_without_postgresql_exits_with_one_line(tmp_path):
     env = {**os.environ, "TENSORCOORD_DATABASE_URL": f"sqlite:///{tmp_path / 'x.db'}"}
-    result = subprocess.run([sys.executable, "-m", "app.cli", "worker"], cwd=REPO_ROOT, env=env,
-                            capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "app.cli", "worker"], cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "needs a PostgreSQL database" in result.stderr

@@ -2,7 +2,6 @@
 
 import pytest
 
-from app.core.simulate import action_indices
 from app.core.domain import (
     ACTIONS,
     MAX_AGENTS,
@@ -13,6 +12,7 @@ from app.core.domain import (
     parse_joint_plan,
     parse_joint_plan_document,
 )
+from app.core.simulate import action_indices
 
 
 def instance_json(**overrides):
@@ -62,18 +62,28 @@ def test_both_pickup_forms_refused():
 @pytest.mark.parametrize(
     "agents, message",
     [
-        ([{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "b", "start": [7, 2], "goal": [1, 1]}],
-         "agents[1].start: [7, 2] is outside the 5x5 grid"),
-        ([{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "a", "start": [1, 0], "goal": [1, 1]}],
-         "agents[1].id: 'a' is a duplicate of agents[0].id"),
-        ([{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "b", "start": [0, 0], "goal": [1, 1]}],
-         "agents[1].start: [0, 0] is also the start of agents[0]"),
+        (
+            [{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "b", "start": [7, 2], "goal": [1, 1]}],
+            "agents[1].start: [7, 2] is outside the 5x5 grid",
+        ),
+        (
+            [{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "a", "start": [1, 0], "goal": [1, 1]}],
+            "agents[1].id: 'a' is a duplicate of agents[0].id",
+        ),
+        (
+            [{"id": "a", "start": [0, 0], "goal": [1, 1]}, {"id": "b", "start": [0, 0], "goal": [1, 1]}],
+            "agents[1].start: [0, 0] is also the start of agents[0]",
+        ),
         ([{"id": "a", "start": [2, 2], "goal": [1, 1]}], "agents[0].start: [2, 2] is an obstacle"),
         ([{"id": "a", "start": [0, 0], "goal": [2, 2]}], "agents[0].goal: [2, 2] is an obstacle"),
-        ([{"id": "a", "start": [0, 0], "pickups": [[1, 1], [2, 2]], "goal": [1, 1]}],
-         "agents[0].pickups[1]: [2, 2] is an obstacle"),
-        ([{"id": "a", "start": [0, 0], "pickups": [[1, 9]], "goal": [1, 1]}],
-         "agents[0].pickups[0]: [1, 9] is outside the 5x5 grid"),
+        (
+            [{"id": "a", "start": [0, 0], "pickups": [[1, 1], [2, 2]], "goal": [1, 1]}],
+            "agents[0].pickups[1]: [2, 2] is an obstacle",
+        ),
+        (
+            [{"id": "a", "start": [0, 0], "pickups": [[1, 9]], "goal": [1, 1]}],
+            "agents[0].pickups[0]: [1, 9] is outside the 5x5 grid",
+        ),
         ([{"id": "bad id!", "start": [0, 0], "goal": [1, 1]}], "agents[0].id: 'bad id!' is not a valid id"),
         ([{"id": "a", "goal": [1, 1]}], "agents[0].start: is required"),
         ([{"id": "a", "start": [0], "goal": [1, 1]}], "agents[0].start: [0] is not a cell [x, y]"),
@@ -95,7 +105,11 @@ def test_field_prefix_inside_a_request_body():
 @pytest.mark.parametrize(
     "grid, horizon, message",
     [
-        ({"width": MAX_GRID_SIDE + 1, "height": 5}, 8, f"grid.width: {MAX_GRID_SIDE + 1} is above the limit {MAX_GRID_SIDE}"),
+        (
+            {"width": MAX_GRID_SIDE + 1, "height": 5},
+            8,
+            f"grid.width: {MAX_GRID_SIDE + 1} is above the limit {MAX_GRID_SIDE}",
+        ),
         ({"width": 0, "height": 5}, 8, "grid.width: 0 is below the minimum 1"),
         ({"height": 5}, 8, "grid.width: is required"),
         ({"width": 5, "height": 5, "obstacles": [[5, 0]]}, 8, "grid.obstacles[0]: [5, 0] is outside the 5x5 grid"),
@@ -143,8 +157,10 @@ def test_plans_without_instance_pad_to_longest():
 @pytest.mark.parametrize(
     "plans, message",
     [
-        ({"r0": ["move-E"] * 4 + ["jump"], "r1": []},
-         "plans.r0[4]: 'jump' is not an action (expected one of move-N, move-S, move-E, move-W, pick-up, put-down, wait)"),
+        (
+            {"r0": ["move-E"] * 4 + ["jump"], "r1": []},
+            "plans.r0[4]: 'jump' is not an action (expected one of move-N, move-S, move-E, move-W, pick-up, put-down, wait)",
+        ),
         ({"r0": ["wait", ["move-N"]], "r1": []}, "plans.r0[1]: ['move-N'] is not an action"),
         ({"r0": [], "r1": [{"action": "wait"}]}, "plans.r1[0]: {...} is not an action"),
         ({"r0": ["wait"] * 9, "r1": []}, "plans.r0: 9 actions is longer than the horizon 8"),

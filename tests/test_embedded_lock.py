@@ -8,10 +8,9 @@ import time
 
 import httpx
 import pytest
+from conftest import LiveServer, sqlite_url
 
 from app.service.lock import DatabaseInUse, DatabaseLock
-
-from conftest import LiveServer, sqlite_url
 
 LONG_SOLVE = {"preset": "very-hard", "seed": 1, "config": {"max_iterations": 6, "noise": 1.0, "repair": "none"}}
 
@@ -25,10 +24,12 @@ def test_a_second_server_on_the_same_file_refuses_to_start(database_path):
             with pytest.raises(RuntimeError, match="exited with 2"):
                 second.start()
             lines = second.log_path.read_text().strip().splitlines()
-            assert lines == [f"tensor-coord: the database {database_path} is in use by another tensor-coord server "
-                             f"(pid {first.process.pid} on {socket.gethostname()}); run one server per "
-                             "SQLite file, or use PostgreSQL (TENSORCOORD_DATABASE_URL=postgresql+psycopg://...) "
-                             "to run several"]
+            assert lines == [
+                f"tensor-coord: the database {database_path} is in use by another tensor-coord server "
+                f"(pid {first.process.pid} on {socket.gethostname()}); run one server per "
+                "SQLite file, or use PostgreSQL (TENSORCOORD_DATABASE_URL=postgresql+psycopg://...) "
+                "to run several"
+            ]
             deadline = time.monotonic() + 120
             while (job := client.get(f"/jobs/{job_id}").json())["status"] != "succeeded":
                 assert time.monotonic() < deadline, job

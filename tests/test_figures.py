@@ -4,19 +4,18 @@ from __future__ import annotations
 
 import json
 import re
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
+from conftest import wait_for_job
 
-from app.core.tensor.analysis import analyze
 from app.core.domain import ACTION_INDEX, ACTIONS
 from app.core.instances import load_shipped_movingai, preset
-from app.core.simulate import simulate
-from app.service import figures
 from app.core.models import RepairReport
-from app.service.models import IterationSummary
-from app.service.routes.dashboard import STATIC_DIR
+from app.core.simulate import simulate
+from app.core.tensor.analysis import analyze
+from app.service import figures
 from app.service.figures import (
     FIGURE_NAMES,
     FigureError,
@@ -26,8 +25,8 @@ from app.service.figures import (
     build_figure,
     figure_json,
 )
-
-from conftest import wait_for_job
+from app.service.models import IterationSummary
+from app.service.routes.dashboard import STATIC_DIR
 
 # r0 and r2 meet head-on in row y=2 (a swap), r1 crosses that row (a vertex conflict).
 INSTANCE = {
@@ -59,11 +58,23 @@ def record():
 
 def summary(index: int, analysis, **counts) -> IterationSummary:
     """The summary line of an iteration with this analysis (counts overridden)."""
-    fields = dict(n_conflicts=len(analysis.conflicts or []), n_vertex=analysis.vertex_conflicts or 0,
-                  n_swap=analysis.swap_conflicts or 0, n_residual=len(analysis.residual_conflicts))
-    return IterationSummary(index=index, created_at=datetime.now(timezone.utc), detected=0, cc=analysis.cc,
-                            cp_rank=analysis.cp_rank, n_constraints=0, timings={}, link="",
-                            **{**fields, **counts})
+    fields = dict(
+        n_conflicts=len(analysis.conflicts or []),
+        n_vertex=analysis.vertex_conflicts or 0,
+        n_swap=analysis.swap_conflicts or 0,
+        n_residual=len(analysis.residual_conflicts),
+    )
+    return IterationSummary(
+        index=index,
+        created_at=datetime.now(UTC),
+        detected=0,
+        cc=analysis.cc,
+        cp_rank=analysis.cp_rank,
+        n_constraints=0,
+        timings={},
+        link="",
+        **{**fields, **counts},
+    )
 
 
 def build(name: str, analysis, instance=None, **inputs) -> dict:
@@ -159,13 +170,17 @@ def test_grid_draws_obstacles_paths_and_marks(record):
     assert "NOT CONFLICT-FREE" in badge and f"{len(record.conflicts)} conflict" in badge
     vertex = record.vertex_conflicts
     assert vertex == record.occupancy_vertex_conflicts == 1
-    assert f"vertex conflicts: {vertex} by the simulator, {vertex} by the occupancy contraction" in fig["layout"]["title"]["text"]
+    assert (
+        f"vertex conflicts: {vertex} by the simulator, {vertex} by the occupancy contraction"
+        in fig["layout"]["title"]["text"]
+    )
 
 
 def test_grid_badge_says_repaired_and_what_repair_changed(record):
     clean = record.model_copy(update={"vertex_conflicts": 0, "swap_conflicts": 0, "conflicts": []})
-    repair = RepairReport(method="cbs", solved=True, changed_agents=["r1"], sum_of_costs_before=12,
-                          sum_of_costs_after=13)
+    repair = RepairReport(
+        method="cbs", solved=True, changed_agents=["r1"], sum_of_costs_before=12, sum_of_costs_after=13
+    )
     badge = build("grid", clean, preset_free_instance(), repair=repair)["layout"]["annotations"][0]["text"]
     assert "REPAIRED · 0 conflicts" in badge and "r1" in badge and "12 → 13" in badge
     unrepaired = build("grid", clean, preset_free_instance())["layout"]["annotations"][0]["text"]
@@ -177,8 +192,9 @@ def test_grid_badge_of_a_conflict_free_plan_counts_the_tasks_left_undone(record)
     of a solved one."""
     from app.core.models import Success
 
-    repair = RepairReport(method="lacam", solved=False, changed_agents=["r1"], sum_of_costs_before=12,
-                          sum_of_costs_after=13)
+    repair = RepairReport(
+        method="lacam", solved=False, changed_agents=["r1"], sum_of_costs_before=12, sum_of_costs_after=13
+    )
     clean = record.model_copy(update={"vertex_conflicts": 0, "swap_conflicts": 0, "conflicts": []})
     done = clean.model_copy(update={"success": Success(joint=True, agents={"r0": True, "r1": True, "r2": True})})
     undone = clean.model_copy(update={"success": Success(joint=False, agents={"r0": True, "r1": False, "r2": True})})
@@ -230,8 +246,13 @@ def slab_levels(fig: dict) -> list[list[int]]:
 
 def outline_colors(fig: dict) -> dict[int, str]:
     """The outline colour of each slab height."""
-    return {z: color for t in fig["data"] if t["type"] == "scatter3d"
-            for z, color in zip(t["z"], t["line"]["color"]) if z is not None}
+    return {
+        z: color
+        for t in fig["data"]
+        if t["type"] == "scatter3d"
+        for z, color in zip(t["z"], t["line"]["color"])
+        if z is not None
+    }
 
 
 def test_tensor_3d_has_one_slab_per_agent(record, analysis):
@@ -375,7 +396,9 @@ def test_an_agent_highlighted_on_the_grid(crowd):
     assert (path["x"][0], path["y"][0]) == tuple(cells[0]) and (path["x"][-1], path["y"][-1]) == tuple(cells[-1])
     marks = trace(fig, f"{aid} start, pickups, goal")
     agent = instance.agents[7]
-    assert (marks["x"][0], marks["y"][0]) == tuple(agent.start) and (marks["x"][-1], marks["y"][-1]) == tuple(agent.goal)
+    assert (marks["x"][0], marks["y"][0]) == tuple(agent.start) and (marks["x"][-1], marks["y"][-1]) == tuple(
+        agent.goal
+    )
     mine = [c for c in analysis.conflicts if aid in c.agents]
     assert len(trace(fig, f"{aid} collisions ({len(mine)})")["x"]) == len(mine)
     now = trace(fig, "agents at t")["marker"]
@@ -578,8 +601,9 @@ async def test_plotly_bundles_are_cached_compressed_and_of_one_version(client):
 
 
 async def test_figures_are_sent_compressed(client):
-    response = await client.post("/figures/analyze", json={"plans": PLANS, "instance": INSTANCE},
-                                 headers={"Accept-Encoding": "gzip"})
+    response = await client.post(
+        "/figures/analyze", json={"plans": PLANS, "instance": INSTANCE}, headers={"Accept-Encoding": "gzip"}
+    )
     assert response.status_code == 200 and response.headers["content-encoding"] == "gzip"
     assert int(response.headers.get("content-length", 0)) < len(response.content) / 3
 
@@ -590,8 +614,9 @@ async def test_with_an_api_key_pages_are_public_and_figures_are_not(make_client)
         assert (await client.get("/static/vendor/plotly-2d.min.js")).status_code == 200
         assert (await client.post("/figures/analyze", json={"plans": PLANS})).status_code == 401
         assert (await client.get("/jobs/x/figures/grid")).status_code == 401
-        authorized = await client.post("/figures/analyze", json={"plans": PLANS},
-                                       headers={"Authorization": "Bearer s3cret"})
+        authorized = await client.post(
+            "/figures/analyze", json={"plans": PLANS}, headers={"Authorization": "Bearer s3cret"}
+        )
         assert authorized.status_code == 200
 
 

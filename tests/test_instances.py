@@ -229,25 +229,28 @@ def test_only_the_scenario_rows_taken_are_checked_against_the_map():
         parse_movingai(SMALL_MAP, scen, 4)
 
 
-@pytest.mark.parametrize("map_text, scen_text, agents, message", [
-    ("type octile\nheight 3\nwidth 4\n@...\n", SMALL_SCEN, 1, "not a header line"),
-    ("type octile\nheight 3\nwidth 4\n", SMALL_SCEN, 1, "no 'map' line"),
-    ("type hex\nheight 3\nwidth 4\nmap\n@...\n.T..\n....\n", SMALL_SCEN, 1, "type 'hex'"),
-    ("type octile\nheight x\nwidth 4\nmap\n@...\n.T..\n....\n", SMALL_SCEN, 1, "height"),
-    ("type octile\nheight 3\nwidth 4\nmap\n@...\n.T..\n", SMALL_SCEN, 1, "height 3 but 2"),
-    ("type octile\nheight 3\nwidth 4\nmap\n@...\n.T.\n....\n", SMALL_SCEN, 1, "width 4"),
-    ("type octile\nheight 3\nwidth 4\nmap\n@...\n.X..\n....\n", SMALL_SCEN, 1, "unknown character 'X'"),
-    ("type octile\nheight 300\nwidth 4\nmap\n", SMALL_SCEN, 1, "height 300"),
-    (SMALL_MAP, "version 2\n", 1, "version 1"),
-    (SMALL_MAP, SMALL_SCEN, 3, "only 2 rows"),
-    (SMALL_MAP, SMALL_SCEN, 0, "agents"),
-    (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t0\t0\t3\t2\n", 1, "8 columns"),
-    (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t0\t0\t3\t2\t3.4\n", 1, "start (column 0, row 0) is an obstacle"),
-    (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t3\t0\t1\t1\t3.4\n", 1, "goal (column 1, row 1) is an obstacle"),
-    (SMALL_MAP, "version 1\n0\tm.map\t5\t3\t1\t0\t3\t2\t3.4\n", 1, "5x3 map"),
-    (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t1\t0\t9\t2\t3.4\n", 1, "outside"),
-    (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t1\tx\t3\t2\t3.4\n", 1, "integers"),
-])
+@pytest.mark.parametrize(
+    "map_text, scen_text, agents, message",
+    [
+        ("type octile\nheight 3\nwidth 4\n@...\n", SMALL_SCEN, 1, "not a header line"),
+        ("type octile\nheight 3\nwidth 4\n", SMALL_SCEN, 1, "no 'map' line"),
+        ("type hex\nheight 3\nwidth 4\nmap\n@...\n.T..\n....\n", SMALL_SCEN, 1, "type 'hex'"),
+        ("type octile\nheight x\nwidth 4\nmap\n@...\n.T..\n....\n", SMALL_SCEN, 1, "height"),
+        ("type octile\nheight 3\nwidth 4\nmap\n@...\n.T..\n", SMALL_SCEN, 1, "height 3 but 2"),
+        ("type octile\nheight 3\nwidth 4\nmap\n@...\n.T.\n....\n", SMALL_SCEN, 1, "width 4"),
+        ("type octile\nheight 3\nwidth 4\nmap\n@...\n.X..\n....\n", SMALL_SCEN, 1, "unknown character 'X'"),
+        ("type octile\nheight 300\nwidth 4\nmap\n", SMALL_SCEN, 1, "height 300"),
+        (SMALL_MAP, "version 2\n", 1, "version 1"),
+        (SMALL_MAP, SMALL_SCEN, 3, "only 2 rows"),
+        (SMALL_MAP, SMALL_SCEN, 0, "agents"),
+        (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t0\t0\t3\t2\n", 1, "8 columns"),
+        (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t0\t0\t3\t2\t3.4\n", 1, "start (column 0, row 0) is an obstacle"),
+        (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t3\t0\t1\t1\t3.4\n", 1, "goal (column 1, row 1) is an obstacle"),
+        (SMALL_MAP, "version 1\n0\tm.map\t5\t3\t1\t0\t3\t2\t3.4\n", 1, "5x3 map"),
+        (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t1\t0\t9\t2\t3.4\n", 1, "outside"),
+        (SMALL_MAP, "version 1\n0\tm.map\t4\t3\t1\tx\t3\t2\t3.4\n", 1, "integers"),
+    ],
+)
 def test_bad_movingai_input_is_a_clear_domain_error(map_text, scen_text, agents, message):
     with pytest.raises(DomainError) as err:
         parse_movingai(map_text, scen_text, agents)

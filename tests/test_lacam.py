@@ -9,19 +9,19 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_cbs import conflicting_seeds, joint_optimum, random_tiny_instance
 
 from app.core.domain import parse_instance
+from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
+from app.core.loop.refine import solve
+from app.core.mapf.astar import SpaceTimeRules
 from app.core.mapf.lacam import LacamProblem, first_solution, path_costs, solve_lacam
 from app.core.mapf.neighbourhood_search import NeighbourhoodSearch, paths_from
-from app.core.models import SolveConfig
-from app.core.loop.refine import solve
 from app.core.mapf.repair import CBS_MAX_AGENTS, repair
-from app.core.mapf.astar import SpaceTimeRules
-from app.core.grid import Task, grid_index
+from app.core.models import SolveConfig
 from app.core.simulate import simulate
 from app.experiments import independent_plans
-from test_cbs import conflicting_seeds, joint_optimum, random_tiny_instance
 
 
 def plans_of(instance, actions):
@@ -54,10 +54,17 @@ def small_instances(draw, obstacles=True):
     agents = []
     for i in range(n):
         pickups = draw(st.lists(st.sampled_from(free), max_size=2))
-        agents.append({"id": f"r{i}", "start": list(starts[i]), "goal": list(goals[i]),
-                       "pickups": [list(p) for p in pickups]})
-    return parse_instance({"name": "small", "grid": {"width": width, "height": height, "obstacles": blocked},
-                           "horizon": draw(st.integers(1, 40)), "agents": agents})
+        agents.append(
+            {"id": f"r{i}", "start": list(starts[i]), "goal": list(goals[i]), "pickups": [list(p) for p in pickups]}
+        )
+    return parse_instance(
+        {
+            "name": "small",
+            "grid": {"width": width, "height": height, "obstacles": blocked},
+            "horizon": draw(st.integers(1, 40)),
+            "agents": agents,
+        }
+    )
 
 
 def check(instance, plans):
@@ -125,8 +132,9 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
         assert sim.sum_of_costs >= optimum
 
 
-@pytest.mark.parametrize("table, lanes", [(True, 1), (True, 2), (False, 1)],
-                         ids=["compiled", "compiled-2-lanes", "python-search"])
+@pytest.mark.parametrize(
+    "table, lanes", [(True, 1), (True, 2), (False, 1)], ids=["compiled", "compiled-2-lanes", "python-search"]
+)
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instances(), st.integers(0, 3))
 def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes, instance, seed):
@@ -148,7 +156,9 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes,
     rng = random.Random(seed)
     movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
     with mock.patch("app.core.mapf.neighbourhood_search.fits", return_value=table):
-        refiner = NeighbourhoodSearch(index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes)
+        refiner = NeighbourhoodSearch(
+            index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes
+        )
     before = [list(row) for row in paths.actions]
     report = refiner.run(time.perf_counter() + 0.3)
     longer = instance.model_copy(update={"horizon": length})
@@ -162,15 +172,23 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes,
 def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that_passed_its_goal_around():
     """a waits beside its goal for b, whose roundabout path passes over the goal: a's neighbourhood is a and
     b (on a's goal after a could have arrived), a is replanned first and settles at its goal, b goes round."""
-    instance = parse_instance({
-        "name": "crossing", "horizon": 10, "grid": {"width": 5, "height": 4, "obstacles": []},
-        "agents": [{"id": "a", "start": [2, 3], "goal": [2, 2]}, {"id": "b", "start": [0, 0], "goal": [4, 0]}],
-    })
+    instance = parse_instance(
+        {
+            "name": "crossing",
+            "horizon": 10,
+            "grid": {"width": 5, "height": 4, "obstacles": []},
+            "agents": [{"id": "a", "start": [2, 3], "goal": [2, 2]}, {"id": "b", "start": [0, 0], "goal": [4, 0]}],
+        }
+    )
     index = grid_index(instance.grid)
     route_b = [(0, 0), (1, 0), (1, 1), (1, 2), (2, 2), (3, 2), (3, 1), (4, 1), (4, 0)]
     route_a = [(2, 3)] * 5 + [(2, 2)]  # waits until b has passed its goal at t = 4
-    cells = np.array([[index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
-                      for route in (route_a, route_b)])
+    cells = np.array(
+        [
+            [index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
+            for route in (route_a, route_b)
+        ]
+    )
     actions = [[index.move_name(a, b) if a != b else "wait" for a, b in zip(row, row[1:])] for row in cells.tolist()]
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 8]
@@ -189,15 +207,23 @@ def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_c
     """a and b wait before crossing the centre of a 3 x 3 grid at different times; replanned at once in two
     lanes (each around the other's old path) both would cross it at t = 1. a's proposal gains more and is
     kept; b's collides with it and is not."""
-    instance = parse_instance({
-        "name": "centre", "horizon": 6, "grid": {"width": 3, "height": 3, "obstacles": []},
-        "agents": [{"id": "a", "start": [0, 1], "goal": [2, 1]}, {"id": "b", "start": [1, 0], "goal": [1, 2]}],
-    })
+    instance = parse_instance(
+        {
+            "name": "centre",
+            "horizon": 6,
+            "grid": {"width": 3, "height": 3, "obstacles": []},
+            "agents": [{"id": "a", "start": [0, 1], "goal": [2, 1]}, {"id": "b", "start": [1, 0], "goal": [1, 2]}],
+        }
+    )
     index = grid_index(instance.grid)
     route_a = [(0, 1)] * 4 + [(1, 1), (2, 1)]  # through the centre at t = 4
     route_b = [(1, 0)] * 2 + [(1, 1), (1, 2)]  # through the centre at t = 2
-    cells = np.array([[index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
-                      for route in (route_a, route_b)])
+    cells = np.array(
+        [
+            [index.cell_id(c) for c in route + [route[-1]] * (instance.horizon + 1 - len(route))]
+            for route in (route_a, route_b)
+        ]
+    )
     actions = [[index.move_name(a, b) if a != b else "wait" for a, b in zip(row, row[1:])] for row in cells.tolist()]
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 3]
@@ -248,8 +274,10 @@ def test_lacam_is_deterministic_per_seed():
     assert a.actions == b.actions
 
 
-@pytest.mark.parametrize("map_name, agents", [("random-32-32-20", 100), ("warehouse-10-20-10-2-1", 60),
-                                              ("maze-32-32-2", 40), ("room-32-32-4", 80)])
+@pytest.mark.parametrize(
+    "map_name, agents",
+    [("random-32-32-20", 100), ("warehouse-10-20-10-2-1", 60), ("maze-32-32-2", 40), ("room-32-32-4", 80)],
+)
 @pytest.mark.parametrize("pickups", [0, 2])
 def test_repair_on_movingai_with_and_without_pickups(map_name, agents, pickups):
     instance = load_shipped_movingai(map_name, agents)
@@ -278,8 +306,10 @@ def test_when_most_agents_are_in_conflict_everyone_goes_to_lacam_and_is_refined(
     sim = check(instance, outcome.plans)
     assert sim.conflict_free and sim.success, report.message
     assert report.method in ("lacam", "lns2") and report.solved
-    assert report.message.startswith(f"{len({a for c in simulate(instance, plans).conflicts for a in c.agents})} "
-                                     "of 150 agents are in a conflict: everyone is replanned"), report.message
+    assert report.message.startswith(
+        f"{len({a for c in simulate(instance, plans).conflicts for a in c.agents})} "
+        "of 150 agents are in a conflict: everyone is replanned"
+    ), report.message
     assert report.changed_agents == [aid for aid in instance.agent_ids if outcome.plans[aid] != plans[aid]]
     assert "LNS:" in report.message and report.sum_of_costs_after == sim.sum_of_costs
 
@@ -311,11 +341,14 @@ def test_the_neighbourhood_step_frees_an_agent_the_local_step_left_stuck():
 
 
 def test_a_solution_longer_than_the_horizon_is_cut_conflict_free_and_said():
-    corridor = parse_instance({
-        "name": "corridor", "horizon": 6,
-        "grid": {"width": 7, "height": 2, "obstacles": [[x, 1] for x in (0, 1, 2, 4, 5, 6)]},
-        "agents": [{"id": "a", "start": [0, 0], "goal": [6, 0]}, {"id": "b", "start": [6, 0], "goal": [0, 0]}],
-    })
+    corridor = parse_instance(
+        {
+            "name": "corridor",
+            "horizon": 6,
+            "grid": {"width": 7, "height": 2, "obstacles": [[x, 1] for x in (0, 1, 2, 4, 5, 6)]},
+            "agents": [{"id": "a", "start": [0, 0], "goal": [6, 0]}, {"id": "b", "start": [6, 0], "goal": [0, 0]}],
+        }
+    )
     result = solve_lacam(corridor, time_limit=5.0)
     assert result.steps > corridor.horizon and not result.fits_horizon and not result.solved
     assert "more than the horizon" in result.message
@@ -330,9 +363,14 @@ def test_repair_none_and_unsolvable_instances_are_reported():
     instance = load_shipped_movingai("empty-8-8", 6)
     plans = {aid: ["wait"] * instance.horizon for aid in instance.agent_ids}
     assert repair(instance, plans, strategy="none").report.method == "none"
-    shared = parse_instance({"name": "shared", "horizon": 6, "grid": {"width": 3, "height": 1},
-                             "agents": [{"id": "a", "start": [0, 0], "goal": [1, 0]},
-                                        {"id": "b", "start": [2, 0], "goal": [1, 0]}]})
+    shared = parse_instance(
+        {
+            "name": "shared",
+            "horizon": 6,
+            "grid": {"width": 3, "height": 1},
+            "agents": [{"id": "a", "start": [0, 0], "goal": [1, 0]}, {"id": "b", "start": [2, 0], "goal": [1, 0]}],
+        }
+    )
     report = repair(shared, independent_plans(shared)).report
     assert not report.solved and "share the goal" in report.message
     with pytest.raises(ValueError, match="strategy"):
@@ -362,8 +400,9 @@ def test_bench_movingai_writes_its_tables_with_the_baseline(tmp_path):
     pytest.importorskip("pymapf")
     from app.experiments import MOVINGAI_MODES, run_movingai_bench
 
-    report = run_movingai_bench(maps=("empty-8-8",), counts=(4, 8), time_limit=20.0, out_dir=tmp_path,
-                                log=lambda line: None)
+    report = run_movingai_bench(
+        maps=("empty-8-8",), counts=(4, 8), time_limit=20.0, out_dir=tmp_path, log=lambda line: None
+    )
     assert {(r["agents"], r["mode"]) for r in report["runs"]} == {(k, m) for k in (4, 8) for m in MOVINGAI_MODES}
     for run in report["runs"]:
         assert run["solved"], run

@@ -7,19 +7,26 @@ import asyncio
 import multiprocessing
 
 import pytest
-
-from app.core.instances import preset
-from app.core.models import LLMSettings
-from app.llm import budget as budget_module
-from app.core.loop.planner import AgentProblem
-from app.llm.budget import LLMBudget, LLMBudgetSettings
-from app.llm.retry import retry_after_seconds
-from app.llm.planner import LLMEnvironment, LLMPlanner
 from conftest import wait_for_job
 from openai_server import Reply
 
-LLM_SOLVE = {"preset": "hard", "config": {"planner": "openai", "max_iterations": 1, "repair": "none",
-                                          "llm": {"model": "test-model", "retries": 0}}}
+from app.core.instances import preset
+from app.core.loop.planner import AgentProblem
+from app.core.models import LLMSettings
+from app.llm import budget as budget_module
+from app.llm.budget import LLMBudget, LLMBudgetSettings
+from app.llm.planner import LLMEnvironment, LLMPlanner
+from app.llm.retry import retry_after_seconds
+
+LLM_SOLVE = {
+    "preset": "hard",
+    "config": {
+        "planner": "openai",
+        "max_iterations": 1,
+        "repair": "none",
+        "llm": {"model": "test-model", "retries": 0},
+    },
+}
 
 
 async def test_ten_solves_never_send_more_than_max_in_flight(make_client, llm_server, monkeypatch):

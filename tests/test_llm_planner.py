@@ -10,10 +10,12 @@ import threading
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from openai_server import OpenAIServer, Reply, last_user_message
 
-from app.core.loop.constraints import Constraint
 from app.core.domain import ACTIONS, parse_instance
+from app.core.loop.constraints import Constraint
 from app.core.loop.planner import AgentProblem
+from app.core.models import LLMSettings
 from app.llm.planner import (
     AnswerError,
     LLMEnvironment,
@@ -23,20 +25,20 @@ from app.llm.planner import (
     parse_actions,
     parse_joint_actions,
 )
-from app.core.models import LLMSettings
-from openai_server import OpenAIServer, Reply, last_user_message
 
 SECRET = "sk-test-secret-never-recorded"
 
-INSTANCE = parse_instance({
-    "name": "llm-test",
-    "grid": {"width": 4, "height": 3, "obstacles": [[1, 1]]},
-    "horizon": 6,
-    "agents": [
-        {"id": "r0", "start": [0, 0], "pickups": [[2, 0]], "goal": [3, 0]},
-        {"id": "r1", "start": [3, 2], "goal": [0, 2]},
-    ],
-})
+INSTANCE = parse_instance(
+    {
+        "name": "llm-test",
+        "grid": {"width": 4, "height": 3, "obstacles": [[1, 1]]},
+        "horizon": 6,
+        "agents": [
+            {"id": "r0", "start": [0, 0], "pickups": [[2, 0]], "goal": [3, 0]},
+            {"id": "r1", "start": [3, 2], "goal": [0, 2]},
+        ],
+    }
+)
 R0_PLAN = ["move-E", "move-E", "pick-up", "move-E", "put-down", "wait"]
 R1_PLAN = ["move-W", "move-W", "move-W", "wait", "wait", "wait"]
 VALID = json.dumps({"actions": R0_PLAN})
@@ -67,50 +69,75 @@ async def plan_once(server: OpenAIServer, *replies, fallback="wait", **settings)
 # ---------------------------------------------------------------- parsing
 
 
-@pytest.mark.parametrize("answer", [
-    VALID,
-    f"```json\n{VALID}\n```",
-    f"```\n{VALID}\n```",
-    json.dumps(R0_PLAN),
-    f"Here is the plan for Robot r0:\n{VALID}\nIt avoids the obstacle.",
-    f"Sure! ```json\n{json.dumps(R0_PLAN)}\n``` Done.",
-    json.dumps({"plan": R0_PLAN}),
-    json.dumps({"actions": [{"t": t, "action": a} for t, a in enumerate(R0_PLAN)]}),
-    json.dumps({"actions": ["east", "E", "pickup", "right", "drop", "stay"]}),
-    json.dumps({"actions": ["MOVE_E", "move east", "Pick Up", "move-e", "put_down", "noop"]}),
-])
+@pytest.mark.parametrize(
+    "answer",
+    [
+        VALID,
+        f"```json\n{VALID}\n```",
+        f"```\n{VALID}\n```",
+        json.dumps(R0_PLAN),
+        f"Here is the plan for Robot r0:\n{VALID}\nIt avoids the obstacle.",
+        f"Sure! ```json\n{json.dumps(R0_PLAN)}\n``` Done.",
+        json.dumps({"plan": R0_PLAN}),
+        json.dumps({"actions": [{"t": t, "action": a} for t, a in enumerate(R0_PLAN)]}),
+        json.dumps({"actions": ["east", "E", "pickup", "right", "drop", "stay"]}),
+        json.dumps({"actions": ["MOVE_E", "move east", "Pick Up", "move-e", "put_down", "noop"]}),
+    ],
+)
 def test_every_answer_format_parses_to_the_same_plan(answer):
     assert parse_actions(answer) == R0_PLAN
 
 
-@pytest.mark.parametrize("alias, action", [
-    ("north", "move-N"), ("N", "move-N"), ("up", "move-N"), ("move_north", "move-N"),
-    ("south", "move-S"), ("S", "move-S"), ("down", "move-S"),
-    ("east", "move-E"), ("E", "move-E"), ("right", "move-E"),
-    ("west", "move-W"), ("W", "move-W"), ("left", "move-W"),
-    ("pickup", "pick-up"), ("pick_up", "pick-up"), ("drop", "put-down"), ("putdown", "put-down"),
-    ("stay", "wait"), ("WAIT", "wait"), ("idle", "wait"),
-])
+@pytest.mark.parametrize(
+    "alias, action",
+    [
+        ("north", "move-N"),
+        ("N", "move-N"),
+        ("up", "move-N"),
+        ("move_north", "move-N"),
+        ("south", "move-S"),
+        ("S", "move-S"),
+        ("down", "move-S"),
+        ("east", "move-E"),
+        ("E", "move-E"),
+        ("right", "move-E"),
+        ("west", "move-W"),
+        ("W", "move-W"),
+        ("left", "move-W"),
+        ("pickup", "pick-up"),
+        ("pick_up", "pick-up"),
+        ("drop", "put-down"),
+        ("putdown", "put-down"),
+        ("stay", "wait"),
+        ("WAIT", "wait"),
+        ("idle", "wait"),
+    ],
+)
 def test_aliases(alias, action):
     assert normalize_action(alias) == action
 
 
-@pytest.mark.parametrize("answer, message", [
-    ("", "empty"),
-    ("   ", "empty"),
-    ("I cannot help with that.", "no JSON"),
-    ('{"actions": ["move-E", ', "no JSON"),
-    ('{"actions": ["fly"]}', "'fly' is not an action"),
-    ('{"route": "north"}', "no JSON"),
-])
+@pytest.mark.parametrize(
+    "answer, message",
+    [
+        ("", "empty"),
+        ("   ", "empty"),
+        ("I cannot help with that.", "no JSON"),
+        ('{"actions": ["move-E", ', "no JSON"),
+        ('{"actions": ["fly"]}', "'fly' is not an action"),
+        ('{"route": "north"}', "no JSON"),
+    ],
+)
 def test_unparseable_answers_say_why(answer, message):
     with pytest.raises(AnswerError, match=message):
         parse_actions(answer)
 
 
 @settings(max_examples=60, deadline=None)
-@given(actions=st.lists(st.sampled_from(ACTIONS), min_size=1, max_size=40),
-       prose=st.sampled_from(["", "Plan:\n", "Here you go ", "```json\n"]))
+@given(
+    actions=st.lists(st.sampled_from(ACTIONS), min_size=1, max_size=40),
+    prose=st.sampled_from(["", "Plan:\n", "Here you go ", "```json\n"]),
+)
 def test_parse_round_trips_any_action_list(actions, prose):
     closing = "\n```" if prose.startswith("```") else ""
     assert parse_actions(prose + json.dumps({"actions": actions}) + closing) == actions
@@ -124,12 +151,15 @@ def test_joint_answers_parse_per_agent():
     assert parse_joint_actions(json.dumps([R0_PLAN, R1_PLAN]), ["r0", "r1"]) == {"r0": R0_PLAN, "r1": R1_PLAN}
 
 
-@pytest.mark.parametrize("actions, message", [
-    (R0_PLAN[:-1], "exactly 6"),
-    (R0_PLAN + ["wait"], "exactly 6"),
-    (["move-N"] * 6, "invalid actions"),
-    (["wait"] * 6, "does not achieve the task"),
-])
+@pytest.mark.parametrize(
+    "actions, message",
+    [
+        (R0_PLAN[:-1], "exactly 6"),
+        (R0_PLAN + ["wait"], "exactly 6"),
+        (["move-N"] * 6, "invalid actions"),
+        (["wait"] * 6, "does not achieve the task"),
+    ],
+)
 def test_check_plan_simulates_the_agent_alone(actions, message):
     with pytest.raises(AnswerError, match=message):
         check_plan(problem(), actions)
@@ -143,7 +173,13 @@ def test_settings_resolve_from_env_then_overrides(monkeypatch):
     for name in ("MODEL", "TEMPERATURE", "MAX_TOKENS", "TIMEOUT", "RETRIES", "CONCURRENCY"):
         monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
     assert LLMEnvironment.read().settings(LLMSettings()).model_dump() == {
-        "model": None, "temperature": 0.2, "max_tokens": 500, "timeout": 60.0, "retries": 2, "concurrency": 8}
+        "model": None,
+        "temperature": 0.2,
+        "max_tokens": 500,
+        "timeout": 60.0,
+        "retries": 2,
+        "concurrency": 8,
+    }
     monkeypatch.setenv("TENSORCOORD_LLM_MODEL", "env-model")
     monkeypatch.setenv("TENSORCOORD_LLM_TEMPERATURE", "0.7")
     monkeypatch.setenv("TENSORCOORD_LLM_CONCURRENCY", "3")
@@ -151,8 +187,7 @@ def test_settings_resolve_from_env_then_overrides(monkeypatch):
     assert (resolved.model, resolved.temperature, resolved.concurrency) == ("env-model", 0.0, 3)
 
 
-@pytest.mark.parametrize("variable, value", [("TENSORCOORD_LLM_MAX_TOKENS", "lots"),
-                                             ("TENSORCOORD_LLM_RETRIES", "-1")])
+@pytest.mark.parametrize("variable, value", [("TENSORCOORD_LLM_MAX_TOKENS", "lots"), ("TENSORCOORD_LLM_RETRIES", "-1")])
 def test_bad_env_values_name_the_variable(monkeypatch, variable, value):
     monkeypatch.setenv(variable, value)
     with pytest.raises(ValueError, match="TENSORCOORD_LLM_"):
@@ -186,8 +221,16 @@ async def test_valid_answer_is_used_and_recorded(server):
     assert call.valid and call.fallback is None and call.error is None
     assert (call.iteration, call.retries, call.prompt_tokens, call.completion_tokens) == (3, 0, 10, 5)
     assert call.response == VALID and call.latency_ms > 0
-    for piece in ("4 x 3", "Obstacles: [1, 1]", "move-N is y+1", "Start [0, 0]", "[2, 0]", "goal [3, 0]",
-                  "exactly 6 actions", constraint.text):
+    for piece in (
+        "4 x 3",
+        "Obstacles: [1, 1]",
+        "move-N is y+1",
+        "Start [0, 0]",
+        "[2, 0]",
+        "goal [3, 0]",
+        "exactly 6 actions",
+        constraint.text,
+    ):
         assert piece in call.prompt
     request = server.requests[0]
     assert request["model"] == "test-model"
@@ -203,18 +246,21 @@ async def test_wrong_answer_gets_one_follow_up_with_the_error(server):
     assert [m["role"] for m in server.requests[1]["messages"]] == ["system", "user", "assistant", "user"]
 
 
-@pytest.mark.parametrize("replies, error", [
-    (["{not json", "still not json"], "no JSON"),
-    ([json.dumps({"actions": R0_PLAN[:2]})] * 2, "exactly 6"),
-    ([json.dumps({"actions": ["wait"] * 6})] * 2, "does not achieve"),
-    ([Reply(content="")], "empty content"),
-    ([Reply(content=None)], "empty content"),
-    ([Reply(status=500)] * 3, "HTTP 500"),
-    ([Reply(status=429)] * 3, "HTTP 429"),
-    ([Reply(body="<html>gateway error</html>")], "not a chat completion"),
-    ([Reply(body='{"choices": []}')], "empty content"),
-    ([Reply(body='{"object": "list"}')], "empty content"),
-])
+@pytest.mark.parametrize(
+    "replies, error",
+    [
+        (["{not json", "still not json"], "no JSON"),
+        ([json.dumps({"actions": R0_PLAN[:2]})] * 2, "exactly 6"),
+        ([json.dumps({"actions": ["wait"] * 6})] * 2, "does not achieve"),
+        ([Reply(content="")], "empty content"),
+        ([Reply(content=None)], "empty content"),
+        ([Reply(status=500)] * 3, "HTTP 500"),
+        ([Reply(status=429)] * 3, "HTTP 429"),
+        ([Reply(body="<html>gateway error</html>")], "not a chat completion"),
+        ([Reply(body='{"choices": []}')], "empty content"),
+        ([Reply(body='{"object": "list"}')], "empty content"),
+    ],
+)
 async def test_failures_fall_back_to_waiting(server, replies, error):
     result, _ = await plan_once(server, *replies, retries=2)
     assert result.actions == ["wait"] * 6

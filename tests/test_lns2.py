@@ -6,17 +6,17 @@ import time
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_lacam import check, plans_of, small_instances, with_pickups
 
 from app.core.domain import parse_instance
-from app.core.instances import load_shipped_movingai
-from app.core.mapf.lacam import LacamProblem
-from app.core.mapf.collision_repair import CollisionRepair
-from app.core.mapf.repair import repair
 from app.core.grid import Task, grid_index
+from app.core.instances import load_shipped_movingai
 from app.core.mapf.astar import plan_path
+from app.core.mapf.collision_repair import CollisionRepair
+from app.core.mapf.lacam import LacamProblem
+from app.core.mapf.repair import repair
 from app.core.mapf.spacetime import HeldTable, plan_around
 from app.experiments import independent_plans
-from test_lacam import check, plans_of, small_instances, with_pickups
 
 
 def collision_repair(instance, seconds, seed=0):
@@ -25,7 +25,8 @@ def collision_repair(instance, seconds, seed=0):
     problem = LacamProblem(instance)
     order = sorted(range(len(tasks)), key=lambda i: -problem.needed(i))
     return CollisionRepair(index, tasks, instance.horizon, random.Random(seed)).run(
-        order, time.perf_counter() + seconds)
+        order, time.perf_counter() + seconds
+    )
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -34,8 +35,9 @@ def test_collision_free_means_conflict_free_and_complete(instance, pickups):
     """With and without pickups: a result without collisions is conflict-free and does every task within the
     horizon (pickups in order, staying at the goal), and the collisions counted are the simulator's."""
     if not pickups:
-        instance = instance.model_copy(update={"agents": [a.model_copy(update={"pickups": []})
-                                                          for a in instance.agents]})
+        instance = instance.model_copy(
+            update={"agents": [a.model_copy(update={"pickups": []}) for a in instance.agents]}
+        )
     if LacamProblem(instance).unsolvable_reason():
         return
     result = collision_repair(instance, 0.3)
@@ -61,9 +63,14 @@ def test_a_crowd_is_repaired_without_collisions():
 def test_the_soft_search_goes_through_a_blocked_corridor_and_counts_it():
     """A corridor held by an agent resting in it: no plan avoids it, the soft search still returns the plan
     with the fewest collisions (as long as the shortest way: waiting does not help)."""
-    instance = parse_instance({"name": "corridor", "grid": {"width": 5, "height": 1, "obstacles": []},
-                               "horizon": 8, "agents": [{"id": "a", "start": [0, 0], "goal": [4, 0]},
-                                                        {"id": "b", "start": [2, 0], "goal": [2, 0]}]})
+    instance = parse_instance(
+        {
+            "name": "corridor",
+            "grid": {"width": 5, "height": 1, "obstacles": []},
+            "horizon": 8,
+            "agents": [{"id": "a", "start": [0, 0], "goal": [4, 0]}, {"id": "b", "start": [2, 0], "goal": [2, 0]}],
+        }
+    )
     index = grid_index(instance.grid)
     tasks = [Task.of(index, a) for a in instance.agents]
     held = HeldTable(index, instance.horizon)

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import pytest
 
-from app.core.loop import refine
-from app.core.tensor.analysis import analyze_with_warm_start
 from app.core.instances import MOVINGAI_MAPS, load_shipped_movingai
-from app.core.models import SolveConfig, Success
+from app.core.loop import refine
 from app.core.loop.refine import solve
+from app.core.models import SolveConfig, Success
 from app.core.simulate import simulate
+from app.core.tensor.analysis import analyze_with_warm_start
 
 AGENTS = {"empty-8-8": 32}  # its scenario has 32 rows; 50 on the other maps
 
@@ -29,12 +29,22 @@ def simulated_analysis(plans, instance, **options):
     pair = instance.model_copy(update={"agents": instance.agents[:2]})
     tensor_part, warm_start = analyze_with_warm_start({aid: plans[aid] for aid in ids[:2]}, pair, **options)
     sim = simulate(instance, plans)
-    return tensor_part.model_copy(update=dict(
-        n_agents=len(ids), agent_ids=ids, actions=[list(plans[aid]) for aid in ids],
-        positions=sim.positions.tolist(), conflicts=list(sim.conflicts), vertex_conflicts=sim.vertex_conflicts,
-        swap_conflicts=sim.swap_conflicts, conflict_free=sim.conflict_free,
-        success=Success(joint=sim.success, agents=dict(sim.agent_success)),
-        invalid_actions=list(sim.invalid_actions), sum_of_costs=sim.sum_of_costs, makespan=sim.makespan)), warm_start
+    return tensor_part.model_copy(
+        update=dict(
+            n_agents=len(ids),
+            agent_ids=ids,
+            actions=[list(plans[aid]) for aid in ids],
+            positions=sim.positions.tolist(),
+            conflicts=list(sim.conflicts),
+            vertex_conflicts=sim.vertex_conflicts,
+            swap_conflicts=sim.swap_conflicts,
+            conflict_free=sim.conflict_free,
+            success=Success(joint=sim.success, agents=dict(sim.agent_success)),
+            invalid_actions=list(sim.invalid_actions),
+            sum_of_costs=sim.sum_of_costs,
+            makespan=sim.makespan,
+        )
+    ), warm_start
 
 
 @pytest.fixture

@@ -5,23 +5,33 @@ from __future__ import annotations
 import json
 
 import httpx
+from conftest import LiveServer, wait_for_job
 from prometheus_client.parser import text_string_to_metric_families
 
-from conftest import LiveServer, wait_for_job
-
-LLM_SOLVE = {"preset": "easy", "config": {"planner": "openai", "max_iterations": 1, "repair": "none",
-                                          "llm": {"model": "test-model", "retries": 0}}}
+LLM_SOLVE = {
+    "preset": "easy",
+    "config": {
+        "planner": "openai",
+        "max_iterations": 1,
+        "repair": "none",
+        "llm": {"model": "test-model", "retries": 0},
+    },
+}
 
 
 def samples(text: str) -> dict[tuple[str, tuple], float]:
-    return {(s.name, tuple(sorted(s.labels.items()))): s.value
-            for family in text_string_to_metric_families(text) for s in family.samples}
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(text)
+        for s in family.samples
+    }
 
 
 async def test_metrics_after_a_few_solves(make_client, llm_server):
     async with make_client() as client:
-        builtin_ids = [(await client.post("/solve", json={"preset": "medium", "seed": k})).json()["job_id"]
-                       for k in range(3)]
+        builtin_ids = [
+            (await client.post("/solve", json={"preset": "medium", "seed": k})).json()["job_id"] for k in range(3)
+        ]
         llm_id = (await client.post("/solve", json=LLM_SOLVE)).json()["job_id"]
         jobs = [await wait_for_job(client, job_id) for job_id in [*builtin_ids, llm_id]]
         plans = jobs[0]["final_plans"]
@@ -50,8 +60,9 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
     analyses_timed = values[("tensorcoord_analysis_duration_seconds_count", (("outcome", "ok"),))]
     assert analyses_timed == 1
     assert values[("tensorcoord_webhook_deliveries_total", (("outcome", "delivered"),))] == 0
-    assert values[("tensorcoord_http_requests_total", (("method", "POST"), ("route", "/solve"),
-                                                       ("status", "202")))] == 4
+    assert (
+        values[("tensorcoord_http_requests_total", (("method", "POST"), ("route", "/solve"), ("status", "202")))] == 4
+    )
     assert jobs[3]["usage"] == {"planner_calls": 2, "prompt_tokens": 40, "completion_tokens": 20}
 
 

@@ -7,13 +7,12 @@ import json
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from conftest import sqlite_url
 from sqlalchemy import inspect, text
 from sqlmodel import SQLModel
 
 from app.service import models  # noqa: F401
 from app.service.db import make_engine, upgrade_database
-
-from conftest import sqlite_url
 
 
 def test_migrated_schema_matches_the_models(database_path):
@@ -53,8 +52,8 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     the same after the upgrade, and the downgrade restores those columns from the analysis."""
     from alembic import command
 
-    from app.core.tensor.analysis import analyze
     from app.core.instances import preset
+    from app.core.tensor.analysis import analyze
     from app.service.db import alembic_config
     from app.service.repository import Repository
 
@@ -65,28 +64,54 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     plans[instance.agents[0].id] = ["move-N"] * instance.horizon
     analysis = analyze(plans, instance).model_dump(mode="json")
     analysis["cp_rank_exact"] = False  # as if its rank search had run out of budget
-    old = {"plans": plans, "positions": analysis["positions"], "conflicts": analysis["conflicts"],
-           "residual_conflicts": analysis["residual_conflicts"], "success": analysis["success"]["agents"],
-           "invalid_actions": analysis["invalid_actions"]}
+    old = {
+        "plans": plans,
+        "positions": analysis["positions"],
+        "conflicts": analysis["conflicts"],
+        "residual_conflicts": analysis["residual_conflicts"],
+        "success": analysis["success"]["agents"],
+        "invalid_actions": analysis["invalid_actions"],
+    }
     engine = make_engine(url)
     with engine.begin() as connection:
-        connection.execute(text(
-            "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
-            "config, attempts, iterations_done) values ('j1', 'succeeded', 'preset', 'm', :n, 1, '2026-01-01', "
-            ":instance, '{}', 1, 1)"), {"n": len(plans), "instance": json.dumps(instance.to_json())})
-        connection.execute(text(
-            "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, detected, "
-            "plans, positions, conflicts, residual_conflicts, success, invalid_actions, analysis, constraints, "
-            "next_constraints, timings) values ('j1', 1, '2026-01-01', :n, 0, 0, 0, 0, :plans, :positions, "
-            ":conflicts, :residual, :success, :invalid, :analysis, '[{\"kind\": \"synchronize\", \"agent\": \"r0\", "
-            "\"t\": 2}]', '[]', '{}')"),
-            {"n": len(analysis["conflicts"]), "analysis": json.dumps(analysis),
-             **{key: json.dumps(old[name]) for key, name in (("plans", "plans"), ("positions", "positions"),
-                                                            ("conflicts", "conflicts"), ("residual", "residual_conflicts"),
-                                                            ("success", "success"), ("invalid", "invalid_actions"))}})
-        connection.execute(text(
-            "insert into planner_calls (job_id, iteration_id, iteration, agent_id, planner, latency_ms, retries, "
-            "valid, prompt_tokens, completion_tokens) values ('j1', 1, 1, 'r0', 'openai', 1.5, 0, 1, 40, 7)"))
+        connection.execute(
+            text(
+                "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
+                "config, attempts, iterations_done) values ('j1', 'succeeded', 'preset', 'm', :n, 1, '2026-01-01', "
+                ":instance, '{}', 1, 1)"
+            ),
+            {"n": len(plans), "instance": json.dumps(instance.to_json())},
+        )
+        connection.execute(
+            text(
+                "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, detected, "
+                "plans, positions, conflicts, residual_conflicts, success, invalid_actions, analysis, constraints, "
+                "next_constraints, timings) values ('j1', 1, '2026-01-01', :n, 0, 0, 0, 0, :plans, :positions, "
+                ':conflicts, :residual, :success, :invalid, :analysis, \'[{"kind": "synchronize", "agent": "r0", '
+                "\"t\": 2}]', '[]', '{}')"
+            ),
+            {
+                "n": len(analysis["conflicts"]),
+                "analysis": json.dumps(analysis),
+                **{
+                    key: json.dumps(old[name])
+                    for key, name in (
+                        ("plans", "plans"),
+                        ("positions", "positions"),
+                        ("conflicts", "conflicts"),
+                        ("residual", "residual_conflicts"),
+                        ("success", "success"),
+                        ("invalid", "invalid_actions"),
+                    )
+                },
+            },
+        )
+        connection.execute(
+            text(
+                "insert into planner_calls (job_id, iteration_id, iteration, agent_id, planner, latency_ms, retries, "
+                "valid, prompt_tokens, completion_tokens) values ('j1', 1, 1, 'r0', 'openai', 1.5, 0, 1, 40, 7)"
+            )
+        )
     engine.dispose()
 
     upgrade_database(url)
@@ -110,6 +135,8 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
         assert connection.execute(text("select count(*) from planner_calls")).scalar() == 1
     engine.dispose()
     assert {name: json.loads(value) for name, value in zip(old, row)} == old
+
+
 def test_migrated_postgresql_schema_matches_the_models(postgres_url):
     engine = make_engine(postgres_url)
     ours = {"include_name": lambda name, kind, _: kind != "table" or name in SQLModel.metadata.tables}
@@ -143,8 +170,8 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     from alembic import command
 
     from app.core.instances import preset
-    from app.core.models import SolveConfig
     from app.core.loop.refine import solve
+    from app.core.models import SolveConfig
     from app.service.db import alembic_config
     from app.service.repository import Repository
 
@@ -160,9 +187,14 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
         del out["conflict_scores_omitted"]
         return out
 
-    old = {r.index: {"analysis": old_analysis(r.analysis),
-                     "constraints": [c.model_dump(mode="json") for c in r.constraints],
-                     "next_constraints": [c.model_dump(mode="json") for c in r.next_constraints]} for r in records}
+    old = {
+        r.index: {
+            "analysis": old_analysis(r.analysis),
+            "constraints": [c.model_dump(mode="json") for c in r.constraints],
+            "next_constraints": [c.model_dump(mode="json") for c in r.next_constraints],
+        }
+        for r in records
+    }
     old_final = old_analysis(result.final_analysis)
     assert any(row["analysis"]["conflict_scores"] for row in old.values()) or old_final["conflict_scores"]
 
@@ -170,19 +202,30 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     command.upgrade(alembic_config(url), "0006")
     engine = make_engine(url)
     with engine.begin() as connection:
-        connection.execute(text(
-            "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
-            "config, attempts, iterations_done, final_analysis) values ('j1', 'succeeded', 'preset', 'h', 4, 3, "
-            "'2026-01-01', :instance, '{}', 1, :n, :final)"),
-            {"instance": json.dumps(result.instance), "n": len(records), "final": json.dumps(old_final)})
+        connection.execute(
+            text(
+                "insert into jobs (id, status, source, instance_name, n_agents, max_iterations, created_at, instance, "
+                "config, attempts, iterations_done, final_analysis) values ('j1', 'succeeded', 'preset', 'h', 4, 3, "
+                "'2026-01-01', :instance, '{}', 1, :n, :final)"
+            ),
+            {"instance": json.dumps(result.instance), "n": len(records), "final": json.dumps(old_final)},
+        )
         for r in records:
-            connection.execute(text(
-                "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, "
-                "detected, n_constraints, analysis, constraints, next_constraints, timings) values ('j1', :k, "
-                "'2026-01-01', 0, 0, 0, 0, :detected, :given, :analysis, :constraints, :next, :timings)"),
-                {"k": r.index, "detected": r.detected, "given": len(r.constraints), "timings": json.dumps(r.timings),
-                 **{key: json.dumps(old[r.index][key]) for key in ("analysis", "constraints")},
-                 "next": json.dumps(old[r.index]["next_constraints"])})
+            connection.execute(
+                text(
+                    "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, "
+                    "detected, n_constraints, analysis, constraints, next_constraints, timings) values ('j1', :k, "
+                    "'2026-01-01', 0, 0, 0, 0, :detected, :given, :analysis, :constraints, :next, :timings)"
+                ),
+                {
+                    "k": r.index,
+                    "detected": r.detected,
+                    "given": len(r.constraints),
+                    "timings": json.dumps(r.timings),
+                    **{key: json.dumps(old[r.index][key]) for key in ("analysis", "constraints")},
+                    "next": json.dumps(old[r.index]["next_constraints"]),
+                },
+            )
     engine.dispose()
 
     upgrade_database(url)
@@ -192,8 +235,10 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
         stored = repository.iteration_record("j1", r.index)
         assert stored.analysis == r.analysis
         assert stored.constraints == r.constraints and stored.next_constraints == r.next_constraints
-    assert json.loads(repository.final_analysis("j1"))["conflict_scores"] == result.final_analysis.model_dump(mode="json")[
-        "conflict_scores"]
+    assert (
+        json.loads(repository.final_analysis("j1"))["conflict_scores"]
+        == result.final_analysis.model_dump(mode="json")["conflict_scores"]
+    )
     with engine.connect() as connection:
         compact = connection.execute(text("select constraints, next_constraints from iterations")).all()
     engine.dispose()

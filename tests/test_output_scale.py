@@ -17,14 +17,13 @@ import json
 from contextlib import redirect_stdout
 
 import pytest
-
 from conftest import app_client, sqlite_url
 
-from app.core.loop import refine
-from app.core.tensor.analysis import SearchBudget, analyze_with_warm_start
-from app.core.instances import load_shipped_movingai
-from app.core.models import MAX_SCORED_PAIRS, IterationRecord, SolveConfig, SolveResult
 from app.api_models import IterationPublic, iteration_public
+from app.core.instances import load_shipped_movingai
+from app.core.loop import refine
+from app.core.models import MAX_SCORED_PAIRS, IterationRecord, SolveConfig, SolveResult
+from app.core.tensor.analysis import SearchBudget, analyze_with_warm_start
 from app.service.db import make_engine
 from app.service.models import Job, JobStatus
 from app.service.repository import Repository
@@ -48,8 +47,11 @@ def result(instance) -> SolveResult:
     import asyncio
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(refine, "analyze_with_warm_start",
-                      functools.partial(analyze_with_warm_start, budget=SearchBudget(max_sweeps=0)))
+        patch.setattr(
+            refine,
+            "analyze_with_warm_start",
+            functools.partial(analyze_with_warm_start, budget=SearchBudget(max_sweeps=0)),
+        )
         return asyncio.run(refine.solve(instance, SolveConfig(max_iterations=2, repair="none")))
 
 
@@ -107,7 +109,8 @@ def test_stored_rows_grow_with_agents_times_timesteps_and_read_back_equal(result
     with engine.connect() as connection:
         rows = connection.exec_driver_sql(
             "select length(analysis) + length(constraints) + length(next_constraints) + length(timings), length(cp) "
-            "from iterations order by number").all()
+            "from iterations order by number"
+        ).all()
         calls = connection.exec_driver_sql("select sum(length(coalesce(prompt, ''))) from planner_calls").scalar()
         final = connection.exec_driver_sql("select length(final_analysis) from jobs").scalar()
     assert len(rows) == len(result.iterations)
@@ -123,10 +126,19 @@ def test_stored_rows_grow_with_agents_times_timesteps_and_read_back_equal(result
 
 
 def store(repository: Repository, result: SolveResult, instance) -> str:
-    job = repository.add_job(Job(id="big", status=JobStatus.running.value, source="instance",
-                                 instance_name=instance.name, n_agents=N_AGENTS, max_iterations=2,
-                                 instance=instance.to_json(), config=result.config.model_dump(mode="json"),
-                                 attempts=1))
+    job = repository.add_job(
+        Job(
+            id="big",
+            status=JobStatus.running.value,
+            source="instance",
+            instance_name=instance.name,
+            n_agents=N_AGENTS,
+            max_iterations=2,
+            instance=instance.to_json(),
+            config=result.config.model_dump(mode="json"),
+            attempts=1,
+        )
+    )
     for record in result.iterations:
         assert repository.add_iteration(job.id, record, attempt=1)
     assert repository.record_result(job.id, result, attempt=1)
@@ -157,8 +169,11 @@ async def weigh_responses(client, job_id: str, result: SolveResult, instance) ->
         calls = (await client.get(f"{base}/planner-calls")).json()
         assert calls["count"] == len(record.planner_calls) == len(record.replanned)
         assert calls["data"] == [c.model_dump(mode="json") for c in record.planner_calls]
-        for which, expected in (("given", record.constraints), ("next", record.next_constraints),
-                                ("new", [c for c in record.next_constraints if c.iteration == record.index])):
+        for which, expected in (
+            ("given", record.constraints),
+            ("next", record.next_constraints),
+            ("new", [c for c in record.next_constraints if c.iteration == record.index]),
+        ):
             listed = (await client.get(f"{base}/constraints", params={"which": which})).json()
             assert listed["count"] == len(expected) and listed["data"] == [c.model_dump(mode="json") for c in expected]
         agent = record.next_constraints[0].agent

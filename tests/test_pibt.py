@@ -6,12 +6,13 @@ import time
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_lacam import small_instances
 
-from app.core.mapf import lacam, lacam_kernel as pibt
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
+from app.core.mapf import lacam
+from app.core.mapf import lacam_kernel as pibt
 from app.core.mapf.lacam import LacamProblem, LacamSearch, successor
-from test_lacam import small_instances
 
 _MASK = (1 << 64) - 1
 NO = -1
@@ -68,7 +69,8 @@ def reference_step(p: LacamProblem, cells, stages, order, pinned, rnd):
             v_pusher, v_puller = v_puller, onward
         to_puller = p.dist[puller][stages[puller]]
         return to_puller[v_pusher] < to_puller[v_puller] and (
-            to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher])
+            to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher]
+        )
 
     def possible(v_pusher, v_puller):
         origin = v_pusher
@@ -170,8 +172,14 @@ def test_a_successor_moves_everyone_at_most_one_cell_without_conflicts_and_keeps
 def test_without_constraints_pibt_moves_everyone_toward_its_goal_on_an_open_grid():
     """Four agents on an empty 4x4 grid, goals two cells away and not in each other's way: one step brings
     each one cell closer."""
-    instance = parse_instance({"name": "open", "horizon": 6, "grid": {"width": 4, "height": 4},
-                               "agents": [{"id": f"a{k}", "start": [0, k], "goal": [2, k]} for k in range(4)]})
+    instance = parse_instance(
+        {
+            "name": "open",
+            "horizon": 6,
+            "grid": {"width": 4, "height": 4},
+            "agents": [{"id": f"a{k}", "start": [0, k], "goal": [2, k]} for k in range(4)],
+        }
+    )
     problem = LacamProblem(instance)
     following = successor(problem, problem.starts, [0] * 4, [0, 1, 2, 3], [])
     assert following == [c + 1 for c in problem.starts]

@@ -7,22 +7,25 @@ import asyncio
 import json
 
 import pytest
+from openai_server import OpenAIServer, Reply, last_user_message
 
-from app.core.tensor.analysis import analyze
 from app.core.domain import parse_instance
 from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset
 from app.core.loop.planner import AgentProblem, PlannerCall, PlanResult
-from app.core.models import IterationRecord, LLMSettings, SolveConfig
 from app.core.loop.refine import loop_stop, solve
+from app.core.models import IterationRecord, LLMSettings, SolveConfig
 from app.core.simulate import simulate
+from app.core.tensor.analysis import analyze
 from app.llm.planner import solve_with_planner
-from openai_server import OpenAIServer, Reply, last_user_message
 
 SEEDS = range(5)
-CROSSING = parse_instance({
-    "grid": {"width": 5, "height": 3}, "horizon": 6,
-    "agents": [{"id": "a", "start": [0, 1], "goal": [4, 1]}, {"id": "b", "start": [2, 0], "goal": [2, 2]}],
-})
+CROSSING = parse_instance(
+    {
+        "grid": {"width": 5, "height": 3},
+        "horizon": 6,
+        "agents": [{"id": "a", "start": [0, 1], "goal": [4, 1]}, {"id": "b", "start": [2, 0], "goal": [2, 2]}],
+    }
+)
 A_PLAN = ["move-E"] * 4 + ["wait"] * 2
 B_MEETS = ["wait", "move-N", "move-N"] + ["wait"] * 3  # meets a at (2,1) at t=2
 B_LATER = ["wait"] * 3 + ["move-N", "move-N", "wait"]  # passes after a
@@ -49,8 +52,10 @@ class ScriptedPlanner:
             self.cancelled += 1
             raise
         plans = self.script[min(problem.iteration, len(self.script)) - 1]
-        return PlanResult(actions=plans[problem.agent_id],
-                          call=PlannerCall(agent_id=problem.agent_id, planner=self.name, iteration=problem.iteration))
+        return PlanResult(
+            actions=plans[problem.agent_id],
+            call=PlannerCall(agent_id=problem.agent_id, planner=self.name, iteration=problem.iteration),
+        )
 
     async def plan_joint(self, problems: list[AgentProblem]) -> list[PlanResult]:
         self.joint_calls += 1
@@ -75,8 +80,11 @@ def comparable(result) -> dict:
 @pytest.fixture(scope="module")
 def preset_results():
     async def run_all():
-        return {(name, seed): await solve(preset(name, seed), SolveConfig(seed=seed))
-                for name in PRESET_SPECS for seed in SEEDS}
+        return {
+            (name, seed): await solve(preset(name, seed), SolveConfig(seed=seed))
+            for name in PRESET_SPECS
+            for seed in SEEDS
+        }
 
     return asyncio.run(run_all())
 
@@ -115,8 +123,9 @@ def test_iteration_records_chain(preset_results):
     assert records[0].replanned == instance_ids(result)
     for before, after in zip(records, records[1:]):
         # what the agents were given: the constraints in force, reservations showing the plans made before
-        assert [c.model_copy(update={"path": ()}) for c in after.constraints] == \
-            [c.model_copy(update={"path": ()}) for c in before.next_constraints]
+        assert [c.model_copy(update={"path": ()}) for c in after.constraints] == [
+            c.model_copy(update={"path": ()}) for c in before.next_constraints
+        ]
         told = {c.agent for c in before.next_constraints if c.iteration == before.index}
         assert set(after.replanned) == told and told
         assert all(after.plans[aid] == before.plans[aid] for aid in before.plans if aid not in told)
@@ -230,23 +239,27 @@ async def test_the_loop_hands_over_to_the_repair_once_it_stalls():
     assert [r.n_conflicts for r in result.iterations] == [1, 1, 1]  # did not fall twice: the repair takes over
     assert "did not fall in two iterations" in result.loop_stopped and result.repaired and result.conflict_free
     assert result.iterations[-1].next_constraints == result.iterations[-1].constraints  # none made for nothing
-    alone = await solve(CROSSING, SolveConfig(max_iterations=5, repair="none"), planner=ScriptedPlanner(
-        [{"a": A_PLAN, "b": B_MEETS}]))
+    alone = await solve(
+        CROSSING, SolveConfig(max_iterations=5, repair="none"), planner=ScriptedPlanner([{"a": A_PLAN, "b": B_MEETS}])
+    )
     assert len(alone.iterations) == 5 and alone.loop_stopped == "max_iterations (5) reached"
 
 
-@pytest.mark.parametrize("counts, left, hands_over", [
-    ([1082, 762], 3, True),  # at that pace it needs about 19 more iterations
-    ([84, 24], 3, False),  # 24 * (24/84)^3 < 1
-    ([24, 9], 2, True),
-    ([3, 3], 3, False),  # one iteration without progress is not yet a stall
-    ([3, 3, 3], 2, True),
-    ([5, 3, 3], 2, False),
-    ([3, 1], 1, False),
-    ([2, 0], 3, False),
-    ([500], 4, True),  # 500 / 4^4 > 1: faster than any loop measured would still not do
-    ([200], 4, False),
-])
+@pytest.mark.parametrize(
+    "counts, left, hands_over",
+    [
+        ([1082, 762], 3, True),  # at that pace it needs about 19 more iterations
+        ([84, 24], 3, False),  # 24 * (24/84)^3 < 1
+        ([24, 9], 2, True),
+        ([3, 3], 3, False),  # one iteration without progress is not yet a stall
+        ([3, 3, 3], 2, True),
+        ([5, 3, 3], 2, False),
+        ([3, 1], 1, False),
+        ([2, 0], 3, False),
+        ([500], 4, True),  # 500 / 4^4 > 1: faster than any loop measured would still not do
+        ([200], 4, False),
+    ],
+)
 def test_the_pace_rule(counts, left, hands_over):
     config = SolveConfig(max_iterations=len(counts) + left)
     records = [type("R", (), {"index": k + 1, "detected": c, "n_conflicts": c}) for k, c in enumerate(counts)]
@@ -256,8 +269,7 @@ def test_the_pace_rule(counts, left, hands_over):
 
 async def test_residual_detector_stops_on_its_own_signal_but_converged_is_exact():
     planner = ScriptedPlanner([{"a": A_PLAN, "b": B_MEETS}])
-    result = await solve(CROSSING, SolveConfig(detector="residual", repair="none", max_iterations=3),
-                         planner=planner)
+    result = await solve(CROSSING, SolveConfig(detector="residual", repair="none", max_iterations=3), planner=planner)
     last = result.iterations[-1]
     assert last.detected == last.n_residual
     assert last.detected == 0 or len(result.iterations) == 3
@@ -361,8 +373,13 @@ async def test_llm_loop_never_crashes_and_records_each_fallback(llm_env, failure
 
     with OpenAIServer(answer) as server:
         llm_env(server)
-        config = SolveConfig(planner="openai", fallback=fallback, max_iterations=2, repair="none",
-                             llm=LLMSettings(timeout=0.3, retries=1))
+        config = SolveConfig(
+            planner="openai",
+            fallback=fallback,
+            max_iterations=2,
+            repair="none",
+            llm=LLMSettings(timeout=0.3, retries=1),
+        )
         result = await solve_with_planner(CROSSING, config)
     for record in result.iterations:
         calls = {c.agent_id: c for c in record.planner_calls}
@@ -380,8 +397,11 @@ async def test_llm_loop_replans_with_the_constraints_in_the_prompt(llm_env):
         text = last_user_message(request)
         if "You are Robot a" in text:
             return GOOD_A
-        return GOOD_B if "Robot a keeps its route and will be at" in text and "(2,1) at t=2" in text \
+        return (
+            GOOD_B
+            if "Robot a keeps its route and will be at" in text and "(2,1) at t=2" in text
             else json.dumps({"actions": B_MEETS})
+        )
 
     with OpenAIServer(answer) as server:
         llm_env(server)
@@ -390,5 +410,7 @@ async def test_llm_loop_replans_with_the_constraints_in_the_prompt(llm_env):
     assert result.converged and result.success and not result.repaired
     [call] = result.iterations[1].planner_calls  # only b, the agent that yields, is asked again
     assert call.agent_id == "b" and call.prompt.count("RESERVED: Robot a") == 1
-    assert result.iterations[1].replanned == ["b"] and result.iterations[1].plans["a"] == result.iterations[0].plans["a"]
+    assert (
+        result.iterations[1].replanned == ["b"] and result.iterations[1].plans["a"] == result.iterations[0].plans["a"]
+    )
     assert [(r.prompt_tokens, r.completion_tokens) for r in result.iterations] == [(20, 10), (10, 5)]

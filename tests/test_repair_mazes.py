@@ -6,16 +6,16 @@ import time
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_lacam import check, plans_of, small_instances
 
-from app.core.mapf import lacam_kernel as pibt
 from app.core.domain import parse_instance
+from app.core.grid import Task, grid_index
 from app.core.instances import maze_rows
+from app.core.mapf import lacam_kernel as pibt
+from app.core.mapf.astar import plan_path, shortest_length
 from app.core.mapf.lacam import LacamProblem, LacamSearch, first_solution, tasks_done
 from app.core.mapf.repair import repair
-from app.core.grid import Task, grid_index
-from app.core.mapf.astar import plan_path, shortest_length
 from app.core.simulate import simulate
-from test_lacam import check, plans_of, small_instances
 
 
 def maze_with_pickups(seed: int, agents: int = 16):
@@ -27,9 +27,15 @@ def maze_with_pickups(seed: int, agents: int = 16):
     obstacles = [[x, height - 1 - y] for y in range(height) for x in range(width) if rows[y][x] == "@"]
     free = [(x, height - 1 - y) for y in range(height) for x in range(width) if rows[y][x] == "."]
     starts, goals = rng.sample(free, agents), rng.sample(free, agents)
-    data = {"name": f"maze-{seed}", "horizon": 1000, "grid": {"width": width, "height": height, "obstacles": obstacles},
-            "agents": [{"id": f"a{i}", "start": list(s), "pickups": [list(rng.choice(free))], "goal": list(g)}
-                       for i, (s, g) in enumerate(zip(starts, goals))]}
+    data = {
+        "name": f"maze-{seed}",
+        "horizon": 1000,
+        "grid": {"width": width, "height": height, "obstacles": obstacles},
+        "agents": [
+            {"id": f"a{i}", "start": list(s), "pickups": [list(rng.choice(free))], "goal": list(g)}
+            for i, (s, g) in enumerate(zip(starts, goals))
+        ],
+    }
     index = grid_index(parse_instance(data).grid)
     needs = sorted(shortest_length(index, Task.of(index, a)) for a in parse_instance(data).agents)
     data["horizon"] = needs[-2] + 2
@@ -91,7 +97,9 @@ def test_lacam_first_solution_or_its_prefix_is_conflict_free(instance, seconds, 
     actions = [row + ["wait"] * (longer.horizon - found.steps) for row in found.actions]
     sim = check(longer, plans_of(instance, actions))
     assert sim.conflict_free
-    cells = np.asarray(sim.positions[:, : found.steps + 1, 1] * instance.grid.width + sim.positions[:, : found.steps + 1, 0])
+    cells = np.asarray(
+        sim.positions[:, : found.steps + 1, 1] * instance.grid.width + sim.positions[:, : found.steps + 1, 0]
+    )
     assert (cells == found.cells).all()
     assert [bool(d) for d in found.done[:, -1]] == list(sim.agent_success.values())
     assert found.complete == bool(found.done[:, -1].all())
@@ -119,12 +127,17 @@ def test_maze_rows_are_a_connected_maze_of_the_given_corridors():
 #   y=2  @ . . .
 #   y=1  @ @ @ @
 #   y=0  . . . .
-DEAD_END = {"name": "dead-end", "horizon": 5,
-            "grid": {"width": 4, "height": 4, "obstacles": [[0, 1], [1, 1], [2, 1], [3, 1], [0, 2]]},
-            "agents": [{"id": "a0", "start": [3, 2], "goal": [0, 3]},
-                       {"id": "a1", "start": [2, 3], "goal": [1, 3], "pickups": [[0, 3]]},
-                       {"id": "c0", "start": [0, 0], "goal": [3, 0]},
-                       {"id": "c1", "start": [2, 0], "goal": [1, 0]}]}
+DEAD_END = {
+    "name": "dead-end",
+    "horizon": 5,
+    "grid": {"width": 4, "height": 4, "obstacles": [[0, 1], [1, 1], [2, 1], [3, 1], [0, 2]]},
+    "agents": [
+        {"id": "a0", "start": [3, 2], "goal": [0, 3]},
+        {"id": "a1", "start": [2, 3], "goal": [1, 3], "pickups": [[0, 3]]},
+        {"id": "c0", "start": [0, 0], "goal": [3, 0]},
+        {"id": "c1", "start": [2, 0], "goal": [1, 0]},
+    ],
+}
 
 
 def nodes_of(search):
@@ -194,7 +207,10 @@ def test_the_prefix_kept_is_the_reference_best_within_the_horizon(instance, seco
     best_done = done[within].max()
     kept_done = tasks_done(problem, cells, stages)[:, -1].sum()
     assert cells.shape[1] - 1 <= instance.horizon and kept_done == best_done
-    kept = next(k for k in range(len(depth)) if (search.node_cells[k] == cells[:, -1]).all()
-                and (search.node_stages[k] == stages[:, -1]).all())
+    kept = next(
+        k
+        for k in range(len(depth))
+        if (search.node_cells[k] == cells[:, -1]).all() and (search.node_stages[k] == stages[:, -1]).all()
+    )
     assert left[kept] == left[within & (done == best_done)].min()
     assert all(kept_done >= cut_at(search, k, instance.horizon) for k in range(len(depth)))

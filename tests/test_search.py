@@ -132,12 +132,21 @@ class Case:
                 assert actions[t] == _MOVES[(b[0] - a[0], b[1] - a[1])]
             else:
                 assert not actions[t].startswith("move-")
-        instance = parse_instance({
-            "name": "one", "horizon": self.horizon,
-            "grid": {"width": self.width, "height": self.height, "obstacles": [list(c) for c in self.obstacles]},
-            "agents": [{"id": "a", "start": list(self.start), "goal": list(self.goal),
-                        "pickups": [list(p) for p in self.pickups]}],
-        })
+        instance = parse_instance(
+            {
+                "name": "one",
+                "horizon": self.horizon,
+                "grid": {"width": self.width, "height": self.height, "obstacles": [list(c) for c in self.obstacles]},
+                "agents": [
+                    {
+                        "id": "a",
+                        "start": list(self.start),
+                        "goal": list(self.goal),
+                        "pickups": [list(p) for p in self.pickups],
+                    }
+                ],
+            }
+        )
         sim = simulate(instance, {"a": actions})
         assert sim.success and not sim.invalid_actions
         assert sim.costs["a"] == cost
@@ -149,11 +158,18 @@ class Case:
 def test_plan_path_finds_the_reference_optimum_and_obeys_every_rule(seed):
     case = Case(seed)
     expected = case.reference_cost()
-    task = Task(case.index.cell_id(case.start), tuple(case.index.cell_id(p) for p in case.pickups),
-                case.index.cell_id(case.goal))
+    task = Task(
+        case.index.cell_id(case.start),
+        tuple(case.index.cell_id(p) for p in case.pickups),
+        case.index.cell_id(case.goal),
+    )
     r = random.Random(seed)
-    avoidance = {t * case.index.ncells + case.index.cell_id(c): r.randint(1, 2)
-                 for c in case.free for t in range(1, case.horizon) if r.random() < 0.3}
+    avoidance = {
+        t * case.index.ncells + case.index.cell_id(c): r.randint(1, 2)
+        for c in case.free
+        for t in range(1, case.horizon)
+        if r.random() < 0.3
+    }
     for options in ({}, {"rng": random.Random(seed)}, {"avoidance": avoidance}):
         path = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, **options)
         assert (path is None) == (expected is None), options
@@ -165,8 +181,11 @@ def test_plan_path_finds_the_reference_optimum_and_obeys_every_rule(seed):
 def test_a_search_that_gives_up_returns_none_and_the_same_search_without_a_limit_finds_the_plan():
     # other agents' paths leave nothing static after some time: the search cannot end on a static tail early
     case = next(c for c in map(Case, range(1000)) if c.blocked and c.reference_cost() not in (None, 0))
-    task = Task(case.index.cell_id(case.start), tuple(case.index.cell_id(p) for p in case.pickups),
-                case.index.cell_id(case.goal))
+    task = Task(
+        case.index.cell_id(case.start),
+        tuple(case.index.cell_id(p) for p in case.pickups),
+        case.index.cell_id(case.goal),
+    )
     assert plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound, max_expansions=1) is None
     found = plan_path(case.index, task, case.horizon, case.rules, cost_bound=case.cost_bound)
     assert found is not None and found.cost == case.reference_cost()
@@ -211,6 +230,9 @@ def test_rules_allow_exactly_the_paths_that_break_no_vertex_swap_or_resting_rule
     for _ in range(r.randint(0, case.horizon)):  # a random walk, waits included
         path.append(r.choice(case._neighbours(path[-1]) + [path[-1]] * 2))
     stays = not any(c == path[-1] and t >= len(path) for c, t in case.vertex) and path[-1] not in case.blocked
-    expected = stays and all(case.allowed_at(path[t], t) for t in range(1, len(path))) and all(
-        (t, path[t], path[t + 1]) not in case.edges for t in range(len(path) - 1) if path[t] != path[t + 1])
+    expected = (
+        stays
+        and all(case.allowed_at(path[t], t) for t in range(1, len(path)))
+        and all((t, path[t], path[t + 1]) not in case.edges for t in range(len(path) - 1) if path[t] != path[t + 1])
+    )
     assert case.rules.allows([case.index.cell_id(c) for c in path]) == expected

@@ -6,7 +6,6 @@ import shutil
 import subprocess
 
 import pytest
-
 from conftest import REPO_ROOT
 
 
@@ -37,5 +36,6 @@ def test_compose_file_has_postgres_migrations_api_and_scalable_workers():
     assert "container_name" not in services["worker"] and "ports" not in services["worker"], "--scale worker=N"
     worker_env = services["worker"]["environment"]
     assert {"OPENAI_API_KEY", "OPENAI_BASE_URL", "TENSORCOORD_LLM_MODEL"} <= set(worker_env)
-    assert all(worker_env[name] is None for name in worker_env if "OPENAI" in name or "LLM" in name), \
+    assert all(worker_env[name] is None for name in worker_env if "OPENAI" in name or "LLM" in name), (
         "LLM settings come from the caller's environment only"
+    )

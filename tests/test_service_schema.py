@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import schemathesis
+from conftest import LiveServer
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import (
     content_type_conformance,
@@ -13,16 +14,15 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from conftest import LiveServer
-
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 
 
 @pytest.fixture(scope="module")
 def api_schema(tmp_path_factory):
     # Generated plans can be slow to analyse (a large CP rank): the time limit turns them into quick 422s.
-    server = LiveServer(tmp_path_factory.mktemp("schema") / "service.db",
-                        env={"TENSORCOORD_ANALYSIS_TIMEOUT": "5"}).start()
+    server = LiveServer(
+        tmp_path_factory.mktemp("schema") / "service.db", env={"TENSORCOORD_ANALYSIS_TIMEOUT": "5"}
+    ).start()
     try:
         yield schemathesis.openapi.from_url(f"{server.base_url}/openapi.json")
     finally:

@@ -34,7 +34,9 @@ def test_solve_and_follow_it_over_http(live_server, database_path):
         analysis = client.post("/analyze", json={"plans": job["final_plans"], "instance": job["instance"]}).json()
         assert analysis["conflict_free"] is True and analysis["cc"] == job["summary"]["cc"]
 
-        too_big = client.post("/analyze", content=b"x" * (5 * 1024 * 1024), headers={"content-type": "application/json"})
+        too_big = client.post(
+            "/analyze", content=b"x" * (5 * 1024 * 1024), headers={"content-type": "application/json"}
+        )
         assert too_big.status_code == 413
         assert too_big.json()["detail"][0]["type"] == "too_large"
     with sqlite3.connect(database_path) as db:

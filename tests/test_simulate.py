@@ -51,8 +51,12 @@ def reference_conflicts(instance, paths):
             for t in range(horizon + 1):
                 if paths[i][t] == paths[j][t]:
                     found.add(("vertex", ids[i], ids[j], t, paths[i][t]))
-                if t < horizon and paths[i][t] != paths[j][t] and paths[i][t] == paths[j][t + 1] \
-                        and paths[j][t] == paths[i][t + 1]:
+                if (
+                    t < horizon
+                    and paths[i][t] != paths[j][t]
+                    and paths[i][t] == paths[j][t + 1]
+                    and paths[j][t] == paths[i][t + 1]
+                ):
                     found.add(("swap", ids[i], ids[j], t, paths[i][t]))
     return found
 
@@ -72,10 +76,21 @@ def instances_and_plans(draw):
     agents = []
     for i, s in enumerate(starts):
         pickups = draw(st.lists(st.sampled_from(free), max_size=2))
-        agents.append({"id": f"r{i}", "start": list(s), "pickups": [list(p) for p in pickups],
-                       "goal": list(draw(st.sampled_from(free)))})
-    inst = parse_instance({"grid": {"width": width, "height": height, "obstacles": [list(o) for o in obstacles]},
-                           "horizon": horizon, "agents": agents})
+        agents.append(
+            {
+                "id": f"r{i}",
+                "start": list(s),
+                "pickups": [list(p) for p in pickups],
+                "goal": list(draw(st.sampled_from(free))),
+            }
+        )
+    inst = parse_instance(
+        {
+            "grid": {"width": width, "height": height, "obstacles": [list(o) for o in obstacles]},
+            "horizon": horizon,
+            "agents": agents,
+        }
+    )
     plans = [draw(st.lists(st.sampled_from(ACTIONS), min_size=horizon, max_size=horizon)) for _ in range(n)]
     return inst, plans
 
@@ -101,9 +116,16 @@ def test_simulator_matches_reference(case):
 
 
 def two_agents(horizon=4, **extra):
-    return parse_instance({"grid": {"width": 4, "height": 1}, "horizon": horizon,
-                           "agents": [{"id": "a", "start": [0, 0], "goal": [3, 0], **extra},
-                                      {"id": "b", "start": [1, 0], "goal": [0, 0]}]})
+    return parse_instance(
+        {
+            "grid": {"width": 4, "height": 1},
+            "horizon": horizon,
+            "agents": [
+                {"id": "a", "start": [0, 0], "goal": [3, 0], **extra},
+                {"id": "b", "start": [1, 0], "goal": [0, 0]},
+            ],
+        }
+    )
 
 
 def test_swap_is_a_conflict_at_the_step_from_t():
@@ -132,8 +154,13 @@ def test_invalid_action_keeps_the_agent_in_place_with_a_reason():
 
 
 def test_pickup_delivery_and_success():
-    inst = parse_instance({"grid": {"width": 3, "height": 1}, "horizon": 6,
-                           "agents": [{"id": "a", "start": [0, 0], "pickups": [[1, 0]], "goal": [2, 0]}]})
+    inst = parse_instance(
+        {
+            "grid": {"width": 3, "height": 1},
+            "horizon": 6,
+            "agents": [{"id": "a", "start": [0, 0], "pickups": [[1, 0]], "goal": [2, 0]}],
+        }
+    )
     done = simulate(inst, {"a": ["move-E", "pick-up", "move-E", "put-down"]})
     assert done.agent_success == {"a": True} and done.delivered == {"a": 1} and done.success
     not_delivered = simulate(inst, {"a": ["move-E", "pick-up", "move-E"]})

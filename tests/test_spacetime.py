@@ -13,17 +13,17 @@ import random
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from app.core.mapf import spacetime
-from app.core.domain import parse_instance
-from app.core.instances import load_shipped_movingai
-from app.core.mapf.repair import repair
-from app.core.mapf.astar import SpaceTimeRules, plan_path
-from app.core.grid import Task, grid_index
-from app.core.simulate import simulate
-from app.core.mapf.spacetime import HeldTable, plan_around
-from app.experiments import independent_plans
 from test_search import Case
+
+from app.core.domain import parse_instance
+from app.core.grid import Task, grid_index
+from app.core.instances import load_shipped_movingai
+from app.core.mapf import spacetime
+from app.core.mapf.astar import SpaceTimeRules, plan_path
+from app.core.mapf.repair import repair
+from app.core.mapf.spacetime import HeldTable, plan_around
+from app.core.simulate import simulate
+from app.experiments import independent_plans
 
 _DIRECTION = {(0, 1): 0, (0, -1): 1, (1, 0): 2, (-1, 0): 3}  # N, S, E, W: the table's move layout
 
@@ -31,8 +31,11 @@ _DIRECTION = {(0, 1): 0, (0, -1): 1, (1, 0): 2, (-1, 0): 3}  # N, S, E, W: the t
 def within_horizon(case: Case) -> bool:
     """A case whose rules a held table can hold: no region entries, nothing forbidden after the horizon (a
     table's paths end there, resting agents included)."""
-    return not case.entries and all(t <= case.horizon for _, t in case.vertex) and all(
-        since <= case.horizon for since in case.blocked.values())
+    return (
+        not case.entries
+        and all(t <= case.horizon for _, t in case.vertex)
+        and all(since <= case.horizon for since in case.blocked.values())
+    )
 
 
 def held_rules(case: Case) -> HeldTable:
@@ -52,8 +55,11 @@ def held_rules(case: Case) -> HeldTable:
 
 
 def task_of(case: Case) -> Task:
-    return Task(case.index.cell_id(case.start), tuple(case.index.cell_id(p) for p in case.pickups),
-                case.index.cell_id(case.goal))
+    return Task(
+        case.index.cell_id(case.start),
+        tuple(case.index.cell_id(p) for p in case.pickups),
+        case.index.cell_id(case.goal),
+    )
 
 
 @given(st.integers(0, 10**9))
@@ -101,11 +107,23 @@ def crowd(seed: int):
     free = [c for c in cells if c not in obstacles]
     n = min(len(free), r.randint(2, 6))
     starts, goals = r.sample(free, n), r.sample(free, n)
-    agents = [{"id": f"a{i}", "start": list(starts[i]), "goal": list(goals[i]),
-               "pickups": [list(r.choice(free)) for _ in range(r.choice((0, 0, 1, 2)))]} for i in range(n)]
-    instance = parse_instance({"name": "crowd", "horizon": r.randint(width + height + 4, 3 * (width + height)),
-                               "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
-                               "agents": agents})
+    agents = [
+        {
+            "id": f"a{i}",
+            "start": list(starts[i]),
+            "goal": list(goals[i]),
+            "pickups": [list(r.choice(free)) for _ in range(r.choice((0, 0, 1, 2)))],
+        }
+        for i in range(n)
+    ]
+    instance = parse_instance(
+        {
+            "name": "crowd",
+            "horizon": r.randint(width + height + 4, 3 * (width + height)),
+            "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
+            "agents": agents,
+        }
+    )
     index = grid_index(instance.grid)
     held_ids = [i for i in range(1, n) if plan_path(index, Task.of(index, instance.agents[i]), instance.horizon)]
     return instance, held_ids
@@ -166,8 +184,10 @@ def test_soft_mode_minimises_weighted_collisions_and_counts_them_as_the_simulato
     assert path.cost + weight * collisions == expected
     me = instance.agents[0].id
     plans[me] = path.actions
-    sim = simulate(instance.model_copy(update={"agents": [a for i, a in enumerate(instance.agents)
-                                                          if i == 0 or i in held_ids]}), plans)
+    sim = simulate(
+        instance.model_copy(update={"agents": [a for i, a in enumerate(instance.agents) if i == 0 or i in held_ids]}),
+        plans,
+    )
     assert sim.agent_success[me] and sim.costs[me] == path.cost
     assert sum(me in c.agents for c in sim.conflicts) == collisions
 
@@ -186,11 +206,13 @@ def test_removing_what_was_added_empties_the_table():
 
 
 def test_a_search_that_gives_up_returns_none_and_finds_the_plan_without_a_limit():
-    case = next(c for c in map(Case, range(1000))
-                if c.blocked and within_horizon(c) and c.reference_cost() not in (None, 0))
+    case = next(
+        c for c in map(Case, range(1000)) if c.blocked and within_horizon(c) and c.reference_cost() not in (None, 0)
+    )
     held = held_rules(case)
-    assert plan_around(case.index, task_of(case), case.horizon, held, cost_bound=case.cost_bound,
-                       max_expansions=1) is None
+    assert (
+        plan_around(case.index, task_of(case), case.horizon, held, cost_bound=case.cost_bound, max_expansions=1) is None
+    )
     found = plan_around(case.index, task_of(case), case.horizon, held, cost_bound=case.cost_bound)
     assert found is not None and found.cost == case.reference_cost()
     case.check_plan(found.cells, found.actions, found.cost)

@@ -8,9 +8,9 @@ from hypothesis import strategies as st
 from tensorly.decomposition import parafac
 
 from app.core import tensor as tc
-from app.core.tensor import cp, rank_search
 from app.core.domain import ACTIONS, Agent, Grid, Instance, JointPlan
 from app.core.simulate import simulate
+from app.core.tensor import cp, rank_search
 
 K = len(ACTIONS)
 
@@ -104,8 +104,14 @@ def test_cp_als_matches_tensorly_parafac(seed):
 
 @pytest.mark.parametrize(
     "shape,rank,seed",
-    [((6, 8, 5), 3, 0), ((6, 8, 5), 3, 1), ((7, 9, 6), 4, 0), ((7, 9, 6), 4, 2), ((10, 12, 7), 5, 0),
-     ((10, 12, 7), 5, 4)],
+    [
+        ((6, 8, 5), 3, 0),
+        ((6, 8, 5), 3, 1),
+        ((7, 9, 6), 4, 0),
+        ((7, 9, 6), 4, 2),
+        ((10, 12, 7), 5, 0),
+        ((10, 12, 7), 5, 4),
+    ],
 )
 def test_rank_search_recovers_known_rank(shape, rank, seed):
     x = low_rank_tensor(shape, rank, seed)
@@ -239,8 +245,9 @@ def neighbouring_plans(draw):
             rows.append([first] * cut + [second] * (stop - cut) + [6] * (horizon - stop))
         actions = np.array(rows)
     else:
-        actions = np.array(draw(st.lists(st.lists(st.integers(0, K - 1), min_size=horizon, max_size=horizon),
-                                         min_size=n, max_size=n)))
+        actions = np.array(
+            draw(st.lists(st.lists(st.integers(0, K - 1), min_size=horizon, max_size=horizon), min_size=n, max_size=n))
+        )
     previous = actions.copy()
     agent = draw(st.integers(0, n - 1))
     for t in draw(st.lists(st.integers(0, horizon - 1), max_size=3)):
@@ -254,8 +261,9 @@ def test_warm_search_agrees_with_the_cold_one(case):
     actions, previous, seed = case
     x = tc.soft_tensor(actions)
     cold = tc.cp_rank_search(x, random_state=seed)
-    warm = tc.cp_rank_search(x, random_state=seed,
-                             warm_start=tc.cp_rank_search(tc.soft_tensor(previous), random_state=seed).warm_start())
+    warm = tc.cp_rank_search(
+        x, random_state=seed, warm_start=tc.cp_rank_search(tc.soft_tensor(previous), random_state=seed).warm_start()
+    )
     curve = dict(warm.rank_curve)
     assert warm.exact and not warm.budget_exhausted and warm.message == ""
     assert warm.rank >= warm.lower_bound == actions.shape[0]
@@ -342,8 +350,13 @@ def test_residual_detections_hand_made():
     assert hits == [(0, 1, 0)]
 
 
-@given(st.integers(2, 12), st.integers(1, 6), st.integers(0, 10_000), st.sampled_from([0.0, 0.05, 0.15, 0.3]),
-       st.booleans())
+@given(
+    st.integers(2, 12),
+    st.integers(1, 6),
+    st.integers(0, 10_000),
+    st.sampled_from([0.0, 0.05, 0.15, 0.3]),
+    st.booleans(),
+)
 @settings(max_examples=60, deadline=None)
 def test_sparse_pair_scores_equal_the_dense_ones(n, horizon, seed, threshold, strict):
     rng = np.random.default_rng(seed)
@@ -437,10 +450,10 @@ def instances_and_plans(draw):
     goals = [draw(st.sampled_from([c for c in cells if c not in obstacles])) for _ in range(n)]
     horizon = draw(st.integers(1, 12))
     agents = tuple(Agent(id=f"r{i}", start=starts[i], goal=goals[i]) for i in range(n))
-    inst = Instance(name="h", grid=Grid(width=width, height=height, obstacles=tuple(obstacles)),
-                    horizon=horizon, agents=agents)
-    rows = [tuple(draw(st.lists(st.sampled_from(ACTIONS), min_size=horizon, max_size=horizon)))
-            for _ in range(n)]
+    inst = Instance(
+        name="h", grid=Grid(width=width, height=height, obstacles=tuple(obstacles)), horizon=horizon, agents=agents
+    )
+    rows = [tuple(draw(st.lists(st.sampled_from(ACTIONS), min_size=horizon, max_size=horizon))) for _ in range(n)]
     plan = JointPlan(agent_ids=tuple(a.id for a in agents), actions=tuple(rows))
     return inst, plan
 
@@ -460,7 +473,7 @@ def test_occupancy_contraction_equals_simulator_vertex_conflicts(case):
     n, steps = len(plan.agent_ids), plan.horizon + 1
     total = 0
     for t in range(steps):
-        block = o[t * n:(t + 1) * n]
+        block = o[t * n : (t + 1) * n]
         gram = (block @ block.T).toarray()
         total += int(np.triu(gram, k=1).sum())
     assert total == sim.vertex_conflicts

@@ -13,11 +13,19 @@ from app.service import api
 
 def test_the_repair_warm_up_loads_the_space_time_search_and_lacam():
     loaded = subprocess.run(
-        [sys.executable, "-c", "from app.core.mapf import lacam, repair, spacetime\n"
-                               "assert not spacetime._warm and not lacam._warm\n"
-                               "repair.warm_up()\n"
-                               "print(spacetime._warm, lacam._warm)"],
-        capture_output=True, text=True, cwd=REPO_ROOT, timeout=600)
+        [
+            sys.executable,
+            "-c",
+            "from app.core.mapf import lacam, repair, spacetime\n"
+            "assert not spacetime._warm and not lacam._warm\n"
+            "repair.warm_up()\n"
+            "print(spacetime._warm, lacam._warm)",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO_ROOT,
+        timeout=600,
+    )
     assert loaded.returncode == 0, loaded.stderr
     assert loaded.stdout.split() == ["True", "True"]
 

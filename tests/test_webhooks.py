@@ -11,14 +11,14 @@ import time
 from datetime import timedelta
 
 import pytest
+from conftest import LiveServer, sqlite_url, wait_for_job
+from webhook_receiver import WebhookReceiver
 
 from app.client import Client
 from app.service.db import make_engine, upgrade_database
 from app.service.models import Job, JobStatus
 from app.service.repository import Repository
 from app.service.webhooks import SIGNATURE_HEADER, WebhookDispatcher, retry_delay, verify_signature
-from conftest import LiveServer, sqlite_url, wait_for_job
-from webhook_receiver import WebhookReceiver
 
 SECRET = "whsec-test-0123456789"
 FAST = {"webhook_allow_private": True, "webhook_retry_delay": 0.2, "webhook_poll_interval": 0.05}
@@ -44,7 +44,9 @@ async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
     summary = json.loads(received[0].body)
     assert summary == listed and summary["status"] == "succeeded" and summary["summary"]["converged"] is True
     assert [(d["attempt"], d["status"], d["response_status"]) for d in deliveries] == [
-        (1, "failed", 500), (2, "failed", 503), (3, "delivered", 200)
+        (1, "failed", 500),
+        (2, "failed", 503),
+        (3, "delivered", 200),
     ]
     for before, after, k in zip(deliveries, deliveries[1:], (1, 2)):  # the configured exponential schedule
         gap = _parse(after["scheduled_at"]) - _parse(before["attempted_at"])
@@ -58,8 +60,11 @@ async def test_failed_and_cancelled_jobs_send_their_end_too(make_client, monkeyp
         async with make_client(**FAST) as client:
             bad_llm = {"planner": "openai", "llm": {"model": "m"}}
             failing = {"preset": "easy", "config": bad_llm, "callback_url": receiver.url}
-            long = {"preset": "very-hard", "config": {"max_iterations": 30, "noise": 1.0, "repair": "none"},
-                    "callback_url": receiver.url}
+            long = {
+                "preset": "very-hard",
+                "config": {"max_iterations": 30, "noise": 1.0, "repair": "none"},
+                "callback_url": receiver.url,
+            }
             failed_id = (await client.post("/solve", json=failing)).json()["job_id"]
             await wait_for_job(client, failed_id)
             cancelled_id = (await client.post("/solve", json=long)).json()["job_id"]
@@ -70,11 +75,20 @@ async def test_failed_and_cancelled_jobs_send_their_end_too(make_client, monkeyp
     assert SIGNATURE_HEADER.lower() not in received[0].headers, "no secret, no signature"
 
 
-@pytest.mark.parametrize("url", [
-    "http://127.0.0.1:9000/hook", "http://localhost/hook", "http://10.1.2.3/hook", "http://192.168.0.7/hook",
-    "http://169.254.169.254/latest/meta-data", "http://[::1]/hook", "http://[::ffff:127.0.0.1]/hook",
-    "http://0.0.0.0/hook", "http://no-such-host.invalid/hook",
-])
+@pytest.mark.parametrize(
+    "url",
+    [
+        "http://127.0.0.1:9000/hook",
+        "http://localhost/hook",
+        "http://10.1.2.3/hook",
+        "http://192.168.0.7/hook",
+        "http://169.254.169.254/latest/meta-data",
+        "http://[::1]/hook",
+        "http://[::ffff:127.0.0.1]/hook",
+        "http://0.0.0.0/hook",
+        "http://no-such-host.invalid/hook",
+    ],
+)
 async def test_refused_callback_targets_are_a_422_at_callback_url(client, url):
     response = await client.post("/solve", json={"preset": "easy", "callback_url": url})
     assert response.status_code == 422
@@ -83,8 +97,10 @@ async def test_refused_callback_targets_are_a_422_at_callback_url(client, url):
 
 
 async def test_malformed_callback_fields_are_422(client):
-    for body, field in (({"callback_url": "ftp://example.com/x"}, "callback_url"),
-                        ({"callback_url": "https://example.com/x", "callback_secret": "short"}, "callback_secret")):
+    for body, field in (
+        ({"callback_url": "ftp://example.com/x"}, "callback_url"),
+        ({"callback_url": "https://example.com/x", "callback_secret": "short"}, "callback_secret"),
+    ):
         response = await client.post("/solve", json={"preset": "easy", **body})
         assert response.status_code == 422
         assert field in response.json()["detail"][0]["loc"]
@@ -100,8 +116,11 @@ def test_the_default_schedule_is_at_least_five_attempts_over_ten_minutes(make_se
 
 
 def test_a_restart_between_two_attempts_loses_nothing(database_path):
-    env = {"TENSORCOORD_WEBHOOK_ALLOW_PRIVATE": "true", "TENSORCOORD_WEBHOOK_RETRY_DELAY": "3",
-           "TENSORCOORD_WEBHOOK_POLL_INTERVAL": "0.1"}
+    env = {
+        "TENSORCOORD_WEBHOOK_ALLOW_PRIVATE": "true",
+        "TENSORCOORD_WEBHOOK_RETRY_DELAY": "3",
+        "TENSORCOORD_WEBHOOK_POLL_INTERVAL": "0.1",
+    }
     with WebhookReceiver([500]) as receiver:
         server = LiveServer(database_path, env=env).start()
         client = Client(server.base_url, max_retries=30, backoff=0.1, max_backoff=1.0)
@@ -132,8 +151,17 @@ async def test_two_dispatchers_on_one_database_send_each_delivery_once(database_
     repositories = [Repository(engine) for engine in engines]
     with WebhookReceiver() as receiver:
         for k in range(30):
-            job = Job(id=f"job{k:02d}", source="preset", preset="easy", instance_name="easy", n_agents=1,
-                      max_iterations=1, instance={}, config={}, callback_url=receiver.url)
+            job = Job(
+                id=f"job{k:02d}",
+                source="preset",
+                preset="easy",
+                instance_name="easy",
+                n_agents=1,
+                max_iterations=1,
+                instance={},
+                config={},
+                callback_url=receiver.url,
+            )
             repositories[0].add_job(job)
             repositories[0].finish(job.id, JobStatus.failed, "for the test")
         dispatchers = [WebhookDispatcher(repository, settings) for repository in repositories]

@@ -321,9 +321,7 @@ def _rows_by_agent(plans: Any, instance: Instance | None, field: str) -> tuple[l
             raise DomainError(field, "no plans given")
         if instance is not None:
             if len(plans) != len(instance.agents):
-                raise DomainError(
-                    field, f"{len(plans)} plans given for {len(instance.agents)} agents of the instance"
-                )
+                raise DomainError(field, f"{len(plans)} plans given for {len(instance.agents)} agents of the instance")
             ids = instance.agent_ids
         else:
             if len(plans) > MAX_AGENTS:

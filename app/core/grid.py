@@ -31,14 +31,17 @@ class GridIndex:
         self.free = [(c % self.width, c // self.width) not in blocked for c in range(self.ncells)]
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
-        self.move_names: list[dict[int, str]] = [{n: self.move_name(c, n) for n in self.neighbors[c]}
-                                                 for c in range(self.ncells)]
+        self.move_names: list[dict[int, str]] = [
+            {n: self.move_name(c, n) for n in self.neighbors[c]} for c in range(self.ncells)
+        ]
         degrees = np.array([len(n) for n in self.neighbors], dtype=np.int64)
         adjacent = np.fromiter((n for ns in self.neighbors for n in ns), dtype=np.int32, count=int(degrees.sum()))
         # float64 edge weights with sorted indices: the form scipy's graph routines check for, so they do not
         # convert the graph on every call (that took a third of each distance map's time)
-        self.graph = csr_matrix((np.ones(adjacent.size), adjacent, np.concatenate([[0], np.cumsum(degrees)])),
-                                shape=(self.ncells, self.ncells))
+        self.graph = csr_matrix(
+            (np.ones(adjacent.size), adjacent, np.concatenate([[0], np.cumsum(degrees)])),
+            shape=(self.ncells, self.ncells),
+        )
         self.graph.sort_indices()
         self._distances: dict[int, list[int]] = {}
         self._heuristics: dict[Task, TaskBounds] = {}
@@ -63,7 +66,7 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
-    def heuristic(self, task: "Task") -> "TaskBounds":
+    def heuristic(self, task: Task) -> TaskBounds:
         if task not in self._heuristics:
             if len(self._heuristics) >= _CACHE_ENTRIES:
                 self._heuristics.clear()
@@ -108,7 +111,6 @@ def grid_index(grid: Grid) -> GridIndex:
     return GridIndex(grid)
 
 
-
 @dataclass(frozen=True)
 class Task:
     """An agent's task on a grid index: start, ordered pickups and goal as cell ids."""
@@ -118,11 +120,10 @@ class Task:
     goal: int
 
     @classmethod
-    def of(cls, index: GridIndex, agent: Agent) -> "Task":
-        return cls(index.cell_id(agent.start), tuple(index.cell_id(p) for p in agent.pickups),
-                   index.cell_id(agent.goal))
-
-
+    def of(cls, index: GridIndex, agent: Agent) -> Task:
+        return cls(
+            index.cell_id(agent.start), tuple(index.cell_id(p) for p in agent.pickups), index.cell_id(agent.goal)
+        )
 
 
 class TaskBounds:
@@ -144,9 +145,12 @@ class TaskBounds:
         self.tail = tail
         # per stage and cell: the bound on the cost, as plain lists for the search's scalar lookups (the last
         # stage's is the goal's distance map itself)
-        self.costs = [self.maps[s] if tail[s] == 0 else
-                      np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
-                      for s in range(p + 1)]
+        self.costs = [
+            self.maps[s]
+            if tail[s] == 0
+            else np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
+            for s in range(p + 1)
+        ]
 
     @cached_property
     def table(self) -> np.ndarray:
@@ -163,5 +167,3 @@ class TaskBounds:
     def total(self, cell: int, stage: int) -> int:
         """The bound on the steps to the put-down."""
         return min(self.costs[stage][cell] + self.finish(stage), UNREACHABLE)
-
-

@@ -45,8 +45,10 @@ class PresetSpec:
     obstacles: int
 
     def describe(self) -> str:
-        return (f"{self.agents} agents, {self.size}x{self.size} grid, {self.packages} packages, "
-                f"T={self.horizon}, {self.obstacles} random obstacle{'s' if self.obstacles != 1 else ''}")
+        return (
+            f"{self.agents} agents, {self.size}x{self.size} grid, {self.packages} packages, "
+            f"T={self.horizon}, {self.obstacles} random obstacle{'s' if self.obstacles != 1 else ''}"
+        )
 
 
 PRESET_SPECS: dict[str, PresetSpec] = {
@@ -84,19 +86,25 @@ def _sample(spec: PresetSpec, rng: random.Random, name: str) -> Instance | None:
     if not _connected(grid, free):
         return None
     chosen = rng.sample(free, 2 * spec.agents + spec.packages)
-    starts, goals = chosen[: spec.agents], chosen[spec.agents: 2 * spec.agents]
-    packages = chosen[2 * spec.agents:]
+    starts, goals = chosen[: spec.agents], chosen[spec.agents : 2 * spec.agents]
+    packages = chosen[2 * spec.agents :]
     agents = [
-        {"id": f"r{i}", "start": list(starts[i]), "goal": list(goals[i]),
-         "pickups": [list(p) for j, p in enumerate(packages) if j % spec.agents == i]}
+        {
+            "id": f"r{i}",
+            "start": list(starts[i]),
+            "goal": list(goals[i]),
+            "pickups": [list(p) for j, p in enumerate(packages) if j % spec.agents == i],
+        }
         for i in range(spec.agents)
     ]
-    instance = parse_instance({
-        "name": name,
-        "grid": {"width": spec.size, "height": spec.size, "obstacles": [list(c) for c in grid.obstacles]},
-        "horizon": spec.horizon,
-        "agents": agents,
-    })
+    instance = parse_instance(
+        {
+            "name": name,
+            "grid": {"width": spec.size, "height": spec.size, "obstacles": [list(c) for c in grid.obstacles]},
+            "horizon": spec.horizon,
+            "agents": agents,
+        }
+    )
     index = grid_index(instance.grid)
     if all(shortest_length(index, Task.of(index, a)) <= spec.horizon for a in instance.agents):
         return instance
@@ -118,8 +126,15 @@ BYTE_ORDER_MARK = "\ufeff"
 _FREE = frozenset(".GS")
 
 
-def load_movingai(map_path: str | Path, scen_path: str | Path, agents: int, horizon: int | None = None, *,
-                  pickups: int = 0, seed: int = 0) -> Instance:
+def load_movingai(
+    map_path: str | Path,
+    scen_path: str | Path,
+    agents: int,
+    horizon: int | None = None,
+    *,
+    pickups: int = 0,
+    seed: int = 0,
+) -> Instance:
     """The first ``agents`` rows of a MovingAI scenario on its map, read from files (see the module docstring)."""
     map_path, scen_path = Path(map_path), Path(scen_path)
     texts = []
@@ -144,8 +159,16 @@ def load_shipped_movingai(map_name: str, agents: int, horizon: int | None = None
     return load_movingai(MOVINGAI_DIR / f"{map_name}.map", MOVINGAI_DIR / f"{map_name}-random-1.scen", agents, horizon)
 
 
-def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | None = None, *,
-                   name: str | None = None, pickups: int = 0, seed: int = 0) -> Instance:
+def parse_movingai(
+    map_text: str,
+    scen_text: str,
+    agents: int,
+    horizon: int | None = None,
+    *,
+    name: str | None = None,
+    pickups: int = 0,
+    seed: int = 0,
+) -> Instance:
     """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
 
     The map name in the scenario is not checked against anything (copies are often renamed); the width and
@@ -171,8 +194,9 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
             # two agents without pickups cannot both end on one goal: refused here rather than solved in vain
             earlier = first_line.setdefault((what, x, y), line_no)
             if earlier != line_no:
-                raise DomainError("scen", f"line {line_no}: the {what} (column {x}, row {y}) is also the {what} "
-                                          f"of line {earlier}")
+                raise DomainError(
+                    "scen", f"line {line_no}: the {what} (column {x}, row {y}) is also the {what} of line {earlier}"
+                )
         chosen.append((flip(sx, sy), flip(gx, gy)))
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
@@ -185,14 +209,17 @@ def parse_movingai(map_text: str, scen_text: str, agents: int, horizon: int | No
         "name": name or movingai_name("movingai", agents, pickups, seed),
         "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
         "horizon": horizon,
-        "agents": [{"id": f"a{i}", "start": list(s), "pickups": [list(p) for p in ps], "goal": list(g)}
-                   for i, ((s, g), ps) in enumerate(zip(chosen, drawn))],
+        "agents": [
+            {"id": f"a{i}", "start": list(s), "pickups": [list(p) for p in ps], "goal": list(g)}
+            for i, ((s, g), ps) in enumerate(zip(chosen, drawn))
+        ],
     }
     return parse_instance(data)
 
 
-def _drawn_pickups(index: GridIndex, chosen: list[tuple[Cell, Cell]], per_agent: int, seed: int,
-                   line_numbers: list[int]) -> list[list[Cell]]:
+def _drawn_pickups(
+    index: GridIndex, chosen: list[tuple[Cell, Cell]], per_agent: int, seed: int, line_numbers: list[int]
+) -> list[list[Cell]]:
     """``per_agent`` pickups for each agent, from the free cells its start reaches, drawn again until its whole
     task alone fits ``MAX_HORIZON``; the same for the same seed."""
     rng = random.Random(f"movingai-pickups:{seed}")
@@ -212,8 +239,11 @@ def _drawn_pickups(index: GridIndex, chosen: list[tuple[Cell, Cell]], per_agent:
             if shortest_length(index, Task(index.cell_id(start), tuple(picks), index.cell_id(goal))) <= MAX_HORIZON:
                 break
         else:
-            raise DomainError("pickups", f"line {line_no}: agent a{i}: no {per_agent} pickups drawn in "
-                                         f"{_PICKUP_DRAWS} tries let its task fit the longest horizon {MAX_HORIZON}")
+            raise DomainError(
+                "pickups",
+                f"line {line_no}: agent a{i}: no {per_agent} pickups drawn in "
+                f"{_PICKUP_DRAWS} tries let its task fit the longest horizon {MAX_HORIZON}",
+            )
         drawn.append([index.cell(c) for c in picks])
     return drawn
 
@@ -228,8 +258,11 @@ def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
         if len(parts) == 2 and parts[0].lower() in ("type", "height", "width"):
             header[parts[0].lower()] = parts[1]
         elif parts:
-            raise DomainError("map", f"line {i + 1}: {lines[i].strip()[:40]!r} is not a header line "
-                                     "(expected 'type octile', 'height H', 'width W' and 'map')")
+            raise DomainError(
+                "map",
+                f"line {i + 1}: {lines[i].strip()[:40]!r} is not a header line "
+                "(expected 'type octile', 'height H', 'width W' and 'map')",
+            )
         i += 1
     if i == len(lines):
         raise DomainError("map", "no 'map' line: a MovingAI map starts with type, height, width and 'map'")
@@ -237,7 +270,7 @@ def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
         raise DomainError("map", f"type {header.get('type', '(missing)')!r} is not supported (expected 'type octile')")
     width = _header_int(header, "width")
     height = _header_int(header, "height")
-    grid_lines = [line.rstrip("\r\n \t") for line in lines[i + 1:]]
+    grid_lines = [line.rstrip("\r\n \t") for line in lines[i + 1 :]]
     while grid_lines and not grid_lines[-1]:
         grid_lines.pop()
     if len(grid_lines) != height:
@@ -250,15 +283,18 @@ def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
             if ch in _BLOCKED:
                 blocked.add((col, row))
             elif ch not in _FREE:
-                raise DomainError("map", f"line {i + 2 + row}, column {col}: unknown character {ch!r} "
-                                         "(free: . G S; blocked: @ O T W)")
+                raise DomainError(
+                    "map", f"line {i + 2 + row}, column {col}: unknown character {ch!r} (free: . G S; blocked: @ O T W)"
+                )
     return width, height, blocked
 
 
 def _header_int(header: dict[str, str], key: str) -> int:
     value = header.get(key)
     if value is None or not value.isdigit():
-        raise DomainError("map", f"header '{key}' is {'missing' if value is None else repr(value)}: expected a positive integer")
+        raise DomainError(
+            "map", f"header '{key}' is {'missing' if value is None else repr(value)}: expected a positive integer"
+        )
     number = int(value)
     if not 1 <= number <= MAX_GRID_SIDE:
         raise DomainError("map", f"{key} {number} is outside 1..{MAX_GRID_SIDE}")
@@ -280,8 +316,11 @@ def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[i
         if len(cols) != 9:
             cols = line.split()
         if len(cols) != 9:
-            raise DomainError("scen", f"line {n}: {len(cols)} columns, expected 9 (bucket, map, width, height, "
-                                      "start x, start y, goal x, goal y, optimal length)")
+            raise DomainError(
+                "scen",
+                f"line {n}: {len(cols)} columns, expected 9 (bucket, map, width, height, "
+                "start x, start y, goal x, goal y, optimal length)",
+            )
         try:
             w, h, sx, sy, gx, gy = (int(v) for v in cols[2:8])
         except ValueError:
@@ -290,26 +329,35 @@ def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[i
             raise DomainError("scen", f"line {n}: the scenario is for a {w}x{h} map, the map is {width}x{height}")
         for what, x, y in (("start", sx, sy), ("goal", gx, gy)):
             if not (0 <= x < width and 0 <= y < height):
-                raise DomainError("scen", f"line {n}: the {what} (column {x}, row {y}) is outside the {width}x{height} map")
+                raise DomainError(
+                    "scen", f"line {n}: the {what} (column {x}, row {y}) is outside the {width}x{height} map"
+                )
         rows.append((n, (sx, sy, gx, gy)))
     return rows
 
 
-def _derived_horizon(index: GridIndex, chosen: list[tuple[Cell, Cell]], line_numbers: list[int],
-                     pickups: list[list[Cell]]) -> int:
+def _derived_horizon(
+    index: GridIndex, chosen: list[tuple[Cell, Cell]], line_numbers: list[int], pickups: list[list[Cell]]
+) -> int:
     longest = 0
     for i, ((start, goal), line_no, picks) in enumerate(zip(chosen, line_numbers, pickups)):
         d = index.distances(index.cell_id(goal))[index.cell_id(start)]
         if d >= UNREACHABLE:
-            raise DomainError("scen", f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the "
-                                      f"start {list(start)}")
+            raise DomainError(
+                "scen",
+                f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the start {list(start)}",
+            )
         if d > MAX_HORIZON:  # no horizon allowed would let this agent finish: say so rather than import it
-            raise DomainError("scen", f"line {line_no}: agent a{i} needs {d} steps from its start to its goal, more "
-                                      f"than the longest horizon {MAX_HORIZON}: take fewer agents, or give a horizon "
-                                      "to import them anyway (that agent cannot finish)")
+            raise DomainError(
+                "scen",
+                f"line {line_no}: agent a{i} needs {d} steps from its start to its goal, more "
+                f"than the longest horizon {MAX_HORIZON}: take fewer agents, or give a horizon "
+                "to import them anyway (that agent cannot finish)",
+            )
         if picks:  # the whole task: to each pickup in order, a pick-up at each, then the goal and the put-down
-            d = shortest_length(index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks),
-                                            index.cell_id(goal)))
+            d = shortest_length(
+                index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks), index.cell_id(goal))
+            )
         longest = max(longest, d)
     return min(MAX_HORIZON, 2 * longest + 10)
 
@@ -331,8 +379,11 @@ def maze_rows(rooms: int, corridor: int, seed: int) -> list[str]:
     seen, stack = {(0, 0)}, [(0, 0)]
     while stack:
         cx, cy = stack[-1]
-        options = [(cx + dx, cy + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
-                   if 0 <= cx + dx < rooms and 0 <= cy + dy < rooms and (cx + dx, cy + dy) not in seen]
+        options = [
+            (cx + dx, cy + dy)
+            for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+            if 0 <= cx + dx < rooms and 0 <= cy + dy < rooms and (cx + dx, cy + dy) not in seen
+        ]
         if not options:
             stack.pop()
             continue

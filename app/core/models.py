@@ -60,8 +60,10 @@ def tucker_rank_problem(ranks, shape: tuple[int, int, int] | None = None) -> str
     for rank, dim, mode in zip(ranks, shape, ("agents", "timesteps", "actions")):
         limit = min(dim, total // dim) if dim else 0
         if rank > limit:
-            return (f"tucker_ranks {tuple(ranks)}: the {mode} rank {rank} exceeds {limit}, the most a tensor of "
-                    f"shape {tuple(shape)} allows")
+            return (
+                f"tucker_ranks {tuple(ranks)}: the {mode} rank {rank} exceeds {limit}, the most a tensor of "
+                f"shape {tuple(shape)} allows"
+            )
     return None
 
 
@@ -80,11 +82,17 @@ class AnalysisParams(TensorParams):
     """Every parameter of a tensor analysis, with its bounds: the one definition the core, the CLI and the API use."""
 
     tucker_ranks: tuple[int, int, int] | None = Field(
-        default=None, description="Tucker ranks (P, Q, S), each at least 1 and at most its mode allows "
-        "(tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))")
+        default=None,
+        description="Tucker ranks (P, Q, S), each at least 1 and at most its mode allows "
+        "(tucker_rank_problem); default (min(N, 3), min(T, 4), min(K, 3))",
+    )
     rank_time_limit: float = Field(
-        default=10.0, gt=0.0, le=600.0, description="seconds the CP rank search may take; past them R* is the "
-        "best upper bound found (cp_rank_exact false) and the analysis still completes")
+        default=10.0,
+        gt=0.0,
+        le=600.0,
+        description="seconds the CP rank search may take; past them R* is the "
+        "best upper bound found (cp_rank_exact false) and the analysis still completes",
+    )
 
     def tensor_params(self) -> TensorParams:
         """The parameters an Analysis reports."""
@@ -123,17 +131,25 @@ def render(c: Constraint) -> str:
     """The paper's text templates, filled in."""
     if c.kind == "avoid":
         x, y = c.cell
-        return (f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
-                "Take an alternate route or wait one step.")
+        return (
+            f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
+            "Take an alternate route or wait one step."
+        )
     if c.kind == "reserve":
-        return (f"RESERVED: Robot {c.other} keeps its route and will be at {_timed_cells(c)}. Do not be in those "
-                f"cells at those timesteps and do not trade places with Robot {c.other}: wait or take another way.")
+        return (
+            f"RESERVED: Robot {c.other} keeps its route and will be at {_timed_cells(c)}. Do not be in those "
+            f"cells at those timesteps and do not trade places with Robot {c.other}: wait or take another way."
+        )
     if c.kind == "synchronize":
-        return (f"SYNCHRONIZE at phase boundary t={c.t}. Complete your current phase actions before "
-                f"timestep {c.t} to avoid the critical coordination window.")
+        return (
+            f"SYNCHRONIZE at phase boundary t={c.t}. Complete your current phase actions before "
+            f"timestep {c.t} to avoid the critical coordination window."
+        )
     cells = ", ".join(f"({x},{y})" for x, y in c.region)
-    return (f"You share a coordination role with Robot {c.other}. Stagger your movements through the shared "
-            f"region, one of you should delay by 1-2 timesteps: do not enter {cells} before timestep {c.t}.")
+    return (
+        f"You share a coordination role with Robot {c.other}. Stagger your movements through the shared "
+        f"region, one of you should delay by 1-2 timesteps: do not enter {cells} before timestep {c.t}."
+    )
 
 
 def _timed_cells(c: Constraint) -> str:
@@ -148,8 +164,6 @@ def _timed_cells(c: Constraint) -> str:
 
 
 # ---------------------------------------------------------------- the analysis of a joint plan
-
-
 
 
 class RankPoint(BaseModel):
@@ -279,7 +293,7 @@ class Analysis(BaseModel):
     occupancy_vertex_conflicts: int | None = None
     detector: DetectorMetrics | None = None
 
-    def without_cp(self) -> "Analysis":
+    def without_cp(self) -> Analysis:
         """This analysis without its CP factors (``cp`` None): what every default document gives."""
         return self if self.cp is None else self.model_copy(update={"cp": None})
 
@@ -312,8 +326,11 @@ class SolveConfig(AnalysisParams):
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
     max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
-    keep_cp_factors: bool = Field(default=False, description="keep the CP factors of every analysis in the "
-                                  "result (agents x R*, R* >= N: N^2 numbers each); else `analysis.cp` is null")
+    keep_cp_factors: bool = Field(
+        default=False,
+        description="keep the CP factors of every analysis in the "
+        "result (agents x R*, R* >= N: N^2 numbers each); else `analysis.cp` is null",
+    )
     llm: LLMSettings = Field(default_factory=LLMSettings)
 
     def analysis_params(self) -> AnalysisParams:
@@ -471,8 +488,10 @@ class SolveResult(BaseModel):
     def __repr__(self) -> str:
         # Short: asyncio.run (Python 3.11) formats its main task, result included, when it closes; the full
         # repr of a 200-agent result took seconds.
-        return (f"SolveResult(converged={self.converged}, repaired={self.repaired}, conflict_free={self.conflict_free}, "
-                f"best_iteration={self.best_iteration}, iterations={len(self.iterations)})")
+        return (
+            f"SolveResult(converged={self.converged}, repaired={self.repaired}, conflict_free={self.conflict_free}, "
+            f"best_iteration={self.best_iteration}, iterations={len(self.iterations)})"
+        )
 
     @computed_field
     @property

@@ -6,7 +6,6 @@ sorting hashed (t, cell) keys, O(N*T log(N*T)), never by comparing every pair of
 
 from __future__ import annotations
 
-
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_serializer
 
@@ -22,7 +21,8 @@ _PUT = ACTION_INDEX["put-down"]
 def action_indices(plan: JointPlan) -> np.ndarray:
     """The plan as an int array of shape (N, T) of indices into ``ACTIONS``."""
     return np.array([[ACTION_INDEX[a] for a in row] for row in plan.actions], dtype=np.int64).reshape(
-        len(plan.actions), plan.horizon)
+        len(plan.actions), plan.horizon
+    )
 
 
 class SimulationResult(BaseModel):
@@ -135,8 +135,9 @@ def _replay_deliveries(instance: Instance, actions: np.ndarray, cells: np.ndarra
     goals = [a.goal[1] * width + a.goal[0] for a in instance.agents]
     next_pickup, carrying, delivered = [0] * n, [0] * n, [0] * n
     state_at_invalid = {}
-    events = zip(event_i.tolist(), event_t.tolist(), cells[event_i, event_t].tolist(),
-                 actions[event_i, event_t].tolist())
+    events = zip(
+        event_i.tolist(), event_t.tolist(), cells[event_i, event_t].tolist(), actions[event_i, event_t].tolist()
+    )
     for i, t, here, action in events:
         if action == _PICK:
             if next_pickup[i] < len(pickups[i]) and here == pickups[i][next_pickup[i]]:
@@ -155,7 +156,10 @@ def _replay_deliveries(instance: Instance, actions: np.ndarray, cells: np.ndarra
 
 
 def _describe_invalid(
-    instance: Instance, actions: np.ndarray, positions: np.ndarray, invalid: np.ndarray,
+    instance: Instance,
+    actions: np.ndarray,
+    positions: np.ndarray,
+    invalid: np.ndarray,
     pickup_state: dict[tuple[int, int], tuple[int, int]],
 ) -> list[InvalidAction]:
     """Reasons for the invalid steps, sorted by (t, agent); ``pickup_state`` is (next pickup, carrying)
@@ -167,8 +171,11 @@ def _describe_invalid(
         agent, name = instance.agents[i], ACTIONS[actions[i, t]]
         x, y = positions[i, t].tolist()
         next_pickup, carrying = pickup_state.get((i, t), (0, 0))
-        out.append(InvalidAction(agent=agent.id, t=t, action=name,
-                                 reason=_reason(name, (x, y), agent, next_pickup, carrying, grid)))
+        out.append(
+            InvalidAction(
+                agent=agent.id, t=t, action=name, reason=_reason(name, (x, y), agent, next_pickup, carrying, grid)
+            )
+        )
     return out
 
 

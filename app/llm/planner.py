@@ -47,11 +47,11 @@ from typing import Any, Literal
 import openai
 
 from app.core.domain import ACTIONS, Instance
-from app.core.simulate import simulate, single_agent_instance
 from app.core.loop import refine
 from app.core.loop.builtin_planner import BuiltinPlanner
 from app.core.loop.planner import AgentProblem, Planner, PlannerCall, PlanResult
 from app.core.models import LLMSettings, SolveConfig, SolveResult
+from app.core.simulate import simulate, single_agent_instance
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
 from app.llm.retry import retry_after_seconds
 
@@ -64,18 +64,32 @@ DEFAULTS: dict[str, Any] = {
     "retries": 2,
     "concurrency": 8,
 }
-_ENV_TYPES = {"model": str, "temperature": float, "max_tokens": int, "timeout": float, "retries": int,
-              "concurrency": int}
+_ENV_TYPES = {
+    "model": str,
+    "temperature": float,
+    "max_tokens": int,
+    "timeout": float,
+    "retries": int,
+    "concurrency": int,
+}
 
 BUDGET_DEFAULTS: dict[str, int | None] = {"max_in_flight": 16, "requests_per_minute": None}
 
-SYSTEM_PROMPT = ("You plan the actions of robots on a grid for a multi-robot delivery task. "
-                 "Answer with JSON only, no explanations.")
+SYSTEM_PROMPT = (
+    "You plan the actions of robots on a grid for a multi-robot delivery task. Answer with JSON only, no explanations."
+)
 
 
 # The SDK's own variables: the endpoint and its credentials.
-ENDPOINT_VARIABLES = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_ORG_ID", "OPENAI_PROJECT_ID",
-                      "AZURE_OPENAI_ENDPOINT", "AZURE_OPENAI_API_KEY", "OPENAI_API_VERSION")
+ENDPOINT_VARIABLES = (
+    "OPENAI_API_KEY",
+    "OPENAI_BASE_URL",
+    "OPENAI_ORG_ID",
+    "OPENAI_PROJECT_ID",
+    "AZURE_OPENAI_ENDPOINT",
+    "AZURE_OPENAI_API_KEY",
+    "OPENAI_API_VERSION",
+)
 
 
 @dataclass(frozen=True)
@@ -92,10 +106,16 @@ class LLMEnvironment:
     budget_directory: str | None = None
 
     @classmethod
-    def read(cls, budget_directory: str | None = None) -> "LLMEnvironment":
+    def read(cls, budget_directory: str | None = None) -> LLMEnvironment:
         """The LLM variables of this process' environment, now."""
-        return cls({name: value for name, value in os.environ.items()
-                    if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES}, budget_directory)
+        return cls(
+            {
+                name: value
+                for name, value in os.environ.items()
+                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES
+            },
+            budget_directory,
+        )
 
     def get(self, variable: str) -> str | None:
         return self.variables.get(variable, "").strip() or None
@@ -147,17 +167,50 @@ class LLMEnvironment:
 # ---------------------------------------------------------------- parsing answers
 
 _ALIASES = {
-    "move-n": "move-N", "n": "move-N", "north": "move-N", "up": "move-N", "move-north": "move-N", "move-up": "move-N",
-    "move-s": "move-S", "s": "move-S", "south": "move-S", "down": "move-S", "move-south": "move-S",
+    "move-n": "move-N",
+    "n": "move-N",
+    "north": "move-N",
+    "up": "move-N",
+    "move-north": "move-N",
+    "move-up": "move-N",
+    "move-s": "move-S",
+    "s": "move-S",
+    "south": "move-S",
+    "down": "move-S",
+    "move-south": "move-S",
     "move-down": "move-S",
-    "move-e": "move-E", "e": "move-E", "east": "move-E", "right": "move-E", "move-east": "move-E",
+    "move-e": "move-E",
+    "e": "move-E",
+    "east": "move-E",
+    "right": "move-E",
+    "move-east": "move-E",
     "move-right": "move-E",
-    "move-w": "move-W", "w": "move-W", "west": "move-W", "left": "move-W", "move-west": "move-W",
+    "move-w": "move-W",
+    "w": "move-W",
+    "west": "move-W",
+    "left": "move-W",
+    "move-west": "move-W",
     "move-left": "move-W",
-    "pick-up": "pick-up", "pickup": "pick-up", "pick": "pick-up", "grab": "pick-up", "collect": "pick-up",
-    "put-down": "put-down", "putdown": "put-down", "put": "put-down", "drop": "put-down", "drop-off": "put-down",
-    "dropoff": "put-down", "deliver": "put-down", "place": "put-down",
-    "wait": "wait", "stay": "wait", "hold": "wait", "idle": "wait", "noop": "wait", "no-op": "wait", "none": "wait",
+    "pick-up": "pick-up",
+    "pickup": "pick-up",
+    "pick": "pick-up",
+    "grab": "pick-up",
+    "collect": "pick-up",
+    "put-down": "put-down",
+    "putdown": "put-down",
+    "put": "put-down",
+    "drop": "put-down",
+    "drop-off": "put-down",
+    "dropoff": "put-down",
+    "deliver": "put-down",
+    "place": "put-down",
+    "wait": "wait",
+    "stay": "wait",
+    "hold": "wait",
+    "idle": "wait",
+    "noop": "wait",
+    "no-op": "wait",
+    "none": "wait",
 }
 _PLAN_KEYS = ("actions", "plan", "moves", "steps")
 _FENCE = re.compile(r"```[A-Za-z0-9_-]*\s*\n?(.*?)```", re.DOTALL)
@@ -278,8 +331,10 @@ def _cell(c) -> str:
 def _task_sentence(agent) -> str:
     if agent.pickups:
         cells = ", then ".join(_cell(p) for p in agent.pickups)
-        return (f"go to {cells} in this order and do pick-up at each, then go to the goal {_cell(agent.goal)} "
-                "and do put-down there")
+        return (
+            f"go to {cells} in this order and do pick-up at each, then go to the goal {_cell(agent.goal)} "
+            "and do put-down there"
+        )
     return f"be at the goal {_cell(agent.goal)} at the last timestep"
 
 
@@ -312,8 +367,11 @@ def agent_prompt(problem: AgentProblem) -> str:
         lines += ["", "Other robots already planned; their cells at timesteps 0, 1, 2, ... are:"]
         lines += [f"Robot {rid}: " + " ".join(_cell(c) for c in cells) for rid, cells in problem.reserved.items()]
         lines.append("Never be in the same cell as another robot at the same timestep, and never swap cells.")
-    lines += ["", f'Answer with JSON only: {{"actions": ["move-N", ...]}} with exactly {problem.horizon} actions '
-                  "(use wait when done)."]
+    lines += [
+        "",
+        f'Answer with JSON only: {{"actions": ["move-N", ...]}} with exactly {problem.horizon} actions '
+        "(use wait when done).",
+    ]
     return "\n".join(lines)
 
 
@@ -325,14 +383,19 @@ def joint_prompt(problems: list[AgentProblem]) -> str:
     lines += [_robot_text(p.agent) + f" Task: {_task_sentence(p.agent)}." for p in problems]
     lines += ["", "No two robots may be in the same cell at the same timestep, and no two robots may swap cells."]
     example = ", ".join(f'"{p.agent_id}": [...]' for p in problems)
-    lines += ["", f'Answer with JSON only: {{"plans": {{{example}}}}} with exactly {horizon} actions per robot '
-                  "(use wait when done)."]
+    lines += [
+        "",
+        f'Answer with JSON only: {{"plans": {{{example}}}}} with exactly {horizon} actions per robot '
+        "(use wait when done).",
+    ]
     return "\n".join(lines)
 
 
 def _follow_up(error: str, horizon: int) -> str:
-    return (f"Your answer was not accepted: {error}. Answer again with JSON only: "
-            f'{{"actions": [...]}} with exactly {horizon} actions.')
+    return (
+        f"Your answer was not accepted: {error}. Answer again with JSON only: "
+        f'{{"actions": [...]}} with exactly {horizon} actions.'
+    )
 
 
 # ---------------------------------------------------------------- the planner
@@ -354,8 +417,14 @@ class LLMPlanner:
     construction when no model is configured or the endpoint settings are missing.
     """
 
-    def __init__(self, settings: LLMSettings | None = None, *, kind: Literal["openai", "azure"] = "openai",
-                 fallback: Literal["wait", "builtin"] = "wait", environment: LLMEnvironment | None = None):
+    def __init__(
+        self,
+        settings: LLMSettings | None = None,
+        *,
+        kind: Literal["openai", "azure"] = "openai",
+        fallback: Literal["wait", "builtin"] = "wait",
+        environment: LLMEnvironment | None = None,
+    ):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
         if fallback not in ("wait", "builtin"):
@@ -363,8 +432,9 @@ class LLMPlanner:
         environment = environment or LLMEnvironment.read()
         self.settings = environment.settings(settings)
         if not self.settings.model:
-            raise ValueError(f"no LLM model configured for the {kind} planner: set {ENV_PREFIX}MODEL "
-                             "or config.llm.model")
+            raise ValueError(
+                f"no LLM model configured for the {kind} planner: set {ENV_PREFIX}MODEL or config.llm.model"
+            )
         self.name = kind
         self.fallback = fallback
         self._client = _make_client(kind, self.settings, environment)
@@ -400,9 +470,13 @@ class LLMPlanner:
                 error = str(exc)
         results = []
         for k, problem in enumerate(problems):
-            call = PlannerCall(agent_id=problem.agent_id, planner=self.name, model=self.settings.model,
-                               iteration=problem.iteration,
-                               latency_ms=latency)
+            call = PlannerCall(
+                agent_id=problem.agent_id,
+                planner=self.name,
+                model=self.settings.model,
+                iteration=problem.iteration,
+                latency_ms=latency,
+            )
             if k == 0:  # the one request is recorded once, on the first agent
                 call.prompt = _transcript([_message("user", prompt)])
                 call.response = exchange.text
@@ -424,8 +498,9 @@ class LLMPlanner:
 
     async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
         messages = [_message("user", agent_prompt(problem))]
-        call = PlannerCall(agent_id=problem.agent_id, planner=self.name, model=self.settings.model,
-                           iteration=problem.iteration)
+        call = PlannerCall(
+            agent_id=problem.agent_id, planner=self.name, model=self.settings.model, iteration=problem.iteration
+        )
         answers: list[str] = []
         for attempt in range(2):
             exchange, error = await self._exchange(messages)
@@ -445,8 +520,10 @@ class LLMPlanner:
                 call.error = str(exc)
                 if attempt == 0:
                     call.retries += 1
-                    messages = messages + [_message("assistant", exchange.text or ""),
-                                           _message("user", _follow_up(str(exc), problem.horizon))]
+                    messages = messages + [
+                        _message("assistant", exchange.text or ""),
+                        _message("user", _follow_up(str(exc), problem.horizon)),
+                    ]
         return await self._fall_back(problem, call, call.error or "no valid plan")
 
     async def _exchange(self, messages: list[dict]) -> tuple[_Exchange, str | None]:
@@ -459,29 +536,35 @@ class LLMPlanner:
             try:
                 async with self._budget_request():
                     raw = await self._client.chat.completions.with_raw_response.create(
-                        model=s.model, messages=[_message("system", SYSTEM_PROMPT)] + messages,
-                        temperature=s.temperature, max_tokens=s.max_tokens,
+                        model=s.model,
+                        messages=[_message("system", SYSTEM_PROMPT)] + messages,
+                        temperature=s.temperature,
+                        max_tokens=s.max_tokens,
                     )
                     completion = raw.parse()
                 break
             except openai.APIError as exc:
                 wait = self._retry_wait(exc, attempt)
                 if wait is None:
-                    return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), \
-                        self._scrub(_describe_error(exc))
+                    return _Exchange(
+                        text=None, prompt_tokens=None, completion_tokens=None, retries=attempt
+                    ), self._scrub(_describe_error(exc))
                 await asyncio.sleep(wait)
             except ValueError as exc:  # the body is not JSON
-                return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), \
-                    self._scrub(f"the endpoint's answer is not a chat completion: {exc}")
+                return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), self._scrub(
+                    f"the endpoint's answer is not a chat completion: {exc}"
+                )
         usage = getattr(completion, "usage", None)
         try:
             text = completion.choices[0].message.content
         except (AttributeError, IndexError, TypeError):  # a body that is not a chat completion
             text = None
-        exchange = _Exchange(text=text if isinstance(text, str) else None,
-                             prompt_tokens=getattr(usage, "prompt_tokens", None),
-                             completion_tokens=getattr(usage, "completion_tokens", None),
-                             retries=attempt)
+        exchange = _Exchange(
+            text=text if isinstance(text, str) else None,
+            prompt_tokens=getattr(usage, "prompt_tokens", None),
+            completion_tokens=getattr(usage, "completion_tokens", None),
+            retries=attempt,
+        )
         if not text or not text.strip():
             return exchange, "the endpoint returned empty content"
         return exchange, None
@@ -535,17 +618,24 @@ def _tls_context() -> ssl.SSLContext:
 
 def _make_client(kind: str, settings: LLMSettings, environment: LLMEnvironment):
     """The SDK client, every endpoint setting given explicitly from ``environment``."""
-    common = {"timeout": settings.timeout, "max_retries": 0,  # the planner retries, each attempt within the budget
-              "http_client": _http_client(),
-              "organization": environment.get("OPENAI_ORG_ID"), "project": environment.get("OPENAI_PROJECT_ID")}
+    common = {
+        "timeout": settings.timeout,
+        "max_retries": 0,  # the planner retries, each attempt within the budget
+        "http_client": _http_client(),
+        "organization": environment.get("OPENAI_ORG_ID"),
+        "project": environment.get("OPENAI_PROJECT_ID"),
+    }
     if kind == "azure":
         for variable in ("AZURE_OPENAI_ENDPOINT", "OPENAI_API_VERSION"):
             if not environment.get(variable):
                 raise ValueError(f"the azure planner needs {variable} in the environment")
         try:
-            return openai.AsyncAzureOpenAI(azure_endpoint=environment.get("AZURE_OPENAI_ENDPOINT"),
-                                           api_key=environment.get("AZURE_OPENAI_API_KEY"),
-                                           api_version=environment.get("OPENAI_API_VERSION"), **common)
+            return openai.AsyncAzureOpenAI(
+                azure_endpoint=environment.get("AZURE_OPENAI_ENDPOINT"),
+                api_key=environment.get("AZURE_OPENAI_API_KEY"),
+                api_version=environment.get("OPENAI_API_VERSION"),
+                **common,
+            )
         except openai.OpenAIError as exc:
             raise ValueError(f"azure planner: {exc}") from None
     base_url = environment.get("OPENAI_BASE_URL")
@@ -604,8 +694,9 @@ def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = N
     raise ValueError(f"planner: '{config.planner}' is not a planner (expected builtin, openai or azure)")
 
 
-async def solve_with_planner(instance: Instance, config: SolveConfig, *,
-                             llm_environment: LLMEnvironment | None = None, **options: Any) -> SolveResult:
+async def solve_with_planner(
+    instance: Instance, config: SolveConfig, *, llm_environment: LLMEnvironment | None = None, **options: Any
+) -> SolveResult:
     """:func:`app.core.loop.refine.solve` with the planner ``config.planner`` names, closed at the end;
     ``options`` are the loop's (progress, resume_from, executor)."""
     planner = make_planner(config, llm_environment)

@@ -14,10 +14,9 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.middleware.gzip import GZipMiddleware
 from fastapi.openapi.utils import get_openapi
 
-from app.llm.planner import LLMEnvironment
-from app.llm.budget import make_budget_directory
 from app.core.mapf.repair import warm_up
-
+from app.llm.budget import make_budget_directory
+from app.llm.planner import LLMEnvironment
 from app.service.compute import AnalysisPool
 from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
 from app.service.deps import Services
@@ -27,7 +26,8 @@ from app.service.lock import DatabaseLock
 from app.service.metrics import Metrics
 from app.service.middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
 from app.service.repository import Repository
-from app.service.routes import analyze, dashboard, health, instances, jobs, metrics as metrics_route, presets, solve
+from app.service.routes import analyze, dashboard, health, instances, jobs, presets, solve
+from app.service.routes import metrics as metrics_route
 from app.service.routes.health import package_version
 from app.service.runner import JobRunner
 from app.service.settings import Settings
@@ -78,8 +78,11 @@ async def lifespan(app: FastAPI):
         LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
         events, runner = _jobs_machinery(settings, repository, budget_directory)
         metrics = Metrics(repository)
-        analysis = AnalysisPool(settings.analysis_workers, settings.analysis_timeout,
-                                observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds))
+        analysis = AnalysisPool(
+            settings.analysis_workers,
+            settings.analysis_timeout,
+            observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds),
+        )
         figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
         analysis.warm_up()
         figure_pool.warm_up()
@@ -98,8 +101,9 @@ async def lifespan(app: FastAPI):
         yield
 
 
-def _jobs_machinery(settings: Settings, repository: Repository,
-                    budget_directory: str) -> tuple[JobEvents, "JobRunner | QueueClient"]:
+def _jobs_machinery(
+    settings: Settings, repository: Repository, budget_directory: str
+) -> tuple[JobEvents, JobRunner | QueueClient]:
     if settings.distributed:
         from app.service.queue import QueueClient
 

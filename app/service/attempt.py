@@ -4,20 +4,27 @@ child process (``solve_process.run_job``), followed until it ends, killed when a
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
-from typing import Callable
 
 from app.llm.planner import LLMEnvironment
-
 from app.service.processes import Lifeline
 from app.service.solve_process import run_job
 
 
 class SolveAttempt:
-    def __init__(self, context: BaseContext, lifeline: Lifeline, *, job_id: str, attempt: int, database_url: str,
-                 budget_directory: str | None):
+    def __init__(
+        self,
+        context: BaseContext,
+        lifeline: Lifeline,
+        *,
+        job_id: str,
+        attempt: int,
+        database_url: str,
+        budget_directory: str | None,
+    ):
         self.job_id = job_id
         self._budget_directory = budget_directory  # the LLM request budget shared by the parent's solves
         self.attempt = attempt
@@ -38,7 +45,14 @@ class SolveAttempt:
         receiver, sender = self._context.Pipe(duplex=False)
         self._process = self._context.Process(
             target=run_job,
-            args=(self.job_id, self.attempt, self._database_url, sender, self._lifeline.child_end, LLMEnvironment.read(budget_directory=self._budget_directory)),
+            args=(
+                self.job_id,
+                self.attempt,
+                self._database_url,
+                sender,
+                self._lifeline.child_end,
+                LLMEnvironment.read(budget_directory=self._budget_directory),
+            ),
             name=f"solve-{self.job_id[:8]}",
             daemon=True,
         )

@@ -18,15 +18,12 @@ from typing import Any
 
 import orjson
 
-from app.core.tensor.analysis import analyze
-from app.core.domain import DomainError, Instance, parse_instance
-from app.core.models import Analysis, RepairReport
 from app.api_models import Detail
-from app.core.models import Conflict
-
+from app.core.domain import DomainError, Instance, parse_instance
+from app.core.models import Analysis, Conflict, RepairReport
+from app.core.tensor.analysis import analyze
 from app.service import figures
 from app.service.models import IterationSummary
-
 from app.service.processes import Lifeline, prepare_child, process_context
 
 
@@ -55,8 +52,14 @@ def analysis_figures_to_json(plans: Any, instance: dict | None, params: dict[str
     built = figures.all_figures(analysis, parse_instance(instance, "instance") if instance is not None else None)
     built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
     document = analysis.model_dump(mode="json")
-    return figures.encode_json({"analysis": document, "conflicts": document["conflicts"],
-                                "agent_colors": figures.agent_colors(analysis.agent_ids), "figures": built})
+    return figures.encode_json(
+        {
+            "analysis": document,
+            "conflicts": document["conflicts"],
+            "agent_colors": figures.agent_colors(analysis.agent_ids),
+            "figures": built,
+        }
+    )
 
 
 @functools.lru_cache(maxsize=2)
@@ -72,17 +75,30 @@ def _stored_instance(document: bytes) -> Instance:
     return parse_instance(orjson.loads(document))
 
 
-def figure_to_json(name: str, analysis: bytes | None, instance: dict, summaries: list[dict], repair: dict | None,
-                   selected: int | None, agent: str | None = None,
-                   history: list[tuple[int, list[dict]]] | None = None) -> bytes:
+def figure_to_json(
+    name: str,
+    analysis: bytes | None,
+    instance: dict,
+    summaries: list[dict],
+    repair: dict | None,
+    selected: int | None,
+    agent: str | None = None,
+    history: list[tuple[int, list[dict]]] | None = None,
+) -> bytes:
     """One figure of a stored run, encoded. ``analysis`` is the stored Analysis JSON as read from the database
     (validated here, in the worker); ``history`` the stored iterations' exact conflicts. Raises FigureError when
     the data cannot make the figure."""
     inputs = figures.FigureInputs(
         analysis=_stored_analysis(analysis) if analysis is not None else None,
-        instance=_stored_instance(figures.encode_json(instance)), iterations=[IterationSummary.model_validate(s) for s in summaries],
-        selected=selected, repair=RepairReport.model_validate(repair) if repair else None, agent=agent,
-        history=[(number, [Conflict.model_validate(c) for c in conflicts or []]) for number, conflicts in history or []])
+        instance=_stored_instance(figures.encode_json(instance)),
+        iterations=[IterationSummary.model_validate(s) for s in summaries],
+        selected=selected,
+        repair=RepairReport.model_validate(repair) if repair else None,
+        agent=agent,
+        history=[
+            (number, [Conflict.model_validate(c) for c in conflicts or []]) for number, conflicts in history or []
+        ],
+    )
     return figures.encode_json(figures.build_figure(name, inputs))
 
 
@@ -103,8 +119,7 @@ class AnalysisPool:
 
     ``observe(seconds, outcome)``, when given, hears of every analysis: ``ok``, ``invalid`` or ``timeout``."""
 
-    def __init__(self, workers: int, timeout: float | None = None,
-                 observe: Callable[[float, str], None] | None = None):
+    def __init__(self, workers: int, timeout: float | None = None, observe: Callable[[float, str], None] | None = None):
         self.workers = workers
         self.timeout = timeout
         self.observe = observe
@@ -119,7 +134,10 @@ class AnalysisPool:
         context = process_context()
         self._lifeline = Lifeline(context)
         return ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=context, initializer=prepare_child, initargs=(self._lifeline.child_end,)
+            max_workers=self.workers,
+            mp_context=context,
+            initializer=prepare_child,
+            initargs=(self._lifeline.child_end,),
         )
 
     def warm_up(self) -> None:
@@ -134,8 +152,9 @@ class AnalysisPool:
 
         self._starting = [_STARTER.submit(start_workers)]
 
-    async def analyze_json(self, plans: Any, instance: dict | None, params: dict[str, Any],
-                           detail: Detail = "default") -> bytes:
+    async def analyze_json(
+        self, plans: Any, instance: dict | None, params: dict[str, Any], detail: Detail = "default"
+    ) -> bytes:
         """The Analysis JSON document (CP factors with ``detail="full"``), encoded (the cheapest way to send it
         on); raises DomainError for bad input."""
         started = time.perf_counter()
@@ -169,8 +188,10 @@ class AnalysisPool:
             if self.workers:  # a thread cannot be stopped; worker processes can
                 self._restart()
             raise AnalysisTimeout(
-                "plans", f"the analysis took longer than {self.timeout:g} s (TENSORCOORD_ANALYSIS_TIMEOUT); plans "
-                "whose agents use many distinct actions have a large CP rank, which is slow to search") from None
+                "plans",
+                f"the analysis took longer than {self.timeout:g} s (TENSORCOORD_ANALYSIS_TIMEOUT); plans "
+                "whose agents use many distinct actions have a large CP rank, which is slow to search",
+            ) from None
 
     async def _started(self) -> None:
         """Wait until the worker processes have started: their start-up is not part of a call's time limit."""

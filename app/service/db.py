@@ -8,7 +8,6 @@ migrations in ``migrations/``; Alembic is configured here in code, so no ``alemb
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 from alembic import command
@@ -33,7 +32,7 @@ def normalize_url(url: str) -> str:
     """``postgresql://`` and ``postgres://`` URLs get the psycopg 3 driver; other URLs are kept."""
     for prefix in ("postgresql://", "postgres://"):
         if url.startswith(prefix):
-            return "postgresql+psycopg://" + url[len(prefix):]
+            return "postgresql+psycopg://" + url[len(prefix) :]
     return url
 
 
@@ -75,8 +74,7 @@ def make_engine(url: str) -> Engine:
     if not is_sqlite(url):
         return create_engine(url, pool_pre_ping=True, json_serializer=_compact_json)
     _ensure_sqlite_directory(url)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30},
-                           json_serializer=_compact_json)
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, json_serializer=_compact_json)
     event.listen(engine, "connect", _sqlite_pragmas)
     return engine
 
@@ -126,12 +124,14 @@ def check_schema(url: str) -> None:
     try:
         with engine.connect() as connection:
             current = set(MigrationContext.configure(connection).get_current_heads())
-            queue_ready = not is_postgresql(url) or connection.execute(
-                text("SELECT to_regclass('procrastinate_jobs') IS NOT NULL")
-            ).scalar()
+            queue_ready = (
+                not is_postgresql(url)
+                or connection.execute(text("SELECT to_regclass('procrastinate_jobs') IS NOT NULL")).scalar()
+            )
     finally:
         engine.dispose()
     if current != heads or not queue_ready:
         shown = make_url(url).render_as_string(hide_password=True)
-        raise DatabaseNotReady(f"the database {shown} is not initialised or not up to date: "
-                               "run `tensor-coord db upgrade` first")
+        raise DatabaseNotReady(
+            f"the database {shown} is not initialised or not up to date: run `tensor-coord db upgrade` first"
+        )

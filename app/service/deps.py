@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Annotated, Any, Callable, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 from fastapi import Depends, Path, Request
 
@@ -29,13 +30,14 @@ class Services:
     settings: Settings
     repository: Repository
     events: JobEvents
-    runner: "JobRunner | QueueClient"  # the embedded runner, or the distributed queue: the same methods
+    runner: JobRunner | QueueClient  # the embedded runner, or the distributed queue: the same methods
     analysis: AnalysisPool
     figures: AnalysisPool
     metrics: Metrics
     # the health check's own thread: it must not wait behind the requests' database work
     _health_thread: ThreadPoolExecutor = field(
-        default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="health"))
+        default_factory=lambda: ThreadPoolExecutor(max_workers=1, thread_name_prefix="health")
+    )
 
     async def db(self, method: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run a repository method in a worker thread."""

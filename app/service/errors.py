@@ -70,7 +70,9 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         items = [
-            ErrorItem(loc=[part for part in e.get("loc", ()) if isinstance(part, (str, int))], msg=e["msg"], type=e["type"])
+            ErrorItem(
+                loc=[part for part in e.get("loc", ()) if isinstance(part, (str, int))], msg=e["msg"], type=e["type"]
+            )
             for e in jsonable_encoder(exc.errors())
         ]
         return JSONResponse(error_body(*items), status_code=422)

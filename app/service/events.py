@@ -12,8 +12,8 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import defaultdict
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 from app.service.repository import JOB_CHANGES
 
@@ -67,8 +67,9 @@ class PostgresJobEvents(JobEvents):
 
     async def start(self) -> None:
         self._task = asyncio.create_task(self._listen(), name="job-changes")
-        await asyncio.wait([self._task, asyncio.create_task(self._listening.wait())],
-                           return_when=asyncio.FIRST_COMPLETED, timeout=10)
+        await asyncio.wait(
+            [self._task, asyncio.create_task(self._listening.wait())], return_when=asyncio.FIRST_COMPLETED, timeout=10
+        )
 
     async def stop(self) -> None:
         self._stopping = True

@@ -23,29 +23,45 @@ import colorsys
 import itertools
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import orjson
 
 from app.core.domain import ACTION_INDEX, ACTIONS, Instance
-from app.core.models import Analysis, RepairReport
-from app.core.models import Conflict
+from app.core.models import Analysis, Conflict, RepairReport
 from app.core.tensor.encoding import soft_tensor
-
 from app.service.models import IterationSummary
 
 Figure = dict[str, Any]
 
 # The paper's robot colours first (red, blue, green, ...), then evenly spread hues; agents beyond the palette
 # reuse its colours (their paths share a trace), and search or a click tells them apart.
-_PALETTE = ("#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf", "#8c564b", "#e377c2",
-            "#bcbd22", "#7f7f7f")
+_PALETTE = (
+    "#d62728",
+    "#1f77b4",
+    "#2ca02c",
+    "#9467bd",
+    "#ff7f0e",
+    "#17becf",
+    "#8c564b",
+    "#e377c2",
+    "#bcbd22",
+    "#7f7f7f",
+)
 PALETTE_SIZE = 40
 _ACTION_COLORS = ("#4c78a8", "#72b7b2", "#54a24b", "#b5d99c", "#f58518", "#e45756", "#e8e8e8")
-_ACTION_SHORT = {"move-N": "N", "move-S": "S", "move-E": "E", "move-W": "W", "pick-up": "P",
-                 "put-down": "D", "wait": "·"}
+_ACTION_SHORT = {
+    "move-N": "N",
+    "move-S": "S",
+    "move-E": "E",
+    "move-W": "W",
+    "pick-up": "P",
+    "put-down": "D",
+    "wait": "·",
+}
 _COLLISION = "#d00000"
 _OBSTACLE = "#4a4a4a"
 _FREE = "#f4f5f7"
@@ -111,8 +127,14 @@ def _colored(aid: str, color: str) -> str:
 
 
 def _layout(title: str, height: int, **extra: Any) -> dict[str, Any]:
-    return {"title": {"text": title, "x": 0.01, "xanchor": "left"}, "height": height, "font": _FONT,
-            "margin": {"l": 60, "r": 30, "t": 60, "b": 50}, "hoverlabel": {"namelength": -1}, **extra}
+    return {
+        "title": {"text": title, "x": 0.01, "xanchor": "left"},
+        "height": height,
+        "font": _FONT,
+        "margin": {"l": 60, "r": 30, "t": 60, "b": 50},
+        "hoverlabel": {"namelength": -1},
+        **extra,
+    }
 
 
 def _figure(data: list[dict], layout: dict, frames: list[dict] | None = None) -> Figure:
@@ -147,8 +169,17 @@ def _domains(count: int, spacing: float, widths: list[float] | None = None) -> l
 
 
 def _subplot_title(text: str, x_domain: list[float], y_top: float) -> dict[str, Any]:
-    return {"text": text, "x": (x_domain[0] + x_domain[1]) / 2, "y": y_top, "xref": "paper", "yref": "paper",
-            "xanchor": "center", "yanchor": "bottom", "showarrow": False, "font": {"size": 12}}
+    return {
+        "text": text,
+        "x": (x_domain[0] + x_domain[1]) / 2,
+        "y": y_top,
+        "xref": "paper",
+        "yref": "paper",
+        "xanchor": "center",
+        "yanchor": "bottom",
+        "showarrow": False,
+        "font": {"size": 12},
+    }
 
 
 # ---------------------------------------------------------------- agents along an axis
@@ -164,22 +195,46 @@ def _agent_axis(ids: list[str], colors: dict[str, str], selected: int | None) ->
     highlighted agent is always labelled."""
     step = max(1, math.ceil(14 / _row_px(len(ids))))
     shown = [i for i in range(len(ids)) if i % step == 0 or i == selected]
-    return {"type": "category", "autorange": "reversed", "tickvals": [ids[i] for i in shown],
-            "ticktext": [_colored(ids[i], colors[ids[i]]) for i in shown],
-            "tickfont": {"size": 11 if step == 1 else 9}}
+    return {
+        "type": "category",
+        "autorange": "reversed",
+        "tickvals": [ids[i] for i in shown],
+        "ticktext": [_colored(ids[i], colors[ids[i]]) for i in shown],
+        "tickfont": {"size": 11 if step == 1 else 9},
+    }
 
 
 def _row_highlight(n: int, selected: int, color: str, xref: str = "x domain", yref: str = "y") -> list[dict]:
     """Shapes that veil every agent row but ``selected`` and outline that one."""
-    veil = {"type": "rect", "xref": xref, "yref": yref, "x0": 0, "x1": 1, "fillcolor": "white", "opacity": 0.7,
-            "line": {"width": 0}, "layer": "above"}
+    veil = {
+        "type": "rect",
+        "xref": xref,
+        "yref": yref,
+        "x0": 0,
+        "x1": 1,
+        "fillcolor": "white",
+        "opacity": 0.7,
+        "line": {"width": 0},
+        "layer": "above",
+    }
     shapes = []
     if selected > 0:
         shapes.append({**veil, "y0": -0.5, "y1": selected - 0.5})
     if selected < n - 1:
         shapes.append({**veil, "y0": selected + 0.5, "y1": n - 0.5})
-    shapes.append({"type": "rect", "xref": xref, "yref": yref, "x0": 0, "x1": 1, "y0": selected - 0.5,
-                   "y1": selected + 0.5, "line": {"color": color, "width": 2}, "layer": "above"})
+    shapes.append(
+        {
+            "type": "rect",
+            "xref": xref,
+            "yref": yref,
+            "x0": 0,
+            "x1": 1,
+            "y0": selected - 0.5,
+            "y1": selected + 0.5,
+            "line": {"color": color, "width": 2},
+            "layer": "above",
+        }
+    )
     return shapes
 
 
@@ -201,8 +256,15 @@ def _cell_px(width: int, height: int) -> int:
 
 def _map_axes(width: int, height: int) -> dict[str, Any]:
     def axis(size: int, title: str, **extra: Any) -> dict[str, Any]:
-        return {"range": [-0.5, size - 0.5], "dtick": 1 if size <= 20 else None, "showgrid": False,
-                "zeroline": False, "constrain": "domain", "title": {"text": title}, **extra}
+        return {
+            "range": [-0.5, size - 0.5],
+            "dtick": 1 if size <= 20 else None,
+            "showgrid": False,
+            "zeroline": False,
+            "constrain": "domain",
+            "title": {"text": title},
+            **extra,
+        }
 
     return {"xaxis": axis(width, "x"), "yaxis": axis(height, "y", scaleanchor="x", scaleratio=1)}
 
@@ -212,8 +274,10 @@ MIN_WIDTH = 720  # room for the time slider under a small map
 
 def _map_size(width: int, height: int, margin: dict[str, int]) -> dict[str, int]:
     cell = _cell_px(width, height)
-    return {"width": max(width * cell + margin["l"] + margin["r"], MIN_WIDTH),
-            "height": height * cell + margin["t"] + margin["b"]}
+    return {
+        "width": max(width * cell + margin["l"] + margin["r"], MIN_WIDTH),
+        "height": height * cell + margin["t"] + margin["b"],
+    }
 
 
 def grid_figure(inputs: FigureInputs) -> Figure:
@@ -239,19 +303,34 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     data += _path_traces(ids, positions, cell, dim)
     data += _endpoint_traces(instance, ids, cell, dim)
     collisions = _collisions(analysis, ids)
-    data.append({"type": "scatter", "x": [c["x"] for c in collisions], "y": [c["y"] for c in collisions],
-                 "mode": "markers", "name": f"collisions, all t ({len(collisions)})", "opacity": 0.45,
-                 "marker": {"symbol": "square-open", "size": min(cell * 0.8, 24), "color": _COLLISION,
-                            "line": {"width": 1.5}},
-                 "text": [c["label"] for c in collisions], "hoverinfo": "text"})
+    data.append(
+        {
+            "type": "scatter",
+            "x": [c["x"] for c in collisions],
+            "y": [c["y"] for c in collisions],
+            "mode": "markers",
+            "name": f"collisions, all t ({len(collisions)})",
+            "opacity": 0.45,
+            "marker": {
+                "symbol": "square-open",
+                "size": min(cell * 0.8, 24),
+                "color": _COLLISION,
+                "line": {"width": 1.5},
+            },
+            "text": [c["label"] for c in collisions],
+            "hoverinfo": "text",
+        }
+    )
     if selected is not None:
         data += _highlight_traces(instance, ids[selected], positions[selected], cell, collisions)
     first = len(data)
     data += _now_traces(ids, positions, collisions, cell, selected)
     by_time = _by_time(collisions, positions.shape[1])
     xs, ys = positions[:, :, 0].T.tolist(), positions[:, :, 1].T.tolist()  # by timestep
-    frames = [{"name": str(t), "traces": [first, first + 1], "data": _frame_data(xs[t], ys[t], by_time[t])}
-              for t in range(positions.shape[1])]
+    frames = [
+        {"name": str(t), "traces": [first, first + 1], "data": _frame_data(xs[t], ys[t], by_time[t])}
+        for t in range(positions.shape[1])
+    ]
 
     legend_room = 190
     margin = {"l": 50, "r": 20 + legend_room, "t": 90, "b": 110}
@@ -259,19 +338,28 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     if selected is not None:
         mine = sum(ids[selected] in c.agents for c in analysis.conflicts or [])
         subtitle += f"; highlighted {ids[selected]}: {mine} conflict{'' if mine == 1 else 's'} in this plan"
-    layout = _layout(f"Grid: paths and collisions<br><sup>{subtitle}</sup>", 0, **_map_axes(width, height),
-                     legend={"orientation": "v", "x": 1.02, "y": 1, "font": {"size": 11}},
-                     margin=margin, annotations=[_badge(analysis, inputs.repair)],
-                     sliders=[_time_slider(positions.shape[1])], updatemenus=[_play_buttons()],
-                     hovermode="closest", dragmode="pan")
+    layout = _layout(
+        f"Grid: paths and collisions<br><sup>{subtitle}</sup>",
+        0,
+        **_map_axes(width, height),
+        legend={"orientation": "v", "x": 1.02, "y": 1, "font": {"size": 11}},
+        margin=margin,
+        annotations=[_badge(analysis, inputs.repair)],
+        sliders=[_time_slider(positions.shape[1])],
+        updatemenus=[_play_buttons()],
+        hovermode="closest",
+        dragmode="pan",
+    )
     layout.update(_map_size(width, height, margin))
     return _figure(data, layout, frames)
 
 
 def _vertex_check(analysis: Analysis) -> str:
     """The vertex conflicts counted twice: by the simulator and by the occupancy contraction."""
-    return (f"vertex conflicts: {analysis.vertex_conflicts} by the simulator, {analysis.occupancy_vertex_conflicts} "
-            "by the occupancy contraction Σ<sub>c</sub> O(i,t,c)·O(j,t,c)")
+    return (
+        f"vertex conflicts: {analysis.vertex_conflicts} by the simulator, {analysis.occupancy_vertex_conflicts} "
+        "by the occupancy contraction Σ<sub>c</sub> O(i,t,c)·O(j,t,c)"
+    )
 
 
 def _path_offsets(n: int) -> np.ndarray:
@@ -287,9 +375,22 @@ def _obstacles_trace(obstacles: list, width: int, height: int) -> dict[str, Any]
     z = [[0] * width for _ in range(height)]
     for x, y in obstacles:
         z[y][x] = 1
-    return {"type": "heatmap", "z": z, "x0": 0, "dx": 1, "y0": 0, "dy": 1, "name": "obstacles", "zmin": 0, "zmax": 1,
-            "colorscale": [[0, _FREE], [0.5, _FREE], [0.5, _OBSTACLE], [1, _OBSTACLE]], "showscale": False,
-            "hoverinfo": "skip", "xgap": 1, "ygap": 1}
+    return {
+        "type": "heatmap",
+        "z": z,
+        "x0": 0,
+        "dx": 1,
+        "y0": 0,
+        "dy": 1,
+        "name": "obstacles",
+        "zmin": 0,
+        "zmax": 1,
+        "colorscale": [[0, _FREE], [0.5, _FREE], [0.5, _OBSTACLE], [1, _OBSTACLE]],
+        "showscale": False,
+        "hoverinfo": "skip",
+        "xgap": 1,
+        "ygap": 1,
+    }
 
 
 def _stays(positions: np.ndarray) -> list[tuple[list[int], list[int]]]:
@@ -327,13 +428,23 @@ def _path_traces(ids: list[str], positions: np.ndarray, cell: int, dim: bool) ->
             who += [ids[i]] * len(starts) + [None]
             when += _when(starts, ends) + [None]
         alone = len(members) == 1
-        traces.append({
-            "type": "scatter", "mode": "lines", "x": xs[:-1], "y": ys[:-1], "customdata": who[:-1], "text": when[:-1],
-            "name": ids[members[0]] if alone else f"paths in colour {color_index + 1} ({len(members)} agents)",
-            "legendgroup": ids[members[0]] if alone else f"colour-{color_index}", "showlegend": alone,
-            "line": {"color": agent_color(color_index), "width": float(np.clip(cell / 9, 1.5, 3))},
-            "opacity": _DIMMED if dim else 0.75, "connectgaps": False,
-            "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>"})
+        traces.append(
+            {
+                "type": "scatter",
+                "mode": "lines",
+                "x": xs[:-1],
+                "y": ys[:-1],
+                "customdata": who[:-1],
+                "text": when[:-1],
+                "name": ids[members[0]] if alone else f"paths in colour {color_index + 1} ({len(members)} agents)",
+                "legendgroup": ids[members[0]] if alone else f"colour-{color_index}",
+                "showlegend": alone,
+                "line": {"color": agent_color(color_index), "width": float(np.clip(cell / 9, 1.5, 3))},
+                "opacity": _DIMMED if dim else 0.75,
+                "connectgaps": False,
+                "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>",
+            }
+        )
     return traces
 
 
@@ -344,30 +455,63 @@ def _endpoint_traces(instance: Instance, ids: list[str], cell: int, dim: bool) -
     opacity = 0.25 if dim else 0.9
     label_goals = len(ids) <= 12 and cell >= 24
     pickups = [(aid, colors[i], p) for i, aid in enumerate(ids) for p in agents[aid].pickups]
-    starts = {"type": "scatter", "mode": "markers", "name": "starts", "opacity": opacity,
-              "x": [agents[a].start[0] for a in ids], "y": [agents[a].start[1] for a in ids], "customdata": ids,
-              "marker": {"symbol": "circle-open", "size": min(cell * 0.55, 26), "color": colors, "line": {"width": 2}},
-              "hovertemplate": "<b>%{customdata}</b> start<extra></extra>"}
-    goals = {"type": "scatter", "mode": "markers+text" if label_goals else "markers", "name": "goals",
-             "opacity": opacity, "x": [agents[a].goal[0] for a in ids], "y": [agents[a].goal[1] for a in ids],
-             "customdata": ids, "text": [f"G{a}" for a in ids] if label_goals else None,
-             "textposition": "top center", "textfont": {"color": colors, "size": 10},
-             "marker": {"symbol": "x-thin", "size": min(cell * 0.6, 26), "color": colors, "line": {"width": 3, "color": colors}},
-             "hovertemplate": "<b>%{customdata}</b> goal<extra></extra>"}
+    starts = {
+        "type": "scatter",
+        "mode": "markers",
+        "name": "starts",
+        "opacity": opacity,
+        "x": [agents[a].start[0] for a in ids],
+        "y": [agents[a].start[1] for a in ids],
+        "customdata": ids,
+        "marker": {"symbol": "circle-open", "size": min(cell * 0.55, 26), "color": colors, "line": {"width": 2}},
+        "hovertemplate": "<b>%{customdata}</b> start<extra></extra>",
+    }
+    goals = {
+        "type": "scatter",
+        "mode": "markers+text" if label_goals else "markers",
+        "name": "goals",
+        "opacity": opacity,
+        "x": [agents[a].goal[0] for a in ids],
+        "y": [agents[a].goal[1] for a in ids],
+        "customdata": ids,
+        "text": [f"G{a}" for a in ids] if label_goals else None,
+        "textposition": "top center",
+        "textfont": {"color": colors, "size": 10},
+        "marker": {
+            "symbol": "x-thin",
+            "size": min(cell * 0.6, 26),
+            "color": colors,
+            "line": {"width": 3, "color": colors},
+        },
+        "hovertemplate": "<b>%{customdata}</b> goal<extra></extra>",
+    }
     traces = [starts]
     if pickups:
-        traces.append({"type": "scatter", "mode": "markers", "name": "pickups", "opacity": opacity,
-                       "x": [p[2][0] for p in pickups], "y": [p[2][1] for p in pickups],
-                       "customdata": [p[0] for p in pickups],
-                       "marker": {"symbol": "diamond", "size": min(cell * 0.5, 22), "color": [p[1] for p in pickups],
-                                  "line": {"color": "white", "width": 1}},
-                       "hovertemplate": "<b>%{customdata}</b> pickup<extra></extra>"})
+        traces.append(
+            {
+                "type": "scatter",
+                "mode": "markers",
+                "name": "pickups",
+                "opacity": opacity,
+                "x": [p[2][0] for p in pickups],
+                "y": [p[2][1] for p in pickups],
+                "customdata": [p[0] for p in pickups],
+                "marker": {
+                    "symbol": "diamond",
+                    "size": min(cell * 0.5, 22),
+                    "color": [p[1] for p in pickups],
+                    "line": {"color": "white", "width": 1},
+                },
+                "hovertemplate": "<b>%{customdata}</b> pickup<extra></extra>",
+            }
+        )
     traces.append(goals)
     return traces
 
 
-def _highlight_traces(instance: Instance, aid: str, path: np.ndarray, cell: int,
-                      collisions: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _highlight_traces(
+    instance: Instance, aid: str, path: np.ndarray, cell: int, collisions: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
     """The highlighted agent drawn over everything: its whole path, its start, pickups, goal and collisions."""
     agent = next(a for a in instance.agents if a.id == aid)
     color = agent_color([a.id for a in instance.agents].index(aid))
@@ -380,22 +524,59 @@ def _highlight_traces(instance: Instance, aid: str, path: np.ndarray, cell: int,
     mine = [c for c in collisions if aid in c["agents"]]
     width = float(np.clip(cell / 5, 3, 6))
     return [
-        {"type": "scatter", "mode": "lines", "x": xs, "y": ys, "name": f"{aid} (outline)", "showlegend": False,
-         "legendgroup": "highlight",
-         "line": {"color": "white", "width": width + 4}, "hoverinfo": "skip"},
-        {"type": "scatter", "mode": "lines+markers", "x": xs, "y": ys, "name": f"{aid} path", "text": when,
-         "customdata": [aid] * len(xs), "line": {"color": color, "width": width},
-         "marker": {"size": width + 2, "color": color}, "legendgroup": "highlight",
-         "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>"},
-        {"type": "scatter", "mode": "markers+text", "x": marks_x, "y": marks_y, "text": labels,
-         "name": f"{aid} start, pickups, goal", "customdata": [aid] * len(labels), "textposition": "top center",
-         "textfont": {"color": color, "size": 12},
-         "marker": {"symbol": ["circle-open", *["diamond"] * len(agent.pickups), "x-thin"], "size": min(cell * 0.8, 30),
-                    "color": color, "line": {"width": 3, "color": color}}, "legendgroup": "highlight",
-         "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>"},
-        {"type": "scatter", "mode": "markers", "x": [c["x"] for c in mine], "y": [c["y"] for c in mine],
-         "name": f"{aid} collisions ({len(mine)})", "text": [c["label"] for c in mine], "hoverinfo": "text",
-         "marker": {"symbol": "square-open", "size": min(cell, 30), "color": _COLLISION, "line": {"width": 3}}},
+        {
+            "type": "scatter",
+            "mode": "lines",
+            "x": xs,
+            "y": ys,
+            "name": f"{aid} (outline)",
+            "showlegend": False,
+            "legendgroup": "highlight",
+            "line": {"color": "white", "width": width + 4},
+            "hoverinfo": "skip",
+        },
+        {
+            "type": "scatter",
+            "mode": "lines+markers",
+            "x": xs,
+            "y": ys,
+            "name": f"{aid} path",
+            "text": when,
+            "customdata": [aid] * len(xs),
+            "line": {"color": color, "width": width},
+            "marker": {"size": width + 2, "color": color},
+            "legendgroup": "highlight",
+            "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>",
+        },
+        {
+            "type": "scatter",
+            "mode": "markers+text",
+            "x": marks_x,
+            "y": marks_y,
+            "text": labels,
+            "name": f"{aid} start, pickups, goal",
+            "customdata": [aid] * len(labels),
+            "textposition": "top center",
+            "textfont": {"color": color, "size": 12},
+            "marker": {
+                "symbol": ["circle-open", *["diamond"] * len(agent.pickups), "x-thin"],
+                "size": min(cell * 0.8, 30),
+                "color": color,
+                "line": {"width": 3, "color": color},
+            },
+            "legendgroup": "highlight",
+            "hovertemplate": "<b>%{customdata}</b> %{text}<extra></extra>",
+        },
+        {
+            "type": "scatter",
+            "mode": "markers",
+            "x": [c["x"] for c in mine],
+            "y": [c["y"] for c in mine],
+            "name": f"{aid} collisions ({len(mine)})",
+            "text": [c["label"] for c in mine],
+            "hoverinfo": "text",
+            "marker": {"symbol": "square-open", "size": min(cell, 30), "color": _COLLISION, "line": {"width": 3}},
+        },
     ]
 
 
@@ -416,8 +597,16 @@ def _collisions(analysis: Analysis, ids: list[str]) -> list[dict[str, Any]]:
         else:
             x, y = c.cell
             times = (t,)
-        out.append({"x": x, "y": y, "times": times, "kind": c.kind, "agents": (a, b),
-                    "label": f"{c.kind} {a}–{b} at ({c.cell[0]},{c.cell[1]}) t={t}"})
+        out.append(
+            {
+                "x": x,
+                "y": y,
+                "times": times,
+                "kind": c.kind,
+                "agents": (a, b),
+                "label": f"{c.kind} {a}–{b} at ({c.cell[0]},{c.cell[1]}) t={t}",
+            }
+        )
     return out
 
 
@@ -428,29 +617,48 @@ def _positions(analysis: Analysis) -> np.ndarray:
     return np.fromiter(flat, dtype=np.int64, count=n * steps * 2).reshape(n, steps, 2)
 
 
-def _now_traces(ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int,
-                selected: int | None) -> list[dict[str, Any]]:
+def _now_traces(
+    ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int, selected: int | None
+) -> list[dict[str, Any]]:
     """The two animated traces at t = 0: every agent's marker, and the collisions at t."""
     n = len(ids)
     size = float(np.clip(cell * 0.75, 6, 26))
-    marker: dict[str, Any] = {"size": size, "color": [agent_color(i) for i in range(n)],
-                              "line": {"color": "white", "width": 1.5 if cell >= 20 else 0.5}}
+    marker: dict[str, Any] = {
+        "size": size,
+        "color": [agent_color(i) for i in range(n)],
+        "line": {"color": "white", "width": 1.5 if cell >= 20 else 0.5},
+    }
     if selected is not None:
         marker["opacity"] = [1.0 if i == selected else 0.3 for i in range(n)]
         marker["size"] = [size * 1.6 if i == selected else size for i in range(n)]
-        marker["line"] = {"color": ["black" if i == selected else "white" for i in range(n)],
-                          "width": [3 if i == selected else 0.5 for i in range(n)]}
+        marker["line"] = {
+            "color": ["black" if i == selected else "white" for i in range(n)],
+            "width": [3 if i == selected else 0.5 for i in range(n)],
+        }
     labelled = n <= PALETTE_SIZE and cell >= 24
-    frame = _frame_data(positions[:, 0, 0].tolist(), positions[:, 0, 1].tolist(),
-                        [c for c in collisions if 0 in c["times"]])
-    agents_now = {"type": "scatter", **frame[0], "mode": "markers+text" if labelled else "markers",
-                  "name": "agents at t", "customdata": ids, "text": ids if labelled else None,
-                  "textposition": "middle center", "textfont": {"color": "white", "size": 9}, "marker": marker,
-                  "hovertemplate": "<b>%{customdata}</b> at (%{x}, %{y})<extra></extra>"}
-    collisions_now = {"type": "scatter", **frame[1], "mode": "markers", "name": "collision at t",
-                      "hoverinfo": "text",
-                      "marker": {"symbol": "square-open", "size": min(cell * 1.3, 38), "color": _COLLISION,
-                                 "line": {"width": 4}}}
+    frame = _frame_data(
+        positions[:, 0, 0].tolist(), positions[:, 0, 1].tolist(), [c for c in collisions if 0 in c["times"]]
+    )
+    agents_now = {
+        "type": "scatter",
+        **frame[0],
+        "mode": "markers+text" if labelled else "markers",
+        "name": "agents at t",
+        "customdata": ids,
+        "text": ids if labelled else None,
+        "textposition": "middle center",
+        "textfont": {"color": "white", "size": 9},
+        "marker": marker,
+        "hovertemplate": "<b>%{customdata}</b> at (%{x}, %{y})<extra></extra>",
+    }
+    collisions_now = {
+        "type": "scatter",
+        **frame[1],
+        "mode": "markers",
+        "name": "collision at t",
+        "hoverinfo": "text",
+        "marker": {"symbol": "square-open", "size": min(cell * 1.3, 38), "color": _COLLISION, "line": {"width": 4}},
+    }
     return [agents_now, collisions_now]
 
 
@@ -465,8 +673,10 @@ def _by_time(collisions: list[dict[str, Any]], steps: int) -> list[list[dict[str
 
 def _frame_data(xs: list[int], ys: list[int], now: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """What a frame changes: the agents' positions at its t and the collisions ``now`` (those at t)."""
-    return [{"x": xs, "y": ys},
-            {"x": [c["x"] for c in now], "y": [c["y"] for c in now], "text": [c["label"] for c in now]}]
+    return [
+        {"x": xs, "y": ys},
+        {"x": [c["x"] for c in now], "y": [c["y"] for c in now], "text": [c["label"] for c in now]},
+    ]
 
 
 def _badge(analysis: Analysis, repair: RepairReport | None) -> dict[str, Any]:
@@ -487,30 +697,75 @@ def _badge(analysis: Analysis, repair: RepairReport | None) -> dict[str, Any]:
         changed = repair.changed_agents
         who = ", ".join(changed) if len(changed) <= 6 else f"{len(changed)} agents"
         text += f"  |  repair ({repair.method}) changed {who}: cost {repair.sum_of_costs_before} → {repair.sum_of_costs_after}"
-    return {"text": f"<b>{text}</b>", "xref": "paper", "yref": "paper", "x": 0, "y": 1.02, "xanchor": "left",
-            "yanchor": "bottom", "showarrow": False, "bgcolor": color, "font": {"color": "white", "size": 13},
-            "borderpad": 5}
+    return {
+        "text": f"<b>{text}</b>",
+        "xref": "paper",
+        "yref": "paper",
+        "x": 0,
+        "y": 1.02,
+        "xanchor": "left",
+        "yanchor": "bottom",
+        "showarrow": False,
+        "bgcolor": color,
+        "font": {"color": "white", "size": 13},
+        "borderpad": 5,
+    }
 
 
 def _time_slider(steps: int) -> dict[str, Any]:
     every = max(1, steps // 30)  # label at most ~30 ticks
     return {
-        "active": 0, "x": 0.2, "len": 0.8, "y": 0, "yanchor": "top", "pad": {"t": 45},
+        "active": 0,
+        "x": 0.2,
+        "len": 0.8,
+        "y": 0,
+        "yanchor": "top",
+        "pad": {"t": 45},
         "currentvalue": {"prefix": "t = ", "font": {"size": 13}},
-        "steps": [{"method": "animate", "label": str(t) if t % every == 0 else "",
-                   "args": [[str(t)], {"mode": "immediate", "frame": {"duration": 0, "redraw": False},
-                                       "transition": {"duration": 0}}]} for t in range(steps)],
+        "steps": [
+            {
+                "method": "animate",
+                "label": str(t) if t % every == 0 else "",
+                "args": [
+                    [str(t)],
+                    {"mode": "immediate", "frame": {"duration": 0, "redraw": False}, "transition": {"duration": 0}},
+                ],
+            }
+            for t in range(steps)
+        ],
     }
 
 
 def _play_buttons() -> dict[str, Any]:
-    play = {"label": "▶ Play", "method": "animate",
-            "args": [None, {"frame": {"duration": 350, "redraw": False}, "fromcurrent": True,
-                            "transition": {"duration": 0}, "mode": "immediate"}]}
-    pause = {"label": "❚❚ Pause", "method": "animate",
-             "args": [[None], {"frame": {"duration": 0, "redraw": False}, "mode": "immediate"}]}
-    return {"type": "buttons", "direction": "left", "x": 0.0, "y": 0, "xanchor": "left", "yanchor": "top",
-            "pad": {"t": 50, "r": 10}, "showactive": False, "buttons": [play, pause]}
+    play = {
+        "label": "▶ Play",
+        "method": "animate",
+        "args": [
+            None,
+            {
+                "frame": {"duration": 350, "redraw": False},
+                "fromcurrent": True,
+                "transition": {"duration": 0},
+                "mode": "immediate",
+            },
+        ],
+    }
+    pause = {
+        "label": "❚❚ Pause",
+        "method": "animate",
+        "args": [[None], {"frame": {"duration": 0, "redraw": False}, "mode": "immediate"}],
+    }
+    return {
+        "type": "buttons",
+        "direction": "left",
+        "x": 0.0,
+        "y": 0,
+        "xanchor": "left",
+        "yanchor": "top",
+        "pad": {"t": 50, "r": 10},
+        "showactive": False,
+        "buttons": [play, pause],
+    }
 
 
 # ---------------------------------------------------------------- conflict heat map
@@ -539,33 +794,77 @@ def conflict_heatmap_figure(inputs: FigureInputs) -> Figure:
             counts[y, x] += 1
             swaps[y, x] += c.kind == "swap"
             seen.setdefault((x, y), set()).add(number)
-    hover = [[_cell_hover(x, y, counts[y, x], swaps[y, x], seen.get((x, y))) for x in range(width)]
-             for y in range(height)]
+    hover = [
+        [_cell_hover(x, y, counts[y, x], swaps[y, x], seen.get((x, y))) for x in range(width)] for y in range(height)
+    ]
     z = [[v or None for v in row] for row in counts.tolist()]  # no conflict: no colour
     total = int(counts.sum())
     numbers = [number for number, _ in history]
     span = f"iteration {numbers[0]}" if len(numbers) == 1 else f"iterations {numbers[0]}–{numbers[-1]}"
-    data = [_obstacles_trace(instance.grid.obstacles, width, height),
-            {"type": "heatmap", "z": z, "x0": 0, "dx": 1, "y0": 0, "dy": 1, "name": "conflicts per cell",
-             "colorscale": "YlOrRd", "reversescale": True, "zmin": 1, "zmax": max(int(counts.max()), 2), "text": hover,
-             "hovertemplate": "%{text}<extra></extra>", "hoverongaps": False, "xgap": 1, "ygap": 1,
-             "colorbar": {"title": {"text": "conflicts"}, "len": 0.8}}]
+    data = [
+        _obstacles_trace(instance.grid.obstacles, width, height),
+        {
+            "type": "heatmap",
+            "z": z,
+            "x0": 0,
+            "dx": 1,
+            "y0": 0,
+            "dy": 1,
+            "name": "conflicts per cell",
+            "colorscale": "YlOrRd",
+            "reversescale": True,
+            "zmin": 1,
+            "zmax": max(int(counts.max()), 2),
+            "text": hover,
+            "hovertemplate": "%{text}<extra></extra>",
+            "hoverongaps": False,
+            "xgap": 1,
+            "ygap": 1,
+            "colorbar": {"title": {"text": "conflicts"}, "len": 0.8},
+        },
+    ]
     shown = [c for c in analysis.conflicts if aid is None or aid in c.agents]
-    data.append({"type": "scatter", "mode": "markers", "name": f"conflicts of the plan shown ({len(shown)})",
-                 "x": [c.cell[0] for c in shown], "y": [c.cell[1] for c in shown],
-                 "text": [f"{c.kind} {c.agents[0]}–{c.agents[1]} t={c.t}" for c in shown], "hoverinfo": "text",
-                 "marker": {"symbol": "square-open", "size": _cell_px(width, height) * 0.9, "color": "#1f1f1f",
-                            "line": {"width": 2}}})
+    data.append(
+        {
+            "type": "scatter",
+            "mode": "markers",
+            "name": f"conflicts of the plan shown ({len(shown)})",
+            "x": [c.cell[0] for c in shown],
+            "y": [c.cell[1] for c in shown],
+            "text": [f"{c.kind} {c.agents[0]}–{c.agents[1]} t={c.t}" for c in shown],
+            "hoverinfo": "text",
+            "marker": {
+                "symbol": "square-open",
+                "size": _cell_px(width, height) * 0.9,
+                "color": "#1f1f1f",
+                "line": {"width": 2},
+            },
+        }
+    )
     if selected is not None and analysis.positions:
         path = np.asarray(analysis.positions[selected])
-        data.append({"type": "scatter", "mode": "lines", "name": f"{aid}'s path", "x": path[:, 0].tolist(),
-                     "y": path[:, 1].tolist(), "customdata": [aid] * len(path), "hoverinfo": "skip",
-                     "line": {"color": agent_color(selected), "width": 3, "dash": "dot"}})
+        data.append(
+            {
+                "type": "scatter",
+                "mode": "lines",
+                "name": f"{aid}'s path",
+                "x": path[:, 0].tolist(),
+                "y": path[:, 1].tolist(),
+                "customdata": [aid] * len(path),
+                "hoverinfo": "skip",
+                "line": {"color": agent_color(selected), "width": 3, "dash": "dot"},
+            }
+        )
     who = f" involving {aid}" if aid else ""
     margin = {"l": 50, "r": 120, "t": 70, "b": 50}
-    layout = _layout(f"Where conflicts happened{who}: {total} exact conflict{'' if total == 1 else 's'} over {span}",
-                     0, **_map_axes(width, height), margin=margin, dragmode="pan",
-                     legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom"})
+    layout = _layout(
+        f"Where conflicts happened{who}: {total} exact conflict{'' if total == 1 else 's'} over {span}",
+        0,
+        **_map_axes(width, height),
+        margin=margin,
+        dragmode="pan",
+        legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom"},
+    )
     layout.update(_map_size(width, height, margin))
     return _figure(data, layout)
 
@@ -587,21 +886,55 @@ def convergence_figure(inputs: FigureInputs) -> Figure:
         raise FigureError("no iterations recorded yet: a single joint plan has no convergence")
     xs = [r.index for r in iterations]
     data = [
-        {"type": "scatter", "x": xs, "y": [r.n_conflicts for r in iterations], "name": "exact conflicts",
-         "mode": "lines+markers", "line": {"color": _COLLISION, "width": 3}},
-        {"type": "scatter", "x": xs, "y": [r.n_residual for r in iterations], "name": "residual detections (CS > τ)",
-         "mode": "lines+markers", "line": {"color": "#ff9f1c", "dash": "dot", "width": 2}},
-        {"type": "scatter", "x": xs, "y": [r.cc for r in iterations], "name": "CC", "yaxis": "y2",
-         "mode": "lines+markers", "line": {"color": "#1f4e79", "width": 2}},
+        {
+            "type": "scatter",
+            "x": xs,
+            "y": [r.n_conflicts for r in iterations],
+            "name": "exact conflicts",
+            "mode": "lines+markers",
+            "line": {"color": _COLLISION, "width": 3},
+        },
+        {
+            "type": "scatter",
+            "x": xs,
+            "y": [r.n_residual for r in iterations],
+            "name": "residual detections (CS > τ)",
+            "mode": "lines+markers",
+            "line": {"color": "#ff9f1c", "dash": "dot", "width": 2},
+        },
+        {
+            "type": "scatter",
+            "x": xs,
+            "y": [r.cc for r in iterations],
+            "name": "CC",
+            "yaxis": "y2",
+            "mode": "lines+markers",
+            "line": {"color": "#1f4e79", "width": 2},
+        },
     ]
     shapes = []
     if inputs.selected is not None:
-        shapes.append({"type": "line", "xref": "x", "yref": "paper", "x0": inputs.selected, "x1": inputs.selected,
-                       "y0": 0, "y1": 1, "line": {"color": "#999", "dash": "dash"}})
-    layout = _layout("Convergence per iteration", 340, shapes=shapes, legend={"orientation": "h", "y": -0.25},
-                     xaxis={"title": {"text": "iteration"}, "dtick": 1},
-                     yaxis={"title": {"text": "count"}, "rangemode": "tozero"},
-                     yaxis2={"title": {"text": "CC = (R* − N) / N"}, "overlaying": "y", "side": "right", "showgrid": False})
+        shapes.append(
+            {
+                "type": "line",
+                "xref": "x",
+                "yref": "paper",
+                "x0": inputs.selected,
+                "x1": inputs.selected,
+                "y0": 0,
+                "y1": 1,
+                "line": {"color": "#999", "dash": "dash"},
+            }
+        )
+    layout = _layout(
+        "Convergence per iteration",
+        340,
+        shapes=shapes,
+        legend={"orientation": "h", "y": -0.25},
+        xaxis={"title": {"text": "iteration"}, "dtick": 1},
+        yaxis={"title": {"text": "count"}, "rangemode": "tozero"},
+        yaxis2={"title": {"text": "CC = (R* − N) / N"}, "overlaying": "y", "side": "right", "showgrid": False},
+    )
     return _figure(data, layout)
 
 
@@ -620,23 +953,59 @@ def plan_matrix_figure(inputs: FigureInputs) -> Figure:
     for idx, color in enumerate(_ACTION_COLORS):
         scale += [[idx / k, color], [(idx + 1) / k, color]]
     small = actions.size <= 2500
-    heat = {"type": "heatmap", "z": actions.tolist(), "x": _timesteps(actions.shape[1]), "y": ids,
-            "zmin": -0.5, "zmax": k - 0.5, "colorscale": scale, "showscale": False, "xgap": 1, "ygap": 1 if small else 0,
-            "customdata": [[ACTIONS[a] for a in row] for row in actions.tolist()], "name": "actions",
-            "hovertemplate": "<b>%{y}</b> · t=%{x}<br>%{customdata}<extra></extra>"}
+    heat = {
+        "type": "heatmap",
+        "z": actions.tolist(),
+        "x": _timesteps(actions.shape[1]),
+        "y": ids,
+        "zmin": -0.5,
+        "zmax": k - 0.5,
+        "colorscale": scale,
+        "showscale": False,
+        "xgap": 1,
+        "ygap": 1 if small else 0,
+        "customdata": [[ACTIONS[a] for a in row] for row in actions.tolist()],
+        "name": "actions",
+        "hovertemplate": "<b>%{y}</b> · t=%{x}<br>%{customdata}<extra></extra>",
+    }
     if small:
         heat["text"] = [[_ACTION_SHORT[ACTIONS[a]] for a in row] for row in actions.tolist()]
         heat["texttemplate"] = "%{text}"
-    legend = [{"type": "scatter", "x": [None], "y": [None], "mode": "markers", "name": f"{_ACTION_SHORT[a]} {a}",
-               "legendgroup": a, "showlegend": True, "hoverinfo": "skip",
-               "marker": {"symbol": "square", "size": 14, "color": _ACTION_COLORS[i], "line": {"color": "#999", "width": 1}}}
-              for i, a in enumerate(ACTIONS)]
-    layout = _layout("Joint plan matrix Π (agents × timesteps)", 130 + _row_px(len(ids)) * len(ids),
-                     margin={"l": 70, "r": 30, "t": 100, "b": 50},
-                     legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "title": {"text": "action"},
-                             "itemclick": False, "itemdoubleclick": False},
-                     xaxis={"title": {"text": "timestep t"}, "dtick": 1 if actions.shape[1] <= 40 else None, "showgrid": False},
-                     yaxis=_agent_axis(ids, colors, selected))
+    legend = [
+        {
+            "type": "scatter",
+            "x": [None],
+            "y": [None],
+            "mode": "markers",
+            "name": f"{_ACTION_SHORT[a]} {a}",
+            "legendgroup": a,
+            "showlegend": True,
+            "hoverinfo": "skip",
+            "marker": {
+                "symbol": "square",
+                "size": 14,
+                "color": _ACTION_COLORS[i],
+                "line": {"color": "#999", "width": 1},
+            },
+        }
+        for i, a in enumerate(ACTIONS)
+    ]
+    layout = _layout(
+        "Joint plan matrix Π (agents × timesteps)",
+        130 + _row_px(len(ids)) * len(ids),
+        margin={"l": 70, "r": 30, "t": 100, "b": 50},
+        legend={
+            "orientation": "h",
+            "x": 0,
+            "y": 1.0,
+            "yanchor": "bottom",
+            "title": {"text": "action"},
+            "itemclick": False,
+            "itemdoubleclick": False,
+        },
+        xaxis={"title": {"text": "timestep t"}, "dtick": 1 if actions.shape[1] <= 40 else None, "showgrid": False},
+        yaxis=_agent_axis(ids, colors, selected),
+    )
     if selected is not None:
         layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
     return _figure([heat, *legend], layout)
@@ -667,15 +1036,36 @@ def tensor_slices_figure(inputs: FigureInputs) -> Figure:
         aid = ids[i]
         row, col = divmod(k, cols)
         suffix = "" if k == 0 else str(k + 1)
-        layout[f"xaxis{suffix}"] = {"domain": xdoms[col], "anchor": f"y{suffix}",
-                                    **({"title": {"text": "timestep"}} if row == rows - 1 else {})}
-        layout[f"yaxis{suffix}"] = {"domain": ydoms[row], "anchor": f"x{suffix}", "autorange": "reversed",
-                                    "tickfont": {"size": 10}}
-        data.append({"type": "heatmap", "z": _rounded(tensor[k].T, 4), "x": _timesteps(tensor.shape[1]),
-                     "y": list(ACTIONS), "zmin": 0, "zmax": 1, "colorscale": "Blues", "showscale": k == 0,
-                     "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6} if k == 0 else None, "name": aid,
-                     "xaxis": f"x{suffix}", "yaxis": f"y{suffix}", "xgap": 1, "ygap": 1,
-                     "hovertemplate": f"{aid} · t=%{{x}} · %{{y}}: %{{z:.3f}}<extra></extra>"})
+        layout[f"xaxis{suffix}"] = {
+            "domain": xdoms[col],
+            "anchor": f"y{suffix}",
+            **({"title": {"text": "timestep"}} if row == rows - 1 else {}),
+        }
+        layout[f"yaxis{suffix}"] = {
+            "domain": ydoms[row],
+            "anchor": f"x{suffix}",
+            "autorange": "reversed",
+            "tickfont": {"size": 10},
+        }
+        data.append(
+            {
+                "type": "heatmap",
+                "z": _rounded(tensor[k].T, 4),
+                "x": _timesteps(tensor.shape[1]),
+                "y": list(ACTIONS),
+                "zmin": 0,
+                "zmax": 1,
+                "colorscale": "Blues",
+                "showscale": k == 0,
+                "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6} if k == 0 else None,
+                "name": aid,
+                "xaxis": f"x{suffix}",
+                "yaxis": f"y{suffix}",
+                "xgap": 1,
+                "ygap": 1,
+                "hovertemplate": f"{aid} · t=%{{x}} · %{{y}}: %{{z:.3f}}<extra></extra>",
+            }
+        )
         title = _colored(f"T[{aid}, :, :]", colors[aid])
         annotations.append(_subplot_title(f"▶ {title} ◀" if i == selected else title, xdoms[col], ydoms[row][1]))
     title = f"Soft tensor slices (γ = {gamma:g})"
@@ -706,25 +1096,38 @@ def tensor_3d_figure(inputs: FigureInputs) -> Figure:
     data = []
     for levels, opacity in ((others, 0.35 if mine else 0.9), (mine, 0.9)):
         if levels:
-            data.append(_slabs_surface(tensor, levels, [all_ids[shown[level]] for level in levels], opacity,
-                                       showscale=not data))
+            data.append(
+                _slabs_surface(tensor, levels, [all_ids[shown[level]] for level in levels], opacity, showscale=not data)
+            )
     for levels, width in ((others, 6), (mine, 12)):
         if levels:
             data.append(_slab_outlines(levels, [agent_color(shown[level]) for level in levels], horizon, k, width))
     title = "Joint plan tensor T (agents × timesteps × actions)"
     if len(all_ids) > len(shown):
         title += f": {len(shown)} of {len(all_ids)} agents"
-    layout = _layout(title, 520, showlegend=False, scene={
-        "xaxis": {"title": {"text": "timestep"}},
-        "yaxis": {"title": {"text": "action"}, "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
-        "zaxis": {"title": {"text": "agent"}, "tickvals": list(range(len(shown))), "ticktext": [all_ids[i] for i in shown]},
-        "aspectmode": "manual", "aspectratio": {"x": 2, "y": 1, "z": 0.8},
-        "camera": {"eye": {"x": 1.9, "y": -2.0, "z": 1.2}}})
+    layout = _layout(
+        title,
+        520,
+        showlegend=False,
+        scene={
+            "xaxis": {"title": {"text": "timestep"}},
+            "yaxis": {"title": {"text": "action"}, "tickvals": list(range(k)), "ticktext": list(ACTIONS)},
+            "zaxis": {
+                "title": {"text": "agent"},
+                "tickvals": list(range(len(shown))),
+                "ticktext": [all_ids[i] for i in shown],
+            },
+            "aspectmode": "manual",
+            "aspectratio": {"x": 2, "y": 1, "z": 0.8},
+            "camera": {"eye": {"x": 1.9, "y": -2.0, "z": 1.2}},
+        },
+    )
     return _figure(data, layout)
 
 
-def _slabs_surface(tensor: np.ndarray, levels: list[int], ids: list[str], opacity: float,
-                   showscale: bool) -> dict[str, Any]:
+def _slabs_surface(
+    tensor: np.ndarray, levels: list[int], ids: list[str], opacity: float, showscale: bool
+) -> dict[str, Any]:
     """One parametric surface holding the slabs at ``levels`` (tensor index = height): per slab, one row of
     vertices per action (x = t, y = action, z = the level), a row of nulls between slabs so they do not join."""
     _, horizon, k = tensor.shape
@@ -740,10 +1143,22 @@ def _slabs_surface(tensor: np.ndarray, levels: list[int], ids: list[str], opacit
         z += [[level] * horizon] * k
         color += _rounded(tensor[level].T, 4)
         text += [[aid] * horizon] * k
-    return {"type": "surface", "x": x, "y": y, "z": z, "surfacecolor": color, "text": text, "cmin": 0, "cmax": 1,
-            "colorscale": "Blues", "showscale": showscale, "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6},
-            "opacity": opacity, "name": ids[0] if len(ids) == 1 else "agents",
-            "hovertemplate": "%{text} · t=%{x} · k=%{y}<extra></extra>"}
+    return {
+        "type": "surface",
+        "x": x,
+        "y": y,
+        "z": z,
+        "surfacecolor": color,
+        "text": text,
+        "cmin": 0,
+        "cmax": 1,
+        "colorscale": "Blues",
+        "showscale": showscale,
+        "colorbar": {"title": {"text": "T(i,t,k)"}, "len": 0.6},
+        "opacity": opacity,
+        "name": ids[0] if len(ids) == 1 else "agents",
+        "hovertemplate": "%{text} · t=%{x} · k=%{y}<extra></extra>",
+    }
 
 
 def _slab_outlines(levels: list[int], colors: list[str], horizon: int, k: int, width: float) -> dict[str, Any]:
@@ -754,8 +1169,17 @@ def _slab_outlines(levels: list[int], colors: list[str], horizon: int, k: int, w
         y += [0, 0, k - 1, k - 1, 0, None]
         z += [level] * 5 + [None]
         color += [c] * 6
-    return {"type": "scatter3d", "mode": "lines", "x": x[:-1], "y": y[:-1], "z": z[:-1], "hoverinfo": "skip",
-            "name": "outlines", "line": {"color": color[:-1], "width": width}, "connectgaps": False}
+    return {
+        "type": "scatter3d",
+        "mode": "lines",
+        "x": x[:-1],
+        "y": y[:-1],
+        "z": z[:-1],
+        "hoverinfo": "skip",
+        "name": "outlines",
+        "line": {"color": color[:-1], "width": width},
+        "connectgaps": False,
+    }
 
 
 # ---------------------------------------------------------------- residual and conflict scores (Figure 1f)
@@ -768,12 +1192,24 @@ def residual_figure(inputs: FigureInputs) -> Figure:
     colors = agent_colors(ids)
     selected = inputs.agent_index()
     rho = np.asarray(analysis.rho, dtype=float)
-    heat = {"type": "heatmap", "z": _rounded(rho, 5), "x": _timesteps(rho.shape[1]), "y": ids, "colorscale": _HEAT,
-            "colorbar": {"title": {"text": "ρ(i,t)"}}, "xgap": 1, "ygap": 1 if len(ids) <= 60 else 0,
-            "hovertemplate": "<b>%{y}</b> · t=%{x}<br>ρ = %{z:.4f}<extra></extra>"}
-    layout = _layout("Residual ρ(i,t) = ‖E(i,t,:)‖ (agents × timesteps)", 120 + _row_px(len(ids)) * len(ids),
-                     margin={"l": 70, "r": 30, "t": 60, "b": 50},
-                     xaxis={"title": {"text": "timestep t"}}, yaxis=_agent_axis(ids, colors, selected))
+    heat = {
+        "type": "heatmap",
+        "z": _rounded(rho, 5),
+        "x": _timesteps(rho.shape[1]),
+        "y": ids,
+        "colorscale": _HEAT,
+        "colorbar": {"title": {"text": "ρ(i,t)"}},
+        "xgap": 1,
+        "ygap": 1 if len(ids) <= 60 else 0,
+        "hovertemplate": "<b>%{y}</b> · t=%{x}<br>ρ = %{z:.4f}<extra></extra>",
+    }
+    layout = _layout(
+        "Residual ρ(i,t) = ‖E(i,t,:)‖ (agents × timesteps)",
+        120 + _row_px(len(ids)) * len(ids),
+        margin={"l": 70, "r": 30, "t": 60, "b": 50},
+        xaxis={"title": {"text": "timestep t"}},
+        yaxis=_agent_axis(ids, colors, selected),
+    )
     if selected is not None:
         layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
     return _figure([heat], layout)
@@ -820,24 +1256,56 @@ def conflict_scores_figure(inputs: FigureInputs) -> Figure:
     labels = [f"{ids[i]}–{ids[j]}" for i, j in pairs]
     ts = _timesteps(horizon)
     zmax = max(float(scores.max()), tau * 1.5, 1e-9)
-    data = [{"type": "heatmap", "z": _rounded(scores, 5), "x": ts, "y": labels, "zmin": 0, "zmax": zmax,
-             "colorscale": _HEAT, "xgap": 1, "ygap": 1, "name": "CS",
-             "colorbar": {"title": {"text": "CS"}, "tickvals": [0, tau, zmax],
-                          "ticktext": ["0", f"τ = {tau:g}", f"{zmax:.2f}"]},
-             "hovertemplate": "%{y} · t=%{x}<br>CS = %{z:.4f}<extra></extra>"}]
+    data = [
+        {
+            "type": "heatmap",
+            "z": _rounded(scores, 5),
+            "x": ts,
+            "y": labels,
+            "zmin": 0,
+            "zmax": zmax,
+            "colorscale": _HEAT,
+            "xgap": 1,
+            "ygap": 1,
+            "name": "CS",
+            "colorbar": {
+                "title": {"text": "CS"},
+                "tickvals": [0, tau, zmax],
+                "ticktext": ["0", f"τ = {tau:g}", f"{zmax:.2f}"],
+            },
+            "hovertemplate": "%{y} · t=%{x}<br>CS = %{z:.4f}<extra></extra>",
+        }
+    ]
     over = np.argwhere(scores > tau)
-    data.append({"type": "scatter", "x": [ts[t] for _, t in over], "y": [labels[p] for p, _ in over],
-                 "mode": "markers", "name": f"CS > τ ({len(over)})",
-                 "marker": {"symbol": "x", "size": 9, "color": "#ff9f1c", "line": {"width": 1}}})
+    data.append(
+        {
+            "type": "scatter",
+            "x": [ts[t] for _, t in over],
+            "y": [labels[p] for p, _ in over],
+            "mode": "markers",
+            "name": f"CS > τ ({len(over)})",
+            "marker": {"symbol": "x", "size": 9, "color": "#ff9f1c", "line": {"width": 1}},
+        }
+    )
     exact = _exact_marks(analysis, ids, labels)
-    data.append({"type": "scatter", "x": [e[0] for e in exact], "y": [e[1] for e in exact], "mode": "markers",
-                 "name": f"exact conflicts ({len(exact)})",
-                 "marker": {"symbol": "circle-open", "size": 13, "color": _COLLISION, "line": {"width": 2}}})
+    data.append(
+        {
+            "type": "scatter",
+            "x": [e[0] for e in exact],
+            "y": [e[1] for e in exact],
+            "mode": "markers",
+            "name": f"exact conflicts ({len(exact)})",
+            "marker": {"symbol": "circle-open", "size": 13, "color": _COLLISION, "line": {"width": 2}},
+        }
+    )
     which = f": pairs of {ids[selected]}" if selected is not None else ""
-    layout = _layout(f"Conflict scores CS(i,j,t) = ρ(i,t)·ρ(j,t), τ = {tau:g}{which}",
-                     max(240, 80 + 24 * len(labels)) + 60, legend={"orientation": "h", "y": -0.2},
-                     xaxis={"title": {"text": "timestep t"}, "range": [0.5, horizon + 0.5]},
-                     yaxis={"autorange": "reversed", "type": "category"})
+    layout = _layout(
+        f"Conflict scores CS(i,j,t) = ρ(i,t)·ρ(j,t), τ = {tau:g}{which}",
+        max(240, 80 + 24 * len(labels)) + 60,
+        legend={"orientation": "h", "y": -0.2},
+        xaxis={"title": {"text": "timestep t"}, "range": [0.5, horizon + 0.5]},
+        yaxis={"autorange": "reversed", "type": "category"},
+    )
     return _figure(data, layout)
 
 
@@ -869,24 +1337,83 @@ def rank_curve_figure(inputs: FigureInputs) -> Figure:
     n = analysis.n_agents
     ranks = [p.rank for p in curve]
     errors = [p.error for p in curve]
-    data = [{"type": "scatter", "x": ranks, "y": errors, "mode": "lines+markers", "name": "relative error",
-             "line": {"color": "#1f4e79", "width": 2}, "marker": {"size": 8}}]
+    data = [
+        {
+            "type": "scatter",
+            "x": ranks,
+            "y": errors,
+            "mode": "lines+markers",
+            "name": "relative error",
+            "line": {"color": "#1f4e79", "width": 2},
+            "marker": {"size": 8},
+        }
+    ]
     if rank in ranks:
-        data.append({"type": "scatter", "x": [rank], "y": [errors[ranks.index(rank)]], "mode": "markers+text",
-                     "name": f"R* = {rank}", "text": [f"R* = {rank}"], "textposition": "bottom right",
-                     "marker": {"symbol": "star", "size": 18, "color": "#ff9f1c", "line": {"color": "#333", "width": 1}}})
-    shapes = [{"type": "line", "xref": "paper", "yref": "y", "x0": 0, "x1": 1, "y0": eps, "y1": eps,
-               "line": {"color": _COLLISION, "dash": "dash"}},
-              {"type": "line", "xref": "x", "yref": "paper", "x0": n, "x1": n, "y0": 0, "y1": 1,
-               "line": {"color": "#999", "dash": "dot"}}]
-    annotations = [{"text": f"ε = {eps:g}", "xref": "paper", "yref": "y", "x": 1, "y": eps, "xanchor": "right",
-                    "yanchor": "bottom", "showarrow": False},
-                   {"text": f"N = {n}", "xref": "x", "yref": "paper", "x": n, "y": 1, "xanchor": "right",
-                    "yanchor": "top", "showarrow": False}]
-    layout = _layout(f"CP rank curve: R* = {rank}, CC = {analysis.cc:.3g}", 340, shapes=shapes,
-                     annotations=annotations, showlegend=False,
-                     xaxis={"title": {"text": "CP rank R"}, "dtick": 1 if max(ranks) - min(ranks) <= 30 else None},
-                     yaxis={"title": {"text": "‖T − T_R‖ / ‖T‖"}, "rangemode": "tozero"})
+        data.append(
+            {
+                "type": "scatter",
+                "x": [rank],
+                "y": [errors[ranks.index(rank)]],
+                "mode": "markers+text",
+                "name": f"R* = {rank}",
+                "text": [f"R* = {rank}"],
+                "textposition": "bottom right",
+                "marker": {"symbol": "star", "size": 18, "color": "#ff9f1c", "line": {"color": "#333", "width": 1}},
+            }
+        )
+    shapes = [
+        {
+            "type": "line",
+            "xref": "paper",
+            "yref": "y",
+            "x0": 0,
+            "x1": 1,
+            "y0": eps,
+            "y1": eps,
+            "line": {"color": _COLLISION, "dash": "dash"},
+        },
+        {
+            "type": "line",
+            "xref": "x",
+            "yref": "paper",
+            "x0": n,
+            "x1": n,
+            "y0": 0,
+            "y1": 1,
+            "line": {"color": "#999", "dash": "dot"},
+        },
+    ]
+    annotations = [
+        {
+            "text": f"ε = {eps:g}",
+            "xref": "paper",
+            "yref": "y",
+            "x": 1,
+            "y": eps,
+            "xanchor": "right",
+            "yanchor": "bottom",
+            "showarrow": False,
+        },
+        {
+            "text": f"N = {n}",
+            "xref": "x",
+            "yref": "paper",
+            "x": n,
+            "y": 1,
+            "xanchor": "right",
+            "yanchor": "top",
+            "showarrow": False,
+        },
+    ]
+    layout = _layout(
+        f"CP rank curve: R* = {rank}, CC = {analysis.cc:.3g}",
+        340,
+        shapes=shapes,
+        annotations=annotations,
+        showlegend=False,
+        xaxis={"title": {"text": "CP rank R"}, "dtick": 1 if max(ranks) - min(ranks) <= 30 else None},
+        yaxis={"title": {"text": "‖T − T_R‖ / ‖T‖"}, "rangemode": "tozero"},
+    )
     return _figure(data, layout)
 
 
@@ -905,22 +1432,52 @@ def tucker_factors_figure(inputs: FigureInputs) -> Figure:
     bound = float(max(np.abs(u).max(), np.abs(v).max(), np.abs(w).max(), 1e-9))
     common = {"type": "heatmap", "colorscale": "RdBu", "zmid": 0, "zmin": -bound, "zmax": bound, "xgap": 1, "ygap": 1}
     data = [
-        {**common, "z": _rounded(u, 4), "x": [f"role {p + 1}" for p in range(u.shape[1])], "y": ids,
-         "colorbar": {"title": {"text": "loading"}, "len": 0.8}, "name": "U", "ygap": 1 if len(ids) <= 60 else 0,
-         "hovertemplate": "<b>%{y}</b> · %{x}: %{z:.3f}<extra>U</extra>"},
-        {**common, "z": _rounded(v, 4), "x": [f"phase {q + 1}" for q in range(v.shape[1])], "y": _timesteps(v.shape[0]),
-         "showscale": False, "name": "V", "xaxis": "x2", "yaxis": "y2",
-         "hovertemplate": "t=%{y} · %{x}: %{z:.3f}<extra>V</extra>"},
-        {**common, "z": _rounded(w, 4), "x": [f"type {s + 1}" for s in range(w.shape[1])], "y": list(ACTIONS),
-         "showscale": False, "name": "W", "xaxis": "x3", "yaxis": "y3",
-         "hovertemplate": "%{y} · %{x}: %{z:.3f}<extra>W</extra>"},
+        {
+            **common,
+            "z": _rounded(u, 4),
+            "x": [f"role {p + 1}" for p in range(u.shape[1])],
+            "y": ids,
+            "colorbar": {"title": {"text": "loading"}, "len": 0.8},
+            "name": "U",
+            "ygap": 1 if len(ids) <= 60 else 0,
+            "hovertemplate": "<b>%{y}</b> · %{x}: %{z:.3f}<extra>U</extra>",
+        },
+        {
+            **common,
+            "z": _rounded(v, 4),
+            "x": [f"phase {q + 1}" for q in range(v.shape[1])],
+            "y": _timesteps(v.shape[0]),
+            "showscale": False,
+            "name": "V",
+            "xaxis": "x2",
+            "yaxis": "y2",
+            "hovertemplate": "t=%{y} · %{x}: %{z:.3f}<extra>V</extra>",
+        },
+        {
+            **common,
+            "z": _rounded(w, 4),
+            "x": [f"type {s + 1}" for s in range(w.shape[1])],
+            "y": list(ACTIONS),
+            "showscale": False,
+            "name": "W",
+            "xaxis": "x3",
+            "yaxis": "y3",
+            "hovertemplate": "%{y} · %{x}: %{z:.3f}<extra>W</extra>",
+        },
     ]
     height = max(380, 60 + 14 * v.shape[0], 120 + _row_px(len(ids)) * len(ids))
     titles = ["U: agents × roles", "V: timesteps × phases", "W: actions × types"]
-    layout = _layout("Tucker factors", height, annotations=[_subplot_title(t, d, 1.0) for t, d in zip(titles, doms)],
-                     xaxis={"domain": doms[0], "anchor": "y"}, yaxis={**_agent_axis(ids, colors, selected), "anchor": "x"},
-                     xaxis2={"domain": doms[1], "anchor": "y2"}, yaxis2={"autorange": "reversed", "anchor": "x2"},
-                     xaxis3={"domain": doms[2], "anchor": "y3"}, yaxis3={"autorange": "reversed", "anchor": "x3"})
+    layout = _layout(
+        "Tucker factors",
+        height,
+        annotations=[_subplot_title(t, d, 1.0) for t, d in zip(titles, doms)],
+        xaxis={"domain": doms[0], "anchor": "y"},
+        yaxis={**_agent_axis(ids, colors, selected), "anchor": "x"},
+        xaxis2={"domain": doms[1], "anchor": "y2"},
+        yaxis2={"autorange": "reversed", "anchor": "x2"},
+        xaxis3={"domain": doms[2], "anchor": "y3"},
+        yaxis3={"autorange": "reversed", "anchor": "x3"},
+    )
     if selected is not None:
         layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
     return _figure(data, layout)
@@ -939,12 +1496,27 @@ def tucker_core_figure(inputs: FigureInputs) -> Figure:
         suffix = "" if s == 0 else str(s + 1)
         layout[f"xaxis{suffix}"] = {"domain": doms[s], "anchor": f"y{suffix}"}
         layout[f"yaxis{suffix}"] = {"autorange": "reversed", "anchor": f"x{suffix}"}
-        data.append({"type": "heatmap", "z": _rounded(core[:, :, s], 4),
-                     "x": [f"phase {q + 1}" for q in range(core.shape[1])],
-                     "y": [f"role {p + 1}" for p in range(core.shape[0])], "colorscale": "RdBu", "zmid": 0,
-                     "zmin": -bound, "zmax": bound, "showscale": s == 0, "colorbar": {"title": {"text": "G"}},
-                     "xgap": 1, "ygap": 1, "name": f"G[:,:,{s}]", "xaxis": f"x{suffix}", "yaxis": f"y{suffix}",
-                     "texttemplate": "%{z:.2f}", "hovertemplate": "%{y} · %{x}: %{z:.3f}<extra></extra>"})
+        data.append(
+            {
+                "type": "heatmap",
+                "z": _rounded(core[:, :, s], 4),
+                "x": [f"phase {q + 1}" for q in range(core.shape[1])],
+                "y": [f"role {p + 1}" for p in range(core.shape[0])],
+                "colorscale": "RdBu",
+                "zmid": 0,
+                "zmin": -bound,
+                "zmax": bound,
+                "showscale": s == 0,
+                "colorbar": {"title": {"text": "G"}},
+                "xgap": 1,
+                "ygap": 1,
+                "name": f"G[:,:,{s}]",
+                "xaxis": f"x{suffix}",
+                "yaxis": f"y{suffix}",
+                "texttemplate": "%{z:.2f}",
+                "hovertemplate": "%{y} · %{x}: %{z:.3f}<extra></extra>",
+            }
+        )
     titles = [f"type {s + 1}: {', '.join(types.get(s, [])) or '—'}" for s in range(slices)]
     annotations = [{**_subplot_title(t, d, 1.0), "font": {"size": 11}} for t, d in zip(titles, doms)]
     return _figure(data, _layout("Tucker core slices G[:, :, s]", 320, annotations=annotations, **layout))
@@ -971,8 +1543,18 @@ FIGURES: dict[str, Builder] = {
 FIGURE_NAMES: tuple[str, ...] = tuple(FIGURES)
 WITHOUT_ANALYSIS = frozenset({"convergence"})  # built from the run's iteration summaries alone
 NEEDS_HISTORY = frozenset({"conflict_heatmap"})  # reads every stored iteration's exact conflicts
-AGENT_FIGURES = frozenset({"grid", "conflict_heatmap", "plan_matrix", "tensor_slices", "tensor_3d", "residual",
-                           "conflict_scores", "tucker_factors"})  # those that highlight an agent
+AGENT_FIGURES = frozenset(
+    {
+        "grid",
+        "conflict_heatmap",
+        "plan_matrix",
+        "tensor_slices",
+        "tensor_3d",
+        "residual",
+        "conflict_scores",
+        "tucker_factors",
+    }
+)  # those that highlight an agent
 
 
 def build_figure(name: str, inputs: FigureInputs) -> Figure:

@@ -28,7 +28,7 @@ class DatabaseLock:
         self._fd: int | None = None
 
     @classmethod
-    def for_url(cls, url: str) -> "DatabaseLock | None":
+    def for_url(cls, url: str) -> DatabaseLock | None:
         """The lock of a SQLite file URL; None for other databases (in memory, PostgreSQL)."""
         database = sqlite_file(url) if url.startswith("sqlite") else None
         return cls(database) if database is not None else None

@@ -33,14 +33,26 @@ class Metrics:
     def __init__(self, repository: Repository):
         self.registry = CollectorRegistry(auto_describe=False)
         self.registry.register(StoredMetrics(repository))
-        self.http_requests = Counter(f"{PREFIX}_http_requests", "HTTP requests answered by this server process",
-                                     ["method", "route", "status"], registry=self.registry)
-        self.http_duration = Histogram(f"{PREFIX}_http_request_duration_seconds",
-                                       "time to answer an HTTP request (an event stream: its whole life)",
-                                       ["method", "route"], buckets=HTTP_BUCKETS, registry=self.registry)
-        self.analysis_duration = Histogram(f"{PREFIX}_analysis_duration_seconds",
-                                           "time of one analysis (POST /analyze, the dashboard's), by outcome",
-                                           ["outcome"], buckets=ANALYSIS_BUCKETS, registry=self.registry)
+        self.http_requests = Counter(
+            f"{PREFIX}_http_requests",
+            "HTTP requests answered by this server process",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self.http_duration = Histogram(
+            f"{PREFIX}_http_request_duration_seconds",
+            "time to answer an HTTP request (an event stream: its whole life)",
+            ["method", "route"],
+            buckets=HTTP_BUCKETS,
+            registry=self.registry,
+        )
+        self.analysis_duration = Histogram(
+            f"{PREFIX}_analysis_duration_seconds",
+            "time of one analysis (POST /analyze, the dashboard's), by outcome",
+            ["outcome"],
+            buckets=ANALYSIS_BUCKETS,
+            registry=self.registry,
+        )
 
     def render(self) -> bytes:
         """The text exposition; it queries the database, so call it in a thread."""
@@ -59,32 +71,49 @@ class StoredMetrics(Collector):
         for status, count in snapshot.jobs_by_status.items():
             jobs.add_metric([status], count)
         yield jobs
-        yield GaugeMetricFamily(f"{PREFIX}_queue_depth", "jobs waiting to run",
-                                value=snapshot.jobs_by_status.get("queued", 0))
-        yield _histogram(f"{PREFIX}_solve_duration_seconds", "start to end of finished solves, by status",
-                         ["status"], snapshot.solve_durations)
-        yield _histogram(f"{PREFIX}_iteration_duration_seconds", "one iteration of the loop (plan, analyse, "
-                         "constraints)", [], snapshot.iteration_durations)
+        yield GaugeMetricFamily(
+            f"{PREFIX}_queue_depth", "jobs waiting to run", value=snapshot.jobs_by_status.get("queued", 0)
+        )
+        yield _histogram(
+            f"{PREFIX}_solve_duration_seconds",
+            "start to end of finished solves, by status",
+            ["status"],
+            snapshot.solve_durations,
+        )
+        yield _histogram(
+            f"{PREFIX}_iteration_duration_seconds",
+            "one iteration of the loop (plan, analyse, constraints)",
+            [],
+            snapshot.iteration_durations,
+        )
         yield from _planner_metrics(snapshot.planner)
-        yield _histogram(f"{PREFIX}_planner_latency_seconds", "one planner call (its retries included), by planner "
-                         "and model", ["planner", "model"], snapshot.planner_latency)
-        deliveries = CounterMetricFamily(f"{PREFIX}_webhook_deliveries", "webhook delivery attempts by outcome",
-                                         labels=["outcome"])
+        yield _histogram(
+            f"{PREFIX}_planner_latency_seconds",
+            "one planner call (its retries included), by planner and model",
+            ["planner", "model"],
+            snapshot.planner_latency,
+        )
+        deliveries = CounterMetricFamily(
+            f"{PREFIX}_webhook_deliveries", "webhook delivery attempts by outcome", labels=["outcome"]
+        )
         for outcome in ("delivered", "failed"):
             deliveries.add_metric([outcome], snapshot.deliveries_by_status.get(outcome, 0))
         yield deliveries
-        yield GaugeMetricFamily(f"{PREFIX}_webhook_deliveries_pending", "webhook attempts waiting to be sent",
-                                value=snapshot.deliveries_by_status.get("pending", 0))
+        yield GaugeMetricFamily(
+            f"{PREFIX}_webhook_deliveries_pending",
+            "webhook attempts waiting to be sent",
+            value=snapshot.deliveries_by_status.get("pending", 0),
+        )
 
 
 def _planner_metrics(rows: dict[tuple[str, str], dict[str, Any]]) -> Iterator[Metric]:
     labels = ["planner", "model"]
     calls = CounterMetricFamily(f"{PREFIX}_planner_calls", "planner calls (one per agent and iteration)", labels=labels)
     tokens = CounterMetricFamily(f"{PREFIX}_planner_tokens", "LLM tokens by kind", labels=[*labels, "kind"])
-    errors = CounterMetricFamily(f"{PREFIX}_planner_errors", "planner calls that ended with an error",
-                                 labels=labels)
-    fallbacks = CounterMetricFamily(f"{PREFIX}_planner_fallbacks", "planner calls answered by the fallback plan",
-                                    labels=labels)
+    errors = CounterMetricFamily(f"{PREFIX}_planner_errors", "planner calls that ended with an error", labels=labels)
+    fallbacks = CounterMetricFamily(
+        f"{PREFIX}_planner_fallbacks", "planner calls answered by the fallback plan", labels=labels
+    )
     for (planner, model), row in rows.items():
         calls.add_metric([planner, model], row["calls"])
         tokens.add_metric([planner, model, "prompt"], row["prompt_tokens"])
@@ -94,8 +123,9 @@ def _planner_metrics(rows: dict[tuple[str, str], dict[str, Any]]) -> Iterator[Me
     yield from (calls, tokens, errors, fallbacks)
 
 
-def _histogram(name: str, documentation: str, labels: list[str],
-               series: dict[tuple[str, ...], HistogramCounts]) -> HistogramMetricFamily:
+def _histogram(
+    name: str, documentation: str, labels: list[str], series: dict[tuple[str, ...], HistogramCounts]
+) -> HistogramMetricFamily:
     family = HistogramMetricFamily(name, documentation, labels=labels)
     for label_values, counts in series.items():
         buckets = [(_bound(b), float(n)) for b, n in zip(counts.bounds, counts.cumulative)]

@@ -12,7 +12,7 @@ job's ``final_analysis`` is the Analysis of its final plans (the figures of ``it
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import JSON, Text, UniqueConstraint
@@ -34,7 +34,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
+    return datetime.now(UTC)
 
 
 # ---------------------------------------------------------------- tables
@@ -202,8 +202,9 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "config": job.config,
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
-        "usage": JobUsage(planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens,
-                          completion_tokens=job.completion_tokens),
+        "usage": JobUsage(
+            planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens, completion_tokens=job.completion_tokens
+        ),
         "error": job.error,
         "links": job_links(job.id),
     }
@@ -251,5 +252,21 @@ def iteration_summary(row) -> IterationSummary:
     )
 
 
-SUMMARY_COLUMNS = ("job_id", "number", "created_at", "n_conflicts", "n_vertex", "n_swap", "n_residual", "detected", "cc",
-                   "cp_rank", "cp_rank_exact", "n_constraints", "n_replanned", "prompt_tokens", "completion_tokens", "timings")
+SUMMARY_COLUMNS = (
+    "job_id",
+    "number",
+    "created_at",
+    "n_conflicts",
+    "n_vertex",
+    "n_swap",
+    "n_residual",
+    "detected",
+    "cc",
+    "cp_rank",
+    "cp_rank_exact",
+    "n_constraints",
+    "n_replanned",
+    "prompt_tokens",
+    "completion_tokens",
+    "timings",
+)

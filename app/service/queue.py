@@ -31,9 +31,8 @@ from procrastinate import App, BaseRetryStrategy, JobContext, PsycopgConnector, 
 from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
-from app.llm.planner import LLMEnvironment
 from app.llm.budget import make_budget_directory
-
+from app.llm.planner import LLMEnvironment
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
 from app.service.models import JobStatus
@@ -114,8 +113,11 @@ class QueueClient:
             recent=self.settings.job_retry_after,
             task=SOLVE_TASK,
         )
-        return {"jobs_running": row["running"], "jobs_waiting": row["waiting"],
-                "queue": {"workers": row["workers"], "jobs_waiting": row["waiting"], "jobs_running": row["running"]}}
+        return {
+            "jobs_running": row["running"],
+            "jobs_waiting": row["waiting"],
+            "queue": {"workers": row["workers"], "jobs_waiting": row["waiting"], "jobs_running": row["running"]},
+        }
 
 
 # ---------------------------------------------------------------- the worker side
@@ -141,8 +143,9 @@ class SolveWorker:
     async def run(self, job_id: str) -> None:
         repo = self.repository
         limit = self.settings.max_job_attempts
-        exhausted = (f"started {limit} times without finishing (its workers stopped or died each time); "
-                     "not started again")
+        exhausted = (
+            f"started {limit} times without finishing (its workers stopped or died each time); not started again"
+        )
         if await asyncio.to_thread(repo.fail_if_exhausted, job_id, limit, exhausted):
             log.error("job %s: %s", job_id, exhausted)
             return
@@ -150,8 +153,14 @@ class SolveWorker:
         if job is None:
             return  # cancelled, deleted or finished meanwhile
         log.info("job %s: attempt %d", job_id, job.attempts)
-        attempt = SolveAttempt(self._context, self._lifeline, job_id=job_id, attempt=job.attempts,
-                               database_url=self.settings.database_url, budget_directory=self._budget_directory)
+        attempt = SolveAttempt(
+            self._context,
+            self._lifeline,
+            job_id=job_id,
+            attempt=job.attempts,
+            database_url=self.settings.database_url,
+            budget_directory=self._budget_directory,
+        )
         watch = asyncio.create_task(self._stop_when_not_ours(attempt))
         try:
             code = await attempt.run(on_commit=lambda: None)

@@ -12,10 +12,9 @@ from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.api_models import Detail, IterationPublic
+from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
-
 from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
@@ -247,7 +246,9 @@ class Repository:
                 _schedule_webhook(session, job_id)
             session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
             session.commit()
-            query = select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
+            query = (
+                select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
+            )
             return list(session.exec(query).all())
 
     # ------------------------------------------------------------ webhook deliveries
@@ -283,31 +284,62 @@ class Repository:
         with self._session() as session:
             return session.exec(select(Job.callback_secret).where(Job.id == job_id)).first()
 
-    def record_delivery(self, delivery_id: int, claimer: str, *, delivered: bool, response_status: int | None,
-                        error: str | None, attempted_at: datetime, duration_ms: float,
-                        retry_at: datetime | None) -> bool:
+    def record_delivery(
+        self,
+        delivery_id: int,
+        claimer: str,
+        *,
+        delivered: bool,
+        response_status: int | None,
+        error: str | None,
+        attempted_at: datetime,
+        duration_ms: float,
+        retry_at: datetime | None,
+    ) -> bool:
         """The outcome of a claimed attempt and, when it failed and ``retry_at`` is given, the next attempt, in
         one transaction. False when the claim was lost meanwhile (the outcome is then not recorded)."""
         status = DeliveryStatus.delivered if delivered else DeliveryStatus.failed
         with self._session() as session:
             changed = session.exec(
                 update(WebhookDelivery)
-                .where(WebhookDelivery.id == delivery_id, WebhookDelivery.claimed_by == claimer,
-                       WebhookDelivery.status == DeliveryStatus.pending.value)
-                .values(status=status.value, response_status=response_status, error=error,
-                        attempted_at=attempted_at, duration_ms=duration_ms, claimed_until=None)
+                .where(
+                    WebhookDelivery.id == delivery_id,
+                    WebhookDelivery.claimed_by == claimer,
+                    WebhookDelivery.status == DeliveryStatus.pending.value,
+                )
+                .values(
+                    status=status.value,
+                    response_status=response_status,
+                    error=error,
+                    attempted_at=attempted_at,
+                    duration_ms=duration_ms,
+                    claimed_until=None,
+                )
             ).rowcount
             if changed and not delivered and retry_at is not None:
                 done = session.get(WebhookDelivery, delivery_id)
-                session.add(WebhookDelivery(job_id=done.job_id, event=done.event, url=done.url,
-                                            attempt=done.attempt + 1, payload=done.payload, scheduled_at=retry_at))
+                session.add(
+                    WebhookDelivery(
+                        job_id=done.job_id,
+                        event=done.event,
+                        url=done.url,
+                        attempt=done.attempt + 1,
+                        payload=done.payload,
+                        scheduled_at=retry_at,
+                    )
+                )
             session.commit()
             return bool(changed)
 
     # ------------------------------------------------------------ metrics
 
-    def metrics_snapshot(self, *, solve_buckets: tuple[float, ...], iteration_buckets: tuple[float, ...],
-                         latency_buckets: tuple[float, ...]) -> MetricsSnapshot:
+    def metrics_snapshot(
+        self,
+        *,
+        solve_buckets: tuple[float, ...],
+        iteration_buckets: tuple[float, ...],
+        latency_buckets: tuple[float, ...],
+    ) -> MetricsSnapshot:
         """Everything ``GET /metrics`` reads from the stored records, in a few aggregate queries."""
         with self._session() as session:
             jobs = dict(session.exec(select(Job.status, func.count()).group_by(Job.status)).all())
@@ -333,8 +365,13 @@ class Repository:
                 session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
             )
         planner = {
-            (name, model_name): {"calls": calls, "prompt_tokens": prompt, "completion_tokens": completion,
-                                 "errors": errors, "fallbacks": fallbacks}
+            (name, model_name): {
+                "calls": calls,
+                "prompt_tokens": prompt,
+                "completion_tokens": completion,
+                "errors": errors,
+                "fallbacks": fallbacks,
+            }
             for name, model_name, calls, prompt, completion, errors, fallbacks in planner_rows
         }
         return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries)
@@ -350,8 +387,9 @@ class Repository:
             running = session.exec(
                 update(Job)
                 .where(*_running_attempt(job_id, attempt))
-                .values(iterations_done=case((Job.iterations_done < record.index, record.index),
-                                             else_=Job.iterations_done))
+                .values(
+                    iterations_done=case((Job.iterations_done < record.index, record.index), else_=Job.iterations_done)
+                )
             ).rowcount
             if not running:
                 session.rollback()
@@ -382,9 +420,7 @@ class Repository:
 
     def iteration_record(self, job_id: str, number: int) -> IterationRecord | None:
         with self._session() as session:
-            row = session.exec(
-                select(Iteration).where(Iteration.job_id == job_id, Iteration.number == number)
-            ).first()
+            row = session.exec(select(Iteration).where(Iteration.job_id == job_id, Iteration.number == number)).first()
             return _to_records(session, [row])[0] if row else None
 
     def iteration_public(self, job_id: str, number: int) -> IterationPublic | None:
@@ -392,15 +428,19 @@ class Repository:
         constraints only counted."""
         with self._session() as session:
             row = session.exec(
-                select(Iteration).options(defer(Iteration.cp))
+                select(Iteration)
+                .options(defer(Iteration.cp))
                 .where(Iteration.job_id == job_id, Iteration.number == number)
             ).first()
             if row is None:
                 return None
             return IterationPublic(
-                **_record_fields(row, _planner_calls(session, [row], texts=False)[row.id]), analysis=row.analysis,
-                n_constraints=row.n_constraints, n_next_constraints=len(row.next_constraints),
-                n_new_constraints=new_constraint_count(row.next_constraints, row.number))
+                **_record_fields(row, _planner_calls(session, [row], texts=False)[row.id]),
+                analysis=row.analysis,
+                n_constraints=row.n_constraints,
+                n_next_constraints=len(row.next_constraints),
+                n_new_constraints=new_constraint_count(row.next_constraints, row.number),
+            )
 
     def iteration_json(self, job_id: str, number: int, detail: Detail) -> bytes | None:
         """An iteration's document (default or full), encoded (here, in the caller's worker thread)."""
@@ -411,7 +451,8 @@ class Repository:
         """An iteration's planner calls with their prompts and answers; None when there is no such iteration."""
         with self._session() as session:
             row = session.exec(
-                select(Iteration).options(defer(Iteration.analysis), defer(Iteration.cp))
+                select(Iteration)
+                .options(defer(Iteration.analysis), defer(Iteration.cp))
                 .where(Iteration.job_id == job_id, Iteration.number == number)
             ).first()
             return _planner_calls(session, [row])[row.id] if row else None
@@ -420,8 +461,9 @@ class Repository:
         """An iteration's constraints, (given, in force next), with their reserved paths and texts."""
         with self._session() as session:
             row = session.exec(
-                select(Iteration.analysis, Iteration.constraints, Iteration.next_constraints)
-                .where(Iteration.job_id == job_id, Iteration.number == number)
+                select(Iteration.analysis, Iteration.constraints, Iteration.next_constraints).where(
+                    Iteration.job_id == job_id, Iteration.number == number
+                )
             ).first()
             return stored_constraints(*row) if row else None
 
@@ -436,9 +478,11 @@ class Repository:
         """One iteration's Analysis JSON as stored, read alone and not decoded (the figures validate it where
         they are built, in a worker process)."""
         with self._session() as session:
-            return _encoded(session.exec(
-                select(cast(Iteration.analysis, Text)).where(Iteration.job_id == job_id, Iteration.number == number)
-            ).first())
+            return _encoded(
+                session.exec(
+                    select(cast(Iteration.analysis, Text)).where(Iteration.job_id == job_id, Iteration.number == number)
+                ).first()
+            )
 
     def iteration_conflicts(self, job_id: str) -> list[tuple[int, list[dict]]]:
         """``(number, exact conflicts)`` of every stored iteration of a job, in order: the conflicts alone are
@@ -446,7 +490,8 @@ class Repository:
         with self._session() as session:
             rows = session.exec(
                 select(Iteration.number, Iteration.analysis["conflicts"])
-                .where(Iteration.job_id == job_id).order_by(col(Iteration.number))
+                .where(Iteration.job_id == job_id)
+                .order_by(col(Iteration.number))
             ).all()
             return [(number, conflicts or []) for number, conflicts in rows]
 
@@ -472,9 +517,11 @@ def _count_usage(session: Session, job: Job) -> None:
     """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
     session.flush()
     calls, prompt, completion = session.exec(
-        select(func.count(), func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
-               func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0))
-        .where(PlannerCallRow.job_id == job.id)
+        select(
+            func.count(),
+            func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
+            func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+        ).where(PlannerCallRow.job_id == job.id)
     ).one()
     job.planner_calls, job.prompt_tokens, job.completion_tokens = calls, prompt, completion
 
@@ -485,8 +532,9 @@ def _seconds_between(session: Session, start, end):
     return func.extract("epoch", end - start)
 
 
-def _histograms(session: Session, value, bounds: tuple[float, ...], keys: list, where: tuple
-                ) -> dict[tuple[str, ...], HistogramCounts]:
+def _histograms(
+    session: Session, value, bounds: tuple[float, ...], keys: list, where: tuple
+) -> dict[tuple[str, ...], HistogramCounts]:
     """Cumulative bucket counts, count and sum of ``value`` per distinct ``keys``, in one query."""
     columns = [func.sum(case((value <= bound, 1), else_=0)) for bound in bounds]
     query = select(*keys, *columns, func.count(), func.coalesce(func.sum(value), 0.0)).where(*where)
@@ -495,7 +543,7 @@ def _histograms(session: Session, value, bounds: tuple[float, ...], keys: list, 
     out = {}
     for row in session.exec(query).all():
         label_values = tuple(str(v) for v in row[: len(keys)])
-        counts = [int(n or 0) for n in row[len(keys): len(keys) + len(bounds)]]
+        counts = [int(n or 0) for n in row[len(keys) : len(keys) + len(bounds)]]
         count, total = row[-2], row[-1]
         if count:
             out[label_values] = HistogramCounts(bounds, counts, int(count), float(total))
@@ -516,13 +564,15 @@ def _schedule_webhook(session: Session, job_id: str) -> None:
     if job is None or job.callback_url is None:
         return
     payload = job_summary_public(job).model_dump_json()
-    session.add(WebhookDelivery(job_id=job_id, event=f"job.{job.status}", url=job.callback_url, attempt=1,
-                                payload=payload))
+    session.add(
+        WebhookDelivery(job_id=job_id, event=f"job.{job.status}", url=job.callback_url, attempt=1, payload=payload)
+    )
 
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
-    data = record.model_dump(mode="json", include={"timings", "priorities", "raised", "prompt_tokens",
-                                                   "completion_tokens"})
+    data = record.model_dump(
+        mode="json", include={"timings", "priorities", "raised", "prompt_tokens", "completion_tokens"}
+    )
     row = Iteration(
         job_id=job_id,
         number=record.index,
@@ -552,7 +602,9 @@ def _planner_calls(session: Session, rows: list[Iteration], *, texts: bool = Tru
     calls: dict[int, list] = {row.id: [] for row in rows}
     shape = PlannerCall if texts else PlannerCallSummary
     fields = set(shape.model_fields)
-    query = select(PlannerCallRow).where(col(PlannerCallRow.iteration_id).in_(list(calls))).order_by(col(PlannerCallRow.id))
+    query = (
+        select(PlannerCallRow).where(col(PlannerCallRow.iteration_id).in_(list(calls))).order_by(col(PlannerCallRow.id))
+    )
     if not texts:
         query = query.options(defer(PlannerCallRow.prompt), defer(PlannerCallRow.response))
     for call in session.exec(query).all():
@@ -562,9 +614,17 @@ def _planner_calls(session: Session, rows: list[Iteration], *, texts: bool = Tru
 
 def _record_fields(row: Iteration, calls: list) -> dict[str, Any]:
     """What every iteration document takes from a row, but its analysis."""
-    return dict(index=row.number, detected=row.detected, planner_calls=calls, timings=row.timings,
-                replanned=[call.agent_id for call in calls], prompt_tokens=row.prompt_tokens,
-                completion_tokens=row.completion_tokens, priorities=row.priorities or {}, raised=row.raised or [])
+    return dict(
+        index=row.number,
+        detected=row.detected,
+        planner_calls=calls,
+        timings=row.timings,
+        replanned=[call.agent_id for call in calls],
+        prompt_tokens=row.prompt_tokens,
+        completion_tokens=row.completion_tokens,
+        priorities=row.priorities or {},
+        raised=row.raised or [],
+    )
 
 
 def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord]:
@@ -574,6 +634,9 @@ def _to_records(session: Session, rows: list[Iteration]) -> list[IterationRecord
     for row in rows:
         given, in_force = stored_constraints(row.analysis, row.constraints, row.next_constraints)
         analysis = row.analysis if row.cp is None else {**row.analysis, "cp": row.cp}
-        records.append(IterationRecord(**_record_fields(row, calls[row.id]), analysis=analysis, constraints=given,
-                                       next_constraints=in_force))
+        records.append(
+            IterationRecord(
+                **_record_fields(row, calls[row.id]), analysis=analysis, constraints=given, next_constraints=in_force
+            )
+        )
     return records

@@ -26,8 +26,16 @@ STOP_TIMEOUT_SECONDS = 10.0
 
 
 class JobRunner:
-    def __init__(self, repository: Repository, events: JobEvents, *, database_url: str,
-                 max_concurrent_jobs: int, max_attempts: int, llm_budget_directory: str | None = None):
+    def __init__(
+        self,
+        repository: Repository,
+        events: JobEvents,
+        *,
+        database_url: str,
+        max_concurrent_jobs: int,
+        max_attempts: int,
+        llm_budget_directory: str | None = None,
+    ):
         self.repository = repository
         self.llm_budget_directory = llm_budget_directory  # the LLM request budget of every solve it starts
         self.events = events
@@ -109,8 +117,14 @@ class JobRunner:
         if job is None:
             return  # shutting down, or cancelled or deleted while it waited
         self.events.notify(job_id)
-        attempt = SolveAttempt(self._context, self._lifeline, job_id=job_id, attempt=job.attempts,
-                               database_url=self.database_url, budget_directory=self.llm_budget_directory)
+        attempt = SolveAttempt(
+            self._context,
+            self._lifeline,
+            job_id=job_id,
+            attempt=job.attempts,
+            database_url=self.database_url,
+            budget_directory=self.llm_budget_directory,
+        )
         self._running[job_id] = attempt
         try:
             if self._stopping or job_id in self._cancelled:
@@ -124,7 +138,8 @@ class JobRunner:
                 log.error("job %s: %s", job_id, error)
         except Exception as exc:  # the process could not be started
             log.exception("job %s could not run", job_id)
-            await asyncio.to_thread(self.repository.finish_attempt, job_id, job.attempts, JobStatus.failed,
-                                    f"{type(exc).__name__}: {exc}")
+            await asyncio.to_thread(
+                self.repository.finish_attempt, job_id, job.attempts, JobStatus.failed, f"{type(exc).__name__}: {exc}"
+            )
         finally:
             self.events.notify(job_id)

@@ -38,8 +38,18 @@ ANALYZE_EXAMPLES = {
         "summary": "A joint plan with its instance (exact conflicts, success, detector scores)",
         "value": {
             "plans": {
-                "r0": ["move-N", "move-N", "move-N", "move-E", "pick-up", "move-N", "move-E", "move-E", "move-E",
-                       "put-down"],
+                "r0": [
+                    "move-N",
+                    "move-N",
+                    "move-N",
+                    "move-E",
+                    "pick-up",
+                    "move-N",
+                    "move-E",
+                    "move-E",
+                    "move-E",
+                    "put-down",
+                ],
                 "r1": ["move-N", "move-N", "move-N", "move-N", "move-W", "move-W", "move-W", "move-W"],
             },
             "instance": EXAMPLE_INSTANCE,

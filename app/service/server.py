@@ -6,9 +6,9 @@ from __future__ import annotations
 import uvicorn
 
 from app.service.api import create_app
-from app.service.logs import configure_logging
 from app.service.db import check_schema
 from app.service.lock import DatabaseLock
+from app.service.logs import configure_logging
 from app.service.settings import Settings
 
 

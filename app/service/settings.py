@@ -9,7 +9,6 @@ from typing import Annotated, Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
-
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
@@ -47,7 +46,9 @@ class Settings(BaseSettings):
         default=3, ge=1, le=100, description="starts of one job (first run plus restarts after a crash) before it fails"
     )
     job_retry_after: float = Field(
-        default=30.0, ge=1.0, le=3600.0,
+        default=30.0,
+        ge=1.0,
+        le=3600.0,
         description="distributed: seconds without a heartbeat from a job's worker before another worker retries it",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
@@ -82,7 +83,9 @@ class Settings(BaseSettings):
         try:
             make_url(value)
         except ArgumentError:
-            raise ValueError("not a database URL (e.g. sqlite:///tensor-coord.db or postgresql+psycopg://user:password@host/db)")
+            raise ValueError(
+                "not a database URL (e.g. sqlite:///tensor-coord.db or postgresql+psycopg://user:password@host/db)"
+            )
         return normalize_url(value)
 
     @field_validator("cors_origins", mode="before")

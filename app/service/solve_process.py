@@ -12,11 +12,9 @@ import logging
 import os
 from multiprocessing.connection import Connection
 
-
 from app.core.domain import parse_instance
 from app.core.models import IterationRecord, SolveConfig
 from app.llm.planner import LLMEnvironment, solve_with_planner
-
 from app.service.db import make_engine
 from app.service.logs import configure_logging, job_id_var
 from app.service.models import JobStatus
@@ -65,8 +63,11 @@ def run_job(
             instance = parse_instance(job.instance)
             config = SolveConfig.model_validate(job.config)
             log.info("solve started, after %d committed iteration(s)", len(done))
-            result = asyncio.run(solve_with_planner(instance, config, llm_environment=llm_environment, progress=commit,
-                                                    resume_from=done or None))
+            result = asyncio.run(
+                solve_with_planner(
+                    instance, config, llm_environment=llm_environment, progress=commit, resume_from=done or None
+                )
+            )
             repository.record_result(job_id, result, attempt)
             log.info("solve succeeded after %d iteration(s)", len(result.iterations))
         except Exception as exc:

@@ -28,7 +28,6 @@ from datetime import timedelta
 import httpx
 
 from app.core.domain import DomainError
-
 from app.service.models import WebhookDelivery, utcnow
 from app.service.repository import Repository
 from app.service.settings import Settings
@@ -80,8 +79,10 @@ async def refused_target(url: str) -> str | None:
         return f"the host {host!r} does not resolve ({exc})"
     for *_, sockaddr in infos:
         if _refused_address(sockaddr[0]):
-            return (f"the host {host!r} is the non-public address {sockaddr[0]}: webhooks to loopback, private "
-                    "and link-local addresses are refused (TENSORCOORD_WEBHOOK_ALLOW_PRIVATE=true allows them)")
+            return (
+                f"the host {host!r} is the non-public address {sockaddr[0]}: webhooks to loopback, private "
+                "and link-local addresses are refused (TENSORCOORD_WEBHOOK_ALLOW_PRIVATE=true allows them)"
+            )
     return None
 
 
@@ -156,13 +157,25 @@ class WebhookDispatcher:
         delay = None if delivered else retry_delay(delivery.attempt, self.settings)
         retry_at = attempted_at + timedelta(seconds=delay) if delay is not None else None
         recorded = await asyncio.to_thread(
-            self.repository.record_delivery, delivery.id, self.claimer, delivered=delivered,
-            response_status=response_status, error=error, attempted_at=attempted_at, duration_ms=duration_ms,
+            self.repository.record_delivery,
+            delivery.id,
+            self.claimer,
+            delivered=delivered,
+            response_status=response_status,
+            error=error,
+            attempted_at=attempted_at,
+            duration_ms=duration_ms,
             retry_at=retry_at,
         )
         outcome = "delivered" if delivered else f"failed ({error or response_status})"
-        log.info("webhook %s attempt %d: %s%s", delivery.event, delivery.attempt, outcome,
-                 "" if recorded else "; its claim had expired, outcome not recorded", extra={"job_id": delivery.job_id})
+        log.info(
+            "webhook %s attempt %d: %s%s",
+            delivery.event,
+            delivery.attempt,
+            outcome,
+            "" if recorded else "; its claim had expired, outcome not recorded",
+            extra={"job_id": delivery.job_id},
+        )
 
     async def _post(self, delivery: WebhookDelivery) -> tuple[int | None, str | None]:
         """POST the delivery: the receiver's status (None when none came) and what went wrong, if anything."""
@@ -188,4 +201,3 @@ class WebhookDispatcher:
         if response.is_success:
             return response.status_code, None
         return response.status_code, f"HTTP {response.status_code}"
-

@@ -11,16 +11,15 @@ Revises: 0001
 
 import json
 
-from alembic import op
 import sqlalchemy as sa
+from alembic import op
 
-
-revision = '0002'
-down_revision = '0001'
+revision = "0002"
+down_revision = "0001"
 branch_labels = None
 depends_on = None
 
-_COPIED = ('plans', 'positions', 'conflicts', 'residual_conflicts', 'success', 'invalid_actions')
+_COPIED = ("plans", "positions", "conflicts", "residual_conflicts", "success", "invalid_actions")
 
 
 def _json(value):
@@ -28,45 +27,55 @@ def _json(value):
 
 
 def upgrade() -> None:
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
-        batch_op.add_column(sa.Column('n_constraints', sa.Integer(), nullable=False, server_default='0'))
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("n_constraints", sa.Integer(), nullable=False, server_default="0"))
     connection = op.get_bind()
-    iterations = sa.table('iterations', sa.column('id', sa.Integer()), sa.column('constraints', sa.JSON()),
-                          sa.column('n_constraints', sa.Integer()))
+    iterations = sa.table(
+        "iterations",
+        sa.column("id", sa.Integer()),
+        sa.column("constraints", sa.JSON()),
+        sa.column("n_constraints", sa.Integer()),
+    )
     for row_id, constraints in connection.execute(sa.select(iterations.c.id, iterations.c.constraints)).all():
-        connection.execute(iterations.update().where(iterations.c.id == row_id)
-                           .values(n_constraints=len(_json(constraints) or [])))
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
+        connection.execute(
+            iterations.update().where(iterations.c.id == row_id).values(n_constraints=len(_json(constraints) or []))
+        )
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
         for name in _COPIED:
             batch_op.drop_column(name)
-    with op.batch_alter_table('jobs', schema=None) as batch_op:
-        batch_op.add_column(sa.Column('final_analysis', sa.JSON(), nullable=True))
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("final_analysis", sa.JSON(), nullable=True))
 
 
 def _from_analysis(analysis: dict) -> dict:
     return {
-        'plans': dict(zip(analysis['agent_ids'], analysis['actions'])),
-        'positions': analysis.get('positions') or [],
-        'conflicts': analysis.get('conflicts') or [],
-        'residual_conflicts': analysis.get('residual_conflicts') or [],
-        'success': (analysis.get('success') or {}).get('agents', {}),
-        'invalid_actions': analysis.get('invalid_actions') or [],
+        "plans": dict(zip(analysis["agent_ids"], analysis["actions"])),
+        "positions": analysis.get("positions") or [],
+        "conflicts": analysis.get("conflicts") or [],
+        "residual_conflicts": analysis.get("residual_conflicts") or [],
+        "success": (analysis.get("success") or {}).get("agents", {}),
+        "invalid_actions": analysis.get("invalid_actions") or [],
     }
 
 
 def downgrade() -> None:
-    with op.batch_alter_table('jobs', schema=None) as batch_op:
-        batch_op.drop_column('final_analysis')
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.drop_column("final_analysis")
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
         for name in _COPIED:
             batch_op.add_column(sa.Column(name, sa.JSON(), nullable=True))
     connection = op.get_bind()
-    iterations = sa.table('iterations', sa.column('id', sa.Integer()), sa.column('analysis', sa.JSON()),
-                          *(sa.column(name, sa.JSON()) for name in _COPIED))
+    iterations = sa.table(
+        "iterations",
+        sa.column("id", sa.Integer()),
+        sa.column("analysis", sa.JSON()),
+        *(sa.column(name, sa.JSON()) for name in _COPIED),
+    )
     for row_id, analysis in connection.execute(sa.select(iterations.c.id, iterations.c.analysis)).all():
-        connection.execute(iterations.update().where(iterations.c.id == row_id)
-                           .values(**_from_analysis(_json(analysis))))
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
+        connection.execute(
+            iterations.update().where(iterations.c.id == row_id).values(**_from_analysis(_json(analysis)))
+        )
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
         for name in _COPIED:
             batch_op.alter_column(name, existing_type=sa.JSON(), nullable=False)
-        batch_op.drop_column('n_constraints')
+        batch_op.drop_column("n_constraints")

@@ -9,37 +9,50 @@ Revision ID: 0003
 Revises: 0002
 """
 
-from alembic import op
 import sqlalchemy as sa
+from alembic import op
 
-
-revision = '0003'
-down_revision = '0002'
+revision = "0003"
+down_revision = "0002"
 branch_labels = None
 depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
-        batch_op.add_column(sa.Column('n_replanned', sa.Integer(), nullable=False, server_default='0'))
-        batch_op.add_column(sa.Column('prompt_tokens', sa.Integer(), nullable=False, server_default='0'))
-        batch_op.add_column(sa.Column('completion_tokens', sa.Integer(), nullable=False, server_default='0'))
-        batch_op.add_column(sa.Column('priorities', sa.JSON(), nullable=True))
-        batch_op.add_column(sa.Column('raised', sa.JSON(), nullable=True))
-    iterations = sa.table('iterations', sa.column('id', sa.Integer()), sa.column('n_replanned', sa.Integer()),
-                          sa.column('prompt_tokens', sa.Integer()), sa.column('completion_tokens', sa.Integer()))
-    calls = sa.table('planner_calls', sa.column('iteration_id', sa.Integer()),
-                     sa.column('prompt_tokens', sa.Integer()), sa.column('completion_tokens', sa.Integer()))
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("n_replanned", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("prompt_tokens", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("completion_tokens", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("priorities", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("raised", sa.JSON(), nullable=True))
+    iterations = sa.table(
+        "iterations",
+        sa.column("id", sa.Integer()),
+        sa.column("n_replanned", sa.Integer()),
+        sa.column("prompt_tokens", sa.Integer()),
+        sa.column("completion_tokens", sa.Integer()),
+    )
+    calls = sa.table(
+        "planner_calls",
+        sa.column("iteration_id", sa.Integer()),
+        sa.column("prompt_tokens", sa.Integer()),
+        sa.column("completion_tokens", sa.Integer()),
+    )
     mine = calls.c.iteration_id == iterations.c.id
-    op.get_bind().execute(iterations.update().values(
-        n_replanned=sa.select(sa.func.count()).where(mine).scalar_subquery(),
-        prompt_tokens=sa.select(sa.func.coalesce(sa.func.sum(calls.c.prompt_tokens), 0)).where(mine).scalar_subquery(),
-        completion_tokens=sa.select(sa.func.coalesce(sa.func.sum(calls.c.completion_tokens), 0))
-        .where(mine).scalar_subquery(),
-    ))
+    op.get_bind().execute(
+        iterations.update().values(
+            n_replanned=sa.select(sa.func.count()).where(mine).scalar_subquery(),
+            prompt_tokens=sa.select(sa.func.coalesce(sa.func.sum(calls.c.prompt_tokens), 0))
+            .where(mine)
+            .scalar_subquery(),
+            completion_tokens=sa.select(sa.func.coalesce(sa.func.sum(calls.c.completion_tokens), 0))
+            .where(mine)
+            .scalar_subquery(),
+        )
+    )
 
 
 def downgrade() -> None:
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
-        for name in ('raised', 'priorities', 'completion_tokens', 'prompt_tokens', 'n_replanned'):
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
+        for name in ("raised", "priorities", "completion_tokens", "prompt_tokens", "n_replanned"):
             batch_op.drop_column(name)

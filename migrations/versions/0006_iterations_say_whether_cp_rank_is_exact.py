@@ -7,19 +7,18 @@ Revision ID: 0006
 Revises: 0005
 """
 
-from alembic import op
 import sqlalchemy as sa
+from alembic import op
 
-
-revision = '0006'
-down_revision = '0005'
+revision = "0006"
+down_revision = "0005"
 branch_labels = None
 depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
-        batch_op.add_column(sa.Column('cp_rank_exact', sa.Boolean(), nullable=True))
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("cp_rank_exact", sa.Boolean(), nullable=True))
     if op.get_bind().dialect.name == "postgresql":
         op.execute("UPDATE iterations SET cp_rank_exact = (analysis::jsonb ->> 'cp_rank_exact')::boolean")
     else:  # SQLite stores JSON booleans as 1 / 0
@@ -27,5 +26,5 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table('iterations', schema=None) as batch_op:
-        batch_op.drop_column('cp_rank_exact')
+    with op.batch_alter_table("iterations", schema=None) as batch_op:
+        batch_op.drop_column("cp_rank_exact")

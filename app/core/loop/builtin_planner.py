@@ -36,11 +36,11 @@ import time
 from collections import Counter
 from dataclasses import replace
 
-from app.core.loop.constraints import Constraint
 from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
+from app.core.loop.constraints import Constraint
+from app.core.loop.planner import AgentProblem, PlannerCall, PlanResult
 from app.core.mapf.astar import PathResult, SpaceTimeRules, plan_path, shortest_length
 from app.core.simulate import simulate, single_agent_instance
-from app.core.loop.planner import AgentProblem, PlannerCall, PlanResult
 
 
 class BuiltinPlanner:
@@ -81,8 +81,11 @@ class BuiltinPlanner:
         path, notes = _plan_with_relaxation(index, task, problem, rng, ignore_all)
         if path is None:
             actions, valid = _best_effort(index, task, problem.horizon, rng)
-            notes.append("no plan completes the task within the horizon: best effort, cut to the horizon"
-                         if actions.count("wait") < len(actions) else "the task cannot be reached: waiting")
+            notes.append(
+                "no plan completes the task within the horizon: best effort, cut to the horizon"
+                if actions.count("wait") < len(actions)
+                else "the task cannot be reached: waiting"
+            )
         else:
             actions, valid = path.actions, True
         call = PlannerCall(
@@ -96,8 +99,9 @@ class BuiltinPlanner:
         return PlanResult(actions=actions, call=call)
 
 
-def _plan_with_relaxation(index: GridIndex, task: Task, problem: AgentProblem, rng: random.Random | None,
-                          ignore_all: bool) -> tuple[PathResult | None, list[str]]:
+def _plan_with_relaxation(
+    index: GridIndex, task: Task, problem: AgentProblem, rng: random.Random | None, ignore_all: bool
+) -> tuple[PathResult | None, list[str]]:
     mine = [c for c in problem.constraints if c.agent == problem.agent_id]
     notes: list[str] = []
     if ignore_all:
@@ -111,8 +115,10 @@ def _plan_with_relaxation(index: GridIndex, task: Task, problem: AgentProblem, r
         path = plan_path(index, task, problem.horizon, rules, avoidance=near_others(index, given) or None, rng=rng)
         if path is not None:
             if given is not mine:
-                notes.append(f"dropped {len(mine) - len(given)} constraints, kept the {len(given)} reservations: "
-                             "no plan meets them all within the horizon")
+                notes.append(
+                    f"dropped {len(mine) - len(given)} constraints, kept the {len(given)} reservations: "
+                    "no plan meets them all within the horizon"
+                )
             return path, notes
     if mine:
         notes.append(f"dropped {len(mine)} constraints: no plan meets them within the horizon")
@@ -124,8 +130,9 @@ def _plan_with_relaxation(index: GridIndex, task: Task, problem: AgentProblem, r
     return plan_path(index, task, problem.horizon, rng=rng), notes
 
 
-def constraint_rules(index: GridIndex, constraints: list[Constraint],
-                     reserved: dict[str, tuple[tuple[int, int], ...]]) -> SpaceTimeRules:
+def constraint_rules(
+    index: GridIndex, constraints: list[Constraint], reserved: dict[str, tuple[tuple[int, int], ...]]
+) -> SpaceTimeRules:
     """Space-time rules from structured constraints and reserved paths (``synchronize`` adds nothing)."""
     rules = SpaceTimeRules(index.ncells)
     inside = functools.partial(_inside, index)

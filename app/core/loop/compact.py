@@ -24,8 +24,9 @@ from app.core.models import Constraint, IterationRecord
 _DEFAULTS = {"cell": None, "region": [], "delay": 0}
 
 
-def encode_constraints(constraints: list[Constraint], previous: list[Constraint], positions: list,
-                       agent_ids: list[str]) -> list[Any]:
+def encode_constraints(
+    constraints: list[Constraint], previous: list[Constraint], positions: list, agent_ids: list[str]
+) -> list[Any]:
     """``constraints`` as entries against ``previous`` and the plan's ``positions`` (N x (T+1) x 2, rows in
     ``agent_ids`` order); :func:`decode_constraints` gives them back equal."""
     route = _route_reader(positions, agent_ids)
@@ -41,8 +42,9 @@ def encode_constraints(constraints: list[Constraint], previous: list[Constraint]
     return out
 
 
-def decode_constraints(entries: list[Any], previous: list[Constraint], positions: list,
-                       agent_ids: list[str]) -> list[Constraint]:
+def decode_constraints(
+    entries: list[Any], previous: list[Constraint], positions: list, agent_ids: list[str]
+) -> list[Constraint]:
     """The constraints that ``entries`` (from :func:`encode_constraints`, or whole constraint objects) stand for."""
     route = _route_reader(positions, agent_ids)
     out = []
@@ -56,8 +58,9 @@ def decode_constraints(entries: list[Any], previous: list[Constraint], positions
         i, path = (entry, None) if isinstance(entry, int) else entry
         c = previous[i]
         if c.kind == "reserve":
-            c = c.model_copy(update={"path": route(c.other, c.t, c.until) if path is None
-                                     else tuple(tuple(cell) for cell in path)})
+            c = c.model_copy(
+                update={"path": route(c.other, c.t, c.until) if path is None else tuple(tuple(cell) for cell in path)}
+            )
         out.append(c)
     return out
 
@@ -68,13 +71,17 @@ def stored_iteration(record: IterationRecord) -> dict[str, Any]:
     analysis = record.analysis.model_dump(mode="json")
     cp, analysis["cp"] = analysis["cp"], None
     positions, ids = analysis["positions"] or [], analysis["agent_ids"]
-    return {"analysis": analysis, "cp": cp,
-            "constraints": encode_constraints(record.constraints, [], positions, ids),
-            "next_constraints": encode_constraints(record.next_constraints, record.constraints, positions, ids)}
+    return {
+        "analysis": analysis,
+        "cp": cp,
+        "constraints": encode_constraints(record.constraints, [], positions, ids),
+        "next_constraints": encode_constraints(record.next_constraints, record.constraints, positions, ids),
+    }
 
 
-def stored_constraints(analysis: dict[str, Any], constraints: list[Any],
-                       next_constraints: list[Any]) -> tuple[list[Constraint], list[Constraint]]:
+def stored_constraints(
+    analysis: dict[str, Any], constraints: list[Any], next_constraints: list[Any]
+) -> tuple[list[Constraint], list[Constraint]]:
     """An iteration's (given, in force next) constraints from their stored form and its stored analysis."""
     positions, ids = analysis.get("positions") or [], analysis["agent_ids"]
     given = decode_constraints(constraints, [], positions, ids)
@@ -111,6 +118,6 @@ def _route_reader(positions: list, agent_ids: list[str]):
             return ()
         if aid not in read:
             read[aid] = [tuple(cell) for cell in positions[rows[aid]]]
-        return tuple(read[aid][first:last + 1])
+        return tuple(read[aid][first : last + 1])
 
     return route

@@ -16,11 +16,19 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
-from app.core.models import Analysis, Constraint, render
-from app.core.models import Conflict
+from app.core.models import Analysis, Conflict, Constraint, render
 
-__all__ = ["Constraint", "ConstraintStep", "detections", "generate_constraints", "merge_constraints", "next_constraints",
-           "refresh_reservations", "render", "replan_rounds"]
+__all__ = [
+    "Constraint",
+    "ConstraintStep",
+    "detections",
+    "generate_constraints",
+    "merge_constraints",
+    "next_constraints",
+    "refresh_reservations",
+    "render",
+    "replan_rounds",
+]
 
 
 # ---------------------------------------------------------------- generation from detected conflicts
@@ -93,8 +101,9 @@ class _Priority:
         return (yields, b if yields == a else a)
 
 
-def yielding_agent(instance, pair: tuple[str, str], slack: dict[str, int] | None = None,
-                   levels: dict[str, int] | None = None) -> tuple[str, str]:
+def yielding_agent(
+    instance, pair: tuple[str, str], slack: dict[str, int] | None = None, levels: dict[str, int] | None = None
+) -> tuple[str, str]:
     """(the agent that yields, the other one) for a detected pair: the lower priority (rules above)."""
     return _Priority(instance, levels, slack).split(pair)
 
@@ -109,9 +118,20 @@ class ConstraintStep(BaseModel):
     raised: list[tuple[str, str]]  # every (raised agent, agent it now outranks) so far
 
 
-def next_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], in_force: list[Constraint], *, detector: str = "exact",
-                     iteration: int = 1, cap: int = 15, levels: dict[str, int] | None = None,
-                     raised: list[tuple[str, str]] = (), positions=None) -> ConstraintStep:
+def next_constraints(
+    instance,
+    plans,
+    analysis: Analysis,
+    conflicts: list[Conflict],
+    in_force: list[Constraint],
+    *,
+    detector: str = "exact",
+    iteration: int = 1,
+    cap: int = 15,
+    levels: dict[str, int] | None = None,
+    raised: list[tuple[str, str]] = (),
+    positions=None,
+) -> ConstraintStep:
     """One step of the rules above: priorities updated from broken reservations, reservations refreshed,
     the detections' new constraints merged in. ``positions`` (N, T+1, 2) saves a simulation when known."""
     positions = _positions(instance, plans, analysis, positions)
@@ -122,14 +142,27 @@ def next_constraints(instance, plans, analysis: Analysis, conflicts: list[Confli
         if (other, me) not in raised and (me, other) not in raised and priority.key(me) < priority.key(other):
             priority.levels[me] = priority.levels.get(other, 0) + 1
             raised.append((me, other))
-    kept = [_refreshed(c, at) if c.kind == "reserve" else c for c in in_force
-            if c.kind != "reserve" or priority.key(c.agent) < priority.key(c.other)]
-    new = generate_constraints(instance, plans, analysis, conflicts, detector=detector, iteration=iteration,
-                               in_force=kept, levels=priority.levels, positions=positions)
+    kept = [
+        _refreshed(c, at) if c.kind == "reserve" else c
+        for c in in_force
+        if c.kind != "reserve" or priority.key(c.agent) < priority.key(c.other)
+    ]
+    new = generate_constraints(
+        instance,
+        plans,
+        analysis,
+        conflicts,
+        detector=detector,
+        iteration=iteration,
+        in_force=kept,
+        levels=priority.levels,
+        positions=positions,
+    )
     merged = merge_constraints(kept, new, cap)
     replan = sorted({c.agent for c in merged if c.iteration == iteration}, key=priority.order.get)
-    return ConstraintStep(constraints=merged, replan=replan, levels={a: v for a, v in priority.levels.items() if v},
-                          raised=raised)
+    return ConstraintStep(
+        constraints=merged, replan=replan, levels={a: v for a, v in priority.levels.items() if v}, raised=raised
+    )
 
 
 def refresh_reservations(instance, constraints: list[Constraint], positions) -> list[Constraint]:
@@ -138,16 +171,21 @@ def refresh_reservations(instance, constraints: list[Constraint], positions) -> 
     return [_refreshed(c, at) if c.kind == "reserve" else c for c in constraints]
 
 
-def replan_rounds(instance, agents: list[str], constraints: list[Constraint],
-                  levels: dict[str, int] | None = None) -> list[list[str]]:
+def replan_rounds(
+    instance, agents: list[str], constraints: list[Constraint], levels: dict[str, int] | None = None
+) -> list[list[str]]:
     """``agents`` in rounds: an agent comes after every agent of higher priority it holds a reservation on
     that replans too, so its reservation can show that agent's new plan. Within a round, instance order."""
     priority = _Priority(instance, levels)
     replanning = set(agents)
     after: dict[str, set[str]] = {aid: set() for aid in agents}
     for c in constraints:
-        if c.kind == "reserve" and c.agent in after and c.other in replanning \
-                and priority.key(c.other) > priority.key(c.agent):
+        if (
+            c.kind == "reserve"
+            and c.agent in after
+            and c.other in replanning
+            and priority.key(c.other) > priority.key(c.agent)
+        ):
             after[c.agent].add(c.other)
     depth: dict[str, int] = {}
     for aid in sorted(agents, key=priority.key, reverse=True):  # the agents it waits for come first
@@ -176,7 +214,7 @@ def _broken_reservations(conflicts, in_force: list[Constraint], at) -> list[tupl
 def _passing_by(positions: np.ndarray, ids: list[str], me: str, other: str, t: int, cell) -> list[str]:
     """The agents but ``me`` and ``other`` that come within ``NEAR_RADIUS`` of the conflict cell in its window."""
     first, last = max(0, t - RESERVE_BEFORE), min(positions.shape[1] - 1, t + 1 + RESERVE_AFTER)
-    window = positions[:, first:last + 1, :]
+    window = positions[:, first : last + 1, :]
     distance = np.abs(window[..., 0] - cell[0]) + np.abs(window[..., 1] - cell[1])
     close = np.flatnonzero((distance <= NEAR_RADIUS).any(axis=1))
     return [ids[i] for i in close.tolist() if ids[i] not in (me, other)]
@@ -191,8 +229,9 @@ def _reservation(me: str, other: str, t: int, at, steps: int, iteration: int, wi
     last = at.stay_end(other, last)
     if wider is not None:
         first, last = min(first, wider.t), max(last, wider.until)
-    return Constraint(kind="reserve", agent=me, other=other, t=first,
-                      path=at.route(other, first, last), iteration=iteration)
+    return Constraint(
+        kind="reserve", agent=me, other=other, t=first, path=at.route(other, first, last), iteration=iteration
+    )
 
 
 def _positions(instance, plans, analysis, positions):
@@ -233,14 +272,23 @@ def _cell_reader(instance, positions):
             stays[aid] = ends
         return stays[aid][t]
 
-    at.route = lambda aid, first, last: tuple(route_of(aid)[first:last + 1])
+    at.route = lambda aid, first, last: tuple(route_of(aid)[first : last + 1])
     at.stay_end = stay_end
     return at
 
 
-def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Conflict], *, detector: str = "exact", iteration: int = 1,
-                         in_force: list[Constraint] = (), levels: dict[str, int] | None = None,
-                         positions=None) -> list[Constraint]:
+def generate_constraints(
+    instance,
+    plans,
+    analysis: Analysis,
+    conflicts: list[Conflict],
+    *,
+    detector: str = "exact",
+    iteration: int = 1,
+    in_force: list[Constraint] = (),
+    levels: dict[str, int] | None = None,
+    positions=None,
+) -> list[Constraint]:
     """The new constraints of one iteration's detections (rules above).
 
     ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` its
@@ -278,7 +326,12 @@ def generate_constraints(instance, plans, analysis: Analysis, conflicts: list[Co
         if near:
             out.append(Constraint(kind="synchronize", t=min(near, key=lambda b: (abs(b - t), b)), **made))
         key = frozenset(pair)
-        if kind == "residual" and key not in staggered and roles.get(me) is not None and roles.get(me) == roles.get(other):
+        if (
+            kind == "residual"
+            and key not in staggered
+            and roles.get(me) is not None
+            and roles.get(me) == roles.get(other)
+        ):
             staggered.add(key)
             out.append(_stagger(me, other, t, cell, at, iteration))
     return merge_constraints([], out, cap=len(out) or 1)
@@ -290,8 +343,15 @@ def _stagger(me: str, other: str, t: int, cell, at, iteration: int) -> Constrain
     enter = t
     while enter > 0 and at(me, enter - 1) in region:
         enter -= 1
-    return Constraint(kind="stagger", agent=me, other=other, t=enter + STAGGER_DELAY,
-                      region=tuple(sorted(region)), delay=STAGGER_DELAY, iteration=iteration)
+    return Constraint(
+        kind="stagger",
+        agent=me,
+        other=other,
+        t=enter + STAGGER_DELAY,
+        region=tuple(sorted(region)),
+        delay=STAGGER_DELAY,
+        iteration=iteration,
+    )
 
 
 def _merge_key(c: Constraint) -> tuple:
@@ -317,11 +377,13 @@ def merge_constraints(old: list[Constraint], new: list[Constraint], cap: int) ->
             by_agent.setdefault(c.agent, []).append(key)
     for keys in by_agent.values():
         keys.sort(key=lambda k: (-merged[k].iteration, merged[k].t))
-        kept.update(keys[:max(cap, 0)])
+        kept.update(keys[: max(cap, 0)])
     return [c for key, c in merged.items() if key in kept]
 
 
-def detections(conflicts: list[Conflict], analysis: Analysis, detector: str) -> list[tuple[str, tuple[str, str], int, tuple | None]]:
+def detections(
+    conflicts: list[Conflict], analysis: Analysis, detector: str
+) -> list[tuple[str, tuple[str, str], int, tuple | None]]:
     """What ``detector`` sees, as (kind, pair, t, cell) sorted by t: the exact conflicts (kind vertex or swap),
     the analysis' residual detections (kind residual, no cell), or both without counting a pair and step twice."""
     found = []

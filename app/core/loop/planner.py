@@ -7,8 +7,8 @@ from typing import Protocol, runtime_checkable
 
 from pydantic import BaseModel
 
-from app.core.loop.constraints import Constraint
 from app.core.domain import Instance
+from app.core.loop.constraints import Constraint
 from app.core.models import PlannerCall
 
 

@@ -37,22 +37,21 @@ import functools
 import inspect
 import math
 import time
+from collections.abc import Awaitable, Callable
 from concurrent.futures import Executor
 from dataclasses import replace
-from typing import Awaitable, Callable
 
 import numpy as np
 
-from app.core.tensor.analysis import analyze_with_warm_start
-from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from app.core.domain import Instance
-from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
 from app.core.loop.builtin_planner import BuiltinPlanner
+from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from app.core.loop.planner import AgentProblem, Planner, PlanResult
 from app.core.mapf.repair import repair
+from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
+from app.core.tensor.analysis import analyze_with_warm_start
 from app.core.tensor.rank_search import WarmStart
-
 
 ProgressCallback = Callable[[IterationRecord], Awaitable[None] | None]
 
@@ -78,24 +77,27 @@ async def solve(
     config = config or SolveConfig()
     if planner is None:
         if config.planner != "builtin":
-            raise ValueError(f"planner: the '{config.planner}' planner is made by app.llm.planner.make_planner and "
-                             "handed to solve()")
+            raise ValueError(
+                f"planner: the '{config.planner}' planner is made by app.llm.planner.make_planner and handed to solve()"
+            )
         planner = BuiltinPlanner(noise=config.noise)
     run = _Run(instance, config, planner, progress, executor)
     records = await run.iterations(list(resume_from or []))
     return await run.result(records)
 
 
-def _evaluate(instance: Instance, plans: dict[str, list[str]], config: SolveConfig,
-              warm_start: WarmStart | None = None) -> tuple[Analysis, WarmStart]:
+def _evaluate(
+    instance: Instance, plans: dict[str, list[str]], config: SolveConfig, warm_start: WarmStart | None = None
+) -> tuple[Analysis, WarmStart]:
     """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop).
 
     ``warm_start`` is the previous evaluation's: the rank search starts there (plans change little between
     iterations). Returns the analysis (without its CP factors unless ``config.keep_cp_factors``) and the warm
     start for the next evaluation.
     """
-    return analyze_with_warm_start(plans, instance, params=config.analysis_params(), warm_start=warm_start,
-                                   cp_factors=config.keep_cp_factors)
+    return analyze_with_warm_start(
+        plans, instance, params=config.analysis_params(), warm_start=warm_start, cp_factors=config.keep_cp_factors
+    )
 
 
 def _rank(record: IterationRecord) -> tuple[int, int, int]:
@@ -104,8 +106,14 @@ def _rank(record: IterationRecord) -> tuple[int, int, int]:
 
 
 class _Run:
-    def __init__(self, instance: Instance, config: SolveConfig, planner: Planner,
-                 progress: ProgressCallback | None, executor: Executor | None):
+    def __init__(
+        self,
+        instance: Instance,
+        config: SolveConfig,
+        planner: Planner,
+        progress: ProgressCallback | None,
+        executor: Executor | None,
+    ):
         self.instance = instance
         self.config = config
         self.planner = planner
@@ -136,8 +144,17 @@ class _Run:
         calls = []
         given = _Given(self.instance, constraints, previous)
         for k, agents in enumerate(rounds):
-            problems = [AgentProblem(self.instance, aid, self.instance.horizon, constraints=given.of(aid),
-                                     iteration=index, seed=self.config.seed) for aid in agents]
+            problems = [
+                AgentProblem(
+                    self.instance,
+                    aid,
+                    self.instance.horizon,
+                    constraints=given.of(aid),
+                    iteration=index,
+                    seed=self.config.seed,
+                )
+                for aid in agents
+            ]
             results = await self._plan(problems, method)
             made = {p.agent_id: list(r.actions) for p, r in zip(problems, results)}
             plans.update(made)
@@ -147,18 +164,28 @@ class _Run:
         constraints = given.items
         plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()
-        analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config,
-                                                         self.warm_start)
+        analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config, self.warm_start)
         analysed = time.perf_counter()
         conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
         step = None
         counts = [r.n_conflicts for r in records] + [len(conflicts)]
         if method == "tensor_coord" and _stop_reason(self.config, index, detected, counts) is None:
-            step = await self._off_loop(functools.partial(
-                next_constraints, detector=self.config.detector, iteration=index,
-                cap=self.config.max_constraints_per_agent, levels=previous.priorities if previous else {},
-                raised=previous.raised if previous else []), self.instance, plans, analysis, conflicts, constraints)
+            step = await self._off_loop(
+                functools.partial(
+                    next_constraints,
+                    detector=self.config.detector,
+                    iteration=index,
+                    cap=self.config.max_constraints_per_agent,
+                    levels=previous.priorities if previous else {},
+                    raised=previous.raised if previous else [],
+                ),
+                self.instance,
+                plans,
+                analysis,
+                conflicts,
+                constraints,
+            )
         finished = time.perf_counter()
         record = IterationRecord(
             index=index,
@@ -167,8 +194,12 @@ class _Run:
             constraints=list(constraints),
             next_constraints=step.constraints if step else list(constraints),
             planner_calls=calls,
-            timings={"plan": planned - started, "analyze": analysed - planned,
-                     "constraints": finished - analysed, "total": finished - started},
+            timings={
+                "plan": planned - started,
+                "analyze": analysed - planned,
+                "constraints": finished - analysed,
+                "total": finished - started,
+            },
             replanned=[c.agent_id for c in calls],
             prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
             completion_tokens=sum(c.completion_tokens or 0 for c in calls),
@@ -291,8 +322,10 @@ def _slow_pace(counts: list[int], left: int) -> str | None:
         return None
     if len(counts) == 1:
         if _iterations_needed(now, FASTEST_PACE) > left:
-            return (f"{now} exact conflicts: even dividing them by {FASTEST_PACE:g} per iteration (faster than any "
-                    f"loop measured) would take more than the {left} iterations left")
+            return (
+                f"{now} exact conflicts: even dividing them by {FASTEST_PACE:g} per iteration (faster than any "
+                f"loop measured) would take more than the {left} iterations left"
+            )
         return None
     before = counts[-2]
     if now >= before:
@@ -301,8 +334,10 @@ def _slow_pace(counts: list[int], left: int) -> str | None:
         return None
     needed = _iterations_needed(now, before / now)
     if needed > left:
-        return (f"at the pace of the last iteration ({before} -> {now} exact conflicts) the loop would need "
-                f"{needed} more iterations, {left} left")
+        return (
+            f"at the pace of the last iteration ({before} -> {now} exact conflicts) the loop would need "
+            f"{needed} more iterations, {left} left"
+        )
     return None
 
 

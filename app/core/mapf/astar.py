@@ -186,8 +186,17 @@ def plan_path(
 class _Search:
     """One call of :func:`plan_path`: what both of its searches share."""
 
-    def __init__(self, index: GridIndex, task: Task, h: TaskBounds, horizon: int, rules: SpaceTimeRules,
-                 goal_last: int, cost_bound: int | None, max_expansions: int | None):
+    def __init__(
+        self,
+        index: GridIndex,
+        task: Task,
+        h: TaskBounds,
+        horizon: int,
+        rules: SpaceTimeRules,
+        goal_last: int,
+        cost_bound: int | None,
+        max_expansions: int | None,
+    ):
         self.index, self.task, self.h, self.horizon, self.rules = index, task, h, horizon, rules
         self.goal_last = goal_last
         self.floor = goal_last + 1  # no plan ends before the goal's last forbidden time: every f is at least this
@@ -213,8 +222,14 @@ class _Search:
         unit_left = (horizon + 1) * per_step
         unit_depth = unit_left * span
         unit_f = unit_depth * span
-        costs, neighbors, caps, floor, limit, goal_last = (h.costs, index.neighbors, self.caps, self.floor,
-                                                           self.limit, self.goal_last)
+        costs, neighbors, caps, floor, limit, goal_last = (
+            h.costs,
+            index.neighbors,
+            self.caps,
+            self.floor,
+            self.limit,
+            self.goal_last,
+        )
         vertex, edges, entries, blocked_at = rules.vertex, rules.edges, rules.entries, rules._blocked_at
         goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
         push, pop = heapq.heappush, heapq.heappop
@@ -284,8 +299,14 @@ class _Search:
         unit_conf = unit_tie * tie_range
         conf_range = max(avoidance.values(), default=0) * (horizon + 1) + 1 if avoidance else 1
         unit_f = unit_conf * conf_range
-        costs, around, caps, floor, limit, goal_last = (h.costs, index.around, self.caps, self.floor, self.limit,
-                                                         self.goal_last)
+        costs, around, caps, floor, limit, goal_last = (
+            h.costs,
+            index.around,
+            self.caps,
+            self.floor,
+            self.limit,
+            self.goal_last,
+        )
         vertex, edges, entries, blocked_at = rules.vertex, rules.edges, rules.entries, rules._blocked_at
         check_moves = bool(edges or entries)
         goal, trail, pickups, npickups = task.goal, h.trail, task.pickups, h.npickups
@@ -317,8 +338,7 @@ class _Search:
             if c == goal and s >= trail and t > goal_last:
                 return self._result(self._steps(parent, key), [], expanded)
             if static_from is not None and t >= static_from:
-                return self._result(self._steps(parent, key), _static_tail(index, task, h, c, s, rng),
-                                    expanded)
+                return self._result(self._steps(parent, key), _static_tail(index, task, h, c, s, rng), expanded)
             nt = t + 1
             vertex_base = nt * ncells
             move_base = (nt * nstages + s) * ncells
@@ -339,8 +359,7 @@ class _Search:
                     if check_moves:
                         if (t * ncells + c) * ncells + n in edges:
                             continue
-                        if entries and any(nt < until and n in region and c not in region
-                                           for region, until in entries):
+                        if entries and any(nt < until and n in region and c not in region for region, until in entries):
                             continue
                     nkey = move_base + n
                 vkey = vertex_base + n
@@ -380,14 +399,17 @@ class _Search:
         return plan_from_steps(self.index, self.h, self.horizon, steps + tail, expanded)
 
 
-def plan_from_steps(index: GridIndex, h: TaskBounds, horizon: int, steps: list[tuple[int, int]],
-                    expanded: int = 0) -> PathResult:
+def plan_from_steps(
+    index: GridIndex, h: TaskBounds, horizon: int, steps: list[tuple[int, int]], expanded: int = 0
+) -> PathResult:
     """The plan of (cell, stage) steps from t = 0 (ending at the goal), then the finish at the goal (the pick-ups
     left there and the put-down) and waits up to the horizon."""
     cells = [c for c, _ in steps]
     names = index.move_names
-    actions = [names[c0][c1] if c1 != c0 else ("pick-up" if s1 > s0 else "wait")
-               for (c0, s0), (c1, s1) in zip(steps, steps[1:])]
+    actions = [
+        names[c0][c1] if c1 != c0 else ("pick-up" if s1 > s0 else "wait")
+        for (c0, s0), (c1, s1) in zip(steps, steps[1:])
+    ]
     cost = len(actions)
     while cost > 0 and cells[cost - 1] == cells[-1]:
         cost -= 1
@@ -403,8 +425,9 @@ class _Stepper:
     """The allowed (cell, stage) successors of (c, s) at time t: a pick-up when the next pickup is under the
     agent (else a wait), and the moves, minus what the rules forbid or what cannot finish in time."""
 
-    def __init__(self, index: GridIndex, task: Task, h: TaskBounds, rules: SpaceTimeRules, horizon: int,
-                 cost_bound: int | None):
+    def __init__(
+        self, index: GridIndex, task: Task, h: TaskBounds, rules: SpaceTimeRules, horizon: int, cost_bound: int | None
+    ):
         self.index, self.task, self.h, self.rules = index, task, h, rules
         self.horizon = horizon
         self.bound = UNREACHABLE if cost_bound is None else cost_bound
@@ -424,8 +447,9 @@ class _Stepper:
             if n != c:
                 if (t * ncells + c) * ncells + n in rules.edges:
                     continue
-                if rules.entries and any(nt < limit and n in region and c not in region
-                                         for region, limit in rules.entries):
+                if rules.entries and any(
+                    nt < limit and n in region and c not in region for region, limit in rules.entries
+                ):
                     continue
             if nt + h.total(n, ns) > self.horizon or nt + h.costs[ns][n] > self.bound:
                 continue
@@ -457,8 +481,9 @@ def mdd_levels(index: GridIndex, task: Task, horizon: int, rules: SpaceTimeRules
     return levels
 
 
-def _static_tail(index: GridIndex, task: Task, h: TaskBounds, c: int, s: int,
-                 rng: random.Random | None) -> list[tuple[int, int]]:
+def _static_tail(
+    index: GridIndex, task: Task, h: TaskBounds, c: int, s: int, rng: random.Random | None
+) -> list[tuple[int, int]]:
     """(cell, stage) steps of a shortest completion on the static grid from (c, s)."""
     out = []
     while not (c == task.goal and s >= h.trail):

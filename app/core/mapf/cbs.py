@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.domain import Instance, JointPlan, parse_joint_plan
-from app.core.models import RepairReport
 from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
 from app.core.mapf.astar import PathResult, SpaceTimeRules, mdd_levels, plan_path, shortest_length
+from app.core.models import RepairReport
 from app.core.simulate import SimulationResult, conflict_pairs, simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
@@ -77,24 +77,42 @@ def repair(
     given = parse_joint_plan(plans, instance).as_dict()
     before = simulate(instance, given)
     if before.conflict_free:
-        return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0,
-                        "the joint plan is already conflict-free")
+        return repair_outcome(
+            instance, given, given, before.sum_of_costs, "none", started, 0, "the joint plan is already conflict-free"
+        )
     problem = unsolvable_reason(instance)
     if problem:
         return repair_outcome(instance, given, given, before.sum_of_costs, "cbs", started, 0, problem, solved=False)
     paths, expanded = solve_cbs(instance, given, node_limit=node_limit, deadline=started + time_limit)
     if paths is not None:
         final = plans_of(instance, paths)
-        return repair_outcome(instance, given, final, before.sum_of_costs, "cbs", started, expanded,
-                        f"CBS found an optimal conflict-free joint plan after {expanded} nodes")
+        return repair_outcome(
+            instance,
+            given,
+            final,
+            before.sum_of_costs,
+            "cbs",
+            started,
+            expanded,
+            f"CBS found an optimal conflict-free joint plan after {expanded} nodes",
+        )
     limit = "node limit" if expanded >= node_limit else "time limit"
     final = plans_of(instance, prioritized(instance, seed=seed))
-    return repair_outcome(instance, given, final, before.sum_of_costs, "prioritized", started, expanded,
-                    f"CBS hit its {limit} after {expanded} nodes; prioritized planning took over")
+    return repair_outcome(
+        instance,
+        given,
+        final,
+        before.sum_of_costs,
+        "prioritized",
+        started,
+        expanded,
+        f"CBS hit its {limit} after {expanded} nodes; prioritized planning took over",
+    )
 
 
-def solve_cbs(instance: Instance, given: dict[str, list[str]], *, node_limit: int = DEFAULT_NODE_LIMIT,
-              deadline: float) -> tuple[list[PathResult] | None, int]:
+def solve_cbs(
+    instance: Instance, given: dict[str, list[str]], *, node_limit: int = DEFAULT_NODE_LIMIT, deadline: float
+) -> tuple[list[PathResult] | None, int]:
     """CBS alone: the optimal conflict-free paths (None when the node limit or the deadline came first) and
     the number of nodes expanded. Agents whose given plan is already optimal start from it."""
     search = _ConflictBasedSearch(instance, given)
@@ -250,15 +268,15 @@ class _ConflictBasedSearch:
         avoidance = Counter((others + steps).ravel().tolist())
         if not any((t * ncells + c) in avoidance for t, c in enumerate(fastest.cells)):
             return fastest
-        gentler = plan_path(self.index, task, self.horizon, space_time, avoidance=avoidance,
-                            cost_bound=fastest.cost)
+        gentler = plan_path(self.index, task, self.horizon, space_time, avoidance=avoidance, cost_bound=fastest.cost)
         return gentler or fastest
 
     def _node(self, rules: tuple[_Rule, ...], paths: list[PathResult]) -> _Node:
         cells = np.array([p.cells for p in paths], dtype=np.int64)
         count, found = path_conflicts(cells)
-        return _Node(rules=rules, paths=paths, cells=cells, cost=sum(p.cost for p in paths), conflicts=count,
-                     found=found)
+        return _Node(
+            rules=rules, paths=paths, cells=cells, cost=sum(p.cost for p in paths), conflicts=count, found=found
+        )
 
 
 def path_conflicts(cells: np.ndarray | list[list[int]], limit: int = 64) -> tuple[int, list[_Conflict]]:
@@ -311,9 +329,19 @@ def plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]
     return {agent.id: list(path.actions) for agent, path in zip(instance.agents, paths)}
 
 
-def repair_outcome(instance: Instance, given: dict[str, list[str]], final: dict[str, list[str]], cost_before: int,
-             method: str, started: float, expanded: int, message: str, solved: bool | None = None,
-             first_solution_seconds: float | None = None, after: SimulationResult | None = None) -> RepairOutcome:
+def repair_outcome(
+    instance: Instance,
+    given: dict[str, list[str]],
+    final: dict[str, list[str]],
+    cost_before: int,
+    method: str,
+    started: float,
+    expanded: int,
+    message: str,
+    solved: bool | None = None,
+    first_solution_seconds: float | None = None,
+    after: SimulationResult | None = None,
+) -> RepairOutcome:
     """The outcome with its report (``after``: the simulation of ``final`` when the caller has it); the first
     solution's time defaults to the end when the result is solved."""
     after = after or simulate(instance, final)

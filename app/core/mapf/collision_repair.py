@@ -48,16 +48,26 @@ class CollisionFreeResult:
 
     def message(self) -> str:
         state = "conflict-free" if self.collisions == 0 else f"{self.collisions} collisions left"
-        return (f"collision repair: {self.failed_first} agents without a path in the prioritized pass, "
-                f"{self.iterations} neighbourhoods ({self.accepted} kept), {state} after {self.seconds:.2f} s")
+        return (
+            f"collision repair: {self.failed_first} agents without a path in the prioritized pass, "
+            f"{self.iterations} neighbourhoods ({self.accepted} kept), {state} after {self.seconds:.2f} s"
+        )
 
 
 class CollisionRepair:
     """The three steps of the module docstring on one instance (tasks on a grid index, plans of ``horizon``
     actions); :meth:`run` returns the joint plan, conflict-free when its collision count is 0."""
 
-    def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, rng: random.Random, *,
-                 size: int = NEIGHBOURHOOD_SIZE, weight: int = COLLISION_WEIGHT):
+    def __init__(
+        self,
+        index: GridIndex,
+        tasks: list[Task],
+        horizon: int,
+        rng: random.Random,
+        *,
+        size: int = NEIGHBOURHOOD_SIZE,
+        weight: int = COLLISION_WEIGHT,
+    ):
         self.index, self.tasks, self.horizon, self.rng = index, tasks, horizon, rng
         self.size = min(size, len(tasks))
         self.weight = weight
@@ -104,8 +114,15 @@ class CollisionRepair:
                 accepted += 1
                 colliding = _colliding(cells, self.index.ncells)
         actions = [list(p.actions) for p in self.paths]
-        return CollisionFreeResult(cells, actions, _collision_count(cells, self.index.ncells), len(failed),
-                                   iterations, accepted, time.perf_counter() - started)
+        return CollisionFreeResult(
+            cells,
+            actions,
+            _collision_count(cells, self.index.ncells),
+            len(failed),
+            iterations,
+            accepted,
+            time.perf_counter() - started,
+        )
 
     def _give_up(self, reason: str) -> None:
         self.reason = reason
@@ -118,8 +135,9 @@ class CollisionRepair:
         return self.held.plan(self.tasks[i], max_expansions=self.max_expansions)
 
     def _soft(self, i: int) -> PathResult | None:
-        return self.held.plan(self.tasks[i], soft=True, weight=self.weight,
-                              max_expansions=self.max_expansions * _SOFT_PATIENCE)
+        return self.held.plan(
+            self.tasks[i], soft=True, weight=self.weight, max_expansions=self.max_expansions * _SOFT_PATIENCE
+        )
 
     def _neighbourhood(self, agent: int, cells: np.ndarray) -> list[int]:
         """The agent, the agents it collides with (and theirs, breadth first), then those resting on its
@@ -174,7 +192,9 @@ class CollisionRepair:
             new[i] = path
             held.add(path.cells)
         kept = len(new) == len(group) and (after, sum(p.cost for p in new.values())) < (
-            before, sum(p.cost for p in old.values()))
+            before,
+            sum(p.cost for p in old.values()),
+        )
         for path in new.values():
             held.remove(path.cells)
         for i in group:

@@ -37,9 +37,9 @@ from functools import cached_property
 
 import numpy as np
 
-from app.core.mapf import lacam_kernel as pibt
 from app.core.domain import Instance
 from app.core.grid import UNREACHABLE, grid_index
+from app.core.mapf import lacam_kernel as pibt
 
 _BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
 _FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown by doubling)
@@ -141,7 +141,7 @@ class LacamProblem:
         return None
 
     @cached_property
-    def arrays(self) -> "_Arrays":
+    def arrays(self) -> _Arrays:
         """The problem as the compiled search reads it (built once, on its first search)."""
         ncells, n = self.ncells, self.n
         neighbors = np.full((ncells, 5), -1, dtype=np.int32)
@@ -166,9 +166,19 @@ class LacamProblem:
             waypoints[i, : len(w)] = w
         needed = np.array([self.needed(i) for i in range(n)], dtype=np.float64)
         priorities = (needed / (needed.max(initial=0) + 1)).astype(np.float32)
-        return _Arrays(neighbors, degree, np.asarray(self.dead_end, dtype=np.bool_), dist, unreachable, rows, rest,
-                       waypoints, np.asarray(self.goals, dtype=np.int32), np.asarray(self.final, dtype=np.int32),
-                       priorities)
+        return _Arrays(
+            neighbors,
+            degree,
+            np.asarray(self.dead_end, dtype=np.bool_),
+            dist,
+            unreachable,
+            rows,
+            rest,
+            waypoints,
+            np.asarray(self.goals, dtype=np.int32),
+            np.asarray(self.final, dtype=np.int32),
+            priorities,
+        )
 
     def done(self, cells: np.ndarray, stages: np.ndarray) -> np.ndarray:
         """Per agent and configuration (cells and stages (N, L+1)): resting on its finished goal."""
@@ -204,8 +214,9 @@ class LacamSearch:
         self.stack = np.zeros(4 * rows, dtype=np.int64)
         self.state = np.zeros(pibt.STATE_SIZE, dtype=np.int64)
 
-    def run(self, deadline: float, *, anytime: bool = True,
-            horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    def run(
+        self, deadline: float, *, anytime: bool = True, horizon: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """The configurations from the start to the goal, as cells and stages (N, L+1) (None if none found
         before the deadline).
 
@@ -216,20 +227,66 @@ class LacamSearch:
         if horizon is not None:
             anytime = False
         a = p.arrays
-        pibt.start(np.asarray(p.starts, dtype=np.int32), np.zeros(p.n, dtype=np.int16), a.priorities,
-                   a.dist, a.rows, a.rest, a.unreachable, self.node_cells, self.node_stages,
-                   self.node_priorities, self.node_orders, self.info, self.constraints, self.table, self.state,
-                   self.stack)
+        pibt.start(
+            np.asarray(p.starts, dtype=np.int32),
+            np.zeros(p.n, dtype=np.int16),
+            a.priorities,
+            a.dist,
+            a.rows,
+            a.rest,
+            a.unreachable,
+            self.node_cells,
+            self.node_stages,
+            self.node_priorities,
+            self.node_orders,
+            self.info,
+            self.constraints,
+            self.table,
+            self.state,
+            self.stack,
+        )
         budget = _FIRST_BUDGET
         status = pibt.RUNNING
         while status == pibt.RUNNING and time.perf_counter() < deadline:
             began = time.perf_counter()
-            status, self.node_cells, self.node_stages, self.node_priorities, self.node_orders, self.info, \
-                self.constraints, self.edges, self.table, self.stack = pibt.search(
-                    budget, anytime, -1 if horizon is None else horizon, self.node_limit, a.neighbors, a.degree,
-                    a.dead_end, a.dist, a.rows, a.rest, a.unreachable, a.goals, a.final, a.waypoints,
-                    self.node_cells, self.node_stages, self.node_priorities, self.node_orders, self.info,
-                    self.constraints, self.edges, self.table, self.state, self.stack, self.rng)
+            (
+                status,
+                self.node_cells,
+                self.node_stages,
+                self.node_priorities,
+                self.node_orders,
+                self.info,
+                self.constraints,
+                self.edges,
+                self.table,
+                self.stack,
+            ) = pibt.search(
+                budget,
+                anytime,
+                -1 if horizon is None else horizon,
+                self.node_limit,
+                a.neighbors,
+                a.degree,
+                a.dead_end,
+                a.dist,
+                a.rows,
+                a.rest,
+                a.unreachable,
+                a.goals,
+                a.final,
+                a.waypoints,
+                self.node_cells,
+                self.node_stages,
+                self.node_priorities,
+                self.node_orders,
+                self.info,
+                self.constraints,
+                self.edges,
+                self.table,
+                self.state,
+                self.stack,
+                self.rng,
+            )
             took = time.perf_counter() - began
             budget = max(1, min(4 * budget, int(budget * _CALL_SECONDS / max(took, 1e-6))))
         self.nodes = int(self.state[pibt.S_NODES])
@@ -243,16 +300,23 @@ class LacamSearch:
         the best configuration within it is at least as good as the cut of any path at the horizon."""
         a = self.p.arrays
         nodes = int(self.state[pibt.S_NODES])
-        return self._configurations(int(pibt.best_within(self.info, self.node_cells, self.node_stages, a.goals,
-                                                         a.final, nodes, horizon)))
+        return self._configurations(
+            int(pibt.best_within(self.info, self.node_cells, self.node_stages, a.goals, a.final, nodes, horizon))
+        )
 
     def _configurations(self, node: int) -> tuple[np.ndarray, np.ndarray]:
         path = pibt.backtrack(self.info, node, int(self.state[pibt.S_NODES]))
         return self.node_cells[path].T.astype(np.int64), self.node_stages[path].T.astype(np.int64)
 
 
-def successor(problem: LacamProblem, cells: list[int], stages: list[int], order: list[int],
-              pinned: list[tuple[int, int]], seed: int = 0) -> list[int] | None:
+def successor(
+    problem: LacamProblem,
+    cells: list[int],
+    stages: list[int],
+    order: list[int],
+    pinned: list[tuple[int, int]],
+    seed: int = 0,
+) -> list[int] | None:
     """PIBT's one-step successor (the search's own): the next cells of all agents, agents in ``order`` (highest
     priority first), each (agent, cell) of ``pinned`` forced; None when that is impossible."""
     warm_up()
@@ -260,12 +324,29 @@ def successor(problem: LacamProblem, cells: list[int], stages: list[int], order:
     n, ncells = problem.n, problem.ncells
     to = np.empty(n, dtype=np.int32)
     pins = np.array(pinned, dtype=np.int32).reshape(-1, 2)
-    ok = pibt.step(np.asarray(cells, dtype=np.int32), np.asarray(stages, dtype=np.int16),
-                   np.asarray(order, dtype=np.int16), pins[:, 0].copy(), pins[:, 1].copy(), len(pins),
-                   a.neighbors, a.degree, a.dead_end, a.dist, a.rows, a.goals,
-                   np.full(ncells, pibt.NO, dtype=np.int32), np.full(ncells, pibt.NO, dtype=np.int32), to,
-                   np.empty((n, 5), dtype=np.int32), np.empty((n, 5), dtype=np.float64), np.empty(n, dtype=np.int32),
-                   np.empty(n, dtype=np.int32), np.empty(n, dtype=np.int32), pibt.seeded(seed))
+    ok = pibt.step(
+        np.asarray(cells, dtype=np.int32),
+        np.asarray(stages, dtype=np.int16),
+        np.asarray(order, dtype=np.int16),
+        pins[:, 0].copy(),
+        pins[:, 1].copy(),
+        len(pins),
+        a.neighbors,
+        a.degree,
+        a.dead_end,
+        a.dist,
+        a.rows,
+        a.goals,
+        np.full(ncells, pibt.NO, dtype=np.int32),
+        np.full(ncells, pibt.NO, dtype=np.int32),
+        to,
+        np.empty((n, 5), dtype=np.int32),
+        np.empty((n, 5), dtype=np.float64),
+        np.empty(n, dtype=np.int32),
+        np.empty(n, dtype=np.int32),
+        np.empty(n, dtype=np.int32),
+        pibt.seeded(seed),
+    )
     return to.tolist() if ok else None
 
 
@@ -297,9 +378,17 @@ def warm_up() -> None:
     _warm = True
     from app.core.domain import parse_instance
 
-    tiny = parse_instance({"name": "warm-up", "horizon": 8, "grid": {"width": 3, "height": 2},
-                           "agents": [{"id": "a", "start": [0, 0], "goal": [2, 0], "pickups": [[1, 1]]},
-                                      {"id": "b", "start": [2, 0], "goal": [0, 0]}]})
+    tiny = parse_instance(
+        {
+            "name": "warm-up",
+            "horizon": 8,
+            "grid": {"width": 3, "height": 2},
+            "agents": [
+                {"id": "a", "start": [0, 0], "goal": [2, 0], "pickups": [[1, 1]]},
+                {"id": "b", "start": [2, 0], "goal": [0, 0]},
+            ],
+        }
+    )
     problem = LacamProblem(tiny)
     for horizon in (None, 8):
         search = LacamSearch(problem)
@@ -307,8 +396,15 @@ def warm_up() -> None:
     search.closest(problem.horizon)  # what a search without a solution keeps
 
 
-def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, anytime: bool = True,
-                memory: int = DEFAULT_MEMORY, problem: LacamProblem | None = None) -> LacamResult:
+def solve_lacam(
+    instance: Instance,
+    *,
+    time_limit: float = 10.0,
+    seed: int = 0,
+    anytime: bool = True,
+    memory: int = DEFAULT_MEMORY,
+    problem: LacamProblem | None = None,
+) -> LacamResult:
     """Solve the whole instance with LaCAM* within ``time_limit`` seconds (see the module docstring).
 
     ``anytime=False`` stops at the first solution. Without any solution in time (or when the instance
@@ -343,8 +439,10 @@ def solve_lacam(instance: Instance, *, time_limit: float = 10.0, seed: int = 0, 
         return _result(p, (start, np.zeros_like(start)), False, nodes, first, seconds, message)
     steps = _steps(found)
     if steps > p.horizon:
-        message = (f"the solution needs {steps} steps, more than the horizon {p.horizon}: "
-                   f"cut at the horizon: the agents not done by then do not finish")
+        message = (
+            f"the solution needs {steps} steps, more than the horizon {p.horizon}: "
+            f"cut at the horizon: the agents not done by then do not finish"
+        )
     else:
         message = f"solved in {steps} steps after {nodes} nodes"
     return _result(p, found, True, nodes, first, seconds, message)
@@ -377,8 +475,9 @@ class Configurations:
         return self.done[:, min(t, self.steps)]
 
 
-def first_solution(problem: LacamProblem, deadline: float, *, seed: int = 0,
-                   memory: int = DEFAULT_MEMORY) -> Configurations:
+def first_solution(
+    problem: LacamProblem, deadline: float, *, seed: int = 0, memory: int = DEFAULT_MEMORY
+) -> Configurations:
     """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
     before the deadline, the conflict-free prefix to the configuration within the horizon with the most
     agents done (then the fewest steps left) that the search reached (``complete`` False: the agents not
@@ -397,8 +496,15 @@ def tasks_done(p: LacamProblem, cells: np.ndarray, stages: np.ndarray) -> np.nda
     return at_goal & (stages == np.asarray(p.final)[:, None])
 
 
-def _result(p: LacamProblem, found: tuple[np.ndarray, np.ndarray], solved: bool, nodes: int, first: float | None,
-            seconds: float, message: str) -> LacamResult:
+def _result(
+    p: LacamProblem,
+    found: tuple[np.ndarray, np.ndarray],
+    solved: bool,
+    nodes: int,
+    first: float | None,
+    seconds: float,
+    message: str,
+) -> LacamResult:
     steps = _steps(found)
     cells, stages = (a[:, : p.horizon + 1] for a in found)  # (N, len)
     actions = configurations_to_actions(p, cells, stages)
@@ -406,17 +512,27 @@ def _result(p: LacamProblem, found: tuple[np.ndarray, np.ndarray], solved: bool,
     # solved: every task done at the horizon (also when the solution goes on after it: an agent with pickups
     # that has delivered may still be pushed about)
     done_at_horizon = bool(tasks_done(p, cells, stages)[:, -1].all())
-    return LacamResult(actions=actions, cells=full, solved=solved and done_at_horizon,
-                       fits_horizon=steps <= p.horizon, steps=steps, sum_of_costs=path_costs(full),
-                       lower_bound=p.lower_bound(), nodes=nodes, first_solution_seconds=first, seconds=seconds,
-                       message=message)
+    return LacamResult(
+        actions=actions,
+        cells=full,
+        solved=solved and done_at_horizon,
+        fits_horizon=steps <= p.horizon,
+        steps=steps,
+        sum_of_costs=path_costs(full),
+        lower_bound=p.lower_bound(),
+        nodes=nodes,
+        first_solution_seconds=first,
+        seconds=seconds,
+        message=message,
+    )
 
 
 _ACTIONS = np.array(["wait", "move-N", "move-S", "move-E", "move-W", "pick-up", "put-down"], dtype=object)
 
 
-def configurations_to_actions(p: LacamProblem, cells: np.ndarray, stages: np.ndarray,
-                              length: int | None = None) -> list[list[str]]:
+def configurations_to_actions(
+    p: LacamProblem, cells: np.ndarray, stages: np.ndarray, length: int | None = None
+) -> list[list[str]]:
     """Action lists of exactly ``length`` steps (default: the horizon) from per-agent cells and stages at
     t = 0..L (L <= length)."""
     length = p.horizon if length is None else length

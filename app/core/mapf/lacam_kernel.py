@@ -114,7 +114,8 @@ def _required(pusher, puller, v_pusher, v_puller, stages, neighbors, degree, dea
         v_pusher, v_puller = v_puller, onward
     to_puller = dist[rows[puller, stages[puller]]]
     return to_puller[v_pusher] < to_puller[v_puller] and (
-        to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher])
+        to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher]
+    )
 
 
 @njit(cache=True)
@@ -135,23 +136,30 @@ def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, go
     """lacam3's swap partner of agent i, whose best cell is ``best`` (NO when none)."""
     here = np.int64(cells[i])
     j = np.int64(now[best])
-    if (j != NO and j != i
-            and _required(i, j, here, np.int64(cells[j]), stages, neighbors, degree, dead_end, dist, rows, goals, now)
-            and _possible(np.int64(cells[j]), here, neighbors, degree, dead_end, goals, now)):
+    if (
+        j != NO
+        and j != i
+        and _required(i, j, here, np.int64(cells[j]), stages, neighbors, degree, dead_end, dist, rows, goals, now)
+        and _possible(np.int64(cells[j]), here, neighbors, degree, dead_end, goals, now)
+    ):
         return j
     if best != here:  # clear the way: an agent behind pulls this one out of a dead end
         for a in range(1, degree[here]):
             k = np.int64(now[neighbors[here, a]])
-            if (k != NO and best != cells[k]
-                    and _required(k, i, here, best, stages, neighbors, degree, dead_end, dist, rows, goals, now)
-                    and _possible(best, here, neighbors, degree, dead_end, goals, now)):
+            if (
+                k != NO
+                and best != cells[k]
+                and _required(k, i, here, best, stages, neighbors, degree, dead_end, dist, rows, goals, now)
+                and _possible(best, here, neighbors, degree, dead_end, goals, now)
+            ):
                 return k
     return NO
 
 
 @njit(cache=True)
-def _prepare(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners,
-             cursors, rng):
+def _prepare(
+    i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners, cursors, rng
+):
     """Agent i's options in PIBT's order: by distance to its target, ties broken at random (an insertion sort
     of at most 5), reversed when it has a swap partner."""
     here = cells[i]
@@ -175,8 +183,26 @@ def _prepare(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
 
 
 @njit(cache=True)
-def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, nxt, to, options, keys,
-          partners, cursors, pushed, rng):
+def _push(
+    root,
+    cells,
+    stages,
+    neighbors,
+    degree,
+    dead_end,
+    dist,
+    rows,
+    goals,
+    now,
+    nxt,
+    to,
+    options,
+    keys,
+    partners,
+    cursors,
+    pushed,
+    rng,
+):
     """PIBT's recursive step for agent ``root``, on an explicit stack (``pushed``): each agent takes its first
     option whose cell is free, pushing the agent there (which tries its own options in turn; when that one
     cannot make room, the next option); with lacam3's swap, the partner pulled into the cell left. An agent
@@ -184,8 +210,9 @@ def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
     ``options``, ``partners`` and ``cursors`` are its own."""
     depth = 0
     pushed[0] = root
-    _prepare(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners,
-             cursors, rng)
+    _prepare(
+        root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners, cursors, rng
+    )
     while True:
         i = pushed[depth]
         here = cells[i]
@@ -207,8 +234,23 @@ def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
         if deeper:  # j must make room
             depth += 1
             pushed[depth] = j
-            _prepare(j, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys,
-                     partners, cursors, rng)
+            _prepare(
+                j,
+                cells,
+                stages,
+                neighbors,
+                degree,
+                dead_end,
+                dist,
+                rows,
+                goals,
+                now,
+                options,
+                keys,
+                partners,
+                cursors,
+                rng,
+            )
             continue
         moved = k < count
         while True:  # back up the stack: a success ends every push under way, a failure resumes the pusher
@@ -231,8 +273,29 @@ def _push(root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, n
 
 
 @njit(cache=True)
-def step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, dead_end, dist, rows, goals,
-         now, nxt, to, options, keys, partners, cursors, pushed, rng):
+def step(
+    cells,
+    stages,
+    order,
+    pin_agents,
+    pin_cells,
+    npins,
+    neighbors,
+    degree,
+    dead_end,
+    dist,
+    rows,
+    goals,
+    now,
+    nxt,
+    to,
+    options,
+    keys,
+    partners,
+    cursors,
+    pushed,
+    rng,
+):
     """PIBT's successor: ``to`` gets every agent's next cell, with agent ``pin_agents[k]`` forced to
     ``pin_cells[k]`` (k < npins); False when that is impossible. ``now`` and ``nxt`` (per cell, NO) are left
     as they came; the other arrays are work space."""
@@ -255,8 +318,26 @@ def step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, 
     if ok:
         for k in range(n):
             i = np.int64(order[k])
-            if to[i] == NO and not _push(i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, nxt,
-                                         to, options, keys, partners, cursors, pushed, rng):
+            if to[i] == NO and not _push(
+                i,
+                cells,
+                stages,
+                neighbors,
+                degree,
+                dead_end,
+                dist,
+                rows,
+                goals,
+                now,
+                nxt,
+                to,
+                options,
+                keys,
+                partners,
+                cursors,
+                pushed,
+                rng,
+            ):
                 ok = False
                 break
     for i in range(n):
@@ -490,8 +571,23 @@ def _order(priorities, out):
 
 
 @njit(cache=True)
-def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_stages, node_priorities,
-              node_orders, info, constraints, table, state):
+def _add_node(
+    parent,
+    cells,
+    stages,
+    g,
+    h,
+    last,
+    priorities,
+    node_cells,
+    node_stages,
+    node_priorities,
+    node_orders,
+    info,
+    constraints,
+    table,
+    state,
+):
     k = state[S_NODES]
     state[S_NODES] = k + 1
     node_cells[k] = cells
@@ -514,21 +610,76 @@ def _add_node(parent, cells, stages, g, h, last, priorities, node_cells, node_st
 
 
 @njit(cache=True)
-def start(cells, stages, priorities, dist, rows, rest, unreachable, node_cells, node_stages,
-          node_priorities, node_orders, info, constraints, table, state, stack):
+def start(
+    cells,
+    stages,
+    priorities,
+    dist,
+    rows,
+    rest,
+    unreachable,
+    node_cells,
+    node_stages,
+    node_priorities,
+    node_orders,
+    info,
+    constraints,
+    table,
+    state,
+    stack,
+):
     """The root node, on the stack."""
     h, last = heuristic(cells, stages, dist, rows, rest, unreachable)
-    root = _add_node(NO, cells, stages, 0, h, last, priorities, node_cells, node_stages, node_priorities,
-                     node_orders, info, constraints, table, state)
+    root = _add_node(
+        NO,
+        cells,
+        stages,
+        0,
+        h,
+        last,
+        priorities,
+        node_cells,
+        node_stages,
+        node_priorities,
+        node_orders,
+        info,
+        constraints,
+        table,
+        state,
+    )
     stack[0] = root
     state[S_STACK] = 1
     state[S_GOAL] = NO
 
 
 @njit(cache=True)
-def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, dist, rows, rest, unreachable,
-           goals, final, waypoints, node_cells, node_stages, node_priorities, node_orders, info, constraints,
-           edges, table, state, stack, rng):
+def search(
+    budget,
+    anytime,
+    horizon,
+    node_limit,
+    neighbors,
+    degree,
+    dead_end,
+    dist,
+    rows,
+    rest,
+    unreachable,
+    goals,
+    final,
+    waypoints,
+    node_cells,
+    node_stages,
+    node_priorities,
+    node_orders,
+    info,
+    constraints,
+    edges,
+    table,
+    state,
+    stack,
+    rng,
+):
     """Up to ``budget`` iterations of LaCAM (LaCAM* with ``anytime``; with ``horizon`` >= 0 only solutions of
     at most that many steps, without LaCAM*'s links). Returns (RUNNING, FOUND or EXHAUSTED, then the arrays,
     grown where they filled up)."""
@@ -587,9 +738,15 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
                 b = int(_random(rng) * (a + 1))
                 shuffled[a], shuffled[b] = shuffled[b], shuffled[a]
             for a in range(count):
-                _append(info, node, TREE_HEAD, TREE_TAIL, constraints, C_NEXT,
-                        _new_constraint(constraints, state, constraint, agent, np.int64(shuffled[a]),
-                                        np.int64(depth + 1)))
+                _append(
+                    info,
+                    node,
+                    TREE_HEAD,
+                    TREE_TAIL,
+                    constraints,
+                    C_NEXT,
+                    _new_constraint(constraints, state, constraint, agent, np.int64(shuffled[a]), np.int64(depth + 1)),
+                )
         npins = 0
         k = constraint
         while k != NO and constraints[k, C_AGENT] != NO:
@@ -597,8 +754,29 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
             pin_cells[npins] = constraints[k, C_CELL]
             npins += 1
             k = constraints[k, C_PARENT]
-        if not step(cells, stages, order, pin_agents, pin_cells, npins, neighbors, degree, dead_end, dist, rows,
-                    goals, now, nxt, to, options, keys, partners, cursors, pushed, rng):
+        if not step(
+            cells,
+            stages,
+            order,
+            pin_agents,
+            pin_cells,
+            npins,
+            neighbors,
+            degree,
+            dead_end,
+            dist,
+            rows,
+            goals,
+            now,
+            nxt,
+            to,
+            options,
+            keys,
+            partners,
+            cursors,
+            pushed,
+            rng,
+        ):
             continue
         for i in range(n):  # staying on the current waypoint does its pick-up or put-down
             s = stages[i]
@@ -606,8 +784,7 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
         h = _hash(to, following)
         known = _find(table, h, to, following, node_cells, node_stages)
         if known != NO:
-            _link(info, edges, state, node, known,
-                  _transition_cost(cells, stages, to, following, goals, final))
+            _link(info, edges, state, node, known, _transition_cost(cells, stages, to, following, goals, final))
             if horizon < 0:
                 stack = _rewire(info, edges, state, stack, node)
                 if state[S_STACK] + 1 > stack.shape[0]:
@@ -637,13 +814,27 @@ def search(budget, anytime, horizon, node_limit, neighbors, degree, dead_end, di
             else:
                 priorities[i] = priorities[i] + 1
         left, last = heuristic(to, following, dist, rows, rest, unreachable)
-        child = _add_node(node, to, following, info[node, G] + cost, left, last, priorities, node_cells,
-                          node_stages, node_priorities, node_orders, info, constraints, table, state)
+        child = _add_node(
+            node,
+            to,
+            following,
+            info[node, G] + cost,
+            left,
+            last,
+            priorities,
+            node_cells,
+            node_stages,
+            node_priorities,
+            node_orders,
+            info,
+            constraints,
+            table,
+            state,
+        )
         _link(info, edges, state, node, child, cost)
         stack[state[S_STACK]] = child
         state[S_STACK] += 1
-    return (status, node_cells, node_stages, node_priorities, node_orders, info, constraints, edges, table,
-            stack)
+    return (status, node_cells, node_stages, node_priorities, node_orders, info, constraints, edges, table, stack)
 
 
 @njit(cache=True)
@@ -683,8 +874,11 @@ def best_within(info, node_cells, node_stages, goals, final, nodes, horizon):
             if node_stages[k, i] == final[i] and (final[i] > 0 or node_cells[k, i] == goals[i]):
                 done += 1
         left = info[k, H]
-        if best == NO or done > best_done or (done == best_done and (left < best_left or (
-                left == best_left and depth[k] < best_depth))):
+        if (
+            best == NO
+            or done > best_done
+            or (done == best_done and (left < best_left or (left == best_left and depth[k] < best_depth)))
+        ):
             best, best_done, best_left, best_depth = k, done, left, depth[k]
     return best
 

@@ -83,10 +83,13 @@ class LnsReport:
     notes: list[str] = field(default_factory=list)
 
     def message(self) -> str:
-        late = (f", agents finishing after the horizon {self.late_before} -> {self.late_after}"
-                if self.late_before else "")
-        return (f"LNS: {self.iterations} neighbourhoods, {self.improved} improved, sum of costs "
-                f"{self.cost_before} -> {self.cost_after}{late}; stopped: {self.stopped}")
+        late = (
+            f", agents finishing after the horizon {self.late_before} -> {self.late_after}" if self.late_before else ""
+        )
+        return (
+            f"LNS: {self.iterations} neighbourhoods, {self.improved} improved, sum of costs "
+            f"{self.cost_before} -> {self.cost_after}{late}; stopped: {self.stopped}"
+        )
 
 
 def path_cost(cells: list[int]) -> int:
@@ -109,17 +112,32 @@ class NeighbourhoodSearch:
     """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline (it works on
     arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
 
-    def __init__(self, index: GridIndex, tasks: list[Task], horizon: int, limit: int, paths: Paths,
-                 rng: random.Random, *, movable: list[int] | None = None, size: int = NEIGHBOURHOOD_SIZE,
-                 patience: int = PATIENCE, lanes: int | None = None):
+    def __init__(
+        self,
+        index: GridIndex,
+        tasks: list[Task],
+        horizon: int,
+        limit: int,
+        paths: Paths,
+        rng: random.Random,
+        *,
+        movable: list[int] | None = None,
+        size: int = NEIGHBOURHOOD_SIZE,
+        patience: int = PATIENCE,
+        lanes: int | None = None,
+    ):
         self.index, self.tasks, self.rng = index, tasks, rng
         lanes = lanes or available_lanes()
         self.horizon = horizon  # of the search: at least the longest path
         self.limit = limit  # the instance's horizon: finishing after it is late
         self.paths = paths
         self.fleet = Fleet(index, tasks)
-        self.plans = FleetPlans(np.asarray(paths.cells, dtype=np.int64), stage_rows(paths.actions),
-                                np.asarray(paths.costs, dtype=np.int64), np.asarray(paths.finish, dtype=np.int64))
+        self.plans = FleetPlans(
+            np.asarray(paths.cells, dtype=np.int64),
+            stage_rows(paths.actions),
+            np.asarray(paths.costs, dtype=np.int64),
+            np.asarray(paths.finish, dtype=np.int64),
+        )
         # only these agents' paths may change (the others' stay as given)
         self.movable = np.asarray(sorted(movable) if movable is not None else range(len(tasks)), dtype=np.int64)
         self.is_movable = np.zeros(len(tasks), dtype=bool)
@@ -130,8 +148,11 @@ class NeighbourhoodSearch:
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
         # one table per lane (each proposes in a thread), or the Python search's rules
-        self.tables = ([HeldTable(index, horizon) for _ in range(lanes)] if fits(index, horizon, tasks)
-                       else [_HeldRules(index, horizon, tasks)])
+        self.tables = (
+            [HeldTable(index, horizon) for _ in range(lanes)]
+            if fits(index, horizon, tasks)
+            else [_HeldRules(index, horizon, tasks)]
+        )
         for table in self.tables:
             for cells in self.plans.cells:
                 table.add(cells)
@@ -162,8 +183,13 @@ class NeighbourhoodSearch:
         self.publish()
         return report
 
-    def _refine(self, deadline: float, on_time: Callable[[], None] | None, history: list[tuple[int, int]],
-                pool: ThreadPoolExecutor | None) -> None:
+    def _refine(
+        self,
+        deadline: float,
+        on_time: Callable[[], None] | None,
+        history: list[tuple[int, int]],
+        pool: ThreadPoolExecutor | None,
+    ) -> None:
         report, lower = self.report, int(self.fleet.lowers.sum())
         while time.perf_counter() < deadline:
             if history[-1][0] == 0 and history[-1][1] <= lower:
@@ -285,21 +311,25 @@ class NeighbourhoodSearch:
 
     # ---------------------------------------------------------------- replanning
 
-    def _replan_all(self, orders: list[list[int]], deadline: float,
-                    pool: ThreadPoolExecutor | None = None) -> list[int]:
+    def _replan_all(
+        self, orders: list[list[int]], deadline: float, pool: ThreadPoolExecutor | None = None
+    ) -> list[int]:
         """Replan each group (at most one per lane, no agent in two) around the others, in its order, each on
         its lane's table (in threads when there are several); then keep the better ones' new plans, the best
         first, each unless it collides with new plans kept before it. The gains (0 where not kept)."""
         jobs = [(table, np.asarray(order, dtype=np.int64)) for table, order in zip(self.tables, orders)]
         propose = partial(self._propose, deadline=deadline)
-        proposals = list(pool.map(propose, *zip(*jobs)) if pool is not None and len(jobs) > 1
-                         else (propose(table, order) for table, order in jobs))
+        proposals = list(
+            pool.map(propose, *zip(*jobs))
+            if pool is not None and len(jobs) > 1
+            else (propose(table, order) for table, order in jobs)
+        )
         gains = [0] * len(proposals)
         for k in sorted(range(len(proposals)), key=lambda k: -proposals[k].gain):
             gains[k] = self._take(proposals[k])
         return gains
 
-    def _propose(self, table: "HeldTable | _HeldRules", order: np.ndarray, deadline: float) -> Proposal:
+    def _propose(self, table: HeldTable | _HeldRules, order: np.ndarray, deadline: float) -> Proposal:
         late = bool((self.plans.finish[order] > self.limit).any())
         expansions = self.max_expansions * (_LATE_EXPANSIONS if late else 1)
         return table.propose(self.fleet, self.plans, order, self.limit, expansions, deadline)
@@ -327,9 +357,10 @@ class NeighbourhoodSearch:
             cells, stages = plans.cells[i].tolist(), plans.stages[i].tolist()
             npickups = int(self.fleet.npickups[i])
             paths.cells[i] = cells
-            paths.actions[i] = [names[a][b] if a != b else
-                                "wait" if s == r else "pick-up" if r <= npickups else "put-down"
-                                for a, b, s, r in zip(cells, cells[1:], stages, stages[1:])]
+            paths.actions[i] = [
+                names[a][b] if a != b else "wait" if s == r else "pick-up" if r <= npickups else "put-down"
+                for a, b, s, r in zip(cells, cells[1:], stages, stages[1:])
+            ]
             paths.costs[i], paths.finish[i] = int(plans.costs[i]), int(plans.finish[i])
         self.changed.clear()
 
@@ -357,8 +388,15 @@ class _HeldRules:
     def allows(self, cells: np.ndarray) -> bool:
         return self.rules.allows(cells.tolist())
 
-    def propose(self, fleet: Fleet, plans: FleetPlans, order: np.ndarray, limit: int, max_expansions: int,
-                deadline: float | None = None) -> Proposal:
+    def propose(
+        self,
+        fleet: Fleet,
+        plans: FleetPlans,
+        order: np.ndarray,
+        limit: int,
+        max_expansions: int,
+        deadline: float | None = None,
+    ) -> Proposal:
         """:meth:`HeldTable.propose` with the Python search; a group not replanned by the deadline gains 0."""
         lowers = fleet.lowers
         before = (int((plans.finish[order] > limit).sum()), int(plans.costs[order].sum()))
@@ -374,8 +412,9 @@ class _HeldRules:
             kept = self.allows(plans.cells[i])
             if kept and (bound is None or plans.costs[i] < bound):
                 bound = int(plans.costs[i])
-            path = plan_path(self.index, self.tasks[i], self.horizon, self.rules, cost_bound=bound,
-                             max_expansions=max_expansions)
+            path = plan_path(
+                self.index, self.tasks[i], self.horizon, self.rules, cost_bound=bound, max_expansions=max_expansions
+            )
             if path is None and not kept:
                 break
             if path is not None:
@@ -417,5 +456,9 @@ def available_lanes() -> int:
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:
     """The refiner's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
     rows = [row.tolist() for row in cells]
-    return Paths(cells=rows, actions=[list(a) for a in actions],
-                 finish=[finish_time(a, c) for a, c in zip(actions, rows)], costs=[path_cost(c) for c in rows])
+    return Paths(
+        cells=rows,
+        actions=[list(a) for a in actions],
+        finish=[finish_time(a, c) for a, c in zip(actions, rows)],
+        costs=[path_cost(c) for c in rows],
+    )

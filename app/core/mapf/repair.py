@@ -53,16 +53,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.mapf import lacam, spacetime
-from app.core.mapf.cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
 from app.core.domain import Instance, JointPlan, parse_joint_plan
+from app.core.grid import GridIndex, Task, grid_index
+from app.core.mapf import lacam, spacetime
+from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
+from app.core.mapf.cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
+from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
-from app.core.mapf.collision_repair import CollisionRepair
-from app.core.grid import GridIndex, Task, grid_index
-from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
-from app.core.simulate import SimulationResult, simulate
 from app.core.mapf.spacetime import fits
+from app.core.simulate import SimulationResult, simulate
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
 CBS_MAX_AGENTS = 8  # auto: CBS first up to this many agents
@@ -98,8 +98,15 @@ class _Candidate:
         return (self.sim.total_conflicts, -sum(self.sim.agent_success.values()), self.sim.sum_of_costs)
 
 
-def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strategy: str = "auto",
-           time_limit: float = 10.0, seed: int = 0, patience: int = PATIENCE) -> RepairOutcome:
+def repair(
+    instance: Instance,
+    plans: dict[str, list[str]] | JointPlan,
+    *,
+    strategy: str = "auto",
+    time_limit: float = 10.0,
+    seed: int = 0,
+    patience: int = PATIENCE,
+) -> RepairOutcome:
     """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds; the
     refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%."""
     if strategy not in STRATEGIES:
@@ -125,8 +132,16 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
         share = time_limit if strategy == "cbs" and len(instance.agents) <= CBS_MAX_AGENTS else time_limit * _CBS_SHARE
         paths, expanded = solve_cbs(instance, given, deadline=started + share)
         if paths is not None:
-            return repair_outcome(instance, given, plans_of(instance, paths), before.sum_of_costs, "cbs", started,
-                                  expanded, f"CBS found an optimal conflict-free joint plan after {expanded} nodes")
+            return repair_outcome(
+                instance,
+                given,
+                plans_of(instance, paths),
+                before.sum_of_costs,
+                "cbs",
+                started,
+                expanded,
+                f"CBS found an optimal conflict-free joint plan after {expanded} nodes",
+            )
         ladder.notes.append(f"CBS stopped after {expanded} nodes")
     if strategy != "lacam" and not ladder.most_in_conflict():
         local_deadline = time.perf_counter() + (deadline - time.perf_counter()) * _LOCAL_SHARE
@@ -140,8 +155,16 @@ def repair(instance: Instance, plans: dict[str, list[str]] | JointPlan, *, strat
 class _Ladder:
     """The steps of the scalable repair on one joint plan, keeping the best candidate seen."""
 
-    def __init__(self, instance: Instance, problem: LacamProblem, given: dict[str, list[str]],
-                 before: SimulationResult, seed: int, patience: int, too_long: list[int]):
+    def __init__(
+        self,
+        instance: Instance,
+        problem: LacamProblem,
+        given: dict[str, list[str]],
+        before: SimulationResult,
+        seed: int,
+        patience: int,
+        too_long: list[int],
+    ):
         self.instance = instance
         self.problem = problem
         self.given = given
@@ -210,8 +233,12 @@ class _Ladder:
         tries = 1
         restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
         cannot = len(self.problem.too_long())  # even in the problem planned (without the hopeless' pickups)
-        while (found.complete and self._unfinished(found) > cannot and tries < _LACAM_RESTARTS
-               and time.perf_counter() < restarts_until):
+        while (
+            found.complete
+            and self._unfinished(found) > cannot
+            and tries < _LACAM_RESTARTS
+            and time.perf_counter() < restarts_until
+        ):
             # PIBT's choices are seeded: another seed often leaves fewer agents unfinished at the horizon
             attempt = first_solution(self.problem, deadline, seed=self.seed + tries)
             tries += 1
@@ -226,7 +253,9 @@ class _Ladder:
         if found.complete and found.steps <= horizon:
             self._on_time()
         collision_free = self._collision_repair(deadline) if found.complete else None
-        if collision_free is not None and (self._unfinished(found) or path_costs(collision_free[0]) < path_costs(cells)):
+        if collision_free is not None and (
+            self._unfinished(found) or path_costs(collision_free[0]) < path_costs(cells)
+        ):
             method, (cells, actions) = "lns2", collision_free
             unfinished = np.zeros(len(self.tasks), dtype=bool)
         else:
@@ -240,8 +269,10 @@ class _Ladder:
     def _lacam_note(self, found: Configurations, tries: int) -> str:
         horizon = self.instance.horizon
         if not found.complete:
-            return (f"LaCAM: no solution before the deadline, its conflict-free prefix of {found.steps} steps "
-                    f"kept ({self._unfinished(found)} agents unfinished)")
+            return (
+                f"LaCAM: no solution before the deadline, its conflict-free prefix of {found.steps} steps "
+                f"kept ({self._unfinished(found)} agents unfinished)"
+            )
         note = f"LaCAM: a first solution of {found.steps} steps"
         if found.steps > horizon:
             note += f", more than the horizon {horizon} ({self._unfinished(found)} agents unfinished there)"
@@ -251,22 +282,31 @@ class _Ladder:
         """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents find no path
         in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         if not fits(self.index, self.instance.horizon, self.tasks):
-            self.notes.append("collision repair: skipped, the grid's cells times the horizon are too many for "
-                              "its table")
+            self.notes.append(
+                "collision repair: skipped, the grid's cells times the horizon are too many for its table"
+            )
             return None
         until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
         order = self._longest_first(range(len(self.tasks)))
         collision_repair = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng)
-        result = collision_repair.run(order, until,
-                                      max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED)))
+        result = collision_repair.run(
+            order, until, max_failed=max(_LNS2_MIN_FAILED, int(len(self.tasks) * _LNS2_MAX_FAILED))
+        )
         if result is None:
             self.notes.append(f"collision repair: given up, {collision_repair.reason}")
             return None
         self.notes.append(result.message())
         return (result.cells, result.actions) if result.collisions == 0 else None
 
-    def refine(self, method: str, cells: np.ndarray, actions: list[list[str]], movable, deadline: float,
-               unfinished: np.ndarray | None = None) -> None:
+    def refine(
+        self,
+        method: str,
+        cells: np.ndarray,
+        actions: list[list[str]],
+        movable,
+        deadline: float,
+        unfinished: np.ndarray | None = None,
+    ) -> None:
         """LNS on a conflict-free joint plan (cells (N, T+1), actions N x T), changing only ``movable`` agents;
         ``unfinished`` agents have not done their task at the horizon (their plan was cut there). The result
         is the step's candidate."""
@@ -276,14 +316,23 @@ class _Ladder:
         self.cells = cells
         self._consider(method, self.plans)
 
-    def _refined(self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float,
-                 unfinished: np.ndarray | None) -> tuple[np.ndarray, list[list[str]]]:
+    def _refined(
+        self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
+    ) -> tuple[np.ndarray, list[list[str]]]:
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
                 paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
-        refiner = NeighbourhoodSearch(self.index, self.tasks, self.instance.horizon, self.instance.horizon, paths, self.rng,
-                          movable=list(movable), patience=self.patience)
+        refiner = NeighbourhoodSearch(
+            self.index,
+            self.tasks,
+            self.instance.horizon,
+            self.instance.horizon,
+            paths,
+            self.rng,
+            movable=list(movable),
+            patience=self.patience,
+        )
         if refiner.late() == 0:
             self._on_time()
         report = refiner.run(deadline, on_time=self._on_time)
@@ -303,8 +352,9 @@ class _Ladder:
 
     # ---------------------------------------------------------------- helpers
 
-    def _replan(self, order: list[int], method: str, deadline: float, patience: int = 1,
-                give_up: int | None = None) -> bool:
+    def _replan(
+        self, order: list[int], method: str, deadline: float, patience: int = 1, give_up: int | None = None
+    ) -> bool:
         """Prioritized planning of ``order`` (in that order) around the fixed paths of all other agents;
         each search may pass ``patience`` times the usual number of states (waiting long takes more).
         More than ``give_up`` agents without a path ends it (the plan is too crowded for this step)."""
@@ -321,8 +371,13 @@ class _Ladder:
             if time.perf_counter() >= deadline or (give_up is not None and len(failed) > give_up):
                 failed.append(i)
                 continue
-            path = plan_path(self.index, self.tasks[i], horizon, rules,
-                             max_expansions=self.max_expansions * min(patience, _MAX_PATIENCE))
+            path = plan_path(
+                self.index,
+                self.tasks[i],
+                horizon,
+                rules,
+                max_expansions=self.max_expansions * min(patience, _MAX_PATIENCE),
+            )
             if path is None:
                 failed.append(i)
                 continue
@@ -333,12 +388,15 @@ class _Ladder:
         self.cells, self.plans = cells, plans  # the failed agents keep their paths (and conflicts) for now
         if give_up is not None and len(failed) > give_up:
             self.crowded = True
-            self.notes.append(f"{method}: more than {give_up} agents found no path around the others, too "
-                              "crowded to replan a few")
+            self.notes.append(
+                f"{method}: more than {give_up} agents found no path around the others, too crowded to replan a few"
+            )
             return False
         if failed:
-            self.notes.append(f"{method}: {len(order) - len(failed)} of {len(order)} agents replanned, "
-                              f"{len(failed)} found no path around the others")
+            self.notes.append(
+                f"{method}: {len(order) - len(failed)} of {len(order)} agents replanned, "
+                f"{len(failed)} found no path around the others"
+            )
             self._consider(method, plans)
             return False
         self.notes.append(f"{method}: replanned {len(order)} agents around the others")
@@ -380,11 +438,24 @@ class _Ladder:
         solved = best.sim.success
         message = "; ".join(self.notes)
         if not solved:
-            message += ("; no candidate finishes every task conflict-free within the horizon "
-                        f"{self.instance.horizon}: the best one is returned")
+            message += (
+                "; no candidate finishes every task conflict-free within the horizon "
+                f"{self.instance.horizon}: the best one is returned"
+            )
         first = None if self.first_solution is None else self.first_solution - started
-        return repair_outcome(self.instance, self.given, best.plans, self.before.sum_of_costs, best.method,
-                              started, 0, message, solved=solved, first_solution_seconds=first, after=best.sim)
+        return repair_outcome(
+            self.instance,
+            self.given,
+            best.plans,
+            self.before.sum_of_costs,
+            best.method,
+            started,
+            0,
+            message,
+            solved=solved,
+            first_solution_seconds=first,
+            after=best.sim,
+        )
 
 
 def warm_up() -> None:
@@ -397,21 +468,29 @@ def warm_up() -> None:
 
 def _too_long_note(instance: Instance, agents: list[int], shown: int = 5) -> str:
     index = grid_index(instance.grid)
-    names = ", ".join(f"{instance.agent_ids[i]} ({shortest_length(index, Task.of(index, instance.agents[i]))} steps)"
-                      for i in agents[:shown])
+    names = ", ".join(
+        f"{instance.agent_ids[i]} ({shortest_length(index, Task.of(index, instance.agents[i]))} steps)"
+        for i in agents[:shown]
+    )
     more = f" and {len(agents) - shown} more" if len(agents) > shown else ""
-    return (f"{len(agents)} agents need more steps alone than the horizon {instance.horizon}: {names}{more}; "
-            "no plan can finish their tasks: they are planned to their goals without their pickups, out of the "
-            "way of the others, whose tasks are planned to finish")
+    return (
+        f"{len(agents)} agents need more steps alone than the horizon {instance.horizon}: {names}{more}; "
+        "no plan can finish their tasks: they are planned to their goals without their pickups, out of the "
+        "way of the others, whose tasks are planned to finish"
+    )
 
 
 def _without_pickups(instance: Instance, agents: list[int]) -> Instance:
     """The instance with the pickups of these agents dropped."""
     dropped = set(agents)
-    return instance.model_copy(update={"agents": tuple(
-        a.model_copy(update={"pickups": ()}) if i in dropped else a for i, a in enumerate(instance.agents))})
+    return instance.model_copy(
+        update={
+            "agents": tuple(
+                a.model_copy(update={"pickups": ()}) if i in dropped else a for i, a in enumerate(instance.agents)
+            )
+        }
+    )
 
 
 def _cell_ids(positions: np.ndarray, width: int) -> np.ndarray:
     return (positions[:, :, 1] * width + positions[:, :, 0]).astype(np.int64)
-

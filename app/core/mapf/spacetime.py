@@ -17,8 +17,8 @@ docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` repo
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 from numba import config as numba_config
@@ -98,22 +98,44 @@ class HeldTable:
     def allows(self, cells) -> bool:
         return self.collisions(cells) == 0
 
-    def plan(self, task: Task, *, cost_bound: int | None = None, max_expansions: int | None = None,
-             soft: bool = False, weight: int = 1) -> PathResult | None:
+    def plan(
+        self,
+        task: Task,
+        *,
+        cost_bound: int | None = None,
+        max_expansions: int | None = None,
+        soft: bool = False,
+        weight: int = 1,
+    ) -> PathResult | None:
         """:func:`plan_around` these paths."""
-        return plan_around(self.index, task, self.horizon, self, soft=soft, weight=weight, cost_bound=cost_bound,
-                           max_expansions=max_expansions)
+        return plan_around(
+            self.index,
+            task,
+            self.horizon,
+            self,
+            soft=soft,
+            weight=weight,
+            cost_bound=cost_bound,
+            max_expansions=max_expansions,
+        )
 
     def empty(self) -> bool:
         return not self.at.any() and not self.moves.any()
 
-    def workspace(self, nstates: int) -> "_Workspace":
+    def workspace(self, nstates: int) -> _Workspace:
         if self._workspace.size < nstates:
             self._workspace = _Workspace(nstates)
         return self._workspace
 
-    def propose(self, fleet: "Fleet", plans: "FleetPlans", order: np.ndarray, limit: int, max_expansions: int,
-                deadline: float | None = None) -> "Proposal":
+    def propose(
+        self,
+        fleet: Fleet,
+        plans: FleetPlans,
+        order: np.ndarray,
+        limit: int,
+        max_expansions: int,
+        deadline: float | None = None,
+    ) -> Proposal:
         """Replan the agents of ``order`` (held, as ``plans`` has them), one after another, around all the
         other paths held: their new plans and the gain over their old ones (fewer agents finishing after
         ``limit``, then a lower sum of costs), -1 when they are worse or some agent found no plan. An equal
@@ -126,15 +148,47 @@ class HeldTable:
         (a neighbourhood takes milliseconds)."""
         work = self.workspace((self.horizon + 1) * fleet.nstages * self.ncells)
         size = order.shape[0]
-        new = Proposal(order, np.empty((size, self.horizon + 1), dtype=np.int64),
-                       np.empty((size, self.horizon + 1), dtype=np.int64), np.empty(size, dtype=np.int64),
-                       np.empty(size, dtype=np.int64), 0)
+        new = Proposal(
+            order,
+            np.empty((size, self.horizon + 1), dtype=np.int64),
+            np.empty((size, self.horizon + 1), dtype=np.int64),
+            np.empty(size, dtype=np.int64),
+            np.empty(size, dtype=np.int64),
+            0,
+        )
         gain, work.stamp, work.keys = _propose(
-            self.at, self.moves, self.steps, self.ncells, self.width, self.horizon, limit, max_expansions,
-            fleet.tables, fleet.finishes, fleet.pickups, fleet.npickups, fleet.starts, fleet.goals, fleet.trails,
-            fleet.lowers, plans.cells, plans.stages, plans.costs, plans.finish, order,
-            work.seen, work.closed, work.best, work.parent, work.keys, work.stamp,
-            new.cells, new.stages, new.costs, new.finish)
+            self.at,
+            self.moves,
+            self.steps,
+            self.ncells,
+            self.width,
+            self.horizon,
+            limit,
+            max_expansions,
+            fleet.tables,
+            fleet.finishes,
+            fleet.pickups,
+            fleet.npickups,
+            fleet.starts,
+            fleet.goals,
+            fleet.trails,
+            fleet.lowers,
+            plans.cells,
+            plans.stages,
+            plans.costs,
+            plans.finish,
+            order,
+            work.seen,
+            work.closed,
+            work.best,
+            work.parent,
+            work.keys,
+            work.stamp,
+            new.cells,
+            new.stages,
+            new.costs,
+            new.finish,
+        )
         new.gain = int(gain)
         return new
 
@@ -207,9 +261,17 @@ class _Workspace:
         return self.stamp
 
 
-def plan_around(index: GridIndex, task: Task, horizon: int, held: HeldTable, *, soft: bool = False,
-                weight: int = 1, cost_bound: int | None = None,
-                max_expansions: int | None = None) -> PathResult | None:
+def plan_around(
+    index: GridIndex,
+    task: Task,
+    horizon: int,
+    held: HeldTable,
+    *,
+    soft: bool = False,
+    weight: int = 1,
+    cost_bound: int | None = None,
+    max_expansions: int | None = None,
+) -> PathResult | None:
     """The agent's plan of ``horizon`` actions around the paths ``held`` (see the module docstring for the
     modes); ``cost_bound`` keeps only plans of at most that cost; None when there is no plan within the
     horizon (and the bound), or after ``max_expansions`` states."""
@@ -223,10 +285,29 @@ def plan_around(index: GridIndex, task: Task, horizon: int, held: HeldTable, *, 
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
     length, expanded, keys = _search(
-        held.at, held.moves, held.steps, h.table, caps, np.asarray(task.pickups, dtype=np.int64),
-        task.start, task.goal, h.trail, horizon, index.ncells, soft, weight,
+        held.at,
+        held.moves,
+        held.steps,
+        h.table,
+        caps,
+        np.asarray(task.pickups, dtype=np.int64),
+        task.start,
+        task.goal,
+        h.trail,
+        horizon,
+        index.ncells,
+        soft,
+        weight,
         _NO_LIMIT if max_expansions is None else max_expansions,
-        work.seen, work.closed, work.best, work.parent, work.keys, work.next_stamp(), out, out_stages)
+        work.seen,
+        work.closed,
+        work.best,
+        work.parent,
+        work.keys,
+        work.next_stamp(),
+        out,
+        out_stages,
+    )
     work.keys = keys  # grown by the search when it needed more room
     if length < 0:
         return None
@@ -256,8 +337,12 @@ def warm_up() -> None:
         plan_around(index, Task(0, (2,), 3), 3, held, soft=soft, weight=2)
     held.collisions([0, 1, 3, 3])
     tasks = [Task(0, (), 3), Task(1, (), 1)]
-    plans = FleetPlans(np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64), np.zeros((2, 4), dtype=np.int64),
-                       np.array([2, 0], dtype=np.int64), np.array([2, 0], dtype=np.int64))
+    plans = FleetPlans(
+        np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64),
+        np.zeros((2, 4), dtype=np.int64),
+        np.array([2, 0], dtype=np.int64),
+        np.array([2, 0], dtype=np.int64),
+    )
     held.add(plans.cells[0])
     proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
     held.exchange(plans.cells[:1], proposal.cells)
@@ -310,8 +395,30 @@ def _grown(array, size, fill):
 
 
 @njit(cache=True)
-def _search(at, moves, steps, costs, caps, pickups, start, goal, trail, horizon, ncells, soft, weight, limit,
-            seen, closed, best, parent, keys, stamp, out, out_stages):
+def _search(
+    at,
+    moves,
+    steps,
+    costs,
+    caps,
+    pickups,
+    start,
+    goal,
+    trail,
+    horizon,
+    ncells,
+    soft,
+    weight,
+    limit,
+    seen,
+    closed,
+    best,
+    parent,
+    keys,
+    stamp,
+    out,
+    out_stages,
+):
     """A* over states key = (t * nstages + stage) * ncells + cell, with a bucket queue: one bucket per priority
     f (+ weight x collisions met), each a stack (the latest entry first: the deeper states of a bucket go
     first). ``keys`` and ``links`` hold the entries; a key of ``nstates`` or more ends the plan resting at the
@@ -441,9 +548,39 @@ def _trace(parent, key, ncells, nstages, out, out_stages):
 
 
 @njit(cache=True, nogil=True)
-def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, tables, finishes, pickups, npickups,
-             starts, goals, trails, lowers, cells, stages, costs, finish, order, seen, closed, best, parent, keys,
-             stamp, new_cells, new_stages, new_cost, new_finish):
+def _propose(
+    at,
+    moves,
+    steps,
+    ncells,
+    width,
+    horizon,
+    limit,
+    max_expansions,
+    tables,
+    finishes,
+    pickups,
+    npickups,
+    starts,
+    goals,
+    trails,
+    lowers,
+    cells,
+    stages,
+    costs,
+    finish,
+    order,
+    seen,
+    closed,
+    best,
+    parent,
+    keys,
+    stamp,
+    new_cells,
+    new_stages,
+    new_cost,
+    new_finish,
+):
     """:meth:`HeldTable.propose`: returns (gain or -1 when worse or not replanned, the workspace's stamp, keys)."""
     size = order.shape[0]
     late_before, cost_before, lower_sum = 0, 0, 0
@@ -477,9 +614,30 @@ def _propose(at, moves, steps, ncells, width, horizon, limit, max_expansions, ta
                 seen[:] = 0
                 closed[:] = 0
                 stamp = 1
-            length, _, keys = _search(at, moves, steps, table, caps, pickups[i, : npickups[i]], starts[i], goals[i],
-                                      trails[i], horizon, ncells, False, 1, max_expansions, seen, closed, best,
-                                      parent, keys, stamp, out, out_stages)
+            length, _, keys = _search(
+                at,
+                moves,
+                steps,
+                table,
+                caps,
+                pickups[i, : npickups[i]],
+                starts[i],
+                goals[i],
+                trails[i],
+                horizon,
+                ncells,
+                False,
+                1,
+                max_expansions,
+                seen,
+                closed,
+                best,
+                parent,
+                keys,
+                stamp,
+                out,
+                out_stages,
+            )
         if length >= 0:
             _fill_plan(out, out_stages, length, npickups[i], horizon, new_cells[j], new_stages[j])
             new_cost[j] = _arrival(new_cells[j])

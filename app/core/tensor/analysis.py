@@ -32,6 +32,8 @@ from app.core.models import (
 )
 from app.core.simulate import SimulationResult, action_indices, simulate
 from app.core.tensor.cp import SearchBudget
+from app.core.tensor.encoding import soft_tensor
+from app.core.tensor.occupancy import occupancy_vertex_conflicts
 from app.core.tensor.rank_search import WarmStart, cp_rank_search
 from app.core.tensor.scores import (
     coordination_complexity,
@@ -40,12 +42,21 @@ from app.core.tensor.scores import (
     residual,
     residual_norms,
 )
-from app.core.tensor.occupancy import occupancy_vertex_conflicts
-from app.core.tensor.encoding import soft_tensor
 from app.core.tensor.tucker import tucker_hosvd
 
-__all__ = ["Analysis", "DetectorMetrics", "SearchBudget", "WarmStart", "analyze", "analyze_with_warm_start",
-           "detector_metrics", "pooled_pair_auc", "precision_recall", "roc_auc", "warm_start_from"]
+__all__ = [
+    "Analysis",
+    "DetectorMetrics",
+    "SearchBudget",
+    "WarmStart",
+    "analyze",
+    "analyze_with_warm_start",
+    "detector_metrics",
+    "pooled_pair_auc",
+    "precision_recall",
+    "roc_auc",
+    "warm_start_from",
+]
 
 RHO_DECIMALS = 6  # rho is given to 6 decimals (absolute error <= 5e-7; its entries are at most about 1)
 
@@ -54,8 +65,11 @@ def warm_start_from(analysis: Analysis) -> WarmStart:
     """An analysis's CP decomposition as the warm start of the next analysis of the same agents."""
     rank = analysis.cp_rank
     cp = analysis.cp
-    return WarmStart(rank, np.asarray(cp.weights, dtype=float),
-                     tuple(np.asarray(f, dtype=float).reshape(-1, rank) for f in (cp.U, cp.V, cp.W)))
+    return WarmStart(
+        rank,
+        np.asarray(cp.weights, dtype=float),
+        tuple(np.asarray(f, dtype=float).reshape(-1, rank) for f in (cp.U, cp.V, cp.W)),
+    )
 
 
 # ---------------------------------------------------------------- detector scoring
@@ -87,8 +101,14 @@ AUC_EXACT_ENTRIES = 4_000_000  # pooled (pair, step) entries up to which the ROC
 AUC_SAMPLE = 200_000
 
 
-def pooled_pair_auc(rho: np.ndarray, positives: set[tuple[int, int, int]], *, seed: int = 0,
-                    exact_limit: int = AUC_EXACT_ENTRIES, sample: int = AUC_SAMPLE) -> tuple[float | None, bool]:
+def pooled_pair_auc(
+    rho: np.ndarray,
+    positives: set[tuple[int, int, int]],
+    *,
+    seed: int = 0,
+    exact_limit: int = AUC_EXACT_ENTRIES,
+    sample: int = AUC_SAMPLE,
+) -> tuple[float | None, bool]:
     """ROC AUC of ``CS(i, j, t) = rho(i, t) rho(j, t)`` over every pair i < j and tensor step t, with the
     ``positives`` (i, j, t) as one class and every other (pair, t) as the other; None without both.
     Returns ``(auc, exact)``.
@@ -170,8 +190,16 @@ def detector_metrics(
     horizon = rho.shape[1]
     labels = {(i, j, t - 1) for i, j, t in vertex if 1 <= t <= horizon}
     auc, exact = pooled_pair_auc(rho, labels, seed=seed)
-    return DetectorMetrics(true_positives=tp, detected=len(detected), actual=len(actual),
-                           precision=precision, recall=recall, f1=f1, roc_auc=auc, roc_auc_exact=exact)
+    return DetectorMetrics(
+        true_positives=tp,
+        detected=len(detected),
+        actual=len(actual),
+        precision=precision,
+        recall=recall,
+        f1=f1,
+        roc_auc=auc,
+        roc_auc_exact=exact,
+    )
 
 
 # ---------------------------------------------------------------- analyze
@@ -230,8 +258,10 @@ def _listed_detections(detections, ids: list[str]) -> list[ResidualConflict]:
     kept = np.arange(i.size)
     if i.size > MAX_RESIDUAL_DETECTIONS:
         kept = np.sort(np.lexsort((kept, -s))[:MAX_RESIDUAL_DETECTIONS])
-    return [ResidualConflict(agents=(ids[a], ids[b]), t=step + 1, score=score)
-            for a, b, step, score in zip(i[kept].tolist(), j[kept].tolist(), t[kept].tolist(), s[kept].tolist())]
+    return [
+        ResidualConflict(agents=(ids[a], ids[b]), t=step + 1, score=score)
+        for a, b, step, score in zip(i[kept].tolist(), j[kept].tolist(), t[kept].tolist(), s[kept].tolist())
+    ]
 
 
 def _scored_pairs(detections, ids: list[str]) -> tuple[list[PairScores], int]:
@@ -246,8 +276,15 @@ def _scored_pairs(detections, ids: list[str]) -> tuple[list[PairScores], int]:
     peaks = order[first]
     above = np.diff(np.r_[np.flatnonzero(first), order.size])
     kept = np.lexsort((pair[peaks], -s[peaks]))[:MAX_SCORED_PAIRS]
-    scored = [PairScores(agents=(ids[i[peaks[k]]], ids[j[peaks[k]]]), peak=float(s[peaks[k]]),
-                         t=int(t[peaks[k]]) + 1, above=int(above[k])) for k in kept.tolist()]
+    scored = [
+        PairScores(
+            agents=(ids[i[peaks[k]]], ids[j[peaks[k]]]),
+            peak=float(s[peaks[k]]),
+            t=int(t[peaks[k]]) + 1,
+            above=int(above[k]),
+        )
+        for k in kept.tolist()
+    ]
     return scored, len(peaks) - len(scored)
 
 
@@ -304,18 +341,31 @@ def analyze(
     return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)[0]
 
 
-def analyze_with_warm_start(plans: JointPlan | dict | list, instance: Instance | dict | None = None, *,
-                            params: AnalysisParams | None = None, warm_start: WarmStart | None = None,
-                            budget: SearchBudget | None = None, cp_factors: bool = True,
-                            **overrides: Any) -> tuple[Analysis, WarmStart]:
+def analyze_with_warm_start(
+    plans: JointPlan | dict | list,
+    instance: Instance | dict | None = None,
+    *,
+    params: AnalysisParams | None = None,
+    warm_start: WarmStart | None = None,
+    budget: SearchBudget | None = None,
+    cp_factors: bool = True,
+    **overrides: Any,
+) -> tuple[Analysis, WarmStart]:
     """:func:`analyze` (the same arguments), and where its rank search ended: the warm start of the next
     analysis of a similar plan of the same agents (the next loop iteration's), whether or not ``cp`` is
     written out."""
     return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)
 
 
-def _analysis_and_end(plans, instance, params: AnalysisParams | None, warm_start: WarmStart | None,
-                      budget: SearchBudget | None, cp_factors: bool, overrides: dict) -> tuple[Analysis, WarmStart]:
+def _analysis_and_end(
+    plans,
+    instance,
+    params: AnalysisParams | None,
+    warm_start: WarmStart | None,
+    budget: SearchBudget | None,
+    cp_factors: bool,
+    overrides: dict,
+) -> tuple[Analysis, WarmStart]:
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
     # add synchronisation; on a busy machine OpenBLAS's spinning threads made the analysis 5-40x slower.
@@ -323,8 +373,9 @@ def _analysis_and_end(plans, instance, params: AnalysisParams | None, warm_start
         return _analyze(plans, instance, params, warm_start, budget, cp_factors)
 
 
-def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | None,
-             budget: SearchBudget | None, cp_factors: bool) -> tuple[Analysis, WarmStart]:
+def _analyze(
+    plans, instance, params: AnalysisParams, warm_start: WarmStart | None, budget: SearchBudget | None, cp_factors: bool
+) -> tuple[Analysis, WarmStart]:
     if isinstance(instance, dict):
         instance = parse_instance(instance)
     plan = parse_joint_plan(plans, instance)
@@ -333,8 +384,13 @@ def _analyze(plans, instance, params: AnalysisParams, warm_start: WarmStart | No
     ids = list(plan.agent_ids)
 
     x = soft_tensor(actions, params.gamma)
-    search = cp_rank_search(x, epsilon=params.epsilon, random_state=params.seed, warm_start=warm_start,
-                            budget=budget or SearchBudget(seconds=params.rank_time_limit))
+    search = cp_rank_search(
+        x,
+        epsilon=params.epsilon,
+        random_state=params.seed,
+        warm_start=warm_start,
+        budget=budget or SearchBudget(seconds=params.rank_time_limit),
+    )
     # to 6 decimals, and every score from those: any pair's series is exactly rho_i * rho_j of the document
     rho = np.round(residual_norms(residual(x, search.cp)), RHO_DECIMALS)
     above = pair_scores_above(rho, params.tau)

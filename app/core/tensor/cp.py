@@ -6,15 +6,16 @@ Everything random takes a seed; the same input with the same seed gives bit-iden
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-import time
-from dataclasses import dataclass
 from scipy.linalg.lapack import dposv as _posv
-from typing import Callable
-from app.core.tensor.encoding import _unfold, hard_tensor
 
+from app.core.tensor.encoding import _unfold, hard_tensor
 
 # ---------------------------------------------------------------- MTTKRP operators
 
@@ -172,8 +173,19 @@ _PATIENCE = (10, 30)  # (window, warmup) of :func:`_hopeless` for runs that deci
 _SCREENING_PATIENCE = (5, 10)  # for runs that only look for a bracket; a rank they fail is checked again
 
 
-def _als(op, norm_x2: float, u, v, w, *, max_iter: int, tol: float, target: float | None,
-         patience: tuple[int, int] = _PATIENCE, meter: _Meter | None = None):
+def _als(
+    op,
+    norm_x2: float,
+    u,
+    v,
+    w,
+    *,
+    max_iter: int,
+    tol: float,
+    target: float | None,
+    patience: tuple[int, int] = _PATIENCE,
+    meter: _Meter | None = None,
+):
     """ALS from (u, v, w). Returns (weights, (U, V, W), relative error, sweeps).
 
     Stops after ``max_iter`` sweeps, when the relative error falls by less than ``tol`` in a sweep, with a
@@ -236,8 +248,9 @@ def _slice_svds(x: np.ndarray) -> _Triples:
     agent = np.repeat(np.arange(n), m)
     flat = sig.ravel()
     order = np.lexsort((agent, -flat))  # stable: equal (sigma, agent) keep their singular-value order
-    return _Triples(agent[order], flat[order], left.transpose(0, 2, 1).reshape(n * m, -1)[order],
-                    right.reshape(n * m, -1)[order])
+    return _Triples(
+        agent[order], flat[order], left.transpose(0, 2, 1).reshape(n * m, -1)[order], right.reshape(n * m, -1)[order]
+    )
 
 
 _INIT_NOISE = 1e-2
@@ -356,10 +369,6 @@ def cp_als(
     return CPResult(weights, factors, _exact_error(x, weights, factors), n_iter)
 
 
-
-
-
-
 @dataclass(frozen=True)
 class SearchBudget:
     """How much work one rank search may do; ``None`` means unlimited.
@@ -380,7 +389,8 @@ class SearchBudget:
 
     def describe(self) -> str:
         parts = ([f"{self.max_sweeps} ALS sweeps"] if self.max_sweeps is not None else []) + (
-            [f"{self.seconds:g} s"] if self.seconds is not None else [])
+            [f"{self.seconds:g} s"] if self.seconds is not None else []
+        )
         return " or ".join(parts) or "unlimited"
 
 
@@ -398,8 +408,10 @@ class _Meter:
         if self.exhausted:
             return False
         b = self.budget
-        if b is not None and ((b.max_sweeps is not None and self.sweeps >= b.max_sweeps)
-                              or (self.deadline is not None and b.clock() >= self.deadline)):
+        if b is not None and (
+            (b.max_sweeps is not None and self.sweeps >= b.max_sweeps)
+            or (self.deadline is not None and b.clock() >= self.deadline)
+        ):
             self.exhausted = True
             return False
         self.sweeps += 1

@@ -8,12 +8,10 @@ A joint plan is an int array ``actions`` of shape (N, T) of indices into ``ACTIO
 from __future__ import annotations
 
 import numpy as np
+
 from app.core.domain import ACTIONS
 
-
 K_ACTIONS = len(ACTIONS)
-
-
 
 
 def _check_actions(actions: np.ndarray, n_actions: int) -> np.ndarray:
@@ -53,8 +51,6 @@ def soft_tensor(actions: np.ndarray, gamma: float = 0.8, n_actions: int = K_ACTI
         raise ValueError(f"gamma must be in (1/K, 1) = ({1.0 / n_actions:.4f}, 1), got gamma={gamma}")
     low = (1.0 - gamma) / (n_actions - 1)
     return low + (gamma - low) * hard_tensor(actions, n_actions)
-
-
 
 
 def _unfold(x: np.ndarray, mode: int) -> np.ndarray:

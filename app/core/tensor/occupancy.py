@@ -9,7 +9,6 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-
 # ---------------------------------------------------------------- occupancy encoding
 
 
@@ -32,9 +31,7 @@ def occupancy_matrix(positions: np.ndarray, width: int, height: int) -> scipy.sp
     cells = cell_indices(positions, width, height)
     n, steps = cells.shape
     rows = np.arange(steps * n)
-    return scipy.sparse.csr_matrix(
-        (np.ones(steps * n), (rows, cells.T.ravel())), shape=(steps * n, width * height)
-    )
+    return scipy.sparse.csr_matrix((np.ones(steps * n), (rows, cells.T.ravel())), shape=(steps * n, width * height))
 
 
 def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -> list[tuple[int, int, int]]:

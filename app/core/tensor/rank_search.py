@@ -5,26 +5,28 @@ from an earlier search (paper section 4.2). Any faster search than the paper's l
 
 from __future__ import annotations
 
-import numpy as np
 from dataclasses import dataclass, field
+
+import numpy as np
+
 from app.core.tensor.cp import (
+    _PATIENCE,
+    _SCREENING_PATIENCE,
+    CPResult,
+    SearchBudget,
     _als,
     _BudgetExhausted,
     _exact_error,
     _Meter,
     _operator,
-    _PATIENCE,
     _random_init,
     _reconstruct,
     _rng,
-    _SCREENING_PATIENCE,
     _separable_factors,
     _slice_svds,
     _structured_init,
     _svd_init,
     _Triples,
-    CPResult,
-    SearchBudget,
 )
 
 
@@ -40,8 +42,9 @@ class WarmStart:
     def __post_init__(self):
         columns = {len(self.weights)} | {f.shape[1] for f in self.factors}
         if self.rank < 1 or columns != {self.rank}:
-            raise ValueError(f"a warm start of rank {self.rank} needs that many weights and factor columns, got "
-                             f"{sorted(columns)}")
+            raise ValueError(
+                f"a warm start of rank {self.rank} needs that many weights and factor columns, got {sorted(columns)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,7 @@ class CPRankResult:
 
 def _separable_errors(triples: _Triples, norm_x2: float) -> np.ndarray:
     """``errors[R]`` of the best agent-separable rank-R approximation, R = 0..len(triples)."""
-    sig2 = triples.sigma ** 2
+    sig2 = triples.sigma**2
     tail = np.append(np.cumsum(sig2[::-1])[::-1], 0.0)  # tail[R] = sum of the dropped sigma^2
     return np.sqrt(tail / norm_x2)
 
@@ -136,8 +139,16 @@ class _RankProbe:
         sooner (:data:`_SCREENING_PATIENCE`). Raises :class:`_BudgetExhausted` once the budget is spent."""
         self.runs += 1
         patience = _SCREENING_PATIENCE if screening else _PATIENCE
-        result = _als(self.op, self.norm_x2, *start, max_iter=self.max_iter, tol=self.tol, target=self.eps,
-                      patience=patience, meter=self.meter)
+        result = _als(
+            self.op,
+            self.norm_x2,
+            *start,
+            max_iter=self.max_iter,
+            tol=self.tol,
+            target=self.eps,
+            patience=patience,
+            meter=self.meter,
+        )
         reached = self._record(rank, result)
         if self.meter.exhausted:
             raise _BudgetExhausted
@@ -194,8 +205,17 @@ class _RankProbe:
         self.runs += 1
         self.warm_started = True
         u, v, w = warm.factors
-        result = _als(self.op, self.norm_x2, u, v, w * warm.weights, max_iter=self.max_iter, tol=self.tol,
-                      target=self.eps, meter=self.meter)
+        result = _als(
+            self.op,
+            self.norm_x2,
+            u,
+            v,
+            w * warm.weights,
+            max_iter=self.max_iter,
+            tol=self.tol,
+            target=self.eps,
+            meter=self.meter,
+        )
         if result[2] <= self.eps:
             self._record(rank, result)
         if self.meter.exhausted:
@@ -316,8 +336,9 @@ def cp_rank_search(
     if not np.any(x):
         raise ValueError("tensor is all zeros")
     lo = max(1, x.shape[0] if lower_bound is None else int(lower_bound))
-    probe = _RankProbe(x, epsilon=epsilon, random_state=random_state, n_restarts=n_restarts,
-                       max_iter=max_iter, tol=tol, budget=budget)
+    probe = _RankProbe(
+        x, epsilon=epsilon, random_state=random_state, n_restarts=n_restarts, max_iter=max_iter, tol=tol, budget=budget
+    )
     r_sep = _first_within(probe.separable_errors, epsilon)
     hi = max(lo, r_sep)
     message = ""
@@ -328,24 +349,49 @@ def cp_rank_search(
         if rank is None:
             probe.separable(hi)
             rank = hi
-        message = (f"the rank search used up its budget ({budget.describe()}): rank {rank} reaches epsilon, "
-                   f"so R* <= {rank}; smaller ranks were not all tried")
+        message = (
+            f"the rank search used up its budget ({budget.describe()}): rank {rank} reaches epsilon, "
+            f"so R* <= {rank}; smaller ranks were not all tried"
+        )
     exact = not message
     weights, factors, _, _ = probe.best[rank]
     u, v, w = factors
     sweeps = 0
     if exact and probe.curve[rank] > tol:
-        polished = _als(probe.op, probe.norm_x2, u, v, w * weights, max_iter=_POLISH_SWEEPS,
-                        tol=max(tol, _POLISH_TOL), target=None, meter=probe.meter)
+        polished = _als(
+            probe.op,
+            probe.norm_x2,
+            u,
+            v,
+            w * weights,
+            max_iter=_POLISH_SWEEPS,
+            tol=max(tol, _POLISH_TOL),
+            target=None,
+            meter=probe.meter,
+        )
         if polished[2] <= probe.curve[rank]:
             weights, factors, sweeps = polished[0], polished[1], polished[3]
     err = _exact_error(x, weights, factors)
     cp = CPResult(weights, factors, err, sweeps)
     curve = sorted(probe.curve.items())
     curve = [(r, err if r == rank else e) for r, e in curve]
-    return CPRankResult(rank, err, curve, weights, factors, probe.runs, float(epsilon), lo, r_sep, cp,
-                        exact=exact, budget_exhausted=not exact, message=message, sweeps=probe.meter.sweeps,
-                        warm_started=probe.warm_started)
+    return CPRankResult(
+        rank,
+        err,
+        curve,
+        weights,
+        factors,
+        probe.runs,
+        float(epsilon),
+        lo,
+        r_sep,
+        cp,
+        exact=exact,
+        budget_exhausted=not exact,
+        message=message,
+        sweeps=probe.meter.sweeps,
+        warm_started=probe.warm_started,
+    )
 
 
 def _gallop_up(probe: _RankProbe, fail: int, hi: int) -> tuple[int, int]:

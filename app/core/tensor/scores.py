@@ -5,9 +5,9 @@ CS(i, j, t) = rho(i, t) rho(j, t) and the coordination complexity CC = (R* - N) 
 from __future__ import annotations
 
 import numpy as np
-from app.core.tensor.cp import cp_to_tensor, CPResult
-from app.core.tensor.rank_search import CPRankResult
 
+from app.core.tensor.cp import CPResult, cp_to_tensor
+from app.core.tensor.rank_search import CPRankResult
 
 # ---------------------------------------------------------------- residual and conflict scores
 
@@ -47,8 +47,10 @@ def pair_scores_above(rho: np.ndarray, threshold: float, *, strict: bool = True)
     """Sparse conflict scores: arrays ``(i, j, t, score)`` of every pair i < j and step t with
     ``CS(i, j, t) = rho(i, t) rho(j, t)`` above ``threshold`` (or equal to it when not ``strict``), sorted by
     (t, i, j). Memory grows with the number of such entries, not with N^2 T."""
-    parts = [(np.full(i.size, t), i, j, s) for t, i, j, s in pair_scores_by_step(np.asarray(rho, dtype=float), threshold,
-                                                                          strict)]
+    parts = [
+        (np.full(i.size, t), i, j, s)
+        for t, i, j, s in pair_scores_by_step(np.asarray(rho, dtype=float), threshold, strict)
+    ]
     if not parts:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, empty, np.zeros(0)

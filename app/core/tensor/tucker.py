@@ -4,12 +4,13 @@ core, the reconstruction error and its bound, and the groups, phase segments and
 
 from __future__ import annotations
 
-import numpy as np
-from app.core.domain import ACTIONS
 from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.domain import ACTIONS
 from app.core.models import tucker_rank_problem
 from app.core.tensor.encoding import _unfold
-
 
 # ---------------------------------------------------------------- Tucker / HOSVD
 
@@ -45,7 +46,6 @@ class TuckerResult:
     phases: list[PhaseSegment]
     phase_boundaries: list[int]
     action_types: list[list[str]]
-
 
 
 def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:

@@ -7,10 +7,8 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Query
 from fastapi.responses import Response
 
-from app.api_models import AnalyzeRequest
+from app.api_models import AnalyzeRequest, Detail
 from app.core.tensor.analysis import Analysis
-from app.api_models import Detail
-
 from app.service.deps import ServicesDep
 from app.service.schemas import ANALYZE_EXAMPLES
 
@@ -19,9 +17,11 @@ router = APIRouter(tags=["analyze"])
 
 @router.post("/analyze", response_model=Analysis, summary="Analyse a joint plan: CC, CP rank, conflicts, Tucker")
 async def analyze_plan(
-    services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)],
-    detail: Annotated[Detail, Query(description="`full` adds the CP factors (`cp`: agents x R*, R* >= N, so "
-                                                "N^2 numbers and more)")] = "default",
+    services: ServicesDep,
+    body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)],
+    detail: Annotated[
+        Detail, Query(description="`full` adds the CP factors (`cp`: agents x R*, R* >= N, so N^2 numbers and more)")
+    ] = "default",
 ) -> Response:
     """CC = (R* - N) / N and R*, the rank curve, residual rho and conflict scores, the residual detections,
     Tucker factors; with the instance also the exact conflicts (the ground truth), task success, costs and

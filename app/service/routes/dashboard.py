@@ -22,7 +22,6 @@ from pydantic import BaseModel, Field
 
 from app.api_models import AnalyzeRequest
 from app.core.models import SolveConfig
-
 from app.service import compute, figures
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ApiError, ErrorResponse, not_found
@@ -63,8 +62,10 @@ async def analyze_page() -> FileResponse:
 async def vendor_script(name: str, accept_encoding: Annotated[str, Header()] = "") -> Response:
     """A vendored Plotly.js bundle, gzip-compressed when the client takes it (compressed once, then kept)."""
     if name not in VENDOR_SCRIPTS:
-        raise not_found(["path", "name"], f"no script '{name}.min.js'; the vendored scripts are "
-                                          f"{', '.join(n + '.min.js' for n in VENDOR_SCRIPTS)}")
+        raise not_found(
+            ["path", "name"],
+            f"no script '{name}.min.js'; the vendored scripts are {', '.join(n + '.min.js' for n in VENDOR_SCRIPTS)}",
+        )
     plain, compressed = await asyncio.to_thread(_vendor_script, name)
     headers = {**_CACHE_VENDOR, "Vary": "Accept-Encoding"}
     if "gzip" in accept_encoding.lower():
@@ -99,26 +100,49 @@ class FigureIndex(BaseModel):
     final: bool = Field(description="whether iteration=final (the final plans, after repair) is available")
 
 
-@router.get("/jobs/{job_id}/figures", response_model=FigureIndex, responses=NOT_FOUND, tags=["figures"],
-            summary="The figure names of a job, its iterations and its agents' colours")
+@router.get(
+    "/jobs/{job_id}/figures",
+    response_model=FigureIndex,
+    responses=NOT_FOUND,
+    tags=["figures"],
+    summary="The figure names of a job, its iterations and its agents' colours",
+)
 async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
     summaries = await services.db(services.repository.list_iterations, job.id)
     ids = [a["id"] for a in job.instance["agents"]]
-    return FigureIndex(names=list(figures.FIGURE_NAMES), agent_colors=figures.agent_colors(ids),
-                       iterations=[summary.index for summary in summaries], final=job.final_plans is not None)
+    return FigureIndex(
+        names=list(figures.FIGURE_NAMES),
+        agent_colors=figures.agent_colors(ids),
+        iterations=[summary.index for summary in summaries],
+        final=job.final_plans is not None,
+    )
 
 
-@router.get("/jobs/{job_id}/figures/{name}", responses=NOT_FOUND, tags=["figures"],
-            summary="One Plotly figure (data, layout, frames) of one iteration of a job")
+@router.get(
+    "/jobs/{job_id}/figures/{name}",
+    responses=NOT_FOUND,
+    tags=["figures"],
+    summary="One Plotly figure (data, layout, frames) of one iteration of a job",
+)
 async def job_figure(
     services: ServicesDep,
     job: JobDep,
     name: Annotated[str, PathParam(description="one of the names GET /jobs/{job_id}/figures lists")],
-    iteration: Annotated[str | None, Query(description="iteration number from 1, or 'final'; default the last",
-                                           max_length=12, examples=["1", "final"])] = None,
-    agent: Annotated[str | None, Query(description="the id of an agent to highlight (its path emphasised, the "
-                                                   "others dimmed) in the figures that show agents",
-                                       max_length=64, examples=["r0"])] = None,
+    iteration: Annotated[
+        str | None,
+        Query(
+            description="iteration number from 1, or 'final'; default the last", max_length=12, examples=["1", "final"]
+        ),
+    ] = None,
+    agent: Annotated[
+        str | None,
+        Query(
+            description="the id of an agent to highlight (its path emphasised, the "
+            "others dimmed) in the figures that show agents",
+            max_length=64,
+            examples=["r0"],
+        ),
+    ] = None,
 ) -> Response:
     """Plotly figure JSON built from what was stored (no analysis is recomputed); draw it with
     `Plotly.newPlot(div, figure)`. The grid figure carries animation frames named "0".."T" (one per timestep).
@@ -128,21 +152,34 @@ async def job_figure(
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
     ids = [a["id"] for a in job.instance["agents"]]
     if agent is not None and agent not in ids:
-        raise ApiError(422, ["query", "agent"], f"no agent '{agent}' in job {job.id}; its agents are "
-                                                f"{', '.join(ids[:8])}{', ...' if len(ids) > 8 else ''}", "value_error")
+        raise ApiError(
+            422,
+            ["query", "agent"],
+            f"no agent '{agent}' in job {job.id}; its agents are {', '.join(ids[:8])}{', ...' if len(ids) > 8 else ''}",
+            "value_error",
+        )
     repo = services.repository
     final = iteration == "final"
     selected = job.iterations_done + 1 if final else await _iteration_number(services, job, iteration)
     analysis = None
     if name not in figures.WITHOUT_ANALYSIS:
-        analysis = await (_final_analysis(services, job) if final else services.db(repo.iteration_analysis, job.id, selected))
+        analysis = await (
+            _final_analysis(services, job) if final else services.db(repo.iteration_analysis, job.id, selected)
+        )
     summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
     history = await services.db(repo.iteration_conflicts, job.id) if name in figures.NEEDS_HISTORY else []
     try:
-        document = await services.figures.run(compute.figure_to_json, name, analysis, job.instance,
-                                              [s.model_dump(mode="json") for s in summaries],
-                                              job.repair if final else None, selected,
-                                              agent if name in figures.AGENT_FIGURES else None, history)
+        document = await services.figures.run(
+            compute.figure_to_json,
+            name,
+            analysis,
+            job.instance,
+            [s.model_dump(mode="json") for s in summaries],
+            job.repair if final else None,
+            selected,
+            agent if name in figures.AGENT_FIGURES else None,
+            history,
+        )
     except figures.FigureError as exc:
         raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
     return Response(document, media_type="application/json")
@@ -155,11 +192,16 @@ async def _iteration_number(services, job: Job, iteration: str | None) -> int:
     if iteration is None:
         return last
     if not iteration.isdigit():
-        raise ApiError(422, ["query", "iteration"], f"'{iteration}' is not an iteration number (1, 2, ...) or 'final'",
-                       "value_error")
+        raise ApiError(
+            422,
+            ["query", "iteration"],
+            f"'{iteration}' is not an iteration number (1, 2, ...) or 'final'",
+            "value_error",
+        )
     if not 1 <= int(iteration) <= last:
-        raise not_found(["query", "iteration"], f"iteration {iteration} is out of range: job {job.id} has "
-                                                f"iterations 1 to {last}")
+        raise not_found(
+            ["query", "iteration"], f"iteration {iteration} is out of range: job {job.id} has iterations 1 to {last}"
+        )
     return int(iteration)
 
 
@@ -185,12 +227,17 @@ class AnalyzeFiguresResponse(BaseModel):
     figures: dict[str, dict[str, Any]] = Field(description="Plotly figure JSON by name, or {'error': why}")
 
 
-@router.post("/figures/analyze", response_model=AnalyzeFiguresResponse, tags=["figures"],
-             summary="Analyse a joint plan and return its scores with every figure")
+@router.post(
+    "/figures/analyze",
+    response_model=AnalyzeFiguresResponse,
+    tags=["figures"],
+    summary="Analyse a joint plan and return its scores with every figure",
+)
 async def analyze_figures(
     services: ServicesDep, body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)]
 ) -> Response:
     """The body of POST /analyze; the answer adds the figures the analyze page draws."""
-    document = await services.analysis.run(compute.analysis_figures_to_json, body.plans, body.instance,
-                                           body.params.model_dump())
+    document = await services.analysis.run(
+        compute.analysis_figures_to_json, body.plans, body.instance, body.params.model_dump()
+    )
     return Response(document, media_type="application/json")

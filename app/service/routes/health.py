@@ -51,8 +51,12 @@ async def _checked(awaitable):
         return None, f"{type(exc).__name__}: {exc}"
 
 
-@router.get("/health", response_model=Health, summary="Liveness, the database and the job queue (no API key needed)",
-            responses={503: {"model": Health, "description": "the database does not answer"}})
+@router.get(
+    "/health",
+    response_model=Health,
+    summary="Liveness, the database and the job queue (no API key needed)",
+    responses={503: {"model": Health, "description": "the database does not answer"}},
+)
 async def health(request: Request, response: Response) -> Health:
     services = request.app.state.services
     shape = "distributed" if services.settings.distributed else "embedded"

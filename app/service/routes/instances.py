@@ -10,7 +10,6 @@ from fastapi import APIRouter, File, Form, UploadFile
 
 from app.core.domain import MAX_AGENTS, MAX_HORIZON
 from app.core.instances import MAX_IMPORT_PICKUPS, movingai_name, parse_movingai
-
 from app.service.errors import ApiError
 
 router = APIRouter(prefix="/instances", tags=["instances"])
@@ -29,8 +28,15 @@ async def import_movingai(
     scen_file: Annotated[UploadFile, File(alias="scen", description="the .scen file")],
     agents: Annotated[int, Form(ge=1, le=MAX_AGENTS, description="take the scenario's first K agents")],
     horizon: Annotated[int | None, Form(ge=1, le=MAX_HORIZON, description="T; default derived (see docs)")] = None,
-    pickups: Annotated[int, Form(ge=0, le=MAX_IMPORT_PICKUPS, description="random pickups added per agent, from "
-                                 "the cells its start reaches; the derived T then counts the whole task")] = 0,
+    pickups: Annotated[
+        int,
+        Form(
+            ge=0,
+            le=MAX_IMPORT_PICKUPS,
+            description="random pickups added per agent, from "
+            "the cells its start reaches; the derived T then counts the whole task",
+        ),
+    ] = 0,
     seed: Annotated[int, Form(ge=0, le=2**31 - 1, description="the seed of the pickups drawn")] = 0,
 ) -> dict[str, Any]:
     """The instance JSON of the first `agents` rows of the scenario on the map, ready for `POST /solve`."""
@@ -38,6 +44,7 @@ async def import_movingai(
     scen_text = await _text(scen_file, "scen")
     # named as the command names it
     name = movingai_name(PurePath(scen_file.filename).stem[:160], agents, pickups, seed) if scen_file.filename else None
-    instance = await asyncio.to_thread(parse_movingai, map_text, scen_text, agents, horizon, name=name,
-                                       pickups=pickups, seed=seed)
+    instance = await asyncio.to_thread(
+        parse_movingai, map_text, scen_text, agents, horizon, name=name, pickups=pickups, seed=seed
+    )
     return instance.to_json()

@@ -12,15 +12,15 @@ from app.api_models import (
     ConstraintList,
     ConstraintsPublic,
     DeliveriesPublic,
+    Detail,
+    IterationPublic,
     IterationsPublic,
     JobPublic,
     JobsPublic,
     JobStatus,
     PlannerCallsPublic,
 )
-from app.api_models import Detail, IterationPublic
 from app.core.models import IterationRecord
-
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ErrorResponse, conflict, not_found
 from app.service.models import delivery_public, job_public, job_summary_public
@@ -67,9 +67,16 @@ def _no_iteration(job, k: int):
 
 @router.get("/{job_id}/iterations/{k}", response_model=IterationPublic | IterationRecord, responses=NO_ITERATION)
 async def get_iteration(
-    job: JobDep, services: ServicesDep, k: IterationNumber,
-    detail: Annotated[Detail, Query(description="`full` adds the constraint lists (reserved paths and texts), "
-                                                "the planner calls' prompts and answers and the CP factors")] = "default",
+    job: JobDep,
+    services: ServicesDep,
+    k: IterationNumber,
+    detail: Annotated[
+        Detail,
+        Query(
+            description="`full` adds the constraint lists (reserved paths and texts), "
+            "the planner calls' prompts and answers and the CP factors"
+        ),
+    ] = "default",
 ) -> Response:
     """Everything iteration k recorded: plans, positions, exact and residual conflicts, the analysis (CC,
     rank curve, rho, the top conflict-score pairs, Tucker factors), the number of constraints given, in force
@@ -88,9 +95,16 @@ async def get_iteration(
 
 @router.get("/{job_id}/iterations/{k}/constraints", response_model=ConstraintsPublic, responses=NO_ITERATION)
 async def get_iteration_constraints(
-    job: JobDep, services: ServicesDep, k: IterationNumber,
-    which: Annotated[ConstraintList, Query(description="`given`: to the agents in iteration k; `next`: in force "
-                                                       "for iteration k + 1; `new`: those of `next` made by k")] = "given",
+    job: JobDep,
+    services: ServicesDep,
+    k: IterationNumber,
+    which: Annotated[
+        ConstraintList,
+        Query(
+            description="`given`: to the agents in iteration k; `next`: in force "
+            "for iteration k + 1; `new`: those of `next` made by k"
+        ),
+    ] = "given",
     agent: Annotated[str | None, Query(max_length=64, description="only the constraints of this agent")] = None,
 ) -> Response:
     """Iteration k's constraints in full: kind, agent, timestep, cells, the reserved path and the text a planner
@@ -107,11 +121,14 @@ async def get_iteration_constraints(
 
 @router.get("/{job_id}/iterations/{k}/planner-calls", response_model=PlannerCallsPublic, responses=NO_ITERATION)
 async def get_iteration_planner_calls(
-    job: JobDep, services: ServicesDep, k: IterationNumber,
+    job: JobDep,
+    services: ServicesDep,
+    k: IterationNumber,
     agent: Annotated[str | None, Query(max_length=64, description="only the call of this agent")] = None,
 ) -> Response:
     """Iteration k's planner calls in full: each prompt sent and answer read (null for the built-in planner,
     which takes no prompt) with its latency, tokens, retries, error and fallback."""
+
     def encoded() -> bytes | None:  # in a worker thread: an LLM iteration's texts are about a MB
         calls = services.repository.iteration_planner_calls(job.id, k)
         if calls is None:

@@ -12,8 +12,12 @@ from app.service.metrics import CONTENT_TYPE
 router = APIRouter(tags=["health"])
 
 
-@router.get("/metrics", response_class=Response, summary="Prometheus metrics",
-            responses={200: {"content": {CONTENT_TYPE: {}}, "description": "the Prometheus text format"}})
+@router.get(
+    "/metrics",
+    response_class=Response,
+    summary="Prometheus metrics",
+    responses={200: {"content": {CONTENT_TYPE: {}}, "description": "the Prometheus text format"}},
+)
 async def metrics(services: ServicesDep) -> Response:
     """Jobs by status, queue depth, solve, iteration and analysis durations, planner calls, tokens, latencies,
     errors and fallbacks by planner and model, webhook deliveries by outcome, HTTP requests. What solves

@@ -10,7 +10,6 @@ from fastapi import APIRouter, Path, Query
 from app.api_models import PresetInfo
 from app.core.domain import DomainError
 from app.core.instances import PRESET_SPECS, preset
-
 from app.service.errors import ErrorResponse, not_found
 
 router = APIRouter(prefix="/presets", tags=["presets"])

@@ -15,9 +15,8 @@ from sqlalchemy.exc import IntegrityError
 from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
-from app.llm.planner import LLMEnvironment
 from app.core.models import tucker_rank_problem
-
+from app.llm.planner import LLMEnvironment
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
 from app.service.models import Job, job_links
@@ -76,8 +75,11 @@ def check_planner_settings(config, *, distributed: bool) -> None:
     except ValueError as exc:
         raise DomainError("config.llm", str(exc))
     if not resolved.model:
-        raise DomainError("config.llm.model", f"the {config.planner} planner needs a model: set config.llm.model "
-                                              "or TENSORCOORD_LLM_MODEL in the service's environment")
+        raise DomainError(
+            "config.llm.model",
+            f"the {config.planner} planner needs a model: set config.llm.model "
+            "or TENSORCOORD_LLM_MODEL in the service's environment",
+        )
 
 
 def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: bool) -> Job:
@@ -136,8 +138,7 @@ async def create_solve(
         existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
         if existing is not None:
             return replay(existing, digest, response)
-    job = await asyncio.to_thread(build_job, body, idempotency_key, digest,
-                                  distributed=services.settings.distributed)
+    job = await asyncio.to_thread(build_job, body, idempotency_key, digest, distributed=services.settings.distributed)
     await check_callback_url(job.callback_url, services.settings)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
         msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
