@@ -1,11 +1,16 @@
 """Shared fixtures for the service: the app in process (httpx over ASGI, lifespan run) and a real
 uvicorn server process on a free loopback port, on a temporary SQLite file.
 
-The ``client`` and ``make_client`` fixtures run every test twice: on SQLite (the embedded shape) and on
-PostgreSQL (the distributed shape, with a procrastinate worker in the test's event loop). The PostgreSQL
-cluster is started once per session from the installed server binaries (``tests/postgres.py``); without
-them the PostgreSQL cases are skipped, unless TENSORCOORD_TEST_REQUIRE_POSTGRES=1 (as in ``.ci/run``)
-makes that an error."""
+The ``client`` and ``make_client`` fixtures run on a copy of one migrated SQLite file (the embedded shape).
+Tests of what PostgreSQL does differently (storage, the queue, distribution) run on both backends with
+``@both_backends``: the PostgreSQL case gets the distributed shape, with a procrastinate worker in the test's
+event loop. The PostgreSQL cluster is started once per session from the installed server binaries
+(``tests/postgres.py``); without them the PostgreSQL cases are skipped, unless
+TENSORCOORD_TEST_REQUIRE_POSTGRES=1 (as in ``.ci/run``) makes that an error.
+
+Tiers, as markers: ``unit`` (every test not marked otherwise), ``service`` (every test on a database or a
+server, and the modules marked so), ``postgres`` (every test that needs the PostgreSQL cluster), ``browser`` (headless
+Chromium) and ``slow``. A plain ``pytest`` runs unit and service; ``-m ""`` runs everything."""
 
 from __future__ import annotations
 
@@ -13,12 +18,13 @@ import asyncio
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
 import uuid
 from collections.abc import AsyncIterator, Iterator
-from contextlib import asynccontextmanager, contextmanager
+from contextlib import asynccontextmanager, closing, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +39,24 @@ from app.service.db import make_engine
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TEMPLATE_DATABASE = "tensor_coord_template"
 BACKENDS = ["sqlite", "postgresql"]
+TIERS = ("service", "postgres", "browser")
+SERVICE_FIXTURES = {"database_path", "database_url", "live_server", "llm_server"}  # a database or a server
+
+both_backends = pytest.mark.parametrize("database_url", BACKENDS, indirect=True)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test on a database or a server ``service``, every test that needs the PostgreSQL cluster
+    ``postgres``, and every test of no tier ``unit``."""
+    for item in items:
+        if SERVICE_FIXTURES.intersection(item.fixturenames):
+            item.add_marker(pytest.mark.service)
+        callspec = getattr(item, "callspec", None)
+        on_postgres = callspec is not None and callspec.params.get("database_url") == "postgresql"
+        if on_postgres or "postgres" in item.fixturenames:
+            item.add_marker(pytest.mark.postgres)
+        if not any(item.get_closest_marker(tier) for tier in TIERS):
+            item.add_marker(pytest.mark.unit)
 
 
 def free_port() -> int:
@@ -60,7 +84,29 @@ def thousand_agent_crowd(horizon: int = 148) -> tuple[dict, dict[str, list[str]]
 
 @pytest.fixture
 def database_path(tmp_path: Path) -> Path:
+    """Where the test's SQLite file goes; nothing is there yet."""
     return tmp_path / "service.db"
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory) -> Path:
+    """A SQLite file migrated once per session, copied for each test that needs a migrated database."""
+    path = tmp_path_factory.mktemp("template") / "migrated.db"
+    upgrade_database(sqlite_url(path))
+    return path
+
+
+def copy_sqlite(source: Path, target: Path) -> Path:
+    """``target``: a copy of the SQLite file ``source`` (SQLite's backup, so nothing in a WAL file is missed)."""
+    with closing(sqlite3.connect(source)) as origin, closing(sqlite3.connect(target)) as copy:
+        origin.backup(copy)
+    return target
+
+
+@pytest.fixture
+def migrated_database_path(database_path: Path, sqlite_template: Path) -> Path:
+    """The test's SQLite file, migrated (a copy of the session's template)."""
+    return copy_sqlite(sqlite_template, database_path)
 
 
 @pytest.fixture(scope="session")
@@ -100,11 +146,12 @@ def postgres_url(postgres) -> Iterator[str]:
         yield url
 
 
-@pytest.fixture(params=BACKENDS)
-def database_url(request, database_path: Path) -> str:
-    """The test's database: a SQLite file, or a PostgreSQL database (the distributed shape)."""
-    if request.param == "sqlite":
-        return sqlite_url(database_path)
+@pytest.fixture
+def database_url(request) -> str:
+    """The test's database: a migrated SQLite file, or with ``@both_backends`` also a PostgreSQL database (the
+    distributed shape)."""
+    if getattr(request, "param", "sqlite") == "sqlite":
+        return sqlite_url(request.getfixturevalue("migrated_database_path"))
     return request.getfixturevalue("postgres_url")
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 
 from app.core.instances import MOVINGAI_DIR
 
@@ -37,6 +37,7 @@ async def test_health_and_version(client):
     assert version["name"] == "tensor-coord" and version["version"]
 
 
+@both_backends
 async def test_solve_a_preset_to_the_end(client):
     response = await client.post("/solve", json={"preset": "hard", "seed": 3, "config": {"max_iterations": 4}})
     assert response.status_code == 202
@@ -110,6 +111,7 @@ async def test_planner_prompts_and_answers_are_given_on_request(client, llm_serv
     assert missing.status_code == 404 and error_locs(missing) == [["path", "k"]]
 
 
+@both_backends
 async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
     response = await client.post("/solve", json={"instance": INSTANCE, "config": {"max_iterations": 3}})
     job = await wait_for_job(client, response.json()["job_id"])
@@ -193,6 +195,7 @@ async def test_iteration_beyond_the_last_is_404_and_bad_k_is_422(client):
     assert (await client.get(f"/jobs/{job['id']}/iterations/x")).status_code == 422
 
 
+@both_backends
 async def test_list_jobs_pages_and_filters(client):
     ids = [(await client.post("/solve", json={"preset": "easy", "seed": s})).json()["job_id"] for s in range(3)]
     for job_id in ids:
@@ -220,6 +223,7 @@ async def test_cancel_a_finished_job_is_409(client):
     assert response.json()["detail"][0]["type"] == "conflict"
 
 
+@both_backends
 async def test_cancel_a_running_job(client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=slow)).json()["job_id"]
@@ -232,6 +236,7 @@ async def test_cancel_a_running_job(client):
     assert (await client.post(f"/jobs/{job_id}/cancel")).status_code == 409
 
 
+@both_backends
 async def test_cancel_a_queued_job(make_client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     async with make_client(max_concurrent_jobs=1) as client:
@@ -242,6 +247,7 @@ async def test_cancel_a_queued_job(make_client):
         await client.post(f"/jobs/{first}/cancel")
 
 
+@both_backends
 async def test_delete_removes_the_job_and_its_rows(client, db_rows):
     job = await wait_for_job(client, (await client.post("/solve", json={"preset": "medium"})).json()["job_id"])
     assert (await client.delete(f"/jobs/{job['id']}")).status_code == 204
@@ -251,6 +257,7 @@ async def test_delete_removes_the_job_and_its_rows(client, db_rows):
         assert db_rows(f"select count(*) from {table} where {column} = :id", id=job["id"]) == [(0,)]
 
 
+@both_backends
 async def test_delete_a_running_job(client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=slow)).json()["job_id"]
@@ -258,6 +265,7 @@ async def test_delete_a_running_job(client):
     assert (await client.get(f"/jobs/{job_id}")).status_code == 404
 
 
+@both_backends
 async def test_events_replay_the_past_and_the_end(client):
     job = await wait_for_job(client, (await client.post("/solve", json={"preset": "hard", "seed": 1})).json()["job_id"])
     async with client.stream("GET", f"/jobs/{job['id']}/events") as stream:
@@ -292,6 +300,7 @@ async def test_an_idle_stream_gets_keep_alive_comments(make_client, monkeypatch)
     assert "event: iteration" not in text
 
 
+@both_backends
 async def test_events_follow_a_running_job(client):
     body = {"preset": "very-hard", "config": {"max_iterations": 6, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=body)).json()["job_id"]
@@ -439,7 +448,6 @@ async def test_analyze_in_a_worker_process(make_client):
         assert bad.status_code == 422 and error_locs(bad) == [["body", "plans", "r0", 0]]
 
 
-@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 async def test_health_is_503_when_the_database_does_not_answer(client, database_path):
     engine = client.app.state.services.repository.engine
     engine.dispose()

@@ -4,12 +4,9 @@ failure: the answer is the analysis with the best bound on R* found, flagged."""
 
 import random
 
-import pytest
 from conftest import thousand_agent_crowd
 
 from app.core.domain import ACTIONS
-
-pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # analyses store nothing
 
 # 100 agents of 60 random steps: seconds of rank search (its 10 s budget here), far past the 2 s limit below,
 # which leaves a fresh worker's first small analysis room on a loaded machine

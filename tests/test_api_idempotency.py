@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import asyncio
 
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 
 BODY = {"preset": "easy", "seed": 4, "config": {"max_iterations": 2}}
 
 
+@both_backends
 async def test_the_same_key_and_body_give_the_same_job(client):
     headers = {"Idempotency-Key": "order-17"}
     first = await client.post("/solve", json=BODY, headers=headers)
@@ -44,6 +45,7 @@ async def test_without_a_key_every_post_is_a_new_job(client):
     assert len(ids) == 3
 
 
+@both_backends
 async def test_concurrent_requests_with_one_key_make_one_job(client):
     headers = {"Idempotency-Key": "burst"}
     responses = await asyncio.gather(*(client.post("/solve", json=BODY, headers=headers) for _ in range(8)))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import httpx
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 
 KEY = "k-test-123"
 
@@ -93,6 +93,7 @@ async def test_a_bad_content_length_is_400(client):
     assert response.status_code == 400
 
 
+@both_backends
 async def test_llm_keys_are_never_stored_or_returned(make_client, monkeypatch, db_rows, database_url):
     from openai_server import OpenAIServer
 

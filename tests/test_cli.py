@@ -11,6 +11,8 @@ from app.core.domain import parse_instance
 from app.core.instances import MOVINGAI_DIR
 from app.core.simulate import simulate
 
+pytestmark = pytest.mark.service  # real processes
+
 
 def run(*args, stdin=None):
     proc = subprocess.run(

@@ -7,7 +7,7 @@ import asyncio
 import multiprocessing
 
 import pytest
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 from openai_server import Reply
 
 from app.core.instances import preset
@@ -29,6 +29,7 @@ LLM_SOLVE = {
 }
 
 
+@both_backends
 async def test_ten_solves_never_send_more_than_max_in_flight(make_client, llm_server, monkeypatch):
     monkeypatch.setenv("TENSORCOORD_LLM_MAX_IN_FLIGHT", "4")
     async with make_client(max_concurrent_jobs=10) as client:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import asyncio
 
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 
 PRESETS = ("easy", "medium", "hard")
 
 
+@both_backends
 async def test_a_burst_of_50_jobs_completes_with_every_iteration_stored(make_client, db_rows):
     async with make_client(max_concurrent_jobs=4) as client:
         bodies = [{"preset": PRESETS[i % 3], "seed": i, "config": {"max_iterations": 3}} for i in range(50)]

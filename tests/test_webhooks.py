@@ -11,7 +11,7 @@ import time
 from datetime import timedelta
 
 import pytest
-from conftest import LiveServer, sqlite_url, wait_for_job
+from conftest import LiveServer, both_backends, sqlite_url, wait_for_job
 from webhook_receiver import WebhookReceiver
 
 from app.client import Client
@@ -24,6 +24,7 @@ SECRET = "whsec-test-0123456789"
 FAST = {"webhook_allow_private": True, "webhook_retry_delay": 0.2, "webhook_poll_interval": 0.05}
 
 
+@both_backends
 async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
     with WebhookReceiver([500, 503]) as receiver:
         async with make_client(**FAST) as client:
@@ -53,6 +54,7 @@ async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
         assert gap == timedelta(seconds=0.2 * 3 ** (k - 1))
 
 
+@both_backends
 async def test_failed_and_cancelled_jobs_send_their_end_too(make_client, monkeypatch):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)  # the openai planner cannot start: the job fails
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
