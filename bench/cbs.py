@@ -1,4 +1,4 @@
-"""How many agents CBS repair solves on MovingAI ``random-32-32-20`` within a time limit.
+"""How many agents CBS solves on MovingAI ``random-32-32-20`` within a time limit.
 
 The first k agents of ``random-32-32-20-random-1.scen`` (k = 5, 10, 15, ... until CBS fails), horizon
 derived as documented in ``app.core.instances``. Each run starts from the agents' independent shortest
@@ -21,10 +21,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.grid import Task, grid_index
+from app.core.grid import Task, grid_index  # noqa: E402
 from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.mapf.astar import plan_path  # noqa: E402
-from app.core.mapf.cbs import prioritized, repair  # noqa: E402
+from app.core.mapf.cbs import plans_of, prioritized, solve_cbs  # noqa: E402
 from app.core.simulate import simulate  # noqa: E402
 
 
@@ -38,29 +38,30 @@ def run(map_name: str, k: int, time_limit: float) -> dict:
     plans = independent_plans(instance)
     before = simulate(instance, plans)
     started = time.perf_counter()
-    outcome = repair(instance, plans, time_limit=time_limit, node_limit=10**9)
+    paths, nodes = solve_cbs(instance, plans, node_limit=10**9, deadline=started + time_limit)
     cbs_seconds = time.perf_counter() - started
     started = time.perf_counter()
-    baseline = prioritized(instance)
+    baseline_sim = simulate(instance, plans_of(instance, prioritized(instance)))
     prioritized_seconds = time.perf_counter() - started
-    baseline_sim = simulate(instance, {a.id: p.actions for a, p in zip(instance.agents, baseline)})
-    report = outcome.report
+    # without a CBS solution in time, the row shows prioritized planning's plans as the result
+    final = plans_of(instance, paths) if paths is not None else None
+    sim = simulate(instance, final) if final is not None else baseline_sim
     return {
         "agents": k,
         "horizon": instance.horizon,
         "conflicts_before": before.total_conflicts,
-        "method": report.method,
-        "solved_by_cbs": report.method == "cbs" and report.solved,
-        "solved": report.solved,
-        "nodes": report.nodes_expanded,
+        "method": "cbs" if final is not None else "prioritized",
+        "solved_by_cbs": final is not None,
+        "solved": sim.success,
+        "nodes": nodes,
         "seconds": round(cbs_seconds, 3),
         "sum_of_costs_independent": before.sum_of_costs,
-        "sum_of_costs": report.sum_of_costs_after,
-        "changed_agents": len(report.changed_agents),
+        "sum_of_costs": sim.sum_of_costs,
+        "changed_agents": sum(final[aid] != plans[aid] for aid in plans) if final is not None else len(plans),
         "prioritized_seconds": round(prioritized_seconds, 3),
         "prioritized_success": baseline_sim.success,
         "prioritized_sum_of_costs": baseline_sim.sum_of_costs,
-        "soc_ratio_cbs_to_prioritized": round(report.sum_of_costs_after / baseline_sim.sum_of_costs, 4),
+        "soc_ratio_cbs_to_prioritized": round(sim.sum_of_costs / baseline_sim.sum_of_costs, 4),
     }
 
 

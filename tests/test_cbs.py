@@ -1,4 +1,5 @@
-"""CBS repair: optimal in sum of costs against a joint-state search, conflict-free on MovingAI, honest reports."""
+"""CBS: optimal in sum of costs against a joint-state search, conflict-free on MovingAI; the repair reports what
+it did."""
 
 import heapq
 import itertools
@@ -9,11 +10,26 @@ import pytest
 from app.core.domain import parse_instance
 from app.core.grid import grid_index
 from app.core.instances import load_shipped_movingai, preset
-from app.core.mapf.cbs import _ConflictBasedSearch, path_conflicts, prioritized, repair, unsolvable_reason
+from app.core.mapf.cbs import _ConflictBasedSearch, path_conflicts, plans_of, prioritized, solve_cbs
+from app.core.mapf.lacam import LacamProblem
+from app.core.mapf.repair import repair
 from app.core.simulate import simulate
 from app.experiments import independent_plans
 
 MOVES = [(0, 1), (0, -1), (1, 0), (-1, 0)]
+NO_DEADLINE = float("inf")
+
+
+def every_task_can_finish(instance) -> bool:
+    """No agent is cut off from its task or needs more steps than the horizon, and no two share a goal."""
+    problem = LacamProblem(instance)
+    return problem.unsolvable_reason() is None and not problem.too_long()
+
+
+def cbs_plans(instance, plans, node_limit=5_000):
+    """CBS's joint plan from ``plans`` (None when it stops at its node limit)."""
+    paths, _ = solve_cbs(instance, plans, node_limit=node_limit, deadline=NO_DEADLINE)
+    return None if paths is None else plans_of(instance, paths)
 
 
 def joint_optimum(instance):
@@ -122,7 +138,7 @@ def conflicting_seeds(count):
     out = []
     for seed in itertools.count():
         instance = random_tiny_instance(seed)
-        if unsolvable_reason(instance) is None and not simulate(instance, independent_plans(instance)).conflict_free:
+        if every_task_can_finish(instance) and not simulate(instance, independent_plans(instance)).conflict_free:
             out.append(seed)
             if len(out) == count:
                 return out
@@ -132,21 +148,16 @@ def conflicting_seeds(count):
 def test_cbs_is_optimal_in_sum_of_costs_against_a_joint_search(seed):
     instance = random_tiny_instance(seed)
     optimum = joint_optimum(instance)
-    if unsolvable_reason(instance) is not None:
+    if not every_task_can_finish(instance):
         assert optimum is None
         return
-    plans = independent_plans(instance)
-    outcome = repair(instance, plans, node_limit=5_000, time_limit=60.0)  # infeasible ones stop at the limit
-    sim = simulate(instance, outcome.plans)
-    report = outcome.report
-    assert report.sum_of_costs_after == sim.sum_of_costs
+    plans = cbs_plans(instance, independent_plans(instance))  # infeasible ones stop at the node limit
     if optimum is None:
-        assert not report.solved and not sim.success
+        assert plans is None
         return
-    assert report.method in ("none", "cbs"), report.message
-    assert report.solved and sim.success
-    assert sim.sum_of_costs == optimum
-    assert all(len(p) == instance.horizon for p in outcome.plans.values())
+    sim = simulate(instance, plans)
+    assert sim.success and sim.sum_of_costs == optimum
+    assert all(len(p) == instance.horizon for p in plans.values())
 
 
 @pytest.mark.parametrize(
@@ -155,7 +166,7 @@ def test_cbs_is_optimal_in_sum_of_costs_against_a_joint_search(seed):
 )
 def test_bypass_and_cardinal_conflicts_keep_the_textbook_optimum(name, seed):
     instance = load_shipped_movingai(name, seed) if name == "empty-8-8" else preset(name, seed)
-    if unsolvable_reason(instance) is not None:
+    if not every_task_can_finish(instance):
         return
     plans = independent_plans(instance)
     results = []
@@ -182,25 +193,24 @@ def test_an_agent_parked_on_its_goal_gives_way_to_a_later_pass():
     assert sim.sum_of_costs == joint_optimum(instance)
 
 
-def test_conflict_free_on_empty_8_8_with_16_agents():
+def test_conflict_free_on_empty_8_8_with_16_agents_keeping_the_optimal_given_plans():
     instance = load_shipped_movingai("empty-8-8", 16)
-    plans = independent_plans(instance)
-    assert not simulate(instance, plans).conflict_free
-    outcome = repair(instance, plans, seed=0)
-    sim = simulate(instance, outcome.plans)
-    assert outcome.report.method == "cbs" and outcome.report.solved
-    assert sim.conflict_free and sim.success
-    assert outcome.report.sum_of_costs_after == sim.sum_of_costs >= outcome.report.sum_of_costs_before
-    unchanged = [aid for aid in instance.agent_ids if aid not in outcome.report.changed_agents]
-    assert unchanged and all(outcome.plans[aid] == plans[aid] for aid in unchanged)
+    given = independent_plans(instance)
+    before = simulate(instance, given)
+    assert not before.conflict_free
+    plans = cbs_plans(instance, given, node_limit=20_000)
+    sim = simulate(instance, plans)
+    assert sim.conflict_free and sim.success and sim.sum_of_costs >= before.sum_of_costs
+    unchanged = [aid for aid in instance.agent_ids if plans[aid] == given[aid]]
+    assert unchanged  # the agents whose shortest plan CBS did not have to change keep it
 
 
-def test_repair_is_deterministic():
+def test_cbs_and_prioritized_planning_are_deterministic():
     instance = load_shipped_movingai("random-32-32-20", 10)
     plans = independent_plans(instance)
-    first, second = repair(instance, plans, seed=3), repair(instance, plans, seed=3)
-    assert first.plans == second.plans
-    assert first.report.model_dump(exclude={"seconds"}) == second.report.model_dump(exclude={"seconds"})
+    assert cbs_plans(instance, plans) == cbs_plans(instance, plans)
+    shuffled = [[p.actions for p in prioritized(instance, seed=3)] for _ in range(2)]
+    assert shuffled[0] == shuffled[1]
 
 
 def test_a_conflict_free_plan_is_returned_unchanged():
@@ -211,16 +221,19 @@ def test_a_conflict_free_plan_is_returned_unchanged():
     assert outcome.report.method == "none" and outcome.report.changed_agents == []
 
 
-def test_pickups_are_kept_by_the_repair():
+def test_pickups_are_kept_by_cbs():
+    solved = 0
     for seed in range(5):
         instance = preset("hard", seed)
-        outcome = repair(instance, independent_plans(instance))
-        sim = simulate(instance, outcome.plans)
-        if outcome.report.solved:
+        plans = cbs_plans(instance, independent_plans(instance))
+        if plans is not None:
+            sim = simulate(instance, plans)
             assert sim.success and all(sim.delivered[a.id] == len(a.pickups) for a in instance.agents)
+            solved += 1
+    assert solved
 
 
-def test_an_agent_that_cannot_make_it_in_time_is_reported_not_searched():
+def test_an_agent_that_cannot_make_it_in_time_is_named_by_the_repair():
     instance = parse_instance(
         {
             "grid": {"width": 8, "height": 2},
@@ -229,10 +242,9 @@ def test_an_agent_that_cannot_make_it_in_time_is_reported_not_searched():
         }
     )
     plans = {"r0": ["move-E"] * 5, "r1": ["move-W"] * 5}
-    outcome = repair(instance, plans)
+    outcome = repair(instance, plans, time_limit=0.5)
     assert not outcome.report.solved
-    assert "r0 needs 7 steps" in outcome.report.message
-    assert outcome.plans == plans
+    assert "more steps alone than the horizon 5: r0 (7 steps)" in outcome.report.message
 
 
 def test_shared_goals_are_reported():
@@ -247,12 +259,10 @@ def test_shared_goals_are_reported():
     assert not outcome.report.solved and "share the goal" in outcome.report.message
 
 
-def test_a_node_limit_hands_over_to_prioritized_planning():
+def test_cbs_stops_at_its_node_limit():
     instance = load_shipped_movingai("empty-8-8", 16)
-    outcome = repair(instance, independent_plans(instance), node_limit=1)
-    sim = simulate(instance, outcome.plans)
-    assert outcome.report.method == "prioritized" and "node limit" in outcome.report.message
-    assert outcome.report.solved == sim.success
+    paths, expanded = solve_cbs(instance, independent_plans(instance), node_limit=1, deadline=NO_DEADLINE)
+    assert paths is None and expanded == 1
 
 
 def test_prioritized_paths_avoid_each_other():

@@ -1,4 +1,4 @@
-"""Conflict-Based Search repair: a guaranteed fix for what the refinement loop leaves unresolved.
+"""Conflict-Based Search: the optimal conflict-free joint plan of a small instance, the repair ladder's first step.
 
 Standard CBS (Sharon et al., 2015) with vertex and swap constraints, the shared space-time A*
 (:mod:`app.core.mapf.astar`) as its low level, a conflict-avoidance table to break ties between equally cheap
@@ -10,9 +10,9 @@ Like every MAPF solver, CBS keeps each agent at its goal from its final arrival 
 ends at the goal when no later vertex constraint falls on it. CBS is optimal in sum of costs among joint
 plans of that form, within the horizon T (a hard bound: no plan is longer than T).
 
-When the node or time limit is hit, prioritized planning takes over (agents in instance order, then a few
-seeded random orders); the report then says ``method="prioritized"`` and ``solved`` says whether that
-result is conflict-free with every task done.
+:func:`solve_cbs` gives up at its node limit or deadline (:mod:`app.core.mapf.repair` then goes on with its
+ladder). :func:`prioritized` planning (agents in instance order, then a few seeded random orders) is the
+baseline CBS is measured against in ``bench/cbs.py``.
 """
 
 from __future__ import annotations
@@ -25,11 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.core.domain import Instance, JointPlan, parse_joint_plan
-from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
-from app.core.mapf.astar import PathResult, SpaceTimeRules, mdd_levels, plan_path, shortest_length
-from app.core.models import RepairReport
-from app.core.simulate import SimulationResult, conflict_pairs, simulate, single_agent_instance
+from app.core.domain import Instance
+from app.core.grid import GridIndex, Task, grid_index
+from app.core.mapf.astar import PathResult, SpaceTimeRules, mdd_levels, plan_path
+from app.core.simulate import conflict_pairs, simulate, single_agent_instance
 
 DEFAULT_NODE_LIMIT = 20_000
 _PRIORITIZED_ORDERS = 5
@@ -39,15 +38,6 @@ _Rule = tuple[int, int, int, int]
 # A conflict: (i, j, t, a, b). a == b: both at cell a at time t; else i moves a -> b while j moves b -> a.
 _Conflict = tuple[int, int, int, int, int]
 _MDD_CACHE_ENTRIES = 50_000
-
-
-@dataclass(frozen=True)
-class RepairOutcome:
-    plans: dict[str, list[str]]
-    report: RepairReport
-    # seconds from the start of the repair to its first conflict-free joint plan doing every task within the
-    # horizon (the returned one may be a later, refined one: ``report.seconds`` is when the repair ended)
-    first_solution_seconds: float | None = None
 
 
 @dataclass
@@ -60,56 +50,6 @@ class _Node:
     found: list[_Conflict]  # the earliest conflicts, see path_conflicts
 
 
-def repair(
-    instance: Instance,
-    plans: dict[str, list[str]] | JointPlan,
-    *,
-    node_limit: int = DEFAULT_NODE_LIMIT,
-    time_limit: float = 10.0,
-    seed: int = 0,
-) -> RepairOutcome:
-    """Make the joint plan conflict-free with CBS; unchanged (method "none") if it already is.
-
-    ``seed`` orders the prioritized fallback's retries. The report lists the agents whose plans changed and
-    the sums of costs before and after (as simulate() counts them).
-    """
-    started = time.perf_counter()
-    given = parse_joint_plan(plans, instance).as_dict()
-    before = simulate(instance, given)
-    if before.conflict_free:
-        return repair_outcome(
-            instance, given, given, before.sum_of_costs, "none", started, 0, "the joint plan is already conflict-free"
-        )
-    problem = unsolvable_reason(instance)
-    if problem:
-        return repair_outcome(instance, given, given, before.sum_of_costs, "cbs", started, 0, problem, solved=False)
-    paths, expanded = solve_cbs(instance, given, node_limit=node_limit, deadline=started + time_limit)
-    if paths is not None:
-        final = plans_of(instance, paths)
-        return repair_outcome(
-            instance,
-            given,
-            final,
-            before.sum_of_costs,
-            "cbs",
-            started,
-            expanded,
-            f"CBS found an optimal conflict-free joint plan after {expanded} nodes",
-        )
-    limit = "node limit" if expanded >= node_limit else "time limit"
-    final = plans_of(instance, prioritized(instance, seed=seed))
-    return repair_outcome(
-        instance,
-        given,
-        final,
-        before.sum_of_costs,
-        "prioritized",
-        started,
-        expanded,
-        f"CBS hit its {limit} after {expanded} nodes; prioritized planning took over",
-    )
-
-
 def solve_cbs(
     instance: Instance, given: dict[str, list[str]], *, node_limit: int = DEFAULT_NODE_LIMIT, deadline: float
 ) -> tuple[list[PathResult] | None, int]:
@@ -117,24 +57,6 @@ def solve_cbs(
     the number of nodes expanded. Agents whose given plan is already optimal start from it."""
     search = _ConflictBasedSearch(instance, given)
     return search.run(node_limit, deadline), search.expanded
-
-
-def unsolvable_reason(instance: Instance) -> str | None:
-    """Why no joint plan can work at all, judged agent by agent (None when each agent can do its task)."""
-    index = grid_index(instance.grid)
-    for agent in instance.agents:
-        needed = shortest_length(index, Task.of(index, agent))
-        if needed >= UNREACHABLE:
-            return f"agent {agent.id} cannot reach its pickups and goal at all"
-        if needed > instance.horizon:
-            return f"agent {agent.id} needs {needed} steps alone, more than the horizon {instance.horizon}"
-    seen: dict[tuple[int, int], str] = {}
-    for agent in instance.agents:
-        if agent.goal in seen:
-            x, y = agent.goal
-            return f"agents {seen[agent.goal]} and {agent.id} share the goal [{x}, {y}]; both cannot stay there"
-        seen[agent.goal] = agent.id
-    return None
 
 
 class _ConflictBasedSearch:
@@ -327,36 +249,3 @@ def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:
 
 def plans_of(instance: Instance, paths: list[PathResult]) -> dict[str, list[str]]:
     return {agent.id: list(path.actions) for agent, path in zip(instance.agents, paths)}
-
-
-def repair_outcome(
-    instance: Instance,
-    given: dict[str, list[str]],
-    final: dict[str, list[str]],
-    cost_before: int,
-    method: str,
-    started: float,
-    expanded: int,
-    message: str,
-    solved: bool | None = None,
-    first_solution_seconds: float | None = None,
-    after: SimulationResult | None = None,
-) -> RepairOutcome:
-    """The outcome with its report (``after``: the simulation of ``final`` when the caller has it); the first
-    solution's time defaults to the end when the result is solved."""
-    after = after or simulate(instance, final)
-    if solved is None:
-        solved = after.conflict_free if method == "none" else after.success
-    report = RepairReport(
-        method=method,
-        solved=solved,
-        changed_agents=[aid for aid in instance.agent_ids if final[aid] != given[aid]],
-        sum_of_costs_before=cost_before,
-        sum_of_costs_after=after.sum_of_costs,
-        nodes_expanded=expanded,
-        seconds=time.perf_counter() - started,
-        message=message,
-    )
-    if first_solution_seconds is None and solved and method != "none":
-        first_solution_seconds = report.seconds
-    return RepairOutcome(plans=final, report=report, first_solution_seconds=first_solution_seconds)

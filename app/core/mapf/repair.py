@@ -57,11 +57,12 @@ from app.core.domain import Instance, JointPlan, parse_joint_plan
 from app.core.grid import GridIndex, Task, grid_index
 from app.core.mapf import lacam, spacetime
 from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
-from app.core.mapf.cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
+from app.core.mapf.cbs import plans_of, solve_cbs
 from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
 from app.core.mapf.spacetime import fits
+from app.core.models import RepairReport
 from app.core.simulate import SimulationResult, simulate
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
@@ -85,6 +86,15 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+
+
+@dataclass(frozen=True)
+class RepairOutcome:
+    plans: dict[str, list[str]]
+    report: RepairReport
+    # seconds from the start of the repair to its first conflict-free joint plan doing every task within the
+    # horizon (the returned one may be a later, refined one: ``report.seconds`` is when the repair ended)
+    first_solution_seconds: float | None = None
 
 
 @dataclass
@@ -494,3 +504,36 @@ def _without_pickups(instance: Instance, agents: list[int]) -> Instance:
 
 def _cell_ids(positions: np.ndarray, width: int) -> np.ndarray:
     return (positions[:, :, 1] * width + positions[:, :, 0]).astype(np.int64)
+
+
+def repair_outcome(
+    instance: Instance,
+    given: dict[str, list[str]],
+    final: dict[str, list[str]],
+    cost_before: int,
+    method: str,
+    started: float,
+    expanded: int,
+    message: str,
+    solved: bool | None = None,
+    first_solution_seconds: float | None = None,
+    after: SimulationResult | None = None,
+) -> RepairOutcome:
+    """The outcome with its report (``after``: the simulation of ``final`` when the caller has it); the first
+    solution's time defaults to the end when the result is solved."""
+    after = after or simulate(instance, final)
+    if solved is None:
+        solved = after.conflict_free if method == "none" else after.success
+    report = RepairReport(
+        method=method,
+        solved=solved,
+        changed_agents=[aid for aid in instance.agent_ids if final[aid] != given[aid]],
+        sum_of_costs_before=cost_before,
+        sum_of_costs_after=after.sum_of_costs,
+        nodes_expanded=expanded,
+        seconds=time.perf_counter() - started,
+        message=message,
+    )
+    if first_solution_seconds is None and solved and method != "none":
+        first_solution_seconds = report.seconds
+    return RepairOutcome(plans=final, report=report, first_solution_seconds=first_solution_seconds)
