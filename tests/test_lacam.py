@@ -156,11 +156,11 @@ def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes,
     rng = random.Random(seed)
     movable = sorted(rng.sample(range(len(tasks)), rng.randint(1, len(tasks))))
     with mock.patch("app.core.mapf.neighbourhood_search.fits", return_value=table):
-        refiner = NeighbourhoodSearch(
+        lns = NeighbourhoodSearch(
             index, tasks, length, instance.horizon, paths, rng, movable=movable, size=3, lanes=lanes
         )
     before = [list(row) for row in paths.actions]
-    report = refiner.run(time.perf_counter() + 0.3)
+    report = lns.run(time.perf_counter() + 0.3)
     longer = instance.model_copy(update={"horizon": length})
     sim = check(longer, plans_of(instance, paths.actions))
     assert sim.conflict_free and sim.success
@@ -193,12 +193,12 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 8]
     tasks = [Task.of(index, a) for a in instance.agents]
-    refiner = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
-    assert refiner._in_the_way(0) == [1]
-    assert refiner._order("agent", [0, 1]) == [0, 1]
+    lns = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
+    assert lns._in_the_way(0) == [1]
+    assert lns._order("agent", [0, 1]) == [0, 1]
     deadline = time.perf_counter() + 5.0
-    assert refiner._replan_all([[0, 1]], deadline) == [13 - 5]
-    refiner.publish()
+    assert lns._replan_all([[0, 1]], deadline) == [13 - 5]
+    lns.publish()
     assert paths.costs == [1, 4]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 
@@ -228,11 +228,11 @@ def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_c
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 3]
     tasks = [Task.of(index, a) for a in instance.agents]
-    refiner = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
+    lns = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
     deadline = time.perf_counter() + 5.0
     with ThreadPoolExecutor(2) as pool:
-        assert refiner._replan_all([[1], [0]], deadline, pool) == [0, 5 - 2]
-    refiner.publish()
+        assert lns._replan_all([[1], [0]], deadline, pool) == [0, 5 - 2]
+    lns.publish()
     assert paths.costs == [2, 3]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 

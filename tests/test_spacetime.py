@@ -1,6 +1,6 @@
 """The compiled space-time A* (app.core.mapf.spacetime) against the reference search and the Python A*.
 
-Hard mode: the random rules of tests/test_search.py's cases (without region entries, which only the Python
+Hard mode: the random rules of tests/test_astar.py's cases (without region entries, which only the Python
 search knows) are written into a held table by its documented layout; the plan found must cost the reference
 optimum, obey every rule and do the task by the simulator. Soft mode: real agents' paths are held; the plan
 minimises weight x collisions + cost (checked against a plain sweep over timesteps), and the collisions the
@@ -13,7 +13,7 @@ import random
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_search import Case
+from test_astar import Case
 
 from app.core.domain import parse_instance
 from app.core.grid import Task, grid_index

@@ -177,13 +177,13 @@ def plan_path(
     goal_last = rules.last_vertex_time(task.goal)
     if goal_last >= UNREACHABLE or (cost_bound is not None and goal_last >= cost_bound):
         return None  # another agent stays on the goal for good, or is there too late for the bound
-    search = _Search(index, task, h, horizon, rules, goal_last, cost_bound, max_expansions)
+    search = _AStar(index, task, h, horizon, rules, goal_last, cost_bound, max_expansions)
     if avoidance or rng is not None:
         return search.with_ties(avoidance, rng)
     return search.plain()
 
 
-class _Search:
+class _AStar:
     """One call of :func:`plan_path`: what both of its searches share."""
 
     def __init__(

@@ -39,7 +39,7 @@ import numpy as np
 
 from app.core.domain import Instance
 from app.core.grid import UNREACHABLE, grid_index
-from app.core.mapf import lacam_kernel as pibt
+from app.core.mapf import lacam_kernel as kernel
 
 _BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
 _FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown by doubling)
@@ -154,7 +154,7 @@ class LacamProblem:
         dtype, unreachable = (np.uint16, 0xFFFF) if ncells < 0xFFFF else (np.int32, UNREACHABLE)
         targets = sorted({c for w in self.waypoints for c in w})
         dist = np.empty((len(targets), ncells), dtype=dtype)
-        pibt.bfs_table(neighbors, degree, np.asarray(targets, dtype=np.int32), unreachable, dist)
+        kernel.bfs_table(neighbors, degree, np.asarray(targets, dtype=np.int32), unreachable, dist)
         row_of = {c: k for k, c in enumerate(targets)}
         stages = max((len(w) for w in self.waypoints), default=1)
         rows = np.zeros((n, stages), dtype=np.int32)
@@ -191,14 +191,14 @@ class LacamProblem:
         return int((~(done[:, :-1] & done[:, 1:])).sum())
 
 
-class LacamSearch:
+class Lacam:
     """One LaCAM* search on a compiled problem (:mod:`app.core.mapf.lacam_kernel` runs it); :meth:`run` returns the best
     configuration sequence found."""
 
     def __init__(self, problem: LacamProblem, *, seed: int = 0, memory: int = DEFAULT_MEMORY):
         warm_up()
         self.p = problem
-        self.rng = pibt.seeded(seed)
+        self.rng = kernel.seeded(seed)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
         self.nodes = 0
         n = problem.n
@@ -207,12 +207,12 @@ class LacamSearch:
         self.node_stages = np.zeros((rows, n), dtype=np.int16)
         self.node_priorities = np.zeros((rows, n), dtype=np.float32)
         self.node_orders = np.zeros((rows, n), dtype=np.int16)
-        self.info = np.full((rows, pibt.INFO_COLUMNS), pibt.NO, dtype=np.int64)
-        self.constraints = np.full((4 * rows, 5), pibt.NO, dtype=np.int32)
-        self.edges = np.full((4 * rows, 3), pibt.NO, dtype=np.int64)
-        self.table = np.full(4 * rows, pibt.NO, dtype=np.int64)  # a power of two
+        self.info = np.full((rows, kernel.INFO_COLUMNS), kernel.NO, dtype=np.int64)
+        self.constraints = np.full((4 * rows, 5), kernel.NO, dtype=np.int32)
+        self.edges = np.full((4 * rows, 3), kernel.NO, dtype=np.int64)
+        self.table = np.full(4 * rows, kernel.NO, dtype=np.int64)  # a power of two
         self.stack = np.zeros(4 * rows, dtype=np.int64)
-        self.state = np.zeros(pibt.STATE_SIZE, dtype=np.int64)
+        self.state = np.zeros(kernel.STATE_SIZE, dtype=np.int64)
 
     def run(
         self, deadline: float, *, anytime: bool = True, horizon: int | None = None
@@ -227,7 +227,7 @@ class LacamSearch:
         if horizon is not None:
             anytime = False
         a = p.arrays
-        pibt.start(
+        kernel.start(
             np.asarray(p.starts, dtype=np.int32),
             np.zeros(p.n, dtype=np.int16),
             a.priorities,
@@ -246,8 +246,8 @@ class LacamSearch:
             self.stack,
         )
         budget = _FIRST_BUDGET
-        status = pibt.RUNNING
-        while status == pibt.RUNNING and time.perf_counter() < deadline:
+        status = kernel.RUNNING
+        while status == kernel.RUNNING and time.perf_counter() < deadline:
             began = time.perf_counter()
             (
                 status,
@@ -260,7 +260,7 @@ class LacamSearch:
                 self.edges,
                 self.table,
                 self.stack,
-            ) = pibt.search(
+            ) = kernel.run_lacam(
                 budget,
                 anytime,
                 -1 if horizon is None else horizon,
@@ -289,9 +289,9 @@ class LacamSearch:
             )
             took = time.perf_counter() - began
             budget = max(1, min(4 * budget, int(budget * _CALL_SECONDS / max(took, 1e-6))))
-        self.nodes = int(self.state[pibt.S_NODES])
-        goal = int(self.state[pibt.S_GOAL])
-        return None if goal == pibt.NO else self._configurations(goal)
+        self.nodes = int(self.state[kernel.S_NODES])
+        goal = int(self.state[kernel.S_GOAL])
+        return None if goal == kernel.NO else self._configurations(goal)
 
     def closest(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """The configurations from the start to the node, at most ``horizon`` steps from it, with the most
@@ -299,13 +299,13 @@ class LacamSearch:
         search reached. Its deepest progress may lie past the horizon, where a plan cut there cannot use it:
         the best configuration within it is at least as good as the cut of any path at the horizon."""
         a = self.p.arrays
-        nodes = int(self.state[pibt.S_NODES])
+        nodes = int(self.state[kernel.S_NODES])
         return self._configurations(
-            int(pibt.best_within(self.info, self.node_cells, self.node_stages, a.goals, a.final, nodes, horizon))
+            int(kernel.best_within(self.info, self.node_cells, self.node_stages, a.goals, a.final, nodes, horizon))
         )
 
     def _configurations(self, node: int) -> tuple[np.ndarray, np.ndarray]:
-        path = pibt.backtrack(self.info, node, int(self.state[pibt.S_NODES]))
+        path = kernel.backtrack(self.info, node, int(self.state[kernel.S_NODES]))
         return self.node_cells[path].T.astype(np.int64), self.node_stages[path].T.astype(np.int64)
 
 
@@ -324,7 +324,7 @@ def successor(
     n, ncells = problem.n, problem.ncells
     to = np.empty(n, dtype=np.int32)
     pins = np.array(pinned, dtype=np.int32).reshape(-1, 2)
-    ok = pibt.step(
+    ok = kernel.step(
         np.asarray(cells, dtype=np.int32),
         np.asarray(stages, dtype=np.int16),
         np.asarray(order, dtype=np.int16),
@@ -337,15 +337,15 @@ def successor(
         a.dist,
         a.rows,
         a.goals,
-        np.full(ncells, pibt.NO, dtype=np.int32),
-        np.full(ncells, pibt.NO, dtype=np.int32),
+        np.full(ncells, kernel.NO, dtype=np.int32),
+        np.full(ncells, kernel.NO, dtype=np.int32),
         to,
         np.empty((n, 5), dtype=np.int32),
         np.empty((n, 5), dtype=np.float64),
         np.empty(n, dtype=np.int32),
         np.empty(n, dtype=np.int32),
         np.empty(n, dtype=np.int32),
-        pibt.seeded(seed),
+        kernel.seeded(seed),
     )
     return to.tolist() if ok else None
 
@@ -391,7 +391,7 @@ def warm_up() -> None:
     )
     problem = LacamProblem(tiny)
     for horizon in (None, 8):
-        search = LacamSearch(problem)
+        search = Lacam(problem)
         search.run(time.perf_counter() + 60.0, anytime=horizon is None, horizon=horizon)
     search.closest(problem.horizon)  # what a search without a solution keeps
 
@@ -418,16 +418,16 @@ def solve_lacam(
     found, first, nodes = None, None, 0
     if not problem_text:
         # within the horizon first (half the time); else any solution, to be cut at the horizon
-        search = LacamSearch(p, seed=seed, memory=memory)
+        search = Lacam(p, seed=seed, memory=memory)
         found = search.run(started + time_limit * _BOUNDED_SHARE, horizon=p.horizon)
         nodes += search.nodes
         if found is None:
-            search = LacamSearch(p, seed=seed, memory=memory)
+            search = Lacam(p, seed=seed, memory=memory)
             found = search.run(deadline, anytime=False)
             nodes += search.nodes
         first = None if found is None else time.perf_counter() - started
         if found is not None and _steps(found) <= p.horizon and anytime and time.perf_counter() < deadline:
-            search = LacamSearch(p, seed=seed, memory=memory)
+            search = Lacam(p, seed=seed, memory=memory)
             refined = search.run(deadline, anytime=True)  # LaCAM*, for the rest of the time
             nodes += search.nodes
             if refined is not None and _steps(refined) <= p.horizon and p.cost(*refined) < p.cost(*found):
@@ -459,7 +459,7 @@ class Configurations:
     or at the goal for an agent without pickups). ``complete``: the sequence ends with every task done (a
     solution, whatever its length L, perhaps more than the horizon); otherwise it is the prefix up to the
     configuration within the horizon with the most agents done (then the fewest steps left) that the search
-    reached before its deadline (:meth:`LacamSearch.closest`)."""
+    reached before its deadline (:meth:`Lacam.closest`)."""
 
     cells: np.ndarray
     actions: list[list[str]]
@@ -482,7 +482,7 @@ def first_solution(
     before the deadline, the conflict-free prefix to the configuration within the horizon with the most
     agents done (then the fewest steps left) that the search reached (``complete`` False: the agents not
     done there wait, which keeps it conflict-free)."""
-    search = LacamSearch(problem, seed=seed, memory=memory)
+    search = Lacam(problem, seed=seed, memory=memory)
     cells, stages = search.run(deadline, anytime=False) or search.closest(problem.horizon)
     done = tasks_done(problem, cells, stages)
     actions = configurations_to_actions(problem, cells, stages, cells.shape[1] - 1)

@@ -34,7 +34,7 @@ E_TO, E_COST, E_NEXT = range(3)
 # entries of ``state``
 S_NODES, S_STACK, S_CONSTRAINTS, S_EDGES, S_GOAL = range(5)
 STATE_SIZE = 5
-# what a call of ``search`` ends with
+# what a call of ``run_lacam`` ends with
 RUNNING, FOUND, EXHAUSTED = 0, 1, 2
 
 
@@ -653,7 +653,7 @@ def start(
 
 
 @njit(cache=True)
-def search(
+def run_lacam(
     budget,
     anytime,
     horizon,

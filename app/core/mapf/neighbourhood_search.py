@@ -169,7 +169,7 @@ class NeighbourhoodSearch:
         return int(self.plans.costs.sum())
 
     def run(self, deadline: float, on_time: Callable[[], None] | None = None) -> LnsReport:
-        """Refine until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
+        """Improve the plan until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
         called after each improvement that leaves no agent finishing after the horizon."""
         report = self.report
         report.late_before = self.late()
@@ -177,13 +177,13 @@ class NeighbourhoodSearch:
         history = [(self.late(), self.cost())]  # after each iteration
         report.stopped = "the deadline"
         with ThreadPoolExecutor(len(self.tables)) if len(self.tables) > 1 else nullcontext() as pool:
-            self._refine(deadline, on_time, history, pool)
+            self._improve(deadline, on_time, history, pool)
         report.late_after = self.late()
         report.cost_after = self.cost()
         self.publish()
         return report
 
-    def _refine(
+    def _improve(
         self,
         deadline: float,
         on_time: Callable[[], None] | None,
@@ -372,7 +372,7 @@ def stage_rows(actions: list[list[str]]) -> np.ndarray:
 
 
 class _HeldRules:
-    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the refiner uses: for
+    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the search uses: for
     space-times too large for the table's dense arrays (:func:`app.core.mapf.spacetime.fits`)."""
 
     def __init__(self, index: GridIndex, horizon: int, tasks: list[Task]):
@@ -454,7 +454,7 @@ def available_lanes() -> int:
 
 
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:
-    """The refiner's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
+    """The search's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
     rows = [row.tolist() for row in cells]
     return Paths(
         cells=rows,

@@ -156,7 +156,7 @@ def repair(
     if strategy != "lacam" and not ladder.most_in_conflict():
         local_deadline = time.perf_counter() + (deadline - time.perf_counter()) * _LOCAL_SHARE
         if ladder.local(local_deadline) or ladder.neighborhood(local_deadline):
-            ladder.refine_changed(deadline)
+            ladder.improve_changed(deadline)
             return ladder.outcome(started)
     ladder.everyone(deadline)
     return ladder.outcome(started)
@@ -270,7 +270,7 @@ class _Ladder:
             unfinished = np.zeros(len(self.tasks), dtype=bool)
         else:
             unfinished = ~found.done_at(horizon)
-        self.refine(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
+        self.improve(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
 
     def _unfinished(self, found: Configurations) -> int:
         """Agents whose task is not done at the horizon in LaCAM's configurations."""
@@ -308,7 +308,7 @@ class _Ladder:
         self.notes.append(result.message())
         return (result.cells, result.actions) if result.collisions == 0 else None
 
-    def refine(
+    def improve(
         self,
         method: str,
         cells: np.ndarray,
@@ -320,20 +320,20 @@ class _Ladder:
         """LNS on a conflict-free joint plan (cells (N, T+1), actions N x T), changing only ``movable`` agents;
         ``unfinished`` agents have not done their task at the horizon (their plan was cut there). The result
         is the step's candidate."""
-        if time.perf_counter() < deadline:  # else no time to refine: the plan as it is
-            cells, actions = self._refined(cells, actions, movable, deadline, unfinished)
+        if time.perf_counter() < deadline:  # else no time to improve it: the plan as it is
+            cells, actions = self._improved(cells, actions, movable, deadline, unfinished)
         self.plans = {aid: actions[i] for i, aid in enumerate(self.instance.agent_ids)}
         self.cells = cells
         self._consider(method, self.plans)
 
-    def _refined(
+    def _improved(
         self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
     ) -> tuple[np.ndarray, list[list[str]]]:
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
                 paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
-        refiner = NeighbourhoodSearch(
+        lns = NeighbourhoodSearch(
             self.index,
             self.tasks,
             self.instance.horizon,
@@ -343,18 +343,18 @@ class _Ladder:
             movable=list(movable),
             patience=self.patience,
         )
-        if refiner.late() == 0:
+        if lns.late() == 0:
             self._on_time()
-        report = refiner.run(deadline, on_time=self._on_time)
+        report = lns.run(deadline, on_time=self._on_time)
         self.notes.append(report.message())
         return np.asarray(paths.cells, dtype=np.int64), paths.actions
 
-    def refine_changed(self, deadline: float) -> None:
+    def improve_changed(self, deadline: float) -> None:
         """LNS on the conflict-free plan of the local or neighbourhood step, among the agents it changed."""
         ids = self.instance.agent_ids
         changed = [i for i, aid in enumerate(ids) if self.plans[aid] != self.given[aid]]
         plans = [self.plans[aid] for aid in ids]
-        self.refine(self.best.method, self.cells, plans, changed, deadline)
+        self.improve(self.best.method, self.cells, plans, changed, deadline)
 
     def _on_time(self) -> None:
         if self.first_solution is None and not self.too_long:

@@ -284,7 +284,7 @@ def plan_around(
     work = held.workspace((horizon + 1) * nstages * index.ncells)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
-    length, expanded, keys = _search(
+    length, expanded, keys = _astar_around(
         held.at,
         held.moves,
         held.steps,
@@ -395,7 +395,7 @@ def _grown(array, size, fill):
 
 
 @njit(cache=True)
-def _search(
+def _astar_around(
     at,
     moves,
     steps,
@@ -614,7 +614,7 @@ def _propose(
                 seen[:] = 0
                 closed[:] = 0
                 stamp = 1
-            length, _, keys = _search(
+            length, _, keys = _astar_around(
                 at,
                 moves,
                 steps,

@@ -343,7 +343,7 @@ def cp_rank_search(
     hi = max(lo, r_sep)
     message = ""
     try:
-        rank = _search(probe, lo, hi, warm_start)
+        rank = _smallest_rank(probe, lo, hi, warm_start)
     except _BudgetExhausted:
         rank = probe.smallest_reached()
         if rank is None:
@@ -426,7 +426,7 @@ def _bracket(probe: _RankProbe, lo: int, hi: int, warm: WarmStart | None) -> tup
     return _gallop_up(probe, lo, hi)
 
 
-def _search(probe: _RankProbe, lo: int, hi: int, warm: WarmStart | None = None) -> int:
+def _smallest_rank(probe: _RankProbe, lo: int, hi: int, warm: WarmStart | None = None) -> int:
     """Smallest rank >= ``lo`` that reaches epsilon, given the separable bound ``hi``.
 
     After :func:`_bracket`, descend from the successful rank: drop 1, 2, 4, ... of the smallest-weight

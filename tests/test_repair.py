@@ -11,9 +11,9 @@ from test_lacam import check, plans_of, small_instances
 from app.core.domain import parse_instance
 from app.core.grid import Task, grid_index
 from app.core.instances import maze_rows
-from app.core.mapf import lacam_kernel as pibt
+from app.core.mapf import lacam_kernel as kernel
 from app.core.mapf.astar import plan_path, shortest_length
-from app.core.mapf.lacam import LacamProblem, LacamSearch, first_solution, tasks_done
+from app.core.mapf.lacam import Lacam, LacamProblem, first_solution, tasks_done
 from app.core.mapf.repair import repair
 from app.core.simulate import simulate
 
@@ -143,23 +143,23 @@ DEAD_END = {
 def nodes_of(search):
     """The search's nodes as the reference reads them: per node its depth along the parents, its tasks done
     (as the simulator counts them) and its steps left."""
-    nodes = int(search.state[pibt.S_NODES])
-    parents = search.info[:nodes, pibt.PARENT]
+    nodes = int(search.state[kernel.S_NODES])
+    parents = search.info[:nodes, kernel.PARENT]
     depth = []
     for k in range(nodes):
         d, j = 0, k
-        while parents[j] != pibt.NO:
+        while parents[j] != kernel.NO:
             d, j = d + 1, parents[j]
         depth.append(d)
     done = tasks_done(search.p, search.node_cells[:nodes].T, search.node_stages[:nodes].T).sum(axis=0)
-    return np.asarray(depth), done, search.info[:nodes, pibt.H]
+    return np.asarray(depth), done, search.info[:nodes, kernel.H]
 
 
 def cut_at(search, node, horizon):
     """Tasks done at the horizon when the path to ``node`` is cut there (the agents wait after its end)."""
     path = [node]
-    while search.info[path[-1], pibt.PARENT] != pibt.NO:
-        path.append(int(search.info[path[-1], pibt.PARENT]))
+    while search.info[path[-1], kernel.PARENT] != kernel.NO:
+        path.append(int(search.info[path[-1], kernel.PARENT]))
     path = path[::-1][: horizon + 1]
     return int(tasks_done(search.p, search.node_cells[path].T, search.node_stages[path].T)[:, -1].sum())
 
@@ -171,10 +171,10 @@ def test_without_a_solution_the_prefix_kept_is_the_best_one_within_the_horizon()
     instance = parse_instance(DEAD_END)
     problem = LacamProblem(instance)
     assert not problem.too_long() and not problem.unsolvable_reason()
-    search = LacamSearch(problem)
+    search = Lacam(problem)
     deadline = time.perf_counter() + 60.0  # far more than the exhaustive search needs
     assert search.run(deadline, anytime=False) is None
-    assert search.state[pibt.S_STACK] == 0  # exhausted: the same nodes on any machine
+    assert search.state[kernel.S_STACK] == 0  # exhausted: the same nodes on any machine
     depth, done, _ = nodes_of(search)
     deepest = int(np.argmax(done))
     assert done[deepest] == 3 and depth[deepest] == 7 and cut_at(search, deepest, instance.horizon) == 1
@@ -199,7 +199,7 @@ def test_the_prefix_kept_is_the_reference_best_within_the_horizon(instance, seco
     problem = LacamProblem(instance)
     if problem.unsolvable_reason():
         return
-    search = LacamSearch(problem, seed=seed)
+    search = Lacam(problem, seed=seed)
     search.run(time.perf_counter() + seconds, anytime=False)
     cells, stages = search.closest(instance.horizon)
     depth, done, left = nodes_of(search)

@@ -11,8 +11,8 @@ from test_lacam import small_instances
 from app.core.domain import parse_instance
 from app.core.instances import load_shipped_movingai
 from app.core.mapf import lacam
-from app.core.mapf import lacam_kernel as pibt
-from app.core.mapf.lacam import LacamProblem, LacamSearch, successor
+from app.core.mapf import lacam_kernel as kernel
+from app.core.mapf.lacam import Lacam, LacamProblem, successor
 
 _MASK = (1 << 64) - 1
 NO = -1
@@ -22,7 +22,7 @@ class SplitMix64:
     """The compiled search's generator, in Python."""
 
     def __init__(self, seed: int):
-        self.state = int(pibt.seeded(seed)[0])
+        self.state = int(kernel.seeded(seed)[0])
 
     def __call__(self) -> float:
         self.state = (self.state + 0x9E3779B97F4A7C15) & _MASK
@@ -190,12 +190,12 @@ def test_the_search_grows_its_arrays_without_changing_its_result(monkeypatch):
     first: its arrays and hash table are grown on the way, and it finds what a search with room to spare
     from the start finds."""
     problem = LacamProblem(load_shipped_movingai("warehouse-10-20-10-2-1", 200))
-    search = LacamSearch(problem, seed=0)
+    search = Lacam(problem, seed=0)
     first_rows = search.node_cells.shape[0]
     found = search.run(time.perf_counter() + 60.0, anytime=False)
     assert found is not None and search.nodes > first_rows
     monkeypatch.setattr(lacam, "_FIRST_ROWS", 4096)
-    roomy = LacamSearch(problem, seed=0)
+    roomy = Lacam(problem, seed=0)
     assert roomy.node_cells.shape[0] == 4096
     again = roomy.run(time.perf_counter() + 60.0, anytime=False)
     assert (again[0] == found[0]).all() and (again[1] == found[1]).all()
