@@ -274,6 +274,48 @@ async def wait_for_job(client: httpx.AsyncClient, job_id: str, timeout: float = 
         await asyncio.sleep(0.05)
 
 
+def child_processes(pid: int) -> set[int]:
+    """The live (not zombie) child processes of ``pid``, read from /proc."""
+    children = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):  # it ended meanwhile
+            continue
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            children.add(int(stat.parent.name))
+    return children
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid``: its children, theirs, and so on."""
+    found, todo = set(), [pid]
+    while todo:
+        below = child_processes(todo.pop()) - found
+        found |= below
+        todo.extend(below)
+    return found
+
+
+def wait_until_gone(pids: set[int], what: str, timeout: float = 60.0) -> None:
+    """Return once none of ``pids`` is alive (a zombie counts as ended); fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = {pid for pid in pids if _alive(pid)}
+        if not alive:
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: processes {sorted(alive)} still running after {timeout} s")
+        time.sleep(0.02)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 class LiveServer:
     """``python -m app.service`` in a child process on 127.0.0.1:<free port>."""
 

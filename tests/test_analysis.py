@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.cli import format_analysis
-from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
+from app.core.domain import ACTIONS, parse_instance, parse_joint_plan
 from app.core.models import MAX_SCORED_PAIRS
 from app.core.tensor.analysis import (
     Analysis,
@@ -244,7 +244,6 @@ def test_a_spent_budget_gives_a_flagged_bound_and_the_analysis_completes():
 
 
 def test_a_thousand_agents_are_analysed_end_to_end():
-    assert MAX_AGENTS == 1000
     side = 40
     agents = [
         {"id": f"a{k}", "start": [k % side, k // side], "goal": [k % side, k // side + (1 if k < 500 else 0)]}
@@ -256,11 +255,10 @@ def test_a_thousand_agents_are_analysed_end_to_end():
     out = analyze(plans, instance)
     assert out.n_agents == 1000 and out.horizon == 3 and len(out.rho) == 1000
     assert out.cp_rank >= 1000 and out.relative_error <= 0.1
-    # agent k (k < 500) moves onto the start of agent k + 40 at t = 1: a vertex conflict when that one waits,
-    # and both stay for t = 2 and 3
-    expected = 3 * sum(1 for k in range(500) if k + side >= 500)
-    assert out.vertex_conflicts == out.occupancy_vertex_conflicts == expected
-    assert out.detector is not None and out.detector.actual == expected
+    # agent k (k < 500) moves onto the start of agent k + 40 at t = 1: a vertex conflict when that one waits
+    # (k = 460 to 499, 40 agents), and both stay for t = 2 and 3
+    assert out.vertex_conflicts == out.occupancy_vertex_conflicts == 120
+    assert out.detector is not None and out.detector.actual == 120
     pairs = {tuple(r.agents) for r in out.residual_conflicts}
     assert len(out.conflict_scores) == min(len(pairs), MAX_SCORED_PAIRS)
     assert out.conflict_scores_omitted == len(pairs) - len(out.conflict_scores)

@@ -286,18 +286,64 @@ async def test_an_idle_stream_gets_keep_alive_comments(make_client, monkeypatch)
         while (await client.get(f"/jobs/{first}")).json()["status"] != "running":
             await asyncio.sleep(0.05)
         waiting = (await client.post("/solve", json={"preset": "easy"})).json()["job_id"]
-
-        async def read_stream() -> str:
-            async with client.stream("GET", f"/jobs/{waiting}/events") as stream:
-                return (await stream.aread()).decode()
-
-        reader = asyncio.create_task(read_stream())
-        await asyncio.sleep(1.0)  # the waiting job's stream has nothing to say meanwhile
+        stream = EventStream(client.app, f"/jobs/{waiting}/events")
+        await stream.until(b": ping")  # the waiting job has nothing to say meanwhile, but the stream stays alive
         await client.post(f"/jobs/{waiting}/cancel")
-        text = await reader
+        text = await stream.to_the_end()
         await client.post(f"/jobs/{first}/cancel")
-    assert ": ping" in text and text.rstrip().endswith("id: end") or "event: end" in text
+    assert text.index(": ping") < text.index("event: end")
     assert "event: iteration" not in text
+
+
+class EventStream:
+    """A GET of the app read as it arrives (httpx's ASGI transport hands a response over only once it ends)."""
+
+    def __init__(self, app, path: str):
+        self.body = b""
+        self._received = asyncio.Event()
+        self._closed = asyncio.Event()
+        self._request_sent = False
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "GET",
+            "scheme": "http",
+            "path": path,
+            "raw_path": path.encode(),
+            "query_string": b"",
+            "root_path": "",
+            "headers": [(b"host", b"testserver")],
+            "server": ("testserver", 80),
+            "client": ("127.0.0.1", 50000),
+        }
+        self._task = asyncio.create_task(app(scope, self._receive, self._send))
+
+    async def _receive(self) -> dict:
+        if not self._request_sent:
+            self._request_sent = True
+            return {"type": "http.request", "body": b"", "more_body": False}
+        await self._closed.wait()
+        return {"type": "http.disconnect"}
+
+    async def _send(self, message: dict) -> None:
+        if message["type"] == "http.response.body":
+            self.body += message.get("body", b"")
+            self._received.set()
+
+    async def until(self, marker: bytes, timeout: float = 60.0) -> None:
+        async with asyncio.timeout(timeout):
+            while marker not in self.body:
+                self._received.clear()
+                await self._received.wait()
+
+    async def to_the_end(self, timeout: float = 60.0) -> str:
+        try:
+            async with asyncio.timeout(timeout):
+                await self._task
+        finally:
+            self._closed.set()
+        return self.body.decode()
 
 
 @both_backends

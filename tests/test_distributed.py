@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import REPO_ROOT, free_port, migrated_database
+from conftest import REPO_ROOT, child_processes, descendants, free_port, migrated_database, wait_until_gone
 from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script
 from sqlalchemy import text
 
@@ -72,6 +72,21 @@ def wait_until(condition, what: str, timeout: float = 120.0, interval: float = 0
             return value
         time.sleep(interval)
     raise AssertionError(f"{what}: not within {timeout} s")
+
+
+def solve_processes(pid: int) -> set[int]:
+    """The processes below ``pid`` but its multiprocessing helpers (the fork server and the resource tracker, its
+    children whose command lines name them); the solves the fork server starts are its children."""
+    helpers = {child for child in child_processes(pid) if _is_helper(child)}
+    return descendants(pid) - helpers
+
+
+def _is_helper(pid: int) -> bool:
+    try:
+        command = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:  # it ended meanwhile
+        return False
+    return b"forkserver" in command or b"resource_tracker" in command
 
 
 def follow_events(base_url: str, job_id: str, seen: list[str]) -> None:
@@ -214,11 +229,11 @@ def test_cancel_reaches_the_worker_running_the_job(cluster, postgres_url):
                 return status in ("succeeded", "failed", "aborted")
 
             wait_until(queue_job_over, "the worker's task ended")
-            requests_after = len(llm.requests)
+            # the job's solve was the runner's only one: once no process below the runner but its helpers is
+            # left, nothing can commit any more
+            wait_until_gone(solve_processes(runner.popen.pid), "the cancelled job's solve")
             stored = db.execute(text("select count(*) from iterations where job_id = :i"), {"i": job_id}).scalar()
         engine.dispose()
-        time.sleep(1.0)  # a solve process left running would go on asking the LLM and committing
-        assert len(llm.requests) == requests_after
         job = client.get(f"/jobs/{job_id}").json()
     assert job["status"] == "cancelled" and job["progress"]["iteration"] == stored == cancelled["progress"]["iteration"]
     assert "Traceback" not in runner.log()

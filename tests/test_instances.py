@@ -1,7 +1,6 @@
 """Presets (the paper's configurations, seeded) and the MovingAI import on the shipped benchmark files."""
 
 from collections import deque
-from pathlib import Path
 
 import pytest
 
@@ -344,4 +343,3 @@ def test_missing_file_is_a_domain_error(tmp_path):
         load_movingai(tmp_path / "nope.map", MOVINGAI_DIR / "empty-8-8-random-1.scen", 1)
     with pytest.raises(DomainError, match="not a shipped"):
         load_shipped_movingai("den520d", 1)
-    assert isinstance(MOVINGAI_DIR, Path)

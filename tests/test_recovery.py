@@ -6,7 +6,7 @@ import sqlite3
 import time
 
 import httpx
-from conftest import LiveServer
+from conftest import LiveServer, descendants, wait_until_gone
 
 ITERATIONS = 15
 LONG_SOLVE = {  # the built-in planner ignoring every constraint never converges: every iteration runs
@@ -31,17 +31,19 @@ def test_a_killed_server_resumes_its_jobs(database_path):
             while client.get(f"/jobs/{running_id}").json()["progress"]["iteration"] < 2:
                 assert time.monotonic() < deadline, "the solve did not start"
                 time.sleep(0.02)
+        children = descendants(server.process.pid)  # the solve process and its helpers
+        assert children, "the solve runs in a child process of the server"
         server.kill()
     finally:
         server.stop()
 
     status = dict(rows(database_path, "select id, status from jobs"))
     assert status == {running_id: "running", queued_id: "queued"}, "the kill came too late to test anything"
-    time.sleep(0.5)  # the solve process ends with the server, at most finishing the commit it was making
+    # the solve process ends with the server, at most finishing the commit it was making: none is left behind
+    # to go on committing
+    wait_until_gone(children, "the killed server's child processes")
     before = dict(rows(database_path, "select number, created_at from iterations where job_id = ?", running_id))
     assert 2 <= len(before) < ITERATIONS
-    time.sleep(1.0)  # a solve process left behind would go on committing
-    assert len(rows(database_path, "select id from iterations where job_id = ?", running_id)) == len(before)
 
     restarted = LiveServer(database_path).start()
     try:

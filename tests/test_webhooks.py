@@ -9,6 +9,7 @@ import json
 import sqlite3
 import time
 from datetime import timedelta
+from itertools import pairwise
 
 import pytest
 from conftest import LiveServer, both_backends, sqlite_url, wait_for_job
@@ -49,9 +50,8 @@ async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
         (2, "failed", 503),
         (3, "delivered", 200),
     ]
-    for before, after, k in zip(deliveries, deliveries[1:], (1, 2)):  # the configured exponential schedule
-        gap = _parse(after["scheduled_at"]) - _parse(before["attempted_at"])
-        assert gap == timedelta(seconds=0.2 * 3 ** (k - 1))
+    gaps = [_parse(after["scheduled_at"]) - _parse(before["attempted_at"]) for before, after in pairwise(deliveries)]
+    assert gaps == [timedelta(seconds=0.2), timedelta(seconds=0.6)]  # the retry delay, then 3 times it (the default)
 
 
 @both_backends
@@ -171,7 +171,7 @@ async def test_two_dispatchers_on_one_database_send_each_delivery_once(database_
             dispatcher.start()
         try:
             received = await asyncio.to_thread(receiver.wait_for, 30)
-            await asyncio.sleep(0.5)  # a second send of any of them would arrive by now
+            await _all_delivered(database_path, 30)  # then none can be claimed, so sent, again
         finally:
             for dispatcher in dispatchers:
                 await dispatcher.stop()
@@ -190,6 +190,14 @@ async def _settled_deliveries(client, job_id: str, count: int) -> list[dict]:
             return data
         assert time.monotonic() < deadline, data
         await asyncio.sleep(0.05)
+
+
+async def _all_delivered(database_path, count: int) -> None:
+    deadline = time.monotonic() + 30
+    query = "select count(*) from webhook_deliveries where status = 'delivered'"
+    while _rows(database_path, query) != [(count,)]:
+        assert time.monotonic() < deadline, _rows(database_path, "select id, status from webhook_deliveries")
+        await asyncio.sleep(0.02)
 
 
 def _parse(value: str):
