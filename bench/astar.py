@@ -1,4 +1,4 @@
-"""The single-agent space-time A* (app/core/search.py) against its frozen baseline, on a recorded workload.
+"""The single-agent space-time A* (app/core/mapf/astar.py) against an earlier revision of it, on a recorded workload.
 
 The workload is what the product really asks of the search: every call of ``plan_path`` (and every rule added
 or removed) made by
@@ -11,13 +11,15 @@ or removed) made by
   tables, entry rules) and CBS repair (avoidance tables and cost bounds).
 
 It is recorded once, running the current implementation, then replayed call by call through both
-implementations in this one run: the current ``app.core.mapf.astar`` and ``bench/search_baseline.py`` (the code
-before the speed-up). Each replay is repeated (``--repeats``, alternating) and the fastest kept. Every call's
+implementations in this one run: the current ``app.core.mapf.astar`` and the baseline, the module as it was at
+``--baseline`` (default: the revision before its speed-up, when it was ``app/core/search.py``), read from the
+repository's history with ``git show`` (so the bench needs a clone with that history). Each replay is repeated (``--repeats``, alternating) and the fastest kept. Every call's
 result must have the same cost (or be None in both): the optimum does not change. The table also counts the
 calls whose plan (cells and actions) is identical. Time spent adding and removing rules is measured apart from
-the searches. Writes ``docs/results/bench_search.md`` and ``docs/results/bench_search.json``.
+the searches. Writes ``docs/results/bench_astar.md`` and ``docs/results/bench_astar.json``.
 
-    python bench/search.py [--repair-time 4] [--repeats 3] [--max-calls 4000]
+    python bench/astar.py [--repair-time 4] [--repeats 3] [--max-calls 4000]
+                          [--baseline 9cbd2c8:app/core/search.py]
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ import json
 import os
 import platform
 import random
+import subprocess
 import sys
 import time
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,18 +41,32 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import app.core.mapf.astar as current  # noqa: E402
-import bench.search_baseline as baseline  # noqa: E402
 from app.core.domain import MAX_HORIZON, Instance, parse_instance  # noqa: E402
+from app.core.grid import grid_index  # noqa: E402
 from app.core.instances import load_shipped_movingai, preset  # noqa: E402
 from app.core.loop import builtin_planner as builtin  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
 from app.core.mapf import cbs  # noqa: E402
-from app.core.mapf import neighbourhood_search as lns
-from app.core.mapf import repair as repair_module
+from app.core.mapf import neighbourhood_search as lns  # noqa: E402
+from app.core.mapf import repair as repair_module  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 
 _USERS = (lns, repair_module, cbs, builtin)  # the modules whose plan_path and SpaceTimeRules are recorded
+BASELINE = "9cbd2c8:app/core/search.py"  # the space-time A* before its speed-up
+
+
+def load_revision(revision_and_path: str) -> types.ModuleType:
+    """The module at ``revision:path`` of this repository, imported as a package module of ``app.core`` (its
+    relative imports then find the current ``app.core`` modules)."""
+    source = subprocess.run(
+        ["git", "-C", str(ROOT), "show", revision_and_path], check=True, capture_output=True, text=True
+    ).stdout
+    module = types.ModuleType("baseline_search")
+    module.__package__ = "app.core"
+    sys.modules[module.__name__] = module  # dataclasses look their module up there
+    exec(compile(source, revision_and_path, "exec"), module.__dict__)
+    return module
 
 
 @dataclass
@@ -160,7 +178,7 @@ def with_pickups(map_name: str, agents: int) -> Instance:
     ``agents + i`` (a free cell, usually across the map)."""
     more = load_shipped_movingai(map_name, 2 * agents)
     rows = more.agents
-    index = current.grid_index(more.grid)
+    index = grid_index(more.grid)
     data = {
         "name": f"{map_name}-k{agents}-pickups",
         "grid": {
@@ -269,7 +287,7 @@ def replay(impl, workload: Workload) -> dict:
     }
 
 
-def compare(name: str, workloads: list[Workload], repeats: int) -> dict:
+def compare(name: str, workloads: list[Workload], repeats: int, baseline: types.ModuleType) -> dict:
     """Both implementations on the same workloads, ``repeats`` times alternating; the fastest replay of each."""
     best = {"baseline": None, "current": None}
     for _ in range(repeats):
@@ -317,7 +335,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--max-calls", type=int, default=4000, help="plan_path calls recorded per workload")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    parser.add_argument("--baseline", default=BASELINE, help="revision:path of the A* module to compare against")
     args = parser.parse_args()
+    baseline = load_revision(args.baseline)
 
     cases = [
         ("repair random-32-32-20 k200", lambda: load_shipped_movingai("random-32-32-20", 200)),
@@ -330,10 +350,10 @@ def main() -> None:
         began = time.perf_counter()
         workload = record_repair(name, make(), args.repair_time, args.max_calls)
         print(f"{name}: recorded {workload.calls()} calls in {time.perf_counter() - began:.1f} s", flush=True)
-        rows.append(compare(name, [workload], args.repeats))
+        rows.append(compare(name, [workload], args.repeats, baseline))
         print(json.dumps(rows[-1]), flush=True)
     blocks = record_presets(args.max_calls)
-    rows.append(compare("presets: built-in planner + CBS", blocks, args.repeats))
+    rows.append(compare("presets: built-in planner + CBS", blocks, args.repeats, baseline))
     print(json.dumps(rows[-1]), flush=True)
 
     def overall(*parts: str) -> float:
@@ -352,12 +372,13 @@ def main() -> None:
         "summary": summary,
         "repair_time": args.repair_time,
         "repeats": args.repeats,
+        "baseline": args.baseline,
         "python": platform.python_version(),
         "load_average": [round(x, 2) for x in load],
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench_search.json").write_text(json.dumps(document, indent=2) + "\n")
-    (args.out / "bench_search.md").write_text(render(document))
+    (args.out / "bench_astar.json").write_text(json.dumps(document, indent=2) + "\n")
+    (args.out / "bench_astar.md").write_text(render(document))
     print(json.dumps(summary))
 
 
@@ -366,7 +387,7 @@ def render(document: dict) -> str:
     lines = [
         "# Space-time A*: the current implementation against its baseline",
         "",
-        "Written by `python bench/search.py` (the workload is described in its docstring). Both implementations",
+        "Written by `python bench/astar.py` (the workload is described in its docstring). Both implementations",
         "replay the same recorded calls in one run; times are CPU seconds of this process (the machine is shared),",
         f"the fastest of {document['repeats']} replays each; load average at the end "
         f"{', '.join(str(x) for x in document['load_average'])} (Python {document['python']}).",
