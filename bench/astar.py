@@ -13,9 +13,10 @@ or removed) made by
 It is recorded once, running the current implementation, then replayed call by call through both
 implementations in this one run: the current ``app.core.mapf.astar`` and the baseline, the module as it was at
 ``--baseline`` (default: the revision before its speed-up, when it was ``app/core/search.py``), read from the
-repository's history with ``git show`` (so the bench needs a clone with that history). Each replay is repeated (``--repeats``, alternating) and the fastest kept. Every call's
-result must have the same cost (or be None in both): the optimum does not change. The table also counts the
-calls whose plan (cells and actions) is identical. Time spent adding and removing rules is measured apart from
+repository's history with ``git show`` (so the bench needs a clone with that history). Each replay is repeated
+(``--repeats``, alternating) and the fastest kept. Every call's result must have the same cost (or be None in
+both): the optimum does not change. The table also counts the calls whose plan (cells and actions) is
+identical. Time spent adding and removing rules is measured apart from
 the searches. Writes ``docs/results/bench_astar.md`` and ``docs/results/bench_astar.json``.
 
     python bench/astar.py [--repair-time 4] [--repeats 3] [--max-calls 4000]
