@@ -50,8 +50,7 @@ from app.api_models import (
     SolveAccepted,
     SolveRequest,
 )
-from app.core.models import AnalysisParams, IterationRecord, SolveConfig
-from app.core.tensor.analysis import Analysis
+from app.core.models import Analysis, AnalysisParams, IterationRecord, SolveConfig
 from app.llm.retry import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]

@@ -17,7 +17,9 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+from app.service.resources import resource_dir
+
+MIGRATIONS_DIR = resource_dir("migrations")
 
 
 def is_sqlite(url: str) -> bool:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import gzip
-from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query
@@ -26,9 +25,10 @@ from app.service import compute, figures
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ApiError, ErrorResponse, not_found
 from app.service.models import Job
+from app.service.resources import resource_dir
 from app.service.schemas import ANALYZE_EXAMPLES
 
-STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
+STATIC_DIR = resource_dir("static")
 VENDOR_SCRIPTS = ("plotly-2d", "plotly-3d")  # static/vendor/<name>.min.js
 _CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
 _NO_CACHE = {"Cache-Control": "no-cache"}
