@@ -4,7 +4,7 @@ bodies, responses and the error body. Plain pydantic: importing it pulls in neit
 from __future__ import annotations
 
 from datetime import datetime
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
@@ -21,7 +21,7 @@ from app.core.models import (
 )
 
 
-class JobStatus(str, Enum):
+class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
     succeeded = "succeeded"
@@ -177,7 +177,7 @@ class JobPublic(JobPublicBase):
     callback_url: str | None = None
 
 
-class DeliveryStatus(str, Enum):
+class DeliveryStatus(StrEnum):
     pending = "pending"  # waiting for its time, or being sent
     delivered = "delivered"  # the receiver answered 2xx
     failed = "failed"  # another answer, a timeout, a refused connection or a refused address

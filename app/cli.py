@@ -185,13 +185,13 @@ def read_json(path: str) -> Any:
     try:
         text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise CliError(f"{path}: no such file")
+        raise CliError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise CliError(f"{path}: cannot read ({exc})")
+        raise CliError(f"{path}: cannot read ({exc})") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})")
+        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
 
 
 _CELL_LINES = re.compile(r"\[\s+(-?\d+),\s+(-?\d+)\s+\]")
@@ -226,7 +226,7 @@ def cmd_analyze(args) -> int:
     try:
         result = analyze(plans, instance, cp_factors=args.json and args.detail == "full", **params)
     except ValidationError as exc:
-        raise CliError(_first_error(exc))
+        raise CliError(_first_error(exc)) from None
     data = result.model_dump(mode="json")
     if args.json:
         _print_json(data)
@@ -239,7 +239,8 @@ def format_analysis(data: dict) -> str:
     lines = [
         f"CC {data['cc']:.3f}   CP rank R* {data['cp_rank']} for N={data['n_agents']} agents, "
         f"T={data['horizon']} (relative error {data['relative_error']:.4f} <= epsilon {data['params']['epsilon']})",
-        f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts']) + data.get('residual_conflicts_omitted', 0)}",
+        f"residual detections (CS > tau={data['params']['tau']}): "
+        f"{len(data['residual_conflicts']) + data.get('residual_conflicts_omitted', 0)}",
     ]
     if not data.get("cp_rank_exact", True):
         lines.insert(1, f"R* {data['cp_rank']} is an upper bound: {data['cp_rank_message']}")
@@ -332,7 +333,7 @@ def _solve_config(args):
     try:
         return SolveConfig(**fields)
     except ValidationError as exc:
-        raise CliError(_first_error(exc))
+        raise CliError(_first_error(exc)) from None
 
 
 def _first_error(exc) -> str:
@@ -447,7 +448,7 @@ def cmd_serve(args) -> int:
 
         run_server(host=args.host, port=args.port, settings=settings, database_lock=lock)
     except (DatabaseInUse, DatabaseNotReady) as exc:
-        raise CliError(str(exc))
+        raise CliError(str(exc)) from None
     return 0
 
 
@@ -468,7 +469,7 @@ def cmd_worker(args) -> int:
     try:
         check_schema(settings.database_url)
     except DatabaseNotReady as exc:
-        raise CliError(str(exc))
+        raise CliError(str(exc)) from None
     from app.service.logs import configure_logging
 
     configure_logging(settings.log_level, settings.log_format)

@@ -233,7 +233,8 @@ def _table_markdown(report: dict) -> str:
     ]
     for row in report["table"]:
         lines.append(
-            f"| {row['configuration']} | {row['n_agents']} | {METHOD_LABELS[row['method']]} | {_fmt(row['cp_rank'], 1)} | "
+            f"| {row['configuration']} | {row['n_agents']} | {METHOD_LABELS[row['method']]} | "
+            f"{_fmt(row['cp_rank'], 1)} | "
             f"{_fmt(row['conflicts'], 1)} | {_fmt(row['vertex_conflicts'], 1)} | {_fmt(row['cc'])} | "
             f"{_fmt(row['conflict_free_rate'], percent=True)} | {_fmt(row['task_success_rate'], percent=True)} | "
             f"{_fmt(row['joint_success_rate'], percent=True)} | {_fmt(row['iterations'], 1)} | "
@@ -463,6 +464,34 @@ def _loop_child_main(instance_json: dict, sender) -> None:
     sender.close()
 
 
+def _recorders(runs: list[dict[str, Any]], failed: set[str], row: dict[str, Any]):
+    """``record(mode, solved, seconds, cost, **extra)`` appends one run of ``row``'s instance to ``runs`` (a failed
+    mode goes into ``failed``); ``skipped(mode)`` records a mode that failed at a smaller count as not run."""
+
+    def record(mode: str, solved: bool, seconds: float | None, cost: int | None, **extra) -> None:
+        runs.append(
+            {
+                **row,
+                "mode": mode,
+                "solved": bool(solved),
+                "seconds": seconds,
+                "sum_of_costs": cost,
+                "soc_over_lb": round(cost / row["lower_bound"], 4) if solved and cost else None,
+                **extra,
+            }
+        )
+        if not solved:
+            failed.add(mode)
+
+    def skipped(mode: str) -> bool:
+        if mode in failed:
+            record(mode, False, None, None, note="not run: failed at a smaller count")
+            return True
+        return False
+
+    return record, skipped
+
+
 def run_movingai_bench(
     *,
     maps: tuple[str, ...] | None = None,
@@ -496,28 +525,7 @@ def run_movingai_bench(
             instance = load_shipped_movingai(map_name, k)
             lower = LacamProblem(instance).lower_bound()
             row = {"map": map_name, "agents": k, "horizon": instance.horizon, "lower_bound": lower}
-
-            def record(mode: str, solved: bool, seconds: float | None, cost: int | None, **extra) -> None:
-                runs.append(
-                    {
-                        **row,
-                        "mode": mode,
-                        "solved": bool(solved),
-                        "seconds": seconds,
-                        "sum_of_costs": cost,
-                        "soc_over_lb": round(cost / lower, 4) if solved and cost else None,
-                        **extra,
-                    }
-                )
-                if not solved:
-                    failed.add(mode)
-
-            def skipped(mode: str) -> bool:
-                if mode in failed:
-                    record(mode, False, None, None, note="not run: failed at a smaller count")
-                    return True
-                return False
-
+            record, skipped = _recorders(runs, failed, row)
             if {"loop", "loop_repair"} <= failed:
                 skipped("loop")
                 skipped("loop_repair")

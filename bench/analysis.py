@@ -32,6 +32,7 @@ import sys
 import time
 import tracemalloc
 import warnings
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -39,15 +40,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import tensorly as tl  # noqa: E402
-from tensorly.decomposition import parafac  # noqa: E402
+import tensorly as tl
+from tensorly.decomposition import parafac
 
-from app.core.domain import Agent, Grid, Instance, JointPlan, parse_joint_plan  # noqa: E402
+from app.core.domain import Agent, Grid, Instance, JointPlan, parse_joint_plan
 from app.core.grid import Task, grid_index
-from app.core.instances import PRESET_SPECS, preset  # noqa: E402
-from app.core.mapf.astar import plan_path, shortest_length  # noqa: E402
-from app.core.simulate import action_indices, find_conflicts, simulate  # noqa: E402
-from app.core.tensor.encoding import soft_tensor  # noqa: E402
+from app.core.instances import PRESET_SPECS, preset
+from app.core.mapf.astar import plan_path, shortest_length
+from app.core.simulate import action_indices, find_conflicts, simulate
+from app.core.tensor.encoding import soft_tensor
 from app.core.tensor.occupancy import occupancy_vertex_conflicts
 from app.core.tensor.rank_search import cp_rank_search
 
@@ -162,9 +163,9 @@ def bench_presets(seeds: int, epsilon: float, repeats: int, reference_all: bool)
             inst = preset(name, seed)
             x = soft_tensor(action_indices(independent_plans(inst)))
             n = len(inst.agents)
-            res, t_ours = best_time(lambda: cp_rank_search(x, epsilon=epsilon, random_state=seed), repeats)
-            (r_svd, *_), t_svd = best_time(lambda: baseline_rank(x, n, epsilon, seed, "svd"), repeats)
-            (r_rand, *_), t_rand = best_time(lambda: baseline_rank(x, n, epsilon, seed, "random"), repeats)
+            res, t_ours = best_time(partial(cp_rank_search, x, epsilon=epsilon, random_state=seed), repeats)
+            (r_svd, *_), t_svd = best_time(partial(baseline_rank, x, n, epsilon, seed, "svd"), repeats)
+            (r_rand, *_), t_rand = best_time(partial(baseline_rank, x, n, epsilon, seed, "random"), repeats)
             r_ref = None
             if reference_all or res.rank != r_svd:
                 r_ref = reference_rank(x, n, epsilon, seed, below=min(res.rank, r_svd) - 1)

@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -45,12 +46,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from analysis import independent_plans, reference_rank  # noqa: E402  (bench/analysis.py)
 
-from app.core.domain import Instance, JointPlan, parse_joint_plan  # noqa: E402
-from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset  # noqa: E402
-from app.core.loop.refine import SolveConfig, solve  # noqa: E402
-from app.core.simulate import action_indices, simulate  # noqa: E402
-from app.core.tensor.analysis import analyze, warm_start_from  # noqa: E402
-from app.core.tensor.encoding import soft_tensor  # noqa: E402
+from app.core.domain import Instance, JointPlan, parse_joint_plan
+from app.core.instances import PRESET_SPECS, load_shipped_movingai, preset
+from app.core.loop.refine import SolveConfig, solve
+from app.core.simulate import action_indices, simulate
+from app.core.tensor.analysis import analyze, warm_start_from
+from app.core.tensor.encoding import soft_tensor
 from app.core.tensor.rank_search import cp_rank_search
 
 PREVIOUS = "bc3cb9a"  # the last commit before warm starts, budgets and sparse conflict scores
@@ -88,7 +89,7 @@ def previous_analyze():
     module = importlib.util.module_from_spec(spec)
     sys.modules["previous_core"] = module
     spec.loader.exec_module(module)
-    from previous_core.analysis import analyze as old  # noqa: E402
+    from previous_core.analysis import analyze as old
 
     return old
 
@@ -134,8 +135,8 @@ def bench_movingai(map_name: str, n: int, iterations: int, old, previous_limit: 
     run_old = n * (n - 1) / 2 * horizon <= previous_limit
     rows, warm_start = [], None
     for k, plan in enumerate(plans, start=1):
-        cold, t_cold = timed(lambda: analyze(plan, instance))
-        warm, t_warm = timed(lambda: analyze(plan, instance, warm_start=warm_start))
+        cold, t_cold = timed(partial(analyze, plan, instance))
+        warm, t_warm = timed(partial(analyze, plan, instance, warm_start=warm_start))
         row = dict(
             iteration=k,
             changed_agents=0 if k == 1 else int(sum(a != b for a, b in zip(plan.actions, plans[k - 2].actions))),
@@ -149,7 +150,7 @@ def bench_movingai(map_name: str, n: int, iterations: int, old, previous_limit: 
             exact_conflicts=len(cold.conflicts or []),
         )
         if run_old:
-            previous, t_old = timed(lambda: old(plan, instance))
+            previous, t_old = timed(partial(old, plan, instance))
             row.update(previous_s=t_old, previous_rank=previous.cp_rank)
         rows.append(row)
         warm_start = warm_start_from(warm)

@@ -22,10 +22,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from app.core.grid import Task, grid_index
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.mapf.astar import plan_path  # noqa: E402
-from app.core.mapf.cbs import prioritized, repair  # noqa: E402
-from app.core.simulate import simulate  # noqa: E402
+from app.core.instances import load_shipped_movingai
+from app.core.mapf.astar import plan_path
+from app.core.mapf.cbs import prioritized, repair
+from app.core.simulate import simulate
 
 
 def independent_plans(instance) -> dict[str, list[str]]:

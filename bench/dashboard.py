@@ -42,11 +42,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from service import start_server  # noqa: E402
+from service import start_server
 
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
-from app.core.tensor.analysis import analyze  # noqa: E402
+from app.core.instances import load_shipped_movingai
+from app.core.models import SolveConfig
+from app.core.tensor.analysis import analyze
 
 RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
 REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
@@ -465,7 +465,8 @@ def main() -> None:
                 for r in results["figures"]:
                     print(
                         f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "
-                        f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB"
+                        f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  "
+                        f"{r['bytes'] / 1e3:6.0f} kB"
                     )
                 results["page"] = time_page(base_url, job, agent, args.loads)
                 print("page:", {k: round(v, 2) for k, v in results["page"]["median"].items()})

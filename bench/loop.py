@@ -36,11 +36,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.instances import preset  # noqa: E402
-from app.core.loop.builtin_planner import BuiltinPlanner  # noqa: E402
-from app.core.loop.planner import AgentProblem  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
-from app.core.models import LLMSettings, SolveConfig  # noqa: E402
+from app.core.instances import preset
+from app.core.loop.builtin_planner import BuiltinPlanner
+from app.core.loop.planner import AgentProblem
+from app.core.loop.refine import solve
+from app.core.models import LLMSettings, SolveConfig
 
 
 def answer_book(instance) -> dict[str, str]:

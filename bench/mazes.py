@@ -31,14 +31,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.domain import parse_instance  # noqa: E402
+from app.core.domain import parse_instance
 from app.core.grid import Task, grid_index
-from app.core.instances import load_movingai, maze_rows  # noqa: E402
-from app.core.mapf.astar import shortest_length  # noqa: E402
-from app.core.mapf.repair import repair, warm_up  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
-from app.core.simulate import simulate  # noqa: E402
-from app.experiments import independent_plans  # noqa: E402
+from app.core.instances import load_movingai, maze_rows
+from app.core.mapf.astar import shortest_length
+from app.core.mapf.repair import repair, warm_up
+from app.core.models import SolveConfig
+from app.core.simulate import simulate
+from app.experiments import independent_plans
 
 RESULTS = ROOT / "docs" / "results"
 SHIPPED = ROOT / "app" / "data" / "movingai"
@@ -162,7 +162,8 @@ def markdown(rows: list[dict], meta: dict) -> str:
         "conflict-free plan doing every task; `cpu`: processor seconds of the repair (less than its wall time when",
         "the machine is shared).",
         "",
-        "| map | pickups | agents | T | too long | conflict-free | failed | method | wall s | cpu s | first s | LaCAM |",
+        "| map | pickups | agents | T | too long | conflict-free | failed | method | wall s | cpu s | first s "
+        "| LaCAM |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:

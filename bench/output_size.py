@@ -25,13 +25,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.api_models import result_document  # noqa: E402
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
-from app.core.models import SolveConfig, SolveResult  # noqa: E402
-from app.service.db import make_engine, upgrade_database  # noqa: E402
-from app.service.models import Job, JobStatus  # noqa: E402
-from app.service.repository import Repository  # noqa: E402
+from app.api_models import result_document
+from app.core.instances import load_shipped_movingai
+from app.core.loop.refine import solve
+from app.core.models import SolveConfig, SolveResult
+from app.service.db import make_engine, upgrade_database
+from app.service.models import Job, JobStatus
+from app.service.repository import Repository
 
 MB = 1e6
 COLUMNS = ("analysis", "cp", "constraints", "next_constraints")

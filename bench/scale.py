@@ -44,13 +44,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
-from app.core.mapf.lacam import LacamProblem  # noqa: E402
-from app.core.mapf.repair import repair, warm_up  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
-from app.core.simulate import simulate  # noqa: E402
-from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam  # noqa: E402
+from app.core.instances import load_shipped_movingai
+from app.core.loop.refine import solve
+from app.core.mapf.lacam import LacamProblem
+from app.core.mapf.repair import repair, warm_up
+from app.core.models import SolveConfig
+from app.core.simulate import simulate
+from app.experiments import PYMAPF_INSTALL, independent_plans, pymapf_lacam
 
 
 def repair_alone(map_name: str, agents: int, time_limit: float) -> dict:

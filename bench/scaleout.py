@@ -37,10 +37,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script  # noqa: E402
-from postgres import PostgresCluster, _free_port, find_bin_dir  # noqa: E402
+from openai_server import CORRIDOR, CORRIDOR_BOOK, OpenAIServer, book_script
+from postgres import PostgresCluster, _free_port, find_bin_dir
 
-from app.service.db import make_engine, upgrade_database  # noqa: E402
+from app.service.db import make_engine, upgrade_database
 
 RESULTS = ROOT / "docs" / "results"
 FINISHED = ("succeeded", "failed", "cancelled")

@@ -36,17 +36,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import app.core.mapf.astar as current  # noqa: E402
-import bench.search_baseline as baseline  # noqa: E402
-from app.core.domain import MAX_HORIZON, Instance, parse_instance  # noqa: E402
-from app.core.instances import load_shipped_movingai, preset  # noqa: E402
-from app.core.loop import builtin_planner as builtin  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
-from app.core.mapf import cbs  # noqa: E402
+import app.core.mapf.astar as current
+import bench.search_baseline as baseline
+from app.core.domain import MAX_HORIZON, Instance, parse_instance
+from app.core.instances import load_shipped_movingai, preset
+from app.core.loop import builtin_planner as builtin
+from app.core.loop.refine import solve
+from app.core.mapf import cbs
 from app.core.mapf import neighbourhood_search as lns
 from app.core.mapf import repair as repair_module
-from app.core.models import SolveConfig  # noqa: E402
-from app.experiments import independent_plans  # noqa: E402
+from app.core.models import SolveConfig
+from app.experiments import independent_plans
 
 _USERS = (lns, repair_module, cbs, builtin)  # the modules whose plan_path and SpaceTimeRules are recorded
 

@@ -7,8 +7,8 @@
    (shortest paths on a 20x20 grid, T = 40, with the instance) and 20 solves (``hard`` preset, default
    config) run at once, against its p99 when the service is idle. Goal: ratio under 5.
 3. A burst, as a new user would try it: 590 requests sent at once (40 solves, 150 analyses of
-   ``very-hard`` joint plans, 400 reads of stored runs: job lists, jobs, iteration lists and records, figures of iterations and
-   of final plans) against the one server, while a separate client probes ``GET /health`` every 20 ms
+   ``very-hard`` joint plans, 400 reads of stored runs: job lists, jobs, iteration lists and records, figures of
+   iterations and of final plans) against the one server, while a separate client probes ``GET /health`` every 20 ms
    until the last of the 40 jobs has finished. Reported: errors, jobs succeeded, and the probe's p50, p99
    and maximum latency. Goal: no error, every job succeeded, probe p99 at most 250 ms.
 
@@ -40,11 +40,11 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.domain import parse_instance  # noqa: E402
-from app.core.instances import preset  # noqa: E402
-from app.core.loop.refine import solve  # noqa: E402
-from app.core.models import SolveConfig  # noqa: E402
-from app.core.tensor.analysis import analyze  # noqa: E402
+from app.core.domain import parse_instance
+from app.core.instances import preset
+from app.core.loop.refine import solve
+from app.core.models import SolveConfig
+from app.core.tensor.analysis import analyze
 
 RESULTS = ROOT / "docs" / "results" / "bench_service.json"
 BURST_REPORT = ROOT / "docs" / "results" / "bench_service_burst.md"

@@ -87,7 +87,7 @@ class PostgresCluster:
     def create_database(self, name: str, template: str | None = None) -> str:
         with self._admin() as connection:
             clause = f" TEMPLATE {template}" if template else ""
-            for attempt in range(50):  # the template may still be closing its last connection
+            for _attempt in range(50):  # the template may still be closing its last connection
                 try:
                     connection.execute(f'CREATE DATABASE "{name}"{clause}')
                     break

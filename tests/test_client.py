@@ -151,7 +151,7 @@ async def test_async_client_solve_events_cancel_analyze(server):
         assert len(await client.presets()) >= 5
 
         long_job = await client.solve(**LONG_SOLVE)
-        async for event in long_job.events():
+        async for _event in long_job.events():
             break
         assert (await long_job.cancel()).status is JobStatus.cancelled
 

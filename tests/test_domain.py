@@ -159,7 +159,8 @@ def test_plans_without_instance_pad_to_longest():
     [
         (
             {"r0": ["move-E"] * 4 + ["jump"], "r1": []},
-            "plans.r0[4]: 'jump' is not an action (expected one of move-N, move-S, move-E, move-W, pick-up, put-down, wait)",
+            "plans.r0[4]: 'jump' is not an action "
+            "(expected one of move-N, move-S, move-E, move-W, pick-up, put-down, wait)",
         ),
         ({"r0": ["wait", ["move-N"]], "r1": []}, "plans.r0[1]: ['move-N'] is not an action"),
         ({"r0": [], "r1": [{"action": "wait"}]}, "plans.r1[0]: {...} is not an action"),

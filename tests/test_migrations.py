@@ -84,11 +84,11 @@ def test_0002_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
         )
         connection.execute(
             text(
-                "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, detected, "
-                "plans, positions, conflicts, residual_conflicts, success, invalid_actions, analysis, constraints, "
-                "next_constraints, timings) values ('j1', 1, '2026-01-01', :n, 0, 0, 0, 0, :plans, :positions, "
-                ':conflicts, :residual, :success, :invalid, :analysis, \'[{"kind": "synchronize", "agent": "r0", '
-                "\"t\": 2}]', '[]', '{}')"
+                "insert into iterations (job_id, number, created_at, n_conflicts, n_vertex, n_swap, n_residual, "
+                "detected, plans, positions, conflicts, residual_conflicts, success, invalid_actions, analysis, "
+                "constraints, next_constraints, timings) values ('j1', 1, '2026-01-01', :n, 0, 0, 0, 0, :plans, "
+                ":positions, :conflicts, :residual, :success, :invalid, :analysis, "
+                '\'[{"kind": "synchronize", "agent": "r0", "t": 2}]\', \'[]\', \'{}\')'
             ),
             {
                 "n": len(analysis["conflicts"]),

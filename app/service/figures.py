@@ -696,7 +696,8 @@ def _badge(analysis: Analysis, repair: RepairReport | None) -> dict[str, Any]:
     if repaired:
         changed = repair.changed_agents
         who = ", ".join(changed) if len(changed) <= 6 else f"{len(changed)} agents"
-        text += f"  |  repair ({repair.method}) changed {who}: cost {repair.sum_of_costs_before} → {repair.sum_of_costs_after}"
+        costs = f"{repair.sum_of_costs_before} → {repair.sum_of_costs_after}"
+        text += f"  |  repair ({repair.method}) changed {who}: cost {costs}"
     return {
         "text": f"<b>{text}</b>",
         "xref": "paper",
@@ -873,7 +874,8 @@ def _cell_hover(x: int, y: int, count: int, swaps: int, numbers: set[int] | None
     if not count:
         return ""
     kinds = f"{count - swaps} vertex, {swaps} swap"
-    return f"({x}, {y}): {count} conflict{'' if count == 1 else 's'} ({kinds})<br>iterations {_listed([str(n) for n in sorted(numbers)])}"
+    iterations = _listed([str(n) for n in sorted(numbers)])
+    return f"({x}, {y}): {count} conflict{'' if count == 1 else 's'} ({kinds})<br>iterations {iterations}"
 
 
 # ---------------------------------------------------------------- convergence

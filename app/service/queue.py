@@ -109,7 +109,8 @@ class QueueClient:
                  (SELECT count(*) FROM procrastinate_workers
                    WHERE last_heartbeat > now() - make_interval(secs => %(recent)s)) AS workers,
                  (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'todo') AS waiting,
-                 (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'doing') AS running""",
+                 (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'doing')
+                   AS running""",
             recent=self.settings.job_retry_after,
             task=SOLVE_TASK,
         )

@@ -85,7 +85,7 @@ class Settings(BaseSettings):
         except ArgumentError:
             raise ValueError(
                 "not a database URL (e.g. sqlite:///tensor-coord.db or postgresql+psycopg://user:password@host/db)"
-            )
+            ) from None
         return normalize_url(value)
 
     @field_validator("cors_origins", mode="before")

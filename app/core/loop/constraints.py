@@ -293,8 +293,9 @@ def generate_constraints(
 
     ``plans`` is the joint plan (mapping by agent id or a JointPlan); ``analysis`` its
     :class:`~app.core.models.Analysis` (its ``residual_conflicts``, Tucker roles and phase boundaries, and
-    the positions when it was made with the instance, are read); ``conflicts`` the exact conflicts. ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual
-    detections of a pair and step that an exact conflict already covers are not counted twice).
+    the positions when it was made with the instance, are read); ``conflicts`` the exact conflicts.
+    ``detector`` picks the detections: ``exact``, ``residual`` or ``union`` (residual detections of a pair and
+    step that an exact conflict already covers are not counted twice).
     ``in_force`` are the constraints already given (a pair's reservation widens), ``levels`` the priority
     levels.
     """

@@ -24,10 +24,11 @@ How a solve runs (``config.method``):
   ``joint`` (B3): one ``planner.plan_joint`` request for all agents.
 
 The best joint plan seen is the one with the fewest exact conflicts, ties broken by more agents
-succeeding, then the lower sum of costs, then the earlier iteration. Repair (``config.repair``, :mod:`app.core.mapf.repair`) runs on it
-only when it still has exact conflicts; a conflict-free plan in which some agent misses its task is left
-as the planner made it (``success`` says so). Baselines get the same repair setting. The iteration
-records always hold the pre-repair numbers; ``repaired`` says whether repair changed the final plans.
+succeeding, then the lower sum of costs, then the earlier iteration. Repair (``config.repair``,
+:mod:`app.core.mapf.repair`) runs on it only when it still has exact conflicts; a conflict-free plan in
+which some agent misses its task is left as the planner made it (``success`` says so). Baselines get the
+same repair setting. The iteration records always hold the pre-repair numbers; ``repaired`` says whether
+repair changed the final plans.
 """
 
 from __future__ import annotations

@@ -19,14 +19,12 @@ counts the pick-ups and put-down done. Plans are exactly ``horizon`` actions: a 
 steps is cut at the horizon (a prefix of a conflict-free sequence is conflict-free) and ``fits_horizon``
 says it does not finish; it is never stretched or squeezed into conflicts.
 
-Speed: the search runs in machine code (:mod:`app.core.mapf.lacam_kernel`, numba, compiled once and cached on disk like
-the space-time A*; :func:`warm_up` loads it, 0.07 to 0.3 s in a process that has loaded the A*, and
-:func:`app.core.mapf.repair.warm_up` both). A node is a row of arrays (cells, stages, priorities, order),
-configurations are found again through a hash table, the low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
-about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
-cell (maps under 65,535 cells). The first solution at 400 agents (seeds 0-7, the Python search before it
-in the same runs, docs/decisions.md): 0.04 to 0.07 s against 0.43 to 0.45 s on random-32-32-20, 0.11 to
-0.16 s against 0.96 to 1.22 s on warehouse-10-20-10-2-1, the sums of costs within the spread of the seeds.
+Speed: the search runs in machine code (:mod:`app.core.mapf.lacam_kernel`, numba, compiled once and cached on
+disk like the space-time A*; :func:`warm_up` loads it, and :func:`app.core.mapf.repair.warm_up` both). A node is
+a row of arrays (cells, stages, priorities, order), configurations are found again through a hash table, the
+low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python about
+every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per cell (maps
+under 65,535 cells). Its measured speed is in docs/decisions.md.
 """
 
 from __future__ import annotations

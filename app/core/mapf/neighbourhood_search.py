@@ -110,7 +110,8 @@ def finish_time(actions: list[str], cells: list[int]) -> int:
 
 class NeighbourhoodSearch:
     """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline (it works on
-    arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
+    arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its
+    end)."""
 
     def __init__(
         self,

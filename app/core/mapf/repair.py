@@ -19,14 +19,16 @@ Strategies (``SolveConfig.repair``):
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.mapf.lacam`; when it leaves agents
      unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
      kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
-     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
-     ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized
-     planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
+     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it
+     leaves unfinished there are late for the refinement. Then, in at most ``_LNS2_SHARE`` of the time left,
+     ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized planning, then
+     MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
      reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
-     method is then ``lns2``). Then the anytime large neighbourhood search of :mod:`app.core.mapf.neighbourhood_search` while
-     time is left: it brings agents that finish after the horizon back within it and lowers the sum of
-     costs, and stops early when it stagnates (``patience`` neighbourhoods gaining under 0.2%).
+     method is then ``lns2``). Then the anytime large neighbourhood search of
+     :mod:`app.core.mapf.neighbourhood_search` while time is left: it brings agents that finish after the
+     horizon back within it and lowers the sum of costs, and stops early when it stagnates (``patience``
+     neighbourhoods gaining under 0.2%).
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
@@ -279,8 +281,8 @@ class _Ladder:
         return note + (f" (the best of {tries} seeds)" if tries > 1 else "")
 
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
-        """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents find no path
-        in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
+        """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents
+        find no path in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         if not fits(self.index, self.instance.horizon, self.tasks):
             self.notes.append(
                 "collision repair: skipped, the grid's cells times the horizon are too many for its table"

@@ -19,7 +19,8 @@ async def _text(upload: UploadFile, field: str) -> str:
     try:
         return (await upload.read()).decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ApiError(422, ["body", field], f"not a UTF-8 text file ({exc.reason} at byte {exc.start})", "value_error")
+        problem = f"not a UTF-8 text file ({exc.reason} at byte {exc.start})"
+        raise ApiError(422, ["body", field], problem, "value_error") from None
 
 
 @router.post("/movingai", response_model=dict[str, Any], summary="Import a MovingAI map and scenario")

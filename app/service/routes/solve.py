@@ -73,7 +73,7 @@ def check_planner_settings(config, *, distributed: bool) -> None:
     try:
         resolved = LLMEnvironment.read().settings(config.llm)
     except ValueError as exc:
-        raise DomainError("config.llm", str(exc))
+        raise DomainError("config.llm", str(exc)) from None
     if not resolved.model:
         raise DomainError(
             "config.llm.model",
@@ -155,5 +155,5 @@ async def create_solve(
     except Exception:  # the queue is out of reach: leave no job behind that nothing will run
         log.exception("job %s could not be queued", job.id)
         await services.db(repo.delete_job, job.id)
-        raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable")
+        raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable") from None
     return accepted(job, response)
