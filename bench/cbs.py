@@ -21,11 +21,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from app.core.grid import Task, grid_index  # noqa: E402
-from app.core.instances import load_shipped_movingai  # noqa: E402
-from app.core.mapf.astar import plan_path  # noqa: E402
-from app.core.mapf.cbs import plans_of, prioritized, solve_cbs  # noqa: E402
-from app.core.simulate import simulate  # noqa: E402
+from app.core.grid import Task, grid_index
+from app.core.instances import load_shipped_movingai
+from app.core.mapf.astar import plan_path
+from app.core.mapf.cbs import plans_of, prioritized, solve_cbs
+from app.core.simulate import simulate
 
 
 def independent_plans(instance) -> dict[str, list[str]]:
