@@ -234,6 +234,61 @@ class _EventParser:
         return None
 
 
+class _EventStream:
+    """One job's event stream across its reconnections, for the blocking and the async client alike: the request
+    that (re)opens it (with ``Last-Event-ID``, so no iteration comes twice), the events of its lines, and the
+    delay before the next attempt when it breaks (retrying like any request)."""
+
+    def __init__(self, job_id: str, last_event_id: str | None, retry: _Retry):
+        self.job_id, self.last_event_id, self._retry = job_id, last_event_id, retry
+        self.failures = 0  # in a row, since the last event
+        self.ended = False
+        self._parser = _EventParser()
+
+    def open(self) -> _Call:
+        self._parser = _EventParser()
+        return _events_call(self.job_id, self.last_event_id)
+
+    @staticmethod
+    def timeout(http: httpx.Client | httpx.AsyncClient) -> httpx.Timeout:
+        return httpx.Timeout(http.timeout.connect, read=None)  # the stream may be quiet for long
+
+    @staticmethod
+    def check(call: _Call, response: httpx.Response) -> None:
+        """Raise for a response that opens no stream (its body read): ``_Retryable`` when worth retrying."""
+        if not response.is_success:
+            if _should_retry(response):
+                raise _Retryable(response)
+            _checked(call, response)
+
+    def feed(self, line: str) -> JobEvent | None:
+        event = self._parser.feed(line)
+        if event is not None:
+            self.failures = 0
+            if event.event == "end":
+                self.ended = True
+            else:
+                self.last_event_id = event.id
+        return event
+
+    def retry_delay(self, call: _Call, error: Exception | None) -> float:
+        """Seconds to wait before reopening the stream after ``error`` (None: it ended before the job did);
+        ``ConnectionError`` when the retries are spent."""
+        retried = error.response if isinstance(error, _Retryable) else None
+        if retried is not None:
+            reason = f"HTTP {retried.status_code}"
+        elif error is not None:
+            reason = f"{type(error).__name__}: {error}"
+        else:
+            reason = "the stream ended before the job did"
+        delay = self._retry.delay(self.failures, retried)
+        if delay is None:
+            raise ConnectionError(f"GET {call.path}: {reason}; gave up after {self.failures} retries")
+        _log_retry(call, reason, delay, self.failures, self._retry.max_retries)
+        self.failures += 1
+        return delay
+
+
 def _event_data(event: str, text: str) -> IterationSummary | JobSummaryPublic | dict[str, Any]:
     data = json.loads(text)
     if event == "iteration":
@@ -374,39 +429,25 @@ class Client:
     def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
         """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
         iteration comes twice), retrying like any request. ``last_event_id`` skips iterations up to it."""
-        failures = 0
+        stream = _EventStream(job_id, last_event_id, self._retry)
         while True:
-            call = _events_call(job_id, last_event_id)
+            call, error = stream.open(), None
             try:
                 with self._http.stream(
-                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                    "GET", call.path, headers=call.headers, timeout=stream.timeout(self._http)
                 ) as response:
                     if not response.is_success:
                         response.read()
-                        if _should_retry(response):
-                            raise _Retryable(response)
-                        _checked(call, response)
-                    parser = _EventParser()
+                    stream.check(call, response)
                     for line in response.iter_lines():
-                        event = parser.feed(line)
-                        if event is None:
-                            continue
-                        failures = 0
-                        yield event
-                        if event.event == "end":
-                            return
-                        last_event_id = event.id
-                reason, retried = "the stream ended before the job did", None
-            except httpx.TransportError as exc:
-                reason, retried = f"{type(exc).__name__}: {exc}", None
-            except _Retryable as exc:
-                reason, retried = f"HTTP {exc.response.status_code}", exc.response
-            delay = self._retry.delay(failures, retried)
-            if delay is None:
-                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
-            _log_retry(call, reason, delay, failures, self._retry.max_retries)
-            failures += 1
-            time.sleep(delay)
+                        event = stream.feed(line)
+                        if event is not None:
+                            yield event
+                            if stream.ended:
+                                return
+            except (httpx.TransportError, _Retryable) as exc:
+                error = exc
+            time.sleep(stream.retry_delay(call, error))
 
     def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
         """The analysis of a joint plan (``params``: gamma, epsilon, tau, seed, tucker_ranks, rank_time_limit);
@@ -564,39 +605,25 @@ class AsyncClient:
             await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
 
     async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
-        failures = 0
+        stream = _EventStream(job_id, last_event_id, self._retry)
         while True:
-            call = _events_call(job_id, last_event_id)
+            call, error = stream.open(), None
             try:
                 async with self._http.stream(
-                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                    "GET", call.path, headers=call.headers, timeout=stream.timeout(self._http)
                 ) as response:
                     if not response.is_success:
                         await response.aread()
-                        if _should_retry(response):
-                            raise _Retryable(response)
-                        _checked(call, response)
-                    parser = _EventParser()
+                    stream.check(call, response)
                     async for line in response.aiter_lines():
-                        event = parser.feed(line)
-                        if event is None:
-                            continue
-                        failures = 0
-                        yield event
-                        if event.event == "end":
-                            return
-                        last_event_id = event.id
-                reason, retried = "the stream ended before the job did", None
-            except httpx.TransportError as exc:
-                reason, retried = f"{type(exc).__name__}: {exc}", None
-            except _Retryable as exc:
-                reason, retried = f"HTTP {exc.response.status_code}", exc.response
-            delay = self._retry.delay(failures, retried)
-            if delay is None:
-                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
-            _log_retry(call, reason, delay, failures, self._retry.max_retries)
-            failures += 1
-            await asyncio.sleep(delay)
+                        event = stream.feed(line)
+                        if event is not None:
+                            yield event
+                            if stream.ended:
+                                return
+            except (httpx.TransportError, _Retryable) as exc:
+                error = exc
+            await asyncio.sleep(stream.retry_delay(call, error))
 
     async def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
         return Analysis.model_validate((await self._request(_analyze_call(plans, instance, detail, params))).json())

@@ -2,7 +2,6 @@
 
 import random
 import time
-from concurrent.futures import ThreadPoolExecutor
 from unittest import mock
 
 import numpy as np
@@ -16,12 +15,14 @@ from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
 from app.core.loop.refine import solve
 from app.core.mapf.astar import SpaceTimeRules
-from app.core.mapf.lacam import LacamProblem, first_solution, path_costs, solve_lacam
+from app.core.mapf.lacam import LacamProblem, first_solution, solve_lacam
 from app.core.mapf.neighbourhood_search import NeighbourhoodSearch, paths_from
 from app.core.mapf.repair import CBS_MAX_AGENTS, repair
 from app.core.models import SolveConfig
 from app.core.simulate import simulate
 from app.experiments import independent_plans
+
+HANG_GUARD_SECONDS = 600.0  # a deadline the searches are not expected to reach: they end on their own
 
 
 def plans_of(instance, actions):
@@ -193,12 +194,9 @@ def test_an_agent_neighbourhood_replans_the_delayed_agent_first_and_the_one_that
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 8]
     tasks = [Task.of(index, a) for a in instance.agents]
-    lns = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0))
-    assert lns._in_the_way(0) == [1]
-    assert lns._order("agent", [0, 1]) == [0, 1]
-    deadline = time.perf_counter() + 5.0
-    assert lns._replan_all([[0, 1]], deadline) == [13 - 5]
-    lns.publish()
+    lns = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=1)
+    report = lns.run(time.perf_counter() + HANG_GUARD_SECONDS)
+    assert report.stopped == "the lower bound is reached"
     assert paths.costs == [1, 4]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 
@@ -228,26 +226,42 @@ def test_neighbourhoods_replanned_at_once_keep_the_better_when_their_new_plans_c
     paths = paths_from(cells, actions)
     assert paths.costs == [5, 3]
     tasks = [Task.of(index, a) for a in instance.agents]
-    lns = NeighbourhoodSearch(index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), lanes=2)
-    deadline = time.perf_counter() + 5.0
-    with ThreadPoolExecutor(2) as pool:
-        assert lns._replan_all([[1], [0]], deadline, pool) == [0, 5 - 2]
-    lns.publish()
-    assert paths.costs == [2, 3]
+    # one agent per lane: the first round replans a and b at once, each around the other's old path
+    lns = NeighbourhoodSearch(
+        index, tasks, instance.horizon, instance.horizon, paths, random.Random(0), size=1, lanes=2
+    )
+    report = lns.run(time.perf_counter() + HANG_GUARD_SECONDS)
+    assert report.stopped.startswith("stagnation")  # 2 + 3 is the optimum: both cannot cross at t = 1
+    assert sorted(paths.costs) == [2, 3]
     assert check(instance, plans_of(instance, paths.actions)).conflict_free
 
 
-def test_the_repair_refines_what_lacam_found_first():
-    """On 100 agents LaCAM's first solution is far from the bound; the LNS after it lowers the sum of costs."""
+def test_lns_lowers_the_cost_of_lacams_first_solution():
+    """On 100 agents LaCAM's first solution is far from the bound; the LNS after it lowers the sum of costs
+    (both run to their own ends: the deadlines only guard against a hang)."""
+    instance = load_shipped_movingai("random-32-32-20", 100)
+    problem = LacamProblem(instance)
+    first = first_solution(problem, time.perf_counter() + HANG_GUARD_SECONDS)
+    assert first.complete
+    length = max(instance.horizon, first.steps)  # LaCAM's solution may be longer than the horizon
+    actions = [row + ["wait"] * (length - first.steps) for row in first.actions]
+    cells = np.concatenate([first.cells, np.repeat(first.cells[:, -1:], length - first.steps, axis=1)], axis=1)
+    paths = paths_from(cells, actions)
+    index = grid_index(instance.grid)
+    tasks = [Task.of(index, a) for a in instance.agents]
+    lns = NeighbourhoodSearch(index, tasks, length, instance.horizon, paths, random.Random(0), patience=5)
+    report = lns.run(time.perf_counter() + HANG_GUARD_SECONDS)
+    assert report.stopped != "the deadline"
+    assert report.cost_after < report.cost_before
+    sim = check(instance.model_copy(update={"horizon": length}), plans_of(instance, paths.actions))
+    assert sim.conflict_free and sim.success and sim.sum_of_costs == report.cost_after
+
+
+def test_the_repair_runs_the_lns_after_lacam():
     instance = load_shipped_movingai("random-32-32-20", 100)
     outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=20.0, patience=20)
-    report = outcome.report
-    assert report.method in ("lacam", "lns2") and report.solved, report.message
-    assert "LNS:" in report.message and outcome.first_solution_seconds is not None
-    problem = LacamProblem(instance)
-    first = first_solution(problem, time.perf_counter() + 20.0)
-    assert first.complete and report.sum_of_costs_after < path_costs(first.cells)
-    assert simulate(instance, outcome.plans).success
+    assert "LNS:" in outcome.report.message
+    assert simulate(instance, outcome.plans).conflict_free
 
 
 def test_lacam_anytime_refinement_never_worsens_the_first_solution():

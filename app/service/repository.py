@@ -125,50 +125,38 @@ class Repository:
 
     def fail_if_exhausted(self, job_id: str, max_attempts: int, error: str) -> bool:
         """Fail an unfinished job that has been started ``max_attempts`` times already."""
-        return self._end_unfinished(job_id, JobStatus.failed, Job.attempts >= max_attempts, error=error)
+        return self._end(job_id, JobStatus.failed, _unfinished(), Job.attempts >= max_attempts, error=error)
 
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; from then on its attempt can commit nothing."""
-        return self._end_unfinished(job_id, JobStatus.cancelled)
-
-    def _end_unfinished(self, job_id: str, status: JobStatus, *conditions, **values) -> bool:
-        """End the job with ``status`` if it is unfinished (and meets ``conditions``); its webhook is scheduled
-        in the same transaction. False when it was not unfinished."""
-        with self._session() as session:
-            changed = session.exec(
-                update(Job)
-                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED), *conditions)
-                .values(status=status.value, finished_at=utcnow(), **values)
-            ).rowcount
-            if changed:
-                _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
-            return bool(changed)
+        return self._end(job_id, JobStatus.cancelled, _unfinished())
 
     def finish(self, job_id: str, status: JobStatus, error: str | None = None) -> None:
         """Finish a job whatever its state (no attempt fence: for maintenance and tests)."""
-        with self._session() as session:
-            session.exec(
-                update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
-            )
-            _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
+        self._end(job_id, status, error=error)
 
     def finish_attempt(self, job_id: str, attempt: int, status: JobStatus, error: str | None = None) -> bool:
         """Finish a job that is still running ``attempt`` (nothing happens when it was cancelled or taken over)."""
+        return self._end(job_id, status, *_running_attempt(job_id, attempt), error=error)
+
+    def _end(self, job_id: str, status: JobStatus, *conditions, **values) -> bool:
+        """End the job with ``status`` (and ``values``) if it meets ``conditions``; False when it did not."""
         with self._session() as session:
             changed = session.exec(
                 update(Job)
-                .where(*_running_attempt(job_id, attempt))
-                .values(status=status.value, error=error, finished_at=utcnow())
+                .where(Job.id == job_id, *conditions)
+                .values(status=status.value, finished_at=utcnow(), **values)
             ).rowcount
-            if changed:
-                _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
+            self._commit_end(session, job_id, ended=bool(changed))
             return bool(changed)
+
+    def _commit_end(self, session: Session, job_id: str, *, ended: bool = True) -> None:
+        """The step that ends a job, in the transaction that ended it: its webhook scheduled (when it did end),
+        its watchers notified, all committed at once."""
+        if ended:
+            _schedule_webhook(session, job_id)
+        self._notify(session, job_id)
+        session.commit()
 
     def requeue_attempt(self, job_id: str, attempt: int) -> bool:
         """Put a job whose ``attempt`` was stopped by a shutdown back in the queue."""
@@ -212,9 +200,7 @@ class Repository:
             _count_usage(session, job)
             session.add(job)
             session.flush()
-            _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
+            self._commit_end(session, job_id)
             return True
 
     def delete_job(self, job_id: str) -> bool:
@@ -556,6 +542,10 @@ def _claimable(now: datetime) -> tuple:
         WebhookDelivery.scheduled_at <= now,
         or_(col(WebhookDelivery.claimed_until).is_(None), col(WebhookDelivery.claimed_until) < now),
     )
+
+
+def _unfinished():
+    return col(Job.status).in_(UNFINISHED)
 
 
 def _schedule_webhook(session: Session, job_id: str) -> None:
