@@ -118,18 +118,17 @@ class _Recorder:
                 super().forbid_entry(region, t)
 
             def reserve_path(self, cells):
-                self._log("reserve", tuple(cells))
-                RecordingRules._depth += 1
-                try:
-                    super().reserve_path(cells)
-                finally:
-                    RecordingRules._depth -= 1
+                self._logged_alone("reserve", super().reserve_path, cells)
 
             def release_path(self, cells):
-                self._log("release", tuple(cells))
+                self._logged_alone("release", super().release_path, cells)
+
+            def _logged_alone(self, kind, method, cells):
+                """Log a path's call, not the rules it adds or removes itself."""
+                self._log(kind, tuple(cells))
                 RecordingRules._depth += 1
                 try:
-                    super().release_path(cells)
+                    method(cells)
                 finally:
                     RecordingRules._depth -= 1
 
