@@ -15,10 +15,18 @@ from conftest import LiveServer, sqlite_url, wait_for_job
 from webhook_receiver import WebhookReceiver
 
 from app.client import Client
+from app.core.domain import DomainError
 from app.service.db import make_engine, upgrade_database
 from app.service.models import Job, JobStatus
 from app.service.repository import Repository
-from app.service.webhooks import SIGNATURE_HEADER, WebhookDispatcher, retry_delay, verify_signature
+from app.service.webhooks import (
+    SIGNATURE_HEADER,
+    WebhookDispatcher,
+    check_callback_url,
+    refused_target,
+    retry_delay,
+    verify_signature,
+)
 
 SECRET = "whsec-test-0123456789"
 FAST = {"webhook_allow_private": True, "webhook_retry_delay": 0.2, "webhook_poll_interval": 0.05}
@@ -94,6 +102,36 @@ async def test_refused_callback_targets_are_a_422_at_callback_url(client, url):
     assert response.status_code == 422
     assert response.json()["detail"][0]["loc"] == ["body", "callback_url"]
     assert (await client.get("/jobs")).json()["count"] == 0
+
+
+METADATA_TARGETS = [
+    "http://169.254.169.254/latest/meta-data",
+    "http://169.254.0.1:8080/hook",
+    "http://[fd00:ec2::254]/latest/meta-data",
+    "http://[::ffff:169.254.169.254]/latest/meta-data",
+    "http://[fe80::1]/hook",
+]
+
+
+@pytest.mark.parametrize("url", METADATA_TARGETS)
+async def test_link_local_and_metadata_targets_are_refused_even_when_private_ones_are_allowed(make_settings, url):
+    settings = make_settings(webhook_allow_private=True)
+    assert "TENSORCOORD_WEBHOOK_ALLOWED_HOSTS" in await refused_target(url, settings)
+    with pytest.raises(DomainError) as refused:
+        await check_callback_url(url, settings)
+    assert refused.value.field == "callback_url"
+    assert await refused_target("http://10.1.2.3/hook", settings) is None  # private: allowed
+    assert await refused_target("http://127.0.0.1:9000/hook", settings) is None
+
+
+async def test_a_listed_host_is_allowed_whatever_it_resolves_to(make_settings):
+    listed = make_settings(webhook_allowed_hosts="169.254.169.254, [FD00:EC2::254],localhost")
+    assert listed.webhook_allowed_hosts == ["169.254.169.254", "fd00:ec2::254", "localhost"]
+    for url in ("http://169.254.169.254/latest", "http://[fd00:ec2::254]/latest", "http://localhost:9/hook"):
+        assert await refused_target(url, listed) is None
+        await check_callback_url(url, listed)
+    assert await refused_target("http://169.254.169.1/latest", listed) is not None  # only the listed host
+    assert await refused_target("http://localhost:9/hook", make_settings()) is not None
 
 
 async def test_malformed_callback_fields_are_422(client):

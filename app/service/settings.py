@@ -56,7 +56,13 @@ class Settings(BaseSettings):
         default="text", description="json: one JSON object per line, with the request id and the job id"
     )
     webhook_allow_private: bool = Field(
-        default=False, description="allow callback URLs on loopback, private and link-local addresses"
+        default=False,
+        description="allow callback URLs on loopback and private addresses (link-local and cloud metadata "
+        "addresses stay refused)",
+    )
+    webhook_allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="callback URL hosts (names or addresses, comma-separated) allowed whatever they resolve to",
     )
     webhook_max_attempts: int = Field(default=6, ge=1, le=50, description="attempts per webhook, the first included")
     webhook_retry_delay: float = Field(
@@ -94,6 +100,12 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [origin.strip() for origin in value.split(",") if origin.strip()]
         return value
+
+    @field_validator("webhook_allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value):
+        hosts = value.split(",") if isinstance(value, str) else value
+        return [host.strip().strip("[]").lower() for host in hosts if host.strip()]
 
     @field_validator("api_key", mode="before")
     @classmethod

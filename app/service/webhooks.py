@@ -60,37 +60,61 @@ def verify_signature(secret: str, header: str, body: bytes, tolerance: float = 3
 # ---------------------------------------------------------------- where webhooks may go
 
 
-def _refused_address(address: str) -> bool:
+# Link-local addresses, where clouds answer with their instance metadata and credentials (169.254.169.254,
+# AWS's fd00:ec2::254): refused even when private addresses are allowed, unless the host is listed.
+LINK_LOCAL = tuple(ipaddress.ip_network(network) for network in ("169.254.0.0/16", "fe80::/10", "fd00:ec2::254/128"))
+
+
+def _ip(address: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address:
     ip = ipaddress.ip_address(address.split("%", 1)[0])
     if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-        ip = ip.ipv4_mapped
-    return not ip.is_global or ip.is_multicast
+        return ip.ipv4_mapped
+    return ip
 
 
-async def refused_target(url: str) -> str | None:
-    """Why the service will not send to ``url`` (its host is, or resolves to, a loopback, private, link-local
-    or otherwise non-public address, or does not resolve), or None when it may."""
+def _address_problem(address: str, allow_private: bool) -> str | None:
+    ip = _ip(address)
+    if any(ip.version == network.version and ip in network for network in LINK_LOCAL):
+        return (
+            f"the link-local or cloud metadata address {address}: refused even with "
+            "TENSORCOORD_WEBHOOK_ALLOW_PRIVATE=true (list the host in TENSORCOORD_WEBHOOK_ALLOWED_HOSTS to allow it)"
+        )
+    if not allow_private and (not ip.is_global or ip.is_multicast):
+        return (
+            f"the non-public address {address}: webhooks to loopback, private and link-local addresses are "
+            "refused (TENSORCOORD_WEBHOOK_ALLOW_PRIVATE=true allows the private ones)"
+        )
+    return None
+
+
+async def refused_target(url: str, settings: Settings) -> str | None:
+    """Why the service will not send to ``url``, or None when it may.
+
+    A host listed in ``settings.webhook_allowed_hosts`` is always allowed. Any other host is refused when it is,
+    or resolves to, a link-local or cloud metadata address (:data:`LINK_LOCAL`); and, unless
+    ``settings.webhook_allow_private``, when it is or resolves to a loopback, private or otherwise non-public
+    address, or does not resolve."""
     parsed = httpx.URL(url)
     host = parsed.host
+    if host.lower() in settings.webhook_allowed_hosts:
+        return None
     port = parsed.port or (443 if parsed.scheme == "https" else 80)
     try:
         infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as exc:
-        return f"the host {host!r} does not resolve ({exc})"
+        return None if settings.webhook_allow_private else f"the host {host!r} does not resolve ({exc})"
     for *_, sockaddr in infos:
-        if _refused_address(sockaddr[0]):
-            return (
-                f"the host {host!r} is the non-public address {sockaddr[0]}: webhooks to loopback, private "
-                "and link-local addresses are refused (TENSORCOORD_WEBHOOK_ALLOW_PRIVATE=true allows them)"
-            )
+        problem = _address_problem(sockaddr[0], settings.webhook_allow_private)
+        if problem is not None:
+            return f"the host {host!r} is {problem}"
     return None
 
 
 async def check_callback_url(url: str | None, settings: Settings) -> None:
     """Raise a ``DomainError`` at ``callback_url`` (a 422) for a target the service refuses."""
-    if url is None or settings.webhook_allow_private:
+    if url is None:
         return
-    reason = await refused_target(url)
+    reason = await refused_target(url, settings)
     if reason is not None:
         raise DomainError("callback_url", reason)
 
@@ -179,10 +203,9 @@ class WebhookDispatcher:
 
     async def _post(self, delivery: WebhookDelivery) -> tuple[int | None, str | None]:
         """POST the delivery: the receiver's status (None when none came) and what went wrong, if anything."""
-        if not self.settings.webhook_allow_private:
-            reason = await refused_target(delivery.url)  # again at send time: the name may resolve elsewhere now
-            if reason is not None:
-                return None, reason
+        reason = await refused_target(delivery.url, self.settings)  # again: the name may resolve elsewhere now
+        if reason is not None:
+            return None, reason
         body = delivery.payload.encode()
         headers = {
             "Content-Type": "application/json",

@@ -15,7 +15,12 @@ from app.service.schemas import ANALYZE_EXAMPLES
 router = APIRouter(tags=["analyze"])
 
 
-@router.post("/analyze", response_model=Analysis, summary="Analyse a joint plan: CC, CP rank, conflicts, Tucker")
+@router.post(
+    "/analyze",
+    operation_id="analyze",
+    response_model=Analysis,
+    summary="Analyse a joint plan: CC, CP rank, conflicts, Tucker",
+)
 async def analyze_plan(
     services: ServicesDep,
     body: Annotated[AnalyzeRequest, Body(openapi_examples=ANALYZE_EXAMPLES)],

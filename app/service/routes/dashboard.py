@@ -102,6 +102,7 @@ class FigureIndex(BaseModel):
 
 @router.get(
     "/jobs/{job_id}/figures",
+    operation_id="list_job_figures",
     response_model=FigureIndex,
     responses=NOT_FOUND,
     tags=["figures"],
@@ -120,6 +121,7 @@ async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
 
 @router.get(
     "/jobs/{job_id}/figures/{name}",
+    operation_id="get_job_figure",
     responses=NOT_FOUND,
     tags=["figures"],
     summary="One Plotly figure (data, layout, frames) of one iteration of a job",
@@ -229,6 +231,7 @@ class AnalyzeFiguresResponse(BaseModel):
 
 @router.post(
     "/figures/analyze",
+    operation_id="get_analysis_figures",
     response_model=AnalyzeFiguresResponse,
     tags=["figures"],
     summary="Analyse a joint plan and return its scores with every figure",

@@ -53,6 +53,7 @@ async def _checked(awaitable):
 
 @router.get(
     "/health",
+    operation_id="health",
     response_model=Health,
     summary="Liveness, the database and the job queue (no API key needed)",
     responses={503: {"model": Health, "description": "the database does not answer"}},
@@ -68,6 +69,6 @@ async def health(request: Request, response: Response) -> Health:
     return Health(status="ok", shape=shape, database="ok", **counts)
 
 
-@router.get("/version", response_model=Version)
+@router.get("/version", operation_id="get_version", response_model=Version)
 async def service_version() -> Version:
     return Version(name="tensor-coord", version=package_version())

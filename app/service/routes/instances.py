@@ -23,7 +23,12 @@ async def _text(upload: UploadFile, field: str) -> str:
         raise ApiError(422, ["body", field], problem, "value_error") from None
 
 
-@router.post("/movingai", response_model=dict[str, Any], summary="Import a MovingAI map and scenario")
+@router.post(
+    "/movingai",
+    operation_id="import_movingai",
+    response_model=dict[str, Any],
+    summary="Import a MovingAI map and scenario",
+)
 async def import_movingai(
     map_file: Annotated[UploadFile, File(alias="map", description="the .map file")],
     scen_file: Annotated[UploadFile, File(alias="scen", description="the .scen file")],

@@ -30,7 +30,7 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such job"}}
 
 
-@router.get("", response_model=JobsPublic, summary="List jobs, newest first")
+@router.get("", operation_id="list_jobs", response_model=JobsPublic, summary="List jobs, newest first")
 async def list_jobs(
     services: ServicesDep,
     status: Annotated[JobStatus | None, Query(description="only jobs with this status")] = None,
@@ -43,14 +43,18 @@ async def list_jobs(
     return JobsPublic(data=[job_summary_public(job) for job in jobs], count=count)
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=NOT_FOUND, summary="One job in full")
+@router.get(
+    "/{job_id}", operation_id="get_job", response_model=JobPublic, responses=NOT_FOUND, summary="One job in full"
+)
 async def get_job(job: JobDep) -> JobPublic:
     """Status (queued, running, succeeded, failed, cancelled), progress, the summary of the result
     (converged, iterations, conflicts, CC, repaired, ...), the final plans and any error."""
     return job_public(job)
 
 
-@router.get("/{job_id}/iterations", response_model=IterationsPublic, responses=NOT_FOUND)
+@router.get(
+    "/{job_id}/iterations", operation_id="list_iterations", response_model=IterationsPublic, responses=NOT_FOUND
+)
 async def list_iterations(job: JobDep, services: ServicesDep) -> IterationsPublic:
     """A summary line per committed iteration; each links to the full record."""
     summaries = await services.db(services.repository.list_iterations, job.id)
@@ -65,7 +69,12 @@ def _no_iteration(job, k: int):
     return not_found(["path", "k"], f"job '{job.id}' has no iteration {k} (it has {job.iterations_done})")
 
 
-@router.get("/{job_id}/iterations/{k}", response_model=IterationPublic | IterationRecord, responses=NO_ITERATION)
+@router.get(
+    "/{job_id}/iterations/{k}",
+    operation_id="get_iteration",
+    response_model=IterationPublic | IterationRecord,
+    responses=NO_ITERATION,
+)
 async def get_iteration(
     job: JobDep,
     services: ServicesDep,
@@ -93,7 +102,12 @@ async def get_iteration(
     return Response(document, media_type="application/json")
 
 
-@router.get("/{job_id}/iterations/{k}/constraints", response_model=ConstraintsPublic, responses=NO_ITERATION)
+@router.get(
+    "/{job_id}/iterations/{k}/constraints",
+    operation_id="get_iteration_constraints",
+    response_model=ConstraintsPublic,
+    responses=NO_ITERATION,
+)
 async def get_iteration_constraints(
     job: JobDep,
     services: ServicesDep,
@@ -119,7 +133,12 @@ async def get_iteration_constraints(
     return Response(ConstraintsPublic(data=chosen, count=len(chosen)).model_dump_json(), media_type="application/json")
 
 
-@router.get("/{job_id}/iterations/{k}/planner-calls", response_model=PlannerCallsPublic, responses=NO_ITERATION)
+@router.get(
+    "/{job_id}/iterations/{k}/planner-calls",
+    operation_id="get_iteration_planner_calls",
+    response_model=PlannerCallsPublic,
+    responses=NO_ITERATION,
+)
 async def get_iteration_planner_calls(
     job: JobDep,
     services: ServicesDep,
@@ -142,7 +161,9 @@ async def get_iteration_planner_calls(
     return Response(document, media_type="application/json")
 
 
-@router.get("/{job_id}/deliveries", response_model=DeliveriesPublic, responses=NOT_FOUND)
+@router.get(
+    "/{job_id}/deliveries", operation_id="list_deliveries", response_model=DeliveriesPublic, responses=NOT_FOUND
+)
 async def list_deliveries(job: JobDep, services: ServicesDep) -> DeliveriesPublic:
     """Every attempt to deliver the job's webhook (its `callback_url`), oldest first: a failed attempt is
     followed by the next one, `pending` until its `scheduled_at`."""
@@ -152,6 +173,7 @@ async def list_deliveries(job: JobDep, services: ServicesDep) -> DeliveriesPubli
 
 @router.post(
     "/{job_id}/cancel",
+    operation_id="cancel_job",
     response_model=JobPublic,
     responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "the job has already finished"}},
 )
@@ -163,7 +185,7 @@ async def cancel_job(job: JobDep, services: ServicesDep) -> JobPublic:
     return job_public(await services.db(services.repository.get_job, job.id))
 
 
-@router.delete("/{job_id}", status_code=204, responses=NOT_FOUND)
+@router.delete("/{job_id}", operation_id="delete_job", status_code=204, responses=NOT_FOUND)
 async def delete_job(job: JobDep, services: ServicesDep) -> Response:
     """Delete a job with its iterations and planner calls, cancelling it first when unfinished."""
     if not JobStatus(job.status).finished:
@@ -173,7 +195,9 @@ async def delete_job(job: JobDep, services: ServicesDep) -> Response:
     return Response(status_code=204)
 
 
-@router.get("/{job_id}/events", response_class=EventSourceResponse, responses=NOT_FOUND)
+@router.get(
+    "/{job_id}/events", operation_id="stream_job_events", response_class=EventSourceResponse, responses=NOT_FOUND
+)
 async def job_events(
     job: JobDep,
     services: ServicesDep,

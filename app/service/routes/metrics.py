@@ -14,6 +14,7 @@ router = APIRouter(tags=["health"])
 
 @router.get(
     "/metrics",
+    operation_id="metrics",
     response_class=Response,
     summary="Prometheus metrics",
     responses={200: {"content": {CONTENT_TYPE: {}}, "description": "the Prometheus text format"}},

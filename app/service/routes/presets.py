@@ -15,7 +15,7 @@ from app.service.errors import ErrorResponse, not_found
 router = APIRouter(prefix="/presets", tags=["presets"])
 
 
-@router.get("", response_model=list[PresetInfo], summary="The presets")
+@router.get("", operation_id="list_presets", response_model=list[PresetInfo], summary="The presets")
 async def list_presets() -> list[PresetInfo]:
     return [
         PresetInfo(
@@ -34,6 +34,7 @@ async def list_presets() -> list[PresetInfo]:
 
 @router.get(
     "/{name}",
+    operation_id="get_preset",
     response_model=dict[str, Any],
     responses={404: {"model": ErrorResponse, "description": "no such preset"}},
     summary="A preset's instance for a seed",

@@ -109,6 +109,7 @@ def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: 
 
 @router.post(
     "/solve",
+    operation_id="solve",
     status_code=202,
     response_model=SolveAccepted,
     summary="Start a solve in the background",
