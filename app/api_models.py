@@ -41,7 +41,7 @@ class SolveRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (DESIGN section 4)")
+    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (docs/domain.md)")
     preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
     config: SolveConfig = Field(default_factory=SolveConfig)

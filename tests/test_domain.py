@@ -1,4 +1,4 @@
-"""Every rule of DESIGN section 4 for instances and joint plans, and every validation message."""
+"""Every rule of docs/domain.md for instances and joint plans, and every validation message."""
 
 import pytest
 

@@ -1,4 +1,4 @@
-"""The exact simulator against a plain, independent reading of DESIGN section 4."""
+"""The exact simulator against a plain, independent reading of docs/domain.md."""
 
 from hypothesis import given, settings
 from hypothesis import strategies as st

@@ -1,4 +1,4 @@
-"""Domain model: grids, agents, instances and joint plans (DESIGN section 4).
+"""Domain model: grids, agents, instances and joint plans (docs/domain.md).
 
 Coordinates are ``[x, y]`` with ``0 <= x < width`` and ``0 <= y < height``; ``move-N`` is y+1,
 ``move-S`` y-1, ``move-E`` x+1, ``move-W`` x-1. The action order below is the tensor's action mode.
@@ -231,7 +231,7 @@ def _parse_agent(data: Any, field: str, grid: Grid) -> Agent:
 
 
 def parse_instance(data: Any, field: str = "") -> Instance:
-    """Validate instance JSON (DESIGN section 4) and return an :class:`Instance`.
+    """Validate instance JSON (docs/domain.md) and return an :class:`Instance`.
 
     ``field`` prefixes error paths (``"instance"`` inside a request body; empty for a whole document).
     """
@@ -359,7 +359,7 @@ def parse_joint_plan(plans: Any, instance: Instance | dict | None = None, field:
 
 
 def parse_joint_plan_document(data: Any) -> tuple[JointPlan, Instance | None]:
-    """A joint-plan document ``{"plans": ..., "instance": {...}?}`` (DESIGN section 4)."""
+    """A joint-plan document ``{"plans": ..., "instance": {...}?}`` (docs/domain.md)."""
     data = _require_mapping(data, "document")
     if "plans" not in data:
         raise DomainError("plans", "is required")

@@ -53,7 +53,7 @@ class SimulationResult(BaseModel):
 
 
 def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationResult:
-    """Run the joint plan on the instance and report everything DESIGN section 4 defines."""
+    """Run the joint plan on the instance and report everything docs/domain.md defines."""
     plan = parse_joint_plan(plans, instance)
     actions = action_indices(plan)
     positions, invalid, delivered, pickup_state = _transition(instance, actions)

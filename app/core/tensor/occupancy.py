@@ -35,7 +35,7 @@ def occupancy_matrix(positions: np.ndarray, width: int, height: int) -> scipy.sp
 
 
 def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -> list[tuple[int, int, int]]:
-    r"""Vertex conflicts as the nonzeros of the occupancy contraction (DESIGN section 5).
+    r"""Vertex conflicts as the nonzeros of the occupancy contraction (docs/domain.md, Conflicts).
 
     .. math:: C(i, j, t) = \sum_c O(i, t, c) \, O(j, t, c), \qquad i < j,
 

@@ -42,7 +42,7 @@ async def list_presets() -> list[PresetInfo]:
 async def get_preset(
     name: Annotated[str, Path(max_length=64)], seed: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0
 ) -> dict[str, Any]:
-    """The instance JSON (DESIGN section 4); the same name and seed always give the same instance."""
+    """The instance JSON (docs/domain.md); the same name and seed always give the same instance."""
     if name not in PRESET_SPECS:
         raise not_found(["path", "name"], f"'{name}' is not a preset (known: {', '.join(PRESET_SPECS)})")
     try:
