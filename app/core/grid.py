@@ -87,10 +87,9 @@ def bfs_distances(graph: csr_matrix, target: int) -> list[int]:
 
     scipy's BFS gives the nodes in the order reached and each one's parent. It takes the parents from its
     queue in that order, so along the order the parents' positions never decrease, and each layer ends where
-    the parents of the next one start: one binary search per layer instead of a Python step per cell (4 to 9
-    times faster on a 256x256 map, as loaded as the machine was, where 400 agents' distance maps took 12 s,
-    more than the repair's whole time limit; about the same on 32x32 maps). The list holds one int object per
-    distance (``tolist()`` would make one per cell above 256, 28 bytes each: 560 MB more for those 400 maps).
+    the parents of the next one start: one binary search per layer instead of a Python step per cell (what
+    makes 400 agents' distance maps on a 256x256 map fit in the repair's time limit). The list holds one int
+    object per distance (``tolist()`` would make one per cell above 256, 28 bytes each: 560 MB more for those 400 maps).
     """
     order, parent = breadth_first_order(graph, target, directed=True, return_predecessors=True)
     position = np.empty(graph.shape[0], dtype=np.int64)

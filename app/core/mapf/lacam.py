@@ -24,7 +24,7 @@ disk like the space-time A*; :func:`warm_up` loads it, and :func:`app.core.mapf.
 a row of arrays (cells, stages, priorities, order), configurations are found again through a hash table, the
 low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python about
 every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per cell (maps
-under 65,535 cells). Its measured speed is in docs/decisions.md.
+under 65,535 cells). Its measured speed is in docs/notes/repair-and-refinement.md.
 """
 
 from __future__ import annotations

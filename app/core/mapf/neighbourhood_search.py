@@ -48,11 +48,11 @@ from app.core.grid import GridIndex, Task
 from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
 from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
-LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table (see docs/decisions.md)
-NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
+LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table
+NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration (docs/notes/repair-and-refinement.md)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
-PATIENCE = 400  # 60, then 200, stopped refinements at 400 and 200 agents while gains still came
+PATIENCE = 400  # neighbourhoods gaining under 0.2% in a row before the refinement stops (docs/notes/)
 _STALL_SHARE = 0.002
 _KINDS = ("agent", "random")
 _WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration

@@ -84,7 +84,7 @@ _MAX_PATIENCE = 16
 _CHECK_SHARE = 0.2  # of the time limit at most, kept for the simulation of the result
 _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the collision repair
 # the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
-# in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
+# in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
 
@@ -190,9 +190,8 @@ class _Ladder:
 
     def most_in_conflict(self) -> bool:
         """More than half of the agents, and more than ``_LOCAL_MAX_AGENTS``, are in a conflict: the local step
-        would be a prioritized plan of nearly everyone, one agent after another (at 200 agents on
-        random-32-32-20, 1.3 to 1.9 s to a plan 1.6x the lower bound, against 0.1 to 0.4 s for LaCAM's, whose
-        refinement then goes further), so the ladder goes straight to step 3."""
+        would be a prioritized plan of nearly everyone, one agent after another, slower and costlier than
+        LaCAM's first solution with its refinement, so the ladder goes straight to step 3."""
         in_conflict = len({a for c in self.before.conflicts for a in c.agents})
         if in_conflict > max(_LOCAL_MAX_AGENTS, len(self.tasks) * _NEIGHBORHOOD_MAX_SHARE):
             self.notes.append(f"{in_conflict} of {len(self.tasks)} agents are in a conflict: everyone is replanned")

@@ -368,7 +368,7 @@ def _analysis_and_end(
 ) -> tuple[Analysis, WarmStart]:
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
-    # add synchronisation; on a busy machine OpenBLAS's spinning threads made the analysis 5-40x slower.
+    # add synchronisation, and on a busy machine OpenBLAS's spinning threads slow the analysis down.
     with threadpool_limits(limits=1, user_api="blas"):
         return _analyze(plans, instance, params, warm_start, budget, cp_factors)
 

@@ -51,9 +51,8 @@ class TuckerResult:
 def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``r`` leading left singular vectors of ``a`` and all its ``min(a.shape)`` singular values, largest
     first. A short wide ``a`` (the unfoldings of plan tensors: N x TK, T x NK, K x NT) goes through the
-    eigendecomposition of ``a a^T``, several times faster than its SVD (0.12 against 0.83 s for the three
-    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one,
-    cheap either way, through the SVD."""
+    eigendecomposition of ``a a^T``, several times faster than its SVD (eigenvalues a rounding error below
+    zero count as zero); a tall one, cheap either way, through the SVD."""
     if a.shape[0] > a.shape[1]:
         left, sigma, _ = np.linalg.svd(a, full_matrices=False)
         return left[:, :r], sigma
