@@ -197,6 +197,13 @@ def read_json(path: str) -> Any:
 _CELL_LINES = re.compile(r"\[\s+(-?\d+),\s+(-?\d+)\s+\]")
 
 
+def _limits():
+    """The size limits of instances and joint plans, from the service's settings (``TENSORCOORD_MAX_*``)."""
+    from app.service.settings import Settings
+
+    return Settings().limits
+
+
 def _print_json(data: Any, indent: int | None = None) -> None:
     """Compact JSON, or indented with each [x, y] cell kept on one line."""
     text = json.dumps(data, indent=indent, separators=None if indent else (",", ":"))
@@ -211,7 +218,7 @@ def _print_json(data: Any, indent: int | None = None) -> None:
 def cmd_analyze(args) -> int:
     from pydantic import ValidationError
 
-    from app.core.domain import parse_instance
+    from app.core.domain import parse_instance, parse_joint_plan
     from app.core.tensor.analysis import analyze
 
     document = read_json(args.file)
@@ -221,10 +228,12 @@ def cmd_analyze(args) -> int:
         plans, instance = document, None
     if args.instance:
         instance = read_json(args.instance)
-    instance = parse_instance(instance, "instance") if instance is not None else None
+    limits = _limits()
+    instance = parse_instance(instance, "instance", limits) if instance is not None else None
     params = {name: getattr(args, name) for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit")}
     try:
-        result = analyze(plans, instance, cp_factors=args.json and args.detail == "full", **params)
+        plan = parse_joint_plan(plans, instance, limits=limits)
+        result = analyze(plan, instance, cp_factors=args.json and args.detail == "full", **params)
     except ValidationError as exc:
         raise CliError(_first_error(exc))
     data = result.model_dump(mode="json")
@@ -303,7 +312,7 @@ def cmd_import_movingai(args) -> int:
     from app.core.instances import load_movingai
 
     instance = load_movingai(
-        args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups, seed=args.seed
+        args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups, seed=args.seed, limits=_limits()
     )
     _print_json(instance.to_json(), indent=2)
     return 0
@@ -349,7 +358,7 @@ def cmd_solve(args) -> int:
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
-    instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file))
+    instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file), limits=_limits())
     config = _solve_config(args)
 
     def progress(record) -> None:

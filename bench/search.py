@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 import app.core.mapf.astar as current  # noqa: E402
 import bench.search_baseline as baseline  # noqa: E402
-from app.core.domain import MAX_HORIZON, Instance, parse_instance  # noqa: E402
+from app.core.domain import Instance, parse_instance  # noqa: E402
 from app.core.instances import load_shipped_movingai, preset  # noqa: E402
 from app.core.loop import builtin_planner as builtin  # noqa: E402
 from app.core.loop.refine import solve  # noqa: E402
@@ -49,6 +49,8 @@ from app.core.models import SolveConfig  # noqa: E402
 from app.experiments import independent_plans  # noqa: E402
 
 _USERS = (lns, repair_module, cbs, builtin)  # the modules whose plan_path and SpaceTimeRules are recorded
+
+MAX_HORIZON = 1024  # the longest horizon of these workloads (the limit when they were recorded)
 
 
 @dataclass

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.cli import format_analysis
-from app.core.domain import ACTIONS, MAX_AGENTS, parse_instance, parse_joint_plan
+from app.core.domain import ACTIONS, parse_instance, parse_joint_plan
 from app.core.models import MAX_SCORED_PAIRS
 from app.core.tensor.analysis import (
     Analysis,
@@ -244,7 +244,6 @@ def test_a_spent_budget_gives_a_flagged_bound_and_the_analysis_completes():
 
 
 def test_a_thousand_agents_are_analysed_end_to_end():
-    assert MAX_AGENTS == 1000
     side = 40
     agents = [
         {"id": f"a{k}", "start": [k % side, k // side], "goal": [k % side, k // side + (1 if k < 500 else 0)]}

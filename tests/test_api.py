@@ -416,6 +416,33 @@ async def test_bad_movingai_imports_are_422(client):
         assert error_locs(response)[0][:2] == loc, response.json()
 
 
+async def test_the_size_limits_are_settings(make_client):
+    """Beyond TENSORCOORD_MAX_AGENTS, _MAX_GRID_CELLS and _MAX_AGENT_STEPS, a 422 that names the limit."""
+    instance = {
+        "grid": {"width": 8, "height": 8},
+        "horizon": 10,
+        "agents": [{"id": f"a{i}", "start": [i, 0], "goal": [i, 7]} for i in range(3)],
+    }
+    async with make_client(max_agents=2, max_grid_cells=60, max_agent_steps=20) as client:
+        solve = await client.post("/solve", json={"instance": instance})
+        assert solve.status_code == 422 and "8x8 is 64 cells, above the limit of 60 cells" in solve.text
+        analyze = await client.post("/analyze", json={"plans": {f"a{i}": ["wait"] for i in range(3)}})
+        assert analyze.status_code == 422 and "3 agents is above the limit of 2" in analyze.text
+        data = {"agents": "2", "horizon": "10"}
+        imported = await client.post("/instances/movingai", files=movingai_files(), data=data)
+        assert imported.status_code == 422 and "above the limit of 60 cells" in imported.text
+        imported = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "3"})
+        assert imported.status_code == 422 and "from 1 to the limit 2" in imported.text
+    async with make_client(max_agent_steps=20) as client:
+        solve = await client.post("/solve", json={"instance": instance})
+        assert solve.status_code == 422 and error_locs(solve)[0] == ["body", "instance", "horizon"]
+        assert "10 steps for 3 agents is above the limit of 20 agent-steps" in solve.text
+        imported = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "3"})
+        assert imported.status_code == 200 and imported.json()["horizon"] == 20 // 3  # the derived T, capped
+    async with make_client() as client:  # the defaults take them
+        assert (await client.post("/solve", json={"instance": instance})).status_code == 202
+
+
 async def test_every_error_has_the_one_shape(client):
     responses = [
         await client.get("/nowhere"),

@@ -4,10 +4,12 @@ import pytest
 
 from app.core.domain import (
     ACTIONS,
+    MAX_AGENT_STEPS,
     MAX_AGENTS,
-    MAX_GRID_SIDE,
-    MAX_HORIZON,
+    MAX_GRID_CELLS,
     DomainError,
+    Grid,
+    Limits,
     parse_instance,
     parse_joint_plan,
     parse_joint_plan_document,
@@ -106,14 +108,18 @@ def test_field_prefix_inside_a_request_body():
     "grid, horizon, message",
     [
         (
-            {"width": MAX_GRID_SIDE + 1, "height": 5},
+            {"width": MAX_GRID_CELLS // 4 + 1, "height": 4},
             8,
-            f"grid.width: {MAX_GRID_SIDE + 1} is above the limit {MAX_GRID_SIDE}",
+            f"grid: {MAX_GRID_CELLS // 4 + 1}x4 is {MAX_GRID_CELLS + 4} cells, above the limit of {MAX_GRID_CELLS} cells",
         ),
         ({"width": 0, "height": 5}, 8, "grid.width: 0 is below the minimum 1"),
         ({"height": 5}, 8, "grid.width: is required"),
         ({"width": 5, "height": 5, "obstacles": [[5, 0]]}, 8, "grid.obstacles[0]: [5, 0] is outside the 5x5 grid"),
-        ({"width": 5, "height": 5}, MAX_HORIZON + 1, f"horizon: {MAX_HORIZON + 1} is above the limit {MAX_HORIZON}"),
+        (
+            {"width": 5, "height": 5},
+            MAX_AGENT_STEPS + 1,
+            f"horizon: {MAX_AGENT_STEPS + 1} steps for 1 agents is above the limit of {MAX_AGENT_STEPS} agent-steps",
+        ),
         ({"width": 5, "height": 5}, 0, "horizon: 0 is below the minimum 1"),
         ({"width": 5, "height": 5}, "ten", "horizon: 'ten' is not an integer"),
     ],
@@ -126,7 +132,78 @@ def test_grid_and_horizon_limits(grid, horizon, message):
 def test_too_many_agents():
     agents = [{"id": f"a{i}", "start": [i % 256, i // 256], "goal": [0, 0]} for i in range(MAX_AGENTS + 1)]
     data = instance_json(grid={"width": 256, "height": 256}, agents=agents)
-    assert f"{MAX_AGENTS + 1} agents is above the limit {MAX_AGENTS}" in error_of(parse_instance, data)
+    assert f"{MAX_AGENTS + 1} agents is above the limit of {MAX_AGENTS}" in error_of(parse_instance, data)
+    plans = {a["id"]: ["wait"] for a in agents}
+    assert f"{MAX_AGENTS + 1} agents is above the limit of {MAX_AGENTS}" in error_of(parse_joint_plan, plans)
+
+
+def test_the_limits_are_parameters():
+    agents = [{"id": f"a{i}", "start": [i, 0], "goal": [i, 1]} for i in range(4)]
+    data = instance_json(grid={"width": 8, "height": 8}, horizon=25, agents=agents)
+    assert len(parse_instance(data).agents) == 4
+    small = Limits(max_grid_cells=63, max_agents=3, max_agent_steps=100)
+    with pytest.raises(DomainError, match="8x8 is 64 cells, above the limit of 63 cells"):
+        parse_instance(data, limits=small)
+    with pytest.raises(DomainError, match="4 agents is above the limit of 3"):
+        parse_instance(data, limits=Limits(max_agents=3))
+    message = error_of(lambda: parse_instance(data, limits=Limits(max_agent_steps=99)))
+    assert (
+        message
+        == "horizon: 25 steps for 4 agents is above the limit of 99 agent-steps (agents x horizon): at most 24 steps"
+    )
+    assert parse_instance(data, limits=None).horizon == 25  # a stored instance, checked before
+    plans = {f"a{i}": ["wait"] * 26 for i in range(4)}
+    assert "26 actions is above the limit of 24" in error_of(
+        lambda: parse_joint_plan(plans, limits=Limits(max_agent_steps=99))
+    )
+
+
+def test_grid_rows_form_is_the_obstacles_form():
+    """``rows`` are the map's lines, the first on top: row 0 is y = height - 1."""
+    agents = [{"id": "a", "start": [0, 0], "goal": [1, 1]}]
+    by_obstacles = parse_instance(
+        instance_json(grid={"width": 3, "height": 2, "obstacles": [[0, 1], [2, 0]]}, agents=agents)
+    )
+    by_rows = parse_instance(instance_json(grid={"width": 3, "height": 2, "rows": ["@..", "..@"]}, agents=agents))
+    assert by_rows == by_obstacles
+    assert by_rows.grid.rows == ("@..", "..@")
+    assert by_rows.grid.obstacles == ((0, 1), (2, 0))
+    assert not by_rows.grid.free((0, 1)) and by_rows.grid.free((0, 0))
+    assert by_rows.grid.free_mask.tolist() == [True, True, False, False, True, True]
+    assert by_rows.to_json()["grid"] == {"width": 3, "height": 2, "obstacles": [[0, 1], [2, 0]]}
+
+
+def test_large_grids_are_written_as_rows_and_read_back():
+    grid = Grid(width=300, height=300, obstacles=((1, 2), (299, 299)))
+    data = grid.to_json()
+    assert set(data) == {"width", "height", "rows"} and data["rows"][0].endswith("@")
+    assert data["rows"][297][1] == "@" and data["rows"].count("." * 300) == 298
+    agents = [{"id": "a", "start": [0, 0], "goal": [5, 5]}]
+    assert parse_instance(instance_json(grid=data, agents=agents)).grid == grid
+
+
+@pytest.mark.parametrize(
+    "rows, message",
+    [
+        (["..."], "grid.rows: expected 2 rows (the height), one string per map line, got 1 rows"),
+        ("...", "grid.rows: expected 2 rows (the height), one string per map line, got '...'"),
+        (["...", ".."], "grid.rows[1]: expected 3 characters (the width), got 2 characters"),
+        (["...", [1, 2, 3]], "grid.rows[1]: expected 3 characters (the width), got [1, 2, 3]"),
+        (["...", ".T."], "grid.rows[1]: 'T' at column 1 is not '.' or '@'"),
+    ],
+)
+def test_bad_grid_rows_are_named(rows, message):
+    data = instance_json(
+        grid={"width": 3, "height": 2, "rows": rows}, agents=[{"id": "a", "start": [0, 0], "goal": [1, 1]}]
+    )
+    assert error_of(parse_instance, data) == message
+
+
+def test_a_start_on_a_blocked_row_cell_is_refused():
+    data = instance_json(
+        grid={"width": 3, "height": 2, "rows": ["...", "@.."]}, agents=[{"id": "a", "start": [0, 0], "goal": [1, 1]}]
+    )
+    assert error_of(parse_instance, data) == "agents[0].start: [0, 0] is an obstacle"
 
 
 def test_not_an_object():

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from app.core.domain import MAX_AGENTS, MAX_HORIZON, DomainError
+from app.core.domain import DEFAULT_LIMITS, MAX_AGENTS, DomainError, Limits
 from app.core.instances import (
     MOVINGAI_DIR,
     MOVINGAI_MAPS,
@@ -185,7 +185,7 @@ def test_horizon_is_derived_from_4_connected_distances():
     a0 = empty.agents[0]
     assert bfs(empty, a0.start)[a0.goal] == abs(a0.start[0] - a0.goal[0]) + abs(a0.start[1] - a0.goal[1])
     assert load_shipped_movingai("empty-8-8", 3, horizon=40).horizon == 40
-    assert load_shipped_movingai("warehouse-10-20-10-2-1", 50).horizon <= MAX_HORIZON
+    assert load_shipped_movingai("warehouse-10-20-10-2-1", 50).horizon <= DEFAULT_LIMITS.max_horizon(50)
 
 
 def test_text_and_file_import_agree(tmp_path):
@@ -300,11 +300,12 @@ def test_pickups_added_at_import_are_seeded_reachable_and_counted_by_the_derived
 
 def test_pickups_that_no_horizon_fits_are_refused_naming_the_line():
     """Along a 256-wide serpentine of 1026 steps, twelve pickups visited in the order drawn need far more than
-    1024 steps (each leg is a third of the corridor on average): no draw fits, and the agent's line is named."""
+    the 1024 steps the limits allow (each leg is a third of the corridor on average): no draw fits, and the
+    agent's line is named."""
     text = serpentine_map(256, 4)
     scen = "version 1\n0\ts.map\t256\t7\t0\t6\t1\t6\t1\n"
     with pytest.raises(DomainError, match=r"line 2: agent a0: no 12 pickups drawn in 100 tries") as err:
-        parse_movingai(text, scen, 1, pickups=12, seed=1)
+        parse_movingai(text, scen, 1, pickups=12, seed=1, limits=Limits(max_agent_steps=1024))
     assert err.value.field == "pickups"
 
 
@@ -329,14 +330,16 @@ def serpentine_map(width: int, free_rows: int) -> str:
 
 def test_an_agent_farther_than_any_horizon_is_refused_when_the_horizon_is_derived():
     """A 256-wide serpentine of 4 rows: 4 x 255 + 6 = 1026 steps from the start (column 0, row 0) to the
-    goal (column 0, row 6), more than the longest horizon 1024 (was imported with T = 1024, so that the agent
-    could never finish)."""
+    goal (column 0, row 6), more than the longest horizon 1024 that 2048 agent-steps allow two agents (was
+    imported with T = 1024, so that the agent could never finish)."""
     text = serpentine_map(256, 4)
     scen = "version 1\n0\ts.map\t256\t7\t10\t0\t12\t0\t2\n0\ts.map\t256\t7\t0\t0\t0\t6\t1026\n"
-    assert parse_movingai(text, scen, 1).horizon == 2 * 2 + 10
+    limits = Limits(max_agent_steps=2048)
+    assert parse_movingai(text, scen, 1, limits=limits).horizon == 2 * 2 + 10
     with pytest.raises(DomainError, match=r"line 3: agent a1 needs 1026 steps .* more than the longest horizon 1024"):
-        parse_movingai(text, scen, 2)
-    assert parse_movingai(text, scen, 2, horizon=MAX_HORIZON).horizon == MAX_HORIZON
+        parse_movingai(text, scen, 2, limits=limits)
+    assert parse_movingai(text, scen, 2, horizon=1024, limits=limits).horizon == 1024
+    assert parse_movingai(text, scen, 2).horizon == 2 * 1026 + 10  # the default limits let it finish
 
 
 def test_missing_file_is_a_domain_error(tmp_path):

@@ -8,10 +8,12 @@ Every validation error names the field and the offending value.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 ACTIONS: tuple[str, ...] = ("move-N", "move-S", "move-E", "move-W", "pick-up", "put-down", "wait")
 K = len(ACTIONS)
@@ -20,14 +22,40 @@ _ACTION_NAMES = frozenset(ACTIONS)
 WAIT = ACTION_INDEX["wait"]
 MOVES: dict[str, tuple[int, int]] = {"move-N": (0, 1), "move-S": (0, -1), "move-E": (1, 0), "move-W": (-1, 0)}
 
-# Documented limits: instances beyond these are refused with a clear message.
-MAX_GRID_SIDE = 256
-MAX_AGENTS = 1000
-MAX_HORIZON = 1024
+# Documented default limits (docs/configuration.md): instances beyond them are refused, naming the limit.
+MAX_GRID_CELLS = 2**20  # width x height: orz900d, the benchmark's largest map, has 978,096
+MAX_AGENTS = 10_000
+MAX_AGENT_STEPS = 20_000_000  # agents x horizon, the size of a joint plan
+ROWS_FORM_CELLS = 65_536  # grids with more cells are written as rows of text (see Grid), smaller ones as obstacles
+FREE, BLOCKED = ".", "@"
 
 AGENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
 Cell = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one instance or joint plan may hold; the service reads them from its settings."""
+
+    max_grid_cells: int = MAX_GRID_CELLS
+    max_agents: int = MAX_AGENTS
+    max_agent_steps: int = MAX_AGENT_STEPS  # agents x horizon
+
+    def max_horizon(self, agents: int) -> int:
+        return self.max_agent_steps // max(agents, 1)
+
+    def horizon_problem(self, horizon: int, agents: int) -> str | None:
+        """Why a horizon is too long for this many agents, or None."""
+        if horizon <= self.max_horizon(agents):
+            return None
+        return (
+            f"{horizon} steps for {agents} agents is above the limit of {self.max_agent_steps} "
+            f"agent-steps (agents x horizon): at most {self.max_horizon(agents)} steps"
+        )
+
+
+DEFAULT_LIMITS = Limits()
 
 
 class DomainError(ValueError):
@@ -43,21 +71,63 @@ class DomainError(ValueError):
 
 
 class Grid(BaseModel):
+    """A grid of ``width x height`` cells, held as ``rows``: the lines of the map as text, the first line on top
+    (y = height - 1), ``.`` free and ``@`` blocked; one byte per cell. ``Grid(width=, height=, obstacles=)``
+    builds one from obstacle cells."""
+
     model_config = ConfigDict(frozen=True)
 
     width: int
     height: int
-    obstacles: tuple[Cell, ...] = ()
+    rows: tuple[str, ...]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_obstacles(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "rows" not in data:
+            data = dict(data)
+            data["rows"] = rows_with_obstacles(data["width"], data["height"], data.pop("obstacles", ()))
+        return data
 
     def inside(self, cell: Cell) -> bool:
         return 0 <= cell[0] < self.width and 0 <= cell[1] < self.height
+
+    @cached_property
+    def free_mask(self) -> np.ndarray:
+        """Per cell id ``y * width + x``: True where the cell is free."""
+        text = "".join(reversed(self.rows)).encode("ascii")
+        return np.frombuffer(text, dtype=np.uint8) == ord(FREE)
+
+    @cached_property
+    def obstacles(self) -> tuple[Cell, ...]:
+        """The blocked cells, sorted by x, then y."""
+        ids = np.flatnonzero(~self.free_mask)
+        x, y = ids % self.width, ids // self.width
+        order = np.lexsort((y, x))
+        return tuple(zip(x[order].tolist(), y[order].tolist(), strict=True))
 
     @cached_property
     def blocked(self) -> frozenset[Cell]:
         return frozenset(self.obstacles)
 
     def free(self, cell: Cell) -> bool:
-        return self.inside(cell) and cell not in self.blocked
+        x, y = cell
+        return self.inside(cell) and self.rows[self.height - 1 - y][x] == FREE
+
+    def to_json(self) -> dict[str, Any]:
+        """Obstacles as ``[x, y]`` pairs up to ``ROWS_FORM_CELLS`` cells, rows of text beyond."""
+        if self.width * self.height > ROWS_FORM_CELLS:
+            return {"width": self.width, "height": self.height, "rows": list(self.rows)}
+        return {"width": self.width, "height": self.height, "obstacles": [list(c) for c in self.obstacles]}
+
+
+def rows_with_obstacles(width: int, height: int, obstacles) -> tuple[str, ...]:
+    """The rows of a ``width x height`` grid (the first on top) with these cells ``[x, y]`` blocked."""
+    cells = bytearray(FREE.encode() * (width * height))
+    for x, y in obstacles:
+        cells[(height - 1 - y) * width + x] = ord(BLOCKED)
+    text = cells.decode("ascii")
+    return tuple(text[r * width : (r + 1) * width] for r in range(height))
 
 
 class Agent(BaseModel):
@@ -92,11 +162,7 @@ class Instance(BaseModel):
     def to_json(self) -> dict[str, Any]:
         return {
             "name": self.name,
-            "grid": {
-                "width": self.grid.width,
-                "height": self.grid.height,
-                "obstacles": [list(c) for c in self.grid.obstacles],
-            },
+            "grid": self.grid.to_json(),
             "horizon": self.horizon,
             "agents": [
                 {"id": a.id, "start": list(a.start), "pickups": [list(p) for p in a.pickups], "goal": list(a.goal)}
@@ -186,15 +252,39 @@ def _cells(value: Any, field: str, grid: tuple[int, int]) -> list[Cell]:
     return [_cell(v, f"{field}[{i}]", grid) for i, v in enumerate(value)]
 
 
-def parse_grid(data: Any, field: str = "grid") -> Grid:
+def parse_grid(data: Any, field: str = "grid", limits: Limits | None = DEFAULT_LIMITS) -> Grid:
+    """A grid ``{"width", "height", "obstacles": [[x, y], ...]}`` or ``{"width", "height", "rows": [...]}``
+    (see :class:`Grid`); ``limits=None`` for a grid checked before (a stored job's)."""
     data = _require_mapping(data, field)
     for key in ("width", "height"):
         if key not in data:
             raise DomainError(f"{field}.{key}", "is required")
-    width = _int(data["width"], f"{field}.width", minimum=1, maximum=MAX_GRID_SIDE)
-    height = _int(data["height"], f"{field}.height", minimum=1, maximum=MAX_GRID_SIDE)
+    width = _int(data["width"], f"{field}.width", minimum=1)
+    height = _int(data["height"], f"{field}.height", minimum=1)
+    if limits is not None and width * height > limits.max_grid_cells:
+        raise DomainError(
+            field, f"{width}x{height} is {width * height} cells, above the limit of {limits.max_grid_cells} cells"
+        )
+    if "rows" in data:
+        if data.get("obstacles"):
+            raise DomainError(f"{field}.rows", "give either 'rows' or 'obstacles', not both")
+        return Grid(width=width, height=height, rows=_rows(data["rows"], f"{field}.rows", width, height))
     obstacles = _cells(data.get("obstacles"), f"{field}.obstacles", (width, height))
-    return Grid(width=width, height=height, obstacles=tuple(dict.fromkeys(obstacles)))
+    return Grid(width=width, height=height, obstacles=obstacles)
+
+
+def _rows(value: Any, field: str, width: int, height: int) -> tuple[str, ...]:
+    if not isinstance(value, (list, tuple)) or len(value) != height:
+        what = f"{len(value)} rows" if isinstance(value, (list, tuple)) else _show(value)
+        raise DomainError(field, f"expected {height} rows (the height), one string per map line, got {what}")
+    for r, row in enumerate(value):
+        if not isinstance(row, str) or len(row) != width:
+            what = f"{len(row)} characters" if isinstance(row, str) else _show(row)
+            raise DomainError(f"{field}[{r}]", f"expected {width} characters (the width), got {what}")
+        bad = set(row) - {FREE, BLOCKED}
+        if bad:
+            raise DomainError(f"{field}[{r}]", f"{_show(min(bad))} at column {row.index(min(bad))} is not '.' or '@'")
+    return tuple(value)
 
 
 def _parse_agent(data: Any, field: str, grid: Grid) -> Agent:
@@ -218,22 +308,22 @@ def _parse_agent(data: Any, field: str, grid: Grid) -> Agent:
     else:
         pickups = _cells(data.get("pickups"), f"{field}.pickups", size)
         pickup_field = f"{field}.pickups"
-    blocked = grid.blocked
-    if start in blocked:
+    if not grid.free(start):
         raise DomainError(f"{field}.start", f"[{start[0]}, {start[1]}] is an obstacle")
-    if goal in blocked:
+    if not grid.free(goal):
         raise DomainError(f"{field}.goal", f"[{goal[0]}, {goal[1]}] is an obstacle")
     for i, p in enumerate(pickups):
-        if p in blocked:
+        if not grid.free(p):
             where = pickup_field if pickup_field.endswith("pickup") else f"{pickup_field}[{i}]"
             raise DomainError(where, f"[{p[0]}, {p[1]}] is an obstacle")
     return Agent(id=agent_id, start=start, pickups=tuple(pickups), goal=goal)
 
 
-def parse_instance(data: Any, field: str = "") -> Instance:
+def parse_instance(data: Any, field: str = "", limits: Limits | None = DEFAULT_LIMITS) -> Instance:
     """Validate instance JSON (DESIGN section 4) and return an :class:`Instance`.
 
     ``field`` prefixes error paths (``"instance"`` inside a request body; empty for a whole document).
+    ``limits=None`` skips the size limits, for an instance checked before (a stored job's).
     """
     if isinstance(data, Instance):
         return data
@@ -244,15 +334,18 @@ def parse_instance(data: Any, field: str = "") -> Instance:
         raise DomainError(f"{prefix}name", f"{_show(name)} is not a name (a string of at most 200 characters)")
     if "grid" not in data:
         raise DomainError(f"{prefix}grid", "is required")
-    grid = parse_grid(data["grid"], f"{prefix}grid")
-    if "horizon" not in data:
-        raise DomainError(f"{prefix}horizon", "is required")
-    horizon = _int(data["horizon"], f"{prefix}horizon", minimum=1, maximum=MAX_HORIZON)
+    grid = parse_grid(data["grid"], f"{prefix}grid", limits)
     raw_agents = data.get("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
         raise DomainError(f"{prefix}agents", f"expected a non-empty list of agents, got {_show(raw_agents)}")
-    if len(raw_agents) > MAX_AGENTS:
-        raise DomainError(f"{prefix}agents", f"{len(raw_agents)} agents is above the limit {MAX_AGENTS}")
+    if limits is not None and len(raw_agents) > limits.max_agents:
+        raise DomainError(f"{prefix}agents", f"{len(raw_agents)} agents is above the limit of {limits.max_agents}")
+    if "horizon" not in data:
+        raise DomainError(f"{prefix}horizon", "is required")
+    horizon = _int(data["horizon"], f"{prefix}horizon", minimum=1)
+    problem = limits.horizon_problem(horizon, len(raw_agents)) if limits is not None else None
+    if problem:
+        raise DomainError(f"{prefix}horizon", problem)
     agents: list[Agent] = []
     seen_ids: dict[str, int] = {}
     seen_starts: dict[Cell, int] = {}
@@ -278,11 +371,11 @@ def _is_action(value: Any) -> bool:
     return isinstance(value, str) and value in ACTION_INDEX
 
 
-def _parse_row(value: Any, field: str) -> list[str]:
+def _parse_row(value: Any, field: str, max_steps: int | None) -> list[str]:
     if not isinstance(value, (list, tuple)):
         raise DomainError(field, f"expected a list of actions, got {_show(value)}")
-    if len(value) > MAX_HORIZON:
-        raise DomainError(field, f"{len(value)} actions is above the limit {MAX_HORIZON}")
+    if max_steps is not None and len(value) > max_steps:
+        raise DomainError(field, f"{len(value)} actions is above the limit of {max_steps} for this many agents")
     row = list(value)
     # checked as a whole first: rows are parsed at every simulation, and naming each step costs more than the check
     try:
@@ -295,7 +388,14 @@ def _parse_row(value: Any, field: str) -> list[str]:
     return row
 
 
-def _rows_by_agent(plans: Any, instance: Instance | None, field: str) -> tuple[list[str], list[list[str]]]:
+def _rows_by_agent(
+    plans: Any, instance: Instance | None, field: str, limits: Limits | None
+) -> tuple[list[str], list[list[str]]]:
+    if isinstance(plans, (dict, list, tuple)) and limits is not None and len(plans) > limits.max_agents:
+        raise DomainError(field, f"{len(plans)} agents is above the limit of {limits.max_agents}")
+    max_steps = (
+        limits.max_horizon(len(plans)) if limits is not None and isinstance(plans, (dict, list, tuple)) else None
+    )
     if isinstance(plans, dict):
         if not plans:
             raise DomainError(field, "no plans given")
@@ -313,9 +413,7 @@ def _rows_by_agent(plans: Any, instance: Instance | None, field: str) -> tuple[l
             for aid in ids:
                 if not isinstance(aid, str) or not AGENT_ID_PATTERN.match(aid):
                     raise DomainError(f"{field}.{aid}", f"{_show(aid)} is not a valid agent id")
-            if len(ids) > MAX_AGENTS:
-                raise DomainError(field, f"{len(ids)} agents is above the limit {MAX_AGENTS}")
-        return ids, [_parse_row(plans[aid], f"{field}.{aid}") for aid in ids]
+        return ids, [_parse_row(plans[aid], f"{field}.{aid}", max_steps) for aid in ids]
     if isinstance(plans, (list, tuple)):
         if not plans:
             raise DomainError(field, "no plans given")
@@ -324,14 +422,14 @@ def _rows_by_agent(plans: Any, instance: Instance | None, field: str) -> tuple[l
                 raise DomainError(field, f"{len(plans)} plans given for {len(instance.agents)} agents of the instance")
             ids = instance.agent_ids
         else:
-            if len(plans) > MAX_AGENTS:
-                raise DomainError(field, f"{len(plans)} agents is above the limit {MAX_AGENTS}")
             ids = [f"a{i}" for i in range(len(plans))]
-        return ids, [_parse_row(row, f"{field}[{i}]") for i, row in enumerate(plans)]
+        return ids, [_parse_row(row, f"{field}[{i}]", max_steps) for i, row in enumerate(plans)]
     raise DomainError(field, f"expected an object by agent id or a list of action lists, got {_show(plans)}")
 
 
-def parse_joint_plan(plans: Any, instance: Instance | dict | None = None, field: str = "plans") -> JointPlan:
+def parse_joint_plan(
+    plans: Any, instance: Instance | dict | None = None, field: str = "plans", limits: Limits | None = DEFAULT_LIMITS
+) -> JointPlan:
     """Validate plans (a mapping by agent id, or a list in agent order) into a :class:`JointPlan`.
 
     With an instance, shorter plans are padded with ``wait`` up to the horizon (reported in ``padded``);
@@ -341,8 +439,8 @@ def parse_joint_plan(plans: Any, instance: Instance | dict | None = None, field:
     if isinstance(plans, JointPlan):
         return plans
     if isinstance(instance, dict):
-        instance = parse_instance(instance)
-    ids, rows = _rows_by_agent(plans, instance, field)
+        instance = parse_instance(instance, limits=limits)
+    ids, rows = _rows_by_agent(plans, instance, field, limits)
     if instance is not None:
         horizon = instance.horizon
         for aid, row, i in zip(ids, rows, range(len(rows))):
@@ -358,10 +456,10 @@ def parse_joint_plan(plans: Any, instance: Instance | dict | None = None, field:
     return JointPlan(agent_ids=tuple(ids), actions=actions, padded=padded)
 
 
-def parse_joint_plan_document(data: Any) -> tuple[JointPlan, Instance | None]:
+def parse_joint_plan_document(data: Any, limits: Limits | None = DEFAULT_LIMITS) -> tuple[JointPlan, Instance | None]:
     """A joint-plan document ``{"plans": ..., "instance": {...}?}`` (DESIGN section 4)."""
     data = _require_mapping(data, "document")
     if "plans" not in data:
         raise DomainError("plans", "is required")
-    instance = parse_instance(data["instance"], "instance") if data.get("instance") is not None else None
-    return parse_joint_plan(data["plans"], instance), instance
+    instance = parse_instance(data["instance"], "instance", limits) if data.get("instance") is not None else None
+    return parse_joint_plan(data["plans"], instance, limits=limits), instance

@@ -13,11 +13,14 @@ MovingAI's y grows downward (row 0 is the top line of the map). We flip it: ``x 
 (y + 1) goes up one line in the file, as a picture of the map drawn with north up shows it. Scenario
 coordinates are flipped the same way. The scenario's last column is an 8-connected (octile) length and is
 ignored; distances here are 4-connected BFS. Without a given horizon,
-``T = min(MAX_HORIZON, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``, and a
-chosen agent whose distance alone is above ``MAX_HORIZON`` (long mazes) is refused, naming its line.
+``T = min(longest, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``, where
+``longest`` is the longest horizon the limits allow for that many agents (``Limits.max_horizon``), and a
+chosen agent whose distance alone is above ``longest`` is refused, naming its line.
 Scenarios have no pickups; ``pickups=K`` adds K per agent, drawn at random (seeded by ``seed``) from the free
-cells its start can reach, again until its whole task alone fits ``MAX_HORIZON``; the derived horizon then
+cells its start can reach, again until its whole task alone fits ``longest``; the derived horizon then
 counts the whole task (moves, pick-ups and the put-down) instead of the start-goal distance.
+The grid keeps the map's lines as its rows (``.`` free, ``@`` blocked; ``G`` and ``S`` read as free, ``O``,
+``T`` and ``W`` as blocked), so an instance JSON of a large map holds them as text (see ``Grid.to_json``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,17 @@ from pathlib import Path
 
 from scipy.sparse.csgraph import connected_components
 
-from app.core.domain import MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON, Cell, DomainError, Grid, Instance, parse_instance
+from app.core.domain import (
+    BLOCKED,
+    DEFAULT_LIMITS,
+    FREE,
+    Cell,
+    DomainError,
+    Grid,
+    Instance,
+    Limits,
+    parse_instance,
+)
 from app.core.grid import UNREACHABLE, GridIndex, Task, grid_index
 from app.core.mapf.astar import shortest_length
 
@@ -124,6 +137,7 @@ _PICKUP_DRAWS = 100  # draws of one agent's pickups before its task is refused a
 _BLOCKED = frozenset("@OTW")
 BYTE_ORDER_MARK = "\ufeff"
 _FREE = frozenset(".GS")
+_TO_GRID_ROW = str.maketrans({**{c: FREE for c in _FREE}, **{c: BLOCKED for c in _BLOCKED}})
 
 
 def load_movingai(
@@ -134,6 +148,7 @@ def load_movingai(
     *,
     pickups: int = 0,
     seed: int = 0,
+    limits: Limits = DEFAULT_LIMITS,
 ) -> Instance:
     """The first ``agents`` rows of a MovingAI scenario on its map, read from files (see the module docstring)."""
     map_path, scen_path = Path(map_path), Path(scen_path)
@@ -144,7 +159,7 @@ def load_movingai(
         except OSError as exc:
             raise DomainError(field, f"cannot read {path}: {exc.strerror or exc}") from exc
     name = movingai_name(scen_path.stem, agents, pickups, seed)
-    return parse_movingai(texts[0], texts[1], agents, horizon, name=name, pickups=pickups, seed=seed)
+    return parse_movingai(texts[0], texts[1], agents, horizon, name=name, pickups=pickups, seed=seed, limits=limits)
 
 
 def movingai_name(scen_stem: str, agents: int, pickups: int = 0, seed: int = 0) -> str:
@@ -168,6 +183,7 @@ def parse_movingai(
     name: str | None = None,
     pickups: int = 0,
     seed: int = 0,
+    limits: Limits = DEFAULT_LIMITS,
 ) -> Instance:
     """An instance from the text of a ``.map`` and a ``.scen`` file: the scenario's first ``agents`` rows.
 
@@ -176,20 +192,24 @@ def parse_movingai(
     like their goals, must be distinct (as in the benchmark's own scenarios), each error naming the lines. A
     UTF-8 byte order mark at the start of either text (files saved by some Windows editors) is ignored.
     """
-    if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= MAX_AGENTS:
-        raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to {MAX_AGENTS}")
+    if isinstance(agents, bool) or not isinstance(agents, int) or not 1 <= agents <= limits.max_agents:
+        raise DomainError("agents", f"{agents!r} is not a number of agents from 1 to the limit {limits.max_agents}")
     if isinstance(pickups, bool) or not isinstance(pickups, int) or not 0 <= pickups <= MAX_IMPORT_PICKUPS:
         raise DomainError("pickups", f"{pickups!r} is not a number of pickups per agent from 0 to {MAX_IMPORT_PICKUPS}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise DomainError("seed", f"{seed!r} is not a non-negative integer")
-    width, height, blocked = parse_movingai_map(map_text.removeprefix(BYTE_ORDER_MARK))
+    width, height, map_rows = parse_movingai_map(map_text.removeprefix(BYTE_ORDER_MARK))
+    if width * height > limits.max_grid_cells:
+        raise DomainError(
+            "map", f"{width}x{height} is {width * height} cells, above the limit of {limits.max_grid_cells} cells"
+        )
     rows = _parse_scen(scen_text.removeprefix(BYTE_ORDER_MARK), width, height, agents)
     flip = lambda x, y: (x, height - 1 - y)  # noqa: E731
     chosen = []
     first_line: dict[tuple[str, int, int], int] = {}
     for line_no, (sx, sy, gx, gy) in rows[:agents]:
         for what, (x, y) in (("start", (sx, sy)), ("goal", (gx, gy))):
-            if (x, y) in blocked:
+            if map_rows[y][x] == BLOCKED:
                 raise DomainError("scen", f"line {line_no}: the {what} (column {x}, row {y}) is an obstacle on the map")
             # two agents without pickups cannot both end on one goal: refused here rather than solved in vain
             earlier = first_line.setdefault((what, x, y), line_no)
@@ -198,30 +218,35 @@ def parse_movingai(
                     "scen", f"line {line_no}: the {what} (column {x}, row {y}) is also the {what} of line {earlier}"
                 )
         chosen.append((flip(sx, sy), flip(gx, gy)))
-    obstacles = sorted(flip(x, y) for x, y in blocked)
-    grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
+    grid = Grid(width=width, height=height, rows=map_rows)
     line_numbers = [line_no for line_no, _ in rows[:agents]]
     index = grid_index(grid) if pickups or horizon is None else None
-    drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers) if pickups else [[] for _ in chosen]
+    longest = limits.max_horizon(agents)
+    drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers, longest) if pickups else [[] for _ in chosen]
     if horizon is None:
-        horizon = _derived_horizon(index, chosen, line_numbers, drawn)
+        horizon = _derived_horizon(index, chosen, line_numbers, drawn, longest)
     data = {
         "name": name or movingai_name("movingai", agents, pickups, seed),
-        "grid": {"width": width, "height": height, "obstacles": [list(c) for c in obstacles]},
+        "grid": {"width": width, "height": height, "rows": map_rows},
         "horizon": horizon,
         "agents": [
             {"id": f"a{i}", "start": list(s), "pickups": [list(p) for p in ps], "goal": list(g)}
             for i, ((s, g), ps) in enumerate(zip(chosen, drawn))
         ],
     }
-    return parse_instance(data)
+    return parse_instance(data, limits=limits)
 
 
 def _drawn_pickups(
-    index: GridIndex, chosen: list[tuple[Cell, Cell]], per_agent: int, seed: int, line_numbers: list[int]
+    index: GridIndex,
+    chosen: list[tuple[Cell, Cell]],
+    per_agent: int,
+    seed: int,
+    line_numbers: list[int],
+    longest: int,
 ) -> list[list[Cell]]:
     """``per_agent`` pickups for each agent, from the free cells its start reaches, drawn again until its whole
-    task alone fits ``MAX_HORIZON``; the same for the same seed."""
+    task alone fits the ``longest`` horizon allowed; the same for the same seed."""
     rng = random.Random(f"movingai-pickups:{seed}")
     _, labels = connected_components(index.graph, directed=False)
     reachable: dict[int, list[int]] = {}
@@ -236,20 +261,21 @@ def _drawn_pickups(
             picks = [rng.choice(cells) for _ in range(per_agent)]
             if int(labels[index.cell_id(goal)]) != component:  # no task fits: said where the horizon is derived
                 break
-            if shortest_length(index, Task(index.cell_id(start), tuple(picks), index.cell_id(goal))) <= MAX_HORIZON:
+            if shortest_length(index, Task(index.cell_id(start), tuple(picks), index.cell_id(goal))) <= longest:
                 break
         else:
             raise DomainError(
                 "pickups",
                 f"line {line_no}: agent a{i}: no {per_agent} pickups drawn in "
-                f"{_PICKUP_DRAWS} tries let its task fit the longest horizon {MAX_HORIZON}",
+                f"{_PICKUP_DRAWS} tries let its task fit the longest horizon {longest}",
             )
         drawn.append([index.cell(c) for c in picks])
     return drawn
 
 
-def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
-    """Width, height and the blocked cells as (column, row) in the file's own coordinates (row 0 on top)."""
+def parse_movingai_map(text: str) -> tuple[int, int, tuple[str, ...]]:
+    """Width, height and the map's lines (row 0 on top) as :class:`~app.core.domain.Grid` rows: ``.`` free,
+    ``@`` blocked."""
     lines = text.splitlines()
     header: dict[str, str] = {}
     i = 0
@@ -275,18 +301,19 @@ def parse_movingai_map(text: str) -> tuple[int, int, set[tuple[int, int]]]:
         grid_lines.pop()
     if len(grid_lines) != height:
         raise DomainError("map", f"the header says height {height} but {len(grid_lines)} map lines follow")
-    blocked = set()
+    rows = []
     for row, line in enumerate(grid_lines):
         if len(line) != width:
             raise DomainError("map", f"line {i + 2 + row}: {len(line)} characters, the header says width {width}")
-        for col, ch in enumerate(line):
-            if ch in _BLOCKED:
-                blocked.add((col, row))
-            elif ch not in _FREE:
-                raise DomainError(
-                    "map", f"line {i + 2 + row}, column {col}: unknown character {ch!r} (free: . G S; blocked: @ O T W)"
-                )
-    return width, height, blocked
+        unknown = set(line) - _BLOCKED - _FREE
+        if unknown:
+            col = min(line.index(ch) for ch in unknown)
+            raise DomainError(
+                "map",
+                f"line {i + 2 + row}, column {col}: unknown character {line[col]!r} (free: . G S; blocked: @ O T W)",
+            )
+        rows.append(line.translate(_TO_GRID_ROW))
+    return width, height, tuple(rows)
 
 
 def _header_int(header: dict[str, str], key: str) -> int:
@@ -296,8 +323,8 @@ def _header_int(header: dict[str, str], key: str) -> int:
             "map", f"header '{key}' is {'missing' if value is None else repr(value)}: expected a positive integer"
         )
     number = int(value)
-    if not 1 <= number <= MAX_GRID_SIDE:
-        raise DomainError("map", f"{key} {number} is outside 1..{MAX_GRID_SIDE}")
+    if number < 1:
+        raise DomainError("map", f"header '{key}' is 0: expected a positive integer")
     return number
 
 
@@ -337,7 +364,11 @@ def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[i
 
 
 def _derived_horizon(
-    index: GridIndex, chosen: list[tuple[Cell, Cell]], line_numbers: list[int], pickups: list[list[Cell]]
+    index: GridIndex,
+    chosen: list[tuple[Cell, Cell]],
+    line_numbers: list[int],
+    pickups: list[list[Cell]],
+    longest_allowed: int,
 ) -> int:
     longest = 0
     for i, ((start, goal), line_no, picks) in enumerate(zip(chosen, line_numbers, pickups)):
@@ -347,19 +378,19 @@ def _derived_horizon(
                 "scen",
                 f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the start {list(start)}",
             )
-        if d > MAX_HORIZON:  # no horizon allowed would let this agent finish: say so rather than import it
+        if d > longest_allowed:  # no horizon allowed would let this agent finish: say so rather than import it
             raise DomainError(
                 "scen",
                 f"line {line_no}: agent a{i} needs {d} steps from its start to its goal, more "
-                f"than the longest horizon {MAX_HORIZON}: take fewer agents, or give a horizon "
-                "to import them anyway (that agent cannot finish)",
+                f"than the longest horizon {longest_allowed} for {len(chosen)} agents: take fewer agents, "
+                "or give a horizon to import them anyway (that agent cannot finish)",
             )
         if picks:  # the whole task: to each pickup in order, a pick-up at each, then the goal and the put-down
             d = shortest_length(
                 index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks), index.cell_id(goal))
             )
         longest = max(longest, d)
-    return min(MAX_HORIZON, 2 * longest + 10)
+    return min(longest_allowed, 2 * longest + 10)
 
 
 def maze_rows(rooms: int, corridor: int, seed: int) -> list[str]:

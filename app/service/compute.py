@@ -19,7 +19,7 @@ from typing import Any
 import orjson
 
 from app.api_models import Detail
-from app.core.domain import DomainError, Instance, parse_instance
+from app.core.domain import DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance, parse_joint_plan
 from app.core.models import Analysis, Conflict, RepairReport
 from app.core.tensor.analysis import analyze
 from app.service import figures
@@ -27,29 +27,40 @@ from app.service.models import IterationSummary
 from app.service.processes import Lifeline, prepare_child, process_context
 
 
-def analyze_to_json(plans: Any, instance: dict | None, params: dict[str, Any], detail: Detail = "default") -> bytes:
+def analyze_to_json(
+    plans: Any,
+    instance: dict | None,
+    params: dict[str, Any],
+    detail: Detail = "default",
+    limits: Limits | None = DEFAULT_LIMITS,
+) -> bytes:
     """The core analysis encoded as JSON here, in the worker (big analyses are megabytes of JSON, which
     would stall the server's event loop), with its CP factors for ``detail="full"`` only. Raises DomainError
     for bad input; a ValueError of the numerics (such as Tucker ranks larger than the tensor) is bad input in
-    ``params``."""
-    return _analysis(plans, instance, params, cp_factors=detail == "full").model_dump_json().encode()
+    ``params``. ``limits=None`` for a stored job's plans, checked before."""
+    return _analysis(plans, instance, params, detail == "full", limits).model_dump_json().encode()
 
 
-def _analysis(plans: Any, instance: dict | None, params: dict[str, Any], cp_factors: bool) -> Analysis:
+def _analysis(
+    plans: Any, instance: dict | None, params: dict[str, Any], cp_factors: bool, limits: Limits | None
+) -> Analysis:
     try:
-        parsed = parse_instance(instance, "instance") if instance is not None else None
-        return analyze(plans, parsed, cp_factors=cp_factors, **params)
+        parsed = parse_instance(instance, "instance", limits) if instance is not None else None
+        return analyze(parse_joint_plan(plans, parsed, limits=limits), parsed, cp_factors=cp_factors, **params)
     except DomainError:
         raise
     except ValueError as exc:
         raise DomainError("params", str(exc)) from None
 
 
-def analysis_figures_to_json(plans: Any, instance: dict | None, params: dict[str, Any]) -> bytes:
+def analysis_figures_to_json(
+    plans: Any, instance: dict | None, params: dict[str, Any], limits: Limits = DEFAULT_LIMITS
+) -> bytes:
     """The body of POST /figures/analyze, encoded: the analysis, its exact conflicts, the agents' colours and
     every figure of the joint plan."""
-    analysis = _analysis(plans, instance, params, cp_factors=False)  # no figure draws the CP factors
-    built = figures.all_figures(analysis, parse_instance(instance, "instance") if instance is not None else None)
+    analysis = _analysis(plans, instance, params, False, limits)  # no figure draws the CP factors
+    parsed = parse_instance(instance, "instance", limits) if instance is not None else None
+    built = figures.all_figures(analysis, parsed)
     built["convergence"] = {"error": "a single joint plan has no iterations: convergence is shown for runs"}
     document = analysis.model_dump(mode="json")
     return figures.encode_json(
@@ -72,7 +83,7 @@ def _stored_analysis(document: bytes) -> Analysis:
 @functools.lru_cache(maxsize=4)
 def _stored_instance(document: bytes) -> Instance:
     """A job's instance, parsed once per worker (hundreds of agents take tens of milliseconds to check)."""
-    return parse_instance(orjson.loads(document))
+    return parse_instance(orjson.loads(document), limits=None)
 
 
 def figure_to_json(
@@ -153,14 +164,19 @@ class AnalysisPool:
         self._starting = [_STARTER.submit(start_workers)]
 
     async def analyze_json(
-        self, plans: Any, instance: dict | None, params: dict[str, Any], detail: Detail = "default"
+        self,
+        plans: Any,
+        instance: dict | None,
+        params: dict[str, Any],
+        detail: Detail = "default",
+        limits: Limits | None = DEFAULT_LIMITS,
     ) -> bytes:
         """The Analysis JSON document (CP factors with ``detail="full"``), encoded (the cheapest way to send it
-        on); raises DomainError for bad input."""
+        on); raises DomainError for bad input. ``limits=None`` for a stored job's plans, checked before."""
         started = time.perf_counter()
         outcome = "invalid"
         try:
-            document = await self.run(analyze_to_json, plans, instance, params, detail)
+            document = await self.run(analyze_to_json, plans, instance, params, detail, limits)
             outcome = "ok"
             return document
         except AnalysisTimeout:

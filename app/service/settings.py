@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from app.core.domain import MAX_AGENT_STEPS, MAX_AGENTS, MAX_GRID_CELLS, Limits
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -32,6 +33,13 @@ class Settings(BaseSettings):
     )
     max_queued_jobs: int = Field(default=10_000, ge=1, description="solves waiting; POST /solve gets 429 beyond")
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="request body limit (413 beyond)")
+    max_grid_cells: int = Field(
+        default=MAX_GRID_CELLS, ge=1, description="cells (width x height) of an instance's grid (422 beyond)"
+    )
+    max_agents: int = Field(default=MAX_AGENTS, ge=1, description="agents of an instance or a joint plan (422 beyond)")
+    max_agent_steps: int = Field(
+        default=MAX_AGENT_STEPS, ge=1, description="agents x horizon of an instance or a joint plan (422 beyond)"
+    )
     analysis_workers: int = Field(
         default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
     )
@@ -69,6 +77,11 @@ class Settings(BaseSettings):
     webhook_poll_interval: float = Field(
         default=1.0, gt=0, le=60, description="seconds between two looks for due webhooks"
     )
+
+    @property
+    def limits(self) -> Limits:
+        """The size limits every instance and joint plan is checked against."""
+        return Limits(self.max_grid_cells, self.max_agents, self.max_agent_steps)
 
     @property
     def distributed(self) -> bool:

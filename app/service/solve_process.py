@@ -60,7 +60,7 @@ def run_job(
                 os._exit(0)
 
         try:
-            instance = parse_instance(job.instance)
+            instance = parse_instance(job.instance, limits=None)  # checked when the job was made
             config = SolveConfig.model_validate(job.config)
             log.info("solve started, after %d committed iteration(s)", len(done))
             result = asyncio.run(

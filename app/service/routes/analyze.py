@@ -30,5 +30,7 @@ async def analyze_plan(
     The computation runs in a worker process; the answer is the core `Analysis` JSON, with `cp` null unless
     `detail=full`. Where the rank search passes `params.rank_time_limit`, `cp_rank` is the best upper bound
     found, `cp_rank_exact` false and `cp_rank_message` says so."""
-    document = await services.analysis.analyze_json(body.plans, body.instance, body.params.model_dump(), detail)
+    document = await services.analysis.analyze_json(
+        body.plans, body.instance, body.params.model_dump(), detail, services.settings.limits
+    )
     return Response(document, media_type="application/json")

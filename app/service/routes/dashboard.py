@@ -212,7 +212,7 @@ async def _final_analysis(services, job: Job) -> bytes:
     analysis = await services.db(services.repository.final_analysis, job.id)
     if analysis is None:
         params = SolveConfig.model_validate(job.config).analysis_params().model_dump()
-        document = await services.analysis.analyze_json(job.final_plans, job.instance, params)
+        document = await services.analysis.analyze_json(job.final_plans, job.instance, params, limits=None)
         analysis = await services.db(services.repository.store_final_analysis, job.id, document)
     return analysis
 
@@ -238,6 +238,6 @@ async def analyze_figures(
 ) -> Response:
     """The body of POST /analyze; the answer adds the figures the analyze page draws."""
     document = await services.analysis.run(
-        compute.analysis_figures_to_json, body.plans, body.instance, body.params.model_dump()
+        compute.analysis_figures_to_json, body.plans, body.instance, body.params.model_dump(), services.settings.limits
     )
     return Response(document, media_type="application/json")

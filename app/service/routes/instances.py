@@ -8,8 +8,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, UploadFile
 
-from app.core.domain import MAX_AGENTS, MAX_HORIZON
 from app.core.instances import MAX_IMPORT_PICKUPS, movingai_name, parse_movingai
+from app.service.deps import ServicesDep
 from app.service.errors import ApiError
 
 router = APIRouter(prefix="/instances", tags=["instances"])
@@ -24,10 +24,11 @@ async def _text(upload: UploadFile, field: str) -> str:
 
 @router.post("/movingai", response_model=dict[str, Any], summary="Import a MovingAI map and scenario")
 async def import_movingai(
+    services: ServicesDep,
     map_file: Annotated[UploadFile, File(alias="map", description="the .map file")],
     scen_file: Annotated[UploadFile, File(alias="scen", description="the .scen file")],
-    agents: Annotated[int, Form(ge=1, le=MAX_AGENTS, description="take the scenario's first K agents")],
-    horizon: Annotated[int | None, Form(ge=1, le=MAX_HORIZON, description="T; default derived (see docs)")] = None,
+    agents: Annotated[int, Form(ge=1, description="take the scenario's first K agents (at most the agent limit)")],
+    horizon: Annotated[int | None, Form(ge=1, description="T; default derived (see docs)")] = None,
     pickups: Annotated[
         int,
         Form(
@@ -45,6 +46,14 @@ async def import_movingai(
     # named as the command names it
     name = movingai_name(PurePath(scen_file.filename).stem[:160], agents, pickups, seed) if scen_file.filename else None
     instance = await asyncio.to_thread(
-        parse_movingai, map_text, scen_text, agents, horizon, name=name, pickups=pickups, seed=seed
+        parse_movingai,
+        map_text,
+        scen_text,
+        agents,
+        horizon,
+        name=name,
+        pickups=pickups,
+        seed=seed,
+        limits=services.settings.limits,
     )
     return instance.to_json()

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Body, Header, Response
 from sqlalchemy.exc import IntegrityError
 
 from app.api_models import JobStatus, SolveAccepted, SolveRequest
-from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
+from app.core.domain import ACTIONS, DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
 from app.llm.planner import LLMEnvironment
@@ -82,12 +82,14 @@ def check_planner_settings(config, *, distributed: bool) -> None:
         )
 
 
-def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: bool) -> Job:
+def build_job(
+    body: SolveRequest, key: str | None, digest: str, *, distributed: bool, limits: Limits = DEFAULT_LIMITS
+) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
         instance = preset(body.preset, body.seed)
     else:
-        instance = parse_instance(body.instance, "instance")
+        instance = parse_instance(body.instance, "instance", limits)
     check_tucker_ranks(body.config.tucker_ranks, instance)
     check_planner_settings(body.config, distributed=distributed)
     return Job(
@@ -138,7 +140,14 @@ async def create_solve(
         existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
         if existing is not None:
             return replay(existing, digest, response)
-    job = await asyncio.to_thread(build_job, body, idempotency_key, digest, distributed=services.settings.distributed)
+    job = await asyncio.to_thread(
+        build_job,
+        body,
+        idempotency_key,
+        digest,
+        distributed=services.settings.distributed,
+        limits=services.settings.limits,
+    )
     await check_callback_url(job.callback_url, services.settings)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
         msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
