@@ -29,6 +29,8 @@ import random
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+from numba import njit
 from scipy.sparse.csgraph import connected_components
 
 from app.core.domain import (
@@ -220,11 +222,11 @@ def parse_movingai(
         chosen.append((flip(sx, sy), flip(gx, gy)))
     grid = Grid(width=width, height=height, rows=map_rows)
     line_numbers = [line_no for line_no, _ in rows[:agents]]
-    index = grid_index(grid) if pickups or horizon is None else None
+    index = grid_index(grid) if pickups else None
     longest = limits.max_horizon(agents)
     drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers, longest) if pickups else [[] for _ in chosen]
     if horizon is None:
-        horizon = _derived_horizon(index, chosen, line_numbers, drawn, longest)
+        horizon = _derived_horizon(grid, index, chosen, line_numbers, drawn, longest)
     data = {
         "name": name or movingai_name("movingai", agents, pickups, seed),
         "grid": {"width": width, "height": height, "rows": map_rows},
@@ -364,16 +366,19 @@ def _parse_scen(text: str, width: int, height: int, wanted: int) -> list[tuple[i
 
 
 def _derived_horizon(
-    index: GridIndex,
+    grid: Grid,
+    index: GridIndex | None,
     chosen: list[tuple[Cell, Cell]],
     line_numbers: list[int],
     pickups: list[list[Cell]],
     longest_allowed: int,
 ) -> int:
+    """``2 x`` the longest start-goal distance (whole task with pickups, on ``index``) ``+ 10``, at most
+    ``longest_allowed``."""
+    distances = start_goal_distances(grid, [start for start, _ in chosen], [goal for _, goal in chosen])
     longest = 0
-    for i, ((start, goal), line_no, picks) in enumerate(zip(chosen, line_numbers, pickups)):
-        d = index.distances(index.cell_id(goal))[index.cell_id(start)]
-        if d >= UNREACHABLE:
+    for i, ((start, goal), line_no, picks, d) in enumerate(zip(chosen, line_numbers, pickups, distances, strict=True)):
+        if d < 0:
             raise DomainError(
                 "scen",
                 f"line {line_no}: agent a{i}: the goal {list(goal)} cannot be reached from the start {list(start)}",
@@ -389,8 +394,52 @@ def _derived_horizon(
             d = shortest_length(
                 index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks), index.cell_id(goal))
             )
-        longest = max(longest, d)
+        longest = max(longest, int(d))
     return min(longest_allowed, 2 * longest + 10)
+
+
+def start_goal_distances(grid: Grid, starts: list[Cell], goals: list[Cell]) -> np.ndarray:
+    """The 4-connected distance from each start to its goal (-1 when cut off), by a breadth-first search from
+    the start that stops at the goal: no distance map is kept, so a thousand agents on a million cells take
+    memory for one map, not a thousand."""
+    width = grid.width
+    source = np.array([y * width + x for x, y in starts], dtype=np.int64)
+    target = np.array([y * width + x for x, y in goals], dtype=np.int64)
+    return _distances(grid.free_mask, width, grid.height, source, target)
+
+
+@njit(cache=True)
+def _distances(free, width, height, sources, targets):  # pragma: no cover - compiled
+    ncells = width * height
+    seen = np.zeros(ncells, dtype=np.int32)  # the search (1-based) that last reached each cell
+    depth = np.zeros(ncells, dtype=np.int32)
+    queue = np.empty(ncells, dtype=np.int32)
+    out = np.full(sources.size, -1, dtype=np.int64)
+    for k in range(sources.size):
+        stamp = k + 1
+        head, tail = 0, 1
+        queue[0] = sources[k]
+        seen[sources[k]] = stamp
+        depth[sources[k]] = 0
+        while head < tail:
+            c = queue[head]
+            head += 1
+            if c == targets[k]:
+                out[k] = depth[c]
+                break
+            x, y = c % width, c // width
+            for n in (
+                c + width if y + 1 < height else -1,
+                c - width if y > 0 else -1,
+                c + 1 if x + 1 < width else -1,
+                c - 1 if x > 0 else -1,
+            ):
+                if n >= 0 and free[n] and seen[n] != stamp:
+                    seen[n] = stamp
+                    depth[n] = depth[c] + 1
+                    queue[tail] = n
+                    tail += 1
+    return out
 
 
 def maze_rows(rooms: int, corridor: int, seed: int) -> list[str]:

@@ -6,6 +6,8 @@ sorting hashed (t, cell) keys, O(N*T log(N*T)), never by comparing every pair of
 
 from __future__ import annotations
 
+from itertools import chain
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, field_serializer
 
@@ -19,10 +21,10 @@ _PUT = ACTION_INDEX["put-down"]
 
 
 def action_indices(plan: JointPlan) -> np.ndarray:
-    """The plan as an int array of shape (N, T) of indices into ``ACTIONS``."""
-    return np.array([[ACTION_INDEX[a] for a in row] for row in plan.actions], dtype=np.int64).reshape(
-        len(plan.actions), plan.horizon
-    )
+    """The plan as an int array of shape (N, T) of indices into ``ACTIONS`` (one byte each)."""
+    n, horizon = len(plan.actions), plan.horizon
+    flat = map(ACTION_INDEX.__getitem__, chain.from_iterable(plan.actions))
+    return np.fromiter(flat, dtype=np.int8, count=n * horizon).reshape(n, horizon)
 
 
 class SimulationResult(BaseModel):
@@ -89,11 +91,9 @@ def _move_table(grid) -> np.ndarray:
     An invalid move (off the grid, into an obstacle) and every non-move action leave the agent in its cell.
     """
     width, height = grid.width, grid.height
-    cells = np.arange(width * height, dtype=np.int64)
+    cells = np.arange(width * height, dtype=np.int32)
     x, y = cells % width, cells // width
-    blocked = np.zeros(width * height, dtype=bool)
-    for ox, oy in grid.obstacles:
-        blocked[oy * width + ox] = True
+    blocked = ~grid.free_mask
     table = np.repeat(cells[:, None], len(ACTIONS), axis=1)
     for k in range(4):
         tx, ty = x + _DX[k], y + _DY[k]
@@ -115,13 +115,13 @@ def _transition(instance: Instance, actions: np.ndarray):
     width = instance.grid.width
     flat_table = _move_table(instance.grid).ravel()
     k = len(ACTIONS)
-    cells = np.empty((n, horizon + 1), dtype=np.int64)
+    cells = np.empty((n, horizon + 1), dtype=np.int32)  # cell ids: at most 2^20 cells (Limits)
     cells[:, 0] = [a.start[1] * width + a.start[0] for a in instance.agents]
     for t in range(horizon):
-        cells[:, t + 1] = flat_table[cells[:, t] * k + actions[:, t]]
+        cells[:, t + 1] = flat_table[cells[:, t].astype(np.int64) * k + actions[:, t]]
     invalid = (actions < 4) & (cells[:, 1:] == cells[:, :-1])  # a valid move always changes the cell
     delivered, pickup_state = _replay_deliveries(instance, actions, cells, invalid)
-    positions = np.stack((cells % width, cells // width), axis=2)
+    positions = np.stack((cells % width, cells // width), axis=2).astype(np.int64)
     return positions, invalid, delivered, pickup_state
 
 
@@ -261,7 +261,13 @@ def _vertex_pairs(cells: np.ndarray, ncells: int) -> tuple[np.ndarray, np.ndarra
     n, steps = cells.shape
     keys = (np.arange(steps)[None, :] * ncells + cells).ravel()  # entry f is agent f // steps at t = f % steps
     order = np.argsort(keys, kind="stable")  # equal keys keep increasing agent order
-    p, q = _pairs_within_runs(keys[order])
+    sorted_keys = keys[order]
+    del keys
+    # only the entries of runs of two or more (few): the pairs' arrays then grow with the conflicts, not N x T
+    same = sorted_keys[1:] == sorted_keys[:-1]
+    shared = np.flatnonzero(np.concatenate(([False], same)) | np.concatenate((same, [False])))
+    order = order[shared]
+    p, q = _pairs_within_runs(sorted_keys[shared])
     return order[p] // steps, order[q] // steps, order[p] % steps
 
 
