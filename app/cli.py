@@ -373,7 +373,8 @@ def cmd_solve(args) -> int:
 
     print(
         f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
-        f"T={instance.horizon}, planner {config.planner}, method {config.method}",
+        f"T={instance.horizon}{' (soft)' if instance.horizon_soft else ''}, planner {config.planner}, "
+        f"method {config.method}",
         file=sys.stderr,
         flush=True,
     )
@@ -410,6 +411,11 @@ def format_solve(result) -> str:
             f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
             f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}"
         )
+        if not r.fits_horizon:
+            steps = max(len(row) for row in result.final_plans.values())
+            lines.append(
+                f"the horizon is soft: the plans take {steps} steps, more than its {result.instance['horizon']}"
+            )
         if not r.solved and r.message:  # why: the horizon too short, the time limit, ...
             lines.append(f"repair notes: {r.message}")
     lines.append("final plans (a run of the same action as 'action xN'):")

@@ -140,7 +140,10 @@ class Agent(BaseModel):
 
 
 class Instance(BaseModel):
-    """A multi-agent planning problem: a grid, a horizon T and agents with start, pickups and goal."""
+    """A multi-agent planning problem: a grid, a horizon T and agents with start, pickups and goal.
+
+    ``horizon_soft``: T is a first estimate (a MovingAI import's derived one) rather than a deadline: plans
+    may be longer (a repair returns them when that is what solves it), and T is then their length."""
 
     model_config = ConfigDict(frozen=True)
 
@@ -148,6 +151,7 @@ class Instance(BaseModel):
     grid: Grid
     horizon: int
     agents: tuple[Agent, ...]
+    horizon_soft: bool = False
 
     @property
     def agent_ids(self) -> list[str]:
@@ -164,6 +168,7 @@ class Instance(BaseModel):
             "name": self.name,
             "grid": self.grid.to_json(),
             "horizon": self.horizon,
+            **({"horizon_soft": True} if self.horizon_soft else {}),
             "agents": [
                 {"id": a.id, "start": list(a.start), "pickups": [list(p) for p in a.pickups], "goal": list(a.goal)}
                 for a in self.agents
@@ -346,6 +351,9 @@ def parse_instance(data: Any, field: str = "", limits: Limits | None = DEFAULT_L
     problem = limits.horizon_problem(horizon, len(raw_agents)) if limits is not None else None
     if problem:
         raise DomainError(f"{prefix}horizon", problem)
+    horizon_soft = data.get("horizon_soft", False)
+    if not isinstance(horizon_soft, bool):
+        raise DomainError(f"{prefix}horizon_soft", f"{_show(horizon_soft)} is not true or false")
     agents: list[Agent] = []
     seen_ids: dict[str, int] = {}
     seen_starts: dict[Cell, int] = {}
@@ -364,7 +372,7 @@ def parse_instance(data: Any, field: str = "", limits: Limits | None = DEFAULT_L
         seen_ids[agent.id] = i
         seen_starts[agent.start] = i
         agents.append(agent)
-    return Instance(name=name, grid=grid, horizon=horizon, agents=tuple(agents))
+    return Instance(name=name, grid=grid, horizon=horizon, agents=tuple(agents), horizon_soft=horizon_soft)
 
 
 def _is_action(value: Any) -> bool:
@@ -433,7 +441,8 @@ def parse_joint_plan(
     """Validate plans (a mapping by agent id, or a list in agent order) into a :class:`JointPlan`.
 
     With an instance, shorter plans are padded with ``wait`` up to the horizon (reported in ``padded``);
-    longer ones are refused. Without one, all plans are padded to the longest.
+    longer ones are refused, unless the instance's horizon is soft: then all are padded to the longer of the
+    horizon and the longest plan. Without an instance, all plans are padded to the longest.
     Lists without an instance get the ids ``a0, a1, ...``.
     """
     if isinstance(plans, JointPlan):
@@ -441,7 +450,9 @@ def parse_joint_plan(
     if isinstance(instance, dict):
         instance = parse_instance(instance, limits=limits)
     ids, rows = _rows_by_agent(plans, instance, field, limits)
-    if instance is not None:
+    if instance is not None and instance.horizon_soft:
+        horizon = max(instance.horizon, max(len(r) for r in rows))
+    elif instance is not None:
         horizon = instance.horizon
         for aid, row, i in zip(ids, rows, range(len(rows))):
             if len(row) > horizon:

@@ -15,7 +15,9 @@ coordinates are flipped the same way. The scenario's last column is an 8-connect
 ignored; distances here are 4-connected BFS. Without a given horizon,
 ``T = min(longest, 2 * (longest 4-connected start-goal distance of the chosen agents) + 10)``, where
 ``longest`` is the longest horizon the limits allow for that many agents (``Limits.max_horizon``), and a
-chosen agent whose distance alone is above ``longest`` is refused, naming its line.
+chosen agent whose distance alone is above ``longest`` is refused, naming its line. A derived horizon is
+soft (``horizon_soft``): a repair may return longer plans when that is what solves the instance; a given
+one is hard.
 Scenarios have no pickups; ``pickups=K`` adds K per agent, drawn at random (seeded by ``seed``) from the free
 cells its start can reach, again until its whole task alone fits ``longest``; the derived horizon then
 counts the whole task (moves, pick-ups and the put-down) instead of the start-goal distance.
@@ -225,12 +227,14 @@ def parse_movingai(
     index = grid_index(grid) if pickups else None
     longest = limits.max_horizon(agents)
     drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers, longest) if pickups else [[] for _ in chosen]
+    horizon_soft = horizon is None  # a derived horizon is an estimate: the plans may need more
     if horizon is None:
         horizon = _derived_horizon(grid, index, chosen, line_numbers, drawn, longest)
     data = {
         "name": name or movingai_name("movingai", agents, pickups, seed),
         "grid": {"width": width, "height": height, "rows": map_rows},
         "horizon": horizon,
+        "horizon_soft": horizon_soft,
         "agents": [
             {"id": f"a{i}", "start": list(s), "pickups": [list(p) for p in ps], "goal": list(g)}
             for i, ((s, g), ps) in enumerate(zip(chosen, drawn))

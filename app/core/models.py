@@ -471,6 +471,9 @@ class RepairReport(BaseModel):
     nodes_expanded: int = 0
     seconds: float = 0.0
     message: str = ""
+    # the final plans end within the instance's horizon (always, when it is hard; a soft horizon's plans
+    # may go on: then ``solved`` is judged at their length)
+    fits_horizon: bool = True
 
 
 class SolveResult(BaseModel):

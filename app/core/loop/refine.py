@@ -242,7 +242,9 @@ class _Run:
             final_plans, report = outcome.plans, outcome.report
         repaired = report is not None and bool(report.changed_agents)
         if repaired:
-            analysis, _ = await self._off_loop(_evaluate, self.instance, final_plans, self.config, self.warm_start)
+            # plans longer than the horizon (a soft one) make another tensor: no warm start from the loop's
+            warm = self.warm_start if report.fits_horizon else None
+            analysis, _ = await self._off_loop(_evaluate, self.instance, final_plans, self.config, warm)
         return SolveResult(
             instance=self.instance.to_json(),
             config=self.config,

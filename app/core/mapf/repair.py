@@ -108,7 +108,37 @@ def repair(
     patience: int = PATIENCE,
 ) -> RepairOutcome:
     """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds; the
-    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%."""
+    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%.
+
+    With a soft horizon (``instance.horizon_soft``) LaCAM's solution is kept whole when it is longer than the
+    horizon, and the steps after it plan to its length: the plans returned may be longer than the horizon,
+    up to their last action that is not a wait; ``report.fits_horizon`` says whether they are within it."""
+    outcome = _repair(instance, plans, strategy, time_limit, seed, patience)
+    longest = max(len(row) for row in outcome.plans.values())
+    if longest <= instance.horizon:
+        return outcome
+    end = max(instance.horizon, max(_last_action(row) for row in outcome.plans.values()))
+    final = {aid: row[:end] for aid, row in outcome.plans.items()}  # the waits after everyone's last action
+    report = outcome.report.model_copy(update={"fits_horizon": end <= instance.horizon})
+    return RepairOutcome(plans=final, report=report, first_solution_seconds=outcome.first_solution_seconds)
+
+
+def _last_action(row: list[str]) -> int:
+    """The length of the plan without its trailing waits."""
+    end = len(row)
+    while end and row[end - 1] == "wait":
+        end -= 1
+    return end
+
+
+def _repair(
+    instance: Instance,
+    plans: dict[str, list[str]] | JointPlan,
+    strategy: str,
+    time_limit: float,
+    seed: int,
+    patience: int,
+) -> RepairOutcome:
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}")
     started = time.perf_counter()
@@ -245,6 +275,11 @@ class _Ladder:
             if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt
         self.notes.append(self._lacam_note(found, tries))
+        if self.instance.horizon_soft and found.complete and found.steps > horizon:
+            # a soft horizon follows the plan: T becomes the solution's length for the steps after it
+            horizon = found.steps
+            self.instance = self.instance.model_copy(update={"horizon": horizon})
+            self.notes.append(f"the horizon is soft: the plans may take {horizon} steps")
         cells, actions = found.cells[:, : horizon + 1], [row[:horizon] for row in found.actions]
         if found.steps < horizon:  # agents wait after the last configuration
             cells = np.concatenate([cells, np.repeat(cells[:, -1:], horizon - found.steps, axis=1)], axis=1)
