@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import app.core.mapf.astar as current
-from app.core.domain import MAX_HORIZON, Instance, parse_instance
+from app.core.domain import Instance, parse_instance
 from app.core.grid import grid_index
 from app.core.instances import load_shipped_movingai, preset
 from app.core.loop import builtin_planner as builtin
@@ -68,6 +68,9 @@ def load_revision(revision_and_path: str) -> types.ModuleType:
     sys.modules[module.__name__] = module  # dataclasses look their module up there
     exec(compile(source, revision_and_path, "exec"), module.__dict__)
     return module
+
+
+MAX_HORIZON = 1024  # the longest horizon of these workloads (the limit when they were recorded)
 
 
 @dataclass
