@@ -157,6 +157,10 @@ class JobPublicBase(BaseModel):
     config: dict[str, Any]
     progress: Progress
     summary: JobResultSummary | None
+    # the final plans' CP analysis (cc and cp_rank of the summary): "pending" while it follows the plans of a
+    # succeeded job, then "done", "skipped" or "failed" (analysis_message says why); None before the plans
+    analysis_status: Literal["pending", "done", "skipped", "failed"] | None = None
+    analysis_message: str | None = None
     usage: JobUsage = Field(default_factory=JobUsage)
     error: str | None
     links: JobLinks
@@ -173,6 +177,7 @@ class JobPublic(JobPublicBase):
     final_plans: dict[str, list[str]] | None
     final_conflicts: list[dict[str, Any]] | None
     repair: dict[str, Any] | None
+    timings: dict[str, float] | None = None  # seconds per stage: plan, analyze, repair, final_analysis, plans_out
     attempts: int
     callback_url: str | None = None
 

@@ -7,6 +7,7 @@ import asyncio
 import json
 import re
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -91,7 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="how to fix what the loop leaves in conflict (see docs/configuration.md)",
     )
-    p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
+    p.add_argument(
+        "--repair-time-limit",
+        type=float,
+        default=None,
+        help="seconds repair may take (default: 7, and 3 above 500 agents; see docs/configuration.md)",
+    )
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
     p.add_argument(
@@ -110,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=10.0,
         help="seconds each iteration's CP rank search may take (past them R* is an upper bound)",
+    )
+    p.add_argument(
+        "--no-analysis",
+        action="store_true",
+        help="leave out the CP rank search (CC, R*): the plans, their exact conflicts and Tucker only",
     )
     p.add_argument(
         "--keep-cp-factors",
@@ -327,6 +338,10 @@ def _solve_config(args):
         rank_time_limit=args.rank_time_limit,
         keep_cp_factors=args.keep_cp_factors,
     )
+    if args.repair_time_limit is None:
+        del fields["repair_time_limit"]
+    if args.no_analysis:
+        fields["analysis"] = "none"
     if args.model:
         fields["llm"] = {"model": args.model}
     try:
@@ -345,19 +360,21 @@ def cmd_solve(args) -> int:
     from app.api_models import result_document
     from app.core.domain import parse_instance
     from app.core.instances import preset
-    from app.llm.planner import solve_with_planner
+    from app.core.loop.refine import analyse_final
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
     instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file))
     config = _solve_config(args)
+    if config.planner == "builtin":  # the openai SDK takes seconds to import: not loaded when no LLM is asked
+        from app.core.loop.refine import solve as run
+    else:
+        from app.llm.planner import solve_with_planner as run
 
     def progress(record) -> None:
         print(
             f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
-            f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
-            f"CC {record.analysis.cc:.2f}"
-            f"{'' if record.analysis.cp_rank_exact else ' (R* an upper bound: budget used up)'}",
+            f"({record.n_vertex} vertex, {record.n_swap} swap), {_cc_text(record.analysis)}",
             file=sys.stderr,
             flush=True,
         )
@@ -368,12 +385,51 @@ def cmd_solve(args) -> int:
         file=sys.stderr,
         flush=True,
     )
-    result = asyncio.run(solve_with_planner(instance, config, progress=progress))
+    result = asyncio.run(run(instance, config, progress=progress))
     if args.json:
-        _print_json(result_document(result, args.detail))
+        print(_plans_line(result), file=sys.stderr, flush=True)
     else:
-        print(format_solve(result))
+        print(format_solve(result), flush=True)
+    if result.analysis_status == "pending":
+        print(f"analysing the final plans (CP rank search, at most {config.rank_time_limit:g} s)", file=sys.stderr)
+        result = asyncio.run(analyse_final(result))
+    if args.json:
+        started = time.perf_counter()
+        document = result_document(result, args.detail)
+        del document["timings"]  # written last, with the time this encoding takes
+        body = json.dumps(document, separators=(",", ":"))
+        timings = {**result.timings, "encode": time.perf_counter() - started}
+        sys.stdout.write(f'{body[:-1]},"timings":{json.dumps(timings)}}}\n')
+    else:
+        print(format_final_analysis(result))
     return 0
+
+
+def _cc_text(analysis) -> str:
+    if analysis.cp_search == "skipped":
+        return "CC not computed here (the CP rank search follows the plans, or was left out)"
+    bound = "" if analysis.cp_rank_exact else " (R* an upper bound: budget used up)"
+    detections = len(analysis.residual_conflicts) + analysis.residual_conflicts_omitted
+    return f"{detections} residual detections, CC {analysis.cc:.2f}{bound}"
+
+
+def _plans_line(result) -> str:
+    return (
+        f"plans: {len(result.final_conflicts)} exact conflicts, success {result.success}, "
+        f"sum of costs {result.sum_of_costs}, makespan {result.makespan} "
+        f"(after {result.timings.get('plans_out', 0.0):.1f} s)"
+    )
+
+
+def format_final_analysis(result) -> str:
+    """The final plans' CP analysis, printed after the plans' result."""
+    a = result.final_analysis
+    if result.analysis_status == "skipped" or a.cp_rank is None:
+        return (
+            f"analysis {result.analysis_status}: {result.analysis_message or a.cp_rank_message or 'no CP rank search'}"
+        )
+    line = f"analysis {result.analysis_status}: CC {a.cc:.3g}, R* {'=' if a.cp_rank_exact else '<='} {a.cp_rank}"
+    return line if a.cp_rank_exact else f"{line} ({a.cp_rank_message})"
 
 
 def format_solve(result) -> str:
@@ -381,8 +437,7 @@ def format_solve(result) -> str:
     lines = [
         f"{state}: {len(result.final_conflicts)} exact conflicts in the final plan, "
         f"success {result.success}, sum of costs {result.sum_of_costs}, makespan {result.makespan}",
-        f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
-        f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
+        f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}",
     ]
     success = result.final_analysis.success
     failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []

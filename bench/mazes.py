@@ -177,7 +177,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--time-limit", type=float, default=SolveConfig().repair_time_limit)
+    parser.add_argument("--time-limit", type=float, default=SolveConfig().repair_seconds(0))
     parser.add_argument("--agents", type=int, nargs="+", default=[50, 100, 200, 400])
     args = parser.parse_args(argv)
     warm_up()

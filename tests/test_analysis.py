@@ -40,6 +40,7 @@ PLANS = {
 
 FIRST_KEYS = ["cc", "cp_rank", "relative_error", "rank_curve"]
 ALWAYS = FIRST_KEYS + [
+    "cp_search",
     "cp_rank_exact",
     "budget_exhausted",
     "cp_rank_message",
@@ -112,6 +113,17 @@ def test_analyze_with_instance_has_documented_keys():
     assert tucker["ranks"] == [3, 4, 3]
     assert tucker["squared_error"] <= tucker["error_bound"] + 1e-9
     assert tucker["phases"][0]["start"] == 1 and tucker["phases"][-1]["end"] == 8
+
+
+def test_analyze_without_the_cp_search_keeps_the_exact_part_and_tucker_and_says_why():
+    full = analyze(PLANS, INSTANCE)
+    out = analyze(PLANS, INSTANCE, skip_cp="left for later")
+    assert list(out.model_dump()) == ALWAYS + WITH_INSTANCE
+    assert out.cp_search == "skipped" and out.cp_rank_message == "left for later" and not out.cp_rank_exact
+    assert out.cc is None and out.cp_rank is None and out.relative_error is None and out.cp is None
+    assert out.rank_curve == [] and out.rho == [] and out.residual_conflicts == [] and out.detector is None
+    assert out.conflicts == full.conflicts and out.positions == full.positions and out.success == full.success
+    assert out.tucker == full.tucker and full.cp_search == "done"
 
 
 def test_analyze_without_instance_is_the_same_shape_with_nulls():

@@ -165,7 +165,7 @@ def test_solve_text_output_writes_runs_of_one_action_once():
     _, out_json, _ = run("solve", "--preset", "medium", "--seed", "2", "--json")
     expected = json.loads(out_json)["final_plans"]
     printed = out.split("final plans (a run of the same action as 'action xN'):\n", 1)[1].splitlines()
-    plans = dict(line.strip().split(": ", 1) for line in printed)
+    plans = dict(line.strip().split(": ", 1) for line in printed if line.startswith("  "))  # then the analysis
     assert {aid: _expanded(text) for aid, text in plans.items()} == expected
     assert any(" x" in text for text in plans.values())  # the trailing waits at least
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, computed_field
+from pydantic import BaseModel, ConfigDict, Field, computed_field, model_validator
 
 from app.core.domain import ACTIONS
 
@@ -259,13 +259,16 @@ class Analysis(BaseModel):
 
     model_config = ConfigDict(frozen=True)
 
-    cc: float
-    cp_rank: int
-    relative_error: float
+    # cc, cp_rank and relative_error are None when the CP rank search was left out (cp_search "skipped",
+    # cp_rank_message says why); rho, rank_curve and the residual detections are then empty
+    cc: float | None
+    cp_rank: int | None
+    relative_error: float | None
     rank_curve: list[RankPoint]
+    cp_search: Literal["done", "skipped"] = "done"
     cp_rank_exact: bool = True  # False: the rank search hit its budget and cp_rank is an upper bound on R*
     budget_exhausted: bool = False
-    cp_rank_message: str | None = None  # what is known about R* when it is not exact
+    cp_rank_message: str | None = None  # what is known about R* when it is not exact, or why it was not searched
     warm_started: bool = False  # the rank search started from the previous analysis's decomposition
     n_agents: int
     horizon: int
@@ -314,6 +317,13 @@ class LLMSettings(BaseModel):
     concurrency: int | None = Field(default=None, ge=1, le=256)
 
 
+# The repair's default time limit: the refinement uses all of it; at scale the whole solve should take at most
+# about twice LaCAM's first solution plus 2 s, so there the refinement gets less (docs/configuration.md).
+REPAIR_SECONDS = 7.0
+LARGE_REPAIR_SECONDS = 3.0
+LARGE_REPAIR_AGENTS = 500
+
+
 class SolveConfig(AnalysisParams):
     """How a solve runs (see :mod:`app.core.loop.refine`); the analysis parameters apply to every iteration."""
 
@@ -322,7 +332,13 @@ class SolveConfig(AnalysisParams):
     max_iterations: int = Field(default=5, ge=1, le=50)
     detector: Literal["exact", "residual", "union"] = "exact"
     repair: Literal["auto", "cbs", "lacam", "none"] = "auto"
-    repair_time_limit: float = Field(default=7.0, gt=0.0, le=600.0, description="seconds repair may take")
+    repair_time_limit: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=600.0,
+        description=f"seconds repair may take; default {REPAIR_SECONDS:g}, and {LARGE_REPAIR_SECONDS:g} above "
+        f"{LARGE_REPAIR_AGENTS} agents (repair_seconds)",
+    )
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
     max_constraints_per_agent: int = Field(default=15, ge=0, le=100)
@@ -332,9 +348,49 @@ class SolveConfig(AnalysisParams):
         "result (agents x R*, R* >= N: N^2 numbers each); else `analysis.cp` is null",
     )
     llm: LLMSettings = Field(default_factory=LLMSettings)
+    analysis: Literal["auto", "inline", "after", "none"] = Field(
+        default="auto",
+        description="when the CP rank search runs: 'inline' in every iteration; 'after' only on the final plans, "
+        "once they are out (the iterations get the exact part and Tucker); 'none' never; 'auto': 'after' above "
+        "analysis_after_agents agents with the exact detector, else 'inline'",
+    )
+    analysis_after_agents: int = Field(
+        default=500,
+        ge=1,
+        le=10**6,
+        description="'auto' analysis: above this many agents the analysis follows the plans",
+    )
+    cp_max_agents: int = Field(
+        default=2000,
+        ge=1,
+        le=10**6,
+        description="above this many agents the final plans' CP rank search is skipped (R* >= N: N x R* numbers per "
+        "factor), said so in cp_rank_message",
+    )
+
+    @model_validator(mode="after")
+    def _analysis_for_the_detector(self) -> SolveConfig:
+        if self.analysis in ("after", "none") and self.detector != "exact":
+            raise ValueError(
+                f"analysis: the '{self.detector}' detector reads the CP analysis of every iteration; "
+                f"analysis '{self.analysis}' leaves it out (use 'inline' or 'auto')"
+            )
+        return self
 
     def analysis_params(self) -> AnalysisParams:
         return AnalysisParams(**{name: getattr(self, name) for name in AnalysisParams.model_fields})
+
+    def repair_seconds(self, n_agents: int) -> float:
+        """The repair's time limit for ``n_agents``: ``repair_time_limit``, or its default for that size."""
+        if self.repair_time_limit is not None:
+            return self.repair_time_limit
+        return LARGE_REPAIR_SECONDS if n_agents > LARGE_REPAIR_AGENTS else REPAIR_SECONDS
+
+    def analysis_mode(self, n_agents: int) -> Literal["inline", "after", "none"]:
+        """When the CP rank search of a solve of ``n_agents`` runs (``analysis`` with 'auto' resolved)."""
+        if self.analysis != "auto":
+            return self.analysis
+        return "after" if n_agents > self.analysis_after_agents and self.detector == "exact" else "inline"
 
 
 class PlannerCallSummary(BaseModel):
@@ -484,6 +540,11 @@ class SolveResult(BaseModel):
     repair: RepairReport | None
     iterations: list[IterationRecord]
     loop_stopped: str | None = None  # why the tensor_coord loop stopped (app.core.loop.refine.loop_stop)
+    # the final plans' CP analysis: "pending" while it follows the plans (SolveConfig.analysis), "skipped" when
+    # left out (analysis_message says why), "failed" when it raised
+    analysis_status: Literal["pending", "done", "skipped", "failed"] = "done"
+    analysis_message: str | None = None
+    timings: dict[str, float] = Field(default_factory=dict)  # seconds per stage (app.core.loop.refine)
 
     def __repr__(self) -> str:
         # Short: asyncio.run (Python 3.11) formats its main task, result included, when it closes; the full
@@ -510,12 +571,12 @@ class SolveResult(BaseModel):
 
     @computed_field
     @property
-    def final_cc(self) -> float:
+    def final_cc(self) -> float | None:
         return self.final_analysis.cc
 
     @computed_field
     @property
-    def final_cp_rank(self) -> int:
+    def final_cp_rank(self) -> int | None:
         return self.final_analysis.cp_rank
 
     @computed_field

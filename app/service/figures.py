@@ -1185,9 +1185,16 @@ def _slab_outlines(levels: list[int], colors: list[str], horizon: int, k: int, w
 # ---------------------------------------------------------------- residual and conflict scores (Figure 1f)
 
 
+def _needs_cp(analysis) -> None:
+    """Refuse a figure of the CP decomposition for an analysis that has none (its message says why)."""
+    if analysis.cp_search == "skipped":
+        raise FigureError(f"no CP decomposition for these plans: {analysis.cp_rank_message}")
+
+
 def residual_figure(inputs: FigureInputs) -> Figure:
     """rho(i, t) = ||E(i, t, :)||, agents x timesteps."""
     analysis = inputs.analysis
+    _needs_cp(analysis)
     ids = analysis.agent_ids
     colors = agent_colors(ids)
     selected = inputs.agent_index()
@@ -1244,6 +1251,7 @@ def conflict_scores_figure(inputs: FigureInputs) -> Figure:
     agent: its pairs).
     """
     analysis = inputs.analysis
+    _needs_cp(analysis)
     ids = analysis.agent_ids
     tau = analysis.params.tau
     rho = np.asarray(analysis.rho, dtype=float)
@@ -1329,6 +1337,7 @@ def _exact_marks(analysis: Analysis, ids: list[str], labels: list[str]) -> list[
 def rank_curve_figure(inputs: FigureInputs) -> Figure:
     """Relative CP error against the rank R, epsilon marked, R* highlighted."""
     analysis = inputs.analysis
+    _needs_cp(analysis)
     curve = analysis.rank_curve
     if not curve:
         raise FigureError("this iteration has no CP rank curve")

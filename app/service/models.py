@@ -77,6 +77,10 @@ class Job(JobBase, table=True):
     final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
     repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    # the final plans' CP analysis: pending while it follows the plans, then done, skipped or failed
+    analysis_status: str | None = Field(default=None, max_length=16)
+    analysis_message: str | None = Field(default=None, sa_type=Text)
+    timings: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # seconds per stage of the solve
     error: str | None = Field(default=None, sa_type=Text)
     callback_url: str | None = Field(default=None, max_length=2000)
     callback_secret: str | None = Field(default=None, max_length=200)  # signs the webhooks; never returned
@@ -202,6 +206,8 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "config": job.config,
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
+        "analysis_status": job.analysis_status,
+        "analysis_message": job.analysis_message,
         "usage": JobUsage(
             planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens, completion_tokens=job.completion_tokens
         ),
@@ -221,6 +227,7 @@ def job_public(job: Job) -> JobPublic:
         final_plans=job.final_plans,
         final_conflicts=job.final_conflicts,
         repair=job.repair,
+        timings=job.timings,
         attempts=job.attempts,
         callback_url=job.callback_url,
     )

@@ -174,14 +174,20 @@ class SolveWorker:
             log.error("job %s: %s", job_id, error)
 
     async def _stop_when_not_ours(self, attempt: SolveAttempt) -> None:
-        """Kill the attempt once its job is no longer running it (cancelled, deleted, taken over)."""
+        """Kill the attempt once its job is no longer running it (cancelled, deleted, taken over); a job that
+        succeeded is still its attempt's while the analysis of its final plans follows."""
         while True:
             await asyncio.sleep(CANCEL_POLL_SECONDS)
             try:
                 job = await asyncio.to_thread(self.repository.get_job, attempt.job_id)
             except Exception:  # the database is out of reach for a moment: the fenced commits stay safe
                 continue
-            if job is None or job.status != JobStatus.running.value or job.attempts != attempt.attempt:
+            analysing = job is not None and job.status == JobStatus.succeeded.value and job.analysis_status == "pending"
+            if (
+                job is None
+                or not (job.status == JobStatus.running.value or analysing)
+                or job.attempts != attempt.attempt
+            ):
                 attempt.kill()
                 return
 

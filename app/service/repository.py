@@ -209,6 +209,9 @@ class Repository:
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
             job.final_analysis = result.final_analysis.model_dump(mode="json")
+            job.analysis_status = result.analysis_status
+            job.analysis_message = result.analysis_message
+            job.timings = result.timings
             _count_usage(session, job)
             session.add(job)
             session.flush()
@@ -216,6 +219,39 @@ class Repository:
             self._notify(session, job_id)
             session.commit()
             return True
+
+    def record_analysis(self, job_id: str, result: SolveResult, attempt: int) -> bool:
+        """Land the final plans' analysis that followed them (``app.core.loop.refine.analyse_final``) on the
+        succeeded job whose ``attempt`` stored them; False (nothing stored) when it is no longer pending."""
+        values = dict(
+            final_analysis=result.final_analysis.model_dump(mode="json"),
+            cc=result.final_cc,
+            cp_rank=result.final_cp_rank,
+            analysis_status=result.analysis_status,
+            analysis_message=result.analysis_message,
+            timings=result.timings,
+        )
+        return self._end_analysis(job_id, attempt, values)
+
+    def analysis_failed(self, job_id: str, attempt: int, message: str) -> bool:
+        """The pending analysis of a succeeded job ended with an error: its plans stay as they are."""
+        return self._end_analysis(job_id, attempt, dict(analysis_status="failed", analysis_message=message))
+
+    def _end_analysis(self, job_id: str, attempt: int, values: dict[str, Any]) -> bool:
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(
+                    Job.id == job_id,
+                    Job.attempts == attempt,
+                    Job.status == JobStatus.succeeded.value,
+                    Job.analysis_status == "pending",
+                )
+                .values(**values)
+            ).rowcount
+            self._notify(session, job_id)
+            session.commit()
+            return bool(changed)
 
     def delete_job(self, job_id: str) -> bool:
         with self._session() as session:

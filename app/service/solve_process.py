@@ -13,6 +13,7 @@ import os
 from multiprocessing.connection import Connection
 
 from app.core.domain import parse_instance
+from app.core.loop.refine import analyse_final
 from app.core.models import IterationRecord, SolveConfig
 from app.llm.planner import LLMEnvironment, solve_with_planner
 from app.service.db import make_engine
@@ -28,6 +29,25 @@ log = logging.getLogger("tensor_coord.solve")
 def describe_failure(exc: BaseException) -> str:
     name = type(exc).__name__
     return f"{name}: {exc}" if str(exc) else name
+
+
+def _tell(changes: Connection, what) -> None:
+    try:
+        changes.send(what)
+    except OSError:  # the parent is gone: stop here, untouched; the job resumes elsewhere
+        os._exit(0)
+
+
+def _analyse(repository: Repository, job_id: str, attempt: int, result) -> None:
+    """The final plans' analysis after the plans (``analysis_status`` pending), landed on the job."""
+    try:
+        analysed = asyncio.run(analyse_final(result))
+    except Exception as exc:
+        log.exception("job %s: the analysis of its final plans failed", job_id)
+        repository.analysis_failed(job_id, attempt, describe_failure(exc))
+        return
+    repository.record_analysis(job_id, analysed, attempt)
+    log.info("analysis %s", analysed.analysis_status)
 
 
 def run_job(
@@ -54,10 +74,7 @@ def run_job(
         async def commit(record: IterationRecord) -> None:
             if not await asyncio.to_thread(repository.add_iteration, job_id, record, attempt):
                 os._exit(0)  # cancelled, deleted or taken over: this attempt is over
-            try:
-                changes.send(record.index)
-            except OSError:  # the parent is gone: stop here, untouched; the job resumes elsewhere
-                os._exit(0)
+            _tell(changes, record.index)
 
         try:
             instance = parse_instance(job.instance)
@@ -68,11 +85,16 @@ def run_job(
                     instance, config, llm_environment=llm_environment, progress=commit, resume_from=done or None
                 )
             )
-            repository.record_result(job_id, result, attempt)
+            if not repository.record_result(job_id, result, attempt):
+                return
             log.info("solve succeeded after %d iteration(s)", len(result.iterations))
         except Exception as exc:
             log.exception("job %s failed", job_id)
             repository.finish_attempt(job_id, attempt, JobStatus.failed, describe_failure(exc))
+            return
+        if result.analysis_status == "pending":
+            _tell(changes, "plans")  # the plans are out: the job is succeeded, its analysis follows
+            _analyse(repository, job_id, attempt, result)
     finally:
         engine.dispose()
         changes.close()

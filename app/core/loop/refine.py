@@ -43,7 +43,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.core.domain import Instance
+from app.core.domain import Instance, parse_instance
 from app.core.loop.builtin_planner import BuiltinPlanner
 from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from app.core.loop.planner import AgentProblem, Planner, PlanResult
@@ -87,17 +87,40 @@ async def solve(
 
 
 def _evaluate(
-    instance: Instance, plans: dict[str, list[str]], config: SolveConfig, warm_start: WarmStart | None = None
-) -> tuple[Analysis, WarmStart]:
+    instance: Instance,
+    plans: dict[str, list[str]],
+    config: SolveConfig,
+    warm_start: WarmStart | None = None,
+    skip_cp: str | None = None,
+) -> tuple[Analysis, WarmStart | None]:
     """The analysis of one joint plan with its instance, which simulates it once (CPU work, off the loop).
 
     ``warm_start`` is the previous evaluation's: the rank search starts there (plans change little between
-    iterations). Returns the analysis (without its CP factors unless ``config.keep_cp_factors``) and the warm
-    start for the next evaluation.
+    iterations). ``skip_cp``: why the CP rank search is left out (see :func:`app.core.tensor.analysis.analyze`).
+    Returns the analysis (without its CP factors unless ``config.keep_cp_factors``) and the warm start for the
+    next evaluation.
     """
     return analyze_with_warm_start(
-        plans, instance, params=config.analysis_params(), warm_start=warm_start, cp_factors=config.keep_cp_factors
+        plans,
+        instance,
+        params=config.analysis_params(),
+        warm_start=warm_start,
+        cp_factors=config.keep_cp_factors,
+        skip_cp=skip_cp,
     )
+
+
+def _deferred_reason(config: SolveConfig, n_agents: int) -> str | None:
+    """Why the iterations' CP rank search is left out (None: it runs in every iteration)."""
+    mode = config.analysis_mode(n_agents)
+    if mode == "after":
+        return (
+            f"the CP rank search runs on the final plans once they are out ({n_agents} agents, above "
+            f"analysis_after_agents {config.analysis_after_agents}, or analysis 'after')"
+        )
+    if mode == "none":
+        return "the CP rank search was not asked for (analysis 'none')"
+    return None
 
 
 def _rank(record: IterationRecord) -> tuple[int, int, int]:
@@ -120,6 +143,8 @@ class _Run:
         self.progress = progress
         self.executor = executor
         self.warm_start: WarmStart | None = None  # the last CP decomposition: where the next rank search starts
+        self.skip_cp = _deferred_reason(config, len(instance.agents))
+        self.started = time.perf_counter()
 
     async def _off_loop(self, fn, *args):
         return await asyncio.get_running_loop().run_in_executor(self.executor, functools.partial(fn, *args))
@@ -164,7 +189,9 @@ class _Run:
         constraints = given.items
         plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()
-        analysis, self.warm_start = await self._off_loop(_evaluate, self.instance, plans, self.config, self.warm_start)
+        analysis, self.warm_start = await self._off_loop(
+            _evaluate, self.instance, plans, self.config, self.warm_start, self.skip_cp
+        )
         analysed = time.perf_counter()
         conflicts = analysis.conflicts
         detected = len(detections(conflicts, analysis, self.config.detector))
@@ -237,12 +264,26 @@ class _Run:
     async def result(self, records: list[IterationRecord]) -> SolveResult:
         best = min(records, key=lambda r: (_rank(r), r.index))
         final_plans, report, analysis = best.plans, None, best.analysis
+        timings = {
+            "plan": sum(r.timings.get("plan", 0.0) for r in records),
+            "analyze": sum(r.timings.get("analyze", 0.0) + r.timings.get("constraints", 0.0) for r in records),
+            "repair": 0.0,
+            "final_analysis": 0.0,
+        }
         if self.config.repair != "none" and not best.analysis.conflict_free:
+            started = time.perf_counter()
             outcome = await self._off_loop(_repair, self.instance, best.plans, self.config)
             final_plans, report = outcome.plans, outcome.report
+            timings["repair"] = time.perf_counter() - started
         repaired = report is not None and bool(report.changed_agents)
         if repaired:
-            analysis, _ = await self._off_loop(_evaluate, self.instance, final_plans, self.config, self.warm_start)
+            started = time.perf_counter()
+            analysis, _ = await self._off_loop(
+                _evaluate, self.instance, final_plans, self.config, self.warm_start, self.skip_cp
+            )
+            timings["final_analysis"] = time.perf_counter() - started
+        timings["plans_out"] = time.perf_counter() - self.started
+        mode = self.config.analysis_mode(len(self.instance.agents))
         return SolveResult(
             instance=self.instance.to_json(),
             config=self.config,
@@ -254,7 +295,47 @@ class _Run:
             repair=report,
             iterations=records,
             loop_stopped=loop_stop(self.config, records) if self.config.method == "tensor_coord" else None,
+            analysis_status={"inline": "done", "after": "pending", "none": "skipped"}[mode],
+            analysis_message=self.skip_cp if mode == "none" else None,
+            timings=timings,
         )
+
+
+async def analyse_final(result: SolveResult, *, executor: Executor | None = None) -> SolveResult:
+    """The result with the CP analysis of its final plans landed, when it was left for after them
+    (``analysis_status`` "pending"); any other result is returned as it is.
+
+    The rank search has its own budget, ``config.rank_time_limit`` (past it R* is an upper bound, said in
+    ``cp_rank_message``); above ``config.cp_max_agents`` agents it is skipped (``analysis_status``
+    "skipped", ``analysis_message`` says why). The time it took is ``timings["final_analysis"]``. An
+    exception of the analysis is raised: the caller records the status "failed".
+    """
+    if result.analysis_status != "pending":
+        return result
+    instance = parse_instance(result.instance)
+    config = result.config
+    n = len(instance.agents)
+    skip_cp = None
+    if n > config.cp_max_agents:
+        skip_cp = (
+            f"the CP rank search was skipped: {n} agents are above cp_max_agents {config.cp_max_agents} "
+            f"(R* >= N = {n} needs {n} x R* numbers per factor and far more time than the plans)"
+        )
+    started = time.perf_counter()
+    loop = asyncio.get_running_loop()
+    analysis, _ = await loop.run_in_executor(
+        executor, functools.partial(_evaluate, instance, result.final_plans, config, None, skip_cp)
+    )
+    timings = {**result.timings, "final_analysis": result.timings.get("final_analysis", 0.0)}
+    timings["final_analysis"] += time.perf_counter() - started
+    return result.model_copy(
+        update={
+            "final_analysis": analysis,
+            "analysis_status": "skipped" if skip_cp else "done",
+            "analysis_message": skip_cp,
+            "timings": timings,
+        }
+    )
 
 
 class _Given:
@@ -355,7 +436,13 @@ def _to_replan(instance: Instance, previous: IterationRecord | None) -> list[str
 
 
 def _repair(instance: Instance, plans: dict[str, list[str]], config: SolveConfig):
-    return repair(instance, plans, strategy=config.repair, time_limit=config.repair_time_limit, seed=config.seed)
+    return repair(
+        instance,
+        plans,
+        strategy=config.repair,
+        time_limit=config.repair_seconds(len(instance.agents)),
+        seed=config.seed,
+    )
 
 
 async def _gather_all(awaitables: list[Awaitable]) -> list:

@@ -224,7 +224,10 @@ def _tucker_summary(tucker, agent_ids: list[str]) -> TuckerSummary:
     )
 
 
-def _exact_part(instance: Instance, plan: JointPlan, rho: np.ndarray, detected: set, seed: int) -> dict[str, Any]:
+def _exact_part(
+    instance: Instance, plan: JointPlan, rho: np.ndarray | None, detected: set, seed: int
+) -> dict[str, Any]:
+    """The simulator's part of an analysis; ``rho`` None: no residual detector to score (``detector`` None)."""
     sim: SimulationResult = simulate(instance, plan)
     index = {aid: k for k, aid in enumerate(plan.agent_ids)}
 
@@ -247,7 +250,7 @@ def _exact_part(instance: Instance, plan: JointPlan, rho: np.ndarray, detected: 
         makespan=sim.makespan,
         positions=sim.positions.tolist(),
         occupancy_vertex_conflicts=len(occupancy),
-        detector=detector_metrics(detected, actual, rho, vertex, seed=seed),
+        detector=detector_metrics(detected, actual, rho, vertex, seed=seed) if rho is not None else None,
     )
 
 
@@ -296,6 +299,7 @@ def analyze(
     warm_start: WarmStart | None = None,
     budget: SearchBudget | None = None,
     cp_factors: bool = True,
+    skip_cp: str | None = None,
     **overrides: Any,
 ) -> Analysis:
     """Analyse a joint plan: CC, CP rank curve and factors, residual scores, Tucker structure, and with an
@@ -318,6 +322,10 @@ def analyze(
         it runs out, ``cp_rank`` is the best upper bound found, ``cp_rank_exact`` is False, ``budget_exhausted``
         True and ``cp_rank_message`` says what is known; the analysis still completes.
     cp_factors : False leaves ``cp`` None: the factors (N x R* numbers, R* >= N) are not even written out.
+    skip_cp : why the CP rank search is left out (None: it runs). When given, ``cp_search`` is ``skipped``,
+        ``cc``, ``cp_rank`` and ``relative_error`` are None, ``cp_rank_message`` is this reason, ``rho``,
+        ``rank_curve`` and the residual detections are empty and ``detector`` is None; the Tucker structure
+        and, with an instance, the exact part are computed as always.
 
     Returns
     -------
@@ -338,7 +346,7 @@ def analyze(
 
         Without an instance, ``conflicts`` through ``detector`` are all None.
     """
-    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)[0]
+    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides, skip_cp)[0]
 
 
 def analyze_with_warm_start(
@@ -349,12 +357,13 @@ def analyze_with_warm_start(
     warm_start: WarmStart | None = None,
     budget: SearchBudget | None = None,
     cp_factors: bool = True,
+    skip_cp: str | None = None,
     **overrides: Any,
-) -> tuple[Analysis, WarmStart]:
+) -> tuple[Analysis, WarmStart | None]:
     """:func:`analyze` (the same arguments), and where its rank search ended: the warm start of the next
     analysis of a similar plan of the same agents (the next loop iteration's), whether or not ``cp`` is
-    written out."""
-    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides)
+    written out; with ``skip_cp``, the ``warm_start`` given."""
+    return _analysis_and_end(plans, instance, params, warm_start, budget, cp_factors, overrides, skip_cp)
 
 
 def _analysis_and_end(
@@ -365,12 +374,48 @@ def _analysis_and_end(
     budget: SearchBudget | None,
     cp_factors: bool,
     overrides: dict,
-) -> tuple[Analysis, WarmStart]:
+    skip_cp: str | None = None,
+) -> tuple[Analysis, WarmStart | None]:
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
     # add synchronisation; on a busy machine OpenBLAS's spinning threads made the analysis 5-40x slower.
     with threadpool_limits(limits=1, user_api="blas"):
+        if skip_cp is not None:
+            return _analyze_without_cp(plans, instance, params, skip_cp), warm_start
         return _analyze(plans, instance, params, warm_start, budget, cp_factors)
+
+
+def _analyze_without_cp(plans, instance, params: AnalysisParams, reason: str) -> Analysis:
+    """The analysis without the CP rank search: Tucker structure and the exact part (``skip_cp`` of :func:`analyze`)."""
+    if isinstance(instance, dict):
+        instance = parse_instance(instance)
+    plan = parse_joint_plan(plans, instance)
+    actions = action_indices(plan)
+    n, horizon = actions.shape
+    ids = list(plan.agent_ids)
+    tucker = tucker_hosvd(soft_tensor(actions, params.gamma), params.tucker_ranks)
+    exact = _exact_part(instance, plan, None, set(), params.seed) if instance is not None else {}
+    return Analysis(
+        cc=None,
+        cp_rank=None,
+        relative_error=None,
+        rank_curve=[],
+        cp_search="skipped",
+        cp_rank_exact=False,
+        cp_rank_message=reason,
+        n_agents=n,
+        horizon=horizon,
+        params=params.tensor_params(),
+        cp=None,
+        rho=[],
+        conflict_scores=[],
+        residual_conflicts=[],
+        tucker=_tucker_summary(tucker, ids),
+        padded=dict(plan.padded),
+        agent_ids=ids,
+        actions=[list(row) for row in plan.actions],
+        **exact,
+    )
 
 
 def _analyze(
