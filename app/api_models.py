@@ -19,6 +19,7 @@ from app.core.models import (
     SolveResult,
     tucker_rank_problem,
 )
+from app.core.plan_text import decode_plans, encode_plans, encode_runs
 
 
 class JobStatus(str, Enum):
@@ -132,6 +133,7 @@ class JobUsage(BaseModel):
 
 class JobLinks(BaseModel):
     self: str
+    plans: str  # the final plans in every form: ?format=actions|rle|paths|lacam
     iterations: str
     events: str
     cancel: str
@@ -170,16 +172,36 @@ class JobSummaryPublic(JobPublicBase):
     """A job in a list: everything but the instance and the plans."""
 
 
+PlansForm = Literal["actions", "rle"]  # action lists, or run-length strings (app.core.plan_text, docs/domain.md)
+
+
 class JobPublic(JobPublicBase):
-    """One job in full."""
+    """One job in full. Above ``TENSORCOORD_COMPACT_PLANS_ABOVE`` agents x timesteps the final plans are
+    run-length strings (``plans_form`` "rle"; :meth:`plans` reads both forms); every form from ``links.plans``."""
 
     instance: dict[str, Any]
-    final_plans: dict[str, list[str]] | None
+    final_plans: dict[str, list[str]] | dict[str, str] | None
+    plans_form: PlansForm = "actions"
     final_conflicts: list[dict[str, Any]] | None
     repair: dict[str, Any] | None
     timings: dict[str, float] | None = None  # seconds per stage: plan, analyze, repair, final_analysis, plans_out
     attempts: int
     callback_url: str | None = None
+
+    def plans(self) -> dict[str, list[str]] | None:
+        """The final plans as action lists, whichever form they came in."""
+        return None if self.final_plans is None else decode_plans(self.final_plans, "final_plans")
+
+
+class PlansPublic(BaseModel):
+    """A job's final plans (``GET /jobs/{id}/plans``), agents ``offset`` to ``offset + limit`` in agent order:
+    ``plans`` holds action lists (format ``actions``), run-length strings (``rle``) or cells ``[x, y]`` at
+    t = 0..T (``paths``)."""
+
+    format: Literal["actions", "rle", "paths"]
+    plans: dict[str, list[str]] | dict[str, str] | dict[str, list[tuple[int, int]]]
+    count: int  # agents in the job
+    offset: int
 
 
 class DeliveryStatus(str, Enum):
@@ -311,10 +333,31 @@ def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any
     return (record if detail == "full" else iteration_public(record)).model_dump(mode="json")
 
 
-def result_document(result: SolveResult, detail: Detail) -> dict[str, Any]:
+def result_document(result: SolveResult, detail: Detail, compact: bool = False) -> dict[str, Any]:
     """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
-    CP factors, a size that grows with agents x timesteps; ``full``: everything."""
+    CP factors, a size that grows with agents x timesteps; ``full``: everything. ``compact`` (default form only,
+    ``plans_form`` "rle"): every action list (``final_plans``, each analysis' ``actions``) is a run-length string
+    and the analyses leave their ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them)."""
     if detail == "full":
-        return result.model_dump(mode="json")
+        return {**result.model_dump(mode="json"), "plans_form": "actions"}
     light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
-    return {**light.model_dump(mode="json"), "iterations": [iteration_document(r, detail) for r in result.iterations]}
+    if not compact:
+        document = light.model_dump(mode="json")
+        iterations = [iteration_document(r, detail) for r in result.iterations]
+        return {**document, "iterations": iterations, "plans_form": "actions"}
+    document = light.model_dump(mode="json", exclude={"final_analysis": _BULKY})
+    document["final_plans"] = encode_plans(result.final_plans)
+    document["final_analysis"] = _compact_analysis(document["final_analysis"], result.final_analysis)
+    iterations = []
+    for record in result.iterations:
+        item = iteration_public(record).model_dump(mode="json", exclude={"analysis": _BULKY})
+        item["analysis"] = _compact_analysis(item["analysis"], record.analysis)
+        iterations.append(item)
+    return {**document, "iterations": iterations, "plans_form": "rle"}
+
+
+_BULKY = {"actions", "positions"}  # N x T each: run-length strings instead, or left out, in the compact form
+
+
+def _compact_analysis(document: dict[str, Any], analysis) -> dict[str, Any]:
+    return {**document, "actions": [encode_runs(a) for a in analysis.actions], "positions": None}

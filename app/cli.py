@@ -118,6 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds each iteration's CP rank search may take (past them R* is an upper bound)",
     )
     p.add_argument(
+        "--compact-above",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="with --json: above this many actions in all, plans as run-length strings and no positions "
+        "(docs/domain.md; default that of TENSORCOORD_COMPACT_PLANS_ABOVE, see docs/configuration.md)",
+    )
+    p.add_argument(
         "--no-analysis",
         action="store_true",
         help="leave out the CP rank search (CC, R*): the plans, their exact conflicts and Tucker only",
@@ -361,6 +369,7 @@ def cmd_solve(args) -> int:
     from app.core.domain import parse_instance
     from app.core.instances import preset
     from app.core.loop.refine import analyse_final
+    from app.core.plan_text import COMPACT_PLANS_ABOVE
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
@@ -394,12 +403,16 @@ def cmd_solve(args) -> int:
         print(f"analysing the final plans (CP rank search, at most {config.rank_time_limit:g} s)", file=sys.stderr)
         result = asyncio.run(analyse_final(result))
     if args.json:
+        import orjson
+
         started = time.perf_counter()
-        document = result_document(result, args.detail)
+        steps = sum(map(len, result.final_plans.values()))
+        above = COMPACT_PLANS_ABOVE if args.compact_above is None else args.compact_above
+        document = result_document(result, args.detail, compact=steps > above)
         del document["timings"]  # written last, with the time this encoding takes
-        body = json.dumps(document, separators=(",", ":"))
+        body = orjson.dumps(document)
         timings = {**result.timings, "encode": time.perf_counter() - started}
-        sys.stdout.write(f'{body[:-1]},"timings":{json.dumps(timings)}}}\n')
+        sys.stdout.write((body[:-1] + b',"timings":' + orjson.dumps(timings) + b"}\n").decode())
     else:
         print(format_final_analysis(result))
     return 0

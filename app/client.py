@@ -46,6 +46,7 @@ from app.api_models import (
     JobStatus,
     JobSummaryPublic,
     PlannerCallsPublic,
+    PlansPublic,
     PresetInfo,
     SolveAccepted,
     SolveRequest,
@@ -172,6 +173,10 @@ def _solve_call(
 def _analyze_call(plans: Any, instance: Any, detail: Detail, params: dict[str, Any]) -> _Call:
     body = AnalyzeRequest(plans=plans, instance=_instance_json(instance), params=AnalysisParams(**params))
     return _Call("POST", "/analyze", json=body.model_dump(mode="json", exclude_none=True), params={"detail": detail})
+
+
+def _plans_call(job_id: str, format: str, offset: int, limit: int) -> _Call:
+    return _Call("GET", f"/jobs/{job_id}/plans", params={"format": format, "offset": offset, "limit": limit})
 
 
 def _jobs_call(status: JobStatus | str | None, limit: int, offset: int) -> _Call:
@@ -329,6 +334,14 @@ class Client:
 
     def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
         return JobsPublic.model_validate(self._request(_jobs_call(status, limit, offset)).json())
+
+    def plans(self, job_id: str, format: str = "actions", *, offset: int = 0, limit: int = 10_000) -> PlansPublic:
+        """The final plans of agents offset..offset+limit: ``actions``, ``rle`` (run-length) or ``paths``."""
+        return PlansPublic.model_validate(self._request(_plans_call(job_id, format, offset, limit)).json())
+
+    def lacam_solution(self, job_id: str) -> str:
+        """The final plans as lacam3's ``result.txt`` ``solution=`` lines."""
+        return self._request(_plans_call(job_id, "lacam", 0, 1)).text
 
     def iterations(self, job_id: str) -> IterationsPublic:
         return IterationsPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations")).json())
@@ -524,6 +537,14 @@ class AsyncClient:
 
     async def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
         return JobsPublic.model_validate((await self._request(_jobs_call(status, limit, offset))).json())
+
+    async def plans(self, job_id: str, format: str = "actions", *, offset: int = 0, limit: int = 10_000) -> PlansPublic:
+        """The final plans of agents offset..offset+limit: ``actions``, ``rle`` (run-length) or ``paths``."""
+        return PlansPublic.model_validate((await self._request(_plans_call(job_id, format, offset, limit))).json())
+
+    async def lacam_solution(self, job_id: str) -> str:
+        """The final plans as lacam3's ``result.txt`` ``solution=`` lines."""
+        return (await self._request(_plans_call(job_id, "lacam", 0, 1))).text
 
     async def iterations(self, job_id: str) -> IterationsPublic:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations"))

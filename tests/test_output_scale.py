@@ -96,8 +96,9 @@ def test_solve_json_grows_with_agents_times_timesteps(result, instance, tmp_path
     for stored, record in zip(default["iterations"], result.iterations):
         assert stored["analysis"]["cp"] is None and "constraints" not in stored and "plans" not in stored
         assert IterationPublic.model_validate(stored) == iteration_public(record)
-    # the full document is the result as the core made it
-    assert SolveResult.model_validate_json(documents["full"]) == result
+    # the full document is the result as the core made it, with the time its encoding took
+    full = SolveResult.model_validate_json(documents["full"])
+    assert full.timings["encode"] > 0 and full.model_copy(update={"timings": result.timings}) == result
 
 
 def test_stored_rows_grow_with_agents_times_timesteps_and_read_back_equal(result, instance, database_path):

@@ -65,6 +65,7 @@ class ScriptedPlanner:
 def comparable(result) -> dict:
     """The result without wall-clock numbers."""
     data = result.model_dump(mode="json")
+    data["timings"] = {}
     for record in data["iterations"]:
         record["timings"] = {}
         for call in record["planner_calls"]:

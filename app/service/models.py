@@ -31,6 +31,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
     JobUsage,
     Progress,
 )
+from app.core.plan_text import encode_plans
 
 
 def utcnow() -> datetime:
@@ -172,7 +173,13 @@ class WebhookDelivery(SQLModel, table=True):
 
 def job_links(job_id: str) -> JobLinks:
     base = f"/jobs/{job_id}"
-    return JobLinks(self=base, iterations=f"{base}/iterations", events=f"{base}/events", cancel=f"{base}/cancel")
+    return JobLinks(
+        self=base,
+        plans=f"{base}/plans",
+        iterations=f"{base}/iterations",
+        events=f"{base}/events",
+        cancel=f"{base}/cancel",
+    )
 
 
 def _result_summary(job: Job) -> JobResultSummary | None:
@@ -220,11 +227,16 @@ def job_summary_public(job: Job) -> JobSummaryPublic:
     return JobSummaryPublic(**_public_fields(job))
 
 
-def job_public(job: Job) -> JobPublic:
+def job_public(job: Job, compact_plans_above: int | None = None) -> JobPublic:
+    """The job in full; its final plans as run-length strings when agents x timesteps exceed ``compact_plans_above``."""
+    plans, form = job.final_plans, "actions"
+    if plans and compact_plans_above is not None and sum(map(len, plans.values())) > compact_plans_above:
+        plans, form = encode_plans(plans), "rle"
     return JobPublic(
         **_public_fields(job),
         instance=job.instance,
-        final_plans=job.final_plans,
+        final_plans=plans,
+        plans_form=form,
         final_conflicts=job.final_conflicts,
         repair=job.repair,
         timings=job.timings,

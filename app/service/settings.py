@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from app.core.plan_text import COMPACT_PLANS_ABOVE
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -32,6 +33,12 @@ class Settings(BaseSettings):
     )
     max_queued_jobs: int = Field(default=10_000, ge=1, description="solves waiting; POST /solve gets 429 beyond")
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="request body limit (413 beyond)")
+    compact_plans_above: int = Field(
+        default=COMPACT_PLANS_ABOVE,
+        ge=0,
+        description="agents x timesteps above which a job's plans (GET /jobs/{id}, solve --json) come as "
+        "run-length strings (docs/domain.md); GET /jobs/{id}/plans gives every form",
+    )
     analysis_workers: int = Field(
         default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
     )

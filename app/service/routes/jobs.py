@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterable
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi.responses import PlainTextResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from app.api_models import (
@@ -19,8 +21,12 @@ from app.api_models import (
     JobsPublic,
     JobStatus,
     PlannerCallsPublic,
+    PlansPublic,
 )
+from app.core.domain import parse_instance
 from app.core.models import IterationRecord
+from app.core.plan_text import encode_plans, lacam_solution_text
+from app.core.simulate import simulate
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ErrorResponse, conflict, not_found
 from app.service.models import delivery_public, job_public, job_summary_public
@@ -44,10 +50,55 @@ async def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobPublic, responses=NOT_FOUND, summary="One job in full")
-async def get_job(job: JobDep) -> JobPublic:
+async def get_job(job: JobDep, services: ServicesDep) -> JobPublic:
     """Status (queued, running, succeeded, failed, cancelled), progress, the summary of the result
-    (converged, iterations, conflicts, CC, repaired, ...), the final plans and any error."""
-    return job_public(job)
+    (converged, iterations, conflicts, CC, repaired, ...), where the analysis of the final plans is
+    (``analysis_status``), the final plans and any error. Above ``TENSORCOORD_COMPACT_PLANS_ABOVE`` actions in
+    all, the plans are run-length strings (``plans_form`` "rle"); ``links.plans`` gives every form."""
+    return job_public(job, services.settings.compact_plans_above)
+
+
+@router.get(
+    "/{job_id}/plans",
+    response_model=PlansPublic,
+    responses={**NOT_FOUND, 200: {"content": {"text/plain": {}}, "description": "format=lacam: lacam3's solution"}},
+    summary="The final plans: action lists, run-length strings, paths or lacam3's result.txt solution",
+)
+async def get_plans(
+    job: JobDep,
+    format: Annotated[
+        Literal["actions", "rle", "paths", "lacam"],
+        Query(description="actions, rle (docs/domain.md), paths (cells [x, y] at t = 0..T) or lacam (text)"),
+    ] = "actions",
+    offset: Annotated[int, Query(ge=0, le=10**6, description="the first agent, in agent order")] = 0,
+    limit: Annotated[int, Query(ge=1, le=10_000, description="agents at most (not for lacam)")] = 10_000,
+) -> PlansPublic | Response:
+    """The final plans of a finished job. ``lacam`` is the whole joint plan in lacam3's ``result.txt``
+    ``solution=`` lines (MovingAI coordinates: y counted from the top row), as Kei18's mapf-visualizer reads them."""
+    if job.final_plans is None:
+        raise not_found(["path", "job_id"], f"job '{job.id}' has no final plans (it is {job.status})")
+    if format == "lacam":
+        text = await asyncio.to_thread(_lacam_text, job.instance, job.final_plans)
+        return PlainTextResponse(text)
+    return await asyncio.to_thread(_plans_public, job.instance, job.final_plans, format, offset, limit)
+
+
+def _lacam_text(instance: dict, final_plans: dict) -> str:
+    return lacam_solution_text(parse_instance(instance), final_plans)
+
+
+def _plans_public(instance: dict, final_plans: dict, format: str, offset: int, limit: int) -> PlansPublic:
+    """Agents offset..offset+limit of the final plans in ``format`` (CPU work: in a worker thread)."""
+    ids = [a["id"] for a in instance["agents"]]
+    plans = {aid: final_plans[aid] for aid in ids[offset : offset + limit]}
+    if format == "rle":
+        plans = encode_plans(plans)
+    elif format == "paths":
+        parsed = parse_instance(instance)
+        alone = parsed.model_copy(update={"agents": tuple(parsed.agent(aid) for aid in plans)})
+        positions = simulate(alone, plans).positions.tolist()  # an agent's cells depend on its own plan only
+        plans = {aid: [tuple(cell) for cell in rows] for aid, rows in zip(plans, positions, strict=True)}
+    return PlansPublic(format=format, plans=plans, count=len(ids), offset=offset)
 
 
 @router.get("/{job_id}/iterations", response_model=IterationsPublic, responses=NOT_FOUND)
