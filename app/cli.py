@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--repair-time-limit",
         type=float,
         default=None,
-        help="seconds repair may take (default: 7, and 3 above 500 agents; see docs/configuration.md)",
+        help="seconds repair may take (default: 7, and 5 above 500 agents; see docs/configuration.md)",
     )
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")

@@ -318,9 +318,10 @@ class LLMSettings(BaseModel):
 
 
 # The repair's default time limit: the refinement uses all of it; at scale the whole solve should take at most
-# about twice LaCAM's first solution plus 2 s, so there the refinement gets less (docs/configuration.md).
+# about twice LaCAM's first solution plus 2 s (random-64-64-10 at 1000 agents: 7.8 s), so there it gets less,
+# still more than the 2.9 to 4.4 s lacam3 needs for a first solution at 1000 agents (docs/configuration.md).
 REPAIR_SECONDS = 7.0
-LARGE_REPAIR_SECONDS = 3.0
+LARGE_REPAIR_SECONDS = 5.0
 LARGE_REPAIR_AGENTS = 500
 
 

@@ -35,7 +35,7 @@ function renderJob(job) {
       el("div", { class: "stat", id: "badge" }, el("div", { class: "v" },
         el("span", { class: `pill ${verdict.pill}`, text: verdict.label })),
         el("div", { class: "k", text: verdict.detail })),
-      statCard("final conflicts", s.conflicts), statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank)),
+      statCard("final conflicts", s.conflicts), ...analysisCards(job),
       statCard("iterations", s.iterations), statCard("best iteration", s.best_iteration),
       statCard("repaired", s.repaired ? "yes" : "no"), statCard("task success", s.success ? "yes" : "no"),
       statCard("sum of costs", s.sum_of_costs), statCard("makespan", s.makespan), ...usageCards(job.usage));
@@ -43,6 +43,17 @@ function renderJob(job) {
   const errorBox = document.getElementById("job-error");
   errorBox.textContent = job.error ? `This run failed: ${job.error}` : "";
   renderRepair(job.repair);
+}
+
+// CC and R* of the final plans; at large N their analysis follows the plans (analysis_status), and says so.
+function analysisCards(job) {
+  const s = job.summary;
+  const status = job.analysis_status || "done";
+  if (status === "done") return [statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank))];
+  const label = { pending: "analysing…", skipped: "skipped", failed: "failed" }[status] || status;
+  const card = statCard("CC, R*", label, "analysis-status");
+  if (job.analysis_message) card.title = job.analysis_message;
+  return [card];
 }
 
 // What the final plan is: conflict-free by the loop alone, conflict-free after repair, or neither.
@@ -249,7 +260,7 @@ async function refresh() {
   // a finished run opens on its final plan (repaired if it was); a running one follows its latest iteration
   if (!state.pinned || state.selected === null) state.selected = hasFinal() ? "final" : latest;
   renderSelector();
-  const key = `${state.selected}:${state.iterations.length}:${job.status}`;
+  const key = drawKey(state.selected);
   // the grid's figure is asked for first, then the summary and the agent list are rendered while it is built
   const selecting = latest !== null && key !== state.drawnKey ? selectIteration(state.selected) : null;
   if (selecting) state.drawnKey = key;
@@ -259,6 +270,11 @@ async function refresh() {
     showEmpty(FINISHED.has(job.status) ? "This run recorded no iterations." : "Waiting for the first iteration…");
   }
   await selecting;
+}
+
+// What the panels drawn show: a new iteration, the job's end or its final analysis landing redraws them.
+function drawKey(selected) {
+  return `${selected}:${state.iterations.length}:${state.job.status}:${state.job.analysis_status}`;
 }
 
 // Events come in bursts (a replay of the past on connect): refresh once per burst.
@@ -286,6 +302,11 @@ async function follow() {
     lastEventId = stream.lastEventId() || lastEventId;
     await refresh();
   }
+  while (state.job && state.job.analysis_status === "pending") {  // the plans are out; their analysis follows
+    setLive("● analysing the final plans");
+    await new Promise((resolve) => setTimeout(resolve, POLL_MS));
+    await refresh();
+  }
   setLive("");
 }
 
@@ -293,7 +314,7 @@ document.addEventListener("DOMContentLoaded", async () => {
   buildPanels(document.getElementById("panels"));
   document.getElementById("iteration").addEventListener("change", (event) => {
     state.pinned = true;
-    state.drawnKey = `${event.target.value}:${state.iterations.length}:${state.job.status}`;
+    state.drawnKey = drawKey(event.target.value);
     selectIteration(event.target.value);
   });
   document.getElementById("agent").value = state.agent || "";
