@@ -8,13 +8,16 @@ import json
 import time
 
 import httpx
-from conftest import wait_for_job
+from conftest import sqlite_url, wait_for_job
 from webhook_receiver import WebhookReceiver
 
 from app.cli import main
 from app.core.instances import preset
 from app.core.loop.refine import analyse_final, solve
 from app.core.models import SolveConfig
+from app.service.db import make_engine, upgrade_database
+from app.service.models import Job, JobStatus
+from app.service.repository import Repository
 
 FAST = {"webhook_allow_private": True, "webhook_retry_delay": 0.2, "webhook_poll_interval": 0.05}
 
@@ -97,3 +100,28 @@ def test_cli_prints_the_plans_before_the_analysis_and_reports_timings(capsys):
     document = json.loads(capsys.readouterr().out)
     assert document["analysis_status"] == "skipped" and document["final_cc"] is None
     assert "not asked for" in document["analysis_message"]
+
+
+def test_an_analysis_interrupted_by_a_restart_fails_and_the_plans_stay(database_path):
+    instance = preset("easy", 0)
+    pending = asyncio.run(solve(instance, SolveConfig(analysis="after")))
+    repository = Repository(make_engine(upgrade_database(sqlite_url(database_path))))
+    job = Job(
+        id="big",
+        status=JobStatus.running.value,
+        source="instance",
+        instance_name=instance.name,
+        n_agents=len(instance.agents),
+        max_iterations=5,
+        instance=instance.to_json(),
+        config=pending.config.model_dump(mode="json"),
+        attempts=1,
+    )
+    repository.add_job(job)
+    assert repository.record_result("big", pending, attempt=1)
+    assert repository.get_job("big").analysis_status == "pending"
+    assert repository.requeue_interrupted(max_attempts=3) == []
+    stored = repository.get_job("big")
+    assert stored.status == "succeeded" and stored.final_plans == pending.final_plans
+    assert stored.analysis_status == "failed" and "restart" in stored.analysis_message
+    assert not repository.record_analysis("big", asyncio.run(analyse_final(pending)), attempt=1), "no longer pending"

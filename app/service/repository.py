@@ -261,7 +261,8 @@ class Repository:
             return bool(deleted)
 
     def requeue_interrupted(self, max_attempts: int) -> list[str]:
-        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts.
+        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts; a
+        succeeded job whose analysis was still following its plans keeps them, its analysis ``failed``.
 
         Returns the ids of every queued job, oldest first.
         """
@@ -281,6 +282,14 @@ class Repository:
             for job_id in exhausted:
                 _schedule_webhook(session, job_id)
             session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
+            session.exec(
+                update(Job)
+                .where(Job.status == JobStatus.succeeded.value, Job.analysis_status == "pending")
+                .values(
+                    analysis_status="failed",
+                    analysis_message="the analysis of the final plans was interrupted by a restart of the service",
+                )
+            )
             session.commit()
             query = (
                 select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
