@@ -31,6 +31,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
     JobUsage,
     Progress,
 )
+from app.core.plan_text import encode_plans
 
 
 def utcnow() -> datetime:
@@ -77,6 +78,10 @@ class Job(JobBase, table=True):
     final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
     repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    # the final plans' CP analysis: pending while it follows the plans, then done, skipped or failed
+    analysis_status: str | None = Field(default=None, max_length=16)
+    analysis_message: str | None = Field(default=None, sa_type=Text)
+    timings: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # seconds per stage of the solve
     error: str | None = Field(default=None, sa_type=Text)
     callback_url: str | None = Field(default=None, max_length=2000)
     callback_secret: str | None = Field(default=None, max_length=200)  # signs the webhooks; never returned
@@ -168,7 +173,13 @@ class WebhookDelivery(SQLModel, table=True):
 
 def job_links(job_id: str) -> JobLinks:
     base = f"/jobs/{job_id}"
-    return JobLinks(self=base, iterations=f"{base}/iterations", events=f"{base}/events", cancel=f"{base}/cancel")
+    return JobLinks(
+        self=base,
+        plans=f"{base}/plans",
+        iterations=f"{base}/iterations",
+        events=f"{base}/events",
+        cancel=f"{base}/cancel",
+    )
 
 
 def _result_summary(job: Job) -> JobResultSummary | None:
@@ -202,6 +213,8 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "config": job.config,
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
+        "analysis_status": job.analysis_status,
+        "analysis_message": job.analysis_message,
         "usage": JobUsage(
             planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens, completion_tokens=job.completion_tokens
         ),
@@ -214,13 +227,19 @@ def job_summary_public(job: Job) -> JobSummaryPublic:
     return JobSummaryPublic(**_public_fields(job))
 
 
-def job_public(job: Job) -> JobPublic:
+def job_public(job: Job, compact_plans_above: int | None = None) -> JobPublic:
+    """The job in full; its final plans as run-length strings when agents x timesteps exceed ``compact_plans_above``."""
+    plans, form = job.final_plans, "actions"
+    if plans and compact_plans_above is not None and sum(map(len, plans.values())) > compact_plans_above:
+        plans, form = encode_plans(plans), "rle"
     return JobPublic(
         **_public_fields(job),
         instance=job.instance,
-        final_plans=job.final_plans,
+        final_plans=plans,
+        plans_form=form,
         final_conflicts=job.final_conflicts,
         repair=job.repair,
+        timings=job.timings,
         attempts=job.attempts,
         callback_url=job.callback_url,
     )

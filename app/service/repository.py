@@ -197,11 +197,47 @@ class Repository:
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
             job.final_analysis = result.final_analysis.model_dump(mode="json")
+            job.analysis_status = result.analysis_status
+            job.analysis_message = result.analysis_message
+            job.timings = result.timings
             _count_usage(session, job)
             session.add(job)
             session.flush()
             self._commit_end(session, job_id)
             return True
+
+    def record_analysis(self, job_id: str, result: SolveResult, attempt: int) -> bool:
+        """Land the final plans' analysis that followed them (``app.core.loop.refine.analyse_final``) on the
+        succeeded job whose ``attempt`` stored them; False (nothing stored) when it is no longer pending."""
+        values = dict(
+            final_analysis=result.final_analysis.model_dump(mode="json"),
+            cc=result.final_cc,
+            cp_rank=result.final_cp_rank,
+            analysis_status=result.analysis_status,
+            analysis_message=result.analysis_message,
+            timings=result.timings,
+        )
+        return self._end_analysis(job_id, attempt, values)
+
+    def analysis_failed(self, job_id: str, attempt: int, message: str) -> bool:
+        """The pending analysis of a succeeded job ended with an error: its plans stay as they are."""
+        return self._end_analysis(job_id, attempt, dict(analysis_status="failed", analysis_message=message))
+
+    def _end_analysis(self, job_id: str, attempt: int, values: dict[str, Any]) -> bool:
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(
+                    Job.id == job_id,
+                    Job.attempts == attempt,
+                    Job.status == JobStatus.succeeded.value,
+                    Job.analysis_status == "pending",
+                )
+                .values(**values)
+            ).rowcount
+            self._notify(session, job_id)
+            session.commit()
+            return bool(changed)
 
     def delete_job(self, job_id: str) -> bool:
         with self._session() as session:
@@ -211,7 +247,8 @@ class Repository:
             return bool(deleted)
 
     def requeue_interrupted(self, max_attempts: int) -> list[str]:
-        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts.
+        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts; a
+        succeeded job whose analysis was still following its plans keeps them, its analysis ``failed``.
 
         Returns the ids of every queued job, oldest first.
         """
@@ -231,6 +268,14 @@ class Repository:
             for job_id in exhausted:
                 _schedule_webhook(session, job_id)
             session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
+            session.exec(
+                update(Job)
+                .where(Job.status == JobStatus.succeeded.value, Job.analysis_status == "pending")
+                .values(
+                    analysis_status="failed",
+                    analysis_message="the analysis of the final plans was interrupted by a restart of the service",
+                )
+            )
             session.commit()
             query = (
                 select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))

@@ -13,6 +13,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
 from app.core.domain import MAX_AGENT_STEPS, MAX_AGENTS, MAX_GRID_CELLS, Limits
+from app.core.plan_text import COMPACT_PLANS_ABOVE
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -39,6 +40,12 @@ class Settings(BaseSettings):
     max_agents: int = Field(default=MAX_AGENTS, ge=1, description="agents of an instance or a joint plan (422 beyond)")
     max_agent_steps: int = Field(
         default=MAX_AGENT_STEPS, ge=1, description="agents x horizon of an instance or a joint plan (422 beyond)"
+    )
+    compact_plans_above: int = Field(
+        default=COMPACT_PLANS_ABOVE,
+        ge=0,
+        description="agents x timesteps above which a job's plans (GET /jobs/{id}, solve --json) come as "
+        "run-length strings (docs/plans.md); GET /jobs/{id}/plans gives every form",
     )
     analysis_workers: int = Field(
         default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
