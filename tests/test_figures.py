@@ -25,6 +25,9 @@ from app.service.figures import (
     build_figure,
     figure_json,
 )
+from app.service.figures import conflicts as conflict_figures
+from app.service.figures import grid as grid_figures
+from app.service.figures import tensor as tensor_figures
 from app.service.models import IterationSummary
 from app.service.routes.dashboard import STATIC_DIR
 
@@ -369,7 +372,7 @@ def test_a_crowd_on_a_map_is_a_few_traces_sized_to_the_map(crowd):
     assert {(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v} == set(instance.grid.obstacles)
     # every agent's path is there, one point per stay on a cell, at the simulator's positions (plus its offset)
     positions = np.asarray(analysis.positions)
-    offsets = figures._path_offsets(n)
+    offsets = grid_figures._path_offsets(n)
     paths = drawn_paths(fig)
     assert set(paths) == set(analysis.agent_ids)
     for i, aid in enumerate(analysis.agent_ids):
@@ -420,7 +423,7 @@ def test_an_agent_highlighted_in_the_agent_rows(crowd):
         assert aid in fig["layout"]["yaxis"]["tickvals"], name
         assert "shapes" not in build(name, analysis, instance)["layout"], name
     slices = build("tensor_slices", analysis, instance, agent=aid)
-    assert aid in [t["name"] for t in slices["data"]] and len(slices["data"]) == figures.MAX_SLICES
+    assert aid in [t["name"] for t in slices["data"]] and len(slices["data"]) == tensor_figures.MAX_SLICES
     scores = build("conflict_scores", analysis, instance, agent=aid)
     assert all(aid in label.split("–") for label in scores["data"][0]["y"])
 
@@ -454,9 +457,9 @@ def test_top_pairs_are_the_highest_peak_scores():
     rho = rng.random((30, 9))
     peaks = {(i, j): float((rho[i] * rho[j]).max()) for i in range(30) for j in range(i + 1, 30)}
     best = sorted(sorted(peaks, key=lambda pair: (-peaks[pair], pair))[:20])
-    assert figures._top_pairs(rho, 20, None) == best
+    assert conflict_figures._top_pairs(rho, 20, None) == best
     of_4 = sorted(sorted((p for p in peaks if 4 in p), key=lambda pair: (-peaks[pair], pair))[:6])
-    assert figures._top_pairs(rho, 6, 4) == of_4
+    assert conflict_figures._top_pairs(rho, 6, 4) == of_4
 
 
 # ---------------------------------------------------------------- the figures API and the pages
@@ -625,9 +628,9 @@ def test_many_agents_are_capped_and_say_so():
     plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
     record = analyze(plans)
     slabs = build("tensor_3d", record)
-    assert len(slab_levels(slabs)[0]) == figures.MAX_SLABS
+    assert len(slab_levels(slabs)[0]) == tensor_figures.MAX_SLABS
     assert "of 30 agents" in slabs["layout"]["title"]["text"]
     slices = build("tensor_slices", record)
-    assert len(slices["data"]) == figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
+    assert len(slices["data"]) == tensor_figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
     scores = build("conflict_scores", record)
-    assert len(scores["data"][0]["y"]) == figures.MAX_PAIRS
+    assert len(scores["data"][0]["y"]) == conflict_figures.MAX_PAIRS

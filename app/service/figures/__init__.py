@@ -1,0 +1,120 @@
+"""Plotly figures of a run, built from stored data only (the paper's Figures 1 to 3, for any run).
+
+Every builder is a pure function of one :class:`FigureInputs`: an :class:`~app.core.models.Analysis` (an
+iteration's, the final plans', or a pasted plan's), the :class:`~app.core.domain.Instance` for the grid, the
+repair report for the grid's badge, the iteration summaries for the convergence figure, every stored
+iteration's exact conflicts for the conflict heat map, and optionally one agent to highlight.
+
+Builders return plain Plotly JSON (``data``, ``layout``, ``frames``: dicts and lists of plain numbers and
+strings) that any Plotly.js can draw and any test can read. They do not go through ``plotly.graph_objects``:
+its validation of every attribute took seconds for a 200-agent grid, plain JSON takes milliseconds.
+
+One module per figure family (grid, conflicts, convergence, plan, tensor, rank, tucker) and one
+:class:`FigureSpec` per figure in ``SPECS``: its name, its builder and what it reads. To add a figure, write its
+builder in its family's module and add its spec here.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import orjson
+
+from app.core.domain import Instance
+from app.core.models import Analysis
+from app.service.figures import conflicts, convergence, grid, plan, rank, tensor, tucker
+from app.service.figures.base import PALETTE_SIZE, Figure, FigureError, FigureInputs, agent_color, agent_colors
+
+__all__ = [
+    "AGENT_FIGURES",
+    "FIGURE_NAMES",
+    "FIGURES",
+    "NEEDS_HISTORY",
+    "PALETTE_SIZE",
+    "SPECS",
+    "WITHOUT_ANALYSIS",
+    "Figure",
+    "FigureError",
+    "FigureInputs",
+    "FigureSpec",
+    "agent_color",
+    "agent_colors",
+    "all_figures",
+    "build_figure",
+    "encode_json",
+    "figure_json",
+]
+
+Builder = Callable[[FigureInputs], Figure]
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure: ``build`` makes it; ``analysis`` says whether it reads an analysis (the convergence figure
+    reads the run's iteration summaries alone), ``history`` whether it reads every stored iteration's exact
+    conflicts, ``highlights`` whether it highlights an agent."""
+
+    name: str
+    build: Builder
+    analysis: bool = True
+    history: bool = False
+    highlights: bool = False
+
+
+SPECS: tuple[FigureSpec, ...] = (
+    FigureSpec("grid", grid.grid_figure, highlights=True),
+    FigureSpec("conflict_heatmap", conflicts.conflict_heatmap_figure, history=True, highlights=True),
+    FigureSpec("convergence", convergence.convergence_figure, analysis=False),
+    FigureSpec("plan_matrix", plan.plan_matrix_figure, highlights=True),
+    FigureSpec("tensor_slices", tensor.tensor_slices_figure, highlights=True),
+    FigureSpec("tensor_3d", tensor.tensor_3d_figure, highlights=True),
+    FigureSpec("residual", tensor.residual_figure, highlights=True),
+    FigureSpec("conflict_scores", conflicts.conflict_scores_figure, highlights=True),
+    FigureSpec("rank_curve", rank.rank_curve_figure),
+    FigureSpec("tucker_factors", tucker.tucker_factors_figure, highlights=True),
+    FigureSpec("tucker_core", tucker.tucker_core_figure),
+)
+FIGURES: dict[str, FigureSpec] = {spec.name: spec for spec in SPECS}
+FIGURE_NAMES: tuple[str, ...] = tuple(FIGURES)
+WITHOUT_ANALYSIS = frozenset(spec.name for spec in SPECS if not spec.analysis)
+NEEDS_HISTORY = frozenset(spec.name for spec in SPECS if spec.history)
+AGENT_FIGURES = frozenset(spec.name for spec in SPECS if spec.highlights)
+
+
+def build_figure(name: str, inputs: FigureInputs) -> Figure:
+    """The figure ``name`` (one of ``FIGURE_NAMES``) built from ``inputs``.
+
+    Raises ``KeyError`` for an unknown name and ``FigureError`` when the data cannot make that figure (or the
+    highlighted agent is not in the plan).
+    """
+    if name not in FIGURES:
+        raise KeyError(name)
+    return FIGURES[name].build(inputs)
+
+
+def encode_json(document: Any) -> bytes:
+    """JSON of figures and the data around them (NaN becomes null, numpy arrays become lists)."""
+    return orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def figure_json(figure: Figure) -> dict[str, Any]:
+    """The figure as Plotly.js receives it (through JSON)."""
+    return json.loads(encode_json(figure))
+
+
+def all_figures(analysis: Analysis, instance: Instance | None = None) -> dict[str, Figure]:
+    """Every figure of a joint plan analysed on its own (all but those that need a run), by name; a figure that
+    cannot be built maps to ``{"error": why}``."""
+    inputs = FigureInputs(analysis=analysis, instance=instance)
+    out: dict[str, Figure] = {}
+    for spec in SPECS:
+        if not spec.analysis:
+            continue
+        try:
+            out[spec.name] = spec.build(inputs)
+        except FigureError as exc:
+            out[spec.name] = {"error": str(exc)}
+    return out
