@@ -22,7 +22,7 @@ MOVES: dict[str, tuple[int, int]] = {"move-N": (0, 1), "move-S": (0, -1), "move-
 
 # Documented limits: instances beyond these are refused with a clear message.
 MAX_GRID_SIDE = 256
-MAX_AGENTS = 1000
+MAX_AGENTS = 10_000
 MAX_HORIZON = 1024
 
 AGENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
