@@ -52,9 +52,15 @@ def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``r`` leading left singular vectors of ``a`` and all its ``min(a.shape)`` singular values, largest
     first. A short wide ``a`` (the unfoldings of plan tensors: N x TK, T x NK, K x NT) goes through the
     eigendecomposition of ``a a^T``, several times faster than its SVD (0.12 against 0.83 s for the three
-    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one,
-    cheap either way, through the SVD."""
+    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one
+    (many agents, N > TK) through that of ``a^T a``, its left vectors ``a v / sigma`` (the SVD of a 10,000 x
+    1,400 unfolding took minutes), unless a leading singular value is zero, then through the SVD."""
     if a.shape[0] > a.shape[1]:
+        values, vectors = np.linalg.eigh(a.T @ a)
+        order = np.argsort(values, kind="stable")[::-1]
+        sigma = np.sqrt(np.clip(values[order], 0.0, None))
+        if sigma[r - 1] > 1e-9 * max(sigma[0], 1.0):
+            return (a @ vectors[:, order[:r]]) / sigma[:r], sigma
         left, sigma, _ = np.linalg.svd(a, full_matrices=False)
         return left[:, :r], sigma
     values, vectors = np.linalg.eigh(a @ a.T)
@@ -85,7 +91,7 @@ def _segments(labels: np.ndarray) -> list[PhaseSegment]:
     cuts = np.flatnonzero(labels[1:] != labels[:-1]) + 1
     starts = np.concatenate(([0], cuts))
     ends = np.concatenate((cuts - 1, [len(labels) - 1]))
-    return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends)]
+    return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
 
 
 def default_tucker_ranks(shape: tuple[int, int, int]) -> tuple[int, int, int]:
