@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import re
 from datetime import UTC, datetime
@@ -25,6 +26,7 @@ from app.service.figures import (
     build_figure,
     figure_json,
 )
+from app.service.figures import base as figure_base
 from app.service.figures import conflicts as conflict_figures
 from app.service.figures import grid as grid_figures
 from app.service.figures import tensor as tensor_figures
@@ -102,7 +104,7 @@ def test_every_figure_builds_with_data(record):
         assert not list(string_titles(fig["layout"])), f"{name}: Plotly.js 3+ ignores a title given as a string"
 
 
-def test_every_trace_type_is_in_a_served_plotly_bundle(record):
+def test_every_trace_type_is_in_a_served_plotly_bundle(record, throng):
     """The dashboard serves Plotly.js bundles built with the trace types the figures use (named in each bundle's
     banner): a figure with another type would not draw."""
     served = set()
@@ -114,7 +116,8 @@ def test_every_trace_type_is_in_a_served_plotly_bundle(record):
         for agent in (None, "r1"):
             fig = build(name, record, preset_free_instance(), iterations=[summary(1, record)], agent=agent)
             used |= {t.get("type", "scatter") for t in fig["data"]}
-    assert used and used <= served, f"not in a bundle: {used - served}"
+    used |= {t.get("type", "scatter") for t in build("grid", throng[1], throng[0])["data"]}  # the crowd view
+    assert "scattergl" in used and used <= served, f"not in a bundle: {used - served}"
 
 
 def string_titles(node, path="layout"):
@@ -634,3 +637,78 @@ def test_many_agents_are_capped_and_say_so():
     assert len(slices["data"]) == tensor_figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
     scores = build("conflict_scores", record)
     assert len(scores["data"][0]["y"]) == conflict_figures.MAX_PAIRS
+
+
+# ---------------------------------------------------------------- a crowd of more agents than paths are drawn for
+
+
+@pytest.fixture(scope="module")
+def throng():
+    """150 agents walking at random on random-32-32-20: more than the grid draws every path for."""
+    instance = load_shipped_movingai("random-32-32-20", 150, horizon=16)
+    rng = np.random.default_rng(1)
+    plans = {a.id: [ACTIONS[k] for k in rng.integers(0, 7, instance.horizon)] for a in instance.agents}
+    return instance, analyze(plans, instance)
+
+
+def decoded_timeline(fig: dict) -> np.ndarray:
+    """The positions (T+1, N, 2) the page decodes from the crowd grid's timeline."""
+    timeline = fig["timeline"]
+    n, steps = timeline["agents"], timeline["steps"]
+    codes = np.frombuffer(base64.b64decode(timeline["moves"]), dtype=np.uint8).reshape(steps - 1, n).astype(int)
+    agents = fig["data"][timeline["agents_trace"]]
+    out = np.zeros((steps, n, 2), dtype=int)
+    out[0] = np.column_stack([agents["x"], agents["y"]])
+    out[1:] = out[0] + np.cumsum(np.stack([codes // 3 - 1, codes % 3 - 1], axis=2), axis=0)
+    return out
+
+
+def test_a_crowd_shows_agents_at_t_over_the_traffic_and_no_tangle_of_paths(throng):
+    instance, analysis = throng
+    n = len(instance.agents)
+    assert n > grid_figures.ALL_PATHS_MAX
+    fig = build("grid", analysis, instance)
+    positions = np.asarray(analysis.positions)  # (N, T+1, 2)
+    assert "frames" not in fig and fig["timeline"]["agents"] == n
+    assert np.array_equal(decoded_timeline(fig), positions.transpose(1, 0, 2))  # every position at every t
+    now = trace(fig, "agents at t")
+    assert now["type"] == "scattergl" and now["customdata"] == analysis.agent_ids
+    assert fig["layout"]["sliders"][0]["steps"][0]["method"] == "skip"
+    # the traffic counts every move into a cell, the collisions are all there
+    traffic = next(t for t in fig["data"] if t["name"].startswith("traffic"))
+    moves = int(np.any(positions[:, 1:] != positions[:, :-1], axis=2).sum())
+    assert np.nansum(np.array(traffic["z"], dtype=float)) == moves
+    collisions = fig["timeline"]["collisions"]
+    assert len(set(collisions["text"])) == len(analysis.conflicts)
+    # no path is drawn until picked: the most delayed and the agents in conflict are offered in the legend
+    drawn = [t for t in fig["data"] if t.get("mode") == "lines"]
+    assert len(drawn) == 2 and all(t["visible"] == "legendonly" for t in drawn)
+    in_conflict = {a for c in analysis.conflicts[: grid_figures.PICKED] for a in c.agents}
+    assert set(drawn[1]["customdata"]) - {None} == in_conflict
+    assert len(set(drawn[0]["customdata"]) - {None}) == grid_figures.PICKED
+
+
+def test_a_crowd_draws_the_highlighted_agents_path(throng):
+    instance, analysis = throng
+    aid = analysis.agent_ids[120]
+    fig = build("grid", analysis, instance, agent=aid)
+    path = trace(fig, f"{aid} path")
+    assert path.get("visible", True) is True and set(path["customdata"]) == {aid}
+    assert (path["x"][-1], path["y"][-1]) == tuple(analysis.positions[120][-1])
+    assert trace(fig, "agents at t")["marker"]["opacity"][120] == 1
+
+
+def test_heatmaps_of_many_agents_show_blocks_of_agents(throng):
+    instance, analysis = throng
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(figure_base, "MAX_AGENT_ROWS", 40)  # 150 agents: blocks of 4
+        residual = build("residual", analysis, instance)["data"][0]
+        plan = build("plan_matrix", analysis, instance, agent=analysis.agent_ids[9])
+    rho, actions = np.asarray(analysis.rho), np.array([[ACTION_INDEX[a] for a in row] for row in analysis.actions])
+    assert len(residual["y"]) == 38 and residual["y"][0] == "a0–a3"
+    assert np.allclose(residual["z"][1], rho[4:8].max(axis=0), atol=1e-5)
+    heat = plan["data"][0]
+    assert len(heat["y"]) == 38
+    assert heat["z"][0][0] == np.bincount(actions[0:4, 0], minlength=len(ACTIONS)).argmax()
+    veils = [s for s in plan["layout"]["shapes"] if s.get("fillcolor") == "white"]
+    assert [(s["y0"], s["y1"]) for s in veils] == [(-0.5, 1.5), (2.5, 37.5)]  # agent 9 is in block 2

@@ -7,7 +7,9 @@ const PANELS = [
     caption: "Paths in each agent's colour; circles are starts, diamonds pickups, crosses goals, dark cells obstacles. " +
              "Red squares are exact collisions (the simulator's ground truth): faint for all timesteps, bold at the " +
              "selected t. Move the slider or press Play; drag to pan, scroll or box-zoom from the toolbar. " +
-             "Click a path or a marker to highlight that agent." },
+             "Click a path or a marker to highlight that agent. Above 100 agents: the agents at t over the run's " +
+             "traffic (moves into each cell); the legend shows the paths of the most delayed agents and of those in " +
+             "the first conflicts, and a highlighted agent's path is drawn." },
   { name: "conflict_heatmap", title: "Where conflicts happened", wide: true, agent: true,
     caption: "Exact conflicts per cell, summed over every iteration of the run (a swap counts on the first agent's " +
              "cell). Outlined: the conflicts of the plan shown. With an agent highlighted, only its conflicts count." },
@@ -33,12 +35,12 @@ const PANELS = [
 ];
 
 // Plotly.js in two bundles holding only the trace types the figures use (static/vendor/build/build.mjs), each loaded
-// once on first use: the 2D one (1.1 MB: scatter, heatmap) for all panels but the 3D one, the 3D one (1.7 MB:
+// once on first use: the 2D one (1.4 MB: scatter, scattergl, heatmap) for all panels but the 3D one, the 3D one (1.7 MB:
 // scatter3d, surface, WebGL) only for a figure with a 3D trace. Each bundle defines window.Plotly as it runs;
 // the instance is kept here, so the two never replace each other, and a plot is always redrawn, animated and
 // purged by the instance that drew it.
 const PLOTLY_BUNDLES = { "2d": "/static/vendor/plotly-2d.min.js", "3d": "/static/vendor/plotly-3d.min.js" };
-const TRACES_2D = new Set(["scatter", "heatmap"]);
+const TRACES_2D = new Set(["scatter", "scattergl", "heatmap"]);
 const plotlyLoads = {};
 const plotInstance = new WeakMap();
 
@@ -134,7 +136,9 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   if (layout.height) layout.height -= top - layout.margin.t;
   plotInstance.set(plot, Plotly);
   await Plotly.react(plot, { data: figure.data, layout, frames: figure.frames || [], config: PLOT_CONFIG });
-  if (figure.frames && figure.frames.length) {
+  if (figure.timeline) {
+    await startTimeline(plot, Plotly, figure.timeline, atFrame);
+  } else if (figure.frames && figure.frames.length) {
     if (atFrame) {
       await Plotly.animate(plot, [String(atFrame)], { mode: "immediate", frame: { duration: 0, redraw: false },
                                                       transition: { duration: 0 } });
@@ -147,6 +151,71 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
     if (agent && agentPicked) agentPicked(agent);
   });
   plot.dataset.drawn = "true";
+}
+
+// The crowd grid's time axis. Its figure carries a `timeline` instead of one Plotly frame per timestep: every
+// agent's moves, one byte per agent and timestep ((dx + 1) * 3 + (dy + 1), timestep-major, base64), and every
+// collision with its timestep. The positions of all timesteps are decoded once; the slider and the play buttons
+// (method "skip") restyle the agents and the collisions at t.
+const TIMELINE_FRAME_MS = 200;
+
+function decodeTimeline(timeline, x0, y0) {
+  const n = timeline.agents, steps = timeline.steps;
+  const moves = atob(timeline.moves);
+  const xs = new Float32Array(n * steps), ys = new Float32Array(n * steps);
+  xs.set(x0);
+  ys.set(y0);
+  for (let t = 1; t < steps; t++) {
+    const here = t * n, before = here - n, row = (t - 1) * n;
+    for (let i = 0; i < n; i++) {
+      const code = moves.charCodeAt(row + i);
+      xs[here + i] = xs[before + i] + ((code / 3) | 0) - 1;
+      ys[here + i] = ys[before + i] + (code % 3) - 1;
+    }
+  }
+  const collisions = Array.from({ length: steps }, () => ({ x: [], y: [], text: [] }));
+  const c = timeline.collisions;
+  c.t.forEach((t, k) => { collisions[t].x.push(c.x[k]); collisions[t].y.push(c.y[k]); collisions[t].text.push(c.text[k]); });
+  return { n, steps, xs, ys, collisions };
+}
+
+// Moves the crowd grid to timestep t: one restyle of the two traces at t (WebGL), and the slider when asked.
+function showTimestep(plot, t, { moveSlider = false } = {}) {
+  const state = plot._timeline;
+  if (!state) return Promise.resolve();
+  const { n, xs, ys, collisions, Plotly, traces } = state;
+  state.t = t;
+  const now = collisions[t];
+  const update = Plotly.restyle(plot, { x: [xs.subarray(t * n, (t + 1) * n), now.x],
+                                        y: [ys.subarray(t * n, (t + 1) * n), now.y], text: [null, now.text] }, traces);
+  return moveSlider ? update.then(() => Plotly.relayout(plot, { "sliders[0].active": t })) : update;
+}
+
+function stopTimeline(plot) {
+  if (plot._timeline && plot._timeline.timer) clearTimeout(plot._timeline.timer);
+  if (plot._timeline) plot._timeline.timer = null;
+}
+
+async function startTimeline(plot, Plotly, timeline, atFrame) {
+  stopTimeline(plot);
+  const agents = plot.data[timeline.agents_trace];
+  plot._timeline = { ...decodeTimeline(timeline, agents.x, agents.y), Plotly, t: 0, timer: null,
+                     traces: [timeline.agents_trace, timeline.collisions_trace] };
+  plot.removeAllListeners("plotly_sliderchange");
+  plot.removeAllListeners("plotly_buttonclicked");
+  plot.on("plotly_sliderchange", (event) => showTimestep(plot, Number(event.step.value)));
+  plot.on("plotly_buttonclicked", (event) => {
+    stopTimeline(plot);
+    if (!String(event.button.label).includes("Play")) return; // the other button pauses
+    const state = plot._timeline;
+    const step = async () => {
+      const next = state.t + 1 < state.steps ? state.t + 1 : 0;
+      await showTimestep(plot, next, { moveSlider: true });
+      if (next < state.steps - 1) state.timer = setTimeout(step, TIMELINE_FRAME_MS);
+    };
+    step();
+  });
+  if (atFrame) await showTimestep(plot, Math.min(atFrame, plot._timeline.steps - 1), { moveSlider: true });
 }
 
 // Scrolls the first point of the trace named `name` into view when it is off screen: a large map's grid is wider

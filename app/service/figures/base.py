@@ -7,7 +7,9 @@ action taking an agent from ``pos(t-1)`` to ``pos(t)`` (tensor index ``t-1``).
 from __future__ import annotations
 
 import colorsys
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -130,8 +132,33 @@ def _rounded(values: Any, digits: int) -> list:
     return np.round(np.asarray(values, dtype=float), digits).tolist()
 
 
+_ARRAYS: dict[tuple[int, str], tuple[Analysis, np.ndarray]] = {}
+_ARRAYS_KEPT = 8
+
+
+def _memo(analysis: Analysis, name: str, compute: Callable[[Analysis], np.ndarray]) -> np.ndarray:
+    """``compute(analysis)``, kept for the few analyses seen last: the panels of one iteration come in a burst
+    from the same stored analysis, and reading 10,000 agents' nested lists into an array takes half a second.
+    The analysis is kept with its array, so its id stays its own; the arrays are read-only."""
+    key = (id(analysis), name)
+    if key not in _ARRAYS:
+        if len(_ARRAYS) >= _ARRAYS_KEPT:
+            del _ARRAYS[next(iter(_ARRAYS))]
+        array = compute(analysis)
+        array.flags.writeable = False
+        _ARRAYS[key] = (analysis, array)
+    return _ARRAYS[key][1]
+
+
 def _actions(analysis: Analysis) -> np.ndarray:
-    return np.array([[ACTION_INDEX[a] for a in row] for row in analysis.actions], dtype=np.int64)
+    """The actions as an (N, T) array of action indices."""
+    return _memo(analysis, "actions", _read_actions)
+
+
+def _read_actions(analysis: Analysis) -> np.ndarray:
+    n, horizon = len(analysis.actions), len(analysis.actions[0]) if analysis.actions else 0
+    flat = (ACTION_INDEX[a] for a in itertools.chain.from_iterable(analysis.actions))
+    return np.fromiter(flat, dtype=np.int64, count=n * horizon).reshape(n, horizon)
 
 
 def _timesteps(horizon: int) -> list[int]:
@@ -218,6 +245,43 @@ def _row_highlight(n: int, selected: int, color: str, xref: str = "x domain", yr
         }
     )
     return shapes
+
+
+MAX_AGENT_ROWS = 400  # agents-by-timesteps heatmaps of more agents show one row per block of consecutive agents
+
+
+def _agent_blocks(ids: list[str], selected: int | None) -> tuple[int, list[str], int | None]:
+    """Rows of an agents-by-timesteps heatmap of many agents: the block size (1: a row per agent), each row's
+    label (its first and last agent) and the row of the highlighted agent."""
+    n = len(ids)
+    size = math.ceil(n / MAX_AGENT_ROWS)
+    if size == 1:
+        return 1, ids, selected
+    labels = [f"{ids[s]}–{ids[min(s + size, n) - 1]}" for s in range(0, n, size)]
+    return size, labels, None if selected is None else selected // size
+
+
+def _block_reduce(values: np.ndarray, size: int, reduce: Callable = np.max) -> np.ndarray:
+    """``reduce`` (max or sum) over each block of ``size`` consecutive rows of the non-negative ``values`` (the
+    last block may be shorter: zeros fill it)."""
+    rows = math.ceil(len(values) / size)
+    padded = np.zeros((rows * size, *values.shape[1:]), dtype=values.dtype)
+    padded[: len(values)] = values
+    return reduce(padded.reshape(rows, size, *values.shape[1:]), axis=1)
+
+
+def _block_axis(labels: list[str], selected: int | None) -> dict[str, Any]:
+    """A category axis of agent blocks, first at the top, labelled every few blocks (and the highlighted one)."""
+    step = max(1, math.ceil(14 / _row_px(len(labels))))
+    shown = [i for i in range(len(labels)) if i % step == 0 or i == selected]
+    return {
+        "type": "category",
+        "autorange": "reversed",
+        "tickvals": [labels[i] for i in shown],
+        "ticktext": [labels[i] for i in shown],
+        "tickfont": {"size": 9},
+        "title": {"text": f"agents, {len(labels)} blocks"},
+    }
 
 
 def _agents_shown(n: int, limit: int, selected: int | None) -> list[int]:

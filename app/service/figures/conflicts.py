@@ -139,14 +139,29 @@ def _top_pairs(rho: np.ndarray, limit: int, selected: int | None) -> list[tuple[
         first = np.full_like(second, selected)
         values = (rho[second] * rho[selected]).max(axis=1)
     else:
-        peak = np.zeros((n, n))
-        for column in rho.T:  # one outer product per timestep: memory N x N
-            np.maximum(peak, np.multiply.outer(column, column), out=peak)
-        first, second = np.nonzero(np.arange(n)[:, None] < np.arange(n)[None, :])
-        values = peak[first, second]
+        first, second, values = _peak_candidates(rho, limit)
     lo, hi = np.minimum(first, second), np.maximum(first, second)
     best = np.lexsort((hi, lo, -values))[:limit]
     return sorted(zip(lo[best].tolist(), hi[best].tolist(), strict=True))
+
+
+def _peak_candidates(rho: np.ndarray, limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs ``(i, j)`` with their peak CS over time, among which are the ``limit`` highest: at every timestep,
+    the pairs of its ``limit + 1`` highest agents (a pair of the overall top ``limit`` is among the top ``limit``
+    of its peak's timestep, whose agents are all among that timestep's ``limit + 1`` highest). Memory grows with
+    ``limit^2 T``, not with ``N^2``."""
+    n = len(rho)
+    m = min(n, limit + 1)
+    top = np.argsort(-rho, axis=0, kind="stable")[:m]  # (m, T): each timestep's highest agents, ties by index
+    a, b = np.triu_indices(m, k=1)
+    i, j = top[a], top[b]  # (pairs, T)
+    values = np.take_along_axis(rho, i, axis=0) * np.take_along_axis(rho, j, axis=0)
+    keys = (np.minimum(i, j) * n + np.maximum(i, j)).ravel()
+    order = np.argsort(keys, kind="stable")
+    keys, values = keys[order], values.ravel()[order]
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    unique = keys[starts]
+    return unique // n, unique % n, np.maximum.reduceat(values, starts)
 
 
 def conflict_scores_figure(inputs: FigureInputs) -> Figure:

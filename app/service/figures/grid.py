@@ -6,6 +6,7 @@ per colour of the palette, agents separated by gaps), starts, pickups and goals 
 
 from __future__ import annotations
 
+import base64
 import itertools
 from typing import Any
 
@@ -24,13 +25,20 @@ from app.service.figures.base import (
     FigureInputs,
     _figure,
     _layout,
+    _listed,
+    _memo,
     agent_color,
 )
 
+ALL_PATHS_MAX = 100  # up to this many agents every path is drawn; beyond, the crowd view (see crowd_grid_figure)
+PICKED = 5  # the crowd view offers the paths of the 5 most delayed agents and of the agents in the first 5 conflicts
+MIN_CELL_PX = 12  # a cell of a map whose paths are drawn
+MIN_CROWD_CELL_PX = 3  # a cell of the crowd view: a 256 x 256 map fits about 900 pixels
 
-def _cell_px(width: int, height: int) -> int:
-    """Pixels per grid cell: the map about 900 pixels across, cells 12 to 90 pixels (wide maps scroll)."""
-    return int(np.clip(900 / max(width, height), 12, 90))
+
+def _cell_px(width: int, height: int, smallest: int = MIN_CELL_PX) -> int:
+    """Pixels per grid cell: the map about 900 pixels across, cells ``smallest`` to 90 pixels (wide maps scroll)."""
+    return int(np.clip(900 / max(width, height), smallest, 90))
 
 
 def _map_axes(width: int, height: int) -> dict[str, Any]:
@@ -51,8 +59,8 @@ def _map_axes(width: int, height: int) -> dict[str, Any]:
 MIN_WIDTH = 720  # room for the time slider under a small map
 
 
-def _map_size(width: int, height: int, margin: dict[str, int]) -> dict[str, int]:
-    cell = _cell_px(width, height)
+def _map_size(width: int, height: int, margin: dict[str, int], smallest: int = MIN_CELL_PX) -> dict[str, int]:
+    cell = _cell_px(width, height, smallest)
     return {
         "width": max(width * cell + margin["l"] + margin["r"], MIN_WIDTH),
         "height": height * cell + margin["t"] + margin["b"],
@@ -71,6 +79,8 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     analysis, instance = inputs.analysis, inputs.instance
     if instance is None or not analysis.positions:
         raise FigureError("the grid needs the instance: paste the plan with its instance to see paths and collisions")
+    if len(analysis.agent_ids) > ALL_PATHS_MAX:
+        return crowd_grid_figure(inputs)
     ids = analysis.agent_ids
     selected = inputs.agent_index()
     width, height = instance.grid.width, instance.grid.height
@@ -390,7 +400,12 @@ def _collisions(analysis: Analysis, ids: list[str]) -> list[dict[str, Any]]:
 
 
 def _positions(analysis: Analysis) -> np.ndarray:
-    """The positions as an (N, T+1, 2) array (read flat: far faster than from nested lists)."""
+    """The positions as an (N, T+1, 2) array."""
+    return _memo(analysis, "positions", _read_positions)
+
+
+def _read_positions(analysis: Analysis) -> np.ndarray:
+    """Read flat: far faster than from nested lists."""
     n, steps = len(analysis.positions), len(analysis.positions[0])
     flat = itertools.chain.from_iterable(itertools.chain.from_iterable(analysis.positions))
     return np.fromiter(flat, dtype=np.int64, count=n * steps * 2).reshape(n, steps, 2)
@@ -545,4 +560,210 @@ def _play_buttons() -> dict[str, Any]:
         "pad": {"t": 50, "r": 10},
         "showactive": False,
         "buttons": [play, pause],
+    }
+
+
+# ---------------------------------------------------------------- the crowd view (more than ALL_PATHS_MAX agents)
+
+
+def crowd_grid_figure(inputs: FigureInputs) -> Figure:
+    """The grid of a crowd: the agents at the selected timestep over the traffic of the whole run, and paths only
+    for the agents picked.
+
+    Traces, in order: obstacles, traffic (a heatmap of the moves into each cell over t = 1..T), every collision
+    (faint), the paths of the ``PICKED`` most delayed agents and of the agents in the first ``PICKED`` conflicts
+    (each one trace, shown from the legend), the highlighted agent's traces when one is, then the agents at t
+    and the collisions at t (WebGL, the last two). A Plotly frame per timestep would repeat every position T
+    times (tens of megabytes at 10,000 agents), so the figure carries no frames but a ``timeline``: the moves of
+    every agent, one byte per agent and timestep, timestep-major, ``(dx + 1) * 3 + (dy + 1)``, base64
+    (``moves``), and every collision with its timesteps; the page restyles the last two traces from it when the
+    slider moves (its steps and the play buttons use the method ``skip``).
+    """
+    analysis, instance = inputs.analysis, inputs.instance
+    ids = analysis.agent_ids
+    selected = inputs.agent_index()
+    width, height = instance.grid.width, instance.grid.height
+    cell = _cell_px(width, height, MIN_CROWD_CELL_PX)
+    positions = _positions(analysis)
+    collisions = _collisions(analysis, ids)
+    data = [_obstacles_trace(instance.grid.obstacles, width, height), _traffic_trace(positions, width, height)]
+    data.append(
+        {
+            "type": "scattergl",
+            "mode": "markers",
+            "x": [c["x"] for c in collisions],
+            "y": [c["y"] for c in collisions],
+            "name": f"collisions, all t ({len(collisions)})",
+            "opacity": 0.5,
+            "marker": {"symbol": "square-open", "size": max(cell, 6), "color": _COLLISION, "line": {"width": 1}},
+            "text": [c["label"] for c in collisions],
+            "hoverinfo": "text",
+        }
+    )
+    delayed = _most_delayed(instance, ids, positions, PICKED)
+    in_conflict = list(dict.fromkeys(ids.index(a) for c in collisions[:PICKED] for a in c["agents"]))
+    data.append(_picked_paths(f"paths of the {len(delayed)} most delayed agents", ids, positions, delayed))
+    data.append(_picked_paths(f"paths of the agents in the first {PICKED} conflicts", ids, positions, in_conflict))
+    if selected is not None:
+        data += _highlight_traces(instance, ids[selected], positions[selected], cell, collisions)
+    first = len(data)
+    data += _crowd_now_traces(ids, positions, collisions, cell, selected)
+
+    margin = {"l": 50, "r": 230, "t": 90, "b": 110}
+    subtitle = f"{len(ids)} agents at t over the traffic of the whole run; {_vertex_check(analysis)}"
+    if selected is not None:
+        mine = sum(ids[selected] in c.agents for c in analysis.conflicts or [])
+        subtitle += f"; highlighted {ids[selected]}: {mine} conflict{'' if mine == 1 else 's'} in this plan"
+    layout = _layout(
+        f"Grid: agents at t, traffic and collisions<br><sup>{subtitle}</sup>",
+        0,
+        **_map_axes(width, height),
+        legend={"orientation": "v", "x": 1.1, "y": 1, "font": {"size": 11}},
+        margin=margin,
+        annotations=[_badge(analysis, inputs.repair)],
+        sliders=[{**_time_slider(positions.shape[1]), "steps": _skip_steps(positions.shape[1])}],
+        updatemenus=[_skip_buttons()],
+        hovermode="closest",
+        dragmode="pan",
+    )
+    layout.update(_map_size(width, height, margin, MIN_CROWD_CELL_PX))
+    figure = _figure(data, layout)
+    figure["timeline"] = _timeline(positions, collisions, first)
+    return figure
+
+
+def _traffic_trace(positions: np.ndarray, width: int, height: int) -> dict[str, Any]:
+    """How many moves went into each cell over the run (cells nobody entered: no colour)."""
+    moved = np.any(positions[:, 1:] != positions[:, :-1], axis=2)
+    cells = positions[:, 1:][moved]
+    counts = np.bincount(cells[:, 1] * width + cells[:, 0], minlength=width * height).reshape(height, width)
+    z = np.where(counts > 0, counts, np.nan)
+    return {
+        "type": "heatmap",
+        "z": z,
+        "x0": 0,
+        "dx": 1,
+        "y0": 0,
+        "dy": 1,
+        "name": "traffic: moves into the cell over t = 1..T",
+        "colorscale": "Blues",
+        "zmin": 0,
+        "zmax": max(int(counts.max()), 1),
+        "opacity": 0.8,
+        "hoverongaps": False,
+        "hovertemplate": "(%{x}, %{y}): %{z} moves into the cell<extra></extra>",
+        "colorbar": {"title": {"text": "moves in"}, "len": 0.5, "y": 0.25, "x": 1.01},
+    }
+
+
+def _most_delayed(instance: Instance, ids: list[str], positions: np.ndarray, count: int) -> list[int]:
+    """The ``count`` agents whose last arrival is latest past the Manhattan length of their task (start, pickups,
+    goal): the agents that waited or detoured most; ties go to the earlier agent."""
+    agents = {a.id: a for a in instance.agents}
+    starts = np.array([agents[aid].start for aid in ids])
+    goals = np.array([agents[aid].goal for aid in ids])
+    shortest = np.abs(goals - starts).sum(axis=1)
+    for i, aid in enumerate(ids):
+        if agents[aid].pickups:
+            stops = _stops(agents[aid])
+            shortest[i] = sum(abs(a[0] - b[0]) + abs(a[1] - b[1]) for a, b in itertools.pairwise(stops))
+    away = np.any(positions != positions[:, -1:], axis=2)  # (N, T+1): not yet where the agent ends
+    arrival = np.where(away.any(axis=1), positions.shape[1] - np.argmax(away[:, ::-1], axis=1), 0)
+    delay = arrival - shortest
+    return sorted(np.lexsort((np.arange(len(ids)), -delay))[:count].tolist())
+
+
+def _stops(agent) -> list:
+    return [agent.start, *agent.pickups, agent.goal]
+
+
+def _picked_paths(name: str, ids: list[str], positions: np.ndarray, picked: list[int]) -> dict[str, Any]:
+    """The paths of the ``picked`` agents in one line trace (gaps between agents), shown from the legend."""
+    xs, ys, who = [], [], []
+    for i in picked:
+        xs += positions[i, :, 0].tolist() + [None]
+        ys += positions[i, :, 1].tolist() + [None]
+        who += [ids[i]] * positions.shape[1] + [None]
+    return {
+        "type": "scatter",
+        "mode": "lines",
+        "x": xs[:-1],
+        "y": ys[:-1],
+        "customdata": who[:-1],
+        "name": f"{name}: {_listed([ids[i] for i in picked], 5)}",
+        "visible": "legendonly",
+        "line": {"color": "#e4572e", "width": 2},
+        "connectgaps": False,
+        "hovertemplate": "<b>%{customdata}</b> (%{x}, %{y})<extra></extra>",
+    }
+
+
+def _crowd_now_traces(
+    ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int, selected: int | None
+) -> list[dict[str, Any]]:
+    """The agents and the collisions at t = 0, as WebGL traces."""
+    size = float(np.clip(cell * 0.9, 3, 12))
+    marker: dict[str, Any] = {"size": size, "color": [agent_color(i) for i in range(len(ids))]}
+    if selected is not None:
+        marker["size"] = [size * 3 if i == selected else size for i in range(len(ids))]
+        marker["opacity"] = [1.0 if i == selected else 0.35 for i in range(len(ids))]
+    now = [c for c in collisions if 0 in c["times"]]
+    return [
+        {
+            "type": "scattergl",
+            "mode": "markers",
+            "x": positions[:, 0, 0].tolist(),
+            "y": positions[:, 0, 1].tolist(),
+            "name": "agents at t",
+            "customdata": ids,
+            "marker": marker,
+            "hovertemplate": "<b>%{customdata}</b> at (%{x}, %{y})<extra></extra>",
+        },
+        {
+            "type": "scattergl",
+            "mode": "markers",
+            "x": [c["x"] for c in now],
+            "y": [c["y"] for c in now],
+            "text": [c["label"] for c in now],
+            "name": "collisions at t",
+            "hoverinfo": "text",
+            "marker": {"symbol": "square-open", "size": max(cell * 2, 10), "color": _COLLISION, "line": {"width": 2}},
+        },
+    ]
+
+
+def _timeline(positions: np.ndarray, collisions: list[dict[str, Any]], first: int) -> dict[str, Any]:
+    """What the page needs to move the crowd view through time (see :func:`crowd_grid_figure`)."""
+    steps = np.diff(positions, axis=1)  # (N, T, 2), each -1, 0 or 1
+    codes = ((steps[:, :, 0] + 1) * 3 + steps[:, :, 1] + 1).astype(np.uint8).T  # timestep-major
+    times = [(t, c) for c in collisions for t in c["times"] if t < positions.shape[1]]
+    return {
+        "agents_trace": first,
+        "collisions_trace": first + 1,
+        "agents": positions.shape[0],
+        "steps": positions.shape[1],
+        "moves": base64.b64encode(codes.tobytes()).decode(),
+        "collisions": {
+            "t": [t for t, _ in times],
+            "x": [c["x"] for _, c in times],
+            "y": [c["y"] for _, c in times],
+            "text": [c["label"] for _, c in times],
+        },
+    }
+
+
+def _skip_steps(steps: int) -> list[dict[str, Any]]:
+    """Slider steps that call nothing: the page moves the crowd view itself on ``plotly_sliderchange``."""
+    every = max(1, steps // 30)
+    return [{"method": "skip", "label": str(t) if t % every == 0 else "", "value": str(t)} for t in range(steps)]
+
+
+def _skip_buttons() -> dict[str, Any]:
+    """Play and pause buttons that call nothing: the page plays the crowd view on ``plotly_buttonclicked``."""
+    return {
+        **_play_buttons(),
+        "buttons": [
+            {"label": "▶ Play", "method": "skip"},
+            {"label": "❚❚ Pause", "method": "skip"},
+        ],
     }

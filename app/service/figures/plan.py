@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from app.core.domain import ACTIONS
 from app.service.figures.base import (
     _ACTION_COLORS,
@@ -10,6 +12,9 @@ from app.service.figures.base import (
     FigureInputs,
     _actions,
     _agent_axis,
+    _agent_blocks,
+    _block_axis,
+    _block_reduce,
     _figure,
     _layout,
     _row_highlight,
@@ -31,21 +36,25 @@ def plan_matrix_figure(inputs: FigureInputs) -> Figure:
     for idx, color in enumerate(_ACTION_COLORS):
         scale += [[idx / k, color], [(idx + 1) / k, color]]
     small = actions.size <= 2500
+    size, rows, row = _agent_blocks(ids, selected)
     heat = {
         "type": "heatmap",
-        "z": actions.tolist(),
         "x": _timesteps(actions.shape[1]),
-        "y": ids,
+        "y": rows,
         "zmin": -0.5,
         "zmax": k - 0.5,
         "colorscale": scale,
         "showscale": False,
         "xgap": 1,
         "ygap": 1 if small else 0,
-        "customdata": [[ACTIONS[a] for a in row] for row in actions.tolist()],
         "name": "actions",
-        "hovertemplate": "<b>%{y}</b> · t=%{x}<br>%{customdata}<extra></extra>",
     }
+    if size > 1:
+        heat.update(_common_actions(actions, size))
+    else:
+        heat["z"] = actions.tolist()
+        heat["customdata"] = [[ACTIONS[a] for a in line] for line in actions.tolist()]
+        heat["hovertemplate"] = "<b>%{y}</b> · t=%{x}<br>%{customdata}<extra></extra>"
     if small:
         heat["text"] = [[_ACTION_SHORT[ACTIONS[a]] for a in row] for row in actions.tolist()]
         heat["texttemplate"] = "%{text}"
@@ -68,9 +77,12 @@ def plan_matrix_figure(inputs: FigureInputs) -> Figure:
         }
         for i, a in enumerate(ACTIONS)
     ]
+    title = "Joint plan matrix Π (agents × timesteps)"
+    if size > 1:
+        title += f": the most common action of each {size} agents"
     layout = _layout(
-        "Joint plan matrix Π (agents × timesteps)",
-        130 + _row_px(len(ids)) * len(ids),
+        title,
+        130 + _row_px(len(rows)) * len(rows),
         margin={"l": 70, "r": 30, "t": 100, "b": 50},
         legend={
             "orientation": "h",
@@ -82,8 +94,23 @@ def plan_matrix_figure(inputs: FigureInputs) -> Figure:
             "itemdoubleclick": False,
         },
         xaxis={"title": {"text": "timestep t"}, "dtick": 1 if actions.shape[1] <= 40 else None, "showgrid": False},
-        yaxis=_agent_axis(ids, colors, selected),
+        yaxis=_block_axis(rows, row) if size > 1 else _agent_axis(ids, colors, selected),
     )
+    if size > 1:
+        layout["margin"]["l"] = 110
     if selected is not None:
-        layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
+        layout["shapes"] = _row_highlight(len(rows), row, colors[ids[selected]])
     return _figure([heat, *legend], layout)
+
+
+def _common_actions(actions: np.ndarray, size: int) -> dict:
+    """Per block of ``size`` consecutive agents and timestep: the most common action (``z``) and its share."""
+    counts = np.stack([_block_reduce((actions == a).astype(np.int32), size, np.sum) for a in range(len(ACTIONS))])
+    common = counts.argmax(axis=0)
+    share = np.round(counts.max(axis=0) / counts.sum(axis=0), 2)
+    names = np.array(ACTIONS)[common]
+    return {
+        "z": common.tolist(),
+        "customdata": np.char.add(np.char.add(names, ": "), (share * 100).astype(int).astype(str)).tolist(),
+        "hovertemplate": "<b>%{y}</b> · t=%{x}<br>most common: %{customdata}% of the agents<extra></extra>",
+    }

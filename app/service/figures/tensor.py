@@ -14,7 +14,10 @@ from app.service.figures.base import (
     FigureInputs,
     _actions,
     _agent_axis,
+    _agent_blocks,
     _agents_shown,
+    _block_axis,
+    _block_reduce,
     _colored,
     _domains,
     _figure,
@@ -198,30 +201,36 @@ def _slab_outlines(levels: list[int], colors: list[str], horizon: int, k: int, w
 
 
 def residual_figure(inputs: FigureInputs) -> Figure:
-    """rho(i, t) = ||E(i, t, :)||, agents x timesteps."""
+    """rho(i, t) = ||E(i, t, :)||, agents x timesteps; above ``MAX_AGENT_ROWS`` agents, the highest rho of each
+    block of consecutive agents."""
     analysis = inputs.analysis
     ids = analysis.agent_ids
     colors = agent_colors(ids)
     selected = inputs.agent_index()
     rho = np.asarray(analysis.rho, dtype=float)
+    size, rows, row = _agent_blocks(ids, selected)
+    blocked = size > 1
     heat = {
         "type": "heatmap",
-        "z": _rounded(rho, 5),
+        "z": _rounded(_block_reduce(rho, size) if blocked else rho, 5),
         "x": _timesteps(rho.shape[1]),
-        "y": ids,
+        "y": rows,
         "colorscale": _HEAT,
-        "colorbar": {"title": {"text": "ρ(i,t)"}},
+        "colorbar": {"title": {"text": "max ρ" if blocked else "ρ(i,t)"}},
         "xgap": 1,
-        "ygap": 1 if len(ids) <= 60 else 0,
-        "hovertemplate": "<b>%{y}</b> · t=%{x}<br>ρ = %{z:.4f}<extra></extra>",
+        "ygap": 1 if len(rows) <= 60 else 0,
+        "hovertemplate": f"<b>%{{y}}</b> · t=%{{x}}<br>{'max ' if blocked else ''}ρ = %{{z:.4f}}<extra></extra>",
     }
+    title = "Residual ρ(i,t) = ‖E(i,t,:)‖ (agents × timesteps)"
+    if blocked:
+        title += f": the highest of each {size} agents"
     layout = _layout(
-        "Residual ρ(i,t) = ‖E(i,t,:)‖ (agents × timesteps)",
-        120 + _row_px(len(ids)) * len(ids),
-        margin={"l": 70, "r": 30, "t": 60, "b": 50},
+        title,
+        120 + _row_px(len(rows)) * len(rows),
+        margin={"l": 110 if blocked else 70, "r": 30, "t": 60, "b": 50},
         xaxis={"title": {"text": "timestep t"}},
-        yaxis=_agent_axis(ids, colors, selected),
+        yaxis=_block_axis(rows, row) if blocked else _agent_axis(ids, colors, selected),
     )
     if selected is not None:
-        layout["shapes"] = _row_highlight(len(ids), selected, colors[ids[selected]])
+        layout["shapes"] = _row_highlight(len(rows), row, colors[ids[selected]])
     return _figure([heat], layout)
