@@ -256,7 +256,7 @@ def outline_colors(fig: dict) -> dict[int, str]:
         z: color
         for t in fig["data"]
         if t["type"] == "scatter3d"
-        for z, color in zip(t["z"], t["line"]["color"])
+        for z, color in zip(t["z"], t["line"]["color"], strict=True)
         if z is not None
     }
 
@@ -290,7 +290,7 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
     heat = fig["data"][0]
     assert heat["y"] == ["r0–r1", "r0–r2", "r1–r2"]
     rho = np.array(analysis["rho"])
-    for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)]):
+    for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)], strict=True):
         assert np.allclose(row, rho[i] * rho[j], atol=1e-5)
     for pair in analysis["conflict_scores"]:  # the peaks the analysis keeps are those of the same series
         assert max(heat["z"][heat["y"].index("–".join(pair["agents"]))]) == pytest.approx(pair["peak"], abs=1e-5)
@@ -313,7 +313,7 @@ def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
 
 def test_tucker_figures_hold_the_factors_and_core(record, analysis):
     factors = build("tucker_factors", record)["data"]
-    for heat, key in zip(factors, ("U", "V", "W")):
+    for heat, key in zip(factors, ("U", "V", "W"), strict=True):
         assert np.allclose(heat["z"], analysis["tucker"][key], atol=1e-4)
     core = build("tucker_core", record)["data"]
     assert len(core) == analysis["tucker"]["ranks"][2]
@@ -358,7 +358,7 @@ def drawn_paths(fig: dict) -> dict[str, list[tuple[float, float]]]:
     out: dict[str, list] = {}
     for t in fig["data"]:
         if t.get("mode") == "lines" and "customdata" in t and t.get("legendgroup") != "highlight":
-            for x, y, aid in zip(t["x"], t["y"], t["customdata"]):
+            for x, y, aid in zip(t["x"], t["y"], t["customdata"], strict=True):
                 if aid is not None:
                     out.setdefault(aid, []).append((x, y))
     return out
@@ -684,7 +684,7 @@ def test_a_crowd_shows_agents_at_t_over_the_traffic_and_no_tangle_of_paths(thron
     drawn = [t for t in fig["data"] if t.get("mode") == "lines"]
     assert len(drawn) == 2 and all(t["visible"] == "legendonly" for t in drawn)
     in_conflict = {a for c in analysis.conflicts[: grid_figures.PICKED] for a in c.agents}
-    assert set(drawn[1]["customdata"]) - {None} == in_conflict
+    assert set(drawn[1]["customdata"]) - {None} == in_conflict and drawn[1]["name"].startswith("in the first conflicts")
     assert len(set(drawn[0]["customdata"]) - {None}) == grid_figures.PICKED
 
 

@@ -25,7 +25,6 @@ from app.service.figures.base import (
     FigureInputs,
     _figure,
     _layout,
-    _listed,
     _memo,
     agent_color,
 )
@@ -602,14 +601,14 @@ def crowd_grid_figure(inputs: FigureInputs) -> Figure:
     )
     delayed = _most_delayed(instance, ids, positions, PICKED)
     in_conflict = list(dict.fromkeys(ids.index(a) for c in collisions[:PICKED] for a in c["agents"]))
-    data.append(_picked_paths(f"paths of the {len(delayed)} most delayed agents", ids, positions, delayed))
-    data.append(_picked_paths(f"paths of the agents in the first {PICKED} conflicts", ids, positions, in_conflict))
+    data.append(_picked_paths(f"most delayed: {len(delayed)} paths", ids, positions, delayed))
+    data.append(_picked_paths(f"in the first conflicts: {len(in_conflict)} paths", ids, positions, in_conflict))
     if selected is not None:
         data += _highlight_traces(instance, ids[selected], positions[selected], cell, collisions)
     first = len(data)
     data += _crowd_now_traces(ids, positions, collisions, cell, selected)
 
-    margin = {"l": 50, "r": 230, "t": 90, "b": 110}
+    margin = {"l": 50, "r": 300, "t": 90, "b": 110}
     subtitle = f"{len(ids)} agents at t over the traffic of the whole run; {_vertex_check(analysis)}"
     if selected is not None:
         mine = sum(ids[selected] in c.agents for c in analysis.conflicts or [])
@@ -618,7 +617,7 @@ def crowd_grid_figure(inputs: FigureInputs) -> Figure:
         f"Grid: agents at t, traffic and collisions<br><sup>{subtitle}</sup>",
         0,
         **_map_axes(width, height),
-        legend={"orientation": "v", "x": 1.1, "y": 1, "font": {"size": 11}},
+        legend={"orientation": "v", "x": 1.12, "y": 1, "font": {"size": 11}},
         margin=margin,
         annotations=[_badge(analysis, inputs.repair)],
         sliders=[{**_time_slider(positions.shape[1]), "steps": _skip_steps(positions.shape[1])}],
@@ -647,12 +646,13 @@ def _traffic_trace(positions: np.ndarray, width: int, height: int) -> dict[str, 
         "dy": 1,
         "name": "traffic: moves into the cell over t = 1..T",
         "colorscale": "Blues",
+        "reversescale": True,  # more traffic, darker
         "zmin": 0,
         "zmax": max(int(counts.max()), 1),
         "opacity": 0.8,
         "hoverongaps": False,
         "hovertemplate": "(%{x}, %{y}): %{z} moves into the cell<extra></extra>",
-        "colorbar": {"title": {"text": "moves in"}, "len": 0.5, "y": 0.25, "x": 1.01},
+        "colorbar": {"title": {"text": "moves in"}, "len": 0.5, "y": 0.25, "yanchor": "middle", "x": 1.01},
     }
 
 
@@ -690,7 +690,7 @@ def _picked_paths(name: str, ids: list[str], positions: np.ndarray, picked: list
         "x": xs[:-1],
         "y": ys[:-1],
         "customdata": who[:-1],
-        "name": f"{name}: {_listed([ids[i] for i in picked], 5)}",
+        "name": name,
         "visible": "legendonly",
         "line": {"color": "#e4572e", "width": 2},
         "connectgaps": False,
@@ -698,15 +698,20 @@ def _picked_paths(name: str, ids: list[str], positions: np.ndarray, picked: list
     }
 
 
+_CROWD = "#ff7f0e"  # the agents of the crowd view, over the blue traffic
+
+
 def _crowd_now_traces(
     ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int, selected: int | None
 ) -> list[dict[str, Any]]:
     """The agents and the collisions at t = 0, as WebGL traces."""
     size = float(np.clip(cell * 0.9, 3, 12))
-    marker: dict[str, Any] = {"size": size, "color": [agent_color(i) for i in range(len(ids))]}
+    # one colour: 40 colours cycling over thousands of agents read as noise; the highlighted one in its own
+    marker: dict[str, Any] = {"size": size, "color": _CROWD, "opacity": 0.8}
     if selected is not None:
         marker["size"] = [size * 3 if i == selected else size for i in range(len(ids))]
-        marker["opacity"] = [1.0 if i == selected else 0.35 for i in range(len(ids))]
+        marker["color"] = [agent_color(i) if i == selected else _CROWD for i in range(len(ids))]
+        marker["opacity"] = [1.0 if i == selected else 0.5 for i in range(len(ids))]
     now = [c for c in collisions if 0 in c["times"]]
     return [
         {
