@@ -39,7 +39,9 @@ function describeError(status, body) {
 
 async function api(path, { method = "GET", body, headers = {} } = {}) {
   const options = { method, headers: { Accept: "application/json", ...authHeaders(), ...headers } };
-  if (body !== undefined) {
+  if (body instanceof FormData) {
+    options.body = body; // multipart: the browser sets its Content-Type with the boundary
+  } else if (body !== undefined) {
     options.headers["Content-Type"] = "application/json";
     options.body = typeof body === "string" ? body : JSON.stringify(body);
   }

@@ -21,9 +21,27 @@ async function loadPresets() {
 }
 
 function sourceChanged() {
-  const preset = document.getElementById("source-preset").checked;
-  document.getElementById("preset-fields").hidden = !preset;
-  document.getElementById("instance-fields").hidden = preset;
+  const source = document.querySelector('input[name="source"]:checked').value;
+  document.getElementById("preset-fields").hidden = source !== "preset";
+  document.getElementById("instance-fields").hidden = source !== "instance";
+  document.getElementById("movingai-fields").hidden = source !== "movingai";
+}
+
+// The multipart body of POST /instances/movingai, or an Error naming the field that is missing.
+function movingaiUpload() {
+  const files = {};
+  for (const [name, id] of [["map", "movingai-map"], ["scen", "movingai-scen"]]) {
+    const file = document.getElementById(id).files[0];
+    if (!file) throw new Error(`${name}: choose the .${name} file`);
+    files[name] = file;
+  }
+  const agents = document.getElementById("movingai-agents").value.trim();
+  if (!/^[0-9]+$/.test(agents) || Number(agents) < 1) throw new Error("agents: enter a number of agents from 1");
+  const upload = new FormData();
+  upload.append("map", files.map, files.map.name);
+  upload.append("scen", files.scen, files.scen.name);
+  upload.append("agents", agents);
+  return upload;
 }
 
 // The request body, or an Error naming the field that is wrong before anything is sent.
@@ -44,6 +62,7 @@ function solveBody(form) {
   if (document.getElementById("source-preset").checked) {
     return { preset: form.preset.value, seed: number("seed"), config };
   }
+  if (document.getElementById("source-movingai").checked) return { upload: movingaiUpload(), config };
   const text = document.getElementById("instance-json").value.trim();
   if (!text) throw new Error("instance: paste the instance JSON");
   let instance;
@@ -63,6 +82,11 @@ async function submitSolve(event) {
   button.disabled = true;
   status.textContent = "Submitting…";
   try {
+    if (body.upload) {
+      status.textContent = "Importing the MovingAI files…";
+      body = { instance: await api("/instances/movingai", { method: "POST", body: body.upload }), config: body.config };
+      status.textContent = "Submitting…";
+    }
     const accepted = await api("/solve", { method: "POST", body });
     status.replaceChildren("Started ", el("a", { href: `/dashboard/jobs/${accepted.job_id}`, text: accepted.job_id }), ".");
     await refreshRuns();
