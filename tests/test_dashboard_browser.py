@@ -486,3 +486,82 @@ def test_a_conflict_free_run_with_tasks_left_undone_says_so_in_its_banner(server
     wait_for_panels(page, ["grid"])
     badge = page.evaluate("() => document.getElementById('fig-grid').layout.annotations[0].text")
     assert "0 conflicts · 1 of 2 tasks not done" in badge
+
+
+def test_start_a_solve_from_movingai_files(server, page):
+    movingai = REPO_ROOT / "app" / "data" / "movingai"
+    page.goto(server.base_url + "/")
+    page.check("#source-movingai")
+    expect(page.locator("#movingai-fields")).to_be_visible()
+    page.click("#submit-solve")  # no files chosen yet: the page names the field
+    expect(page.locator("#solve-error")).to_contain_text("map: choose the .map file")
+    page.set_input_files("#movingai-map", str(movingai / "random-32-32-20.map"))
+    page.set_input_files("#movingai-scen", str(movingai / "random-32-32-20-random-1.scen"))
+    page.fill("#movingai-agents", "6")
+    page.fill("#max-iterations", "1")
+    page.click("#submit-solve")
+    link = page.locator("#solve-status a")
+    expect(link).to_be_visible(timeout=30_000)
+    job_id = link.get_attribute("href").rsplit("/", 1)[-1]
+    expect(page.locator(f'tr[data-job="{job_id}"]')).to_contain_text("random-32-32-20-random-1")
+    expect(page.locator(f'tr[data-job="{job_id}"]')).to_contain_text("6 agents")
+
+
+@pytest.fixture(scope="module")
+def crowd_job(server) -> str:
+    """A finished 10,000-agent job stored through the repository (built by bench/synthetic_run.py, not solved)."""
+    import sys
+
+    from conftest import sqlite_url
+
+    from app.service.db import make_engine
+    from app.service.repository import Repository
+
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    from synthetic_run import store_synthetic_run
+
+    engine = make_engine(sqlite_url(server.database_path))
+    try:
+        return store_synthetic_run(Repository(engine), agents=10_000, horizon=60)
+    finally:
+        engine.dispose()
+
+
+def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(server, page, crowd_job):
+    page.goto(f"{server.base_url}/dashboard/jobs/{crowd_job}")
+    wait_for_panels(page, ["grid"], timeout=180_000)
+    shown = page.evaluate(
+        """() => document.getElementById('fig-grid').data.map((t) => ({ name: t.name, type: t.type,
+             visible: t.visible === undefined ? true : t.visible, points: (t.x || []).length }))"""
+    )
+    by_name = {t["name"]: t for t in shown}
+    assert by_name["agents at t"]["type"] == "scattergl" and by_name["agents at t"]["points"] == 10_000
+    lines = [t for t in shown if t["name"].startswith("paths of")]
+    assert len(lines) == 2 and all(t["visible"] == "legendonly" for t in lines)  # no tangle of 10,000 paths
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid.png"))
+
+    # a step of the slider moves the agents (restyled from the figure's timeline, not from Plotly frames)
+    before = agents_at_t(page)
+    rail = page.locator("#fig-grid .slider-rail-touch-rect")
+    box = rail.bounding_box()
+    rail.click(position={"x": box["width"] / 2, "y": box["height"] / 2})
+    page.wait_for_function(
+        """(before) => { const t = document.getElementById("fig-grid").data.find((d) => d.name === "agents at t");
+                         return JSON.stringify(Array.from(t.x)) !== JSON.stringify(before.x); }""",
+        arg=before,
+        timeout=30_000,
+    )
+    expect(page.locator("#fig-grid .slider-group text.slider-label").first).not_to_have_text("t = 0")
+
+    # picking an agent draws its path, and only its
+    page.fill("#agent", "a5000")
+    page.press("#agent", "Enter")
+    page.wait_for_function(
+        "() => document.getElementById('fig-grid').data.some((t) => t.name === 'a5000 path')", timeout=120_000
+    )
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid-picked.png"))
+    for name in ("plan_matrix", "residual"):
+        wait_for_panels(page, [name], timeout=180_000)
+        rows = page.evaluate(f"() => document.getElementById('fig-{name}').data[0].y.length")
+        assert rows <= 400, f"{name}: {rows} rows"  # blocks of agents, not 10,000 rows
+        page.locator(f"#panel-{name}").screenshot(path=str(SCREENSHOTS / f"crowd-{name}.png"))
