@@ -17,10 +17,19 @@
    navigation, resource and long-task timings and by wrapping each Plotly.js bundle as it is defined: nothing
    in the page itself is changed for it.
 
+5. The timestep animation of the grid: ``--steps`` steps of its slider, each timed from the call (the page's
+   own ``showTimestep`` for a crowd, ``Plotly.animate`` to the frame otherwise) until the browser has painted
+   it. Goal: at most 100 ms a step.
+
+With ``--synthetic N``, the run is a stored job of N agents built without solving (``bench/synthetic_run.py``:
+seeded walks on a 256 x 160 warehouse, the real simulator and Tucker, a stand-in CP part), written through the
+repository; there the goal of each figure is at most 1 s. It writes ``bench_dashboard_<N>.json`` and ``.md``.
+
 Writes ``docs/results/bench_dashboard.json`` and ``docs/results/bench_dashboard.md`` (with the machine's load
 average: the numbers are wall times on a shared machine).
 
     python bench/dashboard.py [--map random-32-32-20] [--agents 200] [--iterations 2] [--repeats 5] [--loads 3]
+    python bench/dashboard.py --synthetic 10000 [--horizon 100] [--repeats 3] [--loads 1]
 """
 
 from __future__ import annotations
@@ -43,16 +52,21 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from service import start_server  # noqa: E402
+from synthetic_run import store_synthetic_run  # noqa: E402
 
 from app.core.instances import load_shipped_movingai  # noqa: E402
 from app.core.models import SolveConfig  # noqa: E402
 from app.core.tensor.analysis import analyze  # noqa: E402
+from app.service.db import make_engine, upgrade_database  # noqa: E402
+from app.service.repository import Repository  # noqa: E402
 
 RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
 REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
 SCREENSHOTS = ROOT / "artifacts" / "bench-dashboard"
 CHROMIUM = "/usr/bin/chromium"
 FIGURE_GOAL_S = 0.300
+CROWD_FIGURE_GOAL_S = 1.0  # a figure of a synthetic run of thousands of agents
+STEP_GOAL_S = 0.100  # a timestep step of the grid's animation
 PAGE_GOAL_S = 3.0
 
 
@@ -160,7 +174,7 @@ PANEL_SETTLED = """(n) => document.getElementById(`fig-${n}`).dataset.drawn === 
 PANELS_DRAWN = """(names) => names.filter((n) => document.getElementById(`fig-${n}`)?.dataset.drawn === "true")"""
 
 
-def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
+def time_page(base_url: str, job: dict, agent: str, loads: int, steps: int) -> dict:
     from playwright.sync_api import sync_playwright
 
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
@@ -172,10 +186,11 @@ def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
         )
         try:
             for load in range(loads):
-                runs.append(_one_load(browser, url, agent, screenshots=load == loads - 1))
+                runs.append(_one_load(browser, url, agent, steps, screenshots=load == loads - 1))
         finally:
             browser.close()
     keys = [k for k, v in runs[0].items() if isinstance(v, float)]
+    step_times = [s for r in runs for s in r["steps_s"]]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
     panels = {name: statistics.median(r["panels_s"][name] for r in runs) for name in runs[0]["panels_s"]}
     return {
@@ -184,6 +199,9 @@ def time_page(base_url: str, job: dict, agent: str, loads: int) -> dict:
         "panels_median_s": panels,
         "first_screen": runs[0]["first_screen"],
         "breakdown_median": median_breakdown(runs),
+        "step_median_s": statistics.median(step_times),
+        "step_max_s": max(step_times),
+        "steps": len(step_times),
     }
 
 
@@ -197,7 +215,7 @@ def screenshot(page, name: str, path: Path) -> None:
         print(f"  no screenshot of {name}: {str(exc).splitlines()[0]}")
 
 
-def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
+def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> dict:
     context = browser.new_context(viewport={"width": 1280, "height": 900})
     page = context.new_page()
     errors: list[str] = []
@@ -227,6 +245,10 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         first_screen_s = time.perf_counter() - start
         if screenshots:
             screenshot(page, "grid", SCREENSHOTS / "grid.png")
+        page.locator("#panel-grid").scroll_into_view_if_needed()
+        steps_s = time_steps(page, steps)
+        if screenshots:
+            screenshot(page, "grid", SCREENSHOTS / "grid-stepped.png")
         panels = {}
         for name in names:
             scrolled = time.perf_counter()
@@ -255,6 +277,7 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
             "first_screen_s": first_screen_s,
             "all_panels_scrolled_s": all_panels_s,
             "highlight_s": highlight_s,
+            "steps_s": steps_s,
             "panels_s": panels,
             "first_screen": first_screen,
             "breakdown": breakdown,
@@ -262,6 +285,29 @@ def _one_load(browser, url: str, agent: str, screenshots: bool) -> dict:
         }
     finally:
         context.close()
+
+
+# Steps of the grid's slider, each from the call until two animation frames later (the step painted).
+TIME_STEPS = """async (steps) => {
+  const plot = document.getElementById("fig-grid");
+  const painted = () => new Promise((resolve) => requestAnimationFrame(() => requestAnimationFrame(resolve)));
+  const out = [];
+  for (const t of steps) {
+    const start = performance.now();
+    if (plot._timeline) await showTimestep(plot, t, { moveSlider: true });
+    else await plotInstance.get(plot).animate(plot, [String(t)], { mode: "immediate",
+      frame: { duration: 0, redraw: false }, transition: { duration: 0 } });
+    await painted();
+    out.push(performance.now() - start);
+  }
+  return out;
+}"""
+
+
+def time_steps(page, steps: int) -> list[float]:
+    """Seconds of each of ``steps`` steps of the grid's animation, from t = 1 on (wrapping around)."""
+    count = page.evaluate("() => document.getElementById('fig-grid').layout.sliders[0].steps.length")
+    return [ms / 1e3 for ms in page.evaluate(TIME_STEPS, [1 + k % (count - 1) for k in range(steps)])]
 
 
 def usable_breakdown(timings: dict) -> list[dict]:
@@ -366,21 +412,39 @@ def breakdown_table(rows: list[dict]) -> list[str]:
 def write_report(results: dict) -> None:
     figures = results["figures"]
     page = results["page"]["median"]
-    solved = "" if results["solve_s"] is None else f" in {results['solve_s']:.1f} s"
+    goal = results["figure_goal_s"]
+    if results.get("synthetic"):
+        command = f"python bench/dashboard.py --synthetic {results['agents']} --horizon {results['horizon']}"
+        run = (
+            f"Run: a synthetic job of {results['agents']} agents and {results['horizon']} timesteps on "
+            f"`{results['map']}` (bench/synthetic_run.py: built without solving, stored through the repository); "
+            f"{results['final_conflicts']} conflicts in its plans."
+        )
+    else:
+        command = "python bench/dashboard.py"
+        solved = "" if results["solve_s"] is None else f" in {results['solve_s']:.1f} s"
+        run = (
+            f"Run: `{results['map']}`, {results['agents']} agents, built-in planner, {results['iterations']} loop "
+            f"iteration(s) then repair ({results['repair_method']}), solved through the service{solved}; "
+            f"{results['final_conflicts']} conflicts in the final plans."
+        )
     lines = [
-        "# Dashboard of a 200-agent run",
+        f"# Dashboard of a {results['agents']}-agent run",
         "",
-        f"Written by `python bench/dashboard.py` on {results['cpus']} CPUs (load average {results['load_before']} "
+        f"Written by `{command}` on {results['cpus']} CPUs (load average {results['load_before']} "
         f"before the run, {results['load_after']} after: the machine is shared, times are wall times).",
         "",
-        f"Run: `{results['map']}`, {results['agents']} agents, built-in planner, {results['iterations']} loop "
-        f"iteration(s) then repair ({results['repair_method']}), solved through the service{solved}; "
-        f"{results['final_conflicts']} conflicts in the final plans.",
+        run,
         "",
         "## Figures (one request at a time, loopback HTTP, built from what was stored)",
         "",
-        f"Goal: each figure at most {FIGURE_GOAL_S * 1e3:.0f} ms. Baseline in the same run: recomputing the "
-        f"analysis of the final plans (what a figure request cost before) took {results['core_analysis_s']:.2f} s.",
+        f"Goal: each figure at most {goal * 1e3:.0f} ms. "
+        + (
+            "No baseline: the analysis of a synthetic run is not recomputed (its CP part is a stand-in)."
+            if results.get("synthetic")
+            else "Baseline in the same run: recomputing the analysis of the final plans (what a figure request "
+            f"cost before) took {results['core_analysis_s']:.2f} s."
+        ),
         "",
         "| figure | iteration | agent highlighted | first request (ms) | median (ms) | max (ms) | size (kB) | "
         "median / goal | median / recomputation |",
@@ -390,10 +454,10 @@ def write_report(results: dict) -> None:
         lines.append(
             f"| {r['figure']} | {r['iteration']} | {r['agent'] or '-'} | {r['first_s'] * 1e3:.0f} | "
             f"{r['median_s'] * 1e3:.0f} | {r['max_s'] * 1e3:.0f} | {r['bytes'] / 1e3:.0f} | "
-            f"{r['median_s'] / FIGURE_GOAL_S:.2f} | {r['median_s'] / results['core_analysis_s']:.4f} |"
+            f"{r['median_s'] / goal:.2f} | {_ratio(r['median_s'], results['core_analysis_s'])} |"
         )
     worst = max(figures, key=lambda r: r["median_s"])
-    over = [r for r in figures if r["median_s"] > FIGURE_GOAL_S]
+    over = [r for r in figures if r["median_s"] > goal]
     lines += [
         "",
         f"Slowest median: {worst['figure']} (iteration {worst['iteration']}) {worst['median_s'] * 1e3:.0f} ms; "
@@ -411,6 +475,16 @@ def write_report(results: dict) -> None:
         f"| every panel drawn, scrolling through the page | {page['all_panels_scrolled_s']:.2f} | |",
         f"| an agent searched until highlighted on the grid | {page['highlight_s']:.2f} | |",
         "",
+        f"The grid's timestep animation: {results['page']['steps']} steps of its slider, each until painted. Goal: "
+        f"at most {STEP_GOAL_S * 1e3:.0f} ms a step.",
+        "",
+        "| measure | ms | / goal |",
+        "|---|---|---|",
+        f"| median step | {results['page']['step_median_s'] * 1e3:.0f} | "
+        f"{results['page']['step_median_s'] / STEP_GOAL_S:.2f} |",
+        f"| slowest step | {results['page']['step_max_s'] * 1e3:.0f} | "
+        f"{results['page']['step_max_s'] / STEP_GOAL_S:.2f} |",
+        "",
         f"Where the time to usable goes (page clock from navigation start, median of each number over the "
         f"{len(results['page']['loads'])} loads; steps overlap where they run in parallel):",
         "",
@@ -423,7 +497,16 @@ def write_report(results: dict) -> None:
         *[f"| {name} | {s:.2f} |" for name, s in results["page"]["panels_median_s"].items()],
         "",
     ]
-    REPORT.write_text("\n".join(lines))
+    report_path(REPORT, results).write_text("\n".join(lines))
+
+
+def _ratio(value: float, baseline: float | None) -> str:
+    return "" if not baseline else f"{value / baseline:.4f}"
+
+
+def report_path(path: Path, results: dict) -> Path:
+    """Where a run's results go: a synthetic run's carry its agent count."""
+    return path.with_stem(f"{path.stem}_{results['agents']}") if results.get("synthetic") else path
 
 
 def load_average() -> str:
@@ -438,23 +521,35 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--loads", type=int, default=3)
     parser.add_argument("--database", type=Path, help="SQLite file to keep the run in (and reuse it from)")
+    parser.add_argument("--synthetic", type=int, metavar="N", help="a stored run of N agents built without solving")
+    parser.add_argument("--horizon", type=int, default=100, help="the synthetic run's timesteps")
+    parser.add_argument("--steps", type=int, default=20, help="steps of the grid's animation timed per load")
     args = parser.parse_args()
     results = {
         "map": args.map,
-        "agents": args.agents,
+        "agents": args.synthetic or args.agents,
         "iterations": args.iterations,
+        "synthetic": bool(args.synthetic),
+        "horizon": args.horizon if args.synthetic else None,
+        "figure_goal_s": CROWD_FIGURE_GOAL_S if args.synthetic else FIGURE_GOAL_S,
         "cpus": os.cpu_count(),
         "load_before": load_average(),
     }
     print(f"load average (1 / 5 / 15 min) before the run: {results['load_before']}")
     with tempfile.TemporaryDirectory() as tmp:
-        process, base_url = start_server(args.database or Path(tmp) / "dashboard.db")
+        database = args.database or Path(tmp) / "dashboard.db"
+        synthetic_id = stored_synthetic_run(database, args.synthetic, args.horizon) if args.synthetic else None
+        process, base_url = start_server(database)
         try:
             with httpx.Client(base_url=base_url, timeout=600) as client:
-                job, results["solve_s"] = stored_run(client, args.map, args.agents, args.iterations)
+                if synthetic_id:
+                    job, results["solve_s"] = client.get(f"/jobs/{synthetic_id}").raise_for_status().json(), None
+                    results["map"] = job["instance"]["name"]
+                else:
+                    job, results["solve_s"] = stored_run(client, args.map, args.agents, args.iterations)
                 results["iterations"] = job["summary"]["iterations"]
                 print(
-                    f"{args.agents} agents on {args.map}: solved in {results['solve_s'] or 0:.1f} s "
+                    f"{results['agents']} agents on {results['map']}: solved in {results['solve_s'] or 0:.1f} s "
                     f"({'stored before' if results['solve_s'] is None else 'this run'})"
                 )
                 results["repair_method"] = (job.get("repair") or {}).get("method", "none")
@@ -465,22 +560,47 @@ def main() -> None:
                 for r in results["figures"]:
                     print(
                         f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "
-                        f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  {r['bytes'] / 1e3:6.0f} kB"
+                        f"{r['first_s'] * 1e3:6.0f} ms  median {r['median_s'] * 1e3:6.0f} ms  "
+                        f"{r['bytes'] / 1e3:6.0f} kB"
                     )
-                results["page"] = time_page(base_url, job, agent, args.loads)
+                results["page"] = time_page(base_url, job, agent, args.loads, args.steps)
+                print(
+                    f"grid steps: median {results['page']['step_median_s'] * 1e3:.0f} ms, slowest "
+                    f"{results['page']['step_max_s'] * 1e3:.0f} ms"
+                )
                 print("page:", {k: round(v, 2) for k, v in results["page"]["median"].items()})
                 for line in breakdown_table(results["page"]["breakdown_median"]):
                     print("  ", line)
-            results["core_analysis_s"] = core_analysis_seconds(job)
-            print(f"recomputing the final analysis: {results['core_analysis_s']:.2f} s")
+            results["core_analysis_s"] = None if args.synthetic else core_analysis_seconds(job)
+            if results["core_analysis_s"] is not None:
+                print(f"recomputing the final analysis: {results['core_analysis_s']:.2f} s")
         finally:
             process.send_signal(signal.SIGTERM)
             process.wait(timeout=30)
     results["load_after"] = load_average()
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
+    report_path(RESULTS, results).write_text(json.dumps(results, indent=2) + "\n")
     write_report(results)
-    print(f"wrote {RESULTS.relative_to(ROOT)} and {REPORT.relative_to(ROOT)}")
+    print(
+        f"wrote {report_path(RESULTS, results).relative_to(ROOT)} and {report_path(REPORT, results).relative_to(ROOT)}"
+    )
+
+
+def stored_synthetic_run(database: Path, agents: int, horizon: int) -> str:
+    """The synthetic run of ``agents`` agents in ``database`` (stored before, or built and stored now); its id."""
+    engine = make_engine(upgrade_database(f"sqlite:///{database}"))
+    try:
+        repository = Repository(engine)
+        job_id = f"synthetic-{agents}-0"
+        if repository.get_job(job_id) is None:
+            start = time.perf_counter()
+            store_synthetic_run(repository, agents, horizon)
+            print(
+                f"synthetic run of {agents} agents x {horizon} timesteps stored in {time.perf_counter() - start:.0f} s"
+            )
+        return job_id
+    finally:
+        engine.dispose()
 
 
 if __name__ == "__main__":
