@@ -21,9 +21,9 @@ WAIT = ACTION_INDEX["wait"]
 MOVES: dict[str, tuple[int, int]] = {"move-N": (0, 1), "move-S": (0, -1), "move-E": (1, 0), "move-W": (-1, 0)}
 
 # Documented limits: instances beyond these are refused with a clear message.
-MAX_GRID_SIDE = 256
-MAX_AGENTS = 1000
-MAX_HORIZON = 1024
+MAX_GRID_SIDE = 1024
+MAX_AGENTS = 10_000
+MAX_HORIZON = 4096
 
 AGENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 
