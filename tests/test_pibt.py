@@ -59,7 +59,7 @@ def reference_step(p: LacamProblem, cells, stages, order, pinned, rnd):
         return count, last
 
     def required(pusher, puller, v_pusher, v_puller):
-        to_pusher = p.dist[pusher][stages[pusher]]
+        to_pusher = p.distances(pusher, stages[pusher])
         while to_pusher[v_puller] < to_pusher[v_pusher]:
             count, onward = pull_options(v_puller, v_pusher)
             if count >= 2:
@@ -67,7 +67,7 @@ def reference_step(p: LacamProblem, cells, stages, order, pinned, rnd):
             if count == 0:
                 break
             v_pusher, v_puller = v_puller, onward
-        to_puller = p.dist[puller][stages[puller]]
+        to_puller = p.distances(puller, stages[puller])
         return to_puller[v_pusher] < to_puller[v_puller] and (
             to_pusher[v_pusher] == 0 or to_pusher[v_puller] < to_pusher[v_pusher]
         )
@@ -97,7 +97,7 @@ def reference_step(p: LacamProblem, cells, stages, order, pinned, rnd):
 
     def push(i):
         here = cells[i]
-        table = p.dist[i][stages[i]]
+        table = p.distances(i, stages[i])
         options = sorted(p.neighbors[here], key=lambda v: table[v] + rnd())
         mate = partner(i, options[0])
         if mate != NO:

@@ -22,9 +22,11 @@ says it does not finish; it is never stretched or squeezed into conflicts.
 Speed: the search runs in machine code (:mod:`app.core.mapf.lacam_kernel`, numba, compiled once and cached on disk like
 the space-time A*; :func:`warm_up` loads it, 0.07 to 0.3 s in a process that has loaded the A*, and
 :func:`app.core.mapf.repair.warm_up` both). A node is a row of arrays (cells, stages, priorities, order),
-configurations are found again through a hash table, the low-level constraints and LaCAM*'s links are linked lists in arrays, and the search hands back to Python
-about every 10 ms to watch its deadline. Distances to the waypoints' cells are BFS tables of two bytes per
-cell (maps under 65,535 cells). The first solution at 400 agents (seeds 0-7, the Python search before it
+configurations are found again through a hash table, the low-level constraints and LaCAM*'s links are
+linked lists in arrays, and the search hands back to Python about every 10 ms to watch its deadline. The
+distances are one BFS table per waypoint cell, shared by the agents that target it, of two bytes per cell
+wherever every distance fits (else four): 10,000 agents on warehouse-20-40-10-2-2 hold at most 1.1 GB.
+The first solution at 400 agents (seeds 0-7, the Python search before it
 in the same runs, docs/decisions.md): 0.04 to 0.07 s against 0.43 to 0.45 s on random-32-32-20, 0.11 to
 0.16 s against 0.96 to 1.22 s on warehouse-10-20-10-2-1, the sums of costs within the spread of the seeds.
 """
@@ -38,7 +40,7 @@ from functools import cached_property
 import numpy as np
 
 from app.core.domain import Instance
-from app.core.grid import UNREACHABLE, grid_index
+from app.core.grid import UNREACHABLE, GridIndex, grid_index
 from app.core.mapf import lacam_kernel as pibt
 
 _BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
@@ -88,8 +90,7 @@ class LacamProblem:
         self.n = len(instance.agents)
         self.horizon = instance.horizon
         self.adjacent: list[tuple[int, ...]] = index.neighbors
-        self.neighbors: list[tuple[int, ...]] = [(c,) + index.neighbors[c] for c in range(self.ncells)]
-        self.dead_end = [len(index.neighbors[c]) == 1 for c in range(self.ncells)]
+        self.neighbors: list[tuple[int, ...]] = index.around
         self.waypoints: list[list[int]] = []
         for agent in instance.agents:
             points = [index.cell_id(p) for p in agent.pickups] + [index.cell_id(agent.goal)]
@@ -98,40 +99,62 @@ class LacamProblem:
             self.waypoints.append(points)
         self.npickups = [len(a.pickups) for a in instance.agents]
         self.final = [len(w) - 1 for w in self.waypoints]
-        lists = {c: index.distances(c) for c in sorted({c for w in self.waypoints for c in w})}  # shared with A*
-        # per agent and stage: the distance list to the stage's target, and the steps left after reaching it
-        self.dist: list[list[list[int]]] = [[lists[c] for c in w] for w in self.waypoints]
-        self.rest: list[list[int]] = []
-        for w in self.waypoints:
-            rest = [0] * len(w)
-            for s in range(len(w) - 2, -1, -1):
-                rest[s] = 1 + lists[w[s + 1]][w[s]] + rest[s + 1]
-            self.rest.append(rest)
         self.starts = [index.cell_id(a.start) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
+        self._graph = _graph_arrays(index)
+        self.dead_end = self._graph[2]
+        # one distance table per waypoint cell, shared by the agents (and stages) that target it
+        targets = np.unique(np.fromiter((c for w in self.waypoints for c in w), dtype=np.int64))
+        self.dist, self.unreachable = distance_table(self._graph[0], self._graph[1], targets)
+        stages = max((len(w) for w in self.waypoints), default=1)
+        self.rows = np.zeros((self.n, stages), dtype=np.int32)  # per agent and stage: its target's table row
+        self.waypoint_cells = np.full((self.n, stages), -1, dtype=np.int32)
+        for i, w in enumerate(self.waypoints):
+            self.rows[i, : len(w)] = np.searchsorted(targets, w)
+            self.waypoint_cells[i, : len(w)] = w
+        # per agent and stage: the steps left after reaching the stage's target (1 per pick-up or put-down)
+        self.rest = np.zeros((self.n, stages), dtype=np.int64)
+        for s in range(stages - 2, -1, -1):
+            has = self.waypoint_cells[:, s + 1] >= 0
+            legs = self._distance(self.rows[has, s + 1], self.waypoint_cells[has, s])
+            self.rest[has, s] = np.minimum(1 + legs + self.rest[has, s + 1], UNREACHABLE)
+        self._needed = np.minimum(
+            self._distance(self.rows[:, 0], np.asarray(self.starts, dtype=np.int64)) + self.rest[:, 0], UNREACHABLE
+        )
+
+    def _distance(self, rows: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """Distances from ``cells`` to the targets of table ``rows`` as int64 (``UNREACHABLE`` when cut off)."""
+        d = self.dist[rows, cells].astype(np.int64)
+        d[d == self.unreachable] = UNREACHABLE
+        return d
+
+    def distances(self, i: int, stage: int) -> np.ndarray:
+        """Agent i's distance table at ``stage`` (to its target then; ``unreachable`` when cut off)."""
+        return self.dist[self.rows[i, stage]]
 
     def steps_left(self, i: int, stage: int, cell: int) -> int:
         """A lower bound on the steps agent i needs from ``cell`` at ``stage`` (``UNREACHABLE`` when cut off)."""
-        return min(self.dist[i][stage][cell] + self.rest[i][stage], UNREACHABLE)
+        d = int(self.dist[self.rows[i, stage], cell])
+        return UNREACHABLE if d == self.unreachable else min(d + int(self.rest[i, stage]), UNREACHABLE)
 
     def needed(self, i: int) -> int:
         """Steps agent i needs alone, its put-down included (``UNREACHABLE`` when cut off)."""
-        return self.steps_left(i, 0, self.starts[i])
+        return int(self._needed[i])
 
     def too_long(self) -> list[int]:
         """The agents whose task alone needs more steps than the horizon: no plan finishes it."""
-        return [i for i in range(self.n) if self.horizon < self.needed(i) < UNREACHABLE]
+        return np.flatnonzero((self._needed > self.horizon) & (self._needed < UNREACHABLE)).tolist()
 
     def lower_bound(self) -> int:
         """The sum over agents of the cost each would have alone (as simulate() counts costs: the last
         arrival at the goal; the put-down done there afterwards is free)."""
-        return sum(self.needed(i) - (1 if self.npickups[i] else 0) for i in range(self.n))
+        return int((self._needed - (np.asarray(self.npickups) > 0)).sum())
 
     def unsolvable_reason(self) -> str | None:
         """Why no joint plan can finish every task (an agent cut off from its task, or a shared goal)."""
-        for i, agent in enumerate(self.instance.agents):
-            if self.needed(i) >= UNREACHABLE:
-                return f"agent {agent.id} cannot reach its pickups and goal at all"
+        cut_off = np.flatnonzero(self._needed >= UNREACHABLE)
+        if cut_off.size:
+            return f"agent {self.instance.agents[cut_off[0]].id} cannot reach its pickups and goal at all"
         seen: dict[int, str] = {}
         for i, agent in enumerate(self.instance.agents):
             if self.goals[i] in seen:
@@ -143,38 +166,17 @@ class LacamProblem:
     @cached_property
     def arrays(self) -> _Arrays:
         """The problem as the compiled search reads it (built once, on its first search)."""
-        ncells, n = self.ncells, self.n
-        neighbors = np.full((ncells, 5), -1, dtype=np.int32)
-        degree = np.zeros(ncells, dtype=np.int32)
-        for c in range(ncells):
-            if self.index.free[c]:
-                neighbors[c, : len(self.neighbors[c])] = self.neighbors[c]
-                degree[c] = len(self.neighbors[c])
-        # two bytes per distance where every distance fits (maps of fewer than 65,535 cells)
-        dtype, unreachable = (np.uint16, 0xFFFF) if ncells < 0xFFFF else (np.int32, UNREACHABLE)
-        targets = sorted({c for w in self.waypoints for c in w})
-        dist = np.empty((len(targets), ncells), dtype=dtype)
-        pibt.bfs_table(neighbors, degree, np.asarray(targets, dtype=np.int32), unreachable, dist)
-        row_of = {c: k for k, c in enumerate(targets)}
-        stages = max((len(w) for w in self.waypoints), default=1)
-        rows = np.zeros((n, stages), dtype=np.int32)
-        rest = np.zeros((n, stages), dtype=np.int64)
-        waypoints = np.full((n, stages), -1, dtype=np.int32)
-        for i, w in enumerate(self.waypoints):
-            rows[i, : len(w)] = [row_of[c] for c in w]
-            rest[i, : len(w)] = self.rest[i]
-            waypoints[i, : len(w)] = w
-        needed = np.array([self.needed(i) for i in range(n)], dtype=np.float64)
-        priorities = (needed / (needed.max(initial=0) + 1)).astype(np.float32)
+        neighbors, degree, dead_end = self._graph
+        priorities = (self._needed / (self._needed.max(initial=0) + 1)).astype(np.float32)
         return _Arrays(
             neighbors,
             degree,
-            np.asarray(self.dead_end, dtype=np.bool_),
-            dist,
-            unreachable,
-            rows,
-            rest,
-            waypoints,
+            dead_end,
+            self.dist,
+            self.unreachable,
+            self.rows,
+            self.rest,
+            self.waypoint_cells,
             np.asarray(self.goals, dtype=np.int32),
             np.asarray(self.final, dtype=np.int32),
             priorities,
@@ -348,6 +350,29 @@ def successor(
         pibt.seeded(seed),
     )
     return to.tolist() if ok else None
+
+
+def _graph_arrays(index: GridIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per cell: itself then its neighbours (cells, 5; -1 after them), 1 + its neighbours (0 when blocked), and
+    whether it is a dead end (one neighbour)."""
+    ncells = index.ncells
+    degree = np.fromiter((len(a) if index.free[c] else 0 for c, a in enumerate(index.around)), np.int32, ncells)
+    neighbors = np.full((ncells, 5), -1, dtype=np.int32)
+    flat = np.fromiter((v for c, a in enumerate(index.around) if index.free[c] for v in a), np.int32, degree.sum())
+    rows = np.repeat(np.arange(ncells), degree)
+    columns = np.arange(flat.size) - np.repeat(np.cumsum(degree) - degree, degree)
+    neighbors[rows, columns] = flat
+    return neighbors, degree, degree == 2
+
+
+def distance_table(neighbors: np.ndarray, degree: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, int]:
+    """BFS distances of every cell to each of ``targets`` (targets, cells) and the value for a cell cut off:
+    two bytes per distance (0xFFFF when cut off) unless some distance does not fit, then four."""
+    for dtype, unreachable in ((np.uint16, 0xFFFF), (np.int32, UNREACHABLE)):
+        table = np.empty((len(targets), neighbors.shape[0]), dtype=dtype)
+        if pibt.bfs_table(neighbors, degree, targets.astype(np.int32), unreachable, table):
+            return table, unreachable
+    raise AssertionError("a distance does not fit 31 bits")
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,8 @@ def seeded(seed: int) -> np.ndarray:
 
 @njit(cache=True)
 def bfs_table(neighbors, degree, targets, unreachable, out):
-    """``out[k]``: the 4-connected distance of every cell to ``targets[k]`` (``unreachable`` when cut off)."""
+    """``out[k]``: the 4-connected distance of every cell to ``targets[k]`` (``unreachable`` when cut off);
+    False when a distance reaches ``unreachable`` (it does not fit ``out``'s type)."""
     ncells = neighbors.shape[0]
     queue = np.empty(ncells, dtype=np.int32)
     for k in range(targets.shape[0]):
@@ -74,12 +75,16 @@ def bfs_table(neighbors, degree, targets, unreachable, out):
         while head < tail:
             c = queue[head]
             head += 1
+            d = np.int64(row[c]) + 1
+            if d >= unreachable:
+                return False
             for a in range(1, degree[c]):
                 n = neighbors[c, a]
                 if row[n] == unreachable:
-                    row[n] = row[c] + 1
+                    row[n] = d
                     queue[tail] = n
                     tail += 1
+    return True
 
 
 # ---------------------------------------------------------------- PIBT with lacam3's swap
