@@ -16,7 +16,8 @@ from scipy.sparse.csgraph import breadth_first_order
 from app.core.domain import Agent, Cell, Grid
 
 UNREACHABLE = 1 << 30
-_CACHE_ENTRIES = 1024  # per grid: distance maps and heuristics kept before the cache is emptied
+_CACHE_ENTRIES = 1024  # per grid: distance lists and heuristics kept before the cache is emptied
+_ARRAY_CACHE_BYTES = 2_000_000_000  # per grid: distance arrays kept (4 bytes per cell) before it is emptied
 _MOVE_NAMES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
 
 
@@ -44,6 +45,7 @@ class GridIndex:
         )
         self.graph.sort_indices()
         self._distances: dict[int, list[int]] = {}
+        self._arrays: dict[int, np.ndarray] = {}
         self._heuristics: dict[Task, TaskBounds] = {}
 
     def _neighbors(self, c: int) -> tuple[int, ...]:
@@ -74,23 +76,35 @@ class GridIndex:
         return self._heuristics[task]
 
     def distances(self, target: int) -> list[int]:
-        """4-connected BFS distance of every cell to ``target`` (``UNREACHABLE`` when cut off)."""
+        """4-connected BFS distance of every cell to ``target`` (``UNREACHABLE`` when cut off), as a list for
+        the scalar lookups of the searches written in Python."""
         if target not in self._distances:
             if len(self._distances) >= _CACHE_ENTRIES:
                 self._distances.clear()
-            self._distances[target] = bfs_distances(self.graph, target)
+            table = self.distance_array(target)
+            reached = table < UNREACHABLE
+            # one int object per distance value, shared by the cells at that distance (28 bytes each above 256)
+            values = np.array([*range(int(table.max(initial=0, where=reached)) + 1), UNREACHABLE], dtype=object)
+            self._distances[target] = values[np.where(reached, table, values.size - 1)].tolist()
         return self._distances[target]
 
+    def distance_array(self, target: int) -> np.ndarray:
+        """:meth:`distances` as an int32 array (4 bytes per cell), the one the compiled searches read: one per
+        target, shared by every task that needs it."""
+        if target not in self._arrays:
+            if len(self._arrays) * 4 * self.ncells >= _ARRAY_CACHE_BYTES:
+                self._arrays.clear()
+            self._arrays[target] = bfs_distances(self.graph, target)
+        return self._arrays[target]
 
-def bfs_distances(graph: csr_matrix, target: int) -> list[int]:
-    """Steps from every node of ``graph`` to ``target`` (``UNREACHABLE`` when cut off).
+
+def bfs_distances(graph: csr_matrix, target: int) -> np.ndarray:
+    """Steps from every node of ``graph`` to ``target`` as int32 (``UNREACHABLE`` when cut off).
 
     scipy's BFS gives the nodes in the order reached and each one's parent. It takes the parents from its
     queue in that order, so along the order the parents' positions never decrease, and each layer ends where
     the parents of the next one start: one binary search per layer instead of a Python step per cell (4 to 9
-    times faster on a 256x256 map, as loaded as the machine was, where 400 agents' distance maps took 12 s,
-    more than the repair's whole time limit; about the same on 32x32 maps). The list holds one int object per
-    distance (``tolist()`` would make one per cell above 256, 28 bytes each: 560 MB more for those 400 maps).
+    times faster on a 256x256 map than a BFS in Python).
     """
     order, parent = breadth_first_order(graph, target, directed=True, return_predecessors=True)
     position = np.empty(graph.shape[0], dtype=np.int64)
@@ -99,10 +113,9 @@ def bfs_distances(graph: csr_matrix, target: int) -> list[int]:
     layer_ends = [1]
     while layer_ends[-1] < order.size:
         layer_ends.append(1 + int(np.searchsorted(parent_position, layer_ends[-1])))
-    layer = np.full(graph.shape[0], len(layer_ends), dtype=np.int64)  # past the last layer: cut off
-    layer[order] = np.repeat(np.arange(len(layer_ends)), np.diff(layer_ends, prepend=0))
-    values = np.array([*range(len(layer_ends)), UNREACHABLE], dtype=object)
-    return values[layer].tolist()
+    layer = np.full(graph.shape[0], UNREACHABLE, dtype=np.int32)
+    layer[order] = np.repeat(np.arange(len(layer_ends), dtype=np.int32), np.diff(layer_ends, prepend=0))
+    return layer
 
 
 @lru_cache(maxsize=32)
@@ -131,8 +144,9 @@ class TaskBounds:
 
     def __init__(self, index: GridIndex, task: Task):
         p = len(task.pickups)
-        targets = list(task.pickups) + [task.goal]
-        self.maps = [index.distances(c) for c in targets]
+        self._index = index
+        self.targets = list(task.pickups) + [task.goal]
+        arrays = [index.distance_array(c) for c in self.targets]
         trail = p
         while trail > 0 and task.pickups[trail - 1] == task.goal:
             trail -= 1
@@ -141,21 +155,29 @@ class TaskBounds:
         tail = [0] * (p + 1)
         for s in range(p - 1, -1, -1):
             step = 1 if s < trail else 0
-            tail[s] = step + self.maps[s + 1][targets[s]] + tail[s + 1]
+            tail[s] = step + int(arrays[s + 1][self.targets[s]]) + tail[s + 1]
         self.tail = tail
-        # per stage and cell: the bound on the cost, as plain lists for the search's scalar lookups (the last
-        # stage's is the goal's distance map itself)
-        self.costs = [
-            self.maps[s]
-            if tail[s] == 0
-            else np.minimum(np.asarray(self.maps[s], dtype=np.int64) + tail[s], UNREACHABLE).tolist()
-            for s in range(p + 1)
-        ]
+        # per stage and cell: the bound on the cost, as one int32 (stages, cells) array for the compiled
+        # searches (a task without pickups: a view of its goal's distance array, shared with the index)
+        if p == 0:
+            self.table = arrays[0][None, :]
+        else:
+            self.table = np.stack(
+                [
+                    np.minimum(a.astype(np.int64) + t, UNREACHABLE).astype(np.int32)
+                    for a, t in zip(arrays, tail, strict=True)
+                ]
+            )
 
     @cached_property
-    def table(self) -> np.ndarray:
-        """``costs`` as one (stages, cells) array, for the compiled search."""
-        return np.asarray(self.costs, dtype=np.int64)
+    def maps(self) -> list[list[int]]:
+        """Per stage: the distance list to its target (for the searches written in Python)."""
+        return [self._index.distances(c) for c in self.targets]
+
+    @cached_property
+    def costs(self) -> list[list[int]]:
+        """``table`` as plain lists, for the scalar lookups of the searches written in Python."""
+        return [self.maps[s] if self.tail[s] == 0 else self.table[s].tolist() for s in range(self.npickups + 1)]
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]

@@ -341,7 +341,7 @@ def _derived_horizon(
 ) -> int:
     longest = 0
     for i, ((start, goal), line_no, picks) in enumerate(zip(chosen, line_numbers, pickups)):
-        d = index.distances(index.cell_id(goal))[index.cell_id(start)]
+        d = int(index.distance_array(index.cell_id(goal))[index.cell_id(start)])
         if d >= UNREACHABLE:
             raise DomainError(
                 "scen",

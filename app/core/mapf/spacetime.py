@@ -227,7 +227,9 @@ class Fleet:
         self.starts = np.array([task.start for task in tasks], dtype=np.int64)
         self.goals = np.array([task.goal for task in tasks], dtype=np.int64)
         self.trails = np.array([h.trail for h in heuristics], dtype=np.int64)
-        self.lowers = np.array([h.cost(task.start, 0) for h, task in zip(heuristics, tasks)], dtype=np.int64)
+        self.lowers = np.array(
+            [h.table[0, task.start] for h, task in zip(heuristics, tasks, strict=True)], dtype=np.int64
+        )
 
 
 class FleetPlans:
