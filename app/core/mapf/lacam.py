@@ -42,12 +42,14 @@ import numpy as np
 from app.core.domain import Instance
 from app.core.grid import UNREACHABLE, GridIndex, grid_index
 from app.core.mapf import lacam_kernel as pibt
+from app.core.mapf.scatter import empty_guide, scatter
 
 _BYTES_PER_NODE = 12  # per agent: cell (int32), stage (int16), priority (float32), order (int16)
 _FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown by doubling)
 _FIRST_BUDGET = 16  # iterations of the first call of the compiled search
 _CALL_SECONDS = 0.01  # the compiled search runs about this long per call: the deadline is checked between calls
 _BOUNDED_SHARE = 0.5  # of the time limit, for the search of a solution within the horizon
+_SCATTER_SHARE = 0.25  # of the time to the deadline at most, for the scatter (lacam3 gives it half)
 DEFAULT_MEMORY = 400_000_000  # bytes of high-level nodes a search may hold (the node limit follows from it)
 
 
@@ -197,9 +199,17 @@ class LacamSearch:
     """One LaCAM* search on a compiled problem (:mod:`app.core.mapf.lacam_kernel` runs it); :meth:`run` returns the best
     configuration sequence found."""
 
-    def __init__(self, problem: LacamProblem, *, seed: int = 0, memory: int = DEFAULT_MEMORY):
+    def __init__(
+        self,
+        problem: LacamProblem,
+        *,
+        seed: int = 0,
+        memory: int = DEFAULT_MEMORY,
+        guide: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
         warm_up()
         self.p = problem
+        self.guide = guide or empty_guide()  # the scatter's next cells, which PIBT tries first
         self.rng = pibt.seeded(seed)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
         self.nodes = 0
@@ -287,6 +297,7 @@ class LacamSearch:
                 self.table,
                 self.state,
                 self.stack,
+                *self.guide,
                 self.rng,
             )
             took = time.perf_counter() - began
@@ -347,6 +358,7 @@ def successor(
         np.empty(n, dtype=np.int32),
         np.empty(n, dtype=np.int32),
         np.empty(n, dtype=np.int32),
+        *empty_guide(),
         pibt.seeded(seed),
     )
     return to.tolist() if ok else None
@@ -415,6 +427,7 @@ def warm_up() -> None:
         }
     )
     problem = LacamProblem(tiny)
+    scattered(problem, 0, time.perf_counter() + 60.0)
     for horizon in (None, 8):
         search = LacamSearch(problem)
         search.run(time.perf_counter() + 60.0, anytime=horizon is None, horizon=horizon)
@@ -501,17 +514,25 @@ class Configurations:
 
 
 def first_solution(
-    problem: LacamProblem, deadline: float, *, seed: int = 0, memory: int = DEFAULT_MEMORY
+    problem: LacamProblem, deadline: float, *, seed: int = 0, memory: int = DEFAULT_MEMORY, spread: bool = True
 ) -> Configurations:
     """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
     before the deadline, the conflict-free prefix to the configuration within the horizon with the most
     agents done (then the fewest steps left) that the search reached (``complete`` False: the agents not
     done there wait, which keeps it conflict-free)."""
-    search = LacamSearch(problem, seed=seed, memory=memory)
+    guide = scattered(problem, seed, deadline) if spread else None
+    search = LacamSearch(problem, seed=seed, memory=memory, guide=guide)
     cells, stages = search.run(deadline, anytime=False) or search.closest(problem.horizon)
     done = tasks_done(problem, cells, stages)
     actions = configurations_to_actions(problem, cells, stages, cells.shape[1] - 1)
     return Configurations(cells, actions, done, complete=bool(done[:, -1].all()))
+
+
+def scattered(problem: LacamProblem, seed: int, deadline: float) -> tuple[np.ndarray, np.ndarray]:
+    """The scatter's table (:mod:`app.core.mapf.scatter`) in at most ``_SCATTER_SHARE`` of the time left."""
+    now = time.perf_counter()
+    keys, cells, _ = scatter(problem, seed, now + max(deadline - now, 0.0) * _SCATTER_SHARE)
+    return keys, cells
 
 
 def tasks_done(p: LacamProblem, cells: np.ndarray, stages: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from app.core.mapf.scatter import guide
 from app.core.mapf.spacetime import _writable_cache
 
 _writable_cache()
@@ -163,17 +164,35 @@ def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, go
 
 @njit(cache=True)
 def _prepare(
-    i, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners, cursors, rng
+    i,
+    cells,
+    stages,
+    neighbors,
+    degree,
+    dead_end,
+    dist,
+    rows,
+    goals,
+    now,
+    options,
+    keys,
+    partners,
+    cursors,
+    guide_keys,
+    guide_cells,
+    rng,
 ):
-    """Agent i's options in PIBT's order: by distance to its target, ties broken at random (an insertion sort
-    of at most 5), reversed when it has a swap partner."""
+    """Agent i's options in PIBT's order: the next cell of its scatter path first when it stands on it, then by
+    distance to its target, ties broken at random (an insertion sort of at most 5), reversed when it has a swap
+    partner."""
     here = cells[i]
     table = dist[rows[i, stages[i]]]
     count = degree[here]
     mine, weights = options[i], keys[i]
+    preferred = guide(guide_keys, guide_cells, i, here, neighbors.shape[0])
     for a in range(count):
         v = neighbors[here, a]
-        w = table[v] + _random(rng)
+        w = -1.0 if v == preferred else table[v] + _random(rng)
         b = a
         while b > 0 and weights[b - 1] > w:
             mine[b], weights[b] = mine[b - 1], weights[b - 1]
@@ -206,6 +225,8 @@ def _push(
     partners,
     cursors,
     pushed,
+    guide_keys,
+    guide_cells,
     rng,
 ):
     """PIBT's recursive step for agent ``root``, on an explicit stack (``pushed``): each agent takes its first
@@ -216,7 +237,23 @@ def _push(
     depth = 0
     pushed[0] = root
     _prepare(
-        root, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, options, keys, partners, cursors, rng
+        root,
+        cells,
+        stages,
+        neighbors,
+        degree,
+        dead_end,
+        dist,
+        rows,
+        goals,
+        now,
+        options,
+        keys,
+        partners,
+        cursors,
+        guide_keys,
+        guide_cells,
+        rng,
     )
     while True:
         i = pushed[depth]
@@ -254,6 +291,8 @@ def _push(
                 keys,
                 partners,
                 cursors,
+                guide_keys,
+                guide_cells,
                 rng,
             )
             continue
@@ -299,6 +338,8 @@ def step(
     partners,
     cursors,
     pushed,
+    guide_keys,
+    guide_cells,
     rng,
 ):
     """PIBT's successor: ``to`` gets every agent's next cell, with agent ``pin_agents[k]`` forced to
@@ -341,6 +382,8 @@ def step(
                 partners,
                 cursors,
                 pushed,
+                guide_keys,
+                guide_cells,
                 rng,
             ):
                 ok = False
@@ -683,6 +726,8 @@ def search(
     table,
     state,
     stack,
+    guide_keys,
+    guide_cells,
     rng,
 ):
     """Up to ``budget`` iterations of LaCAM (LaCAM* with ``anytime``; with ``horizon`` >= 0 only solutions of
@@ -780,6 +825,8 @@ def search(
             partners,
             cursors,
             pushed,
+            guide_keys,
+            guide_cells,
             rng,
         ):
             continue

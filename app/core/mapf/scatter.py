@@ -1,0 +1,256 @@
+"""lacam3's space-utilisation optimisation ("scatter", Okumura AAMAS 2024): before the search, each agent gets
+a path to its goal at most ``margin`` steps longer than its distance, chosen among those to meet the fewest
+other agents' paths (an A* over cells whose first key is the collisions, replanned agent by agent in random
+order while the total falls). PIBT then tries the next cell of the agent's path first, whenever it stands on
+it: agents spread over the map's parallel corridors instead of all taking the same shortest ones.
+
+Collisions counted: another path at the same cell and time, or resting on its goal there by then (lacam3
+also counts swaps; they are left out here). Only agents without pickups get a path. The result is a hash table
+from (agent, cell) to the next cell, :func:`guide` reads it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from app.core.mapf.spacetime import _writable_cache
+
+_writable_cache()
+
+NO = -1
+MARGIN = 10  # lacam3's default: steps a path may be longer than the agent's distance
+MAX_TABLE_CELLS = 100_000_000  # the occupancy table's (time, cell) entries at most (2 bytes each)
+
+
+@njit(cache=True)
+def _slot(key, mask):
+    return (key * np.int64(-7046029254386353131)) >> np.int64(20) & mask
+
+
+@njit(cache=True)
+def guide(keys, values, agent, cell, ncells):
+    """The next cell of ``agent``'s path from ``cell`` (NO when the path does not pass there)."""
+    mask = keys.shape[0] - 1
+    key = np.int64(agent) * ncells + cell
+    slot = _slot(key, mask)
+    while keys[slot] != NO:
+        if keys[slot] == key:
+            return values[slot]
+        slot = (slot + 1) & mask
+    return NO
+
+
+@njit(cache=True)
+def _enroll(path, length, at, resting, sign, ncells, steps):
+    for t in range(length):
+        at[t * ncells + path[t]] += sign
+    goal = path[length - 1]
+    resting[goal] = length - 1 if sign > 0 else steps
+
+
+@njit(cache=True)
+def _cost(at, resting, cell, t, ncells, steps):
+    """Collisions of arriving at ``cell`` at time ``t``."""
+    hits = np.int64(at[t * ncells + cell]) if t < steps else 0
+    if resting[cell] < t:
+        hits += 1
+    return hits
+
+
+@njit(cache=True)
+def _heap_push(heap, records, size, key, record):
+    k = size
+    heap[k], records[k] = key, record
+    while k > 0:
+        up = (k - 1) >> 1
+        if heap[up] <= heap[k]:
+            break
+        heap[up], heap[k] = heap[k], heap[up]
+        records[up], records[k] = records[k], records[up]
+        k = up
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(heap, records, size):
+    record = records[0]
+    size -= 1
+    heap[0], records[0] = heap[size], records[size]
+    k = 0
+    while True:
+        child = 2 * k + 1
+        if child >= size:
+            break
+        if child + 1 < size and heap[child + 1] < heap[child]:
+            child += 1
+        if heap[k] <= heap[child]:
+            break
+        heap[k], heap[child] = heap[child], heap[k]
+        records[k], records[child] = records[child], records[k]
+        k = child
+    return record, size
+
+
+@njit(cache=True)
+def _plan(i, start, goal, dist, row, margin, neighbors, degree, at, resting, steps, out, work):
+    """Agent i's path of least collisions within its distance plus ``margin`` into ``out``: its length and
+    collisions (length 0 when none is found)."""
+    ncells = neighbors.shape[0]
+    closed, parents, heap, records, rec_cell, rec_g, rec_hits, rec_parent = work
+    bound = np.int64(dist[row, start]) + margin
+    size, count = 0, 0
+    rec_cell[0], rec_g[0], rec_hits[0], rec_parent[0] = start, 0, 0, NO
+    count = 1
+    size = _heap_push(heap, records, size, np.int64(dist[row, start]) * ncells + start, 0)
+    used = 0
+    found = NO
+    while size > 0:
+        record, size = _heap_pop(heap, records, size)
+        v = rec_cell[record]
+        if closed[v] != NO:
+            continue
+        closed[v] = record
+        parents[used] = v
+        used += 1
+        if v == goal:
+            found = record
+            break
+        g = rec_g[record]
+        for a in range(1, degree[v]):
+            u = neighbors[v, a]
+            if u == start or closed[u] != NO:
+                continue
+            d = np.int64(dist[row, u])
+            if d + g + 1 > bound:
+                continue
+            if count == rec_cell.shape[0] or size == heap.shape[0]:
+                break  # out of room: this agent's search stops here
+            hits = rec_hits[record] + _cost(at, resting, u, g + 1, ncells, steps)
+            rec_cell[count], rec_g[count], rec_hits[count], rec_parent[count] = u, g + 1, hits, record
+            key = (hits << np.int64(42)) | ((g + 1 + d) << np.int64(21)) | u  # cells and f below 2^21
+            size = _heap_push(heap, records, size, key, count)
+            count += 1
+    length, hits = 0, 0
+    if found != NO:
+        hits = rec_hits[found]
+        r = found
+        while r != NO:
+            length += 1
+            r = rec_parent[r]
+        r = found
+        for t in range(length - 1, -1, -1):
+            out[t] = rec_cell[r]
+            r = rec_parent[r]
+    for k in range(used):
+        closed[parents[k]] = NO
+    return length, hits
+
+
+@njit(cache=True)
+def _round(order, starts, goals, dist, rows, margin, neighbors, degree, at, resting, steps, paths, lengths, work):
+    """Every agent of ``order`` replanned around the others: the total of collisions of the new paths."""
+    ncells = neighbors.shape[0]
+    out = np.empty(steps, dtype=np.int32)
+    total = 0
+    for i in order:
+        if lengths[i] > 0:
+            _enroll(paths[i], lengths[i], at, resting, -1, ncells, steps)
+        length, hits = _plan(
+            i, starts[i], goals[i], dist, rows[i], margin, neighbors, degree, at, resting, steps, out, work
+        )
+        if length > 0:
+            paths[i, :length] = out[:length]
+            lengths[i] = length
+        if lengths[i] > 0:
+            _enroll(paths[i], lengths[i], at, resting, 1, ncells, steps)
+        total += hits
+    return total
+
+
+@njit(cache=True)
+def _table(paths, lengths, ncells):
+    entries = 0
+    for i in range(lengths.shape[0]):
+        entries += max(lengths[i] - 1, 0)
+    size = 1
+    while size < 2 * entries + 2:
+        size *= 2
+    keys = np.full(size, NO, dtype=np.int64)
+    values = np.full(size, NO, dtype=np.int32)
+    mask = size - 1
+    for i in range(lengths.shape[0]):
+        for t in range(lengths[i] - 1):
+            key = np.int64(i) * ncells + paths[i, t]
+            slot = _slot(key, mask)
+            while keys[slot] != NO and keys[slot] != key:
+                slot = (slot + 1) & mask
+            keys[slot] = key
+            values[slot] = paths[i, t + 1]
+    return keys, values
+
+
+def empty_guide() -> tuple[np.ndarray, np.ndarray]:
+    """A table without any path (PIBT without scatter)."""
+    return np.full(1, NO, dtype=np.int64), np.full(1, NO, dtype=np.int32)
+
+
+def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[np.ndarray, np.ndarray, int]:
+    """The scatter's (agent, cell) -> next cell table for a :class:`app.core.mapf.lacam.LacamProblem` and its
+    paths' collisions; rounds are run until their total stops falling or the deadline (an empty table when
+    the occupancy table would be too large)."""
+    import time
+
+    a = problem.arrays
+    n, ncells = problem.n, problem.ncells
+    plain = np.asarray(problem.npickups) == 0
+    steps = int(max((problem.needed(i) for i in range(n) if plain[i]), default=0)) + margin + 1
+    if not plain.any() or steps * ncells > MAX_TABLE_CELLS:
+        return (*empty_guide(), 0)
+    at = np.zeros(steps * ncells, dtype=np.int16)
+    resting = np.full(ncells, steps, dtype=np.int64)
+    paths = np.zeros((n, steps), dtype=np.int32)
+    lengths = np.zeros(n, dtype=np.int64)
+    room = 8 * ncells
+    work = (
+        np.full(ncells, NO, dtype=np.int64),
+        np.empty(ncells, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+        np.empty(room, dtype=np.int64),
+    )
+    rows = a.rows[:, 0].copy()
+    starts, goals = np.asarray(problem.starts, dtype=np.int64), np.asarray(problem.goals, dtype=np.int64)
+    agents = np.flatnonzero(plain)
+    rng = np.random.default_rng(seed)
+    best, last, rounds = None, None, 0
+    while time.perf_counter() < deadline:
+        total = _round(
+            rng.permutation(agents),
+            starts,
+            goals,
+            a.dist,
+            rows,
+            margin,
+            a.neighbors,
+            a.degree,
+            at,
+            resting,
+            steps,
+            paths,
+            lengths,
+            work,
+        )
+        rounds += 1
+        if best is None or total < best[0]:
+            best = (total, paths.copy(), lengths.copy())
+        if total == 0 or (rounds >= 2 and last is not None and total >= last):
+            break
+        last = total
+    if best is None:
+        return (*empty_guide(), 0)
+    keys, values = _table(best[1], best[2], ncells)
+    return keys, values, int(best[0])

@@ -1,0 +1,74 @@
+"""lacam3's scatter: paths within the margin that avoid each other, and PIBT following them."""
+
+import time
+
+import numpy as np
+
+from app.core.domain import parse_instance
+from app.core.mapf import scatter as sc
+from app.core.mapf.lacam import LacamProblem, first_solution
+
+
+def head_on() -> LacamProblem:
+    """Two agents swapping ends of the middle row of an open 7x3 grid: their shortest paths meet head on."""
+    return LacamProblem(
+        parse_instance(
+            {
+                "name": "head-on",
+                "horizon": 20,
+                "grid": {"width": 7, "height": 3},
+                "agents": [{"id": "a", "start": [0, 1], "goal": [6, 1]}, {"id": "b", "start": [6, 1], "goal": [0, 1]}],
+            }
+        )
+    )
+
+
+def followed(problem: LacamProblem, keys, cells, i: int) -> list[int]:
+    """Agent i's scatter path, read from the table from its start on."""
+    path = [problem.starts[i]]
+    while (step := sc.guide(keys, cells, i, path[-1], problem.ncells)) != sc.NO:
+        path.append(int(step))
+    return path
+
+
+def test_scatter_paths_reach_the_goals_within_the_margin_and_avoid_each_other():
+    problem = head_on()
+    keys, cells, collisions = sc.scatter(problem, seed=0, deadline=time.perf_counter() + 30)
+    assert collisions == 0
+    paths = [followed(problem, keys, cells, i) for i in range(2)]
+    for i, path in enumerate(paths):
+        assert path[-1] == problem.goals[i]
+        assert len(path) - 1 <= problem.needed(i) + sc.MARGIN
+        assert all(b in problem.adjacent[a] for a, b in zip(path, path[1:], strict=False))
+    # no cell shared at the same time, and no agent passing the other's goal after it arrived
+    longest = max(len(p) for p in paths)
+    at = [p + [p[-1]] * (longest - len(p)) for p in paths]
+    assert all(x != y for x, y in zip(*at, strict=True))
+    assert paths[0] != paths[1][::-1]  # not both on the middle row
+
+
+def test_pibt_follows_the_scatter_paths():
+    problem = head_on()
+    keys, cells, _ = sc.scatter(problem, seed=0, deadline=time.perf_counter() + 30)
+    spread = first_solution(problem, time.perf_counter() + 30, spread=True)
+    plain = first_solution(problem, time.perf_counter() + 30, spread=False)
+    assert spread.complete and plain.complete
+    for i in range(2):
+        path = followed(problem, keys, cells, i)
+        assert spread.cells[i, : len(path)].tolist() == path  # nobody in the way: each walks its own path
+    assert not np.array_equal(spread.cells, plain.cells)
+
+
+def test_no_scatter_without_agents_it_can_guide():
+    problem = LacamProblem(
+        parse_instance(
+            {
+                "name": "pickups",
+                "horizon": 20,
+                "grid": {"width": 4, "height": 2},
+                "agents": [{"id": "a", "start": [0, 0], "pickups": [[3, 1]], "goal": [3, 0]}],
+            }
+        )
+    )
+    keys, cells, collisions = sc.scatter(problem, seed=0, deadline=time.perf_counter() + 30)
+    assert (keys == sc.NO).all() and collisions == 0
