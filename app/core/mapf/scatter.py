@@ -4,8 +4,8 @@ other agents' paths (an A* over cells whose first key is the collisions, replann
 order while the total falls). PIBT then tries the next cell of the agent's path first, whenever it stands on
 it: agents spread over the map's parallel corridors instead of all taking the same shortest ones.
 
-Collisions counted: another path at the same cell and time, or resting on its goal there by then (lacam3
-also counts swaps; they are left out here). Only agents without pickups get a path. The result is a hash table
+Collisions counted, as lacam3 does: another path at the same cell and time, one crossing the same edge the
+other way, or one resting on its goal there by then. Only agents without pickups get a path. The result is a hash table
 from (agent, cell) to the next cell, :func:`guide` reads it.
 """
 
@@ -20,7 +20,8 @@ _writable_cache()
 
 NO = -1
 MARGIN = 10  # lacam3's default: steps a path may be longer than the agent's distance
-MAX_TABLE_CELLS = 100_000_000  # the occupancy table's (time, cell) entries at most (2 bytes each)
+MAX_TABLE_CELLS = 400_000_000  # entries of the occupancy and move tables at most (2 bytes each)
+_CHUNK = 256  # agents replanned between two looks at the deadline
 
 
 @njit(cache=True)
@@ -42,17 +43,32 @@ def guide(keys, values, agent, cell, ncells):
 
 
 @njit(cache=True)
-def _enroll(path, length, at, resting, sign, ncells, steps):
+def _direction(a, b, width):
+    d = b - a
+    if d == width:
+        return 2
+    if d == -width:
+        return 3
+    return 0 if d == 1 else 1
+
+
+@njit(cache=True)
+def _enroll(path, length, at, moves, resting, sign, ncells, steps, width):
     for t in range(length):
         at[t * ncells + path[t]] += sign
+        if t + 1 < length and path[t + 1] != path[t]:
+            moves[(t * ncells + path[t]) * 4 + _direction(path[t], path[t + 1], width)] += sign
     goal = path[length - 1]
     resting[goal] = length - 1 if sign > 0 else steps
 
 
 @njit(cache=True)
-def _cost(at, resting, cell, t, ncells, steps):
-    """Collisions of arriving at ``cell`` at time ``t``."""
+def _cost(at, moves, resting, origin, cell, t, ncells, steps, width):
+    """Collisions of moving from ``origin`` to ``cell`` arriving at time ``t``: another path there then, one
+    coming the other way, or resting there by then."""
     hits = np.int64(at[t * ncells + cell]) if t < steps else 0
+    if t - 1 < steps:
+        hits += moves[((t - 1) * ncells + cell) * 4 + _direction(cell, origin, width)]
     if resting[cell] < t:
         hits += 1
     return hits
@@ -93,7 +109,23 @@ def _heap_pop(heap, records, size):
 
 
 @njit(cache=True)
-def _plan(i, start, goal, dist, row, margin, neighbors, degree, at, resting, steps, out, work):
+def _plan(
+    i,
+    start,
+    goal,
+    dist,
+    row,
+    margin,
+    neighbors,
+    degree,
+    at,
+    moves,
+    resting,
+    steps,
+    width,
+    out,
+    work,
+):
     """Agent i's path of least collisions within its distance plus ``margin`` into ``out``: its length and
     collisions (length 0 when none is found)."""
     ncells = neighbors.shape[0]
@@ -126,8 +158,13 @@ def _plan(i, start, goal, dist, row, margin, neighbors, degree, at, resting, ste
                 continue
             if count == rec_cell.shape[0] or size == heap.shape[0]:
                 break  # out of room: this agent's search stops here
-            hits = rec_hits[record] + _cost(at, resting, u, g + 1, ncells, steps)
-            rec_cell[count], rec_g[count], rec_hits[count], rec_parent[count] = u, g + 1, hits, record
+            hits = rec_hits[record] + _cost(at, moves, resting, v, u, g + 1, ncells, steps, width)
+            rec_cell[count], rec_g[count], rec_hits[count], rec_parent[count] = (
+                u,
+                g + 1,
+                hits,
+                record,
+            )
             key = (hits << np.int64(42)) | ((g + 1 + d) << np.int64(21)) | u  # cells and f below 2^21
             size = _heap_push(heap, records, size, key, count)
             count += 1
@@ -148,22 +185,53 @@ def _plan(i, start, goal, dist, row, margin, neighbors, degree, at, resting, ste
 
 
 @njit(cache=True)
-def _round(order, starts, goals, dist, rows, margin, neighbors, degree, at, resting, steps, paths, lengths, work):
+def _round(
+    order,
+    starts,
+    goals,
+    dist,
+    rows,
+    margin,
+    neighbors,
+    degree,
+    at,
+    moves,
+    resting,
+    steps,
+    width,
+    paths,
+    lengths,
+    work,
+):
     """Every agent of ``order`` replanned around the others: the total of collisions of the new paths."""
     ncells = neighbors.shape[0]
     out = np.empty(steps, dtype=np.int32)
     total = 0
     for i in order:
         if lengths[i] > 0:
-            _enroll(paths[i], lengths[i], at, resting, -1, ncells, steps)
+            _enroll(paths[i], lengths[i], at, moves, resting, -1, ncells, steps, width)
         length, hits = _plan(
-            i, starts[i], goals[i], dist, rows[i], margin, neighbors, degree, at, resting, steps, out, work
+            i,
+            starts[i],
+            goals[i],
+            dist,
+            rows[i],
+            margin,
+            neighbors,
+            degree,
+            at,
+            moves,
+            resting,
+            steps,
+            width,
+            out,
+            work,
         )
         if length > 0:
             paths[i, :length] = out[:length]
             lengths[i] = length
         if lengths[i] > 0:
-            _enroll(paths[i], lengths[i], at, resting, 1, ncells, steps)
+            _enroll(paths[i], lengths[i], at, moves, resting, 1, ncells, steps, width)
         total += hits
     return total
 
@@ -205,9 +273,10 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
     n, ncells = problem.n, problem.ncells
     plain = np.asarray(problem.npickups) == 0
     steps = int(max((problem.needed(i) for i in range(n) if plain[i]), default=0)) + margin + 1
-    if not plain.any() or steps * ncells > MAX_TABLE_CELLS:
+    if not plain.any() or 5 * steps * ncells > MAX_TABLE_CELLS:
         return (*empty_guide(), 0)
     at = np.zeros(steps * ncells, dtype=np.int16)
+    moves = np.zeros(4 * steps * ncells, dtype=np.int16)
     resting = np.full(ncells, steps, dtype=np.int64)
     paths = np.zeros((n, steps), dtype=np.int32)
     lengths = np.zeros(n, dtype=np.int64)
@@ -223,34 +292,42 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
         np.empty(room, dtype=np.int64),
     )
     rows = a.rows[:, 0].copy()
-    starts, goals = np.asarray(problem.starts, dtype=np.int64), np.asarray(problem.goals, dtype=np.int64)
+    starts, goals = (
+        np.asarray(problem.starts, dtype=np.int64),
+        np.asarray(problem.goals, dtype=np.int64),
+    )
     agents = np.flatnonzero(plain)
     rng = np.random.default_rng(seed)
-    best, last, rounds = None, None, 0
+    last, rounds = None, 0
     while time.perf_counter() < deadline:
-        total = _round(
-            rng.permutation(agents),
-            starts,
-            goals,
-            a.dist,
-            rows,
-            margin,
-            a.neighbors,
-            a.degree,
-            at,
-            resting,
-            steps,
-            paths,
-            lengths,
-            work,
-        )
+        # the collisions each agent's new path meets, summed: in the first round the agents planned early
+        # meet only those before them, so rounds are compared from the second on (lacam3 runs at least two)
+        total = 0
+        order = rng.permutation(agents)
+        for begin in range(0, order.size, _CHUNK):
+            if time.perf_counter() >= deadline:
+                break
+            total += _round(
+                order[begin : begin + _CHUNK],
+                starts,
+                goals,
+                a.dist,
+                rows,
+                margin,
+                a.neighbors,
+                a.degree,
+                at,
+                moves,
+                resting,
+                steps,
+                problem.width,
+                paths,
+                lengths,
+                work,
+            )
         rounds += 1
-        if best is None or total < best[0]:
-            best = (total, paths.copy(), lengths.copy())
-        if total == 0 or (rounds >= 2 and last is not None and total >= last):
+        if total == 0 or (last is not None and total >= last):
             break
-        last = total
-    if best is None:
-        return (*empty_guide(), 0)
-    keys, values = _table(best[1], best[2], ncells)
-    return keys, values, int(best[0])
+        last = total if rounds >= 2 else None
+    keys, values = _table(paths, lengths, ncells)
+    return keys, values, int(total) if rounds else 0
