@@ -11,13 +11,15 @@ Goals, all measured in one run on this machine, lacam3 alongside:
 Each case runs in a child process (its peak resident memory is that child's): the scenario is loaded and
 LaCAM's compiled searches are warmed up (not timed), each agent's independent shortest plan is computed (timed
 apart), then :func:`app.core.mapf.repair.repair` (``auto``) runs alone with the time limit. Its first solution is
-the first conflict-free joint plan doing every task; the returned plan is checked by the simulator and its
+the first conflict-free joint plan doing every task (above 1000 agents the shortest plans alone are read
+off the distance tables instead); the returned plan is checked by the simulator and its
 sum of costs (SoC) divided by the lower bound (LB, the sum of the agents' distances alone). lacam3 (``--lacam3
 PATH`` to its ``main`` binary) gets the same map, scenario, agent count and time limit; its ``result.txt`` gives
 ``comp_time_initial_solution``, ``cost_initial_solution`` and ``soc`` (the same sum of costs and lower bound).
 
     python bench/lacam_scale.py --data ../shared/data/movingai [--lacam3 PATH] [--time-limit 10]
-                                [--maps random-64-64-10,...] [--big 5000:65,10000:240] [--no-big]
+                                [--maps random-64-64-10,...] [--big 5000:65,10000:240] [--out FILE]
+                                [--ablation random-64-64-10,...]
 
 Writes ``docs/results/bench_lacam_scale.json`` and ``docs/results/bench_lacam_scale.md``.
 """
@@ -55,7 +57,7 @@ def ours(data: str, map_name: str, scen: str, agents: int, time_limit: float) ->
     instance = load_movingai(Path(data) / f"{map_name}.map", Path(data) / f"{scen}.scen", agents)
     lower = LacamProblem(instance).lower_bound()
     started = time.perf_counter()
-    plans = independent_plans(instance)
+    plans = independent_plans(instance) if agents <= AGENTS else shortest_plans(instance)
     planned, cpu = time.perf_counter(), time.process_time()
     outcome = repair(instance, plans, time_limit=time_limit)
     repaired, cpu = time.perf_counter(), time.process_time() - cpu
@@ -78,10 +80,62 @@ def ours(data: str, map_name: str, scen: str, agents: int, time_limit: float) ->
     }
 
 
-def ours_in_child(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
+def shortest_plans(instance) -> dict[str, list[str]]:
+    """Each agent's shortest plan alone down its goal's distance table (agents without pickups): what
+    ``independent_plans`` gives, without its A* in Python, too slow for 10,000 agents."""
+    from app.core.grid import grid_index
+
+    index = grid_index(instance.grid)
+    plans = {}
+    for agent in instance.agents:
+        goal, cell = index.cell_id(agent.goal), index.cell_id(agent.start)
+        distance = index.distance_array(goal)
+        actions = []
+        while cell != goal:
+            following = next(c for c in index.neighbors[cell] if distance[c] < distance[cell])
+            actions.append(index.move_name(cell, following))
+            cell = following
+        plans[agent.id] = actions + ["wait"] * (instance.horizon - len(actions))
+    return plans
+
+
+def scatter_ablation(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
+    """LaCAM's first solution without and with the scatter, then the repair alone without and with it."""
+    import functools
+
+    from app.core.instances import load_movingai
+    from app.core.mapf import lacam
+    from app.core.mapf import repair as ladder
+    from app.core.simulate import simulate
+    from app.experiments import independent_plans
+
+    ladder.warm_up()
+    instance = load_movingai(Path(data) / f"{map_name}.map", Path(data) / f"{scen}.scen", agents)
+    problem = lacam.LacamProblem(instance)
+    lower = problem.lower_bound()
+    plans = independent_plans(instance)
+    out = {}
+    for spread in (False, True):
+        started = time.perf_counter()
+        found = lacam.first_solution(problem, started + time_limit, spread=spread)
+        seconds = time.perf_counter() - started
+        ladder.first_solution = functools.partial(lacam.first_solution, spread=spread)
+        outcome = ladder.repair(instance, plans, time_limit=time_limit)
+        sim = simulate(instance, outcome.plans)
+        out["scatter" if spread else "plain"] = {
+            "first_solution_seconds": round(seconds, 3),
+            "first_soc_over_lb": round(lacam.path_costs(found.cells) / lower, 4),
+            "repair_first_solution_seconds": round(outcome.first_solution_seconds or -1, 3),
+            "repair_soc_over_lb": round(sim.sum_of_costs / lower, 4),
+            "repair_success": sim.success,
+        }
+    return out
+
+
+def ours_in_child(data: str, map_name: str, scen: str, agents: int, time_limit: float, function: str = "ours") -> dict:
     code = (
-        "import json, sys; sys.path.insert(0, sys.argv[1]); from bench.lacam_scale import ours; "
-        "print(json.dumps(ours(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), float(sys.argv[6]))))"
+        f"import json, sys; sys.path.insert(0, sys.argv[1]); from bench.lacam_scale import {function}; "
+        f"print(json.dumps({function}(sys.argv[2], sys.argv[3], sys.argv[4], int(sys.argv[5]), float(sys.argv[6]))))"
     )
     args = [sys.executable, "-c", code, str(ROOT), data, map_name, scen, str(agents), str(time_limit)]
     done = subprocess.run(args, capture_output=True, text=True, cwd=ROOT)
@@ -138,6 +192,9 @@ def main() -> int:
     parser.add_argument(
         "--big", default="5000:65,10000:240", help=f"agents:seconds of {BIG_SCEN} ('' for none), each a goal"
     )
+    parser.add_argument(
+        "--ablation", default="", help="maps (comma-separated) where LaCAM and the repair also run without the scatter"
+    )
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_lacam_scale.json"))
     args = parser.parse_args()
     data = str(Path(args.data).resolve())
@@ -189,7 +246,19 @@ def main() -> int:
                 f"ours {o['soc_over_lb']} (success {o['success']}), lacam3 {shown(c['soc_over_lb'])}",
             )
         )
-    result = {"time_limit": args.time_limit, "lacam3": bool(args.lacam3), "cases": rows, "goals": goals}
+    ablation = []
+    for map_name in (m for m in args.ablation.split(",") if m):
+        scen = f"{map_name}-random-1"
+        found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "scatter_ablation")
+        ablation.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
+        print(json.dumps(ablation[-1]), flush=True)
+    result = {
+        "time_limit": args.time_limit,
+        "lacam3": bool(args.lacam3),
+        "cases": rows,
+        "goals": goals,
+        "scatter_ablation": ablation,
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
@@ -236,6 +305,26 @@ def markdown(result: dict) -> str:
             f"{shown(o.get('peak_rss_mb'))} | {shown(c.get('first_solution_seconds'))} | "
             f"{shown(c.get('first_soc_over_lb'))} | {shown(c.get('soc_over_lb'))} | {shown(c.get('peak_rss_mb'))} |"
         )
+    if result.get("scatter_ablation"):
+        lines += [
+            "",
+            "The scatter measured (`--ablation`): LaCAM's first solution alone, then the repair alone, without and "
+            "with it, in the same child process.",
+            "",
+            "| map | agents | scatter | first (s) | first SoC / LB | repair: first (s) | repair: SoC / LB | solved |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in result["scatter_ablation"]:
+            for kind in ("plain", "scatter"):
+                r = row.get(kind)
+                if r is None:
+                    lines.append(f"| {row['map']} | {row['agents']} | {kind} | failed: {row.get('failed', '')[:80]} |")
+                    continue
+                lines.append(
+                    f"| {row['map']} | {row['agents']} | {kind == 'scatter'} | {r['first_solution_seconds']} | "
+                    f"{r['first_soc_over_lb']} | {r['repair_first_solution_seconds']} | {r['repair_soc_over_lb']} | "
+                    f"{r['repair_success']} |"
+                )
     return "\n".join(lines) + "\n"
 
 
