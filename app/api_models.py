@@ -3,6 +3,7 @@ bodies, responses and the error body. Plain pydantic: importing it pulls in neit
 
 from __future__ import annotations
 
+from collections import Counter
 from datetime import datetime
 from enum import Enum
 from typing import Annotated, Any, Literal
@@ -15,6 +16,7 @@ from app.core.models import (
     IterationBase,
     IterationRecord,
     PlannerCall,
+    PlannerCallSummary,
     SolveConfig,
     SolveResult,
     tucker_rank_problem,
@@ -123,11 +125,33 @@ class JobResultSummary(BaseModel):
 
 
 class JobUsage(BaseModel):
-    """What the job's planner calls cost so far (over its stored iterations)."""
+    """What the job's planner calls cost so far (over its stored iterations), and how many of their plans came
+    from the fallback instead of the planner."""
 
     planner_calls: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    reasoning_tokens: int = 0  # of the completion tokens, where the endpoint reports them
+    cached_tokens: int = 0  # of the prompt tokens, where the endpoint reports them
+    planner_fallbacks: int = 0  # plans that are the fallback's (wait or builtin), not the planner's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # calls that met each kind of error
+
+    @classmethod
+    def of_calls(cls, calls: list[PlannerCallSummary]) -> JobUsage:
+        return cls(
+            planner_calls=len(calls),
+            prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
+            completion_tokens=sum(c.completion_tokens or 0 for c in calls),
+            reasoning_tokens=sum(c.reasoning_tokens or 0 for c in calls),
+            cached_tokens=sum(c.cached_tokens or 0 for c in calls),
+            planner_fallbacks=sum(c.fallback is not None for c in calls),
+            planner_errors=errors_by_kind(calls),
+        )
+
+
+def errors_by_kind(calls: list[PlannerCallSummary]) -> dict[str, int]:
+    """How many of ``calls`` met each kind of error (a call counts once per kind)."""
+    return dict(sorted(Counter(kind for c in calls for kind in set(c.error_kinds)).items()))
 
 
 class JobLinks(BaseModel):
@@ -225,6 +249,8 @@ class IterationSummary(BaseModel):
     n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    planner_fallbacks: int = 0  # plans of this iteration that are the fallback's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # its calls that met each kind of error
     timings: dict[str, Any]
     link: str
 
@@ -307,9 +333,16 @@ def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any
 
 
 def result_document(result: SolveResult, detail: Detail) -> dict[str, Any]:
-    """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
+    """A solve's result as JSON, with its ``usage`` as ``GET /jobs/{id}`` gives it. ``default``: each iteration's default document and the final analysis without its
     CP factors, a size that grows with agents x timesteps; ``full``: everything."""
+    usage = {"usage": solve_usage(result).model_dump(mode="json")}
     if detail == "full":
-        return result.model_dump(mode="json")
+        return {**result.model_dump(mode="json"), **usage}
     light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
-    return {**light.model_dump(mode="json"), "iterations": [iteration_document(r, detail) for r in result.iterations]}
+    iterations = [iteration_document(r, detail) for r in result.iterations]
+    return {**light.model_dump(mode="json"), "iterations": iterations, **usage}
+
+
+def solve_usage(result: SolveResult) -> JobUsage:
+    """What ``GET /jobs/{id}`` gives as ``usage``, from a result's planner calls."""
+    return JobUsage.of_calls([c for record in result.iterations for c in record.planner_calls])

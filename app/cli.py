@@ -10,7 +10,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+EXIT_OK = 0  # solve: the final plan is conflict-free and every task is done
+EXIT_FAILED = 1  # it failed: the endpoint refused, a key or model is missing, an internal error
 EXIT_BAD_INPUT = 2
+EXIT_FELL_SHORT = 3  # solve: it ran, but conflicts are left or tasks undone
+
+EXIT_STATUS_HELP = """exit status:
+  0  done (solve: the final plan is conflict-free and every task is done)
+  1  failed: the LLM endpoint refused (key, model, request), a key or model is missing, an internal error
+  2  bad input (a file, an option, a setting)
+  3  solve ran, but the result falls short: conflicts left, or tasks undone"""
 
 
 class CliError(Exception):
@@ -24,24 +33,34 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_BAD_INPUT
     try:
-        return args.handler(args) or 0
+        return args.handler(args) or EXIT_OK
     except CliError as exc:
         print(f"tensor-coord: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("tensor-coord: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # domain errors and friends: one line, never a traceback
+    except Exception as exc:  # one line, never a traceback
         from app.core.domain import DomainError
+        from app.core.loop.planner import PlannerFailure
 
+        if isinstance(exc, PlannerFailure):
+            print(f"tensor-coord: {exc}", file=sys.stderr)
+            return EXIT_FAILED
         if isinstance(exc, (DomainError, ValueError, OSError)):
             print(f"tensor-coord: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-        raise
+        print(f"tensor-coord: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tensor-coord", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="tensor-coord",
+        description=__doc__,
+        epilog=EXIT_STATUS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command")
 
     p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
@@ -77,7 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="the seed of the pickups drawn")
     p.set_defaults(handler=cmd_import_movingai)
 
-    p = sub.add_parser("solve", help="plan, analyse and refine until the joint plan is conflict-free")
+    p = sub.add_parser(
+        "solve",
+        help="plan, analyse and refine until the joint plan is conflict-free",
+        epilog=EXIT_STATUS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("file", nargs="?", help="instance JSON ('-' for stdin)")
     p.add_argument("--preset", help="a preset name instead of a file")
     p.add_argument("--seed", type=int, default=0, help="preset seed and the solve's seed")
@@ -93,7 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
-    p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument("--model", help="LLM model or deployment name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument(
+        "--reasoning-effort",
+        choices=["minimal", "low", "medium", "high"],
+        help="reasoning models: how much they think (else TENSORCOORD_LLM_REASONING_EFFORT)",
+    )
     p.add_argument(
         "--fallback",
         choices=["wait", "builtin"],
@@ -103,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--json",
         action="store_true",
-        help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it",
+        help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it, and `usage` "
+        "(planner calls, tokens, fallbacks, errors by kind) as GET /jobs/{id}",
     )
     p.add_argument(
         "--rank-time-limit",
@@ -327,8 +357,8 @@ def _solve_config(args):
         rank_time_limit=args.rank_time_limit,
         keep_cp_factors=args.keep_cp_factors,
     )
-    if args.model:
-        fields["llm"] = {"model": args.model}
+    llm = {"model": args.model, "reasoning_effort": args.reasoning_effort}
+    fields["llm"] = {name: value for name, value in llm.items() if value is not None}
     try:
         return SolveConfig(**fields)
     except ValidationError as exc:
@@ -346,11 +376,13 @@ def cmd_solve(args) -> int:
     from app.core.domain import parse_instance
     from app.core.instances import preset
     from app.llm.planner import solve_with_planner
+    from app.llm.settings import read_environment
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
     instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file))
     config = _solve_config(args)
+    llm_environment = read_environment() if config.planner != "builtin" else None
 
     def progress(record) -> None:
         print(
@@ -368,16 +400,21 @@ def cmd_solve(args) -> int:
         file=sys.stderr,
         flush=True,
     )
-    result = asyncio.run(solve_with_planner(instance, config, progress=progress))
+    result = asyncio.run(solve_with_planner(instance, config, llm_environment=llm_environment, progress=progress))
     if args.json:
         _print_json(result_document(result, args.detail))
     else:
         print(format_solve(result))
-    return 0
+    return EXIT_OK if result.success else EXIT_FELL_SHORT
 
 
 def format_solve(result) -> str:
+    from app.api_models import solve_usage
+
+    usage = solve_usage(result)
     state = "CONVERGED" if result.converged else ("REPAIRED" if result.repaired else "NOT CONVERGED")
+    if usage.planner_fallbacks:  # never a bare CONVERGED over plans the planner did not make
+        state += f" WITH FALLBACK PLANS ({usage.planner_fallbacks} of {usage.planner_calls} plans from the fallback)"
     lines = [
         f"{state}: {len(result.final_conflicts)} exact conflicts in the final plan, "
         f"success {result.success}, sum of costs {result.sum_of_costs}, makespan {result.makespan}",
@@ -388,13 +425,9 @@ def format_solve(result) -> str:
     failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []
     if failing:  # of the final plans, repaired or not
         lines.append(f"tasks not done: {_agent_list(failing)}")
-    calls = [c for record in result.iterations for c in record.planner_calls]
-    fallbacks = [c for c in calls if c.fallback]
-    if fallbacks:
-        lines.append(
-            f"planner fallbacks: {len(fallbacks)} of {len(calls)} calls "
-            f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json"
-        )
+    if usage.planner_errors:
+        kinds = ", ".join(f"{kind} {count}" for kind, count in usage.planner_errors.items())
+        lines.append(f"planner errors (calls by kind): {kinds}; see the calls' errors with --json")
     if result.repair is not None and result.repair.method != "none":
         r = result.repair
         lines.append(

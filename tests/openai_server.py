@@ -2,8 +2,14 @@
 
 It answers ``POST /v1/chat/completions`` (and ``/chat/completions``) from a scripted queue of
 :class:`Reply` (or plain strings: the content), or from a callable that picks the reply from the request
-JSON. A reply can be a completion, an HTTP error (500, 429 ... with a short ``retry-after-ms`` so the
-SDK's retries are fast) or a delay. Every request body is kept in ``requests``.
+JSON. A reply can be a completion (cut at its token limit, a refusal, with reasoning and cached tokens), an
+HTTP error (500, 429 ... with a short ``retry-after-ms`` so the SDK's retries are fast; :data:`ERRORS` holds
+the real API's bodies and codes) or a delay. Every request body is kept in ``requests``.
+
+Given ``key`` and ``models``, it checks each request as OpenAI's API does before any script: a wrong key is a
+401 ``invalid_api_key``, an unknown model a 404 ``model_not_found``, and a reasoning model (``models[name]``
+is ``"reasoning"``) answers 400 ``unsupported_parameter`` to ``max_tokens`` and ``unsupported_value`` to a
+``temperature`` other than 1.
 
 In a test::
 
@@ -37,6 +43,80 @@ class Reply:
     completion_tokens: int = 5
     body: str | None = None  # sent as is instead of a chat completion (a broken endpoint)
     headers: dict[str, str] | None = None  # for an error: instead of a 5 ms retry-after-ms
+    error: dict[str, Any] | None = None  # for an error: the body's "error" object
+    finish_reason: str = "stop"
+    refusal: str | None = None
+    reasoning_tokens: int | None = None
+    cached_tokens: int | None = None
+
+
+def api_error(message: str, code: str | None, param: str | None = None, kind: str = "invalid_request_error") -> dict:
+    return {"message": message, "type": kind, "param": param, "code": code}
+
+
+# The real API's answers, as OpenAI sends them.
+ERRORS = {
+    "invalid_api_key": Reply(
+        status=401,
+        error=api_error(
+            "Incorrect API key provided: sk-test-***cret. You can find your API key at "
+            "https://platform.openai.com/account/api-keys.",
+            "invalid_api_key",
+        ),
+    ),
+    "model_not_found": Reply(
+        status=404,
+        error=api_error("The model `gpt-4oo` does not exist or you do not have access to it.", "model_not_found"),
+    ),
+    "max_tokens": Reply(
+        status=400,
+        error=api_error(
+            "Unsupported parameter: 'max_tokens' is not supported with this model. "
+            "Use 'max_completion_tokens' instead.",
+            "unsupported_parameter",
+            "max_tokens",
+        ),
+    ),
+    "temperature": Reply(
+        status=400,
+        error=api_error(
+            "Unsupported value: 'temperature' does not support 0.2 with this model. "
+            "Only the default (1) value is supported.",
+            "unsupported_value",
+            "temperature",
+        ),
+    ),
+    "response_format": Reply(
+        status=400,
+        error=api_error(
+            "Invalid parameter: 'response_format' of type 'json_schema' is not supported with this model.",
+            None,
+            "response_format",
+        ),
+    ),
+    "context_length": Reply(
+        status=400,
+        error=api_error(
+            "This model's maximum context length is 8192 tokens. However, your messages resulted in 9120 tokens.",
+            "context_length_exceeded",
+            "messages",
+        ),
+    ),
+    "rate_limited": Reply(
+        status=429,
+        error=api_error(
+            "Rate limit reached for gpt-4o in organization org-test on tokens per min (TPM): Limit 30000, "
+            "Used 30000, Requested 500. Please try again in 20ms.",
+            "rate_limit_exceeded",
+            kind="tokens",
+        ),
+        headers={"retry-after": "1", "retry-after-ms": "20"},
+    ),
+    "overloaded": Reply(
+        status=503,
+        error=api_error("The server is overloaded or not ready yet.", None, kind="server_error"),
+    ),
+}
 
 
 Script = Iterable["Reply | str"] | Callable[[dict[str, Any]], "Reply | str"]
@@ -58,7 +138,17 @@ class OpenAIServer:
     ``responder``, when set (a callable from the request JSON to a reply), is used instead of the queue.
     """
 
-    def __init__(self, script: Script = (), *, delay: float = 0.0, port: int = 0):
+    def __init__(
+        self,
+        script: Script = (),
+        *,
+        delay: float = 0.0,
+        port: int = 0,
+        key: str | None = None,
+        models: dict[str, str] | None = None,
+    ):
+        self.key = key
+        self.models = models
         self.responder = script if callable(script) else None
         self._queue: deque = deque(() if callable(script) else script)
         self.delay = delay
@@ -96,12 +186,34 @@ class OpenAIServer:
     def __exit__(self, *exc) -> None:
         self.stop()
 
+    def _refusal(self, request: dict[str, Any], headers: dict[str, str]) -> Reply | None:
+        """What OpenAI's API answers before any model runs: the key, the model, the parameters it takes."""
+        if self.key is not None:
+            sent = {k.lower(): v for k, v in headers.items()}.get("authorization", "")
+            if sent != f"Bearer {self.key}":
+                return ERRORS["invalid_api_key"]
+        if self.models is None:
+            return None
+        model = request.get("model")
+        if model not in self.models:
+            message = f"The model `{model}` does not exist or you do not have access to it."
+            return Reply(status=404, error=api_error(message, "model_not_found"))
+        if self.models[model] == "reasoning":
+            if "max_tokens" in request:
+                return ERRORS["max_tokens"]
+            if request.get("temperature", 1) != 1:
+                return ERRORS["temperature"]
+        return None
+
     def _next_reply(self, request: dict[str, Any], headers: dict[str, str]) -> Reply:
         with self._lock:
             self.requests.append(request)
             self.headers.append(headers)
             self.arrivals.append(time.time())
-            if self.responder is not None:
+            refused = self._refusal(request, headers)
+            if refused is not None:
+                reply = refused
+            elif self.responder is not None:
                 reply = self.responder(request)
             elif self._queue:
                 reply = self._queue.popleft()
@@ -135,7 +247,7 @@ class OpenAIServer:
                     request = json.loads(self.rfile.read(length) or b"{}")
                 except ValueError:
                     request = {}
-                if not self.path.rstrip("/").endswith("/chat/completions"):
+                if not self.path.split("?")[0].rstrip("/").endswith("/chat/completions"):
                     self._send(404, {"error": {"message": f"no route {self.path}"}})
                     return
                 reply = server._next_reply(request, dict(self.headers))
@@ -143,9 +255,10 @@ class OpenAIServer:
                 if pause:
                     time.sleep(pause)
                 if reply.status != 200:
+                    error = reply.error or {"message": f"scripted HTTP {reply.status}", "type": "server_error"}
                     self._send(
                         reply.status,
-                        {"error": {"message": f"scripted HTTP {reply.status}", "type": "server_error"}},
+                        {"error": error},
                         reply.headers if reply.headers is not None else {"retry-after-ms": "5"},
                     )
                     return
@@ -171,17 +284,23 @@ class OpenAIServer:
 
 
 def completion(model: str, reply: Reply) -> dict[str, Any]:
+    message = {"role": "assistant", "content": reply.content, "refusal": reply.refusal}
+    usage: dict[str, Any] = {
+        "prompt_tokens": reply.prompt_tokens,
+        "completion_tokens": reply.completion_tokens,
+        "total_tokens": reply.prompt_tokens + reply.completion_tokens,
+    }
+    if reply.reasoning_tokens is not None:
+        usage["completion_tokens_details"] = {"reasoning_tokens": reply.reasoning_tokens}
+    if reply.cached_tokens is not None:
+        usage["prompt_tokens_details"] = {"cached_tokens": reply.cached_tokens}
     return {
         "id": "chatcmpl-test",
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model,
-        "choices": [{"index": 0, "finish_reason": "stop", "message": {"role": "assistant", "content": reply.content}}],
-        "usage": {
-            "prompt_tokens": reply.prompt_tokens,
-            "completion_tokens": reply.completion_tokens,
-            "total_tokens": reply.prompt_tokens + reply.completion_tokens,
-        },
+        "choices": [{"index": 0, "finish_reason": reply.finish_reason, "message": message}],
+        "usage": usage,
     }
 
 
@@ -217,10 +336,14 @@ def main() -> None:
     parser.add_argument("--book", required=True, help="JSON file {substring: content}")
     parser.add_argument("--delay", type=float, default=0.0, help="seconds before every answer")
     parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--key", help="the one API key accepted (else any)")
+    parser.add_argument("--model", action="append", default=[], help="a model served (repeat; else any)")
+    parser.add_argument("--reasoning-model", action="append", default=[], help="a reasoning model served")
     args = parser.parse_args()
     with open(args.book) as f:
         book = json.load(f)
-    server = OpenAIServer(book_script(book), delay=args.delay, port=args.port)
+    models = {name: "chat" for name in args.model} | {name: "reasoning" for name in args.reasoning_model}
+    server = OpenAIServer(book_script(book), delay=args.delay, port=args.port, key=args.key, models=models or None)
     print(server.base_url, flush=True)
     try:
         server._httpd.serve_forever(poll_interval=0.05)

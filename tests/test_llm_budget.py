@@ -15,8 +15,9 @@ from app.core.loop.planner import AgentProblem
 from app.core.models import LLMSettings
 from app.llm import budget as budget_module
 from app.llm.budget import LLMBudget, LLMBudgetSettings
-from app.llm.planner import LLMEnvironment, LLMPlanner
+from app.llm.planner import LLMPlanner, request_budget
 from app.llm.retry import retry_after_seconds
+from app.llm.settings import read_environment
 
 LLM_SOLVE = {
     "preset": "hard",
@@ -42,7 +43,7 @@ async def test_ten_solves_never_send_more_than_max_in_flight(make_client, llm_se
 
 async def test_a_429_pauses_every_planner_of_the_budget(tmp_path, llm_server):
     shared = LLMBudgetSettings(directory=str(tmp_path), max_in_flight=16)
-    environment = LLMEnvironment.read(budget_directory=str(tmp_path))
+    environment = read_environment(str(tmp_path))
     instance = preset("easy", 0)
     first, second = (LLMPlanner(LLMSettings(model="m", retries=1), environment=environment) for _ in range(2))
     llm_server.responder = None
@@ -131,15 +132,18 @@ def test_retry_after_forms():
     assert 0 < retry_after_seconds({"retry-after": "Wed, 21 Oct 2099 07:28:00 GMT"})
 
 
-def test_the_limits_come_from_the_llm_environment(tmp_path):
+def test_the_limits_come_from_the_llm_environment(tmp_path, monkeypatch):
     def limits(**variables):
-        environment = LLMEnvironment({f"TENSORCOORD_LLM_{k.upper()}": v for k, v in variables.items()}, str(tmp_path))
-        settings = environment.budget().settings
+        for name in ("MAX_IN_FLIGHT", "REQUESTS_PER_MINUTE"):
+            monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
+        for name, value in variables.items():
+            monkeypatch.setenv(f"TENSORCOORD_LLM_{name.upper()}", value)
+        settings = request_budget(read_environment(str(tmp_path))).settings
         return settings.max_in_flight, settings.requests_per_minute
 
     assert limits() == (16, None)
     assert limits(max_in_flight="4", requests_per_minute="600") == (4, 600)
     assert limits(max_in_flight="0") == (None, None)
-    assert LLMEnvironment({}).budget() is None
+    assert request_budget(read_environment()) is None
     with pytest.raises(ValueError, match="TENSORCOORD_LLM_MAX_IN_FLIGHT"):
         limits(max_in_flight="-1")

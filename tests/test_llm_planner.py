@@ -14,17 +14,18 @@ from openai_server import OpenAIServer, Reply, last_user_message
 
 from app.core.domain import ACTIONS, parse_instance
 from app.core.loop.constraints import Constraint
-from app.core.loop.planner import AgentProblem
+from app.core.loop.planner import AgentProblem, PlannerFailure
 from app.core.models import LLMSettings
 from app.llm.planner import (
     AnswerError,
-    LLMEnvironment,
     LLMPlanner,
     check_plan,
     normalize_action,
     parse_actions,
     parse_joint_actions,
 )
+from app.llm.requests import request_seed
+from app.llm.settings import endpoint_style, is_reasoning_model, read_environment, resolve
 
 SECRET = "sk-test-secret-never-recorded"
 
@@ -169,41 +170,99 @@ def test_check_plan_simulates_the_agent_alone(actions, message):
 # ---------------------------------------------------------------- settings
 
 
-def test_settings_resolve_from_env_then_overrides(monkeypatch):
-    for name in ("MODEL", "TEMPERATURE", "MAX_TOKENS", "TIMEOUT", "RETRIES", "CONCURRENCY"):
+LLM_VARIABLES = ("MODEL", "TEMPERATURE", "MAX_TOKENS", "MAX_COMPLETION_TOKENS", "REASONING_EFFORT", "STYLE")
+
+
+@pytest.fixture
+def clean_llm_env(monkeypatch):
+    for name in LLM_VARIABLES:
         monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
-    assert LLMEnvironment.read().settings(LLMSettings()).model_dump() == {
-        "model": None,
-        "temperature": 0.2,
-        "max_tokens": 500,
-        "timeout": 60.0,
-        "retries": 2,
-        "concurrency": 8,
-    }
-    monkeypatch.setenv("TENSORCOORD_LLM_MODEL", "env-model")
-    monkeypatch.setenv("TENSORCOORD_LLM_TEMPERATURE", "0.7")
-    monkeypatch.setenv("TENSORCOORD_LLM_CONCURRENCY", "3")
-    resolved = LLMEnvironment.read().settings(LLMSettings(temperature=0.0))
-    assert (resolved.model, resolved.temperature, resolved.concurrency) == ("env-model", 0.0, 3)
+    for name in ("OPENAI_BASE_URL", "OPENAI_API_KEY"):
+        monkeypatch.delenv(name, raising=False)
+    return monkeypatch
+
+
+def test_settings_come_from_the_solve_then_the_environment_then_the_model(clean_llm_env):
+    resolved = resolve("openai", LLMSettings(model="gpt-4o"), read_environment())
+    assert (resolved.style, resolved.reasoning, resolved.temperature, resolved.structured_output) == (
+        "openai",
+        False,
+        0.2,
+        True,
+    )
+    assert (resolved.max_completion_tokens, resolved.timeout, resolved.retries, resolved.concurrency) == (
+        None,
+        60,
+        2,
+        8,
+    )
+    clean_llm_env.setenv("TENSORCOORD_LLM_MODEL", "env-model")
+    clean_llm_env.setenv("TENSORCOORD_LLM_TEMPERATURE", "0.7")
+    clean_llm_env.setenv("TENSORCOORD_LLM_MAX_TOKENS", "900")  # the old name of max_completion_tokens
+    clean_llm_env.setenv("TENSORCOORD_LLM_CONCURRENCY", "3")
+    resolved = resolve("openai", LLMSettings(temperature=0.0), read_environment())
+    assert (resolved.model, resolved.temperature, resolved.max_completion_tokens, resolved.concurrency) == (
+        "env-model",
+        0.0,
+        900,
+        3,
+    )
+    assert resolve("openai", LLMSettings(max_tokens=1200), read_environment()).max_completion_tokens == 1200
+    reasoning = resolve("openai", LLMSettings(model="o3-mini"), read_environment())
+    assert reasoning.reasoning and reasoning.temperature is None  # o3 takes only its default
+
+
+@pytest.mark.parametrize(
+    "model, reasoning",
+    [
+        ("o1", True),
+        ("o3-mini", True),
+        ("o4-mini-2025-04-16", True),
+        ("gpt-5", True),
+        ("gpt-5-mini", True),
+        ("gpt-6", True),
+        ("openai/o3", True),
+        ("gpt-4o", False),
+        ("gpt-4.1-mini", False),
+        ("llama3.1:8b", False),
+        ("omni-moderation", False),
+    ],
+)
+def test_reasoning_models_are_known_by_name(model, reasoning):
+    assert is_reasoning_model(model) is reasoning
+
+
+@pytest.mark.parametrize(
+    "kind, base_url, declared, style",
+    [
+        ("openai", None, None, "openai"),
+        ("openai", "https://api.openai.com/v1", None, "openai"),
+        ("openai", "http://127.0.0.1:8000/v1", None, "compatible"),
+        ("openai", "http://proxy.internal/v1", "openai", "openai"),
+        ("azure", None, None, "azure"),
+    ],
+)
+def test_which_endpoint_is_which(kind, base_url, declared, style):
+    assert endpoint_style(kind, base_url, declared) == style
 
 
 @pytest.mark.parametrize("variable, value", [("TENSORCOORD_LLM_MAX_TOKENS", "lots"), ("TENSORCOORD_LLM_RETRIES", "-1")])
 def test_bad_env_values_name_the_variable(monkeypatch, variable, value):
     monkeypatch.setenv(variable, value)
-    with pytest.raises(ValueError, match="TENSORCOORD_LLM_"):
-        LLMEnvironment.read().settings(LLMSettings())
+    with pytest.raises(ValueError, match=variable):
+        read_environment()
 
 
 def test_missing_model_is_a_configuration_error(monkeypatch):
     monkeypatch.delenv("TENSORCOORD_LLM_MODEL", raising=False)
     monkeypatch.setenv("OPENAI_API_KEY", SECRET)
-    with pytest.raises(ValueError, match="TENSORCOORD_LLM_MODEL.*config.llm.model"):
+    with pytest.raises(PlannerFailure, match="TENSORCOORD_LLM_MODEL.*config.llm.model"):
         LLMPlanner(LLMSettings(), kind="openai")
 
 
 def test_azure_needs_its_endpoint(monkeypatch):
     monkeypatch.delenv("AZURE_OPENAI_ENDPOINT", raising=False)
-    with pytest.raises(ValueError, match="AZURE_OPENAI_ENDPOINT"):
+    with pytest.raises(PlannerFailure, match="AZURE_OPENAI_ENDPOINT"):
         LLMPlanner(LLMSettings(model="deployment"), kind="azure")
 
 
@@ -234,7 +293,10 @@ async def test_valid_answer_is_used_and_recorded(server):
         assert piece in call.prompt
     request = server.requests[0]
     assert request["model"] == "test-model"
-    assert request["temperature"] == 0.2 and request["max_tokens"] == 500
+    # a local server is OpenAI-compatible: max_tokens, from the horizon (6 tokens a step + 100), no schema
+    assert request["temperature"] == 0.2 and request["max_tokens"] == 6 * 6 + 100
+    assert "response_format" not in request and "max_completion_tokens" not in request
+    assert request["seed"] == request_seed(0, "r0", 3)
 
 
 async def test_wrong_answer_gets_one_follow_up_with_the_error(server):

@@ -53,8 +53,10 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
     assert values[("tensorcoord_planner_calls_total", (("model", ""), ("planner", "builtin")))] == builtin_calls
     llm = (("model", "test-model"), ("planner", "openai"))
     assert values[("tensorcoord_planner_calls_total", llm)] == 2  # easy: 2 agents
-    assert values[("tensorcoord_planner_fallbacks_total", llm)] == 2
-    assert values[("tensorcoord_planner_errors_total", llm)] == 2
+    invalid = (("kind", "invalid_answer"), *llm)  # every answer is no plan, twice: each call falls back
+    assert values[("tensorcoord_planner_fallbacks_total", invalid)] == 2
+    assert values[("tensorcoord_planner_errors_total", invalid)] == 2
+    assert not any(name == "tensorcoord_planner_errors_total" and key != invalid for name, key in values)
     assert values[("tensorcoord_planner_tokens_total", (("kind", "prompt"), *llm))] == 2 * 2 * 10  # 2 requests each
     assert values[("tensorcoord_planner_latency_seconds_count", llm)] == 2
     analyses_timed = values[("tensorcoord_analysis_duration_seconds_count", (("outcome", "ok"),))]
@@ -63,7 +65,15 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
     assert (
         values[("tensorcoord_http_requests_total", (("method", "POST"), ("route", "/solve"), ("status", "202")))] == 4
     )
-    assert jobs[3]["usage"] == {"planner_calls": 2, "prompt_tokens": 40, "completion_tokens": 20}
+    assert jobs[3]["usage"] == {
+        "planner_calls": 2,
+        "prompt_tokens": 40,
+        "completion_tokens": 20,
+        "reasoning_tokens": 0,
+        "cached_tokens": 0,
+        "planner_fallbacks": 2,
+        "planner_errors": {"invalid_answer": 2},
+    }
 
 
 def test_json_logs_carry_the_request_and_job_ids(database_path, tmp_path):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, computed_field
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, computed_field, field_validator
 
 from app.core.domain import ACTIONS
 
@@ -302,13 +302,25 @@ class Analysis(BaseModel):
 
 
 class LLMSettings(BaseModel):
-    """Per-solve LLM settings; unset fields fall back to the environment (TENSORCOORD_LLM_*)."""
+    """Per-solve LLM settings (``config.llm``); a field left unset takes the server's ``TENSORCOORD_LLM_*``
+    variable, else the default that follows from the model's name (``app.llm.settings.resolve``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     model: str | None = None
-    temperature: float | None = Field(default=None, ge=0.0, le=2.0)
-    max_tokens: int | None = Field(default=None, ge=16, le=32768)
+    temperature: float | None = Field(default=None, ge=0.0, le=2.0, description="not sent to reasoning models")
+    max_completion_tokens: int | None = Field(
+        default=None,
+        ge=16,
+        le=200_000,
+        validation_alias=AliasChoices("max_completion_tokens", "max_tokens"),
+        description="the first answer's token budget (max_tokens is accepted as its old name); default: from the "
+        "answer's size, about 6 per step of the horizon plus 100, more for reasoning models",
+    )
+    reasoning_effort: Literal["minimal", "low", "medium", "high"] | None = None
+    structured_output: bool | None = Field(
+        default=None, description="send a strict JSON schema (response_format); default on for OpenAI and Azure"
+    )
     timeout: float | None = Field(default=None, gt=0, le=600)
     retries: int | None = Field(default=None, ge=0, le=10)
     concurrency: int | None = Field(default=None, ge=1, le=256)
@@ -347,10 +359,20 @@ class PlannerCallSummary(BaseModel):
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
+    reasoning_tokens: int | None = None  # of the completion tokens, those an endpoint reports as reasoning
+    cached_tokens: int | None = None  # of the prompt tokens, those an endpoint reports as read from its cache
     retries: int = 0
-    error: str | None = None
+    error: str | None = None  # what made the call fall back (None: its plan is the planner's)
+    # every kind of error the call met, once each, in order (timeout, truncated, invalid_answer, ...; see
+    # docs/configuration.md), also when a retry then succeeded; the last one is the fallback's when there is one
+    error_kinds: list[str] = Field(default_factory=list)
     fallback: Literal["wait", "builtin"] | None = None
     valid: bool = True
+
+    @field_validator("error_kinds", mode="before")
+    @classmethod
+    def _none_is_empty(cls, value):
+        return [] if value is None else value  # a call stored before the kinds were
 
 
 class PlannerCall(PlannerCallSummary):

@@ -1,32 +1,29 @@
 """The LLM planner: any OpenAI-compatible chat endpoint through the official ``openai`` SDK's async clients.
 
-Kinds: ``openai`` uses ``AsyncOpenAI`` (OpenAI, vLLM, Ollama, llama.cpp server: set ``OPENAI_BASE_URL``);
+Kinds: ``openai`` uses ``AsyncOpenAI`` (OpenAI; vLLM, Ollama, llama.cpp server with ``OPENAI_BASE_URL``);
 ``azure`` uses ``AsyncAzureOpenAI`` (``AZURE_OPENAI_ENDPOINT``, ``AZURE_OPENAI_API_KEY``, ``OPENAI_API_VERSION``;
-the model is the deployment name).
-
-Settings come from the environment, read once into an :class:`LLMEnvironment` (the service reads it when a job
-starts and hands it to the solve), and are overridden field by field by a solve's ``config.llm``:
-
-=============================== ======== ==========================================
-variable                        default  meaning
-=============================== ======== ==========================================
-``TENSORCOORD_LLM_MODEL``       (none)   model or deployment name, required
-``TENSORCOORD_LLM_TEMPERATURE`` 0.2      sampling temperature (the paper's)
-``TENSORCOORD_LLM_MAX_TOKENS``  500      completion token limit (the paper's)
-``TENSORCOORD_LLM_TIMEOUT``     60       seconds per HTTP request
-``TENSORCOORD_LLM_RETRIES``     2        retries on 408/409/429/5xx, timeouts, refused connections
-``TENSORCOORD_LLM_CONCURRENCY`` 8        chat requests in flight at once per planner
-=============================== ======== ==========================================
-
-Planners given the same budget directory (a server's solves) share ``TENSORCOORD_LLM_MAX_IN_FLIGHT`` (16)
-requests at once and ``TENSORCOORD_LLM_REQUESTS_PER_MINUTE`` (no limit) per minute; a 429 pauses them all.
+the model is the deployment name). The settings are one :class:`~app.llm.settings.LLMEnvironment`, under a
+solve's ``config.llm``; what each kind of endpoint is sent is :func:`app.llm.requests.request_parameters`.
 
 One ``plan`` call: the prompt states the grid, obstacles, the agent's start, pickups, goal, the horizon, the
 actions and the coordinate convention, then the constraints as the paper's text templates. The answer is
-parsed leniently (:func:`parse_actions`) and checked by simulating the agent alone. A wrong answer gets one
-follow-up message with the validation error; a second wrong answer, or any transport error once the SDK's
-retries are spent, gives the fallback plan (``wait``: all-wait, as the paper; ``builtin``: the built-in
-planner's). ``plan`` never raises for a bad answer or a failed request; cancellation propagates.
+parsed leniently (:func:`parse_actions`; a strict JSON schema is asked for where the endpoint takes one) and
+checked by simulating the agent alone. An answer cut at its token budget is asked again once with the budget
+doubled (up to the cap); a wrong answer gets one follow-up message with the validation error (itself retried
+once when cut). So an agent costs at most 4 requests, beside transport retries and one-time adaptations.
+
+What a planner does with each error (docs/configuration.md, "LLM endpoints"):
+
+- 401, 403 (the key), 404 (the model or deployment), 429 ``insufficient_quota`` and any other 4xx that is not
+  adaptable raise :class:`~app.core.loop.planner.PlannerFailure`: the solve fails, quoting the endpoint with
+  any key redacted.
+- 400 ``unsupported_parameter`` / ``unsupported_value`` (or about ``response_format``): the same request again,
+  the parameter translated or dropped, remembered (:mod:`app.llm.adaptations`).
+- 408, 409, 429, 5xx, timeouts, refused connections: retried (``retries``), then the fallback plan.
+- ``context_length_exceeded``, a content filter, a refusal, an answer that stays cut or wrong: the fallback plan.
+
+Every call records the kinds of error it met (``PlannerCall.error_kinds``); ``plan`` never raises for one
+agent's bad answer; cancellation propagates.
 """
 
 from __future__ import annotations
@@ -35,13 +32,12 @@ import asyncio
 import contextlib
 import functools
 import json
-import os
+import logging
 import random
 import re
 import ssl
 import time
-from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import openai
@@ -49,119 +45,21 @@ import openai
 from app.core.domain import ACTIONS, Instance
 from app.core.loop import refine
 from app.core.loop.builtin_planner import BuiltinPlanner
-from app.core.loop.planner import AgentProblem, Planner, PlannerCall, PlanResult
+from app.core.loop.planner import TRANSPORT_ERRORS, AgentProblem, Planner, PlannerCall, PlannerFailure, PlanResult
 from app.core.models import LLMSettings, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
+from app.llm import adaptations
+from app.llm.adaptations import Adaptations
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.requests import answer_budget, joint_schema, plan_schema, request_parameters, request_seed
 from app.llm.retry import retry_after_seconds
+from app.llm.settings import ENV_PREFIX, LLMEnvironment, ResolvedLLM, read_environment, resolve
 
-ENV_PREFIX = "TENSORCOORD_LLM_"
-DEFAULTS: dict[str, Any] = {
-    "model": None,
-    "temperature": 0.2,
-    "max_tokens": 500,
-    "timeout": 60.0,
-    "retries": 2,
-    "concurrency": 8,
-}
-_ENV_TYPES = {
-    "model": str,
-    "temperature": float,
-    "max_tokens": int,
-    "timeout": float,
-    "retries": int,
-    "concurrency": int,
-}
-
-BUDGET_DEFAULTS: dict[str, int | None] = {"max_in_flight": 16, "requests_per_minute": None}
+log = logging.getLogger("tensor_coord.llm")
 
 SYSTEM_PROMPT = (
     "You plan the actions of robots on a grid for a multi-robot delivery task. Answer with JSON only, no explanations."
 )
-
-
-# The SDK's own variables: the endpoint and its credentials.
-ENDPOINT_VARIABLES = (
-    "OPENAI_API_KEY",
-    "OPENAI_BASE_URL",
-    "OPENAI_ORG_ID",
-    "OPENAI_PROJECT_ID",
-    "AZURE_OPENAI_ENDPOINT",
-    "AZURE_OPENAI_API_KEY",
-    "OPENAI_API_VERSION",
-)
-
-
-@dataclass(frozen=True)
-class LLMEnvironment:
-    """The LLM settings a process environment gives: ``TENSORCOORD_LLM_*`` and the endpoint variables, read
-    once (:meth:`read`) and then passed explicitly, so a solve in another process needs no environment of its
-    own. Holds credentials: never store it.
-
-    ``budget_directory``, when set, is the request budget shared by every planner given it, in whatever
-    process (see :mod:`.budget`), limited by ``TENSORCOORD_LLM_MAX_IN_FLIGHT`` and
-    ``TENSORCOORD_LLM_REQUESTS_PER_MINUTE``."""
-
-    variables: Mapping[str, str]
-    budget_directory: str | None = None
-
-    @classmethod
-    def read(cls, budget_directory: str | None = None) -> LLMEnvironment:
-        """The LLM variables of this process' environment, now."""
-        return cls(
-            {
-                name: value
-                for name, value in os.environ.items()
-                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES
-            },
-            budget_directory,
-        )
-
-    def get(self, variable: str) -> str | None:
-        return self.variables.get(variable, "").strip() or None
-
-    def budget(self) -> LLMBudget | None:
-        """The shared request budget, or None without a directory. ``0`` for a limit means no limit; a value
-        that is not a whole number >= 0 raises ``ValueError`` naming the variable."""
-        if self.budget_directory is None:
-            return None
-        limits = {name: self._limit(name, default) for name, default in BUDGET_DEFAULTS.items()}
-        return LLMBudget(LLMBudgetSettings(directory=self.budget_directory, **limits))
-
-    def _limit(self, name: str, default: int | None) -> int | None:
-        variable = ENV_PREFIX + name.upper()
-        raw = self.get(variable)
-        if raw is None:
-            return default
-        if not raw.isdigit():
-            raise ValueError(f"{variable}={raw!r} is not a whole number >= 0 (0: no limit)")
-        return int(raw) or None
-
-    def settings(self, overrides: LLMSettings | None = None) -> LLMSettings:
-        """Every LLM setting: a field set in ``overrides`` wins, else ``TENSORCOORD_LLM_<FIELD>``, else the default.
-
-        Returns a fully filled :class:`~app.core.models.LLMSettings` (``model`` may stay ``None``).
-        A malformed variable raises ``ValueError`` naming it.
-        """
-        overrides = overrides or LLMSettings()
-        resolved: dict[str, Any] = {}
-        for name, default in DEFAULTS.items():
-            value = getattr(overrides, name)
-            resolved[name] = self._value(name, default) if value is None else value
-        try:
-            return LLMSettings(**resolved)
-        except ValueError as exc:  # a value from the environment outside the allowed range
-            raise ValueError(f"LLM settings from the environment ({ENV_PREFIX}*): {exc}") from None
-
-    def _value(self, name: str, default: Any) -> Any:
-        variable = ENV_PREFIX + name.upper()
-        raw = self.get(variable)
-        if raw is None:
-            return default
-        try:
-            return _ENV_TYPES[name](raw)
-        except ValueError:
-            raise ValueError(f"{variable}={raw!r} is not a valid {_ENV_TYPES[name].__name__}") from None
 
 
 # ---------------------------------------------------------------- parsing answers
@@ -400,21 +298,38 @@ def _follow_up(error: str, horizon: int) -> str:
 
 # ---------------------------------------------------------------- the planner
 
+MAX_ADAPTATIONS = 4  # lessons one request may need (token limit, temperature, response_format, one more)
+_KEY_PATTERN = re.compile(r"\bsk-[A-Za-z0-9_\-*]{2,}")
+
 
 @dataclass
 class _Exchange:
-    text: str | None
-    prompt_tokens: int | None
-    completion_tokens: int | None
-    retries: int
+    """One request's outcome: the answer, or the error that ends it (``error``, of ``kind``)."""
+
+    budget: int
+    text: str | None = None
+    finish_reason: str | None = None
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    reasoning_tokens: int | None = None
+    cached_tokens: int | None = None
+    retries: int = 0
+    error: str | None = None
+    kind: str | None = None
+    met: list[str] = field(default_factory=list)  # kinds met on the way, such as an adapted parameter
+
+    @property
+    def cut(self) -> bool:
+        return self.error is None and self.finish_reason == "length"
 
 
 class LLMPlanner:
     """Plans each agent with one chat request (plus one follow-up for a wrong answer).
 
     ``kind`` is ``openai`` or ``azure``; ``fallback`` is ``wait`` or ``builtin``; ``environment`` gives the
-    defaults and the endpoint (default: this process' environment, read now). Raises ``ValueError`` at
-    construction when no model is configured or the endpoint settings are missing.
+    server's settings and the endpoint (default: this process' environment, read now), under ``settings``
+    (a solve's ``config.llm``). Raises :class:`PlannerFailure` at construction when no model is configured or
+    the endpoint's key or address is missing, naming the variable.
     """
 
     def __init__(
@@ -429,17 +344,20 @@ class LLMPlanner:
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
         if fallback not in ("wait", "builtin"):
             raise ValueError(f"fallback {fallback!r} is not one of 'wait', 'builtin'")
-        environment = environment or LLMEnvironment.read()
-        self.settings = environment.settings(settings)
+        environment = environment or read_environment()
+        self.settings: ResolvedLLM = resolve(kind, settings, environment)
         if not self.settings.model:
-            raise ValueError(
+            raise PlannerFailure(
                 f"no LLM model configured for the {kind} planner: set {ENV_PREFIX}MODEL or config.llm.model"
             )
         self.name = kind
         self.fallback = fallback
+        self._secrets = [s.get_secret_value() for s in (environment.api_key, environment.azure_api_key) if s]
         self._client = _make_client(kind, self.settings, environment)
+        self.endpoint = str(self._client.base_url).rstrip("/")
         self._slots = asyncio.Semaphore(self.settings.concurrency)
-        self._budget = environment.budget()
+        self._budget = request_budget(environment)
+        self._lessons = Adaptations(environment.budget_directory, self.endpoint, self.settings.model)
         self._builtin = None
 
     async def aclose(self) -> None:
@@ -456,139 +374,188 @@ class LLMPlanner:
         """One chat request for all agents; each agent's plan is validated alone and falls back alone."""
         if not problems:
             return []
-        prompt = joint_prompt(problems)
+        first = problems[0]
+        messages = [_message("user", joint_prompt(problems))]
         ids = [p.agent_id for p in problems]
+        record = self._call(first)  # the one request is recorded once, on the first agent
         async with self._slots:
             started = time.perf_counter()
-            exchange, error = await self._exchange([_message("user", prompt)])
+            exchange = await self._answer(
+                messages,
+                budget=answer_budget(self.settings, first.horizon * len(problems)),
+                seed=request_seed(first.seed, "*", first.iteration),
+                schema=joint_schema(ids),
+                call=record,
+            )
             latency = (time.perf_counter() - started) * 1000
+        record.prompt, record.response = _transcript(messages), exchange.text
         per_agent: dict[str, list[str] | AnswerError] = {}
+        error, kind = exchange.error, exchange.kind
         if error is None:
             try:
-                per_agent = parse_joint_actions(exchange.text, ids)
+                per_agent = parse_joint_actions(_answer_text(exchange), ids)
             except AnswerError as exc:
-                error = str(exc)
+                error, kind = str(exc), "truncated" if exchange.cut else "invalid_answer"
         results = []
         for k, problem in enumerate(problems):
-            call = PlannerCall(
-                agent_id=problem.agent_id,
-                planner=self.name,
-                model=self.settings.model,
-                iteration=problem.iteration,
-                latency_ms=latency,
-            )
-            if k == 0:  # the one request is recorded once, on the first agent
-                call.prompt = _transcript([_message("user", prompt)])
-                call.response = exchange.text
-                _add_usage(call, exchange)
+            call = record if k == 0 else self._call(problem)
+            call.latency_ms = latency
             actions = per_agent.get(problem.agent_id)
-            agent_error = error
+            agent_error, agent_kind = error, kind
             if isinstance(actions, AnswerError):
-                agent_error, actions = str(actions), None
+                agent_error, agent_kind, actions = str(actions), "invalid_answer", None
             if actions is not None:
                 try:
                     check_plan(problem, actions)
                 except AnswerError as exc:
-                    agent_error, actions = str(exc), None
+                    agent_error, agent_kind, actions = str(exc), "invalid_answer", None
             if actions is None:
-                results.append(await self._fall_back(problem, call, agent_error or "no plan"))
+                results.append(await self._fall_back(problem, call, agent_error or "no plan", agent_kind))
             else:
                 results.append(PlanResult(actions=actions, call=call))
         return results
 
-    async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
-        messages = [_message("user", agent_prompt(problem))]
-        call = PlannerCall(
+    def _call(self, problem: AgentProblem) -> PlannerCall:
+        return PlannerCall(
             agent_id=problem.agent_id, planner=self.name, model=self.settings.model, iteration=problem.iteration
         )
+
+    async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
+        messages = [_message("user", agent_prompt(problem))]
+        call = self._call(problem)
+        seed = request_seed(problem.seed, problem.agent_id, problem.iteration)
+        budget = answer_budget(self.settings, problem.horizon)
         answers: list[str] = []
         for attempt in range(2):
-            exchange, error = await self._exchange(messages)
-            _add_usage(call, exchange)
+            exchange = await self._answer(messages, budget=budget, seed=seed, schema=plan_schema(), call=call)
+            budget = exchange.budget
             if exchange.text is not None:
                 answers.append(exchange.text)
             call.prompt = _transcript(messages)
             call.response = "\n\n[follow-up answer]\n".join(answers) if answers else None
-            if error is not None:  # transport failure, SDK retries spent: no follow-up
-                return await self._fall_back(problem, call, error)
+            if exchange.error is not None:  # no answer, or one that asking again would not change
+                return await self._fall_back(problem, call, exchange.error, exchange.kind)
             try:
-                actions = parse_actions(exchange.text)
+                actions = parse_actions(_answer_text(exchange))
                 check_plan(problem, actions)
                 call.error = None
                 return PlanResult(actions=actions, call=call)
             except AnswerError as exc:
                 call.error = str(exc)
+                kind = "truncated" if exchange.cut else "invalid_answer"
                 if attempt == 0:
+                    _note(call, kind)
                     call.retries += 1
                     messages = messages + [
                         _message("assistant", exchange.text or ""),
                         _message("user", _follow_up(str(exc), problem.horizon)),
                     ]
-        return await self._fall_back(problem, call, call.error or "no valid plan")
+        return await self._fall_back(problem, call, call.error or "no valid plan", kind)
 
-    async def _exchange(self, messages: list[dict]) -> tuple[_Exchange, str | None]:
-        """One chat completion and, when it failed, the error text (the exchange then holds what is known).
+    async def _answer(self, messages: list[dict], *, budget: int, seed: int, schema: dict, call: PlannerCall):
+        """One answer: a request and, when its answer is cut at the budget, one more with the budget doubled
+        (up to the cap)."""
+        exchange = await self._exchange(messages, budget=budget, seed=seed, schema=schema)
+        _add_usage(call, exchange)
+        doubled = min(2 * budget, self.settings.token_cap)
+        if exchange.cut:
+            _note(call, "truncated")
+            if doubled > budget:
+                call.retries += 1
+                exchange = await self._exchange(messages, budget=doubled, seed=seed, schema=schema)
+                _add_usage(call, exchange)
+        return exchange
 
-        Each attempt (the first and up to ``retries`` retries) goes through the budget; a 429 pauses the whole
-        budget, so every solve sharing it slows down, not only this one."""
-        s = self.settings
-        for attempt in range(s.retries + 1):
+    async def _exchange(self, messages: list[dict], *, budget: int, seed: int, schema: dict) -> _Exchange:
+        """One chat completion, through the transport retries and the endpoint's lessons.
+
+        Each attempt goes through the budget; a 429 pauses the whole budget, so every solve sharing it slows
+        down, not only this one. Raises :class:`PlannerFailure` for an answer that retrying cannot fix."""
+        exchange = _Exchange(budget=budget)
+        full = [_message("system", SYSTEM_PROMPT)] + messages
+        attempt = 0
+        while True:
+            sent = request_parameters(self.settings, full, budget=budget, seed=seed, schema=schema)
+            sent = adaptations.apply(sent, self._lessons.lessons())
             try:
                 async with self._budget_request():
-                    raw = await self._client.chat.completions.with_raw_response.create(
-                        model=s.model,
-                        messages=[_message("system", SYSTEM_PROMPT)] + messages,
-                        temperature=s.temperature,
-                        max_tokens=s.max_tokens,
-                    )
+                    raw = await self._client.chat.completions.with_raw_response.create(**sent)
                     completion = raw.parse()
                 break
-            except openai.APIError as exc:
-                wait = self._retry_wait(exc, attempt)
+            except openai.APIStatusError as exc:
+                if exc.status_code == 400 and len(exchange.met) < MAX_ADAPTATIONS and self._adapt(exc, sent):
+                    exchange.met.append(_adapted_kind(exc, sent))
+                    exchange.retries += 1
+                    continue
+                kind = _status_kind(exc)
+                if kind is None:
+                    raise PlannerFailure(self._refusal(exc)) from None
+                wait = self._retry_wait(exc, attempt, kind) if kind in TRANSPORT_ERRORS else None
                 if wait is None:
-                    return _Exchange(
-                        text=None, prompt_tokens=None, completion_tokens=None, retries=attempt
-                    ), self._scrub(_describe_error(exc))
-                await asyncio.sleep(wait)
+                    exchange.error, exchange.kind = self._scrub(_describe_error(exc)), kind
+                    return exchange
+            except openai.APIError as exc:  # no answer: a timeout, a refused connection
+                kind = "timeout" if isinstance(exc, openai.APITimeoutError) else "connection"
+                wait = self._retry_wait(exc, attempt, kind)
+                if wait is None:
+                    exchange.error, exchange.kind = self._scrub(_describe_error(exc)), kind
+                    return exchange
             except ValueError as exc:  # the body is not JSON
-                return _Exchange(text=None, prompt_tokens=None, completion_tokens=None, retries=attempt), self._scrub(
-                    f"the endpoint's answer is not a chat completion: {exc}"
-                )
-        usage = getattr(completion, "usage", None)
-        try:
-            text = completion.choices[0].message.content
-        except (AttributeError, IndexError, TypeError):  # a body that is not a chat completion
-            text = None
-        exchange = _Exchange(
-            text=text if isinstance(text, str) else None,
-            prompt_tokens=getattr(usage, "prompt_tokens", None),
-            completion_tokens=getattr(usage, "completion_tokens", None),
-            retries=attempt,
+                exchange.error = self._scrub(f"the endpoint's answer is not a chat completion: {exc}")
+                exchange.kind = "server_error"
+                return exchange
+            attempt += 1
+            exchange.retries += 1
+            await asyncio.sleep(wait)
+        _read_completion(exchange, completion)
+        return exchange
+
+    def _adapt(self, exc: openai.APIStatusError, sent: dict) -> bool:
+        """Learn from a 400 about one parameter of ``sent`` (True: send the request again)."""
+        lesson = adaptations.lesson_from(exc.code, exc.param, _message_of(exc), sent)
+        if lesson is None or adaptations.apply(sent, {lesson[0]: lesson[1]}) == sent:
+            return False
+        parameter, action = lesson
+        if self._lessons.learn(parameter, action):
+            instead = "leaving it out" if action == adaptations.DROP else f"sending {action} instead"
+            log.warning(
+                "%s (%s) does not take %s: %s; %s from now on",
+                self.endpoint,
+                self.settings.model,
+                parameter,
+                self._scrub(_message_of(exc)),
+                instead,
+            )
+        return True
+
+    def _refusal(self, exc: openai.APIStatusError) -> str:
+        code = f" {exc.code}" if exc.code else ""
+        return self._scrub(
+            f"the {self.name} endpoint {self.endpoint} refused model {self.settings.model!r}: "
+            f"HTTP {exc.status_code}{code}: {_message_of(exc)}"
         )
-        if not text or not text.strip():
-            return exchange, "the endpoint returned empty content"
-        return exchange, None
 
     def _budget_request(self):
         return self._budget.request() if self._budget is not None else contextlib.nullcontext()
 
-    def _retry_wait(self, exc: openai.APIError, attempt: int) -> float | None:
+    def _retry_wait(self, exc: openai.APIError, attempt: int, kind: str) -> float | None:
         """Seconds before retrying a failed attempt, or None to give up: the server's Retry-After when it gives
         one (a 429 also pauses the budget for it), else 0.5 s doubling up to 8 s, as the SDK does."""
         response = getattr(exc, "response", None)
         asked = retry_after_seconds(response.headers) if response is not None else None
-        if isinstance(exc, openai.RateLimitError) and self._budget is not None:
+        if kind == "rate_limited" and self._budget is not None:
             self._budget.slow_down(DEFAULT_PAUSE_SECONDS if asked is None else asked)
-        if attempt >= self.settings.retries or not _retryable(exc):
+        if attempt >= self.settings.retries:
             return None
         if asked is not None and 0 <= asked <= 60:
             return asked
         return min(0.5 * 2**attempt, 8.0) * (1 - 0.25 * random.random())
 
-    async def _fall_back(self, problem: AgentProblem, call: PlannerCall, error: str) -> PlanResult:
+    async def _fall_back(self, problem: AgentProblem, call: PlannerCall, error: str, kind: str | None) -> PlanResult:
         call.error = error
         call.valid = False
         call.fallback = self.fallback
+        _note(call, kind or "invalid_answer", last=True)
         if self.fallback == "builtin":
             actions = (await self._builtin_planner().plan(problem)).actions
         else:
@@ -601,8 +568,78 @@ class LLMPlanner:
         return self._builtin
 
     def _scrub(self, text: str) -> str:
-        key = self._client.api_key
-        return text.replace(key, "***") if key and len(key) >= 4 else text
+        """``text`` with the API keys, and anything that looks like an OpenAI key, redacted."""
+        for secret in self._secrets:
+            if len(secret) >= 4:
+                text = text.replace(secret, "***")
+        return _KEY_PATTERN.sub("sk-***", text)
+
+
+def _answer_text(exchange: _Exchange) -> str | None:
+    if exchange.cut:
+        raise AnswerError(f"the answer was cut at {exchange.budget} tokens (finish_reason length)")
+    return exchange.text
+
+
+def _read_completion(exchange: _Exchange, completion: Any) -> None:
+    """The answer, its finish reason and usage into ``exchange``; a refusal, a filtered or an empty answer is
+    the exchange's error."""
+    usage = getattr(completion, "usage", None)
+    exchange.prompt_tokens = getattr(usage, "prompt_tokens", None)
+    exchange.completion_tokens = getattr(usage, "completion_tokens", None)
+    exchange.reasoning_tokens = getattr(getattr(usage, "completion_tokens_details", None), "reasoning_tokens", None)
+    exchange.cached_tokens = getattr(getattr(usage, "prompt_tokens_details", None), "cached_tokens", None)
+    try:
+        choice = completion.choices[0]
+        message = choice.message
+    except (AttributeError, IndexError, TypeError):  # a body that is not a chat completion
+        exchange.error, exchange.kind = "the endpoint returned empty content", "invalid_answer"
+        return
+    text = getattr(message, "content", None)
+    exchange.text = text if isinstance(text, str) else None
+    exchange.finish_reason = getattr(choice, "finish_reason", None)
+    refusal = getattr(message, "refusal", None)
+    if refusal:
+        exchange.error, exchange.kind = f"the model refused: {refusal}", "refusal"
+    elif exchange.finish_reason == "content_filter":
+        exchange.error, exchange.kind = "the endpoint's content filter stopped the answer", "content_filter"
+    elif exchange.finish_reason != "length" and not (exchange.text or "").strip():
+        exchange.error, exchange.kind = "the endpoint returned empty content", "invalid_answer"
+
+
+def _message_of(exc: openai.APIStatusError) -> str:
+    body = exc.body
+    if isinstance(body, dict) and isinstance(body.get("message"), str):
+        return body["message"]
+    return str(exc.message)
+
+
+def _status_kind(exc: openai.APIStatusError) -> str | None:
+    """The kind of a failed request's HTTP answer, or None when retrying cannot fix it (fatal)."""
+    status, code = exc.status_code, exc.code or ""
+    if status == 429:
+        return None if code == "insufficient_quota" else "rate_limited"
+    if status in (408, 409) or status >= 500:
+        return "server_error"
+    if code == "context_length_exceeded":
+        return "context_length"
+    if code in ("content_filter", "content_policy_violation"):
+        return "content_filter"
+    return None
+
+
+def _adapted_kind(exc: openai.APIStatusError, sent: dict) -> str:
+    lesson = adaptations.lesson_from(exc.code, exc.param, _message_of(exc), sent)
+    return "structured_output_unsupported" if lesson and lesson[0] == "response_format" else "unsupported_parameter"
+
+
+def _note(call: PlannerCall, kind: str, *, last: bool = False) -> None:
+    """Record ``kind`` in the call's error kinds, once; ``last`` moves it to the end (the fallback's kind)."""
+    if kind in call.error_kinds:
+        if not last:
+            return
+        call.error_kinds.remove(kind)
+    call.error_kinds.append(kind)
 
 
 @functools.cache
@@ -616,34 +653,54 @@ def _tls_context() -> ssl.SSLContext:
     return ssl.create_default_context()
 
 
-def _make_client(kind: str, settings: LLMSettings, environment: LLMEnvironment):
+def _secret(value) -> str | None:
+    return value.get_secret_value() if value is not None else None
+
+
+def _make_client(kind: str, settings: ResolvedLLM, environment: LLMEnvironment):
     """The SDK client, every endpoint setting given explicitly from ``environment``."""
     common = {
         "timeout": settings.timeout,
         "max_retries": 0,  # the planner retries, each attempt within the budget
         "http_client": _http_client(),
-        "organization": environment.get("OPENAI_ORG_ID"),
-        "project": environment.get("OPENAI_PROJECT_ID"),
+        "organization": environment.organization,
+        "project": environment.project,
     }
     if kind == "azure":
-        for variable in ("AZURE_OPENAI_ENDPOINT", "OPENAI_API_VERSION"):
-            if not environment.get(variable):
-                raise ValueError(f"the azure planner needs {variable} in the environment")
+        for variable, value in (
+            ("AZURE_OPENAI_ENDPOINT", environment.azure_endpoint),
+            ("OPENAI_API_VERSION", environment.api_version),
+        ):
+            if not value:
+                raise PlannerFailure(f"the azure planner needs {variable} in the environment")
         try:
             return openai.AsyncAzureOpenAI(
-                azure_endpoint=environment.get("AZURE_OPENAI_ENDPOINT"),
-                api_key=environment.get("AZURE_OPENAI_API_KEY"),
-                api_version=environment.get("OPENAI_API_VERSION"),
+                azure_endpoint=environment.azure_endpoint,
+                api_key=_secret(environment.azure_api_key),
+                api_version=environment.api_version,
                 **common,
             )
         except openai.OpenAIError as exc:
-            raise ValueError(f"azure planner: {exc}") from None
-    base_url = environment.get("OPENAI_BASE_URL")
+            raise PlannerFailure(f"azure planner: {exc}") from None
+    base_url = environment.base_url
     # Local servers (vLLM, Ollama, llama.cpp) ignore the key, but the SDK insists on one.
-    api_key = environment.get("OPENAI_API_KEY") or ("unused" if base_url else None)
+    api_key = _secret(environment.api_key) or ("unused" if base_url else None)
     if api_key is None:
-        raise ValueError("the openai planner needs OPENAI_API_KEY (or OPENAI_BASE_URL for a local server)")
+        raise PlannerFailure("the openai planner needs OPENAI_API_KEY (or OPENAI_BASE_URL for a local server)")
     return openai.AsyncOpenAI(api_key=api_key, base_url=base_url, **common)
+
+
+def request_budget(environment: LLMEnvironment) -> LLMBudget | None:
+    """The request budget shared through ``environment.budget_directory``, or None without one."""
+    if environment.budget_directory is None:
+        return None
+    return LLMBudget(
+        LLMBudgetSettings(
+            directory=environment.budget_directory,
+            max_in_flight=environment.max_in_flight or None,
+            requests_per_minute=environment.requests_per_minute or None,
+        )
+    )
 
 
 def _http_client():
@@ -661,17 +718,12 @@ def _transcript(messages: list[dict]) -> str:
 
 def _add_usage(call: PlannerCall, exchange: _Exchange) -> None:
     call.retries += exchange.retries
-    if exchange.prompt_tokens is not None:
-        call.prompt_tokens = (call.prompt_tokens or 0) + exchange.prompt_tokens
-    if exchange.completion_tokens is not None:
-        call.completion_tokens = (call.completion_tokens or 0) + exchange.completion_tokens
-
-
-def _retryable(exc: openai.APIError) -> bool:
-    """The errors worth another attempt (those the SDK itself retries)."""
-    if isinstance(exc, (openai.APITimeoutError, openai.APIConnectionError)):
-        return True
-    return isinstance(exc, openai.APIStatusError) and (exc.status_code in (408, 409, 429) or exc.status_code >= 500)
+    for name in ("prompt_tokens", "completion_tokens", "reasoning_tokens", "cached_tokens"):
+        value = getattr(exchange, name)
+        if value is not None:
+            setattr(call, name, (getattr(call, name) or 0) + value)
+    for kind in exchange.met:
+        _note(call, kind)
 
 
 def _describe_error(exc: openai.APIError) -> str:
@@ -680,7 +732,7 @@ def _describe_error(exc: openai.APIError) -> str:
     if isinstance(exc, openai.APIConnectionError):
         return f"could not connect to the endpoint: {exc.__cause__ or exc}"
     if isinstance(exc, openai.APIStatusError):
-        return f"HTTP {exc.status_code} from the endpoint: {exc.message}"
+        return f"HTTP {exc.status_code} from the endpoint: {_message_of(exc)}"
     return f"{type(exc).__name__}: {exc}"
 
 
@@ -698,7 +750,8 @@ async def solve_with_planner(
     instance: Instance, config: SolveConfig, *, llm_environment: LLMEnvironment | None = None, **options: Any
 ) -> SolveResult:
     """:func:`app.core.loop.refine.solve` with the planner ``config.planner`` names, closed at the end;
-    ``options`` are the loop's (progress, resume_from, executor)."""
+    ``options`` are the loop's (progress, resume_from, executor). Raises :class:`PlannerFailure` when the LLM
+    planner cannot plan at all."""
     planner = make_planner(config, llm_environment)
     try:
         return await refine.solve(instance, config, planner=planner, **options)

@@ -16,7 +16,7 @@ from fastapi.openapi.utils import get_openapi
 
 from app.core.mapf.repair import warm_up
 from app.llm.budget import make_budget_directory
-from app.llm.planner import LLMEnvironment
+from app.llm.settings import read_environment
 from app.service.compute import AnalysisPool
 from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
 from app.service.deps import Services
@@ -75,7 +75,7 @@ async def lifespan(app: FastAPI):
         repository = Repository(engine)
         budget_directory = make_budget_directory()
         stack.callback(shutil.rmtree, budget_directory, ignore_errors=True)
-        LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
+        read_environment(budget_directory)  # a malformed LLM variable stops the start, naming it
         events, runner = _jobs_machinery(settings, repository, budget_directory)
         metrics = Metrics(repository)
         analysis = AnalysisPool(

@@ -9,7 +9,7 @@ from multiprocessing.connection import Connection
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 
-from app.llm.planner import LLMEnvironment
+from app.llm.settings import read_environment
 from app.service.processes import Lifeline
 from app.service.solve_process import run_job
 
@@ -51,7 +51,7 @@ class SolveAttempt:
                 self._database_url,
                 sender,
                 self._lifeline.child_end,
-                LLMEnvironment.read(budget_directory=self._budget_directory),
+                read_environment(self._budget_directory),
             ),
             name=f"solve-{self.job_id[:8]}",
             daemon=True,

@@ -110,16 +110,22 @@ def _planner_metrics(rows: dict[tuple[str, str], dict[str, Any]]) -> Iterator[Me
     labels = ["planner", "model"]
     calls = CounterMetricFamily(f"{PREFIX}_planner_calls", "planner calls (one per agent and iteration)", labels=labels)
     tokens = CounterMetricFamily(f"{PREFIX}_planner_tokens", "LLM tokens by kind", labels=[*labels, "kind"])
-    errors = CounterMetricFamily(f"{PREFIX}_planner_errors", "planner calls that ended with an error", labels=labels)
+    errors = CounterMetricFamily(
+        f"{PREFIX}_planner_errors", "planner calls that met an error, by kind of error", labels=[*labels, "kind"]
+    )
     fallbacks = CounterMetricFamily(
-        f"{PREFIX}_planner_fallbacks", "planner calls answered by the fallback plan", labels=labels
+        f"{PREFIX}_planner_fallbacks",
+        "planner calls answered by the fallback plan, by the kind of error that made them fall back",
+        labels=[*labels, "kind"],
     )
     for (planner, model), row in rows.items():
         calls.add_metric([planner, model], row["calls"])
         tokens.add_metric([planner, model, "prompt"], row["prompt_tokens"])
         tokens.add_metric([planner, model, "completion"], row["completion_tokens"])
-        errors.add_metric([planner, model], row["errors"])
-        fallbacks.add_metric([planner, model], row["fallbacks"])
+        for kind, count in sorted(row["errors"].items()):
+            errors.add_metric([planner, model, kind], count)
+        for kind, count in sorted(row["fallbacks"].items()):
+            fallbacks.add_metric([planner, model, kind], count)
     yield from (calls, tokens, errors, fallbacks)
 
 

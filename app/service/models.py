@@ -83,6 +83,10 @@ class Job(JobBase, table=True):
     planner_calls: int = 0  # totals over the stored iterations
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    reasoning_tokens: int = 0
+    cached_tokens: int = 0
+    planner_fallbacks: int = 0
+    planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
 
 
 class Iteration(SQLModel, table=True):
@@ -105,6 +109,8 @@ class Iteration(SQLModel, table=True):
     n_replanned: int = 0  # the agents asked (one planner call each)
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    planner_fallbacks: int = 0  # of those calls, the ones answered by the fallback plan
+    planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
     cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
@@ -132,8 +138,11 @@ class PlannerCallRow(SQLModel, table=True):
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
+    reasoning_tokens: int | None = None
+    cached_tokens: int | None = None
     retries: int = 0
     error: str | None = Field(default=None, sa_type=Text)
+    error_kinds: list[str] | None = Field(default=None, sa_type=JSON)
     fallback: str | None = Field(default=None, max_length=16)
     valid: bool = True
 
@@ -203,7 +212,13 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
         "usage": JobUsage(
-            planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens, completion_tokens=job.completion_tokens
+            planner_calls=job.planner_calls,
+            prompt_tokens=job.prompt_tokens,
+            completion_tokens=job.completion_tokens,
+            reasoning_tokens=job.reasoning_tokens,
+            cached_tokens=job.cached_tokens,
+            planner_fallbacks=job.planner_fallbacks,
+            planner_errors=job.planner_errors or {},
         ),
         "error": job.error,
         "links": job_links(job.id),
@@ -247,6 +262,8 @@ def iteration_summary(row) -> IterationSummary:
         n_replanned=row.n_replanned,
         prompt_tokens=row.prompt_tokens,
         completion_tokens=row.completion_tokens,
+        planner_fallbacks=row.planner_fallbacks,
+        planner_errors=row.planner_errors or {},
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
     )
@@ -268,5 +285,7 @@ SUMMARY_COLUMNS = (
     "n_replanned",
     "prompt_tokens",
     "completion_tokens",
+    "planner_fallbacks",
+    "planner_errors",
     "timings",
 )

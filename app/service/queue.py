@@ -32,7 +32,7 @@ from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
 from app.llm.budget import make_budget_directory
-from app.llm.planner import LLMEnvironment
+from app.llm.settings import read_environment
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
 from app.service.models import JobStatus
@@ -133,7 +133,7 @@ class SolveWorker:
         self._context = process_context()
         self._lifeline = Lifeline(self._context)
         self._budget_directory = make_budget_directory()  # this worker's LLM request budget
-        LLMEnvironment.read(self._budget_directory).budget()  # a malformed limit stops the start, naming it
+        read_environment(self._budget_directory)  # a malformed LLM variable stops the start, naming it
 
     def close(self) -> None:
         self._lifeline.close()

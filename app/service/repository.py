@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
@@ -12,7 +13,7 @@ from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.api_models import Detail, IterationPublic
+from app.api_models import Detail, IterationPublic, errors_by_kind
 from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
 from app.service.models import (
@@ -51,7 +52,7 @@ class MetricsSnapshot:
     jobs_by_status: dict[str, int]
     solve_durations: dict[tuple[str, ...], HistogramCounts]  # by (status,)
     iteration_durations: dict[tuple[str, ...], HistogramCounts]  # one series, no labels
-    planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors, fallbacks
+    planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors and fallbacks by kind
     planner_latency: dict[tuple[str, ...], HistogramCounts]  # by (planner, model)
     deliveries_by_status: dict[str, int] = field(default_factory=dict)
 
@@ -357,9 +358,14 @@ class Repository:
                     func.count(),
                     func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
                     func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
-                    func.count(col(PlannerCallRow.error)),
-                    func.count(col(PlannerCallRow.fallback)),
                 ).group_by(*keys)
+            ).all()
+            kinds = cast(col(PlannerCallRow.error_kinds), Text)
+            fell_back = col(PlannerCallRow.fallback).is_not(None)
+            error_rows = session.exec(
+                select(*keys, kinds, fell_back, func.count(), func.count(col(PlannerCallRow.error))).group_by(
+                    *keys, kinds, fell_back
+                )
             ).all()
             deliveries = dict(
                 session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
@@ -369,11 +375,20 @@ class Repository:
                 "calls": calls,
                 "prompt_tokens": prompt,
                 "completion_tokens": completion,
-                "errors": errors,
-                "fallbacks": fallbacks,
+                "errors": Counter(),
+                "fallbacks": Counter(),
             }
-            for name, model_name, calls, prompt, completion, errors, fallbacks in planner_rows
+            for name, model_name, calls, prompt, completion in planner_rows
         }
+        for name, model_name, kinds_text, fallback, calls, with_error in error_rows:
+            row = planner[(name, model_name)]
+            kinds = json.loads(kinds_text) if kinds_text and kinds_text != "null" else []
+            if not kinds and with_error:
+                kinds = ["unknown"]  # a call stored before the kinds were
+            for kind in set(kinds):
+                row["errors"][kind] += calls
+            if fallback:
+                row["fallbacks"][kinds[-1] if kinds else "unknown"] += calls
         return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries)
 
     # ------------------------------------------------------------ iterations
@@ -514,16 +529,25 @@ def _encoded(text: str | None) -> bytes | None:
 
 
 def _count_usage(session: Session, job: Job) -> None:
-    """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
+    """The job's planner call, token, fallback and error totals, from its stored calls and iterations (after an
+    iteration was inserted)."""
     session.flush()
-    calls, prompt, completion = session.exec(
+    totals = session.exec(
         select(
             func.count(),
-            func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
-            func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+            *(
+                func.coalesce(func.sum(col(getattr(PlannerCallRow, name))), 0)
+                for name in ("prompt_tokens", "completion_tokens", "reasoning_tokens", "cached_tokens")
+            ),
+            func.count(col(PlannerCallRow.fallback)),
         ).where(PlannerCallRow.job_id == job.id)
     ).one()
-    job.planner_calls, job.prompt_tokens, job.completion_tokens = calls, prompt, completion
+    (job.planner_calls, job.prompt_tokens, job.completion_tokens, job.reasoning_tokens, job.cached_tokens) = totals[:5]
+    job.planner_fallbacks = totals[5]
+    errors: Counter[str] = Counter()
+    for counts in session.exec(select(Iteration.planner_errors).where(Iteration.job_id == job.id)).all():
+        errors.update(counts or {})
+    job.planner_errors = dict(sorted(errors.items()))
 
 
 def _seconds_between(session: Session, start, end):
@@ -586,6 +610,8 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         cp_rank_exact=record.analysis.cp_rank_exact,
         n_constraints=len(record.constraints),
         n_replanned=len(record.replanned),
+        planner_fallbacks=sum(c.fallback is not None for c in record.planner_calls),
+        planner_errors=errors_by_kind(record.planner_calls),
         **data,
         **stored_iteration(record),
     )

@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from app.llm.settings import LLMEnvironment, read_environment
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -69,6 +70,13 @@ class Settings(BaseSettings):
     webhook_poll_interval: float = Field(
         default=1.0, gt=0, le=60, description="seconds between two looks for due webhooks"
     )
+
+    @property
+    def llm(self) -> LLMEnvironment:
+        """The LLM settings (``TENSORCOORD_LLM_*`` and the endpoint variables, :mod:`app.llm.settings`), read
+        from the environment now: the server reads them when a job starts, so a change to its environment
+        applies to the jobs started after it. A malformed variable raises ``ValueError`` naming it."""
+        return read_environment()
 
     @property
     def distributed(self) -> bool:

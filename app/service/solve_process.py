@@ -13,8 +13,10 @@ import os
 from multiprocessing.connection import Connection
 
 from app.core.domain import parse_instance
+from app.core.loop.planner import PlannerFailure
 from app.core.models import IterationRecord, SolveConfig
-from app.llm.planner import LLMEnvironment, solve_with_planner
+from app.llm.planner import solve_with_planner
+from app.llm.settings import LLMEnvironment
 from app.service.db import make_engine
 from app.service.logs import configure_logging, job_id_var
 from app.service.models import JobStatus
@@ -26,6 +28,8 @@ log = logging.getLogger("tensor_coord.solve")
 
 
 def describe_failure(exc: BaseException) -> str:
+    if isinstance(exc, PlannerFailure):  # it says what the endpoint answered
+        return str(exc)
     name = type(exc).__name__
     return f"{name}: {exc}" if str(exc) else name
 

@@ -33,6 +33,23 @@ class AgentProblem:
         return self.instance.agent(self.agent_id)
 
 
+class PlannerFailure(Exception):
+    """A planner that cannot plan at all: the endpoint refused the key, the model or the request, or no call of
+    the first iteration reached it. The solve fails with this message: no fallback plan stands in for it and
+    no repair runs over it."""
+
+
+# The kinds of error (``PlannerCall.error_kinds``) of a request that never got an answer, once retries are spent.
+TRANSPORT_ERRORS = frozenset({"timeout", "connection", "server_error", "rate_limited"})
+
+
+def check_reached(calls: list[PlannerCall]) -> None:
+    """Raise :class:`PlannerFailure` when every call fell back for want of an answer from the endpoint."""
+    lost = [c for c in calls if c.fallback is not None and c.error_kinds and c.error_kinds[-1] in TRANSPORT_ERRORS]
+    if calls and len(lost) == len(calls):
+        raise PlannerFailure(f"no planner call of the first iteration reached the endpoint: {lost[0].error}")
+
+
 class PlanResult(BaseModel):
     actions: list[str]
     call: PlannerCall

@@ -46,7 +46,7 @@ import numpy as np
 from app.core.domain import Instance
 from app.core.loop.builtin_planner import BuiltinPlanner
 from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
-from app.core.loop.planner import AgentProblem, Planner, PlanResult
+from app.core.loop.planner import AgentProblem, Planner, PlanResult, check_reached
 from app.core.mapf.repair import repair
 from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
@@ -72,7 +72,9 @@ async def solve(
     is called (and awaited when it returns an awaitable) after every iteration. ``resume_from`` continues
     after already recorded iterations, from their last ``next_constraints`` and their best plan.
     ``executor`` runs the CPU work (simulation, analysis, repair); default: a worker thread.
-    Cancelling the task cancels outstanding planner calls.
+    Cancelling the task cancels outstanding planner calls. A planner that cannot plan at all raises
+    :class:`~app.core.loop.planner.PlannerFailure` (from any call, or when no call of the first iteration got an
+    answer): it propagates, with no fallback and no repair.
     """
     config = config or SolveConfig()
     if planner is None:
@@ -161,6 +163,8 @@ class _Run:
             if k + 1 < len(rounds):  # the next rounds' reservations show these plans
                 given.replanned(made)
             calls += [r.call for r in results]
+        if index == 1:
+            check_reached(calls)
         constraints = given.items
         plans = {aid: plans[aid] for aid in self.instance.agent_ids}
         planned = time.perf_counter()

@@ -16,7 +16,7 @@ from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
-from app.llm.planner import LLMEnvironment
+from app.llm.settings import read_environment, resolve
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
 from app.service.models import Job, job_links
@@ -71,7 +71,7 @@ def check_planner_settings(config, *, distributed: bool) -> None:
     if config.planner == "builtin" or distributed:
         return
     try:
-        resolved = LLMEnvironment.read().settings(config.llm)
+        resolved = resolve(config.planner, config.llm, read_environment())
     except ValueError as exc:
         raise DomainError("config.llm", str(exc))
     if not resolved.model:
