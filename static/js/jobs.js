@@ -80,6 +80,11 @@ function outcome(job) {
   const pills = [el("span", { class: `pill ${s.converged ? "converged" : "not-converged"}`,
                               text: s.converged ? "converged" : "not converged" })];
   if (s.repaired) pills.push(" ", el("span", { class: "pill repaired", text: "repaired" }));
+  const u = job.usage || {};
+  if (u.planner_fallbacks) {  // amber: plans the planner did not make
+    pills.push(" ", el("span", { class: "pill fallback",
+                                 text: `${u.planner_fallbacks} of ${u.planner_calls} plans from the fallback` }));
+  }
   return el("span", {}, ...pills);
 }
 

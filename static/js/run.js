@@ -27,13 +27,16 @@ function renderJob(job) {
   const s = job.summary;
   if (!s) {
     const p = job.progress || {};
+    const badge = fallbackBadge(job.usage);
     box.replaceChildren(statCard("status", job.status), statCard("iteration", `${p.iteration || 0} / ${p.max_iterations || "?"}`),
+      ...(badge ? [el("div", { class: "stat", id: "badge" }, el("div", { class: "v" }, badge))] : []),
       ...usageCards(job.usage));
   } else {
     const verdict = outcome(s);
+    const badge = fallbackBadge(job.usage);  // never a bare CONVERGED over plans the planner did not make
     box.replaceChildren(
       el("div", { class: "stat", id: "badge" }, el("div", { class: "v" },
-        el("span", { class: `pill ${verdict.pill}`, text: verdict.label })),
+        el("span", { class: `pill ${verdict.pill}`, text: verdict.label }), ...(badge ? [" ", badge] : [])),
         el("div", { class: "k", text: verdict.detail })),
       statCard("final conflicts", s.conflicts), statCard("CC", fixed(s.cc)), statCard("R*", fmt(s.cp_rank)),
       statCard("iterations", s.iterations), statCard("best iteration", s.best_iteration),
@@ -57,6 +60,15 @@ function outcome(s) {
   }
   return { pill: "not-converged", label: "NOT CONFLICT-FREE",
            detail: `${s.conflicts} exact conflict${s.conflicts === 1 ? "" : "s"} in the final plan` };
+}
+
+// The amber badge of plans that came from the fallback, not from the planner (null when there are none).
+function fallbackBadge(usage) {
+  const u = usage || {};
+  if (!u.planner_fallbacks) return null;
+  const kinds = Object.entries(u.planner_errors || {}).map(([kind, n]) => `${kind} ${n}`).join(", ");
+  return el("span", { class: "pill fallback", id: "fallback-badge", title: kinds ? `planner errors: ${kinds}` : "",
+                      text: `${u.planner_fallbacks} of ${u.planner_calls} plans from the fallback` });
 }
 
 function usageCards(usage) {
