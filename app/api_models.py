@@ -3,6 +3,7 @@ bodies, responses and the error body. Plain pydantic: importing it pulls in neit
 
 from __future__ import annotations
 
+from collections import Counter
 from datetime import datetime
 from enum import StrEnum
 from typing import Annotated, Any, Literal
@@ -15,6 +16,7 @@ from app.core.models import (
     IterationBase,
     IterationRecord,
     PlannerCall,
+    PlannerCallSummary,
     SolveConfig,
     SolveResult,
     tucker_rank_problem,
@@ -124,11 +126,33 @@ class JobResultSummary(BaseModel):
 
 
 class JobUsage(BaseModel):
-    """What the job's planner calls cost so far (over its stored iterations)."""
+    """What the job's planner calls cost so far (over its stored iterations), and how many of their plans came
+    from the fallback instead of the planner."""
 
     planner_calls: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    reasoning_tokens: int = 0  # of the completion tokens, where the endpoint reports them
+    cached_tokens: int = 0  # of the prompt tokens, where the endpoint reports them
+    planner_fallbacks: int = 0  # plans that are the fallback's (wait or builtin), not the planner's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # calls that met each kind of error
+
+    @classmethod
+    def of_calls(cls, calls: list[PlannerCallSummary]) -> JobUsage:
+        return cls(
+            planner_calls=len(calls),
+            prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
+            completion_tokens=sum(c.completion_tokens or 0 for c in calls),
+            reasoning_tokens=sum(c.reasoning_tokens or 0 for c in calls),
+            cached_tokens=sum(c.cached_tokens or 0 for c in calls),
+            planner_fallbacks=sum(c.fallback is not None for c in calls),
+            planner_errors=errors_by_kind(calls),
+        )
+
+
+def errors_by_kind(calls: list[PlannerCallSummary]) -> dict[str, int]:
+    """How many of ``calls`` met each kind of error (a call counts once per kind)."""
+    return dict(sorted(Counter(kind for c in calls for kind in set(c.error_kinds)).items()))
 
 
 class JobLinks(BaseModel):
@@ -252,6 +276,8 @@ class IterationSummary(BaseModel):
     n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    planner_fallbacks: int = 0  # plans of this iteration that are the fallback's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # its calls that met each kind of error
     timings: dict[str, Any]
     link: str
 
@@ -334,17 +360,19 @@ def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any
 
 
 def result_document(result: SolveResult, detail: Detail, compact: bool = False) -> dict[str, Any]:
-    """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
-    CP factors, a size that grows with agents x timesteps; ``full``: everything. ``compact`` (default form only,
-    ``plans_form`` "rle"): every action list (``final_plans``, each analysis' ``actions``) is a run-length string
-    and the analyses leave their ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them)."""
+    """A solve's result as JSON, with its ``usage`` as ``GET /jobs/{id}`` gives it. ``default``: each
+    iteration's default document and the final analysis without its CP factors, a size that grows with agents x
+    timesteps; ``full``: everything. ``compact`` (default form only, ``plans_form`` "rle"): every action list
+    (``final_plans``, each analysis' ``actions``) is a run-length string and the analyses leave their
+    ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them)."""
+    usage = {"usage": solve_usage(result).model_dump(mode="json")}
     if detail == "full":
-        return {**result.model_dump(mode="json"), "plans_form": "actions"}
+        return {**result.model_dump(mode="json"), "plans_form": "actions", **usage}
     light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
     if not compact:
         document = light.model_dump(mode="json")
         iterations = [iteration_document(r, detail) for r in result.iterations]
-        return {**document, "iterations": iterations, "plans_form": "actions"}
+        return {**document, "iterations": iterations, "plans_form": "actions", **usage}
     document = light.model_dump(mode="json", exclude={"final_analysis": _BULKY})
     document["final_plans"] = encode_plans(result.final_plans)
     document["final_analysis"] = _compact_analysis(document["final_analysis"], result.final_analysis)
@@ -353,7 +381,7 @@ def result_document(result: SolveResult, detail: Detail, compact: bool = False) 
         item = iteration_public(record).model_dump(mode="json", exclude={"analysis": _BULKY})
         item["analysis"] = _compact_analysis(item["analysis"], record.analysis)
         iterations.append(item)
-    return {**document, "iterations": iterations, "plans_form": "rle"}
+    return {**document, "iterations": iterations, "plans_form": "rle", **usage}
 
 
 _BULKY = {"actions", "positions"}  # N x T each: run-length strings instead, or left out, in the compact form
@@ -361,3 +389,8 @@ _BULKY = {"actions", "positions"}  # N x T each: run-length strings instead, or 
 
 def _compact_analysis(document: dict[str, Any], analysis) -> dict[str, Any]:
     return {**document, "actions": [encode_runs(a) for a in analysis.actions], "positions": None}
+
+
+def solve_usage(result: SolveResult) -> JobUsage:
+    """What ``GET /jobs/{id}`` gives as ``usage``, from a result's planner calls."""
+    return JobUsage.of_calls([c for record in result.iterations for c in record.planner_calls])

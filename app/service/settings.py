@@ -14,6 +14,7 @@ from sqlalchemy.exc import ArgumentError
 
 from app.core.domain import MAX_AGENT_STEPS, MAX_AGENTS, MAX_GRID_CELLS, Limits
 from app.core.plan_text import COMPACT_PLANS_ABOVE
+from app.llm.settings import LLMEnvironment, read_environment
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -95,6 +96,13 @@ class Settings(BaseSettings):
     def limits(self) -> Limits:
         """The size limits every instance and joint plan is checked against."""
         return Limits(self.max_grid_cells, self.max_agents, self.max_agent_steps)
+
+    @property
+    def llm(self) -> LLMEnvironment:
+        """The LLM settings (``TENSORCOORD_LLM_*`` and the endpoint variables, :mod:`app.llm.settings`), read
+        from the environment now: the server reads them when a job starts, so a change to its environment
+        applies to the jobs started after it. A malformed variable raises ``ValueError`` naming it."""
+        return read_environment()
 
     @property
     def distributed(self) -> bool:
