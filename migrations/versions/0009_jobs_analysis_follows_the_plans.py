@@ -6,14 +6,14 @@ At large N a job is ``succeeded`` once its plans are stored and the CP analysis 
 before this revision had their analysis in the solve: ``done``.
 
 Revision ID: 0009
-Revises: 0007
+Revises: 0008
 """
 
 import sqlalchemy as sa
 from alembic import op
 
 revision = "0009"
-down_revision = "0007"
+down_revision = "0008"
 branch_labels = None
 depends_on = None
 
