@@ -486,3 +486,26 @@ def test_a_conflict_free_run_with_tasks_left_undone_says_so_in_its_banner(server
     wait_for_panels(page, ["grid"])
     badge = page.evaluate("() => document.getElementById('fig-grid').layout.annotations[0].text")
     assert "0 conflicts · 1 of 2 tasks not done" in badge
+
+
+def test_plans_from_the_fallback_show_an_amber_badge_in_the_banner_and_the_run_list(tmp_path, page):
+    """An LLM that never answers with a plan: the run is conflict-free (everyone waits), and the page must not
+    say CONVERGED alone over plans the planner did not make."""
+    from openai_server import OpenAIServer
+
+    with OpenAIServer(lambda request: "I would rather not.") as llm:
+        env = {"OPENAI_BASE_URL": llm.base_url, "OPENAI_API_KEY": "sk-test-key", "TENSORCOORD_LLM_MODEL": "test-model"}
+        live = LiveServer(tmp_path / "fallback.db", env=env).start()
+        try:
+            config = {"planner": "openai", "max_iterations": 1, "repair": "none", "llm": {"retries": 0}}
+            job = solved_job(live, page, {"preset": "easy", "config": config})
+            assert job["usage"]["planner_fallbacks"] == job["usage"]["planner_calls"] == 2
+            page.goto(f"{live.base_url}/dashboard/jobs/{job['id']}")
+            expect(page.locator("#badge")).to_contain_text("CONVERGED")
+            expect(page.locator("#fallback-badge")).to_have_text("2 of 2 plans from the fallback")
+            assert page.locator("#fallback-badge").get_attribute("title") == "planner errors: invalid_answer 2"
+            page.goto(f"{live.base_url}/")
+            row = page.locator(f"#runs-table tr[data-job='{job['id']}']")
+            expect(row.locator(".pill.fallback")).to_have_text("2 of 2 plans from the fallback")
+        finally:
+            live.stop()
