@@ -7,14 +7,17 @@ from datetime import datetime
 from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, TypeAdapter, WithJsonSchema, model_validator
 
+from app.core.domain import AGENT_ID_PATTERN, MAX_AGENTS, MAX_GRID_SIDE, MAX_HORIZON
 from app.core.models import (
     AnalysisParams,
+    Conflict,
     Constraint,
     IterationBase,
     IterationRecord,
     PlannerCall,
+    RepairReport,
     SolveConfig,
     SolveResult,
     tucker_rank_problem,
@@ -33,6 +36,50 @@ class JobStatus(StrEnum):
         return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 
 
+# ---------------------------------------------------------------- documented shapes
+
+
+class DocumentedAs:
+    """In ``Annotated[dict[str, Any], DocumentedAs(Model)]``, the schema shows ``Model`` while the value is
+    validated as the plain JSON it is: the core validates instances itself, with messages that name the agent
+    and the field, and stored documents are returned as they were stored."""
+
+    def __init__(self, shape: Any):
+        self.shape = shape
+
+    def __get_pydantic_json_schema__(self, core_schema, handler):
+        return handler(TypeAdapter(self.shape).core_schema)
+
+
+Cell = Annotated[list[int], Field(min_length=2, max_length=2, description="[x, y]")]
+
+
+class GridDocument(BaseModel):
+    width: int = Field(ge=1, le=MAX_GRID_SIDE)
+    height: int = Field(ge=1, le=MAX_GRID_SIDE)
+    obstacles: list[Cell] = Field(default_factory=list)
+
+
+class AgentDocument(BaseModel):
+    id: str = Field(pattern=AGENT_ID_PATTERN.pattern)
+    start: Cell
+    goal: Cell
+    pickups: list[Cell] = Field(default_factory=list, description="package cells, collected in this order")
+    pickup: Cell | None = Field(default=None, description="shorthand for one pickup (not with 'pickups')")
+
+
+class InstanceDocument(BaseModel):
+    """Instance JSON: the grid, the horizon and the agents (docs/domain.md)."""
+
+    name: str = Field(default="instance", max_length=200)
+    grid: GridDocument
+    horizon: int = Field(ge=1, le=MAX_HORIZON, description="the number of actions of every plan")
+    agents: list[AgentDocument] = Field(min_length=1, max_length=MAX_AGENTS)
+
+
+InstanceJSON = Annotated[dict[str, Any], DocumentedAs(InstanceDocument)]
+
+
 # ---------------------------------------------------------------- requests
 
 
@@ -41,7 +88,7 @@ class SolveRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (docs/domain.md)")
+    instance: InstanceJSON | None = Field(default=None, description="instance JSON (docs/domain.md)")
     preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
     config: SolveConfig = Field(default_factory=SolveConfig)
@@ -86,7 +133,7 @@ class AnalyzeRequest(BaseModel):
     plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
         description="one action list per agent: an object by agent id, or a list in agent order"
     )
-    instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
+    instance: InstanceJSON | None = Field(default=None, description="the instance, for exact conflicts")
     params: AnalysisParams = Field(default_factory=AnalysisParams)
 
 
@@ -169,10 +216,10 @@ class JobSummaryPublic(JobPublicBase):
 class JobPublic(JobPublicBase):
     """One job in full."""
 
-    instance: dict[str, Any]
+    instance: InstanceJSON
     final_plans: dict[str, list[str]] | None
-    final_conflicts: list[dict[str, Any]] | None
-    repair: dict[str, Any] | None
+    final_conflicts: Annotated[list[dict[str, Any]], DocumentedAs(list[Conflict])] | None
+    repair: Annotated[dict[str, Any], DocumentedAs(RepairReport)] | None
     attempts: int
     callback_url: str | None = None
 

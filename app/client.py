@@ -210,7 +210,8 @@ class _EventParser:
         self._reset()
 
     def _reset(self) -> None:
-        self.event, self.id, self.data = "message", "", []
+        self.event, self.id = "message", ""
+        self.data: list[str] = []
 
     def feed(self, line: str) -> JobEvent | None:
         if line == "":
@@ -250,7 +251,7 @@ def _poll_interval(attempt: int) -> float:
     return min(2.0, 0.05 * 1.5**attempt)
 
 
-def _timed_out(job_id: str, timeout: float, job: JobPublic) -> TimeoutError:
+def _timed_out(job_id: str, timeout: float | None, job: JobPublic) -> TimeoutError:
     return TimeoutError(f"job {job_id} is still {job.status.value} after {timeout} s")
 
 

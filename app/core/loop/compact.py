@@ -21,7 +21,7 @@ from typing import Any
 
 from app.core.models import Constraint, IterationRecord
 
-_DEFAULTS = {"cell": None, "region": [], "delay": 0}
+_DEFAULTS: dict[str, Any] = {"cell": None, "region": [], "delay": 0}
 
 
 def encode_constraints(

@@ -473,7 +473,7 @@ def mdd_levels(index: GridIndex, task: Task, horizon: int, rules: SpaceTimeRules
                 nxt.setdefault(state, []).append((c, s))
         layers.append(nxt)
     alive = {(c, s) for c, s in layers[cost] if c == task.goal and s >= h.trail and cost > goal_last}
-    levels = [set() for _ in range(cost + 1)]
+    levels: list[set[int]] = [set() for _ in range(cost + 1)]
     for t in range(cost, -1, -1):
         levels[t] = {c for c, _ in alive}
         if t:

@@ -367,7 +367,7 @@ class _Ladder:
         horizon = self.instance.horizon
         cells = self.cells.copy()
         plans = dict(self.plans)
-        failed = []
+        failed: list[int] = []
         for i in order:
             if time.perf_counter() >= deadline or (give_up is not None and len(failed) > give_up):
                 failed.append(i)

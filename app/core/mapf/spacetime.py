@@ -34,12 +34,12 @@ def _writable_cache() -> None:
     """Numba keeps compiled code next to this file, else in the user's cache directory; where neither is
     writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
     code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
-    if numba_config.CACHE_DIR:
+    if numba_config.CACHE_DIR:  # type: ignore[attr-defined]  # numba sets its config at run time
         return
     for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
         if locator.from_function(_writable_cache, __file__) is not None:
             return
-    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")
+    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")  # type: ignore[attr-defined]
 
 
 _writable_cache()
