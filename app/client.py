@@ -307,6 +307,7 @@ class Client:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             time.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def solve(
         self,
@@ -370,6 +371,7 @@ class Client:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
         """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
@@ -504,6 +506,7 @@ class AsyncClient:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             await asyncio.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def solve(
         self,
@@ -562,6 +565,7 @@ class AsyncClient:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
         failures = 0

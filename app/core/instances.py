@@ -201,9 +201,11 @@ def parse_movingai(
     obstacles = sorted(flip(x, y) for x, y in blocked)
     grid = Grid(width=width, height=height, obstacles=tuple(obstacles))
     line_numbers = [line_no for line_no, _ in rows[:agents]]
-    index = grid_index(grid) if pickups or horizon is None else None
-    drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers) if pickups else [[] for _ in chosen]
-    if horizon is None:
+    index = grid_index(grid) if pickups or horizon is None else None  # only when needed: it takes a while
+    drawn: list[list[Cell]] = [[] for _ in chosen]
+    if pickups and index is not None:
+        drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers)
+    if horizon is None and index is not None:
         horizon = _derived_horizon(index, chosen, line_numbers, drawn)
     data = {
         "name": name or movingai_name("movingai", agents, pickups, seed),

@@ -183,6 +183,7 @@ def _best_effort(index: GridIndex, task: Task, horizon: int, rng: random.Random 
     if length >= UNREACHABLE:
         return ["wait"] * horizon, False
     path = plan_path(index, task, length, rng=rng)
+    assert path is not None, "a path of the shortest length exists"
     return path.actions[:horizon] + ["wait"] * max(0, horizon - length), False
 
 

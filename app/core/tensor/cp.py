@@ -401,8 +401,7 @@ class _Meter:
         self.budget = budget
         self.sweeps = 0
         self.exhausted = False
-        seconds = None if budget is None else budget.seconds
-        self.deadline = None if seconds is None else budget.clock() + seconds
+        self.deadline = None if budget is None or budget.seconds is None else budget.clock() + budget.seconds
 
     def take(self) -> bool:
         if self.exhausted:

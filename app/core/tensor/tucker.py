@@ -124,7 +124,7 @@ def tucker_hosvd(
     problem = tucker_rank_problem(ranks, x.shape)
     if problem:
         raise ValueError(problem)
-    ranks = tuple(int(r) for r in ranks)
+    ranks = (int(ranks[0]), int(ranks[1]), int(ranks[2]))
     factors, sigmas, bound = [], [], 0.0
     for mode, r in enumerate(ranks):
         left, sig = _left_singular(_unfold(x, mode), r)
@@ -145,7 +145,7 @@ def tucker_hosvd(
         relative_error=float(np.sqrt(sq) / np.linalg.norm(x)),
         squared_error=sq,
         error_bound=bound,
-        singular_values=tuple(sigmas),
+        singular_values=(sigmas[0], sigmas[1], sigmas[2]),
         roles=_groups_by_argmax(u),
         phases=phases,
         phase_boundaries=[p.start for p in phases[1:]],
