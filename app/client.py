@@ -215,7 +215,8 @@ class _EventParser:
         self._reset()
 
     def _reset(self) -> None:
-        self.event, self.id, self.data = "message", "", []
+        self.event, self.id = "message", ""
+        self.data: list[str] = []
 
     def feed(self, line: str) -> JobEvent | None:
         if line == "":
@@ -310,7 +311,7 @@ def _poll_interval(attempt: int) -> float:
     return min(2.0, 0.05 * 1.5**attempt)
 
 
-def _timed_out(job_id: str, timeout: float, job: JobPublic) -> TimeoutError:
+def _timed_out(job_id: str, timeout: float | None, job: JobPublic) -> TimeoutError:
     return TimeoutError(f"job {job_id} is still {job.status.value} after {timeout} s")
 
 
@@ -366,6 +367,7 @@ class Client:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             time.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def solve(
         self,
@@ -437,6 +439,7 @@ class Client:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
         """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
@@ -557,6 +560,7 @@ class AsyncClient:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             await asyncio.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def solve(
         self,
@@ -623,6 +627,7 @@ class AsyncClient:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
         stream = _EventStream(job_id, last_event_id, self._retry)

@@ -8,12 +8,15 @@ Every validation error names the field and the offending value.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+if TYPE_CHECKING:
+    import numpy as np
 
 ACTIONS: tuple[str, ...] = ("move-N", "move-S", "move-E", "move-W", "pick-up", "put-down", "wait")
 K = len(ACTIONS)
@@ -89,22 +92,28 @@ class Grid(BaseModel):
             data["rows"] = rows_with_obstacles(data["width"], data["height"], data.pop("obstacles", ()))
         return data
 
+    @classmethod
+    def of_obstacles(cls, width: int, height: int, obstacles: Iterable[Cell]) -> Grid:
+        return cls(width=width, height=height, rows=rows_with_obstacles(width, height, obstacles))
+
     def inside(self, cell: Cell) -> bool:
         return 0 <= cell[0] < self.width and 0 <= cell[1] < self.height
 
     @cached_property
     def free_mask(self) -> np.ndarray:
         """Per cell id ``y * width + x``: True where the cell is free."""
+        import numpy as np  # here: the models, and the client through them, load without numpy
+
         text = "".join(reversed(self.rows)).encode("ascii")
         return np.frombuffer(text, dtype=np.uint8) == ord(FREE)
 
     @cached_property
     def obstacles(self) -> tuple[Cell, ...]:
         """The blocked cells, sorted by x, then y."""
-        ids = np.flatnonzero(~self.free_mask)
-        x, y = ids % self.width, ids // self.width
-        order = np.lexsort((y, x))
-        return tuple(zip(x[order].tolist(), y[order].tolist(), strict=True))
+        top = self.height - 1
+        return tuple(
+            (x, top - r) for x in range(self.width) for r in range(self.height - 1, -1, -1) if self.rows[r][x] != FREE
+        )
 
     @cached_property
     def blocked(self) -> frozenset[Cell]:
@@ -275,7 +284,7 @@ def parse_grid(data: Any, field: str = "grid", limits: Limits | None = DEFAULT_L
             raise DomainError(f"{field}.rows", "give either 'rows' or 'obstacles', not both")
         return Grid(width=width, height=height, rows=_rows(data["rows"], f"{field}.rows", width, height))
     obstacles = _cells(data.get("obstacles"), f"{field}.obstacles", (width, height))
-    return Grid(width=width, height=height, obstacles=obstacles)
+    return Grid.of_obstacles(width, height, obstacles)
 
 
 def _rows(value: Any, field: str, width: int, height: int) -> tuple[str, ...]:

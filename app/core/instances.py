@@ -99,7 +99,7 @@ def _sample(spec: PresetSpec, rng: random.Random, name: str) -> Instance | None:
     cells = [(x, y) for y in range(spec.size) for x in range(spec.size)]
     obstacles = rng.sample(cells, spec.obstacles)
     free = [c for c in cells if c not in obstacles]
-    grid = Grid(width=spec.size, height=spec.size, obstacles=tuple(sorted(obstacles)))
+    grid = Grid.of_obstacles(spec.size, spec.size, sorted(obstacles))
     if not _connected(grid, free):
         return None
     chosen = rng.sample(free, 2 * spec.agents + spec.packages)
@@ -226,7 +226,9 @@ def parse_movingai(
     line_numbers = [line_no for line_no, _ in rows[:agents]]
     index = grid_index(grid) if pickups else None
     longest = limits.max_horizon(agents)
-    drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers, longest) if pickups else [[] for _ in chosen]
+    drawn: list[list[Cell]] = [[] for _ in chosen]
+    if index is not None:
+        drawn = _drawn_pickups(index, chosen, pickups, seed, line_numbers, longest)
     horizon_soft = horizon is None  # a derived horizon is an estimate: the plans may need more
     if horizon is None:
         horizon = _derived_horizon(grid, index, chosen, line_numbers, drawn, longest)
@@ -394,7 +396,7 @@ def _derived_horizon(
                 f"than the longest horizon {longest_allowed} for {len(chosen)} agents: take fewer agents, "
                 "or give a horizon to import them anyway (that agent cannot finish)",
             )
-        if picks:  # the whole task: to each pickup in order, a pick-up at each, then the goal and the put-down
+        if picks and index is not None:  # the whole task: each pickup in order, a pick-up at each, then the goal
             d = shortest_length(
                 index, Task(index.cell_id(start), tuple(index.cell_id(p) for p in picks), index.cell_id(goal))
             )

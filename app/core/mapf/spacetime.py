@@ -34,12 +34,12 @@ def _writable_cache() -> None:
     """Numba keeps compiled code next to this file, else in the user's cache directory; where neither is
     writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
     code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
-    if numba_config.CACHE_DIR:
+    if numba_config.CACHE_DIR:  # type: ignore[attr-defined]  # numba sets its config at run time
         return
     for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
         if locator.from_function(_writable_cache, __file__) is not None:
             return
-    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")
+    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")  # type: ignore[attr-defined]
 
 
 _writable_cache()
@@ -332,7 +332,7 @@ def warm_up() -> None:
     from app.core.domain import Grid
     from app.core.grid import grid_index
 
-    index = grid_index(Grid(width=2, height=2, obstacles=()))
+    index = grid_index(Grid.of_obstacles(2, 2, ()))
     held = HeldTable(index, 3)
     held.add([1, 1, 1, 1])
     for soft in (False, True):
