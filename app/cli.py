@@ -45,7 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
 
     p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
-    p.add_argument("file", help='joint-plan JSON {"plans": ..., "instance": {...}?} (\'-\' for stdin)')
+    p.add_argument(
+        "file",
+        help='joint-plan JSON {"plans": ..., "instance": {...}?}, or a lacam3 result.txt (with --instance) '
+        "('-' for stdin); a plan is an action list or a position path in MovingAI coordinates",
+    )
     p.add_argument("--instance", help="instance JSON file, when the plan file has none")
     _analysis_options(p)
     p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
@@ -123,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
         "calls' prompts and answers and, with --keep-cp-factors, the CP factors",
     )
+    p.add_argument(
+        "--export-lacam",
+        metavar="FILE",
+        help="also write the final plans in lacam3's result.txt format (what mapf-visualizer reads)",
+    )
     p.set_defaults(handler=cmd_solve)
 
     p = sub.add_parser("serve", help="run the web service and dashboard")
@@ -181,13 +190,17 @@ def _analysis_options(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- input
 
 
-def read_json(path: str) -> Any:
+def read_text(path: str) -> str:
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+        return sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CliError(f"{path}: no such file")
     except (OSError, UnicodeDecodeError) as exc:
         raise CliError(f"{path}: cannot read ({exc})")
+
+
+def read_json(path: str, text: str | None = None) -> Any:
+    text = read_text(path) if text is None else text
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -221,7 +234,11 @@ def cmd_analyze(args) -> int:
     from app.core.domain import parse_instance, parse_joint_plan
     from app.core.tensor.analysis import analyze
 
-    document = read_json(args.file)
+    text = read_text(args.file)
+    is_lacam_result = text.lstrip().startswith("agents=")
+    if is_lacam_result and not args.instance:
+        raise CliError(f"{args.file}: a lacam3 result file needs --instance (the instance its paths are on)")
+    document = text if is_lacam_result else read_json(args.file, text)
     if isinstance(document, dict) and "plans" in document:
         plans, instance = document["plans"], document.get("instance")
     else:
@@ -378,11 +395,22 @@ def cmd_solve(args) -> int:
         file=sys.stderr,
         flush=True,
     )
+    with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+    if args.export_lacam and with_pickups:
+        raise CliError(f"--export-lacam: lacam3's format has no pickups, and agent '{with_pickups}' has some")
     result = asyncio.run(solve_with_planner(instance, config, progress=progress))
     if args.json:
         _print_json(result_document(result, args.detail))
     else:
         print(format_solve(result))
+    if args.export_lacam:
+        from app.core.lacam_result import lacam_result
+
+        try:
+            Path(args.export_lacam).write_text(lacam_result(instance, result.final_plans, seed=config.seed))
+        except OSError as exc:
+            raise CliError(f"--export-lacam: cannot write {args.export_lacam} ({exc.strerror or exc})") from None
+        print(f"lacam3 result written to {args.export_lacam}", file=sys.stderr)
     return 0
 
 

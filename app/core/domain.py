@@ -30,6 +30,8 @@ ROWS_FORM_CELLS = 65_536  # grids with more cells are written as rows of text (s
 FREE, BLOCKED = ".", "@"
 
 AGENT_ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_LACAM_CELL = re.compile(r"\((-?\d+),(-?\d+)\)")
+_MOVE_OF_STEP = {step: name for name, step in MOVES.items()}
 
 Cell = tuple[int, int]
 
@@ -396,6 +398,91 @@ def _parse_row(value: Any, field: str, max_steps: int | None) -> list[str]:
     return row
 
 
+def _is_path(row: Any) -> bool:
+    """A position path (cells ``[x, y]``) rather than an action list."""
+    return isinstance(row, (list, tuple)) and bool(row) and isinstance(row[0], (list, tuple))
+
+
+def path_actions(path: Any, agent: Agent, grid: Grid, field: str) -> list[str]:
+    """The actions of a position path as lacam3 writes it: the agent's cell at t = 0, 1, ..., each ``[x, y]``
+    in MovingAI coordinates (x the column, y the row from the top: flipped as on import), the first its start."""
+    cells = [_cell(value, f"{field}[{t}]", (grid.width, grid.height)) for t, value in enumerate(path)]
+    cells = [(x, grid.height - 1 - y) for x, y in cells]
+    sx, sy = agent.start
+    if cells[0] != agent.start:
+        x, y = cells[0]
+        raise DomainError(
+            f"{field}[0]",
+            f"[{x}, {grid.height - 1 - y}] is not the start of agent '{agent.id}', [{sx}, {grid.height - 1 - sy}] "
+            "in MovingAI coordinates (x the column, y the row from the top)",
+        )
+    actions = []
+    for t in range(1, len(cells)):
+        step = (cells[t][0] - cells[t - 1][0], cells[t][1] - cells[t - 1][1])
+        if step == (0, 0):
+            actions.append("wait")
+        elif step in _MOVE_OF_STEP:
+            actions.append(_MOVE_OF_STEP[step])
+        else:
+            raise DomainError(f"{field}[{t}]", f"{_show(path[t])} is not next to {_show(path[t - 1])}, the cell before")
+    return actions
+
+
+def _paths_as_actions(plans: Any, instance: Instance | None, field: str) -> Any:
+    """Plans given as position paths (see :func:`path_actions`), turned into action lists; others unchanged."""
+    rows = plans.items() if isinstance(plans, dict) else enumerate(plans) if isinstance(plans, (list, tuple)) else ()
+    rows = list(rows)
+    if not any(_is_path(row) for _, row in rows):
+        return plans
+    if instance is None:
+        raise DomainError(field, "position paths need the instance (its starts, and its height to flip y)")
+    with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+    if with_pickups is not None:
+        raise DomainError(
+            field,
+            f"position paths carry no pick-up or put-down, and agent '{with_pickups}' has pickups: give action lists",
+        )
+    agents = {a.id: a for a in instance.agents}
+    out: dict | list = {} if isinstance(plans, dict) else []
+    for key, row in rows:
+        where = f"{field}.{key}" if isinstance(plans, dict) else f"{field}[{key}]"
+        if isinstance(plans, dict):
+            agent = agents.get(key)
+            if agent is None:
+                raise DomainError(where, f"'{key}' is not an agent of the instance")
+            out[key] = path_actions(row, agent, instance.grid, where) if _is_path(row) else row
+        else:
+            agent = instance.agents[key] if key < len(instance.agents) else None
+            if agent is None:
+                raise DomainError(field, f"{len(plans)} plans given for {len(instance.agents)} agents of the instance")
+            out.append(path_actions(row, agent, instance.grid, where) if _is_path(row) else row)
+    return out
+
+
+def parse_lacam_result(text: str, field: str = "plans") -> list[list[Cell]]:
+    """The agents' position paths of a lacam3 ``result.txt`` (its ``solution=`` lines, ``t:(x,y),(x,y),...``),
+    in its MovingAI coordinates, agent by agent."""
+    lines = text.splitlines()
+    try:
+        start = next(k for k, line in enumerate(lines) if line.strip() == "solution=") + 1
+    except StopIteration:
+        raise DomainError(field, "no 'solution=' line: not a lacam3 result file (or one of an unsolved run)") from None
+    steps = []
+    for k, line in enumerate(lines[start:], start=start + 1):
+        if not line.strip():
+            continue
+        t, sep, rest = line.partition(":")
+        pairs = _LACAM_CELL.findall(rest)
+        if not sep or not t.strip().isdigit() or int(t) != len(steps) or not pairs:
+            raise DomainError(field, f"line {k}: {line.strip()[:40]!r} is not '{len(steps)}:(x,y),(x,y),...'")
+        if steps and len(pairs) != len(steps[0]):
+            raise DomainError(field, f"line {k}: {len(pairs)} agents, the first step has {len(steps[0])}")
+        steps.append([(int(x), int(y)) for x, y in pairs])
+    if not steps:
+        raise DomainError(field, "the 'solution=' section is empty (lacam3 writes none when it found no solution)")
+    return [[step[i] for step in steps] for i in range(len(steps[0]))]
+
+
 def _rows_by_agent(
     plans: Any, instance: Instance | None, field: str, limits: Limits | None
 ) -> tuple[list[str], list[list[str]]]:
@@ -440,6 +527,9 @@ def parse_joint_plan(
 ) -> JointPlan:
     """Validate plans (a mapping by agent id, or a list in agent order) into a :class:`JointPlan`.
 
+    A plan is an action list, or, with an instance without pickups, a position path as lacam3 writes it (see
+    :func:`path_actions`); ``plans`` may also be the text of a lacam3 ``result.txt`` (its paths, agent order).
+
     With an instance, shorter plans are padded with ``wait`` up to the horizon (reported in ``padded``);
     longer ones are refused, unless the instance's horizon is soft: then all are padded to the longer of the
     horizon and the longest plan. Without an instance, all plans are padded to the longest.
@@ -449,6 +539,9 @@ def parse_joint_plan(
         return plans
     if isinstance(instance, dict):
         instance = parse_instance(instance, limits=limits)
+    if isinstance(plans, str) and plans.lstrip().startswith("agents="):  # a lacam3 result.txt
+        plans = parse_lacam_result(plans, field)
+    plans = _paths_as_actions(plans, instance, field)
     ids, rows = _rows_by_agent(plans, instance, field, limits)
     if instance is not None and instance.horizon_soft:
         horizon = max(instance.horizon, max(len(r) for r in rows))

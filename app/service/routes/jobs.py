@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterable
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi.responses import PlainTextResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from app.api_models import (
@@ -20,6 +22,8 @@ from app.api_models import (
     JobStatus,
     PlannerCallsPublic,
 )
+from app.core.domain import parse_instance
+from app.core.lacam_result import lacam_result
 from app.core.models import IterationRecord
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ErrorResponse, conflict, not_found
@@ -198,3 +202,22 @@ async def job_events(
                 yield ServerSentEvent(event="end", id="end", data=job_summary_public(current))
                 return
             await changed.wait()
+
+
+@router.get(
+    "/{job_id}/lacam",
+    response_class=PlainTextResponse,
+    responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "no final plans yet, or pickups"}},
+    summary="The final plans in lacam3's result.txt format",
+)
+async def lacam_result_text(job: JobDep) -> PlainTextResponse:
+    """The final plans as lacam3 writes its `result.txt` (what Kei18's mapf-visualizer reads): MovingAI
+    coordinates, x the column, y the row from the top. Instances with pickups have no such form (409)."""
+    if job.final_plans is None:
+        raise conflict(["path", "job_id"], f"job '{job.id}' has no final plans yet ({job.status})")
+    instance = await asyncio.to_thread(parse_instance, job.instance, limits=None)
+    with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+    if with_pickups is not None:
+        raise conflict(["path", "job_id"], f"lacam3's format has no pickups, and agent '{with_pickups}' has some")
+    text = await asyncio.to_thread(lacam_result, instance, job.final_plans)
+    return PlainTextResponse(text, headers={"Content-Disposition": f'attachment; filename="{job.id}-result.txt"'})
