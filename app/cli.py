@@ -165,7 +165,16 @@ def build_parser() -> argparse.ArgumentParser:
     movingai = bench_sub.add_parser(
         "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM"
     )
-    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
+    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five, unless --pair is given)")
+    movingai.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        metavar=("MAP", "SCEN"),
+        default=[],
+        help="a .map and .scen file of any MovingAI benchmark (repeat for more)",
+    )
+    movingai.add_argument("--lacam3", metavar="PATH", help="a built lacam3 binary (Kei18/lacam3): run it alongside")
     movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
     movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 30)")
     movingai.add_argument("--out", default="docs/results", help="output folder")
@@ -544,9 +553,19 @@ def cmd_bench_movingai(args) -> int:
             f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr
         )
         return 2
+    for map_file, scen_file in args.pair:
+        for path in (map_file, scen_file):
+            if not Path(path).is_file():
+                print(f"error: --pair: {path}: no such file", file=sys.stderr)
+                return 2
+    if args.lacam3 and not Path(args.lacam3).is_file():
+        print(f"error: --lacam3: {args.lacam3}: no such file", file=sys.stderr)
+        return 2
     try:
         run_movingai_bench(
             maps=tuple(args.maps) if args.maps else None,
+            pairs=tuple((Path(m), Path(s)) for m, s in args.pair),
+            lacam3=Path(args.lacam3) if args.lacam3 else None,
             counts=tuple(args.agents) if args.agents else None,
             time_limit=args.time_limit or MOVINGAI_TIME_LIMIT,
             out_dir=Path(args.out),

@@ -319,8 +319,15 @@ MOVINGAI_MODE_LABELS = {
     "loop_repair": "loop + repair",
     "repair": "repair alone",
     "pymapf_lacam": "pymapf LaCAM (baseline)",
+    "lacam3": "lacam3 (C++, anytime)",
 }
-MOVINGAI_MODE_COLORS = {"loop": "#1f77b4", "loop_repair": "#d62728", "repair": "#ff7f0e", "pymapf_lacam": "#7f7f7f"}
+MOVINGAI_MODE_COLORS = {
+    "loop": "#1f77b4",
+    "loop_repair": "#d62728",
+    "repair": "#ff7f0e",
+    "pymapf_lacam": "#7f7f7f",
+    "lacam3": "#2ca02c",
+}
 # Agent counts per map: empty-8-8 has 64 cells and 32 scenario rows.
 MOVINGAI_COUNTS = {"empty-8-8": (8, 16, 32)}
 MOVINGAI_DEFAULT_COUNTS = (10, 50, 100, 200, 400)
@@ -385,7 +392,7 @@ def pymapf_lacam(instance, time_limit: float) -> dict[str, Any]:
     return {
         "seconds": seconds,
         "found": found,
-        "solved": found and fits,
+        "solved": found and (fits or instance.horizon_soft),
         "sum_of_costs": sim.sum_of_costs if sim.success else None,
         "steps": steps,
         "fits_horizon": fits,
@@ -463,37 +470,80 @@ def _loop_child_main(instance_json: dict, sender) -> None:
     sender.close()
 
 
+def lacam3_run(binary: Path, map_path: Path, scen_path: Path, instance, time_limit: float) -> dict[str, Any]:
+    """Kei18's lacam3 (a built binary) on the scenario's first N agents with ``time_limit`` seconds (whole
+    seconds, its unit; it is anytime and uses all of them), its result.txt checked by our simulator."""
+    import subprocess
+    import tempfile
+
+    from app.core.domain import parse_joint_plan
+    from app.core.simulate import simulate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.txt"
+        seconds = max(1, round(time_limit))
+        command = [str(binary), "-m", str(map_path), "-i", str(scen_path), "-N", str(len(instance.agents))]
+        command += ["-t", str(seconds), "-v", "0", "-o", str(out)]
+        started = time.perf_counter()
+        try:
+            subprocess.run(command, capture_output=True, timeout=3 * seconds + 60, check=False)
+        except subprocess.TimeoutExpired:
+            pass
+        elapsed = time.perf_counter() - started
+        text = out.read_text() if out.exists() else ""
+    header = dict(line.split("=", 1) for line in text.splitlines() if "=" in line and not line.startswith("solution"))
+    if header.get("solved") != "1":
+        return {"solved": False, "seconds": round(elapsed, 3), "sum_of_costs": None, "steps": None}
+    # its solution may be longer than our derived horizon: judged at its own length
+    longer = instance.model_copy(update={"horizon_soft": True})
+    sim = simulate(longer, parse_joint_plan(text, longer))
+    return {
+        "solved": sim.success,
+        "seconds": round(float(header.get("comp_time", elapsed * 1000)) / 1000, 3),
+        "sum_of_costs": sim.sum_of_costs,
+        "steps": sim.makespan,
+    }
+
+
 def run_movingai_bench(
     *,
     maps: tuple[str, ...] | None = None,
+    pairs: tuple[tuple[Path, Path], ...] = (),
     counts: tuple[int, ...] | None = None,
     time_limit: float = MOVINGAI_TIME_LIMIT,
     out_dir: Path = Path("docs/results"),
+    lacam3: Path | None = None,
     log=print,
 ) -> dict[str, Any]:
-    """The shipped MovingAI maps x agent counts x {loop only, loop + repair, repair alone} and pymapf's LaCAM on
-    the same instances, each with ``time_limit`` seconds; writes ``movingai.md``, ``movingai.html`` (and a PNG)
-    and ``movingai.json`` under ``out_dir``.
+    """MovingAI maps x agent counts x {loop only, loop + repair, repair alone}, pymapf's LaCAM and, given the
+    path of a ``lacam3`` binary, Kei18's lacam3 on the same instances, each with ``time_limit`` seconds; writes
+    ``movingai.md``, ``movingai.html`` (and a PNG) and ``movingai.json`` under ``out_dir``.
 
-    Loop + repair repairs the loop-only run's final plans (exactly what a solve with repair does after its
-    loop) with the time the loop left. Once a mode fails at some count on a map, the larger counts of that
-    map are recorded as failures for it without running them (they only get harder).
+    The maps are the shipped ones named in ``maps`` (all five without ``maps`` and ``pairs``) and any
+    ``(map file, scenario file)`` of ``pairs``. Loop + repair repairs the loop-only run's final plans (exactly
+    what a solve with repair does after its loop) with the time the loop left. Once a mode fails at some count
+    on a map, the larger counts of that map are recorded as failures for it without running them (they only
+    get harder).
     """
-    from app.core.instances import MOVINGAI_MAPS, load_shipped_movingai
+    from app.core.instances import MOVINGAI_DIR, MOVINGAI_MAPS, load_movingai
     from app.core.mapf.lacam import LacamProblem
     from app.core.simulate import simulate
 
-    maps = maps or MOVINGAI_MAPS
+    files = [(m, MOVINGAI_DIR / f"{m}.map", MOVINGAI_DIR / f"{m}-random-1.scen") for m in maps or ()]
+    files += [(Path(scen).stem, Path(m), Path(scen)) for m, scen in pairs]
+    if not files:
+        files = [(m, MOVINGAI_DIR / f"{m}.map", MOVINGAI_DIR / f"{m}-random-1.scen") for m in MOVINGAI_MAPS]
+    modes = MOVINGAI_MODES + (("lacam3",) if lacam3 else ())
     runs: list[dict[str, Any]] = []
     started = time.perf_counter()
-    for map_name in maps:
+    for map_name, map_path, scen_path in files:
         failed: set[str] = set()
-        rows_in_scen = _scenario_rows(map_name)
+        rows_in_scen = _scenario_rows(scen_path)
         for k in counts or MOVINGAI_COUNTS.get(map_name, MOVINGAI_DEFAULT_COUNTS):
             if k > rows_in_scen:
                 log(f"{map_name}: {k} agents skipped, its scenario has {rows_in_scen} rows")
                 continue
-            instance = load_shipped_movingai(map_name, k)
+            instance = load_movingai(map_path, scen_path, k)
             lower = LacamProblem(instance).lower_bound()
             row = {"map": map_name, "agents": k, "horizon": instance.horizon, "lower_bound": lower}
 
@@ -566,6 +616,17 @@ def run_movingai_bench(
                     steps=base["steps"],
                     note=note,
                 )
+            if lacam3 and not skipped("lacam3"):
+                theirs = lacam3_run(lacam3, map_path, scen_path, instance, time_limit)
+                note = "" if theirs["solved"] else "no solution in time"
+                record(
+                    "lacam3",
+                    theirs["solved"],
+                    theirs["seconds"],
+                    theirs["sum_of_costs"],
+                    steps=theirs["steps"],
+                    note=note,
+                )
             log(
                 f"{map_name} k={k}: "
                 + ", ".join(
@@ -577,7 +638,8 @@ def run_movingai_bench(
             )
     report = {
         "time_limit": time_limit,
-        "maps": list(maps),
+        "maps": [name for name, _, _ in files],
+        "modes": list(modes),
         "runs": runs,
         "seconds": round(time.perf_counter() - started, 1),
         "platform": _platform(),
@@ -590,10 +652,8 @@ def run_movingai_bench(
     return report
 
 
-def _scenario_rows(map_name: str) -> int:
-    from app.core.instances import MOVINGAI_DIR
-
-    lines = (MOVINGAI_DIR / f"{map_name}-random-1.scen").read_text().splitlines()
+def _scenario_rows(scen_path: Path) -> int:
+    lines = Path(scen_path).read_text().splitlines()
     return sum(1 for line in lines[1:] if line.strip())
 
 
@@ -627,14 +687,17 @@ def _summary_by_count(report: dict, mode: str) -> list[dict[str, Any]]:
 def _movingai_markdown(report: dict) -> str:
     limit = report["time_limit"]
     lines = [
-        "# MovingAI at scale: the loop, the repair and pymapf's LaCAM",
+        "# MovingAI at scale: the loop, the repair, pymapf's LaCAM"
+        + (" and lacam3" if "lacam3" in report.get("modes", ()) else ""),
         "",
         f"Written by `tensor-coord bench movingai` ({report['seconds']} s on {report['platform']['cpus']} CPUs). "
-        f"Maps: {', '.join(report['maps'])}; scenario `random-1`, the first k agents, derived horizon; "
+        f"Scenarios: {', '.join(report['maps'])} (`random-1` for a shipped map), the first k agents, the derived "
+        "horizon, soft (plans longer than it count, judged at their length); "
         f"{limit:g} s per instance and mode. Built-in planner at noise 0, the loop given "
         f"{MOVINGAI_LOOP_ITERATIONS} iterations, default settings otherwise. "
-        "Solved: conflict-free with every agent at its goal within the horizon (checked by the simulator) and "
-        "within the time limit (pymapf's solutions too: a solution longer than the horizon does not count). "
+        "Solved: conflict-free with every agent at its goal (checked by the simulator, lacam3's result.txt "
+        "too) and within the time limit. lacam3 is anytime: its time is its whole run, its sum of costs that of "
+        "its last solution. "
         "Loop + repair repairs the loop's plans with the time the loop left; repair "
         "alone starts from the agents' independent shortest plans (the time includes planning those). The repair "
         "is anytime: its time is that of its first solution, as for pymapf's LaCAM, and its sum of costs that of "
@@ -647,7 +710,7 @@ def _movingai_markdown(report: dict) -> str:
         "| mode | agents | instances | solved | mean time (s) | mean SOC / LB |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for mode in MOVINGAI_MODES:
+    for mode in report.get("modes", MOVINGAI_MODES):
         for row in _summary_by_count(report, mode):
             lines.append(
                 f"| {MOVINGAI_MODE_LABELS[mode]} | {row['agents']} | {row['instances']} | "
@@ -687,7 +750,7 @@ def _write_movingai_figure(report: dict, path: Path) -> None:
         cols=3,
         subplot_titles=("Solved (share of the maps)", "Mean time of the solved (s)", "Mean sum of costs / lower bound"),
     )
-    for mode in MOVINGAI_MODES:
+    for mode in report.get("modes", MOVINGAI_MODES):
         rows = _summary_by_count(report, mode)
         x = [r["agents"] for r in rows]
         style = dict(

@@ -116,3 +116,32 @@ async def test_api_exports_the_final_plans_and_analyzes_paths(client):
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "plans", "a", 0]
     missing = await client.get("/jobs/nope/lacam")
     assert missing.status_code == 404
+
+
+def test_bench_movingai_takes_any_pair_and_runs_lacam3_alongside(tmp_path):
+    pytest.importorskip("pymapf")
+    import os
+    import shutil
+    import sys
+    from pathlib import Path
+
+    from app.experiments import run_movingai_bench
+
+    map_file, scen_file = tmp_path / "mine.map", tmp_path / "mine-even-3.scen"  # any names
+    shutil.copy(MOVINGAI_DIR / "empty-8-8.map", map_file)
+    shutil.copy(MOVINGAI_DIR / "empty-8-8-random-1.scen", scen_file)
+    binary = tmp_path / "lacam3"
+    stand_in = Path(__file__).with_name("lacam3_stand_in.py")
+    root = Path(__file__).resolve().parents[1]
+    binary.write_text(f'#!/bin/sh\nPYTHONPATH={root} exec {sys.executable} {stand_in} "$@"\n')
+    binary.chmod(0o755)
+    out = tmp_path / "out"
+    report = run_movingai_bench(
+        pairs=((map_file, scen_file),), counts=(4, 6), time_limit=5.0, out_dir=out, lacam3=binary, log=lambda _: None
+    )
+    lacam3_rows = [r for r in report["runs"] if r["mode"] == "lacam3"]
+    assert [r["agents"] for r in lacam3_rows] == [4, 6] and all(r["solved"] for r in lacam3_rows)
+    assert report["maps"] == ["mine-even-3"] and "lacam3" in report["modes"]
+    text = (out / "movingai.md").read_text()
+    assert "| mine-even-3 | 6 | lacam3 (C++, anytime) | yes |" in text
+    assert (out / "movingai.html").exists() and os.path.getsize(out / "movingai.json") > 0
