@@ -72,10 +72,18 @@ class SolveRequest(BaseModel):
 
 
 # Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
+_CELL_SCHEMA = {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2}
+_PLAN_SCHEMA = {
+    "anyOf": [
+        {"type": "array", "items": {"type": "string"}},
+        {"type": "array", "items": _CELL_SCHEMA},  # a position path, MovingAI coordinates
+    ]
+}
 PLANS_SCHEMA = {
     "anyOf": [
-        {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "string"}}},
-        {"type": "array", "items": {"type": "array", "items": {"type": "string"}}},
+        {"type": "object", "additionalProperties": _PLAN_SCHEMA},
+        {"type": "array", "items": _PLAN_SCHEMA},
+        {"type": "string", "description": "the text of a lacam3 result.txt"},
     ]
 }
 
@@ -84,7 +92,9 @@ class AnalyzeRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
-        description="one action list per agent: an object by agent id, or a list in agent order"
+        description="one action list per agent: an object by agent id, or a list in agent order; with an "
+        "instance without pickups, a plan may also be a position path [[x, y], ...] from the start, in MovingAI "
+        "coordinates (x the column, y the row from the top), and plans the text of a lacam3 result.txt"
     )
     instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
     params: AnalysisParams = Field(default_factory=AnalysisParams)
