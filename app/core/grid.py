@@ -27,8 +27,7 @@ class GridIndex:
         self.width = grid.width
         self.height = grid.height
         self.ncells = grid.width * grid.height
-        blocked = grid.blocked
-        self.free = [(c % self.width, c // self.width) not in blocked for c in range(self.ncells)]
+        self.free = grid.free_mask.tolist()
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
         self.move_names: list[dict[int, str]] = [
