@@ -66,7 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
 
     p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
-    p.add_argument("file", help='joint-plan JSON {"plans": ..., "instance": {...}?} (\'-\' for stdin)')
+    p.add_argument(
+        "file",
+        help='joint-plan JSON {"plans": ..., "instance": {...}?}, or a lacam3 result.txt (with --instance) '
+        "('-' for stdin); a plan is an action list or a position path in MovingAI coordinates",
+    )
     p.add_argument("--instance", help="instance JSON file, when the plan file has none")
     _analysis_options(p)
     p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
@@ -173,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
         "calls' prompts and answers and, with --keep-cp-factors, the CP factors",
     )
+    p.add_argument(
+        "--export-lacam",
+        metavar="FILE",
+        help="also write the final plans in lacam3's result.txt format (what mapf-visualizer reads)",
+    )
     p.set_defaults(handler=cmd_solve)
 
     p = sub.add_parser("serve", help="run the web service and dashboard")
@@ -206,7 +215,16 @@ def build_parser() -> argparse.ArgumentParser:
     movingai = bench_sub.add_parser(
         "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM"
     )
-    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
+    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five, unless --pair is given)")
+    movingai.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        metavar=("MAP", "SCEN"),
+        default=[],
+        help="a .map and .scen file of any MovingAI benchmark (repeat for more)",
+    )
+    movingai.add_argument("--lacam3", metavar="PATH", help="a built lacam3 binary (Kei18/lacam3): run it alongside")
     movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
     movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 30)")
     movingai.add_argument("--out", default="docs/results", help="output folder")
@@ -231,13 +249,17 @@ def _analysis_options(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- input
 
 
-def read_json(path: str) -> Any:
+def read_text(path: str) -> str:
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+        return sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CliError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise CliError(f"{path}: cannot read ({exc})") from None
+
+
+def read_json(path: str, text: str | None = None) -> Any:
+    text = read_text(path) if text is None else text
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -271,7 +293,11 @@ def cmd_analyze(args) -> int:
     from app.core.domain import parse_instance, parse_joint_plan
     from app.core.tensor.analysis import analyze
 
-    document = read_json(args.file)
+    text = read_text(args.file)
+    is_lacam_result = text.lstrip().startswith("agents=")
+    if is_lacam_result and not args.instance:
+        raise CliError(f"{args.file}: a lacam3 result file needs --instance (the instance its paths are on)")
+    document = text if is_lacam_result else read_json(args.file, text)
     if isinstance(document, dict) and "plans" in document:
         plans, instance = document["plans"], document.get("instance")
     else:
@@ -439,6 +465,9 @@ def cmd_solve(args) -> int:
         file=sys.stderr,
         flush=True,
     )
+    with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+    if args.export_lacam and with_pickups:
+        raise CliError(f"--export-lacam: lacam3's format has no pickups, and agent '{with_pickups}' has some")
     result = asyncio.run(run(instance, config, progress=progress))
     if args.json:
         print(_plans_line(result), file=sys.stderr, flush=True)
@@ -460,6 +489,14 @@ def cmd_solve(args) -> int:
         sys.stdout.write((body[:-1] + b',"timings":' + orjson.dumps(timings) + b"}\n").decode())
     else:
         print(format_final_analysis(result))
+    if args.export_lacam:
+        from app.core.lacam_result import lacam_result
+
+        try:
+            Path(args.export_lacam).write_text(lacam_result(instance, result.final_plans, seed=config.seed))
+        except OSError as exc:
+            raise CliError(f"--export-lacam: cannot write {args.export_lacam} ({exc.strerror or exc})") from None
+        print(f"lacam3 result written to {args.export_lacam}", file=sys.stderr)
     return EXIT_OK if result.success else EXIT_FELL_SHORT
 
 
@@ -620,9 +657,19 @@ def cmd_bench_movingai(args) -> int:
             f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr
         )
         return 2
+    for map_file, scen_file in args.pair:
+        for path in (map_file, scen_file):
+            if not Path(path).is_file():
+                print(f"error: --pair: {path}: no such file", file=sys.stderr)
+                return 2
+    if args.lacam3 and not Path(args.lacam3).is_file():
+        print(f"error: --lacam3: {args.lacam3}: no such file", file=sys.stderr)
+        return 2
     try:
         run_movingai_bench(
             maps=tuple(args.maps) if args.maps else None,
+            pairs=tuple((Path(m), Path(s)) for m, s in args.pair),
+            lacam3=Path(args.lacam3) if args.lacam3 else None,
             counts=tuple(args.agents) if args.agents else None,
             time_limit=args.time_limit or MOVINGAI_TIME_LIMIT,
             out_dir=Path(args.out),

@@ -13,9 +13,10 @@ from conftest import thousand_agent_crowd, wait_for_job
 from app.api_models import JobPublic, result_document
 from app.client import AsyncClient
 from app.core.domain import ACTIONS, DomainError, parse_instance
+from app.core.lacam_result import lacam_result
 from app.core.loop import refine
 from app.core.models import SolveConfig, SolveResult
-from app.core.plan_text import decode_plans, decode_runs, encode_runs, lacam_solution_text
+from app.core.plan_text import decode_plans, decode_runs, encode_runs
 from app.core.simulate import simulate
 
 
@@ -44,8 +45,9 @@ def test_lacam_solution_lists_every_agent_per_timestep_with_y_from_the_top():
             "agents": [{"id": "r0", "start": [0, 0], "goal": [2, 0]}, {"id": "r1", "start": [3, 2], "goal": [3, 1]}],
         }
     )
-    text = lacam_solution_text(instance, {"r0": ["move-E", "move-E", "wait"], "r1": ["move-S", "wait", "wait"]})
-    assert text.splitlines() == ["solution=", "0:(0,2),(3,0),", "1:(1,2),(3,1),", "2:(2,2),(3,1),", "3:(2,2),(3,1),"]
+    text = lacam_result(instance, {"r0": ["move-E", "move-E", "wait"], "r1": ["move-S", "wait", "wait"]})
+    solution = text.split("solution=\n", 1)[1].splitlines()  # up to the makespan, as lacam3 writes it
+    assert solution == ["0:(0,2),(3,0),", "1:(1,2),(3,1),", "2:(2,2),(3,1),"]
 
 
 def test_the_compact_document_of_a_thousand_agents_is_a_fraction_of_the_action_lists():

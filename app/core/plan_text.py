@@ -14,7 +14,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping, Sequence
 
-from app.core.domain import ACTIONS, DomainError, Instance
+from app.core.domain import ACTIONS, DomainError
 
 LETTERS = {"move-N": "N", "move-S": "S", "move-E": "E", "move-W": "W", "pick-up": "P", "put-down": "D", "wait": "H"}
 ACTION_OF = {letter: action for action, letter in LETTERS.items()}
@@ -64,18 +64,3 @@ def encode_plans(plans: Mapping[str, Sequence[str]]) -> dict[str, str]:
 def decode_plans(plans: Mapping[str, str | Sequence[str]], field: str = "plans") -> dict[str, list[str]]:
     """Plans by agent id, each a run-length string or an action list, as action lists."""
     return {aid: decode_runs(p, f"{field}.{aid}") if isinstance(p, str) else list(p) for aid, p in plans.items()}
-
-
-def lacam_solution_text(instance: Instance, plans: Mapping[str, Sequence[str]]) -> str:
-    """The joint plan as lacam3 writes its solution in ``result.txt`` (what Kei18's mapf-visualizer reads):
-    ``solution=`` then one line per timestep t = 0..T, ``t:(x,y),(x,y),...,`` with every agent's cell in agent
-    order, in MovingAI coordinates (x the column, y the row counted from the top: ``height - 1 - y`` here)."""
-    from app.core.simulate import simulate  # numpy: only when a solution is written
-
-    positions = simulate(instance, dict(plans)).positions
-    top = instance.grid.height - 1
-    lines = ["solution="]
-    for t in range(positions.shape[1]):
-        cells = "".join(f"({int(x)},{top - int(y)})," for x, y in positions[:, t].tolist())
-        lines.append(f"{t}:{cells}")
-    return "\n".join(lines) + "\n"

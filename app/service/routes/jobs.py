@@ -24,8 +24,9 @@ from app.api_models import (
     PlansPublic,
 )
 from app.core.domain import parse_instance
+from app.core.lacam_result import lacam_result
 from app.core.models import IterationRecord
-from app.core.plan_text import encode_plans, lacam_solution_text
+from app.core.plan_text import encode_plans
 from app.core.simulate import simulate
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ErrorResponse, conflict, not_found
@@ -63,7 +64,11 @@ async def get_job(job: JobDep, services: ServicesDep) -> JobPublic:
 @router.get(
     "/{job_id}/plans",
     response_model=PlansPublic,
-    responses={**NOT_FOUND, 200: {"content": {"text/plain": {}}, "description": "format=lacam: lacam3's solution"}},
+    responses={
+        **NOT_FOUND,
+        200: {"content": {"text/plain": {}}, "description": "format=lacam: lacam3's result.txt"},
+        409: {"model": ErrorResponse, "description": "format=lacam for an instance with pickups"},
+    },
     summary="The final plans: action lists, run-length strings, paths or lacam3's result.txt solution",
 )
 async def get_plans(
@@ -75,18 +80,19 @@ async def get_plans(
     offset: Annotated[int, Query(ge=0, le=10**6, description="the first agent, in agent order")] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000, description="agents at most (not for lacam)")] = 10_000,
 ) -> PlansPublic | Response:
-    """The final plans of a finished job. ``lacam`` is the whole joint plan in lacam3's ``result.txt``
-    ``solution=`` lines (MovingAI coordinates: y counted from the top row), as Kei18's mapf-visualizer reads them."""
+    """The final plans of a finished job. ``lacam`` is the whole joint plan as lacam3 writes its ``result.txt``
+    (MovingAI coordinates: y counted from the top row), what Kei18's mapf-visualizer reads; instances with pickups
+    have no such form (409)."""
     if job.final_plans is None:
         raise not_found(["path", "job_id"], f"job '{job.id}' has no final plans (it is {job.status})")
     if format == "lacam":
-        text = await asyncio.to_thread(_lacam_text, job.instance, job.final_plans)
-        return PlainTextResponse(text)
+        instance = await asyncio.to_thread(parse_instance, job.instance, limits=None)
+        with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+        if with_pickups is not None:
+            raise conflict(["query", "format"], f"lacam3's format has no pickups, and agent '{with_pickups}' has some")
+        text = await asyncio.to_thread(lacam_result, instance, job.final_plans)
+        return PlainTextResponse(text, headers={"Content-Disposition": f'attachment; filename="{job.id}-result.txt"'})
     return await asyncio.to_thread(_plans_public, job.instance, job.final_plans, format, offset, limit)
-
-
-def _lacam_text(instance: dict, final_plans: dict) -> str:
-    return lacam_solution_text(parse_instance(instance), final_plans)
 
 
 def _plans_public(instance: dict, final_plans: dict, format: str, offset: int, limit: int) -> PlansPublic:
