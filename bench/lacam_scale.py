@@ -74,7 +74,7 @@ def ours(data: str, map_name: str, scen: str, agents: int, time_limit: float) ->
         "conflict_free": sim.conflict_free,
         "success": sim.success,
         "sum_of_costs": sim.sum_of_costs,
-        "soc_over_lb": round(sim.sum_of_costs / lower, 4),
+        "soc_over_lb": round(sim.sum_of_costs / lower, 4) if sim.success else None,
         "message": outcome.report.message,
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
@@ -165,7 +165,8 @@ def lacam3(binary: str, data: str, map_name: str, scen: str, agents: int, time_l
         "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 3),
         "exit_status": os.waitstatus_to_exitcode(status),
         "first_solution_seconds": None if first_ms < 0 else round(first_ms / 1000, 3),
-        "first_soc_over_lb": round(int(fields["cost_initial_solution"]) / lower, 4) if solved and lower else None,
+        # lacam3's own cost of its first solution (steps of agents not resting at their goals), not its SoC
+        "first_cost_over_lb": round(int(fields["cost_initial_solution"]) / lower, 4) if solved and lower else None,
         "soc_over_lb": round(soc / lower, 4) if solved and lower else None,
         "lower_bound": lower,
         "makespan": int(fields.get("makespan", "0")) or None,
@@ -196,7 +197,12 @@ def main() -> int:
         "--ablation", default="", help="maps (comma-separated) where LaCAM and the repair also run without the scatter"
     )
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_lacam_scale.json"))
+    parser.add_argument("--markdown-only", action="store_true", help="only write the table again from --out's JSON")
     args = parser.parse_args()
+    if args.markdown_only:
+        out = Path(args.out)
+        out.with_suffix(".md").write_text(markdown(json.loads(out.read_text())))
+        return 0
     data = str(Path(args.data).resolve())
     rows, goals = [], []
     cases = [(m, f"{m}-random-1", args.agents, args.time_limit) for m in args.maps.split(",") if m]
@@ -221,7 +227,7 @@ def main() -> int:
                 goal(
                     f"{scen} {agents}: every agent at its goal, conflict-free, first solution within {limit:g} s",
                     o["success"] and first is not None and first <= limit,
-                    f"first solution {shown(first, ' s')}, success {o['success']}, SoC / LB {o['soc_over_lb']}, "
+                    f"first solution {shown(first, ' s')}, success {o['success']}, SoC / LB {shown(o['soc_over_lb'])}, "
                     f"peak {o['peak_rss_mb']} MB; lacam3 {_lacam3_text(c)}",
                 )
             )
@@ -243,7 +249,7 @@ def main() -> int:
             goal(
                 f"{scen} {agents}: SoC after {limit:g} s at or below lacam3's",
                 o["success"] and (c["soc_over_lb"] is None or o["soc_over_lb"] <= c["soc_over_lb"]),
-                f"ours {o['soc_over_lb']} (success {o['success']}), lacam3 {shown(c['soc_over_lb'])}",
+                f"ours {shown(o['soc_over_lb'])} (success {o['success']}), lacam3 {shown(c['soc_over_lb'])}",
             )
         )
     ablation = []
@@ -283,7 +289,8 @@ def markdown(result: dict) -> str:
         "Written by `python bench/lacam_scale.py`; every number was measured in that one run, lacam3 (C++, "
         "Release) alongside on the same machine, map, scenario, agent count and time limit. *first*: the "
         "first conflict-free plan doing every task; *SoC / LB*: the sum of costs of the plan returned at the "
-        "time limit over the sum of the agents' distances alone; peak: the process's resident memory; load: the "
+        "time limit over the sum of the agents' distances alone (n/a when not every task is done); CPU: the "
+        "seconds of CPU the repair (or lacam3) got; peak: the process's resident memory; load: the "
         "machine's load average when the case started (it is shared: lacam3 runs 10 PIBT threads per "
         "step and slows most when the cores are busy).",
         "",
@@ -293,17 +300,18 @@ def markdown(result: dict) -> str:
     lines += [f"| {g['goal']} | {'yes' if g['met'] else 'no'} | {g['measured']} |" for g in result["goals"]]
     lines += [
         "",
-        "| map | agents | load | time limit (s) | ours: first (s) | ours: SoC / LB | ours: solved | ours: peak (MB) | "
-        "lacam3: first (s) | lacam3: first SoC / LB | lacam3: SoC / LB | lacam3: peak (MB) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| map | agents | load | time limit (s) | ours: first (s) | ours: SoC / LB | ours: solved | ours: CPU (s) | "
+        "ours: peak (MB) | lacam3: first (s) | lacam3: SoC / LB | lacam3: CPU (s) | lacam3: peak (MB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in result["cases"]:
         o, c = row["ours"], row.get("lacam3") or {}
         lines.append(
             f"| {row['scenario']} | {row['agents']} | {row['load_average']} | {row['time_limit']:g} | "
-            f"{shown(o.get('first_solution_seconds'))} | {shown(o.get('soc_over_lb'))} | {shown(o.get('success'))} | "
-            f"{shown(o.get('peak_rss_mb'))} | {shown(c.get('first_solution_seconds'))} | "
-            f"{shown(c.get('first_soc_over_lb'))} | {shown(c.get('soc_over_lb'))} | {shown(c.get('peak_rss_mb'))} |"
+            f"{shown(o.get('first_solution_seconds'))} | {shown(o.get('soc_over_lb') if o.get('success') else None)} | "
+            f"{shown(o.get('success'))} | {shown(o.get('repair_cpu_seconds'))} | {shown(o.get('peak_rss_mb'))} | "
+            f"{shown(c.get('first_solution_seconds'))} | {shown(c.get('soc_over_lb'))} | "
+            f"{shown(c.get('cpu_seconds'))} | {shown(c.get('peak_rss_mb'))} |"
         )
     if result.get("scatter_ablation"):
         lines += [
