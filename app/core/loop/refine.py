@@ -28,6 +28,13 @@ succeeding, then the lower sum of costs, then the earlier iteration. Repair (``c
 only when it still has exact conflicts; a conflict-free plan in which some agent misses its task is left
 as the planner made it (``success`` says so). Baselines get the same repair setting. The iteration
 records always hold the pre-repair numbers; ``repaired`` says whether repair changed the final plans.
+
+The CP rank search (``config.analysis``, resolved by ``SolveConfig.analysis_mode``) runs in every iteration
+(``inline``), or is left out of the iterations (their analyses have the exact part and Tucker, which is all the
+exact detector and the constraints read): ``after`` returns the result with ``analysis_status`` "pending", and
+:func:`analyse_final` then adds the CP analysis of the final plans, once the plans are out (the CLI prints
+them first, the service stores them and marks the job succeeded first); ``none`` never runs it ("skipped").
+``SolveResult.timings`` gives the seconds of each stage.
 """
 
 from __future__ import annotations
@@ -312,30 +319,25 @@ async def analyse_final(result: SolveResult, *, executor: Executor | None = None
     """
     if result.analysis_status != "pending":
         return result
-    instance = parse_instance(result.instance)
     config = result.config
-    n = len(instance.agents)
-    skip_cp = None
-    if n > config.cp_max_agents:
-        skip_cp = (
+    n = len(result.final_plans)
+    if n > config.cp_max_agents:  # the final analysis has everything else already: it only says why
+        reason = (
             f"the CP rank search was skipped: {n} agents are above cp_max_agents {config.cp_max_agents} "
             f"(R* >= N = {n} needs {n} x R* numbers per factor and far more time than the plans)"
         )
+        analysis = result.final_analysis.model_copy(update={"cp_rank_message": reason})
+        return result.model_copy(
+            update={"final_analysis": analysis, "analysis_status": "skipped", "analysis_message": reason}
+        )
     started = time.perf_counter()
-    loop = asyncio.get_running_loop()
-    analysis, _ = await loop.run_in_executor(
-        executor, functools.partial(_evaluate, instance, result.final_plans, config, None, skip_cp)
+    instance = parse_instance(result.instance)
+    analysis, _ = await asyncio.get_running_loop().run_in_executor(
+        executor, functools.partial(_evaluate, instance, result.final_plans, config)
     )
     timings = {**result.timings, "final_analysis": result.timings.get("final_analysis", 0.0)}
     timings["final_analysis"] += time.perf_counter() - started
-    return result.model_copy(
-        update={
-            "final_analysis": analysis,
-            "analysis_status": "skipped" if skip_cp else "done",
-            "analysis_message": skip_cp,
-            "timings": timings,
-        }
-    )
+    return result.model_copy(update={"final_analysis": analysis, "analysis_status": "done", "timings": timings})
 
 
 class _Given:
