@@ -477,3 +477,23 @@ def test_occupancy_contraction_equals_simulator_vertex_conflicts(case):
         gram = (block @ block.T).toarray()
         total += int(np.triu(gram, k=1).sum())
     assert total == sim.vertex_conflicts
+
+
+def test_a_tall_wide_unfolding_through_its_gram_matrix_gives_the_svd_result(monkeypatch):
+    """Thousands of agents x a few thousand timestep-actions: the agents' unfolding goes through a^T a (the
+    SVD took minutes at 10,000 agents); the factors, singular values and error bound are the SVD's."""
+    from app.core.tensor import tucker
+
+    x = np.random.default_rng(4).random((60, 8, 7))
+    by_svd = tucker.tucker_hosvd(x)
+    monkeypatch.setattr(tucker, "_SVD_MAX_COLUMNS", 10)  # the 60 x 56 unfolding counts as wide
+    shapes, svd = [], np.linalg.svd
+    monkeypatch.setattr(np.linalg, "svd", lambda a, **kw: shapes.append(a.shape) or svd(a, **kw))
+    by_gram = tucker.tucker_hosvd(x)
+    assert (60, 56) not in shapes, "the agents' unfolding went through its gram matrix"
+    for a, b in zip(by_svd.factors, by_gram.factors, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    for a, b in zip(by_svd.singular_values, by_gram.singular_values, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-8)
+    assert by_gram.error_bound == pytest.approx(by_svd.error_bound, rel=1e-9)
+    assert by_gram.squared_error <= by_gram.error_bound + 1e-9

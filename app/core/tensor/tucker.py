@@ -48,15 +48,25 @@ class TuckerResult:
     action_types: list[list[str]]
 
 
+_SVD_MAX_COLUMNS = 1000  # a tall unfolding wider than this goes through a^T a (10,000 x 3500: minutes by the SVD)
+
+
 def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``r`` leading left singular vectors of ``a`` and all its ``min(a.shape)`` singular values, largest
     first. A short wide ``a`` (the unfoldings of plan tensors: N x TK, T x NK, K x NT) goes through the
     eigendecomposition of ``a a^T``, several times faster than its SVD (0.12 against 0.83 s for the three
-    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one,
-    cheap either way, through the SVD."""
+    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one
+    through the SVD, cheap while it is narrow; a tall and wide one (thousands of agents x a few thousand
+    timestep-actions) through the eigendecomposition of ``a^T a``, its left vectors ``a v / sigma``."""
     if a.shape[0] > a.shape[1]:
-        left, sigma, _ = np.linalg.svd(a, full_matrices=False)
-        return left[:, :r], sigma
+        if a.shape[1] <= _SVD_MAX_COLUMNS:
+            left, sigma, _ = np.linalg.svd(a, full_matrices=False)
+            return left[:, :r], sigma
+        values, vectors = np.linalg.eigh(a.T @ a)
+        order = np.argsort(values, kind="stable")[::-1]
+        sigma = np.sqrt(np.clip(values[order], 0.0, None))
+        lead = sigma[:r]
+        return (a @ vectors[:, order[:r]]) / np.where(lead > 0, lead, 1.0), sigma
     values, vectors = np.linalg.eigh(a @ a.T)
     order = np.argsort(values, kind="stable")[::-1]
     return vectors[:, order[:r]], np.sqrt(np.clip(values[order], 0.0, None))
