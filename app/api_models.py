@@ -336,8 +336,10 @@ def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any
 def result_document(result: SolveResult, detail: Detail, compact: bool = False) -> dict[str, Any]:
     """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
     CP factors, a size that grows with agents x timesteps; ``full``: everything. ``compact`` (default form only,
-    ``plans_form`` "rle"): every action list (``final_plans``, each analysis' ``actions``) is a run-length string
-    and the analyses leave their ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them)."""
+    ``plans_form`` "rle"): every action list (``final_plans``, each analysis' ``actions``) is a run-length string,
+    the analyses leave their ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them) and give
+    their exact conflicts as rows ``[kind, i, j, t, x, y]`` (kind ``v`` or ``s``, i and j indices in
+    ``agent_ids``; ``final_conflicts`` too, against the instance's agents): docs/domain.md."""
     if detail == "full":
         return {**result.model_dump(mode="json"), "plans_form": "actions"}
     light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
@@ -347,6 +349,7 @@ def result_document(result: SolveResult, detail: Detail, compact: bool = False) 
         return {**document, "iterations": iterations, "plans_form": "actions"}
     document = light.model_dump(mode="json", exclude={"final_analysis": _BULKY})
     document["final_plans"] = encode_plans(result.final_plans)
+    document["final_conflicts"] = _conflict_rows(result.final_conflicts, result.final_analysis.agent_ids)
     document["final_analysis"] = _compact_analysis(document["final_analysis"], result.final_analysis)
     iterations = []
     for record in result.iterations:
@@ -356,8 +359,19 @@ def result_document(result: SolveResult, detail: Detail, compact: bool = False) 
     return {**document, "iterations": iterations, "plans_form": "rle"}
 
 
-_BULKY = {"actions", "positions"}  # N x T each: run-length strings instead, or left out, in the compact form
+_BULKY = {"actions", "positions", "conflicts"}  # the compact form writes them its own way, or leaves them out
 
 
 def _compact_analysis(document: dict[str, Any], analysis) -> dict[str, Any]:
-    return {**document, "actions": [encode_runs(a) for a in analysis.actions], "positions": None}
+    return {
+        **document,
+        "actions": [encode_runs(a) for a in analysis.actions],
+        "positions": None,
+        "conflicts": None if analysis.conflicts is None else _conflict_rows(analysis.conflicts, analysis.agent_ids),
+    }
+
+
+def _conflict_rows(conflicts, agent_ids: list[str]) -> list[list]:
+    """Exact conflicts as rows ``[kind, i, j, t, x, y]``: a third of their objects' size (N^2 of them at worst)."""
+    index = {aid: k for k, aid in enumerate(agent_ids)}
+    return [[c.kind[0], index[c.agents[0]], index[c.agents[1]], c.t, *c.cell] for c in conflicts]

@@ -113,10 +113,21 @@ async def test_below_the_setting_the_plans_stay_action_lists(client):
 def test_solve_json_above_compact_above_writes_run_length_plans(monkeypatch):
     from app.cli import main
 
-    out = io.StringIO()
-    with redirect_stdout(out):
-        assert main(["solve", "--preset", "medium", "--json", "--compact-above", "1"]) == 0
-    document = json.loads(out.getvalue())
+    documents = []
+    for above in ("1", "100000"):
+        out = io.StringIO()
+        with redirect_stdout(out):
+            assert main(["solve", "--preset", "hard", "--json", "--compact-above", above]) == 0
+        documents.append(json.loads(out.getvalue()))
+    document, lists = documents
     assert document["plans_form"] == "rle" and all(isinstance(p, str) for p in document["final_plans"].values())
+    assert lists["plans_form"] == "actions" and decode_plans(document["final_plans"]) == lists["final_plans"]
     assert all(r["analysis"]["positions"] is None for r in document["iterations"])
     assert all(isinstance(a, str) for a in document["iterations"][0]["analysis"]["actions"])
+    first, listed = document["iterations"][0]["analysis"], lists["iterations"][0]["analysis"]
+    ids = listed["agent_ids"]
+    assert listed["conflicts"], "the first iteration of hard has conflicts"
+    assert first["conflicts"] == [
+        [c["kind"][0], ids.index(c["agents"][0]), ids.index(c["agents"][1]), c["t"], *c["cell"]]
+        for c in listed["conflicts"]
+    ]
