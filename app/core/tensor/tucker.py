@@ -48,6 +48,9 @@ class TuckerResult:
     action_types: list[list[str]]
 
 
+_SVD_MAX_COLUMNS = 1000  # a tall unfolding wider than this goes through a^T a (10,000 x 3500: minutes by the SVD)
+
+
 def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``r`` leading left singular vectors of ``a`` and all its ``min(a.shape)`` singular values, largest
     first. A short wide ``a`` (the unfoldings of plan tensors: N x TK, T x NK, K x NT) goes through the
