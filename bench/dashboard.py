@@ -192,7 +192,7 @@ def time_page(base_url: str, job: dict, agent: str, loads: int, steps: int) -> d
     keys = [k for k, v in runs[0].items() if isinstance(v, float)]
     step_times = [s for r in runs for s in r["steps_s"]]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
-    panels = {name: statistics.median(r["panels_s"][name] for r in runs) for name in runs[0]["panels_s"]}
+    panels = {name: _median([r["panels_s"][name] for r in runs]) for name in runs[0]["panels_s"]}
     return {
         "loads": runs,
         "median": median,
@@ -216,6 +216,8 @@ def screenshot(page, name: str, path: Path) -> None:
 
 
 def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> dict:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     context = browser.new_context(viewport={"width": 1280, "height": 900})
     page = context.new_page()
     errors: list[str] = []
@@ -247,14 +249,20 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
             screenshot(page, "grid", SCREENSHOTS / "grid.png")
         page.locator("#panel-grid").scroll_into_view_if_needed()
         steps_s = time_steps(page, steps)
+        print(f"  grid steps (ms): {', '.join(f'{v * 1e3:.0f}' for v in steps_s)}")
         if screenshots:
             screenshot(page, "grid", SCREENSHOTS / "grid-stepped.png")
         panels = {}
         for name in names:
             scrolled = time.perf_counter()
             page.locator(f"#panel-{name}").scroll_into_view_if_needed()
-            page.wait_for_function(PANEL_SETTLED, arg=name, timeout=120_000)
-            panels[name] = time.perf_counter() - scrolled
+            try:
+                page.wait_for_function(PANEL_SETTLED, arg=name, timeout=120_000)
+                panels[name] = time.perf_counter() - scrolled
+            except PlaywrightTimeout:  # reported as not drawn within 120 s, the rest still measured
+                print(f"  {name} was not drawn within 120 s of scrolling to it")
+                panels[name] = None
+                continue
             if screenshots:
                 screenshot(page, name, SCREENSHOTS / f"{name}.png")
         all_panels_s = time.perf_counter() - start
@@ -494,7 +502,10 @@ def write_report(results: dict) -> None:
         "",
         "| panel | seconds |",
         "|---|---|",
-        *[f"| {name} | {s:.2f} |" for name, s in results["page"]["panels_median_s"].items()],
+        *[
+            f"| {name} | {'not drawn within 120 s' if s is None else f'{s:.2f}'} |"
+            for name, s in results["page"]["panels_median_s"].items()
+        ],
         "",
     ]
     report_path(REPORT, results).write_text("\n".join(lines))

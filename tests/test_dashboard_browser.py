@@ -563,5 +563,5 @@ def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(
     for name in ("plan_matrix", "residual"):
         wait_for_panels(page, [name], timeout=180_000)
         rows = page.evaluate(f"() => document.getElementById('fig-{name}').data[0].y.length")
-        assert rows <= 400, f"{name}: {rows} rows"  # blocks of agents, not 10,000 rows
+        assert rows <= 200, f"{name}: {rows} rows"  # blocks of agents, not 10,000 rows
         page.locator(f"#panel-{name}").screenshot(path=str(SCREENSHOTS / f"crowd-{name}.png"))

@@ -247,7 +247,7 @@ def _row_highlight(n: int, selected: int, color: str, xref: str = "x domain", yr
     return shapes
 
 
-MAX_AGENT_ROWS = 400  # agents-by-timesteps heatmaps of more agents show one row per block of consecutive agents
+MAX_AGENT_ROWS = 200  # agents-by-timesteps heatmaps of more agents show one row per block of consecutive agents
 
 
 def _agent_blocks(ids: list[str], selected: int | None) -> tuple[int, list[str], int | None]:
