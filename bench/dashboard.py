@@ -255,8 +255,8 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
         panels = {}
         for name in names:
             scrolled = time.perf_counter()
-            page.locator(f"#panel-{name}").scroll_into_view_if_needed()
             try:
+                page.locator(f"#panel-{name}").scroll_into_view_if_needed(timeout=120_000)
                 page.wait_for_function(PANEL_SETTLED, arg=name, timeout=120_000)
                 panels[name] = time.perf_counter() - scrolled
             except PlaywrightTimeout:  # reported as not drawn within 120 s, the rest still measured
