@@ -536,7 +536,7 @@ def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(
     )
     by_name = {t["name"]: t for t in shown}
     assert by_name["agents at t"]["type"] == "scattergl" and by_name["agents at t"]["points"] == 10_000
-    lines = [t for t in shown if t["name"].startswith("paths of")]
+    lines = [t for t in shown if t["name"].endswith(" paths")]  # the most delayed, those in conflicts
     assert len(lines) == 2 and all(t["visible"] == "legendonly" for t in lines)  # no tangle of 10,000 paths
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid.png"))
 
