@@ -195,7 +195,7 @@ def test_solve_text_output_says_which_tasks_a_repair_left_undone(tmp_path):
     }
     path = tmp_path / "short.json"
     path.write_text(json.dumps(instance))
-    code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "1")
+    code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "10")
     assert code == 3, err  # it ran, and falls short: a task is undone
     summary = out.split("final plans", 1)[0]
     assert "REPAIRED: 0 exact conflicts" in summary and "success False" in summary

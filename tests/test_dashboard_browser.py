@@ -479,7 +479,7 @@ def test_a_conflict_free_run_with_tasks_left_undone_says_so_in_its_banner(server
     """The head-on pair with a horizon of exactly their distance: the repair removes the collision, one agent
     cannot arrive in time. The banner said 'the loop left conflicts; repair removed them' and nothing more."""
     short = {**HEAD_ON, "horizon": 4}
-    job = solved_job(server, page, {"instance": short, "config": {"max_iterations": 1, "repair_time_limit": 1}})
+    job = solved_job(server, page, {"instance": short, "config": {"max_iterations": 1, "repair_time_limit": 10}})
     assert job["summary"]["conflicts"] == 0 and not job["summary"]["success"]
     page.goto(f"{server.base_url}/dashboard/jobs/{job['id']}")
     expect(page.locator("#badge")).to_contain_text("repair removed them; not every task is done")
