@@ -399,8 +399,15 @@ def _parse_row(value: Any, field: str, max_steps: int | None) -> list[str]:
 
 
 def _is_path(row: Any) -> bool:
-    """A position path (cells ``[x, y]``) rather than an action list."""
-    return isinstance(row, (list, tuple)) and bool(row) and isinstance(row[0], (list, tuple))
+    """A position path (cells ``[x, y]``) rather than an action list: its first step is a pair of integers."""
+    if not isinstance(row, (list, tuple)) or not row:
+        return False
+    first = row[0]
+    return (
+        isinstance(first, (list, tuple))
+        and len(first) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in first)
+    )
 
 
 def path_actions(path: Any, agent: Agent, grid: Grid, field: str) -> list[str]:
