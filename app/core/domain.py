@@ -94,6 +94,14 @@ class Grid(BaseModel):
             data["rows"] = rows_with_obstacles(data["width"], data["height"], data.pop("obstacles", ()))
         return data
 
+    def __eq__(self, other: object) -> bool:  # the fields only: the cached views (a numpy mask) stay out
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return (self.width, self.height, self.rows) == (other.width, other.height, other.rows)
+
+    def __hash__(self) -> int:
+        return hash((self.width, self.height, self.rows))
+
     @classmethod
     def of_obstacles(cls, width: int, height: int, obstacles: Iterable[Cell]) -> Grid:
         return cls(width=width, height=height, rows=rows_with_obstacles(width, height, obstacles))
