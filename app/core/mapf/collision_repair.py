@@ -73,7 +73,7 @@ class CollisionRepair:
         self.weight = weight
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
         self.held = HeldTable(index, horizon)
-        self.paths: list[PathResult | None] = [None] * len(tasks)
+        self.paths: dict[int, PathResult] = {}  # agent -> its plan, once it has one
         self.routes: dict[int, list[int]] = {}
         self.reason = ""  # why :meth:`run` gave up
 
@@ -88,22 +88,26 @@ class CollisionRepair:
             now = time.perf_counter()
             pace = done % _PACE_EVERY == _PACE_EVERY - 1 and started + (now - started) * len(order) / done
             if now >= deadline or (pace and pace > deadline):
-                return self._give_up("its prioritized pass would not end in its time")
+                self._give_up("its prioritized pass would not end in its time")
+                return None
             path = self._hard(i)
             if path is None:
                 failed.append(i)
                 if max_failed is not None and len(failed) > max_failed:
-                    return self._give_up(f"more than {max_failed} agents find no path in its prioritized pass")
+                    self._give_up(f"more than {max_failed} agents find no path in its prioritized pass")
+                    return None
                 continue
             self._hold(i, path)
         for i in failed:
             if time.perf_counter() >= deadline:
-                return self._give_up("the deadline came before every agent had a path")
+                self._give_up("the deadline came before every agent had a path")
+                return None
             path = self._soft(i) or plan_path(self.index, self.tasks[i], self.horizon)
             if path is None:
-                return self._give_up("an agent has no plan within the horizon even alone")
+                self._give_up("an agent has no plan within the horizon even alone")
+                return None
             self._hold(i, path)
-        cells = np.array([p.cells for p in self.paths], dtype=np.int64)
+        cells = np.array([p.cells for p in self._planned()], dtype=np.int64)
         iterations = accepted = 0
         colliding = _colliding(cells, self.index.ncells)
         while colliding.size and time.perf_counter() < deadline:
@@ -113,7 +117,7 @@ class CollisionRepair:
             if self._replan(group, cells, deadline):
                 accepted += 1
                 colliding = _colliding(cells, self.index.ncells)
-        actions = [list(p.actions) for p in self.paths]
+        actions = [list(p.actions) for p in self._planned()]
         return CollisionFreeResult(
             cells,
             actions,
@@ -126,6 +130,10 @@ class CollisionRepair:
 
     def _give_up(self, reason: str) -> None:
         self.reason = reason
+
+    def _planned(self) -> list[PathResult]:
+        """Every agent's plan, in agent order (each agent has one after the prioritized pass)."""
+        return [self.paths[i] for i in range(len(self.tasks))]
 
     def _hold(self, i: int, path: PathResult) -> None:
         self.paths[i] = path
