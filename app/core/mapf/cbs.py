@@ -102,13 +102,15 @@ class _ConflictBasedSearch:
 
     def _root(self) -> _Node | None:
         paths: list[PathResult | None] = [self._given_if_optimal(i) for i in range(len(self.tasks))]
+        planned: list[PathResult] = []
         for i, path in enumerate(paths):
             if path is None:
                 others = np.array([p.cells for p in paths if p is not None], dtype=np.int64)
-                paths[i] = self._low_level(i, (), others)
-                if paths[i] is None:
+                path = paths[i] = self._low_level(i, (), others)
+                if path is None:
                     return None
-        return self._node((), paths)
+            planned.append(path)
+        return self._node((), planned)
 
     def _given_if_optimal(self, i: int) -> PathResult | None:
         """The given plan of agent i when it alone is an optimal plan ending at the goal (kept unchanged)."""
@@ -218,32 +220,34 @@ def path_conflicts(cells: np.ndarray | list[list[int]], limit: int = 64) -> tupl
     return count, list(zip(*(v.tolist() for v in (i, j, t, a, b))))
 
 
-def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult]:
+def prioritized(instance: Instance, *, seed: int = 0) -> list[PathResult | None]:
     """Prioritized planning: agents one by one, each avoiding the paths planned before it.
 
     Tries the instance order, then seeded random orders; returns the best attempt (fewest agents left
-    without a path). An agent left without a path gets its shortest plan ignoring the others.
+    without a path). An agent left without a path gets its shortest plan ignoring the others (None when
+    it has none within the horizon even alone).
     """
     index = grid_index(instance.grid)
     tasks = [Task.of(index, a) for a in instance.agents]
     rng = random.Random(seed)
     order = list(range(len(tasks)))
-    best: tuple[int, list[PathResult]] | None = None
+    best: tuple[int, list[PathResult | None]] | None = None
     for attempt in range(_PRIORITIZED_ORDERS):
         if attempt:
             rng.shuffle(order)
         rules = SpaceTimeRules(index.ncells)
         paths: list[PathResult | None] = [None] * len(tasks)
         for i in order:
-            paths[i] = plan_path(index, tasks[i], instance.horizon, rules)
-            if paths[i] is not None:
-                rules.reserve_path(paths[i].cells)
+            path = paths[i] = plan_path(index, tasks[i], instance.horizon, rules)
+            if path is not None:
+                rules.reserve_path(path.cells)
         failed = sum(p is None for p in paths)
         if best is None or failed < best[0]:
             filled = [p or plan_path(index, tasks[i], instance.horizon) for i, p in enumerate(paths)]
             best = (failed, filled)
         if failed == 0:
             break
+    assert best is not None  # the first attempt always sets it
     return best[1]
 
 
