@@ -149,7 +149,7 @@ class NeighbourhoodSearch:
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
         # one table per lane (each proposes in a thread), or the Python search's rules
-        self.tables = (
+        self.tables: list[HeldTable | _HeldRules] = (
             [HeldTable(index, horizon) for _ in range(lanes)]
             if fits(index, horizon, tasks)
             else [_HeldRules(index, horizon, tasks)]
