@@ -114,7 +114,17 @@ def _first_within(errors: np.ndarray, epsilon: float) -> int:
 class _RankProbe:
     """Runs ALS at given ranks and keeps, per rank, the best run and its error (the rank curve)."""
 
-    def __init__(self, x, *, epsilon, random_state, n_restarts, max_iter, tol, budget=None):
+    def __init__(
+        self,
+        x: np.ndarray,
+        *,
+        epsilon: float,
+        random_state: int,
+        n_restarts: int,
+        max_iter: int,
+        tol: float,
+        budget: SearchBudget | None = None,
+    ) -> None:
         self.x = x
         self.op = _operator(x)
         self.norm_x2 = float(np.sum(x * x))
@@ -188,7 +198,8 @@ class _RankProbe:
 
     def deflated(self, source: int, rank: int, screening: bool = False) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` minus its smallest-weight components."""
-        return self.run(rank, _deflate(*self.best[source][:2], rank), screening)
+        weights, factors = self.best[source][:2]
+        return self.run(rank, _deflate(weights, factors, rank), screening)
 
     def grown(self, source: int, rank: int) -> bool:
         """Warm start at ``rank`` from the best run at ``source`` plus the leading agent-slice singular
@@ -345,10 +356,12 @@ def cp_rank_search(
     try:
         rank = _smallest_rank(probe, lo, hi, warm_start)
     except _BudgetExhausted:
-        rank = probe.smallest_reached()
-        if rank is None:
+        assert budget is not None  # only a budget runs out
+        reached = probe.smallest_reached()
+        if reached is None:
             probe.separable(hi)
-            rank = hi
+            reached = hi
+        rank = reached
         message = (
             f"the rank search used up its budget ({budget.describe()}): rank {rank} reaches epsilon, "
             f"so R* <= {rank}; smaller ranks were not all tried"
