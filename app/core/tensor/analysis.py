@@ -65,11 +65,10 @@ def warm_start_from(analysis: Analysis) -> WarmStart:
     """An analysis's CP decomposition as the warm start of the next analysis of the same agents."""
     rank = analysis.cp_rank
     cp = analysis.cp
-    return WarmStart(
-        rank,
-        np.asarray(cp.weights, dtype=float),
-        tuple(np.asarray(f, dtype=float).reshape(-1, rank) for f in (cp.U, cp.V, cp.W)),
-    )
+    if rank is None or cp is None:
+        raise ValueError("an analysis without its CP rank and factors (detail=full) gives no warm start")
+    u, v, w = (np.asarray(f, dtype=float).reshape(-1, rank) for f in (cp.U, cp.V, cp.W))
+    return WarmStart(rank, np.asarray(cp.weights, dtype=float), (u, v, w))
 
 
 # ---------------------------------------------------------------- detector scoring
