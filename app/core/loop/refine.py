@@ -135,7 +135,10 @@ def _deferred_reason(config: SolveConfig, n_agents: int) -> str | None:
 
 def _rank(record: IterationRecord) -> tuple[int, int, int]:
     """Smaller is better: exact conflicts, then agents failing, then sum of costs."""
-    return (record.n_conflicts, -sum(record.success.values()), record.analysis.sum_of_costs)
+    cost = record.analysis.sum_of_costs
+    if cost is None:
+        raise ValueError(f"iteration {record.index} has an analysis without the instance (no sum of costs)")
+    return (record.n_conflicts, -sum(record.success.values()), cost)
 
 
 class _Run:
@@ -288,7 +291,7 @@ class _Run:
             final_plans, report = outcome.plans, outcome.report
             timings["repair"] = time.perf_counter() - started
         repaired = report is not None and bool(report.changed_agents)
-        if repaired:
+        if report is not None and repaired:
             started = time.perf_counter()
             # plans longer than the horizon (a soft one) make another tensor: no warm start from the loop's
             warm = self.warm_start if report.fits_horizon else None
@@ -356,7 +359,7 @@ class _Given:
         self.on_agent: dict[str, list[int]] = {}  # the reservations held on each agent
         for k, c in enumerate(self.items):
             self.by_agent.setdefault(c.agent, []).append(k)
-            if c.kind == "reserve":
+            if c.kind == "reserve" and c.other is not None:
                 self.on_agent.setdefault(c.other, []).append(k)
         self.previous = previous
         self.cells: np.ndarray | None = None  # (N, T+1, 2), read from the previous analysis when first needed
@@ -366,7 +369,10 @@ class _Given:
 
     def replanned(self, plans: dict[str, list[str]]) -> None:
         if self.cells is None:
-            self.cells = np.array(self.previous.analysis.positions, dtype=np.int64)
+            positions = self.previous.analysis.positions if self.previous is not None else None
+            if positions is None:
+                raise ValueError("reservations are refreshed from the previous iteration's positions: it has none")
+            self.cells = np.array(positions, dtype=np.int64)
         rows = {aid: k for k, aid in enumerate(self.instance.agent_ids)}
         agents = tuple(self.instance.agent(aid) for aid in plans)
         alone = simulate(self.instance.model_copy(update={"agents": agents}), plans).positions
