@@ -13,6 +13,8 @@ The built-in planner reads the structured fields; an LLM reads ``text``. Kinds:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from pydantic import BaseModel
 
@@ -95,6 +97,10 @@ class _Priority:
     def key(self, aid: str) -> tuple[int, int, int]:
         return (self.levels.get(aid, 0), -self.slack[aid], -self.order[aid])
 
+    def position(self, aid: str) -> int:
+        """The agent's place in the instance order."""
+        return self.order[aid]
+
     def split(self, pair) -> tuple[str, str]:
         a, b = pair
         yields = min(pair, key=self.key)
@@ -129,7 +135,7 @@ def next_constraints(
     iteration: int = 1,
     cap: int = 15,
     levels: dict[str, int] | None = None,
-    raised: list[tuple[str, str]] = (),
+    raised: Sequence[tuple[str, str]] = (),
     positions=None,
 ) -> ConstraintStep:
     """One step of the rules above: priorities updated from broken reservations, reservations refreshed,
@@ -137,15 +143,15 @@ def next_constraints(
     positions = _positions(instance, plans, analysis, positions)
     at = _cell_reader(instance, positions)
     priority = _Priority(instance, levels)
-    raised = [tuple(p) for p in raised]
+    pairs: list[tuple[str, str]] = [(a, b) for a, b in raised]
     for me, other in _broken_reservations(conflicts, in_force, at):
-        if (other, me) not in raised and (me, other) not in raised and priority.key(me) < priority.key(other):
+        if (other, me) not in pairs and (me, other) not in pairs and priority.key(me) < priority.key(other):
             priority.levels[me] = priority.levels.get(other, 0) + 1
-            raised.append((me, other))
+            pairs.append((me, other))
     kept = [
         _refreshed(c, at) if c.kind == "reserve" else c
         for c in in_force
-        if c.kind != "reserve" or priority.key(c.agent) < priority.key(c.other)
+        if c.kind != "reserve" or priority.key(c.agent) < priority.key(_holder(c))
     ]
     new = generate_constraints(
         instance,
@@ -159,9 +165,9 @@ def next_constraints(
         positions=positions,
     )
     merged = merge_constraints(kept, new, cap)
-    replan = sorted({c.agent for c in merged if c.iteration == iteration}, key=priority.order.get)
+    replan = sorted({c.agent for c in merged if c.iteration == iteration}, key=priority.position)
     return ConstraintStep(
-        constraints=merged, replan=replan, levels={a: v for a, v in priority.levels.items() if v}, raised=raised
+        constraints=merged, replan=replan, levels={a: v for a, v in priority.levels.items() if v}, raised=pairs
     )
 
 
@@ -190,8 +196,8 @@ def replan_rounds(
     depth: dict[str, int] = {}
     for aid in sorted(agents, key=priority.key, reverse=True):  # the agents it waits for come first
         depth[aid] = 1 + max((depth[o] for o in after[aid]), default=-1)
-    rounds = [[] for _ in range(max(depth.values(), default=-1) + 1)]
-    for aid in sorted(agents, key=priority.order.get):
+    rounds: list[list[str]] = [[] for _ in range(max(depth.values(), default=-1) + 1)]
+    for aid in sorted(agents, key=priority.position):
         rounds[depth[aid]].append(aid)
     return rounds
 
@@ -220,8 +226,15 @@ def _passing_by(positions: np.ndarray, ids: list[str], me: str, other: str, t: i
     return [ids[i] for i in close.tolist() if ids[i] not in (me, other)]
 
 
+def _holder(c: Constraint) -> str:
+    """The agent a reservation holds (its ``other``)."""
+    if c.other is None:
+        raise ValueError(f"a reserve constraint of agent {c.agent} at t={c.t} names no other agent")
+    return c.other
+
+
 def _refreshed(c: Constraint, at) -> Constraint:
-    return c.model_copy(update={"path": at.route(c.other, c.t, c.until)})
+    return c.model_copy(update={"path": at.route(_holder(c), c.t, c.until)})
 
 
 def _reservation(me: str, other: str, t: int, at, steps: int, iteration: int, wider: Constraint | None) -> Constraint:
@@ -285,7 +298,7 @@ def generate_constraints(
     *,
     detector: str = "exact",
     iteration: int = 1,
-    in_force: list[Constraint] = (),
+    in_force: Sequence[Constraint] = (),
     levels: dict[str, int] | None = None,
     positions=None,
 ) -> list[Constraint]:
@@ -323,9 +336,9 @@ def generate_constraints(
         else:  # residual: no cell
             cell = at(me, t)
             out.append(Constraint(kind="avoid", t=t, cell=cell, **made))
-        near = [b for b in boundaries if abs(b - t) <= SYNC_WINDOW]
-        if near:
-            out.append(Constraint(kind="synchronize", t=min(near, key=lambda b: (abs(b - t), b)), **made))
+        bounds = [b for b in boundaries if abs(b - t) <= SYNC_WINDOW]
+        if bounds:
+            out.append(Constraint(kind="synchronize", t=min(bounds, key=lambda b: (abs(b - t), b)), **made))
         key = frozenset(pair)
         if (
             kind == "residual"
@@ -387,13 +400,13 @@ def detections(
 ) -> list[tuple[str, tuple[str, str], int, tuple | None]]:
     """What ``detector`` sees, as (kind, pair, t, cell) sorted by t: the exact conflicts (kind vertex or swap),
     the analysis' residual detections (kind residual, no cell), or both without counting a pair and step twice."""
-    found = []
+    found: list[tuple[str, tuple[str, str], int, tuple | None]] = []
     if detector in ("exact", "union"):
-        found += [(c.kind, tuple(c.agents), c.t, tuple(c.cell)) for c in conflicts]
+        found += [(c.kind, c.agents, c.t, tuple(c.cell)) for c in conflicts]
     if detector in ("residual", "union"):
         exact = {(frozenset(c.agents), c.action_timestep) for c in conflicts} if detector == "union" else set()
         for r in analysis.residual_conflicts:
             if (frozenset(r.agents), r.t) not in exact:
-                found.append(("residual", tuple(r.agents), r.t, None))
+                found.append(("residual", r.agents, r.t, None))
     found.sort(key=lambda d: d[2])
     return found
