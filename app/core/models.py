@@ -130,6 +130,8 @@ class Constraint(BaseModel):
 def render(c: Constraint) -> str:
     """The paper's text templates, filled in."""
     if c.kind == "avoid":
+        if c.cell is None:
+            raise ValueError(f"an avoid constraint of agent {c.agent} at t={c.t} names no cell")
         x, y = c.cell
         return (
             f"AVOID position ({x},{y}) at timestep {c.t}. Robot {c.other} will be there. "
@@ -514,29 +516,29 @@ class IterationRecord(IterationBase):
     reserved paths and texts, its planner calls with their prompts and answers, and the analysis with its CP
     factors (when the solve kept them: ``keep_cp_factors``)."""
 
-    planner_calls: list[PlannerCall]
+    planner_calls: list[PlannerCall]  # type: ignore[assignment]  # pydantic narrows the field; lists are invariant
     constraints: list[Constraint]  # what the agents were given this iteration
     next_constraints: list[Constraint]  # all constraints in force for the next iteration
 
     @computed_field
     @property
     def plans(self) -> dict[str, list[str]]:
-        return IterationBase.plans.fget(self)
+        return super().plans
 
     @computed_field
     @property
     def positions(self) -> list[list[list[int]]]:
-        return IterationBase.positions.fget(self)
+        return super().positions
 
     @computed_field
     @property
     def conflicts(self) -> list[Conflict]:
-        return IterationBase.conflicts.fget(self)
+        return super().conflicts
 
     @computed_field
     @property
     def residual_conflicts(self) -> list[ResidualConflict]:
-        return IterationBase.residual_conflicts.fget(self)
+        return super().residual_conflicts
 
 
 class RepairReport(BaseModel):
