@@ -63,6 +63,7 @@ async def get_job(job: JobDep, services: ServicesDep) -> JobPublic:
 
 @router.get(
     "/{job_id}/plans",
+    operation_id="get_plans",
     response_model=PlansPublic,
     responses={
         **NOT_FOUND,
