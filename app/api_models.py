@@ -130,6 +130,33 @@ class JobUsage(BaseModel):
     completion_tokens: int = 0
 
 
+class LLMProfilePublic(BaseModel):
+    """One LLM profile as GET /llm/profiles lists it: never a key, nor the variable that holds it."""
+
+    name: str
+    kind: str  # "openai" or "azure"
+    base_url: str | None = None
+    model: str | None = None
+    api_version: str | None = None
+    deployment: str | None = None
+    temperature: float | None = None
+    max_completion_tokens: int | None = None
+    reasoning_effort: str | None = None
+    structured_output: bool | None = None
+    price_input_per_mtok: float | None = None  # US dollars per million tokens; null: no price, cost unknown
+    price_cached_input_per_mtok: float | None = None
+    price_output_per_mtok: float | None = None
+    max_in_flight: int | None = None
+    requests_per_minute: int | None = None
+    tokens_per_minute: int | None = None
+
+
+class LLMProfilesPublic(BaseModel):
+    data: list[LLMProfilePublic]
+    default: str  # the profile a solve that names none runs with
+    source: Literal["file", "environment"]  # TENSORCOORD_LLM_PROFILES, or the server's variables
+
+
 class JobLinks(BaseModel):
     self: str
     iterations: str

@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument("--profile", help="an LLM profile of TENSORCOORD_LLM_PROFILES (it decides the planner's kind)")
     p.add_argument(
         "--fallback",
         choices=["wait", "builtin"],
@@ -327,12 +328,25 @@ def _solve_config(args):
         rank_time_limit=args.rank_time_limit,
         keep_cp_factors=args.keep_cp_factors,
     )
-    if args.model:
-        fields["llm"] = {"model": args.model}
+    llm = {"model": args.model, "profile": args.profile}
+    fields["llm"] = {name: value for name, value in llm.items() if value}
     try:
-        return SolveConfig(**fields)
+        config = SolveConfig(**fields)
     except ValidationError as exc:
-        raise CliError(_first_error(exc))
+        raise CliError(_first_error(exc)) from None
+    return _with_profile(config)
+
+
+def _with_profile(config):
+    """The config with the planner kind its profile gives; a bad profile is a CliError naming it."""
+    from app.llm.profiles import ProfileError, check_solve_profile
+
+    try:
+        return config.model_copy(update={"planner": check_solve_profile(config.planner, config.llm.profile)})
+    except KeyError as exc:
+        raise CliError(f"--profile: {exc.args[0]}") from None
+    except (ProfileError, ValueError) as exc:
+        raise CliError(str(exc)) from None
 
 
 def _first_error(exc) -> str:
@@ -439,6 +453,7 @@ def cmd_serve(args) -> int:
     from app.service.settings import Settings
 
     settings = Settings()
+    _check_profiles()
     try:
         lock = None if settings.distributed else DatabaseLock.for_url(settings.database_url)
         if lock is not None:  # before the application is loaded: a second server answers at once
@@ -455,6 +470,7 @@ def cmd_worker(args) -> int:
     from app.service.settings import Settings
 
     settings = Settings()
+    _check_profiles()
     if not settings.distributed:
         raise CliError(
             "the worker needs a PostgreSQL database: set TENSORCOORD_DATABASE_URL=postgresql+psycopg://"
@@ -474,6 +490,16 @@ def cmd_worker(args) -> int:
     configure_logging(settings.log_level, settings.log_format)
     asyncio.run(run_worker(settings, args.concurrency or settings.max_concurrent_jobs))
     return 0
+
+
+def _check_profiles() -> None:
+    """A bad TENSORCOORD_LLM_PROFILES file stops the start with one line naming the file, profile and field."""
+    from app.llm.profiles import ProfileError, load_profiles
+
+    try:
+        load_profiles()
+    except ProfileError as exc:
+        raise CliError(str(exc)) from None
 
 
 def cmd_db_upgrade(args) -> int:

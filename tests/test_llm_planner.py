@@ -173,6 +173,7 @@ def test_settings_resolve_from_env_then_overrides(monkeypatch):
     for name in ("MODEL", "TEMPERATURE", "MAX_TOKENS", "TIMEOUT", "RETRIES", "CONCURRENCY"):
         monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
     assert LLMEnvironment.read().settings(LLMSettings()).model_dump() == {
+        "profile": None,
         "model": None,
         "temperature": 0.2,
         "max_tokens": 500,

@@ -306,6 +306,9 @@ class LLMSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    profile: str | None = Field(
+        default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="a profile of TENSORCOORD_LLM_PROFILES"
+    )
     model: str | None = None
     temperature: float | None = Field(default=None, ge=0.0, le=2.0)
     max_tokens: int | None = Field(default=None, ge=16, le=32768)

@@ -53,6 +53,7 @@ from app.core.loop.planner import AgentProblem, Planner, PlannerCall, PlanResult
 from app.core.models import LLMSettings, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.profiles import Prices, key_variables, select_profile
 from app.llm.retry import retry_after_seconds
 
 ENV_PREFIX = "TENSORCOORD_LLM_"
@@ -112,7 +113,7 @@ class LLMEnvironment:
             {
                 name: value
                 for name, value in os.environ.items()
-                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES
+                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES or name in key_variables()
             },
             budget_directory,
         )
@@ -424,6 +425,8 @@ class LLMPlanner:
         kind: Literal["openai", "azure"] = "openai",
         fallback: Literal["wait", "builtin"] = "wait",
         environment: LLMEnvironment | None = None,
+        prices: Prices | None = None,
+        profile: str | None = None,
     ):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
@@ -437,6 +440,8 @@ class LLMPlanner:
             )
         self.name = kind
         self.fallback = fallback
+        self.prices = prices  # None: the cost of a call is unknown
+        self.profile = profile
         self._client = _make_client(kind, self.settings, environment)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
         self._budget = environment.budget()
@@ -686,12 +691,41 @@ def _describe_error(exc: openai.APIError) -> str:
 
 def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = None) -> Planner:
     """The planner ``config.planner`` names: ``builtin`` (with ``config.noise``), ``openai`` or ``azure``
-    (with ``config.llm`` over ``llm_environment``, by default this process' environment read now)."""
-    if config.planner == "builtin":
+    (with ``config.llm`` over ``llm_environment``, by default this process' environment read now). A profile
+    (``config.llm.profile``, or the default one of a profiles file) gives the LLM planner its kind, endpoint,
+    settings, prices and request budget (:mod:`app.llm.profiles`)."""
+    if config.planner == "builtin" and config.llm.profile is None:
         return BuiltinPlanner(noise=config.noise)
-    if config.planner in ("openai", "azure"):
-        return LLMPlanner(config.llm, kind=config.planner, fallback=config.fallback, environment=llm_environment)
+    if config.planner in ("builtin", "openai", "azure"):
+        environment = llm_environment or LLMEnvironment.read()
+        try:
+            selection = select_profile(config.llm.profile, environment.variables)
+        except KeyError as exc:
+            raise ValueError(f"config.llm.profile: {exc.args[0]}") from None
+        kind = selection.profile.kind if selection.from_file or config.planner == "builtin" else config.planner
+        if selection.from_file:
+            missing = selection.profile.missing_key(environment.variables)
+            if missing:
+                raise ValueError(missing)
+            environment = LLMEnvironment(selection.variables, _profile_budget(environment, selection.profile.name))
+        return LLMPlanner(
+            config.llm,
+            kind=kind,
+            fallback=config.fallback,
+            environment=environment,
+            prices=selection.profile.prices,
+            profile=selection.profile.name,
+        )
     raise ValueError(f"planner: '{config.planner}' is not a planner (expected builtin, openai or azure)")
+
+
+def _profile_budget(environment: LLMEnvironment, profile: str) -> str | None:
+    """Each profile's own request budget, under the server's budget directory (its limits are its own)."""
+    if environment.budget_directory is None:
+        return None
+    directory = os.path.join(environment.budget_directory, f"profile-{profile}")
+    os.makedirs(directory, exist_ok=True)
+    return directory
 
 
 async def solve_with_planner(

@@ -17,6 +17,7 @@ from fastapi.openapi.utils import get_openapi
 from app.core.mapf.repair import warm_up
 from app.llm.budget import make_budget_directory
 from app.llm.planner import LLMEnvironment
+from app.llm.profiles import load_profiles
 from app.service.compute import AnalysisPool
 from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
 from app.service.deps import Services
@@ -26,7 +27,7 @@ from app.service.lock import DatabaseLock
 from app.service.metrics import Metrics
 from app.service.middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
 from app.service.repository import Repository
-from app.service.routes import analyze, dashboard, health, instances, jobs, presets, solve
+from app.service.routes import analyze, dashboard, health, instances, jobs, llm, presets, solve
 from app.service.routes import metrics as metrics_route
 from app.service.routes.health import package_version
 from app.service.runner import JobRunner
@@ -76,6 +77,7 @@ async def lifespan(app: FastAPI):
         budget_directory = make_budget_directory()
         stack.callback(shutil.rmtree, budget_directory, ignore_errors=True)
         LLMEnvironment.read(budget_directory).budget()  # a malformed limit stops the start, naming the variable
+        load_profiles()  # as does a bad profiles file, naming the file, the profile and the field
         events, runner = _jobs_machinery(settings, repository, budget_directory)
         metrics = Metrics(repository)
         analysis = AnalysisPool(
@@ -121,7 +123,7 @@ def _jobs_machinery(
 
 
 def _include_routers(app: FastAPI) -> None:
-    for module in (solve, jobs, analyze, presets, instances):
+    for module in (solve, jobs, analyze, presets, instances, llm):
         app.include_router(module.router, responses=COMMON_RESPONSES)
     app.include_router(health.router)
     app.include_router(metrics_route.router)

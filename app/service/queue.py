@@ -33,6 +33,7 @@ from procrastinate.worker import Worker
 
 from app.llm.budget import make_budget_directory
 from app.llm.planner import LLMEnvironment
+from app.llm.profiles import load_profiles
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
 from app.service.models import JobStatus
@@ -134,6 +135,7 @@ class SolveWorker:
         self._lifeline = Lifeline(self._context)
         self._budget_directory = make_budget_directory()  # this worker's LLM request budget
         LLMEnvironment.read(self._budget_directory).budget()  # a malformed limit stops the start, naming it
+        load_profiles()  # as does a bad profiles file
 
     def close(self) -> None:
         self._lifeline.close()

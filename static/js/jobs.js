@@ -20,6 +20,23 @@ async function loadPresets() {
   }
 }
 
+// The LLM profiles (GET /llm/profiles): choosing one runs its LLM planner, whatever the planner field says.
+function profileLabel(p) {
+  const price = p.price_input_per_mtok == null ? "no prices"
+    : `$${p.price_input_per_mtok}/$${p.price_output_per_mtok} per Mtok`;
+  return `${p.name} · ${p.kind} · ${p.model || "no model"} · ${price}`;
+}
+
+async function loadProfiles() {
+  const select = document.getElementById("profile");
+  try {
+    const profiles = (await api("/llm/profiles")).data || [];
+    select.append(...profiles.map((p) => el("option", { value: p.name, text: profileLabel(p) })));
+  } catch (err) {
+    document.getElementById("solve-error").textContent = `Could not load the LLM profiles: ${err.message}`;
+  }
+}
+
 function sourceChanged() {
   const preset = document.getElementById("source-preset").checked;
   document.getElementById("preset-fields").hidden = !preset;
@@ -41,6 +58,7 @@ function solveBody(form) {
     repair: form.repair.value,
     noise: number("noise"),
   };
+  if (form.profile.value) config.llm = { profile: form.profile.value };
   if (document.getElementById("source-preset").checked) {
     return { preset: form.preset.value, seed: number("seed"), config };
   }
@@ -136,5 +154,6 @@ document.addEventListener("DOMContentLoaded", () => {
   document.getElementById("solve-form").addEventListener("submit", submitSolve);
   document.getElementById("api-key").addEventListener("change", refreshRuns);
   loadPresets();
+  loadProfiles();
   refreshRuns();
 });

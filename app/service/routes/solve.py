@@ -17,6 +17,7 @@ from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
 from app.llm.planner import LLMEnvironment
+from app.llm.profiles import ProfileError, check_solve_profile, select_profile
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
 from app.service.models import Job, job_links
@@ -64,16 +65,29 @@ def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -
 
 
 def check_planner_settings(config, *, distributed: bool) -> None:
-    """An LLM planner needs a model, from the request or the server's environment: refuse early, not later.
+    """An LLM planner needs a known profile and a model, from the request, the profile or the server's
+    environment: refuse early, not later. A named profile decides the planner's kind (``config.planner`` is
+    set to it).
 
-    Distributed, the workers' environment holds the LLM settings, which the API cannot see: a worker
-    without a model fails the job with that message instead."""
-    if config.planner == "builtin" or distributed:
+    Distributed without a profiles file, the workers' environment holds the LLM settings, which the API cannot
+    see: a worker without a model fails the job with that message instead."""
+    try:
+        config.planner = check_solve_profile(config.planner, config.llm.profile)
+        if config.planner == "builtin":
+            return
+        selection = select_profile(config.llm.profile, LLMEnvironment.read().variables)
+    except KeyError as exc:
+        raise DomainError("config.llm.profile", exc.args[0]) from None
+    except ProfileError as exc:
+        raise DomainError("config.llm.profile", str(exc)) from None
+    except ValueError as exc:
+        raise DomainError("config.planner", str(exc)) from None
+    if distributed and not selection.from_file:
         return
     try:
-        resolved = LLMEnvironment.read().settings(config.llm)
+        resolved = LLMEnvironment(selection.variables).settings(config.llm)
     except ValueError as exc:
-        raise DomainError("config.llm", str(exc))
+        raise DomainError("config.llm", str(exc)) from None
     if not resolved.model:
         raise DomainError(
             "config.llm.model",
