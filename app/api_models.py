@@ -128,6 +128,7 @@ class JobUsage(BaseModel):
     planner_calls: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    cost_usd: float | None = None  # US dollars from the profiles' prices; null when no call had a price
 
 
 class LLMProfilePublic(BaseModel):
@@ -252,6 +253,7 @@ class IterationSummary(BaseModel):
     n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    cost_usd: float | None = None
     timings: dict[str, Any]
     link: str
 

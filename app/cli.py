@@ -403,6 +403,9 @@ def format_solve(result) -> str:
     if failing:  # of the final plans, repaired or not
         lines.append(f"tasks not done: {_agent_list(failing)}")
     calls = [c for record in result.iterations for c in record.planner_calls]
+    llm_calls = [c for c in calls if c.profile is not None]
+    if llm_calls:
+        lines.append(_usage_line(llm_calls))
     fallbacks = [c for c in calls if c.fallback]
     if fallbacks:
         lines.append(
@@ -421,6 +424,18 @@ def format_solve(result) -> str:
     for agent_id, actions in result.final_plans.items():
         lines.append(f"  {agent_id}: {' '.join(_runs(actions))}")
     return "\n".join(lines)
+
+
+def _usage_line(calls) -> str:
+    from app.core.models import total_cost
+
+    cost = total_cost(c.cost_usd for c in calls)
+    profiles = ", ".join(sorted({c.profile for c in calls}))
+    return (
+        f"LLM usage (profile {profiles}): {len(calls)} calls, {sum(c.prompt_tokens or 0 for c in calls)} prompt + "
+        f"{sum(c.completion_tokens or 0 for c in calls)} completion tokens, "
+        f"cost {'unknown (no prices)' if cost is None else f'${cost:.6f}'}"
+    )
 
 
 _LISTED_AGENTS = 20  # a longer list of changed agents is cut: --json has all of them

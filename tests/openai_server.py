@@ -37,6 +37,7 @@ class Reply:
     completion_tokens: int = 5
     body: str | None = None  # sent as is instead of a chat completion (a broken endpoint)
     headers: dict[str, str] | None = None  # for an error: instead of a 5 ms retry-after-ms
+    cached_tokens: int | None = None  # of the prompt tokens, reported in usage.prompt_tokens_details when set
 
 
 Script = Iterable["Reply | str"] | Callable[[dict[str, Any]], "Reply | str"]
@@ -171,6 +172,13 @@ class OpenAIServer:
 
 
 def completion(model: str, reply: Reply) -> dict[str, Any]:
+    body = _completion(model, reply)
+    if reply.cached_tokens is not None:
+        body["usage"]["prompt_tokens_details"] = {"cached_tokens": reply.cached_tokens}
+    return body
+
+
+def _completion(model: str, reply: Reply) -> dict[str, Any]:
     return {
         "id": "chatcmpl-test",
         "object": "chat.completion",

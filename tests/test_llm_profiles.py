@@ -154,3 +154,60 @@ async def test_profiles_are_listed_without_keys_and_unknown_names_are_422(client
     job = (await client.get(f"/jobs/{queued.json()['job_id']}")).json()
     assert job["config"]["planner"] == "openai" and job["config"]["llm"]["profile"] == "beta"
     await client.post(f"/jobs/{job['id']}/cancel")
+
+
+# ---------------------------------------------------------------- cost
+
+PRICED = """
+[profiles.priced]
+base_url = "{url}"
+model = "priced-model"
+price_input_per_mtok = 2.0
+price_cached_input_per_mtok = 0.5
+price_output_per_mtok = 8.0
+
+[profiles.free]
+base_url = "{url}"
+model = "free-model"
+"""
+# One request of the test server: 10 prompt tokens of which 4 cached, 5 completion tokens.
+REQUEST_COST = (6 * 2.0 + 4 * 0.5 + 5 * 8.0) / 1e6
+
+
+def test_cost_is_uncached_input_plus_cached_input_plus_output():
+    from app.llm.profiles import Prices
+
+    prices = Prices(input_per_mtok=2.0, output_per_mtok=8.0, cached_input_per_mtok=0.5)
+    assert prices.cost_usd(10, 5, 4) == pytest.approx(REQUEST_COST)
+    assert Prices(input_per_mtok=2.0, output_per_mtok=8.0).cost_usd(10, 5, 4) == pytest.approx(60 / 1e6)
+    assert prices.cost_usd(1_000_000, 0) == pytest.approx(2.0)
+
+
+async def test_a_solve_counts_its_cost_per_call_iteration_and_job(client, tmp_path, monkeypatch):
+    """Every answer is no plan: each agent's call is two requests (the follow-up), each priced as its tokens."""
+    from conftest import wait_for_job
+    from openai_server import Reply
+
+    with OpenAIServer(lambda request: Reply(content="no plan here", cached_tokens=4)) as server:
+        monkeypatch.setenv("TENSORCOORD_LLM_PROFILES", write(tmp_path, PRICED.format(url=server.base_url)))
+        jobs = {}
+        for name in ("priced", "free"):
+            config = {"max_iterations": 1, "repair": "none", "llm": {"profile": name, "retries": 0}}
+            accepted = await client.post("/solve", json={"instance": INSTANCE.to_json(), "config": config})
+            jobs[name] = await wait_for_job(client, accepted.json()["job_id"])
+        priced, free = jobs["priced"], jobs["free"]
+        assert priced["status"] == "succeeded", priced["error"]
+        assert priced["usage"]["cost_usd"] == pytest.approx(2 * 2 * REQUEST_COST)
+        assert free["usage"]["cost_usd"] is None and free["usage"]["prompt_tokens"] == 2 * 2 * 10
+        summary = (await client.get(f"/jobs/{priced['id']}/iterations")).json()["data"][0]
+        assert summary["cost_usd"] == pytest.approx(4 * REQUEST_COST)
+        calls = (await client.get(f"/jobs/{priced['id']}/iterations/1/planner-calls")).json()["data"]
+        assert [(c["profile"], c["cached_tokens"]) for c in calls] == [("priced", 8), ("priced", 8)]
+        assert all(c["cost_usd"] == pytest.approx(2 * REQUEST_COST) for c in calls)
+        metrics = (await client.get("/metrics")).text
+        assert 'tensorcoord_llm_profile_cost_usd_total{profile="priced"}' in metrics
+        line = next(
+            x for x in metrics.splitlines() if x.startswith('tensorcoord_llm_profile_cost_usd_total{profile="priced"}')
+        )
+        assert float(line.split()[-1]) == pytest.approx(4 * REQUEST_COST)
+        assert 'tensorcoord_llm_profile_calls_total{profile="free"} 2.0' in metrics

@@ -350,6 +350,9 @@ class PlannerCallSummary(BaseModel):
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
+    cached_tokens: int | None = None  # of the prompt tokens, those the endpoint served from its prompt cache
+    cost_usd: float | None = None  # from the profile's prices; None without prices (or for the built-in planner)
+    profile: str | None = None  # the LLM profile (app.llm.profiles) the call was made with
     retries: int = 0
     error: str | None = None
     fallback: Literal["wait", "builtin"] | None = None
@@ -382,6 +385,7 @@ class IterationBase(BaseModel):
     replanned: list[str] = Field(default_factory=list)  # the agents asked this iteration; the others kept their plans
     prompt_tokens: int = 0  # summed over this iteration's planner calls (0 for the built-in planner)
     completion_tokens: int = 0
+    cost_usd: float | None = None  # summed over the calls with a cost; None when none has one
     priorities: dict[str, int] = Field(default_factory=dict)  # raised priority levels in force next (0 if absent)
     raised: list[tuple[str, str]] = Field(default_factory=list)  # (agent, agent it outranks) order changes so far
 
@@ -474,6 +478,12 @@ class RepairReport(BaseModel):
     nodes_expanded: int = 0
     seconds: float = 0.0
     message: str = ""
+
+
+def total_cost(costs) -> float | None:
+    """The sum of the costs that are known, or None when none is (no prices)."""
+    known = [c for c in costs if c is not None]
+    return sum(known) if known else None
 
 
 class SolveResult(BaseModel):

@@ -408,6 +408,7 @@ class _Exchange:
     prompt_tokens: int | None
     completion_tokens: int | None
     retries: int
+    cached_tokens: int | None = None
 
 
 class LLMPlanner:
@@ -481,11 +482,12 @@ class LLMPlanner:
                 model=self.settings.model,
                 iteration=problem.iteration,
                 latency_ms=latency,
+                profile=self.profile,
             )
             if k == 0:  # the one request is recorded once, on the first agent
                 call.prompt = _transcript([_message("user", prompt)])
                 call.response = exchange.text
-                _add_usage(call, exchange)
+                _add_usage(call, exchange, self.prices)
             actions = per_agent.get(problem.agent_id)
             agent_error = error
             if isinstance(actions, AnswerError):
@@ -504,12 +506,16 @@ class LLMPlanner:
     async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
         messages = [_message("user", agent_prompt(problem))]
         call = PlannerCall(
-            agent_id=problem.agent_id, planner=self.name, model=self.settings.model, iteration=problem.iteration
+            agent_id=problem.agent_id,
+            planner=self.name,
+            model=self.settings.model,
+            iteration=problem.iteration,
+            profile=self.profile,
         )
         answers: list[str] = []
         for attempt in range(2):
             exchange, error = await self._exchange(messages)
-            _add_usage(call, exchange)
+            _add_usage(call, exchange, self.prices)
             if exchange.text is not None:
                 answers.append(exchange.text)
             call.prompt = _transcript(messages)
@@ -569,6 +575,7 @@ class LLMPlanner:
             prompt_tokens=getattr(usage, "prompt_tokens", None),
             completion_tokens=getattr(usage, "completion_tokens", None),
             retries=attempt,
+            cached_tokens=getattr(getattr(usage, "prompt_tokens_details", None), "cached_tokens", None),
         )
         if not text or not text.strip():
             return exchange, "the endpoint returned empty content"
@@ -664,12 +671,19 @@ def _transcript(messages: list[dict]) -> str:
     return "\n\n".join(f"[{m['role']}]\n{m['content']}" for m in [_message("system", SYSTEM_PROMPT)] + messages)
 
 
-def _add_usage(call: PlannerCall, exchange: _Exchange) -> None:
+def _add_usage(call: PlannerCall, exchange: _Exchange, prices: Prices | None) -> None:
     call.retries += exchange.retries
     if exchange.prompt_tokens is not None:
         call.prompt_tokens = (call.prompt_tokens or 0) + exchange.prompt_tokens
     if exchange.completion_tokens is not None:
         call.completion_tokens = (call.completion_tokens or 0) + exchange.completion_tokens
+    if exchange.cached_tokens is not None:
+        call.cached_tokens = (call.cached_tokens or 0) + exchange.cached_tokens
+    if prices is not None and (exchange.prompt_tokens is not None or exchange.completion_tokens is not None):
+        cost = prices.cost_usd(
+            exchange.prompt_tokens or 0, exchange.completion_tokens or 0, exchange.cached_tokens or 0
+        )
+        call.cost_usd = (call.cost_usd or 0.0) + cost
 
 
 def _retryable(exc: openai.APIError) -> bool:

@@ -87,6 +87,7 @@ class StoredMetrics(Collector):
             snapshot.iteration_durations,
         )
         yield from _planner_metrics(snapshot.planner)
+        yield from _profile_metrics(snapshot.profiles)
         yield _histogram(
             f"{PREFIX}_planner_latency_seconds",
             "one planner call (its retries included), by planner and model",
@@ -104,6 +105,22 @@ class StoredMetrics(Collector):
             "webhook attempts waiting to be sent",
             value=snapshot.deliveries_by_status.get("pending", 0),
         )
+
+
+def _profile_metrics(rows: dict[str, dict[str, Any]]) -> Iterator[Metric]:
+    calls = CounterMetricFamily(f"{PREFIX}_llm_profile_calls", "LLM planner calls by profile", labels=["profile"])
+    tokens = CounterMetricFamily(
+        f"{PREFIX}_llm_profile_tokens", "LLM tokens by profile and kind", labels=["profile", "kind"]
+    )
+    cost = CounterMetricFamily(
+        f"{PREFIX}_llm_profile_cost_usd", "LLM cost in US dollars by profile (from its prices)", labels=["profile"]
+    )
+    for profile, row in rows.items():
+        calls.add_metric([profile], row["calls"])
+        tokens.add_metric([profile, "prompt"], row["prompt_tokens"])
+        tokens.add_metric([profile, "completion"], row["completion_tokens"])
+        cost.add_metric([profile], row["cost_usd"])
+    yield from (calls, tokens, cost)
 
 
 def _planner_metrics(rows: dict[tuple[str, str], dict[str, Any]]) -> Iterator[Metric]:

@@ -83,6 +83,7 @@ class Job(JobBase, table=True):
     planner_calls: int = 0  # totals over the stored iterations
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    cost_usd: float | None = None  # NULL: no call had a price
 
 
 class Iteration(SQLModel, table=True):
@@ -105,6 +106,7 @@ class Iteration(SQLModel, table=True):
     n_replanned: int = 0  # the agents asked (one planner call each)
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    cost_usd: float | None = None
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
     cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
@@ -132,6 +134,9 @@ class PlannerCallRow(SQLModel, table=True):
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
+    cached_tokens: int | None = None
+    cost_usd: float | None = None
+    profile: str | None = Field(default=None, max_length=64)
     retries: int = 0
     error: str | None = Field(default=None, sa_type=Text)
     fallback: str | None = Field(default=None, max_length=16)
@@ -203,7 +208,10 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
         "usage": JobUsage(
-            planner_calls=job.planner_calls, prompt_tokens=job.prompt_tokens, completion_tokens=job.completion_tokens
+            planner_calls=job.planner_calls,
+            prompt_tokens=job.prompt_tokens,
+            completion_tokens=job.completion_tokens,
+            cost_usd=job.cost_usd,
         ),
         "error": job.error,
         "links": job_links(job.id),
@@ -247,6 +255,7 @@ def iteration_summary(row) -> IterationSummary:
         n_replanned=row.n_replanned,
         prompt_tokens=row.prompt_tokens,
         completion_tokens=row.completion_tokens,
+        cost_usd=row.cost_usd,
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
     )
@@ -268,5 +277,6 @@ SUMMARY_COLUMNS = (
     "n_replanned",
     "prompt_tokens",
     "completion_tokens",
+    "cost_usd",
     "timings",
 )

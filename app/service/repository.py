@@ -54,6 +54,7 @@ class MetricsSnapshot:
     planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors, fallbacks
     planner_latency: dict[tuple[str, ...], HistogramCounts]  # by (planner, model)
     deliveries_by_status: dict[str, int] = field(default_factory=dict)
+    profiles: dict[str, dict[str, Any]] = field(default_factory=dict)  # by LLM profile: calls, tokens, cost_usd
 
 
 class Repository:
@@ -364,6 +365,18 @@ class Repository:
             deliveries = dict(
                 session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
             )
+            profile = col(PlannerCallRow.profile)
+            profile_rows = session.exec(
+                select(
+                    profile,
+                    func.count(),
+                    func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
+                    func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+                    func.coalesce(func.sum(col(PlannerCallRow.cost_usd)), 0.0),
+                )
+                .where(profile.is_not(None))
+                .group_by(profile)
+            ).all()
         planner = {
             (name, model_name): {
                 "calls": calls,
@@ -374,7 +387,11 @@ class Repository:
             }
             for name, model_name, calls, prompt, completion, errors, fallbacks in planner_rows
         }
-        return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries)
+        profiles = {
+            name: {"calls": calls, "prompt_tokens": prompt, "completion_tokens": completion, "cost_usd": float(cost)}
+            for name, calls, prompt, completion, cost in profile_rows
+        }
+        return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries, profiles)
 
     # ------------------------------------------------------------ iterations
 
@@ -516,14 +533,15 @@ def _encoded(text: str | None) -> bytes | None:
 def _count_usage(session: Session, job: Job) -> None:
     """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
     session.flush()
-    calls, prompt, completion = session.exec(
+    calls, prompt, completion, cost = session.exec(
         select(
             func.count(),
             func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
             func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+            func.sum(col(PlannerCallRow.cost_usd)),  # NULL when no call had a price
         ).where(PlannerCallRow.job_id == job.id)
     ).one()
-    job.planner_calls, job.prompt_tokens, job.completion_tokens = calls, prompt, completion
+    job.planner_calls, job.prompt_tokens, job.completion_tokens, job.cost_usd = calls, prompt, completion, cost
 
 
 def _seconds_between(session: Session, start, end):
@@ -571,7 +589,7 @@ def _schedule_webhook(session: Session, job_id: str) -> None:
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
     data = record.model_dump(
-        mode="json", include={"timings", "priorities", "raised", "prompt_tokens", "completion_tokens"}
+        mode="json", include={"timings", "priorities", "raised", "prompt_tokens", "completion_tokens", "cost_usd"}
     )
     row = Iteration(
         job_id=job_id,
@@ -622,6 +640,7 @@ def _record_fields(row: Iteration, calls: list) -> dict[str, Any]:
         replanned=[call.agent_id for call in calls],
         prompt_tokens=row.prompt_tokens,
         completion_tokens=row.completion_tokens,
+        cost_usd=row.cost_usd,
         priorities=row.priorities or {},
         raised=row.raised or [],
     )

@@ -109,7 +109,8 @@ function configText(job) {
 
 function usageText(usage) {
   const u = usage || {};
-  return `${u.planner_calls || 0} · ${(u.prompt_tokens || 0) + (u.completion_tokens || 0)}`;
+  const cost = u.cost_usd == null ? "" : ` · $${u.cost_usd.toFixed(4)}`;
+  return `${u.planner_calls || 0} · ${(u.prompt_tokens || 0) + (u.completion_tokens || 0)}${cost}`;
 }
 
 function runRow(job) {
@@ -140,7 +141,7 @@ async function refreshRuns() {
       box.replaceChildren(el("div", { class: "state", text: "No runs yet: start a solve above." }));
     } else {
       const head = el("thead", {}, el("tr", {}, ...["Run", "Status", "Configuration", "Iteration", "Conflicts", "CC",
-        "Planner calls · tokens", "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 6 ? "num" : null, text: h }))));
+        "Planner calls · tokens · cost", "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 6 ? "num" : null, text: h }))));
       box.replaceChildren(el("table", { id: "runs-table" }, head, el("tbody", {}, ...jobs.map(runRow))));
     }
   } catch (err) {

@@ -63,7 +63,8 @@ function usageCards(usage) {
   const u = usage || {};
   return [statCard("planner calls", u.planner_calls || 0, "stat-planner-calls"),
           statCard("LLM tokens (prompt / completion)", `${u.prompt_tokens || 0} / ${u.completion_tokens || 0}`,
-                   "stat-tokens")];
+                   "stat-tokens"),
+          statCard("LLM cost", u.cost_usd == null ? "— (no prices)" : `$${u.cost_usd.toFixed(4)}`, "stat-cost")];
 }
 
 function renderRepair(repair) {

@@ -48,7 +48,7 @@ from app.core.loop.builtin_planner import BuiltinPlanner
 from app.core.loop.constraints import detections, next_constraints, refresh_reservations, replan_rounds
 from app.core.loop.planner import AgentProblem, Planner, PlanResult
 from app.core.mapf.repair import repair
-from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult
+from app.core.models import Analysis, Constraint, IterationRecord, SolveConfig, SolveResult, total_cost
 from app.core.simulate import simulate, single_agent_instance
 from app.core.tensor.analysis import analyze_with_warm_start
 from app.core.tensor.rank_search import WarmStart
@@ -203,6 +203,7 @@ class _Run:
             replanned=[c.agent_id for c in calls],
             prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
             completion_tokens=sum(c.completion_tokens or 0 for c in calls),
+            cost_usd=total_cost(c.cost_usd for c in calls),
             priorities=step.levels if step else (previous.priorities if previous else {}),
             raised=step.raised if step else (previous.raised if previous else []),
         )
