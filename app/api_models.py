@@ -120,6 +120,7 @@ class JobResultSummary(BaseModel):
     best_iteration: int
     sum_of_costs: int
     makespan: int
+    loop_stopped: str | None = None  # why the refinement loop stopped: convergence, max_iterations, a cap, ...
 
 
 class JobUsage(BaseModel):

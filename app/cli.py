@@ -95,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
     p.add_argument("--profile", help="an LLM profile of TENSORCOORD_LLM_PROFILES (it decides the planner's kind)")
+    p.add_argument("--max-total-tokens", type=int, help="LLM tokens the solve may spend (the loop stops before)")
+    p.add_argument("--max-cost-usd", type=float, help="US dollars the solve may spend (from the profile's prices)")
     p.add_argument(
         "--fallback",
         choices=["wait", "builtin"],
@@ -328,8 +330,13 @@ def _solve_config(args):
         rank_time_limit=args.rank_time_limit,
         keep_cp_factors=args.keep_cp_factors,
     )
-    llm = {"model": args.model, "profile": args.profile}
-    fields["llm"] = {name: value for name, value in llm.items() if value}
+    llm = {
+        "model": args.model,
+        "profile": args.profile,
+        "max_total_tokens": args.max_total_tokens,
+        "max_cost_usd": args.max_cost_usd,
+    }
+    fields["llm"] = {name: value for name, value in llm.items() if value is not None}
     try:
         config = SolveConfig(**fields)
     except ValidationError as exc:
@@ -406,6 +413,8 @@ def format_solve(result) -> str:
     llm_calls = [c for c in calls if c.profile is not None]
     if llm_calls:
         lines.append(_usage_line(llm_calls))
+    if result.loop_stopped and result.loop_stopped.startswith(("max_total_tokens", "max_cost_usd")):
+        lines.append(f"loop stopped at a spending cap: {result.loop_stopped}")
     fallbacks = [c for c in calls if c.fallback]
     if fallbacks:
         lines.append(

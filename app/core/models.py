@@ -315,6 +315,12 @@ class LLMSettings(BaseModel):
     timeout: float | None = Field(default=None, gt=0, le=600)
     retries: int | None = Field(default=None, ge=0, le=10)
     concurrency: int | None = Field(default=None, ge=1, le=256)
+    max_total_tokens: int | None = Field(
+        default=None, ge=1, description="per job: the loop stops before an iteration that would pass it"
+    )
+    max_cost_usd: float | None = Field(
+        default=None, gt=0, description="per job, US dollars: the loop stops before an iteration that would pass it"
+    )
 
 
 class SolveConfig(AnalysisParams):

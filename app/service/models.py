@@ -84,6 +84,7 @@ class Job(JobBase, table=True):
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float | None = None  # NULL: no call had a price
+    loop_stopped: str | None = Field(default=None, sa_type=Text)  # why the loop stopped (a cap, convergence, ...)
 
 
 class Iteration(SQLModel, table=True):
@@ -191,6 +192,7 @@ def _result_summary(job: Job) -> JobResultSummary | None:
         best_iteration=job.best_iteration or 0,
         sum_of_costs=job.sum_of_costs or 0,
         makespan=job.makespan or 0,
+        loop_stopped=job.loop_stopped,
     )
 
 

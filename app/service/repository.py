@@ -206,6 +206,7 @@ class Repository:
             job.best_iteration = result.best_iteration
             job.sum_of_costs = result.sum_of_costs
             job.makespan = result.makespan
+            job.loop_stopped = result.loop_stopped
             job.final_plans = result.final_plans
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None

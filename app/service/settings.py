@@ -51,6 +51,12 @@ class Settings(BaseSettings):
         le=3600.0,
         description="distributed: seconds without a heartbeat from a job's worker before another worker retries it",
     )
+    llm_max_total_tokens: int | None = Field(
+        default=None, ge=1, description="default of a solve's config.llm.max_total_tokens (per job; none: no cap)"
+    )
+    llm_max_cost_usd: float | None = Field(
+        default=None, gt=0, description="default of a solve's config.llm.max_cost_usd (per job, US dollars)"
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
     log_format: Literal["text", "json"] = Field(
         default="text", description="json: one JSON object per line, with the request id and the job id"

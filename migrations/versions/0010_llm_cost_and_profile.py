@@ -1,5 +1,6 @@
 """LLM cost and profile: per planner call its profile, cached prompt tokens and cost in US dollars; the cost
-summed per iteration and per job (NULL where no call had a price)
+summed per iteration and per job (NULL where no call had a price); per job why its loop stopped (a spending cap
+among the reasons)
 
 Revision ID: 0010
 Revises: 0007
@@ -24,10 +25,12 @@ def upgrade() -> None:
         batch_op.add_column(sa.Column("cost_usd", sa.Float(), nullable=True))
     with op.batch_alter_table("jobs", schema=None) as batch_op:
         batch_op.add_column(sa.Column("cost_usd", sa.Float(), nullable=True))
+        batch_op.add_column(sa.Column("loop_stopped", sa.Text(), nullable=True))
 
 
 def downgrade() -> None:
     with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.drop_column("loop_stopped")
         batch_op.drop_column("cost_usd")
     with op.batch_alter_table("iterations", schema=None) as batch_op:
         batch_op.drop_column("cost_usd")

@@ -19,6 +19,9 @@ How a solve runs (``config.method``):
   priorities that change once per pair, accumulated and capped). With ``detector="residual"`` the loop stops when the
   residual detector sees no conflict, as the paper's does, even if exact conflicts remain: ``converged``
   in the result still means zero *exact* conflicts, so it can be False for a loop that stopped early.
+  Before each iteration, the loop also stops when what was spent plus what the last iteration spent would
+  pass a cap of ``config.llm`` (:func:`spending_stop`: ``max_total_tokens``, ``max_cost_usd``); the best
+  iteration is kept and the repair runs as configured.
 - ``independent`` (B1): one iteration, no constraints. ``round_robin`` (B2): one iteration, the agents
   asked one after another, each given the earlier agents' positions (``AgentProblem.reserved``).
   ``joint`` (B3): one ``planner.plan_joint`` request for all agents.
@@ -130,7 +133,7 @@ class _Run:
             if not records:
                 records.append(await self._iteration(1, method, []))
             return records
-        while loop_stop(self.config, records) is None:
+        while loop_stop(self.config, records) is None and spending_stop(self.config, records) is None:
             records.append(await self._iteration(len(records) + 1, method, records))
         return records
 
@@ -254,7 +257,7 @@ class _Run:
             final_analysis=analysis,
             repair=report,
             iterations=records,
-            loop_stopped=loop_stop(self.config, records) if self.config.method == "tensor_coord" else None,
+            loop_stopped=_stopped(self.config, records) if self.config.method == "tensor_coord" else None,
         )
 
 
@@ -295,6 +298,34 @@ def loop_stop(config: SolveConfig, records: list[IterationRecord]) -> str | None
         return None
     last = records[-1]
     return _stop_reason(config, last.index, last.detected, [r.n_conflicts for r in records])
+
+
+def _stopped(config: SolveConfig, records: list[IterationRecord]) -> str | None:
+    return loop_stop(config, records) or spending_stop(config, records)
+
+
+def spending_stop(config: SolveConfig, records: list[IterationRecord]) -> str | None:
+    """Why the loop stops before its next iteration for a cap of ``config.llm`` (``max_total_tokens``,
+    ``max_cost_usd``): what was spent plus what the last iteration spent would pass it. None: it may go on."""
+    if not records:
+        return None
+    last = records[-1]
+    cap = config.llm.max_total_tokens
+    if cap is not None:
+        spent = sum(r.prompt_tokens + r.completion_tokens for r in records)
+        step = last.prompt_tokens + last.completion_tokens
+        if spent + step > cap:
+            return f"max_total_tokens ({cap}) would be passed: {spent} tokens spent, the last iteration took {step}"
+    cap_usd = config.llm.max_cost_usd
+    spent_usd = total_cost(r.cost_usd for r in records)
+    if cap_usd is not None and spent_usd is not None:
+        step_usd = last.cost_usd or 0.0
+        if spent_usd + step_usd > cap_usd:
+            return (
+                f"max_cost_usd ({cap_usd:g}) would be passed: ${spent_usd:.6f} spent, the last iteration "
+                f"cost ${step_usd:.6f}"
+            )
+    return None
 
 
 def _stop_reason(config: SolveConfig, index: int, detected: int, counts: list[int]) -> str | None:

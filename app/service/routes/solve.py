@@ -96,6 +96,16 @@ def check_planner_settings(config, *, distributed: bool) -> None:
         )
 
 
+def with_spending_caps(config, settings) -> None:
+    """The server's default caps (TENSORCOORD_LLM_MAX_TOTAL_TOKENS, _MAX_COST_USD) where the solve sets none,
+    written into the job's config so that whichever worker runs it holds to them."""
+    llm = config.llm
+    if llm.max_total_tokens is None:
+        llm.max_total_tokens = settings.llm_max_total_tokens
+    if llm.max_cost_usd is None:
+        llm.max_cost_usd = settings.llm_max_cost_usd
+
+
 def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: bool) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
@@ -146,6 +156,7 @@ async def create_solve(
     """
     if body.preset is not None and body.seed is None:
         body.seed = 0
+    with_spending_caps(body.config, services.settings)
     repo = services.repository
     digest = request_hash(body)
     if idempotency_key is not None:
