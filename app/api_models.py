@@ -130,6 +130,7 @@ class JobUsage(BaseModel):
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float | None = None  # US dollars from the profiles' prices; null when no call had a price
+    cached_calls: int = 0  # planner calls answered from the recorded answers (config.llm.cache), at no cost
 
 
 class LLMProfilePublic(BaseModel):

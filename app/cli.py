@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import re
 import sys
@@ -147,6 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
     up = db_sub.add_parser("upgrade", help="apply the Alembic migrations (and on PostgreSQL procrastinate's schema)")
     up.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
     up.set_defaults(handler=cmd_db_upgrade)
+
+    p = sub.add_parser("llm-cache", help="move recorded LLM answers (config.llm.cache) between databases")
+    cache_sub = p.add_subparsers(dest="cache_command")
+    for name, what in (("export", "write every recorded answer to FILE"), ("import", "store the answers of FILE")):
+        c = cache_sub.add_parser(name, help=f"{what}, one JSON object per line ('-': standard {name[:3]}put)")
+        c.add_argument("file")
+        c.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
+        c.set_defaults(handler=cmd_llm_cache)
 
     p = sub.add_parser("bench", help="reproduce the paper's experiments, or measure at MovingAI scale")
     bench_sub = p.add_subparsers(dest="bench_command")
@@ -532,6 +541,42 @@ def cmd_db_upgrade(args) -> int:
 
     upgrade_database(args.url or Settings().database_url)
     print("database is up to date")
+    return 0
+
+
+def cmd_llm_cache(args) -> int:
+    from app.service.answers import DatabaseAnswerStore
+    from app.service.db import (
+        DatabaseNotReady,
+        check_schema,
+        is_postgresql,
+        make_engine,
+        normalize_url,
+        upgrade_database,
+    )
+    from app.service.settings import Settings
+
+    url = normalize_url(args.url) if args.url else Settings().database_url
+    try:
+        check_schema(url) if is_postgresql(url) else upgrade_database(url)
+    except DatabaseNotReady as exc:
+        raise CliError(str(exc)) from None
+    engine = make_engine(url)
+    try:
+        store = DatabaseAnswerStore(engine)
+        if args.cache_command == "export":
+            with contextlib.nullcontext(sys.stdout) if args.file == "-" else open(args.file, "w") as out:
+                count = 0
+                for line in store.export_lines():
+                    out.write(line + "\n")
+                    count += 1
+            print(f"exported {count} recorded answers", file=sys.stderr)
+        else:
+            lines = sys.stdin if args.file == "-" else Path(args.file).read_text(encoding="utf-8").splitlines()
+            count = store.import_lines(lines)
+            print(f"imported {count} recorded answers", file=sys.stderr)
+    finally:
+        engine.dispose()
     return 0
 
 

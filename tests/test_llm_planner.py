@@ -180,6 +180,9 @@ def test_settings_resolve_from_env_then_overrides(monkeypatch):
         "timeout": 60.0,
         "retries": 2,
         "concurrency": 8,
+        "max_total_tokens": None,
+        "max_cost_usd": None,
+        "cache": "off",
     }
     monkeypatch.setenv("TENSORCOORD_LLM_MODEL", "env-model")
     monkeypatch.setenv("TENSORCOORD_LLM_TEMPERATURE", "0.7")

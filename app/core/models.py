@@ -321,6 +321,9 @@ class LLMSettings(BaseModel):
     max_cost_usd: float | None = Field(
         default=None, gt=0, description="per job, US dollars: the loop stops before an iteration that would pass it"
     )
+    cache: Literal["off", "read", "write", "readwrite"] = Field(
+        default="off", description="recorded answers: read replays only, write records, readwrite both"
+    )
 
 
 class SolveConfig(AnalysisParams):
@@ -359,6 +362,7 @@ class PlannerCallSummary(BaseModel):
     cached_tokens: int | None = None  # of the prompt tokens, those the endpoint served from its prompt cache
     cost_usd: float | None = None  # from the profile's prices; None without prices (or for the built-in planner)
     profile: str | None = None  # the LLM profile (app.llm.profiles) the call was made with
+    replayed: bool = False  # every answer of the call came from the recorded answers (config.llm.cache)
     retries: int = 0
     error: str | None = None
     fallback: Literal["wait", "builtin"] | None = None

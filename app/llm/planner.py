@@ -52,6 +52,7 @@ from app.core.loop.builtin_planner import BuiltinPlanner
 from app.core.loop.planner import AgentProblem, Planner, PlannerCall, PlanResult
 from app.core.models import LLMSettings, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
+from app.llm.answers import AnswerMissing, AnswerStore, StoredAnswer, answer_key, request_identity
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
 from app.llm.profiles import Prices, key_variables, select_profile
 from app.llm.retry import retry_after_seconds
@@ -409,6 +410,7 @@ class _Exchange:
     completion_tokens: int | None
     retries: int
     cached_tokens: int | None = None
+    replayed: bool = False  # from the recorded answers: no request was sent
 
 
 class LLMPlanner:
@@ -428,6 +430,7 @@ class LLMPlanner:
         environment: LLMEnvironment | None = None,
         prices: Prices | None = None,
         profile: str | None = None,
+        answers: AnswerStore | None = None,
     ):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
@@ -443,6 +446,10 @@ class LLMPlanner:
         self.fallback = fallback
         self.prices = prices  # None: the cost of a call is unknown
         self.profile = profile
+        self.cache = settings.cache if settings is not None else "off"
+        if self.cache != "off" and answers is None:
+            raise ValueError(f"config.llm.cache {self.cache!r} needs the recorded answers of a service's database")
+        self._answers = answers
         self._client = _make_client(kind, self.settings, environment)
         self._slots = asyncio.Semaphore(self.settings.concurrency)
         self._budget = environment.budget()
@@ -454,7 +461,12 @@ class LLMPlanner:
     async def plan(self, problem: AgentProblem) -> PlanResult:
         async with self._slots:
             started = time.perf_counter()
-            result = await self._plan_agent(problem)
+            try:
+                result = await self._plan_agent(problem)
+            except AnswerMissing as exc:
+                raise AnswerMissing(
+                    f"the planner call of agent {problem.agent_id}, iteration {problem.iteration}: {exc}"
+                ) from None
         result.call.latency_ms = (time.perf_counter() - started) * 1000
         return result
 
@@ -466,7 +478,10 @@ class LLMPlanner:
         ids = [p.agent_id for p in problems]
         async with self._slots:
             started = time.perf_counter()
-            exchange, error = await self._exchange([_message("user", prompt)])
+            try:
+                exchange, error = await self._exchange([_message("user", prompt)])
+            except AnswerMissing as exc:
+                raise AnswerMissing(f"the joint planner call of iteration {problems[0].iteration}: {exc}") from None
             latency = (time.perf_counter() - started) * 1000
         per_agent: dict[str, list[str] | AnswerError] = {}
         if error is None:
@@ -543,6 +558,13 @@ class LLMPlanner:
         Each attempt (the first and up to ``retries`` retries) goes through the budget; a 429 pauses the whole
         budget, so every solve sharing it slows down, not only this one."""
         s = self.settings
+        identity, key = self._request_key(messages)
+        if self.cache in ("read", "readwrite"):
+            stored = await asyncio.to_thread(self._answers.get, key)
+            if stored is not None:
+                return _replayed_exchange(stored)
+            if self.cache == "read":
+                raise AnswerMissing(f"config.llm.cache is 'read' and no answer is recorded for its request (key {key})")
         for attempt in range(s.retries + 1):
             try:
                 async with self._budget_request():
@@ -577,9 +599,19 @@ class LLMPlanner:
             retries=attempt,
             cached_tokens=getattr(getattr(usage, "prompt_tokens_details", None), "cached_tokens", None),
         )
+        if self.cache in ("write", "readwrite") and exchange.text is not None:
+            await asyncio.to_thread(self._answers.put, key, identity, _stored_answer(exchange, completion))
         if not text or not text.strip():
             return exchange, "the endpoint returned empty content"
         return exchange, None
+
+    def _request_key(self, messages: list[dict]) -> tuple[dict, str]:
+        """The identity of a request and its key in the answer store (:mod:`app.llm.answers`)."""
+        s = self.settings
+        params = {"temperature": s.temperature, "max_tokens": s.max_tokens}
+        sent = [_message("system", SYSTEM_PROMPT)] + messages
+        identity = request_identity(self.name, str(self._client.base_url), s.model, params, sent)
+        return identity, answer_key(identity)
 
     def _budget_request(self):
         return self._budget.request() if self._budget is not None else contextlib.nullcontext()
@@ -673,17 +705,48 @@ def _transcript(messages: list[dict]) -> str:
 
 def _add_usage(call: PlannerCall, exchange: _Exchange, prices: Prices | None) -> None:
     call.retries += exchange.retries
+    call.replayed = call.replayed or exchange.replayed
     if exchange.prompt_tokens is not None:
         call.prompt_tokens = (call.prompt_tokens or 0) + exchange.prompt_tokens
     if exchange.completion_tokens is not None:
         call.completion_tokens = (call.completion_tokens or 0) + exchange.completion_tokens
     if exchange.cached_tokens is not None:
         call.cached_tokens = (call.cached_tokens or 0) + exchange.cached_tokens
-    if prices is not None and (exchange.prompt_tokens is not None or exchange.completion_tokens is not None):
+    if prices is not None and exchange.replayed:  # a replayed answer costs nothing
+        call.cost_usd = call.cost_usd or 0.0
+    elif prices is not None and (exchange.prompt_tokens is not None or exchange.completion_tokens is not None):
         cost = prices.cost_usd(
             exchange.prompt_tokens or 0, exchange.completion_tokens or 0, exchange.cached_tokens or 0
         )
         call.cost_usd = (call.cost_usd or 0.0) + cost
+
+
+def _replayed_exchange(stored: StoredAnswer) -> tuple[_Exchange, str | None]:
+    exchange = _Exchange(
+        text=stored.text,
+        prompt_tokens=stored.prompt_tokens,
+        completion_tokens=stored.completion_tokens,
+        retries=0,
+        cached_tokens=stored.cached_tokens,
+        replayed=True,
+    )
+    if not stored.text or not stored.text.strip():
+        return exchange, "the endpoint returned empty content"
+    return exchange, None
+
+
+def _stored_answer(exchange: _Exchange, completion) -> StoredAnswer:
+    try:
+        finish_reason = completion.choices[0].finish_reason
+    except (AttributeError, IndexError, TypeError):
+        finish_reason = None
+    return StoredAnswer(
+        text=exchange.text,
+        prompt_tokens=exchange.prompt_tokens,
+        completion_tokens=exchange.completion_tokens,
+        cached_tokens=exchange.cached_tokens,
+        finish_reason=finish_reason if isinstance(finish_reason, str) else None,
+    )
 
 
 def _retryable(exc: openai.APIError) -> bool:
@@ -703,7 +766,9 @@ def _describe_error(exc: openai.APIError) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = None) -> Planner:
+def make_planner(
+    config: SolveConfig, llm_environment: LLMEnvironment | None = None, answers: AnswerStore | None = None
+) -> Planner:
     """The planner ``config.planner`` names: ``builtin`` (with ``config.noise``), ``openai`` or ``azure``
     (with ``config.llm`` over ``llm_environment``, by default this process' environment read now). A profile
     (``config.llm.profile``, or the default one of a profiles file) gives the LLM planner its kind, endpoint,
@@ -717,11 +782,15 @@ def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = N
         except KeyError as exc:
             raise ValueError(f"config.llm.profile: {exc.args[0]}") from None
         kind = selection.profile.kind if selection.from_file or config.planner == "builtin" else config.planner
-        if selection.from_file:
-            missing = selection.profile.missing_key(environment.variables)
-            if missing:
-                raise ValueError(missing)
-            environment = LLMEnvironment(selection.variables, _profile_budget(environment, selection.profile.name))
+        variables = selection.variables
+        if config.llm.cache == "read":  # replay sends no request: no key is needed
+            variables = {**variables, "OPENAI_API_KEY": variables.get("OPENAI_API_KEY") or "replay-only"}
+            variables.setdefault("AZURE_OPENAI_API_KEY", "replay-only")
+        elif selection.from_file and (missing := selection.profile.missing_key(environment.variables)):
+            raise ValueError(missing)
+        if selection.from_file or config.llm.cache == "read":
+            budget = _profile_budget(environment, selection.profile.name) if selection.from_file else None
+            environment = LLMEnvironment(variables, budget or environment.budget_directory)
         return LLMPlanner(
             config.llm,
             kind=kind,
@@ -729,6 +798,7 @@ def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = N
             environment=environment,
             prices=selection.profile.prices,
             profile=selection.profile.name,
+            answers=answers,
         )
     raise ValueError(f"planner: '{config.planner}' is not a planner (expected builtin, openai or azure)")
 
@@ -743,11 +813,17 @@ def _profile_budget(environment: LLMEnvironment, profile: str) -> str | None:
 
 
 async def solve_with_planner(
-    instance: Instance, config: SolveConfig, *, llm_environment: LLMEnvironment | None = None, **options: Any
+    instance: Instance,
+    config: SolveConfig,
+    *,
+    llm_environment: LLMEnvironment | None = None,
+    answers: AnswerStore | None = None,
+    **options: Any,
 ) -> SolveResult:
     """:func:`app.core.loop.refine.solve` with the planner ``config.planner`` names, closed at the end;
-    ``options`` are the loop's (progress, resume_from, executor)."""
-    planner = make_planner(config, llm_environment)
+    ``answers`` is the answer store ``config.llm.cache`` uses; ``options`` are the loop's (progress,
+    resume_from, executor)."""
+    planner = make_planner(config, llm_environment, answers)
     try:
         return await refine.solve(instance, config, planner=planner, **options)
     finally:

@@ -84,6 +84,7 @@ class Job(JobBase, table=True):
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float | None = None  # NULL: no call had a price
+    cached_calls: int = 0  # planner calls answered from the answer store
     loop_stopped: str | None = Field(default=None, sa_type=Text)  # why the loop stopped (a cap, convergence, ...)
 
 
@@ -118,6 +119,21 @@ class Iteration(SQLModel, table=True):
     raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far
 
 
+class LLMAnswer(SQLModel, table=True):
+    """One recorded LLM answer, keyed by the sha256 of its request (:mod:`app.llm.answers`). Never a key."""
+
+    __tablename__ = "llm_answers"
+
+    key: str = Field(primary_key=True, max_length=64)
+    created_at: datetime = Field(default_factory=utcnow)
+    request: dict[str, Any] = Field(sa_type=JSON)  # what the key was made of: kind, base URL, model, params, messages
+    text: str | None = Field(default=None, sa_type=Text)
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    cached_tokens: int | None = None
+    finish_reason: str | None = Field(default=None, max_length=32)
+
+
 class PlannerCallRow(SQLModel, table=True):
     """One planner call: the prompt, the answer and what it cost. Never an API key."""
 
@@ -138,6 +154,7 @@ class PlannerCallRow(SQLModel, table=True):
     cached_tokens: int | None = None
     cost_usd: float | None = None
     profile: str | None = Field(default=None, max_length=64)
+    replayed: bool = False
     retries: int = 0
     error: str | None = Field(default=None, sa_type=Text)
     fallback: str | None = Field(default=None, max_length=16)
@@ -214,6 +231,7 @@ def _public_fields(job: Job) -> dict[str, Any]:
             prompt_tokens=job.prompt_tokens,
             completion_tokens=job.completion_tokens,
             cost_usd=job.cost_usd,
+            cached_calls=job.cached_calls,
         ),
         "error": job.error,
         "links": job_links(job.id),

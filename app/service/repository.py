@@ -534,15 +534,17 @@ def _encoded(text: str | None) -> bytes | None:
 def _count_usage(session: Session, job: Job) -> None:
     """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
     session.flush()
-    calls, prompt, completion, cost = session.exec(
+    calls, prompt, completion, cost, replayed = session.exec(
         select(
             func.count(),
             func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
             func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
             func.sum(col(PlannerCallRow.cost_usd)),  # NULL when no call had a price
+            func.coalesce(func.sum(case((col(PlannerCallRow.replayed), 1), else_=0)), 0),
         ).where(PlannerCallRow.job_id == job.id)
     ).one()
     job.planner_calls, job.prompt_tokens, job.completion_tokens, job.cost_usd = calls, prompt, completion, cost
+    job.cached_calls = replayed
 
 
 def _seconds_between(session: Session, start, end):

@@ -15,6 +15,7 @@ from multiprocessing.connection import Connection
 from app.core.domain import parse_instance
 from app.core.models import IterationRecord, SolveConfig
 from app.llm.planner import LLMEnvironment, solve_with_planner
+from app.service.answers import DatabaseAnswerStore
 from app.service.db import make_engine
 from app.service.logs import configure_logging, job_id_var
 from app.service.models import JobStatus
@@ -65,7 +66,12 @@ def run_job(
             log.info("solve started, after %d committed iteration(s)", len(done))
             result = asyncio.run(
                 solve_with_planner(
-                    instance, config, llm_environment=llm_environment, progress=commit, resume_from=done or None
+                    instance,
+                    config,
+                    llm_environment=llm_environment,
+                    answers=DatabaseAnswerStore(engine),
+                    progress=commit,
+                    resume_from=done or None,
                 )
             )
             repository.record_result(job_id, result, attempt)
