@@ -54,6 +54,7 @@ from app.core.models import LLMSettings, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
 from app.llm.answers import AnswerMissing, AnswerStore, StoredAnswer, answer_key, request_identity
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.pg_budget import LEASE_MARGIN_SECONDS, PostgresBudget
 from app.llm.profiles import Prices, key_variables, select_profile
 from app.llm.retry import retry_after_seconds
 
@@ -106,6 +107,8 @@ class LLMEnvironment:
 
     variables: Mapping[str, str]
     budget_directory: str | None = None
+    budget_database: str | None = None  # distributed: the PostgreSQL database (libpq URL) that holds the budget
+    budget_name: str = "default"  # the budget's name there: one per LLM profile
 
     @classmethod
     def read(cls, budget_directory: str | None = None) -> LLMEnvironment:
@@ -122,12 +125,17 @@ class LLMEnvironment:
     def get(self, variable: str) -> str | None:
         return self.variables.get(variable, "").strip() or None
 
-    def budget(self) -> LLMBudget | None:
-        """The shared request budget, or None without a directory. ``0`` for a limit means no limit; a value
-        that is not a whole number >= 0 raises ``ValueError`` naming the variable."""
+    def budget(self) -> LLMBudget | PostgresBudget | None:
+        """The shared request budget: in PostgreSQL with ``budget_database``, else in the directory, else None.
+        ``0`` for a limit means no limit; a value that is not a whole number >= 0 raises ``ValueError`` naming
+        the variable."""
+        limits = {name: self._limit(name, default) for name, default in BUDGET_DEFAULTS.items()}
+        if self.budget_database is not None:  # every worker on every host
+            timeout = self.settings().timeout
+            lease = timeout + LEASE_MARGIN_SECONDS
+            return PostgresBudget(self.budget_database, self.budget_name, lease_seconds=lease, **limits)
         if self.budget_directory is None:
             return None
-        limits = {name: self._limit(name, default) for name, default in BUDGET_DEFAULTS.items()}
         return LLMBudget(LLMBudgetSettings(directory=self.budget_directory, **limits))
 
     def _limit(self, name: str, default: int | None) -> int | None:
@@ -457,6 +465,8 @@ class LLMPlanner:
 
     async def aclose(self) -> None:
         await self._client.close()
+        if isinstance(self._budget, PostgresBudget):
+            await self._budget.aclose()
 
     async def plan(self, problem: AgentProblem) -> PlanResult:
         async with self._slots:
@@ -790,7 +800,12 @@ def make_planner(
             raise ValueError(missing)
         if selection.from_file or config.llm.cache == "read":
             budget = _profile_budget(environment, selection.profile.name) if selection.from_file else None
-            environment = LLMEnvironment(variables, budget or environment.budget_directory)
+            environment = LLMEnvironment(
+                variables,
+                budget or environment.budget_directory,
+                environment.budget_database,
+                selection.profile.name,
+            )
         return LLMPlanner(
             config.llm,
             kind=kind,

@@ -8,6 +8,7 @@ commits nothing more and ends."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import os
 from multiprocessing.connection import Connection
@@ -16,7 +17,7 @@ from app.core.domain import parse_instance
 from app.core.models import IterationRecord, SolveConfig
 from app.llm.planner import LLMEnvironment, solve_with_planner
 from app.service.answers import DatabaseAnswerStore
-from app.service.db import make_engine
+from app.service.db import is_postgresql, libpq_url, make_engine
 from app.service.logs import configure_logging, job_id_var
 from app.service.models import JobStatus
 from app.service.processes import prepare_child
@@ -48,6 +49,8 @@ def run_job(
     job_id_var.set(job_id)
     engine = make_engine(database_url)
     repository = Repository(engine)
+    if is_postgresql(database_url):  # the request budget holds over every worker on every host
+        llm_environment = dataclasses.replace(llm_environment, budget_database=libpq_url(database_url))
     try:
         job = repository.get_job(job_id)
         done = repository.iteration_records(job_id)
