@@ -160,6 +160,73 @@ class LLMProfilesPublic(BaseModel):
     source: Literal["file", "environment"]  # TENSORCOORD_LLM_PROFILES, or the server's variables
 
 
+class ExperimentRequest(BaseModel):
+    """A grid of solves: every (preset or instance, seed, method, profile) is one job with ``config``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    presets: list[str] = Field(default_factory=list, max_length=20, description="preset names (or give instances)")
+    instances: list[dict[str, Any]] = Field(default_factory=list, max_length=20, description="instance JSON")
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=100)
+    methods: list[Literal["tensor_coord", "independent", "round_robin", "joint"]] = Field(
+        default_factory=lambda: ["tensor_coord"], min_length=1, max_length=4
+    )
+    profiles: list[str] = Field(
+        default_factory=list, max_length=20, description="LLM profiles (GET /llm/profiles); none: config's planner"
+    )
+    config: dict[str, Any] = Field(
+        default_factory=dict, description="one solve config for every job; repair is 'none' unless it says otherwise"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ExperimentRequest:
+        if bool(self.presets) == bool(self.instances):
+            raise ValueError("give exactly one of 'presets' and 'instances'")
+        for field in ("method", "seed"):
+            if field in self.config:
+                raise ValueError(f"config.{field}: set by the grid ('{field}s'), not in config")
+        if self.profiles and "profile" in (self.config.get("llm") or {}):
+            raise ValueError("config.llm.profile: set by the grid ('profiles'), not in config")
+        jobs = len(self.presets or self.instances) * len(self.seeds) * len(self.methods) * max(len(self.profiles), 1)
+        if jobs > MAX_EXPERIMENT_JOBS:
+            raise ValueError(f"the grid makes {jobs} jobs; at most {MAX_EXPERIMENT_JOBS}")
+        return self
+
+
+MAX_EXPERIMENT_JOBS = 1000
+
+
+class ExperimentCell(BaseModel):
+    """One (preset or instance, method, profile) over its seeds; the means are over its finished jobs."""
+
+    problem: str  # the preset's name, or the instance's
+    method: str
+    profile: str | None
+    jobs: int
+    finished: int
+    success_rate: float | None
+    mean_iterations: float | None
+    conflicts_per_iteration: list[float]  # mean exact conflicts after iteration 1, 2, ... (over the jobs that ran it)
+    prompt_tokens: int
+    completion_tokens: int
+    cost_usd: float | None
+    wall_seconds: float | None  # mean, start to end
+
+
+class ExperimentProgress(BaseModel):
+    jobs: int
+    finished: int  # succeeded, failed or cancelled
+
+
+class ExperimentPublic(BaseModel):
+    id: str
+    created_at: datetime
+    progress: ExperimentProgress
+    cells: list[ExperimentCell]
+    job_ids: list[str]
+    links: dict[str, str]
+
+
 class JobLinks(BaseModel):
     self: str
     iterations: str

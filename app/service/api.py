@@ -27,7 +27,7 @@ from app.service.lock import DatabaseLock
 from app.service.metrics import Metrics
 from app.service.middleware import ApiKeyMiddleware, BodySizeLimitMiddleware, RequestContextMiddleware, is_public_path
 from app.service.repository import Repository
-from app.service.routes import analyze, dashboard, health, instances, jobs, llm, presets, solve
+from app.service.routes import analyze, dashboard, experiments, health, instances, jobs, llm, presets, solve
 from app.service.routes import metrics as metrics_route
 from app.service.routes.health import package_version
 from app.service.runner import JobRunner
@@ -123,7 +123,7 @@ def _jobs_machinery(
 
 
 def _include_routers(app: FastAPI) -> None:
-    for module in (solve, jobs, analyze, presets, instances, llm):
+    for module in (solve, jobs, analyze, presets, instances, llm, experiments):
         app.include_router(module.router, responses=COMMON_RESPONSES)
     app.include_router(health.router)
     app.include_router(metrics_route.router)

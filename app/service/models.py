@@ -84,6 +84,7 @@ class Job(JobBase, table=True):
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost_usd: float | None = None  # NULL: no call had a price
+    experiment_id: str | None = Field(default=None, foreign_key="experiments.id", index=True, max_length=32)
     cached_calls: int = 0  # planner calls answered from the answer store
     loop_stopped: str | None = Field(default=None, sa_type=Text)  # why the loop stopped (a cap, convergence, ...)
 
@@ -117,6 +118,16 @@ class Iteration(SQLModel, table=True):
     timings: dict[str, Any] = Field(sa_type=JSON)
     priorities: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the loop's raised priority levels
     raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far
+
+
+class Experiment(SQLModel, table=True):
+    """A grid of solves (POST /experiments): its jobs point to it."""
+
+    __tablename__ = "experiments"
+
+    id: str = Field(primary_key=True, max_length=32)
+    created_at: datetime = Field(default_factory=utcnow)
+    request: dict[str, Any] = Field(sa_type=JSON)
 
 
 class LLMAnswer(SQLModel, table=True):

@@ -18,6 +18,7 @@ from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, So
 from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
+    Experiment,
     Iteration,
     IterationSummary,
     Job,
@@ -83,6 +84,33 @@ class Repository:
             session.add(job)
             session.commit()
             return job
+
+    def add_experiment(self, experiment: Experiment, jobs: list[Job]) -> None:
+        """Insert an experiment and its jobs in one transaction."""
+        with self._session() as session:
+            session.add(experiment)
+            session.flush()
+            session.add_all(jobs)
+            session.commit()
+
+    def experiment(self, experiment_id: str) -> tuple[Experiment, list[Job], dict[str, list[int]]] | None:
+        """An experiment, its jobs (oldest first) and per job its exact conflicts after each stored iteration."""
+        with self._session() as session:
+            experiment = session.get(Experiment, experiment_id)
+            if experiment is None:
+                return None
+            jobs = session.exec(
+                select(Job).where(Job.experiment_id == experiment_id).options(_LIGHT).order_by(col(Job.created_at))
+            ).all()
+            conflicts: dict[str, list[int]] = {job.id: [] for job in jobs}
+            rows = session.exec(
+                select(Iteration.job_id, Iteration.n_conflicts)
+                .where(col(Iteration.job_id).in_(list(conflicts)))
+                .order_by(col(Iteration.job_id), col(Iteration.number))
+            ).all()
+            for job_id, n_conflicts in rows:
+                conflicts[job_id].append(n_conflicts)
+            return experiment, list(jobs), conflicts
 
     def get_job(self, job_id: str) -> Job | None:
         with self._session() as session:
