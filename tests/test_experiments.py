@@ -49,6 +49,9 @@ async def test_a_grid_is_one_job_per_combination_and_a_table_per_cell(client):
     rows = list(csv.DictReader(io.StringIO(table)))
     assert len(rows) == 4 and {r["job_id"] for r in rows} == set(document["job_ids"])
     assert all(r["status"] == "succeeded" and r["problem"] == "easy" for r in rows)
+    page = await client.get(document["links"]["dashboard"])
+    assert page.status_code == 200 and "/static/js/experiment.js" in page.text
+    assert (await client.get("/static/js/experiment.js")).status_code == 200
 
 
 async def test_bad_grids_are_422_naming_the_field(client):

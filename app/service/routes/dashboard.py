@@ -53,6 +53,11 @@ async def run_page(job_id: str) -> FileResponse:
     return _page("run.html")
 
 
+@router.get("/dashboard/experiments/{experiment_id}", include_in_schema=False)
+async def experiment_page(experiment_id: str) -> FileResponse:
+    return _page("experiment.html")
+
+
 @router.get("/dashboard/analyze", include_in_schema=False)
 async def analyze_page() -> FileResponse:
     return _page("analyze.html")

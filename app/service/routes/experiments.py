@@ -159,7 +159,11 @@ async def experiment_document(services, experiment_id: str) -> ExperimentPublic:
         progress=ExperimentProgress(jobs=len(jobs), finished=sum(job.status in FINISHED for job in jobs)),
         cells=[cell(group, conflicts) for group in groups.values()],
         job_ids=[job.id for job in jobs],
-        links={"self": f"/experiments/{experiment.id}", "csv": f"/experiments/{experiment.id}.csv"},
+        links={
+            "self": f"/experiments/{experiment.id}",
+            "csv": f"/experiments/{experiment.id}.csv",
+            "dashboard": f"/dashboard/experiments/{experiment.id}",
+        },
     )
 
 
