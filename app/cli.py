@@ -162,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     paper = bench_sub.add_parser("paper", help="Table 1, Figure 4 and the detector study, written under docs/results")
     paper.add_argument("--planner", choices=["builtin", "openai", "azure"], default="builtin")
     paper.add_argument("--seeds", type=int, default=5)
+    paper.add_argument(
+        "--profile",
+        action="append",
+        help="an LLM profile (repeat it to compare several; each writes under OUT/profile-NAME)",
+    )
     paper.add_argument("--noise", type=float, default=None, help="built-in planner noise (default: documented)")
     paper.add_argument("--out", default="docs/results", help="output folder")
     paper.set_defaults(handler=cmd_bench_paper)
@@ -610,9 +615,15 @@ def cmd_bench_movingai(args) -> int:
 
 
 def cmd_bench_paper(args) -> int:
+    from app.core.models import LLMSettings, SolveConfig
     from app.experiments import run_paper_experiments
 
-    run_paper_experiments(planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out))
+    for profile in args.profile or []:  # every name checked before the first run
+        _with_profile(SolveConfig(planner=args.planner, llm=LLMSettings(profile=profile)))
+    for profile in args.profile or [None]:
+        run_paper_experiments(
+            planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out), profile=profile
+        )
     return 0
 
 

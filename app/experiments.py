@@ -53,7 +53,16 @@ def run_paper_experiments(
     noise: float | None = None,
     out_dir: Path = Path("docs/results"),
     log=print,
+    profile: str | None = None,
 ) -> dict[str, Any]:
+    """The paper's table and Figure 4 over ``seeds`` seeds, written under ``out_dir``. With an LLM ``profile``
+    (:mod:`app.llm.profiles`), the planner is that profile's and the files go to ``out_dir/profile-NAME``."""
+    from app.llm.planner import solve_with_planner
+    from app.llm.profiles import check_solve_profile
+
+    if profile is not None:
+        planner = check_solve_profile(planner, profile)
+        out_dir = out_dir / f"profile-{profile}"
     noise = DEFAULT_NOISE if noise is None else noise
     runs = []
     started = time.perf_counter()
@@ -67,8 +76,9 @@ def run_paper_experiments(
                     repair="none",
                     seed=seed,
                     noise=noise if planner == "builtin" else 0.0,
+                    llm={"profile": profile},
                 )
-                result = asyncio.run(solve(instance, config))
+                result = asyncio.run(solve_with_planner(instance, config))
                 runs.append(_run_summary(name, seed, method, result))
                 log(
                     f"{name:<9} seed {seed} {method:<12} conflicts {runs[-1]['final_conflicts']:>3} "
@@ -78,6 +88,7 @@ def run_paper_experiments(
     detector = _detector_study(runs)
     report = {
         "planner": planner,
+        "profile": profile,
         "noise": noise if planner == "builtin" else None,
         "seeds": seeds,
         "seconds": round(time.perf_counter() - started, 1),
@@ -218,12 +229,17 @@ def _fmt(value, digits=2, percent=False) -> str:
     return f"{value * 100:.0f}%" if percent else f"{value:.{digits}f}"
 
 
+def _profile_option(report: dict) -> str:
+    return f" --profile {report['profile']}" if report.get("profile") else ""
+
+
 def _table_markdown(report: dict) -> str:
     noise = f", noise {report['noise']}" if report["noise"] is not None else ""
     lines = [
         "# Table 1 reproduced",
         "",
-        f"Written by `tensor-coord bench paper --seeds {report['seeds']}` (planner `{report['planner']}`{noise}; "
+        f"Written by `tensor-coord bench paper --seeds {report['seeds']}{_profile_option(report)}` "
+        f"(planner `{report['planner']}`{noise}; "
         f"{report['seconds']} s). Means over seeds; conflicts are exact (vertex + swap) conflicts of the best "
         "joint plan before any repair; conflict reduction is against B1's plans on the same instances.",
         "",

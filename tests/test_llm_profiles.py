@@ -211,3 +211,27 @@ async def test_a_solve_counts_its_cost_per_call_iteration_and_job(client, tmp_pa
         )
         assert float(line.split()[-1]) == pytest.approx(4 * REQUEST_COST)
         assert 'tensorcoord_llm_profile_calls_total{profile="free"} 2.0' in metrics
+
+
+# ---------------------------------------------------------------- the CLI
+
+
+def test_cli_solve_with_a_profile_prints_its_usage_and_cost(tmp_path, monkeypatch, capsys):
+    from openai_server import Reply
+
+    with OpenAIServer(lambda request: Reply(content="no plan here", cached_tokens=4)) as server:
+        monkeypatch.setenv("TENSORCOORD_LLM_PROFILES", write(tmp_path, PRICED.format(url=server.base_url)))
+        code = main(["solve", "--preset", "easy", "--profile", "priced", "--iterations", "1", "--repair", "none"])
+        out = capsys.readouterr().out
+    assert code == 0 and len(server.requests) == 4  # 2 agents, each answered twice
+    cost = 4 * REQUEST_COST
+    assert f"LLM usage (profile priced): 2 calls, 40 prompt + 20 completion tokens, cost ${cost:.6f}" in out
+    assert main(["solve", "--preset", "easy", "--profile", "nope"]) == 2
+    assert "--profile: unknown profile 'nope'; the profiles are: priced, free" in capsys.readouterr().err
+
+
+def test_bench_paper_refuses_an_unknown_profile_before_running(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TENSORCOORD_LLM_PROFILES", write(tmp_path, PRICED.format(url="http://127.0.0.1:9/v1")))
+    assert main(["bench", "paper", "--profile", "priced", "--profile", "nope", "--out", str(tmp_path)]) == 2
+    assert "unknown profile 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "profile-priced").exists()
