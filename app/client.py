@@ -38,6 +38,7 @@ from app.api_models import (
     DeliveriesPublic,
     Detail,
     ErrorItem,
+    ExperimentPublic,
     IterationPublic,
     IterationsPublic,
     IterationSummary,
@@ -45,6 +46,7 @@ from app.api_models import (
     JobsPublic,
     JobStatus,
     JobSummaryPublic,
+    LLMProfilesPublic,
     PlannerCallsPublic,
     PresetInfo,
     SolveAccepted,
@@ -419,6 +421,14 @@ class Client:
     def preset(self, name: str, seed: int = 0) -> dict[str, Any]:
         return self._request(_Call("GET", f"/presets/{name}", params={"seed": seed})).json()
 
+    def llm_profiles(self) -> LLMProfilesPublic:
+        """The LLM profiles a solve may name in ``config.llm.profile`` (never a key)."""
+        return LLMProfilesPublic.model_validate(self._request(_Call("GET", "/llm/profiles")).json())
+
+    def experiment(self, experiment_id: str) -> ExperimentPublic:
+        """An experiment's progress and its table per cell (``POST /experiments`` starts one)."""
+        return ExperimentPublic.model_validate(self._request(_Call("GET", f"/experiments/{experiment_id}")).json())
+
 
 class _Retryable(Exception):
     def __init__(self, response: httpx.Response):
@@ -606,6 +616,13 @@ class AsyncClient:
 
     async def preset(self, name: str, seed: int = 0) -> dict[str, Any]:
         return (await self._request(_Call("GET", f"/presets/{name}", params={"seed": seed}))).json()
+
+    async def llm_profiles(self) -> LLMProfilesPublic:
+        return LLMProfilesPublic.model_validate((await self._request(_Call("GET", "/llm/profiles"))).json())
+
+    async def experiment(self, experiment_id: str) -> ExperimentPublic:
+        response = await self._request(_Call("GET", f"/experiments/{experiment_id}"))
+        return ExperimentPublic.model_validate(response.json())
 
 
 class AsyncJobHandle:

@@ -174,3 +174,25 @@ def _wait_for_log(caplog, text: str, timeout: float = 120.0) -> None:
     while not any(text in record.getMessage() for record in caplog.records):
         assert time.monotonic() < deadline, f"no client log line with {text!r}"
         time.sleep(0.02)
+
+
+def test_llm_profiles_and_an_experiment_through_the_client(server):
+    import time
+
+    import httpx
+
+    from app.api_models import ExperimentPublic, LLMProfilesPublic
+
+    with Client(server.base_url) as client:
+        profiles = client.llm_profiles()
+        assert isinstance(profiles, LLMProfilesPublic) and profiles.default == "default"
+        assert profiles.source == "environment" and [p.name for p in profiles.data] == ["default"]
+        grid = {"presets": ["easy"], "seeds": [0, 1], "methods": ["independent"]}
+        started = httpx.post(f"{server.base_url}/experiments", json=grid).json()
+        experiment = client.experiment(started["id"])
+        while experiment.progress.finished < experiment.progress.jobs:
+            time.sleep(0.2)
+            experiment = client.experiment(started["id"])
+        assert isinstance(experiment, ExperimentPublic) and experiment.progress.jobs == 2
+        (cell,) = experiment.cells
+        assert (cell.problem, cell.method, cell.jobs, cell.finished) == ("easy", "independent", 2, 2)
