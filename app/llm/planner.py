@@ -112,12 +112,13 @@ class LLMEnvironment:
 
     @classmethod
     def read(cls, budget_directory: str | None = None) -> LLMEnvironment:
-        """The LLM variables of this process' environment, now."""
+        """The LLM variables of this process' environment, now (with the keys its profiles name)."""
+        keys = key_variables()
         return cls(
             {
                 name: value
                 for name, value in os.environ.items()
-                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES or name in key_variables()
+                if name.startswith(ENV_PREFIX) or name in ENDPOINT_VARIABLES or name in keys
             },
             budget_directory,
         )

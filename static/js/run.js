@@ -64,7 +64,8 @@ function usageCards(usage) {
   return [statCard("planner calls", u.planner_calls || 0, "stat-planner-calls"),
           statCard("LLM tokens (prompt / completion)", `${u.prompt_tokens || 0} / ${u.completion_tokens || 0}`,
                    "stat-tokens"),
-          statCard("LLM cost", u.cost_usd == null ? "— (no prices)" : `$${u.cost_usd.toFixed(4)}`, "stat-cost")];
+          statCard("LLM cost", u.cost_usd == null ? "— (no prices)" : `$${u.cost_usd.toFixed(4)}`, "stat-cost"),
+          statCard("replayed calls (recorded answers)", u.cached_calls || 0, "stat-replayed")];
 }
 
 function renderRepair(repair) {
