@@ -63,7 +63,13 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
     assert (
         values[("tensorcoord_http_requests_total", (("method", "POST"), ("route", "/solve"), ("status", "202")))] == 4
     )
-    assert jobs[3]["usage"] == {"planner_calls": 2, "prompt_tokens": 40, "completion_tokens": 20, "cost_usd": None, "cached_calls": 0}
+    assert jobs[3]["usage"] == {
+        "planner_calls": 2,
+        "prompt_tokens": 40,
+        "completion_tokens": 20,
+        "cost_usd": None,
+        "cached_calls": 0,
+    }
 
 
 def test_json_logs_carry_the_request_and_job_ids(database_path, tmp_path):
