@@ -3,25 +3,32 @@ bodies, responses and the error body. Plain pydantic: importing it pulls in neit
 
 from __future__ import annotations
 
+from collections import Counter
 from datetime import datetime
-from enum import Enum
+from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from pydantic import AnyHttpUrl, BaseModel, ConfigDict, Field, TypeAdapter, WithJsonSchema, model_validator
 
+from app.core.domain import AGENT_ID_PATTERN, MAX_AGENTS, MAX_GRID_CELLS
 from app.core.models import (
     AnalysisParams,
+    Conflict,
     Constraint,
     IterationBase,
     IterationRecord,
     PlannerCall,
+    PlannerCallSummary,
+    RepairReport,
     SolveConfig,
     SolveResult,
+    total_cost,
     tucker_rank_problem,
 )
+from app.core.plan_text import decode_plans, encode_plans, encode_runs
 
 
-class JobStatus(str, Enum):
+class JobStatus(StrEnum):
     queued = "queued"
     running = "running"
     succeeded = "succeeded"
@@ -33,6 +40,55 @@ class JobStatus(str, Enum):
         return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 
 
+# ---------------------------------------------------------------- documented shapes
+
+
+class DocumentedAs:
+    """In ``Annotated[dict[str, Any], DocumentedAs(Model)]``, the schema shows ``Model`` while the value is
+    validated as the plain JSON it is: the core validates instances itself, with messages that name the agent
+    and the field, and stored documents are returned as they were stored."""
+
+    def __init__(self, shape: Any):
+        self.shape = shape
+
+    def __get_pydantic_json_schema__(self, core_schema, handler):
+        return handler(TypeAdapter(self.shape).core_schema)
+
+
+Cell = Annotated[list[int], Field(min_length=2, max_length=2, description="[x, y]")]
+
+
+class GridDocument(BaseModel):
+    """``obstacles`` as cells, or the same map as ``rows`` of text (one string of ``width`` characters per line,
+    the first line on top, ``.`` free and ``@`` blocked); not both."""
+
+    width: int = Field(ge=1, description=f"width x height at most {MAX_GRID_CELLS} cells by default (a setting)")
+    height: int = Field(ge=1)
+    obstacles: list[Cell] = Field(default_factory=list)
+    rows: list[str] | None = Field(default=None, description="the map as text, instead of obstacles")
+
+
+class AgentDocument(BaseModel):
+    id: str = Field(pattern=AGENT_ID_PATTERN.pattern)
+    start: Cell
+    goal: Cell
+    pickups: list[Cell] = Field(default_factory=list, description="package cells, collected in this order")
+    pickup: Cell | None = Field(default=None, description="shorthand for one pickup (not with 'pickups')")
+
+
+class InstanceDocument(BaseModel):
+    """Instance JSON: the grid, the horizon and the agents (docs/domain.md)."""
+
+    name: str = Field(default="instance", max_length=200)
+    grid: GridDocument
+    horizon: int = Field(ge=1, description="the number of actions of every plan")
+    horizon_soft: bool = Field(default=False, description="a repair may return longer plans (docs/domain.md)")
+    agents: list[AgentDocument] = Field(min_length=1, max_length=MAX_AGENTS)
+
+
+InstanceJSON = Annotated[dict[str, Any], DocumentedAs(InstanceDocument)]
+
+
 # ---------------------------------------------------------------- requests
 
 
@@ -41,7 +97,7 @@ class SolveRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    instance: dict[str, Any] | None = Field(default=None, description="instance JSON (DESIGN section 4)")
+    instance: InstanceJSON | None = Field(default=None, description="instance JSON (docs/domain.md)")
     preset: str | None = Field(default=None, max_length=64, description="a preset name, see GET /presets")
     seed: int | None = Field(default=None, ge=0, le=2**31 - 1, description="the preset's seed (default 0)")
     config: SolveConfig = Field(default_factory=SolveConfig)
@@ -72,10 +128,18 @@ class SolveRequest(BaseModel):
 
 
 # Documented as the two accepted shapes; validated by the core, whose messages name the agent and step.
+_CELL_SCHEMA = {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2}
+_PLAN_SCHEMA = {
+    "anyOf": [
+        {"type": "array", "items": {"type": "string"}},
+        {"type": "array", "items": _CELL_SCHEMA},  # a position path, MovingAI coordinates
+    ]
+}
 PLANS_SCHEMA = {
     "anyOf": [
-        {"type": "object", "additionalProperties": {"type": "array", "items": {"type": "string"}}},
-        {"type": "array", "items": {"type": "array", "items": {"type": "string"}}},
+        {"type": "object", "additionalProperties": _PLAN_SCHEMA},
+        {"type": "array", "items": _PLAN_SCHEMA},
+        {"type": "string", "description": "the text of a lacam3 result.txt"},
     ]
 }
 
@@ -84,9 +148,11 @@ class AnalyzeRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     plans: Annotated[Any, WithJsonSchema(PLANS_SCHEMA)] = Field(
-        description="one action list per agent: an object by agent id, or a list in agent order"
+        description="one action list per agent: an object by agent id, or a list in agent order; with an "
+        "instance without pickups, a plan may also be a position path [[x, y], ...] from the start, in MovingAI "
+        "coordinates (x the column, y the row from the top), and plans the text of a lacam3 result.txt"
     )
-    instance: dict[str, Any] | None = Field(default=None, description="the instance, for exact conflicts")
+    instance: InstanceJSON | None = Field(default=None, description="the instance, for exact conflicts")
     params: AnalysisParams = Field(default_factory=AnalysisParams)
 
 
@@ -124,13 +190,37 @@ class JobResultSummary(BaseModel):
 
 
 class JobUsage(BaseModel):
-    """What the job's planner calls cost so far (over its stored iterations)."""
+    """What the job's planner calls cost so far (over its stored iterations), and how many of their plans came
+    from the fallback instead of the planner."""
 
     planner_calls: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    reasoning_tokens: int = 0  # of the completion tokens, where the endpoint reports them
+    cached_tokens: int = 0  # of the prompt tokens, where the endpoint reports them
+    planner_fallbacks: int = 0  # plans that are the fallback's (wait or builtin), not the planner's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # calls that met each kind of error
     cost_usd: float | None = None  # US dollars from the profiles' prices; null when no call had a price
     cached_calls: int = 0  # planner calls answered from the recorded answers (config.llm.cache), at no cost
+
+    @classmethod
+    def of_calls(cls, calls: list[PlannerCallSummary]) -> JobUsage:
+        return cls(
+            planner_calls=len(calls),
+            prompt_tokens=sum(c.prompt_tokens or 0 for c in calls),
+            completion_tokens=sum(c.completion_tokens or 0 for c in calls),
+            reasoning_tokens=sum(c.reasoning_tokens or 0 for c in calls),
+            cached_tokens=sum(c.cached_tokens or 0 for c in calls),
+            planner_fallbacks=sum(c.fallback is not None for c in calls),
+            planner_errors=errors_by_kind(calls),
+            cost_usd=total_cost([c.cost_usd for c in calls]),
+            cached_calls=sum(c.replayed for c in calls),
+        )
+
+
+def errors_by_kind(calls: list[PlannerCallSummary]) -> dict[str, int]:
+    """How many of ``calls`` met each kind of error (a call counts once per kind)."""
+    return dict(sorted(Counter(kind for c in calls for kind in set(c.error_kinds)).items()))
 
 
 class LLMProfilePublic(BaseModel):
@@ -160,6 +250,13 @@ class LLMProfilesPublic(BaseModel):
     source: Literal["file", "environment"]  # TENSORCOORD_LLM_PROFILES, or the server's variables
 
 
+ExperimentMethod = Literal["tensor_coord", "independent", "round_robin", "joint"]
+
+
+def _only_tensor_coord() -> list[ExperimentMethod]:
+    return ["tensor_coord"]
+
+
 class ExperimentRequest(BaseModel):
     """A grid of solves: every (preset or instance, seed, method, profile) is one job with ``config``."""
 
@@ -168,9 +265,7 @@ class ExperimentRequest(BaseModel):
     presets: list[str] = Field(default_factory=list, max_length=20, description="preset names (or give instances)")
     instances: list[dict[str, Any]] = Field(default_factory=list, max_length=20, description="instance JSON")
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=100)
-    methods: list[Literal["tensor_coord", "independent", "round_robin", "joint"]] = Field(
-        default_factory=lambda: ["tensor_coord"], min_length=1, max_length=4
-    )
+    methods: list[ExperimentMethod] = Field(default_factory=_only_tensor_coord, min_length=1, max_length=4)
     profiles: list[str] = Field(
         default_factory=list, max_length=20, description="LLM profiles (GET /llm/profiles); none: config's planner"
     )
@@ -229,6 +324,7 @@ class ExperimentPublic(BaseModel):
 
 class JobLinks(BaseModel):
     self: str
+    plans: str  # the final plans in every form: ?format=actions|rle|paths|lacam
     iterations: str
     events: str
     cancel: str
@@ -254,6 +350,10 @@ class JobPublicBase(BaseModel):
     config: dict[str, Any]
     progress: Progress
     summary: JobResultSummary | None
+    # the final plans' CP analysis (cc and cp_rank of the summary): "pending" while it follows the plans of a
+    # succeeded job, then "done", "skipped" or "failed" (analysis_message says why); None before the plans
+    analysis_status: Literal["pending", "done", "skipped", "failed"] | None = None
+    analysis_message: str | None = None
     usage: JobUsage = Field(default_factory=JobUsage)
     error: str | None
     links: JobLinks
@@ -263,18 +363,39 @@ class JobSummaryPublic(JobPublicBase):
     """A job in a list: everything but the instance and the plans."""
 
 
-class JobPublic(JobPublicBase):
-    """One job in full."""
+PlansForm = Literal["actions", "rle"]  # action lists, or run-length strings (app.core.plan_text, docs/plans.md)
 
-    instance: dict[str, Any]
-    final_plans: dict[str, list[str]] | None
-    final_conflicts: list[dict[str, Any]] | None
-    repair: dict[str, Any] | None
+
+class JobPublic(JobPublicBase):
+    """One job in full. Above ``TENSORCOORD_COMPACT_PLANS_ABOVE`` agents x timesteps the final plans are
+    run-length strings (``plans_form`` "rle"; :meth:`plans` reads both forms); every form from ``links.plans``."""
+
+    instance: InstanceJSON
+    final_plans: dict[str, list[str]] | dict[str, str] | None
+    plans_form: PlansForm = "actions"
+    final_conflicts: Annotated[list[dict[str, Any]], DocumentedAs(list[Conflict])] | None
+    repair: Annotated[dict[str, Any], DocumentedAs(RepairReport)] | None
+    timings: dict[str, float] | None = None  # seconds per stage: plan, analyze, repair, final_analysis, plans_out
     attempts: int
     callback_url: str | None = None
 
+    def plans(self) -> dict[str, list[str]] | None:
+        """The final plans as action lists, whichever form they came in."""
+        return None if self.final_plans is None else decode_plans(self.final_plans, "final_plans")
 
-class DeliveryStatus(str, Enum):
+
+class PlansPublic(BaseModel):
+    """A job's final plans (``GET /jobs/{id}/plans``), agents ``offset`` to ``offset + limit`` in agent order:
+    ``plans`` holds action lists (format ``actions``), run-length strings (``rle``) or cells ``[x, y]`` at
+    t = 0..T (``paths``)."""
+
+    format: Literal["actions", "rle", "paths"]
+    plans: dict[str, list[str]] | dict[str, str] | dict[str, list[tuple[int, int]]]
+    count: int  # agents in the job
+    offset: int
+
+
+class DeliveryStatus(StrEnum):
     pending = "pending"  # waiting for its time, or being sent
     delivered = "delivered"  # the receiver answered 2xx
     failed = "failed"  # another answer, a timeout, a refused connection or a refused address
@@ -322,6 +443,8 @@ class IterationSummary(BaseModel):
     n_replanned: int = 0  # agents asked this iteration (one planner call each); the others kept their plans
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    planner_fallbacks: int = 0  # plans of this iteration that are the fallback's
+    planner_errors: dict[str, int] = Field(default_factory=dict)  # its calls that met each kind of error
     cost_usd: float | None = None
     timings: dict[str, Any]
     link: str
@@ -404,10 +527,52 @@ def iteration_document(record: IterationRecord, detail: Detail) -> dict[str, Any
     return (record if detail == "full" else iteration_public(record)).model_dump(mode="json")
 
 
-def result_document(result: SolveResult, detail: Detail) -> dict[str, Any]:
-    """A solve's result as JSON. ``default``: each iteration's default document and the final analysis without its
-    CP factors, a size that grows with agents x timesteps; ``full``: everything."""
+def result_document(result: SolveResult, detail: Detail, compact: bool = False) -> dict[str, Any]:
+    """A solve's result as JSON, with its ``usage`` as ``GET /jobs/{id}`` gives it. ``default``: each
+    iteration's default document and the final analysis without its CP factors, a size that grows with agents x
+    timesteps; ``full``: everything. ``compact`` (default form only, ``plans_form`` "rle"): every action list
+    (``final_plans``, each analysis' ``actions``) is a run-length string and the analyses leave their
+    ``positions`` out (null; ``GET /jobs/{id}/plans?format=paths`` has them) and give their exact conflicts as
+    rows ``[kind, i, j, t, x, y]`` (kind ``v`` or ``s``, i and j indices in ``agent_ids``; ``final_conflicts``
+    too, against the instance's agents): docs/plans.md."""
+    usage = {"usage": solve_usage(result).model_dump(mode="json")}
     if detail == "full":
-        return result.model_dump(mode="json")
+        return {**result.model_dump(mode="json"), "plans_form": "actions", **usage}
     light = result.model_copy(update={"final_analysis": result.final_analysis.without_cp(), "iterations": []})
-    return {**light.model_dump(mode="json"), "iterations": [iteration_document(r, detail) for r in result.iterations]}
+    if not compact:
+        document = light.model_dump(mode="json")
+        iterations = [iteration_document(r, detail) for r in result.iterations]
+        return {**document, "iterations": iterations, "plans_form": "actions", **usage}
+    document = light.model_dump(mode="json", exclude={"final_analysis": _BULKY})
+    document["final_plans"] = encode_plans(result.final_plans)
+    document["final_conflicts"] = _conflict_rows(result.final_conflicts, result.final_analysis.agent_ids)
+    document["final_analysis"] = _compact_analysis(document["final_analysis"], result.final_analysis)
+    iterations = []
+    for record in result.iterations:
+        item = iteration_public(record).model_dump(mode="json", exclude={"analysis": _BULKY})
+        item["analysis"] = _compact_analysis(item["analysis"], record.analysis)
+        iterations.append(item)
+    return {**document, "iterations": iterations, "plans_form": "rle", **usage}
+
+
+_BULKY = {"actions", "positions", "conflicts"}  # the compact form writes them its own way, or leaves them out
+
+
+def _compact_analysis(document: dict[str, Any], analysis) -> dict[str, Any]:
+    return {
+        **document,
+        "actions": [encode_runs(a) for a in analysis.actions],
+        "positions": None,
+        "conflicts": None if analysis.conflicts is None else _conflict_rows(analysis.conflicts, analysis.agent_ids),
+    }
+
+
+def _conflict_rows(conflicts, agent_ids: list[str]) -> list[list]:
+    """Exact conflicts as rows ``[kind, i, j, t, x, y]``: a third of their objects' size (N^2 of them at worst)."""
+    index = {aid: k for k, aid in enumerate(agent_ids)}
+    return [[c.kind[0], index[c.agents[0]], index[c.agents[1]], c.t, *c.cell] for c in conflicts]
+
+
+def solve_usage(result: SolveResult) -> JobUsage:
+    """What ``GET /jobs/{id}`` gives as ``usage``, from a result's planner calls."""
+    return JobUsage.of_calls([c for record in result.iterations for c in record.planner_calls])

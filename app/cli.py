@@ -8,10 +8,21 @@ import contextlib
 import json
 import re
 import sys
+import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+EXIT_OK = 0  # solve: the final plan is conflict-free and every task is done
+EXIT_FAILED = 1  # it failed: the endpoint refused, a key or model is missing, an internal error
 EXIT_BAD_INPUT = 2
+EXIT_FELL_SHORT = 3  # solve: it ran, but conflicts are left or tasks undone
+
+EXIT_STATUS_HELP = """exit status:
+  0  done (solve: the final plan is conflict-free and every task is done)
+  1  failed: the LLM endpoint refused (key, model, request), a key or model is missing, an internal error
+  2  bad input (a file, an option, a setting)
+  3  solve ran, but the result falls short: conflicts left, or tasks undone"""
 
 
 class CliError(Exception):
@@ -25,28 +36,42 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_BAD_INPUT
     try:
-        return args.handler(args) or 0
+        return args.handler(args) or EXIT_OK
     except CliError as exc:
         print(f"tensor-coord: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("tensor-coord: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # domain errors and friends: one line, never a traceback
+    except Exception as exc:  # one line, never a traceback
         from app.core.domain import DomainError
+        from app.core.loop.planner import PlannerFailure
 
+        if isinstance(exc, PlannerFailure):
+            print(f"tensor-coord: {exc}", file=sys.stderr)
+            return EXIT_FAILED
         if isinstance(exc, (DomainError, ValueError, OSError)):
             print(f"tensor-coord: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-        raise
+        print(f"tensor-coord: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tensor-coord", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="tensor-coord",
+        description=__doc__,
+        epilog=EXIT_STATUS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command")
 
     p = sub.add_parser("analyze", help="analyse a joint plan: CC, CP rank, conflicts, Tucker factors")
-    p.add_argument("file", help='joint-plan JSON {"plans": ..., "instance": {...}?} (\'-\' for stdin)')
+    p.add_argument(
+        "file",
+        help='joint-plan JSON {"plans": ..., "instance": {...}?}, or a lacam3 result.txt (with --instance) '
+        "('-' for stdin); a plan is an action list or a position path in MovingAI coordinates",
+    )
     p.add_argument("--instance", help="instance JSON file, when the plan file has none")
     _analysis_options(p)
     p.add_argument("--json", action="store_true", help="print the whole analysis as one JSON object")
@@ -78,7 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="the seed of the pickups drawn")
     p.set_defaults(handler=cmd_import_movingai)
 
-    p = sub.add_parser("solve", help="plan, analyse and refine until the joint plan is conflict-free")
+    p = sub.add_parser(
+        "solve",
+        help="plan, analyse and refine until the joint plan is conflict-free",
+        epilog=EXIT_STATUS_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("file", nargs="?", help="instance JSON ('-' for stdin)")
     p.add_argument("--preset", help="a preset name instead of a file")
     p.add_argument("--seed", type=int, default=0, help="preset seed and the solve's seed")
@@ -92,9 +122,19 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="how to fix what the loop leaves in conflict (see docs/configuration.md)",
     )
-    p.add_argument("--repair-time-limit", type=float, default=7.0, help="seconds repair may take")
+    p.add_argument(
+        "--repair-time-limit",
+        type=float,
+        default=None,
+        help="seconds repair may take (default: 7, and 5 above 500 agents; see docs/configuration.md)",
+    )
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
-    p.add_argument("--model", help="LLM model name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument("--model", help="LLM model or deployment name (else TENSORCOORD_LLM_MODEL)")
+    p.add_argument(
+        "--reasoning-effort",
+        choices=["minimal", "low", "medium", "high"],
+        help="reasoning models: how much they think (else TENSORCOORD_LLM_REASONING_EFFORT)",
+    )
     p.add_argument("--profile", help="an LLM profile of TENSORCOORD_LLM_PROFILES (it decides the planner's kind)")
     p.add_argument("--max-total-tokens", type=int, help="LLM tokens the solve may spend (the loop stops before)")
     p.add_argument("--max-cost-usd", type=float, help="US dollars the solve may spend (from the profile's prices)")
@@ -107,13 +147,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--json",
         action="store_true",
-        help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it",
+        help="print the result as JSON: each iteration as GET /jobs/{id}/iterations/{k} gives it, and `usage` "
+        "(planner calls, tokens, fallbacks, errors by kind) as GET /jobs/{id}",
     )
     p.add_argument(
         "--rank-time-limit",
         type=float,
         default=10.0,
         help="seconds each iteration's CP rank search may take (past them R* is an upper bound)",
+    )
+    p.add_argument(
+        "--compact-above",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="with --json: above this many actions in all, plans as run-length strings and no positions "
+        "(docs/plans.md; default that of TENSORCOORD_COMPACT_PLANS_ABOVE, see docs/configuration.md)",
+    )
+    p.add_argument(
+        "--no-analysis",
+        action="store_true",
+        help="leave out the CP rank search (CC, R*): the plans, their exact conflicts and Tucker only",
     )
     p.add_argument(
         "--keep-cp-factors",
@@ -126,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="default",
         help="with --json: 'full' adds each iteration's constraint lists (paths, texts), the planner "
         "calls' prompts and answers and, with --keep-cp-factors, the CP factors",
+    )
+    p.add_argument(
+        "--export-lacam",
+        metavar="FILE",
+        help="also write the final plans in lacam3's result.txt format (what mapf-visualizer reads)",
     )
     p.set_defaults(handler=cmd_solve)
 
@@ -173,7 +232,16 @@ def build_parser() -> argparse.ArgumentParser:
     movingai = bench_sub.add_parser(
         "movingai", help="the MovingAI maps x agent counts: loop, loop + repair, repair alone and pymapf's LaCAM"
     )
-    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five)")
+    movingai.add_argument("--maps", nargs="+", help="shipped maps (default: all five, unless --pair is given)")
+    movingai.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        metavar=("MAP", "SCEN"),
+        default=[],
+        help="a .map and .scen file of any MovingAI benchmark (repeat for more)",
+    )
+    movingai.add_argument("--lacam3", metavar="PATH", help="a built lacam3 binary (Kei18/lacam3): run it alongside")
     movingai.add_argument("--agents", nargs="+", type=int, help="agent counts (default: documented per map)")
     movingai.add_argument("--time-limit", type=float, default=None, help="seconds per instance and mode (default 30)")
     movingai.add_argument("--out", default="docs/results", help="output folder")
@@ -198,20 +266,31 @@ def _analysis_options(p: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------- input
 
 
-def read_json(path: str) -> Any:
+def read_text(path: str) -> str:
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+        return sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise CliError(f"{path}: no such file")
+        raise CliError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise CliError(f"{path}: cannot read ({exc})")
+        raise CliError(f"{path}: cannot read ({exc})") from None
+
+
+def read_json(path: str, text: str | None = None) -> Any:
+    text = read_text(path) if text is None else text
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})")
+        raise CliError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
 
 
 _CELL_LINES = re.compile(r"\[\s+(-?\d+),\s+(-?\d+)\s+\]")
+
+
+def _limits():
+    """The size limits of instances and joint plans, from the service's settings (``TENSORCOORD_MAX_*``)."""
+    from app.service.settings import Settings
+
+    return Settings().limits
 
 
 def _print_json(data: Any, indent: int | None = None) -> None:
@@ -228,22 +307,28 @@ def _print_json(data: Any, indent: int | None = None) -> None:
 def cmd_analyze(args) -> int:
     from pydantic import ValidationError
 
-    from app.core.domain import parse_instance
+    from app.core.domain import parse_instance, parse_joint_plan
     from app.core.tensor.analysis import analyze
 
-    document = read_json(args.file)
+    text = read_text(args.file)
+    is_lacam_result = text.lstrip().startswith("agents=")
+    if is_lacam_result and not args.instance:
+        raise CliError(f"{args.file}: a lacam3 result file needs --instance (the instance its paths are on)")
+    document = text if is_lacam_result else read_json(args.file, text)
     if isinstance(document, dict) and "plans" in document:
         plans, instance = document["plans"], document.get("instance")
     else:
         plans, instance = document, None
     if args.instance:
         instance = read_json(args.instance)
-    instance = parse_instance(instance, "instance") if instance is not None else None
+    limits = _limits()
+    instance = parse_instance(instance, "instance", limits) if instance is not None else None
     params = {name: getattr(args, name) for name in ("gamma", "epsilon", "tau", "seed", "rank_time_limit")}
     try:
-        result = analyze(plans, instance, cp_factors=args.json and args.detail == "full", **params)
+        plan = parse_joint_plan(plans, instance, limits=limits)
+        result = analyze(plan, instance, cp_factors=args.json and args.detail == "full", **params)
     except ValidationError as exc:
-        raise CliError(_first_error(exc))
+        raise CliError(_first_error(exc)) from None
     data = result.model_dump(mode="json")
     if args.json:
         _print_json(data)
@@ -256,7 +341,8 @@ def format_analysis(data: dict) -> str:
     lines = [
         f"CC {data['cc']:.3f}   CP rank R* {data['cp_rank']} for N={data['n_agents']} agents, "
         f"T={data['horizon']} (relative error {data['relative_error']:.4f} <= epsilon {data['params']['epsilon']})",
-        f"residual detections (CS > tau={data['params']['tau']}): {len(data['residual_conflicts']) + data.get('residual_conflicts_omitted', 0)}",
+        f"residual detections (CS > tau={data['params']['tau']}): "
+        f"{len(data['residual_conflicts']) + data.get('residual_conflicts_omitted', 0)}",
     ]
     if not data.get("cp_rank_exact", True):
         lines.insert(1, f"R* {data['cp_rank']} is an upper bound: {data['cp_rank_message']}")
@@ -320,7 +406,7 @@ def cmd_import_movingai(args) -> int:
     from app.core.instances import load_movingai
 
     instance = load_movingai(
-        args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups, seed=args.seed
+        args.map, args.scen, args.agents, horizon=args.horizon, pickups=args.pickups, seed=args.seed, limits=_limits()
     )
     _print_json(instance.to_json(), indent=2)
     return 0
@@ -344,8 +430,13 @@ def _solve_config(args):
         rank_time_limit=args.rank_time_limit,
         keep_cp_factors=args.keep_cp_factors,
     )
+    if args.repair_time_limit is None:
+        del fields["repair_time_limit"]
+    if args.no_analysis:
+        fields["analysis"] = "none"
     llm = {
         "model": args.model,
+        "reasoning_effort": args.reasoning_effort,
         "profile": args.profile,
         "max_total_tokens": args.max_total_tokens,
         "max_cost_usd": args.max_cost_usd,
@@ -380,44 +471,109 @@ def cmd_solve(args) -> int:
     from app.api_models import result_document
     from app.core.domain import parse_instance
     from app.core.instances import preset
-    from app.llm.planner import solve_with_planner
+    from app.core.loop.refine import analyse_final
+    from app.core.plan_text import COMPACT_PLANS_ABOVE
 
     if bool(args.file) == bool(args.preset):
         raise CliError("give either an instance FILE or --preset NAME")
-    instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file))
+    instance = preset(args.preset, args.seed) if args.preset else parse_instance(read_json(args.file), limits=_limits())
     config = _solve_config(args)
+    if config.planner == "builtin":  # the openai SDK takes seconds to import: not loaded when no LLM is asked
+        from app.core.loop.refine import solve as run
+    else:
+        from app.llm.planner import solve_with_planner
+        from app.llm.settings import read_environment
+
+        run = partial(solve_with_planner, llm_environment=read_environment())
 
     def progress(record) -> None:
         print(
             f"iteration {record.index}/{config.max_iterations}: {record.n_conflicts} exact conflicts "
-            f"({record.n_vertex} vertex, {record.n_swap} swap), {record.n_residual} residual detections, "
-            f"CC {record.analysis.cc:.2f}"
-            f"{'' if record.analysis.cp_rank_exact else ' (R* an upper bound: budget used up)'}",
+            f"({record.n_vertex} vertex, {record.n_swap} swap), {_cc_text(record.analysis)}",
             file=sys.stderr,
             flush=True,
         )
 
     print(
         f"solving {instance.name}: {len(instance.agents)} agents, {instance.grid.width}x{instance.grid.height}, "
-        f"T={instance.horizon}, planner {config.planner}, method {config.method}",
+        f"T={instance.horizon}{' (soft)' if instance.horizon_soft else ''}, planner {config.planner}, "
+        f"method {config.method}",
         file=sys.stderr,
         flush=True,
     )
-    result = asyncio.run(solve_with_planner(instance, config, progress=progress))
+    with_pickups = next((a.id for a in instance.agents if a.pickups), None)
+    if args.export_lacam and with_pickups:
+        raise CliError(f"--export-lacam: lacam3's format has no pickups, and agent '{with_pickups}' has some")
+    result = asyncio.run(run(instance, config, progress=progress))
     if args.json:
-        _print_json(result_document(result, args.detail))
+        print(_plans_line(result), file=sys.stderr, flush=True)
     else:
-        print(format_solve(result))
-    return 0
+        print(format_solve(result), flush=True)
+    if result.analysis_status == "pending":
+        print(f"analysing the final plans (CP rank search, at most {config.rank_time_limit:g} s)", file=sys.stderr)
+        result = asyncio.run(analyse_final(result))
+    if args.json:
+        import orjson
+
+        started = time.perf_counter()
+        steps = sum(map(len, result.final_plans.values()))
+        above = COMPACT_PLANS_ABOVE if args.compact_above is None else args.compact_above
+        document = result_document(result, args.detail, compact=steps > above)
+        del document["timings"]  # written last, with the time this encoding takes
+        body = orjson.dumps(document)
+        timings = {**result.timings, "encode": time.perf_counter() - started}
+        sys.stdout.write((body[:-1] + b',"timings":' + orjson.dumps(timings) + b"}\n").decode())
+    else:
+        print(format_final_analysis(result))
+    if args.export_lacam:
+        from app.core.lacam_result import lacam_result
+
+        try:
+            Path(args.export_lacam).write_text(lacam_result(instance, result.final_plans, seed=config.seed))
+        except OSError as exc:
+            raise CliError(f"--export-lacam: cannot write {args.export_lacam} ({exc.strerror or exc})") from None
+        print(f"lacam3 result written to {args.export_lacam}", file=sys.stderr)
+    return EXIT_OK if result.success else EXIT_FELL_SHORT
+
+
+def _cc_text(analysis) -> str:
+    if analysis.cp_search == "skipped":
+        return "CC not computed here (the CP rank search follows the plans, or was left out)"
+    bound = "" if analysis.cp_rank_exact else " (R* an upper bound: budget used up)"
+    detections = len(analysis.residual_conflicts) + analysis.residual_conflicts_omitted
+    return f"{detections} residual detections, CC {analysis.cc:.2f}{bound}"
+
+
+def _plans_line(result) -> str:
+    return (
+        f"plans: {len(result.final_conflicts)} exact conflicts, success {result.success}, "
+        f"sum of costs {result.sum_of_costs}, makespan {result.makespan} "
+        f"(after {result.timings.get('plans_out', 0.0):.1f} s)"
+    )
+
+
+def format_final_analysis(result) -> str:
+    """The final plans' CP analysis, printed after the plans' result."""
+    a = result.final_analysis
+    if result.analysis_status == "skipped" or a.cp_rank is None:
+        return (
+            f"analysis {result.analysis_status}: {result.analysis_message or a.cp_rank_message or 'no CP rank search'}"
+        )
+    line = f"analysis {result.analysis_status}: CC {a.cc:.3g}, R* {'=' if a.cp_rank_exact else '<='} {a.cp_rank}"
+    return line if a.cp_rank_exact else f"{line} ({a.cp_rank_message})"
 
 
 def format_solve(result) -> str:
+    from app.api_models import solve_usage
+
+    usage = solve_usage(result)
     state = "CONVERGED" if result.converged else ("REPAIRED" if result.repaired else "NOT CONVERGED")
+    if usage.planner_fallbacks:  # never a bare CONVERGED over plans the planner did not make
+        state += f" WITH FALLBACK PLANS ({usage.planner_fallbacks} of {usage.planner_calls} plans from the fallback)"
     lines = [
         f"{state}: {len(result.final_conflicts)} exact conflicts in the final plan, "
         f"success {result.success}, sum of costs {result.sum_of_costs}, makespan {result.makespan}",
-        f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}, "
-        f"CC {result.final_cc if result.final_cc is not None else 'n/a'}",
+        f"iterations run: {len(result.iterations)}, best iteration {result.best_iteration}",
     ]
     success = result.final_analysis.success
     failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []
@@ -429,18 +585,20 @@ def format_solve(result) -> str:
         lines.append(_usage_line(llm_calls))
     if result.loop_stopped and result.loop_stopped.startswith(("max_total_tokens", "max_cost_usd")):
         lines.append(f"loop stopped at a spending cap: {result.loop_stopped}")
-    fallbacks = [c for c in calls if c.fallback]
-    if fallbacks:
-        lines.append(
-            f"planner fallbacks: {len(fallbacks)} of {len(calls)} calls "
-            f"({', '.join(sorted({c.fallback for c in fallbacks}))}); see the calls' errors with --json"
-        )
+    if usage.planner_errors:
+        kinds = ", ".join(f"{kind} {count}" for kind, count in usage.planner_errors.items())
+        lines.append(f"planner errors (calls by kind): {kinds}; see the calls' errors with --json")
     if result.repair is not None and result.repair.method != "none":
         r = result.repair
         lines.append(
             f"repair {r.method}: solved {r.solved}, changed {_agent_list(r.changed_agents)}, "
             f"sum of costs {r.sum_of_costs_before} -> {r.sum_of_costs_after}"
         )
+        if not r.fits_horizon:
+            steps = max(len(row) for row in result.final_plans.values())
+            lines.append(
+                f"the horizon is soft: the plans take {steps} steps, more than its {result.instance['horizon']}"
+            )
         if not r.solved and r.message:  # why: the horizon too short, the time limit, ...
             lines.append(f"repair notes: {r.message}")
     lines.append("final plans (a run of the same action as 'action xN'):")
@@ -500,7 +658,7 @@ def cmd_serve(args) -> int:
 
         run_server(host=args.host, port=args.port, settings=settings, database_lock=lock)
     except (DatabaseInUse, DatabaseNotReady) as exc:
-        raise CliError(str(exc))
+        raise CliError(str(exc)) from None
     return 0
 
 
@@ -522,7 +680,7 @@ def cmd_worker(args) -> int:
     try:
         check_schema(settings.database_url)
     except DatabaseNotReady as exc:
-        raise CliError(str(exc))
+        raise CliError(str(exc)) from None
     from app.service.logs import configure_logging
 
     configure_logging(settings.log_level, settings.log_format)
@@ -601,9 +759,19 @@ def cmd_bench_movingai(args) -> int:
             f"error: --maps: '{unknown[0]}' is not a shipped map (known: {', '.join(MOVINGAI_MAPS)})", file=sys.stderr
         )
         return 2
+    for map_file, scen_file in args.pair:
+        for path in (map_file, scen_file):
+            if not Path(path).is_file():
+                print(f"error: --pair: {path}: no such file", file=sys.stderr)
+                return 2
+    if args.lacam3 and not Path(args.lacam3).is_file():
+        print(f"error: --lacam3: {args.lacam3}: no such file", file=sys.stderr)
+        return 2
     try:
         run_movingai_bench(
             maps=tuple(args.maps) if args.maps else None,
+            pairs=tuple((Path(m), Path(s)) for m, s in args.pair),
+            lacam3=Path(args.lacam3) if args.lacam3 else None,
             counts=tuple(args.agents) if args.agents else None,
             time_limit=args.time_limit or MOVINGAI_TIME_LIMIT,
             out_dir=Path(args.out),

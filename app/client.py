@@ -48,12 +48,12 @@ from app.api_models import (
     JobSummaryPublic,
     LLMProfilesPublic,
     PlannerCallsPublic,
+    PlansPublic,
     PresetInfo,
     SolveAccepted,
     SolveRequest,
 )
-from app.core.models import AnalysisParams, IterationRecord, SolveConfig
-from app.core.tensor.analysis import Analysis
+from app.core.models import Analysis, AnalysisParams, IterationRecord, SolveConfig
 from app.llm.retry import retry_after_seconds
 
 __all__ = ["ApiError", "AsyncClient", "AsyncJobHandle", "Client", "JobEvent", "JobHandle"]
@@ -176,6 +176,10 @@ def _analyze_call(plans: Any, instance: Any, detail: Detail, params: dict[str, A
     return _Call("POST", "/analyze", json=body.model_dump(mode="json", exclude_none=True), params={"detail": detail})
 
 
+def _plans_call(job_id: str, format: str, offset: int, limit: int) -> _Call:
+    return _Call("GET", f"/jobs/{job_id}/plans", params={"format": format, "offset": offset, "limit": limit})
+
+
 def _jobs_call(status: JobStatus | str | None, limit: int, offset: int) -> _Call:
     params: dict[str, Any] = {"limit": limit, "offset": offset}
     if status is not None:
@@ -213,7 +217,8 @@ class _EventParser:
         self._reset()
 
     def _reset(self) -> None:
-        self.event, self.id, self.data = "message", "", []
+        self.event, self.id = "message", ""
+        self.data: list[str] = []
 
     def feed(self, line: str) -> JobEvent | None:
         if line == "":
@@ -236,6 +241,61 @@ class _EventParser:
         return None
 
 
+class _EventStream:
+    """One job's event stream across its reconnections, for the blocking and the async client alike: the request
+    that (re)opens it (with ``Last-Event-ID``, so no iteration comes twice), the events of its lines, and the
+    delay before the next attempt when it breaks (retrying like any request)."""
+
+    def __init__(self, job_id: str, last_event_id: str | None, retry: _Retry):
+        self.job_id, self.last_event_id, self._retry = job_id, last_event_id, retry
+        self.failures = 0  # in a row, since the last event
+        self.ended = False
+        self._parser = _EventParser()
+
+    def open(self) -> _Call:
+        self._parser = _EventParser()
+        return _events_call(self.job_id, self.last_event_id)
+
+    @staticmethod
+    def timeout(http: httpx.Client | httpx.AsyncClient) -> httpx.Timeout:
+        return httpx.Timeout(http.timeout.connect, read=None)  # the stream may be quiet for long
+
+    @staticmethod
+    def check(call: _Call, response: httpx.Response) -> None:
+        """Raise for a response that opens no stream (its body read): ``_Retryable`` when worth retrying."""
+        if not response.is_success:
+            if _should_retry(response):
+                raise _Retryable(response)
+            _checked(call, response)
+
+    def feed(self, line: str) -> JobEvent | None:
+        event = self._parser.feed(line)
+        if event is not None:
+            self.failures = 0
+            if event.event == "end":
+                self.ended = True
+            else:
+                self.last_event_id = event.id
+        return event
+
+    def retry_delay(self, call: _Call, error: Exception | None) -> float:
+        """Seconds to wait before reopening the stream after ``error`` (None: it ended before the job did);
+        ``ConnectionError`` when the retries are spent."""
+        retried = error.response if isinstance(error, _Retryable) else None
+        if retried is not None:
+            reason = f"HTTP {retried.status_code}"
+        elif error is not None:
+            reason = f"{type(error).__name__}: {error}"
+        else:
+            reason = "the stream ended before the job did"
+        delay = self._retry.delay(self.failures, retried)
+        if delay is None:
+            raise ConnectionError(f"GET {call.path}: {reason}; gave up after {self.failures} retries")
+        _log_retry(call, reason, delay, self.failures, self._retry.max_retries)
+        self.failures += 1
+        return delay
+
+
 def _event_data(event: str, text: str) -> IterationSummary | JobSummaryPublic | dict[str, Any]:
     data = json.loads(text)
     if event == "iteration":
@@ -253,7 +313,7 @@ def _poll_interval(attempt: int) -> float:
     return min(2.0, 0.05 * 1.5**attempt)
 
 
-def _timed_out(job_id: str, timeout: float, job: JobPublic) -> TimeoutError:
+def _timed_out(job_id: str, timeout: float | None, job: JobPublic) -> TimeoutError:
     return TimeoutError(f"job {job_id} is still {job.status.value} after {timeout} s")
 
 
@@ -309,6 +369,7 @@ class Client:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             time.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def solve(
         self,
@@ -331,6 +392,14 @@ class Client:
 
     def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
         return JobsPublic.model_validate(self._request(_jobs_call(status, limit, offset)).json())
+
+    def plans(self, job_id: str, format: str = "actions", *, offset: int = 0, limit: int = 10_000) -> PlansPublic:
+        """The final plans of agents offset..offset+limit: ``actions``, ``rle`` (run-length) or ``paths``."""
+        return PlansPublic.model_validate(self._request(_plans_call(job_id, format, offset, limit)).json())
+
+    def lacam_solution(self, job_id: str) -> str:
+        """The final plans as lacam3's ``result.txt`` ``solution=`` lines."""
+        return self._request(_plans_call(job_id, "lacam", 0, 1)).text
 
     def iterations(self, job_id: str) -> IterationsPublic:
         return IterationsPublic.model_validate(self._request(_Call("GET", f"/jobs/{job_id}/iterations")).json())
@@ -372,43 +441,30 @@ class Client:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     def events(self, job_id: str, *, last_event_id: str | None = None) -> Iterator[JobEvent]:
         """The job's events until its ``end``; a broken stream is reopened with ``Last-Event-ID`` (so no
         iteration comes twice), retrying like any request. ``last_event_id`` skips iterations up to it."""
-        failures = 0
+        stream = _EventStream(job_id, last_event_id, self._retry)
         while True:
-            call = _events_call(job_id, last_event_id)
+            call, error = stream.open(), None
             try:
                 with self._http.stream(
-                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                    "GET", call.path, headers=call.headers, timeout=stream.timeout(self._http)
                 ) as response:
                     if not response.is_success:
                         response.read()
-                        if _should_retry(response):
-                            raise _Retryable(response)
-                        _checked(call, response)
-                    parser = _EventParser()
+                    stream.check(call, response)
                     for line in response.iter_lines():
-                        event = parser.feed(line)
-                        if event is None:
-                            continue
-                        failures = 0
-                        yield event
-                        if event.event == "end":
-                            return
-                        last_event_id = event.id
-                reason, retried = "the stream ended before the job did", None
-            except httpx.TransportError as exc:
-                reason, retried = f"{type(exc).__name__}: {exc}", None
-            except _Retryable as exc:
-                reason, retried = f"HTTP {exc.response.status_code}", exc.response
-            delay = self._retry.delay(failures, retried)
-            if delay is None:
-                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
-            _log_retry(call, reason, delay, failures, self._retry.max_retries)
-            failures += 1
-            time.sleep(delay)
+                        event = stream.feed(line)
+                        if event is not None:
+                            yield event
+                            if stream.ended:
+                                return
+            except (httpx.TransportError, _Retryable) as exc:
+                error = exc
+            time.sleep(stream.retry_delay(call, error))
 
     def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
         """The analysis of a joint plan (``params``: gamma, epsilon, tau, seed, tucker_ranks, rank_time_limit);
@@ -514,6 +570,7 @@ class AsyncClient:
                 reason = f"HTTP {response.status_code}"
             _log_retry(call, reason, delay, attempt, self._retry.max_retries)
             await asyncio.sleep(delay)
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def solve(
         self,
@@ -534,6 +591,14 @@ class AsyncClient:
 
     async def jobs(self, *, status: JobStatus | str | None = None, limit: int = 50, offset: int = 0) -> JobsPublic:
         return JobsPublic.model_validate((await self._request(_jobs_call(status, limit, offset))).json())
+
+    async def plans(self, job_id: str, format: str = "actions", *, offset: int = 0, limit: int = 10_000) -> PlansPublic:
+        """The final plans of agents offset..offset+limit: ``actions``, ``rle`` (run-length) or ``paths``."""
+        return PlansPublic.model_validate((await self._request(_plans_call(job_id, format, offset, limit))).json())
+
+    async def lacam_solution(self, job_id: str) -> str:
+        """The final plans as lacam3's ``result.txt`` ``solution=`` lines."""
+        return (await self._request(_plans_call(job_id, "lacam", 0, 1))).text
 
     async def iterations(self, job_id: str) -> IterationsPublic:
         response = await self._request(_Call("GET", f"/jobs/{job_id}/iterations"))
@@ -572,41 +637,28 @@ class AsyncClient:
                 raise _timed_out(job_id, timeout, job)
             pause = _poll_interval(attempt)
             await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
 
     async def events(self, job_id: str, *, last_event_id: str | None = None) -> AsyncIterator[JobEvent]:
-        failures = 0
+        stream = _EventStream(job_id, last_event_id, self._retry)
         while True:
-            call = _events_call(job_id, last_event_id)
+            call, error = stream.open(), None
             try:
                 async with self._http.stream(
-                    "GET", call.path, headers=call.headers, timeout=httpx.Timeout(self._http.timeout.connect, read=None)
+                    "GET", call.path, headers=call.headers, timeout=stream.timeout(self._http)
                 ) as response:
                     if not response.is_success:
                         await response.aread()
-                        if _should_retry(response):
-                            raise _Retryable(response)
-                        _checked(call, response)
-                    parser = _EventParser()
+                    stream.check(call, response)
                     async for line in response.aiter_lines():
-                        event = parser.feed(line)
-                        if event is None:
-                            continue
-                        failures = 0
-                        yield event
-                        if event.event == "end":
-                            return
-                        last_event_id = event.id
-                reason, retried = "the stream ended before the job did", None
-            except httpx.TransportError as exc:
-                reason, retried = f"{type(exc).__name__}: {exc}", None
-            except _Retryable as exc:
-                reason, retried = f"HTTP {exc.response.status_code}", exc.response
-            delay = self._retry.delay(failures, retried)
-            if delay is None:
-                raise ConnectionError(f"GET {call.path}: {reason}; gave up after {failures} retries")
-            _log_retry(call, reason, delay, failures, self._retry.max_retries)
-            failures += 1
-            await asyncio.sleep(delay)
+                        event = stream.feed(line)
+                        if event is not None:
+                            yield event
+                            if stream.ended:
+                                return
+            except (httpx.TransportError, _Retryable) as exc:
+                error = exc
+            await asyncio.sleep(stream.retry_delay(call, error))
 
     async def analyze(self, plans: Any, instance: Any = None, *, detail: Detail = "default", **params: Any) -> Analysis:
         return Analysis.model_validate((await self._request(_analyze_call(plans, instance, detail, params))).json())

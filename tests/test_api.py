@@ -6,7 +6,7 @@ from __future__ import annotations
 import asyncio
 
 import pytest
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 
 from app.core.instances import MOVINGAI_DIR
 
@@ -37,6 +37,7 @@ async def test_health_and_version(client):
     assert version["name"] == "tensor-coord" and version["version"]
 
 
+@both_backends
 async def test_solve_a_preset_to_the_end(client):
     response = await client.post("/solve", json={"preset": "hard", "seed": 3, "config": {"max_iterations": 4}})
     assert response.status_code == 202
@@ -110,6 +111,7 @@ async def test_planner_prompts_and_answers_are_given_on_request(client, llm_serv
     assert missing.status_code == 404 and error_locs(missing) == [["path", "k"]]
 
 
+@both_backends
 async def test_solve_an_instance_and_read_the_rows_back(client, db_rows):
     response = await client.post("/solve", json={"instance": INSTANCE, "config": {"max_iterations": 3}})
     job = await wait_for_job(client, response.json()["job_id"])
@@ -193,6 +195,7 @@ async def test_iteration_beyond_the_last_is_404_and_bad_k_is_422(client):
     assert (await client.get(f"/jobs/{job['id']}/iterations/x")).status_code == 422
 
 
+@both_backends
 async def test_list_jobs_pages_and_filters(client):
     ids = [(await client.post("/solve", json={"preset": "easy", "seed": s})).json()["job_id"] for s in range(3)]
     for job_id in ids:
@@ -220,6 +223,7 @@ async def test_cancel_a_finished_job_is_409(client):
     assert response.json()["detail"][0]["type"] == "conflict"
 
 
+@both_backends
 async def test_cancel_a_running_job(client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=slow)).json()["job_id"]
@@ -232,6 +236,7 @@ async def test_cancel_a_running_job(client):
     assert (await client.post(f"/jobs/{job_id}/cancel")).status_code == 409
 
 
+@both_backends
 async def test_cancel_a_queued_job(make_client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     async with make_client(max_concurrent_jobs=1) as client:
@@ -242,6 +247,7 @@ async def test_cancel_a_queued_job(make_client):
         await client.post(f"/jobs/{first}/cancel")
 
 
+@both_backends
 async def test_delete_removes_the_job_and_its_rows(client, db_rows):
     job = await wait_for_job(client, (await client.post("/solve", json={"preset": "medium"})).json()["job_id"])
     assert (await client.delete(f"/jobs/{job['id']}")).status_code == 204
@@ -251,6 +257,7 @@ async def test_delete_removes_the_job_and_its_rows(client, db_rows):
         assert db_rows(f"select count(*) from {table} where {column} = :id", id=job["id"]) == [(0,)]
 
 
+@both_backends
 async def test_delete_a_running_job(client):
     slow = {"preset": "very-hard", "config": {"max_iterations": 50, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=slow)).json()["job_id"]
@@ -258,6 +265,7 @@ async def test_delete_a_running_job(client):
     assert (await client.get(f"/jobs/{job_id}")).status_code == 404
 
 
+@both_backends
 async def test_events_replay_the_past_and_the_end(client):
     job = await wait_for_job(client, (await client.post("/solve", json={"preset": "hard", "seed": 1})).json()["job_id"])
     async with client.stream("GET", f"/jobs/{job['id']}/events") as stream:
@@ -278,20 +286,67 @@ async def test_an_idle_stream_gets_keep_alive_comments(make_client, monkeypatch)
         while (await client.get(f"/jobs/{first}")).json()["status"] != "running":
             await asyncio.sleep(0.05)
         waiting = (await client.post("/solve", json={"preset": "easy"})).json()["job_id"]
-
-        async def read_stream() -> str:
-            async with client.stream("GET", f"/jobs/{waiting}/events") as stream:
-                return (await stream.aread()).decode()
-
-        reader = asyncio.create_task(read_stream())
-        await asyncio.sleep(1.0)  # the waiting job's stream has nothing to say meanwhile
+        stream = EventStream(client.app, f"/jobs/{waiting}/events")
+        await stream.until(b": ping")  # the waiting job has nothing to say meanwhile, but the stream stays alive
         await client.post(f"/jobs/{waiting}/cancel")
-        text = await reader
+        text = await stream.to_the_end()
         await client.post(f"/jobs/{first}/cancel")
-    assert ": ping" in text and text.rstrip().endswith("id: end") or "event: end" in text
+    assert text.index(": ping") < text.index("event: end")
     assert "event: iteration" not in text
 
 
+class EventStream:
+    """A GET of the app read as it arrives (httpx's ASGI transport hands a response over only once it ends)."""
+
+    def __init__(self, app, path: str):
+        self.body = b""
+        self._received = asyncio.Event()
+        self._closed = asyncio.Event()
+        self._request_sent = False
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "GET",
+            "scheme": "http",
+            "path": path,
+            "raw_path": path.encode(),
+            "query_string": b"",
+            "root_path": "",
+            "headers": [(b"host", b"testserver")],
+            "server": ("testserver", 80),
+            "client": ("127.0.0.1", 50000),
+        }
+        self._task = asyncio.create_task(app(scope, self._receive, self._send))
+
+    async def _receive(self) -> dict:
+        if not self._request_sent:
+            self._request_sent = True
+            return {"type": "http.request", "body": b"", "more_body": False}
+        await self._closed.wait()
+        return {"type": "http.disconnect"}
+
+    async def _send(self, message: dict) -> None:
+        if message["type"] == "http.response.body":
+            self.body += message.get("body", b"")
+            self._received.set()
+
+    async def until(self, marker: bytes, timeout: float = 60.0) -> None:
+        async with asyncio.timeout(timeout):
+            while marker not in self.body:
+                self._received.clear()
+                await self._received.wait()
+
+    async def to_the_end(self, timeout: float = 60.0) -> str:
+        try:
+            async with asyncio.timeout(timeout):
+                await self._task
+        finally:
+            self._closed.set()
+        return self.body.decode()
+
+
+@both_backends
 async def test_events_follow_a_running_job(client):
     body = {"preset": "very-hard", "config": {"max_iterations": 6, "noise": 1.0, "repair": "none"}}
     job_id = (await client.post("/solve", json=body)).json()["job_id"]
@@ -416,6 +471,33 @@ async def test_bad_movingai_imports_are_422(client):
         assert error_locs(response)[0][:2] == loc, response.json()
 
 
+async def test_the_size_limits_are_settings(make_client):
+    """Beyond TENSORCOORD_MAX_AGENTS, _MAX_GRID_CELLS and _MAX_AGENT_STEPS, a 422 that names the limit."""
+    instance = {
+        "grid": {"width": 8, "height": 8},
+        "horizon": 10,
+        "agents": [{"id": f"a{i}", "start": [i, 0], "goal": [i, 7]} for i in range(3)],
+    }
+    async with make_client(max_agents=2, max_grid_cells=60, max_agent_steps=20) as client:
+        solve = await client.post("/solve", json={"instance": instance})
+        assert solve.status_code == 422 and "8x8 is 64 cells, above the limit of 60 cells" in solve.text
+        analyze = await client.post("/analyze", json={"plans": {f"a{i}": ["wait"] for i in range(3)}})
+        assert analyze.status_code == 422 and "3 agents is above the limit of 2" in analyze.text
+        data = {"agents": "2", "horizon": "10"}
+        imported = await client.post("/instances/movingai", files=movingai_files(), data=data)
+        assert imported.status_code == 422 and "above the limit of 60 cells" in imported.text
+        imported = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "3"})
+        assert imported.status_code == 422 and "from 1 to the limit 2" in imported.text
+    async with make_client(max_agent_steps=20) as client:
+        solve = await client.post("/solve", json={"instance": instance})
+        assert solve.status_code == 422 and error_locs(solve)[0] == ["body", "instance", "horizon"]
+        assert "10 steps for 3 agents is above the limit of 20 agent-steps" in solve.text
+        imported = await client.post("/instances/movingai", files=movingai_files(), data={"agents": "3"})
+        assert imported.status_code == 200 and imported.json()["horizon"] == 20 // 3  # the derived T, capped
+    async with make_client() as client:  # the defaults take them
+        assert (await client.post("/solve", json={"instance": instance})).status_code == 202
+
+
 async def test_every_error_has_the_one_shape(client):
     responses = [
         await client.get("/nowhere"),
@@ -439,7 +521,6 @@ async def test_analyze_in_a_worker_process(make_client):
         assert bad.status_code == 422 and error_locs(bad) == [["body", "plans", "r0", 0]]
 
 
-@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 async def test_health_is_503_when_the_database_does_not_answer(client, database_path):
     engine = client.app.state.services.repository.engine
     engine.dispose()

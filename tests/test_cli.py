@@ -11,6 +11,8 @@ from app.core.domain import parse_instance
 from app.core.instances import MOVINGAI_DIR
 from app.core.simulate import simulate
 
+pytestmark = pytest.mark.service  # real processes
+
 
 def run(*args, stdin=None):
     proc = subprocess.run(
@@ -165,7 +167,7 @@ def test_solve_text_output_writes_runs_of_one_action_once():
     _, out_json, _ = run("solve", "--preset", "medium", "--seed", "2", "--json")
     expected = json.loads(out_json)["final_plans"]
     printed = out.split("final plans (a run of the same action as 'action xN'):\n", 1)[1].splitlines()
-    plans = dict(line.strip().split(": ", 1) for line in printed)
+    plans = dict(line.strip().split(": ", 1) for line in printed if line.startswith("  "))  # then the analysis
     assert {aid: _expanded(text) for aid, text in plans.items()} == expected
     assert any(" x" in text for text in plans.values())  # the trailing waits at least
 
@@ -193,8 +195,8 @@ def test_solve_text_output_says_which_tasks_a_repair_left_undone(tmp_path):
     }
     path = tmp_path / "short.json"
     path.write_text(json.dumps(instance))
-    code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "1")
-    assert code == 0, err
+    code, out, err = run("solve", str(path), "--iterations", "1", "--repair-time-limit", "10")
+    assert code == 3, err  # it ran, and falls short: a task is undone
     summary = out.split("final plans", 1)[0]
     assert "REPAIRED: 0 exact conflicts" in summary and "success False" in summary
     undone = next(line for line in summary.splitlines() if line.startswith("tasks not done: "))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import re
 from datetime import UTC, datetime
@@ -25,6 +26,10 @@ from app.service.figures import (
     build_figure,
     figure_json,
 )
+from app.service.figures import base as figure_base
+from app.service.figures import conflicts as conflict_figures
+from app.service.figures import grid as grid_figures
+from app.service.figures import tensor as tensor_figures
 from app.service.models import IterationSummary
 from app.service.routes.dashboard import STATIC_DIR
 
@@ -99,7 +104,7 @@ def test_every_figure_builds_with_data(record):
         assert not list(string_titles(fig["layout"])), f"{name}: Plotly.js 3+ ignores a title given as a string"
 
 
-def test_every_trace_type_is_in_a_served_plotly_bundle(record):
+def test_every_trace_type_is_in_a_served_plotly_bundle(record, throng):
     """The dashboard serves Plotly.js bundles built with the trace types the figures use (named in each bundle's
     banner): a figure with another type would not draw."""
     served = set()
@@ -111,7 +116,8 @@ def test_every_trace_type_is_in_a_served_plotly_bundle(record):
         for agent in (None, "r1"):
             fig = build(name, record, preset_free_instance(), iterations=[summary(1, record)], agent=agent)
             used |= {t.get("type", "scatter") for t in fig["data"]}
-    assert used and used <= served, f"not in a bundle: {used - served}"
+    used |= {t.get("type", "scatter") for t in build("grid", throng[1], throng[0])["data"]}  # the crowd view
+    assert "scattergl" in used and used <= served, f"not in a bundle: {used - served}"
 
 
 def string_titles(node, path="layout"):
@@ -250,7 +256,7 @@ def outline_colors(fig: dict) -> dict[int, str]:
         z: color
         for t in fig["data"]
         if t["type"] == "scatter3d"
-        for z, color in zip(t["z"], t["line"]["color"])
+        for z, color in zip(t["z"], t["line"]["color"], strict=True)
         if z is not None
     }
 
@@ -284,7 +290,7 @@ def test_conflict_scores_mark_tau_and_the_exact_conflicts(record, analysis):
     heat = fig["data"][0]
     assert heat["y"] == ["r0–r1", "r0–r2", "r1–r2"]
     rho = np.array(analysis["rho"])
-    for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)]):
+    for row, (i, j) in zip(heat["z"], [(0, 1), (0, 2), (1, 2)], strict=True):
         assert np.allclose(row, rho[i] * rho[j], atol=1e-5)
     for pair in analysis["conflict_scores"]:  # the peaks the analysis keeps are those of the same series
         assert max(heat["z"][heat["y"].index("–".join(pair["agents"]))]) == pytest.approx(pair["peak"], abs=1e-5)
@@ -307,7 +313,7 @@ def test_rank_curve_marks_epsilon_and_r_star(record, analysis):
 
 def test_tucker_figures_hold_the_factors_and_core(record, analysis):
     factors = build("tucker_factors", record)["data"]
-    for heat, key in zip(factors, ("U", "V", "W")):
+    for heat, key in zip(factors, ("U", "V", "W"), strict=True):
         assert np.allclose(heat["z"], analysis["tucker"][key], atol=1e-4)
     core = build("tucker_core", record)["data"]
     assert len(core) == analysis["tucker"]["ranks"][2]
@@ -352,7 +358,7 @@ def drawn_paths(fig: dict) -> dict[str, list[tuple[float, float]]]:
     out: dict[str, list] = {}
     for t in fig["data"]:
         if t.get("mode") == "lines" and "customdata" in t and t.get("legendgroup") != "highlight":
-            for x, y, aid in zip(t["x"], t["y"], t["customdata"]):
+            for x, y, aid in zip(t["x"], t["y"], t["customdata"], strict=True):
                 if aid is not None:
                     out.setdefault(aid, []).append((x, y))
     return out
@@ -369,7 +375,7 @@ def test_a_crowd_on_a_map_is_a_few_traces_sized_to_the_map(crowd):
     assert {(x, y) for y, row in enumerate(obstacles) for x, v in enumerate(row) if v} == set(instance.grid.obstacles)
     # every agent's path is there, one point per stay on a cell, at the simulator's positions (plus its offset)
     positions = np.asarray(analysis.positions)
-    offsets = figures._path_offsets(n)
+    offsets = grid_figures._path_offsets(n)
     paths = drawn_paths(fig)
     assert set(paths) == set(analysis.agent_ids)
     for i, aid in enumerate(analysis.agent_ids):
@@ -420,7 +426,7 @@ def test_an_agent_highlighted_in_the_agent_rows(crowd):
         assert aid in fig["layout"]["yaxis"]["tickvals"], name
         assert "shapes" not in build(name, analysis, instance)["layout"], name
     slices = build("tensor_slices", analysis, instance, agent=aid)
-    assert aid in [t["name"] for t in slices["data"]] and len(slices["data"]) == figures.MAX_SLICES
+    assert aid in [t["name"] for t in slices["data"]] and len(slices["data"]) == tensor_figures.MAX_SLICES
     scores = build("conflict_scores", analysis, instance, agent=aid)
     assert all(aid in label.split("–") for label in scores["data"][0]["y"])
 
@@ -454,9 +460,9 @@ def test_top_pairs_are_the_highest_peak_scores():
     rho = rng.random((30, 9))
     peaks = {(i, j): float((rho[i] * rho[j]).max()) for i in range(30) for j in range(i + 1, 30)}
     best = sorted(sorted(peaks, key=lambda pair: (-peaks[pair], pair))[:20])
-    assert figures._top_pairs(rho, 20, None) == best
+    assert conflict_figures._top_pairs(rho, 20, None) == best
     of_4 = sorted(sorted((p for p in peaks if 4 in p), key=lambda pair: (-peaks[pair], pair))[:6])
-    assert figures._top_pairs(rho, 6, 4) == of_4
+    assert conflict_figures._top_pairs(rho, 6, 4) == of_4
 
 
 # ---------------------------------------------------------------- the figures API and the pages
@@ -625,9 +631,84 @@ def test_many_agents_are_capped_and_say_so():
     plans = [[ACTIONS[k] for k in rng.integers(0, 7, 8)] for _ in range(30)]
     record = analyze(plans)
     slabs = build("tensor_3d", record)
-    assert len(slab_levels(slabs)[0]) == figures.MAX_SLABS
+    assert len(slab_levels(slabs)[0]) == tensor_figures.MAX_SLABS
     assert "of 30 agents" in slabs["layout"]["title"]["text"]
     slices = build("tensor_slices", record)
-    assert len(slices["data"]) == figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
+    assert len(slices["data"]) == tensor_figures.MAX_SLICES and "of 30 agents" in slices["layout"]["title"]["text"]
     scores = build("conflict_scores", record)
-    assert len(scores["data"][0]["y"]) == figures.MAX_PAIRS
+    assert len(scores["data"][0]["y"]) == conflict_figures.MAX_PAIRS
+
+
+# ---------------------------------------------------------------- a crowd of more agents than paths are drawn for
+
+
+@pytest.fixture(scope="module")
+def throng():
+    """150 agents walking at random on random-32-32-20: more than the grid draws every path for."""
+    instance = load_shipped_movingai("random-32-32-20", 150, horizon=16)
+    rng = np.random.default_rng(1)
+    plans = {a.id: [ACTIONS[k] for k in rng.integers(0, 7, instance.horizon)] for a in instance.agents}
+    return instance, analyze(plans, instance)
+
+
+def decoded_timeline(fig: dict) -> np.ndarray:
+    """The positions (T+1, N, 2) the page decodes from the crowd grid's timeline."""
+    timeline = fig["timeline"]
+    n, steps = timeline["agents"], timeline["steps"]
+    codes = np.frombuffer(base64.b64decode(timeline["moves"]), dtype=np.uint8).reshape(steps - 1, n).astype(int)
+    agents = fig["data"][timeline["agents_trace"]]
+    out = np.zeros((steps, n, 2), dtype=int)
+    out[0] = np.column_stack([agents["x"], agents["y"]])
+    out[1:] = out[0] + np.cumsum(np.stack([codes // 3 - 1, codes % 3 - 1], axis=2), axis=0)
+    return out
+
+
+def test_a_crowd_shows_agents_at_t_over_the_traffic_and_no_tangle_of_paths(throng):
+    instance, analysis = throng
+    n = len(instance.agents)
+    assert n > grid_figures.ALL_PATHS_MAX
+    fig = build("grid", analysis, instance)
+    positions = np.asarray(analysis.positions)  # (N, T+1, 2)
+    assert "frames" not in fig and fig["timeline"]["agents"] == n
+    assert np.array_equal(decoded_timeline(fig), positions.transpose(1, 0, 2))  # every position at every t
+    now = trace(fig, "agents at t")
+    assert now["type"] == "scattergl" and now["customdata"] == analysis.agent_ids
+    assert fig["layout"]["sliders"][0]["steps"][0]["method"] == "skip"
+    # the traffic counts every move into a cell, the collisions are all there
+    traffic = next(t for t in fig["data"] if t["name"].startswith("traffic"))
+    moves = int(np.any(positions[:, 1:] != positions[:, :-1], axis=2).sum())
+    assert np.nansum(np.array(traffic["z"], dtype=float)) == moves
+    collisions = fig["timeline"]["collisions"]
+    assert len(set(collisions["text"])) == len(analysis.conflicts)
+    # no path is drawn until picked: the most delayed and the agents in conflict are offered in the legend
+    drawn = [t for t in fig["data"] if t.get("mode") == "lines"]
+    assert len(drawn) == 2 and all(t["visible"] == "legendonly" for t in drawn)
+    in_conflict = {a for c in analysis.conflicts[: grid_figures.PICKED] for a in c.agents}
+    assert set(drawn[1]["customdata"]) - {None} == in_conflict and drawn[1]["name"].startswith("in the first conflicts")
+    assert len(set(drawn[0]["customdata"]) - {None}) == grid_figures.PICKED
+
+
+def test_a_crowd_draws_the_highlighted_agents_path(throng):
+    instance, analysis = throng
+    aid = analysis.agent_ids[120]
+    fig = build("grid", analysis, instance, agent=aid)
+    path = trace(fig, f"{aid} path")
+    assert path.get("visible", True) is True and set(path["customdata"]) == {aid}
+    assert (path["x"][-1], path["y"][-1]) == tuple(analysis.positions[120][-1])
+    assert trace(fig, "agents at t")["marker"]["opacity"][120] == 1
+
+
+def test_heatmaps_of_many_agents_show_blocks_of_agents(throng):
+    instance, analysis = throng
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(figure_base, "MAX_AGENT_ROWS", 40)  # 150 agents: blocks of 4
+        residual = build("residual", analysis, instance)["data"][0]
+        plan = build("plan_matrix", analysis, instance, agent=analysis.agent_ids[9])
+    rho, actions = np.asarray(analysis.rho), np.array([[ACTION_INDEX[a] for a in row] for row in analysis.actions])
+    assert len(residual["y"]) == 38 and residual["y"][0] == "a0–a3"
+    assert np.allclose(residual["z"][1], rho[4:8].max(axis=0), atol=1e-5)
+    heat = plan["data"][0]
+    assert len(heat["y"]) == 38
+    assert heat["z"][0][0] == np.bincount(actions[0:4, 0], minlength=len(ACTIONS)).argmax()
+    veils = [s for s in plan["layout"]["shapes"] if s.get("fillcolor") == "white"]
+    assert [(s["y0"], s["y1"]) for s in veils] == [(-0.5, 1.5), (2.5, 37.5)]  # agent 9 is in block 2

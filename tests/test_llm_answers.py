@@ -13,7 +13,8 @@ from test_refine import A_PLAN, B_MEETS, CROSSING
 from app.cli import main
 from app.core.models import LLMSettings, SolveConfig
 from app.llm.answers import AnswerMissing, answer_key, request_identity
-from app.llm.planner import LLMEnvironment, solve_with_planner
+from app.llm.planner import solve_with_planner
+from app.llm.settings import LLMEnvironment
 from app.service.answers import DatabaseAnswerStore
 from app.service.db import make_engine, upgrade_database
 
@@ -56,10 +57,10 @@ async def test_a_recorded_solve_replays_elsewhere_without_a_key_and_sends_nothin
     with OpenAIServer(answer) as server:
         profiles = tmp_path / "profiles.toml"
         profiles.write_text(PROFILE.format(url=server.base_url))
-        variables = {"TENSORCOORD_LLM_PROFILES": str(profiles)}
+        variables = {"profiles": str(profiles)}
         _, recording = database(tmp_path / "recording.db")
         recorded = await solve_with_cache(
-            "write", recording, LLMEnvironment({**variables, "RECORDING_KEY": "secret-key"})
+            "write", recording, LLMEnvironment(**variables, keys={"RECORDING_KEY": "secret-key"})
         )
         sent = len(server.requests)
         assert len(recorded.iterations) == 3 and sent == 2 + 1 + 1  # both agents, then the yielding one
@@ -73,7 +74,7 @@ async def test_a_recorded_solve_replays_elsewhere_without_a_key_and_sends_nothin
         assert "imported 4 recorded answers" in capsys.readouterr().err
 
         monkeypatch.delenv("RECORDING_KEY", raising=False)
-        replayed = await solve_with_cache("read", DatabaseAnswerStore(make_engine(fresh)), LLMEnvironment(variables))
+        replayed = await solve_with_cache("read", DatabaseAnswerStore(make_engine(fresh)), LLMEnvironment(**variables))
         assert len(server.requests) == sent  # nothing reached the endpoint
     assert replayed.final_plans == recorded.final_plans
     assert [r.plans for r in replayed.iterations] == [r.plans for r in recorded.iterations]
@@ -86,7 +87,7 @@ async def test_readwrite_asks_only_what_is_not_recorded(tmp_path):
     with OpenAIServer(answer) as server:
         profiles = tmp_path / "profiles.toml"
         profiles.write_text(PROFILE.format(url=server.base_url))
-        environment = LLMEnvironment({"TENSORCOORD_LLM_PROFILES": str(profiles), "RECORDING_KEY": "k"})
+        environment = LLMEnvironment(profiles=str(profiles), keys={"RECORDING_KEY": "k"})
         _, store = database(tmp_path / "answers.db")
         first = await solve_with_cache("readwrite", store, environment)
         asked = len(server.requests)
@@ -99,8 +100,9 @@ async def test_a_miss_in_read_mode_fails_naming_the_call(tmp_path):
     profiles = tmp_path / "profiles.toml"
     profiles.write_text(PROFILE.format(url="http://127.0.0.1:9/v1"))
     _, store = database(tmp_path / "empty.db")
-    with pytest.raises(AnswerMissing, match="agent a, iteration 1: config.llm.cache is 'read' and no answer"):
-        await solve_with_cache("read", store, LLMEnvironment({"TENSORCOORD_LLM_PROFILES": str(profiles)}))
+    # both agents are asked at once: whichever misses first is named
+    with pytest.raises(AnswerMissing, match="agent [ab], iteration 1: config.llm.cache is 'read' and no answer"):
+        await solve_with_cache("read", store, LLMEnvironment(profiles=str(profiles)))
 
 
 async def test_a_job_that_misses_a_recorded_answer_fails(client, tmp_path, monkeypatch):

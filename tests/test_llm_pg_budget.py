@@ -18,11 +18,12 @@ from app.service.db import libpq_url
 WORKER = """
 import asyncio, sys
 from app.core.models import LLMSettings, SolveConfig
-from app.llm.planner import LLMEnvironment, make_planner
+from app.llm.planner import make_planner
+from app.llm.settings import LLMEnvironment
 from test_llm_planner import problem
 
 async def main(profiles, dsn):
-    environment = LLMEnvironment({"TENSORCOORD_LLM_PROFILES": profiles}, budget_database=dsn)
+    environment = LLMEnvironment(profiles=profiles, budget_database=dsn)
     planner = make_planner(SolveConfig(llm=LLMSettings(profile="shared", retries=0)), environment)
     try:
         await asyncio.gather(*(planner.plan(problem()) for _ in range(3)))

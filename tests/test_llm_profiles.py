@@ -10,10 +10,11 @@ from openai_server import OpenAIServer
 from test_api import error_locs
 from test_llm_planner import INSTANCE, VALID, problem
 
-from app.cli import main
+from app.cli import EXIT_FELL_SHORT, main
 from app.core.models import LLMSettings, SolveConfig
-from app.llm.planner import LLMEnvironment, LLMPlanner, make_planner
+from app.llm.planner import LLMPlanner, make_planner
 from app.llm.profiles import ProfileError, check_solve_profile, load_profiles, read_profiles_file
+from app.llm.settings import read_environment
 
 TWO_PROFILES = """
 [profiles.alpha]
@@ -97,7 +98,7 @@ async def test_each_profile_reaches_its_own_endpoint_with_its_own_key_and_settin
         monkeypatch.setenv("TENSORCOORD_LLM_TEMPERATURE", "1.5")
         for name in ("alpha", "beta"):
             config = SolveConfig(planner="openai", llm=LLMSettings(profile=name, retries=0))
-            planner = make_planner(config, LLMEnvironment.read(budget_directory=str(tmp_path)))
+            planner = make_planner(config, read_environment(str(tmp_path)))
             assert isinstance(planner, LLMPlanner) and planner.profile == name
             try:
                 assert (await planner.plan(problem())).call.valid
@@ -223,7 +224,8 @@ def test_cli_solve_with_a_profile_prints_its_usage_and_cost(tmp_path, monkeypatc
         monkeypatch.setenv("TENSORCOORD_LLM_PROFILES", write(tmp_path, PRICED.format(url=server.base_url)))
         code = main(["solve", "--preset", "easy", "--profile", "priced", "--iterations", "1", "--repair", "none"])
         out = capsys.readouterr().out
-    assert code == 0 and len(server.requests) == 4  # 2 agents, each answered twice
+    # 2 agents, each answered twice; their fallback plans (wait) leave the tasks undone
+    assert code == EXIT_FELL_SHORT and len(server.requests) == 4
     cost = 4 * REQUEST_COST
     assert f"LLM usage (profile priced): 2 calls, 40 prompt + 20 completion tokens, cost ${cost:.6f}" in out
     assert main(["solve", "--preset", "easy", "--profile", "nope"]) == 2

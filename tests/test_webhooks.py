@@ -9,21 +9,31 @@ import json
 import sqlite3
 import time
 from datetime import timedelta
+from itertools import pairwise
 
 import pytest
-from conftest import LiveServer, sqlite_url, wait_for_job
+from conftest import LiveServer, both_backends, sqlite_url, wait_for_job
 from webhook_receiver import WebhookReceiver
 
 from app.client import Client
+from app.core.domain import DomainError
 from app.service.db import make_engine, upgrade_database
 from app.service.models import Job, JobStatus
 from app.service.repository import Repository
-from app.service.webhooks import SIGNATURE_HEADER, WebhookDispatcher, retry_delay, verify_signature
+from app.service.webhooks import (
+    SIGNATURE_HEADER,
+    WebhookDispatcher,
+    check_callback_url,
+    refused_target,
+    retry_delay,
+    verify_signature,
+)
 
 SECRET = "whsec-test-0123456789"
 FAST = {"webhook_allow_private": True, "webhook_retry_delay": 0.2, "webhook_poll_interval": 0.05}
 
 
+@both_backends
 async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
     with WebhookReceiver([500, 503]) as receiver:
         async with make_client(**FAST) as client:
@@ -48,11 +58,11 @@ async def test_signed_summary_retried_until_the_receiver_accepts(make_client):
         (2, "failed", 503),
         (3, "delivered", 200),
     ]
-    for before, after, k in zip(deliveries, deliveries[1:], (1, 2)):  # the configured exponential schedule
-        gap = _parse(after["scheduled_at"]) - _parse(before["attempted_at"])
-        assert gap == timedelta(seconds=0.2 * 3 ** (k - 1))
+    gaps = [_parse(after["scheduled_at"]) - _parse(before["attempted_at"]) for before, after in pairwise(deliveries)]
+    assert gaps == [timedelta(seconds=0.2), timedelta(seconds=0.6)]  # the retry delay, then 3 times it (the default)
 
 
+@both_backends
 async def test_failed_and_cancelled_jobs_send_their_end_too(make_client, monkeypatch):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)  # the openai planner cannot start: the job fails
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
@@ -94,6 +104,36 @@ async def test_refused_callback_targets_are_a_422_at_callback_url(client, url):
     assert response.status_code == 422
     assert response.json()["detail"][0]["loc"] == ["body", "callback_url"]
     assert (await client.get("/jobs")).json()["count"] == 0
+
+
+METADATA_TARGETS = [
+    "http://169.254.169.254/latest/meta-data",
+    "http://169.254.0.1:8080/hook",
+    "http://[fd00:ec2::254]/latest/meta-data",
+    "http://[::ffff:169.254.169.254]/latest/meta-data",
+    "http://[fe80::1]/hook",
+]
+
+
+@pytest.mark.parametrize("url", METADATA_TARGETS)
+async def test_link_local_and_metadata_targets_are_refused_even_when_private_ones_are_allowed(make_settings, url):
+    settings = make_settings(webhook_allow_private=True)
+    assert "TENSORCOORD_WEBHOOK_ALLOWED_HOSTS" in await refused_target(url, settings)
+    with pytest.raises(DomainError) as refused:
+        await check_callback_url(url, settings)
+    assert refused.value.field == "callback_url"
+    assert await refused_target("http://10.1.2.3/hook", settings) is None  # private: allowed
+    assert await refused_target("http://127.0.0.1:9000/hook", settings) is None
+
+
+async def test_a_listed_host_is_allowed_whatever_it_resolves_to(make_settings):
+    listed = make_settings(webhook_allowed_hosts="169.254.169.254, [FD00:EC2::254],localhost")
+    assert listed.webhook_allowed_hosts == ["169.254.169.254", "fd00:ec2::254", "localhost"]
+    for url in ("http://169.254.169.254/latest", "http://[fd00:ec2::254]/latest", "http://localhost:9/hook"):
+        assert await refused_target(url, listed) is None
+        await check_callback_url(url, listed)
+    assert await refused_target("http://169.254.169.1/latest", listed) is not None  # only the listed host
+    assert await refused_target("http://localhost:9/hook", make_settings()) is not None
 
 
 async def test_malformed_callback_fields_are_422(client):
@@ -169,7 +209,7 @@ async def test_two_dispatchers_on_one_database_send_each_delivery_once(database_
             dispatcher.start()
         try:
             received = await asyncio.to_thread(receiver.wait_for, 30)
-            await asyncio.sleep(0.5)  # a second send of any of them would arrive by now
+            await _all_delivered(database_path, 30)  # then none can be claimed, so sent, again
         finally:
             for dispatcher in dispatchers:
                 await dispatcher.stop()
@@ -188,6 +228,14 @@ async def _settled_deliveries(client, job_id: str, count: int) -> list[dict]:
             return data
         assert time.monotonic() < deadline, data
         await asyncio.sleep(0.05)
+
+
+async def _all_delivered(database_path, count: int) -> None:
+    deadline = time.monotonic() + 30
+    query = "select count(*) from webhook_deliveries where status = 'delivered'"
+    while _rows(database_path, query) != [(count,)]:
+        assert time.monotonic() < deadline, _rows(database_path, "select id, status from webhook_deliveries")
+        await asyncio.sleep(0.02)
 
 
 def _parse(value: str):

@@ -16,10 +16,10 @@
     base_url = "http://127.0.0.1:8080/v1"
     model = "qwen2.5-7b-instruct"
 
-A profile becomes the LLM environment of the solves that name it (:meth:`Profile.environment`): its fields
-stand in for the ``TENSORCOORD_LLM_*`` and endpoint variables, a solve's ``config.llm`` fields still beat
-them. Without a file, the process' variables make one profile named ``default``. A solve that names no
-profile gets ``default`` if the file has one, else the file's first profile.
+A profile becomes the LLM settings (:class:`app.llm.settings.LLMEnvironment`) of the solves that name it
+(:meth:`Profile.environment`): its fields stand in for the ``TENSORCOORD_LLM_*`` and endpoint variables, a
+solve's ``config.llm`` fields still beat them. Without a file, the process' variables make one profile named
+``default``. A solve that names no profile gets ``default`` if the file has one, else the file's first profile.
 """
 
 from __future__ import annotations
@@ -28,9 +28,12 @@ import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+if TYPE_CHECKING:
+    from app.llm.settings import LLMEnvironment
 
 PROFILES_VARIABLE = "TENSORCOORD_LLM_PROFILES"
 DEFAULT_PROFILE = "default"
@@ -118,34 +121,35 @@ class Profile(BaseModel):
         """What ``GET /llm/profiles`` shows: everything but the key variable's name and any key."""
         return self.model_dump(exclude={"api_key_env"})
 
-    def variables(self, environ: Mapping[str, str]) -> dict[str, str]:
-        """The LLM variables this profile stands for (``TENSORCOORD_LLM_*`` and the SDK's endpoint ones), the key
-        read from ``environ`` when the profile names its variable and it is set there."""
-        out = {"TENSORCOORD_LLM_MODEL": self.deployment or self.model if self.kind == "azure" else self.model}
-        for field in ("temperature", "max_completion_tokens", "reasoning_effort", "structured_output"):
-            value = getattr(self, field)
-            if value is not None:
-                out[f"TENSORCOORD_LLM_{field.upper()}"] = str(value).lower() if isinstance(value, bool) else str(value)
-        if self.max_completion_tokens is not None:  # the name the planner reads today
-            out["TENSORCOORD_LLM_MAX_TOKENS"] = str(self.max_completion_tokens)
-        for field in ("max_in_flight", "requests_per_minute", "tokens_per_minute"):
+    def environment(self, base: LLMEnvironment) -> LLMEnvironment:
+        """The LLM settings of a solve with this profile: ``base`` (the server's) with the profile's endpoint,
+        key (from ``base.keys``), model and settings instead of the server's; the server's timeout, retries,
+        concurrency and, where the profile sets none, its request limits stay."""
+        key = base.keys.get(self.api_key_env) if self.api_key_env else None
+        update: dict[str, Any] = {
+            "model": self.deployment or self.model if self.kind == "azure" else self.model,
+            "temperature": self.temperature,
+            "max_completion_tokens": self.max_completion_tokens,
+            "reasoning_effort": self.reasoning_effort,
+            "structured_output": self.structured_output,
+            "style": None,
+            "base_url": None if self.kind == "azure" else self.base_url,
+            "api_key": None if self.kind == "azure" else key,
+            "organization": None,
+            "project": None,
+            "azure_endpoint": self.base_url if self.kind == "azure" else None,
+            "azure_api_key": key if self.kind == "azure" else None,
+            "api_version": self.api_version if self.kind == "azure" else None,
+            "budget_name": self.name,
+        }
+        for field in ("max_in_flight", "requests_per_minute"):
             if getattr(self, field) is not None:  # else the server's limit
-                out[f"TENSORCOORD_LLM_{field.upper()}"] = str(getattr(self, field))
-        key = environ.get(self.api_key_env, "").strip() if self.api_key_env else ""
-        if self.kind == "azure":
-            out.update(AZURE_OPENAI_ENDPOINT=self.base_url, OPENAI_API_VERSION=self.api_version)
-            if key:
-                out["AZURE_OPENAI_API_KEY"] = key
-        else:
-            if self.base_url:
-                out["OPENAI_BASE_URL"] = self.base_url
-            if key:
-                out["OPENAI_API_KEY"] = key
-        return out
+                update[field] = getattr(self, field)
+        return base.model_copy(update=update)
 
-    def missing_key(self, environ: Mapping[str, str]) -> str | None:
-        """What is missing to send a request with this profile, or None."""
-        if self.api_key_env and not environ.get(self.api_key_env, "").strip():
+    def missing_key(self, keys: Mapping[str, Any]) -> str | None:
+        """What is missing to send a request with this profile (``keys``: the key variables that are set), or None."""
+        if self.api_key_env and self.api_key_env not in keys:
             return f"profile {self.name!r}: the variable {self.api_key_env} that holds its key is not set"
         return None
 
@@ -259,41 +263,38 @@ def key_variables(environ: Mapping[str, str] | None = None) -> set[str]:
     return {p.api_key_env for p in profiles.items.values() if p.api_key_env}
 
 
-# The variables a profile from the file replaces: the endpoint, its key and the model's settings. The server's
-# timeout, retries, concurrency and, where a profile sets none, its request limits stay.
-_REPLACED = {
-    "TENSORCOORD_LLM_MODEL",
-    "TENSORCOORD_LLM_TEMPERATURE",
-    "TENSORCOORD_LLM_MAX_TOKENS",
-    "TENSORCOORD_LLM_MAX_COMPLETION_TOKENS",
-    "TENSORCOORD_LLM_REASONING_EFFORT",
-    "TENSORCOORD_LLM_STRUCTURED_OUTPUT",
-}
-
-
 @dataclass(frozen=True)
 class Selection:
-    """The profile a solve runs with and the LLM variables its planner reads."""
+    """The profile a solve runs with and the LLM settings its planner reads."""
 
     profile: Profile
-    variables: dict[str, str]
+    environment: LLMEnvironment
     from_file: bool
 
 
-def select_profile(name: str | None, variables: Mapping[str, str]) -> Selection:
-    """The profile ``name`` (None: the default one) of the profiles ``variables`` give, and the variables its
-    planner reads: without a file, ``variables`` as they are; with one, the profile's fields instead of the
-    endpoint and model variables. Raises ``KeyError`` for an unknown name, :class:`ProfileError` for a bad file."""
-    profiles = load_profiles(variables)
+def environment_profiles(environment: LLMEnvironment) -> Profiles:
+    """The profiles of ``environment.profiles``, or the one ``default`` profile its variables make."""
+    if environment.profiles is None:
+        variables = {
+            "OPENAI_BASE_URL": environment.base_url or "",
+            "AZURE_OPENAI_ENDPOINT": environment.azure_endpoint or "",
+            "OPENAI_API_VERSION": environment.api_version or "",
+            "TENSORCOORD_LLM_MODEL": environment.model or "",
+        }
+        return Profiles({DEFAULT_PROFILE: profile_from_variables(variables)})
+    return Profiles(read_profiles_file(environment.profiles), source=environment.profiles)
+
+
+def select_profile(name: str | None, environment: LLMEnvironment) -> Selection:
+    """The profile ``name`` (None: the default one) of the profiles ``environment`` gives, and the settings its
+    planner reads: without a file, ``environment`` as it is; with one, the profile's fields instead of the
+    endpoint and model settings (:meth:`Profile.environment`). Raises ``KeyError`` for an unknown name,
+    :class:`ProfileError` for a bad file."""
+    profiles = environment_profiles(environment)
     profile = profiles.get(name)
     if profiles.source is None:
-        return Selection(profile, dict(variables), from_file=False)
-    kept = {
-        variable: value
-        for variable, value in variables.items()
-        if variable not in _REPLACED and not variable.startswith(("OPENAI_", "AZURE_OPENAI_"))
-    }
-    return Selection(profile, {**kept, **profile.variables(variables)}, from_file=True)
+        return Selection(profile, environment, from_file=False)
+    return Selection(profile, profile.environment(environment), from_file=True)
 
 
 def check_solve_profile(planner: str, name: str | None, variables: Mapping[str, str] | None = None) -> str:
@@ -302,10 +303,11 @@ def check_solve_profile(planner: str, name: str | None, variables: Mapping[str, 
     unknown profile and ``ValueError`` when ``planner`` names another LLM kind than the profile's."""
     if name is None and planner == "builtin":
         return planner
-    selection = select_profile(name, os.environ if variables is None else variables)
-    if name is None and not selection.from_file:
+    profiles = load_profiles(os.environ if variables is None else variables)
+    profile = profiles.get(name)
+    if name is None and profiles.source is None:
         return planner
-    kind = selection.profile.kind
+    kind = profile.kind
     if planner not in ("builtin", kind):
-        raise ValueError(f"planner {planner!r} does not match profile {selection.profile.name!r}, of kind {kind!r}")
+        raise ValueError(f"planner {planner!r} does not match profile {profile.name!r}, of kind {kind!r}")
     return kind

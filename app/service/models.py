@@ -31,6 +31,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
     JobUsage,
     Progress,
 )
+from app.core.plan_text import encode_plans
 
 
 def utcnow() -> datetime:
@@ -77,12 +78,20 @@ class Job(JobBase, table=True):
     final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
     repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
     final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    # the final plans' CP analysis: pending while it follows the plans, then done, skipped or failed
+    analysis_status: str | None = Field(default=None, max_length=16)
+    analysis_message: str | None = Field(default=None, sa_type=Text)
+    timings: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # seconds per stage of the solve
     error: str | None = Field(default=None, sa_type=Text)
     callback_url: str | None = Field(default=None, max_length=2000)
     callback_secret: str | None = Field(default=None, max_length=200)  # signs the webhooks; never returned
     planner_calls: int = 0  # totals over the stored iterations
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    reasoning_tokens: int = 0
+    cached_tokens: int = 0
+    planner_fallbacks: int = 0
+    planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
     cost_usd: float | None = None  # NULL: no call had a price
     experiment_id: str | None = Field(default=None, foreign_key="experiments.id", index=True, max_length=32)
     cached_calls: int = 0  # planner calls answered from the answer store
@@ -109,6 +118,8 @@ class Iteration(SQLModel, table=True):
     n_replanned: int = 0  # the agents asked (one planner call each)
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    planner_fallbacks: int = 0  # of those calls, the ones answered by the fallback plan
+    planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
     cost_usd: float | None = None
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
@@ -162,12 +173,14 @@ class PlannerCallRow(SQLModel, table=True):
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None
+    reasoning_tokens: int | None = None
     cached_tokens: int | None = None
     cost_usd: float | None = None
     profile: str | None = Field(default=None, max_length=64)
     replayed: bool = False
     retries: int = 0
     error: str | None = Field(default=None, sa_type=Text)
+    error_kinds: list[str] | None = Field(default=None, sa_type=JSON)
     fallback: str | None = Field(default=None, max_length=16)
     valid: bool = True
 
@@ -202,7 +215,13 @@ class WebhookDelivery(SQLModel, table=True):
 
 def job_links(job_id: str) -> JobLinks:
     base = f"/jobs/{job_id}"
-    return JobLinks(self=base, iterations=f"{base}/iterations", events=f"{base}/events", cancel=f"{base}/cancel")
+    return JobLinks(
+        self=base,
+        plans=f"{base}/plans",
+        iterations=f"{base}/iterations",
+        events=f"{base}/events",
+        cancel=f"{base}/cancel",
+    )
 
 
 def _result_summary(job: Job) -> JobResultSummary | None:
@@ -237,10 +256,16 @@ def _public_fields(job: Job) -> dict[str, Any]:
         "config": job.config,
         "progress": Progress(iteration=job.iterations_done, max_iterations=job.max_iterations),
         "summary": _result_summary(job),
+        "analysis_status": job.analysis_status,
+        "analysis_message": job.analysis_message,
         "usage": JobUsage(
             planner_calls=job.planner_calls,
             prompt_tokens=job.prompt_tokens,
             completion_tokens=job.completion_tokens,
+            reasoning_tokens=job.reasoning_tokens,
+            cached_tokens=job.cached_tokens,
+            planner_fallbacks=job.planner_fallbacks,
+            planner_errors=job.planner_errors or {},
             cost_usd=job.cost_usd,
             cached_calls=job.cached_calls,
         ),
@@ -253,13 +278,19 @@ def job_summary_public(job: Job) -> JobSummaryPublic:
     return JobSummaryPublic(**_public_fields(job))
 
 
-def job_public(job: Job) -> JobPublic:
+def job_public(job: Job, compact_plans_above: int | None = None) -> JobPublic:
+    """The job in full; its final plans as run-length strings when agents x timesteps exceed ``compact_plans_above``."""
+    plans, form = job.final_plans, "actions"
+    if plans and compact_plans_above is not None and sum(map(len, plans.values())) > compact_plans_above:
+        plans, form = encode_plans(plans), "rle"
     return JobPublic(
         **_public_fields(job),
         instance=job.instance,
-        final_plans=job.final_plans,
+        final_plans=plans,
+        plans_form=form,
         final_conflicts=job.final_conflicts,
         repair=job.repair,
+        timings=job.timings,
         attempts=job.attempts,
         callback_url=job.callback_url,
     )
@@ -286,6 +317,8 @@ def iteration_summary(row) -> IterationSummary:
         n_replanned=row.n_replanned,
         prompt_tokens=row.prompt_tokens,
         completion_tokens=row.completion_tokens,
+        planner_fallbacks=row.planner_fallbacks,
+        planner_errors=row.planner_errors or {},
         cost_usd=row.cost_usd,
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
@@ -308,6 +341,8 @@ SUMMARY_COLUMNS = (
     "n_replanned",
     "prompt_tokens",
     "completion_tokens",
+    "planner_fallbacks",
+    "planner_errors",
     "cost_usd",
     "timings",
 )

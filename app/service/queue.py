@@ -32,8 +32,8 @@ from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
 from app.llm.budget import make_budget_directory
-from app.llm.planner import LLMEnvironment
 from app.llm.profiles import load_profiles
+from app.llm.settings import read_environment
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
 from app.service.models import JobStatus
@@ -110,7 +110,8 @@ class QueueClient:
                  (SELECT count(*) FROM procrastinate_workers
                    WHERE last_heartbeat > now() - make_interval(secs => %(recent)s)) AS workers,
                  (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'todo') AS waiting,
-                 (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'doing') AS running""",
+                 (SELECT count(*) FROM procrastinate_jobs WHERE task_name = %(task)s AND status = 'doing')
+                   AS running""",
             recent=self.settings.job_retry_after,
             task=SOLVE_TASK,
         )
@@ -134,7 +135,7 @@ class SolveWorker:
         self._context = process_context()
         self._lifeline = Lifeline(self._context)
         self._budget_directory = make_budget_directory()  # this worker's LLM request budget
-        LLMEnvironment.read(self._budget_directory).budget()  # a malformed limit stops the start, naming it
+        read_environment(self._budget_directory)  # a malformed LLM variable stops the start, naming it
         load_profiles()  # as does a bad profiles file
 
     def close(self) -> None:
@@ -176,14 +177,20 @@ class SolveWorker:
             log.error("job %s: %s", job_id, error)
 
     async def _stop_when_not_ours(self, attempt: SolveAttempt) -> None:
-        """Kill the attempt once its job is no longer running it (cancelled, deleted, taken over)."""
+        """Kill the attempt once its job is no longer running it (cancelled, deleted, taken over); a job that
+        succeeded is still its attempt's while the analysis of its final plans follows."""
         while True:
             await asyncio.sleep(CANCEL_POLL_SECONDS)
             try:
                 job = await asyncio.to_thread(self.repository.get_job, attempt.job_id)
             except Exception:  # the database is out of reach for a moment: the fenced commits stay safe
                 continue
-            if job is None or job.status != JobStatus.running.value or job.attempts != attempt.attempt:
+            analysing = job is not None and job.status == JobStatus.succeeded.value and job.analysis_status == "pending"
+            if (
+                job is None
+                or not (job.status == JobStatus.running.value or analysing)
+                or job.attempts != attempt.attempt
+            ):
                 attempt.kill()
                 return
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
@@ -12,7 +13,7 @@ from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
 
-from app.api_models import Detail, IterationPublic
+from app.api_models import Detail, IterationPublic, errors_by_kind
 from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
 from app.service.models import (
@@ -52,7 +53,7 @@ class MetricsSnapshot:
     jobs_by_status: dict[str, int]
     solve_durations: dict[tuple[str, ...], HistogramCounts]  # by (status,)
     iteration_durations: dict[tuple[str, ...], HistogramCounts]  # one series, no labels
-    planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors, fallbacks
+    planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors and fallbacks by kind
     planner_latency: dict[tuple[str, ...], HistogramCounts]  # by (planner, model)
     deliveries_by_status: dict[str, int] = field(default_factory=dict)
     profiles: dict[str, dict[str, Any]] = field(default_factory=dict)  # by LLM profile: calls, tokens, cost_usd
@@ -154,50 +155,38 @@ class Repository:
 
     def fail_if_exhausted(self, job_id: str, max_attempts: int, error: str) -> bool:
         """Fail an unfinished job that has been started ``max_attempts`` times already."""
-        return self._end_unfinished(job_id, JobStatus.failed, Job.attempts >= max_attempts, error=error)
+        return self._end(job_id, JobStatus.failed, _unfinished(), Job.attempts >= max_attempts, error=error)
 
     def cancel(self, job_id: str) -> bool:
         """Mark a queued or running job cancelled; from then on its attempt can commit nothing."""
-        return self._end_unfinished(job_id, JobStatus.cancelled)
-
-    def _end_unfinished(self, job_id: str, status: JobStatus, *conditions, **values) -> bool:
-        """End the job with ``status`` if it is unfinished (and meets ``conditions``); its webhook is scheduled
-        in the same transaction. False when it was not unfinished."""
-        with self._session() as session:
-            changed = session.exec(
-                update(Job)
-                .where(Job.id == job_id, col(Job.status).in_(UNFINISHED), *conditions)
-                .values(status=status.value, finished_at=utcnow(), **values)
-            ).rowcount
-            if changed:
-                _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
-            return bool(changed)
+        return self._end(job_id, JobStatus.cancelled, _unfinished())
 
     def finish(self, job_id: str, status: JobStatus, error: str | None = None) -> None:
         """Finish a job whatever its state (no attempt fence: for maintenance and tests)."""
-        with self._session() as session:
-            session.exec(
-                update(Job).where(Job.id == job_id).values(status=status.value, error=error, finished_at=utcnow())
-            )
-            _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
+        self._end(job_id, status, error=error)
 
     def finish_attempt(self, job_id: str, attempt: int, status: JobStatus, error: str | None = None) -> bool:
         """Finish a job that is still running ``attempt`` (nothing happens when it was cancelled or taken over)."""
+        return self._end(job_id, status, *_running_attempt(job_id, attempt), error=error)
+
+    def _end(self, job_id: str, status: JobStatus, *conditions, **values) -> bool:
+        """End the job with ``status`` (and ``values``) if it meets ``conditions``; False when it did not."""
         with self._session() as session:
             changed = session.exec(
                 update(Job)
-                .where(*_running_attempt(job_id, attempt))
-                .values(status=status.value, error=error, finished_at=utcnow())
+                .where(Job.id == job_id, *conditions)
+                .values(status=status.value, finished_at=utcnow(), **values)
             ).rowcount
-            if changed:
-                _schedule_webhook(session, job_id)
-            self._notify(session, job_id)
-            session.commit()
+            self._commit_end(session, job_id, ended=bool(changed))
             return bool(changed)
+
+    def _commit_end(self, session: Session, job_id: str, *, ended: bool = True) -> None:
+        """The step that ends a job, in the transaction that ended it: its webhook scheduled (when it did end),
+        its watchers notified, all committed at once."""
+        if ended:
+            _schedule_webhook(session, job_id)
+        self._notify(session, job_id)
+        session.commit()
 
     def requeue_attempt(self, job_id: str, attempt: int) -> bool:
         """Put a job whose ``attempt`` was stopped by a shutdown back in the queue."""
@@ -239,13 +228,47 @@ class Repository:
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
             job.final_analysis = result.final_analysis.model_dump(mode="json")
+            job.analysis_status = result.analysis_status
+            job.analysis_message = result.analysis_message
+            job.timings = result.timings
             _count_usage(session, job)
             session.add(job)
             session.flush()
-            _schedule_webhook(session, job_id)
+            self._commit_end(session, job_id)
+            return True
+
+    def record_analysis(self, job_id: str, result: SolveResult, attempt: int) -> bool:
+        """Land the final plans' analysis that followed them (``app.core.loop.refine.analyse_final``) on the
+        succeeded job whose ``attempt`` stored them; False (nothing stored) when it is no longer pending."""
+        values = dict(
+            final_analysis=result.final_analysis.model_dump(mode="json"),
+            cc=result.final_cc,
+            cp_rank=result.final_cp_rank,
+            analysis_status=result.analysis_status,
+            analysis_message=result.analysis_message,
+            timings=result.timings,
+        )
+        return self._end_analysis(job_id, attempt, values)
+
+    def analysis_failed(self, job_id: str, attempt: int, message: str) -> bool:
+        """The pending analysis of a succeeded job ended with an error: its plans stay as they are."""
+        return self._end_analysis(job_id, attempt, dict(analysis_status="failed", analysis_message=message))
+
+    def _end_analysis(self, job_id: str, attempt: int, values: dict[str, Any]) -> bool:
+        with self._session() as session:
+            changed = session.exec(
+                update(Job)
+                .where(
+                    Job.id == job_id,
+                    Job.attempts == attempt,
+                    Job.status == JobStatus.succeeded.value,
+                    Job.analysis_status == "pending",
+                )
+                .values(**values)
+            ).rowcount
             self._notify(session, job_id)
             session.commit()
-            return True
+            return bool(changed)
 
     def delete_job(self, job_id: str) -> bool:
         with self._session() as session:
@@ -255,7 +278,8 @@ class Repository:
             return bool(deleted)
 
     def requeue_interrupted(self, max_attempts: int) -> list[str]:
-        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts.
+        """At start-up: jobs left running go back to the queue, or fail after ``max_attempts`` starts; a
+        succeeded job whose analysis was still following its plans keeps them, its analysis ``failed``.
 
         Returns the ids of every queued job, oldest first.
         """
@@ -275,6 +299,14 @@ class Repository:
             for job_id in exhausted:
                 _schedule_webhook(session, job_id)
             session.exec(update(Job).where(Job.status == JobStatus.running.value).values(status=JobStatus.queued.value))
+            session.exec(
+                update(Job)
+                .where(Job.status == JobStatus.succeeded.value, Job.analysis_status == "pending")
+                .values(
+                    analysis_status="failed",
+                    analysis_message="the analysis of the final plans was interrupted by a restart of the service",
+                )
+            )
             session.commit()
             query = (
                 select(Job.id).where(Job.status == JobStatus.queued.value).order_by(col(Job.created_at), col(Job.id))
@@ -387,9 +419,14 @@ class Repository:
                     func.count(),
                     func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
                     func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
-                    func.count(col(PlannerCallRow.error)),
-                    func.count(col(PlannerCallRow.fallback)),
                 ).group_by(*keys)
+            ).all()
+            kinds = cast(col(PlannerCallRow.error_kinds), Text)
+            fell_back = col(PlannerCallRow.fallback).is_not(None)
+            error_rows = session.exec(
+                select(*keys, kinds, fell_back, func.count(), func.count(col(PlannerCallRow.error))).group_by(
+                    *keys, kinds, fell_back
+                )
             ).all()
             deliveries = dict(
                 session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
@@ -411,15 +448,24 @@ class Repository:
                 "calls": calls,
                 "prompt_tokens": prompt,
                 "completion_tokens": completion,
-                "errors": errors,
-                "fallbacks": fallbacks,
+                "errors": Counter(),
+                "fallbacks": Counter(),
             }
-            for name, model_name, calls, prompt, completion, errors, fallbacks in planner_rows
+            for name, model_name, calls, prompt, completion in planner_rows
         }
         profiles = {
             name: {"calls": calls, "prompt_tokens": prompt, "completion_tokens": completion, "cost_usd": float(cost)}
             for name, calls, prompt, completion, cost in profile_rows
         }
+        for name, model_name, kinds_text, fallback, calls, with_error in error_rows:
+            row = planner[(name, model_name)]
+            kinds = json.loads(kinds_text) if kinds_text and kinds_text != "null" else []
+            if not kinds and with_error:
+                kinds = ["unknown"]  # a call stored before the kinds were
+            for kind in set(kinds):
+                row["errors"][kind] += calls
+            if fallback:
+                row["fallbacks"][kinds[-1] if kinds else "unknown"] += calls
         return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries, profiles)
 
     # ------------------------------------------------------------ iterations
@@ -560,19 +606,27 @@ def _encoded(text: str | None) -> bytes | None:
 
 
 def _count_usage(session: Session, job: Job) -> None:
-    """The job's planner call and token totals, from its stored calls (after an iteration was inserted)."""
+    """The job's planner call, token, fallback and error totals, from its stored calls and iterations (after an
+    iteration was inserted)."""
     session.flush()
-    calls, prompt, completion, cost, replayed = session.exec(
+    totals = session.exec(
         select(
             func.count(),
-            func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
-            func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+            *(
+                func.coalesce(func.sum(col(getattr(PlannerCallRow, name))), 0)
+                for name in ("prompt_tokens", "completion_tokens", "reasoning_tokens", "cached_tokens")
+            ),
+            func.count(col(PlannerCallRow.fallback)),
             func.sum(col(PlannerCallRow.cost_usd)),  # NULL when no call had a price
             func.coalesce(func.sum(case((col(PlannerCallRow.replayed), 1), else_=0)), 0),
         ).where(PlannerCallRow.job_id == job.id)
     ).one()
-    job.planner_calls, job.prompt_tokens, job.completion_tokens, job.cost_usd = calls, prompt, completion, cost
-    job.cached_calls = replayed
+    (job.planner_calls, job.prompt_tokens, job.completion_tokens, job.reasoning_tokens, job.cached_tokens) = totals[:5]
+    job.planner_fallbacks, job.cost_usd, job.cached_calls = totals[5:8]
+    errors: Counter[str] = Counter()
+    for counts in session.exec(select(Iteration.planner_errors).where(Iteration.job_id == job.id)).all():
+        errors.update(counts or {})
+    job.planner_errors = dict(sorted(errors.items()))
 
 
 def _seconds_between(session: Session, start, end):
@@ -607,6 +661,10 @@ def _claimable(now: datetime) -> tuple:
     )
 
 
+def _unfinished():
+    return col(Job.status).in_(UNFINISHED)
+
+
 def _schedule_webhook(session: Session, job_id: str) -> None:
     """In the transaction that finishes a job: its first webhook delivery, when it has a callback URL."""
     job = session.get(Job, job_id, populate_existing=True)
@@ -635,6 +693,8 @@ def _insert_iteration(session: Session, job_id: str, record: IterationRecord) ->
         cp_rank_exact=record.analysis.cp_rank_exact,
         n_constraints=len(record.constraints),
         n_replanned=len(record.replanned),
+        planner_fallbacks=sum(c.fallback is not None for c in record.planner_calls),
+        planner_errors=errors_by_kind(record.planner_calls),
         **data,
         **stored_iteration(record),
     )

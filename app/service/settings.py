@@ -12,6 +12,9 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError
 
+from app.core.domain import MAX_AGENT_STEPS, MAX_AGENTS, MAX_GRID_CELLS, Limits
+from app.core.plan_text import COMPACT_PLANS_ABOVE
+from app.llm.settings import LLMEnvironment, read_environment
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"
@@ -32,6 +35,19 @@ class Settings(BaseSettings):
     )
     max_queued_jobs: int = Field(default=10_000, ge=1, description="solves waiting; POST /solve gets 429 beyond")
     max_body_bytes: int = Field(default=4 * 1024 * 1024, ge=1024, description="request body limit (413 beyond)")
+    max_grid_cells: int = Field(
+        default=MAX_GRID_CELLS, ge=1, description="cells (width x height) of an instance's grid (422 beyond)"
+    )
+    max_agents: int = Field(default=MAX_AGENTS, ge=1, description="agents of an instance or a joint plan (422 beyond)")
+    max_agent_steps: int = Field(
+        default=MAX_AGENT_STEPS, ge=1, description="agents x horizon of an instance or a joint plan (422 beyond)"
+    )
+    compact_plans_above: int = Field(
+        default=COMPACT_PLANS_ABOVE,
+        ge=0,
+        description="agents x timesteps above which a job's plans (GET /jobs/{id}, solve --json) come as "
+        "run-length strings (docs/plans.md); GET /jobs/{id}/plans gives every form",
+    )
     analysis_workers: int = Field(
         default=2, ge=0, le=64, description="processes for POST /analyze; 0 runs analyses in a thread"
     )
@@ -62,7 +78,13 @@ class Settings(BaseSettings):
         default="text", description="json: one JSON object per line, with the request id and the job id"
     )
     webhook_allow_private: bool = Field(
-        default=False, description="allow callback URLs on loopback, private and link-local addresses"
+        default=False,
+        description="allow callback URLs on loopback and private addresses (link-local and cloud metadata "
+        "addresses stay refused)",
+    )
+    webhook_allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="callback URL hosts (names or addresses, comma-separated) allowed whatever they resolve to",
     )
     webhook_max_attempts: int = Field(default=6, ge=1, le=50, description="attempts per webhook, the first included")
     webhook_retry_delay: float = Field(
@@ -75,6 +97,18 @@ class Settings(BaseSettings):
     webhook_poll_interval: float = Field(
         default=1.0, gt=0, le=60, description="seconds between two looks for due webhooks"
     )
+
+    @property
+    def limits(self) -> Limits:
+        """The size limits every instance and joint plan is checked against."""
+        return Limits(self.max_grid_cells, self.max_agents, self.max_agent_steps)
+
+    @property
+    def llm(self) -> LLMEnvironment:
+        """The LLM settings (``TENSORCOORD_LLM_*`` and the endpoint variables, :mod:`app.llm.settings`), read
+        from the environment now: the server reads them when a job starts, so a change to its environment
+        applies to the jobs started after it. A malformed variable raises ``ValueError`` naming it."""
+        return read_environment()
 
     @property
     def distributed(self) -> bool:
@@ -91,7 +125,7 @@ class Settings(BaseSettings):
         except ArgumentError:
             raise ValueError(
                 "not a database URL (e.g. sqlite:///tensor-coord.db or postgresql+psycopg://user:password@host/db)"
-            )
+            ) from None
         return normalize_url(value)
 
     @field_validator("cors_origins", mode="before")
@@ -100,6 +134,12 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return [origin.strip() for origin in value.split(",") if origin.strip()]
         return value
+
+    @field_validator("webhook_allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value):
+        hosts = value.split(",") if isinstance(value, str) else value
+        return [host.strip().strip("[]").lower() for host in hosts if host.strip()]
 
     @field_validator("api_key", mode="before")
     @classmethod

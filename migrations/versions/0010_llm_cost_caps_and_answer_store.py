@@ -1,11 +1,11 @@
-"""LLM cost, caps and the answer store: per planner call its profile, cached prompt tokens, cost in US dollars
-and whether it was replayed; the cost summed per iteration and per job (NULL where no call had a price), per
+"""LLM cost, caps and the answer store: per planner call its profile, cost in US dollars and whether it was
+replayed; the cost summed per iteration and per job (NULL where no call had a price), per
 job its replayed calls and why its loop stopped (a spending cap among the reasons); ``llm_answers``, the
 recorded answers keyed by the sha256 of their request; ``experiments`` (POST /experiments) and the
 ``experiment_id`` of their jobs
 
 Revision ID: 0010
-Revises: 0007
+Revises: 0009
 """
 
 import sqlalchemy as sa
@@ -13,7 +13,7 @@ import sqlmodel
 from alembic import op
 
 revision = "0010"
-down_revision = "0007"
+down_revision = "0009"
 branch_labels = None
 depends_on = None
 
@@ -40,7 +40,6 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("planner_calls", schema=None) as batch_op:
         batch_op.add_column(sa.Column("profile", sqlmodel.sql.sqltypes.AutoString(length=64), nullable=True))
-        batch_op.add_column(sa.Column("cached_tokens", sa.Integer(), nullable=True))
         batch_op.add_column(sa.Column("cost_usd", sa.Float(), nullable=True))
         batch_op.add_column(sa.Column("replayed", sa.Boolean(), nullable=False, server_default=sa.false()))
     with op.batch_alter_table("iterations", schema=None) as batch_op:
@@ -67,7 +66,6 @@ def downgrade() -> None:
     with op.batch_alter_table("planner_calls", schema=None) as batch_op:
         batch_op.drop_column("replayed")
         batch_op.drop_column("cost_usd")
-        batch_op.drop_column("cached_tokens")
         batch_op.drop_column("profile")
     op.drop_table("llm_answers")
     op.drop_table("experiments")

@@ -48,11 +48,11 @@ from app.core.grid import GridIndex, Task
 from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
 from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
-LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table (see docs/decisions.md)
-NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration: see docs/decisions.md (4 before the compiled search)
+LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table
+NEIGHBOURHOOD_SIZE = 8  # agents replanned per iteration (docs/notes/repair-and-refinement.md)
 # it stops when the last PATIENCE iterations lowered the sum of costs by less than this share of it (and
 # brought no late agent back within the horizon)
-PATIENCE = 400  # 60, then 200, stopped refinements at 400 and 200 agents while gains still came
+PATIENCE = 400  # neighbourhoods gaining under 0.2% in a row before the refinement stops (docs/notes/)
 _STALL_SHARE = 0.002
 _KINDS = ("agent", "random")
 _WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration
@@ -110,7 +110,8 @@ def finish_time(actions: list[str], cells: list[int]) -> int:
 
 class NeighbourhoodSearch:
     """MAPF-LNS on one joint plan; :meth:`run` improves ``paths`` in place until the deadline (it works on
-    arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its end)."""
+    arrays, :class:`app.core.mapf.spacetime.FleetPlans`, and writes the changed plans back into ``paths`` at its
+    end)."""
 
     def __init__(
         self,
@@ -169,7 +170,7 @@ class NeighbourhoodSearch:
         return int(self.plans.costs.sum())
 
     def run(self, deadline: float, on_time: Callable[[], None] | None = None) -> LnsReport:
-        """Refine until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
+        """Improve the plan until the deadline (or the lower bound, or ``patience`` idle iterations); ``on_time`` is
         called after each improvement that leaves no agent finishing after the horizon."""
         report = self.report
         report.late_before = self.late()
@@ -177,13 +178,13 @@ class NeighbourhoodSearch:
         history = [(self.late(), self.cost())]  # after each iteration
         report.stopped = "the deadline"
         with ThreadPoolExecutor(len(self.tables)) if len(self.tables) > 1 else nullcontext() as pool:
-            self._refine(deadline, on_time, history, pool)
+            self._improve(deadline, on_time, history, pool)
         report.late_after = self.late()
         report.cost_after = self.cost()
         self.publish()
         return report
 
-    def _refine(
+    def _improve(
         self,
         deadline: float,
         on_time: Callable[[], None] | None,
@@ -372,7 +373,7 @@ def stage_rows(actions: list[list[str]]) -> np.ndarray:
 
 
 class _HeldRules:
-    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the refiner uses: for
+    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the search uses: for
     space-times too large for the table's dense arrays (:func:`app.core.mapf.spacetime.fits`)."""
 
     def __init__(self, index: GridIndex, horizon: int, tasks: list[Task]):
@@ -454,7 +455,7 @@ def available_lanes() -> int:
 
 
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:
-    """The refiner's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
+    """The search's view of a conflict-free joint plan given as cell ids (N, H+1) and actions (N x H)."""
     rows = [row.tolist() for row in cells]
     return Paths(
         cells=rows,

@@ -19,14 +19,16 @@ Strategies (``SolveConfig.repair``):
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.mapf.lacam`; when it leaves agents
      unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
      kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
-     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it leaves unfinished there are late for the refinement. Then, in at most
-     ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized
-     planning, then MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
+     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it
+     leaves unfinished there are late for the refinement. Then, in at most ``_LNS2_SHARE`` of the time left,
+     ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized planning, then
+     MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
      reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
-     method is then ``lns2``). Then the anytime large neighbourhood search of :mod:`app.core.mapf.neighbourhood_search` while
-     time is left: it brings agents that finish after the horizon back within it and lowers the sum of
-     costs, and stops early when it stagnates (``patience`` neighbourhoods gaining under 0.2%).
+     method is then ``lns2``). Then the anytime large neighbourhood search of
+     :mod:`app.core.mapf.neighbourhood_search` while time is left: it brings agents that finish after the
+     horizon back within it and lowers the sum of costs, and stops early when it stagnates (``patience``
+     neighbourhoods gaining under 0.2%).
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
@@ -57,11 +59,12 @@ from app.core.domain import Instance, JointPlan, parse_joint_plan
 from app.core.grid import GridIndex, Task, grid_index
 from app.core.mapf import lacam, spacetime
 from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
-from app.core.mapf.cbs import RepairOutcome, plans_of, repair_outcome, solve_cbs
+from app.core.mapf.cbs import plans_of, solve_cbs
 from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
 from app.core.mapf.spacetime import fits
+from app.core.models import RepairReport
 from app.core.simulate import SimulationResult, simulate
 
 STRATEGIES = ("auto", "cbs", "lacam", "none")
@@ -82,9 +85,18 @@ _MAX_PATIENCE = 16
 _CHECK_SHARE = 0.2  # of the time limit at most, kept for the simulation of the result
 _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the collision repair
 # the collision repair gives up when more than this share of the agents (and _LNS2_MIN_FAILED) find no path
-# in its prioritized pass: it then rarely reaches no collision in its time (see docs/decisions.md)
+# in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+
+
+@dataclass(frozen=True)
+class RepairOutcome:
+    plans: dict[str, list[str]]
+    report: RepairReport
+    # seconds from the start of the repair to its first conflict-free joint plan doing every task within the
+    # horizon (the returned one may be a later, refined one: ``report.seconds`` is when the repair ended)
+    first_solution_seconds: float | None = None
 
 
 @dataclass
@@ -108,7 +120,37 @@ def repair(
     patience: int = PATIENCE,
 ) -> RepairOutcome:
     """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds; the
-    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%."""
+    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%.
+
+    With a soft horizon (``instance.horizon_soft``) LaCAM's solution is kept whole when it is longer than the
+    horizon, and the steps after it plan to its length: the plans returned may be longer than the horizon,
+    up to their last action that is not a wait; ``report.fits_horizon`` says whether they are within it."""
+    outcome = _repair(instance, plans, strategy, time_limit, seed, patience)
+    longest = max(len(row) for row in outcome.plans.values())
+    if longest <= instance.horizon:
+        return outcome
+    end = max(instance.horizon, max(_last_action(row) for row in outcome.plans.values()))
+    final = {aid: row[:end] for aid, row in outcome.plans.items()}  # the waits after everyone's last action
+    report = outcome.report.model_copy(update={"fits_horizon": end <= instance.horizon})
+    return RepairOutcome(plans=final, report=report, first_solution_seconds=outcome.first_solution_seconds)
+
+
+def _last_action(row: list[str]) -> int:
+    """The length of the plan without its trailing waits."""
+    end = len(row)
+    while end and row[end - 1] == "wait":
+        end -= 1
+    return end
+
+
+def _repair(
+    instance: Instance,
+    plans: dict[str, list[str]] | JointPlan,
+    strategy: str,
+    time_limit: float,
+    seed: int,
+    patience: int,
+) -> RepairOutcome:
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}")
     started = time.perf_counter()
@@ -146,7 +188,7 @@ def repair(
     if strategy != "lacam" and not ladder.most_in_conflict():
         local_deadline = time.perf_counter() + (deadline - time.perf_counter()) * _LOCAL_SHARE
         if ladder.local(local_deadline) or ladder.neighborhood(local_deadline):
-            ladder.refine_changed(deadline)
+            ladder.improve_changed(deadline)
             return ladder.outcome(started)
     ladder.everyone(deadline)
     return ladder.outcome(started)
@@ -188,9 +230,8 @@ class _Ladder:
 
     def most_in_conflict(self) -> bool:
         """More than half of the agents, and more than ``_LOCAL_MAX_AGENTS``, are in a conflict: the local step
-        would be a prioritized plan of nearly everyone, one agent after another (at 200 agents on
-        random-32-32-20, 1.3 to 1.9 s to a plan 1.6x the lower bound, against 0.1 to 0.4 s for LaCAM's, whose
-        refinement then goes further), so the ladder goes straight to step 3."""
+        would be a prioritized plan of nearly everyone, one agent after another, slower and costlier than
+        LaCAM's first solution with its refinement, so the ladder goes straight to step 3."""
         in_conflict = len({a for c in self.before.conflicts for a in c.agents})
         if in_conflict > max(_LOCAL_MAX_AGENTS, len(self.tasks) * _NEIGHBORHOOD_MAX_SHARE):
             self.notes.append(f"{in_conflict} of {len(self.tasks)} agents are in a conflict: everyone is replanned")
@@ -245,6 +286,11 @@ class _Ladder:
             if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt
         self.notes.append(self._lacam_note(found, tries))
+        if self.instance.horizon_soft and found.complete and found.steps > horizon:
+            # a soft horizon follows the plan: T becomes the solution's length for the steps after it
+            horizon = found.steps
+            self.instance = self.instance.model_copy(update={"horizon": horizon})
+            self.notes.append(f"the horizon is soft: the plans may take {horizon} steps")
         cells, actions = found.cells[:, : horizon + 1], [row[:horizon] for row in found.actions]
         if found.steps < horizon:  # agents wait after the last configuration
             cells = np.concatenate([cells, np.repeat(cells[:, -1:], horizon - found.steps, axis=1)], axis=1)
@@ -260,7 +306,7 @@ class _Ladder:
             unfinished = np.zeros(len(self.tasks), dtype=bool)
         else:
             unfinished = ~found.done_at(horizon)
-        self.refine(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
+        self.improve(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
 
     def _unfinished(self, found: Configurations) -> int:
         """Agents whose task is not done at the horizon in LaCAM's configurations."""
@@ -279,8 +325,8 @@ class _Ladder:
         return note + (f" (the best of {tries} seeds)" if tries > 1 else "")
 
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
-        """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents find no path
-        in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
+        """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents
+        find no path in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
         if not fits(self.index, self.instance.horizon, self.tasks):
             self.notes.append(
                 "collision repair: skipped, the grid's cells times the horizon are too many for its table"
@@ -298,7 +344,7 @@ class _Ladder:
         self.notes.append(result.message())
         return (result.cells, result.actions) if result.collisions == 0 else None
 
-    def refine(
+    def improve(
         self,
         method: str,
         cells: np.ndarray,
@@ -310,20 +356,20 @@ class _Ladder:
         """LNS on a conflict-free joint plan (cells (N, T+1), actions N x T), changing only ``movable`` agents;
         ``unfinished`` agents have not done their task at the horizon (their plan was cut there). The result
         is the step's candidate."""
-        if time.perf_counter() < deadline:  # else no time to refine: the plan as it is
-            cells, actions = self._refined(cells, actions, movable, deadline, unfinished)
+        if time.perf_counter() < deadline:  # else no time to improve it: the plan as it is
+            cells, actions = self._improved(cells, actions, movable, deadline, unfinished)
         self.plans = {aid: actions[i] for i, aid in enumerate(self.instance.agent_ids)}
         self.cells = cells
         self._consider(method, self.plans)
 
-    def _refined(
+    def _improved(
         self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
     ) -> tuple[np.ndarray, list[list[str]]]:
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
                 paths.finish[i] = self.instance.horizon + 1  # late: its task is not done within the horizon
-        refiner = NeighbourhoodSearch(
+        lns = NeighbourhoodSearch(
             self.index,
             self.tasks,
             self.instance.horizon,
@@ -333,18 +379,18 @@ class _Ladder:
             movable=list(movable),
             patience=self.patience,
         )
-        if refiner.late() == 0:
+        if lns.late() == 0:
             self._on_time()
-        report = refiner.run(deadline, on_time=self._on_time)
+        report = lns.run(deadline, on_time=self._on_time)
         self.notes.append(report.message())
         return np.asarray(paths.cells, dtype=np.int64), paths.actions
 
-    def refine_changed(self, deadline: float) -> None:
+    def improve_changed(self, deadline: float) -> None:
         """LNS on the conflict-free plan of the local or neighbourhood step, among the agents it changed."""
         ids = self.instance.agent_ids
         changed = [i for i, aid in enumerate(ids) if self.plans[aid] != self.given[aid]]
         plans = [self.plans[aid] for aid in ids]
-        self.refine(self.best.method, self.cells, plans, changed, deadline)
+        self.improve(self.best.method, self.cells, plans, changed, deadline)
 
     def _on_time(self) -> None:
         if self.first_solution is None and not self.too_long:
@@ -366,7 +412,7 @@ class _Ladder:
         horizon = self.instance.horizon
         cells = self.cells.copy()
         plans = dict(self.plans)
-        failed = []
+        failed: list[int] = []
         for i in order:
             if time.perf_counter() >= deadline or (give_up is not None and len(failed) > give_up):
                 failed.append(i)
@@ -494,3 +540,36 @@ def _without_pickups(instance: Instance, agents: list[int]) -> Instance:
 
 def _cell_ids(positions: np.ndarray, width: int) -> np.ndarray:
     return (positions[:, :, 1] * width + positions[:, :, 0]).astype(np.int64)
+
+
+def repair_outcome(
+    instance: Instance,
+    given: dict[str, list[str]],
+    final: dict[str, list[str]],
+    cost_before: int,
+    method: str,
+    started: float,
+    expanded: int,
+    message: str,
+    solved: bool | None = None,
+    first_solution_seconds: float | None = None,
+    after: SimulationResult | None = None,
+) -> RepairOutcome:
+    """The outcome with its report (``after``: the simulation of ``final`` when the caller has it); the first
+    solution's time defaults to the end when the result is solved."""
+    after = after or simulate(instance, final)
+    if solved is None:
+        solved = after.conflict_free if method == "none" else after.success
+    report = RepairReport(
+        method=method,
+        solved=solved,
+        changed_agents=[aid for aid in instance.agent_ids if final[aid] != given[aid]],
+        sum_of_costs_before=cost_before,
+        sum_of_costs_after=after.sum_of_costs,
+        nodes_expanded=expanded,
+        seconds=time.perf_counter() - started,
+        message=message,
+    )
+    if first_solution_seconds is None and solved and method != "none":
+        first_solution_seconds = report.seconds
+    return RepairOutcome(plans=final, report=report, first_solution_seconds=first_solution_seconds)

@@ -34,12 +34,12 @@ def _writable_cache() -> None:
     """Numba keeps compiled code next to this file, else in the user's cache directory; where neither is
     writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
     code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
-    if numba_config.CACHE_DIR:
+    if numba_config.CACHE_DIR:  # type: ignore[attr-defined]  # numba sets its config at run time
         return
     for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
         if locator.from_function(_writable_cache, __file__) is not None:
             return
-    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")
+    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")  # type: ignore[attr-defined]
 
 
 _writable_cache()
@@ -227,7 +227,9 @@ class Fleet:
         self.starts = np.array([task.start for task in tasks], dtype=np.int64)
         self.goals = np.array([task.goal for task in tasks], dtype=np.int64)
         self.trails = np.array([h.trail for h in heuristics], dtype=np.int64)
-        self.lowers = np.array([h.cost(task.start, 0) for h, task in zip(heuristics, tasks)], dtype=np.int64)
+        self.lowers = np.array(
+            [h.table[0, task.start] for h, task in zip(heuristics, tasks, strict=True)], dtype=np.int64
+        )
 
 
 class FleetPlans:
@@ -284,7 +286,7 @@ def plan_around(
     work = held.workspace((horizon + 1) * nstages * index.ncells)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
-    length, expanded, keys = _search(
+    length, expanded, keys = _astar_around(
         held.at,
         held.moves,
         held.steps,
@@ -330,7 +332,7 @@ def warm_up() -> None:
     from app.core.domain import Grid
     from app.core.grid import grid_index
 
-    index = grid_index(Grid(width=2, height=2, obstacles=()))
+    index = grid_index(Grid.of_obstacles(2, 2, ()))
     held = HeldTable(index, 3)
     held.add([1, 1, 1, 1])
     for soft in (False, True):
@@ -395,7 +397,7 @@ def _grown(array, size, fill):
 
 
 @njit(cache=True)
-def _search(
+def _astar_around(
     at,
     moves,
     steps,
@@ -614,7 +616,7 @@ def _propose(
                 seen[:] = 0
                 closed[:] = 0
                 stamp = 1
-            length, _, keys = _search(
+            length, _, keys = _astar_around(
                 at,
                 moves,
                 steps,

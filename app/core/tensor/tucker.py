@@ -48,13 +48,22 @@ class TuckerResult:
     action_types: list[list[str]]
 
 
+_SVD_MAX_COLUMNS = 1000  # a tall unfolding wider than this goes through a^T a (10,000 x 3500: minutes by the SVD)
+
+
 def _left_singular(a: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``r`` leading left singular vectors of ``a`` and all its ``min(a.shape)`` singular values, largest
     first. A short wide ``a`` (the unfoldings of plan tensors: N x TK, T x NK, K x NT) goes through the
     eigendecomposition of ``a a^T``, several times faster than its SVD (0.12 against 0.83 s for the three
-    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one,
-    cheap either way, through the SVD."""
+    unfoldings of 400 agents x 406 steps; eigenvalues a rounding error below zero count as zero); a tall one
+    (many agents, N > TK) through that of ``a^T a``, its left vectors ``a v / sigma`` (the SVD of a 10,000 x
+    1,400 unfolding took minutes), unless a leading singular value is zero, then through the SVD."""
     if a.shape[0] > a.shape[1]:
+        values, vectors = np.linalg.eigh(a.T @ a)
+        order = np.argsort(values, kind="stable")[::-1]
+        sigma = np.sqrt(np.clip(values[order], 0.0, None))
+        if sigma[r - 1] > 1e-9 * max(sigma[0], 1.0):
+            return (a @ vectors[:, order[:r]]) / sigma[:r], sigma
         left, sigma, _ = np.linalg.svd(a, full_matrices=False)
         return left[:, :r], sigma
     values, vectors = np.linalg.eigh(a @ a.T)
@@ -85,7 +94,7 @@ def _segments(labels: np.ndarray) -> list[PhaseSegment]:
     cuts = np.flatnonzero(labels[1:] != labels[:-1]) + 1
     starts = np.concatenate(([0], cuts))
     ends = np.concatenate((cuts - 1, [len(labels) - 1]))
-    return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends)]
+    return [PhaseSegment(int(labels[s]), int(s), int(e)) for s, e in zip(starts, ends, strict=True)]
 
 
 def default_tucker_ranks(shape: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -125,7 +134,7 @@ def tucker_hosvd(
     problem = tucker_rank_problem(ranks, x.shape)
     if problem:
         raise ValueError(problem)
-    ranks = tuple(int(r) for r in ranks)
+    ranks = (int(ranks[0]), int(ranks[1]), int(ranks[2]))
     factors, sigmas, bound = [], [], 0.0
     for mode, r in enumerate(ranks):
         left, sig = _left_singular(_unfold(x, mode), r)
@@ -146,7 +155,7 @@ def tucker_hosvd(
         relative_error=float(np.sqrt(sq) / np.linalg.norm(x)),
         squared_error=sq,
         error_bound=bound,
-        singular_values=tuple(sigmas),
+        singular_values=(sigmas[0], sigmas[1], sigmas[2]),
         roles=_groups_by_argmax(u),
         phases=phases,
         phase_boundaries=[p.start for p in phases[1:]],

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import gzip
-from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query
@@ -26,9 +25,10 @@ from app.service import compute, figures
 from app.service.deps import JobDep, ServicesDep
 from app.service.errors import ApiError, ErrorResponse, not_found
 from app.service.models import Job
+from app.service.resources import resource_dir
 from app.service.schemas import ANALYZE_EXAMPLES
 
-STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
+STATIC_DIR = resource_dir("static")
 VENDOR_SCRIPTS = ("plotly-2d", "plotly-3d")  # static/vendor/<name>.min.js
 _CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
 _NO_CACHE = {"Cache-Control": "no-cache"}
@@ -107,6 +107,7 @@ class FigureIndex(BaseModel):
 
 @router.get(
     "/jobs/{job_id}/figures",
+    operation_id="list_job_figures",
     response_model=FigureIndex,
     responses=NOT_FOUND,
     tags=["figures"],
@@ -125,6 +126,7 @@ async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
 
 @router.get(
     "/jobs/{job_id}/figures/{name}",
+    operation_id="get_job_figure",
     responses=NOT_FOUND,
     tags=["figures"],
     summary="One Plotly figure (data, layout, frames) of one iteration of a job",
@@ -217,7 +219,7 @@ async def _final_analysis(services, job: Job) -> bytes:
     analysis = await services.db(services.repository.final_analysis, job.id)
     if analysis is None:
         params = SolveConfig.model_validate(job.config).analysis_params().model_dump()
-        document = await services.analysis.analyze_json(job.final_plans, job.instance, params)
+        document = await services.analysis.analyze_json(job.final_plans, job.instance, params, limits=None)
         analysis = await services.db(services.repository.store_final_analysis, job.id, document)
     return analysis
 
@@ -234,6 +236,7 @@ class AnalyzeFiguresResponse(BaseModel):
 
 @router.post(
     "/figures/analyze",
+    operation_id="get_analysis_figures",
     response_model=AnalyzeFiguresResponse,
     tags=["figures"],
     summary="Analyse a joint plan and return its scores with every figure",
@@ -243,6 +246,6 @@ async def analyze_figures(
 ) -> Response:
     """The body of POST /analyze; the answer adds the figures the analyze page draws."""
     document = await services.analysis.run(
-        compute.analysis_figures_to_json, body.plans, body.instance, body.params.model_dump()
+        compute.analysis_figures_to_json, body.plans, body.instance, body.params.model_dump(), services.settings.limits
     )
     return Response(document, media_type="application/json")

@@ -72,7 +72,13 @@ def build_jobs(body: ExperimentRequest, experiment_id: str, services) -> list[Jo
             error = exc.errors()[0]
             raise DomainError(".".join(str(p) for p in error["loc"]), error["msg"]) from None
         with_spending_caps(request.config, services.settings)
-        job = build_job(request, None, request_hash(request), distributed=services.settings.distributed)
+        job = build_job(
+            request,
+            None,
+            request_hash(request),
+            distributed=services.settings.distributed,
+            limits=services.settings.limits,
+        )
         job.experiment_id = experiment_id
         jobs.append(job)
     return jobs

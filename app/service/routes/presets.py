@@ -15,7 +15,7 @@ from app.service.errors import ErrorResponse, not_found
 router = APIRouter(prefix="/presets", tags=["presets"])
 
 
-@router.get("", response_model=list[PresetInfo], summary="The presets")
+@router.get("", operation_id="list_presets", response_model=list[PresetInfo], summary="The presets")
 async def list_presets() -> list[PresetInfo]:
     return [
         PresetInfo(
@@ -34,6 +34,7 @@ async def list_presets() -> list[PresetInfo]:
 
 @router.get(
     "/{name}",
+    operation_id="get_preset",
     response_model=dict[str, Any],
     responses={404: {"model": ErrorResponse, "description": "no such preset"}},
     summary="A preset's instance for a seed",
@@ -41,7 +42,7 @@ async def list_presets() -> list[PresetInfo]:
 async def get_preset(
     name: Annotated[str, Path(max_length=64)], seed: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0
 ) -> dict[str, Any]:
-    """The instance JSON (DESIGN section 4); the same name and seed always give the same instance."""
+    """The instance JSON (docs/domain.md); the same name and seed always give the same instance."""
     if name not in PRESET_SPECS:
         raise not_found(["path", "name"], f"'{name}' is not a preset (known: {', '.join(PRESET_SPECS)})")
     try:

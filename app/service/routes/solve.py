@@ -13,11 +13,11 @@ from fastapi import APIRouter, Body, Header, Response
 from sqlalchemy.exc import IntegrityError
 
 from app.api_models import JobStatus, SolveAccepted, SolveRequest
-from app.core.domain import ACTIONS, DomainError, Instance, parse_instance
+from app.core.domain import ACTIONS, DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
-from app.llm.planner import LLMEnvironment
 from app.llm.profiles import ProfileError, check_solve_profile, select_profile
+from app.llm.settings import read_environment, resolve
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
 from app.service.models import Job, job_links
@@ -73,19 +73,23 @@ def check_planner_settings(config, *, distributed: bool) -> None:
     see: a worker without a model fails the job with that message instead."""
     try:
         config.planner = check_solve_profile(config.planner, config.llm.profile)
-        if config.planner == "builtin":
-            return
-        selection = select_profile(config.llm.profile, LLMEnvironment.read().variables)
     except KeyError as exc:
         raise DomainError("config.llm.profile", exc.args[0]) from None
     except ProfileError as exc:
         raise DomainError("config.llm.profile", str(exc)) from None
     except ValueError as exc:
         raise DomainError("config.planner", str(exc)) from None
-    if distributed and not selection.from_file:
+    if config.planner == "builtin":
         return
     try:
-        resolved = LLMEnvironment(selection.variables).settings(config.llm)
+        selection = select_profile(config.llm.profile, read_environment())
+        if distributed and not selection.from_file:
+            return
+        resolved = resolve(config.planner, config.llm, selection.environment)
+    except KeyError as exc:
+        raise DomainError("config.llm.profile", exc.args[0]) from None
+    except ProfileError as exc:
+        raise DomainError("config.llm.profile", str(exc)) from None
     except ValueError as exc:
         raise DomainError("config.llm", str(exc)) from None
     if not resolved.model:
@@ -106,12 +110,14 @@ def with_spending_caps(config, settings) -> None:
         llm.max_cost_usd = settings.llm_max_cost_usd
 
 
-def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: bool) -> Job:
+def build_job(
+    body: SolveRequest, key: str | None, digest: str, *, distributed: bool, limits: Limits = DEFAULT_LIMITS
+) -> Job:
     """Validate the problem into a new queued job (CPU work for big instances: call in a thread)."""
     if body.preset is not None:
         instance = preset(body.preset, body.seed)
     else:
-        instance = parse_instance(body.instance, "instance")
+        instance = parse_instance(body.instance, "instance", limits)
     check_tucker_ranks(body.config.tucker_ranks, instance)
     check_planner_settings(body.config, distributed=distributed)
     return Job(
@@ -133,6 +139,7 @@ def build_job(body: SolveRequest, key: str | None, digest: str, *, distributed: 
 
 @router.post(
     "/solve",
+    operation_id="solve",
     status_code=202,
     response_model=SolveAccepted,
     summary="Start a solve in the background",
@@ -163,7 +170,14 @@ async def create_solve(
         existing = await services.db(repo.job_by_idempotency_key, idempotency_key)
         if existing is not None:
             return replay(existing, digest, response)
-    job = await asyncio.to_thread(build_job, body, idempotency_key, digest, distributed=services.settings.distributed)
+    job = await asyncio.to_thread(
+        build_job,
+        body,
+        idempotency_key,
+        digest,
+        distributed=services.settings.distributed,
+        limits=services.settings.limits,
+    )
     await check_callback_url(job.callback_url, services.settings)
     if await services.db(repo.count_queued) >= services.settings.max_queued_jobs:
         msg = f"{services.settings.max_queued_jobs} jobs are already waiting; retry later"
@@ -180,5 +194,5 @@ async def create_solve(
     except Exception:  # the queue is out of reach: leave no job behind that nothing will run
         log.exception("job %s could not be queued", job.id)
         await services.db(repo.delete_job, job.id)
-        raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable")
+        raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable") from None
     return accepted(job, response)
