@@ -22,6 +22,7 @@ from app.core.models import (
     RepairReport,
     SolveConfig,
     SolveResult,
+    total_cost,
     tucker_rank_problem,
 )
 from app.core.plan_text import decode_plans, encode_plans, encode_runs
@@ -185,6 +186,7 @@ class JobResultSummary(BaseModel):
     best_iteration: int
     sum_of_costs: int
     makespan: int
+    loop_stopped: str | None = None  # why the refinement loop stopped: convergence, max_iterations, a cap, ...
 
 
 class JobUsage(BaseModel):
@@ -198,6 +200,8 @@ class JobUsage(BaseModel):
     cached_tokens: int = 0  # of the prompt tokens, where the endpoint reports them
     planner_fallbacks: int = 0  # plans that are the fallback's (wait or builtin), not the planner's
     planner_errors: dict[str, int] = Field(default_factory=dict)  # calls that met each kind of error
+    cost_usd: float | None = None  # US dollars from the profiles' prices; null when no call had a price
+    cached_calls: int = 0  # planner calls answered from the recorded answers (config.llm.cache), at no cost
 
     @classmethod
     def of_calls(cls, calls: list[PlannerCallSummary]) -> JobUsage:
@@ -209,12 +213,113 @@ class JobUsage(BaseModel):
             cached_tokens=sum(c.cached_tokens or 0 for c in calls),
             planner_fallbacks=sum(c.fallback is not None for c in calls),
             planner_errors=errors_by_kind(calls),
+            cost_usd=total_cost([c.cost_usd for c in calls]),
+            cached_calls=sum(c.replayed for c in calls),
         )
 
 
 def errors_by_kind(calls: list[PlannerCallSummary]) -> dict[str, int]:
     """How many of ``calls`` met each kind of error (a call counts once per kind)."""
     return dict(sorted(Counter(kind for c in calls for kind in set(c.error_kinds)).items()))
+
+
+class LLMProfilePublic(BaseModel):
+    """One LLM profile as GET /llm/profiles lists it: never a key, nor the variable that holds it."""
+
+    name: str
+    kind: str  # "openai" or "azure"
+    base_url: str | None = None
+    model: str | None = None
+    api_version: str | None = None
+    deployment: str | None = None
+    temperature: float | None = None
+    max_completion_tokens: int | None = None
+    reasoning_effort: str | None = None
+    structured_output: bool | None = None
+    price_input_per_mtok: float | None = None  # US dollars per million tokens; null: no price, cost unknown
+    price_cached_input_per_mtok: float | None = None
+    price_output_per_mtok: float | None = None
+    max_in_flight: int | None = None
+    requests_per_minute: int | None = None
+    tokens_per_minute: int | None = None
+
+
+class LLMProfilesPublic(BaseModel):
+    data: list[LLMProfilePublic]
+    default: str  # the profile a solve that names none runs with
+    source: Literal["file", "environment"]  # TENSORCOORD_LLM_PROFILES, or the server's variables
+
+
+ExperimentMethod = Literal["tensor_coord", "independent", "round_robin", "joint"]
+
+
+def _only_tensor_coord() -> list[ExperimentMethod]:
+    return ["tensor_coord"]
+
+
+class ExperimentRequest(BaseModel):
+    """A grid of solves: every (preset or instance, seed, method, profile) is one job with ``config``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    presets: list[str] = Field(default_factory=list, max_length=20, description="preset names (or give instances)")
+    instances: list[dict[str, Any]] = Field(default_factory=list, max_length=20, description="instance JSON")
+    seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=100)
+    methods: list[ExperimentMethod] = Field(default_factory=_only_tensor_coord, min_length=1, max_length=4)
+    profiles: list[str] = Field(
+        default_factory=list, max_length=20, description="LLM profiles (GET /llm/profiles); none: config's planner"
+    )
+    config: dict[str, Any] = Field(
+        default_factory=dict, description="one solve config for every job; repair is 'none' unless it says otherwise"
+    )
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ExperimentRequest:
+        if bool(self.presets) == bool(self.instances):
+            raise ValueError("give exactly one of 'presets' and 'instances'")
+        for field in ("method", "seed"):
+            if field in self.config:
+                raise ValueError(f"config.{field}: set by the grid ('{field}s'), not in config")
+        if self.profiles and "profile" in (self.config.get("llm") or {}):
+            raise ValueError("config.llm.profile: set by the grid ('profiles'), not in config")
+        jobs = len(self.presets or self.instances) * len(self.seeds) * len(self.methods) * max(len(self.profiles), 1)
+        if jobs > MAX_EXPERIMENT_JOBS:
+            raise ValueError(f"the grid makes {jobs} jobs; at most {MAX_EXPERIMENT_JOBS}")
+        return self
+
+
+MAX_EXPERIMENT_JOBS = 1000
+
+
+class ExperimentCell(BaseModel):
+    """One (preset or instance, method, profile) over its seeds; the means are over its finished jobs."""
+
+    problem: str  # the preset's name, or the instance's
+    method: str
+    profile: str | None
+    jobs: int
+    finished: int
+    success_rate: float | None
+    mean_iterations: float | None
+    conflicts_per_iteration: list[float]  # mean exact conflicts after iteration 1, 2, ... (over the jobs that ran it)
+    prompt_tokens: int
+    completion_tokens: int
+    cost_usd: float | None
+    wall_seconds: float | None  # mean, start to end
+
+
+class ExperimentProgress(BaseModel):
+    jobs: int
+    finished: int  # succeeded, failed or cancelled
+
+
+class ExperimentPublic(BaseModel):
+    id: str
+    created_at: datetime
+    progress: ExperimentProgress
+    cells: list[ExperimentCell]
+    job_ids: list[str]
+    links: dict[str, str]
 
 
 class JobLinks(BaseModel):
@@ -340,6 +445,7 @@ class IterationSummary(BaseModel):
     completion_tokens: int = 0
     planner_fallbacks: int = 0  # plans of this iteration that are the fallback's
     planner_errors: dict[str, int] = Field(default_factory=dict)  # its calls that met each kind of error
+    cost_usd: float | None = None
     timings: dict[str, Any]
     link: str
 

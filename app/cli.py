@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import re
 import sys
@@ -134,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["minimal", "low", "medium", "high"],
         help="reasoning models: how much they think (else TENSORCOORD_LLM_REASONING_EFFORT)",
     )
+    p.add_argument("--profile", help="an LLM profile of TENSORCOORD_LLM_PROFILES (it decides the planner's kind)")
+    p.add_argument("--max-total-tokens", type=int, help="LLM tokens the solve may spend (the loop stops before)")
+    p.add_argument("--max-cost-usd", type=float, help="US dollars the solve may spend (from the profile's prices)")
     p.add_argument(
         "--fallback",
         choices=["wait", "builtin"],
@@ -204,11 +208,24 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
     up.set_defaults(handler=cmd_db_upgrade)
 
+    p = sub.add_parser("llm-cache", help="move recorded LLM answers (config.llm.cache) between databases")
+    cache_sub = p.add_subparsers(dest="cache_command")
+    for name, what in (("export", "write every recorded answer to FILE"), ("import", "store the answers of FILE")):
+        c = cache_sub.add_parser(name, help=f"{what}, one JSON object per line ('-': standard {name[:3]}put)")
+        c.add_argument("file")
+        c.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
+        c.set_defaults(handler=cmd_llm_cache)
+
     p = sub.add_parser("bench", help="reproduce the paper's experiments, or measure at MovingAI scale")
     bench_sub = p.add_subparsers(dest="bench_command")
     paper = bench_sub.add_parser("paper", help="Table 1, Figure 4 and the detector study, written under docs/results")
     paper.add_argument("--planner", choices=["builtin", "openai", "azure"], default="builtin")
     paper.add_argument("--seeds", type=int, default=5)
+    paper.add_argument(
+        "--profile",
+        action="append",
+        help="an LLM profile (repeat it to compare several; each writes under OUT/profile-NAME)",
+    )
     paper.add_argument("--noise", type=float, default=None, help="built-in planner noise (default: documented)")
     paper.add_argument("--out", default="docs/results", help="output folder")
     paper.set_defaults(handler=cmd_bench_paper)
@@ -417,12 +434,31 @@ def _solve_config(args):
         del fields["repair_time_limit"]
     if args.no_analysis:
         fields["analysis"] = "none"
-    llm = {"model": args.model, "reasoning_effort": args.reasoning_effort}
+    llm = {
+        "model": args.model,
+        "reasoning_effort": args.reasoning_effort,
+        "profile": args.profile,
+        "max_total_tokens": args.max_total_tokens,
+        "max_cost_usd": args.max_cost_usd,
+    }
     fields["llm"] = {name: value for name, value in llm.items() if value is not None}
     try:
-        return SolveConfig(**fields)
+        config = SolveConfig(**fields)
     except ValidationError as exc:
         raise CliError(_first_error(exc)) from None
+    return _with_profile(config)
+
+
+def _with_profile(config):
+    """The config with the planner kind its profile gives; a bad profile is a CliError naming it."""
+    from app.llm.profiles import ProfileError, check_solve_profile
+
+    try:
+        return config.model_copy(update={"planner": check_solve_profile(config.planner, config.llm.profile)})
+    except KeyError as exc:
+        raise CliError(f"--profile: {exc.args[0]}") from None
+    except (ProfileError, ValueError) as exc:
+        raise CliError(str(exc)) from None
 
 
 def _first_error(exc) -> str:
@@ -543,6 +579,12 @@ def format_solve(result) -> str:
     failing = [a for a, ok in success.agents.items() if not ok] if success is not None else []
     if failing:  # of the final plans, repaired or not
         lines.append(f"tasks not done: {_agent_list(failing)}")
+    calls = [c for record in result.iterations for c in record.planner_calls]
+    llm_calls = [c for c in calls if c.profile is not None]
+    if llm_calls:
+        lines.append(_usage_line(llm_calls))
+    if result.loop_stopped and result.loop_stopped.startswith(("max_total_tokens", "max_cost_usd")):
+        lines.append(f"loop stopped at a spending cap: {result.loop_stopped}")
     if usage.planner_errors:
         kinds = ", ".join(f"{kind} {count}" for kind, count in usage.planner_errors.items())
         lines.append(f"planner errors (calls by kind): {kinds}; see the calls' errors with --json")
@@ -563,6 +605,18 @@ def format_solve(result) -> str:
     for agent_id, actions in result.final_plans.items():
         lines.append(f"  {agent_id}: {' '.join(_runs(actions))}")
     return "\n".join(lines)
+
+
+def _usage_line(calls) -> str:
+    from app.core.models import total_cost
+
+    cost = total_cost(c.cost_usd for c in calls)
+    profiles = ", ".join(sorted({c.profile for c in calls}))
+    return (
+        f"LLM usage (profile {profiles}): {len(calls)} calls, {sum(c.prompt_tokens or 0 for c in calls)} prompt + "
+        f"{sum(c.completion_tokens or 0 for c in calls)} completion tokens, "
+        f"cost {'unknown (no prices)' if cost is None else f'${cost:.6f}'}"
+    )
 
 
 _LISTED_AGENTS = 20  # a longer list of changed agents is cut: --json has all of them
@@ -595,6 +649,7 @@ def cmd_serve(args) -> int:
     from app.service.settings import Settings
 
     settings = Settings()
+    _check_profiles()
     try:
         lock = None if settings.distributed else DatabaseLock.for_url(settings.database_url)
         if lock is not None:  # before the application is loaded: a second server answers at once
@@ -611,6 +666,7 @@ def cmd_worker(args) -> int:
     from app.service.settings import Settings
 
     settings = Settings()
+    _check_profiles()
     if not settings.distributed:
         raise CliError(
             "the worker needs a PostgreSQL database: set TENSORCOORD_DATABASE_URL=postgresql+psycopg://"
@@ -632,12 +688,58 @@ def cmd_worker(args) -> int:
     return 0
 
 
+def _check_profiles() -> None:
+    """A bad TENSORCOORD_LLM_PROFILES file stops the start with one line naming the file, profile and field."""
+    from app.llm.profiles import ProfileError, load_profiles
+
+    try:
+        load_profiles()
+    except ProfileError as exc:
+        raise CliError(str(exc)) from None
+
+
 def cmd_db_upgrade(args) -> int:
     from app.service.db import upgrade_database
     from app.service.settings import Settings
 
     upgrade_database(args.url or Settings().database_url)
     print("database is up to date")
+    return 0
+
+
+def cmd_llm_cache(args) -> int:
+    from app.service.answers import DatabaseAnswerStore
+    from app.service.db import (
+        DatabaseNotReady,
+        check_schema,
+        is_postgresql,
+        make_engine,
+        normalize_url,
+        upgrade_database,
+    )
+    from app.service.settings import Settings
+
+    url = normalize_url(args.url) if args.url else Settings().database_url
+    try:
+        check_schema(url) if is_postgresql(url) else upgrade_database(url)
+    except DatabaseNotReady as exc:
+        raise CliError(str(exc)) from None
+    engine = make_engine(url)
+    try:
+        store = DatabaseAnswerStore(engine)
+        if args.cache_command == "export":
+            with contextlib.nullcontext(sys.stdout) if args.file == "-" else open(args.file, "w") as out:
+                count = 0
+                for line in store.export_lines():
+                    out.write(line + "\n")
+                    count += 1
+            print(f"exported {count} recorded answers", file=sys.stderr)
+        else:
+            lines = sys.stdin if args.file == "-" else Path(args.file).read_text(encoding="utf-8").splitlines()
+            count = store.import_lines(lines)
+            print(f"imported {count} recorded answers", file=sys.stderr)
+    finally:
+        engine.dispose()
     return 0
 
 
@@ -681,9 +783,15 @@ def cmd_bench_movingai(args) -> int:
 
 
 def cmd_bench_paper(args) -> int:
+    from app.core.models import LLMSettings, SolveConfig
     from app.experiments import run_paper_experiments
 
-    run_paper_experiments(planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out))
+    for profile in args.profile or []:  # every name checked before the first run
+        _with_profile(SolveConfig(planner=args.planner, llm=LLMSettings(profile=profile)))
+    for profile in args.profile or [None]:
+        run_paper_experiments(
+            planner=args.planner, seeds=args.seeds, noise=args.noise, out_dir=Path(args.out), profile=profile
+        )
     return 0
 
 

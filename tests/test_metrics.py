@@ -73,6 +73,8 @@ async def test_metrics_after_a_few_solves(make_client, llm_server):
         "cached_tokens": 0,
         "planner_fallbacks": 2,
         "planner_errors": {"invalid_answer": 2},
+        "cost_usd": None,
+        "cached_calls": 0,
     }
 
 

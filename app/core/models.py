@@ -312,6 +312,9 @@ class LLMSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
+    profile: str | None = Field(
+        default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$", description="a profile of TENSORCOORD_LLM_PROFILES"
+    )
     model: str | None = None
     temperature: float | None = Field(default=None, ge=0.0, le=2.0, description="not sent to reasoning models")
     max_completion_tokens: int | None = Field(
@@ -329,6 +332,15 @@ class LLMSettings(BaseModel):
     timeout: float | None = Field(default=None, gt=0, le=600)
     retries: int | None = Field(default=None, ge=0, le=10)
     concurrency: int | None = Field(default=None, ge=1, le=256)
+    max_total_tokens: int | None = Field(
+        default=None, ge=1, description="per job: the loop stops before an iteration that would pass it"
+    )
+    max_cost_usd: float | None = Field(
+        default=None, gt=0, description="per job, US dollars: the loop stops before an iteration that would pass it"
+    )
+    cache: Literal["off", "read", "write", "readwrite"] = Field(
+        default="off", description="recorded answers: read replays only, write records, readwrite both"
+    )
 
 
 # The repair's default time limit: the refinement uses all of it; at scale the whole solve should take at most
@@ -420,6 +432,9 @@ class PlannerCallSummary(BaseModel):
     completion_tokens: int | None = None
     reasoning_tokens: int | None = None  # of the completion tokens, those an endpoint reports as reasoning
     cached_tokens: int | None = None  # of the prompt tokens, those an endpoint reports as read from its cache
+    cost_usd: float | None = None  # from the profile's prices; None without prices (or for the built-in planner)
+    profile: str | None = None  # the LLM profile (app.llm.profiles) the call was made with
+    replayed: bool = False  # every answer of the call came from the recorded answers (config.llm.cache)
     retries: int = 0
     error: str | None = None  # what made the call fall back (None: its plan is the planner's)
     # every kind of error the call met, once each, in order (timeout, truncated, invalid_answer, ...; see
@@ -460,6 +475,7 @@ class IterationBase(BaseModel):
     replanned: list[str] = Field(default_factory=list)  # the agents asked this iteration; the others kept their plans
     prompt_tokens: int = 0  # summed over this iteration's planner calls (0 for the built-in planner)
     completion_tokens: int = 0
+    cost_usd: float | None = None  # summed over the calls with a cost; None when none has one
     priorities: dict[str, int] = Field(default_factory=dict)  # raised priority levels in force next (0 if absent)
     raised: list[tuple[str, str]] = Field(default_factory=list)  # (agent, agent it outranks) order changes so far
 
@@ -555,6 +571,12 @@ class RepairReport(BaseModel):
     # the final plans end within the instance's horizon (always, when it is hard; a soft horizon's plans
     # may go on: then ``solved`` is judged at their length)
     fits_horizon: bool = True
+
+
+def total_cost(costs) -> float | None:
+    """The sum of the costs that are known, or None when none is (no prices)."""
+    known = [c for c in costs if c is not None]
+    return sum(known) if known else None
 
 
 class SolveResult(BaseModel):

@@ -4,6 +4,9 @@ Kinds: ``openai`` uses ``AsyncOpenAI`` (OpenAI; vLLM, Ollama, llama.cpp server w
 ``azure`` uses ``AsyncAzureOpenAI`` (``AZURE_OPENAI_ENDPOINT``, ``AZURE_OPENAI_API_KEY``, ``OPENAI_API_VERSION``;
 the model is the deployment name). The settings are one :class:`~app.llm.settings.LLMEnvironment`, under a
 solve's ``config.llm``; what each kind of endpoint is sent is :func:`app.llm.requests.request_parameters`.
+A profile (:mod:`app.llm.profiles`) gives that object its endpoint, model and settings, and the planner its
+prices (each call's ``cost_usd``) and its own request budget; with ``config.llm.cache`` the recorded answers
+(:mod:`app.llm.answers`) are asked before a request is sent and given its answer after.
 
 One ``plan`` call: the prompt states the grid, obstacles, the agent's start, pickups, goal, the horizon, the
 actions and the coordinate convention, then the constraints as the paper's text templates. The answer is
@@ -33,6 +36,7 @@ import contextlib
 import functools
 import json
 import logging
+import os
 import random
 import re
 import ssl
@@ -41,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import openai
+from pydantic import SecretStr
 
 from app.core.domain import ACTIONS, Instance
 from app.core.loop import refine
@@ -50,10 +55,13 @@ from app.core.models import LLMSettings, SolveConfig, SolveResult
 from app.core.simulate import simulate, single_agent_instance
 from app.llm import adaptations
 from app.llm.adaptations import Adaptations
+from app.llm.answers import AnswerMissing, AnswerStore, StoredAnswer, answer_key, request_identity
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.pg_budget import LEASE_MARGIN_SECONDS, PostgresBudget
+from app.llm.profiles import Prices, select_profile
 from app.llm.requests import answer_budget, joint_schema, plan_schema, request_parameters, request_seed
 from app.llm.retry import retry_after_seconds
-from app.llm.settings import ENV_PREFIX, LLMEnvironment, ResolvedLLM, read_environment, resolve
+from app.llm.settings import DEFAULT_TIMEOUT, ENV_PREFIX, LLMEnvironment, ResolvedLLM, read_environment, resolve
 
 log = logging.getLogger("tensor_coord.llm")
 
@@ -317,6 +325,7 @@ class _Exchange:
     error: str | None = None
     kind: str | None = None
     met: list[str] = field(default_factory=list)  # kinds met on the way, such as an adapted parameter
+    replayed: bool = False  # from the recorded answers: no request was sent
 
     @property
     def cut(self) -> bool:
@@ -339,6 +348,9 @@ class LLMPlanner:
         kind: Literal["openai", "azure"] = "openai",
         fallback: Literal["wait", "builtin"] = "wait",
         environment: LLMEnvironment | None = None,
+        prices: Prices | None = None,
+        profile: str | None = None,
+        answers: AnswerStore | None = None,
     ):
         if kind not in ("openai", "azure"):
             raise ValueError(f"planner kind {kind!r} is not an LLM kind (expected 'openai' or 'azure')")
@@ -352,6 +364,12 @@ class LLMPlanner:
             )
         self.name = kind
         self.fallback = fallback
+        self.prices = prices  # None: the cost of a call is unknown
+        self.profile = profile
+        self.cache = settings.cache if settings is not None else "off"
+        if self.cache != "off" and answers is None:
+            raise ValueError(f"config.llm.cache {self.cache!r} needs the recorded answers of a service's database")
+        self._answers = answers
         self._secrets = [s.get_secret_value() for s in (environment.api_key, environment.azure_api_key) if s]
         self._client = _make_client(kind, self.settings, environment)
         self.endpoint = str(self._client.base_url).rstrip("/")
@@ -362,11 +380,18 @@ class LLMPlanner:
 
     async def aclose(self) -> None:
         await self._client.close()
+        if isinstance(self._budget, PostgresBudget):
+            await self._budget.aclose()
 
     async def plan(self, problem: AgentProblem) -> PlanResult:
         async with self._slots:
             started = time.perf_counter()
-            result = await self._plan_agent(problem)
+            try:
+                result = await self._plan_agent(problem)
+            except AnswerMissing as exc:
+                raise AnswerMissing(
+                    f"the planner call of agent {problem.agent_id}, iteration {problem.iteration}: {exc}"
+                ) from None
         result.call.latency_ms = (time.perf_counter() - started) * 1000
         return result
 
@@ -380,13 +405,16 @@ class LLMPlanner:
         record = self._call(first)  # the one request is recorded once, on the first agent
         async with self._slots:
             started = time.perf_counter()
-            exchange = await self._answer(
-                messages,
-                budget=answer_budget(self.settings, first.horizon * len(problems)),
-                seed=request_seed(first.seed, "*", first.iteration),
-                schema=joint_schema(ids),
-                call=record,
-            )
+            try:
+                exchange = await self._answer(
+                    messages,
+                    budget=answer_budget(self.settings, first.horizon * len(problems)),
+                    seed=request_seed(first.seed, "*", first.iteration),
+                    schema=joint_schema(ids),
+                    call=record,
+                )
+            except AnswerMissing as exc:
+                raise AnswerMissing(f"the joint planner call of iteration {first.iteration}: {exc}") from None
             latency = (time.perf_counter() - started) * 1000
         record.prompt, record.response = _transcript(messages), exchange.text
         per_agent: dict[str, list[str] | AnswerError] = {}
@@ -417,7 +445,11 @@ class LLMPlanner:
 
     def _call(self, problem: AgentProblem) -> PlannerCall:
         return PlannerCall(
-            agent_id=problem.agent_id, planner=self.name, model=self.settings.model, iteration=problem.iteration
+            agent_id=problem.agent_id,
+            planner=self.name,
+            model=self.settings.model,
+            iteration=problem.iteration,
+            profile=self.profile,
         )
 
     async def _plan_agent(self, problem: AgentProblem) -> PlanResult:
@@ -456,27 +488,37 @@ class LLMPlanner:
         """One answer: a request and, when its answer is cut at the budget, one more with the budget doubled
         (up to the cap)."""
         exchange = await self._exchange(messages, budget=budget, seed=seed, schema=schema)
-        _add_usage(call, exchange)
+        _add_usage(call, exchange, self.prices)
         doubled = min(2 * budget, self.settings.token_cap)
         if exchange.cut:
             _note(call, "truncated")
             if doubled > budget:
                 call.retries += 1
                 exchange = await self._exchange(messages, budget=doubled, seed=seed, schema=schema)
-                _add_usage(call, exchange)
+                _add_usage(call, exchange, self.prices)
         return exchange
 
     async def _exchange(self, messages: list[dict], *, budget: int, seed: int, schema: dict) -> _Exchange:
-        """One chat completion, through the transport retries and the endpoint's lessons.
+        """One chat completion, through the recorded answers (``config.llm.cache``), the transport retries and
+        the endpoint's lessons.
 
         Each attempt goes through the budget; a 429 pauses the whole budget, so every solve sharing it slows
-        down, not only this one. Raises :class:`PlannerFailure` for an answer that retrying cannot fix."""
+        down, not only this one. Raises :class:`PlannerFailure` for an answer that retrying cannot fix, and
+        :class:`~app.llm.answers.AnswerMissing` for a request with no recorded answer under ``cache: "read"``."""
         exchange = _Exchange(budget=budget)
         full = [_message("system", SYSTEM_PROMPT)] + messages
+        configured = request_parameters(self.settings, full, budget=budget, seed=seed, schema=schema)
+        identity, key = self._request_key(configured)
+        if self.cache in ("read", "readwrite"):
+            assert self._answers is not None
+            stored = await asyncio.to_thread(self._answers.get, key)
+            if stored is not None:
+                return _replayed_exchange(stored, budget)
+            if self.cache == "read":
+                raise AnswerMissing(f"config.llm.cache is 'read' and no answer is recorded for its request (key {key})")
         attempt = 0
         while True:
-            sent = request_parameters(self.settings, full, budget=budget, seed=seed, schema=schema)
-            sent = adaptations.apply(sent, self._lessons.lessons())
+            sent = adaptations.apply(configured, self._lessons.lessons())
             try:
                 async with self._budget_request():
                     raw = await self._client.chat.completions.with_raw_response.create(**sent)
@@ -508,6 +550,9 @@ class LLMPlanner:
             exchange.retries += 1
             await asyncio.sleep(wait)
         _read_completion(exchange, completion)
+        if self.cache in ("write", "readwrite") and exchange.error is None and exchange.text is not None:
+            assert self._answers is not None
+            await asyncio.to_thread(self._answers.put, key, identity, _stored_answer(exchange))
         return exchange
 
     def _adapt(self, exc: openai.APIStatusError, sent: dict) -> bool:
@@ -534,6 +579,16 @@ class LLMPlanner:
             f"the {self.name} endpoint {self.endpoint} refused model {self.settings.model!r}: "
             f"HTTP {exc.status_code}{code}: {_message_of(exc)}"
         )
+
+    def _request_key(self, configured: dict) -> tuple[dict, str]:
+        """The identity of a request and its key in the answer store (:mod:`app.llm.answers`): the parameters
+        as configured (token limit, temperature, seed, reasoning effort, structured output), before any
+        adaptation to the endpoint."""
+        params = {name: value for name, value in configured.items() if name not in ("model", "messages")}
+        identity = request_identity(
+            self.name, str(self._client.base_url), self.settings.model, params, configured["messages"]
+        )
+        return identity, answer_key(identity)
 
     def _budget_request(self):
         return self._budget.request() if self._budget is not None else contextlib.nullcontext()
@@ -690,15 +745,27 @@ def _make_client(kind: str, settings: ResolvedLLM, environment: LLMEnvironment):
     return openai.AsyncOpenAI(api_key=api_key, base_url=base_url, **common)
 
 
-def request_budget(environment: LLMEnvironment) -> LLMBudget | None:
-    """The request budget shared through ``environment.budget_directory``, or None without one."""
+def request_budget(environment: LLMEnvironment) -> LLMBudget | PostgresBudget | None:
+    """The shared request budget: in PostgreSQL with ``environment.budget_database`` (every worker on every
+    host, named ``budget_name``), else in ``environment.budget_directory``, else None."""
+    max_in_flight = environment.max_in_flight or None
+    requests_per_minute = environment.requests_per_minute or None
+    if environment.budget_database is not None:
+        lease = (environment.timeout or DEFAULT_TIMEOUT) + LEASE_MARGIN_SECONDS
+        return PostgresBudget(
+            environment.budget_database,
+            environment.budget_name,
+            lease_seconds=lease,
+            max_in_flight=max_in_flight,
+            requests_per_minute=requests_per_minute,
+        )
     if environment.budget_directory is None:
         return None
     return LLMBudget(
         LLMBudgetSettings(
             directory=environment.budget_directory,
-            max_in_flight=environment.max_in_flight or None,
-            requests_per_minute=environment.requests_per_minute or None,
+            max_in_flight=max_in_flight,
+            requests_per_minute=requests_per_minute,
         )
     )
 
@@ -716,14 +783,48 @@ def _transcript(messages: list[dict]) -> str:
     return "\n\n".join(f"[{m['role']}]\n{m['content']}" for m in [_message("system", SYSTEM_PROMPT)] + messages)
 
 
-def _add_usage(call: PlannerCall, exchange: _Exchange) -> None:
+def _add_usage(call: PlannerCall, exchange: _Exchange, prices: Prices | None) -> None:
     call.retries += exchange.retries
+    call.replayed = call.replayed or exchange.replayed
     for name in ("prompt_tokens", "completion_tokens", "reasoning_tokens", "cached_tokens"):
         value = getattr(exchange, name)
         if value is not None:
             setattr(call, name, (getattr(call, name) or 0) + value)
     for kind in exchange.met:
         _note(call, kind)
+    if prices is not None and exchange.replayed:  # a replayed answer costs nothing
+        call.cost_usd = call.cost_usd or 0.0
+    elif prices is not None and (exchange.prompt_tokens is not None or exchange.completion_tokens is not None):
+        cost = prices.cost_usd(
+            exchange.prompt_tokens or 0, exchange.completion_tokens or 0, exchange.cached_tokens or 0
+        )
+        call.cost_usd = (call.cost_usd or 0.0) + cost
+
+
+def _replayed_exchange(stored: StoredAnswer, budget: int) -> _Exchange:
+    """A recorded answer as the exchange a request would have given (no request is sent)."""
+    exchange = _Exchange(
+        budget=budget,
+        text=stored.text,
+        finish_reason=stored.finish_reason,
+        prompt_tokens=stored.prompt_tokens,
+        completion_tokens=stored.completion_tokens,
+        cached_tokens=stored.cached_tokens,
+        replayed=True,
+    )
+    if exchange.finish_reason != "length" and not (stored.text or "").strip():
+        exchange.error, exchange.kind = "the endpoint returned empty content", "invalid_answer"
+    return exchange
+
+
+def _stored_answer(exchange: _Exchange) -> StoredAnswer:
+    return StoredAnswer(
+        text=exchange.text,
+        prompt_tokens=exchange.prompt_tokens,
+        completion_tokens=exchange.completion_tokens,
+        cached_tokens=exchange.cached_tokens,
+        finish_reason=exchange.finish_reason if isinstance(exchange.finish_reason, str) else None,
+    )
 
 
 def _describe_error(exc: openai.APIError) -> str:
@@ -736,23 +837,69 @@ def _describe_error(exc: openai.APIError) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
-def make_planner(config: SolveConfig, llm_environment: LLMEnvironment | None = None) -> Planner:
+def make_planner(
+    config: SolveConfig, llm_environment: LLMEnvironment | None = None, answers: AnswerStore | None = None
+) -> Planner:
     """The planner ``config.planner`` names: ``builtin`` (with ``config.noise``), ``openai`` or ``azure``
-    (with ``config.llm`` over ``llm_environment``, by default this process' environment read now)."""
-    if config.planner == "builtin":
+    (with ``config.llm`` over ``llm_environment``, by default this process' environment read now). A profile
+    (``config.llm.profile``, or the default one of a profiles file) gives the LLM planner its kind, endpoint,
+    settings, prices and request budget (:mod:`app.llm.profiles`)."""
+    if config.planner == "builtin" and config.llm.profile is None:
         return BuiltinPlanner(noise=config.noise)
-    if config.planner in ("openai", "azure"):
-        return LLMPlanner(config.llm, kind=config.planner, fallback=config.fallback, environment=llm_environment)
+    if config.planner in ("builtin", "openai", "azure"):
+        environment = llm_environment or read_environment()
+        try:
+            selection = select_profile(config.llm.profile, environment)
+        except KeyError as exc:
+            raise ValueError(f"config.llm.profile: {exc.args[0]}") from None
+        kind = selection.profile.kind if selection.from_file or config.planner == "builtin" else config.planner
+        chosen = selection.environment
+        if config.llm.cache == "read":  # replay sends no request: no key is needed
+            chosen = chosen.model_copy(
+                update={
+                    "api_key": chosen.api_key or SecretStr("replay-only"),
+                    "azure_api_key": chosen.azure_api_key or SecretStr("replay-only"),
+                }
+            )
+        elif selection.from_file and (missing := selection.profile.missing_key(environment.keys)):
+            raise ValueError(missing)
+        if selection.from_file:
+            budget = _profile_budget(environment, selection.profile.name)
+            chosen = chosen.model_copy(update={"budget_directory": budget or environment.budget_directory})
+        environment = chosen
+        return LLMPlanner(
+            config.llm,
+            kind=kind,
+            fallback=config.fallback,
+            environment=environment,
+            prices=selection.profile.prices,
+            profile=selection.profile.name,
+            answers=answers,
+        )
     raise ValueError(f"planner: '{config.planner}' is not a planner (expected builtin, openai or azure)")
 
 
+def _profile_budget(environment: LLMEnvironment, profile: str) -> str | None:
+    """Each profile's own request budget, under the server's budget directory (its limits are its own)."""
+    if environment.budget_directory is None:
+        return None
+    directory = os.path.join(environment.budget_directory, f"profile-{profile}")
+    os.makedirs(directory, exist_ok=True)
+    return directory
+
+
 async def solve_with_planner(
-    instance: Instance, config: SolveConfig, *, llm_environment: LLMEnvironment | None = None, **options: Any
+    instance: Instance,
+    config: SolveConfig,
+    *,
+    llm_environment: LLMEnvironment | None = None,
+    answers: AnswerStore | None = None,
+    **options: Any,
 ) -> SolveResult:
     """:func:`app.core.loop.refine.solve` with the planner ``config.planner`` names, closed at the end;
-    ``options`` are the loop's (progress, resume_from, executor). Raises :class:`PlannerFailure` when the LLM
-    planner cannot plan at all."""
-    planner = make_planner(config, llm_environment)
+    ``answers`` is the answer store ``config.llm.cache`` uses; ``options`` are the loop's (progress,
+    resume_from, executor). Raises :class:`PlannerFailure` when the LLM planner cannot plan at all."""
+    planner = make_planner(config, llm_environment, answers)
     try:
         return await refine.solve(instance, config, planner=planner, **options)
     finally:

@@ -57,6 +57,11 @@ class LLMEnvironment(BaseSettings):
     max_in_flight: int = Field(default=16, ge=0, description="0: no limit")
     requests_per_minute: int = Field(default=0, ge=0, description="0: no limit")
     budget_directory: str | None = None
+    budget_database: str | None = None  # distributed: the PostgreSQL database (libpq URL) that holds the budget
+    budget_name: str = "default"  # the budget's name there: one per LLM profile
+    profiles: str | None = None  # TENSORCOORD_LLM_PROFILES: the path of the profiles file (app.llm.profiles)
+    # the values of the variables the profiles file names as holding keys (api_key_env), read with the rest
+    keys: dict[str, SecretStr] = Field(default_factory=dict)
 
     api_key: SecretStr | None = _endpoint_variable("OPENAI_API_KEY")
     base_url: str | None = _endpoint_variable("OPENAI_BASE_URL")
@@ -74,10 +79,15 @@ class LLMEnvironment(BaseSettings):
 
 def read_environment(budget_directory: str | None = None) -> LLMEnvironment:
     """The LLM settings of this process' environment, now. A malformed variable raises ``ValueError`` naming it."""
+    import os
+
     from pydantic import ValidationError
 
+    from app.llm.profiles import key_variables
+
+    keys = {name: os.environ[name] for name in sorted(key_variables()) if os.environ.get(name, "").strip()}
     try:
-        return LLMEnvironment(budget_directory=budget_directory)
+        return LLMEnvironment(budget_directory=budget_directory, keys=keys)
     except ValidationError as exc:
         err = exc.errors()[0]
         name = str(err["loc"][0]) if err["loc"] else "*"

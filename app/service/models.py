@@ -92,6 +92,10 @@ class Job(JobBase, table=True):
     cached_tokens: int = 0
     planner_fallbacks: int = 0
     planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
+    cost_usd: float | None = None  # NULL: no call had a price
+    experiment_id: str | None = Field(default=None, foreign_key="experiments.id", index=True, max_length=32)
+    cached_calls: int = 0  # planner calls answered from the answer store
+    loop_stopped: str | None = Field(default=None, sa_type=Text)  # why the loop stopped (a cap, convergence, ...)
 
 
 class Iteration(SQLModel, table=True):
@@ -116,6 +120,7 @@ class Iteration(SQLModel, table=True):
     completion_tokens: int = 0
     planner_fallbacks: int = 0  # of those calls, the ones answered by the fallback plan
     planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
+    cost_usd: float | None = None
     analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
     cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
@@ -124,6 +129,31 @@ class Iteration(SQLModel, table=True):
     timings: dict[str, Any] = Field(sa_type=JSON)
     priorities: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the loop's raised priority levels
     raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far
+
+
+class Experiment(SQLModel, table=True):
+    """A grid of solves (POST /experiments): its jobs point to it."""
+
+    __tablename__ = "experiments"
+
+    id: str = Field(primary_key=True, max_length=32)
+    created_at: datetime = Field(default_factory=utcnow)
+    request: dict[str, Any] = Field(sa_type=JSON)
+
+
+class LLMAnswer(SQLModel, table=True):
+    """One recorded LLM answer, keyed by the sha256 of its request (:mod:`app.llm.answers`). Never a key."""
+
+    __tablename__ = "llm_answers"
+
+    key: str = Field(primary_key=True, max_length=64)
+    created_at: datetime = Field(default_factory=utcnow)
+    request: dict[str, Any] = Field(sa_type=JSON)  # what the key was made of: kind, base URL, model, params, messages
+    text: str | None = Field(default=None, sa_type=Text)
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    cached_tokens: int | None = None
+    finish_reason: str | None = Field(default=None, max_length=32)
 
 
 class PlannerCallRow(SQLModel, table=True):
@@ -145,6 +175,9 @@ class PlannerCallRow(SQLModel, table=True):
     completion_tokens: int | None = None
     reasoning_tokens: int | None = None
     cached_tokens: int | None = None
+    cost_usd: float | None = None
+    profile: str | None = Field(default=None, max_length=64)
+    replayed: bool = False
     retries: int = 0
     error: str | None = Field(default=None, sa_type=Text)
     error_kinds: list[str] | None = Field(default=None, sa_type=JSON)
@@ -206,6 +239,7 @@ def _result_summary(job: Job) -> JobResultSummary | None:
         best_iteration=job.best_iteration or 0,
         sum_of_costs=job.sum_of_costs or 0,
         makespan=job.makespan or 0,
+        loop_stopped=job.loop_stopped,
     )
 
 
@@ -232,6 +266,8 @@ def _public_fields(job: Job) -> dict[str, Any]:
             cached_tokens=job.cached_tokens,
             planner_fallbacks=job.planner_fallbacks,
             planner_errors=job.planner_errors or {},
+            cost_usd=job.cost_usd,
+            cached_calls=job.cached_calls,
         ),
         "error": job.error,
         "links": job_links(job.id),
@@ -283,6 +319,7 @@ def iteration_summary(row) -> IterationSummary:
         completion_tokens=row.completion_tokens,
         planner_fallbacks=row.planner_fallbacks,
         planner_errors=row.planner_errors or {},
+        cost_usd=row.cost_usd,
         timings=row.timings,
         link=f"/jobs/{row.job_id}/iterations/{row.number}",
     )
@@ -306,5 +343,6 @@ SUMMARY_COLUMNS = (
     "completion_tokens",
     "planner_fallbacks",
     "planner_errors",
+    "cost_usd",
     "timings",
 )

@@ -32,6 +32,7 @@ from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
 from app.llm.budget import make_budget_directory
+from app.llm.profiles import load_profiles
 from app.llm.settings import read_environment
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
@@ -135,6 +136,7 @@ class SolveWorker:
         self._lifeline = Lifeline(self._context)
         self._budget_directory = make_budget_directory()  # this worker's LLM request budget
         read_environment(self._budget_directory)  # a malformed LLM variable stops the start, naming it
+        load_profiles()  # as does a bad profiles file
 
     def close(self) -> None:
         self._lifeline.close()

@@ -19,6 +19,7 @@ from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, So
 from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
+    Experiment,
     Iteration,
     IterationSummary,
     Job,
@@ -55,6 +56,7 @@ class MetricsSnapshot:
     planner: dict[tuple[str, str], dict[str, Any]]  # by (planner, model): calls, tokens, errors and fallbacks by kind
     planner_latency: dict[tuple[str, ...], HistogramCounts]  # by (planner, model)
     deliveries_by_status: dict[str, int] = field(default_factory=dict)
+    profiles: dict[str, dict[str, Any]] = field(default_factory=dict)  # by LLM profile: calls, tokens, cost_usd
 
 
 class Repository:
@@ -83,6 +85,33 @@ class Repository:
             session.add(job)
             session.commit()
             return job
+
+    def add_experiment(self, experiment: Experiment, jobs: list[Job]) -> None:
+        """Insert an experiment and its jobs in one transaction."""
+        with self._session() as session:
+            session.add(experiment)
+            session.flush()
+            session.add_all(jobs)
+            session.commit()
+
+    def experiment(self, experiment_id: str) -> tuple[Experiment, list[Job], dict[str, list[int]]] | None:
+        """An experiment, its jobs (oldest first) and per job its exact conflicts after each stored iteration."""
+        with self._session() as session:
+            experiment = session.get(Experiment, experiment_id)
+            if experiment is None:
+                return None
+            jobs = session.exec(
+                select(Job).where(Job.experiment_id == experiment_id).options(_LIGHT).order_by(col(Job.created_at))
+            ).all()
+            conflicts: dict[str, list[int]] = {job.id: [] for job in jobs}
+            rows = session.exec(
+                select(Iteration.job_id, Iteration.n_conflicts)
+                .where(col(Iteration.job_id).in_(list(conflicts)))
+                .order_by(col(Iteration.job_id), col(Iteration.number))
+            ).all()
+            for job_id, n_conflicts in rows:
+                conflicts[job_id].append(n_conflicts)
+            return experiment, list(jobs), conflicts
 
     def get_job(self, job_id: str) -> Job | None:
         with self._session() as session:
@@ -194,6 +223,7 @@ class Repository:
             job.best_iteration = result.best_iteration
             job.sum_of_costs = result.sum_of_costs
             job.makespan = result.makespan
+            job.loop_stopped = result.loop_stopped
             job.final_plans = result.final_plans
             job.final_conflicts = [c.model_dump(mode="json") for c in result.final_conflicts]
             job.repair = result.repair.model_dump(mode="json") if result.repair else None
@@ -401,6 +431,18 @@ class Repository:
             deliveries = dict(
                 session.exec(select(WebhookDelivery.status, func.count()).group_by(WebhookDelivery.status)).all()
             )
+            profile = col(PlannerCallRow.profile)
+            profile_rows = session.exec(
+                select(
+                    profile,
+                    func.count(),
+                    func.coalesce(func.sum(col(PlannerCallRow.prompt_tokens)), 0),
+                    func.coalesce(func.sum(col(PlannerCallRow.completion_tokens)), 0),
+                    func.coalesce(func.sum(col(PlannerCallRow.cost_usd)), 0.0),
+                )
+                .where(profile.is_not(None))
+                .group_by(profile)
+            ).all()
         planner = {
             (name, model_name): {
                 "calls": calls,
@@ -411,6 +453,10 @@ class Repository:
             }
             for name, model_name, calls, prompt, completion in planner_rows
         }
+        profiles = {
+            name: {"calls": calls, "prompt_tokens": prompt, "completion_tokens": completion, "cost_usd": float(cost)}
+            for name, calls, prompt, completion, cost in profile_rows
+        }
         for name, model_name, kinds_text, fallback, calls, with_error in error_rows:
             row = planner[(name, model_name)]
             kinds = json.loads(kinds_text) if kinds_text and kinds_text != "null" else []
@@ -420,7 +466,7 @@ class Repository:
                 row["errors"][kind] += calls
             if fallback:
                 row["fallbacks"][kinds[-1] if kinds else "unknown"] += calls
-        return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries)
+        return MetricsSnapshot(jobs, solves, iterations, planner, latency, deliveries, profiles)
 
     # ------------------------------------------------------------ iterations
 
@@ -571,10 +617,12 @@ def _count_usage(session: Session, job: Job) -> None:
                 for name in ("prompt_tokens", "completion_tokens", "reasoning_tokens", "cached_tokens")
             ),
             func.count(col(PlannerCallRow.fallback)),
+            func.sum(col(PlannerCallRow.cost_usd)),  # NULL when no call had a price
+            func.coalesce(func.sum(case((col(PlannerCallRow.replayed), 1), else_=0)), 0),
         ).where(PlannerCallRow.job_id == job.id)
     ).one()
     (job.planner_calls, job.prompt_tokens, job.completion_tokens, job.reasoning_tokens, job.cached_tokens) = totals[:5]
-    job.planner_fallbacks = totals[5]
+    job.planner_fallbacks, job.cost_usd, job.cached_calls = totals[5:8]
     errors: Counter[str] = Counter()
     for counts in session.exec(select(Iteration.planner_errors).where(Iteration.job_id == job.id)).all():
         errors.update(counts or {})
@@ -630,7 +678,7 @@ def _schedule_webhook(session: Session, job_id: str) -> None:
 
 def _insert_iteration(session: Session, job_id: str, record: IterationRecord) -> None:
     data = record.model_dump(
-        mode="json", include={"timings", "priorities", "raised", "prompt_tokens", "completion_tokens"}
+        mode="json", include={"timings", "priorities", "raised", "prompt_tokens", "completion_tokens", "cost_usd"}
     )
     row = Iteration(
         job_id=job_id,
@@ -683,6 +731,7 @@ def _record_fields(row: Iteration, calls: list) -> dict[str, Any]:
         replanned=[call.agent_id for call in calls],
         prompt_tokens=row.prompt_tokens,
         completion_tokens=row.completion_tokens,
+        cost_usd=row.cost_usd,
         priorities=row.priorities or {},
         raised=row.raised or [],
     )

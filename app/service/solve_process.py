@@ -18,7 +18,8 @@ from app.core.loop.refine import analyse_final
 from app.core.models import IterationRecord, SolveConfig
 from app.llm.planner import solve_with_planner
 from app.llm.settings import LLMEnvironment
-from app.service.db import make_engine
+from app.service.answers import DatabaseAnswerStore
+from app.service.db import is_postgresql, libpq_url, make_engine
 from app.service.logs import configure_logging, job_id_var
 from app.service.models import JobStatus
 from app.service.processes import prepare_child
@@ -71,6 +72,8 @@ def run_job(
     job_id_var.set(job_id)
     engine = make_engine(database_url)
     repository = Repository(engine)
+    if is_postgresql(database_url):  # the request budget holds over every worker on every host
+        llm_environment = llm_environment.model_copy(update={"budget_database": libpq_url(database_url)})
     try:
         job = repository.get_job(job_id)
         done = repository.iteration_records(job_id)
@@ -86,7 +89,12 @@ def run_job(
             log.info("solve started, after %d committed iteration(s)", len(done))
             result = asyncio.run(
                 solve_with_planner(
-                    instance, config, llm_environment=llm_environment, progress=commit, resume_from=done or None
+                    instance,
+                    config,
+                    llm_environment=llm_environment,
+                    answers=DatabaseAnswerStore(engine),
+                    progress=commit,
+                    resume_from=done or None,
                 )
             )
             if not repository.record_result(job_id, result, attempt):

@@ -20,6 +20,23 @@ async function loadPresets() {
   }
 }
 
+// The LLM profiles (GET /llm/profiles): choosing one runs its LLM planner, whatever the planner field says.
+function profileLabel(p) {
+  const price = p.price_input_per_mtok == null ? "no prices"
+    : `$${p.price_input_per_mtok}/$${p.price_output_per_mtok} per Mtok`;
+  return `${p.name} · ${p.kind} · ${p.model || "no model"} · ${price}`;
+}
+
+async function loadProfiles() {
+  const select = document.getElementById("profile");
+  try {
+    const profiles = (await api("/llm/profiles")).data || [];
+    select.append(...profiles.map((p) => el("option", { value: p.name, text: profileLabel(p) })));
+  } catch (err) {
+    document.getElementById("solve-error").textContent = `Could not load the LLM profiles: ${err.message}`;
+  }
+}
+
 function sourceChanged() {
   const source = document.querySelector('input[name="source"]:checked').value;
   document.getElementById("preset-fields").hidden = source !== "preset";
@@ -59,6 +76,7 @@ function solveBody(form) {
     repair: form.repair.value,
     noise: number("noise"),
   };
+  if (form.profile.value) config.llm = { profile: form.profile.value };
   if (document.getElementById("source-preset").checked) {
     return { preset: form.preset.value, seed: number("seed"), config };
   }
@@ -120,7 +138,8 @@ function configText(job) {
 
 function usageText(usage) {
   const u = usage || {};
-  return `${u.planner_calls || 0} · ${(u.prompt_tokens || 0) + (u.completion_tokens || 0)}`;
+  const cost = u.cost_usd == null ? "" : ` · $${u.cost_usd.toFixed(4)}`;
+  return `${u.planner_calls || 0} · ${(u.prompt_tokens || 0) + (u.completion_tokens || 0)}${cost}`;
 }
 
 function runRow(job) {
@@ -151,7 +170,7 @@ async function refreshRuns() {
       box.replaceChildren(el("div", { class: "state", text: "No runs yet: start a solve above." }));
     } else {
       const head = el("thead", {}, el("tr", {}, ...["Run", "Status", "Configuration", "Iteration", "Conflicts", "CC",
-        "Planner calls · tokens", "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 6 ? "num" : null, text: h }))));
+        "Planner calls · tokens · cost", "Outcome", "Created"].map((h, i) => el("th", { class: i >= 3 && i <= 6 ? "num" : null, text: h }))));
       box.replaceChildren(el("table", { id: "runs-table" }, head, el("tbody", {}, ...jobs.map(runRow))));
     }
   } catch (err) {
@@ -165,5 +184,6 @@ document.addEventListener("DOMContentLoaded", () => {
   document.getElementById("solve-form").addEventListener("submit", submitSolve);
   document.getElementById("api-key").addEventListener("change", refreshRuns);
   loadPresets();
+  loadProfiles();
   refreshRuns();
 });

@@ -86,7 +86,9 @@ function usageCards(usage) {
   const u = usage || {};
   return [statCard("planner calls", u.planner_calls || 0, "stat-planner-calls"),
           statCard("LLM tokens (prompt / completion)", `${u.prompt_tokens || 0} / ${u.completion_tokens || 0}`,
-                   "stat-tokens")];
+                   "stat-tokens"),
+          statCard("LLM cost", u.cost_usd == null ? "— (no prices)" : `$${u.cost_usd.toFixed(4)}`, "stat-cost"),
+          statCard("replayed calls (recorded answers)", u.cached_calls || 0, "stat-replayed")];
 }
 
 function renderRepair(repair) {

@@ -16,6 +16,7 @@ from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
+from app.llm.profiles import ProfileError, check_solve_profile, select_profile
 from app.llm.settings import read_environment, resolve
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
@@ -64,14 +65,31 @@ def check_tucker_ranks(ranks: tuple[int, int, int] | None, instance: Instance) -
 
 
 def check_planner_settings(config, *, distributed: bool) -> None:
-    """An LLM planner needs a model, from the request or the server's environment: refuse early, not later.
+    """An LLM planner needs a known profile and a model, from the request, the profile or the server's
+    environment: refuse early, not later. A named profile decides the planner's kind (``config.planner`` is
+    set to it).
 
-    Distributed, the workers' environment holds the LLM settings, which the API cannot see: a worker
-    without a model fails the job with that message instead."""
-    if config.planner == "builtin" or distributed:
+    Distributed without a profiles file, the workers' environment holds the LLM settings, which the API cannot
+    see: a worker without a model fails the job with that message instead."""
+    try:
+        config.planner = check_solve_profile(config.planner, config.llm.profile)
+    except KeyError as exc:
+        raise DomainError("config.llm.profile", exc.args[0]) from None
+    except ProfileError as exc:
+        raise DomainError("config.llm.profile", str(exc)) from None
+    except ValueError as exc:
+        raise DomainError("config.planner", str(exc)) from None
+    if config.planner == "builtin":
         return
     try:
-        resolved = resolve(config.planner, config.llm, read_environment())
+        selection = select_profile(config.llm.profile, read_environment())
+        if distributed and not selection.from_file:
+            return
+        resolved = resolve(config.planner, config.llm, selection.environment)
+    except KeyError as exc:
+        raise DomainError("config.llm.profile", exc.args[0]) from None
+    except ProfileError as exc:
+        raise DomainError("config.llm.profile", str(exc)) from None
     except ValueError as exc:
         raise DomainError("config.llm", str(exc)) from None
     if not resolved.model:
@@ -80,6 +98,16 @@ def check_planner_settings(config, *, distributed: bool) -> None:
             f"the {config.planner} planner needs a model: set config.llm.model "
             "or TENSORCOORD_LLM_MODEL in the service's environment",
         )
+
+
+def with_spending_caps(config, settings) -> None:
+    """The server's default caps (TENSORCOORD_LLM_MAX_TOTAL_TOKENS, _MAX_COST_USD) where the solve sets none,
+    written into the job's config so that whichever worker runs it holds to them."""
+    llm = config.llm
+    if llm.max_total_tokens is None:
+        llm.max_total_tokens = settings.llm_max_total_tokens
+    if llm.max_cost_usd is None:
+        llm.max_cost_usd = settings.llm_max_cost_usd
 
 
 def build_job(
@@ -135,6 +163,7 @@ async def create_solve(
     """
     if body.preset is not None and body.seed is None:
         body.seed = 0
+    with_spending_caps(body.config, services.settings)
     repo = services.repository
     digest = request_hash(body)
     if idempotency_key is not None:
