@@ -101,8 +101,8 @@ async def test_above_the_setting_a_job_gives_run_length_plans_and_every_form_on_
     assert list(forms["paths"]["plans"].values()) == positions
     ids = instance.agent_ids
     assert page == {"format": "actions", "plans": {ids[1]: actions[ids[1]]}, "count": len(ids), "offset": 1}
-    assert lacam.headers["content-type"].startswith("text/plain") and lacam.text.startswith("solution=\n0:")
-    assert len(lacam.text.splitlines()) == len(positions[0]) + 1
+    # the preset's agents have pickups, which lacam3's format cannot carry (test_lacam_result has the text itself)
+    assert lacam.status_code == 409 and "pickups" in lacam.text
     assert bad.status_code == 422 and "format" in bad.text
 
 
