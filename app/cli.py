@@ -482,7 +482,7 @@ def cmd_solve(args) -> int:
         from app.core.loop.refine import solve as run
     else:
         from app.llm.planner import solve_with_planner
-        from app.llm.settings import read_environment
+        from app.llm.profiles import read_environment
 
         run = partial(solve_with_planner, llm_environment=read_environment())
 

@@ -16,8 +16,8 @@ from app.core.models import LLMSettings
 from app.llm import budget as budget_module
 from app.llm.budget import LLMBudget, LLMBudgetSettings
 from app.llm.planner import LLMPlanner, request_budget
+from app.llm.profiles import read_environment
 from app.llm.retry import retry_after_seconds
-from app.llm.settings import read_environment
 
 LLM_SOLVE = {
     "preset": "hard",

@@ -13,8 +13,8 @@ from app.core.domain import parse_instance
 from app.core.loop.planner import AgentProblem, PlannerFailure
 from app.core.models import LLMSettings, SolveConfig
 from app.llm.planner import LLMPlanner, solve_with_planner
+from app.llm.profiles import read_environment
 from app.llm.requests import request_seed
-from app.llm.settings import read_environment
 
 SECRET = "sk-test-0123456789-secret"
 INSTANCE = parse_instance(

@@ -24,8 +24,9 @@ from app.llm.planner import (
     parse_actions,
     parse_joint_actions,
 )
+from app.llm.profiles import read_environment
 from app.llm.requests import request_seed
-from app.llm.settings import endpoint_style, is_reasoning_model, read_environment, resolve
+from app.llm.settings import endpoint_style, is_reasoning_model, resolve
 
 SECRET = "sk-test-secret-never-recorded"
 

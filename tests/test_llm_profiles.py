@@ -13,8 +13,7 @@ from test_llm_planner import INSTANCE, VALID, problem
 from app.cli import EXIT_FELL_SHORT, main
 from app.core.models import LLMSettings, SolveConfig
 from app.llm.planner import LLMPlanner, make_planner
-from app.llm.profiles import ProfileError, check_solve_profile, load_profiles, read_profiles_file
-from app.llm.settings import read_environment
+from app.llm.profiles import ProfileError, check_solve_profile, load_profiles, read_environment, read_profiles_file
 
 TWO_PROFILES = """
 [profiles.alpha]

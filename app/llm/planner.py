@@ -58,10 +58,10 @@ from app.llm.adaptations import Adaptations
 from app.llm.answers import AnswerMissing, AnswerStore, StoredAnswer, answer_key, request_identity
 from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
 from app.llm.pg_budget import LEASE_MARGIN_SECONDS, PostgresBudget
-from app.llm.profiles import Prices, select_profile
+from app.llm.profiles import Prices, read_environment, select_profile
 from app.llm.requests import answer_budget, joint_schema, plan_schema, request_parameters, request_seed
 from app.llm.retry import retry_after_seconds
-from app.llm.settings import DEFAULT_TIMEOUT, ENV_PREFIX, LLMEnvironment, ResolvedLLM, read_environment, resolve
+from app.llm.settings import DEFAULT_TIMEOUT, ENV_PREFIX, LLMEnvironment, ResolvedLLM, resolve
 
 log = logging.getLogger("tensor_coord.llm")
 

@@ -28,12 +28,11 @@ import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-if TYPE_CHECKING:
-    from app.llm.settings import LLMEnvironment
+from app.llm.settings import ENV_PREFIX, LLMEnvironment
 
 PROFILES_VARIABLE = "TENSORCOORD_LLM_PROFILES"
 DEFAULT_PROFILE = "default"
@@ -311,3 +310,20 @@ def check_solve_profile(planner: str, name: str | None, variables: Mapping[str, 
     if planner not in ("builtin", kind):
         raise ValueError(f"planner {planner!r} does not match profile {profile.name!r}, of kind {kind!r}")
     return kind
+
+
+def read_environment(budget_directory: str | None = None) -> LLMEnvironment:
+    """The LLM settings of this process' environment, now, with the keys the profiles file names (replay needs
+    none: a missing one is an error only when a request is sent). A malformed variable raises ``ValueError``
+    naming it."""
+    keys = {name: os.environ[name] for name in sorted(key_variables()) if os.environ.get(name, "").strip()}
+    try:
+        return LLMEnvironment(budget_directory=budget_directory, keys=keys)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        name = str(err["loc"][0]) if err["loc"] else "*"
+        if not name.isupper():  # a field's name: its variable
+            name = ENV_PREFIX + name.upper()
+        if name == f"{ENV_PREFIX}MAX_COMPLETION_TOKENS":
+            name += f" (or {ENV_PREFIX}MAX_TOKENS)"
+        raise ValueError(f"{name}: {err['msg']} (got {err.get('input')!r})") from None

@@ -77,30 +77,9 @@ class LLMEnvironment(BaseSettings):
         return None if isinstance(value, str) and not value.strip() else value
 
 
-def read_environment(budget_directory: str | None = None) -> LLMEnvironment:
-    """The LLM settings of this process' environment, now. A malformed variable raises ``ValueError`` naming it."""
-    import os
-
-    from pydantic import ValidationError
-
-    from app.llm.profiles import key_variables
-
-    keys = {name: os.environ[name] for name in sorted(key_variables()) if os.environ.get(name, "").strip()}
-    try:
-        return LLMEnvironment(budget_directory=budget_directory, keys=keys)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        name = str(err["loc"][0]) if err["loc"] else "*"
-        if not name.isupper():  # a field's name: its variable
-            name = ENV_PREFIX + name.upper()
-        if name == f"{ENV_PREFIX}MAX_COMPLETION_TOKENS":
-            name += f" (or {ENV_PREFIX}MAX_TOKENS)"
-        raise ValueError(f"{name}: {err['msg']} (got {err.get('input')!r})") from None
-
-
 # ---------------------------------------------------------------- what a model name says
 
-REASONING_FAMILIES = ("o1", "o3", "o4", "gpt-5 and later")
+REASONING_FAMILIES = ("o1", "o3", "o4", "gpt-5 and later")  # the families is_reasoning_model knows
 
 
 def is_reasoning_model(model: str) -> bool:

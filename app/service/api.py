@@ -16,8 +16,7 @@ from fastapi.openapi.utils import get_openapi
 
 from app.core.mapf.repair import warm_up
 from app.llm.budget import make_budget_directory
-from app.llm.profiles import load_profiles
-from app.llm.settings import read_environment
+from app.llm.profiles import load_profiles, read_environment
 from app.service.compute import AnalysisPool
 from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
 from app.service.deps import Services

@@ -9,7 +9,7 @@ from multiprocessing.connection import Connection
 from multiprocessing.context import BaseContext
 from multiprocessing.process import BaseProcess
 
-from app.llm.settings import read_environment
+from app.llm.profiles import read_environment
 from app.service.processes import Lifeline
 from app.service.solve_process import run_job
 

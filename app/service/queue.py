@@ -32,8 +32,7 @@ from procrastinate.exceptions import AlreadyEnqueued, ConnectorException
 from procrastinate.worker import Worker
 
 from app.llm.budget import make_budget_directory
-from app.llm.profiles import load_profiles
-from app.llm.settings import read_environment
+from app.llm.profiles import load_profiles, read_environment
 from app.service.attempt import SolveAttempt
 from app.service.db import libpq_url, make_engine
 from app.service.models import JobStatus

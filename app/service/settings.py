@@ -14,7 +14,8 @@ from sqlalchemy.exc import ArgumentError
 
 from app.core.domain import MAX_AGENT_STEPS, MAX_AGENTS, MAX_GRID_CELLS, Limits
 from app.core.plan_text import COMPACT_PLANS_ABOVE
-from app.llm.settings import LLMEnvironment, read_environment
+from app.llm.profiles import read_environment
+from app.llm.settings import LLMEnvironment
 from app.service.db import is_postgresql, normalize_url
 
 DEFAULT_DATABASE_URL = "sqlite:///tensor-coord.db"

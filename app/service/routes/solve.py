@@ -16,8 +16,8 @@ from app.api_models import JobStatus, SolveAccepted, SolveRequest
 from app.core.domain import ACTIONS, DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance
 from app.core.instances import preset
 from app.core.models import tucker_rank_problem
-from app.llm.profiles import ProfileError, check_solve_profile, select_profile
-from app.llm.settings import read_environment, resolve
+from app.llm.profiles import ProfileError, check_solve_profile, read_environment, select_profile
+from app.llm.settings import resolve
 from app.service.deps import ServicesDep
 from app.service.errors import ApiError, ErrorResponse, conflict
 from app.service.models import Job, job_links
