@@ -86,6 +86,7 @@ def build_jobs(body: ExperimentRequest, experiment_id: str, services) -> list[Jo
 
 @router.post(
     "",
+    operation_id="create_experiment",
     status_code=202,
     response_model=ExperimentPublic,
     summary="Start a grid of solves",
@@ -175,6 +176,7 @@ async def experiment_document(services, experiment_id: str) -> ExperimentPublic:
 
 @router.get(
     "/{experiment_id}.csv",
+    operation_id="get_experiment_csv",
     summary="One row per job of an experiment, as CSV",
     response_class=Response,
     responses={200: {"content": {"text/csv": {}}}, 404: {"model": ErrorResponse, "description": "no such experiment"}},
@@ -208,6 +210,7 @@ async def experiment_csv(services: ServicesDep, experiment_id: ExperimentId) -> 
 
 @router.get(
     "/{experiment_id}",
+    operation_id="get_experiment",
     response_model=ExperimentPublic,
     summary="An experiment's progress and its table per cell",
     responses={404: {"model": ErrorResponse, "description": "no such experiment"}},

@@ -12,7 +12,7 @@ from app.llm.profiles import load_profiles
 router = APIRouter(prefix="/llm", tags=["llm"])
 
 
-@router.get("/profiles", response_model=LLMProfilesPublic, summary="The LLM profiles")
+@router.get("/profiles", operation_id="list_llm_profiles", response_model=LLMProfilesPublic, summary="The LLM profiles")
 async def list_profiles() -> LLMProfilesPublic:
     """Names, kinds, models, prices and limits of the profiles of `TENSORCOORD_LLM_PROFILES` (without it, the
     one `default` profile the server's variables make). Never a key, nor the name of a key's variable."""
