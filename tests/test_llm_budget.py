@@ -39,9 +39,7 @@ async def test_ten_solves_never_send_more_than_max_in_flight(make_client, llm_se
     assert {job["status"] for job in jobs} == {"succeeded"}
     assert sum(job["usage"]["planner_calls"] for job in jobs) == 10 * 4  # one call per agent, each asked twice
     assert len(llm_server.requests) == 10 * 4 * 2
-    # never above the limit (ten solves' planners alone would ask for 40 at once); how close the peak comes to it
-    # depends on how the solves overlap in time
-    assert 1 < llm_server.max_in_flight <= 4
+    assert llm_server.max_in_flight == 4  # four solves' planners alone would ask for 32 at once
 
 
 async def test_a_429_pauses_every_planner_of_the_budget(tmp_path, llm_server):
