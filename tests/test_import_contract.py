@@ -129,3 +129,17 @@ def test_importing_the_client_loads_nothing_heavy_and_nothing_posix_only():
     loaded = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
     assert loaded.returncode == 0, loaded.stderr
     assert loaded.stdout.split() == ["none"]
+
+
+def test_the_embedded_shape_loads_without_the_postgres_extra():
+    """`pip install .` has no psycopg nor procrastinate (the `postgres` extra): the service, the LLM planner and the
+    command must load without them."""
+    code = (
+        "import sys\n"
+        "sys.modules['psycopg'] = None\n"
+        "sys.modules['procrastinate'] = None\n"
+        "import app.cli, app.llm.planner, app.service.api\n"
+        "print('loaded')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "loaded", out.stderr

@@ -18,10 +18,12 @@ import contextlib
 import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-
-import psycopg
+from typing import TYPE_CHECKING
 
 from app.llm.budget import MAX_PAUSE_SECONDS, WINDOW_SECONDS
+
+if TYPE_CHECKING:
+    import psycopg
 
 _POLL_FIRST, _POLL_MAX = 0.01, 0.2
 LEASE_MARGIN_SECONDS = 30.0
@@ -85,6 +87,8 @@ class PostgresBudget:
 
     async def _connected(self) -> psycopg.AsyncConnection:
         if self._connection is None or self._connection.closed:
+            import psycopg  # the postgres extra's driver: loaded only where a budget is held in PostgreSQL
+
             self._connection = await psycopg.AsyncConnection.connect(self.dsn, autocommit=True)
             await self._connection.execute(_SCHEMA)
         return self._connection
@@ -110,6 +114,8 @@ class PostgresBudget:
             yield
         finally:
             if slot is not None:
+                import psycopg  # loaded already: the slot was taken through it
+
                 with contextlib.suppress(psycopg.Error):  # the lease frees it otherwise
                     await asyncio.shield(self._release(slot, holder))
 
