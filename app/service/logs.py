@@ -49,13 +49,15 @@ class JsonFormatter(logging.Formatter):
 
 def configure_logging(level: str, log_format: str) -> None:
     """One handler on the root logger (stderr), in ``log_format`` (``text`` or ``json``), at ``level``; the
-    uvicorn loggers write through it too."""
+    uvicorn loggers and Python's warnings (a library's deprecation notice, say) write through it too, so that
+    every line of a JSON log is JSON."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter() if log_format == "json" else logging.Formatter(TEXT_FORMAT))
     handler.addFilter(_ContextFilter())
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level.upper())
+    logging.captureWarnings(True)
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(name).handlers[:] = []
         logging.getLogger(name).propagate = True
