@@ -353,3 +353,24 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+# Two robots on a 4x3 grid and the plans that solve it: what a right model answers in the end-to-end LLM tests.
+TWO_ROBOTS = {
+    "name": "two-robots",
+    "grid": {"width": 4, "height": 3, "obstacles": [[1, 1]]},
+    "horizon": 6,
+    "agents": [
+        {"id": "r0", "start": [0, 0], "pickups": [[2, 0]], "goal": [3, 0]},
+        {"id": "r1", "start": [3, 2], "goal": [0, 2]},
+    ],
+}
+TWO_ROBOT_PLANS = {
+    "r0": ["move-E", "move-E", "pick-up", "move-E", "put-down", "wait"],
+    "r1": ["move-W", "move-W", "move-W", "wait", "wait", "wait"],
+}
+
+
+def answer_two_robots(request) -> str:
+    robot = "r1" if "You are Robot r1" in last_user_message(request) else "r0"
+    return json.dumps({"actions": TWO_ROBOT_PLANS[robot]})

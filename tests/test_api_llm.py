@@ -10,36 +10,18 @@ import json
 import httpx
 import pytest
 from conftest import LiveServer
-from openai_server import OpenAIServer, last_user_message
+from openai_server import TWO_ROBOT_PLANS, TWO_ROBOTS, OpenAIServer, answer_two_robots
 
 from app.api_models import JobStatus
 from app.client import Client
 
 KEY = "sk-served-key-0123456789"
-INSTANCE = {
-    "name": "two-robots",
-    "grid": {"width": 4, "height": 3, "obstacles": [[1, 1]]},
-    "horizon": 6,
-    "agents": [
-        {"id": "r0", "start": [0, 0], "pickups": [[2, 0]], "goal": [3, 0]},
-        {"id": "r1", "start": [3, 2], "goal": [0, 2]},
-    ],
-}
-PLANS = {
-    "r0": ["move-E", "move-E", "pick-up", "move-E", "put-down", "wait"],
-    "r1": ["move-W", "move-W", "move-W", "wait", "wait", "wait"],
-}
-
-
-def answer_by_robot(request) -> str:
-    robot = "r1" if "You are Robot r1" in last_user_message(request) else "r0"
-    return json.dumps({"actions": PLANS[robot]})
 
 
 @pytest.fixture(scope="module")
 def llm():
     models = {"gpt-4o": "chat", "think-1": "reasoning"}
-    with OpenAIServer(answer_by_robot, key=KEY, models=models) as server:
+    with OpenAIServer(answer_two_robots, key=KEY, models=models) as server:
         yield server
 
 
@@ -62,7 +44,7 @@ def fresh(llm):
 
 
 def solve_over_http(served: LiveServer, **llm_settings) -> dict:
-    body = {"instance": INSTANCE, "config": {"planner": "openai", "llm": {"retries": 0, **llm_settings}}}
+    body = {"instance": TWO_ROBOTS, "config": {"planner": "openai", "llm": {"retries": 0, **llm_settings}}}
     with httpx.Client(base_url=served.base_url, timeout=30) as http:
         accepted = http.post("/solve", json=body)
         assert accepted.status_code == 202, accepted.text
@@ -92,7 +74,7 @@ def test_a_wrong_model_fails_the_job_naming_it(served, fresh):
 def test_a_reasoning_model_is_adapted_to_once_for_every_later_solve(served, fresh):
     first = solve_over_http(served, model="think-1")
     assert first["status"] == "succeeded", first["error"]
-    assert first["summary"]["success"] and first["final_plans"] == PLANS
+    assert first["summary"]["success"] and first["final_plans"] == TWO_ROBOT_PLANS
     assert first["usage"]["planner_fallbacks"] == 0
     assert first["usage"]["planner_errors"] == {"unsupported_parameter": 2}  # both agents asked at once
     iteration = first["events"][0]
@@ -112,7 +94,7 @@ def test_fallbacks_are_counted_in_the_usage(served, fresh):
     try:
         job = solve_over_http(served, model="gpt-4o")
     finally:
-        fresh.responder = answer_by_robot
+        fresh.responder = answer_two_robots
     assert job["status"] == "succeeded"  # some answers came back: the paper's fallback stands, counted
     calls = job["usage"]["planner_calls"]
     assert job["usage"]["planner_fallbacks"] == calls and job["usage"]["planner_errors"] == {"invalid_answer": calls}
@@ -122,14 +104,14 @@ def test_fallbacks_are_counted_in_the_usage(served, fresh):
 def test_the_python_client_sees_the_same(served, fresh):
     with Client(served.base_url) as client:
         config = {"planner": "openai", "llm": {"model": "gpt-4oo", "retries": 0}}
-        failed = client.solve(instance=INSTANCE, config=config).wait(timeout=120)
+        failed = client.solve(instance=TWO_ROBOTS, config=config).wait(timeout=120)
         assert failed.status is JobStatus.failed and "model_not_found" in failed.error
         fresh.key = "sk-not-the-key-0000"
         config["llm"]["model"] = "gpt-4o"
-        refused = client.solve(instance=INSTANCE, config=config).wait(timeout=120)
+        refused = client.solve(instance=TWO_ROBOTS, config=config).wait(timeout=120)
         assert refused.status is JobStatus.failed and "invalid_api_key" in refused.error
         fresh.key = KEY
         config["llm"]["model"] = "think-1"
-        done = client.solve(instance=INSTANCE, config=config).wait(timeout=120)
+        done = client.solve(instance=TWO_ROBOTS, config=config).wait(timeout=120)
         assert done.status is JobStatus.succeeded and done.summary.success
         assert done.usage.planner_fallbacks == 0 and done.usage.planner_calls == 2

@@ -10,39 +10,21 @@ import subprocess
 import sys
 
 import pytest
-from openai_server import OpenAIServer, last_user_message
+from openai_server import TWO_ROBOT_PLANS, TWO_ROBOTS, OpenAIServer, answer_two_robots
 
 KEY = "sk-right-key-0123456789"
-INSTANCE = {
-    "name": "two-robots",
-    "grid": {"width": 4, "height": 3, "obstacles": [[1, 1]]},
-    "horizon": 6,
-    "agents": [
-        {"id": "r0", "start": [0, 0], "pickups": [[2, 0]], "goal": [3, 0]},
-        {"id": "r1", "start": [3, 2], "goal": [0, 2]},
-    ],
-}
-PLANS = {
-    "r0": ["move-E", "move-E", "pick-up", "move-E", "put-down", "wait"],
-    "r1": ["move-W", "move-W", "move-W", "wait", "wait", "wait"],
-}
-
-
-def answer_by_robot(request) -> str:
-    robot = "r1" if "You are Robot r1" in last_user_message(request) else "r0"
-    return json.dumps({"actions": PLANS[robot]})
 
 
 @pytest.fixture
 def llm():
-    with OpenAIServer(answer_by_robot, key=KEY, models={"gpt-4o": "chat", "o3-mini": "reasoning"}) as server:
+    with OpenAIServer(answer_two_robots, key=KEY, models={"gpt-4o": "chat", "o3-mini": "reasoning"}) as server:
         yield server
 
 
 @pytest.fixture
 def instance_file(tmp_path):
     path = tmp_path / "instance.json"
-    path.write_text(json.dumps(INSTANCE))
+    path.write_text(json.dumps(TWO_ROBOTS))
     return str(path)
 
 
@@ -90,7 +72,7 @@ def test_a_reasoning_model_gets_what_it_takes(llm, instance_file):
     )
     assert code == 0, err
     result = json.loads(out)
-    assert result["success"] and result["final_plans"] == PLANS
+    assert result["success"] and result["final_plans"] == TWO_ROBOT_PLANS
     assert result["usage"]["planner_calls"] == 2 and result["usage"]["planner_fallbacks"] == 0
     assert result["usage"]["planner_errors"] == {}
     for request in llm.requests:
