@@ -172,6 +172,7 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     from app.core.instances import preset
     from app.core.loop.refine import solve
     from app.core.models import SolveConfig
+    from app.service.compressed import json_bytes
     from app.service.db import alembic_config
     from app.service.repository import Repository
 
@@ -242,7 +243,7 @@ def test_0007_keeps_stored_iterations_and_gives_them_back_on_downgrade(database_
     with engine.connect() as connection:
         compact = connection.execute(text("select constraints, next_constraints from iterations")).all()
     engine.dispose()
-    assert all('"text"' not in given + in_force for given, in_force in compact)
+    assert all(b'"text"' not in json_bytes(given) + json_bytes(in_force) for given, in_force in compact)
 
     command.downgrade(alembic_config(url), "0006")
     engine = make_engine(url)

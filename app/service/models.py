@@ -8,6 +8,9 @@ factors (N x R*, R* >= N: the one part that grows with N^2) are in ``cp``, only 
 (``keep_cp_factors``), read only for ``detail=full``.
 ``constraints`` and ``next_constraints`` are in the compact form of :mod:`app.core.loop.compact`. A finished
 job's ``final_analysis`` is the Analysis of its final plans (the figures of ``iteration=final`` read it).
+The columns that grow with agents x timesteps (the analyses, CP factors, constraints, final plans and conflicts,
+the repair, the planner calls' prompts and answers) are stored compressed (:mod:`app.service.compressed`), the
+analyses member by member so that a part of one (its exact conflicts) is read without the rest.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from app.api_models import (  # the public shapes, defined once for the service 
     Progress,
 )
 from app.core.plan_text import encode_plans
+from app.service.compressed import CompressedJSON, CompressedText
 
 
 def utcnow() -> datetime:
@@ -74,10 +78,10 @@ class Job(JobBase, table=True):
     best_iteration: int | None = None
     sum_of_costs: int | None = None
     makespan: int | None = None
-    final_plans: dict[str, Any] | None = Field(default=None, sa_type=JSON)
-    final_conflicts: list[Any] | None = Field(default=None, sa_type=JSON)
-    repair: dict[str, Any] | None = Field(default=None, sa_type=JSON)
-    final_analysis: dict[str, Any] | None = Field(default=None, sa_type=JSON)
+    final_plans: dict[str, Any] | None = Field(default=None, sa_type=CompressedJSON)
+    final_conflicts: list[Any] | None = Field(default=None, sa_type=CompressedJSON)
+    repair: dict[str, Any] | None = Field(default=None, sa_type=CompressedJSON)
+    final_analysis: dict[str, Any] | None = Field(default=None, sa_type=CompressedJSON(by_member=True))
     # the final plans' CP analysis: pending while it follows the plans, then done, skipped or failed
     analysis_status: str | None = Field(default=None, max_length=16)
     analysis_message: str | None = Field(default=None, sa_type=Text)
@@ -121,11 +125,11 @@ class Iteration(SQLModel, table=True):
     planner_fallbacks: int = 0  # of those calls, the ones answered by the fallback plan
     planner_errors: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # calls by kind of error met
     cost_usd: float | None = None
-    analysis: dict[str, Any] = Field(sa_type=JSON)  # its "cp" is null: the factors are in ``cp``
+    analysis: dict[str, Any] = Field(sa_type=CompressedJSON(by_member=True))  # its "cp" is null: see ``cp``
     # the analysis' CP factors when the solve kept them (keep_cp_factors), else SQL NULL
-    cp: dict[str, Any] | None = Field(default=None, sa_type=JSON(none_as_null=True))
-    constraints: list[Any] = Field(sa_type=JSON)  # app.core.loop.compact entries: the constraints given
-    next_constraints: list[Any] = Field(sa_type=JSON)  # app.core.loop.compact entries against ``constraints``
+    cp: dict[str, Any] | None = Field(default=None, sa_type=CompressedJSON)
+    constraints: list[Any] = Field(sa_type=CompressedJSON)  # app.core.loop.compact entries: the constraints given
+    next_constraints: list[Any] = Field(sa_type=CompressedJSON)  # app.core.loop.compact entries against ``constraints``
     timings: dict[str, Any] = Field(sa_type=JSON)
     priorities: dict[str, Any] | None = Field(default=None, sa_type=JSON)  # the loop's raised priority levels
     raised: list[Any] | None = Field(default=None, sa_type=JSON)  # its pair order changes so far
@@ -168,8 +172,8 @@ class PlannerCallRow(SQLModel, table=True):
     agent_id: str = Field(max_length=64)
     planner: str = Field(max_length=64)
     model: str | None = Field(default=None, max_length=200)
-    prompt: str | None = Field(default=None, sa_type=Text)
-    response: str | None = Field(default=None, sa_type=Text)
+    prompt: str | None = Field(default=None, sa_type=CompressedText)
+    response: str | None = Field(default=None, sa_type=CompressedText)
     latency_ms: float = 0.0
     prompt_tokens: int | None = None
     completion_tokens: int | None = None

@@ -16,6 +16,7 @@ from sqlmodel import Session, col, select
 from app.api_models import Detail, IterationPublic, errors_by_kind
 from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
+from app.service.compressed import json_bytes, json_members, stored
 from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
@@ -570,27 +571,27 @@ class Repository:
         """One iteration's Analysis JSON as stored, read alone and not decoded (the figures validate it where
         they are built, in a worker process)."""
         with self._session() as session:
-            return _encoded(
+            return _json_bytes(
                 session.exec(
-                    select(cast(Iteration.analysis, Text)).where(Iteration.job_id == job_id, Iteration.number == number)
+                    select(stored(Iteration.analysis)).where(Iteration.job_id == job_id, Iteration.number == number)
                 ).first()
             )
 
     def iteration_conflicts(self, job_id: str) -> list[tuple[int, list[dict]]]:
         """``(number, exact conflicts)`` of every stored iteration of a job, in order: the conflicts alone are
-        read out of each stored analysis."""
+        decompressed out of each stored analysis."""
         with self._session() as session:
             rows = session.exec(
-                select(Iteration.number, Iteration.analysis["conflicts"])
+                select(Iteration.number, stored(Iteration.analysis))
                 .where(Iteration.job_id == job_id)
                 .order_by(col(Iteration.number))
             ).all()
-            return [(number, conflicts or []) for number, conflicts in rows]
+            return [(number, json_members(blob, ["conflicts"]).get("conflicts") or []) for number, blob in rows]
 
     def final_analysis(self, job_id: str) -> bytes | None:
         """The stored Analysis JSON of a finished job's final plans, not decoded (None when it has none stored)."""
         with self._session() as session:
-            return _encoded(session.exec(select(cast(Job.final_analysis, Text)).where(Job.id == job_id)).first())
+            return _json_bytes(session.exec(select(stored(Job.final_analysis)).where(Job.id == job_id)).first())
 
     def store_final_analysis(self, job_id: str, document: bytes) -> bytes:
         """For a job finished before final analyses were stored: computed once, kept from then on."""
@@ -600,9 +601,9 @@ class Repository:
         return document
 
 
-def _encoded(text: str | None) -> bytes | None:
-    """Stored JSON text as bytes; SQL NULL and a JSON null are both None."""
-    return None if text is None or text == "null" else text.encode()
+def _json_bytes(blob: bytes | None) -> bytes | None:
+    """A stored JSON value's text (SQL NULL: None)."""
+    return None if blob is None else json_bytes(blob)
 
 
 def _count_usage(session: Session, job: Job) -> None:
