@@ -32,9 +32,9 @@ pytestmark = pytest.mark.slow
 
 N_AGENTS = 200
 # Bytes per agent and timestep: of an iteration's default document, and of its stored row (measured here:
-# about 33 and 43; before rho was rounded to 6 decimals, 50 and 60).
+# about 33 and 3, the row compressed; as JSON text it was 43; before rho was rounded to 6 decimals, 50 and 60).
 DOCUMENT_BYTES_PER_CELL = 45
-ROW_BYTES_PER_CELL = 55
+ROW_BYTES_PER_CELL = 6
 
 
 @pytest.fixture(scope="module")
