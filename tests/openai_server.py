@@ -155,8 +155,8 @@ class OpenAIServer:
         self.requests: list[dict[str, Any]] = []
         self.headers: list[dict[str, str]] = []
         self.arrivals: list[float] = []  # time.time() of each request
-        self.in_flight = 0  # requests being answered now
-        self.max_in_flight = 0  # the most ever answered at once
+        self.in_flight = 0  # requests received and not yet answered
+        self.max_in_flight = 0  # the most ever unanswered at once
         self._lock = threading.Lock()
         self._httpd = _Server(("127.0.0.1", port), self._handler_class())
         self._thread: threading.Thread | None = None
@@ -235,9 +235,17 @@ class OpenAIServer:
                 with server._lock:
                     server.in_flight += 1
                     server.max_in_flight = max(server.max_in_flight, server.in_flight)
+                self._unanswered = True
                 try:
                     self._answer()
                 finally:
+                    self._answered()
+
+            def _answered(self) -> None:
+                # A request stops counting as in flight before its answer goes out: once the client has the
+                # answer it may send the next one, while this thread may not yet have run again.
+                if self._unanswered:
+                    self._unanswered = False
                     with server._lock:
                         server.in_flight -= 1
 
@@ -269,6 +277,7 @@ class OpenAIServer:
 
             def _send(self, status: int, body: dict | str, headers: dict[str, str] | None = None) -> None:
                 data = (body if isinstance(body, str) else json.dumps(body)).encode()
+                self._answered()
                 try:
                     self.send_response(status)
                     self.send_header("content-type", "application/json")
