@@ -8,8 +8,9 @@ import multiprocessing
 
 import pytest
 from conftest import both_backends, wait_for_job
-from openai_server import Reply
+from openai_server import TWO_ROBOTS, OpenAIServer, Reply, answer_two_robots
 
+from app.core.domain import parse_instance
 from app.core.instances import preset
 from app.core.loop.planner import AgentProblem
 from app.core.models import LLMSettings
@@ -17,6 +18,7 @@ from app.llm import budget as budget_module
 from app.llm.budget import LLMBudget, LLMBudgetSettings
 from app.llm.planner import LLMPlanner, request_budget
 from app.llm.profiles import read_environment
+from app.llm.requests import expected_tokens
 from app.llm.retry import retry_after_seconds
 
 LLM_SOLVE = {
@@ -72,7 +74,7 @@ def _start_requests(directory: str, count: int, starts) -> None:
 
         async def one() -> None:
             async with limited.request() as started:
-                starts.append(started)
+                starts.append(started.time)
 
         await asyncio.gather(*(one() for _ in range(count)))
 
@@ -93,6 +95,64 @@ def test_requests_per_minute_holds_across_processes(tmp_path):
     assert len(times) == 6
     for k in range(len(times) - 2):  # any three starts span at least the (shortened) window
         assert times[k + 2] - times[k] >= 0.5
+
+
+def _token_limited_planner(directory, server: OpenAIServer, tokens_per_minute: int) -> LLMPlanner:
+    """A planner whose requests are counted for about 2000 tokens before their answer (their token limit)."""
+    environment = read_environment(str(directory)).model_copy(
+        update={"base_url": server.base_url, "max_in_flight": 0, "tokens_per_minute": tokens_per_minute}
+    )
+    settings = LLMSettings(model="m", retries=0, max_completion_tokens=2000, structured_output=False)
+    return LLMPlanner(settings, environment=environment)
+
+
+TWO_ROBOT_PROBLEM = AgentProblem(parse_instance(TWO_ROBOTS), "r0", TWO_ROBOTS["horizon"])
+
+
+async def test_tokens_per_minute_count_a_request_for_its_token_limit_then_for_what_its_answer_reports(tmp_path):
+    def reply(request) -> Reply:
+        return Reply(content=answer_two_robots(request), prompt_tokens=40, completion_tokens=20, delay=0.3)
+
+    with OpenAIServer(reply) as server:
+        planner = _token_limited_planner(tmp_path, server, tokens_per_minute=5500)
+        try:
+            results = await asyncio.gather(*(planner.plan(TWO_ROBOT_PROBLEM) for _ in range(6)))
+        finally:
+            await planner.aclose()
+    expected = [expected_tokens(request) for request in server.requests]
+    assert [r.call.valid for r in results] == [True] * 6 and len(server.requests) == 6
+    assert 2 * max(expected) + 6 * 60 <= 5500 < 3 * min(expected)  # two requests fit at once, three never do
+    assert server.max_in_flight == 2
+    # the six were sent in one minute: each counts for the 60 tokens its answer reported, not its expected ones
+    assert sum(expected) > 5500
+    assert LLMBudget(LLMBudgetSettings(directory=str(tmp_path), tokens_per_minute=5500)).wait_for(max(expected)) == 0
+
+
+async def test_an_answer_that_reports_more_tokens_than_expected_holds_back_the_next_requests(tmp_path):
+    def reply(request) -> Reply:
+        return Reply(content=answer_two_robots(request), prompt_tokens=2500, completion_tokens=500)
+
+    with OpenAIServer(reply) as server:
+        planner = _token_limited_planner(tmp_path, server, tokens_per_minute=9000)
+        try:
+            await asyncio.gather(*(planner.plan(TWO_ROBOT_PROBLEM) for _ in range(3)))
+        finally:
+            await planner.aclose()
+    expected = max(expected_tokens(request) for request in server.requests)
+    assert len(server.requests) == 3 and 3 * expected <= 9000  # the three fit at once; their answers spend 9000
+    budget = LLMBudget(LLMBudgetSettings(directory=str(tmp_path), tokens_per_minute=9000))
+    assert budget.wait_for(expected) > 50  # the next request waits for the minute to pass
+
+
+def test_a_request_waits_until_the_tokens_of_the_last_minute_leave_room():
+    starts = [(100.0, 400), (110.0, 300), (120.0, 200)]
+    budget_window = budget_module.WINDOW_SECONDS
+    assert budget_module.rate_wait(130.0, starts, rpm=None, tpm=1000, tokens=100) == 0  # 1000: it fits
+    assert budget_module.rate_wait(130.0, starts, rpm=None, tpm=1000, tokens=101) == 100.0 + budget_window - 130.0
+    assert budget_module.rate_wait(130.0, starts, rpm=None, tpm=1000, tokens=600) == 110.0 + budget_window - 130.0
+    assert budget_module.rate_wait(130.0, [], rpm=None, tpm=1000, tokens=5000) == 0  # alone, a large one starts
+    assert budget_module.rate_wait(130.0, starts, rpm=None, tpm=1000, tokens=5000) == 120.0 + budget_window - 130.0
+    assert budget_module.rate_wait(130.0, starts, rpm=3, tpm=None, tokens=0) == 100.0 + budget_window - 130.0
 
 
 def test_in_flight_slots_are_shared_and_released_by_a_killed_process(tmp_path):
@@ -135,16 +195,16 @@ def test_retry_after_forms():
 
 def test_the_limits_come_from_the_llm_environment(tmp_path, monkeypatch):
     def limits(**variables):
-        for name in ("MAX_IN_FLIGHT", "REQUESTS_PER_MINUTE"):
+        for name in ("MAX_IN_FLIGHT", "REQUESTS_PER_MINUTE", "TOKENS_PER_MINUTE"):
             monkeypatch.delenv(f"TENSORCOORD_LLM_{name}", raising=False)
         for name, value in variables.items():
             monkeypatch.setenv(f"TENSORCOORD_LLM_{name.upper()}", value)
         settings = request_budget(read_environment(str(tmp_path))).settings
-        return settings.max_in_flight, settings.requests_per_minute
+        return settings.max_in_flight, settings.requests_per_minute, settings.tokens_per_minute
 
-    assert limits() == (16, None)
-    assert limits(max_in_flight="4", requests_per_minute="600") == (4, 600)
-    assert limits(max_in_flight="0") == (None, None)
+    assert limits() == (16, None, None)
+    assert limits(max_in_flight="4", requests_per_minute="600", tokens_per_minute="30000") == (4, 600, 30000)
+    assert limits(max_in_flight="0") == (None, None, None)
     assert request_budget(read_environment()) is None
     with pytest.raises(ValueError, match="TENSORCOORD_LLM_MAX_IN_FLIGHT"):
         limits(max_in_flight="-1")

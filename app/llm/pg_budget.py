@@ -1,12 +1,14 @@
 """The LLM request budget of the distributed shape: the same limits as :mod:`.budget` (at most
-``max_in_flight`` requests at once, at most ``requests_per_minute`` started in any 60 seconds, a pause for
-everyone after a 429), held over every worker on every host, with the state in PostgreSQL.
+``max_in_flight`` requests at once, at most ``requests_per_minute`` started and ``tokens_per_minute`` tokens
+spent by the requests started in any 60 seconds, a pause for everyone after a 429), held over every worker on
+every host, with the state in PostgreSQL.
 
 Each budget is named (one per LLM profile). A request in flight holds a row of ``llm_budget_slots`` (its
 budget, a slot number below ``max_in_flight``, a lease): taking a slot is one ``INSERT ... ON CONFLICT DO
 UPDATE ... WHERE lease_until < now()``, atomic whoever races for it, and a slot whose holder died is free again
 once its lease (the request timeout plus a margin) has passed. The starts of the last minute are rows of
-``llm_budget_starts``, counted and added under a transaction-scoped advisory lock on the budget's name; a pause
+``llm_budget_starts`` (with their tokens: expected at the start, then what the answer reports), counted and
+added under a transaction-scoped advisory lock on the budget's name; a pause
 is the ``until`` of ``llm_budget_pauses``. Waiting is polling with short sleeps. The tables are made when first
 used (``CREATE ... IF NOT EXISTS``, unlogged: they hold seconds of state, nothing to keep over a crash).
 """
@@ -15,12 +17,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import TYPE_CHECKING
 
-from app.llm.budget import MAX_PAUSE_SECONDS, WINDOW_SECONDS
+from app.llm.budget import MAX_PAUSE_SECONDS, WINDOW_SECONDS, Start
 
 if TYPE_CHECKING:
     import psycopg
@@ -33,6 +36,8 @@ CREATE UNLOGGED TABLE IF NOT EXISTS llm_budget_slots (
     budget text NOT NULL, slot integer NOT NULL, holder text NOT NULL, lease_until timestamptz NOT NULL,
     PRIMARY KEY (budget, slot));
 CREATE UNLOGGED TABLE IF NOT EXISTS llm_budget_starts (budget text NOT NULL, started_at timestamptz NOT NULL);
+ALTER TABLE llm_budget_starts
+    ADD COLUMN IF NOT EXISTS holder text, ADD COLUMN IF NOT EXISTS tokens integer NOT NULL DEFAULT 0;
 CREATE INDEX IF NOT EXISTS llm_budget_starts_budget ON llm_budget_starts (budget, started_at);
 CREATE UNLOGGED TABLE IF NOT EXISTS llm_budget_pauses (budget text PRIMARY KEY, until timestamptz NOT NULL);
 """
@@ -55,12 +60,20 @@ WITH recent AS (SELECT started_at FROM llm_budget_starts
 SELECT coalesce((SELECT extract(epoch FROM until - now()) FROM llm_budget_pauses WHERE budget = %(b)s), 0),
        CASE WHEN %(rpm)s > 0 AND (SELECT count(*) FROM recent) >= %(rpm)s
             THEN extract(epoch FROM (SELECT min(started_at) FROM recent) + make_interval(secs => %(window)s) - now())
-            ELSE 0 END
+            ELSE 0 END,
+       coalesce((SELECT extract(epoch FROM max(started_at) + make_interval(secs => %(window)s) - now())
+                 FROM (SELECT started_at, sum(tokens) OVER (ORDER BY started_at DESC) AS newer FROM llm_budget_starts
+                       WHERE budget = %(b)s AND started_at > now() - make_interval(secs => %(window)s)) AS starts
+                 WHERE %(tpm)s > 0 AND newer + %(tokens)s > %(tpm)s), 0)
 """
 _FORGET_OLD_STARTS = (
     "DELETE FROM llm_budget_starts WHERE budget = %(b)s AND started_at <= now() - make_interval(secs => %(window)s)"
 )
-_RECORD_START = "INSERT INTO llm_budget_starts (budget, started_at) VALUES (%(b)s, clock_timestamp())"
+_RECORD_START = """
+INSERT INTO llm_budget_starts (budget, started_at, holder, tokens)
+VALUES (%(b)s, clock_timestamp(), %(holder)s, %(tokens)s)
+"""
+_CORRECT_START = "UPDATE llm_budget_starts SET tokens = %(used)s WHERE budget = %(b)s AND holder = %(holder)s"
 
 
 class PostgresBudget:
@@ -74,12 +87,14 @@ class PostgresBudget:
         *,
         max_in_flight: int | None,
         requests_per_minute: int | None,
+        tokens_per_minute: int | None = None,
         lease_seconds: float = 60.0 + LEASE_MARGIN_SECONDS,
     ):
         self.dsn = dsn
         self.name = name
         self.max_in_flight = max_in_flight
         self.requests_per_minute = requests_per_minute
+        self.tokens_per_minute = tokens_per_minute
         self.lease_seconds = lease_seconds
         self._connection: psycopg.AsyncConnection | None = None
         self._lock = asyncio.Lock()  # one statement at a time on the connection
@@ -105,19 +120,20 @@ class PostgresBudget:
             await self._connection.close()
 
     @asynccontextmanager
-    async def request(self) -> AsyncIterator[None]:
-        """Hold one slot, then wait until the rate and any pause allow a start."""
+    async def request(self, tokens: int = 0) -> AsyncIterator[Start]:
+        """Hold one slot, then wait until the rates and any pause allow the start of a request of ``tokens``
+        (expected); gives its :class:`~app.llm.budget.Start`, whose ``used`` corrects its tokens at the end."""
         holder = uuid.uuid4().hex
         slot = await self._take_slot(holder)
+        start = None
         try:
-            await self._wait_for_start()
-            yield
+            start = Start(time=await self._wait_for_start(holder, tokens), tokens=tokens)
+            yield start
         finally:
-            if slot is not None:
-                import psycopg  # loaded already: the slot was taken through it
+            import psycopg  # loaded already: the slot or the start went through it
 
-                with contextlib.suppress(psycopg.Error):  # the lease frees it otherwise
-                    await asyncio.shield(self._release(slot, holder))
+            with contextlib.suppress(psycopg.Error):  # the lease frees a slot otherwise
+                await asyncio.shield(self._finish(slot, holder, start))
 
     async def _take_slot(self, holder: str) -> int | None:
         if self.max_in_flight is None:
@@ -131,36 +147,61 @@ class PostgresBudget:
             await asyncio.sleep(pause)
             pause = min(_POLL_MAX, pause * 2)
 
-    async def _release(self, slot: int, holder: str) -> None:
-        await self._execute(
-            "DELETE FROM llm_budget_slots WHERE budget = %(budget)s AND slot = %(slot)s AND holder = %(holder)s",
-            {"budget": self.name, "slot": slot, "holder": holder},
-        )
+    async def _finish(self, slot: int | None, holder: str, start: Start | None) -> None:
+        """Free the slot, and count the start for the tokens its answer reported."""
+        if slot is not None:
+            await self._execute(
+                "DELETE FROM llm_budget_slots WHERE budget = %(budget)s AND slot = %(slot)s AND holder = %(holder)s",
+                {"budget": self.name, "slot": slot, "holder": holder},
+            )
+        if start is not None and start.used is not None and start.used != start.tokens and self._counts_starts:
+            await self._execute(_CORRECT_START, {"b": self.name, "holder": holder, "used": start.used})
 
-    async def _wait_for_start(self) -> None:
-        rpm = self.requests_per_minute
+    @property
+    def _counts_starts(self) -> bool:
+        return self.requests_per_minute is not None or self.tokens_per_minute is not None
+
+    async def _wait_for_start(self, holder: str, tokens: int) -> float:
+        """Wait until the pause and the per-minute limits allow the start; give its time (``time.time()``)."""
         while True:
-            wait = await self._try_start(rpm)
+            wait = await self._try_start(self.requests_per_minute, holder=holder, tokens=tokens)
             if wait <= 0:
-                return
+                return time.time()
             await asyncio.sleep(min(wait, 1.0))
 
-    async def _try_start(self, rpm: int | None) -> float:
-        """Record a start and give 0, or give the seconds to wait (a pause, or the per-minute limit). The count
-        and the insert of a start are one transaction under the budget's advisory lock."""
-        params = {"b": self.name, "window": WINDOW_SECONDS, "rpm": rpm or 0}
+    async def _try_start(self, rpm: int | None, *, holder: str = "", tokens: int = 0) -> float:
+        """Record a start of a request of ``tokens`` and give 0, or give the seconds to wait (a pause, or a
+        per-minute limit). The count and the insert of a start are one transaction under the budget's advisory
+        lock."""
+        params = self._params(rpm, holder=holder, tokens=tokens)
+        counted = rpm is not None or self.tokens_per_minute is not None
         async with self._lock:
             connection = await self._connected()
             async with connection.transaction():
-                if rpm is not None:
+                if counted:
                     await connection.execute("SELECT pg_advisory_xact_lock(hashtext(%(b)s))", params)
                 cursor = await connection.execute(_WAIT, params)
-                paused, limited = await cursor.fetchone()
-                wait = max(float(paused), float(limited))
-                if wait <= 0 and rpm is not None:
+                paused, requests_limited, tokens_limited = await cursor.fetchone()
+                wait = max(float(paused), float(requests_limited), float(tokens_limited))
+                if wait <= 0 and counted:
                     await connection.execute(_FORGET_OLD_STARTS, params)
                     await connection.execute(_RECORD_START, params)
         return wait
+
+    async def wait_for(self, tokens: int = 0) -> float:
+        """Seconds until a request of ``tokens`` may start, as the pause and the per-minute limits stand now."""
+        rows = await self._execute(_WAIT, self._params(self.requests_per_minute, holder="", tokens=tokens))
+        return max(0.0, *(float(value) for value in rows[0]))
+
+    def _params(self, rpm: int | None, *, holder: str, tokens: int) -> dict:
+        return {
+            "b": self.name,
+            "window": WINDOW_SECONDS,
+            "rpm": rpm or 0,
+            "tpm": self.tokens_per_minute or 0,
+            "tokens": tokens,
+            "holder": holder,
+        }
 
     def slow_down(self, seconds: float) -> None:
         """No request of this budget starts, on any worker, for ``seconds`` from now (a longer pause stays)."""

@@ -56,10 +56,18 @@ from app.core.simulate import simulate, single_agent_instance
 from app.llm import adaptations
 from app.llm.adaptations import Adaptations
 from app.llm.answers import AnswerMissing, AnswerStore, StoredAnswer, answer_key, request_identity
-from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings
+from app.llm.budget import DEFAULT_PAUSE_SECONDS, LLMBudget, LLMBudgetSettings, Start
 from app.llm.pg_budget import LEASE_MARGIN_SECONDS, PostgresBudget
 from app.llm.profiles import Prices, read_environment, select_profile
-from app.llm.requests import answer_budget, joint_schema, plan_schema, request_parameters, request_seed
+from app.llm.requests import (
+    answer_budget,
+    expected_tokens,
+    joint_schema,
+    plan_schema,
+    reported_tokens,
+    request_parameters,
+    request_seed,
+)
 from app.llm.retry import retry_after_seconds
 from app.llm.settings import DEFAULT_TIMEOUT, ENV_PREFIX, LLMEnvironment, ResolvedLLM, resolve
 
@@ -520,9 +528,10 @@ class LLMPlanner:
         while True:
             sent = adaptations.apply(configured, self._lessons.lessons())
             try:
-                async with self._budget_request():
+                async with self._budget_request(expected_tokens(sent)) as start:
                     raw = await self._client.chat.completions.with_raw_response.create(**sent)
                     completion = raw.parse()
+                    start.used = reported_tokens(completion)
                 break
             except openai.APIStatusError as exc:
                 if exc.status_code == 400 and len(exchange.met) < MAX_ADAPTATIONS and self._adapt(exc, sent):
@@ -590,8 +599,10 @@ class LLMPlanner:
         )
         return identity, answer_key(identity)
 
-    def _budget_request(self):
-        return self._budget.request() if self._budget is not None else contextlib.nullcontext()
+    def _budget_request(self, tokens: int):
+        if self._budget is None:
+            return contextlib.nullcontext(Start(time=time.time(), tokens=tokens))
+        return self._budget.request(tokens)
 
     def _retry_wait(self, exc: openai.APIError, attempt: int, kind: str) -> float | None:
         """Seconds before retrying a failed attempt, or None to give up: the server's Retry-After when it gives
@@ -750,6 +761,7 @@ def request_budget(environment: LLMEnvironment) -> LLMBudget | PostgresBudget | 
     host, named ``budget_name``), else in ``environment.budget_directory``, else None."""
     max_in_flight = environment.max_in_flight or None
     requests_per_minute = environment.requests_per_minute or None
+    tokens_per_minute = environment.tokens_per_minute or None
     if environment.budget_database is not None:
         lease = (environment.timeout or DEFAULT_TIMEOUT) + LEASE_MARGIN_SECONDS
         return PostgresBudget(
@@ -758,6 +770,7 @@ def request_budget(environment: LLMEnvironment) -> LLMBudget | PostgresBudget | 
             lease_seconds=lease,
             max_in_flight=max_in_flight,
             requests_per_minute=requests_per_minute,
+            tokens_per_minute=tokens_per_minute,
         )
     if environment.budget_directory is None:
         return None
@@ -766,6 +779,7 @@ def request_budget(environment: LLMEnvironment) -> LLMBudget | PostgresBudget | 
             directory=environment.budget_directory,
             max_in_flight=max_in_flight,
             requests_per_minute=requests_per_minute,
+            tokens_per_minute=tokens_per_minute,
         )
     )
 

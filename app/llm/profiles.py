@@ -141,7 +141,7 @@ class Profile(BaseModel):
             "api_version": self.api_version if self.kind == "azure" else None,
             "budget_name": self.name,
         }
-        for field in ("max_in_flight", "requests_per_minute"):
+        for field in ("max_in_flight", "requests_per_minute", "tokens_per_minute"):
             if getattr(self, field) is not None:  # else the server's limit
                 update[field] = getattr(self, field)
         return base.model_copy(update=update)

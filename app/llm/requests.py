@@ -15,6 +15,7 @@ Every parameter then goes through the endpoint's lessons (:mod:`app.llm.adaptati
 from __future__ import annotations
 
 import hashlib
+import json
 from typing import Any
 
 from app.core.domain import ACTIONS
@@ -35,6 +36,30 @@ def answer_budget(settings: ResolvedLLM, steps: int) -> int:
     if settings.reasoning:
         budget += REASONING_ROOM[settings.reasoning_effort]
     return min(budget, settings.token_cap)
+
+
+CHARACTERS_PER_TOKEN = 4  # English text and JSON in OpenAI's tokenizers, about
+TOKENS_PER_MESSAGE = 4  # the role and the separators around each message
+
+
+def expected_tokens(parameters: dict[str, Any]) -> int:
+    """What one request may spend, counted against a tokens-per-minute limit before it is sent (as providers
+    count it): its prompt, estimated from its characters (the messages and the answer's schema), plus its
+    answer's token limit."""
+    characters = sum(len(str(m.get("content") or "")) for m in parameters.get("messages", []))
+    characters += len(json.dumps(parameters["response_format"])) if "response_format" in parameters else 0
+    prompt = -(-characters // CHARACTERS_PER_TOKEN) + TOKENS_PER_MESSAGE * len(parameters.get("messages", []))
+    limit = parameters.get("max_completion_tokens") or parameters.get("max_tokens") or 0
+    return prompt + int(limit)
+
+
+def reported_tokens(completion: Any) -> int | None:
+    """The tokens an answer reports it spent (prompt and completion), or None when it reports none."""
+    usage = getattr(completion, "usage", None)
+    prompt, answer = getattr(usage, "prompt_tokens", None), getattr(usage, "completion_tokens", None)
+    if not isinstance(prompt, int) and not isinstance(answer, int):
+        return None
+    return (prompt if isinstance(prompt, int) else 0) + (answer if isinstance(answer, int) else 0)
 
 
 def request_seed(solve_seed: int, agent: str, iteration: int) -> int:

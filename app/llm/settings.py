@@ -56,6 +56,7 @@ class LLMEnvironment(BaseSettings):
     concurrency: int | None = Field(default=None, ge=1, le=256)
     max_in_flight: int = Field(default=16, ge=0, description="0: no limit")
     requests_per_minute: int = Field(default=0, ge=0, description="0: no limit")
+    tokens_per_minute: int = Field(default=0, ge=0, description="0: no limit")
     budget_directory: str | None = None
     budget_database: str | None = None  # distributed: the PostgreSQL database (libpq URL) that holds the budget
     budget_name: str = "default"  # the budget's name there: one per LLM profile
