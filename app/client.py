@@ -9,10 +9,11 @@
         print(job.wait(timeout=300).summary)
 
 Results are the service's own response models (``app.api_models``), the analysis is the core ``Analysis``.
-``solve`` sends an ``Idempotency-Key`` (a new one per call unless given), so a retried submission never makes
-a second job. Every request is retried with exponential backoff on connection errors, 429 and 503, waiting
-at least as long as the server's ``Retry-After`` says; other errors raise :class:`ApiError`. The API key comes
-from ``api_key`` or, when that is not given, the ``TENSORCOORD_API_KEY`` environment variable.
+``solve`` and ``create_experiment`` send an ``Idempotency-Key`` (a new one per call unless given), so a retried
+submission never makes a second job or experiment. Every request is retried with exponential backoff on
+connection errors, 429 and 503, waiting at least as long as the server's ``Retry-After`` says; other errors
+raise :class:`ApiError`. The API key comes from ``api_key`` or, when that is not given, the
+``TENSORCOORD_API_KEY`` environment variable.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from app.api_models import (
     Detail,
     ErrorItem,
     ExperimentPublic,
+    ExperimentRequest,
     IterationPublic,
     IterationsPublic,
     IterationSummary,
@@ -169,6 +171,41 @@ def _solve_call(
         json=body.model_dump(mode="json", exclude_none=True),
         headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex},
     )
+
+
+def _experiment_call(
+    presets: list[str] | None,
+    instances: list[Any] | None,
+    seeds: list[int] | None,
+    methods: list[str] | None,
+    profiles: list[str] | None,
+    config: dict[str, Any] | None,
+    idempotency_key: str | None,
+) -> _Call:
+    grid: dict[str, Any] = {
+        "presets": presets,
+        "instances": [_instance_json(i) for i in instances] if instances is not None else None,
+        "seeds": seeds,
+        "methods": methods,
+        "profiles": profiles,
+        "config": config,
+    }
+    body = ExperimentRequest.model_validate({name: value for name, value in grid.items() if value is not None})
+    return _Call(
+        "POST",
+        "/experiments",
+        json=body.model_dump(mode="json"),
+        headers={"Idempotency-Key": idempotency_key or uuid.uuid4().hex},
+    )
+
+
+def _experiment_finished(experiment: ExperimentPublic) -> bool:
+    return experiment.progress.finished >= experiment.progress.jobs
+
+
+def _experiment_timed_out(experiment: ExperimentPublic, timeout: float | None) -> TimeoutError:
+    done = f"{experiment.progress.finished} of {experiment.progress.jobs}"
+    return TimeoutError(f"experiment {experiment.id} has {done} jobs finished after {timeout} s")
 
 
 def _analyze_call(plans: Any, instance: Any, detail: Detail, params: dict[str, Any]) -> _Call:
@@ -481,9 +518,42 @@ class Client:
         """The LLM profiles a solve may name in ``config.llm.profile`` (never a key)."""
         return LLMProfilesPublic.model_validate(self._request(_Call("GET", "/llm/profiles")).json())
 
+    def create_experiment(
+        self,
+        *,
+        presets: list[str] | None = None,
+        instances: list[Any] | None = None,
+        seeds: list[int] | None = None,
+        methods: list[str] | None = None,
+        profiles: list[str] | None = None,
+        config: dict[str, Any] | None = None,
+        idempotency_key: str | None = None,
+    ) -> ExperimentPublic:
+        """Start a grid of solves, one job per (preset or instance, seed, method, profile) with ``config``
+        (``POST /experiments``); unset lists take the service's defaults."""
+        call = _experiment_call(presets, instances, seeds, methods, profiles, config, idempotency_key)
+        return ExperimentPublic.model_validate(self._request(call).json())
+
     def experiment(self, experiment_id: str) -> ExperimentPublic:
-        """An experiment's progress and its table per cell (``POST /experiments`` starts one)."""
+        """An experiment's progress and its table per cell."""
         return ExperimentPublic.model_validate(self._request(_Call("GET", f"/experiments/{experiment_id}")).json())
+
+    def wait_experiment(self, experiment_id: str, timeout: float | None = None) -> ExperimentPublic:
+        """The experiment once every job of it has finished; ``TimeoutError`` after ``timeout`` s."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for attempt in itertools.count():
+            experiment = self.experiment(experiment_id)
+            if _experiment_finished(experiment):
+                return experiment
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _experiment_timed_out(experiment, timeout)
+            pause = _poll_interval(attempt)
+            time.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
+
+    def experiment_csv(self, experiment_id: str) -> str:
+        """One row per job of the experiment, as CSV."""
+        return self._request(_Call("GET", f"/experiments/{experiment_id}.csv")).text
 
 
 class _Retryable(Exception):
@@ -672,9 +742,38 @@ class AsyncClient:
     async def llm_profiles(self) -> LLMProfilesPublic:
         return LLMProfilesPublic.model_validate((await self._request(_Call("GET", "/llm/profiles"))).json())
 
+    async def create_experiment(
+        self,
+        *,
+        presets: list[str] | None = None,
+        instances: list[Any] | None = None,
+        seeds: list[int] | None = None,
+        methods: list[str] | None = None,
+        profiles: list[str] | None = None,
+        config: dict[str, Any] | None = None,
+        idempotency_key: str | None = None,
+    ) -> ExperimentPublic:
+        call = _experiment_call(presets, instances, seeds, methods, profiles, config, idempotency_key)
+        return ExperimentPublic.model_validate((await self._request(call)).json())
+
     async def experiment(self, experiment_id: str) -> ExperimentPublic:
         response = await self._request(_Call("GET", f"/experiments/{experiment_id}"))
         return ExperimentPublic.model_validate(response.json())
+
+    async def wait_experiment(self, experiment_id: str, timeout: float | None = None) -> ExperimentPublic:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for attempt in itertools.count():
+            experiment = await self.experiment(experiment_id)
+            if _experiment_finished(experiment):
+                return experiment
+            if deadline is not None and time.monotonic() >= deadline:
+                raise _experiment_timed_out(experiment, timeout)
+            pause = _poll_interval(attempt)
+            await asyncio.sleep(pause if deadline is None else max(0.0, min(pause, deadline - time.monotonic())))
+        raise AssertionError("unreachable: the loop ends by a return or a raise")
+
+    async def experiment_csv(self, experiment_id: str) -> str:
+        return (await self._request(_Call("GET", f"/experiments/{experiment_id}.csv"))).text
 
 
 class AsyncJobHandle:

@@ -4,10 +4,13 @@ connection, a real 429 of a full queue)."""
 
 from __future__ import annotations
 
+import csv
+import io
 import logging
 import threading
 import time
 
+import httpx
 import pytest
 from conftest import LiveServer
 
@@ -177,22 +180,62 @@ def _wait_for_log(caplog, text: str, timeout: float = 120.0) -> None:
 
 
 def test_llm_profiles_and_an_experiment_through_the_client(server):
-    import time
-
-    import httpx
-
     from app.api_models import ExperimentPublic, LLMProfilesPublic
 
     with Client(server.base_url) as client:
         profiles = client.llm_profiles()
         assert isinstance(profiles, LLMProfilesPublic) and profiles.default == "default"
         assert profiles.source == "environment" and [p.name for p in profiles.data] == ["default"]
-        grid = {"presets": ["easy"], "seeds": [0, 1], "methods": ["independent"]}
-        started = httpx.post(f"{server.base_url}/experiments", json=grid).json()
-        experiment = client.experiment(started["id"])
-        while experiment.progress.finished < experiment.progress.jobs:
-            time.sleep(0.2)
-            experiment = client.experiment(started["id"])
+        started = client.create_experiment(presets=["easy"], seeds=[0, 1], methods=["independent"])
+        assert isinstance(started, ExperimentPublic) and client.experiment(started.id).id == started.id
+        experiment = client.wait_experiment(started.id, timeout=300)
         assert isinstance(experiment, ExperimentPublic) and experiment.progress.jobs == 2
         (cell,) = experiment.cells
         assert (cell.problem, cell.method, cell.jobs, cell.finished) == ("easy", "independent", 2, 2)
+        rows = list(csv.DictReader(io.StringIO(client.experiment_csv(started.id))))
+        assert sorted(r["job_id"] for r in rows) == sorted(experiment.job_ids)
+
+
+class _LosesTheFirstAnswer(httpx.HTTPTransport):
+    """The real server gets every request, but the answer to the first POST is lost on its way back."""
+
+    lost = False
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        response = super().handle_request(request)
+        if request.method == "POST" and not self.lost:
+            self.lost = True
+            response.read()
+            raise httpx.ReadError("the connection broke before the answer arrived", request=request)
+        return response
+
+
+class _AsyncLosesTheFirstAnswer(httpx.AsyncHTTPTransport):
+    lost = False
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        response = await super().handle_async_request(request)
+        if request.method == "POST" and not self.lost:
+            self.lost = True
+            await response.aread()
+            raise httpx.ReadError("the connection broke before the answer arrived", request=request)
+        return response
+
+
+def test_a_retried_experiment_whose_answer_was_lost_is_made_once(server):
+    before = httpx.get(f"{server.base_url}/jobs").json()["count"]
+    with Client(server.base_url, transport=_LosesTheFirstAnswer(), backoff=0.01) as client:
+        started = client.create_experiment(presets=["easy"], seeds=[0, 1, 2], methods=["independent"])
+        client.wait_experiment(started.id, timeout=300)
+    assert started.progress.jobs == 3
+    assert httpx.get(f"{server.base_url}/jobs").json()["count"] == before + 3  # not 6: the retry made none
+
+
+async def test_a_retried_async_experiment_whose_answer_was_lost_is_made_once(server):
+    before = httpx.get(f"{server.base_url}/jobs").json()["count"]
+    async with AsyncClient(server.base_url, transport=_AsyncLosesTheFirstAnswer(), backoff=0.01) as client:
+        started = await client.create_experiment(presets=["easy"], seeds=[0, 1], methods=["independent"])
+        await client.wait_experiment(started.id, timeout=300)
+        rows = list(csv.DictReader(io.StringIO(await client.experiment_csv(started.id))))
+    assert len(rows) == 2 and {r["job_id"] for r in rows} == set(started.job_ids)
+    assert httpx.get(f"{server.base_url}/jobs").json()["count"] == before + 2

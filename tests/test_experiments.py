@@ -6,7 +6,7 @@ import asyncio
 import csv
 import io
 
-from conftest import wait_for_job
+from conftest import both_backends, wait_for_job
 from test_api import error_locs
 
 
@@ -65,3 +65,21 @@ async def test_bad_grids_are_422_naming_the_field(client):
     assert preset.status_code == 422
     assert (await client.get("/experiments/ab12")).status_code == 404
     assert (await client.get("/experiments/ab12.csv")).status_code == 404
+
+
+@both_backends
+async def test_an_idempotency_key_gives_a_repeated_post_the_same_experiment(client):
+    body = {"presets": ["easy"], "seeds": [0, 1], "methods": ["independent"]}
+    headers = {"Idempotency-Key": "grid-7"}
+    first = await client.post("/experiments", json=body, headers=headers)
+    again = await client.post("/experiments", json={**body, "config": {}}, headers=headers)  # the same body
+    assert first.status_code == 202 and again.status_code == 200, again.text
+    assert again.json()["id"] == first.json()["id"] and again.headers["location"] == first.headers["location"]
+    assert again.json()["job_ids"] == first.json()["job_ids"]
+    other = await client.post("/experiments", json={**body, "seeds": [2]}, headers=headers)
+    assert other.status_code == 409 and error_locs(other) == [["header", "Idempotency-Key"]]
+    unkeyed = await client.post("/experiments", json=body)
+    assert unkeyed.status_code == 202 and unkeyed.json()["id"] != first.json()["id"]
+    await finished(client, first.json()["id"])
+    await finished(client, unkeyed.json()["id"])
+    assert (await client.get("/jobs")).json()["count"] == 2 + 2

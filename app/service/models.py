@@ -139,6 +139,8 @@ class Experiment(SQLModel, table=True):
     id: str = Field(primary_key=True, max_length=32)
     created_at: datetime = Field(default_factory=utcnow)
     request: dict[str, Any] = Field(sa_type=JSON)
+    idempotency_key: str | None = Field(default=None, max_length=200, unique=True)
+    request_hash: str | None = Field(default=None, max_length=64)
 
 
 class LLMAnswer(SQLModel, table=True):

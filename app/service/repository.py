@@ -94,6 +94,20 @@ class Repository:
             session.add_all(jobs)
             session.commit()
 
+    def experiment_by_idempotency_key(self, key: str) -> Experiment | None:
+        with self._session() as session:
+            return session.exec(select(Experiment).where(Experiment.idempotency_key == key)).first()
+
+    def delete_experiment(self, experiment_id: str) -> None:
+        """Delete an experiment and its jobs (their iterations and calls go with them)."""
+        with self._session() as session:
+            job_ids = session.exec(select(Job.id).where(Job.experiment_id == experiment_id)).all()
+            session.exec(delete(Job).where(col(Job.experiment_id) == experiment_id))
+            session.exec(delete(Experiment).where(col(Experiment.id) == experiment_id))
+            for job_id in job_ids:
+                self._notify(session, job_id)
+            session.commit()
+
     def experiment(self, experiment_id: str) -> tuple[Experiment, list[Job], dict[str, list[int]]] | None:
         """An experiment, its jobs (oldest first) and per job its exact conflicts after each stored iteration."""
         with self._session() as session:

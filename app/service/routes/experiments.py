@@ -13,7 +13,8 @@ import statistics
 import uuid
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Response
+from fastapi import APIRouter, Header, Path, Response
+from sqlalchemy.exc import IntegrityError
 
 from app.api_models import (
     ExperimentCell,
@@ -25,7 +26,7 @@ from app.api_models import (
 from app.core.domain import DomainError
 from app.core.models import total_cost
 from app.service.deps import ServicesDep
-from app.service.errors import ApiError, ErrorResponse, not_found
+from app.service.errors import ApiError, ErrorResponse, conflict, not_found
 from app.service.models import Experiment, Job, JobStatus
 from app.service.routes.solve import build_job, request_hash, with_spending_caps
 
@@ -33,6 +34,16 @@ router = APIRouter(prefix="/experiments", tags=["experiments"])
 log = logging.getLogger("tensor_coord.api")
 
 ExperimentId = Annotated[str, Path(min_length=1, max_length=32, pattern=r"^[0-9a-f]+$")]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        min_length=1,
+        max_length=200,
+        description="retry-safe submission: the same key and body give the same experiment (200); "
+        "the same key with another body is refused (409)",
+    ),
+]
 FINISHED = (JobStatus.succeeded.value, JobStatus.failed.value, JobStatus.cancelled.value)
 CSV_COLUMNS = (
     "job_id",
@@ -90,20 +101,50 @@ def build_jobs(body: ExperimentRequest, experiment_id: str, services) -> list[Jo
     status_code=202,
     response_model=ExperimentPublic,
     summary="Start a grid of solves",
-    responses={503: {"model": ErrorResponse, "description": "the job queue cannot be reached"}},
+    responses={
+        200: {"model": ExperimentPublic, "description": "a replay: this Idempotency-Key and body made it before"},
+        409: {"model": ErrorResponse, "description": "the Idempotency-Key was used with another body"},
+        503: {"model": ErrorResponse, "description": "the job queue cannot be reached"},
+    },
 )
-async def create_experiment(services: ServicesDep, body: ExperimentRequest, response: Response) -> ExperimentPublic:
+async def create_experiment(
+    services: ServicesDep, body: ExperimentRequest, response: Response, idempotency_key: IdempotencyKey = None
+) -> ExperimentPublic:
     """Queue one job per (preset or instance, seed, method, profile) with `config` (repair `none` unless it
-    says otherwise, so the methods are compared on what the loop itself does) and answer at once."""
-    experiment = Experiment(id=uuid.uuid4().hex, request=body.model_dump(mode="json"))
+    says otherwise, so the methods are compared on what the loop itself does) and answer at once (202, with
+    `Location`). With an `Idempotency-Key`, a repeat of the request gives the same experiment (200)."""
+    repo = services.repository
+    digest = request_hash(body)
+    if idempotency_key is not None:
+        existing = await services.db(repo.experiment_by_idempotency_key, idempotency_key)
+        if existing is not None:
+            return await _replay(services, existing, digest, response)
+    experiment = Experiment(
+        id=uuid.uuid4().hex, request=body.model_dump(mode="json"), idempotency_key=idempotency_key, request_hash=digest
+    )
     jobs = await asyncio.to_thread(build_jobs, body, experiment.id, services)
-    await services.db(services.repository.add_experiment, experiment, jobs)
+    try:
+        await services.db(repo.add_experiment, experiment, jobs)
+    except IntegrityError:  # the same key arrived twice at once: the other request made the experiment
+        existing = await services.db(repo.experiment_by_idempotency_key, idempotency_key)
+        if existing is None:
+            raise
+        return await _replay(services, existing, digest, response)
     try:
         for job in jobs:
             await services.runner.submit(job.id)
-    except Exception:
+    except Exception:  # leave no experiment behind whose jobs nothing will run: a retry makes it again
         log.exception("experiment %s could not be queued whole", experiment.id)
+        await services.db(repo.delete_experiment, experiment.id)
         raise ApiError(503, [], "the job queue cannot be reached; retry later", "unavailable") from None
+    response.headers["Location"] = f"/experiments/{experiment.id}"
+    return await experiment_document(services, experiment.id)
+
+
+async def _replay(services, experiment: Experiment, digest: str, response: Response) -> ExperimentPublic:
+    if experiment.request_hash != digest:
+        raise conflict(["header", "Idempotency-Key"], "this key was used with another request body")
+    response.status_code = 200
     response.headers["Location"] = f"/experiments/{experiment.id}"
     return await experiment_document(services, experiment.id)
 

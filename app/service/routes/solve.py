@@ -10,6 +10,7 @@ import uuid
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Response
+from pydantic import BaseModel
 from sqlalchemy.exc import IntegrityError
 
 from app.api_models import JobStatus, SolveAccepted, SolveRequest
@@ -41,7 +42,7 @@ IdempotencyKey = Annotated[
 ]
 
 
-def request_hash(body: SolveRequest) -> str:
+def request_hash(body: BaseModel) -> str:
     canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
