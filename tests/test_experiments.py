@@ -83,3 +83,25 @@ async def test_an_idempotency_key_gives_a_repeated_post_the_same_experiment(clie
     await finished(client, first.json()["id"])
     await finished(client, unkeyed.json()["id"])
     assert (await client.get("/jobs")).json()["count"] == 2 + 2
+
+
+async def test_an_experiment_the_queue_did_not_take_whole_is_not_kept(client, monkeypatch):
+    runner = client.app.state.services.runner
+    submit, taken = runner.submit, []
+
+    async def breaks_after_one(job_id: str) -> None:
+        if taken:
+            raise ConnectionError("the queue went away")
+        taken.append(job_id)
+        await submit(job_id)
+
+    body = {"presets": ["easy"], "seeds": [0, 1, 2], "methods": ["independent"]}
+    headers = {"Idempotency-Key": "grid-8"}
+    monkeypatch.setattr(runner, "submit", breaks_after_one)
+    refused = await client.post("/experiments", json=body, headers=headers)
+    assert refused.status_code == 503
+    monkeypatch.setattr(runner, "submit", submit)
+    retried = await client.post("/experiments", json=body, headers=headers)
+    assert retried.status_code == 202, retried.text  # made anew: nothing of the first one was kept
+    document = await finished(client, retried.json()["id"])
+    assert {j["id"] for j in (await client.get("/jobs")).json()["data"]} == set(document["job_ids"])
