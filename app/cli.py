@@ -210,8 +210,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("llm-cache", help="move recorded LLM answers (config.llm.cache) between databases")
     cache_sub = p.add_subparsers(dest="cache_command")
-    for name, what in (("export", "write every recorded answer to FILE"), ("import", "store the answers of FILE")):
-        c = cache_sub.add_parser(name, help=f"{what}, one JSON object per line ('-': standard {name[:3]}put)")
+    for name, what in (
+        ("export", "write every recorded answer to FILE, one JSON object per line ('-': standard output)"),
+        ("import", "store the answers of FILE, one JSON object per line ('-': standard input)"),
+    ):
+        c = cache_sub.add_parser(name, help=what)
         c.add_argument("file")
         c.add_argument("--url", help="database URL (default: TENSORCOORD_DATABASE_URL or the SQLite default)")
         c.set_defaults(handler=cmd_llm_cache)
