@@ -11,6 +11,7 @@ from test_api import error_locs
 from test_llm_planner import INSTANCE, VALID, problem
 
 from app.cli import EXIT_FELL_SHORT, main
+from app.core.loop.planner import PlannerFailure
 from app.core.models import LLMSettings, SolveConfig
 from app.llm.planner import LLMPlanner, make_planner
 from app.llm.profiles import ProfileError, check_solve_profile, load_profiles, read_environment, read_profiles_file
@@ -114,7 +115,7 @@ async def test_each_profile_reaches_its_own_endpoint_with_its_own_key_and_settin
 def test_a_missing_key_is_an_error_naming_its_variable(tmp_path, monkeypatch):
     monkeypatch.setenv("TENSORCOORD_LLM_PROFILES", write(tmp_path, TWO_PROFILES.format(alpha="http://a", beta="b")))
     monkeypatch.delenv("ALPHA_KEY", raising=False)
-    with pytest.raises(ValueError, match="profile 'alpha': the variable ALPHA_KEY that holds its key is not set"):
+    with pytest.raises(PlannerFailure, match="^profile 'alpha': the variable ALPHA_KEY that holds its key is not set$"):
         make_planner(SolveConfig(llm=LLMSettings(profile="alpha")))
 
 

@@ -876,7 +876,7 @@ def make_planner(
                 }
             )
         elif selection.from_file and (missing := selection.profile.missing_key(environment.keys)):
-            raise ValueError(missing)
+            raise PlannerFailure(missing)  # as a missing OPENAI_API_KEY: the job fails with this message
         if selection.from_file:
             budget = _profile_budget(environment, selection.profile.name)
             chosen = chosen.model_copy(update={"budget_directory": budget or environment.budget_directory})
