@@ -111,7 +111,7 @@ TWO_ROBOT_PROBLEM = AgentProblem(parse_instance(TWO_ROBOTS), "r0", TWO_ROBOTS["h
 
 async def test_tokens_per_minute_count_a_request_for_its_token_limit_then_for_what_its_answer_reports(tmp_path):
     def reply(request) -> Reply:
-        return Reply(content=answer_two_robots(request), prompt_tokens=40, completion_tokens=20, delay=0.3)
+        return Reply(content=answer_two_robots(request), prompt_tokens=40, completion_tokens=20, delay=0.5)
 
     with OpenAIServer(reply) as server:
         planner = _token_limited_planner(tmp_path, server, tokens_per_minute=5500)

@@ -56,7 +56,7 @@ def test_max_in_flight_holds_over_three_worker_processes(postgres_url, tmp_path)
 
 async def test_tokens_per_minute_hold_over_three_worker_processes(postgres_url, tmp_path):
     def reply(request) -> Reply:
-        return Reply(content=answer_two_robots(request), prompt_tokens=40, completion_tokens=20, delay=0.3)
+        return Reply(content=answer_two_robots(request), prompt_tokens=40, completion_tokens=20, delay=0.5)
 
     with OpenAIServer(reply) as server:
         profile = "max_completion_tokens = 2000\ntokens_per_minute = 5500"

@@ -10,7 +10,8 @@ once its lease (the request timeout plus a margin) has passed. The starts of the
 ``llm_budget_starts`` (with their tokens: expected at the start, then what the answer reports), counted and
 added under a transaction-scoped advisory lock on the budget's name; a pause
 is the ``until`` of ``llm_budget_pauses``. Waiting is polling with short sleeps. The tables are made when first
-used (``CREATE ... IF NOT EXISTS``, unlogged: they hold seconds of state, nothing to keep over a crash).
+used (``CREATE ... IF NOT EXISTS`` under an advisory lock, as workers may start at once; unlogged: they hold
+seconds of state, nothing to keep over a crash).
 """
 
 from __future__ import annotations
@@ -105,7 +106,9 @@ class PostgresBudget:
             import psycopg  # the postgres extra's driver: loaded only where a budget is held in PostgreSQL
 
             self._connection = await psycopg.AsyncConnection.connect(self.dsn, autocommit=True)
-            await self._connection.execute(_SCHEMA)
+            async with self._connection.transaction():  # CREATE ... IF NOT EXISTS races with itself: one at a time
+                await self._connection.execute("SELECT pg_advisory_xact_lock(hashtext('llm_budget_schema'))")
+                await self._connection.execute(_SCHEMA)
         return self._connection
 
     async def _execute(self, sql: str, params: dict) -> list[tuple]:
