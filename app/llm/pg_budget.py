@@ -8,10 +8,10 @@ budget, a slot number below ``max_in_flight``, a lease): taking a slot is one ``
 UPDATE ... WHERE lease_until < now()``, atomic whoever races for it, and a slot whose holder died is free again
 once its lease (the request timeout plus a margin) has passed. The starts of the last minute are rows of
 ``llm_budget_starts`` (with their tokens: expected at the start, then what the answer reports), counted and
-added under a transaction-scoped advisory lock on the budget's name; a pause
-is the ``until`` of ``llm_budget_pauses``. Waiting is polling with short sleeps. The tables are made when first
-used (``CREATE ... IF NOT EXISTS`` under an advisory lock, as workers may start at once; unlogged: they hold
-seconds of state, nothing to keep over a crash).
+added under a transaction-scoped advisory lock on the budget's name; a pause is the ``until`` of
+``llm_budget_pauses``. Waiting is polling with short sleeps. The tables are made when first used (``CREATE ...
+IF NOT EXISTS`` under an advisory lock, as workers may start at once; unlogged: they hold seconds of state,
+nothing to keep over a crash).
 """
 
 from __future__ import annotations
