@@ -43,9 +43,8 @@ TOKENS_PER_MESSAGE = 4  # the role and the separators around each message
 
 
 def expected_tokens(parameters: dict[str, Any]) -> int:
-    """What one request may spend, counted against a tokens-per-minute limit before it is sent (as providers
-    count it): its prompt, estimated from its characters (the messages and the answer's schema), plus its
-    answer's token limit."""
+    """What one request may spend, counted against a tokens-per-minute limit before it is sent: its prompt,
+    estimated from its characters (the messages and the answer's schema), plus its answer's token limit."""
     characters = sum(len(str(m.get("content") or "")) for m in parameters.get("messages", []))
     characters += len(json.dumps(parameters["response_format"])) if "response_format" in parameters else 0
     prompt = -(-characters // CHARACTERS_PER_TOKEN) + TOKENS_PER_MESSAGE * len(parameters.get("messages", []))
@@ -56,10 +55,9 @@ def expected_tokens(parameters: dict[str, Any]) -> int:
 def reported_tokens(completion: Any) -> int | None:
     """The tokens an answer reports it spent (prompt and completion), or None when it reports none."""
     usage = getattr(completion, "usage", None)
-    prompt, answer = getattr(usage, "prompt_tokens", None), getattr(usage, "completion_tokens", None)
-    if not isinstance(prompt, int) and not isinstance(answer, int):
-        return None
-    return (prompt if isinstance(prompt, int) else 0) + (answer if isinstance(answer, int) else 0)
+    counts = [getattr(usage, name, None) for name in ("prompt_tokens", "completion_tokens")]
+    counts = [n for n in counts if isinstance(n, int)]
+    return sum(counts) if counts else None
 
 
 def request_seed(solve_seed: int, agent: str, iteration: int) -> int:
