@@ -1,16 +1,16 @@
 """Experiments take an Idempotency-Key: the key a POST /experiments came with (unique) and the sha256 of its
 body, so that a retried POST gives the same experiment and another body under the key is refused
 
-Revision ID: 0011
-Revises: 0010
+Revision ID: 0012
+Revises: 0011
 """
 
 import sqlalchemy as sa
 import sqlmodel
 from alembic import op
 
-revision = "0011"
-down_revision = "0010"
+revision = "0012"
+down_revision = "0011"
 branch_labels = None
 depends_on = None
 
