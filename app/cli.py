@@ -126,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--repair-time-limit",
         type=float,
         default=None,
-        help="seconds repair may take (default: 7, and 5 above 500 agents; see docs/configuration.md)",
+        help="seconds repair may take (default: 7; above 500 agents 0.02 per agent, the refinement then bounded "
+        "by the first solution's time; see docs/configuration.md)",
     )
     p.add_argument("--noise", type=float, default=0.0, help="built-in planner: chance to ignore constraints")
     p.add_argument("--model", help="LLM model or deployment name (else TENSORCOORD_LLM_MODEL)")

@@ -6,14 +6,33 @@ Cells are integer ids ``y * width + x``; a task is the agent's start, ordered pi
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import numpy as np
+from numba import config as numba_config
+from numba import njit
+from numba.core import caching
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import breadth_first_order
 
 from app.core.domain import Agent, Cell, Grid
+
+
+def writable_numba_cache() -> None:
+    """Numba keeps compiled code next to the files of app.core, else in the user's cache directory; where neither is
+    writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
+    code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
+    if numba_config.CACHE_DIR:  # type: ignore[attr-defined]  # numba sets its config at run time
+        return
+    for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
+        if locator.from_function(writable_numba_cache, __file__) is not None:
+            return
+    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")  # type: ignore[attr-defined]
+
+
+writable_numba_cache()
 
 UNREACHABLE = 1 << 30
 _CACHE_ENTRIES = 1024  # per grid: distance lists and heuristics kept before the cache is emptied
@@ -98,23 +117,31 @@ class GridIndex:
 
 
 def bfs_distances(graph: csr_matrix, target: int) -> np.ndarray:
-    """Steps from every node of ``graph`` to ``target`` as int32 (``UNREACHABLE`` when cut off).
-
-    scipy's BFS gives the nodes in the order reached and each one's parent. It takes the parents from its
-    queue in that order, so along the order the parents' positions never decrease, and each layer ends where
-    the parents of the next one start: one binary search per layer instead of a Python step per cell (4 to 9
-    times faster on a 256x256 map than a BFS in Python).
-    """
-    order, parent = breadth_first_order(graph, target, directed=True, return_predecessors=True)
-    position = np.empty(graph.shape[0], dtype=np.int64)
-    position[order] = np.arange(order.size)
-    parent_position = position[parent[order[1:]]]
-    layer_ends = [1]
-    while layer_ends[-1] < order.size:
-        layer_ends.append(1 + int(np.searchsorted(parent_position, layer_ends[-1])))
+    """Steps from every node of ``graph`` to ``target`` as int32 (``UNREACHABLE`` when cut off), by a BFS in
+    machine code (compiled on first use and cached on disk like the searches of :mod:`app.core.mapf`): about
+    0.3 ms on a 256x256 map, where scipy's BFS with its layers found in Python took 9 ms, and the first
+    iteration at 1000 agents makes one per agent."""
     layer = np.full(graph.shape[0], UNREACHABLE, dtype=np.int32)
-    layer[order] = np.repeat(np.arange(len(layer_ends), dtype=np.int32), np.diff(layer_ends, prepend=0))
+    _bfs(graph.indptr, graph.indices, target, layer)
     return layer
+
+
+@njit(cache=True)
+def _bfs(indptr: np.ndarray, indices: np.ndarray, target: int, layer: np.ndarray) -> None:
+    queue = np.empty(layer.size, dtype=np.int32)
+    queue[0] = target
+    layer[target] = 0
+    head, tail = 0, 1
+    while head < tail:
+        c = queue[head]
+        head += 1
+        following = layer[c] + 1
+        for k in range(indptr[c], indptr[c + 1]):
+            n = indices[k]
+            if layer[n] == UNREACHABLE:
+                layer[n] = following
+                queue[tail] = n
+                tail += 1
 
 
 @lru_cache(maxsize=32)
@@ -188,3 +215,7 @@ class TaskBounds:
     def total(self, cell: int, stage: int) -> int:
         """The bound on the steps to the put-down."""
         return min(self.costs[stage][cell] + self.finish(stage), UNREACHABLE)
+
+    def bound(self, cell: int, stage: int) -> int:
+        """:meth:`total` read from ``table``: for a single lookup, without making the lists of every cell."""
+        return min(int(self.table[stage, cell]) + self.finish(stage), UNREACHABLE)

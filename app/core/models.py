@@ -343,12 +343,15 @@ class LLMSettings(BaseModel):
     )
 
 
-# The repair's default time limit: the refinement uses all of it; at scale the whole solve should take at most
-# about twice LaCAM's first solution plus 2 s (random-64-64-10 at 1000 agents: 7.8 s), so there it gets less,
-# still more than the 2.9 to 4.4 s lacam3 needs for a first solution at 1000 agents (docs/configuration.md).
+# The repair's default time limit: the refinement uses all of it. At scale (above LARGE_REPAIR_AGENTS) a whole
+# solve should take at most about twice lacam3's first solution plus 2 s (random-64-64-10 at 1000 agents: 9.4 s),
+# so there the limit only bounds LaCAM's first solution (LARGE_REPAIR_SECONDS_PER_AGENT: 20 s at 1000 agents,
+# 200 s at 10,000), and what follows it (restarts, collision repair, refinement) gets LARGE_REFINE_SHARE of the
+# time the first solution took (at least half a second: app.core.mapf.repair) (docs/configuration.md).
 REPAIR_SECONDS = 7.0
-LARGE_REPAIR_SECONDS = 5.0
 LARGE_REPAIR_AGENTS = 500
+LARGE_REPAIR_SECONDS_PER_AGENT = 0.02
+LARGE_REFINE_SHARE = 0.2
 
 
 class SolveConfig(AnalysisParams):
@@ -363,8 +366,9 @@ class SolveConfig(AnalysisParams):
         default=None,
         gt=0.0,
         le=600.0,
-        description=f"seconds repair may take; default {REPAIR_SECONDS:g}, and {LARGE_REPAIR_SECONDS:g} above "
-        f"{LARGE_REPAIR_AGENTS} agents (repair_seconds)",
+        description=f"seconds repair may take, the refinement using all of them; default {REPAIR_SECONDS:g}, and "
+        f"above {LARGE_REPAIR_AGENTS} agents {LARGE_REPAIR_SECONDS_PER_AGENT:g} per agent for LaCAM's first "
+        f"solution, then {LARGE_REFINE_SHARE:g} of its time for the refinement (repair_seconds, refine_share)",
     )
     noise: float = Field(default=0.0, ge=0.0, le=1.0, description="built-in planner only: chance to ignore constraints")
     fallback: Literal["wait", "builtin"] = "wait"
@@ -382,13 +386,13 @@ class SolveConfig(AnalysisParams):
         "analysis_after_agents agents with the exact detector, else 'inline'",
     )
     analysis_after_agents: int = Field(
-        default=500,
+        default=200,
         ge=1,
         le=10**6,
         description="'auto' analysis: above this many agents the analysis follows the plans",
     )
     cp_max_agents: int = Field(
-        default=2000,
+        default=500,
         ge=1,
         le=10**6,
         description="above this many agents the final plans' CP rank search is skipped (R* >= N: N x R* numbers per "
@@ -411,7 +415,16 @@ class SolveConfig(AnalysisParams):
         """The repair's time limit for ``n_agents``: ``repair_time_limit``, or its default for that size."""
         if self.repair_time_limit is not None:
             return self.repair_time_limit
-        return LARGE_REPAIR_SECONDS if n_agents > LARGE_REPAIR_AGENTS else REPAIR_SECONDS
+        if n_agents > LARGE_REPAIR_AGENTS:
+            return min(600.0, LARGE_REPAIR_SECONDS_PER_AGENT * n_agents)
+        return REPAIR_SECONDS
+
+    def refine_share(self, n_agents: int) -> float | None:
+        """What the repair does after LaCAM's first solution may take, as a share of the time that took (None:
+        the rest of the time limit): bounded only by default above ``LARGE_REPAIR_AGENTS`` agents."""
+        if self.repair_time_limit is not None or n_agents <= LARGE_REPAIR_AGENTS:
+            return None
+        return LARGE_REFINE_SHARE
 
     def analysis_mode(self, n_agents: int) -> Literal["inline", "after", "none"]:
         """When the CP rank search of a solve of ``n_agents`` runs (``analysis`` with 'auto' resolved)."""

@@ -487,6 +487,7 @@ def _repair(instance: Instance, plans: dict[str, list[str]], config: SolveConfig
         strategy=config.repair,
         time_limit=config.repair_seconds(len(instance.agents)),
         seed=config.seed,
+        refine_share=config.refine_share(len(instance.agents)),
     )
 
 

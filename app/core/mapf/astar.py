@@ -137,7 +137,7 @@ class PathResult:
 
 def shortest_length(index: GridIndex, task: Task) -> int:
     """Steps needed alone on the static grid to do the whole task, put-down included (``UNREACHABLE`` if cut off)."""
-    return index.heuristic(task).total(task.start, 0)
+    return index.heuristic(task).bound(task.start, 0)
 
 
 def lone_route(index: GridIndex, task: Task, horizon: int) -> list[int]:
@@ -171,7 +171,7 @@ def plan_path(
     state number.
     """
     h = index.heuristic(task)
-    if h.total(task.start, 0) > horizon or (cost_bound is not None and h.cost(task.start, 0) > cost_bound):
+    if h.bound(task.start, 0) > horizon or (cost_bound is not None and h.cost(task.start, 0) > cost_bound):
         return None
     rules = rules or _no_rules(index.ncells)
     goal_last = rules.last_vertex_time(task.goal)
@@ -214,6 +214,8 @@ class _AStar:
         ncells, nstages = index.ncells, h.npickups + 1
         static_from = rules.static_after()
         static_from = UNREACHABLE if static_from is None else static_from
+        if static_from == 0 and self.limit >= 1:  # nothing forbidden: the start's first pop takes the static tail
+            return self._result([(task.start, 0)], _static_tail(index, task, h, task.start, 0, None), 1)
         per_step = nstages * ncells  # a state's key is t * per_step + stage * ncells + cell
         per_edge_step = ncells * ncells  # an edge rule's key is t * per_edge_step + a * ncells + b
         # The heap holds plain ints, the priority (f, -t, left, key) packed in one: each field below a power
@@ -490,7 +492,7 @@ def _static_tail(
         if s < h.npickups and c == task.pickups[s]:
             s += 1
         else:
-            dist = h.maps[s]
+            dist = h.table[s]  # the array, not the lists: no list of every cell made for a plan on a free grid
             options = [n for n in index.neighbors[c] if dist[n] == dist[c] - 1]
             c = rng.choice(options) if rng is not None else options[0]
         out.append((c, s))

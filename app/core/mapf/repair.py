@@ -88,6 +88,7 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+_REFINE_MIN_SECONDS = 0.5  # what follows the first solution gets at least this with a refine share
 
 
 @dataclass(frozen=True)
@@ -118,14 +119,17 @@ def repair(
     time_limit: float = 10.0,
     seed: int = 0,
     patience: int = PATIENCE,
+    refine_share: float | None = None,
 ) -> RepairOutcome:
     """Repair the joint plan with ``strategy`` (see the module docstring) within ``time_limit`` seconds; the
-    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%.
+    refinement stops sooner when its last ``patience`` neighbourhoods gained under 0.2%. With ``refine_share``,
+    what follows LaCAM's first solution (restarts, collision repair, refinement) takes at most that share of the
+    time the first solution took (at least ``_REFINE_MIN_SECONDS``): the budget of a whole solve at scale.
 
     With a soft horizon (``instance.horizon_soft``) LaCAM's solution is kept whole when it is longer than the
     horizon, and the steps after it plan to its length: the plans returned may be longer than the horizon,
     up to their last action that is not a wait; ``report.fits_horizon`` says whether they are within it."""
-    outcome = _repair(instance, plans, strategy, time_limit, seed, patience)
+    outcome = _repair(instance, plans, strategy, time_limit, seed, patience, refine_share)
     longest = max(len(row) for row in outcome.plans.values())
     if longest <= instance.horizon:
         return outcome
@@ -150,6 +154,7 @@ def _repair(
     time_limit: float,
     seed: int,
     patience: int,
+    refine_share: float | None,
 ) -> RepairOutcome:
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}")
@@ -190,7 +195,7 @@ def _repair(
         if ladder.local(local_deadline) or ladder.neighborhood(local_deadline):
             ladder.improve_changed(deadline)
             return ladder.outcome(started)
-    ladder.everyone(deadline)
+    ladder.everyone(deadline, refine_share)
     return ladder.outcome(started)
 
 
@@ -266,11 +271,19 @@ class _Ladder:
                 return True
         return False
 
-    def everyone(self, deadline: float) -> None:
-        """Step 3: LaCAM's first solution for all agents, then LNS while time is left. A solution longer than
-        the horizon is cut at it: the refinement then brings the agents it leaves unfinished back within it."""
+    def everyone(self, deadline: float, refine_share: float | None = None) -> None:
+        """Step 3: LaCAM's first solution for all agents, then LNS while time is left (with ``refine_share``, at
+        most that share of the first solution's time). A solution longer than the horizon is cut at it: the
+        refinement then brings the agents it leaves unfinished back within it."""
         horizon = self.instance.horizon
+        lacam_started = time.perf_counter()
         found = first_solution(self.problem, deadline, seed=self.seed)
+        if refine_share is not None and found.complete:
+            after = max(_REFINE_MIN_SECONDS, (time.perf_counter() - lacam_started) * refine_share)
+            deadline = min(deadline, time.perf_counter() + after)
+            self.notes.append(
+                f"{after:.1f} s after the first solution for the steps after it ({refine_share:g} of its time)"
+            )
         tries = 1
         restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
         cannot = len(self.problem.too_long())  # even in the problem planned (without the hopeless' pickups)
@@ -281,7 +294,7 @@ class _Ladder:
             and time.perf_counter() < restarts_until
         ):
             # PIBT's choices are seeded: another seed often leaves fewer agents unfinished at the horizon
-            attempt = first_solution(self.problem, deadline, seed=self.seed + tries)
+            attempt = first_solution(self.problem, restarts_until, seed=self.seed + tries)
             tries += 1
             if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt

@@ -16,33 +16,15 @@ docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` repo
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
-from numba import config as numba_config
 from numba import njit
-from numba.core import caching
 from numba.typed import List as TypedList
 
 from app.core.grid import GridIndex, Task
+from app.core.grid import writable_numba_cache as _writable_cache  # noqa: F401  (the kernels' modules import it here)
 from app.core.mapf.astar import PathResult, plan_from_steps
-
-
-def _writable_cache() -> None:
-    """Numba keeps compiled code next to this file, else in the user's cache directory; where neither is
-    writable (a read-only install run by a user without a home) it would refuse to decorate, so the compiled
-    code goes to the temporary directory instead. ``NUMBA_CACHE_DIR`` set by the user always wins."""
-    if numba_config.CACHE_DIR:  # type: ignore[attr-defined]  # numba sets its config at run time
-        return
-    for locator in (caching.InTreeCacheLocator, caching.UserWideCacheLocator):
-        if locator.from_function(_writable_cache, __file__) is not None:
-            return
-    numba_config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"tensor-coord-numba-{os.getuid()}")  # type: ignore[attr-defined]
-
-
-_writable_cache()
 
 _NO_LIMIT = -1
 _DIRECTIONS = 4  # N, S, E, W as GridIndex orders them: the reverse of direction d is d ^ 1

@@ -8,6 +8,8 @@ that moves an agent from ``pos(t-1)`` to ``pos(t)``; it is the paper's timestep 
 
 from __future__ import annotations
 
+import gc
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -378,10 +380,24 @@ def _analysis_and_end(
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
     # add synchronisation, and on a busy machine OpenBLAS's spinning threads slow the analysis down.
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), _collector_paused():
         if skip_cp is not None:
             return _analyze_without_cp(plans, instance, params, skip_cp), warm_start
         return _analyze(plans, instance, params, warm_start, budget, cp_factors)
+
+
+@contextmanager
+def _collector_paused():
+    """No cyclic garbage collection while an analysis runs: its positions, plans and conflicts are hundreds of
+    thousands of small lists and tuples that form no cycle, and the collections their allocation set off took
+    half of the analysis of 1000 agents. The collector is enabled again after (when it was on)."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _analyze_without_cp(plans, instance, params: AnalysisParams, reason: str) -> Analysis:
