@@ -45,7 +45,7 @@ from functools import partial
 import numpy as np
 
 from app.core.grid import GridIndex, Task
-from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
+from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path
 from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
 LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table
@@ -59,6 +59,7 @@ _WEIGHT_DECAY = 0.1  # of the adaptive neighbourhood weights, per iteration
 _WINDOW = 2  # steps around the time an agent would pass a cell, for the agents in its way
 _EXPANSIONS_PER_CELL = 4  # an agent's search gives up after this many states per free cell (it keeps its path)
 _LATE_EXPANSIONS = 8  # times as many in a neighbourhood with an agent finishing after the horizon: worth the time
+_SET_UP_CHECK = 256  # agents set up between two looks at the deadline
 
 
 @dataclass
@@ -126,13 +127,14 @@ class NeighbourhoodSearch:
         size: int = NEIGHBOURHOOD_SIZE,
         patience: int = PATIENCE,
         lanes: int | None = None,
+        deadline: float | None = None,
     ):
         self.index, self.tasks, self.rng = index, tasks, rng
         lanes = lanes or available_lanes()
         self.horizon = horizon  # of the search: at least the longest path
         self.limit = limit  # the instance's horizon: finishing after it is late
         self.paths = paths
-        self.fleet = Fleet(index, tasks)
+        self.report = LnsReport()
         self.plans = FleetPlans(
             np.asarray(paths.cells, dtype=np.int64),
             stage_rows(paths.actions),
@@ -143,11 +145,24 @@ class NeighbourhoodSearch:
         self.movable = np.asarray(sorted(movable) if movable is not None else range(len(tasks)), dtype=np.int64)
         self.is_movable = np.zeros(len(tasks), dtype=bool)
         self.is_movable[self.movable] = True
-        # agents whose task alone needs more than the horizon: always late, no neighbourhood can help them
-        self.hopeless = np.array([shortest_length(index, task) > limit for task in tasks], dtype=bool)
         self.size = min(size, len(self.movable))
         self.patience = patience
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
+        self.weights = {kind: 1.0 for kind in _KINDS}
+        self.draw = np.random.default_rng(rng.getrandbits(32))  # weighted draws, seeded by ``rng``
+        self.changed: set[int] = set()  # agents whose plans in ``plans`` are not yet in ``paths``
+        self.routes: dict[int, list[int]] = {}  # agent -> its lone shortest route
+        # the set-up (each agent's distance tables, its paths held in the tables) takes seconds at thousands of
+        # agents: it watches the deadline, and when that passes first the search has nothing to do (``ready``)
+        self.ready = False
+        heuristics = []
+        for k, task in enumerate(tasks):
+            if k % _SET_UP_CHECK == 0 and _past(deadline):
+                return
+            heuristics.append(index.heuristic(task))
+        self.fleet = Fleet(index, tasks, heuristics)
+        # agents whose task alone needs more than the horizon: always late, no neighbourhood can help them
+        self.hopeless = np.array([h.bound(task.start, 0) > limit for h, task in zip(heuristics, tasks)], dtype=bool)
         # one table per lane (each proposes in a thread), or the Python search's rules
         self.tables: list[HeldTable | _HeldRules] = (
             [HeldTable(index, horizon) for _ in range(lanes)]
@@ -155,13 +170,11 @@ class NeighbourhoodSearch:
             else [_HeldRules(index, horizon, tasks)]
         )
         for table in self.tables:
-            for cells in self.plans.cells:
+            for k, cells in enumerate(self.plans.cells):
+                if k % _SET_UP_CHECK == 0 and _past(deadline):
+                    return
                 table.add(cells)
-        self.weights = {kind: 1.0 for kind in _KINDS}
-        self.draw = np.random.default_rng(rng.getrandbits(32))  # weighted draws, seeded by ``rng``
-        self.changed: set[int] = set()  # agents whose plans in ``plans`` are not yet in ``paths``
-        self.routes: dict[int, list[int]] = {}  # agent -> its lone shortest route
-        self.report = LnsReport()
+        self.ready = True
 
     def late(self) -> int:
         return int((self.plans.finish > self.limit).sum())
@@ -177,6 +190,10 @@ class NeighbourhoodSearch:
         report.cost_before = self.cost()
         history = [(self.late(), self.cost())]  # after each iteration
         report.stopped = "the deadline"
+        if not self.ready:
+            report.stopped = f"the deadline, during its set-up ({len(self.tasks)} agents)"
+            report.late_after, report.cost_after = report.late_before, report.cost_before
+            return report
         with ThreadPoolExecutor(len(self.tables)) if len(self.tables) > 1 else nullcontext() as pool:
             self._improve(deadline, on_time, history, pool)
         report.late_after = self.late()
@@ -452,6 +469,10 @@ def available_lanes() -> int:
     """Neighbourhoods the refinement replans at once: one per core this process may use, at most ``LANES``."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(LANES, cores))
+
+
+def _past(deadline: float | None) -> bool:
+    return deadline is not None and time.perf_counter() >= deadline
 
 
 def paths_from(cells: np.ndarray, actions: list[list[str]]) -> Paths:

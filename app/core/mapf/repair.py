@@ -88,6 +88,8 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+# more agents than this to refine over a space-time too large for the compiled table: the refinement is skipped
+_PYTHON_LNS_MAX_AGENTS = 2000
 _REFINE_MIN_SECONDS = 0.5  # what follows the first solution gets at least this with a refine share
 
 
@@ -378,6 +380,13 @@ class _Ladder:
     def _improved(
         self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
     ) -> tuple[np.ndarray, list[list[str]]]:
+        movable = list(movable)
+        if len(movable) > _PYTHON_LNS_MAX_AGENTS and not fits(self.index, self.instance.horizon, self.tasks):
+            self.notes.append(
+                f"LNS: skipped, {len(movable)} agents over a space-time too large for the compiled table: the "
+                "Python search's set-up alone takes longer than the time it has at that size"
+            )
+            return cells, actions
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
@@ -389,8 +398,9 @@ class _Ladder:
             self.instance.horizon,
             paths,
             self.rng,
-            movable=list(movable),
+            movable=movable,
             patience=self.patience,
+            deadline=deadline,
         )
         if lns.late() == 0:
             self._on_time()

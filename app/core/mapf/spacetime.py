@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 from numba.typed import List as TypedList
 
-from app.core.grid import GridIndex, Task
+from app.core.grid import GridIndex, Task, TaskBounds
 from app.core.grid import writable_numba_cache as _writable_cache  # noqa: F401  (the kernels' modules import it here)
 from app.core.mapf.astar import PathResult, plan_from_steps
 
@@ -197,8 +197,9 @@ class Fleet:
     (stages x cells), the steps at the goal after the final arrival per stage, its pickups (padded with -1),
     start, goal, trail (see ``TaskBounds``) and lower bound (its cost alone)."""
 
-    def __init__(self, index: GridIndex, tasks: list[Task]):
-        heuristics = [index.heuristic(task) for task in tasks]
+    def __init__(self, index: GridIndex, tasks: list[Task], heuristics: list[TaskBounds] | None = None):
+        if heuristics is None:
+            heuristics = [index.heuristic(task) for task in tasks]
         self.nstages = 1 + max((h.npickups for h in heuristics), default=0)
         self.tables = TypedList([h.table for h in heuristics])
         self.finishes = np.array([[h.finish(s) for s in range(self.nstages)] for h in heuristics], dtype=np.int64)

@@ -44,7 +44,7 @@ from app.core.tensor.scores import (
     residual,
     residual_norms,
 )
-from app.core.tensor.tucker import tucker_hosvd
+from app.core.tensor.tucker import soft_tucker, tucker_hosvd
 
 __all__ = [
     "Analysis",
@@ -408,9 +408,11 @@ def _analyze_without_cp(plans, instance, params: AnalysisParams, reason: str) ->
     actions = action_indices(plan)
     n, horizon = actions.shape
     ids = list(plan.agent_ids)
-    tucker = tucker_hosvd(soft_tensor(actions, params.gamma), params.tucker_ranks)
+    tucker = soft_tucker(actions, params.gamma, params.tucker_ranks, seed=params.seed)
     exact = _exact_part(instance, plan, None, set(), params.seed) if instance is not None else {}
-    return Analysis(
+    # every part is made here with its type: no validation of the N x T positions and actions (at 10,000 agents
+    # tens of millions of items, seconds to check)
+    return Analysis.model_construct(
         cc=None,
         cp_rank=None,
         relative_error=None,

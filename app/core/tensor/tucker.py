@@ -161,3 +161,114 @@ def tucker_hosvd(
         phase_boundaries=[p.start for p in phases[1:]],
         action_types=[[names[i] for i in g] for g in _groups_by_argmax(w)],
     )
+
+
+# ---------------------------------------------------------------- Tucker of a large soft tensor
+
+# Above this many agent-steps the soft tensor is not made: its HOSVD goes through the tensor's structure (below).
+# At 10,000 agents and T = 958 the dense route's Gram matrix of the agent unfolding (6706 x 6706 from 10,000 x
+# 6706) alone takes minutes, and the tensor half a gigabyte.
+LARGE_TUCKER_STEPS = 2_000_000
+_OVERSAMPLE = 10  # extra columns of the randomized range finder
+_POWER_STEPS = 4  # its power iterations: the leading singular values of plan unfoldings are well separated
+
+
+def soft_tucker(
+    actions: np.ndarray,
+    gamma: float,
+    ranks: tuple[int, int, int] | None = None,
+    *,
+    seed: int = 0,
+    action_names: tuple[str, ...] = ACTIONS,
+) -> TuckerResult:
+    r""":func:`tucker_hosvd` of the soft tensor of ``actions`` (N, T), without making it when it is large.
+
+    Up to :data:`LARGE_TUCKER_STEPS` agent-steps this is ``tucker_hosvd(soft_tensor(actions, gamma), ranks)``.
+    Above, the soft tensor is ``low + (gamma - low) H`` with ``H`` one-hot (``N T`` nonzeros), so every unfolding
+    times a matrix costs a sparse product: each factor is found by a seeded randomized range finder (Halko et
+    al. 2011) with power iterations, the core by contracting ``H``'s nonzeros, and the squared error is
+    ``||T||^2 - ||G||^2`` (orthonormal factors). ``singular_values`` then holds the leading ``r_n + 10`` values
+    of each unfolding (estimates from below), and the bound ``||T||^2 - sum_{j <= r_n} sigma_j^2`` per mode,
+    which is then at least the true bound: still an upper bound on the squared error.
+    """
+    from scipy.sparse import csr_matrix
+
+    from app.core.tensor.encoding import K_ACTIONS, soft_tensor
+
+    a = np.asarray(actions, dtype=np.int64)
+    n, horizon = a.shape
+    if n * horizon <= LARGE_TUCKER_STEPS:
+        return tucker_hosvd(soft_tensor(a, gamma), ranks, action_names=action_names)
+    k = K_ACTIONS
+    shape = (n, horizon, k)
+    ranks = default_tucker_ranks(shape) if ranks is None else ranks
+    problem = tucker_rank_problem(ranks, shape)
+    if problem:
+        raise ValueError(problem)
+    ranks = (int(ranks[0]), int(ranks[1]), int(ranks[2]))
+    low = (1.0 - gamma) / (k - 1)
+    high = gamma - low
+    i, t = np.divmod(np.arange(n * horizon), horizon)
+    kk = a.ravel()
+    ones = np.ones(n * horizon)
+    # the agent and timestep unfoldings' one-hot parts (the action unfolding's Gram matrix is made directly)
+    unfoldings = [
+        csr_matrix((ones, (i, t * k + kk)), shape=(n, horizon * k)),
+        csr_matrix((ones, (t, i * k + kk)), shape=(horizon, n * k)),
+    ]
+    norm_sq = n * horizon * (gamma**2 + (k - 1) * low**2)
+    rng = np.random.default_rng(seed)
+    factors, sigmas, bound = [], [], 0.0
+    for mode, r in enumerate(ranks):
+        if mode == 2:  # K rows: the Gram matrix exactly, from the actions' counts
+            counts = np.bincount(kk, minlength=k).astype(float)
+            gram = n * horizon * low**2 + low * high * (counts[:, None] + counts[None, :]) + high**2 * np.diag(counts)
+            values, vectors = np.linalg.eigh(gram)
+            order = np.argsort(values, kind="stable")[::-1]
+            left, sig = vectors[:, order[:r]], np.sqrt(np.clip(values[order], 0.0, None))
+        else:
+            left, sig = _randomized_left(unfoldings[mode], low, high, r, rng)
+        factors.append(_fix_signs(left))
+        sigmas.append(sig)
+        bound += max(0.0, norm_sq - float(np.sum(sig[:r] ** 2)))
+    u, v, w = factors
+    # G = low (U^T 1) o (V^T 1) o (W^T 1) + high sum_{i,t} U[i] o V[t] o W[a_it]
+    core = low * np.einsum("p,q,s->pqs", u.sum(axis=0), v.sum(axis=0), w.sum(axis=0))
+    for s in range(ranks[2]):
+        core[:, :, s] += high * (u.T @ (w[a, s] @ v))
+    sq = max(0.0, norm_sq - float(np.sum(core**2)))
+    names = action_names if len(action_names) == k else tuple(str(j) for j in range(k))
+    phases = _segments(np.argmax(np.abs(v), axis=1))
+    return TuckerResult(
+        core=core,
+        factors=(u, v, w),
+        ranks=ranks,
+        relative_error=float(np.sqrt(sq / norm_sq)),
+        squared_error=sq,
+        error_bound=bound,
+        singular_values=(sigmas[0], sigmas[1], sigmas[2]),
+        roles=_groups_by_argmax(u),
+        phases=phases,
+        phase_boundaries=[p.start for p in phases[1:]],
+        action_types=[[names[j] for j in g] for g in _groups_by_argmax(w)],
+    )
+
+
+def _randomized_left(h, low: float, high: float, r: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The ``r`` leading left singular vectors of ``A = low J + high h`` (``J`` all ones, ``h`` sparse) and its
+    leading singular values, by a randomized range finder with power iterations, products through ``h`` only."""
+    m, cols = h.shape
+    width = min(r + _OVERSAMPLE, m, cols)
+
+    def times(x: np.ndarray) -> np.ndarray:  # A x
+        return low * np.broadcast_to(x.sum(axis=0), (m, x.shape[1])) + high * (h @ x)
+
+    def transposed_times(y: np.ndarray) -> np.ndarray:  # A^T y
+        return low * np.broadcast_to(y.sum(axis=0), (cols, y.shape[1])) + high * (h.T @ y)
+
+    q, _ = np.linalg.qr(times(rng.standard_normal((cols, width))))
+    for _ in range(_POWER_STEPS):
+        z, _ = np.linalg.qr(transposed_times(q))
+        q, _ = np.linalg.qr(times(z))
+    left, sigma, _ = np.linalg.svd(transposed_times(q).T, full_matrices=False)
+    return (q @ left)[:, :r], sigma
