@@ -210,12 +210,10 @@ def find_conflicts(positions: np.ndarray, agent_ids: list[str] | tuple[str, ...]
         return []
     width = int(positions[..., 0].max()) + 1
     i, j, t, is_swap = conflict_pairs(positions[..., 1] * width + positions[..., 0])
+    kinds = ("vertex", "swap")
     x, y = positions[i, t, 0], positions[i, t, 1]
-    # built from checked arrays: no validation (it took a fifth of a second per 5000 conflicts)
     return [
-        Conflict.model_construct(
-            kind="swap" if k else "vertex", agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy)
-        )
+        Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
         for k, a, b, tt, cx, cy in zip(*(v.tolist() for v in (is_swap, i, j, t, x, y)))
     ]
 
