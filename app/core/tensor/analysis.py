@@ -236,8 +236,11 @@ def _exact_part(
         i, j = sorted((index[c.agents[0]], index[c.agents[1]]))
         return (i, j, c.action_timestep)
 
-    vertex = {key(c) for c in sim.conflicts if c.kind == "vertex"}
-    actual = {key(c) for c in sim.conflicts}
+    metrics = None
+    if rho is not None:  # the residual detector's precision and recall against the exact conflicts
+        vertex = {key(c) for c in sim.conflicts if c.kind == "vertex"}
+        actual = {key(c) for c in sim.conflicts}
+        metrics = detector_metrics(detected, actual, rho, vertex, seed=seed)
     grid = instance.grid
     occupancy = occupancy_vertex_conflicts(sim.positions, grid.width, grid.height)
     return dict(
@@ -251,7 +254,7 @@ def _exact_part(
         makespan=sim.makespan,
         positions=sim.positions.tolist(),
         occupancy_vertex_conflicts=len(occupancy),
-        detector=detector_metrics(detected, actual, rho, vertex, seed=seed) if rho is not None else None,
+        detector=metrics,
     )
 
 
