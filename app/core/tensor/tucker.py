@@ -167,8 +167,8 @@ def tucker_hosvd(
 
 # Above this many agent-steps the soft tensor is not made: its HOSVD goes through the tensor's structure (below).
 # At 10,000 agents and T = 958 the dense route's Gram matrix of the agent unfolding (6706 x 6706 from 10,000 x
-# 6706) alone takes minutes, and the tensor half a gigabyte.
-LARGE_TUCKER_STEPS = 2_000_000
+# 6706) alone takes minutes, and the tensor half a gigabyte; at 1000 agents and T = 129, 0.5 s against 0.11 s.
+LARGE_TUCKER_STEPS = 100_000
 _OVERSAMPLE = 10  # extra columns of the randomized range finder
 _POWER_STEPS = 4  # its power iterations: the leading singular values of plan unfoldings are well separated
 
