@@ -8,6 +8,8 @@ that moves an agent from ``pos(t-1)`` to ``pos(t)``; it is the paper's timestep 
 
 from __future__ import annotations
 
+import gc
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -42,7 +44,7 @@ from app.core.tensor.scores import (
     residual,
     residual_norms,
 )
-from app.core.tensor.tucker import tucker_hosvd
+from app.core.tensor.tucker import soft_tucker, tucker_hosvd
 
 __all__ = [
     "Analysis",
@@ -234,8 +236,11 @@ def _exact_part(
         i, j = sorted((index[c.agents[0]], index[c.agents[1]]))
         return (i, j, c.action_timestep)
 
-    vertex = {key(c) for c in sim.conflicts if c.kind == "vertex"}
-    actual = {key(c) for c in sim.conflicts}
+    metrics = None
+    if rho is not None:  # the residual detector's precision and recall against the exact conflicts
+        vertex = {key(c) for c in sim.conflicts if c.kind == "vertex"}
+        actual = {key(c) for c in sim.conflicts}
+        metrics = detector_metrics(detected, actual, rho, vertex, seed=seed)
     grid = instance.grid
     occupancy = occupancy_vertex_conflicts(sim.positions, grid.width, grid.height)
     return dict(
@@ -249,7 +254,7 @@ def _exact_part(
         makespan=sim.makespan,
         positions=sim.positions.tolist(),
         occupancy_vertex_conflicts=len(occupancy),
-        detector=detector_metrics(detected, actual, rho, vertex, seed=seed) if rho is not None else None,
+        detector=metrics,
     )
 
 
@@ -378,10 +383,24 @@ def _analysis_and_end(
     params = AnalysisParams(**{**(params.model_dump() if params else {}), **overrides})
     # One BLAS thread: the matrices here are small (at most a few hundred columns), where more threads only
     # add synchronisation, and on a busy machine OpenBLAS's spinning threads slow the analysis down.
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), _collector_paused():
         if skip_cp is not None:
             return _analyze_without_cp(plans, instance, params, skip_cp), warm_start
         return _analyze(plans, instance, params, warm_start, budget, cp_factors)
+
+
+@contextmanager
+def _collector_paused():
+    """No cyclic garbage collection while an analysis runs: its positions, plans and conflicts are hundreds of
+    thousands of small lists and tuples that form no cycle, and the collections their allocation set off took
+    half of the analysis of 1000 agents. The collector is enabled again after (when it was on)."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _analyze_without_cp(plans, instance, params: AnalysisParams, reason: str) -> Analysis:
@@ -392,9 +411,11 @@ def _analyze_without_cp(plans, instance, params: AnalysisParams, reason: str) ->
     actions = action_indices(plan)
     n, horizon = actions.shape
     ids = list(plan.agent_ids)
-    tucker = tucker_hosvd(soft_tensor(actions, params.gamma), params.tucker_ranks)
+    tucker = soft_tucker(actions, params.gamma, params.tucker_ranks, seed=params.seed)
     exact = _exact_part(instance, plan, None, set(), params.seed) if instance is not None else {}
-    return Analysis(
+    # every part is made here with its type: no validation of the N x T positions and actions (at 10,000 agents
+    # tens of millions of items, seconds to check)
+    return Analysis.model_construct(
         cc=None,
         cp_rank=None,
         relative_error=None,
