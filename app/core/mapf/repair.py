@@ -17,12 +17,14 @@ Strategies (``SolveConfig.repair``):
      on it), and that larger set is replanned, the blocked ones first, one round per window, as long as it
      is at most half of the agents;
   3. ``lacam``: everyone, with LaCAM's first solution (:mod:`app.core.mapf.lacam`; when it leaves agents
-     unfinished at the horizon, other seeds are tried in half of the time left and the one leaving the fewest
-     kept; without a solution before the deadline, its conflict-free prefix to the configuration within the
-     horizon with the most tasks done, then the fewest steps left). It is cut at the horizon: the agents it
-     leaves unfinished there are late for the refinement. Then, in at most ``_LNS2_SHARE`` of the time left,
-     ``lns2``: the collision repair of :mod:`app.core.mapf.collision_repair` (prioritized planning, then
-     MAPF-LNS2's repair of the collisions of the agents it leaves without a path), given up
+     unfinished at a hard horizon, other seeds are tried in half of the time left and the one leaving the
+     fewest kept; without a solution before the deadline, its conflict-free prefix to the configuration within
+     the horizon with the most tasks done, then the fewest steps left). It is cut at a hard horizon: the agents
+     it leaves unfinished there are late for the refinement. A soft horizon follows it instead: the steps
+     after it plan to its length and a tenth more, however long or short the derived horizon was. Then, in
+     at most ``_LNS2_SHARE`` of the time left, ``lns2``: the collision repair of
+     :mod:`app.core.mapf.collision_repair` (prioritized planning, then MAPF-LNS2's repair of the collisions
+     of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
      reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
      method is then ``lns2``). Then the anytime large neighbourhood search of
@@ -73,6 +75,7 @@ _CBS_SHARE = 0.5  # of the time limit, when the ladder may still follow
 _LOCAL_SHARE = 0.3  # of what is left, for the local and neighbourhood steps before LaCAM
 _LACAM_RESTARTS = 8  # seeds tried for a LaCAM solution within the horizon
 _RESTART_SHARE = 0.5  # of the time left after the first, for those restarts (the rest is the refinement's)
+_SOFT_ROOM = 0.1  # a soft horizon becomes LaCAM's solution length and this share of it more
 _LOCAL_GIVE_UP = 0.02  # share of the agents (at least 4) left without a path that ends the local step
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
@@ -127,7 +130,10 @@ def repair(
     up to their last action that is not a wait; ``report.fits_horizon`` says whether they are within it."""
     outcome = _repair(instance, plans, strategy, time_limit, seed, patience)
     longest = max(len(row) for row in outcome.plans.values())
-    if longest <= instance.horizon:
+    if longest < instance.horizon:  # planned to a soft horizon fitted to a shorter plan: the agents wait after it
+        padded = {aid: row + ["wait"] * (instance.horizon - len(row)) for aid, row in outcome.plans.items()}
+        return RepairOutcome(padded, outcome.report, outcome.first_solution_seconds)
+    if longest == instance.horizon:
         return outcome
     end = max(instance.horizon, max(_last_action(row) for row in outcome.plans.values()))
     final = {aid: row[:end] for aid, row in outcome.plans.items()}  # the waits after everyone's last action
@@ -274,8 +280,10 @@ class _Ladder:
         tries = 1
         restarts_until = time.perf_counter() + (deadline - time.perf_counter()) * _RESTART_SHARE
         cannot = len(self.problem.too_long())  # even in the problem planned (without the hopeless' pickups)
+        # a soft horizon follows the plan (below): the first solution is kept as it is, however long
         while (
-            found.complete
+            not self.instance.horizon_soft
+            and found.complete
             and self._unfinished(found) > cannot
             and tries < _LACAM_RESTARTS
             and time.perf_counter() < restarts_until
@@ -286,11 +294,15 @@ class _Ladder:
             if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt
         self.notes.append(self._lacam_note(found, tries))
-        if self.instance.horizon_soft and found.complete and found.steps > horizon:
-            # a soft horizon follows the plan: T becomes the solution's length for the steps after it
-            horizon = found.steps
+        if self.instance.horizon_soft and found.complete:
+            # a soft horizon follows the plan: T becomes the solution's length and a tenth (room for the
+            # refinement's detours) for the steps after it, shorter or longer than the derived estimate; their
+            # tables and searches shrink with it (repair() pads shorter plans back to the instance's horizon)
+            fitted = max(1, found.steps + int(found.steps * _SOFT_ROOM))
+            if found.steps > horizon:
+                self.notes.append(f"the horizon is soft: the plans may take {fitted} steps")
+            horizon = fitted if found.steps > horizon else min(horizon, fitted)
             self.instance = self.instance.model_copy(update={"horizon": horizon})
-            self.notes.append(f"the horizon is soft: the plans may take {horizon} steps")
         cells, actions = found.cells[:, : horizon + 1], [row[:horizon] for row in found.actions]
         if found.steps < horizon:  # agents wait after the last configuration
             cells = np.concatenate([cells, np.repeat(cells[:, -1:], horizon - found.steps, axis=1)], axis=1)
