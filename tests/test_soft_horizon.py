@@ -53,8 +53,10 @@ def test_the_repair_of_a_soft_horizon_returns_the_longer_plan_that_solves_it():
     stuck = repair(hard, STRAIGHT, strategy="lacam", time_limit=5)
     assert not stuck.report.solved and all(len(row) == 4 for row in stuck.plans.values())
     assert stuck.report.fits_horizon
+    assert "seeds" in stuck.report.message  # a hard horizon: other seeds were tried to fit within it
     outcome = repair(soft, STRAIGHT, strategy="lacam", time_limit=5)
     assert outcome.report.solved and not outcome.report.fits_horizon
+    assert "seeds" not in outcome.report.message  # a soft one: LaCAM's first solution is kept as it is
     steps = {len(row) for row in outcome.plans.values()}
     assert len(steps) == 1 and steps.pop() > 4
     assert outcome.plans["a"][-1] != "wait" or outcome.plans["b"][-1] != "wait"  # no waits after the last action
