@@ -18,7 +18,7 @@ PATH`` to its ``main`` binary) gets the same map, scenario, agent count and time
 ``comp_time_initial_solution``, ``cost_initial_solution`` and ``soc`` (the same sum of costs and lower bound).
 
     python bench/lacam_scale.py --data ../shared/data/movingai [--lacam3 PATH] [--time-limit 10]
-                                [--maps random-64-64-10,...] [--big 5000:65,10000:240] [--out FILE]
+                                [--maps random-64-64-10,...|all] [--big 5000:65,10000:240] [--out FILE]
                                 [--ablation random-64-64-10,...]
 
 Writes ``docs/results/bench_lacam_scale.json`` and ``docs/results/bench_lacam_scale.md``.
@@ -174,6 +174,17 @@ def lacam3(binary: str, data: str, map_name: str, scen: str, agents: int, time_l
     }
 
 
+def every_map(data: str, agents: int) -> list[str]:
+    """The maps of the folder whose random-1 scenario has at least ``agents`` agents, by name."""
+    maps = []
+    for scen in sorted(Path(data).glob("*-random-1.scen")):
+        name = scen.name.removesuffix("-random-1.scen")
+        lines = sum(1 for line in scen.read_text().splitlines()[1:] if line.strip())
+        if lines >= agents and (Path(data) / f"{name}.map").exists():
+            maps.append(name)
+    return maps
+
+
 def goal(name: str, met: bool, measured: str) -> dict:
     print(f"[{'met' if met else 'MISSED'}] {name}: {measured}", flush=True)
     return {"goal": name, "met": met, "measured": measured}
@@ -188,7 +199,12 @@ def main() -> int:
     parser.add_argument("--data", required=True, help="the folder of the MovingAI maps and scenarios")
     parser.add_argument("--lacam3", help="lacam3's main binary, run alongside on the same instances")
     parser.add_argument("--time-limit", type=float, default=10.0, help="seconds for each 1000-agent case")
-    parser.add_argument("--maps", default=",".join(MAPS), help="comma-separated maps (their random-1 scenario)")
+    parser.add_argument(
+        "--maps",
+        default=",".join(MAPS),
+        help="comma-separated maps (their random-1 scenario), or 'all': every map of --data whose random-1 "
+        "scenario has --agents agents",
+    )
     parser.add_argument("--agents", type=int, default=AGENTS)
     parser.add_argument(
         "--big", default="5000:65,10000:240", help=f"agents:seconds of {BIG_SCEN} ('' for none), each a goal"
@@ -205,7 +221,8 @@ def main() -> int:
         return 0
     data = str(Path(args.data).resolve())
     rows, goals = [], []
-    cases = [(m, f"{m}-random-1", args.agents, args.time_limit) for m in args.maps.split(",") if m]
+    maps = every_map(data, args.agents) if args.maps == "all" else [m for m in args.maps.split(",") if m]
+    cases = [(m, f"{m}-random-1", args.agents, args.time_limit) for m in maps]
     for part in (p for p in args.big.split(",") if p.strip()):
         agents, seconds = part.split(":")
         cases.append((BIG_MAP, BIG_SCEN, int(agents), float(seconds)))

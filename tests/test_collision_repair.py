@@ -11,6 +11,7 @@ from test_lacam import check, plans_of, small_instances, with_pickups
 from app.core.domain import parse_instance
 from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
+from app.core.mapf import repair as repair_module
 from app.core.mapf.astar import plan_path
 from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import LacamProblem
@@ -93,6 +94,15 @@ def test_repair_hands_the_collision_repairs_plan_to_the_refinement_when_cheaper(
     assert outcome.report.method == "lns2", outcome.report.message
     failed = re.search(r"collision repair: (\d+) agents without a path", outcome.report.message)
     assert failed and int(failed.group(1)) > 0, outcome.report.message
+
+
+def test_repair_skips_the_collision_repair_above_its_agent_limit(monkeypatch):
+    monkeypatch.setattr(repair_module, "_LNS2_MAX_AGENTS", 100)
+    instance = load_shipped_movingai("random-32-32-20", 200)
+    outcome = repair(instance, independent_plans(instance), time_limit=5.0, patience=10)
+    assert check(instance, outcome.plans).success, outcome.report.message
+    assert outcome.report.method == "lacam", outcome.report.message
+    assert "collision repair: skipped, more than 100 agents" in outcome.report.message
 
 
 def test_with_pickups_the_collision_repair_keeps_their_order():

@@ -27,10 +27,10 @@ Strategies (``SolveConfig.repair``):
      of the agents it leaves without a path), given up
      as soon as more than ``_LNS2_MAX_FAILED`` of the agents find no path in its prioritized pass; when it
      reaches a conflict-free plan within the horizon cheaper than LaCAM's, that plan goes on (the report's
-     method is then ``lns2``). Then the anytime large neighbourhood search of
-     :mod:`app.core.mapf.neighbourhood_search` while time is left: it brings agents that finish after the
-     horizon back within it and lowers the sum of costs, and stops early when it stagnates (``patience``
-     neighbourhoods gaining under 0.2%).
+     method is then ``lns2``; above ``_LNS2_MAX_AGENTS`` agents it is skipped). Then the anytime large
+     neighbourhood search of :mod:`app.core.mapf.neighbourhood_search` while time is left: it brings agents
+     that finish after the horizon back within it and lowers the sum of costs, and stops early when it
+     stagnates (``patience`` neighbourhoods gaining under 0.2%).
 
 - ``cbs``: CBS first whatever the size (its budget is the whole time limit minus a share kept for the
   ladder), then the ladder. This is the compatible meaning of the old setting, with the ladder instead of
@@ -91,6 +91,9 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+# above this many agents the collision repair is skipped: it reached no conflict-free plan at 400 agents
+# (docs/notes/repair-and-refinement.md) nor on any 1000-agent benchmark scenario (docs/decisions.md)
+_LNS2_MAX_AGENTS = 500
 
 
 @dataclass(frozen=True)
@@ -339,6 +342,9 @@ class _Ladder:
     def _collision_repair(self, deadline: float) -> tuple[np.ndarray, list[list[str]]] | None:
         """MAPF-LNS2 (:mod:`app.core.mapf.collision_repair`) in a share of the time left, when few enough agents
         find no path in its prioritized pass: its conflict-free plan within the horizon (cells, actions), or None."""
+        if len(self.tasks) > _LNS2_MAX_AGENTS:
+            self.notes.append(f"collision repair: skipped, more than {_LNS2_MAX_AGENTS} agents")
+            return None
         if not fits(self.index, self.instance.horizon, self.tasks):
             self.notes.append(
                 "collision repair: skipped, the grid's cells times the horizon are too many for its table"
