@@ -46,7 +46,7 @@ _FIRST_ROWS = 256  # nodes a search has room for at first (a power of two; grown
 _FIRST_BUDGET = 16  # iterations of the first call of the compiled search
 _CALL_SECONDS = 0.01  # the compiled search runs about this long per call: the deadline is checked between calls
 _BOUNDED_SHARE = 0.5  # of the time limit, for the search of a solution within the horizon
-_SCATTER_SHARE = 0.25  # of the time to the deadline at most, for the scatter (lacam3 gives it half)
+_SCATTER_SHARE = 0.5  # of the time to the deadline at most, for the scatter (as lacam3; docs/decisions.md)
 DEFAULT_MEMORY = 400_000_000  # bytes of high-level nodes a search may hold (the node limit follows from it)
 
 

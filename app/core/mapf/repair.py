@@ -133,10 +133,7 @@ def repair(
     up to their last action that is not a wait; ``report.fits_horizon`` says whether they are within it."""
     outcome = _repair(instance, plans, strategy, time_limit, seed, patience)
     longest = max(len(row) for row in outcome.plans.values())
-    if longest < instance.horizon:  # planned to a soft horizon fitted to a shorter plan: the agents wait after it
-        padded = {aid: row + ["wait"] * (instance.horizon - len(row)) for aid, row in outcome.plans.items()}
-        return RepairOutcome(padded, outcome.report, outcome.first_solution_seconds)
-    if longest == instance.horizon:
+    if longest <= instance.horizon:
         return outcome
     end = max(instance.horizon, max(_last_action(row) for row in outcome.plans.values()))
     final = {aid: row[:end] for aid, row in outcome.plans.items()}  # the waits after everyone's last action
@@ -300,7 +297,7 @@ class _Ladder:
         if self.instance.horizon_soft and found.complete:
             # a soft horizon follows the plan: T becomes the solution's length and a tenth (room for the
             # refinement's detours) for the steps after it, shorter or longer than the derived estimate; their
-            # tables and searches shrink with it (repair() pads shorter plans back to the instance's horizon)
+            # tables and searches shrink with it (the outcome pads shorter plans back to the instance's horizon)
             fitted = max(1, found.steps + int(found.steps * _SOFT_ROOM))
             if found.steps > horizon:
                 self.notes.append(f"the horizon is soft: the plans may take {fitted} steps")
@@ -500,6 +497,10 @@ class _Ladder:
     def outcome(self, started: float) -> RepairOutcome:
         best = self.best
         solved = best.sim.success
+        plans = best.plans
+        length = len(next(iter(self.given.values())))  # the horizon given (a soft one may have been fitted since)
+        if len(next(iter(plans.values()))) < length:  # planned to a soft horizon fitted to a shorter plan
+            plans = {aid: row + ["wait"] * (length - len(row)) for aid, row in plans.items()}
         message = "; ".join(self.notes)
         if not solved:
             message += (
@@ -510,7 +511,7 @@ class _Ladder:
         return repair_outcome(
             self.instance,
             self.given,
-            best.plans,
+            plans,
             self.before.sum_of_costs,
             best.method,
             started,
