@@ -17,7 +17,7 @@ from fastapi.openapi.utils import get_openapi
 from app.core.mapf.repair import warm_up
 from app.llm.budget import make_budget_directory
 from app.llm.profiles import load_profiles, read_environment
-from app.service.compute import AnalysisPool
+from app.service.compute import AnalysisPool, FigurePool
 from app.service.db import check_schema, libpq_url, make_engine, upgrade_database
 from app.service.deps import Services
 from app.service.errors import ErrorResponse, install_error_handlers
@@ -84,7 +84,7 @@ async def lifespan(app: FastAPI):
             settings.analysis_timeout,
             observe=lambda seconds, outcome: metrics.analysis_duration.labels(outcome).observe(seconds),
         )
-        figure_pool = AnalysisPool(settings.analysis_workers, settings.analysis_timeout)
+        figure_pool = FigurePool(settings.analysis_workers, settings.analysis_timeout)
         analysis.warm_up()
         figure_pool.warm_up()
         # the compiled searches into their disk cache (seconds the first time), so the jobs' processes load them

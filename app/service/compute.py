@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import itertools
 import time
+import zlib
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -20,7 +23,7 @@ import orjson
 
 from app.api_models import Detail
 from app.core.domain import DEFAULT_LIMITS, DomainError, Instance, Limits, parse_instance, parse_joint_plan
-from app.core.models import Analysis, Conflict, RepairReport
+from app.core.models import Analysis, RepairReport
 from app.core.tensor.analysis import analyze
 from app.service import figures
 from app.service.models import IterationSummary
@@ -73,44 +76,118 @@ def analysis_figures_to_json(
     )
 
 
-@functools.lru_cache(maxsize=2)
-def _stored_analysis(document: bytes) -> Analysis:
-    """A stored Analysis, validated once per worker: the panels of one iteration come in a burst and a 200-agent
-    analysis takes longer to validate than to draw (stored analyses never change, so their bytes are the key)."""
-    return Analysis.model_validate_json(document)
-
-
 @functools.lru_cache(maxsize=4)
 def _stored_instance(document: bytes) -> Instance:
-    """A job's instance, parsed once per worker (hundreds of agents take tens of milliseconds to check)."""
+    """A job's instance, parsed once per worker (thousands of agents take a quarter of a second to check)."""
     return parse_instance(orjson.loads(document), limits=None)
+
+
+AnalysisKey = tuple[str, str]  # (job id, version): one stored analysis, which never changes
+FieldKey = tuple[str, str, str]  # (job id, version, field name)
+
+
+class FieldsMissing(Exception):  # noqa: N818 (a request for more, not an error)
+    """This worker has not read these fields of stored analyses yet: read them and call again with them."""
+
+    def __init__(self, fields: list[FieldKey]):
+        super().__init__(fields)
+        self.fields = fields
+
+
+# Decoded fields of stored analyses, the last few kept: the panels of one iteration come in a burst and share
+# fields (the grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes.
+_FIELDS: OrderedDict[FieldKey, Any] = OrderedDict()
+_FIELDS_KEPT = 32
+
+
+def _decoded(wanted: list[FieldKey], texts: dict[FieldKey, bytes]) -> dict[FieldKey, Any]:
+    """The ``wanted`` fields decoded: kept from before, or from ``texts``; raises FieldsMissing for those in
+    neither. Every field of ``texts`` is decoded and kept."""
+    missing = [field for field in wanted if field not in _FIELDS and field not in texts]
+    if missing:
+        raise FieldsMissing(missing)
+    for field in texts:
+        _field(field, texts)
+    return {field: _field(field, texts) for field in wanted}
+
+
+def _field(field: FieldKey, texts: dict[FieldKey, bytes]) -> Any:
+    if field in _FIELDS:
+        _FIELDS.move_to_end(field)
+        return _FIELDS[field]
+    job_id, version, name = field
+    n_agents = len(_field((job_id, version, "agent_ids"), texts)) if name in figures.ARRAY_FIELDS else 0
+    value = _FIELDS[field] = figures.decode_field(name, texts[field], n_agents)
+    while len(_FIELDS) > _FIELDS_KEPT:
+        _FIELDS.popitem(last=False)
+    return value
+
+
+def figure_fields(
+    name: str, agent: str | None, analysis: AnalysisKey | None, history: list[tuple[int, AnalysisKey]]
+) -> list[FieldKey]:
+    """The stored fields the figure ``name`` reads: those of its analysis, and the exact conflicts of every
+    iteration in ``history`` when it counts them."""
+    spec = figures.FIGURES[name]
+    wanted = [(*analysis, field) for field in spec.fields(agent)] if analysis else []
+    if spec.history:
+        wanted += [(*key, "conflicts") for _, key in history]
+    return wanted
+
+
+def fields_to_read(
+    name: str, agent: str | None, analysis: AnalysisKey | None, history: list[tuple[int, AnalysisKey]]
+) -> list[FieldKey]:
+    """What to read for a worker that lacks fields of the figure ``name``: all of them, for whichever worker
+    runs the figure next, and the light fields of its analysis, which the other panels read."""
+    light = [(*analysis, field) for field in figures.LIGHT_READS] if analysis else []
+    return list(dict.fromkeys([*figure_fields(name, agent, analysis, history), *light]))
 
 
 def figure_to_json(
     name: str,
-    analysis: bytes | None,
-    instance: dict,
+    analysis: AnalysisKey | None,
+    history: list[tuple[int, AnalysisKey]],
+    texts: dict[FieldKey, bytes],
+    instance: bytes,
     summaries: list[dict],
     repair: dict | None,
     selected: int | None,
     agent: str | None = None,
-    history: list[tuple[int, list[dict]]] | None = None,
 ) -> bytes:
-    """One figure of a stored run, encoded. ``analysis`` is the stored Analysis JSON as read from the database
-    (validated here, in the worker); ``history`` the stored iterations' exact conflicts. Raises FigureError when
-    the data cannot make the figure."""
-    inputs = figures.FigureInputs(
-        analysis=_stored_analysis(analysis) if analysis is not None else None,
-        instance=_stored_instance(figures.encode_json(instance)),
+    """One figure of a stored run, encoded. ``analysis`` names the stored analysis the figure draws (None for a
+    figure without one), ``history`` every stored iteration's (number, analysis); ``texts`` are fields of them
+    as stored JSON, read for this call: raises FieldsMissing, naming them, for the fields the figure reads
+    (:func:`figure_fields`) that this worker has neither been given nor kept. ``instance`` is the job's instance
+    JSON. Raises FigureError when the data cannot make the figure."""
+    inputs = figure_inputs(name, analysis, history, texts, instance, summaries, repair, selected, agent)
+    return figures.encode_json(figures.build_figure(name, inputs))
+
+
+def figure_inputs(
+    name: str,
+    analysis: AnalysisKey | None,
+    history: list[tuple[int, AnalysisKey]],
+    texts: dict[FieldKey, bytes],
+    instance: bytes,
+    summaries: list[dict],
+    repair: dict | None,
+    selected: int | None,
+    agent: str | None = None,
+) -> figures.FigureInputs:
+    """What :func:`figure_to_json` builds the figure from, decoded."""
+    decoded = _decoded(figure_fields(name, agent, analysis, history), texts)
+    fields = {field[2]: value for field, value in decoded.items() if analysis and field[:2] == analysis}
+    spec = figures.FIGURES[name]
+    return figures.FigureInputs(
+        analysis=figures.stored_analysis(fields) if spec.analysis else None,
+        instance=_stored_instance(instance),
         iterations=[IterationSummary.model_validate(s) for s in summaries],
         selected=selected,
         repair=RepairReport.model_validate(repair) if repair else None,
         agent=agent,
-        history=[
-            (number, [Conflict.model_validate(c) for c in conflicts or []]) for number, conflicts in history or []
-        ],
+        history=[(number, decoded[(*key, "conflicts")] or []) for number, key in history] if spec.history else [],
     )
-    return figures.encode_json(figures.build_figure(name, inputs))
 
 
 _STARTER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="worker-start")
@@ -223,3 +300,26 @@ class AnalysisPool:
         self._executor.shutdown(wait=False, cancel_futures=True)
         if self._lifeline is not None:
             self._lifeline.close()
+
+
+class FigurePool:
+    """The figure workers: ``workers`` processes (or one thread for 0), where the calls for one stored analysis
+    always go to the same one, which keeps what it decoded of it (see :func:`figure_to_json`); calls for no
+    analysis take turns."""
+
+    def __init__(self, workers: int, timeout: float | None = None):
+        self._pools = [AnalysisPool(1 if workers else 0, timeout) for _ in range(max(workers, 1))]
+        self._turn = itertools.count()
+
+    def warm_up(self) -> None:
+        for pool in self._pools:
+            pool.warm_up()
+
+    async def run(self, key: AnalysisKey | None, function: Callable[..., bytes], *args: Any) -> bytes:
+        """``function(*args)`` in the worker of the stored analysis ``key``."""
+        shard = next(self._turn) if key is None else zlib.crc32("\0".join(key).encode())
+        return await self._pools[shard % len(self._pools)].run(function, *args)
+
+    def close(self) -> None:
+        for pool in self._pools:
+            pool.close()

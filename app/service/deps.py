@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 from fastapi import Depends, Path, Request
 
-from app.service.compute import AnalysisPool
+from app.service.compute import AnalysisPool, FigurePool
 from app.service.errors import not_found
 from app.service.events import JobEvents
 from app.service.metrics import Metrics
@@ -32,7 +32,7 @@ class Services:
     events: JobEvents
     runner: JobRunner | QueueClient  # the embedded runner, or the distributed queue: the same methods
     analysis: AnalysisPool
-    figures: AnalysisPool
+    figures: FigurePool
     metrics: Metrics
     # the health check's own thread: it must not wait behind the requests' database work
     _health_thread: ThreadPoolExecutor = field(

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
+import orjson
 from sqlalchemy import Engine, Text, case, cast, delete, func, or_, text, update
 from sqlalchemy.orm import defer
 from sqlmodel import Session, col, select
@@ -33,11 +35,26 @@ from app.service.models import (
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
+# what figure_job() leaves out of a job's row (the instance is read as text instead); touching them raises
+_FIGURE_JOB = [
+    defer(column, raiseload=True) for column in (Job.final_plans, Job.final_conflicts, Job.final_analysis, Job.instance)
+]
 JOB_CHANGES = "tensor_coord_job_changes"  # the PostgreSQL NOTIFY channel; the payload is a job id
 
 
 def _running_attempt(job_id: str, attempt: int) -> tuple:
     return Job.id == job_id, Job.status == JobStatus.running.value, Job.attempts == attempt
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """A job as its figures read it: ``job`` without its plans, conflicts, analyses and instance (touching
+    those raises), the instance as its stored JSON, its agent ids, and whether it has final plans."""
+
+    job: Job
+    instance: bytes
+    agent_ids: list[str]
+    has_final_plans: bool
 
 
 @dataclass
@@ -598,6 +615,46 @@ class Repository:
             session.exec(update(Job).where(Job.id == job_id).values(final_analysis=json.loads(document)))
             session.commit()
         return document
+
+    # ------------------------------------------------------------ the figures' light reads
+
+    def figure_job(self, job_id: str) -> FigureJob | None:
+        """What the figures of a job read of its row: the job without its plans, conflicts and analyses (those
+        columns are not read), its instance as stored JSON and its agent ids."""
+        with self._session() as session:
+            query = select(Job, cast(Job.instance, Text)).options(*_FIGURE_JOB).where(Job.id == job_id)
+            row = session.exec(query).first()
+        if row is None:
+            return None
+        job, instance = row
+        agent_ids = [agent["id"] for agent in orjson.loads(instance)["agents"]]
+        # final plans are stored with the job's success, and only then (record_result)
+        return FigureJob(job, instance.encode(), agent_ids, job.status == JobStatus.succeeded.value)
+
+    def iteration_versions(self, job_id: str) -> dict[int, str]:
+        """Per stored iteration, what tells this stored version of it from another (it is stored again when a
+        job resumes): what the figure workers keep what they read of it by."""
+        with self._session() as session:
+            rows = session.exec(
+                select(Iteration.number, Iteration.id, Iteration.created_at).where(Iteration.job_id == job_id)
+            ).all()
+        return {number: f"{row_id}:{created.isoformat()}" for number, row_id, created in rows}
+
+    def analysis_fields(self, job_id: str, number: int | None, names: Iterable[str]) -> dict[str, bytes] | None:
+        """The named top-level fields of one stored Analysis (iteration ``number``, or the final plans' for
+        None), each as its JSON text, not decoded: the database picks them out of the document, so a figure
+        reads only what it draws. A field the document lacks is ``b"null"``; None when there is no such
+        analysis."""
+        names = ["agent_ids", *(name for name in names if name != "agent_ids")]
+        if number is None:
+            column, where = Job.final_analysis, (Job.id == job_id,)
+        else:
+            column, where = Iteration.analysis, (Iteration.job_id == job_id, Iteration.number == number)
+        with self._session() as session:
+            row = session.exec(select(*(cast(column[name], Text) for name in names)).where(*where)).first()
+        if row is None or row[0] in (None, "null"):
+            return None
+        return {name: b"null" if text is None else text.encode() for name, text in zip(names, row, strict=True)}
 
 
 def _encoded(text: str | None) -> bytes | None:

@@ -27,13 +27,16 @@ from app.core.domain import Instance
 from app.core.models import Analysis
 from app.service.figures import conflicts, convergence, grid, plan, rank, tensor, tucker
 from app.service.figures.base import PALETTE_SIZE, Figure, FigureError, FigureInputs, agent_color, agent_colors
+from app.service.figures.stored import ARRAY_FIELDS, BASE_READS, decode_field, stored_analysis
 
 __all__ = [
     "AGENT_FIGURES",
     "FIGURE_NAMES",
+    "LIGHT_READS",
     "FIGURES",
     "NEEDS_HISTORY",
     "PALETTE_SIZE",
+    "ARRAY_FIELDS",
     "SPECS",
     "WITHOUT_ANALYSIS",
     "Figure",
@@ -43,6 +46,8 @@ __all__ = [
     "agent_color",
     "agent_colors",
     "all_figures",
+    "decode_field",
+    "stored_analysis",
     "build_figure",
     "encode_json",
     "figure_json",
@@ -55,27 +60,50 @@ Builder = Callable[[FigureInputs], Figure]
 class FigureSpec:
     """One figure: ``build`` makes it; ``analysis`` says whether it reads an analysis (the convergence figure
     reads the run's iteration summaries alone), ``history`` whether it reads every stored iteration's exact
-    conflicts, ``highlights`` whether it highlights an agent."""
+    conflicts, ``highlights`` whether it highlights an agent. ``reads`` are the Analysis fields it draws, besides
+    ``stored.BASE_READS`` (``highlight_reads`` too when an agent is highlighted): of a stored analysis only
+    those are read."""
 
     name: str
     build: Builder
     analysis: bool = True
     history: bool = False
     highlights: bool = False
+    reads: tuple[str, ...] = ()
+    highlight_reads: tuple[str, ...] = ()
+
+    def fields(self, agent: str | None) -> tuple[str, ...]:
+        """The Analysis fields this figure reads (none without an analysis)."""
+        if not self.analysis:
+            return ()
+        return (*BASE_READS, *self.reads, *(self.highlight_reads if agent is not None else ()))
 
 
+_GRID_READS = ("positions", "conflicts", "vertex_conflicts", "swap_conflicts", "occupancy_vertex_conflicts", "success")
 SPECS: tuple[FigureSpec, ...] = (
-    FigureSpec("grid", grid.grid_figure, highlights=True),
-    FigureSpec("conflict_heatmap", conflicts.conflict_heatmap_figure, history=True, highlights=True),
+    FigureSpec("grid", grid.grid_figure, highlights=True, reads=_GRID_READS),
+    FigureSpec(
+        "conflict_heatmap",
+        conflicts.conflict_heatmap_figure,
+        history=True,
+        highlights=True,
+        reads=("conflicts",),
+        highlight_reads=("positions",),
+    ),
     FigureSpec("convergence", convergence.convergence_figure, analysis=False),
-    FigureSpec("plan_matrix", plan.plan_matrix_figure, highlights=True),
-    FigureSpec("tensor_slices", tensor.tensor_slices_figure, highlights=True),
-    FigureSpec("tensor_3d", tensor.tensor_3d_figure, highlights=True),
-    FigureSpec("residual", tensor.residual_figure, highlights=True),
-    FigureSpec("conflict_scores", conflicts.conflict_scores_figure, highlights=True),
-    FigureSpec("rank_curve", rank.rank_curve_figure),
-    FigureSpec("tucker_factors", tucker.tucker_factors_figure, highlights=True),
-    FigureSpec("tucker_core", tucker.tucker_core_figure),
+    FigureSpec("plan_matrix", plan.plan_matrix_figure, highlights=True, reads=("actions",)),
+    FigureSpec("tensor_slices", tensor.tensor_slices_figure, highlights=True, reads=("actions",)),
+    FigureSpec("tensor_3d", tensor.tensor_3d_figure, highlights=True, reads=("actions",)),
+    FigureSpec("residual", tensor.residual_figure, highlights=True, reads=("rho",)),
+    FigureSpec("conflict_scores", conflicts.conflict_scores_figure, highlights=True, reads=("rho", "conflicts")),
+    FigureSpec("rank_curve", rank.rank_curve_figure, reads=("rank_curve", "cp_rank", "cc")),
+    FigureSpec("tucker_factors", tucker.tucker_factors_figure, highlights=True, reads=("tucker",)),
+    FigureSpec("tucker_core", tucker.tucker_core_figure, reads=("tucker",)),
+)
+# what a figure worker reads of a stored analysis it has not read yet: the figure's own fields and all the light
+# ones (not agents x timesteps), which the other panels of the same iteration read next
+LIGHT_READS: tuple[str, ...] = tuple(
+    dict.fromkeys(f for spec in SPECS for f in spec.fields("highlighted") if f not in ARRAY_FIELDS)
 )
 FIGURES: dict[str, FigureSpec] = {spec.name: spec for spec in SPECS}
 FIGURE_NAMES: tuple[str, ...] = tuple(FIGURES)

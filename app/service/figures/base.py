@@ -162,6 +162,8 @@ def _actions(analysis: Analysis) -> np.ndarray:
 
 
 def _read_actions(analysis: Analysis) -> np.ndarray:
+    if isinstance(analysis.actions, np.ndarray):  # a stored analysis read for a figure (see stored.py)
+        return analysis.actions
     n, horizon = len(analysis.actions), len(analysis.actions[0]) if analysis.actions else 0
     flat = (ACTION_INDEX[a] for a in itertools.chain.from_iterable(analysis.actions))
     return np.fromiter(flat, dtype=np.int64, count=n * horizon).reshape(n, horizon)

@@ -92,7 +92,7 @@ def conflict_heatmap_figure(inputs: FigureInputs) -> Figure:
             },
         }
     )
-    if selected is not None and analysis.positions:
+    if selected is not None and analysis.positions is not None:
         path = np.asarray(analysis.positions[selected])
         data.append(
             {

@@ -76,7 +76,7 @@ def grid_figure(inputs: FigureInputs) -> Figure:
     at t (the last two). Every point of an agent carries its id as ``customdata``.
     """
     analysis, instance = inputs.analysis, inputs.instance
-    if instance is None or not analysis.positions:
+    if instance is None or analysis.positions is None or len(analysis.positions) == 0:
         raise FigureError("the grid needs the instance: paste the plan with its instance to see paths and collisions")
     if len(analysis.agent_ids) > ALL_PATHS_MAX:
         return crowd_grid_figure(inputs)
@@ -371,15 +371,15 @@ def _highlight_traces(
 def _collisions(analysis: Analysis, ids: list[str]) -> list[dict[str, Any]]:
     """Where each exact conflict is drawn: a vertex at its cell at t; a swap between the cells, at t and t+1."""
     index = {aid: i for i, aid in enumerate(ids)}
-    positions = analysis.positions
-    last = len(positions[0]) - 1
+    positions = _positions(analysis)
+    last = positions.shape[1] - 1
     out = []
     for c in analysis.conflicts or []:
         a, b = c.agents
         t = c.t
         if c.kind == "swap":
             path = positions[index[a]]
-            (x0, y0), (x1, y1) = path[t], path[min(t + 1, last)]
+            (x0, y0), (x1, y1) = path[t].tolist(), path[min(t + 1, last)].tolist()
             x, y = (x0 + x1) / 2, (y0 + y1) / 2
             times = (t, t + 1)
         else:
@@ -405,6 +405,8 @@ def _positions(analysis: Analysis) -> np.ndarray:
 
 def _read_positions(analysis: Analysis) -> np.ndarray:
     """Read flat: far faster than from nested lists."""
+    if isinstance(analysis.positions, np.ndarray):  # a stored analysis read for a figure (see stored.py)
+        return analysis.positions
     n, steps = len(analysis.positions), len(analysis.positions[0])
     flat = itertools.chain.from_iterable(itertools.chain.from_iterable(analysis.positions))
     return np.fromiter(flat, dtype=np.int64, count=n * steps * 2).reshape(n, steps, 2)

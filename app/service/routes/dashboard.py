@@ -22,9 +22,10 @@ from pydantic import BaseModel, Field
 from app.api_models import AnalyzeRequest
 from app.core.models import SolveConfig
 from app.service import compute, figures
-from app.service.deps import JobDep, ServicesDep
+from app.service.deps import JobId, ServicesDep
 from app.service.errors import ApiError, ErrorResponse, not_found
 from app.service.models import Job
+from app.service.repository import FigureJob
 from app.service.resources import resource_dir
 from app.service.schemas import ANALYZE_EXAMPLES
 
@@ -113,14 +114,14 @@ class FigureIndex(BaseModel):
     tags=["figures"],
     summary="The figure names of a job, its iterations and its agents' colours",
 )
-async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
-    summaries = await services.db(services.repository.list_iterations, job.id)
-    ids = [a["id"] for a in job.instance["agents"]]
+async def job_figure_index(services: ServicesDep, job_id: JobId) -> FigureIndex:
+    found = await _figure_job(services, job_id)
+    summaries = await services.db(services.repository.list_iterations, job_id)
     return FigureIndex(
         names=list(figures.FIGURE_NAMES),
-        agent_colors=figures.agent_colors(ids),
+        agent_colors=figures.agent_colors(found.agent_ids),
         iterations=[summary.index for summary in summaries],
-        final=job.final_plans is not None,
+        final=found.has_final_plans,
     )
 
 
@@ -133,7 +134,7 @@ async def job_figure_index(services: ServicesDep, job: JobDep) -> FigureIndex:
 )
 async def job_figure(
     services: ServicesDep,
-    job: JobDep,
+    job_id: JobId,
     name: Annotated[str, PathParam(description="one of the names GET /jobs/{job_id}/figures lists")],
     iteration: Annotated[
         str | None,
@@ -152,12 +153,14 @@ async def job_figure(
     ] = None,
 ) -> Response:
     """Plotly figure JSON built from what was stored (no analysis is recomputed); draw it with
-    `Plotly.newPlot(div, figure)`. The grid figure carries animation frames named "0".."T" (one per timestep).
-    The conflict heat map counts the exact conflicts of every stored iteration per cell. Built in a worker
-    process."""
+    `Plotly.newPlot(div, figure)`. The grid figure carries animation frames named "0".."T" (one per timestep);
+    above 100 agents, a `timeline` of every agent's moves instead, which the dashboard plays itself. The
+    conflict heat map counts the exact conflicts of every stored iteration per cell. Built in a worker process,
+    which reads only the parts of the stored analysis that the figure draws."""
+    found = await _figure_job(services, job_id)
+    job, ids = found.job, found.agent_ids
     if name not in figures.FIGURES:
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
-    ids = [a["id"] for a in job.instance["agents"]]
     if agent is not None and agent not in ids:
         raise ApiError(
             422,
@@ -165,31 +168,38 @@ async def job_figure(
             f"no agent '{agent}' in job {job.id}; its agents are {', '.join(ids[:8])}{', ...' if len(ids) > 8 else ''}",
             "value_error",
         )
+    spec = figures.FIGURES[name]
+    highlighted = agent if spec.highlights else None
     repo = services.repository
     final = iteration == "final"
     selected = job.iterations_done + 1 if final else await _iteration_number(services, job, iteration)
-    analysis = None
-    if name not in figures.WITHOUT_ANALYSIS:
-        analysis = await (
-            _final_analysis(services, job) if final else services.db(repo.iteration_analysis, job.id, selected)
-        )
+    if final and not found.has_final_plans:
+        raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
+    versions = await services.db(repo.iteration_versions, job.id)
+    numbers = {(job.id, version): number for number, version in versions.items()}
+    final_key = (job.id, f"final:{job.attempts}:{job.finished_at}:{job.analysis_status}")
+    key = (final_key if final else (job.id, versions[selected])) if spec.analysis else None
+    history = sorted((number, key) for key, number in numbers.items())
     summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
-    history = await services.db(repo.iteration_conflicts, job.id) if name in figures.NEEDS_HISTORY else []
+    arguments = (found.instance, [s.model_dump(mode="json") for s in summaries], job.repair if final else None)
+    arguments += (selected, highlighted)
     try:
-        document = await services.figures.run(
-            compute.figure_to_json,
-            name,
-            analysis,
-            job.instance,
-            [s.model_dump(mode="json") for s in summaries],
-            job.repair if final else None,
-            selected,
-            agent if name in figures.AGENT_FIGURES else None,
-            history,
-        )
+        try:
+            document = await services.figures.run(key, compute.figure_to_json, name, key, history, {}, *arguments)
+        except compute.FieldsMissing:  # the worker of this analysis has not read them yet
+            wanted = compute.fields_to_read(name, highlighted, key, history)
+            texts = await _stored_fields(services, job, wanted, {**numbers, final_key: None})
+            document = await services.figures.run(key, compute.figure_to_json, name, key, history, texts, *arguments)
     except figures.FigureError as exc:
         raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
     return Response(document, media_type="application/json")
+
+
+async def _figure_job(services, job_id: str) -> FigureJob:
+    found = await services.db(services.repository.figure_job, job_id)
+    if found is None:
+        raise not_found(["path", "job_id"], f"no job with id '{job_id}'")
+    return found
 
 
 async def _iteration_number(services, job: Job, iteration: str | None) -> int:
@@ -212,16 +222,36 @@ async def _iteration_number(services, job: Job, iteration: str | None) -> int:
     return int(iteration)
 
 
-async def _final_analysis(services, job: Job) -> bytes:
-    """The stored analysis of the final plans; a job finished before it was stored gets it computed once."""
-    if job.final_plans is None:
-        raise not_found(["query", "iteration"], f"job {job.id} has no final plans yet")
-    analysis = await services.db(services.repository.final_analysis, job.id)
-    if analysis is None:
-        params = SolveConfig.model_validate(job.config).analysis_params().model_dump()
-        document = await services.analysis.analyze_json(job.final_plans, job.instance, params, limits=None)
-        analysis = await services.db(services.repository.store_final_analysis, job.id, document)
-    return analysis
+async def _stored_fields(
+    services, job: Job, wanted: list[tuple[str, str, str]], numbers: dict[tuple[str, str], int | None]
+) -> dict[tuple[str, str, str], bytes]:
+    """The ``wanted`` fields of stored analyses as JSON, read from the analyses (``numbers``: the iteration of
+    each, None for the final plans'); a job finished before the analysis of its final plans was stored gets it
+    computed once."""
+    by_analysis: dict[tuple[str, str], list[str]] = {}
+    for job_id, version, field in wanted:
+        by_analysis.setdefault((job_id, version), []).append(field)
+    texts = {}
+    for key, names in by_analysis.items():
+        found = await _analysis_fields(services, job, numbers[key], names)
+        texts.update({(*key, name): text for name, text in found.items()})
+    return texts
+
+
+async def _analysis_fields(services, job: Job, number: int | None, names: list[str]) -> dict[str, bytes]:
+    repo = services.repository
+    texts = await services.db(repo.analysis_fields, job.id, number, names)
+    if texts is None and number is None:
+        full = await services.db(repo.get_job, job.id)
+        if full.final_plans is None:
+            raise not_found(["query", "iteration"], f"job {job.id} has no final plans")
+        params = SolveConfig.model_validate(full.config).analysis_params().model_dump()
+        document = await services.analysis.analyze_json(full.final_plans, full.instance, params, limits=None)
+        await services.db(repo.store_final_analysis, job.id, document)
+        texts = await services.db(repo.analysis_fields, job.id, number, names)
+    if texts is None:
+        raise not_found(["query", "iteration"], f"job {job.id} has no stored analysis of iteration {number}")
+    return texts
 
 
 # ---------------------------------------------------------------- figures of a pasted plan

@@ -1,0 +1,90 @@
+"""A stored analysis as the figures read it: only the fields a figure draws, each decoded from its JSON text.
+
+At 10,000 agents a stored Analysis is tens of megabytes of JSON, nearly all of it three agents x timesteps
+fields (``actions``, ``positions``, ``rho``); validating it whole took seconds. The figures read the fields they
+draw (``FigureSpec.reads``), and those three go straight from their text into numpy arrays, with no Python
+list per agent or timestep. The other fields are validated as the Analysis model types them.
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import orjson
+from pydantic import TypeAdapter
+
+from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.models import Analysis
+
+# the fields every figure reads: the agents, the sizes and the parameters, and whether there is a CP part
+BASE_READS = ("agent_ids", "n_agents", "horizon", "params", "cp_search", "cp_rank_message")
+
+_BRACKETS_AND_COMMAS = bytes.maketrans(b"[],", b"   ")
+
+
+def _numbers(text: bytes, dtype: type) -> np.ndarray | None:
+    """The numbers of a nested JSON array of numbers, flat; None when it holds anything else (such as null)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # numpy warns, and stops, at what is not a number
+        try:
+            return np.fromstring(text.translate(_BRACKETS_AND_COMMAS), dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+
+
+def _positions(text: bytes, n: int) -> np.ndarray | None:
+    """(N, T+1, 2) int32 cells."""
+    if text == b"null":
+        return None
+    flat = _numbers(text, np.int32)
+    if flat is None:
+        flat = np.asarray(orjson.loads(text), dtype=np.int32)
+    return flat.reshape(n, -1, 2)
+
+
+def _rho(text: bytes, n: int) -> np.ndarray:
+    """(N, T) floats (a JSON null, for a NaN, as NaN)."""
+    flat = _numbers(text, np.float64)
+    if flat is None:
+        flat = np.asarray(orjson.loads(text), dtype=np.float64)
+    return flat.reshape(n, -1)
+
+
+_ACTION_CODES = [(orjson.dumps(action), str(ACTION_INDEX[action]).encode()) for action in ACTIONS]
+
+
+def _actions(text: bytes, n: int) -> np.ndarray:
+    """(N, T) action indices."""
+    for quoted, code in _ACTION_CODES:
+        text = text.replace(quoted, code)
+    flat = _numbers(text, np.int64)
+    if flat is None:
+        raise ValueError("the stored actions are not lists of action names")
+    return flat.reshape(n, -1)
+
+
+_ARRAYS = {"positions": _positions, "rho": _rho, "actions": _actions}
+ARRAY_FIELDS = frozenset(_ARRAYS)  # decoded into arrays: their decoding needs the number of agents
+
+
+@functools.cache
+def _adapter(name: str) -> TypeAdapter:
+    return TypeAdapter(Analysis.model_fields[name].annotation)
+
+
+def decode_field(name: str, text: bytes, n_agents: int) -> Any:
+    """One stored Analysis field from its JSON text: as the model types it, or a numpy array for the three
+    agents x timesteps fields (``n_agents`` rows)."""
+    if name in _ARRAYS:
+        return _ARRAYS[name](text, n_agents)
+    return _adapter(name).validate_json(text)
+
+
+def stored_analysis(fields: dict[str, Any]) -> Any:
+    """An analysis holding only ``fields`` (decoded): what the builders read of an Analysis, where reading a
+    field the figure did not ask for raises AttributeError instead of giving a default."""
+    return SimpleNamespace(**fields)
