@@ -190,7 +190,8 @@ def time_page(base_url: str, job: dict, agent: str, loads: int, steps: int) -> d
         finally:
             browser.close()
     keys = [k for k, v in runs[0].items() if isinstance(v, float)]
-    step_times = [s for r in runs for s in r["steps_s"]]
+    slider = [s for r in runs for s in r["steps"]["slider_s"]]
+    play = [s for r in runs for s in r["steps"]["play_s"]]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
     panels = {name: _median([r["panels_s"][name] for r in runs]) for name in runs[0]["panels_s"]}
     return {
@@ -199,9 +200,11 @@ def time_page(base_url: str, job: dict, agent: str, loads: int, steps: int) -> d
         "panels_median_s": panels,
         "first_screen": runs[0]["first_screen"],
         "breakdown_median": median_breakdown(runs),
-        "step_median_s": statistics.median(step_times),
-        "step_max_s": max(step_times),
-        "steps": len(step_times),
+        "step_median_s": statistics.median(slider),
+        "step_max_s": max(slider),
+        "play_step_median_s": statistics.median(play),
+        "play_step_max_s": max(play),
+        "steps": len(slider),
     }
 
 
@@ -249,7 +252,8 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
             screenshot(page, "grid", SCREENSHOTS / "grid.png")
         page.locator("#panel-grid").scroll_into_view_if_needed()
         steps_s = time_steps(page, steps)
-        print(f"  grid steps (ms): {', '.join(f'{v * 1e3:.0f}' for v in steps_s)}")
+        for kind, values in steps_s.items():
+            print(f"  grid steps, {kind} (ms): {', '.join(f'{v * 1e3:.0f}' for v in values)}")
         if screenshots:
             screenshot(page, "grid", SCREENSHOTS / "grid-stepped.png")
         panels = {}
@@ -285,7 +289,7 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
             "first_screen_s": first_screen_s,
             "all_panels_scrolled_s": all_panels_s,
             "highlight_s": highlight_s,
-            "steps_s": steps_s,
+            "steps": steps_s,
             "panels_s": panels,
             "first_screen": first_screen,
             "breakdown": breakdown,
@@ -295,27 +299,58 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
         context.close()
 
 
-# Steps of the grid's slider, each from the call until two animation frames later (the step painted).
+# Steps of the grid's time slider as a reader makes them, timed from the input until two animation frames later
+# (the step painted): the crowd view's range input moved to t (an input event), else a press on the Plotly
+# slider's rail at step t; and the same steps as Play makes them. Each step's t is read back from the page.
 TIME_STEPS = """async (steps) => {
   const plot = document.getElementById("fig-grid");
   const painted = () => new Promise((resolve) => requestAnimationFrame(() => requestAnimationFrame(resolve)));
-  const out = [];
+  const range = plot.parentElement.querySelector(".timeline-controls input");
+  const shown = () => plot._timeline ? plot._timeline.t : Number(plot._fullLayout.sliders[0].active);
+  const move = (t) => {
+    if (range) {
+      range.value = String(t);
+      range.dispatchEvent(new Event("input", { bubbles: true }));
+      return;
+    }
+    const tick = plot.querySelectorAll(".slider-group .slider-tick-rect")[t].getBoundingClientRect();
+    const box = plot.querySelector(".slider-rail-touch-rect").getBoundingClientRect();
+    const at = { clientX: tick.left + tick.width / 2, clientY: box.top + box.height / 2, bubbles: true, view: window };
+    plot.querySelector(".slider-rail-touch-rect").dispatchEvent(new MouseEvent("mousedown", at));
+    window.dispatchEvent(new MouseEvent("mouseup", at));
+  };
+  const slider = [], play = [], reached = [];
   for (const t of steps) {
     const start = performance.now();
-    if (plot._timeline) await showTimestep(plot, t, { moveSlider: true });
+    move(t);
+    await painted();
+    slider.push(performance.now() - start);
+    reached.push(shown());
+  }
+  for (const t of steps) {
+    const start = performance.now();
+    if (plot._timeline) showTimestep(plot, t);
     else await plotInstance.get(plot).animate(plot, [String(t)], { mode: "immediate",
       frame: { duration: 0, redraw: false }, transition: { duration: 0 } });
     await painted();
-    out.push(performance.now() - start);
+    play.push(performance.now() - start);
   }
-  return out;
+  return { slider, play, reached };
 }"""
 
+STEP_COUNT = """() => { const plot = document.getElementById("fig-grid");
+  return plot._timeline ? plot._timeline.steps : plot.layout.sliders[0].steps.length; }"""
 
-def time_steps(page, steps: int) -> list[float]:
-    """Seconds of each of ``steps`` steps of the grid's animation, from t = 1 on (wrapping around)."""
-    count = page.evaluate("() => document.getElementById('fig-grid').layout.sliders[0].steps.length")
-    return [ms / 1e3 for ms in page.evaluate(TIME_STEPS, [1 + k % (count - 1) for k in range(steps)])]
+
+def time_steps(page, steps: int) -> dict[str, list]:
+    """Seconds of each of ``steps`` steps of the grid's slider (by a press on the rail, and as Play moves it),
+    from t = 1 on (wrapping around), and the t each press reached."""
+    count = page.evaluate(STEP_COUNT)
+    wanted = [1 + k % (count - 1) for k in range(steps)]
+    timed = page.evaluate(TIME_STEPS, wanted)
+    if timed["reached"] != wanted:
+        raise SystemExit(f"the slider's presses reached t = {timed['reached']}, not {wanted}")
+    return {"slider_s": [ms / 1e3 for ms in timed["slider"]], "play_s": [ms / 1e3 for ms in timed["play"]]}
 
 
 def usable_breakdown(timings: dict) -> list[dict]:
@@ -483,15 +518,18 @@ def write_report(results: dict) -> None:
         f"| every panel drawn, scrolling through the page | {page['all_panels_scrolled_s']:.2f} | |",
         f"| an agent searched until highlighted on the grid | {page['highlight_s']:.2f} | |",
         "",
-        f"The grid's timestep animation: {results['page']['steps']} steps of its slider, each until painted. Goal: "
-        f"at most {STEP_GOAL_S * 1e3:.0f} ms a step.",
+        f"The grid's timestep animation: {results['page']['steps']} steps of its slider, each timed until painted, "
+        "made as a reader makes them (a press on the slider's rail) and as Play makes them (the page moves the "
+        f"slider). Goal: at most {STEP_GOAL_S * 1e3:.0f} ms a step of the slider.",
         "",
         "| measure | ms | / goal |",
         "|---|---|---|",
-        f"| median step | {results['page']['step_median_s'] * 1e3:.0f} | "
+        f"| median step of the slider | {results['page']['step_median_s'] * 1e3:.0f} | "
         f"{results['page']['step_median_s'] / STEP_GOAL_S:.2f} |",
-        f"| slowest step | {results['page']['step_max_s'] * 1e3:.0f} | "
+        f"| slowest step of the slider | {results['page']['step_max_s'] * 1e3:.0f} | "
         f"{results['page']['step_max_s'] / STEP_GOAL_S:.2f} |",
+        f"| median step of Play | {results['page']['play_step_median_s'] * 1e3:.0f} | |",
+        f"| slowest step of Play | {results['page']['play_step_max_s'] * 1e3:.0f} | |",
         "",
         f"Where the time to usable goes (page clock from navigation start, median of each number over the "
         f"{len(results['page']['loads'])} loads; steps overlap where they run in parallel):",

@@ -11,6 +11,7 @@ import os
 import re
 from pathlib import Path
 
+import httpx
 import pytest
 from conftest import REPO_ROOT, LiveServer
 
@@ -507,6 +508,23 @@ def test_start_a_solve_from_movingai_files(server, page):
     expect(page.locator(f'tr[data-job="{job_id}"]')).to_contain_text("6 agents")
 
 
+# What the crowd grid's canvas shows: the timestep, the agents decoded from the timeline, the canvas's pixels that
+# are painted (and the image), and how many agents are in another cell at t than at t = 0.
+CROWD_DRAWN = """() => {
+  const plot = document.getElementById("fig-grid"), state = plot._timeline;
+  const canvas = plot.querySelector("canvas.crowd");
+  const pixels = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+  let painted = 0;
+  for (let k = 3; k < pixels.length; k += 4) painted += pixels[k] > 0;
+  let moved = 0;
+  for (let i = 0; i < state.n; i++) {
+    const k = state.t * state.n + i;
+    moved += state.xs[k] !== state.xs[i] || state.ys[k] !== state.ys[i];
+  }
+  return { t: state.t, agents: state.n, painted, moved, image: canvas.toDataURL() };
+}"""
+
+
 @pytest.fixture(scope="module")
 def crowd_job(server) -> str:
     """A finished 10,000-agent job stored through the repository (built by bench/synthetic_run.py, not solved)."""
@@ -535,23 +553,29 @@ def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(
              visible: t.visible === undefined ? true : t.visible, points: (t.x || []).length }))"""
     )
     by_name = {t["name"]: t for t in shown}
-    assert by_name["agents at t"]["type"] == "scattergl" and by_name["agents at t"]["points"] == 10_000
     lines = [t for t in shown if t["name"].endswith(" paths")]  # the most delayed, those in conflicts
     assert len(lines) == 2 and all(t["visible"] == "legendonly" for t in lines)  # no tangle of 10,000 paths
+    assert "agents at t" in by_name and "collisions at t" in by_name  # legend entries: the canvas draws them
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid.png"))
 
-    # a step of the slider moves the agents (restyled from the figure's timeline, not from Plotly frames)
-    before = agents_at_t(page)
-    rail = page.locator("#fig-grid .slider-rail-touch-rect")
-    box = rail.bounding_box()
-    rail.click(position={"x": box["width"] / 2, "y": box["height"] / 2})
-    page.wait_for_function(
-        """(before) => { const t = document.getElementById("fig-grid").data.find((d) => d.name === "agents at t");
-                         return JSON.stringify(Array.from(t.x)) !== JSON.stringify(before.x); }""",
-        arg=before,
-        timeout=30_000,
+    # the agents at t are drawn on the canvas over the map, from the figure's timeline: a step of the time
+    # slider redraws them where the timeline puts them at that t
+    drawn = page.evaluate(CROWD_DRAWN)
+    assert drawn["t"] == 0 and drawn["agents"] == 10_000 and drawn["painted"] > 0
+    slider = page.locator("#panel-grid .timeline-controls input[type=range]")
+    slider.focus()
+    for _ in range(5):
+        slider.press("ArrowRight")
+    expect(page.locator("#panel-grid .timeline-controls output")).to_have_text("t = 5")
+    moved = page.evaluate(CROWD_DRAWN)
+    assert moved["t"] == 5 and moved["image"] != drawn["image"] and moved["moved"] > 0
+    paths = httpx.get(f"{server.base_url}/jobs/{crowd_job}/plans", params={"format": "paths", "limit": 50}).json()
+    at_5 = page.evaluate(
+        "() => { const s = document.getElementById('fig-grid')._timeline; "
+        "return Array.from({ length: 50 }, (_, i) => [s.xs[5 * s.n + i], s.ys[5 * s.n + i]]); }"
     )
-    expect(page.locator("#fig-grid .slider-group text.slider-label").first).not_to_have_text("t = 0")
+    assert at_5 == [cells[5] for cells in paths["plans"].values()]  # where the simulator has them at t = 5
+    page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid-t5.png"))
 
     # picking an agent draws its path, and only its
     page.fill("#agent", "a5000")

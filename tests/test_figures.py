@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from conftest import wait_for_job
 
-from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.domain import ACTION_INDEX, ACTIONS, parse_instance
 from app.core.instances import load_shipped_movingai, preset
-from app.core.models import RepairReport
+from app.core.models import Analysis, RepairReport
 from app.core.simulate import simulate
 from app.core.tensor.analysis import analyze
-from app.service import figures
+from app.service import compute, figures
 from app.service.figures import (
     FIGURE_NAMES,
     FigureError,
@@ -513,6 +513,72 @@ async def test_final_figures_read_the_stored_final_analysis(client):
     assert star["x"] == [job["summary"]["cp_rank"]]
 
 
+async def test_every_stored_figure_is_what_the_builders_make_of_the_whole_analysis(client):
+    """The figures API reads only some fields of a stored analysis, and decodes some into arrays: what it serves
+    must be what the builders make of the whole Analysis, for every figure, iteration and highlighted agent."""
+    job = await solved_job(client, noise=0.5)
+    repository = client.app.state.services.repository
+    instance = parse_instance(job["instance"])
+    summaries = repository.list_iterations(job["id"])
+    records = repository.iteration_records(job["id"])
+    history = [(r.index, list(r.analysis.conflicts)) for r in records]
+    final = Analysis.model_validate_json(repository.final_analysis(job["id"]))
+    repair = RepairReport.model_validate(job["repair"]) if job["repair"] else None
+    aid = job["instance"]["agents"][1]["id"]
+    for iteration, analysis, selected in ((1, records[0].analysis, 1), ("final", final, len(records) + 1)):
+        for agent in (None, aid):
+            for name in FIGURE_NAMES:
+                params = {"iteration": iteration, **({"agent": agent} if agent else {})}
+                served = (await client.get(f"/jobs/{job['id']}/figures/{name}", params=params)).json()
+                inputs = FigureInputs(
+                    analysis=analysis,
+                    instance=instance,
+                    iterations=summaries if name == "convergence" else [],
+                    selected=selected,
+                    repair=repair if iteration == "final" else None,
+                    agent=agent if figures.FIGURES[name].highlights else None,
+                    history=history if figures.FIGURES[name].history else [],
+                )
+                assert served == figure_json(build_figure(name, inputs)), (name, iteration, agent)
+
+
+def test_stored_arrays_are_decoded_as_the_lists_they_hold():
+    rng = np.random.default_rng(4)
+    positions = rng.integers(0, 300, (5, 7, 2)).tolist()
+    rho = np.round(rng.random((5, 6)), 6).tolist()
+    actions = [[ACTIONS[k] for k in rng.integers(0, len(ACTIONS), 6)] for _ in range(5)]
+    decode = figures.decode_field
+    assert np.array_equal(decode("positions", json.dumps(positions).encode(), 5), positions)
+    assert decode("positions", b"null", 5) is None
+    assert np.array_equal(decode("rho", json.dumps(rho).encode(), 5), rho)
+    with_nan = decode("rho", b"[[0.5,null],[1e-05,2]]", 2)
+    assert with_nan[0, 0] == 0.5 and np.isnan(with_nan[0, 1]) and with_nan[1].tolist() == [1e-05, 2.0]
+    expected = [[ACTION_INDEX[a] for a in row] for row in actions]
+    assert np.array_equal(decode("actions", json.dumps(actions).encode(), 5), expected)
+    assert decode("actions", b"[[],[]]", 2).shape == (2, 0)
+    assert decode("conflicts", b"null", 2) is None  # the other fields as the Analysis model types them
+
+
+def test_a_figure_worker_asks_for_the_fields_it_has_not_read_and_keeps_them(record):
+    stored = record.model_dump_json().encode()
+    instance = json.dumps(INSTANCE).encode()
+
+    def texts(key):
+        document = json.loads(stored)
+        names = compute.fields_to_read("residual", None, key, [])
+        return {field: json.dumps(document[field[2]]).encode() for field in names}
+
+    first = ("job-1", "v1")
+    with pytest.raises(compute.FieldsMissing) as missing:
+        compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)
+    assert ("job-1", "v1", "rho") in missing.value.fields
+    served = compute.figure_to_json("residual", first, [], texts(first), instance, [], None, 1)
+    assert served == compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)  # kept
+    assert compute.figure_to_json("rank_curve", first, [], {}, instance, [], None, 1)  # its light fields came too
+    with pytest.raises(compute.FieldsMissing):  # another version of the analysis is read anew
+        compute.figure_to_json("residual", ("job-1", "v2"), [], {}, instance, [], None, 1)
+
+
 async def test_an_agent_is_highlighted_through_the_query(client):
     job = await solved_job(client, noise=0.5)
     aid = job["instance"]["agents"][1]["id"]
@@ -656,9 +722,8 @@ def decoded_timeline(fig: dict) -> np.ndarray:
     timeline = fig["timeline"]
     n, steps = timeline["agents"], timeline["steps"]
     codes = np.frombuffer(base64.b64decode(timeline["moves"]), dtype=np.uint8).reshape(steps - 1, n).astype(int)
-    agents = fig["data"][timeline["agents_trace"]]
     out = np.zeros((steps, n, 2), dtype=int)
-    out[0] = np.column_stack([agents["x"], agents["y"]])
+    out[0] = np.column_stack([timeline["start"]["x"], timeline["start"]["y"]])
     out[1:] = out[0] + np.cumsum(np.stack([codes // 3 - 1, codes % 3 - 1], axis=2), axis=0)
     return out
 
@@ -671,9 +736,11 @@ def test_a_crowd_shows_agents_at_t_over_the_traffic_and_no_tangle_of_paths(thron
     positions = np.asarray(analysis.positions)  # (N, T+1, 2)
     assert "frames" not in fig and fig["timeline"]["agents"] == n
     assert np.array_equal(decoded_timeline(fig), positions.transpose(1, 0, 2))  # every position at every t
-    now = trace(fig, "agents at t")
-    assert now["type"] == "scattergl" and now["customdata"] == analysis.agent_ids
-    assert fig["layout"]["sliders"][0]["steps"][0]["method"] == "skip"
+    # the page draws the agents and collisions at t from the timeline: their traces are legend entries alone
+    assert fig["timeline"]["ids"] == analysis.agent_ids and fig["timeline"]["highlighted"] is None
+    for k in ("agents_trace", "collisions_trace"):
+        assert fig["data"][fig["timeline"][k]]["x"] == [None]
+    assert trace(fig, "agents at t")["x"] == [None] and "sliders" not in fig["layout"]
     # the traffic counts every move into a cell, the collisions are all there
     traffic = next(t for t in fig["data"] if t["name"].startswith("traffic"))
     moves = int(np.any(positions[:, 1:] != positions[:, :-1], axis=2).sum())
@@ -695,7 +762,7 @@ def test_a_crowd_draws_the_highlighted_agents_path(throng):
     path = trace(fig, f"{aid} path")
     assert path.get("visible", True) is True and set(path["customdata"]) == {aid}
     assert (path["x"][-1], path["y"][-1]) == tuple(analysis.positions[120][-1])
-    assert trace(fig, "agents at t")["marker"]["opacity"][120] == 1
+    assert fig["timeline"]["highlighted"] == 120 and fig["timeline"]["highlight_color"] == agent_color(120)
 
 
 def test_heatmaps_of_many_agents_show_blocks_of_agents(throng):

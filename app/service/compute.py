@@ -97,7 +97,7 @@ class FieldsMissing(Exception):  # noqa: N818 (a request for more, not an error)
 # Decoded fields of stored analyses, the last few kept: the panels of one iteration come in a burst and share
 # fields (the grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes.
 _FIELDS: OrderedDict[FieldKey, Any] = OrderedDict()
-_FIELDS_KEPT = 32
+_FIELDS_KEPT = 48
 
 
 def _decoded(wanted: list[FieldKey], texts: dict[FieldKey, bytes]) -> dict[FieldKey, Any]:

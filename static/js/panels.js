@@ -80,6 +80,8 @@ function showPanelState(name, text, isError = false) {
   if (!plot) return;
   if (plotInstance.has(plot)) plotInstance.get(plot).purge(plot);
   plotInstance.delete(plot);
+  stopTimeline(plot);
+  removeTimelineControls(plot);
   plot.replaceChildren(el("div", { class: `state${isError ? " error" : ""}`, text }));
   plot.dataset.drawn = "false";
 }
@@ -127,7 +129,8 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   if (plotInstance.has(plot) && plotInstance.get(plot) !== Plotly) showPanelState(name, "Loading…");
   // A redraw (another agent highlighted) keeps the timestep the slider was at.
   const slider = plot.layout && plot.layout.sliders && plot.layout.sliders[0];
-  const atFrame = plot.dataset.drawn === "true" && slider ? slider.active || 0 : 0;
+  const drawnAt = plot._timeline ? plot._timeline.t : slider ? slider.active || 0 : 0;
+  const atFrame = plot.dataset.drawn === "true" ? drawnAt : 0;
   if (plot.dataset.drawn !== "true") plot.replaceChildren();
   // The panel's heading names the figure: drop the figure's own title and the room kept for it.
   const layout = { ...figure.layout, title: { text: "" } };
@@ -135,11 +138,14 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   layout.margin = { ...(layout.margin || {}), t: Math.max(24, top - 40) };
   if (layout.height) layout.height -= top - layout.margin.t;
   plotInstance.set(plot, Plotly);
+  stopTimeline(plot);
+  plot._timeline = null;  // until the figure's own, if it has one
   await Plotly.react(plot, { data: figure.data, layout, frames: figure.frames || [], config: PLOT_CONFIG });
   if (figure.timeline) {
-    await startTimeline(plot, Plotly, figure.timeline, atFrame);
-  } else if (figure.frames && figure.frames.length) {
-    if (atFrame) {
+    startTimeline(plot, figure.timeline, atFrame);
+  } else {
+    removeTimelineControls(plot);
+    if (atFrame && figure.frames && figure.frames.length) {
       await Plotly.animate(plot, [String(atFrame)], { mode: "immediate", frame: { duration: 0, redraw: false },
                                                       transition: { duration: 0 } });
       Plotly.relayout(plot, { "sliders[0].active": atFrame });
@@ -154,17 +160,19 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
 }
 
 // The crowd grid's time axis. Its figure carries a `timeline` instead of one Plotly frame per timestep: every
-// agent's moves, one byte per agent and timestep ((dx + 1) * 3 + (dy + 1), timestep-major, base64), and every
-// collision with its timestep. The positions of all timesteps are decoded once; the slider and the play buttons
-// (method "skip") restyle the agents and the collisions at t.
+// agent's id and cell at t = 0, its moves (one byte per agent and timestep, (dx + 1) * 3 + (dy + 1),
+// timestep-major, base64) and every collision with its timestep. The positions of all timesteps are decoded
+// once; the agents and the collisions at t are drawn on a canvas over the map (restyling 10,000 WebGL points
+// redrew the whole plot, seconds a step), redrawn when the slider moves (its steps and the play buttons call
+// nothing: method "skip"), on pan and zoom, and after every redraw of the plot.
 const TIMELINE_FRAME_MS = 200;
 
-function decodeTimeline(timeline, x0, y0) {
+function decodeTimeline(timeline) {
   const n = timeline.agents, steps = timeline.steps;
   const moves = atob(timeline.moves);
-  const xs = new Float32Array(n * steps), ys = new Float32Array(n * steps);
-  xs.set(x0);
-  ys.set(y0);
+  const xs = new Int32Array(n * steps), ys = new Int32Array(n * steps);
+  xs.set(timeline.start.x);
+  ys.set(timeline.start.y);
   for (let t = 1; t < steps; t++) {
     const here = t * n, before = here - n, row = (t - 1) * n;
     for (let i = 0; i < n; i++) {
@@ -176,46 +184,169 @@ function decodeTimeline(timeline, x0, y0) {
   const collisions = Array.from({ length: steps }, () => ({ x: [], y: [], text: [] }));
   const c = timeline.collisions;
   c.t.forEach((t, k) => { collisions[t].x.push(c.x[k]); collisions[t].y.push(c.y[k]); collisions[t].text.push(c.text[k]); });
-  return { n, steps, xs, ys, collisions };
+  return { n, steps, xs, ys, collisions, ids: timeline.ids, colors: timeline.colors, highlighted: timeline.highlighted,
+           highlightColor: timeline.highlight_color, traces: [timeline.agents_trace, timeline.collisions_trace] };
 }
 
-// Moves the crowd grid to timestep t: one restyle of the two traces at t (WebGL), and the slider when asked.
-function showTimestep(plot, t, { moveSlider = false } = {}) {
+// The map's axes as pixels of the plot (the ranges given while a pan or zoom is under way, else the drawn ones).
+function mapScale(plot, ranges) {
+  const layout = plot._fullLayout;
+  if (!layout || !layout.xaxis || !layout.yaxis) return null;
+  const xa = layout.xaxis, ya = layout.yaxis;
+  const [x0, x1] = ranges.x || xa.range, [y0, y1] = ranges.y || ya.range;
+  const sx = xa._length / (x1 - x0), sy = ya._length / (y1 - y0);
+  return { left: xa._offset, top: ya._offset, width: xa._length, height: ya._length, cell: Math.abs(sx),
+           px: (x) => xa._offset + (x - x0) * sx, py: (y) => ya._offset + (y1 - y) * sy,
+           x: (px) => x0 + (px - xa._offset) / sx, y: (py) => y1 - (py - ya._offset) / sy };
+}
+
+function crowdCanvas(plot) {
+  const container = plot.querySelector(".svg-container");
+  let canvas = container.querySelector("canvas.crowd");
+  if (!canvas) {
+    canvas = el("canvas", { class: "crowd", style: "position:absolute;left:0;top:0;pointer-events:none" });
+    const layers = container.querySelectorAll(":scope > svg.main-svg");
+    container.insertBefore(canvas, layers.length > 1 ? layers[layers.length - 1] : null);  // under the legend and hover
+  }
+  return canvas;
+}
+
+// Draws the agents and the collisions at the timeline's t on the canvas over the map.
+function drawCrowd(plot, ranges = {}) {
   const state = plot._timeline;
-  if (!state) return Promise.resolve();
-  const { n, xs, ys, collisions, Plotly, traces } = state;
+  const scale = state && mapScale(plot, ranges);
+  if (!scale) return;
+  const canvas = crowdCanvas(plot);
+  const layout = plot._fullLayout, ratio = window.devicePixelRatio || 1;
+  if (canvas.width !== Math.round(layout.width * ratio) || canvas.height !== Math.round(layout.height * ratio)) {
+    canvas.width = Math.round(layout.width * ratio);
+    canvas.height = Math.round(layout.height * ratio);
+    canvas.style.width = `${layout.width}px`;
+    canvas.style.height = `${layout.height}px`;
+  }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
+  ctx.clearRect(0, 0, layout.width, layout.height);
+  ctx.save();
+  ctx.beginPath();
+  ctx.rect(scale.left, scale.top, scale.width, scale.height);
+  ctx.clip();
+  const { n, xs, ys, t, highlighted } = state;
+  const [agentsTrace, collisionsTrace] = state.traces.map((k) => plot.data[k] || {});
+  if (agentsTrace.visible !== "legendonly") {
+    const size = Math.min(Math.max(scale.cell * 0.9, 3), 12), half = size / 2;
+    ctx.globalAlpha = highlighted === null ? 0.8 : 0.5;
+    ctx.fillStyle = state.colors.agents;
+    for (let k = t * n, end = k + n; k < end; k++) ctx.fillRect(scale.px(xs[k]) - half, scale.py(ys[k]) - half, size, size);
+    if (highlighted !== null) {
+      const k = t * n + highlighted, big = size * 3;
+      ctx.globalAlpha = 1;
+      ctx.fillStyle = state.highlightColor;
+      ctx.strokeStyle = "black";
+      ctx.lineWidth = 2;
+      ctx.fillRect(scale.px(xs[k]) - big / 2, scale.py(ys[k]) - big / 2, big, big);
+      ctx.strokeRect(scale.px(xs[k]) - big / 2, scale.py(ys[k]) - big / 2, big, big);
+    }
+  }
+  if (collisionsTrace.visible !== "legendonly") {
+    const now = state.collisions[t], side = Math.max(scale.cell * 2, 10);
+    ctx.globalAlpha = 1;
+    ctx.strokeStyle = state.colors.collisions;
+    ctx.lineWidth = 2;
+    now.x.forEach((x, k) => ctx.strokeRect(scale.px(x) - side / 2, scale.py(now.y[k]) - side / 2, side, side));
+  }
+  ctx.restore();
+}
+
+// The crowd view's time controls, under its plot: Play / Pause and a range input over t = 0..T (native controls:
+// a step costs the canvas redraw alone; arrow keys step through time).
+function timelineControls(plot, steps) {
+  let bar = plot.parentElement.querySelector(".timeline-controls");
+  if (!bar) {
+    bar = el("div", { class: "timeline-controls" },
+      el("button", { type: "button", class: "play", text: "▶ Play" }),
+      el("input", { type: "range", min: "0", step: "1", value: "0", "aria-label": "timestep t" }),
+      el("output", { text: "t = 0" }));
+    plot.after(bar);
+    bar.querySelector("input").addEventListener("input", (event) => {
+      stopTimeline(plot);
+      showTimestep(plot, Number(event.target.value));
+    });
+    bar.querySelector(".play").addEventListener("click", () => {
+      const playing = plot._timeline && plot._timeline.timer;
+      stopTimeline(plot);
+      if (!playing && plot._timeline) playTimeline(plot);
+    });
+  }
+  bar.querySelector("input").max = String(steps - 1);
+  return bar;
+}
+
+function removeTimelineControls(plot) {
+  const bar = plot.parentElement && plot.parentElement.querySelector(".timeline-controls");
+  if (bar) bar.remove();
+}
+
+// Moves the crowd grid to timestep t: the canvas redrawn, the controls set.
+function showTimestep(plot, t) {
+  const state = plot._timeline;
+  if (!state) return;
   state.t = t;
-  const now = collisions[t];
-  const update = Plotly.restyle(plot, { x: [xs.subarray(t * n, (t + 1) * n), now.x],
-                                        y: [ys.subarray(t * n, (t + 1) * n), now.y], text: [null, now.text] }, traces);
-  return moveSlider ? update.then(() => Plotly.relayout(plot, { "sliders[0].active": t })) : update;
+  drawCrowd(plot);
+  const bar = timelineControls(plot, state.steps);
+  bar.querySelector("input").value = String(t);
+  bar.querySelector("output").textContent = `t = ${t}`;
 }
 
 function stopTimeline(plot) {
-  if (plot._timeline && plot._timeline.timer) clearTimeout(plot._timeline.timer);
-  if (plot._timeline) plot._timeline.timer = null;
+  const state = plot._timeline;
+  if (state && state.timer) clearTimeout(state.timer);
+  if (state) state.timer = null;
+  const play = plot.parentElement && plot.parentElement.querySelector(".timeline-controls .play");
+  if (play) play.textContent = "▶ Play";
 }
 
-async function startTimeline(plot, Plotly, timeline, atFrame) {
+function playTimeline(plot) {
+  const state = plot._timeline;
+  timelineControls(plot, state.steps).querySelector(".play").textContent = "❚❚ Pause";
+  const step = () => {
+    showTimestep(plot, state.t + 1 < state.steps ? state.t + 1 : 0);
+    if (state.t < state.steps - 1) state.timer = setTimeout(step, TIMELINE_FRAME_MS);
+    else stopTimeline(plot);
+  };
+  step();
+}
+
+function startTimeline(plot, timeline, atFrame) {
   stopTimeline(plot);
-  const agents = plot.data[timeline.agents_trace];
-  plot._timeline = { ...decodeTimeline(timeline, agents.x, agents.y), Plotly, t: 0, timer: null,
-                     traces: [timeline.agents_trace, timeline.collisions_trace] };
-  plot.removeAllListeners("plotly_sliderchange");
-  plot.removeAllListeners("plotly_buttonclicked");
-  plot.on("plotly_sliderchange", (event) => showTimestep(plot, Number(event.step.value)));
-  plot.on("plotly_buttonclicked", (event) => {
-    stopTimeline(plot);
-    if (!String(event.button.label).includes("Play")) return; // the other button pauses
-    const state = plot._timeline;
-    const step = async () => {
-      const next = state.t + 1 < state.steps ? state.t + 1 : 0;
-      await showTimestep(plot, next, { moveSlider: true });
-      if (next < state.steps - 1) state.timer = setTimeout(step, TIMELINE_FRAME_MS);
-    };
-    step();
-  });
-  if (atFrame) await showTimestep(plot, Math.min(atFrame, plot._timeline.steps - 1), { moveSlider: true });
+  plot._timeline = { ...decodeTimeline(timeline), t: 0, timer: null };
+  ["plotly_afterplot", "plotly_relayouting"].forEach((name) => plot.removeAllListeners(name));
+  plot.on("plotly_afterplot", () => drawCrowd(plot));
+  plot.on("plotly_relayouting", (event) => drawCrowd(plot, {
+    x: "xaxis.range[0]" in event ? [event["xaxis.range[0]"], event["xaxis.range[1]"]] : null,
+    y: "yaxis.range[0]" in event ? [event["yaxis.range[0]"], event["yaxis.range[1]"]] : null }));
+  if (!plot._crowdPointer) {  // once per plot: the listeners read whatever timeline the plot has now
+    plot._crowdPointer = true;
+    let pressed = null;
+    plot.addEventListener("mousemove", (event) => {
+      const tip = plot.querySelector(".crowd-tip") || plot.appendChild(el("div", { class: "crowd-tip" }));
+      const lines = crowdAt(plot, event);
+      tip.hidden = !lines.length;
+      if (!lines.length) return;
+      tip.textContent = lines.join("\n");
+      const box = plot.getBoundingClientRect();
+      tip.style.left = `${event.clientX - box.left + plot.scrollLeft + 12}px`;
+      tip.style.top = `${event.clientY - box.top + plot.scrollTop + 12}px`;
+    });
+    plot.addEventListener("mouseleave", () => { const tip = plot.querySelector(".crowd-tip"); if (tip) tip.hidden = true; });
+    plot.addEventListener("mousedown", (event) => { pressed = [event.clientX, event.clientY]; });
+    plot.addEventListener("click", (event) => {  // a click on an agent picks it; the end of a pan does not
+      const still = pressed && Math.abs(event.clientX - pressed[0]) + Math.abs(event.clientY - pressed[1]) < 4;
+      const lines = still ? crowdAt(plot, event) : [];
+      if (lines.length && agentPicked) agentPicked(lines[0].split(" ")[0]);
+    });
+  }
+  showTimestep(plot, Math.min(atFrame || 0, plot._timeline.steps - 1));
 }
 
 // Scrolls the first point of the trace named `name` into view when it is off screen: a large map's grid is wider

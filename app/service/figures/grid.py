@@ -573,12 +573,14 @@ def crowd_grid_figure(inputs: FigureInputs) -> Figure:
 
     Traces, in order: obstacles, traffic (a heatmap of the moves into each cell over t = 1..T), every collision
     (faint), the paths of the ``PICKED`` most delayed agents and of the agents in the first ``PICKED`` conflicts
-    (each one trace, shown from the legend), the highlighted agent's traces when one is, then the agents at t
-    and the collisions at t (WebGL, the last two). A Plotly frame per timestep would repeat every position T
-    times (tens of megabytes at 10,000 agents), so the figure carries no frames but a ``timeline``: the moves of
-    every agent, one byte per agent and timestep, timestep-major, ``(dx + 1) * 3 + (dy + 1)``, base64
-    (``moves``), and every collision with its timesteps; the page restyles the last two traces from it when the
-    slider moves (its steps and the play buttons use the method ``skip``).
+    (each one trace, shown from the legend), the highlighted agent's traces when one is, then the legend entries
+    of the agents and the collisions at t (the last two, without points). A Plotly frame per timestep would
+    repeat every position T times (tens of megabytes at 10,000 agents), and restyling 10,000 WebGL points took
+    seconds a step, so the figure carries a ``timeline`` instead, from which the page draws the agents and the
+    collisions at t on a canvas over the map: the agents' ids and cells at t = 0 (``start``), their moves, one
+    byte per agent and timestep, timestep-major, ``(dx + 1) * 3 + (dy + 1)``, base64 (``moves``), every
+    collision with its timesteps, the colours and the highlighted agent's index. The figure has no slider of
+    its own: the page puts its time controls under the map.
     """
     analysis, instance = inputs.analysis, inputs.instance
     ids = analysis.agent_ids
@@ -608,9 +610,9 @@ def crowd_grid_figure(inputs: FigureInputs) -> Figure:
     if selected is not None:
         data += _highlight_traces(instance, ids[selected], positions[selected], cell, collisions)
     first = len(data)
-    data += _crowd_now_traces(ids, positions, collisions, cell, selected)
+    data += _crowd_now_traces(cell, selected)
 
-    margin = {"l": 50, "r": 300, "t": 90, "b": 110}
+    margin = {"l": 50, "r": 300, "t": 90, "b": 50}
     subtitle = f"{len(ids)} agents at t over the traffic of the whole run; {_vertex_check(analysis)}"
     if selected is not None:
         mine = sum(ids[selected] in c.agents for c in analysis.conflicts or [])
@@ -622,14 +624,12 @@ def crowd_grid_figure(inputs: FigureInputs) -> Figure:
         legend={"orientation": "v", "x": 1.12, "y": 1, "font": {"size": 11}},
         margin=margin,
         annotations=[_badge(analysis, inputs.repair)],
-        sliders=[{**_time_slider(positions.shape[1]), "steps": _skip_steps(positions.shape[1])}],
-        updatemenus=[_skip_buttons()],
         hovermode="closest",
         dragmode="pan",
     )
     layout.update(_map_size(width, height, margin, MIN_CROWD_CELL_PX))
     figure = _figure(data, layout)
-    figure["timeline"] = _timeline(positions, collisions, first)
+    figure["timeline"] = _timeline(ids, positions, collisions, first, selected)
     return figure
 
 
@@ -703,44 +703,29 @@ def _picked_paths(name: str, ids: list[str], positions: np.ndarray, picked: list
 _CROWD = "#ff7f0e"  # the agents of the crowd view, over the blue traffic
 
 
-def _crowd_now_traces(
-    ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], cell: int, selected: int | None
-) -> list[dict[str, Any]]:
-    """The agents and the collisions at t = 0, as WebGL traces."""
+def _crowd_now_traces(cell: int, selected: int | None) -> list[dict[str, Any]]:
+    """The legend entries of the agents and the collisions at t, which the page draws on a canvas over the map
+    from the figure's ``timeline`` (a WebGL restyle of 10,000 points took seconds a step): no points here."""
     size = float(np.clip(cell * 0.9, 3, 12))
-    # one colour: 40 colours cycling over thousands of agents read as noise; the highlighted one in its own
-    marker: dict[str, Any] = {"size": size, "color": _CROWD, "opacity": 0.8}
-    if selected is not None:
-        marker["size"] = [size * 3 if i == selected else size for i in range(len(ids))]
-        marker["color"] = [agent_color(i) if i == selected else _CROWD for i in range(len(ids))]
-        marker["opacity"] = [1.0 if i == selected else 0.5 for i in range(len(ids))]
-    now = [c for c in collisions if 0 in c["times"]]
+    legend_only = {"type": "scatter", "mode": "markers", "x": [None], "y": [None], "hoverinfo": "skip"}
     return [
         {
-            "type": "scattergl",
-            "mode": "markers",
-            "x": positions[:, 0, 0].tolist(),
-            "y": positions[:, 0, 1].tolist(),
+            **legend_only,
             "name": "agents at t",
-            "customdata": ids,
-            "marker": marker,
-            "hovertemplate": "<b>%{customdata}</b> at (%{x}, %{y})<extra></extra>",
+            "marker": {"size": max(size, 8), "color": _CROWD, "symbol": "square", "opacity": 0.5 if selected else 0.8},
         },
         {
-            "type": "scattergl",
-            "mode": "markers",
-            "x": [c["x"] for c in now],
-            "y": [c["y"] for c in now],
-            "text": [c["label"] for c in now],
+            **legend_only,
             "name": "collisions at t",
-            "hoverinfo": "text",
-            "marker": {"symbol": "square-open", "size": max(cell * 2, 10), "color": _COLLISION, "line": {"width": 2}},
+            "marker": {"symbol": "square-open", "size": 10, "color": _COLLISION, "line": {"width": 2}},
         },
     ]
 
 
-def _timeline(positions: np.ndarray, collisions: list[dict[str, Any]], first: int) -> dict[str, Any]:
-    """What the page needs to move the crowd view through time (see :func:`crowd_grid_figure`)."""
+def _timeline(
+    ids: list[str], positions: np.ndarray, collisions: list[dict[str, Any]], first: int, selected: int | None
+) -> dict[str, Any]:
+    """What the page needs to draw the crowd view at any t (see :func:`crowd_grid_figure`)."""
     steps = np.diff(positions, axis=1)  # (N, T, 2), each -1, 0 or 1
     codes = ((steps[:, :, 0] + 1) * 3 + steps[:, :, 1] + 1).astype(np.uint8).T  # timestep-major
     times = [(t, c) for c in collisions for t in c["times"] if t < positions.shape[1]]
@@ -749,28 +734,16 @@ def _timeline(positions: np.ndarray, collisions: list[dict[str, Any]], first: in
         "collisions_trace": first + 1,
         "agents": positions.shape[0],
         "steps": positions.shape[1],
+        "ids": ids,
+        "start": {"x": positions[:, 0, 0].tolist(), "y": positions[:, 0, 1].tolist()},
         "moves": base64.b64encode(codes.tobytes()).decode(),
+        "colors": {"agents": _CROWD, "collisions": _COLLISION},
+        "highlighted": selected,
+        "highlight_color": None if selected is None else agent_color(selected),
         "collisions": {
             "t": [t for t, _ in times],
             "x": [c["x"] for _, c in times],
             "y": [c["y"] for _, c in times],
             "text": [c["label"] for _, c in times],
         },
-    }
-
-
-def _skip_steps(steps: int) -> list[dict[str, Any]]:
-    """Slider steps that call nothing: the page moves the crowd view itself on ``plotly_sliderchange``."""
-    every = max(1, steps // 30)
-    return [{"method": "skip", "label": str(t) if t % every == 0 else "", "value": str(t)} for t in range(steps)]
-
-
-def _skip_buttons() -> dict[str, Any]:
-    """Play and pause buttons that call nothing: the page plays the crowd view on ``plotly_buttonclicked``."""
-    return {
-        **_play_buttons(),
-        "buttons": [
-            {"label": "▶ Play", "method": "skip"},
-            {"label": "❚❚ Pause", "method": "skip"},
-        ],
     }

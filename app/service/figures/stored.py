@@ -28,10 +28,13 @@ _BRACKETS_AND_COMMAS = bytes.maketrans(b"[],", b"   ")
 
 def _numbers(text: bytes, dtype: type) -> np.ndarray | None:
     """The numbers of a nested JSON array of numbers, flat; None when it holds anything else (such as null)."""
+    spaced = text.translate(_BRACKETS_AND_COMMAS)
+    if not spaced.strip():
+        return np.zeros(0, dtype=dtype)  # numpy reads one number from nothing
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # numpy warns, and stops, at what is not a number
         try:
-            return np.fromstring(text.translate(_BRACKETS_AND_COMMAS), dtype=dtype, sep=" ")
+            return np.fromstring(spaced, dtype=dtype, sep=" ")
         except (ValueError, DeprecationWarning):
             return None
 
