@@ -17,9 +17,11 @@
    navigation, resource and long-task timings and by wrapping each Plotly.js bundle as it is defined: nothing
    in the page itself is changed for it.
 
-5. The timestep animation of the grid: ``--steps`` steps of its slider, each timed from the call (the page's
-   own ``showTimestep`` for a crowd, ``Plotly.animate`` to the frame otherwise) until the browser has painted
-   it. Goal: at most 100 ms a step.
+5. The timestep animation of the grid: ``--steps`` steps of its time slider as a reader makes them (the crowd
+   view's range input moved, else a press on the Plotly slider's rail) and as Play makes them, each timed from
+   the input until the browser has painted it. Goal: at most 100 ms a step of the slider.
+6. Where a figure's server time goes (in this process, nothing kept from before): reading from the database,
+   decoding, building the figure, encoding its JSON; and each panel's ``Plotly.react`` in the browser.
 
 With ``--synthetic N``, the run is a stored job of N agents built without solving (``bench/synthetic_run.py``:
 seeded walks on a 256 x 160 warehouse, the real simulator and Tucker, a stand-in CP part), written through the
@@ -57,6 +59,7 @@ from synthetic_run import store_synthetic_run
 from app.core.instances import load_shipped_movingai
 from app.core.models import SolveConfig
 from app.core.tensor.analysis import analyze
+from app.service import compute, figures
 from app.service.db import make_engine, upgrade_database
 from app.service.repository import Repository
 
@@ -121,6 +124,69 @@ def time_figures(client: httpx.Client, job: dict, names: list[str], agent: str, 
                     }
                 )
     return rows
+
+
+def figure_stages(database: Path, job: dict, names: list[str], agent: str) -> list[dict]:
+    """Where the server time of a figure goes, per figure of iteration 1 and of the final plans (no agent, then
+    ``agent`` highlighted), in this process and with nothing kept from before (a figure worker that has not read
+    the analysis): reading from the database what the route reads then (the job's row, the iterations' versions,
+    the analysis fields of :func:`app.service.compute.fields_to_read`, the summaries), decoding them, building
+    the figure and encoding its JSON. The same calls as the route and its worker, one after the other."""
+    engine = make_engine(f"sqlite:///{database}")
+    repository = Repository(engine)
+    rows = []
+    try:
+        for iteration in ("1", "final"):
+            for name in names:
+                for highlighted in (None, agent):
+                    compute._FIELDS.clear()
+                    compute._stored_instance.cache_clear()
+                    rows.append(_figure_stages(repository, job["id"], name, iteration, highlighted))
+    finally:
+        engine.dispose()
+    return rows
+
+
+def _figure_stages(repository: Repository, job_id: str, name: str, iteration: str, agent: str | None) -> dict:
+    spec = figures.FIGURES[name]
+    agent = agent if spec.highlights else None
+    start = time.perf_counter()
+    found = repository.figure_job(job_id)
+    versions = repository.iteration_versions(job_id)
+    final = iteration == "final"
+    selected = found.job.iterations_done + 1 if final else int(iteration)
+    final_key = (job_id, f"final:{found.job.attempts}:{found.job.finished_at}:{found.job.analysis_status}")
+    key = (final_key if final else (job_id, versions[selected])) if spec.analysis else None
+    history = sorted((number, (job_id, version)) for number, version in versions.items())
+    numbers = {(job_id, version): number for number, version in versions.items()}
+    numbers[final_key] = None
+    texts: dict = {}
+    by_analysis: dict = {}
+    for job_key, version, field in compute.fields_to_read(name, agent, key, history):
+        by_analysis.setdefault((job_key, version), []).append(field)
+    for analysis_key, fields in by_analysis.items():
+        found_texts = repository.analysis_fields(job_id, numbers[analysis_key], fields)
+        texts.update({(*analysis_key, field): text for field, text in found_texts.items()})
+    summaries = [s.model_dump(mode="json") for s in repository.list_iterations(job_id)] if name == "convergence" else []
+    read = time.perf_counter()
+    repair = found.job.repair if final else None
+    inputs = compute.figure_inputs(name, key, history, texts, found.instance, summaries, repair, selected, agent)
+    decoded = time.perf_counter()
+    figure = figures.build_figure(name, inputs)
+    built = time.perf_counter()
+    document = figures.encode_json(figure)
+    encoded = time.perf_counter()
+    return {
+        "figure": name,
+        "iteration": iteration,
+        "agent": agent,
+        "read_s": read - start,
+        "read_bytes": sum(len(t) for t in texts.values()) + len(found.instance),
+        "decode_s": decoded - read,
+        "build_s": built - decoded,
+        "encode_s": encoded - built,
+        "bytes": len(document),
+    }
 
 
 def core_analysis_seconds(job: dict) -> float:
@@ -194,10 +260,12 @@ def time_page(base_url: str, job: dict, agent: str, loads: int, steps: int) -> d
     play = [s for r in runs for s in r["steps"]["play_s"]]
     median = {k: statistics.median(r[k] for r in runs) for k in keys}
     panels = {name: _median([r["panels_s"][name] for r in runs]) for name in runs[0]["panels_s"]}
+    reacts = {name: _median([r["react_ms"].get(name) for r in runs]) for name in runs[0]["panels_s"]}
     return {
         "loads": runs,
         "median": median,
         "panels_median_s": panels,
+        "react_median_ms": reacts,
         "first_screen": runs[0]["first_screen"],
         "breakdown_median": median_breakdown(runs),
         "step_median_s": statistics.median(slider),
@@ -270,6 +338,12 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
             if screenshots:
                 screenshot(page, name, SCREENSHOTS / f"{name}.png")
         all_panels_s = time.perf_counter() - start
+        reacts = page.evaluate("() => window.__probe.reacts")
+        react_ms = {}
+        for entry in reacts:  # each panel's first draw
+            name = (entry["id"] or "").removeprefix("fig-")
+            if name in names and name not in react_ms and entry["end"] is not None:
+                react_ms[name] = entry["end"] - entry["start"]
         page.locator("#agent").scroll_into_view_if_needed()
         picked = time.perf_counter()
         page.fill("#agent", agent)
@@ -291,6 +365,7 @@ def _one_load(browser, url: str, agent: str, steps: int, screenshots: bool) -> d
             "highlight_s": highlight_s,
             "steps": steps_s,
             "panels_s": panels,
+            "react_ms": react_ms,
             "first_screen": first_screen,
             "breakdown": breakdown,
             "load_average_1min": load_average_1min,
@@ -500,11 +575,32 @@ def write_report(results: dict) -> None:
             f"{r['median_s'] / goal:.2f} | {_ratio(r['median_s'], results['core_analysis_s'])} |"
         )
     worst = max(figures, key=lambda r: r["median_s"])
+    stages = [
+        "",
+        "## Where a figure's server time goes",
+        "",
+        "In this process, with nothing kept from before (a figure worker's first request for that analysis): "
+        "reading from the database what the route reads then, decoding it, building the figure, encoding its JSON. "
+        "Later requests for the same analysis skip the reading of its fields and their decoding.",
+        "",
+        "| figure | iteration | agent highlighted | read (ms) | read (MB) | decode (ms) | build (ms) | encode (ms) | "
+        "total (ms) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results["stages"]:
+        total = r["read_s"] + r["decode_s"] + r["build_s"] + r["encode_s"]
+        stages.append(
+            f"| {r['figure']} | {r['iteration']} | {r['agent'] or '-'} | {r['read_s'] * 1e3:.0f} | "
+            f"{r['read_bytes'] / 1e6:.1f} | {r['decode_s'] * 1e3:.0f} | {r['build_s'] * 1e3:.0f} | "
+            f"{r['encode_s'] * 1e3:.0f} | {total * 1e3:.0f} |"
+        )
     over = [r for r in figures if r["median_s"] > goal]
+    first_over = [r for r in figures if r["first_s"] > goal]
     lines += [
         "",
         f"Slowest median: {worst['figure']} (iteration {worst['iteration']}) {worst['median_s'] * 1e3:.0f} ms; "
-        f"{len(over)} of {len(figures)} medians over the goal.",
+        f"{len(over)} of {len(figures)} medians over the goal, {len(first_over)} of {len(figures)} first requests.",
+        *stages,
         "",
         f"## The run page in headless Chromium (median of {len(results['page']['loads'])} loads, 1280 x 900)",
         "",
@@ -536,12 +632,14 @@ def write_report(results: dict) -> None:
         "",
         *breakdown_table(results["page"]["breakdown_median"]),
         "",
-        "Time from scrolling to a panel until it is drawn (panels further down draw when scrolled to):",
+        "Time from scrolling to a panel until it is drawn (panels further down draw when scrolled to), and the "
+        "browser's render of its figure (its first `Plotly.react`):",
         "",
-        "| panel | seconds |",
-        "|---|---|",
+        "| panel | seconds | Plotly.react (ms) |",
+        "|---|---|---|",
         *[
-            f"| {name} | {'not drawn within 120 s' if s is None else f'{s:.2f}'} |"
+            f"| {name} | {'not drawn within 120 s' if s is None else f'{s:.2f}'} | "
+            f"{_ms(results['page']['react_median_ms'].get(name))} |"
             for name, s in results["page"]["panels_median_s"].items()
         ],
         "",
@@ -606,6 +704,13 @@ def main() -> None:
                 agent = job["instance"]["agents"][len(job["instance"]["agents"]) // 2]["id"]
                 names = client.get(f"/jobs/{job['id']}/figures").raise_for_status().json()["names"]
                 results["figures"] = time_figures(client, job, names, agent, args.repeats)
+                results["stages"] = figure_stages(database, job, names, agent)
+                for r in results["stages"]:
+                    print(
+                        f"  stages {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  read "
+                        f"{r['read_s'] * 1e3:5.0f}  decode {r['decode_s'] * 1e3:5.0f}  build {r['build_s'] * 1e3:5.0f}"
+                        f"  encode {r['encode_s'] * 1e3:5.0f} ms"
+                    )
                 for r in results["figures"]:
                     print(
                         f"  {r['figure']:17s} {r['iteration']:>5s} {r['agent'] or '-':>5s}  first "

@@ -5,11 +5,12 @@ from __future__ import annotations
 import base64
 import json
 import re
+import sys
 from datetime import UTC, datetime
 
 import numpy as np
 import pytest
-from conftest import wait_for_job
+from conftest import REPO_ROOT, both_backends, wait_for_job
 
 from app.core.domain import ACTION_INDEX, ACTIONS, parse_instance
 from app.core.instances import load_shipped_movingai, preset
@@ -17,6 +18,7 @@ from app.core.models import Analysis, RepairReport
 from app.core.simulate import simulate
 from app.core.tensor.analysis import analyze
 from app.service import compute, figures
+from app.service.db import make_engine
 from app.service.figures import (
     FIGURE_NAMES,
     FigureError,
@@ -31,6 +33,7 @@ from app.service.figures import conflicts as conflict_figures
 from app.service.figures import grid as grid_figures
 from app.service.figures import tensor as tensor_figures
 from app.service.models import IterationSummary
+from app.service.repository import Repository
 from app.service.routes.dashboard import STATIC_DIR
 
 # r0 and r2 meet head-on in row y=2 (a swap), r1 crosses that row (a vertex conflict).
@@ -540,6 +543,38 @@ async def test_every_stored_figure_is_what_the_builders_make_of_the_whole_analys
                     history=history if figures.FIGURES[name].history else [],
                 )
                 assert served == figure_json(build_figure(name, inputs)), (name, iteration, agent)
+
+
+@both_backends
+def test_the_figures_read_the_fields_of_a_stored_analysis_as_stored(database_url):
+    sys.path.insert(0, str(REPO_ROOT / "bench"))
+    from synthetic_run import store_synthetic_run
+
+    engine = make_engine(database_url)
+    try:
+        repository = Repository(engine)
+        job_id = store_synthetic_run(repository, agents=120, horizon=8)
+        found = repository.figure_job(job_id)
+        assert found.has_final_plans and found.agent_ids == [f"a{i}" for i in range(120)]
+        assert json.loads(found.instance) == repository.get_job(job_id).instance
+        with pytest.raises(Exception, match="final_plans"):  # not read: touching it raises
+            found.job.final_plans  # noqa: B018
+        assert list(repository.iteration_versions(job_id)) == [1]
+        stored = {1: repository.iteration_record(job_id, 1).analysis, None: None}
+        stored[None] = Analysis.model_validate_json(repository.final_analysis(job_id))
+        for number, analysis in stored.items():
+            document = analysis.model_dump(mode="json")
+            names = ["positions", "rho", "actions", *figures.LIGHT_READS, "no_such_field"]
+            texts = repository.analysis_fields(job_id, number, names)
+            assert set(texts) == set(names)
+            assert {name: json.loads(text) for name, text in texts.items()} == {
+                **{name: document[name] for name in names if name != "no_such_field"},
+                "no_such_field": None,
+            }
+        assert repository.analysis_fields(job_id, 2, ["rho"]) is None
+        assert repository.analysis_fields("nobody", None, ["rho"]) is None
+    finally:
+        engine.dispose()
 
 
 def test_stored_arrays_are_decoded_as_the_lists_they_hold():

@@ -34,6 +34,7 @@ from app.service.models import (
 )
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
+_PER_AGENT_AND_TIMESTEP = ("actions", "positions", "rho")  # the fields of a stored Analysis that grow with N x T
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
 # what figure_job() leaves out of a job's row (the instance is read as text instead); touching them raises
 _FIGURE_JOB = [
@@ -642,19 +643,34 @@ class Repository:
 
     def analysis_fields(self, job_id: str, number: int | None, names: Iterable[str]) -> dict[str, bytes] | None:
         """The named top-level fields of one stored Analysis (iteration ``number``, or the final plans' for
-        None), each as its JSON text, not decoded: the database picks them out of the document, so a figure
-        reads only what it draws. A field the document lacks is ``b"null"``; None when there is no such
+        None), each as its JSON text: the database picks them out of the document, so a figure reads only what it
+        draws. The agents x timesteps fields come each as stored (never decoded here), the others all at once
+        (one pass over the document). A field the document lacks is ``b"null"``; None when there is no such
         analysis."""
-        names = ["agent_ids", *(name for name in names if name != "agent_ids")]
+        names = list(dict.fromkeys(["agent_ids", *names]))
+        large = [name for name in names if name in _PER_AGENT_AND_TIMESTEP]
+        small = [name for name in names if name not in large]
         if number is None:
             column, where = Job.final_analysis, (Job.id == job_id,)
         else:
             column, where = Iteration.analysis, (Iteration.job_id == job_id, Iteration.number == number)
+        if self._sqlite:  # several paths: a JSON array of their values, from one parse of the document
+            together = func.json_extract(column, *(f'$."{name}"' for name in small))
+        else:
+            together = func.json_build_array(*(column[name] for name in small))
         with self._session() as session:
-            row = session.exec(select(*(cast(column[name], Text) for name in names)).where(*where)).first()
-        if row is None or row[0] in (None, "null"):
+            query = select(cast(together, Text), *(cast(column[name], Text) for name in large)).where(*where)
+            row = session.exec(query).first()
+        if row is not None and not large:  # one column: a value, not a row
+            row = (row,)
+        if row is None or row[0] is None:
             return None
-        return {name: b"null" if text is None else text.encode() for name, text in zip(names, row, strict=True)}
+        values = orjson.loads(row[0]) if len(small) > 1 or not self._sqlite else [orjson.loads(row[0])]
+        if values[0] is None:  # no agent ids: no analysis (a JSON null)
+            return None
+        texts = {name: orjson.dumps(value) for name, value in zip(small, values, strict=True)}
+        texts.update({name: b"null" if text is None else text.encode() for name, text in zip(large, row[1:])})
+        return texts
 
 
 def _encoded(text: str | None) -> bytes | None:

@@ -7,9 +7,10 @@ const PANELS = [
     caption: "Paths in each agent's colour; circles are starts, diamonds pickups, crosses goals, dark cells obstacles. " +
              "Red squares are exact collisions (the simulator's ground truth): faint for all timesteps, bold at the " +
              "selected t. Move the slider or press Play; drag to pan, scroll or box-zoom from the toolbar. " +
-             "Click a path or a marker to highlight that agent. Above 100 agents: the agents at t over the run's " +
-             "traffic (moves into each cell); the legend shows the paths of the most delayed agents and of those in " +
-             "the first conflicts, and a highlighted agent's path is drawn." },
+             "Click a path or a marker to highlight that agent. Above 100 agents: the agents at t (orange squares) " +
+             "over the run's traffic (moves into each cell), moved through time by the slider under the map; hover " +
+             "an agent for its id, click it to highlight it. The legend shows the paths of the most delayed agents " +
+             "and of those in the first conflicts, and a highlighted agent's path is drawn." },
   { name: "conflict_heatmap", title: "Where conflicts happened", wide: true, agent: true,
     caption: "Exact conflicts per cell, summed over every iteration of the run (a swap counts on the first agent's " +
              "cell). Outlined: the conflicts of the plan shown. With an agent highlighted, only its conflicts count." },
