@@ -181,7 +181,7 @@ def figure_inputs(
     spec = figures.FIGURES[name]
     return figures.FigureInputs(
         analysis=figures.stored_analysis(fields) if spec.analysis else None,
-        instance=_stored_instance(instance),
+        instance=_stored_instance(instance) if spec.instance else None,
         iterations=[IterationSummary.model_validate(s) for s in summaries],
         selected=selected,
         repair=RepairReport.model_validate(repair) if repair else None,

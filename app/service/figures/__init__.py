@@ -62,7 +62,7 @@ class FigureSpec:
     reads the run's iteration summaries alone), ``history`` whether it reads every stored iteration's exact
     conflicts, ``highlights`` whether it highlights an agent. ``reads`` are the Analysis fields it draws, besides
     ``stored.BASE_READS`` (``highlight_reads`` too when an agent is highlighted): of a stored analysis only
-    those are read."""
+    those are read. ``instance`` says whether it draws the instance (the map)."""
 
     name: str
     build: Builder
@@ -71,6 +71,7 @@ class FigureSpec:
     highlights: bool = False
     reads: tuple[str, ...] = ()
     highlight_reads: tuple[str, ...] = ()
+    instance: bool = False
 
     def fields(self, agent: str | None) -> tuple[str, ...]:
         """The Analysis fields this figure reads (none without an analysis)."""
@@ -81,7 +82,7 @@ class FigureSpec:
 
 _GRID_READS = ("positions", "conflicts", "vertex_conflicts", "swap_conflicts", "occupancy_vertex_conflicts", "success")
 SPECS: tuple[FigureSpec, ...] = (
-    FigureSpec("grid", grid.grid_figure, highlights=True, reads=_GRID_READS),
+    FigureSpec("grid", grid.grid_figure, highlights=True, reads=_GRID_READS, instance=True),
     FigureSpec(
         "conflict_heatmap",
         conflicts.conflict_heatmap_figure,
@@ -89,6 +90,7 @@ SPECS: tuple[FigureSpec, ...] = (
         highlights=True,
         reads=("conflicts",),
         highlight_reads=("positions",),
+        instance=True,
     ),
     FigureSpec("convergence", convergence.convergence_figure, analysis=False),
     FigureSpec("plan_matrix", plan.plan_matrix_figure, highlights=True, reads=("actions",)),
