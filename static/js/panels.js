@@ -164,8 +164,8 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
 // agent's id and cell at t = 0, its moves (one byte per agent and timestep, (dx + 1) * 3 + (dy + 1),
 // timestep-major, base64) and every collision with its timestep. The positions of all timesteps are decoded
 // once; the agents and the collisions at t are drawn on a canvas over the map (restyling 10,000 WebGL points
-// redrew the whole plot, seconds a step), redrawn when the slider moves (its steps and the play buttons call
-// nothing: method "skip"), on pan and zoom, and after every redraw of the plot.
+// redrew the whole plot, seconds a step), redrawn when the page's time controls under the map move, on pan and
+// zoom, and after every redraw of the plot.
 const TIMELINE_FRAME_MS = 200;
 
 function decodeTimeline(timeline) {
