@@ -9,6 +9,7 @@ list per agent or timestep. The other fields are validated as the Analysis model
 from __future__ import annotations
 
 import functools
+import gc
 import warnings
 from types import SimpleNamespace
 from typing import Any
@@ -50,24 +51,29 @@ def _positions(text: bytes, n: int) -> np.ndarray | None:
 
 
 def _rho(text: bytes, n: int) -> np.ndarray:
-    """(N, T) floats (a JSON null, for a NaN, as NaN)."""
-    flat = _numbers(text, np.float64)
-    if flat is None:
-        flat = np.asarray(orjson.loads(text), dtype=np.float64)
-    return flat.reshape(n, -1)
+    """(N, T) floats (a JSON null, for a NaN, as NaN): orjson reads floats faster than numpy's text parser; the
+    garbage collector is held meanwhile (it would walk the rows' lists again and again)."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        rows = orjson.loads(text)
+    finally:
+        if collecting:
+            gc.enable()
+    return np.array(rows, dtype=np.float64).reshape(n, -1)
 
 
 _ACTION_CODES = [(orjson.dumps(action), str(ACTION_INDEX[action]).encode()) for action in ACTIONS]
 
 
 def _actions(text: bytes, n: int) -> np.ndarray:
-    """(N, T) action indices."""
+    """(N, T) action indices: each action name becomes its index, one digit, and the digits are read as bytes."""
     for quoted, code in _ACTION_CODES:
         text = text.replace(quoted, code)
-    flat = _numbers(text, np.int64)
-    if flat is None:
+    digits = text.translate(None, b"[], ")
+    if not digits.isdigit() and digits:
         raise ValueError("the stored actions are not lists of action names")
-    return flat.reshape(n, -1)
+    return (np.frombuffer(digits, dtype=np.uint8) - ord("0")).astype(np.int64).reshape(n, -1)
 
 
 _ARRAYS = {"positions": _positions, "rho": _rho, "actions": _actions}
