@@ -575,6 +575,17 @@ def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(
         "return Array.from({ length: 50 }, (_, i) => [s.xs[5 * s.n + i], s.ys[5 * s.n + i]]); }"
     )
     assert at_5 == [cells[5] for cells in paths["plans"].values()]  # where the simulator has them at t = 5
+
+    # an agent on the canvas shows its id when hovered, and a click on it picks it
+    where = page.evaluate(
+        """() => { const plot = document.getElementById("fig-grid"), s = plot._timeline, scale = mapScale(plot, {});
+                   const box = plot.querySelector(".svg-container").getBoundingClientRect();
+                   return { x: box.left + scale.px(s.xs[5 * s.n + 7]), y: box.top + scale.py(s.ys[5 * s.n + 7]) }; }"""
+    )
+    page.mouse.move(where["x"], where["y"])
+    expect(page.locator("#fig-grid .crowd-tip")).to_contain_text("a7 at")
+    page.mouse.click(where["x"], where["y"])
+    expect(page.locator("#agent")).not_to_have_value("")
     page.locator("#panel-grid").screenshot(path=str(SCREENSHOTS / "crowd-grid-t5.png"))
 
     # picking an agent draws its path, and only its

@@ -259,6 +259,19 @@ function drawCrowd(plot, ranges = {}) {
   ctx.restore();
 }
 
+// The agents at t in the cell under the pointer, as "id at (x, y)" lines (empty when none).
+function crowdAt(plot, event) {
+  const state = plot._timeline, scale = state && mapScale(plot, {});
+  if (!scale) return [];
+  const box = plot.querySelector(".svg-container").getBoundingClientRect();
+  const x = Math.round(scale.x(event.clientX - box.left)), y = Math.round(scale.y(event.clientY - box.top));
+  const found = [];
+  for (let i = 0, k = state.t * state.n; i < state.n; i++, k++) {
+    if (state.xs[k] === x && state.ys[k] === y) found.push(state.ids[i]);
+  }
+  return found.map((id) => `${id} at (${x}, ${y})`);
+}
+
 // The crowd view's time controls, under its plot: Play / Pause and a range input over t = 0..T (native controls:
 // a step costs the canvas redraw alone; arrow keys step through time).
 function timelineControls(plot, steps) {
