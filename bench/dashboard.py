@@ -140,6 +140,7 @@ def figure_stages(database: Path, job: dict, names: list[str], agent: str) -> li
             for name in names:
                 for highlighted in (None, agent):
                     compute._FIELDS.clear()
+                    compute._DOCUMENTS.clear()
                     compute._stored_instance.cache_clear()
                     rows.append(_figure_stages(repository, job["id"], name, iteration, highlighted))
     finally:

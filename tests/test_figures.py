@@ -604,11 +604,15 @@ def test_a_figure_worker_asks_for_the_fields_it_has_not_read_and_keeps_them(reco
         return {field: json.dumps(document[field[2]]).encode() for field in names}
 
     first = ("job-1", "v1")
+    compute._DOCUMENTS.clear()
     with pytest.raises(compute.FieldsMissing) as missing:
         compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)
     assert ("job-1", "v1", "rho") in missing.value.fields
     served = compute.figure_to_json("residual", first, [], texts(first), instance, [], None, 1)
-    assert served == compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)  # kept
+    compute._DOCUMENTS.clear()  # built again from the fields kept
+    again = compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)
+    assert again == served
+    assert compute.figure_to_json("residual", first, [], {}, instance, [], None, 1) is again  # kept as encoded
     assert compute.figure_to_json("rank_curve", first, [], {}, instance, [], None, 1)  # its light fields came too
     with pytest.raises(compute.FieldsMissing):  # another version of the analysis is read anew
         compute.figure_to_json("residual", ("job-1", "v2"), [], {}, instance, [], None, 1)

@@ -98,6 +98,8 @@ class FieldsMissing(Exception):  # noqa: N818 (a request for more, not an error)
 # fields (the grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes.
 _FIELDS: OrderedDict[FieldKey, Any] = OrderedDict()
 _FIELDS_KEPT = 48
+_DOCUMENTS: OrderedDict[tuple, bytes] = OrderedDict()  # encoded figures of stored analyses (see figure_to_json)
+_DOCUMENTS_KEPT = 16
 
 
 def _decoded(wanted: list[FieldKey], texts: dict[FieldKey, bytes]) -> dict[FieldKey, Any]:
@@ -159,9 +161,23 @@ def figure_to_json(
     figure without one), ``history`` every stored iteration's (number, analysis); ``texts`` are fields of them
     as stored JSON, read for this call: raises FieldsMissing, naming them, for the fields the figure reads
     (:func:`figure_fields`) that this worker has neither been given nor kept. ``instance`` is the job's instance
-    JSON. Raises FigureError when the data cannot make the figure."""
+    JSON. Raises FigureError when the data cannot make the figure.
+
+    A figure of a stored analysis depends on nothing else that changes (the analysis' key names one version of
+    it), so the last few are kept, encoded, and served again as they are."""
+    kept = None
+    if analysis is not None and not summaries:
+        kept = (name, analysis, tuple(history), selected, agent, orjson.dumps(repair))
+        if kept in _DOCUMENTS:
+            _DOCUMENTS.move_to_end(kept)
+            return _DOCUMENTS[kept]
     inputs = figure_inputs(name, analysis, history, texts, instance, summaries, repair, selected, agent)
-    return figures.encode_json(figures.build_figure(name, inputs))
+    document = figures.encode_json(figures.build_figure(name, inputs))
+    if kept is not None:
+        _DOCUMENTS[kept] = document
+        while len(_DOCUMENTS) > _DOCUMENTS_KEPT:
+            _DOCUMENTS.popitem(last=False)
+    return document
 
 
 def figure_inputs(
