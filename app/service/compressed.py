@@ -82,6 +82,15 @@ def json_members(blob: bytes, keys: Iterable[str]) -> dict[str, Any]:
     return {key: orjson.loads(zlib.decompress(chunk)) for key, chunk in _member_chunks(blob) if key in wanted}
 
 
+def member_texts(blob: bytes, keys: Iterable[str]) -> dict[str, bytes]:
+    """The JSON text of the members ``keys`` of a stored JSON object (those it has), never parsed: only theirs
+    are decompressed when it is stored by member."""
+    wanted = set(keys)
+    if not _by_member(blob):
+        return {key: _dumps(value) for key, value in json_members(blob, wanted).items()}
+    return {key: zlib.decompress(chunk) for key, chunk in _member_chunks(blob) if key in wanted}
+
+
 def encode_text(text: str) -> bytes:
     return zlib.compress(text.encode(), LEVEL)
 

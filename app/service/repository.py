@@ -18,7 +18,7 @@ from sqlmodel import Session, col, select
 from app.api_models import Detail, IterationPublic, errors_by_kind
 from app.core.loop.compact import new_constraint_count, stored_constraints, stored_iteration
 from app.core.models import IterationRecord, PlannerCall, PlannerCallSummary, SolveResult
-from app.service.compressed import json_bytes, json_members, stored
+from app.service.compressed import json_bytes, json_members, member_texts, stored
 from app.service.models import (
     SUMMARY_COLUMNS,
     DeliveryStatus,
@@ -35,7 +35,6 @@ from app.service.models import (
 )
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
-_PER_AGENT_AND_TIMESTEP = ("actions", "positions", "rho")  # the fields of a stored Analysis that grow with N x T
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
 # what figure_job() leaves out of a job's row (the instance is read as text instead); touching them raises
 _FIGURE_JOB = [
@@ -658,34 +657,22 @@ class Repository:
 
     def analysis_fields(self, job_id: str, number: int | None, names: Iterable[str]) -> dict[str, bytes] | None:
         """The named top-level fields of one stored Analysis (iteration ``number``, or the final plans' for
-        None), each as its JSON text: the database picks them out of the document, so a figure reads only what it
-        draws. The agents x timesteps fields come each as stored (never decoded here), the others all at once
-        (one pass over the document). A field the document lacks is ``b"null"``; None when there is no such
-        analysis."""
+        None), each as its JSON text: the analysis is stored member by member, so only the members a figure
+        draws are decompressed, and none is parsed here. A field the document lacks is ``b"null"``; None when
+        there is no such analysis."""
         names = list(dict.fromkeys(["agent_ids", *names]))
-        large = [name for name in names if name in _PER_AGENT_AND_TIMESTEP]
-        small = [name for name in names if name not in large]
         if number is None:
             column, where = Job.final_analysis, (Job.id == job_id,)
         else:
             column, where = Iteration.analysis, (Iteration.job_id == job_id, Iteration.number == number)
-        if self._sqlite:  # several paths: a JSON array of their values, from one parse of the document
-            together = func.json_extract(column, *(f'$."{name}"' for name in small))
-        else:
-            together = func.json_build_array(*(column[name] for name in small))
         with self._session() as session:
-            query = select(cast(together, Text), *(cast(column[name], Text) for name in large)).where(*where)
-            row = session.exec(query).first()
-        if row is not None and not large:  # one column: a value, not a row
-            row = (row,)
-        if row is None or row[0] is None:
+            blob = session.exec(select(stored(column)).where(*where)).first()
+        if blob is None:
             return None
-        values = orjson.loads(row[0]) if len(small) > 1 or not self._sqlite else [orjson.loads(row[0])]
-        if values[0] is None:  # no agent ids: no analysis (a JSON null)
+        texts = member_texts(blob, names)
+        if texts.get("agent_ids", b"null") == b"null":  # no agent ids: no analysis
             return None
-        texts = {name: orjson.dumps(value) for name, value in zip(small, values, strict=True)}
-        texts.update({name: b"null" if text is None else text.encode() for name, text in zip(large, row[1:])})
-        return texts
+        return {name: texts.get(name, b"null") for name in names}
 
 
 def _json_bytes(blob: bytes | None) -> bytes | None:
