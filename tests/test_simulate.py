@@ -109,6 +109,9 @@ def test_simulator_matches_reference(case):
     assert found == reference_conflicts(inst, [path for path, _, _ in ref])
     assert len(found) == len(result.conflicts)
     assert result.vertex_conflicts == sum(1 for c in found if c[0] == "vertex")
+    assert result.total_conflicts == len(found)
+    index = {aid: i for i, aid in enumerate(inst.agent_ids)}
+    assert result.agents_in_conflict.tolist() == sorted({index[a] for c in found for a in c[1:3]})
     for agent, (path, _, delivered) in zip(inst.agents, ref):
         expected = delivered == len(agent.pickups) if agent.pickups else path[-1] == agent.goal
         assert result.agent_success[agent.id] == expected

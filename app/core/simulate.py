@@ -6,10 +6,12 @@ sorting hashed (t, cell) keys, O(N*T log(N*T)), never by comparing every pair of
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cached_property
 from itertools import chain
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, computed_field, field_serializer
 
 from app.core.domain import ACTION_INDEX, ACTIONS, Instance, JointPlan, parse_joint_plan
 from app.core.models import Conflict, InvalidAction
@@ -27,14 +29,46 @@ def action_indices(plan: JointPlan) -> np.ndarray:
     return np.fromiter(flat, dtype=np.int8, count=n * horizon).reshape(n, horizon)
 
 
+@dataclass(frozen=True)
+class ConflictArrays:
+    """Every exact conflict as parallel arrays, sorted by (t, vertex before swap, i, j): agent indices i < j,
+    the step t, whether it is a swap, and the first agent's cell (x, y) at t."""
+
+    i: np.ndarray
+    j: np.ndarray
+    t: np.ndarray
+    is_swap: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.i.size)
+
+    def agents(self) -> np.ndarray:
+        """The sorted indices of the agents in at least one conflict."""
+        return np.union1d(self.i, self.j)
+
+    def build(self, agent_ids: list[str] | tuple[str, ...]) -> list[Conflict]:
+        """The conflicts as objects (about 70 us each: built only when asked for)."""
+        kinds = ("vertex", "swap")
+        columns = (v.tolist() for v in (self.is_swap, self.i, self.j, self.t, self.x, self.y))
+        return [
+            Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
+            for k, a, b, tt, cx, cy in zip(*columns)
+        ]
+
+
 class SimulationResult(BaseModel):
+    """What the simulator found. ``conflicts`` are built from ``conflict_arrays`` on first access: the counts,
+    ``conflict_free`` and ``agents_in_conflict`` never build them."""
+
     model_config = ConfigDict(arbitrary_types_allowed=True, frozen=True)
 
     agent_ids: tuple[str, ...]
     horizon: int
     positions: np.ndarray  # (N, T+1, 2): pos_i(t) as [x, y]
     invalid_actions: tuple[InvalidAction, ...]
-    conflicts: tuple[Conflict, ...]
+    conflict_arrays: ConflictArrays = Field(exclude=True, repr=False)
     vertex_conflicts: int
     swap_conflicts: int
     agent_success: dict[str, bool]
@@ -49,6 +83,16 @@ class SimulationResult(BaseModel):
     def _positions_json(self, positions: np.ndarray) -> list:
         return positions.tolist()
 
+    @computed_field  # type: ignore[prop-decorator]
+    @cached_property
+    def conflicts(self) -> tuple[Conflict, ...]:
+        return tuple(self.conflict_arrays.build(self.agent_ids))
+
+    @property
+    def agents_in_conflict(self) -> np.ndarray:
+        """The sorted indices of the agents in at least one conflict."""
+        return self.conflict_arrays.agents()
+
     @property
     def total_conflicts(self) -> int:
         return self.vertex_conflicts + self.swap_conflicts
@@ -59,24 +103,24 @@ def simulate(instance: Instance, plans: JointPlan | dict | list) -> SimulationRe
     plan = parse_joint_plan(plans, instance)
     actions = action_indices(plan)
     positions, invalid, delivered, pickup_state = _transition(instance, actions)
-    conflicts = find_conflicts(positions, instance.agent_ids)
+    conflicts = conflict_arrays(positions)
     ids = instance.agent_ids
     success = _task_success(instance, positions, delivered)
     costs = _costs(positions)
-    n_vertex = sum(1 for c in conflicts if c.kind == "vertex")
+    n_vertex = len(conflicts) - int(conflicts.is_swap.sum())
     return SimulationResult(
         agent_ids=tuple(ids),
         horizon=actions.shape[1],
         positions=positions,
         invalid_actions=tuple(_describe_invalid(instance, actions, positions, invalid, pickup_state)),
-        conflicts=tuple(conflicts),
+        conflict_arrays=conflicts,
         vertex_conflicts=n_vertex,
         swap_conflicts=len(conflicts) - n_vertex,
         agent_success=dict(zip(ids, success)),
         delivered=dict(zip(ids, (int(d) for d in delivered))),
         costs=dict(zip(ids, costs)),
-        conflict_free=not conflicts,
-        success=not conflicts and all(success),
+        conflict_free=not len(conflicts),
+        success=not len(conflicts) and all(success),
         sum_of_costs=sum(costs),
         makespan=max(costs, default=0),
     )
@@ -206,16 +250,17 @@ def find_conflicts(positions: np.ndarray, agent_ids: list[str] | tuple[str, ...]
 
     Each (pair, t, kind) counts once; following into a cell being vacated is allowed.
     """
+    return conflict_arrays(positions).build(agent_ids)
+
+
+def conflict_arrays(positions: np.ndarray) -> ConflictArrays:
+    """:func:`find_conflicts` as arrays of agent indices, without building an object per conflict."""
     if positions.shape[0] < 2:
-        return []
+        empty = np.zeros(0, dtype=np.int64)
+        return ConflictArrays(empty, empty, empty, empty.astype(bool), empty, empty)
     width = int(positions[..., 0].max()) + 1
     i, j, t, is_swap = conflict_pairs(positions[..., 1] * width + positions[..., 0])
-    kinds = ("vertex", "swap")
-    x, y = positions[i, t, 0], positions[i, t, 1]
-    return [
-        Conflict(kind=kinds[k], agents=(agent_ids[a], agent_ids[b]), t=tt, cell=(cx, cy))
-        for k, a, b, tt, cx, cy in zip(*(v.tolist() for v in (is_swap, i, j, t, x, y)))
-    ]
+    return ConflictArrays(i, j, t, is_swap, positions[i, t, 0], positions[i, t, 1])
 
 
 def conflict_pairs(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

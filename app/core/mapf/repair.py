@@ -168,13 +168,16 @@ def _repair(
         raise ValueError(f"strategy: {strategy!r} is not one of {', '.join(STRATEGIES)}")
     started = time.perf_counter()
     deadline = started + time_limit
-    given = parse_joint_plan(plans, instance).as_dict()
-    before = simulate(instance, given)
-    # the repair ends by simulating its result: the steps stop in time for that (it takes about this long)
-    deadline -= min(time.perf_counter() - started, time_limit * _CHECK_SHARE)
+    parsed = parse_joint_plan(plans, instance)
+    given = parsed.as_dict()
+    simulated = time.perf_counter()
+    before = simulate(instance, parsed)
+    # the repair ends by simulating its result: the steps stop in time for that (about as long as this one;
+    # the set-up before it is already off the deadline)
+    deadline -= min(time.perf_counter() - simulated, time_limit * _CHECK_SHARE)
     if strategy == "none" or before.conflict_free:
         note = "the joint plan is already conflict-free" if before.conflict_free else "repair is off"
-        return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0, note)
+        return repair_outcome(instance, given, given, before.sum_of_costs, "none", started, 0, note, after=before)
     problem = LacamProblem(instance)
     reason = problem.unsolvable_reason()
     if reason:
@@ -245,7 +248,7 @@ class _Ladder:
         """More than half of the agents, and more than ``_LOCAL_MAX_AGENTS``, are in a conflict: the local step
         would be a prioritized plan of nearly everyone, one agent after another, slower and costlier than
         LaCAM's first solution with its refinement, so the ladder goes straight to step 3."""
-        in_conflict = len({a for c in self.before.conflicts for a in c.agents})
+        in_conflict = len(self.before.agents_in_conflict)
         if in_conflict > max(_LOCAL_MAX_AGENTS, len(self.tasks) * _NEIGHBORHOOD_MAX_SHARE):
             self.notes.append(f"{in_conflict} of {len(self.tasks)} agents are in a conflict: everyone is replanned")
             return True
@@ -255,8 +258,7 @@ class _Ladder:
 
     def local(self, deadline: float) -> bool:
         """Step 1: replan the agents in conflict around everyone else, the longest tasks first."""
-        ids = {aid: i for i, aid in enumerate(self.instance.agent_ids)}
-        conflicted = sorted({ids[a] for c in self.before.conflicts for a in c.agents})
+        conflicted = self.before.agents_in_conflict.tolist()
         order = self._longest_first(conflicted)
         give_up = max(4, int(len(self.tasks) * _LOCAL_GIVE_UP))
         return self._replan(order, "local", deadline, give_up=give_up)
