@@ -36,6 +36,10 @@ writable_numba_cache()
 
 UNREACHABLE = 1 << 30
 _CACHE_ENTRIES = 1024  # per grid: distance lists and heuristics kept before the cache is emptied
+# per grid and cache: bytes of distance lists (8 per cell) or heuristic tables (4 per cell, a view of the
+# goal's distance array without pickups, which keeps it alive) kept before the cache is emptied: on orz900d
+# (978k cells) 1024 heuristics held 4 GB, besides LaCAM's own tables
+_TABLE_CACHE_BYTES = 1_000_000_000
 _ARRAY_CACHE_BYTES = 2_000_000_000  # per grid: distance arrays kept (4 bytes per cell) before it is emptied
 _MOVE_NAMES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
 
@@ -86,9 +90,14 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
+    def _full(self, cache: dict, bytes_per_cell: int) -> bool:
+        """The cache holds its most entries: ``_CACHE_ENTRIES``, fewer on a grid where they would take more
+        than ``_TABLE_CACHE_BYTES``."""
+        return len(cache) >= min(_CACHE_ENTRIES, max(1, _TABLE_CACHE_BYTES // (bytes_per_cell * self.ncells)))
+
     def heuristic(self, task: Task) -> TaskBounds:
         if task not in self._heuristics:
-            if len(self._heuristics) >= _CACHE_ENTRIES:
+            if self._full(self._heuristics, 4):
                 self._heuristics.clear()
             self._heuristics[task] = TaskBounds(self, task)
         return self._heuristics[task]
@@ -97,7 +106,7 @@ class GridIndex:
         """4-connected BFS distance of every cell to ``target`` (``UNREACHABLE`` when cut off), as a list for
         the scalar lookups of the searches written in Python."""
         if target not in self._distances:
-            if len(self._distances) >= _CACHE_ENTRIES:
+            if self._full(self._distances, 8):
                 self._distances.clear()
             table = self.distance_array(target)
             reached = table < UNREACHABLE
