@@ -363,14 +363,21 @@ def successor(
 
 def _graph_arrays(index: GridIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per cell: itself then its neighbours (cells, 5; -1 after them), 1 + its neighbours (0 when blocked), and
-    whether it is a dead end (one neighbour)."""
-    ncells = index.ncells
-    degree = np.fromiter((len(a) if index.free[c] else 0 for c, a in enumerate(index.around)), np.int32, ncells)
-    neighbors = np.full((ncells, 5), -1, dtype=np.int32)
-    flat = np.fromiter((v for c, a in enumerate(index.around) if index.free[c] for v in a), np.int32, degree.sum())
-    rows = np.repeat(np.arange(ncells), degree)
-    columns = np.arange(flat.size) - np.repeat(np.cumsum(degree) - degree, degree)
-    neighbors[rows, columns] = flat
+    whether it is a dead end (one neighbour). The neighbours are in ``index.around``'s order (N, S, E, W),
+    found with array operations: a Python loop over orz900d's 978k cells took 2 s."""
+    width, height = index.width, index.height
+    free = np.asarray(index.free, dtype=bool)
+    cells = np.arange(index.ncells, dtype=np.int32)
+    x, y = cells % width, cells // width
+    neighbors = np.full((index.ncells, 5), -1, dtype=np.int32)
+    neighbors[free, 0] = cells[free]
+    degree = free.astype(np.int32)
+    for dx, dy in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # N, S, E, W as index.around
+        inside = free & (x + dx >= 0) & (x + dx < width) & (y + dy >= 0) & (y + dy < height)
+        target = np.where(inside, cells + dy * width + dx, 0)
+        ok = inside & free[target]
+        neighbors[ok, degree[ok]] = target[ok]
+        degree += ok
     return neighbors, degree, degree == 2
 
 
