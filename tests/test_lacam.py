@@ -15,7 +15,7 @@ from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
 from app.core.loop.refine import solve
 from app.core.mapf.astar import SpaceTimeRules
-from app.core.mapf.lacam import LacamProblem, first_solution, solve_lacam
+from app.core.mapf.lacam import Lacam, LacamProblem, first_solution, solve_lacam
 from app.core.mapf.neighbourhood_search import NeighbourhoodSearch, paths_from
 from app.core.mapf.repair import CBS_MAX_AGENTS, repair
 from app.core.models import SolveConfig
@@ -272,6 +272,23 @@ def test_lacam_anytime_refinement_never_worsens_the_first_solution():
     assert refined.first_solution_seconds is not None
     problem = LacamProblem(instance)
     assert _sum_of_loss(problem, refined.cells) <= _sum_of_loss(problem, first.cells)
+
+
+def test_the_best_of_several_pibt_runs_per_step_gives_a_cheaper_first_solution():
+    """Monte-Carlo configuration generation: each successor the best of 3 PIBT runs (by its cost plus the
+    distances left) instead of one gives cheaper first solutions in a crowded room, over a few seeds."""
+    problem = LacamProblem(load_shipped_movingai("room-32-32-4", 80))
+
+    def cost(runs):
+        total = 0
+        for seed in range(4):
+            search = Lacam(problem, seed=seed, pibt_runs=runs)
+            cells, stages = search.run(time.perf_counter() + HANG_GUARD_SECONDS, anytime=False)
+            assert problem.done(cells, stages)[:, -1].all()
+            total += problem.cost(cells, stages)
+        return total
+
+    assert cost(3) < cost(1)
 
 
 def _sum_of_loss(problem, cells):

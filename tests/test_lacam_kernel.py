@@ -86,7 +86,8 @@ def reference_step(p: LacamProblem, cells, stages, order, pinned, rnd):
     def partner(i, best):
         here = cells[i]
         j = now[best]
-        if j != NO and j != i and required(i, j, here, cells[j]) and possible(cells[j], here):
+        # as lacam3: the agent in the way is a partner only while it has not moved (else the clear operation)
+        if j != NO and j != i and to[j] == NO and required(i, j, here, cells[j]) and possible(cells[j], here):
             return j
         if best != here:
             for u in p.adjacent[here]:
@@ -187,9 +188,10 @@ def test_without_constraints_pibt_moves_everyone_toward_its_goal_on_an_open_grid
 
 def test_the_search_grows_its_arrays_without_changing_its_result(monkeypatch):
     """The first solution on warehouse-10-20-10-2-1 with 200 agents takes more nodes than a search holds at
-    first: its arrays and hash table are grown on the way, and it finds what a search with room to spare
+    first (64 rows here): its arrays and hash table are grown on the way, and it finds what a search with room to spare
     from the start finds."""
     problem = LacamProblem(load_shipped_movingai("warehouse-10-20-10-2-1", 200))
+    monkeypatch.setattr(lacam, "_FIRST_ROWS", 64)
     search = Lacam(problem, seed=0)
     first_rows = search.node_cells.shape[0]
     found = search.run(time.perf_counter() + 60.0, anytime=False)

@@ -5,6 +5,8 @@ Three parts, as in the papers:
 - **PIBT** (Okumura et al., AIJ 2022) is the one-step successor: agents in priority order each take the
   neighbouring cell closest to their current target, pushing lower-priority agents out of the way (priority
   inheritance), so one call moves every agent at once without vertex or swap conflicts.
+  Each successor is the best of ``PIBT_RUNS`` such steps (their random ties differ) by its cost plus the
+  distances left: lacam3's Monte-Carlo configuration generation.
 - **LaCAM** (AAAI 2023) searches configurations (one cell per agent) depth-first; each high-level node
   carries a lazily grown tree of low-level constraints ("agent i goes to cell v next") that PIBT must
   respect, so every successor of a configuration is eventually tried: the search is complete.
@@ -47,6 +49,7 @@ _FIRST_BUDGET = 16  # iterations of the first call of the compiled search
 _CALL_SECONDS = 0.01  # the compiled search runs about this long per call: the deadline is checked between calls
 _BOUNDED_SHARE = 0.5  # of the time limit, for the search of a solution within the horizon
 _SCATTER_SHARE = 0.5  # of the time to the deadline at most, for the scatter (as lacam3; docs/decisions.md)
+PIBT_RUNS = 3  # PIBT steps per successor, the best kept (Monte-Carlo configuration generation; docs/decisions.md)
 DEFAULT_MEMORY = 400_000_000  # bytes of high-level nodes a search may hold (the node limit follows from it)
 
 
@@ -203,9 +206,11 @@ class Lacam:
         seed: int = 0,
         memory: int = DEFAULT_MEMORY,
         guide: tuple[np.ndarray, np.ndarray] | None = None,
+        pibt_runs: int = PIBT_RUNS,
     ):
         warm_up()
         self.p = problem
+        self.pibt_runs = pibt_runs  # PIBT steps per successor, the best kept (Monte-Carlo configuration generation)
         self.guide = guide or empty_guide()  # the scatter's next cells, which PIBT tries first
         self.rng = kernel.seeded(seed)
         self.node_limit = max(1000, memory // (_BYTES_PER_NODE * max(problem.n, 1) + 300))
@@ -296,6 +301,7 @@ class Lacam:
                 self.stack,
                 *self.guide,
                 self.rng,
+                self.pibt_runs,
             )
             took = time.perf_counter() - began
             budget = max(1, min(4 * budget, int(budget * _CALL_SECONDS / max(took, 1e-6))))

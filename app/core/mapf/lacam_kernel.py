@@ -138,13 +138,15 @@ def _possible(v_pusher, v_puller, neighbors, degree, dead_end, goals, now):
 
 
 @njit(cache=True)
-def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now):
-    """lacam3's swap partner of agent i, whose best cell is ``best`` (NO when none)."""
+def _partner(i, best, cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, to):
+    """lacam3's swap partner of agent i, whose best cell is ``best`` (NO when none): the agent there when it has
+    not moved yet (one that has cannot be pulled), else one behind i to clear the way for."""
     here = np.int64(cells[i])
     j = np.int64(now[best])
     if (
         j != NO
         and j != i
+        and to[j] == NO
         and _required(i, j, here, np.int64(cells[j]), stages, neighbors, degree, dead_end, dist, rows, goals, now)
         and _possible(np.int64(cells[j]), here, neighbors, degree, dead_end, goals, now)
     ):
@@ -174,6 +176,7 @@ def _prepare(
     rows,
     goals,
     now,
+    to,
     options,
     keys,
     partners,
@@ -198,7 +201,7 @@ def _prepare(
             mine[b], weights[b] = mine[b - 1], weights[b - 1]
             b -= 1
         mine[b], weights[b] = v, w
-    partner = _partner(i, np.int64(mine[0]), cells, stages, neighbors, degree, dead_end, dist, rows, goals, now)
+    partner = _partner(i, np.int64(mine[0]), cells, stages, neighbors, degree, dead_end, dist, rows, goals, now, to)
     if partner != NO:
         for a in range(count // 2):
             mine[a], mine[count - 1 - a] = mine[count - 1 - a], mine[a]
@@ -247,6 +250,7 @@ def _push(
         rows,
         goals,
         now,
+        to,
         options,
         keys,
         partners,
@@ -287,6 +291,7 @@ def _push(
                 rows,
                 goals,
                 now,
+                to,
                 options,
                 keys,
                 partners,
@@ -729,16 +734,20 @@ def run_lacam(
     guide_keys,
     guide_cells,
     rng,
+    runs,
 ):
     """Up to ``budget`` iterations of LaCAM (LaCAM* with ``anytime``; with ``horizon`` >= 0 only solutions of
-    at most that many steps, without LaCAM*'s links). Returns (RUNNING, FOUND or EXHAUSTED, then the arrays,
-    grown where they filled up)."""
+    at most that many steps, without LaCAM*'s links), each successor the best of ``runs`` PIBT steps (by its
+    transition cost plus the sum of the distances left; their random ties differ). Returns (RUNNING, FOUND or
+    EXHAUSTED, then the arrays, grown where they filled up)."""
     n = goals.shape[0]
     now = np.empty(neighbors.shape[0], dtype=np.int32)
     now[:] = NO
     nxt = now.copy()
     to = np.empty(n, dtype=np.int32)
     following = np.empty(n, dtype=np.int16)
+    best_to = np.empty(n, dtype=np.int32)
+    best_following = np.empty(n, dtype=np.int16)
     options = np.empty((n, 5), dtype=np.int32)
     keys = np.empty((n, 5), dtype=np.float64)
     partners = np.empty(n, dtype=np.int32)
@@ -804,35 +813,51 @@ def run_lacam(
             pin_cells[npins] = constraints[k, C_CELL]
             npins += 1
             k = constraints[k, C_PARENT]
-        if not step(
-            cells,
-            stages,
-            order,
-            pin_agents,
-            pin_cells,
-            npins,
-            neighbors,
-            degree,
-            dead_end,
-            dist,
-            rows,
-            goals,
-            now,
-            nxt,
-            to,
-            options,
-            keys,
-            partners,
-            cursors,
-            pushed,
-            guide_keys,
-            guide_cells,
-            rng,
-        ):
+        best = -1  # Monte-Carlo configuration generation: the best of ``runs`` PIBT steps by cost plus h
+        for _ in range(runs):
+            if not step(
+                cells,
+                stages,
+                order,
+                pin_agents,
+                pin_cells,
+                npins,
+                neighbors,
+                degree,
+                dead_end,
+                dist,
+                rows,
+                goals,
+                now,
+                nxt,
+                to,
+                options,
+                keys,
+                partners,
+                cursors,
+                pushed,
+                guide_keys,
+                guide_cells,
+                rng,
+            ):
+                continue
+            for i in range(n):  # staying on the current waypoint does its pick-up or put-down
+                s = stages[i]
+                following[i] = s + 1 if (to[i] == cells[i] and s < final[i] and to[i] == waypoints[i, s]) else s
+            if runs == 1:
+                best = 0
+                break
+            score = _transition_cost(cells, stages, to, following, goals, final)
+            score += heuristic(to, following, dist, rows, rest, unreachable)[0]
+            if best < 0 or score < best:
+                best = score
+                best_to[:] = to
+                best_following[:] = following
+        if best < 0:
             continue
-        for i in range(n):  # staying on the current waypoint does its pick-up or put-down
-            s = stages[i]
-            following[i] = s + 1 if (to[i] == cells[i] and s < final[i] and to[i] == waypoints[i, s]) else s
+        if runs > 1:
+            to[:] = best_to
+            following[:] = best_following
         h = _hash(to, following)
         known = _find(table, h, to, following, node_cells, node_stages)
         if known != NO:
