@@ -19,7 +19,7 @@ PATH`` to its ``main`` binary) gets the same map, scenario, agent count and time
 
     python bench/lacam_scale.py --data ../shared/data/movingai [--lacam3 PATH] [--time-limit 10]
                                 [--maps random-64-64-10,...|all] [--big 5000:65,10000:240] [--out FILE]
-                                [--ablation random-64-64-10,...]
+                                [--ablation random-64-64-10,...] [--pibt-ablation den312d,...]
 
 Writes ``docs/results/bench_lacam_scale.json`` and ``docs/results/bench_lacam_scale.md``.
 """
@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 MAPS = ("random-64-64-10", "warehouse-10-20-10-2-1", "den312d", "Berlin_1_256", "warehouse-20-40-10-2-1")
 BIG_MAP, BIG_SCEN = "warehouse-20-40-10-2-2", "warehouse-20-40-10-2-2-uniform-10k"
 AGENTS = 1000
+PIBT_RUNS = (1, 3, 10)  # PIBT steps per successor measured by --pibt-ablation
 
 
 def ours(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
@@ -132,6 +133,31 @@ def scatter_ablation(data: str, map_name: str, scen: str, agents: int, time_limi
     return out
 
 
+def pibt_runs_ablation(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
+    """LaCAM's first solution after the same scatter with each of ``PIBT_RUNS`` PIBT steps per successor (the
+    best kept): its search time, its SoC / LB and LaCAM's own cost over LB (what lacam3's
+    ``cost_initial_solution`` counts: every step of an agent not resting at its goal)."""
+    from app.core.instances import load_movingai
+    from app.core.mapf import lacam
+
+    lacam.warm_up()
+    instance = load_movingai(Path(data) / f"{map_name}.map", Path(data) / f"{scen}.scen", agents)
+    problem = lacam.LacamProblem(instance)
+    lower = problem.lower_bound()
+    guide = lacam.scattered(problem, 0, time.perf_counter() + time_limit)
+    out = {}
+    for runs in PIBT_RUNS:
+        started = time.perf_counter()
+        found = lacam.Lacam(problem, guide=guide, pibt_runs=runs).run(started + time_limit, anytime=False)
+        out[f"runs_{runs}"] = {
+            "seconds": round(time.perf_counter() - started, 3),
+            "steps": None if found is None else found[0].shape[1] - 1,
+            "soc_over_lb": None if found is None else round(lacam.path_costs(found[0]) / lower, 4),
+            "cost_over_lb": None if found is None else round(problem.cost(*found) / lower, 4),
+        }
+    return out
+
+
 def ours_in_child(data: str, map_name: str, scen: str, agents: int, time_limit: float, function: str = "ours") -> dict:
     code = (
         f"import json, sys; sys.path.insert(0, sys.argv[1]); from bench.lacam_scale import {function}; "
@@ -212,6 +238,11 @@ def main() -> int:
     parser.add_argument(
         "--ablation", default="", help="maps (comma-separated) where LaCAM and the repair also run without the scatter"
     )
+    parser.add_argument(
+        "--pibt-ablation",
+        default="",
+        help=f"maps (comma-separated) where LaCAM's first solution also runs with {PIBT_RUNS} PIBT steps per successor",
+    )
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_lacam_scale.json"))
     parser.add_argument("--markdown-only", action="store_true", help="only write the table again from --out's JSON")
     args = parser.parse_args()
@@ -275,12 +306,19 @@ def main() -> int:
         found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "scatter_ablation")
         ablation.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
         print(json.dumps(ablation[-1]), flush=True)
+    pibt = []
+    for map_name in (m for m in args.pibt_ablation.split(",") if m):
+        scen = f"{map_name}-random-1"
+        found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "pibt_runs_ablation")
+        pibt.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
+        print(json.dumps(pibt[-1]), flush=True)
     result = {
         "time_limit": args.time_limit,
         "lacam3": bool(args.lacam3),
         "cases": rows,
         "goals": goals,
         "scatter_ablation": ablation,
+        "pibt_runs_ablation": pibt,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -349,6 +387,26 @@ def markdown(result: dict) -> str:
                     f"| {row['map']} | {row['agents']} | {kind == 'scatter'} | {r['first_solution_seconds']} | "
                     f"{r['first_soc_over_lb']} | {r['repair_first_solution_seconds']} | {r['repair_soc_over_lb']} | "
                     f"{r['repair_success']} |"
+                )
+    if result.get("pibt_runs_ablation"):
+        lines += [
+            "",
+            "Monte-Carlo configuration generation measured (`--pibt-ablation`): LaCAM's first solution after the same "
+            "scatter, each successor the best of k PIBT steps; *cost / LB*: LaCAM's own cost (every step of an agent "
+            "not resting at its goal, lacam3's `cost_initial_solution`) over the lower bound.",
+            "",
+            "| map | agents | PIBT steps per successor | search (s) | steps | first SoC / LB | first cost / LB |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in result["pibt_runs_ablation"]:
+            for runs in PIBT_RUNS:
+                r = row.get(f"runs_{runs}")
+                if r is None:
+                    lines.append(f"| {row['map']} | {row['agents']} | {runs} | failed: {row.get('failed', '')[:80]} |")
+                    continue
+                lines.append(
+                    f"| {row['map']} | {row['agents']} | {runs} | {r['seconds']} | {shown(r['steps'])} | "
+                    f"{shown(r['soc_over_lb'])} | {shown(r['cost_over_lb'])} |"
                 )
     return "\n".join(lines) + "\n"
 
