@@ -136,7 +136,8 @@ def scatter_ablation(data: str, map_name: str, scen: str, agents: int, time_limi
 def pibt_runs_ablation(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
     """LaCAM's first solution after the same scatter with each of ``PIBT_RUNS`` PIBT steps per successor (the
     best kept): its search time, its SoC / LB and LaCAM's own cost over LB (what lacam3's
-    ``cost_initial_solution`` counts: every step of an agent not resting at its goal)."""
+    ``cost_initial_solution`` counts: every step of an agent not resting at its goal); then LaCAM* (anytime,
+    the default steps) for the whole time limit: the cost it reaches."""
     from app.core.instances import load_movingai
     from app.core.mapf import lacam
 
@@ -155,6 +156,14 @@ def pibt_runs_ablation(data: str, map_name: str, scen: str, agents: int, time_li
             "soc_over_lb": None if found is None else round(lacam.path_costs(found[0]) / lower, 4),
             "cost_over_lb": None if found is None else round(problem.cost(*found) / lower, 4),
         }
+    # LaCAM* (its refinement after the first solution, with the default PIBT steps) to the time limit
+    search = lacam.Lacam(problem, guide=guide)
+    found = search.run(time.perf_counter() + time_limit, anytime=True)
+    out["anytime"] = {
+        "nodes": search.nodes,
+        "soc_over_lb": None if found is None else round(lacam.path_costs(found[0]) / lower, 4),
+        "cost_over_lb": None if found is None else round(problem.cost(*found) / lower, 4),
+    }
     return out
 
 
@@ -406,6 +415,21 @@ def markdown(result: dict) -> str:
                     continue
                 lines.append(
                     f"| {row['map']} | {row['agents']} | {runs} | {r['seconds']} | {shown(r['steps'])} | "
+                    f"{shown(r['soc_over_lb'])} | {shown(r['cost_over_lb'])} |"
+                )
+        lines += [
+            "",
+            "LaCAM* (anytime, the default PIBT steps per successor) for the whole time limit after the same scatter: "
+            "the solution it holds at the end.",
+            "",
+            "| map | agents | time limit (s) | nodes | SoC / LB | cost / LB |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in result["pibt_runs_ablation"]:
+            r = row.get("anytime")
+            if r is not None:
+                lines.append(
+                    f"| {row['map']} | {row['agents']} | {row['time_limit']:g} | {r['nodes']} | "
                     f"{shown(r['soc_over_lb'])} | {shown(r['cost_over_lb'])} |"
                 )
     return "\n".join(lines) + "\n"
