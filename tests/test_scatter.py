@@ -72,3 +72,21 @@ def test_no_scatter_without_agents_it_can_guide():
     )
     keys, cells, collisions = sc.scatter(problem, seed=0, deadline=time.perf_counter() + 30)
     assert (keys == sc.NO).all() and collisions == 0
+
+
+def test_the_scatter_gets_half_of_the_time_left_and_a_quarter_above_2000_agents(monkeypatch):
+    from types import SimpleNamespace
+
+    from app.core.mapf import lacam
+
+    budgets = []
+
+    def recording_scatter(problem, seed, deadline):
+        budgets.append(deadline - time.perf_counter())
+        return np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int32), 0
+
+    monkeypatch.setattr(lacam, "scatter", recording_scatter)
+    for agents in (lacam._SCATTER_SHARE_MAX_AGENTS, lacam._SCATTER_SHARE_MAX_AGENTS + 1):
+        lacam.scattered(SimpleNamespace(n=agents), 0, time.perf_counter() + 100.0)
+    assert 49.0 < budgets[0] <= 50.0
+    assert 24.0 < budgets[1] <= 25.0

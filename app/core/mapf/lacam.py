@@ -49,6 +49,9 @@ _FIRST_BUDGET = 16  # iterations of the first call of the compiled search
 _CALL_SECONDS = 0.01  # the compiled search runs about this long per call: the deadline is checked between calls
 _BOUNDED_SHARE = 0.5  # of the time limit, for the search of a solution within the horizon
 _SCATTER_SHARE = 0.5  # of the time to the deadline at most, for the scatter (as lacam3; docs/decisions.md)
+# above this many agents a quarter: at 5000 agents half of the repair's default budget went to the scatter and
+# the first solution came later than C++ lacam3's (docs/decisions.md)
+_SCATTER_SHARE_MAX_AGENTS, _SCATTER_SHARE_LARGE = 2000, 0.25
 PIBT_RUNS = 3  # PIBT steps per successor, the best kept (Monte-Carlo configuration generation; docs/decisions.md)
 DEFAULT_MEMORY = 400_000_000  # bytes of high-level nodes a search may hold (the node limit follows from it)
 
@@ -539,9 +542,11 @@ def first_solution(
 
 
 def scattered(problem: LacamProblem, seed: int, deadline: float) -> tuple[np.ndarray, np.ndarray]:
-    """The scatter's table (:mod:`app.core.mapf.scatter`) in at most ``_SCATTER_SHARE`` of the time left."""
+    """The scatter's table (:mod:`app.core.mapf.scatter`) in at most ``_SCATTER_SHARE`` of the time left
+    (``_SCATTER_SHARE_LARGE`` above ``_SCATTER_SHARE_MAX_AGENTS`` agents)."""
     now = time.perf_counter()
-    keys, cells, _ = scatter(problem, seed, now + max(deadline - now, 0.0) * _SCATTER_SHARE)
+    share = _SCATTER_SHARE if problem.n <= _SCATTER_SHARE_MAX_AGENTS else _SCATTER_SHARE_LARGE
+    keys, cells, _ = scatter(problem, seed, now + max(deadline - now, 0.0) * share)
     return keys, cells
 
 
