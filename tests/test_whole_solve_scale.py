@@ -3,6 +3,7 @@ watches the deadline, the Tucker analysis of plans too large for the dense tenso
 the cyclic garbage collector."""
 
 import gc
+import math
 import random
 import time
 
@@ -66,7 +67,7 @@ def test_the_refinement_set_up_stops_at_a_deadline_already_passed_and_leaves_the
     assert report.stopped == "the deadline, during its set-up (2 agents)"
     assert paths.costs == [5, 8] and report.cost_after == report.cost_before == 13
     ready = NeighbourhoodSearch(index, tasks, 10, 10, paths, random.Random(0), lanes=1)
-    assert ready.ready and ready.run(time.perf_counter() + 60).stopped == "the lower bound is reached"
+    assert ready.ready and ready.run(math.inf).stopped == "the lower bound is reached"
 
 
 @pytest.mark.parametrize("seed", [0, 1])
