@@ -37,13 +37,13 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import orjson
 from alembic import command
-from synthetic_run import synthetic_instance_and_plans
+from synthetic_run import one_iteration_result, synthetic_instance_and_plans
 
 from app.api_models import result_document
 from app.core.instances import load_shipped_movingai
 from app.core.loop.compact import stored_iteration
 from app.core.loop.refine import solve
-from app.core.models import IterationRecord, PlannerCall, SolveConfig, SolveResult
+from app.core.models import PlannerCall, SolveConfig, SolveResult
 from app.core.plan_text import COMPACT_PLANS_ABOVE
 from app.core.tensor.analysis import analyze
 from app.service import compressed
@@ -227,27 +227,9 @@ def crowd_result(agents: int, horizon: int) -> tuple[SolveResult, object]:
     if agents <= config.cp_max_agents:
         raise SystemExit(f"--crowd {agents}: a crowd is above cp_max_agents ({config.cp_max_agents})")
     analysis = analyze(plans, instance, params=config.analysis_params(), skip_cp=reason)
-    record = IterationRecord(
-        index=1,
-        analysis=analysis,
-        detected=len(analysis.conflicts or []),
-        planner_calls=[PlannerCall(agent_id=aid, planner="builtin") for aid in plans],
-        timings={},
-        constraints=[],
-        next_constraints=[],
-    )
-    result = SolveResult(
-        instance=instance.to_json(),
-        config=config,
-        final_plans=plans,
-        converged=bool(analysis.conflict_free),
-        repaired=False,
-        best_iteration=1,
-        final_analysis=analysis,
-        repair=None,
-        iterations=[record],
-        analysis_status="skipped",
-        analysis_message=reason,
+    calls = [PlannerCall(agent_id=aid, planner="builtin") for aid in plans]
+    result = one_iteration_result(
+        instance, config, plans, analysis, planner_calls=calls, analysis_status="skipped", analysis_message=reason
     )
     return result, instance
 

@@ -132,6 +132,35 @@ def synthetic_analysis(instance: Instance, plans: dict[str, list[str]], config: 
     )
 
 
+def one_iteration_result(
+    instance: Instance, config: SolveConfig, plans: dict[str, list[str]], analysis: Analysis, **fields
+) -> SolveResult:
+    """A solve that stopped after its first iteration, unrepaired, with ``analysis`` as its own and the final one
+    (``fields``: more of the result's fields, e.g. its planner calls or analysis status)."""
+    calls = fields.pop("planner_calls", [])
+    record = IterationRecord(
+        index=1,
+        analysis=analysis,
+        detected=len(analysis.conflicts or []),
+        planner_calls=calls,
+        timings={},
+        constraints=[],
+        next_constraints=[],
+    )
+    return SolveResult(
+        instance=instance.to_json(),
+        config=config,
+        final_plans=plans,
+        converged=bool(analysis.conflict_free),
+        repaired=False,
+        best_iteration=1,
+        final_analysis=analysis,
+        repair=None,
+        iterations=[record],
+        **fields,
+    )
+
+
 def store_synthetic_run(repository: Repository, agents: int, horizon: int, *, seed: int = 0) -> str:
     """A succeeded job of ``agents`` agents with one iteration (its plans final), stored; its id."""
     instance, plans = synthetic_instance_and_plans(agents, horizon, seed=seed)
@@ -151,26 +180,7 @@ def store_synthetic_run(repository: Repository, agents: int, horizon: int, *, se
             attempts=1,
         )
     )
-    record = IterationRecord(
-        index=1,
-        analysis=analysis,
-        detected=len(analysis.conflicts or []),
-        planner_calls=[],
-        timings={},
-        constraints=[],
-        next_constraints=[],
-    )
-    result = SolveResult(
-        instance=instance.to_json(),
-        config=config,
-        final_plans=plans,
-        converged=bool(analysis.conflict_free),
-        repaired=False,
-        best_iteration=1,
-        final_analysis=analysis,
-        repair=None,
-        iterations=[record],
-    )
+    result = one_iteration_result(instance, config, plans, analysis)
     if not repository.record_result(job_id, result, attempt=1):
         raise RuntimeError(f"job {job_id} was not stored")
     return job_id
