@@ -305,6 +305,58 @@ def test_lacam_is_deterministic_per_seed():
     assert a.actions == b.actions
 
 
+def bordered(instance, border: int):
+    """The instance on its grid surrounded by ``border`` blocked cells on every side (its cells shifted)."""
+    grid = instance.grid
+    wall = "@" * (grid.width + 2 * border)
+    rows = [wall] * border + ["@" * border + row + "@" * border for row in grid.rows] + [wall] * border
+    data = instance.to_json()
+    data["grid"] = {"width": len(wall), "height": len(rows), "rows": rows}
+    for agent in data["agents"]:
+        for key in ("start", "goal"):
+            agent[key] = [agent[key][0] + border, agent[key][1] + border]
+        agent["pickups"] = [[x + border, y + border] for x, y in agent.get("pickups", [])]
+    return parse_instance(data)
+
+
+def test_the_search_numbers_the_free_cells_alone_and_hands_out_grid_ids():
+    """Its tables are as wide as the free cells, and the two numberings convert both ways."""
+    problem = LacamProblem(load_shipped_movingai("room-32-32-4", 80))
+    free = np.flatnonzero(problem.instance.grid.free_mask)
+    assert problem.nfree == free.size < problem.ncells
+    assert problem.arrays.dist.shape == (len(set(problem.goals)), free.size)
+    assert problem.arrays.neighbors.shape == (free.size, 5)
+    assert (problem.grid_cell == free).all()
+    assert (problem.compact_cell[problem.grid_cell] == np.arange(free.size)).all()
+    assert (problem.compact_cell[~problem.instance.grid.free_mask] == -1).all()
+    assert (problem.grid_cell[problem.arrays.goals] == problem.goals).all()
+    assert problem.distances(0, 0)[problem.goals[0]] == 0
+
+
+@pytest.mark.parametrize("pickups", [0, 1])
+def test_a_blocked_border_changes_nothing_but_the_cell_ids(pickups):
+    """The same map inside a wall 7 cells thick: the search sees the same free cells, finds the same
+    configurations (each cell shifted by the wall) and returns the same actions."""
+    instance = load_shipped_movingai("random-32-32-20", 100)
+    if pickups:
+        instance = with_pickups(instance, pickups, seed=4)
+    walled = bordered(instance, 7)
+    plain, inside = LacamProblem(instance), LacamProblem(walled)
+    assert inside.nfree == plain.nfree and inside.ncells == 46 * 46
+    assert (inside.arrays.neighbors == plain.arrays.neighbors).all()
+    assert (inside.arrays.dist == plain.arrays.dist).all()
+    deadline = time.perf_counter() + HANG_GUARD_SECONDS
+    first, again = first_solution(plain, deadline), first_solution(inside, deadline)
+    assert first.complete and again.complete
+    x, y = first.cells % 32, first.cells // 32
+    assert (again.cells == (y + 7) * walled.grid.width + x + 7).all()
+    assert again.actions == first.actions
+    assert (
+        solve_lacam(walled, time_limit=2.0, anytime=False).actions
+        == solve_lacam(instance, time_limit=2.0, anytime=False).actions
+    )
+
+
 @pytest.mark.parametrize(
     "map_name, agents",
     [("random-32-32-20", 100), ("warehouse-10-20-10-2-1", 60), ("maze-32-32-2", 40), ("room-32-32-4", 80)],

@@ -150,7 +150,8 @@ def nodes_of(search):
         while parents[j] != kernel.NO:
             d, j = d + 1, parents[j]
         depth.append(d)
-    done = tasks_done(search.p, search.node_cells[:nodes].T, search.node_stages[:nodes].T).sum(axis=0)
+    cells = search.p.grid_cell[search.node_cells[:nodes]]  # the search's compact cell ids as grid ids
+    done = tasks_done(search.p, cells.T, search.node_stages[:nodes].T).sum(axis=0)
     return np.asarray(depth), done, search.info[:nodes, kernel.H]
 
 
@@ -160,7 +161,8 @@ def cut_at(search, node, horizon):
     while search.info[path[-1], kernel.PARENT] != kernel.NO:
         path.append(int(search.info[path[-1], kernel.PARENT]))
     path = path[::-1][: horizon + 1]
-    return int(tasks_done(search.p, search.node_cells[path].T, search.node_stages[path].T)[:, -1].sum())
+    cells = search.p.grid_cell[search.node_cells[path]]
+    return int(tasks_done(search.p, cells.T, search.node_stages[path].T)[:, -1].sum())
 
 
 def test_without_a_solution_the_prefix_kept_is_the_best_one_within_the_horizon():
@@ -209,7 +211,8 @@ def test_the_prefix_kept_is_the_reference_best_within_the_horizon(instance, seco
     kept = next(
         k
         for k in range(len(depth))
-        if (search.node_cells[k] == cells[:, -1]).all() and (search.node_stages[k] == stages[:, -1]).all()
+        if (problem.grid_cell[search.node_cells[k]] == cells[:, -1]).all()
+        and (search.node_stages[k] == stages[:, -1]).all()
     )
     assert left[kept] == left[within & (done == best_done)].min()
     assert all(kept_done >= cut_at(search, k, instance.horizon) for k in range(len(depth)))

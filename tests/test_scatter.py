@@ -24,11 +24,11 @@ def head_on() -> LacamProblem:
 
 
 def followed(problem: LacamProblem, keys, cells, i: int) -> list[int]:
-    """Agent i's scatter path, read from the table from its start on."""
-    path = [problem.starts[i]]
-    while (step := sc.guide(keys, cells, i, path[-1], problem.ncells)) != sc.NO:
+    """Agent i's scatter path in grid ids, read from the table (compact ids) from its start on."""
+    path = [int(problem.compact_cell[problem.starts[i]])]
+    while (step := sc.guide(keys, cells, i, path[-1], problem.nfree)) != sc.NO:
         path.append(int(step))
-    return path
+    return problem.grid_cell[path].tolist()
 
 
 def test_scatter_paths_reach_the_goals_within_the_margin_and_avoid_each_other():
@@ -57,6 +57,61 @@ def test_pibt_follows_the_scatter_paths():
         path = followed(problem, keys, cells, i)
         assert spread.cells[i, : len(path)].tolist() == path  # nobody in the way: each walks its own path
     assert not np.array_equal(spread.cells, plain.cells)
+
+
+def test_the_scatter_runs_on_a_big_map_of_few_free_cells():
+    """A 1024 x 1024 map (2^20 cells, the most a grid may have) whose only free cells are a strip three rows
+    high, two agents swapping its ends on the middle row: a dense (time x cell) table would have 5 x 1034 x
+    2^20 entries (5.4 billion); the scatter's tables follow the paths, and they avoid each other."""
+    side = 1024
+    rows = ["@" * side] * (side - 3) + ["." * side] * 3
+    problem = LacamProblem(
+        parse_instance(
+            {
+                "name": "strip",
+                "horizon": 2000,
+                "grid": {"width": side, "height": side, "rows": rows},
+                "agents": [
+                    {"id": "a", "start": [0, 1], "goal": [side - 1, 1]},
+                    {"id": "b", "start": [side - 1, 1], "goal": [0, 1]},
+                ],
+            }
+        )
+    )
+    assert problem.nfree == 3 * side
+    keys, cells, collisions = sc.scatter(problem, seed=0, deadline=time.perf_counter() + 60)
+    assert collisions == 0
+    paths = [followed(problem, keys, cells, i) for i in range(2)]
+    assert [p[-1] for p in paths] == problem.goals
+    assert all(len(p) - 1 <= side - 1 + sc.MARGIN for p in paths)
+    longest = max(len(p) for p in paths)
+    at = [p + [p[-1]] * (longest - len(p)) for p in paths]
+    assert all(x != y for x, y in zip(*at, strict=True))  # never in the same cell at the same time
+    found = first_solution(problem, time.perf_counter() + 60)
+    assert found.complete and found.steps <= side - 1 + sc.MARGIN
+
+
+def test_the_occupancy_table_grows_and_keeps_its_counts():
+    """Rows with a zero count are dropped when it grows; the others keep their counts."""
+    keys, counts = sc._occupancy_table(4)
+    fill = np.zeros(1, dtype=np.int64)
+    neighbors = np.array([[0, 1, -1, -1, -1], [1, 0, -1, -1, -1]], dtype=np.int32)
+    degree = np.array([2, 2], dtype=np.int32)
+    resting = np.full(2, 9, dtype=np.int64)
+    path = np.array([0, 1, 1, 0], dtype=np.int32)
+    sc._enroll(path, 4, keys, counts, fill, resting, 1, neighbors, degree, 9)
+    sc._enroll(path[:2], 2, keys, counts, fill, resting, 1, neighbors, degree, 9)
+    sc._enroll(path[:2], 2, keys, counts, fill, resting, -1, neighbors, degree, 9)
+    bigger, grown = sc._rehashed(keys, counts, fill, 100, 9)
+    assert bigger.shape[0] >= 200 and fill[0] == 4
+    for table, table_counts in ((keys, counts), (bigger, grown)):
+        assert [sc._count(table, table_counts, cell, t, 9, 0) for cell, t in ((0, 0), (1, 1), (1, 2), (0, 3))] == [
+            1
+        ] * 4
+        assert sc._count(table, table_counts, 0, 0, 9, 1) == 1  # leaving cell 0 for its neighbour 1 at t = 0
+        assert sc._count(table, table_counts, 1, 2, 9, 1) == 1
+        assert sc._count(table, table_counts, 1, 1, 9, 1) == 0  # it waits there
+        assert sc._count(table, table_counts, 0, 1, 9, 0) == 0
 
 
 def test_no_scatter_without_agents_it_can_guide():

@@ -28,6 +28,11 @@ configurations are found again through a hash table, the low-level constraints a
 linked lists in arrays, and the search hands back to Python about every 10 ms to watch its deadline. The
 distances are one BFS table per waypoint cell, shared by the agents that target it, of two bytes per cell
 wherever every distance fits (else four).
+
+Cell ids: the compiled search, its distance tables and the scatter number the free cells alone, 0..F-1 in the
+order of their grid ids (``grid_cell`` and ``compact_cell`` convert), so that a big map with few free cells
+(orz900d: 97k of 978k) costs what its free cells need. Everything handed out (starts, goals, configurations,
+results) is in grid ids ``y * width + x``.
 """
 
 from __future__ import annotations
@@ -88,29 +93,32 @@ class LacamProblem:
 
     def __init__(self, instance: Instance):
         self.instance = instance
-        index = grid_index(instance.grid)
-        self.index = index
-        self.width = instance.grid.width
-        self.ncells = index.ncells
+        grid = instance.grid
+        self.width = grid.width
+        self.ncells = grid.width * grid.height
         self.n = len(instance.agents)
         self.horizon = instance.horizon
-        self.adjacent: list[tuple[int, ...]] = index.neighbors
-        self.neighbors: list[tuple[int, ...]] = index.around
         self.waypoints: list[list[int]] = []
         for agent in instance.agents:
-            points = [index.cell_id(p) for p in agent.pickups] + [index.cell_id(agent.goal)]
+            points = [_cell_id(p, self.width) for p in agent.pickups] + [_cell_id(agent.goal, self.width)]
             if agent.pickups:
                 points.append(points[-1])
             self.waypoints.append(points)
         self.npickups = [len(a.pickups) for a in instance.agents]
         self.final = [len(w) - 1 for w in self.waypoints]
-        self.starts = [index.cell_id(a.start) for a in instance.agents]
+        self.starts = [_cell_id(a.start, self.width) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
-        self._graph = _graph_arrays(index)
-        self.dead_end = self._graph[2]
+        free = grid.free_mask
+        self.grid_cell = np.flatnonzero(free).astype(np.int32)  # per free cell (its compact id): its grid id
+        self.compact_cell = np.full(self.ncells, -1, dtype=np.int32)  # per grid id: its compact id (-1 blocked)
+        self.compact_cell[self.grid_cell] = np.arange(self.grid_cell.size, dtype=np.int32)
+        self.nfree = int(self.grid_cell.size)
+        self._graph = _graph_arrays(free, grid.width, grid.height, self.grid_cell, self.compact_cell)
+        self.dead_end = np.zeros(self.ncells, dtype=bool)  # per grid id
+        self.dead_end[self.grid_cell] = self._graph[2]
         # one distance table per waypoint cell, shared by the agents (and stages) that target it
         targets = np.unique(np.fromiter((c for w in self.waypoints for c in w), dtype=np.int64))
-        self.dist, self.unreachable = distance_table(self._graph[0], self._graph[1], targets)
+        self.dist, self.unreachable = distance_table(self._graph[0], self._graph[1], self.compact_cell[targets])
         stages = max((len(w) for w in self.waypoints), default=1)
         self.rows = np.zeros((self.n, stages), dtype=np.int32)  # per agent and stage: its target's table row
         self.waypoint_cells = np.full((self.n, stages), -1, dtype=np.int32)
@@ -127,19 +135,38 @@ class LacamProblem:
             self._distance(self.rows[:, 0], np.asarray(self.starts, dtype=np.int64)) + self.rest[:, 0], UNREACHABLE
         )
 
+    @cached_property
+    def index(self) -> GridIndex:
+        return grid_index(self.instance.grid)
+
+    @property
+    def adjacent(self) -> list[tuple[int, ...]]:
+        """Per grid id: its free neighbours."""
+        return self.index.neighbors
+
+    @property
+    def neighbors(self) -> list[tuple[int, ...]]:
+        """Per grid id: itself, then its free neighbours."""
+        return self.index.around
+
     def _distance(self, rows: np.ndarray, cells: np.ndarray) -> np.ndarray:
-        """Distances from ``cells`` to the targets of table ``rows`` as int64 (``UNREACHABLE`` when cut off)."""
-        d = self.dist[rows, cells].astype(np.int64)
+        """Distances from grid ``cells`` to the targets of table ``rows`` as int64 (``UNREACHABLE`` when cut
+        off)."""
+        d = self.dist[rows, self.compact_cell[cells]].astype(np.int64)
         d[d == self.unreachable] = UNREACHABLE
         return d
 
     def distances(self, i: int, stage: int) -> np.ndarray:
-        """Agent i's distance table at ``stage`` (to its target then; ``unreachable`` when cut off)."""
-        return self.dist[self.rows[i, stage]]
+        """Agent i's distances at ``stage`` (to its target then) per grid id (``unreachable`` when cut off or
+        blocked)."""
+        full = np.full(self.ncells, self.unreachable, dtype=self.dist.dtype)
+        full[self.grid_cell] = self.dist[self.rows[i, stage]]
+        return full
 
     def steps_left(self, i: int, stage: int, cell: int) -> int:
-        """A lower bound on the steps agent i needs from ``cell`` at ``stage`` (``UNREACHABLE`` when cut off)."""
-        d = int(self.dist[self.rows[i, stage], cell])
+        """A lower bound on the steps agent i needs from grid ``cell`` at ``stage`` (``UNREACHABLE`` when cut
+        off)."""
+        d = int(self.dist[self.rows[i, stage], self.compact_cell[cell]])
         return UNREACHABLE if d == self.unreachable else min(d + int(self.rest[i, stage]), UNREACHABLE)
 
     def needed(self, i: int) -> int:
@@ -173,6 +200,7 @@ class LacamProblem:
         """The problem as the compiled search reads it (built once, on its first search)."""
         neighbors, degree, dead_end = self._graph
         priorities = (self._needed / (self._needed.max(initial=0) + 1)).astype(np.float32)
+        waypoints = np.where(self.waypoint_cells >= 0, self.compact_cell[self.waypoint_cells], -1)
         return _Arrays(
             neighbors,
             degree,
@@ -181,8 +209,9 @@ class LacamProblem:
             self.unreachable,
             self.rows,
             self.rest,
-            self.waypoint_cells,
-            np.asarray(self.goals, dtype=np.int32),
+            waypoints.astype(np.int32),
+            self.compact_cell[self.starts],
+            self.compact_cell[self.goals],
             np.asarray(self.final, dtype=np.int32),
             priorities,
         )
@@ -245,7 +274,7 @@ class Lacam:
             anytime = False
         a = p.arrays
         kernel.start(
-            np.asarray(p.starts, dtype=np.int32),
+            a.starts,
             np.zeros(p.n, dtype=np.int16),
             a.priorities,
             a.dist,
@@ -325,7 +354,7 @@ class Lacam:
 
     def _configurations(self, node: int) -> tuple[np.ndarray, np.ndarray]:
         path = kernel.backtrack(self.info, node, int(self.state[kernel.S_NODES]))
-        return self.node_cells[path].T.astype(np.int64), self.node_stages[path].T.astype(np.int64)
+        return self.p.grid_cell[self.node_cells[path].T].astype(np.int64), self.node_stages[path].T.astype(np.int64)
 
 
 def successor(
@@ -337,18 +366,18 @@ def successor(
     seed: int = 0,
 ) -> list[int] | None:
     """PIBT's one-step successor (the search's own): the next cells of all agents, agents in ``order`` (highest
-    priority first), each (agent, cell) of ``pinned`` forced; None when that is impossible."""
+    priority first), each (agent, cell) of ``pinned`` forced; None when that is impossible. Cells are grid ids."""
     warm_up()
     a = problem.arrays
-    n, ncells = problem.n, problem.ncells
+    n, ncells = problem.n, problem.nfree
     to = np.empty(n, dtype=np.int32)
     pins = np.array(pinned, dtype=np.int32).reshape(-1, 2)
     ok = kernel.step(
-        np.asarray(cells, dtype=np.int32),
+        problem.compact_cell[np.asarray(cells, dtype=np.int64)],
         np.asarray(stages, dtype=np.int16),
         np.asarray(order, dtype=np.int16),
         pins[:, 0].copy(),
-        pins[:, 1].copy(),
+        problem.compact_cell[pins[:, 1]],
         len(pins),
         a.neighbors,
         a.degree,
@@ -367,32 +396,35 @@ def successor(
         *empty_guide(),
         kernel.seeded(seed),
     )
-    return to.tolist() if ok else None
+    return problem.grid_cell[to].tolist() if ok else None
 
 
-def _graph_arrays(index: GridIndex) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per cell: itself then its neighbours (cells, 5; -1 after them), 1 + its neighbours (0 when blocked), and
-    whether it is a dead end (one neighbour). The neighbours are in ``index.around``'s order (N, S, E, W),
+def _cell_id(cell: tuple[int, int], width: int) -> int:
+    return cell[1] * width + cell[0]
+
+
+def _graph_arrays(
+    free: np.ndarray, width: int, height: int, grid_cell: np.ndarray, compact_cell: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per free cell, in compact ids: itself then its neighbours (F, 5; -1 after them), 1 + its neighbours, and
+    whether it is a dead end (one neighbour). The neighbours are in ``GridIndex.around``'s order (N, S, E, W),
     found with array operations: a Python loop over orz900d's 978k cells took 2 s."""
-    width, height = index.width, index.height
-    free = np.asarray(index.free, dtype=bool)
-    cells = np.arange(index.ncells, dtype=np.int32)
-    x, y = cells % width, cells // width
-    neighbors = np.full((index.ncells, 5), -1, dtype=np.int32)
-    neighbors[free, 0] = cells[free]
-    degree = free.astype(np.int32)
-    for dx, dy in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # N, S, E, W as index.around
-        inside = free & (x + dx >= 0) & (x + dx < width) & (y + dy >= 0) & (y + dy < height)
-        target = np.where(inside, cells + dy * width + dx, 0)
+    x, y = grid_cell % width, grid_cell // width
+    neighbors = np.full((grid_cell.size, 5), -1, dtype=np.int32)
+    neighbors[:, 0] = np.arange(grid_cell.size, dtype=np.int32)
+    degree = np.ones(grid_cell.size, dtype=np.int32)
+    for dx, dy in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # N, S, E, W as GridIndex.around
+        inside = (x + dx >= 0) & (x + dx < width) & (y + dy >= 0) & (y + dy < height)
+        target = np.where(inside, grid_cell + dy * width + dx, 0)
         ok = inside & free[target]
-        neighbors[ok, degree[ok]] = target[ok]
+        neighbors[ok, degree[ok]] = compact_cell[target[ok]]
         degree += ok
     return neighbors, degree, degree == 2
 
 
 def distance_table(neighbors: np.ndarray, degree: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, int]:
-    """BFS distances of every cell to each of ``targets`` (targets, cells) and the value for a cell cut off:
-    two bytes per distance (0xFFFF when cut off) unless some distance does not fit, then four."""
+    """BFS distances of every cell to each of ``targets`` (targets, cells; compact ids) and the value for a cell
+    cut off: two bytes per distance (0xFFFF when cut off) unless some distance does not fit, then four."""
     for dtype, unreachable in ((np.uint16, 0xFFFF), (np.int32, UNREACHABLE)):
         table = np.empty((len(targets), neighbors.shape[0]), dtype=dtype)
         if kernel.bfs_table(neighbors, degree, targets.astype(np.int32), unreachable, table):
@@ -402,16 +434,17 @@ def distance_table(neighbors: np.ndarray, degree: np.ndarray, targets: np.ndarra
 
 @dataclass(frozen=True)
 class _Arrays:
-    """A problem as the compiled search reads it (see :mod:`app.core.mapf.lacam_kernel`)."""
+    """A problem as the compiled search reads it (see :mod:`app.core.mapf.lacam_kernel`), in compact cell ids."""
 
-    neighbors: np.ndarray  # (cells, 5): the cell itself, then its neighbours (-1 after them)
-    degree: np.ndarray  # per cell: 1 + its neighbours (0 when blocked)
+    neighbors: np.ndarray  # (F, 5): the cell itself, then its neighbours (-1 after them)
+    degree: np.ndarray  # per cell: 1 + its neighbours
     dead_end: np.ndarray
-    dist: np.ndarray  # (targets, cells): distances to each waypoint cell (``unreachable`` when cut off)
+    dist: np.ndarray  # (targets, F): distances to each waypoint cell (``unreachable`` when cut off)
     unreachable: int
     rows: np.ndarray  # (N, stages): the row of ``dist`` of each agent's target at each stage
     rest: np.ndarray  # (N, stages): the steps left after reaching that target
     waypoints: np.ndarray  # (N, stages): the target cell
+    starts: np.ndarray
     goals: np.ndarray
     final: np.ndarray
     priorities: np.ndarray  # PIBT's first priorities: the longer the task alone, the higher

@@ -63,28 +63,15 @@ def seeded(seed: int) -> np.ndarray:
 @njit(cache=True)
 def bfs_table(neighbors, degree, targets, unreachable, out):
     """``out[k]``: the 4-connected distance of every cell to ``targets[k]`` (``unreachable`` when cut off);
-    False when a distance reaches ``unreachable`` (it does not fit ``out``'s type).
-
-    The searches run on the free cells alone, renumbered 0..F-1: on a big map with few free cells (orz900d:
-    97k of 978k) their graph and distance row stay in the cache; each row is then spread over the cells."""
-    ncells = neighbors.shape[0]
-    free = np.flatnonzero(degree > 0)
-    compact = np.full(ncells, -1, dtype=np.int32)
-    for f in range(free.size):
-        compact[free[f]] = f
-    around = np.full((free.size, 4), -1, dtype=np.int32)
-    count = np.zeros(free.size, dtype=np.int32)
-    for f in range(free.size):
-        count[f] = degree[free[f]] - 1
-        for a in range(count[f]):
-            around[f, a] = compact[neighbors[free[f], a + 1]]
-    row = np.empty(free.size, dtype=out.dtype)
-    queue = np.empty(free.size, dtype=np.int32)
+    False when a distance reaches ``unreachable`` (it does not fit ``out``'s type). The cells are the free
+    ones alone (compact ids, :class:`app.core.mapf.lacam.LacamProblem`): on a big map with few free cells
+    (orz900d: 97k of 978k) the graph and a row stay in the cache."""
+    queue = np.empty(neighbors.shape[0], dtype=np.int32)
     for k in range(targets.shape[0]):
+        row = out[k]
         row[:] = unreachable
-        first = compact[targets[k]]
-        row[first] = 0
-        queue[0] = first
+        row[targets[k]] = 0
+        queue[0] = targets[k]
         head, tail = 0, 1
         while head < tail:
             c = queue[head]
@@ -92,16 +79,12 @@ def bfs_table(neighbors, degree, targets, unreachable, out):
             d = np.int64(row[c]) + 1
             if d >= unreachable:
                 return False
-            for a in range(count[c]):
-                n = around[c, a]
+            for a in range(1, degree[c]):
+                n = neighbors[c, a]
                 if row[n] == unreachable:
                     row[n] = d
                     queue[tail] = n
                     tail += 1
-        full = out[k]
-        full[:] = unreachable
-        for f in range(free.size):
-            full[free[f]] = row[f]
     return True
 
 

@@ -7,6 +7,12 @@ it: agents spread over the map's parallel corridors instead of all taking the sa
 Collisions counted, as lacam3 does: another path at the same cell and time, one crossing the same edge the
 other way, or one resting on its goal there by then. Only agents without pickups get a path. The result is a hash table
 from (agent, cell) to the next cell, :func:`guide` reads it.
+
+Cells are the problem's compact ids (its free cells, 0..F-1). Where the paths are is an open-addressing hash
+table as well, one row per (cell, time) a path passes: the paths there then, and those leaving for each
+neighbour. Its size follows the paths (agents x path length), not the map: a dense (time x cell) table would
+take 5 x steps x cells entries, 2.4 billion on orz900d. A cell's times are consecutive slots from a hashed
+start, so the two rows a step's cost reads (the cell now and a step before) share a cache line.
 """
 
 from __future__ import annotations
@@ -20,7 +26,6 @@ _writable_cache()
 
 NO = -1
 MARGIN = 10  # lacam3's default: steps a path may be longer than the agent's distance
-MAX_TABLE_CELLS = 400_000_000  # entries of the occupancy and move tables at most (2 bytes each)
 _CHUNK = 256  # agents replanned between two looks at the deadline
 
 
@@ -43,32 +48,79 @@ def guide(keys, values, agent, cell, ncells):
 
 
 @njit(cache=True)
-def _direction(a, b, width):
-    d = b - a
-    if d == width:
-        return 2
-    if d == -width:
-        return 3
-    return 0 if d == 1 else 1
+def _find(keys, cell, t, steps):
+    """The row of (cell, time t) in the occupancy table, or the empty one where it would go."""
+    mask = keys.shape[0] - 1
+    key = np.int64(cell) * steps + t
+    slot = (_slot(np.int64(cell), mask) + t) & mask
+    while keys[slot] != NO and keys[slot] != key:
+        slot = (slot + 1) & mask
+    return slot
 
 
 @njit(cache=True)
-def _enroll(path, length, at, moves, resting, sign, ncells, steps, width):
+def _count(keys, counts, cell, t, steps, column):
+    """Paths at ``cell`` at time t (column 0), or leaving it then for its neighbour ``column``."""
+    slot = _find(keys, cell, t, steps)
+    return counts[slot, column] if keys[slot] != NO else 0
+
+
+@njit(cache=True)
+def _occupancy_table(entries):
+    """An empty occupancy table with room for ``entries`` rows at a load of at most a half: per row its key
+    (cell * steps + t) and its counts (paths there, then leaving for each neighbour slot)."""
+    size = 2
+    while size < 2 * entries:
+        size *= 2
+    return np.full(size, NO, dtype=np.int64), np.zeros((size, 5), dtype=np.int32)
+
+
+@njit(cache=True)
+def _rehashed(keys, counts, fill, room, steps):
+    """The occupancy table again without its empty rows (paths replanned away), with room for ``room`` more."""
+    live = 0
+    for slot in range(keys.shape[0]):
+        if keys[slot] != NO and counts[slot, 0] != 0:
+            live += 1
+    new_keys, new_counts = _occupancy_table(2 * (live + room))
+    for slot in range(keys.shape[0]):
+        if keys[slot] != NO and counts[slot, 0] != 0:
+            target = _find(new_keys, keys[slot] // steps, keys[slot] % steps, steps)
+            new_keys[target] = keys[slot]
+            new_counts[target] = counts[slot]
+    fill[0] = live
+    return new_keys, new_counts
+
+
+@njit(cache=True)
+def _side(cell, other, neighbors, degree):
+    """The slot of ``other`` among ``cell``'s neighbours."""
+    for a in range(1, degree[cell]):
+        if neighbors[cell, a] == other:
+            return a
+    return 0
+
+
+@njit(cache=True)
+def _enroll(path, length, keys, counts, fill, resting, sign, neighbors, degree, steps):
     for t in range(length):
-        at[t * ncells + path[t]] += sign
+        slot = _find(keys, path[t], t, steps)
+        if keys[slot] == NO:
+            keys[slot] = np.int64(path[t]) * steps + t
+            fill[0] += 1
+        counts[slot, 0] += sign
         if t + 1 < length and path[t + 1] != path[t]:
-            moves[(t * ncells + path[t]) * 4 + _direction(path[t], path[t + 1], width)] += sign
+            counts[slot, _side(path[t], path[t + 1], neighbors, degree)] += sign
     goal = path[length - 1]
     resting[goal] = length - 1 if sign > 0 else steps
 
 
 @njit(cache=True)
-def _cost(at, moves, resting, origin, cell, t, ncells, steps, width):
+def _cost(keys, counts, resting, origin, cell, t, neighbors, degree, steps):
     """Collisions of moving from ``origin`` to ``cell`` arriving at time ``t``: another path there then, one
     coming the other way, or resting there by then."""
-    hits = np.int64(at[t * ncells + cell]) if t < steps else 0
-    if t - 1 < steps:
-        hits += moves[((t - 1) * ncells + cell) * 4 + _direction(cell, origin, width)]
+    hits = np.int64(_count(keys, counts, cell, t, steps, 0))
+    hits += _count(keys, counts, cell, t - 1, steps, _side(cell, origin, neighbors, degree))
     if resting[cell] < t:
         hits += 1
     return hits
@@ -118,11 +170,10 @@ def _plan(
     margin,
     neighbors,
     degree,
-    at,
-    moves,
+    keys,
+    counts,
     resting,
     steps,
-    width,
     out,
     work,
 ):
@@ -158,7 +209,7 @@ def _plan(
                 continue
             if count == rec_cell.shape[0] or size == heap.shape[0]:
                 break  # out of room: this agent's search stops here
-            hits = rec_hits[record] + _cost(at, moves, resting, v, u, g + 1, ncells, steps, width)
+            hits = rec_hits[record] + _cost(keys, counts, resting, v, u, g + 1, neighbors, degree, steps)
             rec_cell[count], rec_g[count], rec_hits[count], rec_parent[count] = (
                 u,
                 g + 1,
@@ -194,22 +245,22 @@ def _round(
     margin,
     neighbors,
     degree,
-    at,
-    moves,
+    keys,
+    counts,
+    fill,
     resting,
     steps,
-    width,
     paths,
     lengths,
     work,
 ):
-    """Every agent of ``order`` replanned around the others: the total of collisions of the new paths."""
-    ncells = neighbors.shape[0]
+    """Every agent of ``order`` replanned around the others: the total of collisions of the new paths, and the
+    occupancy table (grown when it filled up)."""
     out = np.empty(steps, dtype=np.int32)
     total = 0
     for i in order:
         if lengths[i] > 0:
-            _enroll(paths[i], lengths[i], at, moves, resting, -1, ncells, steps, width)
+            _enroll(paths[i], lengths[i], keys, counts, fill, resting, -1, neighbors, degree, steps)
         length, hits = _plan(
             i,
             starts[i],
@@ -219,11 +270,10 @@ def _round(
             margin,
             neighbors,
             degree,
-            at,
-            moves,
+            keys,
+            counts,
             resting,
             steps,
-            width,
             out,
             work,
         )
@@ -231,9 +281,11 @@ def _round(
             paths[i, :length] = out[:length]
             lengths[i] = length
         if lengths[i] > 0:
-            _enroll(paths[i], lengths[i], at, moves, resting, 1, ncells, steps, width)
+            if 2 * (fill[0] + lengths[i]) > keys.shape[0]:
+                keys, counts = _rehashed(keys, counts, fill, 2 * steps * _CHUNK, steps)
+            _enroll(paths[i], lengths[i], keys, counts, fill, resting, 1, neighbors, degree, steps)
         total += hits
-    return total
+    return total, keys, counts
 
 
 @njit(cache=True)
@@ -264,26 +316,27 @@ def empty_guide() -> tuple[np.ndarray, np.ndarray]:
 
 
 def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[np.ndarray, np.ndarray, int]:
-    """The scatter's (agent, cell) -> next cell table for a :class:`app.core.mapf.lacam.LacamProblem` and its
-    paths' collisions; rounds are run until their total stops falling or the deadline (an empty table when
-    the occupancy table would be too large)."""
+    """The scatter's (agent, cell) -> next cell table for a :class:`app.core.mapf.lacam.LacamProblem` (compact
+    cell ids) and its paths' collisions; rounds are run until their total stops falling or the deadline."""
     import time
 
     a = problem.arrays
-    n, ncells = problem.n, problem.ncells
+    n, nfree = problem.n, problem.nfree
     plain = np.asarray(problem.npickups) == 0
-    steps = int(max((problem.needed(i) for i in range(n) if plain[i]), default=0)) + margin + 1
-    if not plain.any() or 5 * steps * ncells > MAX_TABLE_CELLS:
+    if not plain.any():
         return (*empty_guide(), 0)
-    at = np.zeros(steps * ncells, dtype=np.int16)
-    moves = np.zeros(4 * steps * ncells, dtype=np.int16)
-    resting = np.full(ncells, steps, dtype=np.int64)
+    needed = np.asarray([problem.needed(i) for i in range(n)], dtype=np.int64)[plain]
+    steps = int(needed.max()) + margin + 1
+    # a row per step of every path, each at most ``margin`` longer than the agent's distance
+    keys, counts = _occupancy_table(int((needed + margin + 1).sum()))
+    fill = np.zeros(1, dtype=np.int64)
+    resting = np.full(nfree, steps, dtype=np.int64)
     paths = np.zeros((n, steps), dtype=np.int32)
     lengths = np.zeros(n, dtype=np.int64)
-    room = 8 * ncells
+    room = 8 * nfree
     work = (
-        np.full(ncells, NO, dtype=np.int64),
-        np.empty(ncells, dtype=np.int64),
+        np.full(nfree, NO, dtype=np.int64),
+        np.empty(nfree, dtype=np.int64),
         np.empty(room, dtype=np.int64),
         np.empty(room, dtype=np.int64),
         np.empty(room, dtype=np.int64),
@@ -292,10 +345,7 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
         np.empty(room, dtype=np.int64),
     )
     rows = a.rows[:, 0].copy()
-    starts, goals = (
-        np.asarray(problem.starts, dtype=np.int64),
-        np.asarray(problem.goals, dtype=np.int64),
-    )
+    starts, goals = a.starts.astype(np.int64), a.goals.astype(np.int64)
     agents = np.flatnonzero(plain)
     rng = np.random.default_rng(seed)
     last, rounds = None, 0
@@ -307,7 +357,7 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
         for begin in range(0, order.size, _CHUNK):
             if time.perf_counter() >= deadline:
                 break
-            total += _round(
+            hits, keys, counts = _round(
                 order[begin : begin + _CHUNK],
                 starts,
                 goals,
@@ -316,18 +366,19 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
                 margin,
                 a.neighbors,
                 a.degree,
-                at,
-                moves,
+                keys,
+                counts,
+                fill,
                 resting,
                 steps,
-                problem.width,
                 paths,
                 lengths,
                 work,
             )
+            total += hits
         rounds += 1
         if total == 0 or (last is not None and total >= last):
             break
         last = total if rounds >= 2 else None
-    keys, values = _table(paths, lengths, ncells)
-    return keys, values, int(total) if rounds else 0
+    table_keys, values = _table(paths, lengths, nfree)
+    return table_keys, values, int(total) if rounds else 0
