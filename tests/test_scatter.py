@@ -8,6 +8,8 @@ from app.core.domain import parse_instance
 from app.core.mapf import scatter as sc
 from app.core.mapf.lacam import LacamProblem, first_solution
 
+HANG_GUARD_SECONDS = 600.0  # a deadline the scatter is not expected to reach: it ends on its own
+
 
 def head_on() -> LacamProblem:
     """Two agents swapping ends of the middle row of an open 7x3 grid: their shortest paths meet head on."""
@@ -91,27 +93,45 @@ def test_the_scatter_runs_on_a_big_map_of_few_free_cells():
     assert found.complete and found.steps <= side - 1 + sc.MARGIN
 
 
-def test_the_occupancy_table_grows_and_keeps_its_counts():
+def test_the_hashed_occupancy_table_grows_and_keeps_its_counts():
     """Rows with a zero count are dropped when it grows; the others keep their counts."""
-    keys, counts = sc._occupancy_table(4)
+    keys, counts = sc._hashed_table(4)
     fill = np.zeros(1, dtype=np.int64)
     neighbors = np.array([[0, 1, -1, -1, -1], [1, 0, -1, -1, -1]], dtype=np.int32)
     degree = np.array([2, 2], dtype=np.int32)
     resting = np.full(2, 9, dtype=np.int64)
     path = np.array([0, 1, 1, 0], dtype=np.int32)
-    sc._enroll(path, 4, keys, counts, fill, resting, 1, neighbors, degree, 9)
-    sc._enroll(path[:2], 2, keys, counts, fill, resting, 1, neighbors, degree, 9)
-    sc._enroll(path[:2], 2, keys, counts, fill, resting, -1, neighbors, degree, 9)
-    bigger, grown = sc._rehashed(keys, counts, fill, 100, 9)
+    for part, sign in ((path, 1), (path[:2], 1), (path[:2], -1)):
+        sc._enroll(part, part.size, keys, counts, 0, fill, resting, sign, neighbors, degree, 9)
+    bigger, grown = sc._rehashed(keys, counts, fill, 100)
     assert bigger.shape[0] >= 200 and fill[0] == 4
+
+    def count(table, table_counts, cell, t, column):
+        return table_counts[sc._find(table, 0, cell, t), column]
+
     for table, table_counts in ((keys, counts), (bigger, grown)):
-        assert [sc._count(table, table_counts, cell, t, 9, 0) for cell, t in ((0, 0), (1, 1), (1, 2), (0, 3))] == [
-            1
-        ] * 4
-        assert sc._count(table, table_counts, 0, 0, 9, 1) == 1  # leaving cell 0 for its neighbour 1 at t = 0
-        assert sc._count(table, table_counts, 1, 2, 9, 1) == 1
-        assert sc._count(table, table_counts, 1, 1, 9, 1) == 0  # it waits there
-        assert sc._count(table, table_counts, 0, 1, 9, 0) == 0
+        assert [count(table, table_counts, cell, t, 0) for cell, t in ((0, 0), (1, 1), (1, 2), (0, 3))] == [1] * 4
+        assert count(table, table_counts, 0, 0, 1) == 1  # leaving cell 0 for its neighbour 1 at t = 0
+        assert count(table, table_counts, 1, 2, 1) == 1
+        assert count(table, table_counts, 1, 1, 1) == 0  # it waits there
+        assert count(table, table_counts, 0, 1, 0) == 0
+
+
+def test_a_hashed_occupancy_table_gives_the_dense_ones_paths(monkeypatch):
+    """warehouse-10-20-10-2-1 with 300 agents, small enough for a dense table: hashed, the scatter finds the same
+    paths."""
+    from app.core.instances import load_shipped_movingai
+
+    problem = LacamProblem(load_shipped_movingai("warehouse-10-20-10-2-1", 300))
+    steps = max(problem.needed(i) for i in range(problem.n)) + sc.MARGIN + 1
+    assert sc.occupancy_table(problem.nfree, steps, 1)[2] == steps  # dense
+    dense = sc.scatter(problem, seed=0, deadline=time.perf_counter() + HANG_GUARD_SECONDS)
+    monkeypatch.setattr(sc, "DENSE_ROWS", 0)
+    assert sc.occupancy_table(problem.nfree, steps, 1)[2] == 0  # hashed
+    hashed = sc.scatter(problem, seed=0, deadline=time.perf_counter() + HANG_GUARD_SECONDS)
+    assert dense[2] == hashed[2] > 0
+    paths = [[followed(problem, *table[:2], i) for i in range(problem.n)] for table in (dense, hashed)]
+    assert paths[0] == paths[1]
 
 
 def test_no_scatter_without_agents_it_can_guide():

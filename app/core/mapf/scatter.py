@@ -8,11 +8,13 @@ Collisions counted, as lacam3 does: another path at the same cell and time, one 
 other way, or one resting on its goal there by then. Only agents without pickups get a path. The result is a hash table
 from (agent, cell) to the next cell, :func:`guide` reads it.
 
-Cells are the problem's compact ids (its free cells, 0..F-1). Where the paths are is an open-addressing hash
-table as well, one row per (cell, time) a path passes: the paths there then, and those leaving for each
-neighbour. Its size follows the paths (agents x path length), not the map: a dense (time x cell) table would
-take 5 x steps x cells entries, 2.4 billion on orz900d. A cell's times are consecutive slots from a hashed
-start, so the two rows a step's cost reads (the cell now and a step before) share a cache line.
+Cells are the problem's compact ids (its free cells, 0..F-1). Where the paths are is the occupancy table, one
+row per (cell, time): the paths there then, and those leaving for each neighbour slot. Where cells x steps is
+small (``DENSE_ROWS``) it is dense, read at row ``cell * steps + time``; on a big map (brc202d: 43k cells x 1070
+steps) it is an open-addressing hash table with a row per (cell, time) a path passes, its size following the
+paths (agents x path length), not the map (dense, it would take 2.4 billion entries on orz900d). There a cell's
+times are consecutive slots from a hashed start, so the two rows a step's cost reads (the cell now and a step
+before) are near each other.
 """
 
 from __future__ import annotations
@@ -27,6 +29,9 @@ _writable_cache()
 NO = -1
 MARGIN = 10  # lacam3's default: steps a path may be longer than the agent's distance
 _CHUNK = 256  # agents replanned between two looks at the deadline
+# an occupancy table of at most this many rows (10 bytes each) is dense, one row per (cell, time): faster to read
+# than a hashed one (random-64-64-10: 3687 cells x 124 steps)
+DENSE_ROWS = 1 << 23
 
 
 @njit(cache=True)
@@ -47,11 +52,17 @@ def guide(keys, values, agent, cell, ncells):
     return NO
 
 
+_TIME_BITS = 21  # a hashed row's key: (cell << _TIME_BITS) | time (a time is below 2^21, as the distances)
+
+
 @njit(cache=True)
-def _find(keys, cell, t, steps):
-    """The row of (cell, time t) in the occupancy table, or the empty one where it would go."""
+def _find(keys, spread, cell, t):
+    """The row of (cell, time t) in the occupancy table: row ``cell * spread + t`` of a dense one (``spread`` its
+    steps), else (``spread`` 0) the row of its key in ``keys``, or the empty one where it would go."""
+    if spread:
+        return np.int64(cell) * spread + t
     mask = keys.shape[0] - 1
-    key = np.int64(cell) * steps + t
+    key = (np.int64(cell) << _TIME_BITS) | t
     slot = (_slot(np.int64(cell), mask) + t) & mask
     while keys[slot] != NO and keys[slot] != key:
         slot = (slot + 1) & mask
@@ -59,33 +70,26 @@ def _find(keys, cell, t, steps):
 
 
 @njit(cache=True)
-def _count(keys, counts, cell, t, steps, column):
-    """Paths at ``cell`` at time t (column 0), or leaving it then for its neighbour ``column``."""
-    slot = _find(keys, cell, t, steps)
-    return counts[slot, column] if keys[slot] != NO else 0
-
-
-@njit(cache=True)
-def _occupancy_table(entries):
-    """An empty occupancy table with room for ``entries`` rows at a load of at most a half: per row its key
-    (cell * steps + t) and its counts (paths there, then leaving for each neighbour slot)."""
+def _hashed_table(entries):
+    """An empty hashed occupancy table with room for ``entries`` rows at a load of at most a half."""
     size = 2
     while size < 2 * entries:
         size *= 2
-    return np.full(size, NO, dtype=np.int64), np.zeros((size, 5), dtype=np.int32)
+    return np.full(size, NO, dtype=np.int64), np.zeros((size, 5), dtype=np.int16)
 
 
 @njit(cache=True)
-def _rehashed(keys, counts, fill, room, steps):
-    """The occupancy table again without its empty rows (paths replanned away), with room for ``room`` more."""
+def _rehashed(keys, counts, fill, room):
+    """The hashed occupancy table again without its empty rows (paths replanned away), with room for ``room``
+    more."""
     live = 0
     for slot in range(keys.shape[0]):
         if keys[slot] != NO and counts[slot, 0] != 0:
             live += 1
-    new_keys, new_counts = _occupancy_table(2 * (live + room))
+    new_keys, new_counts = _hashed_table(2 * (live + room))
     for slot in range(keys.shape[0]):
         if keys[slot] != NO and counts[slot, 0] != 0:
-            target = _find(new_keys, keys[slot] // steps, keys[slot] % steps, steps)
+            target = _find(new_keys, 0, keys[slot] >> _TIME_BITS, keys[slot] & ((1 << _TIME_BITS) - 1))
             new_keys[target] = keys[slot]
             new_counts[target] = counts[slot]
     fill[0] = live
@@ -102,11 +106,11 @@ def _side(cell, other, neighbors, degree):
 
 
 @njit(cache=True)
-def _enroll(path, length, keys, counts, fill, resting, sign, neighbors, degree, steps):
+def _enroll(path, length, keys, counts, spread, fill, resting, sign, neighbors, degree, steps):
     for t in range(length):
-        slot = _find(keys, path[t], t, steps)
-        if keys[slot] == NO:
-            keys[slot] = np.int64(path[t]) * steps + t
+        slot = _find(keys, spread, path[t], t)
+        if not spread and keys[slot] == NO:
+            keys[slot] = (np.int64(path[t]) << _TIME_BITS) | t
             fill[0] += 1
         counts[slot, 0] += sign
         if t + 1 < length and path[t + 1] != path[t]:
@@ -116,11 +120,11 @@ def _enroll(path, length, keys, counts, fill, resting, sign, neighbors, degree, 
 
 
 @njit(cache=True)
-def _cost(keys, counts, resting, origin, cell, t, neighbors, degree, steps):
+def _cost(keys, counts, spread, resting, back, cell, t):
     """Collisions of moving from ``origin`` to ``cell`` arriving at time ``t``: another path there then, one
     coming the other way, or resting there by then."""
-    hits = np.int64(_count(keys, counts, cell, t, steps, 0))
-    hits += _count(keys, counts, cell, t - 1, steps, _side(cell, origin, neighbors, degree))
+    hits = np.int64(counts[_find(keys, spread, cell, t), 0])  # an empty row counts nothing
+    hits += counts[_find(keys, spread, cell, t - 1), back]
     if resting[cell] < t:
         hits += 1
     return hits
@@ -170,10 +174,11 @@ def _plan(
     margin,
     neighbors,
     degree,
+    reverse,
     keys,
     counts,
+    spread,
     resting,
-    steps,
     out,
     work,
 ):
@@ -209,7 +214,7 @@ def _plan(
                 continue
             if count == rec_cell.shape[0] or size == heap.shape[0]:
                 break  # out of room: this agent's search stops here
-            hits = rec_hits[record] + _cost(keys, counts, resting, v, u, g + 1, neighbors, degree, steps)
+            hits = rec_hits[record] + _cost(keys, counts, spread, resting, reverse[v, a], u, g + 1)
             rec_cell[count], rec_g[count], rec_hits[count], rec_parent[count] = (
                 u,
                 g + 1,
@@ -245,8 +250,10 @@ def _round(
     margin,
     neighbors,
     degree,
+    reverse,
     keys,
     counts,
+    spread,
     fill,
     resting,
     steps,
@@ -260,7 +267,7 @@ def _round(
     total = 0
     for i in order:
         if lengths[i] > 0:
-            _enroll(paths[i], lengths[i], keys, counts, fill, resting, -1, neighbors, degree, steps)
+            _enroll(paths[i], lengths[i], keys, counts, spread, fill, resting, -1, neighbors, degree, steps)
         length, hits = _plan(
             i,
             starts[i],
@@ -270,10 +277,11 @@ def _round(
             margin,
             neighbors,
             degree,
+            reverse,
             keys,
             counts,
+            spread,
             resting,
-            steps,
             out,
             work,
         )
@@ -281,9 +289,9 @@ def _round(
             paths[i, :length] = out[:length]
             lengths[i] = length
         if lengths[i] > 0:
-            if 2 * (fill[0] + lengths[i]) > keys.shape[0]:
-                keys, counts = _rehashed(keys, counts, fill, 2 * steps * _CHUNK, steps)
-            _enroll(paths[i], lengths[i], keys, counts, fill, resting, 1, neighbors, degree, steps)
+            if not spread and 2 * (fill[0] + lengths[i]) > keys.shape[0]:
+                keys, counts = _rehashed(keys, counts, fill, 2 * steps * _CHUNK)
+            _enroll(paths[i], lengths[i], keys, counts, spread, fill, resting, 1, neighbors, degree, steps)
         total += hits
     return total, keys, counts
 
@@ -310,6 +318,23 @@ def _table(paths, lengths, ncells):
     return keys, values
 
 
+def occupancy_table(nfree: int, steps: int, entries: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """An empty occupancy table for paths of at most ``steps`` steps over ``nfree`` cells, ``entries`` steps in
+    all: per row, the paths at a cell at a time, then those leaving it for each neighbour slot. Dense (its
+    ``spread``, the steps) where that takes at most ``DENSE_ROWS`` rows, else hashed (spread 0, with its
+    keys)."""
+    if nfree * steps <= DENSE_ROWS:
+        return np.full(1, NO, dtype=np.int64), np.zeros((nfree * steps, 5), dtype=np.int16), steps
+    return (*_hashed_table(entries), 0)
+
+
+def _reverse_slots(neighbors: np.ndarray) -> np.ndarray:
+    """Per cell and neighbour slot a: the slot of the cell among the neighbours of its a-th neighbour."""
+    around = neighbors[np.maximum(neighbors, 0)]  # (F, 5, 5): the neighbours of each neighbour
+    back = (around == np.arange(neighbors.shape[0])[:, None, None]).argmax(axis=2)
+    return np.where(neighbors >= 0, back, 0).astype(np.int8)
+
+
 def empty_guide() -> tuple[np.ndarray, np.ndarray]:
     """A table without any path (PIBT without scatter)."""
     return np.full(1, NO, dtype=np.int64), np.full(1, NO, dtype=np.int32)
@@ -328,7 +353,7 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
     needed = np.asarray([problem.needed(i) for i in range(n)], dtype=np.int64)[plain]
     steps = int(needed.max()) + margin + 1
     # a row per step of every path, each at most ``margin`` longer than the agent's distance
-    keys, counts = _occupancy_table(int((needed + margin + 1).sum()))
+    keys, counts, spread = occupancy_table(nfree, steps, int((needed + margin + 1).sum()))
     fill = np.zeros(1, dtype=np.int64)
     resting = np.full(nfree, steps, dtype=np.int64)
     paths = np.zeros((n, steps), dtype=np.int32)
@@ -345,6 +370,7 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
         np.empty(room, dtype=np.int64),
     )
     rows = a.rows[:, 0].copy()
+    reverse = _reverse_slots(a.neighbors)
     starts, goals = a.starts.astype(np.int64), a.goals.astype(np.int64)
     agents = np.flatnonzero(plain)
     rng = np.random.default_rng(seed)
@@ -366,8 +392,10 @@ def scatter(problem, seed: int, deadline: float, margin: int = MARGIN) -> tuple[
                 margin,
                 a.neighbors,
                 a.degree,
+                reverse,
                 keys,
                 counts,
+                spread,
                 fill,
                 resting,
                 steps,
