@@ -201,3 +201,38 @@ def test_the_search_grows_its_arrays_without_changing_its_result(monkeypatch):
     assert roomy.node_cells.shape[0] == 4096
     again = roomy.run(time.perf_counter() + 60.0, anytime=False)
     assert (again[0] == found[0]).all() and (again[1] == found[1]).all()
+
+
+class TickingClock:
+    """``time`` for :mod:`app.core.mapf.lacam` whose clock moves ``tick`` seconds at each reading."""
+
+    def __init__(self, tick: float):
+        self.now, self.tick = 0.0, tick
+
+    def perf_counter(self) -> float:
+        self.now += self.tick
+        return self.now
+
+
+def test_monte_carlo_generation_gives_way_when_the_first_solution_would_not_come_in_time(monkeypatch):
+    """Each call of the compiled search takes a tenth of a second on this clock: with 1000 s left the search keeps
+    3 PIBT steps per successor to its solution; with 4 s left, less than the steps the slowest agent still needs
+    take at that speed, it goes on with one."""
+    problem = LacamProblem(load_shipped_movingai("warehouse-10-20-10-2-1", 200))
+    calls = []
+    compiled = kernel.run_lacam
+
+    def recording(*args):
+        calls.append(args[-1])  # PIBT steps per successor
+        return compiled(*args)
+
+    monkeypatch.setattr(kernel, "run_lacam", recording)
+    for seconds_left in (1000.0, 4.0):
+        clock = TickingClock(0.1)
+        monkeypatch.setattr(lacam, "time", clock)
+        calls.clear()
+        found = Lacam(problem, seed=0).run(clock.now + seconds_left, anytime=False)
+        if seconds_left > 100:
+            assert found is not None and set(calls) == {3}
+        else:  # its first call runs 16 iterations, in the time of one: the next ones show the speed
+            assert found is None and calls[0] == 3 and calls[-1] == 1 and calls == sorted(calls, reverse=True)

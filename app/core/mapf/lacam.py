@@ -293,6 +293,8 @@ class Lacam:
         )
         budget = _FIRST_BUDGET
         status = kernel.RUNNING
+        runs = self.pibt_runs
+        spent, iterations = 0.0, 0  # of the calls with Monte-Carlo generation: its speed
         while status == kernel.RUNNING and time.perf_counter() < deadline:
             began = time.perf_counter()
             (
@@ -333,13 +335,27 @@ class Lacam:
                 self.stack,
                 *self.guide,
                 self.rng,
-                self.pibt_runs,
+                runs,
             )
             took = time.perf_counter() - began
+            if runs > 1:
+                spent, iterations = spent + took, iterations + budget
+                if self._short_of_time(spent / iterations, deadline):
+                    runs = 1
             budget = max(1, min(4 * budget, int(budget * _CALL_SECONDS / max(took, 1e-6))))
         self.nodes = int(self.state[kernel.S_NODES])
         goal = int(self.state[kernel.S_GOAL])
         return None if goal == kernel.NO else self._configurations(goal)
+
+    def _short_of_time(self, seconds_per_iteration: float, deadline: float) -> bool:
+        """Before the first solution: whether the steps the slowest agent still needs from the deepest node, one
+        iteration each at this speed, would take longer than the time left. Monte-Carlo generation triples
+        an iteration's time; where the first solution is thousands of steps deep (orz900d: 3263, 1.8 ms per
+        step with 3 PIBT steps, 0.6 ms with one) it would not come in time."""
+        if self.state[kernel.S_GOAL] != kernel.NO or self.state[kernel.S_STACK] == 0:
+            return False
+        deepest = self.stack[self.state[kernel.S_STACK] - 1]
+        return self.info[deepest, kernel.LAST] * seconds_per_iteration > deadline - time.perf_counter()
 
     def closest(self, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """The configurations from the start to the node, at most ``horizon`` steps from it, with the most
