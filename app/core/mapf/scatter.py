@@ -325,7 +325,8 @@ def occupancy_table(nfree: int, steps: int, entries: int) -> tuple[np.ndarray, n
     keys)."""
     if nfree * steps <= DENSE_ROWS:
         return np.full(1, NO, dtype=np.int64), np.zeros((nfree * steps, 5), dtype=np.int16), steps
-    return (*_hashed_table(entries), 0)
+    keys, counts = _hashed_table(entries)
+    return keys, counts, 0
 
 
 def _reverse_slots(neighbors: np.ndarray) -> np.ndarray:
