@@ -134,15 +134,15 @@ def test_repair_matches_the_cbs_optimum_on_tiny_instances(seed, strategy):
 
 
 @pytest.mark.parametrize(
-    "table, lanes", [(True, 1), (True, 2), (False, 1)], ids=["compiled", "compiled-2-lanes", "python-search"]
+    "table, lanes", [(True, 1), (True, 2), (False, 2)], ids=["dense", "dense-2-lanes", "hashed-2-lanes"]
 )
 @settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(small_instances(), st.integers(0, 3))
 def test_lns_keeps_the_plan_conflict_free_complete_and_never_worse(table, lanes, instance, seed):
     """From LaCAM's first solution (perhaps longer than the horizon), LNS changes only the movable agents, and
     what it returns is conflict-free, does every task, and is no worse (late agents, then sum of costs); with
-    the compiled replanning (one neighbourhood at a time, or two in threads) and with the Python search it uses
-    where the space-time is too large for a table."""
+    dense tables (one neighbourhood at a time, or two in threads) and with the hashed ones it uses where the
+    space-time is too large for dense arrays."""
     problem = LacamProblem(instance)
     found = None if problem.unsolvable_reason() else first_solution(problem, time.perf_counter() + 2.0, seed=seed)
     if found is None or not found.complete:

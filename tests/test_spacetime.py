@@ -10,7 +10,10 @@ table counts are exactly the simulator's conflicts of that agent with the others
 from __future__ import annotations
 
 import random
+import re
+import time
 
+import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_astar import Case
@@ -20,12 +23,12 @@ from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
 from app.core.mapf import spacetime
 from app.core.mapf.astar import SpaceTimeRules, plan_path
+from app.core.mapf.lacam import LacamProblem, first_solution
+from app.core.mapf.neighbourhood_search import NeighbourhoodSearch, paths_from, stage_rows
 from app.core.mapf.repair import repair
-from app.core.mapf.spacetime import HeldTable, plan_around
+from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, plan_around
 from app.core.simulate import simulate
 from app.experiments import independent_plans
-
-_DIRECTION = {(0, 1): 0, (0, -1): 1, (1, 0): 2, (-1, 0): 3}  # N, S, E, W: the table's move layout
 
 
 def within_horizon(case: Case) -> bool:
@@ -38,19 +41,19 @@ def within_horizon(case: Case) -> bool:
     )
 
 
-def held_rules(case: Case) -> HeldTable:
+def held_rules(case: Case, dense: bool = True) -> HeldTable:
     """The case's vertex, swap and resting rules as counts in a held table."""
-    held = HeldTable(case.index, case.horizon)
-    cid, ncells = case.index.cell_id, case.index.ncells
+    held = HeldTable(case.index, case.horizon, dense=dense)
+    cid = case.index.cell_id
     for cell, t in case.vertex:
         if 1 <= t <= case.horizon:  # the rules at t = 0 or after the horizon constrain no plan
-            held.at[t * ncells + cid(cell)] += 1
+            held.add_at(t, cid(cell))
     for cell, since in case.blocked.items():
         for t in range(max(since, 1), case.horizon + 1):
-            held.at[t * ncells + cid(cell)] += 1
+            held.add_at(t, cid(cell))
     for t, a, b in case.edges:  # no a -> b at t: someone makes the move b -> a then
         if t < case.horizon:
-            held.moves[(t * ncells + cid(b)) * 4 + _DIRECTION[(a[0] - b[0], a[1] - b[1])]] += 1
+            held.add_move(t, cid(b), cid(a))
     return held
 
 
@@ -62,14 +65,14 @@ def task_of(case: Case) -> Task:
     )
 
 
-@given(st.integers(0, 10**9))
+@given(st.integers(0, 10**9), st.booleans())
 @settings(max_examples=400, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-def test_hard_mode_finds_the_reference_optimum_and_obeys_the_held_table(seed):
+def test_hard_mode_finds_the_reference_optimum_and_obeys_the_held_table(seed, dense):
     case = Case(seed)
     if not within_horizon(case):
         return
     expected = case.reference_cost()
-    held = held_rules(case)
+    held = held_rules(case, dense)
     path = plan_around(case.index, task_of(case), case.horizon, held, cost_bound=case.cost_bound)
     assert (path is None) == (expected is None)
     if path is not None:
@@ -133,13 +136,12 @@ def fewest_weighted(index, task: Task, horizon: int, held: HeldTable, weight: in
     """min over plans of weight x collisions + cost, by a sweep over timesteps of the least collisions met to be
     at each (cell, stage), ending at the goal with only goal-lying pickups left and resting there."""
     h = index.heuristic(task)
-    ncells = index.ncells
     layer = {(task.start, 0): 0}
     best = None
     for t in range(horizon + 1):
         for (c, s), met in layer.items():
             if c == task.goal and s >= h.trail and t + h.finish(s) <= horizon:
-                resting = sum(int(held.at[u * ncells + c]) for u in range(t + 1, horizon + 1))
+                resting = sum(held.count_at(u, c) for u in range(t + 1, horizon + 1))
                 value = t + weight * (met + resting)
                 best = value if best is None else min(best, value)
         if t == horizon:
@@ -149,7 +151,7 @@ def fewest_weighted(index, task: Task, horizon: int, held: HeldTable, weight: in
             ns = s + 1 if s < h.npickups and c == task.pickups[s] else s
             for n in index.around[c]:
                 stage = ns if n == c else s
-                hits = int(held.at[(t + 1) * ncells + n])
+                hits = held.count_at(t + 1, n)
                 if n != c:
                     hits += swap_hits(held, index, t, c, n)
                 nxt[(n, stage)] = min(nxt.get((n, stage), 1 << 30), met + hits)
@@ -159,17 +161,16 @@ def fewest_weighted(index, task: Task, horizon: int, held: HeldTable, weight: in
 
 def swap_hits(held: HeldTable, index, t: int, a: int, b: int) -> int:
     """Held agents moving b -> a between t and t + 1."""
-    dx, dy = a % index.width - b % index.width, a // index.width - b // index.width
-    return int(held.moves[(t * index.ncells + b) * 4 + _DIRECTION[(dx, dy)]])
+    return held.count_move(t, b, a)
 
 
-@given(st.integers(0, 10**9), st.sampled_from([1, 4, 1000]))
+@given(st.integers(0, 10**9), st.sampled_from([1, 4, 1000]), st.booleans())
 @settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-def test_soft_mode_minimises_weighted_collisions_and_counts_them_as_the_simulator(seed, weight):
+def test_soft_mode_minimises_weighted_collisions_and_counts_them_as_the_simulator(seed, weight, dense):
     instance, held_ids = crowd(seed)
     index = grid_index(instance.grid)
     tasks = [Task.of(index, a) for a in instance.agents]
-    held = HeldTable(index, instance.horizon)
+    held = HeldTable(index, instance.horizon, dense=dense)
     plans = {}
     for i in held_ids:
         alone = plan_path(index, tasks[i], instance.horizon)
@@ -218,13 +219,105 @@ def test_a_search_that_gives_up_returns_none_and_finds_the_plan_without_a_limit(
     case.check_plan(found.cells, found.actions, found.cost)
 
 
-def test_beyond_the_dense_limit_the_repair_plans_with_the_python_search(monkeypatch):
-    """A space-time too large for the table: the collision repair is skipped (and says so) and the refinement
-    plans with the Python search's rules; the plan is still conflict-free and complete."""
+def test_beyond_the_dense_limit_the_repair_runs_on_hashed_tables(monkeypatch):
+    """A space-time too large for dense arrays: the collision repair and the refinement run on hashed tables;
+    the plan is still conflict-free and complete, and the refinement worked."""
     monkeypatch.setattr(spacetime, "MAX_DENSE_STATES", 0)
     instance = load_shipped_movingai("random-32-32-20", 60)
     outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=3.0, patience=20)
     sim = simulate(instance, outcome.plans)
     assert sim.conflict_free and sim.success, outcome.report.message
-    assert "collision repair: skipped" in outcome.report.message
-    assert "LNS:" in outcome.report.message
+    assert "collision repair: skipped" not in outcome.report.message
+    lns = re.search(r"LNS: (\d+) neighbourhoods, (\d+) improved", outcome.report.message)
+    assert lns is not None and int(lns.group(1)) > 0, outcome.report.message
+
+
+def test_the_refinement_runs_its_lanes_on_hashed_tables_beyond_the_dense_limit(monkeypatch):
+    """With the dense limit below the space-time, both lanes of the refinement hold hashed tables, and the run
+    lowers the sum of costs of LaCAM's first solution, conflict-free and complete."""
+    monkeypatch.setattr(spacetime, "MAX_DENSE_STATES", 0)
+    instance, index, tasks, found = first_solution_of("random-32-32-20", 80)
+    paths = paths_from(found.cells, found.actions)
+    lns = NeighbourhoodSearch(index, tasks, found.steps, instance.horizon, paths, random.Random(3), lanes=2)
+    assert len(lns.tables) == 2 and not any(table.dense for table in lns.tables)
+    report = lns.run(time.perf_counter() + 2.0)
+    assert report.improved > 0 and report.cost_after < report.cost_before
+    longer = instance.model_copy(update={"horizon": found.steps})
+    sim = simulate(longer, {a.id: paths.actions[i] for i, a in enumerate(instance.agents)})
+    assert sim.conflict_free and sim.success and sim.sum_of_costs == report.cost_after
+
+
+def first_solution_of(name: str, agents: int):
+    instance = load_shipped_movingai(name, agents)
+    found = first_solution(LacamProblem(instance), time.perf_counter() + 30.0, seed=0)
+    assert found.complete
+    index = grid_index(instance.grid)
+    return instance, index, [Task.of(index, a) for a in instance.agents], found
+
+
+@given(st.integers(0, 10**9), st.booleans())
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+def test_a_hashed_table_counts_and_plans_as_the_dense_one(monkeypatch, seed, soft):
+    """The same paths held in dense arrays and in hash tables (started at two slots, so rebuilt on the way,
+    and with paths added and removed again, whose zero counts a rebuild drops): the same count at every
+    (t, cell) and move, and the same plan in both modes (the hashed search's states also grow from a few)."""
+    monkeypatch.setattr(spacetime, "_MIN_SLOTS", 2)
+    monkeypatch.setattr(spacetime, "_FIRST_STATE_SLOTS", 4)
+    instance, held_ids = crowd(seed)
+    index = grid_index(instance.grid)
+    tasks = [Task.of(index, a) for a in instance.agents]
+    horizon = instance.horizon
+    dense, hashed = HeldTable(index, horizon, dense=True), HeldTable(index, horizon, dense=False)
+    rng = random.Random(seed)
+    for i in held_ids:
+        cells = plan_path(index, tasks[i], horizon, rng=rng).cells
+        detour = plan_path(index, tasks[i], horizon, rng=rng).cells
+        for table in (dense, hashed):
+            table.add(detour)
+            table.add(cells)
+            table.remove(detour)
+    for t in range(horizon + 1):
+        for c in range(index.ncells):
+            assert dense.count_at(t, c) == hashed.count_at(t, c)
+            if t < horizon:
+                for n in index.neighbors[c]:
+                    assert dense.count_move(t, c, n) == hashed.count_move(t, c, n)
+    plans = [plan_around(index, tasks[0], horizon, table, soft=soft, weight=4) for table in (dense, hashed)]
+    assert (plans[0] is None) == (plans[1] is None)
+    if plans[0] is not None:
+        assert plans[0].cells == plans[1].cells and plans[0].expanded == plans[1].expanded
+
+
+def test_hashed_tables_propose_what_dense_ones_propose():
+    """Neighbourhoods of LaCAM's first solution proposed on a dense and on a hashed table: the same new plans
+    and gains, and after the exchanges both tables count the same collisions for every agent."""
+    instance, index, tasks, found = first_solution_of("random-32-32-20", 80)
+    horizon = found.steps
+    fleet = Fleet(index, tasks)
+    paths = paths_from(found.cells, found.actions)
+    plans = FleetPlans(
+        found.cells.copy(),
+        stage_rows(paths.actions),
+        np.array(paths.costs, dtype=np.int64),
+        np.array(paths.finish, dtype=np.int64),
+    )
+    tables = [HeldTable(index, horizon, dense=dense) for dense in (True, False)]
+    for table in tables:
+        for cells in plans.cells:
+            table.add(cells)
+    rng = random.Random(5)
+    gains = 0
+    for _ in range(40):
+        order = np.array(rng.sample(range(len(tasks)), 6), dtype=np.int64)
+        dense, hashed = (t.propose(fleet, plans, order, instance.horizon, 4 * sum(index.free)) for t in tables)
+        assert dense.gain == hashed.gain
+        if dense.gain >= 0:
+            assert (dense.cells == hashed.cells).all() and (dense.costs == hashed.costs).all()
+            old = plans.cells[order]
+            assert all(table.exchange(old, dense.cells) for table in tables)
+            plans.cells[order], plans.stages[order] = dense.cells, dense.stages
+            plans.costs[order], plans.finish[order] = dense.costs, dense.finish
+            gains += dense.gain
+    assert gains > 0
+    for cells in plans.cells:
+        assert tables[0].collisions(cells) == tables[1].collisions(cells) == 1 + horizon  # itself, all along

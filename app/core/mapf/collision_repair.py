@@ -25,7 +25,7 @@ import numpy as np
 
 from app.core.grid import GridIndex, Task
 from app.core.mapf.astar import PathResult, lone_route, plan_path
-from app.core.mapf.spacetime import HeldTable
+from app.core.mapf.spacetime import HeldTable, fits
 
 NEIGHBOURHOOD_SIZE = 8  # agents replanned per repair iteration
 COLLISION_WEIGHT = 4  # steps a collision costs in the soft search
@@ -72,7 +72,7 @@ class CollisionRepair:
         self.size = min(size, len(tasks))
         self.weight = weight
         self.max_expansions = _EXPANSIONS_PER_CELL * sum(index.free)
-        self.held = HeldTable(index, horizon)
+        self.held = HeldTable(index, horizon, dense=fits(index, horizon, tasks))
         self.paths: dict[int, PathResult] = {}  # agent -> its plan, once it has one
         self.routes: dict[int, list[int]] = {}
         self.reason = ""  # why :meth:`run` gave up

@@ -11,8 +11,8 @@ never goes up. Worse means, in this order: more agents that finish their task af
 The replanning of a neighbourhood is one compiled call (:meth:`app.core.mapf.spacetime.HeldTable.propose`, on the
 plans as arrays). With two cores, two neighbourhoods (no agent in both) are proposed at once in threads, each
 on its own copy of the table; the better is kept first, the other unless its new paths collide with it (as
-DROP-LNS, Chan et al. 2024, does with more). Where the space-time is too large for the table, the same steps
-run with the Python search, one neighbourhood at a time.
+DROP-LNS, Chan et al. 2024, does with more). Where the space-time is too large for dense tables (a big map over
+a long horizon), the tables and the searches' states are hash tables (:class:`app.core.mapf.spacetime.HeldTable`).
 
 Neighbourhoods (chosen adaptively by how much each kind has helped, as in MAPF-LNS):
 
@@ -45,7 +45,7 @@ from functools import partial
 import numpy as np
 
 from app.core.grid import GridIndex, Task
-from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path
+from app.core.mapf.astar import lone_route
 from app.core.mapf.spacetime import Fleet, FleetPlans, HeldTable, Proposal, agents_in_the_way, fits
 
 LANES = 2  # neighbourhoods replanned at once, in threads, each on its own copy of the table
@@ -163,12 +163,9 @@ class NeighbourhoodSearch:
         self.fleet = Fleet(index, tasks, heuristics)
         # agents whose task alone needs more than the horizon: always late, no neighbourhood can help them
         self.hopeless = np.array([h.bound(task.start, 0) > limit for h, task in zip(heuristics, tasks)], dtype=bool)
-        # one table per lane (each proposes in a thread), or the Python search's rules
-        self.tables: list[HeldTable | _HeldRules] = (
-            [HeldTable(index, horizon) for _ in range(lanes)]
-            if fits(index, horizon, tasks)
-            else [_HeldRules(index, horizon, tasks)]
-        )
+        # one table per lane (each proposes in a thread)
+        dense = fits(index, horizon, tasks)
+        self.tables = [HeldTable(index, horizon, dense=dense) for _ in range(lanes)]
         for table in self.tables:
             for k, cells in enumerate(self.plans.cells):
                 if k % _SET_UP_CHECK == 0 and _past(deadline):
@@ -347,7 +344,7 @@ class NeighbourhoodSearch:
             gains[k] = self._take(proposals[k])
         return gains
 
-    def _propose(self, table: HeldTable | _HeldRules, order: np.ndarray, deadline: float) -> Proposal:
+    def _propose(self, table: HeldTable, order: np.ndarray, deadline: float) -> Proposal:
         late = bool((self.plans.finish[order] > self.limit).any())
         expansions = self.max_expansions * (_LATE_EXPANSIONS if late else 1)
         return table.propose(self.fleet, self.plans, order, self.limit, expansions, deadline)
@@ -387,82 +384,6 @@ def stage_rows(actions: list[list[str]]) -> np.ndarray:
     """Per plan, the pick-ups and put-down done by each t = 0..len(actions)."""
     done = np.array([[a in ("pick-up", "put-down") for a in row] for row in actions], dtype=np.int64)
     return np.concatenate([np.zeros((len(actions), 1), dtype=np.int64), np.cumsum(done, axis=1)], axis=1)
-
-
-class _HeldRules:
-    """The paths held as the Python search's rules, with :class:`HeldTable`'s methods the search uses: for
-    space-times too large for the table's dense arrays (:func:`app.core.mapf.spacetime.fits`)."""
-
-    def __init__(self, index: GridIndex, horizon: int, tasks: list[Task]):
-        self.index, self.horizon, self.tasks = index, horizon, tasks
-        self.rules = SpaceTimeRules(index.ncells)
-
-    def add(self, cells: np.ndarray) -> None:
-        self.rules.reserve_path(cells.tolist())
-
-    def remove(self, cells: np.ndarray) -> None:
-        self.rules.release_path(cells.tolist())
-
-    def allows(self, cells: np.ndarray) -> bool:
-        return self.rules.allows(cells.tolist())
-
-    def propose(
-        self,
-        fleet: Fleet,
-        plans: FleetPlans,
-        order: np.ndarray,
-        limit: int,
-        max_expansions: int,
-        deadline: float | None = None,
-    ) -> Proposal:
-        """:meth:`HeldTable.propose` with the Python search; a group not replanned by the deadline gains 0."""
-        lowers = fleet.lowers
-        before = (int((plans.finish[order] > limit).sum()), int(plans.costs[order].sum()))
-        for i in order:
-            self.remove(plans.cells[i])
-        budget = before[1] - int(lowers[order].sum()) if before[0] == 0 else None
-        new = Proposal(order, plans.cells[order], plans.stages[order], plans.costs[order], plans.finish[order], -1)
-        planned = 0
-        for j, i in enumerate(order.tolist()):
-            if deadline is not None and time.perf_counter() >= deadline:
-                break
-            bound = None if budget is None else budget + int(lowers[i])
-            kept = self.allows(plans.cells[i])
-            if kept and (bound is None or plans.costs[i] < bound):
-                bound = int(plans.costs[i])
-            path = plan_path(
-                self.index, self.tasks[i], self.horizon, self.rules, cost_bound=bound, max_expansions=max_expansions
-            )
-            if path is None and not kept:
-                break
-            if path is not None:
-                new.cells[j], new.stages[j] = path.cells, stage_rows([path.actions])[0]
-                new.costs[j], new.finish[j] = path.cost, finish_time(path.actions, path.cells)
-            self.add(new.cells[j])
-            planned += 1
-            if budget is not None:
-                budget -= int(new.costs[j]) - int(lowers[i])
-        for j in range(planned):
-            self.remove(new.cells[j])
-        for i in order:
-            self.add(plans.cells[i])
-        after = (int((new.finish > limit).sum()), int(new.costs.sum()))
-        if planned == len(order) and after <= before:
-            new.gain = (before[0] - after[0]) * (limit + 1) + before[1] - after[1]
-        return new
-
-    def exchange(self, old: np.ndarray, new: np.ndarray) -> bool:
-        for cells in old:
-            self.remove(cells)
-        for j, cells in enumerate(new):
-            if not self.allows(cells):
-                for added in new[:j]:
-                    self.remove(added)
-                for cells_back in old:
-                    self.add(cells_back)
-                return False
-            self.add(cells)
-        return True
 
 
 def available_lanes() -> int:

@@ -65,7 +65,6 @@ from app.core.mapf.cbs import plans_of, solve_cbs
 from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
-from app.core.mapf.spacetime import fits
 from app.core.models import RepairReport
 from app.core.simulate import SimulationResult, simulate
 
@@ -91,8 +90,6 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
-# more agents than this to refine over a space-time too large for the compiled table: the refinement is skipped
-_PYTHON_LNS_MAX_AGENTS = 2000
 _REFINE_MIN_SECONDS = 0.5  # what follows the first solution gets at least this with a refine share
 # above this many agents the collision repair is skipped: it reached no conflict-free plan at 400 agents
 # (docs/notes/repair-and-refinement.md) nor on any 1000-agent benchmark scenario (docs/decisions.md)
@@ -359,11 +356,6 @@ class _Ladder:
         if len(self.tasks) > _LNS2_MAX_AGENTS:
             self.notes.append(f"collision repair: skipped, more than {_LNS2_MAX_AGENTS} agents")
             return None
-        if not fits(self.index, self.instance.horizon, self.tasks):
-            self.notes.append(
-                "collision repair: skipped, the grid's cells times the horizon are too many for its table"
-            )
-            return None
         until = time.perf_counter() + (deadline - time.perf_counter()) * _LNS2_SHARE
         order = self._longest_first(range(len(self.tasks)))
         collision_repair = CollisionRepair(self.index, self.tasks, self.instance.horizon, self.rng)
@@ -398,12 +390,6 @@ class _Ladder:
         self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
     ) -> tuple[np.ndarray, list[list[str]]]:
         movable = list(movable)
-        if len(movable) > _PYTHON_LNS_MAX_AGENTS and not fits(self.index, self.instance.horizon, self.tasks):
-            self.notes.append(
-                f"LNS: skipped, {len(movable)} agents over a space-time too large for the compiled table: the "
-                "Python search's set-up alone takes longer than the time it has at that size"
-            )
-            return cells, actions
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():

@@ -1,7 +1,9 @@
 """The compiled low level of the collision repair and the refinement: a space-time A* against held paths.
 
-:class:`HeldTable` counts, in dense arrays, how many of the paths held are at each (t, cell) (an agent resting
-at its final cell counts there up to the horizon) and make each move (t, cell, direction). :func:`plan_around`
+:class:`HeldTable` counts how many of the paths held are at each (t, cell) (an agent resting at its final cell
+counts there up to the horizon) and make each move (t, cell, direction): in dense arrays indexed by (t, cell)
+where they fit (``fits``), else in open-addressing hash tables whose memory follows the paths held (a
+(t, cell) no path visits takes nothing). The search's per-state arrays are dense or hashed likewise. :func:`plan_around`
 plans one agent through its pickups to its goal around them, in one of two modes:
 
 - hard: no collision at all (no (t, cell) taken, no swap, the goal free from the arrival to the horizon): the
@@ -28,10 +30,15 @@ from app.core.mapf.astar import PathResult, plan_from_steps
 
 _NO_LIMIT = -1
 _DIRECTIONS = 4  # N, S, E, W as GridIndex orders them: the reverse of direction d is d ^ 1
-# The table and the search's arrays take about 30 bytes per (t, cell) (and stage): up to this many, a few
-# hundred MB (warehouse-10-20-10-2-1 with its horizon of 406 needs 4.1 million). Beyond it (a 256 x 256 map
-# with a horizon of 924 would need 61 million) the callers use the Python search (see ``fits``).
+# Dense, the table and the search's arrays take about 30 bytes per (t, cell) (and stage): up to this many, a few
+# hundred MB (warehouse-10-20-10-2-1 with its horizon of 406 needs 4.1 million). Beyond it (brc202d's 255k cells
+# over a horizon of 1060 would need 270 million) they are hash tables, whose memory follows the paths held and
+# the states a search visits.
 MAX_DENSE_STATES = 12_000_000
+_EMPTY = -1  # a free slot of a hash table's keys
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: a key times this, its bits from the 32nd on
+_MIN_SLOTS = 1 << 12
+_FIRST_STATE_SLOTS = 1 << 16  # a hashed workspace's first size: doubled whenever half of it is taken
 
 
 def step_table(index: GridIndex) -> np.ndarray:
@@ -49,36 +56,92 @@ def step_table(index: GridIndex) -> np.ndarray:
 
 
 def fits(index: GridIndex, horizon: int, tasks: list[Task]) -> bool:
-    """Whether a held table and the search's arrays for these tasks fit the memory they may take."""
+    """Whether dense arrays (a held table's and the search's) for these tasks fit the memory they may take."""
     stages = 1 + max((len(task.pickups) for task in tasks), default=0)
     return (horizon + 1) * index.ncells * stages <= MAX_DENSE_STATES
 
 
 class HeldTable:
-    """The paths held (each a cell per t = 0..horizon), counted per (t, cell) and per move."""
+    """The paths held (each a cell per t = 0..horizon), counted per (t, cell) and per move: ``dense`` (the
+    default where (horizon + 1) x cells fit ``MAX_DENSE_STATES``) in arrays indexed by key, else in hash tables
+    (keys and counts, a slot per key ever held, emptied of zero counts when they are rebuilt)."""
 
-    def __init__(self, index: GridIndex, horizon: int):
+    def __init__(self, index: GridIndex, horizon: int, *, dense: bool | None = None):
         self.index, self.horizon = index, horizon
         self.ncells, self.width = index.ncells, index.width
-        # counts of agents (at most 32767 agents), per key t * ncells + cell and per (t, cell, direction)
-        self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int16)
-        self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int16)
+        self.dense = (horizon + 1) * index.ncells <= MAX_DENSE_STATES if dense is None else dense
+        # counts of agents (at most 32767 agents), per key t * ncells + cell and (t * ncells + cell) * 4 + direction;
+        # hashed: ``at`` and ``moves`` are the counts per slot, ``at_keys`` and ``move_keys`` the slots' keys
+        # (empty arrays when dense), ``fill`` the slots taken in each
+        no_keys = np.empty(0, dtype=np.int64)
+        if self.dense:
+            self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int16)
+            self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int16)
+            self.at_keys, self.move_keys = no_keys, no_keys
+        else:
+            self.at_keys, self.at = _hash_table(_MIN_SLOTS)
+            self.move_keys, self.moves = _hash_table(_MIN_SLOTS)
+        self.fill = np.zeros(2, dtype=np.int64)
         self.steps = step_table(index)
-        self._workspace = _Workspace(0)
+        self._workspace = _Workspace(0, dense=True)
         warm_up()
 
+    @property
+    def counts(self) -> tuple:
+        """What the compiled functions read: (at, at_keys, moves, move_keys, fill)."""
+        return self.at, self.at_keys, self.moves, self.move_keys, self.fill
+
     def add(self, cells) -> None:
-        _hold(self.at, self.moves, _row(cells), self.ncells, self.width, 1)
+        self.make_room(1)
+        _hold(self.counts, _row(cells), self.ncells, self.width, 1)
 
     def remove(self, cells) -> None:
-        _hold(self.at, self.moves, _row(cells), self.ncells, self.width, -1)
+        _hold(self.counts, _row(cells), self.ncells, self.width, -1)
+
+    def add_at(self, t: int, cell: int) -> None:
+        """One agent more at the cell at time t."""
+        self.make_room(1)
+        _add(self.at, self.at_keys, t * self.ncells + cell, 1, self.fill, 0)
+
+    def add_move(self, t: int, a: int, b: int) -> None:
+        """One agent more moving from a to b (neighbours) between t and t + 1."""
+        self.make_room(1)
+        _add(self.moves, self.move_keys, (t * self.ncells + a) * 4 + _direction(a, b, self.width), 1, self.fill, 1)
+
+    def count_at(self, t: int, cell: int) -> int:
+        return int(_count(self.at, self.at_keys, t * self.ncells + cell))
+
+    def count_move(self, t: int, a: int, b: int) -> int:
+        """Agents moving from a to b (neighbours) between t and t + 1."""
+        return int(_count(self.moves, self.move_keys, (t * self.ncells + a) * 4 + _direction(a, b, self.width)))
 
     def collisions(self, cells) -> int:
         """Collisions of a path (not held) with the paths held: agents met at each (t, cell) and swaps."""
-        return int(_collisions(self.at, self.moves, _row(cells), self.ncells, self.width))
+        return int(_collisions(self.counts, _row(cells), self.ncells, self.width))
 
     def allows(self, cells) -> bool:
         return self.collisions(cells) == 0
+
+    def make_room(self, paths: int) -> None:
+        """Hashed: room for ``paths`` more paths' keys with no table more than half full (a table is rebuilt,
+        without its zero counts, at least twice as large as what it then holds)."""
+        if self.dense:
+            return
+        for which, need in ((0, paths * (self.horizon + 1)), (1, paths * self.horizon)):
+            keys = self.at_keys if which == 0 else self.move_keys
+            if 2 * (int(self.fill[which]) + need) <= keys.shape[0]:
+                continue
+            counts = self.at if which == 0 else self.moves
+            held = int(np.count_nonzero(counts))
+            size = _MIN_SLOTS
+            while size < 4 * (held + need):
+                size *= 2
+            keys, counts = _rehashed(keys, counts, size)
+            if which == 0:
+                self.at_keys, self.at = keys, counts
+            else:
+                self.move_keys, self.moves = keys, counts
+            self.fill[which] = held
 
     def plan(
         self,
@@ -105,8 +168,11 @@ class HeldTable:
         return not self.at.any() and not self.moves.any()
 
     def workspace(self, nstates: int) -> _Workspace:
-        if self._workspace.size < nstates:
-            self._workspace = _Workspace(nstates)
+        """The search's per-state arrays for ``nstates`` states: dense with a dense table when they fit
+        ``MAX_DENSE_STATES``, else hashed (grown by the search as it goes)."""
+        dense = self.dense and nstates <= MAX_DENSE_STATES
+        if self._workspace.dense != dense or (dense and self._workspace.size < nstates):
+            self._workspace = _Workspace(nstates, dense=dense)
         return self._workspace
 
     def propose(
@@ -130,6 +196,7 @@ class HeldTable:
         (a neighbourhood takes milliseconds)."""
         work = self.workspace((self.horizon + 1) * fleet.nstages * self.ncells)
         size = order.shape[0]
+        self.make_room(size)
         new = Proposal(
             order,
             np.empty((size, self.horizon + 1), dtype=np.int64),
@@ -138,9 +205,8 @@ class HeldTable:
             np.empty(size, dtype=np.int64),
             0,
         )
-        gain, work.stamp, work.keys = _propose(
-            self.at,
-            self.moves,
+        gain, work.stamp, work.keys, work.states = _propose(
+            self.counts,
             self.steps,
             self.ncells,
             self.width,
@@ -160,10 +226,7 @@ class HeldTable:
             plans.costs,
             plans.finish,
             order,
-            work.seen,
-            work.closed,
-            work.best,
-            work.parent,
+            work.states,
             work.keys,
             work.stamp,
             new.cells,
@@ -177,7 +240,8 @@ class HeldTable:
     def exchange(self, old: np.ndarray, new: np.ndarray) -> bool:
         """Hold the paths ``new`` (rows) instead of ``old`` when they collide with nothing else held; whether
         they did (else the table stays as it was)."""
-        return bool(_exchange(self.at, self.moves, old, new, self.ncells, self.width))
+        self.make_room(new.shape[0])
+        return bool(_exchange(self.counts, old, new, self.ncells, self.width))
 
 
 @dataclass
@@ -226,22 +290,33 @@ class FleetPlans:
 
 
 class _Workspace:
-    """Per-state arrays the search reuses from call to call (a state is valid when its stamp is the call's)."""
+    """Per-state arrays the search reuses from call to call (a state is valid when its stamp is the call's):
+    ``states`` = (slots, seen, closed, best, parent). Dense, they are indexed by the state's key and ``slots``
+    is empty; hashed, ``slots`` holds the key of each slot (a slot is taken in a call when its ``seen`` is the
+    call's stamp, so a new stamp empties the table) and the search doubles them when half are taken."""
 
-    def __init__(self, size: int):
-        self.size = size
-        self.seen = np.zeros(size, dtype=np.int32)
-        self.closed = np.zeros(size, dtype=np.int32)
-        self.best = np.zeros(size, dtype=np.int32)
-        self.parent = np.zeros(size, dtype=np.int32)
+    def __init__(self, size: int, *, dense: bool):
+        self.size, self.dense = size, dense
+        if dense:
+            slots = np.empty(0, dtype=np.int64)
+        else:
+            size = _FIRST_STATE_SLOTS
+            slots = np.zeros(size, dtype=np.int64)
+        self.states = (
+            slots,
+            np.zeros(size, dtype=np.int32),
+            np.zeros(size, dtype=np.int32),
+            np.zeros(size, dtype=np.int32),
+            np.zeros(size, dtype=np.int64),
+        )
         self.keys = np.zeros(min(max(size, 16), 1 << 16), dtype=np.int64)  # the queue's entries: grown when needed
         self.stamp = 0
 
     def next_stamp(self) -> int:
         self.stamp += 1
         if self.stamp >= _STAMP_LIMIT:
-            self.seen[:] = 0
-            self.closed[:] = 0
+            self.states[1][:] = 0
+            self.states[2][:] = 0
             self.stamp = 1
         return self.stamp
 
@@ -269,9 +344,8 @@ def plan_around(
     work = held.workspace((horizon + 1) * nstages * index.ncells)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
-    length, expanded, keys = _astar_around(
-        held.at,
-        held.moves,
+    length, expanded, keys, work.states = _astar_around(
+        held.counts,
         held.steps,
         h.table,
         caps,
@@ -284,10 +358,7 @@ def plan_around(
         soft,
         weight,
         _NO_LIMIT if max_expansions is None else max_expansions,
-        work.seen,
-        work.closed,
-        work.best,
-        work.parent,
+        work.states,
         work.keys,
         work.next_stamp(),
         out,
@@ -316,21 +387,23 @@ def warm_up() -> None:
     from app.core.grid import grid_index
 
     index = grid_index(Grid.of_obstacles(2, 2, ()))
-    held = HeldTable(index, 3)
-    held.add([1, 1, 1, 1])
-    for soft in (False, True):
-        plan_around(index, Task(0, (2,), 3), 3, held, soft=soft, weight=2)
-    held.collisions([0, 1, 3, 3])
-    tasks = [Task(0, (), 3), Task(1, (), 1)]
-    plans = FleetPlans(
-        np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64),
-        np.zeros((2, 4), dtype=np.int64),
-        np.array([2, 0], dtype=np.int64),
-        np.array([2, 0], dtype=np.int64),
-    )
-    held.add(plans.cells[0])
-    proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
-    held.exchange(plans.cells[:1], proposal.cells)
+    for dense in (True, False):
+        held = HeldTable(index, 3, dense=dense)
+        held.add([1, 1, 1, 1])
+        for soft in (False, True):
+            plan_around(index, Task(0, (2,), 3), 3, held, soft=soft, weight=2)
+        held.collisions([0, 1, 3, 3])
+        tasks = [Task(0, (), 3), Task(1, (), 1)]
+        plans = FleetPlans(
+            np.array([[0, 1, 3, 3], [1, 1, 1, 1]], dtype=np.int64),
+            np.zeros((2, 4), dtype=np.int64),
+            np.array([2, 0], dtype=np.int64),
+            np.array([2, 0], dtype=np.int64),
+        )
+        held.add(plans.cells[0])
+        proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
+        held.exchange(plans.cells[:1], proposal.cells)
+    held.make_room(_MIN_SLOTS)  # rebuilds the hashed table
     agents_in_the_way(plans.cells, np.array([0, 1], dtype=np.int64), np.ones(2, dtype=np.bool_), 2)
 
 
@@ -350,25 +423,81 @@ def _direction(a, b, width):
     return 3
 
 
+def _hash_table(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Empty keys and zero counts of ``size`` (a power of two) slots."""
+    return np.full(size, _EMPTY, dtype=np.int64), np.zeros(size, dtype=np.int16)
+
+
 @njit(cache=True)
-def _hold(at, moves, cells, ncells, width, delta):
+def _rehashed(keys, counts, size):
+    """The keys with a count other than zero, in new tables of ``size`` slots."""
+    new_keys = np.full(size, _EMPTY, dtype=np.int64)
+    new_counts = np.zeros(size, dtype=counts.dtype)
+    for slot in range(keys.shape[0]):
+        if keys[slot] != _EMPTY and counts[slot] != 0:
+            to = _slot(new_keys, keys[slot])
+            new_keys[to] = keys[slot]
+            new_counts[to] = counts[slot]
+    return new_keys, new_counts
+
+
+@njit(cache=True)
+def _home(key, mask):
+    return np.int64((np.uint64(key) * _GOLDEN) >> np.uint64(32)) & mask
+
+
+@njit(cache=True)
+def _slot(keys, key):
+    """The slot of ``key`` in a hash table with linear probing, or the free slot where it would go."""
+    mask = keys.shape[0] - 1
+    slot = _home(key, mask)
+    while keys[slot] != key and keys[slot] != _EMPTY:
+        slot = (slot + 1) & mask
+    return slot
+
+
+@njit(cache=True)
+def _count(counts, keys, key):
+    """The count of ``key``: dense (no ``keys``) at its index, else in its slot."""
+    if keys.shape[0] == 0:
+        return np.int64(counts[key])
+    slot = _slot(keys, key)
+    return np.int64(counts[slot]) if keys[slot] == key else np.int64(0)
+
+
+@njit(cache=True)
+def _add(counts, keys, key, delta, fill, which):
+    if keys.shape[0] == 0:
+        counts[key] += delta
+        return
+    slot = _slot(keys, key)
+    if keys[slot] != key:
+        keys[slot] = key
+        fill[which] += 1
+    counts[slot] += delta
+
+
+@njit(cache=True)
+def _hold(held, cells, ncells, width, delta):
+    at, at_keys, moves, move_keys, fill = held
     for t in range(cells.shape[0]):
-        at[t * ncells + cells[t]] += delta
+        _add(at, at_keys, t * ncells + cells[t], delta, fill, 0)
     for t in range(cells.shape[0] - 1):
         a, b = cells[t], cells[t + 1]
         if a != b:
-            moves[(t * ncells + a) * 4 + _direction(a, b, width)] += delta
+            _add(moves, move_keys, (t * ncells + a) * 4 + _direction(a, b, width), delta, fill, 1)
 
 
 @njit(cache=True)
-def _collisions(at, moves, cells, ncells, width):
+def _collisions(held, cells, ncells, width):
+    at, at_keys, moves, move_keys, _ = held
     total = 0
     for t in range(cells.shape[0]):
-        total += at[t * ncells + cells[t]]
+        total += _count(at, at_keys, t * ncells + cells[t])
     for t in range(cells.shape[0] - 1):
         a, b = cells[t], cells[t + 1]
         if a != b:
-            total += moves[(t * ncells + b) * 4 + _direction(b, a, width)]
+            total += _count(moves, move_keys, (t * ncells + b) * 4 + _direction(b, a, width))
     return total
 
 
@@ -380,9 +509,45 @@ def _grown(array, size, fill):
 
 
 @njit(cache=True)
+def _state(states, stamp, key):
+    """The index of a state in the workspace: its key when dense, else its slot (taken in this call, or the
+    free one where it would go)."""
+    slots, seen = states[0], states[1]
+    if slots.shape[0] == 0:
+        return key
+    mask = slots.shape[0] - 1
+    slot = _home(key, mask)
+    while seen[slot] == stamp and slots[slot] != key:
+        slot = (slot + 1) & mask
+    return slot
+
+
+@njit(cache=True)
+def _grown_states(states, stamp):
+    """A hashed workspace twice as large with this call's states."""
+    slots, seen, closed, best, parent = states
+    size = 2 * slots.shape[0]
+    bigger = (
+        np.zeros(size, dtype=slots.dtype),
+        np.zeros(size, dtype=seen.dtype),
+        np.zeros(size, dtype=closed.dtype),
+        np.zeros(size, dtype=best.dtype),
+        np.zeros(size, dtype=parent.dtype),
+    )
+    for old in range(slots.shape[0]):
+        if seen[old] == stamp:
+            new = _state(bigger, stamp, slots[old])
+            bigger[0][new] = slots[old]
+            bigger[1][new] = stamp
+            bigger[2][new] = closed[old]
+            bigger[3][new] = best[old]
+            bigger[4][new] = parent[old]
+    return bigger
+
+
+@njit(cache=True)
 def _astar_around(
-    at,
-    moves,
+    held,
     steps,
     costs,
     caps,
@@ -395,10 +560,7 @@ def _astar_around(
     soft,
     weight,
     limit,
-    seen,
-    closed,
-    best,
-    parent,
+    states,
     keys,
     stamp,
     out,
@@ -408,7 +570,9 @@ def _astar_around(
     f (+ weight x collisions met), each a stack (the latest entry first: the deeper states of a bucket go
     first). ``keys`` and ``links`` hold the entries; a key of ``nstates`` or more ends the plan resting at the
     goal from state key - nstates on (soft mode). Returns (steps of the plan up to its arrival or -1, states
-    expanded, keys)."""
+    expanded, keys, states)."""
+    at, at_keys, moves, move_keys, _ = held
+    hashed = states[0].shape[0] > 0
     nstages = costs.shape[0]
     npickups = nstages - 1
     per_step = nstages * ncells
@@ -416,7 +580,7 @@ def _astar_around(
     # resting[t]: collisions of staying at the goal from t to the horizon
     resting = np.zeros(horizon + 2, dtype=np.int64)
     for t in range(horizon, -1, -1):
-        resting[t] = resting[t + 1] + at[t * ncells + goal]
+        resting[t] = resting[t + 1] + _count(at, at_keys, t * ncells + goal)
     floor = 0
     if not soft:  # no plan ends before the goal is free for good: every f is at least that
         floor = horizon + 1
@@ -425,15 +589,19 @@ def _astar_around(
                 break
             floor = t
         if floor > caps[nstages - 1]:
-            return -1, 0, keys
+            return -1, 0, keys, states
     heads = np.full(horizon + 2, -1, dtype=np.int64)  # per priority: its latest entry
     links = np.empty(keys.shape[0], dtype=np.int64)  # per entry: the one pushed before it in its bucket
-    count = 0
     left = costs[0, start]
     f = left if left > floor else floor
-    seen[start] = stamp
-    best[start] = 0
-    parent[start] = -1
+    slots, seen, closed, best, parent = states
+    here = _state(states, stamp, start)
+    if hashed:
+        slots[here] = start
+    seen[here] = stamp
+    best[here] = 0
+    parent[here] = -1
+    taken = 1  # states seen in this call
     keys[0] = start
     links[0] = -1
     heads[f] = 0
@@ -444,30 +612,34 @@ def _astar_around(
         while cursor < heads.shape[0] and heads[cursor] < 0:
             cursor += 1
         if cursor >= heads.shape[0]:
-            return -1, expanded, keys
+            return -1, expanded, keys, states
         entry = heads[cursor]
         heads[cursor] = links[entry]
         key = keys[entry]
         if key >= nstates:  # a plan resting at the goal from this state on
-            return _trace(parent, key - nstates, ncells, nstages, out, out_stages), expanded, keys
-        if closed[key] == stamp:
+            return _trace(states, stamp, key - nstates, ncells, nstages, out, out_stages), expanded, keys, states
+        here = _state(states, stamp, key)
+        if closed[here] == stamp:
             continue
-        closed[key] = stamp
+        closed[here] = stamp
         expanded += 1
         if limit >= 0 and expanded > limit:
-            return -1, expanded, keys
+            return -1, expanded, keys, states
         t = key // per_step
         s = (key // ncells) % nstages
         c = key % ncells
-        met = best[key]
+        met = best[here]
         pushes = 6  # room for this expansion: five successors and an end at the goal
         if count + pushes > keys.shape[0]:
             keys = _grown(keys, count + pushes, 0)
             links = _grown(links, count + pushes, 0)
+        if hashed and 2 * (taken + pushes) > slots.shape[0]:
+            states = _grown_states(states, stamp)
+            slots, seen, closed, best, parent = states
         if c == goal and s >= trail:
             rest = resting[t + 1]
             if rest == 0:
-                return _trace(parent, key, ncells, nstages, out, out_stages), expanded, keys
+                return _trace(states, stamp, key, ncells, nstages, out, out_stages), expanded, keys, states
             if soft:
                 priority = t + weight * (met + rest)
                 if priority >= heads.shape[0]:
@@ -489,20 +661,26 @@ def _astar_around(
             left = costs[ns, n]
             if nt + left > caps[ns]:
                 continue
-            hits = at[nt * ncells + n]
+            hits = _count(at, at_keys, nt * ncells + n)
             if k > 0:
-                hits += moves[(t * ncells + n) * 4 + ((k - 1) ^ 1)]
+                hits += _count(moves, move_keys, (t * ncells + n) * 4 + ((k - 1) ^ 1))
             if hits > 0 and not soft:
                 continue
             nkey = (nt * nstages + ns) * ncells + n
-            if closed[nkey] == stamp:
+            there = _state(states, stamp, nkey)
+            if closed[there] == stamp:
                 continue
             nmet = met + hits
-            if seen[nkey] == stamp and best[nkey] <= nmet:
-                continue
-            seen[nkey] = stamp
-            best[nkey] = nmet
-            parent[nkey] = key
+            if seen[there] == stamp:
+                if best[there] <= nmet:
+                    continue
+            else:
+                taken += 1
+                if hashed:
+                    slots[there] = nkey
+            seen[there] = stamp
+            best[there] = nmet
+            parent[there] = key
             f = nt + left
             if f < floor:
                 f = floor
@@ -518,24 +696,24 @@ def _astar_around(
 
 
 @njit(cache=True)
-def _trace(parent, key, ncells, nstages, out, out_stages):
+def _trace(states, stamp, key, ncells, nstages, out, out_stages):
+    parent = states[4]
     length = 0
     k = key
     while k != -1:
         length += 1
-        k = parent[k]
+        k = parent[_state(states, stamp, k)]
     k = key
     for i in range(length - 1, -1, -1):
         out[i] = k % ncells
         out_stages[i] = (k // ncells) % nstages
-        k = parent[k]
+        k = parent[_state(states, stamp, k)]
     return length
 
 
 @njit(cache=True, nogil=True)
 def _propose(
-    at,
-    moves,
+    held,
     steps,
     ncells,
     width,
@@ -555,10 +733,7 @@ def _propose(
     costs,
     finish,
     order,
-    seen,
-    closed,
-    best,
-    parent,
+    states,
     keys,
     stamp,
     new_cells,
@@ -566,7 +741,8 @@ def _propose(
     new_cost,
     new_finish,
 ):
-    """:meth:`HeldTable.propose`: returns (gain or -1 when worse or not replanned, the workspace's stamp, keys)."""
+    """:meth:`HeldTable.propose`: returns (gain or -1 when worse or not replanned, the workspace's stamp, keys,
+    states)."""
     size = order.shape[0]
     late_before, cost_before, lower_sum = 0, 0, 0
     for j in range(size):
@@ -574,7 +750,7 @@ def _propose(
         late_before += finish[i] > limit
         cost_before += costs[i]
         lower_sum += lowers[i]
-        _hold(at, moves, cells[i], ncells, width, -1)
+        _hold(held, cells[i], ncells, width, -1)
     bounded = late_before == 0
     budget = cost_before - lower_sum
     out = np.empty(horizon + 1, dtype=np.int64)
@@ -583,7 +759,7 @@ def _propose(
     for j in range(size):
         i = order[j]
         bound = budget + lowers[i] if bounded else horizon
-        kept = _collisions(at, moves, cells[i], ncells, width) == 0
+        kept = _collisions(held, cells[i], ncells, width) == 0
         if kept and costs[i] < bound:
             bound = costs[i]
         if bound > horizon:
@@ -596,12 +772,11 @@ def _propose(
                 caps[s] = min(bound, horizon - finishes[i, s])
             stamp += 1
             if stamp >= _STAMP_LIMIT:
-                seen[:] = 0
-                closed[:] = 0
+                states[1][:] = 0
+                states[2][:] = 0
                 stamp = 1
-            length, _, keys = _astar_around(
-                at,
-                moves,
+            length, _, keys, states = _astar_around(
+                held,
                 steps,
                 table,
                 caps,
@@ -614,10 +789,7 @@ def _propose(
                 False,
                 1,
                 max_expansions,
-                seen,
-                closed,
-                best,
-                parent,
+                states,
                 keys,
                 stamp,
                 out,
@@ -634,36 +806,36 @@ def _propose(
             new_finish[j] = finish[i]
         else:
             break
-        _hold(at, moves, new_cells[j], ncells, width, 1)
+        _hold(held, new_cells[j], ncells, width, 1)
         planned += 1
         budget -= new_cost[j] - lowers[i]
     for j in range(planned):
-        _hold(at, moves, new_cells[j], ncells, width, -1)
+        _hold(held, new_cells[j], ncells, width, -1)
     for j in range(size):
-        _hold(at, moves, cells[order[j]], ncells, width, 1)
+        _hold(held, cells[order[j]], ncells, width, 1)
     if planned < size:
-        return -1, stamp, keys
+        return -1, stamp, keys, states
     late_after, cost_after = 0, 0
     for j in range(size):
         late_after += new_finish[j] > limit
         cost_after += new_cost[j]
     if late_after > late_before or (late_after == late_before and cost_after > cost_before):
-        return -1, stamp, keys
-    return (late_before - late_after) * (limit + 1) + cost_before - cost_after, stamp, keys
+        return -1, stamp, keys, states
+    return (late_before - late_after) * (limit + 1) + cost_before - cost_after, stamp, keys, states
 
 
 @njit(cache=True)
-def _exchange(at, moves, old, new, ncells, width):
+def _exchange(held, old, new, ncells, width):
     for j in range(old.shape[0]):
-        _hold(at, moves, old[j], ncells, width, -1)
+        _hold(held, old[j], ncells, width, -1)
     for j in range(new.shape[0]):
-        if _collisions(at, moves, new[j], ncells, width) > 0:
+        if _collisions(held, new[j], ncells, width) > 0:
             for k in range(j):
-                _hold(at, moves, new[k], ncells, width, -1)
+                _hold(held, new[k], ncells, width, -1)
             for k in range(old.shape[0]):
-                _hold(at, moves, old[k], ncells, width, 1)
+                _hold(held, old[k], ncells, width, 1)
             return False
-        _hold(at, moves, new[j], ncells, width, 1)
+        _hold(held, new[j], ncells, width, 1)
     return True
 
 
