@@ -36,11 +36,10 @@ writable_numba_cache()
 
 UNREACHABLE = 1 << 30
 _CACHE_ENTRIES = 1024  # per grid: distance lists and heuristics kept before the cache is emptied
-# per grid and cache: bytes of distance lists (8 per cell) or heuristic tables (4 per cell, a view of the
-# goal's distance array without pickups, which keeps it alive) kept before the cache is emptied: on orz900d
-# (978k cells) 1024 heuristics held 4 GB, besides LaCAM's own tables
+# per grid and cache: bytes of distance lists (8 per cell) or heuristic tables (4 per free cell, a view of the
+# goal's distance array without pickups, which keeps it alive) kept before the cache is emptied
 _TABLE_CACHE_BYTES = 1_000_000_000
-_ARRAY_CACHE_BYTES = 2_000_000_000  # per grid: distance arrays kept (4 bytes per cell) before it is emptied
+_ARRAY_CACHE_BYTES = 2_000_000_000  # per grid: distance arrays kept (4 bytes per free cell) before it is emptied
 _MOVE_NAMES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
 
 
@@ -66,6 +65,14 @@ class GridIndex:
             shape=(self.ncells, self.ncells),
         )
         self.graph.sort_indices()
+        # each free cell's compact id (its rank among the free cells, -1 for a blocked one): the distance arrays
+        # and the heuristic tables are indexed by it, 6 to 10 times smaller than by cell on the benchmark's
+        # large maps (orz900d: 978k cells, 96.6k free); the BFS runs on the graph of the free cells
+        self.free_cells = np.flatnonzero(np.asarray(self.free, dtype=bool))
+        self.nfree = int(self.free_cells.size)
+        self.compact = np.full(self.ncells, -1, dtype=np.int32)
+        self.compact[self.free_cells] = np.arange(self.nfree, dtype=np.int32)
+        self._free_graph = self.graph[self.free_cells][:, self.free_cells].tocsr()
         self._distances: dict[int, list[int]] = {}
         self._arrays: dict[int, np.ndarray] = {}
         self._heuristics: dict[Task, TaskBounds] = {}
@@ -90,14 +97,14 @@ class GridIndex:
     def move_name(self, a: int, b: int) -> str:
         return _MOVE_NAMES[(b % self.width - a % self.width, b // self.width - a // self.width)]
 
-    def _full(self, cache: dict, bytes_per_cell: int) -> bool:
+    def _full(self, cache: dict, bytes_per_entry: int) -> bool:
         """The cache holds its most entries: ``_CACHE_ENTRIES``, fewer on a grid where they would take more
         than ``_TABLE_CACHE_BYTES``."""
-        return len(cache) >= min(_CACHE_ENTRIES, max(1, _TABLE_CACHE_BYTES // (bytes_per_cell * self.ncells)))
+        return len(cache) >= min(_CACHE_ENTRIES, max(1, _TABLE_CACHE_BYTES // bytes_per_entry))
 
     def heuristic(self, task: Task) -> TaskBounds:
         if task not in self._heuristics:
-            if self._full(self._heuristics, 4):
+            if self._full(self._heuristics, 4 * self.nfree * (1 + len(task.pickups))):
                 self._heuristics.clear()
             self._heuristics[task] = TaskBounds(self, task)
         return self._heuristics[task]
@@ -106,7 +113,7 @@ class GridIndex:
         """4-connected BFS distance of every cell to ``target`` (``UNREACHABLE`` when cut off), as a list for
         the scalar lookups of the searches written in Python."""
         if target not in self._distances:
-            if self._full(self._distances, 8):
+            if self._full(self._distances, 8 * self.ncells):
                 self._distances.clear()
             table = self.distance_array(target)
             reached = table < UNREACHABLE
@@ -116,12 +123,23 @@ class GridIndex:
         return self._distances[target]
 
     def distance_array(self, target: int) -> np.ndarray:
-        """:meth:`distances` as an int32 array (4 bytes per cell), the one the compiled searches read: one per
-        target, shared by every task that needs it."""
+        """:meth:`distances` as an int32 array per cell (made from :meth:`free_distances`, not kept)."""
+        full = np.full(self.ncells, UNREACHABLE, dtype=np.int32)
+        full[self.free_cells] = self.free_distances(target)
+        full[target] = 0
+        return full
+
+    def free_distances(self, target: int) -> np.ndarray:
+        """:meth:`distances` of the free cells, by compact id, as int32 (4 bytes per free cell), the array the
+        compiled searches read: one per target, shared by every task that needs it (all ``UNREACHABLE`` for a
+        blocked target)."""
         if target not in self._arrays:
-            if len(self._arrays) * 4 * self.ncells >= _ARRAY_CACHE_BYTES:
+            if len(self._arrays) * 4 * self.nfree >= _ARRAY_CACHE_BYTES:
                 self._arrays.clear()
-            self._arrays[target] = bfs_distances(self.graph, target)
+            layer = np.full(self.nfree, UNREACHABLE, dtype=np.int32)
+            if self.compact[target] >= 0:
+                _bfs(self._free_graph.indptr, self._free_graph.indices, self.compact[target], layer)
+            self._arrays[target] = layer
         return self._arrays[target]
 
 
@@ -180,8 +198,9 @@ class TaskBounds:
     def __init__(self, index: GridIndex, task: Task):
         p = len(task.pickups)
         self._index = index
+        self.compact = index.compact
         self.targets = list(task.pickups) + [task.goal]
-        arrays = [index.distance_array(c) for c in self.targets]
+        arrays = [index.free_distances(c) for c in self.targets]
         trail = p
         while trail > 0 and task.pickups[trail - 1] == task.goal:
             trail -= 1
@@ -190,10 +209,11 @@ class TaskBounds:
         tail = [0] * (p + 1)
         for s in range(p - 1, -1, -1):
             step = 1 if s < trail else 0
-            tail[s] = step + int(arrays[s + 1][self.targets[s]]) + tail[s + 1]
+            tail[s] = step + int(arrays[s + 1][index.compact[self.targets[s]]]) + tail[s + 1]
         self.tail = tail
-        # per stage and cell: the bound on the cost, as one int32 (stages, cells) array for the compiled
-        # searches (a task without pickups: a view of its goal's distance array, shared with the index)
+        # per stage and free cell (by compact id): the bound on the cost, as one int32 (stages, free cells) array
+        # for the compiled searches (a task without pickups: a view of its goal's distance array, shared with the
+        # index and with every task of that goal)
         if p == 0:
             self.table = arrays[0][None, :]
         else:
@@ -204,15 +224,27 @@ class TaskBounds:
                 ]
             )
 
-    @cached_property
+    @property
     def maps(self) -> list[list[int]]:
-        """Per stage: the distance list to its target (for the searches written in Python)."""
+        """Per stage: the distance list to its target (for the searches written in Python; the index keeps
+        them, within its cache's bound)."""
         return [self._index.distances(c) for c in self.targets]
 
-    @cached_property
+    @property
     def costs(self) -> list[list[int]]:
-        """``table`` as plain lists, for the scalar lookups of the searches written in Python."""
-        return [self.maps[s] if self.tail[s] == 0 else self.table[s].tolist() for s in range(self.npickups + 1)]
+        """``table`` per cell as plain lists, for the scalar lookups of the searches written in Python."""
+        if self.npickups == 0:
+            return self.maps
+        return self._pickup_costs
+
+    @cached_property
+    def _pickup_costs(self) -> list[list[int]]:
+        rows = []
+        for s in range(self.npickups + 1):
+            full = np.full(self._index.ncells, UNREACHABLE, dtype=np.int32)
+            full[self._index.free_cells] = self.table[s]
+            rows.append(full.tolist())
+        return rows
 
     def cost(self, cell: int, stage: int) -> int:
         return self.costs[stage][cell]
@@ -227,4 +259,4 @@ class TaskBounds:
 
     def bound(self, cell: int, stage: int) -> int:
         """:meth:`total` read from ``table``: for a single lookup, without making the lists of every cell."""
-        return min(int(self.table[stage, cell]) + self.finish(stage), UNREACHABLE)
+        return min(int(self.table[stage, self.compact[cell]]) + self.finish(stage), UNREACHABLE)

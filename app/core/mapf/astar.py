@@ -492,8 +492,9 @@ def _static_tail(
         if s < h.npickups and c == task.pickups[s]:
             s += 1
         else:
-            dist = h.table[s]  # the array, not the lists: no list of every cell made for a plan on a free grid
-            options = [n for n in index.neighbors[c] if dist[n] == dist[c] - 1]
+            # the array, not the lists: no list of every cell made for a plan on a free grid
+            dist, compact = h.table[s], index.compact
+            options = [n for n in index.neighbors[c] if dist[compact[n]] == dist[compact[c]] - 1]
             c = rng.choice(options) if rng is not None else options[0]
         out.append((c, s))
     return out

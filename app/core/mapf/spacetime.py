@@ -19,6 +19,7 @@ docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` repo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -41,8 +42,10 @@ _MIN_SLOTS = 1 << 12
 _FIRST_STATE_SLOTS = 1 << 16  # a hashed workspace's first size: doubled whenever half of it is taken
 
 
+@lru_cache(maxsize=8)
 def step_table(index: GridIndex) -> np.ndarray:
-    """Per cell: itself (the wait), then its neighbour to the N, S, E and W (-1 where blocked or off the grid)."""
+    """Per cell: itself (the wait), then its neighbour to the N, S, E and W (-1 where blocked or off the grid);
+    one per grid, read by every table of it."""
     table = np.full((index.ncells, 1 + _DIRECTIONS), -1, dtype=np.int32)
     width = index.width
     offsets = (width, -width, 1, -1)
@@ -208,6 +211,7 @@ class HeldTable:
         gain, work.stamp, work.keys, work.states = _propose(
             self.counts,
             self.steps,
+            self.index.compact,
             self.ncells,
             self.width,
             self.horizon,
@@ -258,8 +262,9 @@ class Proposal:
 
 class Fleet:
     """Per agent, what the compiled searches of :meth:`HeldTable.propose` read: its cost-bound tables
-    (stages x cells), the steps at the goal after the final arrival per stage, its pickups (padded with -1),
-    start, goal, trail (see ``TaskBounds``) and lower bound (its cost alone)."""
+    (stages x free cells, by compact id; agents of one goal without pickups share one), the steps at the goal
+    after the final arrival per stage, its pickups (padded with -1), start, goal, trail (see ``TaskBounds``)
+    and lower bound (its cost alone)."""
 
     def __init__(self, index: GridIndex, tasks: list[Task], heuristics: list[TaskBounds] | None = None):
         if heuristics is None:
@@ -275,7 +280,7 @@ class Fleet:
         self.goals = np.array([task.goal for task in tasks], dtype=np.int64)
         self.trails = np.array([h.trail for h in heuristics], dtype=np.int64)
         self.lowers = np.array(
-            [h.table[0, task.start] for h, task in zip(heuristics, tasks, strict=True)], dtype=np.int64
+            [h.table[0, index.compact[task.start]] for h, task in zip(heuristics, tasks, strict=True)], dtype=np.int64
         )
 
 
@@ -347,6 +352,7 @@ def plan_around(
     length, expanded, keys, work.states = _astar_around(
         held.counts,
         held.steps,
+        index.compact,
         h.table,
         caps,
         np.asarray(task.pickups, dtype=np.int64),
@@ -549,6 +555,7 @@ def _grown_states(states, stamp):
 def _astar_around(
     held,
     steps,
+    compact,
     costs,
     caps,
     pickups,
@@ -592,7 +599,7 @@ def _astar_around(
             return -1, 0, keys, states
     heads = np.full(horizon + 2, -1, dtype=np.int64)  # per priority: its latest entry
     links = np.empty(keys.shape[0], dtype=np.int64)  # per entry: the one pushed before it in its bucket
-    left = costs[0, start]
+    left = costs[0, compact[start]]
     f = left if left > floor else floor
     slots, seen, closed, best, parent = states
     here = _state(states, stamp, start)
@@ -658,7 +665,7 @@ def _astar_around(
             ns = s
             if k == 0 and s < npickups and c == pickups[s]:
                 ns = s + 1  # the pick-up replaces the wait
-            left = costs[ns, n]
+            left = costs[ns, compact[n]]
             if nt + left > caps[ns]:
                 continue
             hits = _count(at, at_keys, nt * ncells + n)
@@ -715,6 +722,7 @@ def _trace(states, stamp, key, ncells, nstages, out, out_stages):
 def _propose(
     held,
     steps,
+    compact,
     ncells,
     width,
     horizon,
@@ -766,7 +774,8 @@ def _propose(
             bound = horizon
         table = tables[i]
         length = -1
-        if table[0, starts[i]] + finishes[i, 0] <= horizon and table[0, starts[i]] <= bound:
+        alone = table[0, compact[starts[i]]]
+        if alone + finishes[i, 0] <= horizon and alone <= bound:
             caps = np.empty(npickups[i] + 1, dtype=np.int64)
             for s in range(caps.shape[0]):
                 caps[s] = min(bound, horizon - finishes[i, s])
@@ -778,6 +787,7 @@ def _propose(
             length, _, keys, states = _astar_around(
                 held,
                 steps,
+                compact,
                 table,
                 caps,
                 pickups[i, : npickups[i]],
