@@ -40,6 +40,9 @@ _EMPTY = -1  # a free slot of a hash table's keys
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: a key times this, its bits from the 32nd on
 _MIN_SLOTS = 1 << 12
 _FIRST_STATE_SLOTS = 1 << 16  # a hashed workspace's first size: doubled whenever half of it is taken
+# hashed: per free cell and span of 2^_SPAN_BITS steps, how many (t, cell) of the paths held lie there; the search
+# looks a count up in the hash tables only where that is not zero (most cells are free of paths most of the time)
+_SPAN_BITS = 4
 
 
 @lru_cache(maxsize=8)
@@ -75,15 +78,18 @@ class HeldTable:
         self.dense = (horizon + 1) * index.ncells <= MAX_DENSE_STATES if dense is None else dense
         # counts of agents (at most 32767 agents), per key t * ncells + cell and (t * ncells + cell) * 4 + direction;
         # hashed: ``at`` and ``moves`` are the counts per slot, ``at_keys`` and ``move_keys`` the slots' keys
-        # (empty arrays when dense), ``fill`` the slots taken in each
+        # (empty arrays when dense), ``fill`` the slots taken in each, ``busy`` the counts per free cell and span
+        # (see ``_SPAN_BITS``; empty when dense)
         no_keys = np.empty(0, dtype=np.int64)
         if self.dense:
             self.at = np.zeros((horizon + 1) * index.ncells, dtype=np.int16)
             self.moves = np.zeros(max(horizon, 1) * index.ncells * _DIRECTIONS, dtype=np.int16)
             self.at_keys, self.move_keys = no_keys, no_keys
+            self.busy = np.zeros((0, 0), dtype=np.int16)
         else:
             self.at_keys, self.at = _hash_table(_MIN_SLOTS)
             self.move_keys, self.moves = _hash_table(_MIN_SLOTS)
+            self.busy = np.zeros((index.nfree, (horizon >> _SPAN_BITS) + 1), dtype=np.int16)
         self.fill = np.zeros(2, dtype=np.int64)
         self.steps = step_table(index)
         self._workspace = _Workspace(0, dense=True)
@@ -91,8 +97,8 @@ class HeldTable:
 
     @property
     def counts(self) -> tuple:
-        """What the compiled functions read: (at, at_keys, moves, move_keys, fill)."""
-        return self.at, self.at_keys, self.moves, self.move_keys, self.fill
+        """What the compiled functions read: (at, at_keys, moves, move_keys, fill, busy, the compact cell ids)."""
+        return self.at, self.at_keys, self.moves, self.move_keys, self.fill, self.busy, self.index.compact
 
     def add(self, cells) -> None:
         self.make_room(1)
@@ -104,12 +110,14 @@ class HeldTable:
     def add_at(self, t: int, cell: int) -> None:
         """One agent more at the cell at time t."""
         self.make_room(1)
-        _add(self.at, self.at_keys, t * self.ncells + cell, 1, self.fill, 0)
+        _add_at(self.counts, t, cell, self.ncells, 1)
 
     def add_move(self, t: int, a: int, b: int) -> None:
         """One agent more moving from a to b (neighbours) between t and t + 1."""
         self.make_room(1)
         _add(self.moves, self.move_keys, (t * self.ncells + a) * 4 + _direction(a, b, self.width), 1, self.fill, 1)
+        if not self.dense:  # for the search's filter, as if an agent were at a then
+            self.busy[self.index.compact[a], t >> _SPAN_BITS] += 1
 
     def count_at(self, t: int, cell: int) -> int:
         return int(_count(self.at, self.at_keys, t * self.ncells + cell))
@@ -211,7 +219,6 @@ class HeldTable:
         gain, work.stamp, work.keys, work.states = _propose(
             self.counts,
             self.steps,
-            self.index.compact,
             self.ncells,
             self.width,
             self.horizon,
@@ -352,7 +359,6 @@ def plan_around(
     length, expanded, keys, work.states = _astar_around(
         held.counts,
         held.steps,
-        index.compact,
         h.table,
         caps,
         np.asarray(task.pickups, dtype=np.int64),
@@ -484,10 +490,18 @@ def _add(counts, keys, key, delta, fill, which):
 
 
 @njit(cache=True)
+def _add_at(held, t, cell, ncells, delta):
+    at, at_keys, _, _, fill, busy, compact = held
+    _add(at, at_keys, t * ncells + cell, delta, fill, 0)
+    if at_keys.shape[0] > 0:
+        busy[compact[cell], t >> _SPAN_BITS] += delta
+
+
+@njit(cache=True)
 def _hold(held, cells, ncells, width, delta):
-    at, at_keys, moves, move_keys, fill = held
+    _, _, moves, move_keys, fill, _, _ = held
     for t in range(cells.shape[0]):
-        _add(at, at_keys, t * ncells + cells[t], delta, fill, 0)
+        _add_at(held, t, cells[t], ncells, delta)
     for t in range(cells.shape[0] - 1):
         a, b = cells[t], cells[t + 1]
         if a != b:
@@ -496,7 +510,7 @@ def _hold(held, cells, ncells, width, delta):
 
 @njit(cache=True)
 def _collisions(held, cells, ncells, width):
-    at, at_keys, moves, move_keys, _ = held
+    at, at_keys, moves, move_keys, _, _, _ = held
     total = 0
     for t in range(cells.shape[0]):
         total += _count(at, at_keys, t * ncells + cells[t])
@@ -555,7 +569,6 @@ def _grown_states(states, stamp):
 def _astar_around(
     held,
     steps,
-    compact,
     costs,
     caps,
     pickups,
@@ -578,7 +591,8 @@ def _astar_around(
     first). ``keys`` and ``links`` hold the entries; a key of ``nstates`` or more ends the plan resting at the
     goal from state key - nstates on (soft mode). Returns (steps of the plan up to its arrival or -1, states
     expanded, keys, states)."""
-    at, at_keys, moves, move_keys, _ = held
+    at, at_keys, moves, move_keys, _, busy, compact = held
+    filtered = at_keys.shape[0] > 0  # hashed: the counts are looked up where ``busy`` is not zero
     hashed = states[0].shape[0] > 0
     nstages = costs.shape[0]
     npickups = nstages - 1
@@ -665,11 +679,14 @@ def _astar_around(
             ns = s
             if k == 0 and s < npickups and c == pickups[s]:
                 ns = s + 1  # the pick-up replaces the wait
-            left = costs[ns, compact[n]]
+            free_id = compact[n]
+            left = costs[ns, free_id]
             if nt + left > caps[ns]:
                 continue
-            hits = _count(at, at_keys, nt * ncells + n)
-            if k > 0:
+            hits = 0
+            if not filtered or busy[free_id, nt >> _SPAN_BITS] > 0:
+                hits += _count(at, at_keys, nt * ncells + n)
+            if k > 0 and (not filtered or busy[free_id, t >> _SPAN_BITS] > 0):
                 hits += _count(moves, move_keys, (t * ncells + n) * 4 + ((k - 1) ^ 1))
             if hits > 0 and not soft:
                 continue
@@ -722,7 +739,6 @@ def _trace(states, stamp, key, ncells, nstages, out, out_stages):
 def _propose(
     held,
     steps,
-    compact,
     ncells,
     width,
     horizon,
@@ -751,6 +767,7 @@ def _propose(
 ):
     """:meth:`HeldTable.propose`: returns (gain or -1 when worse or not replanned, the workspace's stamp, keys,
     states)."""
+    compact = held[6]
     size = order.shape[0]
     late_before, cost_before, lower_sum = 0, 0, 0
     for j in range(size):
@@ -787,7 +804,6 @@ def _propose(
             length, _, keys, states = _astar_around(
                 held,
                 steps,
-                compact,
                 table,
                 caps,
                 pickups[i, : npickups[i]],
