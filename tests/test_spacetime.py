@@ -14,6 +14,7 @@ import re
 import time
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_astar import Case
@@ -321,3 +322,20 @@ def test_hashed_tables_propose_what_dense_ones_propose():
     assert gains > 0
     for cells in plans.cells:
         assert tables[0].collisions(cells) == tables[1].collisions(cells) == 1 + horizon  # itself, all along
+
+
+@pytest.mark.parametrize("dense", [True, False], ids=["dense", "hashed"])
+def test_a_copy_holds_the_same_paths_and_changes_apart(dense):
+    instance, held_ids = crowd(11)
+    index = grid_index(instance.grid)
+    paths = np.array(
+        [plan_path(index, Task.of(index, instance.agents[i]), instance.horizon).cells for i in held_ids],
+        dtype=np.int64,
+    )
+    held = HeldTable(index, instance.horizon, dense=dense)
+    held.add_rows(paths)
+    twin = held.copy()
+    assert [twin.collisions(p) for p in paths] == [held.collisions(p) for p in paths]
+    for cells in paths:
+        twin.remove(cells)
+    assert twin.empty() and not held.empty()

@@ -163,14 +163,13 @@ class NeighbourhoodSearch:
         self.fleet = Fleet(index, tasks, heuristics)
         # agents whose task alone needs more than the horizon: always late, no neighbourhood can help them
         self.hopeless = np.array([h.bound(task.start, 0) > limit for h, task in zip(heuristics, tasks)], dtype=bool)
-        # one table per lane (each proposes in a thread)
-        dense = fits(index, horizon, tasks)
-        self.tables = [HeldTable(index, horizon, dense=dense) for _ in range(lanes)]
-        for table in self.tables:
-            for k, cells in enumerate(self.plans.cells):
-                if k % _SET_UP_CHECK == 0 and _past(deadline):
-                    return
-                table.add(cells)
+        # one table per lane (each proposes in a thread), copies of the first
+        table = HeldTable(index, horizon, dense=fits(index, horizon, tasks))
+        for k in range(0, len(tasks), _SET_UP_CHECK):
+            if _past(deadline):
+                return
+            table.add_rows(self.plans.cells[k : k + _SET_UP_CHECK])
+        self.tables = [table] + [table.copy() for _ in range(lanes - 1)]
         self.ready = True
 
     def late(self) -> int:

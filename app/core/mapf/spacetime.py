@@ -18,6 +18,7 @@ docs/configuration.md). The cost is what :func:`app.core.simulate.simulate` repo
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -103,6 +104,19 @@ class HeldTable:
     def add(self, cells) -> None:
         self.make_room(1)
         _hold(self.counts, _row(cells), self.ncells, self.width, 1)
+
+    def add_rows(self, rows: np.ndarray) -> None:
+        """:meth:`add` each row (a path) of ``rows``."""
+        self.make_room(rows.shape[0])
+        _hold_rows(self.counts, np.asarray(rows, dtype=np.int64), self.ncells, self.width)
+
+    def copy(self) -> HeldTable:
+        """A table of its own holding the same paths (for a search in another thread)."""
+        twin = copy.copy(self)
+        twin.at, twin.at_keys, twin.moves, twin.move_keys = (a.copy() for a in self.counts[:4])
+        twin.fill, twin.busy = self.fill.copy(), self.busy.copy()
+        twin._workspace = _Workspace(0, dense=True)
+        return twin
 
     def remove(self, cells) -> None:
         _hold(self.counts, _row(cells), self.ncells, self.width, -1)
@@ -412,7 +426,8 @@ def warm_up() -> None:
             np.array([2, 0], dtype=np.int64),
             np.array([2, 0], dtype=np.int64),
         )
-        held.add(plans.cells[0])
+        held.add_rows(plans.cells[:1])
+        held = held.copy()
         proposal = held.propose(Fleet(index, tasks), plans, np.array([0], dtype=np.int64), 3, 100)
         held.exchange(plans.cells[:1], proposal.cells)
     held.make_room(_MIN_SLOTS)  # rebuilds the hashed table
@@ -506,6 +521,12 @@ def _hold(held, cells, ncells, width, delta):
         a, b = cells[t], cells[t + 1]
         if a != b:
             _add(moves, move_keys, (t * ncells + a) * 4 + _direction(a, b, width), delta, fill, 1)
+
+
+@njit(cache=True)
+def _hold_rows(held, rows, ncells, width):
+    for j in range(rows.shape[0]):
+        _hold(held, rows[j], ncells, width, 1)
 
 
 @njit(cache=True)
