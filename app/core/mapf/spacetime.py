@@ -40,7 +40,7 @@ MAX_DENSE_STATES = 12_000_000
 _EMPTY = -1  # a free slot of a hash table's keys
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: a key times this, its bits from the 32nd on
 _MIN_SLOTS = 1 << 12
-_FIRST_STATE_SLOTS = 1 << 16  # a hashed workspace's first size: doubled whenever half of it is taken
+_FIRST_STATE_SLOTS = 1 << 16  # a hashed workspace's first size: doubled whenever a search fills half of it
 # hashed: per free cell and span of 2^_SPAN_BITS steps, how many (t, cell) of the paths held lie there; the search
 # looks a count up in the hash tables only where that is not zero (most cells are free of paths most of the time)
 _SPAN_BITS = 4
@@ -319,7 +319,8 @@ class _Workspace:
     """Per-state arrays the search reuses from call to call (a state is valid when its stamp is the call's):
     ``states`` = (slots, seen, closed, best, parent). Dense, they are indexed by the state's key and ``slots``
     is empty; hashed, ``slots`` holds the key of each slot (a slot is taken in a call when its ``seen`` is the
-    call's stamp, so a new stamp empties the table) and the search doubles them when half are taken."""
+    call's stamp, so a new stamp empties the table); a search that fills half of them has them doubled and
+    runs again."""
 
     def __init__(self, size: int, *, dense: bool):
         self.size, self.dense = size, dense
@@ -333,7 +334,7 @@ class _Workspace:
             np.zeros(size, dtype=np.int32),
             np.zeros(size, dtype=np.int32),
             np.zeros(size, dtype=np.int32),
-            np.zeros(size, dtype=np.int64),
+            np.zeros(size, dtype=np.int32 if dense else np.int64),  # a dense key fits ``MAX_DENSE_STATES``
         )
         self.keys = np.zeros(min(max(size, 16), 1 << 16), dtype=np.int64)  # the queue's entries: grown when needed
         self.stamp = 0
@@ -370,27 +371,30 @@ def plan_around(
     work = held.workspace((horizon + 1) * nstages * index.ncells)
     out = np.empty(horizon + 1, dtype=np.int64)
     out_stages = np.empty(horizon + 1, dtype=np.int64)
-    length, expanded, keys, work.states = _astar_around(
-        held.counts,
-        held.steps,
-        h.table,
-        caps,
-        np.asarray(task.pickups, dtype=np.int64),
-        task.start,
-        task.goal,
-        h.trail,
-        horizon,
-        index.ncells,
-        soft,
-        weight,
-        _NO_LIMIT if max_expansions is None else max_expansions,
-        work.states,
-        work.keys,
-        work.next_stamp(),
-        out,
-        out_stages,
-    )
-    work.keys = keys  # grown by the search when it needed more room
+    length = _FULL
+    while length == _FULL:
+        length, expanded, work.keys = _astar_around(
+            held.counts,
+            held.steps,
+            h.table,
+            caps,
+            np.asarray(task.pickups, dtype=np.int64),
+            task.start,
+            task.goal,
+            h.trail,
+            horizon,
+            index.ncells,
+            soft,
+            weight,
+            _NO_LIMIT if max_expansions is None else max_expansions,
+            work.states,
+            work.keys,  # grown by the search when it needs more room
+            work.next_stamp(),
+            out,
+            out_stages,
+        )
+        if length == _FULL:
+            work.states = _doubled(work.states)
     if length < 0:
         return None
     steps = list(zip(out[:length].tolist(), out_stages[:length].tolist()))
@@ -398,6 +402,7 @@ def plan_around(
 
 
 _STAMP_LIMIT = 1 << 30
+_FULL = -2  # a search's answer when its hashed workspace is half full
 
 _warm = False
 
@@ -438,7 +443,7 @@ def _row(cells) -> np.ndarray:
     return cells if isinstance(cells, np.ndarray) and cells.dtype == np.int64 else np.asarray(cells, dtype=np.int64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _direction(a, b, width):
     delta = b - a
     if delta == width:
@@ -468,12 +473,12 @@ def _rehashed(keys, counts, size):
     return new_keys, new_counts
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _home(key, mask):
     return np.int64((np.uint64(key) * _GOLDEN) >> np.uint64(32)) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _slot(keys, key):
     """The slot of ``key`` in a hash table with linear probing, or the free slot where it would go."""
     mask = keys.shape[0] - 1
@@ -483,7 +488,7 @@ def _slot(keys, key):
     return slot
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _count(counts, keys, key):
     """The count of ``key``: dense (no ``keys``) at its index, else in its slot."""
     if keys.shape[0] == 0:
@@ -492,7 +497,7 @@ def _count(counts, keys, key):
     return np.int64(counts[slot]) if keys[slot] == key else np.int64(0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _add(counts, keys, key, delta, fill, which):
     if keys.shape[0] == 0:
         counts[key] += delta
@@ -504,7 +509,7 @@ def _add(counts, keys, key, delta, fill, which):
     counts[slot] += delta
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _add_at(held, t, cell, ncells, delta):
     at, at_keys, _, _, fill, busy, compact = held
     _add(at, at_keys, t * ncells + cell, delta, fill, 0)
@@ -514,13 +519,22 @@ def _add_at(held, t, cell, ncells, delta):
 
 @njit(cache=True)
 def _hold(held, cells, ncells, width, delta):
-    _, _, moves, move_keys, fill, _, _ = held
+    at, at_keys, moves, move_keys, fill, busy, compact = held
+    dense = at_keys.shape[0] == 0  # dense: indexed in place (a call per step would cost its reference counts)
     for t in range(cells.shape[0]):
-        _add_at(held, t, cells[t], ncells, delta)
+        if dense:
+            at[t * ncells + cells[t]] += delta
+        else:
+            _add(at, at_keys, t * ncells + cells[t], delta, fill, 0)
+            busy[compact[cells[t]], t >> _SPAN_BITS] += delta
     for t in range(cells.shape[0] - 1):
         a, b = cells[t], cells[t + 1]
         if a != b:
-            _add(moves, move_keys, (t * ncells + a) * 4 + _direction(a, b, width), delta, fill, 1)
+            key = (t * ncells + a) * 4 + _direction(a, b, width)
+            if dense:
+                moves[key] += delta
+            else:
+                _add(moves, move_keys, key, delta, fill, 1)
 
 
 @njit(cache=True)
@@ -532,13 +546,15 @@ def _hold_rows(held, rows, ncells, width):
 @njit(cache=True)
 def _collisions(held, cells, ncells, width):
     at, at_keys, moves, move_keys, _, _, _ = held
+    dense = at_keys.shape[0] == 0
     total = 0
     for t in range(cells.shape[0]):
-        total += _count(at, at_keys, t * ncells + cells[t])
+        total += at[t * ncells + cells[t]] if dense else _count(at, at_keys, t * ncells + cells[t])
     for t in range(cells.shape[0] - 1):
         a, b = cells[t], cells[t + 1]
         if a != b:
-            total += _count(moves, move_keys, (t * ncells + b) * 4 + _direction(b, a, width))
+            key = (t * ncells + b) * 4 + _direction(b, a, width)
+            total += moves[key] if dense else _count(moves, move_keys, key)
     return total
 
 
@@ -549,11 +565,10 @@ def _grown(array, size, fill):
     return bigger
 
 
-@njit(cache=True)
-def _state(states, stamp, key):
-    """The index of a state in the workspace: its key when dense, else its slot (taken in this call, or the
-    free one where it would go)."""
-    slots, seen = states[0], states[1]
+@njit(cache=True, inline="always")
+def _find(slots, seen, stamp, key):
+    """The index of a state in the workspace: its key when dense (no ``slots``), else its slot (taken in this
+    call, or the free one where it would go)."""
     if slots.shape[0] == 0:
         return key
     mask = slots.shape[0] - 1
@@ -564,26 +579,17 @@ def _state(states, stamp, key):
 
 
 @njit(cache=True)
-def _grown_states(states, stamp):
-    """A hashed workspace twice as large with this call's states."""
-    slots, seen, closed, best, parent = states
-    size = 2 * slots.shape[0]
-    bigger = (
-        np.zeros(size, dtype=slots.dtype),
-        np.zeros(size, dtype=seen.dtype),
-        np.zeros(size, dtype=closed.dtype),
-        np.zeros(size, dtype=best.dtype),
-        np.zeros(size, dtype=parent.dtype),
+def _doubled(states):
+    """An empty hashed workspace twice as large (a search that filled half of one starts again in it: growing
+    it within the search's loop would slow every dense search down by half)."""
+    size = 2 * states[0].shape[0]
+    return (
+        np.zeros(size, dtype=states[0].dtype),
+        np.zeros(size, dtype=states[1].dtype),
+        np.zeros(size, dtype=states[2].dtype),
+        np.zeros(size, dtype=states[3].dtype),
+        np.zeros(size, dtype=states[4].dtype),
     )
-    for old in range(slots.shape[0]):
-        if seen[old] == stamp:
-            new = _state(bigger, stamp, slots[old])
-            bigger[0][new] = slots[old]
-            bigger[1][new] = stamp
-            bigger[2][new] = closed[old]
-            bigger[3][new] = best[old]
-            bigger[4][new] = parent[old]
-    return bigger
 
 
 @njit(cache=True)
@@ -610,8 +616,8 @@ def _astar_around(
     """A* over states key = (t * nstages + stage) * ncells + cell, with a bucket queue: one bucket per priority
     f (+ weight x collisions met), each a stack (the latest entry first: the deeper states of a bucket go
     first). ``keys`` and ``links`` hold the entries; a key of ``nstates`` or more ends the plan resting at the
-    goal from state key - nstates on (soft mode). Returns (steps of the plan up to its arrival or -1, states
-    expanded, keys, states)."""
+    goal from state key - nstates on (soft mode). Returns (steps of the plan up to its arrival, -1 or ``_FULL``
+    when a hashed workspace ``states`` is half full, states expanded, keys)."""
     at, at_keys, moves, move_keys, _, busy, compact = held
     filtered = at_keys.shape[0] > 0  # hashed: the counts are looked up where ``busy`` is not zero
     hashed = states[0].shape[0] > 0
@@ -622,7 +628,8 @@ def _astar_around(
     # resting[t]: collisions of staying at the goal from t to the horizon
     resting = np.zeros(horizon + 2, dtype=np.int64)
     for t in range(horizon, -1, -1):
-        resting[t] = resting[t + 1] + _count(at, at_keys, t * ncells + goal)
+        there = np.int64(at[t * ncells + goal]) if not filtered else _count(at, at_keys, t * ncells + goal)
+        resting[t] = resting[t + 1] + there
     floor = 0
     if not soft:  # no plan ends before the goal is free for good: every f is at least that
         floor = horizon + 1
@@ -631,13 +638,13 @@ def _astar_around(
                 break
             floor = t
         if floor > caps[nstages - 1]:
-            return -1, 0, keys, states
+            return -1, 0, keys
     heads = np.full(horizon + 2, -1, dtype=np.int64)  # per priority: its latest entry
     links = np.empty(keys.shape[0], dtype=np.int64)  # per entry: the one pushed before it in its bucket
     left = costs[0, compact[start]]
     f = left if left > floor else floor
     slots, seen, closed, best, parent = states
-    here = _state(states, stamp, start)
+    here = _find(slots, seen, stamp, start)
     if hashed:
         slots[here] = start
     seen[here] = stamp
@@ -654,19 +661,24 @@ def _astar_around(
         while cursor < heads.shape[0] and heads[cursor] < 0:
             cursor += 1
         if cursor >= heads.shape[0]:
-            return -1, expanded, keys, states
+            return -1, expanded, keys
         entry = heads[cursor]
         heads[cursor] = links[entry]
         key = keys[entry]
         if key >= nstates:  # a plan resting at the goal from this state on
-            return _trace(states, stamp, key - nstates, ncells, nstages, out, out_stages), expanded, keys, states
-        here = _state(states, stamp, key)
+            return _trace(states, stamp, key - nstates, ncells, nstages, out, out_stages), expanded, keys
+        # the lookups are written out here, not called: a call with arrays costs their reference counts
+        here = key
+        if hashed:
+            here = _home(key, slots.shape[0] - 1)
+            while seen[here] == stamp and slots[here] != key:
+                here = (here + 1) & (slots.shape[0] - 1)
         if closed[here] == stamp:
             continue
         closed[here] = stamp
         expanded += 1
         if limit >= 0 and expanded > limit:
-            return -1, expanded, keys, states
+            return -1, expanded, keys
         t = key // per_step
         s = (key // ncells) % nstages
         c = key % ncells
@@ -676,12 +688,11 @@ def _astar_around(
             keys = _grown(keys, count + pushes, 0)
             links = _grown(links, count + pushes, 0)
         if hashed and 2 * (taken + pushes) > slots.shape[0]:
-            states = _grown_states(states, stamp)
-            slots, seen, closed, best, parent = states
+            return _FULL, expanded, keys  # the caller doubles the workspace and searches again
         if c == goal and s >= trail:
             rest = resting[t + 1]
             if rest == 0:
-                return _trace(states, stamp, key, ncells, nstages, out, out_stages), expanded, keys, states
+                return _trace(states, stamp, key, ncells, nstages, out, out_stages), expanded, keys
             if soft:
                 priority = t + weight * (met + rest)
                 if priority >= heads.shape[0]:
@@ -705,14 +716,33 @@ def _astar_around(
             if nt + left > caps[ns]:
                 continue
             hits = 0
-            if not filtered or busy[free_id, nt >> _SPAN_BITS] > 0:
-                hits += _count(at, at_keys, nt * ncells + n)
-            if k > 0 and (not filtered or busy[free_id, t >> _SPAN_BITS] > 0):
-                hits += _count(moves, move_keys, (t * ncells + n) * 4 + ((k - 1) ^ 1))
+            if not filtered:
+                hits = at[nt * ncells + n]
+                if k > 0:
+                    hits += moves[(t * ncells + n) * 4 + ((k - 1) ^ 1)]
+            else:
+                if busy[free_id, nt >> _SPAN_BITS] > 0:
+                    probe = nt * ncells + n
+                    slot = _home(probe, at_keys.shape[0] - 1)
+                    while at_keys[slot] != probe and at_keys[slot] != _EMPTY:
+                        slot = (slot + 1) & (at_keys.shape[0] - 1)
+                    if at_keys[slot] == probe:
+                        hits += at[slot]
+                if k > 0 and busy[free_id, t >> _SPAN_BITS] > 0:
+                    probe = (t * ncells + n) * 4 + ((k - 1) ^ 1)
+                    slot = _home(probe, move_keys.shape[0] - 1)
+                    while move_keys[slot] != probe and move_keys[slot] != _EMPTY:
+                        slot = (slot + 1) & (move_keys.shape[0] - 1)
+                    if move_keys[slot] == probe:
+                        hits += moves[slot]
             if hits > 0 and not soft:
                 continue
             nkey = (nt * nstages + ns) * ncells + n
-            there = _state(states, stamp, nkey)
+            there = nkey
+            if hashed:
+                there = _home(nkey, slots.shape[0] - 1)
+                while seen[there] == stamp and slots[there] != nkey:
+                    there = (there + 1) & (slots.shape[0] - 1)
             if closed[there] == stamp:
                 continue
             nmet = met + hits
@@ -742,17 +772,17 @@ def _astar_around(
 
 @njit(cache=True)
 def _trace(states, stamp, key, ncells, nstages, out, out_stages):
-    parent = states[4]
+    slots, seen, _, _, parent = states
     length = 0
     k = key
     while k != -1:
         length += 1
-        k = parent[_state(states, stamp, k)]
+        k = parent[_find(slots, seen, stamp, k)]
     k = key
     for i in range(length - 1, -1, -1):
         out[i] = k % ncells
         out_stages[i] = (k // ncells) % nstages
-        k = parent[_state(states, stamp, k)]
+        k = parent[_find(slots, seen, stamp, k)]
     return length
 
 
@@ -817,31 +847,35 @@ def _propose(
             caps = np.empty(npickups[i] + 1, dtype=np.int64)
             for s in range(caps.shape[0]):
                 caps[s] = min(bound, horizon - finishes[i, s])
-            stamp += 1
-            if stamp >= _STAMP_LIMIT:
-                states[1][:] = 0
-                states[2][:] = 0
-                stamp = 1
-            length, _, keys, states = _astar_around(
-                held,
-                steps,
-                table,
-                caps,
-                pickups[i, : npickups[i]],
-                starts[i],
-                goals[i],
-                trails[i],
-                horizon,
-                ncells,
-                False,
-                1,
-                max_expansions,
-                states,
-                keys,
-                stamp,
-                out,
-                out_stages,
-            )
+            length = _FULL
+            while length == _FULL:
+                stamp += 1
+                if stamp >= _STAMP_LIMIT:
+                    states[1][:] = 0
+                    states[2][:] = 0
+                    stamp = 1
+                length, _, keys = _astar_around(
+                    held,
+                    steps,
+                    table,
+                    caps,
+                    pickups[i, : npickups[i]],
+                    starts[i],
+                    goals[i],
+                    trails[i],
+                    horizon,
+                    ncells,
+                    False,
+                    1,
+                    max_expansions,
+                    states,
+                    keys,
+                    stamp,
+                    out,
+                    out_stages,
+                )
+                if length == _FULL:
+                    states = _doubled(states)
         if length >= 0:
             _fill_plan(out, out_stages, length, npickups[i], horizon, new_cells[j], new_stages[j])
             new_cost[j] = _arrival(new_cells[j])
