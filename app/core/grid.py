@@ -132,7 +132,8 @@ class GridIndex:
     def free_distances(self, target: int) -> np.ndarray:
         """:meth:`distances` of the free cells, by compact id, as int32 (4 bytes per free cell), the array the
         compiled searches read: one per target, shared by every task that needs it (all ``UNREACHABLE`` for a
-        blocked target)."""
+        blocked target). The BFS runs in machine code (compiled on first use and cached on disk like the
+        searches of :mod:`app.core.mapf`): on a 256x256 map about 0.3 ms, where scipy's took 9 ms."""
         if target not in self._arrays:
             if len(self._arrays) * 4 * self.nfree >= _ARRAY_CACHE_BYTES:
                 self._arrays.clear()
@@ -141,16 +142,6 @@ class GridIndex:
                 _bfs(self._free_graph.indptr, self._free_graph.indices, self.compact[target], layer)
             self._arrays[target] = layer
         return self._arrays[target]
-
-
-def bfs_distances(graph: csr_matrix, target: int) -> np.ndarray:
-    """Steps from every node of ``graph`` to ``target`` as int32 (``UNREACHABLE`` when cut off), by a BFS in
-    machine code (compiled on first use and cached on disk like the searches of :mod:`app.core.mapf`): about
-    0.3 ms on a 256x256 map, where scipy's BFS with its layers found in Python took 9 ms, and the first
-    iteration at 1000 agents makes one per agent."""
-    layer = np.full(graph.shape[0], UNREACHABLE, dtype=np.int32)
-    _bfs(graph.indptr, graph.indices, target, layer)
-    return layer
 
 
 @njit(cache=True)
