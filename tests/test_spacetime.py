@@ -22,6 +22,7 @@ from test_astar import Case
 from app.core.domain import parse_instance
 from app.core.grid import Task, grid_index
 from app.core.instances import load_shipped_movingai
+from app.core.mapf import repair as repair_module
 from app.core.mapf import spacetime
 from app.core.mapf.astar import SpaceTimeRules, plan_path
 from app.core.mapf.lacam import LacamProblem, first_solution
@@ -231,6 +232,18 @@ def test_beyond_the_dense_limit_the_repair_runs_on_hashed_tables(monkeypatch):
     assert "collision repair: skipped" not in outcome.report.message
     lns = re.search(r"LNS: (\d+) neighbourhoods, (\d+) improved", outcome.report.message)
     assert lns is not None and int(lns.group(1)) > 0, outcome.report.message
+
+
+def test_above_its_agent_limit_on_hashed_tables_the_refinement_is_skipped_and_says_so(monkeypatch):
+    """Over a space-time too large for dense tables, more agents than the limit: no refinement (its set-up
+    would take gigabytes), the message says so, and the plan is LaCAM's, conflict-free and complete."""
+    monkeypatch.setattr(spacetime, "MAX_DENSE_STATES", 0)
+    monkeypatch.setattr(repair_module, "_HASHED_LNS_MAX_AGENTS", 40)
+    instance = load_shipped_movingai("random-32-32-20", 60)
+    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=3.0, patience=20)
+    sim = simulate(instance, outcome.plans)
+    assert sim.conflict_free and sim.success, outcome.report.message
+    assert "LNS: skipped, 60 agents" in outcome.report.message
 
 
 def test_the_refinement_runs_its_lanes_on_hashed_tables_beyond_the_dense_limit(monkeypatch):

@@ -65,6 +65,7 @@ from app.core.mapf.cbs import plans_of, solve_cbs
 from app.core.mapf.collision_repair import CollisionRepair
 from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
+from app.core.mapf.spacetime import fits
 from app.core.models import RepairReport
 from app.core.simulate import SimulationResult, simulate
 
@@ -90,6 +91,10 @@ _LNS2_SHARE = 0.5  # of the time left after LaCAM's first solution, for the coll
 # in its prioritized pass: it then rarely reaches no collision in its time (docs/notes/repair-and-refinement.md)
 _LNS2_MAX_FAILED = 0.025
 _LNS2_MIN_FAILED = 4
+# more agents than this to refine over a space-time too large for dense tables: the refinement is skipped (at
+# 10,000 agents on warehouse-20-40-10-2-2 its set-up took 7.7 s and 2.8 GB: each agent's distance table over the
+# free cells, 1.5 GB, and two lanes' hashed tables of 5 million (t, cell) each; docs/decisions.md)
+_HASHED_LNS_MAX_AGENTS = 2000
 _REFINE_MIN_SECONDS = 0.5  # what follows the first solution gets at least this with a refine share
 # above this many agents the collision repair is skipped: it reached no conflict-free plan at 400 agents
 # (docs/notes/repair-and-refinement.md) nor on any 1000-agent benchmark scenario (docs/decisions.md)
@@ -390,6 +395,12 @@ class _Ladder:
         self, cells: np.ndarray, actions: list[list[str]], movable, deadline: float, unfinished: np.ndarray | None
     ) -> tuple[np.ndarray, list[list[str]]]:
         movable = list(movable)
+        if len(movable) > _HASHED_LNS_MAX_AGENTS and not fits(self.index, self.instance.horizon, self.tasks):
+            self.notes.append(
+                f"LNS: skipped, {len(movable)} agents over a space-time too large for dense tables: its set-up "
+                "(each agent's distance table, the hashed tables of every path) takes gigabytes at that size"
+            )
+            return cells, actions
         paths = paths_from(cells, actions)
         if unfinished is not None:
             for i in np.flatnonzero(unfinished).tolist():
