@@ -433,6 +433,16 @@ def test_occupancy_matrix_is_sparse_one_per_row():
     assert tc.occupancy_vertex_conflicts(pos, 3, 2) == [(0, 1, 1)]
 
 
+def test_occupancy_contraction_on_a_large_grid_over_many_steps():
+    """orz900d's 978k cells over 6535 positions are 6.4 billion (t, c) columns: only those used are built."""
+    steps, width, height = 6535, 1491, 656
+    pos = np.zeros((2, steps, 2), dtype=np.int64)
+    pos[0, :, 0] = np.arange(steps) % width
+    pos[1, :, 0] = (np.arange(steps) + 5) % width
+    pos[1, 3] = pos[0, 3]  # they meet once, at t = 3
+    assert tc.occupancy_vertex_conflicts(pos, width, height) == [(0, 1, 3)]
+
+
 def test_occupancy_triple_collision_gives_all_pairs():
     pos = np.zeros((3, 2, 2), dtype=int)
     pos[:, 0, 0] = [0, 1, 2]

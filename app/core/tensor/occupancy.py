@@ -40,8 +40,9 @@ def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -
     .. math:: C(i, j, t) = \sum_c O(i, t, c) \, O(j, t, c), \qquad i < j,
 
     computed as one sparse product: :func:`occupancy_matrix` with each row's cell moved to the column block
-    of its time (``t * cells + c``) is block diagonal in t, so its Gram matrix holds exactly ``C(i, j, t)``
-    at (``t N + i``, ``t N + j``). Time ``t`` runs over positions ``0..T``. Only nonzeros are stored: O(N T)
+    of its time (``t * cells + c``, then numbered among the columns used) is block diagonal in t, so its Gram
+    matrix holds exactly ``C(i, j, t)`` at (``t N + i``, ``t N + j``). Time ``t`` runs over positions ``0..T``.
+    Only nonzeros are stored: O(N T)
     for O and O(N T + conflicts) for the product. Returns ``(i, j, t)`` sorted by (t, i, j), one per pair and
     time (two agents in one cell meet once).
     """
@@ -49,11 +50,9 @@ def occupancy_vertex_conflicts(positions: np.ndarray, width: int, height: int) -
     n = np.asarray(positions).shape[0]
     rows = occupancy.shape[0]
     row_of_entry = np.repeat(np.arange(rows), np.diff(occupancy.indptr))
-    cells = width * height
-    by_time = scipy.sparse.csr_matrix(
-        (occupancy.data, (row_of_entry, occupancy.indices + (row_of_entry // n) * cells)),
-        shape=(rows, (rows // n) * cells),
-    )
+    # only the (t, c) columns some agent occupies: (T+1) x cells of them would not fit on the largest maps
+    used, column = np.unique(occupancy.indices + (row_of_entry // n) * (width * height), return_inverse=True)
+    by_time = scipy.sparse.csr_matrix((occupancy.data, (row_of_entry, column)), shape=(rows, used.size))
     contraction = scipy.sparse.triu(by_time @ by_time.T, k=1).tocoo()
     t, i, j = contraction.row // n, contraction.row % n, contraction.col % n
     order = np.lexsort((j, i, t))
