@@ -114,6 +114,7 @@ class LacamProblem:
         self.compact_cell[self.grid_cell] = np.arange(self.grid_cell.size, dtype=np.int32)
         self.nfree = int(self.grid_cell.size)
         self._graph = _graph_arrays(free, grid.width, grid.height, self.grid_cell, self.compact_cell)
+        self.guides: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the scatter's tables by seed (``scattered``)
         self.dead_end = np.zeros(self.ncells, dtype=bool)  # per grid id
         self.dead_end[self.grid_cell] = self._graph[2]
         # one distance table per waypoint cell, shared by the agents (and stages) that target it
@@ -576,14 +577,20 @@ class Configurations:
 
 
 def first_solution(
-    problem: LacamProblem, deadline: float, *, seed: int = 0, memory: int = DEFAULT_MEMORY, spread: bool = True
+    problem: LacamProblem,
+    deadline: float,
+    *,
+    seed: int = 0,
+    memory: int = DEFAULT_MEMORY,
+    spread: bool = True,
+    pibt_runs: int = PIBT_RUNS,
 ) -> Configurations:
     """LaCAM's first solution whatever its length (it may be longer than the horizon); when none is found
     before the deadline, the conflict-free prefix to the configuration within the horizon with the most
     agents done (then the fewest steps left) that the search reached (``complete`` False: the agents not
-    done there wait, which keeps it conflict-free)."""
+    done there wait, which keeps it conflict-free). ``pibt_runs``: PIBT steps per successor, the best kept."""
     guide = scattered(problem, seed, deadline) if spread else None
-    search = Lacam(problem, seed=seed, memory=memory, guide=guide)
+    search = Lacam(problem, seed=seed, memory=memory, guide=guide, pibt_runs=pibt_runs)
     cells, stages = search.run(deadline, anytime=False) or search.closest(problem.horizon)
     done = tasks_done(problem, cells, stages)
     actions = configurations_to_actions(problem, cells, stages, cells.shape[1] - 1)
@@ -592,10 +599,13 @@ def first_solution(
 
 def scattered(problem: LacamProblem, seed: int, deadline: float) -> tuple[np.ndarray, np.ndarray]:
     """The scatter's table (:mod:`app.core.mapf.scatter`) in at most ``_SCATTER_SHARE`` of the time left
-    (``_SCATTER_SHARE_LARGE`` above ``_SCATTER_SHARE_MAX_AGENTS`` agents)."""
+    (``_SCATTER_SHARE_LARGE`` above ``_SCATTER_SHARE_MAX_AGENTS`` agents), computed once per problem and seed."""
+    if seed in problem.guides:
+        return problem.guides[seed]
     now = time.perf_counter()
     share = _SCATTER_SHARE if problem.n <= _SCATTER_SHARE_MAX_AGENTS else _SCATTER_SHARE_LARGE
     keys, cells, _ = scatter(problem, seed, now + max(deadline - now, 0.0) * share)
+    problem.guides[seed] = keys, cells
     return keys, cells
 
 

@@ -63,7 +63,7 @@ from app.core.mapf import lacam, spacetime
 from app.core.mapf.astar import SpaceTimeRules, lone_route, plan_path, shortest_length
 from app.core.mapf.cbs import plans_of, solve_cbs
 from app.core.mapf.collision_repair import CollisionRepair
-from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs
+from app.core.mapf.lacam import Configurations, LacamProblem, first_solution, path_costs, scattered
 from app.core.mapf.neighbourhood_search import PATIENCE, NeighbourhoodSearch, paths_from
 from app.core.mapf.spacetime import fits
 from app.core.models import RepairReport
@@ -76,6 +76,9 @@ _LOCAL_SHARE = 0.3  # of what is left, for the local and neighbourhood steps bef
 _LACAM_RESTARTS = 8  # seeds tried for a LaCAM solution within the horizon
 _RESTART_SHARE = 0.5  # of the time left after the first, for those restarts (the rest is the refinement's)
 _SOFT_ROOM = 0.1  # a soft horizon becomes LaCAM's solution length and this share of it more
+# after the first solution, LaCAM runs again with lacam3's 10 PIBT steps per successor (about three times as
+# slow, up to a tenth cheaper on crowded maps: docs/decisions.md) when that fits in this share of the time left
+_MORE_RUNS, _MORE_RUNS_SLOWER, _MORE_RUNS_SHARE = 10, 3.5, 0.75
 _LOCAL_GIVE_UP = 0.02  # share of the agents (at least 4) left without a path that ends the local step
 # rounds of the neighbourhood step: the agents within this many steps of a stuck agent's route are replanned
 _NEIGHBORHOOD_WINDOWS = (1, 4, 16, 1 << 20)
@@ -289,7 +292,10 @@ class _Ladder:
         refinement then brings the agents it leaves unfinished back within it."""
         horizon = self.instance.horizon
         lacam_started = time.perf_counter()
+        scattered(self.problem, self.seed, deadline)  # kept with the problem: a second search reuses it
+        search_started = time.perf_counter()
         found = first_solution(self.problem, deadline, seed=self.seed)
+        search_seconds = time.perf_counter() - search_started
         if refine_share is not None and found.complete:
             after = max(_REFINE_MIN_SECONDS, (time.perf_counter() - lacam_started) * refine_share)
             deadline = min(deadline, time.perf_counter() + after)
@@ -313,6 +319,9 @@ class _Ladder:
             if attempt.complete and (self._unfinished(attempt), attempt.steps) < (self._unfinished(found), found.steps):
                 found = attempt
         self.notes.append(self._lacam_note(found, tries))
+        if found.complete and (self.instance.horizon_soft or found.steps <= horizon):
+            self._on_time()
+        found = self._more_pibt_runs(found, search_seconds, deadline)
         if self.instance.horizon_soft and found.complete:
             # a soft horizon follows the plan: T becomes the solution's length and a tenth (room for the
             # refinement's detours) for the steps after it, shorter or longer than the derived estimate; their
@@ -338,6 +347,30 @@ class _Ladder:
         else:
             unfinished = ~found.done_at(horizon)
         self.improve(method, cells, actions, range(len(self.tasks)), deadline, unfinished=unfinished)
+
+    def _more_pibt_runs(self, found: Configurations, search_seconds: float, deadline: float) -> Configurations:
+        """LaCAM again with ``_MORE_RUNS`` PIBT steps per successor (the scatter reused) when the first search's
+        time says it fits in ``_MORE_RUNS_SHARE`` of the time left: the cheaper of the two complete solutions
+        (fewer agents unfinished at a hard horizon first)."""
+        expected = search_seconds * _MORE_RUNS_SLOWER
+        left = deadline - time.perf_counter()
+        if not found.complete or expected > left * _MORE_RUNS_SHARE:
+            return found
+        budget = min(left * _MORE_RUNS_SHARE, 2 * expected)
+        attempt = first_solution(self.problem, time.perf_counter() + budget, seed=self.seed, pibt_runs=_MORE_RUNS)
+        if not attempt.complete:
+            self.notes.append(f"LaCAM with {_MORE_RUNS} PIBT steps per successor: nothing in {budget:.1f} s")
+            return found
+
+        def rank(c: Configurations) -> tuple[int, int]:
+            return (0 if self.instance.horizon_soft else self._unfinished(c), path_costs(c.cells))
+
+        better = rank(attempt) < rank(found)
+        self.notes.append(
+            f"LaCAM with {_MORE_RUNS} PIBT steps per successor: sum of costs {path_costs(attempt.cells)} against "
+            f"{path_costs(found.cells)}, {'kept' if better else 'not kept'}"
+        )
+        return attempt if better else found
 
     def _unfinished(self, found: Configurations) -> int:
         """Agents whose task is not done at the horizon in LaCAM's configurations."""
