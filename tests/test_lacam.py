@@ -1,6 +1,7 @@
 """LaCAM* and the scalable repair: every output checked by the exact simulator."""
 
 import random
+import re
 import time
 from unittest import mock
 
@@ -289,6 +290,21 @@ def test_the_best_of_several_pibt_runs_per_step_gives_a_cheaper_first_solution()
         return total
 
     assert cost(3) < cost(1)
+
+
+def test_the_repair_refines_the_cheaper_of_the_first_solution_and_one_with_ten_pibt_runs_per_step():
+    """With time left after LaCAM's first solution, the repair runs LaCAM again with 10 PIBT steps per successor
+    (lacam3's Monte-Carlo configuration generation) and the refinement starts from the cheaper of the two."""
+    instance = load_shipped_movingai("room-32-32-4", 80)
+    outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=10.0, patience=10)
+    message = outcome.report.message
+    second = re.search(r"LaCAM with 10 PIBT steps per successor: sum of costs (\d+) against (\d+), (not )?kept", message)
+    assert second, message
+    tried, first = int(second[1]), int(second[2])
+    assert (second[3] is None) == (tried < first)
+    refined = re.search(r"LNS: .*sum of costs (\d+) -> (\d+)", message)
+    assert refined and int(refined[1]) == min(tried, first), message
+    assert simulate(instance, outcome.plans).conflict_free
 
 
 def _sum_of_loss(problem, cells):
