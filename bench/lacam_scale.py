@@ -81,6 +81,15 @@ def ours(data: str, map_name: str, scen: str, agents: int, time_limit: float) ->
     }
 
 
+def ours_one_search(data: str, map_name: str, scen: str, agents: int, time_limit: float) -> dict:
+    """The repair alone without its second LaCAM search (10 PIBT steps per successor): the first solution is
+    what the refinement starts from."""
+    from app.core.mapf import repair as ladder
+
+    ladder._MORE_RUNS_SHARE = 0.0
+    return ours(data, map_name, scen, agents, time_limit)
+
+
 def shortest_plans(instance) -> dict[str, list[str]]:
     """Each agent's shortest plan alone down its goal's distance table (agents without pickups): what
     ``independent_plans`` gives, without its A* in Python, too slow for 10,000 agents."""
@@ -252,6 +261,12 @@ def main() -> int:
         default="",
         help=f"maps (comma-separated) where LaCAM's first solution also runs with {PIBT_RUNS} PIBT steps per successor",
     )
+    parser.add_argument(
+        "--second-search-ablation",
+        default="",
+        help="maps (comma-separated) where the repair also runs without its second LaCAM search (10 PIBT steps per "
+        "successor), the two alternated",
+    )
     parser.add_argument("--out", default=str(ROOT / "docs" / "results" / "bench_lacam_scale.json"))
     parser.add_argument("--markdown-only", action="store_true", help="only write the table again from --out's JSON")
     args = parser.parse_args()
@@ -321,6 +336,15 @@ def main() -> int:
         found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "pibt_runs_ablation")
         pibt.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
         print(json.dumps(pibt[-1]), flush=True)
+    second = []
+    for map_name in (m for m in args.second_search_ablation.split(",") if m):
+        scen = f"{map_name}-random-1"
+        row = {"map": map_name, "agents": args.agents, "time_limit": args.time_limit}
+        row["load_average"] = round(os.getloadavg()[0], 2)
+        row["without"] = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "ours_one_search")
+        row["with"] = ours_in_child(data, map_name, scen, args.agents, args.time_limit)
+        second.append(row)
+        print(json.dumps(row), flush=True)
     result = {
         "time_limit": args.time_limit,
         "lacam3": bool(args.lacam3),
@@ -328,6 +352,7 @@ def main() -> int:
         "goals": goals,
         "scatter_ablation": ablation,
         "pibt_runs_ablation": pibt,
+        "second_search_ablation": second,
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -432,6 +457,23 @@ def markdown(result: dict) -> str:
                     f"| {row['map']} | {row['agents']} | {row['time_limit']:g} | {r['nodes']} | "
                     f"{shown(r['soc_over_lb'])} | {shown(r['cost_over_lb'])} |"
                 )
+    if result.get("second_search_ablation"):
+        lines += [
+            "",
+            "The repair's second LaCAM search measured (`--second-search-ablation`): after the first solution, LaCAM "
+            "again with 10 PIBT steps per successor when its time fits, the cheaper solution refined; without it, "
+            "the first solution is refined for all the time left (the two runs alternated, same time limit).",
+            "",
+            "| map | agents | load | without: first (s) | without: SoC / LB | with: first (s) | with: SoC / LB |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for row in result["second_search_ablation"]:
+            a, b = row["without"], row["with"]
+            lines.append(
+                f"| {row['map']} | {row['agents']} | {row['load_average']} | "
+                f"{shown(a.get('first_solution_seconds'))} | {shown(a.get('soc_over_lb'))} | "
+                f"{shown(b.get('first_solution_seconds'))} | {shown(b.get('soc_over_lb'))} |"
+            )
     return "\n".join(lines) + "\n"
 
 
