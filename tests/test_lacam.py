@@ -298,7 +298,7 @@ def test_the_repair_refines_the_cheaper_of_the_first_solution_and_one_with_ten_p
     instance = load_shipped_movingai("room-32-32-4", 80)
     outcome = repair(instance, independent_plans(instance), strategy="lacam", time_limit=10.0, patience=10)
     message = outcome.report.message
-    second = re.search(r"LaCAM with 10 PIBT steps per successor: sum of costs (\d+) against (\d+), (not )?kept", message)
+    second = re.search(r"with 10 PIBT steps per successor: sum of costs (\d+) against (\d+), (not )?kept", message)
     assert second, message
     tried, first = int(second[1]), int(second[2])
     assert (second[3] is None) == (tried < first)
