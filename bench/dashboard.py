@@ -21,7 +21,8 @@
    view's range input moved, else a press on the Plotly slider's rail) and as Play makes them, each timed from
    the input until the browser has painted it. Goal: at most 100 ms a step of the slider.
 6. Where a figure's server time goes (in this process, nothing kept from before): reading from the database,
-   decoding, building the figure, encoding its JSON; and each panel's ``Plotly.react`` in the browser.
+   decoding, building the figure, encoding its JSON and compressing it; and each panel's ``Plotly.react`` in the
+   browser.
 
 With ``--synthetic N``, the run is a stored job of N agents built without solving (``bench/synthetic_run.py``:
 seeded walks on a 256 x 160 warehouse, the real simulator and Tucker, a stand-in CP part), written through the
@@ -37,6 +38,7 @@ average: the numbers are wall times on a shared machine).
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import re
@@ -131,7 +133,7 @@ def figure_stages(database: Path, job: dict, names: list[str], agent: str) -> li
     ``agent`` highlighted), in this process and with nothing kept from before (a figure worker that has not read
     the analysis): reading from the database what the route reads then (the job's row, the iterations' versions,
     the analysis fields of :func:`app.service.compute.fields_to_read`, the summaries), decoding them, building
-    the figure and encoding its JSON. The same calls as the route and its worker, one after the other."""
+    the figure and encoding its JSON (compressed). The same calls as the route and its worker, one after the other."""
     engine = make_engine(f"sqlite:///{database}")
     repository = Repository(engine)
     rows = []
@@ -153,6 +155,7 @@ def _figure_stages(repository: Repository, job_id: str, name: str, iteration: st
     agent = agent if spec.highlights else None
     start = time.perf_counter()
     found = repository.figure_job(job_id)
+    instance = repository.job_instance(job_id).document
     versions = repository.iteration_versions(job_id)
     final = iteration == "final"
     selected = found.job.iterations_done + 1 if final else int(iteration)
@@ -171,18 +174,18 @@ def _figure_stages(repository: Repository, job_id: str, name: str, iteration: st
     summaries = [s.model_dump(mode="json") for s in repository.list_iterations(job_id)] if name == "convergence" else []
     read = time.perf_counter()
     repair = found.job.repair if final else None
-    inputs = compute.figure_inputs(name, key, history, texts, found.instance, summaries, repair, selected, agent)
+    inputs = compute.figure_inputs(name, key, history, texts, instance, summaries, repair, selected, agent)
     decoded = time.perf_counter()
     figure = figures.build_figure(name, inputs)
     built = time.perf_counter()
-    document = figures.encode_json(figure)
+    document = gzip.compress(figures.encode_json(figure), compresslevel=1, mtime=0)
     encoded = time.perf_counter()
     return {
         "figure": name,
         "iteration": iteration,
         "agent": agent,
         "read_s": read - start,
-        "read_bytes": sum(len(t) for t in texts.values()) + len(found.instance),
+        "read_bytes": sum(len(t) for t in texts.values()) + len(instance),
         "decode_s": decoded - read,
         "build_s": built - decoded,
         "encode_s": encoded - built,
@@ -581,11 +584,12 @@ def write_report(results: dict) -> None:
         "## Where a figure's server time goes",
         "",
         "In this process, with nothing kept from before (a figure worker's first request for that analysis): "
-        "reading from the database what the route reads then, decoding it, building the figure, encoding its JSON. "
+        "reading from the database what the route reads then, decoding it, building the figure, encoding its JSON "
+        "and compressing it (the worker keeps the compressed figure). "
         "Later requests for the same analysis skip the reading of its fields and their decoding.",
         "",
-        "| figure | iteration | agent highlighted | read (ms) | read (MB) | decode (ms) | build (ms) | encode (ms) | "
-        "total (ms) |",
+        "| figure | iteration | agent highlighted | read (ms) | read (MB) | decode (ms) | build (ms) | "
+        "encode and compress (ms) | total (ms) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["stages"]:

@@ -555,8 +555,9 @@ def test_the_figures_read_the_fields_of_a_stored_analysis_as_stored(database_url
         repository = Repository(engine)
         job_id = store_synthetic_run(repository, agents=120, horizon=8)
         found = repository.figure_job(job_id)
-        assert found.has_final_plans and found.agent_ids == [f"a{i}" for i in range(120)]
-        assert json.loads(found.instance) == repository.get_job(job_id).instance
+        instance = repository.job_instance(job_id)
+        assert found.has_final_plans and instance.agent_ids == [f"a{i}" for i in range(120)]
+        assert json.loads(instance.document) == repository.get_job(job_id).instance
         with pytest.raises(Exception, match="final_plans"):  # not read: touching it raises
             found.job.final_plans  # noqa: B018
         assert list(repository.iteration_versions(job_id)) == [1]
@@ -606,16 +607,16 @@ def test_a_figure_worker_asks_for_the_fields_it_has_not_read_and_keeps_them(reco
     first = ("job-1", "v1")
     compute._DOCUMENTS.clear()
     with pytest.raises(compute.FieldsMissing) as missing:
-        compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)
+        compute.figure_to_gzip("residual", first, [], {}, instance, [], None, 1)
     assert ("job-1", "v1", "rho") in missing.value.fields
-    served = compute.figure_to_json("residual", first, [], texts(first), instance, [], None, 1)
+    served = compute.figure_to_gzip("residual", first, [], texts(first), instance, [], None, 1)
     compute._DOCUMENTS.clear()  # built again from the fields kept
-    again = compute.figure_to_json("residual", first, [], {}, instance, [], None, 1)
+    again = compute.figure_to_gzip("residual", first, [], {}, instance, [], None, 1)
     assert again == served
-    assert compute.figure_to_json("residual", first, [], {}, instance, [], None, 1) is again  # kept as encoded
-    assert compute.figure_to_json("rank_curve", first, [], {}, instance, [], None, 1)  # its light fields came too
+    assert compute.figure_to_gzip("residual", first, [], {}, instance, [], None, 1) is again  # kept as compressed
+    assert compute.figure_to_gzip("rank_curve", first, [], {}, instance, [], None, 1)  # its light fields came too
     with pytest.raises(compute.FieldsMissing):  # another version of the analysis is read anew
-        compute.figure_to_json("residual", ("job-1", "v2"), [], {}, instance, [], None, 1)
+        compute.figure_to_gzip("residual", ("job-1", "v2"), [], {}, instance, [], None, 1)
 
 
 async def test_an_agent_is_highlighted_through_the_query(client):

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import gzip
 import itertools
 import time
 import zlib
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
@@ -28,6 +29,7 @@ from app.core.tensor.analysis import analyze
 from app.service import figures
 from app.service.models import IterationSummary
 from app.service.processes import Lifeline, prepare_child, process_context
+from app.service.repository import StoredInstance
 
 
 def analyze_to_json(
@@ -98,7 +100,7 @@ class FieldsMissing(Exception):  # noqa: N818 (a request for more, not an error)
 # fields (the grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes.
 _FIELDS: OrderedDict[FieldKey, Any] = OrderedDict()
 _FIELDS_KEPT = 48
-_DOCUMENTS: OrderedDict[tuple, bytes] = OrderedDict()  # encoded figures of stored analyses (see figure_to_json)
+_DOCUMENTS: OrderedDict[tuple, bytes] = OrderedDict()  # compressed figures of stored analyses (see figure_to_gzip)
 _DOCUMENTS_KEPT = 16
 
 
@@ -146,7 +148,7 @@ def fields_to_read(
     return list(dict.fromkeys([*figure_fields(name, agent, analysis, history), *light]))
 
 
-def figure_to_json(
+def figure_to_gzip(
     name: str,
     analysis: AnalysisKey | None,
     history: list[tuple[int, AnalysisKey]],
@@ -157,14 +159,16 @@ def figure_to_json(
     selected: int | None,
     agent: str | None = None,
 ) -> bytes:
-    """One figure of a stored run, encoded. ``analysis`` names the stored analysis the figure draws (None for a
-    figure without one), ``history`` every stored iteration's (number, analysis); ``texts`` are fields of them
-    as stored JSON, read for this call: raises FieldsMissing, naming them, for the fields the figure reads
-    (:func:`figure_fields`) that this worker has neither been given nor kept. ``instance`` is the job's instance
-    JSON. Raises FigureError when the data cannot make the figure.
+    """One figure of a stored run, encoded and gzip-compressed (here, in the worker: a 10,000-agent grid is 2 MB
+    of JSON, whose compression cost the server a tenth to a quarter of a second per request). ``analysis`` names
+    the stored analysis the figure draws (None for a figure without one), ``history`` every stored iteration's
+    (number, analysis); ``texts`` are fields of them as stored JSON, read for this call: raises FieldsMissing,
+    naming them, for the fields the figure reads (:func:`figure_fields`) that this worker has neither been given
+    nor kept. ``instance`` is the job's instance JSON (empty for a figure that does not draw it). Raises
+    FigureError when the data cannot make the figure.
 
     A figure of a stored analysis depends on nothing else that changes (the analysis' key names one version of
-    it), so the last few are kept, encoded, and served again as they are."""
+    it), so the last few are kept, compressed, and served again as they are."""
     kept = None
     if analysis is not None and not summaries:
         kept = (name, analysis, tuple(history), selected, agent, orjson.dumps(repair))
@@ -172,7 +176,8 @@ def figure_to_json(
             _DOCUMENTS.move_to_end(kept)
             return _DOCUMENTS[kept]
     inputs = figure_inputs(name, analysis, history, texts, instance, summaries, repair, selected, agent)
-    document = figures.encode_json(figures.build_figure(name, inputs))
+    # level 1: 4 times smaller, in a sixth of the time level 6 takes, for a figure compressed once and kept
+    document = gzip.compress(figures.encode_json(figures.build_figure(name, inputs)), compresslevel=1, mtime=0)
     if kept is not None:
         _DOCUMENTS[kept] = document
         while len(_DOCUMENTS) > _DOCUMENTS_KEPT:
@@ -191,7 +196,7 @@ def figure_inputs(
     selected: int | None,
     agent: str | None = None,
 ) -> figures.FigureInputs:
-    """What :func:`figure_to_json` builds the figure from, decoded."""
+    """What :func:`figure_to_gzip` builds the figure from, decoded."""
     decoded = _decoded(figure_fields(name, agent, analysis, history), texts)
     fields = {field[2]: value for field, value in decoded.items() if analysis and field[:2] == analysis}
     spec = figures.FIGURES[name]
@@ -318,14 +323,46 @@ class AnalysisPool:
             self._lifeline.close()
 
 
+class KeptInstances:
+    """The stored instances of the last ``kept`` jobs whose figures were asked for, by (job id, creation time):
+    a job's instance never changes, and reading and parsing a 10,000-agent one cost every figure request tens of
+    milliseconds, and more in the garbage collections its objects set off."""
+
+    def __init__(self, kept: int = 8):
+        self.kept = kept
+        self._instances: OrderedDict[tuple[str, str], StoredInstance] = OrderedDict()
+
+    async def get(
+        self, key: tuple[str, str], read: Callable[[], Awaitable[StoredInstance | None]]
+    ) -> StoredInstance | None:
+        """The instance kept under ``key``, else ``read()`` and kept (None, for no such job, is not kept)."""
+        if key in self._instances:
+            self._instances.move_to_end(key)
+            return self._instances[key]
+        found = await read()
+        if found is not None:
+            self._instances[key] = found
+            while len(self._instances) > self.kept:
+                self._instances.popitem(last=False)
+        return found
+
+
 class FigurePool:
     """The figure workers: ``workers`` processes (or one thread for 0), where the calls for one stored analysis
-    always go to the same one, which keeps what it decoded of it (see :func:`figure_to_json`); calls for no
-    analysis take turns."""
+    always go to the same one, which keeps what it decoded of it (see :func:`figure_to_gzip`); calls for no
+    analysis take turns. ``instances`` keeps the jobs' instances in the server."""
 
     def __init__(self, workers: int, timeout: float | None = None):
         self._pools = [AnalysisPool(1 if workers else 0, timeout) for _ in range(max(workers, 1))]
         self._turn = itertools.count()
+        self.instances = KeptInstances()
+        self._building: set[asyncio.Task] = set()
+
+    def start(self, work: Coroutine[Any, Any, None]) -> None:
+        """Run ``work`` (figures built ahead of their requests) in the background; closing the pool cancels it."""
+        task = asyncio.get_running_loop().create_task(work)
+        self._building.add(task)
+        task.add_done_callback(self._building.discard)
 
     def warm_up(self) -> None:
         for pool in self._pools:
@@ -337,5 +374,7 @@ class FigurePool:
         return await self._pools[shard % len(self._pools)].run(function, *args)
 
     def close(self) -> None:
+        for task in self._building:
+            task.cancel()
         for pool in self._pools:
             pool.close()

@@ -36,7 +36,7 @@ from app.service.models import (
 
 UNFINISHED = (JobStatus.queued.value, JobStatus.running.value)
 _LIGHT = defer(Job.final_analysis)  # read by the figures of the final plans only: see final_analysis()
-# what figure_job() leaves out of a job's row (the instance is read as text instead); touching them raises
+# what figure_job() leaves out of a job's row (job_instance() reads the instance); touching them raises
 _FIGURE_JOB = [
     defer(column, raiseload=True) for column in (Job.final_plans, Job.final_conflicts, Job.final_analysis, Job.instance)
 ]
@@ -50,12 +50,18 @@ def _running_attempt(job_id: str, attempt: int) -> tuple:
 @dataclass(frozen=True)
 class FigureJob:
     """A job as its figures read it: ``job`` without its plans, conflicts, analyses and instance (touching
-    those raises), the instance as its stored JSON, its agent ids, and whether it has final plans."""
+    those raises), and whether it has final plans."""
 
     job: Job
-    instance: bytes
-    agent_ids: list[str]
     has_final_plans: bool
+
+
+@dataclass(frozen=True)
+class StoredInstance:
+    """A job's instance as its stored JSON, with its agent ids."""
+
+    document: bytes
+    agent_ids: list[str]
 
 
 @dataclass
@@ -634,17 +640,22 @@ class Repository:
     # ------------------------------------------------------------ the figures' light reads
 
     def figure_job(self, job_id: str) -> FigureJob | None:
-        """What the figures of a job read of its row: the job without its plans, conflicts and analyses (those
-        columns are not read), its instance as stored JSON and its agent ids."""
+        """What the figures of a job read of its row: the job without its instance, plans, conflicts and
+        analyses (those columns are not read)."""
         with self._session() as session:
-            query = select(Job, cast(Job.instance, Text)).options(*_FIGURE_JOB).where(Job.id == job_id)
-            row = session.exec(query).first()
-        if row is None:
+            job = session.exec(select(Job).options(*_FIGURE_JOB).where(Job.id == job_id)).first()
+        if job is None:
             return None
-        job, instance = row
-        agent_ids = [agent["id"] for agent in orjson.loads(instance)["agents"]]
         # final plans are stored with the job's success, and only then (record_result)
-        return FigureJob(job, instance.encode(), agent_ids, job.status == JobStatus.succeeded.value)
+        return FigureJob(job, job.status == JobStatus.succeeded.value)
+
+    def job_instance(self, job_id: str) -> StoredInstance | None:
+        """A job's instance as stored JSON (not validated again), with its agent ids."""
+        with self._session() as session:
+            instance = session.exec(select(cast(Job.instance, Text)).where(Job.id == job_id)).first()
+        if instance is None:
+            return None
+        return StoredInstance(instance.encode(), [agent["id"] for agent in orjson.loads(instance)["agents"]])
 
     def iteration_versions(self, job_id: str) -> dict[int, str]:
         """Per stored iteration, what tells this stored version of it from another (it is stored again when a

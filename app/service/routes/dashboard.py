@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import gzip
+import logging
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query
@@ -25,7 +26,7 @@ from app.service import compute, figures
 from app.service.deps import JobId, ServicesDep
 from app.service.errors import ApiError, ErrorResponse, not_found
 from app.service.models import Job
-from app.service.repository import FigureJob
+from app.service.repository import FigureJob, StoredInstance
 from app.service.resources import resource_dir
 from app.service.schemas import ANALYZE_EXAMPLES
 
@@ -35,6 +36,7 @@ _CACHE_VENDOR = {"Cache-Control": "public, max-age=86400"}
 _NO_CACHE = {"Cache-Control": "no-cache"}
 
 router = APIRouter(tags=["dashboard"])
+log = logging.getLogger("tensor_coord.api")
 
 
 # ---------------------------------------------------------------- pages and static files
@@ -115,11 +117,16 @@ class FigureIndex(BaseModel):
     summary="The figure names of a job, its iterations and its agents' colours",
 )
 async def job_figure_index(services: ServicesDep, job_id: JobId) -> FigureIndex:
+    """Opening a job's page asks for this first: the grid the page shows first (the final plans', else the last
+    iteration's) is built meanwhile, so that it is ready when the page asks for it."""
     found = await _figure_job(services, job_id)
+    instance = await _instance(services, found.job)
     summaries = await services.db(services.repository.list_iterations, job_id)
+    if summaries:
+        _start_building(services, found, instance, "final" if found.has_final_plans else str(summaries[-1].index))
     return FigureIndex(
         names=list(figures.FIGURE_NAMES),
-        agent_colors=figures.agent_colors(found.agent_ids),
+        agent_colors=figures.agent_colors(instance.agent_ids),
         iterations=[summary.index for summary in summaries],
         final=found.has_final_plans,
     )
@@ -151,6 +158,7 @@ async def job_figure(
             examples=["r0"],
         ),
     ] = None,
+    accept_encoding: Annotated[str, Header(include_in_schema=False)] = "",
 ) -> Response:
     """Plotly figure JSON built from what was stored (no analysis is recomputed); draw it with
     `Plotly.newPlot(div, figure)`. The grid figure carries animation frames named "0".."T" (one per timestep);
@@ -158,7 +166,9 @@ async def job_figure(
     conflict heat map counts the exact conflicts of every stored iteration per cell. Built in a worker process,
     which reads only the parts of the stored analysis that the figure draws."""
     found = await _figure_job(services, job_id)
-    job, ids = found.job, found.agent_ids
+    job = found.job
+    instance = await _instance(services, job)
+    ids = instance.agent_ids
     if name not in figures.FIGURES:
         raise not_found(["path", "name"], f"no figure '{name}'; the figures are: {', '.join(figures.FIGURE_NAMES)}")
     if agent is not None and agent not in ids:
@@ -168,6 +178,21 @@ async def job_figure(
             f"no agent '{agent}' in job {job.id}; its agents are {', '.join(ids[:8])}{', ...' if len(ids) > 8 else ''}",
             "value_error",
         )
+    try:
+        compressed = await _figure_document(services, found, instance, name, iteration, agent)
+    except figures.FigureError as exc:
+        raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
+    if "gzip" in accept_encoding.lower():
+        headers = {"Content-Encoding": "gzip", "Vary": "Accept-Encoding"}
+        return Response(compressed, media_type="application/json", headers=headers)
+    return Response(gzip.decompress(compressed), media_type="application/json", headers={"Vary": "Accept-Encoding"})
+
+
+async def _figure_document(
+    services, found: FigureJob, instance: StoredInstance, name: str, iteration: str | None, agent: str | None
+) -> bytes:
+    """The figure ``name`` of ``iteration`` (a number, 'final' or None for the last), encoded and compressed."""
+    job = found.job
     spec = figures.FIGURES[name]
     highlighted = agent if spec.highlights else None
     repo = services.repository
@@ -181,24 +206,43 @@ async def job_figure(
     key = (final_key if final else (job.id, versions[selected])) if spec.analysis else None
     history = sorted((number, key) for key, number in numbers.items())
     summaries = await services.db(repo.list_iterations, job.id) if name == "convergence" else []
-    arguments = (found.instance, [s.model_dump(mode="json") for s in summaries], job.repair if final else None)
-    arguments += (selected, highlighted)
+    arguments = (instance.document if spec.instance else b"", [s.model_dump(mode="json") for s in summaries])
+    arguments += (job.repair if final else None, selected, highlighted)
     try:
+        return await services.figures.run(key, compute.figure_to_gzip, name, key, history, {}, *arguments)
+    except compute.FieldsMissing:  # the worker of this analysis has not read them yet
+        wanted = compute.fields_to_read(name, highlighted, key, history)
+        texts = await _stored_fields(services, job, wanted, {**numbers, final_key: None})
+        return await services.figures.run(key, compute.figure_to_gzip, name, key, history, texts, *arguments)
+
+
+def _start_building(services, found: FigureJob, instance: StoredInstance, iteration: str) -> None:
+    """Build the grid of ``iteration`` in the background: its worker keeps it, and serves it when asked."""
+
+    async def build() -> None:
         try:
-            document = await services.figures.run(key, compute.figure_to_json, name, key, history, {}, *arguments)
-        except compute.FieldsMissing:  # the worker of this analysis has not read them yet
-            wanted = compute.fields_to_read(name, highlighted, key, history)
-            texts = await _stored_fields(services, job, wanted, {**numbers, final_key: None})
-            document = await services.figures.run(key, compute.figure_to_json, name, key, history, texts, *arguments)
-    except figures.FigureError as exc:
-        raise ApiError(422, ["path", "name"], str(exc), "figure_unavailable") from exc
-    return Response(document, media_type="application/json")
+            await _figure_document(services, found, instance, "grid", iteration, None)
+        except (figures.FigureError, ApiError):  # the request for it will say why
+            pass
+        except Exception:
+            log.exception("building the grid of job %s, iteration %s, ahead of its request", found.job.id, iteration)
+
+    services.figures.start(build())
 
 
 async def _figure_job(services, job_id: str) -> FigureJob:
     found = await services.db(services.repository.figure_job, job_id)
     if found is None:
         raise not_found(["path", "job_id"], f"no job with id '{job_id}'")
+    return found
+
+
+async def _instance(services, job: Job) -> StoredInstance:
+    """The job's instance, kept by the figure pool after its first read."""
+    key = (job.id, job.created_at.isoformat())
+    found = await services.figures.instances.get(key, lambda: services.db(services.repository.job_instance, job.id))
+    if found is None:
+        raise not_found(["path", "job_id"], f"no job with id '{job.id}'")
     return found
 
 
