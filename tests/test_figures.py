@@ -578,6 +578,17 @@ def test_the_figures_read_the_fields_of_a_stored_analysis_as_stored(database_url
         engine.dispose()
 
 
+def test_a_stored_instance_is_read_back_as_it_was_checked():
+    rows = ["." * 300] * 300  # above the size stored as rows of text
+    large = {"grid": {"width": 300, "height": 300, "rows": rows}, "horizon": 9, "horizon_soft": True}
+    large["agents"] = [{"id": "a", "start": [0, 0], "pickup": [5, 5], "goal": [299, 299]}]
+    for given in (INSTANCE, large, load_shipped_movingai("random-32-32-20", 30).to_json()):
+        checked = parse_instance(given)
+        read = figures.stored_instance(json.dumps(checked.to_json()).encode())
+        assert read == checked
+        assert read.grid.obstacles == checked.grid.obstacles and read.agents[-1].pickups == checked.agents[-1].pickups
+
+
 def test_stored_arrays_are_decoded_as_the_lists_they_hold():
     rng = np.random.default_rng(4)
     positions = rng.integers(0, 300, (5, 7, 2)).tolist()

@@ -80,8 +80,8 @@ def analysis_figures_to_json(
 
 @functools.lru_cache(maxsize=4)
 def _stored_instance(document: bytes) -> Instance:
-    """A job's instance, parsed once per worker (thousands of agents take a quarter of a second to check)."""
-    return parse_instance(orjson.loads(document), limits=None)
+    """A job's instance, read once per worker."""
+    return figures.stored_instance(document)
 
 
 AnalysisKey = tuple[str, str]  # (job id, version): one stored analysis, which never changes

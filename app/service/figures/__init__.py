@@ -27,7 +27,7 @@ from app.core.domain import Instance
 from app.core.models import Analysis
 from app.service.figures import conflicts, convergence, grid, plan, rank, tensor, tucker
 from app.service.figures.base import PALETTE_SIZE, Figure, FigureError, FigureInputs, agent_color, agent_colors
-from app.service.figures.stored import ARRAY_FIELDS, BASE_READS, decode_field, stored_analysis
+from app.service.figures.stored import ARRAY_FIELDS, BASE_READS, decode_field, stored_analysis, stored_instance
 
 __all__ = [
     "AGENT_FIGURES",
@@ -48,6 +48,7 @@ __all__ = [
     "all_figures",
     "decode_field",
     "stored_analysis",
+    "stored_instance",
     "build_figure",
     "encode_json",
     "figure_json",

@@ -18,7 +18,7 @@ import numpy as np
 import orjson
 from pydantic import TypeAdapter
 
-from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.domain import ACTION_INDEX, ACTIONS, Agent, Grid, Instance
 from app.core.models import Analysis
 
 # the fields every figure reads: the agents, the sizes and the parameters, and whether there is a CP part
@@ -50,17 +50,20 @@ def _positions(text: bytes, n: int) -> np.ndarray | None:
     return flat.reshape(n, -1, 2)
 
 
-def _rho(text: bytes, n: int) -> np.ndarray:
-    """(N, T) floats (a JSON null, for a NaN, as NaN): orjson reads floats faster than numpy's text parser; the
-    garbage collector is held meanwhile (it would walk the rows' lists again and again)."""
+def _loads(text: bytes) -> Any:
+    """``orjson.loads`` with the garbage collector held (it would walk the new lists again and again)."""
     collecting = gc.isenabled()
     gc.disable()
     try:
-        rows = orjson.loads(text)
+        return orjson.loads(text)
     finally:
         if collecting:
             gc.enable()
-    return np.array(rows, dtype=np.float64).reshape(n, -1)
+
+
+def _rho(text: bytes, n: int) -> np.ndarray:
+    """(N, T) floats (a JSON null, for a NaN, as NaN): orjson reads floats faster than numpy's text parser."""
+    return np.array(_loads(text), dtype=np.float64).reshape(n, -1)
 
 
 _ACTION_CODES = [(orjson.dumps(action), str(ACTION_INDEX[action]).encode()) for action in ACTIONS]
@@ -97,3 +100,25 @@ def stored_analysis(fields: dict[str, Any]) -> Any:
     """An analysis holding only ``fields`` (decoded): what the builders read of an Analysis, where reading a
     field the figure did not ask for raises AttributeError instead of giving a default."""
     return SimpleNamespace(**fields)
+
+
+def stored_instance(document: bytes) -> Instance:
+    """A stored job's instance from its JSON, as ``Instance.to_json`` wrote it once the instance was checked:
+    built without checking it again (which took a third of a second for 10,000 agents)."""
+    data = _loads(document)
+    agents = tuple(
+        Agent.model_construct(
+            id=agent["id"],
+            start=tuple(agent["start"]),
+            pickups=tuple(tuple(cell) for cell in agent.get("pickups", ())),
+            goal=tuple(agent["goal"]),
+        )
+        for agent in data["agents"]
+    )
+    return Instance.model_construct(
+        name=data.get("name", "instance"),
+        grid=Grid.model_validate(data["grid"]),
+        horizon=data["horizon"],
+        agents=agents,
+        horizon_soft=data.get("horizon_soft", False),
+    )
