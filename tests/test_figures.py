@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
 import re
@@ -14,7 +15,7 @@ from conftest import REPO_ROOT, both_backends, wait_for_job
 
 from app.core.domain import ACTION_INDEX, ACTIONS, parse_instance
 from app.core.instances import load_shipped_movingai, preset
-from app.core.models import Analysis, RepairReport
+from app.core.models import Analysis, IterationRecord, RepairReport, SolveConfig
 from app.core.simulate import simulate
 from app.core.tensor.analysis import analyze
 from app.service import compute, figures
@@ -32,8 +33,8 @@ from app.service.figures import base as figure_base
 from app.service.figures import conflicts as conflict_figures
 from app.service.figures import grid as grid_figures
 from app.service.figures import tensor as tensor_figures
-from app.service.models import IterationSummary
-from app.service.repository import Repository
+from app.service.models import IterationSummary, Job, JobStatus
+from app.service.repository import Repository, StoredInstance
 from app.service.routes.dashboard import STATIC_DIR
 
 # r0 and r2 meet head-on in row y=2 (a swap), r1 crosses that row (a vertex conflict).
@@ -628,6 +629,112 @@ def test_a_figure_worker_asks_for_the_fields_it_has_not_read_and_keeps_them(reco
     assert compute.figure_to_gzip("rank_curve", first, [], {}, instance, [], None, 1)  # its light fields came too
     with pytest.raises(compute.FieldsMissing):  # another version of the analysis is read anew
         compute.figure_to_gzip("residual", ("job-1", "v2"), [], {}, instance, [], None, 1)
+
+
+def running_job(repository: Repository, job_id: str, instance: dict) -> None:
+    """A job stored as running its first attempt, with no iteration yet."""
+    repository.add_job(
+        Job(
+            id=job_id,
+            status=JobStatus.running.value,
+            source="instance",
+            instance_name=instance["name"],
+            n_agents=len(instance["agents"]),
+            max_iterations=5,
+            instance=parse_instance(instance).to_json(),
+            config=SolveConfig().model_dump(mode="json"),
+            attempts=1,
+        )
+    )
+
+
+def stored_iteration(repository: Repository, job_id: str, index: int, plans) -> Analysis:
+    analysis = analyze(plans, INSTANCE)
+    record = IterationRecord(
+        index=index,
+        analysis=analysis,
+        detected=0,
+        planner_calls=[],
+        timings={},
+        constraints=[],
+        next_constraints=[],
+    )
+    assert repository.add_iteration(job_id, record, attempt=1)
+    return analysis
+
+
+async def built_ahead(client) -> None:
+    """Until the figures built ahead of their requests are built."""
+    await asyncio.gather(*client.app.state.services.figures._building)
+
+
+async def test_a_grid_built_ahead_is_served_until_a_new_iteration_lands(client):
+    services = client.app.state.services
+    repository = services.repository
+    running_job(repository, "ahead", INSTANCE)
+    first = stored_iteration(repository, "ahead", 1, PLANS)
+    index = await client.get("/jobs/ahead/figures")  # the page opens: the grid of its last iteration is built
+    assert index.json()["iterations"] == [1]
+    await built_ahead(client)
+    read = repository.analysis_fields
+    repository.analysis_fields = lambda *args: pytest.fail("the grid built ahead was read again")
+    grid = (await client.get("/jobs/ahead/figures/grid")).json()
+    assert grid == build("grid", first, parse_instance(INSTANCE), selected=1)
+    repository.analysis_fields = read
+    waits = {aid: ["wait"] * 6 for aid in PLANS}
+    second = stored_iteration(repository, "ahead", 2, waits)
+    await client.get("/jobs/ahead/figures")
+    await built_ahead(client)
+    grid = (await client.get("/jobs/ahead/figures/grid")).json()
+    assert grid == build("grid", second, parse_instance(INSTANCE), selected=2)
+    assert grid != build("grid", first, parse_instance(INSTANCE), selected=1)
+    again = stored_iteration(repository, "ahead", 2, PLANS)  # iteration 2 stored again (a resumed job)
+    grid = (await client.get("/jobs/ahead/figures/grid", params={"iteration": 2})).json()
+    assert grid == build("grid", again, parse_instance(INSTANCE), selected=2)
+
+
+async def test_job_figures_are_sent_compressed_or_plain_as_asked(client):
+    repository = client.app.state.services.repository
+    running_job(repository, "packed", INSTANCE)
+    stored_iteration(repository, "packed", 1, PLANS)
+    for name in ("grid", "convergence"):
+        packed = await client.get(f"/jobs/packed/figures/{name}", headers={"Accept-Encoding": "gzip"})
+        plain = await client.get(f"/jobs/packed/figures/{name}", headers={"Accept-Encoding": "identity"})
+        assert packed.status_code == plain.status_code == 200
+        assert packed.headers["content-encoding"] == "gzip" and "content-encoding" not in plain.headers
+        assert int(packed.headers["content-length"]) < len(plain.content) == int(plain.headers["content-length"])
+        assert packed.json() == plain.json() and plain.json()["data"]
+
+
+async def test_a_job_stored_again_under_its_id_shows_its_new_instance(client):
+    repository = client.app.state.services.repository
+    running_job(repository, "again", INSTANCE)
+    stored_iteration(repository, "again", 1, PLANS)
+    assert list((await client.get("/jobs/again/figures")).json()["agent_colors"]) == ["r0", "r1", "r2"]
+    assert repository.delete_job("again")
+    renamed = {**INSTANCE, "agents": [{**a, "id": f"b{i}"} for i, a in enumerate(INSTANCE["agents"])]}
+    running_job(repository, "again", renamed)
+    assert list((await client.get("/jobs/again/figures")).json()["agent_colors"]) == ["b0", "b1", "b2"]
+    unknown = await client.get("/jobs/again/figures/grid", params={"agent": "r0"})
+    assert unknown.status_code == 422 and "b0" in unknown.json()["detail"][0]["msg"]
+
+
+async def test_the_instances_kept_are_the_last_few_asked_for():
+    kept = compute.KeptInstances(kept=2)
+    reads = []
+
+    def reader(key):
+        async def read():
+            reads.append(key)
+            return None if key == ("none", "t") else StoredInstance(key[0].encode(), [key[0]])
+
+        return read
+
+    for key in [("a", "t"), ("b", "t"), ("a", "t"), ("c", "t"), ("a", "t"), ("b", "t"), ("none", "t"), ("none", "t")]:
+        found = await kept.get(key, reader(key))
+        assert found is None if key[0] == "none" else found.agent_ids == [key[0]]
+    # a kept while b was pushed out by c; no job is not kept
+    assert reads == [("a", "t"), ("b", "t"), ("c", "t"), ("b", "t"), ("none", "t"), ("none", "t")]
 
 
 async def test_an_agent_is_highlighted_through_the_query(client):
