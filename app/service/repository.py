@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 from collections import Counter
 from collections.abc import Iterable
@@ -655,7 +656,7 @@ class Repository:
             instance = session.exec(select(cast(Job.instance, Text)).where(Job.id == job_id)).first()
         if instance is None:
             return None
-        return StoredInstance(instance.encode(), [agent["id"] for agent in orjson.loads(instance)["agents"]])
+        return StoredInstance(instance.encode(), _agent_ids(instance))
 
     def iteration_versions(self, job_id: str) -> dict[int, str]:
         """Per stored iteration, what tells this stored version of it from another (it is stored again when a
@@ -684,6 +685,18 @@ class Repository:
         if texts.get("agent_ids", b"null") == b"null":  # no agent ids: no analysis
             return None
         return {name: texts.get(name, b"null") for name in names}
+
+
+def _agent_ids(instance: str) -> list[str]:
+    """The agent ids of an instance's JSON, read with the garbage collector held: the objects of 10,000 agents
+    would set off full collections of the server's heap, a tenth of a second each."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        return [agent["id"] for agent in orjson.loads(instance)["agents"]]
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def _json_bytes(blob: bytes | None) -> bytes | None:
