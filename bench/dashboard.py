@@ -64,6 +64,7 @@ from app.core.tensor.analysis import analyze
 from app.service import compute, figures
 from app.service.db import make_engine, upgrade_database
 from app.service.repository import Repository
+from app.service.settings import Settings
 
 RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
 REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
@@ -126,6 +127,14 @@ def time_figures(client: httpx.Client, job: dict, names: list[str], agent: str, 
                     }
                 )
     return rows
+
+
+def figure_workers_ready(client: httpx.Client, job: dict, started: float) -> float:
+    """Seconds from the server's start until each figure worker has answered (start-up, which the first requests
+    of the figures then do not count): a figure of no stored analysis goes to the workers in turn."""
+    for _ in range(max(Settings().analysis_workers, 1)):  # the server's, read from the same environment
+        client.get(f"/jobs/{job['id']}/figures/convergence").raise_for_status()
+    return time.perf_counter() - started
 
 
 def figure_stages(database: Path, job: dict, names: list[str], agent: str) -> list[dict]:
@@ -568,6 +577,10 @@ def write_report(results: dict) -> None:
             f"cost before) took {results['core_analysis_s']:.2f} s."
         ),
         "",
+        f"Before them, the server's figure workers started: each had answered {results['workers_ready_s']:.1f} s "
+        "after the server was started. The figure index is asked for first, as the run page does; it starts building "
+        "the grid the page shows first (the final plans') in the background.",
+        "",
         "| figure | iteration | agent highlighted | first request (ms) | median (ms) | max (ms) | size (kB) | "
         "median / goal | median / recomputation |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -691,6 +704,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         database = args.database or Path(tmp) / "dashboard.db"
         synthetic_id = stored_synthetic_run(database, args.synthetic, args.horizon) if args.synthetic else None
+        started = time.perf_counter()
         process, base_url = start_server(database)
         try:
             with httpx.Client(base_url=base_url, timeout=600) as client:
@@ -707,6 +721,8 @@ def main() -> None:
                 results["repair_method"] = (job.get("repair") or {}).get("method", "none")
                 results["final_conflicts"] = job["summary"]["conflicts"]
                 agent = job["instance"]["agents"][len(job["instance"]["agents"]) // 2]["id"]
+                results["workers_ready_s"] = figure_workers_ready(client, job, started)
+                print(f"the figure workers answered {results['workers_ready_s']:.1f} s after the server started")
                 names = client.get(f"/jobs/{job['id']}/figures").raise_for_status().json()["names"]
                 results["figures"] = time_figures(client, job, names, agent, args.repeats)
                 results["stages"] = figure_stages(database, job, names, agent)

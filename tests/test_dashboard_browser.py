@@ -567,6 +567,24 @@ def test_a_run_of_10000_agents_shows_the_agents_at_t_and_paths_only_when_picked(
     for _ in range(5):
         slider.press("ArrowRight")
     expect(page.locator("#panel-grid .timeline-controls output")).to_have_text("t = 5")
+    # while the grid moves through time, the other panels wait to be drawn (a draw holds the page for a while,
+    # and a step made meanwhile would wait for it); the grid itself does not wait
+    first_done = page.evaluate(
+        """async () => {
+          const grid = document.getElementById("fig-grid"), other = document.getElementById("fig-residual");
+          const range = grid.parentElement.querySelector(".timeline-controls input");
+          range.value = "6";
+          range.dispatchEvent(new Event("input"));
+          range.value = "5";
+          range.dispatchEvent(new Event("input"));
+          const timer = (ms) => new Promise((resolve) => setTimeout(() => resolve("timer"), ms));
+          const own = await Promise.race([readerPaused(grid).then(() => "grid"), timer(0)]);
+          const panel = await Promise.race([readerPaused(other).then(() => "panel"), timer(READER_PAUSE_MS / 2)]);
+          const later = await Promise.race([readerPaused(other).then(() => "panel"), timer(READER_PAUSE_MS * 3)]);
+          return [own, panel, later];
+        }"""
+    )
+    assert first_done == ["grid", "timer", "panel"]
     moved = page.evaluate(CROWD_DRAWN)
     assert moved["t"] == 5 and moved["image"] != drawn["image"] and moved["moved"] > 0
     paths = httpx.get(f"{server.base_url}/jobs/{crowd_job}/plans", params={"format": "paths", "limit": 50}).json()

@@ -138,6 +138,8 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
   const top = (layout.margin || {}).t || 60;
   layout.margin = { ...(layout.margin || {}), t: Math.max(24, top - 40) };
   if (layout.height) layout.height -= top - layout.margin.t;
+  await readerPaused(plot);
+  if (!current()) return;
   plotInstance.set(plot, Plotly);
   stopTimeline(plot);
   plot._timeline = null;  // until the figure's own, if it has one
@@ -167,6 +169,27 @@ async function drawFigure(name, figure, { knownAgent = () => false, current = ()
 // redrew the whole plot, seconds a step), redrawn when the page's time controls under the map move, on pan and
 // zoom, and after every redraw of the plot.
 const TIMELINE_FRAME_MS = 200;
+
+// A step of the crowd grid's timeline redraws in milliseconds, but drawing another panel holds the page for up to
+// half a second (a heat map of the whole map), and a step made meanwhile waits for it. While the grid moves
+// through time (the slider or Play: a step within the last READER_PAUSE_MS), the other panels wait to be drawn,
+// for READER_WAIT_MS at most.
+const READER_PAUSE_MS = 400;
+const READER_WAIT_MS = 3000;
+const readerStep = { plot: null, at: -Infinity };
+
+function readerPaused(plot) {
+  const until = performance.now() + READER_WAIT_MS;
+  return new Promise((resolve) => {
+    const check = () => {
+      const now = performance.now();
+      const wait = readerStep.plot === plot ? 0 : Math.min(readerStep.at + READER_PAUSE_MS, until) - now;
+      if (wait <= 0) resolve();
+      else setTimeout(check, wait);
+    };
+    check();
+  });
+}
 
 function decodeTimeline(timeline) {
   const n = timeline.agents, steps = timeline.steps;
@@ -305,6 +328,7 @@ function removeTimelineControls(plot) {
 function showTimestep(plot, t) {
   const state = plot._timeline;
   if (!state) return;
+  if (t !== state.t) Object.assign(readerStep, { plot, at: performance.now() });
   state.t = t;
   drawCrowd(plot);
   const bar = timelineControls(plot, state.steps);

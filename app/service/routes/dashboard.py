@@ -185,7 +185,8 @@ async def job_figure(
     if "gzip" in accept_encoding.lower():
         headers = {"Content-Encoding": "gzip", "Vary": "Accept-Encoding"}
         return Response(compressed, media_type="application/json", headers=headers)
-    return Response(gzip.decompress(compressed), media_type="application/json", headers={"Vary": "Accept-Encoding"})
+    plain = await asyncio.to_thread(gzip.decompress, compressed)
+    return Response(plain, media_type="application/json", headers={"Vary": "Accept-Encoding"})
 
 
 async def _figure_document(
