@@ -102,23 +102,18 @@ def stored_analysis(fields: dict[str, Any]) -> Any:
     return SimpleNamespace(**fields)
 
 
+_AGENTS = TypeAdapter(tuple[Agent, ...])
+
+
 def stored_instance(document: bytes) -> Instance:
     """A stored job's instance from its JSON, as ``Instance.to_json`` wrote it once the instance was checked:
-    built without checking it again (which took a third of a second for 10,000 agents)."""
+    typed as the models type it, without the domain's checks again (which took a third of a second for 10,000
+    agents; the models' validation of all the agents at once takes about 15 ms)."""
     data = _loads(document)
-    agents = tuple(
-        Agent.model_construct(
-            id=agent["id"],
-            start=tuple(agent["start"]),
-            pickups=tuple(tuple(cell) for cell in agent.get("pickups", ())),
-            goal=tuple(agent["goal"]),
-        )
-        for agent in data["agents"]
-    )
     return Instance.model_construct(
         name=data.get("name", "instance"),
         grid=Grid.model_validate(data["grid"]),
         horizon=data["horizon"],
-        agents=agents,
+        agents=_AGENTS.validate_python(data["agents"]),
         horizon_soft=data.get("horizon_soft", False),
     )
