@@ -622,6 +622,7 @@ def test_a_figure_worker_asks_for_the_fields_it_has_not_read_and_keeps_them(reco
         compute.figure_to_gzip("residual", first, [], {}, instance, [], None, 1)
     assert ("job-1", "v1", "rho") in missing.value.fields
     served = compute.figure_to_gzip("residual", first, [], texts(first), instance, [], None, 1)
+    assert isinstance(compute._FIELDS[("job-1", "v1", "tucker")], compute._Text)  # kept as read until drawn
     compute._DOCUMENTS.clear()  # built again from the fields kept
     again = compute.figure_to_gzip("residual", first, [], {}, instance, [], None, 1)
     assert again == served

@@ -18,6 +18,7 @@ from collections import OrderedDict
 from collections.abc import Awaitable, Callable, Coroutine
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any
 
 import orjson
@@ -96,35 +97,53 @@ class FieldsMissing(Exception):  # noqa: N818 (a request for more, not an error)
         self.fields = fields
 
 
-# Decoded fields of stored analyses, the last few kept: the panels of one iteration come in a burst and share
-# fields (the grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes.
+# Fields of stored analyses, the last few kept: the panels of one iteration come in a burst and share fields (the
+# grid's positions, the matrices' actions, the conflicts), and a stored analysis never changes. A field is kept as
+# its text (a _Text) until a figure reads it, then decoded: the light fields come with the first figure's, for the
+# panels that follow, and decoding them all (the Tucker factors of 10,000 agents among them) took that figure
+# a tenth of a second.
 _FIELDS: OrderedDict[FieldKey, Any] = OrderedDict()
 _FIELDS_KEPT = 48
 _DOCUMENTS: OrderedDict[tuple, bytes] = OrderedDict()  # compressed figures of stored analyses (see figure_to_gzip)
 _DOCUMENTS_KEPT = 16
 
 
+@dataclass(frozen=True)
+class _Text:
+    text: bytes
+
+
+_ABSENT = object()
+
+
 def _decoded(wanted: list[FieldKey], texts: dict[FieldKey, bytes]) -> dict[FieldKey, Any]:
     """The ``wanted`` fields decoded: kept from before, or from ``texts``; raises FieldsMissing for those in
-    neither. Every field of ``texts`` is decoded and kept."""
+    neither. Every field of ``texts`` is kept."""
     missing = [field for field in wanted if field not in _FIELDS and field not in texts]
     if missing:
         raise FieldsMissing(missing)
-    for field in texts:
-        _field(field, texts)
-    return {field: _field(field, texts) for field in wanted}
+    decoded = {field: _field(field, texts) for field in wanted}
+    for field, text in texts.items():
+        if field not in _FIELDS:
+            _keep(field, _Text(text))
+    return decoded
 
 
 def _field(field: FieldKey, texts: dict[FieldKey, bytes]) -> Any:
-    if field in _FIELDS:
-        _FIELDS.move_to_end(field)
-        return _FIELDS[field]
-    job_id, version, name = field
-    n_agents = len(_field((job_id, version, "agent_ids"), texts)) if name in figures.ARRAY_FIELDS else 0
-    value = _FIELDS[field] = figures.decode_field(name, texts[field], n_agents)
+    value = _FIELDS.get(field, _ABSENT)
+    if value is _ABSENT or isinstance(value, _Text):
+        job_id, version, name = field
+        n_agents = len(_field((job_id, version, "agent_ids"), texts)) if name in figures.ARRAY_FIELDS else 0
+        value = figures.decode_field(name, texts[field] if value is _ABSENT else value.text, n_agents)
+    _keep(field, value)
+    return value
+
+
+def _keep(field: FieldKey, value: Any) -> None:
+    _FIELDS[field] = value
+    _FIELDS.move_to_end(field)
     while len(_FIELDS) > _FIELDS_KEPT:
         _FIELDS.popitem(last=False)
-    return value
 
 
 def figure_fields(
