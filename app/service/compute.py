@@ -194,9 +194,11 @@ def figure_to_gzip(
         if kept in _DOCUMENTS:
             _DOCUMENTS.move_to_end(kept)
             return _DOCUMENTS[kept]
-    inputs = figure_inputs(name, analysis, history, texts, instance, summaries, repair, selected, agent)
+    with figures.garbage_collector_held():
+        inputs = figure_inputs(name, analysis, history, texts, instance, summaries, repair, selected, agent)
+        encoded = figures.encode_json(figures.build_figure(name, inputs))
     # level 1: 4 times smaller, in a sixth of the time level 6 takes, for a figure compressed once and kept
-    document = gzip.compress(figures.encode_json(figures.build_figure(name, inputs)), compresslevel=1, mtime=0)
+    document = gzip.compress(encoded, compresslevel=1, mtime=0)
     if kept is not None:
         _DOCUMENTS[kept] = document
         while len(_DOCUMENTS) > _DOCUMENTS_KEPT:

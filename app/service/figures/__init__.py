@@ -27,7 +27,14 @@ from app.core.domain import Instance
 from app.core.models import Analysis
 from app.service.figures import conflicts, convergence, grid, plan, rank, tensor, tucker
 from app.service.figures.base import PALETTE_SIZE, Figure, FigureError, FigureInputs, agent_color, agent_colors
-from app.service.figures.stored import ARRAY_FIELDS, BASE_READS, decode_field, stored_analysis, stored_instance
+from app.service.figures.stored import (
+    ARRAY_FIELDS,
+    BASE_READS,
+    decode_field,
+    garbage_collector_held,
+    stored_analysis,
+    stored_instance,
+)
 
 __all__ = [
     "AGENT_FIGURES",
@@ -47,6 +54,7 @@ __all__ = [
     "agent_colors",
     "all_figures",
     "decode_field",
+    "garbage_collector_held",
     "stored_analysis",
     "stored_instance",
     "build_figure",

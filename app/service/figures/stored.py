@@ -8,9 +8,11 @@ list per agent or timestep. The other fields are validated as the Analysis model
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import gc
 import warnings
+from collections.abc import Iterator
 from types import SimpleNamespace
 from typing import Any
 
@@ -50,15 +52,23 @@ def _positions(text: bytes, n: int) -> np.ndarray | None:
     return flat.reshape(n, -1, 2)
 
 
-def _loads(text: bytes) -> Any:
-    """``orjson.loads`` with the garbage collector held (it would walk the new lists again and again)."""
+@contextlib.contextmanager
+def garbage_collector_held() -> Iterator[None]:
+    """The garbage collector held meanwhile: it would walk the many new lists and objects of a figure's data again
+    and again (a third of the time of a 10,000-agent grid's first build); they are freed as usual, and cycles
+    among them are collected once it is back."""
     collecting = gc.isenabled()
     gc.disable()
     try:
-        return orjson.loads(text)
+        yield
     finally:
         if collecting:
             gc.enable()
+
+
+def _loads(text: bytes) -> Any:
+    with garbage_collector_held():
+        return orjson.loads(text)
 
 
 def _rho(text: bytes, n: int) -> np.ndarray:
