@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import gc
 import json
 import re
 import sys
@@ -588,6 +589,27 @@ def test_a_stored_instance_is_read_back_as_it_was_checked():
         read = figures.stored_instance(json.dumps(checked.to_json()).encode())
         assert read == checked
         assert read.grid.obstacles == checked.grid.obstacles and read.agents[-1].pickups == checked.agents[-1].pickups
+
+
+def test_a_figure_worker_builds_with_the_garbage_collector_held(record, monkeypatch):
+    seen = []
+    build_figure = figures.build_figure
+
+    def watched(name, inputs):
+        seen.append(gc.isenabled())
+        return build_figure(name, inputs)
+
+    monkeypatch.setattr(figures, "build_figure", watched)
+    compute._DOCUMENTS.clear()
+    texts = {("job-g", "v1", f): json.dumps(record.model_dump(mode="json")[f]).encode() for f in figures.LIGHT_READS}
+    texts[("job-g", "v1", "agent_ids")] = json.dumps(record.agent_ids).encode()
+    assert compute.figure_to_gzip("rank_curve", ("job-g", "v1"), [], texts, b"", [], None, 1)
+    assert seen == [False] and gc.isenabled()
+    gc.disable()
+    with figures.garbage_collector_held():
+        pass
+    assert not gc.isenabled()  # as it was
+    gc.enable()
 
 
 def test_stored_arrays_are_decoded_as_the_lists_they_hold():
