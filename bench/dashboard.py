@@ -183,11 +183,13 @@ def _figure_stages(repository: Repository, job_id: str, name: str, iteration: st
     summaries = [s.model_dump(mode="json") for s in repository.list_iterations(job_id)] if name == "convergence" else []
     read = time.perf_counter()
     repair = found.job.repair if final else None
-    inputs = compute.figure_inputs(name, key, history, texts, instance, summaries, repair, selected, agent)
-    decoded = time.perf_counter()
-    figure = figures.build_figure(name, inputs)
-    built = time.perf_counter()
-    document = gzip.compress(figures.encode_json(figure), compresslevel=1, mtime=0)
+    with figures.garbage_collector_held():  # as the worker decodes and builds
+        inputs = compute.figure_inputs(name, key, history, texts, instance, summaries, repair, selected, agent)
+        decoded = time.perf_counter()
+        figure = figures.build_figure(name, inputs)
+        built = time.perf_counter()
+        encoded_json = figures.encode_json(figure)
+    document = gzip.compress(encoded_json, compresslevel=1, mtime=0)
     encoded = time.perf_counter()
     return {
         "figure": name,
