@@ -21,7 +21,8 @@
    view's range input moved, else a press on the Plotly slider's rail) and as Play makes them, each timed from
    the input until the browser has painted it. Goal: at most 100 ms a step of the slider.
 6. Where a figure's server time goes (in this process, nothing kept from before): reading from the database,
-   decoding, building the figure, encoding its JSON; and each panel's ``Plotly.react`` in the browser.
+   decoding, building the figure, encoding its JSON and compressing it; and each panel's ``Plotly.react`` in the
+   browser.
 
 With ``--synthetic N``, the run is a stored job of N agents built without solving (``bench/synthetic_run.py``:
 seeded walks on a 256 x 160 warehouse, the real simulator and Tucker, a stand-in CP part), written through the
@@ -37,6 +38,7 @@ average: the numbers are wall times on a shared machine).
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import re
@@ -62,6 +64,7 @@ from app.core.tensor.analysis import analyze
 from app.service import compute, figures
 from app.service.db import make_engine, upgrade_database
 from app.service.repository import Repository
+from app.service.settings import Settings
 
 RESULTS = ROOT / "docs" / "results" / "bench_dashboard.json"
 REPORT = ROOT / "docs" / "results" / "bench_dashboard.md"
@@ -126,12 +129,20 @@ def time_figures(client: httpx.Client, job: dict, names: list[str], agent: str, 
     return rows
 
 
+def figure_workers_ready(client: httpx.Client, job: dict, started: float) -> float:
+    """Seconds from the server's start until each figure worker has answered (start-up, which the first requests
+    of the figures then do not count): a figure of no stored analysis goes to the workers in turn."""
+    for _ in range(max(Settings().analysis_workers, 1)):  # the server's, read from the same environment
+        client.get(f"/jobs/{job['id']}/figures/convergence").raise_for_status()
+    return time.perf_counter() - started
+
+
 def figure_stages(database: Path, job: dict, names: list[str], agent: str) -> list[dict]:
     """Where the server time of a figure goes, per figure of iteration 1 and of the final plans (no agent, then
     ``agent`` highlighted), in this process and with nothing kept from before (a figure worker that has not read
     the analysis): reading from the database what the route reads then (the job's row, the iterations' versions,
     the analysis fields of :func:`app.service.compute.fields_to_read`, the summaries), decoding them, building
-    the figure and encoding its JSON. The same calls as the route and its worker, one after the other."""
+    the figure and encoding its JSON (compressed). The same calls as the route and its worker, one after the other."""
     engine = make_engine(f"sqlite:///{database}")
     repository = Repository(engine)
     rows = []
@@ -153,6 +164,7 @@ def _figure_stages(repository: Repository, job_id: str, name: str, iteration: st
     agent = agent if spec.highlights else None
     start = time.perf_counter()
     found = repository.figure_job(job_id)
+    instance = repository.job_instance(job_id).document
     versions = repository.iteration_versions(job_id)
     final = iteration == "final"
     selected = found.job.iterations_done + 1 if final else int(iteration)
@@ -171,18 +183,20 @@ def _figure_stages(repository: Repository, job_id: str, name: str, iteration: st
     summaries = [s.model_dump(mode="json") for s in repository.list_iterations(job_id)] if name == "convergence" else []
     read = time.perf_counter()
     repair = found.job.repair if final else None
-    inputs = compute.figure_inputs(name, key, history, texts, found.instance, summaries, repair, selected, agent)
-    decoded = time.perf_counter()
-    figure = figures.build_figure(name, inputs)
-    built = time.perf_counter()
-    document = figures.encode_json(figure)
+    with figures.garbage_collector_held():  # as the worker decodes and builds
+        inputs = compute.figure_inputs(name, key, history, texts, instance, summaries, repair, selected, agent)
+        decoded = time.perf_counter()
+        figure = figures.build_figure(name, inputs)
+        built = time.perf_counter()
+        encoded_json = figures.encode_json(figure)
+    document = gzip.compress(encoded_json, compresslevel=1, mtime=0)
     encoded = time.perf_counter()
     return {
         "figure": name,
         "iteration": iteration,
         "agent": agent,
         "read_s": read - start,
-        "read_bytes": sum(len(t) for t in texts.values()) + len(found.instance),
+        "read_bytes": sum(len(t) for t in texts.values()) + len(instance),
         "decode_s": decoded - read,
         "build_s": built - decoded,
         "encode_s": encoded - built,
@@ -565,6 +579,10 @@ def write_report(results: dict) -> None:
             f"cost before) took {results['core_analysis_s']:.2f} s."
         ),
         "",
+        f"Before them, the server's figure workers started: each had answered {results['workers_ready_s']:.1f} s "
+        "after the server was started. The figure index is asked for first, as the run page does; it starts building "
+        "the grid the page shows first (the final plans') in the background.",
+        "",
         "| figure | iteration | agent highlighted | first request (ms) | median (ms) | max (ms) | size (kB) | "
         "median / goal | median / recomputation |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -581,11 +599,12 @@ def write_report(results: dict) -> None:
         "## Where a figure's server time goes",
         "",
         "In this process, with nothing kept from before (a figure worker's first request for that analysis): "
-        "reading from the database what the route reads then, decoding it, building the figure, encoding its JSON. "
+        "reading from the database what the route reads then, decoding it, building the figure, encoding its JSON "
+        "and compressing it (the worker keeps the compressed figure). "
         "Later requests for the same analysis skip the reading of its fields and their decoding.",
         "",
-        "| figure | iteration | agent highlighted | read (ms) | read (MB) | decode (ms) | build (ms) | encode (ms) | "
-        "total (ms) |",
+        "| figure | iteration | agent highlighted | read (ms) | read (MB) | decode (ms) | build (ms) | "
+        "encode and compress (ms) | total (ms) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["stages"]:
@@ -687,6 +706,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         database = args.database or Path(tmp) / "dashboard.db"
         synthetic_id = stored_synthetic_run(database, args.synthetic, args.horizon) if args.synthetic else None
+        started = time.perf_counter()
         process, base_url = start_server(database)
         try:
             with httpx.Client(base_url=base_url, timeout=600) as client:
@@ -703,6 +723,8 @@ def main() -> None:
                 results["repair_method"] = (job.get("repair") or {}).get("method", "none")
                 results["final_conflicts"] = job["summary"]["conflicts"]
                 agent = job["instance"]["agents"][len(job["instance"]["agents"]) // 2]["id"]
+                results["workers_ready_s"] = figure_workers_ready(client, job, started)
+                print(f"the figure workers answered {results['workers_ready_s']:.1f} s after the server started")
                 names = client.get(f"/jobs/{job['id']}/figures").raise_for_status().json()["names"]
                 results["figures"] = time_figures(client, job, names, agent, args.repeats)
                 results["stages"] = figure_stages(database, job, names, agent)

@@ -8,9 +8,11 @@ list per agent or timestep. The other fields are validated as the Analysis model
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import gc
 import warnings
+from collections.abc import Iterator
 from types import SimpleNamespace
 from typing import Any
 
@@ -18,7 +20,7 @@ import numpy as np
 import orjson
 from pydantic import TypeAdapter
 
-from app.core.domain import ACTION_INDEX, ACTIONS
+from app.core.domain import ACTION_INDEX, ACTIONS, Agent, Grid, Instance
 from app.core.models import Analysis
 
 # the fields every figure reads: the agents, the sizes and the parameters, and whether there is a CP part
@@ -50,17 +52,28 @@ def _positions(text: bytes, n: int) -> np.ndarray | None:
     return flat.reshape(n, -1, 2)
 
 
-def _rho(text: bytes, n: int) -> np.ndarray:
-    """(N, T) floats (a JSON null, for a NaN, as NaN): orjson reads floats faster than numpy's text parser; the
-    garbage collector is held meanwhile (it would walk the rows' lists again and again)."""
+@contextlib.contextmanager
+def garbage_collector_held() -> Iterator[None]:
+    """The garbage collector held meanwhile: it would walk the many new lists and objects of a figure's data again
+    and again (a third of the time of a 10,000-agent grid's first build); they are freed as usual, and cycles
+    among them are collected once it is back."""
     collecting = gc.isenabled()
     gc.disable()
     try:
-        rows = orjson.loads(text)
+        yield
     finally:
         if collecting:
             gc.enable()
-    return np.array(rows, dtype=np.float64).reshape(n, -1)
+
+
+def _loads(text: bytes) -> Any:
+    with garbage_collector_held():
+        return orjson.loads(text)
+
+
+def _rho(text: bytes, n: int) -> np.ndarray:
+    """(N, T) floats (a JSON null, for a NaN, as NaN): orjson reads floats faster than numpy's text parser."""
+    return np.array(_loads(text), dtype=np.float64).reshape(n, -1)
 
 
 _ACTION_CODES = [(orjson.dumps(action), str(ACTION_INDEX[action]).encode()) for action in ACTIONS]
@@ -97,3 +110,20 @@ def stored_analysis(fields: dict[str, Any]) -> Any:
     """An analysis holding only ``fields`` (decoded): what the builders read of an Analysis, where reading a
     field the figure did not ask for raises AttributeError instead of giving a default."""
     return SimpleNamespace(**fields)
+
+
+_AGENTS = TypeAdapter(tuple[Agent, ...])
+
+
+def stored_instance(document: bytes) -> Instance:
+    """A stored job's instance from its JSON, as ``Instance.to_json`` wrote it once the instance was checked:
+    typed as the models type it, without the domain's checks again (which took a third of a second for 10,000
+    agents; the models' validation of all the agents at once takes about 15 ms)."""
+    data = _loads(document)
+    return Instance.model_construct(
+        name=data.get("name", "instance"),
+        grid=Grid.model_validate(data["grid"]),
+        horizon=data["horizon"],
+        agents=_AGENTS.validate_python(data["agents"]),
+        horizon_soft=data.get("horizon_soft", False),
+    )
