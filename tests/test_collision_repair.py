@@ -84,9 +84,11 @@ def test_the_soft_search_goes_through_a_blocked_corridor_and_counts_it():
     assert held.empty()
 
 
-def test_repair_hands_the_collision_repairs_plan_to_the_refinement_when_cheaper():
+def test_repair_hands_the_collision_repairs_plan_to_the_refinement_when_cheaper(monkeypatch):
     """200 agents: LaCAM's first solution comes first (its time is the first solution's); the collision
-    repair's plan costs less, so the refinement starts from it and the report names it."""
+    repair's plan costs less, so the refinement starts from it and the report names it. (Without the second
+    LaCAM search: with 10 PIBT steps per successor, LaCAM's plan is the cheaper one on this instance.)"""
+    monkeypatch.setattr(repair_module, "_MORE_RUNS_SHARE", 0.0)
     instance = load_shipped_movingai("random-32-32-20", 200)
     outcome = repair(instance, independent_plans(instance), time_limit=20.0, patience=10)
     sim = check(instance, outcome.plans)

@@ -162,6 +162,6 @@ def test_the_scatter_gets_half_of_the_time_left_and_a_quarter_above_2000_agents(
 
     monkeypatch.setattr(lacam, "scatter", recording_scatter)
     for agents in (lacam._SCATTER_SHARE_MAX_AGENTS, lacam._SCATTER_SHARE_MAX_AGENTS + 1):
-        lacam.scattered(SimpleNamespace(n=agents), 0, time.perf_counter() + 100.0)
+        lacam.scattered(SimpleNamespace(n=agents, guides={}), 0, time.perf_counter() + 100.0)
     assert 49.0 < budgets[0] <= 50.0
     assert 24.0 < budgets[1] <= 25.0

@@ -494,7 +494,8 @@ def _static_tail(
         else:
             # the array, not the lists: no list of every cell made for a plan on a free grid
             dist, compact = h.table[s], index.compact
-            options = [n for n in index.neighbors[c] if dist[compact[n]] == dist[compact[c]] - 1]
+            closer = dist[compact[c]] - 1
+            options = [n for n in index.neighbors[c] if dist[compact[n]] == closer]
             c = rng.choice(options) if rng is not None else options[0]
         out.append((c, s))
     return out
