@@ -229,6 +229,11 @@ def every_map(data: str, agents: int) -> list[str]:
     return maps
 
 
+def listed(text: str) -> list[str]:
+    """The items of a comma-separated option (none for '')."""
+    return [item for item in text.split(",") if item.strip()]
+
+
 def goal(name: str, met: bool, measured: str) -> dict:
     print(f"[{'met' if met else 'MISSED'}] {name}: {measured}", flush=True)
     return {"goal": name, "met": met, "measured": measured}
@@ -276,9 +281,9 @@ def main() -> int:
         return 0
     data = str(Path(args.data).resolve())
     rows, goals = [], []
-    maps = every_map(data, args.agents) if args.maps == "all" else [m for m in args.maps.split(",") if m]
+    maps = every_map(data, args.agents) if args.maps == "all" else listed(args.maps)
     cases = [(m, f"{m}-random-1", args.agents, args.time_limit) for m in maps]
-    for part in (p for p in args.big.split(",") if p.strip()):
+    for part in listed(args.big):
         agents, seconds = part.split(":")
         cases.append((BIG_MAP, BIG_SCEN, int(agents), float(seconds)))
     for map_name, scen, agents, limit in cases:
@@ -325,19 +330,19 @@ def main() -> int:
             )
         )
     ablation = []
-    for map_name in (m for m in args.ablation.split(",") if m):
+    for map_name in listed(args.ablation):
         scen = f"{map_name}-random-1"
         found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "scatter_ablation")
         ablation.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
         print(json.dumps(ablation[-1]), flush=True)
     pibt = []
-    for map_name in (m for m in args.pibt_ablation.split(",") if m):
+    for map_name in listed(args.pibt_ablation):
         scen = f"{map_name}-random-1"
         found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "pibt_runs_ablation")
         pibt.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
         print(json.dumps(pibt[-1]), flush=True)
     second = []
-    for map_name in (m for m in args.second_search_ablation.split(",") if m):
+    for map_name in listed(args.second_search_ablation):
         scen = f"{map_name}-random-1"
         row = {"map": map_name, "agents": args.agents, "time_limit": args.time_limit}
         row["load_average"] = round(os.getloadavg()[0], 2)

@@ -43,6 +43,15 @@ _ARRAY_CACHE_BYTES = 2_000_000_000  # per grid: distance arrays kept (4 bytes pe
 _MOVE_NAMES = {(0, 1): "move-N", (0, -1): "move-S", (1, 0): "move-E", (-1, 0): "move-W"}
 
 
+def free_cell_ids(free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The free cells' grid ids in order (a free cell's compact id is its rank among them) and, per grid id, its
+    compact id (-1 for a blocked cell), both int32."""
+    free_cells = np.flatnonzero(free).astype(np.int32)
+    compact = np.full(free.size, -1, dtype=np.int32)
+    compact[free_cells] = np.arange(free_cells.size, dtype=np.int32)
+    return free_cells, compact
+
+
 class GridIndex:
     """A static grid with integer cell ids, neighbour lists and cached BFS distance maps."""
 
@@ -50,7 +59,8 @@ class GridIndex:
         self.width = grid.width
         self.height = grid.height
         self.ncells = grid.width * grid.height
-        self.free = grid.free_mask.tolist()
+        free = grid.free_mask
+        self.free = free.tolist()
         self.neighbors: list[tuple[int, ...]] = [self._neighbors(c) for c in range(self.ncells)]
         self.around: list[tuple[int, ...]] = [(c,) + self.neighbors[c] for c in range(self.ncells)]  # stay first
         self.move_names: list[dict[int, str]] = [
@@ -68,10 +78,8 @@ class GridIndex:
         # each free cell's compact id (its rank among the free cells, -1 for a blocked one): the distance arrays
         # and the heuristic tables are indexed by it, 6 to 10 times smaller than by cell on the benchmark's
         # large maps (orz900d: 978k cells, 96.6k free); the BFS runs on the graph of the free cells
-        self.free_cells = np.flatnonzero(np.asarray(self.free, dtype=bool))
+        self.free_cells, self.compact = free_cell_ids(free)
         self.nfree = int(self.free_cells.size)
-        self.compact = np.full(self.ncells, -1, dtype=np.int32)
-        self.compact[self.free_cells] = np.arange(self.nfree, dtype=np.int32)
         self._free_graph = self.graph[self.free_cells][:, self.free_cells].tocsr()
         self._distances: dict[int, list[int]] = {}
         self._arrays: dict[int, np.ndarray] = {}

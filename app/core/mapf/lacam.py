@@ -44,7 +44,7 @@ from functools import cached_property
 import numpy as np
 
 from app.core.domain import Instance
-from app.core.grid import UNREACHABLE, GridIndex, grid_index
+from app.core.grid import UNREACHABLE, GridIndex, free_cell_ids, grid_index
 from app.core.mapf import lacam_kernel as kernel
 from app.core.mapf.scatter import empty_guide, scatter
 
@@ -109,9 +109,8 @@ class LacamProblem:
         self.starts = [_cell_id(a.start, self.width) for a in instance.agents]
         self.goals = [w[-1] for w in self.waypoints]
         free = grid.free_mask
-        self.grid_cell = np.flatnonzero(free).astype(np.int32)  # per free cell (its compact id): its grid id
-        self.compact_cell = np.full(self.ncells, -1, dtype=np.int32)  # per grid id: its compact id (-1 blocked)
-        self.compact_cell[self.grid_cell] = np.arange(self.grid_cell.size, dtype=np.int32)
+        # per free cell (its compact id): its grid id; per grid id: its compact id (-1 blocked)
+        self.grid_cell, self.compact_cell = free_cell_ids(free)
         self.nfree = int(self.grid_cell.size)
         self._graph = _graph_arrays(free, grid.width, grid.height, self.grid_cell, self.compact_cell)
         self.guides: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # the scatter's tables by seed (``scattered``)
