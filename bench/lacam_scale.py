@@ -329,18 +329,19 @@ def main() -> int:
                 f"ours {shown(o['soc_over_lb'])} (success {o['success']}), lacam3 {shown(c['soc_over_lb'])}",
             )
         )
-    ablation = []
-    for map_name in listed(args.ablation):
-        scen = f"{map_name}-random-1"
-        found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "scatter_ablation")
-        ablation.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
-        print(json.dumps(ablation[-1]), flush=True)
-    pibt = []
-    for map_name in listed(args.pibt_ablation):
-        scen = f"{map_name}-random-1"
-        found = ours_in_child(data, map_name, scen, args.agents, args.time_limit, "pibt_runs_ablation")
-        pibt.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **found})
-        print(json.dumps(pibt[-1]), flush=True)
+
+    def ablation(function: str, maps: str) -> list[dict]:
+        """``function`` of this module run in a child on each of ``maps``, one row each."""
+        found = []
+        for map_name in listed(maps):
+            scen = f"{map_name}-random-1"
+            measured = ours_in_child(data, map_name, scen, args.agents, args.time_limit, function)
+            found.append({"map": map_name, "agents": args.agents, "time_limit": args.time_limit, **measured})
+            print(json.dumps(found[-1]), flush=True)
+        return found
+
+    scatter_rows = ablation("scatter_ablation", args.ablation)
+    pibt = ablation("pibt_runs_ablation", args.pibt_ablation)
     second = []
     for map_name in listed(args.second_search_ablation):
         scen = f"{map_name}-random-1"
@@ -355,7 +356,7 @@ def main() -> int:
         "lacam3": bool(args.lacam3),
         "cases": rows,
         "goals": goals,
-        "scatter_ablation": ablation,
+        "scatter_ablation": scatter_rows,
         "pibt_runs_ablation": pibt,
         "second_search_ablation": second,
     }
